@@ -1,0 +1,36 @@
+# One entry point for people and CI.  `make setup` creates .venv and installs the package
+# with the ROS 2 wheels, numba and the test tools; every other target runs it first.
+VENV   ?= .venv
+PY     := $(VENV)/bin/python
+CPI2   := $(VENV)/bin/cpi2
+OUT    ?= results
+
+.PHONY: setup demo test reproduce bench clean
+
+setup: $(VENV)/.installed
+
+$(VENV)/.installed: setup.py setup.cfg package.xml
+	python3 -m venv $(VENV)
+	$(PY) -m pip install --quiet --upgrade pip
+	$(PY) -m pip install --quiet -e '.[test,ros,fast]'
+	touch $(VENV)/COLCON_IGNORE $@
+
+# The main job: C-PI² learns the via-points task through the ROS 2 graph
+# (simulator, impedance controller and learner as separate processes).
+demo: setup
+	$(CPI2) run --task via-points --algorithm cpi2 --rollouts 200 --seed 0 --out runs/demo
+
+test: setup
+	$(PY) -m pytest -q test
+
+# The paper's Figs. 1-3 in-process: 10 seeds x 2005 rollouts per algorithm.
+reproduce: setup
+	$(CPI2) reproduce --task via-points --out $(OUT)/via-points
+	$(CPI2) reproduce --task via-gains --out $(OUT)/via-gains
+	$(CPI2) reproduce --task via-points-boolean --out $(OUT)/via-points-boolean
+
+bench: setup
+	$(CPI2) bench
+
+clean:
+	rm -rf $(VENV) build install log *.egg-info

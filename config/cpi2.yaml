@@ -1,0 +1,36 @@
+# ROS 2 parameters of the cpi2_ros nodes (ros2 run ... --ros-args --params-file config/cpi2.yaml).
+# The /** wildcard matches the nodes under any namespace (/worker_0/simulator, ...).
+# The learning settings themselves (basis, exploration, task coordinates) live in the
+# nested settings schema: point `settings_file` at a YAML like config/via_points.yaml.
+/**/simulator:
+  ros__parameters:
+    mass: 1.0              # m [kg]
+    damping: 1.0           # d [N s/m]
+    dt: 0.002              # [s]; the sim-time step
+    x0: [0.0, 0.0]         # start position, reset at every rollout [m]
+    v0: [0.0, 0.0]         # start velocity [m/s]
+    max_position: 100.0    # a rollout leaving |x| <= this is ended as invalid [m]
+    max_velocity: 1000.0   # [m/s]
+    max_acceleration: 100000.0  # commands beyond this never reach the plant [m/s^2]
+    max_steps: 1000000
+/**/impedance_controller:
+  ros__parameters:
+    max_stiffness: 5000.0  # policies with a stiffness eigenvalue above this are refused [N/m]
+    max_position: 100.0
+    max_velocity: 1000.0
+    max_acceleration: 100000.0
+/**/learner:
+  ros__parameters:
+    task: via-points       # via-points | via-gains | via-points-boolean
+    algorithm: cpi2        # cpi2 | pi2 | power
+    seed: 0
+    rollouts: 60
+    out_dir: cpi2_run
+    settings_file: ""      # nested settings YAML ("" = the defaults of the task)
+    workers: [""]          # namespaces of simulator+controller pairs; "" = root
+    rollout_timeout: 10.0  # [s] of silence before a rollout is re-run
+    discovery_timeout: 60.0
+    done_grace: 1.0
+    record_bags: true
+    write_figures: true
+    resume: false

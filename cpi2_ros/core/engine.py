@@ -1,0 +1,122 @@
+"""Batched in-process rollouts.
+
+Two interchangeable paths give the same numbers: a plain numpy loop that calls
+:func:`~cpi2_ros.core.dynamics.impedance_command` and :meth:`PointMass.step` (exactly what the
+ROS nodes call), and a numba kernel that repeats that arithmetic operation for operation.  The
+test suite checks that they agree.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .dynamics import PointMass, impedance_command
+from .policies import Schedules
+
+try:  # numba is optional (the `fast` extra)
+    import numba
+except ImportError:  # pragma: no cover - depends on the environment
+    numba = None
+
+
+@dataclass
+class Trajectory:
+    """A batch of executed rollouts.
+
+    Attributes
+    ----------
+    x, v : ndarray, shape (B, N+1, 2)
+        States :math:`x_{t_i}, \\dot x_{t_i}` for i = 0..N (state i is seen by command i).
+    a : ndarray, shape (B, N, 2)
+        Commands :math:`\\ddot x_{t_i,d}`.
+    K : ndarray, shape (B, N, 2, 2)
+        Applied stiffness :math:`K_{t_i}`.
+    x_ref : ndarray, shape (B, N, 2)
+        Reference :math:`x_{t_i,d}`.
+    """
+
+    x: np.ndarray
+    v: np.ndarray
+    a: np.ndarray
+    K: np.ndarray
+    x_ref: np.ndarray
+
+
+def _rollout_numpy(xr, vr, K, kappa, plant: PointMass, x0, v0):
+    B, N = xr.shape[:2]
+    x = np.empty((B, N + 1, 2))
+    v = np.empty((B, N + 1, 2))
+    a = np.empty((B, N, 2))
+    x[:, 0], v[:, 0] = x0, v0
+    for i in range(N):
+        a[:, i] = impedance_command(K[:, i], xr[:, i], vr[:, i], kappa, x[:, i], v[:, i])
+        x[:, i + 1], v[:, i + 1] = plant.step(x[:, i], v[:, i], a[:, i])
+    return x, v, a
+
+
+def _rollout_kernel(xr, vr, K, kappa, m, d, dt, x0, v0, x, v, a):  # pragma: no cover - compiled
+    B, N = xr.shape[0], xr.shape[1]
+    for b in range(B):
+        x[b, 0, 0], x[b, 0, 1] = x0[0], x0[1]
+        v[b, 0, 0], v[b, 0, 1] = v0[0], v0[1]
+        for i in range(N):
+            p0, p1, q0, q1 = x[b, i, 0], x[b, i, 1], v[b, i, 0], v[b, i, 1]
+            e0 = xr[b, i, 0] - p0
+            e1 = xr[b, i, 1] - p1
+            a0 = (K[b, i, 0, 0] * e0 + K[b, i, 0, 1] * e1) + kappa * (vr[b, i, 0] - q0)
+            a1 = (K[b, i, 1, 0] * e0 + K[b, i, 1, 1] * e1) + kappa * (vr[b, i, 1] - q1)
+            a[b, i, 0], a[b, i, 1] = a0, a1
+            # PointMass.step, term by term
+            u0 = m * a0 + d * q0
+            u1 = m * a1 + d * q1
+            q0 = q0 + dt * ((u0 - d * q0) / m)
+            q1 = q1 + dt * ((u1 - d * q1) / m)
+            v[b, i + 1, 0], v[b, i + 1, 1] = q0, q1
+            x[b, i + 1, 0] = p0 + dt * q0
+            x[b, i + 1, 1] = p1 + dt * q1
+
+
+_compiled = None
+
+
+def numba_available() -> bool:
+    return numba is not None
+
+
+def _kernel():
+    global _compiled
+    if _compiled is None:
+        _compiled = numba.njit(cache=False, nogil=True)(_rollout_kernel)
+    return _compiled
+
+
+def rollout(schedules: Schedules, kappa: float, plant: PointMass, x0, v0, engine: str = "auto") -> Trajectory:
+    """Run a batch of rollouts from ``x0, v0`` under ``schedules``.
+
+    Parameters
+    ----------
+    engine : {"auto", "numba", "numpy"}
+        ``"auto"`` uses the compiled kernel when numba is installed.
+    """
+    xr = np.ascontiguousarray(schedules.x_ref, float)
+    vr = np.ascontiguousarray(schedules.v_ref, float)
+    K = np.ascontiguousarray(schedules.K, float)
+    x0, v0 = np.asarray(x0, float), np.asarray(v0, float)
+    if engine == "numba" or (engine == "auto" and numba is not None):
+        if numba is None:
+            raise RuntimeError("engine 'numba' requested but numba is not installed (pip install '.[fast]')")
+        B, N = xr.shape[:2]
+        x, v, a = np.empty((B, N + 1, 2)), np.empty((B, N + 1, 2)), np.empty((B, N, 2))
+        _kernel()(xr, vr, K, float(kappa), plant.mass, plant.damping, plant.dt, x0, v0, x, v, a)
+    elif engine in ("numpy", "auto"):
+        x, v, a = _rollout_numpy(xr, vr, K, float(kappa), plant, x0, v0)
+    else:
+        raise ValueError(f"unknown engine {engine!r}")
+    return Trajectory(x=x, v=v, a=a, K=K, x_ref=xr)
+
+
+def plant_from_settings(settings) -> PointMass:
+    p = settings["plant"]
+    return PointMass(p["mass"], p["damping"], p["dt"])

@@ -1,0 +1,150 @@
+"""Learning sessions: seeds x algorithms in-process, and the ``results.json`` they produce.
+
+:class:`Session` is the one learning loop (ask, run, tell, evaluate the noiseless mean).  The
+in-process path runs it with the batched engine; the ROS learner node runs the same learner
+and task with rollouts that come back through topics, and records its evaluations in the same
+:class:`Evaluations` so both give identical ``results.json`` fields.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Callable, Mapping, Sequence
+
+import numpy as np
+
+from .engine import Trajectory, plant_from_settings, rollout
+from .learners import ALGORITHM_POLICY, Learner, make_learner
+from .policies import Policy, make_policy
+from .settings import ALGORITHMS
+from .tasks import Task, make_task
+
+
+@dataclass
+class Evaluations:
+    """Noiseless evaluations of one algorithm over S seeds, appended after every update."""
+
+    eval_rollouts: list[int] = field(default_factory=list)
+    noiseless_cost: list[np.ndarray] = field(default_factory=list)  # each (S,)
+    success: list[np.ndarray] = field(default_factory=list)  # each (S,) bool
+    errors: list[np.ndarray] = field(default_factory=list)  # each (S, V)
+
+    def add(self, rollouts: int, task: Task, traj: Trajectory) -> None:
+        self.eval_rollouts.append(int(rollouts))
+        self.noiseless_cost.append(task.total_cost(traj))
+        self.success.append(task.success(traj))
+        self.errors.append(task.errors(traj))
+
+    def rollouts_to_task(self) -> list[int | None]:
+        """Per seed: the first ``eval_rollouts`` value from which every later evaluation succeeds."""
+        if not self.success:
+            return []
+        ok = np.array(self.success)  # (E, S)
+        out: list[int | None] = []
+        for s in range(ok.shape[1]):
+            fails = np.flatnonzero(~ok[:, s])
+            first = 0 if fails.size == 0 else fails[-1] + 1
+            out.append(self.eval_rollouts[first] if first < ok.shape[0] else None)
+        return out
+
+    def to_json(self) -> dict:
+        cost = np.array(self.noiseless_cost).T  # (S, E)
+        return {
+            "eval_rollouts": self.eval_rollouts,
+            "noiseless_cost": cost.tolist(),
+            "rollouts_to_task": self.rollouts_to_task(),
+            "final_noiseless_cost": cost[:, -1].tolist() if cost.size else [],
+            "final_errors": np.asarray(self.errors[-1]).tolist() if self.errors else [],
+        }
+
+
+class Session:
+    """One algorithm on a task for S seeds: the policy, the learner and the evaluations.
+
+    Parameters
+    ----------
+    settings : mapping
+        Validated settings (see :mod:`cpi2_ros.core.settings`).
+    algorithm : str
+        ``"cpi2"``, ``"pi2"`` or ``"power"``.
+    seeds : sequence of int
+        Seed s drives ``np.random.default_rng(s)``.
+    """
+
+    def __init__(self, settings: Mapping, algorithm: str, seeds: Sequence[int]):
+        if algorithm not in ALGORITHMS:
+            raise ValueError(f"unknown algorithm {algorithm!r}")
+        self.settings, self.algorithm, self.seeds = settings, algorithm, list(seeds)
+        self.task: Task = make_task(settings)
+        self.policy: Policy
+        self.policy, self.theta0 = make_policy(settings, ALGORITHM_POLICY[algorithm])
+        self.learner: Learner = make_learner(algorithm, self.policy, self.theta0, settings, self.seeds)
+        self.plant = plant_from_settings(settings)
+        self.x0, self.v0 = settings["plant"]["x0"], settings["plant"]["v0"]
+        self.engine = settings["experiment"]["engine"]
+        self.evaluations = Evaluations()
+        self.mean_history: list[np.ndarray] = []  # (S, D) after each update, for the figures
+        self.budget = int(settings["experiment"]["rollouts"])
+
+    def run(self, thetas: np.ndarray) -> Trajectory:
+        """Execute parameters of shape (..., D) in-process."""
+        flat = thetas.reshape(-1, thetas.shape[-1])
+        return rollout(self.policy.schedules(flat), self.policy.kappa, self.plant, self.x0, self.v0, self.engine)
+
+    def feedback(self, traj: Trajectory) -> np.ndarray:
+        """Per-step costs or rewards, whichever the learner asks for, shape (B, N)."""
+        return self.task.step_costs(traj) if self.learner.objective == "cost" else self.task.step_rewards(traj)
+
+    def done(self) -> bool:
+        return self.learner.rollouts_used + self.learner.batch_size() > self.budget
+
+    def step(self) -> None:
+        """One update: ask, run, tell, then evaluate the new mean without exploration."""
+        thetas = self.learner.ask()
+        S, n, D = thetas.shape
+        values = self.feedback(self.run(thetas)).reshape(S, n, -1)
+        self.learner.tell(values)
+        self.evaluations.add(self.learner.rollouts_used, self.task, self.run(self.learner.mean))
+        self.mean_history.append(self.learner.mean.copy())
+
+    def run_all(self, progress: Callable[[int], None] | None = None) -> "Session":
+        while not self.done():
+            before = self.learner.rollouts_used
+            self.step()
+            if progress is not None:
+                progress(self.learner.rollouts_used - before)
+        return self
+
+    def result(self) -> dict:
+        out = self.evaluations.to_json()
+        init = self.run(self.theta0[None])
+        out["seeds"] = self.seeds
+        out["initial_noiseless_cost"] = float(self.task.total_cost(init)[0])
+        out["final_mean"] = [{k: v.tolist() for k, v in self.policy.split(m).items()} for m in self.learner.mean]
+        return out
+
+
+def reproduce(settings: Mapping, progress: Callable[[int], None] | None = None) -> tuple[dict, dict[str, Session]]:
+    """Run every algorithm of ``settings['experiment']`` over all seeds; return (results, sessions)."""
+    ex = settings["experiment"]
+    seeds = list(range(ex["seed_offset"], ex["seed_offset"] + ex["seeds"]))
+    sessions = {a: Session(settings, a, seeds).run_all(progress) for a in ex["algorithms"]}
+    results = {"task": settings["task"]["name"], "settings": settings,
+               "algorithms": {a: s.result() for a, s in sessions.items()}}
+    return results, sessions
+
+
+def summarise(results: Mapping) -> list[dict]:
+    """Median and quartiles of ``rollouts_to_task`` and the final cost per algorithm."""
+    rows = []
+    for name, r in results["algorithms"].items():
+        rt = np.array([np.inf if v is None else v for v in r["rollouts_to_task"]], float)
+        # "nearest" keeps a never-reached seed (inf) from turning a quartile into nan
+        q = np.percentile(rt, [25, 50, 75], method="linear" if np.all(np.isfinite(rt)) else "nearest")
+        fc = np.percentile(r["final_noiseless_cost"], [25, 50, 75])
+        rows.append({"algorithm": name, "rollouts_to_task_median": float(q[1]),
+                     "rollouts_to_task_q25": float(q[0]), "rollouts_to_task_q75": float(q[2]),
+                     "reached": int(sum(v is not None for v in r["rollouts_to_task"])),
+                     "seeds": len(rt), "final_cost_median": float(fc[1]),
+                     "final_cost_q25": float(fc[0]), "final_cost_q75": float(fc[2])})
+    return rows

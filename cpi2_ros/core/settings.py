@@ -1,0 +1,305 @@
+"""One nested settings schema shared by the YAML config, the CLI and ``results.json``.
+
+The defaults below are the ones in ``shared/paper/NOTES.md`` that reproduce the paper's
+ordering.  A config file names only the keys it changes; an unknown key, a wrong type or
+a value out of range raises :class:`SettingsError` naming the key and the value.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+from pathlib import Path
+from typing import Any, Mapping
+
+import yaml
+
+TASKS = ("via-points", "via-gains", "via-points-boolean")
+ALGORITHMS = ("cpi2", "pi2", "power")
+
+DEFAULTS: dict[str, Any] = {
+    "plant": {
+        "mass": 1.0,  # m
+        "damping": 1.0,  # d
+        "dt": 0.002,
+        "duration": 0.5,  # T; N = T / dt steps
+        "x0": [0.0, 0.0],
+        "v0": [0.0, 0.0],
+    },
+    "demo": {
+        "start": [0.0, 0.0],
+        "goal": [1.0, 1.0],
+        "n_demos": 5,  # jittered demonstrations, used when policy.fit_stiffness is true
+        "jitter": [0.05, 0.02],  # std of the mid-course offset per axis [m]
+        "seed": 0,
+    },
+    "policy": {
+        "n_basis": 10,  # P
+        "width": 0.5,  # Gaussian std as a fraction of the centre spacing
+        "kappa_v": 10.0,  # scalar damping kappa^V
+        "stiffness_init": 150.0,  # K_j = k * I when not fitted
+        "fit_stiffness": False,  # K_j from demonstration variability (inverse covariance)
+        "stiffness_range": [100.0, 200.0],  # eigenvalue range of the fitted K_j
+        "min_eigenvalue": 1.0,  # SPD floor used when projecting perturbed K_j [N/m]
+        "max_stiffness": 5000.0,  # largest accepted eigenvalue / gain [N/m]
+        "dmp_alpha_z": 25.0,
+        "dmp_beta_z": 6.25,
+        "dmp_nu_end": 0.01,  # phase value at t = T
+    },
+    "exploration": {
+        "mu": 0.03,  # xi^X on the C-DMP attractors [m]
+        "stiffness": 10.0,  # xi^P on the three free entries of each K_j [N/m]
+        "dmp_weights": 20.0,  # xi^X on the per-DoF DMP forcing weights
+        "dmp_gains": 10.0,  # xi^P on the per-DoF gains [N/m]
+        "decay": 0.99,  # gamma
+    },
+    "learner": {
+        "n_rollouts": 10,  # K
+        "n_reuse": 5,  # sigma, the best rollouts kept (PI2) / used (PoWER)
+        "h_lambda": 10.0,
+        "power_lambda": 1.0e9,
+        "power_decay": "fractional",  # "fractional": gamma^(v/(K-s-1)); "literal": gamma^v/(K-s-1)
+    },
+    "task": {
+        "via_points": [[0.4, 0.2], [0.6, 0.8]],
+        "via_times": [0.2, 0.4],
+        "weight": 1.0e10,  # w_1 = w_2 on the via-point errors
+        "control_weight": 1.0e-3,  # R = r * I
+        "tolerance": 0.01,  # via-point success radius [m]
+        "via_gains": [[[250.0, 20.0], [20.0, 150.0]], [[150.0, -20.0], [-20.0, 250.0]]],
+        "gain_weight": 1.0e5,
+        "gain_tolerance": 5.0,  # ||K_t - K_i||_F success bound [N/m]
+        # radii of the boolean success tests of via-points-boolean: 1 cm to 50 cm in 1 cm steps
+        "boolean_levels": [round(0.01 * i, 2) for i in range(1, 51)],
+    },
+    "experiment": {
+        "seeds": 10,
+        "seed_offset": 0,
+        "rollouts": 2005,
+        "algorithms": ["cpi2", "pi2", "power"],
+        "engine": "auto",  # "auto" (compiled when numba is present), "numba" or "numpy"
+    },
+}
+
+# Presets applied on top of DEFAULTS for a task, before the user's config.
+TASK_PRESETS: dict[str, dict[str, Any]] = {
+    "via-points": {},
+    "via-gains": {
+        "policy": {"kappa_v": 25.0, "fit_stiffness": True},
+        "experiment": {"algorithms": ["cpi2", "power"]},
+    },
+    # No control cost: it would break every tie of the piecewise-constant cost (see the README).
+    "via-points-boolean": {"task": {"control_weight": 0.0}, "experiment": {"algorithms": ["cpi2"]}},
+}
+
+_POSITIVE = (
+    "plant.mass", "plant.dt", "plant.duration", "policy.width", "policy.kappa_v",
+    "policy.stiffness_init", "policy.min_eigenvalue", "policy.max_stiffness",
+    "policy.dmp_alpha_z", "policy.dmp_beta_z", "learner.h_lambda", "learner.power_lambda",
+    "task.tolerance", "task.gain_tolerance",
+)
+_NON_NEGATIVE = (
+    "plant.damping", "exploration.mu", "exploration.stiffness", "exploration.dmp_weights",
+    "exploration.dmp_gains", "task.weight", "task.control_weight", "task.gain_weight",
+    "experiment.seed_offset", "demo.seed",
+)
+_CHOICES = {
+    "learner.power_decay": ("fractional", "literal"),
+    "experiment.engine": ("auto", "numba", "numpy"),
+}
+
+
+class SettingsError(ValueError):
+    """A config key or value that cannot be used; the message names both."""
+
+
+def _deep_update(base: dict, update: Mapping, prefix: str = "") -> None:
+    for key, value in update.items():
+        name = f"{prefix}{key}"
+        if key not in base:
+            raise SettingsError(f"unknown setting '{name}'")
+        if isinstance(base[key], dict):
+            if not isinstance(value, Mapping):
+                raise SettingsError(f"setting '{name}' must be a mapping, got {value!r}")
+            _deep_update(base[key], value, f"{name}.")
+        else:
+            base[key] = _coerce(name, base[key], value)
+
+
+def _coerce(name: str, default: Any, value: Any) -> Any:
+    if isinstance(default, bool):
+        if not isinstance(value, bool):
+            raise SettingsError(f"setting '{name}' must be true or false, got {value!r}")
+        return value
+    if isinstance(default, int):
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise SettingsError(f"setting '{name}' must be an integer, got {value!r}")
+        return value
+    if isinstance(default, float):
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise SettingsError(f"setting '{name}' must be a number, got {value!r}")
+        return float(value)
+    if isinstance(default, str):
+        if not isinstance(value, str):
+            raise SettingsError(f"setting '{name}' must be a string, got {value!r}")
+        return value
+    if isinstance(default, list):
+        if not isinstance(value, (list, tuple)):
+            raise SettingsError(f"setting '{name}' must be a list, got {value!r}")
+        return _coerce_list(name, value, _depth(default), _leaf_is_str(default), value)
+    raise SettingsError(f"setting '{name}' has an unsupported type")  # pragma: no cover
+
+
+def _depth(v: Any) -> int:
+    return 1 + _depth(v[0]) if isinstance(v, list) and v else int(isinstance(v, list))
+
+
+def _leaf_is_str(v: Any) -> bool:
+    while isinstance(v, list) and v:
+        v = v[0]
+    return isinstance(v, str)
+
+
+def _coerce_list(name: str, value: Any, depth: int, strings: bool, whole: Any) -> Any:
+    """Check a list against its default's nesting depth and element type."""
+    if depth > 0:
+        if not isinstance(value, (list, tuple)):
+            raise SettingsError(f"setting '{name}' must be a list nested like its default, got {whole!r}")
+        return [_coerce_list(name, v, depth - 1, strings, whole) for v in value]
+    if strings:
+        if not isinstance(value, str):
+            raise SettingsError(f"setting '{name}' must hold strings, got {whole!r}")
+        return value
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise SettingsError(f"setting '{name}' must hold numbers nested like its default, got {whole!r}")
+    return float(value)
+
+
+def get(settings: Mapping, dotted: str) -> Any:
+    """Return ``settings['a']['b']`` for ``dotted == 'a.b'``."""
+    node: Any = settings
+    for part in dotted.split("."):
+        node = node[part]
+    return node
+
+
+def _finite(name: str, value: Any) -> None:
+    if isinstance(value, list):
+        for v in value:
+            _finite(name, v)
+    elif isinstance(value, float) and not math.isfinite(value):
+        raise SettingsError(f"setting '{name}' must be finite, got {value!r}")
+
+
+def validate(s: Mapping) -> None:
+    """Check ranges and cross-key consistency; raise :class:`SettingsError` on the first problem."""
+    for section, values in s.items():
+        for key, value in values.items():
+            _finite(f"{section}.{key}", value)
+    for name in _POSITIVE:
+        if not get(s, name) > 0:
+            raise SettingsError(f"setting '{name}' must be > 0, got {get(s, name)!r}")
+    for name in _NON_NEGATIVE:
+        if get(s, name) < 0:
+            raise SettingsError(f"setting '{name}' must be >= 0, got {get(s, name)!r}")
+    for name, choices in _CHOICES.items():
+        if get(s, name) not in choices:
+            raise SettingsError(f"setting '{name}' must be one of {', '.join(choices)}, got {get(s, name)!r}")
+
+    plant, task, learner, pol = s["plant"], s["task"], s["learner"], s["policy"]
+    n_steps = plant["duration"] / plant["dt"]
+    if abs(n_steps - round(n_steps)) > 1e-9 * n_steps or round(n_steps) < 2:
+        raise SettingsError(f"plant.duration / plant.dt must be an integer >= 2, got {n_steps!r}")
+    for name in ("plant.x0", "plant.v0", "demo.start", "demo.goal", "demo.jitter"):
+        if len(get(s, name)) != 2:
+            raise SettingsError(f"setting '{name}' must hold 2 numbers, got {get(s, name)!r}")
+    if pol["n_basis"] < 2:
+        raise SettingsError(f"setting 'policy.n_basis' must be >= 2, got {pol['n_basis']!r}")
+    lo, hi = (pol["stiffness_range"] + [None, None])[:2]
+    if len(pol["stiffness_range"]) != 2 or not 0 < lo <= hi:
+        raise SettingsError(f"setting 'policy.stiffness_range' must be [low, high] with 0 < low <= high, got {pol['stiffness_range']!r}")
+    if pol["min_eigenvalue"] > min(pol["stiffness_init"], lo) or pol["max_stiffness"] < max(pol["stiffness_init"], hi):
+        raise SettingsError("settings 'policy.min_eigenvalue' <= initial stiffness <= 'policy.max_stiffness' must hold")
+    if s["demo"]["n_demos"] < 2:
+        raise SettingsError(f"setting 'demo.n_demos' must be >= 2, got {s['demo']['n_demos']!r}")
+    if not 0 < s["exploration"]["decay"] <= 1:
+        raise SettingsError(f"setting 'exploration.decay' must be in (0, 1], got {s['exploration']['decay']!r}")
+    if learner["n_rollouts"] < 2:
+        raise SettingsError(f"setting 'learner.n_rollouts' must be >= 2, got {learner['n_rollouts']!r}")
+    if not 0 <= learner["n_reuse"] < learner["n_rollouts"]:
+        raise SettingsError("setting 'learner.n_reuse' must satisfy 0 <= n_reuse < learner.n_rollouts, "
+                            f"got {learner['n_reuse']!r}")
+    if learner["power_decay"] == "literal" and learner["n_rollouts"] - learner["n_reuse"] - 1 < 1:
+        raise SettingsError("the literal PoWER decay needs learner.n_rollouts - learner.n_reuse - 1 >= 1")
+
+    pts, times = task["via_points"], task["via_times"]
+    if len(pts) == 0 or any(len(p) != 2 for p in pts):
+        raise SettingsError(f"setting 'task.via_points' must be a list of [x, y] pairs, got {pts!r}")
+    targets = task["via_gains"] if task.get("name") == "via-gains" else pts
+    if len(times) != len(targets):
+        kind = "via-gain" if targets is not pts else "via-point"
+        raise SettingsError(f"setting 'task.via_times' needs one time per {kind}, "
+                            f"got {len(times)} times for {len(targets)}")
+    for t in times:
+        k = t / plant["dt"]
+        if not 0 < t < plant["duration"] or abs(k - round(k)) > 1e-6:
+            raise SettingsError(f"setting 'task.via_times' holds {t!r}: each time must lie in (0, duration) "
+                                "on a multiple of plant.dt")
+    for g in task["via_gains"]:
+        if len(g) != 2 or any(len(row) != 2 for row in g):
+            raise SettingsError(f"setting 'task.via_gains' must hold 2x2 matrices, got {g!r}")
+    if not task["boolean_levels"] or any(not isinstance(v, float) or v <= 0 for v in task["boolean_levels"]):
+        raise SettingsError(f"setting 'task.boolean_levels' must be positive radii, got {task['boolean_levels']!r}")
+    algos = s["experiment"]["algorithms"]
+    if not algos or any(a not in ALGORITHMS for a in algos) or len(set(algos)) != len(algos):
+        raise SettingsError(f"setting 'experiment.algorithms' must be distinct names from {', '.join(ALGORITHMS)}, got {algos!r}")
+    for name in ("experiment.seeds", "experiment.rollouts"):
+        if get(s, name) < 1:
+            raise SettingsError(f"setting '{name}' must be >= 1, got {get(s, name)!r}")
+
+
+def load_settings(task: str = "via-points", config: str | Path | Mapping | None = None,
+                  overrides: Mapping | None = None) -> dict[str, Any]:
+    """Build validated settings: defaults, then the task preset, the config file, the overrides.
+
+    Parameters
+    ----------
+    task : str
+        One of :data:`TASKS`.
+    config : path or mapping, optional
+        A YAML file (or an already parsed mapping) with the nested keys it changes.
+    overrides : mapping, optional
+        Nested keys from the command line; applied last.
+    """
+    if task not in TASKS:
+        raise SettingsError(f"unknown task {task!r}; choose one of {', '.join(TASKS)}")
+    s = copy.deepcopy(DEFAULTS)
+    _deep_update(s, TASK_PRESETS[task])
+    if config is not None:
+        if isinstance(config, Mapping):
+            data = config
+        else:
+            path = Path(config)
+            try:
+                data = yaml.safe_load(path.read_text())
+            except OSError as exc:
+                raise SettingsError(f"cannot read config file '{path}': {exc.strerror or exc}") from None
+            except yaml.YAMLError as exc:
+                raise SettingsError(f"config file '{path}' is not valid YAML: {exc}") from None
+            data = {} if data is None else data
+            if not isinstance(data, Mapping):
+                raise SettingsError(f"config file '{path}' must hold a mapping of settings")
+        data = dict(data)
+        if "task" in data and isinstance(data["task"], Mapping) and "name" in data["task"]:
+            raise SettingsError("the task is chosen with --task, not with 'task.name'")
+        _deep_update(s, data)
+    if overrides:
+        _deep_update(s, overrides)
+    s["task"]["name"] = task
+    validate(s)
+    return s
+
+
+def n_steps(settings: Mapping) -> int:
+    """N, the number of control steps of one rollout."""
+    return int(round(settings["plant"]["duration"] / settings["plant"]["dt"]))

@@ -1,0 +1,135 @@
+"""The one validator for everything that crosses a node boundary.
+
+Every function raises :class:`ValidationError` with a short reason; its ``category`` names the
+kind of fault for the diagnostics counters.  Nothing here imports ROS.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Mapping
+
+import numpy as np
+
+from .policies import min_eigenvalue_2x2
+
+STRUCTURE_KEYS = {
+    "cdmp": ("n_steps", "dt", "n_basis", "width", "kappa_v", "min_eigenvalue"),
+    "dmp": ("n_steps", "dt", "n_basis", "width", "kappa_v", "min_eigenvalue", "alpha_z", "beta_z", "nu_end",
+            "start", "goal"),
+}
+PARAM_SHAPES = {"cdmp": {"mu": (2,), "K": (2, 2)}, "dmp": {"w": (2,), "k": (2,)}}
+
+
+class ValidationError(ValueError):
+    """A rejected input; ``category`` is one of the diagnostics counters."""
+
+    def __init__(self, category: str, reason: str):
+        super().__init__(reason)
+        self.category = category
+
+
+@dataclass(frozen=True)
+class Bounds:
+    """Limits on what may reach the plant.
+
+    Attributes
+    ----------
+    max_stiffness : float
+        Largest accepted stiffness eigenvalue / gain [N/m].
+    max_position, max_velocity, max_acceleration : float
+        Largest accepted absolute state / command component.
+    max_steps : int
+        Longest accepted rollout.
+    """
+
+    max_stiffness: float = 5000.0
+    max_position: float = 100.0
+    max_velocity: float = 1000.0
+    max_acceleration: float = 1.0e5
+    max_steps: int = 1_000_000
+
+
+def _finite(category: str, name: str, a: np.ndarray) -> None:
+    if not np.all(np.isfinite(a)):
+        raise ValidationError(category, f"{name} holds NaN or Inf")
+
+
+def validate_policy(kind: str, fields: Mapping[str, np.ndarray], bounds: Bounds = Bounds()) -> dict:
+    """Check a decoded policy message; return ``{"rollout_id", "structure", "params"}``.
+
+    Checks the layout (names and shapes), finiteness, a positive damping and sane structure,
+    and that every :math:`K_j` is symmetric positive semi-definite and within ``max_stiffness``.
+    """
+    if kind not in STRUCTURE_KEYS:
+        raise ValidationError("policy_layout", f"unknown policy kind {kind!r}")
+    expected = {"rollout_id", *STRUCTURE_KEYS[kind], *PARAM_SHAPES[kind]}
+    missing, extra = expected - set(fields), set(fields) - expected
+    if missing or extra:
+        raise ValidationError("policy_layout", f"policy fields: missing {sorted(missing)}, unexpected {sorted(extra)}")
+    for name, value in fields.items():
+        _finite("policy_nonfinite", f"policy field '{name}'", np.asarray(value, float))
+    rid = np.asarray(fields["rollout_id"], float).ravel()
+    if rid.size != 1 or rid[0] < 0 or rid[0] != np.floor(rid[0]) or rid[0] > 2**53:
+        raise ValidationError("policy_layout", f"rollout_id must be one non-negative integer, got {rid.tolist()}")
+    st: dict = {}
+    for key in STRUCTURE_KEYS[kind]:
+        v = np.asarray(fields[key], float).ravel()
+        want = 2 if key in ("start", "goal") else 1
+        if v.size != want:
+            raise ValidationError("policy_layout", f"policy field '{key}' must hold {want} number(s), got {v.size}")
+        st[key] = v.tolist() if want == 2 else float(v[0])
+    for key in ("n_steps", "n_basis"):
+        if st[key] != int(st[key]) or st[key] < 2:
+            raise ValidationError("policy_structure", f"policy '{key}' must be an integer >= 2, got {st[key]}")
+        st[key] = int(st[key])
+    if st["n_steps"] > bounds.max_steps or st["n_basis"] > 10_000:
+        raise ValidationError("policy_structure", f"policy size out of range (n_steps {st['n_steps']}, n_basis {st['n_basis']})")
+    for key in ("dt", "width", "min_eigenvalue") + (("alpha_z", "beta_z") if kind == "dmp" else ()):
+        if not st[key] > 0:
+            raise ValidationError("policy_structure", f"policy '{key}' must be > 0, got {st[key]}")
+    if not st["kappa_v"] >= 0:
+        raise ValidationError("policy_damping", f"damping kappa_v must be >= 0, got {st['kappa_v']}")
+    if kind == "dmp" and not 0 < st["nu_end"] < 1:
+        raise ValidationError("policy_structure", f"policy 'nu_end' must lie in (0, 1), got {st['nu_end']}")
+    P = st["n_basis"]
+    params = {}
+    for name, tail in PARAM_SHAPES[kind].items():
+        a = np.asarray(fields[name], float)
+        if a.shape != (P,) + tail:
+            raise ValidationError("policy_layout", f"policy field '{name}' has shape {a.shape}, expected {(P,) + tail}")
+        params[name] = a
+    if kind == "cdmp":
+        K = params["K"]
+        asym = np.abs(K[:, 0, 1] - K[:, 1, 0])
+        if np.any(asym > 1e-9 * np.maximum(1.0, np.abs(K).max(axis=(1, 2)))):
+            j = int(np.argmax(asym))
+            raise ValidationError("policy_stiffness", f"K_{j} is not symmetric ({K[j].tolist()})")
+        lam_min = min_eigenvalue_2x2(K)
+        lam_max = 0.5 * (K[:, 0, 0] + K[:, 1, 1]) + np.hypot(0.5 * (K[:, 0, 0] - K[:, 1, 1]), K[:, 0, 1])
+        gains = np.concatenate([lam_min, lam_max])
+    else:
+        lam_min = lam_max = params["k"].ravel()
+        gains = lam_min
+    if np.any(lam_min < -1e-9):
+        j = int(np.argmin(lam_min)) % P
+        raise ValidationError("policy_stiffness", f"stiffness of basis {j} is not positive semi-definite "
+                                                  f"(smallest eigenvalue {float(np.min(lam_min)):.4g})")
+    if np.any(gains > bounds.max_stiffness):
+        raise ValidationError("policy_stiffness", f"stiffness {float(np.max(lam_max)):.4g} N/m exceeds the bound "
+                                                  f"{bounds.max_stiffness:.4g} N/m")
+    return {"rollout_id": int(rid[0]), "structure": st, "params": params}
+
+
+def validate_state(x: np.ndarray, v: np.ndarray, bounds: Bounds = Bounds()) -> None:
+    """A plant state: finite and within the position / velocity bounds."""
+    _finite("state_nonfinite", "state", np.concatenate([x, v]))
+    if np.any(np.abs(x) > bounds.max_position) or np.any(np.abs(v) > bounds.max_velocity):
+        raise ValidationError("state_range", f"state out of range (x {np.asarray(x).tolist()}, v {np.asarray(v).tolist()})")
+
+
+def validate_command(a: np.ndarray, bounds: Bounds = Bounds()) -> None:
+    """A commanded acceleration: finite and within ``max_acceleration``."""
+    _finite("command_nonfinite", "command", a)
+    if np.any(np.abs(a) > bounds.max_acceleration):
+        raise ValidationError("command_range", f"command {np.asarray(a).tolist()} exceeds {bounds.max_acceleration:.4g}")

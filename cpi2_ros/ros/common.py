@@ -1,0 +1,139 @@
+"""What the three nodes share: topic names, QoS profiles, parameters, diagnostics, ``main()``."""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+from typing import Any, Callable, Sequence
+
+import rclpy
+from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, SetParametersResult
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from std_msgs.msg import String
+
+# Relative names, so that a namespace (/worker_3) makes a separate worker.
+STATE, COMMAND, STIFFNESS, DESIRED = "state", "command", "stiffness", "desired"
+POLICY, ROLLOUT_START, ROLLOUT_DONE = "policy", "rollout/start", "rollout/done"
+DIAGNOSTICS = "diagnostics"
+CLOCK = "/clock"
+NOISELESS_COST, LEARNED_POLICY, ROLLOUT_COSTS = "learning/noiseless_cost", "learning/policy", "learning/costs"
+
+# Lockstep: one message in flight per topic, but reliable so that no step is ever lost.
+STEP_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=50, reliability=ReliabilityPolicy.RELIABLE,
+                      durability=DurabilityPolicy.VOLATILE)
+EVENT_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=50, reliability=ReliabilityPolicy.RELIABLE,
+                       durability=DurabilityPolicy.VOLATILE)
+# A late-joining controller still gets the current rollout's policy.
+LATCHED_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                         durability=DurabilityPolicy.TRANSIENT_LOCAL)
+CLOCK_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=50, reliability=ReliabilityPolicy.RELIABLE,
+                       durability=DurabilityPolicy.VOLATILE)
+
+# rollout/done status codes
+DONE_OK, DONE_INVALID_COMMAND, DONE_INVALID_STATE, DONE_ABORTED = 0, 1, 2, 3
+DONE_STATUS = {DONE_OK: "ok", DONE_INVALID_COMMAND: "invalid command", DONE_INVALID_STATE: "invalid state",
+               DONE_ABORTED: "aborted"}
+
+
+def declare(node: Node, name: str, default: Any, description: str, *, low: float | None = None,
+            high: float | None = None, read_only: bool = False) -> Any:
+    """Declare a parameter with a descriptor (and a range, enforced by rclpy on every set)."""
+    d = ParameterDescriptor(description=description, read_only=read_only)
+    if low is not None or high is not None:
+        if isinstance(default, bool):
+            raise TypeError("a bool parameter takes no range")
+        if isinstance(default, int):
+            d.integer_range = [IntegerRange(from_value=int(low), to_value=int(high), step=0)]
+        else:
+            d.floating_point_range = [FloatingPointRange(from_value=float(low), to_value=float(high), step=0.0)]
+    return node.declare_parameter(name, default, d).value
+
+
+def reject_changes_while(node: Node, busy: Callable[[], bool], names: Sequence[str]) -> None:
+    """Refuse, with a reason, to change ``names`` while ``busy()`` (e.g. mid-rollout)."""
+
+    def check(params):
+        for p in params:
+            if p.name in names and busy():
+                return SetParametersResult(successful=False, reason=f"'{p.name}' cannot change during a rollout")
+        return SetParametersResult(successful=True)
+
+    node.add_on_set_parameters_callback(check)
+
+
+class Diagnostics:
+    """Counts rejections by category; logs each category's first occurrence and every 100th.
+
+    Publishes a JSON summary on ``diagnostics`` (std_msgs/String) at each rejection, so that
+    ``ros2 topic echo diagnostics`` shows the counters.
+    """
+
+    def __init__(self, node: Node):
+        self.node = node
+        self.counts: dict[str, int] = {}
+        self.pub = node.create_publisher(String, DIAGNOSTICS, EVENT_QOS)
+        self._msg = String()
+
+    def reject(self, category: str, reason: str) -> None:
+        n = self.counts.get(category, 0) + 1
+        self.counts[category] = n
+        if n == 1 or n % 100 == 0:
+            self.node.get_logger().warning(f"rejected ({category}, #{n}): {reason}")
+        self._msg.data = json.dumps({"node": self.node.get_fully_qualified_name(), "category": category,
+                                     "reason": reason, "counts": self.counts})
+        self.pub.publish(self._msg)
+
+
+def make_executor():
+    """The EventsExecutor (about 2x the round trips here) unless ``CPI2_EXECUTOR=single``."""
+    if os.environ.get("CPI2_EXECUTOR", "events") != "single":
+        try:
+            from rclpy.experimental import EventsExecutor
+
+            return EventsExecutor()
+        except ImportError:  # pragma: no cover - older rclpy
+            pass
+    return SingleThreadedExecutor()
+
+
+def executor_name() -> str:
+    return type(make_executor()).__name__ if rclpy.ok() else os.environ.get("CPI2_EXECUTOR", "events")
+
+
+def run_node(factory: Callable[[], Node], args: Sequence[str] | None = None) -> int:
+    """Init rclpy, spin the node from ``factory`` and shut down cleanly on Ctrl-C or SIGTERM.
+
+    A node that cannot start (for example a parameter out of its range) logs one line and
+    exits with status 2 instead of a traceback.
+    """
+    rclpy.init(args=args)
+    node = None
+    code = 0
+    try:
+        node = factory()
+        executor = make_executor()
+        executor.add_node(node)
+        # spin_once in a loop: EventsExecutor.spin() busy-waits at 100% CPU and ignores signals here.
+        while rclpy.ok() and getattr(node, "exit_code", None) is None:
+            executor.spin_once(timeout_sec=0.2)
+        code = getattr(node, "exit_code", None) or 0
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except StartupError as exc:
+        print(f"[FATAL] {exc}", file=sys.stderr)
+        code = 2
+    except rclpy.exceptions.InvalidParameterValueException as exc:
+        print(f"[FATAL] invalid parameter: {exc}", file=sys.stderr)
+        code = 2
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return code
+
+
+class StartupError(RuntimeError):
+    """A node cannot start; the message says why."""

@@ -1,0 +1,117 @@
+"""``impedance_controller_node``: applies the current rollout's C-DMP (or DMP) policy.
+
+The policy message carries the rollout id, the policy's structure and its parameters; the
+node validates it with the core validator, builds the core policy and precomputes its
+schedules.  Each ``state`` of that rollout is answered with the core's
+:func:`impedance_command`, published on ``command`` (stamped with the state's sim time),
+together with the applied :math:`K_t` on ``stiffness`` and :math:`x_{t,d}` on ``desired``.
+A rejected policy is logged with its reason and the last good one is kept.
+"""
+
+from __future__ import annotations
+
+import sys
+
+import numpy as np
+from geometry_msgs.msg import AccelStamped, PointStamped
+from rclpy.node import Node
+from std_msgs.msg import Float64MultiArray
+
+from msg_helpers import (MessageError, fill_command, fill_point, fill_stiffness, make_command_msg, make_point_msg,
+                         make_stiffness_msg, parse_state, unpack_record)
+
+from ..core.dynamics import impedance_command
+from ..core.policies import build_policy
+from ..core.validation import Bounds, ValidationError, validate_command, validate_policy, validate_state
+from .common import COMMAND, DESIRED, LATCHED_QOS, POLICY, STATE, STEP_QOS, STIFFNESS, Diagnostics, declare, run_node
+
+NS = 1_000_000_000
+
+
+class ImpedanceControllerNode(Node):
+    """The controller node; parameters bound what it accepts and what it may command."""
+
+    def __init__(self, **kwargs):
+        super().__init__("impedance_controller", **kwargs)
+        self.bounds = Bounds(
+            max_stiffness=declare(self, "max_stiffness", 5000.0, "refuse policies with a stiffness eigenvalue above [N/m]",
+                                  low=0.0, high=1e9),
+            max_position=declare(self, "max_position", 100.0, "refuse states beyond |x| [m]", low=0.0, high=1e9),
+            max_velocity=declare(self, "max_velocity", 1000.0, "refuse states beyond |v| [m/s]", low=0.0, high=1e9),
+            max_acceleration=declare(self, "max_acceleration", 1.0e5, "never command beyond |a| [m/s^2]",
+                                     low=0.0, high=1e12))
+        self.diag = Diagnostics(self)
+        self._structures: dict = {}  # (kind, structure) -> core policy, built once
+        self.rollout_id = -1
+        self.schedule = None  # (x_ref, v_ref, K, kappa, n_steps) of the current rollout
+        self.next_step = 0
+        self._pending_state: Float64MultiArray | None = None
+        self._cmd, self._stiff, self._des = make_command_msg(), make_stiffness_msg(), make_point_msg()
+        self.pub_cmd = self.create_publisher(AccelStamped, COMMAND, STEP_QOS)
+        self.pub_stiff = self.create_publisher(Float64MultiArray, STIFFNESS, STEP_QOS)
+        self.pub_des = self.create_publisher(PointStamped, DESIRED, STEP_QOS)
+        self.create_subscription(Float64MultiArray, POLICY, self.on_policy, LATCHED_QOS)
+        self.create_subscription(Float64MultiArray, STATE, self.on_state, STEP_QOS)
+        self.get_logger().info(f"waiting for a policy on {self.resolve_topic_name(POLICY)}")
+
+    def on_policy(self, msg: Float64MultiArray) -> None:
+        try:
+            kind, fields = unpack_record(msg)
+            checked = validate_policy(kind, fields, self.bounds)
+        except MessageError as exc:
+            self.diag.reject("policy_layout", str(exc))
+            return
+        except ValidationError as exc:
+            self.diag.reject(exc.category, str(exc))
+            return
+        rid = checked["rollout_id"]
+        if rid <= self.rollout_id:
+            self.diag.reject("policy_stale", f"policy for rollout {rid} is not newer than rollout {self.rollout_id}")
+            return
+        key = (kind, tuple((k, tuple(v) if isinstance(v, list) else v) for k, v in sorted(checked["structure"].items())))
+        policy = self._structures.get(key)
+        if policy is None:
+            policy = self._structures[key] = build_policy(kind, checked["structure"])
+        sch = policy.schedules(policy.join(checked["params"]))
+        self.schedule = (sch.x_ref[0], sch.v_ref[0], sch.K[0], policy.kappa, policy.basis.n_steps)
+        self.rollout_id, self.next_step = rid, 0
+        pending, self._pending_state = self._pending_state, None
+        if pending is not None:
+            self.on_state(pending)
+
+    def on_state(self, msg: Float64MultiArray) -> None:
+        try:
+            rid, step, t, x, v = parse_state(msg)
+        except MessageError as exc:
+            self.diag.reject("state_layout", str(exc))
+            return
+        if rid != self.rollout_id:
+            if rid > self.rollout_id:  # its policy is still on the way
+                self._pending_state = msg
+            else:
+                self.diag.reject("state_stale", f"state of old rollout {rid} (current {self.rollout_id})")
+            return
+        x_ref, v_ref, K, kappa, n = self.schedule
+        if step != self.next_step or step >= n:
+            self.diag.reject("state_order", f"rollout {rid}: state step {step}, expected {self.next_step} (< {n})")
+            return
+        try:
+            validate_state(x, v, self.bounds)
+            a = impedance_command(K[step], x_ref[step], v_ref[step], kappa, x, v)
+            validate_command(a, self.bounds)
+        except ValidationError as exc:
+            self.diag.reject(exc.category, f"rollout {rid} step {step}: {exc}")
+            return
+        self.next_step = step + 1
+        stamp = int(round(t * NS))
+        self.pub_cmd.publish(fill_command(self._cmd, stamp, a))
+        self.pub_stiff.publish(fill_stiffness(self._stiff, K[step]))
+        self.pub_des.publish(fill_point(self._des, stamp, x_ref[step]))
+
+
+def main(args=None) -> int:
+    return run_node(ImpedanceControllerNode, args if args is not None else sys.argv)
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,519 @@
+"""``learner_node``: runs a core learning :class:`~cpi2_ros.core.experiment.Session` through the graph.
+
+For each rollout it publishes the policy (to the controller) and a start event (to the
+simulator) of an idle worker, records what crosses the graph, rebuilds the rollout's
+:class:`~cpi2_ros.core.engine.Trajectory` from the messages, scores it with the core task and
+tells the core learner.  After every update it runs the noiseless evaluation rollout through
+the graph too, publishes the updated parameters and the noiseless cost, closes that epoch's
+MCAP bag and writes a checkpoint.  Epoch e+1's rollouts start while epoch e's evaluation
+runs, so several workers stay busy; results do not depend on the number of workers.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from geometry_msgs.msg import AccelStamped, PointStamped
+from rclpy.clock import Clock as RosClock
+from rclpy.clock import ClockType
+from rclpy.node import Node
+from rclpy.serialization import serialize_message
+from rosgraph_msgs.msg import Clock
+from std_msgs.msg import Float64, Float64MultiArray, UInt64MultiArray
+
+from msg_helpers import (MessageError, make_clock_msg, make_command_msg, make_point_msg, make_state_msg,
+                         make_stiffness_msg, pack_record, parse_clock, parse_command, parse_point, parse_state,
+                         parse_stiffness)
+from msg_helpers.raw import FixedLayout
+
+from ..core.engine import Trajectory
+from ..core.experiment import Session
+from ..core.policies import policy_fields
+from ..core.settings import ALGORITHMS, TASKS, SettingsError, load_settings, n_steps
+from .bags import EpochBagWriter
+from .common import (CLOCK, CLOCK_QOS, COMMAND, DESIRED, DONE_OK, DONE_STATUS, EVENT_QOS, LATCHED_QOS,
+                     LEARNED_POLICY, NOISELESS_COST, POLICY, ROLLOUT_COSTS, ROLLOUT_DONE, ROLLOUT_START, STATE,
+                     STEP_QOS, STIFFNESS, Diagnostics, StartupError, declare, run_node)
+from .run_files import (CHECKPOINT, RESULTS, atomic_write_json, bag_path, decode_state, encode_state,
+                        resolve_under)
+
+NS = 1_000_000_000
+
+
+@dataclass
+class Job:
+    """One rollout to run: exploration rollout ``index`` of ``epoch``, or its evaluation (index -1)."""
+
+    epoch: int
+    index: int
+    theta: np.ndarray
+    rollout_id: int = -1
+    worker: "Worker | None" = None
+    started: float = 0.0
+    attempts: int = 0
+    final: np.ndarray | None = None  # the final state, once rollout/done arrived
+    done_deadline: float = 0.0
+    sent: tuple = ()  # the serialized policy and start messages, for the bag
+    raw: dict = field(default_factory=lambda: {k: [] for k in ("state", "command", "stiffness", "desired", "clock")})
+
+
+@dataclass
+class Epoch:
+    """Bookkeeping of one update: its rollouts' feedback, the evaluation and the bag."""
+
+    index: int
+    n: int
+    values: list = field(default_factory=list)
+    costs: list = field(default_factory=list)
+    thetas: np.ndarray | None = None
+    snapshot: dict | None = None  # learner state right after this epoch's tell()
+    eval_traj: Trajectory | None = None
+    bag: EpochBagWriter | None = None
+
+
+class Worker:
+    """The learner's end of one simulator + controller pair in namespace ``ns``."""
+
+    def __init__(self, node: "LearnerNode", ns: str, clock_topic: str):
+        self.node, self.ns = node, ns.rstrip("/")
+        p = (self.ns + "/") if self.ns else ""
+        self.topics = {k: node.resolve_topic_name(p + t) for k, t in
+                       (("state", STATE), ("command", COMMAND), ("stiffness", STIFFNESS), ("desired", DESIRED),
+                        ("policy", POLICY), ("start", ROLLOUT_START), ("done", ROLLOUT_DONE))}
+        self.pub_policy = node.create_publisher(Float64MultiArray, self.topics["policy"], LATCHED_QOS)
+        self.pub_start = node.create_publisher(UInt64MultiArray, self.topics["start"], EVENT_QOS)
+        self.subs = [node.create_subscription(t, self.topics[k], self._recorder(k), STEP_QOS, raw=True)
+                     for k, t in (("state", Float64MultiArray), ("command", AccelStamped),
+                                  ("stiffness", Float64MultiArray), ("desired", PointStamped))]
+        self.sub_done = node.create_subscription(Float64MultiArray, self.topics["done"], self.on_done, EVENT_QOS)
+        self.clock_topic = node.resolve_topic_name(clock_topic)
+        self.clock_raw: list[bytes] = []  # kept across rollouts: a step's clock may arrive after its done
+        self.sub_clock = node.create_subscription(Clock, self.clock_topic, self.clock_raw.append, CLOCK_QOS, raw=True)
+        self.job: Job | None = None
+        self.last_activity = 0.0
+
+    def _recorder(self, key):
+        def record(data: bytes) -> None:
+            job = self.job
+            if job is not None:
+                job.raw[key].append(data)
+                self.last_activity = time.monotonic()
+                if job.final is not None:
+                    self.node._complete(self)
+        return record
+
+    def ready(self) -> bool:
+        return (self.pub_policy.get_subscription_count() > 0 and self.pub_start.get_subscription_count() > 0
+                and all(s.get_publisher_count() > 0 for s in self.subs) and self.sub_done.get_publisher_count() > 0)
+
+    def on_done(self, msg: Float64MultiArray) -> None:
+        self.node.on_done(self, msg)
+
+
+class LearnerNode(Node):
+    """The learner; see the module docstring and the README's parameter table."""
+
+    def __init__(self, **kwargs):
+        super().__init__("learner", **kwargs)
+        task = declare(self, "task", "via-points", f"one of {', '.join(TASKS)}", read_only=True)
+        algorithm = declare(self, "algorithm", "cpi2", f"one of {', '.join(ALGORITHMS)}", read_only=True)
+        seed = declare(self, "seed", 0, "seed of the learner's RNG", low=0, high=2**31 - 1, read_only=True)
+        rollouts = declare(self, "rollouts", 60, "rollout budget (exploration rollouts)", low=1, high=10**7, read_only=True)
+        out_dir = declare(self, "out_dir", "cpi2_run", "output folder: results.json, bags/, checkpoint", read_only=True)
+        settings_file = declare(self, "settings_file", "", "YAML with nested settings (the CLI's --config)", read_only=True)
+        workers = declare(self, "workers", [""], "namespaces of the simulator+controller pairs ('' is the root)",
+                          read_only=True)
+        self.rollout_timeout = declare(self, "rollout_timeout", 10.0, "re-run a rollout silent for this long [s]",
+                                       low=0.1, high=3600.0)
+        self.discovery_timeout = declare(self, "discovery_timeout", 60.0, "give up waiting for workers after [s]",
+                                         low=0.1, high=3600.0)
+        self.done_grace = declare(self, "done_grace", 1.0, "wait this long for messages trailing rollout/done [s]",
+                                  low=0.0, high=60.0)
+        self.record_bags = declare(self, "record_bags", True, "write one MCAP bag per epoch", read_only=True)
+        self.write_figures = declare(self, "write_figures", True, "write the figures at the end", read_only=True)
+        resume = declare(self, "resume", False, "continue from out_dir/checkpoint.json", read_only=True)
+        clock_topic = declare(self, "clock_topic", "", "sim-time topic to record ('': /clock, or ns/clock per "
+                              "worker when there are several)", read_only=True)
+        if algorithm not in ALGORITHMS:
+            raise StartupError(f"parameter 'algorithm' must be one of {', '.join(ALGORITHMS)}, got {algorithm!r}")
+        if task not in TASKS:
+            raise StartupError(f"parameter 'task' must be one of {', '.join(TASKS)}, got {task!r}")
+        if not workers or len(set(workers)) != len(workers):
+            raise StartupError(f"parameter 'workers' must list distinct namespaces, got {list(workers)}")
+        try:
+            self.settings = load_settings(task, settings_file or None, {"experiment": {
+                "seeds": 1, "seed_offset": seed, "rollouts": rollouts, "algorithms": [algorithm]}})
+        except SettingsError as exc:
+            raise StartupError(str(exc)) from None
+        self.out = Path(out_dir).expanduser().resolve()
+        self.out.mkdir(parents=True, exist_ok=True)
+        (self.out / "bags").mkdir(exist_ok=True)
+        self.session = Session(self.settings, algorithm, [seed])
+        self.algorithm, self.n_steps = algorithm, n_steps(self.settings)
+        self.dt_ns = int(round(self.settings["plant"]["dt"] * NS))
+        self.diag = Diagnostics(self)
+
+        self.epochs: dict[int, Epoch] = {}
+        self.next_epoch = 0
+        self.next_finalize = 0
+        self.next_rollout_id = 1
+        self.t_floor = 0
+        self.queue: deque[Job] = deque()
+        self.stats = {"rollouts": 0, "reruns": 0, "steps": 0, "busy_s": 0.0}
+        if resume:
+            self._load_checkpoint()
+
+        self._decoders = {
+            "state": FixedLayout(make_state_msg(), 7, False, lambda m: (None, np.array(_state_row(m)))),
+            "stiffness": FixedLayout(make_stiffness_msg(), 4, False, lambda m: (None, parse_stiffness(m).ravel())),
+            "command": FixedLayout(make_command_msg(), 6, True, _command_values),
+            "desired": FixedLayout(make_point_msg(), 3, True, _point_values),
+            "clock": FixedLayout(make_clock_msg(), 0, True, lambda m: (parse_clock(m), None)),
+        }
+        self.pub_cost = self.create_publisher(Float64, NOISELESS_COST, LATCHED_QOS)
+        self.pub_mean = self.create_publisher(Float64MultiArray, LEARNED_POLICY, LATCHED_QOS)
+        self.pub_costs = self.create_publisher(Float64MultiArray, ROLLOUT_COSTS, EVENT_QOS)
+        # One worker publishes the global /clock; several each publish their own (ns)/clock.
+        clock_for = (lambda ns: clock_topic or CLOCK) if len(workers) == 1 else \
+            (lambda ns: clock_topic or (ns.rstrip("/") + "/clock" if ns else CLOCK))
+        self.workers = [Worker(self, ns, clock_for(ns)) for ns in workers]
+        self._steady = RosClock(clock_type=ClockType.STEADY_TIME)
+        self._t_begin = time.monotonic()
+        self._started = False
+        self.exit_code: int | None = None  # set when the node should stop (run_node checks it)
+        self.create_timer(0.05, self._tick, clock=self._steady)
+        self.get_logger().info(f"{algorithm} on {task}, seed {seed}, {rollouts} rollouts, workers "
+                               f"{[w.ns or '/' for w in self.workers]}; output {self.out}")
+
+    # ------------------------------------------------------------------ scheduling
+
+    def _tick(self) -> None:
+        now = time.monotonic()
+        if not self._started:
+            if all(w.ready() for w in self.workers):
+                self._started = True
+                self.get_logger().info(f"workers discovered after {now - self._t_begin:.1f} s")
+                self._t_begin = now
+                self._advance()
+            elif now - self._t_begin > self.discovery_timeout:
+                self.get_logger().error(f"no complete worker after {self.discovery_timeout} s; check the namespaces "
+                                        f"{[w.ns or '/' for w in self.workers]} and ROS_DOMAIN_ID")
+                self.exit_code = 3
+            return
+        for w in self.workers:
+            job = w.job
+            if job is not None and job.final is not None:
+                self._complete(w)
+            elif job is not None and now - max(job.started, w.last_activity) > self.rollout_timeout:
+                self.get_logger().warning(f"rollout {job.rollout_id} on {w.ns or '/'} silent for "
+                                          f"{self.rollout_timeout} s; re-running it")
+                self._release(w, rerun=True)
+        self._dispatch()
+
+    def _advance(self) -> None:
+        """Ask for the next epoch as soon as the learner has been told the last one; finish at the end."""
+        learner = self.session.learner
+        if not learner.has_pending and not self.session.done():
+            e = self.next_epoch
+            thetas = learner.ask()[0]
+            ep = self.epochs[e] = Epoch(e, len(thetas), [None] * len(thetas), [None] * len(thetas), thetas)
+            if self.record_bags:
+                ep.bag = self._open_bag(e)
+            self.queue.extend(Job(e, k, thetas[k]) for k in range(len(thetas)))
+            self.next_epoch += 1
+        self._dispatch()
+        if self.session.done() and self.next_finalize == self.next_epoch and not self.queue \
+                and all(w.job is None for w in self.workers):
+            self._finish()
+
+    def _dispatch(self) -> None:
+        for w in self.workers:
+            if not self.queue:
+                return
+            if w.job is None and w.ready():
+                self._send(w, self.queue.popleft())
+
+    def _send(self, w: Worker, job: Job) -> None:
+        job.rollout_id, self.next_rollout_id = self.next_rollout_id, self.next_rollout_id + 1
+        job.worker, job.started, job.attempts, job.final = w, time.monotonic(), job.attempts + 1, None
+        for v in job.raw.values():
+            v.clear()
+        w.job, w.last_activity = job, job.started
+        pol = pack_record(self.session.policy.kind, policy_fields(self.session.policy, job.theta, job.rollout_id))
+        start = UInt64MultiArray(data=[job.rollout_id, self.n_steps, self.t_floor])
+        job.sent = (serialize_message(pol), serialize_message(start))
+        w.pub_policy.publish(pol)
+        w.pub_start.publish(start)
+
+    def _release(self, w: Worker, rerun: bool) -> None:
+        job, w.job = w.job, None
+        if job is not None and rerun:
+            self.stats["reruns"] += 1
+            self.queue.appendleft(job)
+
+    # ------------------------------------------------------------------ rollouts
+
+    def on_done(self, w: Worker, msg: Float64MultiArray) -> None:
+        job = w.job
+        d = list(msg.data)
+        if job is None or len(d) != 7 or int(d[0]) != job.rollout_id:
+            self.diag.reject("done_unexpected", f"rollout/done {d[:3]} on {w.ns or '/'} matches no running rollout")
+            return
+        if int(d[1]) != DONE_OK:
+            self.get_logger().warning(f"rollout {job.rollout_id} ended: {DONE_STATUS.get(int(d[1]), d[1])}; re-running it")
+            self._release(w, rerun=True)
+            self._dispatch()
+            return
+        job.final = np.array(d[3:7])
+        job.done_deadline = time.monotonic() + self.done_grace
+        self._complete(w)
+
+    def _complete(self, w: Worker) -> None:
+        """Assemble a finished rollout; its last controller messages may trail the done event briefly."""
+        job = w.job
+        try:
+            traj, records = self._assemble(job, job.final)
+        except MessageError as exc:
+            if time.monotonic() < job.done_deadline:
+                return  # retried on the worker's next message or tick
+            self.diag.reject("rollout_incomplete", f"rollout {job.rollout_id}: {exc}; re-running it")
+            self._release(w, rerun=True)
+            self._dispatch()
+            return
+        self._release(w, rerun=False)
+        self.stats["rollouts"] += 1
+        self.stats["steps"] += self.n_steps
+        ep = self.epochs[job.epoch]
+        if ep.bag is not None:
+            self._write_rollout(ep.bag, w, job, records)
+        if job.index >= 0:
+            ep.values[job.index] = self.session.feedback(traj)[0]
+            ep.costs[job.index] = float(self.session.task.total_cost(traj)[0])
+            if all(v is not None for v in ep.values):
+                self.session.learner.tell(np.array(ep.values)[None])
+                ep.snapshot = self.session.learner.state_dict()
+                self.queue.append(Job(ep.index, -1, self.session.learner.mean[0].copy()))
+        else:
+            ep.eval_traj = traj
+            self._finalize_ready()
+        self._advance()
+
+    def _assemble(self, job: Job, final: np.ndarray):
+        """Rebuild the rollout from its recorded messages; raise MessageError if any step is missing."""
+        N, dec = self.n_steps, self._decoders
+        states, stamps, records = [], [], {"state": [], "command": [], "stiffness": [], "desired": []}
+        for b in job.raw["state"]:
+            try:
+                row = dec["state"].decode(b)[1]
+            except MessageError as exc:
+                self.diag.reject("state_layout", str(exc))
+                continue
+            if int(row[0]) == job.rollout_id and int(row[1]) == len(states):
+                states.append(row)
+                stamps.append(int(round(row[2] * NS)))
+                records["state"].append(b)
+        if len(states) != N:
+            raise MessageError(f"{len(states)} of {N} states recorded")
+        want = dict(zip(stamps, range(N)))
+        cmds, des = [None] * N, [None] * N
+        for key, out in (("command", cmds), ("desired", des)):
+            for b in job.raw[key]:
+                try:
+                    stamp, vals = dec[key].decode(b)
+                except MessageError as exc:
+                    self.diag.reject(f"{key}_layout", str(exc))
+                    continue
+                i = want.get(stamp)
+                if i is not None and out[i] is None:
+                    out[i] = (vals, b)
+            if any(c is None for c in out):
+                raise MessageError(f"{sum(c is None for c in out)} {key} messages missing")
+        stiff = []
+        for b in job.raw["stiffness"]:
+            try:
+                stiff.append((dec["stiffness"].decode(b)[1], b))
+            except MessageError as exc:
+                self.diag.reject("stiffness_layout", str(exc))
+        if len(stiff) != N:
+            raise MessageError(f"{len(stiff)} of {N} stiffness messages recorded")
+        S = np.array(states)
+        x = np.concatenate([S[:, 3:5], final[None, :2]])[None]
+        v = np.concatenate([S[:, 5:7], final[None, 2:]])[None]
+        a = np.array([c[0][:2] for c in cmds])[None]
+        K = np.array([s[0] for s in stiff]).reshape(1, N, 2, 2)
+        x_ref = np.array([c[0][:2] for c in des])[None]
+        if not (np.all(np.isfinite(x)) and np.all(np.isfinite(a)) and np.all(np.isfinite(K))):
+            raise MessageError("non-finite values in the recorded rollout")
+        records["command"] = [c[1] for c in cmds]
+        records["desired"] = [c[1] for c in des]
+        records["stiffness"] = [s[1] for s in stiff]
+        records["t"] = stamps
+        self.t_floor = max(self.t_floor, stamps[-1] + 2 * self.dt_ns)
+        return Trajectory(x=x, v=v, a=a, K=K, x_ref=x_ref), records
+
+    # ------------------------------------------------------------------ epochs, bags, checkpoints
+
+    def _open_bag(self, e: int) -> EpochBagWriter:
+        path = bag_path(self.out, e)
+        bag = EpochBagWriter(path, {"epoch": e, "algorithm": self.algorithm, "task": self.settings["task"]["name"],
+                                    "seed": self.session.seeds[0]}, overwrite=False)
+        for w in self.workers:
+            for key, typ in (("state", "std_msgs/msg/Float64MultiArray"), ("command", "geometry_msgs/msg/AccelStamped"),
+                             ("stiffness", "std_msgs/msg/Float64MultiArray"),
+                             ("desired", "geometry_msgs/msg/PointStamped"),
+                             ("policy", "std_msgs/msg/Float64MultiArray"),
+                             ("start", "std_msgs/msg/UInt64MultiArray"), ("done", "std_msgs/msg/Float64MultiArray")):
+                bag.add_topic(w.topics[key], typ, "transient_local" if key == "policy" else "reliable")
+            if w.clock_topic not in bag.topics:
+                bag.add_topic(w.clock_topic, "rosgraph_msgs/msg/Clock")
+        for t, typ in ((NOISELESS_COST, "std_msgs/msg/Float64"), (LEARNED_POLICY, "std_msgs/msg/Float64MultiArray"),
+                       (ROLLOUT_COSTS, "std_msgs/msg/Float64MultiArray")):
+            bag.add_topic(self.resolve_topic_name(t), typ, "transient_local" if t != ROLLOUT_COSTS else "reliable")
+        return bag
+
+    def _write_rollout(self, bag: EpochBagWriter, w: Worker, job: Job, rec: dict) -> None:
+        t = rec["t"]
+        t0 = t[0]
+        bag.write(w.topics["policy"], job.sent[0], t0)
+        bag.write(w.topics["start"], job.sent[1], t0)
+        clocks = sorted(self._take_clocks(w, t[-1] + self.dt_ns))
+        ci = 0
+        for i in range(self.n_steps):
+            while ci < len(clocks) and clocks[ci][0] <= t[i]:
+                bag.write(w.clock_topic, clocks[ci][1], clocks[ci][0])
+                ci += 1
+            for key in ("state", "command", "stiffness", "desired"):
+                bag.write(w.topics[key], rec[key][i], t[i])
+        for ts, b in clocks[ci:]:
+            bag.write(w.clock_topic, b, ts)
+        done = Float64MultiArray(data=[float(job.rollout_id), float(DONE_OK), float(self.n_steps)])
+        bag.write(w.topics["done"], serialize_message(done), t[-1] + self.dt_ns)
+        bag.flush()
+
+    def _take_clocks(self, w: Worker, hi: int) -> list[tuple[int, bytes]]:
+        """The worker's recorded clock messages up to ``hi``; later ones wait for its next rollout."""
+        out, keep = [], []
+        for b in w.clock_raw:
+            try:
+                ts = self._decoders["clock"].decode(b)[0]
+            except MessageError as exc:
+                self.diag.reject("clock_layout", str(exc))
+                continue
+            (out if ts <= hi else keep).append((ts, b))
+        w.clock_raw[:] = [b for _, b in keep]
+        return out
+
+    def _finalize_ready(self) -> None:
+        while self.next_finalize in self.epochs and self.epochs[self.next_finalize].eval_traj is not None:
+            ep = self.epochs.pop(self.next_finalize)
+            s = self.session
+            s.evaluations.add(ep.snapshot["rollouts_used"], s.task, ep.eval_traj)
+            mean = np.array(ep.snapshot["mean"])
+            s.mean_history.append(mean)
+            cost = float(s.evaluations.noiseless_cost[-1][0])
+            ok = bool(s.evaluations.success[-1][0])
+            t_end = int(max(self.t_floor, 1))
+            pol = pack_record(s.policy.kind, policy_fields(s.policy, mean[0], 0))
+            costs = Float64MultiArray(data=[float(c) for c in ep.costs])
+            self.pub_cost.publish(Float64(data=cost))
+            self.pub_mean.publish(pol)
+            self.pub_costs.publish(costs)
+            if ep.bag is not None:
+                ep.bag.write(self.resolve_topic_name(NOISELESS_COST), serialize_message(Float64(data=cost)), t_end)
+                ep.bag.write(self.resolve_topic_name(LEARNED_POLICY), serialize_message(pol), t_end)
+                ep.bag.write(self.resolve_topic_name(ROLLOUT_COSTS), serialize_message(costs), t_end)
+                ep.bag.update_metadata({"noiseless_cost": cost, "task_achieved": ok,
+                                        "rollouts_used": ep.snapshot["rollouts_used"], "rollout_costs": ep.costs})
+                ep.bag.close()
+            self.next_finalize += 1
+            self._write_checkpoint(ep)
+            self.get_logger().info(f"epoch {ep.index:4d}: {ep.snapshot['rollouts_used']:5d} rollouts, noiseless cost "
+                                   f"{cost:.4g}{' (task achieved)' if ok else ''}")
+
+    def _write_checkpoint(self, ep: Epoch) -> None:
+        s = self.session
+        atomic_write_json(self.out / CHECKPOINT, {
+            "epoch": ep.index, "next_rollout_id": self.next_rollout_id, "t_floor": self.t_floor,
+            "learner": encode_state(ep.snapshot),
+            "evaluations": {"eval_rollouts": s.evaluations.eval_rollouts,
+                            "noiseless_cost": [c.tolist() for c in s.evaluations.noiseless_cost],
+                            "success": [c.tolist() for c in s.evaluations.success],
+                            "errors": [c.tolist() for c in s.evaluations.errors]},
+            "mean_history": [m.tolist() for m in s.mean_history], "stats": self.stats,
+            "settings": self.settings})
+
+    def _load_checkpoint(self) -> None:
+        path = self.out / CHECKPOINT
+        if not path.exists():
+            self.get_logger().info(f"no checkpoint in {self.out}; starting afresh")
+            return
+        try:
+            ck = json.loads(path.read_text())
+        except (OSError, ValueError) as exc:
+            raise StartupError(f"cannot read checkpoint {path}: {exc}") from None
+        if ck.get("settings") != json.loads(json.dumps(self.settings)):
+            raise StartupError(f"checkpoint {path} was written with other settings; refusing to resume")
+        s = self.session
+        s.learner.load_state_dict(decode_state(ck["learner"]))
+        ev = ck["evaluations"]
+        s.evaluations.eval_rollouts = list(ev["eval_rollouts"])
+        s.evaluations.noiseless_cost = [np.array(c) for c in ev["noiseless_cost"]]
+        s.evaluations.success = [np.array(c, bool) for c in ev["success"]]
+        s.evaluations.errors = [np.array(c) for c in ev["errors"]]
+        s.mean_history = [np.array(m) for m in ck["mean_history"]]
+        self.next_epoch = self.next_finalize = ck["epoch"] + 1
+        self.next_rollout_id, self.t_floor = ck["next_rollout_id"], ck["t_floor"]
+        self.stats = ck.get("stats", self.stats)
+        for p in (self.out / "bags").glob("*.partial"):
+            p.unlink()  # an interrupted epoch is written anew
+        self.get_logger().info(f"resumed after epoch {ck['epoch']} ({s.learner.rollouts_used} rollouts)")
+
+    def _finish(self) -> None:
+        from ..cli import environment
+
+        s = self.session
+        results = {"task": self.settings["task"]["name"], "settings": self.settings,
+                   "algorithms": {self.algorithm: s.result()},
+                   "graph": {"workers": [w.ns or "/" for w in self.workers], "wall_s": time.monotonic() - self._t_begin,
+                             **self.stats},
+                   "environment": environment()}
+        atomic_write_json(self.out / RESULTS, results)
+        if self.write_figures:
+            from ..plotting import write_figures
+
+            write_figures(results, {self.algorithm: s}, self.out)
+        r = results["algorithms"][self.algorithm]
+        self.get_logger().info(f"done: {s.learner.rollouts_used} rollouts, final noiseless cost "
+                               f"{r['final_noiseless_cost'][0]:.4g}, rollouts to task {r['rollouts_to_task'][0]}; "
+                               f"wrote {self.out / RESULTS}")
+        self.exit_code = 0
+
+
+def _state_row(msg) -> list[float]:
+    rid, step, t, x, v = parse_state(msg)
+    return [rid, step, t, *x, *v]
+
+
+def _command_values(msg):
+    stamp, a = parse_command(msg)
+    return stamp, np.array([a[0], a[1], 0.0, 0.0, 0.0, 0.0])
+
+
+def _point_values(msg):
+    stamp, p = parse_point(msg)
+    return stamp, np.array([p[0], p[1], 0.0])
+
+
+def main(args=None) -> int:
+    return run_node(LearnerNode, args if args is not None else sys.argv)
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,71 @@
+"""The files of a run folder: names, atomic writes, and paths that may not leave the folder."""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+RESULTS, CHECKPOINT, RUN_INFO = "results.json", "checkpoint.json", "run.json"
+
+
+def resolve_under(root: Path, relative: str | os.PathLike) -> Path:
+    """``root / relative`` resolved, refusing anything that escapes ``root``."""
+    root = Path(root).resolve()
+    path = (root / relative).resolve()
+    if path != root and root not in path.parents:
+        raise ValueError(f"path {str(relative)!r} escapes the output folder {str(root)!r}")
+    return path
+
+
+def bag_path(out: Path, epoch: int) -> Path:
+    """``OUT/bags/epoch_NNNN.mcap``."""
+    return resolve_under(out, f"bags/epoch_{epoch:04d}.mcap")
+
+
+def atomic_write_json(path: Path, data: Any) -> None:
+    """Write JSON to a temporary file in the same folder, fsync, then rename over ``path``."""
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w") as fh:
+            json.dump(data, fh, indent=1)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def encode_state(state: dict) -> dict:
+    """A learner ``state_dict`` as JSON-able data (arrays tagged, exact float round trip)."""
+    def enc(v):
+        if isinstance(v, np.ndarray):
+            return {"__ndarray__": v.tolist(), "dtype": str(v.dtype), "shape": list(v.shape)}
+        if isinstance(v, dict):
+            return {k: enc(x) for k, x in v.items()}
+        if isinstance(v, (list, tuple)):
+            return [enc(x) for x in v]
+        if isinstance(v, np.generic):
+            return v.item()
+        return v
+    return enc(state)
+
+
+def decode_state(data: dict) -> dict:
+    """Inverse of :func:`encode_state`."""
+    def dec(v):
+        if isinstance(v, dict):
+            if "__ndarray__" in v:
+                return np.array(v["__ndarray__"], dtype=v["dtype"]).reshape(v["shape"])
+            return {k: dec(x) for k, x in v.items()}
+        if isinstance(v, list):
+            return [dec(x) for x in v]
+        return v
+    return dec(data)

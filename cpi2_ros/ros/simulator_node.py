@@ -1,0 +1,149 @@
+"""``simulator_node``: the 2D point mass, integrated in lockstep, owning ``/clock``.
+
+Protocol per rollout: ``rollout/start`` [rollout_id, n_steps] resets the plant to its start
+state and publishes state 0; every ``command`` whose stamp equals the current state's stamp
+advances one step with the core's :meth:`PointMass.step` and publishes the next state; after
+step n_steps - 1 it publishes ``rollout/done`` [rollout_id, status, steps, x, y, vx, vy].
+Sim time runs on across rollouts (one ``dt`` per step, one more at each start).
+"""
+
+from __future__ import annotations
+
+import sys
+
+import numpy as np
+from rclpy.node import Node
+from rosgraph_msgs.msg import Clock
+from std_msgs.msg import Float64MultiArray, UInt64MultiArray
+
+from geometry_msgs.msg import AccelStamped
+from msg_helpers import MessageError, fill_clock, fill_state, make_clock_msg, make_state_msg, parse_command
+
+from ..core.dynamics import PointMass
+from ..core.validation import Bounds, ValidationError, validate_command, validate_state
+from .common import (CLOCK, CLOCK_QOS, COMMAND, DONE_ABORTED, DONE_INVALID_COMMAND, DONE_INVALID_STATE, DONE_OK,
+                     EVENT_QOS, ROLLOUT_DONE, ROLLOUT_START, STATE, STEP_QOS, Diagnostics, StartupError, declare,
+                     reject_changes_while, run_node)
+
+NS = 1_000_000_000
+
+
+class SimulatorNode(Node):
+    """The plant node; parameters ``mass``, ``damping``, ``dt``, ``x0``, ``v0`` and bounds."""
+
+    def __init__(self, **kwargs):
+        super().__init__("simulator", **kwargs)
+        mass = declare(self, "mass", 1.0, "point mass m [kg]", low=1e-6, high=1e6)
+        damping = declare(self, "damping", 1.0, "viscous damping d [N s/m]", low=0.0, high=1e6)
+        dt = declare(self, "dt", 0.002, "integration step [s]; also the sim-time increment", low=1e-6, high=1.0)
+        x0 = declare(self, "x0", [0.0, 0.0], "start position [m], reset at every rollout")
+        v0 = declare(self, "v0", [0.0, 0.0], "start velocity [m/s]")
+        self.bounds = Bounds(max_position=declare(self, "max_position", 100.0, "abort beyond |x| [m]", low=0.0, high=1e9),
+                             max_velocity=declare(self, "max_velocity", 1000.0, "abort beyond |v| [m/s]", low=0.0, high=1e9),
+                             max_acceleration=declare(self, "max_acceleration", 1.0e5,
+                                                      "refuse commands beyond |a| [m/s^2]", low=0.0, high=1e12),
+                             max_steps=declare(self, "max_steps", 1_000_000, "longest accepted rollout", low=1, high=10**9))
+        clock_topic = declare(self, "clock_topic", CLOCK, "where sim time is published ('/clock')", read_only=True)
+        for name, value in (("x0", x0), ("v0", v0)):
+            if len(value) != 2 or not np.all(np.isfinite(value)):
+                raise StartupError(f"parameter '{name}' must hold 2 finite numbers, got {list(value)}")
+        self.plant = PointMass(mass, damping, dt)
+        self.x0, self.v0 = np.array(x0, float), np.array(v0, float)
+        self.dt_ns = int(round(dt * NS))
+        self.diag = Diagnostics(self)
+        reject_changes_while(self, lambda: self.active, ("mass", "damping", "dt", "x0", "v0"))
+        self.add_post_set_parameters_callback(self._on_params)
+
+        self.t_ns = 0
+        self.active = False
+        self.rollout_id = -1
+        self.n_steps = 0
+        self.step = 0
+        self.x, self.v = self.x0.copy(), self.v0.copy()
+        self._state, self._clock, self._done = make_state_msg(), make_clock_msg(), Float64MultiArray()
+        self.pub_state = self.create_publisher(Float64MultiArray, STATE, STEP_QOS)
+        self.pub_clock = self.create_publisher(Clock, clock_topic, CLOCK_QOS)
+        self.pub_done = self.create_publisher(Float64MultiArray, ROLLOUT_DONE, EVENT_QOS)
+        self.create_subscription(AccelStamped, COMMAND, self.on_command, STEP_QOS)
+        self.create_subscription(UInt64MultiArray, ROLLOUT_START, self.on_start, EVENT_QOS)
+        self.get_logger().info(f"point mass m={mass} d={damping} dt={dt}; waiting for {self.resolve_topic_name(ROLLOUT_START)}")
+
+    def _on_params(self, params):
+        p = {q.name: q.value for q in params}
+        if {"mass", "damping", "dt"} & set(p):
+            self.plant = PointMass(self.get_parameter("mass").value, self.get_parameter("damping").value,
+                                   self.get_parameter("dt").value)
+            self.dt_ns = int(round(self.plant.dt * NS))
+        if "x0" in p:
+            self.x0 = np.array(p["x0"], float)
+        if "v0" in p:
+            self.v0 = np.array(p["v0"], float)
+
+    def on_start(self, msg: UInt64MultiArray) -> None:
+        d = msg.data
+        if len(d) not in (2, 3):
+            self.diag.reject("start_layout", f"rollout/start needs [rollout_id, n_steps(, t_floor_ns)], got {len(d)} numbers")
+            return
+        rid, n = int(d[0]), int(d[1])
+        if len(d) == 3:  # a restarted simulator resumes sim time where the run left it
+            self.t_ns = max(self.t_ns, int(d[2]))
+        if not 1 <= n <= self.bounds.max_steps:
+            self.diag.reject("start_range", f"rollout/start n_steps {n} outside [1, {self.bounds.max_steps}]")
+            return
+        if self.active:
+            self._finish(DONE_ABORTED)
+        self.rollout_id, self.n_steps, self.step = rid, n, 0
+        self.x, self.v = self.x0.copy(), self.v0.copy()
+        self.t_ns += self.dt_ns
+        self.active = True
+        self.pub_clock.publish(fill_clock(self._clock, self.t_ns))
+        self._publish_state()
+
+    def _publish_state(self) -> None:
+        self.pub_state.publish(fill_state(self._state, self.rollout_id, self.step, self.t_ns / NS, self.x, self.v))
+
+    def _finish(self, status: int) -> None:
+        self.active = False
+        self._done.data = [float(self.rollout_id), float(status), float(self.step), *self.x.tolist(), *self.v.tolist()]
+        self.pub_done.publish(self._done)
+
+    def on_command(self, msg: AccelStamped) -> None:
+        try:
+            stamp, a = parse_command(msg)
+        except MessageError as exc:
+            self.diag.reject("command_layout", str(exc))
+            return
+        if not self.active or stamp != self.t_ns:
+            self.diag.reject("command_stale", f"command stamped {stamp} ns does not answer the current state "
+                                              f"({self.t_ns} ns, {'active' if self.active else 'idle'})")
+            return
+        try:
+            validate_command(a, self.bounds)
+        except ValidationError as exc:
+            # Never let it reach the plant; the learner re-runs the rollout.
+            self.diag.reject(exc.category, f"rollout {self.rollout_id} step {self.step}: {exc}")
+            self._finish(DONE_INVALID_COMMAND)
+            return
+        x, v = self.plant.step(self.x, self.v, a)
+        try:
+            validate_state(x, v, self.bounds)
+        except ValidationError as exc:
+            self.diag.reject(exc.category, f"rollout {self.rollout_id} step {self.step}: {exc}")
+            self._finish(DONE_INVALID_STATE)
+            return
+        self.x, self.v = x, v
+        self.step += 1
+        self.t_ns += self.dt_ns
+        self.pub_clock.publish(fill_clock(self._clock, self.t_ns))
+        if self.step < self.n_steps:
+            self._publish_state()
+        else:
+            self._finish(DONE_OK)
+
+
+def main(args=None) -> int:
+    return run_node(SimulatorNode, args if args is not None else sys.argv)
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,65 @@
+"""Fast decoding of the CDR bytes that raw subscriptions deliver, for fixed-layout messages.
+
+The per-step messages of the graph (state, stiffness, command, desired, clock) always
+serialize to the same length with the same non-numeric bytes (labels, frame ids); only the
+stamp and the trailing float64 values change.  :class:`FixedLayout` checks those constant
+bytes against a template and reads the numbers with ``numpy.frombuffer``; anything else falls
+back to full deserialization and the checked parsers, so a malformed message is still
+rejected with :class:`~msg_helpers.conversions.MessageError`.
+"""
+
+from __future__ import annotations
+
+import struct
+from typing import Callable
+
+import numpy as np
+from rclpy.serialization import deserialize_message, serialize_message
+
+from .conversions import MessageError
+
+_STAMP = struct.Struct("<iI")
+NS = 1_000_000_000
+
+
+class FixedLayout:
+    """Decoder for one message type with a constant serialized layout.
+
+    Parameters
+    ----------
+    template : message
+        A filled message (e.g. from ``make_state_msg()``) of the layout to expect.
+    n_values : int
+        Number of trailing float64 values to return.
+    stamped : bool
+        Whether the message starts with a ``builtin_interfaces/Time`` (a Header's stamp or a
+        Clock), returned in nanoseconds.
+    fallback : callable
+        ``fallback(msg) -> (stamp_ns or None, values)``, used when the bytes differ from the
+        template's layout; it must raise :class:`MessageError` for a malformed message.
+    """
+
+    def __init__(self, template, n_values: int, stamped: bool, fallback: Callable):
+        self.msg_type = type(template)
+        b = serialize_message(template)
+        self.size, self.n_values, self.stamped = len(b), n_values, stamped
+        self._head = b[:4]  # CDR encapsulation (endianness)
+        start = 12 if stamped else 4
+        self._const_slice = slice(start, len(b) - 8 * n_values)
+        self._const = b[self._const_slice]
+        self._fallback = fallback
+
+    def decode(self, data: bytes) -> tuple[int | None, np.ndarray]:
+        """Return ``(stamp_ns or None, values)``; raise :class:`MessageError` if malformed."""
+        if len(data) == self.size and data[:4] == self._head and data[self._const_slice] == self._const:
+            stamp = None
+            if self.stamped:
+                sec, nsec = _STAMP.unpack_from(data, 4)
+                stamp = sec * NS + nsec
+            values = np.frombuffer(data, "<f8", self.n_values, self.size - 8 * self.n_values) if self.n_values else None
+            return stamp, values
+        try:
+            msg = deserialize_message(data, self.msg_type)
+        except Exception as exc:  # noqa: BLE001 - any garbage must become a MessageError
+            raise MessageError(f"undecodable {self.msg_type.__name__}: {type(exc).__name__}: {exc}") from None
+        return self._fallback(msg)

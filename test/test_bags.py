@@ -1,0 +1,514 @@
+"""Tests for cpi2_ros.ros.bags: rosbag2-compatible per-epoch MCAP bags."""
+
+import os
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+import msg_helpers as mh
+from cpi2_ros.ros.bags import (EpochBagWriter, bag_summary, format_qos_profiles,
+                               read_messages, read_raw)
+
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.serialization import serialize_message
+from std_msgs.msg import Float64MultiArray
+
+REPO = Path(__file__).resolve().parents[1]
+TOPICS = {
+    '/state': 'std_msgs/msg/Float64MultiArray',
+    '/command': 'geometry_msgs/msg/AccelStamped',
+    '/stiffness': 'std_msgs/msg/Float64MultiArray',
+    '/desired': 'geometry_msgs/msg/PointStamped',
+    '/clock': 'rosgraph_msgs/msg/Clock',
+}
+DT_NS = 4_000_000
+
+RELIABLE_YAML = """\
+- history: keep_last
+  depth: 10
+  reliability: reliable
+  durability: volatile
+  deadline:
+    sec: 9223372036
+    nsec: 854775807
+  lifespan:
+    sec: 9223372036
+    nsec: 854775807
+  liveliness: automatic
+  liveliness_lease_duration:
+    sec: 9223372036
+    nsec: 854775807
+  avoid_ros_namespace_conventions: false"""
+
+
+def rollout_steps(n_steps=250, seed=0, rollout_id=0, t0_ns=0):
+    """Random-walk data for one rollout: (t_ns, x, v, a, K, p) per step."""
+    rng = np.random.default_rng(seed)
+    x = np.zeros(2)
+    v = np.zeros(2)
+    K = np.diag([300.0, 200.0])
+    for i in range(n_steps):
+        a = rng.normal(0, 1, 2)
+        v = v + 0.004 * a
+        x = x + 0.004 * v
+        K = K + rng.normal(0, 0.5, (2, 2))
+        K = 0.5 * (K + K.T)
+        yield t0_ns + i * DT_NS, rollout_id, i, x.copy(), v.copy(), a, K.copy(), x + 0.01
+
+
+def write_epoch(writer, n_steps=250, topics=TOPICS, seed=0, rollout_id=0, t0_ns=0):
+    """Write a rollout through the fill_* helpers; return what was written."""
+    for topic, type_name in topics.items():
+        writer.add_topic(topic, type_name, qos='best_effort' if topic == '/clock' else 'reliable')
+    state, cmd, stiff, clock, desired = (mh.make_state_msg(), mh.make_command_msg(),
+                                         mh.make_stiffness_msg(), mh.make_clock_msg(),
+                                         mh.make_point_msg())
+    written = []
+    for t, rid, i, x, v, a, K, p in rollout_steps(n_steps, seed, rollout_id, t0_ns):
+        msgs = {
+            '/clock': mh.fill_clock(clock, t),
+            '/state': mh.fill_state(state, rid, i, t * 1e-9, x, v),
+            '/command': mh.fill_command(cmd, t, a),
+            '/stiffness': mh.fill_stiffness(stiff, K),
+            '/desired': mh.fill_point(desired, t, p),
+        }
+        for topic, msg in msgs.items():
+            if topic in topics:
+                data = serialize_message(msg)
+                writer.write(topic, data, t)
+                written.append((topic, t, data, {'x': x, 'v': v, 'a': a, 'K': K, 'p': p,
+                                                 'rid': rid, 'i': i}))
+    return written
+
+
+@pytest.fixture
+def bag(tmp_path):
+    path = tmp_path / 'bags' / 'epoch_0001.mcap'
+    meta = {'epoch': 1, 'algorithm': 'cpi2', 'seed': 7, 'noiseless_cost': 3.5e3}
+    with EpochBagWriter(path, meta) as w:
+        written = write_epoch(w)
+    return path, written, meta
+
+
+def numbers_of(topic, m):
+    """Extract comparable numbers from a decoded message (any decoder)."""
+    if topic == '/clock':
+        return [m.clock.sec * 10**9 + m.clock.nanosec]
+    if topic in ('/state', '/stiffness'):
+        return [float(v) for v in m.data]
+    if topic == '/command':
+        return [m.header.stamp.sec * 10**9 + m.header.stamp.nanosec,
+                m.accel.linear.x, m.accel.linear.y, m.accel.linear.z]
+    return [m.header.stamp.sec * 10**9 + m.header.stamp.nanosec, m.point.x, m.point.y]
+
+
+def expected_numbers(topic, t, info):
+    if topic == '/clock':
+        return [t]
+    if topic == '/state':
+        return [info['rid'], info['i'], t * 1e-9, *info['x'], *info['v']]
+    if topic == '/stiffness':
+        return list(info['K'].ravel())
+    if topic == '/command':
+        return [t, *info['a'], 0.0]
+    return [t, *info['p']]
+
+
+# ------------------------------------------------------------ round trips
+
+
+def test_decoded_with_mcap_ros2_matches_written(bag):
+    path, written, _ = bag
+    got = list(read_messages(path))
+    assert len(got) == len(written) == 5 * 250
+    for (topic, type_name, t, m), (wtopic, wt, _, info) in zip(got, written):
+        assert (topic, t) == (wtopic, wt)
+        assert type_name == TOPICS[topic]
+        assert numbers_of(topic, m) == expected_numbers(topic, t, info)
+
+
+def test_decoded_with_rclpy_matches_written(bag):
+    path, written, _ = bag
+    got = list(read_messages(path, decoder='rclpy'))
+    assert len(got) == len(written)
+    for (topic, _, t, m), (_, _, _, info) in zip(got, written):
+        assert type(m).__name__ == TOPICS[topic].rsplit('/', 1)[1]
+        assert numbers_of(topic, m) == expected_numbers(topic, t, info)
+    states = [m for topic, _, _, m in got if topic == '/state']
+    assert mh.parse_state(states[10])[1] == 10
+
+
+def test_raw_bytes_are_preserved(bag):
+    path, written, _ = bag
+    raw = list(read_raw(path))
+    assert [(topic, t, data) for topic, _, t, data in raw] == \
+        [(topic, t, data) for topic, t, data, _ in written]
+
+
+def test_mcap_seeking_reader_with_ros2_decoder(bag):
+    """The stock mcap reader (summary + indexes) decodes every message."""
+    from mcap.reader import make_reader
+    from mcap_ros2.decoder import DecoderFactory
+
+    path, written, _ = bag
+    with open(path, 'rb') as f:
+        reader = make_reader(f, decoder_factories=[DecoderFactory()])
+        got = [(ch.topic, m.log_time, numbers_of(ch.topic, d))
+               for _, ch, m, d in reader.iter_decoded_messages(log_time_order=True)]
+    want = [(topic, t, expected_numbers(topic, t, info)) for topic, t, _, info in written]
+    assert sorted(got, key=lambda x: (x[1], x[0])) == sorted(want, key=lambda x: (x[1], x[0]))
+
+
+def test_rosbags_reader_opens_the_mcap_file_directly(bag):
+    from rosbags.rosbag2 import Reader
+    from rosbags.interfaces import QosReliability
+
+    path, written, _ = bag
+    with Reader(path) as reader:  # a single .mcap path, no metadata.yaml needed
+        assert reader.message_count == len(written)
+        assert {c.topic: c.msgtype for c in reader.connections} == TOPICS
+        qos = {c.topic: c.ext.offered_qos_profiles for c in reader.connections}
+        assert qos['/state'][0].reliability == QosReliability.RELIABLE
+        assert qos['/clock'][0].reliability == QosReliability.BEST_EFFORT
+        assert qos['/state'][0].depth == 10
+        assert reader.start_time == 0
+        assert reader.end_time == 249 * DT_NS + 1
+        raw = [(c.topic, t, bytes(d)) for c, t, d in reader.messages()]
+    assert raw == [(topic, t, data) for topic, t, data, _ in written]
+
+
+def test_rosbags_anyreader_decodes_with_embedded_schemas(bag):
+    from rosbags.highlevel import AnyReader
+
+    path, written, _ = bag
+    with AnyReader([path]) as reader:  # types come from the bag's ros2msg schemas
+        got = [(c.topic, t, numbers_of(c.topic, reader.deserialize(d, c.msgtype)))
+               for c, t, d in reader.messages()]
+    assert got == [(topic, t, expected_numbers(topic, t, info))
+                   for topic, t, _, info in written]
+
+
+# ------------------------------------------------------------ file format
+
+
+def test_rosbag2_file_format(bag):
+    from mcap.reader import make_reader
+
+    path, _, meta = bag
+    with open(path, 'rb') as f:
+        reader = make_reader(f)
+        header = reader.get_header()
+        summary = reader.get_summary()
+        metadata = {m.name: m.metadata for m in reader.iter_metadata()}
+    assert header.profile == 'ros2'
+    assert header.library.startswith('cpi2_ros/')
+    schemas = {s.name: s for s in summary.schemas.values()}
+    assert set(schemas) == set(TOPICS.values())  # one schema per type, shared by topics
+    for name, schema in schemas.items():
+        assert schema.encoding == 'ros2msg'
+        assert schema.data.decode() == mh.schema_text(name)
+    for channel in summary.channels.values():
+        assert channel.message_encoding == 'cdr'
+        assert summary.schemas[channel.schema_id].name == TOPICS[channel.topic]
+        assert channel.metadata['topic_type_hash'] == mh.type_hash(TOPICS[channel.topic])
+        want = RELIABLE_YAML if channel.topic != '/clock' else \
+            RELIABLE_YAML.replace('reliability: reliable', 'reliability: best_effort')
+        assert channel.metadata['offered_qos_profiles'] == want
+    # zstd chunk compression, with message indexes for time-ordered playback
+    assert summary.chunk_indexes
+    assert {c.compression for c in summary.chunk_indexes} == {'zstd'}
+    assert all(c.message_index_length > 0 for c in summary.chunk_indexes)
+    assert summary.statistics.message_count == 1250
+    # metadata records
+    assert metadata['cpi2_epoch'] == {k: str(v) for k, v in meta.items()}
+    assert metadata['cpi2_status']['complete'] == 'true'
+    rb = yaml.safe_load(metadata['rosbag2']['serialized_metadata'])
+    assert rb['version'] == 9
+    assert rb['storage_identifier'] == 'mcap'
+    assert rb['message_count'] == 1250
+    assert rb['relative_file_paths'] == ['epoch_0001.mcap']
+    assert rb['custom_data'] == {k: str(v) for k, v in meta.items()}
+    assert rb['duration']['nanoseconds'] == 249 * DT_NS
+    topics = {t['topic_metadata']['name']: t for t in rb['topics_with_message_count']}
+    assert set(topics) == set(TOPICS)
+    assert all(t['message_count'] == 250 for t in topics.values())
+    assert topics['/state']['topic_metadata']['offered_qos_profiles'] == \
+        yaml.safe_load(RELIABLE_YAML)
+    assert rb['files'][0]['message_count'] == 1250
+
+
+def test_bag_summary_of_complete_bag(bag):
+    path, _, meta = bag
+    s = bag_summary(path)
+    assert s['complete'] is True and s['reason'] is None and s['errors'] == []
+    assert s['topics'] == sorted(TOPICS)
+    assert s['types'] == dict(sorted(TOPICS.items()))
+    assert s['counts'] == {t: 250 for t in TOPICS}
+    assert s['message_count'] == 1250
+    assert (s['start_time_ns'], s['end_time_ns']) == (0, 249 * DT_NS)
+    assert s['chunk_compression'] == ['zstd'] and s['chunk_count'] >= 1
+    assert s['metadata']['cpi2_epoch']['algorithm'] == 'cpi2'
+    assert s['profile'] == 'ros2'
+    assert s['size_bytes'] == path.stat().st_size
+
+
+def test_metadata_values_are_strings_and_updates_merge(tmp_path):
+    path = tmp_path / 'epoch_0002.mcap'
+    with EpochBagWriter(path, {'policy': np.arange(3.0), 'note': 'x'}) as w:
+        w.add_topic('/clock', 'rosgraph_msgs/msg/Clock')
+        w.write_message('/clock', mh.fill_clock(mh.make_clock_msg(), 5), 5)
+        w.update_metadata({'noiseless_cost': 12.5})
+        w.add_metadata('learner', {'sigma': [1, 2]})
+    md = bag_summary(path)['metadata']
+    assert md['cpi2_epoch'] == {'policy': '[0.0, 1.0, 2.0]', 'note': 'x',
+                                'noiseless_cost': '12.5'}
+    assert md['learner'] == {'sigma': '[1, 2]'}
+    rb = yaml.safe_load(md['rosbag2']['serialized_metadata'])
+    assert rb['custom_data']['noiseless_cost'] == '12.5'
+
+
+def test_empty_bag_is_valid(tmp_path):
+    from rosbags.rosbag2 import Reader
+
+    path = tmp_path / 'epoch_0000.mcap'
+    with EpochBagWriter(path) as w:
+        w.add_topic('/state', Float64MultiArray)
+    s = bag_summary(path)
+    assert s['complete'] and s['message_count'] == 0 and s['start_time_ns'] is None
+    assert s['topics'] == ['/state']
+    with Reader(path) as r:
+        assert r.message_count == 0
+
+
+# --------------------------------------------------------- atomic publish
+
+
+def test_partial_until_close(tmp_path):
+    path = tmp_path / 'epoch_0003.mcap'
+    w = EpochBagWriter(path)
+    write_epoch(w, n_steps=5)
+    assert not path.exists() and w.partial_path.exists()
+    assert w.partial_path.name == 'epoch_0003.mcap.partial'
+    assert w.close() == path
+    assert path.exists() and not w.partial_path.exists()
+    assert w.closed and w.close() == path  # idempotent
+    with pytest.raises(RuntimeError):
+        w.write('/state', b'', 0)
+
+
+def test_exception_in_context_leaves_only_partial(tmp_path):
+    path = tmp_path / 'epoch_0004.mcap'
+    with pytest.raises(ZeroDivisionError):
+        with EpochBagWriter(path, {'epoch': 4}) as w:
+            written = write_epoch(w, n_steps=40)
+            1 / 0
+    partial = Path(str(path) + '.partial')
+    assert not path.exists()
+    assert partial.exists()
+    s = bag_summary(partial)
+    assert s['complete'] is False
+    assert 'ZeroDivisionError' in s['reason'] and '.partial' in s['reason']
+    assert s['metadata']['cpi2_status']['complete'] == 'false'
+    # abort finishes the file, so every message written before the error is there
+    assert s['message_count'] == len(written) == 200
+    assert [d for _, _, _, d in read_raw(partial)] == [d for _, _, d, _ in written]
+
+
+def test_renaming_a_partial_does_not_make_it_complete(tmp_path):
+    path = tmp_path / 'epoch_0005.mcap'
+    w = EpochBagWriter(path)
+    write_epoch(w, n_steps=3)
+    w.abort('learner died')
+    fake = tmp_path / 'renamed.mcap'
+    os.rename(w.partial_path, fake)
+    s = bag_summary(fake)
+    assert s['complete'] is False and 'learner died' in s['reason']
+
+
+CRASH_SCRIPT = textwrap.dedent('''
+    import os, sys
+    sys.path.insert(0, {repo!r})
+    from test_bags import EpochBagWriter, write_epoch
+    w = EpochBagWriter({path!r}, {{'epoch': 6}})
+    write_epoch(w, n_steps=30, seed=1)
+    w.flush()                 # a rollout boundary: chunk on disk
+    write_epoch(w, n_steps=30, seed=2, rollout_id=1, t0_ns=10**9, topics={{}})
+    os._exit(3)               # killed: no finish, no close
+''')
+
+
+def _crash_writer(tmp_path, extra=''):
+    path = tmp_path / 'epoch_0006.mcap'
+    script = CRASH_SCRIPT.format(repo=str(REPO), path=str(path))
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(REPO / 'test'), str(REPO)]))
+    proc = subprocess.run([sys.executable, '-c', script], env=env, capture_output=True,
+                          timeout=120)
+    assert proc.returncode == 3, proc.stderr.decode()
+    return path
+
+
+def test_crashed_writer_leaves_recoverable_partial(tmp_path):
+    path = _crash_writer(tmp_path)
+    partial = Path(str(path) + '.partial')
+    assert not path.exists() and partial.exists()
+    s = bag_summary(partial)
+    assert s['complete'] is False
+    assert 'not finished' in s['reason']
+    # the 150 messages before the flush() chunk boundary are recovered
+    assert s['message_count'] == 150
+    assert s['counts'] == {t: 30 for t in TOPICS}
+    assert s['metadata']['cpi2_epoch'] == {'epoch': '6'}
+    got = list(read_messages(partial))
+    assert len(got) == 150
+    assert numbers_of('/clock', got[-5][3]) == [29 * DT_NS]
+
+
+def test_unflushed_tail_is_lost_but_reading_never_crashes(tmp_path):
+    path = tmp_path / 'epoch_0007.mcap'
+    w = EpochBagWriter(path, chunk_size=4096)  # size-based chunk boundaries
+    written = write_epoch(w, n_steps=100)
+    w._fh.flush()  # what the OS has of a killed process; no finish()
+    s = bag_summary(w.partial_path)
+    assert s['complete'] is False
+    assert 0 < s['message_count'] < len(written)
+    got = [d for _, _, _, d in read_raw(w.partial_path)]
+    assert got == [d for _, _, d, _ in written[:len(got)]]
+    w.abort()
+
+
+@pytest.fixture(scope='module')
+def complete_bytes(tmp_path_factory):
+    path = tmp_path_factory.mktemp('trunc') / 'epoch_0008.mcap'
+    with EpochBagWriter(path, chunk_size=2048) as w:
+        written = write_epoch(w, n_steps=40)
+    return path.read_bytes(), [d for _, _, d, _ in written]
+
+
+@settings(max_examples=200, deadline=None, suppress_health_check=[
+    HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
+@given(st.data())
+def test_truncated_files_recover_a_prefix(complete_bytes, tmp_path, data):
+    blob, written = complete_bytes
+    cut = data.draw(st.integers(0, len(blob) - 1))
+    partial = tmp_path / 'cut.mcap.partial'
+    partial.write_bytes(blob[:cut])
+    s = bag_summary(partial)
+    assert s['complete'] is False
+    got = [d for _, _, _, d in read_raw(partial)]
+    assert len(got) == s['message_count'] <= len(written)
+    assert got == written[:len(got)]
+
+
+@settings(max_examples=150, deadline=None, suppress_health_check=[
+    HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
+@given(st.data())
+def test_corrupted_files_never_crash_the_summary(complete_bytes, tmp_path, data):
+    blob, written = complete_bytes
+    pos = data.draw(st.integers(0, len(blob) - 1))
+    junk = data.draw(st.binary(min_size=1, max_size=16))
+    corrupted = blob[:pos] + junk + blob[pos + len(junk):]
+    path = tmp_path / 'bad.mcap'
+    path.write_bytes(corrupted)
+    s = bag_summary(path)
+    assert s['message_count'] <= len(written) + 1
+    assert isinstance(s['complete'], bool)
+    list(read_raw(path))
+
+
+def test_garbage_and_missing_files(tmp_path):
+    p = tmp_path / 'x.mcap'
+    p.write_bytes(b'not an mcap at all')
+    s = bag_summary(p)
+    assert s['complete'] is False and s['message_count'] == 0 and s['errors']
+    s = bag_summary(tmp_path / 'missing.mcap')
+    assert s['complete'] is False and 'cannot open' in s['errors'][0]
+    assert list(read_raw(tmp_path / 'missing.mcap')) == []
+
+
+# ------------------------------------------------------------ refusals
+
+
+def test_refuses_to_overwrite_a_finished_bag(bag):
+    path, written, _ = bag
+    before = path.read_bytes()
+    with pytest.raises(FileExistsError):
+        EpochBagWriter(path)
+    assert path.read_bytes() == before
+    with EpochBagWriter(path, overwrite=True) as w:
+        write_epoch(w, n_steps=2)
+    assert bag_summary(path)['message_count'] == 10
+
+
+def test_bag_appearing_during_writing_is_not_clobbered(tmp_path):
+    path = tmp_path / 'epoch_0009.mcap'
+    w = EpochBagWriter(path)
+    write_epoch(w, n_steps=2)
+    path.write_bytes(b'someone else')
+    with pytest.raises(FileExistsError):
+        w.close()
+    assert path.read_bytes() == b'someone else'
+    assert w.partial_path.exists()
+
+
+def test_writer_argument_checks(tmp_path):
+    with pytest.raises(ValueError, match='.mcap'):
+        EpochBagWriter(tmp_path / 'epoch.bag')
+    with EpochBagWriter(tmp_path / 'e.mcap') as w:
+        cid = w.add_topic('/state', 'std_msgs/msg/Float64MultiArray')
+        assert w.add_topic('/state', Float64MultiArray) == cid
+        with pytest.raises(ValueError, match='already registered'):
+            w.add_topic('/state', 'geometry_msgs/msg/AccelStamped')
+        with pytest.raises(KeyError):
+            w.write('/nope', b'', 0)
+        with pytest.raises(TypeError, match='has type'):
+            w.write_message('/state', mh.make_command_msg(), 0)
+        with pytest.raises(ValueError, match='non-negative'):
+            w.write('/state', serialize_message(mh.make_state_msg()), -1)
+        w.write('/state', memoryview(serialize_message(mh.make_state_msg())), 1)
+        assert w.topics == {'/state': 'std_msgs/msg/Float64MultiArray'}
+        assert w.message_count == 1
+
+
+# ------------------------------------------------------------------ QoS
+
+
+def test_qos_formats():
+    assert format_qos_profiles('reliable') == RELIABLE_YAML
+    assert format_qos_profiles() == RELIABLE_YAML
+    tl = yaml.safe_load(format_qos_profiles('transient_local'))
+    assert tl[0]['durability'] == 'transient_local' and tl[0]['depth'] == 1
+    prof = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                      durability=DurabilityPolicy.TRANSIENT_LOCAL)
+    assert format_qos_profiles(prof) == format_qos_profiles('transient_local')
+    custom = yaml.safe_load(format_qos_profiles({'depth': 3, 'deadline': 1_500_000_000}))
+    assert custom[0]['depth'] == 3 and custom[0]['deadline'] == {'sec': 1, 'nsec': 500000000}
+    two = yaml.safe_load(format_qos_profiles(['reliable', 'best_effort']))
+    assert [p['reliability'] for p in two] == ['reliable', 'best_effort']
+    for bad in ('fast', {'colour': 1}, {'reliability': 'sometimes'}, {'depth': -1}, 3.0):
+        with pytest.raises((ValueError, TypeError)):
+            format_qos_profiles(bad)
+
+
+# ---------------------------------------------------------- measurement
+
+
+def test_measure_bytes_per_step(tmp_path):
+    """250 steps x (state, command, stiffness, clock), random walk: print B/step."""
+    topics = {k: TOPICS[k] for k in ('/state', '/command', '/stiffness', '/clock')}
+    path = tmp_path / 'epoch_size.mcap'
+    with EpochBagWriter(path) as w:
+        written = write_epoch(w, n_steps=250, topics=topics)
+    payload = sum(len(d) for _, _, d, _ in written)
+    size = path.stat().st_size
+    per_topic = {t: len(next(d for tt, _, d, _ in written if tt == t)) for t in topics}
+    print(f'\nCDR payload: {payload / 250:.1f} B/step {per_topic}; on disk: {size} B = '
+          f'{size / 250:.1f} B/step = {size / len(written):.1f} B/message '
+          f'(includes schemas, metadata and summary)')
+    assert bag_summary(path)['message_count'] == 1000

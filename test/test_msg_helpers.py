@@ -1,0 +1,532 @@
+"""Tests for msg_helpers: conversions, records, fixed topics, time and schemas."""
+
+import array
+import math
+import timeit
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+from hypothesis.extra import numpy as hnp
+
+import msg_helpers as mh
+from msg_helpers import MessageError
+from msg_helpers.schema import SEPARATOR, find_interface_file
+
+from builtin_interfaces.msg import Time
+from geometry_msgs.msg import AccelStamped, PointStamped
+from rclpy.serialization import deserialize_message, serialize_message
+from rosgraph_msgs.msg import Clock
+from std_msgs.msg import Float64MultiArray, Header, MultiArrayDimension
+
+SETTINGS = settings(max_examples=150, deadline=None,
+                    suppress_health_check=[HealthCheck.too_slow])
+
+
+def roundtrip(msg):
+    """Serialize to CDR and back, as a message crossing the graph does."""
+    return deserialize_message(serialize_message(msg), type(msg))
+
+
+def raw_multiarray(dims, data, offset=0):
+    msg = Float64MultiArray()
+    msg.layout.dim = [MultiArrayDimension(label=lab, size=s, stride=st_) for lab, s, st_ in dims]
+    msg.layout.data_offset = offset
+    msg.data = array.array('d', data)
+    return msg
+
+
+# ----------------------------------------------------------- multiarrays
+
+finite_or_not = st.floats(allow_nan=True, allow_infinity=True, width=64)
+arrays = hnp.arrays(np.float64, hnp.array_shapes(min_dims=1, max_dims=4, min_side=0,
+                                                 max_side=5), elements=finite_or_not)
+labels_st = st.text(st.characters(exclude_characters='\x00', exclude_categories=['Cs']),
+                    max_size=12)
+
+
+@SETTINGS
+@given(arrays, st.data())
+def test_array_roundtrip_through_cdr(a, data):
+    labels = data.draw(st.lists(labels_st, min_size=a.ndim, max_size=a.ndim))
+    msg = roundtrip(mh.array_to_multiarray(a, labels))
+    out = mh.multiarray_to_array(msg, expected_shape=a.shape, expected_labels=labels)
+    assert out.shape == a.shape
+    assert out.dtype == np.float64
+    assert np.array_equal(out, a, equal_nan=True)
+    assert [d.label for d in msg.layout.dim] == labels
+
+
+def test_layout_matches_ros_documentation_example():
+    msg = mh.array_to_multiarray(np.zeros((480, 640, 3)), ['height', 'width', 'channel'])
+    got = [(d.label, d.size, d.stride) for d in msg.layout.dim]
+    assert got == [('height', 480, 921600), ('width', 640, 1920), ('channel', 3, 3)]
+    assert msg.layout.data_offset == 0
+    assert len(msg.data) == 921600
+
+
+def test_multiarray_element_addressing_follows_strides():
+    a = np.arange(2 * 3 * 4, dtype=float).reshape(2, 3, 4)
+    msg = mh.array_to_multiarray(a, 'ijk')
+    s1, s2 = msg.layout.dim[1].stride, msg.layout.dim[2].stride
+    for i, j, k in [(0, 0, 0), (1, 2, 3), (1, 0, 2)]:
+        assert msg.data[s1 * i + s2 * j + k] == a[i, j, k]
+
+
+def test_array_to_multiarray_fills_in_place():
+    msg = mh.array_to_multiarray(np.zeros((3, 2)), ('r', 'c'))
+    data_before, dims_before = msg.data, list(msg.layout.dim)
+    out = mh.array_to_multiarray(np.ones((3, 2)), ('r', 'c'), msg)
+    assert out is msg
+    assert msg.data is data_before, 'same-size data must be overwritten in place'
+    assert all(a is b for a, b in zip(msg.layout.dim, dims_before))
+    assert list(msg.data) == [1.0] * 6
+    mh.array_to_multiarray(np.ones((4,)), ('n',), msg)  # shape change reallocates
+    assert mh.multiarray_to_array(msg).shape == (4,)
+
+
+def test_multiarray_result_is_a_copy():
+    msg = mh.array_to_multiarray(np.zeros(3), ['n'])
+    out = mh.multiarray_to_array(msg)
+    out[0] = 5.0
+    assert msg.data[0] == 0.0
+
+
+def test_array_to_multiarray_rejects_bad_arguments():
+    with pytest.raises(ValueError, match='at least one dimension'):
+        mh.array_to_multiarray(np.float64(1.0), [])
+    with pytest.raises(ValueError, match='labels'):
+        mh.array_to_multiarray(np.zeros((2, 2)), ['rows'])
+    with pytest.raises(ValueError, match='NUL'):
+        mh.array_to_multiarray(np.zeros(2), ['a\x00b'])
+    with pytest.raises(ValueError, match='UTF-8'):
+        mh.array_to_multiarray(np.zeros(2), ['\ud800'])
+
+
+def test_no_dims_reads_as_flat_vector():
+    msg = Float64MultiArray(data=[1.0, 2.0, 3.0])
+    assert mh.multiarray_to_array(msg).tolist() == [1.0, 2.0, 3.0]
+
+
+@pytest.mark.parametrize('dims, n, offset, expected, reason', [
+    ([('r', 2, 4), ('c', 2, 3)], 4, 0, None, 'stride 3, expected 2'),
+    ([('r', 2, 5), ('c', 2, 2)], 4, 0, None, 'stride 5, expected 4'),
+    ([('r', 2, 4), ('c', 2, 2)], 5, 0, None, 'describes 4 elements but data has 5'),
+    ([('r', 2, 4), ('c', 2, 2)], 4, 1, None, 'data_offset must be 0'),
+    ([('r', 2, 4), ('c', 2, 2)], 4, 0, (2, 3), 'expected shape (2, 3), got (2, 2)'),
+    ([('r', 2, 4), ('c', 2, 2)], 4, 0, (2,), 'expected shape'),
+    ([('n', 3, 3)], 2, 0, None, 'describes 3 elements but data has 2'),
+])
+def test_multiarray_malformed_layouts(dims, n, offset, expected, reason):
+    msg = raw_multiarray(dims, [0.0] * n, offset)
+    with pytest.raises(MessageError, match=reason.replace('(', r'\(').replace(')', r'\)')):
+        mh.multiarray_to_array(roundtrip(msg), expected_shape=expected)
+
+
+def test_multiarray_expected_shape_wildcard_and_labels():
+    msg = mh.array_to_multiarray(np.zeros((7, 2)), ('p', 'd'))
+    assert mh.multiarray_to_array(msg, (None, 2)).shape == (7, 2)
+    with pytest.raises(MessageError, match='labels'):
+        mh.multiarray_to_array(msg, expected_labels=('rows', 'cols'))
+
+
+class Junk:
+    """An object with arbitrary attributes, like a message with check_fields off."""
+
+    def __init__(self, **kw):
+        self.__dict__.update(kw)
+
+
+garbage = st.one_of(st.none(), st.integers(-5, 2**40), st.floats(), st.text(max_size=4),
+                    st.lists(st.integers(-3, 3), max_size=3), st.booleans())
+
+
+@SETTINGS
+@given(st.lists(st.tuples(st.text(max_size=6), st.integers(0, 2**32 - 1),
+                          st.integers(0, 2**32 - 1)), max_size=5),
+       st.lists(st.floats(width=64), max_size=40), st.integers(0, 2**32 - 1))
+def test_fuzz_multiarray_layouts_raise_only_message_error(dims, data, offset):
+    # small sizes/strides are drawn often enough by shrinking towards 0
+    msg = roundtrip(raw_multiarray(dims, data, offset))
+    try:
+        out = mh.multiarray_to_array(msg)
+    except MessageError as exc:
+        assert str(exc)
+    else:
+        assert out.size == len(data)
+        assert offset == 0
+        assert out.shape == (tuple(s for _, s, _ in dims) if dims else (len(data),))
+
+
+@SETTINGS
+@given(garbage, garbage, garbage, garbage, garbage)
+def test_fuzz_garbage_objects_raise_only_message_error(label, size, stride, offset, data):
+    dim = Junk(label=label, size=size, stride=stride)
+    msg = Junk(layout=Junk(dim=[dim], data_offset=offset), data=data)
+    for fn in (mh.multiarray_to_array, mh.unpack_record, mh.parse_state, mh.parse_stiffness):
+        with pytest.raises(MessageError):
+            fn(msg)
+    for bad in (None, 3, 'x', Junk(layout=None, data=[]), Junk(layout=Junk(dim=5))):
+        for fn in (mh.multiarray_to_array, mh.unpack_record, mh.parse_state, mh.parse_command,
+                   mh.parse_point, mh.parse_clock):
+            with pytest.raises(MessageError):
+                fn(bad)
+
+
+# --------------------------------------------------------------- records
+
+names = st.from_regex(r'[A-Za-z_][A-Za-z0-9_]{0,8}', fullmatch=True)
+field_values = st.one_of(
+    hnp.arrays(np.float64, hnp.array_shapes(min_dims=1, max_dims=3, min_side=0, max_side=4),
+               elements=finite_or_not),
+    st.floats(allow_nan=False, width=64),
+    st.integers(-2**40, 2**40))
+kinds = st.text(st.characters(exclude_characters=':\x00', exclude_categories=['Cs']),
+                min_size=1, max_size=10)
+
+
+@SETTINGS
+@given(kinds, st.dictionaries(names, field_values, max_size=6))
+def test_record_roundtrip_through_cdr(kind, fields):
+    msg = roundtrip(mh.pack_record(kind, fields))
+    got_kind, got = mh.unpack_record(msg)
+    assert got_kind == kind
+    assert list(got) == list(fields)
+    for name, value in fields.items():
+        want = np.asarray(value, dtype=np.float64)
+        want = want.reshape(1) if want.ndim == 0 else want
+        assert got[name].shape == want.shape
+        assert np.array_equal(got[name], want, equal_nan=True)
+
+
+def test_record_layout_convention():
+    msg = mh.pack_record('policy', {'mu': np.zeros((10, 2)), 'K': np.zeros((10, 2, 2)),
+                                    'rollout_id': 7})
+    dims = [(d.label, d.size, d.stride) for d in msg.layout.dim]
+    assert dims == [('policy', 61, 61), ('mu:10x2', 20, 20), ('K:10x2x2', 40, 40),
+                    ('rollout_id:1', 1, 1)]
+    assert msg.layout.data_offset == 0
+    assert msg.data[-1] == 7.0
+
+
+def test_pack_record_in_place_and_segments_are_copies():
+    msg = mh.pack_record('r', {'a': [1.0, 2.0]})
+    data = msg.data
+    assert mh.pack_record('r', {'a': [3.0, 4.0]}, msg) is msg
+    assert msg.data is data and list(data) == [3.0, 4.0]
+    _, fields = mh.unpack_record(msg)
+    fields['a'][0] = 99.0
+    assert msg.data[0] == 3.0
+
+
+def test_empty_record():
+    kind, fields = mh.unpack_record(roundtrip(mh.pack_record('ping', {})))
+    assert kind == 'ping' and fields == {}
+
+
+@pytest.mark.parametrize('kind, fields', [('', {}), ('a:b', {}), ('a\x00', {}),
+                                          ('ok', {'1x': 1}),
+                                          ('ok', {'a:b': 1}), ('ok', {'': 1})])
+def test_pack_record_rejects_bad_names(kind, fields):
+    with pytest.raises(ValueError):
+        mh.pack_record(kind, fields)
+
+
+@pytest.mark.parametrize('dims, n, reason', [
+    ([], 0, 'no dims'),
+    ([('r', 3, 3), ('a:2', 2, 2)], 2, 'must equal len'),
+    ([('r', 2, 3), ('a:2', 2, 2)], 2, 'must equal len'),
+    ([('r', 2, 2), ('a', 2, 2)], 2, 'is not "name:AxB'),
+    ([('r', 2, 2), ('a:2y1', 2, 2)], 2, 'is not "name:AxB'),
+    ([('r', 2, 2), ('9a:2', 2, 2)], 2, 'is not "name:AxB'),
+    ([('r', 2, 2), ('a:', 2, 2)], 2, 'is not "name:AxB'),
+    ([('r', 2, 2), ('a:02', 2, 2)], 2, 'is not "name:AxB'),
+    ([('r', 4, 4), ('a:2', 2, 2), ('a:2', 2, 2)], 4, 'duplicate field name'),
+    ([('r', 4, 4), ('a:2x2', 3, 3)], 4, 'has 4 elements but dim'),
+    ([('r', 4, 4), ('a:2x2', 4, 1)], 4, 'has 4 elements but dim'),
+    ([('r', 5, 5), ('a:2x2', 4, 4)], 5, 'segments hold 4 elements but data has 5'),
+    ([('r', 3, 3), ('a:2', 2, 2), ('b:2', 2, 2)], 3, 'segments hold'),
+    ([('', 0, 0)], 0, 'kind'),
+    ([('x:y', 0, 0)], 0, 'kind'),
+])
+def test_unpack_record_malformed(dims, n, reason):
+    with pytest.raises(MessageError, match=reason):
+        mh.unpack_record(roundtrip(raw_multiarray(dims, [0.0] * n)))
+
+
+def test_unpack_record_rejects_data_offset():
+    msg = mh.pack_record('r', {'a': [1.0]})
+    msg.layout.data_offset = 1
+    with pytest.raises(MessageError, match='data_offset'):
+        mh.unpack_record(msg)
+
+
+segment_labels = st.one_of(
+    st.builds(lambda n, s: f'{n}:{"x".join(map(str, s))}', names,
+              st.lists(st.integers(0, 4), min_size=1, max_size=3)),
+    st.text(max_size=8))
+
+
+@SETTINGS
+@given(st.text(max_size=5), st.integers(0, 40), st.integers(0, 40),
+       st.lists(st.tuples(segment_labels, st.integers(0, 20), st.integers(0, 20)), max_size=5),
+       st.integers(0, 40))
+def test_fuzz_record_layouts_raise_only_message_error(kind, size0, stride0, segs, n):
+    msg = roundtrip(raw_multiarray([(kind, size0, stride0)] + segs, [1.0] * n))
+    try:
+        got_kind, fields = mh.unpack_record(msg)
+    except MessageError as exc:
+        assert str(exc)
+    else:
+        assert got_kind == msg.layout.dim[0].label and size0 == stride0 == n
+        assert sum(v.size for v in fields.values()) == n
+        assert len(fields) == len(segs)
+
+
+# ----------------------------------------------------------------- state
+
+vec2 = st.lists(st.floats(allow_nan=False, width=64), min_size=2, max_size=2)
+
+
+@SETTINGS
+@given(st.integers(0, 2**40), st.integers(0, 2**31), st.floats(0, 1e6), vec2, vec2,
+       st.sampled_from(['numpy', 'list', 'tuple']))
+def test_state_roundtrip(rollout_id, step, t, x, v, kind):
+    conv = {'numpy': np.array, 'list': list, 'tuple': tuple}[kind]
+    msg = mh.make_state_msg()
+    buffer = msg.data
+    assert mh.fill_state(msg, rollout_id, step, t, conv(x), conv(v)) is msg
+    assert msg.data is buffer, 'fill_state must write in place'
+    rid, stp, tt, xx, vv = mh.parse_state(roundtrip(msg))
+    assert (rid, stp, tt) == (rollout_id, step, t)
+    assert type(rid) is int and type(stp) is int and type(tt) is float
+    assert xx.tolist() == list(x) and vv.tolist() == list(v)
+    assert xx.shape == (2,) and vv.shape == (2,)
+
+
+def test_state_layout():
+    msg = mh.make_state_msg()
+    assert [(d.label, d.size, d.stride) for d in msg.layout.dim] == [
+        ('rollout_id,step,t,x,y,vx,vy', 7, 7)]
+    assert msg.layout.data_offset == 0 and len(msg.data) == 7
+    assert mh.multiarray_to_array(msg).shape == (7,)
+
+
+def test_state_malformed():
+    good = mh.fill_state(mh.make_state_msg(), 1, 2, 0.5, [0.0, 0.0], [0.0, 0.0])
+    bad = roundtrip(good)
+    bad.data = array.array('d', [1.0] * 6)
+    with pytest.raises(MessageError, match='7 elements'):
+        mh.parse_state(bad)
+    bad = roundtrip(good)
+    bad.layout.dim[0].label = 'x,y'
+    with pytest.raises(MessageError, match='state dim'):
+        mh.parse_state(bad)
+    bad = roundtrip(good)
+    bad.layout.dim.append(MultiArrayDimension(label='extra', size=1, stride=1))
+    with pytest.raises(MessageError, match='exactly one dim'):
+        mh.parse_state(bad)
+    for rid in (1.5, math.nan, math.inf):
+        bad = roundtrip(good)
+        bad.data[0] = rid
+        with pytest.raises(MessageError):
+            mh.parse_state(bad)
+    with pytest.raises(MessageError):
+        mh.parse_state(mh.make_command_msg())
+
+
+def test_fill_state_repairs_a_replaced_buffer():
+    msg = mh.make_state_msg()
+    msg.data = [0.0]
+    mh.fill_state(msg, 1, 2, 3.0, [4.0, 5.0], [6.0, 7.0])
+    assert list(roundtrip(msg).data) == [1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0]
+
+
+# ------------------------------------------------------ command & others
+
+
+@SETTINGS
+@given(st.integers(0, (2**31 - 1) * 10**9), vec2, st.sampled_from([np.array, list, tuple]))
+def test_command_roundtrip(stamp_ns, a, conv):
+    msg = mh.make_command_msg()
+    assert mh.fill_command(msg, stamp_ns, conv(a)) is msg
+    back = roundtrip(msg)
+    assert back.header.frame_id == 'world'
+    got_ns, got_a = mh.parse_command(back)
+    assert got_ns == stamp_ns
+    assert got_a.tolist() == list(a)
+    assert back.accel.linear.z == 0.0
+    assert (back.accel.angular.x, back.accel.angular.y, back.accel.angular.z) == (0, 0, 0)
+
+
+def test_integer_inputs_are_stored_as_floats():
+    # rclpy's C converter reads float fields with PyFloat_AS_DOUBLE: an int would be garbage
+    c = roundtrip(mh.fill_command(mh.make_command_msg(), np.int64(5), np.array([3, -4])))
+    assert mh.parse_command(c)[1].tolist() == [3.0, -4.0]
+    assert mh.parse_command(c)[0] == 5
+    p = roundtrip(mh.fill_point(mh.make_point_msg(), 7, [1, 2]))
+    assert mh.parse_point(p)[1].tolist() == [1.0, 2.0]
+    k = roundtrip(mh.fill_stiffness(mh.make_stiffness_msg(), np.array([[1, 2], [3, 4]])))
+    assert mh.parse_stiffness(k).tolist() == [[1.0, 2.0], [3.0, 4.0]]
+
+
+@SETTINGS
+@given(hnp.arrays(np.float64, (2, 2), elements=st.floats(allow_nan=False, width=64)))
+def test_stiffness_roundtrip(K):
+    msg = mh.make_stiffness_msg()
+    buffer = msg.data
+    mh.fill_stiffness(msg, K)
+    assert msg.data is buffer
+    back = roundtrip(msg)
+    assert [(d.label, d.size, d.stride) for d in back.layout.dim] == [('rows', 2, 4),
+                                                                      ('cols', 2, 2)]
+    assert np.array_equal(mh.parse_stiffness(back), K)
+
+
+def test_stiffness_parse_rejects_other_shapes():
+    with pytest.raises(MessageError, match='expected shape'):
+        mh.parse_stiffness(mh.array_to_multiarray(np.zeros((3, 3)), ('rows', 'cols')))
+    with pytest.raises(MessageError, match='labels'):
+        mh.parse_stiffness(mh.array_to_multiarray(np.zeros((2, 2)), ('a', 'b')))
+
+
+@SETTINGS
+@given(st.integers(0, (2**31 - 1) * 10**9), vec2)
+def test_point_roundtrip(stamp_ns, p):
+    back = roundtrip(mh.fill_point(mh.make_point_msg(), stamp_ns, np.array(p)))
+    assert back.header.frame_id == 'world' and back.point.z == 0.0
+    got_ns, got_p = mh.parse_point(back)
+    assert got_ns == stamp_ns and got_p.tolist() == p
+
+
+@SETTINGS
+@given(st.integers(0, (2**31 - 1) * 10**9 + 999_999_999))
+def test_clock_roundtrip(ns):
+    msg = mh.make_clock_msg()
+    assert mh.fill_clock(msg, ns) is msg
+    assert mh.parse_clock(roundtrip(msg)) == ns
+
+
+# ------------------------------------------------------------------ time
+
+int32_ns = st.integers(-2**31 * 10**9, (2**31 - 1) * 10**9 + 999_999_999)
+
+
+@SETTINGS
+@given(int32_ns)
+def test_time_roundtrip(ns):
+    t = mh.ns_to_time(ns)
+    assert isinstance(t, Time)
+    assert 0 <= t.nanosec < 10**9
+    assert mh.time_to_ns(roundtrip(t)) == ns
+    h = Header()
+    mh.set_stamp(h, ns)
+    assert mh.time_to_ns(roundtrip(h).stamp) == ns
+    t2 = Time()
+    mh.set_stamp(t2, np.int64(ns))
+    assert type(t2.sec) is int and mh.time_to_ns(roundtrip(t2)) == ns
+
+
+def test_ns_to_time_range():
+    with pytest.raises(ValueError, match='int32'):
+        mh.ns_to_time(2**31 * 10**9)
+    assert (mh.ns_to_time(-1).sec, mh.ns_to_time(-1).nanosec) == (-1, 999_999_999)
+
+
+def test_parse_command_rejects_invalid_stamp():
+    msg = mh.make_command_msg()
+    msg.header.stamp.nanosec = 2 * 10**9
+    with pytest.raises(MessageError, match='stamp'):
+        mh.parse_command(msg)
+
+
+# --------------------------------------------------------------- schemas
+
+TYPES = ['std_msgs/msg/Float64MultiArray', 'geometry_msgs/msg/AccelStamped',
+         'geometry_msgs/msg/PointStamped', 'rosgraph_msgs/msg/Clock']
+
+
+def read_msg(name):
+    return find_interface_file(name).read_text()
+
+
+def test_schema_text_matches_rosbag2_format_exactly():
+    # what rosbag2's LocalMessageDefinitionSource produces: verbatim files, deps
+    # named as referenced, sorted per definition, depth first, "\n" + 80 '=' + MSG:
+    sep = '\n' + '=' * 80 + '\nMSG: '
+    expected = (read_msg('geometry_msgs/msg/AccelStamped')
+                + sep + 'geometry_msgs/Accel\n' + read_msg('geometry_msgs/msg/Accel')
+                + sep + 'geometry_msgs/Vector3\n' + read_msg('geometry_msgs/msg/Vector3')
+                + sep + 'std_msgs/Header\n' + read_msg('std_msgs/msg/Header')
+                + sep + 'builtin_interfaces/Time\n' + read_msg('builtin_interfaces/msg/Time'))
+    assert mh.schema_text('geometry_msgs/msg/AccelStamped') == expected
+    assert SEPARATOR == '=' * 80
+    fma = mh.schema_text('std_msgs/msg/Float64MultiArray')
+    assert fma.startswith(read_msg('std_msgs/msg/Float64MultiArray'))
+    headers = [line for line in fma.splitlines() if line.startswith('MSG: ')]
+    assert headers == ['MSG: std_msgs/MultiArrayLayout', 'MSG: std_msgs/MultiArrayDimension']
+    assert fma.count('\n' + '=' * 80 + '\n') == 2
+    # each dependency appears once even when referenced twice
+    clock = mh.schema_text('rosgraph_msgs/msg/Clock')
+    assert clock.count('MSG: builtin_interfaces/Time') == 1
+
+
+def test_schema_text_is_cached_and_accepts_short_names():
+    assert mh.schema_text(TYPES[0]) is mh.schema_text(TYPES[0])
+    assert mh.schema_text('std_msgs/Float64MultiArray') == mh.schema_text(TYPES[0])
+
+
+@pytest.mark.parametrize('type_name', TYPES)
+def test_schema_text_decodable_by_mcap_ros2_and_rosbags(type_name):
+    from mcap_ros2._dynamic import generate_dynamic
+    from rosbags.typesys import Stores, get_types_from_msg, get_typestore
+
+    decoders = generate_dynamic(type_name, mh.schema_text(type_name))
+    assert type_name in decoders
+    typestore = get_typestore(Stores.EMPTY)
+    typestore.register(get_types_from_msg(mh.schema_text(type_name), type_name))
+    # the RIHS01 hash covers every field of every nested type: an exact fidelity check
+    assert mh.type_hash(type_name).startswith('RIHS01_')
+    assert typestore.hash_rihs01(type_name) == mh.type_hash(type_name)
+
+
+def test_schema_errors():
+    with pytest.raises(mh.SchemaNotFoundError):
+        mh.schema_text('std_msgs/msg/DoesNotExist')
+    with pytest.raises(ValueError):
+        mh.schema_text('not a type')
+    assert mh.type_hash('std_msgs/msg/DoesNotExist') == ''
+
+
+def test_type_name_of():
+    assert mh.type_name_of(Float64MultiArray) == 'std_msgs/msg/Float64MultiArray'
+    assert mh.type_name_of(AccelStamped()) == 'geometry_msgs/msg/AccelStamped'
+    assert mh.type_name_of(PointStamped) == 'geometry_msgs/msg/PointStamped'
+    assert mh.type_name_of(Clock()) == 'rosgraph_msgs/msg/Clock'
+    with pytest.raises(TypeError):
+        mh.type_name_of(dict)
+
+
+# ------------------------------------------------------------ performance
+
+
+def test_measure_fill_speed():
+    """Print per-call costs of the hot-path helpers (informational)."""
+    x, v = np.array([0.1, 0.2]), np.array([0.3, 0.4])
+    state, cmd, k, clock = (mh.make_state_msg(), mh.make_command_msg(),
+                            mh.make_stiffness_msg(), mh.make_clock_msg())
+    K = np.eye(2)
+    n = 20000
+    for name, fn in [
+        ('fill_state', lambda: mh.fill_state(state, 3, 17, 0.25, x, v)),
+        ('msg.data = list (for comparison)', lambda: setattr(
+            state, 'data', [3.0, 17.0, 0.25, *x.tolist(), *v.tolist()])),
+        ('fill_command', lambda: mh.fill_command(cmd, 123456789, x)),
+        ('fill_stiffness', lambda: mh.fill_stiffness(k, K)),
+        ('fill_clock', lambda: mh.fill_clock(clock, 123456789)),
+        ('parse_state', lambda: mh.parse_state(state)),
+    ]:
+        cost = min(timeit.repeat(fn, number=n, repeat=3)) / n
+        print(f'{name}: {cost * 1e9:.0f} ns')
+    assert mh.parse_state(state)[0] == 3
