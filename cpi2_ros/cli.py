@@ -164,12 +164,9 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--quick", action="store_true", help="smaller workloads (for a smoke test)")
     b.set_defaults(func=cmd_bench)
 
-    try:
-        from .ros import cli as ros_cli
-    except ImportError:  # the ROS layer is optional for in-process use
-        ros_cli = None
-    if ros_cli is not None:
-        ros_cli.add_commands(sub, _positive_int, _non_negative_int, _positive_float)
+    from .ros import cli as ros_cli  # imports no ROS module until a command runs
+
+    ros_cli.add_commands(sub, _positive_int, _non_negative_int, _positive_float)
     return p
 
 

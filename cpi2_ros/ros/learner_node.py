@@ -61,6 +61,7 @@ class Job:
     final: np.ndarray | None = None  # the final state, once rollout/done arrived
     done_deadline: float = 0.0
     sent: tuple = ()  # the serialized policy and start messages, for the bag
+    done_bytes: bytes = b""
     raw: dict = field(default_factory=lambda: {k: [] for k in ("state", "command", "stiffness", "desired", "clock")})
 
 
@@ -272,6 +273,7 @@ class LearnerNode(Node):
             self._dispatch()
             return
         job.final = np.array(d[3:7])
+        job.done_bytes = serialize_message(msg)
         job.done_deadline = time.monotonic() + self.done_grace
         self._complete(w)
 
@@ -393,8 +395,7 @@ class LearnerNode(Node):
                 bag.write(w.topics[key], rec[key][i], t[i])
         for ts, b in clocks[ci:]:
             bag.write(w.clock_topic, b, ts)
-        done = Float64MultiArray(data=[float(job.rollout_id), float(DONE_OK), float(self.n_steps)])
-        bag.write(w.topics["done"], serialize_message(done), t[-1] + self.dt_ns)
+        bag.write(w.topics["done"], job.done_bytes, t[-1] + self.dt_ns)
         bag.flush()
 
     def _take_clocks(self, w: Worker, hi: int) -> list[tuple[int, bytes]]:

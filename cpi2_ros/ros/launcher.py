@@ -1,0 +1,197 @@
+"""``cpi2 run``: start the graph as OS processes, supervise it, and shut it down cleanly.
+
+Each worker is a simulator and an impedance controller (in ``/worker_i`` when there are
+several); the learner drives them.  A crashed simulator or controller is restarted; the
+learner re-runs the rollout it was on, so the results do not change.  Discovery stays on
+localhost and every run gets its own ``ROS_DOMAIN_ID`` unless the environment sets them.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Sequence
+
+from ..core.settings import load_settings
+from .run_files import RESULTS, RUN_INFO, atomic_write_json
+
+
+@dataclass
+class Child:
+    """One supervised process."""
+
+    name: str
+    argv: list[str]
+    log: Path | None
+    restart: bool
+    proc: subprocess.Popen | None = None
+    restarts: int = 0
+    _fh: object = field(default=None, repr=False)
+
+    def start(self, env: dict) -> None:
+        if self.log is not None:
+            self._fh = open(self.log, "ab")  # noqa: SIM115 - closed in close()
+        out = self._fh if self.log is not None else None
+        self.proc = subprocess.Popen(self.argv, env=env, stdout=out, stderr=subprocess.STDOUT if out else None)
+
+    def close(self) -> None:
+        if self._fh is not None:
+            self._fh.close()
+            self._fh = None
+
+
+def pick_domain_id() -> int:
+    """A domain id for this run: ``ROS_DOMAIN_ID`` if set, else one derived from the pid (10..99)."""
+    if os.environ.get("ROS_DOMAIN_ID"):
+        return int(os.environ["ROS_DOMAIN_ID"])
+    return 10 + os.getpid() % 90
+
+
+def graph_env(domain_id: int | None = None) -> dict:
+    """The environment of the graph's processes: own domain, localhost discovery by default."""
+    env = dict(os.environ)
+    env["ROS_DOMAIN_ID"] = str(pick_domain_id() if domain_id is None else domain_id)
+    env.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    env.setdefault("PYTHONUNBUFFERED", "1")
+    return env
+
+
+def _ros_list(values: Sequence) -> str:
+    return "[" + ",".join(json.dumps(v) if isinstance(v, str) else repr(float(v)) for v in values) + "]"
+
+
+def worker_namespaces(n: int) -> list[str]:
+    return [""] if n == 1 else [f"/worker_{i}" for i in range(n)]
+
+
+def worker_commands(settings: dict, ns: str, several: bool) -> list[tuple[str, list[str]]]:
+    """argv of a worker's simulator and controller, with the plant taken from ``settings``."""
+    p = settings["plant"]
+    remap = ["-r", f"__ns:={ns}"] if ns else []
+    clock = ["-p", "clock_topic:=clock"] if several else []
+    sim = [sys.executable, "-m", "cpi2_ros.ros.simulator_node", "--ros-args", *remap,
+           "-p", f"mass:={float(p['mass'])!r}", "-p", f"damping:={float(p['damping'])!r}",
+           "-p", f"dt:={float(p['dt'])!r}", "-p", f"x0:={_ros_list(p['x0'])}", "-p", f"v0:={_ros_list(p['v0'])}",
+           *clock]
+    ctl = [sys.executable, "-m", "cpi2_ros.ros.impedance_controller_node", "--ros-args", *remap,
+           "-p", f"max_stiffness:={float(settings['policy']['max_stiffness'])!r}"]
+    tag = ns.strip("/").replace("/", "_") or "worker"
+    return [(f"{tag}_simulator", sim), (f"{tag}_controller", ctl)]
+
+
+def run_graph(task: str, algorithm: str, rollouts: int, seed: int, out: Path, workers: int = 1,
+              config: str | None = None, resume: bool = False, domain_id: int | None = None,
+              learner_params: Sequence[str] = (), quiet: bool = False) -> int:
+    """Run one learning session through the ROS 2 graph; return the learner's exit status.
+
+    ``out`` receives ``results.json``, ``bags/``, ``checkpoint.json``, ``run.json`` and
+    ``logs/`` (the worker processes' output).
+    """
+    out = Path(out).resolve()
+    settings = load_settings(task, config, {"experiment": {"seeds": 1, "seed_offset": seed, "rollouts": rollouts,
+                                                           "algorithms": [algorithm]}})
+    (out / "logs").mkdir(parents=True, exist_ok=True)
+    settings_file = out / "settings.yaml"
+    if not resume or not settings_file.exists():
+        import yaml
+
+        # The learner reads the very settings this process resolved (the experiment keys are its parameters).
+        written = {k: v for k, v in settings.items() if k != "experiment"}
+        written["task"] = {k: v for k, v in settings["task"].items() if k != "name"}
+        settings_file.write_text(yaml.safe_dump(written, sort_keys=False))
+        atomic_write_json(out / RUN_INFO, {"task": task, "algorithm": algorithm, "rollouts": rollouts, "seed": seed,
+                                           "workers": workers, "config": str(Path(config).resolve()) if config else None})
+    env = graph_env(domain_id)
+    namespaces = worker_namespaces(workers)
+    children = []
+    for ns in namespaces:
+        for name, argv in worker_commands(settings, ns, workers > 1):
+            children.append(Child(name, argv, out / "logs" / f"{name}.log", restart=True))
+    learner_argv = [sys.executable, "-m", "cpi2_ros.ros.learner_node", "--ros-args",
+                    "-p", f"task:={task}", "-p", f"algorithm:={algorithm}", "-p", f"seed:={seed}",
+                    "-p", f"rollouts:={rollouts}", "-p", f"out_dir:={out}", "-p", f"settings_file:={settings_file}",
+                    "-p", f"workers:={_ros_list(namespaces)}", "-p", f"resume:={'true' if resume else 'false'}",
+                    *[a for p in learner_params for a in ("-p", p)]]
+    learner = Child("learner", learner_argv, out / "logs" / "learner.log" if quiet else None, restart=False)
+    if not quiet:
+        print(f"cpi2 run: {algorithm} on {task}, seed {seed}, {rollouts} rollouts, {workers} worker(s); "
+              f"ROS_DOMAIN_ID={env['ROS_DOMAIN_ID']} discovery {env['ROS_AUTOMATIC_DISCOVERY_RANGE']}; out {out}",
+              flush=True)
+    stopping = False
+
+    def on_signal(signum, frame):
+        nonlocal stopping
+        stopping = True
+
+    old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    t0 = time.monotonic()
+    code = 1
+    try:
+        for c in children:
+            c.start(env)
+        learner.start(env)
+        while not stopping:
+            rc = learner.proc.poll()
+            if rc is not None:
+                code = rc
+                break
+            for c in children:
+                if c.proc.poll() is not None:
+                    c.restarts += 1
+                    print(f"cpi2 run: {c.name} exited with status {c.proc.returncode}; restarting it "
+                          f"(restart {c.restarts})", file=sys.stderr, flush=True)
+                    c.close()
+                    c.start(env)
+            time.sleep(0.1)
+        if stopping:
+            code = 130
+            print("cpi2 run: interrupted; stopping the graph (resume with --resume)", file=sys.stderr, flush=True)
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
+        stop_all([learner, *children])
+    if code == 0 and not quiet:
+        _summary(out, time.monotonic() - t0, sum(c.restarts for c in children))
+    return code
+
+
+def stop_all(children: Sequence[Child], timeout: float = 5.0) -> None:
+    """SIGINT, then SIGTERM, then SIGKILL; never leave an orphan."""
+    live = [c for c in children if c.proc is not None and c.proc.poll() is None]
+    for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGKILL):
+        for c in live:
+            try:
+                c.proc.send_signal(sig)
+            except ProcessLookupError:
+                pass
+        end = time.monotonic() + timeout
+        while live and time.monotonic() < end:
+            live = [c for c in live if c.proc.poll() is None]
+            time.sleep(0.05)
+        if not live:
+            break
+    for c in children:
+        if c.proc is not None:
+            c.proc.wait()
+        c.close()
+
+
+def _summary(out: Path, wall: float, restarts: int) -> None:
+    try:
+        res = json.loads((out / RESULTS).read_text())
+    except (OSError, ValueError):
+        return
+    for name, r in res["algorithms"].items():
+        g = res.get("graph", {})
+        steps = g.get("steps", 0)
+        print(f"cpi2 run: {name} finished {r['eval_rollouts'][-1]} rollouts ({g.get('rollouts', 0)} through the graph "
+              f"incl. evaluations, {g.get('reruns', 0)} re-run, {restarts} process restarts) in {wall:.1f} s "
+              f"({steps / max(g.get('wall_s', wall), 1e-9):.0f} steps/s); final noiseless cost "
+              f"{r['final_noiseless_cost'][0]:.4g}; rollouts to task {r['rollouts_to_task'][0]}")
+    print(f"cpi2 run: wrote {out / RESULTS} and {len(list((out / 'bags').glob('*.mcap')))} bags in {out / 'bags'}")

@@ -1,0 +1,163 @@
+"""End-to-end tests of the ROS 2 graph: equality with the in-process engine, bags, introspection."""
+
+from __future__ import annotations
+
+import json
+import re
+import subprocess
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from graph_util import BIN, cpi2, fresh_domain_id, rclpy_context, reap, ros_env
+
+ROOT = Path(__file__).resolve().parents[1]
+ROLLOUTS, SEED, N = 20, 3, 250
+
+
+def readme_table(marker: str) -> list[list[str]]:
+    """Rows of the README table between ``<!-- marker -->`` and ``<!-- /marker -->`` (backticks stripped)."""
+    text = (ROOT / "README.md").read_text()
+    block = text.split(f"<!-- {marker} -->")[1].split(f"<!-- /{marker} -->")[0]
+    rows = [[c.strip().strip("`") for c in line.strip().strip("|").split("|")]
+            for line in block.strip().splitlines() if line.startswith("|")]
+    return [r for r in rows[2:]]  # skip header and rule
+
+
+@pytest.fixture(scope="module")
+def graph_run(tmp_path_factory):
+    """One `cpi2 run` (20 rollouts, seed 3); a probe node snapshots the graph while it runs."""
+    out = tmp_path_factory.mktemp("graph") / "run"
+    domain = fresh_domain_id()
+    proc = cpi2("run", "--task", "via-points", "--algorithm", "cpi2", "--rollouts", str(ROLLOUTS), "--seed",
+                str(SEED), "--out", str(out), "--domain-id", str(domain), domain_id=domain)
+    snapshot = {}
+    try:
+        with rclpy_context(domain) as node:
+            end = time.monotonic() + 60
+            while time.monotonic() < end and proc.poll() is None:
+                names = {n.lstrip("/") if ns == "/" else f"{ns}/{n}" for n, ns in node.get_node_names_and_namespaces()}
+                topics = dict(node.get_topic_names_and_types())
+                if {"simulator", "impedance_controller", "learner"} <= names and "/learning/noiseless_cost" in topics:
+                    time.sleep(1.0)  # let discovery settle on every endpoint
+                    snapshot = {"nodes": {n.lstrip("/") if ns == "/" else f"{ns}/{n}"
+                                          for n, ns in node.get_node_names_and_namespaces()} - {node.get_name()},
+                                "topics": {t: tuple(ty) for t, ty in node.get_topic_names_and_types()}}
+                    break
+                time.sleep(0.2)
+        stdout, _ = proc.communicate(timeout=240)
+    finally:
+        reap(proc)
+    assert proc.returncode == 0, stdout
+    return {"out": out, "stdout": stdout, "snapshot": snapshot}
+
+
+def test_graph_equals_inprocess(graph_run):
+    """Noiseless costs through the graph equal the in-process engine's to 1e-9 at every evaluation."""
+    from cpi2_ros.core.experiment import Session
+    from cpi2_ros.core.settings import load_settings
+
+    res = json.loads((graph_run["out"] / "results.json").read_text())
+    r = res["algorithms"]["cpi2"]
+    s = load_settings("via-points", overrides={"experiment": {"seeds": 1, "seed_offset": SEED, "rollouts": ROLLOUTS,
+                                                              "algorithms": ["cpi2"]}})
+    ref = Session(s, "cpi2", [SEED]).run_all().result()
+    assert r["eval_rollouts"] == ref["eval_rollouts"] == [10, 15, 20]
+    np.testing.assert_allclose(r["noiseless_cost"], ref["noiseless_cost"], rtol=1e-9, atol=0)
+    assert res["settings"] == json.loads(json.dumps(s))
+    assert "wrote" in graph_run["stdout"]
+
+
+def test_one_bag_per_epoch_readable_by_rosbags(graph_run):
+    """Every epoch bag opens with rosbags; state/command counts are rollouts x steps."""
+    from rosbags.rosbag2 import Reader
+
+    bags = sorted((graph_run["out"] / "bags").glob("*.mcap"))
+    assert [b.name for b in bags] == ["epoch_0000.mcap", "epoch_0001.mcap", "epoch_0002.mcap"]
+    assert not list((graph_run["out"] / "bags").glob("*.partial"))
+    for e, bag in enumerate(bags):
+        rollouts = (10 if e == 0 else 5) + 1  # exploration rollouts + the noiseless evaluation
+        with Reader(bag) as reader:
+            counts = {c.topic: c.msgcount for c in reader.connections}
+        assert counts["/state"] == counts["/command"] == counts["/stiffness"] == rollouts * N
+        assert counts["/rollout/done"] == counts["/policy"] == rollouts
+        assert counts["/learning/noiseless_cost"] == 1
+        assert counts["/clock"] >= rollouts * N
+
+
+def test_bag_numbers_are_what_the_learner_used(graph_run):
+    """Decoding the last bag's evaluation rollout with rosbags gives back the recorded noiseless cost."""
+    from rosbags.highlevel import AnyReader
+
+    from cpi2_ros.core.engine import Trajectory
+    from cpi2_ros.core.settings import load_settings
+    from cpi2_ros.core.tasks import make_task
+
+    bag = graph_run["out"] / "bags" / "epoch_0002.mcap"
+    with AnyReader([bag]) as reader:
+        msgs = {}
+        for conn, _, raw in reader.messages():
+            msgs.setdefault(conn.topic, []).append(reader.deserialize(raw, conn.msgtype))
+    states = np.array([m.data for m in msgs["/state"]])
+    last = states[:, 0] == states[-1, 0]  # the evaluation runs last in its epoch
+    assert last.sum() == N and np.array_equal(states[last, 1], np.arange(N))
+    final = np.array(msgs["/rollout/done"][-1].data)
+    assert int(final[0]) == int(states[-1, 0])
+    x = np.concatenate([states[last, 3:5], final[None, 3:5]])[None]
+    a = np.array([[m.accel.linear.x, m.accel.linear.y] for m in msgs["/command"]])[last][None]
+    K = np.array([m.data for m in msgs["/stiffness"]])[last].reshape(1, N, 2, 2)
+    task = make_task(load_settings("via-points"))
+    v = np.concatenate([states[last, 5:7], final[None, 5:7]])[None]
+    cost = task.total_cost(Trajectory(x=x, v=v, a=a, K=K, x_ref=x[:, :N]))[0]
+    recorded = msgs["/learning/noiseless_cost"][0].data
+    res = json.loads((graph_run["out"] / "results.json").read_text())
+    assert recorded == res["algorithms"]["cpi2"]["noiseless_cost"][0][-1]
+    assert cost == pytest.approx(recorded, rel=1e-12)
+
+
+def test_graph_matches_readme_tables(graph_run):
+    """rclpy's graph API shows exactly the nodes, topics and types of the README's tables."""
+    snap = graph_run["snapshot"]
+    assert snap, "the graph was never fully discovered"
+    topics = {row[0]: row[1] for row in readme_table("topics")}
+    nodes = {row[0].lstrip("/") for row in readme_table("nodes")}
+    assert snap["nodes"] == nodes
+    assert {t: ty[0] for t, ty in snap["topics"].items()} == topics
+
+
+@pytest.mark.parametrize("node", ["simulator_node", "impedance_controller_node", "learner_node"])
+def test_node_runs_alone_with_parameters(node, tmp_path):
+    """Each console script starts on its own with -p overrides and stops cleanly on SIGINT."""
+    param = {"simulator_node": "mass:=2.5", "impedance_controller_node": "max_stiffness:=900.0",
+             "learner_node": f"out_dir:={tmp_path / 'alone'}"}[node]
+    expect = {"simulator_node": "m=2.5", "impedance_controller_node": "waiting for a policy",
+              "learner_node": str(tmp_path / "alone")}[node]
+    p = subprocess.Popen([str(BIN / node), "--ros-args", "-p", param], env=ros_env(fresh_domain_id()),
+                         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        time.sleep(3.0)
+        assert p.poll() is None
+    finally:
+        reap(p)
+    out = p.stdout.read()
+    assert expect in out, out
+    assert p.returncode == 0, out
+    assert "Traceback" not in out
+
+
+@pytest.mark.parametrize("node,param,reason", [
+    ("simulator_node", "dt:=-1.0", "dt"),
+    ("simulator_node", "x0:=[0.0]", "x0"),
+    ("learner_node", "algorithm:=sgd", "algorithm"),
+    ("learner_node", "seed:=-4", "seed"),
+])
+def test_bad_node_parameter_is_one_clear_line(node, param, reason):
+    """A bad parameter stops the node with a one-line reason and status 2, no traceback."""
+    p = subprocess.run([str(BIN / node), "--ros-args", "-p", param], env=ros_env(fresh_domain_id()),
+                       capture_output=True, text=True, timeout=60)
+    assert p.returncode == 2, p.stdout + p.stderr
+    assert "Traceback" not in p.stderr
+    fatal = [line for line in p.stderr.splitlines() if "FATAL" in line]
+    assert len(fatal) == 1 and re.search(reason, fatal[0]), p.stderr
