@@ -87,9 +87,9 @@ class Diagnostics:
         self.pub.publish(self._msg)
 
 
-def make_executor():
-    """The EventsExecutor (about 2x the round trips here) unless ``CPI2_EXECUTOR=single``."""
-    if os.environ.get("CPI2_EXECUTOR", "events") != "single":
+def make_executor(kind: str = "events"):
+    """The EventsExecutor (about 2x the round trips here) unless ``kind`` or ``CPI2_EXECUTOR`` is "single"."""
+    if kind != "single" and os.environ.get("CPI2_EXECUTOR", "events") != "single":
         try:
             from rclpy.experimental import EventsExecutor
 
@@ -114,7 +114,7 @@ def run_node(factory: Callable[[], Node], args: Sequence[str] | None = None) -> 
     code = 0
     try:
         node = factory()
-        executor = make_executor()
+        executor = make_executor(getattr(node, "executor_kind", "events"))
         executor.add_node(node)
         # spin_once in a loop: EventsExecutor.spin() busy-waits at 100% CPU and ignores signals here.
         while rclpy.ok() and getattr(node, "exit_code", None) is None:
@@ -137,3 +137,35 @@ def run_node(factory: Callable[[], Node], args: Sequence[str] | None = None) -> 
 
 class StartupError(RuntimeError):
     """A node cannot start; the message says why."""
+
+
+class TrustedPublishers:
+    """Accept messages on a topic only from publishers of the expected node (name and namespace).
+
+    The graph API maps endpoint GIDs to node names; :meth:`accepts` compares a message's
+    ``publisher_gid`` with that set and re-reads the graph, at most every ``refresh_s``, when
+    an unknown publisher shows up (a restarted peer, or an impostor).
+    """
+
+    def __init__(self, node: Node, topic: str, node_name: str, namespace: str, refresh_s: float = 0.5):
+        import time
+
+        self._node, self._topic = node, node.resolve_topic_name(topic)
+        self._name, self._ns = node_name, namespace.rstrip("/") or "/"
+        self._gids: set[bytes] = set()
+        self._refresh_s, self._last = refresh_s, -1e9
+        self._clock = time.monotonic
+
+    def refresh(self) -> None:
+        self._last = self._clock()
+        self._gids = {bytes(i.endpoint_gid) for i in self._node.get_publishers_info_by_topic(self._topic)
+                      if i.node_name == self._name and (i.node_namespace.rstrip("/") or "/") == self._ns}
+
+    def accepts(self, info) -> bool:
+        gid = info["publisher_gid"]["data"] if info and info.get("publisher_gid") else None
+        if gid in self._gids:
+            return True
+        if self._clock() - self._last > self._refresh_s:
+            self.refresh()
+            return gid in self._gids
+        return False

@@ -41,6 +41,8 @@ class ImpedanceControllerNode(Node):
             max_acceleration=declare(self, "max_acceleration", 1.0e5, "never command beyond |a| [m/s^2]",
                                      low=0.0, high=1e12))
         self.diag = Diagnostics(self)
+        self.token = declare(self, "run_token", 0, "accept only policies carrying this token (0: any); "
+                             "cpi2 run sets a random one per run", low=0, high=2**48, read_only=True)
         self._structures: dict = {}  # (kind, structure) -> core policy, built once
         self.rollout_id = -1
         self.schedule = None  # (x_ref, v_ref, K, kappa, n_steps) of the current rollout
@@ -57,6 +59,10 @@ class ImpedanceControllerNode(Node):
     def on_policy(self, msg: Float64MultiArray) -> None:
         try:
             kind, fields = unpack_record(msg)
+            token = fields.pop("token", np.zeros(1))
+            if self.token and token.tolist() != [float(self.token)]:
+                self.diag.reject("policy_token", "policy without this run's token (not from this run's learner)")
+                return
             checked = validate_policy(kind, fields, self.bounds)
         except MessageError as exc:
             self.diag.reject("policy_layout", str(exc))

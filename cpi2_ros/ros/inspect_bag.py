@@ -560,8 +560,9 @@ def inspect_bag(path, engine: str = 'numpy') -> dict[str, Any]:
     if recorded_costs is None and meta_costs is not None:
         recorded_costs = [float(c) for c in meta_costs]
         problems.append('no learning/costs message; using the metadata rollout_costs')
-    elif recorded_costs is not None and meta_costs is not None and \
-            (len(meta_costs) != len(recorded_costs) or any(rel_diff(a, b) > 0 for a, b in zip(meta_costs, recorded_costs))):
+    elif recorded_costs is not None and meta_costs is not None and (
+            len(meta_costs) != len(recorded_costs)
+            or any(rel_diff(a, b) > 0 for a, b in zip(meta_costs, recorded_costs))):
         problems.append('learning/costs differs from the metadata rollout_costs')
     if recorded_costs is None:
         problems.append('no recorded rollout costs (learning/costs or metadata) to compare with')
@@ -631,8 +632,8 @@ def format_report(report: Mapping[str, Any]) -> str:
         out.append('topics:')
         for t in topics:
             q = t.get('qos') or {}
-            qs = f"{q.get('reliability', '?')}/{q.get('durability', '?')}/{q.get('history', '?')} {q.get('depth', '?')}" \
-                if q else 'qos ?'
+            qs = (f"{q.get('reliability', '?')}/{q.get('durability', '?')}/"
+                  f"{q.get('history', '?')} {q.get('depth', '?')}") if q else 'qos ?'
             out.append(f"  {t['name']:<{w}}  {t['type']:<{wt}}  {t['count']:>7}  {qs}")
     else:
         out.append('topics:    none')

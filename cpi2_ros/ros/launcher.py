@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import os
+import secrets
 import signal
 import subprocess
 import sys
@@ -109,14 +110,17 @@ def run_graph(task: str, algorithm: str, rollouts: int, seed: int, out: Path, wo
                                            "workers": workers, "config": str(Path(config).resolve()) if config else None})
     env = graph_env(domain_id)
     namespaces = worker_namespaces(workers)
+    token = secrets.randbits(47) + 1  # the workers obey only this run's learner
     children = []
     for ns in namespaces:
         for name, argv in worker_commands(settings, ns, workers > 1):
-            children.append(Child(name, argv, out / "logs" / f"{name}.log", restart=True))
+            children.append(Child(name, argv + ["-p", f"run_token:={token}"], out / "logs" / f"{name}.log",
+                                  restart=True))
     learner_argv = [sys.executable, "-m", "cpi2_ros.ros.learner_node", "--ros-args",
                     "-p", f"task:={task}", "-p", f"algorithm:={algorithm}", "-p", f"seed:={seed}",
                     "-p", f"rollouts:={rollouts}", "-p", f"out_dir:={out}", "-p", f"settings_file:={settings_file}",
                     "-p", f"workers:={_ros_list(namespaces)}", "-p", f"resume:={'true' if resume else 'false'}",
+                    "-p", f"run_token:={token}",
                     *[a for p in learner_params for a in ("-p", p)]]
     learner = Child("learner", learner_argv, out / "logs" / "learner.log" if quiet else None, restart=False)
     if not quiet:

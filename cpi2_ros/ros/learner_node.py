@@ -40,7 +40,7 @@ from ..core.settings import ALGORITHMS, TASKS, SettingsError, load_settings, n_s
 from .bags import EpochBagWriter
 from .common import (CLOCK, CLOCK_QOS, COMMAND, DESIRED, DONE_OK, DONE_STATUS, EVENT_QOS, LATCHED_QOS,
                      LEARNED_POLICY, NOISELESS_COST, POLICY, ROLLOUT_COSTS, ROLLOUT_DONE, ROLLOUT_START, STATE,
-                     STEP_QOS, STIFFNESS, Diagnostics, StartupError, declare, run_node)
+                     STEP_QOS, STIFFNESS, Diagnostics, StartupError, TrustedPublishers, declare, run_node)
 from .run_files import (CHECKPOINT, RESULTS, atomic_write_json, bag_path, decode_state, encode_state,
                         resolve_under)
 
@@ -88,6 +88,9 @@ class Worker:
         self.topics = {k: node.resolve_topic_name(p + t) for k, t in
                        (("state", STATE), ("command", COMMAND), ("stiffness", STIFFNESS), ("desired", DESIRED),
                         ("policy", POLICY), ("start", ROLLOUT_START), ("done", ROLLOUT_DONE))}
+        owner = {"state": "simulator", "done": "simulator", "command": "impedance_controller",
+                 "stiffness": "impedance_controller", "desired": "impedance_controller"}
+        self.trust = {k: TrustedPublishers(node, self.topics[k], n, self.ns or "/") for k, n in owner.items()}
         self.pub_policy = node.create_publisher(Float64MultiArray, self.topics["policy"], LATCHED_QOS)
         self.pub_start = node.create_publisher(UInt64MultiArray, self.topics["start"], EVENT_QOS)
         self.subs = [node.create_subscription(t, self.topics[k], self._recorder(k), STEP_QOS, raw=True)
@@ -101,9 +104,14 @@ class Worker:
         self.last_activity = 0.0
 
     def _recorder(self, key):
-        def record(data: bytes) -> None:
+        trust = self.trust[key]
+
+        def record(data: bytes, info) -> None:
             job = self.job
             if job is not None:
+                if self.node.trust and not trust.accepts(info):
+                    self.node.diag.reject("untrusted_publisher", f"{self.topics[key]} from a node this learner did not start")
+                    return
                 job.raw[key].append(data)
                 self.last_activity = time.monotonic()
                 if job.final is not None:
@@ -111,15 +119,28 @@ class Worker:
         return record
 
     def ready(self) -> bool:
-        return (self.pub_policy.get_subscription_count() > 0 and self.pub_start.get_subscription_count() > 0
-                and all(s.get_publisher_count() > 0 for s in self.subs) and self.sub_done.get_publisher_count() > 0)
+        if not (self.pub_policy.get_subscription_count() > 0 and self.pub_start.get_subscription_count() > 0
+                and all(s.get_publisher_count() > 0 for s in self.subs) and self.sub_done.get_publisher_count() > 0):
+            return False
+        if not self.node.trust:
+            return True
+        for t in self.trust.values():  # the graph must also know which node each publisher belongs to
+            t.refresh()
+        return all(t._gids for t in self.trust.values())
 
-    def on_done(self, msg: Float64MultiArray) -> None:
+    def on_done(self, msg: Float64MultiArray, info) -> None:
+        if self.node.trust and not self.trust["done"].accepts(info):
+            self.node.diag.reject("untrusted_publisher", f"{self.topics['done']} from a node this learner did not start")
+            return
         self.node.on_done(self, msg)
 
 
 class LearnerNode(Node):
     """The learner; see the module docstring and the README's parameter table."""
+
+    # It checks the sender of every recorded message, which needs the message info that the
+    # EventsExecutor cannot deliver; it is off the lockstep path, so this costs little.
+    executor_kind = "single"
 
     def __init__(self, **kwargs):
         super().__init__("learner", **kwargs)
@@ -139,6 +160,10 @@ class LearnerNode(Node):
                                   low=0.0, high=60.0)
         self.record_bags = declare(self, "record_bags", True, "write one MCAP bag per epoch", read_only=True)
         self.write_figures = declare(self, "write_figures", True, "write the figures at the end", read_only=True)
+        self.trust = declare(self, "trust_peers", True, "record only messages from the simulator and controller "
+                             "of each worker namespace", read_only=True)
+        self.token = declare(self, "run_token", 0, "token sent with every policy and start event; the workers "
+                             "of this run accept only those", low=0, high=2**48, read_only=True)
         resume = declare(self, "resume", False, "continue from out_dir/checkpoint.json", read_only=True)
         clock_topic = declare(self, "clock_topic", "", "sim-time topic to record ('': /clock, or ns/clock per "
                               "worker when there are several)", read_only=True)
@@ -247,8 +272,10 @@ class LearnerNode(Node):
         for v in job.raw.values():
             v.clear()
         w.job, w.last_activity = job, job.started
-        pol = pack_record(self.session.policy.kind, policy_fields(self.session.policy, job.theta, job.rollout_id))
-        start = UInt64MultiArray(data=[job.rollout_id, self.n_steps, self.t_floor])
+        fields = policy_fields(self.session.policy, job.theta, job.rollout_id)
+        fields["token"] = np.array([float(self.token)])
+        pol = pack_record(self.session.policy.kind, fields)
+        start = UInt64MultiArray(data=[job.rollout_id, self.n_steps, self.t_floor, self.token])
         job.sent = (serialize_message(pol), serialize_message(start))
         w.pub_policy.publish(pol)
         w.pub_start.publish(start)

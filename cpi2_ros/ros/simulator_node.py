@@ -51,6 +51,8 @@ class SimulatorNode(Node):
         self.x0, self.v0 = np.array(x0, float), np.array(v0, float)
         self.dt_ns = int(round(dt * NS))
         self.diag = Diagnostics(self)
+        self.token = declare(self, "run_token", 0, "accept only rollout/start events carrying this token (0: any); "
+                             "cpi2 run sets a random one per run", low=0, high=2**48, read_only=True)
         reject_changes_while(self, lambda: self.active, ("mass", "damping", "dt", "x0", "v0"))
         self.add_post_set_parameters_callback(self._on_params)
 
@@ -81,11 +83,15 @@ class SimulatorNode(Node):
 
     def on_start(self, msg: UInt64MultiArray) -> None:
         d = msg.data
-        if len(d) not in (2, 3):
-            self.diag.reject("start_layout", f"rollout/start needs [rollout_id, n_steps(, t_floor_ns)], got {len(d)} numbers")
+        if len(d) not in (2, 3, 4):
+            self.diag.reject("start_layout", "rollout/start needs [rollout_id, n_steps(, t_floor_ns(, token))], "
+                                             f"got {len(d)} numbers")
+            return
+        if self.token and (len(d) < 4 or int(d[3]) != self.token):
+            self.diag.reject("start_token", "rollout/start without this run's token (not from this run's learner)")
             return
         rid, n = int(d[0]), int(d[1])
-        if len(d) == 3:  # a restarted simulator resumes sim time where the run left it
+        if len(d) >= 3:  # a restarted simulator resumes sim time where the run left it
             self.t_ns = max(self.t_ns, int(d[2]))
         if not 1 <= n <= self.bounds.max_steps:
             self.diag.reject("start_range", f"rollout/start n_steps {n} outside [1, {self.bounds.max_steps}]")

@@ -1,0 +1,574 @@
+"""``cpi2 bench``: every throughput figure of the project, measured back to back in one run.
+
+:func:`run_bench` returns one dict (the CLI prints it as JSON; progress goes to stderr):
+
+* in-process: ``numba_compile_s`` (the warm-up compile, excluded from the rest),
+  ``inprocess_rollouts_per_s`` (one :func:`~cpi2_ros.core.engine.rollout` call on 10 seeds x 60
+  C-DMP rollouts, repeated), ``reproduce_via_points_wall_s`` (the whole
+  :func:`~cpi2_ros.core.experiment.reproduce` of the via-point task, nothing excluded) and,
+  unless ``quick``, ``reproduce_via_points_wall_s_numpy`` (the same with the numpy engine);
+* ROS 2 (unless ``inprocess_only``): ``rclpy_pingpong_roundtrips_per_s`` (a bare two-process
+  rclpy ping-pong with the lockstep's message types, QoS, executor and spin loop),
+  ``graph_steps_per_s`` and ``graph_s_per_rollout`` (the three-node graph through
+  :func:`~cpi2_ros.ros.launcher.run_graph`), ``graph_vs_pingpong``, ``bag_bytes_per_step``,
+  ``bag_payload_bytes_per_step``, ``workers_speedup_2`` and the CPU time each process spends
+  per step;
+* ``executor``, ``machine`` and ``workload`` (what was run, so that quick and full runs are
+  never confused).
+
+Every ROS process gets its own ``ROS_DOMAIN_ID`` (``domain_base`` + 0..3, default 60..63) with
+localhost discovery, and is reaped before the function returns.
+
+``python -m cpi2_ros.bench --pingpong-peer echo|drive`` is one end of the ping-pong.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import signal
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from contextlib import contextmanager
+from pathlib import Path
+
+import numpy as np
+
+PING, PONG = "bench/state", "bench/command"
+
+
+def _log(msg: str) -> None:
+    print(f"cpi2 bench: {msg}", file=sys.stderr, flush=True)
+
+
+# ---------------------------------------------------------------------------------- machine
+
+
+def _version(*dists: str) -> str | None:
+    from importlib import metadata
+
+    for d in dists:
+        try:
+            return metadata.version(d)
+        except metadata.PackageNotFoundError:
+            continue
+    return None
+
+
+def _cpu_model() -> str | None:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or None
+
+
+def machine_info() -> dict:
+    """Cores, CPU, Python, rclpy, numpy and numba versions, the RMW and the load."""
+    import numpy
+
+    try:
+        import psutil
+
+        physical = psutil.cpu_count(logical=False)
+    except ImportError:  # pragma: no cover - psutil is a test dependency
+        physical = None
+    info = {"cores": os.cpu_count(), "physical_cores": physical, "cpu": _cpu_model(),
+            "platform": platform.platform(), "python": platform.python_version(),
+            "rclpy": _version("ros-rclpy", "rclpy"), "numpy": numpy.__version__, "numba": _version("numba"),
+            "rmw_implementation": os.environ.get("RMW_IMPLEMENTATION", "rmw_fastrtps_cpp (default)"),
+            "loadavg_at_start": list(os.getloadavg()) if hasattr(os, "getloadavg") else None, "git": _git_state()}
+    return info
+
+
+def configured_executor() -> str:
+    """The executor the graph's nodes will build (see :func:`cpi2_ros.ros.common.make_executor`)."""
+    if os.environ.get("CPI2_EXECUTOR", "events") != "single":
+        try:
+            from rclpy.experimental import EventsExecutor  # noqa: F401
+
+            return "EventsExecutor"
+        except ImportError:  # pragma: no cover
+            pass
+    return "SingleThreadedExecutor"
+
+
+def graph_executors() -> dict:
+    """The executor each graph node builds: ``CPI2_EXECUTOR`` and the node class's ``executor_kind``."""
+    import importlib
+
+    env = configured_executor()
+    out = {}
+    for role, module, cls in (("simulator", "simulator_node", "SimulatorNode"),
+                              ("controller", "impedance_controller_node", "ImpedanceControllerNode"),
+                              ("learner", "learner_node", "LearnerNode")):
+        try:
+            kind = getattr(getattr(importlib.import_module(f"cpi2_ros.ros.{module}"), cls), "executor_kind", "events")
+        except Exception as exc:  # noqa: BLE001 - report, do not fail the bench
+            out[role] = f"unknown ({type(exc).__name__})"
+            continue
+        out[role] = "SingleThreadedExecutor" if kind == "single" else env
+    return out
+
+
+def _git_state() -> str | None:
+    try:
+        r = subprocess.run(["git", "describe", "--always", "--dirty"], cwd=Path(__file__).resolve().parent,
+                           capture_output=True, text=True, timeout=5)
+        return r.stdout.strip() or None
+    except (OSError, subprocess.SubprocessError):
+        return None
+
+
+# ---------------------------------------------------------------------------------- in-process
+
+
+def measure_numba_compile() -> float | None:
+    """Seconds of the engine's first (compiling) call; None without numba."""
+    from .core.engine import numba_available, rollout
+    from .core.dynamics import PointMass
+    from .core.policies import Schedules
+
+    if not numba_available():
+        return None
+    z = np.zeros((1, 2, 2))
+    sch = Schedules(x_ref=z, v_ref=z.copy(), K=np.zeros((1, 2, 2, 2)))
+    t0 = time.perf_counter()
+    rollout(sch, 1.0, PointMass(1.0, 1.0, 0.002), [0.0, 0.0], [0.0, 0.0], "numba")
+    return time.perf_counter() - t0
+
+
+def measure_inprocess_rollouts(seeds: int = 10, per_seed: int = 60, repeats: int = 10,
+                               engine: str = "auto") -> dict:
+    """Rollouts/s of one batched engine call (seeds x per_seed C-DMP rollouts), median of ``repeats``."""
+    from .core.engine import rollout
+    from .core.experiment import Session
+    from .core.settings import load_settings
+
+    s = Session(load_settings("via-points"), "cpi2", list(range(seeds)))
+    rng = np.random.default_rng(0)
+    thetas = s.theta0[None] + rng.standard_normal((seeds * per_seed, s.theta0.size)) * np.abs(s.theta0).mean() * 0.1
+    t0 = time.perf_counter()
+    sch = s.policy.schedules(thetas)
+    sched_s = time.perf_counter() - t0
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        rollout(sch, s.policy.kappa, s.plant, s.x0, s.v0, engine)
+        times.append(time.perf_counter() - t0)
+    b = thetas.shape[0]
+    med = float(np.median(times))
+    return {"rollouts_per_s": b / med, "batch": b, "repeats": repeats, "call_s_median": med,
+            "call_s_min": float(min(times)), "schedules_s": sched_s}
+
+
+def measure_reproduce(engine: str = "auto", quick: bool = False) -> dict:
+    """Wall time of the full ``reproduce(load_settings("via-points"))`` (smaller when quick)."""
+    from .core.experiment import reproduce
+    from .core.settings import load_settings
+
+    ov = {"experiment": {"engine": engine}}
+    if quick:
+        ov["experiment"].update(seeds=2, rollouts=200)
+    settings = load_settings("via-points", overrides=ov)
+    ex = settings["experiment"]
+    t0 = time.perf_counter()
+    reproduce(settings)
+    wall = time.perf_counter() - t0
+    return {"wall_s": wall, "algorithms": list(ex["algorithms"]), "seeds": ex["seeds"], "rollouts": ex["rollouts"],
+            "engine": engine}
+
+
+# ---------------------------------------------------------------------------------- processes
+
+
+@contextmanager
+def _localhost_discovery():
+    """run_graph copies os.environ: force localhost discovery for the processes it starts."""
+    old = os.environ.get("ROS_AUTOMATIC_DISCOVERY_RANGE")
+    os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+    try:
+        yield
+    finally:
+        if old is None:
+            os.environ.pop("ROS_AUTOMATIC_DISCOVERY_RANGE", None)
+        else:
+            os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = old
+
+
+def _env(domain_id: int, **extra) -> dict:
+    env = dict(os.environ, ROS_DOMAIN_ID=str(domain_id), ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST",
+               PYTHONUNBUFFERED="1")
+    env.update({k: str(v) for k, v in extra.items()})
+    return env
+
+
+def reap(procs, timeout: float = 5.0) -> None:
+    """SIGINT, then SIGTERM, then SIGKILL; wait for every process."""
+    live = [p for p in procs if p.poll() is None]
+    for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGKILL):
+        for p in live:
+            try:
+                p.send_signal(sig)
+            except ProcessLookupError:
+                pass
+        end = time.monotonic() + timeout
+        while live and time.monotonic() < end:
+            live = [p for p in live if p.poll() is None]
+            time.sleep(0.02)
+        if not live:
+            break
+    for p in procs:
+        p.wait()
+
+
+class CpuMonitor:
+    """Samples the CPU time of this process's descendants, so that a role's steady-state CPU
+    can be read over a time window (process start-up excluded)."""
+
+    def __init__(self, period: float = 0.1):
+        self.period = period
+        self.samples: dict[int, tuple[str, list[tuple[float, float]]]] = {}
+        self.system: list[tuple[float, float]] = []  # busy CPU seconds of the whole machine
+        self._stop = threading.Event()
+        self._thread = None
+
+    def __enter__(self):
+        try:
+            import psutil
+        except ImportError:  # pragma: no cover
+            return self
+        me = psutil.Process()
+
+        def loop():
+            while not self._stop.is_set():
+                now = time.monotonic()
+                st = psutil.cpu_times()
+                self.system.append((now, st.user + st.nice + st.system + getattr(st, "irq", 0.0)
+                                    + getattr(st, "softirq", 0.0) + getattr(st, "steal", 0.0)))
+                for c in me.children(recursive=True):
+                    try:
+                        ct = c.cpu_times()
+                        if c.pid not in self.samples:
+                            self.samples[c.pid] = (" ".join(c.cmdline()), [])
+                        self.samples[c.pid][1].append((now, ct.user + ct.system))
+                    except Exception:  # noqa: BLE001 - the process may be gone or a zombie
+                        continue
+                self._stop.wait(self.period)
+
+        self._thread = threading.Thread(target=loop, daemon=True)
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc):
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join()
+
+    def cpu_in_window(self, roles: dict[str, str], t0: float, t1: float) -> dict[str, float]:
+        """CPU seconds per role (a substring of the command line) between monotonic t0 and t1."""
+        out = {r: 0.0 for r in roles}
+        for cmd, series in self.samples.values():
+            role = next((r for r, key in roles.items() if key in cmd), None)
+            if role is None or not series:
+                continue
+            out[role] += _interp(series, t1) - _interp(series, t0)
+        return out
+
+    def machine_busy(self, t0: float, t1: float) -> float | None:
+        """Cores the whole machine kept busy between t0 and t1 (ours and everybody else's)."""
+        if len(self.system) < 2 or t1 <= t0:
+            return None
+        return (_interp(self.system, t1) - _interp(self.system, t0)) / (t1 - t0)
+
+
+def _interp(series, t):
+    """CPU time at t, held flat outside the sampled range."""
+    if t <= series[0][0]:
+        return series[0][1]
+    for (ta, ca), (tb, cb) in zip(series, series[1:]):
+        if ta <= t <= tb:
+            return ca + (cb - ca) * (t - ta) / max(tb - ta, 1e-9)
+    return series[-1][1]
+
+
+# ---------------------------------------------------------------------------------- ping-pong
+
+
+def measure_pingpong(roundtrips: int = 20000, warmup: int = 1000, domain_id: int = 60, executor: str | None = None,
+                     timeout: float = 120.0) -> dict:
+    """A bare two-process rclpy ping-pong (state Float64MultiArray of 7 doubles one way, AccelStamped
+    back; STEP_QOS; the graph's executor and spin loop).  Both ends are reaped before returning.
+
+    Returns ``roundtrips_per_s`` and the latency quantiles, the executor, and the peers' ``pids``.
+    """
+    extra = {} if executor is None else {"CPI2_EXECUTOR": executor}
+    env = _env(domain_id, **extra)
+    cmd = [sys.executable, "-m", "cpi2_ros.bench", "--pingpong-peer"]
+    with tempfile.TemporaryFile() as echo_err, CpuMonitor(0.05) as mon:
+        echo = subprocess.Popen([*cmd, "echo"], env=env, stdout=subprocess.DEVNULL, stderr=echo_err)
+        drive = subprocess.Popen([*cmd, "drive", "--roundtrips", str(roundtrips), "--warmup", str(warmup)], env=env,
+                                 stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        t0 = time.monotonic()
+        try:
+            out, err = drive.communicate(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            out, err = "", "timed out"
+        finally:
+            reap([drive, echo])
+        t_ext = time.monotonic() - t0
+        echo_err.seek(0)
+        echo_log = echo_err.read().decode(errors="replace")
+    lines = [ln for ln in out.splitlines() if ln.startswith("{")]
+    if drive.returncode != 0 or not lines:
+        raise RuntimeError(f"ping-pong failed (driver status {drive.returncode}): {err.strip()[-800:]}"
+                           f"{' | echo: ' + echo_log.strip()[-400:] if echo_log.strip() else ''}")
+    res = json.loads(lines[-1])
+    win = (res["t_timed_start"], res["t_timed_end"])
+    cpu = mon.cpu_in_window({"drive": "pingpong-peer drive", "echo": "pingpong-peer echo"}, *win)
+    res["cpu_us_per_roundtrip"] = {k: 1e6 * v / roundtrips for k, v in cpu.items()}
+    busy = mon.machine_busy(*win)
+    if busy is not None:
+        res["other_cores_busy"] = max(busy - sum(cpu.values()) / max(win[1] - win[0], 1e-9), 0.0)
+    res["external_wall_s"] = t_ext
+    res["pids"] = [drive.pid, echo.pid]
+    res["returncodes"] = [drive.returncode, echo.returncode]
+    return res
+
+
+def _pingpong_peer(role: str, roundtrips: int, warmup: int, discovery_timeout: float = 30.0) -> int:
+    from geometry_msgs.msg import AccelStamped
+    from rclpy.node import Node
+    from std_msgs.msg import Float64MultiArray
+
+    from msg_helpers import fill_command, fill_state, make_command_msg, make_state_msg
+
+    from .ros.common import STEP_QOS, executor_name, run_node
+
+    NS = 1_000_000_000
+
+    class Echo(Node):
+        """Answers each state with a command stamped with the state's time (no control law)."""
+
+        def __init__(self):
+            super().__init__("bench_pingpong_echo")
+            self.cmd = make_command_msg()
+            self.a = (0.0, 0.0)
+            self.pub = self.create_publisher(AccelStamped, PONG, STEP_QOS)
+            self.create_subscription(Float64MultiArray, PING, self.on_state, STEP_QOS)
+
+        def on_state(self, msg) -> None:
+            self.pub.publish(fill_command(self.cmd, int(msg.data[2]) * NS, self.a))
+
+    class Drive(Node):
+        """Sends state k, waits for the command stamped k seconds, sends k + 1; times the last ``roundtrips``."""
+
+        def __init__(self):
+            super().__init__("bench_pingpong_drive")
+            self.msg = make_state_msg()
+            self.pub = self.create_publisher(Float64MultiArray, PING, STEP_QOS)
+            self.sub = self.create_subscription(AccelStamped, PONG, self.on_command, STEP_QOS)
+            self.seq, self.total = 0, warmup + roundtrips
+            self.started, self.sent_at, self.resends = False, 0.0, 0
+            self.t_begin = time.monotonic()
+            self.lat = np.empty(roundtrips)
+            self.x, self.v = np.zeros(2), np.zeros(2)
+            self.exit_code = None
+            self.create_timer(0.05, self.tick)
+
+        def send(self) -> None:
+            self.sent_at = time.perf_counter()
+            self.pub.publish(fill_state(self.msg, 0, self.seq, float(self.seq), self.x, self.v))
+
+        def tick(self) -> None:
+            now = time.monotonic()
+            if not self.started:
+                if self.pub.get_subscription_count() > 0 and self.sub.get_publisher_count() > 0:
+                    self.started = True
+                    self.send()
+                elif now - self.t_begin > discovery_timeout:
+                    print(f"no ping-pong peer after {discovery_timeout} s", file=sys.stderr)
+                    self.exit_code = 3
+            elif self.seq < warmup and time.perf_counter() - self.sent_at > 0.5:
+                # the echo may not have matched our subscription yet when we saw its publisher
+                self.resends += 1
+                self.send()
+
+        def on_command(self, msg) -> None:
+            if msg.header.stamp.sec != self.seq or self.exit_code is not None:
+                return  # an answer to a resent state
+            now = time.perf_counter()
+            k = self.seq - warmup
+            if k >= 0:
+                self.lat[k] = now - self.sent_at
+            self.seq += 1
+            if self.seq == warmup:
+                self.t0, self.m0, self.c0 = now, time.monotonic(), time.process_time()
+            if self.seq == self.total:
+                wall = now - self.t0
+                q = np.quantile(self.lat, [0.5, 0.9, 0.99]) * 1e6
+                import rclpy.utilities
+
+                print(json.dumps({"roundtrips": roundtrips, "warmup": warmup, "wall_s": wall,
+                                  "roundtrips_per_s": roundtrips / wall, "rtt_us_mean": 1e6 * wall / roundtrips,
+                                  "rtt_us_p50": q[0], "rtt_us_p90": q[1], "rtt_us_p99": q[2],
+                                  "resends": self.resends, "executor": executor_name(),
+                                  "rmw": rclpy.utilities.get_rmw_implementation_identifier(),
+                                  "driver_cpu_us_per_roundtrip": 1e6 * (time.process_time() - self.c0) / roundtrips,
+                                  "t_timed_start": self.m0, "t_timed_end": time.monotonic()}), flush=True)
+                self.exit_code = 0
+                return
+            self.send()
+
+    return run_node(Echo if role == "echo" else Drive, [sys.argv[0]])
+
+
+# ---------------------------------------------------------------------------------- graph
+
+
+def bag_stats(bags_dir: Path, steps: int) -> dict:
+    """Bytes of the run's bags (on disk, and their messages' CDR payloads) per recorded step."""
+    from .ros.bags import read_raw
+
+    files = sorted(Path(bags_dir).glob("*.mcap"))
+    disk = sum(f.stat().st_size for f in files)
+    payload = messages = 0
+    for f in files:
+        for _topic, _type, _t, data in read_raw(f):
+            payload += len(data)
+            messages += 1
+    s = max(steps, 1)
+    return {"bag_bytes_per_step": disk / s, "bag_payload_bytes_per_step": payload / s,
+            "bag_messages_per_step": messages / s, "bag_files": len(files), "bag_bytes": disk}
+
+
+def measure_graph(rollouts: int, workers: int, domain_id: int, out: Path, task: str = "via-points",
+                  algorithm: str = "cpi2", seed: int = 0) -> dict:
+    """One ``run_graph`` (quiet, no figures) in ``out``; figures from its results.json and the outside."""
+    from .ros.launcher import run_graph
+    from .ros.run_files import RESULTS
+
+    roles = {"simulator": "simulator_node", "controller": "impedance_controller_node", "learner": "learner_node"}
+    with _localhost_discovery(), CpuMonitor(0.1) as mon:
+        t0 = time.monotonic()
+        code = run_graph(task, algorithm, rollouts, seed, out, workers=workers, domain_id=domain_id,
+                         learner_params=["write_figures:=false"], quiet=True)
+        t_ext = time.monotonic() - t0
+    if code != 0:
+        log = out / "logs" / "learner.log"
+        tail = log.read_text(errors="replace")[-1500:] if log.exists() else ""
+        raise RuntimeError(f"graph run ({workers} worker(s)) failed with status {code}: {tail}")
+    g = json.loads((out / RESULTS).read_text())["graph"]
+    steps, wall, n = int(g["steps"]), float(g["wall_s"]), int(g["rollouts"])
+    # the learner's clock runs from discovery to its last result: find that window in the CPU samples
+    learner = [s for cmd, s in mon.samples.values() if "learner_node" in cmd]
+    t_end = learner[0][-1][0] if learner and learner[0] else t0 + t_ext
+    cpu = mon.cpu_in_window(roles, t_end - wall, t_end)
+    res = {"workers": workers, "rollouts_budget": rollouts, "rollouts": n, "steps": steps, "reruns": g.get("reruns", 0),
+           "wall_s": wall, "external_wall_s": t_ext, "startup_and_shutdown_s": t_ext - wall,
+           "steps_per_s": steps / wall, "s_per_rollout": wall / n, "rollouts_per_s": n / wall,
+           "external_steps_per_s": steps / t_ext,
+           "cpu_us_per_step": {k: 1e6 * v / max(steps, 1) for k, v in cpu.items()},
+           "cpu_cores_busy": sum(cpu.values()) / wall}
+    busy = mon.machine_busy(t_end - wall, t_end)
+    if busy is not None:  # a shared machine: what the other processes took meanwhile
+        res["machine_cores_busy"] = busy
+        res["other_cores_busy"] = max(busy - res["cpu_cores_busy"], 0.0)
+    res.update(bag_stats(out / "bags", steps))
+    return res
+
+
+# ---------------------------------------------------------------------------------- the bench
+
+
+def run_bench(inprocess_only: bool = False, quick: bool = False, domain_base: int = 60) -> dict:
+    """Measure everything once, back to back; see the module docstring for the keys."""
+    t_all = time.perf_counter()
+    out: dict = {"quick": bool(quick), "executor": configured_executor(), "machine": machine_info()}
+    work: dict = {}
+
+    _log("numba warm-up compile")
+    out["numba_compile_s"] = measure_numba_compile()
+    _log(f"numba compile {out['numba_compile_s']}")
+
+    ip = measure_inprocess_rollouts(repeats=3 if quick else 10)
+    out["inprocess_rollouts_per_s"] = ip["rollouts_per_s"]
+    ipn = measure_inprocess_rollouts(repeats=1 if quick else 3, engine="numpy")
+    out["inprocess_rollouts_per_s_numpy"] = ipn["rollouts_per_s"]
+    work["inprocess"] = {k: ip[k] for k in ("batch", "repeats", "call_s_median", "call_s_min", "schedules_s")}
+    _log(f"in-process {ip['rollouts_per_s']:.0f} rollouts/s (numba), {ipn['rollouts_per_s']:.0f} (numpy)")
+
+    r = measure_reproduce("auto", quick)
+    out["reproduce_via_points_wall_s"] = r["wall_s"]
+    work["reproduce"] = {k: r[k] for k in ("algorithms", "seeds", "rollouts")}
+    _log(f"reproduce via-points {r['wall_s']:.2f} s ({r['seeds']} seeds x {r['rollouts']} rollouts)")
+    if not quick:
+        rn = measure_reproduce("numpy")
+        out["reproduce_via_points_wall_s_numpy"] = rn["wall_s"]
+        _log(f"reproduce via-points, numpy engine {rn['wall_s']:.2f} s")
+
+    if not inprocess_only:
+        n_pp, w_pp = (500, 100) if quick else (20000, 1000)
+        _log(f"rclpy ping-pong, {n_pp} round trips (domain {domain_base})")
+        pp = measure_pingpong(n_pp, w_pp, domain_id=domain_base)
+        out["rclpy_pingpong_roundtrips_per_s"] = pp["roundtrips_per_s"]
+        out["executor"] = pp["executor"]
+        out["graph_executors"] = graph_executors()
+        out["machine"]["rmw"] = pp["rmw"]
+        out["pingpong"] = {k: pp[k] for k in ("roundtrips", "rtt_us_mean", "rtt_us_p50", "rtt_us_p90", "rtt_us_p99",
+                                              "resends", "cpu_us_per_roundtrip", "driver_cpu_us_per_roundtrip",
+                                              "external_wall_s", "other_cores_busy") if k in pp}
+        _log(f"ping-pong {pp['roundtrips_per_s']:.0f} round trips/s ({pp['executor']})")
+
+        rollouts = 10 if quick else 40
+        with tempfile.TemporaryDirectory(prefix="cpi2_bench_") as tmp:
+            graphs = {}
+            for i, workers in enumerate((1, 2)):
+                _log(f"graph run, {workers} worker(s), {rollouts} rollouts (domain {domain_base + 1 + i})")
+                graphs[workers] = g = measure_graph(rollouts, workers, domain_base + 1 + i, Path(tmp) / f"w{workers}")
+                _log(f"graph {workers} worker(s): {g['steps_per_s']:.0f} steps/s, {g['s_per_rollout']:.3f} s/rollout, "
+                     f"{g['wall_s']:.1f} s learning + {g['startup_and_shutdown_s']:.1f} s start/stop")
+        g1, g2 = graphs[1], graphs[2]
+        out["graph_steps_per_s"] = g1["steps_per_s"]
+        out["graph_s_per_rollout"] = g1["s_per_rollout"]
+        out["graph_vs_pingpong"] = g1["steps_per_s"] / pp["roundtrips_per_s"]
+        out["bag_bytes_per_step"] = g1["bag_bytes_per_step"]
+        out["bag_payload_bytes_per_step"] = g1["bag_payload_bytes_per_step"]
+        out["workers_speedup_2"] = g2["rollouts_per_s"] / g1["rollouts_per_s"]
+        out["graph"] = {"workers_1": g1, "workers_2": g2}
+        if not quick:
+            _log("rclpy ping-pong with CPI2_EXECUTOR=single, for comparison")
+            ps = measure_pingpong(n_pp // 2, w_pp, domain_id=domain_base + 3, executor="single")
+            out["rclpy_pingpong_roundtrips_per_s_single"] = ps["roundtrips_per_s"]
+
+    out["workload"] = work
+    out["machine"]["loadavg_at_end"] = list(os.getloadavg()) if hasattr(os, "getloadavg") else None
+    out["bench_wall_s"] = time.perf_counter() - t_all
+    _log(f"done in {out['bench_wall_s']:.1f} s")
+    return out
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="python -m cpi2_ros.bench")
+    p.add_argument("--pingpong-peer", choices=("echo", "drive"), default=None,
+                   help="run one end of the rclpy ping-pong (the bench starts both)")
+    p.add_argument("--roundtrips", type=int, default=20000)
+    p.add_argument("--warmup", type=int, default=1000)
+    p.add_argument("--inprocess", action="store_true")
+    p.add_argument("--quick", action="store_true")
+    a = p.parse_args(argv)
+    if a.pingpong_peer:
+        return _pingpong_peer(a.pingpong_peer, a.roundtrips, a.warmup)
+    print(json.dumps(run_bench(a.inprocess, a.quick), indent=1))
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

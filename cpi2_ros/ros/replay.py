@@ -1,0 +1,295 @@
+"""``cpi2 replay BAG``: publish a bag's messages on their topics at their recorded times.
+
+:func:`replay_bag` reads a bag (finished ``.mcap`` or recovered ``.mcap.partial``), creates
+one publisher per recorded topic with the recorded type and the QoS the recorder saw offered
+(the channel's ``offered_qos_profiles``), and publishes every message's recorded CDR bytes
+unchanged (rclpy raw publishing, ``Publisher.publish(bytes)``) in log-time order, paced by the
+log times divided by ``rate``.  The bag's ``/clock`` messages are replayed with the rest, so
+nodes with ``use_sim_time`` follow the recorded simulation time.
+
+The replay node lives in its own rclpy context, so calling :func:`replay_bag` from a process
+that already uses rclpy does not disturb it.  Ctrl-C (or SIGTERM) stops the replay between two
+messages and shuts down cleanly.
+"""
+
+from __future__ import annotations
+
+import importlib
+import math
+import os
+import signal
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Any, Iterable, Sequence
+
+import yaml
+
+from .bags import bag_summary, read_raw
+
+__all__ = ['qos_from_offered', 'replay_bag']
+
+NS = 1_000_000_000
+CLOCK_TYPE = 'rosgraph_msgs/msg/Clock'
+_INFINITE = (9223372036, 854775807)
+
+#: Return codes of :func:`replay_bag`.
+OK, NOTHING, INTERRUPTED = 0, 1, 130
+
+
+def _warn(text: str) -> None:
+    print(f'[replay] warning: {text}', file=sys.stderr, flush=True)
+
+
+def _msg_class(type_name: str):
+    pkg, namespace, name = type_name.split('/')
+    return getattr(importlib.import_module(f'{pkg}.{namespace}'), name)
+
+
+def _duration(value):
+    from rclpy.duration import Duration
+
+    if not isinstance(value, dict):
+        return None
+    try:
+        sec, nsec = int(value.get('sec', 0)), int(value.get('nsec', 0))
+    except (TypeError, ValueError):
+        return None
+    if (sec, nsec) == _INFINITE or (sec == 0 and nsec == 0) or sec < 0 or nsec < 0:
+        return None  # infinite / unset: keep rclpy's default
+    return Duration(seconds=sec, nanoseconds=nsec)
+
+
+def qos_from_offered(text: str):
+    """An rclpy QoSProfile for replaying a topic, from its ``offered_qos_profiles`` YAML.
+
+    Follows rosbag2's player: with several recorded publishers the offer is reliable only if
+    all of them were, and transient-local only if all of them were; history and depth come
+    from the first profile.  Unparseable or empty metadata gives rosbag2's default
+    (keep_last 10, reliable, volatile) and a second return value saying why.
+
+    Returns
+    -------
+    (rclpy.qos.QoSProfile, str or None)
+        The profile and a warning (None when the metadata was usable).
+    """
+    from rclpy.qos import DurabilityPolicy, HistoryPolicy, LivelinessPolicy, QoSProfile, ReliabilityPolicy
+
+    default = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10, reliability=ReliabilityPolicy.RELIABLE,
+                         durability=DurabilityPolicy.VOLATILE)
+    if not text:
+        return default, 'no offered_qos_profiles recorded; using keep_last 10, reliable, volatile'
+    try:
+        profiles = yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        return default, f'unparseable offered_qos_profiles ({exc}); using keep_last 10, reliable, volatile'
+    if not isinstance(profiles, list) or not profiles or not all(isinstance(p, dict) for p in profiles):
+        return default, 'offered_qos_profiles is not a list of profiles; using keep_last 10, reliable, volatile'
+    first = profiles[0]
+    rel = [str(p.get('reliability', 'reliable')).lower() for p in profiles]
+    dur = [str(p.get('durability', 'volatile')).lower() for p in profiles]
+    history = str(first.get('history', 'keep_last')).lower()
+    try:
+        depth = int(first.get('depth', 10))
+    except (TypeError, ValueError):
+        depth = 10
+    if history == 'keep_last' and depth < 1:
+        depth = 1
+    kwargs: dict[str, Any] = {
+        'history': HistoryPolicy.KEEP_ALL if history == 'keep_all' else HistoryPolicy.KEEP_LAST,
+        'depth': max(depth, 1),
+        'reliability': ReliabilityPolicy.BEST_EFFORT if 'best_effort' in rel else ReliabilityPolicy.RELIABLE,
+        'durability': DurabilityPolicy.TRANSIENT_LOCAL if all(d == 'transient_local' for d in dur)
+        else DurabilityPolicy.VOLATILE,
+    }
+    if str(first.get('liveliness', 'automatic')).lower() == 'manual_by_topic':
+        kwargs['liveliness'] = LivelinessPolicy.MANUAL_BY_TOPIC
+    for key in ('deadline', 'lifespan', 'liveliness_lease_duration'):
+        d = _duration(first.get(key))
+        if d is not None:
+            kwargs[key] = d
+    if first.get('avoid_ros_namespace_conventions') is True:
+        kwargs['avoid_ros_namespace_conventions'] = True
+    return QoSProfile(**kwargs), None
+
+
+def _select(types: dict[str, str], topics: Iterable[str] | None, clock: bool) -> list[str]:
+    chosen = list(types)
+    if topics is not None:
+        wanted = {t if t.startswith('/') else '/' + t for t in topics}
+        missing = sorted(wanted - set(types))
+        if missing:
+            _warn(f'topics not in the bag: {", ".join(missing)}')
+        chosen = [t for t in chosen if t in wanted]
+    if not clock:
+        chosen = [t for t in chosen if types[t] != CLOCK_TYPE]
+    return chosen
+
+
+class _Stop(Exception):
+    pass
+
+
+def replay_bag(path, rate: float = 1.0, clock: bool = True, topics: Sequence[str] | None = None,
+               node_name: str = 'cpi2_replay', *, delay: float = 1.0, ack_timeout: float = 5.0,
+               lossless: bool = True, quiet: bool = False) -> int:
+    """Publish every message of a bag on its recorded topic, at its recorded time over ``rate``.
+
+    Parameters
+    ----------
+    path : str or os.PathLike
+        A ``.mcap`` bag, or a ``.mcap.partial`` (what can be recovered is replayed, with a
+        warning).
+    rate : float, optional
+        Speed factor: 2 replays twice as fast; 0 or ``inf`` as fast as possible.
+    clock : bool, optional
+        Replay the recorded ``rosgraph_msgs/Clock`` topics (``/clock``). Default True.
+    topics : sequence of str, optional
+        Only these topics (default: all).
+    node_name : str, optional
+        Name of the replay node.
+    delay : float, optional
+        Wait up to this long [s] after creating the publishers for subscribers to be
+        discovered (it ends early once every publisher has a subscriber), like
+        ``ros2 bag play --delay``.
+    ack_timeout : float, optional
+        At the end, wait up to this long [s] for reliable subscribers to acknowledge.
+    lossless : bool, optional
+        Publish *volatile* topics with keep-all history (default True). The recorded
+        keep-last depth (10 for the step topics) only bounds how many unacknowledged samples
+        the publisher holds: replayed faster than a reliable subscriber can take them, samples
+        would be overwritten and lost (measured: tens to hundreds of the 2750 states of an
+        epoch at ``rate=50`` into a Python subscriber, even with a depth of 1000). With keep-all
+        a slow reliable subscriber slows the replay down instead. Reliability, durability and
+        transient-local (latched) topics' history stay as recorded; False keeps every topic's
+        recorded history and depth.
+    quiet : bool, optional
+        Do not print the summary line.
+
+    Returns
+    -------
+    int
+        0 on success, 1 if there was nothing to replay, 130 if interrupted.
+
+    Raises
+    ------
+    ValueError
+        For a negative or NaN ``rate``.
+    """
+    rate = float(rate)
+    if math.isnan(rate) or rate < 0:
+        raise ValueError(f'rate must be >= 0 (0 or inf: as fast as possible), got {rate!r}')
+    timed = 0 < rate < math.inf
+    p = Path(os.fspath(path))
+    summary = bag_summary(p)
+    if not p.exists():
+        _warn(f'{p} does not exist')
+        return NOTHING
+    if not summary['complete']:
+        _warn(f'bag is INCOMPLETE ({summary["reason"]}); replaying the {summary["message_count"]} '
+              'message(s) that could be recovered')
+    types: dict[str, str] = summary['types']
+    chosen = _select(types, topics, clock)
+
+    import rclpy
+    from rclpy.context import Context
+    from rclpy.duration import Duration
+    from rclpy.node import Node
+    from rclpy.qos import DurabilityPolicy, HistoryPolicy
+
+    classes: dict[str, Any] = {}
+    for t in chosen:
+        try:
+            classes[t] = _msg_class(types[t])
+        except (ImportError, AttributeError, ValueError) as exc:
+            _warn(f'skipping {t}: message type {types[t]!r} is not installed ({exc})')
+    messages = []
+    for topic, _typ, t_ns, data in read_raw(p):
+        if topic in classes:
+            messages.append((t_ns, topic, data if isinstance(data, bytes) else bytes(data)))
+    messages.sort(key=lambda m: m[0])  # stable: file order among equal times
+    if not messages:
+        _warn(f'nothing to replay in {p}')
+        return NOTHING
+
+    # SIGTERM stops like Ctrl-C; our own context installs no rclpy signal handlers.
+    old_term = None
+    in_main = threading.current_thread() is threading.main_thread()
+    if in_main:
+        def _on_term(signum, frame):
+            raise KeyboardInterrupt
+        old_term = signal.signal(signal.SIGTERM, _on_term)
+
+    ctx = Context()
+    node = None
+    published = failed = 0
+    sent_topics: set[str] = set()
+    code = OK
+    wall0 = time.monotonic()
+    try:
+        rclpy.init(context=ctx)
+        node = Node(node_name, context=ctx)
+        pubs = {}
+        for t, cls in classes.items():
+            qos, why = qos_from_offered(summary['qos'].get(t, ''))
+            if why:
+                _warn(f'{t}: {why}')
+            if lossless and qos.durability == DurabilityPolicy.VOLATILE:
+                qos.history = HistoryPolicy.KEEP_ALL
+            pubs[t] = node.create_publisher(cls, t, qos)
+        used = {m[1] for m in messages}
+        pubs = {t: pub for t, pub in pubs.items() if t in used}
+        deadline = time.monotonic() + max(0.0, float(delay))
+        while time.monotonic() < deadline:
+            if all(pub.get_subscription_count() > 0 for pub in pubs.values()):
+                time.sleep(min(0.1, max(0.0, deadline - time.monotonic())))  # let both ends settle
+                break
+            time.sleep(0.02)
+        t_first = messages[0][0]
+        wall0 = time.monotonic()
+        scale = 1.0 / (rate * NS) if timed else 0.0
+        for t_ns, topic, data in messages:
+            if timed:
+                target = wall0 + (t_ns - t_first) * scale
+                while True:
+                    remaining = target - time.monotonic()
+                    if remaining <= 0:
+                        break
+                    time.sleep(min(remaining, 0.1))
+            if not ctx.ok():
+                raise _Stop
+            try:
+                pubs[topic].publish(data)
+            except Exception as exc:  # noqa: BLE001 - e.g. a keep-all publisher timing out
+                failed += 1
+                if failed == 1:
+                    _warn(f'publishing on {topic} failed: {type(exc).__name__}: {exc}')
+                continue
+            published += 1
+            sent_topics.add(topic)
+        end = time.monotonic() + max(0.0, float(ack_timeout))
+        for pub in pubs.values():
+            left = max(0.0, end - time.monotonic())
+            if not pub.wait_for_all_acked(Duration(nanoseconds=int(left * NS))):
+                _warn(f'{pub.topic_name}: not every message was acknowledged within {ack_timeout} s')
+    except (KeyboardInterrupt, _Stop):
+        code = INTERRUPTED
+        _warn(f'interrupted after {published} of {len(messages)} messages')
+    finally:
+        wall = time.monotonic() - wall0
+        if node is not None:
+            node.destroy_node()
+        try:
+            ctx.try_shutdown()
+        except Exception:  # noqa: BLE001 - already shut down
+            pass
+        if in_main and old_term is not None:
+            signal.signal(signal.SIGTERM, old_term)
+    span = (messages[-1][0] - messages[0][0]) / NS
+    if not quiet:
+        speed = f'rate {rate:g}' if timed else 'as fast as possible'
+        print(f'replayed {published} of {len(messages)} messages on {len(sent_topics)} topics in {wall:.3f} s '
+              f'wall ({span:.3f} s recorded, {speed})' + (f', {failed} failed' if failed else '')
+              + ('' if summary['complete'] else ' [INCOMPLETE bag]'), flush=True)
+    return code

@@ -1,0 +1,38 @@
+"""``cpi2 bench``: the figures exist and are sane (no speed thresholds: machines are noisy)."""
+
+import math
+
+import pytest
+
+from cpi2_ros.bench import measure_pingpong, run_bench
+
+INPROCESS_KEYS = ("numba_compile_s", "inprocess_rollouts_per_s", "inprocess_rollouts_per_s_numpy",
+                  "reproduce_via_points_wall_s")
+
+
+def _positive(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and v > 0
+
+
+def test_run_bench_inprocess_quick():
+    r = run_bench(inprocess_only=True, quick=True)
+    for key in INPROCESS_KEYS:
+        assert _positive(r[key]), (key, r.get(key))
+    assert r["quick"] is True
+    assert "graph_steps_per_s" not in r and "reproduce_via_points_wall_s_numpy" not in r
+    assert r["executor"] in ("EventsExecutor", "SingleThreadedExecutor")
+    m = r["machine"]
+    assert m["cores"] >= 1 and m["python"] and m["numpy"]
+    assert r["workload"]["reproduce"]["rollouts"] > 0
+
+
+def test_pingpong_measures_and_reaps_its_peers():
+    psutil = pytest.importorskip("psutil")
+    r = measure_pingpong(roundtrips=500, warmup=50, domain_id=68, timeout=60.0)
+    assert _positive(r["roundtrips_per_s"])
+    assert r["roundtrips"] == 500
+    assert _positive(r["rtt_us_p50"]) and r["rtt_us_p50"] <= r["rtt_us_p99"]
+    assert r["executor"] in ("EventsExecutor", "SingleThreadedExecutor")
+    assert r["returncodes"][0] == 0  # the driver finished by itself
+    for pid in r["pids"]:
+        assert not psutil.pid_exists(pid), pid  # waited for, not a zombie

@@ -1,0 +1,327 @@
+"""``cpi2 inspect`` / ``cpi2 replay`` on real epoch bags written by the node graph.
+
+One learning run through the three nodes (simulator, impedance controller, learner, as
+separate processes on a private ROS domain) writes two epoch bags; the tests inspect them,
+re-check their costs with the core, truncate one, and replay one into a subscriber process.
+"""
+
+import json
+import os
+import select
+import shutil
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import pytest
+
+from cpi2_ros.ros.bags import bag_summary, read_messages
+from cpi2_ros.ros.inspect_bag import AGREE_RTOL, format_report, inspect_bag
+from cpi2_ros.ros.replay import replay_bag
+
+N_STEPS = 250  # default via-points settings: 0.5 s at dt 0.002
+ROLLOUTS = 15  # 10 in epoch 0, then 5 new ones (5 reused) in epoch 1
+SEED = 3
+WORKER_TOPICS = {
+    '/state': 'std_msgs/msg/Float64MultiArray',
+    '/command': 'geometry_msgs/msg/AccelStamped',
+    '/stiffness': 'std_msgs/msg/Float64MultiArray',
+    '/desired': 'geometry_msgs/msg/PointStamped',
+    '/policy': 'std_msgs/msg/Float64MultiArray',
+    '/rollout/start': 'std_msgs/msg/UInt64MultiArray',
+    '/rollout/done': 'std_msgs/msg/Float64MultiArray',
+    '/clock': 'rosgraph_msgs/msg/Clock',
+}
+LEARNING_TOPICS = {
+    '/learning/noiseless_cost': 'std_msgs/msg/Float64',
+    '/learning/policy': 'std_msgs/msg/Float64MultiArray',
+    '/learning/costs': 'std_msgs/msg/Float64MultiArray',
+}
+
+
+def _ros_env():
+    env = dict(os.environ)
+    env['ROS_DOMAIN_ID'] = str(150 + os.getpid() % 50)
+    env['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
+    env.pop('ROS_STATIC_PEERS', None)
+    env['PYTHONUNBUFFERED'] = '1'
+    return env
+
+
+def _node_cmd(name):
+    exe = Path(sys.executable).parent / name
+    if exe.exists():
+        return [str(exe)]
+    found = shutil.which(name)
+    return [found] if found else [sys.executable, '-m', f'cpi2_ros.ros.{name}']
+
+
+def _stop(proc):
+    if proc is None or proc.poll() is not None:
+        return
+    proc.send_signal(signal.SIGINT)
+    try:
+        proc.wait(timeout=5)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait(timeout=5)
+
+
+@pytest.fixture(scope='module')
+def ros_env(monkeypatch_module):
+    env = _ros_env()
+    for key in ('ROS_DOMAIN_ID', 'ROS_AUTOMATIC_DISCOVERY_RANGE'):
+        monkeypatch_module.setenv(key, env[key])  # the in-process replay uses the same domain
+    monkeypatch_module.delenv('ROS_STATIC_PEERS', raising=False)
+    return env
+
+
+@pytest.fixture(scope='module')
+def monkeypatch_module():
+    mp = pytest.MonkeyPatch()
+    yield mp
+    mp.undo()
+
+
+@pytest.fixture(scope='module')
+def run_dir(tmp_path_factory, ros_env):
+    out = tmp_path_factory.mktemp('graph_run')
+    logs = out.parent / f'{out.name}_logs'
+    logs.mkdir()
+    procs = []
+    try:
+        for name in ('simulator_node', 'impedance_controller_node'):
+            with open(logs / f'{name}.log', 'w') as log:
+                procs.append(subprocess.Popen(_node_cmd(name), env=ros_env, stdout=log, stderr=subprocess.STDOUT,
+                                              cwd=out))
+        cmd = _node_cmd('learner_node') + ['--ros-args', '-p', f'rollouts:={ROLLOUTS}', '-p', f'seed:={SEED}',
+                                           '-p', f'out_dir:={out}', '-p', 'write_figures:=false',
+                                           '-p', 'rollout_timeout:=5.0']
+        try:
+            learner = subprocess.run(cmd, env=ros_env, cwd=out, capture_output=True, text=True, timeout=45)
+            failure = None if learner.returncode == 0 else \
+                f'learner exited with {learner.returncode}:\n{learner.stdout}{learner.stderr}'
+        except subprocess.TimeoutExpired as exc:
+            failure = f'learner timed out:\n{exc.stderr.decode() if exc.stderr else ""}'
+    finally:
+        for p in procs:
+            _stop(p)
+    if failure:
+        node_logs = ''.join(f'--- {f.name}\n{f.read_text()[-2000:]}' for f in sorted(logs.glob('*.log')))
+        pytest.fail(f'{failure}\n{node_logs}')
+    assert (out / 'results.json').exists()
+    return out
+
+
+@pytest.fixture(scope='module')
+def bags(run_dir):
+    found = sorted((run_dir / 'bags').glob('epoch_*.mcap'))
+    assert [p.name for p in found] == ['epoch_0000.mcap', 'epoch_0001.mcap']
+    return found
+
+
+@pytest.fixture(scope='module')
+def reports(bags):
+    return [inspect_bag(p) for p in bags]
+
+
+def test_inspect_topics_counts_and_metadata(reports):
+    used = [10, 15]
+    for e, r in enumerate(reports):
+        assert r['complete'] and r['status'] == 'COMPLETE', r['reason']
+        types = {t['name']: t['type'] for t in r['topics']}
+        assert types == {**WORKER_TOPICS, **LEARNING_TOPICS}
+        counts = {t['name']: t['count'] for t in r['topics']}
+        ep = r['epoch']
+        assert (ep['epoch'], ep['algorithm'], ep['task'], ep['seed'], ep['rollouts_used']) == \
+            (e, 'cpi2', 'via-points', SEED, used[e])
+        n_explo = len(ep['rollout_costs'])
+        assert n_explo == used[e] - (used[e - 1] if e else 0)
+        n = n_explo + 1  # the bag also holds the epoch's noiseless evaluation rollout
+        for topic in ('/state', '/command', '/stiffness', '/desired'):
+            assert counts[topic] == n * N_STEPS, topic
+        for topic in ('/policy', '/rollout/start', '/rollout/done'):
+            assert counts[topic] == n, topic
+        assert n * N_STEPS <= counts['/clock'] <= n * (N_STEPS + 1)
+        assert all(counts[t] == 1 for t in LEARNING_TOPICS)
+        assert r['message_count'] == sum(counts.values())
+        assert r['start_time_ns'] is not None and r['end_time_ns'] > r['start_time_ns']
+        qos = {t['name']: t['qos'] for t in r['topics']}
+        assert qos['/policy']['durability'] == 'transient_local'
+        assert qos['/state']['durability'] == 'volatile' and qos['/state']['reliability'] == 'reliable'
+        assert r['counts_check']['rollouts'] == n
+        assert all(v['ok'] for v in r['counts_check']['topics'].values())
+        assert r['problems'] == []
+    # epochs follow each other in sim time
+    assert reports[0]['end_time_ns'] < reports[1]['start_time_ns']
+
+
+def test_reevaluated_noiseless_cost_agrees(reports, run_dir):
+    results = json.loads((run_dir / 'results.json').read_text())
+    costs = results['algorithms']['cpi2']['noiseless_cost'][0]
+    for e, r in enumerate(reports):
+        assert r['settings_source'] == str((run_dir / 'results.json').resolve())
+        assert r['policy']['kind'] == 'cdmp' and r['policy']['dim'] == 50
+        assert r['policy']['structure']['n_steps'] == N_STEPS
+        ev = r['reevaluation']
+        assert ev['recorded'] == r['recorded_noiseless_cost'] == r['epoch']['noiseless_cost'] == costs[e]
+        assert ev['rel_diff'] <= AGREE_RTOL and ev['agrees'] is True
+        assert ev['success'] == r['epoch']['task_achieved']
+        # the evaluation rollout rebuilt from its messages scores the same
+        assert r['evaluation_rollout']['agrees']
+
+
+def test_recomputed_rollout_costs_match(reports):
+    for r in reports:
+        rc = r['rollout_costs']
+        n_explo = len(r['epoch']['rollout_costs'])
+        assert rc['recorded'] == r['epoch']['rollout_costs']
+        assert rc['all_match'] and rc['matched'] == n_explo == len(rc['recomputed'])
+        assert rc['max_rel_diff'] <= AGREE_RTOL
+        roles = [row['role'] for row in r['rollouts']]
+        assert roles.count('evaluation') == 1 and roles.count('exploration') == n_explo
+        assert all(row['steps'] == N_STEPS and row['error'] is None for row in r['rollouts'])
+
+
+def test_format_report(reports):
+    text = format_report(reports[0])
+    for part in ('COMPLETE', '/state', 'cdmp', 'AGREES', 'ALL MATCH', 'problems:  none',
+                 'epoch 0, algorithm cpi2, task via-points, seed 3, rollouts_used 10'):
+        assert part in text, part
+    assert 'INCOMPLETE' not in text
+
+
+def test_truncated_bag_is_reported_incomplete(bags, reports, tmp_path):
+    data = bags[0].read_bytes()
+    cut = tmp_path / 'bags' / 'epoch_0000.mcap.partial'
+    cut.parent.mkdir()
+    cut.write_bytes(data[: int(len(data) * 0.6)])
+    r = inspect_bag(cut)
+    assert not r['complete'] and r['status'] == 'INCOMPLETE'
+    assert r['problems'] and 'INCOMPLETE' in r['problems'][0]
+    full = {t['name']: t['count'] for t in reports[0]['topics']}
+    counts = {t['name']: t['count'] for t in r['topics']}
+    assert 0 < r['message_count'] < reports[0]['message_count']
+    # the writer flushes whole rollouts: what is recovered is whole rollouts
+    assert 0 < counts['/state'] < full['/state'] and counts['/state'] % N_STEPS == 0
+    assert counts['/learning/policy'] == 0 and r['reevaluation'] is None
+    assert r['settings_source'].startswith('defaults')
+    # every recovered rollout is rebuilt and scores what the learner recorded for it
+    costs = [row['cost'] for row in r['rollouts']]
+    k = counts['/state'] // N_STEPS
+    assert len(costs) == k and None not in costs
+    assert costs == reports[0]['rollout_costs']['recorded'][:k]
+    text = format_report(r)
+    assert 'INCOMPLETE' in text and 'not recorded' in text
+
+
+@pytest.mark.parametrize('content', [b'', b'not an mcap file' * 100, None])
+def test_foreign_or_missing_file_does_not_raise(tmp_path, content):
+    path = tmp_path / 'x.mcap'
+    if content is not None:
+        path.write_bytes(content)
+    r = inspect_bag(path)
+    assert not r['complete'] and r['problems']
+    assert r['reevaluation'] is None and r['rollouts'] == []
+    assert 'INCOMPLETE' in format_report(r)
+
+
+SUBSCRIBER = textwrap.dedent('''
+    import importlib, json, sys, time
+    import rclpy
+    from rclpy.node import Node
+    from rclpy.parameter import Parameter
+    from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+    from rclpy.serialization import deserialize_message
+
+    spec = json.loads(sys.argv[1])  # {topic: [type, expected count, volatile?]}
+    rclpy.init()
+    node = Node('replay_listener', parameter_overrides=[Parameter('use_sim_time', Parameter.Type.BOOL, True)])
+    counts = {t: 0 for t in spec}
+    first = {}
+    qos = QoSProfile(history=HistoryPolicy.KEEP_ALL, depth=10, reliability=ReliabilityPolicy.RELIABLE)
+
+    def cls(name):
+        pkg, ns, n = name.split('/')
+        return getattr(importlib.import_module(pkg + '.' + ns), n)
+
+    for topic, (typ, _, _) in spec.items():
+        def cb(data, topic=topic):
+            counts[topic] += 1
+            first.setdefault(topic, data)
+        node.create_subscription(cls(typ), topic, cb, qos, raw=True)
+    print('ready', flush=True)
+    t0 = last = time.monotonic()
+    seen = -1
+    durability = {}
+    while time.monotonic() - t0 < 45:
+        rclpy.spin_once(node, timeout_sec=0.05)
+        total = sum(counts.values())
+        if total and not durability:  # while the replay node is alive: the QoS it offers
+            for t in ('/learning/policy', '/state'):
+                for p in node.get_publishers_info_by_topic(t):
+                    if p.node_name == 'cpi2_replay':
+                        durability[t] = p.qos_profile.durability.name.lower()
+        if total != seen:
+            seen, last = total, time.monotonic()
+        done = all(counts[t] >= n for t, (_, n, volatile) in spec.items() if volatile)
+        if (done and time.monotonic() - last > 0.5) or (total and time.monotonic() - last > 10):
+            break
+    for _ in range(20):  # let the time source take the last /clock
+        rclpy.spin_once(node, timeout_sec=0.01)
+    state = list(deserialize_message(first['/state'], cls(spec['/state'][0])).data) if '/state' in first else None
+    print(json.dumps({'counts': counts, 'first_state': state, 'sim_now_ns': node.get_clock().now().nanoseconds,
+                      'durability': durability}), flush=True)
+    node.destroy_node()
+    rclpy.shutdown()
+''')
+
+
+def _readline(proc, timeout):
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        r, _, _ = select.select([proc.stdout], [], [], max(0.0, end - time.monotonic()))
+        if r:
+            return proc.stdout.readline()
+        if proc.poll() is not None:
+            break
+    return ''
+
+
+def test_replay_into_a_subscriber(bags, ros_env, capsys):
+    bag = bags[1]
+    summary = bag_summary(bag)
+    spec = {t: [typ, summary['counts'][t], 'transient_local' not in summary['qos'][t]]
+            for t, typ in summary['types'].items()}
+    sub = subprocess.Popen([sys.executable, '-c', SUBSCRIBER, json.dumps(spec)], env=ros_env,
+                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        assert _readline(sub, 30).strip() == 'ready', sub.stderr.read() if sub.poll() is not None else ''
+        t0 = time.monotonic()
+        code = replay_bag(bag, rate=50, delay=10)
+        wall = time.monotonic() - t0
+        out, err = sub.communicate(timeout=60)
+    finally:
+        _stop(sub)
+    assert code == 0
+    line = capsys.readouterr().out.strip().splitlines()[-1]
+    assert line.startswith(f"replayed {summary['message_count']} of {summary['message_count']} messages on 11 topics")
+    got = json.loads(out.strip().splitlines()[-1])
+    # every volatile topic arrives complete (keep-all publishers: a slow subscriber slows the replay)
+    for t, (_, n, volatile) in spec.items():
+        if volatile:
+            assert got['counts'][t] == n, (t, got['counts'][t], n, err)
+        else:
+            assert got['counts'][t] >= 1, t  # latched depth 1, as recorded
+    assert got['counts']['/state'] == summary['counts']['/state'] == 6 * N_STEPS
+    first = next(m for topic, _, _, m in read_messages(bag, decoder='rclpy') if topic == '/state')
+    assert got['first_state'] == list(first.data)
+    # /clock drove the subscriber's sim time to the last recorded clock
+    clocks = [m.clock.sec * 10**9 + m.clock.nanosec for topic, _, _, m in read_messages(bag, decoder='rclpy')
+              if topic == '/clock']
+    assert got['sim_now_ns'] == max(clocks)
+    assert got['durability'] == {'/learning/policy': 'transient_local', '/state': 'volatile'}
+    assert wall < 30
