@@ -16,7 +16,7 @@
 * ``executor``, ``machine`` and ``workload`` (what was run, so that quick and full runs are
   never confused).
 
-Every ROS process gets its own ``ROS_DOMAIN_ID`` (``domain_base`` + 0..3, default 60..63) with
+Every ROS process gets its own ``ROS_DOMAIN_ID`` (``domain_base`` + 0..4, default 60..64) with
 localhost discovery, and is reaped before the function returns.
 
 ``python -m cpi2_ros.bench --pingpong-peer echo|drive`` is one end of the ping-pong.
@@ -528,25 +528,37 @@ def run_bench(inprocess_only: bool = False, quick: bool = False, domain_base: in
         _log(f"ping-pong {pp['roundtrips_per_s']:.0f} round trips/s ({pp['executor']})")
 
         rollouts = 10 if quick else 40
+        graphs = {}
         with tempfile.TemporaryDirectory(prefix="cpi2_bench_") as tmp:
-            graphs = {}
             for i, workers in enumerate((1, 2)):
                 _log(f"graph run, {workers} worker(s), {rollouts} rollouts (domain {domain_base + 1 + i})")
-                graphs[workers] = g = measure_graph(rollouts, workers, domain_base + 1 + i, Path(tmp) / f"w{workers}")
+                try:
+                    graphs[workers] = g = measure_graph(rollouts, workers, domain_base + 1 + i,
+                                                        Path(tmp) / f"w{workers}")
+                except RuntimeError as exc:  # report what was measured, and why the rest is missing
+                    out.setdefault("errors", []).append(str(exc))
+                    _log(f"graph {workers} worker(s) failed: {exc}")
+                    continue
                 _log(f"graph {workers} worker(s): {g['steps_per_s']:.0f} steps/s, {g['s_per_rollout']:.3f} s/rollout, "
                      f"{g['wall_s']:.1f} s learning + {g['startup_and_shutdown_s']:.1f} s start/stop")
-        g1, g2 = graphs[1], graphs[2]
-        out["graph_steps_per_s"] = g1["steps_per_s"]
-        out["graph_s_per_rollout"] = g1["s_per_rollout"]
-        out["graph_vs_pingpong"] = g1["steps_per_s"] / pp["roundtrips_per_s"]
-        out["bag_bytes_per_step"] = g1["bag_bytes_per_step"]
-        out["bag_payload_bytes_per_step"] = g1["bag_payload_bytes_per_step"]
-        out["workers_speedup_2"] = g2["rollouts_per_s"] / g1["rollouts_per_s"]
-        out["graph"] = {"workers_1": g1, "workers_2": g2}
+        if 1 in graphs:
+            g1 = graphs[1]
+            out["graph_steps_per_s"] = g1["steps_per_s"]
+            out["graph_s_per_rollout"] = g1["s_per_rollout"]  # evaluation rollouts included, as in results.json
+            out["graph_vs_pingpong"] = g1["steps_per_s"] / pp["roundtrips_per_s"]
+            out["bag_bytes_per_step"] = g1["bag_bytes_per_step"]
+            out["bag_payload_bytes_per_step"] = g1["bag_payload_bytes_per_step"]
+            if 2 in graphs:
+                out["workers_speedup_2"] = graphs[2]["rollouts_per_s"] / g1["rollouts_per_s"]
+        out["graph"] = {f"workers_{w}": g for w, g in graphs.items()}
         if not quick:
-            _log("rclpy ping-pong with CPI2_EXECUTOR=single, for comparison")
-            ps = measure_pingpong(n_pp // 2, w_pp, domain_id=domain_base + 3, executor="single")
+            _log("rclpy ping-pong again after the graph runs, and with CPI2_EXECUTOR=single, for comparison")
+            pa = measure_pingpong(n_pp // 2, w_pp, domain_id=domain_base + 3)
+            out["pingpong"]["roundtrips_per_s_after_graph"] = pa["roundtrips_per_s"]
+            ps = measure_pingpong(n_pp // 2, w_pp, domain_id=domain_base + 4, executor="single")
             out["rclpy_pingpong_roundtrips_per_s_single"] = ps["roundtrips_per_s"]
+            _log(f"ping-pong {pa['roundtrips_per_s']:.0f} round trips/s after the graph, "
+                 f"{ps['roundtrips_per_s']:.0f} with the SingleThreadedExecutor")
 
     out["workload"] = work
     out["machine"]["loadavg_at_end"] = list(os.getloadavg()) if hasattr(os, "getloadavg") else None

@@ -285,7 +285,7 @@ def load_settings(task: str = "via-points", config: str | Path | Mapping | None 
             except OSError as exc:
                 raise SettingsError(f"cannot read config file '{path}': {exc.strerror or exc}") from None
             except yaml.YAMLError as exc:
-                raise SettingsError(f"config file '{path}' is not valid YAML: {exc}") from None
+                raise SettingsError(f"config file '{path}' is not valid YAML: {' '.join(str(exc).split())}") from None
             data = {} if data is None else data
             if not isinstance(data, Mapping):
                 raise SettingsError(f"config file '{path}' must hold a mapping of settings")

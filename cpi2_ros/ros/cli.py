@@ -20,6 +20,8 @@ def add_commands(sub, positive_int, non_negative_int, positive_float) -> None:
     r.add_argument("--resume", metavar="DIR", default=None, help="continue the interrupted run in DIR")
     r.add_argument("--domain-id", dest="domain_id", type=non_negative_int, default=None,
                    help="ROS_DOMAIN_ID (default: $ROS_DOMAIN_ID, else one picked for this run)")
+    r.add_argument("--rollout-timeout", dest="rollout_timeout", type=positive_float, default=None,
+                   help="re-run a rollout that makes no progress for this long [s] (default 10)")
     r.add_argument("--quiet", action="store_true", help="learner output to DIR/logs/learner.log")
     r.set_defaults(func=cmd_run)
 
@@ -48,6 +50,7 @@ def cmd_run(args) -> int:
     from .launcher import run_graph
     from .run_files import RUN_INFO
 
+    learner_params = [] if args.rollout_timeout is None else [f"rollout_timeout:={args.rollout_timeout!r}"]
     if args.resume is not None:
         out = Path(args.resume).expanduser().resolve()
         try:
@@ -55,14 +58,15 @@ def cmd_run(args) -> int:
         except (OSError, ValueError):
             raise CliError(f"--resume {args.resume!r}: no readable {RUN_INFO} (not a cpi2 run folder?)") from None
         return run_graph(info["task"], info["algorithm"], info["rollouts"], info["seed"], out, info["workers"],
-                         info.get("config"), resume=True, domain_id=args.domain_id, quiet=args.quiet)
+                         info.get("config"), resume=True, domain_id=args.domain_id, quiet=args.quiet,
+                         learner_params=learner_params)
     if args.config is not None and not Path(args.config).is_file():
         raise CliError(f"--config {args.config!r}: no such file")
     out = Path(args.out or f"runs/{args.task}-{args.algorithm}-seed{args.seed}").expanduser().resolve()
     if (out / "bags").is_dir() and any((out / "bags").glob("*.mcap")):
         raise CliError(f"--out {str(out)!r} already holds bags; use --resume {str(out)!r} or another --out")
     return run_graph(args.task, args.algorithm, args.rollouts, args.seed, out, args.workers, args.config,
-                     domain_id=args.domain_id, quiet=args.quiet)
+                     domain_id=args.domain_id, quiet=args.quiet, learner_params=learner_params)
 
 
 def cmd_replay(args) -> int:

@@ -44,7 +44,9 @@ __all__ = ['AGREE_RTOL', 'format_report', 'inspect_bag']
 #: Relative difference up to which two costs "agree" (DESIGN.md §1).
 AGREE_RTOL = 1e-9
 NS = 1_000_000_000
-_INFINITE_SEC, _INFINITE_NSEC = 9223372036, 854775807
+# Policy-record fields for the transport, not the policy: the learner's run token (the
+# controller drops it before validating, so do we).
+_TRANSPORT_FIELDS = ('token',)
 
 # Topic roles by the last components of the name (a worker namespace may precede them).
 _WORKER_ROLES = {
@@ -290,6 +292,7 @@ def _policy_from_record(record) -> tuple[Any, np.ndarray, dict]:
     from ..core.validation import validate_policy
 
     kind, fields = record
+    fields = {k: v for k, v in fields.items() if k not in _TRANSPORT_FIELDS}
     checked = validate_policy(kind, fields)
     policy = build_policy(kind, checked['structure'])
     theta = policy.join(checked['params'])
@@ -330,12 +333,14 @@ def _trajectory(r: _Rollout, plant, n_steps: int | None):
 
 
 def _same_theta(rec_a, rec_b) -> bool:
+    """Whether two policy records carry the same parameters (ids and tokens aside)."""
+    from ..core.validation import PARAM_SHAPES, STRUCTURE_KEYS
+
     (ka, fa), (kb, fb) = rec_a, rec_b
-    if ka != kb:
+    if ka != kb or ka not in PARAM_SHAPES:
         return False
-    keys = [k for k in fa if k != 'rollout_id']
-    return set(keys) == {k for k in fb if k != 'rollout_id'} and all(
-        fa[k].shape == fb[k].shape and np.array_equal(fa[k], fb[k]) for k in keys)
+    keys = (*STRUCTURE_KEYS[ka], *PARAM_SHAPES[ka])
+    return all(k in fa and k in fb and fa[k].shape == fb[k].shape and np.array_equal(fa[k], fb[k]) for k in keys)
 
 
 def _match_costs(recomputed: list[float], recorded: list[float]) -> dict:

@@ -1,0 +1,191 @@
+"""Crashes, interruption and resume, parallel workers, and bad command-line input."""
+
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import time
+from pathlib import Path
+
+import numpy as np
+import psutil
+import pytest
+
+from graph_util import BIN, cpi2, fresh_domain_id, reap
+
+N = 250
+
+
+def reference(rollouts: int, seed: int) -> dict:
+    from cpi2_ros.core.experiment import Session
+    from cpi2_ros.core.settings import load_settings
+
+    s = load_settings("via-points", overrides={"experiment": {"seeds": 1, "seed_offset": seed, "rollouts": rollouts,
+                                                              "algorithms": ["cpi2"]}})
+    return Session(s, "cpi2", [seed]).run_all().result()
+
+
+def results(out: Path) -> dict:
+    return json.loads((out / "results.json").read_text())["algorithms"]["cpi2"]
+
+
+def assert_same(out: Path, ref: dict) -> None:
+    r = results(out)
+    assert r["eval_rollouts"] == ref["eval_rollouts"]
+    np.testing.assert_allclose(r["noiseless_cost"], ref["noiseless_cost"], rtol=1e-9, atol=0)
+
+
+def child(proc: subprocess.Popen, module: str) -> psutil.Process:
+    """The live child process of ``cpi2 run`` that runs ``module``."""
+    end = time.monotonic() + 30
+    while time.monotonic() < end:
+        for c in psutil.Process(proc.pid).children(recursive=True):
+            try:
+                if any(module in part for part in c.cmdline()):
+                    return c
+            except psutil.NoSuchProcess:
+                continue
+        time.sleep(0.1)
+    raise AssertionError(f"no {module} process")
+
+
+def wait_for_line(proc: subprocess.Popen, needle: str, timeout: float = 120) -> list[str]:
+    lines, end = [], time.monotonic() + timeout
+    while time.monotonic() < end:
+        line = proc.stdout.readline()
+        if not line:
+            break
+        lines.append(line)
+        if needle in line:
+            return lines
+    raise AssertionError(f"{needle!r} never printed:\n{''.join(lines)}")
+
+
+def no_orphans(proc: subprocess.Popen, kids: list[psutil.Process]) -> None:
+    for k in kids:
+        assert not k.is_running() or k.status() == psutil.STATUS_ZOMBIE, f"orphan {k.pid} {k.cmdline()}"
+
+
+@pytest.mark.parametrize("victim", ["simulator_node", "impedance_controller_node"])
+def test_worker_crash_mid_epoch_changes_nothing(victim, tmp_path):
+    """kill -9 of the simulator or the controller mid-epoch: restarted, rollout re-run, same results."""
+    out, domain = tmp_path / "run", fresh_domain_id()
+    proc = cpi2("run", "--rollouts", "20", "--seed", "3", "--out", str(out), "--domain-id", str(domain),
+                "--rollout-timeout", "2", domain_id=domain)
+    try:
+        wait_for_line(proc, "epoch    0")
+        time.sleep(0.3)  # inside epoch 1
+        child(proc, f"cpi2_ros.ros.{victim}").kill()
+        stdout, _ = proc.communicate(timeout=180)
+    finally:
+        reap(proc)
+    assert proc.returncode == 0, stdout
+    assert "restarting it" in stdout
+    g = json.loads((out / "results.json").read_text())["graph"]
+    assert g["reruns"] >= 1
+    assert_same(out, reference(20, 3))
+
+
+@pytest.mark.parametrize("how", ["kill-learner", "sigint"])
+def test_interrupt_and_resume_equals_uninterrupted(how, tmp_path):
+    """Kill the learner (or Ctrl-C the run) after two epochs, then --resume: the same results and bags."""
+    from rosbags.rosbag2 import Reader
+
+    out, domain = tmp_path / "run", fresh_domain_id()
+    proc = cpi2("run", "--rollouts", "25", "--seed", "5", "--out", str(out), "--domain-id", str(domain), domain_id=domain)
+    try:
+        wait_for_line(proc, "epoch    1")
+        kids = psutil.Process(proc.pid).children(recursive=True)
+        if how == "kill-learner":
+            child(proc, "cpi2_ros.ros.learner_node").kill()
+        else:
+            proc.send_signal(signal.SIGINT)
+        stdout, _ = proc.communicate(timeout=60)
+    finally:
+        reap(proc)
+    assert proc.returncode != 0
+    time.sleep(0.5)
+    no_orphans(proc, kids)
+    assert not (out / "results.json").exists()
+    done_before = sorted(p.name for p in (out / "bags").glob("*.mcap"))
+    assert {"epoch_0000.mcap", "epoch_0001.mcap"} <= set(done_before)
+    stamps = {p: p.stat().st_mtime_ns for p in (out / "bags").glob("*.mcap")}
+
+    again = cpi2("run", "--resume", str(out), "--domain-id", str(domain), domain_id=domain)
+    try:
+        stdout, _ = again.communicate(timeout=180)
+    finally:
+        reap(again)
+    assert again.returncode == 0, stdout
+    assert "resumed after epoch" in stdout
+    assert_same(out, reference(25, 5))
+    bags = sorted((out / "bags").glob("*.mcap"))
+    assert [b.name for b in bags] == [f"epoch_{e:04d}.mcap" for e in range(4)]
+    assert not list((out / "bags").glob("*.partial"))
+    for p, t in stamps.items():
+        assert p.stat().st_mtime_ns == t, f"finished bag {p.name} was rewritten"
+    for e, bag in enumerate(bags):
+        with Reader(bag) as reader:
+            counts = {c.topic: c.msgcount for c in reader.connections}
+        assert counts["/state"] == ((10 if e == 0 else 5) + 1) * N
+
+
+def test_two_workers_give_identical_results(tmp_path):
+    """--workers 2 runs rollouts on /worker_0 and /worker_1 and gives the --workers 1 numbers."""
+    out, domain = tmp_path / "run", fresh_domain_id()
+    proc = cpi2("run", "--rollouts", "20", "--seed", "3", "--workers", "2", "--out", str(out), "--domain-id",
+                str(domain), domain_id=domain)
+    try:
+        stdout, _ = proc.communicate(timeout=180)
+    finally:
+        reap(proc)
+    assert proc.returncode == 0, stdout
+    assert_same(out, reference(20, 3))
+    from cpi2_ros.ros.bags import bag_summary
+
+    counts = bag_summary(out / "bags" / "epoch_0000.mcap")["counts"]
+    assert counts["/worker_0/state"] > 0 and counts["/worker_1/state"] > 0
+    assert counts["/worker_0/state"] + counts["/worker_1/state"] == 11 * N
+
+
+@pytest.mark.parametrize("argv,needle", [
+    (["reproduce", "--seeds", "-1"], "--seeds"),
+    (["reproduce", "--algorithms", "cpi2,sgd"], "sgd"),
+    (["reproduce", "--task", "juggling"], "juggling"),
+    (["reproduce", "--rollouts", "ten"], "--rollouts"),
+    (["reproduce", "--config", "/nonexistent/cfg.yaml"], "cfg.yaml"),
+    (["run", "--workers", "0"], "--workers"),
+    (["run", "--resume", "/nonexistent/run"], "--resume"),
+    (["run", "--config", "/nonexistent/cfg.yaml"], "cfg.yaml"),
+    (["inspect", "/nonexistent/epoch_0000.mcap"], "epoch_0000.mcap"),
+    (["replay", "/nonexistent/epoch_0000.mcap"], "epoch_0000.mcap"),
+    (["frobnicate"], "frobnicate"),
+])
+def test_bad_flags_give_one_clear_line(argv, needle):
+    """Bad flags and paths: one line naming the problem on stderr, status 2, no traceback."""
+    p = subprocess.run([str(BIN / "cpi2"), *argv], capture_output=True, text=True, timeout=60)
+    assert p.returncode == 2
+    lines = p.stderr.strip().splitlines()
+    assert len(lines) == 1 and needle in lines[0], p.stderr
+    assert "Traceback" not in p.stderr
+
+
+@pytest.mark.parametrize("text,needle", [
+    ("task:\n  via_pointz: [[0.1, 0.2]]\n", "task.via_pointz"),
+    ("policy:\n  n_basis: .nan\n", "policy.n_basis"),
+    ("exploration:\n  mu: .nan\n", "exploration.mu"),
+    ("task:\n  via_times: [0.2, 0.7]\n", "task.via_times"),
+    ("learner: [1, 2]\n", "learner"),
+    ("task: {via_points: [[0.4, 0.2]\n", "YAML"),
+])
+def test_bad_yaml_gives_one_clear_line(text, needle, tmp_path):
+    """A bad config names the key (or the YAML error) in one line, status 2, no traceback."""
+    cfg = tmp_path / "bad.yaml"
+    cfg.write_text(text)
+    p = subprocess.run([str(BIN / "cpi2"), "reproduce", "--config", str(cfg), "--seeds", "1", "--rollouts", "10",
+                        "--out", str(tmp_path / "o")], capture_output=True, text=True, timeout=60)
+    assert p.returncode == 2, p.stdout + p.stderr
+    lines = p.stderr.strip().splitlines()
+    assert len(lines) == 1 and needle in lines[0], p.stderr
+    assert "Traceback" not in p.stderr
