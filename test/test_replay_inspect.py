@@ -18,7 +18,7 @@ from pathlib import Path
 
 import pytest
 
-from cpi2_ros.ros.bags import bag_summary, read_messages
+from cpi2_ros.ros.bags import bag_summary, read_messages, read_raw
 from cpi2_ros.ros.inspect_bag import AGREE_RTOL, format_report, inspect_bag
 from cpi2_ros.ros.replay import replay_bag
 
@@ -156,8 +156,10 @@ def test_inspect_topics_counts_and_metadata(reports):
         assert r['counts_check']['rollouts'] == n
         assert all(v['ok'] for v in r['counts_check']['topics'].values())
         assert r['problems'] == []
-    # epochs follow each other in sim time
-    assert reports[0]['end_time_ns'] < reports[1]['start_time_ns']
+    # epochs' rollouts follow each other in sim time (whole bags may overlap by a trailing /clock
+    # and the learning/* messages, which are stamped after the next epoch's first rollout started)
+    state_times = [[t for topic, _, t, _ in read_raw(r['path']) if topic == '/state'] for r in reports]
+    assert max(state_times[0]) < min(state_times[1])
 
 
 def test_reevaluated_noiseless_cost_agrees(reports, run_dir):

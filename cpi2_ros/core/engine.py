@@ -1,9 +1,9 @@
 """Batched in-process rollouts.
 
-Two interchangeable paths give the same numbers: a plain numpy loop that calls
-:func:`~cpi2_ros.core.dynamics.impedance_command` and :meth:`PointMass.step` (exactly what the
-ROS nodes call), and a numba kernel that repeats that arithmetic operation for operation.  The
-test suite checks that they agree.
+Two interchangeable paths give the same numbers: a plain numpy loop over steps that calls
+:func:`~cpi2_ros.core.dynamics.impedance_command` and :meth:`PointMass.step`, and a numba kernel
+that calls numba-compiled versions of the very same per-step functions the ROS nodes call
+(:func:`impedance_command_xy`, :func:`point_mass_step_xy`).  The tests check they agree.
 """
 
 from __future__ import annotations
@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .dynamics import PointMass, impedance_command
+from .dynamics import PointMass, impedance_command, impedance_command_xy, point_mass_step_xy
 from .policies import Schedules
 
 try:  # numba is optional (the `fast` extra)
@@ -56,26 +56,22 @@ def _rollout_numpy(xr, vr, K, kappa, plant: PointMass, x0, v0):
     return x, v, a
 
 
-def _rollout_kernel(xr, vr, K, kappa, m, d, dt, x0, v0, x, v, a):  # pragma: no cover - compiled
-    B, N = xr.shape[0], xr.shape[1]
-    for b in range(B):
-        x[b, 0, 0], x[b, 0, 1] = x0[0], x0[1]
-        v[b, 0, 0], v[b, 0, 1] = v0[0], v0[1]
-        for i in range(N):
-            p0, p1, q0, q1 = x[b, i, 0], x[b, i, 1], v[b, i, 0], v[b, i, 1]
-            e0 = xr[b, i, 0] - p0
-            e1 = xr[b, i, 1] - p1
-            a0 = (K[b, i, 0, 0] * e0 + K[b, i, 0, 1] * e1) + kappa * (vr[b, i, 0] - q0)
-            a1 = (K[b, i, 1, 0] * e0 + K[b, i, 1, 1] * e1) + kappa * (vr[b, i, 1] - q1)
-            a[b, i, 0], a[b, i, 1] = a0, a1
-            # PointMass.step, term by term
-            u0 = m * a0 + d * q0
-            u1 = m * a1 + d * q1
-            q0 = q0 + dt * ((u0 - d * q0) / m)
-            q1 = q1 + dt * ((u1 - d * q1) / m)
-            v[b, i + 1, 0], v[b, i + 1, 1] = q0, q1
-            x[b, i + 1, 0] = p0 + dt * q0
-            x[b, i + 1, 1] = p1 + dt * q1
+def _make_kernel(command, step):
+    """The batched rollout loop around the given per-step functions (numba-compiled ones)."""
+
+    def kernel(xr, vr, K, kappa, m, d, dt, x0, v0, x, v, a):  # pragma: no cover - compiled
+        B, N = xr.shape[0], xr.shape[1]
+        for b in range(B):
+            p0, p1, q0, q1 = x0[0], x0[1], v0[0], v0[1]
+            x[b, 0, 0], x[b, 0, 1], v[b, 0, 0], v[b, 0, 1] = p0, p1, q0, q1
+            for i in range(N):
+                a0, a1 = command(K[b, i, 0, 0], K[b, i, 0, 1], K[b, i, 1, 0], K[b, i, 1, 1], xr[b, i, 0],
+                                 xr[b, i, 1], vr[b, i, 0], vr[b, i, 1], kappa, p0, p1, q0, q1)
+                a[b, i, 0], a[b, i, 1] = a0, a1
+                p0, p1, q0, q1 = step(m, d, dt, p0, p1, q0, q1, a0, a1)
+                x[b, i + 1, 0], x[b, i + 1, 1], v[b, i + 1, 0], v[b, i + 1, 1] = p0, p1, q0, q1
+
+    return kernel
 
 
 _compiled = None
@@ -86,9 +82,11 @@ def numba_available() -> bool:
 
 
 def _kernel():
+    """Compile (once per process) the loop with numba versions of the shared per-step functions."""
     global _compiled
     if _compiled is None:
-        _compiled = numba.njit(cache=False, nogil=True)(_rollout_kernel)
+        jit = numba.njit(cache=False, nogil=True)
+        _compiled = jit(_make_kernel(jit(impedance_command_xy), jit(point_mass_step_xy)))
     return _compiled
 
 

@@ -6,6 +6,7 @@ kind of fault for the diagnostics counters.  Nothing here imports ROS.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Mapping
 
@@ -121,15 +122,17 @@ def validate_policy(kind: str, fields: Mapping[str, np.ndarray], bounds: Bounds 
     return {"rollout_id": int(rid[0]), "structure": st, "params": params}
 
 
-def validate_state(x: np.ndarray, v: np.ndarray, bounds: Bounds = Bounds()) -> None:
-    """A plant state: finite and within the position / velocity bounds."""
-    _finite("state_nonfinite", "state", np.concatenate([x, v]))
-    if np.any(np.abs(x) > bounds.max_position) or np.any(np.abs(v) > bounds.max_velocity):
-        raise ValidationError("state_range", f"state out of range (x {np.asarray(x).tolist()}, v {np.asarray(v).tolist()})")
+def validate_state(x0: float, x1: float, v0: float, v1: float, bounds: Bounds = Bounds()) -> None:
+    """A plant state (by components): finite and within the position / velocity bounds."""
+    if not (math.isfinite(x0) and math.isfinite(x1) and math.isfinite(v0) and math.isfinite(v1)):
+        raise ValidationError("state_nonfinite", f"state holds NaN or Inf (x {[x0, x1]}, v {[v0, v1]})")
+    if max(abs(x0), abs(x1)) > bounds.max_position or max(abs(v0), abs(v1)) > bounds.max_velocity:
+        raise ValidationError("state_range", f"state out of range (x {[x0, x1]}, v {[v0, v1]})")
 
 
-def validate_command(a: np.ndarray, bounds: Bounds = Bounds()) -> None:
-    """A commanded acceleration: finite and within ``max_acceleration``."""
-    _finite("command_nonfinite", "command", a)
-    if np.any(np.abs(a) > bounds.max_acceleration):
-        raise ValidationError("command_range", f"command {np.asarray(a).tolist()} exceeds {bounds.max_acceleration:.4g}")
+def validate_command(a0: float, a1: float, bounds: Bounds = Bounds()) -> None:
+    """A commanded acceleration (by components): finite and within ``max_acceleration``."""
+    if not (math.isfinite(a0) and math.isfinite(a1)):
+        raise ValidationError("command_nonfinite", f"command {[a0, a1]} holds NaN or Inf")
+    if max(abs(a0), abs(a1)) > bounds.max_acceleration:
+        raise ValidationError("command_range", f"command {[a0, a1]} exceeds {bounds.max_acceleration:.4g}")

@@ -21,15 +21,16 @@ DIAGNOSTICS = "diagnostics"
 CLOCK = "/clock"
 NOISELESS_COST, LEARNED_POLICY, ROLLOUT_COSTS = "learning/noiseless_cost", "learning/policy", "learning/costs"
 
-# Lockstep: one message in flight per topic, but reliable so that no step is ever lost.
-STEP_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=50, reliability=ReliabilityPolicy.RELIABLE,
+# Lockstep keeps one message in flight between simulator and controller, but the recording
+# learner may lag: a reliable keep-last history longer than a rollout means it never loses a step.
+STEP_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000, reliability=ReliabilityPolicy.RELIABLE,
                       durability=DurabilityPolicy.VOLATILE)
 EVENT_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=50, reliability=ReliabilityPolicy.RELIABLE,
                        durability=DurabilityPolicy.VOLATILE)
 # A late-joining controller still gets the current rollout's policy.
 LATCHED_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE,
                          durability=DurabilityPolicy.TRANSIENT_LOCAL)
-CLOCK_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=50, reliability=ReliabilityPolicy.RELIABLE,
+CLOCK_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000, reliability=ReliabilityPolicy.RELIABLE,
                        durability=DurabilityPolicy.VOLATILE)
 
 # rollout/done status codes

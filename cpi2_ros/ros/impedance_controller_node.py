@@ -3,7 +3,7 @@
 The policy message carries the rollout id, the policy's structure and its parameters; the
 node validates it with the core validator, builds the core policy and precomputes its
 schedules.  Each ``state`` of that rollout is answered with the core's
-:func:`impedance_command`, published on ``command`` (stamped with the state's sim time),
+:func:`impedance_command_xy`, published on ``command`` (stamped with the state's sim time),
 together with the applied :math:`K_t` on ``stiffness`` and :math:`x_{t,d}` on ``desired``.
 A rejected policy is logged with its reason and the last good one is kept.
 """
@@ -19,8 +19,9 @@ from std_msgs.msg import Float64MultiArray
 
 from msg_helpers import (MessageError, fill_command, fill_point, fill_stiffness, make_command_msg, make_point_msg,
                          make_stiffness_msg, parse_state, unpack_record)
+from msg_helpers.conversions import STATE_LABEL
 
-from ..core.dynamics import impedance_command
+from ..core.dynamics import impedance_command_xy
 from ..core.policies import build_policy
 from ..core.validation import Bounds, ValidationError, validate_command, validate_policy, validate_state
 from .common import COMMAND, DESIRED, LATCHED_QOS, POLICY, STATE, STEP_QOS, STIFFNESS, Diagnostics, declare, run_node
@@ -79,17 +80,31 @@ class ImpedanceControllerNode(Node):
         if policy is None:
             policy = self._structures[key] = build_policy(kind, checked["structure"])
         sch = policy.schedules(policy.join(checked["params"]))
-        self.schedule = (sch.x_ref[0], sch.v_ref[0], sch.K[0], policy.kappa, policy.basis.n_steps)
+        # Per-step tuples of floats: the hot path then does plain float arithmetic.
+        self.schedule = (sch.x_ref[0].tolist(), sch.v_ref[0].tolist(), sch.K[0].reshape(-1, 4).tolist(),
+                         policy.kappa, policy.basis.n_steps)
         self.rollout_id, self.next_step = rid, 0
         pending, self._pending_state = self._pending_state, None
         if pending is not None:
             self.on_state(pending)
 
     def on_state(self, msg: Float64MultiArray) -> None:
-        try:
-            rid, step, t, x, v = parse_state(msg)
-        except MessageError as exc:
-            self.diag.reject("state_layout", str(exc))
+        d = msg.data
+        dims = msg.layout.dim
+        if len(d) == 7 and len(dims) == 1 and dims[0].label == STATE_LABEL and msg.layout.data_offset == 0 \
+                and dims[0].size == 7 and dims[0].stride == 7:
+            r, s, t, x0, x1, v0, v1 = d
+            rid, step = int(r), int(s)
+            bad = rid != r or step != s
+        else:
+            bad = True
+        if bad:
+            try:
+                parse_state(msg)
+                reason = "state rollout_id and step must be integers"
+            except MessageError as exc:
+                reason = str(exc)
+            self.diag.reject("state_layout", reason)
             return
         if rid != self.rollout_id:
             if rid > self.rollout_id:  # its policy is still on the way
@@ -101,18 +116,19 @@ class ImpedanceControllerNode(Node):
         if step != self.next_step or step >= n:
             self.diag.reject("state_order", f"rollout {rid}: state step {step}, expected {self.next_step} (< {n})")
             return
+        k, xr, vr = K[step], x_ref[step], v_ref[step]
         try:
-            validate_state(x, v, self.bounds)
-            a = impedance_command(K[step], x_ref[step], v_ref[step], kappa, x, v)
-            validate_command(a, self.bounds)
+            validate_state(x0, x1, v0, v1, self.bounds)
+            a = impedance_command_xy(k[0], k[1], k[2], k[3], xr[0], xr[1], vr[0], vr[1], kappa, x0, x1, v0, v1)
+            validate_command(a[0], a[1], self.bounds)
         except ValidationError as exc:
             self.diag.reject(exc.category, f"rollout {rid} step {step}: {exc}")
             return
         self.next_step = step + 1
         stamp = int(round(t * NS))
         self.pub_cmd.publish(fill_command(self._cmd, stamp, a))
-        self.pub_stiff.publish(fill_stiffness(self._stiff, K[step]))
-        self.pub_des.publish(fill_point(self._des, stamp, x_ref[step]))
+        self.pub_stiff.publish(fill_stiffness(self._stiff, (k[:2], k[2:])))
+        self.pub_des.publish(fill_point(self._des, stamp, xr))
 
 
 def main(args=None) -> int:

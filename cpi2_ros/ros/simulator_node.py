@@ -1,8 +1,8 @@
 """``simulator_node``: the 2D point mass, integrated in lockstep, owning ``/clock``.
 
-Protocol per rollout: ``rollout/start`` [rollout_id, n_steps] resets the plant to its start
+Protocol per rollout: ``rollout/start`` [rollout_id, n_steps, t_floor_ns, token] resets the plant to its start
 state and publishes state 0; every ``command`` whose stamp equals the current state's stamp
-advances one step with the core's :meth:`PointMass.step` and publishes the next state; after
+advances one step with the core's :func:`point_mass_step_xy` and publishes the next state; after
 step n_steps - 1 it publishes ``rollout/done`` [rollout_id, status, steps, x, y, vx, vy].
 Sim time runs on across rollouts (one ``dt`` per step, one more at each start).
 """
@@ -17,9 +17,9 @@ from rosgraph_msgs.msg import Clock
 from std_msgs.msg import Float64MultiArray, UInt64MultiArray
 
 from geometry_msgs.msg import AccelStamped
-from msg_helpers import MessageError, fill_clock, fill_state, make_clock_msg, make_state_msg, parse_command
+from msg_helpers import fill_clock, fill_state, make_clock_msg, make_state_msg
 
-from ..core.dynamics import PointMass
+from ..core.dynamics import PointMass, point_mass_step_xy
 from ..core.validation import Bounds, ValidationError, validate_command, validate_state
 from .common import (CLOCK, CLOCK_QOS, COMMAND, DONE_ABORTED, DONE_INVALID_COMMAND, DONE_INVALID_STATE, DONE_OK,
                      EVENT_QOS, ROLLOUT_DONE, ROLLOUT_START, STATE, STEP_QOS, Diagnostics, StartupError, declare,
@@ -61,7 +61,7 @@ class SimulatorNode(Node):
         self.rollout_id = -1
         self.n_steps = 0
         self.step = 0
-        self.x, self.v = self.x0.copy(), self.v0.copy()
+        self.x, self.v = tuple(self.x0.tolist()), tuple(self.v0.tolist())
         self._state, self._clock, self._done = make_state_msg(), make_clock_msg(), Float64MultiArray()
         self.pub_state = self.create_publisher(Float64MultiArray, STATE, STEP_QOS)
         self.pub_clock = self.create_publisher(Clock, clock_topic, CLOCK_QOS)
@@ -99,7 +99,7 @@ class SimulatorNode(Node):
         if self.active:
             self._finish(DONE_ABORTED)
         self.rollout_id, self.n_steps, self.step = rid, n, 0
-        self.x, self.v = self.x0.copy(), self.v0.copy()
+        self.x, self.v = tuple(self.x0.tolist()), tuple(self.v0.tolist())
         self.t_ns += self.dt_ns
         self.active = True
         self.pub_clock.publish(fill_clock(self._clock, self.t_ns))
@@ -110,41 +110,42 @@ class SimulatorNode(Node):
 
     def _finish(self, status: int) -> None:
         self.active = False
-        self._done.data = [float(self.rollout_id), float(status), float(self.step), *self.x.tolist(), *self.v.tolist()]
+        self._done.data = [float(self.rollout_id), float(status), float(self.step), *self.x, *self.v]
         self.pub_done.publish(self._done)
 
     def on_command(self, msg: AccelStamped) -> None:
-        try:
-            stamp, a = parse_command(msg)
-        except MessageError as exc:
-            self.diag.reject("command_layout", str(exc))
-            return
+        st = msg.header.stamp
+        stamp = st.sec * NS + st.nanosec
         if not self.active or stamp != self.t_ns:
             self.diag.reject("command_stale", f"command stamped {stamp} ns does not answer the current state "
                                               f"({self.t_ns} ns, {'active' if self.active else 'idle'})")
             return
+        lin = msg.accel.linear
+        a0, a1 = lin.x, lin.y
         try:
-            validate_command(a, self.bounds)
+            validate_command(a0, a1, self.bounds)
         except ValidationError as exc:
             # Never let it reach the plant; the learner re-runs the rollout.
             self.diag.reject(exc.category, f"rollout {self.rollout_id} step {self.step}: {exc}")
             self._finish(DONE_INVALID_COMMAND)
             return
-        x, v = self.plant.step(self.x, self.v, a)
+        p = self.plant
+        x0, x1, v0, v1 = point_mass_step_xy(p.mass, p.damping, p.dt, *self.x, *self.v, a0, a1)
         try:
-            validate_state(x, v, self.bounds)
+            validate_state(x0, x1, v0, v1, self.bounds)
         except ValidationError as exc:
             self.diag.reject(exc.category, f"rollout {self.rollout_id} step {self.step}: {exc}")
             self._finish(DONE_INVALID_STATE)
             return
-        self.x, self.v = x, v
+        self.x, self.v = (x0, x1), (v0, v1)
         self.step += 1
         self.t_ns += self.dt_ns
-        self.pub_clock.publish(fill_clock(self._clock, self.t_ns))
+        # The state first: it is what the controller waits for; /clock follows at the same time.
         if self.step < self.n_steps:
             self._publish_state()
         else:
             self._finish(DONE_OK)
+        self.pub_clock.publish(fill_clock(self._clock, self.t_ns))
 
 
 def main(args=None) -> int:

@@ -1,0 +1,765 @@
+#!/usr/bin/env python3
+"""Publish generated bad messages into a running cpi2 graph, from a node of its own.
+
+    python scripts/fuzz_graph.py --domain-id N --count 300 --seed 0 [--duration S]
+
+or, from Python, ``fuzz(domain_id, count, seed, duration) -> dict``.
+
+The fuzzer is an ordinary rclpy node (``/fuzzer``) in the graph's domain.  It watches ``/state``
+(from the simulator) and ``/policy`` (from the learner), accepting only those publishers (GID
+check), so that it can aim messages at the rollout that is running: the current rollout id,
+the step, the stamp the simulator waits for.  It then publishes ``count`` messages spread over
+``duration`` seconds, covering every category below at least once, on every topic the graph
+subscribes to (and a few it does not).
+
+It never sends a message that a correct graph could accept, so a run under fuzzing must give the
+same numbers as an undisturbed run: every message is rejected by a token, a validator, a
+publisher check, a stamp or a rollout-id/step check.  The rules that guarantee this:
+
+* policies carrying the run's token (read from the learner's own policy messages, which carry
+  it) always have a rollout id that the controller has already passed, *and* bad content;
+  well-formed policies go out with a wrong or missing token, or as stale rollout ids;
+* ``rollout/start`` with the run's token always has an n_steps out of range and a zero time floor;
+* commands stamped with the stamp the simulator waits for are always non-finite or beyond
+  ``max_acceleration`` (they end that rollout as invalid, and the learner re-runs it); finite
+  commands are stamped in the past or far in the future;
+* states of the current rollout either repeat a step the controller has answered already, or
+  are invalid (non-finite / out of range / step beyond the rollout), so they never advance the
+  controller's step; states of other rollouts are stale or far in the future.
+
+It returns (and prints, as JSON) the number of messages per topic and category.
+"""
+
+from __future__ import annotations
+
+import argparse
+import array
+import json
+import math
+import os
+import random
+import struct
+import sys
+import time
+from collections import Counter, defaultdict
+from typing import Callable
+
+NS = 1_000_000_000
+N_STEPS = 250
+DT_NS = 2_000_000
+MAX_ACCEL = 1.0e5
+MAX_POS, MAX_VEL = 100.0, 1000.0
+MAX_STIFFNESS = 5000.0
+STATE_LABEL = "rollout_id,step,t,x,y,vx,vy"
+U32, U64 = 2**32 - 1, 2**64 - 1
+
+# topic -> the graph node that legitimately publishes it (for the fuzzer's own observers)
+OBSERVE = {"/state": "simulator", "/policy": "learner"}
+
+# ---------------------------------------------------------------- random values
+
+NAN = float("nan")
+NEG_NAN = struct.unpack("<d", struct.pack("<Q", 0xFFF8000000000001))[0]
+SNAN = struct.unpack("<d", struct.pack("<Q", 0x7FF0000000000001))[0]
+SPECIAL = [NAN, NEG_NAN, SNAN, math.inf, -math.inf, 5e-324, -5e-324, 2.2250738585072009e-308,
+           2.2250738585072014e-308, 1.7976931348623157e308, -1.7976931348623157e308, 0.0, -0.0, 1e-300, 1e300,
+           2.0**53, 2.0**53 + 2, 2.0**63, 2.0**64, -1.0, 1e5, 1e5 * (1 + 2**-52), 1e15]
+
+
+def rfloat(rng: random.Random) -> float:
+    """Any float64: specials, subnormals, raw bit patterns (NaN payloads), huge and ordinary values."""
+    r = rng.random()
+    if r < 0.25:
+        return rng.choice(SPECIAL)
+    if r < 0.40:  # subnormal
+        return struct.unpack("<d", struct.pack("<Q", rng.getrandbits(52) | (rng.getrandbits(1) << 63)))[0]
+    if r < 0.60:  # any bit pattern, NaNs with payloads included
+        return struct.unpack("<d", rng.getrandbits(64).to_bytes(8, "little"))[0]
+    if r < 0.80:
+        return math.ldexp(rng.random() - 0.5, rng.randint(-1074, 1024))
+    return rng.uniform(-1e3, 1e3)
+
+
+def rbad(rng: random.Random) -> float:
+    """A value no validator may accept as a state/command component: NaN, +-Inf or beyond 1e300."""
+    return rng.choice([NAN, NEG_NAN, SNAN, math.inf, -math.inf, 1.7976931348623157e308, -1e300,
+                       struct.unpack("<d", struct.pack("<Q", 0x7FF8000000000000 | rng.getrandbits(51)))[0]])
+
+
+def ru32(rng: random.Random) -> int:
+    return rng.choice([0, 1, 2, 3, 7, 8, 10, 20, 40, 250, 2**31 - 1, 2**31, U32, rng.getrandbits(32),
+                       rng.randint(0, 100)])
+
+
+def ru64(rng: random.Random) -> int:
+    return rng.choice([0, 1, 2, 250, 251, 10**9, 2**32, 2**47, 2**48, 2**53, 2**63 - 1, 2**63, U64,
+                       rng.getrandbits(64), rng.randint(0, 1000)])
+
+
+def rstring(rng: random.Random) -> str:
+    """Labels and frame ids: the graph's own labels, near misses, unicode, long strings."""
+    r = rng.random()
+    if r < 0.3:
+        return rng.choice(["", STATE_LABEL, STATE_LABEL + " ", "rows", "cols", "cdmp", "dmp", "policy", "world",
+                           "mu:10x2", "K:10x2x2", "rollout_id:1", "token:1", "kappa_v:1", ":", "a:", ":1", "a:1x",
+                           "a:01", "a:-1", "a:1x0", "K:4294967296", "mu:99999999999999999999x2", "n_steps:1:1",
+                           "1a:1", "a b:1", "é:1", "mu:10x2\n", "x" * 5000])
+    if r < 0.6:
+        return "".join(chr(rng.randint(32, 126)) for _ in range(rng.randint(0, 40)))
+    if r < 0.9:  # any code point but NUL and surrogates
+        out = []
+        for _ in range(rng.randint(1, 30)):
+            c = rng.choice([rng.randint(1, 0x7F), rng.randint(0x80, 0x7FF), rng.randint(0x800, 0xD7FF),
+                            rng.randint(0xE000, 0xFFFF), rng.randint(0x10000, 0x10FFFF)])
+            out.append(chr(c))
+        return "".join(out)
+    return rng.choice(["x", "ab:", "\u2603"]) * rng.randint(100, 20000)
+
+
+def rlen(rng: random.Random) -> int:
+    return rng.choice([0, 1, 2, 3, 4, 6, 7, 8, 9, 44, 45, 66, rng.randint(0, 100), rng.randint(0, 1000),
+                       rng.choice([5000, 20000])])
+
+
+def rstamp(rng: random.Random) -> tuple[int, int]:
+    return (rng.choice([0, -1, 1, -2**31, 2**31 - 1, rng.randint(-2**31, 2**31 - 1), rng.randint(0, 100)]),
+            rng.choice([0, 1, NS - 1, NS, U32, rng.getrandbits(32), rng.randint(0, NS - 1)]))
+
+
+# ---------------------------------------------------------------- the fuzzer
+
+
+class Fuzzer:
+    """The fuzzing node; see the module docstring."""
+
+    def __init__(self, domain_id: int, seed: int, verbose: bool = False):
+        import rclpy
+        from rclpy.context import Context
+        from rclpy.executors import SingleThreadedExecutor
+        from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+        os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+        self.rng = random.Random(seed)
+        self.verbose = verbose
+        self.ctx = Context()
+        rclpy.init(context=self.ctx, domain_id=domain_id)
+        self.node = rclpy.create_node("fuzzer", context=self.ctx)
+        self.executor = SingleThreadedExecutor(context=self.ctx)
+        self.executor.add_node(self.node)
+        step = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=50, reliability=ReliabilityPolicy.RELIABLE,
+                          durability=DurabilityPolicy.VOLATILE)
+        latched = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                             durability=DurabilityPolicy.TRANSIENT_LOCAL)
+        from geometry_msgs.msg import AccelStamped, PointStamped
+        from rosgraph_msgs.msg import Clock
+        from std_msgs.msg import Float64, Float64MultiArray, String, UInt64MultiArray
+
+        self.types = {"/policy": Float64MultiArray, "/state": Float64MultiArray, "/command": AccelStamped,
+                      "/stiffness": Float64MultiArray, "/desired": PointStamped, "/rollout/start": UInt64MultiArray,
+                      "/rollout/done": Float64MultiArray, "/clock": Clock, "/learning/noiseless_cost": Float64,
+                      "/learning/policy": Float64MultiArray, "/learning/costs": Float64MultiArray,
+                      "/diagnostics": String}
+        latched_topics = {"/policy", "/learning/noiseless_cost", "/learning/policy"}
+        self.pubs = {t: self.node.create_publisher(ty, t, latched if t in latched_topics else step)
+                     for t, ty in self.types.items()}
+        # who is expected to listen (to wait for discovery before firing)
+        self.listeners = {"/policy": 1, "/state": 2, "/command": 2, "/stiffness": 1, "/desired": 1,
+                          "/rollout/start": 1, "/rollout/done": 1, "/clock": 1}
+        self._gid_node: dict[bytes, str] = {}
+        self._gid_refresh: dict[str, float] = {}
+        # what the fuzzer knows of the running graph
+        self.token: int | None = None
+        self.policy_rid = 0  # highest rollout id seen in the learner's policies
+        self.policy_kind = "cdmp"
+        self.policy_fields: dict | None = None  # the learner's last policy (without token)
+        self.state: tuple | None = None  # (rid, step, t, x, y, vx, vy) of the simulator's last state
+        self.history: dict[int, list] = defaultdict(list)  # rid -> real states seen
+        self.observed = Counter()
+        self.armed: list[tuple[float, str, str, Callable]] = []  # reactive cases, fired on the next state
+        self.sent = Counter()
+        self.by_topic = Counter()
+        self.by_category = Counter()
+        self.targeted = Counter()
+        self.errors = Counter()
+        self.node.create_subscription(Float64MultiArray, "/state", self._on_state, step)
+        self.node.create_subscription(Float64MultiArray, "/policy", self._on_policy, latched)
+
+    # ------------------------------------------------------------ observation
+
+    def _source(self, topic: str, info) -> str | None:
+        gid = info.get("publisher_gid") if info else None
+        gid = bytes(gid["data"]) if gid else None
+        name = self._gid_node.get(gid)
+        if name is None and time.monotonic() - self._gid_refresh.get(topic, -1e9) > 0.2:
+            self._gid_refresh[topic] = time.monotonic()
+            for i in self.node.get_publishers_info_by_topic(topic):
+                self._gid_node[bytes(i.endpoint_gid)] = i.node_name
+            name = self._gid_node.get(gid)
+        return name
+
+    def _on_state(self, msg, info) -> None:
+        if self._source("/state", info) != OBSERVE["/state"]:
+            return
+        d = list(msg.data)
+        if len(d) != 7 or not all(math.isfinite(v) for v in d):
+            return
+        self.state = (int(d[0]), int(d[1]), *d[2:])
+        h = self.history[int(d[0])]
+        h.append(msg)
+        if len(self.history) > 4:
+            del self.history[min(self.history)]
+        self.observed["state"] += 1
+        if self.armed:
+            armed, self.armed = self.armed, []
+            for _, topic, cat, make in armed:
+                self._publish(topic, cat, make, targeted=True)
+
+    def _on_policy(self, msg, info) -> None:
+        if self._source("/policy", info) != OBSERVE["/policy"]:
+            return
+        from msg_helpers import MessageError, unpack_record
+
+        try:
+            kind, fields = unpack_record(msg)
+        except MessageError:
+            return
+        tok = fields.pop("token", None)
+        if tok is not None and tok.size == 1 and math.isfinite(tok[0]):
+            self.token = int(tok[0])
+        self.policy_kind, self.policy_fields = kind, fields
+        self.policy_rid = max(self.policy_rid, int(fields["rollout_id"][0]))
+        self.observed["policy"] += 1
+
+    def spin(self, seconds: float) -> None:
+        end = time.monotonic() + seconds
+        while True:
+            left = end - time.monotonic()
+            if left <= 0:
+                return
+            self.executor.spin_once(timeout_sec=min(left, 0.01))
+
+    def wait_for_graph(self, timeout: float) -> float:
+        """Until the fuzzer sees a state and a policy and every topic has its listeners; return the time taken."""
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < timeout:
+            self.spin(0.05)
+            matched = all(self.pubs[t].get_subscription_count() >= n for t, n in self.listeners.items())
+            if matched and self.state is not None and self.policy_fields is not None:
+                break
+        return time.monotonic() - t0
+
+    # ------------------------------------------------------------ publishing
+
+    def _publish(self, topic: str, category: str, make: Callable, targeted: bool = False) -> None:
+        try:
+            msg = make()
+            self.pubs[topic].publish(msg)
+        except Exception as exc:  # noqa: BLE001 - a message rclpy cannot send is counted, not fatal
+            self.errors[f"{topic}:{category}:{type(exc).__name__}"] += 1
+            if self.verbose:
+                print(f"fuzzer: could not send {topic} {category}: {exc!r}", file=sys.stderr)
+            return
+        self.sent[(topic, category)] += 1
+        self.by_topic[topic] += 1
+        self.by_category[category] += 1
+        if targeted:
+            self.targeted[category] += 1
+
+    def close(self) -> None:
+        import rclpy
+
+        self.executor.shutdown()
+        self.node.destroy_node()
+        rclpy.try_shutdown(context=self.ctx)
+
+    # ------------------------------------------------------------ context helpers
+
+    @property
+    def cur_rid(self) -> int:
+        return self.state[0] if self.state else max(self.policy_rid, 1)
+
+    @property
+    def cur_step(self) -> int:
+        return self.state[1] if self.state else 0
+
+    @property
+    def cur_stamp(self) -> int:
+        return int(round(self.state[2] * NS)) if self.state else 0
+
+    def stale_rid(self) -> int:
+        """A rollout id the controller has certainly left behind (or one no rollout ever had)."""
+        return self.rng.randint(0, max(self.policy_rid - 1, 0))
+
+    def wrong_token(self) -> int:
+        t = self.token or 0
+        return self.rng.choice([0, t + 1, t - 1 if t > 1 else 2, t ^ (1 << self.rng.randint(0, 46)), 2**48 + 1,
+                                self.rng.getrandbits(47) + 1])
+
+    # ------------------------------------------------------------ message makers
+
+    def _f64(self, data, dims=(), offset=0):
+        from std_msgs.msg import Float64MultiArray, MultiArrayDimension
+
+        m = Float64MultiArray()
+        m.layout.dim = [MultiArrayDimension(label=lab, size=s, stride=st) for lab, s, st in dims]
+        m.layout.data_offset = offset
+        m.data = array.array("d", data)
+        return m
+
+    def random_f64(self):
+        rng = self.rng
+        dims = [(rstring(rng), ru32(rng), ru32(rng)) for _ in range(rng.choice([0, 1, 1, 2, 3, 4, 7, 30]))]
+        return self._f64([rfloat(rng) for _ in range(rlen(rng))], dims, ru32(rng) if rng.random() < 0.3 else 0)
+
+    def template(self) -> tuple[str, dict]:
+        """A copy of the learner's last policy (or a default C-DMP one), without token."""
+        import numpy as np
+
+        if self.policy_fields is None:
+            P = 10
+            f = {"rollout_id": np.array([1.0]), "n_steps": np.array([250.0]), "dt": np.array([0.002]),
+                 "n_basis": np.array([float(P)]), "width": np.array([0.0278]), "kappa_v": np.array([10.0]),
+                 "min_eigenvalue": np.array([1.0]), "mu": np.linspace(0, 1, 2 * P).reshape(P, 2),
+                 "K": np.repeat(150.0 * np.eye(2)[None], P, axis=0)}
+            return "cdmp", f
+        return self.policy_kind, {k: np.array(v, float) for k, v in self.policy_fields.items()}
+
+    def policy(self, category: str):
+        """A policy message of ``category`` (see the module docstring for what makes it safe)."""
+        import numpy as np
+        from msg_helpers import pack_record
+
+        rng = self.rng
+        kind, f = self.template()
+        P = int(f["n_basis"][0]) if "n_basis" in f else 10
+        right = self.token is not None and rng.random() < 0.75  # reach the validator behind the token check
+        token = float(self.token) if right else float(self.wrong_token())
+        f["rollout_id"] = np.array([float(self.stale_rid() if right else self.policy_rid + rng.randint(1, 10**6))])
+        stiff = "K" if kind == "cdmp" else "k"
+        j = rng.randrange(P)
+
+        def packed(fields, tok=token):
+            if tok is not None:
+                fields = {**fields, "token": np.array([tok])}
+            return pack_record(kind, fields)
+
+        if category == "policy_nonfinite":
+            key = rng.choice(list(f))
+            a = f[key].copy().ravel()
+            a[rng.randrange(a.size)] = rng.choice([NAN, NEG_NAN, SNAN, math.inf, -math.inf])
+            f[key] = a.reshape(f[key].shape)
+            return packed(f)
+        if category == "policy_K_asymmetric" and kind == "cdmp":
+            K = f["K"].copy()
+            K[j, 0, 1] += rng.choice([1e-6, 1.0, 50.0, 1e4]) * max(1.0, np.abs(K[j]).max())
+            f["K"] = K
+            return packed(f)
+        if category == "policy_K_not_psd":
+            K = f[stiff].copy()
+            if kind == "cdmp":
+                K[j] = rng.choice([[[100.0, 500.0], [500.0, 100.0]], [[-1.0, 0.0], [0.0, 150.0]],
+                                   [[-1e-3, 0.0], [0.0, -1e-3]], [[0.0, 1.0], [1.0, 0.0]]])
+            else:
+                K[j, rng.randrange(2)] = -rng.choice([1e-3, 1.0, 1e4])
+            f[stiff] = K
+            return packed(f)
+        if category == "policy_negative_damping":
+            f["kappa_v"] = np.array([-rng.choice([1e-300, 1e-9, 0.5, 10.0, 1e6])])
+            return packed(f)
+        if category == "policy_stiffness_too_high":
+            K = f[stiff].copy()
+            big = rng.choice([MAX_STIFFNESS * (1 + 1e-9), 5001.0, 1e4, 1e8, 1e300])
+            if kind == "cdmp":
+                K[j] = big * np.eye(2) if rng.random() < 0.5 else [[big / 2, big / 2], [big / 2, big / 2 + 1]]
+            else:
+                K[j, 0] = big
+            f[stiff] = K
+            return packed(f)
+        if category == "policy_bad_structure":
+            key, val = rng.choice([("n_steps", 1.0), ("n_steps", 0.0), ("n_steps", 2.5), ("n_steps", 1e12),
+                                   ("n_basis", 1.0), ("n_basis", 10.5), ("n_basis", 1e5), ("dt", 0.0), ("dt", -0.002),
+                                   ("width", 0.0), ("width", -1.0), ("min_eigenvalue", 0.0), ("n_steps", -250.0)])
+            f[key] = np.array([val])
+            return packed(f)
+        if category == "policy_bad_sizes":
+            r = rng.randrange(6)
+            if r == 0:
+                f["mu"] = f["mu"][:-1] if f["mu"].shape[0] > 1 else np.zeros((2, 2))
+            elif r == 1:
+                f[stiff] = np.zeros(f[stiff].shape[:-1] + (3,))
+            elif r == 2:
+                f["n_basis"] = np.array([float(P + rng.choice([-1, 1, 5]))])
+            elif r == 3:
+                f["rollout_id"] = np.array([1.0, 2.0])
+            m = packed(f)
+            if r == 4:  # drop or add data behind the layout's back
+                d = m.data
+                m.data = d[:-rng.randint(1, 5)] if rng.random() < 0.5 else d + array.array("d", [0.0] * 3)
+            elif r == 5:  # a segment whose size disagrees with its label
+                m.layout.dim[rng.randrange(1, len(m.layout.dim))].size += rng.choice([1, -1, 1000])
+            return m
+        if category == "policy_bad_labels":
+            r = rng.randrange(8)
+            if r == 0:  # a missing field
+                f.pop(rng.choice([k for k in f if k != "rollout_id"]))
+            elif r == 1:  # an extra field
+                f[rng.choice(["extra", "tokens", "K2", "mu_"])] = np.zeros(3)
+            m = packed(f)
+            dims = m.layout.dim
+            i = rng.randrange(1, len(dims))
+            if r == 2:
+                dims[i].label = rng.choice(["mu", "mu:10*2", "mu:", "1mu:10x2", "mu:10x2x", "mu:-10x2", "mu :10x2"])
+            elif r == 3:
+                dims[i].label = dims[1 + (i % (len(dims) - 1))].label  # a duplicate name
+            elif r == 4:
+                dims[0].label = rng.choice(["", "cdmp:1", "policy", "DMP", "cdmp "])
+            elif r == 5:
+                m.layout.dim = []
+            elif r == 6:
+                m.layout.data_offset = rng.choice([1, 7, U32])
+            elif r == 7:
+                dims[i].label = rstring(rng)
+            m.layout.dim = dims if r != 5 else []
+            return m
+        if category == "policy_bad_rid":
+            f["rollout_id"] = np.array([rng.choice([-1.0, -0.5, 1.5, 2.0**53 + 2, 2.0**60, 1e300, -1e300])])
+            return packed(f)
+        if category == "policy_stale_rid":  # well-formed, the right token, a rollout id already passed
+            f["rollout_id"] = np.array([float(self.stale_rid())])
+            return packed(f, float(self.token) if self.token is not None else float(self.wrong_token()))
+        if category == "policy_unknown_rid":  # well-formed, a rollout id no one asked for, a wrong token
+            f["rollout_id"] = np.array([float(rng.choice([self.policy_rid + 1, self.policy_rid + 10**6, 2**52]))])
+            return packed(f, float(self.wrong_token()))
+        if category == "policy_no_token":
+            f["rollout_id"] = np.array([float(self.policy_rid + rng.randint(1, 3))])
+            return packed(f, None)
+        if category == "policy_wrong_token":  # valid in every other respect, for the next rollout
+            f["rollout_id"] = np.array([float(self.policy_rid + 1)])
+            r = rng.randrange(4)
+            if r == 0:
+                f["token"] = np.array([float(self.wrong_token()), float(self.token or 0)])
+                return packed(f, None)
+            if r == 1:
+                return packed(f, rng.choice([NAN, -1.0, 0.5, float(self.token or 0) + 0.5]))
+            return packed(f, float(self.wrong_token()))
+        return self.random_f64()  # policy_random
+
+    def state_msg(self, category: str):
+        """A state message of ``category``; never one that could advance the controller."""
+        from msg_helpers import make_state_msg
+
+        rng = self.rng
+        rid, s = self.cur_rid, self.cur_step
+        t = self.state[2] if self.state else 0.0
+        x = list(self.state[3:7]) if self.state else [0.0] * 4
+
+        def st(r, k, tt, xv, layout=None):
+            m = make_state_msg()
+            m.data = array.array("d", [float(r), float(k), tt, *xv])
+            return m
+
+        def bad_xv():
+            v = list(x)
+            for i in rng.sample(range(4), rng.randint(1, 4)):
+                v[i] = rbad(rng) if category == "state_nonfinite" else \
+                    rng.choice([1, -1]) * ((MAX_POS if i < 2 else MAX_VEL) * rng.choice([1 + 1e-12, 1.5, 1e3]))
+            return v
+
+        if category in ("state_nonfinite", "state_out_of_range"):
+            # the current rollout at the step the controller waits for (or the next ones): caught by the validator
+            return st(rid, s + rng.choice([1, 1, 1, 2, 3]), t + DT_NS / NS, bad_xv())
+        if category == "state_nonfinite_time":  # bad t with a bad x too, so that no step is ever answered
+            v = list(x)
+            v[rng.randrange(4)] = rbad(rng)
+            return st(rid, s + 1, rng.choice([NAN, math.inf, -math.inf, 1e300]), v)
+        if category == "state_wrong_rid":
+            r = rng.randrange(4)
+            if r == 0:
+                return st(self.stale_rid() if rid > 1 else 0, rng.randint(0, N_STEPS - 1), t, x)
+            if r == 1:
+                return st(rng.choice([-1, -2**40]), s + 1, t, x)
+            if r == 2:  # far in the future, and invalid, in case the controller keeps it for later
+                return st(rid + rng.choice([10**6, 10**9]), rng.randint(1, N_STEPS - 1), t, bad_xv())
+            return st(rng.choice([rid + 0.5, NAN, math.inf, 2.0**64]), s + 1, t, x)
+        if category == "state_wrong_step":
+            k = rng.choice([N_STEPS, N_STEPS + 1, 10**6, 2**53, -1, -N_STEPS])
+            if rng.random() < 0.3:
+                k = rng.choice([s + 0.5, NAN, -math.inf])
+            return st(rid, k, t, x)
+        if category == "state_out_of_order":  # ahead of the controller: only with invalid content
+            return st(rid, s + rng.randint(2, 40), t + rng.randint(2, 40) * DT_NS / NS, bad_xv())
+        if category == "state_duplicate":  # an exact copy of a state the controller has answered already
+            h = self.history.get(rid, [])
+            if len(h) >= 2:
+                return rng.choice(h[:-1])
+            return st(self.stale_rid() if rid > 1 else 0, 0, 0.0, [0.0] * 4)
+        if category == "state_bad_layout":
+            m = st(rid, s + 1, t + DT_NS / NS, x)
+            r = rng.randrange(7)
+            d = m.layout.dim[0]
+            if r == 0:
+                d.label = rng.choice(["", "rollout_id,step,t,x,y,vx", STATE_LABEL.upper(), "state", rstring(rng)])
+            elif r == 1:
+                d.size = rng.choice([6, 8, 0, U32])
+            elif r == 2:
+                d.stride = rng.choice([6, 8, 0, 1, U32])
+            elif r == 3:
+                from std_msgs.msg import MultiArrayDimension
+
+                m.layout.dim = [d, MultiArrayDimension(label="extra", size=1, stride=1)]
+            elif r == 4:
+                m.data = m.data[:rng.randint(0, 6)] if rng.random() < 0.5 else m.data + array.array("d", [0.0])
+            elif r == 5:
+                m.layout.data_offset = rng.choice([1, 7, U32])
+            else:
+                m.layout.dim = []
+            return m
+        return self.random_f64()  # state_random
+
+    def command(self, category: str):
+        from geometry_msgs.msg import AccelStamped
+
+        rng = self.rng
+        m = AccelStamped()
+        m.header.frame_id = "world"
+
+        def stamp(ns):
+            sec, nsec = divmod(int(ns), NS)
+            m.header.stamp.sec, m.header.stamp.nanosec = max(min(sec, 2**31 - 1), -2**31), nsec
+
+        a = [rng.uniform(-50.0, 50.0), rng.uniform(-50.0, 50.0)]
+        if category == "command_nonfinite":  # the awaited stamp: ends the rollout as invalid, never steps
+            stamp(self.cur_stamp)
+            for i in rng.sample(range(2), rng.randint(1, 2)):
+                a[i] = rng.choice([NAN, NEG_NAN, SNAN, math.inf, -math.inf])
+        elif category == "command_huge":
+            stamp(self.cur_stamp)
+            for i in rng.sample(range(2), rng.randint(1, 2)):
+                a[i] = rng.choice([1, -1]) * rng.choice([MAX_ACCEL * (1 + 1e-12), 2e5, 1e10, 1e300, 1.7976931348623157e308])
+        elif category == "command_stale_stamp":  # finite, sane, but for a state already answered
+            stamp(max(self.cur_stamp - rng.randint(1, 3000) * DT_NS, 0) if self.cur_stamp else rng.randint(0, 10**6))
+        elif category == "command_future_stamp":
+            if rng.random() < 0.5:  # far ahead: no rollout of a test run gets there
+                stamp(self.cur_stamp + rng.choice([10**6, 10**9]) * NS)
+            else:  # the next steps, but invalid
+                stamp(self.cur_stamp + rng.randint(1, 5) * DT_NS)
+                a[rng.randrange(2)] = rbad(rng)
+        elif category == "command_bad_stamp":  # nanosec beyond 1e9 or negative times
+            if rng.random() < 0.6:
+                m.header.stamp.sec = self.cur_stamp // NS
+                m.header.stamp.nanosec = rng.choice([NS, NS + (self.cur_stamp % NS), U32])
+            else:
+                m.header.stamp.sec, m.header.stamp.nanosec = rng.choice([-1, -2**31]), self.cur_stamp % NS
+        else:  # command_random: every field random
+            m.header.stamp.sec, m.header.stamp.nanosec = rstamp(rng)
+            m.header.frame_id = rstring(rng)
+            for v in (m.accel.linear, m.accel.angular):
+                v.x, v.y, v.z = rfloat(rng), rfloat(rng), rfloat(rng)
+            return m
+        m.accel.linear.x, m.accel.linear.y = float(a[0]), float(a[1])
+        if rng.random() < 0.2:
+            m.accel.angular.z = rfloat(rng)
+        return m
+
+    def start(self, category: str):
+        from std_msgs.msg import MultiArrayDimension, UInt64MultiArray
+
+        rng = self.rng
+        rid = self.policy_rid + rng.randint(1, 10**6)
+        if category == "start_bad_size":
+            d = [ru64(rng) for _ in range(rng.choice([0, 1, 5, 6, 100, 1000]))]
+        elif category == "start_no_token":
+            d = [rid, N_STEPS] + ([ru64(rng)] if rng.random() < 0.5 else [])
+        elif category == "start_wrong_token":
+            d = [rid, N_STEPS, 0, self.wrong_token()]
+        elif category == "start_huge_n_steps":
+            # with the run's token when known (so the range check is reached), never with a time floor
+            d = [rid, rng.choice([0, 10**9 + 1, 2**32, 2**63, U64]), 0,
+                 self.token if self.token is not None and rng.random() < 0.75 else self.wrong_token()]
+        else:  # start_random
+            m = UInt64MultiArray()
+            m.layout.dim = [MultiArrayDimension(label=rstring(rng), size=ru32(rng), stride=ru32(rng))
+                            for _ in range(rng.randint(0, 3))]
+            m.layout.data_offset = ru32(rng) if rng.random() < 0.3 else 0
+            m.data = array.array("Q", [ru64(rng) for _ in range(rlen(rng))])
+            return m
+        return UInt64MultiArray(data=array.array("Q", d))
+
+    def done(self, category: str):
+        rng = self.rng
+        if category == "done_forged":  # what the simulator would send at the end of the current rollout
+            return self._f64([float(self.cur_rid), 0.0, float(N_STEPS), 1.0, 1.0, 0.0, 0.0])
+        r = rng.randrange(4)
+        if r == 0:
+            return self._f64([rfloat(rng) for _ in range(rng.choice([0, 1, 6, 8, 100]))])
+        if r == 1:
+            return self._f64([float(self.cur_rid), rng.choice([1.0, 2.0, 3.0, 99.0, NAN]), NAN, NAN, NAN, NAN, NAN])
+        if r == 2:
+            return self._f64([rbad(rng) for _ in range(7)])
+        return self.random_f64()
+
+    def clock(self, category: str):
+        from rosgraph_msgs.msg import Clock
+
+        m = Clock()
+        if category == "clock_bad_nanosec":
+            m.clock.sec, m.clock.nanosec = self.cur_stamp // NS, self.rng.choice([NS, U32])
+        elif category == "clock_backwards":
+            m.clock.sec, m.clock.nanosec = self.rng.choice([0, -1, -2**31]), self.rng.randint(0, NS - 1)
+        else:
+            m.clock.sec, m.clock.nanosec = rstamp(self.rng)
+        return m
+
+    def point(self, category: str):
+        from geometry_msgs.msg import PointStamped
+
+        m = PointStamped()
+        m.header.stamp.sec, m.header.stamp.nanosec = rstamp(self.rng)
+        m.header.frame_id = rstring(self.rng)
+        m.point.x, m.point.y, m.point.z = rfloat(self.rng), rfloat(self.rng), rfloat(self.rng)
+        return m
+
+    def other(self, topic: str):
+        from std_msgs.msg import Float64, String
+
+        if topic == "/learning/noiseless_cost":
+            return Float64(data=rfloat(self.rng))
+        if topic == "/diagnostics":
+            return String(data=self.rng.choice([rstring(self.rng), json.dumps({"node": "/simulator", "category": "x",
+                                                                                 "counts": {"x": -1}})]))
+        return self.random_f64()
+
+
+# (topic, category, weight, reactive): reactive cases fire on the simulator's next state, to race the controller
+CASES = [
+    ("/policy", "policy_bad_sizes", 3, False), ("/policy", "policy_bad_labels", 3, False),
+    ("/policy", "policy_nonfinite", 3, False), ("/policy", "policy_K_asymmetric", 2, False),
+    ("/policy", "policy_K_not_psd", 2, False), ("/policy", "policy_negative_damping", 2, False),
+    ("/policy", "policy_stiffness_too_high", 2, False), ("/policy", "policy_bad_structure", 2, False),
+    ("/policy", "policy_bad_rid", 1, False), ("/policy", "policy_stale_rid", 2, False),
+    ("/policy", "policy_unknown_rid", 2, False), ("/policy", "policy_no_token", 2, False),
+    ("/policy", "policy_wrong_token", 3, False), ("/policy", "policy_random", 3, False),
+    ("/state", "state_nonfinite", 3, True), ("/state", "state_out_of_range", 3, True),
+    ("/state", "state_nonfinite_time", 1, True), ("/state", "state_wrong_rid", 3, False),
+    ("/state", "state_wrong_step", 2, False), ("/state", "state_out_of_order", 2, True),
+    ("/state", "state_duplicate", 3, False), ("/state", "state_bad_layout", 3, False),
+    ("/state", "state_random", 3, False),
+    ("/command", "command_nonfinite", 2, True), ("/command", "command_huge", 2, True),
+    ("/command", "command_stale_stamp", 3, False), ("/command", "command_future_stamp", 2, False),
+    ("/command", "command_bad_stamp", 2, False), ("/command", "command_random", 4, False),
+    ("/rollout/start", "start_bad_size", 2, False), ("/rollout/start", "start_no_token", 2, False),
+    ("/rollout/start", "start_wrong_token", 2, False), ("/rollout/start", "start_huge_n_steps", 2, False),
+    ("/rollout/start", "start_random", 2, False),
+    ("/rollout/done", "done_forged", 2, False), ("/rollout/done", "done_garbage", 3, False),
+    ("/clock", "clock_bad_nanosec", 1, False), ("/clock", "clock_backwards", 1, False),
+    ("/clock", "clock_random", 2, False),
+    ("/stiffness", "stiffness_random", 2, False), ("/desired", "desired_random", 2, False),
+    ("/learning/noiseless_cost", "learning_random", 1, False), ("/learning/policy", "learning_random", 1, False),
+    ("/learning/costs", "learning_random", 1, False), ("/diagnostics", "diagnostics_random", 1, False),
+]
+CATEGORIES = sorted({c for _, c, _, _ in CASES})
+
+
+def _maker(fz: Fuzzer, topic: str, category: str) -> Callable:
+    if topic == "/policy":
+        return lambda: fz.policy(category)
+    if topic == "/state":
+        return lambda: fz.state_msg(category)
+    if topic == "/command":
+        return lambda: fz.command(category)
+    if topic == "/rollout/start":
+        return lambda: fz.start(category)
+    if topic == "/rollout/done":
+        return lambda: fz.done(category)
+    if topic == "/clock":
+        return lambda: fz.clock(category)
+    if topic == "/stiffness":
+        return fz.random_f64
+    if topic == "/desired":
+        return lambda: fz.point(category)
+    return lambda: fz.other(topic)
+
+
+def plan(count: int, rng: random.Random) -> list[tuple[str, str, bool]]:
+    """``count`` cases: every case once (in random order), then weighted draws."""
+    first = list(CASES)
+    rng.shuffle(first)
+    rest = rng.choices(CASES, weights=[w for _, _, w, _ in CASES], k=max(count - len(first), 0))
+    out = (first + rest)[:count]
+    rng.shuffle(out)
+    return [(t, c, r) for t, c, _, r in out]
+
+
+def fuzz(domain_id: int, count: int = 300, seed: int = 0, duration: float = 4.0, *, wait_graph: float = 15.0,
+         verbose: bool = False) -> dict:
+    """Publish ``count`` bad messages over ``duration`` s into the graph of ``domain_id``; return a summary."""
+    fz = Fuzzer(domain_id, seed, verbose)
+    try:
+        waited = fz.wait_for_graph(wait_graph)
+        matched = {t: fz.pubs[t].get_subscription_count() for t in fz.listeners}
+        cases = plan(count, fz.rng)
+        t0 = time.monotonic()
+        for i, (topic, category, reactive) in enumerate(cases):
+            due = t0 + duration * (i + fz.rng.random()) / max(len(cases), 1)
+            while True:
+                now = time.monotonic()
+                # reactive cases wait for the next state at most 0.2 s, then go out anyway
+                late = [a for a in fz.armed if now - a[0] > 0.2]
+                if late:
+                    fz.armed = [a for a in fz.armed if now - a[0] <= 0.2]
+                    for _, tp, cat, make in late:
+                        fz._publish(tp, cat, make)
+                if now >= due:
+                    break
+                fz.executor.spin_once(timeout_sec=min(due - now, 0.005))
+            make = _maker(fz, topic, category)
+            if reactive and fz.state is not None:
+                fz.armed.append((time.monotonic(), topic, category, make))
+            else:
+                fz._publish(topic, category, make)
+        end = time.monotonic() + 0.3
+        while fz.armed and time.monotonic() < end:
+            fz.executor.spin_once(timeout_sec=0.01)
+        for _, tp, cat, make in fz.armed:
+            fz._publish(tp, cat, make)
+        fz.armed = []
+        fz.spin(0.5)  # let reliable delivery finish before the publishers go away
+        elapsed = time.monotonic() - t0
+        per_topic: dict[str, dict[str, int]] = defaultdict(dict)
+        for (topic, category), n in sorted(fz.sent.items()):
+            per_topic[topic][category] = n
+        return {
+            "domain_id": domain_id, "seed": seed, "planned": len(cases), "sent": sum(fz.sent.values()),
+            "duration_s": round(elapsed, 3), "waited_for_graph_s": round(waited, 3), "matched_subscribers": matched,
+            "graph_seen": {"states": fz.observed["state"], "policies": fz.observed["policy"],
+                           "token_known": fz.token is not None, "last_policy_rollout_id": fz.policy_rid},
+            "by_topic": dict(sorted(fz.by_topic.items())), "by_category": dict(sorted(fz.by_category.items())),
+            "per_topic": dict(per_topic), "reactive_fired_on_a_state": dict(sorted(fz.targeted.items())),
+            "categories_missing": sorted(set(CATEGORIES) - set(fz.by_category)),
+            "unsendable": dict(fz.errors),
+        }
+    finally:
+        fz.close()
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--domain-id", type=int, default=int(os.environ.get("ROS_DOMAIN_ID", "0")))
+    ap.add_argument("--count", type=int, default=300)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--duration", type=float, default=4.0, help="spread the messages over this many seconds")
+    ap.add_argument("--wait-graph", type=float, default=15.0, help="wait this long for the graph to show up")
+    ap.add_argument("--out", help="also write the summary JSON here")
+    ap.add_argument("--verbose", action="store_true")
+    a = ap.parse_args(argv)
+    summary = fuzz(a.domain_id, a.count, a.seed, a.duration, wait_graph=a.wait_graph, verbose=a.verbose)
+    text = json.dumps(summary, indent=1)
+    if a.out:
+        with open(a.out, "w") as fh:
+            fh.write(text + "\n")
+    print(text, flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
