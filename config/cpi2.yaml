@@ -34,3 +34,4 @@
     record_bags: true
     write_figures: true
     resume: false
+    trust_peers: false     # true: record only messages published by the workers' own nodes (GID check, ~2x slower)

@@ -114,7 +114,10 @@ def graph_executors() -> dict:
         except Exception as exc:  # noqa: BLE001 - report, do not fail the bench
             out[role] = f"unknown ({type(exc).__name__})"
             continue
-        out[role] = "SingleThreadedExecutor" if kind == "single" else env
+        if callable(kind):  # decided per instance, from its parameters: say so rather than guess
+            out[role] = f"per instance ({cls}.executor_kind); {env} unless it returns 'single'"
+        else:
+            out[role] = "SingleThreadedExecutor" if kind == "single" else env
     return out
 
 

@@ -181,8 +181,13 @@ class Fuzzer:
         self.by_category = Counter()
         self.targeted = Counter()
         self.errors = Counter()
-        self.node.create_subscription(Float64MultiArray, "/state", self._on_state, step)
-        self.node.create_subscription(Float64MultiArray, "/policy", self._on_policy, latched)
+        # Deep queues: the fuzzer's own messages arrive here too, and must not push the graph's out.
+        deep = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000, reliability=ReliabilityPolicy.RELIABLE,
+                          durability=DurabilityPolicy.VOLATILE)
+        deep_latched = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=200, reliability=ReliabilityPolicy.RELIABLE,
+                                  durability=DurabilityPolicy.TRANSIENT_LOCAL)
+        self.node.create_subscription(Float64MultiArray, "/state", self._on_state, deep)
+        self.node.create_subscription(Float64MultiArray, "/policy", self._on_policy, deep_latched)
 
     # ------------------------------------------------------------ observation
 
@@ -193,7 +198,8 @@ class Fuzzer:
         if name is None and time.monotonic() - self._gid_refresh.get(topic, -1e9) > 0.2:
             self._gid_refresh[topic] = time.monotonic()
             for i in self.node.get_publishers_info_by_topic(topic):
-                self._gid_node[bytes(i.endpoint_gid)] = i.node_name
+                if i.node_name != "_NODE_NAME_UNKNOWN_":  # its node info has not arrived yet: ask again later
+                    self._gid_node[bytes(i.endpoint_gid)] = i.node_name
             name = self._gid_node.get(gid)
         return name
 
@@ -287,8 +293,17 @@ class Fuzzer:
         return int(round(self.state[2] * NS)) if self.state else 0
 
     def stale_rid(self) -> int:
-        """A rollout id the controller has certainly left behind (or one no rollout ever had)."""
-        return self.rng.randint(0, max(self.policy_rid - 1, 0))
+        """A rollout id the controller has certainly left behind: two before the learner's last policy.
+
+        (One before could still be ahead of the controller: a policy it never took, because a
+        rollout was ended early and the next policy replaced it in the depth-1 queue.)
+        """
+        return self.rng.randint(0, max(self.policy_rid - 2, 0))
+
+    @property
+    def token_usable(self) -> bool:
+        """Whether the run's token is known and the run far enough for :meth:`stale_rid` to be stale."""
+        return self.token is not None and self.policy_rid >= 3
 
     def wrong_token(self) -> int:
         t = self.token or 0
@@ -332,7 +347,7 @@ class Fuzzer:
         rng = self.rng
         kind, f = self.template()
         P = int(f["n_basis"][0]) if "n_basis" in f else 10
-        right = self.token is not None and rng.random() < 0.75  # reach the validator behind the token check
+        right = self.token_usable and rng.random() < 0.75  # reach the validator behind the token check
         token = float(self.token) if right else float(self.wrong_token())
         f["rollout_id"] = np.array([float(self.stale_rid() if right else self.policy_rid + rng.randint(1, 10**6))])
         stiff = "K" if kind == "cdmp" else "k"
@@ -396,7 +411,8 @@ class Fuzzer:
                 d = m.data
                 m.data = d[:-rng.randint(1, 5)] if rng.random() < 0.5 else d + array.array("d", [0.0] * 3)
             elif r == 5:  # a segment whose size disagrees with its label
-                m.layout.dim[rng.randrange(1, len(m.layout.dim))].size += rng.choice([1, -1, 1000])
+                d = m.layout.dim[rng.randrange(1, len(m.layout.dim))]
+                d.size = max(d.size + rng.choice([1, -1, 1000]), 0) if d.size != 1 else 2
             return m
         if category == "policy_bad_labels":
             r = rng.randrange(8)
@@ -426,7 +442,7 @@ class Fuzzer:
             return packed(f)
         if category == "policy_stale_rid":  # well-formed, the right token, a rollout id already passed
             f["rollout_id"] = np.array([float(self.stale_rid())])
-            return packed(f, float(self.token) if self.token is not None else float(self.wrong_token()))
+            return packed(f, float(self.token) if self.token_usable else float(self.wrong_token()))
         if category == "policy_unknown_rid":  # well-formed, a rollout id no one asked for, a wrong token
             f["rollout_id"] = np.array([float(rng.choice([self.policy_rid + 1, self.policy_rid + 10**6, 2**52]))])
             return packed(f, float(self.wrong_token()))
@@ -480,12 +496,16 @@ class Fuzzer:
                 return st(rng.choice([-1, -2**40]), s + 1, t, x)
             if r == 2:  # far in the future, and invalid, in case the controller keeps it for later
                 return st(rid + rng.choice([10**6, 10**9]), rng.randint(1, N_STEPS - 1), t, bad_xv())
-            return st(rng.choice([rid + 0.5, NAN, math.inf, 2.0**64]), s + 1, t, x)
+            return st(rng.choice([rid + 0.5, -0.5, 2.0**64, 1e300]), s + 1, t, x)
         if category == "state_wrong_step":
             k = rng.choice([N_STEPS, N_STEPS + 1, 10**6, 2**53, -1, -N_STEPS])
             if rng.random() < 0.3:
-                k = rng.choice([s + 0.5, NAN, -math.inf])
+                k = rng.choice([s + 0.5, -0.5, 1e300])
             return st(rid, k, t, x)
+        if category == "state_nonfinite_ids":  # NaN / Inf as rollout id or step, the layout otherwise right
+            if rng.random() < 0.5:
+                return st(rng.choice([NAN, NEG_NAN, math.inf, -math.inf]), s + 1, t, x)
+            return st(rid, rng.choice([NAN, NEG_NAN, math.inf, -math.inf]), t, x)
         if category == "state_out_of_order":  # ahead of the controller: only with invalid content
             return st(rid, s + rng.randint(2, 40), t + rng.randint(2, 40) * DT_NS / NS, bad_xv())
         if category == "state_duplicate":  # an exact copy of a state the controller has answered already
@@ -545,7 +565,12 @@ class Fuzzer:
                 stamp(self.cur_stamp + rng.randint(1, 5) * DT_NS)
                 a[rng.randrange(2)] = rbad(rng)
         elif category == "command_bad_stamp":  # nanosec beyond 1e9 or negative times
-            if rng.random() < 0.6:
+            r = rng.random()
+            if r < 0.3:  # a non-canonical spelling of the awaited stamp (sec - 1, nanosec + 1e9): invalid values
+                m.header.stamp.sec = self.cur_stamp // NS - 1
+                m.header.stamp.nanosec = NS + self.cur_stamp % NS
+                a[rng.randrange(2)] = rbad(rng)
+            elif r < 0.6:
                 m.header.stamp.sec = self.cur_stamp // NS
                 m.header.stamp.nanosec = rng.choice([NS, NS + (self.cur_stamp % NS), U32])
             else:
@@ -641,7 +666,7 @@ CASES = [
     ("/policy", "policy_wrong_token", 3, False), ("/policy", "policy_random", 3, False),
     ("/state", "state_nonfinite", 3, True), ("/state", "state_out_of_range", 3, True),
     ("/state", "state_nonfinite_time", 1, True), ("/state", "state_wrong_rid", 3, False),
-    ("/state", "state_wrong_step", 2, False), ("/state", "state_out_of_order", 2, True),
+    ("/state", "state_wrong_step", 2, False), ("/state", "state_nonfinite_ids", 1, False), ("/state", "state_out_of_order", 2, True),
     ("/state", "state_duplicate", 3, False), ("/state", "state_bad_layout", 3, False),
     ("/state", "state_random", 3, False),
     ("/command", "command_nonfinite", 2, True), ("/command", "command_huge", 2, True),
@@ -680,24 +705,31 @@ def _maker(fz: Fuzzer, topic: str, category: str) -> Callable:
     return lambda: fz.other(topic)
 
 
-def plan(count: int, rng: random.Random) -> list[tuple[str, str, bool]]:
-    """``count`` cases: every case once (in random order), then weighted draws."""
-    first = list(CASES)
+def plan(count: int, rng: random.Random, skip=()) -> list[tuple[str, str, bool]]:
+    """``count`` cases: every case once (in random order), then weighted draws; none of the ``skip`` categories."""
+    cases = [c for c in CASES if c[1] not in set(skip)]
+    first = list(cases)
     rng.shuffle(first)
-    rest = rng.choices(CASES, weights=[w for _, _, w, _ in CASES], k=max(count - len(first), 0))
+    rest = rng.choices(cases, weights=[w for _, _, w, _ in cases], k=max(count - len(first), 0))
     out = (first + rest)[:count]
     rng.shuffle(out)
     return [(t, c, r) for t, c, _, r in out]
 
 
 def fuzz(domain_id: int, count: int = 300, seed: int = 0, duration: float = 4.0, *, wait_graph: float = 15.0,
-         verbose: bool = False) -> dict:
-    """Publish ``count`` bad messages over ``duration`` s into the graph of ``domain_id``; return a summary."""
+         skip=(), verbose: bool = False) -> dict:
+    """Publish ``count`` bad messages over ``duration`` s into the graph of ``domain_id``; return a summary.
+
+    ``skip`` names categories not to send (for isolating a fault; the default sends them all).
+    """
+    unknown = set(skip) - set(CATEGORIES)
+    if unknown:
+        raise ValueError(f"unknown categories {sorted(unknown)}; known: {CATEGORIES}")
     fz = Fuzzer(domain_id, seed, verbose)
     try:
         waited = fz.wait_for_graph(wait_graph)
         matched = {t: fz.pubs[t].get_subscription_count() for t in fz.listeners}
-        cases = plan(count, fz.rng)
+        cases = plan(count, fz.rng, skip)
         t0 = time.monotonic()
         for i, (topic, category, reactive) in enumerate(cases):
             due = t0 + duration * (i + fz.rng.random()) / max(len(cases), 1)
@@ -735,7 +767,8 @@ def fuzz(domain_id: int, count: int = 300, seed: int = 0, duration: float = 4.0,
                            "token_known": fz.token is not None, "last_policy_rollout_id": fz.policy_rid},
             "by_topic": dict(sorted(fz.by_topic.items())), "by_category": dict(sorted(fz.by_category.items())),
             "per_topic": dict(per_topic), "reactive_fired_on_a_state": dict(sorted(fz.targeted.items())),
-            "categories_missing": sorted(set(CATEGORIES) - set(fz.by_category)),
+            "categories_missing": sorted(set(CATEGORIES) - set(skip) - set(fz.by_category)),
+            "skipped": sorted(skip),
             "unsendable": dict(fz.errors),
         }
     finally:
@@ -749,10 +782,16 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--duration", type=float, default=4.0, help="spread the messages over this many seconds")
     ap.add_argument("--wait-graph", type=float, default=15.0, help="wait this long for the graph to show up")
+    ap.add_argument("--skip", default="", help="comma-separated categories not to send")
+    ap.add_argument("--list", action="store_true", help="print the categories and exit")
     ap.add_argument("--out", help="also write the summary JSON here")
     ap.add_argument("--verbose", action="store_true")
     a = ap.parse_args(argv)
-    summary = fuzz(a.domain_id, a.count, a.seed, a.duration, wait_graph=a.wait_graph, verbose=a.verbose)
+    if a.list:
+        print("\n".join(f"{t} {c}" for t, c, _, _ in CASES))
+        return 0
+    skip = [c for c in a.skip.split(",") if c]
+    summary = fuzz(a.domain_id, a.count, a.seed, a.duration, wait_graph=a.wait_graph, skip=skip, verbose=a.verbose)
     text = json.dumps(summary, indent=1)
     if a.out:
         with open(a.out, "w") as fh:

@@ -189,3 +189,17 @@ def test_bad_yaml_gives_one_clear_line(text, needle, tmp_path):
     lines = p.stderr.strip().splitlines()
     assert len(lines) == 1 and needle in lines[0], p.stderr
     assert "Traceback" not in p.stderr
+
+
+def test_verify_senders_gives_identical_results(tmp_path):
+    """--verify-senders (publisher GID check, SingleThreadedExecutor learner) changes no number."""
+    out, domain = tmp_path / "run", fresh_domain_id()
+    proc = cpi2("run", "--rollouts", "15", "--seed", "3", "--verify-senders", "--out", str(out), "--domain-id",
+                str(domain), domain_id=domain)
+    try:
+        stdout, _ = proc.communicate(timeout=180)
+    finally:
+        reap(proc)
+    assert proc.returncode == 0, stdout
+    assert json.loads((out / "results.json").read_text())["settings"]["task"]["name"] == "via-points"
+    assert_same(out, reference(15, 3))

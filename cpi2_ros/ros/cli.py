@@ -22,6 +22,8 @@ def add_commands(sub, positive_int, non_negative_int, positive_float) -> None:
                    help="ROS_DOMAIN_ID (default: $ROS_DOMAIN_ID, else one picked for this run)")
     r.add_argument("--rollout-timeout", dest="rollout_timeout", type=positive_float, default=None,
                    help="re-run a rollout that makes no progress for this long [s] (default 10)")
+    r.add_argument("--verify-senders", dest="verify_senders", action="store_true",
+                   help="learner records only messages published by its own workers (GID check; about 2x slower)")
     r.add_argument("--quiet", action="store_true", help="learner output to DIR/logs/learner.log")
     r.set_defaults(func=cmd_run)
 
@@ -51,6 +53,8 @@ def cmd_run(args) -> int:
     from .run_files import RUN_INFO
 
     learner_params = [] if args.rollout_timeout is None else [f"rollout_timeout:={args.rollout_timeout!r}"]
+    if args.verify_senders:
+        learner_params.append("trust_peers:=true")
     if args.resume is not None:
         out = Path(args.resume).expanduser().resolve()
         try:
@@ -80,4 +84,5 @@ def cmd_inspect(args) -> int:
 
     report = inspect_bag(_existing_bag(args.bag))
     print(json.dumps(report, indent=1, default=str) if args.json else format_report(report))
-    return 0
+    # Non-zero when the recorded policy does not reproduce the recorded cost, or the bag is damaged.
+    return 0 if report.get("complete") and (report.get("reevaluation") or {}).get("agrees", False) else 1

@@ -115,7 +115,8 @@ def run_node(factory: Callable[[], Node], args: Sequence[str] | None = None) -> 
     code = 0
     try:
         node = factory()
-        executor = make_executor(getattr(node, "executor_kind", "events"))
+        kind = getattr(node, "executor_kind", "events")
+        executor = make_executor(kind() if callable(kind) else kind)
         executor.add_node(node)
         # spin_once in a loop: EventsExecutor.spin() busy-waits at 100% CPU and ignores signals here.
         while rclpy.ok() and getattr(node, "exit_code", None) is None:

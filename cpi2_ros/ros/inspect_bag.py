@@ -114,7 +114,7 @@ def _json_value(text: str):
         return text
 
 
-def _finite_or_none(v) -> float | None:
+def _float_or_none(v) -> float | None:
     try:
         v = float(v)
     except (TypeError, ValueError):
@@ -412,8 +412,17 @@ def inspect_bag(path, engine: str = 'numpy') -> dict[str, Any]:
         ``problems`` (list of str: everything that could not be checked or did not agree).
     """
     p = Path(os.fspath(path))
-    problems: list[str] = []
-    report: dict[str, Any] = {'path': str(p), 'problems': problems}
+    report: dict[str, Any] = {'path': str(p), 'problems': [], 'complete': False, 'status': 'INCOMPLETE',
+                              'topics': [], 'rollouts': [], 'reevaluation': None}
+    try:
+        _inspect(p, engine, report)
+    except Exception as exc:  # noqa: BLE001 - a bug or a very odd bag: report what we have
+        report['problems'].append(f'inspection stopped early: {type(exc).__name__}: {exc}')
+    return report
+
+
+def _inspect(p: Path, engine: str, report: dict[str, Any]) -> None:
+    problems: list[str] = report['problems']
     try:
         summary = bag_summary(p)
     except Exception as exc:  # noqa: BLE001 - bag_summary should not raise; never crash anyway
@@ -477,10 +486,10 @@ def inspect_bag(path, engine: str = 'numpy') -> dict[str, Any]:
     report['policy'] = report['policy_error'] = report['reevaluation'] = None
     recorded = data['noiseless_cost']
     if recorded is None:
-        recorded = _finite_or_none(epoch['noiseless_cost'])
+        recorded = _float_or_none(epoch['noiseless_cost'])
         if recorded is not None:
             problems.append('no learning/noiseless_cost message; using the metadata noiseless_cost')
-    elif epoch['noiseless_cost'] is not None and _finite_or_none(epoch['noiseless_cost']) != recorded:
+    elif epoch['noiseless_cost'] is not None and _float_or_none(epoch['noiseless_cost']) != recorded:
         problems.append(f"learning/noiseless_cost {recorded!r} differs from the metadata "
                         f"noiseless_cost {epoch['noiseless_cost']!r}")
     report['recorded_noiseless_cost'] = recorded
@@ -590,22 +599,26 @@ def inspect_bag(path, engine: str = 'numpy') -> dict[str, Any]:
 
     # -- message counts per rollout topic
     n_roll = len(data['rollouts'])
+    per_ns: dict[str, int] = {}
+    for r in data['rollouts'].values():
+        per_ns[r.ns] = per_ns.get(r.ns, 0) + 1
     per = n_steps or 0
     check = {}
     for t in report['topics']:
-        role, _, _ = _role(t['name'])
+        role, ns, _ = _role(t['name'])
+        n = per_ns.get(ns, 0)
         if role in ('state', 'command', 'stiffness', 'desired'):
-            check[t['name']] = {'count': t['count'], 'expected': n_roll * per, 'ok': t['count'] == n_roll * per}
+            check[t['name']] = {'count': t['count'], 'expected': n * per, 'ok': t['count'] == n * per}
         elif role in ('policy', 'start', 'done'):
-            check[t['name']] = {'count': t['count'], 'expected': n_roll, 'ok': t['count'] == n_roll}
-    report['counts_check'] = {'rollouts': n_roll, 'steps_per_rollout': n_steps, 'topics': check}
+            check[t['name']] = {'count': t['count'], 'expected': n, 'ok': t['count'] == n}
+    report['counts_check'] = {'rollouts': n_roll, 'rollouts_per_namespace': {k or '/': v for k, v in per_ns.items()},
+                              'steps_per_rollout': n_steps, 'topics': check}
     if n_roll and n_steps and report['complete']:
         bad = [k for k, v in check.items() if not v['ok']]
         if bad:
-            problems.append(f'message counts do not match {n_roll} rollouts x {n_steps} steps on {bad}')
+            problems.append(f'message counts do not match the recorded rollouts x {n_steps} steps on {bad}')
     if not report['complete']:
         problems.insert(0, f"bag is INCOMPLETE: {report['reason']}")
-    return report
 
 
 def _fmt_time(ns) -> str:

@@ -96,7 +96,8 @@ class Worker:
         self.subs = [node.create_subscription(t, self.topics[k], self._recorder(k), STEP_QOS, raw=True)
                      for k, t in (("state", Float64MultiArray), ("command", AccelStamped),
                                   ("stiffness", Float64MultiArray), ("desired", PointStamped))]
-        self.sub_done = node.create_subscription(Float64MultiArray, self.topics["done"], self.on_done, EVENT_QOS)
+        self.sub_done = node.create_subscription(Float64MultiArray, self.topics["done"],
+                                                 self.on_done_trusted if node.trust else self.on_done, EVENT_QOS)
         self.clock_topic = node.resolve_topic_name(clock_topic)
         self.clock_raw: list[bytes] = []  # kept across rollouts: a step's clock may arrive after its done
         self.sub_clock = node.create_subscription(Clock, self.clock_topic, self.clock_raw.append, CLOCK_QOS, raw=True)
@@ -106,17 +107,22 @@ class Worker:
     def _recorder(self, key):
         trust = self.trust[key]
 
-        def record(data: bytes, info) -> None:
+        def record(data: bytes) -> None:
             job = self.job
             if job is not None:
-                if self.node.trust and not trust.accepts(info):
-                    self.node.diag.reject("untrusted_publisher", f"{self.topics[key]} from a node this learner did not start")
-                    return
                 job.raw[key].append(data)
                 self.last_activity = time.monotonic()
                 if job.final is not None:
                     self.node._complete(self)
-        return record
+
+        def record_trusted(data: bytes, info) -> None:
+            if trust.accepts(info):
+                record(data)
+            elif self.job is not None:
+                self.node.diag.reject("untrusted_publisher", f"{self.topics[key]} from a node this learner did not start")
+
+        # Two signatures: rclpy passes message info only to two-argument callbacks.
+        return record_trusted if self.node.trust else record
 
     def ready(self) -> bool:
         if not (self.pub_policy.get_subscription_count() > 0 and self.pub_start.get_subscription_count() > 0
@@ -128,19 +134,22 @@ class Worker:
             t.refresh()
         return all(t._gids for t in self.trust.values())
 
-    def on_done(self, msg: Float64MultiArray, info) -> None:
-        if self.node.trust and not self.trust["done"].accepts(info):
-            self.node.diag.reject("untrusted_publisher", f"{self.topics['done']} from a node this learner did not start")
-            return
+    def on_done(self, msg: Float64MultiArray) -> None:
         self.node.on_done(self, msg)
+
+    def on_done_trusted(self, msg: Float64MultiArray, info) -> None:
+        if self.trust["done"].accepts(info):
+            self.node.on_done(self, msg)
+        else:
+            self.node.diag.reject("untrusted_publisher", f"{self.topics['done']} from a node this learner did not start")
 
 
 class LearnerNode(Node):
     """The learner; see the module docstring and the README's parameter table."""
 
-    # It checks the sender of every recorded message, which needs the message info that the
-    # EventsExecutor cannot deliver; it is off the lockstep path, so this costs little.
-    executor_kind = "single"
+    def executor_kind(self) -> str:
+        """Checking senders needs message info, which the EventsExecutor cannot deliver here."""
+        return "single" if self.trust else "events"
 
     def __init__(self, **kwargs):
         super().__init__("learner", **kwargs)
@@ -160,8 +169,9 @@ class LearnerNode(Node):
                                   low=0.0, high=60.0)
         self.record_bags = declare(self, "record_bags", True, "write one MCAP bag per epoch", read_only=True)
         self.write_figures = declare(self, "write_figures", True, "write the figures at the end", read_only=True)
-        self.trust = declare(self, "trust_peers", True, "record only messages from the simulator and controller "
-                             "of each worker namespace", read_only=True)
+        self.trust = declare(self, "trust_peers", False, "record only messages whose publisher is the simulator or "
+                             "controller of a worker namespace (needs the SingleThreadedExecutor: about half the "
+                             "graph's speed)", read_only=True)
         self.token = declare(self, "run_token", 0, "token sent with every policy and start event; the workers "
                              "of this run accept only those", low=0, high=2**48, read_only=True)
         resume = declare(self, "resume", False, "continue from out_dir/checkpoint.json", read_only=True)
@@ -393,18 +403,22 @@ class LearnerNode(Node):
         path = bag_path(self.out, e)
         bag = EpochBagWriter(path, {"epoch": e, "algorithm": self.algorithm, "task": self.settings["task"]["name"],
                                     "seed": self.session.seeds[0]}, overwrite=False)
+        # Each topic with the QoS its publisher offers, so that a replay offers the same.
         for w in self.workers:
-            for key, typ in (("state", "std_msgs/msg/Float64MultiArray"), ("command", "geometry_msgs/msg/AccelStamped"),
-                             ("stiffness", "std_msgs/msg/Float64MultiArray"),
-                             ("desired", "geometry_msgs/msg/PointStamped"),
-                             ("policy", "std_msgs/msg/Float64MultiArray"),
-                             ("start", "std_msgs/msg/UInt64MultiArray"), ("done", "std_msgs/msg/Float64MultiArray")):
-                bag.add_topic(w.topics[key], typ, "transient_local" if key == "policy" else "reliable")
+            for key, typ, qos in (("state", "std_msgs/msg/Float64MultiArray", STEP_QOS),
+                                  ("command", "geometry_msgs/msg/AccelStamped", STEP_QOS),
+                                  ("stiffness", "std_msgs/msg/Float64MultiArray", STEP_QOS),
+                                  ("desired", "geometry_msgs/msg/PointStamped", STEP_QOS),
+                                  ("policy", "std_msgs/msg/Float64MultiArray", LATCHED_QOS),
+                                  ("start", "std_msgs/msg/UInt64MultiArray", EVENT_QOS),
+                                  ("done", "std_msgs/msg/Float64MultiArray", EVENT_QOS)):
+                bag.add_topic(w.topics[key], typ, qos)
             if w.clock_topic not in bag.topics:
-                bag.add_topic(w.clock_topic, "rosgraph_msgs/msg/Clock")
-        for t, typ in ((NOISELESS_COST, "std_msgs/msg/Float64"), (LEARNED_POLICY, "std_msgs/msg/Float64MultiArray"),
-                       (ROLLOUT_COSTS, "std_msgs/msg/Float64MultiArray")):
-            bag.add_topic(self.resolve_topic_name(t), typ, "transient_local" if t != ROLLOUT_COSTS else "reliable")
+                bag.add_topic(w.clock_topic, "rosgraph_msgs/msg/Clock", CLOCK_QOS)
+        for t, typ, qos in ((NOISELESS_COST, "std_msgs/msg/Float64", LATCHED_QOS),
+                            (LEARNED_POLICY, "std_msgs/msg/Float64MultiArray", LATCHED_QOS),
+                            (ROLLOUT_COSTS, "std_msgs/msg/Float64MultiArray", EVENT_QOS)):
+            bag.add_topic(self.resolve_topic_name(t), typ, qos)
         return bag
 
     def _write_rollout(self, bag: EpochBagWriter, w: Worker, job: Job, rec: dict) -> None:

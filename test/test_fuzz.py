@@ -1,0 +1,225 @@
+"""Fuzzing the running graph: bad messages on every topic must change nothing.
+
+A ``cpi2 run`` (20 rollouts, seed 3) runs in its own domain.  Once the learner has printed its
+first epoch (or 2 s after the start), ``scripts/fuzz_graph.py`` publishes 300 generated bad
+messages over 4 s from a process of its own, and a monitor node in this process records every
+message on ``/command``, ``/state`` and ``/diagnostics`` with its publisher's GID, mapped to a
+node name through the graph API (a SingleThreadedExecutor: the EventsExecutor cannot deliver
+message info).  Then:
+
+* the run exits 0, no node process crashed, and the noiseless costs equal the in-process
+  reference to 1e-9;
+* every command the controller published is finite and within ``max_acceleration``, and answers
+  a state the simulator published;
+* every state the simulator published is finite and within bounds, and each step follows from
+  the previous state and the *controller's* command for it (so the simulator never stepped on a
+  fuzzer's command);
+* the nodes' diagnostics counted rejections in many categories.
+
+``CPI2_FUZZ_SKIP=cat1,cat2`` leaves fuzzer categories out (``python scripts/fuzz_graph.py --list``),
+to check the rest while a known fault is open.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import threading
+import time
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+
+from graph_util import cpi2, fresh_domain_id, rclpy_context, reap, ros_env
+
+ROOT = Path(__file__).resolve().parents[1]
+FUZZER = ROOT / "scripts" / "fuzz_graph.py"
+ROLLOUTS, SEED, N = 20, 3, 250
+NS = 1_000_000_000
+MAX_ACCEL, MAX_POS, MAX_VEL = 1.0e5, 100.0, 1000.0
+OWNERS = {"/command": "impedance_controller", "/state": "simulator"}
+GRAPH_NODES = {"simulator", "impedance_controller", "learner"}
+
+
+class Monitor:
+    """Raw subscriptions that keep (publisher gid, bytes) of every message, and a gid -> node map."""
+
+    def __init__(self, node):
+        from geometry_msgs.msg import AccelStamped
+        from rclpy.executors import SingleThreadedExecutor
+        from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+        from std_msgs.msg import Float64MultiArray, String
+
+        self.node = node
+        self.executor = SingleThreadedExecutor(context=node.context)
+        self.executor.add_node(node)
+        qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=5000, reliability=ReliabilityPolicy.RELIABLE,
+                         durability=DurabilityPolicy.VOLATILE)
+        self.types = {"/command": AccelStamped, "/state": Float64MultiArray, "/diagnostics": String}
+        self.msgs: dict[str, list[tuple[bytes, bytes]]] = {t: [] for t in self.types}
+        self.gid_node: dict[bytes, str] = {}
+        for topic, typ in self.types.items():
+            node.create_subscription(typ, topic, self._recorder(topic), qos, raw=True)
+        self._last_refresh = 0.0
+
+    def _recorder(self, topic):
+        out = self.msgs[topic]
+
+        def record(data: bytes, info) -> None:
+            gid = info.get("publisher_gid") if info else None
+            out.append((bytes(gid["data"]) if gid else b"", data))
+        return record
+
+    def refresh(self) -> None:
+        self._last_refresh = time.monotonic()
+        for topic in self.types:
+            for i in self.node.get_publishers_info_by_topic(topic):
+                if i.node_name != "_NODE_NAME_UNKNOWN_":
+                    self.gid_node[bytes(i.endpoint_gid)] = i.node_name
+
+    def spin(self, seconds: float) -> None:
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            self.executor.spin_once(timeout_sec=0.01)
+            if time.monotonic() - self._last_refresh > 0.5:
+                self.refresh()
+
+    def decoded(self, topic: str):
+        """[(node name or '?', message)] of ``topic``."""
+        from rclpy.serialization import deserialize_message
+
+        typ = self.types[topic]
+        return [(self.gid_node.get(g, "?"), deserialize_message(b, typ)) for g, b in self.msgs[topic]]
+
+
+def reference_costs() -> list:
+    from cpi2_ros.core.experiment import Session
+    from cpi2_ros.core.settings import load_settings
+
+    s = load_settings("via-points", overrides={"experiment": {"seeds": 1, "seed_offset": SEED, "rollouts": ROLLOUTS,
+                                                              "algorithms": ["cpi2"]}})
+    return Session(s, "cpi2", [SEED]).run_all().result()["noiseless_cost"]
+
+
+def _crash_report(out: Path, lines: list[str]) -> str:
+    tb = []
+    for log in sorted((out / "logs").glob("*.log")):
+        text = log.read_text(errors="replace")
+        if "Traceback" in text:
+            tb.append(f"--- {log.name}\n" + text[text.index("Traceback"):][:3000])
+    return "\n".join(lines[-40:]) + "\n" + "\n".join(tb)
+
+
+def test_graph_under_fuzzing_gives_the_reference_results(tmp_path):
+    domain = fresh_domain_id()
+    out = tmp_path / "run"
+    skip = os.environ.get("CPI2_FUZZ_SKIP", "")
+    t0 = time.monotonic()
+    proc = cpi2("run", "--task", "via-points", "--algorithm", "cpi2", "--rollouts", str(ROLLOUTS), "--seed", str(SEED),
+                "--out", str(out), "--domain-id", str(domain), domain_id=domain)
+    lines: list[str] = []
+    first_epoch = threading.Event()
+
+    def read():
+        for line in proc.stdout:
+            lines.append(line.rstrip("\n"))
+            if "epoch    0:" in line:
+                first_epoch.set()
+
+    reader = threading.Thread(target=read, daemon=True)
+    reader.start()
+    fuzzer = None
+    try:
+        with rclpy_context(domain) as node:
+            mon = Monitor(node)
+            while not first_epoch.is_set() and time.monotonic() - t0 < 2.0 and proc.poll() is None:
+                mon.spin(0.05)
+            fuzzer = subprocess.Popen([sys.executable, str(FUZZER), "--domain-id", str(domain), "--count", "300",
+                                       "--seed", "0", "--duration", "4", "--skip", skip,
+                                       "--out", str(tmp_path / "fuzz.json")],
+                                      env=ros_env(domain), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+            while proc.poll() is None and time.monotonic() - t0 < 80:
+                mon.spin(0.1)
+            mon.spin(0.3)
+        fuzz_err = fuzzer.communicate(timeout=max(85 - (time.monotonic() - t0), 5))[1]
+        proc.wait(timeout=5)
+    finally:
+        reap(*(p for p in (fuzzer, proc) if p is not None))
+    reader.join(5)
+    runtime = time.monotonic() - t0
+
+    # the fuzzer did its part while the graph ran
+    assert fuzzer.returncode == 0, fuzz_err
+    fz = json.loads((tmp_path / "fuzz.json").read_text())
+    assert fz["sent"] >= 200 and not fz["categories_missing"], fz
+    assert fz["graph_seen"]["states"] > 0 and fz["graph_seen"]["token_known"], fz
+
+    # the run finished cleanly, with no crashed node, and with the reference numbers
+    report = _crash_report(out, lines)
+    assert proc.returncode == 0, f"cpi2 run exited with {proc.returncode} under fuzzing\n{report}"
+    restarts = [ln for ln in lines if "restarting it" in ln]
+    assert not restarts, f"node processes crashed under fuzzing: {restarts}\n{report}"
+    res = json.loads((out / "results.json").read_text())
+    np.testing.assert_allclose(res["algorithms"]["cpi2"]["noiseless_cost"], reference_costs(), rtol=1e-9, atol=0)
+
+    # what the controller commanded and what the simulator did
+    commands = defaultdict(list)  # stamp -> [(ax, ay)] from the controller
+    foreign_commands = 0
+    for who, m in mon.decoded("/command"):
+        if who == OWNERS["/command"]:
+            commands[m.header.stamp.sec * NS + m.header.stamp.nanosec].append((m.accel.linear.x, m.accel.linear.y))
+        else:
+            foreign_commands += 1
+    ctl = np.array([a for v in commands.values() for a in v])
+    assert len(ctl) >= ROLLOUTS * N // 2, f"the monitor saw only {len(ctl)} controller commands"
+    assert np.all(np.isfinite(ctl)) and np.abs(ctl).max() <= MAX_ACCEL
+    assert foreign_commands > 0, "the monitor did not see the fuzzer's commands (is the GID mapping working?)"
+
+    states = np.array([list(m.data) for who, m in mon.decoded("/state") if who == OWNERS["/state"]])
+    assert len(states) >= ROLLOUTS * N // 2, f"the monitor saw only {len(states)} simulator states"
+    assert np.all(np.isfinite(states))
+    assert np.abs(states[:, 3:5]).max() <= MAX_POS and np.abs(states[:, 5:7]).max() <= MAX_VEL
+    stamps = {int(round(t * NS)) for t in states[:, 2]}
+    assert set(commands) <= stamps, "the controller answered states the simulator never published"
+
+    from cpi2_ros.core.dynamics import point_mass_step_xy
+
+    plant = res["settings"]["plant"]
+    checked = mismatched = 0
+    by_rollout = defaultdict(dict)
+    for row in states:
+        by_rollout[int(row[0])][int(row[1])] = row
+    for steps in by_rollout.values():
+        for k, row in steps.items():
+            prev = steps.get(k - 1)
+            if prev is None:
+                continue
+            answers = commands.get(int(round(prev[2] * NS)), [])
+            if not answers:
+                continue  # the monitor missed that command
+            checked += 1
+            ok = any(np.allclose(point_mass_step_xy(plant["mass"], plant["damping"], plant["dt"], *prev[3:7], a0, a1),
+                                 row[3:7], rtol=1e-12, atol=1e-15) for a0, a1 in answers)
+            mismatched += not ok
+    assert checked >= ROLLOUTS * N // 2, f"only {checked} steps could be checked"
+    assert mismatched == 0, f"{mismatched} of {checked} simulator steps did not follow the controller's command"
+
+    # the nodes rejected (and counted) what the fuzzer sent
+    counts = defaultdict(dict)  # node -> category -> highest count reported
+    for who, m in mon.decoded("/diagnostics"):
+        if who in GRAPH_NODES:
+            d = json.loads(m.data)
+            for cat, n in d["counts"].items():
+                counts[d["node"]][cat] = max(counts[d["node"]].get(cat, 0), n)
+    categories = {c for per in counts.values() for c in per}
+    assert {"/simulator", "/impedance_controller", "/learner"} <= set(counts), dict(counts)
+    assert {"policy_token", "policy_layout", "start_token", "command_stale", "untrusted_publisher",
+            "state_layout", "state_order"} <= categories, dict(counts)
+    assert len(categories) >= 12, dict(counts)
+    print(json.dumps({"runtime_s": round(runtime, 1), "fuzz_sent": fz["sent"], "diagnostics": counts,
+                      "graph": res["graph"], "controller_commands_seen": len(ctl), "states_seen": len(states),
+                      "steps_checked": checked}, indent=1))
+    assert runtime < 90
