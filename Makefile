@@ -18,7 +18,9 @@ $(VENV)/.installed: setup.py setup.cfg package.xml
 # The main job: C-PI² learns the via-points task through the ROS 2 graph
 # (simulator, impedance controller and learner as separate processes).
 demo: setup
+	rm -rf runs/demo
 	$(CPI2) run --task via-points --algorithm cpi2 --rollouts 200 --seed 0 --out runs/demo
+	$(CPI2) inspect runs/demo/bags/epoch_0038.mcap | tail -n 2
 
 test: setup
 	$(PY) -m pytest -q test

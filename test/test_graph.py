@@ -161,3 +161,27 @@ def test_bad_node_parameter_is_one_clear_line(node, param, reason):
     assert "Traceback" not in p.stderr
     fatal = [line for line in p.stderr.splitlines() if "FATAL" in line]
     assert len(fatal) == 1 and re.search(reason, fatal[0]), p.stderr
+
+
+@pytest.mark.parametrize("task,algorithm,rollouts", [("via-points", "pi2", 15), ("via-points", "power", 8),
+                                                     ("via-gains", "cpi2", 15)])
+def test_every_algorithm_and_task_through_the_graph(task, algorithm, rollouts, tmp_path):
+    """PI² (per-DoF DMP), PoWER (an epoch per rollout) and via-gains give the in-process numbers too."""
+    from cpi2_ros.core.experiment import Session
+    from cpi2_ros.core.settings import load_settings
+
+    out, domain = tmp_path / "run", fresh_domain_id()
+    proc = cpi2("run", "--task", task, "--algorithm", algorithm, "--rollouts", str(rollouts), "--seed", "2",
+                "--out", str(out), "--domain-id", str(domain), domain_id=domain)
+    try:
+        stdout, _ = proc.communicate(timeout=240)
+    finally:
+        reap(proc)
+    assert proc.returncode == 0, stdout
+    r = json.loads((out / "results.json").read_text())["algorithms"][algorithm]
+    s = load_settings(task, overrides={"experiment": {"seeds": 1, "seed_offset": 2, "rollouts": rollouts,
+                                                      "algorithms": [algorithm]}})
+    ref = Session(s, algorithm, [2]).run_all().result()
+    assert r["eval_rollouts"] == ref["eval_rollouts"]
+    np.testing.assert_allclose(r["noiseless_cost"], ref["noiseless_cost"], rtol=1e-9, atol=0)
+    assert len(list((out / "bags").glob("*.mcap"))) == len(ref["eval_rollouts"])
