@@ -259,9 +259,11 @@ class CpuMonitor:
                 for c in me.children(recursive=True):
                     try:
                         ct = c.cpu_times()
-                        if c.pid not in self.samples:
-                            self.samples[c.pid] = (" ".join(c.cmdline()), [])
-                        self.samples[c.pid][1].append((now, ct.user + ct.system))
+                        # re-read: right after fork, before exec, a child still shows our command line
+                        cmd = " ".join(c.cmdline())
+                        series = self.samples[c.pid][1] if c.pid in self.samples else []
+                        self.samples[c.pid] = (cmd, series)
+                        series.append((now, ct.user + ct.system))
                     except Exception:  # noqa: BLE001 - the process may be gone or a zombie
                         continue
                 self._stop.wait(self.period)

@@ -16,7 +16,8 @@ from typing import Callable
 import numpy as np
 from rclpy.serialization import deserialize_message, serialize_message
 
-from .conversions import MessageError
+from .conversions import (MessageError, make_clock_msg, make_command_msg, make_point_msg, make_state_msg,
+                          make_stiffness_msg, parse_clock, parse_command, parse_point, parse_state, parse_stiffness)
 
 _STAMP = struct.Struct("<iI")
 NS = 1_000_000_000
@@ -55,6 +56,8 @@ class FixedLayout:
             stamp = None
             if self.stamped:
                 sec, nsec = _STAMP.unpack_from(data, 4)
+                if nsec >= NS:
+                    raise MessageError(f"{self.msg_type.__name__} stamp nanosec {nsec} is not below 1e9")
                 stamp = sec * NS + nsec
             values = np.frombuffer(data, "<f8", self.n_values, self.size - 8 * self.n_values) if self.n_values else None
             return stamp, values
@@ -63,3 +66,51 @@ class FixedLayout:
         except Exception as exc:  # noqa: BLE001 - any garbage must become a MessageError
             raise MessageError(f"undecodable {self.msg_type.__name__}: {type(exc).__name__}: {exc}") from None
         return self._fallback(msg)
+
+
+def deserialize(data: bytes, msg_type):
+    """``rclpy.serialization.deserialize_message`` that raises :class:`MessageError` on garbage."""
+    try:
+        return deserialize_message(data, msg_type)
+    except Exception as exc:  # noqa: BLE001
+        raise MessageError(f"undecodable {msg_type.__name__}: {type(exc).__name__}: {exc}") from None
+
+
+def _state_row(msg):
+    rid, step, t, x, v = parse_state(msg)
+    return None, np.array([rid, step, t, *x, *v], dtype=np.float64)
+
+
+def _command_row(msg):
+    stamp, a = parse_command(msg)
+    return stamp, np.array([a[0], a[1], 0.0, 0.0, 0.0, 0.0])
+
+
+def _point_row(msg):
+    stamp, p = parse_point(msg)
+    return stamp, np.array([p[0], p[1], 0.0])
+
+
+def state_decoder() -> FixedLayout:
+    """``state``: values [rollout_id, step, t, x, y, vx, vy]."""
+    return FixedLayout(make_state_msg(), 7, False, _state_row)
+
+
+def command_decoder() -> FixedLayout:
+    """``command``: stamp and [ax, ay, az, wx, wy, wz]."""
+    return FixedLayout(make_command_msg(), 6, True, _command_row)
+
+
+def stiffness_decoder() -> FixedLayout:
+    """``stiffness``: the 2x2 K_t row-major."""
+    return FixedLayout(make_stiffness_msg(), 4, False, lambda m: (None, parse_stiffness(m).ravel()))
+
+
+def point_decoder() -> FixedLayout:
+    """``desired``: stamp and [x, y, z]."""
+    return FixedLayout(make_point_msg(), 3, True, _point_row)
+
+
+def clock_decoder() -> FixedLayout:
+    """``/clock``: the stamp only."""
+    return FixedLayout(make_clock_msg(), 0, True, lambda m: (parse_clock(m), None))

@@ -9,23 +9,31 @@ The fuzzer is an ordinary rclpy node (``/fuzzer``) in the graph's domain.  It wa
 (from the simulator) and ``/policy`` (from the learner), accepting only those publishers (GID
 check), so that it can aim messages at the rollout that is running: the current rollout id,
 the step, the stamp the simulator waits for.  It then publishes ``count`` messages spread over
-``duration`` seconds, covering every category below at least once, on every topic the graph
-subscribes to (and a few it does not).
+``duration`` seconds, covering every category of :data:`CASES` at least once (``--list``), on
+every topic the graph subscribes to (and on ``learning/*`` and ``diagnostics``): policies,
+states, commands, rollout/start, rollout/done, /clock, stiffness, desired, each with targeted
+faults and with random content (random layouts, labels, data lengths, floats including
+subnormals, NaN payloads, Inf and huge values, random stamps), plus ``raw_cdr``: serialized
+bytes that cannot be decoded (random, or a message cut short).
 
 It never sends a message that a correct graph could accept, so a run under fuzzing must give the
 same numbers as an undisturbed run: every message is rejected by a token, a validator, a
-publisher check, a stamp or a rollout-id/step check.  The rules that guarantee this:
+publisher check, a stamp or a rollout-id/step check.  The rules that guarantee this (checked
+offline by ``test/test_fuzz.py``):
 
 * policies carrying the run's token (read from the learner's own policy messages, which carry
-  it) always have a rollout id that the controller has already passed, *and* bad content;
-  well-formed policies go out with a wrong or missing token, or as stale rollout ids;
+  it) always have a rollout id at least two behind the learner's latest one, which the
+  controller has passed; all of them but ``policy_stale_rid`` also have bad content.
+  Well-formed policies for new rollouts go out with a wrong or missing token;
 * ``rollout/start`` with the run's token always has an n_steps out of range and a zero time floor;
-* commands stamped with the stamp the simulator waits for are always non-finite or beyond
-  ``max_acceleration`` (they end that rollout as invalid, and the learner re-runs it); finite
-  commands are stamped in the past or far in the future;
+* commands stamped with the stamp the simulator waits for (or one of the next ones, or a
+  non-canonical spelling of it) are always non-finite or beyond ``max_acceleration``: they end
+  that rollout as invalid, and the learner re-runs it; finite commands are stamped in the past
+  or far in the future;
 * states of the current rollout either repeat a step the controller has answered already, or
-  are invalid (non-finite / out of range / step beyond the rollout), so they never advance the
-  controller's step; states of other rollouts are stale or far in the future.
+  are invalid (non-finite or out-of-range x/v, a t that is NaN/Inf/1e300, a step beyond the
+  rollout), so they never advance the controller's step; states of other rollouts are stale or
+  far in the future.
 
 It returns (and prints, as JSON) the number of messages per topic and category.
 """
@@ -484,9 +492,12 @@ class Fuzzer:
         if category in ("state_nonfinite", "state_out_of_range"):
             # the current rollout at the step the controller waits for (or the next ones): caught by the validator
             return st(rid, s + rng.choice([1, 1, 1, 2, 3]), t + DT_NS / NS, bad_xv())
-        if category == "state_nonfinite_time":  # bad t with a bad x too, so that no step is ever answered
+        if category == "state_nonfinite_time":  # the step the controller waits for, with t NaN / Inf / 1e300
             v = list(x)
-            v[rng.randrange(4)] = rbad(rng)
+            if rng.random() < 0.5:  # x, v fine: only t is wrong (the stamp of the answer cannot be computed)
+                v = [min(max(c, -MAX_POS / 2), MAX_POS / 2) for c in v]
+            else:
+                v[rng.randrange(4)] = rbad(rng)
             return st(rid, s + 1, rng.choice([NAN, math.inf, -math.inf, 1e300]), v)
         if category == "state_wrong_rid":
             r = rng.randrange(4)
@@ -513,12 +524,15 @@ class Fuzzer:
             if len(h) >= 2:
                 return rng.choice(h[:-1])
             return st(self.stale_rid() if rid > 1 else 0, 0, 0.0, [0.0] * 4)
-        if category == "state_bad_layout":
-            m = st(rid, s + 1, t + DT_NS / NS, x)
+        if category == "state_bad_layout":  # a step already answered, in a layout that is wrong in one respect
+            m = st(rid, max(s - 1, 0), t - DT_NS / NS, x)
             r = rng.randrange(7)
             d = m.layout.dim[0]
             if r == 0:
-                d.label = rng.choice(["", "rollout_id,step,t,x,y,vx", STATE_LABEL.upper(), "state", rstring(rng)])
+                label = STATE_LABEL
+                while label == STATE_LABEL:
+                    label = rng.choice(["", "rollout_id,step,t,x,y,vx", STATE_LABEL.upper(), "state", rstring(rng)])
+                d.label = label
             elif r == 1:
                 d.size = rng.choice([6, 8, 0, U32])
             elif r == 2:
@@ -610,6 +624,31 @@ class Fuzzer:
             return m
         return UInt64MultiArray(data=array.array("Q", d))
 
+    def raw_cdr(self, topic: str) -> bytes:
+        """Serialized bytes no subscriber can decode: random, a CDR header and random bytes, or a
+        well-formed fuzz message cut short (never a mutation, which could make a bad message valid)."""
+        from rclpy.serialization import serialize_message
+
+        rng = self.rng
+        r = rng.random()
+        if r < 0.3:
+            return bytes(rng.getrandbits(8) for _ in range(rng.choice([1, 3, 4, 7, 12, 40, 100, 1000])))
+        if r < 0.6:
+            return rng.choice([b"\x00\x01\x00\x00", b"\x00\x00\x00\x00", b"\x00\x03\x00\x00"]) + \
+                bytes(rng.getrandbits(8) for _ in range(rng.choice([0, 1, 4, 8, 12, 16, 40, 100])))
+        if topic == "/command":
+            msg = self.command("command_random")
+        elif topic == "/clock":
+            msg = self.clock("clock_random")
+        elif topic == "/desired":
+            msg = self.point("desired_random")
+        elif topic == "/rollout/start":
+            msg = self.start("start_random")
+        else:
+            msg = self.random_f64()
+        b = serialize_message(msg)
+        return b[:rng.randint(1, max(len(b) - 1, 1))]  # rclpy refuses to publish 0 bytes
+
     def done(self, category: str):
         rng = self.rng
         if category == "done_forged":  # what the simulator would send at the end of the current rollout
@@ -681,11 +720,14 @@ CASES = [
     ("/stiffness", "stiffness_random", 2, False), ("/desired", "desired_random", 2, False),
     ("/learning/noiseless_cost", "learning_random", 1, False), ("/learning/policy", "learning_random", 1, False),
     ("/learning/costs", "learning_random", 1, False), ("/diagnostics", "diagnostics_random", 1, False),
-]
+] + [(t, "raw_cdr", 1, False) for t in ("/policy", "/state", "/command", "/rollout/start", "/rollout/done", "/clock",
+                                        "/stiffness", "/desired")]
 CATEGORIES = sorted({c for _, c, _, _ in CASES})
 
 
 def _maker(fz: Fuzzer, topic: str, category: str) -> Callable:
+    if category == "raw_cdr":
+        return lambda: fz.raw_cdr(topic)
     if topic == "/policy":
         return lambda: fz.policy(category)
     if topic == "/state":

@@ -168,7 +168,7 @@ def node_report(rows: list[dict], t_first_epoch: float | None, t_last_epoch: flo
         base = after[0] if after else mine[0]
         peak = max(max(r["rss_mb"] for r in mine), max(r["hwm_mb"] for r in mine if r["pid"] == mine[-1]["pid"]))
         last = mine[-1]
-        learning = [r for r in mine if t_last_epoch is None or r["t_s"] <= t_last_epoch + 0.5]
+        learning = [r for r in mine if t_last_epoch is None or r["t_s"] <= t_last_epoch]
         at_last_epoch = learning[-1] if learning else last
         out[name] = {"pids": sorted({r["pid"] for r in mine}), "samples": len(mine),
                      "rss_after_first_epoch_mb": round(base["rss_mb"], 2), "t_after_first_epoch_s": base["t_s"],
@@ -268,7 +268,18 @@ def main(argv=None) -> int:
     ap.add_argument("--out", type=Path, default=None, help="run folder (default /tmp/cpi2_soak_<pid>)")
     ap.add_argument("--domain-id", type=int, default=None, help="ROS_DOMAIN_ID (default 20 + pid %% 80)")
     ap.add_argument("--interval", type=float, default=1.0, help="seconds between RSS samples")
+    ap.add_argument("--report", type=Path, default=None, metavar="DIR",
+                    help="recompute the node figures of a finished soak in DIR (soak_rss.csv, soak_summary.json)")
     a = ap.parse_args(argv)
+    if a.report is not None:
+        summary = json.loads((a.report / "soak_summary.json").read_text())
+        with open(a.report / "soak_rss.csv") as fh:
+            rows = [{k: (v if k == "node" else int(v) if k in ("pid", "threads", "fds") else float(v))
+                     for k, v in r.items()} for r in csv.DictReader(fh)]
+        summary["nodes"] = node_report(rows, summary["t_first_epoch_s"], summary.get("t_last_epoch_s"))
+        (a.report / "soak_summary.json").write_text(json.dumps(summary, indent=1) + "\n")
+        print(json.dumps(summary, indent=1), flush=True)
+        return 0 if summary["ok"] else 1
     s = soak(a.rollouts, a.seed, a.out, a.domain_id, a.interval, a.task, a.algorithm)
     print(json.dumps(s, indent=1), flush=True)
     return 0 if s["ok"] else 1

@@ -14,7 +14,10 @@ message info).  Then:
 * every state the simulator published is finite and within bounds, and each step follows from
   the previous state and the *controller's* command for it (so the simulator never stepped on a
   fuzzer's command);
-* the nodes' diagnostics counted rejections in many categories.
+* the nodes' diagnostics counted rejections in many categories (with ``--verify-senders``, the
+  learner's ``untrusted_publisher`` among them).
+
+It runs twice: as ``cpi2 run`` does by default, and with ``--verify-senders``.
 
 ``CPI2_FUZZ_SKIP=cat1,cat2`` leaves fuzzer categories out (``python scripts/fuzz_graph.py --list``),
 to check the rest while a known fault is open.
@@ -32,6 +35,7 @@ from collections import defaultdict
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from graph_util import cpi2, fresh_domain_id, rclpy_context, reap, ros_env
 
@@ -92,7 +96,14 @@ class Monitor:
         from rclpy.serialization import deserialize_message
 
         typ = self.types[topic]
-        return [(self.gid_node.get(g, "?"), deserialize_message(b, typ)) for g, b in self.msgs[topic]]
+        out = []
+        for g, b in self.msgs[topic]:
+            try:
+                out.append((self.gid_node.get(g, "?"), deserialize_message(b, typ)))
+            except Exception:  # noqa: BLE001 - the fuzzer's undecodable bytes
+                if self.gid_node.get(g) is not None and self.gid_node[g] != "fuzzer":
+                    raise
+        return out
 
 
 def reference_costs() -> list:
@@ -113,13 +124,16 @@ def _crash_report(out: Path, lines: list[str]) -> str:
     return "\n".join(lines[-40:]) + "\n" + "\n".join(tb)
 
 
-def test_graph_under_fuzzing_gives_the_reference_results(tmp_path):
+@pytest.mark.parametrize("senders", ["any", "verified"])
+def test_graph_under_fuzzing_gives_the_reference_results(tmp_path, senders):
+    """``any``: the default run; ``verified``: ``--verify-senders`` (the learner's GID check)."""
     domain = fresh_domain_id()
     out = tmp_path / "run"
     skip = os.environ.get("CPI2_FUZZ_SKIP", "")
+    extra = ["--verify-senders"] if senders == "verified" else []
     t0 = time.monotonic()
     proc = cpi2("run", "--task", "via-points", "--algorithm", "cpi2", "--rollouts", str(ROLLOUTS), "--seed", str(SEED),
-                "--out", str(out), "--domain-id", str(domain), domain_id=domain)
+                "--out", str(out), "--domain-id", str(domain), *extra, domain_id=domain)
     lines: list[str] = []
     first_epoch = threading.Event()
 
@@ -144,13 +158,14 @@ def test_graph_under_fuzzing_gives_the_reference_results(tmp_path):
             while proc.poll() is None and time.monotonic() - t0 < 80:
                 mon.spin(0.1)
             mon.spin(0.3)
+        finished = proc.poll() is not None
         fuzz_err = fuzzer.communicate(timeout=max(85 - (time.monotonic() - t0), 5))[1]
-        proc.wait(timeout=5)
     finally:
         reap(*(p for p in (fuzzer, proc) if p is not None))
     reader.join(5)
     runtime = time.monotonic() - t0
 
+    assert finished, "cpi2 run did not finish within 80 s under fuzzing\n" + "\n".join(lines[-40:])
     # the fuzzer did its part while the graph ran
     assert fuzzer.returncode == 0, fuzz_err
     fz = json.loads((tmp_path / "fuzz.json").read_text())
@@ -174,16 +189,18 @@ def test_graph_under_fuzzing_gives_the_reference_results(tmp_path):
         else:
             foreign_commands += 1
     ctl = np.array([a for v in commands.values() for a in v])
-    assert len(ctl) >= ROLLOUTS * N // 2, f"the monitor saw only {len(ctl)} controller commands"
+    assert len(ctl) >= 4 * N, f"the monitor (a sample) saw only {len(ctl)} controller commands"
     assert np.all(np.isfinite(ctl)) and np.abs(ctl).max() <= MAX_ACCEL
     assert foreign_commands > 0, "the monitor did not see the fuzzer's commands (is the GID mapping working?)"
 
     states = np.array([list(m.data) for who, m in mon.decoded("/state") if who == OWNERS["/state"]])
-    assert len(states) >= ROLLOUTS * N // 2, f"the monitor saw only {len(states)} simulator states"
+    assert len(states) >= 4 * N, f"the monitor (a sample) saw only {len(states)} simulator states"
     assert np.all(np.isfinite(states))
     assert np.abs(states[:, 3:5]).max() <= MAX_POS and np.abs(states[:, 5:7]).max() <= MAX_VEL
     stamps = {int(round(t * NS)) for t in states[:, 2]}
-    assert set(commands) <= stamps, "the controller answered states the simulator never published"
+    # The monitor joins after the first rollouts: judge only what it could have seen.
+    answered = {st for st in commands if st >= min(stamps)}
+    assert answered <= stamps, "the controller answered states the simulator never published"
 
     from cpi2_ros.core.dynamics import point_mass_step_xy
 
@@ -216,10 +233,98 @@ def test_graph_under_fuzzing_gives_the_reference_results(tmp_path):
                 counts[d["node"]][cat] = max(counts[d["node"]].get(cat, 0), n)
     categories = {c for per in counts.values() for c in per}
     assert {"/simulator", "/impedance_controller", "/learner"} <= set(counts), dict(counts)
-    assert {"policy_token", "policy_layout", "start_token", "command_stale", "untrusted_publisher",
-            "state_layout", "state_order"} <= categories, dict(counts)
+    assert {"policy_token", "policy_layout", "policy_stiffness", "policy_stale", "start_token", "start_layout",
+            "command_stale", "state_layout", "state_order"} <= categories, dict(counts)
+    if senders == "verified":
+        assert counts["/learner"].get("untrusted_publisher", 0) > 0, dict(counts)
     assert len(categories) >= 12, dict(counts)
     print(json.dumps({"runtime_s": round(runtime, 1), "fuzz_sent": fz["sent"], "diagnostics": counts,
                       "graph": res["graph"], "controller_commands_seen": len(ctl), "states_seen": len(states),
                       "steps_checked": checked}, indent=1))
     assert runtime < 90
+
+
+def test_fuzzer_never_sends_a_message_a_correct_graph_could_accept():
+    """The fuzzer's own guarantee, checked offline against the real validators on 6000 generated messages.
+
+    With the run's token known and a rollout in progress: token-carrying policies are invalid or
+    for a rollout already passed; token-carrying starts have an n_steps out of range and no time
+    floor; commands stamped at (or just after) the awaited stamp are non-finite or too large;
+    states of the current rollout at or after the awaited step are invalid (or carry no usable t).
+    """
+    import math
+    import random
+    import importlib.util
+
+    from msg_helpers import MessageError, make_state_msg, parse_state, unpack_record
+
+    from cpi2_ros.core.validation import Bounds, ValidationError, validate_command, validate_policy, validate_state
+
+    spec = importlib.util.spec_from_file_location("fuzz_graph", FUZZER)
+    fg = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(fg)
+    fz = fg.Fuzzer(fresh_domain_id(), seed=1)
+    try:
+        token, rid, step, t = 123456789, 40, 117, 13.5
+        fz.token, fz.policy_rid = token, rid
+        kind, fields = fz.template()
+        fz.policy_kind, fz.policy_fields = kind, fields
+        fz.state = (rid, step, t, 0.3, 0.4, 1.0, -1.0)
+        real = make_state_msg()
+        for k in range(step + 1):
+            m = make_state_msg()
+            m.data = type(real.data)("d", [rid, k, t - (step - k) * 0.002, 0.3, 0.4, 1.0, -1.0])
+            fz.history[rid].append(m)
+        awaited = int(round(t * NS))
+        rng = random.Random(0)
+        seen = set()
+        for _ in range(6000):
+            topic, category, _, _ = rng.choice(fg.CASES)
+            msg = fg._maker(fz, topic, category)()
+            seen.add(category)
+            if isinstance(msg, bytes):
+                continue
+            if topic == "/policy":
+                try:
+                    kind_m, f = unpack_record(msg)
+                except MessageError:
+                    continue
+                tok = f.pop("token", None)
+                if tok is None or tok.tolist() != [float(token)]:
+                    continue
+                try:
+                    checked = validate_policy(kind_m, f, Bounds())
+                except ValidationError:
+                    continue
+                assert checked["rollout_id"] <= rid - 2, (category, checked["rollout_id"])
+            elif topic == "/rollout/start":
+                d = list(msg.data)
+                if len(d) == 4 and d[3] == token:
+                    assert not 1 <= d[1] <= Bounds().max_steps and d[2] == 0, (category, d)
+            elif topic == "/command" and category != "command_random":
+                stamp = msg.header.stamp.sec * NS + msg.header.stamp.nanosec
+                if awaited <= stamp <= awaited + 40 * 2_000_000:
+                    a = (msg.accel.linear.x, msg.accel.linear.y)
+                    try:
+                        validate_command(*a, Bounds())
+                    except ValidationError:
+                        continue
+                    raise AssertionError(f"{category}: a valid command {a} for the awaited stamp")
+            elif topic == "/state" and category != "state_random":
+                try:
+                    parse_state(msg)
+                except MessageError:
+                    continue
+                d = list(msg.data)
+                r, k = int(d[0]), int(d[1])
+                if (r == rid and step < k < N) or (rid < r < rid + 10**6 and 0 <= k < N):
+                    if not math.isfinite(d[2]) or abs(d[2]) > 1e12:
+                        continue
+                    try:
+                        validate_state(*d[3:7], Bounds())
+                    except ValidationError:
+                        continue
+                    raise AssertionError(f"{category}: an acceptable state {d}")
+        assert seen == set(fg.CATEGORIES)
+    finally:
+        fz.close()

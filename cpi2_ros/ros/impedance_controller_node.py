@@ -10,6 +10,7 @@ A rejected policy is logged with its reason and the last good one is kept.
 
 from __future__ import annotations
 
+import math
 import sys
 
 import numpy as np
@@ -18,8 +19,8 @@ from rclpy.node import Node
 from std_msgs.msg import Float64MultiArray
 
 from msg_helpers import (MessageError, fill_command, fill_point, fill_stiffness, make_command_msg, make_point_msg,
-                         make_stiffness_msg, parse_state, unpack_record)
-from msg_helpers.conversions import STATE_LABEL
+                         make_stiffness_msg, unpack_record)
+from msg_helpers.raw import deserialize, state_decoder
 
 from ..core.dynamics import impedance_command_xy
 from ..core.policies import build_policy
@@ -48,18 +49,21 @@ class ImpedanceControllerNode(Node):
         self.rollout_id = -1
         self.schedule = None  # (x_ref, v_ref, K, kappa, n_steps) of the current rollout
         self.next_step = 0
-        self._pending_state: Float64MultiArray | None = None
+        self._last_stamp, self._dt_ns = -1, 0
+        self._pending_state: bytes | None = None
         self._cmd, self._stiff, self._des = make_command_msg(), make_stiffness_msg(), make_point_msg()
         self.pub_cmd = self.create_publisher(AccelStamped, COMMAND, STEP_QOS)
         self.pub_stiff = self.create_publisher(Float64MultiArray, STIFFNESS, STEP_QOS)
         self.pub_des = self.create_publisher(PointStamped, DESIRED, STEP_QOS)
-        self.create_subscription(Float64MultiArray, POLICY, self.on_policy, LATCHED_QOS)
-        self.create_subscription(Float64MultiArray, STATE, self.on_state, STEP_QOS)
+        # Raw subscriptions: our own decoding is faster, and undecodable bytes get counted too.
+        self._state_decoder = state_decoder()
+        self.create_subscription(Float64MultiArray, POLICY, self.on_policy, LATCHED_QOS, raw=True)
+        self.create_subscription(Float64MultiArray, STATE, self.on_state, STEP_QOS, raw=True)
         self.get_logger().info(f"waiting for a policy on {self.resolve_topic_name(POLICY)}")
 
-    def on_policy(self, msg: Float64MultiArray) -> None:
+    def on_policy(self, data: bytes) -> None:
         try:
-            kind, fields = unpack_record(msg)
+            kind, fields = unpack_record(deserialize(data, Float64MultiArray))
             token = fields.pop("token", np.zeros(1))
             if self.token and token.tolist() != [float(self.token)]:
                 self.diag.reject("policy_token", "policy without this run's token (not from this run's learner)")
@@ -84,37 +88,36 @@ class ImpedanceControllerNode(Node):
         self.schedule = (sch.x_ref[0].tolist(), sch.v_ref[0].tolist(), sch.K[0].reshape(-1, 4).tolist(),
                          policy.kappa, policy.basis.n_steps)
         self.rollout_id, self.next_step = rid, 0
+        self._dt_ns = int(round(checked["structure"]["dt"] * NS))
         pending, self._pending_state = self._pending_state, None
         if pending is not None:
             self.on_state(pending)
 
-    def on_state(self, msg: Float64MultiArray) -> None:
-        d = msg.data
-        dims = msg.layout.dim
-        if len(d) == 7 and len(dims) == 1 and dims[0].label == STATE_LABEL and msg.layout.data_offset == 0 \
-                and dims[0].size == 7 and dims[0].stride == 7:
-            r, s, t, x0, x1, v0, v1 = d
-            rid, step = int(r), int(s)
-            bad = rid != r or step != s
-        else:
-            bad = True
-        if bad:
-            try:
-                parse_state(msg)
-                reason = "state rollout_id and step must be integers"
-            except MessageError as exc:
-                reason = str(exc)
-            self.diag.reject("state_layout", reason)
+    def on_state(self, data: bytes) -> None:
+        try:
+            r, s, t, x0, x1, v0, v1 = self._state_decoder.decode(data)[1].tolist()
+        except MessageError as exc:
+            self.diag.reject("state_layout", str(exc))
             return
+        if not (math.isfinite(r) and math.isfinite(s) and 0.0 <= t < 2.0**31) or r != int(r) or s != int(s):
+            self.diag.reject("state_layout", f"state ids/time must be finite integers / seconds, got {[r, s, t]}")
+            return
+        rid, step = int(r), int(s)
         if rid != self.rollout_id:
             if rid > self.rollout_id:  # its policy is still on the way
-                self._pending_state = msg
+                self._pending_state = data
             else:
                 self.diag.reject("state_stale", f"state of old rollout {rid} (current {self.rollout_id})")
             return
         x_ref, v_ref, K, kappa, n = self.schedule
         if step != self.next_step or step >= n:
             self.diag.reject("state_order", f"rollout {rid}: state step {step}, expected {self.next_step} (< {n})")
+            return
+        stamp = int(round(t * NS))
+        # Sim time advances by exactly dt per step, and never goes back between rollouts.
+        if (step > 0 and stamp != self._last_stamp + self._dt_ns) or (step == 0 and stamp <= self._last_stamp):
+            self.diag.reject("state_time", f"rollout {rid} step {step}: stamp {stamp} ns does not follow "
+                                           f"{self._last_stamp} ns")
             return
         k, xr, vr = K[step], x_ref[step], v_ref[step]
         try:
@@ -124,8 +127,7 @@ class ImpedanceControllerNode(Node):
         except ValidationError as exc:
             self.diag.reject(exc.category, f"rollout {rid} step {step}: {exc}")
             return
-        self.next_step = step + 1
-        stamp = int(round(t * NS))
+        self.next_step, self._last_stamp = step + 1, stamp
         self.pub_cmd.publish(fill_command(self._cmd, stamp, a))
         self.pub_stiff.publish(fill_stiffness(self._stiff, (k[:2], k[2:])))
         self.pub_des.publish(fill_point(self._des, stamp, xr))

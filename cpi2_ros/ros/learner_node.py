@@ -12,6 +12,7 @@ runs, so several workers stay busy; results do not depend on the number of worke
 from __future__ import annotations
 
 import json
+import math
 import os
 import sys
 import time
@@ -28,14 +29,13 @@ from rclpy.serialization import serialize_message
 from rosgraph_msgs.msg import Clock
 from std_msgs.msg import Float64, Float64MultiArray, UInt64MultiArray
 
-from msg_helpers import (MessageError, make_clock_msg, make_command_msg, make_point_msg, make_state_msg,
-                         make_stiffness_msg, pack_record, parse_clock, parse_command, parse_point, parse_state,
-                         parse_stiffness)
-from msg_helpers.raw import FixedLayout
+from msg_helpers import MessageError, pack_record
+from msg_helpers.raw import clock_decoder, command_decoder, point_decoder, state_decoder, stiffness_decoder
 
 from ..core.engine import Trajectory
 from ..core.experiment import Session
 from ..core.policies import policy_fields
+from ..core.validation import Bounds
 from ..core.settings import ALGORITHMS, TASKS, SettingsError, load_settings, n_steps
 from .bags import EpochBagWriter
 from .common import (CLOCK, CLOCK_QOS, COMMAND, DESIRED, DONE_OK, DONE_STATUS, EVENT_QOS, LATCHED_QOS,
@@ -103,6 +103,7 @@ class Worker:
         self.sub_clock = node.create_subscription(Clock, self.clock_topic, self.clock_raw.append, CLOCK_QOS, raw=True)
         self.job: Job | None = None
         self.last_activity = 0.0
+        self.prev_clock_end = -1  # end stamp of the previous rollout: its last clock may arrive late
 
     def _recorder(self, key):
         trust = self.trust[key]
@@ -165,7 +166,7 @@ class LearnerNode(Node):
                                        low=0.1, high=3600.0)
         self.discovery_timeout = declare(self, "discovery_timeout", 60.0, "give up waiting for workers after [s]",
                                          low=0.1, high=3600.0)
-        self.done_grace = declare(self, "done_grace", 1.0, "wait this long for messages trailing rollout/done [s]",
+        self.done_grace = declare(self, "done_grace", 5.0, "wait this long for messages trailing rollout/done [s]",
                                   low=0.0, high=60.0)
         self.record_bags = declare(self, "record_bags", True, "write one MCAP bag per epoch", read_only=True)
         self.write_figures = declare(self, "write_figures", True, "write the figures at the end", read_only=True)
@@ -195,6 +196,7 @@ class LearnerNode(Node):
         self.algorithm, self.n_steps = algorithm, n_steps(self.settings)
         self.dt_ns = int(round(self.settings["plant"]["dt"] * NS))
         self.diag = Diagnostics(self)
+        self.bounds = Bounds(max_stiffness=self.settings["policy"]["max_stiffness"])
 
         self.epochs: dict[int, Epoch] = {}
         self.next_epoch = 0
@@ -206,13 +208,8 @@ class LearnerNode(Node):
         if resume:
             self._load_checkpoint()
 
-        self._decoders = {
-            "state": FixedLayout(make_state_msg(), 7, False, lambda m: (None, np.array(_state_row(m)))),
-            "stiffness": FixedLayout(make_stiffness_msg(), 4, False, lambda m: (None, parse_stiffness(m).ravel())),
-            "command": FixedLayout(make_command_msg(), 6, True, _command_values),
-            "desired": FixedLayout(make_point_msg(), 3, True, _point_values),
-            "clock": FixedLayout(make_clock_msg(), 0, True, lambda m: (parse_clock(m), None)),
-        }
+        self._decoders = {"state": state_decoder(), "stiffness": stiffness_decoder(), "command": command_decoder(),
+                          "desired": point_decoder(), "clock": clock_decoder()}
         self.pub_cost = self.create_publisher(Float64, NOISELESS_COST, LATCHED_QOS)
         self.pub_mean = self.create_publisher(Float64MultiArray, LEARNED_POLICY, LATCHED_QOS)
         self.pub_costs = self.create_publisher(Float64MultiArray, ROLLOUT_COSTS, EVENT_QOS)
@@ -295,14 +292,32 @@ class LearnerNode(Node):
         if job is not None and rerun:
             self.stats["reruns"] += 1
             self.queue.appendleft(job)
+            # Sim time must stay ahead of every stamp the aborted attempt reached (a restarted
+            # simulator starts from this floor); one second more covers states still in flight.
+            seen = 0
+            for b in reversed(job.raw["state"]):
+                try:
+                    row = self._decoders["state"].decode(b)[1]
+                except MessageError:
+                    continue
+                if row[0] == job.rollout_id and 0.0 <= row[2] < 2.0**31:
+                    seen = int(round(row[2] * NS))
+                    break
+            self.t_floor = max(self.t_floor, seen) + NS
 
     # ------------------------------------------------------------------ rollouts
 
     def on_done(self, w: Worker, msg: Float64MultiArray) -> None:
         job = w.job
         d = list(msg.data)
-        if job is None or len(d) != 7 or int(d[0]) != job.rollout_id:
+        if len(d) != 7 or not all(math.isfinite(v) for v in d) or d[0] != int(d[0]) or d[1] != int(d[1]):
+            self.diag.reject("done_layout", f"rollout/done must hold 7 finite numbers [id, status, ...], got {d[:7]}")
+            return
+        if job is None or int(d[0]) != job.rollout_id:
             self.diag.reject("done_unexpected", f"rollout/done {d[:3]} on {w.ns or '/'} matches no running rollout")
+            return
+        if job.final is not None:
+            self.diag.reject("done_duplicate", f"second rollout/done for rollout {job.rollout_id}")
             return
         if int(d[1]) != DONE_OK:
             self.get_logger().warning(f"rollout {job.rollout_id} ended: {DONE_STATUS.get(int(d[1]), d[1])}; re-running it")
@@ -317,23 +332,32 @@ class LearnerNode(Node):
     def _complete(self, w: Worker) -> None:
         """Assemble a finished rollout; its last controller messages may trail the done event briefly."""
         job = w.job
+        last_try = time.monotonic() >= job.done_deadline
         try:
-            traj, records = self._assemble(job, job.final)
+            traj, records = self._assemble(job, job.final, report=last_try)
         except MessageError as exc:
-            if time.monotonic() < job.done_deadline:
+            if not last_try:
                 return  # retried on the worker's next message or tick
             self.diag.reject("rollout_incomplete", f"rollout {job.rollout_id}: {exc}; re-running it")
             self._release(w, rerun=True)
             self._dispatch()
             return
+        values = self.session.feedback(traj)[0]
+        if not np.all(np.isfinite(values)):
+            self.diag.reject("rollout_cost", f"rollout {job.rollout_id} has a non-finite cost; re-running it")
+            self._release(w, rerun=True)
+            self._dispatch()
+            return
+        # Free the worker first: the next rollout runs while this one is written and scored.
         self._release(w, rerun=False)
+        self._dispatch()
         self.stats["rollouts"] += 1
         self.stats["steps"] += self.n_steps
         ep = self.epochs[job.epoch]
         if ep.bag is not None:
             self._write_rollout(ep.bag, w, job, records)
         if job.index >= 0:
-            ep.values[job.index] = self.session.feedback(traj)[0]
+            ep.values[job.index] = values
             ep.costs[job.index] = float(self.session.task.total_cost(traj)[0])
             if all(v is not None for v in ep.values):
                 self.session.learner.tell(np.array(ep.values)[None])
@@ -344,17 +368,22 @@ class LearnerNode(Node):
             self._finalize_ready()
         self._advance()
 
-    def _assemble(self, job: Job, final: np.ndarray):
-        """Rebuild the rollout from its recorded messages; raise MessageError if any step is missing."""
+    def _assemble(self, job: Job, final: np.ndarray, report: bool = True):
+        """Rebuild the rollout from its recorded messages; raise MessageError if any step is missing.
+
+        Foreign or malformed messages are skipped (and counted when ``report``, i.e. once).
+        """
         N, dec = self.n_steps, self._decoders
+        reject = self.diag.reject if report else (lambda category, reason: None)
         states, stamps, records = [], [], {"state": [], "command": [], "stiffness": [], "desired": []}
         for b in job.raw["state"]:
             try:
                 row = dec["state"].decode(b)[1]
             except MessageError as exc:
-                self.diag.reject("state_layout", str(exc))
+                reject("state_layout", str(exc))
                 continue
-            if int(row[0]) == job.rollout_id and int(row[1]) == len(states):
+            if row[0] == job.rollout_id and row[1] == len(states) and np.all(np.isfinite(row)) \
+                    and 0.0 <= row[2] < 2.0**31:
                 states.append(row)
                 stamps.append(int(round(row[2] * NS)))
                 records["state"].append(b)
@@ -362,24 +391,37 @@ class LearnerNode(Node):
             raise MessageError(f"{len(states)} of {N} states recorded")
         want = dict(zip(stamps, range(N)))
         cmds, des = [None] * N, [None] * N
+        limit = {"command": self.bounds.max_acceleration, "desired": self.bounds.max_position}
         for key, out in (("command", cmds), ("desired", des)):
             for b in job.raw[key]:
                 try:
                     stamp, vals = dec[key].decode(b)
                 except MessageError as exc:
-                    self.diag.reject(f"{key}_layout", str(exc))
+                    reject(f"{key}_layout", str(exc))
                     continue
                 i = want.get(stamp)
-                if i is not None and out[i] is None:
+                if i is None:
+                    continue
+                if not (np.all(np.isfinite(vals)) and np.all(np.abs(vals) <= limit[key])):
+                    reject(f"{key}_range", f"{key} at step {i} out of range: {vals[:2].tolist()}")
+                elif out[i] is None:
                     out[i] = (vals, b)
+                elif not np.array_equal(out[i][0], vals):
+                    # Our controller sends one per step: a second, different one means another publisher.
+                    raise MessageError(f"two different {key} messages for step {i}")
             if any(c is None for c in out):
                 raise MessageError(f"{sum(c is None for c in out)} {key} messages missing")
         stiff = []
         for b in job.raw["stiffness"]:
             try:
-                stiff.append((dec["stiffness"].decode(b)[1], b))
+                k = dec["stiffness"].decode(b)[1]
             except MessageError as exc:
-                self.diag.reject("stiffness_layout", str(exc))
+                reject("stiffness_layout", str(exc))
+                continue
+            if np.all(np.isfinite(k)) and np.all(np.abs(k) <= self.bounds.max_stiffness) and k[1] == k[2]:
+                stiff.append((k, b))
+            else:
+                reject("stiffness_range", f"stiffness {k.tolist()} is not a bounded symmetric matrix")
         if len(stiff) != N:
             raise MessageError(f"{len(stiff)} of {N} stiffness messages recorded")
         S = np.array(states)
@@ -388,7 +430,7 @@ class LearnerNode(Node):
         a = np.array([c[0][:2] for c in cmds])[None]
         K = np.array([s[0] for s in stiff]).reshape(1, N, 2, 2)
         x_ref = np.array([c[0][:2] for c in des])[None]
-        if not (np.all(np.isfinite(x)) and np.all(np.isfinite(a)) and np.all(np.isfinite(K))):
+        if not (np.all(np.isfinite(x)) and np.all(np.isfinite(v)) and np.all(np.isfinite(a))):
             raise MessageError("non-finite values in the recorded rollout")
         records["command"] = [c[1] for c in cmds]
         records["desired"] = [c[1] for c in des]
@@ -426,7 +468,7 @@ class LearnerNode(Node):
         t0 = t[0]
         bag.write(w.topics["policy"], job.sent[0], t0)
         bag.write(w.topics["start"], job.sent[1], t0)
-        clocks = sorted(self._take_clocks(w, t[-1] + self.dt_ns))
+        clocks = sorted(self._take_clocks(w, {*t, t[-1] + self.dt_ns}, t[-1] + self.dt_ns))
         ci = 0
         for i in range(self.n_steps):
             while ci < len(clocks) and clocks[ci][0] <= t[i]:
@@ -439,17 +481,27 @@ class LearnerNode(Node):
         bag.write(w.topics["done"], job.done_bytes, t[-1] + self.dt_ns)
         bag.flush()
 
-    def _take_clocks(self, w: Worker, hi: int) -> list[tuple[int, bytes]]:
-        """The worker's recorded clock messages up to ``hi``; later ones wait for its next rollout."""
-        out, keep = [], []
+    def _take_clocks(self, w: Worker, stamps: set[int], hi: int) -> list[tuple[int, bytes]]:
+        """The worker's clock messages of this rollout (or the last one of its previous rollout).
+
+        The simulator publishes /clock exactly at the rollout's state stamps and at its end;
+        any other time (a foreign publisher) is refused.  Later ones wait for the next rollout.
+        """
+        out, keep, lo = [], [], min(stamps)
         for b in w.clock_raw:
             try:
                 ts = self._decoders["clock"].decode(b)[0]
             except MessageError as exc:
                 self.diag.reject("clock_layout", str(exc))
                 continue
-            (out if ts <= hi else keep).append((ts, b))
-        w.clock_raw[:] = [b for _, b in keep]
+            if ts > hi:
+                keep.append(b)
+            elif ts in stamps or ts == w.prev_clock_end:
+                out.append((ts, b))
+            elif ts >= lo:  # inside this rollout but off its steps; older ones are an aborted attempt's
+                self.diag.reject("clock_foreign", f"{w.clock_topic} at {ts} ns is no step of rollout on {w.ns or '/'}")
+        w.clock_raw[:] = keep
+        w.prev_clock_end = hi
         return out
 
     def _finalize_ready(self) -> None:
@@ -521,10 +573,11 @@ class LearnerNode(Node):
         from ..cli import environment
 
         s = self.session
+        wall = time.monotonic() - self._t_begin  # before the in-process work below
         results = {"task": self.settings["task"]["name"], "settings": self.settings,
                    "algorithms": {self.algorithm: s.result()},
-                   "graph": {"workers": [w.ns or "/" for w in self.workers], "wall_s": time.monotonic() - self._t_begin,
-                             **self.stats},
+                   "graph": {"workers": [w.ns or "/" for w in self.workers], "wall_s": wall,
+                             "executor": self.executor_kind(), **self.stats},
                    "environment": environment()}
         atomic_write_json(self.out / RESULTS, results)
         if self.write_figures:
@@ -536,21 +589,6 @@ class LearnerNode(Node):
                                f"{r['final_noiseless_cost'][0]:.4g}, rollouts to task {r['rollouts_to_task'][0]}; "
                                f"wrote {self.out / RESULTS}")
         self.exit_code = 0
-
-
-def _state_row(msg) -> list[float]:
-    rid, step, t, x, v = parse_state(msg)
-    return [rid, step, t, *x, *v]
-
-
-def _command_values(msg):
-    stamp, a = parse_command(msg)
-    return stamp, np.array([a[0], a[1], 0.0, 0.0, 0.0, 0.0])
-
-
-def _point_values(msg):
-    stamp, p = parse_point(msg)
-    return stamp, np.array([p[0], p[1], 0.0])
 
 
 def main(args=None) -> int:

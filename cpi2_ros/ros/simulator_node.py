@@ -17,7 +17,8 @@ from rosgraph_msgs.msg import Clock
 from std_msgs.msg import Float64MultiArray, UInt64MultiArray
 
 from geometry_msgs.msg import AccelStamped
-from msg_helpers import fill_clock, fill_state, make_clock_msg, make_state_msg
+from msg_helpers import MessageError, fill_clock, fill_state, make_clock_msg, make_state_msg
+from msg_helpers.raw import command_decoder, deserialize
 
 from ..core.dynamics import PointMass, point_mass_step_xy
 from ..core.validation import Bounds, ValidationError, validate_command, validate_state
@@ -66,8 +67,10 @@ class SimulatorNode(Node):
         self.pub_state = self.create_publisher(Float64MultiArray, STATE, STEP_QOS)
         self.pub_clock = self.create_publisher(Clock, clock_topic, CLOCK_QOS)
         self.pub_done = self.create_publisher(Float64MultiArray, ROLLOUT_DONE, EVENT_QOS)
-        self.create_subscription(AccelStamped, COMMAND, self.on_command, STEP_QOS)
-        self.create_subscription(UInt64MultiArray, ROLLOUT_START, self.on_start, EVENT_QOS)
+        # Raw subscriptions: our own decoding is faster, and undecodable bytes get counted too.
+        self._cmd_decoder = command_decoder()
+        self.create_subscription(AccelStamped, COMMAND, self.on_command, STEP_QOS, raw=True)
+        self.create_subscription(UInt64MultiArray, ROLLOUT_START, self.on_start, EVENT_QOS, raw=True)
         self.get_logger().info(f"point mass m={mass} d={damping} dt={dt}; waiting for {self.resolve_topic_name(ROLLOUT_START)}")
 
     def _on_params(self, params):
@@ -81,8 +84,12 @@ class SimulatorNode(Node):
         if "v0" in p:
             self.v0 = np.array(p["v0"], float)
 
-    def on_start(self, msg: UInt64MultiArray) -> None:
-        d = msg.data
+    def on_start(self, data: bytes) -> None:
+        try:
+            d = deserialize(data, UInt64MultiArray).data
+        except MessageError as exc:
+            self.diag.reject("start_layout", str(exc))
+            return
         if len(d) not in (2, 3, 4):
             self.diag.reject("start_layout", "rollout/start needs [rollout_id, n_steps(, t_floor_ns(, token))], "
                                              f"got {len(d)} numbers")
@@ -91,11 +98,14 @@ class SimulatorNode(Node):
             self.diag.reject("start_token", "rollout/start without this run's token (not from this run's learner)")
             return
         rid, n = int(d[0]), int(d[1])
-        if len(d) >= 3:  # a restarted simulator resumes sim time where the run left it
-            self.t_ns = max(self.t_ns, int(d[2]))
         if not 1 <= n <= self.bounds.max_steps:
             self.diag.reject("start_range", f"rollout/start n_steps {n} outside [1, {self.bounds.max_steps}]")
             return
+        if len(d) >= 3:  # a restarted simulator resumes sim time where the run left it
+            if d[2] >= 2**62:
+                self.diag.reject("start_range", f"rollout/start time floor {d[2]} ns out of range")
+                return
+            self.t_ns = max(self.t_ns, int(d[2]))
         if self.active:
             self._finish(DONE_ABORTED)
         self.rollout_id, self.n_steps, self.step = rid, n, 0
@@ -113,15 +123,17 @@ class SimulatorNode(Node):
         self._done.data = [float(self.rollout_id), float(status), float(self.step), *self.x, *self.v]
         self.pub_done.publish(self._done)
 
-    def on_command(self, msg: AccelStamped) -> None:
-        st = msg.header.stamp
-        stamp = st.sec * NS + st.nanosec
+    def on_command(self, data: bytes) -> None:
+        try:
+            stamp, values = self._cmd_decoder.decode(data)
+        except MessageError as exc:
+            self.diag.reject("command_layout", str(exc))
+            return
         if not self.active or stamp != self.t_ns:
             self.diag.reject("command_stale", f"command stamped {stamp} ns does not answer the current state "
                                               f"({self.t_ns} ns, {'active' if self.active else 'idle'})")
             return
-        lin = msg.accel.linear
-        a0, a1 = lin.x, lin.y
+        a0, a1 = float(values[0]), float(values[1])
         try:
             validate_command(a0, a1, self.bounds)
         except ValidationError as exc:
