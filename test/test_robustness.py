@@ -36,6 +36,17 @@ def assert_same(out: Path, ref: dict) -> None:
     np.testing.assert_allclose(r["noiseless_cost"], ref["noiseless_cost"], rtol=1e-9, atol=0)
 
 
+def run_to_end(*args: str, domain: int, timeout: float = 180) -> str:
+    """Run ``cpi2 run ARGS`` in ``domain`` to completion; return its output, asserting success."""
+    proc = cpi2("run", *args, "--domain-id", str(domain), domain_id=domain)
+    try:
+        stdout, _ = proc.communicate(timeout=timeout)
+    finally:
+        reap(proc)
+    assert proc.returncode == 0, stdout
+    return stdout
+
+
 def child(proc: subprocess.Popen, module: str) -> psutil.Process:
     """The live child process of ``cpi2 run`` that runs ``module``."""
     end = time.monotonic() + 30
@@ -112,12 +123,7 @@ def test_interrupt_and_resume_equals_uninterrupted(how, tmp_path):
     assert {"epoch_0000.mcap", "epoch_0001.mcap"} <= set(done_before)
     stamps = {p: p.stat().st_mtime_ns for p in (out / "bags").glob("*.mcap")}
 
-    again = cpi2("run", "--resume", str(out), "--domain-id", str(domain), domain_id=domain)
-    try:
-        stdout, _ = again.communicate(timeout=180)
-    finally:
-        reap(again)
-    assert again.returncode == 0, stdout
+    stdout = run_to_end("--resume", str(out), domain=domain)
     assert "resumed after epoch" in stdout
     assert_same(out, reference(25, 5))
     bags = sorted((out / "bags").glob("*.mcap"))
@@ -133,14 +139,8 @@ def test_interrupt_and_resume_equals_uninterrupted(how, tmp_path):
 
 def test_two_workers_give_identical_results(tmp_path):
     """--workers 2 runs rollouts on /worker_0 and /worker_1 and gives the --workers 1 numbers."""
-    out, domain = tmp_path / "run", fresh_domain_id()
-    proc = cpi2("run", "--rollouts", "20", "--seed", "3", "--workers", "2", "--out", str(out), "--domain-id",
-                str(domain), domain_id=domain)
-    try:
-        stdout, _ = proc.communicate(timeout=180)
-    finally:
-        reap(proc)
-    assert proc.returncode == 0, stdout
+    out = tmp_path / "run"
+    run_to_end("--rollouts", "20", "--seed", "3", "--workers", "2", "--out", str(out), domain=fresh_domain_id())
     assert_same(out, reference(20, 3))
     from cpi2_ros.ros.bags import bag_summary
 
@@ -193,13 +193,7 @@ def test_bad_yaml_gives_one_clear_line(text, needle, tmp_path):
 
 def test_verify_senders_gives_identical_results(tmp_path):
     """--verify-senders (publisher GID check, SingleThreadedExecutor learner) changes no number."""
-    out, domain = tmp_path / "run", fresh_domain_id()
-    proc = cpi2("run", "--rollouts", "15", "--seed", "3", "--verify-senders", "--out", str(out), "--domain-id",
-                str(domain), domain_id=domain)
-    try:
-        stdout, _ = proc.communicate(timeout=180)
-    finally:
-        reap(proc)
-    assert proc.returncode == 0, stdout
+    out = tmp_path / "run"
+    run_to_end("--rollouts", "15", "--seed", "3", "--verify-senders", "--out", str(out), domain=fresh_domain_id())
     assert json.loads((out / "results.json").read_text())["settings"]["task"]["name"] == "via-points"
     assert_same(out, reference(15, 3))
