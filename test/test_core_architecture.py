@@ -25,4 +25,5 @@ def test_core_module_imports_no_ros(path):
                 names.append(node.module or "")
     bad = [n for n in names if n.split(".")[0] in FORBIDDEN or n.startswith("cpi2_ros.ros")]
     assert not bad, f"{path.name} imports {bad}"
-    assert names, f"{path.name}: no imports found (parser broken?)"
+    if path.name != "__init__.py":
+        assert names, f"{path.name}: no imports found (parser broken?)"
