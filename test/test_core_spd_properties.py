@@ -1,7 +1,6 @@
 """Property tests: perturbed, projected and learned stiffness matrices stay SPD."""
 
 import numpy as np
-import pytest
 from hypothesis import HealthCheck, given, settings, strategies as st
 
 from cpi2_ros.core.basis import make_basis

@@ -1,7 +1,6 @@
 """Task cost, reward and success on hand-made trajectories."""
 
 import numpy as np
-import pytest
 
 from cpi2_ros.core.engine import Trajectory
 from cpi2_ros.core.settings import load_settings

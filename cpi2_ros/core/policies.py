@@ -200,7 +200,7 @@ class CDMP(Policy):
         :math:`\\sum_j h_{t,j}\\mu_j = K_t^{-1}(\\ddot x_t + \\kappa^V \\dot x_t) + x_t`, solved for
         the :math:`\\mu_j` by least squares.  Returns :math:`\\theta`.
         """
-        h, P = self.basis.h, self.n_basis
+        h = self.basis.h
         N = h.shape[0]
         K_t = np.einsum("np,pij->nij", h, K_j)
         y = np.linalg.solve(K_t, (a[:N] + self.kappa * v[:N])[..., None])[..., 0] + x[:N]

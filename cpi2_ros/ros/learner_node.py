@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import sys
 import time
 from collections import deque
@@ -41,8 +40,7 @@ from .bags import EpochBagWriter
 from .common import (CLOCK, CLOCK_QOS, COMMAND, DESIRED, DONE_OK, DONE_STATUS, EVENT_QOS, LATCHED_QOS,
                      LEARNED_POLICY, NOISELESS_COST, POLICY, ROLLOUT_COSTS, ROLLOUT_DONE, ROLLOUT_START, STATE,
                      STEP_QOS, STIFFNESS, Diagnostics, StartupError, TrustedPublishers, declare, run_node)
-from .run_files import (CHECKPOINT, RESULTS, atomic_write_json, bag_path, decode_state, encode_state,
-                        resolve_under)
+from .run_files import (CHECKPOINT, RESULTS, atomic_write_json, bag_path, decode_state, encode_state)
 
 NS = 1_000_000_000
 
