@@ -30,8 +30,9 @@
     workers: [""]          # namespaces of simulator+controller pairs; "" = root
     rollout_timeout: 10.0  # [s] of silence before a rollout is re-run
     discovery_timeout: 60.0
-    done_grace: 1.0
+    done_grace: 5.0        # [s] to wait for messages trailing rollout/done
     record_bags: true
+    record: [state, command]  # per-step topics to record; add clock, stiffness, desired for all of them
     write_figures: true
     resume: false
     trust_peers: false     # true: record only messages published by the workers' own nodes (GID check, ~2x slower)

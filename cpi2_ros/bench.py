@@ -8,15 +8,18 @@
   :func:`~cpi2_ros.core.experiment.reproduce` of the via-point task, nothing excluded) and,
   unless ``quick``, ``reproduce_via_points_wall_s_numpy`` (the same with the numpy engine);
 * ROS 2 (unless ``inprocess_only``): ``rclpy_pingpong_roundtrips_per_s`` (a bare two-process
-  rclpy ping-pong with the lockstep's message types, QoS, executor and spin loop),
+  rclpy ping-pong with the lockstep's message types, QoS, executor, spin loop, raw
+  subscriptions and decoders; the mean of one run before and one after the graph runs, since
+  a shared machine drifts between them),
   ``graph_steps_per_s`` and ``graph_s_per_rollout`` (the three-node graph through
   :func:`~cpi2_ros.ros.launcher.run_graph`), ``graph_vs_pingpong``, ``bag_bytes_per_step``,
-  ``bag_payload_bytes_per_step``, ``workers_speedup_2`` and the CPU time each process spends
-  per step;
+  ``bag_payload_bytes_per_step``, ``workers_speedup_2``, the CPU time each process spends
+  per step, and ``rclpy_pingpong_recorded_roundtrips_per_s`` / ``graph_vs_recorded_pingpong``
+  (the ping-pong with a third process recording both topics as the learner does);
 * ``executor``, ``machine`` and ``workload`` (what was run, so that quick and full runs are
   never confused).
 
-Every ROS process gets its own ``ROS_DOMAIN_ID`` (``domain_base`` + 0..4, default 60..64) with
+Every ROS process gets its own ``ROS_DOMAIN_ID`` (``domain_base`` + 0..5, default 60..65) with
 localhost discovery, and is reaped before the function returns.
 
 ``python -m cpi2_ros.bench --pingpong-peer echo|drive`` is one end of the ping-pong.
@@ -308,9 +311,12 @@ def _interp(series, t):
 
 
 def measure_pingpong(roundtrips: int = 20000, warmup: int = 1000, domain_id: int = 60, executor: str | None = None,
-                     timeout: float = 120.0) -> dict:
+                     timeout: float = 120.0, recorder: bool = False) -> dict:
     """A bare two-process rclpy ping-pong (state Float64MultiArray of 7 doubles one way, AccelStamped
-    back; STEP_QOS; the graph's executor and spin loop).  Both ends are reaped before returning.
+    back; STEP_QOS; the graph's executor, spin loop, raw subscriptions and decoders, and
+    preallocated messages).  Both ends are reaped before returning.  With ``recorder``, a third
+    process takes both topics the way the learner records (polled raw subscriptions), which
+    prices the graph's second reader of every state and command.
 
     Returns ``roundtrips_per_s`` and the latency quantiles, the executor, and the peers' ``pids``.
     """
@@ -319,6 +325,8 @@ def measure_pingpong(roundtrips: int = 20000, warmup: int = 1000, domain_id: int
     cmd = [sys.executable, "-m", "cpi2_ros.bench", "--pingpong-peer"]
     with tempfile.TemporaryFile() as echo_err, CpuMonitor(0.05) as mon:
         echo = subprocess.Popen([*cmd, "echo"], env=env, stdout=subprocess.DEVNULL, stderr=echo_err)
+        rec = subprocess.Popen([*cmd, "record"], env=env, stdout=subprocess.DEVNULL,
+                               stderr=subprocess.DEVNULL) if recorder else None
         drive = subprocess.Popen([*cmd, "drive", "--roundtrips", str(roundtrips), "--warmup", str(warmup)], env=env,
                                  stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         t0 = time.monotonic()
@@ -327,7 +335,7 @@ def measure_pingpong(roundtrips: int = 20000, warmup: int = 1000, domain_id: int
         except subprocess.TimeoutExpired:
             out, err = "", "timed out"
         finally:
-            reap([drive, echo])
+            reap([p for p in (drive, echo, rec) if p is not None])
         t_ext = time.monotonic() - t0
         echo_err.seek(0)
         echo_log = echo_err.read().decode(errors="replace")
@@ -337,14 +345,17 @@ def measure_pingpong(roundtrips: int = 20000, warmup: int = 1000, domain_id: int
                            f"{' | echo: ' + echo_log.strip()[-400:] if echo_log.strip() else ''}")
     res = json.loads(lines[-1])
     win = (res["t_timed_start"], res["t_timed_end"])
-    cpu = mon.cpu_in_window({"drive": "pingpong-peer drive", "echo": "pingpong-peer echo"}, *win)
+    roles = {"drive": "pingpong-peer drive", "echo": "pingpong-peer echo"}
+    if recorder:
+        roles["record"] = "pingpong-peer record"
+    cpu = mon.cpu_in_window(roles, *win)
     res["cpu_us_per_roundtrip"] = {k: 1e6 * v / roundtrips for k, v in cpu.items()}
     busy = mon.machine_busy(*win)
     if busy is not None:
         res["other_cores_busy"] = max(busy - sum(cpu.values()) / max(win[1] - win[0], 1e-9), 0.0)
     res["external_wall_s"] = t_ext
-    res["pids"] = [drive.pid, echo.pid]
-    res["returncodes"] = [drive.returncode, echo.returncode]
+    res["pids"] = [p.pid for p in (drive, echo, rec) if p is not None]
+    res["returncodes"] = [p.returncode for p in (drive, echo, rec) if p is not None]
     return res
 
 
@@ -354,6 +365,7 @@ def _pingpong_peer(role: str, roundtrips: int, warmup: int, discovery_timeout: f
     from std_msgs.msg import Float64MultiArray
 
     from msg_helpers import fill_command, fill_state, make_command_msg, make_state_msg
+    from msg_helpers.raw import command_decoder, state_decoder
 
     from .ros.common import STEP_QOS, executor_name, run_node
 
@@ -366,11 +378,13 @@ def _pingpong_peer(role: str, roundtrips: int, warmup: int, discovery_timeout: f
             super().__init__("bench_pingpong_echo")
             self.cmd = make_command_msg()
             self.a = (0.0, 0.0)
+            self.decoder = state_decoder()
             self.pub = self.create_publisher(AccelStamped, PONG, STEP_QOS)
-            self.create_subscription(Float64MultiArray, PING, self.on_state, STEP_QOS)
+            self.create_subscription(Float64MultiArray, PING, self.on_state, STEP_QOS, raw=True)
 
-        def on_state(self, msg) -> None:
-            self.pub.publish(fill_command(self.cmd, int(msg.data[2]) * NS, self.a))
+        def on_state(self, data: bytes) -> None:
+            row = self.decoder.decode(data)[1]
+            self.pub.publish(fill_command(self.cmd, int(row[2]) * NS, self.a))
 
     class Drive(Node):
         """Sends state k, waits for the command stamped k seconds, sends k + 1; times the last ``roundtrips``."""
@@ -378,8 +392,9 @@ def _pingpong_peer(role: str, roundtrips: int, warmup: int, discovery_timeout: f
         def __init__(self):
             super().__init__("bench_pingpong_drive")
             self.msg = make_state_msg()
+            self.decoder = command_decoder()
             self.pub = self.create_publisher(Float64MultiArray, PING, STEP_QOS)
-            self.sub = self.create_subscription(AccelStamped, PONG, self.on_command, STEP_QOS)
+            self.sub = self.create_subscription(AccelStamped, PONG, self.on_command, STEP_QOS, raw=True)
             self.seq, self.total = 0, warmup + roundtrips
             self.started, self.sent_at, self.resends = False, 0.0, 0
             self.t_begin = time.monotonic()
@@ -406,8 +421,8 @@ def _pingpong_peer(role: str, roundtrips: int, warmup: int, discovery_timeout: f
                 self.resends += 1
                 self.send()
 
-        def on_command(self, msg) -> None:
-            if msg.header.stamp.sec != self.seq or self.exit_code is not None:
+        def on_command(self, data: bytes) -> None:
+            if self.decoder.decode(data)[0] != self.seq * NS or self.exit_code is not None:
                 return  # an answer to a resent state
             now = time.perf_counter()
             k = self.seq - warmup
@@ -432,7 +447,29 @@ def _pingpong_peer(role: str, roundtrips: int, warmup: int, discovery_timeout: f
                 return
             self.send()
 
-    return run_node(Echo if role == "echo" else Drive, [sys.argv[0]])
+    class Record(Node):
+        """Takes both topics like the learner records them: hidden, polled raw subscriptions."""
+
+        def __init__(self):
+            super().__init__("bench_pingpong_record")
+            from .ros.learner_node import RECORD_QOS
+
+            self.subs = [self.create_subscription(t, topic, lambda m: None, RECORD_QOS, raw=True)
+                         for t, topic in ((Float64MultiArray, PING), (AccelStamped, PONG))]
+            for sub in self.subs:
+                self._subscriptions.remove(sub)
+            self.taken = []
+            self.create_timer(0.05, self.drain)
+
+        def drain(self) -> None:
+            for sub in self.subs:
+                with sub.handle:
+                    while (got := sub.handle.take_message(sub.msg_type, True)) is not None:
+                        self.taken.append(got[0])
+            if len(self.taken) > 100000:
+                self.taken.clear()
+
+    return run_node({"echo": Echo, "drive": Drive, "record": Record}[role], [sys.argv[0]])
 
 
 # ---------------------------------------------------------------------------------- graph
@@ -546,24 +583,33 @@ def run_bench(inprocess_only: bool = False, quick: bool = False, domain_base: in
                     continue
                 _log(f"graph {workers} worker(s): {g['steps_per_s']:.0f} steps/s, {g['s_per_rollout']:.3f} s/rollout, "
                      f"{g['wall_s']:.1f} s learning + {g['startup_and_shutdown_s']:.1f} s start/stop")
+        _log("rclpy ping-pong again after the graph runs")
+        pa = measure_pingpong(n_pp, w_pp, domain_id=domain_base + 3)
+        out["pingpong"]["roundtrips_per_s_before_graph"] = pp["roundtrips_per_s"]
+        out["pingpong"]["roundtrips_per_s_after_graph"] = pa["roundtrips_per_s"]
+        out["rclpy_pingpong_roundtrips_per_s"] = 0.5 * (pp["roundtrips_per_s"] + pa["roundtrips_per_s"])
+        _log(f"ping-pong {pa['roundtrips_per_s']:.0f} round trips/s after the graph")
         if 1 in graphs:
             g1 = graphs[1]
             out["graph_steps_per_s"] = g1["steps_per_s"]
             out["graph_s_per_rollout"] = g1["s_per_rollout"]  # evaluation rollouts included, as in results.json
-            out["graph_vs_pingpong"] = g1["steps_per_s"] / pp["roundtrips_per_s"]
+            out["graph_vs_pingpong"] = g1["steps_per_s"] / out["rclpy_pingpong_roundtrips_per_s"]
             out["bag_bytes_per_step"] = g1["bag_bytes_per_step"]
             out["bag_payload_bytes_per_step"] = g1["bag_payload_bytes_per_step"]
             if 2 in graphs:
                 out["workers_speedup_2"] = graphs[2]["rollouts_per_s"] / g1["rollouts_per_s"]
         out["graph"] = {f"workers_{w}": g for w, g in graphs.items()}
+        _log("rclpy ping-pong with a third process recording both topics, for comparison")
+        pr = measure_pingpong(n_pp, w_pp, domain_id=domain_base + 5, recorder=True)
+        out["rclpy_pingpong_recorded_roundtrips_per_s"] = pr["roundtrips_per_s"]
+        if "graph_steps_per_s" in out:
+            out["graph_vs_recorded_pingpong"] = out["graph_steps_per_s"] / pr["roundtrips_per_s"]
+        _log(f"ping-pong {pr['roundtrips_per_s']:.0f} round trips/s with a recorder")
         if not quick:
-            _log("rclpy ping-pong again after the graph runs, and with CPI2_EXECUTOR=single, for comparison")
-            pa = measure_pingpong(n_pp // 2, w_pp, domain_id=domain_base + 3)
-            out["pingpong"]["roundtrips_per_s_after_graph"] = pa["roundtrips_per_s"]
+            _log("rclpy ping-pong with CPI2_EXECUTOR=single, for comparison")
             ps = measure_pingpong(n_pp // 2, w_pp, domain_id=domain_base + 4, executor="single")
             out["rclpy_pingpong_roundtrips_per_s_single"] = ps["roundtrips_per_s"]
-            _log(f"ping-pong {pa['roundtrips_per_s']:.0f} round trips/s after the graph, "
-                 f"{ps['roundtrips_per_s']:.0f} with the SingleThreadedExecutor")
+            _log(f"ping-pong {ps['roundtrips_per_s']:.0f} round trips/s with the SingleThreadedExecutor")
 
     out["workload"] = work
     out["machine"]["loadavg_at_end"] = list(os.getloadavg()) if hasattr(os, "getloadavg") else None
@@ -574,7 +620,7 @@ def run_bench(inprocess_only: bool = False, quick: bool = False, domain_base: in
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m cpi2_ros.bench")
-    p.add_argument("--pingpong-peer", choices=("echo", "drive"), default=None,
+    p.add_argument("--pingpong-peer", choices=("echo", "drive", "record"), default=None,
                    help="run one end of the rclpy ping-pong (the bench starts both)")
     p.add_argument("--roundtrips", type=int, default=20000)
     p.add_argument("--warmup", type=int, default=1000)

@@ -68,6 +68,48 @@ class FixedLayout:
         return self._fallback(msg)
 
 
+    def decode_many(self, datas) -> tuple[np.ndarray, np.ndarray, list[tuple[int, MessageError]]]:
+        """Decode a sequence of messages at once: the lockstep learner's batch path.
+
+        Returns
+        -------
+        stamps : ndarray of int64, shape (n,)
+            Stamps in nanoseconds (-1 where unstamped or malformed).
+        values : ndarray, shape (n, n_values)
+            The values (NaN where malformed).
+        errors : list of (index, MessageError)
+            The malformed messages.
+        """
+        n, k = len(datas), self.n_values
+        stamps, values, errors = np.full(n, -1, np.int64), np.full((n, k), np.nan), []
+        fast = np.fromiter((len(d) == self.size for d in datas), bool, n)
+        idx = np.flatnonzero(fast)
+        if idx.size:
+            arr = np.frombuffer(b"".join(datas[i] for i in idx), np.uint8).reshape(idx.size, self.size)
+            ok = (arr[:, :4] == np.frombuffer(self._head, np.uint8)).all(1) & \
+                (arr[:, self._const_slice] == np.frombuffer(self._const, np.uint8)).all(1)
+            good = idx[ok]
+            if k:
+                values[good] = arr[ok, self.size - 8 * k:].copy().view("<f8")
+            if self.stamped:
+                sec = arr[ok, 4:8].copy().view("<i4")[:, 0].astype(np.int64)
+                nsec = arr[ok, 8:12].copy().view("<u4")[:, 0].astype(np.int64)
+                stamps[good] = np.where(nsec < NS, sec * NS + nsec, -1)
+                for i in good[nsec >= NS]:
+                    errors.append((int(i), MessageError(f"{self.msg_type.__name__} stamp nanosec is not below 1e9")))
+            fast[idx[~ok]] = False
+        for i in np.flatnonzero(~fast):  # other layouts: the checked, per-message path
+            try:
+                st, vals = self.decode(datas[i])
+            except MessageError as exc:
+                errors.append((int(i), exc))
+                continue
+            stamps[i] = -1 if st is None else st
+            if k:
+                values[i] = vals[:k]
+        return stamps, values, errors
+
+
 def deserialize(data: bytes, msg_type):
     """``rclpy.serialization.deserialize_message`` that raises :class:`MessageError` on garbage."""
     try:

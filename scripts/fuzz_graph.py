@@ -170,9 +170,9 @@ class Fuzzer:
         latched_topics = {"/policy", "/learning/noiseless_cost", "/learning/policy"}
         self.pubs = {t: self.node.create_publisher(ty, t, latched if t in latched_topics else step)
                      for t, ty in self.types.items()}
-        # who is expected to listen (to wait for discovery before firing)
-        self.listeners = {"/policy": 1, "/state": 2, "/command": 2, "/stiffness": 1, "/desired": 1,
-                          "/rollout/start": 1, "/rollout/done": 1, "/clock": 1}
+        # who is expected to listen (to wait for discovery before firing); by default nobody in the
+        # graph subscribes to /stiffness, /desired and /clock (the learner's `record` parameter)
+        self.listeners = {"/policy": 1, "/state": 2, "/command": 2, "/rollout/start": 1, "/rollout/done": 1}
         self._gid_node: dict[bytes, str] = {}
         self._gid_refresh: dict[str, float] = {}
         # what the fuzzer knows of the running graph

@@ -26,9 +26,13 @@ def test_run_bench_inprocess_quick():
     assert r["workload"]["reproduce"]["rollouts"] > 0
 
 
-def test_pingpong_measures_and_reaps_its_peers():
+@pytest.mark.parametrize("recorder", [False, True])
+def test_pingpong_measures_and_reaps_its_peers(recorder):
     psutil = pytest.importorskip("psutil")
-    r = measure_pingpong(roundtrips=500, warmup=50, domain_id=68, timeout=60.0)
+    r = measure_pingpong(roundtrips=500, warmup=50, domain_id=68, timeout=60.0, recorder=recorder)
+    assert len(r["pids"]) == (3 if recorder else 2)
+    if recorder:
+        assert set(r["cpu_us_per_roundtrip"]) == {"drive", "echo", "record"}
     assert _positive(r["roundtrips_per_s"])
     assert r["roundtrips"] == 500
     assert _positive(r["rtt_us_p50"]) and r["rtt_us_p50"] <= r["rtt_us_p99"]

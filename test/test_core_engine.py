@@ -120,3 +120,22 @@ def test_unknown_engine_raises():
     sch = random_schedules(np.random.default_rng(0), B=1, N=3)
     with pytest.raises(ValueError):
         engine.rollout(sch, 1.0, PointMass(), [0, 0], [0, 0], "cuda")
+
+
+@pytest.mark.parametrize("eng", ENGINES)
+def test_command_deviation_is_zero_for_the_law_and_sees_any_other(eng):
+    """Commands of a rollout under its own schedules deviate by exactly 0; a changed gain or command shows."""
+    rng = np.random.default_rng(5)
+    sch = random_schedules(rng, B=3, N=50)
+    plant = PointMass()
+    tr = engine.rollout(sch, 10.0, plant, [0.0, 0.0], [0.0, 0.0], eng)
+    assert np.array_equal(engine.command_deviation(sch, 10.0, tr.x, tr.v, tr.a), np.zeros(3))
+    a = tr.a.copy()
+    a[1, 17, 0] *= 1 + 1e-6
+    dev = engine.command_deviation(sch, 10.0, tr.x, tr.v, a)
+    assert dev[0] == dev[2] == 0.0 and 1e-9 < dev[1] < 1e-5
+    K = sch.K.copy()
+    K[2, 3] += 1.0  # another stiffness at one step
+    dev = engine.command_deviation(Schedules(sch.x_ref, sch.v_ref, K), 10.0, tr.x, tr.v, tr.a)
+    assert dev[2] > 1e-6 and dev[0] == dev[1] == 0.0
+    assert engine.command_deviation(sch, 10.5, tr.x, tr.v, tr.a).min() > 0  # another damping

@@ -36,17 +36,18 @@ def graph_run(tmp_path_factory):
     snapshot = {}
     try:
         with rclpy_context(domain) as node:
+            expected = {row[0]: row[1] for row in readme_table("topics")}
             end = time.monotonic() + 60
             while time.monotonic() < end and proc.poll() is None:
                 names = {n.lstrip("/") if ns == "/" else f"{ns}/{n}" for n, ns in node.get_node_names_and_namespaces()}
-                topics = dict(node.get_topic_names_and_types())
+                topics = {t: tuple(ty) for t, ty in node.get_topic_names_and_types()}
                 if {"simulator", "impedance_controller", "learner"} <= names and "/learning/noiseless_cost" in topics:
-                    time.sleep(1.0)  # let discovery settle on every endpoint
-                    snapshot = {"nodes": {n.lstrip("/") if ns == "/" else f"{ns}/{n}"
-                                          for n, ns in node.get_node_names_and_namespaces()} - {node.get_name()},
-                                "topics": {t: tuple(ty) for t, ty in node.get_topic_names_and_types()}}
-                    break
-                time.sleep(0.2)
+                    # discovery converges endpoint by endpoint, and the run lasts a few seconds:
+                    # keep the latest full view, and stop once it shows the README's topics
+                    snapshot = {"nodes": names - {node.get_name()}, "topics": topics}
+                    if {t: ty[0] for t, ty in topics.items()} == expected:
+                        break
+                time.sleep(0.05)
         stdout, _ = proc.communicate(timeout=240)
     finally:
         reap(proc)
@@ -81,19 +82,23 @@ def test_one_bag_per_epoch_readable_by_rosbags(graph_run):
         rollouts = (10 if e == 0 else 5) + 1  # exploration rollouts + the noiseless evaluation
         with Reader(bag) as reader:
             counts = {c.topic: c.msgcount for c in reader.connections}
-        assert counts["/state"] == counts["/command"] == counts["/stiffness"] == rollouts * N
+        assert counts["/state"] == counts["/command"] == rollouts * N
         assert counts["/rollout/done"] == counts["/policy"] == rollouts
         assert counts["/learning/noiseless_cost"] == 1
-        assert counts["/clock"] >= rollouts * N
+        # the default recording: K_t, x_d and the sim time follow from the policy and the stamps
+        assert not {"/stiffness", "/desired", "/clock"} & set(counts)
 
 
 def test_bag_numbers_are_what_the_learner_used(graph_run):
     """Decoding the last bag's evaluation rollout with rosbags gives back the recorded noiseless cost."""
     from rosbags.highlevel import AnyReader
 
-    from cpi2_ros.core.engine import Trajectory
+    from cpi2_ros.core.engine import Trajectory, command_deviation
+    from cpi2_ros.core.policies import build_policy
     from cpi2_ros.core.settings import load_settings
     from cpi2_ros.core.tasks import make_task
+    from cpi2_ros.core.validation import validate_policy
+    from msg_helpers import unpack_record
 
     bag = graph_run["out"] / "bags" / "epoch_0002.mcap"
     with AnyReader([bag]) as reader:
@@ -107,10 +112,16 @@ def test_bag_numbers_are_what_the_learner_used(graph_run):
     assert int(final[0]) == int(states[-1, 0])
     x = np.concatenate([states[last, 3:5], final[None, 3:5]])[None]
     a = np.array([[m.accel.linear.x, m.accel.linear.y] for m in msgs["/command"]])[last][None]
-    K = np.array([m.data for m in msgs["/stiffness"]])[last].reshape(1, N, 2, 2)
-    task = make_task(load_settings("via-points"))
+    # K_t and x_d of the evaluation rollout's own policy message; the commands must follow from them
+    kind, fields = unpack_record(msgs["/policy"][-1])
+    assert int(fields["rollout_id"][0]) == int(final[0])
+    checked = validate_policy(kind, {k: v for k, v in fields.items() if k != "token"})
+    policy = build_policy(kind, checked["structure"])
+    sch = policy.schedules(policy.join(checked["params"])[None])
     v = np.concatenate([states[last, 5:7], final[None, 5:7]])[None]
-    cost = task.total_cost(Trajectory(x=x, v=v, a=a, K=K, x_ref=x[:, :N]))[0]
+    assert command_deviation(sch, policy.kappa, x, v, a)[0] == 0.0
+    task = make_task(load_settings("via-points"))
+    cost = task.total_cost(Trajectory(x=x, v=v, a=a, K=sch.K, x_ref=sch.x_ref))[0]
     recorded = msgs["/learning/noiseless_cost"][0].data
     res = json.loads((graph_run["out"] / "results.json").read_text())
     assert recorded == res["algorithms"]["cpi2"]["noiseless_cost"][0][-1]
@@ -152,6 +163,8 @@ def test_node_runs_alone_with_parameters(node, tmp_path):
     ("simulator_node", "x0:=[0.0]", "x0"),
     ("learner_node", "algorithm:=sgd", "algorithm"),
     ("learner_node", "seed:=-4", "seed"),
+    ("learner_node", "record:=['state']", "record"),
+    ("learner_node", "record:=['state','command','odometry']", "record"),
 ])
 def test_bad_node_parameter_is_one_clear_line(node, param, reason):
     """A bad parameter stops the node with a one-line reason and status 2, no traceback."""
@@ -163,16 +176,26 @@ def test_bad_node_parameter_is_one_clear_line(node, param, reason):
     assert len(fatal) == 1 and re.search(reason, fatal[0]), p.stderr
 
 
-@pytest.mark.parametrize("task,algorithm,rollouts", [("via-points", "pi2", 15), ("via-points", "power", 8),
-                                                     ("via-gains", "cpi2", 15)])
-def test_every_algorithm_and_task_through_the_graph(task, algorithm, rollouts, tmp_path):
-    """PI² (per-DoF DMP), PoWER (an epoch per rollout) and via-gains give the in-process numbers too."""
+EVERYTHING = ["state", "command", "clock", "stiffness", "desired"]
+
+
+@pytest.mark.parametrize("task,algorithm,rollouts,record", [("via-points", "pi2", 15, None),
+                                                            ("via-points", "power", 8, None),
+                                                            ("via-gains", "cpi2", 15, EVERYTHING)])
+def test_every_algorithm_and_task_through_the_graph(task, algorithm, rollouts, record, tmp_path):
+    """PI² (per-DoF DMP), PoWER (an epoch per rollout) and via-gains give the in-process numbers too.
+
+    The via-gains run records every per-step topic, and its cost then uses the recorded K_t.
+    """
+    from rosbags.rosbag2 import Reader
+
     from cpi2_ros.core.experiment import Session
     from cpi2_ros.core.settings import load_settings
 
     out, domain = tmp_path / "run", fresh_domain_id()
     proc = cpi2("run", "--task", task, "--algorithm", algorithm, "--rollouts", str(rollouts), "--seed", "2",
-                "--out", str(out), "--domain-id", str(domain), domain_id=domain)
+                "--out", str(out), "--domain-id", str(domain), *(["--record", *record] if record else []),
+                domain_id=domain)
     try:
         stdout, _ = proc.communicate(timeout=240)
     finally:
@@ -184,4 +207,14 @@ def test_every_algorithm_and_task_through_the_graph(task, algorithm, rollouts, t
     ref = Session(s, algorithm, [2]).run_all().result()
     assert r["eval_rollouts"] == ref["eval_rollouts"]
     np.testing.assert_allclose(r["noiseless_cost"], ref["noiseless_cost"], rtol=1e-9, atol=0)
-    assert len(list((out / "bags").glob("*.mcap"))) == len(ref["eval_rollouts"])
+    bags = sorted((out / "bags").glob("*.mcap"))
+    assert len(bags) == len(ref["eval_rollouts"])
+    with Reader(bags[-1]) as reader:
+        counts = {c.topic: c.msgcount for c in reader.connections}
+    steps = counts["/rollout/done"] * N
+    assert counts["/state"] == counts["/command"] == steps
+    if record:
+        assert counts["/stiffness"] == counts["/desired"] == steps
+        assert counts["/clock"] == steps + counts["/rollout/done"]  # one per state, one at each rollout's end
+    else:
+        assert not {"/stiffness", "/desired", "/clock"} & set(counts)

@@ -530,3 +530,56 @@ def test_measure_fill_speed():
         cost = min(timeit.repeat(fn, number=n, repeat=3)) / n
         print(f'{name}: {cost * 1e9:.0f} ns')
     assert mh.parse_state(state)[0] == 3
+
+
+# ------------------------------------------------------------ raw (CDR) decoders
+
+
+def _raw_batch(rng, n=40):
+    """Serialized state and command messages, as the learner's raw subscriptions receive them."""
+    s, c = mh.make_state_msg(), mh.make_command_msg()
+    states, commands = [], []
+    for i in range(n):
+        x, v, a = rng.normal(0, 1, 2), rng.normal(0, 1, 2), rng.normal(0, 50, 2)
+        t_ns = 10**9 * 7 + 2_000_000 * i
+        states.append(serialize_message(mh.fill_state(s, 3, i, t_ns / 1e9, x, v)))
+        commands.append(serialize_message(mh.fill_command(c, t_ns, a)))
+    return states, commands
+
+
+def test_decode_many_equals_decode_one_by_one():
+    from msg_helpers.raw import command_decoder, state_decoder
+
+    states, commands = _raw_batch(np.random.default_rng(0))
+    for dec, datas in ((state_decoder(), states), (command_decoder(), commands)):
+        stamps, values, errors = dec.decode_many(datas)
+        assert errors == []
+        one = [dec.decode(d) for d in datas]
+        assert np.array_equal(values, np.array([v for _, v in one]))
+        assert stamps.tolist() == [-1 if st is None else st for st, _ in one]
+    assert stamps[5] == 7 * 10**9 + 10_000_000
+
+
+def test_decode_many_isolates_malformed_messages():
+    """Garbage, a wrong layout and a bad stamp each give an error at their index; the rest decode."""
+    from msg_helpers.raw import command_decoder, state_decoder
+
+    states, commands = _raw_batch(np.random.default_rng(1), 10)
+    bad = list(states)
+    bad[2] = b"\x00\x01\x00\x00garbage"
+    bad[4] = states[4][:-8]  # truncated
+    relabel = mh.make_state_msg()
+    relabel.layout.dim[0].label = "other"  # a valid Float64MultiArray, but not a state
+    bad[6] = serialize_message(relabel)
+    dec = state_decoder()
+    _, values, errors = dec.decode_many(bad)
+    assert sorted(i for i, _ in errors) == [2, 4, 6]
+    assert all(isinstance(e, MessageError) for _, e in errors)
+    assert np.isnan(values[[2, 4, 6]]).all()
+    good = [0, 1, 3, 5, 7, 8, 9]
+    assert np.array_equal(values[good], np.array([dec.decode(states[i])[1] for i in good]))
+    cmd = bytearray(commands[3])
+    cmd[8:12] = (2 * 10**9).to_bytes(4, "little")  # nanosec >= 1e9
+    stamps, _, errors = command_decoder().decode_many([commands[0], bytes(cmd)])
+    assert [i for i, _ in errors] == [1] and stamps[1] == -1 and stamps[0] == 7 * 10**9
+    assert state_decoder().decode_many([])[1].shape == (0, 7)

@@ -91,8 +91,11 @@ def monkeypatch_module():
     mp.undo()
 
 
-@pytest.fixture(scope='module')
-def run_dir(tmp_path_factory, ros_env):
+EVERYTHING = "record:=['state','command','clock','stiffness','desired']"
+
+
+def _graph_run(tmp_path_factory, ros_env, rollouts: int, *learner_params: str) -> Path:
+    """Simulator, controller and a learner_node started by hand (as a ROS user would)."""
     out = tmp_path_factory.mktemp('graph_run')
     logs = out.parent / f'{out.name}_logs'
     logs.mkdir()
@@ -102,9 +105,10 @@ def run_dir(tmp_path_factory, ros_env):
             with open(logs / f'{name}.log', 'w') as log:
                 procs.append(subprocess.Popen(_node_cmd(name), env=ros_env, stdout=log, stderr=subprocess.STDOUT,
                                               cwd=out))
-        cmd = _node_cmd('learner_node') + ['--ros-args', '-p', f'rollouts:={ROLLOUTS}', '-p', f'seed:={SEED}',
+        cmd = _node_cmd('learner_node') + ['--ros-args', '-p', f'rollouts:={rollouts}', '-p', f'seed:={SEED}',
                                            '-p', f'out_dir:={out}', '-p', 'write_figures:=false',
-                                           '-p', 'rollout_timeout:=5.0']
+                                           '-p', 'rollout_timeout:=5.0',
+                                           *[a for p in learner_params for a in ('-p', p)]]
         try:
             learner = subprocess.run(cmd, env=ros_env, cwd=out, capture_output=True, text=True, timeout=45)
             failure = None if learner.returncode == 0 else \
@@ -119,6 +123,19 @@ def run_dir(tmp_path_factory, ros_env):
         pytest.fail(f'{failure}\n{node_logs}')
     assert (out / 'results.json').exists()
     return out
+
+
+@pytest.fixture(scope='module')
+def run_dir(tmp_path_factory, ros_env):
+    """A run that records every per-step topic."""
+    return _graph_run(tmp_path_factory, ros_env, ROLLOUTS, EVERYTHING)
+
+
+@pytest.fixture(scope='module')
+def default_bag(tmp_path_factory, ros_env):
+    """The one epoch bag of a 10-rollout run with the default recording (state and command)."""
+    out = _graph_run(tmp_path_factory, ros_env, 10)
+    return out / 'bags' / 'epoch_0000.mcap'
 
 
 @pytest.fixture(scope='module')
@@ -364,3 +381,40 @@ def test_foreign_and_corrupt_bags_do_not_raise(bags, tmp_path):
     r = inspect_bag(bad)
     assert not r['complete'] and r['problems']
     format_report(r)
+
+
+def test_default_bag_is_inspected_from_its_policies(default_bag):
+    """With only state and command recorded, inspect takes K_t and x_d from each rollout's policy
+    message and still reproduces every recorded cost."""
+    r = inspect_bag(default_bag)
+    assert r['complete'] and r['problems'] == [], r['problems']
+    counts = {t['name']: t['count'] for t in r['topics']}
+    assert not {'/stiffness', '/desired', '/clock'} & set(counts)
+    assert counts['/state'] == counts['/command'] == 11 * N_STEPS
+    assert all(v['ok'] for v in r['counts_check']['topics'].values())
+    assert r['reevaluation']['agrees'] and r['evaluation_rollout']['agrees']
+    rc = r['rollout_costs']
+    assert rc['all_match'] and rc['matched'] == 10 and rc['max_rel_diff'] <= AGREE_RTOL
+
+
+def test_replay_of_a_default_bag_drives_clock_from_its_log_times(default_bag, ros_env, capsys):
+    """No /clock recorded: the replay publishes one at each new log time, as the simulator did."""
+    stamps = sorted({t for _, _, t, _ in read_raw(default_bag)})
+    spec = {'/clock': ['rosgraph_msgs/msg/Clock', len(stamps), True]}
+    sub = subprocess.Popen([sys.executable, '-c', SUBSCRIBER, json.dumps(spec)], env=ros_env,
+                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        assert _readline(sub, 30).strip() == 'ready', sub.stderr.read() if sub.poll() is not None else ''
+        code = replay_bag(default_bag, rate=50, delay=10)
+        out, err = sub.communicate(timeout=60)
+    finally:
+        _stop(sub)
+    assert code == 0
+    line = capsys.readouterr().out.strip().splitlines()[-1]
+    assert f'with {len(stamps)} /clock messages made from the log times' in line, line
+    got = json.loads(out.strip().splitlines()[-1])
+    assert got['counts']['/clock'] == len(stamps), err
+    # every state stamp is a clock tick, and the subscriber's sim time followed them
+    states = {t for topic, _, t, _ in read_raw(default_bag) if topic == '/state'}
+    assert states <= set(stamps)
+    assert got['sim_now_ns'] in set(stamps) and got['sim_now_ns'] > stamps[len(stamps) // 2]

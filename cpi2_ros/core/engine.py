@@ -118,3 +118,30 @@ def rollout(schedules: Schedules, kappa: float, plant: PointMass, x0, v0, engine
 def plant_from_settings(settings) -> PointMass:
     p = settings["plant"]
     return PointMass(p["mass"], p["damping"], p["dt"])
+
+
+def command_deviation(schedules: Schedules, kappa: float, x: np.ndarray, v: np.ndarray, a: np.ndarray) -> np.ndarray:
+    """How far recorded commands are from the impedance law applied to the recorded states.
+
+    .. math:: \\max_i \\frac{\\lVert a_i - \\ddot x_{t_i,d}(x_i, \\dot x_i)\\rVert_\\infty}{1 + \\lVert \\ddot x_{t_i,d}\\rVert_\\infty}
+
+    with :math:`\\ddot x_{t_i,d}` from eq. (1) (:func:`impedance_command`).  A controller that
+    applied ``schedules`` gives 0 exactly (the same per-step arithmetic); so the graph learner can
+    take :math:`K_t` and :math:`x_{t,d}` from the policy it sent instead of recording them.
+
+    Parameters
+    ----------
+    schedules : Schedules
+        References of B rollouts, arrays (B, N, ...).
+    x, v : ndarray, shape (B, N+1, 2) or (B, N, 2)
+        Recorded states; state i is the one command i answered.
+    a : ndarray, shape (B, N, 2)
+        Recorded commands.
+
+    Returns
+    -------
+    ndarray, shape (B,)
+    """
+    N = a.shape[1]
+    want = impedance_command(schedules.K, schedules.x_ref, schedules.v_ref, float(kappa), x[:, :N], v[:, :N])
+    return np.max(np.abs(a - want) / (1.0 + np.abs(want)), axis=(1, 2))

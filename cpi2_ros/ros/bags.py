@@ -603,7 +603,8 @@ class EpochBagWriter:
             'custom_data': dict(self.metadata),
             'ros_distro': os.environ.get('ROS_DISTRO') or 'kilted',
         }
-        return yaml.safe_dump(info, default_flow_style=False, sort_keys=False).strip()
+        dumper = getattr(yaml, 'CSafeDumper', yaml.SafeDumper)  # libyaml: about 10x faster
+        return yaml.dump(info, Dumper=dumper, default_flow_style=False, sort_keys=False).strip()
 
     def _finish_file(self, status: dict[str, str]) -> None:
         try:

@@ -6,6 +6,7 @@ import json
 from pathlib import Path
 
 from ..core.settings import ALGORITHMS, TASKS
+from .run_files import DEFAULT_RECORD, RECORDABLE
 
 
 def add_commands(sub, positive_int, non_negative_int, positive_float) -> None:
@@ -24,6 +25,9 @@ def add_commands(sub, positive_int, non_negative_int, positive_float) -> None:
                    help="re-run a rollout that makes no progress for this long [s] (default 10)")
     r.add_argument("--verify-senders", dest="verify_senders", action="store_true",
                    help="learner records only messages published by its own workers (GID check; about 2x slower)")
+    r.add_argument("--record", nargs="+", choices=RECORDABLE, default=None, metavar="TOPIC",
+                   help=f"per-step topics the learner records, of {', '.join(RECORDABLE)} "
+                        f"(default: {' '.join(DEFAULT_RECORD)}; state and command are needed)")
     r.add_argument("--quiet", action="store_true", help="learner output to DIR/logs/learner.log")
     r.set_defaults(func=cmd_run)
 
@@ -63,14 +67,17 @@ def cmd_run(args) -> int:
             raise CliError(f"--resume {args.resume!r}: no readable {RUN_INFO} (not a cpi2 run folder?)") from None
         return run_graph(info["task"], info["algorithm"], info["rollouts"], info["seed"], out, info["workers"],
                          info.get("config"), resume=True, domain_id=args.domain_id, quiet=args.quiet,
-                         learner_params=learner_params)
+                         learner_params=learner_params, record=info.get("record"))
     if args.config is not None and not Path(args.config).is_file():
         raise CliError(f"--config {args.config!r}: no such file")
+    if args.record is not None and not {"state", "command"} <= set(args.record):
+        raise CliError(f"--record {' '.join(args.record)}: state and command are needed")
     out = Path(args.out or f"runs/{args.task}-{args.algorithm}-seed{args.seed}").expanduser().resolve()
     if (out / "bags").is_dir() and any((out / "bags").glob("*.mcap")):
         raise CliError(f"--out {str(out)!r} already holds bags; use --resume {str(out)!r} or another --out")
     return run_graph(args.task, args.algorithm, args.rollouts, args.seed, out, args.workers, args.config,
-                     domain_id=args.domain_id, quiet=args.quiet, learner_params=learner_params)
+                     domain_id=args.domain_id, quiet=args.quiet, learner_params=learner_params,
+                     record=None if args.record is None else list(dict.fromkeys(args.record)))
 
 
 def cmd_replay(args) -> int:

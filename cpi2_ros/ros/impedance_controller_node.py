@@ -4,7 +4,8 @@ The policy message carries the rollout id, the policy's structure and its parame
 node validates it with the core validator, builds the core policy and precomputes its
 schedules.  Each ``state`` of that rollout is answered with the core's
 :func:`impedance_command_xy`, published on ``command`` (stamped with the state's sim time),
-together with the applied :math:`K_t` on ``stiffness`` and :math:`x_{t,d}` on ``desired``.
+together with the applied :math:`K_t` on ``stiffness`` and :math:`x_{t,d}` on ``desired`` (these
+two only while they have a subscriber).
 A rejected policy is logged with its reason and the last good one is kept.
 """
 
@@ -129,8 +130,12 @@ class ImpedanceControllerNode(Node):
             return
         self.next_step, self._last_stamp = step + 1, stamp
         self.pub_cmd.publish(fill_command(self._cmd, stamp, a))
-        self.pub_stiff.publish(fill_stiffness(self._stiff, (k[:2], k[2:])))
-        self.pub_des.publish(fill_point(self._des, stamp, xr))
+        # The gains are for watching (ros2 topic echo, a recorder); unwatched, they cost the loop
+        # two publishes per step, and a subscriber count costs about 1 us.
+        if self.pub_stiff.get_subscription_count():
+            self.pub_stiff.publish(fill_stiffness(self._stiff, (k[:2], k[2:])))
+        if self.pub_des.get_subscription_count():
+            self.pub_des.publish(fill_point(self._des, stamp, xr))
 
 
 def main(args=None) -> int:

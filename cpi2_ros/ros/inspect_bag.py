@@ -11,9 +11,10 @@ against the core, in-process:
   with :func:`cpi2_ros.core.engine.rollout` on the plant of the run's settings; its
   ``task.total_cost`` must equal the cost recorded on ``learning/noiseless_cost`` to a relative
   1e-9;
-* **rollout costs** - every recorded rollout is rebuilt from its ``state`` / ``command`` /
-  ``stiffness`` / ``desired`` messages into a :class:`~cpi2_ros.core.engine.Trajectory` and
-  scored again; the exploration rollouts' costs are compared with ``learning/costs`` and the
+* **rollout costs** - every recorded rollout is rebuilt from its ``state`` / ``command``
+  messages, and its ``stiffness`` / ``desired`` ones if recorded (else :math:`K_t` and
+  :math:`x_{t,d}` of its own ``policy`` message), into a
+  :class:`~cpi2_ros.core.engine.Trajectory` and scored again; the exploration rollouts' costs are compared with ``learning/costs`` and the
   ``rollout_costs`` metadata, and the evaluation rollout's cost with the noiseless cost.
 
 Bags carry only the task, algorithm and seed, not the settings.  The settings are taken from
@@ -310,7 +311,15 @@ def _trajectory(r: _Rollout, plant, n_steps: int | None):
         raise ValueError(f'state steps are not 0..{len(steps) - 1} in order')
     if len(states) != want:
         raise ValueError(f'{len(states)} of {want} states recorded')
-    if len(r.commands) != want or len(r.stiffness) != want or len(r.desired) != want:
+    # K_t and x_d as recorded, or (the default recording) those of the rollout's own policy
+    sch = None
+    if not (r.stiffness and r.desired):
+        if r.policy is None:
+            raise ValueError('no stiffness/desired messages and no policy message to take K_t and x_d from')
+        pol, theta, _ = _policy_from_record(r.policy)
+        sch = pol.schedules(theta[None])
+    if len(r.commands) != want or (r.stiffness and len(r.stiffness) != want) or \
+            (r.desired and len(r.desired) != want):
         raise ValueError(f'{len(r.commands)} commands, {len(r.stiffness)} stiffness, {len(r.desired)} desired '
                          f'messages for {want} steps')
     stamps = [int(round(s[2] * NS)) for s in states]
@@ -320,8 +329,8 @@ def _trajectory(r: _Rollout, plant, n_steps: int | None):
             raise ValueError(f'{bad} {what} stamps differ from their states\' times')
     S = np.array(states, float)
     a = np.array([c[1] for c in r.commands], float)
-    K = np.array(r.stiffness, float).reshape(want, 2, 2)
-    x_ref = np.array([d[1] for d in r.desired], float)
+    K = np.array(r.stiffness, float).reshape(want, 2, 2) if r.stiffness else sch.K[0]
+    x_ref = np.array([d[1] for d in r.desired], float) if r.desired else sch.x_ref[0]
     # The bag's rollout/done carries no final state: it is one plant step from the last one,
     # the same step the simulator takes (only a via time at T would need it).
     x_last, v_last = plant.step(S[-1, 3:5], S[-1, 5:7], a[-1])

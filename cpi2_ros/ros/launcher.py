@@ -20,7 +20,7 @@ from pathlib import Path
 from typing import Sequence
 
 from ..core.settings import load_settings
-from .run_files import RESULTS, RUN_INFO, atomic_write_json
+from .run_files import DEFAULT_RECORD, RESULTS, RUN_INFO, atomic_write_json
 
 
 @dataclass
@@ -88,11 +88,12 @@ def worker_commands(settings: dict, ns: str, several: bool) -> list[tuple[str, l
 
 def run_graph(task: str, algorithm: str, rollouts: int, seed: int, out: Path, workers: int = 1,
               config: str | None = None, resume: bool = False, domain_id: int | None = None,
-              learner_params: Sequence[str] = (), quiet: bool = False) -> int:
+              learner_params: Sequence[str] = (), quiet: bool = False, record: Sequence[str] | None = None) -> int:
     """Run one learning session through the ROS 2 graph; return the learner's exit status.
 
     ``out`` receives ``results.json``, ``bags/``, ``checkpoint.json``, ``run.json`` and
-    ``logs/`` (the worker processes' output).
+    ``logs/`` (the worker processes' output).  ``record`` lists the per-step topics the learner
+    records (its ``record`` parameter; default state and command).
     """
     out = Path(out).resolve()
     settings = load_settings(task, config, {"experiment": {"seeds": 1, "seed_offset": seed, "rollouts": rollouts,
@@ -107,7 +108,8 @@ def run_graph(task: str, algorithm: str, rollouts: int, seed: int, out: Path, wo
         written["task"] = {k: v for k, v in settings["task"].items() if k != "name"}
         settings_file.write_text(yaml.safe_dump(written, sort_keys=False))
         atomic_write_json(out / RUN_INFO, {"task": task, "algorithm": algorithm, "rollouts": rollouts, "seed": seed,
-                                           "workers": workers, "config": str(Path(config).resolve()) if config else None})
+                                           "workers": workers, "config": str(Path(config).resolve()) if config else None,
+                                           "record": list(record or DEFAULT_RECORD)})
     env = graph_env(domain_id)
     namespaces = worker_namespaces(workers)
     token = secrets.randbits(47) + 1  # the workers obey only this run's learner
@@ -120,7 +122,7 @@ def run_graph(task: str, algorithm: str, rollouts: int, seed: int, out: Path, wo
                     "-p", f"task:={task}", "-p", f"algorithm:={algorithm}", "-p", f"seed:={seed}",
                     "-p", f"rollouts:={rollouts}", "-p", f"out_dir:={out}", "-p", f"settings_file:={settings_file}",
                     "-p", f"workers:={_ros_list(namespaces)}", "-p", f"resume:={'true' if resume else 'false'}",
-                    "-p", f"run_token:={token}",
+                    "-p", f"run_token:={token}", "-p", f"record:={_ros_list(record or DEFAULT_RECORD)}",
                     *[a for p in learner_params for a in ("-p", p)]]
     learner = Child("learner", learner_argv, out / "logs" / "learner.log" if quiet else None, restart=False)
     if not quiet:

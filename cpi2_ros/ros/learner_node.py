@@ -16,7 +16,7 @@ import math
 import sys
 import time
 from collections import deque
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -24,6 +24,7 @@ from geometry_msgs.msg import AccelStamped, PointStamped
 from rclpy.clock import Clock as RosClock
 from rclpy.clock import ClockType
 from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.serialization import serialize_message
 from rosgraph_msgs.msg import Clock
 from std_msgs.msg import Float64, Float64MultiArray, UInt64MultiArray
@@ -31,7 +32,7 @@ from std_msgs.msg import Float64, Float64MultiArray, UInt64MultiArray
 from msg_helpers import MessageError, pack_record
 from msg_helpers.raw import clock_decoder, command_decoder, point_decoder, state_decoder, stiffness_decoder
 
-from ..core.engine import Trajectory
+from ..core.engine import Trajectory, command_deviation
 from ..core.experiment import Session
 from ..core.policies import policy_fields
 from ..core.validation import Bounds
@@ -40,9 +41,22 @@ from .bags import EpochBagWriter
 from .common import (CLOCK, CLOCK_QOS, COMMAND, DESIRED, DONE_OK, DONE_STATUS, EVENT_QOS, LATCHED_QOS,
                      LEARNED_POLICY, NOISELESS_COST, POLICY, ROLLOUT_COSTS, ROLLOUT_DONE, ROLLOUT_START, STATE,
                      STEP_QOS, STIFFNESS, Diagnostics, StartupError, TrustedPublishers, declare, run_node)
-from .run_files import (CHECKPOINT, RESULTS, atomic_write_json, bag_path, decode_state, encode_state)
+from .run_files import (CHECKPOINT, DEFAULT_RECORD, RECORDABLE, RESULTS, atomic_write_json, bag_path, decode_state,
+                        encode_state)
 
 NS = 1_000_000_000
+# The polled per-step subscriptions' reader queue: several rollouts' worth between two polls.
+RECORD_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=20000, reliability=ReliabilityPolicy.RELIABLE,
+                        durability=DurabilityPolicy.VOLATILE)
+
+
+def _unused(msg) -> None:  # pragma: no cover - polled subscriptions are never spun
+    raise AssertionError("a polled subscription was spun")
+COMMAND_TOLERANCE = 1e-9  # relative; our controller gives 0 exactly, another implementation a few ulps
+
+
+class CommandMismatch(MessageError):
+    """Every command arrived, but they do not follow from the policy sent: no waiting helps."""
 
 
 @dataclass
@@ -86,19 +100,29 @@ class Worker:
         self.topics = {k: node.resolve_topic_name(p + t) for k, t in
                        (("state", STATE), ("command", COMMAND), ("stiffness", STIFFNESS), ("desired", DESIRED),
                         ("policy", POLICY), ("start", ROLLOUT_START), ("done", ROLLOUT_DONE))}
+        self.recorded = [k for k in RECORDABLE if k in node.record and k != "clock"]
         owner = {"state": "simulator", "done": "simulator", "command": "impedance_controller",
                  "stiffness": "impedance_controller", "desired": "impedance_controller"}
+        owner = {k: n for k, n in owner.items() if k in (*self.recorded, "done")}
         self.trust = {k: TrustedPublishers(node, self.topics[k], n, self.ns or "/") for k, n in owner.items()}
         self.pub_policy = node.create_publisher(Float64MultiArray, self.topics["policy"], LATCHED_QOS)
         self.pub_start = node.create_publisher(UInt64MultiArray, self.topics["start"], EVENT_QOS)
-        self.subs = [node.create_subscription(t, self.topics[k], self._recorder(k), STEP_QOS, raw=True)
-                     for k, t in (("state", Float64MultiArray), ("command", AccelStamped),
-                                  ("stiffness", Float64MultiArray), ("desired", PointStamped))]
+        types = {"state": Float64MultiArray, "command": AccelStamped, "stiffness": Float64MultiArray,
+                 "desired": PointStamped}
+        # The per-step subscriptions are polled (see drain), not spun: no executor wake-up and no
+        # Python callback per message.  A deep reader queue holds what arrives between polls.
+        self.subs = [node.create_subscription(types[k], self.topics[k], _unused, RECORD_QOS, raw=True)
+                     for k in self.recorded]
+        self.sinks = [self._recorder(k) for k in self.recorded]
         self.sub_done = node.create_subscription(Float64MultiArray, self.topics["done"],
                                                  self.on_done_trusted if node.trust else self.on_done, EVENT_QOS)
         self.clock_topic = node.resolve_topic_name(clock_topic)
         self.clock_raw: list[bytes] = []  # kept across rollouts: a step's clock may arrive after its done
-        self.sub_clock = node.create_subscription(Clock, self.clock_topic, self.clock_raw.append, CLOCK_QOS, raw=True)
+        if "clock" in node.record:
+            self.subs.append(node.create_subscription(Clock, self.clock_topic, _unused, RECORD_QOS, raw=True))
+            self.sinks.append(self._record_clock)
+        for sub in self.subs:  # hidden from the executor: drain() takes their messages
+            node._subscriptions.remove(sub)
         self.job: Job | None = None
         self.last_activity = 0.0
         self.prev_clock_end = -1  # end stamp of the previous rollout: its last clock may arrive late
@@ -106,22 +130,38 @@ class Worker:
     def _recorder(self, key):
         trust = self.trust[key]
 
-        def record(data: bytes) -> None:
+        def record(data: bytes, info) -> None:
             job = self.job
             if job is not None:
                 job.raw[key].append(data)
-                self.last_activity = time.monotonic()
-                if job.final is not None:
-                    self.node._complete(self)
 
         def record_trusted(data: bytes, info) -> None:
             if trust.accepts(info):
-                record(data)
+                record(data, info)
             elif self.job is not None:
                 self.node.diag.reject("untrusted_publisher", f"{self.topics[key]} from a node this learner did not start")
 
-        # Two signatures: rclpy passes message info only to two-argument callbacks.
         return record_trusted if self.node.trust else record
+
+    def _record_clock(self, data: bytes, info) -> None:
+        self.clock_raw.append(data)  # the clock filter in _take_clocks judges stamps, not senders
+
+    def drain(self) -> int:
+        """Take every message waiting on the per-step subscriptions; return how many."""
+        n = 0
+        for sub, sink in zip(self.subs, self.sinks):
+            handle, typ = sub.handle, sub.msg_type
+            with handle:
+                while (got := handle.take_message(typ, True)) is not None:
+                    sink(*got)
+                    n += 1
+        if n:
+            self.last_activity = time.monotonic()
+        return n
+
+    def destroy(self) -> None:
+        for sub in self.subs:
+            sub.destroy()
 
     def ready(self) -> bool:
         if not (self.pub_policy.get_subscription_count() > 0 and self.pub_start.get_subscription_count() > 0
@@ -167,6 +207,10 @@ class LearnerNode(Node):
         self.done_grace = declare(self, "done_grace", 5.0, "wait this long for messages trailing rollout/done [s]",
                                   low=0.0, high=60.0)
         self.record_bags = declare(self, "record_bags", True, "write one MCAP bag per epoch", read_only=True)
+        self.record = declare(self, "record", list(DEFAULT_RECORD), "per-step topics to subscribe to and record, "
+                              f"from {list(RECORDABLE)}; state and command are needed. Without stiffness and "
+                              "desired, K_t and x_d are the policy's (every command is checked against them)",
+                              read_only=True)
         self.write_figures = declare(self, "write_figures", True, "write the figures at the end", read_only=True)
         self.trust = declare(self, "trust_peers", False, "record only messages whose publisher is the simulator or "
                              "controller of a worker namespace (needs the SingleThreadedExecutor: about half the "
@@ -180,6 +224,9 @@ class LearnerNode(Node):
             raise StartupError(f"parameter 'algorithm' must be one of {', '.join(ALGORITHMS)}, got {algorithm!r}")
         if task not in TASKS:
             raise StartupError(f"parameter 'task' must be one of {', '.join(TASKS)}, got {task!r}")
+        if not {"state", "command"} <= set(self.record) <= set(RECORDABLE) or len(set(self.record)) != len(self.record):
+            raise StartupError(f"parameter 'record' must list distinct topics of {list(RECORDABLE)} including "
+                               f"state and command, got {list(self.record)}")
         if not workers or len(set(workers)) != len(workers):
             raise StartupError(f"parameter 'workers' must list distinct namespaces, got {list(workers)}")
         try:
@@ -239,6 +286,8 @@ class LearnerNode(Node):
                 self.exit_code = 3
             return
         for w in self.workers:
+            if w.job is not None:
+                w.drain()
             job = w.job
             if job is not None and job.final is not None:
                 self._complete(w)
@@ -325,27 +374,38 @@ class LearnerNode(Node):
         job.final = np.array(d[3:7])
         job.done_bytes = serialize_message(msg)
         job.done_deadline = time.monotonic() + self.done_grace
-        self._complete(w)
+        # The rollout's last messages are usually queued by now; if not, wait a little here
+        # (the executor has nothing else to do meanwhile), then let the tick retry.
+        for _ in range(20):
+            w.drain()
+            if self._complete(w):
+                return
+            time.sleep(0.0005)
 
-    def _complete(self, w: Worker) -> None:
-        """Assemble a finished rollout; its last controller messages may trail the done event briefly."""
+    def _complete(self, w: Worker) -> bool:
+        """Assemble a finished rollout; its last controller messages may trail the done event briefly.
+
+        Returns False while it waits for more messages.
+        """
         job = w.job
         last_try = time.monotonic() >= job.done_deadline
         try:
             traj, records = self._assemble(job, job.final, report=last_try)
         except MessageError as exc:
-            if not last_try:
-                return  # retried on the worker's next message or tick
-            self.diag.reject("rollout_incomplete", f"rollout {job.rollout_id}: {exc}; re-running it")
+            mismatch = isinstance(exc, CommandMismatch)
+            if not (last_try or mismatch):
+                return False  # retried on the worker's next tick
+            self.diag.reject("command_mismatch" if mismatch else "rollout_incomplete",
+                             f"rollout {job.rollout_id}: {exc}; re-running it")
             self._release(w, rerun=True)
             self._dispatch()
-            return
+            return True
         values = self.session.feedback(traj)[0]
         if not np.all(np.isfinite(values)):
             self.diag.reject("rollout_cost", f"rollout {job.rollout_id} has a non-finite cost; re-running it")
             self._release(w, rerun=True)
             self._dispatch()
-            return
+            return True
         # Free the worker first: the next rollout runs while this one is written and scored.
         self._release(w, rerun=False)
         self._dispatch()
@@ -365,6 +425,7 @@ class LearnerNode(Node):
             ep.eval_traj = traj
             self._finalize_ready()
         self._advance()
+        return True
 
     def _assemble(self, job: Job, final: np.ndarray, report: bool = True):
         """Rebuild the rollout from its recorded messages; raise MessageError if any step is missing.
@@ -373,69 +434,87 @@ class LearnerNode(Node):
         """
         N, dec = self.n_steps, self._decoders
         reject = self.diag.reject if report else (lambda category, reason: None)
-        states, stamps, records = [], [], {"state": [], "command": [], "stiffness": [], "desired": []}
-        for b in job.raw["state"]:
-            try:
-                row = dec["state"].decode(b)[1]
-            except MessageError as exc:
-                reject("state_layout", str(exc))
-                continue
-            if row[0] == job.rollout_id and row[1] == len(states) and np.all(np.isfinite(row)) \
-                    and 0.0 <= row[2] < 2.0**31:
-                states.append(row)
-                stamps.append(int(round(row[2] * NS)))
-                records["state"].append(b)
-        if len(states) != N:
-            raise MessageError(f"{len(states)} of {N} states recorded")
+        records = {}
+        raw = job.raw["state"]
+        _, rows, errors = dec["state"].decode_many(raw)
+        for _i, exc in errors:
+            reject("state_layout", str(exc))
+        ok = np.flatnonzero((rows[:, 0] == job.rollout_id) & np.all(np.isfinite(rows), axis=1)
+                            & (rows[:, 2] >= 0.0) & (rows[:, 2] < 2.0**31))
+        if not np.array_equal(rows[ok[:N], 1], np.arange(min(N, ok.size))):
+            # duplicates or disorder: take, in arrival order, each row that continues the step count
+            keep = []
+            for i in ok:
+                if rows[i, 1] == len(keep):
+                    keep.append(i)
+            ok = np.array(keep, int)
+        ok = ok[:N]
+        if ok.size != N:
+            raise MessageError(f"{ok.size} of {N} states recorded")
+        S = rows[ok]
+        stamps = [int(round(t * NS)) for t in S[:, 2].tolist()]
+        records["state"] = [raw[i] for i in ok]
         want = dict(zip(stamps, range(N)))
         cmds, des = [None] * N, [None] * N
         limit = {"command": self.bounds.max_acceleration, "desired": self.bounds.max_position}
-        for key, out in (("command", cmds), ("desired", des)):
-            for b in job.raw[key]:
-                try:
-                    stamp, vals = dec[key].decode(b)
-                except MessageError as exc:
-                    reject(f"{key}_layout", str(exc))
-                    continue
+        for key, out in (("command", cmds), ("desired", des))[:2 if "desired" in self.record else 1]:
+            raw = job.raw[key]
+            cstamps, vals, errors = dec[key].decode_many(raw)
+            for _i, exc in errors:
+                reject(f"{key}_layout", str(exc))
+            in_range = np.all(np.isfinite(vals) & (np.abs(vals) <= limit[key]), axis=1)
+            for j, (stamp, good) in enumerate(zip(cstamps.tolist(), in_range.tolist())):
                 i = want.get(stamp)
                 if i is None:
                     continue
-                if not (np.all(np.isfinite(vals)) and np.all(np.abs(vals) <= limit[key])):
-                    reject(f"{key}_range", f"{key} at step {i} out of range: {vals[:2].tolist()}")
+                if not good:
+                    reject(f"{key}_range", f"{key} at step {i} out of range: {vals[j, :2].tolist()}")
                 elif out[i] is None:
-                    out[i] = (vals, b)
-                elif not np.array_equal(out[i][0], vals):
+                    out[i] = (vals[j], raw[j])
+                elif not np.array_equal(out[i][0], vals[j]):
                     # Our controller sends one per step: a second, different one means another publisher.
                     raise MessageError(f"two different {key} messages for step {i}")
             if any(c is None for c in out):
                 raise MessageError(f"{sum(c is None for c in out)} {key} messages missing")
-        stiff = []
-        for b in job.raw["stiffness"]:
-            try:
-                k = dec["stiffness"].decode(b)[1]
-            except MessageError as exc:
-                reject("stiffness_layout", str(exc))
-                continue
-            if np.all(np.isfinite(k)) and np.all(np.abs(k) <= self.bounds.max_stiffness) and k[1] == k[2]:
-                stiff.append((k, b))
-            else:
-                reject("stiffness_range", f"stiffness {k.tolist()} is not a bounded symmetric matrix")
-        if len(stiff) != N:
-            raise MessageError(f"{len(stiff)} of {N} stiffness messages recorded")
-        S = np.array(states)
         x = np.concatenate([S[:, 3:5], final[None, :2]])[None]
         v = np.concatenate([S[:, 5:7], final[None, 2:]])[None]
         a = np.array([c[0][:2] for c in cmds])[None]
-        K = np.array([s[0] for s in stiff]).reshape(1, N, 2, 2)
-        x_ref = np.array([c[0][:2] for c in des])[None]
         if not (np.all(np.isfinite(x)) and np.all(np.isfinite(v)) and np.all(np.isfinite(a))):
             raise MessageError("non-finite values in the recorded rollout")
         records["command"] = [c[1] for c in cmds]
-        records["desired"] = [c[1] for c in des]
-        records["stiffness"] = [s[1] for s in stiff]
         records["t"] = stamps
+        # K_t and x_d as recorded, or else the policy's; either way every command must follow from
+        # them and its state by the impedance law.
+        sch = self.session.policy.schedules(job.theta[None])
+        if "stiffness" in self.record:
+            K, records["stiffness"] = self._recorded_stiffness(job, report)
+            sch = replace(sch, K=K)
+        if "desired" in self.record:
+            sch, records["desired"] = replace(sch, x_ref=np.array([c[0][:2] for c in des])[None]), [c[1] for c in des]
+        dev = command_deviation(sch, self.session.policy.kappa, x, v, a)[0]
+        if not dev <= COMMAND_TOLERANCE:
+            raise CommandMismatch(f"rollout {job.rollout_id}: the commands deviate from the impedance law by "
+                                  f"{dev:.3g} (relative; allowed {COMMAND_TOLERANCE:g})")
+        K, x_ref = sch.K, sch.x_ref
         self.t_floor = max(self.t_floor, stamps[-1] + 2 * self.dt_ns)
         return Trajectory(x=x, v=v, a=a, K=K, x_ref=x_ref), records
+
+    def _recorded_stiffness(self, job: Job, report: bool):
+        """K_t (1, N, 2, 2) and the messages, from the recorded stiffness topic (in arrival order)."""
+        N, raw = self.n_steps, job.raw["stiffness"]
+        reject = self.diag.reject if report else (lambda category, reason: None)
+        _, k, errors = self._decoders["stiffness"].decode_many(raw)
+        for _i, exc in errors:
+            reject("stiffness_layout", str(exc))
+        bad = {i for i, _ in errors}
+        good = np.all(np.isfinite(k) & (np.abs(k) <= self.bounds.max_stiffness), axis=1) & (k[:, 1] == k[:, 2])
+        for i in np.flatnonzero(~good):
+            if int(i) not in bad:
+                reject("stiffness_range", f"stiffness {k[i].tolist()} is not a bounded symmetric matrix")
+        ok = np.flatnonzero(good)
+        if ok.size != N:
+            raise MessageError(f"{ok.size} of {N} stiffness messages recorded")
+        return k[ok].reshape(1, N, 2, 2), [raw[i] for i in ok]
 
     # ------------------------------------------------------------------ epochs, bags, checkpoints
 
@@ -452,8 +531,9 @@ class LearnerNode(Node):
                                   ("policy", "std_msgs/msg/Float64MultiArray", LATCHED_QOS),
                                   ("start", "std_msgs/msg/UInt64MultiArray", EVENT_QOS),
                                   ("done", "std_msgs/msg/Float64MultiArray", EVENT_QOS)):
-                bag.add_topic(w.topics[key], typ, qos)
-            if w.clock_topic not in bag.topics:
+                if key in w.recorded or key in ("policy", "start", "done"):
+                    bag.add_topic(w.topics[key], typ, qos)
+            if "clock" in self.record and w.clock_topic not in bag.topics:
                 bag.add_topic(w.clock_topic, "rosgraph_msgs/msg/Clock", CLOCK_QOS)
         for t, typ, qos in ((NOISELESS_COST, "std_msgs/msg/Float64", LATCHED_QOS),
                             (LEARNED_POLICY, "std_msgs/msg/Float64MultiArray", LATCHED_QOS),
@@ -466,13 +546,14 @@ class LearnerNode(Node):
         t0 = t[0]
         bag.write(w.topics["policy"], job.sent[0], t0)
         bag.write(w.topics["start"], job.sent[1], t0)
-        clocks = sorted(self._take_clocks(w, {*t, t[-1] + self.dt_ns}, t[-1] + self.dt_ns))
+        clocks = sorted(self._take_clocks(w, {*t, t[-1] + self.dt_ns}, t[-1] + self.dt_ns)) \
+            if "clock" in self.record else []
         ci = 0
         for i in range(self.n_steps):
             while ci < len(clocks) and clocks[ci][0] <= t[i]:
                 bag.write(w.clock_topic, clocks[ci][1], clocks[ci][0])
                 ci += 1
-            for key in ("state", "command", "stiffness", "desired"):
+            for key in w.recorded:
                 bag.write(w.topics[key], rec[key][i], t[i])
         for ts, b in clocks[ci:]:
             bag.write(w.clock_topic, b, ts)
@@ -587,6 +668,12 @@ class LearnerNode(Node):
                                f"{r['final_noiseless_cost'][0]:.4g}, rollouts to task {r['rollouts_to_task'][0]}; "
                                f"wrote {self.out / RESULTS}")
         self.exit_code = 0
+
+
+    def destroy_node(self):
+        for w in getattr(self, "workers", ()):
+            w.destroy()  # the polled subscriptions are not in the node's list
+        return super().destroy_node()
 
 
 def main(args=None) -> int:

@@ -5,7 +5,9 @@ one publisher per recorded topic with the recorded type and the QoS the recorder
 (the channel's ``offered_qos_profiles``), and publishes every message's recorded CDR bytes
 unchanged (rclpy raw publishing, ``Publisher.publish(bytes)``) in log-time order, paced by the
 log times divided by ``rate``.  The bag's ``/clock`` messages are replayed with the rest, so
-nodes with ``use_sim_time`` follow the recorded simulation time.
+nodes with ``use_sim_time`` follow the recorded simulation time.  A bag without a clock topic
+(the learner's default recording: its log times are the sim-time stamps) gets a ``/clock`` at
+each new log time instead, which is where the simulator published one.
 
 The replay node lives in its own rclpy context, so calling :func:`replay_bag` from a process
 that already uses rclpy does not disturb it.  Ctrl-C (or SIGTERM) stops the replay between two
@@ -131,6 +133,25 @@ class _Stop(Exception):
     pass
 
 
+SYNTH_CLOCK = '/clock'
+SYNTH_CLOCK_QOS = '- history: keep_last\n  depth: 1000\n  reliability: reliable\n  durability: volatile\n'  # the simulator's
+
+
+def _with_clock(messages: list) -> tuple[list, int]:
+    """Insert a ``/clock`` at each new log time, ahead of that time's messages."""
+    from rclpy.serialization import serialize_message
+
+    from msg_helpers import fill_clock, make_clock_msg
+
+    msg, out, last = make_clock_msg(), [], -1
+    for m in messages:
+        if m[0] > last:
+            last = m[0]
+            out.append((last, SYNTH_CLOCK, serialize_message(fill_clock(msg, last))))
+        out.append(m)
+    return out, len(out) - len(messages)
+
+
 def replay_bag(path, rate: float = 1.0, clock: bool = True, topics: Sequence[str] | None = None,
                node_name: str = 'cpi2_replay', *, delay: float = 1.0, ack_timeout: float = 5.0,
                lossless: bool = True, quiet: bool = False) -> int:
@@ -144,7 +165,8 @@ def replay_bag(path, rate: float = 1.0, clock: bool = True, topics: Sequence[str
     rate : float, optional
         Speed factor: 2 replays twice as fast; 0 or ``inf`` as fast as possible.
     clock : bool, optional
-        Replay the recorded ``rosgraph_msgs/Clock`` topics (``/clock``). Default True.
+        Replay the recorded ``rosgraph_msgs/Clock`` topics, or publish ``/clock`` at every new log
+        time of a bag that has none. Default True.
     topics : sequence of str, optional
         Only these topics (default: all).
     node_name : str, optional
@@ -212,6 +234,10 @@ def replay_bag(path, rate: float = 1.0, clock: bool = True, topics: Sequence[str
     if not messages:
         _warn(f'nothing to replay in {p}')
         return NOTHING
+    synthesized = 0
+    if clock and CLOCK_TYPE not in types.values() and topics is None:
+        messages, synthesized = _with_clock(messages)
+        classes[SYNTH_CLOCK] = _msg_class(CLOCK_TYPE)
 
     # SIGTERM stops like Ctrl-C; our own context installs no rclpy signal handlers.
     old_term = None
@@ -232,7 +258,7 @@ def replay_bag(path, rate: float = 1.0, clock: bool = True, topics: Sequence[str
         node = Node(node_name, context=ctx)
         pubs = {}
         for t, cls in classes.items():
-            qos, why = qos_from_offered(summary['qos'].get(t, ''))
+            qos, why = qos_from_offered(summary['qos'].get(t, SYNTH_CLOCK_QOS if t == SYNTH_CLOCK else ''))
             if why:
                 _warn(f'{t}: {why}')
             if lossless and qos.durability == DurabilityPolicy.VOLATILE:
@@ -291,5 +317,6 @@ def replay_bag(path, rate: float = 1.0, clock: bool = True, topics: Sequence[str
         speed = f'rate {rate:g}' if timed else 'as fast as possible'
         print(f'replayed {published} of {len(messages)} messages on {len(sent_topics)} topics in {wall:.3f} s '
               f'wall ({span:.3f} s recorded, {speed})' + (f', {failed} failed' if failed else '')
+              + (f' (with {synthesized} /clock messages made from the log times)' if synthesized else '')
               + ('' if summary['complete'] else ' [INCOMPLETE bag]'), flush=True)
     return code

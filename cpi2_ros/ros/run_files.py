@@ -11,6 +11,9 @@ from typing import Any
 import numpy as np
 
 RESULTS, CHECKPOINT, RUN_INFO = "results.json", "checkpoint.json", "run.json"
+# Per-step topics the learner can record (its `record` parameter); it needs state and command.
+RECORDABLE = ("state", "command", "clock", "stiffness", "desired")
+DEFAULT_RECORD = ("state", "command")
 
 
 def resolve_under(root: Path, relative: str | os.PathLike) -> Path:
