@@ -35,4 +35,4 @@
     record: [state, command]  # per-step topics to record; add clock, stiffness, desired for all of them
     write_figures: true
     resume: false
-    trust_peers: false     # true: record only messages published by the workers' own nodes (GID check, ~2x slower)
+    trust_peers: false     # true: record only messages published by the workers' own nodes (GID check)

@@ -512,3 +512,36 @@ def test_measure_bytes_per_step(tmp_path):
           f'{size / 250:.1f} B/step = {size / len(written):.1f} B/message '
           f'(includes schemas, metadata and summary)')
     assert bag_summary(path)['message_count'] == 1000
+
+
+def test_write_many_equals_write_one_by_one(tmp_path):
+    """The learner's batch write gives the same records, counts and times; a bad record writes nothing."""
+    from cpi2_ros.ros.bags import read_raw
+
+    rng = np.random.default_rng(3)
+    s, c = mh.make_state_msg(), mh.make_command_msg()
+    recs = []
+    for i in range(30):
+        t = 5 * 10**9 + i * DT_NS
+        recs.append(('/state', serialize_message(mh.fill_state(s, 1, i, t / 1e9, rng.normal(size=2), rng.normal(size=2))), t))
+        recs.append(('/command', serialize_message(mh.fill_command(c, t, rng.normal(size=2))), t))
+    out = []
+    for name, many in (('one.mcap', False), ('many.mcap', True)):
+        with EpochBagWriter(tmp_path / name) as w:
+            w.add_topic('/state', TOPICS['/state'])
+            w.add_topic('/command', TOPICS['/command'])
+            if many:
+                with pytest.raises(KeyError):
+                    w.write_many([recs[0], ('/nope', b'', 1)])
+                with pytest.raises(ValueError, match='non-negative'):
+                    w.write_many([recs[0], ('/state', recs[0][1], -5)])
+                assert w.message_count == 0  # a failed batch wrote nothing
+                w.write_many(recs[:10])
+                w.write_many(recs[10:])
+            else:
+                for r in recs:
+                    w.write(*r)
+            assert w.message_count == len(recs)
+        out.append(list(read_raw(tmp_path / name)))
+    one, many = ([(t, bytes(d), ts) for t, _, ts, d in o] for o in out)
+    assert one == many == recs

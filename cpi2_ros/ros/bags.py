@@ -502,6 +502,37 @@ class EpochBagWriter:
             if self._end_ns is None or log_time_ns > self._end_ns:
                 self._end_ns = log_time_ns
 
+    def write_many(self, records) -> None:
+        """Write ``(topic, serialized, log_time_ns)`` records in order: :meth:`write` for a batch.
+
+        The checks are those of :meth:`write`, on every record; the lock is taken once. A
+        record that fails them raises before anything of the batch is written.
+        """
+        checked = []
+        for topic, serialized, t in records:
+            info = self._topics.get(topic)
+            if info is None:
+                raise KeyError(f'topic {topic!r} is not registered; call add_topic first')
+            t = int(t)
+            if t < 0:
+                raise ValueError('MCAP timestamps must be non-negative')
+            checked.append((info, serialized if isinstance(serialized, bytes) else bytes(serialized), t))
+        if not checked:
+            return
+        add = self._writer.add_message
+        with self._lock:
+            self._check_open()
+            for info, data, t in checked:
+                info.sequence += 1
+                add(channel_id=info.channel_id, log_time=t, data=data, publish_time=t,
+                    sequence=info.sequence & 0xFFFFFFFF)
+                info.count += 1
+            self._count += len(checked)
+            times = [t for _, _, t in checked]
+            lo, hi = min(times), max(times)
+            self._start_ns = lo if self._start_ns is None else min(self._start_ns, lo)
+            self._end_ns = hi if self._end_ns is None else max(self._end_ns, hi)
+
     def write_message(self, topic: str, msg, t_ns: int,
                       publish_time_ns: int | None = None) -> None:
         """Serialize a message object with rclpy and write it.

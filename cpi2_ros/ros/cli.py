@@ -24,7 +24,7 @@ def add_commands(sub, positive_int, non_negative_int, positive_float) -> None:
     r.add_argument("--rollout-timeout", dest="rollout_timeout", type=positive_float, default=None,
                    help="re-run a rollout that makes no progress for this long [s] (default 10)")
     r.add_argument("--verify-senders", dest="verify_senders", action="store_true",
-                   help="learner records only messages published by its own workers (GID check; about 2x slower)")
+                   help="learner records only messages published by its own workers (a GID check of every message)")
     r.add_argument("--record", nargs="+", choices=RECORDABLE, default=None, metavar="TOPIC",
                    help=f"per-step topics the learner records, of {', '.join(RECORDABLE)} "
                         f"(default: {' '.join(DEFAULT_RECORD)}; state and command are needed)")

@@ -213,8 +213,8 @@ class LearnerNode(Node):
                               read_only=True)
         self.write_figures = declare(self, "write_figures", True, "write the figures at the end", read_only=True)
         self.trust = declare(self, "trust_peers", False, "record only messages whose publisher is the simulator or "
-                             "controller of a worker namespace (needs the SingleThreadedExecutor: about half the "
-                             "graph's speed)", read_only=True)
+                             "controller of a worker namespace (the learner then spins a SingleThreadedExecutor, "
+                             "for the message info of rollout/done)", read_only=True)
         self.token = declare(self, "run_token", 0, "token sent with every policy and start event; the workers "
                              "of this run accept only those", low=0, high=2**48, read_only=True)
         resume = declare(self, "resume", False, "continue from out_dir/checkpoint.json", read_only=True)
@@ -544,20 +544,20 @@ class LearnerNode(Node):
     def _write_rollout(self, bag: EpochBagWriter, w: Worker, job: Job, rec: dict) -> None:
         t = rec["t"]
         t0 = t[0]
-        bag.write(w.topics["policy"], job.sent[0], t0)
-        bag.write(w.topics["start"], job.sent[1], t0)
+        out = [(w.topics["policy"], job.sent[0], t0), (w.topics["start"], job.sent[1], t0)]
         clocks = sorted(self._take_clocks(w, {*t, t[-1] + self.dt_ns}, t[-1] + self.dt_ns)) \
             if "clock" in self.record else []
+        steps = [(w.topics[k], rec[k]) for k in w.recorded]
         ci = 0
         for i in range(self.n_steps):
             while ci < len(clocks) and clocks[ci][0] <= t[i]:
-                bag.write(w.clock_topic, clocks[ci][1], clocks[ci][0])
+                out.append((w.clock_topic, clocks[ci][1], clocks[ci][0]))
                 ci += 1
-            for key in w.recorded:
-                bag.write(w.topics[key], rec[key][i], t[i])
-        for ts, b in clocks[ci:]:
-            bag.write(w.clock_topic, b, ts)
-        bag.write(w.topics["done"], job.done_bytes, t[-1] + self.dt_ns)
+            ti = t[i]
+            out.extend((topic, msgs[i], ti) for topic, msgs in steps)
+        out.extend((w.clock_topic, b, ts) for ts, b in clocks[ci:])
+        out.append((w.topics["done"], job.done_bytes, t[-1] + self.dt_ns))
+        bag.write_many(out)
         bag.flush()
 
     def _take_clocks(self, w: Worker, stamps: set[int], hi: int) -> list[tuple[int, bytes]]:
