@@ -197,3 +197,61 @@ def test_verify_senders_gives_identical_results(tmp_path):
     run_to_end("--rollouts", "15", "--seed", "3", "--verify-senders", "--out", str(out), domain=fresh_domain_id())
     assert json.loads((out / "results.json").read_text())["settings"]["task"]["name"] == "via-points"
     assert_same(out, reference(15, 3))
+
+
+SKEWED_CONTROLLER = '''
+import sys
+from cpi2_ros.ros.common import run_node
+from cpi2_ros.ros.impedance_controller_node import ImpedanceControllerNode
+
+class Skewed(ImpedanceControllerNode):
+    """Applies 1 % more stiffness than the policy it was sent: well-formed, in range, wrong."""
+    def on_policy(self, data):
+        rid = self.rollout_id
+        super().on_policy(data)
+        if self.rollout_id != rid:
+            x_ref, v_ref, K, kappa, n = self.schedule
+            self.schedule = (x_ref, v_ref, [[k * 1.01 for k in row] for row in K], kappa, n)
+
+sys.exit(run_node(Skewed, sys.argv))
+'''
+
+
+def test_a_controller_applying_other_gains_is_caught(tmp_path):
+    """With the default recording (no stiffness topic), the learner checks every command against
+    the policy it sent: a controller with other gains gets its rollouts refused and re-run."""
+    import sys
+    import threading
+
+    from graph_util import ros_env
+
+    env = ros_env(fresh_domain_id())
+    sim = subprocess.Popen([str(BIN / "simulator_node")], env=env, stdout=subprocess.DEVNULL,
+                           stderr=subprocess.DEVNULL)
+    ctl = subprocess.Popen([sys.executable, "-c", SKEWED_CONTROLLER], env=env, stdout=subprocess.DEVNULL,
+                           stderr=subprocess.DEVNULL)
+    learner = subprocess.Popen([str(BIN / "learner_node"), "--ros-args", "-p", "rollouts:=10",
+                                "-p", f"out_dir:={tmp_path / 'run'}", "-p", "write_figures:=false"],
+                               env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    lines: list[str] = []
+    seen = threading.Event()
+
+    def read():
+        for line in learner.stdout:
+            lines.append(line.rstrip("\n"))
+            if "command_mismatch" in line:
+                seen.set()
+
+    reader = threading.Thread(target=read, daemon=True)
+    reader.start()
+    try:
+        seen.wait(60)
+        time.sleep(1.0)  # a few more attempts
+    finally:
+        reap(learner, ctl, sim)
+    reader.join(5)
+    text = "\n".join(lines)
+    assert seen.is_set(), text
+    assert "the commands deviate from the impedance law" in text and "re-running it" in text, text
+    assert "epoch    0" not in text and not (tmp_path / "run" / "results.json").exists()
+    assert not list((tmp_path / "run" / "bags").glob("*.mcap"))  # nothing refused was kept as finished
