@@ -255,3 +255,32 @@ def test_a_controller_applying_other_gains_is_caught(tmp_path):
     assert "the commands deviate from the impedance law" in text and "re-running it" in text, text
     assert "epoch    0" not in text and not (tmp_path / "run" / "results.json").exists()
     assert not list((tmp_path / "run" / "bags").glob("*.mcap"))  # nothing refused was kept as finished
+
+
+def test_hand_started_workers_in_other_namespaces(tmp_path):
+    """Workers started by hand, as on another host (README), in /worker_3 and /worker_7, each with
+    its own clock topic: a learner listing them runs its rollouts there, with the usual numbers."""
+    from graph_util import ros_env
+
+    from cpi2_ros.ros.bags import bag_summary
+
+    env = ros_env(fresh_domain_id())
+    procs = []
+    for ns in ("/worker_3", "/worker_7"):
+        for exe, extra in (("simulator_node", ["-p", "clock_topic:=clock"]), ("impedance_controller_node", [])):
+            procs.append(subprocess.Popen([str(BIN / exe), "--ros-args", "-r", f"__ns:={ns}", *extra], env=env,
+                                          stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
+    out = tmp_path / "run"
+    learner = subprocess.Popen([str(BIN / "learner_node"), "--ros-args", "-p", "rollouts:=15", "-p", "seed:=3",
+                                "-p", "workers:=['/worker_3','/worker_7']", "-p", f"out_dir:={out}",
+                                "-p", "write_figures:=false"], env=env, stdout=subprocess.PIPE,
+                               stderr=subprocess.STDOUT, text=True)
+    try:
+        stdout, _ = learner.communicate(timeout=120)
+    finally:
+        reap(learner, *procs)
+    assert learner.returncode == 0, stdout
+    assert_same(out, reference(15, 3))
+    counts = bag_summary(out / "bags" / "epoch_0001.mcap")["counts"]
+    assert counts["/worker_3/state"] + counts["/worker_7/state"] == 6 * N
+    assert counts["/worker_3/rollout/done"] + counts["/worker_7/rollout/done"] == 6
