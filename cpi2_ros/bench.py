@@ -15,11 +15,14 @@
   :func:`~cpi2_ros.ros.launcher.run_graph`), ``graph_vs_pingpong``, ``bag_bytes_per_step``,
   ``bag_payload_bytes_per_step``, ``workers_speedup_2``, the CPU time each process spends
   per step, and ``rclpy_pingpong_recorded_roundtrips_per_s`` / ``graph_vs_recorded_pingpong``
-  (the ping-pong with a third process recording both topics as the learner does);
+  (the ping-pong with a third process recording both topics as the learner does).  The
+  ping-pong peers share one CPU, as ``cpi2 run`` pins a worker's simulator and controller;
+  unless ``quick``, ``*_unpinned`` figures repeat the ping-pong and the 1-worker graph without
+  any CPU affinity;
 * ``executor``, ``machine`` and ``workload`` (what was run, so that quick and full runs are
   never confused).
 
-Every ROS process gets its own ``ROS_DOMAIN_ID`` (``domain_base`` + 0..5, default 60..65) with
+Every ROS process gets its own ``ROS_DOMAIN_ID`` (``domain_base`` + 0..7, default 60..67) with
 localhost discovery, and is reaped before the function returns.
 
 ``python -m cpi2_ros.bench --pingpong-peer echo|drive`` is one end of the ping-pong.
@@ -311,24 +314,30 @@ def _interp(series, t):
 
 
 def measure_pingpong(roundtrips: int = 20000, warmup: int = 1000, domain_id: int = 60, executor: str | None = None,
-                     timeout: float = 120.0, recorder: bool = False) -> dict:
+                     timeout: float = 120.0, recorder: bool = False, pin: bool = True) -> dict:
     """A bare two-process rclpy ping-pong (state Float64MultiArray of 7 doubles one way, AccelStamped
     back; STEP_QOS; the graph's executor, spin loop, raw subscriptions and decoders, and
     preallocated messages).  Both ends are reaped before returning.  With ``recorder``, a third
     process takes both topics the way the learner records (polled raw subscriptions), which
-    prices the graph's second reader of every state and command.
+    prices the graph's second reader of every state and command.  With ``pin`` (default) the
+    two peers share one CPU, as ``cpi2 run`` places a worker's simulator and controller
+    (:func:`~cpi2_ros.ros.launcher.pair_cpus`); the recorder, like the learner, is not pinned.
 
     Returns ``roundtrips_per_s`` and the latency quantiles, the executor, and the peers' ``pids``.
     """
     extra = {} if executor is None else {"CPI2_EXECUTOR": executor}
     env = _env(domain_id, **extra)
     cmd = [sys.executable, "-m", "cpi2_ros.bench", "--pingpong-peer"]
+    from .ros.launcher import pair_cpus
+
+    cpus = pair_cpus(1)[0] if pin else None
+    place = {"preexec_fn": (lambda: os.sched_setaffinity(0, cpus))} if cpus else {}
     with tempfile.TemporaryFile() as echo_err, CpuMonitor(0.05) as mon:
-        echo = subprocess.Popen([*cmd, "echo"], env=env, stdout=subprocess.DEVNULL, stderr=echo_err)
+        echo = subprocess.Popen([*cmd, "echo"], env=env, stdout=subprocess.DEVNULL, stderr=echo_err, **place)
         rec = subprocess.Popen([*cmd, "record"], env=env, stdout=subprocess.DEVNULL,
                                stderr=subprocess.DEVNULL) if recorder else None
         drive = subprocess.Popen([*cmd, "drive", "--roundtrips", str(roundtrips), "--warmup", str(warmup)], env=env,
-                                 stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                                 stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, **place)
         t0 = time.monotonic()
         try:
             out, err = drive.communicate(timeout=timeout)
@@ -354,6 +363,7 @@ def measure_pingpong(roundtrips: int = 20000, warmup: int = 1000, domain_id: int
     if busy is not None:
         res["other_cores_busy"] = max(busy - sum(cpu.values()) / max(win[1] - win[0], 1e-9), 0.0)
     res["external_wall_s"] = t_ext
+    res["pinned_cpus"] = sorted(cpus) if cpus else None
     res["pids"] = [p.pid for p in (drive, echo, rec) if p is not None]
     res["returncodes"] = [p.returncode for p in (drive, echo, rec) if p is not None]
     return res
@@ -492,7 +502,7 @@ def bag_stats(bags_dir: Path, steps: int) -> dict:
 
 
 def measure_graph(rollouts: int, workers: int, domain_id: int, out: Path, task: str = "via-points",
-                  algorithm: str = "cpi2", seed: int = 0) -> dict:
+                  algorithm: str = "cpi2", seed: int = 0, pin: bool = True) -> dict:
     """One ``run_graph`` (quiet, no figures) in ``out``; figures from its results.json and the outside."""
     from .ros.launcher import run_graph
     from .ros.run_files import RESULTS
@@ -501,7 +511,7 @@ def measure_graph(rollouts: int, workers: int, domain_id: int, out: Path, task: 
     with _localhost_discovery(), CpuMonitor(0.1) as mon:
         t0 = time.monotonic()
         code = run_graph(task, algorithm, rollouts, seed, out, workers=workers, domain_id=domain_id,
-                         learner_params=["write_figures:=false"], quiet=True)
+                         learner_params=["write_figures:=false"], quiet=True, pin=pin)
         t_ext = time.monotonic() - t0
     if code != 0:
         log = out / "logs" / "learner.log"
@@ -513,7 +523,7 @@ def measure_graph(rollouts: int, workers: int, domain_id: int, out: Path, task: 
     learner = [s for cmd, s in mon.samples.values() if "learner_node" in cmd]
     t_end = learner[0][-1][0] if learner and learner[0] else t0 + t_ext
     cpu = mon.cpu_in_window(roles, t_end - wall, t_end)
-    res = {"workers": workers, "rollouts_budget": rollouts, "rollouts": n, "steps": steps, "reruns": g.get("reruns", 0),
+    res = {"workers": workers, "pinned": pin, "rollouts_budget": rollouts, "rollouts": n, "steps": steps, "reruns": g.get("reruns", 0),
            "wall_s": wall, "external_wall_s": t_ext, "startup_and_shutdown_s": t_ext - wall,
            "steps_per_s": steps / wall, "s_per_rollout": wall / n, "rollouts_per_s": n / wall,
            "external_steps_per_s": steps / t_ext,
@@ -610,6 +620,19 @@ def run_bench(inprocess_only: bool = False, quick: bool = False, domain_base: in
             ps = measure_pingpong(n_pp // 2, w_pp, domain_id=domain_base + 4, executor="single")
             out["rclpy_pingpong_roundtrips_per_s_single"] = ps["roundtrips_per_s"]
             _log(f"ping-pong {ps['roundtrips_per_s']:.0f} round trips/s with the SingleThreadedExecutor")
+            _log("unpinned: the ping-pong and the 1-worker graph with no CPU affinity, for comparison")
+            pu = measure_pingpong(n_pp, w_pp, domain_id=domain_base + 6, pin=False)
+            out["rclpy_pingpong_roundtrips_per_s_unpinned"] = pu["roundtrips_per_s"]
+            try:
+                with tempfile.TemporaryDirectory(prefix="cpi2_bench_") as tmp:
+                    gu = measure_graph(rollouts, 1, domain_base + 7, Path(tmp) / "unpinned", pin=False)
+                out["graph"]["workers_1_unpinned"] = gu
+                out["graph_steps_per_s_unpinned"] = gu["steps_per_s"]
+                out["graph_vs_pingpong_unpinned"] = gu["steps_per_s"] / pu["roundtrips_per_s"]
+                _log(f"unpinned: ping-pong {pu['roundtrips_per_s']:.0f} round trips/s, graph "
+                     f"{gu['steps_per_s']:.0f} steps/s")
+            except RuntimeError as exc:
+                out.setdefault("errors", []).append(str(exc))
 
     out["workload"] = work
     out["machine"]["loadavg_at_end"] = list(os.getloadavg()) if hasattr(os, "getloadavg") else None

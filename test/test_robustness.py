@@ -284,3 +284,35 @@ def test_hand_started_workers_in_other_namespaces(tmp_path):
     counts = bag_summary(out / "bags" / "epoch_0001.mcap")["counts"]
     assert counts["/worker_3/state"] + counts["/worker_7/state"] == 6 * N
     assert counts["/worker_3/rollout/done"] + counts["/worker_7/rollout/done"] == 6
+
+
+@pytest.mark.parametrize("pin", [True, False])
+def test_worker_pairs_are_pinned_to_one_cpu(pin, tmp_path):
+    """cpi2 run pins /worker_i's simulator and controller to CPU i (round robin); the learner, and
+    everything under --no-pin, keeps every CPU."""
+    import os
+
+    cores = sorted(os.sched_getaffinity(0))
+    domain = fresh_domain_id()
+    proc = cpi2("run", "--rollouts", "200", "--workers", "2", "--out", str(tmp_path / "run"), "--domain-id",
+                str(domain), *([] if pin else ["--no-pin"]), domain_id=domain)
+    try:
+        wait_for_line(proc, "epoch    0:")
+        kids = {" ".join(c.cmdline()): c for c in psutil.Process(proc.pid).children(recursive=True)}
+        aff = {}
+        for cmd, c in kids.items():
+            for ns in ("worker_0", "worker_1"):
+                for node in ("simulator_node", "impedance_controller_node"):
+                    if node in cmd and f"__ns:=/{ns}" in cmd:
+                        aff[(ns, node)] = c.cpu_affinity()
+            if "learner_node" in cmd:
+                aff["learner"] = c.cpu_affinity()
+    finally:
+        reap(proc)
+    assert len(aff) == 5, aff
+    assert aff.pop("learner") == cores
+    if pin and len(cores) > 1:
+        assert aff == {(ns, node): [cores[i % len(cores)]] for i, ns in enumerate(("worker_0", "worker_1"))
+                       for node in ("simulator_node", "impedance_controller_node")}
+    else:
+        assert all(v == cores for v in aff.values()), aff

@@ -28,6 +28,8 @@ def add_commands(sub, positive_int, non_negative_int, positive_float) -> None:
     r.add_argument("--record", nargs="+", choices=RECORDABLE, default=None, metavar="TOPIC",
                    help=f"per-step topics the learner records, of {', '.join(RECORDABLE)} "
                         f"(default: {' '.join(DEFAULT_RECORD)}; state and command are needed)")
+    r.add_argument("--no-pin", dest="pin", action="store_false",
+                   help="do not pin each worker's simulator and controller to one CPU")
     r.add_argument("--quiet", action="store_true", help="learner output to DIR/logs/learner.log")
     r.set_defaults(func=cmd_run)
 
@@ -67,7 +69,7 @@ def cmd_run(args) -> int:
             raise CliError(f"--resume {args.resume!r}: no readable {RUN_INFO} (not a cpi2 run folder?)") from None
         return run_graph(info["task"], info["algorithm"], info["rollouts"], info["seed"], out, info["workers"],
                          info.get("config"), resume=True, domain_id=args.domain_id, quiet=args.quiet,
-                         learner_params=learner_params, record=info.get("record"))
+                         learner_params=learner_params, record=info.get("record"), pin=args.pin)
     if args.config is not None and not Path(args.config).is_file():
         raise CliError(f"--config {args.config!r}: no such file")
     if args.record is not None and not {"state", "command"} <= set(args.record):
@@ -77,7 +79,7 @@ def cmd_run(args) -> int:
         raise CliError(f"--out {str(out)!r} already holds bags; use --resume {str(out)!r} or another --out")
     return run_graph(args.task, args.algorithm, args.rollouts, args.seed, out, args.workers, args.config,
                      domain_id=args.domain_id, quiet=args.quiet, learner_params=learner_params,
-                     record=None if args.record is None else list(dict.fromkeys(args.record)))
+                     record=None if args.record is None else list(dict.fromkeys(args.record)), pin=args.pin)
 
 
 def cmd_replay(args) -> int:

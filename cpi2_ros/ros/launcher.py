@@ -31,6 +31,7 @@ class Child:
     argv: list[str]
     log: Path | None
     restart: bool
+    cpus: frozenset | None = None  # CPU affinity, set in the child before exec (all its threads inherit it)
     proc: subprocess.Popen | None = None
     restarts: int = 0
     _fh: object = field(default=None, repr=False)
@@ -39,7 +40,10 @@ class Child:
         if self.log is not None:
             self._fh = open(self.log, "ab")  # noqa: SIM115 - closed in close()
         out = self._fh if self.log is not None else None
-        self.proc = subprocess.Popen(self.argv, env=env, stdout=out, stderr=subprocess.STDOUT if out else None)
+        cpus = self.cpus
+        pin = (lambda: os.sched_setaffinity(0, cpus)) if cpus else None
+        self.proc = subprocess.Popen(self.argv, env=env, stdout=out, stderr=subprocess.STDOUT if out else None,
+                                     preexec_fn=pin)
 
     def close(self) -> None:
         if self._fh is not None:
@@ -67,6 +71,24 @@ def _ros_list(values: Sequence) -> str:
     return "[" + ",".join(json.dumps(v) if isinstance(v, str) else repr(float(v)) for v in values) + "]"
 
 
+def pair_cpus(workers: int) -> list[frozenset | None]:
+    """The CPU each worker's simulator + controller pair is pinned to, round robin (None: unpinned).
+
+    A lockstep pair is never busy on both ends at once, and on one core each hand-over skips a
+    cross-core wake-up: a bare ping-pong measured 6,300 round trips/s on one core against
+    4,200 to 4,600 unpinned here.  The learner stays unpinned: pinned to the other CPU it made
+    the graph slower (1,650 to 3,770 against 4,000 to 4,130 steps/s) and once cost a re-run.
+    With one usable CPU nothing is pinned.
+    """
+    try:
+        cores = sorted(os.sched_getaffinity(0))
+    except (AttributeError, OSError):  # pragma: no cover - not Linux
+        return [None] * workers
+    if len(cores) < 2:
+        return [None] * workers
+    return [frozenset({cores[i % len(cores)]}) for i in range(workers)]
+
+
 def worker_namespaces(n: int) -> list[str]:
     return [""] if n == 1 else [f"/worker_{i}" for i in range(n)]
 
@@ -88,12 +110,14 @@ def worker_commands(settings: dict, ns: str, several: bool) -> list[tuple[str, l
 
 def run_graph(task: str, algorithm: str, rollouts: int, seed: int, out: Path, workers: int = 1,
               config: str | None = None, resume: bool = False, domain_id: int | None = None,
-              learner_params: Sequence[str] = (), quiet: bool = False, record: Sequence[str] | None = None) -> int:
+              learner_params: Sequence[str] = (), quiet: bool = False, record: Sequence[str] | None = None,
+              pin: bool = True) -> int:
     """Run one learning session through the ROS 2 graph; return the learner's exit status.
 
     ``out`` receives ``results.json``, ``bags/``, ``checkpoint.json``, ``run.json`` and
     ``logs/`` (the worker processes' output).  ``record`` lists the per-step topics the learner
-    records (its ``record`` parameter; default state and command).
+    records (its ``record`` parameter; default state and command).  ``pin`` pins each worker's
+    simulator and controller to one CPU (:func:`pair_cpus`).
     """
     out = Path(out).resolve()
     settings = load_settings(task, config, {"experiment": {"seeds": 1, "seed_offset": seed, "rollouts": rollouts,
@@ -114,10 +138,11 @@ def run_graph(task: str, algorithm: str, rollouts: int, seed: int, out: Path, wo
     namespaces = worker_namespaces(workers)
     token = secrets.randbits(47) + 1  # the workers obey only this run's learner
     children = []
-    for ns in namespaces:
+    placement = pair_cpus(workers) if pin else [None] * workers
+    for ns, cpus in zip(namespaces, placement):
         for name, argv in worker_commands(settings, ns, workers > 1):
             children.append(Child(name, argv + ["-p", f"run_token:={token}"], out / "logs" / f"{name}.log",
-                                  restart=True))
+                                  restart=True, cpus=cpus))
     learner_argv = [sys.executable, "-m", "cpi2_ros.ros.learner_node", "--ros-args",
                     "-p", f"task:={task}", "-p", f"algorithm:={algorithm}", "-p", f"seed:={seed}",
                     "-p", f"rollouts:={rollouts}", "-p", f"out_dir:={out}", "-p", f"settings_file:={settings_file}",
@@ -126,6 +151,8 @@ def run_graph(task: str, algorithm: str, rollouts: int, seed: int, out: Path, wo
                     *[a for p in learner_params for a in ("-p", p)]]
     learner = Child("learner", learner_argv, out / "logs" / "learner.log" if quiet else None, restart=False)
     if not quiet:
+        pinned = ", ".join(f"{ns or '/'} on CPU {min(c)}" for ns, c in zip(namespaces, placement) if c) or "none"
+        print(f"cpi2 run: pinned worker pairs: {pinned}", flush=True)
         print(f"cpi2 run: {algorithm} on {task}, seed {seed}, {rollouts} rollouts, {workers} worker(s); "
               f"ROS_DOMAIN_ID={env['ROS_DOMAIN_ID']} discovery {env['ROS_AUTOMATIC_DISCOVERY_RANGE']}; out {out}",
               flush=True)
