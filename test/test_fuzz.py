@@ -41,7 +41,7 @@ from graph_util import cpi2, fresh_domain_id, rclpy_context, reap, ros_env
 
 ROOT = Path(__file__).resolve().parents[1]
 FUZZER = ROOT / "scripts" / "fuzz_graph.py"
-ROLLOUTS, SEED, N = 60, 3, 250  # long enough (about 8 s) to overlap the fuzzer
+ROLLOUTS, SEED, N = 100, 3, 250  # long enough (several seconds) to overlap the fuzzer
 NS = 1_000_000_000
 MAX_ACCEL, MAX_POS, MAX_VEL = 1.0e5, 100.0, 1000.0
 OWNERS = {"/command": "impedance_controller", "/state": "simulator"}

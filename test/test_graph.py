@@ -28,31 +28,45 @@ def readme_table(marker: str) -> list[list[str]]:
 
 @pytest.fixture(scope="module")
 def graph_run(tmp_path_factory):
-    """One `cpi2 run` (20 rollouts, seed 3); a probe node snapshots the graph while it runs."""
+    """One `cpi2 run` (20 rollouts, seed 3), to its end."""
     out = tmp_path_factory.mktemp("graph") / "run"
     domain = fresh_domain_id()
     proc = cpi2("run", "--task", "via-points", "--algorithm", "cpi2", "--rollouts", str(ROLLOUTS), "--seed",
                 str(SEED), "--out", str(out), "--domain-id", str(domain), domain_id=domain)
-    snapshot = {}
     try:
-        with rclpy_context(domain) as node:
+        stdout, _ = proc.communicate(timeout=240)
+    finally:
+        reap(proc)
+    assert proc.returncode == 0, stdout
+    return {"out": out, "stdout": stdout}
+
+
+@pytest.fixture(scope="module")
+def graph_snapshot(tmp_path_factory):
+    """What a probe node sees of a running graph; the run (long enough: a few seconds of
+    discovery on a loaded machine) is stopped once discovery has converged, or after 60 s."""
+    out = tmp_path_factory.mktemp("graph") / "snapshot"
+    domain = fresh_domain_id()
+    snapshot = {}
+    with rclpy_context(domain) as node:  # the probe first, so that its own discovery has begun
+        proc = cpi2("run", "--rollouts", "2005", "--out", str(out), "--domain-id", str(domain), "--quiet",
+                    domain_id=domain)
+        try:
             expected = {row[0]: row[1] for row in readme_table("topics")}
             end = time.monotonic() + 60
             while time.monotonic() < end and proc.poll() is None:
                 names = {n.lstrip("/") if ns == "/" else f"{ns}/{n}" for n, ns in node.get_node_names_and_namespaces()}
                 topics = {t: tuple(ty) for t, ty in node.get_topic_names_and_types()}
                 if {"simulator", "impedance_controller", "learner"} <= names and "/learning/noiseless_cost" in topics:
-                    # discovery converges endpoint by endpoint, and the run lasts a few seconds:
-                    # keep the latest full view, and stop once it shows the README's topics
+                    # discovery converges endpoint by endpoint: keep the latest full view, and
+                    # stop once it shows the README's topics
                     snapshot = {"nodes": names - {node.get_name()}, "topics": topics}
                     if {t: ty[0] for t, ty in topics.items()} == expected:
                         break
                 time.sleep(0.05)
-        stdout, _ = proc.communicate(timeout=240)
-    finally:
-        reap(proc)
-    assert proc.returncode == 0, stdout
-    return {"out": out, "stdout": stdout, "snapshot": snapshot}
+        finally:
+            reap(proc)
+    return snapshot
 
 
 def test_graph_equals_inprocess(graph_run):
@@ -128,9 +142,9 @@ def test_bag_numbers_are_what_the_learner_used(graph_run):
     assert cost == pytest.approx(recorded, rel=1e-12)
 
 
-def test_graph_matches_readme_tables(graph_run):
+def test_graph_matches_readme_tables(graph_snapshot):
     """rclpy's graph API shows exactly the nodes, topics and types of the README's tables."""
-    snap = graph_run["snapshot"]
+    snap = graph_snapshot
     assert snap, "the graph was never fully discovered"
     topics = {row[0]: row[1] for row in readme_table("topics")}
     nodes = {row[0].lstrip("/") for row in readme_table("nodes")}
