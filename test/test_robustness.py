@@ -82,11 +82,12 @@ def no_orphans(proc: subprocess.Popen, kids: list[psutil.Process]) -> None:
 def test_worker_crash_mid_epoch_changes_nothing(victim, tmp_path):
     """kill -9 of the simulator or the controller mid-epoch: restarted, rollout re-run, same results."""
     out, domain = tmp_path / "run", fresh_domain_id()
-    proc = cpi2("run", "--rollouts", "20", "--seed", "3", "--out", str(out), "--domain-id", str(domain),
+    # 40 rollouts: at about 0.06 s a rollout, the run outlasts the wait below by far
+    proc = cpi2("run", "--rollouts", "40", "--seed", "3", "--out", str(out), "--domain-id", str(domain),
                 "--rollout-timeout", "2", domain_id=domain)
     try:
         wait_for_line(proc, "epoch    0")
-        time.sleep(0.3)  # inside epoch 1
+        time.sleep(0.3)  # inside epoch 1 or 2
         child(proc, f"cpi2_ros.ros.{victim}").kill()
         stdout, _ = proc.communicate(timeout=180)
     finally:
@@ -95,7 +96,7 @@ def test_worker_crash_mid_epoch_changes_nothing(victim, tmp_path):
     assert "restarting it" in stdout
     g = json.loads((out / "results.json").read_text())["graph"]
     assert g["reruns"] >= 1
-    assert_same(out, reference(20, 3))
+    assert_same(out, reference(40, 3))
 
 
 @pytest.mark.parametrize("how", ["kill-learner", "sigint"])
@@ -104,7 +105,7 @@ def test_interrupt_and_resume_equals_uninterrupted(how, tmp_path):
     from rosbags.rosbag2 import Reader
 
     out, domain = tmp_path / "run", fresh_domain_id()
-    proc = cpi2("run", "--rollouts", "25", "--seed", "5", "--out", str(out), "--domain-id", str(domain), domain_id=domain)
+    proc = cpi2("run", "--rollouts", "40", "--seed", "5", "--out", str(out), "--domain-id", str(domain), domain_id=domain)
     try:
         wait_for_line(proc, "epoch    1")
         kids = psutil.Process(proc.pid).children(recursive=True)
@@ -125,9 +126,9 @@ def test_interrupt_and_resume_equals_uninterrupted(how, tmp_path):
 
     stdout = run_to_end("--resume", str(out), domain=domain)
     assert "resumed after epoch" in stdout
-    assert_same(out, reference(25, 5))
+    assert_same(out, reference(40, 5))
     bags = sorted((out / "bags").glob("*.mcap"))
-    assert [b.name for b in bags] == [f"epoch_{e:04d}.mcap" for e in range(4)]
+    assert [b.name for b in bags] == [f"epoch_{e:04d}.mcap" for e in range(7)]
     assert not list((out / "bags").glob("*.partial"))
     for p, t in stamps.items():
         assert p.stat().st_mtime_ns == t, f"finished bag {p.name} was rewritten"
