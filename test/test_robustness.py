@@ -317,3 +317,31 @@ def test_worker_pairs_are_pinned_to_one_cpu(pin, tmp_path):
                        for node in ("simulator_node", "impedance_controller_node")}
     else:
         assert all(v == cores for v in aff.values()), aff
+
+
+def test_recording_without_hidden_subscriptions_gives_the_same_results(tmp_path):
+    """On an rclpy that keeps its subscription list elsewhere, the learner's recording
+    subscriptions stay with the executor (spun, not polled): the same numbers and bags."""
+    import sys
+
+    from graph_util import ros_env
+
+    from cpi2_ros.ros.bags import bag_summary
+
+    env = ros_env(fresh_domain_id())
+    workers = [subprocess.Popen([str(BIN / exe)], env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+               for exe in ("simulator_node", "impedance_controller_node")]
+    out = tmp_path / "run"
+    script = ("import sys; import cpi2_ros.ros.learner_node as L; L._hide = lambda node, sub: False; "
+              "sys.exit(L.main(sys.argv))")
+    learner = subprocess.Popen([sys.executable, "-c", script, "--ros-args", "-p", "rollouts:=15", "-p", "seed:=3",
+                                "-p", f"out_dir:={out}", "-p", "write_figures:=false"], env=env,
+                               stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        stdout, _ = learner.communicate(timeout=120)
+    finally:
+        reap(learner, *workers)
+    assert learner.returncode == 0, stdout
+    assert_same(out, reference(15, 3))
+    counts = bag_summary(out / "bags" / "epoch_0001.mcap")["counts"]
+    assert counts["/state"] == counts["/command"] == 6 * N

@@ -50,8 +50,22 @@ RECORD_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=20000, reliabilit
                         durability=DurabilityPolicy.VOLATILE)
 
 
-def _unused(msg) -> None:  # pragma: no cover - polled subscriptions are never spun
-    raise AssertionError("a polled subscription was spun")
+def _hide(node: Node, sub) -> bool:
+    """Take ``sub`` out of the list the executors scan (``_subscriptions`` in rclpy 9; a private
+    ``__subscriptions`` before).  False if this rclpy keeps it elsewhere: it is then spun."""
+    for name in ("_subscriptions", "_Node__subscriptions"):
+        subs = getattr(node, name, None)
+        if isinstance(subs, list) and sub in subs:
+            subs.remove(sub)
+            return True
+    return False  # pragma: no cover - depends on the rclpy version
+
+
+def _spun(sink, with_info: bool):
+    """The callback for a recording subscription that could not be hidden from the executor."""
+    if with_info:  # two parameters: rclpy then passes the message info
+        return lambda data, info: sink(data, info)
+    return lambda data: sink(data, None)
 COMMAND_TOLERANCE = 1e-9  # relative; our controller gives 0 exactly, another implementation a few ulps
 
 
@@ -111,18 +125,19 @@ class Worker:
                  "desired": PointStamped}
         # The per-step subscriptions are polled (see drain), not spun: no executor wake-up and no
         # Python callback per message.  A deep reader queue holds what arrives between polls.
-        self.subs = [node.create_subscription(types[k], self.topics[k], _unused, RECORD_QOS, raw=True)
-                     for k in self.recorded]
         self.sinks = [self._recorder(k) for k in self.recorded]
+        self.subs = [node.create_subscription(types[k], self.topics[k], _spun(sink, node.trust), RECORD_QOS, raw=True)
+                     for k, sink in zip(self.recorded, self.sinks)]
         self.sub_done = node.create_subscription(Float64MultiArray, self.topics["done"],
                                                  self.on_done_trusted if node.trust else self.on_done, EVENT_QOS)
         self.clock_topic = node.resolve_topic_name(clock_topic)
         self.clock_raw: list[bytes] = []  # kept across rollouts: a step's clock may arrive after its done
         if "clock" in node.record:
-            self.subs.append(node.create_subscription(Clock, self.clock_topic, _unused, RECORD_QOS, raw=True))
             self.sinks.append(self._record_clock)
-        for sub in self.subs:  # hidden from the executor: drain() takes their messages
-            node._subscriptions.remove(sub)
+            self.subs.append(node.create_subscription(Clock, self.clock_topic, _spun(self._record_clock, node.trust),
+                                                      RECORD_QOS, raw=True))
+        # hidden from the executor: drain() takes their messages (else the executor does)
+        self.hidden = [sub for sub in self.subs if _hide(node, sub)]
         self.job: Job | None = None
         self.last_activity = 0.0
         self.prev_clock_end = -1  # end stamp of the previous rollout: its last clock may arrive late
@@ -160,7 +175,7 @@ class Worker:
         return n
 
     def destroy(self) -> None:
-        for sub in self.subs:
+        for sub in self.hidden:
             sub.destroy()
 
     def ready(self) -> bool:
