@@ -246,7 +246,7 @@ def test_graph_under_fuzzing_gives_the_reference_results(tmp_path, senders):
             "command_stale", "state_layout"} <= categories, dict(counts)
     # state_order (a forged state of the current rollout with a wrong step) is not required: with
     # rollouts of about 60 ms, such a forgery often arrives after its rollout ended, and is then
-    # refused as state_stale; one run in three saw no state_order at all.
+    # refused as state_stale; 2 of about 5 runs here saw no state_order at all.
     if senders == "verified":
         assert counts["/learner"].get("untrusted_publisher", 0) > 0, dict(counts)
     assert len(categories) >= 12, dict(counts)
