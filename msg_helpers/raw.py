@@ -6,10 +6,15 @@ stamp and the trailing float64 values change.  :class:`FixedLayout` checks those
 bytes against a template and reads the numbers with ``numpy.frombuffer``; anything else falls
 back to full deserialization and the checked parsers, so a malformed message is still
 rejected with :class:`~msg_helpers.conversions.MessageError`.
+
+CDR alignment padding is left uninitialised by the serializer (it holds whatever the buffer
+held before), so the comparison skips it: :func:`cdr_padding` finds those bytes by walking the
+message definition.
 """
 
 from __future__ import annotations
 
+import re
 import struct
 from typing import Callable
 
@@ -21,6 +26,52 @@ from .conversions import (MessageError, make_clock_msg, make_command_msg, make_p
 
 _STAMP = struct.Struct("<iI")
 NS = 1_000_000_000
+_PRIMITIVE_SIZE = {"boolean": 1, "byte": 1, "char": 1, "octet": 1, "int8": 1, "uint8": 1, "int16": 2, "uint16": 2,
+                   "int32": 4, "uint32": 4, "float": 4, "int64": 8, "uint64": 8, "double": 8}
+_SEQUENCE = re.compile(r"^sequence<([^,>]+)(?:, ?\d+)?>$")
+_ARRAY = re.compile(r"^(.+)\[(\d+)\]$")
+
+
+def cdr_padding(msg) -> tuple[int, list[int]]:
+    """Serialized length and alignment-padding byte offsets of ``msg`` in plain CDR (XCDR1).
+
+    Offsets count from the start of the serialized bytes, including the 4-byte encapsulation
+    header; alignment is relative to the end of that header, at most 8.
+    """
+    pads: list[int] = []
+
+    def align(pos: int, n: int) -> int:
+        k = (-pos) % n
+        pads.extend(range(pos + 4, pos + 4 + k))
+        return pos + k
+
+    def value(typ: str, v, pos: int) -> int:
+        if typ in _PRIMITIVE_SIZE:
+            n = _PRIMITIVE_SIZE[typ]
+            return align(pos, n) + n
+        if typ.startswith(("string", "wstring")):
+            unit = 4 if typ.startswith("wstring") else 1
+            pos = align(pos, 4) + 4
+            return pos + (len(v) + 1) * unit if unit == 1 else pos + len(v) * unit
+        m = _SEQUENCE.match(typ) or _ARRAY.match(typ)
+        if m:
+            if m.re is _SEQUENCE:
+                pos = align(pos, 4) + 4
+            inner = m.group(1)
+            if inner in _PRIMITIVE_SIZE:
+                n = _PRIMITIVE_SIZE[inner]
+                return align(pos, n) + n * len(v)
+            for item in v:
+                pos = value(inner, item, pos)
+            return pos
+        return message(v, pos)  # a nested message type
+
+    def message(m, pos: int) -> int:
+        for name, typ in m.get_fields_and_field_types().items():
+            pos = value(typ, getattr(m, name), pos)
+        return pos
+
+    return message(msg, 0) + 4, pads
 
 
 class FixedLayout:
@@ -45,14 +96,31 @@ class FixedLayout:
         b = serialize_message(template)
         self.size, self.n_values, self.stamped = len(b), n_values, stamped
         self._head = b[:4]  # CDR encapsulation (endianness)
-        start = 12 if stamped else 4
-        self._const_slice = slice(start, len(b) - 8 * n_values)
-        self._const = b[self._const_slice]
+        size, pads = cdr_padding(template)
+        if size != len(b):
+            raise ValueError(f"CDR walk of {self.msg_type.__name__} gives {size} bytes, serialization {len(b)}")
+        start, end = (12 if stamped else 4), len(b) - 8 * n_values
+        # the constant bytes as contiguous segments, padding left out
+        keep = np.ones(len(b), bool)
+        keep[pads] = False
+        keep[:start] = keep[end:] = False
+        self._const_idx = np.flatnonzero(keep)
+        self._const_arr = np.frombuffer(b, np.uint8)[self._const_idx]
+        edges = np.flatnonzero(np.diff(np.concatenate([[0], keep.view(np.int8), [0]])))
+        self._segments = [(int(lo), int(hi), b[lo:hi]) for lo, hi in zip(edges[::2], edges[1::2])]
         self._fallback = fallback
+
+    def _matches(self, data: bytes) -> bool:
+        if len(data) != self.size or data[:4] != self._head:
+            return False
+        for lo, hi, const in self._segments:
+            if data[lo:hi] != const:
+                return False
+        return True
 
     def decode(self, data: bytes) -> tuple[int | None, np.ndarray]:
         """Return ``(stamp_ns or None, values)``; raise :class:`MessageError` if malformed."""
-        if len(data) == self.size and data[:4] == self._head and data[self._const_slice] == self._const:
+        if self._matches(data):
             stamp = None
             if self.stamped:
                 sec, nsec = _STAMP.unpack_from(data, 4)
@@ -87,7 +155,7 @@ class FixedLayout:
         if idx.size:
             arr = np.frombuffer(b"".join(datas[i] for i in idx), np.uint8).reshape(idx.size, self.size)
             ok = (arr[:, :4] == np.frombuffer(self._head, np.uint8)).all(1) & \
-                (arr[:, self._const_slice] == np.frombuffer(self._const, np.uint8)).all(1)
+                (arr[:, self._const_idx] == self._const_arr).all(1)
             good = idx[ok]
             if k:
                 values[good] = arr[ok, self.size - 8 * k:].copy().view("<f8")

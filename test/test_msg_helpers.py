@@ -583,3 +583,41 @@ def test_decode_many_isolates_malformed_messages():
     stamps, _, errors = command_decoder().decode_many([commands[0], bytes(cmd)])
     assert [i for i, _ in errors] == [1] and stamps[1] == -1 and stamps[0] == 7 * 10**9
     assert state_decoder().decode_many([])[1].shape == (0, 7)
+
+
+def test_fast_path_ignores_cdr_padding_garbage():
+    """The serializer leaves alignment padding uninitialised: bytes from another process differ
+    there, and must still be read by the fast path (not by the much slower deserializer)."""
+    from msg_helpers.raw import cdr_padding, command_decoder, state_decoder, stiffness_decoder
+
+    states, commands = _raw_batch(np.random.default_rng(2), 3)
+    stiff = serialize_message(mh.fill_stiffness(mh.make_stiffness_msg(), ((1.0, 2.0), (2.0, 3.0))))
+    for dec, data, template in ((state_decoder(), states[1], mh.make_state_msg()),
+                                (command_decoder(), commands[1], mh.make_command_msg()),
+                                (stiffness_decoder(), stiff, mh.make_stiffness_msg())):
+        size, pads = cdr_padding(template)
+        assert size == len(data) and pads  # each of these layouts has padding
+        dirty = bytearray(data)
+        for i in pads:
+            dirty[i] = 0xA5
+        fallbacks = []
+        fallback, dec._fallback = dec._fallback, lambda m: fallbacks.append(m) or fallback(m)
+        assert np.array_equal(dec.decode(bytes(dirty))[1], dec.decode(data)[1])
+        assert np.array_equal(dec.decode_many([bytes(dirty)])[1], dec.decode_many([data])[1])
+        assert fallbacks == []
+        dirty[dec._segments[-1][1] - 1] ^= 0xFF  # a constant byte: the checked path decides
+        errors = dec.decode_many([bytes(dirty)])[2]
+        assert fallbacks or errors
+
+
+def test_cdr_padding_walk_matches_the_serializer():
+    from geometry_msgs.msg import PoseStamped, WrenchStamped
+    from std_msgs.msg import Header, Int8MultiArray, String, UInt64MultiArray
+
+    from msg_helpers.raw import cdr_padding
+
+    for msg in (String(), String(data="abcdefg"), UInt64MultiArray(), UInt64MultiArray(data=[1]),
+                mh.make_state_msg(), mh.make_command_msg(), mh.make_clock_msg(), PoseStamped(),
+                Int8MultiArray(data=[1, 2, 3]), Header(frame_id="a"), WrenchStamped(),
+                mh.pack_record("cdmp", {"mu": np.zeros((3, 2))})):
+        assert cdr_padding(msg)[0] == len(serialize_message(msg)), type(msg).__name__
