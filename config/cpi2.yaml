@@ -32,7 +32,7 @@
     discovery_timeout: 60.0
     done_grace: 5.0        # [s] to wait for messages trailing rollout/done
     record_bags: true
-    record: [state, command]  # per-step topics to record; add clock, stiffness, desired for all of them
+    record: [rollout]  # rollout: policy, start, rollout/done trajectory (always); add state, command, clock, stiffness, desired for per-step topics
     write_figures: true
     resume: false
     trust_peers: false     # true: record only messages published by the workers' own nodes (GID check)

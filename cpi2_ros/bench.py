@@ -14,15 +14,17 @@
   ``graph_steps_per_s`` and ``graph_s_per_rollout`` (the three-node graph through
   :func:`~cpi2_ros.ros.launcher.run_graph`), ``graph_vs_pingpong``, ``bag_bytes_per_step``,
   ``bag_payload_bytes_per_step``, ``workers_speedup_2``, the CPU time each process spends
-  per step, and ``rclpy_pingpong_recorded_roundtrips_per_s`` / ``graph_vs_recorded_pingpong``
-  (the ping-pong with a third process recording both topics as the learner does).  The
+  per step; ``*_per_step_topics`` figures repeat the 1-worker graph with the learner also
+  recording the per-step ``state`` and ``command`` topics (``cpi2 run --record state command``),
+  against ``rclpy_pingpong_recorded_roundtrips_per_s`` (the ping-pong with a third process
+  recording both topics as that learner does) in ``graph_vs_recorded_pingpong``.  The
   ping-pong peers share one CPU, as ``cpi2 run`` pins a worker's simulator and controller;
   unless ``quick``, ``*_unpinned`` figures repeat the ping-pong and the 1-worker graph without
   any CPU affinity;
 * ``executor``, ``machine`` and ``workload`` (what was run, so that quick and full runs are
   never confused).
 
-Every ROS process gets its own ``ROS_DOMAIN_ID`` (``domain_base`` + 0..7, default 60..67) with
+Every ROS process gets its own ``ROS_DOMAIN_ID`` (``domain_base`` + 0..8, default 60..68) with
 localhost discovery, and is reaped before the function returns.
 
 ``python -m cpi2_ros.bench --pingpong-peer echo|drive`` is one end of the ping-pong.
@@ -502,7 +504,7 @@ def bag_stats(bags_dir: Path, steps: int) -> dict:
 
 
 def measure_graph(rollouts: int, workers: int, domain_id: int, out: Path, task: str = "via-points",
-                  algorithm: str = "cpi2", seed: int = 0, pin: bool = True) -> dict:
+                  algorithm: str = "cpi2", seed: int = 0, pin: bool = True, record=None) -> dict:
     """One ``run_graph`` (quiet, no figures) in ``out``; figures from its results.json and the outside."""
     from .ros.launcher import run_graph
     from .ros.run_files import RESULTS
@@ -511,7 +513,7 @@ def measure_graph(rollouts: int, workers: int, domain_id: int, out: Path, task: 
     with _localhost_discovery(), CpuMonitor(0.1) as mon:
         t0 = time.monotonic()
         code = run_graph(task, algorithm, rollouts, seed, out, workers=workers, domain_id=domain_id,
-                         learner_params=["write_figures:=false"], quiet=True, pin=pin)
+                         learner_params=["write_figures:=false"], quiet=True, pin=pin, record=record)
         t_ext = time.monotonic() - t0
     if code != 0:
         log = out / "logs" / "learner.log"
@@ -523,7 +525,7 @@ def measure_graph(rollouts: int, workers: int, domain_id: int, out: Path, task: 
     learner = [s for cmd, s in mon.samples.values() if "learner_node" in cmd]
     t_end = learner[0][-1][0] if learner and learner[0] else t0 + t_ext
     cpu = mon.cpu_in_window(roles, t_end - wall, t_end)
-    res = {"workers": workers, "pinned": pin, "rollouts_budget": rollouts, "rollouts": n, "steps": steps, "reruns": g.get("reruns", 0),
+    res = {"workers": workers, "pinned": pin, "record": g.get("record"), "rollouts_budget": rollouts, "rollouts": n, "steps": steps, "reruns": g.get("reruns", 0),
            "wall_s": wall, "external_wall_s": t_ext, "startup_and_shutdown_s": t_ext - wall,
            "steps_per_s": steps / wall, "s_per_rollout": wall / n, "rollouts_per_s": n / wall,
            "external_steps_per_s": steps / t_ext,
@@ -609,11 +611,22 @@ def run_bench(inprocess_only: bool = False, quick: bool = False, domain_base: in
             if 2 in graphs:
                 out["workers_speedup_2"] = graphs[2]["rollouts_per_s"] / g1["rollouts_per_s"]
         out["graph"] = {f"workers_{w}": g for w, g in graphs.items()}
+        _log("graph run with the per-step topics recorded (--record state command), for comparison")
+        try:
+            with tempfile.TemporaryDirectory(prefix="cpi2_bench_") as tmp:
+                gs = measure_graph(rollouts, 1, domain_base + 8, Path(tmp) / "steps", record=["state", "command"])
+            out["graph"]["workers_1_per_step_topics"] = gs
+            out["graph_steps_per_s_per_step_topics"] = gs["steps_per_s"]
+            out["bag_bytes_per_step_per_step_topics"] = gs["bag_bytes_per_step"]
+            _log(f"graph with per-step topics recorded: {gs['steps_per_s']:.0f} steps/s, "
+                 f"{gs['bag_bytes_per_step']:.0f} bag bytes/step")
+        except RuntimeError as exc:
+            out.setdefault("errors", []).append(str(exc))
         _log("rclpy ping-pong with a third process recording both topics, for comparison")
         pr = measure_pingpong(n_pp, w_pp, domain_id=domain_base + 5, recorder=True)
         out["rclpy_pingpong_recorded_roundtrips_per_s"] = pr["roundtrips_per_s"]
-        if "graph_steps_per_s" in out:
-            out["graph_vs_recorded_pingpong"] = out["graph_steps_per_s"] / pr["roundtrips_per_s"]
+        if "graph_steps_per_s_per_step_topics" in out:
+            out["graph_vs_recorded_pingpong"] = out["graph_steps_per_s_per_step_topics"] / pr["roundtrips_per_s"]
         _log(f"ping-pong {pr['roundtrips_per_s']:.0f} round trips/s with a recorder")
         if not quick:
             _log("rclpy ping-pong with CPI2_EXECUTOR=single, for comparison")

@@ -14,6 +14,9 @@ Schemas (:mod:`msg_helpers.schema`)
 """
 
 from .conversions import (
+    DONE_HEAD,
+    DONE_ROW_LABEL,
+    DONE_ROW_SIZE,
     FRAME_ID,
     MessageError,
     STATE_LABEL,
@@ -27,6 +30,7 @@ from .conversions import (
     fill_stiffness,
     make_clock_msg,
     make_command_msg,
+    make_done_msg,
     make_point_msg,
     make_state_msg,
     make_stiffness_msg,
@@ -35,6 +39,7 @@ from .conversions import (
     pack_record,
     parse_clock,
     parse_command,
+    parse_done,
     parse_point,
     parse_state,
     parse_stiffness,
@@ -51,6 +56,9 @@ from .schema import (
 )
 
 __all__ = [
+    'DONE_HEAD',
+    'DONE_ROW_LABEL',
+    'DONE_ROW_SIZE',
     'FRAME_ID',
     'MessageError',
     'STATE_LABEL',
@@ -66,6 +74,7 @@ __all__ = [
     'find_interface_file',
     'make_clock_msg',
     'make_command_msg',
+    'make_done_msg',
     'make_point_msg',
     'make_state_msg',
     'make_stiffness_msg',
@@ -74,6 +83,7 @@ __all__ = [
     'pack_record',
     'parse_clock',
     'parse_command',
+    'parse_done',
     'parse_point',
     'parse_state',
     'parse_stiffness',

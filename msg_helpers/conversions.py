@@ -47,6 +47,9 @@ assigning a list, 0.86 us for a new ``array.array`` and 0.49 us through a
 ``numpy.frombuffer`` view; a whole :func:`fill_state` call takes about
 0.5 us (CPython 3.11, rclpy 9.1, Kilted wheels; interleaved minima).
 
+``rollout/done`` (Float64MultiArray) carries a rollout's whole trajectory once it ends:
+:func:`make_done_msg` and :func:`parse_done`.
+
 Float and time fields of geometry/builtin messages are coerced with
 ``float()``/``int()``: rclpy's C converter reads them with
 ``PyFloat_AS_DOUBLE``/``PyLong_As*``, which misread Python ints and numpy
@@ -70,6 +73,9 @@ from rosgraph_msgs.msg import Clock
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 
 __all__ = [
+    'DONE_HEAD',
+    'DONE_ROW_LABEL',
+    'DONE_ROW_SIZE',
     'FRAME_ID',
     'MessageError',
     'STATE_LABEL',
@@ -83,6 +89,7 @@ __all__ = [
     'fill_stiffness',
     'make_clock_msg',
     'make_command_msg',
+    'make_done_msg',
     'make_point_msg',
     'make_state_msg',
     'make_stiffness_msg',
@@ -91,6 +98,7 @@ __all__ = [
     'pack_record',
     'parse_clock',
     'parse_command',
+    'parse_done',
     'parse_point',
     'parse_state',
     'parse_stiffness',
@@ -107,6 +115,11 @@ STATE_SIZE = 7
 STIFFNESS_LABELS = ('rows', 'cols')
 #: ``header.frame_id`` of ``command`` and ``desired`` messages.
 FRAME_ID = 'world'
+#: Columns of a ``rollout/done`` trajectory row: the state at a step and the command applied.
+DONE_ROW_LABEL = 't,x,y,vx,vy,ax,ay'
+DONE_ROW_SIZE = 7
+#: Numbers before the rows (``data_offset``): rollout_id, status, steps, final x, y, vx, vy.
+DONE_HEAD = 7
 
 _NS = 1_000_000_000
 _UINT32_MAX = 2**32 - 1
@@ -822,3 +835,83 @@ def parse_point(msg) -> tuple[int, np.ndarray]:
     except (AttributeError, TypeError, ValueError) as exc:
         raise MessageError(f'malformed point message: {exc}') from None
     return _checked_ns(stamp.sec, stamp.nanosec, 'point header.stamp'), p
+
+
+# ------------------------------------------------------------ rollout/done
+
+
+def make_done_msg(rollout_id: int, status: int, final, rows) -> Float64MultiArray:
+    """Return a ``rollout/done`` message: the rollout's outcome and its whole trajectory.
+
+    Parameters
+    ----------
+    rollout_id, status : int
+        The rollout and how it ended (0: ok).
+    final : array_like of length 4
+        The state after the last step, ``(x, y, vx, vy)``.
+    rows : array_like, shape (steps, 7) or flat of length 7 * steps
+        One row per step taken, :data:`DONE_ROW_LABEL`: the state at step i (sim time in
+        seconds, position, velocity) and the command applied at it.
+
+    Returns
+    -------
+    std_msgs.msg.Float64MultiArray
+        ``data_offset = 7``: a head ``[rollout_id, status, steps, x, y, vx, vy]`` before the
+        ``(steps, 7)`` row-major array, whose dims are ``("step", steps, 7 * steps)`` and
+        ``(DONE_ROW_LABEL, 7, 7)``.
+    """
+    flat = rows.ravel().tolist() if type(rows) is _ndarray else list(rows)
+    if len(flat) % DONE_ROW_SIZE:
+        raise ValueError(f'rows must hold a multiple of {DONE_ROW_SIZE} numbers, got {len(flat)}')
+    steps = len(flat) // DONE_ROW_SIZE
+    msg = Float64MultiArray()
+    msg.layout.dim = [MultiArrayDimension(label='step', size=steps, stride=steps * DONE_ROW_SIZE),
+                      MultiArrayDimension(label=DONE_ROW_LABEL, size=DONE_ROW_SIZE, stride=DONE_ROW_SIZE)]
+    msg.layout.data_offset = DONE_HEAD
+    head = [float(rollout_id), float(status), float(steps), *(float(f) for f in final)]
+    if len(head) != DONE_HEAD:
+        raise ValueError(f'final must hold 4 numbers (x, y, vx, vy), got {len(head) - 3}')
+    msg.data = array.array('d', head + flat)
+    return msg
+
+
+def parse_done(msg) -> tuple[int, int, np.ndarray, np.ndarray]:
+    """Parse a ``rollout/done`` message from :func:`make_done_msg`.
+
+    Returns
+    -------
+    rollout_id, status : int
+    final : numpy.ndarray, shape (4,)
+    rows : numpy.ndarray, shape (steps, 7)
+
+    Raises
+    ------
+    MessageError
+        If the layout is not the one :func:`make_done_msg` writes, the counts disagree, or
+        the ids are not integers.  Finiteness is left to the caller.
+    """
+    try:
+        dims, off, d = msg.layout.dim, msg.layout.data_offset, msg.data
+        if len(dims) != 2 or off != DONE_HEAD:
+            raise MessageError(f'rollout/done must have 2 dims and data_offset {DONE_HEAD}, got {len(dims)} '
+                               f'and {off!r}')
+        d0, d1 = dims
+        steps = d0.size
+        if d0.label != 'step' or d0.stride != steps * DONE_ROW_SIZE or \
+                (d1.label, d1.size, d1.stride) != (DONE_ROW_LABEL, DONE_ROW_SIZE, DONE_ROW_SIZE):
+            raise MessageError(f'rollout/done dims must be ("step", n, 7n) and ({DONE_ROW_LABEL!r}, 7, 7), got '
+                               f'({d0.label!r}, {d0.size!r}, {d0.stride!r}) and ({d1.label!r}, {d1.size!r}, '
+                               f'{d1.stride!r})')
+        if len(d) != DONE_HEAD + steps * DONE_ROW_SIZE:
+            raise MessageError(f'rollout/done with {steps} steps must hold {DONE_HEAD + steps * DONE_ROW_SIZE} '
+                               f'numbers, got {len(d)}')
+        a = np.frombuffer(d, np.float64) if isinstance(d, array.array) else np.asarray(d, np.float64)
+    except MessageError:
+        raise
+    except Exception as exc:  # noqa: BLE001 - garbage in must give MessageError
+        raise MessageError(f'malformed rollout/done: {type(exc).__name__}: {exc}') from None
+    r, s, n = a[:3].tolist()
+    if not (math.isfinite(r) and math.isfinite(s) and r == int(r) and s == int(s) and n == steps):
+        raise MessageError(f'rollout/done head [rollout_id, status, steps] must be integers matching the dims, '
+                           f'got {a[:3].tolist()}')
+    return int(r), int(s), a[3:DONE_HEAD].copy(), a[DONE_HEAD:].reshape(steps, DONE_ROW_SIZE).copy()

@@ -170,9 +170,9 @@ class Fuzzer:
         latched_topics = {"/policy", "/learning/noiseless_cost", "/learning/policy"}
         self.pubs = {t: self.node.create_publisher(ty, t, latched if t in latched_topics else step)
                      for t, ty in self.types.items()}
-        # who is expected to listen (to wait for discovery before firing); by default nobody in the
-        # graph subscribes to /stiffness, /desired and /clock (the learner's `record` parameter)
-        self.listeners = {"/policy": 1, "/state": 2, "/command": 2, "/rollout/start": 1, "/rollout/done": 1}
+        # who is expected to listen (to wait for discovery before firing); by default the learner
+        # subscribes to no per-step topic (its `record` parameter)
+        self.listeners = {"/policy": 1, "/state": 1, "/command": 1, "/rollout/start": 1, "/rollout/done": 1}
         self._gid_node: dict[bytes, str] = {}
         self._gid_refresh: dict[str, float] = {}
         # what the fuzzer knows of the running graph
@@ -651,8 +651,13 @@ class Fuzzer:
 
     def done(self, category: str):
         rng = self.rng
-        if category == "done_forged":  # what the simulator would send at the end of the current rollout
-            return self._f64([float(self.cur_rid), 0.0, float(N_STEPS), 1.0, 1.0, 0.0, 0.0])
+        if category == "done_forged":  # a well-formed report for the current rollout, of another trajectory
+            from msg_helpers import make_done_msg
+
+            t0 = self.cur_stamp / NS
+            rows = [[t0 + i * 0.002, rng.uniform(-1, 1), rng.uniform(-1, 1), 0.0, 0.0, rng.uniform(-9, 9),
+                     rng.uniform(-9, 9)] for i in range(N_STEPS)]
+            return make_done_msg(self.cur_rid, 0, (1.0, 1.0, 0.0, 0.0), [v for row in rows for v in row])
         r = rng.randrange(4)
         if r == 0:
             return self._f64([rfloat(rng) for _ in range(rng.choice([0, 1, 6, 8, 100]))])

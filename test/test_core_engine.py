@@ -139,3 +139,23 @@ def test_command_deviation_is_zero_for_the_law_and_sees_any_other(eng):
     dev = engine.command_deviation(Schedules(sch.x_ref, sch.v_ref, K), 10.0, tr.x, tr.v, tr.a)
     assert dev[2] > 1e-6 and dev[0] == dev[1] == 0.0
     assert engine.command_deviation(sch, 10.5, tr.x, tr.v, tr.a).min() > 0  # another damping
+
+
+@pytest.mark.parametrize("eng", ENGINES)
+def test_plant_deviation_is_zero_for_the_plant_and_sees_any_other(eng):
+    """A rollout's states follow the plant under its commands exactly; another plant, start,
+    command or state shows."""
+    rng = np.random.default_rng(6)
+    sch = random_schedules(rng, B=3, N=40)
+    plant = PointMass(mass=1.5, damping=0.5, dt=0.002)
+    x0, v0 = np.array([0.1, -0.2]), np.array([0.0, 0.3])
+    tr = engine.rollout(sch, 10.0, plant, x0, v0, eng)
+    assert np.array_equal(engine.plant_deviation(plant, x0, v0, tr.x, tr.v, tr.a), np.zeros(3))
+    assert engine.plant_deviation(PointMass(mass=1.6, damping=0.5, dt=0.002), x0, v0, tr.x, tr.v, tr.a).min() > 0
+    assert engine.plant_deviation(plant, x0 + 1e-6, v0, tr.x, tr.v, tr.a).min() > 1e-9  # another start
+    a = tr.a.copy()
+    a[0, 10, 1] += 1e-3  # a command the states did not see
+    x = tr.x.copy()
+    x[2, 25, 0] += 1e-6  # a state off the trajectory
+    dev = engine.plant_deviation(plant, x0, v0, x, tr.v, a)
+    assert dev[0] > 1e-9 and dev[1] == 0.0 and dev[2] > 1e-9

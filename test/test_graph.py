@@ -86,7 +86,7 @@ def test_graph_equals_inprocess(graph_run):
 
 
 def test_one_bag_per_epoch_readable_by_rosbags(graph_run):
-    """Every epoch bag opens with rosbags; state/command counts are rollouts x steps."""
+    """Every epoch bag opens with rosbags: one policy, start and rollout/done report per rollout."""
     from rosbags.rosbag2 import Reader
 
     bags = sorted((graph_run["out"] / "bags").glob("*.mcap"))
@@ -96,11 +96,11 @@ def test_one_bag_per_epoch_readable_by_rosbags(graph_run):
         rollouts = (10 if e == 0 else 5) + 1  # exploration rollouts + the noiseless evaluation
         with Reader(bag) as reader:
             counts = {c.topic: c.msgcount for c in reader.connections}
-        assert counts["/state"] == counts["/command"] == rollouts * N
-        assert counts["/rollout/done"] == counts["/policy"] == rollouts
+        assert counts["/rollout/done"] == counts["/policy"] == counts["/rollout/start"] == rollouts
         assert counts["/learning/noiseless_cost"] == 1
-        # the default recording: K_t, x_d and the sim time follow from the policy and the stamps
-        assert not {"/stiffness", "/desired", "/clock"} & set(counts)
+        # the default recording: the trajectories are in the reports; K_t, x_d and the sim time
+        # follow from the policy and the stamps
+        assert not {"/state", "/command", "/stiffness", "/desired", "/clock"} & set(counts)
 
 
 def test_bag_numbers_are_what_the_learner_used(graph_run):
@@ -119,20 +119,23 @@ def test_bag_numbers_are_what_the_learner_used(graph_run):
         msgs = {}
         for conn, _, raw in reader.messages():
             msgs.setdefault(conn.topic, []).append(reader.deserialize(raw, conn.msgtype))
-    states = np.array([m.data for m in msgs["/state"]])
-    last = states[:, 0] == states[-1, 0]  # the evaluation runs last in its epoch
-    assert last.sum() == N and np.array_equal(states[last, 1], np.arange(N))
-    final = np.array(msgs["/rollout/done"][-1].data)
-    assert int(final[0]) == int(states[-1, 0])
-    x = np.concatenate([states[last, 3:5], final[None, 3:5]])[None]
-    a = np.array([[m.accel.linear.x, m.accel.linear.y] for m in msgs["/command"]])[last][None]
+    done = msgs["/rollout/done"][-1]  # the evaluation runs last in its epoch
+    # read with rosbags alone: the head before data_offset, then the labelled (steps, 7) rows
+    assert done.layout.data_offset == 7
+    assert [(d.label, d.size, d.stride) for d in done.layout.dim] == [("step", N, 7 * N), ("t,x,y,vx,vy,ax,ay", 7, 7)]
+    final = np.asarray(done.data[:7])
+    rows = np.asarray(done.data[7:]).reshape(N, 7)
+    assert final[1] == 0 and final[2] == N  # status ok, N steps
+    assert np.all(np.diff(np.rint(rows[:, 0] * 1e9)) == 2_000_000)  # one dt apart
+    x = np.concatenate([rows[:, 1:3], final[None, 3:5]])[None]
+    a = rows[None, :, 5:7]
     # K_t and x_d of the evaluation rollout's own policy message; the commands must follow from them
     kind, fields = unpack_record(msgs["/policy"][-1])
     assert int(fields["rollout_id"][0]) == int(final[0])
     checked = validate_policy(kind, {k: v for k, v in fields.items() if k != "token"})
     policy = build_policy(kind, checked["structure"])
     sch = policy.schedules(policy.join(checked["params"])[None])
-    v = np.concatenate([states[last, 5:7], final[None, 5:7]])[None]
+    v = np.concatenate([rows[:, 3:5], final[None, 5:7]])[None]
     assert command_deviation(sch, policy.kappa, x, v, a)[0] == 0.0
     task = make_task(load_settings("via-points"))
     cost = task.total_cost(Trajectory(x=x, v=v, a=a, K=sch.K, x_ref=sch.x_ref))[0]
@@ -177,7 +180,7 @@ def test_node_runs_alone_with_parameters(node, tmp_path):
     ("simulator_node", "x0:=[0.0]", "x0"),
     ("learner_node", "algorithm:=sgd", "algorithm"),
     ("learner_node", "seed:=-4", "seed"),
-    ("learner_node", "record:=['state']", "record"),
+    ("learner_node", "record:=['odometry']", "record"),
     ("learner_node", "record:=['state','command','odometry']", "record"),
 ])
 def test_bad_node_parameter_is_one_clear_line(node, param, reason):
@@ -226,9 +229,8 @@ def test_every_algorithm_and_task_through_the_graph(task, algorithm, rollouts, r
     with Reader(bags[-1]) as reader:
         counts = {c.topic: c.msgcount for c in reader.connections}
     steps = counts["/rollout/done"] * N
-    assert counts["/state"] == counts["/command"] == steps
     if record:
-        assert counts["/stiffness"] == counts["/desired"] == steps
+        assert counts["/state"] == counts["/command"] == counts["/stiffness"] == counts["/desired"] == steps
         assert counts["/clock"] == steps + counts["/rollout/done"]  # one per state, one at each rollout's end
     else:
-        assert not {"/stiffness", "/desired", "/clock"} & set(counts)
+        assert not {"/state", "/command", "/stiffness", "/desired", "/clock"} & set(counts)

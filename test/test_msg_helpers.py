@@ -621,3 +621,46 @@ def test_cdr_padding_walk_matches_the_serializer():
                 Int8MultiArray(data=[1, 2, 3]), Header(frame_id="a"), WrenchStamped(),
                 mh.pack_record("cdmp", {"mu": np.zeros((3, 2))})):
         assert cdr_padding(msg)[0] == len(serialize_message(msg)), type(msg).__name__
+
+
+# ------------------------------------------------------------ rollout/done
+
+
+def test_done_message_round_trip_and_layout():
+    rows = np.random.default_rng(3).normal(size=(5, 7))
+    msg = mh.make_done_msg(12, 0, (1.0, 2.0, 3.0, 4.0), rows)
+    assert msg.layout.data_offset == mh.DONE_HEAD == 7
+    assert [(d.label, d.size, d.stride) for d in msg.layout.dim] == [("step", 5, 35), (mh.DONE_ROW_LABEL, 7, 7)]
+    back = deserialize_message(serialize_message(msg), type(msg))
+    rid, status, final, got = mh.parse_done(back)
+    assert (rid, status) == (12, 0) and final.tolist() == [1.0, 2.0, 3.0, 4.0]
+    assert np.array_equal(got, rows)
+    empty = mh.parse_done(mh.make_done_msg(3, 3, (0, 0, 0, 0), []))
+    assert empty[3].shape == (0, 7) and empty[1] == 3
+
+
+@pytest.mark.parametrize("damage", ["offset", "label", "count", "steps", "rid", "nan_head", "dims"])
+def test_done_message_malformed(damage):
+    msg = mh.make_done_msg(12, 0, (1.0, 2.0, 3.0, 4.0), np.zeros((3, 7)))
+    if damage == "offset":
+        msg.layout.data_offset = 0
+    elif damage == "label":
+        msg.layout.dim[1].label = "x,y"
+    elif damage == "count":
+        msg.data = list(msg.data)[:-1]
+    elif damage == "steps":
+        d = list(msg.data)
+        d[2] = 4.0
+        msg.data = d
+    elif damage == "rid":
+        d = list(msg.data)
+        d[0] = 1.5
+        msg.data = d
+    elif damage == "nan_head":
+        d = list(msg.data)
+        d[1] = float("nan")
+        msg.data = d
+    else:
+        msg.layout.dim = msg.layout.dim[:1]
+    with pytest.raises(MessageError):
+        mh.parse_done(msg)

@@ -133,7 +133,7 @@ def run_dir(tmp_path_factory, ros_env):
 
 @pytest.fixture(scope='module')
 def default_bag(tmp_path_factory, ros_env):
-    """The one epoch bag of a 10-rollout run with the default recording (state and command)."""
+    """The one epoch bag of a 10-rollout run with the default recording (no per-step topics)."""
     out = _graph_run(tmp_path_factory, ros_env, 10)
     return out / 'bags' / 'epoch_0000.mcap'
 
@@ -383,24 +383,41 @@ def test_foreign_and_corrupt_bags_do_not_raise(bags, tmp_path):
     format_report(r)
 
 
-def test_default_bag_is_inspected_from_its_policies(default_bag):
-    """With only state and command recorded, inspect takes K_t and x_d from each rollout's policy
-    message and still reproduces every recorded cost."""
+def test_default_bag_is_inspected_from_its_reports_and_policies(default_bag):
+    """With no per-step topic recorded, inspect takes each rollout's states and commands from its
+    rollout/done report, K_t and x_d from its policy message, and reproduces every recorded cost."""
     r = inspect_bag(default_bag)
     assert r['complete'] and r['problems'] == [], r['problems']
     counts = {t['name']: t['count'] for t in r['topics']}
-    assert not {'/stiffness', '/desired', '/clock'} & set(counts)
-    assert counts['/state'] == counts['/command'] == 11 * N_STEPS
+    assert not {'/state', '/command', '/stiffness', '/desired', '/clock'} & set(counts)
+    assert counts['/rollout/done'] == counts['/policy'] == 11
+    assert [row['steps'] for row in r['rollouts']] == [N_STEPS] * 11
     assert all(v['ok'] for v in r['counts_check']['topics'].values())
     assert r['reevaluation']['agrees'] and r['evaluation_rollout']['agrees']
     rc = r['rollout_costs']
     assert rc['all_match'] and rc['matched'] == 10 and rc['max_rel_diff'] <= AGREE_RTOL
 
 
-def test_replay_of_a_default_bag_drives_clock_from_its_log_times(default_bag, ros_env, capsys):
-    """No /clock recorded: the replay publishes one at each new log time, as the simulator did."""
-    stamps = sorted({t for _, _, t, _ in read_raw(default_bag)})
-    spec = {'/clock': ['rosgraph_msgs/msg/Clock', len(stamps), True]}
+def test_replay_of_a_default_bag_publishes_the_reported_steps_and_clock(default_bag, ros_env, capsys):
+    """No per-step topic recorded: the replay publishes each report's states and commands on
+    state and command at their sim times, and a /clock at each new time, as the graph did."""
+    from rclpy.serialization import deserialize_message
+    from std_msgs.msg import Float64MultiArray
+
+    from msg_helpers import parse_done
+
+    log_times, reports = set(), []
+    for topic, _, t, data in read_raw(default_bag):
+        log_times.add(t)
+        if topic == '/rollout/done':
+            reports.append(parse_done(deserialize_message(bytes(data), Float64MultiArray)))
+    step_times = {int(round(t * 1e9)) for *_, rows in reports for t in rows[:, 0].tolist()}
+    stamps = sorted(log_times | step_times)
+    n_steps = sum(len(rows) for *_, rows in reports)
+    assert n_steps == 11 * N_STEPS
+    spec = {'/clock': ['rosgraph_msgs/msg/Clock', len(stamps), True],
+            '/state': ['std_msgs/msg/Float64MultiArray', n_steps, True],
+            '/command': ['geometry_msgs/msg/AccelStamped', n_steps, True]}
     sub = subprocess.Popen([sys.executable, '-c', SUBSCRIBER, json.dumps(spec)], env=ros_env,
                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
@@ -411,10 +428,10 @@ def test_replay_of_a_default_bag_drives_clock_from_its_log_times(default_bag, ro
         _stop(sub)
     assert code == 0
     line = capsys.readouterr().out.strip().splitlines()[-1]
+    assert f'with {2 * n_steps} state/command messages from the rollout/done reports' in line, line
     assert f'with {len(stamps)} /clock messages made from the log times' in line, line
     got = json.loads(out.strip().splitlines()[-1])
-    assert got['counts']['/clock'] == len(stamps), err
-    # every state stamp is a clock tick, and the subscriber's sim time followed them
-    states = {t for topic, _, t, _ in read_raw(default_bag) if topic == '/state'}
-    assert states <= set(stamps)
+    assert got['counts'] == {'/clock': len(stamps), '/state': n_steps, '/command': n_steps}, err
+    rid, _, _, rows = reports[0]
+    assert got['first_state'] == [rid, 0, *rows[0, :5].tolist()]
     assert got['sim_now_ns'] in set(stamps) and got['sim_now_ns'] > stamps[len(stamps) // 2]

@@ -135,7 +135,7 @@ def test_interrupt_and_resume_equals_uninterrupted(how, tmp_path):
     for e, bag in enumerate(bags):
         with Reader(bag) as reader:
             counts = {c.topic: c.msgcount for c in reader.connections}
-        assert counts["/state"] == ((10 if e == 0 else 5) + 1) * N
+        assert counts["/rollout/done"] == (10 if e == 0 else 5) + 1
 
 
 def test_two_workers_give_identical_results(tmp_path):
@@ -146,8 +146,8 @@ def test_two_workers_give_identical_results(tmp_path):
     from cpi2_ros.ros.bags import bag_summary
 
     counts = bag_summary(out / "bags" / "epoch_0000.mcap")["counts"]
-    assert counts["/worker_0/state"] > 0 and counts["/worker_1/state"] > 0
-    assert counts["/worker_0/state"] + counts["/worker_1/state"] == 11 * N
+    assert counts["/worker_0/rollout/done"] > 0 and counts["/worker_1/rollout/done"] > 0
+    assert counts["/worker_0/rollout/done"] + counts["/worker_1/rollout/done"] == 11
 
 
 @pytest.mark.parametrize("argv,needle", [
@@ -218,18 +218,26 @@ sys.exit(run_node(Skewed, sys.argv))
 '''
 
 
-def test_a_controller_applying_other_gains_is_caught(tmp_path):
-    """With the default recording (no stiffness topic), the learner checks every command against
-    the policy it sent: a controller with other gains gets its rollouts refused and re-run."""
+@pytest.mark.parametrize("fault,category,reason", [
+    ("controller", "command_mismatch", "the commands deviate from the impedance law"),
+    ("simulator", "plant_mismatch", "the states deviate from the plant of the settings"),
+])
+def test_a_worker_off_the_policy_or_the_plant_is_caught(tmp_path, fault, category, reason):
+    """The learner checks every reported command against the policy it sent, and every reported
+    state against the settings' plant: a controller with other gains (1 % stiffer), or a
+    simulator starting elsewhere (1 cm off; the computed-torque plant cancels mass and damping),
+    gets every rollout refused and re-run."""
     import sys
     import threading
 
     from graph_util import ros_env
 
     env = ros_env(fresh_domain_id())
-    sim = subprocess.Popen([str(BIN / "simulator_node")], env=env, stdout=subprocess.DEVNULL,
-                           stderr=subprocess.DEVNULL)
-    ctl = subprocess.Popen([sys.executable, "-c", SKEWED_CONTROLLER], env=env, stdout=subprocess.DEVNULL,
+    sim = subprocess.Popen([str(BIN / "simulator_node"), *(["--ros-args", "-p", "x0:=[0.01,0.0]"] if fault == "simulator"
+                                                          else [])],
+                           env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    ctl = subprocess.Popen([sys.executable, "-c", SKEWED_CONTROLLER] if fault == "controller" else
+                           [str(BIN / "impedance_controller_node")], env=env, stdout=subprocess.DEVNULL,
                            stderr=subprocess.DEVNULL)
     learner = subprocess.Popen([str(BIN / "learner_node"), "--ros-args", "-p", "rollouts:=10",
                                 "-p", f"out_dir:={tmp_path / 'run'}", "-p", "write_figures:=false"],
@@ -240,7 +248,7 @@ def test_a_controller_applying_other_gains_is_caught(tmp_path):
     def read():
         for line in learner.stdout:
             lines.append(line.rstrip("\n"))
-            if "command_mismatch" in line:
+            if category in line:
                 seen.set()
 
     reader = threading.Thread(target=read, daemon=True)
@@ -253,7 +261,7 @@ def test_a_controller_applying_other_gains_is_caught(tmp_path):
     reader.join(5)
     text = "\n".join(lines)
     assert seen.is_set(), text
-    assert "the commands deviate from the impedance law" in text and "re-running it" in text, text
+    assert reason in text and "re-running it" in text, text
     assert "epoch    0" not in text and not (tmp_path / "run" / "results.json").exists()
     assert not list((tmp_path / "run" / "bags").glob("*.mcap"))  # nothing refused was kept as finished
 
@@ -283,7 +291,7 @@ def test_hand_started_workers_in_other_namespaces(tmp_path):
     assert learner.returncode == 0, stdout
     assert_same(out, reference(15, 3))
     counts = bag_summary(out / "bags" / "epoch_0001.mcap")["counts"]
-    assert counts["/worker_3/state"] + counts["/worker_7/state"] == 6 * N
+    assert counts["/worker_3/rollout/done"] > 0 and counts["/worker_7/rollout/done"] > 0
     assert counts["/worker_3/rollout/done"] + counts["/worker_7/rollout/done"] == 6
 
 
@@ -335,7 +343,8 @@ def test_recording_without_hidden_subscriptions_gives_the_same_results(tmp_path)
     script = ("import sys; import cpi2_ros.ros.learner_node as L; L._hide = lambda node, sub: False; "
               "sys.exit(L.main(sys.argv))")
     learner = subprocess.Popen([sys.executable, "-c", script, "--ros-args", "-p", "rollouts:=15", "-p", "seed:=3",
-                                "-p", f"out_dir:={out}", "-p", "write_figures:=false"], env=env,
+                                "-p", f"out_dir:={out}", "-p", "write_figures:=false",
+                                "-p", "record:=['state','command']"], env=env,
                                stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
         stdout, _ = learner.communicate(timeout=120)

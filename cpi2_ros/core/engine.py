@@ -145,3 +145,32 @@ def command_deviation(schedules: Schedules, kappa: float, x: np.ndarray, v: np.n
     N = a.shape[1]
     want = impedance_command(schedules.K, schedules.x_ref, schedules.v_ref, float(kappa), x[:, :N], v[:, :N])
     return np.max(np.abs(a - want) / (1.0 + np.abs(want)), axis=(1, 2))
+
+
+def plant_deviation(plant: PointMass, x0, v0, x: np.ndarray, v: np.ndarray, a: np.ndarray) -> np.ndarray:
+    """How far recorded states are from the plant driven by the recorded commands from ``x0, v0``.
+
+    .. math:: \\max_i \\frac{\\lVert (x_{i+1}, \\dot x_{i+1}) - f(x_i, \\dot x_i, a_i)\\rVert_\\infty}
+              {1 + \\lVert f(x_i, \\dot x_i, a_i)\\rVert_\\infty}
+
+    with :math:`f` one :meth:`PointMass.step`, and state 0 compared with ``x0, v0`` alike.  Our
+    simulator gives 0 exactly (the same per-step arithmetic).  With :func:`command_deviation`
+    this pins a reported rollout down completely: states that follow the plant under commands
+    that follow the policy are the rollout of that policy.
+
+    Parameters
+    ----------
+    x, v : ndarray, shape (B, N+1, 2)
+        Recorded states, the final one included.
+    a : ndarray, shape (B, N, 2)
+        Recorded commands.
+
+    Returns
+    -------
+    ndarray, shape (B,)
+    """
+    xn, vn = plant.step(x[:, :-1], v[:, :-1], a)
+    want = np.concatenate([np.broadcast_to(np.concatenate([x0, v0]), (x.shape[0], 1, 4)),
+                           np.concatenate([xn, vn], -1)], 1)
+    got = np.concatenate([x, v], -1)
+    return np.max(np.abs(got - want) / (1.0 + np.abs(want)), axis=(1, 2))

@@ -26,8 +26,9 @@ def add_commands(sub, positive_int, non_negative_int, positive_float) -> None:
     r.add_argument("--verify-senders", dest="verify_senders", action="store_true",
                    help="learner records only messages published by its own workers (a GID check of every message)")
     r.add_argument("--record", nargs="+", choices=RECORDABLE, default=None, metavar="TOPIC",
-                   help=f"per-step topics the learner records, of {', '.join(RECORDABLE)} "
-                        f"(default: {' '.join(DEFAULT_RECORD)}; state and command are needed)")
+                   help=f"what the learner records in the bags, of {', '.join(RECORDABLE)}: 'rollout' (each "
+                        "rollout's policy, start and rollout/done trajectory) always; the others are per-step "
+                        f"topics (default: {' '.join(DEFAULT_RECORD)})")
     r.add_argument("--no-pin", dest="pin", action="store_false",
                    help="do not pin each worker's simulator and controller to one CPU")
     r.add_argument("--quiet", action="store_true", help="learner output to DIR/logs/learner.log")
@@ -36,6 +37,8 @@ def add_commands(sub, positive_int, non_negative_int, positive_float) -> None:
     p = sub.add_parser("replay", help="publish a bag's messages at their recorded times, driving /clock")
     p.add_argument("bag")
     p.add_argument("--rate", type=float, default=1.0, help="time scale (2 = twice as fast; 0 = as fast as possible)")
+    p.add_argument("--no-steps", dest="steps", action="store_false",
+                   help="publish only the bag's messages: no states and commands from the rollout/done reports")
     p.set_defaults(func=cmd_replay)
 
     i = sub.add_parser("inspect", help="topics, counts, policy of a bag; re-evaluate its policy in-process")
@@ -72,8 +75,6 @@ def cmd_run(args) -> int:
                          learner_params=learner_params, record=info.get("record"), pin=args.pin)
     if args.config is not None and not Path(args.config).is_file():
         raise CliError(f"--config {args.config!r}: no such file")
-    if args.record is not None and not {"state", "command"} <= set(args.record):
-        raise CliError(f"--record {' '.join(args.record)}: state and command are needed")
     out = Path(args.out or f"runs/{args.task}-{args.algorithm}-seed{args.seed}").expanduser().resolve()
     if (out / "bags").is_dir() and any((out / "bags").glob("*.mcap")):
         raise CliError(f"--out {str(out)!r} already holds bags; use --resume {str(out)!r} or another --out")
@@ -85,7 +86,7 @@ def cmd_run(args) -> int:
 def cmd_replay(args) -> int:
     from .replay import replay_bag
 
-    return replay_bag(_existing_bag(args.bag), rate=args.rate)
+    return replay_bag(_existing_bag(args.bag), rate=args.rate, steps=args.steps)
 
 
 def cmd_inspect(args) -> int:

@@ -170,14 +170,15 @@ def _run_settings(path: Path, task: str | None) -> tuple[dict | None, str, list[
 
 
 class _Rollout:
-    __slots__ = ('rollout_id', 'ns', 'policy', 'start', 'done', 'states', 'commands', 'stiffness', 'desired',
-                 'problems')
+    __slots__ = ('rollout_id', 'ns', 'policy', 'start', 'done', 'report', 'states', 'commands', 'stiffness',
+                 'desired', 'problems')
 
     def __init__(self, rollout_id: int, ns: str):
         self.rollout_id, self.ns = rollout_id, ns
         self.policy = None  # (kind, fields) of its policy message
         self.start = None  # [rollout_id, n_steps, t_floor]
-        self.done = None  # the rollout/done data
+        self.done = None  # the rollout/done head [rollout_id, status, steps, x, y, vx, vy]
+        self.report = None  # its trajectory rows (steps, 7): t, x, y, vx, vy, ax, ay
         self.states: list[list[float]] = []
         self.commands: list[tuple[int, np.ndarray]] = []
         self.stiffness: list[np.ndarray] = []
@@ -261,10 +262,9 @@ def _read(path: Path, types: Mapping[str, str], problems: list[str]) -> dict:
                     if ns in pending_policy and pending_policy[ns][0] == d[0]:
                         r.policy = pending_policy.pop(ns)[1]
                 elif role == 'done':
-                    d = list(msg.data)
-                    if len(d) < 1 or d[0] != int(d[0]):
-                        raise mh.MessageError(f'malformed rollout/done {d[:3]}')
-                    get(int(d[0]), ns).done = d
+                    rid, status, final, report = mh.parse_done(msg)
+                    r = get(rid, ns)
+                    r.done, r.report = [rid, status, report.shape[0], *final.tolist()], report
                 elif role == 'noiseless_cost':
                     out['noiseless_cost'] = float(msg.data)
                 elif role == 'learned_policy':
@@ -301,16 +301,15 @@ def _policy_from_record(record) -> tuple[Any, np.ndarray, dict]:
 
 
 def _trajectory(r: _Rollout, plant, n_steps: int | None):
-    """Rebuild a recorded rollout's Trajectory; raise ValueError saying what is missing."""
+    """Rebuild a recorded rollout's Trajectory; raise ValueError saying what is missing.
+
+    The states and commands come from the rollout/done report, which recorded per-step
+    messages must agree with; a bag without reports (or a damaged one) falls back to the
+    per-step messages.
+    """
     from ..core.engine import Trajectory
 
     want = n_steps or (r.start[1] if r.start and len(r.start) > 1 else None) or len(r.states)
-    states = [s for s in r.states]
-    steps = [int(s[1]) for s in states]
-    if steps != list(range(len(steps))):
-        raise ValueError(f'state steps are not 0..{len(steps) - 1} in order')
-    if len(states) != want:
-        raise ValueError(f'{len(states)} of {want} states recorded')
     # K_t and x_d as recorded, or (the default recording) those of the rollout's own policy
     sch = None
     if not (r.stiffness and r.desired):
@@ -318,22 +317,37 @@ def _trajectory(r: _Rollout, plant, n_steps: int | None):
             raise ValueError('no stiffness/desired messages and no policy message to take K_t and x_d from')
         pol, theta, _ = _policy_from_record(r.policy)
         sch = pol.schedules(theta[None])
-    if len(r.commands) != want or (r.stiffness and len(r.stiffness) != want) or \
-            (r.desired and len(r.desired) != want):
-        raise ValueError(f'{len(r.commands)} commands, {len(r.stiffness)} stiffness, {len(r.desired)} desired '
-                         f'messages for {want} steps')
-    stamps = [int(round(s[2] * NS)) for s in states]
+    if (r.stiffness and len(r.stiffness) != want) or (r.desired and len(r.desired) != want):
+        raise ValueError(f'{len(r.stiffness)} stiffness, {len(r.desired)} desired messages for {want} steps')
+    if r.report is not None:
+        if r.report.shape[0] != want:
+            raise ValueError(f'rollout/done reports {r.report.shape[0]} of {want} steps')
+        S = np.column_stack([np.full(want, float(r.rollout_id)), np.arange(want, dtype=float), r.report[:, :5]])
+        a = r.report[:, 5:7]
+        if r.states and (len(r.states) != want or not np.array_equal(np.array(r.states, float), S)):
+            raise ValueError('the recorded states differ from the rollout/done report')
+        if r.commands and (len(r.commands) != want or not np.array_equal(np.array([c[1] for c in r.commands]), a)):
+            raise ValueError('the recorded commands differ from the rollout/done report')
+        x_last, v_last = np.array(r.done[3:5], float), np.array(r.done[5:7], float)
+    else:
+        S = np.array(r.states, float).reshape(-1, 7)
+        if S[:, 1].tolist() != list(range(len(S))):
+            raise ValueError(f'state steps are not 0..{len(S) - 1} in order')
+        if len(S) != want:
+            raise ValueError(f'{len(S)} of {want} states recorded')
+        if len(r.commands) != want:
+            raise ValueError(f'{len(r.commands)} commands for {want} steps')
+        a = np.array([c[1] for c in r.commands], float)
+        # Without a report there is no final state: it is one plant step from the last one,
+        # the same step the simulator takes (only a via time at T would need it).
+        x_last, v_last = plant.step(S[-1, 3:5], S[-1, 5:7], a[-1])
+    stamps = [int(round(t * NS)) for t in S[:, 2].tolist()]
     for what, seq in (('command', r.commands), ('desired', r.desired)):
         bad = sum(1 for (st, _), t in zip(seq, stamps) if st != t)
         if bad:
             raise ValueError(f'{bad} {what} stamps differ from their states\' times')
-    S = np.array(states, float)
-    a = np.array([c[1] for c in r.commands], float)
     K = np.array(r.stiffness, float).reshape(want, 2, 2) if r.stiffness else sch.K[0]
     x_ref = np.array([d[1] for d in r.desired], float) if r.desired else sch.x_ref[0]
-    # The bag's rollout/done carries no final state: it is one plant step from the last one,
-    # the same step the simulator takes (only a via time at T would need it).
-    x_last, v_last = plant.step(S[-1, 3:5], S[-1, 5:7], a[-1])
     x = np.concatenate([S[:, 3:5], x_last[None]])[None]
     v = np.concatenate([S[:, 5:7], v_last[None]])[None]
     if not (np.all(np.isfinite(x)) and np.all(np.isfinite(a)) and np.all(np.isfinite(K))):
@@ -554,7 +568,8 @@ def _inspect(p: Path, engine: str, report: dict[str, Any]) -> None:
             role = 'evaluation' if _same_theta(r.policy, learned) else 'exploration'
         elif r.policy is not None and learned is None:
             role = 'exploration?'
-        row: dict[str, Any] = {'rollout_id': rid, 'namespace': r.ns or '/', 'role': role, 'steps': len(r.states),
+        steps = r.report.shape[0] if r.report is not None else len(r.states)
+        row: dict[str, Any] = {'rollout_id': rid, 'namespace': r.ns or '/', 'role': role, 'steps': steps,
                                'done': r.done is not None, 'cost': None, 'error': None}
         if r.done is not None and len(r.done) > 1 and r.done[1] != 0:
             row['error'] = f'rollout/done status {r.done[1]}'

@@ -1,9 +1,12 @@
 """``learner_node``: runs a core learning :class:`~cpi2_ros.core.experiment.Session` through the graph.
 
 For each rollout it publishes the policy (to the controller) and a start event (to the
-simulator) of an idle worker, records what crosses the graph, rebuilds the rollout's
-:class:`~cpi2_ros.core.engine.Trajectory` from the messages, scores it with the core task and
-tells the core learner.  After every update it runs the noiseless evaluation rollout through
+simulator) of an idle worker.  The simulator's ``rollout/done`` reports the whole trajectory;
+the learner checks it (every command must follow from its state by the policy's impedance
+law, and it must agree with whatever per-step topics are recorded), rebuilds the rollout's
+:class:`~cpi2_ros.core.engine.Trajectory`, scores it with the core task and tells the core
+learner.  Keeping the learner off the per-step path leaves the lockstep loop to the simulator
+and the controller alone.  After every update it runs the noiseless evaluation rollout through
 the graph too, publishes the updated parameters and the noiseless cost, closes that epoch's
 MCAP bag and writes a checkpoint.  Epoch e+1's rollouts start while epoch e's evaluation
 runs, so several workers stay busy; results do not depend on the number of workers.
@@ -12,7 +15,6 @@ runs, so several workers stay busy; results do not depend on the number of worke
 from __future__ import annotations
 
 import json
-import math
 import sys
 import time
 from collections import deque
@@ -29,10 +31,10 @@ from rclpy.serialization import serialize_message
 from rosgraph_msgs.msg import Clock
 from std_msgs.msg import Float64, Float64MultiArray, UInt64MultiArray
 
-from msg_helpers import MessageError, pack_record
+from msg_helpers import MessageError, pack_record, parse_done
 from msg_helpers.raw import clock_decoder, command_decoder, point_decoder, state_decoder, stiffness_decoder
 
-from ..core.engine import Trajectory, command_deviation
+from ..core.engine import Trajectory, command_deviation, plant_deviation
 from ..core.experiment import Session
 from ..core.policies import policy_fields
 from ..core.validation import Bounds
@@ -41,8 +43,8 @@ from .bags import EpochBagWriter
 from .common import (CLOCK, CLOCK_QOS, COMMAND, DESIRED, DONE_OK, DONE_STATUS, EVENT_QOS, LATCHED_QOS,
                      LEARNED_POLICY, NOISELESS_COST, POLICY, ROLLOUT_COSTS, ROLLOUT_DONE, ROLLOUT_START, STATE,
                      STEP_QOS, STIFFNESS, Diagnostics, StartupError, TrustedPublishers, declare, run_node)
-from .run_files import (CHECKPOINT, DEFAULT_RECORD, RECORDABLE, RESULTS, atomic_write_json, bag_path, decode_state,
-                        encode_state)
+from .run_files import (CHECKPOINT, DEFAULT_RECORD, PER_STEP, RECORDABLE, RESULTS, atomic_write_json, bag_path,
+                        decode_state, encode_state)
 
 NS = 1_000_000_000
 # The polled per-step subscriptions' reader queue: several rollouts' worth between two polls.
@@ -70,7 +72,14 @@ COMMAND_TOLERANCE = 1e-9  # relative; our controller gives 0 exactly, another im
 
 
 class CommandMismatch(MessageError):
-    """Every command arrived, but they do not follow from the policy sent: no waiting helps."""
+    """The rollout/done report cannot be the rollout of the policy sent: no waiting helps.
+
+    ``category`` is the diagnostics category it is counted under.
+    """
+
+    def __init__(self, text: str, category: str = "command_mismatch"):
+        super().__init__(text)
+        self.category = category
 
 
 @dataclass
@@ -85,6 +94,8 @@ class Job:
     started: float = 0.0
     attempts: int = 0
     final: np.ndarray | None = None  # the final state, once rollout/done arrived
+    rows: np.ndarray | None = None  # the trajectory rollout/done reports (DONE_ROW_LABEL)
+    floor: int = 0  # t_floor when sent: the attempt's stamps stay below floor + (n_steps + 2) dt
     done_deadline: float = 0.0
     sent: tuple = ()  # the serialized policy and start messages, for the bag
     done_bytes: bytes = b""
@@ -114,7 +125,7 @@ class Worker:
         self.topics = {k: node.resolve_topic_name(p + t) for k, t in
                        (("state", STATE), ("command", COMMAND), ("stiffness", STIFFNESS), ("desired", DESIRED),
                         ("policy", POLICY), ("start", ROLLOUT_START), ("done", ROLLOUT_DONE))}
-        self.recorded = [k for k in RECORDABLE if k in node.record and k != "clock"]
+        self.recorded = [k for k in PER_STEP if k in node.record and k != "clock"]
         owner = {"state": "simulator", "done": "simulator", "command": "impedance_controller",
                  "stiffness": "impedance_controller", "desired": "impedance_controller"}
         owner = {k: n for k, n in owner.items() if k in (*self.recorded, "done")}
@@ -222,10 +233,11 @@ class LearnerNode(Node):
         self.done_grace = declare(self, "done_grace", 5.0, "wait this long for messages trailing rollout/done [s]",
                                   low=0.0, high=60.0)
         self.record_bags = declare(self, "record_bags", True, "write one MCAP bag per epoch", read_only=True)
-        self.record = declare(self, "record", list(DEFAULT_RECORD), "per-step topics to subscribe to and record, "
-                              f"from {list(RECORDABLE)}; state and command are needed. Without stiffness and "
-                              "desired, K_t and x_d are the policy's (every command is checked against them)",
-                              read_only=True)
+        self.record = declare(self, "record", list(DEFAULT_RECORD), "what to record, from "
+                              f"{list(RECORDABLE)}: 'rollout' (policy, start and the rollout/done trajectory) is "
+                              "always recorded; the others are per-step topics, subscribed to, checked against "
+                              "the trajectory and written to the bags. Without stiffness and desired, K_t and x_d "
+                              "are the policy's", read_only=True)
         self.write_figures = declare(self, "write_figures", True, "write the figures at the end", read_only=True)
         self.trust = declare(self, "trust_peers", False, "record only messages whose publisher is the simulator or "
                              "controller of a worker namespace (the learner then spins a SingleThreadedExecutor, "
@@ -239,9 +251,10 @@ class LearnerNode(Node):
             raise StartupError(f"parameter 'algorithm' must be one of {', '.join(ALGORITHMS)}, got {algorithm!r}")
         if task not in TASKS:
             raise StartupError(f"parameter 'task' must be one of {', '.join(TASKS)}, got {task!r}")
-        if not {"state", "command"} <= set(self.record) <= set(RECORDABLE) or len(set(self.record)) != len(self.record):
-            raise StartupError(f"parameter 'record' must list distinct topics of {list(RECORDABLE)} including "
-                               f"state and command, got {list(self.record)}")
+        if not set(self.record) <= set(RECORDABLE) or len(set(self.record)) != len(self.record):
+            raise StartupError(f"parameter 'record' must list distinct names of {list(RECORDABLE)}, "
+                               f"got {list(self.record)}")
+        self.record = ["rollout", *(k for k in self.record if k != "rollout")]
         if not workers or len(set(workers)) != len(workers):
             raise StartupError(f"parameter 'workers' must list distinct namespaces, got {list(workers)}")
         try:
@@ -337,7 +350,8 @@ class LearnerNode(Node):
 
     def _send(self, w: Worker, job: Job) -> None:
         job.rollout_id, self.next_rollout_id = self.next_rollout_id, self.next_rollout_id + 1
-        job.worker, job.started, job.attempts, job.final = w, time.monotonic(), job.attempts + 1, None
+        job.worker, job.started, job.attempts, job.final, job.rows = w, time.monotonic(), job.attempts + 1, None, None
+        job.floor = self.t_floor
         for v in job.raw.values():
             v.clear()
         w.job, w.last_activity = job, job.started
@@ -355,38 +369,32 @@ class LearnerNode(Node):
             self.stats["reruns"] += 1
             self.queue.appendleft(job)
             # Sim time must stay ahead of every stamp the aborted attempt reached (a restarted
-            # simulator starts from this floor); one second more covers states still in flight.
-            seen = 0
-            for b in reversed(job.raw["state"]):
-                try:
-                    row = self._decoders["state"].decode(b)[1]
-                except MessageError:
-                    continue
-                if row[0] == job.rollout_id and 0.0 <= row[2] < 2.0**31:
-                    seen = int(round(row[2] * NS))
-                    break
-            self.t_floor = max(self.t_floor, seen) + NS
+            # simulator starts from this floor).  The simulator starts at most at the floor it was
+            # sent, and takes one dt per step; one second more covers messages still in flight.
+            self.t_floor = max(self.t_floor, job.floor + (self.n_steps + 2) * self.dt_ns) + NS
 
     # ------------------------------------------------------------------ rollouts
 
     def on_done(self, w: Worker, msg: Float64MultiArray) -> None:
         job = w.job
-        d = list(msg.data)
-        if len(d) != 7 or not all(math.isfinite(v) for v in d) or d[0] != int(d[0]) or d[1] != int(d[1]):
-            self.diag.reject("done_layout", f"rollout/done must hold 7 finite numbers [id, status, ...], got {d[:7]}")
+        try:
+            rid, status, final, rows = parse_done(msg)
+        except MessageError as exc:
+            self.diag.reject("done_layout", str(exc))
             return
-        if job is None or int(d[0]) != job.rollout_id:
-            self.diag.reject("done_unexpected", f"rollout/done {d[:3]} on {w.ns or '/'} matches no running rollout")
+        if job is None or rid != job.rollout_id:
+            self.diag.reject("done_unexpected", f"rollout/done for rollout {rid} on {w.ns or '/'} matches no "
+                                                "running rollout")
             return
         if job.final is not None:
             self.diag.reject("done_duplicate", f"second rollout/done for rollout {job.rollout_id}")
             return
-        if int(d[1]) != DONE_OK:
-            self.get_logger().warning(f"rollout {job.rollout_id} ended: {DONE_STATUS.get(int(d[1]), d[1])}; re-running it")
+        if status != DONE_OK:
+            self.get_logger().warning(f"rollout {job.rollout_id} ended: {DONE_STATUS.get(status, status)}; re-running it")
             self._release(w, rerun=True)
             self._dispatch()
             return
-        job.final = np.array(d[3:7])
+        job.final, job.rows = final, rows
         job.done_bytes = serialize_message(msg)
         job.done_deadline = time.monotonic() + self.done_grace
         # The rollout's last messages are usually queued by now; if not, wait a little here
@@ -405,12 +413,12 @@ class LearnerNode(Node):
         job = w.job
         last_try = time.monotonic() >= job.done_deadline
         try:
-            traj, records = self._assemble(job, job.final, report=last_try)
+            traj, records = self._assemble(job, report=last_try)
         except MessageError as exc:
             mismatch = isinstance(exc, CommandMismatch)
             if not (last_try or mismatch):
                 return False  # retried on the worker's next tick
-            self.diag.reject("command_mismatch" if mismatch else "rollout_incomplete",
+            self.diag.reject(exc.category if mismatch else "rollout_incomplete",
                              f"rollout {job.rollout_id}: {exc}; re-running it")
             self._release(w, rerun=True)
             self._dispatch()
@@ -442,62 +450,37 @@ class LearnerNode(Node):
         self._advance()
         return True
 
-    def _assemble(self, job: Job, final: np.ndarray, report: bool = True):
-        """Rebuild the rollout from its recorded messages; raise MessageError if any step is missing.
+    def _assemble(self, job: Job, report: bool = True):
+        """The rollout as ``rollout/done`` reports it, checked; raise MessageError if it does not hold.
 
-        Foreign or malformed messages are skipped (and counted when ``report``, i.e. once).
+        Recorded per-step messages must agree with the report; each step's agreeing message goes
+        to the bag, others are counted (when ``report``, i.e. once).  A step without one is
+        still missing: the caller waits for it, then re-runs the rollout.
         """
-        N, dec = self.n_steps, self._decoders
+        N, rows, final = self.n_steps, job.rows, job.final
         reject = self.diag.reject if report else (lambda category, reason: None)
-        records = {}
-        raw = job.raw["state"]
-        _, rows, errors = dec["state"].decode_many(raw)
-        for _i, exc in errors:
-            reject("state_layout", str(exc))
-        ok = np.flatnonzero((rows[:, 0] == job.rollout_id) & np.all(np.isfinite(rows), axis=1)
-                            & (rows[:, 2] >= 0.0) & (rows[:, 2] < 2.0**31))
-        if not np.array_equal(rows[ok[:N], 1], np.arange(min(N, ok.size))):
-            # duplicates or disorder: take, in arrival order, each row that continues the step count
-            keep = []
-            for i in ok:
-                if rows[i, 1] == len(keep):
-                    keep.append(i)
-            ok = np.array(keep, int)
-        ok = ok[:N]
-        if ok.size != N:
-            raise MessageError(f"{ok.size} of {N} states recorded")
-        S = rows[ok]
-        stamps = [int(round(t * NS)) for t in S[:, 2].tolist()]
-        records["state"] = [raw[i] for i in ok]
-        want = dict(zip(stamps, range(N)))
-        cmds, des = [None] * N, [None] * N
-        limit = {"command": self.bounds.max_acceleration, "desired": self.bounds.max_position}
-        for key, out in (("command", cmds), ("desired", des))[:2 if "desired" in self.record else 1]:
-            raw = job.raw[key]
-            cstamps, vals, errors = dec[key].decode_many(raw)
-            for _i, exc in errors:
-                reject(f"{key}_layout", str(exc))
-            in_range = np.all(np.isfinite(vals) & (np.abs(vals) <= limit[key]), axis=1)
-            for j, (stamp, good) in enumerate(zip(cstamps.tolist(), in_range.tolist())):
-                i = want.get(stamp)
-                if i is None:
-                    continue
-                if not good:
-                    reject(f"{key}_range", f"{key} at step {i} out of range: {vals[j, :2].tolist()}")
-                elif out[i] is None:
-                    out[i] = (vals[j], raw[j])
-                elif not np.array_equal(out[i][0], vals[j]):
-                    # Our controller sends one per step: a second, different one means another publisher.
-                    raise MessageError(f"two different {key} messages for step {i}")
-            if any(c is None for c in out):
-                raise MessageError(f"{sum(c is None for c in out)} {key} messages missing")
-        x = np.concatenate([S[:, 3:5], final[None, :2]])[None]
-        v = np.concatenate([S[:, 5:7], final[None, 2:]])[None]
-        a = np.array([c[0][:2] for c in cmds])[None]
-        if not (np.all(np.isfinite(x)) and np.all(np.isfinite(v)) and np.all(np.isfinite(a))):
-            raise MessageError("non-finite values in the recorded rollout")
-        records["command"] = [c[1] for c in cmds]
-        records["t"] = stamps
+        if rows.shape[0] != N:
+            raise CommandMismatch(f"rollout/done reports {rows.shape[0]} of {N} steps", "done_report")
+        if not (np.all(np.isfinite(rows)) and np.all(np.isfinite(final))):
+            raise CommandMismatch("non-finite values in rollout/done", "done_report")
+        if not (0.0 <= rows[0, 0] and rows[-1, 0] < 2.0**31):
+            raise CommandMismatch(f"rollout/done sim times {rows[0, 0]} .. {rows[-1, 0]} s out of range", "done_report")
+        stamps = np.rint(rows[:, 0] * NS).astype(np.int64)
+        if np.any(np.diff(stamps) != self.dt_ns):
+            raise CommandMismatch(f"rollout/done sim times are not {self.dt_ns} ns apart", "done_report")
+        if np.any(np.abs(rows[:, 5:7]) > self.bounds.max_acceleration):
+            raise CommandMismatch("rollout/done reports commands beyond max_acceleration", "done_report")
+        records = {"t": stamps.tolist()}
+        step_of = {int(t): i for i, t in enumerate(records["t"])}
+        if "state" in self.record:
+            expect = np.column_stack([np.full(N, float(job.rollout_id)), np.arange(N, dtype=float), rows[:, :5]])
+            records["state"] = self._matching(job, "state", expect, reject, lambda v: v[:, 1], rows=True)
+        if "command" in self.record:
+            expect = np.column_stack([rows[:, 5:7], np.zeros((N, 4))])
+            records["command"] = self._matching(job, "command", expect, reject, step_of)
+        x = np.concatenate([rows[:, 1:3], final[None, :2]])[None]
+        v = np.concatenate([rows[:, 3:5], final[None, 2:]])[None]
+        a = rows[None, :, 5:7].copy()
         # K_t and x_d as recorded, or else the policy's; either way every command must follow from
         # them and its state by the impedance law.
         sch = self.session.policy.schedules(job.theta[None])
@@ -505,14 +488,76 @@ class LearnerNode(Node):
             K, records["stiffness"] = self._recorded_stiffness(job, report)
             sch = replace(sch, K=K)
         if "desired" in self.record:
-            sch, records["desired"] = replace(sch, x_ref=np.array([c[0][:2] for c in des])[None]), [c[1] for c in des]
+            x_ref, records["desired"] = self._recorded_desired(job, step_of, reject)
+            sch = replace(sch, x_ref=x_ref)
         dev = command_deviation(sch, self.session.policy.kappa, x, v, a)[0]
         if not dev <= COMMAND_TOLERANCE:
             raise CommandMismatch(f"rollout {job.rollout_id}: the commands deviate from the impedance law by "
                                   f"{dev:.3g} (relative; allowed {COMMAND_TOLERANCE:g})")
-        K, x_ref = sch.K, sch.x_ref
-        self.t_floor = max(self.t_floor, stamps[-1] + 2 * self.dt_ns)
-        return Trajectory(x=x, v=v, a=a, K=K, x_ref=x_ref), records
+        s = self.session
+        dev = plant_deviation(s.plant, s.x0, s.v0, x, v, a)[0]
+        if not dev <= COMMAND_TOLERANCE:
+            raise CommandMismatch(f"rollout {job.rollout_id}: the states deviate from the plant of the settings "
+                                  f"(mass, damping, dt, x0, v0) under the commands by {dev:.3g} (relative; "
+                                  f"allowed {COMMAND_TOLERANCE:g})", "plant_mismatch")
+        self.t_floor = max(self.t_floor, records["t"][-1] + 2 * self.dt_ns)
+        return Trajectory(x=x, v=v, a=a, K=sch.K, x_ref=sch.x_ref), records
+
+    def _matching(self, job: Job, key: str, expect: np.ndarray, reject, step_of, rows: bool = False) -> list[bytes]:
+        """For each step, the first recorded ``key`` message whose values equal ``expect[step]``.
+
+        ``step_of`` maps a message to its step: a stamp dict, or (``rows``) a function of the
+        decoded values.  Messages of this rollout that contradict the report are counted as
+        ``{key}_conflict``; a step without an agreeing message raises MessageError.
+        """
+        N, raw = self.n_steps, job.raw[key]
+        stamps, vals, errors = self._decoders[key].decode_many(raw)
+        for _i, exc in errors:
+            reject(f"{key}_layout", str(exc))
+        if rows:
+            mine = np.flatnonzero(vals[:, 0] == job.rollout_id)
+            steps = vals[mine, 1]
+            ok = (steps >= 0) & (steps < N) & (steps == np.floor(steps))
+            mine, steps = mine[ok], steps[ok].astype(int)
+        else:
+            pairs = [(j, step_of[t]) for j, t in enumerate(stamps.tolist()) if t in step_of]
+            mine = np.array([j for j, _ in pairs], int)
+            steps = np.array([i for _, i in pairs], int)
+        agree = np.all(vals[mine] == expect[steps], axis=1) if mine.size else np.zeros(0, bool)
+        for j, i in zip(mine[~agree].tolist(), steps[~agree].tolist()):
+            reject(f"{key}_conflict", f"{job.worker.topics[key]} message for step {i} of rollout {job.rollout_id} "
+                                      "differs from its rollout/done")
+        chosen: list[bytes | None] = [None] * N
+        for j, i in zip(mine[agree].tolist(), steps[agree].tolist()):
+            if chosen[i] is None:
+                chosen[i] = raw[j]
+        missing = sum(c is None for c in chosen)
+        if missing:
+            raise MessageError(f"{missing} of {N} {key} messages missing")
+        return chosen
+
+    def _recorded_desired(self, job: Job, step_of: dict, reject):
+        """x_d (1, N, 2) and the messages, from the recorded desired topic (matched by stamp)."""
+        N, raw = self.n_steps, job.raw["desired"]
+        stamps, vals, errors = self._decoders["desired"].decode_many(raw)
+        for _i, exc in errors:
+            reject("desired_layout", str(exc))
+        out: list = [None] * N
+        in_range = np.all(np.isfinite(vals) & (np.abs(vals) <= self.bounds.max_position), axis=1)
+        for j, (t, good) in enumerate(zip(stamps.tolist(), in_range.tolist())):
+            i = step_of.get(t)
+            if i is None:
+                continue
+            if not good:
+                reject("desired_range", f"desired at step {i} out of range: {vals[j, :2].tolist()}")
+            elif out[i] is None:
+                out[i] = (vals[j], raw[j])
+            elif not np.array_equal(out[i][0], vals[j]):
+                # Our controller sends one per step: a second, different one means another publisher.
+                raise MessageError(f"two different desired messages for step {i}")
+        if any(c is None for c in out):
+            raise MessageError(f"{sum(c is None for c in out)} desired messages missing")
+        return np.array([c[0][:2] for c in out])[None], [c[1] for c in out]
 
     def _recorded_stiffness(self, job: Job, report: bool):
         """K_t (1, N, 2, 2) and the messages, from the recorded stiffness topic (in arrival order)."""
@@ -670,7 +715,7 @@ class LearnerNode(Node):
         wall = time.monotonic() - self._t_begin  # before the in-process work below
         results = {"task": self.settings["task"]["name"], "settings": self.settings,
                    "algorithms": {self.algorithm: s.result()},
-                   "graph": {"workers": [w.ns or "/" for w in self.workers], "wall_s": wall,
+                   "graph": {"workers": [w.ns or "/" for w in self.workers], "record": self.record, "wall_s": wall,
                              "executor": self.executor_kind(), **self.stats},
                    "environment": environment()}
         atomic_write_json(self.out / RESULTS, results)

@@ -9,6 +9,12 @@ nodes with ``use_sim_time`` follow the recorded simulation time.  A bag without 
 (the learner's default recording: its log times are the sim-time stamps) gets a ``/clock`` at
 each new log time instead, which is where the simulator published one.
 
+The learner records each rollout's trajectory once, in its ``rollout/done`` report, rather than
+per step.  For a bag without a namespace's ``state`` or ``command`` topic, the replay publishes
+the reported states and commands on those topics at their sim times (``steps=True``), so
+watching the replay looks like watching the run; with ``steps=False`` only what the bag holds
+is published.
+
 The replay node lives in its own rclpy context, so calling :func:`replay_bag` from a process
 that already uses rclpy does not disturb it.  Ctrl-C (or SIGTERM) stops the replay between two
 messages and shuts down cleanly.
@@ -152,9 +158,49 @@ def _with_clock(messages: list) -> tuple[list, int]:
     return out, len(out) - len(messages)
 
 
+DONE_TYPE = 'std_msgs/msg/Float64MultiArray'
+STEP_TYPES = {'state': 'std_msgs/msg/Float64MultiArray', 'command': 'geometry_msgs/msg/AccelStamped'}
+
+
+def _with_steps(messages: list, types: dict[str, str]) -> tuple[list, dict[str, str], int]:
+    """Add the states and commands of each ``rollout/done`` report whose topics the bag lacks."""
+    from rclpy.serialization import deserialize_message, serialize_message
+    from std_msgs.msg import Float64MultiArray
+
+    from msg_helpers import fill_command, fill_state, make_command_msg, make_state_msg, parse_done
+
+    out, added, new_types = [], 0, {}
+    st, cmd = make_state_msg(), make_command_msg()
+    for m in messages:
+        out.append(m)
+        topic = m[1]
+        if not topic.endswith('rollout/done') or types.get(topic) != DONE_TYPE:
+            continue
+        prefix = topic[:-len('rollout/done')]
+        targets = {k: prefix + k for k in STEP_TYPES if prefix + k not in types}
+        if not targets:
+            continue
+        try:
+            rid, _status, _final, rows = parse_done(deserialize_message(m[2], Float64MultiArray))
+        except Exception as exc:  # noqa: BLE001 - a damaged report is skipped, not fatal
+            _warn(f'{topic}: cannot expand a report into steps ({type(exc).__name__}: {exc})')
+            continue
+        for i, row in enumerate(rows.tolist()):
+            t_ns = int(round(row[0] * NS))
+            if 'state' in targets:
+                out.append((t_ns, targets['state'], serialize_message(fill_state(st, rid, i, row[0], row[1:3],
+                                                                                 row[3:5]))))
+            if 'command' in targets:
+                out.append((t_ns, targets['command'], serialize_message(fill_command(cmd, t_ns, row[5:7]))))
+            added += len(targets)
+        new_types.update({t: STEP_TYPES[k] for k, t in targets.items()})
+    out.sort(key=lambda m: m[0])  # stable: a step's state before its command, the report after them
+    return out, new_types, added
+
+
 def replay_bag(path, rate: float = 1.0, clock: bool = True, topics: Sequence[str] | None = None,
                node_name: str = 'cpi2_replay', *, delay: float = 1.0, ack_timeout: float = 5.0,
-               lossless: bool = True, quiet: bool = False) -> int:
+               lossless: bool = True, quiet: bool = False, steps: bool = True) -> int:
     """Publish every message of a bag on its recorded topic, at its recorded time over ``rate``.
 
     Parameters
@@ -188,6 +234,10 @@ def replay_bag(path, rate: float = 1.0, clock: bool = True, topics: Sequence[str
         recorded history and depth.
     quiet : bool, optional
         Do not print the summary line.
+    steps : bool, optional
+        Publish the states and commands of each ``rollout/done`` report on the ``state`` and
+        ``command`` topics of its namespace, at their sim times, where the bag does not hold
+        those topics (default True; only without ``topics``).
 
     Returns
     -------
@@ -234,7 +284,11 @@ def replay_bag(path, rate: float = 1.0, clock: bool = True, topics: Sequence[str
     if not messages:
         _warn(f'nothing to replay in {p}')
         return NOTHING
-    synthesized = 0
+    synthesized = expanded = 0
+    if steps and topics is None:
+        messages, step_types, expanded = _with_steps(messages, types)
+        for t, typ in step_types.items():
+            classes[t] = _msg_class(typ)
     if clock and CLOCK_TYPE not in types.values() and topics is None:
         messages, synthesized = _with_clock(messages)
         classes[SYNTH_CLOCK] = _msg_class(CLOCK_TYPE)
@@ -258,7 +312,7 @@ def replay_bag(path, rate: float = 1.0, clock: bool = True, topics: Sequence[str
         node = Node(node_name, context=ctx)
         pubs = {}
         for t, cls in classes.items():
-            qos, why = qos_from_offered(summary['qos'].get(t, SYNTH_CLOCK_QOS if t == SYNTH_CLOCK else ''))
+            qos, why = qos_from_offered(summary['qos'].get(t, SYNTH_CLOCK_QOS if t not in types else ''))
             if why:
                 _warn(f'{t}: {why}')
             if lossless and qos.durability == DurabilityPolicy.VOLATILE:
@@ -317,6 +371,7 @@ def replay_bag(path, rate: float = 1.0, clock: bool = True, topics: Sequence[str
         speed = f'rate {rate:g}' if timed else 'as fast as possible'
         print(f'replayed {published} of {len(messages)} messages on {len(sent_topics)} topics in {wall:.3f} s '
               f'wall ({span:.3f} s recorded, {speed})' + (f', {failed} failed' if failed else '')
+              + (f' (with {expanded} state/command messages from the rollout/done reports)' if expanded else '')
               + (f' (with {synthesized} /clock messages made from the log times)' if synthesized else '')
               + ('' if summary['complete'] else ' [INCOMPLETE bag]'), flush=True)
     return code

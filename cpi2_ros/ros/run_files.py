@@ -11,9 +11,11 @@ from typing import Any
 import numpy as np
 
 RESULTS, CHECKPOINT, RUN_INFO = "results.json", "checkpoint.json", "run.json"
-# Per-step topics the learner can record (its `record` parameter); it needs state and command.
-RECORDABLE = ("state", "command", "clock", "stiffness", "desired")
-DEFAULT_RECORD = ("state", "command")
+# What the learner can record (its `record` parameter): "rollout" is each rollout's policy,
+# start and rollout/done report (always recorded); the rest are per-step topics.
+RECORDABLE = ("rollout", "state", "command", "clock", "stiffness", "desired")
+PER_STEP = RECORDABLE[1:]
+DEFAULT_RECORD = ("rollout",)
 
 
 def resolve_under(root: Path, relative: str | os.PathLike) -> Path:

@@ -3,8 +3,11 @@
 Protocol per rollout: ``rollout/start`` [rollout_id, n_steps, t_floor_ns, token] resets the plant to its start
 state and publishes state 0; every ``command`` whose stamp equals the current state's stamp
 advances one step with the core's :func:`point_mass_step_xy` and publishes the next state; after
-step n_steps - 1 it publishes ``rollout/done`` [rollout_id, status, steps, x, y, vx, vy].
-Sim time runs on across rollouts (one ``dt`` per step, one more at each start).
+step n_steps - 1 it publishes ``rollout/done``: the status, the final state and the whole
+trajectory (each step's state and the command it applied; see :func:`msg_helpers.make_done_msg`),
+so that nobody else needs to listen to the per-step topics.
+Sim time runs on across rollouts (one ``dt`` per step, one more at each start); ``/clock`` is
+published at each new time while anyone subscribes to it.
 """
 
 from __future__ import annotations
@@ -17,7 +20,7 @@ from rosgraph_msgs.msg import Clock
 from std_msgs.msg import Float64MultiArray, UInt64MultiArray
 
 from geometry_msgs.msg import AccelStamped
-from msg_helpers import MessageError, fill_clock, fill_state, make_clock_msg, make_state_msg
+from msg_helpers import MessageError, fill_clock, fill_state, make_clock_msg, make_done_msg, make_state_msg
 from msg_helpers.raw import command_decoder, deserialize
 
 from ..core.dynamics import PointMass, point_mass_step_xy
@@ -63,7 +66,8 @@ class SimulatorNode(Node):
         self.n_steps = 0
         self.step = 0
         self.x, self.v = tuple(self.x0.tolist()), tuple(self.v0.tolist())
-        self._state, self._clock, self._done = make_state_msg(), make_clock_msg(), Float64MultiArray()
+        self._state, self._clock = make_state_msg(), make_clock_msg()
+        self._rows: list[float] = []  # the rollout so far, DONE_ROW_LABEL per step
         self.pub_state = self.create_publisher(Float64MultiArray, STATE, STEP_QOS)
         self.pub_clock = self.create_publisher(Clock, clock_topic, CLOCK_QOS)
         self.pub_done = self.create_publisher(Float64MultiArray, ROLLOUT_DONE, EVENT_QOS)
@@ -110,18 +114,23 @@ class SimulatorNode(Node):
             self._finish(DONE_ABORTED)
         self.rollout_id, self.n_steps, self.step = rid, n, 0
         self.x, self.v = tuple(self.x0.tolist()), tuple(self.v0.tolist())
+        self._rows = []
         self.t_ns += self.dt_ns
         self.active = True
-        self.pub_clock.publish(fill_clock(self._clock, self.t_ns))
+        self._publish_clock()
         self._publish_state()
 
     def _publish_state(self) -> None:
         self.pub_state.publish(fill_state(self._state, self.rollout_id, self.step, self.t_ns / NS, self.x, self.v))
 
+    def _publish_clock(self) -> None:
+        # Unwatched, /clock would cost the loop a publish per step (about 3 us of ~140).
+        if self.pub_clock.get_subscription_count():
+            self.pub_clock.publish(fill_clock(self._clock, self.t_ns))
+
     def _finish(self, status: int) -> None:
         self.active = False
-        self._done.data = [float(self.rollout_id), float(status), float(self.step), *self.x, *self.v]
-        self.pub_done.publish(self._done)
+        self.pub_done.publish(make_done_msg(self.rollout_id, status, (*self.x, *self.v), self._rows))
 
     def on_command(self, data: bytes) -> None:
         try:
@@ -149,6 +158,7 @@ class SimulatorNode(Node):
             self.diag.reject(exc.category, f"rollout {self.rollout_id} step {self.step}: {exc}")
             self._finish(DONE_INVALID_STATE)
             return
+        self._rows.extend((self.t_ns / NS, *self.x, *self.v, a0, a1))
         self.x, self.v = (x0, x1), (v0, v1)
         self.step += 1
         self.t_ns += self.dt_ns
@@ -157,7 +167,7 @@ class SimulatorNode(Node):
             self._publish_state()
         else:
             self._finish(DONE_OK)
-        self.pub_clock.publish(fill_clock(self._clock, self.t_ns))
+        self._publish_clock()
 
 
 def main(args=None) -> int:
