@@ -7,14 +7,15 @@
   C-DMP rollouts, repeated), ``reproduce_via_points_wall_s`` (the whole
   :func:`~cpi2_ros.core.experiment.reproduce` of the via-point task, nothing excluded) and,
   unless ``quick``, ``reproduce_via_points_wall_s_numpy`` (the same with the numpy engine);
-* ROS 2 (unless ``inprocess_only``): ``rclpy_pingpong_roundtrips_per_s`` (a bare two-process
-  rclpy ping-pong with the lockstep's message types, QoS, executor, spin loop, raw
-  subscriptions and decoders; the mean of one run before and one after the graph runs, since
-  a shared machine drifts between them),
+* ROS 2 (unless ``inprocess_only``), in 3 rounds (1 if ``quick``) of a ping-pong, a 1-worker
+  and a 2-worker graph run back to back, each figure the median over the rounds and each ratio
+  taken within a round (a shared machine drifts from minute to minute):
+  ``rclpy_pingpong_roundtrips_per_s`` (a bare two-process rclpy ping-pong with the lockstep's
+  message types, QoS, executor, spin loop, raw subscriptions and decoders),
   ``graph_steps_per_s`` and ``graph_s_per_rollout`` (the three-node graph through
-  :func:`~cpi2_ros.ros.launcher.run_graph`), ``graph_vs_pingpong``, ``bag_bytes_per_step``,
-  ``bag_payload_bytes_per_step``, ``workers_speedup_2``, the CPU time each process spends
-  per step; ``*_per_step_topics`` figures repeat the 1-worker graph with the learner also
+  :func:`~cpi2_ros.ros.launcher.run_graph`, 150 rollouts), ``graph_vs_pingpong``,
+  ``bag_bytes_per_step``, ``bag_payload_bytes_per_step``, ``workers_speedup_2``, the CPU time
+  each process spends per step, and the per-round values (``*_by_round``); ``*_per_step_topics`` figures repeat the 1-worker graph with the learner also
   recording the per-step ``state`` and ``command`` topics (``cpi2 run --record state command``),
   against ``rclpy_pingpong_recorded_roundtrips_per_s`` (the ping-pong with a third process
   recording both topics as that learner does) in ``graph_vs_recorded_pingpong``.  The
@@ -24,7 +25,7 @@
 * ``executor``, ``machine`` and ``workload`` (what was run, so that quick and full runs are
   never confused).
 
-Every ROS process gets its own ``ROS_DOMAIN_ID`` (``domain_base`` + 0..8, default 60..68) with
+Every ROS process gets its own ``ROS_DOMAIN_ID`` (``domain_base`` + 0..9, default 60..69) with
 localhost discovery, and is reaped before the function returns.
 
 ``python -m cpi2_ros.bench --pingpong-peer echo|drive`` is one end of the ping-pong.
@@ -570,52 +571,61 @@ def run_bench(inprocess_only: bool = False, quick: bool = False, domain_base: in
 
     if not inprocess_only:
         n_pp, w_pp = (500, 100) if quick else (20000, 1000)
-        _log(f"rclpy ping-pong, {n_pp} round trips (domain {domain_base})")
-        pp = measure_pingpong(n_pp, w_pp, domain_id=domain_base)
-        out["rclpy_pingpong_roundtrips_per_s"] = pp["roundtrips_per_s"]
+        rollouts = 10 if quick else 150
+        rounds = 1 if quick else 3
+        # The machine is shared and drifts from minute to minute: every ratio is taken within a
+        # round (ping-pong, 1-worker graph, 2-worker graph, back to back), and the figures are
+        # the medians over the rounds.
+        pps, graphs = [], {1: [], 2: []}
+        with tempfile.TemporaryDirectory(prefix="cpi2_bench_") as tmp:
+            for k in range(rounds):
+                _log(f"round {k + 1}/{rounds}: rclpy ping-pong, {n_pp} round trips (domain {domain_base})")
+                pp = measure_pingpong(n_pp, w_pp, domain_id=domain_base)
+                pps.append(pp)
+                _log(f"ping-pong {pp['roundtrips_per_s']:.0f} round trips/s ({pp['executor']})")
+                for i, workers in enumerate((1, 2)):
+                    _log(f"round {k + 1}/{rounds}: graph run, {workers} worker(s), {rollouts} rollouts "
+                         f"(domain {domain_base + 1 + i})")
+                    try:
+                        g = measure_graph(rollouts, workers, domain_base + 1 + i, Path(tmp) / f"r{k}w{workers}")
+                    except RuntimeError as exc:  # report what was measured, and why the rest is missing
+                        out.setdefault("errors", []).append(str(exc))
+                        _log(f"graph {workers} worker(s) failed: {exc}")
+                        continue
+                    g["round"] = k
+                    graphs[workers].append(g)
+                    _log(f"graph {workers} worker(s): {g['steps_per_s']:.0f} steps/s, {g['s_per_rollout']:.3f} "
+                         f"s/rollout, {g['wall_s']:.1f} s learning + {g['startup_and_shutdown_s']:.1f} s start/stop")
+        pp = pps[0]
+        out["rclpy_pingpong_roundtrips_per_s"] = float(np.median([p["roundtrips_per_s"] for p in pps]))
         out["executor"] = pp["executor"]
         out["graph_executors"] = graph_executors()
         out["machine"]["rmw"] = pp["rmw"]
         out["pingpong"] = {k: pp[k] for k in ("roundtrips", "rtt_us_mean", "rtt_us_p50", "rtt_us_p90", "rtt_us_p99",
                                               "resends", "cpu_us_per_roundtrip", "driver_cpu_us_per_roundtrip",
                                               "external_wall_s", "other_cores_busy") if k in pp}
-        _log(f"ping-pong {pp['roundtrips_per_s']:.0f} round trips/s ({pp['executor']})")
-
-        rollouts = 10 if quick else 40
-        graphs = {}
-        with tempfile.TemporaryDirectory(prefix="cpi2_bench_") as tmp:
-            for i, workers in enumerate((1, 2)):
-                _log(f"graph run, {workers} worker(s), {rollouts} rollouts (domain {domain_base + 1 + i})")
-                try:
-                    graphs[workers] = g = measure_graph(rollouts, workers, domain_base + 1 + i,
-                                                        Path(tmp) / f"w{workers}")
-                except RuntimeError as exc:  # report what was measured, and why the rest is missing
-                    out.setdefault("errors", []).append(str(exc))
-                    _log(f"graph {workers} worker(s) failed: {exc}")
-                    continue
-                _log(f"graph {workers} worker(s): {g['steps_per_s']:.0f} steps/s, {g['s_per_rollout']:.3f} s/rollout, "
-                     f"{g['wall_s']:.1f} s learning + {g['startup_and_shutdown_s']:.1f} s start/stop")
-        _log("rclpy ping-pong again after the graph runs")
-        pa = measure_pingpong(n_pp, w_pp, domain_id=domain_base + 3)
-        out["pingpong"]["roundtrips_per_s_before_graph"] = pp["roundtrips_per_s"]
-        out["pingpong"]["roundtrips_per_s_after_graph"] = pa["roundtrips_per_s"]
-        out["rclpy_pingpong_roundtrips_per_s"] = 0.5 * (pp["roundtrips_per_s"] + pa["roundtrips_per_s"])
-        _log(f"ping-pong {pa['roundtrips_per_s']:.0f} round trips/s after the graph")
-        if 1 in graphs:
-            g1 = graphs[1]
-            out["graph_steps_per_s"] = g1["steps_per_s"]
-            out["graph_s_per_rollout"] = g1["s_per_rollout"]  # evaluation rollouts included, as in results.json
-            out["graph_vs_pingpong"] = g1["steps_per_s"] / out["rclpy_pingpong_roundtrips_per_s"]
-            out["bag_bytes_per_step"] = g1["bag_bytes_per_step"]
-            out["bag_payload_bytes_per_step"] = g1["bag_payload_bytes_per_step"]
-            if 2 in graphs:
-                out["workers_speedup_2"] = graphs[2]["rollouts_per_s"] / g1["rollouts_per_s"]
-        out["graph"] = {f"workers_{w}": g for w, g in graphs.items()}
+        out["pingpong"]["roundtrips_per_s_by_round"] = [p["roundtrips_per_s"] for p in pps]
+        g1 = {g["round"]: g for g in graphs[1]}
+        g2 = {g["round"]: g for g in graphs[2]}
+        if g1:
+            mid = sorted(g1.values(), key=lambda g: g["steps_per_s"])[len(g1) // 2]
+            out["graph_steps_per_s"] = mid["steps_per_s"]
+            out["graph_s_per_rollout"] = mid["s_per_rollout"]  # evaluation rollouts included, as in results.json
+            ratios = [g["steps_per_s"] / pps[k]["roundtrips_per_s"] for k, g in g1.items()]
+            out["graph_vs_pingpong"] = float(np.median(ratios))
+            out["graph_vs_pingpong_by_round"] = ratios
+            out["bag_bytes_per_step"] = mid["bag_bytes_per_step"]
+            out["bag_payload_bytes_per_step"] = mid["bag_payload_bytes_per_step"]
+            speedups = [g2[k]["rollouts_per_s"] / g1[k]["rollouts_per_s"] for k in g1 if k in g2]
+            if speedups:
+                out["workers_speedup_2"] = float(np.median(speedups))
+                out["workers_speedup_2_by_round"] = speedups
+        out["graph"] = {f"workers_{w}": gs for w, gs in graphs.items()}
         _log("graph run with the per-step topics recorded (--record state command), for comparison")
         try:
             with tempfile.TemporaryDirectory(prefix="cpi2_bench_") as tmp:
-                gs = measure_graph(rollouts, 1, domain_base + 8, Path(tmp) / "steps", record=["state", "command"])
-            out["graph"]["workers_1_per_step_topics"] = gs
+                gs = measure_graph(rollouts, 1, domain_base + 9, Path(tmp) / "steps", record=["state", "command"])
+            out["graph"]["workers_1_per_step_topics"] = [gs]
             out["graph_steps_per_s_per_step_topics"] = gs["steps_per_s"]
             out["bag_bytes_per_step_per_step_topics"] = gs["bag_bytes_per_step"]
             _log(f"graph with per-step topics recorded: {gs['steps_per_s']:.0f} steps/s, "
@@ -639,7 +649,7 @@ def run_bench(inprocess_only: bool = False, quick: bool = False, domain_base: in
             try:
                 with tempfile.TemporaryDirectory(prefix="cpi2_bench_") as tmp:
                     gu = measure_graph(rollouts, 1, domain_base + 7, Path(tmp) / "unpinned", pin=False)
-                out["graph"]["workers_1_unpinned"] = gu
+                out["graph"]["workers_1_unpinned"] = [gu]
                 out["graph_steps_per_s_unpinned"] = gu["steps_per_s"]
                 out["graph_vs_pingpong_unpinned"] = gu["steps_per_s"] / pu["roundtrips_per_s"]
                 _log(f"unpinned: ping-pong {pu['roundtrips_per_s']:.0f} round trips/s, graph "

@@ -318,7 +318,7 @@ class LearnerNode(Node):
                 w.drain()
             job = w.job
             if job is not None and job.final is not None:
-                self._complete(w)
+                self._complete(job)
             elif job is not None and now - max(job.started, w.last_activity) > self.rollout_timeout:
                 self.get_logger().warning(f"rollout {job.rollout_id} on {w.ns or '/'} silent for "
                                           f"{self.rollout_timeout} s; re-running it")
@@ -363,8 +363,11 @@ class LearnerNode(Node):
         w.pub_policy.publish(pol)
         w.pub_start.publish(start)
 
-    def _release(self, w: Worker, rerun: bool) -> None:
-        job, w.job = w.job, None
+    def _release(self, w: Worker, rerun: bool, job: Job | None = None) -> None:
+        """Free worker ``w`` (if it still runs ``job``, by default its current one); re-queue the job if ``rerun``."""
+        job = job or w.job
+        if w.job is job:
+            w.job = None
         if job is not None and rerun:
             self.stats["reruns"] += 1
             self.queue.appendleft(job)
@@ -397,21 +400,30 @@ class LearnerNode(Node):
         job.final, job.rows = final, rows
         job.done_bytes = serialize_message(msg)
         job.done_deadline = time.monotonic() + self.done_grace
-        # The rollout's last messages are usually queued by now; if not, wait a little here
-        # (the executor has nothing else to do meanwhile), then let the tick retry.
+        if rows.size and 0.0 <= rows[-1, 0] < 2.0**31:  # before the next start: sim time has got this far
+            self.t_floor = max(self.t_floor, int(round(rows[-1, 0] * NS)) + 2 * self.dt_ns)
+        if not w.subs:
+            # The report is all there is: free the worker before checking it, so that the next
+            # rollout runs meanwhile (a refused report re-queues the job).
+            self._release(w, rerun=False)
+            self._dispatch()
+            self._complete(job)
+            return
+        # The rollout's last per-step messages are usually queued by now; if not, wait a little
+        # here (the executor has nothing else to do meanwhile), then let the tick retry.
         for _ in range(20):
             w.drain()
-            if self._complete(w):
+            if self._complete(job):
                 return
             time.sleep(0.0005)
 
-    def _complete(self, w: Worker) -> bool:
-        """Assemble a finished rollout; its last controller messages may trail the done event briefly.
+    def _complete(self, job: Job) -> bool:
+        """Check and score a finished rollout; recorded per-step messages may trail its report briefly.
 
         Returns False while it waits for more messages.
         """
-        job = w.job
-        last_try = time.monotonic() >= job.done_deadline
+        w = job.worker
+        last_try = w.job is not job or time.monotonic() >= job.done_deadline
         try:
             traj, records = self._assemble(job, report=last_try)
         except MessageError as exc:
@@ -420,17 +432,17 @@ class LearnerNode(Node):
                 return False  # retried on the worker's next tick
             self.diag.reject(exc.category if mismatch else "rollout_incomplete",
                              f"rollout {job.rollout_id}: {exc}; re-running it")
-            self._release(w, rerun=True)
+            self._release(w, rerun=True, job=job)
             self._dispatch()
             return True
         values = self.session.feedback(traj)[0]
         if not np.all(np.isfinite(values)):
             self.diag.reject("rollout_cost", f"rollout {job.rollout_id} has a non-finite cost; re-running it")
-            self._release(w, rerun=True)
+            self._release(w, rerun=True, job=job)
             self._dispatch()
             return True
         # Free the worker first: the next rollout runs while this one is written and scored.
-        self._release(w, rerun=False)
+        self._release(w, rerun=False, job=job)
         self._dispatch()
         self.stats["rollouts"] += 1
         self.stats["steps"] += self.n_steps
