@@ -10,10 +10,10 @@ launcher's children, recognised by the module in their command line), and writes
 reports per node the RSS right after the first epoch, the largest RSS, and the growth relative
 to after-the-first-epoch, and checks every epoch bag:
 
-* ``/state`` and ``/command`` counts == (rollouts of that epoch + its evaluation) x n_steps,
-  where the epoch's rollouts come from its ``cpi2_epoch`` metadata (``rollout_costs``) and must
-  agree with the ``/rollout/done`` and ``/policy`` counts;
-* no (rollout_id, step) twice in the states, and every rollout's steps are exactly 0..n_steps-1;
+* the ``/rollout/done`` and ``/policy`` counts == the rollouts of that epoch + its evaluation,
+  where the epoch's rollouts come from its ``cpi2_epoch`` metadata (``rollout_costs``);
+* every ``/rollout/done`` report has status ok and exactly n_steps rows one ``dt`` apart, and
+  no rollout id comes twice; per-step topics, if recorded, hold rollouts x n_steps messages;
 * the rollouts of all bags add up to ``results.json`` ``graph.rollouts``.
 
 It prints the summary JSON and exits 0 when the run succeeded and every check passed, 1 otherwise.
@@ -106,13 +106,14 @@ class Sampler(threading.Thread):
 
 def check_bags(out: Path, n_steps: int) -> dict:
     """Counts and duplicates of every epoch bag (see the module docstring)."""
-    from msg_helpers import make_state_msg
-    from msg_helpers.raw import FixedLayout
-    from msg_helpers import parse_state
+    import numpy as np
+    from rclpy.serialization import deserialize_message
+    from std_msgs.msg import Float64MultiArray
+
+    from msg_helpers import MessageError, parse_done
 
     from cpi2_ros.ros.bags import bag_summary, read_raw
 
-    dec = FixedLayout(make_state_msg(), 7, False, lambda m: (None, list(parse_state(m)[:2])))
     bags = sorted((out / "bags").glob("epoch_*.mcap"))
     per_epoch, problems = [], []
     total_rollouts = 0
@@ -126,30 +127,32 @@ def check_bags(out: Path, n_steps: int) -> dict:
             costs = None
         n_explore = len(costs) if isinstance(costs, list) else None
         rollouts = (n_explore + 1) if n_explore is not None else None
-        seen, steps_of = set(), {}
-        dups = 0
+        rids, dups, bad = set(), 0, []
         for topic, _, _, data in read_raw(bag):
-            if topic != "/state":
+            if not topic.endswith("rollout/done"):
                 continue
-            rid, step = (int(v) for v in dec.decode(data)[1][:2])
-            if (rid, step) in seen:
-                dups += 1
-            seen.add((rid, step))
-            steps_of.setdefault(rid, []).append(step)
-        bad_seq = sorted(r for r, st in steps_of.items() if st != list(range(n_steps)))
-        want = rollouts * n_steps if rollouts is not None else None
-        ok = (s["complete"] and want is not None and counts.get("/state") == want and counts.get("/command") == want
-              and counts.get("/rollout/done") == rollouts and counts.get("/policy") == rollouts
-              and len(steps_of) == rollouts and dups == 0 and not bad_seq)
-        entry = {"bag": bag.name, "complete": s["complete"], "rollouts": rollouts, "expected": want,
-                 "state": counts.get("/state"), "command": counts.get("/command"),
-                 "stiffness": counts.get("/stiffness"), "done": counts.get("/rollout/done"),
-                 "policy": counts.get("/policy"), "clock": counts.get("/clock"), "rollout_ids": len(steps_of),
-                 "duplicates": dups, "bad_step_sequences": bad_seq[:5], "ok": ok}
+            try:
+                rid, status, _final, rows = parse_done(deserialize_message(bytes(data), Float64MultiArray))
+            except MessageError as exc:
+                bad.append(str(exc))
+                continue
+            dups += rid in rids
+            rids.add(rid)
+            steps = np.rint(rows[:, 0] * 1e9).astype(np.int64)
+            if status != 0 or len(rows) != n_steps or len(set(np.diff(steps).tolist())) > 1:
+                bad.append(f"rollout {rid}: status {status}, {len(rows)} rows")
+        per_step = {t: n for t, n in counts.items() if t.rsplit("/", 1)[-1] in ("state", "command", "stiffness",
+                                                                                 "desired")}
+        ok = (s["complete"] and rollouts is not None and counts.get("/rollout/done") == rollouts
+              and counts.get("/policy") == rollouts and len(rids) == rollouts and dups == 0 and not bad
+              and all(n == rollouts * n_steps for n in per_step.values()))
+        entry = {"bag": bag.name, "complete": s["complete"], "rollouts": rollouts,
+                 "done": counts.get("/rollout/done"), "policy": counts.get("/policy"), "rollout_ids": len(rids),
+                 "duplicates": dups, "bad_reports": bad[:5], "per_step_topics": per_step, "ok": ok}
         per_epoch.append(entry)
         if not ok:
             problems.append(entry)
-        total_rollouts += len(steps_of)
+        total_rollouts += len(rids)
     return {"bags": len(bags), "partial_bags": len(list((out / "bags").glob("*.partial"))),
             "rollouts_in_bags": total_rollouts, "all_epochs_ok": bool(bags) and not problems,
             "problems": problems[:20], "first_epochs": per_epoch[:3], "last_epoch": per_epoch[-1] if per_epoch else None}

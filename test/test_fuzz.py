@@ -17,7 +17,8 @@ message info).  Then:
 * the nodes' diagnostics counted rejections in many categories (with ``--verify-senders``, the
   learner's ``untrusted_publisher`` among them).
 
-It runs twice: as ``cpi2 run`` does by default, and with ``--verify-senders``.
+It runs three times: as ``cpi2 run`` does by default, with ``--verify-senders``, and with
+``--record state command``.
 
 ``CPI2_FUZZ_SKIP=cat1,cat2`` leaves fuzzer categories out (``python scripts/fuzz_graph.py --list``),
 to check the rest while a known fault is open.
@@ -125,13 +126,15 @@ def _crash_report(out: Path, lines: list[str]) -> str:
     return "\n".join(lines[-40:]) + "\n" + "\n".join(tb)
 
 
-@pytest.mark.parametrize("senders", ["any", "verified"])
+@pytest.mark.parametrize("senders", ["any", "verified", "recorded"])
 def test_graph_under_fuzzing_gives_the_reference_results(tmp_path, senders):
-    """``any``: the default run; ``verified``: ``--verify-senders`` (the learner's GID check)."""
+    """``any``: the default run; ``verified``: ``--verify-senders`` (the learner's GID check);
+    ``recorded``: ``--record state command`` (the learner also takes the per-step topics, where
+    the fuzzer's states and commands reach it, and cross-checks them with the reports)."""
     domain = fresh_domain_id()
     out = tmp_path / "run"
     skip = os.environ.get("CPI2_FUZZ_SKIP", "")
-    extra = ["--verify-senders"] if senders == "verified" else []
+    extra = {"any": [], "verified": ["--verify-senders"], "recorded": ["--record", "state", "command"]}[senders]
     t0 = time.monotonic()
     proc = cpi2("run", "--task", "via-points", "--algorithm", "cpi2", "--rollouts", str(ROLLOUTS), "--seed", str(SEED),
                 "--out", str(out), "--domain-id", str(domain), *extra, domain_id=domain)
@@ -247,6 +250,11 @@ def test_graph_under_fuzzing_gives_the_reference_results(tmp_path, senders):
     # state_order (a forged state of the current rollout with a wrong step) is not required: with
     # rollouts of about 60 ms, such a forgery often arrives after its rollout ended, and is then
     # refused as state_stale; 2 of about 5 runs here saw no state_order at all.
+    if senders == "recorded":  # the bags hold, per step, exactly the messages that agree with the reports
+        from cpi2_ros.ros.bags import bag_summary
+
+        counts = bag_summary(sorted((out / "bags").glob("*.mcap"))[-1])["counts"]
+        assert counts["/state"] == counts["/command"] == counts["/rollout/done"] * N, counts
     if senders == "verified":
         assert counts["/learner"].get("untrusted_publisher", 0) > 0, dict(counts)
     assert len(categories) >= 12, dict(counts)

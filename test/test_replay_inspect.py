@@ -435,3 +435,13 @@ def test_replay_of_a_default_bag_publishes_the_reported_steps_and_clock(default_
     rid, _, _, rows = reports[0]
     assert got['first_state'] == [rid, 0, *rows[0, :5].tolist()]
     assert got['sim_now_ns'] in set(stamps) and got['sim_now_ns'] > stamps[len(stamps) // 2]
+
+
+def test_replay_without_steps_publishes_only_the_bag(default_bag, ros_env, capsys):
+    """``steps=False`` (``cpi2 replay --no-steps``): the bag's messages and a /clock per log time."""
+    n = bag_summary(default_bag)['message_count']
+    times = {t for _, _, t, _ in read_raw(default_bag)}
+    assert replay_bag(default_bag, rate=0, delay=0, ack_timeout=0, steps=False) == 0
+    line = capsys.readouterr().out.strip().splitlines()[-1]
+    assert f'replayed {n + len(times)} of {n + len(times)} messages' in line, line
+    assert 'state/command' not in line and f'with {len(times)} /clock messages' in line, line
