@@ -15,7 +15,9 @@
   ``graph_steps_per_s`` and ``graph_s_per_rollout`` (the three-node graph through
   :func:`~cpi2_ros.ros.launcher.run_graph`, 150 rollouts), ``graph_vs_pingpong``,
   ``bag_bytes_per_step``, ``bag_payload_bytes_per_step``, ``workers_speedup_2``, the CPU time
-  each process spends per step, and the per-round values (``*_by_round``); ``*_per_step_topics`` figures repeat the 1-worker graph with the learner also
+  each process spends per step, ``lockstep_steps_per_s`` and ``lockstep_vs_pingpong`` (the
+  loop alone: 20,000-step rollouts through the same simulator and controller nodes, driven by a
+  bare process, :func:`measure_lockstep`), and the per-round values (``*_by_round``); ``*_per_step_topics`` figures repeat the 1-worker graph with the learner also
   recording the per-step ``state`` and ``command`` topics (``cpi2 run --record state command``),
   against ``rclpy_pingpong_recorded_roundtrips_per_s`` (the ping-pong with a third process
   recording both topics as that learner does) in ``graph_vs_recorded_pingpong``.  The
@@ -25,7 +27,7 @@
 * ``executor``, ``machine`` and ``workload`` (what was run, so that quick and full runs are
   never confused).
 
-Every ROS process gets its own ``ROS_DOMAIN_ID`` (``domain_base`` + 0..9, default 60..69) with
+Every ROS process gets its own ``ROS_DOMAIN_ID`` (``domain_base`` + 0..10, default 60..70) with
 localhost discovery, and is reaped before the function returns.
 
 ``python -m cpi2_ros.bench --pingpong-peer echo|drive`` is one end of the ping-pong.
@@ -313,6 +315,92 @@ def _interp(series, t):
     return series[-1][1]
 
 
+# ---------------------------------------------------------------------------------- lockstep
+
+
+def measure_lockstep(steps: int = 20000, repeats: int = 3, domain_id: int = 70, timeout: float = 120.0) -> dict:
+    """The lockstep loop alone: ``repeats`` rollouts of ``steps`` steps each through the real
+    simulator and controller nodes (pinned like a ``cpi2 run`` worker), driven by a bare
+    process that sends one policy and one start and waits for the report.  Without rollout
+    boundaries and learning, this is the graph's per-step cost, to set against the ping-pong.
+
+    Returns ``steps_per_s`` (the median over the repeats) and the repeats' values.
+    """
+    from .core.settings import load_settings
+    from .ros.launcher import pair_cpus, worker_commands
+
+    env = _env(domain_id)
+    cpus = pair_cpus(1)[0]
+    place = {"preexec_fn": (lambda: os.sched_setaffinity(0, cpus))} if cpus else {}
+    peers = [subprocess.Popen(argv, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, **place)
+             for _, argv in worker_commands(load_settings("via-points"), "", False)]
+    try:
+        drive = subprocess.run([sys.executable, "-m", "cpi2_ros.bench", "--lockstep-driver", "--steps", str(steps),
+                                "--repeats", str(repeats)], env=env, capture_output=True, text=True, timeout=timeout)
+    except subprocess.TimeoutExpired:
+        drive = None
+    finally:
+        reap(peers)
+    lines = [ln for ln in (drive.stdout if drive else "").splitlines() if ln.startswith("{")]
+    if drive is None or drive.returncode != 0 or not lines:
+        raise RuntimeError(f"lockstep measurement failed: {(drive.stderr if drive else 'timed out').strip()[-800:]}")
+    res = json.loads(lines[-1])
+    res["pinned_cpus"] = sorted(cpus) if cpus else None
+    res["pids"] = [p.pid for p in peers]
+    return res
+
+
+def _lockstep_driver(steps: int, repeats: int, discovery_timeout: float = 30.0) -> int:
+    import rclpy
+    from std_msgs.msg import Float64MultiArray, UInt64MultiArray
+
+    from msg_helpers import pack_record, parse_done
+
+    from .core.experiment import Session
+    from .core.policies import policy_fields
+    from .core.settings import load_settings
+    from .ros.common import EVENT_QOS, LATCHED_QOS, ROLLOUT_DONE, ROLLOUT_START, POLICY
+
+    settings = load_settings("via-points", overrides={"plant": {"duration": steps * 0.002}})
+    session = Session(settings, "cpi2", [0])
+    rclpy.init()
+    node = rclpy.create_node("bench_lockstep_drive")
+    pub_policy = node.create_publisher(Float64MultiArray, POLICY, LATCHED_QOS)
+    pub_start = node.create_publisher(UInt64MultiArray, ROLLOUT_START, EVENT_QOS)
+    done: list = []
+    node.create_subscription(Float64MultiArray, ROLLOUT_DONE, lambda m: done.append((time.perf_counter(), m)),
+                             EVENT_QOS)
+    t0 = time.monotonic()
+    while not (pub_policy.get_subscription_count() and pub_start.get_subscription_count()):
+        if time.monotonic() - t0 > discovery_timeout:
+            print("no simulator and controller discovered", file=sys.stderr)
+            return 3
+        rclpy.spin_once(node, timeout_sec=0.05)
+    rates = []
+    for rid in range(1, repeats + 1):
+        pub_policy.publish(pack_record(session.policy.kind, policy_fields(session.policy, session.learner.mean[0], rid)))
+        t_pol = time.monotonic()
+        while time.monotonic() - t_pol < 0.3:  # let the controller take the policy before the clock starts
+            rclpy.spin_once(node, timeout_sec=0.01)
+        t = time.perf_counter()
+        pub_start.publish(UInt64MultiArray(data=[rid, steps, 0, 0]))
+        while len(done) < rid:
+            rclpy.spin_once(node, timeout_sec=0.1)
+            if time.perf_counter() - t > 60:
+                print(f"rollout {rid} did not finish", file=sys.stderr)
+                return 4
+        _, status, _, rows = parse_done(done[-1][1])
+        if status != 0 or len(rows) != steps:
+            print(f"rollout {rid} ended with status {status} after {len(rows)} steps", file=sys.stderr)
+            return 5
+        rates.append(steps / (done[-1][0] - t))
+    print(json.dumps({"steps": steps, "repeats": repeats, "steps_per_s": float(np.median(rates)),
+                      "steps_per_s_by_repeat": rates}), flush=True)
+    node.destroy_node()
+    rclpy.shutdown()
+    return 0
+
+
 # ---------------------------------------------------------------------------------- ping-pong
 
 
@@ -576,13 +664,20 @@ def run_bench(inprocess_only: bool = False, quick: bool = False, domain_base: in
         # The machine is shared and drifts from minute to minute: every ratio is taken within a
         # round (ping-pong, 1-worker graph, 2-worker graph, back to back), and the figures are
         # the medians over the rounds.
-        pps, graphs = [], {1: [], 2: []}
+        pps, graphs, locks = [], {1: [], 2: []}, []
         with tempfile.TemporaryDirectory(prefix="cpi2_bench_") as tmp:
             for k in range(rounds):
                 _log(f"round {k + 1}/{rounds}: rclpy ping-pong, {n_pp} round trips (domain {domain_base})")
                 pp = measure_pingpong(n_pp, w_pp, domain_id=domain_base)
                 pps.append(pp)
                 _log(f"ping-pong {pp['roundtrips_per_s']:.0f} round trips/s ({pp['executor']})")
+                try:
+                    lk = measure_lockstep(2000 if quick else 20000, 1 if quick else 3, domain_base + 10)
+                    lk["round"] = k
+                    locks.append(lk)
+                    _log(f"lockstep loop alone: {lk['steps_per_s']:.0f} steps/s")
+                except RuntimeError as exc:
+                    out.setdefault("errors", []).append(str(exc))
                 for i, workers in enumerate((1, 2)):
                     _log(f"round {k + 1}/{rounds}: graph run, {workers} worker(s), {rollouts} rollouts "
                          f"(domain {domain_base + 1 + i})")
@@ -621,6 +716,12 @@ def run_bench(inprocess_only: bool = False, quick: bool = False, domain_base: in
                 out["workers_speedup_2"] = float(np.median(speedups))
                 out["workers_speedup_2_by_round"] = speedups
         out["graph"] = {f"workers_{w}": gs for w, gs in graphs.items()}
+        if locks:
+            out["lockstep_steps_per_s"] = float(np.median([lk["steps_per_s"] for lk in locks]))
+            lr = [lk["steps_per_s"] / pps[lk["round"]]["roundtrips_per_s"] for lk in locks]
+            out["lockstep_vs_pingpong"] = float(np.median(lr))
+            out["lockstep_vs_pingpong_by_round"] = lr
+            out["lockstep"] = locks
         _log("graph run with the per-step topics recorded (--record state command), for comparison")
         try:
             with tempfile.TemporaryDirectory(prefix="cpi2_bench_") as tmp:
@@ -668,6 +769,9 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m cpi2_ros.bench")
     p.add_argument("--pingpong-peer", choices=("echo", "drive", "record"), default=None,
                    help="run one end of the rclpy ping-pong (the bench starts both)")
+    p.add_argument("--lockstep-driver", action="store_true", help="run the lockstep measurement's driver")
+    p.add_argument("--steps", type=int, default=20000)
+    p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--roundtrips", type=int, default=20000)
     p.add_argument("--warmup", type=int, default=1000)
     p.add_argument("--inprocess", action="store_true")
@@ -675,6 +779,8 @@ def main(argv=None) -> int:
     a = p.parse_args(argv)
     if a.pingpong_peer:
         return _pingpong_peer(a.pingpong_peer, a.roundtrips, a.warmup)
+    if a.lockstep_driver:
+        return _lockstep_driver(a.steps, a.repeats)
     print(json.dumps(run_bench(a.inprocess, a.quick), indent=1))
     return 0
 

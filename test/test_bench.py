@@ -40,3 +40,15 @@ def test_pingpong_measures_and_reaps_its_peers(recorder):
     assert r["returncodes"][0] == 0  # the driver finished by itself
     for pid in r["pids"]:
         assert not psutil.pid_exists(pid), pid  # waited for, not a zombie
+
+
+def test_lockstep_measures_the_real_nodes_and_reaps_them():
+    psutil = pytest.importorskip("psutil")
+    from cpi2_ros.bench import measure_lockstep
+
+    r = measure_lockstep(steps=2000, repeats=2, domain_id=69, timeout=90.0)
+    assert r["steps"] == 2000 and len(r["steps_per_s_by_repeat"]) == 2
+    assert all(_positive(v) for v in r["steps_per_s_by_repeat"]) and _positive(r["steps_per_s"])
+    assert len(r["pids"]) == 2  # the simulator and the controller
+    for pid in r["pids"]:
+        assert not psutil.pid_exists(pid), pid

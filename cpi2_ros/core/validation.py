@@ -124,6 +124,10 @@ def validate_policy(kind: str, fields: Mapping[str, np.ndarray], bounds: Bounds 
 
 def validate_state(x0: float, x1: float, v0: float, v1: float, bounds: Bounds = Bounds()) -> None:
     """A plant state (by components): finite and within the position / velocity bounds."""
+    p, v = bounds.max_position, bounds.max_velocity
+    # One chained comparison on the per-step path: NaN fails it, and so does inf below a finite bound.
+    if -p <= x0 <= p and -p <= x1 <= p and -v <= v0 <= v and -v <= v1 <= v and p < math.inf and v < math.inf:
+        return
     if not (math.isfinite(x0) and math.isfinite(x1) and math.isfinite(v0) and math.isfinite(v1)):
         raise ValidationError("state_nonfinite", f"state holds NaN or Inf (x {[x0, x1]}, v {[v0, v1]})")
     if max(abs(x0), abs(x1)) > bounds.max_position or max(abs(v0), abs(v1)) > bounds.max_velocity:
@@ -132,6 +136,9 @@ def validate_state(x0: float, x1: float, v0: float, v1: float, bounds: Bounds = 
 
 def validate_command(a0: float, a1: float, bounds: Bounds = Bounds()) -> None:
     """A commanded acceleration (by components): finite and within ``max_acceleration``."""
+    m = bounds.max_acceleration
+    if -m <= a0 <= m and -m <= a1 <= m and m < math.inf:
+        return
     if not (math.isfinite(a0) and math.isfinite(a1)):
         raise ValidationError("command_nonfinite", f"command {[a0, a1]} holds NaN or Inf")
     if max(abs(a0), abs(a1)) > bounds.max_acceleration:

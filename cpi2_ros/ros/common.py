@@ -137,6 +137,39 @@ def run_node(factory: Callable[[], Node], args: Sequence[str] | None = None) -> 
     return code
 
 
+class Watch:
+    """Whether a publisher has subscribers, kept up to date by its *matched* events.
+
+    The per-step path asks :meth:`active` (a plain attribute read) instead of querying the
+    graph with ``get_subscription_count()`` every step.  On an rclpy without matched events it
+    falls back to that query.
+    """
+
+    def __init__(self):
+        self.count = 0
+        self.pub = None
+        self.polled = False
+
+    def on_matched(self, info) -> None:
+        self.count = info.current_count
+
+    def active(self) -> bool:
+        return self.pub.get_subscription_count() > 0 if self.polled else self.count > 0
+
+
+def watched_publisher(node: Node, msg_type, topic: str, qos: QoSProfile):
+    """``(publisher, Watch)``: a publisher whose subscriber count is tracked by matched events."""
+    from rclpy.event_handler import PublisherEventCallbacks
+
+    watch = Watch()
+    try:
+        watch.pub = node.create_publisher(msg_type, topic, qos,
+                                          event_callbacks=PublisherEventCallbacks(matched=watch.on_matched))
+    except Exception:  # noqa: BLE001 - pragma: no cover - an rclpy or rmw without matched events
+        watch.pub, watch.polled = node.create_publisher(msg_type, topic, qos), True
+    return watch.pub, watch
+
+
 class StartupError(RuntimeError):
     """A node cannot start; the message says why."""
 

@@ -11,7 +11,6 @@ A rejected policy is logged with its reason and the last good one is kept.
 
 from __future__ import annotations
 
-import math
 import sys
 
 import numpy as np
@@ -26,7 +25,8 @@ from msg_helpers.raw import deserialize, state_decoder
 from ..core.dynamics import impedance_command_xy
 from ..core.policies import build_policy
 from ..core.validation import Bounds, ValidationError, validate_command, validate_policy, validate_state
-from .common import COMMAND, DESIRED, LATCHED_QOS, POLICY, STATE, STEP_QOS, STIFFNESS, Diagnostics, declare, run_node
+from .common import (COMMAND, DESIRED, LATCHED_QOS, POLICY, STATE, STEP_QOS, STIFFNESS, Diagnostics, declare, run_node,
+                     watched_publisher)
 
 NS = 1_000_000_000
 
@@ -54,8 +54,8 @@ class ImpedanceControllerNode(Node):
         self._pending_state: bytes | None = None
         self._cmd, self._stiff, self._des = make_command_msg(), make_stiffness_msg(), make_point_msg()
         self.pub_cmd = self.create_publisher(AccelStamped, COMMAND, STEP_QOS)
-        self.pub_stiff = self.create_publisher(Float64MultiArray, STIFFNESS, STEP_QOS)
-        self.pub_des = self.create_publisher(PointStamped, DESIRED, STEP_QOS)
+        self.pub_stiff, self._stiff_watch = watched_publisher(self, Float64MultiArray, STIFFNESS, STEP_QOS)
+        self.pub_des, self._des_watch = watched_publisher(self, PointStamped, DESIRED, STEP_QOS)
         # Raw subscriptions: our own decoding is faster, and undecodable bytes get counted too.
         self._state_decoder = state_decoder()
         self.create_subscription(Float64MultiArray, POLICY, self.on_policy, LATCHED_QOS, raw=True)
@@ -100,7 +100,8 @@ class ImpedanceControllerNode(Node):
         except MessageError as exc:
             self.diag.reject("state_layout", str(exc))
             return
-        if not (math.isfinite(r) and math.isfinite(s) and 0.0 <= t < 2.0**31) or r != int(r) or s != int(s):
+        # chained comparisons: NaN and inf fail them
+        if not (-2.0**53 < r < 2.0**53 and 0.0 <= s < 2.0**31 and 0.0 <= t < 2.0**31) or r != int(r) or s != int(s):
             self.diag.reject("state_layout", f"state ids/time must be finite integers / seconds, got {[r, s, t]}")
             return
         rid, step = int(r), int(s)
@@ -130,11 +131,11 @@ class ImpedanceControllerNode(Node):
             return
         self.next_step, self._last_stamp = step + 1, stamp
         self.pub_cmd.publish(fill_command(self._cmd, stamp, a))
-        # The gains are for watching (ros2 topic echo, a recorder); unwatched, they cost the loop
-        # two publishes per step, and a subscriber count costs about 1 us.
-        if self.pub_stiff.get_subscription_count():
+        # The gains are for watching (ros2 topic echo, a recorder); unwatched, they would cost the
+        # loop two publishes per step.  Matched events keep the watch, not a graph query per step.
+        if self._stiff_watch.active():
             self.pub_stiff.publish(fill_stiffness(self._stiff, (k[:2], k[2:])))
-        if self.pub_des.get_subscription_count():
+        if self._des_watch.active():
             self.pub_des.publish(fill_point(self._des, stamp, xr))
 
 

@@ -27,7 +27,7 @@ from ..core.dynamics import PointMass, point_mass_step_xy
 from ..core.validation import Bounds, ValidationError, validate_command, validate_state
 from .common import (CLOCK, CLOCK_QOS, COMMAND, DONE_ABORTED, DONE_INVALID_COMMAND, DONE_INVALID_STATE, DONE_OK,
                      EVENT_QOS, ROLLOUT_DONE, ROLLOUT_START, STATE, STEP_QOS, Diagnostics, StartupError, declare,
-                     reject_changes_while, run_node)
+                     reject_changes_while, run_node, watched_publisher)
 
 NS = 1_000_000_000
 
@@ -69,7 +69,7 @@ class SimulatorNode(Node):
         self._state, self._clock = make_state_msg(), make_clock_msg()
         self._rows: list[float] = []  # the rollout so far, DONE_ROW_LABEL per step
         self.pub_state = self.create_publisher(Float64MultiArray, STATE, STEP_QOS)
-        self.pub_clock = self.create_publisher(Clock, clock_topic, CLOCK_QOS)
+        self.pub_clock, self._clock_watch = watched_publisher(self, Clock, clock_topic, CLOCK_QOS)
         self.pub_done = self.create_publisher(Float64MultiArray, ROLLOUT_DONE, EVENT_QOS)
         # Raw subscriptions: our own decoding is faster, and undecodable bytes get counted too.
         self._cmd_decoder = command_decoder()
@@ -125,7 +125,7 @@ class SimulatorNode(Node):
 
     def _publish_clock(self) -> None:
         # Unwatched, /clock would cost the loop a publish per step (about 3 us of ~140).
-        if self.pub_clock.get_subscription_count():
+        if self._clock_watch.active():
             self.pub_clock.publish(fill_clock(self._clock, self.t_ns))
 
     def _finish(self, status: int) -> None:
