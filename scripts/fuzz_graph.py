@@ -606,7 +606,7 @@ class Fuzzer:
         rng = self.rng
         rid = self.policy_rid + rng.randint(1, 10**6)
         if category == "start_bad_size":
-            d = [ru64(rng) for _ in range(rng.choice([0, 1, 5, 6, 100, 1000]))]
+            d = [ru64(rng) for _ in range(rng.choice([0, 1, 6, 7, 100, 1000]))]
         elif category == "start_no_token":
             d = [rid, N_STEPS] + ([ru64(rng)] if rng.random() < 0.5 else [])
         elif category == "start_wrong_token":

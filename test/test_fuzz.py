@@ -319,7 +319,7 @@ def test_fuzzer_never_sends_a_message_a_correct_graph_could_accept():
                 assert checked["rollout_id"] <= rid - 2, (category, checked["rollout_id"])
             elif topic == "/rollout/start":
                 d = list(msg.data)
-                if len(d) == 4 and d[3] == token:
+                if len(d) in (4, 5) and d[3] == token and (len(d) == 4 or d[4] <= 1):
                     assert not 1 <= d[1] <= Bounds().max_steps and d[2] == 0, (category, d)
             elif topic == "/command" and category != "command_random":
                 stamp = msg.header.stamp.sec * NS + msg.header.stamp.nanosec

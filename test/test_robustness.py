@@ -207,12 +207,9 @@ from cpi2_ros.ros.impedance_controller_node import ImpedanceControllerNode
 
 class Skewed(ImpedanceControllerNode):
     """Applies 1 % more stiffness than the policy it was sent: well-formed, in range, wrong."""
-    def on_policy(self, data):
-        rid = self.rollout_id
-        super().on_policy(data)
-        if self.rollout_id != rid:
-            x_ref, v_ref, K, kappa, n = self.schedule
-            self.schedule = (x_ref, v_ref, [[k * 1.01 for k in row] for row in K], kappa, n)
+    def _activate(self, entry):
+        rid, (flat, kappa, n), dt_ns = entry  # 8 numbers per step, K_t first
+        super()._activate((rid, ([v * 1.01 if i % 8 < 4 else v for i, v in enumerate(flat)], kappa, n), dt_ns))
 
 sys.exit(run_node(Skewed, sys.argv))
 '''

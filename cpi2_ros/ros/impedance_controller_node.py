@@ -6,6 +6,8 @@ schedules.  Each ``state`` of that rollout is answered with the core's
 :func:`impedance_command_xy`, published on ``command`` (stamped with the state's sim time),
 together with the applied :math:`K_t` on ``stiffness`` and :math:`x_{t,d}` on ``desired`` (these
 two only while they have a subscriber).
+A policy that arrives while the current rollout still runs is kept as the next one, and
+takes over with that rollout's first state (the learner hands a worker its next rollout early).
 A rejected policy is logged with its reason and the last good one is kept.
 """
 
@@ -25,7 +27,7 @@ from msg_helpers.raw import deserialize, state_decoder
 from ..core.dynamics import impedance_command_xy
 from ..core.policies import build_policy
 from ..core.validation import Bounds, ValidationError, validate_command, validate_policy, validate_state
-from .common import (COMMAND, DESIRED, LATCHED_QOS, POLICY, STATE, STEP_QOS, STIFFNESS, Diagnostics, declare, run_node,
+from .common import (COMMAND, DESIRED, POLICY, POLICY_QOS, STATE, STEP_QOS, STIFFNESS, Diagnostics, declare, run_node,
                      watched_publisher)
 
 NS = 1_000_000_000
@@ -48,17 +50,18 @@ class ImpedanceControllerNode(Node):
                              "cpi2 run sets a random one per run", low=0, high=2**48, read_only=True)
         self._structures: dict = {}  # (kind, structure) -> core policy, built once
         self.rollout_id = -1
-        self.schedule = None  # (x_ref, v_ref, K, kappa, n_steps) of the current rollout
+        self.schedule = None  # (flat per-step list, kappa, n_steps) of the current rollout
+        self._upcoming: dict = {}  # rollout_id -> (rollout_id, schedule, dt_ns) of later ones, sent while this runs
         self.next_step = 0
         self._last_stamp, self._dt_ns = -1, 0
-        self._pending_state: bytes | None = None
+        self._pending_state: tuple | None = None  # (rollout_id, bytes) of a state that came before its policy
         self._cmd, self._stiff, self._des = make_command_msg(), make_stiffness_msg(), make_point_msg()
         self.pub_cmd = self.create_publisher(AccelStamped, COMMAND, STEP_QOS)
         self.pub_stiff, self._stiff_watch = watched_publisher(self, Float64MultiArray, STIFFNESS, STEP_QOS)
         self.pub_des, self._des_watch = watched_publisher(self, PointStamped, DESIRED, STEP_QOS)
         # Raw subscriptions: our own decoding is faster, and undecodable bytes get counted too.
         self._state_decoder = state_decoder()
-        self.create_subscription(Float64MultiArray, POLICY, self.on_policy, LATCHED_QOS, raw=True)
+        self.create_subscription(Float64MultiArray, POLICY, self.on_policy, POLICY_QOS, raw=True)
         self.create_subscription(Float64MultiArray, STATE, self.on_state, STEP_QOS, raw=True)
         self.get_logger().info(f"waiting for a policy on {self.resolve_topic_name(POLICY)}")
 
@@ -85,14 +88,26 @@ class ImpedanceControllerNode(Node):
         if policy is None:
             policy = self._structures[key] = build_policy(kind, checked["structure"])
         sch = policy.schedules(policy.join(checked["params"]))
-        # Per-step tuples of floats: the hot path then does plain float arithmetic.
-        self.schedule = (sch.x_ref[0].tolist(), sch.v_ref[0].tolist(), sch.K[0].reshape(-1, 4).tolist(),
-                         policy.kappa, policy.basis.n_steps)
-        self.rollout_id, self.next_step = rid, 0
-        self._dt_ns = int(round(checked["structure"]["dt"] * NS))
+        n = policy.basis.n_steps
+        # One flat list of floats, 8 per step (K_t row-major, x_d, xdot_d): the hot path then does
+        # plain float arithmetic, and one tolist() is the cheapest conversion.
+        flat = np.concatenate([sch.K[0].reshape(n, 4), sch.x_ref[0], sch.v_ref[0]], axis=1).ravel().tolist()
+        entry = (rid, (flat, policy.kappa, n), int(round(checked["structure"]["dt"] * NS)))
+        pending = self._pending_state
+        if self.schedule is None or self.next_step >= self.schedule[2] or (pending and pending[0] == rid):
+            self._activate(entry)
+        else:  # the current rollout still runs: this is a later one (handed over early)
+            self._upcoming[rid] = entry
+            while len(self._upcoming) > 4:  # a worker restarted under us: keep the newest
+                del self._upcoming[min(self._upcoming)]
+
+    def _activate(self, entry) -> None:
+        self.rollout_id, self.schedule, self._dt_ns = entry
+        self.next_step = 0
+        self._upcoming = {r: e for r, e in self._upcoming.items() if r > self.rollout_id}
         pending, self._pending_state = self._pending_state, None
-        if pending is not None:
-            self.on_state(pending)
+        if pending is not None and pending[0] == self.rollout_id:
+            self.on_state(pending[1])
 
     def on_state(self, data: bytes) -> None:
         try:
@@ -106,12 +121,15 @@ class ImpedanceControllerNode(Node):
             return
         rid, step = int(r), int(s)
         if rid != self.rollout_id:
-            if rid > self.rollout_id:  # its policy is still on the way
-                self._pending_state = data
+            if rid in self._upcoming:  # the simulator moved on to a rollout handed over early
+                self._activate(self._upcoming[rid])
+            elif rid > self.rollout_id:  # its policy is still on the way
+                self._pending_state = (rid, data)
+                return
             else:
                 self.diag.reject("state_stale", f"state of old rollout {rid} (current {self.rollout_id})")
-            return
-        x_ref, v_ref, K, kappa, n = self.schedule
+                return
+        S, kappa, n = self.schedule
         if step != self.next_step or step >= n:
             self.diag.reject("state_order", f"rollout {rid}: state step {step}, expected {self.next_step} (< {n})")
             return
@@ -121,10 +139,11 @@ class ImpedanceControllerNode(Node):
             self.diag.reject("state_time", f"rollout {rid} step {step}: stamp {stamp} ns does not follow "
                                            f"{self._last_stamp} ns")
             return
-        k, xr, vr = K[step], x_ref[step], v_ref[step]
+        j = 8 * step
         try:
             validate_state(x0, x1, v0, v1, self.bounds)
-            a = impedance_command_xy(k[0], k[1], k[2], k[3], xr[0], xr[1], vr[0], vr[1], kappa, x0, x1, v0, v1)
+            a = impedance_command_xy(S[j], S[j + 1], S[j + 2], S[j + 3], S[j + 4], S[j + 5], S[j + 6], S[j + 7], kappa,
+                                     x0, x1, v0, v1)
             validate_command(a[0], a[1], self.bounds)
         except ValidationError as exc:
             self.diag.reject(exc.category, f"rollout {rid} step {step}: {exc}")
@@ -134,9 +153,9 @@ class ImpedanceControllerNode(Node):
         # The gains are for watching (ros2 topic echo, a recorder); unwatched, they would cost the
         # loop two publishes per step.  Matched events keep the watch, not a graph query per step.
         if self._stiff_watch.active():
-            self.pub_stiff.publish(fill_stiffness(self._stiff, (k[:2], k[2:])))
+            self.pub_stiff.publish(fill_stiffness(self._stiff, (S[j:j + 2], S[j + 2:j + 4])))
         if self._des_watch.active():
-            self.pub_des.publish(fill_point(self._des, stamp, xr))
+            self.pub_des.publish(fill_point(self._des, stamp, S[j + 4:j + 6]))
 
 
 def main(args=None) -> int:

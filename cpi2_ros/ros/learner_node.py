@@ -40,7 +40,7 @@ from ..core.policies import policy_fields
 from ..core.validation import Bounds
 from ..core.settings import ALGORITHMS, TASKS, SettingsError, load_settings, n_steps
 from .bags import EpochBagWriter
-from .common import (CLOCK, CLOCK_QOS, COMMAND, DESIRED, DONE_OK, DONE_STATUS, EVENT_QOS, LATCHED_QOS,
+from .common import (CLOCK, CLOCK_QOS, COMMAND, DESIRED, DONE_ABORTED, DONE_OK, DONE_STATUS, EVENT_QOS, LATCHED_QOS, POLICY_QOS,
                      LEARNED_POLICY, NOISELESS_COST, POLICY, ROLLOUT_COSTS, ROLLOUT_DONE, ROLLOUT_START, STATE,
                      STEP_QOS, STIFFNESS, Diagnostics, StartupError, TrustedPublishers, declare, run_node)
 from .run_files import (CHECKPOINT, DEFAULT_RECORD, PER_STEP, RECORDABLE, RESULTS, atomic_write_json, bag_path,
@@ -95,7 +95,7 @@ class Job:
     attempts: int = 0
     final: np.ndarray | None = None  # the final state, once rollout/done arrived
     rows: np.ndarray | None = None  # the trajectory rollout/done reports (DONE_ROW_LABEL)
-    floor: int = 0  # t_floor when sent: the attempt's stamps stay below floor + (n_steps + 2) dt
+    reach: int = 0  # sim time the attempt cannot pass: its start's bound + (n_steps + 2) dt
     done_deadline: float = 0.0
     sent: tuple = ()  # the serialized policy and start messages, for the bag
     done_bytes: bytes = b""
@@ -130,7 +130,7 @@ class Worker:
                  "stiffness": "impedance_controller", "desired": "impedance_controller"}
         owner = {k: n for k, n in owner.items() if k in (*self.recorded, "done")}
         self.trust = {k: TrustedPublishers(node, self.topics[k], n, self.ns or "/") for k, n in owner.items()}
-        self.pub_policy = node.create_publisher(Float64MultiArray, self.topics["policy"], LATCHED_QOS)
+        self.pub_policy = node.create_publisher(Float64MultiArray, self.topics["policy"], POLICY_QOS)
         self.pub_start = node.create_publisher(UInt64MultiArray, self.topics["start"], EVENT_QOS)
         types = {"state": Float64MultiArray, "command": AccelStamped, "stiffness": Float64MultiArray,
                  "desired": PointStamped}
@@ -150,6 +150,7 @@ class Worker:
         # hidden from the executor: drain() takes their messages (else the executor does)
         self.hidden = [sub for sub in self.subs if _hide(node, sub)]
         self.job: Job | None = None
+        self.queued: Job | None = None  # the next rollout, already sent: the simulator starts it when job ends
         self.last_activity = 0.0
         self.prev_clock_end = -1  # end stamp of the previous rollout: its last clock may arrive late
 
@@ -322,7 +323,7 @@ class LearnerNode(Node):
             elif job is not None and now - max(job.started, w.last_activity) > self.rollout_timeout:
                 self.get_logger().warning(f"rollout {job.rollout_id} on {w.ns or '/'} silent for "
                                           f"{self.rollout_timeout} s; re-running it")
-                self._release(w, rerun=True)
+                self._abandon(w)
         self._dispatch()
 
     def _advance(self) -> None:
@@ -347,34 +348,58 @@ class LearnerNode(Node):
                 return
             if w.job is None and w.ready():
                 self._send(w, self.queue.popleft())
+            # Hand over the next rollout while this one runs (unless per-step messages must be
+            # told apart by rollout): the simulator starts it without waiting for a round trip.
+            if self.queue and w.job is not None and w.queued is None and not w.subs:
+                self._send(w, self.queue.popleft(), queued=True)
 
-    def _send(self, w: Worker, job: Job) -> None:
+    def _send(self, w: Worker, job: Job, queued: bool = False) -> None:
         job.rollout_id, self.next_rollout_id = self.next_rollout_id, self.next_rollout_id + 1
         job.worker, job.started, job.attempts, job.final, job.rows = w, time.monotonic(), job.attempts + 1, None, None
-        job.floor = self.t_floor
+        # The simulator starts a job at the latest of its own time and the floor sent; it is at
+        # most at the floor when idle, and a queued job starts where the running one ends.
+        job.reach = (w.job.reach if queued else self.t_floor) + (self.n_steps + 2) * self.dt_ns
         for v in job.raw.values():
             v.clear()
-        w.job, w.last_activity = job, job.started
+        if queued:
+            w.queued = job
+        else:
+            w.job, w.last_activity = job, job.started
         fields = policy_fields(self.session.policy, job.theta, job.rollout_id)
         fields["token"] = np.array([float(self.token)])
         pol = pack_record(self.session.policy.kind, fields)
-        start = UInt64MultiArray(data=[job.rollout_id, self.n_steps, self.t_floor, self.token])
+        start = UInt64MultiArray(data=[job.rollout_id, self.n_steps, self.t_floor, self.token, int(queued)])
         job.sent = (serialize_message(pol), serialize_message(start))
         w.pub_policy.publish(pol)
         w.pub_start.publish(start)
 
     def _release(self, w: Worker, rerun: bool, job: Job | None = None) -> None:
-        """Free worker ``w`` (if it still runs ``job``, by default its current one); re-queue the job if ``rerun``."""
+        """Done with ``job`` (by default ``w``'s current one); re-queue it if ``rerun``.
+
+        If it was ``w``'s current job, the queued one, which the simulator has started by now,
+        becomes current.
+        """
         job = job or w.job
         if w.job is job:
-            w.job = None
+            w.job, w.queued = w.queued, None
+            if w.job is not None:
+                w.job.started = w.last_activity = time.monotonic()
         if job is not None and rerun:
-            self.stats["reruns"] += 1
-            self.queue.appendleft(job)
-            # Sim time must stay ahead of every stamp the aborted attempt reached (a restarted
-            # simulator starts from this floor).  The simulator starts at most at the floor it was
-            # sent, and takes one dt per step; one second more covers messages still in flight.
-            self.t_floor = max(self.t_floor, job.floor + (self.n_steps + 2) * self.dt_ns) + NS
+            self._requeue(job)
+
+    def _requeue(self, job: Job) -> None:
+        self.stats["reruns"] += 1
+        self.queue.appendleft(job)
+        # Sim time must stay ahead of every stamp the aborted attempt reached (a restarted
+        # simulator starts from this floor); one second more covers messages still in flight.
+        self.t_floor = max(self.t_floor, job.reach) + NS
+
+    def _abandon(self, w: Worker) -> None:
+        """A silent worker: re-run its current and queued jobs, and start afresh (not queued) next time."""
+        for job in (w.queued, w.job):
+            if job is not None:
+                self._requeue(job)
+        w.job = w.queued = None
 
     # ------------------------------------------------------------------ rollouts
 
@@ -394,7 +419,10 @@ class LearnerNode(Node):
             return
         if status != DONE_OK:
             self.get_logger().warning(f"rollout {job.rollout_id} ended: {DONE_STATUS.get(status, status)}; re-running it")
-            self._release(w, rerun=True)
+            if status == DONE_ABORTED:  # another start interrupted it, and the simulator dropped any queued one
+                self._abandon(w)
+            else:  # the simulator has started the queued rollout, if any
+                self._release(w, rerun=True)
             self._dispatch()
             return
         job.final, job.rows = final, rows
@@ -600,7 +628,7 @@ class LearnerNode(Node):
                                   ("command", "geometry_msgs/msg/AccelStamped", STEP_QOS),
                                   ("stiffness", "std_msgs/msg/Float64MultiArray", STEP_QOS),
                                   ("desired", "geometry_msgs/msg/PointStamped", STEP_QOS),
-                                  ("policy", "std_msgs/msg/Float64MultiArray", LATCHED_QOS),
+                                  ("policy", "std_msgs/msg/Float64MultiArray", POLICY_QOS),
                                   ("start", "std_msgs/msg/UInt64MultiArray", EVENT_QOS),
                                   ("done", "std_msgs/msg/Float64MultiArray", EVENT_QOS)):
                 if key in w.recorded or key in ("policy", "start", "done"):

@@ -1,7 +1,8 @@
 """``simulator_node``: the 2D point mass, integrated in lockstep, owning ``/clock``.
 
-Protocol per rollout: ``rollout/start`` [rollout_id, n_steps, t_floor_ns, token] resets the plant to its start
-state and publishes state 0; every ``command`` whose stamp equals the current state's stamp
+Protocol per rollout: ``rollout/start`` [rollout_id, n_steps, t_floor_ns, token(, queue)] resets the plant to its
+start state and publishes state 0 (with queue = 1 while a rollout runs, it waits for that one to end: the
+learner hands over the next rollout early, and no round trip separates the two); every ``command`` whose stamp equals the current state's stamp
 advances one step with the core's :func:`point_mass_step_xy` and publishes the next state; after
 step n_steps - 1 it publishes ``rollout/done``: the status, the final state and the whole
 trajectory (each step's state and the command it applied; see :func:`msg_helpers.make_done_msg`),
@@ -68,6 +69,7 @@ class SimulatorNode(Node):
         self.x, self.v = tuple(self.x0.tolist()), tuple(self.v0.tolist())
         self._state, self._clock = make_state_msg(), make_clock_msg()
         self._rows: list[float] = []  # the rollout so far, DONE_ROW_LABEL per step
+        self._queued: tuple | None = None  # (rollout_id, n_steps, t_floor) of a start waiting for this rollout
         self.pub_state = self.create_publisher(Float64MultiArray, STATE, STEP_QOS)
         self.pub_clock, self._clock_watch = watched_publisher(self, Clock, clock_topic, CLOCK_QOS)
         self.pub_done = self.create_publisher(Float64MultiArray, ROLLOUT_DONE, EVENT_QOS)
@@ -94,9 +96,9 @@ class SimulatorNode(Node):
         except MessageError as exc:
             self.diag.reject("start_layout", str(exc))
             return
-        if len(d) not in (2, 3, 4):
-            self.diag.reject("start_layout", "rollout/start needs [rollout_id, n_steps(, t_floor_ns(, token))], "
-                                             f"got {len(d)} numbers")
+        if len(d) not in (2, 3, 4, 5) or (len(d) == 5 and d[4] > 1):
+            self.diag.reject("start_layout", "rollout/start needs [rollout_id, n_steps(, t_floor_ns(, token(, queue "
+                                             f"0/1)))], got {list(d)[:6]}")
             return
         if self.token and (len(d) < 4 or int(d[3]) != self.token):
             self.diag.reject("start_token", "rollout/start without this run's token (not from this run's learner)")
@@ -105,13 +107,20 @@ class SimulatorNode(Node):
         if not 1 <= n <= self.bounds.max_steps:
             self.diag.reject("start_range", f"rollout/start n_steps {n} outside [1, {self.bounds.max_steps}]")
             return
-        if len(d) >= 3:  # a restarted simulator resumes sim time where the run left it
-            if d[2] >= 2**62:
-                self.diag.reject("start_range", f"rollout/start time floor {d[2]} ns out of range")
-                return
-            self.t_ns = max(self.t_ns, int(d[2]))
+        if len(d) >= 3 and d[2] >= 2**62:
+            self.diag.reject("start_range", f"rollout/start time floor {d[2]} ns out of range")
+            return
+        floor = int(d[2]) if len(d) >= 3 else 0
+        if len(d) == 5 and d[4] == 1 and self.active:
+            self._queued = (rid, n, floor)  # started the moment the current rollout ends
+            return
+        self._queued = None
         if self.active:
             self._finish(DONE_ABORTED)
+        self._begin(rid, n, floor)
+
+    def _begin(self, rid: int, n: int, floor: int) -> None:
+        self.t_ns = max(self.t_ns, floor)  # a restarted simulator resumes sim time where the run left it
         self.rollout_id, self.n_steps, self.step = rid, n, 0
         self.x, self.v = tuple(self.x0.tolist()), tuple(self.v0.tolist())
         self._rows = []
@@ -131,6 +140,9 @@ class SimulatorNode(Node):
     def _finish(self, status: int) -> None:
         self.active = False
         self.pub_done.publish(make_done_msg(self.rollout_id, status, (*self.x, *self.v), self._rows))
+        queued, self._queued = self._queued, None
+        if queued is not None and status != DONE_ABORTED:
+            self._begin(*queued)
 
     def on_command(self, data: bytes) -> None:
         try:
@@ -163,11 +175,13 @@ class SimulatorNode(Node):
         self.step += 1
         self.t_ns += self.dt_ns
         # The state first: it is what the controller waits for; /clock follows at the same time.
+        # At the end /clock goes first: a queued rollout starts inside _finish.
         if self.step < self.n_steps:
             self._publish_state()
+            self._publish_clock()
         else:
+            self._publish_clock()
             self._finish(DONE_OK)
-        self._publish_clock()
 
 
 def main(args=None) -> int:
