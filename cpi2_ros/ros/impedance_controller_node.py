@@ -94,9 +94,9 @@ class ImpedanceControllerNode(Node):
         flat = np.concatenate([sch.K[0].reshape(n, 4), sch.x_ref[0], sch.v_ref[0]], axis=1).ravel().tolist()
         entry = (rid, (flat, policy.kappa, n), int(round(checked["structure"]["dt"] * NS)))
         pending = self._pending_state
-        if self.schedule is None or self.next_step >= self.schedule[2] or (pending and pending[0] == rid):
+        if self.schedule is None or (pending and pending[0] == rid):
             self._activate(entry)
-        else:  # the current rollout still runs: this is a later one (handed over early)
+        else:  # a later rollout, handed over early: it takes over with its first state
             self._upcoming[rid] = entry
             while len(self._upcoming) > 4:  # a worker restarted under us: keep the newest
                 del self._upcoming[min(self._upcoming)]

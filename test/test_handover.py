@@ -1,0 +1,159 @@
+"""Rollouts back to back, node by node in-process: the simulator's queued start and the
+controller's policies handed over early (no DDS traffic is needed: publishers are captured)."""
+
+import os
+
+import numpy as np
+import pytest
+from rclpy.serialization import deserialize_message, serialize_message
+from std_msgs.msg import UInt64MultiArray
+
+from msg_helpers import fill_command, fill_state, make_command_msg, make_state_msg, pack_record, parse_done
+
+N = 5
+NS = 1_000_000_000
+
+
+@pytest.fixture(scope="module")
+def ros():
+    import rclpy
+    from rclpy.context import Context
+
+    os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    ctx = Context()
+    rclpy.init(context=ctx, domain_id=91)
+    yield ctx
+    ctx.try_shutdown()
+
+
+def _capture(pub, sink):
+    pub.publish = lambda msg: sink.append(msg)
+
+
+@pytest.fixture
+def sim(ros):
+    from cpi2_ros.ros.simulator_node import SimulatorNode
+
+    node = SimulatorNode(context=ros)
+    node.out = {"state": [], "done": []}
+    _capture(node.pub_state, node.out["state"])
+    _capture(node.pub_done, node.out["done"])
+    yield node
+    node.destroy_node()
+
+
+def _start(node, rid, queue=None, n=N):
+    d = [rid, n, 0, 0] + ([] if queue is None else [queue])
+    node.on_start(serialize_message(UInt64MultiArray(data=d)))
+
+
+def _answer(node, steps):
+    """Answer the simulator's last ``steps`` states with zero commands."""
+    cmd = make_command_msg()
+    for _ in range(steps):
+        node.on_command(serialize_message(fill_command(cmd, node.t_ns, (0.5, -0.5))))
+
+
+def test_queued_start_waits_for_the_running_rollout(sim):
+    _start(sim, 1, queue=1)  # idle: queued or not, it starts at once
+    assert sim.active and sim.rollout_id == 1 and len(sim.out["state"]) == 1
+    _answer(sim, 2)
+    _start(sim, 2, queue=1)
+    assert sim.rollout_id == 1 and sim.step == 2  # still rollout 1
+    _answer(sim, N - 2)
+    done = [parse_done(m) for m in sim.out["done"]]
+    assert [(r, s, len(rows)) for r, s, _, rows in done] == [(1, 0, N)]
+    assert sim.active and sim.rollout_id == 2 and sim.step == 0  # started by the end of rollout 1
+    last = sim.out["state"][-1].data
+    assert list(last[:2]) == [2.0, 0.0] and last[2] * NS > done[0][3][-1, 0] * NS  # state 0, later in sim time
+    _answer(sim, N)
+    assert [parse_done(m)[:2] for m in sim.out["done"]] == [(1, 0), (2, 0)] and not sim.active
+
+
+def test_a_start_now_aborts_and_drops_the_queued_one(sim):
+    _start(sim, 1)
+    _start(sim, 2, queue=1)
+    _start(sim, 3, queue=0)
+    assert [parse_done(m)[:2] for m in sim.out["done"]] == [(1, 3)]  # rollout 1 aborted
+    assert sim.rollout_id == 3
+    _answer(sim, N)
+    assert [parse_done(m)[0] for m in sim.out["done"]] == [1, 3]  # rollout 2 never ran
+    assert not sim.active
+
+
+def test_a_bad_queue_flag_is_refused(sim):
+    _start(sim, 1, queue=2)
+    assert not sim.active and sim.diag.counts.get("start_layout") == 1
+
+
+@pytest.fixture
+def ctl(ros):
+    from cpi2_ros.ros.impedance_controller_node import ImpedanceControllerNode
+
+    node = ImpedanceControllerNode(context=ros)
+    node.out = []
+    _capture(node.pub_cmd, node.out)
+    yield node
+    node.destroy_node()
+
+
+def _policy_bytes(session, rid, scale=1.0):
+    from cpi2_ros.core.policies import policy_fields
+
+    return serialize_message(pack_record(session.policy.kind, policy_fields(session.policy,
+                                                                            session.learner.mean[0] * scale, rid)))
+
+
+def test_controller_keeps_a_later_policy_until_its_first_state(ctl):
+    from cpi2_ros.core.experiment import Session
+    from cpi2_ros.core.settings import load_settings
+
+    session = Session(load_settings("via-points"), "cpi2", [0])
+    n = session.policy.basis.n_steps
+    st = make_state_msg()
+
+    def state(rid, step, t_ns):
+        ctl.on_state(serialize_message(fill_state(st, rid, step, t_ns / NS, (0.01 * step, 0.0), (0.1, 0.0))))
+
+    ctl.on_policy(_policy_bytes(session, 1))
+    state(1, 0, 2_000_000)
+    ctl.on_policy(_policy_bytes(session, 2, scale=0.9))  # handed over while rollout 1 runs
+    ctl.on_policy(_policy_bytes(session, 3, scale=0.8))
+    assert ctl.rollout_id == 1
+    for i in range(1, n):
+        state(1, i, 2_000_000 * (i + 1))
+    assert ctl.rollout_id == 1 and len(ctl.out) == n and ctl.diag.counts == {}
+    t0 = 2_000_000 * (n + 2)
+    state(3, 0, t0)  # the simulator skipped rollout 2 (it was re-run elsewhere): 3 takes over
+    assert ctl.rollout_id == 3 and len(ctl.out) == n + 1 and 2 not in ctl._upcoming
+    # the command follows policy 3's own schedule
+    sch = session.policy.schedules((session.learner.mean[0] * 0.8)[None])
+    K, xr = sch.K[0, 0], sch.x_ref[0, 0]
+    want = K @ (xr - np.array([0.0, 0.0])) + session.policy.kappa * (sch.v_ref[0, 0] - np.array([0.1, 0.0]))
+    got = deserialize_message(serialize_message(ctl.out[-1]), type(ctl.out[-1])).accel.linear
+    np.testing.assert_allclose([got.x, got.y], want, rtol=1e-12)
+    state(2, 0, t0 + 2_000_000)
+    assert ctl.diag.counts.get("state_stale") == 1  # older than the current rollout
+
+
+def test_a_policy_after_the_handed_over_one_does_not_overtake_it(ctl):
+    """Rollout 1 has ended, rollout 2 was handed over early but has not begun; the policy of
+    rollout 3 (handed over next) must not replace it: 2's states are answered, not refused."""
+    from cpi2_ros.core.experiment import Session
+    from cpi2_ros.core.settings import load_settings
+
+    session = Session(load_settings("via-points"), "cpi2", [0])
+    n = session.policy.basis.n_steps
+    st = make_state_msg()
+
+    def state(rid, step, t_ns):
+        ctl.on_state(serialize_message(fill_state(st, rid, step, t_ns / NS, (0.0, 0.0), (0.0, 0.0))))
+
+    ctl.on_policy(_policy_bytes(session, 1))
+    ctl.on_policy(_policy_bytes(session, 2, scale=0.9))
+    for i in range(n):
+        state(1, i, 2_000_000 * (i + 1))
+    ctl.on_policy(_policy_bytes(session, 3, scale=0.8))  # rollout 1 is over, 2 has not begun
+    state(2, 0, 2_000_000 * (n + 2))
+    assert ctl.rollout_id == 2 and len(ctl.out) == n + 1 and ctl.diag.counts == {}
+    assert 3 in ctl._upcoming
