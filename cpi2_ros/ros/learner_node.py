@@ -350,7 +350,9 @@ class LearnerNode(Node):
                 self._send(w, self.queue.popleft())
             # Hand over the next rollout while this one runs (unless per-step messages must be
             # told apart by rollout): the simulator starts it without waiting for a round trip.
-            if self.queue and w.job is not None and w.queued is None and not w.subs:
+            # Only while there is a job for every worker: the last ones of an epoch go to whichever
+            # worker is free first rather than wait behind a running rollout.
+            if len(self.queue) >= len(self.workers) and w.job is not None and w.queued is None and not w.subs:
                 self._send(w, self.queue.popleft(), queued=True)
 
     def _send(self, w: Worker, job: Job, queued: bool = False) -> None:
