@@ -17,8 +17,9 @@
   ``bag_bytes_per_step``, ``bag_payload_bytes_per_step``, ``workers_speedup_2``, the CPU time
   each process spends per step, ``lockstep_steps_per_s`` and ``lockstep_vs_pingpong`` (the
   loop alone: 20,000-step rollouts through the same simulator and controller nodes, driven by a
-  bare process, :func:`measure_lockstep`), and the per-round values (``*_by_round``); ``*_per_step_topics`` figures repeat the 1-worker graph with the learner also
-  recording the per-step ``state`` and ``command`` topics (``cpi2 run --record state command``),
+  bare process, :func:`measure_lockstep`), and the per-round values (``*_by_round``);
+  ``*_per_step_topics`` figures repeat the 1-worker graph with the learner also recording
+  the per-step ``state`` and ``command`` topics (``cpi2 run --record state command``),
   against ``rclpy_pingpong_recorded_roundtrips_per_s`` (the ping-pong with a third process
   recording both topics as that learner does) in ``graph_vs_recorded_pingpong``.  The
   ping-pong peers share one CPU, as ``cpi2 run`` pins a worker's simulator and controller;
@@ -378,7 +379,8 @@ def _lockstep_driver(steps: int, repeats: int, discovery_timeout: float = 30.0) 
         rclpy.spin_once(node, timeout_sec=0.05)
     rates = []
     for rid in range(1, repeats + 1):
-        pub_policy.publish(pack_record(session.policy.kind, policy_fields(session.policy, session.learner.mean[0], rid)))
+        fields = policy_fields(session.policy, session.learner.mean[0], rid)
+        pub_policy.publish(pack_record(session.policy.kind, fields))
         t_pol = time.monotonic()
         while time.monotonic() - t_pol < 0.3:  # let the controller take the policy before the clock starts
             rclpy.spin_once(node, timeout_sec=0.01)
@@ -614,7 +616,8 @@ def measure_graph(rollouts: int, workers: int, domain_id: int, out: Path, task: 
     learner = [s for cmd, s in mon.samples.values() if "learner_node" in cmd]
     t_end = learner[0][-1][0] if learner and learner[0] else t0 + t_ext
     cpu = mon.cpu_in_window(roles, t_end - wall, t_end)
-    res = {"workers": workers, "pinned": pin, "record": g.get("record"), "rollouts_budget": rollouts, "rollouts": n, "steps": steps, "reruns": g.get("reruns", 0),
+    res = {"workers": workers, "pinned": pin, "record": g.get("record"), "rollouts_budget": rollouts, "rollouts": n,
+           "steps": steps, "reruns": g.get("reruns", 0),
            "wall_s": wall, "external_wall_s": t_ext, "startup_and_shutdown_s": t_ext - wall,
            "steps_per_s": steps / wall, "s_per_rollout": wall / n, "rollouts_per_s": n / wall,
            "external_steps_per_s": steps / t_ext,

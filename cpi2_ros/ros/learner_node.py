@@ -40,9 +40,9 @@ from ..core.policies import policy_fields
 from ..core.validation import Bounds
 from ..core.settings import ALGORITHMS, TASKS, SettingsError, load_settings, n_steps
 from .bags import EpochBagWriter
-from .common import (CLOCK, CLOCK_QOS, COMMAND, DESIRED, DONE_ABORTED, DONE_OK, DONE_STATUS, EVENT_QOS, LATCHED_QOS, POLICY_QOS,
-                     LEARNED_POLICY, NOISELESS_COST, POLICY, ROLLOUT_COSTS, ROLLOUT_DONE, ROLLOUT_START, STATE,
-                     STEP_QOS, STIFFNESS, Diagnostics, StartupError, TrustedPublishers, declare, run_node)
+from .common import (CLOCK, CLOCK_QOS, COMMAND, DESIRED, DONE_ABORTED, DONE_OK, DONE_STATUS, EVENT_QOS, LATCHED_QOS,
+                     LEARNED_POLICY, NOISELESS_COST, POLICY, POLICY_QOS, ROLLOUT_COSTS, ROLLOUT_DONE, ROLLOUT_START,
+                     STATE, STEP_QOS, STIFFNESS, Diagnostics, StartupError, TrustedPublishers, declare, run_node)
 from .run_files import (CHECKPOINT, DEFAULT_RECORD, PER_STEP, RECORDABLE, RESULTS, atomic_write_json, bag_path,
                         decode_state, encode_state)
 
