@@ -7,9 +7,10 @@
   C-DMP rollouts, repeated), ``reproduce_via_points_wall_s`` (the whole
   :func:`~cpi2_ros.core.experiment.reproduce` of the via-point task, nothing excluded) and,
   unless ``quick``, ``reproduce_via_points_wall_s_numpy`` (the same with the numpy engine);
-* ROS 2 (unless ``inprocess_only``), in 3 rounds (1 if ``quick``) of a ping-pong, a 1-worker
-  and a 2-worker graph run back to back, each figure the median over the rounds and each ratio
-  taken within a round (a shared machine drifts from minute to minute):
+* ROS 2 (unless ``inprocess_only``), in 5 rounds (1 if ``quick``) of a ping-pong, a 1-worker
+  graph run, a second ping-pong, the lockstep loop and a 2-worker graph run back to back, each
+  figure the median over the rounds and each ratio taken within a round (a shared machine
+  drifts from minute to minute; a round's ping-pong rate is the mean of its two):
   ``rclpy_pingpong_roundtrips_per_s`` (a bare two-process rclpy ping-pong with the lockstep's
   message types, QoS, executor, spin loop, raw subscriptions and decoders),
   ``graph_steps_per_s`` and ``graph_s_per_rollout`` (the three-node graph through
@@ -663,25 +664,32 @@ def run_bench(inprocess_only: bool = False, quick: bool = False, domain_base: in
     if not inprocess_only:
         n_pp, w_pp = (500, 100) if quick else (20000, 1000)
         rollouts = 10 if quick else 150
-        rounds = 1 if quick else 3
-        # The machine is shared and drifts from minute to minute: every ratio is taken within a
-        # round (ping-pong, 1-worker graph, 2-worker graph, back to back), and the figures are
-        # the medians over the rounds.
-        pps, graphs, locks = [], {1: [], 2: []}, []
+        rounds = 1 if quick else 5
+        # The machine is shared and drifts from minute to minute (one ping-pong against the next
+        # varies by up to 10 % here): every ratio is taken within a round (ping-pong, 1-worker
+        # graph, ping-pong again, lockstep loop, 2-worker graph, back to back; the graph and the
+        # loop against the mean of the two ping-pongs), and the figures are medians over the rounds.
+        pps, pps_after, graphs, locks = [], [], {1: [], 2: []}, []
+
+        def pingpong(k: int, when: str) -> dict:
+            _log(f"round {k + 1}/{rounds}: rclpy ping-pong {when}, {n_pp} round trips (domain {domain_base})")
+            pp = measure_pingpong(n_pp, w_pp, domain_id=domain_base)
+            _log(f"ping-pong {pp['roundtrips_per_s']:.0f} round trips/s ({pp['executor']})")
+            return pp
+
         with tempfile.TemporaryDirectory(prefix="cpi2_bench_") as tmp:
             for k in range(rounds):
-                _log(f"round {k + 1}/{rounds}: rclpy ping-pong, {n_pp} round trips (domain {domain_base})")
-                pp = measure_pingpong(n_pp, w_pp, domain_id=domain_base)
-                pps.append(pp)
-                _log(f"ping-pong {pp['roundtrips_per_s']:.0f} round trips/s ({pp['executor']})")
-                try:
-                    lk = measure_lockstep(2000 if quick else 20000, 1 if quick else 3, domain_base + 10)
-                    lk["round"] = k
-                    locks.append(lk)
-                    _log(f"lockstep loop alone: {lk['steps_per_s']:.0f} steps/s")
-                except RuntimeError as exc:
-                    out.setdefault("errors", []).append(str(exc))
+                pps.append(pingpong(k, "before the graph"))
                 for i, workers in enumerate((1, 2)):
+                    if workers == 2:
+                        pps_after.append(pingpong(k, "after the graph"))
+                        try:
+                            lk = measure_lockstep(2000 if quick else 20000, 1 if quick else 3, domain_base + 10)
+                            lk["round"] = k
+                            locks.append(lk)
+                            _log(f"lockstep loop alone: {lk['steps_per_s']:.0f} steps/s")
+                        except RuntimeError as exc:
+                            out.setdefault("errors", []).append(str(exc))
                     _log(f"round {k + 1}/{rounds}: graph run, {workers} worker(s), {rollouts} rollouts "
                          f"(domain {domain_base + 1 + i})")
                     try:
@@ -694,22 +702,27 @@ def run_bench(inprocess_only: bool = False, quick: bool = False, domain_base: in
                     graphs[workers].append(g)
                     _log(f"graph {workers} worker(s): {g['steps_per_s']:.0f} steps/s, {g['s_per_rollout']:.3f} "
                          f"s/rollout, {g['wall_s']:.1f} s learning + {g['startup_and_shutdown_s']:.1f} s start/stop")
+        # a round's ping-pong rate: the mean of the measurements before and after its graph run
+        pp_round = [float(np.mean([b["roundtrips_per_s"], *[a["roundtrips_per_s"] for a in pps_after[k:k + 1]]]))
+                    for k, b in enumerate(pps)]
         pp = pps[0]
-        out["rclpy_pingpong_roundtrips_per_s"] = float(np.median([p["roundtrips_per_s"] for p in pps]))
+        out["rclpy_pingpong_roundtrips_per_s"] = float(np.median(pp_round))
         out["executor"] = pp["executor"]
         out["graph_executors"] = graph_executors()
         out["machine"]["rmw"] = pp["rmw"]
         out["pingpong"] = {k: pp[k] for k in ("roundtrips", "rtt_us_mean", "rtt_us_p50", "rtt_us_p90", "rtt_us_p99",
                                               "resends", "cpu_us_per_roundtrip", "driver_cpu_us_per_roundtrip",
                                               "external_wall_s", "other_cores_busy") if k in pp}
-        out["pingpong"]["roundtrips_per_s_by_round"] = [p["roundtrips_per_s"] for p in pps]
+        out["pingpong"]["roundtrips_per_s_by_round"] = pp_round
+        out["pingpong"]["roundtrips_per_s_before_graph"] = [p["roundtrips_per_s"] for p in pps]
+        out["pingpong"]["roundtrips_per_s_after_graph"] = [p["roundtrips_per_s"] for p in pps_after]
         g1 = {g["round"]: g for g in graphs[1]}
         g2 = {g["round"]: g for g in graphs[2]}
         if g1:
             mid = sorted(g1.values(), key=lambda g: g["steps_per_s"])[len(g1) // 2]
             out["graph_steps_per_s"] = mid["steps_per_s"]
             out["graph_s_per_rollout"] = mid["s_per_rollout"]  # evaluation rollouts included, as in results.json
-            ratios = [g["steps_per_s"] / pps[k]["roundtrips_per_s"] for k, g in g1.items()]
+            ratios = [g["steps_per_s"] / pp_round[k] for k, g in g1.items()]
             out["graph_vs_pingpong"] = float(np.median(ratios))
             out["graph_vs_pingpong_by_round"] = ratios
             out["bag_bytes_per_step"] = mid["bag_bytes_per_step"]
@@ -721,7 +734,7 @@ def run_bench(inprocess_only: bool = False, quick: bool = False, domain_base: in
         out["graph"] = {f"workers_{w}": gs for w, gs in graphs.items()}
         if locks:
             out["lockstep_steps_per_s"] = float(np.median([lk["steps_per_s"] for lk in locks]))
-            lr = [lk["steps_per_s"] / pps[lk["round"]]["roundtrips_per_s"] for lk in locks]
+            lr = [lk["steps_per_s"] / pp_round[lk["round"]] for lk in locks]
             out["lockstep_vs_pingpong"] = float(np.median(lr))
             out["lockstep_vs_pingpong_by_round"] = lr
             out["lockstep"] = locks

@@ -910,6 +910,11 @@ def parse_done(msg) -> tuple[int, int, np.ndarray, np.ndarray]:
         raise
     except Exception as exc:  # noqa: BLE001 - garbage in must give MessageError
         raise MessageError(f'malformed rollout/done: {type(exc).__name__}: {exc}') from None
+    return done_from_values(a, steps)
+
+
+def done_from_values(a: np.ndarray, steps: int) -> tuple[int, int, np.ndarray, np.ndarray]:
+    """:func:`parse_done`'s result from the message's ``data`` (checked against ``steps``)."""
     r, s, n = a[:3].tolist()
     if not (math.isfinite(r) and math.isfinite(s) and r == int(r) and s == int(s) and n == steps):
         raise MessageError(f'rollout/done head [rollout_id, status, steps] must be integers matching the dims, '

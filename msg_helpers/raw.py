@@ -21,8 +21,9 @@ from typing import Callable
 import numpy as np
 from rclpy.serialization import deserialize_message, serialize_message
 
-from .conversions import (MessageError, make_clock_msg, make_command_msg, make_point_msg, make_state_msg,
-                          make_stiffness_msg, parse_clock, parse_command, parse_point, parse_state, parse_stiffness)
+from .conversions import (DONE_HEAD, DONE_ROW_SIZE, MessageError, done_from_values, make_clock_msg, make_done_msg, make_command_msg, make_point_msg, make_state_msg,
+                          make_stiffness_msg, parse_clock, parse_command, parse_done, parse_point, parse_state,
+                          parse_stiffness)
 
 _STAMP = struct.Struct("<iI")
 NS = 1_000_000_000
@@ -89,12 +90,15 @@ class FixedLayout:
     fallback : callable
         ``fallback(msg) -> (stamp_ns or None, values)``, used when the bytes differ from the
         template's layout; it must raise :class:`MessageError` for a malformed message.
+    dtype : str
+        The trailing values' little-endian type, 8 bytes each (``"<f8"``, or ``"<u8"`` for a
+        ``UInt64MultiArray``).
     """
 
-    def __init__(self, template, n_values: int, stamped: bool, fallback: Callable):
+    def __init__(self, template, n_values: int, stamped: bool, fallback: Callable, dtype: str = "<f8"):
         self.msg_type = type(template)
         b = serialize_message(template)
-        self.size, self.n_values, self.stamped = len(b), n_values, stamped
+        self.size, self.n_values, self.stamped, self.dtype = len(b), n_values, stamped, dtype
         self._head = b[:4]  # CDR encapsulation (endianness)
         size, pads = cdr_padding(template)
         if size != len(b):
@@ -127,14 +131,14 @@ class FixedLayout:
                 if nsec >= NS:
                     raise MessageError(f"{self.msg_type.__name__} stamp nanosec {nsec} is not below 1e9")
                 stamp = sec * NS + nsec
-            values = np.frombuffer(data, "<f8", self.n_values, self.size - 8 * self.n_values) if self.n_values else None
+            values = np.frombuffer(data, self.dtype, self.n_values, self.size - 8 * self.n_values) \
+                if self.n_values else None
             return stamp, values
         try:
             msg = deserialize_message(data, self.msg_type)
         except Exception as exc:  # noqa: BLE001 - any garbage must become a MessageError
             raise MessageError(f"undecodable {self.msg_type.__name__}: {type(exc).__name__}: {exc}") from None
         return self._fallback(msg)
-
 
     def decode_many(self, datas) -> tuple[np.ndarray, np.ndarray, list[tuple[int, MessageError]]]:
         """Decode a sequence of messages at once: the lockstep learner's batch path.
@@ -158,7 +162,7 @@ class FixedLayout:
                 (arr[:, self._const_idx] == self._const_arr).all(1)
             good = idx[ok]
             if k:
-                values[good] = arr[ok, self.size - 8 * k:].copy().view("<f8")
+                values[good] = arr[ok, self.size - 8 * k:].copy().view(self.dtype)
             if self.stamped:
                 sec = arr[ok, 4:8].copy().view("<i4")[:, 0].astype(np.int64)
                 nsec = arr[ok, 8:12].copy().view("<u4")[:, 0].astype(np.int64)
@@ -221,6 +225,74 @@ def point_decoder() -> FixedLayout:
     return FixedLayout(make_point_msg(), 3, True, _point_row)
 
 
+def start_decoder() -> FixedLayout:
+    """``rollout/start``: a ``UInt64MultiArray`` of 5 numbers without layout, as uint64 (other lengths
+    take the checked path)."""
+    from std_msgs.msg import UInt64MultiArray
+
+    return FixedLayout(UInt64MultiArray(data=[0] * 5), 5, False, lambda m: (None, np.asarray(m.data, np.uint64)),
+                       dtype="<u8")
+
+
 def clock_decoder() -> FixedLayout:
     """``/clock``: the stamp only."""
     return FixedLayout(make_clock_msg(), 0, True, lambda m: (parse_clock(m), None))
+
+
+class RecordDecoder:
+    """Decoder of :func:`~msg_helpers.conversions.pack_record` messages whose layout repeats.
+
+    The policy topic carries one record per rollout, always with the same kind, field names and
+    shapes: only the numbers change.  The first message of a layout takes the checked path
+    (deserialization and :func:`~msg_helpers.conversions.unpack_record`); later ones whose
+    non-numeric bytes equal it (a :class:`FixedLayout` on that message) are sliced straight
+    from the bytes.  Anything else takes the checked path again and becomes the new layout.
+    """
+
+    def __init__(self):
+        from std_msgs.msg import Float64MultiArray
+
+        self._type = Float64MultiArray
+        self._fixed: FixedLayout | None = None
+        self._kind = ""
+        self._segments: list[tuple[str, tuple[int, ...], int, int]] = []
+
+    def decode(self, data: bytes) -> tuple[str, dict[str, np.ndarray]]:
+        """Return ``(kind, fields)`` as :func:`unpack_record` does; raise :class:`MessageError` if malformed."""
+        fixed = self._fixed
+        if fixed is not None and fixed._matches(data):
+            flat = np.frombuffer(data, "<f8", fixed.n_values, fixed.size - 8 * fixed.n_values).copy()
+            return self._kind, {name: flat[lo:lo + n].reshape(shape) for name, shape, lo, n in self._segments}
+        from .conversions import unpack_record
+
+        msg = deserialize(data, self._type)
+        kind, fields = unpack_record(msg)
+        segments, lo = [], 0
+        for name, value in fields.items():
+            segments.append((name, value.shape, lo, value.size))
+            lo += value.size
+        self._fixed, self._kind, self._segments = FixedLayout(msg, lo, False, None), kind, segments
+        return kind, fields
+
+
+class DoneDecoder:
+    """Decoder of ``rollout/done`` reports (:func:`~msg_helpers.conversions.make_done_msg`).
+
+    A complete rollout of ``steps`` steps always has the same layout, so its numbers are read
+    straight from the bytes; a report of another length (an aborted rollout) or layout takes
+    the checked path, :func:`~msg_helpers.conversions.parse_done`.
+    """
+
+    def __init__(self, steps: int):
+        from std_msgs.msg import Float64MultiArray
+
+        self._type, self.steps = Float64MultiArray, steps
+        template = make_done_msg(0, 0, (0.0,) * 4, np.zeros((steps, DONE_ROW_SIZE)))
+        self._fixed = FixedLayout(template, DONE_HEAD + DONE_ROW_SIZE * steps, False, None)
+
+    def decode(self, data: bytes) -> tuple[int, int, np.ndarray, np.ndarray]:
+        """Return ``(rollout_id, status, final, rows)``; raise :class:`MessageError` if malformed."""
+        f = self._fixed
+        if f._matches(data):
+            return done_from_values(np.frombuffer(data, "<f8", f.n_values, f.size - 8 * f.n_values), self.steps)
+        return parse_done(deserialize(data, self._type))

@@ -664,3 +664,97 @@ def test_done_message_malformed(damage):
         msg.layout.dim = msg.layout.dim[:1]
     with pytest.raises(MessageError):
         mh.parse_done(msg)
+
+
+# ------------------------------------------------------------ record / report / start fast paths
+
+
+def _policy_bytes(rid: float, mu, token: float = 0.0) -> bytes:
+    fields = {"rollout_id": np.array([rid]), "n_steps": np.array([250.0]), "mu": np.asarray(mu, float),
+              "K": np.tile(np.eye(2), (len(mu), 1, 1)) * 100.0, "token": np.array([token])}
+    return serialize_message(mh.pack_record("cdmp", fields))
+
+
+def test_record_decoder_equals_unpack_record_on_both_paths():
+    """The first record of a layout takes the checked path; the next ones are sliced from the
+    bytes, with the same result as unpack_record, in fresh writable arrays."""
+    from std_msgs.msg import Float64MultiArray
+
+    from msg_helpers.raw import RecordDecoder
+
+    rng = np.random.default_rng(5)
+    dec = RecordDecoder()
+    checked = []
+    unpack = mh.unpack_record
+    for i in range(4):
+        data = _policy_bytes(i + 1, rng.normal(size=(3, 2)))
+        kind, fields = dec.decode(data)
+        want_kind, want = unpack(deserialize_message(data, Float64MultiArray))
+        assert kind == want_kind == "cdmp" and list(fields) == list(want)
+        for name in want:
+            assert fields[name].shape == want[name].shape and np.array_equal(fields[name], want[name])
+            assert fields[name].flags.writeable
+        checked.append(dec._fixed is not None and dec._fixed._matches(data))
+    assert checked == [True] * 4  # the layout was learnt from the first record
+    # another layout (one basis more) is read by the checked path, then becomes the fast one
+    other = _policy_bytes(9, np.ones((4, 2)))
+    assert not dec._fixed._matches(other)
+    assert dec.decode(other)[1]["mu"].shape == (4, 2) and dec._fixed._matches(other)
+
+
+def test_record_decoder_rejects_garbage_and_bad_layouts():
+    from msg_helpers.raw import RecordDecoder
+
+    dec = RecordDecoder()
+    good = _policy_bytes(1, np.zeros((3, 2)))
+    dec.decode(good)
+    for bad in (b"", b"\x00\x01\x00\x00garbage", good[:-8], good[:40]):
+        with pytest.raises(MessageError):
+            dec.decode(bad)
+    relabel = mh.pack_record("cdmp", {"mu": np.zeros((3, 2))})
+    relabel.layout.dim[1].label = "mu:3x3"  # shape and count disagree
+    with pytest.raises(MessageError):
+        dec.decode(serialize_message(relabel))
+    assert dec.decode(good)[1]["mu"].shape == (3, 2)  # a rejected record leaves the decoder usable
+
+
+def test_done_decoder_equals_parse_done():
+    from std_msgs.msg import Float64MultiArray
+
+    from msg_helpers.raw import DoneDecoder
+
+    rng = np.random.default_rng(6)
+    dec = DoneDecoder(5)
+    rows = rng.normal(size=(5, 7))
+    data = serialize_message(mh.make_done_msg(12, 0, (1.0, 2.0, 3.0, 4.0), rows))
+    assert dec._fixed._matches(data)
+    got, want = dec.decode(data), mh.parse_done(deserialize_message(data, Float64MultiArray))
+    assert got[:2] == want[:2] == (12, 0)
+    assert np.array_equal(got[2], want[2]) and np.array_equal(got[3], rows) and got[3].flags.writeable
+    # an aborted rollout reports fewer steps: the checked path reads it
+    short = serialize_message(mh.make_done_msg(13, 3, (0.0, 0.0, 0.0, 0.0), rows[:2]))
+    assert not dec._fixed._matches(short)
+    rid, status, _, r2 = dec.decode(short)
+    assert (rid, status) == (13, 3) and np.array_equal(r2, rows[:2])
+    # a head that does not hold integers is refused on the fast path too
+    bad = mh.make_done_msg(12, 0, (1.0, 2.0, 3.0, 4.0), rows)
+    bad.data[0] = 1.5
+    with pytest.raises(MessageError):
+        dec.decode(serialize_message(bad))
+    with pytest.raises(MessageError):
+        dec.decode(b"\x00\x01\x00\x00junk")
+
+
+def test_start_decoder_reads_uint64_starts():
+    from std_msgs.msg import UInt64MultiArray
+
+    from msg_helpers.raw import start_decoder
+
+    dec = start_decoder()
+    big = 2**63 + 5  # beyond float64 and int64: must come back exactly
+    five = serialize_message(UInt64MultiArray(data=[7, 250, big, 42, 1]))
+    assert dec._matches(five) and dec.decode(five)[1].tolist() == [7, 250, big, 42, 1]
+    four = serialize_message(UInt64MultiArray(data=[7, 250, 0, 42]))
+    assert not dec._matches(four) and dec.decode(four)[1].tolist() == [7, 250, 0, 42]
+    with pytest.raises(MessageError):
+        dec.decode(b"\x00\x01\x00\x00x")

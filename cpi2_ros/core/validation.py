@@ -68,8 +68,10 @@ def validate_policy(kind: str, fields: Mapping[str, np.ndarray], bounds: Bounds 
     missing, extra = expected - set(fields), set(fields) - expected
     if missing or extra:
         raise ValidationError("policy_layout", f"policy fields: missing {sorted(missing)}, unexpected {sorted(extra)}")
-    for name, value in fields.items():
-        _finite("policy_nonfinite", f"policy field '{name}'", np.asarray(value, float))
+    values = [np.asarray(v, float) for v in fields.values()]
+    if not np.isfinite(np.concatenate([v.ravel() for v in values])).all():  # one pass; then say where
+        for name, value in zip(fields, values):
+            _finite("policy_nonfinite", f"policy field '{name}'", value)
     rid = np.asarray(fields["rollout_id"], float).ravel()
     if rid.size != 1 or rid[0] < 0 or rid[0] != np.floor(rid[0]) or rid[0] > 2**53:
         raise ValidationError("policy_layout", f"rollout_id must be one non-negative integer, got {rid.tolist()}")

@@ -21,8 +21,8 @@ from rclpy.node import Node
 from std_msgs.msg import Float64MultiArray
 
 from msg_helpers import (MessageError, fill_command, fill_point, fill_stiffness, make_command_msg, make_point_msg,
-                         make_stiffness_msg, unpack_record)
-from msg_helpers.raw import deserialize, state_decoder
+                         make_stiffness_msg)
+from msg_helpers.raw import RecordDecoder, state_decoder
 
 from ..core.dynamics import impedance_command_xy
 from ..core.policies import build_policy
@@ -60,14 +60,14 @@ class ImpedanceControllerNode(Node):
         self.pub_stiff, self._stiff_watch = watched_publisher(self, Float64MultiArray, STIFFNESS, STEP_QOS)
         self.pub_des, self._des_watch = watched_publisher(self, PointStamped, DESIRED, STEP_QOS)
         # Raw subscriptions: our own decoding is faster, and undecodable bytes get counted too.
-        self._state_decoder = state_decoder()
+        self._state_decoder, self._policy_decoder = state_decoder(), RecordDecoder()
         self.create_subscription(Float64MultiArray, POLICY, self.on_policy, POLICY_QOS, raw=True)
         self.create_subscription(Float64MultiArray, STATE, self.on_state, STEP_QOS, raw=True)
         self.get_logger().info(f"waiting for a policy on {self.resolve_topic_name(POLICY)}")
 
     def on_policy(self, data: bytes) -> None:
         try:
-            kind, fields = unpack_record(deserialize(data, Float64MultiArray))
+            kind, fields = self._policy_decoder.decode(data)
             token = fields.pop("token", np.zeros(1))
             if self.token and token.tolist() != [float(self.token)]:
                 self.diag.reject("policy_token", "policy without this run's token (not from this run's learner)")

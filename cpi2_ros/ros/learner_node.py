@@ -31,8 +31,8 @@ from rclpy.serialization import serialize_message
 from rosgraph_msgs.msg import Clock
 from std_msgs.msg import Float64, Float64MultiArray, UInt64MultiArray
 
-from msg_helpers import MessageError, pack_record, parse_done
-from msg_helpers.raw import clock_decoder, command_decoder, point_decoder, state_decoder, stiffness_decoder
+from msg_helpers import MessageError, pack_record
+from msg_helpers.raw import DoneDecoder, clock_decoder, command_decoder, point_decoder, state_decoder, stiffness_decoder
 
 from ..core.engine import Trajectory, command_deviation, plant_deviation
 from ..core.experiment import Session
@@ -139,8 +139,10 @@ class Worker:
         self.sinks = [self._recorder(k) for k in self.recorded]
         self.subs = [node.create_subscription(types[k], self.topics[k], _spun(sink, node.trust), RECORD_QOS, raw=True)
                      for k, sink in zip(self.recorded, self.sinks)]
+        # Raw: a complete report is read straight from its bytes, and those bytes go to the bag.
         self.sub_done = node.create_subscription(Float64MultiArray, self.topics["done"],
-                                                 self.on_done_trusted if node.trust else self.on_done, EVENT_QOS)
+                                                 self.on_done_trusted if node.trust else self.on_done, EVENT_QOS,
+                                                 raw=True)
         self.clock_topic = node.resolve_topic_name(clock_topic)
         self.clock_raw: list[bytes] = []  # kept across rollouts: a step's clock may arrive after its done
         if "clock" in node.record:
@@ -200,12 +202,12 @@ class Worker:
             t.refresh()
         return all(t._gids for t in self.trust.values())
 
-    def on_done(self, msg: Float64MultiArray) -> None:
-        self.node.on_done(self, msg)
+    def on_done(self, data: bytes) -> None:
+        self.node.on_done(self, data)
 
-    def on_done_trusted(self, msg: Float64MultiArray, info) -> None:
+    def on_done_trusted(self, data: bytes, info) -> None:
         if self.trust["done"].accepts(info):
-            self.node.on_done(self, msg)
+            self.node.on_done(self, data)
         else:
             self.node.diag.reject("untrusted_publisher", f"{self.topics['done']} from a node this learner did not start")
 
@@ -284,6 +286,7 @@ class LearnerNode(Node):
 
         self._decoders = {"state": state_decoder(), "stiffness": stiffness_decoder(), "command": command_decoder(),
                           "desired": point_decoder(), "clock": clock_decoder()}
+        self._done_decoder = DoneDecoder(self.n_steps)
         self.pub_cost = self.create_publisher(Float64, NOISELESS_COST, LATCHED_QOS)
         self.pub_mean = self.create_publisher(Float64MultiArray, LEARNED_POLICY, LATCHED_QOS)
         self.pub_costs = self.create_publisher(Float64MultiArray, ROLLOUT_COSTS, EVENT_QOS)
@@ -333,10 +336,11 @@ class LearnerNode(Node):
             e = self.next_epoch
             thetas = learner.ask()[0]
             ep = self.epochs[e] = Epoch(e, len(thetas), [None] * len(thetas), [None] * len(thetas), thetas)
-            if self.record_bags:
-                ep.bag = self._open_bag(e)
             self.queue.extend(Job(e, k, thetas[k]) for k in range(len(thetas)))
             self.next_epoch += 1
+            self._dispatch()
+            if self.record_bags:  # after the dispatch: none of this epoch's rollouts can finish before it
+                ep.bag = self._open_bag(e)
         self._dispatch()
         if self.session.done() and self.next_finalize == self.next_epoch and not self.queue \
                 and all(w.job is None for w in self.workers):
@@ -372,8 +376,8 @@ class LearnerNode(Node):
         pol = pack_record(self.session.policy.kind, fields)
         start = UInt64MultiArray(data=[job.rollout_id, self.n_steps, self.t_floor, self.token, int(queued)])
         job.sent = (serialize_message(pol), serialize_message(start))
-        w.pub_policy.publish(pol)
-        w.pub_start.publish(start)
+        w.pub_policy.publish(job.sent[0])  # the bytes the bag keeps, serialized once
+        w.pub_start.publish(job.sent[1])
 
     def _release(self, w: Worker, rerun: bool, job: Job | None = None) -> None:
         """Done with ``job`` (by default ``w``'s current one); re-queue it if ``rerun``.
@@ -405,10 +409,10 @@ class LearnerNode(Node):
 
     # ------------------------------------------------------------------ rollouts
 
-    def on_done(self, w: Worker, msg: Float64MultiArray) -> None:
+    def on_done(self, w: Worker, data: bytes) -> None:
         job = w.job
         try:
-            rid, status, final, rows = parse_done(msg)
+            rid, status, final, rows = self._done_decoder.decode(data)
         except MessageError as exc:
             self.diag.reject("done_layout", str(exc))
             return
@@ -428,7 +432,7 @@ class LearnerNode(Node):
             self._dispatch()
             return
         job.final, job.rows = final, rows
-        job.done_bytes = serialize_message(msg)
+        job.done_bytes = data
         job.done_deadline = time.monotonic() + self.done_grace
         if rows.size and 0.0 <= rows[-1, 0] < 2.0**31:  # before the next start: sim time has got this far
             self.t_floor = max(self.t_floor, int(round(rows[-1, 0] * NS)) + 2 * self.dt_ns)
@@ -477,8 +481,6 @@ class LearnerNode(Node):
         self.stats["rollouts"] += 1
         self.stats["steps"] += self.n_steps
         ep = self.epochs[job.epoch]
-        if ep.bag is not None:
-            self._write_rollout(ep.bag, w, job, records)
         if job.index >= 0:
             ep.values[job.index] = values
             ep.costs[job.index] = float(self.session.task.total_cost(traj)[0])
@@ -486,7 +488,12 @@ class LearnerNode(Node):
                 self.session.learner.tell(np.array(ep.values)[None])
                 ep.snapshot = self.session.learner.state_dict()
                 self.queue.append(Job(ep.index, -1, self.session.learner.mean[0].copy()))
+                self._advance()  # the workers wait for the update: hand out its rollouts before the bag work
+            if ep.bag is not None:
+                self._write_rollout(ep.bag, w, job, records)
         else:
+            if ep.bag is not None:
+                self._write_rollout(ep.bag, w, job, records)
             ep.eval_traj = traj
             self._finalize_ready()
         self._advance()

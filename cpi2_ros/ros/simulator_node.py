@@ -22,7 +22,7 @@ from std_msgs.msg import Float64MultiArray, UInt64MultiArray
 
 from geometry_msgs.msg import AccelStamped
 from msg_helpers import MessageError, fill_clock, fill_state, make_clock_msg, make_done_msg, make_state_msg
-from msg_helpers.raw import command_decoder, deserialize
+from msg_helpers.raw import command_decoder, start_decoder
 
 from ..core.dynamics import PointMass, point_mass_step_xy
 from ..core.validation import Bounds, ValidationError, validate_command, validate_state
@@ -74,7 +74,7 @@ class SimulatorNode(Node):
         self.pub_clock, self._clock_watch = watched_publisher(self, Clock, clock_topic, CLOCK_QOS)
         self.pub_done = self.create_publisher(Float64MultiArray, ROLLOUT_DONE, EVENT_QOS)
         # Raw subscriptions: our own decoding is faster, and undecodable bytes get counted too.
-        self._cmd_decoder = command_decoder()
+        self._cmd_decoder, self._start_decoder = command_decoder(), start_decoder()
         self.create_subscription(AccelStamped, COMMAND, self.on_command, STEP_QOS, raw=True)
         self.create_subscription(UInt64MultiArray, ROLLOUT_START, self.on_start, EVENT_QOS, raw=True)
         self.get_logger().info(f"point mass m={mass} d={damping} dt={dt}; waiting for {self.resolve_topic_name(ROLLOUT_START)}")
@@ -92,7 +92,7 @@ class SimulatorNode(Node):
 
     def on_start(self, data: bytes) -> None:
         try:
-            d = deserialize(data, UInt64MultiArray).data
+            d = self._start_decoder.decode(data)[1].tolist()
         except MessageError as exc:
             self.diag.reject("start_layout", str(exc))
             return
