@@ -13,6 +13,7 @@
     max_velocity: 1000.0   # [m/s]
     max_acceleration: 100000.0  # commands beyond this never reach the plant [m/s^2]
     max_steps: 1000000
+    resend_s: 0.2          # a state without its command for about this long is sent again [s]
 /**/impedance_controller:
   ros__parameters:
     max_stiffness: 5000.0  # policies with a stiffness eigenvalue above this are refused [N/m]

@@ -157,3 +157,68 @@ def test_a_policy_after_the_handed_over_one_does_not_overtake_it(ctl):
     state(2, 0, 2_000_000 * (n + 2))
     assert ctl.rollout_id == 2 and len(ctl.out) == n + 1 and ctl.diag.counts == {}
     assert 3 in ctl._upcoming
+
+
+def test_a_state_without_an_answer_is_sent_again(sim):
+    """A fresh graph may lose the first state (the simulator and the controller have not matched
+    yet): after about resend_s without a command the simulator sends the same state again."""
+    sim._check_stall()
+    assert sim.out["state"] == [] and sim.resends == 0  # idle: nothing to resend
+    _start(sim, 1)
+    first = list(sim.out["state"][-1].data)
+    sim._check_stall()  # the first tick only notes where the rollout is
+    assert len(sim.out["state"]) == 1
+    sim._check_stall()  # no progress since the last tick: resend
+    assert len(sim.out["state"]) == 2 and sim.resends == 1
+    assert list(sim.out["state"][-1].data) == first
+    _answer(sim, 1)  # progress: the next tick does not resend
+    sim._check_stall()
+    assert len(sim.out["state"]) == 3 and sim.resends == 1
+    _answer(sim, N - 1)
+    sim._check_stall()
+    sim._check_stall()
+    assert not sim.active and sim.resends == 1 and len(sim.out["done"]) == 1
+
+
+def test_controller_answers_a_resent_state_again(ros):
+    from cpi2_ros.core.experiment import Session
+    from cpi2_ros.core.settings import load_settings
+    from cpi2_ros.ros.impedance_controller_node import ImpedanceControllerNode
+
+    node = ImpedanceControllerNode(context=ros)
+    sent = []
+    node.pub_cmd.publish = lambda msg: sent.append(serialize_message(msg))
+    try:
+        session = Session(load_settings("via-points"), "cpi2", [0])
+        st = make_state_msg()
+
+        def state(step, x):
+            node.on_state(serialize_message(fill_state(st, 1, step, 2_000_000 * (step + 1) / NS, (x, 0.0), (0.1, 0.0))))
+
+        node.on_policy(_policy_bytes(session, 1))
+        state(0, 0.0)
+        state(1, 0.01)
+        state(1, 0.01)  # sent again: the same command again, and no rejection
+        from msg_helpers.raw import command_decoder
+
+        cmds = [command_decoder().decode(b) for b in sent]  # (stamp, values); the padding bytes may differ
+        assert len(sent) == 3 and cmds[2][0] == cmds[1][0] != cmds[0][0]
+        assert np.array_equal(cmds[2][1], cmds[1][1])
+        assert node.diag.counts == {}
+        state(0, 0.0)  # an older step than the last answered one is still refused
+        assert len(sent) == 3 and node.diag.counts.get("state_order") == 1
+        state(2, 0.02)
+        assert len(sent) == 4
+    finally:
+        node.destroy_node()
+
+
+def test_simulator_parameters_change_between_rollouts_only(sim):
+    """rclpy publishes a parameter event with the node's own clock: the node must not shadow it."""
+    from rclpy.parameter import Parameter
+
+    assert sim.set_parameters([Parameter("mass", value=2.0)])[0].successful
+    assert sim.plant.mass == 2.0
+    _start(sim, 1)
+    res = sim.set_parameters([Parameter("mass", value=3.0)])[0]
+    assert not res.successful and "during a rollout" in res.reason and sim.plant.mass == 2.0

@@ -131,6 +131,10 @@ class ImpedanceControllerNode(Node):
                 return
         S, kappa, n = self.schedule
         if step != self.next_step or step >= n:
+            if step == self.next_step - 1 and int(round(t * NS)) == self._last_stamp:
+                # the simulator sent the state again: our command was lost, or is late
+                self.pub_cmd.publish(self._cmd)
+                return
             self.diag.reject("state_order", f"rollout {rid}: state step {step}, expected {self.next_step} (< {n})")
             return
         stamp = int(round(t * NS))

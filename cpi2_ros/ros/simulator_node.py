@@ -16,6 +16,8 @@ from __future__ import annotations
 import sys
 
 import numpy as np
+from rclpy.clock import Clock as RosClock
+from rclpy.clock import ClockType
 from rclpy.node import Node
 from rosgraph_msgs.msg import Clock
 from std_msgs.msg import Float64MultiArray, UInt64MultiArray
@@ -67,7 +69,7 @@ class SimulatorNode(Node):
         self.n_steps = 0
         self.step = 0
         self.x, self.v = tuple(self.x0.tolist()), tuple(self.v0.tolist())
-        self._state, self._clock = make_state_msg(), make_clock_msg()
+        self._state, self._clock_msg = make_state_msg(), make_clock_msg()
         self._rows: list[float] = []  # the rollout so far, DONE_ROW_LABEL per step
         self._queued: tuple | None = None  # (rollout_id, n_steps, t_floor) of a start waiting for this rollout
         self.pub_state = self.create_publisher(Float64MultiArray, STATE, STEP_QOS)
@@ -77,7 +79,27 @@ class SimulatorNode(Node):
         self._cmd_decoder, self._start_decoder = command_decoder(), start_decoder()
         self.create_subscription(AccelStamped, COMMAND, self.on_command, STEP_QOS, raw=True)
         self.create_subscription(UInt64MultiArray, ROLLOUT_START, self.on_start, EVENT_QOS, raw=True)
+        # A state lost in transit would stall the loop: the learner sees this node's endpoints and
+        # the controller's, not whether the two have matched each other yet (a fresh graph), so a
+        # state that got no answer for two ticks is sent again (the controller answers it again).
+        self.resend_s = declare(self, "resend_s", 0.2, "send the current state again after this long without its "
+                                "command [s]", low=0.01, high=60.0, read_only=True)
+        self.resends = 0
+        self._watched = (-1, -1)
+        self.create_timer(self.resend_s / 2, self._check_stall, clock=RosClock(clock_type=ClockType.STEADY_TIME))
         self.get_logger().info(f"point mass m={mass} d={damping} dt={dt}; waiting for {self.resolve_topic_name(ROLLOUT_START)}")
+
+    def _check_stall(self) -> None:
+        now = (self.rollout_id, self.step) if self.active else (-1, -1)
+        if now != self._watched or not self.active:
+            self._watched = now
+            return
+        self._watched = (-1, -1)  # the next resend comes two ticks later
+        self.resends += 1
+        if self.resends == 1 or self.resends % 100 == 0:
+            self.get_logger().info(f"rollout {self.rollout_id} step {self.step}: no command after "
+                                   f"{self.resend_s} s; sending the state again (resend #{self.resends})")
+        self._publish_state()
 
     def _on_params(self, params):
         p = {q.name: q.value for q in params}
@@ -135,7 +157,7 @@ class SimulatorNode(Node):
     def _publish_clock(self) -> None:
         # Unwatched, /clock would cost the loop a publish per step (about 3 us of ~140).
         if self._clock_watch.active():
-            self.pub_clock.publish(fill_clock(self._clock, self.t_ns))
+            self.pub_clock.publish(fill_clock(self._clock_msg, self.t_ns))
 
     def _finish(self, status: int) -> None:
         self.active = False
