@@ -468,7 +468,6 @@ def _pingpong_peer(role: str, roundtrips: int, warmup: int, discovery_timeout: f
     from rclpy.node import Node
     from std_msgs.msg import Float64MultiArray
 
-    from msg_helpers import fill_command, fill_state, make_command_msg, make_state_msg
     from msg_helpers.raw import command_decoder, state_decoder
 
     from .ros.common import STEP_QOS, executor_name, run_node
@@ -480,36 +479,32 @@ def _pingpong_peer(role: str, roundtrips: int, warmup: int, discovery_timeout: f
 
         def __init__(self):
             super().__init__("bench_pingpong_echo")
-            self.cmd = make_command_msg()
-            self.a = (0.0, 0.0)
-            self.decoder = state_decoder()
+            self.decoder, self.encoder = state_decoder(), command_decoder()
             self.pub = self.create_publisher(AccelStamped, PONG, STEP_QOS)
             self.create_subscription(Float64MultiArray, PING, self.on_state, STEP_QOS, raw=True)
 
         def on_state(self, data: bytes) -> None:
-            row = self.decoder.decode(data)[1]
-            self.pub.publish(fill_command(self.cmd, int(row[2]) * NS, self.a))
+            row = self.decoder.unpack(data)
+            self.pub.publish(self.encoder.pack(int(row[2]) * NS, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0))
 
     class Drive(Node):
         """Sends state k, waits for the command stamped k seconds, sends k + 1; times the last ``roundtrips``."""
 
         def __init__(self):
             super().__init__("bench_pingpong_drive")
-            self.msg = make_state_msg()
-            self.decoder = command_decoder()
+            self.decoder, self.encoder = command_decoder(), state_decoder()
             self.pub = self.create_publisher(Float64MultiArray, PING, STEP_QOS)
             self.sub = self.create_subscription(AccelStamped, PONG, self.on_command, STEP_QOS, raw=True)
             self.seq, self.total = 0, warmup + roundtrips
             self.started, self.sent_at, self.resends = False, 0.0, 0
             self.t_begin = time.monotonic()
             self.lat = np.empty(roundtrips)
-            self.x, self.v = np.zeros(2), np.zeros(2)
             self.exit_code = None
             self.create_timer(0.05, self.tick)
 
         def send(self) -> None:
             self.sent_at = time.perf_counter()
-            self.pub.publish(fill_state(self.msg, 0, self.seq, float(self.seq), self.x, self.v))
+            self.pub.publish(self.encoder.pack(0.0, self.seq, float(self.seq), 0.0, 0.0, 0.0, 0.0))
 
         def tick(self) -> None:
             now = time.monotonic()
@@ -526,7 +521,7 @@ def _pingpong_peer(role: str, roundtrips: int, warmup: int, discovery_timeout: f
                 self.send()
 
         def on_command(self, data: bytes) -> None:
-            if self.decoder.decode(data)[0] != self.seq * NS or self.exit_code is not None:
+            if self.decoder.unpack(data)[0] != self.seq * NS or self.exit_code is not None:
                 return  # an answer to a resent state
             now = time.perf_counter()
             k = self.seq - warmup

@@ -14,8 +14,10 @@ message definition.
 
 from __future__ import annotations
 
+import array
 import re
 import struct
+import sys
 from typing import Callable
 
 import numpy as np
@@ -113,6 +115,21 @@ class FixedLayout:
         edges = np.flatnonzero(np.diff(np.concatenate([[0], keep.view(np.int8), [0]])))
         self._segments = [(int(lo), int(hi), b[lo:hi]) for lo, hi in zip(edges[::2], edges[1::2])]
         self._fallback = fallback
+        # The per-step path (unpack, pack): one precompiled struct each way, numbers as Python
+        # numbers; the padding goes out as zeros.
+        code = "Q" if dtype == "<u8" else "d"
+        zeroed = bytearray(b)
+        for i in pads:
+            zeroed[i] = 0
+        self._starts = [(lo, const) for lo, _hi, const in self._segments]
+        if stamped:
+            self._read = struct.Struct(f"<iI{end - 12}x{n_values}{code}")
+            self._write = struct.Struct(f"<4siI{end - 12}s{n_values}{code}")
+            self._write_const = (bytes(zeroed[:4]), bytes(zeroed[12:end]))
+        else:
+            self._read = struct.Struct(f"<{n_values}{code}")
+            self._write = struct.Struct(f"<{end}s{n_values}{code}")
+            self._write_const = (bytes(zeroed[:end]),)
 
     def _matches(self, data: bytes) -> bool:
         if len(data) != self.size or data[:4] != self._head:
@@ -139,6 +156,41 @@ class FixedLayout:
         except Exception as exc:  # noqa: BLE001 - any garbage must become a MessageError
             raise MessageError(f"undecodable {self.msg_type.__name__}: {type(exc).__name__}: {exc}") from None
         return self._fallback(msg)
+
+    def unpack(self, data: bytes) -> tuple:
+        """:meth:`decode` as one flat tuple of Python numbers: ``(stamp_ns, *values)`` for a stamped
+        layout, else ``values``; raise :class:`MessageError` if malformed.
+
+        The lockstep loop's path: a matching message costs a length check, a few prefix
+        comparisons and one ``struct`` read, with no numpy and no intermediate objects.
+        """
+        if len(data) == self.size and data.startswith(self._head):
+            for lo, const in self._starts:
+                if not data.startswith(const, lo):
+                    break
+            else:
+                if not self.stamped:
+                    return self._read.unpack_from(data, self.size - 8 * self.n_values)
+                got = self._read.unpack_from(data, 4)
+                if got[1] >= NS:
+                    raise MessageError(f"{self.msg_type.__name__} stamp nanosec {got[1]} is not below 1e9")
+                return (got[0] * NS + got[1], *got[2:])
+        stamp, values = self.decode(data)
+        vals = () if values is None else tuple(values.tolist())
+        return (stamp, *vals) if self.stamped else vals
+
+    def pack(self, *numbers) -> bytes:
+        """The serialized message (``bytes``, for ``Publisher.publish``) holding ``numbers``, laid
+        out as :meth:`unpack` returns them: ``(stamp_ns, *values)`` if stamped, else ``values``.
+
+        The bytes equal ``serialize_message`` of the filled template, except that alignment
+        padding is zero.  Raises ``struct.error`` for a wrong count or a value its field cannot hold.
+        """
+        if self.stamped:
+            sec, nsec = divmod(numbers[0], NS)
+            head, mid = self._write_const
+            return self._write.pack(head, sec, nsec, mid, *numbers[1:])
+        return self._write.pack(self._write_const[0], *numbers)
 
     def decode_many(self, datas) -> tuple[np.ndarray, np.ndarray, list[tuple[int, MessageError]]]:
         """Decode a sequence of messages at once: the lockstep learner's batch path.
@@ -275,6 +327,33 @@ class RecordDecoder:
         return kind, fields
 
 
+class RecordEncoder:
+    """Serializer of :func:`~msg_helpers.conversions.pack_record` messages whose layout repeats.
+
+    The learner sends one policy record per rollout, always of the same kind, names and shapes.
+    The first record of a layout is packed the checked way (:func:`pack_record`) and becomes the
+    template; every record of that layout is the template's constant bytes followed by the
+    numbers.  The bytes deserialize to what :func:`pack_record` gives (alignment padding is zero,
+    so equal records give equal bytes).
+    """
+
+    def __init__(self):
+        self._key: tuple | None = None
+        self._prefix = b""
+
+    def encode(self, kind: str, fields: dict) -> bytes:
+        """``serialize_message(pack_record(kind, fields))``, cheaply for a layout seen before."""
+        arrays = [np.asarray(v, dtype=np.float64) for v in fields.values()]
+        key = (kind, tuple(fields), tuple(a.shape for a in arrays))
+        if key != self._key:
+            from .conversions import pack_record
+
+            msg = pack_record(kind, fields)  # checks the kind, the names and the size
+            self._key, self._prefix = key, FixedLayout(msg, len(msg.data), False, None)._write_const[0]
+        values = np.concatenate([a.reshape(-1) for a in arrays]) if arrays else np.empty(0)
+        return self._prefix + values.astype("<f8", copy=False).tobytes()
+
+
 class DoneDecoder:
     """Decoder of ``rollout/done`` reports (:func:`~msg_helpers.conversions.make_done_msg`).
 
@@ -289,6 +368,19 @@ class DoneDecoder:
         self._type, self.steps = Float64MultiArray, steps
         template = make_done_msg(0, 0, (0.0,) * 4, np.zeros((steps, DONE_ROW_SIZE)))
         self._fixed = FixedLayout(template, DONE_HEAD + DONE_ROW_SIZE * steps, False, None)
+        self._head = struct.Struct(f"<{len(self._fixed._write_const[0])}s{DONE_HEAD}d")
+
+    def encode(self, rollout_id: int, status: int, final, rows: list) -> bytes:
+        """``serialize_message(make_done_msg(rollout_id, status, final, rows))`` for a flat list of
+        rows; a report of ``steps`` rows skips the message (the simulator's end-of-rollout path)."""
+        if len(rows) != DONE_ROW_SIZE * self.steps:
+            return serialize_message(make_done_msg(rollout_id, status, final, rows))
+        x0, x1, v0, v1 = final
+        values = array.array("d", rows)
+        if sys.byteorder != "little":  # pragma: no cover - CDR here is little-endian
+            values.byteswap()
+        return self._head.pack(self._fixed._write_const[0], rollout_id, status, self.steps, x0, x1, v0, v1) + \
+            values.tobytes()
 
     def decode(self, data: bytes) -> tuple[int, int, np.ndarray, np.ndarray]:
         """Return ``(rollout_id, status, final, rows)``; raise :class:`MessageError` if malformed."""

@@ -194,7 +194,11 @@ class Fuzzer:
                           durability=DurabilityPolicy.VOLATILE)
         deep_latched = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=200, reliability=ReliabilityPolicy.RELIABLE,
                                   durability=DurabilityPolicy.TRANSIENT_LOCAL)
-        self.node.create_subscription(Float64MultiArray, "/state", self._on_state, deep)
+        # raw, read by the graph's own decoder: this observer must keep up with the lockstep loop
+        from msg_helpers.raw import state_decoder
+
+        self._state_decoder = state_decoder()
+        self.node.create_subscription(Float64MultiArray, "/state", self._on_state, deep, raw=True)
         self.node.create_subscription(Float64MultiArray, "/policy", self._on_policy, deep_latched)
 
     # ------------------------------------------------------------ observation
@@ -211,15 +215,20 @@ class Fuzzer:
             name = self._gid_node.get(gid)
         return name
 
-    def _on_state(self, msg, info) -> None:
+    def _on_state(self, data: bytes, info) -> None:
+        from msg_helpers import MessageError
+
         if self._source("/state", info) != OBSERVE["/state"]:
             return
-        d = list(msg.data)
-        if len(d) != 7 or not all(math.isfinite(v) for v in d):
+        try:
+            d = self._state_decoder.unpack(data)
+        except MessageError:
+            return
+        if not all(math.isfinite(v) for v in d):
             return
         self.state = (int(d[0]), int(d[1]), *d[2:])
         h = self.history[int(d[0])]
-        h.append(msg)
+        h.append(data)  # the simulator's bytes: a duplicate goes out exactly as they came
         if len(self.history) > 4:
             del self.history[min(self.history)]
         self.observed["state"] += 1

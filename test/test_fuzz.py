@@ -67,17 +67,22 @@ class Monitor:
         self.types = {"/command": AccelStamped, "/state": Float64MultiArray, "/diagnostics": String}
         self.msgs: dict[str, list[tuple[bytes, bytes]]] = {t: [] for t in self.types}
         self.gid_node: dict[bytes, str] = {}
+        # Polled, not executor-dispatched: taking a message straight off the handle is several times
+        # cheaper, and this monitor must keep up with the lockstep loop's two messages per step.
+        self.subs = []
         for topic, typ in self.types.items():
-            node.create_subscription(typ, topic, self._recorder(topic), qos, raw=True)
+            sub = node.create_subscription(typ, topic, lambda *_: None, qos, raw=True)
+            node._subscriptions.remove(sub)  # hidden from the executor: drain() takes its messages
+            self.subs.append((sub, self.msgs[topic]))
         self._last_refresh = 0.0
 
-    def _recorder(self, topic):
-        out = self.msgs[topic]
-
-        def record(data: bytes, info) -> None:
-            gid = info.get("publisher_gid") if info else None
-            out.append((bytes(gid["data"]) if gid else b"", data))
-        return record
+    def drain(self) -> None:
+        for sub, out in self.subs:
+            with sub.handle:
+                while (got := sub.handle.take_message(sub.msg_type, True)) is not None:
+                    data, info = got
+                    gid = info.get("publisher_gid") if info else None
+                    out.append((bytes(gid["data"]) if gid else b"", data))
 
     def refresh(self) -> None:
         self._last_refresh = time.monotonic()
@@ -89,7 +94,8 @@ class Monitor:
     def spin(self, seconds: float) -> None:
         end = time.monotonic() + seconds
         while time.monotonic() < end:
-            self.executor.spin_once(timeout_sec=0.01)
+            self.drain()
+            self.executor.spin_once(timeout_sec=0.001)
             if time.monotonic() - self._last_refresh > 0.5:
                 self.refresh()
 
@@ -205,13 +211,24 @@ def test_graph_under_fuzzing_gives_the_reference_results(tmp_path, senders):
     # The monitor joins after the first rollouts, and on a saturated machine even its deep queue
     # can miss a burst of states (the publishers keep 1000): judge the commands it could have
     # judged, against the step grid of every simulator rollout it saw.
+    # A rollout whose states the monitor missed altogether is on the grid by its rollout/done
+    # report in the bags (an attempt aborted by the fuzzing has no report, but states the monitor saw).
     dt_ns = int(round(res["settings"]["plant"]["dt"] * NS))
     grid = set()
     for row in states:
         t0 = int(round(row[2] * NS)) - int(row[1]) * dt_ns
         grid.update(range(t0, t0 + N * dt_ns, dt_ns))
+    from cpi2_ros.ros.bags import read_raw
+    from msg_helpers.raw import DoneDecoder
+
+    reports = DoneDecoder(N)
+    for bag in sorted((out / "bags").glob("*.mcap")):
+        for topic, _type, _t, data in read_raw(bag):
+            if topic == "/rollout/done":
+                grid.update(int(round(t * NS)) for t in reports.decode(data)[3][:, 0])
     answered = {st for st in commands if st >= min(stamps)}
-    assert answered <= grid, "the controller answered states off every simulator rollout's steps"
+    off = sorted(answered - grid)
+    assert not off, f"the controller answered states off every simulator rollout's steps: {off[:10]}"
     assert len(answered & stamps) >= 0.9 * len(answered), "the monitor missed most states"
 
     from cpi2_ros.core.dynamics import point_mass_step_xy
@@ -233,7 +250,9 @@ def test_graph_under_fuzzing_gives_the_reference_results(tmp_path, senders):
             ok = any(np.allclose(point_mass_step_xy(plant["mass"], plant["damping"], plant["dt"], *prev[3:7], a0, a1),
                                  row[3:7], rtol=1e-12, atol=1e-15) for a0, a1 in answers)
             mismatched += not ok
-    assert checked >= ROLLOUTS * N // 2, f"only {checked} steps could be checked"
+    print(f"monitor: {len(states)} states, {len(ctl)} commands, {checked} steps checked")
+    assert checked >= ROLLOUTS * N // 2, f"only {checked} steps could be checked (the monitor kept {len(states)} " \
+                                         f"states, {len(ctl)} commands)"
     assert mismatched == 0, f"{mismatched} of {checked} simulator steps did not follow the controller's command"
 
     # the nodes rejected (and counted) what the fuzzer sent

@@ -27,7 +27,9 @@ def ros():
 
 
 def _capture(pub, sink):
-    pub.publish = lambda msg: sink.append(msg)
+    """Keep what ``pub`` publishes, as messages: the per-step topics go out as serialized bytes,
+    which must deserialize to the publisher's type."""
+    pub.publish = lambda msg: sink.append(deserialize_message(msg, pub.msg_type) if isinstance(msg, bytes) else msg)
 
 
 @pytest.fixture
@@ -187,7 +189,7 @@ def test_controller_answers_a_resent_state_again(ros):
 
     node = ImpedanceControllerNode(context=ros)
     sent = []
-    node.pub_cmd.publish = lambda msg: sent.append(serialize_message(msg))
+    node.pub_cmd.publish = lambda msg: sent.append(msg if isinstance(msg, bytes) else serialize_message(msg))
     try:
         session = Session(load_settings("via-points"), "cpi2", [0])
         st = make_state_msg()

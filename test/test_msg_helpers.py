@@ -758,3 +758,109 @@ def test_start_decoder_reads_uint64_starts():
     assert not dec._matches(four) and dec.decode(four)[1].tolist() == [7, 250, 0, 42]
     with pytest.raises(MessageError):
         dec.decode(b"\x00\x01\x00\x00x")
+
+
+# ------------------------------------------------------------ bytes out, tuples in (the per-step path)
+
+
+def _decoders():
+    from msg_helpers.raw import clock_decoder, command_decoder, point_decoder, state_decoder, stiffness_decoder
+
+    return {"state": state_decoder(), "command": command_decoder(), "stiffness": stiffness_decoder(),
+            "point": point_decoder(), "clock": clock_decoder()}
+
+
+@settings(max_examples=60, deadline=None)
+@given(stamp=st.integers(0, 2**31 * 10**9 - 1),
+       values=st.lists(st.floats(allow_nan=False, allow_infinity=True, width=64), min_size=7, max_size=7))
+def test_pack_is_the_serialized_message_and_unpack_reads_it(stamp, values):
+    """``pack`` gives bytes that deserialize to the filled template, ``unpack`` reads them back
+    exactly, and both agree with ``decode`` on the serializer's own bytes."""
+    for name, dec in _decoders().items():
+        nums = ((stamp,) if dec.stamped else ()) + tuple(values[:dec.n_values])
+        data = dec.pack(*nums)
+        assert len(data) == dec.size and dec._matches(data), name
+        assert dec.unpack(data) == nums, name
+        msg = deserialize_message(data, dec.msg_type)
+        again = serialize_message(msg)
+        assert dec.unpack(again) == nums, name  # the serializer's bytes (its own padding) read the same
+        st_ns, vals = dec.decode(again)
+        assert (st_ns if dec.stamped else None) == (stamp if dec.stamped else None)
+        assert vals is None or vals.tolist() == list(values[:dec.n_values])
+
+
+def test_pack_zeroes_the_padding_and_equals_the_fill_functions():
+    from msg_helpers.raw import cdr_padding, command_decoder, state_decoder
+
+    sd, cd = state_decoder(), command_decoder()
+    data = sd.pack(3, 17, 1.25, 0.1, -0.2, 0.3, -0.4)
+    ref = serialize_message(mh.fill_state(mh.make_state_msg(), 3, 17, 1.25, (0.1, -0.2), (0.3, -0.4)))
+    _, pads = cdr_padding(mh.make_state_msg())
+    assert all(data[i] == 0 for i in pads)
+    assert [b for i, b in enumerate(data) if i not in pads] == [b for i, b in enumerate(ref) if i not in pads]
+    cmd = cd.pack(1_234_000_005, 0.5, -0.6, 0.0, 0.0, 0.0, 0.0)
+    m = deserialize_message(cmd, AccelStamped)
+    assert (m.header.stamp.sec, m.header.stamp.nanosec, m.header.frame_id) == (1, 234_000_005, mh.FRAME_ID)
+    assert (m.accel.linear.x, m.accel.linear.y) == (0.5, -0.6)
+    assert sd.pack(1, 2, 3, 4, 5, 6, 7) == sd.pack(1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0)  # ints are stored as floats
+    for bad in ((1.0,) * 6, ("x",) * 7):
+        with pytest.raises(Exception):
+            sd.pack(*bad)
+    with pytest.raises(Exception):
+        cd.pack(2**31 * 10**9, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)  # beyond builtin_interfaces/Time's int32 seconds
+
+
+def test_unpack_takes_the_checked_path_for_anything_else():
+    from msg_helpers.raw import command_decoder, state_decoder
+
+    sd, cd = state_decoder(), command_decoder()
+    for bad in (b"", b"\x00\x01\x00\x00garbage", sd.pack(0, 0, 0, 0, 0, 0, 0)[:-8]):
+        with pytest.raises(MessageError):
+            sd.unpack(bad)
+    relabel = mh.make_state_msg()
+    relabel.layout.dim[0].label = "other"  # a valid Float64MultiArray, but not a state
+    with pytest.raises(MessageError):
+        sd.unpack(serialize_message(relabel))
+    cmd = bytearray(cd.pack(7 * 10**9, 1.0, 2.0, 0.0, 0.0, 0.0, 0.0))
+    cmd[8:12] = (2 * 10**9).to_bytes(4, "little")  # nanosec >= 1e9
+    with pytest.raises(MessageError):
+        cd.unpack(bytes(cmd))
+    # another frame id is a valid command with another layout: the checked path reads it
+    other = mh.fill_command(mh.make_command_msg(), 5 * 10**9 + 3, (1.5, -2.5))
+    other.header.frame_id = "map"
+    assert cd.unpack(serialize_message(other)) == (5 * 10**9 + 3, 1.5, -2.5, 0.0, 0.0, 0.0, 0.0)
+
+
+def test_record_encoder_equals_pack_record():
+    from msg_helpers.raw import RecordDecoder, RecordEncoder
+
+    rng = np.random.default_rng(7)
+    enc, dec = RecordEncoder(), RecordDecoder()
+    layouts = [{"mu": (5, 2), "K": (5, 2, 2), "rollout_id": ()}, {"mu": (3, 2), "rollout_id": ()}]
+    for shapes in (layouts[0], layouts[0], layouts[1], layouts[0]):  # repeats take the template path
+        fields = {k: rng.normal(size=s) for k, s in shapes.items()}
+        data = enc.encode("cdmp", fields)
+        want = mh.pack_record("cdmp", fields)
+        assert deserialize_message(data, Float64MultiArray) == want
+        kind, got = dec.decode(data)
+        assert kind == "cdmp" and all(np.array_equal(got[k], np.reshape(v, got[k].shape)) for k, v in fields.items())
+    assert enc.encode("pdmp", {"mu": np.zeros(2)}) == enc.encode("pdmp", {"mu": np.zeros(2)})
+    assert deserialize_message(enc.encode("other", {"mu": np.ones(2)}), Float64MultiArray).layout.dim[0].label == "other"
+    with pytest.raises(ValueError):
+        enc.encode("bad:kind", {"mu": np.zeros(2)})
+
+
+def test_done_encoder_equals_make_done_msg():
+    from msg_helpers.raw import DoneDecoder
+
+    rng = np.random.default_rng(8)
+    dec = DoneDecoder(6)
+    rows = rng.normal(size=6 * 7).tolist()
+    for n_rows, status in ((6, 0), (2, 3), (0, 1)):  # a complete report, an aborted one, an empty one
+        part = rows[:7 * n_rows]
+        data = dec.encode(21, status, (1.0, 2.0, 3.0, 4.0), part)
+        want = mh.make_done_msg(21, status, (1.0, 2.0, 3.0, 4.0), part)
+        assert deserialize_message(data, Float64MultiArray) == want
+        rid, st_, final, got = dec.decode(data)
+        assert (rid, st_) == (21, status) and final.tolist() == [1.0, 2.0, 3.0, 4.0]
+        assert got.ravel().tolist() == part

@@ -20,9 +20,8 @@ from geometry_msgs.msg import AccelStamped, PointStamped
 from rclpy.node import Node
 from std_msgs.msg import Float64MultiArray
 
-from msg_helpers import (MessageError, fill_command, fill_point, fill_stiffness, make_command_msg, make_point_msg,
-                         make_stiffness_msg)
-from msg_helpers.raw import RecordDecoder, state_decoder
+from msg_helpers import MessageError, fill_point, fill_stiffness, make_point_msg, make_stiffness_msg
+from msg_helpers.raw import RecordDecoder, command_decoder, state_decoder
 
 from ..core.dynamics import impedance_command_xy
 from ..core.policies import build_policy
@@ -55,7 +54,9 @@ class ImpedanceControllerNode(Node):
         self.next_step = 0
         self._last_stamp, self._dt_ns = -1, 0
         self._pending_state: tuple | None = None  # (rollout_id, bytes) of a state that came before its policy
-        self._cmd, self._stiff, self._des = make_command_msg(), make_stiffness_msg(), make_point_msg()
+        self._stiff, self._des = make_stiffness_msg(), make_point_msg()
+        # commands go out as the bytes the encoder packs: no message conversion per step
+        self._cmd_enc, self._cmd = command_decoder(), b""
         self.pub_cmd = self.create_publisher(AccelStamped, COMMAND, STEP_QOS)
         self.pub_stiff, self._stiff_watch = watched_publisher(self, Float64MultiArray, STIFFNESS, STEP_QOS)
         self.pub_des, self._des_watch = watched_publisher(self, PointStamped, DESIRED, STEP_QOS)
@@ -111,7 +112,7 @@ class ImpedanceControllerNode(Node):
 
     def on_state(self, data: bytes) -> None:
         try:
-            r, s, t, x0, x1, v0, v1 = self._state_decoder.decode(data)[1].tolist()
+            r, s, t, x0, x1, v0, v1 = self._state_decoder.unpack(data)
         except MessageError as exc:
             self.diag.reject("state_layout", str(exc))
             return
@@ -153,7 +154,8 @@ class ImpedanceControllerNode(Node):
             self.diag.reject(exc.category, f"rollout {rid} step {step}: {exc}")
             return
         self.next_step, self._last_stamp = step + 1, stamp
-        self.pub_cmd.publish(fill_command(self._cmd, stamp, a))
+        self._cmd = self._cmd_enc.pack(stamp, a[0], a[1], 0.0, 0.0, 0.0, 0.0)
+        self.pub_cmd.publish(self._cmd)
         # The gains are for watching (ros2 topic echo, a recorder); unwatched, they would cost the
         # loop two publishes per step.  Matched events keep the watch, not a graph query per step.
         if self._stiff_watch.active():

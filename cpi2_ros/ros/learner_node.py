@@ -32,7 +32,8 @@ from rosgraph_msgs.msg import Clock
 from std_msgs.msg import Float64, Float64MultiArray, UInt64MultiArray
 
 from msg_helpers import MessageError, pack_record
-from msg_helpers.raw import DoneDecoder, clock_decoder, command_decoder, point_decoder, state_decoder, stiffness_decoder
+from msg_helpers.raw import (DoneDecoder, RecordEncoder, clock_decoder, command_decoder, point_decoder, start_decoder,
+                             state_decoder, stiffness_decoder)
 
 from ..core.engine import Trajectory, command_deviation, plant_deviation
 from ..core.experiment import Session
@@ -287,6 +288,7 @@ class LearnerNode(Node):
         self._decoders = {"state": state_decoder(), "stiffness": stiffness_decoder(), "command": command_decoder(),
                           "desired": point_decoder(), "clock": clock_decoder()}
         self._done_decoder = DoneDecoder(self.n_steps)
+        self._policy_enc, self._start_enc = RecordEncoder(), start_decoder()  # what _send publishes, as bytes
         self.pub_cost = self.create_publisher(Float64, NOISELESS_COST, LATCHED_QOS)
         self.pub_mean = self.create_publisher(Float64MultiArray, LEARNED_POLICY, LATCHED_QOS)
         self.pub_costs = self.create_publisher(Float64MultiArray, ROLLOUT_COSTS, EVENT_QOS)
@@ -373,9 +375,8 @@ class LearnerNode(Node):
             w.job, w.last_activity = job, job.started
         fields = policy_fields(self.session.policy, job.theta, job.rollout_id)
         fields["token"] = np.array([float(self.token)])
-        pol = pack_record(self.session.policy.kind, fields)
-        start = UInt64MultiArray(data=[job.rollout_id, self.n_steps, self.t_floor, self.token, int(queued)])
-        job.sent = (serialize_message(pol), serialize_message(start))
+        job.sent = (self._policy_enc.encode(self.session.policy.kind, fields),
+                    self._start_enc.pack(job.rollout_id, self.n_steps, self.t_floor, self.token, int(queued)))
         w.pub_policy.publish(job.sent[0])  # the bytes the bag keeps, serialized once
         w.pub_start.publish(job.sent[1])
 

@@ -23,8 +23,8 @@ from rosgraph_msgs.msg import Clock
 from std_msgs.msg import Float64MultiArray, UInt64MultiArray
 
 from geometry_msgs.msg import AccelStamped
-from msg_helpers import MessageError, fill_clock, fill_state, make_clock_msg, make_done_msg, make_state_msg
-from msg_helpers.raw import command_decoder, start_decoder
+from msg_helpers import MessageError
+from msg_helpers.raw import DoneDecoder, clock_decoder, command_decoder, start_decoder, state_decoder
 
 from ..core.dynamics import PointMass, point_mass_step_xy
 from ..core.validation import Bounds, ValidationError, validate_command, validate_state
@@ -69,7 +69,9 @@ class SimulatorNode(Node):
         self.n_steps = 0
         self.step = 0
         self.x, self.v = tuple(self.x0.tolist()), tuple(self.v0.tolist())
-        self._state, self._clock_msg = make_state_msg(), make_clock_msg()
+        # state and /clock go out as the bytes the encoders pack: no message conversion per step
+        self._state_enc, self._clock_enc = state_decoder(), clock_decoder()
+        self._done_enc: DoneDecoder | None = None  # the report's layout for n_steps rows
         self._rows: list[float] = []  # the rollout so far, DONE_ROW_LABEL per step
         self._queued: tuple | None = None  # (rollout_id, n_steps, t_floor) of a start waiting for this rollout
         self.pub_state = self.create_publisher(Float64MultiArray, STATE, STEP_QOS)
@@ -152,23 +154,26 @@ class SimulatorNode(Node):
         self._publish_state()
 
     def _publish_state(self) -> None:
-        self.pub_state.publish(fill_state(self._state, self.rollout_id, self.step, self.t_ns / NS, self.x, self.v))
+        (x0, x1), (v0, v1) = self.x, self.v
+        self.pub_state.publish(self._state_enc.pack(self.rollout_id, self.step, self.t_ns / NS, x0, x1, v0, v1))
 
     def _publish_clock(self) -> None:
         # Unwatched, /clock would cost the loop a publish per step (about 3 us of ~140).
         if self._clock_watch.active():
-            self.pub_clock.publish(fill_clock(self._clock_msg, self.t_ns))
+            self.pub_clock.publish(self._clock_enc.pack(self.t_ns))
 
     def _finish(self, status: int) -> None:
         self.active = False
-        self.pub_done.publish(make_done_msg(self.rollout_id, status, (*self.x, *self.v), self._rows))
+        if self._done_enc is None or self._done_enc.steps != self.n_steps:
+            self._done_enc = DoneDecoder(self.n_steps)
+        self.pub_done.publish(self._done_enc.encode(self.rollout_id, status, (*self.x, *self.v), self._rows))
         queued, self._queued = self._queued, None
         if queued is not None and status != DONE_ABORTED:
             self._begin(*queued)
 
     def on_command(self, data: bytes) -> None:
         try:
-            stamp, values = self._cmd_decoder.decode(data)
+            stamp, a0, a1 = self._cmd_decoder.unpack(data)[:3]
         except MessageError as exc:
             self.diag.reject("command_layout", str(exc))
             return
@@ -176,7 +181,6 @@ class SimulatorNode(Node):
             self.diag.reject("command_stale", f"command stamped {stamp} ns does not answer the current state "
                                               f"({self.t_ns} ns, {'active' if self.active else 'idle'})")
             return
-        a0, a1 = float(values[0]), float(values[1])
         try:
             validate_command(a0, a1, self.bounds)
         except ValidationError as exc:
@@ -185,15 +189,16 @@ class SimulatorNode(Node):
             self._finish(DONE_INVALID_COMMAND)
             return
         p = self.plant
-        x0, x1, v0, v1 = point_mass_step_xy(p.mass, p.damping, p.dt, *self.x, *self.v, a0, a1)
+        (x0, x1), (v0, v1) = self.x, self.v
+        y0, y1, w0, w1 = point_mass_step_xy(p.mass, p.damping, p.dt, x0, x1, v0, v1, a0, a1)
         try:
-            validate_state(x0, x1, v0, v1, self.bounds)
+            validate_state(y0, y1, w0, w1, self.bounds)
         except ValidationError as exc:
             self.diag.reject(exc.category, f"rollout {self.rollout_id} step {self.step}: {exc}")
             self._finish(DONE_INVALID_STATE)
             return
-        self._rows.extend((self.t_ns / NS, *self.x, *self.v, a0, a1))
-        self.x, self.v = (x0, x1), (v0, v1)
+        self._rows.extend((self.t_ns / NS, x0, x1, v0, v1, a0, a1))
+        self.x, self.v = (y0, y1), (w0, w1)
         self.step += 1
         self.t_ns += self.dt_ns
         # The state first: it is what the controller waits for; /clock follows at the same time.
