@@ -12,7 +12,9 @@
   figure the median over the rounds and each ratio taken within a round (a shared machine
   drifts from minute to minute; a round's ping-pong rate is the mean of its two):
   ``rclpy_pingpong_roundtrips_per_s`` (a bare two-process rclpy ping-pong with the lockstep's
-  message types, QoS, executor, spin loop, raw subscriptions and decoders),
+  message types, QoS, executor, spin loop, raw subscriptions and codecs: serialized bytes out),
+  ``rclpy_pingpong_messages_roundtrips_per_s`` and ``graph_vs_pingpong_messages`` (the same
+  ping-pong publishing rclpy messages, measured after the round's second ping-pong),
   ``graph_steps_per_s`` and ``graph_s_per_rollout`` (the three-node graph through
   :func:`~cpi2_ros.ros.launcher.run_graph`, 150 rollouts), ``graph_vs_pingpong``,
   ``bag_bytes_per_step``, ``bag_payload_bytes_per_step``, ``workers_speedup_2``, the CPU time
@@ -408,10 +410,12 @@ def _lockstep_driver(steps: int, repeats: int, discovery_timeout: float = 30.0) 
 
 
 def measure_pingpong(roundtrips: int = 20000, warmup: int = 1000, domain_id: int = 60, executor: str | None = None,
-                     timeout: float = 120.0, recorder: bool = False, pin: bool = True) -> dict:
+                     timeout: float = 120.0, recorder: bool = False, pin: bool = True, messages: bool = False) -> dict:
     """A bare two-process rclpy ping-pong (state Float64MultiArray of 7 doubles one way, AccelStamped
-    back; STEP_QOS; the graph's executor, spin loop, raw subscriptions and decoders, and
-    preallocated messages).  Both ends are reaped before returning.  With ``recorder``, a third
+    back; STEP_QOS; the graph's executor, spin loop, raw subscriptions and codecs: each message
+    goes out as the bytes ``FixedLayout.pack`` builds, as the graph's do).  With ``messages``, the
+    peers publish preallocated rclpy messages instead (rclpy converts and serializes them: the
+    usual way, and the graph's until session 5).  Both ends are reaped before returning.  With ``recorder``, a third
     process takes both topics the way the learner records (polled raw subscriptions), which
     prices the graph's second reader of every state and command.  With ``pin`` (default) the
     two peers share one CPU, as ``cpi2 run`` places a worker's simulator and controller
@@ -421,7 +425,7 @@ def measure_pingpong(roundtrips: int = 20000, warmup: int = 1000, domain_id: int
     """
     extra = {} if executor is None else {"CPI2_EXECUTOR": executor}
     env = _env(domain_id, **extra)
-    cmd = [sys.executable, "-m", "cpi2_ros.bench", "--pingpong-peer"]
+    cmd = [sys.executable, "-m", "cpi2_ros.bench", *(["--messages"] if messages else []), "--pingpong-peer"]
     from .ros.launcher import pair_cpus
 
     cpus = pair_cpus(1)[0] if pin else None
@@ -459,15 +463,18 @@ def measure_pingpong(roundtrips: int = 20000, warmup: int = 1000, domain_id: int
     res["external_wall_s"] = t_ext
     res["pinned_cpus"] = sorted(cpus) if cpus else None
     res["pids"] = [p.pid for p in (drive, echo, rec) if p is not None]
+    res["publish"] = "messages" if messages else "bytes"
     res["returncodes"] = [p.returncode for p in (drive, echo, rec) if p is not None]
     return res
 
 
-def _pingpong_peer(role: str, roundtrips: int, warmup: int, discovery_timeout: float = 30.0) -> int:
+def _pingpong_peer(role: str, roundtrips: int, warmup: int, discovery_timeout: float = 30.0,
+                   messages: bool = False) -> int:
     from geometry_msgs.msg import AccelStamped
     from rclpy.node import Node
     from std_msgs.msg import Float64MultiArray
 
+    from msg_helpers import fill_command, fill_state, make_command_msg, make_state_msg
     from msg_helpers.raw import command_decoder, state_decoder
 
     from .ros.common import STEP_QOS, executor_name, run_node
@@ -480,12 +487,16 @@ def _pingpong_peer(role: str, roundtrips: int, warmup: int, discovery_timeout: f
         def __init__(self):
             super().__init__("bench_pingpong_echo")
             self.decoder, self.encoder = state_decoder(), command_decoder()
+            self.msg = make_command_msg() if messages else None
             self.pub = self.create_publisher(AccelStamped, PONG, STEP_QOS)
             self.create_subscription(Float64MultiArray, PING, self.on_state, STEP_QOS, raw=True)
 
         def on_state(self, data: bytes) -> None:
             row = self.decoder.unpack(data)
-            self.pub.publish(self.encoder.pack(int(row[2]) * NS, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0))
+            if messages:
+                self.pub.publish(fill_command(self.msg, int(row[2]) * NS, (0.0, 0.0)))
+            else:
+                self.pub.publish(self.encoder.pack(int(row[2]) * NS, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0))
 
     class Drive(Node):
         """Sends state k, waits for the command stamped k seconds, sends k + 1; times the last ``roundtrips``."""
@@ -493,6 +504,7 @@ def _pingpong_peer(role: str, roundtrips: int, warmup: int, discovery_timeout: f
         def __init__(self):
             super().__init__("bench_pingpong_drive")
             self.decoder, self.encoder = command_decoder(), state_decoder()
+            self.msg = make_state_msg() if messages else None
             self.pub = self.create_publisher(Float64MultiArray, PING, STEP_QOS)
             self.sub = self.create_subscription(AccelStamped, PONG, self.on_command, STEP_QOS, raw=True)
             self.seq, self.total = 0, warmup + roundtrips
@@ -504,7 +516,10 @@ def _pingpong_peer(role: str, roundtrips: int, warmup: int, discovery_timeout: f
 
         def send(self) -> None:
             self.sent_at = time.perf_counter()
-            self.pub.publish(self.encoder.pack(0.0, self.seq, float(self.seq), 0.0, 0.0, 0.0, 0.0))
+            if messages:
+                self.pub.publish(fill_state(self.msg, 0, self.seq, float(self.seq), (0.0, 0.0), (0.0, 0.0)))
+            else:
+                self.pub.publish(self.encoder.pack(0.0, self.seq, float(self.seq), 0.0, 0.0, 0.0, 0.0))
 
         def tick(self) -> None:
             now = time.monotonic()
@@ -664,12 +679,13 @@ def run_bench(inprocess_only: bool = False, quick: bool = False, domain_base: in
         # varies by up to 10 % here): every ratio is taken within a round (ping-pong, 1-worker
         # graph, ping-pong again, lockstep loop, 2-worker graph, back to back; the graph and the
         # loop against the mean of the two ping-pongs), and the figures are medians over the rounds.
-        pps, pps_after, graphs, locks = [], [], {1: [], 2: []}, []
+        pps, pps_after, pps_msg, graphs, locks = [], [], [], {1: [], 2: []}, []
 
-        def pingpong(k: int, when: str) -> dict:
-            _log(f"round {k + 1}/{rounds}: rclpy ping-pong {when}, {n_pp} round trips (domain {domain_base})")
-            pp = measure_pingpong(n_pp, w_pp, domain_id=domain_base)
-            _log(f"ping-pong {pp['roundtrips_per_s']:.0f} round trips/s ({pp['executor']})")
+        def pingpong(k: int, when: str, messages: bool = False) -> dict:
+            what = "publishing rclpy messages " if messages else ""
+            _log(f"round {k + 1}/{rounds}: rclpy ping-pong {what}{when}, {n_pp} round trips (domain {domain_base})")
+            pp = measure_pingpong(n_pp, w_pp, domain_id=domain_base, messages=messages)
+            _log(f"ping-pong {pp['roundtrips_per_s']:.0f} round trips/s ({pp['executor']}, {pp['publish']})")
             return pp
 
         with tempfile.TemporaryDirectory(prefix="cpi2_bench_") as tmp:
@@ -678,6 +694,7 @@ def run_bench(inprocess_only: bool = False, quick: bool = False, domain_base: in
                 for i, workers in enumerate((1, 2)):
                     if workers == 2:
                         pps_after.append(pingpong(k, "after the graph"))
+                        pps_msg.append(pingpong(k, "after the graph", messages=True))
                         try:
                             lk = measure_lockstep(2000 if quick else 20000, 1 if quick else 3, domain_base + 10)
                             lk["round"] = k
@@ -720,6 +737,12 @@ def run_bench(inprocess_only: bool = False, quick: bool = False, domain_base: in
             ratios = [g["steps_per_s"] / pp_round[k] for k, g in g1.items()]
             out["graph_vs_pingpong"] = float(np.median(ratios))
             out["graph_vs_pingpong_by_round"] = ratios
+            if pps_msg:  # against the ping-pong that publishes rclpy messages, the same round
+                pm = [p["roundtrips_per_s"] for p in pps_msg]
+                out["rclpy_pingpong_messages_roundtrips_per_s"] = float(np.median(pm))
+                rm = [g["steps_per_s"] / pm[k] for k, g in g1.items() if k < len(pm)]
+                out["graph_vs_pingpong_messages"] = float(np.median(rm))
+                out["graph_vs_pingpong_messages_by_round"] = rm
             out["bag_bytes_per_step"] = mid["bag_bytes_per_step"]
             out["bag_payload_bytes_per_step"] = mid["bag_payload_bytes_per_step"]
             speedups = [g2[k]["rollouts_per_s"] / g1[k]["rollouts_per_s"] for k in g1 if k in g2]
@@ -780,6 +803,7 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m cpi2_ros.bench")
     p.add_argument("--pingpong-peer", choices=("echo", "drive", "record"), default=None,
                    help="run one end of the rclpy ping-pong (the bench starts both)")
+    p.add_argument("--messages", action="store_true", help="ping-pong peer: publish rclpy messages, not bytes")
     p.add_argument("--lockstep-driver", action="store_true", help="run the lockstep measurement's driver")
     p.add_argument("--steps", type=int, default=20000)
     p.add_argument("--repeats", type=int, default=3)
@@ -789,7 +813,7 @@ def main(argv=None) -> int:
     p.add_argument("--quick", action="store_true")
     a = p.parse_args(argv)
     if a.pingpong_peer:
-        return _pingpong_peer(a.pingpong_peer, a.roundtrips, a.warmup)
+        return _pingpong_peer(a.pingpong_peer, a.roundtrips, a.warmup, messages=a.messages)
     if a.lockstep_driver:
         return _lockstep_driver(a.steps, a.repeats)
     print(json.dumps(run_bench(a.inprocess, a.quick), indent=1))

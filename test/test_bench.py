@@ -26,10 +26,11 @@ def test_run_bench_inprocess_quick():
     assert r["workload"]["reproduce"]["rollouts"] > 0
 
 
-@pytest.mark.parametrize("recorder", [False, True])
-def test_pingpong_measures_and_reaps_its_peers(recorder):
+@pytest.mark.parametrize("recorder,messages", [(False, False), (True, False), (False, True)])
+def test_pingpong_measures_and_reaps_its_peers(recorder, messages):
     psutil = pytest.importorskip("psutil")
-    r = measure_pingpong(roundtrips=500, warmup=50, domain_id=68, timeout=60.0, recorder=recorder)
+    r = measure_pingpong(roundtrips=500, warmup=50, domain_id=68, timeout=60.0, recorder=recorder, messages=messages)
+    assert r["publish"] == ("messages" if messages else "bytes")
     assert len(r["pids"]) == (3 if recorder else 2)
     if recorder:
         assert set(r["cpu_us_per_roundtrip"]) == {"drive", "echo", "record"}
