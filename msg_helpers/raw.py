@@ -15,6 +15,7 @@ message definition.
 from __future__ import annotations
 
 import array
+import functools
 import re
 import struct
 import sys
@@ -130,6 +131,65 @@ class FixedLayout:
             self._read = struct.Struct(f"<{n_values}{code}")
             self._write = struct.Struct(f"<{end}s{n_values}{code}")
             self._write_const = (bytes(zeroed[:end]),)
+        # The per-step path as closures over this layout's constants (instance attributes shadow
+        # the documented methods below, which remain the reference and the checked path).
+        self.unpack = self._specialised_unpack()
+        if stamped:
+            head, mid = self._write_const
+            write = self._write.pack
+
+            def pack(stamp_ns, *values) -> bytes:
+                sec, nsec = divmod(stamp_ns, NS)
+                return write(head, sec, nsec, mid, *values)
+            pack.__doc__ = FixedLayout.pack.__doc__
+            self.pack = pack
+        else:
+            self.pack = functools.partial(self._write.pack, self._write_const[0])
+
+    def unpacker(self, count: int) -> Callable:
+        """An :meth:`unpack` that returns only the stamp (if stamped) and the first ``count`` values."""
+        return self._specialised_unpack(count)
+
+    def _specialised_unpack(self, count: int | None = None) -> Callable:
+        """:meth:`unpack` for this layout as a closure: the constant byte runs (the encapsulation
+        header merged with any run that follows it) checked with at most two ``startswith``, the
+        numbers read with one ``struct`` call; anything else goes to the checked method."""
+        runs: list[tuple[int, bytes]] = [(0, self._head)]
+        for lo, const in self._starts:
+            if runs[-1][0] + len(runs[-1][1]) == lo:
+                runs[-1] = (runs[-1][0], runs[-1][1] + const)
+            else:
+                runs.append((lo, const))
+        checked, size, read = type(self).unpack.__get__(self), self.size, self._read.unpack_from
+        if count is not None:
+            if not 0 <= count <= self.n_values:
+                raise ValueError(f"count {count} outside [0, {self.n_values}]")
+            whole, k = checked, count + (1 if self.stamped else 0)
+
+            def checked(data: bytes) -> tuple:
+                return whole(data)[:k]
+            code = "Q" if self.dtype == "<u8" else "d"
+            end = self.size - 8 * self.n_values
+            read = struct.Struct(f"<iI{end - 12}x{count}{code}" if self.stamped else f"<{count}{code}").unpack_from
+        if len(runs) > 2:
+            return checked
+        (lo0, c0), (lo1, c1) = runs[0], (runs[1] if len(runs) == 2 else (0, b""))
+        if self.stamped:
+            def unpack(data: bytes) -> tuple:
+                if len(data) == size and data.startswith(c0, lo0) and data.startswith(c1, lo1):
+                    got = read(data, 4)
+                    if got[1] < NS:
+                        return (got[0] * NS + got[1], *got[2:])
+                return checked(data)
+        else:
+            off = self.size - 8 * self.n_values
+
+            def unpack(data: bytes) -> tuple:
+                if len(data) == size and data.startswith(c0, lo0) and data.startswith(c1, lo1):
+                    return read(data, off)
+                return checked(data)
+        unpack.__doc__ = checked.__doc__
+        return unpack
 
     def _matches(self, data: bytes) -> bool:
         if len(data) != self.size or data[:4] != self._head:

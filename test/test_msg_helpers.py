@@ -864,3 +864,33 @@ def test_done_encoder_equals_make_done_msg():
         rid, st_, final, got = dec.decode(data)
         assert (rid, st_) == (21, status) and final.tolist() == [1.0, 2.0, 3.0, 4.0]
         assert got.ravel().tolist() == part
+
+
+def test_specialised_unpack_equals_the_checked_method():
+    """The per-layout closures (``unpack``, ``unpacker(k)``) against ``FixedLayout.unpack`` itself,
+    on matching bytes, on other layouts that must take the checked path, and on garbage."""
+    from msg_helpers.raw import FixedLayout
+
+    rng = np.random.default_rng(9)
+    for name, dec in _decoders().items():
+        nums = ((int(rng.integers(0, 2**40)),) if dec.stamped else ()) + tuple(rng.normal(size=dec.n_values))
+        good = dec.pack(*nums)
+        assert dec.unpack(good) == FixedLayout.unpack(dec, good) == nums, name
+        lead = 1 if dec.stamped else 0
+        for k in range(dec.n_values + 1):
+            assert dec.unpacker(k)(good) == nums[:lead + k], (name, k)
+        with pytest.raises(ValueError):
+            dec.unpacker(dec.n_values + 1)
+        for bad in (b"", good[:-1], b"\x00\x01\x00\x00" + b"\xff" * (len(good) - 4)):
+            for fn in (dec.unpack, dec.unpacker(min(1, dec.n_values))):
+                with pytest.raises(MessageError):
+                    fn(bad)
+    cd = _decoders()["command"]
+    other = mh.fill_command(mh.make_command_msg(), 5 * 10**9 + 3, (1.5, -2.5))
+    other.header.frame_id = "map"  # valid, another layout: the checked path
+    assert cd.unpacker(2)(serialize_message(other)) == (5 * 10**9 + 3, 1.5, -2.5)
+    late = bytearray(cd.pack(7 * 10**9, 1.0, 2.0, 0.0, 0.0, 0.0, 0.0))
+    late[8:12] = (10**9).to_bytes(4, "little")  # nanosec == 1e9
+    for fn in (cd.unpack, cd.unpacker(2)):
+        with pytest.raises(MessageError):
+            fn(bytes(late))

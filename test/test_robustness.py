@@ -208,8 +208,8 @@ from cpi2_ros.ros.impedance_controller_node import ImpedanceControllerNode
 class Skewed(ImpedanceControllerNode):
     """Applies 1 % more stiffness than the policy it was sent: well-formed, in range, wrong."""
     def _activate(self, entry):
-        rid, (flat, kappa, n), dt_ns = entry  # 8 numbers per step, K_t first
-        super()._activate((rid, ([v * 1.01 if i % 8 < 4 else v for i, v in enumerate(flat)], kappa, n), dt_ns))
+        rid, (rows, kappa, n), dt_ns = entry  # a row of 8 numbers per step, K_t first
+        super()._activate((rid, ([[v * 1.01 if i < 4 else v for i, v in enumerate(r)] for r in rows], kappa, n), dt_ns))
 
 sys.exit(run_node(Skewed, sys.argv))
 '''

@@ -49,19 +49,19 @@ class ImpedanceControllerNode(Node):
                              "cpi2 run sets a random one per run", low=0, high=2**48, read_only=True)
         self._structures: dict = {}  # (kind, structure) -> core policy, built once
         self.rollout_id = -1
-        self.schedule = None  # (flat per-step list, kappa, n_steps) of the current rollout
+        self.schedule = None  # (per-step rows, kappa, n_steps) of the current rollout
         self._upcoming: dict = {}  # rollout_id -> (rollout_id, schedule, dt_ns) of later ones, sent while this runs
         self.next_step = 0
         self._last_stamp, self._dt_ns = -1, 0
         self._pending_state: tuple | None = None  # (rollout_id, bytes) of a state that came before its policy
         self._stiff, self._des = make_stiffness_msg(), make_point_msg()
         # commands go out as the bytes the encoder packs: no message conversion per step
-        self._cmd_enc, self._cmd = command_decoder(), b""
+        self._cmd_pack, self._cmd = command_decoder().pack, b""
         self.pub_cmd = self.create_publisher(AccelStamped, COMMAND, STEP_QOS)
         self.pub_stiff, self._stiff_watch = watched_publisher(self, Float64MultiArray, STIFFNESS, STEP_QOS)
         self.pub_des, self._des_watch = watched_publisher(self, PointStamped, DESIRED, STEP_QOS)
         # Raw subscriptions: our own decoding is faster, and undecodable bytes get counted too.
-        self._state_decoder, self._policy_decoder = state_decoder(), RecordDecoder()
+        self._state_unpack, self._policy_decoder = state_decoder().unpack, RecordDecoder()
         self.create_subscription(Float64MultiArray, POLICY, self.on_policy, POLICY_QOS, raw=True)
         self.create_subscription(Float64MultiArray, STATE, self.on_state, STEP_QOS, raw=True)
         self.get_logger().info(f"waiting for a policy on {self.resolve_topic_name(POLICY)}")
@@ -90,10 +90,10 @@ class ImpedanceControllerNode(Node):
             policy = self._structures[key] = build_policy(kind, checked["structure"])
         sch = policy.schedules(policy.join(checked["params"]))
         n = policy.basis.n_steps
-        # One flat list of floats, 8 per step (K_t row-major, x_d, xdot_d): the hot path then does
-        # plain float arithmetic, and one tolist() is the cheapest conversion.
-        flat = np.concatenate([sch.K[0].reshape(n, 4), sch.x_ref[0], sch.v_ref[0]], axis=1).ravel().tolist()
-        entry = (rid, (flat, policy.kappa, n), int(round(checked["structure"]["dt"] * NS)))
+        # One list of 8 floats per step (K_t row-major, x_d, xdot_d): the hot path then unpacks one
+        # row into plain floats, and one tolist() is the cheapest conversion.
+        rows = np.concatenate([sch.K[0].reshape(n, 4), sch.x_ref[0], sch.v_ref[0]], axis=1).tolist()
+        entry = (rid, (rows, policy.kappa, n), int(round(checked["structure"]["dt"] * NS)))
         pending = self._pending_state
         if self.schedule is None or (pending and pending[0] == rid):
             self._activate(entry)
@@ -112,15 +112,15 @@ class ImpedanceControllerNode(Node):
 
     def on_state(self, data: bytes) -> None:
         try:
-            r, s, t, x0, x1, v0, v1 = self._state_decoder.unpack(data)
+            r, s, t, x0, x1, v0, v1 = self._state_unpack(data)
         except MessageError as exc:
             self.diag.reject("state_layout", str(exc))
             return
-        # chained comparisons: NaN and inf fail them
-        if not (-2.0**53 < r < 2.0**53 and 0.0 <= s < 2.0**31 and 0.0 <= t < 2.0**31) or r != int(r) or s != int(s):
+        # chained comparisons: NaN and inf fail them (and int() would raise on them)
+        if not (-2.0**53 < r < 2.0**53 and 0.0 <= s < 2.0**31 and 0.0 <= t < 2.0**31) or \
+                (rid := int(r)) != r or (step := int(s)) != s:
             self.diag.reject("state_layout", f"state ids/time must be finite integers / seconds, got {[r, s, t]}")
             return
-        rid, step = int(r), int(s)
         if rid != self.rollout_id:
             if rid in self._upcoming:  # the simulator moved on to a rollout handed over early
                 self._activate(self._upcoming[rid])
@@ -144,24 +144,23 @@ class ImpedanceControllerNode(Node):
             self.diag.reject("state_time", f"rollout {rid} step {step}: stamp {stamp} ns does not follow "
                                            f"{self._last_stamp} ns")
             return
-        j = 8 * step
+        row = S[step]
         try:
             validate_state(x0, x1, v0, v1, self.bounds)
-            a = impedance_command_xy(S[j], S[j + 1], S[j + 2], S[j + 3], S[j + 4], S[j + 5], S[j + 6], S[j + 7], kappa,
-                                     x0, x1, v0, v1)
-            validate_command(a[0], a[1], self.bounds)
+            a0, a1 = impedance_command_xy(*row, kappa, x0, x1, v0, v1)
+            validate_command(a0, a1, self.bounds)
         except ValidationError as exc:
             self.diag.reject(exc.category, f"rollout {rid} step {step}: {exc}")
             return
         self.next_step, self._last_stamp = step + 1, stamp
-        self._cmd = self._cmd_enc.pack(stamp, a[0], a[1], 0.0, 0.0, 0.0, 0.0)
+        self._cmd = self._cmd_pack(stamp, a0, a1, 0.0, 0.0, 0.0, 0.0)
         self.pub_cmd.publish(self._cmd)
         # The gains are for watching (ros2 topic echo, a recorder); unwatched, they would cost the
         # loop two publishes per step.  Matched events keep the watch, not a graph query per step.
         if self._stiff_watch.active():
-            self.pub_stiff.publish(fill_stiffness(self._stiff, (S[j:j + 2], S[j + 2:j + 4])))
+            self.pub_stiff.publish(fill_stiffness(self._stiff, (row[0:2], row[2:4])))
         if self._des_watch.active():
-            self.pub_des.publish(fill_point(self._des, stamp, S[j + 4:j + 6]))
+            self.pub_des.publish(fill_point(self._des, stamp, row[4:6]))
 
 
 def main(args=None) -> int:

@@ -55,6 +55,7 @@ class SimulatorNode(Node):
             if len(value) != 2 or not np.all(np.isfinite(value)):
                 raise StartupError(f"parameter '{name}' must hold 2 finite numbers, got {list(value)}")
         self.plant = PointMass(mass, damping, dt)
+        self._mdt = (mass, damping, dt)  # the plant's numbers, as point_mass_step_xy takes them
         self.x0, self.v0 = np.array(x0, float), np.array(v0, float)
         self.dt_ns = int(round(dt * NS))
         self.diag = Diagnostics(self)
@@ -70,7 +71,7 @@ class SimulatorNode(Node):
         self.step = 0
         self.x, self.v = tuple(self.x0.tolist()), tuple(self.v0.tolist())
         # state and /clock go out as the bytes the encoders pack: no message conversion per step
-        self._state_enc, self._clock_enc = state_decoder(), clock_decoder()
+        self._state_pack, self._clock_pack = state_decoder().pack, clock_decoder().pack
         self._done_enc: DoneDecoder | None = None  # the report's layout for n_steps rows
         self._rows: list[float] = []  # the rollout so far, DONE_ROW_LABEL per step
         self._queued: tuple | None = None  # (rollout_id, n_steps, t_floor) of a start waiting for this rollout
@@ -78,7 +79,7 @@ class SimulatorNode(Node):
         self.pub_clock, self._clock_watch = watched_publisher(self, Clock, clock_topic, CLOCK_QOS)
         self.pub_done = self.create_publisher(Float64MultiArray, ROLLOUT_DONE, EVENT_QOS)
         # Raw subscriptions: our own decoding is faster, and undecodable bytes get counted too.
-        self._cmd_decoder, self._start_decoder = command_decoder(), start_decoder()
+        self._cmd_unpack, self._start_decoder = command_decoder().unpacker(2), start_decoder()  # stamp, ax, ay
         self.create_subscription(AccelStamped, COMMAND, self.on_command, STEP_QOS, raw=True)
         self.create_subscription(UInt64MultiArray, ROLLOUT_START, self.on_start, EVENT_QOS, raw=True)
         # A state lost in transit would stall the loop: the learner sees this node's endpoints and
@@ -108,6 +109,7 @@ class SimulatorNode(Node):
         if {"mass", "damping", "dt"} & set(p):
             self.plant = PointMass(self.get_parameter("mass").value, self.get_parameter("damping").value,
                                    self.get_parameter("dt").value)
+            self._mdt = (self.plant.mass, self.plant.damping, self.plant.dt)
             self.dt_ns = int(round(self.plant.dt * NS))
         if "x0" in p:
             self.x0 = np.array(p["x0"], float)
@@ -155,12 +157,12 @@ class SimulatorNode(Node):
 
     def _publish_state(self) -> None:
         (x0, x1), (v0, v1) = self.x, self.v
-        self.pub_state.publish(self._state_enc.pack(self.rollout_id, self.step, self.t_ns / NS, x0, x1, v0, v1))
+        self.pub_state.publish(self._state_pack(self.rollout_id, self.step, self.t_ns / NS, x0, x1, v0, v1))
 
     def _publish_clock(self) -> None:
         # Unwatched, /clock would cost the loop a publish per step (about 3 us of ~140).
         if self._clock_watch.active():
-            self.pub_clock.publish(self._clock_enc.pack(self.t_ns))
+            self.pub_clock.publish(self._clock_pack(self.t_ns))
 
     def _finish(self, status: int) -> None:
         self.active = False
@@ -173,7 +175,7 @@ class SimulatorNode(Node):
 
     def on_command(self, data: bytes) -> None:
         try:
-            stamp, a0, a1 = self._cmd_decoder.unpack(data)[:3]
+            stamp, a0, a1 = self._cmd_unpack(data)
         except MessageError as exc:
             self.diag.reject("command_layout", str(exc))
             return
@@ -188,24 +190,25 @@ class SimulatorNode(Node):
             self.diag.reject(exc.category, f"rollout {self.rollout_id} step {self.step}: {exc}")
             self._finish(DONE_INVALID_COMMAND)
             return
-        p = self.plant
         (x0, x1), (v0, v1) = self.x, self.v
-        y0, y1, w0, w1 = point_mass_step_xy(p.mass, p.damping, p.dt, x0, x1, v0, v1, a0, a1)
+        y0, y1, w0, w1 = point_mass_step_xy(*self._mdt, x0, x1, v0, v1, a0, a1)
         try:
             validate_state(y0, y1, w0, w1, self.bounds)
         except ValidationError as exc:
             self.diag.reject(exc.category, f"rollout {self.rollout_id} step {self.step}: {exc}")
             self._finish(DONE_INVALID_STATE)
             return
-        self._rows.extend((self.t_ns / NS, x0, x1, v0, v1, a0, a1))
+        t = self.t_ns
+        self._rows.extend((t / NS, x0, x1, v0, v1, a0, a1))
         self.x, self.v = (y0, y1), (w0, w1)
-        self.step += 1
-        self.t_ns += self.dt_ns
+        self.step = step = self.step + 1
+        self.t_ns = t = t + self.dt_ns
         # The state first: it is what the controller waits for; /clock follows at the same time.
         # At the end /clock goes first: a queued rollout starts inside _finish.
-        if self.step < self.n_steps:
-            self._publish_state()
-            self._publish_clock()
+        if step < self.n_steps:
+            self.pub_state.publish(self._state_pack(self.rollout_id, step, t / NS, y0, y1, w0, w1))
+            if self._clock_watch.active():
+                self.pub_clock.publish(self._clock_pack(t))
         else:
             self._publish_clock()
             self._finish(DONE_OK)
