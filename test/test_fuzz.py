@@ -141,9 +141,6 @@ def test_graph_under_fuzzing_gives_the_reference_results(tmp_path, senders):
     out = tmp_path / "run"
     skip = os.environ.get("CPI2_FUZZ_SKIP", "")
     extra = {"any": [], "verified": ["--verify-senders"], "recorded": ["--record", "state", "command"]}[senders]
-    t0 = time.monotonic()
-    proc = cpi2("run", "--task", "via-points", "--algorithm", "cpi2", "--rollouts", str(ROLLOUTS), "--seed", str(SEED),
-                "--out", str(out), "--domain-id", str(domain), *extra, domain_id=domain)
     lines: list[str] = []
     first_epoch = threading.Event()
 
@@ -153,12 +150,16 @@ def test_graph_under_fuzzing_gives_the_reference_results(tmp_path, senders):
             if "epoch    0:" in line:
                 first_epoch.set()
 
-    reader = threading.Thread(target=read, daemon=True)
-    reader.start()
-    fuzzer = None
+    fuzzer = proc = None
     try:
         with rclpy_context(domain) as node:
+            # the monitor first: it must not miss the start of a run that takes a few seconds
             mon = Monitor(node)
+            t0 = time.monotonic()
+            proc = cpi2("run", "--task", "via-points", "--algorithm", "cpi2", "--rollouts", str(ROLLOUTS), "--seed",
+                        str(SEED), "--out", str(out), "--domain-id", str(domain), *extra, domain_id=domain)
+            reader = threading.Thread(target=read, daemon=True)
+            reader.start()
             while not first_epoch.is_set() and time.monotonic() - t0 < 2.0 and proc.poll() is None:
                 mon.spin(0.05)
             fuzzer = subprocess.Popen([sys.executable, str(FUZZER), "--domain-id", str(domain), "--count", "300",

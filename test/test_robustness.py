@@ -124,9 +124,18 @@ def test_interrupt_and_resume_equals_uninterrupted(how, tmp_path):
     assert {"epoch_0000.mcap", "epoch_0001.mcap"} <= set(done_before)
     stamps = {p: p.stat().st_mtime_ns for p in (out / "bags").glob("*.mcap")}
 
+    # the checkpoint covers the epochs in history.jsonl; an epoch appended after it is dropped on resume
+    ck = json.loads((out / "checkpoint.json").read_text())
+    assert "mean_history" not in ck and ck["history_lines"] == ck["epoch"] + 1
+    with open(out / "history.jsonl", "a") as fh:
+        fh.write('{"epoch": 99, "cut short')
     stdout = run_to_end("--resume", str(out), domain=domain)
     assert "resumed after epoch" in stdout
     assert_same(out, reference(40, 5))
+    history = [json.loads(ln) for ln in (out / "history.jsonl").read_text().splitlines()]
+    assert [h["epoch"] for h in history] == list(range(7))
+    res = json.loads((out / "results.json").read_text())["algorithms"]["cpi2"]
+    assert [h["noiseless_cost"][0] for h in history] == res["noiseless_cost"][0]
     bags = sorted((out / "bags").glob("*.mcap"))
     assert [b.name for b in bags] == [f"epoch_{e:04d}.mcap" for e in range(7)]
     assert not list((out / "bags").glob("*.partial"))

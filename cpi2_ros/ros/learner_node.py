@@ -44,8 +44,8 @@ from .bags import EpochBagWriter
 from .common import (CLOCK, CLOCK_QOS, COMMAND, DESIRED, DONE_ABORTED, DONE_OK, DONE_STATUS, EVENT_QOS, LATCHED_QOS,
                      LEARNED_POLICY, NOISELESS_COST, POLICY, POLICY_QOS, ROLLOUT_COSTS, ROLLOUT_DONE, ROLLOUT_START,
                      STATE, STEP_QOS, STIFFNESS, Diagnostics, StartupError, TrustedPublishers, declare, run_node)
-from .run_files import (CHECKPOINT, DEFAULT_RECORD, PER_STEP, RECORDABLE, RESULTS, atomic_write_json, bag_path,
-                        decode_state, encode_state)
+from .run_files import (CHECKPOINT, DEFAULT_RECORD, HISTORY, PER_STEP, RECORDABLE, RESULTS, append_json_line,
+                        atomic_write_json, atomic_write_text, bag_path, decode_state, encode_state, read_json_lines)
 
 NS = 1_000_000_000
 # The polled per-step subscriptions' reader queue: several rollouts' worth between two polls.
@@ -284,6 +284,8 @@ class LearnerNode(Node):
         self.stats = {"rollouts": 0, "reruns": 0, "steps": 0, "busy_s": 0.0}
         if resume:
             self._load_checkpoint()
+        if self.next_epoch == 0:  # a fresh start: no history from an earlier run in this folder
+            (self.out / HISTORY).unlink(missing_ok=True)
 
         self._decoders = {"state": state_decoder(), "stiffness": stiffness_decoder(), "command": command_decoder(),
                           "desired": point_decoder(), "clock": clock_decoder()}
@@ -721,16 +723,15 @@ class LearnerNode(Node):
                                    f"{cost:.4g}{' (task achieved)' if ok else ''}")
 
     def _write_checkpoint(self, ep: Epoch) -> None:
-        s = self.session
+        """The epoch's line in the history first, then the checkpoint that covers it."""
+        s, ev = self.session, self.session.evaluations
+        append_json_line(self.out / HISTORY, {
+            "epoch": ep.index, "eval_rollouts": ev.eval_rollouts[-1], "noiseless_cost": ev.noiseless_cost[-1].tolist(),
+            "success": ev.success[-1].tolist(), "errors": ev.errors[-1].tolist(), "mean": s.mean_history[-1].tolist()})
         atomic_write_json(self.out / CHECKPOINT, {
             "epoch": ep.index, "next_rollout_id": self.next_rollout_id, "t_floor": self.t_floor,
-            "learner": encode_state(ep.snapshot),
-            "evaluations": {"eval_rollouts": s.evaluations.eval_rollouts,
-                            "noiseless_cost": [c.tolist() for c in s.evaluations.noiseless_cost],
-                            "success": [c.tolist() for c in s.evaluations.success],
-                            "errors": [c.tolist() for c in s.evaluations.errors]},
-            "mean_history": [m.tolist() for m in s.mean_history], "stats": self.stats,
-            "settings": self.settings})
+            "learner": encode_state(ep.snapshot), "history_lines": len(s.mean_history), "stats": self.stats,
+            "settings": self.settings}, indent=None)
 
     def _load_checkpoint(self) -> None:
         path = self.out / CHECKPOINT
@@ -745,12 +746,24 @@ class LearnerNode(Node):
             raise StartupError(f"checkpoint {path} was written with other settings; refusing to resume")
         s = self.session
         s.learner.load_state_dict(decode_state(ck["learner"]))
-        ev = ck["evaluations"]
+        if "mean_history" in ck:  # written before session 5: the history inside the checkpoint
+            ev, means = ck["evaluations"], ck["mean_history"]
+        else:
+            try:
+                lines = read_json_lines(self.out / HISTORY, int(ck["history_lines"]))
+            except (OSError, ValueError, KeyError) as exc:
+                raise StartupError(f"cannot read the run's history for checkpoint {path}: {exc}") from None
+            if [ln["epoch"] for ln in lines] != list(range(len(lines))):
+                raise StartupError(f"{self.out / HISTORY} does not hold epochs 0 .. {len(lines) - 1} in order")
+            ev = {k: [ln[k] for ln in lines] for k in ("eval_rollouts", "noiseless_cost", "success", "errors")}
+            means = [ln["mean"] for ln in lines]
+            # drop any line past the checkpoint: that epoch is run again and appended anew
+            atomic_write_text(self.out / HISTORY, "".join(json.dumps(ln) + "\n" for ln in lines))
         s.evaluations.eval_rollouts = list(ev["eval_rollouts"])
         s.evaluations.noiseless_cost = [np.array(c) for c in ev["noiseless_cost"]]
         s.evaluations.success = [np.array(c, bool) for c in ev["success"]]
         s.evaluations.errors = [np.array(c) for c in ev["errors"]]
-        s.mean_history = [np.array(m) for m in ck["mean_history"]]
+        s.mean_history = [np.array(m) for m in means]
         self.next_epoch = self.next_finalize = ck["epoch"] + 1
         self.next_rollout_id, self.t_floor = ck["next_rollout_id"], ck["t_floor"]
         self.stats = ck.get("stats", self.stats)

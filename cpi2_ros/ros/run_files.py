@@ -11,6 +11,9 @@ from typing import Any
 import numpy as np
 
 RESULTS, CHECKPOINT, RUN_INFO = "results.json", "checkpoint.json", "run.json"
+# One JSON line per finished epoch (its evaluation and mean), appended: the checkpoint stays
+# the same size however long the run, and says how many of these lines it covers.
+HISTORY = "history.jsonl"
 # What the learner can record (its `record` parameter): "rollout" is each rollout's policy,
 # start and rollout/done report (always recorded); the rest are per-step topics.
 RECORDABLE = ("rollout", "state", "command", "clock", "stiffness", "desired")
@@ -32,13 +35,22 @@ def bag_path(out: Path, epoch: int) -> Path:
     return resolve_under(out, f"bags/epoch_{epoch:04d}.mcap")
 
 
-def atomic_write_json(path: Path, data: Any) -> None:
-    """Write JSON to a temporary file in the same folder, fsync, then rename over ``path``."""
+def atomic_write_json(path: Path, data: Any, indent: int | None = 1) -> None:
+    """Write JSON to a temporary file in the same folder, fsync, then rename over ``path``.
+
+    ``indent=None`` writes it on one line with the C encoder (``json.dump`` with an indent
+    runs the pure-Python one, several times slower).
+    """
+    atomic_write_text(path, json.dumps(data, indent=indent))
+
+
+def atomic_write_text(path: Path, text: str) -> None:
+    """Write ``text`` to a temporary file in the same folder, fsync, then rename over ``path``."""
     path = Path(path)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
     try:
         with os.fdopen(fd, "w") as fh:
-            json.dump(data, fh, indent=1)
+            fh.write(text)
             fh.flush()
             os.fsync(fh.fileno())
         os.replace(tmp, path)
@@ -74,3 +86,22 @@ def decode_state(data: dict) -> dict:
             return [dec(x) for x in v]
         return v
     return dec(data)
+
+
+def append_json_line(path: Path, data: Any) -> None:
+    """Append ``data`` as one JSON line to ``path`` and fsync it."""
+    with open(path, "a") as fh:
+        fh.write(json.dumps(data) + "\n")
+        fh.flush()
+        os.fsync(fh.fileno())
+
+
+def read_json_lines(path: Path, count: int) -> list:
+    """The first ``count`` JSON lines of ``path``; ValueError if it holds fewer (or they do not parse).
+
+    Lines after them (an epoch appended after the last checkpoint, perhaps cut short) are ignored.
+    """
+    lines = Path(path).read_text().splitlines()[:count] if count else []
+    if len(lines) < count:
+        raise ValueError(f"{path} holds {len(lines)} lines, the checkpoint covers {count}")
+    return [json.loads(line) for line in lines]
