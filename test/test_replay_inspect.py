@@ -347,8 +347,10 @@ def test_replay_into_a_subscriber(bags, ros_env, capsys):
     # the replayed /clock drove the subscriber's sim time
     clocks = [m.clock.sec * 10**9 + m.clock.nanosec for topic, _, _, m in read_messages(bag, decoder='rclpy')
               if topic == '/clock']
-    # (rclpy's time source takes /clock best effort, depth 1: the last few may be dropped at rate 50)
-    assert got['sim_now_ns'] in set(clocks) and got['sim_now_ns'] > sorted(clocks)[len(clocks) // 2]
+    # rclpy's time source takes /clock best effort, depth 1: under the replay's burst at rate 50
+    # it may lose any share of the clocks (seen: all after the first rollout, on a loaded machine),
+    # so it must have moved to a replayed time past the first, not to a particular one
+    assert got['sim_now_ns'] in set(clocks) and got['sim_now_ns'] > min(clocks)
     assert got['durability'] == {'/learning/policy': 'transient_local', '/state': 'volatile'}
     assert wall < 30
 
