@@ -99,9 +99,11 @@ def test_worker_crash_mid_epoch_changes_nothing(victim, tmp_path):
     assert_same(out, reference(40, 3))
 
 
-@pytest.mark.parametrize("how", ["kill-learner", "sigint"])
+@pytest.mark.parametrize("how", ["kill-learner", "sigint", "old-checkpoint"])
 def test_interrupt_and_resume_equals_uninterrupted(how, tmp_path):
-    """Kill the learner (or Ctrl-C the run) after two epochs, then --resume: the same results and bags."""
+    """Kill the learner (or Ctrl-C the run) after two epochs, then --resume: the same results and bags.
+    ``old-checkpoint``: the checkpoint is rewritten in the format before session 5 (the history
+    inside it, no history.jsonl), which must resume the same."""
     from rosbags.rosbag2 import Reader
 
     out, domain = tmp_path / "run", fresh_domain_id()
@@ -109,7 +111,7 @@ def test_interrupt_and_resume_equals_uninterrupted(how, tmp_path):
     try:
         wait_for_line(proc, "epoch    1")
         kids = psutil.Process(proc.pid).children(recursive=True)
-        if how == "kill-learner":
+        if how in ("kill-learner", "old-checkpoint"):
             child(proc, "cpi2_ros.ros.learner_node").kill()
         else:
             proc.send_signal(signal.SIGINT)
@@ -127,13 +129,20 @@ def test_interrupt_and_resume_equals_uninterrupted(how, tmp_path):
     # the checkpoint covers the epochs in history.jsonl; an epoch appended after it is dropped on resume
     ck = json.loads((out / "checkpoint.json").read_text())
     assert "mean_history" not in ck and ck["history_lines"] == ck["epoch"] + 1
-    with open(out / "history.jsonl", "a") as fh:
-        fh.write('{"epoch": 99, "cut short')
+    if how == "old-checkpoint":
+        lines = [json.loads(ln) for ln in (out / "history.jsonl").read_text().splitlines()][:ck.pop("history_lines")]
+        ck["evaluations"] = {k: [ln[k] for ln in lines] for k in ("eval_rollouts", "noiseless_cost", "success", "errors")}
+        ck["mean_history"] = [ln["mean"] for ln in lines]
+        (out / "checkpoint.json").write_text(json.dumps(ck, indent=1))
+        (out / "history.jsonl").unlink()
+    else:
+        with open(out / "history.jsonl", "a") as fh:
+            fh.write('{"epoch": 99, "cut short')
     stdout = run_to_end("--resume", str(out), domain=domain)
     assert "resumed after epoch" in stdout
     assert_same(out, reference(40, 5))
     history = [json.loads(ln) for ln in (out / "history.jsonl").read_text().splitlines()]
-    assert [h["epoch"] for h in history] == list(range(7))
+    assert [h["epoch"] for h in history] == list(range(7))  # an old checkpoint's history is carried over
     res = json.loads((out / "results.json").read_text())["algorithms"]["cpi2"]
     assert [h["noiseless_cost"][0] for h in history] == res["noiseless_cost"][0]
     bags = sorted((out / "bags").glob("*.mcap"))

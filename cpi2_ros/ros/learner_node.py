@@ -746,8 +746,10 @@ class LearnerNode(Node):
             raise StartupError(f"checkpoint {path} was written with other settings; refusing to resume")
         s = self.session
         s.learner.load_state_dict(decode_state(ck["learner"]))
+        keys = ("eval_rollouts", "noiseless_cost", "success", "errors")
         if "mean_history" in ck:  # written before session 5: the history inside the checkpoint
             ev, means = ck["evaluations"], ck["mean_history"]
+            lines = [{"epoch": e, **{k: ev[k][e] for k in keys}, "mean": means[e]} for e in range(len(means))]
         else:
             try:
                 lines = read_json_lines(self.out / HISTORY, int(ck["history_lines"]))
@@ -755,10 +757,10 @@ class LearnerNode(Node):
                 raise StartupError(f"cannot read the run's history for checkpoint {path}: {exc}") from None
             if [ln["epoch"] for ln in lines] != list(range(len(lines))):
                 raise StartupError(f"{self.out / HISTORY} does not hold epochs 0 .. {len(lines) - 1} in order")
-            ev = {k: [ln[k] for ln in lines] for k in ("eval_rollouts", "noiseless_cost", "success", "errors")}
-            means = [ln["mean"] for ln in lines]
-            # drop any line past the checkpoint: that epoch is run again and appended anew
-            atomic_write_text(self.out / HISTORY, "".join(json.dumps(ln) + "\n" for ln in lines))
+            ev, means = {k: [ln[k] for ln in lines] for k in keys}, [ln["mean"] for ln in lines]
+        # exactly the checkpoint's epochs: a line past it (that epoch runs again) goes, an old
+        # checkpoint's history comes out of it
+        atomic_write_text(self.out / HISTORY, "".join(json.dumps(ln) + "\n" for ln in lines))
         s.evaluations.eval_rollouts = list(ev["eval_rollouts"])
         s.evaluations.noiseless_cost = [np.array(c) for c in ev["noiseless_cost"]]
         s.evaluations.success = [np.array(c, bool) for c in ev["success"]]
