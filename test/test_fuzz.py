@@ -237,10 +237,12 @@ def test_graph_under_fuzzing_gives_the_reference_results(tmp_path, senders):
             if topic == "/rollout/done":
                 reported.update(int(round(t * NS)) for t in reports.decode(data)[3][:, 0])
     grid |= reported
-    # The monitor judges the part of the run after it joined (discovery can take a few seconds of
-    # a run this fast); that part must be large, and it must have seen most of it.
+    # The monitor is a sample: it judges the part of the run after it joined. Discovering the
+    # graph's endpoints can take seconds on a loaded machine, most of a run this fast (in CI its
+    # first state once came with 5,254 of the run's 30,000 steps left). That part must hold at
+    # least 10 rollouts' steps, and at least half of them must be checked below.
     window = sum(1 for st in reported if st >= min(stamps))
-    assert window >= ROLLOUTS * N // 4, f"the monitor joined too late: {window} reported steps after its first state"
+    assert window >= 10 * N, f"the monitor joined too late: {window} reported steps after its first state"
     answered = {st for st in commands if st >= min(stamps)}
     off = sorted(answered - grid)
     assert not off, f"the controller answered states off every simulator rollout's steps: {off[:10]}"
