@@ -7,10 +7,10 @@
   C-DMP rollouts, repeated), ``reproduce_via_points_wall_s`` (the whole
   :func:`~cpi2_ros.core.experiment.reproduce` of the via-point task, nothing excluded) and,
   unless ``quick``, ``reproduce_via_points_wall_s_numpy`` (the same with the numpy engine);
-* ROS 2 (unless ``inprocess_only``), in 5 rounds (1 if ``quick``) of a ping-pong, a 1-worker
-  graph run, a second ping-pong, the lockstep loop and a 2-worker graph run back to back, each
-  figure the median over the rounds and each ratio taken within a round (a shared machine
-  drifts from minute to minute; a round's ping-pong rate is the mean of its two):
+* ROS 2 (unless ``inprocess_only``), in 5 rounds (1 if ``quick``) of a ping-pong, the 1- and
+  2-worker graph runs (in alternating order), the lockstep loop and a second ping-pong back to
+  back, each figure the median over the rounds and each ratio taken within a round (a shared
+  machine drifts from minute to minute; a round's ping-pong rate is the mean of its two):
   ``rclpy_pingpong_roundtrips_per_s`` (a bare two-process rclpy ping-pong with the lockstep's
   message types, QoS, executor, spin loop, raw subscriptions and codecs: serialized bytes out),
   ``rclpy_pingpong_messages_roundtrips_per_s`` and ``graph_vs_pingpong_messages`` (the same
@@ -623,10 +623,14 @@ def measure_graph(rollouts: int, workers: int, domain_id: int, out: Path, task: 
         raise RuntimeError(f"graph run ({workers} worker(s)) failed with status {code}: {tail}")
     g = json.loads((out / RESULTS).read_text())["graph"]
     steps, wall, n = int(g["steps"]), float(g["wall_s"]), int(g["rollouts"])
-    # the learner's clock runs from discovery to its last result: find that window in the CPU samples
-    learner = [s for cmd, s in mon.samples.values() if "learner_node" in cmd]
-    t_end = learner[0][-1][0] if learner and learner[0] else t0 + t_ext
-    cpu = mon.cpu_in_window(roles, t_end - wall, t_end)
+    # the learner's clock runs from discovery to its last result; it reports that window
+    if "monotonic_window_s" in g:
+        w0, t_end = (float(x) for x in g["monotonic_window_s"])
+    else:  # an older learner: the window that ends with its last CPU sample (its end-of-run work too)
+        learner = [s for cmd, s in mon.samples.values() if "learner_node" in cmd]
+        t_end = learner[0][-1][0] if learner and learner[0] else t0 + t_ext
+        w0 = t_end - wall
+    cpu = mon.cpu_in_window(roles, w0, t_end)
     res = {"workers": workers, "pinned": pin, "record": g.get("record"), "rollouts_budget": rollouts, "rollouts": n,
            "steps": steps, "reruns": g.get("reruns", 0),
            "wall_s": wall, "external_wall_s": t_ext, "startup_and_shutdown_s": t_ext - wall,
@@ -634,7 +638,7 @@ def measure_graph(rollouts: int, workers: int, domain_id: int, out: Path, task: 
            "external_steps_per_s": steps / t_ext,
            "cpu_us_per_step": {k: 1e6 * v / max(steps, 1) for k, v in cpu.items()},
            "cpu_cores_busy": sum(cpu.values()) / wall}
-    busy = mon.machine_busy(t_end - wall, t_end)
+    busy = mon.machine_busy(w0, t_end)
     if busy is not None:  # a shared machine: what the other processes took meanwhile
         res["machine_cores_busy"] = busy
         res["other_cores_busy"] = max(busy - res["cpu_cores_busy"], 0.0)
@@ -676,9 +680,11 @@ def run_bench(inprocess_only: bool = False, quick: bool = False, domain_base: in
         rollouts = 10 if quick else 150
         rounds = 1 if quick else 5
         # The machine is shared and drifts from minute to minute (one ping-pong against the next
-        # varies by up to 10 % here): every ratio is taken within a round (ping-pong, 1-worker
-        # graph, ping-pong again, lockstep loop, 2-worker graph, back to back; the graph and the
-        # loop against the mean of the two ping-pongs), and the figures are medians over the rounds.
+        # varies by up to 30 % here): every ratio is taken within a round, and the figures are
+        # medians over the rounds.  A round runs a ping-pong, the 1- and 2-worker graphs back to
+        # back (in turn 1 then 2, and 2 then 1, so that a drift does not favour either), the
+        # lockstep loop and a ping-pong again; the 1-worker graph and the loop are compared with
+        # the mean of the two ping-pongs around them.
         pps, pps_after, pps_msg, graphs, locks = [], [], [], {1: [], 2: []}, []
 
         def pingpong(k: int, when: str, messages: bool = False) -> dict:
@@ -690,22 +696,12 @@ def run_bench(inprocess_only: bool = False, quick: bool = False, domain_base: in
 
         with tempfile.TemporaryDirectory(prefix="cpi2_bench_") as tmp:
             for k in range(rounds):
-                pps.append(pingpong(k, "before the graph"))
-                for i, workers in enumerate((1, 2)):
-                    if workers == 2:
-                        pps_after.append(pingpong(k, "after the graph"))
-                        pps_msg.append(pingpong(k, "after the graph", messages=True))
-                        try:
-                            lk = measure_lockstep(2000 if quick else 20000, 1 if quick else 3, domain_base + 10)
-                            lk["round"] = k
-                            locks.append(lk)
-                            _log(f"lockstep loop alone: {lk['steps_per_s']:.0f} steps/s")
-                        except RuntimeError as exc:
-                            out.setdefault("errors", []).append(str(exc))
+                pps.append(pingpong(k, "before the graphs"))
+                for workers in ((1, 2) if k % 2 == 0 else (2, 1)):
                     _log(f"round {k + 1}/{rounds}: graph run, {workers} worker(s), {rollouts} rollouts "
-                         f"(domain {domain_base + 1 + i})")
+                         f"(domain {domain_base + workers})")
                     try:
-                        g = measure_graph(rollouts, workers, domain_base + 1 + i, Path(tmp) / f"r{k}w{workers}")
+                        g = measure_graph(rollouts, workers, domain_base + workers, Path(tmp) / f"r{k}w{workers}")
                     except RuntimeError as exc:  # report what was measured, and why the rest is missing
                         out.setdefault("errors", []).append(str(exc))
                         _log(f"graph {workers} worker(s) failed: {exc}")
@@ -714,6 +710,15 @@ def run_bench(inprocess_only: bool = False, quick: bool = False, domain_base: in
                     graphs[workers].append(g)
                     _log(f"graph {workers} worker(s): {g['steps_per_s']:.0f} steps/s, {g['s_per_rollout']:.3f} "
                          f"s/rollout, {g['wall_s']:.1f} s learning + {g['startup_and_shutdown_s']:.1f} s start/stop")
+                try:
+                    lk = measure_lockstep(2000 if quick else 20000, 1 if quick else 3, domain_base + 10)
+                    lk["round"] = k
+                    locks.append(lk)
+                    _log(f"lockstep loop alone: {lk['steps_per_s']:.0f} steps/s")
+                except RuntimeError as exc:
+                    out.setdefault("errors", []).append(str(exc))
+                pps_after.append(pingpong(k, "after the graphs"))
+                pps_msg.append(pingpong(k, "after the graphs", messages=True))
         # a round's ping-pong rate: the mean of the measurements before and after its graph run
         pp_round = [float(np.mean([b["roundtrips_per_s"], *[a["roundtrips_per_s"] for a in pps_after[k:k + 1]]]))
                     for k, b in enumerate(pps)]

@@ -496,6 +496,54 @@ def test_qos_formats():
             format_qos_profiles(bad)
 
 
+
+def test_rosbag2_metadata_equals_the_plain_dump(tmp_path):
+    """The cached per-topic blocks give the text a plain ``yaml.dump`` of the whole gives."""
+    from cpi2_ros.ros.bags import _YAML_DUMPER
+
+    depth3 = QoSProfile(depth=3, reliability=ReliabilityPolicy.BEST_EFFORT,
+                        durability=DurabilityPolicy.VOLATILE)
+    texts = []
+    for e, n in enumerate((0, 1, 7)):  # no topics, then the same topics again with other counts
+        with EpochBagWriter(tmp_path / f'epoch_{e:04d}.mcap', {'epoch': e}) as w:
+            if n:
+                w.add_topic('/a', Float64MultiArray, 'transient_local')
+                w.add_topic('/b', 'rosgraph_msgs/msg/Clock', depth3)
+                w.add_topic('/c', Float64MultiArray, ['reliable', 'best_effort'])
+            for i in range(n):
+                w.write('/a', serialize_message(Float64MultiArray(data=[float(i)])), i)
+                if i % 2:
+                    w.write('/b', serialize_message(mh.fill_clock(mh.make_clock_msg(), i)), i)
+            text = w._rosbag2_metadata()
+            plain = yaml.dump(w._rosbag2_info(), Dumper=_YAML_DUMPER, default_flow_style=False,
+                              sort_keys=False).strip()
+            assert text == plain
+            texts.append(text)
+        stored = bag_summary(tmp_path / f'epoch_{e:04d}.mcap')['metadata']['rosbag2']
+        rb = yaml.safe_load(stored['serialized_metadata'])
+        counts = {t['topic_metadata']['name']: t['message_count'] for t in rb['topics_with_message_count']}
+        assert counts == ({} if not n else {'/a': n, '/b': n // 2, '/c': 0})
+        assert rb['message_count'] == n + n // 2
+    assert 'message_count: 7' in texts[2] and 'message_count: 1\n' in texts[1]
+    qos = {t['topic_metadata']['name']: t['topic_metadata']['offered_qos_profiles']
+           for t in yaml.safe_load(texts[2])['topics_with_message_count']}
+    assert qos['/b'][0]['depth'] == 3 and qos['/b'][0]['reliability'] == 'best_effort'
+    assert [p['reliability'] for p in qos['/c']] == ['reliable', 'best_effort']
+
+
+def test_offered_qos_cache_hands_out_copies():
+    from cpi2_ros.ros.bags import _offered_qos
+
+    a, text_a = _offered_qos('transient_local')
+    a[0]['depth'] = 99
+    b, text_b = _offered_qos('transient_local')
+    assert b[0]['depth'] == 1 and text_a == text_b == format_qos_profiles('transient_local')
+    # rclpy profiles that differ in one field are different entries
+    p1 = QoSProfile(depth=5, reliability=ReliabilityPolicy.RELIABLE)
+    p2 = QoSProfile(depth=6, reliability=ReliabilityPolicy.RELIABLE)
+    assert _offered_qos(p1)[1] != _offered_qos(p2)[1]
+    assert _offered_qos(p2)[1] == format_qos_profiles(p2)
+
 # ---------------------------------------------------------- measurement
 
 

@@ -194,6 +194,36 @@ def _normalize_qos(qos) -> list[dict[str, Any]]:
     return [profile]
 
 
+_OFFERED_QOS: dict[tuple, tuple[list[dict[str, Any]], str]] = {}
+
+
+def _qos_key(qos) -> tuple | None:
+    """A hashable key for a preset name or an rclpy profile (None: not cached)."""
+    if isinstance(qos, str):
+        return ('preset', qos)
+    if hasattr(qos, 'reliability') and hasattr(qos, 'history') and not isinstance(qos, Mapping):
+        try:
+            return ('rclpy', qos.history.name, int(qos.depth), qos.reliability.name, qos.durability.name,
+                    qos.liveliness.name, bool(qos.avoid_ros_namespace_conventions),
+                    *(getattr(qos, k).nanoseconds for k in _QOS_DURATIONS))
+        except AttributeError:
+            return None
+    return None
+
+
+def _offered_qos(qos) -> tuple[list[dict[str, Any]], str]:
+    """The normalized profiles and their rosbag2 text; the same few profiles are registered
+    in every epoch's bag, so those given by name or as rclpy profiles are built once."""
+    key = _qos_key(qos)
+    hit = _OFFERED_QOS.get(key) if key is not None else None
+    if hit is None:
+        profiles = _normalize_qos(qos)
+        hit = (profiles, format_qos_profiles(profiles))
+        if key is not None and len(_OFFERED_QOS) < 256:
+            _OFFERED_QOS[key] = hit
+    return [dict(p) for p in hit[0]], hit[1]
+
+
 def _qos_dicts(profiles: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
     return [{
         'history': p['history'],
@@ -283,6 +313,32 @@ def _metadata_strings(data: Mapping | None) -> dict[str, str]:
         out[str(key)] = value if isinstance(value, str) else json.dumps(
             value, sort_keys=True, default=_json_default)
     return out
+
+
+_YAML_DUMPER = getattr(yaml, 'CSafeDumper', yaml.SafeDumper)  # libyaml: about 10x faster
+
+
+def _yaml_block(data) -> str:
+    return yaml.dump(data, Dumper=_YAML_DUMPER, default_flow_style=False, sort_keys=False)
+
+
+def _topic_metadata(t: '_TopicInfo') -> dict[str, Any]:
+    return {'name': t.name, 'type': t.type_name, 'serialization_format': 'cdr',
+            'offered_qos_profiles': _qos_dicts(t.qos), 'type_description_hash': t.type_hash}
+
+
+_TOPIC_YAML: dict[tuple, str] = {}
+
+
+def _topic_yaml(t: '_TopicInfo') -> str:
+    """The ``- topic_metadata: ...`` block of one topic in rosbag2's metadata (cached)."""
+    key = (t.name, t.type_name, t.qos_text, t.type_hash)
+    text = _TOPIC_YAML.get(key)
+    if text is None:
+        if len(_TOPIC_YAML) > 4096:  # a long-lived process recording ever new topics
+            _TOPIC_YAML.clear()
+        text = _TOPIC_YAML[key] = _yaml_block([{'topic_metadata': _topic_metadata(t)}])
+    return text
 
 
 class _TopicInfo:
@@ -443,8 +499,7 @@ class EpochBagWriter:
                     raise ValueError(f'topic {topic!r} already registered with type '
                                      f'{existing.type_name!r}, not {type_name!r}')
                 return existing.channel_id
-            profiles = _normalize_qos(qos)
-            qos_text = format_qos_profiles(profiles)
+            profiles, qos_text = _offered_qos(qos)
             schema_id = self._schemas.get(type_name)
             if schema_id is None:
                 text = schema_text(type_name)
@@ -602,24 +657,19 @@ class EpochBagWriter:
 
     # -- finishing
 
-    def _rosbag2_metadata(self) -> str:
+    def _rosbag2_info(self) -> dict[str, Any]:
+        """The rosbag2 ``metadata.yaml`` content of the bag as written so far, as a dict."""
         start = self._start_ns or 0
         duration = (self._end_ns - self._start_ns) if self._count else 0
         name = self.path.name
-        info = {
+        return {
             'version': ROSBAG2_METADATA_VERSION,
             'storage_identifier': 'mcap',
             'duration': {'nanoseconds': duration},
             'starting_time': {'nanoseconds_since_epoch': start},
             'message_count': self._count,
             'topics_with_message_count': [{
-                'topic_metadata': {
-                    'name': t.name,
-                    'type': t.type_name,
-                    'serialization_format': 'cdr',
-                    'offered_qos_profiles': _qos_dicts(t.qos),
-                    'type_description_hash': t.type_hash,
-                },
+                'topic_metadata': _topic_metadata(t),
                 'message_count': t.count,
             } for t in self._topics.values()],
             'compression_format': '',
@@ -634,8 +684,22 @@ class EpochBagWriter:
             'custom_data': dict(self.metadata),
             'ros_distro': os.environ.get('ROS_DISTRO') or 'kilted',
         }
-        dumper = getattr(yaml, 'CSafeDumper', yaml.SafeDumper)  # libyaml: about 10x faster
-        return yaml.dump(info, Dumper=dumper, default_flow_style=False, sort_keys=False).strip()
+
+    def _rosbag2_metadata(self) -> str:
+        """``yaml.dump`` of :meth:`_rosbag2_info`, with each topic's block dumped once per process.
+
+        The topics' QoS profiles are most of the document and the same in every epoch's bag;
+        dumping them took most of a bag's close.  The text equals the plain dump (a test
+        compares them): PyYAML puts a mapping's block sequence at the mapping's indent, so the
+        three parts concatenate.
+        """
+        info = self._rosbag2_info()
+        keys = list(info)
+        cut = keys.index('topics_with_message_count')
+        head = _yaml_block({k: info[k] for k in keys[:cut]})
+        tail = _yaml_block({k: info[k] for k in keys[cut + 1:]})
+        topics = ''.join(f'{_topic_yaml(t)}  message_count: {t.count}\n' for t in self._topics.values())
+        return (head + 'topics_with_message_count:' + ('\n' + topics if topics else ' []\n') + tail).strip()
 
     def _finish_file(self, status: dict[str, str]) -> None:
         try:

@@ -661,13 +661,14 @@ class LearnerNode(Node):
             if "clock" in self.record else []
         steps = [(w.topics[k], rec[k]) for k in w.recorded]
         ci = 0
-        for i in range(self.n_steps):
-            while ci < len(clocks) and clocks[ci][0] <= t[i]:
-                out.append((w.clock_topic, clocks[ci][1], clocks[ci][0]))
-                ci += 1
-            ti = t[i]
-            out.extend((topic, msgs[i], ti) for topic, msgs in steps)
-        out.extend((w.clock_topic, b, ts) for ts, b in clocks[ci:])
+        if steps or clocks:  # else the rollout is its policy, start and report
+            for i in range(self.n_steps):
+                while ci < len(clocks) and clocks[ci][0] <= t[i]:
+                    out.append((w.clock_topic, clocks[ci][1], clocks[ci][0]))
+                    ci += 1
+                ti = t[i]
+                out.extend((topic, msgs[i], ti) for topic, msgs in steps)
+            out.extend((w.clock_topic, b, ts) for ts, b in clocks[ci:])
         out.append((w.topics["done"], job.done_bytes, t[-1] + self.dt_ns))
         bag.write_many(out)
         bag.flush()
@@ -705,15 +706,16 @@ class LearnerNode(Node):
             cost = float(s.evaluations.noiseless_cost[-1][0])
             ok = bool(s.evaluations.success[-1][0])
             t_end = int(max(self.t_floor, 1))
-            pol = pack_record(s.policy.kind, policy_fields(s.policy, mean[0], 0))
-            costs = Float64MultiArray(data=[float(c) for c in ep.costs])
-            self.pub_cost.publish(Float64(data=cost))
-            self.pub_mean.publish(pol)
-            self.pub_costs.publish(costs)
+            # serialized once: the same bytes are published and recorded
+            for pub, topic, msg in ((self.pub_cost, NOISELESS_COST, Float64(data=cost)),
+                                    (self.pub_mean, LEARNED_POLICY,
+                                     pack_record(s.policy.kind, policy_fields(s.policy, mean[0], 0))),
+                                    (self.pub_costs, ROLLOUT_COSTS, Float64MultiArray(data=[float(c) for c in ep.costs]))):
+                data = serialize_message(msg)
+                pub.publish(data)
+                if ep.bag is not None:
+                    ep.bag.write(self.resolve_topic_name(topic), data, t_end)
             if ep.bag is not None:
-                ep.bag.write(self.resolve_topic_name(NOISELESS_COST), serialize_message(Float64(data=cost)), t_end)
-                ep.bag.write(self.resolve_topic_name(LEARNED_POLICY), serialize_message(pol), t_end)
-                ep.bag.write(self.resolve_topic_name(ROLLOUT_COSTS), serialize_message(costs), t_end)
                 ep.bag.update_metadata({"noiseless_cost": cost, "task_achieved": ok,
                                         "rollouts_used": ep.snapshot["rollouts_used"], "rollout_costs": ep.costs})
                 ep.bag.close()
@@ -745,7 +747,10 @@ class LearnerNode(Node):
         if ck.get("settings") != json.loads(json.dumps(self.settings)):
             raise StartupError(f"checkpoint {path} was written with other settings; refusing to resume")
         s = self.session
-        s.learner.load_state_dict(decode_state(ck["learner"]))
+        try:
+            s.learner.load_state_dict(decode_state(ck["learner"]))
+        except (KeyError, TypeError, ValueError) as exc:  # binascii.Error is a ValueError
+            raise StartupError(f"checkpoint {path} holds no usable learner state: {exc!r}") from None
         keys = ("eval_rollouts", "noiseless_cost", "success", "errors")
         if "mean_history" in ck:  # written before session 5: the history inside the checkpoint
             ev, means = ck["evaluations"], ck["mean_history"]
@@ -781,7 +786,9 @@ class LearnerNode(Node):
         results = {"task": self.settings["task"]["name"], "settings": self.settings,
                    "algorithms": {self.algorithm: s.result()},
                    "graph": {"workers": [w.ns or "/" for w in self.workers], "record": self.record, "wall_s": wall,
-                             "executor": self.executor_kind(), **self.stats},
+                             "executor": self.executor_kind(), **self.stats,
+                             # system-wide CLOCK_MONOTONIC: another process can find the window in its samples
+                             "monotonic_window_s": [self._t_begin, self._t_begin + wall]},
                    "environment": environment()}
         atomic_write_json(self.out / RESULTS, results)
         if self.write_figures:

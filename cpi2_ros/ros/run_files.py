@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import base64
 import json
 import os
 import tempfile
@@ -61,9 +62,17 @@ def atomic_write_text(path: Path, text: str) -> None:
 
 
 def encode_state(state: dict) -> dict:
-    """A learner ``state_dict`` as JSON-able data (arrays tagged, exact float round trip)."""
+    """A learner ``state_dict`` as JSON-able data (arrays tagged, exact round trip).
+
+    Numeric arrays go as base64 of their little-endian bytes: printing the reused rollouts'
+    costs as decimal floats took most of a checkpoint's write (0.7 ms a time).
+    """
     def enc(v):
         if isinstance(v, np.ndarray):
+            if v.dtype.kind in "biuf":
+                le = np.ascontiguousarray(v, dtype=v.dtype.newbyteorder("<"))
+                return {"__ndarray_b64__": base64.b64encode(le.tobytes()).decode("ascii"), "dtype": le.dtype.str,
+                        "shape": list(v.shape)}
             return {"__ndarray__": v.tolist(), "dtype": str(v.dtype), "shape": list(v.shape)}
         if isinstance(v, dict):
             return {k: enc(x) for k, x in v.items()}
@@ -79,7 +88,10 @@ def decode_state(data: dict) -> dict:
     """Inverse of :func:`encode_state`."""
     def dec(v):
         if isinstance(v, dict):
-            if "__ndarray__" in v:
+            if "__ndarray_b64__" in v:
+                flat = np.frombuffer(base64.b64decode(v["__ndarray_b64__"], validate=True), dtype=np.dtype(v["dtype"]))
+                return flat.astype(flat.dtype.newbyteorder("="), copy=True).reshape(v["shape"])
+            if "__ndarray__" in v:  # lists: object arrays, and checkpoints written before session 6
                 return np.array(v["__ndarray__"], dtype=v["dtype"]).reshape(v["shape"])
             return {k: dec(x) for k, x in v.items()}
         if isinstance(v, list):

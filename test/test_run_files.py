@@ -1,0 +1,67 @@
+"""The run folder's files: the checkpoint's learner-state encoding and the history lines."""
+
+import json
+
+import numpy as np
+import pytest
+
+from cpi2_ros.ros.run_files import append_json_line, decode_state, encode_state, read_json_lines
+
+
+def _roundtrip(state):
+    return decode_state(json.loads(json.dumps(encode_state(state))))
+
+
+def test_arrays_round_trip_exactly():
+    rng = np.random.default_rng(3)
+    state = {
+        "mean": rng.normal(size=(1, 50)),
+        "special": np.array([0.0, -0.0, np.nan, np.inf, -np.inf, 5e-324, np.finfo(float).max]),
+        "ints": np.arange(-3, 9, dtype=np.int64).reshape(3, 4),
+        "mask": np.array([True, False, True]),
+        "scalar": np.array(2.5),
+        "empty": np.zeros((0, 4)),
+        "big_endian": np.arange(4, dtype=">f8"),
+        "nested": {"list": [np.ones(2), 3, "x"], "none": None},
+        "rng": np.random.default_rng(0).bit_generator.state,
+    }
+    back = _roundtrip(state)
+    for key in ("mean", "special", "ints", "mask", "scalar", "empty"):
+        assert back[key].dtype == state[key].dtype and back[key].shape == state[key].shape
+        assert np.array_equal(back[key], state[key], equal_nan=True)
+        assert back[key].tobytes() == state[key].tobytes()  # -0.0 and the NaN's bits too
+    assert back["big_endian"].dtype.isnative and np.array_equal(back["big_endian"], np.arange(4.0))
+    assert np.array_equal(back["nested"]["list"][0], np.ones(2)) and back["nested"]["list"][1:] == [3, "x"]
+    assert back["nested"]["none"] is None and back["rng"] == state["rng"]
+    assert back["mean"].flags.writeable  # the learner updates it in place
+
+
+def test_numeric_arrays_are_base64_and_lists_still_decode():
+    enc = encode_state({"a": np.arange(3.0), "o": np.array(["x", "y"], dtype=object)})
+    assert set(enc["a"]) == {"__ndarray_b64__", "dtype", "shape"} and enc["a"]["dtype"] == "<f8"
+    assert enc["o"]["__ndarray__"] == ["x", "y"]
+    # the form checkpoints had before session 6
+    old = {"a": {"__ndarray__": [[1.0, 2.0]], "dtype": "float64", "shape": [1, 2]}}
+    assert np.array_equal(decode_state(old)["a"], [[1.0, 2.0]])
+
+
+@pytest.mark.parametrize("bad", [
+    {"__ndarray_b64__": "not base64!", "dtype": "<f8", "shape": [1]},
+    {"__ndarray_b64__": "AAAA", "dtype": "<f8", "shape": [1]},  # 3 bytes: no whole float
+    {"__ndarray_b64__": "AAAAAAAAAAA=", "dtype": "<f8", "shape": [2]},  # one float, two wanted
+])
+def test_corrupt_arrays_raise_value_error(bad):
+    with pytest.raises(ValueError):
+        decode_state({"a": bad})
+
+
+def test_history_lines(tmp_path):
+    path = tmp_path / "history.jsonl"
+    for e in range(3):
+        append_json_line(path, {"epoch": e, "mean": [e, 0.5]})
+    assert read_json_lines(path, 2) == [{"epoch": 0, "mean": [0, 0.5]}, {"epoch": 1, "mean": [1, 0.5]}]
+    with path.open("a") as fh:
+        fh.write('{"epoch": 3, "me')  # cut short by a crash: past what the checkpoint covers
+    assert [ln["epoch"] for ln in read_json_lines(path, 3)] == [0, 1, 2]
+    with pytest.raises(ValueError):
+        read_json_lines(path, 5)
