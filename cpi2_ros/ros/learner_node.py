@@ -351,11 +351,13 @@ class LearnerNode(Node):
             self._finish()
 
     def _dispatch(self) -> None:
+        # Idle workers first: after an update every worker waits, and each send takes a while.
         for w in self.workers:
             if not self.queue:
                 return
             if w.job is None and w.ready():
                 self._send(w, self.queue.popleft())
+        for w in self.workers:
             # Hand over the next rollout while this one runs (unless per-step messages must be
             # told apart by rollout): the simulator starts it without waiting for a round trip.
             # Only while there is a job for every worker: the last ones of an epoch go to whichever
@@ -523,7 +525,7 @@ class LearnerNode(Node):
         if np.any(np.abs(rows[:, 5:7]) > self.bounds.max_acceleration):
             raise CommandMismatch("rollout/done reports commands beyond max_acceleration", "done_report")
         records = {"t": stamps.tolist()}
-        step_of = {int(t): i for i, t in enumerate(records["t"])}
+        step_of = {t: i for i, t in enumerate(records["t"])} if {"command", "desired"} & set(self.record) else {}
         if "state" in self.record:
             expect = np.column_stack([np.full(N, float(job.rollout_id)), np.arange(N, dtype=float), rows[:, :5]])
             records["state"] = self._matching(job, "state", expect, reject, lambda v: v[:, 1], rows=True)
