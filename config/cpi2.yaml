@@ -14,12 +14,14 @@
     max_acceleration: 100000.0  # commands beyond this never reach the plant [m/s^2]
     max_steps: 1000000
     resend_s: 0.2          # a state without its command for about this long is sent again [s]
+    step_reliability: best_effort  # state's QoS offer; reliable when a learner records per-step topics
 /**/impedance_controller:
   ros__parameters:
     max_stiffness: 5000.0  # policies with a stiffness eigenvalue above this are refused [N/m]
     max_position: 100.0
     max_velocity: 1000.0
     max_acceleration: 100000.0
+    step_reliability: best_effort  # command/stiffness/desired QoS offer; reliable to record them
 /**/learner:
   ros__parameters:
     task: via-points       # via-points | via-gains | via-points-boolean

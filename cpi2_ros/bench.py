@@ -410,7 +410,8 @@ def _lockstep_driver(steps: int, repeats: int, discovery_timeout: float = 30.0) 
 
 
 def measure_pingpong(roundtrips: int = 20000, warmup: int = 1000, domain_id: int = 60, executor: str | None = None,
-                     timeout: float = 120.0, recorder: bool = False, pin: bool = True, messages: bool = False) -> dict:
+                     timeout: float = 120.0, recorder: bool = False, pin: bool = True, messages: bool = False,
+                     reliable: bool = False) -> dict:
     """A bare two-process rclpy ping-pong (state Float64MultiArray of 7 doubles one way, AccelStamped
     back; STEP_QOS; the graph's executor, spin loop, raw subscriptions and codecs: each message
     goes out as the bytes ``FixedLayout.pack`` builds, as the graph's do).  With ``messages``, the
@@ -425,7 +426,9 @@ def measure_pingpong(roundtrips: int = 20000, warmup: int = 1000, domain_id: int
     """
     extra = {} if executor is None else {"CPI2_EXECUTOR": executor}
     env = _env(domain_id, **extra)
-    cmd = [sys.executable, "-m", "cpi2_ros.bench", *(["--messages"] if messages else []), "--pingpong-peer"]
+    reliable = reliable or recorder  # as the graph: recorded per-step topics are published reliably
+    cmd = [sys.executable, "-m", "cpi2_ros.bench", *(["--messages"] if messages else []),
+           *(["--reliable"] if reliable else []), "--pingpong-peer"]
     from .ros.launcher import pair_cpus
 
     cpus = pair_cpus(1)[0] if pin else None
@@ -464,12 +467,13 @@ def measure_pingpong(roundtrips: int = 20000, warmup: int = 1000, domain_id: int
     res["pinned_cpus"] = sorted(cpus) if cpus else None
     res["pids"] = [p.pid for p in (drive, echo, rec) if p is not None]
     res["publish"] = "messages" if messages else "bytes"
+    res["step_reliability"] = "reliable" if reliable else "best_effort"
     res["returncodes"] = [p.returncode for p in (drive, echo, rec) if p is not None]
     return res
 
 
 def _pingpong_peer(role: str, roundtrips: int, warmup: int, discovery_timeout: float = 30.0,
-                   messages: bool = False) -> int:
+                   messages: bool = False, reliable: bool = False) -> int:
     from geometry_msgs.msg import AccelStamped
     from rclpy.node import Node
     from std_msgs.msg import Float64MultiArray
@@ -477,7 +481,9 @@ def _pingpong_peer(role: str, roundtrips: int, warmup: int, discovery_timeout: f
     from msg_helpers import fill_command, fill_state, make_command_msg, make_state_msg
     from msg_helpers.raw import command_decoder, state_decoder
 
-    from .ros.common import STEP_QOS, executor_name, run_node
+    from .ros.common import RELIABLE_STEP_QOS, STEP_QOS, executor_name, run_node
+
+    offer = RELIABLE_STEP_QOS if reliable else STEP_QOS  # publishers; subscriptions take STEP_QOS, as the graph's
 
     NS = 1_000_000_000
 
@@ -488,7 +494,7 @@ def _pingpong_peer(role: str, roundtrips: int, warmup: int, discovery_timeout: f
             super().__init__("bench_pingpong_echo")
             self.decoder, self.encoder = state_decoder(), command_decoder()
             self.msg = make_command_msg() if messages else None
-            self.pub = self.create_publisher(AccelStamped, PONG, STEP_QOS)
+            self.pub = self.create_publisher(AccelStamped, PONG, offer)
             self.create_subscription(Float64MultiArray, PING, self.on_state, STEP_QOS, raw=True)
 
         def on_state(self, data: bytes) -> None:
@@ -505,7 +511,7 @@ def _pingpong_peer(role: str, roundtrips: int, warmup: int, discovery_timeout: f
             super().__init__("bench_pingpong_drive")
             self.decoder, self.encoder = command_decoder(), state_decoder()
             self.msg = make_state_msg() if messages else None
-            self.pub = self.create_publisher(Float64MultiArray, PING, STEP_QOS)
+            self.pub = self.create_publisher(Float64MultiArray, PING, offer)
             self.sub = self.create_subscription(AccelStamped, PONG, self.on_command, STEP_QOS, raw=True)
             self.seq, self.total = 0, warmup + roundtrips
             self.started, self.sent_at, self.resends = False, 0.0, 0
@@ -606,7 +612,8 @@ def bag_stats(bags_dir: Path, steps: int) -> dict:
 
 
 def measure_graph(rollouts: int, workers: int, domain_id: int, out: Path, task: str = "via-points",
-                  algorithm: str = "cpi2", seed: int = 0, pin: bool = True, record=None) -> dict:
+                  algorithm: str = "cpi2", seed: int = 0, pin: bool = True, record=None,
+                  step_reliability: str | None = None) -> dict:
     """One ``run_graph`` (quiet, no figures) in ``out``; figures from its results.json and the outside."""
     from .ros.launcher import run_graph
     from .ros.run_files import RESULTS
@@ -615,7 +622,8 @@ def measure_graph(rollouts: int, workers: int, domain_id: int, out: Path, task: 
     with _localhost_discovery(), CpuMonitor(0.1) as mon:
         t0 = time.monotonic()
         code = run_graph(task, algorithm, rollouts, seed, out, workers=workers, domain_id=domain_id,
-                         learner_params=["write_figures:=false"], quiet=True, pin=pin, record=record)
+                         learner_params=["write_figures:=false"], quiet=True, pin=pin, record=record,
+                         step_reliability=step_reliability)
         t_ext = time.monotonic() - t0
     if code != 0:
         log = out / "logs" / "learner.log"
@@ -772,6 +780,19 @@ def run_bench(inprocess_only: bool = False, quick: bool = False, domain_base: in
                  f"{gs['bag_bytes_per_step']:.0f} bag bytes/step")
         except RuntimeError as exc:
             out.setdefault("errors", []).append(str(exc))
+        _log("reliable per-step QoS (the default of sessions 1 to 5): ping-pong and 1-worker graph, for comparison")
+        prl = measure_pingpong(n_pp, w_pp, domain_id=domain_base + 3, reliable=True)
+        out["rclpy_pingpong_reliable_roundtrips_per_s"] = prl["roundtrips_per_s"]
+        try:
+            with tempfile.TemporaryDirectory(prefix="cpi2_bench_") as tmp:
+                grl = measure_graph(rollouts, 1, domain_base + 8, Path(tmp) / "reliable", step_reliability="reliable")
+            out["graph"]["workers_1_reliable"] = [grl]
+            out["graph_steps_per_s_reliable"] = grl["steps_per_s"]
+            out["graph_vs_pingpong_reliable"] = grl["steps_per_s"] / prl["roundtrips_per_s"]
+            _log(f"reliable: ping-pong {prl['roundtrips_per_s']:.0f} round trips/s, graph {grl['steps_per_s']:.0f} "
+                 "steps/s")
+        except RuntimeError as exc:
+            out.setdefault("errors", []).append(str(exc))
         _log("rclpy ping-pong with a third process recording both topics, for comparison")
         pr = measure_pingpong(n_pp, w_pp, domain_id=domain_base + 5, recorder=True)
         out["rclpy_pingpong_recorded_roundtrips_per_s"] = pr["roundtrips_per_s"]
@@ -809,6 +830,7 @@ def main(argv=None) -> int:
     p.add_argument("--pingpong-peer", choices=("echo", "drive", "record"), default=None,
                    help="run one end of the rclpy ping-pong (the bench starts both)")
     p.add_argument("--messages", action="store_true", help="ping-pong peer: publish rclpy messages, not bytes")
+    p.add_argument("--reliable", action="store_true", help="ping-pong peer: publish with reliable QoS")
     p.add_argument("--lockstep-driver", action="store_true", help="run the lockstep measurement's driver")
     p.add_argument("--steps", type=int, default=20000)
     p.add_argument("--repeats", type=int, default=3)
@@ -818,7 +840,7 @@ def main(argv=None) -> int:
     p.add_argument("--quick", action="store_true")
     a = p.parse_args(argv)
     if a.pingpong_peer:
-        return _pingpong_peer(a.pingpong_peer, a.roundtrips, a.warmup, messages=a.messages)
+        return _pingpong_peer(a.pingpong_peer, a.roundtrips, a.warmup, messages=a.messages, reliable=a.reliable)
     if a.lockstep_driver:
         return _lockstep_driver(a.steps, a.repeats)
     print(json.dumps(run_bench(a.inprocess, a.quick), indent=1))

@@ -190,7 +190,8 @@ class Fuzzer:
         self.targeted = Counter()
         self.errors = Counter()
         # Deep queues: the fuzzer's own messages arrive here too, and must not push the graph's out.
-        deep = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000, reliability=ReliabilityPolicy.RELIABLE,
+        # Best effort matches the simulator's offer either way (step_reliability).
+        deep = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000, reliability=ReliabilityPolicy.BEST_EFFORT,
                           durability=DurabilityPolicy.VOLATILE)
         deep_latched = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=200, reliability=ReliabilityPolicy.RELIABLE,
                                   durability=DurabilityPolicy.TRANSIENT_LOCAL)

@@ -61,8 +61,9 @@ class Monitor:
         self.node = node
         self.executor = SingleThreadedExecutor(context=node.context)
         self.executor.add_node(node)
-        # deep enough for a whole run: the graph outpaces this Python monitor, whose queue must not drop
-        qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=50000, reliability=ReliabilityPolicy.RELIABLE,
+        # deep enough for a whole run: the graph outpaces this Python monitor, whose queue must not drop;
+        # best effort matches the per-step topics' offer either way (step_reliability)
+        qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=50000, reliability=ReliabilityPolicy.BEST_EFFORT,
                          durability=DurabilityPolicy.VOLATILE)
         self.types = {"/command": AccelStamped, "/state": Float64MultiArray, "/diagnostics": String}
         self.msgs: dict[str, list[tuple[bytes, bytes]]] = {t: [] for t in self.types}

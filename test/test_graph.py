@@ -182,6 +182,8 @@ def test_node_runs_alone_with_parameters(node, tmp_path):
     ("learner_node", "seed:=-4", "seed"),
     ("learner_node", "record:=['odometry']", "record"),
     ("learner_node", "record:=['state','command','odometry']", "record"),
+    ("simulator_node", "step_reliability:=sometimes", "step_reliability"),
+    ("impedance_controller_node", "step_reliability:=RELIABLE", "step_reliability"),
 ])
 def test_bad_node_parameter_is_one_clear_line(node, param, reason):
     """A bad parameter stops the node with a one-line reason and status 2, no traceback."""
@@ -218,6 +220,9 @@ def test_every_algorithm_and_task_through_the_graph(task, algorithm, rollouts, r
     finally:
         reap(proc)
     assert proc.returncode == 0, stdout
+    # the workers offered the per-step topics reliably only when the learner recorded them
+    offer = json.loads((out / "run.json").read_text())["step_reliability"]
+    assert offer == ("reliable" if record else "best_effort")
     r = json.loads((out / "results.json").read_text())["algorithms"][algorithm]
     s = load_settings(task, overrides={"experiment": {"seeds": 1, "seed_offset": 2, "rollouts": rollouts,
                                                       "algorithms": [algorithm]}})

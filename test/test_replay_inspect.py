@@ -95,16 +95,18 @@ EVERYTHING = "record:=['state','command','clock','stiffness','desired']"
 
 
 def _graph_run(tmp_path_factory, ros_env, rollouts: int, *learner_params: str) -> Path:
-    """Simulator, controller and a learner_node started by hand (as a ROS user would)."""
+    """Simulator, controller and a learner_node started by hand (as a ROS user would): workers
+    whose per-step topics the learner records publish them reliably (README, Per-step QoS)."""
     out = tmp_path_factory.mktemp('graph_run')
     logs = out.parent / f'{out.name}_logs'
     logs.mkdir()
     procs = []
+    offer = ['--ros-args', '-p', 'step_reliability:=reliable'] if learner_params else []
     try:
         for name in ('simulator_node', 'impedance_controller_node'):
             with open(logs / f'{name}.log', 'w') as log:
-                procs.append(subprocess.Popen(_node_cmd(name), env=ros_env, stdout=log, stderr=subprocess.STDOUT,
-                                              cwd=out))
+                procs.append(subprocess.Popen(_node_cmd(name) + offer, env=ros_env, stdout=log,
+                                              stderr=subprocess.STDOUT, cwd=out))
         cmd = _node_cmd('learner_node') + ['--ros-args', '-p', f'rollouts:={rollouts}', '-p', f'seed:={SEED}',
                                            '-p', f'out_dir:={out}', '-p', 'write_figures:=false',
                                            '-p', 'rollout_timeout:=5.0',

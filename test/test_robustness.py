@@ -177,6 +177,7 @@ def test_two_workers_give_identical_results(tmp_path):
     (["run", "--workers", "0"], "--workers"),
     (["run", "--resume", "/nonexistent/run"], "--resume"),
     (["run", "--config", "/nonexistent/cfg.yaml"], "cfg.yaml"),
+    (["run", "--step-reliability", "sometimes"], "--step-reliability"),
     (["inspect", "/nonexistent/epoch_0000.mcap"], "epoch_0000.mcap"),
     (["replay", "/nonexistent/epoch_0000.mcap"], "epoch_0000.mcap"),
     (["frobnicate"], "frobnicate"),
@@ -310,6 +311,71 @@ def test_hand_started_workers_in_other_namespaces(tmp_path):
     assert counts["/worker_3/rollout/done"] + counts["/worker_7/rollout/done"] == 6
 
 
+def _offers(domain: int, topics: list[str], timeout: float = 30.0) -> dict[str, set[str]]:
+    """The reliability each topic's publishers offer, from the ROS graph."""
+    import rclpy
+    from rclpy.context import Context
+
+    ctx = Context()
+    rclpy.init(context=ctx, domain_id=domain)
+    node = rclpy.create_node("qos_probe", context=ctx)
+    try:
+        end, found = time.monotonic() + timeout, {}
+        while time.monotonic() < end:
+            found = {t: {i.qos_profile.reliability.name.lower() for i in node.get_publishers_info_by_topic(t)}
+                     for t in topics}
+            if all(found.values()):
+                break
+            time.sleep(0.2)
+        return found
+    finally:
+        node.destroy_node()
+        rclpy.shutdown(context=ctx)
+
+
+def test_per_step_topics_are_offered_best_effort_unless_asked(tmp_path):
+    """By default the lockstep topics go best effort (the loop resends); -p step_reliability:=reliable
+    makes every per-step publisher of the node reliable, and the subscriptions take either."""
+    from graph_util import ros_env
+
+    domain = fresh_domain_id()
+    env = ros_env(domain)
+    procs = []
+    for ns, extra in (("/a", []), ("/b", ["-p", "step_reliability:=reliable"])):
+        for exe in ("simulator_node", "impedance_controller_node"):
+            procs.append(subprocess.Popen([str(BIN / exe), "--ros-args", "-r", f"__ns:={ns}", *extra], env=env,
+                                          stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
+    try:
+        topics = [f"/{ns}/{t}" for ns in "ab" for t in ("state", "command", "stiffness", "desired")]
+        offers = _offers(domain, topics)
+    finally:
+        reap(*procs)
+    assert offers == {t: {"best_effort" if t.startswith("/a/") else "reliable"} for t in topics}
+
+
+def test_recording_learner_refuses_best_effort_workers(tmp_path):
+    """A learner that records /state cannot match a best-effort offer: it says what to set, and waits
+    (here until its discovery timeout) rather than re-running rollouts that can never be recorded."""
+    from graph_util import ros_env
+
+    env = ros_env(fresh_domain_id())
+    procs = [subprocess.Popen([str(BIN / exe), "--ros-args"], env=env, stdout=subprocess.DEVNULL,
+                              stderr=subprocess.DEVNULL) for exe in ("simulator_node", "impedance_controller_node")]
+    learner = subprocess.Popen([str(BIN / "learner_node"), "--ros-args", "-p", "rollouts:=5", "-p",
+                                "record:=['rollout','state']", "-p", f"out_dir:={tmp_path / 'run'}",
+                                "-p", "discovery_timeout:=8.0", "-p", "write_figures:=false"], env=env,
+                               stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        stdout, _ = learner.communicate(timeout=60)
+    finally:
+        reap(learner, *procs)
+    assert learner.returncode == 3, stdout
+    errors = [ln for ln in stdout.splitlines() if "published best effort" in ln]
+    assert len(errors) == 1 and "step_reliability:=reliable" in errors[0] and "/state" in errors[0], stdout
+    assert "/command" not in errors[0]  # only what it records
+    assert not list((tmp_path / "run" / "bags").glob("*.mcap"))
+
+
 @pytest.mark.parametrize("pin", [True, False])
 def test_worker_pairs_are_pinned_to_one_cpu(pin, tmp_path):
     """cpi2 run pins /worker_i's simulator and controller to CPU i (round robin); the learner, and
@@ -352,7 +418,8 @@ def test_recording_without_hidden_subscriptions_gives_the_same_results(tmp_path)
     from cpi2_ros.ros.bags import bag_summary
 
     env = ros_env(fresh_domain_id())
-    workers = [subprocess.Popen([str(BIN / exe)], env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    workers = [subprocess.Popen([str(BIN / exe), "--ros-args", "-p", "step_reliability:=reliable"], env=env,
+                                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
                for exe in ("simulator_node", "impedance_controller_node")]
     out = tmp_path / "run"
     script = ("import sys; import cpi2_ros.ros.learner_node as L; L._hide = lambda node, sub: False; "

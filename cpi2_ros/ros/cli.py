@@ -6,7 +6,7 @@ import json
 from pathlib import Path
 
 from ..core.settings import ALGORITHMS, TASKS
-from .run_files import DEFAULT_RECORD, RECORDABLE
+from .run_files import DEFAULT_RECORD, RECORDABLE, STEP_RELIABILITY_CHOICES
 
 
 def add_commands(sub, positive_int, non_negative_int, positive_float) -> None:
@@ -29,6 +29,9 @@ def add_commands(sub, positive_int, non_negative_int, positive_float) -> None:
                    help=f"what the learner records in the bags, of {', '.join(RECORDABLE)}: 'rollout' (each "
                         "rollout's policy, start and rollout/done trajectory) always; the others are per-step "
                         f"topics (default: {' '.join(DEFAULT_RECORD)})")
+    r.add_argument("--step-reliability", dest="step_reliability", choices=STEP_RELIABILITY_CHOICES, default=None,
+                   help="QoS offer of the workers' per-step topics (default: reliable when a per-step topic is "
+                        "recorded, else best effort; the lockstep loop resends what is lost)")
     r.add_argument("--no-pin", dest="pin", action="store_false",
                    help="do not pin each worker's simulator and controller to one CPU")
     r.add_argument("--quiet", action="store_true", help="learner output to DIR/logs/learner.log")
@@ -72,7 +75,8 @@ def cmd_run(args) -> int:
             raise CliError(f"--resume {args.resume!r}: no readable {RUN_INFO} (not a cpi2 run folder?)") from None
         return run_graph(info["task"], info["algorithm"], info["rollouts"], info["seed"], out, info["workers"],
                          info.get("config"), resume=True, domain_id=args.domain_id, quiet=args.quiet,
-                         learner_params=learner_params, record=info.get("record"), pin=args.pin)
+                         learner_params=learner_params, record=info.get("record"), pin=args.pin,
+                         step_reliability=args.step_reliability or info.get("step_reliability"))
     if args.config is not None and not Path(args.config).is_file():
         raise CliError(f"--config {args.config!r}: no such file")
     out = Path(args.out or f"runs/{args.task}-{args.algorithm}-seed{args.seed}").expanduser().resolve()
@@ -80,7 +84,8 @@ def cmd_run(args) -> int:
         raise CliError(f"--out {str(out)!r} already holds bags; use --resume {str(out)!r} or another --out")
     return run_graph(args.task, args.algorithm, args.rollouts, args.seed, out, args.workers, args.config,
                      domain_id=args.domain_id, quiet=args.quiet, learner_params=learner_params,
-                     record=None if args.record is None else list(dict.fromkeys(args.record)), pin=args.pin)
+                     record=None if args.record is None else list(dict.fromkeys(args.record)), pin=args.pin,
+                     step_reliability=args.step_reliability)
 
 
 def cmd_replay(args) -> int:

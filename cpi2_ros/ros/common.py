@@ -14,6 +14,8 @@ from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from std_msgs.msg import String
 
+from .run_files import STEP_RELIABILITY_CHOICES
+
 # Relative names, so that a namespace (/worker_3) makes a separate worker.
 STATE, COMMAND, STIFFNESS, DESIRED = "state", "command", "stiffness", "desired"
 POLICY, ROLLOUT_START, ROLLOUT_DONE = "policy", "rollout/start", "rollout/done"
@@ -21,10 +23,26 @@ DIAGNOSTICS = "diagnostics"
 CLOCK = "/clock"
 NOISELESS_COST, LEARNED_POLICY, ROLLOUT_COSTS = "learning/noiseless_cost", "learning/policy", "learning/costs"
 
-# Lockstep keeps one message in flight between simulator and controller, but the recording
-# learner may lag: a reliable keep-last history longer than a rollout means it never loses a step.
-STEP_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000, reliability=ReliabilityPolicy.RELIABLE,
+# Per-step topics (state, command, stiffness, desired).  Lockstep keeps one message in flight and
+# is its own acknowledgement: the simulator sends a state again when its command does not come
+# (resend_s), and the controller answers a repeated state again.  So their publishers offer
+# best effort by default; Fast DDS's reliable writer cost about 30 us of CPU per round trip
+# here (a bare ping-pong: 8,200 against 14,100 round trips/s).  A learner that records
+# per-step topics needs every step: `cpi2 run --record ...` then starts the workers with
+# step_reliability:=reliable.  Subscriptions always take best effort, which matches either
+# offer.  A keep-last history longer than a rollout lets a lagging reader lose no step.
+STEP_RELIABILITIES = dict(zip(STEP_RELIABILITY_CHOICES, (ReliabilityPolicy.BEST_EFFORT, ReliabilityPolicy.RELIABLE)))
+
+
+def step_qos(reliability: str = "best_effort") -> QoSProfile:
+    """The per-step topics' QoS with ``reliability`` (a key of :data:`STEP_RELIABILITIES`)."""
+    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000, reliability=STEP_RELIABILITIES[reliability],
                       durability=DurabilityPolicy.VOLATILE)
+
+
+STEP_QOS = step_qos("best_effort")  # what per-step subscriptions ask for
+RELIABLE_STEP_QOS = step_qos("reliable")
+# Per-rollout events (start, done, diagnostics): rare, and each one matters.
 EVENT_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=50, reliability=ReliabilityPolicy.RELIABLE,
                        durability=DurabilityPolicy.VOLATILE)
 # A late-joining controller still gets the current rollout's policy.
@@ -54,6 +72,17 @@ def declare(node: Node, name: str, default: Any, description: str, *, low: float
         else:
             d.floating_point_range = [FloatingPointRange(from_value=float(low), to_value=float(high), step=0.0)]
     return node.declare_parameter(name, default, d).value
+
+
+def declare_step_reliability(node: Node) -> str:
+    """The ``step_reliability`` parameter of a node that publishes per-step topics (checked)."""
+    value = declare(node, "step_reliability", "best_effort", "QoS reliability of the per-step topics this node "
+                    f"publishes: {' or '.join(STEP_RELIABILITIES)} (a learner recording them needs reliable)",
+                    read_only=True)
+    if value not in STEP_RELIABILITIES:
+        raise StartupError(f"parameter 'step_reliability' must be one of {', '.join(STEP_RELIABILITIES)}, "
+                           f"got {value!r}")
+    return value
 
 
 def reject_changes_while(node: Node, busy: Callable[[], bool], names: Sequence[str]) -> None:

@@ -26,8 +26,8 @@ from msg_helpers.raw import RecordDecoder, command_decoder, state_decoder
 from ..core.dynamics import impedance_command_xy
 from ..core.policies import build_policy
 from ..core.validation import Bounds, ValidationError, validate_command, validate_policy, validate_state
-from .common import (COMMAND, DESIRED, POLICY, POLICY_QOS, STATE, STEP_QOS, STIFFNESS, Diagnostics, declare, run_node,
-                     watched_publisher)
+from .common import (COMMAND, DESIRED, POLICY, POLICY_QOS, STATE, STEP_QOS, STIFFNESS, Diagnostics, declare,
+                     declare_step_reliability, run_node, step_qos, watched_publisher)
 
 NS = 1_000_000_000
 
@@ -57,9 +57,10 @@ class ImpedanceControllerNode(Node):
         self._stiff, self._des = make_stiffness_msg(), make_point_msg()
         # commands go out as the bytes the encoder packs: no message conversion per step
         self._cmd_pack, self._cmd = command_decoder().pack, b""
-        self.pub_cmd = self.create_publisher(AccelStamped, COMMAND, STEP_QOS)
-        self.pub_stiff, self._stiff_watch = watched_publisher(self, Float64MultiArray, STIFFNESS, STEP_QOS)
-        self.pub_des, self._des_watch = watched_publisher(self, PointStamped, DESIRED, STEP_QOS)
+        offer = step_qos(declare_step_reliability(self))
+        self.pub_cmd = self.create_publisher(AccelStamped, COMMAND, offer)
+        self.pub_stiff, self._stiff_watch = watched_publisher(self, Float64MultiArray, STIFFNESS, offer)
+        self.pub_des, self._des_watch = watched_publisher(self, PointStamped, DESIRED, offer)
         # Raw subscriptions: our own decoding is faster, and undecodable bytes get counted too.
         self._state_unpack, self._policy_decoder = state_decoder().unpack, RecordDecoder()
         self.create_subscription(Float64MultiArray, POLICY, self.on_policy, POLICY_QOS, raw=True)

@@ -20,7 +20,7 @@ from pathlib import Path
 from typing import Sequence
 
 from ..core.settings import load_settings
-from .run_files import DEFAULT_RECORD, RESULTS, RUN_INFO, atomic_write_json
+from .run_files import DEFAULT_RECORD, PER_STEP, RESULTS, RUN_INFO, STEP_RELIABILITY_CHOICES, atomic_write_json
 
 
 @dataclass
@@ -93,17 +93,19 @@ def worker_namespaces(n: int) -> list[str]:
     return [""] if n == 1 else [f"/worker_{i}" for i in range(n)]
 
 
-def worker_commands(settings: dict, ns: str, several: bool) -> list[tuple[str, list[str]]]:
+def worker_commands(settings: dict, ns: str, several: bool,
+                    step_reliability: str = "best_effort") -> list[tuple[str, list[str]]]:
     """argv of a worker's simulator and controller, with the plant taken from ``settings``."""
     p = settings["plant"]
     remap = ["-r", f"__ns:={ns}"] if ns else []
     clock = ["-p", "clock_topic:=clock"] if several else []
+    offer = ["-p", f"step_reliability:={step_reliability}"]
     sim = [sys.executable, "-m", "cpi2_ros.ros.simulator_node", "--ros-args", *remap,
            "-p", f"mass:={float(p['mass'])!r}", "-p", f"damping:={float(p['damping'])!r}",
            "-p", f"dt:={float(p['dt'])!r}", "-p", f"x0:={_ros_list(p['x0'])}", "-p", f"v0:={_ros_list(p['v0'])}",
-           *clock]
+           *clock, *offer]
     ctl = [sys.executable, "-m", "cpi2_ros.ros.impedance_controller_node", "--ros-args", *remap,
-           "-p", f"max_stiffness:={float(settings['policy']['max_stiffness'])!r}"]
+           "-p", f"max_stiffness:={float(settings['policy']['max_stiffness'])!r}", *offer]
     tag = ns.strip("/").replace("/", "_") or "worker"
     return [(f"{tag}_simulator", sim), (f"{tag}_controller", ctl)]
 
@@ -111,14 +113,21 @@ def worker_commands(settings: dict, ns: str, several: bool) -> list[tuple[str, l
 def run_graph(task: str, algorithm: str, rollouts: int, seed: int, out: Path, workers: int = 1,
               config: str | None = None, resume: bool = False, domain_id: int | None = None,
               learner_params: Sequence[str] = (), quiet: bool = False, record: Sequence[str] | None = None,
-              pin: bool = True) -> int:
+              pin: bool = True, step_reliability: str | None = None) -> int:
     """Run one learning session through the ROS 2 graph; return the learner's exit status.
 
     ``out`` receives ``results.json``, ``bags/``, ``checkpoint.json``, ``run.json`` and
-    ``logs/`` (the worker processes' output).  ``record`` lists the per-step topics the learner
-    records (its ``record`` parameter; default state and command).  ``pin`` pins each worker's
-    simulator and controller to one CPU (:func:`pair_cpus`).
+    ``logs/`` (the worker processes' output).  ``record`` lists what the learner records (its
+    ``record`` parameter; default only the rollouts).  ``pin`` pins each worker's simulator and
+    controller to one CPU (:func:`pair_cpus`).  ``step_reliability`` is the workers' per-step
+    QoS offer; by default reliable when a per-step topic is recorded, else best effort.
     """
+    recorded = list(record or DEFAULT_RECORD)
+    if step_reliability is None:
+        step_reliability = "reliable" if set(recorded) & (set(PER_STEP) - {"clock"}) else "best_effort"
+    if step_reliability not in STEP_RELIABILITY_CHOICES:
+        raise ValueError(f"step_reliability must be one of {', '.join(STEP_RELIABILITY_CHOICES)}, "
+                         f"got {step_reliability!r}")
     out = Path(out).resolve()
     settings = load_settings(task, config, {"experiment": {"seeds": 1, "seed_offset": seed, "rollouts": rollouts,
                                                            "algorithms": [algorithm]}})
@@ -133,21 +142,21 @@ def run_graph(task: str, algorithm: str, rollouts: int, seed: int, out: Path, wo
         settings_file.write_text(yaml.safe_dump(written, sort_keys=False))
         atomic_write_json(out / RUN_INFO, {"task": task, "algorithm": algorithm, "rollouts": rollouts, "seed": seed,
                                            "workers": workers, "config": str(Path(config).resolve()) if config else None,
-                                           "record": list(record or DEFAULT_RECORD)})
+                                           "record": recorded, "step_reliability": step_reliability})
     env = graph_env(domain_id)
     namespaces = worker_namespaces(workers)
     token = secrets.randbits(47) + 1  # the workers obey only this run's learner
     children = []
     placement = pair_cpus(workers) if pin else [None] * workers
     for ns, cpus in zip(namespaces, placement):
-        for name, argv in worker_commands(settings, ns, workers > 1):
+        for name, argv in worker_commands(settings, ns, workers > 1, step_reliability):
             children.append(Child(name, argv + ["-p", f"run_token:={token}"], out / "logs" / f"{name}.log",
                                   restart=True, cpus=cpus))
     learner_argv = [sys.executable, "-m", "cpi2_ros.ros.learner_node", "--ros-args",
                     "-p", f"task:={task}", "-p", f"algorithm:={algorithm}", "-p", f"seed:={seed}",
                     "-p", f"rollouts:={rollouts}", "-p", f"out_dir:={out}", "-p", f"settings_file:={settings_file}",
                     "-p", f"workers:={_ros_list(namespaces)}", "-p", f"resume:={'true' if resume else 'false'}",
-                    "-p", f"run_token:={token}", "-p", f"record:={_ros_list(record or DEFAULT_RECORD)}",
+                    "-p", f"run_token:={token}", "-p", f"record:={_ros_list(recorded)}",
                     *[a for p in learner_params for a in ("-p", p)]]
     learner = Child("learner", learner_argv, out / "logs" / "learner.log" if quiet else None, restart=False)
     if not quiet:

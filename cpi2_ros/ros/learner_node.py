@@ -43,7 +43,7 @@ from ..core.settings import ALGORITHMS, TASKS, SettingsError, load_settings, n_s
 from .bags import EpochBagWriter
 from .common import (CLOCK, CLOCK_QOS, COMMAND, DESIRED, DONE_ABORTED, DONE_OK, DONE_STATUS, EVENT_QOS, LATCHED_QOS,
                      LEARNED_POLICY, NOISELESS_COST, POLICY, POLICY_QOS, ROLLOUT_COSTS, ROLLOUT_DONE, ROLLOUT_START,
-                     STATE, STEP_QOS, STIFFNESS, Diagnostics, StartupError, TrustedPublishers, declare, run_node)
+                     RELIABLE_STEP_QOS, STATE, STIFFNESS, Diagnostics, StartupError, TrustedPublishers, declare, run_node)
 from .run_files import (CHECKPOINT, DEFAULT_RECORD, HISTORY, PER_STEP, RECORDABLE, RESULTS, append_json_line,
                         atomic_write_json, atomic_write_text, bag_path, decode_state, encode_state, read_json_lines)
 
@@ -154,6 +154,7 @@ class Worker:
         self.hidden = [sub for sub in self.subs if _hide(node, sub)]
         self.job: Job | None = None
         self.queued: Job | None = None  # the next rollout, already sent: the simulator starts it when job ends
+        self.warned_offers: set[str] = set()  # see _explain_unmatched
         self.last_activity = 0.0
         self.prev_clock_end = -1  # end stamp of the previous rollout: its last clock may arrive late
 
@@ -195,13 +196,30 @@ class Worker:
 
     def ready(self) -> bool:
         if not (self.pub_policy.get_subscription_count() > 0 and self.pub_start.get_subscription_count() > 0
-                and all(s.get_publisher_count() > 0 for s in self.subs) and self.sub_done.get_publisher_count() > 0):
+                and self.sub_done.get_publisher_count() > 0):
+            return False
+        if not all(s.get_publisher_count() > 0 for s in self.subs):  # matched publishers
+            self._explain_unmatched()
             return False
         if not self.node.trust:
             return True
         for t in self.trust.values():  # the graph must also know which node each publisher belongs to
             t.refresh()
         return all(t._gids for t in self.trust.values())
+
+    def _explain_unmatched(self) -> None:
+        """Recording needs every step, so its subscriptions are reliable and never match a per-step
+        publisher that offers best effort (the workers' default): say once what to set."""
+        for key in self.recorded:
+            topic = self.topics[key]
+            lossy = sorted({i.node_name for i in self.node.get_publishers_info_by_topic(topic)
+                            if i.qos_profile.reliability != ReliabilityPolicy.RELIABLE})
+            if lossy and topic not in self.warned_offers:
+                self.warned_offers.add(topic)
+                self.node.get_logger().error(
+                    f"{topic} is published best effort (by {', '.join(lossy)}); recording it needs every step: "
+                    "start that worker's simulator and controller with -p step_reliability:=reliable "
+                    "(cpi2 run --record does)")
 
     def on_done(self, data: bytes) -> None:
         self.node.on_done(self, data)
@@ -638,10 +656,11 @@ class LearnerNode(Node):
                                     "seed": self.session.seeds[0]}, overwrite=False)
         # Each topic with the QoS its publisher offers, so that a replay offers the same.
         for w in self.workers:
-            for key, typ, qos in (("state", "std_msgs/msg/Float64MultiArray", STEP_QOS),
-                                  ("command", "geometry_msgs/msg/AccelStamped", STEP_QOS),
-                                  ("stiffness", "std_msgs/msg/Float64MultiArray", STEP_QOS),
-                                  ("desired", "geometry_msgs/msg/PointStamped", STEP_QOS),
+            # a recorded per-step topic is published reliably (see Worker._explain_unmatched)
+            for key, typ, qos in (("state", "std_msgs/msg/Float64MultiArray", RELIABLE_STEP_QOS),
+                                  ("command", "geometry_msgs/msg/AccelStamped", RELIABLE_STEP_QOS),
+                                  ("stiffness", "std_msgs/msg/Float64MultiArray", RELIABLE_STEP_QOS),
+                                  ("desired", "geometry_msgs/msg/PointStamped", RELIABLE_STEP_QOS),
                                   ("policy", "std_msgs/msg/Float64MultiArray", POLICY_QOS),
                                   ("start", "std_msgs/msg/UInt64MultiArray", EVENT_QOS),
                                   ("done", "std_msgs/msg/Float64MultiArray", EVENT_QOS)):

@@ -20,6 +20,8 @@ HISTORY = "history.jsonl"
 RECORDABLE = ("rollout", "state", "command", "clock", "stiffness", "desired")
 PER_STEP = RECORDABLE[1:]
 DEFAULT_RECORD = ("rollout",)
+# the per-step topics' QoS offers (ros/common.py: why best effort is the default)
+STEP_RELIABILITY_CHOICES = ("best_effort", "reliable")
 
 
 def resolve_under(root: Path, relative: str | os.PathLike) -> Path:

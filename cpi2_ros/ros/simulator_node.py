@@ -30,7 +30,7 @@ from ..core.dynamics import PointMass, point_mass_step_xy
 from ..core.validation import Bounds, ValidationError, validate_command, validate_state
 from .common import (CLOCK, CLOCK_QOS, COMMAND, DONE_ABORTED, DONE_INVALID_COMMAND, DONE_INVALID_STATE, DONE_OK,
                      EVENT_QOS, ROLLOUT_DONE, ROLLOUT_START, STATE, STEP_QOS, Diagnostics, StartupError, declare,
-                     reject_changes_while, run_node, watched_publisher)
+                     declare_step_reliability, reject_changes_while, run_node, step_qos, watched_publisher)
 
 NS = 1_000_000_000
 
@@ -75,7 +75,7 @@ class SimulatorNode(Node):
         self._done_enc: DoneDecoder | None = None  # the report's layout for n_steps rows
         self._rows: list[float] = []  # the rollout so far, DONE_ROW_LABEL per step
         self._queued: tuple | None = None  # (rollout_id, n_steps, t_floor) of a start waiting for this rollout
-        self.pub_state = self.create_publisher(Float64MultiArray, STATE, STEP_QOS)
+        self.pub_state = self.create_publisher(Float64MultiArray, STATE, step_qos(declare_step_reliability(self)))
         self.pub_clock, self._clock_watch = watched_publisher(self, Clock, clock_topic, CLOCK_QOS)
         self.pub_done = self.create_publisher(Float64MultiArray, ROLLOUT_DONE, EVENT_QOS)
         # Raw subscriptions: our own decoding is faster, and undecodable bytes get counted too.
