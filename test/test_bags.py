@@ -544,6 +544,29 @@ def test_offered_qos_cache_hands_out_copies():
     assert _offered_qos(p1)[1] != _offered_qos(p2)[1]
     assert _offered_qos(p2)[1] == format_qos_profiles(p2)
 
+
+def test_finish_then_commit_publishes_only_at_commit(tmp_path):
+    """``finish()`` writes the summary but leaves only the ``.partial``; its ``commit`` (run on
+    another thread by the learner) fsyncs and renames, as ``close`` does."""
+    import threading
+
+    path = tmp_path / 'epoch_0004.mcap'
+    w = EpochBagWriter(path, {'epoch': 4})
+    w.add_topic('/a', Float64MultiArray)
+    w.write('/a', serialize_message(Float64MultiArray(data=[1.0])), 7)
+    commit = w.finish()
+    assert w.closed and not path.exists() and w.partial_path.exists()
+    with pytest.raises(RuntimeError):
+        w.write('/a', serialize_message(Float64MultiArray(data=[2.0])), 8)
+    got = []
+    t = threading.Thread(target=lambda: got.append(commit()))
+    t.start()
+    t.join()
+    assert got == [path] and path.exists() and not w.partial_path.exists()
+    s = bag_summary(path)
+    assert s['complete'] and s['message_count'] == 1 and s['metadata']['cpi2_epoch'] == {'epoch': '4'}
+    assert w.close() == path  # closed: a no-op
+
 # ---------------------------------------------------------- measurement
 
 

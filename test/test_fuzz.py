@@ -42,7 +42,7 @@ from graph_util import cpi2, fresh_domain_id, rclpy_context, reap, ros_env
 
 ROOT = Path(__file__).resolve().parents[1]
 FUZZER = ROOT / "scripts" / "fuzz_graph.py"
-ROLLOUTS, SEED, N = 100, 3, 250  # long enough (several seconds) to overlap the fuzzer
+ROLLOUTS, SEED, N = 160, 3, 250  # long enough (several seconds) to overlap the fuzzer
 NS = 1_000_000_000
 MAX_ACCEL, MAX_POS, MAX_VEL = 1.0e5, 100.0, 1000.0
 OWNERS = {"/command": "impedance_controller", "/state": "simulator"}
@@ -62,17 +62,22 @@ class Monitor:
         self.executor = SingleThreadedExecutor(context=node.context)
         self.executor.add_node(node)
         # deep enough for a whole run: the graph outpaces this Python monitor, whose queue must not drop;
-        # best effort matches the per-step topics' offer either way (step_reliability)
-        qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=50000, reliability=ReliabilityPolicy.BEST_EFFORT,
-                         durability=DurabilityPolicy.VOLATILE)
+        # the per-step topics best effort, which matches their offer either way (step_reliability),
+        # /diagnostics reliable as it is offered (each message counts)
+        def qos(reliability):
+            return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=50000, reliability=reliability,
+                              durability=DurabilityPolicy.VOLATILE)
+
         self.types = {"/command": AccelStamped, "/state": Float64MultiArray, "/diagnostics": String}
+        offers = {"/command": ReliabilityPolicy.BEST_EFFORT, "/state": ReliabilityPolicy.BEST_EFFORT,
+                  "/diagnostics": ReliabilityPolicy.RELIABLE}
         self.msgs: dict[str, list[tuple[bytes, bytes]]] = {t: [] for t in self.types}
         self.gid_node: dict[bytes, str] = {}
         # Polled, not executor-dispatched: taking a message straight off the handle is several times
         # cheaper, and this monitor must keep up with the lockstep loop's two messages per step.
         self.subs = []
         for topic, typ in self.types.items():
-            sub = node.create_subscription(typ, topic, lambda *_: None, qos, raw=True)
+            sub = node.create_subscription(typ, topic, lambda *_: None, qos(offers[topic]), raw=True)
             node._subscriptions.remove(sub)  # hidden from the executor: drain() takes its messages
             self.subs.append((sub, self.msgs[topic]))
         self._last_refresh = 0.0
@@ -149,30 +154,26 @@ def test_graph_under_fuzzing_gives_the_reference_results(tmp_path, senders):
     skip = os.environ.get("CPI2_FUZZ_SKIP", "")
     extra = {"any": [], "verified": ["--verify-senders"], "recorded": ["--record", "state", "command"]}[senders]
     lines: list[str] = []
-    first_epoch = threading.Event()
 
     def read():
         for line in proc.stdout:
             lines.append(line.rstrip("\n"))
-            if "epoch    0:" in line:
-                first_epoch.set()
 
     fuzzer = proc = None
     try:
         with rclpy_context(domain) as node:
-            # the monitor first: it must not miss the start of a run that takes a few seconds
+            # the monitor and the fuzzer first: the run takes a few seconds, and the fuzzer, which
+            # waits for the graph's first state and policy, needs about as long to start
             mon = Monitor(node)
             t0 = time.monotonic()
-            proc = cpi2("run", "--task", "via-points", "--algorithm", "cpi2", "--rollouts", str(ROLLOUTS), "--seed",
-                        str(SEED), "--out", str(out), "--domain-id", str(domain), *extra, domain_id=domain)
-            reader = threading.Thread(target=read, daemon=True)
-            reader.start()
-            while not first_epoch.is_set() and time.monotonic() - t0 < 2.0 and proc.poll() is None:
-                mon.spin(0.05)
             fuzzer = subprocess.Popen([sys.executable, str(FUZZER), "--domain-id", str(domain), "--count", "300",
                                        "--seed", "0", "--duration", "4", "--skip", skip,
                                        "--out", str(tmp_path / "fuzz.json")],
                                       env=ros_env(domain), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+            proc = cpi2("run", "--task", "via-points", "--algorithm", "cpi2", "--rollouts", str(ROLLOUTS), "--seed",
+                        str(SEED), "--out", str(out), "--domain-id", str(domain), *extra, domain_id=domain)
+            reader = threading.Thread(target=read, daemon=True)
+            reader.start()
             try:
                 while proc.poll() is None and time.monotonic() - t0 < 80:
                     mon.spin(0.1)
@@ -242,9 +243,10 @@ def test_graph_under_fuzzing_gives_the_reference_results(tmp_path, senders):
     # graph's endpoints can take seconds on a loaded machine, most of a run this fast (in CI its
     # first state once came with 5,254 of the run's 30,000 steps left). That part must hold at
     # least 10 rollouts' steps, and at least half of them must be checked below.
-    window = sum(1 for st in reported if st >= min(stamps))
+    joined = min(stamps)
+    window = sum(1 for st in reported if st >= joined)
     assert window >= 10 * N, f"the monitor joined too late: {window} reported steps after its first state"
-    answered = {st for st in commands if st >= min(stamps)}
+    answered = {st for st in commands if st >= joined}
     off = sorted(answered - grid)
     assert not off, f"the controller answered states off every simulator rollout's steps: {off[:10]}"
     assert len(answered & stamps) >= 0.9 * len(answered), "the monitor missed most states"

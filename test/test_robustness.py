@@ -47,6 +47,16 @@ def run_to_end(*args: str, domain: int, timeout: float = 180) -> str:
     return stdout
 
 
+def learner_to_exit(argv: list[str], env: dict, workers: list[subprocess.Popen], timeout: float = 120) -> tuple[int, str]:
+    """Run a learner (``argv``) against already started ``workers`` until it exits; reap all of them."""
+    learner = subprocess.Popen(argv, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        stdout, _ = learner.communicate(timeout=timeout)
+    finally:
+        reap(learner, *workers)
+    return learner.returncode, stdout
+
+
 def child(proc: subprocess.Popen, module: str) -> psutil.Process:
     """The live child process of ``cpi2 run`` that runs ``module``."""
     end = time.monotonic() + 30
@@ -296,15 +306,10 @@ def test_hand_started_workers_in_other_namespaces(tmp_path):
             procs.append(subprocess.Popen([str(BIN / exe), "--ros-args", "-r", f"__ns:={ns}", *extra], env=env,
                                           stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
     out = tmp_path / "run"
-    learner = subprocess.Popen([str(BIN / "learner_node"), "--ros-args", "-p", "rollouts:=15", "-p", "seed:=3",
-                                "-p", "workers:=['/worker_3','/worker_7']", "-p", f"out_dir:={out}",
-                                "-p", "write_figures:=false"], env=env, stdout=subprocess.PIPE,
-                               stderr=subprocess.STDOUT, text=True)
-    try:
-        stdout, _ = learner.communicate(timeout=120)
-    finally:
-        reap(learner, *procs)
-    assert learner.returncode == 0, stdout
+    code, stdout = learner_to_exit([str(BIN / "learner_node"), "--ros-args", "-p", "rollouts:=15", "-p", "seed:=3",
+                                    "-p", "workers:=['/worker_3','/worker_7']", "-p", f"out_dir:={out}",
+                                    "-p", "write_figures:=false"], env, procs)
+    assert code == 0, stdout
     assert_same(out, reference(15, 3))
     counts = bag_summary(out / "bags" / "epoch_0001.mcap")["counts"]
     assert counts["/worker_3/rollout/done"] > 0 and counts["/worker_7/rollout/done"] > 0
@@ -361,15 +366,10 @@ def test_recording_learner_refuses_best_effort_workers(tmp_path):
     env = ros_env(fresh_domain_id())
     procs = [subprocess.Popen([str(BIN / exe), "--ros-args"], env=env, stdout=subprocess.DEVNULL,
                               stderr=subprocess.DEVNULL) for exe in ("simulator_node", "impedance_controller_node")]
-    learner = subprocess.Popen([str(BIN / "learner_node"), "--ros-args", "-p", "rollouts:=5", "-p",
-                                "record:=['rollout','state']", "-p", f"out_dir:={tmp_path / 'run'}",
-                                "-p", "discovery_timeout:=8.0", "-p", "write_figures:=false"], env=env,
-                               stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    try:
-        stdout, _ = learner.communicate(timeout=60)
-    finally:
-        reap(learner, *procs)
-    assert learner.returncode == 3, stdout
+    code, stdout = learner_to_exit([str(BIN / "learner_node"), "--ros-args", "-p", "rollouts:=5", "-p",
+                                    "record:=['rollout','state']", "-p", f"out_dir:={tmp_path / 'run'}",
+                                    "-p", "discovery_timeout:=8.0", "-p", "write_figures:=false"], env, procs, 60)
+    assert code == 3, stdout
     errors = [ln for ln in stdout.splitlines() if "published best effort" in ln]
     assert len(errors) == 1 and "step_reliability:=reliable" in errors[0] and "/state" in errors[0], stdout
     assert "/command" not in errors[0]  # only what it records
@@ -424,15 +424,10 @@ def test_recording_without_hidden_subscriptions_gives_the_same_results(tmp_path)
     out = tmp_path / "run"
     script = ("import sys; import cpi2_ros.ros.learner_node as L; L._hide = lambda node, sub: False; "
               "sys.exit(L.main(sys.argv))")
-    learner = subprocess.Popen([sys.executable, "-c", script, "--ros-args", "-p", "rollouts:=15", "-p", "seed:=3",
-                                "-p", f"out_dir:={out}", "-p", "write_figures:=false",
-                                "-p", "record:=['state','command']"], env=env,
-                               stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    try:
-        stdout, _ = learner.communicate(timeout=120)
-    finally:
-        reap(learner, *workers)
-    assert learner.returncode == 0, stdout
+    code, stdout = learner_to_exit([sys.executable, "-c", script, "--ros-args", "-p", "rollouts:=15", "-p", "seed:=3",
+                                    "-p", f"out_dir:={out}", "-p", "write_figures:=false",
+                                    "-p", "record:=['state','command']"], env, workers)
+    assert code == 0, stdout
     assert_same(out, reference(15, 3))
     counts = bag_summary(out / "bags" / "epoch_0001.mcap")["counts"]
     assert counts["/state"] == counts["/command"] == 6 * N

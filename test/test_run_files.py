@@ -65,3 +65,37 @@ def test_history_lines(tmp_path):
     assert [ln["epoch"] for ln in read_json_lines(path, 3)] == [0, 1, 2]
     with pytest.raises(ValueError):
         read_json_lines(path, 5)
+
+
+def test_ordered_writes_keep_order_and_raise_failures(tmp_path):
+    import threading
+    import time
+
+    from cpi2_ros.ros.run_files import OrderedWrites, append_text
+
+    files = OrderedWrites()
+    main = threading.get_ident()
+    threads = []
+
+    def slow(text):
+        threads.append(threading.get_ident())
+        time.sleep(0.05)  # a slow disk: later writes must still come after this one
+        append_text(tmp_path / "log", text)
+
+    for i in range(5):
+        files.submit(slow if i == 0 else append_text, *(() if i == 0 else (tmp_path / "log",)), f"{i}\n")
+    files.wait()
+    assert (tmp_path / "log").read_text() == "0\n1\n2\n3\n4\n"
+    assert threads and threads[0] != main  # off the caller's thread
+
+    def fail():
+        raise OSError("disk full")
+
+    files.submit(fail)
+    with pytest.raises(OSError, match="disk full"):
+        files.wait()
+    files.submit(fail)
+    time.sleep(0.2)
+    with pytest.raises(OSError, match="disk full"):  # the next submit reports an earlier failure
+        files.submit(append_text, tmp_path / "log", "5\n")
+    files.close()

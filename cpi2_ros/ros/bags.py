@@ -53,7 +53,7 @@ import json
 import os
 import threading
 from collections import Counter
-from collections.abc import Iterator, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -701,19 +701,25 @@ class EpochBagWriter:
         topics = ''.join(f'{_topic_yaml(t)}  message_count: {t.count}\n' for t in self._topics.values())
         return (head + 'topics_with_message_count:' + ('\n' + topics if topics else ' []\n') + tail).strip()
 
-    def _finish_file(self, status: dict[str, str]) -> None:
+    def _finish_file(self, status: dict[str, str], sync: bool = True) -> None:
         try:
             self._writer.add_metadata(STATUS_METADATA_NAME, status)
             self._writer.finish()
         finally:
-            try:
-                self._fh.flush()
-                os.fsync(self._fh.fileno())
-            finally:
-                self._fh.close()
+            self._fh.flush()
+            if sync:
+                self._sync_and_close()
+
+    def _sync_and_close(self) -> None:
+        try:
+            os.fsync(self._fh.fileno())
+        finally:
+            self._fh.close()
 
     def close(self) -> Path:
         """Finish the bag, fsync it and rename ``.partial`` to the final path.
+
+        The same as ``finish()()``.
 
         Returns
         -------
@@ -729,20 +735,48 @@ class EpochBagWriter:
         with self._lock:
             if self._state == 'closed':
                 return self.path
+            return self.finish()()
+
+    def finish(self) -> Callable[[], Path]:
+        """Write the bag's summary and rosbag2 metadata; return ``commit``, which fsyncs the
+        file and renames it to the final path (what :meth:`close` does, in two halves).
+
+        ``commit`` only waits on the disk, so a caller can run it on another thread while it
+        goes on (the learner does); the writer takes no more messages meanwhile.  Until
+        ``commit`` returns, only the ``.partial`` exists.
+
+        Returns
+        -------
+        callable
+            ``commit() -> pathlib.Path``, the final path; it raises as :meth:`close` does.
+        """
+        with self._lock:
             self._check_open()
             self._state = 'closing'
             try:
                 self._writer.add_metadata('rosbag2',
                                           {'serialized_metadata': self._rosbag2_metadata()})
-                self._finish_file({'complete': 'true', 'message_count': str(self._count)})
-                self._publish()
+                self._finish_file({'complete': 'true', 'message_count': str(self._count)}, sync=False)
             except BaseException:
                 self._state = 'aborted'
                 if not self._fh.closed:
                     self._fh.close()
                 raise
-            self._state = 'closed'
-            return self.path
+
+        def commit() -> Path:
+            with self._lock:
+                try:
+                    self._sync_and_close()
+                    self._publish()
+                except BaseException:
+                    self._state = 'aborted'
+                    if not self._fh.closed:
+                        self._fh.close()
+                    raise
+                self._state = 'closed'
+                return self.path
+
+        return commit
 
     def _publish(self) -> None:
         if self.overwrite:

@@ -44,8 +44,9 @@ from .bags import EpochBagWriter
 from .common import (CLOCK, CLOCK_QOS, COMMAND, DESIRED, DONE_ABORTED, DONE_OK, DONE_STATUS, EVENT_QOS, LATCHED_QOS,
                      LEARNED_POLICY, NOISELESS_COST, POLICY, POLICY_QOS, ROLLOUT_COSTS, ROLLOUT_DONE, ROLLOUT_START,
                      RELIABLE_STEP_QOS, STATE, STIFFNESS, Diagnostics, StartupError, TrustedPublishers, declare, run_node)
-from .run_files import (CHECKPOINT, DEFAULT_RECORD, HISTORY, PER_STEP, RECORDABLE, RESULTS, append_json_line,
-                        atomic_write_json, atomic_write_text, bag_path, decode_state, encode_state, read_json_lines)
+from .run_files import (CHECKPOINT, DEFAULT_RECORD, HISTORY, PER_STEP, RECORDABLE, RESULTS, OrderedWrites,
+                        append_text, atomic_write_json, atomic_write_text, bag_path, decode_state, encode_state,
+                        read_json_lines)
 
 NS = 1_000_000_000
 # The polled per-step subscriptions' reader queue: several rollouts' worth between two polls.
@@ -300,6 +301,7 @@ class LearnerNode(Node):
         self.t_floor = 0
         self.queue: deque[Job] = deque()
         self.stats = {"rollouts": 0, "reruns": 0, "steps": 0, "busy_s": 0.0}
+        self.files = OrderedWrites()  # each epoch's bag commit, history line and checkpoint, in order
         if resume:
             self._load_checkpoint()
         if self.next_epoch == 0:  # a fresh start: no history from an earlier run in this folder
@@ -739,22 +741,25 @@ class LearnerNode(Node):
             if ep.bag is not None:
                 ep.bag.update_metadata({"noiseless_cost": cost, "task_achieved": ok,
                                         "rollouts_used": ep.snapshot["rollouts_used"], "rollout_costs": ep.costs})
-                ep.bag.close()
+                self.files.submit(ep.bag.finish())  # fsync and rename off the event loop, before the history line
             self.next_finalize += 1
             self._write_checkpoint(ep)
-            self.get_logger().info(f"epoch {ep.index:4d}: {ep.snapshot['rollouts_used']:5d} rollouts, noiseless cost "
-                                   f"{cost:.4g}{' (task achieved)' if ok else ''}")
+            # logged once the epoch's files are on disk: a run stopped after this line resumes after it
+            self.files.submit(self.get_logger().info, f"epoch {ep.index:4d}: {ep.snapshot['rollouts_used']:5d} "
+                              f"rollouts, noiseless cost {cost:.4g}{' (task achieved)' if ok else ''}")
 
     def _write_checkpoint(self, ep: Epoch) -> None:
-        """The epoch's line in the history first, then the checkpoint that covers it."""
+        """The epoch's line in the history first, then the checkpoint that covers it (encoded
+        here, written in this order by ``self.files``)."""
         s, ev = self.session, self.session.evaluations
-        append_json_line(self.out / HISTORY, {
+        line = json.dumps({
             "epoch": ep.index, "eval_rollouts": ev.eval_rollouts[-1], "noiseless_cost": ev.noiseless_cost[-1].tolist(),
             "success": ev.success[-1].tolist(), "errors": ev.errors[-1].tolist(), "mean": s.mean_history[-1].tolist()})
-        atomic_write_json(self.out / CHECKPOINT, {
+        self.files.submit(append_text, self.out / HISTORY, line + "\n")
+        self.files.submit(atomic_write_text, self.out / CHECKPOINT, json.dumps({
             "epoch": ep.index, "next_rollout_id": self.next_rollout_id, "t_floor": self.t_floor,
-            "learner": encode_state(ep.snapshot), "history_lines": len(s.mean_history), "stats": self.stats,
-            "settings": self.settings}, indent=None)
+            "learner": encode_state(ep.snapshot), "history_lines": len(s.mean_history), "stats": dict(self.stats),
+            "settings": self.settings}))
 
     def _load_checkpoint(self) -> None:
         path = self.out / CHECKPOINT
@@ -804,6 +809,7 @@ class LearnerNode(Node):
 
         s = self.session
         wall = time.monotonic() - self._t_begin  # before the in-process work below
+        self.files.wait()  # the last epoch's bag, history line and checkpoint are on disk before the results
         results = {"task": self.settings["task"]["name"], "settings": self.settings,
                    "algorithms": {self.algorithm: s.result()},
                    "graph": {"workers": [w.ns or "/" for w in self.workers], "record": self.record, "wall_s": wall,
@@ -826,6 +832,9 @@ class LearnerNode(Node):
     def destroy_node(self):
         for w in getattr(self, "workers", ()):
             w.destroy()  # the polled subscriptions are not in the node's list
+        files = getattr(self, "files", None)
+        if files is not None:
+            files.close()  # an interrupted run keeps every epoch it finished
         return super().destroy_node()
 
 

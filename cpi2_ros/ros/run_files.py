@@ -6,6 +6,9 @@ import base64
 import json
 import os
 import tempfile
+from collections import deque
+from collections.abc import Callable
+from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -104,10 +107,50 @@ def decode_state(data: dict) -> dict:
 
 def append_json_line(path: Path, data: Any) -> None:
     """Append ``data`` as one JSON line to ``path`` and fsync it."""
+    append_text(path, json.dumps(data) + "\n")
+
+
+def append_text(path: Path, text: str) -> None:
+    """Append ``text`` to ``path`` and fsync it."""
     with open(path, "a") as fh:
-        fh.write(json.dumps(data) + "\n")
+        fh.write(text)
         fh.flush()
         os.fsync(fh.fileno())
+
+
+class OrderedWrites:
+    """File writes run one after the other, in the order given, on one background thread.
+
+    What they wait for is the disk (fsync, rename), which releases the GIL: the learner's
+    event loop goes on handing out rollouts meanwhile.  An epoch's files took it 9 ms
+    (median) before, during which a report that arrived waited.  The order is what a crash
+    relies on: an epoch's bag is published before its history line, and that line is on disk
+    before the checkpoint that counts it.  A write that failed raises from the next
+    :meth:`submit` or from :meth:`wait`.
+    """
+
+    def __init__(self):
+        self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="cpi2-files")
+        self._pending: deque[Future] = deque()
+
+    def submit(self, fn: Callable[..., Any], *args: Any) -> None:
+        self._raise_failed()
+        self._pending.append(self._pool.submit(fn, *args))
+
+    def _raise_failed(self) -> None:
+        while self._pending and self._pending[0].done():
+            self._pending.popleft().result()
+
+    def wait(self) -> None:
+        """Block until every write so far is done; raise the first failure."""
+        while self._pending:
+            self._pending.popleft().result()
+
+    def close(self) -> None:
+        try:
+            self.wait()
+        finally:
+            self._pool.shutdown(wait=True)
 
 
 def read_json_lines(path: Path, count: int) -> list:
