@@ -24,7 +24,9 @@
   ``*_per_step_topics`` figures repeat the 1-worker graph with the learner also recording
   the per-step ``state`` and ``command`` topics (``cpi2 run --record state command``),
   against ``rclpy_pingpong_recorded_roundtrips_per_s`` (the ping-pong with a third process
-  recording both topics as that learner does) in ``graph_vs_recorded_pingpong``.  The
+  recording both topics as that learner does) in ``graph_vs_recorded_pingpong``;
+  ``rclpy_pingpong_reliable_roundtrips_per_s`` is the ping-pong with reliable publishers and
+  subscriptions (the graph's per-step QoS until session 6; since then best effort).  The
   ping-pong peers share one CPU, as ``cpi2 run`` pins a worker's simulator and controller;
   unless ``quick``, ``*_unpinned`` figures repeat the ping-pong and the 1-worker graph without
   any CPU affinity;
@@ -411,7 +413,7 @@ def _lockstep_driver(steps: int, repeats: int, discovery_timeout: float = 30.0) 
 
 def measure_pingpong(roundtrips: int = 20000, warmup: int = 1000, domain_id: int = 60, executor: str | None = None,
                      timeout: float = 120.0, recorder: bool = False, pin: bool = True, messages: bool = False,
-                     reliable: bool = False) -> dict:
+                     reliable: bool = False, reliable_subscriptions: bool = False) -> dict:
     """A bare two-process rclpy ping-pong (state Float64MultiArray of 7 doubles one way, AccelStamped
     back; STEP_QOS; the graph's executor, spin loop, raw subscriptions and codecs: each message
     goes out as the bytes ``FixedLayout.pack`` builds, as the graph's do).  With ``messages``, the
@@ -428,7 +430,8 @@ def measure_pingpong(roundtrips: int = 20000, warmup: int = 1000, domain_id: int
     env = _env(domain_id, **extra)
     reliable = reliable or recorder  # as the graph: recorded per-step topics are published reliably
     cmd = [sys.executable, "-m", "cpi2_ros.bench", *(["--messages"] if messages else []),
-           *(["--reliable"] if reliable else []), "--pingpong-peer"]
+           *(["--reliable"] if reliable else []), *(["--reliable-subscriptions"] if reliable_subscriptions else []),
+           "--pingpong-peer"]
     from .ros.launcher import pair_cpus
 
     cpus = pair_cpus(1)[0] if pin else None
@@ -468,12 +471,13 @@ def measure_pingpong(roundtrips: int = 20000, warmup: int = 1000, domain_id: int
     res["pids"] = [p.pid for p in (drive, echo, rec) if p is not None]
     res["publish"] = "messages" if messages else "bytes"
     res["step_reliability"] = "reliable" if reliable else "best_effort"
+    res["subscription_reliability"] = "reliable" if reliable_subscriptions else "best_effort"
     res["returncodes"] = [p.returncode for p in (drive, echo, rec) if p is not None]
     return res
 
 
 def _pingpong_peer(role: str, roundtrips: int, warmup: int, discovery_timeout: float = 30.0,
-                   messages: bool = False, reliable: bool = False) -> int:
+                   messages: bool = False, reliable: bool = False, reliable_subscriptions: bool = False) -> int:
     from geometry_msgs.msg import AccelStamped
     from rclpy.node import Node
     from std_msgs.msg import Float64MultiArray
@@ -483,7 +487,8 @@ def _pingpong_peer(role: str, roundtrips: int, warmup: int, discovery_timeout: f
 
     from .ros.common import RELIABLE_STEP_QOS, STEP_QOS, executor_name, run_node
 
-    offer = RELIABLE_STEP_QOS if reliable else STEP_QOS  # publishers; subscriptions take STEP_QOS, as the graph's
+    offer = RELIABLE_STEP_QOS if reliable else STEP_QOS  # publishers
+    take = RELIABLE_STEP_QOS if reliable_subscriptions else STEP_QOS  # the graph's subscriptions: best effort
 
     NS = 1_000_000_000
 
@@ -495,7 +500,7 @@ def _pingpong_peer(role: str, roundtrips: int, warmup: int, discovery_timeout: f
             self.decoder, self.encoder = state_decoder(), command_decoder()
             self.msg = make_command_msg() if messages else None
             self.pub = self.create_publisher(AccelStamped, PONG, offer)
-            self.create_subscription(Float64MultiArray, PING, self.on_state, STEP_QOS, raw=True)
+            self.create_subscription(Float64MultiArray, PING, self.on_state, take, raw=True)
 
         def on_state(self, data: bytes) -> None:
             row = self.decoder.unpack(data)
@@ -512,7 +517,7 @@ def _pingpong_peer(role: str, roundtrips: int, warmup: int, discovery_timeout: f
             self.decoder, self.encoder = command_decoder(), state_decoder()
             self.msg = make_state_msg() if messages else None
             self.pub = self.create_publisher(Float64MultiArray, PING, offer)
-            self.sub = self.create_subscription(AccelStamped, PONG, self.on_command, STEP_QOS, raw=True)
+            self.sub = self.create_subscription(AccelStamped, PONG, self.on_command, take, raw=True)
             self.seq, self.total = 0, warmup + roundtrips
             self.started, self.sent_at, self.resends = False, 0.0, 0
             self.t_begin = time.monotonic()
@@ -780,19 +785,11 @@ def run_bench(inprocess_only: bool = False, quick: bool = False, domain_base: in
                  f"{gs['bag_bytes_per_step']:.0f} bag bytes/step")
         except RuntimeError as exc:
             out.setdefault("errors", []).append(str(exc))
-        _log("reliable per-step QoS (the default of sessions 1 to 5): ping-pong and 1-worker graph, for comparison")
-        prl = measure_pingpong(n_pp, w_pp, domain_id=domain_base + 3, reliable=True)
+        _log("ping-pong with reliable publishers and subscriptions (the graph's QoS until session 5), for comparison")
+        prl = measure_pingpong(n_pp, w_pp, domain_id=domain_base + 3, reliable=True, reliable_subscriptions=True)
         out["rclpy_pingpong_reliable_roundtrips_per_s"] = prl["roundtrips_per_s"]
-        try:
-            with tempfile.TemporaryDirectory(prefix="cpi2_bench_") as tmp:
-                grl = measure_graph(rollouts, 1, domain_base + 8, Path(tmp) / "reliable", step_reliability="reliable")
-            out["graph"]["workers_1_reliable"] = [grl]
-            out["graph_steps_per_s_reliable"] = grl["steps_per_s"]
-            out["graph_vs_pingpong_reliable"] = grl["steps_per_s"] / prl["roundtrips_per_s"]
-            _log(f"reliable: ping-pong {prl['roundtrips_per_s']:.0f} round trips/s, graph {grl['steps_per_s']:.0f} "
-                 "steps/s")
-        except RuntimeError as exc:
-            out.setdefault("errors", []).append(str(exc))
+        out["pingpong_reliable"] = {k: prl[k] for k in ("cpu_us_per_roundtrip", "rtt_us_p50") if k in prl}
+        _log(f"reliable ping-pong {prl['roundtrips_per_s']:.0f} round trips/s")
         _log("rclpy ping-pong with a third process recording both topics, for comparison")
         pr = measure_pingpong(n_pp, w_pp, domain_id=domain_base + 5, recorder=True)
         out["rclpy_pingpong_recorded_roundtrips_per_s"] = pr["roundtrips_per_s"]
@@ -831,6 +828,8 @@ def main(argv=None) -> int:
                    help="run one end of the rclpy ping-pong (the bench starts both)")
     p.add_argument("--messages", action="store_true", help="ping-pong peer: publish rclpy messages, not bytes")
     p.add_argument("--reliable", action="store_true", help="ping-pong peer: publish with reliable QoS")
+    p.add_argument("--reliable-subscriptions", dest="reliable_subscriptions", action="store_true",
+                   help="ping-pong peer: subscribe with reliable QoS (the graph's QoS until session 5)")
     p.add_argument("--lockstep-driver", action="store_true", help="run the lockstep measurement's driver")
     p.add_argument("--steps", type=int, default=20000)
     p.add_argument("--repeats", type=int, default=3)
@@ -840,7 +839,8 @@ def main(argv=None) -> int:
     p.add_argument("--quick", action="store_true")
     a = p.parse_args(argv)
     if a.pingpong_peer:
-        return _pingpong_peer(a.pingpong_peer, a.roundtrips, a.warmup, messages=a.messages, reliable=a.reliable)
+        return _pingpong_peer(a.pingpong_peer, a.roundtrips, a.warmup, messages=a.messages, reliable=a.reliable,
+                              reliable_subscriptions=a.reliable_subscriptions)
     if a.lockstep_driver:
         return _lockstep_driver(a.steps, a.repeats)
     print(json.dumps(run_bench(a.inprocess, a.quick), indent=1))

@@ -26,11 +26,16 @@ def test_run_bench_inprocess_quick():
     assert r["workload"]["reproduce"]["rollouts"] > 0
 
 
-@pytest.mark.parametrize("recorder,messages", [(False, False), (True, False), (False, True)])
-def test_pingpong_measures_and_reaps_its_peers(recorder, messages):
+@pytest.mark.parametrize("recorder,messages,reliable", [(False, False, False), (True, False, False),
+                                                         (False, True, False), (False, False, True)])
+def test_pingpong_measures_and_reaps_its_peers(recorder, messages, reliable):
     psutil = pytest.importorskip("psutil")
-    r = measure_pingpong(roundtrips=500, warmup=50, domain_id=68, timeout=60.0, recorder=recorder, messages=messages)
+    r = measure_pingpong(roundtrips=500, warmup=50, domain_id=68, timeout=60.0, recorder=recorder, messages=messages,
+                         reliable=reliable, reliable_subscriptions=reliable)
     assert r["publish"] == ("messages" if messages else "bytes")
+    # publishers reliable as the graph's when recorded; subscriptions best effort unless asked
+    assert r["step_reliability"] == ("reliable" if recorder or reliable else "best_effort")
+    assert r["subscription_reliability"] == ("reliable" if reliable else "best_effort")
     assert len(r["pids"]) == (3 if recorder else 2)
     if recorder:
         assert set(r["cpu_us_per_roundtrip"]) == {"drive", "echo", "record"}
