@@ -179,6 +179,7 @@ class Fuzzer:
         self.token: int | None = None
         self.policy_rid = 0  # highest rollout id seen in the learner's policies
         self.policy_kind = "cdmp"
+        self.tokened: set[str] = set()  # policy categories sent with the run's token at least once
         self.policy_fields: dict | None = None  # the learner's last policy (without token)
         self.state: tuple | None = None  # (rid, step, t, x, y, vx, vy) of the simulator's last state
         self.history: dict[int, list] = defaultdict(list)  # rid -> real states seen
@@ -365,7 +366,10 @@ class Fuzzer:
         rng = self.rng
         kind, f = self.template()
         P = int(f["n_basis"][0]) if "n_basis" in f else 10
-        right = self.token_usable and rng.random() < 0.75  # reach the validator behind the token check
+        # reach the validator behind the token check: always the first time, then 3 times in 4
+        right = self.token_usable and (category not in self.tokened or rng.random() < 0.75)
+        if right:
+            self.tokened.add(category)
         token = float(self.token) if right else float(self.wrong_token())
         f["rollout_id"] = np.array([float(self.stale_rid() if right else self.policy_rid + rng.randint(1, 10**6))])
         stiff = "K" if kind == "cdmp" else "k"
@@ -788,6 +792,7 @@ def fuzz(domain_id: int, count: int = 300, seed: int = 0, duration: float = 4.0,
         matched = {t: fz.pubs[t].get_subscription_count() for t in fz.listeners}
         cases = plan(count, fz.rng, skip)
         t0 = time.monotonic()
+        deferred, planned = 0, len(cases)
         for i, (topic, category, reactive) in enumerate(cases):
             due = t0 + duration * (i + fz.rng.random()) / max(len(cases), 1)
             while True:
@@ -801,6 +806,11 @@ def fuzz(domain_id: int, count: int = 300, seed: int = 0, duration: float = 4.0,
                 if now >= due:
                     break
                 fz.executor.spin_once(timeout_sec=min(due - now, 0.005))
+            if topic == "/policy" and not fz.token_usable and deferred < planned:
+                # a policy needs the run's token to reach the validator: try it again later
+                cases.append((topic, category, reactive))
+                deferred += 1
+                continue
             make = _maker(fz, topic, category)
             if reactive and fz.state is not None:
                 fz.armed.append((time.monotonic(), topic, category, make))
@@ -818,7 +828,7 @@ def fuzz(domain_id: int, count: int = 300, seed: int = 0, duration: float = 4.0,
         for (topic, category), n in sorted(fz.sent.items()):
             per_topic[topic][category] = n
         return {
-            "domain_id": domain_id, "seed": seed, "planned": len(cases), "sent": sum(fz.sent.values()),
+            "domain_id": domain_id, "seed": seed, "planned": planned, "deferred": deferred, "sent": sum(fz.sent.values()),
             "duration_s": round(elapsed, 3), "waited_for_graph_s": round(waited, 3), "matched_subscribers": matched,
             "graph_seen": {"states": fz.observed["state"], "policies": fz.observed["policy"],
                            "token_known": fz.token is not None, "last_policy_rollout_id": fz.policy_rid},

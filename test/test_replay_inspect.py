@@ -21,6 +21,7 @@ import pytest
 from cpi2_ros.ros.bags import bag_summary, read_messages, read_raw
 from cpi2_ros.ros.inspect_bag import AGREE_RTOL, format_report, inspect_bag
 from cpi2_ros.ros.replay import replay_bag
+from msg_helpers.raw import state_decoder
 
 N_STEPS = 250  # default via-points settings: 0.5 s at dt 0.002
 ROLLOUTS = 15  # 10 in epoch 0, then 5 new ones (5 reused) in epoch 1
@@ -180,10 +181,26 @@ def test_inspect_topics_counts_and_metadata(reports):
         assert r['counts_check']['rollouts'] == n
         assert all(v['ok'] for v in r['counts_check']['topics'].values())
         assert r['problems'] == []
-    # epochs' rollouts follow each other in sim time (whole bags may overlap by a trailing /clock
-    # and the learning/* messages, which are stamped after the next epoch's first rollout started)
-    state_times = [[t for topic, _, t, _ in read_raw(r['path']) if topic == '/state'] for r in reports]
-    assert max(state_times[0]) < min(state_times[1])
+    # Sim time never goes back on one worker: each rollout's states are one dt apart, and no two
+    # rollouts of the run overlap.  An epoch's noiseless evaluation runs behind the next epoch's
+    # exploration rollouts (no update needs its cost), so rollout ids follow sim time and epoch 0's
+    # evaluation comes between epoch 1's exploration rollouts and its evaluation.
+    unpack = state_decoder().unpack
+    spans, ids = [], []
+    for r in reports:
+        by_rollout: dict[int, list[int]] = {}
+        for topic, _, t, data in read_raw(r['path']):
+            if topic == '/state':
+                by_rollout.setdefault(int(unpack(data)[0]), []).append(t)
+        for rid, ts in by_rollout.items():
+            assert len(ts) == N_STEPS and all(b - a == 2_000_000 for a, b in zip(ts, ts[1:])), rid
+            spans.append((ts[0], ts[-1], rid))
+        ids.append(sorted(by_rollout))
+    spans.sort()
+    assert all(a[1] < b[0] for a, b in zip(spans, spans[1:])), spans
+    assert [rid for _, _, rid in spans] == sorted(rid for _, _, rid in spans)
+    explore0, eval0, explore1, eval1 = ids[0][:-1], ids[0][-1], ids[1][:-1], ids[1][-1]
+    assert max(explore0) < min(explore1) and max(explore1) < eval0 < eval1
 
 
 def test_reevaluated_noiseless_cost_agrees(reports, run_dir):

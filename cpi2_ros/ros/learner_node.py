@@ -353,8 +353,13 @@ class LearnerNode(Node):
                 self._abandon(w)
         self._dispatch()
 
-    def _advance(self) -> None:
-        """Ask for the next epoch as soon as the learner has been told the last one; finish at the end."""
+    def _advance(self, evaluation: Job | None = None) -> None:
+        """Ask for the next epoch as soon as the learner has been told the last one; finish at the end.
+
+        ``evaluation``, the noiseless rollout of the mean just updated, queues behind the next
+        epoch's rollouts: no update needs its cost, so a worker runs it while the learner waits
+        for the last of those and updates, and no worker waits for an update.
+        """
         learner = self.session.learner
         if not learner.has_pending and not self.session.done():
             e = self.next_epoch
@@ -362,9 +367,14 @@ class LearnerNode(Node):
             ep = self.epochs[e] = Epoch(e, len(thetas), [None] * len(thetas), [None] * len(thetas), thetas)
             self.queue.extend(Job(e, k, thetas[k]) for k in range(len(thetas)))
             self.next_epoch += 1
+            if evaluation is not None:
+                self.queue.append(evaluation)
+                evaluation = None
             self._dispatch()
             if self.record_bags:  # after the dispatch: none of this epoch's rollouts can finish before it
                 ep.bag = self._open_bag(e)
+        if evaluation is not None:  # the last epoch's
+            self.queue.append(evaluation)
         self._dispatch()
         if self.session.done() and self.next_finalize == self.next_epoch and not self.queue \
                 and all(w.job is None for w in self.workers):
@@ -512,8 +522,8 @@ class LearnerNode(Node):
             if all(v is not None for v in ep.values):
                 self.session.learner.tell(np.array(ep.values)[None])
                 ep.snapshot = self.session.learner.state_dict()
-                self.queue.append(Job(ep.index, -1, self.session.learner.mean[0].copy()))
-                self._advance()  # the workers wait for the update: hand out its rollouts before the bag work
+                # hand out the next rollouts before the bag work
+                self._advance(evaluation=Job(ep.index, -1, self.session.learner.mean[0].copy()))
             if ep.bag is not None:
                 self._write_rollout(ep.bag, w, job, records)
         else:
