@@ -7,17 +7,19 @@
   C-DMP rollouts, repeated), ``reproduce_via_points_wall_s`` (the whole
   :func:`~cpi2_ros.core.experiment.reproduce` of the via-point task, nothing excluded) and,
   unless ``quick``, ``reproduce_via_points_wall_s_numpy`` (the same with the numpy engine);
-* ROS 2 (unless ``inprocess_only``), in 5 rounds (1 if ``quick``) of a ping-pong, the 1- and
-  2-worker graph runs (in alternating order), the lockstep loop and a second ping-pong back to
-  back, each figure the median over the rounds and each ratio taken within a round (a shared
-  machine drifts from minute to minute; a round's ping-pong rate is the mean of its two):
+* ROS 2 (unless ``inprocess_only``), in 6 rounds (1 if ``quick``) of: a ping-pong, the 1- or
+  2-worker graph run, a ping-pong, the other graph run, a ping-pong, the lockstep loop, a
+  ping-pong (the graphs in alternating order); each figure is the median over the rounds, and
+  each ratio is taken against the mean of the two ping-pongs right around what it compares (a
+  shared machine drifts from second to second):
   ``rclpy_pingpong_roundtrips_per_s`` (a bare two-process rclpy ping-pong with the lockstep's
   message types, QoS, executor, spin loop, raw subscriptions and codecs: serialized bytes out),
   ``rclpy_pingpong_messages_roundtrips_per_s`` and ``graph_vs_pingpong_messages`` (the same
-  ping-pong publishing rclpy messages, measured after the round's second ping-pong),
+  ping-pong publishing rclpy messages, measured last in each round),
   ``graph_steps_per_s`` and ``graph_s_per_rollout`` (the three-node graph through
   :func:`~cpi2_ros.ros.launcher.run_graph`, 150 rollouts), ``graph_vs_pingpong``,
-  ``bag_bytes_per_step``, ``bag_payload_bytes_per_step``, ``workers_speedup_2``, the CPU time
+  ``bag_bytes_per_step``, ``bag_payload_bytes_per_step``, ``workers_speedup_2``,
+  ``graph_2_workers_vs_pingpong`` (the 2-worker graph's steps/s against its ping-pongs), the CPU time
   each process spends per step, ``lockstep_steps_per_s`` and ``lockstep_vs_pingpong`` (the
   loop alone: 20,000-step rollouts through the same simulator and controller nodes, driven by a
   bare process, :func:`measure_lockstep`), and the per-round values (``*_by_round``);
@@ -691,14 +693,16 @@ def run_bench(inprocess_only: bool = False, quick: bool = False, domain_base: in
     if not inprocess_only:
         n_pp, w_pp = (500, 100) if quick else (20000, 1000)
         rollouts = 10 if quick else 150
-        rounds = 1 if quick else 5
-        # The machine is shared and drifts from minute to minute (one ping-pong against the next
-        # varies by up to 30 % here): every ratio is taken within a round, and the figures are
-        # medians over the rounds.  A round runs a ping-pong, the 1- and 2-worker graphs back to
-        # back (in turn 1 then 2, and 2 then 1, so that a drift does not favour either), the
-        # lockstep loop and a ping-pong again; the 1-worker graph and the loop are compared with
-        # the mean of the two ping-pongs around them.
-        pps, pps_after, pps_msg, graphs, locks = [], [], [], {1: [], 2: []}, []
+        rounds = 1 if quick else 6
+        # The machine is shared and drifts from second to second (one ping-pong against the next
+        # varies by up to 30 % here): every ratio is taken within a round, against the ping-pongs
+        # measured right before and right after what it compares, and the figures are medians over
+        # the rounds.  A round: ping-pong, graph A, ping-pong, graph B, ping-pong, the lockstep
+        # loop, ping-pong, where (A, B) is (1, 2) or (2, 1) workers in turn, so that a drift
+        # favours neither; then the ping-pong that publishes rclpy messages.
+        pp_rounds: list[list[dict]] = []  # each round's 4 ping-pongs, in order
+        pps_msg, graphs, locks = [], {1: [], 2: []}, []
+        around: dict[int, dict[str, tuple[int, int]]] = {}  # round -> what -> its ping-pongs (indices)
 
         def pingpong(k: int, when: str, messages: bool = False) -> dict:
             what = "publishing rclpy messages " if messages else ""
@@ -709,7 +713,8 @@ def run_bench(inprocess_only: bool = False, quick: bool = False, domain_base: in
 
         with tempfile.TemporaryDirectory(prefix="cpi2_bench_") as tmp:
             for k in range(rounds):
-                pps.append(pingpong(k, "before the graphs"))
+                pp_rounds.append([pingpong(k, "first")])
+                around[k] = {}
                 for workers in ((1, 2) if k % 2 == 0 else (2, 1)):
                     _log(f"round {k + 1}/{rounds}: graph run, {workers} worker(s), {rollouts} rollouts "
                          f"(domain {domain_base + workers})")
@@ -718,11 +723,14 @@ def run_bench(inprocess_only: bool = False, quick: bool = False, domain_base: in
                     except RuntimeError as exc:  # report what was measured, and why the rest is missing
                         out.setdefault("errors", []).append(str(exc))
                         _log(f"graph {workers} worker(s) failed: {exc}")
-                        continue
-                    g["round"] = k
-                    graphs[workers].append(g)
-                    _log(f"graph {workers} worker(s): {g['steps_per_s']:.0f} steps/s, {g['s_per_rollout']:.3f} "
-                         f"s/rollout, {g['wall_s']:.1f} s learning + {g['startup_and_shutdown_s']:.1f} s start/stop")
+                        g = None
+                    if g is not None:
+                        g["round"] = k
+                        graphs[workers].append(g)
+                        _log(f"graph {workers} worker(s): {g['steps_per_s']:.0f} steps/s, {g['s_per_rollout']:.3f} "
+                             f"s/rollout, {g['wall_s']:.1f} s learning + {g['startup_and_shutdown_s']:.1f} s start/stop")
+                    around[k][f"workers_{workers}"] = (len(pp_rounds[k]) - 1, len(pp_rounds[k]))
+                    pp_rounds[k].append(pingpong(k, f"after the {workers}-worker graph"))
                 try:
                     lk = measure_lockstep(2000 if quick else 20000, 1 if quick else 3, domain_base + 10)
                     lk["round"] = k
@@ -730,12 +738,17 @@ def run_bench(inprocess_only: bool = False, quick: bool = False, domain_base: in
                     _log(f"lockstep loop alone: {lk['steps_per_s']:.0f} steps/s")
                 except RuntimeError as exc:
                     out.setdefault("errors", []).append(str(exc))
-                pps_after.append(pingpong(k, "after the graphs"))
-                pps_msg.append(pingpong(k, "after the graphs", messages=True))
-        # a round's ping-pong rate: the mean of the measurements before and after its graph run
-        pp_round = [float(np.mean([b["roundtrips_per_s"], *[a["roundtrips_per_s"] for a in pps_after[k:k + 1]]]))
-                    for k, b in enumerate(pps)]
-        pp = pps[0]
+                around[k]["lockstep"] = (len(pp_rounds[k]) - 1, len(pp_rounds[k]))
+                pp_rounds[k].append(pingpong(k, "after the lockstep loop"))
+                pps_msg.append(pingpong(k, "last", messages=True))
+
+        def pp_near(k: int, what: str) -> float:
+            """The ping-pong rate at the time of ``what`` in round ``k``: the mean of the two around it."""
+            i, j = around[k][what]
+            return float(np.mean([pp_rounds[k][i]["roundtrips_per_s"], pp_rounds[k][j]["roundtrips_per_s"]]))
+
+        pp = pp_rounds[0][0]
+        pp_round = [pp_near(k, "workers_1") for k in range(rounds)]
         out["rclpy_pingpong_roundtrips_per_s"] = float(np.median(pp_round))
         out["executor"] = pp["executor"]
         out["graph_executors"] = graph_executors()
@@ -743,16 +756,15 @@ def run_bench(inprocess_only: bool = False, quick: bool = False, domain_base: in
         out["pingpong"] = {k: pp[k] for k in ("roundtrips", "rtt_us_mean", "rtt_us_p50", "rtt_us_p90", "rtt_us_p99",
                                               "resends", "cpu_us_per_roundtrip", "driver_cpu_us_per_roundtrip",
                                               "external_wall_s", "other_cores_busy") if k in pp}
-        out["pingpong"]["roundtrips_per_s_by_round"] = pp_round
-        out["pingpong"]["roundtrips_per_s_before_graph"] = [p["roundtrips_per_s"] for p in pps]
-        out["pingpong"]["roundtrips_per_s_after_graph"] = [p["roundtrips_per_s"] for p in pps_after]
+        out["pingpong"]["roundtrips_per_s_by_round"] = pp_round  # around each round's 1-worker graph
+        out["pingpong"]["roundtrips_per_s_all"] = [[p["roundtrips_per_s"] for p in r] for r in pp_rounds]
         g1 = {g["round"]: g for g in graphs[1]}
         g2 = {g["round"]: g for g in graphs[2]}
         if g1:
             mid = sorted(g1.values(), key=lambda g: g["steps_per_s"])[len(g1) // 2]
             out["graph_steps_per_s"] = mid["steps_per_s"]
             out["graph_s_per_rollout"] = mid["s_per_rollout"]  # evaluation rollouts included, as in results.json
-            ratios = [g["steps_per_s"] / pp_round[k] for k, g in g1.items()]
+            ratios = [g["steps_per_s"] / pp_near(k, "workers_1") for k, g in g1.items()]
             out["graph_vs_pingpong"] = float(np.median(ratios))
             out["graph_vs_pingpong_by_round"] = ratios
             if pps_msg:  # against the ping-pong that publishes rclpy messages, the same round
@@ -767,10 +779,13 @@ def run_bench(inprocess_only: bool = False, quick: bool = False, domain_base: in
             if speedups:
                 out["workers_speedup_2"] = float(np.median(speedups))
                 out["workers_speedup_2_by_round"] = speedups
+            if g2:  # the 2-worker graph against its own ping-pongs: how far the second CPU carries it
+                r2 = [g["steps_per_s"] / pp_near(k, "workers_2") for k, g in g2.items()]
+                out["graph_2_workers_vs_pingpong"] = float(np.median(r2))
         out["graph"] = {f"workers_{w}": gs for w, gs in graphs.items()}
         if locks:
             out["lockstep_steps_per_s"] = float(np.median([lk["steps_per_s"] for lk in locks]))
-            lr = [lk["steps_per_s"] / pp_round[lk["round"]] for lk in locks]
+            lr = [lk["steps_per_s"] / pp_near(lk["round"], "lockstep") for lk in locks]
             out["lockstep_vs_pingpong"] = float(np.median(lr))
             out["lockstep_vs_pingpong_by_round"] = lr
             out["lockstep"] = locks
