@@ -93,6 +93,7 @@ setup(
             'simulator_node = cpi2_ros.ros.simulator_node:main',
             'impedance_controller_node = cpi2_ros.ros.impedance_controller_node:main',
             'learner_node = cpi2_ros.ros.learner_node:main',
+            'worker = cpi2_ros.ros.worker:main',
         ],
     },
 )

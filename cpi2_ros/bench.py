@@ -31,7 +31,10 @@
   subscriptions (the graph's per-step QoS until session 6; since then best effort).  The
   ping-pong peers share one CPU, as ``cpi2 run`` pins a worker's simulator and controller;
   unless ``quick``, ``*_unpinned`` figures repeat the ping-pong and the 1-worker graph without
-  any CPU affinity;
+  any CPU affinity; ``graph_composed_steps_per_s``, ``graph_composed_2_workers_steps_per_s``,
+  ``graph_composed_vs_graph`` and ``graph_composed_vs_pingpong_composed`` measure
+  ``cpi2 run --compose`` (each worker's two nodes in one process) once, against a ping-pong
+  whose two nodes share one process (``rclpy_pingpong_composed_roundtrips_per_s``);
 * ``executor``, ``machine`` and ``workload`` (what was run, so that quick and full runs are
   never confused).
 
@@ -415,7 +418,7 @@ def _lockstep_driver(steps: int, repeats: int, discovery_timeout: float = 30.0) 
 
 def measure_pingpong(roundtrips: int = 20000, warmup: int = 1000, domain_id: int = 60, executor: str | None = None,
                      timeout: float = 120.0, recorder: bool = False, pin: bool = True, messages: bool = False,
-                     reliable: bool = False, reliable_subscriptions: bool = False) -> dict:
+                     reliable: bool = False, reliable_subscriptions: bool = False, composed: bool = False) -> dict:
     """A bare two-process rclpy ping-pong (state Float64MultiArray of 7 doubles one way, AccelStamped
     back; STEP_QOS; the graph's executor, spin loop, raw subscriptions and codecs: each message
     goes out as the bytes ``FixedLayout.pack`` builds, as the graph's do).  With ``messages``, the
@@ -425,6 +428,9 @@ def measure_pingpong(roundtrips: int = 20000, warmup: int = 1000, domain_id: int
     prices the graph's second reader of every state and command.  With ``pin`` (default) the
     two peers share one CPU, as ``cpi2 run`` places a worker's simulator and controller
     (:func:`~cpi2_ros.ros.launcher.pair_cpus`); the recorder, like the learner, is not pinned.
+
+    With ``composed``, both peers are nodes of one process on one executor, as in the composed
+    worker (:mod:`cpi2_ros.ros.worker`).
 
     Returns ``roundtrips_per_s`` and the latency quantiles, the executor, and the peers' ``pids``.
     """
@@ -439,10 +445,12 @@ def measure_pingpong(roundtrips: int = 20000, warmup: int = 1000, domain_id: int
     cpus = pair_cpus(1)[0] if pin else None
     place = {"preexec_fn": (lambda: os.sched_setaffinity(0, cpus))} if cpus else {}
     with tempfile.TemporaryFile() as echo_err, CpuMonitor(0.05) as mon:
-        echo = subprocess.Popen([*cmd, "echo"], env=env, stdout=subprocess.DEVNULL, stderr=echo_err, **place)
+        echo = None if composed else \
+            subprocess.Popen([*cmd, "echo"], env=env, stdout=subprocess.DEVNULL, stderr=echo_err, **place)
         rec = subprocess.Popen([*cmd, "record"], env=env, stdout=subprocess.DEVNULL,
                                stderr=subprocess.DEVNULL) if recorder else None
-        drive = subprocess.Popen([*cmd, "drive", "--roundtrips", str(roundtrips), "--warmup", str(warmup)], env=env,
+        drive = subprocess.Popen([*cmd, "both" if composed else "drive", "--roundtrips", str(roundtrips),
+                                  "--warmup", str(warmup)], env=env,
                                  stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, **place)
         t0 = time.monotonic()
         try:
@@ -460,7 +468,7 @@ def measure_pingpong(roundtrips: int = 20000, warmup: int = 1000, domain_id: int
                            f"{' | echo: ' + echo_log.strip()[-400:] if echo_log.strip() else ''}")
     res = json.loads(lines[-1])
     win = (res["t_timed_start"], res["t_timed_end"])
-    roles = {"drive": "pingpong-peer drive", "echo": "pingpong-peer echo"}
+    roles = {"both": "pingpong-peer both"} if composed else {"drive": "pingpong-peer drive", "echo": "pingpong-peer echo"}
     if recorder:
         roles["record"] = "pingpong-peer record"
     cpu = mon.cpu_in_window(roles, *win)
@@ -471,6 +479,7 @@ def measure_pingpong(roundtrips: int = 20000, warmup: int = 1000, domain_id: int
     res["external_wall_s"] = t_ext
     res["pinned_cpus"] = sorted(cpus) if cpus else None
     res["pids"] = [p.pid for p in (drive, echo, rec) if p is not None]
+    res["composed"] = composed
     res["publish"] = "messages" if messages else "bytes"
     res["step_reliability"] = "reliable" if reliable else "best_effort"
     res["subscription_reliability"] = "reliable" if reliable_subscriptions else "best_effort"
@@ -487,7 +496,7 @@ def _pingpong_peer(role: str, roundtrips: int, warmup: int, discovery_timeout: f
     from msg_helpers import fill_command, fill_state, make_command_msg, make_state_msg
     from msg_helpers.raw import command_decoder, state_decoder
 
-    from .ros.common import RELIABLE_STEP_QOS, STEP_QOS, executor_name, run_node
+    from .ros.common import RELIABLE_STEP_QOS, STEP_QOS, executor_name, run_node, run_nodes
 
     offer = RELIABLE_STEP_QOS if reliable else STEP_QOS  # publishers
     take = RELIABLE_STEP_QOS if reliable_subscriptions else STEP_QOS  # the graph's subscriptions: best effort
@@ -596,6 +605,8 @@ def _pingpong_peer(role: str, roundtrips: int, warmup: int, discovery_timeout: f
             if len(self.taken) > 100000:
                 self.taken.clear()
 
+    if role == "both":
+        return run_nodes((Echo, Drive), [sys.argv[0]])
     return run_node({"echo": Echo, "drive": Drive, "record": Record}[role], [sys.argv[0]])
 
 
@@ -620,17 +631,19 @@ def bag_stats(bags_dir: Path, steps: int) -> dict:
 
 def measure_graph(rollouts: int, workers: int, domain_id: int, out: Path, task: str = "via-points",
                   algorithm: str = "cpi2", seed: int = 0, pin: bool = True, record=None,
-                  step_reliability: str | None = None) -> dict:
+                  step_reliability: str | None = None, composed: bool = False) -> dict:
     """One ``run_graph`` (quiet, no figures) in ``out``; figures from its results.json and the outside."""
     from .ros.launcher import run_graph
     from .ros.run_files import RESULTS
 
-    roles = {"simulator": "simulator_node", "controller": "impedance_controller_node", "learner": "learner_node"}
+    roles = {"worker": "cpi2_ros.ros.worker"} if composed else \
+        {"simulator": "simulator_node", "controller": "impedance_controller_node"}
+    roles["learner"] = "learner_node"
     with _localhost_discovery(), CpuMonitor(0.1) as mon:
         t0 = time.monotonic()
         code = run_graph(task, algorithm, rollouts, seed, out, workers=workers, domain_id=domain_id,
                          learner_params=["write_figures:=false"], quiet=True, pin=pin, record=record,
-                         step_reliability=step_reliability)
+                         step_reliability=step_reliability, composed=composed)
         t_ext = time.monotonic() - t0
     if code != 0:
         log = out / "logs" / "learner.log"
@@ -646,7 +659,8 @@ def measure_graph(rollouts: int, workers: int, domain_id: int, out: Path, task: 
         t_end = learner[0][-1][0] if learner and learner[0] else t0 + t_ext
         w0 = t_end - wall
     cpu = mon.cpu_in_window(roles, w0, t_end)
-    res = {"workers": workers, "pinned": pin, "record": g.get("record"), "rollouts_budget": rollouts, "rollouts": n,
+    res = {"workers": workers, "composed": composed, "pinned": pin, "record": g.get("record"),
+           "rollouts_budget": rollouts, "rollouts": n,
            "steps": steps, "reruns": g.get("reruns", 0),
            "wall_s": wall, "external_wall_s": t_ext, "startup_and_shutdown_s": t_ext - wall,
            "steps_per_s": steps / wall, "s_per_rollout": wall / n, "rollouts_per_s": n / wall,
@@ -789,6 +803,25 @@ def run_bench(inprocess_only: bool = False, quick: bool = False, domain_base: in
             out["lockstep_vs_pingpong"] = float(np.median(lr))
             out["lockstep_vs_pingpong_by_round"] = lr
             out["lockstep"] = locks
+        _log("composed: each worker's two nodes in one process (cpi2 run --compose), and a ping-pong in one process")
+        try:
+            pc = measure_pingpong(n_pp, w_pp, domain_id=domain_base + 8, composed=True)
+            out["rclpy_pingpong_composed_roundtrips_per_s"] = pc["roundtrips_per_s"]
+            gc = {}
+            with tempfile.TemporaryDirectory(prefix="cpi2_bench_") as tmp:
+                for workers in (1, 2):
+                    gc[workers] = measure_graph(rollouts, workers, domain_base + workers, Path(tmp) / f"c{workers}",
+                                                composed=True)
+            out["graph"]["workers_1_composed"], out["graph"]["workers_2_composed"] = [gc[1]], [gc[2]]
+            out["graph_composed_steps_per_s"] = gc[1]["steps_per_s"]
+            out["graph_composed_2_workers_steps_per_s"] = gc[2]["steps_per_s"]
+            out["graph_composed_vs_pingpong_composed"] = gc[1]["steps_per_s"] / pc["roundtrips_per_s"]
+            if "graph_steps_per_s" in out:
+                out["graph_composed_vs_graph"] = gc[1]["steps_per_s"] / out["graph_steps_per_s"]
+            _log(f"composed: ping-pong {pc['roundtrips_per_s']:.0f} round trips/s, graph {gc[1]['steps_per_s']:.0f} "
+                 f"steps/s (1 worker), {gc[2]['steps_per_s']:.0f} (2 workers)")
+        except RuntimeError as exc:
+            out.setdefault("errors", []).append(str(exc))
         _log("graph run with the per-step topics recorded (--record state command), for comparison")
         try:
             with tempfile.TemporaryDirectory(prefix="cpi2_bench_") as tmp:
@@ -839,8 +872,8 @@ def run_bench(inprocess_only: bool = False, quick: bool = False, domain_base: in
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m cpi2_ros.bench")
-    p.add_argument("--pingpong-peer", choices=("echo", "drive", "record"), default=None,
-                   help="run one end of the rclpy ping-pong (the bench starts both)")
+    p.add_argument("--pingpong-peer", choices=("echo", "drive", "record", "both"), default=None,
+                   help="run one end of the rclpy ping-pong (the bench starts both), or both ends in one process")
     p.add_argument("--messages", action="store_true", help="ping-pong peer: publish rclpy messages, not bytes")
     p.add_argument("--reliable", action="store_true", help="ping-pong peer: publish with reliable QoS")
     p.add_argument("--reliable-subscriptions", dest="reliable_subscriptions", action="store_true",

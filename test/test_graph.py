@@ -155,14 +155,18 @@ def test_graph_matches_readme_tables(graph_snapshot):
     assert {t: ty[0] for t, ty in snap["topics"].items()} == topics
 
 
-@pytest.mark.parametrize("node", ["simulator_node", "impedance_controller_node", "learner_node"])
+@pytest.mark.parametrize("node", ["simulator_node", "impedance_controller_node", "learner_node", "worker"])
 def test_node_runs_alone_with_parameters(node, tmp_path):
-    """Each console script starts on its own with -p overrides and stops cleanly on SIGINT."""
+    """Each console script starts on its own with -p overrides and stops cleanly on SIGINT
+    (``worker``: both nodes in one process, each taking the parameters it declares)."""
     param = {"simulator_node": "mass:=2.5", "impedance_controller_node": "max_stiffness:=900.0",
-             "learner_node": f"out_dir:={tmp_path / 'alone'}"}[node]
-    expect = {"simulator_node": "m=2.5", "impedance_controller_node": "waiting for a policy",
-              "learner_node": str(tmp_path / "alone")}[node]
-    p = subprocess.Popen([str(BIN / node), "--ros-args", "-p", param], env=ros_env(fresh_domain_id()),
+             "learner_node": f"out_dir:={tmp_path / 'alone'}", "worker": "mass:=2.5"}[node]
+    expect = {"simulator_node": ["m=2.5"], "impedance_controller_node": ["waiting for a policy"],
+              "learner_node": [str(tmp_path / "alone")],
+              "worker": ["[worker_7.simulator]: point mass m=2.5",
+                         "[worker_7.impedance_controller]: waiting for a policy on /worker_7/policy"]}[node]
+    ns = ["-r", "__ns:=/worker_7"] if node == "worker" else []
+    p = subprocess.Popen([str(BIN / node), "--ros-args", *ns, "-p", param], env=ros_env(fresh_domain_id()),
                          stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
         time.sleep(3.0)
@@ -170,7 +174,7 @@ def test_node_runs_alone_with_parameters(node, tmp_path):
     finally:
         reap(p)
     out = p.stdout.read()
-    assert expect in out, out
+    assert all(e in out for e in expect), out
     assert p.returncode == 0, out
     assert "Traceback" not in out
 
@@ -184,6 +188,8 @@ def test_node_runs_alone_with_parameters(node, tmp_path):
     ("learner_node", "record:=['state','command','odometry']", "record"),
     ("simulator_node", "step_reliability:=sometimes", "step_reliability"),
     ("impedance_controller_node", "step_reliability:=RELIABLE", "step_reliability"),
+    ("worker", "dt:=-1.0", "dt"),
+    ("worker", "step_reliability:=sometimes", "step_reliability"),
 ])
 def test_bad_node_parameter_is_one_clear_line(node, param, reason):
     """A bad parameter stops the node with a one-line reason and status 2, no traceback."""

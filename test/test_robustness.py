@@ -88,13 +88,15 @@ def no_orphans(proc: subprocess.Popen, kids: list[psutil.Process]) -> None:
         assert not k.is_running() or k.status() == psutil.STATUS_ZOMBIE, f"orphan {k.pid} {k.cmdline()}"
 
 
-@pytest.mark.parametrize("victim", ["simulator_node", "impedance_controller_node"])
+@pytest.mark.parametrize("victim", ["simulator_node", "impedance_controller_node", "worker"])
 def test_worker_crash_mid_epoch_changes_nothing(victim, tmp_path):
-    """kill -9 of the simulator or the controller mid-epoch: restarted, rollout re-run, same results."""
+    """kill -9 of the simulator, the controller or a composed worker (``--compose``) mid-epoch:
+    restarted, rollout re-run, same results."""
     out, domain = tmp_path / "run", fresh_domain_id()
-    # 40 rollouts: at about 0.06 s a rollout, the run outlasts the wait below by far
-    proc = cpi2("run", "--rollouts", "40", "--seed", "3", "--out", str(out), "--domain-id", str(domain),
-                "--rollout-timeout", "2", domain_id=domain)
+    # at about 0.03 s a rollout (0.01 s composed), the run outlasts the wait below by far
+    rollouts = 300 if victim == "worker" else 40
+    proc = cpi2("run", "--rollouts", str(rollouts), "--seed", "3", "--out", str(out), "--domain-id", str(domain),
+                "--rollout-timeout", "2", *(["--compose"] if victim == "worker" else []), domain_id=domain)
     try:
         wait_for_line(proc, "epoch    0")
         time.sleep(0.3)  # inside epoch 1 or 2
@@ -106,7 +108,7 @@ def test_worker_crash_mid_epoch_changes_nothing(victim, tmp_path):
     assert "restarting it" in stdout
     g = json.loads((out / "results.json").read_text())["graph"]
     assert g["reruns"] >= 1
-    assert_same(out, reference(40, 3))
+    assert_same(out, reference(rollouts, 3))
 
 
 @pytest.mark.parametrize("how", ["kill-learner", "sigint", "old-checkpoint"])
@@ -166,11 +168,18 @@ def test_interrupt_and_resume_equals_uninterrupted(how, tmp_path):
         assert counts["/rollout/done"] == (10 if e == 0 else 5) + 1
 
 
-def test_two_workers_give_identical_results(tmp_path):
-    """--workers 2 runs rollouts on /worker_0 and /worker_1 and gives the --workers 1 numbers."""
+@pytest.mark.parametrize("composed", [False, True])
+def test_two_workers_give_identical_results(composed, tmp_path):
+    """--workers 2 runs rollouts on /worker_0 and /worker_1 and gives the --workers 1 numbers;
+    so does --compose (each worker's two nodes in one process)."""
     out = tmp_path / "run"
-    run_to_end("--rollouts", "20", "--seed", "3", "--workers", "2", "--out", str(out), domain=fresh_domain_id())
+    run_to_end("--rollouts", "20", "--seed", "3", "--workers", "2", "--out", str(out),
+               *(["--compose"] if composed else []), domain=fresh_domain_id())
     assert_same(out, reference(20, 3))
+    assert json.loads((out / "run.json").read_text())["composed"] is composed
+    logs = sorted(p.name for p in (out / "logs").glob("worker_*.log"))
+    assert logs == (["worker_0_composed.log", "worker_1_composed.log"] if composed else
+                    [f"worker_{i}_{n}.log" for i in (0, 1) for n in ("controller", "simulator")])
     from cpi2_ros.ros.bags import bag_summary
 
     counts = bag_summary(out / "bags" / "epoch_0000.mcap")["counts"]
@@ -293,16 +302,18 @@ def test_a_worker_off_the_policy_or_the_plant_is_caught(tmp_path, fault, categor
 
 
 def test_hand_started_workers_in_other_namespaces(tmp_path):
-    """Workers started by hand, as on another host (README), in /worker_3 and /worker_7, each with
-    its own clock topic: a learner listing them runs its rollouts there, with the usual numbers."""
+    """Workers started by hand, as on another host (README), in /worker_3 (two nodes) and /worker_7
+    (the composed ``worker``), each with its own clock topic: a learner listing them runs its
+    rollouts there, with the usual numbers."""
     from graph_util import ros_env
 
     from cpi2_ros.ros.bags import bag_summary
 
     env = ros_env(fresh_domain_id())
     procs = []
-    for ns in ("/worker_3", "/worker_7"):
-        for exe, extra in (("simulator_node", ["-p", "clock_topic:=clock"]), ("impedance_controller_node", [])):
+    for ns, executables in (("/worker_3", ("simulator_node", "impedance_controller_node")), ("/worker_7", ("worker",))):
+        for exe in executables:
+            extra = [] if exe == "impedance_controller_node" else ["-p", "clock_topic:=clock"]
             procs.append(subprocess.Popen([str(BIN / exe), "--ros-args", "-r", f"__ns:={ns}", *extra], env=env,
                                           stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
     out = tmp_path / "run"

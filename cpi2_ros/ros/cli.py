@@ -32,6 +32,9 @@ def add_commands(sub, positive_int, non_negative_int, positive_float) -> None:
     r.add_argument("--step-reliability", dest="step_reliability", choices=STEP_RELIABILITY_CHOICES, default=None,
                    help="QoS offer of the workers' per-step topics (default: reliable when a per-step topic is "
                         "recorded, else best effort; the lockstep loop resends what is lost)")
+    r.add_argument("--compose", action="store_true",
+                   help="run each worker's simulator and controller in one process (about 3x the steps/s; "
+                        "see the worker executable)")
     r.add_argument("--no-pin", dest="pin", action="store_false",
                    help="do not pin each worker's simulator and controller to one CPU")
     r.add_argument("--quiet", action="store_true", help="learner output to DIR/logs/learner.log")
@@ -76,7 +79,8 @@ def cmd_run(args) -> int:
         return run_graph(info["task"], info["algorithm"], info["rollouts"], info["seed"], out, info["workers"],
                          info.get("config"), resume=True, domain_id=args.domain_id, quiet=args.quiet,
                          learner_params=learner_params, record=info.get("record"), pin=args.pin,
-                         step_reliability=args.step_reliability or info.get("step_reliability"))
+                         step_reliability=args.step_reliability or info.get("step_reliability"),
+                         composed=args.compose or bool(info.get("composed")))
     if args.config is not None and not Path(args.config).is_file():
         raise CliError(f"--config {args.config!r}: no such file")
     out = Path(args.out or f"runs/{args.task}-{args.algorithm}-seed{args.seed}").expanduser().resolve()
@@ -85,7 +89,7 @@ def cmd_run(args) -> int:
     return run_graph(args.task, args.algorithm, args.rollouts, args.seed, out, args.workers, args.config,
                      domain_id=args.domain_id, quiet=args.quiet, learner_params=learner_params,
                      record=None if args.record is None else list(dict.fromkeys(args.record)), pin=args.pin,
-                     step_reliability=args.step_reliability)
+                     step_reliability=args.step_reliability, composed=args.compose)
 
 
 def cmd_replay(args) -> int:

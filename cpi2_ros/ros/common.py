@@ -142,18 +142,31 @@ def run_node(factory: Callable[[], Node], args: Sequence[str] | None = None) -> 
     A node that cannot start (for example a parameter out of its range) logs one line and
     exits with status 2 instead of a traceback.
     """
+    return run_nodes((factory,), args)
+
+
+def run_nodes(factories: Sequence[Callable[[], Node]], args: Sequence[str] | None = None) -> int:
+    """:func:`run_node` for several nodes in one process: one context, one executor.
+
+    This is manual composition (ros2/demos' ``manual_composition``): the nodes share a DDS
+    participant, and Fast DDS hands a message from one to another inside the process.  The
+    process ends when any node sets ``exit_code``, or on Ctrl-C / SIGTERM; a node that cannot
+    start stops them all (status 2).
+    """
     rclpy.init(args=args)
-    node = None
+    nodes: list[Node] = []
     code = 0
     try:
-        node = factory()
-        kind = getattr(node, "executor_kind", "events")
-        executor = make_executor(kind() if callable(kind) else kind)
-        executor.add_node(node)
+        for factory in factories:
+            nodes.append(factory())
+        kinds = {k() if callable(k) else k for k in (getattr(n, "executor_kind", "events") for n in nodes)}
+        executor = make_executor("single" if "single" in kinds else "events")
+        for node in nodes:
+            executor.add_node(node)
         # spin_once in a loop: EventsExecutor.spin() busy-waits at 100% CPU and ignores signals here.
-        while rclpy.ok() and getattr(node, "exit_code", None) is None:
+        while rclpy.ok() and all(getattr(n, "exit_code", None) is None for n in nodes):
             executor.spin_once(timeout_sec=0.2)
-        code = getattr(node, "exit_code", None) or 0
+        code = next((n.exit_code for n in nodes if getattr(n, "exit_code", None)), 0)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except StartupError as exc:
@@ -163,7 +176,7 @@ def run_node(factory: Callable[[], Node], args: Sequence[str] | None = None) -> 
         print(f"[FATAL] invalid parameter: {exc}", file=sys.stderr)
         code = 2
     finally:
-        if node is not None:
+        for node in reversed(nodes):
             node.destroy_node()
         rclpy.try_shutdown()
     return code

@@ -93,27 +93,33 @@ def worker_namespaces(n: int) -> list[str]:
     return [""] if n == 1 else [f"/worker_{i}" for i in range(n)]
 
 
-def worker_commands(settings: dict, ns: str, several: bool,
-                    step_reliability: str = "best_effort") -> list[tuple[str, list[str]]]:
-    """argv of a worker's simulator and controller, with the plant taken from ``settings``."""
+def worker_commands(settings: dict, ns: str, several: bool, step_reliability: str = "best_effort",
+                    composed: bool = False) -> list[tuple[str, list[str]]]:
+    """argv of a worker's simulator and controller, with the plant taken from ``settings``.
+
+    ``composed``: one process holding both nodes (:mod:`cpi2_ros.ros.worker`) instead of two.
+    """
     p = settings["plant"]
     remap = ["-r", f"__ns:={ns}"] if ns else []
     clock = ["-p", "clock_topic:=clock"] if several else []
     offer = ["-p", f"step_reliability:={step_reliability}"]
-    sim = [sys.executable, "-m", "cpi2_ros.ros.simulator_node", "--ros-args", *remap,
-           "-p", f"mass:={float(p['mass'])!r}", "-p", f"damping:={float(p['damping'])!r}",
-           "-p", f"dt:={float(p['dt'])!r}", "-p", f"x0:={_ros_list(p['x0'])}", "-p", f"v0:={_ros_list(p['v0'])}",
-           *clock, *offer]
-    ctl = [sys.executable, "-m", "cpi2_ros.ros.impedance_controller_node", "--ros-args", *remap,
-           "-p", f"max_stiffness:={float(settings['policy']['max_stiffness'])!r}", *offer]
+    sim_params = ["-p", f"mass:={float(p['mass'])!r}", "-p", f"damping:={float(p['damping'])!r}",
+                  "-p", f"dt:={float(p['dt'])!r}", "-p", f"x0:={_ros_list(p['x0'])}",
+                  "-p", f"v0:={_ros_list(p['v0'])}", *clock]
+    ctl_params = ["-p", f"max_stiffness:={float(settings['policy']['max_stiffness'])!r}"]
     tag = ns.strip("/").replace("/", "_") or "worker"
+    if composed:  # the parameters apply to the node that declares them
+        return [(f"{tag}_composed", [sys.executable, "-m", "cpi2_ros.ros.worker", "--ros-args", *remap,
+                                     *sim_params, *ctl_params, *offer])]
+    sim = [sys.executable, "-m", "cpi2_ros.ros.simulator_node", "--ros-args", *remap, *sim_params, *offer]
+    ctl = [sys.executable, "-m", "cpi2_ros.ros.impedance_controller_node", "--ros-args", *remap, *ctl_params, *offer]
     return [(f"{tag}_simulator", sim), (f"{tag}_controller", ctl)]
 
 
 def run_graph(task: str, algorithm: str, rollouts: int, seed: int, out: Path, workers: int = 1,
               config: str | None = None, resume: bool = False, domain_id: int | None = None,
               learner_params: Sequence[str] = (), quiet: bool = False, record: Sequence[str] | None = None,
-              pin: bool = True, step_reliability: str | None = None) -> int:
+              pin: bool = True, step_reliability: str | None = None, composed: bool = False) -> int:
     """Run one learning session through the ROS 2 graph; return the learner's exit status.
 
     ``out`` receives ``results.json``, ``bags/``, ``checkpoint.json``, ``run.json`` and
@@ -121,6 +127,7 @@ def run_graph(task: str, algorithm: str, rollouts: int, seed: int, out: Path, wo
     ``record`` parameter; default only the rollouts).  ``pin`` pins each worker's simulator and
     controller to one CPU (:func:`pair_cpus`).  ``step_reliability`` is the workers' per-step
     QoS offer; by default reliable when a per-step topic is recorded, else best effort.
+    ``composed`` runs each worker's two nodes in one process (:mod:`cpi2_ros.ros.worker`).
     """
     recorded = list(record or DEFAULT_RECORD)
     if step_reliability is None:
@@ -142,14 +149,15 @@ def run_graph(task: str, algorithm: str, rollouts: int, seed: int, out: Path, wo
         settings_file.write_text(yaml.safe_dump(written, sort_keys=False))
         atomic_write_json(out / RUN_INFO, {"task": task, "algorithm": algorithm, "rollouts": rollouts, "seed": seed,
                                            "workers": workers, "config": str(Path(config).resolve()) if config else None,
-                                           "record": recorded, "step_reliability": step_reliability})
+                                           "record": recorded, "step_reliability": step_reliability,
+                                           "composed": bool(composed)})
     env = graph_env(domain_id)
     namespaces = worker_namespaces(workers)
     token = secrets.randbits(47) + 1  # the workers obey only this run's learner
     children = []
     placement = pair_cpus(workers) if pin else [None] * workers
     for ns, cpus in zip(namespaces, placement):
-        for name, argv in worker_commands(settings, ns, workers > 1, step_reliability):
+        for name, argv in worker_commands(settings, ns, workers > 1, step_reliability, composed):
             children.append(Child(name, argv + ["-p", f"run_token:={token}"], out / "logs" / f"{name}.log",
                                   restart=True, cpus=cpus))
     learner_argv = [sys.executable, "-m", "cpi2_ros.ros.learner_node", "--ros-args",
@@ -162,7 +170,8 @@ def run_graph(task: str, algorithm: str, rollouts: int, seed: int, out: Path, wo
     if not quiet:
         pinned = ", ".join(f"{ns or '/'} on CPU {min(c)}" for ns, c in zip(namespaces, placement) if c) or "none"
         print(f"cpi2 run: pinned worker pairs: {pinned}", flush=True)
-        print(f"cpi2 run: {algorithm} on {task}, seed {seed}, {rollouts} rollouts, {workers} worker(s); "
+        print(f"cpi2 run: {algorithm} on {task}, seed {seed}, {rollouts} rollouts, {workers} "
+              f"{'composed ' if composed else ''}worker(s); "
               f"ROS_DOMAIN_ID={env['ROS_DOMAIN_ID']} discovery {env['ROS_AUTOMATIC_DISCOVERY_RANGE']}; out {out}",
               flush=True)
     stopping = False
