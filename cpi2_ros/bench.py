@@ -809,9 +809,9 @@ def run_bench(inprocess_only: bool = False, quick: bool = False, domain_base: in
             out["rclpy_pingpong_composed_roundtrips_per_s"] = pc["roundtrips_per_s"]
             gc = {}
             with tempfile.TemporaryDirectory(prefix="cpi2_bench_") as tmp:
-                for workers in (1, 2):
-                    gc[workers] = measure_graph(rollouts, workers, domain_base + workers, Path(tmp) / f"c{workers}",
-                                                composed=True)
+                for workers in (1, 2):  # 4 times the rollouts: at 3 times the speed, a window as long as the others'
+                    gc[workers] = measure_graph(4 * rollouts, workers, domain_base + workers,
+                                                Path(tmp) / f"c{workers}", composed=True)
             out["graph"]["workers_1_composed"], out["graph"]["workers_2_composed"] = [gc[1]], [gc[2]]
             out["graph_composed_steps_per_s"] = gc[1]["steps_per_s"]
             out["graph_composed_2_workers_steps_per_s"] = gc[2]["steps_per_s"]
