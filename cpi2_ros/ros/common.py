@@ -12,6 +12,7 @@ from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescri
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.task import Future
 from std_msgs.msg import String
 
 from .run_files import STEP_RELIABILITY_CHOICES
@@ -136,6 +137,9 @@ def executor_name() -> str:
     return type(make_executor()).__name__ if rclpy.ok() else os.environ.get("CPI2_EXECUTOR", "events")
 
 
+SPIN_SLICE_S = 0.05  # how long one executor call spins: the longest a node's exit_code waits to be seen
+
+
 def run_node(factory: Callable[[], Node], args: Sequence[str] | None = None) -> int:
     """Init rclpy, spin the node from ``factory`` and shut down cleanly on Ctrl-C or SIGTERM.
 
@@ -163,9 +167,13 @@ def run_nodes(factories: Sequence[Callable[[], Node]], args: Sequence[str] | Non
         executor = make_executor("single" if "single" in kinds else "events")
         for node in nodes:
             executor.add_node(node)
-        # spin_once in a loop: EventsExecutor.spin() busy-waits at 100% CPU and ignores signals here.
+        # One call handles every event for up to SPIN_SLICE_S; between calls the nodes' exit codes
+        # are read.  A spin_once per event cost the bare ping-pong about 10 us of CPU per side and
+        # message (session 7, 5 paired rounds: 10,204 against 13,399 round trips/s).
+        # (EventsExecutor.spin() busy-waits at 100% CPU and ignores signals here.)
+        never = Future()
         while rclpy.ok() and all(getattr(n, "exit_code", None) is None for n in nodes):
-            executor.spin_once(timeout_sec=0.2)
+            executor.spin_until_future_complete(never, timeout_sec=SPIN_SLICE_S)
         code = next((n.exit_code for n in nodes if getattr(n, "exit_code", None)), 0)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
