@@ -6,8 +6,8 @@ with their own names, topics, parameters and diagnostics, so the learner, ``ros2
 recorder see the same graph as with ``simulator_node`` and ``impedance_controller_node``.  What
 changes is the transport between them: they share one DDS participant, and Fast DDS hands each
 state and command from one node to the other inside the process, without shared memory, a
-second process or a context switch.  The lockstep loop then runs about 3 times as many steps
-per second here (session 7: 38,300 against 11,800 steps/s, the loop alone).
+second process or a context switch.  A graph run then takes about 3 times as many steps per
+second here (session 7 benches: 2.9 to 3.1 times the two-process graph).
 
 A crash takes both nodes down together; ``cpi2 run`` restarts the process, and the learner
 re-runs the rollout, as for either node alone.
