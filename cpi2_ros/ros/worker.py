@@ -5,9 +5,9 @@ context and spin on one executor (:func:`~cpi2_ros.ros.common.run_nodes`).  They
 with their own names, topics, parameters and diagnostics, so the learner, ``ros2 topic`` and a
 recorder see the same graph as with ``simulator_node`` and ``impedance_controller_node``.  What
 changes is the transport between them: they share one DDS participant, and Fast DDS hands each
-state and command from one node to the other inside the process, without shared memory, a
-second process or a context switch.  A graph run then takes about 3 times as many steps per
-second here (session 7 benches: 2.9 to 3.1 times the two-process graph).
+state and command from one node to the other inside the process, with no context switch per
+step.  A graph run then takes about 3 times as many steps per
+second here (session 7 benches: 2.9 to 3.7 times the two-process graph).
 
 A crash takes both nodes down together; ``cpi2 run`` restarts the process, and the learner
 re-runs the rollout, as for either node alone.
