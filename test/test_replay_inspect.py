@@ -274,7 +274,8 @@ def test_foreign_or_missing_file_does_not_raise(tmp_path, content):
 
 
 SUBSCRIBER = textwrap.dedent('''
-    import importlib, json, sys, time
+    import faulthandler, importlib, json, sys, time
+    faulthandler.dump_traceback_later(55, exit=True)  # a hang shows where, in the test's message
     import rclpy
     from rclpy.node import Node
     from rclpy.parameter import Parameter
@@ -301,10 +302,14 @@ SUBSCRIBER = textwrap.dedent('''
     t0 = last = time.monotonic()
     seen = -1
     durability = {}
+    asked = 0.0
     while time.monotonic() - t0 < 45:
         rclpy.spin_once(node, timeout_sec=0.05)
         total = sum(counts.values())
-        if total and not durability:  # while the replay node is alive: the QoS it offers
+        # while the replay node is alive: the QoS it offers. Each endpoint is discovered on its
+        # own, so data on one topic does not mean the graph cache knows the other's publisher yet.
+        if total and len(durability) < 2 and time.monotonic() - asked > 0.1:
+            asked = time.monotonic()
             for t in ('/learning/policy', '/state'):
                 for p in node.get_publishers_info_by_topic(t):
                     if p.node_name == 'cpi2_replay':
@@ -351,6 +356,7 @@ def test_replay_into_a_subscriber(bags, ros_env, capsys):
     finally:
         _stop(sub)
     assert code == 0
+    assert out.strip(), err
     line = capsys.readouterr().out.strip().splitlines()[-1]
     assert line.startswith(f"replayed {summary['message_count']} of {summary['message_count']} messages on 11 topics")
     got = json.loads(out.strip().splitlines()[-1])
