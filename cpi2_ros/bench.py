@@ -9,7 +9,7 @@
   unless ``quick``, ``reproduce_via_points_wall_s_numpy`` (the same with the numpy engine);
 * ROS 2 (unless ``inprocess_only``), in 6 rounds (1 if ``quick``) of: a ping-pong, the 1- or
   2-worker graph run, a ping-pong, the other graph run, a ping-pong, the lockstep loop, a
-  ping-pong (the graphs in alternating order); each figure is the median over the rounds, and
+  ping-pong, two ping-pongs at once, a ping-pong (the graphs in alternating order); each figure is the median over the rounds, and
   each ratio is taken against the mean of the two ping-pongs right around what it compares (a
   shared machine drifts from second to second):
   ``rclpy_pingpong_roundtrips_per_s`` (a bare two-process rclpy ping-pong with the lockstep's
@@ -22,7 +22,10 @@
   ``graph_2_workers_vs_pingpong`` (the 2-worker graph's steps/s against its ping-pongs), the CPU time
   each process spends per step, ``lockstep_steps_per_s`` and ``lockstep_vs_pingpong`` (the
   loop alone: 20,000-step rollouts through the same simulator and controller nodes, driven by a
-  bare process, :func:`measure_lockstep`), and the per-round values (``*_by_round``);
+  bare process, :func:`measure_lockstep`), ``pingpong_2_pairs_scaling`` (two ping-pongs at once,
+  pinned as two workers are, against one: :func:`measure_pingpong_pairs`) and
+  ``workers_speedup_2_vs_pingpong_2_pairs`` (``workers_speedup_2`` against that, per round),
+  and the per-round values (``*_by_round``);
   ``*_per_step_topics`` figures repeat the 1-worker graph with the learner also recording
   the per-step ``state`` and ``command`` topics (``cpi2 run --record state command``),
   against ``rclpy_pingpong_recorded_roundtrips_per_s`` (the ping-pong with a third process
@@ -38,7 +41,7 @@
 * ``executor``, ``machine`` and ``workload`` (what was run, so that quick and full runs are
   never confused).
 
-Every ROS process gets its own ``ROS_DOMAIN_ID`` (``domain_base`` + 0..10, default 60..70) with
+Every ROS process gets its own ``ROS_DOMAIN_ID`` (``domain_base`` + 0..12, default 60..72) with
 localhost discovery, and is reaped before the function returns.
 
 ``python -m cpi2_ros.bench --pingpong-peer echo|drive`` is one end of the ping-pong.
@@ -418,7 +421,8 @@ def _lockstep_driver(steps: int, repeats: int, discovery_timeout: float = 30.0) 
 
 def measure_pingpong(roundtrips: int = 20000, warmup: int = 1000, domain_id: int = 60, executor: str | None = None,
                      timeout: float = 120.0, recorder: bool = False, pin: bool = True, messages: bool = False,
-                     reliable: bool = False, reliable_subscriptions: bool = False, composed: bool = False) -> dict:
+                     reliable: bool = False, reliable_subscriptions: bool = False, composed: bool = False,
+                     cpus: frozenset | None = None) -> dict:
     """A bare two-process rclpy ping-pong (state Float64MultiArray of 7 doubles one way, AccelStamped
     back; STEP_QOS; the graph's executor, spin loop, raw subscriptions and codecs: each message
     goes out as the bytes ``FixedLayout.pack`` builds, as the graph's do).  With ``messages``, the
@@ -430,7 +434,8 @@ def measure_pingpong(roundtrips: int = 20000, warmup: int = 1000, domain_id: int
     (:func:`~cpi2_ros.ros.launcher.pair_cpus`); the recorder, like the learner, is not pinned.
 
     With ``composed``, both peers are nodes of one process on one executor, as in the composed
-    worker (:mod:`cpi2_ros.ros.worker`).
+    worker (:mod:`cpi2_ros.ros.worker`).  ``cpus`` pins the peers there instead of the first
+    worker's CPU (see :func:`measure_pingpong_pairs`).
 
     Returns ``roundtrips_per_s`` and the latency quantiles, the executor, and the peers' ``pids``.
     """
@@ -442,7 +447,8 @@ def measure_pingpong(roundtrips: int = 20000, warmup: int = 1000, domain_id: int
            "--pingpong-peer"]
     from .ros.launcher import pair_cpus
 
-    cpus = pair_cpus(1)[0] if pin else None
+    if cpus is None:
+        cpus = pair_cpus(1)[0] if pin else None
     place = {"preexec_fn": (lambda: os.sched_setaffinity(0, cpus))} if cpus else {}
     with tempfile.TemporaryFile() as echo_err, CpuMonitor(0.05) as mon:
         echo = None if composed else \
@@ -485,6 +491,33 @@ def measure_pingpong(roundtrips: int = 20000, warmup: int = 1000, domain_id: int
     res["subscription_reliability"] = "reliable" if reliable_subscriptions else "best_effort"
     res["returncodes"] = [p.returncode for p in (drive, echo, rec) if p is not None]
     return res
+
+
+def measure_pingpong_pairs(pairs: int = 2, roundtrips: int = 20000, warmup: int = 1000, domain_id: int = 71,
+                           timeout: float = 120.0) -> dict:
+    """``pairs`` ping-pongs at once, each pinned as ``cpi2 run --workers pairs`` pins its workers.
+
+    What the machine itself gives two lockstep pairs side by side, with no learner and no
+    hand-overs: the ceiling that ``workers_speedup_2`` is to be read against.  Each pair has its
+    own ``ROS_DOMAIN_ID`` (``domain_id + i``).  Returns the pairs' ``roundtrips_per_s`` and their
+    sum, and ``overlap``, the share of the shortest timed window during which all of them ran.
+    """
+    from concurrent.futures import ThreadPoolExecutor
+
+    from .ros.launcher import pair_cpus
+
+    cpus = pair_cpus(pairs)
+    with ThreadPoolExecutor(pairs) as pool:
+        runs = list(pool.map(lambda i: measure_pingpong(roundtrips, warmup, domain_id=domain_id + i, timeout=timeout,
+                                                        pin=cpus[i] is not None, cpus=cpus[i]), range(pairs)))
+    windows = [(r["t_timed_start"], r["t_timed_end"]) for r in runs]
+    common = min(w[1] for w in windows) - max(w[0] for w in windows)
+    shortest = min(w[1] - w[0] for w in windows)
+    return {"pairs": pairs, "roundtrips_per_s": [r["roundtrips_per_s"] for r in runs],
+            "roundtrips_per_s_sum": float(sum(r["roundtrips_per_s"] for r in runs)),
+            "overlap": max(common, 0.0) / max(shortest, 1e-9),
+            "pinned_cpus": [r["pinned_cpus"] for r in runs], "pids": [pid for r in runs for pid in r["pids"]],
+            "returncodes": [c for r in runs for c in r["returncodes"]]}
 
 
 def _pingpong_peer(role: str, roundtrips: int, warmup: int, discovery_timeout: float = 30.0,
@@ -712,10 +745,11 @@ def run_bench(inprocess_only: bool = False, quick: bool = False, domain_base: in
         # varies by up to 30 % here): every ratio is taken within a round, against the ping-pongs
         # measured right before and right after what it compares, and the figures are medians over
         # the rounds.  A round: ping-pong, graph A, ping-pong, graph B, ping-pong, the lockstep
-        # loop, ping-pong, where (A, B) is (1, 2) or (2, 1) workers in turn, so that a drift
-        # favours neither; then the ping-pong that publishes rclpy messages.
+        # loop, ping-pong, two ping-pongs at once, ping-pong, where (A, B) is (1, 2) or (2, 1)
+        # workers in turn, so that a drift favours neither; then the ping-pong that publishes
+        # rclpy messages.
         pp_rounds: list[list[dict]] = []  # each round's 4 ping-pongs, in order
-        pps_msg, graphs, locks = [], {1: [], 2: []}, []
+        pps_msg, graphs, locks, pairs = [], {1: [], 2: []}, [], []
         around: dict[int, dict[str, tuple[int, int]]] = {}  # round -> what -> its ping-pongs (indices)
 
         def pingpong(k: int, when: str, messages: bool = False) -> dict:
@@ -724,6 +758,18 @@ def run_bench(inprocess_only: bool = False, quick: bool = False, domain_base: in
             pp = measure_pingpong(n_pp, w_pp, domain_id=domain_base, messages=messages)
             _log(f"ping-pong {pp['roundtrips_per_s']:.0f} round trips/s ({pp['executor']}, {pp['publish']})")
             return pp
+
+        def between_pingpongs(k: int, what: str, into: list, after: str, measure, done) -> None:
+            """``measure()`` in round ``k``, kept in ``into`` (or its error in ``errors``), then a ping-pong."""
+            try:
+                m = measure()
+                m["round"] = k
+                into.append(m)
+                _log(done(m))
+            except RuntimeError as exc:  # report what was measured, and why the rest is missing
+                out.setdefault("errors", []).append(str(exc))
+            around[k][what] = (len(pp_rounds[k]) - 1, len(pp_rounds[k]))
+            pp_rounds[k].append(pingpong(k, after))
 
         with tempfile.TemporaryDirectory(prefix="cpi2_bench_") as tmp:
             for k in range(rounds):
@@ -745,15 +791,14 @@ def run_bench(inprocess_only: bool = False, quick: bool = False, domain_base: in
                              f"s/rollout, {g['wall_s']:.1f} s learning + {g['startup_and_shutdown_s']:.1f} s start/stop")
                     around[k][f"workers_{workers}"] = (len(pp_rounds[k]) - 1, len(pp_rounds[k]))
                     pp_rounds[k].append(pingpong(k, f"after the {workers}-worker graph"))
-                try:
-                    lk = measure_lockstep(2000 if quick else 20000, 1 if quick else 3, domain_base + 10)
-                    lk["round"] = k
-                    locks.append(lk)
-                    _log(f"lockstep loop alone: {lk['steps_per_s']:.0f} steps/s")
-                except RuntimeError as exc:
-                    out.setdefault("errors", []).append(str(exc))
-                around[k]["lockstep"] = (len(pp_rounds[k]) - 1, len(pp_rounds[k]))
-                pp_rounds[k].append(pingpong(k, "after the lockstep loop"))
+                between_pingpongs(k, "lockstep", locks, "after the lockstep loop",
+                                  lambda: measure_lockstep(2000 if quick else 20000, 1 if quick else 3, domain_base + 10),
+                                  lambda m: f"lockstep loop alone: {m['steps_per_s']:.0f} steps/s")
+                _log(f"round {k + 1}/{rounds}: two ping-pongs at once, one per worker CPU (domains {domain_base + 11}, "
+                     f"{domain_base + 12})")
+                between_pingpongs(k, "pairs", pairs, "after the two ping-pongs",
+                                  lambda: measure_pingpong_pairs(2, n_pp, w_pp, domain_base + 11),
+                                  lambda m: f"two ping-pongs at once: {m['roundtrips_per_s_sum']:.0f} round trips/s in all")
                 pps_msg.append(pingpong(k, "last", messages=True))
 
         def pp_near(k: int, what: str) -> float:
@@ -796,6 +841,17 @@ def run_bench(inprocess_only: bool = False, quick: bool = False, domain_base: in
             if g2:  # the 2-worker graph against its own ping-pongs: how far the second CPU carries it
                 r2 = [g["steps_per_s"] / pp_near(k, "workers_2") for k, g in g2.items()]
                 out["graph_2_workers_vs_pingpong"] = float(np.median(r2))
+        if pairs:  # what the machine gives two lockstep pairs side by side: the ceiling of workers_speedup_2
+            scaling = {p["round"]: p["roundtrips_per_s_sum"] / pp_near(p["round"], "pairs") for p in pairs}
+            out["rclpy_pingpong_2_pairs_roundtrips_per_s"] = float(np.median([p["roundtrips_per_s_sum"] for p in pairs]))
+            out["pingpong_2_pairs_scaling"] = float(np.median(list(scaling.values())))
+            out["pingpong_2_pairs_scaling_by_round"] = list(scaling.values())
+            out["pingpong_2_pairs"] = pairs
+            if g1 and g2:
+                rel = [g2[k]["rollouts_per_s"] / g1[k]["rollouts_per_s"] / scaling[k] for k in g1
+                       if k in g2 and k in scaling]
+                if rel:
+                    out["workers_speedup_2_vs_pingpong_2_pairs"] = float(np.median(rel))
         out["graph"] = {f"workers_{w}": gs for w, gs in graphs.items()}
         if locks:
             out["lockstep_steps_per_s"] = float(np.median([lk["steps_per_s"] for lk in locks]))

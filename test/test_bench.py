@@ -4,7 +4,7 @@ import math
 
 import pytest
 
-from cpi2_ros.bench import measure_pingpong, run_bench
+from cpi2_ros.bench import measure_pingpong, measure_pingpong_pairs, run_bench
 
 INPROCESS_KEYS = ("numba_compile_s", "inprocess_rollouts_per_s", "inprocess_rollouts_per_s_numpy",
                   "reproduce_via_points_wall_s")
@@ -56,5 +56,24 @@ def test_lockstep_measures_the_real_nodes_and_reaps_them():
     assert r["steps"] == 2000 and len(r["steps_per_s_by_repeat"]) == 2
     assert all(_positive(v) for v in r["steps_per_s_by_repeat"]) and _positive(r["steps_per_s"])
     assert len(r["pids"]) == 2  # the simulator and the controller
+    for pid in r["pids"]:
+        assert not psutil.pid_exists(pid), pid
+
+
+def test_two_pingpongs_at_once_run_side_by_side_on_the_worker_cpus():
+    psutil = pytest.importorskip("psutil")
+    import os
+
+    from cpi2_ros.ros.launcher import pair_cpus
+
+    r = measure_pingpong_pairs(2, roundtrips=2000, warmup=100, domain_id=66, timeout=90.0)
+    assert len(r["roundtrips_per_s"]) == 2 and all(_positive(v) for v in r["roundtrips_per_s"])
+    assert r["roundtrips_per_s_sum"] == pytest.approx(sum(r["roundtrips_per_s"]))
+    assert 0.0 < r["overlap"] <= 1.0  # the two timed windows overlapped
+    expect = [sorted(c) if c else None for c in pair_cpus(2)]
+    assert r["pinned_cpus"] == expect
+    if len(os.sched_getaffinity(0)) >= 2:
+        assert r["pinned_cpus"][0] != r["pinned_cpus"][1]  # one pair per CPU, as two workers
+    assert len(r["pids"]) == 4 and r["returncodes"][0] == 0 and r["returncodes"][2] == 0
     for pid in r["pids"]:
         assert not psutil.pid_exists(pid), pid

@@ -275,7 +275,7 @@ def test_foreign_or_missing_file_does_not_raise(tmp_path, content):
 
 SUBSCRIBER = textwrap.dedent('''
     import faulthandler, importlib, json, sys, time
-    faulthandler.dump_traceback_later(55, exit=True)  # a hang shows where, in the test's message
+    faulthandler.dump_traceback_later(58, exit=True)  # a hang shows where, in the test's message
     import rclpy
     from rclpy.node import Node
     from rclpy.parameter import Parameter
@@ -321,6 +321,12 @@ SUBSCRIBER = textwrap.dedent('''
             break
     for _ in range(20):  # let the time source take the last /clock
         rclpy.spin_once(node, timeout_sec=0.01)
+    # Leave only after the replay node has: Fast DDS 3.2 can deadlock a participant's destruction
+    # (rmw destroy_participant in set_listener) against a discovery callback for a peer leaving
+    # at that moment (seen here once in about 40 runs: the replay hung in destroy_node).
+    end = time.monotonic() + 8
+    while time.monotonic() < end and 'cpi2_replay' in node.get_node_names():
+        rclpy.spin_once(node, timeout_sec=0.05)
     state = list(deserialize_message(first['/state'], cls(spec['/state'][0])).data) if '/state' in first else None
     print(json.dumps({'counts': counts, 'first_state': state, 'sim_now_ns': node.get_clock().now().nanoseconds,
                       'durability': durability}), flush=True)
@@ -340,7 +346,17 @@ def _readline(proc, timeout):
     return ''
 
 
-def test_replay_into_a_subscriber(bags, ros_env, capsys):
+@pytest.fixture
+def quiet_domain(ros_env, monkeypatch):
+    """A domain of its own (for this process's replay, too): the graph run's endpoints in the
+    module's domain could still be known when a publisher counts its subscribers."""
+    env = _ros_env()
+    monkeypatch.setenv('ROS_DOMAIN_ID', env['ROS_DOMAIN_ID'])
+    return env
+
+
+def test_replay_into_a_subscriber(bags, quiet_domain, capsys):
+    ros_env = quiet_domain
     bag = bags[1]
     summary = bag_summary(bag)
     spec = {t: [typ, summary['counts'][t], 'transient_local' not in summary['qos'][t]]
@@ -472,3 +488,24 @@ def test_replay_without_steps_publishes_only_the_bag(default_bag, ros_env, capsy
     line = capsys.readouterr().out.strip().splitlines()[-1]
     assert f'replayed {n + len(times)} of {n + len(times)} messages' in line, line
     assert 'state/command' not in line and f'with {len(times)} /clock messages' in line, line
+
+
+HUNG_SHUTDOWN = textwrap.dedent('''
+    import sys, time
+    import rclpy.node
+    from cpi2_ros.ros.replay import replay_bag
+
+    rclpy.node.Node.destroy_node = lambda self: time.sleep(120)  # as in the Fast DDS deadlock
+    sys.exit(replay_bag(sys.argv[1], rate=0, delay=0.2, exit_watchdog_s=1.0))
+''')
+
+
+def test_replay_ends_with_its_status_when_the_ros_shutdown_hangs(bags, quiet_domain):
+    """``cpi2 replay`` must not hang at exit when rmw's participant destruction does."""
+    t0 = time.monotonic()
+    p = subprocess.run([sys.executable, '-c', HUNG_SHUTDOWN, str(bags[0])], env=quiet_domain, capture_output=True,
+                       text=True, timeout=60)
+    assert p.returncode == 0, p.stderr[-2000:]
+    n = bag_summary(bags[0])['message_count']
+    assert 'did not finish within 1 s' in p.stderr and f'{n} of {n} messages were published' in p.stderr, p.stderr
+    assert time.monotonic() - t0 < 40  # not the 120 s of the hung destroy_node

@@ -95,7 +95,7 @@ def cmd_run(args) -> int:
 def cmd_replay(args) -> int:
     from .replay import replay_bag
 
-    return replay_bag(_existing_bag(args.bag), rate=args.rate, steps=args.steps)
+    return replay_bag(_existing_bag(args.bag), rate=args.rate, steps=args.steps, exit_watchdog_s=10.0)
 
 
 def cmd_inspect(args) -> int:

@@ -39,6 +39,7 @@ from .bags import bag_summary, read_raw
 __all__ = ['qos_from_offered', 'replay_bag']
 
 NS = 1_000_000_000
+SETTLE_S = 0.5  # after every publisher has a subscriber, before the first message (see replay_bag's delay)
 CLOCK_TYPE = 'rosgraph_msgs/msg/Clock'
 _INFINITE = (9223372036, 854775807)
 
@@ -48,6 +49,13 @@ OK, NOTHING, INTERRUPTED = 0, 1, 130
 
 def _warn(text: str) -> None:
     print(f'[replay] warning: {text}', file=sys.stderr, flush=True)
+
+
+def _exit_hung(after_s: float, code: int, published: int, total: int) -> None:
+    _warn(f'the ROS 2 shutdown did not finish within {after_s:g} s (a Fast DDS participant can deadlock '
+          f'while a peer leaves); {published} of {total} messages were published; exiting with status {code}')
+    sys.stdout.flush()
+    os._exit(code)
 
 
 def _msg_class(type_name: str):
@@ -200,7 +208,8 @@ def _with_steps(messages: list, types: dict[str, str]) -> tuple[list, dict[str, 
 
 def replay_bag(path, rate: float = 1.0, clock: bool = True, topics: Sequence[str] | None = None,
                node_name: str = 'cpi2_replay', *, delay: float = 1.0, ack_timeout: float = 5.0,
-               lossless: bool = True, quiet: bool = False, steps: bool = True) -> int:
+               lossless: bool = True, quiet: bool = False, steps: bool = True,
+               exit_watchdog_s: float | None = None) -> int:
     """Publish every message of a bag on its recorded topic, at its recorded time over ``rate``.
 
     Parameters
@@ -219,8 +228,9 @@ def replay_bag(path, rate: float = 1.0, clock: bool = True, topics: Sequence[str
         Name of the replay node.
     delay : float, optional
         Wait up to this long [s] after creating the publishers for subscribers to be
-        discovered (it ends early once every publisher has a subscriber), like
-        ``ros2 bag play --delay``.
+        discovered, like ``ros2 bag play --delay``; it ends ``SETTLE_S`` (0.5 s) after every
+        publisher has a subscriber, which gives each subscriber's end of the match time to
+        follow.
     ack_timeout : float, optional
         At the end, wait up to this long [s] for reliable subscribers to acknowledge.
     lossless : bool, optional
@@ -238,6 +248,12 @@ def replay_bag(path, rate: float = 1.0, clock: bool = True, topics: Sequence[str
         Publish the states and commands of each ``rollout/done`` report on the ``state`` and
         ``command`` topics of its namespace, at their sim times, where the bag does not hold
         those topics (default True; only without ``topics``).
+    exit_watchdog_s : float, optional
+        For a process that only replays (``cpi2 replay``): if destroying the node and the
+        context takes longer than this [s], warn and end the process with the replay's status
+        (``os._exit``).  Fast DDS 3.2 can deadlock a participant's destruction against a
+        discovery callback for a peer that leaves at that moment (seen once in about 40
+        replays, in ``rmw_fastrtps_shared_cpp::destroy_participant``).  Default None: wait.
 
     Returns
     -------
@@ -323,7 +339,9 @@ def replay_bag(path, rate: float = 1.0, clock: bool = True, topics: Sequence[str
         deadline = time.monotonic() + max(0.0, float(delay))
         while time.monotonic() < deadline:
             if all(pub.get_subscription_count() > 0 for pub in pubs.values()):
-                time.sleep(min(0.1, max(0.0, deadline - time.monotonic())))  # let both ends settle
+                # That is the publishers' end of each match; the subscribers' end can follow later,
+                # and a volatile subscriber drops what comes before it (0.1 s until session 8).
+                time.sleep(min(SETTLE_S, max(0.0, deadline - time.monotonic())))
                 break
             time.sleep(0.02)
         t_first = messages[0][0]
@@ -358,12 +376,20 @@ def replay_bag(path, rate: float = 1.0, clock: bool = True, topics: Sequence[str
         _warn(f'interrupted after {published} of {len(messages)} messages')
     finally:
         wall = time.monotonic() - wall0
+        guard = None
+        if exit_watchdog_s is not None:
+            guard = threading.Timer(float(exit_watchdog_s), _exit_hung,
+                                    (float(exit_watchdog_s), code, published, len(messages)))
+            guard.daemon = True
+            guard.start()
         if node is not None:
             node.destroy_node()
         try:
             ctx.try_shutdown()
         except Exception:  # noqa: BLE001 - already shut down
             pass
+        if guard is not None:
+            guard.cancel()
         if in_main and old_term is not None:
             signal.signal(signal.SIGTERM, old_term)
     span = (messages[-1][0] - messages[0][0]) / NS
