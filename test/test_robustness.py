@@ -442,3 +442,34 @@ def test_recording_without_hidden_subscriptions_gives_the_same_results(tmp_path)
     assert_same(out, reference(15, 3))
     counts = bag_summary(out / "bags" / "epoch_0001.mcap")["counts"]
     assert counts["/state"] == counts["/command"] == 6 * N
+
+
+STUCK_AT_EXIT = '''
+import sys, time
+import rclpy.node
+from cpi2_ros.ros.common import run_nodes
+
+class Done(rclpy.node.Node):
+    """Done at once, with status 3; then its destruction hangs, as in the Fast DDS deadlock."""
+    def __init__(self):
+        super().__init__("stuck_at_exit")
+        self.exit_code = 3
+
+rclpy.node.Node.destroy_node = lambda self: time.sleep(120)
+sys.exit(run_nodes((Done,), [sys.argv[0]], shutdown_timeout_s=float(sys.argv[1])))
+'''
+
+
+def test_a_node_whose_ros_shutdown_hangs_still_ends_with_its_status():
+    """A node process never hangs at exit (``cpi2 run`` waits for its learner): past the timeout
+    it warns and ends with the status it would have had."""
+    import sys
+
+    from graph_util import ros_env
+
+    t0 = time.monotonic()
+    p = subprocess.run([sys.executable, "-c", STUCK_AT_EXIT, "1.0"], env=ros_env(fresh_domain_id()),
+                       capture_output=True, text=True, timeout=60)
+    assert p.returncode == 3, p.stderr[-2000:]
+    assert "did not finish within 1 s" in p.stderr and "stuck_at_exit had stopped" in p.stderr, p.stderr
+    assert time.monotonic() - t0 < 40  # not the 120 s of the hung destroy_node

@@ -5,7 +5,9 @@ from __future__ import annotations
 import json
 import os
 import sys
-from typing import Any, Callable, Sequence
+import threading
+from contextlib import contextmanager
+from typing import Any, Callable, Iterator, Sequence
 
 import rclpy
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, SetParametersResult
@@ -138,6 +140,36 @@ def executor_name() -> str:
 
 
 SPIN_SLICE_S = 0.05  # how long one executor call spins: the longest a node's exit_code waits to be seen
+SHUTDOWN_TIMEOUT_S = 5.0  # a node process's ROS 2 shutdown takes 0.1 to 2 s here; see exit_if_stuck
+
+
+@contextmanager
+def exit_if_stuck(seconds: float | None, code: int, done: str) -> Iterator[None]:
+    """End the process with ``code`` (``os._exit``) if the block takes longer than ``seconds``.
+
+    For the ROS 2 shutdown of a process whose work is over: Fast DDS 3.2 can deadlock a
+    participant's destruction against a discovery callback for a peer that leaves at that
+    moment (seen here once in about 40 replays: ``rmw_fastrtps_shared_cpp::destroy_participant``
+    polling in ``DomainParticipant::set_listener`` while a receive thread waits for a mutex in
+    ``on_reader_discovery``).  ``done`` says in the warning what had been done.  None: wait.
+    """
+    if seconds is None:
+        yield
+        return
+
+    def give_up() -> None:
+        print(f"[WARN] the ROS 2 shutdown did not finish within {seconds:g} s (a Fast DDS participant can "
+              f"deadlock while a peer leaves); {done}; exiting with status {code}", file=sys.stderr, flush=True)
+        sys.stdout.flush()
+        os._exit(code)
+
+    timer = threading.Timer(seconds, give_up)
+    timer.daemon = True
+    timer.start()
+    try:
+        yield
+    finally:
+        timer.cancel()
 
 
 def run_node(factory: Callable[[], Node], args: Sequence[str] | None = None) -> int:
@@ -149,13 +181,16 @@ def run_node(factory: Callable[[], Node], args: Sequence[str] | None = None) -> 
     return run_nodes((factory,), args)
 
 
-def run_nodes(factories: Sequence[Callable[[], Node]], args: Sequence[str] | None = None) -> int:
+def run_nodes(factories: Sequence[Callable[[], Node]], args: Sequence[str] | None = None,
+              shutdown_timeout_s: float | None = SHUTDOWN_TIMEOUT_S) -> int:
     """:func:`run_node` for several nodes in one process: one context, one executor.
 
     This is manual composition (ros2/demos' ``manual_composition``): the nodes share a DDS
     participant, and Fast DDS hands a message from one to another inside the process.  The
     process ends when any node sets ``exit_code``, or on Ctrl-C / SIGTERM; a node that cannot
-    start stops them all (status 2).
+    start stops them all (status 2).  A shutdown that takes longer than ``shutdown_timeout_s``
+    ends the process with the same status (:func:`exit_if_stuck`): it is meant for a node's
+    own process (its ``main``), never one that has other work to do.
     """
     rclpy.init(args=args)
     nodes: list[Node] = []
@@ -184,9 +219,10 @@ def run_nodes(factories: Sequence[Callable[[], Node]], args: Sequence[str] | Non
         print(f"[FATAL] invalid parameter: {exc}", file=sys.stderr)
         code = 2
     finally:
-        for node in reversed(nodes):
-            node.destroy_node()
-        rclpy.try_shutdown()
+        with exit_if_stuck(shutdown_timeout_s, code, f"{', '.join(n.get_name() for n in nodes) or 'no node'} had stopped"):
+            for node in reversed(nodes):
+                node.destroy_node()
+            rclpy.try_shutdown()
     return code
 
 

@@ -51,13 +51,6 @@ def _warn(text: str) -> None:
     print(f'[replay] warning: {text}', file=sys.stderr, flush=True)
 
 
-def _exit_hung(after_s: float, code: int, published: int, total: int) -> None:
-    _warn(f'the ROS 2 shutdown did not finish within {after_s:g} s (a Fast DDS participant can deadlock '
-          f'while a peer leaves); {published} of {total} messages were published; exiting with status {code}')
-    sys.stdout.flush()
-    os._exit(code)
-
-
 def _msg_class(type_name: str):
     pkg, namespace, name = type_name.split('/')
     return getattr(importlib.import_module(f'{pkg}.{namespace}'), name)
@@ -251,9 +244,8 @@ def replay_bag(path, rate: float = 1.0, clock: bool = True, topics: Sequence[str
     exit_watchdog_s : float, optional
         For a process that only replays (``cpi2 replay``): if destroying the node and the
         context takes longer than this [s], warn and end the process with the replay's status
-        (``os._exit``).  Fast DDS 3.2 can deadlock a participant's destruction against a
-        discovery callback for a peer that leaves at that moment (seen once in about 40
-        replays, in ``rmw_fastrtps_shared_cpp::destroy_participant``).  Default None: wait.
+        (:func:`~cpi2_ros.ros.common.exit_if_stuck`: Fast DDS 3.2 can deadlock a participant's
+        destruction while a peer leaves).  Default None: wait.
 
     Returns
     -------
@@ -376,20 +368,15 @@ def replay_bag(path, rate: float = 1.0, clock: bool = True, topics: Sequence[str
         _warn(f'interrupted after {published} of {len(messages)} messages')
     finally:
         wall = time.monotonic() - wall0
-        guard = None
-        if exit_watchdog_s is not None:
-            guard = threading.Timer(float(exit_watchdog_s), _exit_hung,
-                                    (float(exit_watchdog_s), code, published, len(messages)))
-            guard.daemon = True
-            guard.start()
-        if node is not None:
-            node.destroy_node()
-        try:
-            ctx.try_shutdown()
-        except Exception:  # noqa: BLE001 - already shut down
-            pass
-        if guard is not None:
-            guard.cancel()
+        from .common import exit_if_stuck
+
+        with exit_if_stuck(exit_watchdog_s, code, f'{published} of {len(messages)} messages were published'):
+            if node is not None:
+                node.destroy_node()
+            try:
+                ctx.try_shutdown()
+            except Exception:  # noqa: BLE001 - already shut down
+                pass
         if in_main and old_term is not None:
             signal.signal(signal.SIGTERM, old_term)
     span = (messages[-1][0] - messages[0][0]) / NS
