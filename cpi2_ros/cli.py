@@ -136,7 +136,7 @@ def cmd_reproduce(args) -> int:
 def cmd_bench(args) -> int:
     from .bench import run_bench
 
-    print(json.dumps(run_bench(inprocess_only=args.inprocess, quick=args.quick), indent=1))
+    print(json.dumps(run_bench(inprocess_only=args.inprocess, quick=args.quick, rounds=args.rounds), indent=1))
     return 0
 
 
@@ -162,6 +162,8 @@ def build_parser() -> argparse.ArgumentParser:
     b = sub.add_parser("bench", help="print benchmark figures as JSON")
     b.add_argument("--inprocess", action="store_true", help="only the in-process figures")
     b.add_argument("--quick", action="store_true", help="smaller workloads (for a smoke test)")
+    b.add_argument("--rounds", type=_positive_int, default=None,
+                   help="rounds of the ROS 2 comparisons (default 6, 1 with --quick; about 40 s each)")
     b.set_defaults(func=cmd_bench)
 
     from .ros import cli as ros_cli  # imports no ROS module until a command runs

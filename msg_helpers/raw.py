@@ -174,7 +174,14 @@ class FixedLayout:
         if len(runs) > 2:
             return checked
         (lo0, c0), (lo1, c1) = runs[0], (runs[1] if len(runs) == 2 else (0, b""))
-        if self.stamped:
+        if self.stamped and count == 2:  # the simulator's (stamp, ax, ay): named, no slicing
+            def unpack(data: bytes) -> tuple:
+                if len(data) == size and data.startswith(c0, lo0) and data.startswith(c1, lo1):
+                    sec, nsec, a, b = read(data, 4)
+                    if nsec < NS:
+                        return sec * NS + nsec, a, b
+                return checked(data)
+        elif self.stamped:
             def unpack(data: bytes) -> tuple:
                 if len(data) == size and data.startswith(c0, lo0) and data.startswith(c1, lo1):
                     got = read(data, 4)

@@ -77,3 +77,12 @@ def test_two_pingpongs_at_once_run_side_by_side_on_the_worker_cpus():
     assert len(r["pids"]) == 4 and r["returncodes"][0] == 0 and r["returncodes"][2] == 0
     for pid in r["pids"]:
         assert not psutil.pid_exists(pid), pid
+
+
+def test_rounds_must_be_positive(capsys):
+    from cpi2_ros.cli import main
+
+    with pytest.raises(ValueError, match="rounds"):
+        run_bench(inprocess_only=True, quick=True, rounds=0)
+    assert main(["bench", "--rounds", "0"]) == 2
+    assert "--rounds: expected a positive integer" in capsys.readouterr().err

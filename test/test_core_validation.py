@@ -4,10 +4,12 @@ refusal names its category."""
 import math
 
 import pytest
-from hypothesis import given
+from hypothesis import example, given
 from hypothesis import strategies as st
 
-from cpi2_ros.core.validation import Bounds, ValidationError, validate_command, validate_state
+from cpi2_ros.core.dynamics import impedance_command_xy, point_mass_step_xy
+from cpi2_ros.core.validation import (Bounds, ValidationError, checked_impedance_command, checked_point_mass_step,
+                                     validate_command, validate_state)
 
 SPECIAL = st.sampled_from([math.nan, math.inf, -math.inf, 0.0, -0.0, 1e308, -1e308, 5e-324])
 VALUES = st.one_of(st.floats(allow_nan=True, allow_infinity=True), SPECIAL)
@@ -49,3 +51,63 @@ def test_validate_state_decides_like_the_definition(x0, x1, v0, v1, p, v):
                                          ((0.0, -2e5), "command_range"), ((1e5, -1e5), None)])
 def test_validate_command_cases(a, category):
     assert _outcome(validate_command, *a, Bounds(max_acceleration=1e5)) == category
+
+
+# The nodes' one-call steps must decide, compute and word their refusals exactly as the three
+# calls they stand for.
+STATE_VALUES = st.one_of(st.floats(-200.0, 200.0), SPECIAL)
+ROWS = st.lists(st.one_of(st.floats(-1e3, 1e3), SPECIAL), min_size=8, max_size=8)
+
+
+def _result(fn, *args):
+    try:
+        return "ok", fn(*args)
+    except ValidationError as exc:
+        return exc.category, str(exc)
+
+
+def _three_calls_controller(row, kappa, x0, x1, v0, v1, b):
+    validate_state(x0, x1, v0, v1, b)
+    a0, a1 = impedance_command_xy(*row, kappa, x0, x1, v0, v1)
+    validate_command(a0, a1, b)
+    return a0, a1
+
+
+def _three_calls_simulator(mdt, x0, x1, v0, v1, a0, a1, b):
+    validate_command(a0, a1, b)
+    y = point_mass_step_xy(*mdt, x0, x1, v0, v1, a0, a1)
+    validate_state(*y, b)
+    return y
+
+
+def _same(got, want):
+    if got[0] != "ok" or want[0] != "ok":
+        return got == want
+    return all(g == w or (math.isnan(g) and math.isnan(w)) for g, w in zip(got[1], want[1]))
+
+
+@given(ROWS, st.floats(0.0, 100.0), STATE_VALUES, STATE_VALUES, STATE_VALUES, STATE_VALUES, BOUNDS, BOUNDS, BOUNDS)
+@example([1.0] * 8, 1.0, math.inf, 0.0, 0.0, 0.0, math.inf, math.inf, math.inf)  # unbounded: inf still refused
+@example([math.inf] + [1.0] * 7, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 1.0, math.inf)
+def test_checked_impedance_command_is_the_three_calls(row, kappa, x0, x1, v0, v1, p, v, m):
+    b = Bounds(max_position=p, max_velocity=v, max_acceleration=m)
+    got = _result(checked_impedance_command, row, kappa, x0, x1, v0, v1, b)
+    assert _same(got, _result(_three_calls_controller, row, kappa, x0, x1, v0, v1, b))
+
+
+@given(STATE_VALUES, STATE_VALUES, STATE_VALUES, STATE_VALUES, VALUES, VALUES, BOUNDS, BOUNDS, BOUNDS)
+@example(math.inf, 0.0, 0.0, 0.0, 0.0, 0.0, math.inf, math.inf, math.inf)  # unbounded: inf still refused
+@example(0.0, 0.0, 0.0, 0.0, math.inf, 0.0, 1.0, 1.0, math.inf)
+def test_checked_point_mass_step_is_the_three_calls(x0, x1, v0, v1, a0, a1, p, v, m):
+    b = Bounds(max_position=p, max_velocity=v, max_acceleration=m)
+    mdt = (1.0, 1.0, 0.002)
+    got = _result(checked_point_mass_step, mdt, x0, x1, v0, v1, a0, a1, b)
+    assert _same(got, _result(_three_calls_simulator, mdt, x0, x1, v0, v1, a0, a1, b))
+
+
+@pytest.mark.parametrize("a, category", [((math.nan, 0.0), "command_nonfinite"), ((0.0, 2e5), "command_range"),
+                                         ((1e4, 0.0), "state_range")])
+def test_checked_point_mass_step_names_what_failed(a, category):
+    # 1e4 m/s^2 for one 2 ms step: 20 m/s, beyond a 10 m/s bound; the others never reach the plant
+    b = Bounds(max_velocity=10.0)
+    assert _result(checked_point_mass_step, (1.0, 0.0, 0.002), 0.0, 0.0, 0.0, 0.0, *a, b)[0] == category

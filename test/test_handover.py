@@ -1,6 +1,7 @@
 """Rollouts back to back, node by node in-process: the simulator's queued start and the
 controller's policies handed over early (no DDS traffic is needed: publishers are captured)."""
 
+import math
 import os
 
 import numpy as np
@@ -224,3 +225,41 @@ def test_simulator_parameters_change_between_rollouts_only(sim):
     _start(sim, 1)
     res = sim.set_parameters([Parameter("mass", value=3.0)])[0]
     assert not res.successful and "during a rollout" in res.reason and sim.plant.mass == 2.0
+
+
+def test_the_expected_next_state_is_checked_like_any_other(ctl):
+    """The controller takes the state its last command leads to by a short path; a bad value,
+    a wrong time or a step past the end must still be refused there, and each command must be
+    the impedance law of the state it answers."""
+    from cpi2_ros.core.dynamics import impedance_command_xy
+    from cpi2_ros.core.experiment import Session
+    from cpi2_ros.core.settings import load_settings
+    from msg_helpers.raw import command_decoder
+
+    session = Session(load_settings("via-points"), "cpi2", [0])
+    n = session.policy.basis.n_steps
+    sch = session.policy.schedules(session.learner.mean[0][None])
+    st = make_state_msg()
+    dec = command_decoder()
+    sent = []
+    ctl.pub_cmd.publish = lambda b: sent.append(dec.decode(b))
+
+    def state(step, t_ns, x=(0.0, 0.0), rid=1):
+        ctl.on_state(serialize_message(fill_state(st, rid, step, t_ns / NS, x, (0.1, -0.1))))
+
+    ctl.on_policy(_policy_bytes(session, 1))
+    state(0, 2_000_000)
+    state(1, 4_000_000, (math.nan, 0.0))  # the expected ids and time, a non-finite position
+    state(1, 4_000_000, (1e6, 0.0))  # beyond max_position
+    assert len(sent) == 1 and ctl.diag.counts == {"state_nonfinite": 1, "state_range": 1}
+    state(1, 4_000_001)  # 1 ns late
+    assert len(sent) == 1 and ctl.diag.counts["state_time"] == 1
+    for i in range(1, n):
+        state(i, 2_000_000 * (i + 1), (0.001 * i, -0.002 * i))
+    assert len(sent) == n and set(ctl.diag.counts) == {"state_nonfinite", "state_range", "state_time"}
+    state(n, 2_000_000 * (n + 1))  # no step n: the rollout is over
+    assert len(sent) == n and ctl.diag.counts["state_order"] == 1
+    for i, (stamp, values) in enumerate(sent):
+        K, xr, vr = sch.K[0, i], sch.x_ref[0, i], sch.v_ref[0, i]
+        want = impedance_command_xy(*K.ravel(), *xr, *vr, session.policy.kappa, 0.001 * i, -0.002 * i, 0.1, -0.1)
+        assert stamp == 2_000_000 * (i + 1) and values[:2].tolist() == list(want)

@@ -12,6 +12,7 @@ from typing import Mapping
 
 import numpy as np
 
+from .dynamics import impedance_command_xy, point_mass_step_xy
 from .policies import min_eigenvalue_2x2
 
 STRUCTURE_KEYS = {
@@ -145,3 +146,39 @@ def validate_command(a0: float, a1: float, bounds: Bounds = Bounds()) -> None:
         raise ValidationError("command_nonfinite", f"command {[a0, a1]} holds NaN or Inf")
     if max(abs(a0), abs(a1)) > bounds.max_acceleration:
         raise ValidationError("command_range", f"command {[a0, a1]} exceeds {bounds.max_acceleration:.4g}")
+
+
+# ---------------------------------------------------------------- the nodes' per-step paths
+# Each is the sequence of calls it names, with the checks' in-range case inlined: a node pays
+# one Python call per step instead of three, and an input outside the bounds still goes
+# through the functions above (the same outcome and message; a test compares them).
+
+
+def checked_impedance_command(row, kappa: float, x0: float, x1: float, v0: float, v1: float,
+                              bounds: Bounds = Bounds()) -> tuple[float, float]:
+    """``validate_state``, :func:`~cpi2_ros.core.dynamics.impedance_command_xy` of ``row``
+    (:math:`K_t` row-major, :math:`x_{t,d}`, :math:`\\dot x_{t,d}`) and ``validate_command``:
+    the controller's step.  Returns the commanded acceleration; raises :class:`ValidationError`."""
+    p, v, m = bounds.max_position, bounds.max_velocity, bounds.max_acceleration
+    if not (-p <= x0 <= p and -p <= x1 <= p and -v <= v0 <= v and -v <= v1 <= v and p < math.inf and v < math.inf):
+        validate_state(x0, x1, v0, v1, bounds)
+    a0, a1 = impedance_command_xy(*row, kappa, x0, x1, v0, v1)
+    if not (-m <= a0 <= m and -m <= a1 <= m and m < math.inf):
+        validate_command(a0, a1, bounds)
+    return a0, a1
+
+
+def checked_point_mass_step(mdt, x0: float, x1: float, v0: float, v1: float, a0: float, a1: float,
+                            bounds: Bounds = Bounds()) -> tuple[float, float, float, float]:
+    """``validate_command``, :func:`~cpi2_ros.core.dynamics.point_mass_step_xy` with
+    ``mdt = (mass, damping, dt)`` and ``validate_state`` of the result: the simulator's step.
+
+    Returns the next ``x0, x1, v0, v1``; raises :class:`ValidationError` (category
+    ``command_*`` for the command, ``state_*`` for the state it leads to)."""
+    p, v, m = bounds.max_position, bounds.max_velocity, bounds.max_acceleration
+    if not (-m <= a0 <= m and -m <= a1 <= m and m < math.inf):
+        validate_command(a0, a1, bounds)
+    y0, y1, w0, w1 = point_mass_step_xy(*mdt, x0, x1, v0, v1, a0, a1)
+    if not (-p <= y0 <= p and -p <= y1 <= p and -v <= w0 <= v and -v <= w1 <= v and p < math.inf and v < math.inf):
+        validate_state(y0, y1, w0, w1, bounds)
+    return y0, y1, w0, w1

@@ -3,8 +3,9 @@
 The policy message carries the rollout id, the policy's structure and its parameters; the
 node validates it with the core validator, builds the core policy and precomputes its
 schedules.  Each ``state`` of that rollout is answered with the core's
-:func:`impedance_command_xy`, published on ``command`` (stamped with the state's sim time),
-together with the applied :math:`K_t` on ``stiffness`` and :math:`x_{t,d}` on ``desired`` (these
+:func:`~cpi2_ros.core.dynamics.impedance_command_xy` (through
+:func:`~cpi2_ros.core.validation.checked_impedance_command`), published on ``command``
+(stamped with the state's sim time), together with the applied :math:`K_t` on ``stiffness`` and :math:`x_{t,d}` on ``desired`` (these
 two only while they have a subscriber).
 A policy that arrives while the current rollout still runs is kept as the next one, and
 takes over with that rollout's first state (the learner hands a worker its next rollout early).
@@ -23,13 +24,14 @@ from std_msgs.msg import Float64MultiArray
 from msg_helpers import MessageError, fill_point, fill_stiffness, make_point_msg, make_stiffness_msg
 from msg_helpers.raw import RecordDecoder, command_decoder, state_decoder
 
-from ..core.dynamics import impedance_command_xy
 from ..core.policies import build_policy
-from ..core.validation import Bounds, ValidationError, validate_command, validate_policy, validate_state
+from ..core.validation import Bounds, ValidationError, checked_impedance_command, validate_policy
 from .common import (COMMAND, DESIRED, POLICY, POLICY_QOS, STATE, STEP_QOS, STIFFNESS, Diagnostics, declare,
                      declare_step_reliability, run_node, step_qos, watched_publisher)
 
 NS = 1_000_000_000
+MAX_STAMP_NS = 2**31 * NS  # the largest sim time a state may carry
+NO_STATE = (None, None, None, 0, 0)  # no state is expected next: the full check decides
 
 
 class ImpedanceControllerNode(Node):
@@ -53,6 +55,7 @@ class ImpedanceControllerNode(Node):
         self._upcoming: dict = {}  # rollout_id -> (rollout_id, schedule, dt_ns) of later ones, sent while this runs
         self.next_step = 0
         self._last_stamp, self._dt_ns = -1, 0
+        self._expect = NO_STATE  # (r, s, t) of the state the last command leads to, its step and stamp
         self._pending_state: tuple | None = None  # (rollout_id, bytes) of a state that came before its policy
         self._stiff, self._des = make_stiffness_msg(), make_point_msg()
         # commands go out as the bytes the encoder packs: no message conversion per step
@@ -106,6 +109,7 @@ class ImpedanceControllerNode(Node):
     def _activate(self, entry) -> None:
         self.rollout_id, self.schedule, self._dt_ns = entry
         self.next_step = 0
+        self._expect = NO_STATE
         self._upcoming = {r: e for r, e in self._upcoming.items() if r > self.rollout_id}
         pending, self._pending_state = self._pending_state, None
         if pending is not None and pending[0] == self.rollout_id:
@@ -117,51 +121,67 @@ class ImpedanceControllerNode(Node):
         except MessageError as exc:
             self.diag.reject("state_layout", str(exc))
             return
+        e = self._expect
+        if r == e[0] and s == e[1] and t == e[2]:
+            # The very state the last command leads to: its ids, order and time were checked when
+            # that command went out (NaN compares unequal and takes the full path).
+            step, stamp = e[3], e[4]
+        else:
+            got = self._admit(r, s, t, data)
+            if got is None:
+                return
+            step, stamp = got
+        S, kappa, n = self.schedule
+        try:
+            a0, a1 = checked_impedance_command(S[step], kappa, x0, x1, v0, v1, self.bounds)
+        except ValidationError as exc:
+            self.diag.reject(exc.category, f"rollout {self.rollout_id} step {step}: {exc}")
+            return
+        nxt = step + 1
+        self.next_step, self._last_stamp = nxt, stamp
+        t_next = stamp + self._dt_ns
+        self._expect = (r, s + 1.0, t_next / NS, nxt, t_next) if nxt < n and t_next < MAX_STAMP_NS else NO_STATE
+        self._cmd = self._cmd_pack(stamp, a0, a1, 0.0, 0.0, 0.0, 0.0)
+        self.pub_cmd.publish(self._cmd)
+        # The gains are for watching (ros2 topic echo, a recorder); unwatched, they would cost the
+        # loop two publishes per step.  Matched events keep the watch, not a graph query per step.
+        if self._stiff_watch.on:
+            row = S[step]
+            self.pub_stiff.publish(fill_stiffness(self._stiff, (row[0:2], row[2:4])))
+        if self._des_watch.on:
+            self.pub_des.publish(fill_point(self._des, stamp, S[step][4:6]))
+
+    def _admit(self, r: float, s: float, t: float, data: bytes) -> tuple[int, int] | None:
+        """``(step, stamp_ns)`` of a state to answer, or None: any state but the expected next one."""
         # chained comparisons: NaN and inf fail them (and int() would raise on them)
         if not (-2.0**53 < r < 2.0**53 and 0.0 <= s < 2.0**31 and 0.0 <= t < 2.0**31) or \
                 (rid := int(r)) != r or (step := int(s)) != s:
             self.diag.reject("state_layout", f"state ids/time must be finite integers / seconds, got {[r, s, t]}")
-            return
+            return None
         if rid != self.rollout_id:
             if rid in self._upcoming:  # the simulator moved on to a rollout handed over early
                 self._activate(self._upcoming[rid])
             elif rid > self.rollout_id:  # its policy is still on the way
                 self._pending_state = (rid, data)
-                return
+                return None
             else:
                 self.diag.reject("state_stale", f"state of old rollout {rid} (current {self.rollout_id})")
-                return
-        S, kappa, n = self.schedule
+                return None
+        n = self.schedule[2]
         if step != self.next_step or step >= n:
             if step == self.next_step - 1 and int(round(t * NS)) == self._last_stamp:
                 # the simulator sent the state again: our command was lost, or is late
                 self.pub_cmd.publish(self._cmd)
-                return
+                return None
             self.diag.reject("state_order", f"rollout {rid}: state step {step}, expected {self.next_step} (< {n})")
-            return
+            return None
         stamp = int(round(t * NS))
         # Sim time advances by exactly dt per step, and never goes back between rollouts.
         if (step > 0 and stamp != self._last_stamp + self._dt_ns) or (step == 0 and stamp <= self._last_stamp):
             self.diag.reject("state_time", f"rollout {rid} step {step}: stamp {stamp} ns does not follow "
                                            f"{self._last_stamp} ns")
-            return
-        row = S[step]
-        try:
-            validate_state(x0, x1, v0, v1, self.bounds)
-            a0, a1 = impedance_command_xy(*row, kappa, x0, x1, v0, v1)
-            validate_command(a0, a1, self.bounds)
-        except ValidationError as exc:
-            self.diag.reject(exc.category, f"rollout {rid} step {step}: {exc}")
-            return
-        self.next_step, self._last_stamp = step + 1, stamp
-        self._cmd = self._cmd_pack(stamp, a0, a1, 0.0, 0.0, 0.0, 0.0)
-        self.pub_cmd.publish(self._cmd)
-        # The gains are for watching (ros2 topic echo, a recorder); unwatched, they would cost the
-        # loop two publishes per step.  Matched events keep the watch, not a graph query per step.
-        if self._stiff_watch.active():
-            self.pub_stiff.publish(fill_stiffness(self._stiff, (row[0:2], row[2:4])))
-        if self._des_watch.active():
-            self.pub_des.publish(fill_point(self._des, stamp, row[4:6]))
+            return None
+        return step, stamp
 
 
 def main(args=None) -> int:

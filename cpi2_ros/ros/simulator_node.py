@@ -3,7 +3,8 @@
 Protocol per rollout: ``rollout/start`` [rollout_id, n_steps, t_floor_ns, token(, queue)] resets the plant to its
 start state and publishes state 0 (with queue = 1 while a rollout runs, it waits for that one to end: the
 learner hands over the next rollout early, and no round trip separates the two); every ``command`` whose stamp equals the current state's stamp
-advances one step with the core's :func:`point_mass_step_xy` and publishes the next state; after
+advances one step with the core's :func:`~cpi2_ros.core.dynamics.point_mass_step_xy` (through
+:func:`~cpi2_ros.core.validation.checked_point_mass_step`) and publishes the next state; after
 step n_steps - 1 it publishes ``rollout/done``: the status, the final state and the whole
 trajectory (each step's state and the command it applied; see :func:`msg_helpers.make_done_msg`),
 so that nobody else needs to listen to the per-step topics.
@@ -26,8 +27,8 @@ from geometry_msgs.msg import AccelStamped
 from msg_helpers import MessageError
 from msg_helpers.raw import DoneDecoder, clock_decoder, command_decoder, start_decoder, state_decoder
 
-from ..core.dynamics import PointMass, point_mass_step_xy
-from ..core.validation import Bounds, ValidationError, validate_command, validate_state
+from ..core.dynamics import PointMass
+from ..core.validation import Bounds, ValidationError, checked_point_mass_step
 from .common import (CLOCK, CLOCK_QOS, COMMAND, DONE_ABORTED, DONE_INVALID_COMMAND, DONE_INVALID_STATE, DONE_OK,
                      EVENT_QOS, ROLLOUT_DONE, ROLLOUT_START, STATE, STEP_QOS, Diagnostics, StartupError, declare,
                      declare_step_reliability, reject_changes_while, run_node, step_qos, watched_publisher)
@@ -69,7 +70,7 @@ class SimulatorNode(Node):
         self.rollout_id = -1
         self.n_steps = 0
         self.step = 0
-        self.x, self.v = tuple(self.x0.tolist()), tuple(self.v0.tolist())
+        self.xv = (*self.x0.tolist(), *self.v0.tolist())  # the plant state x0, x1, v0, v1
         # state and /clock go out as the bytes the encoders pack: no message conversion per step
         self._state_pack, self._clock_pack = state_decoder().pack, clock_decoder().pack
         self._done_enc: DoneDecoder | None = None  # the report's layout for n_steps rows
@@ -148,7 +149,7 @@ class SimulatorNode(Node):
     def _begin(self, rid: int, n: int, floor: int) -> None:
         self.t_ns = max(self.t_ns, floor)  # a restarted simulator resumes sim time where the run left it
         self.rollout_id, self.n_steps, self.step = rid, n, 0
-        self.x, self.v = tuple(self.x0.tolist()), tuple(self.v0.tolist())
+        self.xv = (*self.x0.tolist(), *self.v0.tolist())  # the plant state x0, x1, v0, v1
         self._rows = []
         self.t_ns += self.dt_ns
         self.active = True
@@ -156,19 +157,18 @@ class SimulatorNode(Node):
         self._publish_state()
 
     def _publish_state(self) -> None:
-        (x0, x1), (v0, v1) = self.x, self.v
-        self.pub_state.publish(self._state_pack(self.rollout_id, self.step, self.t_ns / NS, x0, x1, v0, v1))
+        self.pub_state.publish(self._state_pack(self.rollout_id, self.step, self.t_ns / NS, *self.xv))
 
     def _publish_clock(self) -> None:
         # Unwatched, /clock would cost the loop a publish per step (about 3 us of ~140).
-        if self._clock_watch.active():
+        if self._clock_watch.on:
             self.pub_clock.publish(self._clock_pack(self.t_ns))
 
     def _finish(self, status: int) -> None:
         self.active = False
         if self._done_enc is None or self._done_enc.steps != self.n_steps:
             self._done_enc = DoneDecoder(self.n_steps)
-        self.pub_done.publish(self._done_enc.encode(self.rollout_id, status, (*self.x, *self.v), self._rows))
+        self.pub_done.publish(self._done_enc.encode(self.rollout_id, status, self.xv, self._rows))
         queued, self._queued = self._queued, None
         if queued is not None and status != DONE_ABORTED:
             self._begin(*queued)
@@ -179,35 +179,27 @@ class SimulatorNode(Node):
         except MessageError as exc:
             self.diag.reject("command_layout", str(exc))
             return
-        if not self.active or stamp != self.t_ns:
-            self.diag.reject("command_stale", f"command stamped {stamp} ns does not answer the current state "
-                                              f"({self.t_ns} ns, {'active' if self.active else 'idle'})")
-            return
-        try:
-            validate_command(a0, a1, self.bounds)
-        except ValidationError as exc:
-            # Never let it reach the plant; the learner re-runs the rollout.
-            self.diag.reject(exc.category, f"rollout {self.rollout_id} step {self.step}: {exc}")
-            self._finish(DONE_INVALID_COMMAND)
-            return
-        (x0, x1), (v0, v1) = self.x, self.v
-        y0, y1, w0, w1 = point_mass_step_xy(*self._mdt, x0, x1, v0, v1, a0, a1)
-        try:
-            validate_state(y0, y1, w0, w1, self.bounds)
-        except ValidationError as exc:
-            self.diag.reject(exc.category, f"rollout {self.rollout_id} step {self.step}: {exc}")
-            self._finish(DONE_INVALID_STATE)
-            return
         t = self.t_ns
+        if stamp != t or not self.active:
+            self.diag.reject("command_stale", f"command stamped {stamp} ns does not answer the current state "
+                                              f"({t} ns, {'active' if self.active else 'idle'})")
+            return
+        x0, x1, v0, v1 = xv = self.xv
+        try:
+            # Never let a bad command reach the plant, nor a bad state leave it; the learner re-runs the rollout.
+            self.xv = y0, y1, w0, w1 = checked_point_mass_step(self._mdt, *xv, a0, a1, self.bounds)
+        except ValidationError as exc:
+            self.diag.reject(exc.category, f"rollout {self.rollout_id} step {self.step}: {exc}")
+            self._finish(DONE_INVALID_COMMAND if exc.category.startswith("command") else DONE_INVALID_STATE)
+            return
         self._rows.extend((t / NS, x0, x1, v0, v1, a0, a1))
-        self.x, self.v = (y0, y1), (w0, w1)
         self.step = step = self.step + 1
         self.t_ns = t = t + self.dt_ns
         # The state first: it is what the controller waits for; /clock follows at the same time.
         # At the end /clock goes first: a queued rollout starts inside _finish.
         if step < self.n_steps:
             self.pub_state.publish(self._state_pack(self.rollout_id, step, t / NS, y0, y1, w0, w1))
-            if self._clock_watch.active():
+            if self._clock_watch.on:
                 self.pub_clock.publish(self._clock_pack(t))
         else:
             self._publish_clock()
