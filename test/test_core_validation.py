@@ -111,3 +111,20 @@ def test_checked_point_mass_step_names_what_failed(a, category):
     # 1e4 m/s^2 for one 2 ms step: 20 m/s, beyond a 10 m/s bound; the others never reach the plant
     b = Bounds(max_velocity=10.0)
     assert _result(checked_point_mass_step, (1.0, 0.0, 0.002), 0.0, 0.0, 0.0, 0.0, *a, b)[0] == category
+
+
+FINITE = st.floats(-10.0, 10.0)
+
+
+@given(st.lists(st.floats(-1e3, 1e3), min_size=8, max_size=8), st.floats(0.0, 100.0), FINITE, FINITE, FINITE, FINITE)
+def test_checked_impedance_command_computes_eq_1_bit_for_bit(row, kappa, x0, x1, v0, v1):
+    """In range, the written-out law must give impedance_command_xy's floats exactly."""
+    got = checked_impedance_command(row, kappa, x0, x1, v0, v1, Bounds(max_acceleration=1e12))
+    assert got == impedance_command_xy(*row, kappa, x0, x1, v0, v1)
+
+
+@given(st.floats(0.01, 100.0), st.floats(0.0, 100.0), st.floats(1e-4, 0.01), FINITE, FINITE, FINITE, FINITE,
+       st.floats(-1e3, 1e3), st.floats(-1e3, 1e3))
+def test_checked_point_mass_step_integrates_bit_for_bit(m, d, dt, x0, x1, v0, v1, a0, a1):
+    got = checked_point_mass_step((m, d, dt), x0, x1, v0, v1, a0, a1)
+    assert got == point_mass_step_xy(m, d, dt, x0, x1, v0, v1, a0, a1)

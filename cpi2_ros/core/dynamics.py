@@ -4,7 +4,10 @@ The arithmetic lives once, in :func:`impedance_command_xy` and :func:`point_mass
 written component by component with ``+ - * /`` only.  The same two functions therefore run
 on Python floats (the ROS nodes, one step at a time), on numpy arrays (the batched numpy
 engine, via :func:`impedance_command` and :meth:`PointMass.step`) and compiled by numba (the
-fast engine kernel), and all three give the same floating-point results.
+fast engine kernel), and all three give the same floating-point results.  The nodes' per-step
+checks (:func:`~cpi2_ros.core.validation.checked_impedance_command`,
+:func:`~cpi2_ros.core.validation.checked_point_mass_step`) write the same expressions out, to
+spare the lockstep loop two Python frames per step; a test holds them to these, bit for bit.
 """
 
 from __future__ import annotations

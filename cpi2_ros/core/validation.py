@@ -12,7 +12,6 @@ from typing import Mapping
 
 import numpy as np
 
-from .dynamics import impedance_command_xy, point_mass_step_xy
 from .policies import min_eigenvalue_2x2
 
 STRUCTURE_KEYS = {
@@ -149,9 +148,11 @@ def validate_command(a0: float, a1: float, bounds: Bounds = Bounds()) -> None:
 
 
 # ---------------------------------------------------------------- the nodes' per-step paths
-# Each is the sequence of calls it names, with the checks' in-range case inlined: a node pays
-# one Python call per step instead of three, and an input outside the bounds still goes
-# through the functions above (the same outcome and message; a test compares them).
+# Each is the sequence of calls it names, written out: a node pays one Python call per step
+# instead of three.  An input outside the bounds still goes through the validators above, and
+# the arithmetic is that of impedance_command_xy / point_mass_step_xy term for term; a test
+# checks both (the same outcome, message and floats, bit for bit).  In the running lockstep
+# loop, with cold caches at every hand-over, the extra frames cost more than in-process.
 
 
 def checked_impedance_command(row, kappa: float, x0: float, x1: float, v0: float, v1: float,
@@ -162,7 +163,11 @@ def checked_impedance_command(row, kappa: float, x0: float, x1: float, v0: float
     p, v, m = bounds.max_position, bounds.max_velocity, bounds.max_acceleration
     if not (-p <= x0 <= p and -p <= x1 <= p and -v <= v0 <= v and -v <= v1 <= v and p < math.inf and v < math.inf):
         validate_state(x0, x1, v0, v1, bounds)
-    a0, a1 = impedance_command_xy(*row, kappa, x0, x1, v0, v1)
+    K00, K01, K10, K11, xr0, xr1, vr0, vr1 = row
+    e0 = xr0 - x0  # impedance_command_xy's expressions, written out (see the section comment)
+    e1 = xr1 - x1
+    a0 = (K00 * e0 + K01 * e1) + kappa * (vr0 - v0)
+    a1 = (K10 * e0 + K11 * e1) + kappa * (vr1 - v1)
     if not (-m <= a0 <= m and -m <= a1 <= m and m < math.inf):
         validate_command(a0, a1, bounds)
     return a0, a1
@@ -178,7 +183,12 @@ def checked_point_mass_step(mdt, x0: float, x1: float, v0: float, v1: float, a0:
     p, v, m = bounds.max_position, bounds.max_velocity, bounds.max_acceleration
     if not (-m <= a0 <= m and -m <= a1 <= m and m < math.inf):
         validate_command(a0, a1, bounds)
-    y0, y1, w0, w1 = point_mass_step_xy(*mdt, x0, x1, v0, v1, a0, a1)
+    mass, d, dt = mdt
+    u0 = mass * a0 + d * v0  # point_mass_step_xy's expressions, written out (see the section comment)
+    u1 = mass * a1 + d * v1
+    w0 = v0 + dt * ((u0 - d * v0) / mass)
+    w1 = v1 + dt * ((u1 - d * v1) / mass)
+    y0, y1 = x0 + dt * w0, x1 + dt * w1
     if not (-p <= y0 <= p and -p <= y1 <= p and -v <= w0 <= v and -v <= w1 <= v and p < math.inf and v < math.inf):
         validate_state(y0, y1, w0, w1, bounds)
     return y0, y1, w0, w1

@@ -184,10 +184,10 @@ class SimulatorNode(Node):
             self.diag.reject("command_stale", f"command stamped {stamp} ns does not answer the current state "
                                               f"({t} ns, {'active' if self.active else 'idle'})")
             return
-        x0, x1, v0, v1 = xv = self.xv
+        x0, x1, v0, v1 = self.xv
         try:
             # Never let a bad command reach the plant, nor a bad state leave it; the learner re-runs the rollout.
-            self.xv = y0, y1, w0, w1 = checked_point_mass_step(self._mdt, *xv, a0, a1, self.bounds)
+            self.xv = y0, y1, w0, w1 = checked_point_mass_step(self._mdt, x0, x1, v0, v1, a0, a1, self.bounds)
         except ValidationError as exc:
             self.diag.reject(exc.category, f"rollout {self.rollout_id} step {self.step}: {exc}")
             self._finish(DONE_INVALID_COMMAND if exc.category.startswith("command") else DONE_INVALID_STATE)
