@@ -7,7 +7,7 @@
   C-DMP rollouts, repeated), ``reproduce_via_points_wall_s`` (the whole
   :func:`~cpi2_ros.core.experiment.reproduce` of the via-point task, nothing excluded) and,
   unless ``quick``, ``reproduce_via_points_wall_s_numpy`` (the same with the numpy engine);
-* ROS 2 (unless ``inprocess_only``), in 6 rounds (1 if ``quick``; ``rounds`` sets it) of: a ping-pong, the 1- or
+* ROS 2 (unless ``inprocess_only``), in 10 rounds (1 if ``quick``; ``rounds`` sets it) of: a ping-pong, the 1- or
   2-worker graph run, a ping-pong, the other graph run, a ping-pong, the lockstep loop, a
   ping-pong, two ping-pongs at once, a ping-pong (the graphs in alternating order); each figure is the median over the rounds, and
   each ratio is taken against the mean of the two ping-pongs right around what it compares (a
@@ -714,8 +714,9 @@ def measure_graph(rollouts: int, workers: int, domain_id: int, out: Path, task: 
 def run_bench(inprocess_only: bool = False, quick: bool = False, domain_base: int = 60, rounds: int | None = None) -> dict:
     """Measure everything once, back to back; see the module docstring for the keys.
 
-    ``rounds``: how many rounds of the ROS 2 comparisons (default 6, 1 if ``quick``); each round
-    takes about 40 s here, and more rounds narrow the medians on a machine that drifts.
+    ``rounds``: how many rounds of the ROS 2 comparisons (default 10, 1 if ``quick``); each round
+    takes about 40 s here, and more rounds narrow the medians on a machine that drifts (6 until
+    session 9: single benches of the same code then spread by ±0.1 in ``graph_vs_pingpong``).
     """
     if rounds is not None and rounds < 1:
         raise ValueError(f"rounds must be at least 1, got {rounds}")
@@ -746,7 +747,7 @@ def run_bench(inprocess_only: bool = False, quick: bool = False, domain_base: in
     if not inprocess_only:
         n_pp, w_pp = (500, 100) if quick else (20000, 1000)
         rollouts = 10 if quick else 150
-        rounds = rounds or (1 if quick else 6)
+        rounds = rounds or (1 if quick else 10)
         work["ros_rounds"] = rounds
         # The machine is shared and drifts from second to second (one ping-pong against the next
         # varies by up to 30 % here): every ratio is taken within a round, against the ping-pongs

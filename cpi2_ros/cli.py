@@ -163,7 +163,7 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--inprocess", action="store_true", help="only the in-process figures")
     b.add_argument("--quick", action="store_true", help="smaller workloads (for a smoke test)")
     b.add_argument("--rounds", type=_positive_int, default=None,
-                   help="rounds of the ROS 2 comparisons (default 6, 1 with --quick; about 40 s each)")
+                   help="rounds of the ROS 2 comparisons (default 10, 1 with --quick; about 40 s each)")
     b.set_defaults(func=cmd_bench)
 
     from .ros import cli as ros_cli  # imports no ROS module until a command runs
