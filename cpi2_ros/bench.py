@@ -648,7 +648,7 @@ def _pingpong_peer(role: str, roundtrips: int, warmup: int, discovery_timeout: f
 
 def bag_stats(bags_dir: Path, steps: int) -> dict:
     """Bytes of the run's bags (on disk, and their messages' CDR payloads) per recorded step."""
-    from .ros.bags import read_raw
+    from .bags import read_raw
 
     files = sorted(Path(bags_dir).glob("*.mcap"))
     disk = sum(f.stat().st_size for f in files)

@@ -112,7 +112,7 @@ def check_bags(out: Path, n_steps: int) -> dict:
 
     from msg_helpers import MessageError, parse_done
 
-    from cpi2_ros.ros.bags import bag_summary, read_raw
+    from cpi2_ros.bags import bag_summary, read_raw
 
     bags = sorted((out / "bags").glob("epoch_*.mcap"))
     per_epoch, problems = [], []

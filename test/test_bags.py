@@ -1,4 +1,4 @@
-"""Tests for cpi2_ros.ros.bags: rosbag2-compatible per-epoch MCAP bags."""
+"""Tests for cpi2_ros.bags: rosbag2-compatible per-epoch MCAP bags."""
 
 import os
 import subprocess
@@ -13,8 +13,8 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 import msg_helpers as mh
-from cpi2_ros.ros.bags import (EpochBagWriter, bag_summary, format_qos_profiles,
-                               read_messages, read_raw)
+from cpi2_ros.bags import (EpochBagWriter, bag_summary, format_qos_profiles,
+                           read_messages, read_raw)
 
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.serialization import serialize_message
@@ -499,7 +499,7 @@ def test_qos_formats():
 
 def test_rosbag2_metadata_equals_the_plain_dump(tmp_path):
     """The cached per-topic blocks give the text a plain ``yaml.dump`` of the whole gives."""
-    from cpi2_ros.ros.bags import _YAML_DUMPER
+    from cpi2_ros.bags.rosbag2 import _YAML_DUMPER
 
     depth3 = QoSProfile(depth=3, reliability=ReliabilityPolicy.BEST_EFFORT,
                         durability=DurabilityPolicy.VOLATILE)
@@ -532,7 +532,7 @@ def test_rosbag2_metadata_equals_the_plain_dump(tmp_path):
 
 
 def test_offered_qos_cache_hands_out_copies():
-    from cpi2_ros.ros.bags import _offered_qos
+    from cpi2_ros.bags.rosbag2 import _offered_qos
 
     a, text_a = _offered_qos('transient_local')
     a[0]['depth'] = 99
@@ -587,7 +587,7 @@ def test_measure_bytes_per_step(tmp_path):
 
 def test_write_many_equals_write_one_by_one(tmp_path):
     """The learner's batch write gives the same records, counts and times; a bad record writes nothing."""
-    from cpi2_ros.ros.bags import read_raw
+    from cpi2_ros.bags import read_raw
 
     rng = np.random.default_rng(3)
     s, c = mh.make_state_msg(), mh.make_command_msg()

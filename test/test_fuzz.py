@@ -230,7 +230,7 @@ def test_graph_under_fuzzing_gives_the_reference_results(tmp_path, senders):
     for row in states:
         t0 = int(round(row[2] * NS)) - int(row[1]) * dt_ns
         grid.update(range(t0, t0 + N * dt_ns, dt_ns))
-    from cpi2_ros.ros.bags import read_raw
+    from cpi2_ros.bags import read_raw
     from msg_helpers.raw import DoneDecoder
 
     reports, reported = DoneDecoder(N), set()
@@ -290,7 +290,7 @@ def test_graph_under_fuzzing_gives_the_reference_results(tmp_path, senders):
     # rollouts of about 60 ms, such a forgery often arrives after its rollout ended, and is then
     # refused as state_stale; 2 of about 5 runs here saw no state_order at all.
     if senders == "recorded":  # the bags hold, per step, exactly the messages that agree with the reports
-        from cpi2_ros.ros.bags import bag_summary
+        from cpi2_ros.bags import bag_summary
 
         counts = bag_summary(sorted((out / "bags").glob("*.mcap"))[-1])["counts"]
         assert counts["/state"] == counts["/command"] == counts["/rollout/done"] * N, counts

@@ -18,7 +18,7 @@ from pathlib import Path
 
 import pytest
 
-from cpi2_ros.ros.bags import bag_summary, read_messages, read_raw
+from cpi2_ros.bags import bag_summary, read_messages, read_raw
 from cpi2_ros.ros.inspect_bag import AGREE_RTOL, format_report, inspect_bag
 from cpi2_ros.ros.replay import replay_bag
 from msg_helpers.raw import state_decoder
@@ -400,7 +400,7 @@ def test_foreign_and_corrupt_bags_do_not_raise(bags, tmp_path):
     from rclpy.serialization import serialize_message
     from std_msgs.msg import Float64MultiArray, String
 
-    from cpi2_ros.ros.bags import EpochBagWriter
+    from cpi2_ros.bags import EpochBagWriter
 
     path = tmp_path / 'foreign.mcap'
     with EpochBagWriter(path) as w:  # no epoch metadata, a /state of another type, a garbled policy

@@ -180,7 +180,7 @@ def test_two_workers_give_identical_results(composed, tmp_path):
     logs = sorted(p.name for p in (out / "logs").glob("worker_*.log"))
     assert logs == (["worker_0_composed.log", "worker_1_composed.log"] if composed else
                     [f"worker_{i}_{n}.log" for i in (0, 1) for n in ("controller", "simulator")])
-    from cpi2_ros.ros.bags import bag_summary
+    from cpi2_ros.bags import bag_summary
 
     counts = bag_summary(out / "bags" / "epoch_0000.mcap")["counts"]
     assert counts["/worker_0/rollout/done"] > 0 and counts["/worker_1/rollout/done"] > 0
@@ -307,7 +307,7 @@ def test_hand_started_workers_in_other_namespaces(tmp_path):
     rollouts there, with the usual numbers."""
     from graph_util import ros_env
 
-    from cpi2_ros.ros.bags import bag_summary
+    from cpi2_ros.bags import bag_summary
 
     env = ros_env(fresh_domain_id())
     procs = []
@@ -426,7 +426,7 @@ def test_recording_without_hidden_subscriptions_gives_the_same_results(tmp_path)
 
     from graph_util import ros_env
 
-    from cpi2_ros.ros.bags import bag_summary
+    from cpi2_ros.bags import bag_summary
 
     env = ros_env(fresh_domain_id())
     workers = [subprocess.Popen([str(BIN / exe), "--ros-args", "-p", "step_reliability:=reliable"], env=env,

@@ -38,7 +38,7 @@ from typing import Any, Mapping
 import numpy as np
 import yaml
 
-from .bags import BAG_METADATA_NAME, PARTIAL_SUFFIX, bag_summary, read_raw
+from ..bags import BAG_METADATA_NAME, PARTIAL_SUFFIX, bag_summary, read_raw
 
 __all__ = ['AGREE_RTOL', 'format_report', 'inspect_bag']
 

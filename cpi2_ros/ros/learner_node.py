@@ -40,7 +40,7 @@ from ..core.experiment import Session
 from ..core.policies import policy_fields
 from ..core.validation import Bounds
 from ..core.settings import ALGORITHMS, TASKS, SettingsError, load_settings, n_steps
-from .bags import EpochBagWriter
+from ..bags import EpochBagWriter
 from .common import (CLOCK, CLOCK_QOS, COMMAND, DESIRED, DONE_ABORTED, DONE_OK, DONE_STATUS, EVENT_QOS, LATCHED_QOS,
                      LEARNED_POLICY, NOISELESS_COST, POLICY, POLICY_QOS, ROLLOUT_COSTS, ROLLOUT_DONE, ROLLOUT_START,
                      RELIABLE_STEP_QOS, STATE, STIFFNESS, Diagnostics, StartupError, TrustedPublishers, declare, run_node)

@@ -34,7 +34,7 @@ from typing import Any, Iterable, Sequence
 
 import yaml
 
-from .bags import bag_summary, read_raw
+from ..bags import bag_summary, read_raw
 
 __all__ = ['qos_from_offered', 'replay_bag']
 

@@ -1,0 +1,538 @@
+"""Write one epoch's MCAP bag atomically: :class:`EpochBagWriter`.
+
+The writer writes ``PATH.partial`` and only renames it to ``PATH`` (``…/bags/epoch_NNNN.mcap``)
+in :meth:`EpochBagWriter.close`, after finishing the MCAP summary, flushing and fsyncing, so
+that a finished-looking bag is always a complete one.  The file follows the MCAP ``ros2``
+profile as rosbag2_storage_mcap (Jazzy/Kilted) produces it (the rosbag2 parts are in
+:mod:`cpi2_ros.bags.rosbag2`):
+
+* header profile ``ros2``; zstd-compressed chunks with CRCs, message indexes, chunk indexes,
+  statistics and summary offsets;
+* one ``ros2msg`` schema per type and one ``cdr`` channel per topic, with the rosbag2 channel
+  metadata (offered QoS profiles, type hash);
+* a metadata record ``rosbag2`` (``serialized_metadata``: the ``BagMetadata`` YAML, whose
+  ``custom_data`` holds the epoch metadata);
+* metadata records ``cpi2_epoch`` (the string key/values passed as ``metadata``; later
+  :meth:`~EpochBagWriter.update_metadata` calls append another, and readers merge them in
+  file order) and ``cpi2_status`` (``complete: "true"`` on close, ``"false"`` plus ``error``
+  on abort).
+
+Messages are written as the raw CDR bytes that rclpy raw subscriptions deliver
+(:meth:`~EpochBagWriter.write`), or serialized from message objects
+(:meth:`~EpochBagWriter.write_message`, the only use of rclpy here, imported when called).
+Only whole chunks reach the disk: call :meth:`~EpochBagWriter.flush` at rollout boundaries
+so that a crash loses at most the rollout in progress.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import threading
+from collections.abc import Callable, Mapping
+from pathlib import Path
+from typing import Any
+
+from mcap.writer import LIBRARY_IDENTIFIER as MCAP_LIBRARY
+from mcap.writer import CompressionType
+from mcap.writer import Writer as McapWriter
+
+from msg_helpers.schema import type_name_of
+
+from .rosbag2 import bag_info, channel_metadata, schema_record, serialized_metadata
+
+__all__ = ['BAG_METADATA_NAME', 'PARTIAL_SUFFIX', 'STATUS_METADATA_NAME', 'EpochBagWriter']
+
+#: Name of the MCAP metadata record holding the writer's ``metadata`` dict.
+BAG_METADATA_NAME = 'cpi2_epoch'
+#: Name of the MCAP metadata record marking a bag complete or aborted.
+STATUS_METADATA_NAME = 'cpi2_status'
+#: Suffix of a bag that is being written, or was aborted.
+PARTIAL_SUFFIX = '.partial'
+
+try:
+    from importlib.metadata import version as _pkg_version
+    _VERSION = _pkg_version('cpi2_ros')
+except Exception:  # noqa: BLE001 - not installed as a distribution
+    _VERSION = '0.1.0'
+LIBRARY = f'cpi2_ros/{_VERSION} {MCAP_LIBRARY}'
+
+
+def _json_default(value):
+    if hasattr(value, 'tolist'):
+        return value.tolist()
+    return str(value)
+
+
+def _metadata_strings(data: Mapping | None) -> dict[str, str]:
+    """MCAP metadata is str -> str: keep strings, JSON-encode anything else."""
+    out = {}
+    for key, value in (data or {}).items():
+        out[str(key)] = value if isinstance(value, str) else json.dumps(
+            value, sort_keys=True, default=_json_default)
+    return out
+
+
+class _TopicInfo:
+    __slots__ = ('name', 'type_name', 'channel_id', 'qos', 'qos_text', 'type_hash', 'count',
+                 'sequence', 'msg_class')
+
+    def __init__(self, name, type_name, channel_id, qos, qos_text, type_hash_):
+        self.name = name
+        self.type_name = type_name
+        self.channel_id = channel_id
+        self.qos = qos
+        self.qos_text = qos_text
+        self.type_hash = type_hash_
+        self.count = 0
+        self.sequence = 0
+        self.msg_class = None
+
+
+class EpochBagWriter:
+    """Write one epoch's messages to an MCAP bag, atomically.
+
+    Parameters
+    ----------
+    path : str or os.PathLike
+        Final path, ending in ``.mcap``. Data goes to ``path + ".partial"``
+        (replacing a stale one from an earlier crash) until :meth:`close`.
+    metadata : dict, optional
+        Epoch metadata, written at once as the ``cpi2_epoch`` metadata record
+        (non-str values JSON-encoded) and, on close, as rosbag2
+        ``custom_data``.
+    overwrite : bool, optional
+        Replace an existing finished bag at ``path``. Default False.
+    chunk_size : int, optional
+        Uncompressed bytes after which a chunk is compressed and written.
+    compression : {"zstd", "lz4", "none"}, optional
+        Chunk compression, zstd by default.
+
+    Raises
+    ------
+    FileExistsError
+        If ``path`` exists and ``overwrite`` is False.
+    ValueError
+        If ``path`` does not end in ``.mcap``.
+
+    Notes
+    -----
+    As a context manager, a normal exit calls :meth:`close`; an exception
+    calls :meth:`abort`, which finishes the ``.partial`` file as far as
+    possible (so that it can be read and recovered), marks it
+    ``cpi2_status.complete = "false"``, never renames it, and re-raises.
+    Methods are thread-safe.
+    """
+
+    def __init__(self, path, metadata: Mapping | None = None, *, overwrite: bool = False,
+                 chunk_size: int = 1024 * 1024, compression: str = 'zstd'):
+        self.path = Path(os.fspath(path))
+        if self.path.suffix != '.mcap':
+            raise ValueError(f'bag path must end in .mcap, got {str(self.path)!r}')
+        if self.path.exists() and not overwrite:
+            raise FileExistsError(f'refusing to overwrite finished bag {str(self.path)!r}')
+        compressions = {'zstd': CompressionType.ZSTD, 'lz4': CompressionType.LZ4,
+                        'none': CompressionType.NONE}
+        if compression not in compressions:
+            raise ValueError(f'compression must be one of {sorted(compressions)}')
+        self.partial_path = self.path.with_name(self.path.name + PARTIAL_SUFFIX)
+        self.overwrite = overwrite
+        self.compression = compression
+        self.metadata = _metadata_strings(metadata)
+        self._lock = threading.RLock()
+        self._topics: dict[str, _TopicInfo] = {}
+        self._schemas: dict[str, int] = {}
+        self._start_ns: int | None = None
+        self._end_ns: int | None = None
+        self._count = 0
+        self._state = 'open'
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._fh = open(self.partial_path, 'wb')  # noqa: SIM115 - closed in close()/abort()
+        try:
+            self._writer = McapWriter(self._fh, chunk_size=chunk_size,
+                                      compression=compressions[compression], enable_crcs=True)
+            self._writer.start(profile='ros2', library=LIBRARY)
+            self._writer.add_metadata(BAG_METADATA_NAME, dict(self.metadata))
+        except BaseException:
+            self._fh.close()
+            raise
+
+    # -- context manager
+
+    def __enter__(self) -> EpochBagWriter:
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> bool:
+        if exc_type is None:
+            self.close()
+        else:
+            self.abort(exc)
+        return False
+
+    # -- properties
+
+    @property
+    def closed(self) -> bool:
+        """True once :meth:`close` or :meth:`abort` ran."""
+        return self._state != 'open'
+
+    @property
+    def topics(self) -> dict[str, str]:
+        """Registered topics and their types."""
+        return {name: t.type_name for name, t in self._topics.items()}
+
+    @property
+    def message_count(self) -> int:
+        """Messages written so far."""
+        return self._count
+
+    def _check_open(self) -> None:
+        if self._state != 'open':
+            raise RuntimeError(f'bag writer for {str(self.path)!r} is {self._state}')
+
+    # -- writing
+
+    def add_topic(self, topic: str, type_name, qos="reliable") -> int:
+        """Register a topic (schema + channel) and return its channel id.
+
+        Parameters
+        ----------
+        topic : str
+            Topic name as recorded, e.g. ``"/worker_0/state"``.
+        type_name : str or message class
+            ``pkg/msg/Name`` or a generated message class.
+        qos : str, dict, rclpy.qos.QoSProfile or list, optional
+            The offered QoS, see :func:`format_qos_profiles`. Default
+            ``"reliable"`` (keep_last 10, reliable, volatile).
+
+        Returns
+        -------
+        int
+            The MCAP channel id. Registering a topic again with the same
+            type returns the existing id.
+
+        Raises
+        ------
+        ValueError
+            If the topic is already registered with another type, or the QoS
+            is invalid.
+        msg_helpers.schema.SchemaNotFoundError
+            If the type's ``.msg`` definitions are not installed.
+        """
+        if not isinstance(type_name, str):
+            type_name = type_name_of(type_name)
+        if not isinstance(topic, str) or not topic:
+            raise ValueError(f'topic must be a non-empty str, got {topic!r}')
+        with self._lock:
+            self._check_open()
+            existing = self._topics.get(topic)
+            if existing is not None:
+                if existing.type_name != type_name:
+                    raise ValueError(f'topic {topic!r} already registered with type '
+                                     f'{existing.type_name!r}, not {type_name!r}')
+                return existing.channel_id
+            profiles, metadata = channel_metadata(type_name, qos)
+            schema_id = self._schemas.get(type_name)
+            if schema_id is None:
+                schema_id = self._writer.register_schema(*schema_record(type_name))
+                self._schemas[type_name] = schema_id
+            channel_id = self._writer.register_channel(
+                topic=topic, message_encoding='cdr', schema_id=schema_id, metadata=metadata)
+            self._topics[topic] = _TopicInfo(topic, type_name, channel_id, profiles,
+                                             metadata['offered_qos_profiles'],
+                                             metadata['topic_type_hash'])
+            return channel_id
+
+    def write(self, topic: str, serialized, log_time_ns: int,
+              publish_time_ns: int | None = None) -> None:
+        """Write one message given as serialized CDR bytes.
+
+        Parameters
+        ----------
+        topic : str
+            A registered topic.
+        serialized : bytes-like
+            CDR bytes, e.g. from an rclpy subscription with ``raw=True``.
+        log_time_ns : int
+            Receive/log time (sim time for these bags), nanoseconds >= 0.
+        publish_time_ns : int, optional
+            Publish time; defaults to ``log_time_ns``.
+
+        Raises
+        ------
+        KeyError
+            If the topic is not registered.
+        RuntimeError
+            If the writer is closed.
+        """
+        info = self._topics.get(topic)
+        if info is None:
+            raise KeyError(f'topic {topic!r} is not registered; call add_topic first')
+        log_time_ns = int(log_time_ns)
+        publish_time_ns = log_time_ns if publish_time_ns is None else int(publish_time_ns)
+        if log_time_ns < 0 or publish_time_ns < 0:
+            raise ValueError('MCAP timestamps must be non-negative')
+        if not isinstance(serialized, bytes):
+            serialized = bytes(serialized)
+        with self._lock:
+            self._check_open()
+            info.sequence += 1
+            self._writer.add_message(channel_id=info.channel_id, log_time=log_time_ns,
+                                     data=serialized, publish_time=publish_time_ns,
+                                     sequence=info.sequence & 0xFFFFFFFF)
+            info.count += 1
+            self._count += 1
+            if self._start_ns is None or log_time_ns < self._start_ns:
+                self._start_ns = log_time_ns
+            if self._end_ns is None or log_time_ns > self._end_ns:
+                self._end_ns = log_time_ns
+
+    def write_many(self, records) -> None:
+        """Write ``(topic, serialized, log_time_ns)`` records in order: :meth:`write` for a batch.
+
+        The checks are those of :meth:`write`, on every record; the lock is taken once. A
+        record that fails them raises before anything of the batch is written.
+        """
+        checked = []
+        for topic, serialized, t in records:
+            info = self._topics.get(topic)
+            if info is None:
+                raise KeyError(f'topic {topic!r} is not registered; call add_topic first')
+            t = int(t)
+            if t < 0:
+                raise ValueError('MCAP timestamps must be non-negative')
+            checked.append((info, serialized if isinstance(serialized, bytes) else bytes(serialized), t))
+        if not checked:
+            return
+        add = self._writer.add_message
+        with self._lock:
+            self._check_open()
+            for info, data, t in checked:
+                info.sequence += 1
+                add(channel_id=info.channel_id, log_time=t, data=data, publish_time=t,
+                    sequence=info.sequence & 0xFFFFFFFF)
+                info.count += 1
+            self._count += len(checked)
+            times = [t for _, _, t in checked]
+            lo, hi = min(times), max(times)
+            self._start_ns = lo if self._start_ns is None else min(self._start_ns, lo)
+            self._end_ns = hi if self._end_ns is None else max(self._end_ns, hi)
+
+    def write_message(self, topic: str, msg, t_ns: int,
+                      publish_time_ns: int | None = None) -> None:
+        """Serialize a message object with rclpy and write it.
+
+        Parameters
+        ----------
+        topic : str
+            A registered topic; the message type must match its type.
+        msg : rclpy message
+            The message.
+        t_ns : int
+            Log time in nanoseconds.
+        publish_time_ns : int, optional
+            Publish time; defaults to ``t_ns``.
+
+        Raises
+        ------
+        TypeError
+            If the message type differs from the topic's type.
+        """
+        from rclpy.serialization import serialize_message
+
+        info = self._topics.get(topic)
+        if info is None:
+            raise KeyError(f'topic {topic!r} is not registered; call add_topic first')
+        cls = type(msg)
+        if cls is not info.msg_class:
+            if type_name_of(cls) != info.type_name:
+                raise TypeError(f'topic {topic!r} has type {info.type_name!r}, '
+                                f'got {type_name_of(cls)!r}')
+            info.msg_class = cls
+        self.write(topic, serialize_message(msg), t_ns, publish_time_ns)
+
+    def add_metadata(self, name: str, data: Mapping) -> None:
+        """Write an extra MCAP metadata record (values JSON-encoded unless str)."""
+        with self._lock:
+            self._check_open()
+            self._writer.add_metadata(str(name), _metadata_strings(data))
+
+    def update_metadata(self, data: Mapping) -> None:
+        """Merge keys into the epoch metadata and append a ``cpi2_epoch`` record."""
+        with self._lock:
+            self._check_open()
+            self.metadata.update(_metadata_strings(data))
+            self._writer.add_metadata(BAG_METADATA_NAME, dict(self.metadata))
+
+    def flush(self, fsync: bool = False) -> None:
+        """End the current chunk and push it to the file.
+
+        Messages are on disk (recoverable from a ``.partial`` after a crash)
+        only once their chunk is written; call this at rollout boundaries.
+        Each call ends a chunk, so calling it per message hurts compression.
+
+        Parameters
+        ----------
+        fsync : bool, optional
+            Also fsync the file.
+        """
+        with self._lock:
+            self._check_open()
+            flush = getattr(self._writer, 'flush', None)
+            if flush is not None:  # mcap >= 1.3
+                flush()
+            self._fh.flush()
+            if fsync:
+                os.fsync(self._fh.fileno())
+
+    # -- finishing
+
+    def _rosbag2_info(self) -> dict[str, Any]:
+        """The rosbag2 ``metadata.yaml`` content of the bag as written so far, as a dict."""
+        return bag_info(self.path.name, list(self._topics.values()), self._count, self._start_ns,
+                        self._end_ns, self.metadata)
+
+    def _rosbag2_metadata(self) -> str:
+        """:meth:`_rosbag2_info` as the YAML text of the ``rosbag2`` metadata record."""
+        return serialized_metadata(self._rosbag2_info(), list(self._topics.values()))
+
+    def _finish_file(self, status: dict[str, str], sync: bool = True) -> None:
+        try:
+            self._writer.add_metadata(STATUS_METADATA_NAME, status)
+            self._writer.finish()
+        finally:
+            self._fh.flush()
+            if sync:
+                self._sync_and_close()
+
+    def _sync_and_close(self) -> None:
+        try:
+            os.fsync(self._fh.fileno())
+        finally:
+            self._fh.close()
+
+    def close(self) -> Path:
+        """Finish the bag, fsync it and rename ``.partial`` to the final path.
+
+        The same as ``finish()()``.
+
+        Returns
+        -------
+        pathlib.Path
+            The final path.
+
+        Raises
+        ------
+        FileExistsError
+            If a bag appeared at the final path meanwhile and ``overwrite``
+            is False (the ``.partial`` is then kept).
+        """
+        with self._lock:
+            if self._state == 'closed':
+                return self.path
+            return self.finish()()
+
+    def finish(self) -> Callable[[], Path]:
+        """Write the bag's summary and rosbag2 metadata; return ``commit``, which fsyncs the
+        file and renames it to the final path (what :meth:`close` does, in two halves).
+
+        ``commit`` only waits on the disk, so a caller can run it on another thread while it
+        goes on (the learner does); the writer takes no more messages meanwhile.  Until
+        ``commit`` returns, only the ``.partial`` exists.
+
+        Returns
+        -------
+        callable
+            ``commit() -> pathlib.Path``, the final path; it raises as :meth:`close` does.
+        """
+        with self._lock:
+            self._check_open()
+            self._state = 'closing'
+            try:
+                self._writer.add_metadata('rosbag2',
+                                          {'serialized_metadata': self._rosbag2_metadata()})
+                self._finish_file({'complete': 'true', 'message_count': str(self._count)}, sync=False)
+            except BaseException:
+                self._state = 'aborted'
+                if not self._fh.closed:
+                    self._fh.close()
+                raise
+
+        def commit() -> Path:
+            with self._lock:
+                try:
+                    self._sync_and_close()
+                    self._publish()
+                except BaseException:
+                    self._state = 'aborted'
+                    if not self._fh.closed:
+                        self._fh.close()
+                    raise
+                self._state = 'closed'
+                return self.path
+
+        return commit
+
+    def _publish(self) -> None:
+        if self.overwrite:
+            os.replace(self.partial_path, self.path)
+        else:
+            try:  # link() fails atomically if the target exists: no clobbering
+                os.link(self.partial_path, self.path)
+            except FileExistsError:
+                raise FileExistsError(
+                    f'refusing to overwrite finished bag {str(self.path)!r}; data kept in '
+                    f'{str(self.partial_path)!r}') from None
+            except OSError:  # file system without hard links
+                if self.path.exists():
+                    raise FileExistsError(
+                        f'refusing to overwrite finished bag {str(self.path)!r}') from None
+                os.replace(self.partial_path, self.path)
+            else:
+                os.unlink(self.partial_path)
+        try:
+            dir_fd = os.open(self.path.parent, os.O_RDONLY)
+        except OSError:
+            return
+        try:
+            os.fsync(dir_fd)
+        except OSError:
+            pass
+        finally:
+            os.close(dir_fd)
+
+    def abort(self, error: BaseException | str | None = None) -> Path:
+        """Finish the ``.partial`` file as far as possible without publishing it.
+
+        Parameters
+        ----------
+        error : exception or str, optional
+            Recorded in the ``cpi2_status`` metadata.
+
+        Returns
+        -------
+        pathlib.Path
+            The ``.partial`` path, which is left in place.
+        """
+        with self._lock:
+            if self._state != 'open':
+                return self.partial_path
+            self._state = 'aborted'
+            reason = '' if error is None else (
+                error if isinstance(error, str) else f'{type(error).__name__}: {error}')
+            try:
+                self._finish_file({'complete': 'false', 'error': reason,
+                                   'message_count': str(self._count)})
+            except Exception:  # noqa: BLE001 - keep the original error; file is best effort
+                if not self._fh.closed:
+                    self._fh.close()
+            return self.partial_path
+
+    def __del__(self):
+        # An abandoned writer leaves an unfinished .partial, never a final bag.
+        fh = getattr(self, '_fh', None)
+        if fh is not None and not fh.closed:
+            try:
+                fh.close()
+            except Exception:  # noqa: BLE001
+                pass
