@@ -373,7 +373,8 @@ def _lockstep_driver(steps: int, repeats: int, discovery_timeout: float = 30.0) 
     from .core.experiment import Session
     from .core.policies import policy_fields
     from .core.settings import load_settings
-    from .ros.common import EVENT_QOS, LATCHED_QOS, ROLLOUT_DONE, ROLLOUT_START, POLICY
+    from .graph.protocol import POLICY, ROLLOUT_DONE, ROLLOUT_START
+    from .ros.qos import EVENT_QOS, LATCHED_QOS
 
     settings = load_settings("via-points", overrides={"plant": {"duration": steps * 0.002}})
     session = Session(settings, "cpi2", [0])
@@ -529,12 +530,12 @@ def _pingpong_peer(role: str, roundtrips: int, warmup: int, discovery_timeout: f
     from msg_helpers import fill_command, fill_state, make_command_msg, make_state_msg
     from msg_helpers.raw import command_decoder, state_decoder
 
-    from .ros.common import RELIABLE_STEP_QOS, STEP_QOS, executor_name, run_node, run_nodes
+    from .graph.protocol import NS
+    from .ros.qos import RECORD_QOS, RELIABLE_STEP_QOS, STEP_QOS
+    from .ros.spin import executor_name, run_node, run_nodes
 
     offer = RELIABLE_STEP_QOS if reliable else STEP_QOS  # publishers
     take = RELIABLE_STEP_QOS if reliable_subscriptions else STEP_QOS  # the graph's subscriptions: best effort
-
-    NS = 1_000_000_000
 
     class Echo(Node):
         """Answers each state with a command stamped with the state's time (no control law)."""
@@ -621,8 +622,6 @@ def _pingpong_peer(role: str, roundtrips: int, warmup: int, discovery_timeout: f
 
         def __init__(self):
             super().__init__("bench_pingpong_record")
-            from .ros.learner_node import RECORD_QOS
-
             self.subs = [self.create_subscription(t, topic, lambda m: None, RECORD_QOS, raw=True)
                          for t, topic in ((Float64MultiArray, PING), (AccelStamped, PONG))]
             for sub in self.subs:

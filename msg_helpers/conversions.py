@@ -72,6 +72,8 @@ from geometry_msgs.msg import AccelStamped, PointStamped
 from rosgraph_msgs.msg import Clock
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 
+from cpi2_ros.graph.protocol import NS as _NS
+
 __all__ = [
     'DONE_HEAD',
     'DONE_ROW_LABEL',
@@ -121,7 +123,6 @@ DONE_ROW_SIZE = 7
 #: Numbers before the rows (``data_offset``): rollout_id, status, steps, final x, y, vx, vy.
 DONE_HEAD = 7
 
-_NS = 1_000_000_000
 _UINT32_MAX = 2**32 - 1
 _INT32_MIN, _INT32_MAX = -2**31, 2**31 - 1
 _NAME_RE = re.compile(r'[A-Za-z_][A-Za-z0-9_]*\Z')

@@ -24,12 +24,13 @@ from typing import Callable
 import numpy as np
 from rclpy.serialization import deserialize_message, serialize_message
 
+from cpi2_ros.graph.protocol import NS
+
 from .conversions import (DONE_HEAD, DONE_ROW_SIZE, MessageError, done_from_values, make_clock_msg, make_done_msg, make_command_msg, make_point_msg, make_state_msg,
                           make_stiffness_msg, parse_clock, parse_command, parse_done, parse_point, parse_state,
                           parse_stiffness)
 
 _STAMP = struct.Struct("<iI")
-NS = 1_000_000_000
 _PRIMITIVE_SIZE = {"boolean": 1, "byte": 1, "char": 1, "octet": 1, "int8": 1, "uint8": 1, "int16": 2, "uint16": 2,
                    "int32": 4, "uint32": 4, "float": 4, "int64": 8, "uint64": 8, "double": 8}
 _SEQUENCE = re.compile(r"^sequence<([^,>]+)(?:, ?\d+)?>$")

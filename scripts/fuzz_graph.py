@@ -52,7 +52,8 @@ import time
 from collections import Counter, defaultdict
 from typing import Callable
 
-NS = 1_000_000_000
+from cpi2_ros.graph.protocol import NS
+
 N_STEPS = 250
 DT_NS = 2_000_000
 MAX_ACCEL = 1.0e5

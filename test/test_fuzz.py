@@ -38,12 +38,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from cpi2_ros.graph.protocol import NS
 from graph_util import cpi2, fresh_domain_id, rclpy_context, reap, ros_env
 
 ROOT = Path(__file__).resolve().parents[1]
 FUZZER = ROOT / "scripts" / "fuzz_graph.py"
 ROLLOUTS, SEED, N = 160, 3, 250  # long enough (several seconds) to overlap the fuzzer
-NS = 1_000_000_000
 MAX_ACCEL, MAX_POS, MAX_VEL = 1.0e5, 100.0, 1000.0
 OWNERS = {"/command": "impedance_controller", "/state": "simulator"}
 GRAPH_NODES = {"simulator", "impedance_controller", "learner"}

@@ -9,10 +9,10 @@ import pytest
 from rclpy.serialization import deserialize_message, serialize_message
 from std_msgs.msg import UInt64MultiArray
 
+from cpi2_ros.graph.protocol import NS
 from msg_helpers import fill_command, fill_state, make_command_msg, make_state_msg, pack_record, parse_done
 
 N = 5
-NS = 1_000_000_000
 
 
 @pytest.fixture(scope="module")

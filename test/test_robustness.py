@@ -240,7 +240,7 @@ def test_verify_senders_gives_identical_results(tmp_path):
 
 SKEWED_CONTROLLER = '''
 import sys
-from cpi2_ros.ros.common import run_node
+from cpi2_ros.ros.spin import run_node
 from cpi2_ros.ros.impedance_controller_node import ImpedanceControllerNode
 
 class Skewed(ImpedanceControllerNode):
@@ -447,7 +447,7 @@ def test_recording_without_hidden_subscriptions_gives_the_same_results(tmp_path)
 STUCK_AT_EXIT = '''
 import sys, time
 import rclpy.node
-from cpi2_ros.ros.common import run_nodes
+from cpi2_ros.ros.spin import run_nodes
 
 class Done(rclpy.node.Node):
     """Done at once, with status 3; then its destruction hangs, as in the Fast DDS deadlock."""

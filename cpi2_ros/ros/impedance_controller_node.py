@@ -26,10 +26,13 @@ from msg_helpers.raw import RecordDecoder, command_decoder, state_decoder
 
 from ..core.policies import build_policy
 from ..core.validation import Bounds, ValidationError, checked_impedance_command, validate_policy
-from .common import (COMMAND, DESIRED, POLICY, POLICY_QOS, STATE, STEP_QOS, STIFFNESS, Diagnostics, declare,
-                     declare_step_reliability, run_node, step_qos, watched_publisher)
+from ..graph.protocol import COMMAND, DESIRED, NS, POLICY, STATE, STIFFNESS
+from .diagnostics import Diagnostics
+from .params import declare, declare_step_reliability
+from .qos import POLICY_QOS, STEP_QOS, step_qos
+from .spin import run_node
+from .watch import watched_publisher
 
-NS = 1_000_000_000
 MAX_STAMP_NS = 2**31 * NS  # the largest sim time a state may carry
 NO_STATE = (None, None, None, 0, 0)  # no state is expected next: the full check decides
 

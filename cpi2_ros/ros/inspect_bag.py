@@ -39,12 +39,12 @@ import numpy as np
 import yaml
 
 from ..bags import BAG_METADATA_NAME, PARTIAL_SUFFIX, bag_summary, read_raw
+from ..graph.protocol import NS
 
 __all__ = ['AGREE_RTOL', 'format_report', 'inspect_bag']
 
 #: Relative difference up to which two costs "agree" (DESIGN.md §1).
 AGREE_RTOL = 1e-9
-NS = 1_000_000_000
 # Policy-record fields for the transport, not the policy: the learner's run token (the
 # controller drops it before validating, so do we).
 _TRANSPORT_FIELDS = ('token',)

@@ -26,7 +26,7 @@ from geometry_msgs.msg import AccelStamped, PointStamped
 from rclpy.clock import Clock as RosClock
 from rclpy.clock import ClockType
 from rclpy.node import Node
-from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.qos import ReliabilityPolicy
 from rclpy.serialization import serialize_message
 from rosgraph_msgs.msg import Clock
 from std_msgs.msg import Float64, Float64MultiArray, UInt64MultiArray
@@ -41,17 +41,16 @@ from ..core.policies import policy_fields
 from ..core.validation import Bounds
 from ..core.settings import ALGORITHMS, TASKS, SettingsError, load_settings, n_steps
 from ..bags import EpochBagWriter
-from .common import (CLOCK, CLOCK_QOS, COMMAND, DESIRED, DONE_ABORTED, DONE_OK, DONE_STATUS, EVENT_QOS, LATCHED_QOS,
-                     LEARNED_POLICY, NOISELESS_COST, POLICY, POLICY_QOS, ROLLOUT_COSTS, ROLLOUT_DONE, ROLLOUT_START,
-                     RELIABLE_STEP_QOS, STATE, STIFFNESS, Diagnostics, StartupError, TrustedPublishers, declare, run_node)
+from ..graph.protocol import (CLOCK, COMMAND, DESIRED, DONE_ABORTED, DONE_OK, DONE_STATUS, LEARNED_POLICY, NOISELESS_COST,
+                              NS, POLICY, ROLLOUT_COSTS, ROLLOUT_DONE, ROLLOUT_START, STATE, STIFFNESS)
+from .diagnostics import Diagnostics
+from .params import StartupError, declare
+from .qos import CLOCK_QOS, EVENT_QOS, LATCHED_QOS, POLICY_QOS, RECORD_QOS, RELIABLE_STEP_QOS
+from .spin import run_node
+from .trust import TrustedPublishers
 from .run_files import (CHECKPOINT, DEFAULT_RECORD, HISTORY, PER_STEP, RECORDABLE, RESULTS, OrderedWrites,
                         append_text, atomic_write_json, atomic_write_text, bag_path, decode_state, encode_state,
                         read_json_lines)
-
-NS = 1_000_000_000
-# The polled per-step subscriptions' reader queue: several rollouts' worth between two polls.
-RECORD_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=20000, reliability=ReliabilityPolicy.RELIABLE,
-                        durability=DurabilityPolicy.VOLATILE)
 
 
 def _hide(node: Node, sub) -> bool:

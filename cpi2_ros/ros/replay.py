@@ -35,10 +35,10 @@ from typing import Any, Iterable, Sequence
 import yaml
 
 from ..bags import bag_summary, read_raw
+from ..graph.protocol import NS
 
 __all__ = ['qos_from_offered', 'replay_bag']
 
-NS = 1_000_000_000
 SETTLE_S = 0.5  # after every publisher has a subscriber, before the first message (see replay_bag's delay)
 CLOCK_TYPE = 'rosgraph_msgs/msg/Clock'
 _INFINITE = (9223372036, 854775807)
@@ -244,7 +244,7 @@ def replay_bag(path, rate: float = 1.0, clock: bool = True, topics: Sequence[str
     exit_watchdog_s : float, optional
         For a process that only replays (``cpi2 replay``): if destroying the node and the
         context takes longer than this [s], warn and end the process with the replay's status
-        (:func:`~cpi2_ros.ros.common.exit_if_stuck`: Fast DDS 3.2 can deadlock a participant's
+        (:func:`~cpi2_ros.ros.spin.exit_if_stuck`: Fast DDS 3.2 can deadlock a participant's
         destruction while a peer leaves).  Default None: wait.
 
     Returns
@@ -368,7 +368,7 @@ def replay_bag(path, rate: float = 1.0, clock: bool = True, topics: Sequence[str
         _warn(f'interrupted after {published} of {len(messages)} messages')
     finally:
         wall = time.monotonic() - wall0
-        from .common import exit_if_stuck
+        from .spin import exit_if_stuck
 
         with exit_if_stuck(exit_watchdog_s, code, f'{published} of {len(messages)} messages were published'):
             if node is not None:

@@ -23,7 +23,7 @@ HISTORY = "history.jsonl"
 RECORDABLE = ("rollout", "state", "command", "clock", "stiffness", "desired")
 PER_STEP = RECORDABLE[1:]
 DEFAULT_RECORD = ("rollout",)
-# the per-step topics' QoS offers (ros/common.py: why best effort is the default)
+# the per-step topics' QoS offers (ros/qos.py: why best effort is the default)
 STEP_RELIABILITY_CHOICES = ("best_effort", "reliable")
 
 

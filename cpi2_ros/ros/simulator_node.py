@@ -29,11 +29,13 @@ from msg_helpers.raw import DoneDecoder, clock_decoder, command_decoder, start_d
 
 from ..core.dynamics import PointMass
 from ..core.validation import Bounds, ValidationError, checked_point_mass_step
-from .common import (CLOCK, CLOCK_QOS, COMMAND, DONE_ABORTED, DONE_INVALID_COMMAND, DONE_INVALID_STATE, DONE_OK,
-                     EVENT_QOS, ROLLOUT_DONE, ROLLOUT_START, STATE, STEP_QOS, Diagnostics, StartupError, declare,
-                     declare_step_reliability, reject_changes_while, run_node, step_qos, watched_publisher)
-
-NS = 1_000_000_000
+from ..graph.protocol import (CLOCK, COMMAND, DONE_ABORTED, DONE_INVALID_COMMAND, DONE_INVALID_STATE, DONE_OK, NS,
+                              ROLLOUT_DONE, ROLLOUT_START, STATE)
+from .diagnostics import Diagnostics
+from .params import StartupError, declare, declare_step_reliability, reject_changes_while
+from .qos import CLOCK_QOS, EVENT_QOS, STEP_QOS, step_qos
+from .spin import run_node
+from .watch import watched_publisher
 
 
 class SimulatorNode(Node):

@@ -1,7 +1,7 @@
 """``worker``: a simulator and an impedance controller composed in one process.
 
 Manual composition, as in ros2/demos' ``manual_composition``: both nodes live in one rclpy
-context and spin on one executor (:func:`~cpi2_ros.ros.common.run_nodes`).  They stay two nodes
+context and spin on one executor (:func:`~cpi2_ros.ros.spin.run_nodes`).  They stay two nodes
 with their own names, topics, parameters and diagnostics, so the learner, ``ros2 topic`` and a
 recorder see the same graph as with ``simulator_node`` and ``impedance_controller_node``.  What
 changes is the transport between them: they share one DDS participant, and Fast DDS hands each
@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import sys
 
-from .common import run_nodes
+from .spin import run_nodes
 from .impedance_controller_node import ImpedanceControllerNode
 from .simulator_node import SimulatorNode
 

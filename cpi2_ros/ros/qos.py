@@ -1,0 +1,41 @@
+"""The graph's QoS profiles: per-step topics, per-rollout events, the policy, the clock, recording."""
+
+from __future__ import annotations
+
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+from .run_files import STEP_RELIABILITY_CHOICES
+
+# Per-step topics (state, command, stiffness, desired).  Lockstep keeps one message in flight and
+# is its own acknowledgement: the simulator sends a state again when its command does not come
+# (resend_s), and the controller answers a repeated state again.  So their publishers offer
+# best effort by default; Fast DDS's reliable writer cost about 30 us of CPU per round trip
+# here (a bare ping-pong: 8,200 against 14,100 round trips/s).  A learner that records
+# per-step topics needs every step: `cpi2 run --record ...` then starts the workers with
+# step_reliability:=reliable.  Subscriptions always take best effort, which matches either
+# offer.  A keep-last history longer than a rollout lets a lagging reader lose no step.
+STEP_RELIABILITIES = dict(zip(STEP_RELIABILITY_CHOICES, (ReliabilityPolicy.BEST_EFFORT, ReliabilityPolicy.RELIABLE)))
+
+
+def step_qos(reliability: str = "best_effort") -> QoSProfile:
+    """The per-step topics' QoS with ``reliability`` (a key of :data:`STEP_RELIABILITIES`)."""
+    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000, reliability=STEP_RELIABILITIES[reliability],
+                      durability=DurabilityPolicy.VOLATILE)
+
+
+STEP_QOS = step_qos("best_effort")  # what per-step subscriptions ask for
+RELIABLE_STEP_QOS = step_qos("reliable")
+# Per-rollout events (start, done, diagnostics): rare, and each one matters.
+EVENT_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=50, reliability=ReliabilityPolicy.RELIABLE,
+                       durability=DurabilityPolicy.VOLATILE)
+# A late-joining controller still gets the current rollout's policy.
+LATCHED_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                         durability=DurabilityPolicy.TRANSIENT_LOCAL)
+# The policy topic: a worker's current rollout and the next one, handed over while it runs.
+POLICY_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=2, reliability=ReliabilityPolicy.RELIABLE,
+                        durability=DurabilityPolicy.TRANSIENT_LOCAL)
+CLOCK_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000, reliability=ReliabilityPolicy.RELIABLE,
+                       durability=DurabilityPolicy.VOLATILE)
+# The learner's polled per-step subscriptions' reader queue: several rollouts' worth between two polls.
+RECORD_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=20000, reliability=ReliabilityPolicy.RELIABLE,
+                        durability=DurabilityPolicy.VOLATILE)
