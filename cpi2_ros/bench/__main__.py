@@ -16,6 +16,8 @@ def main(argv=None) -> int:
     p.add_argument("--reliable", action="store_true", help="ping-pong peer: publish with reliable QoS")
     p.add_argument("--reliable-subscriptions", dest="reliable_subscriptions", action="store_true",
                    help="ping-pong peer: subscribe with reliable QoS")
+    p.add_argument("--start-at", dest="start_at", type=float, default=None,
+                   help="ping-pong driver: begin at this time.monotonic() (peers started together begin together)")
     p.add_argument("--lockstep-driver", action="store_true", help="run the lockstep measurement's driver")
     p.add_argument("--steps", type=int, default=20000)
     p.add_argument("--repeats", type=int, default=3)
@@ -29,7 +31,8 @@ def main(argv=None) -> int:
         from .peers import PeerConfig, run_peer
 
         return run_peer(a.pingpong_peer, PeerConfig(a.roundtrips, a.warmup, messages=a.messages, reliable=a.reliable,
-                                                    reliable_subscriptions=a.reliable_subscriptions))
+                                                    reliable_subscriptions=a.reliable_subscriptions,
+                                                    start_at=a.start_at))
     if a.lockstep_driver:
         from .lockstep import lockstep_driver
 

@@ -39,6 +39,7 @@ class PeerConfig:
     messages: bool = False  # publish rclpy messages, not the bytes the codecs build
     reliable: bool = False  # publishers offer reliable
     reliable_subscriptions: bool = False  # subscriptions ask for reliable (the graph's take best effort)
+    start_at: float | None = None  # the driver's first state, not before this time.monotonic() (shared by processes)
 
     @property
     def offer(self):
@@ -87,7 +88,7 @@ class Drive(Node):
         self.t_begin = time.monotonic()
         self.lat = np.empty(cfg.roundtrips)
         self.exit_code = None
-        self.create_timer(0.05, self.tick)
+        self.create_timer(0.05 if cfg.start_at is None else 0.005, self.tick)
 
     def send(self) -> None:
         self.sent_at = time.perf_counter()
@@ -99,6 +100,8 @@ class Drive(Node):
     def tick(self) -> None:
         now = time.monotonic()
         if not self.started:
+            if self.cfg.start_at is not None and now < self.cfg.start_at:
+                return
             if self.pub.get_subscription_count() > 0 and self.sub.get_publisher_count() > 0:
                 self.started = True
                 self.send()

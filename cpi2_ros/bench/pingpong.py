@@ -16,11 +16,16 @@ from dataclasses import dataclass
 
 from .processes import CpuMonitor, pinned, reap, ros_env
 
+#: Seconds from starting the ping-pong pairs to their drivers' first states: their start-up and
+#: discovery take about 1 s here.
+PAIRS_START_S = 3.0
 
-def _peer_command(messages: bool, reliable: bool, reliable_subscriptions: bool) -> list[str]:
+
+def _peer_command(messages: bool, reliable: bool, reliable_subscriptions: bool,
+                  start_at: float | None) -> list[str]:
     return [sys.executable, "-m", "cpi2_ros.bench", *(["--messages"] if messages else []),
             *(["--reliable"] if reliable else []), *(["--reliable-subscriptions"] if reliable_subscriptions else []),
-            "--pingpong-peer"]
+            *([] if start_at is None else ["--start-at", repr(start_at)]), "--pingpong-peer"]
 
 
 @dataclass
@@ -60,7 +65,7 @@ def _run_peers(cmd, env, place, roundtrips, warmup, timeout, recorder, composed)
 def measure_pingpong(roundtrips: int = 20000, warmup: int = 1000, domain_id: int = 60, executor: str | None = None,
                      timeout: float = 120.0, recorder: bool = False, pin: bool = True, messages: bool = False,
                      reliable: bool = False, reliable_subscriptions: bool = False, composed: bool = False,
-                     cpus: frozenset | None = None) -> dict:
+                     cpus: frozenset | None = None, start_at: float | None = None) -> dict:
     """A bare two-process rclpy ping-pong (state Float64MultiArray of 7 doubles one way, AccelStamped
     back; STEP_QOS; the graph's executor, spin loop, raw subscriptions and codecs: each message
     goes out as the bytes ``FixedLayout.pack`` builds, as the graph's do).  With ``messages``, the
@@ -73,7 +78,8 @@ def measure_pingpong(roundtrips: int = 20000, warmup: int = 1000, domain_id: int
 
     With ``composed``, both peers are nodes of one process on one executor, as in the composed
     worker (:mod:`cpi2_ros.ros.worker`).  ``cpus`` pins the peers there instead of the first
-    worker's CPU (see :func:`measure_pingpong_pairs`).
+    worker's CPU, and ``start_at`` (a ``time.monotonic()``) holds the driver's first state back
+    until then (see :func:`measure_pingpong_pairs`).
 
     Returns ``roundtrips_per_s`` and the latency quantiles, the executor, and the peers' ``pids``.
     """
@@ -81,7 +87,7 @@ def measure_pingpong(roundtrips: int = 20000, warmup: int = 1000, domain_id: int
 
     env = ros_env(domain_id, **({} if executor is None else {"CPI2_EXECUTOR": executor}))
     reliable = reliable or recorder  # as the graph: recorded per-step topics are published reliably
-    cmd = _peer_command(messages, reliable, reliable_subscriptions)
+    cmd = _peer_command(messages, reliable, reliable_subscriptions, start_at)
     if cpus is None:
         cpus = pair_cpus(1)[0] if pin else None
     run = _run_peers(cmd, env, pinned(cpus), roundtrips, warmup, timeout, recorder, composed)
@@ -114,17 +120,22 @@ def measure_pingpong_pairs(pairs: int = 2, roundtrips: int = 20000, warmup: int 
 
     What the machine itself gives two lockstep pairs side by side, with no learner and no
     hand-overs: the ceiling that ``workers_speedup_2`` is to be read against.  Each pair has its
-    own ``ROS_DOMAIN_ID`` (``domain_id + i``).  Returns the pairs' ``roundtrips_per_s`` and their
-    sum, and ``overlap``, the share of the shortest timed window during which all of them ran.
+    own ``ROS_DOMAIN_ID`` (``domain_id + i``).  The drivers begin together, ``PAIRS_START_S``
+    after the call (a pair that is not discovered by then begins when it is): started by
+    discovery alone, pairs of short runs often ran one after the other.  Returns the pairs'
+    ``roundtrips_per_s`` and their sum, and ``overlap``, the share of the shortest timed window
+    during which all of them ran.
     """
     from concurrent.futures import ThreadPoolExecutor
 
     from ..ros.launcher import pair_cpus
 
     cpus = pair_cpus(pairs)
+    start_at = time.monotonic() + PAIRS_START_S
     with ThreadPoolExecutor(pairs) as pool:
         runs = list(pool.map(lambda i: measure_pingpong(roundtrips, warmup, domain_id=domain_id + i, timeout=timeout,
-                                                        pin=cpus[i] is not None, cpus=cpus[i]), range(pairs)))
+                                                        pin=cpus[i] is not None, cpus=cpus[i], start_at=start_at),
+                             range(pairs)))
     windows = [(r["t_timed_start"], r["t_timed_end"]) for r in runs]
     common = min(w[1] for w in windows) - max(w[0] for w in windows)
     shortest = min(w[1] - w[0] for w in windows)
