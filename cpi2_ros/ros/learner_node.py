@@ -814,7 +814,7 @@ class LearnerNode(Node):
         self.get_logger().info(f"resumed after epoch {ck['epoch']} ({s.learner.rollouts_used} rollouts)")
 
     def _finish(self) -> None:
-        from ..cli import environment
+        from ..environment import environment
 
         s = self.session
         wall = time.monotonic() - self._t_begin  # before the in-process work below

@@ -1,0 +1,93 @@
+"""The package's layers import in one direction: core <- graph <- ros <- cli, with bags as a leaf.
+
+Every import counts, also those inside functions (a lazy import still ties two modules
+together): a module of a layer may import its own layer and the layers below it, never one
+above.  ``cpi2_ros.graph.protocol`` (constants only) may be imported from anywhere.
+"""
+
+import ast
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+PKG = ROOT / "cpi2_ros"
+# What each part of the package may import from the rest of it (besides itself and the protocol).
+ALLOWED = {
+    "core": set(),
+    "bags": set(),
+    "graph": {"core", "bags"},
+    "environment": {"core"},
+    "plotting": {"core"},
+    "ros": {"core", "bags", "graph", "environment", "plotting"},
+    "bench": {"core", "bags", "graph", "ros"},
+    "cli": {"core", "bags", "graph", "ros", "bench", "environment", "plotting"},
+}
+PROTOCOL = "cpi2_ros.graph.protocol"
+
+
+def _part(module: str) -> str:
+    """``cpi2_ros.ros.replay`` -> ``ros``; ``cpi2_ros.cli`` -> ``cli``."""
+    return module.split(".")[1]
+
+
+def _module_name(path: Path) -> str:
+    rel = path.relative_to(ROOT).with_suffix("")
+    parts = list(rel.parts)
+    if parts[-1] == "__init__":
+        parts.pop()
+    return ".".join(parts)
+
+
+def _imports(path: Path) -> list[str]:
+    """Absolute names of the cpi2_ros modules ``path`` imports, anywhere in it."""
+    name = _module_name(path)
+    package = name if path.name == "__init__.py" else name.rsplit(".", 1)[0]
+    out = []
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.Import):
+            out += [a.name for a in node.names]
+        elif isinstance(node, ast.ImportFrom):
+            if node.level:
+                base = package.split(".")
+                base = base[:len(base) - node.level + 1]
+                target = ".".join(base + ([node.module] if node.module else []))
+            else:
+                target = node.module or ""
+            if node.module is None or target == "cpi2_ros":  # from . import x: x may be a module
+                out += [f"{target}.{a.name}" for a in node.names]
+            else:
+                out.append(target)
+    return [m for m in out if m.startswith("cpi2_ros.")]
+
+
+MODULES = sorted(p for p in PKG.rglob("*.py") if p.parent != PKG or p.name != "__init__.py")
+
+
+@pytest.mark.parametrize("path", MODULES, ids=lambda p: str(p.relative_to(PKG)))
+def test_module_imports_only_lower_layers(path):
+    part = _part(_module_name(path))
+    assert part in ALLOWED, f"{path.relative_to(ROOT)}: a part of the package the layer test does not know"
+    bad = [m for m in _imports(path)
+           if not m.startswith(PROTOCOL) and _part(m) != part and _part(m) not in ALLOWED[part]]
+    assert not bad, f"{path.relative_to(ROOT)} ({part}) imports {bad}"
+
+
+def test_the_layer_test_sees_relative_imports():
+    """The parser resolves ``from ..bags import x`` and ``from .spin import y`` (else the test above passes vacuously)."""
+    got = _imports(PKG / "ros" / "replay.py")
+    assert "cpi2_ros.bags" in got and "cpi2_ros.graph.protocol" in got and "cpi2_ros.ros.spin" in got
+
+
+def test_cli_parser_and_bags_import_no_rclpy():
+    """``cpi2 reproduce`` (the parser, the in-process commands) and the bag tools run without rclpy."""
+    code = ("import sys\n"
+            "sys.modules['rclpy'] = None  # any import of rclpy now fails\n"
+            "import cpi2_ros.bags, cpi2_ros.cli, cpi2_ros.environment, cpi2_ros.graph.protocol\n"
+            "cpi2_ros.cli.build_parser().parse_args(['reproduce', '--seeds', '1'])\n"
+            "print(sorted(cpi2_ros.environment.environment()))\n")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, cwd=ROOT)
+    assert r.returncode == 0, r.stderr
+    assert "'numpy'" in r.stdout and "'python'" in r.stdout
