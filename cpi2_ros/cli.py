@@ -215,7 +215,8 @@ def cmd_replay(args) -> int:
 
 
 def cmd_inspect(args) -> int:
-    from .ros.inspect_bag import format_report, inspect_bag
+    from .ros.inspect_bag import inspect_bag
+    from .ros.inspect_format import format_report
 
     report = inspect_bag(_existing_bag(args.bag))
     print(json.dumps(report, indent=1, default=str) if args.json else format_report(report))

@@ -19,7 +19,8 @@ from pathlib import Path
 import pytest
 
 from cpi2_ros.bags import bag_summary, read_messages, read_raw
-from cpi2_ros.ros.inspect_bag import AGREE_RTOL, format_report, inspect_bag
+from cpi2_ros.ros.inspect_bag import AGREE_RTOL, inspect_bag
+from cpi2_ros.ros.inspect_format import format_report
 from cpi2_ros.ros.replay import replay_bag
 from msg_helpers.raw import state_decoder
 
