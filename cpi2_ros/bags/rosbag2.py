@@ -25,23 +25,23 @@ import yaml
 
 from msg_helpers.schema import schema_text, type_hash
 
-__all__ = ['QOS_PRESETS', 'ROSBAG2_METADATA_VERSION', 'bag_info', 'channel_metadata',
+__all__ = ['DURATION_INFINITE', 'QOS_PRESETS', 'ROSBAG2_METADATA_VERSION', 'bag_info', 'channel_metadata',
            'format_qos_profiles', 'schema_record', 'serialized_metadata']
 
 ROSBAG2_METADATA_VERSION = 9
 
-# RMW_DURATION_INFINITE as rosbag2 stores it (Fast DDS reports it for "unset").
-_INFINITE = (9223372036, 854775807)
+#: RMW_DURATION_INFINITE as rosbag2 stores it, ``(sec, nsec)`` (Fast DDS reports it for "unset").
+DURATION_INFINITE = (9223372036, 854775807)
 
 _QOS_DEFAULTS: dict[str, Any] = {
     'history': 'keep_last',
     'depth': 10,
     'reliability': 'reliable',
     'durability': 'volatile',
-    'deadline': _INFINITE,
-    'lifespan': _INFINITE,
+    'deadline': DURATION_INFINITE,
+    'lifespan': DURATION_INFINITE,
     'liveliness': 'automatic',
-    'liveliness_lease_duration': _INFINITE,
+    'liveliness_lease_duration': DURATION_INFINITE,
     'avoid_ros_namespace_conventions': False,
 }
 
@@ -93,7 +93,7 @@ def _qos_from_rclpy(profile) -> dict[str, Any]:
         out['liveliness'] = 'automatic'
     for key in _QOS_DURATIONS:
         ns = getattr(profile, key).nanoseconds
-        out[key] = _INFINITE if ns == 0 else divmod(ns, 1_000_000_000)
+        out[key] = DURATION_INFINITE if ns == 0 else divmod(ns, 1_000_000_000)
     return out
 
 

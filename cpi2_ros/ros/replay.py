@@ -22,26 +22,27 @@ messages and shuts down cleanly.
 
 from __future__ import annotations
 
-import importlib
 import math
 import os
 import signal
 import sys
 import threading
 import time
+from contextlib import contextmanager
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Iterable, Sequence
+from typing import Any, Iterable, Mapping, Sequence
 
 import yaml
 
-from ..bags import bag_summary, read_raw
-from ..graph.protocol import NS
+from ..bags import bag_summary, message_class, read_raw
+from ..bags.rosbag2 import DURATION_INFINITE
+from ..graph.protocol import CLOCK, COMMAND, NS, ROLLOUT_DONE, STATE
 
 __all__ = ['qos_from_offered', 'replay_bag']
 
 SETTLE_S = 0.5  # after every publisher has a subscriber, before the first message (see replay_bag's delay)
 CLOCK_TYPE = 'rosgraph_msgs/msg/Clock'
-_INFINITE = (9223372036, 854775807)
 
 #: Return codes of :func:`replay_bag`.
 OK, NOTHING, INTERRUPTED = 0, 1, 130
@@ -49,11 +50,6 @@ OK, NOTHING, INTERRUPTED = 0, 1, 130
 
 def _warn(text: str) -> None:
     print(f'[replay] warning: {text}', file=sys.stderr, flush=True)
-
-
-def _msg_class(type_name: str):
-    pkg, namespace, name = type_name.split('/')
-    return getattr(importlib.import_module(f'{pkg}.{namespace}'), name)
 
 
 def _duration(value):
@@ -65,7 +61,7 @@ def _duration(value):
         sec, nsec = int(value.get('sec', 0)), int(value.get('nsec', 0))
     except (TypeError, ValueError):
         return None
-    if (sec, nsec) == _INFINITE or (sec == 0 and nsec == 0) or sec < 0 or nsec < 0:
+    if (sec, nsec) == DURATION_INFINITE or (sec == 0 and nsec == 0) or sec < 0 or nsec < 0:
         return None  # infinite / unset: keep rclpy's default
     return Duration(seconds=sec, nanoseconds=nsec)
 
@@ -140,7 +136,7 @@ class _Stop(Exception):
     pass
 
 
-SYNTH_CLOCK = '/clock'
+SYNTH_CLOCK = CLOCK
 SYNTH_CLOCK_QOS = '- history: keep_last\n  depth: 1000\n  reliability: reliable\n  durability: volatile\n'  # the simulator's
 
 
@@ -160,7 +156,7 @@ def _with_clock(messages: list) -> tuple[list, int]:
 
 
 DONE_TYPE = 'std_msgs/msg/Float64MultiArray'
-STEP_TYPES = {'state': 'std_msgs/msg/Float64MultiArray', 'command': 'geometry_msgs/msg/AccelStamped'}
+STEP_TYPES = {STATE: 'std_msgs/msg/Float64MultiArray', COMMAND: 'geometry_msgs/msg/AccelStamped'}
 
 
 def _with_steps(messages: list, types: dict[str, str]) -> tuple[list, dict[str, str], int]:
@@ -175,9 +171,9 @@ def _with_steps(messages: list, types: dict[str, str]) -> tuple[list, dict[str, 
     for m in messages:
         out.append(m)
         topic = m[1]
-        if not topic.endswith('rollout/done') or types.get(topic) != DONE_TYPE:
+        if not topic.endswith(ROLLOUT_DONE) or types.get(topic) != DONE_TYPE:
             continue
-        prefix = topic[:-len('rollout/done')]
+        prefix = topic[:-len(ROLLOUT_DONE)]
         targets = {k: prefix + k for k in STEP_TYPES if prefix + k not in types}
         if not targets:
             continue
@@ -188,11 +184,11 @@ def _with_steps(messages: list, types: dict[str, str]) -> tuple[list, dict[str, 
             continue
         for i, row in enumerate(rows.tolist()):
             t_ns = int(round(row[0] * NS))
-            if 'state' in targets:
-                out.append((t_ns, targets['state'], serialize_message(fill_state(st, rid, i, row[0], row[1:3],
+            if STATE in targets:
+                out.append((t_ns, targets[STATE], serialize_message(fill_state(st, rid, i, row[0], row[1:3],
                                                                                  row[3:5]))))
-            if 'command' in targets:
-                out.append((t_ns, targets['command'], serialize_message(fill_command(cmd, t_ns, row[5:7]))))
+            if COMMAND in targets:
+                out.append((t_ns, targets[COMMAND], serialize_message(fill_command(cmd, t_ns, row[5:7]))))
             added += len(targets)
         new_types.update({t: STEP_TYPES[k] for k, t in targets.items()})
     out.sort(key=lambda m: m[0])  # stable: a step's state before its command, the report after them
@@ -260,7 +256,6 @@ def replay_bag(path, rate: float = 1.0, clock: bool = True, topics: Sequence[str
     rate = float(rate)
     if math.isnan(rate) or rate < 0:
         raise ValueError(f'rate must be >= 0 (0 or inf: as fast as possible), got {rate!r}')
-    timed = 0 < rate < math.inf
     p = Path(os.fspath(path))
     summary = bag_summary(p)
     if not p.exists():
@@ -269,19 +264,34 @@ def replay_bag(path, rate: float = 1.0, clock: bool = True, topics: Sequence[str
     if not summary['complete']:
         _warn(f'bag is INCOMPLETE ({summary["reason"]}); replaying the {summary["message_count"]} '
               'message(s) that could be recovered')
-    types: dict[str, str] = summary['types']
-    chosen = _select(types, topics, clock)
+    plan = _plan(p, summary['types'], topics, clock, steps)
+    if plan is None:
+        return NOTHING
+    run = _Run(plan, summary['qos'], rate)
+    with _sigterm_as_interrupt():
+        run.play(node_name, delay, ack_timeout, lossless, exit_watchdog_s)
+    if not quiet:
+        run.print_summary(summary['complete'])
+    return run.code
 
-    import rclpy
-    from rclpy.context import Context
-    from rclpy.duration import Duration
-    from rclpy.node import Node
-    from rclpy.qos import DurabilityPolicy, HistoryPolicy
 
+@dataclass
+class _Plan:
+    """What to publish: ``(t_ns, topic, data)`` in order, each topic's message class and recorded type."""
+
+    messages: list
+    classes: dict[str, Any]
+    types: dict[str, str]
+    expanded: int = 0  # state/command messages made from the rollout/done reports
+    synthesized: int = 0  # /clock messages made from the log times
+
+
+def _plan(p: Path, types: dict[str, str], topics: Sequence[str] | None, clock: bool, steps: bool) -> _Plan | None:
+    """The messages to replay, with the added steps and clock; None (and a warning) if there are none."""
     classes: dict[str, Any] = {}
-    for t in chosen:
+    for t in _select(types, topics, clock):
         try:
-            classes[t] = _msg_class(types[t])
+            classes[t] = message_class(types[t])
         except (ImportError, AttributeError, ValueError) as exc:
             _warn(f'skipping {t}: message type {types[t]!r} is not installed ({exc})')
     messages = []
@@ -291,56 +301,101 @@ def replay_bag(path, rate: float = 1.0, clock: bool = True, topics: Sequence[str
     messages.sort(key=lambda m: m[0])  # stable: file order among equal times
     if not messages:
         _warn(f'nothing to replay in {p}')
-        return NOTHING
-    synthesized = expanded = 0
+        return None
+    plan = _Plan(messages, classes, types)
     if steps and topics is None:
-        messages, step_types, expanded = _with_steps(messages, types)
+        plan.messages, step_types, plan.expanded = _with_steps(plan.messages, types)
         for t, typ in step_types.items():
-            classes[t] = _msg_class(typ)
+            classes[t] = message_class(typ)
     if clock and CLOCK_TYPE not in types.values() and topics is None:
-        messages, synthesized = _with_clock(messages)
-        classes[SYNTH_CLOCK] = _msg_class(CLOCK_TYPE)
+        plan.messages, plan.synthesized = _with_clock(plan.messages)
+        classes[SYNTH_CLOCK] = message_class(CLOCK_TYPE)
+    return plan
 
-    # SIGTERM stops like Ctrl-C; our own context installs no rclpy signal handlers.
-    old_term = None
-    in_main = threading.current_thread() is threading.main_thread()
-    if in_main:
-        def _on_term(signum, frame):
-            raise KeyboardInterrupt
-        old_term = signal.signal(signal.SIGTERM, _on_term)
 
-    ctx = Context()
-    node = None
-    published = failed = 0
-    sent_topics: set[str] = set()
-    code = OK
-    wall0 = time.monotonic()
+@contextmanager
+def _sigterm_as_interrupt():
+    """SIGTERM stops like Ctrl-C (in the main thread); our own context installs no rclpy signal handlers."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def _on_term(signum, frame):
+        raise KeyboardInterrupt
+
+    old_term = signal.signal(signal.SIGTERM, _on_term)
     try:
-        rclpy.init(context=ctx)
-        node = Node(node_name, context=ctx)
+        yield
+    finally:
+        if old_term is not None:
+            signal.signal(signal.SIGTERM, old_term)
+
+
+class _Run:
+    """One replay: a node in its own context, a publisher per topic, the messages paced out."""
+
+    def __init__(self, plan: _Plan, qos: Mapping[str, str], rate: float):
+        self.plan, self.qos, self.rate = plan, qos, rate
+        self.timed = 0 < rate < math.inf
+        self.published = self.failed = 0
+        self.sent_topics: set[str] = set()
+        self.code = OK
+        self.wall = 0.0
+
+    def play(self, node_name: str, delay: float, ack_timeout: float, lossless: bool,
+             exit_watchdog_s: float | None) -> None:
+        import rclpy
+        from rclpy.context import Context
+        from rclpy.node import Node
+
+        from .spin import exit_if_stuck
+
+        ctx, node = Context(), None
+        n = len(self.plan.messages)
+        wall0 = time.monotonic()
+        try:
+            rclpy.init(context=ctx)
+            node = Node(node_name, context=ctx)
+            pubs = self._publishers(node, lossless)
+            _await_subscribers(pubs, delay)
+            wall0 = time.monotonic()
+            self._publish_all(ctx, pubs, wall0)
+            _await_acks(pubs, ack_timeout)
+        except (KeyboardInterrupt, _Stop):
+            self.code = INTERRUPTED
+            _warn(f'interrupted after {self.published} of {n} messages')
+        finally:
+            self.wall = time.monotonic() - wall0
+            with exit_if_stuck(exit_watchdog_s, self.code, f'{self.published} of {n} messages were published'):
+                if node is not None:
+                    node.destroy_node()
+                try:
+                    ctx.try_shutdown()
+                except Exception:  # noqa: BLE001 - already shut down
+                    pass
+
+    def _publishers(self, node, lossless: bool) -> dict:
+        """A publisher per topic that has messages to replay, with the QoS its recorder saw offered."""
+        from rclpy.qos import DurabilityPolicy, HistoryPolicy
+
         pubs = {}
-        for t, cls in classes.items():
-            qos, why = qos_from_offered(summary['qos'].get(t, SYNTH_CLOCK_QOS if t not in types else ''))
+        for t, cls in self.plan.classes.items():
+            qos, why = qos_from_offered(self.qos.get(t, SYNTH_CLOCK_QOS if t not in self.plan.types else ''))
             if why:
                 _warn(f'{t}: {why}')
             if lossless and qos.durability == DurabilityPolicy.VOLATILE:
                 qos.history = HistoryPolicy.KEEP_ALL
             pubs[t] = node.create_publisher(cls, t, qos)
-        used = {m[1] for m in messages}
-        pubs = {t: pub for t, pub in pubs.items() if t in used}
-        deadline = time.monotonic() + max(0.0, float(delay))
-        while time.monotonic() < deadline:
-            if all(pub.get_subscription_count() > 0 for pub in pubs.values()):
-                # That is the publishers' end of each match; the subscribers' end can follow later,
-                # and a volatile subscriber drops what comes before it (0.1 s until session 8).
-                time.sleep(min(SETTLE_S, max(0.0, deadline - time.monotonic())))
-                break
-            time.sleep(0.02)
+        used = {m[1] for m in self.plan.messages}
+        return {t: pub for t, pub in pubs.items() if t in used}
+
+    def _publish_all(self, ctx, pubs: dict, wall0: float) -> None:
+        """Every message at its log time over the rate (or at once), counting what went out."""
+        messages = self.plan.messages
         t_first = messages[0][0]
-        wall0 = time.monotonic()
-        scale = 1.0 / (rate * NS) if timed else 0.0
+        scale = 1.0 / (self.rate * NS) if self.timed else 0.0
         for t_ns, topic, data in messages:
-            if timed:
+            if self.timed:
                 target = wall0 + (t_ns - t_first) * scale
                 while True:
                     remaining = target - time.monotonic()
@@ -352,39 +407,44 @@ def replay_bag(path, rate: float = 1.0, clock: bool = True, topics: Sequence[str
             try:
                 pubs[topic].publish(data)
             except Exception as exc:  # noqa: BLE001 - e.g. a keep-all publisher timing out
-                failed += 1
-                if failed == 1:
+                self.failed += 1
+                if self.failed == 1:
                     _warn(f'publishing on {topic} failed: {type(exc).__name__}: {exc}')
                 continue
-            published += 1
-            sent_topics.add(topic)
-        end = time.monotonic() + max(0.0, float(ack_timeout))
-        for pub in pubs.values():
-            left = max(0.0, end - time.monotonic())
-            if not pub.wait_for_all_acked(Duration(nanoseconds=int(left * NS))):
-                _warn(f'{pub.topic_name}: not every message was acknowledged within {ack_timeout} s')
-    except (KeyboardInterrupt, _Stop):
-        code = INTERRUPTED
-        _warn(f'interrupted after {published} of {len(messages)} messages')
-    finally:
-        wall = time.monotonic() - wall0
-        from .spin import exit_if_stuck
+            self.published += 1
+            self.sent_topics.add(topic)
 
-        with exit_if_stuck(exit_watchdog_s, code, f'{published} of {len(messages)} messages were published'):
-            if node is not None:
-                node.destroy_node()
-            try:
-                ctx.try_shutdown()
-            except Exception:  # noqa: BLE001 - already shut down
-                pass
-        if in_main and old_term is not None:
-            signal.signal(signal.SIGTERM, old_term)
-    span = (messages[-1][0] - messages[0][0]) / NS
-    if not quiet:
-        speed = f'rate {rate:g}' if timed else 'as fast as possible'
-        print(f'replayed {published} of {len(messages)} messages on {len(sent_topics)} topics in {wall:.3f} s '
-              f'wall ({span:.3f} s recorded, {speed})' + (f', {failed} failed' if failed else '')
-              + (f' (with {expanded} state/command messages from the rollout/done reports)' if expanded else '')
-              + (f' (with {synthesized} /clock messages made from the log times)' if synthesized else '')
-              + ('' if summary['complete'] else ' [INCOMPLETE bag]'), flush=True)
-    return code
+    def print_summary(self, complete: bool) -> None:
+        plan, messages = self.plan, self.plan.messages
+        span = (messages[-1][0] - messages[0][0]) / NS
+        speed = f'rate {self.rate:g}' if self.timed else 'as fast as possible'
+        print(f'replayed {self.published} of {len(messages)} messages on {len(self.sent_topics)} topics in '
+              f'{self.wall:.3f} s wall ({span:.3f} s recorded, {speed})'
+              + (f', {self.failed} failed' if self.failed else '')
+              + (f' (with {plan.expanded} state/command messages from the rollout/done reports)'
+                 if plan.expanded else '')
+              + (f' (with {plan.synthesized} /clock messages made from the log times)' if plan.synthesized else '')
+              + ('' if complete else ' [INCOMPLETE bag]'), flush=True)
+
+
+def _await_subscribers(pubs: dict, delay: float) -> None:
+    """Wait up to ``delay`` for every publisher to have a subscriber, then ``SETTLE_S`` more."""
+    deadline = time.monotonic() + max(0.0, float(delay))
+    while time.monotonic() < deadline:
+        if all(pub.get_subscription_count() > 0 for pub in pubs.values()):
+            # That is the publishers' end of each match; the subscribers' end can follow later,
+            # and a volatile subscriber drops what comes before it.
+            time.sleep(min(SETTLE_S, max(0.0, deadline - time.monotonic())))
+            break
+        time.sleep(0.02)
+
+
+def _await_acks(pubs: dict, ack_timeout: float) -> None:
+    """Wait up to ``ack_timeout`` in all for the reliable subscribers' acknowledgements."""
+    from rclpy.duration import Duration
+
+    end = time.monotonic() + max(0.0, float(ack_timeout))
+    for pub in pubs.values():
+        left = max(0.0, end - time.monotonic())
+        if not pub.wait_for_all_acked(Duration(nanoseconds=int(left * NS))):
+            _warn(f'{pub.topic_name}: not every message was acknowledged within {ack_timeout} s')
