@@ -5,7 +5,7 @@ PY     := $(VENV)/bin/python
 CPI2   := $(VENV)/bin/cpi2
 OUT    ?= results
 
-.PHONY: setup demo test reproduce bench clean
+.PHONY: setup demo test test-core reproduce bench clean
 
 setup: $(VENV)/.installed
 
@@ -22,8 +22,13 @@ demo: setup
 	$(CPI2) run --task via-points --algorithm cpi2 --rollouts 200 --seed 0 --out runs/demo
 	$(CPI2) inspect runs/demo/bags/epoch_0038.mcap | tail -n 2
 
+# Every test (what CI runs).
 test: setup
 	$(PY) -m pytest -q test
+
+# The tests that start no DDS participant (pytest marker `graph`, see test/conftest.py).
+test-core: setup
+	$(PY) -m pytest -q -m "not graph" test
 
 # The paper's Figs. 1-3 in-process: 10 seeds x 2005 rollouts per algorithm.
 reproduce: setup

@@ -26,6 +26,7 @@ def test_run_bench_inprocess_quick():
     assert r["workload"]["reproduce"]["rollouts"] > 0
 
 
+@pytest.mark.graph
 @pytest.mark.parametrize("recorder,messages,reliable", [(False, False, False), (True, False, False),
                                                          (False, True, False), (False, False, True)])
 def test_pingpong_measures_and_reaps_its_peers(recorder, messages, reliable):
@@ -48,6 +49,7 @@ def test_pingpong_measures_and_reaps_its_peers(recorder, messages, reliable):
         assert not psutil.pid_exists(pid), pid  # waited for, not a zombie
 
 
+@pytest.mark.graph
 def test_lockstep_measures_the_real_nodes_and_reaps_them():
     psutil = pytest.importorskip("psutil")
     from cpi2_ros.bench import measure_lockstep
@@ -60,6 +62,7 @@ def test_lockstep_measures_the_real_nodes_and_reaps_them():
         assert not psutil.pid_exists(pid), pid
 
 
+@pytest.mark.graph
 def test_two_pingpongs_at_once_run_side_by_side_on_the_worker_cpus():
     psutil = pytest.importorskip("psutil")
     import os

@@ -33,7 +33,8 @@ def test_minimum_jerk_boundary_conditions():
     np.testing.assert_allclose(np.gradient(v, t, axis=0)[1:-1], a[1:-1], atol=1e-3)
 
 
-@pytest.mark.parametrize("eng", ["numpy", "numba"])
+@pytest.mark.parametrize("eng", ["numpy", pytest.param("numba", marks=pytest.mark.skipif(
+    not engine.numba_available(), reason="numba not installed"))])
 def test_cdmp_reproduces_demo_within_3mm(eng):
     """The C-DMP fitted to the minimum-jerk demo, rolled out in the engine, stays within 3 mm of it."""
     s = load_settings("via-points")

@@ -41,6 +41,7 @@ import pytest
 from cpi2_ros.graph.protocol import NS
 from graph_util import cpi2, fresh_domain_id, rclpy_context, reap, ros_env
 
+pytestmark = pytest.mark.graph  # every test here starts ROS 2 nodes
 ROOT = Path(__file__).resolve().parents[1]
 FUZZER = ROOT / "scripts" / "fuzz_graph.py"
 ROLLOUTS, SEED, N = 160, 3, 250  # long enough (several seconds) to overlap the fuzzer
@@ -144,6 +145,7 @@ def _crash_report(out: Path, lines: list[str]) -> str:
     return "\n".join(lines[-40:]) + "\n" + "\n".join(tb)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("senders", ["any", "verified", "recorded"])
 def test_graph_under_fuzzing_gives_the_reference_results(tmp_path, senders):
     """``any``: the default run; ``verified``: ``--verify-senders`` (the learner's GID check);

@@ -13,6 +13,7 @@ import pytest
 
 from graph_util import BIN, cpi2, fresh_domain_id, rclpy_context, reap, ros_env
 
+pytestmark = pytest.mark.graph  # every test here starts ROS 2 nodes
 ROOT = Path(__file__).resolve().parents[1]
 ROLLOUTS, SEED, N = 20, 3, 250
 
@@ -204,6 +205,7 @@ def test_bad_node_parameter_is_one_clear_line(node, param, reason):
 EVERYTHING = ["state", "command", "clock", "stiffness", "desired"]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("task,algorithm,rollouts,record", [("via-points", "pi2", 15, None),
                                                             ("via-points", "power", 8, None),
                                                             ("via-gains", "cpi2", 15, EVERYTHING)])

@@ -12,6 +12,7 @@ from std_msgs.msg import UInt64MultiArray
 from cpi2_ros.graph.protocol import NS
 from msg_helpers import fill_command, fill_state, make_command_msg, make_state_msg, pack_record, parse_done
 
+pytestmark = pytest.mark.graph  # every test here starts ROS 2 nodes
 N = 5
 
 

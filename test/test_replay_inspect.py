@@ -24,6 +24,7 @@ from cpi2_ros.ros.inspect_format import format_report
 from cpi2_ros.ros.replay import replay_bag
 from msg_helpers.raw import state_decoder
 
+pytestmark = pytest.mark.graph  # the bags come from a graph run; replays start a node
 N_STEPS = 250  # default via-points settings: 0.5 s at dt 0.002
 ROLLOUTS = 15  # 10 in epoch 0, then 5 new ones (5 reused) in epoch 1
 SEED = 3
@@ -442,6 +443,7 @@ def test_default_bag_is_inspected_from_its_reports_and_policies(default_bag):
     assert rc['all_match'] and rc['matched'] == 10 and rc['max_rel_diff'] <= AGREE_RTOL
 
 
+@pytest.mark.slow
 def test_replay_of_a_default_bag_publishes_the_reported_steps_and_clock(default_bag, ros_env, capsys):
     """No per-step topic recorded: the replay publishes each report's states and commands on
     state and command at their sim times, and a /clock at each new time, as the graph did."""

@@ -14,6 +14,7 @@ import pytest
 
 from graph_util import BIN, cpi2, fresh_domain_id, reap
 
+pytestmark = pytest.mark.graph  # every test here starts ROS 2 nodes
 N = 250
 
 
@@ -88,6 +89,7 @@ def no_orphans(proc: subprocess.Popen, kids: list[psutil.Process]) -> None:
         assert not k.is_running() or k.status() == psutil.STATUS_ZOMBIE, f"orphan {k.pid} {k.cmdline()}"
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("victim", ["simulator_node", "impedance_controller_node", "worker"])
 def test_worker_crash_mid_epoch_changes_nothing(victim, tmp_path):
     """kill -9 of the simulator, the controller or a composed worker (``--compose``) mid-epoch:
@@ -111,6 +113,7 @@ def test_worker_crash_mid_epoch_changes_nothing(victim, tmp_path):
     assert_same(out, reference(rollouts, 3))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("how", ["kill-learner", "sigint", "old-checkpoint"])
 def test_interrupt_and_resume_equals_uninterrupted(how, tmp_path):
     """Kill the learner (or Ctrl-C the run) after two epochs, then --resume: the same results and bags.

@@ -1,0 +1,19 @@
+"""The test tiers.
+
+Markers (registered in setup.cfg): ``graph`` for tests that start DDS participants (ROS 2
+nodes, in this process or as processes of their own), ``slow`` for tests that take more than
+about 10 s.  ``make test`` runs every test; ``make test-core`` runs ``-m "not graph"``.
+
+Without the ROS 2 Python packages (a core-only install, ``pip install -e .`` and the test
+tools) only the test files that need none of them are collected.
+"""
+
+import importlib.util
+from pathlib import Path
+
+NEEDS_NO_ROS = ("test_core_*.py", "test_run_files.py")
+
+if importlib.util.find_spec("rclpy") is None:
+    _here = Path(__file__).parent
+    _no_ros = {p.name for pattern in NEEDS_NO_ROS for p in _here.glob(pattern)}
+    collect_ignore = sorted(p.name for p in _here.glob("test_*.py") if p.name not in _no_ros)
