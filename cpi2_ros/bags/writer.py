@@ -22,6 +22,9 @@ Messages are written as the raw CDR bytes that rclpy raw subscriptions deliver
 (:meth:`~EpochBagWriter.write_message`, the only use of rclpy here, imported when called).
 Only whole chunks reach the disk: call :meth:`~EpochBagWriter.flush` at rollout boundaries
 so that a crash loses at most the rollout in progress.
+
+The module is a little over 500 lines: it is one class, most of it the numpydoc of its public
+methods, and stays whole rather than be split.
 """
 
 from __future__ import annotations
