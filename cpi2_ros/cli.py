@@ -1,4 +1,4 @@
-"""The ``cpi2`` command: reproduce, run, replay, inspect, bench.
+"""The ``cpi2`` command: reproduce, study, run, replay, inspect, bench.
 
 Errors in flags, config files or paths print one ``cpi2: error: ...`` line and exit 2.
 """
@@ -133,6 +133,12 @@ def cmd_reproduce(args) -> int:
     return 0
 
 
+def cmd_study(args) -> int:
+    from .study import main
+
+    return main(args)
+
+
 def cmd_bench(args) -> int:
     from .bench import run_bench
 
@@ -158,6 +164,13 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--out", default="results", help="output folder (default ./results)")
     r.add_argument("--quiet", action="store_true", help="no progress bar")
     r.set_defaults(func=cmd_reproduce)
+
+    st = sub.add_parser("study", help="run a grid of presets/settings x algorithms x stiffness structures x seeds "
+                        "in-process; write study.json, study.md and figures")
+    st.add_argument("study", help="study YAML (see studies/)")
+    st.add_argument("--out", required=True, help="output folder")
+    st.add_argument("--quiet", action="store_true", help="no progress bar")
+    st.set_defaults(func=cmd_study)
 
     b = sub.add_parser("bench", help="print benchmark figures as JSON")
     b.add_argument("--inprocess", action="store_true", help="only the in-process figures")

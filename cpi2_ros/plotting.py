@@ -1,8 +1,9 @@
-"""The paper's figures from a results dict (and, for Figs. 2 and 3, the policies).
+"""The paper's figures from a results dict (and, for Figs. 2 and 3, the policies), and a study's.
 
 Fig. 1: noiseless cost over rollouts, semilog, median and quartiles over seeds.
-Fig. 2: point-mass trajectories with the via-points.
-Fig. 3: :math:`K_{11}, K_{12}, K_{22}` over time with the via-gain set points.
+Fig. 2: point-mass trajectories with the via-points (the coupling task: with stiffness ellipses).
+Fig. 3: :math:`K_{11}, K_{12}, K_{22}` over time with the via-gain set points, per algorithm.
+Studies: the cost curves of every cell, and the stiffness ellipses of coupling cells.
 """
 
 from __future__ import annotations
@@ -82,30 +83,140 @@ def fig_trajectories(results: Mapping, sessions: Mapping, path: Path) -> Path:
 
 
 def fig_stiffness(results: Mapping, sessions: Mapping, path: Path) -> Path:
-    """Fig. 3: the learned :math:`K_t` entries over time for every seed, with the set points."""
+    """Fig. 3: the learned :math:`K_t` entries over time for every seed and algorithm, with the set points."""
     settings = results["settings"]
     gains = np.asarray(settings["task"]["via_gains"])
     times = np.asarray(settings["task"]["via_times"])
-    name = "cpi2" if "cpi2" in sessions else next(iter(sessions))
-    sess = sessions[name]
-    t = sess.policy.basis.t
-    K_final = sess.policy.schedules(sess.learner.mean).K  # (S, N, 2, 2)
-    K_init = sess.policy.schedules(sess.theta0[None]).K[0]
+    names = [n for n in ("cpi2", "power") if n in sessions] or list(sessions)
     fig, axes = plt.subplots(1, 3, figsize=(12, 3.6))
+    first = sessions[names[0]]
+    t = first.policy.basis.t
+    K_init = first.policy.schedules(first.theta0[None]).K[0]
     for ax, (i, j, label) in zip(axes, [(0, 0, "K11"), (0, 1, "K12 = K21"), (1, 1, "K22")]):
         ax.plot(t, K_init[:, i, j], color="0.6", linestyle="--", label="initial")
-        for s in range(K_final.shape[0]):
-            ax.plot(t, K_final[s, :, i, j], color=COLOURS[name], alpha=0.35 if s else 1.0,
-                    label=f"{LABELS[name]}, {K_final.shape[0]} seeds" if s == 0 else None)
-        ax.plot(times, gains[:, i, j], "o", color="tab:green", ms=9, mfc="none", mew=2, label="set points")
+        for name in names:
+            sess = sessions[name]
+            K_final = sess.policy.schedules(sess.learner.mean).K  # (S, N, 2, 2)
+            for s in range(K_final.shape[0]):
+                ax.plot(t, K_final[s, :, i, j], color=COLOURS[name], alpha=0.3 if s else 0.9, linewidth=1,
+                        label=f"{LABELS[name]}, {K_final.shape[0]} seeds" if s == 0 else None)
+        ax.plot(times, gains[:, i, j], "o", color="black", ms=9, mfc="none", mew=2, label="set points")
         ax.set_title(label)
         ax.set_xlabel("t [s]")
         ax.set_ylabel("N/m")
         ax.grid(alpha=0.3)
     axes[0].legend(fontsize=7)
-    fig.suptitle(f"via-gains: stiffness after {results['algorithms'][name]['eval_rollouts'][-1]} rollouts")
+    fig.suptitle(f"via-gains: stiffness after {results['algorithms'][names[0]]['eval_rollouts'][-1]} rollouts")
     fig.tight_layout()
     fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+ELLIPSE_SCALE = 2e-4  # [m per N/m]: a 250 N/m eigenvalue is drawn as a 5 cm semi-axis
+
+
+def _ellipses(ax, x: np.ndarray, K: np.ndarray, every: int, colour: str) -> None:
+    """Stiffness ellipses (semi-axes = eigenvalues along the eigenvectors) at every ``every``-th state."""
+    u = np.linspace(0, 2 * np.pi, 60)
+    circle = np.stack([np.cos(u), np.sin(u)])
+    for i in range(0, K.shape[0], every):
+        ellipse = ELLIPSE_SCALE * K[i] @ circle  # the forces of unit displacements in every direction
+        ax.plot(x[i, 0] + ellipse[0], x[i, 1] + ellipse[1], color=colour, linewidth=0.8)
+
+
+def _corridor(ax, settings: Mapping) -> None:
+    """The corridor's centre line and the stretch where the force field acts."""
+    c, end = np.asarray(settings["task"]["corridor"], float)
+    e = (end - c) / np.linalg.norm(end - c)
+    tol = settings["task"]["corridor_tolerance"]
+    n = np.array([-e[1], e[0]])
+    for side in (-tol, tol):
+        ax.plot(*np.stack([c + side * n, end + side * n]).T, color="0.6", linewidth=0.6)
+    f = settings["plant"]["field"]
+    a, b = np.asarray(f["start"], float), np.asarray(f["end"], float)
+    fe = (b - a) / np.linalg.norm(b - a)
+    on, off = f["stretch"]
+    off = min(off, np.linalg.norm(end - a) + 0.1)
+    if off > on and (f["push"] != [0.0, 0.0] or f["divergence"] > 0):
+        ax.plot(*np.stack([a + on * fe, a + off * fe]).T, color="tab:orange", linewidth=6, alpha=0.25,
+                label="force field")
+
+
+def fig_coupling(results: Mapping, sessions: Mapping, path: Path) -> Path:
+    """Fig. 2 for the coupling task: seed 0's final path with stiffness ellipses, per algorithm."""
+    settings = results["settings"]
+    names = [n for n in sessions if n != "pi2"] or list(sessions)
+    fig, axes = plt.subplots(1, len(names), figsize=(4.6 * len(names), 4.6), squeeze=False)
+    for ax, name in zip(axes[0], names):
+        sess = sessions[name]
+        tr = sess.run(sess.learner.mean[:1])
+        _corridor(ax, settings)
+        ax.plot(tr.x[0, :, 0], tr.x[0, :, 1], color=COLOURS[name], label=f"{LABELS[name]} after "
+                f"{results['algorithms'][name]['eval_rollouts'][-1]} rollouts")
+        _ellipses(ax, tr.x[0], tr.K[0], 25, COLOURS[name])
+        ax.set_title(f"{LABELS[name]} (seed {sess.seeds[0]}), {sess.policy.stiffness_structure} K")
+        ax.set_aspect("equal", adjustable="datalim")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7, loc="upper left")
+        ax.set_xlabel("x [m]")
+        ax.set_ylabel("y [m]")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+STRUCTURE_STYLES = {"full": "-", "diagonal": "--", "fixed": ":"}
+
+
+def fig_study_costs(study: Mapping, rows: list, path: Path) -> Path:
+    """A study's noiseless cost curves: median and quartiles per cell, one panel per variant (semilog)."""
+    variants = list(dict.fromkeys(r["variant"] for r in rows))
+    cols = min(len(variants), 3)
+    nrows = -(-len(variants) // cols)
+    fig, axes = plt.subplots(nrows, cols, figsize=(5.2 * cols, 3.8 * nrows), squeeze=False)
+    for ax, v in zip(axes.ravel(), variants):
+        for r in (r for r in rows if r["variant"] == v):
+            x = np.asarray(r["eval_rollouts"])
+            label = f"{LABELS[r['algorithm']]} {r['structure'] if r['algorithm'] != 'pi2' else ''}".strip()
+            style = STRUCTURE_STYLES[r["structure"]] if r["algorithm"] != "pi2" else "-"
+            ax.semilogy(x, r["cost_median"], color=COLOURS[r["algorithm"]], linestyle=style, label=label)
+            ax.fill_between(x, r["cost_q25"], r["cost_q75"], color=COLOURS[r["algorithm"]], alpha=0.12, linewidth=0)
+        ax.set_title(f"{v} ({rows[[r['variant'] for r in rows].index(v)]['task']})", fontsize=9)
+        ax.set_xlabel("rollouts")
+        ax.set_ylabel("noiseless cost")
+        ax.grid(True, which="both", alpha=0.3)
+        ax.legend(fontsize=7)
+    for ax in axes.ravel()[len(variants):]:
+        ax.set_visible(False)
+    fig.suptitle(f"{study['name']}: median and quartiles over {study['seeds']} seeds", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def fig_study_ellipses(pairs: list, path: Path) -> Path:
+    """Coupling cells of a study: seed 0's final path with its stiffness ellipses, one panel per cell."""
+    cols = min(len(pairs), 3)
+    nrows = -(-len(pairs) // cols)
+    fig, axes = plt.subplots(nrows, cols, figsize=(4.4 * cols, 4.4 * nrows), squeeze=False)
+    for ax, (row, sess) in zip(axes.ravel(), pairs):
+        tr = sess.run(sess.learner.mean[:1])
+        _corridor(ax, row["settings"])
+        ax.plot(tr.x[0, :, 0], tr.x[0, :, 1], color=COLOURS[row["algorithm"]])
+        _ellipses(ax, tr.x[0], tr.K[0], 25, COLOURS[row["algorithm"]])
+        ax.set_title(f"{row['variant']}: {LABELS[row['algorithm']]}, {row['structure']} K (seed {sess.seeds[0]})",
+                     fontsize=8)
+        ax.set_aspect("equal", adjustable="datalim")
+        ax.grid(alpha=0.3)
+    for ax in axes.ravel()[len(pairs):]:
+        ax.set_visible(False)
+    fig.suptitle(f"stiffness ellipses along the learned path (semi-axes: eigenvalues, {ELLIPSE_SCALE * 1e3:g} mm "
+                 "per N/m)", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
 
@@ -116,6 +227,8 @@ def write_figures(results: Mapping, sessions: Mapping, out: Path) -> list[Path]:
     paths = [fig_cost(results, out / "fig1_cost.png")]
     if results["task"] == "via-gains":
         paths.append(fig_stiffness(results, sessions, out / "fig3_stiffness.png"))
+    elif results["task"] == "coupling":
+        paths.append(fig_coupling(results, sessions, out / "fig2_coupling.png"))
     else:
         paths.append(fig_trajectories(results, sessions, out / "fig2_trajectories.png"))
     return paths

@@ -3,7 +3,7 @@
 Two interchangeable paths give the same numbers: a plain numpy loop over steps that calls
 :func:`~cpi2_ros.core.dynamics.impedance_command` and :meth:`PointMass.step`, and a numba kernel
 that calls numba-compiled versions of the very same per-step functions the ROS nodes call
-(:func:`impedance_command_xy`, :func:`point_mass_step_xy`).  The tests check they agree.
+(:func:`impedance_command_xy`, :func:`point_mass_step_xy`, :func:`field_force_xy`).  The tests check they agree.
 """
 
 from __future__ import annotations
@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .dynamics import PointMass, impedance_command, impedance_command_xy, point_mass_step_xy
+from .dynamics import ForceField, PointMass, field_force_xy, impedance_command, impedance_command_xy, point_mass_step_xy
 from .policies import Schedules
 
 try:  # numba is optional (the `fast` extra)
@@ -56,10 +56,13 @@ def _rollout_numpy(xr, vr, K, kappa, plant: PointMass, x0, v0):
     return x, v, a
 
 
-def _make_kernel(command, step):
-    """The batched rollout loop around the given per-step functions (numba-compiled ones)."""
+def _make_kernel(command, step, force):
+    """The batched rollout loop around the given per-step functions (numba-compiled ones).
 
-    def kernel(xr, vr, K, kappa, m, d, dt, x0, v0, x, v, a):  # pragma: no cover - compiled
+    ``field`` is :attr:`ForceField.params`; ``has_field`` False skips it (the paper's plant).
+    """
+
+    def kernel(xr, vr, K, kappa, m, d, dt, x0, v0, x, v, a, field, has_field):  # pragma: no cover - compiled
         B, N = xr.shape[0], xr.shape[1]
         for b in range(B):
             p0, p1, q0, q1 = x0[0], x0[1], v0[0], v0[1]
@@ -68,13 +71,18 @@ def _make_kernel(command, step):
                 a0, a1 = command(K[b, i, 0, 0], K[b, i, 0, 1], K[b, i, 1, 0], K[b, i, 1, 1], xr[b, i, 0],
                                  xr[b, i, 1], vr[b, i, 0], vr[b, i, 1], kappa, p0, p1, q0, q1)
                 a[b, i, 0], a[b, i, 1] = a0, a1
-                p0, p1, q0, q1 = step(m, d, dt, p0, p1, q0, q1, a0, a1)
+                if has_field:
+                    f0, f1 = force(field, p0, p1)
+                    p0, p1, q0, q1 = step(m, d, dt, p0, p1, q0, q1, a0, a1, f0, f1)
+                else:
+                    p0, p1, q0, q1 = step(m, d, dt, p0, p1, q0, q1, a0, a1)
                 x[b, i + 1, 0], x[b, i + 1, 1], v[b, i + 1, 0], v[b, i + 1, 1] = p0, p1, q0, q1
 
     return kernel
 
 
 _compiled = None
+_NO_FIELD = ForceField(stretch=(0.0, 1.0)).params  # a placeholder of the right type; skipped
 
 
 def numba_available() -> bool:
@@ -86,7 +94,7 @@ def _kernel():
     global _compiled
     if _compiled is None:
         jit = numba.njit(cache=False, nogil=True)
-        _compiled = jit(_make_kernel(jit(impedance_command_xy), jit(point_mass_step_xy)))
+        _compiled = jit(_make_kernel(jit(impedance_command_xy), jit(point_mass_step_xy), jit(field_force_xy)))
     return _compiled
 
 
@@ -107,7 +115,9 @@ def rollout(schedules: Schedules, kappa: float, plant: PointMass, x0, v0, engine
             raise RuntimeError("engine 'numba' requested but numba is not installed (pip install '.[fast]')")
         B, N = xr.shape[:2]
         x, v, a = np.empty((B, N + 1, 2)), np.empty((B, N + 1, 2)), np.empty((B, N, 2))
-        _kernel()(xr, vr, K, float(kappa), plant.mass, plant.damping, plant.dt, x0, v0, x, v, a)
+        field = plant.field.params if plant.field is not None else _NO_FIELD
+        _kernel()(xr, vr, K, float(kappa), plant.mass, plant.damping, plant.dt, x0, v0, x, v, a, field,
+                  plant.field is not None)
     elif engine in ("numpy", "auto"):
         x, v, a = _rollout_numpy(xr, vr, K, float(kappa), plant, x0, v0)
     else:
@@ -116,8 +126,9 @@ def rollout(schedules: Schedules, kappa: float, plant: PointMass, x0, v0, engine
 
 
 def plant_from_settings(settings) -> PointMass:
+    """The plant of ``settings['plant']``, its force field included."""
     p = settings["plant"]
-    return PointMass(p["mass"], p["damping"], p["dt"])
+    return PointMass(p["mass"], p["damping"], p["dt"], ForceField.from_settings(p["field"]))
 
 
 def command_deviation(schedules: Schedules, kappa: float, x: np.ndarray, v: np.ndarray, a: np.ndarray) -> np.ndarray:

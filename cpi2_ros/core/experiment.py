@@ -15,9 +15,12 @@ import numpy as np
 
 from .engine import Trajectory, plant_from_settings, rollout
 from .learners import ALGORITHM_POLICY, Learner, make_learner
-from .policies import Policy, make_policy
+from .policies import Policy, Schedules, make_policy
 from .settings import ALGORITHMS
 from .tasks import Task, make_task
+
+
+SETTLE_S = 1.0  # how long the final reference and stiffness are held to see where the motion comes to rest [s]
 
 
 @dataclass
@@ -28,12 +31,14 @@ class Evaluations:
     noiseless_cost: list[np.ndarray] = field(default_factory=list)  # each (S,)
     success: list[np.ndarray] = field(default_factory=list)  # each (S,) bool
     errors: list[np.ndarray] = field(default_factory=list)  # each (S, V)
+    goal_errors: list[np.ndarray] = field(default_factory=list)  # each (S,): ||g - x_T|| [m]
 
     def add(self, rollouts: int, task: Task, traj: Trajectory) -> None:
         self.eval_rollouts.append(int(rollouts))
         self.noiseless_cost.append(task.total_cost(traj))
         self.success.append(task.success(traj))
         self.errors.append(task.errors(traj))
+        self.goal_errors.append(task.goal_error(traj))
 
     def rollouts_to_task(self) -> list[int | None]:
         """Per seed: the first ``eval_rollouts`` value from which every later evaluation succeeds."""
@@ -55,6 +60,7 @@ class Evaluations:
             "rollouts_to_task": self.rollouts_to_task(),
             "final_noiseless_cost": cost[:, -1].tolist() if cost.size else [],
             "final_errors": np.asarray(self.errors[-1]).tolist() if self.errors else [],
+            "final_goal_error": np.asarray(self.goal_errors[-1]).tolist() if self.goal_errors else [],
         }
 
 
@@ -115,11 +121,23 @@ class Session:
                 progress(self.learner.rollouts_used - before)
         return self
 
+    def run_held(self, thetas: np.ndarray, seconds: float = SETTLE_S) -> Trajectory:
+        """Execute parameters (..., D) and then hold the last step's :math:`x_{t,d}` and :math:`K_t`
+        (with :math:`\\dot x_{t,d} = 0`) for ``seconds`` more: where the motion comes to rest."""
+        sch = self.policy.schedules(thetas.reshape(-1, thetas.shape[-1]))
+        n = int(round(seconds / self.plant.dt))
+        held = Schedules(*(np.concatenate([a, np.repeat(a[:, -1:], n, axis=1)], axis=1) for a in
+                           (sch.x_ref, np.zeros_like(sch.v_ref), sch.K)))
+        return rollout(held, self.policy.kappa, self.plant, self.x0, self.v0, self.engine)
+
     def result(self) -> dict:
         out = self.evaluations.to_json()
         init = self.run(self.theta0[None])
         out["seeds"] = self.seeds
         out["initial_noiseless_cost"] = float(self.task.total_cost(init)[0])
+        out["initial_errors"] = self.task.errors(init)[0].tolist()
+        out["initial_goal_error"] = float(self.task.goal_error(init)[0])
+        out["settled_goal_error"] = self.task.goal_error(self.run_held(self.learner.mean)).tolist()
         out["final_mean"] = [{k: v.tolist() for k, v in self.policy.split(m).items()} for m in self.learner.mean]
         return out
 

@@ -8,6 +8,7 @@ acceleration, in the engine and in the controller node alike.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Mapping
 
@@ -80,6 +81,13 @@ def project_spd(k: np.ndarray, floor: float) -> np.ndarray:
     kc = np.stack([Kc[..., 0, 0], 0.5 * (Kc[..., 0, 1] + Kc[..., 1, 0]), Kc[..., 1, 1]], -1)
     # Rounding can leave the rebuilt matrix a hair under the floor: lift it until it is not,
     # so that projection is idempotent and the floor holds exactly.
+    out = k.copy()
+    out[low] = _lift_to_floor(kc, floor)
+    return out
+
+
+def _lift_to_floor(kc: np.ndarray, floor: float) -> np.ndarray:
+    """Shift matrices (n, 3) by :math:`sI` until their smallest eigenvalue is at least ``floor``."""
     for _ in range(8):
         short = floor - min_eigenvalue_2x2(_sym(kc))
         if not np.any(short > 0):
@@ -87,9 +95,33 @@ def project_spd(k: np.ndarray, floor: float) -> np.ndarray:
         lift = np.where(short > 0, short + 4 * np.finfo(float).eps * np.abs(kc).max(-1), 0.0)
         kc[:, 0] += lift
         kc[:, 2] += lift
+    return kc
+
+
+def project_spd_diagonal(k: np.ndarray, floor: float) -> np.ndarray:
+    """Like :func:`project_spd` for the ``diagonal`` structure: ``k12`` (..., 1) is never changed.
+
+    A matrix with :math:`k_{12} = 0` gets its diagonal clipped at ``floor`` (its eigenvalue clip);
+    one with a frozen :math:`k_{12} \\ne 0` and an eigenvalue below the floor is shifted,
+    :math:`K + sI` with :math:`s` the shortfall, which lifts the smaller eigenvalue onto the floor
+    and keeps the eigenvectors.  Matrices at or above the floor are returned bit for bit.
+    """
+    K = _sym(k)
+    low = min_eigenvalue_2x2(K) < floor
+    if not np.any(low):
+        return k
+    kl = k[low].copy()
+    zero = kl[:, 1] == 0
+    kl[zero, 0] = np.maximum(kl[zero, 0], floor)
+    kl[zero, 2] = np.maximum(kl[zero, 2], floor)
     out = k.copy()
-    out[low] = kc
+    out[low] = _lift_to_floor(kl, floor)  # the shift (a no-op on the clipped ones)
     return out
+
+
+STIFFNESS_STRUCTURES = ("full", "diagonal", "fixed")
+# which of a C-DMP's free stiffness entries (k11, k12, k22) each structure explores and learns
+_FREE_ENTRIES = {"full": (1.0, 1.0, 1.0), "diagonal": (1.0, 0.0, 1.0), "fixed": (0.0, 0.0, 0.0)}
 
 
 class Policy:
@@ -114,6 +146,7 @@ class Policy:
     dim: int
     param_basis: np.ndarray
     structure: dict  # set by build_policy
+    stiffness_structure: str = "full"  # which stiffness entries the learners explore (set by make_policy)
 
     def schedules(self, theta: np.ndarray) -> Schedules:  # pragma: no cover - interface
         raise NotImplementedError
@@ -145,7 +178,10 @@ class CDMP(Policy):
         \\ddot x_{t,d} = K_t (x_{t,d} - x_t) - \\kappa^V \\dot x_t
 
     :math:`\\theta = [\\mu_1 .. \\mu_P,\\ (k_{11}, k_{12}, k_{22})_1 .. (k_{11}, k_{12}, k_{22})_P]`,
-    so ``dim = 5 P``.
+    so ``dim = 5 P``.  :attr:`stiffness_structure` ``"diagonal"`` or ``"fixed"`` leaves
+    :math:`k_{12}` or the whole :math:`K_j` at its initial value: the exploration noise of the
+    frozen entries is zero (the same random numbers are drawn, so the :math:`\\mu_j` noise does
+    not change) and the projection never touches them.
     """
 
     kind = "cdmp"
@@ -183,15 +219,21 @@ class CDMP(Policy):
         return Schedules(x_ref, np.zeros_like(x_ref), K)
 
     def project(self, theta):
+        if self.stiffness_structure == "fixed":
+            return theta
         mu, k = self._mu_k(theta)
-        k2 = project_spd(k, self.min_eigenvalue)
+        if self.stiffness_structure == "diagonal":
+            k2 = project_spd_diagonal(k, self.min_eigenvalue)
+        else:
+            k2 = project_spd(k, self.min_eigenvalue)
         if k2 is k:
             return theta
         return np.concatenate([mu.reshape(theta.shape[:-1] + (-1,)), k2.reshape(theta.shape[:-1] + (-1,))], -1)
 
     def noise_scale(self, exploration):
         P = self.n_basis
-        return np.concatenate([np.full(2 * P, exploration["mu"]), np.full(3 * P, exploration["stiffness"])])
+        free = np.tile(_FREE_ENTRIES[self.stiffness_structure], P)
+        return np.concatenate([np.full(2 * P, exploration["mu"]), free * exploration["stiffness"]])
 
     def fit(self, x, v, a, K_j: np.ndarray) -> np.ndarray:
         """Fit the attractors to a demonstration for given stiffness matrices ``K_j`` (P, 2, 2).
@@ -221,17 +263,23 @@ class GainScheduledDMP(Policy):
 
     and the plant tracks :math:`y` without acceleration feed-forward,
     :math:`\\ddot x_{t,d} = K^d_t (y_t - x_t) + \\kappa^V(\\dot y_t - \\dot x_t)` with
-    :math:`K^d_t = \\mathrm{diag}(\\sum_j h_{t,j} k_{j,d})`.
+    :math:`K^d_t = \\mathrm{diag}(\\sum_j h_{t,j} k_{j,d})`.  With ``feedforward`` the law adds
+    the reference acceleration, :math:`\\ddot y_t + K^d_t(y_t - x_t) + \\ldots`, written as the
+    shifted reference :math:`x_{t,d} = y_t + (K^d_t)^{-1}\\ddot y_t` so that the controller's
+    law (eq. 1 with a reference velocity) stays the one of every policy.
     The reference is linear in :math:`w`: :math:`y = y^{free} + M w` (semi-implicit Euler at
     ``dt``), which makes fitting exact and schedules a single product.
     :math:`\\theta = [w_1 .. w_P, k_1 .. k_P]` with :math:`w_j, k_j \\in R^2`, ``dim = 4 P``.
+    :attr:`stiffness_structure` ``"fixed"`` freezes the gains (``"full"`` and ``"diagonal"`` both
+    learn them: the per-DoF DMP has no coupling term).
     """
 
     kind = "dmp"
 
     def __init__(self, basis: Basis, kappa: float, start, goal, alpha_z: float, beta_z: float,
-                 nu_end: float, dt: float, min_gain: float = 1.0):
+                 nu_end: float, dt: float, min_gain: float = 1.0, feedforward: bool = False):
         self.basis, self.kappa, self.min_gain = basis, float(kappa), float(min_gain)
+        self.feedforward = bool(feedforward)
         P, N = basis.n_basis, basis.n_steps
         self.n_basis, self.dim = P, 4 * P
         self.param_basis = np.concatenate([np.repeat(np.arange(P), 2), np.repeat(np.arange(P), 2)])
@@ -245,13 +293,15 @@ class GainScheduledDMP(Policy):
         z = np.zeros((2, 1 + P))
         g = np.zeros((2, 1 + P))
         g[:, 0] = goal  # the goal and start act only on the free response (superposition)
-        ys, zs = np.empty((N, 2, 1 + P)), np.empty((N, 2, 1 + P))
+        ys, zs, zds = np.empty((N, 2, 1 + P)), np.empty((N, 2, 1 + P)), np.empty((N, 2, 1 + P))
         for i in range(N):
             ys[i], zs[i] = y, z
-            z = z + (dt / tau) * (alpha_z * (beta_z * (g - y) - z) + forcing[i])
+            zds[i] = alpha_z * (beta_z * (g - y) - z) + forcing[i]  # tau * z'
+            z = z + (dt / tau) * zds[i]
             y = y + (dt / tau) * z
         self.y_free, self.yd_free = ys[:, :, 0], zs[:, :, 0] / tau  # (N, 2)
         self.M, self.Md = ys[:, 0, 1:], zs[:, 0, 1:] / tau  # (N, P), the same for both DoFs
+        self.ydd_free, self.Mdd = zds[:, :, 0] / tau**2, zds[:, 0, 1:] / tau**2  # the reference acceleration
 
     def _w_k(self, theta):
         P = self.n_basis
@@ -278,20 +328,23 @@ class GainScheduledDMP(Policy):
         x_ref = self.y_free + np.einsum("np,bpd->bnd", self.M, w)
         v_ref = self.yd_free + np.einsum("np,bpd->bnd", self.Md, w)
         kd = np.einsum("np,bpd->bnd", self.basis.h, k)
+        if self.feedforward:
+            x_ref = x_ref + (self.ydd_free + np.einsum("np,bpd->bnd", self.Mdd, w)) / kd
         K = np.zeros(kd.shape[:-1] + (2, 2))
         K[..., 0, 0], K[..., 1, 1] = kd[..., 0], kd[..., 1]
         return Schedules(x_ref, v_ref, K)
 
     def project(self, theta):
         w, k = self._w_k(theta)
-        if np.all(k >= self.min_gain):
+        if self.stiffness_structure == "fixed" or np.all(k >= self.min_gain):
             return theta
         return np.concatenate([w.reshape(theta.shape[:-1] + (-1,)),
                                np.maximum(k, self.min_gain).reshape(theta.shape[:-1] + (-1,))], -1)
 
     def noise_scale(self, exploration):
         P = self.n_basis
-        return np.concatenate([np.full(2 * P, exploration["dmp_weights"]), np.full(2 * P, exploration["dmp_gains"])])
+        gains = 0.0 if self.stiffness_structure == "fixed" else exploration["dmp_gains"]
+        return np.concatenate([np.full(2 * P, exploration["dmp_weights"]), np.full(2 * P, gains)])
 
     def fit(self, x, gains: np.ndarray) -> np.ndarray:
         """Forcing weights by least squares on :math:`y^{free} + M w = x_{demo}`; ``gains`` (P, 2)."""
@@ -304,17 +357,22 @@ def demonstrations(settings: Mapping, t: np.ndarray):
     """The demonstrations: one minimum-jerk path, or ``demo.n_demos`` jittered ones.
 
     Jitter adds :math:`\\sin(\\pi t/T)\\,\\delta_m` with :math:`\\delta_m \\sim N(0, diag(jitter^2))`,
-    giving the variability from which the initial stiffness can be fitted.
+    giving the variability from which the initial stiffness can be fitted.  The movement takes
+    ``demo.duration`` (default: the whole rollout, ``plant.duration``) and rests at the goal after.
     Returns ``x, v, a`` of shape (M, len(t), 2).
     """
-    demo, T = settings["demo"], settings["plant"]["duration"]
+    demo = settings["demo"]
+    T = settings["plant"]["duration"] if demo["duration"] is None else demo["duration"]
     x, v, a = minimum_jerk(demo["start"], demo["goal"], T, t)
     if not settings["policy"]["fit_stiffness"]:
         return x[None], v[None], a[None]
     rng = np.random.default_rng(demo["seed"])
     delta = rng.standard_normal((demo["n_demos"], 2)) * np.asarray(demo["jitter"])
     w = np.pi / T
-    bump, dbump, ddbump = np.sin(w * t), w * np.cos(w * t), -w * w * np.sin(w * t)
+    moving = t <= T  # the bump ends with the movement
+    bump = np.where(moving, np.sin(w * t), 0.0)
+    dbump = np.where(moving, w * np.cos(w * t), 0.0)
+    ddbump = np.where(moving, -w * w * np.sin(w * t), 0.0)
     xs = x[None] + bump[None, :, None] * delta[:, None]
     vs = v[None] + dbump[None, :, None] * delta[:, None]
     as_ = a[None] + ddbump[None, :, None] * delta[:, None]
@@ -351,11 +409,22 @@ def policy_structure(settings: Mapping, kind: str) -> dict:
     st = {"n_steps": n_steps(settings), "dt": plant["dt"], "n_basis": pol["n_basis"], "width": pol["width"],
           "kappa_v": pol["kappa_v"], "min_eigenvalue": pol["min_eigenvalue"]}
     if kind == "dmp":
+        if pol["dmp_width"] is not None:
+            st["width"] = pol["dmp_width"]
+        if pol["dmp_damping"] == "critical":
+            st["kappa_v"] = 2.0 * math.sqrt(dmp_stiffness_init(settings))
         st.update(alpha_z=pol["dmp_alpha_z"], beta_z=pol["dmp_beta_z"], nu_end=pol["dmp_nu_end"],
-                  start=list(settings["demo"]["start"]), goal=list(settings["demo"]["goal"]))
+                  start=list(settings["demo"]["start"]), goal=list(settings["demo"]["goal"]),
+                  feedforward=float(pol["dmp_feedforward"]))
     elif kind != "cdmp":
         raise ValueError(f"unknown policy kind {kind!r}")
     return st
+
+
+def dmp_stiffness_init(settings: Mapping) -> float:
+    """K0 of the PI² baseline's gains: ``policy.dmp_stiffness_init``, else ``policy.stiffness_init``."""
+    pol = settings["policy"]
+    return pol["stiffness_init"] if pol["dmp_stiffness_init"] is None else pol["dmp_stiffness_init"]
 
 
 def build_policy(kind: str, structure: Mapping) -> Policy:
@@ -366,7 +435,7 @@ def build_policy(kind: str, structure: Mapping) -> Policy:
         policy: Policy = CDMP(basis, st["kappa_v"], st["min_eigenvalue"])
     elif kind == "dmp":
         policy = GainScheduledDMP(basis, st["kappa_v"], st["start"], st["goal"], st["alpha_z"], st["beta_z"],
-                                  st["nu_end"], float(st["dt"]), st["min_eigenvalue"])
+                                  st["nu_end"], float(st["dt"]), st["min_eigenvalue"], bool(st["feedforward"]))
     else:
         raise ValueError(f"unknown policy kind {kind!r}")
     policy.structure = dict(structure)
@@ -378,12 +447,14 @@ def make_policy(settings: Mapping, kind: str) -> tuple[Policy, np.ndarray]:
     fitted to the demonstration(s)."""
     policy = build_policy(kind, policy_structure(settings, kind))
     pol, P = settings["policy"], settings["policy"]["n_basis"]
+    policy.stiffness_structure = pol["stiffness_structure"]
     xs, vs, as_ = demonstrations(settings, policy.basis.t)
     x, v, a = xs.mean(0), vs.mean(0), as_.mean(0)
     if pol["fit_stiffness"]:
         K_j = stiffness_from_variability(xs, policy.basis.h, *pol["stiffness_range"])
     else:
-        K_j = np.repeat(pol["stiffness_init"] * np.eye(2)[None], P, axis=0)
+        k0 = pol["stiffness_init"] if kind == "cdmp" else dmp_stiffness_init(settings)
+        K_j = np.repeat(k0 * np.eye(2)[None], P, axis=0)
     if kind == "cdmp":
         return policy, policy.fit(x, v, a, K_j)
     return policy, policy.fit(x, np.stack([K_j[:, 0, 0], K_j[:, 1, 1]], -1))

@@ -14,7 +14,7 @@ from typing import Any, Mapping
 
 import yaml
 
-TASKS = ("via-points", "via-gains", "via-points-boolean")
+TASKS = ("via-points", "via-gains", "via-points-boolean", "coupling")
 ALGORITHMS = ("cpi2", "pi2", "power")
 
 DEFAULTS: dict[str, Any] = {
@@ -25,6 +25,16 @@ DEFAULTS: dict[str, Any] = {
         "duration": 0.5,  # T; N = T / dt steps
         "x0": [0.0, 0.0],
         "v0": [0.0, 0.0],
+        # An unmodelled force field F(x) on a stretch of a straight axis (dynamics.ForceField): a
+        # divergent ridge across the axis and a constant push.  No force by default (the paper's plant).
+        "field": {
+            "start": [0.0, 0.0],  # the axis runs from start towards end [m]
+            "end": [1.0, 1.0],
+            "divergence": 0.0,  # beta: outward force per metre off the axis, at the axis [N/m]
+            "width": 0.05,  # w: the ridge force beta*y/(1+(y/w)^2) peaks at |y| = w [m]
+            "push": [0.0, 0.0],  # constant force [along, across] the axis [N]
+            "stretch": [0.0, 0.0],  # along-distance from start where the field acts, [on, off) [m]
+        },
     },
     "demo": {
         "start": [0.0, 0.0],
@@ -32,6 +42,7 @@ DEFAULTS: dict[str, Any] = {
         "n_demos": 5,  # jittered demonstrations, used when policy.fit_stiffness is true
         "jitter": [0.05, 0.02],  # std of the mid-course offset per axis [m]
         "seed": 0,
+        "duration": None,  # the demonstration's movement time; null: plant.duration (it rests at the goal after)
     },
     "policy": {
         "n_basis": 10,  # P
@@ -42,9 +53,17 @@ DEFAULTS: dict[str, Any] = {
         "stiffness_range": [100.0, 200.0],  # eigenvalue range of the fitted K_j
         "min_eigenvalue": 1.0,  # SPD floor used when projecting perturbed K_j [N/m]
         "max_stiffness": 5000.0,  # largest accepted eigenvalue / gain [N/m]
+        # which stiffness entries of each C-DMP K_j are explored and learned: "full" (k11, k12, k22),
+        # "diagonal" (k11, k22; k12 keeps its initial value) or "fixed" (none; only mu_j learns)
+        "stiffness_structure": "full",
+        # The PI2 baseline (per-DoF DMP with diagonal gains): what the paper leaves open
         "dmp_alpha_z": 25.0,
         "dmp_beta_z": 6.25,
         "dmp_nu_end": 0.01,  # phase value at t = T
+        "dmp_feedforward": False,  # add the reference acceleration to the tracking law
+        "dmp_damping": "fixed",  # "fixed": kappa_v; "critical": 2 sqrt(K0) (critically damped at the initial gain)
+        "dmp_stiffness_init": None,  # K0 of the gains; null: policy.stiffness_init
+        "dmp_width": None,  # basis width of the DMP; null: policy.width
     },
     "exploration": {
         "mu": 0.03,  # xi^X on the C-DMP attractors [m]
@@ -69,6 +88,15 @@ DEFAULTS: dict[str, Any] = {
         "via_gains": [[[250.0, 20.0], [20.0, 150.0]], [[150.0, -20.0], [-20.0, 250.0]]],
         "gain_weight": 1.0e5,
         "gain_tolerance": 5.0,  # ||K_t - K_i||_F success bound [N/m]
+        # terminal cost phi = goal_weight * ||x_N - demo.goal||^2 on the final state (0: none, as in the paper)
+        "goal_weight": 0.0,
+        "goal_tolerance": 0.02,  # goal success radius of the coupling task [m]
+        # coupling: a straight corridor through corridor[0] and corridor[1]; cost on the distances
+        # across it of the mass and of its virtual equilibrium point x_d
+        "corridor": [[0.0, 0.0], [1.0, 1.0]],
+        "corridor_weight": 1.0e7,  # w_c on y^2 + y_d^2 at every step
+        "corridor_tolerance": 0.01,  # success: |y| within this at every step [m]
+        "stiffness_weight": 1.0,  # w_K on tr(K_t) at every step (the effort of holding a stiffness)
         # radii of the boolean success tests of via-points-boolean: 1 cm to 50 cm in 1 cm steps
         "boolean_levels": [round(0.01 * i, 2) for i in range(1, 51)],
     },
@@ -90,20 +118,36 @@ TASK_PRESETS: dict[str, dict[str, Any]] = {
     },
     # No control cost: it would break every tie of the piecewise-constant cost (see the README).
     "via-points-boolean": {"task": {"control_weight": 0.0}, "experiment": {"algorithms": ["cpi2"]}},
+    # The mass crosses the last 0.21 m of a 45-degree corridor in a sideways push of 4 N and holds the
+    # goal in it for 0.25 s (see docs/science.md); the basis keeps the paper's density (10 per 0.5 s).
+    "coupling": {
+        "plant": {"duration": 0.75, "field": {"push": [0.0, 4.0], "stretch": [1.2, 3.0]}},
+        "demo": {"duration": 0.5},
+        "policy": {"n_basis": 15},
+        "exploration": {"mu": 0.005},
+        "task": {"goal_weight": 1.0e6},
+        "learner": {"power_lambda": 1.0e5},
+        "experiment": {"algorithms": ["cpi2", "power", "pi2"]},
+    },
 }
 
 _POSITIVE = (
     "plant.mass", "plant.dt", "plant.duration", "policy.width", "policy.kappa_v",
     "policy.stiffness_init", "policy.min_eigenvalue", "policy.max_stiffness",
     "policy.dmp_alpha_z", "policy.dmp_beta_z", "learner.h_lambda", "learner.power_lambda",
-    "task.tolerance", "task.gain_tolerance",
+    "task.tolerance", "task.gain_tolerance", "task.goal_tolerance", "task.corridor_tolerance", "plant.field.width",
 )
 _NON_NEGATIVE = (
     "plant.damping", "exploration.mu", "exploration.stiffness", "exploration.dmp_weights",
     "exploration.dmp_gains", "task.weight", "task.control_weight", "task.gain_weight",
-    "experiment.seed_offset", "demo.seed",
+    "experiment.seed_offset", "demo.seed", "task.goal_weight", "task.corridor_weight", "task.stiffness_weight",
+    "plant.field.divergence",
 )
+_OPTIONAL_NUMBERS = {"demo.duration": "plant.duration", "policy.dmp_stiffness_init": "policy.stiffness_init",
+                     "policy.dmp_width": "policy.width"}
 _CHOICES = {
+    "policy.stiffness_structure": ("full", "diagonal", "fixed"),
+    "policy.dmp_damping": ("fixed", "critical"),
     "learner.power_decay": ("fractional", "literal"),
     "experiment.engine": ("auto", "numba", "numpy"),
 }
@@ -127,6 +171,10 @@ def _deep_update(base: dict, update: Mapping, prefix: str = "") -> None:
 
 
 def _coerce(name: str, default: Any, value: Any) -> Any:
+    if name in _OPTIONAL_NUMBERS and value is None:  # null: "the value of the key it defaults to"
+        return None
+    if default is None:
+        default = 0.0
     if isinstance(default, bool):
         if not isinstance(value, bool):
             raise SettingsError(f"setting '{name}' must be true or false, got {value!r}")
@@ -184,7 +232,10 @@ def get(settings: Mapping, dotted: str) -> Any:
 
 
 def _finite(name: str, value: Any) -> None:
-    if isinstance(value, list):
+    if isinstance(value, Mapping):
+        for key, v in value.items():
+            _finite(f"{name}.{key}", v)
+    elif isinstance(value, list):
         for v in value:
             _finite(name, v)
     elif isinstance(value, float) and not math.isfinite(value):
@@ -196,6 +247,9 @@ def validate(s: Mapping) -> None:
     for section, values in s.items():
         for key, value in values.items():
             _finite(f"{section}.{key}", value)
+    for name in _OPTIONAL_NUMBERS:
+        if get(s, name) is not None and not get(s, name) > 0:
+            raise SettingsError(f"setting '{name}' must be > 0 or null, got {get(s, name)!r}")
     for name in _POSITIVE:
         if not get(s, name) > 0:
             raise SettingsError(f"setting '{name}' must be > 0, got {get(s, name)!r}")
@@ -210,15 +264,27 @@ def validate(s: Mapping) -> None:
     n_steps = plant["duration"] / plant["dt"]
     if abs(n_steps - round(n_steps)) > 1e-9 * n_steps or round(n_steps) < 2:
         raise SettingsError(f"plant.duration / plant.dt must be an integer >= 2, got {n_steps!r}")
-    for name in ("plant.x0", "plant.v0", "demo.start", "demo.goal", "demo.jitter"):
+    for name in ("plant.x0", "plant.v0", "demo.start", "demo.goal", "demo.jitter", "plant.field.start",
+                 "plant.field.end", "plant.field.push", "plant.field.stretch"):
         if len(get(s, name)) != 2:
             raise SettingsError(f"setting '{name}' must hold 2 numbers, got {get(s, name)!r}")
+    field = plant["field"]
+    if field["start"] == field["end"]:
+        raise SettingsError("settings 'plant.field.start' and 'plant.field.end' must differ (they give the axis)")
+    if field["stretch"][0] > field["stretch"][1]:
+        raise SettingsError(f"setting 'plant.field.stretch' must be [on, off] with on <= off, got {field['stretch']!r}")
+    corridor = task["corridor"]
+    if len(corridor) != 2 or any(len(p) != 2 for p in corridor) or corridor[0] == corridor[1]:
+        raise SettingsError(f"setting 'task.corridor' must be two different points [[x, y], [x, y]], got {corridor!r}")
+    if s["demo"]["duration"] is not None and s["demo"]["duration"] > plant["duration"] + 1e-12:
+        raise SettingsError(f"setting 'demo.duration' must not exceed plant.duration, got {s['demo']['duration']!r}")
     if pol["n_basis"] < 2:
         raise SettingsError(f"setting 'policy.n_basis' must be >= 2, got {pol['n_basis']!r}")
     lo, hi = (pol["stiffness_range"] + [None, None])[:2]
     if len(pol["stiffness_range"]) != 2 or not 0 < lo <= hi:
         raise SettingsError(f"setting 'policy.stiffness_range' must be [low, high] with 0 < low <= high, got {pol['stiffness_range']!r}")
-    if pol["min_eigenvalue"] > min(pol["stiffness_init"], lo) or pol["max_stiffness"] < max(pol["stiffness_init"], hi):
+    inits = [pol["stiffness_init"]] + ([] if pol["dmp_stiffness_init"] is None else [pol["dmp_stiffness_init"]])
+    if pol["min_eigenvalue"] > min(*inits, lo) or pol["max_stiffness"] < max(*inits, hi):
         raise SettingsError("settings 'policy.min_eigenvalue' <= initial stiffness <= 'policy.max_stiffness' must hold")
     if s["demo"]["n_demos"] < 2:
         raise SettingsError(f"setting 'demo.n_demos' must be >= 2, got {s['demo']['n_demos']!r}")
@@ -258,6 +324,21 @@ def validate(s: Mapping) -> None:
             raise SettingsError(f"setting '{name}' must be >= 1, got {get(s, name)!r}")
 
 
+def read_yaml_mapping(path: str | Path, what: str) -> dict:
+    """The mapping in the YAML file ``path`` (empty file: ``{}``); :class:`SettingsError` names ``what``."""
+    path = Path(path)
+    try:
+        data = yaml.safe_load(path.read_text())
+    except OSError as exc:
+        raise SettingsError(f"cannot read {what} '{path}': {exc.strerror or exc}") from None
+    except yaml.YAMLError as exc:
+        raise SettingsError(f"{what} '{path}' is not valid YAML: {' '.join(str(exc).split())}") from None
+    data = {} if data is None else data
+    if not isinstance(data, Mapping):
+        raise SettingsError(f"{what} '{path}' must hold a mapping of settings")
+    return dict(data)
+
+
 def load_settings(task: str = "via-points", config: str | Path | Mapping | None = None,
                   overrides: Mapping | None = None) -> dict[str, Any]:
     """Build validated settings: defaults, then the task preset, the config file, the overrides.
@@ -279,16 +360,7 @@ def load_settings(task: str = "via-points", config: str | Path | Mapping | None 
         if isinstance(config, Mapping):
             data = config
         else:
-            path = Path(config)
-            try:
-                data = yaml.safe_load(path.read_text())
-            except OSError as exc:
-                raise SettingsError(f"cannot read config file '{path}': {exc.strerror or exc}") from None
-            except yaml.YAMLError as exc:
-                raise SettingsError(f"config file '{path}' is not valid YAML: {' '.join(str(exc).split())}") from None
-            data = {} if data is None else data
-            if not isinstance(data, Mapping):
-                raise SettingsError(f"config file '{path}' must hold a mapping of settings")
+            data = read_yaml_mapping(config, "config file")
         data = dict(data)
         if "task" in data and isinstance(data["task"], Mapping) and "name" in data["task"]:
             raise SettingsError("the task is chosen with --task, not with 'task.name'")

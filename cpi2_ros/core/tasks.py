@@ -13,10 +13,12 @@ import numpy as np
 
 
 class Task:
-    """Base class: via times on the step grid and the quadratic control cost.
+    """Base class: via times on the step grid, the quadratic control cost and the terminal cost.
 
     :math:`r_t = q_t + \\frac12 \\ddot x_{t,d}^T R\\,\\ddot x_{t,d}` with :math:`R = rI`; the Dirac
-    deltas of the paper become the steps :math:`i = t_v/\\Delta t`.
+    deltas of the paper become the steps :math:`i = t_v/\\Delta t`.  The terminal cost of eq. (4),
+    :math:`\\phi_{t_N} = w_g\\|g - x_{t_N}\\|^2` on the final state (``task.goal_weight``, goal
+    ``demo.goal``), is added to the last step's cost; the paper's tasks have none (:math:`w_g = 0`).
     """
 
     name = "task"
@@ -27,6 +29,17 @@ class Task:
         self.via_steps = np.rint(self.via_times / dt).astype(int)
         self.control_weight = float(t["control_weight"])
         self.power_lambda = float(settings["learner"]["power_lambda"])
+        self.goal = np.asarray(settings["demo"]["goal"], float)
+        self.goal_weight = float(t["goal_weight"])
+
+    def goal_error(self, traj) -> np.ndarray:
+        """:math:`\\|g - x_{t_N}\\|` [m], the distance of the final state from the goal, (B,)."""
+        return np.linalg.norm(traj.x[:, -1] - self.goal, axis=-1)
+
+    def terminal_cost(self, traj) -> np.ndarray:
+        """:math:`\\phi_{t_N}`, shape (B,)."""
+        d = traj.x[:, -1] - self.goal
+        return self.goal_weight * np.einsum("bd,bd->b", d, d)
 
     def errors(self, traj) -> np.ndarray:  # pragma: no cover - overridden
         """Per-via error (B, V): distance [m] or Frobenius norm [N/m]."""
@@ -41,12 +54,19 @@ class Task:
         a = traj.a
         r = 0.5 * self.control_weight * np.einsum("bnd,bnd->bn", a, a)
         np.add.at(r, (slice(None), self.via_steps), self.state_costs(traj))  # via times may coincide
+        if self.goal_weight:
+            r[:, -1] += self.terminal_cost(traj)
         return r
 
     def step_rewards(self, traj) -> np.ndarray:
-        """PoWER's reward :math:`\\tilde r_t = \\sum_v \\delta(t - t_v) \\exp(-q_v/\\lambda)`, (B, N)."""
+        """PoWER's reward :math:`\\tilde r_t = \\sum_v \\delta(t - t_v) \\exp(-q_v/\\lambda)`, (B, N).
+
+        With a terminal cost, :math:`\\exp(-\\phi_{t_N}/\\lambda)` is added at the last step.
+        """
         r = np.zeros(traj.a.shape[:2])
         np.add.at(r, (slice(None), self.via_steps), np.exp(-self.state_costs(traj) / self.power_lambda))
+        if self.goal_weight:
+            r[:, -1] += np.exp(-self.terminal_cost(traj) / self.power_lambda)
         return r
 
     def total_cost(self, traj) -> np.ndarray:
@@ -119,7 +139,62 @@ class ViaGains(Task):
         return np.all(self.errors(traj) <= self.tolerance, axis=-1)
 
 
-TASK_CLASSES = {c.name: c for c in (ViaPoints, ViaPointsBoolean, ViaGains)}
+class Coupling(Task):
+    """Move along a slanted corridor, cheaply: a task where the coupling term of :math:`K_t` pays.
+
+    With the corridor's start :math:`c` and unit normal :math:`n`, the across-distance
+    :math:`y_{t_i} = n^T(x_{t_{i+1}} - c)` of the state each command leads to, and the goal
+    :math:`g` (``demo.goal``),
+
+    .. math::
+        r_{t_i} = w_c\\,y_{t_i}^2 + w_K\\,\\mathrm{tr}\\,K_{t_i}
+                  + \\tfrac12\\ddot x_{t_i,d}^T R\\,\\ddot x_{t_i,d},\\qquad
+        \\phi_{t_N} = w_g\\|g - x_{t_N}\\|^2
+
+    (``task.corridor_weight``, ``task.stiffness_weight``, ``task.control_weight``,
+    ``task.goal_weight``).  Deviation *along* the corridor costs nothing, stiffness costs in every
+    direction.  Success: :math:`\\max_i |y_{t_i}| \\le` ``task.corridor_tolerance`` and
+    :math:`\\|g - x_{t_N}\\| \\le` ``task.goal_tolerance``.  PoWER's reward is
+    :math:`\\tilde r_t = \\exp(-r_t/\\lambda)` at every step (the terminal cost in the last one).
+    """
+
+    name = "coupling"
+
+    def __init__(self, settings):
+        super().__init__(settings)
+        t = settings["task"]
+        c, end = np.asarray(t["corridor"], float)
+        e = (end - c) / np.linalg.norm(end - c)
+        self.corridor_start, self.normal = c, np.array([-e[1], e[0]])
+        self.corridor_weight, self.stiffness_weight = float(t["corridor_weight"]), float(t["stiffness_weight"])
+        self.tolerance, self.goal_tolerance = float(t["corridor_tolerance"]), float(t["goal_tolerance"])
+
+    def across(self, traj) -> np.ndarray:
+        """:math:`y_{t_i}`, the signed distance across the corridor after each command, (B, N)."""
+        return (traj.x[:, 1:] - self.corridor_start) @ self.normal
+
+    def errors(self, traj):
+        """Per rollout: the largest across-distance [m] and the goal error [m], (B, 2)."""
+        return np.stack([np.abs(self.across(traj)).max(axis=-1), self.goal_error(traj)], -1)
+
+    def step_costs(self, traj):
+        a = traj.a
+        y = self.across(traj)
+        yd = (traj.x_ref - self.corridor_start) @ self.normal
+        r = (self.corridor_weight * (y * y + yd * yd) + self.stiffness_weight * (traj.K[..., 0, 0] + traj.K[..., 1, 1])
+             + 0.5 * self.control_weight * np.einsum("bnd,bnd->bn", a, a))
+        r[:, -1] += self.terminal_cost(traj)
+        return r
+
+    def step_rewards(self, traj):
+        return np.exp(-self.step_costs(traj) / self.power_lambda)
+
+    def success(self, traj):
+        e = self.errors(traj)
+        return (e[:, 0] <= self.tolerance) & (e[:, 1] <= self.goal_tolerance)
+
+
+TASK_CLASSES = {c.name: c for c in (ViaPoints, ViaPointsBoolean, ViaGains, Coupling)}
 
 
 def make_task(settings: Mapping) -> Task:

@@ -12,12 +12,13 @@ from typing import Mapping
 
 import numpy as np
 
+from .dynamics import field_force_xy
 from .policies import min_eigenvalue_2x2
 
 STRUCTURE_KEYS = {
     "cdmp": ("n_steps", "dt", "n_basis", "width", "kappa_v", "min_eigenvalue"),
     "dmp": ("n_steps", "dt", "n_basis", "width", "kappa_v", "min_eigenvalue", "alpha_z", "beta_z", "nu_end",
-            "start", "goal"),
+            "start", "goal", "feedforward"),
 }
 PARAM_SHAPES = {"cdmp": {"mu": (2,), "K": (2, 2)}, "dmp": {"w": (2,), "k": (2,)}}
 
@@ -95,6 +96,8 @@ def validate_policy(kind: str, fields: Mapping[str, np.ndarray], bounds: Bounds 
         raise ValidationError("policy_damping", f"damping kappa_v must be >= 0, got {st['kappa_v']}")
     if kind == "dmp" and not 0 < st["nu_end"] < 1:
         raise ValidationError("policy_structure", f"policy 'nu_end' must lie in (0, 1), got {st['nu_end']}")
+    if kind == "dmp" and st["feedforward"] not in (0.0, 1.0):
+        raise ValidationError("policy_structure", f"policy 'feedforward' must be 0 or 1, got {st['feedforward']}")
     P = st["n_basis"]
     params = {}
     for name, tail in PARAM_SHAPES[kind].items():
@@ -178,16 +181,23 @@ def checked_point_mass_step(mdt, x0: float, x1: float, v0: float, v1: float, a0:
     """``validate_command``, :func:`~cpi2_ros.core.dynamics.point_mass_step_xy` with
     ``mdt = (mass, damping, dt)`` and ``validate_state`` of the result: the simulator's step.
 
-    Returns the next ``x0, x1, v0, v1``; raises :class:`ValidationError` (category
-    ``command_*`` for the command, ``state_*`` for the state it leads to)."""
+    ``mdt = (mass, damping, dt, field)`` adds the force of a force field, ``field`` being
+    :attr:`~cpi2_ros.core.dynamics.ForceField.params` (:func:`~cpi2_ros.core.dynamics.field_force_xy`
+    at the current position).  Returns the next ``x0, x1, v0, v1``; raises :class:`ValidationError`
+    (category ``command_*`` for the command, ``state_*`` for the state it leads to)."""
     p, v, m = bounds.max_position, bounds.max_velocity, bounds.max_acceleration
     if not (-m <= a0 <= m and -m <= a1 <= m and m < math.inf):
         validate_command(a0, a1, bounds)
-    mass, d, dt = mdt
+    if len(mdt) == 3:
+        mass, d, dt = mdt
+        f0 = f1 = 0.0
+    else:
+        mass, d, dt, field = mdt
+        f0, f1 = field_force_xy(field, x0, x1)
     u0 = mass * a0 + d * v0  # point_mass_step_xy's expressions, written out (see the section comment)
     u1 = mass * a1 + d * v1
-    w0 = v0 + dt * ((u0 - d * v0) / mass)
-    w1 = v1 + dt * ((u1 - d * v1) / mass)
+    w0 = v0 + dt * ((u0 - d * v0 + f0) / mass)
+    w1 = v1 + dt * ((u1 - d * v1 + f1) / mass)
     y0, y1 = x0 + dt * w0, x1 + dt * w1
     if not (-p <= y0 <= p and -p <= y1 <= p and -v <= w0 <= v and -v <= w1 <= v and p < math.inf and v < math.inf):
         validate_state(y0, y1, w0, w1, bounds)

@@ -106,6 +106,8 @@ def worker_commands(settings: dict, ns: str, several: bool, step_reliability: st
     sim_params = ["-p", f"mass:={float(p['mass'])!r}", "-p", f"damping:={float(p['damping'])!r}",
                   "-p", f"dt:={float(p['dt'])!r}", "-p", f"x0:={_ros_list(p['x0'])}",
                   "-p", f"v0:={_ros_list(p['v0'])}", *clock]
+    for key, value in p["field"].items():  # the force field, as the simulator's field_* parameters
+        sim_params += ["-p", f"field_{key}:={_ros_list(value) if isinstance(value, list) else repr(float(value))}"]
     ctl_params = ["-p", f"max_stiffness:={float(settings['policy']['max_stiffness'])!r}"]
     tag = ns.strip("/").replace("/", "_") or "worker"
     if composed:  # the parameters apply to the node that declares them

@@ -27,17 +27,25 @@ from geometry_msgs.msg import AccelStamped
 from msg_helpers import MessageError
 from msg_helpers.raw import DoneDecoder, clock_decoder, command_decoder, start_decoder, state_decoder
 
-from ..core.dynamics import PointMass
+from ..core.dynamics import ForceField, PointMass
 from ..core.validation import Bounds, ValidationError, checked_point_mass_step
 from .common import (CLOCK, CLOCK_QOS, COMMAND, DONE_ABORTED, DONE_INVALID_COMMAND, DONE_INVALID_STATE, DONE_OK,
                      EVENT_QOS, ROLLOUT_DONE, ROLLOUT_START, STATE, STEP_QOS, Diagnostics, StartupError, declare,
                      declare_step_reliability, reject_changes_while, run_node, step_qos, watched_publisher)
 
 NS = 1_000_000_000
+# The force field's parameters: name (field_<name>), default (no force), description
+FIELD_PARAMETERS = (
+    ("start", [0.0, 0.0], "the axis runs from here [m]"), ("end", [1.0, 1.0], "towards here [m]"),
+    ("divergence", 0.0, "outward force per metre off the axis [N/m]"), ("width", 0.05, "ridge width [m]"),
+    ("push", [0.0, 0.0], "constant force along and across the axis [N]"),
+    ("stretch", [0.0, 0.0], "along-distance from start where the field acts, [on, off) [m]"),
+)
 
 
 class SimulatorNode(Node):
-    """The plant node; parameters ``mass``, ``damping``, ``dt``, ``x0``, ``v0`` and bounds."""
+    """The plant node; parameters ``mass``, ``damping``, ``dt``, ``x0``, ``v0``, the force field
+    ``field_*`` (the settings' ``plant.field``; read-only) and bounds."""
 
     def __init__(self, **kwargs):
         super().__init__("simulator", **kwargs)
@@ -52,11 +60,18 @@ class SimulatorNode(Node):
                                                       "refuse commands beyond |a| [m/s^2]", low=0.0, high=1e12),
                              max_steps=declare(self, "max_steps", 1_000_000, "longest accepted rollout", low=1, high=10**9))
         clock_topic = declare(self, "clock_topic", CLOCK, "where sim time is published ('/clock')", read_only=True)
-        for name, value in (("x0", x0), ("v0", v0)):
+        field = {key: declare(self, f"field_{key}", default, f"force field (settings plant.field.{key}): {doc}",
+                              read_only=True) for key, default, doc in FIELD_PARAMETERS}
+        for name, value in (("x0", x0), ("v0", v0), *((f"field_{k}", field[k]) for k in ("start", "end", "push",
+                                                                                           "stretch"))):
             if len(value) != 2 or not np.all(np.isfinite(value)):
                 raise StartupError(f"parameter '{name}' must hold 2 finite numbers, got {list(value)}")
-        self.plant = PointMass(mass, damping, dt)
-        self._mdt = (mass, damping, dt)  # the plant's numbers, as point_mass_step_xy takes them
+        try:
+            self.field = ForceField.from_settings(field)
+        except ValueError as exc:
+            raise StartupError(f"parameters 'field_*': {exc}") from None
+        self.plant = PointMass(mass, damping, dt, self.field)
+        self._mdt = self._step_numbers()
         self.x0, self.v0 = np.array(x0, float), np.array(v0, float)
         self.dt_ns = int(round(dt * NS))
         self.diag = Diagnostics(self)
@@ -91,7 +106,13 @@ class SimulatorNode(Node):
         self.resends = 0
         self._watched = (-1, -1)
         self.create_timer(self.resend_s / 2, self._check_stall, clock=RosClock(clock_type=ClockType.STEADY_TIME))
-        self.get_logger().info(f"point mass m={mass} d={damping} dt={dt}; waiting for {self.resolve_topic_name(ROLLOUT_START)}")
+        self.get_logger().info(f"point mass m={mass} d={damping} dt={dt}{'' if self.field is None else f', {self.field}'}; "
+                               f"waiting for {self.resolve_topic_name(ROLLOUT_START)}")
+
+    def _step_numbers(self) -> tuple:
+        """The plant's numbers as checked_point_mass_step takes them: (m, d, dt[, field])."""
+        p = self.plant
+        return (p.mass, p.damping, p.dt) if self.field is None else (p.mass, p.damping, p.dt, self.field.params)
 
     def _check_stall(self) -> None:
         now = (self.rollout_id, self.step) if self.active else (-1, -1)
@@ -109,8 +130,8 @@ class SimulatorNode(Node):
         p = {q.name: q.value for q in params}
         if {"mass", "damping", "dt"} & set(p):
             self.plant = PointMass(self.get_parameter("mass").value, self.get_parameter("damping").value,
-                                   self.get_parameter("dt").value)
-            self._mdt = (self.plant.mass, self.plant.damping, self.plant.dt)
+                                   self.get_parameter("dt").value, self.field)
+            self._mdt = self._step_numbers()
             self.dt_ns = int(round(self.plant.dt * NS))
         if "x0" in p:
             self.x0 = np.array(p["x0"], float)

@@ -1,0 +1,331 @@
+"""``cpi2 study STUDY.yaml --out DIR``: a grid of learning sessions in-process, summarised.
+
+A study file names the grid::
+
+    name: coupling                  # optional (default: the file's stem)
+    description: what it shows      # optional
+    task: coupling                  # the default task of every variant
+    seeds: 10                       # per cell, batched in one session
+    seed_offset: 0
+    rollouts: 2005
+    settings: {}                    # nested settings for every cell
+    algorithms: [cpi2, power]       # or a mapping algorithm -> stiffness structures
+    structures: [full, diagonal]    # of the algorithms given as a list (default: [full])
+    thresholds: [0.01, 0.005]       # optional: rollouts to task at each of these error bounds too
+    variants:                       # the rows (default: one variant, the task's defaults)
+      - name: defaults
+        preset: defaults            # config/presets/<name>.yaml, or a YAML path relative to the study file
+        task: via-points            # optional: another task for this variant
+        settings: {...}             # nested settings on top of the preset
+        algorithms: ...             # optional: this variant's own algorithms (list or mapping)
+
+Every cell (variant x algorithm x structure) runs ``seeds`` seeds of one algorithm; its settings
+are the task's defaults, then the study's ``settings``, the variant's preset, the variant's
+``settings`` and ``policy.stiffness_structure``, all checked by the settings schema.  An unknown
+key anywhere is an error that names it.  Writes ``study.json``, ``study.md`` and ``study.png``
+(and ``ellipses.png`` for the coupling task).
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import sys
+import time
+from pathlib import Path
+from typing import Any, Callable, Mapping
+
+import numpy as np
+
+from .core.experiment import Session
+from .core.policies import STIFFNESS_STRUCTURES
+from .core.settings import ALGORITHMS, TASKS, SettingsError, load_settings, read_yaml_mapping
+
+PRESETS = Path(__file__).resolve().parents[1] / "config" / "presets"
+STUDY_KEYS = {"name", "description", "task", "seeds", "seed_offset", "rollouts", "settings", "algorithms",
+              "structures", "thresholds", "variants"}
+VARIANT_KEYS = {"name", "preset", "task", "settings", "algorithms", "structures"}
+
+
+class StudyError(SettingsError):
+    """A study file that cannot be run; the message names the key."""
+
+
+def _merge(base: dict, update: Mapping) -> dict:
+    """Nested update of plain mappings (the schema checks the keys afterwards)."""
+    for key, value in update.items():
+        if isinstance(value, Mapping) and isinstance(base.get(key), dict):
+            _merge(base[key], value)
+        else:
+            base[key] = copy.deepcopy(value)
+    return base
+
+
+def _mapping(name: str, value: Any) -> dict:
+    if value is None:
+        return {}
+    if not isinstance(value, Mapping):
+        raise StudyError(f"study key '{name}' must be a mapping, got {value!r}")
+    return dict(value)
+
+
+def _positive_int(name: str, value: Any, allow_zero: bool = False) -> int:
+    if isinstance(value, bool) or not isinstance(value, int) or value < (0 if allow_zero else 1):
+        raise StudyError(f"study key '{name}' must be an integer >= {0 if allow_zero else 1}, got {value!r}")
+    return value
+
+
+def _algorithms(name: str, algorithms: Any, structures: Any) -> list[tuple[str, str]]:
+    """(algorithm, structure) pairs from a list plus ``structures``, or from a mapping."""
+    if isinstance(algorithms, Mapping):
+        pairs = []
+        for algo, structs in algorithms.items():
+            structs = [structs] if isinstance(structs, str) else structs
+            if not isinstance(structs, list) or not structs:
+                raise StudyError(f"study key '{name}.{algo}' must list stiffness structures, got {structs!r}")
+            pairs += [(algo, s) for s in structs]
+    elif isinstance(algorithms, list) and algorithms:
+        structs = ["full"] if structures is None else structures
+        if not isinstance(structs, list) or not structs:
+            raise StudyError(f"study key 'structures' must be a non-empty list, got {structs!r}")
+        pairs = [(a, s) for a in algorithms for s in structs]
+    else:
+        raise StudyError(f"study key '{name}' must be a non-empty list or a mapping, got {algorithms!r}")
+    for algo, struct in pairs:
+        if algo not in ALGORITHMS:
+            raise StudyError(f"study key '{name}': unknown algorithm {algo!r}; choose from {', '.join(ALGORITHMS)}")
+        if struct not in STIFFNESS_STRUCTURES:
+            raise StudyError(f"study key '{name}': unknown stiffness structure {struct!r}; choose from "
+                             f"{', '.join(STIFFNESS_STRUCTURES)}")
+    if len(set(pairs)) != len(pairs):
+        raise StudyError(f"study key '{name}' repeats an algorithm and structure")
+    return pairs
+
+
+def preset_path(name: str, base: Path | None = None) -> Path:
+    """``config/presets/<name>.yaml``, or ``name`` as a path (relative to ``base``)."""
+    p = Path(name)
+    if p.suffix in (".yaml", ".yml"):
+        return p if p.is_absolute() or base is None else base / p
+    return PRESETS / f"{name}.yaml"
+
+
+def load_study(spec: str | Path | Mapping) -> dict:
+    """Parse and check a study; return ``{"name", "description", "cells", ...}``.
+
+    Every cell carries its fully resolved, validated ``settings``.
+    """
+    base = None
+    if not isinstance(spec, Mapping):
+        path = Path(spec)
+        base = path.resolve().parent
+        data = read_yaml_mapping(path, "study file")
+        default_name = path.stem
+    else:
+        data, default_name = dict(spec), "study"
+    unknown = sorted(set(data) - STUDY_KEYS)
+    if unknown:
+        raise StudyError(f"unknown study key '{unknown[0]}' (known: {', '.join(sorted(STUDY_KEYS))})")
+    task = data.get("task", "via-points")
+    if task not in TASKS:
+        raise StudyError(f"study key 'task': unknown task {task!r}; choose one of {', '.join(TASKS)}")
+    seeds = _positive_int("seeds", data.get("seeds", 10))
+    offset = _positive_int("seed_offset", data.get("seed_offset", 0), allow_zero=True)
+    rollouts = _positive_int("rollouts", data.get("rollouts", 2005))
+    common = _mapping("settings", data.get("settings"))
+    thresholds = data.get("thresholds", [])
+    if not isinstance(thresholds, list) or any(isinstance(t, bool) or not isinstance(t, (int, float)) or t <= 0
+                                               for t in thresholds):
+        raise StudyError(f"study key 'thresholds' must list positive numbers, got {thresholds!r}")
+    variants = data.get("variants") or [{"name": "defaults"}]
+    if not isinstance(variants, list):
+        raise StudyError(f"study key 'variants' must be a list, got {variants!r}")
+    cells, names = [], set()
+    for i, v in enumerate(variants):
+        where = f"variants[{i}]"
+        if not isinstance(v, Mapping):
+            raise StudyError(f"study key '{where}' must be a mapping, got {v!r}")
+        unknown = sorted(set(v) - VARIANT_KEYS)
+        if unknown:
+            raise StudyError(f"unknown study key '{where}.{unknown[0]}' (known: {', '.join(sorted(VARIANT_KEYS))})")
+        vname = str(v.get("name", v.get("preset", f"variant {i}")))
+        if vname in names:
+            raise StudyError(f"study key '{where}.name': variant {vname!r} appears twice")
+        names.add(vname)
+        vtask = v.get("task", task)
+        if vtask not in TASKS:
+            raise StudyError(f"study key '{where}.task': unknown task {vtask!r}; choose one of {', '.join(TASKS)}")
+        overrides = copy.deepcopy(common)
+        if "preset" in v:
+            _merge(overrides, read_yaml_mapping(preset_path(str(v["preset"]), base), f"preset of {where}"))
+        _merge(overrides, _mapping(f"{where}.settings", v.get("settings")))
+        if "experiment" in overrides:
+            raise StudyError(f"study key '{where}': seeds, rollouts and algorithms are set by the study, "
+                             "not by 'experiment' settings")
+        if "algorithms" in v or "structures" in v:
+            pairs = _algorithms(f"{where}.algorithms", v.get("algorithms", data.get("algorithms", ["cpi2"])),
+                                v.get("structures", data.get("structures")))
+        else:
+            pairs = _algorithms("algorithms", data.get("algorithms", ["cpi2"]), data.get("structures"))
+        for algo, struct in pairs:
+            ov = _merge(copy.deepcopy(overrides), {
+                "policy": {"stiffness_structure": struct},
+                "experiment": {"seeds": seeds, "seed_offset": offset, "rollouts": rollouts, "algorithms": [algo]}})
+            try:
+                settings = load_settings(vtask, None, ov)
+            except SettingsError as exc:
+                raise StudyError(f"{where} ({vname}): {exc}") from None
+            cells.append({"variant": vname, "task": vtask, "algorithm": algo, "structure": struct,
+                          "settings": settings})
+    return {"name": str(data.get("name", default_name)), "description": str(data.get("description", "")).strip(),
+            "seeds": seeds, "seed_offset": offset, "rollouts": rollouts, "thresholds": [float(t) for t in thresholds],
+            "cells": cells}
+
+
+def _quartiles(values: list) -> dict:
+    """Median and quartiles; a never-reached seed (None) counts as infinitely many rollouts."""
+    a = np.array([np.inf if v is None else v for v in values], float)
+    method = "linear" if np.all(np.isfinite(a)) else "nearest"
+    q = np.percentile(a, [25, 50, 75], method=method)
+    return {"q25": float(q[0]), "median": float(q[1]), "q75": float(q[2])}
+
+
+def rollouts_to_bound(eval_rollouts: list[int], errors: np.ndarray, bound: float) -> list[int | None]:
+    """Per seed: the first evaluation from which every later one has all errors within ``bound``.
+
+    ``errors`` is (E, S, V), as recorded after every update (the same rule as ``rollouts_to_task``).
+    """
+    ok = np.all(errors <= bound, axis=-1)  # (E, S)
+    out: list[int | None] = []
+    for s in range(ok.shape[1]):
+        fails = np.flatnonzero(~ok[:, s])
+        first = 0 if fails.size == 0 else fails[-1] + 1
+        out.append(eval_rollouts[first] if first < ok.shape[0] else None)
+    return out
+
+
+def run_cell(cell: Mapping, thresholds: list[float], progress: Callable[[int], None] | None = None) -> tuple[dict, Session]:
+    """One cell: a session over the study's seeds; returns its summary and the session."""
+    s = cell["settings"]
+    ex = s["experiment"]
+    seeds = list(range(ex["seed_offset"], ex["seed_offset"] + ex["seeds"]))
+    t0 = time.perf_counter()
+    sess = Session(s, cell["algorithm"], seeds).run_all(progress)
+    wall = time.perf_counter() - t0
+    r = sess.result()
+    cost = np.asarray(r["noiseless_cost"])  # (S, E)
+    errors = np.asarray(sess.evaluations.errors)  # (E, S, V)
+    out = {k: cell[k] for k in ("variant", "task", "algorithm", "structure")}
+    out.update({
+        "rollouts_to_task": r["rollouts_to_task"], "rollouts_to_task_stats": _quartiles(r["rollouts_to_task"]),
+        "reached": int(sum(v is not None for v in r["rollouts_to_task"])), "seeds": len(seeds),
+        "final_noiseless_cost": r["final_noiseless_cost"], "final_cost_stats": _quartiles(r["final_noiseless_cost"]),
+        "final_errors": r["final_errors"], "final_goal_error": r["final_goal_error"],
+        "goal_error_stats": _quartiles(r["final_goal_error"]), "settled_goal_error": r["settled_goal_error"],
+        "settled_goal_error_stats": _quartiles(r["settled_goal_error"]),
+        "initial_errors": r["initial_errors"], "initial_goal_error": r["initial_goal_error"],
+        "initial_noiseless_cost": r["initial_noiseless_cost"],
+        "thresholds": {f"{b:g}": _quartiles(rollouts_to_bound(r["eval_rollouts"], errors, b)) |
+                       {"reached": int(sum(v is not None for v in rollouts_to_bound(r["eval_rollouts"], errors, b)))}
+                       for b in thresholds},
+        "eval_rollouts": r["eval_rollouts"],
+        "cost_q25": np.percentile(cost, 25, axis=0).tolist(), "cost_median": np.median(cost, axis=0).tolist(),
+        "cost_q75": np.percentile(cost, 75, axis=0).tolist(),
+        "final_mean": r["final_mean"], "wall_s": wall, "settings": cell["settings"],
+    })
+    return out, sess
+
+
+def run_study(study: Mapping, progress: Callable[[int], None] | None = None) -> tuple[list[dict], list[Session]]:
+    """Every cell in order; returns their summaries and sessions."""
+    rows, sessions = [], []
+    for cell in study["cells"]:
+        row, sess = run_cell(cell, study["thresholds"], progress)
+        rows.append(row)
+        sessions.append(sess)
+    return rows, sessions
+
+
+LABELS = {"cpi2": "C-PI²", "pi2": "PI²", "power": "PoWER"}
+
+
+def _fmt(stats: Mapping, digits: str = ".0f") -> str:
+    def one(v):
+        return "never" if not np.isfinite(v) else format(v, digits)
+    return f"{one(stats['median'])} [{one(stats['q25'])}–{one(stats['q75'])}]"
+
+
+def _structure_label(row: Mapping) -> str:
+    if row["algorithm"] == "pi2":
+        return "fixed gains" if row["structure"] == "fixed" else "diagonal (per-DoF gains)"
+    return row["structure"]
+
+
+def markdown_table(study: Mapping, rows: list[dict], command: str) -> str:
+    """The study's table: one row per cell, medians [quartiles] over the seeds."""
+    goal = any(r["task"] in ("via-points", "via-points-boolean", "coupling") for r in rows)
+    head = ["variant", "algorithm", "stiffness", "rollouts to task", "reached", "final cost"]
+    head += [f"to ≤ {b:g}" for b in study["thresholds"]]
+    head += ["initial errors", "goal error at T [mm]", "at rest [mm]"] if goal else ["initial errors"]
+    lines = [f"<!-- produced by: {command} -->", "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for r in rows:
+        unit = 1000.0 if r["task"] != "via-gains" else 1.0
+        init = " / ".join(f"{e * unit:.0f}" if unit > 1 else f"{e:.1f}" for e in r["initial_errors"])
+        cells = [r["variant"], LABELS[r["algorithm"]], _structure_label(r), _fmt(r["rollouts_to_task_stats"]),
+                 f"{r['reached']}/{r['seeds']}", _fmt(r["final_cost_stats"], ".3g")]
+        cells += [f"{_fmt(r['thresholds'][f'{b:g}'])} ({r['thresholds'][f'{b:g}']['reached']})"
+                  for b in study["thresholds"]]
+        cells.append(init + (" mm" if unit > 1 else " N/m"))
+        if goal:
+            g = {k: r["goal_error_stats"][k] * 1000 for k in ("median", "q25", "q75")}
+            h = {k: r["settled_goal_error_stats"][k] * 1000 for k in ("median", "q25", "q75")}
+            cells += [_fmt(g), _fmt(h)]
+        lines.append("| " + " | ".join(cells) + " |")
+    seeds = f"{study['seeds']} seeds (from {study['seed_offset']}) × {study['rollouts']} rollouts per cell"
+    return "\n".join([f"## {study['name']}", "", study["description"], "", seeds + "; medians [quartiles] over "
+                      "the seeds. Rollouts to task: the first evaluation from which every later noiseless "
+                      "evaluation succeeds (never: not within the budget, counted as infinite).", "",
+                      *lines, ""])
+
+
+def write_study(study: Mapping, rows: list[dict], sessions: list[Session], out: Path, command: str,
+                wall: float) -> list[Path]:
+    """``study.json``, ``study.md``, ``study.png`` (and ``ellipses.png`` for coupling cells) in ``out``."""
+    from .plotting import fig_study_costs, fig_study_ellipses
+
+    out.mkdir(parents=True, exist_ok=True)
+    from .cli import environment
+
+    doc = {"name": study["name"], "description": study["description"], "command": command,
+           "seeds": study["seeds"], "seed_offset": study["seed_offset"], "rollouts": study["rollouts"],
+           "thresholds": study["thresholds"], "wall_s": wall, "environment": environment(), "cells": rows}
+    paths = [out / "study.json", out / "study.md"]
+    paths[0].write_text(json.dumps(doc, indent=1))
+    paths[1].write_text(markdown_table(study, rows, command))
+    paths.append(fig_study_costs(study, rows, out / "study.png"))
+    coupling = [(r, s) for r, s in zip(rows, sessions) if r["task"] == "coupling" and r["algorithm"] != "pi2"]
+    if coupling:
+        paths.append(fig_study_ellipses(coupling, out / "ellipses.png"))
+    return paths
+
+
+def main(args) -> int:
+    """The ``cpi2 study`` command."""
+    from tqdm import tqdm
+
+    from .cli import _out_dir
+
+    study = load_study(args.study)
+    out = _out_dir(args.out)
+    total = sum(c["settings"]["experiment"]["rollouts"] for c in study["cells"])
+    command = f"cpi2 study {args.study} --out {args.out}"
+    t0 = time.perf_counter()
+    with tqdm(total=total, unit="rollout", desc=f"{study['name']}: {len(study['cells'])} cells x "
+              f"{study['seeds']} seeds", file=sys.stderr, disable=args.quiet) as bar:
+        rows, sessions = run_study(study, bar.update)
+    wall = time.perf_counter() - t0
+    paths = write_study(study, rows, sessions, out, command, wall)
+    print(markdown_table(study, rows, command))
+    print(f"{study['name']}: {len(rows)} cells x {study['seeds']} seeds x {study['rollouts']} rollouts in {wall:.1f} s")
+    print("wrote " + ", ".join(str(p) for p in paths))
+    return 0
