@@ -5,7 +5,7 @@ PY     := $(VENV)/bin/python
 CPI2   := $(VENV)/bin/cpi2
 OUT    ?= results
 
-.PHONY: setup demo test reproduce bench clean
+.PHONY: setup demo test reproduce studies bench clean
 
 setup: $(VENV)/.installed
 
@@ -30,6 +30,11 @@ reproduce: setup
 	$(CPI2) reproduce --task via-points --out $(OUT)/via-points
 	$(CPI2) reproduce --task via-gains --out $(OUT)/via-gains
 	$(CPI2) reproduce --task via-points-boolean --out $(OUT)/via-points-boolean
+	$(CPI2) reproduce --task coupling --out $(OUT)/coupling
+
+# The evidence of docs/science.md: every shipped study, one after the other (about 5 minutes).
+studies: setup
+	for f in studies/*.yaml; do $(CPI2) study $$f --out $(OUT)/studies/$$(basename $$f .yaml) --quiet || exit 1; done
 
 bench: setup
 	$(CPI2) bench

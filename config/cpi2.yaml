@@ -9,6 +9,13 @@
     dt: 0.002              # [s]; the sim-time step
     x0: [0.0, 0.0]         # start position, reset at every rollout [m]
     v0: [0.0, 0.0]         # start velocity [m/s]
+    # the force field (settings plant.field; cpi2 run passes the task's): none by default
+    field_start: [0.0, 0.0]    # its axis runs from here [m] ...
+    field_end: [1.0, 1.0]      # ... towards here [m]
+    field_divergence: 0.0      # outward force per metre off the axis [N/m]
+    field_width: 0.05          # the ridge's width [m]
+    field_push: [0.0, 0.0]     # constant force along and across the axis [N]
+    field_stretch: [0.0, 0.0]  # along-distance from field_start where the field acts, [on, off) [m]
     max_position: 100.0    # a rollout leaving |x| <= this is ended as invalid [m]
     max_velocity: 1000.0   # [m/s]
     max_acceleration: 100000.0  # commands beyond this never reach the plant [m/s^2]
@@ -24,7 +31,7 @@
     step_reliability: best_effort  # command/stiffness/desired QoS offer; reliable to record them
 /**/learner:
   ros__parameters:
-    task: via-points       # via-points | via-gains | via-points-boolean
+    task: via-points       # via-points | via-gains | via-points-boolean | coupling
     algorithm: cpi2        # cpi2 | pi2 | power
     seed: 0
     rollouts: 60

@@ -116,12 +116,13 @@ def fig_stiffness(results: Mapping, sessions: Mapping, path: Path) -> Path:
 ELLIPSE_SCALE = 2e-4  # [m per N/m]: a 250 N/m eigenvalue is drawn as a 5 cm semi-axis
 
 
-def _ellipses(ax, x: np.ndarray, K: np.ndarray, every: int, colour: str) -> None:
+def _ellipses(ax, x: np.ndarray, K: np.ndarray, every: int, colour: str, start: int = 0,
+              scale: float = ELLIPSE_SCALE) -> None:
     """Stiffness ellipses (semi-axes = eigenvalues along the eigenvectors) at every ``every``-th state."""
     u = np.linspace(0, 2 * np.pi, 60)
     circle = np.stack([np.cos(u), np.sin(u)])
-    for i in range(0, K.shape[0], every):
-        ellipse = ELLIPSE_SCALE * K[i] @ circle  # the forces of unit displacements in every direction
+    for i in range(start, K.shape[0], every):
+        ellipse = scale * K[i] @ circle  # the forces of unit displacements in every direction
         ax.plot(x[i, 0] + ellipse[0], x[i, 1] + ellipse[1], color=colour, linewidth=0.8)
 
 
@@ -143,24 +144,45 @@ def _corridor(ax, settings: Mapping) -> None:
                 label="force field")
 
 
+def _field_view(ax, settings: Mapping, x: np.ndarray, K: np.ndarray, colour: str) -> None:
+    """The path from shortly before the force field on, its ellipses every 10 steps, zoomed in."""
+    f = settings["plant"]["field"]
+    a, b = np.asarray(f["start"], float), np.asarray(f["end"], float)
+    s = (x - a) @ ((b - a) / np.linalg.norm(b - a))
+    first = int(np.argmax(s >= f["stretch"][0] - 0.1)) if np.any(s >= f["stretch"][0] - 0.1) else 0
+    _corridor(ax, settings)
+    ax.plot(x[first:, 0], x[first:, 1], color=colour, linewidth=1)
+    _ellipses(ax, x, K, 10, colour, start=first, scale=ELLIPSE_SCALE / 2)
+    lo, hi = x[first:].min(0) - 0.08, x[first:].max(0) + 0.08
+    mid, half = (lo + hi) / 2, (hi - lo).max() / 2
+    ax.set_xlim(mid[0] - half, mid[0] + half)
+    ax.set_ylim(mid[1] - half, mid[1] + half)
+    ax.set_aspect("equal")
+
+
 def fig_coupling(results: Mapping, sessions: Mapping, path: Path) -> Path:
     """Fig. 2 for the coupling task: seed 0's final path with stiffness ellipses, per algorithm."""
     settings = results["settings"]
     names = [n for n in sessions if n != "pi2"] or list(sessions)
-    fig, axes = plt.subplots(1, len(names), figsize=(4.6 * len(names), 4.6), squeeze=False)
-    for ax, name in zip(axes[0], names):
+    fig, axes = plt.subplots(2, len(names), figsize=(4.6 * len(names), 9.0), squeeze=False)
+    for col, name in enumerate(names):
         sess = sessions[name]
         tr = sess.run(sess.learner.mean[:1])
+        ax = axes[0, col]
         _corridor(ax, settings)
         ax.plot(tr.x[0, :, 0], tr.x[0, :, 1], color=COLOURS[name], label=f"{LABELS[name]} after "
                 f"{results['algorithms'][name]['eval_rollouts'][-1]} rollouts")
         _ellipses(ax, tr.x[0], tr.K[0], 25, COLOURS[name])
         ax.set_title(f"{LABELS[name]} (seed {sess.seeds[0]}), {sess.policy.stiffness_structure} K")
         ax.set_aspect("equal", adjustable="datalim")
-        ax.grid(alpha=0.3)
         ax.legend(fontsize=7, loc="upper left")
-        ax.set_xlabel("x [m]")
-        ax.set_ylabel("y [m]")
+        _field_view(axes[1, col], settings, tr.x[0], tr.K[0], COLOURS[name])
+        axes[1, col].set_title(f"in the force field: every 10 steps, {ELLIPSE_SCALE * 500:g} mm per N/m", fontsize=9)
+        for a in axes[:, col]:
+            a.grid(alpha=0.3)
+            a.set_xlabel("x [m]")
+            a.set_ylabel("y [m]")
+    fig.suptitle(f"stiffness ellipses (semi-axes: eigenvalues, {ELLIPSE_SCALE * 1e3:g} mm per N/m)", fontsize=9)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
@@ -204,17 +226,15 @@ def fig_study_ellipses(pairs: list, path: Path) -> Path:
     fig, axes = plt.subplots(nrows, cols, figsize=(4.4 * cols, 4.4 * nrows), squeeze=False)
     for ax, (row, sess) in zip(axes.ravel(), pairs):
         tr = sess.run(sess.learner.mean[:1])
-        _corridor(ax, row["settings"])
-        ax.plot(tr.x[0, :, 0], tr.x[0, :, 1], color=COLOURS[row["algorithm"]])
-        _ellipses(ax, tr.x[0], tr.K[0], 25, COLOURS[row["algorithm"]])
+        _field_view(ax, row["settings"], tr.x[0], tr.K[0], COLOURS[row["algorithm"]])
         ax.set_title(f"{row['variant']}: {LABELS[row['algorithm']]}, {row['structure']} K (seed {sess.seeds[0]})",
                      fontsize=8)
-        ax.set_aspect("equal", adjustable="datalim")
         ax.grid(alpha=0.3)
     for ax in axes.ravel()[len(pairs):]:
         ax.set_visible(False)
-    fig.suptitle(f"stiffness ellipses along the learned path (semi-axes: eigenvalues, {ELLIPSE_SCALE * 1e3:g} mm "
-                 "per N/m)", fontsize=9)
+    fig.suptitle(f"stiffness ellipses in the force field, every 10 steps (semi-axes: eigenvalues, "
+                 f"{ELLIPSE_SCALE * 500:g} mm per N/m; grey: the corridor's tolerance band; orange: the field)",
+                 fontsize=9)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)

@@ -18,6 +18,7 @@ A study file names the grid::
         task: via-points            # optional: another task for this variant
         settings: {...}             # nested settings on top of the preset
         algorithms: ...             # optional: this variant's own algorithms (list or mapping)
+        seed_offset: 10             # optional: this variant's first seed
 
 Every cell (variant x algorithm x structure) runs ``seeds`` seeds of one algorithm; its settings
 are the task's defaults, then the study's ``settings``, the variant's preset, the variant's
@@ -44,7 +45,7 @@ from .core.settings import ALGORITHMS, TASKS, SettingsError, load_settings, read
 PRESETS = Path(__file__).resolve().parents[1] / "config" / "presets"
 STUDY_KEYS = {"name", "description", "task", "seeds", "seed_offset", "rollouts", "settings", "algorithms",
               "structures", "thresholds", "variants"}
-VARIANT_KEYS = {"name", "preset", "task", "settings", "algorithms", "structures"}
+VARIANT_KEYS = {"name", "preset", "task", "settings", "algorithms", "structures", "seed_offset"}
 
 
 class StudyError(SettingsError):
@@ -167,10 +168,11 @@ def load_study(spec: str | Path | Mapping) -> dict:
                                 v.get("structures", data.get("structures")))
         else:
             pairs = _algorithms("algorithms", data.get("algorithms", ["cpi2"]), data.get("structures"))
+        voffset = _positive_int(f"{where}.seed_offset", v.get("seed_offset", offset), allow_zero=True)
         for algo, struct in pairs:
             ov = _merge(copy.deepcopy(overrides), {
                 "policy": {"stiffness_structure": struct},
-                "experiment": {"seeds": seeds, "seed_offset": offset, "rollouts": rollouts, "algorithms": [algo]}})
+                "experiment": {"seeds": seeds, "seed_offset": voffset, "rollouts": rollouts, "algorithms": [algo]}})
             try:
                 settings = load_settings(vtask, None, ov)
             except SettingsError as exc:
@@ -233,7 +235,28 @@ def run_cell(cell: Mapping, thresholds: list[float], progress: Callable[[int], N
         "cost_q75": np.percentile(cost, 75, axis=0).tolist(),
         "final_mean": r["final_mean"], "wall_s": wall, "settings": cell["settings"],
     })
+    if cell["task"] == "coupling":
+        out["stiffness_in_field"] = stiffness_in_field(sess)
     return out, sess
+
+
+def stiffness_in_field(sess: Session) -> dict:
+    """The learned K_t while the field acts on the final noiseless rollout: medians over the seeds of
+    the time averages of :math:`n^T K n` (across), :math:`e^T K e` (along) and :math:`K_{12}` [N/m]."""
+    tr = sess.run(sess.learner.mean)
+    field = sess.plant.field
+    if field is None:
+        return {}
+    o0, o1, e0, e1, *_, on, off = field.params
+    e, n = np.array([e0, e1]), np.array([-e1, e0])
+    s = (tr.x[:, :-1] - [o0, o1]) @ e  # the state each command answered
+    inside = (s >= on) & (s < off)
+    out = {}
+    for key, K in (("across", np.einsum("i,snij,j->sn", n, tr.K, n)), ("along", np.einsum("i,snij,j->sn", e, tr.K, e)),
+                   ("k12", tr.K[..., 0, 1])):
+        per_seed = [float(K[b][inside[b]].mean()) if inside[b].any() else float("nan") for b in range(K.shape[0])]
+        out[key] = _quartiles(per_seed)
+    return out
 
 
 def run_study(study: Mapping, progress: Callable[[int], None] | None = None) -> tuple[list[dict], list[Session]]:
@@ -251,7 +274,9 @@ LABELS = {"cpi2": "C-PI²", "pi2": "PI²", "power": "PoWER"}
 
 def _fmt(stats: Mapping, digits: str = ".0f") -> str:
     def one(v):
-        return "never" if not np.isfinite(v) else format(v, digits)
+        if not np.isfinite(v):
+            return "never"
+        return f"{v:.1f}" if digits == ".0f" and v % 1 == 0.5 else format(v, digits)
     return f"{one(stats['median'])} [{one(stats['q25'])}–{one(stats['q75'])}]"
 
 
@@ -266,7 +291,9 @@ def markdown_table(study: Mapping, rows: list[dict], command: str) -> str:
     goal = any(r["task"] in ("via-points", "via-points-boolean", "coupling") for r in rows)
     head = ["variant", "algorithm", "stiffness", "rollouts to task", "reached", "final cost"]
     head += [f"to ≤ {b:g}" for b in study["thresholds"]]
-    head += ["initial errors", "goal error at T [mm]", "at rest [mm]"] if goal else ["initial errors"]
+    field = any(r.get("stiffness_in_field") for r in rows)
+    head += ["initial errors"] + (["in the field: K across / along / K12 [N/m]"] if field else [])
+    head += ["goal error at T [mm]", "at rest [mm]"] if goal else []
     lines = [f"<!-- produced by: {command} -->", "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in rows:
         unit = 1000.0 if r["task"] != "via-gains" else 1.0
@@ -276,12 +303,17 @@ def markdown_table(study: Mapping, rows: list[dict], command: str) -> str:
         cells += [f"{_fmt(r['thresholds'][f'{b:g}'])} ({r['thresholds'][f'{b:g}']['reached']})"
                   for b in study["thresholds"]]
         cells.append(init + (" mm" if unit > 1 else " N/m"))
+        if field:
+            k = r.get("stiffness_in_field") or {}
+            cells.append(" / ".join(_fmt(k[key]) for key in ("across", "along", "k12")) if k else "–")
         if goal:
             g = {k: r["goal_error_stats"][k] * 1000 for k in ("median", "q25", "q75")}
             h = {k: r["settled_goal_error_stats"][k] * 1000 for k in ("median", "q25", "q75")}
             cells += [_fmt(g), _fmt(h)]
         lines.append("| " + " | ".join(cells) + " |")
-    seeds = f"{study['seeds']} seeds (from {study['seed_offset']}) × {study['rollouts']} rollouts per cell"
+    offsets = sorted({r["settings"]["experiment"]["seed_offset"] for r in rows})
+    first = ", ".join(str(o) for o in offsets)
+    seeds = f"{study['seeds']} seeds (from {first}) × {study['rollouts']} rollouts per cell"
     return "\n".join([f"## {study['name']}", "", study["description"], "", seeds + "; medians [quartiles] over "
                       "the seeds. Rollouts to task: the first evaluation from which every later noiseless "
                       "evaluation succeeds (never: not within the budget, counted as infinite).", "",

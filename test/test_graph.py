@@ -10,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import yaml
 
 from graph_util import BIN, cpi2, fresh_domain_id, rclpy_context, reap, ros_env
 
@@ -182,6 +183,8 @@ def test_node_runs_alone_with_parameters(node, tmp_path):
 @pytest.mark.parametrize("node,param,reason", [
     ("simulator_node", "dt:=-1.0", "dt"),
     ("simulator_node", "x0:=[0.0]", "x0"),
+    ("simulator_node", "field_width:=0.0", "field"),
+    ("simulator_node", "field_push:=[1.0]", "field_push"),
     ("learner_node", "algorithm:=sgd", "algorithm"),
     ("learner_node", "seed:=-4", "seed"),
     ("learner_node", "record:=['odometry']", "record"),
@@ -245,3 +248,62 @@ def test_every_algorithm_and_task_through_the_graph(task, algorithm, rollouts, r
         assert counts["/clock"] == steps + counts["/rollout/done"]  # one per state, one at each rollout's end
     else:
         assert not {"/state", "/command", "/stiffness", "/desired", "/clock"} & set(counts)
+
+
+def test_simulator_node_field_is_the_core_plant(tmp_path):
+    """The simulator started with the launcher's parameters for the coupling task steps exactly like the
+    core plant of those settings (the force field included)."""
+    import rclpy
+    from rclpy.context import Context
+    from rclpy.parameter import Parameter
+
+    from cpi2_ros.core.engine import plant_from_settings
+    from cpi2_ros.core.settings import load_settings
+    from cpi2_ros.core.validation import checked_point_mass_step
+    from cpi2_ros.ros.launcher import worker_commands
+    from cpi2_ros.ros.simulator_node import SimulatorNode
+
+    s = load_settings("coupling")
+    argv = dict(worker_commands(s, "", False))["worker_simulator"]
+    params = [a.split(":=", 1) for a in argv if ":=" in a and not a.startswith("__")]
+    overrides = [Parameter(k, value=yaml.safe_load(v)) for k, v in params]
+    ctx = Context()
+    rclpy.init(context=ctx, domain_id=fresh_domain_id())
+    try:
+        node = SimulatorNode(context=ctx, parameter_overrides=overrides)
+        core = plant_from_settings(s)
+        assert node.field is not None and node.field.params == core.field.params
+        rng = np.random.default_rng(0)
+        x, v = np.array([0.9, 0.93]), np.zeros(2)
+        for a in rng.normal(0, 20, (200, 2)):
+            got = checked_point_mass_step(node._mdt, *x, *v, *a, node.bounds)
+            xn, vn = core.step(x, v, a)
+            assert list(got) == [*xn, *vn]
+            x, v = xn, vn
+        node.destroy_node()
+    finally:
+        rclpy.shutdown(context=ctx)
+
+
+def test_coupling_task_through_the_graph_equals_reproduce(tmp_path):
+    """`cpi2 run --task coupling --rollouts 60 --seed 3` gives `cpi2 reproduce`'s noiseless costs (the
+    force field acts in the simulator node as in the engine; the learner checks every report against it)."""
+    out, domain = tmp_path / "run", fresh_domain_id()
+    proc = cpi2("run", "--task", "coupling", "--algorithm", "cpi2", "--rollouts", "60", "--seed", "3",
+                "--out", str(out), "--domain-id", str(domain), domain_id=domain)
+    try:
+        stdout, _ = proc.communicate(timeout=240)
+    finally:
+        reap(proc)
+    assert proc.returncode == 0, stdout
+    ref = subprocess.run([str(BIN / "cpi2"), "reproduce", "--task", "coupling", "--algorithms", "cpi2", "--seeds", "1",
+                          "--seed-offset", "3", "--rollouts", "60", "--out", str(tmp_path / "ref"), "--quiet"],
+                         capture_output=True, text=True, timeout=240)
+    assert ref.returncode == 0, ref.stderr
+    got = json.loads((out / "results.json").read_text())
+    want = json.loads((tmp_path / "ref" / "results.json").read_text())
+    g, w = got["algorithms"]["cpi2"], want["algorithms"]["cpi2"]
+    assert g["eval_rollouts"] == w["eval_rollouts"] and len(g["eval_rollouts"]) == 11
+    np.testing.assert_allclose(g["noiseless_cost"], w["noiseless_cost"], rtol=1e-9, atol=0)
+    assert got["settings"] == want["settings"] and got["settings"]["plant"]["field"]["push"] == [0.0, 4.0]
+    assert (tmp_path / "ref" / "fig2_coupling.png").is_file()

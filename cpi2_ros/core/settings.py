@@ -185,7 +185,7 @@ def _coerce(name: str, default: Any, value: Any) -> Any:
         return value
     if isinstance(default, float):
         if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise SettingsError(f"setting '{name}' must be a number, got {value!r}")
+            raise SettingsError(f"setting '{name}' must be a number, got {value!r}{_yaml_hint(value)}")
         return float(value)
     if isinstance(default, str):
         if not isinstance(value, str):
@@ -196,6 +196,15 @@ def _coerce(name: str, default: Any, value: Any) -> Any:
             raise SettingsError(f"setting '{name}' must be a list, got {value!r}")
         return _coerce_list(name, value, _depth(default), _leaf_is_str(default), value)
     raise SettingsError(f"setting '{name}' has an unsupported type")  # pragma: no cover
+
+
+def _yaml_hint(value: Any) -> str:
+    """YAML 1.1 reads ``1.0e6`` (no sign in the exponent) as text: say so."""
+    try:
+        float(value)
+    except (TypeError, ValueError):
+        return ""
+    return " (YAML reads an exponent without a sign as text: write 1.0e+6, not 1.0e6)" if isinstance(value, str) else ""
 
 
 def _depth(v: Any) -> int:

@@ -37,9 +37,14 @@ class Task:
         return np.linalg.norm(traj.x[:, -1] - self.goal, axis=-1)
 
     def terminal_cost(self, traj) -> np.ndarray:
-        """:math:`\\phi_{t_N}`, shape (B,)."""
+        """:math:`\\phi_{t_N} = w_g(\\|g - x_{t_N}\\|^2 + \\|g - x_{t_{N-1},d}\\|^2)`, shape (B,).
+
+        The second term is on the last reference: held with the last stiffness, it is where the
+        mass comes to rest, so the motion ends *at* the goal rather than passing through it.
+        """
         d = traj.x[:, -1] - self.goal
-        return self.goal_weight * np.einsum("bd,bd->b", d, d)
+        dr = traj.x_ref[:, -1] - self.goal
+        return self.goal_weight * (np.einsum("bd,bd->b", d, d) + np.einsum("bd,bd->b", dr, dr))
 
     def errors(self, traj) -> np.ndarray:  # pragma: no cover - overridden
         """Per-via error (B, V): distance [m] or Frobenius norm [N/m]."""
