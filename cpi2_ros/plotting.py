@@ -142,6 +142,7 @@ def _corridor(ax, settings: Mapping) -> None:
     if off > on and (f["push"] != [0.0, 0.0] or f["divergence"] > 0):
         ax.plot(*np.stack([a + on * fe, a + off * fe]).T, color="tab:orange", linewidth=6, alpha=0.25,
                 label="force field")
+    ax.plot(*settings["demo"]["goal"], "k+", ms=12, mew=1.5, label="goal")
 
 
 def _field_view(ax, settings: Mapping, x: np.ndarray, K: np.ndarray, colour: str) -> None:

@@ -16,3 +16,6 @@ variants:
     preset: defaults
   - name: paper-regime
     preset: paper-regime
+  - name: literal PoWER decay
+    settings: {learner: {power_decay: literal}}
+    algorithms: {power: [full]}
