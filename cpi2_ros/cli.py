@@ -119,9 +119,24 @@ def cmd_reproduce(args) -> int:
 
 
 def cmd_study(args) -> int:
-    from .study import main
+    from tqdm import tqdm
 
-    return main(args)
+    from .study import load_study, markdown_table, run_study, write_study
+
+    study = load_study(args.study)
+    out = _out_dir(args.out)
+    total = sum(c["settings"]["experiment"]["rollouts"] for c in study["cells"])
+    command = f"cpi2 study {args.study} --out {args.out}"
+    t0 = time.perf_counter()
+    with tqdm(total=total, unit="rollout", desc=f"{study['name']}: {len(study['cells'])} cells x "
+              f"{study['seeds']} seeds", file=sys.stderr, disable=args.quiet) as bar:
+        rows, sessions = run_study(study, bar.update)
+    wall = time.perf_counter() - t0
+    paths = write_study(study, rows, sessions, out, command, wall)
+    print(markdown_table(study, rows, command))
+    print(f"{study['name']}: {len(rows)} cells x {study['seeds']} seeds x {study['rollouts']} rollouts in {wall:.1f} s")
+    print("wrote " + ", ".join(str(p) for p in paths))
+    return 0
 
 
 def cmd_bench(args) -> int:

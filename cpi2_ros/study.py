@@ -40,6 +40,7 @@ import numpy as np
 
 from .core.experiment import Session
 from .core.policies import STIFFNESS_STRUCTURES
+from .environment import environment
 from .core.settings import ALGORITHMS, TASKS, SettingsError, load_settings, read_yaml_mapping
 
 PRESETS = Path(__file__).resolve().parents[1] / "config" / "presets"
@@ -326,7 +327,6 @@ def write_study(study: Mapping, rows: list[dict], sessions: list[Session], out: 
     from .plotting import fig_study_costs, fig_study_ellipses
 
     out.mkdir(parents=True, exist_ok=True)
-    from .cli import environment
 
     doc = {"name": study["name"], "description": study["description"], "command": command,
            "seeds": study["seeds"], "seed_offset": study["seed_offset"], "rollouts": study["rollouts"],
@@ -339,25 +339,3 @@ def write_study(study: Mapping, rows: list[dict], sessions: list[Session], out: 
     if coupling:
         paths.append(fig_study_ellipses(coupling, out / "ellipses.png"))
     return paths
-
-
-def main(args) -> int:
-    """The ``cpi2 study`` command."""
-    from tqdm import tqdm
-
-    from .cli import _out_dir
-
-    study = load_study(args.study)
-    out = _out_dir(args.out)
-    total = sum(c["settings"]["experiment"]["rollouts"] for c in study["cells"])
-    command = f"cpi2 study {args.study} --out {args.out}"
-    t0 = time.perf_counter()
-    with tqdm(total=total, unit="rollout", desc=f"{study['name']}: {len(study['cells'])} cells x "
-              f"{study['seeds']} seeds", file=sys.stderr, disable=args.quiet) as bar:
-        rows, sessions = run_study(study, bar.update)
-    wall = time.perf_counter() - t0
-    paths = write_study(study, rows, sessions, out, command, wall)
-    print(markdown_table(study, rows, command))
-    print(f"{study['name']}: {len(rows)} cells x {study['seeds']} seeds x {study['rollouts']} rollouts in {wall:.1f} s")
-    print("wrote " + ", ".join(str(p) for p in paths))
-    return 0

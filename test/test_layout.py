@@ -21,9 +21,10 @@ ALLOWED = {
     "graph": {"core", "bags"},
     "environment": {"core"},
     "plotting": {"core"},
+    "study": {"core", "plotting", "environment"},
     "ros": {"core", "bags", "graph", "environment", "plotting"},
     "bench": {"core", "bags", "graph", "ros"},
-    "cli": {"core", "bags", "graph", "ros", "bench", "environment", "plotting"},
+    "cli": {"core", "bags", "graph", "ros", "bench", "environment", "plotting", "study"},
 }
 PROTOCOL = "cpi2_ros.graph.protocol"
 
