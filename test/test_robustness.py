@@ -136,10 +136,10 @@ def test_interrupt_and_resume_equals_uninterrupted(how, tmp_path):
     assert not (out / "results.json").exists()
     done_before = sorted(p.name for p in (out / "bags").glob("*.mcap"))
     assert {"epoch_0000.mcap", "epoch_0001.mcap"} <= set(done_before)
-    stamps = {p: p.stat().st_mtime_ns for p in (out / "bags").glob("*.mcap")}
-
     # the checkpoint covers the epochs in history.jsonl; an epoch appended after it is dropped on resume
     ck = json.loads((out / "checkpoint.json").read_text())
+    # the bags it covers stay as they are; one finished after it is written again (test_crash_points)
+    stamps = {p: p.stat().st_mtime_ns for p in (out / "bags").glob("*.mcap") if int(p.stem[6:]) <= ck["epoch"]}
     assert "mean_history" not in ck and ck["history_lines"] == ck["epoch"] + 1
     if how == "old-checkpoint":
         lines = [json.loads(ln) for ln in (out / "history.jsonl").read_text().splitlines()][:ck.pop("history_lines")]

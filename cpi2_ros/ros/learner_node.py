@@ -15,6 +15,7 @@ runs, so several workers stay busy; results do not depend on the number of worke
 from __future__ import annotations
 
 import json
+import os
 import sys
 import time
 from collections import deque
@@ -44,9 +45,9 @@ from .bags import EpochBagWriter
 from .common import (CLOCK, CLOCK_QOS, COMMAND, DESIRED, DONE_ABORTED, DONE_OK, DONE_STATUS, EVENT_QOS, LATCHED_QOS,
                      LEARNED_POLICY, NOISELESS_COST, POLICY, POLICY_QOS, ROLLOUT_COSTS, ROLLOUT_DONE, ROLLOUT_START,
                      RELIABLE_STEP_QOS, STATE, STIFFNESS, Diagnostics, StartupError, TrustedPublishers, declare, run_node)
-from .run_files import (CHECKPOINT, DEFAULT_RECORD, HISTORY, PER_STEP, RECORDABLE, RESULTS, OrderedWrites,
-                        append_text, atomic_write_json, atomic_write_text, bag_path, decode_state, encode_state,
-                        read_json_lines)
+from .run_files import (CHECKPOINT, CRASH_AFTER_ENV, DEFAULT_RECORD, HISTORY, PER_STEP, RECORDABLE, RESULTS,
+                        EpochCommit, OrderedWrites, atomic_write_json, atomic_write_text, bag_path, decode_state,
+                        encode_state, finished_bags, parse_crash_after, read_json_lines, recover_run_folder)
 
 NS = 1_000_000_000
 # The polled per-step subscriptions' reader queue: several rollouts' worth between two polls.
@@ -301,9 +302,17 @@ class LearnerNode(Node):
         self.t_floor = 0
         self.queue: deque[Job] = deque()
         self.stats = {"rollouts": 0, "reruns": 0, "steps": 0, "busy_s": 0.0}
-        self.files = OrderedWrites()  # each epoch's bag commit, history line and checkpoint, in order
+        self.files = OrderedWrites()  # each epoch's commit (self.commit), epoch after epoch
+        try:
+            self.commit = EpochCommit(self.out, parse_crash_after(os.environ.get(CRASH_AFTER_ENV)))
+        except ValueError as exc:
+            raise StartupError(str(exc)) from None
+        self.replace_bags: set[int] = set()  # finished bags past the checkpoint: written again
         if resume:
             self._load_checkpoint()
+            self._recover(self.next_epoch - 1)
+        else:
+            self._refuse_old_run()
         if self.next_epoch == 0:  # a fresh start: no history from an earlier run in this folder
             (self.out / HISTORY).unlink(missing_ok=True)
 
@@ -664,8 +673,10 @@ class LearnerNode(Node):
 
     def _open_bag(self, e: int) -> EpochBagWriter:
         path = bag_path(self.out, e)
+        # A bag past the checkpoint that an interrupted run finished is replaced (os.replace) when
+        # this epoch's bag commits: until then a reader finds the old one, never a torn file.
         bag = EpochBagWriter(path, {"epoch": e, "algorithm": self.algorithm, "task": self.settings["task"]["name"],
-                                    "seed": self.session.seeds[0]}, overwrite=False)
+                                    "seed": self.session.seeds[0]}, overwrite=e in self.replace_bags)
         # Each topic with the QoS its publisher offers, so that a replay offers the same.
         for w in self.workers:
             # a recorded per-step topic is published reliably (see Worker._explain_unmatched)
@@ -748,28 +759,46 @@ class LearnerNode(Node):
                 pub.publish(data)
                 if ep.bag is not None:
                     ep.bag.write(self.resolve_topic_name(topic), data, t_end)
+            publish_bag = None
             if ep.bag is not None:
                 ep.bag.update_metadata({"noiseless_cost": cost, "task_achieved": ok,
                                         "rollouts_used": ep.snapshot["rollouts_used"], "rollout_costs": ep.costs})
-                self.files.submit(ep.bag.finish())  # fsync and rename off the event loop, before the history line
+                publish_bag = ep.bag.finish()  # the summary now; fsync and rename in the commit
             self.next_finalize += 1
-            self._write_checkpoint(ep)
+            # the disk work off the event loop, in EpochCommit's order
+            self.files.submit(self.commit, ep.index, publish_bag, *self._epoch_record(ep))
             # logged once the epoch's files are on disk: a run stopped after this line resumes after it
             self.files.submit(self.get_logger().info, f"epoch {ep.index:4d}: {ep.snapshot['rollouts_used']:5d} "
                               f"rollouts, noiseless cost {cost:.4g}{' (task achieved)' if ok else ''}")
 
-    def _write_checkpoint(self, ep: Epoch) -> None:
-        """The epoch's line in the history first, then the checkpoint that covers it (encoded
-        here, written in this order by ``self.files``)."""
+    def _epoch_record(self, ep: Epoch) -> tuple[str, str]:
+        """The epoch's history line and the checkpoint that covers it, encoded (EpochCommit writes them)."""
         s, ev = self.session, self.session.evaluations
         line = json.dumps({
             "epoch": ep.index, "eval_rollouts": ev.eval_rollouts[-1], "noiseless_cost": ev.noiseless_cost[-1].tolist(),
             "success": ev.success[-1].tolist(), "errors": ev.errors[-1].tolist(), "mean": s.mean_history[-1].tolist()})
-        self.files.submit(append_text, self.out / HISTORY, line + "\n")
-        self.files.submit(atomic_write_text, self.out / CHECKPOINT, json.dumps({
+        return line + "\n", json.dumps({
             "epoch": ep.index, "next_rollout_id": self.next_rollout_id, "t_floor": self.t_floor,
             "learner": encode_state(ep.snapshot), "history_lines": len(s.mean_history), "stats": dict(self.stats),
-            "settings": self.settings}))
+            "settings": self.settings})
+
+    def _refuse_old_run(self) -> None:
+        """A fresh run does not write into another run's folder: its bags and checkpoint stay."""
+        bags, ck = finished_bags(self.out), (self.out / CHECKPOINT).exists()
+        if bags or ck:
+            what = ", ".join(([CHECKPOINT] if ck else []) + ([f"{len(bags)} finished bag(s)"] if bags else []))
+            raise StartupError(f"{self.out} holds a run ({what}); resume:=true continues it, or choose another "
+                               "out_dir")
+
+    def _recover(self, covered: int) -> None:
+        """Before a resume: clear an interrupted commit's leftovers (see run_files.recover_run_folder)."""
+        past, removed = recover_run_folder(self.out, covered)
+        self.replace_bags = set(past)
+        for p in removed:
+            self.get_logger().info(f"removed {p.relative_to(self.out)}, left by the interrupted run")
+        if past:
+            self.get_logger().info(f"the checkpoint covers epochs up to {covered}; epoch(s) {sorted(past)} run again "
+                                   "and their finished bags are replaced")
 
     def _load_checkpoint(self) -> None:
         path = self.out / CHECKPOINT
@@ -810,8 +839,6 @@ class LearnerNode(Node):
         self.next_epoch = self.next_finalize = ck["epoch"] + 1
         self.next_rollout_id, self.t_floor = ck["next_rollout_id"], ck["t_floor"]
         self.stats = ck.get("stats", self.stats)
-        for p in (self.out / "bags").glob("*.partial"):
-            p.unlink()  # an interrupted epoch is written anew
         self.get_logger().info(f"resumed after epoch {ck['epoch']} ({s.learner.rollouts_used} rollouts)")
 
     def _finish(self) -> None:

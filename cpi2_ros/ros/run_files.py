@@ -5,6 +5,8 @@ from __future__ import annotations
 import base64
 import json
 import os
+import re
+import signal
 import tempfile
 from collections import deque
 from collections.abc import Callable
@@ -123,10 +125,9 @@ class OrderedWrites:
 
     What they wait for is the disk (fsync, rename), which releases the GIL: the learner's
     event loop goes on handing out rollouts meanwhile.  An epoch's files took it 9 ms
-    (median) before, during which a report that arrived waited.  The order is what a crash
-    relies on: an epoch's bag is published before its history line, and that line is on disk
-    before the checkpoint that counts it.  A write that failed raises from the next
-    :meth:`submit` or from :meth:`wait`.
+    (median) before, during which a report that arrived waited.  The order of one epoch's
+    files is :class:`EpochCommit`'s; epochs commit in the order they are submitted.  A write
+    that failed raises from the next :meth:`submit` or from :meth:`wait`.
     """
 
     def __init__(self):
@@ -162,3 +163,100 @@ def read_json_lines(path: Path, count: int) -> list:
     if len(lines) < count:
         raise ValueError(f"{path} holds {len(lines)} lines, the checkpoint covers {count}")
     return [json.loads(line) for line in lines]
+
+
+# ---------------------------------------------------------------- the epoch commit
+
+#: The steps of an epoch's commit, in order; each name says what is on disk once it has run.
+#: ``finished``: the bag's summary is written to its ``.partial`` (not yet fsynced or renamed);
+#: ``bag``: the bag is fsynced and renamed to ``epoch_NNNN.mcap``; ``history``: the epoch's
+#: line is appended to ``history.jsonl`` (fsync); ``checkpoint``: ``checkpoint.json``, which
+#: covers the epoch, replaced atomically.  docs/robustness.md gives what a resume does after each.
+COMMIT_STEPS = ("finished", "bag", "history", "checkpoint")
+#: Fault injection for the tests only: ``STEP@EPOCH`` (e.g. ``bag@2``) makes the learner kill
+#: itself with SIGKILL right after that commit step of that epoch.
+CRASH_AFTER_ENV = "CPI2_CRASH_AFTER"
+_BAG_NAME = re.compile(r"epoch_(\d{4,})\.mcap")
+
+
+def parse_crash_after(text: str | None) -> tuple[str, int] | None:
+    """``"bag@2"`` -> ``("bag", 2)``; None or "" -> None; ValueError for anything else."""
+    if not text:
+        return None
+    step, _, epoch = text.partition("@")
+    if step not in COMMIT_STEPS or not epoch.isdigit():
+        raise ValueError(f"{CRASH_AFTER_ENV} must be STEP@EPOCH with STEP one of {', '.join(COMMIT_STEPS)}, "
+                         f"got {text!r}")
+    return step, int(epoch)
+
+
+class EpochCommit:
+    """The one place where an epoch's files go to disk, in the order of :data:`COMMIT_STEPS`.
+
+    Called on the :class:`OrderedWrites` thread with what the event loop prepared: the bag's
+    ``commit`` (:meth:`~cpi2_ros.ros.bags.EpochBagWriter.finish`, or None without bags), the
+    history line and the checkpoint text.  Whatever a kill leaves between two steps resumes
+    to the same results (:func:`recover_run_folder`).
+
+    Parameters
+    ----------
+    out : Path
+        The run folder.
+    crash_after : (str, int), optional
+        Kill the process (SIGKILL) right after this step of this epoch: tests only.
+    """
+
+    def __init__(self, out: Path, crash_after: tuple[str, int] | None = None):
+        self.out = Path(out)
+        self.crash_after = crash_after
+
+    def __call__(self, epoch: int, publish_bag: Callable[[], Any] | None, history_line: str,
+                 checkpoint_text: str) -> None:
+        self._done("finished", epoch)
+        if publish_bag is not None:
+            publish_bag()
+        self._done("bag", epoch)
+        append_text(self.out / HISTORY, history_line)
+        self._done("history", epoch)
+        atomic_write_text(self.out / CHECKPOINT, checkpoint_text)
+        self._done("checkpoint", epoch)
+
+    def _done(self, step: str, epoch: int) -> None:
+        if self.crash_after == (step, epoch):
+            os.kill(os.getpid(), signal.SIGKILL)
+
+
+def bag_epoch(path: Path) -> int | None:
+    """The epoch of a finished bag's file name ``epoch_NNNN.mcap``, else None."""
+    m = _BAG_NAME.fullmatch(Path(path).name)
+    return int(m.group(1)) if m else None
+
+
+def finished_bags(out: Path) -> dict[int, Path]:
+    """``{epoch: path}`` of the finished bags in ``OUT/bags``."""
+    found = {}
+    for p in (Path(out) / "bags").glob("epoch_*.mcap"):
+        e = bag_epoch(p)
+        if e is not None:
+            found[e] = p
+    return found
+
+
+def recover_run_folder(out: Path, covered: int) -> tuple[dict[int, Path], list[Path]]:
+    """Clear what an interrupted epoch commit can leave, before a resume.
+
+    ``covered`` is the last epoch the checkpoint covers (-1: no checkpoint).  Removes the
+    ``.partial`` bags (an epoch being written, or one whose rename had linked the final name
+    but not yet unlinked the ``.partial``) and the temporary files of interrupted atomic
+    writes.  Returns the finished bags past ``covered``, which the resumed run writes again
+    and replaces atomically (the checkpoint does not count them: its epochs run again), and
+    the paths removed.  The history lines past the checkpoint are the learner's to drop.
+    """
+    out = Path(out)
+    removed = sorted((out / "bags").glob("*.partial"))
+    for name in (CHECKPOINT, HISTORY, RESULTS, RUN_INFO):
+        removed += sorted(out.glob(f".{name}.*"))  # atomic_write_text's temporary files
+    for p in removed:
+        p.unlink(missing_ok=True)
+    past = {e: p for e, p in finished_bags(out).items() if e > covered}
+    return past, removed
