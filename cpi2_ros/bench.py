@@ -374,6 +374,7 @@ def _lockstep_driver(steps: int, repeats: int, discovery_timeout: float = 30.0) 
     from .core.policies import policy_fields
     from .core.settings import load_settings
     from .ros.common import EVENT_QOS, LATCHED_QOS, ROLLOUT_DONE, ROLLOUT_START, POLICY
+    from .ros.rollout_guard import policy_check, start_record
 
     settings = load_settings("via-points", overrides={"plant": {"duration": steps * 0.002}})
     session = Session(settings, "cpi2", [0])
@@ -393,12 +394,14 @@ def _lockstep_driver(steps: int, repeats: int, discovery_timeout: float = 30.0) 
     rates = []
     for rid in range(1, repeats + 1):
         fields = policy_fields(session.policy, session.learner.mean[0], rid)
+        fields["token"] = np.array([0.0])
+        fields["check"] = np.array([policy_check(0, fields, session.policy.kind)])
         pub_policy.publish(pack_record(session.policy.kind, fields))
         t_pol = time.monotonic()
         while time.monotonic() - t_pol < 0.3:  # let the controller take the policy before the clock starts
             rclpy.spin_once(node, timeout_sec=0.01)
         t = time.perf_counter()
-        pub_start.publish(UInt64MultiArray(data=[rid, steps, 0, 0]))
+        pub_start.publish(UInt64MultiArray(data=start_record(0, rid, steps, 0, 0)))
         while len(done) < rid:
             rclpy.spin_once(node, timeout_sec=0.1)
             if time.perf_counter() - t > 60:

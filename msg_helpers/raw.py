@@ -344,12 +344,12 @@ def point_decoder() -> FixedLayout:
     return FixedLayout(make_point_msg(), 3, True, _point_row)
 
 
-def start_decoder() -> FixedLayout:
-    """``rollout/start``: a ``UInt64MultiArray`` of 5 numbers without layout, as uint64 (other lengths
+def start_decoder(n: int = 6) -> FixedLayout:
+    """``rollout/start``: a ``UInt64MultiArray`` of ``n`` numbers without layout, as uint64 (other lengths
     take the checked path)."""
     from std_msgs.msg import UInt64MultiArray
 
-    return FixedLayout(UInt64MultiArray(data=[0] * 5), 5, False, lambda m: (None, np.asarray(m.data, np.uint64)),
+    return FixedLayout(UInt64MultiArray(data=[0] * n), n, False, lambda m: (None, np.asarray(m.data, np.uint64)),
                        dtype="<u8")
 
 

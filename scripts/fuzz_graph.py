@@ -26,6 +26,8 @@ offline by ``test/test_fuzz.py``):
   controller has passed; all of them but ``policy_stale_rid`` also have bad content.
   Well-formed policies for new rollouts go out with a wrong or missing token;
 * ``rollout/start`` with the run's token always has an n_steps out of range and a zero time floor;
+* messages carrying a token carry the check value of their fields keyed by it (``rollout_guard``),
+  so that they reach the validators behind the check;
 * commands stamped with the stamp the simulator waits for (or one of the next ones, or a
   non-canonical spelling of it) are always non-finite or beyond ``max_acceleration``: they end
   that rollout as invalid, and the learner re-runs it; finite commands are stamped in the past
@@ -51,6 +53,8 @@ import sys
 import time
 from collections import Counter, defaultdict
 from typing import Callable
+
+from cpi2_ros.ros.rollout_guard import start_record  # the check values the graph verifies
 
 NS = 1_000_000_000
 N_STEPS = 250
@@ -249,6 +253,7 @@ class Fuzzer:
         except MessageError:
             return
         tok = fields.pop("token", None)
+        fields.pop("check", None)
         if tok is not None and tok.size == 1 and math.isfinite(tok[0]):
             self.token = int(tok[0])
         self.policy_kind, self.policy_fields = kind, fields
@@ -378,7 +383,7 @@ class Fuzzer:
         def packed(fields, tok=token):
             if tok is not None:
                 fields = {**fields, "token": np.array([tok])}
-            return pack_record(kind, fields)
+            return pack_record(kind, with_check(kind, fields))
 
         if category == "policy_nonfinite":
             key = rng.choice(list(f))
@@ -620,15 +625,16 @@ class Fuzzer:
         rng = self.rng
         rid = self.policy_rid + rng.randint(1, 10**6)
         if category == "start_bad_size":
-            d = [ru64(rng) for _ in range(rng.choice([0, 1, 6, 7, 100, 1000]))]
+            d = [ru64(rng) for _ in range(rng.choice([0, 1, 5, 7, 100, 1000]))]
         elif category == "start_no_token":
             d = [rid, N_STEPS] + ([ru64(rng)] if rng.random() < 0.5 else [])
-        elif category == "start_wrong_token":
-            d = [rid, N_STEPS, 0, self.wrong_token()]
+        elif category == "start_wrong_token":  # with the check value of its fields, so the token decides
+            d = list(start_record(self.wrong_token() % 2**64, rid, N_STEPS, 0, 0))
         elif category == "start_huge_n_steps":
-            # with the run's token when known (so the range check is reached), never with a time floor
-            d = [rid, rng.choice([0, 10**9 + 1, 2**32, 2**63, U64]), 0,
-                 self.token if self.token is not None and rng.random() < 0.75 else self.wrong_token()]
+            # with the run's token when known and its check value (so the range check is reached), never
+            # with a time floor
+            tok = self.token if self.token is not None and rng.random() < 0.75 else self.wrong_token() % 2**64
+            d = list(start_record(tok, rid, rng.choice([0, 10**9 + 1, 2**32, 2**63, U64]), 0, 0))
         else:  # start_random
             m = UInt64MultiArray()
             m.layout.dim = [MultiArrayDimension(label=rstring(rng), size=ru32(rng), stride=ru32(rng))
@@ -742,6 +748,19 @@ CASES = [
 ] + [(t, "raw_cdr", 1, False) for t in ("/policy", "/state", "/command", "/rollout/start", "/rollout/done", "/clock",
                                         "/stiffness", "/desired")]
 CATEGORIES = sorted({c for _, c, _, _ in CASES})
+
+
+def with_check(kind: str, fields: dict) -> dict:
+    """``fields`` with the check value of a record carrying them (a finite integer token, else none
+    can be computed): the fuzzer's policies reach the validators behind the check."""
+    import numpy as np
+
+    from cpi2_ros.ros.rollout_guard import policy_check
+
+    tok = fields.get("token")
+    if tok is None or np.shape(tok) != (1,) or not (0 <= float(tok[0]) <= 2**48) or float(tok[0]) != int(tok[0]):
+        return fields
+    return {**fields, "check": np.array([policy_check(int(tok[0]), fields, kind)])}
 
 
 def _maker(fz: Fuzzer, topic: str, category: str) -> Callable:

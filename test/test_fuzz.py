@@ -318,6 +318,7 @@ def test_fuzzer_never_sends_a_message_a_correct_graph_could_accept():
     from msg_helpers import MessageError, make_state_msg, parse_state, unpack_record
 
     from cpi2_ros.core.validation import Bounds, ValidationError, validate_command, validate_policy, validate_state
+    from cpi2_ros.ros.rollout_guard import start_check
 
     spec = importlib.util.spec_from_file_location("fuzz_graph", FUZZER)
     fg = importlib.util.module_from_spec(spec)
@@ -337,6 +338,7 @@ def test_fuzzer_never_sends_a_message_a_correct_graph_could_accept():
         awaited = int(round(t * NS))
         rng = random.Random(0)
         seen = set()
+        checked_starts = 0
         for _ in range(6000):
             topic, category, _, _ = rng.choice(fg.CASES)
             msg = fg._maker(fz, topic, category)()
@@ -349,6 +351,7 @@ def test_fuzzer_never_sends_a_message_a_correct_graph_could_accept():
                 except MessageError:
                     continue
                 tok = f.pop("token", None)
+                f.pop("check", None)
                 if tok is None or tok.tolist() != [float(token)]:
                     continue
                 try:
@@ -358,8 +361,9 @@ def test_fuzzer_never_sends_a_message_a_correct_graph_could_accept():
                 assert checked["rollout_id"] <= rid - 2, (category, checked["rollout_id"])
             elif topic == "/rollout/start":
                 d = list(msg.data)
-                if len(d) in (4, 5) and d[3] == token and (len(d) == 4 or d[4] <= 1):
+                if len(d) == 6 and d[3] == token and d[4] <= 1 and d[5] == start_check(*d[3:4], *d[:3], d[4]):
                     assert not 1 <= d[1] <= Bounds().max_steps and d[2] == 0, (category, d)
+                    checked_starts += 1
             elif topic == "/command" and category != "command_random":
                 stamp = msg.header.stamp.sec * NS + msg.header.stamp.nanosec
                 if awaited <= stamp <= awaited + 40 * 2_000_000:
@@ -385,5 +389,6 @@ def test_fuzzer_never_sends_a_message_a_correct_graph_could_accept():
                         continue
                     raise AssertionError(f"{category}: an acceptable state {d}")
         assert seen == set(fg.CATEGORIES)
+        assert checked_starts > 0  # starts that pass the token and the check reach the range check
     finally:
         fz.close()

@@ -132,7 +132,7 @@ def test_bag_numbers_are_what_the_learner_used(graph_run):
     # K_t and x_d of the evaluation rollout's own policy message; the commands must follow from them
     kind, fields = unpack_record(msgs["/policy"][-1])
     assert int(fields["rollout_id"][0]) == int(final[0])
-    checked = validate_policy(kind, {k: v for k, v in fields.items() if k != "token"})
+    checked = validate_policy(kind, {k: v for k, v in fields.items() if k not in ("token", "check")})
     policy = build_policy(kind, checked["structure"])
     sch = policy.schedules(policy.join(checked["params"])[None])
     v = np.concatenate([rows[:, 3:5], final[None, 5:7]])[None]

@@ -45,9 +45,10 @@ def sim(ros):
     node.destroy_node()
 
 
-def _start(node, rid, queue=None, n=N):
-    d = [rid, n, 0, 0] + ([] if queue is None else [queue])
-    node.on_start(serialize_message(UInt64MultiArray(data=d)))
+def _start(node, rid, queue=0, n=N, token=0):
+    from cpi2_ros.ros.rollout_guard import start_record
+
+    node.on_start(serialize_message(UInt64MultiArray(data=start_record(token, rid, n, 0, queue))))
 
 
 def _answer(node, steps):
@@ -89,6 +90,71 @@ def test_a_bad_queue_flag_is_refused(sim):
     assert not sim.active and sim.diag.counts.get("start_layout") == 1
 
 
+def _mutations(record):
+    """Every copy of a start record with one field changed (small and large changes)."""
+    for i in range(len(record)):
+        for delta in (1, -1, 2**40):
+            d = list(record)
+            d[i] = (d[i] + delta) % 2**64
+            yield i, d
+
+
+def test_a_changed_copy_of_a_start_aborts_nothing(sim):
+    """Each field of a captured start changed (token kept or not), or the start sent again
+    unchanged: the running rollout goes on, nothing is queued, each copy is counted."""
+    from cpi2_ros.ros.rollout_guard import start_record
+
+    _start(sim, 5)
+    _answer(sim, 2)
+    for queue in (0, 1):
+        captured = start_record(0, 6, N, 0, queue)
+        copies = [d for _, d in _mutations(captured)] + [list(start_record(0, 5, N, 0, queue))]
+        for d in copies:
+            sim.on_start(serialize_message(UInt64MultiArray(data=d)))
+            assert sim.active and sim.rollout_id == 5 and sim.step == 2 and sim._queued is None, d
+    assert sim.out["done"] == [] and sum(sim.diag.counts.values()) == 2 * (3 * 6 + 1)
+    assert set(sim.diag.counts) <= {"start_check", "start_stale", "start_layout"}, sim.diag.counts
+    _start(sim, 6, queue=1)  # the learner's own start is taken
+    assert sim._queued == (6, N, 0)
+
+
+def test_starts_must_carry_newer_rollout_ids(sim):
+    _start(sim, 3)
+    _start(sim, 2)  # an older id: no abort
+    _start(sim, 3, queue=1)
+    assert sim.rollout_id == 3 and sim._queued is None and sim.diag.counts == {"start_stale": 2}
+    _start(sim, 4, queue=1)
+    _start(sim, 4)  # a copy of the queued one
+    assert sim.rollout_id == 3 and sim._queued[0] == 4 and sim.diag.counts["start_stale"] == 3
+    _answer(sim, N)
+    assert sim.rollout_id == 4 and sim.active
+    _answer(sim, N)
+    assert not sim.active
+    _start(sim, 1)  # idle: any id whose check holds (a resumed learner counts from its checkpoint)
+    assert sim.active and sim.rollout_id == 1
+
+
+def test_a_changed_copy_of_a_policy_is_refused(ctl):
+    """A captured policy with any one number changed by one ulp (token kept) never reaches the
+    controller's schedules; the original is taken."""
+    from cpi2_ros.core.experiment import Session
+    from cpi2_ros.core.settings import load_settings
+
+    session = Session(load_settings("via-points"), "cpi2", [0])
+    good = _policy_bytes(session, 2, token=77)
+    msg_type = ctl._policy_decoder._type
+    n = len(deserialize_message(good, msg_type).data)
+    for j in range(n):
+        m = deserialize_message(good, msg_type)
+        m.data[j] = np.nextafter(m.data[j], np.inf)
+        ctl.on_policy(serialize_message(m))
+    assert ctl.schedule is None and ctl._upcoming == {}
+    assert sum(ctl.diag.counts.values()) == n and set(ctl.diag.counts) <= {"policy_check", "policy_token"}
+    assert ctl.diag.counts["policy_check"] >= n - 1  # all but the token itself
+    ctl.on_policy(good)
+    assert ctl.rollout_id == 2 and sum(ctl.diag.counts.values()) == n
+
+
 @pytest.fixture
 def ctl(ros):
     from cpi2_ros.ros.impedance_controller_node import ImpedanceControllerNode
@@ -100,11 +166,15 @@ def ctl(ros):
     node.destroy_node()
 
 
-def _policy_bytes(session, rid, scale=1.0):
+def _policy_bytes(session, rid, scale=1.0, token=0):
+    """A policy record as the learner sends it: with the token and the check value."""
     from cpi2_ros.core.policies import policy_fields
+    from cpi2_ros.ros.rollout_guard import policy_check
 
-    return serialize_message(pack_record(session.policy.kind, policy_fields(session.policy,
-                                                                            session.learner.mean[0] * scale, rid)))
+    f = policy_fields(session.policy, session.learner.mean[0] * scale, rid)
+    f["token"] = np.array([float(token)])
+    f["check"] = np.array([policy_check(token, f, session.policy.kind)])
+    return serialize_message(pack_record(session.policy.kind, f))
 
 
 def test_controller_keeps_a_later_policy_until_its_first_state(ctl):

@@ -752,8 +752,9 @@ def test_start_decoder_reads_uint64_starts():
 
     dec = start_decoder()
     big = 2**63 + 5  # beyond float64 and int64: must come back exactly
-    five = serialize_message(UInt64MultiArray(data=[7, 250, big, 42, 1]))
-    assert dec._matches(five) and dec.decode(five)[1].tolist() == [7, 250, big, 42, 1]
+    six = serialize_message(UInt64MultiArray(data=[7, 250, big, 42, 1, 2**64 - 1]))
+    assert dec._matches(six) and dec.decode(six)[1].tolist() == [7, 250, big, 42, 1, 2**64 - 1]
+    assert dec.decode(dec.pack(7, 250, big, 42, 1, 2**64 - 1))[1].tolist() == [7, 250, big, 42, 1, 2**64 - 1]
     four = serialize_message(UInt64MultiArray(data=[7, 250, 0, 42]))
     assert not dec._matches(four) and dec.decode(four)[1].tolist() == [7, 250, 0, 42]
     with pytest.raises(MessageError):

@@ -99,3 +99,47 @@ def test_ordered_writes_keep_order_and_raise_failures(tmp_path):
     with pytest.raises(OSError, match="disk full"):  # the next submit reports an earlier failure
         files.submit(append_text, tmp_path / "log", "5\n")
     files.close()
+
+
+def test_crash_hook_parses_only_commit_steps():
+    from cpi2_ros.ros.run_files import COMMIT_STEPS, parse_crash_after
+
+    assert parse_crash_after(None) is None and parse_crash_after("") is None
+    assert [parse_crash_after(f"{s}@3") for s in COMMIT_STEPS] == [(s, 3) for s in COMMIT_STEPS]
+    for bad in ("bag", "bag@", "bag@-1", "rename@2", "@2", "bag@2x"):
+        with pytest.raises(ValueError, match="STEP@EPOCH"):
+            parse_crash_after(bad)
+
+
+def test_epoch_commit_writes_bag_history_checkpoint_in_order(tmp_path):
+    from cpi2_ros.ros.run_files import CHECKPOINT, HISTORY, EpochCommit
+
+    seen = []
+
+    def publish():
+        seen.append(("bag", (tmp_path / HISTORY).exists(), (tmp_path / CHECKPOINT).exists()))
+
+    EpochCommit(tmp_path)(0, publish, '{"epoch": 0}\n', '{"epoch": 0}')
+    assert seen == [("bag", False, False)]
+    assert (tmp_path / HISTORY).read_text() == '{"epoch": 0}\n' and (tmp_path / CHECKPOINT).read_text() == '{"epoch": 0}'
+    EpochCommit(tmp_path, crash_after=("bag", 5))(1, None, '{"epoch": 1}\n', '{"epoch": 1}')  # another epoch: no kill
+    assert read_json_lines(tmp_path / HISTORY, 2) == [{"epoch": 0}, {"epoch": 1}]
+
+
+def test_recover_run_folder_clears_leftovers_and_names_bags_past_the_checkpoint(tmp_path):
+    from cpi2_ros.ros.run_files import finished_bags, recover_run_folder
+
+    bags = tmp_path / "bags"
+    bags.mkdir()
+    for name in ("epoch_0000.mcap", "epoch_0001.mcap", "epoch_0002.mcap", "epoch_0002.mcap.partial",
+                 "epoch_0003.mcap.partial", "notes.mcap"):
+        (bags / name).write_bytes(b"x")
+    (tmp_path / ".checkpoint.json.abc").write_text("{")
+    (tmp_path / "checkpoint.json").write_text("{}")
+    past, removed = recover_run_folder(tmp_path, covered=0)
+    assert sorted(past) == [1, 2] and past[2] == bags / "epoch_0002.mcap"
+    assert sorted(p.name for p in removed) == [".checkpoint.json.abc", "epoch_0002.mcap.partial",
+                                                "epoch_0003.mcap.partial"]
+    assert sorted(finished_bags(tmp_path)) == [0, 1, 2] and (bags / "notes.mcap").exists()
+    assert (tmp_path / "checkpoint.json").exists()
+    assert sorted(recover_run_folder(tmp_path, covered=-1)[0]) == [0, 1, 2]  # no checkpoint: all run again

@@ -9,7 +9,8 @@ schedules.  Each ``state`` of that rollout is answered with the core's
 two only while they have a subscriber).
 A policy that arrives while the current rollout still runs is kept as the next one, and
 takes over with that rollout's first state (the learner hands a worker its next rollout early).
-A rejected policy is logged with its reason and the last good one is kept.
+A rejected policy is logged with its reason and the last good one is kept.  A policy must carry the
+check value of its fields (:func:`~cpi2_ros.ros.rollout_guard.policy_check`): a corrupted copy of one is refused.
 """
 
 from __future__ import annotations
@@ -26,6 +27,7 @@ from msg_helpers.raw import RecordDecoder, command_decoder, state_decoder
 
 from ..core.policies import build_policy
 from ..core.validation import Bounds, ValidationError, checked_impedance_command, validate_policy
+from .rollout_guard import policy_check_holds
 from .common import (COMMAND, DESIRED, POLICY, POLICY_QOS, STATE, STEP_QOS, STIFFNESS, Diagnostics, declare,
                      declare_step_reliability, run_node, step_qos, watched_publisher)
 
@@ -73,11 +75,16 @@ class ImpedanceControllerNode(Node):
     def on_policy(self, data: bytes) -> None:
         try:
             kind, fields = self._policy_decoder.decode(data)
-            token = fields.pop("token", np.zeros(1))
-            if self.token and token.tolist() != [float(self.token)]:
+            token = fields.get("token", np.zeros(1))
+            if (self.token and token.tolist() != [float(self.token)]) or token.shape != (1,) or \
+                    not 0.0 <= token[0] <= 2.0**48 or token[0] != int(token[0]):
                 self.diag.reject("policy_token", "policy without this run's token (not from this run's learner)")
                 return
-            checked = validate_policy(kind, fields, self.bounds)
+            if not policy_check_holds(int(token[0]), fields, kind):
+                self.diag.reject("policy_check", "policy whose check value does not match its fields")
+                return
+            checked = validate_policy(kind, {k: v for k, v in fields.items() if k not in ("token", "check")},
+                                      self.bounds)
         except MessageError as exc:
             self.diag.reject("policy_layout", str(exc))
             return

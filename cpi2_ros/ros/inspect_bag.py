@@ -45,9 +45,9 @@ __all__ = ['AGREE_RTOL', 'format_report', 'inspect_bag']
 #: Relative difference up to which two costs "agree" (DESIGN.md §1).
 AGREE_RTOL = 1e-9
 NS = 1_000_000_000
-# Policy-record fields for the transport, not the policy: the learner's run token (the
-# controller drops it before validating, so do we).
-_TRANSPORT_FIELDS = ('token',)
+# Policy-record fields for the transport, not the policy: the learner's run token and the
+# record's check value (the controller drops them before validating, so do we).
+_TRANSPORT_FIELDS = ('token', 'check')
 
 # Topic roles by the last components of the name (a worker namespace may precede them).
 _WORKER_ROLES = {

@@ -45,6 +45,7 @@ from .bags import EpochBagWriter
 from .common import (CLOCK, CLOCK_QOS, COMMAND, DESIRED, DONE_ABORTED, DONE_OK, DONE_STATUS, EVENT_QOS, LATCHED_QOS,
                      LEARNED_POLICY, NOISELESS_COST, POLICY, POLICY_QOS, ROLLOUT_COSTS, ROLLOUT_DONE, ROLLOUT_START,
                      RELIABLE_STEP_QOS, STATE, STIFFNESS, Diagnostics, StartupError, TrustedPublishers, declare, run_node)
+from .rollout_guard import StallTimeout, policy_check, start_record
 from .run_files import (CHECKPOINT, CRASH_AFTER_ENV, DEFAULT_RECORD, HISTORY, PER_STEP, RECORDABLE, RESULTS,
                         EpochCommit, OrderedWrites, atomic_write_json, atomic_write_text, bag_path, decode_state,
                         encode_state, finished_bags, parse_crash_after, read_json_lines, recover_run_folder)
@@ -71,6 +72,7 @@ def _spun(sink, with_info: bool):
     if with_info:  # two parameters: rclpy then passes the message info
         return lambda data, info: sink(data, info)
     return lambda data: sink(data, None)
+RESUME_ID_GAP = 1_000_000  # more than the rollouts an epoch can issue before its checkpoint
 COMMAND_TOLERANCE = 1e-9  # relative; our controller gives 0 exactly, another implementation a few ulps
 
 
@@ -100,6 +102,7 @@ class Job:
     rows: np.ndarray | None = None  # the trajectory rollout/done reports (DONE_ROW_LABEL)
     reach: int = 0  # sim time the attempt cannot pass: its start's bound + (n_steps + 2) dt
     done_deadline: float = 0.0
+    done_at: float = 0.0  # when its rollout/done arrived
     sent: tuple = ()  # the serialized policy and start messages, for the bag
     done_bytes: bytes = b""
     raw: dict = field(default_factory=lambda: {k: [] for k in ("state", "command", "stiffness", "desired", "clock")})
@@ -250,8 +253,12 @@ class LearnerNode(Node):
         settings_file = declare(self, "settings_file", "", "YAML with nested settings (the CLI's --config)", read_only=True)
         workers = declare(self, "workers", [""], "namespaces of the simulator+controller pairs ('' is the root)",
                           read_only=True)
-        self.rollout_timeout = declare(self, "rollout_timeout", 10.0, "re-run a rollout silent for this long [s]",
-                                       low=0.1, high=3600.0)
+        self.rollout_timeout = declare(self, "rollout_timeout", 10.0, "upper bound of the stall timeout [s]: a "
+                                       "rollout without its report for min(rollout_timeout, max(0.5 s, 20 x the median "
+                                       "duration of this run's last 51 rollouts)) is re-run, each re-run of it with "
+                                       "twice that allowance (this bound alone until 3 rollouts are measured)",
+                                       low=0.1, high=3600.0, read_only=True)
+        self.stall = StallTimeout(self.rollout_timeout)
         self.discovery_timeout = declare(self, "discovery_timeout", 60.0, "give up waiting for workers after [s]",
                                          low=0.1, high=3600.0)
         self.done_grace = declare(self, "done_grace", 5.0, "wait this long for messages trailing rollout/done [s]",
@@ -356,9 +363,11 @@ class LearnerNode(Node):
             job = w.job
             if job is not None and job.final is not None:
                 self._complete(job)
-            elif job is not None and now - max(job.started, w.last_activity) > self.rollout_timeout:
-                self.get_logger().warning(f"rollout {job.rollout_id} on {w.ns or '/'} silent for "
-                                          f"{self.rollout_timeout} s; re-running it")
+            elif job is not None and now - max(job.started, w.last_activity) > (limit := self.stall.limit(job.attempts)):
+                median = self.stall.median
+                self.get_logger().warning(f"rollout {job.rollout_id} on {w.ns or '/'} silent for {limit:.3g} s "
+                                          f"(median rollout {'unmeasured' if median is None else f'{median:.3g} s'}, "
+                                          f"attempt {job.attempts}); re-running it")
                 self._abandon(w)
         self._dispatch()
 
@@ -418,8 +427,10 @@ class LearnerNode(Node):
             w.job, w.last_activity = job, job.started
         fields = policy_fields(self.session.policy, job.theta, job.rollout_id)
         fields["token"] = np.array([float(self.token)])
+        fields["check"] = np.array([policy_check(self.token, fields, self.session.policy.kind)])
         job.sent = (self._policy_enc.encode(self.session.policy.kind, fields),
-                    self._start_enc.pack(job.rollout_id, self.n_steps, self.t_floor, self.token, int(queued)))
+                    self._start_enc.pack(*start_record(self.token, job.rollout_id, self.n_steps, self.t_floor,
+                                                       int(queued))))
         w.pub_policy.publish(job.sent[0])  # the bytes the bag keeps, serialized once
         w.pub_start.publish(job.sent[1])
 
@@ -477,7 +488,8 @@ class LearnerNode(Node):
             return
         job.final, job.rows = final, rows
         job.done_bytes = data
-        job.done_deadline = time.monotonic() + self.done_grace
+        job.done_at = time.monotonic()
+        job.done_deadline = job.done_at + self.done_grace
         if rows.size and 0.0 <= rows[-1, 0] < 2.0**31:  # before the next start: sim time has got this far
             self.t_floor = max(self.t_floor, int(round(rows[-1, 0] * NS)) + 2 * self.dt_ns)
         if not w.subs:
@@ -519,6 +531,7 @@ class LearnerNode(Node):
             self._release(w, rerun=True, job=job)
             self._dispatch()
             return True
+        self.stall.observe(job.done_at - job.started)
         # Free the worker first: the next rollout runs while this one is written and scored.
         self._release(w, rerun=False, job=job)
         self._dispatch()
@@ -837,7 +850,9 @@ class LearnerNode(Node):
         s.evaluations.errors = [np.array(c) for c in ev["errors"]]
         s.mean_history = [np.array(m) for m in means]
         self.next_epoch = self.next_finalize = ck["epoch"] + 1
-        self.next_rollout_id, self.t_floor = ck["next_rollout_id"], ck["t_floor"]
+        # Ids issued after the checkpoint may still be held by a worker that outlived the learner,
+        # which obeys only higher ones (rollout_guard.StartGate): skip past them.
+        self.next_rollout_id, self.t_floor = ck["next_rollout_id"] + RESUME_ID_GAP, ck["t_floor"]
         self.stats = ck.get("stats", self.stats)
         self.get_logger().info(f"resumed after epoch {ck['epoch']} ({s.learner.rollouts_used} rollouts)")
 

@@ -1,8 +1,10 @@
 """``simulator_node``: the 2D point mass, integrated in lockstep, owning ``/clock``.
 
-Protocol per rollout: ``rollout/start`` [rollout_id, n_steps, t_floor_ns, token(, queue)] resets the plant to its
-start state and publishes state 0 (with queue = 1 while a rollout runs, it waits for that one to end: the
-learner hands over the next rollout early, and no round trip separates the two); every ``command`` whose stamp equals the current state's stamp
+Protocol per rollout: ``rollout/start`` [rollout_id, n_steps, t_floor_ns, token, queue, check] resets the plant to
+its start state and publishes state 0 (with queue = 1 while a rollout runs, it waits for that one to end: the
+learner hands over the next rollout early, and no round trip separates the two).  A start acts only if its check
+value holds and its rollout id is above every one the simulator holds (:class:`~cpi2_ros.ros.rollout_guard.StartGate`):
+a corrupted or replayed start aborts nothing.  Every ``command`` whose stamp equals the current state's stamp
 advances one step with the core's :func:`~cpi2_ros.core.dynamics.point_mass_step_xy` (through
 :func:`~cpi2_ros.core.validation.checked_point_mass_step`) and publishes the next state; after
 step n_steps - 1 it publishes ``rollout/done``: the status, the final state and the whole
@@ -29,6 +31,7 @@ from msg_helpers.raw import DoneDecoder, clock_decoder, command_decoder, start_d
 
 from ..core.dynamics import PointMass
 from ..core.validation import Bounds, ValidationError, checked_point_mass_step
+from .rollout_guard import StartGate
 from .common import (CLOCK, CLOCK_QOS, COMMAND, DONE_ABORTED, DONE_INVALID_COMMAND, DONE_INVALID_STATE, DONE_OK,
                      EVENT_QOS, ROLLOUT_DONE, ROLLOUT_START, STATE, STEP_QOS, Diagnostics, StartupError, declare,
                      declare_step_reliability, reject_changes_while, run_node, step_qos, watched_publisher)
@@ -62,6 +65,7 @@ class SimulatorNode(Node):
         self.diag = Diagnostics(self)
         self.token = declare(self, "run_token", 0, "accept only rollout/start events carrying this token (0: any); "
                              "cpi2 run sets a random one per run", low=0, high=2**48, read_only=True)
+        self._gate = StartGate(self.token)
         reject_changes_while(self, lambda: self.active, ("mass", "damping", "dt", "x0", "v0"))
         self.add_post_set_parameters_callback(self._on_params)
 
@@ -123,22 +127,20 @@ class SimulatorNode(Node):
         except MessageError as exc:
             self.diag.reject("start_layout", str(exc))
             return
-        if len(d) not in (2, 3, 4, 5) or (len(d) == 5 and d[4] > 1):
-            self.diag.reject("start_layout", "rollout/start needs [rollout_id, n_steps(, t_floor_ns(, token(, queue "
-                                             f"0/1)))], got {list(d)[:6]}")
-            return
-        if self.token and (len(d) < 4 or int(d[3]) != self.token):
-            self.diag.reject("start_token", "rollout/start without this run's token (not from this run's learner)")
+        held = ((self.rollout_id,) if self.active else ()) + ((self._queued[0],) if self._queued else ())
+        refused = self._gate.judge(d, held)
+        if refused is not None:
+            self.diag.reject(*refused)
             return
         rid, n = int(d[0]), int(d[1])
         if not 1 <= n <= self.bounds.max_steps:
             self.diag.reject("start_range", f"rollout/start n_steps {n} outside [1, {self.bounds.max_steps}]")
             return
-        if len(d) >= 3 and d[2] >= 2**62:
+        if d[2] >= 2**62:
             self.diag.reject("start_range", f"rollout/start time floor {d[2]} ns out of range")
             return
-        floor = int(d[2]) if len(d) >= 3 else 0
-        if len(d) == 5 and d[4] == 1 and self.active:
+        floor = int(d[2])
+        if d[4] == 1 and self.active:
             self._queued = (rid, n, floor)  # started the moment the current rollout ends
             return
         self._queued = None

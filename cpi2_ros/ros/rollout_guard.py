@@ -1,0 +1,142 @@
+"""Plain-Python guards of the rollout protocol: which ``rollout/start`` and policy a worker obeys,
+and how long the learner waits for a rollout.  No ROS imports: the nodes call these.
+
+**Check values.**  A start is the record ``[rollout_id, n_steps, t_floor_ns, token, queue,
+check]``; ``check`` is a 64-bit BLAKE2b MAC of the other five, keyed by the token.  A policy
+record carries ``check``, a 48-bit one over every other field (name, shape and float64
+bytes), so that it fits a float64 exactly.  A copy of a real message with any field changed
+(token kept or not) fails its check; a changed ``check`` fails too.  This is protection against
+corrupted, replayed and stray messages, not authentication: the token travels in clear, and
+whoever reads it can compute checks (DDS security, SROS2, is the tool for that).
+
+**Rollout ids that increase.**  A start may end (abort) or replace (queue) what a simulator
+holds only with a rollout id above every id it holds: an unchanged copy of an earlier start
+aborts nothing.  An idle simulator takes any start whose check holds (a restarted or resumed
+learner counts ids from its checkpoint).
+
+**Stall timeout.**  :class:`StallTimeout` derives the learner's wait for a silent rollout from
+the rollout durations it has measured in this run.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import struct
+from bisect import insort
+from collections import deque
+from typing import Mapping
+
+import numpy as np
+
+START_FIELDS = 6  # rollout_id, n_steps, t_floor_ns, token, queue, check
+_START = struct.Struct("<5Q")
+POLICY_CHECK_BITS = 48  # an integer below 2**53 is exact in a float64
+
+
+def _key(token: int) -> bytes:
+    return int(token).to_bytes(8, "little")
+
+
+def start_check(token: int, rollout_id: int, n_steps: int, t_floor_ns: int, queue: int) -> int:
+    """The check value of a start's five fields (``token`` is the key and one of the fields)."""
+    data = _START.pack(rollout_id, n_steps, t_floor_ns, token, queue)
+    return int.from_bytes(hashlib.blake2b(data, digest_size=8, key=_key(token)).digest(), "little")
+
+
+def start_record(token: int, rollout_id: int, n_steps: int, t_floor_ns: int, queue: int) -> tuple[int, ...]:
+    """The six numbers of a ``rollout/start`` the learner sends."""
+    return (rollout_id, n_steps, t_floor_ns, token, queue, start_check(token, rollout_id, n_steps, t_floor_ns, queue))
+
+
+def policy_check(token: int, fields: Mapping[str, np.ndarray], kind: str = "") -> float:
+    """The check value of a policy record's fields (all but ``check``), as a float64 integer."""
+    h = hashlib.blake2b(digest_size=8, key=_key(token))
+    h.update(kind.encode())
+    for name in sorted(fields):
+        if name == "check":
+            continue
+        a = np.ascontiguousarray(fields[name], dtype="<f8")
+        h.update(f"\0{name}:{a.shape}\0".encode())
+        h.update(a.tobytes())
+    return float(int.from_bytes(h.digest(), "little") >> (64 - POLICY_CHECK_BITS))
+
+
+def policy_check_holds(token: int, fields: Mapping[str, np.ndarray], kind: str = "") -> bool:
+    """Whether ``fields["check"]`` is the check value of the other fields."""
+    got = fields.get("check")
+    return got is not None and np.shape(got) == (1,) and float(got[0]) == policy_check(token, fields, kind)
+
+
+class StartGate:
+    """The simulator's test of a ``rollout/start``: its check value and its rollout id.
+
+    Parameters
+    ----------
+    token : int
+        The simulator's ``run_token``; 0 accepts any learner's token (the check still holds
+        with the token the start carries).
+    """
+
+    def __init__(self, token: int):
+        self.token = int(token)
+
+    def judge(self, d: list[int], held: tuple[int, ...]) -> tuple[str, str] | None:
+        """None if start ``d`` (its numbers) may act, else ``(category, reason)``.
+
+        ``held``: the rollout ids the simulator holds (running, queued); empty when idle.
+        """
+        if len(d) != START_FIELDS or d[4] > 1:
+            return "start_layout", (f"rollout/start needs [rollout_id, n_steps, t_floor_ns, token, queue 0/1, check], "
+                                    f"got {list(d)[:8]}")
+        if self.token and d[3] != self.token:
+            return "start_token", "rollout/start without this run's token (not from this run's learner)"
+        if d[5] != start_check(d[3], d[0], d[1], d[2], d[4]):
+            return "start_check", f"rollout/start for rollout {d[0]} whose check value does not match its fields"
+        if held and d[0] <= max(held):
+            return "start_stale", f"rollout/start for rollout {d[0]} is not newer than rollout {max(held)}"
+        return None
+
+
+class StallTimeout:
+    """How long the learner lets a rollout go without its report before it re-runs it.
+
+    ``min(cap, max(floor, factor * median))`` of the durations of the last ``window``
+    completed rollouts (from the moment the learner counts a rollout as running to its
+    report), and ``cap`` until ``warmup`` of them are measured.  Each re-run of the same
+    rollout doubles its allowance (up to ``cap``): a machine that suddenly slows down costs a
+    few re-runs, never a run that makes no progress.
+
+    Parameters
+    ----------
+    cap : float
+        The upper bound [s] (the learner's ``rollout_timeout``).
+    factor, floor : float
+        The median's multiple and the lower bound [s].
+    """
+
+    def __init__(self, cap: float, factor: float = 20.0, floor: float = 0.5, window: int = 51, warmup: int = 3):
+        self.cap, self.factor, self.floor, self.warmup = float(cap), float(factor), float(floor), int(warmup)
+        self._recent: deque[float] = deque(maxlen=int(window))
+        self._sorted: list[float] = []
+
+    def observe(self, duration: float) -> None:
+        """A completed rollout took ``duration`` seconds."""
+        if len(self._recent) == self._recent.maxlen:
+            self._sorted.remove(self._recent[0])
+        self._recent.append(float(duration))
+        insort(self._sorted, float(duration))
+
+    @property
+    def median(self) -> float | None:
+        s = self._sorted
+        if not s:
+            return None
+        m = len(s) // 2
+        return s[m] if len(s) % 2 else 0.5 * (s[m - 1] + s[m])
+
+    def limit(self, attempts: int = 1) -> float:
+        """The allowance [s] of a rollout on its ``attempts``-th attempt."""
+        if len(self._sorted) < self.warmup:
+            return self.cap
+        base = max(self.floor, self.factor * self.median)
+        return min(self.cap, base * 2.0 ** max(int(attempts) - 1, 0))
