@@ -38,6 +38,14 @@ offline by ``test/test_fuzz.py``):
   far in the future.
 
 It returns (and prints, as JSON) the number of messages per topic and category.
+
+``--flood SECONDS`` (``flood()``) is the other mode: mutated copies of the graph's own messages.
+It captures what the graph's nodes publish on every topic and republishes copies with one field
+changed (one element of an array: a rollout id, a token, a check value, a stamp, a state, a
+label), ``--rate`` a second.  Those copies are well formed and often plausible; nothing but the
+nodes' own checks stands between them and the run.
+
+    python scripts/fuzz_graph.py --domain-id N --flood 20 --rate 160
 """
 
 from __future__ import annotations
@@ -861,6 +869,259 @@ def fuzz(domain_id: int, count: int = 300, seed: int = 0, duration: float = 4.0,
         fz.close()
 
 
+# ---------------------------------------------------------------- flood: mutated copies of the graph's own messages
+
+GRAPH_NODES = {"simulator", "impedance_controller", "learner"}
+SAMPLE_EVERY_S, SAMPLE_FOR_S = 5.0, 0.3  # capture windows of a topic no graph node subscribes to
+_INT_RANGES = {"int8": (-2**7, 2**7 - 1), "uint8": (0, 2**8 - 1), "int16": (-2**15, 2**15 - 1),
+               "uint16": (0, 2**16 - 1), "int32": (-2**31, 2**31 - 1), "uint32": (0, 2**32 - 1),
+               "int64": (-2**63, 2**63 - 1), "uint64": (0, 2**64 - 1), "octet": (0, 255), "char": (0, 255)}
+
+
+def _message_classes() -> dict:
+    from geometry_msgs.msg import AccelStamped, PointStamped
+    from rosgraph_msgs.msg import Clock
+    from std_msgs.msg import Float64, Float64MultiArray, String, UInt64MultiArray
+
+    return {f"{c.__module__.split('.')[0]}/msg/{c.__name__}": c
+            for c in (Float64MultiArray, UInt64MultiArray, Float64, String, AccelStamped, PointStamped, Clock)}
+
+
+def leaves(msg, path=()) -> list[tuple]:
+    """Every field of ``msg`` that holds a value, as ``(path, type)``: nested messages are walked,
+    a sequence is one field whose elements are addressed by index (``(..., name, None)``)."""
+    out = []
+    for name, typ in msg.get_fields_and_field_types().items():
+        value = getattr(msg, name)
+        if typ.startswith("sequence<") or typ.endswith("]"):
+            inner = typ[len("sequence<"):-1] if typ.startswith("sequence<") else typ.split("[")[0]
+            if "/" in inner:  # a sequence of messages: each element's fields
+                for i, elem in enumerate(value):
+                    out += leaves(elem, path + ((name, i),))
+            elif len(value):
+                out.append((path + ((name, None),), inner))
+        elif "/" in typ:
+            out += leaves(value, path + ((name, -1),))
+        else:
+            out.append((path + ((name, -1),), typ))
+    return out
+
+
+def _mutated_number(rng: random.Random, v, typ: str):
+    if typ in ("double", "float", "float64", "float32"):
+        ops = [lambda: math.nextafter(v, math.inf), lambda: math.nextafter(v, -math.inf), lambda: v * (1 + 1e-9),
+               lambda: v + 1.0, lambda: v - 1.0, lambda: 0.0, lambda: -v, lambda: NAN, lambda: math.inf,
+               lambda: -math.inf, lambda: 1e300,
+               lambda: struct.unpack("<d", (struct.unpack("<Q", struct.pack("<d", v))[0]
+                                            ^ (1 << rng.randrange(64))).to_bytes(8, "little"))[0],
+               lambda: rfloat(rng)]
+    elif typ == "boolean":
+        return not v
+    else:
+        lo, hi = _INT_RANGES[typ]
+        span = hi - lo + 1
+        ops = [lambda: v + 1, lambda: v - 1, lambda: v ^ (1 << rng.randrange(span.bit_length() - 1)), lambda: 0,
+               lambda: hi, lambda: lo, lambda: rng.randint(lo, hi), lambda: v + rng.randint(2, 1000)]
+        for _ in range(20):
+            new = (ops[rng.randrange(len(ops))]() - lo) % span + lo
+            if new != v:
+                return new
+        return (v + 1 - lo) % span + lo
+    for _ in range(20):
+        new = ops[rng.randrange(len(ops))]()
+        if not (new == v or (math.isnan(new) and math.isnan(v))) or struct.pack("<d", new) != struct.pack("<d", v):
+            return new
+    return NAN if not math.isnan(v) else 0.0
+
+
+def _mutated_string(rng: random.Random, v: str) -> str:
+    for _ in range(20):
+        r = rng.randrange(4)
+        new = v[:-1] if r == 0 else v + rng.choice("x:,1 ") if r == 1 else \
+            (v[1:] + v[:1]) if r == 2 else "".join(chr(rng.randint(32, 126)) for _ in range(rng.randint(0, 12)))
+        if new != v:
+            return new
+    return v + "x"
+
+
+def mutate(msg, rng: random.Random) -> str:
+    """Change exactly one field of ``msg`` in place (one element, if a sequence); return its name."""
+    fields = leaves(msg)
+    path, typ = fields[rng.randrange(len(fields))]
+    holder = msg
+    for name, idx in path[:-1]:
+        holder = getattr(holder, name)
+        if idx is not None and idx >= 0:
+            holder = holder[idx]
+    name, idx = path[-1]
+    value = getattr(holder, name)
+    label = ".".join(n if i is None or i < 0 else f"{n}[{i}]" for n, i in path)
+    if idx is None:  # one element of a sequence; the records' ids and heads lead, so they get half the picks
+        j = rng.randrange(min(len(value), 8)) if rng.random() < 0.5 else rng.randrange(len(value))
+        seq = list(value)
+        seq[j] = _mutated_number(rng, seq[j], typ)
+        setattr(holder, name, type(value)(value.typecode, seq) if isinstance(value, array.array) else seq)
+        return f"{label}[{j}]"
+    setattr(holder, name, _mutated_string(rng, value) if typ == "string" else _mutated_number(rng, value, typ))
+    return label
+
+
+class Flood:
+    """Captures the graph's own messages on every topic and publishes copies with one field mutated.
+
+    Each topic the graph has (``get_topic_names_and_types``, rechecked every second) gets a
+    polled subscription that keeps its last 16 messages in the DDS reader (no Python per
+    message: the per-step topics carry thousands a second) and a publisher offering reliable,
+    transient-local QoS, which matches every subscription of the graph.  A topic that no graph
+    node subscribes to is captured in windows of ``SAMPLE_FOR_S`` every ``SAMPLE_EVERY_S``:
+    the nodes publish /clock, stiffness and desired only while someone listens.  Only messages whose
+    publisher is a graph node (``GRAPH_NODES``, by GID) are copied.  Unlike :class:`Fuzzer`,
+    the copies carry no guarantee of being refused: a graph that obeyed one would show it in
+    its results or its speed.
+    """
+
+    def __init__(self, domain_id: int, seed: int, node_name: str = "flood"):
+        import rclpy
+        from rclpy.context import Context
+        from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+        os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+        self.rng = random.Random(seed)
+        self.ctx = Context()
+        rclpy.init(context=self.ctx, domain_id=domain_id)
+        self.node = rclpy.create_node(node_name, context=self.ctx)
+        self.take_qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=16, reliability=ReliabilityPolicy.BEST_EFFORT,
+                                   durability=DurabilityPolicy.VOLATILE)
+        self.give_qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=16, reliability=ReliabilityPolicy.RELIABLE,
+                                   durability=DurabilityPolicy.TRANSIENT_LOCAL)
+        self.classes = _message_classes()
+        self.topics: dict[str, tuple] = {}  # topic -> (subscription or None, publisher, class)
+        self.subscribed_at: dict[str, float] = {}
+        self.listened: dict[str, bool] = {}
+        self.captured: dict[str, list[bytes]] = defaultdict(list)
+        self.graph_gids: dict[str, set[bytes]] = defaultdict(set)
+        self.sent = Counter()
+        self.fields = Counter()
+        self.seen = Counter()
+        self.errors = Counter()
+
+    def discover(self) -> None:
+        for topic, types in self.node.get_topic_names_and_types():
+            cls = self.classes.get(types[0]) if len(types) == 1 else None
+            if cls is None or topic in self.topics or topic in ("/rosout", "/parameter_events"):
+                continue
+            self.topics[topic] = (self._subscribe(topic, cls), self.node.create_publisher(cls, topic, self.give_qos), cls)
+        for topic in self.topics:
+            self.graph_gids[topic] = {bytes(i.endpoint_gid) for i in self.node.get_publishers_info_by_topic(topic)
+                                      if i.node_name in GRAPH_NODES}
+            self.listened[topic] = any(i.node_name in GRAPH_NODES
+                                       for i in self.node.get_subscriptions_info_by_topic(topic))
+
+    def sample(self) -> None:
+        """Open and close the capture windows of the topics no graph node listens to.
+
+        Such a topic (/clock, stiffness, desired by default) is published only while someone
+        subscribes: capturing it all the time would give the graph work it does not have.
+        """
+        now = time.monotonic()
+        for topic, (sub, pub, cls) in list(self.topics.items()):
+            listened = self.listened.get(topic, True)
+            since = now - self.subscribed_at.get(topic, now)
+            if sub is not None and not listened and since > SAMPLE_FOR_S:
+                self.poll(topic)
+                sub.destroy()
+                self.topics[topic] = (None, pub, cls)
+            elif sub is None and (listened or since > SAMPLE_EVERY_S):
+                self.topics[topic] = (self._subscribe(topic, cls), pub, cls)
+
+    def _subscribe(self, topic: str, cls):
+        sub = self.node.create_subscription(cls, topic, lambda *_: None, self.take_qos, raw=True)
+        self.node._subscriptions.remove(sub)  # polled below, never by an executor
+        self.subscribed_at[topic] = time.monotonic()
+        return sub
+
+    def poll(self, topic: str) -> None:
+        """Take what the reader holds for ``topic``; keep the graph's own messages (the latest 16)."""
+        sub, _, cls = self.topics[topic]
+        if sub is None:
+            return
+        mine, keep = self.graph_gids[topic], self.captured[topic]
+        with sub.handle:
+            while (got := sub.handle.take_message(cls, True)) is not None:
+                data, info = got
+                gid = info.get("publisher_gid") if info else None
+                if gid is not None and bytes(gid["data"]) in mine:
+                    keep.append(data)
+                    self.seen[topic] += 1
+        del keep[:-16]
+
+    def send_one(self) -> bool:
+        """One mutated copy of a captured message, on a topic drawn at random among those with some."""
+        from rclpy.serialization import deserialize_message
+
+        ready = [t for t in self.topics if self.captured[t]]
+        for t in self.topics:
+            if len(self.captured[t]) < 4:
+                self.poll(t)
+        ready = [t for t in self.topics if self.captured[t]] or ready
+        if not ready:
+            return False
+        topic = self.rng.choice(ready)
+        self.poll(topic)
+        _, pub, cls = self.topics[topic]
+        msg = deserialize_message(self.rng.choice(self.captured[topic]), cls)
+        field = mutate(msg, self.rng)
+        try:
+            pub.publish(msg)
+        except Exception as exc:  # noqa: BLE001 - a value rclpy refuses to send is counted
+            self.errors[f"{topic}:{field}:{type(exc).__name__}"] += 1
+            return False
+        self.sent[topic] += 1
+        self.fields[f"{topic}:{field.split('[')[0]}"] += 1
+        return True
+
+    def run(self, seconds: float, rate: float) -> dict:
+        t0 = last = time.monotonic()
+        self.discover()
+        i = 0
+        while (now := time.monotonic()) - t0 < seconds:
+            if now - last > 1.0:
+                self.discover()
+                last = now
+            self.sample()
+            due = t0 + i / rate
+            if now < due:
+                time.sleep(min(due - now, 0.01))
+                continue
+            i += 1
+            self.send_one()
+        time.sleep(0.5)  # reliable delivery of the last copies before the publishers go
+        elapsed = time.monotonic() - t0
+        total = sum(self.sent.values())
+        return {"mode": "flood", "seconds": round(elapsed, 3), "rate_asked": rate, "sent": total,
+                "rate_sent": round(total / max(elapsed, 1e-9), 1), "by_topic": dict(sorted(self.sent.items())),
+                "captured": dict(sorted(self.seen.items())), "fields": dict(sorted(self.fields.items())),
+                "unsendable": dict(self.errors)}
+
+    def close(self) -> None:
+        import rclpy
+
+        for sub, pub, _ in self.topics.values():
+            if sub is not None:
+                sub.destroy()
+        self.node.destroy_node()
+        rclpy.try_shutdown(context=self.ctx)
+
+
+def flood(domain_id: int, seconds: float = 20.0, rate: float = 160.0, seed: int = 0) -> dict:
+    """Publish mutated copies of the graph's own messages for ``seconds`` at ``rate`` per second."""
+    fl = Flood(domain_id, seed)
+    try:
+        return fl.run(seconds, rate)
+    finally:
+        fl.close()
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--domain-id", type=int, default=int(os.environ.get("ROS_DOMAIN_ID", "0")))
@@ -872,12 +1133,19 @@ def main(argv=None) -> int:
     ap.add_argument("--list", action="store_true", help="print the categories and exit")
     ap.add_argument("--out", help="also write the summary JSON here")
     ap.add_argument("--verbose", action="store_true")
+    ap.add_argument("--flood", type=float, default=None, metavar="SECONDS",
+                    help="instead: publish mutated copies of the graph's own messages (one field changed) for this long")
+    ap.add_argument("--rate", type=float, default=160.0, help="--flood: copies per second")
     a = ap.parse_args(argv)
     if a.list:
         print("\n".join(f"{t} {c}" for t, c, _, _ in CASES))
         return 0
     skip = [c for c in a.skip.split(",") if c]
-    summary = fuzz(a.domain_id, a.count, a.seed, a.duration, wait_graph=a.wait_graph, skip=skip, verbose=a.verbose)
+    if a.flood is not None:
+        summary = flood(a.domain_id, a.flood, a.rate, a.seed)
+    else:
+        summary = fuzz(a.domain_id, a.count, a.seed, a.duration, wait_graph=a.wait_graph, skip=skip,
+                       verbose=a.verbose)
     text = json.dumps(summary, indent=1)
     if a.out:
         with open(a.out, "w") as fh:

@@ -392,3 +392,45 @@ def test_fuzzer_never_sends_a_message_a_correct_graph_could_accept():
         assert checked_starts > 0  # starts that pass the token and the check reach the range check
     finally:
         fz.close()
+
+
+FLOOD_ROLLOUTS = 100
+
+
+def test_graph_under_a_flood_of_mutated_copies_gives_the_reference_results(tmp_path):
+    """``fuzz_graph.py --flood``: for 20 s, about 160 a second, copies of the graph's own messages
+    on every topic with one field changed.  A 100-rollout run gives the in-process results; the
+    copies of starts and policies are refused by their check values or rollout ids, and no
+    rollout is aborted by one (its wall time against an undisturbed run: scripts/flood_bench.py)."""
+    from cpi2_ros.core.experiment import Session
+    from cpi2_ros.core.settings import load_settings
+
+    domain, out = fresh_domain_id(), tmp_path / "run"
+    summary = tmp_path / "flood.json"
+    flood = subprocess.Popen([sys.executable, str(FUZZER), "--domain-id", str(domain), "--flood", "20", "--rate", "160",
+                              "--seed", "1", "--out", str(summary)], env=ros_env(domain), stdout=subprocess.DEVNULL,
+                             stderr=subprocess.PIPE, text=True)
+    proc = cpi2("run", "--rollouts", str(FLOOD_ROLLOUTS), "--seed", str(SEED), "--out", str(out), "--domain-id",
+                str(domain), domain_id=domain)
+    try:
+        stdout, _ = proc.communicate(timeout=600)
+        _, flood_err = flood.communicate(timeout=600)
+    finally:
+        reap(flood, proc)
+    assert proc.returncode == 0, _crash_report(out, stdout.splitlines())
+    assert flood.returncode == 0, flood_err
+    s = load_settings("via-points", overrides={"experiment": {"seeds": 1, "seed_offset": SEED,
+                                                              "rollouts": FLOOD_ROLLOUTS, "algorithms": ["cpi2"]}})
+    ref = Session(s, "cpi2", [SEED]).run_all().result()["noiseless_cost"]
+    res = json.loads((out / "results.json").read_text())
+    np.testing.assert_allclose(res["algorithms"]["cpi2"]["noiseless_cost"], ref, rtol=1e-9, atol=0)
+
+    fl = json.loads(summary.read_text())
+    print(json.dumps({"flood": {k: fl[k] for k in ("sent", "rate_sent", "by_topic")}, "graph": res["graph"]}))
+    assert {"/policy", "/rollout/start", "/rollout/done", "/state", "/command", "/learning/costs"} <= set(fl["by_topic"])
+    assert all(fl["by_topic"][t] > 0 for t in ("/policy", "/rollout/start", "/rollout/done")), fl["by_topic"]
+    logs = {p.stem: p.read_text() for p in (out / "logs").glob("*.log")}
+    assert "rejected (start_" in logs["worker_simulator"], logs["worker_simulator"][-2000:]
+    assert "rejected (policy_check" in logs["worker_controller"], logs["worker_controller"][-2000:]
+    assert "ended: aborted" not in stdout, stdout
+    assert "restarting it" not in stdout, stdout

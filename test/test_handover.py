@@ -232,6 +232,33 @@ def test_a_policy_after_the_handed_over_one_does_not_overtake_it(ctl):
     assert 3 in ctl._upcoming
 
 
+def test_a_state_copy_with_another_rollout_id_does_not_move_the_controller_on(ctl):
+    """Copies of the running rollout's states with the rollout id changed to the one handed over
+    early (or a later one): the controller stays on its rollout and answers its next state; only
+    the next rollout's own first state (later in sim time) moves it on."""
+    from cpi2_ros.core.experiment import Session
+    from cpi2_ros.core.settings import load_settings
+
+    session = Session(load_settings("via-points"), "cpi2", [0])
+    st = make_state_msg()
+
+    def state(rid, step, t_ns):
+        ctl.on_state(serialize_message(fill_state(st, rid, step, t_ns / NS, (0.0, 0.0), (0.0, 0.0))))
+
+    ctl.on_policy(_policy_bytes(session, 1))
+    ctl.on_policy(_policy_bytes(session, 2, scale=0.9))
+    state(1, 0, 2_000_000)
+    state(1, 1, 4_000_000)
+    for rid, step, t in ((2, 1, 4_000_000), (2, 0, 2_000_000), (2, 0, 4_000_000), (9, 0, 4_000_000)):
+        state(rid, step, t)
+        assert ctl.rollout_id == 1 and ctl._pending_state is None, (rid, step, t)
+    assert ctl.diag.counts == {"state_order": 4} and len(ctl.out) == 2
+    state(1, 2, 6_000_000)
+    assert ctl.rollout_id == 1 and len(ctl.out) == 3  # rollout 1 goes on
+    state(2, 0, 10_000_000)
+    assert ctl.rollout_id == 2 and len(ctl.out) == 4
+
+
 def test_a_state_without_an_answer_is_sent_again(sim):
     """A fresh graph may lose the first state (the simulator and the controller have not matched
     yet): after about resend_s without a command the simulator sends the same state again."""

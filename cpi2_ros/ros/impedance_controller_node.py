@@ -166,13 +166,20 @@ class ImpedanceControllerNode(Node):
             self.diag.reject("state_layout", f"state ids/time must be finite integers / seconds, got {[r, s, t]}")
             return None
         if rid != self.rollout_id:
+            if rid < self.rollout_id:
+                self.diag.reject("state_stale", f"state of old rollout {rid} (current {self.rollout_id})")
+                return None
+            # Only a rollout's first state, later than any answered, moves the controller on: a copy
+            # of an earlier state with its rollout id changed (a corrupted or replayed message)
+            # must not make it drop the rollout that runs.
+            if step != 0 or int(round(t * NS)) <= self._last_stamp:
+                self.diag.reject("state_order", f"state step {step} of rollout {rid} at {t} s cannot begin it "
+                                                f"(current {self.rollout_id}, last stamp {self._last_stamp} ns)")
+                return None
             if rid in self._upcoming:  # the simulator moved on to a rollout handed over early
                 self._activate(self._upcoming[rid])
-            elif rid > self.rollout_id:  # its policy is still on the way
+            else:  # its policy is still on the way
                 self._pending_state = (rid, data)
-                return None
-            else:
-                self.diag.reject("state_stale", f"state of old rollout {rid} (current {self.rollout_id})")
                 return None
         n = self.schedule[2]
         if step != self.next_step or step >= n:
