@@ -5,7 +5,7 @@ PY     := $(VENV)/bin/python
 CPI2   := $(VENV)/bin/cpi2
 OUT    ?= results
 
-.PHONY: setup demo test reproduce bench clean
+.PHONY: setup demo test test-loaded reproduce bench clean
 
 setup: $(VENV)/.installed
 
@@ -24,6 +24,10 @@ demo: setup
 
 test: setup
 	$(PY) -m pytest -q test
+
+# The whole suite while one CPU hog per core keeps the machine busy (not what CI runs).
+test-loaded: setup
+	PY=$(PY) scripts/test_loaded.sh
 
 # The paper's Figs. 1-3 in-process: 10 seeds x 2005 rollouts per algorithm.
 reproduce: setup
