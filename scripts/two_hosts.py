@@ -108,19 +108,6 @@ def host_env(domain: int, peer: str | None = None) -> dict:
     return env
 
 
-def _stop(procs: list[subprocess.Popen], timeout: float = 30.0) -> None:
-    for p in procs:
-        if p.poll() is None:
-            p.send_signal(2)
-    end = time.monotonic() + timeout
-    for p in procs:
-        try:
-            p.wait(max(end - time.monotonic(), 0.1))
-        except subprocess.TimeoutExpired:
-            p.kill()
-            p.wait()
-
-
 def reference_costs(rollouts: int, seed: int) -> list[float]:
     from cpi2_ros.core.experiment import Session
     from cpi2_ros.core.settings import load_settings
@@ -139,8 +126,9 @@ def run_two_hosts(out: Path, workers: int = 2, rollouts: int = 40, seed: int = 3
     """
     import threading
 
-    from cpi2_ros.ros.launcher import worker_commands, worker_namespaces
+    from cpi2_ros.bench import reap
     from cpi2_ros.core.settings import load_settings
+    from cpi2_ros.ros.launcher import worker_commands
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -181,7 +169,7 @@ def run_two_hosts(out: Path, workers: int = 2, rollouts: int = 40, seed: int = 3
             status = learner.poll()
             after = veth_bytes(ns_a, info["veth"][0])
         finally:
-            _stop(procs[::-1])
+            reap(procs[::-1], timeout=10.0)
             for log in logs:
                 log.close()
         reader.join(5)
