@@ -425,7 +425,7 @@ def _lockstep_driver(steps: int, repeats: int, discovery_timeout: float = 30.0) 
 def measure_pingpong(roundtrips: int = 20000, warmup: int = 1000, domain_id: int = 60, executor: str | None = None,
                      timeout: float = 120.0, recorder: bool = False, pin: bool = True, messages: bool = False,
                      reliable: bool = False, reliable_subscriptions: bool = False, composed: bool = False,
-                     cpus: frozenset | None = None) -> dict:
+                     cpus: frozenset | None = None, barrier: tuple[str, int] | None = None) -> dict:
     """A bare two-process rclpy ping-pong (state Float64MultiArray of 7 doubles one way, AccelStamped
     back; STEP_QOS; the graph's executor, spin loop, raw subscriptions and codecs: each message
     goes out as the bytes ``FixedLayout.pack`` builds, as the graph's do).  With ``messages``, the
@@ -437,7 +437,9 @@ def measure_pingpong(roundtrips: int = 20000, warmup: int = 1000, domain_id: int
     (:func:`~cpi2_ros.ros.launcher.pair_cpus`); the recorder, like the learner, is not pinned.
 
     With ``composed``, both peers are nodes of one process on one executor, as in the composed
-    worker (:mod:`cpi2_ros.ros.worker`).  ``cpus`` pins the peers there instead of the first
+    worker (:mod:`cpi2_ros.ros.worker`).  ``barrier`` ``(folder, n)``: the driver goes on warming up
+    until ``n`` drivers have put a file in ``folder``, so that ``n`` ping-pongs time the same
+    window however long each took to start.  ``cpus`` pins the peers there instead of the first
     worker's CPU (see :func:`measure_pingpong_pairs`).
 
     Returns ``roundtrips_per_s`` and the latency quantiles, the executor, and the peers' ``pids``.
@@ -459,7 +461,8 @@ def measure_pingpong(roundtrips: int = 20000, warmup: int = 1000, domain_id: int
         rec = subprocess.Popen([*cmd, "record"], env=env, stdout=subprocess.DEVNULL,
                                stderr=subprocess.DEVNULL) if recorder else None
         drive = subprocess.Popen([*cmd, "both" if composed else "drive", "--roundtrips", str(roundtrips),
-                                  "--warmup", str(warmup)], env=env,
+                                  "--warmup", str(warmup),
+                                  *(["--barrier", f"{barrier[0]}:{barrier[1]}"] if barrier else [])], env=env,
                                  stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, **place)
         t0 = time.monotonic()
         try:
@@ -510,9 +513,11 @@ def measure_pingpong_pairs(pairs: int = 2, roundtrips: int = 20000, warmup: int 
     from .ros.launcher import pair_cpus
 
     cpus = pair_cpus(pairs)
-    with ThreadPoolExecutor(pairs) as pool:
+    # a start barrier: on a busy machine one pair can take seconds longer to discover its peer
+    with tempfile.TemporaryDirectory(prefix="cpi2_pairs_") as ready, ThreadPoolExecutor(pairs) as pool:
         runs = list(pool.map(lambda i: measure_pingpong(roundtrips, warmup, domain_id=domain_id + i, timeout=timeout,
-                                                        pin=cpus[i] is not None, cpus=cpus[i]), range(pairs)))
+                                                        pin=cpus[i] is not None, cpus=cpus[i],
+                                                        barrier=(ready, pairs)), range(pairs)))
     windows = [(r["t_timed_start"], r["t_timed_end"]) for r in runs]
     common = min(w[1] for w in windows) - max(w[0] for w in windows)
     shortest = min(w[1] - w[0] for w in windows)
@@ -524,7 +529,8 @@ def measure_pingpong_pairs(pairs: int = 2, roundtrips: int = 20000, warmup: int 
 
 
 def _pingpong_peer(role: str, roundtrips: int, warmup: int, discovery_timeout: float = 30.0,
-                   messages: bool = False, reliable: bool = False, reliable_subscriptions: bool = False) -> int:
+                   messages: bool = False, reliable: bool = False, reliable_subscriptions: bool = False,
+                   barrier: str | None = None) -> int:
     from geometry_msgs.msg import AccelStamped
     from rclpy.node import Node
     from std_msgs.msg import Float64MultiArray
@@ -565,12 +571,20 @@ def _pingpong_peer(role: str, roundtrips: int, warmup: int, discovery_timeout: f
             self.msg = make_state_msg() if messages else None
             self.pub = self.create_publisher(Float64MultiArray, PING, offer)
             self.sub = self.create_subscription(AccelStamped, PONG, self.on_command, take, raw=True)
-            self.seq, self.total = 0, warmup + roundtrips
+            self.seq, self.warm_end, self.total = 0, warmup, warmup + roundtrips
+            self.barrier = None if barrier is None else (barrier.rsplit(":", 1)[0], int(barrier.rsplit(":", 1)[1]))
             self.started, self.sent_at, self.resends = False, 0.0, 0
             self.t_begin = time.monotonic()
             self.lat = np.empty(roundtrips)
             self.exit_code = None
             self.create_timer(0.05, self.tick)
+
+        def barrier_passed(self) -> bool:
+            folder, n = self.barrier
+            mark = os.path.join(folder, str(os.getpid()))
+            if not os.path.exists(mark):
+                open(mark, "w").close()
+            return len(os.listdir(folder)) >= n
 
         def send(self) -> None:
             self.sent_at = time.perf_counter()
@@ -597,12 +611,15 @@ def _pingpong_peer(role: str, roundtrips: int, warmup: int, discovery_timeout: f
             if self.decoder.unpack(data)[0] != self.seq * NS or self.exit_code is not None:
                 return  # an answer to a resent state
             now = time.perf_counter()
-            k = self.seq - warmup
+            k = self.seq - self.warm_end
             if k >= 0:
                 self.lat[k] = now - self.sent_at
             self.seq += 1
-            if self.seq == warmup:
-                self.t0, self.m0, self.c0 = now, time.monotonic(), time.process_time()
+            if self.seq == self.warm_end:
+                if self.barrier is not None and not self.barrier_passed():
+                    self.warm_end, self.total = self.warm_end + 1, self.total + 1  # one more warm-up round trip
+                else:
+                    self.t0, self.m0, self.c0 = now, time.monotonic(), time.process_time()
             if self.seq == self.total:
                 wall = now - self.t0
                 q = np.quantile(self.lat, [0.5, 0.9, 0.99]) * 1e6
@@ -950,13 +967,14 @@ def main(argv=None) -> int:
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--roundtrips", type=int, default=20000)
     p.add_argument("--warmup", type=int, default=1000)
+    p.add_argument("--barrier", default=None, help="ping-pong driver: FOLDER:N, start timing once N drivers are warm")
     p.add_argument("--inprocess", action="store_true")
     p.add_argument("--quick", action="store_true")
     p.add_argument("--rounds", type=int, default=None)
     a = p.parse_args(argv)
     if a.pingpong_peer:
         return _pingpong_peer(a.pingpong_peer, a.roundtrips, a.warmup, messages=a.messages, reliable=a.reliable,
-                              reliable_subscriptions=a.reliable_subscriptions)
+                              reliable_subscriptions=a.reliable_subscriptions, barrier=a.barrier)
     if a.lockstep_driver:
         return _lockstep_driver(a.steps, a.repeats)
     print(json.dumps(run_bench(a.inprocess, a.quick, rounds=a.rounds), indent=1))

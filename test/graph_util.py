@@ -6,12 +6,17 @@ import itertools
 import os
 import subprocess
 import sys
+import threading
 import time
 from contextlib import contextmanager
 from pathlib import Path
 
 _ids = itertools.count()
 BIN = Path(sys.executable).parent
+# How long a process the tests wait for may go without printing a line before they give up.
+# Deadlines move with progress (each line), not with a wall time guessed on an idle machine:
+# a loaded machine makes a run slower, not silent.  CPI2_TEST_STALL_S overrides it.
+STALL_S = float(os.environ.get("CPI2_TEST_STALL_S", "180"))
 
 
 def fresh_domain_id() -> int:
@@ -26,8 +31,12 @@ def ros_env(domain_id: int, **extra) -> dict:
     return env
 
 
-def reap(*procs: subprocess.Popen, timeout: float = 10.0) -> None:
-    """Stop processes (SIGINT, then SIGKILL) and wait for them."""
+def reap(*procs: subprocess.Popen, timeout: float = 30.0) -> None:
+    """Stop processes (SIGINT, then SIGKILL) and wait for them.
+
+    ``cpi2 run`` itself gives each stage of its shutdown (SIGINT, SIGTERM) 5 s: a shorter wait
+    here would kill it before its children, and leave them running.
+    """
     for p in procs:
         if p.poll() is None:
             p.send_signal(2)
@@ -38,6 +47,38 @@ def reap(*procs: subprocess.Popen, timeout: float = 10.0) -> None:
         except subprocess.TimeoutExpired:
             p.kill()
             p.wait()
+
+
+class Output:
+    """The lines a process prints, read on a thread, with the time of the last one."""
+
+    def __init__(self, proc: subprocess.Popen):
+        self.proc, self.lines, self.last = proc, [], time.monotonic()
+        self._thread = threading.Thread(target=self._read, daemon=True)
+        self._thread.start()
+
+    def _read(self) -> None:
+        for line in self.proc.stdout:
+            self.lines.append(line)
+            self.last = time.monotonic()
+
+    def wait(self, stall_s: float = STALL_S) -> str:
+        """Wait until the process exits; AssertionError (and the process killed) if it printed
+        nothing for ``stall_s`` seconds."""
+        while self.proc.poll() is None:
+            if time.monotonic() - self.last > stall_s:
+                self.proc.kill()
+                self.proc.wait()
+                raise AssertionError(f"no output for {stall_s:g} s (killed):\n{''.join(self.lines[-40:])}")
+            time.sleep(0.05)
+        self._thread.join(10)
+        return "".join(self.lines)
+
+
+def communicate(proc: subprocess.Popen, stall_s: float = STALL_S) -> str:
+    """``proc.communicate()`` for a process with a text stdout pipe, with a deadline that moves
+    with its output (:class:`Output`)."""
+    return Output(proc).wait(stall_s)
 
 
 def cpi2(*args: str, domain_id: int, **kw) -> subprocess.Popen:

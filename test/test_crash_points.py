@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from graph_util import BIN, fresh_domain_id, ros_env
+from graph_util import BIN, communicate, fresh_domain_id, reap, ros_env
 from test_robustness import assert_same, reference, run_to_end
 
 ROLLOUTS, SEED = 25, 4  # epochs 0 .. 3: 10 + 5 + 5 + 5 rollouts, each with its evaluation
@@ -30,12 +30,18 @@ EPOCHS = 4
 PER_BAG = [11, 6, 6, 6]
 
 
-def _run(out: Path, crash_after: str | None, timeout: float = 600) -> subprocess.CompletedProcess:
+def _run(out: Path, crash_after: str | None) -> tuple[int, str]:
+    """``cpi2 run`` to its end (or its learner's kill); its status and output."""
     domain = fresh_domain_id()
     env = ros_env(domain, **({"CPI2_CRASH_AFTER": crash_after} if crash_after else {}))
-    return subprocess.run([str(BIN / "cpi2"), "run", "--rollouts", str(ROLLOUTS), "--seed", str(SEED), "--out",
-                           str(out), "--domain-id", str(domain)], env=env, capture_output=True, text=True,
-                          timeout=timeout)
+    proc = subprocess.Popen([str(BIN / "cpi2"), "run", "--rollouts", str(ROLLOUTS), "--seed", str(SEED), "--out",
+                             str(out), "--domain-id", str(domain)], env=env, stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True)
+    try:
+        stdout = communicate(proc)
+    finally:
+        reap(proc)
+    return proc.returncode, stdout
 
 
 def read_bag(path: Path) -> dict:
@@ -73,8 +79,8 @@ def bag_content(path: Path) -> dict:
 @pytest.fixture(scope="module")
 def uninterrupted(tmp_path_factory) -> list[dict]:
     out = tmp_path_factory.mktemp("crash") / "whole"
-    p = _run(out, None)
-    assert p.returncode == 0, p.stdout + p.stderr
+    code, stdout = _run(out, None)
+    assert code == 0, stdout
     return [bag_content(out / "bags" / f"epoch_{e:04d}.mcap") for e in range(EPOCHS)]
 
 
@@ -87,8 +93,8 @@ def crashed(tmp_path_factory):
     def get(point: str) -> Path:
         if point not in _crashed:
             out = tmp_path_factory.mktemp("crash") / point.replace("@", "_")
-            p = _run(out, point)
-            assert p.returncode != 0, f"the run was not killed at {point}:\n{p.stdout[-3000:]}"
+            code, stdout = _run(out, point)
+            assert code != 0, f"the run was not killed at {point}:\n{stdout[-3000:]}"
             assert not (out / "results.json").exists()
             _crashed[point] = out
         return _crashed[point]
@@ -161,7 +167,7 @@ def test_resume_after_a_kill_at_each_commit_step(step, epoch, inside, crashed, u
     covered = {p.name: p.stat().st_mtime_ns for p in (out / "bags").glob("epoch_*.mcap")
                if int(p.stem.split("_")[1]) <= (state["checkpoint"] if state["checkpoint"] is not None else -1)}
 
-    stdout = run_to_end("--resume", str(out), domain=fresh_domain_id(), timeout=600)
+    stdout = run_to_end("--resume", str(out), domain=fresh_domain_id())
     assert "Traceback" not in stdout, stdout
     assert_same(out, reference(ROLLOUTS, SEED))
     history = [json.loads(ln) for ln in (out / "history.jsonl").read_text().splitlines()]

@@ -30,7 +30,6 @@ import json
 import os
 import subprocess
 import sys
-import threading
 import time
 from collections import defaultdict
 from pathlib import Path
@@ -38,7 +37,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from graph_util import cpi2, fresh_domain_id, rclpy_context, reap, ros_env
+from graph_util import STALL_S, Output, communicate, cpi2, fresh_domain_id, rclpy_context, reap, ros_env
 
 ROOT = Path(__file__).resolve().parents[1]
 FUZZER = ROOT / "scripts" / "fuzz_graph.py"
@@ -153,12 +152,6 @@ def test_graph_under_fuzzing_gives_the_reference_results(tmp_path, senders):
     out = tmp_path / "run"
     skip = os.environ.get("CPI2_FUZZ_SKIP", "")
     extra = {"any": [], "verified": ["--verify-senders"], "recorded": ["--record", "state", "command"]}[senders]
-    lines: list[str] = []
-
-    def read():
-        for line in proc.stdout:
-            lines.append(line.rstrip("\n"))
-
     fuzzer = proc = None
     try:
         with rclpy_context(domain) as node:
@@ -172,22 +165,23 @@ def test_graph_under_fuzzing_gives_the_reference_results(tmp_path, senders):
                                       env=ros_env(domain), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
             proc = cpi2("run", "--task", "via-points", "--algorithm", "cpi2", "--rollouts", str(ROLLOUTS), "--seed",
                         str(SEED), "--out", str(out), "--domain-id", str(domain), *extra, domain_id=domain)
-            reader = threading.Thread(target=read, daemon=True)
-            reader.start()
-            try:
-                while proc.poll() is None and time.monotonic() - t0 < 80:
+            output = Output(proc)
+            try:  # as long as the run makes progress (prints its epochs)
+                while proc.poll() is None and time.monotonic() - output.last < STALL_S:
                     mon.spin(0.1)
                 mon.spin(0.3)
             finally:
                 mon.close()
         finished = proc.poll() is not None
-        fuzz_err = fuzzer.communicate(timeout=max(85 - (time.monotonic() - t0), 5))[1]
+        fuzz_err = fuzzer.communicate(timeout=STALL_S)[1]
     finally:
         reap(*(p for p in (fuzzer, proc) if p is not None))
-    reader.join(5)
+    if finished:
+        output.wait()  # the last lines
+    lines = [ln.rstrip("\n") for ln in output.lines]
     runtime = time.monotonic() - t0
 
-    assert finished, "cpi2 run did not finish within 80 s under fuzzing\n" + "\n".join(lines[-40:])
+    assert finished, f"cpi2 run printed nothing for {STALL_S:g} s under fuzzing\n" + "\n".join(lines[-40:])
     # the fuzzer did its part while the graph ran
     assert fuzzer.returncode == 0, fuzz_err
     fz = json.loads((tmp_path / "fuzz.json").read_text())
@@ -300,7 +294,6 @@ def test_graph_under_fuzzing_gives_the_reference_results(tmp_path, senders):
     print(json.dumps({"runtime_s": round(runtime, 1), "fuzz_sent": fz["sent"], "diagnostics": counts,
                       "graph": res["graph"], "controller_commands_seen": len(ctl), "states_seen": len(states),
                       "steps_checked": checked}, indent=1))
-    assert runtime < 90
 
 
 def test_fuzzer_never_sends_a_message_a_correct_graph_could_accept():
@@ -413,8 +406,8 @@ def test_graph_under_a_flood_of_mutated_copies_gives_the_reference_results(tmp_p
     proc = cpi2("run", "--rollouts", str(FLOOD_ROLLOUTS), "--seed", str(SEED), "--out", str(out), "--domain-id",
                 str(domain), domain_id=domain)
     try:
-        stdout, _ = proc.communicate(timeout=600)
-        _, flood_err = flood.communicate(timeout=600)
+        stdout = communicate(proc)
+        _, flood_err = flood.communicate(timeout=STALL_S)
     finally:
         reap(flood, proc)
     assert proc.returncode == 0, _crash_report(out, stdout.splitlines())

@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from graph_util import BIN, cpi2, fresh_domain_id, rclpy_context, reap, ros_env
+from graph_util import BIN, STALL_S, Output, communicate, cpi2, fresh_domain_id, rclpy_context, reap, ros_env
 
 ROOT = Path(__file__).resolve().parents[1]
 ROLLOUTS, SEED, N = 20, 3, 250
@@ -34,7 +34,7 @@ def graph_run(tmp_path_factory):
     proc = cpi2("run", "--task", "via-points", "--algorithm", "cpi2", "--rollouts", str(ROLLOUTS), "--seed",
                 str(SEED), "--out", str(out), "--domain-id", str(domain), domain_id=domain)
     try:
-        stdout, _ = proc.communicate(timeout=240)
+        stdout = communicate(proc)
     finally:
         reap(proc)
     assert proc.returncode == 0, stdout
@@ -44,7 +44,7 @@ def graph_run(tmp_path_factory):
 @pytest.fixture(scope="module")
 def graph_snapshot(tmp_path_factory):
     """What a probe node sees of a running graph; the run (long enough: a few seconds of
-    discovery on a loaded machine) is stopped once discovery has converged, or after 60 s."""
+    discovery on a loaded machine) is stopped once discovery has converged, or after STALL_S."""
     out = tmp_path_factory.mktemp("graph") / "snapshot"
     domain = fresh_domain_id()
     snapshot = {}
@@ -53,7 +53,7 @@ def graph_snapshot(tmp_path_factory):
                     domain_id=domain)
         try:
             expected = {row[0]: row[1] for row in readme_table("topics")}
-            end = time.monotonic() + 60
+            end = time.monotonic() + STALL_S
             while time.monotonic() < end and proc.poll() is None:
                 names = {n.lstrip("/") if ns == "/" else f"{ns}/{n}" for n, ns in node.get_node_names_and_namespaces()}
                 topics = {t: tuple(ty) for t, ty in node.get_topic_names_and_types()}
@@ -168,12 +168,15 @@ def test_node_runs_alone_with_parameters(node, tmp_path):
     ns = ["-r", "__ns:=/worker_7"] if node == "worker" else []
     p = subprocess.Popen([str(BIN / node), "--ros-args", *ns, "-p", param], env=ros_env(fresh_domain_id()),
                          stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    try:
-        time.sleep(3.0)
+    output = Output(p)
+    try:  # until it has said what it runs with (a loaded machine takes longer to start it)
+        while not all(e in "".join(output.lines) for e in expect) and time.monotonic() - output.last < STALL_S:
+            time.sleep(0.05)
+        time.sleep(0.5)
         assert p.poll() is None
     finally:
         reap(p)
-    out = p.stdout.read()
+    out = output.wait()
     assert all(e in out for e in expect), out
     assert p.returncode == 0, out
     assert "Traceback" not in out
@@ -222,7 +225,7 @@ def test_every_algorithm_and_task_through_the_graph(task, algorithm, rollouts, r
                 "--out", str(out), "--domain-id", str(domain), *(["--record", *record] if record else []),
                 domain_id=domain)
     try:
-        stdout, _ = proc.communicate(timeout=240)
+        stdout = communicate(proc)
     finally:
         reap(proc)
     assert proc.returncode == 0, stdout

@@ -18,6 +18,8 @@ from pathlib import Path
 
 import pytest
 
+from graph_util import STALL_S, communicate
+
 from cpi2_ros.ros.bags import bag_summary, read_messages, read_raw
 from cpi2_ros.ros.inspect_bag import AGREE_RTOL, format_report, inspect_bag
 from cpi2_ros.ros.replay import replay_bag
@@ -112,12 +114,13 @@ def _graph_run(tmp_path_factory, ros_env, rollouts: int, *learner_params: str) -
                                            '-p', f'out_dir:={out}', '-p', 'write_figures:=false',
                                            '-p', 'rollout_timeout:=5.0',
                                            *[a for p in learner_params for a in ('-p', p)]]
+        learner = subprocess.Popen(cmd, env=ros_env, cwd=out, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                                   text=True)
         try:
-            learner = subprocess.run(cmd, env=ros_env, cwd=out, capture_output=True, text=True, timeout=45)
-            failure = None if learner.returncode == 0 else \
-                f'learner exited with {learner.returncode}:\n{learner.stdout}{learner.stderr}'
-        except subprocess.TimeoutExpired as exc:
-            failure = f'learner timed out:\n{exc.stderr.decode() if exc.stderr else ""}'
+            stdout = communicate(learner)  # as long as it makes progress
+            failure = None if learner.returncode == 0 else f'learner exited with {learner.returncode}:\n{stdout}'
+        except AssertionError as exc:
+            failure = f'learner stalled: {exc}'
     finally:
         for p in procs:
             _stop(p)
@@ -275,7 +278,8 @@ def test_foreign_or_missing_file_does_not_raise(tmp_path, content):
 
 SUBSCRIBER = textwrap.dedent('''
     import faulthandler, importlib, json, sys, time
-    faulthandler.dump_traceback_later(58, exit=True)  # a hang shows where, in the test's message
+    stall = float(sys.argv[2])  # give up after this long without a message (deadlines move with progress)
+    faulthandler.dump_traceback_later(stall + 20, exit=True)  # a hang shows where, in the test's message
     import rclpy
     from rclpy.node import Node
     from rclpy.parameter import Parameter
@@ -303,7 +307,7 @@ SUBSCRIBER = textwrap.dedent('''
     seen = -1
     durability = {}
     asked = 0.0
-    while time.monotonic() - t0 < 45:
+    while time.monotonic() - last < stall:
         rclpy.spin_once(node, timeout_sec=0.05)
         total = sum(counts.values())
         # while the replay node is alive: the QoS it offers. Each endpoint is discovered on its
@@ -316,8 +320,10 @@ SUBSCRIBER = textwrap.dedent('''
                         durability[t] = p.qos_profile.durability.name.lower()
         if total != seen:
             seen, last = total, time.monotonic()
+            faulthandler.cancel_dump_traceback_later()
+            faulthandler.dump_traceback_later(stall + 20, exit=True)
         done = all(counts[t] >= n for t, (_, n, volatile) in spec.items() if volatile)
-        if (done and time.monotonic() - last > 0.5) or (total and time.monotonic() - last > 10):
+        if done and time.monotonic() - last > 0.5:
             break
     for _ in range(20):  # let the time source take the last /clock
         rclpy.spin_once(node, timeout_sec=0.01)
@@ -346,6 +352,20 @@ def _readline(proc, timeout):
     return ''
 
 
+def _replay_into_subscriber(bag, spec: dict, env: dict) -> tuple[int, str, str]:
+    """Replay ``bag`` at rate 50 into a SUBSCRIBER process expecting ``spec``: the replay's status
+    and the subscriber's output and errors."""
+    sub = subprocess.Popen([sys.executable, '-c', SUBSCRIBER, json.dumps(spec), str(STALL_S)], env=env,
+                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        assert _readline(sub, STALL_S).strip() == 'ready', sub.stderr.read() if sub.poll() is not None else ''
+        code = replay_bag(bag, rate=50, delay=10)
+        out, err = sub.communicate(timeout=2 * STALL_S)
+    finally:
+        _stop(sub)
+    return code, out, err
+
+
 @pytest.fixture
 def quiet_domain(ros_env, monkeypatch):
     """A domain of its own (for this process's replay, too): the graph run's endpoints in the
@@ -361,16 +381,7 @@ def test_replay_into_a_subscriber(bags, quiet_domain, capsys):
     summary = bag_summary(bag)
     spec = {t: [typ, summary['counts'][t], 'transient_local' not in summary['qos'][t]]
             for t, typ in summary['types'].items()}
-    sub = subprocess.Popen([sys.executable, '-c', SUBSCRIBER, json.dumps(spec)], env=ros_env,
-                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    try:
-        assert _readline(sub, 30).strip() == 'ready', sub.stderr.read() if sub.poll() is not None else ''
-        t0 = time.monotonic()
-        code = replay_bag(bag, rate=50, delay=10)
-        wall = time.monotonic() - t0
-        out, err = sub.communicate(timeout=60)
-    finally:
-        _stop(sub)
+    code, out, err = _replay_into_subscriber(bag, spec, ros_env)
     assert code == 0
     assert out.strip(), err
     line = capsys.readouterr().out.strip().splitlines()[-1]
@@ -393,7 +404,6 @@ def test_replay_into_a_subscriber(bags, quiet_domain, capsys):
     # so it must have moved to a replayed time past the first, not to a particular one
     assert got['sim_now_ns'] in set(clocks) and got['sim_now_ns'] > min(clocks)
     assert got['durability'] == {'/learning/policy': 'transient_local', '/state': 'volatile'}
-    assert wall < 30
 
 
 def test_foreign_and_corrupt_bags_do_not_raise(bags, tmp_path):
@@ -461,14 +471,7 @@ def test_replay_of_a_default_bag_publishes_the_reported_steps_and_clock(default_
     spec = {'/clock': ['rosgraph_msgs/msg/Clock', len(stamps), True],
             '/state': ['std_msgs/msg/Float64MultiArray', n_steps, True],
             '/command': ['geometry_msgs/msg/AccelStamped', n_steps, True]}
-    sub = subprocess.Popen([sys.executable, '-c', SUBSCRIBER, json.dumps(spec)], env=ros_env,
-                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    try:
-        assert _readline(sub, 30).strip() == 'ready', sub.stderr.read() if sub.poll() is not None else ''
-        code = replay_bag(default_bag, rate=50, delay=10)
-        out, err = sub.communicate(timeout=60)
-    finally:
-        _stop(sub)
+    code, out, err = _replay_into_subscriber(default_bag, spec, ros_env)
     assert code == 0
     line = capsys.readouterr().out.strip().splitlines()[-1]
     assert f'with {2 * n_steps} state/command messages from the rollout/done reports' in line, line

@@ -12,7 +12,7 @@ import numpy as np
 import psutil
 import pytest
 
-from graph_util import BIN, cpi2, fresh_domain_id, reap
+from graph_util import BIN, STALL_S, communicate, cpi2, fresh_domain_id, reap
 
 N = 250
 
@@ -36,22 +36,22 @@ def assert_same(out: Path, ref: dict) -> None:
     np.testing.assert_allclose(r["noiseless_cost"], ref["noiseless_cost"], rtol=1e-9, atol=0)
 
 
-def run_to_end(*args: str, domain: int, timeout: float = 180) -> str:
+def run_to_end(*args: str, domain: int) -> str:
     """Run ``cpi2 run ARGS`` in ``domain`` to completion; return its output, asserting success."""
     proc = cpi2("run", *args, "--domain-id", str(domain), domain_id=domain)
     try:
-        stdout, _ = proc.communicate(timeout=timeout)
+        stdout = communicate(proc)
     finally:
         reap(proc)
     assert proc.returncode == 0, stdout
     return stdout
 
 
-def learner_to_exit(argv: list[str], env: dict, workers: list[subprocess.Popen], timeout: float = 120) -> tuple[int, str]:
+def learner_to_exit(argv: list[str], env: dict, workers: list[subprocess.Popen]) -> tuple[int, str]:
     """Run a learner (``argv``) against already started ``workers`` until it exits; reap all of them."""
     learner = subprocess.Popen(argv, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
-        stdout, _ = learner.communicate(timeout=timeout)
+        stdout = communicate(learner)
     finally:
         reap(learner, *workers)
     return learner.returncode, stdout
@@ -71,13 +71,19 @@ def child(proc: subprocess.Popen, module: str) -> psutil.Process:
     raise AssertionError(f"no {module} process")
 
 
-def wait_for_line(proc: subprocess.Popen, needle: str, timeout: float = 120) -> list[str]:
-    lines, end = [], time.monotonic() + timeout
-    while time.monotonic() < end:
+def wait_for_line(proc: subprocess.Popen, needle: str) -> list[str]:
+    """Read ``proc``'s output up to a line holding ``needle``; a silence of STALL_S fails."""
+    import select
+
+    lines, last = [], time.monotonic()
+    while time.monotonic() - last < STALL_S:
+        if not select.select([proc.stdout], [], [], 0.5)[0]:
+            continue
         line = proc.stdout.readline()
         if not line:
             break
         lines.append(line)
+        last = time.monotonic()
         if needle in line:
             return lines
     raise AssertionError(f"{needle!r} never printed:\n{''.join(lines)}")
@@ -101,7 +107,7 @@ def test_worker_crash_mid_epoch_changes_nothing(victim, tmp_path):
         wait_for_line(proc, "epoch    0")
         time.sleep(0.3)  # inside epoch 1 or 2
         child(proc, f"cpi2_ros.ros.{victim}").kill()
-        stdout, _ = proc.communicate(timeout=180)
+        stdout = communicate(proc)
     finally:
         reap(proc)
     assert proc.returncode == 0, stdout
@@ -127,7 +133,7 @@ def test_interrupt_and_resume_equals_uninterrupted(how, tmp_path):
             child(proc, "cpi2_ros.ros.learner_node").kill()
         else:
             proc.send_signal(signal.SIGINT)
-        stdout, _ = proc.communicate(timeout=60)
+        stdout = communicate(proc)
     finally:
         reap(proc)
     assert proc.returncode != 0
@@ -327,7 +333,7 @@ def test_hand_started_workers_in_other_namespaces(tmp_path):
     assert counts["/worker_3/rollout/done"] + counts["/worker_7/rollout/done"] == 6
 
 
-def _offers(domain: int, topics: list[str], timeout: float = 30.0) -> dict[str, set[str]]:
+def _offers(domain: int, topics: list[str], timeout: float = STALL_S) -> dict[str, set[str]]:
     """The reliability each topic's publishers offer, from the ROS graph."""
     import rclpy
     from rclpy.context import Context
@@ -379,7 +385,7 @@ def test_recording_learner_refuses_best_effort_workers(tmp_path):
                               stderr=subprocess.DEVNULL) for exe in ("simulator_node", "impedance_controller_node")]
     code, stdout = learner_to_exit([str(BIN / "learner_node"), "--ros-args", "-p", "rollouts:=5", "-p",
                                     "record:=['rollout','state']", "-p", f"out_dir:={tmp_path / 'run'}",
-                                    "-p", "discovery_timeout:=8.0", "-p", "write_figures:=false"], env, procs, 60)
+                                    "-p", "discovery_timeout:=8.0", "-p", "write_figures:=false"], env, procs)
     assert code == 3, stdout
     errors = [ln for ln in stdout.splitlines() if "published best effort" in ln]
     assert len(errors) == 1 and "step_reliability:=reliable" in errors[0] and "/state" in errors[0], stdout

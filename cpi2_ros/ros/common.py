@@ -219,6 +219,13 @@ def run_nodes(factories: Sequence[Callable[[], Node]], args: Sequence[str] | Non
         print(f"[FATAL] invalid parameter: {exc}", file=sys.stderr)
         code = 2
     finally:
+        for node in nodes:  # files still being written finish first, however slow the disk: the
+            # watchdog below is for the ROS 2 shutdown only
+            try:
+                getattr(node, "close_files", lambda: None)()
+            except Exception as exc:  # noqa: BLE001 - reported with the status, the shutdown goes on
+                print(f"[ERROR] {node.get_name()}: writing its files failed: {exc!r}", file=sys.stderr)
+                code = code or 1
         with exit_if_stuck(shutdown_timeout_s, code, f"{', '.join(n.get_name() for n in nodes) or 'no node'} had stopped"):
             for node in reversed(nodes):
                 node.destroy_node()

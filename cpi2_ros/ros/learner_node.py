@@ -881,12 +881,16 @@ class LearnerNode(Node):
         self.exit_code = 0
 
 
+    def close_files(self) -> None:
+        """Wait for the epoch commits still on their way (an interrupted run keeps every epoch it finished)."""
+        files = getattr(self, "files", None)
+        if files is not None:
+            files.close()
+
     def destroy_node(self):
         for w in getattr(self, "workers", ()):
             w.destroy()  # the polled subscriptions are not in the node's list
-        files = getattr(self, "files", None)
-        if files is not None:
-            files.close()  # an interrupted run keeps every epoch it finished
+        self.close_files()
         return super().destroy_node()
 
 
