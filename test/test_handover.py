@@ -360,3 +360,54 @@ def test_the_expected_next_state_is_checked_like_any_other(ctl):
         K, xr, vr = sch.K[0, i], sch.x_ref[0, i], sch.v_ref[0, i]
         want = impedance_command_xy(*K.ravel(), *xr, *vr, session.policy.kappa, 0.001 * i, -0.002 * i, 0.1, -0.1)
         assert stamp == 2_000_000 * (i + 1) and values[:2].tolist() == list(want)
+
+
+def test_a_stalled_rollout_gives_way_to_any_valid_start(sim):
+    """A start with a high rollout id whose rollout cannot run (no controller answers it) must not
+    wedge the simulator: once its state has gone unanswered and been sent again, a start with a
+    lower id (a restarted learner's) takes over."""
+    _start(sim, 10**9)
+    _start(sim, 7)
+    assert sim.rollout_id == 10**9 and sim.diag.counts == {"start_stale": 1}
+    sim._check_stall()
+    sim._check_stall()  # no command for two ticks: the state goes out again
+    assert sim.resends == 1
+    _start(sim, 7)
+    assert sim.rollout_id == 7 and sim.step == 0 and [parse_done(m)[:2] for m in sim.out["done"]] == [(10**9, 3)]
+    _answer(sim, 1)  # progress: ids must increase again
+    _start(sim, 6)
+    assert sim.rollout_id == 7 and sim.diag.counts == {"start_stale": 2}
+
+
+def test_an_aborted_rollout_is_sent_again_at_once(ros, tmp_path):
+    """A report that the running rollout was aborted (another start took the worker): the learner
+    re-queues it and sends it again in the same callback, with a new rollout id, not after a timeout."""
+    from rclpy.parameter import Parameter
+
+    from msg_helpers import make_done_msg
+    from msg_helpers.raw import start_decoder
+
+    from cpi2_ros.ros.common import DONE_ABORTED
+    from cpi2_ros.ros.learner_node import LearnerNode
+
+    node = LearnerNode(context=ros, parameter_overrides=[
+        Parameter("out_dir", value=str(tmp_path / "run")), Parameter("rollouts", value=10),
+        Parameter("write_figures", value=False)])
+    try:
+        w = node.workers[0]
+        w.ready = lambda: True
+        sent, dec = [], start_decoder()
+        w.pub_start.publish = lambda b: sent.append(dec.decode(b)[1].tolist())
+        w.pub_policy.publish = lambda b: None
+        node._started = True
+        node._advance()
+        assert [(d[0], d[4]) for d in sent] == [(1, 0), (2, 1)]  # rollout 1 runs, 2 is handed over
+        job = w.job
+        assert (job.epoch, job.index, job.attempts) == (0, 0, 1)
+        rows = [0.002, 0.0, 0.0, 0.0, 0.0, 1.0, 1.0]  # one step done before the abort
+        node.on_done(w, serialize_message(make_done_msg(1, DONE_ABORTED, (0.0, 0.0, 0.0, 0.0), rows)))
+        assert [(d[0], d[4]) for d in sent[2:]] == [(3, 0), (4, 1)]  # sent again at once, both
+        assert w.job is job and job.attempts == 2 and w.queued.index == 1 and node.stats["reruns"] == 2
+        assert np.array_equal(w.job.theta, job.theta)
+    finally:
+        node.destroy_node()

@@ -33,6 +33,11 @@ def test_gate_orders_rollout_ids_and_reads_the_token():
     assert mine.judge(list(start_record(7, 6, 250, 0, 0))[:5], ())[0] == "start_layout"
     bad_queue = list(start_record(7, 6, 250, 0, 2))
     assert mine.judge(bad_queue, ())[0] == "start_layout"
+    # a stalled rollout gives way to any start whose check holds, but not to a changed one
+    assert mine.judge(list(start_record(7, 2, 250, 0, 0)), (5,), stalled=True) is None
+    changed = list(start_record(7, 2, 250, 0, 0))
+    changed[1] += 1
+    assert mine.judge(changed, (5,), stalled=True)[0] == "start_check"
 
 
 def test_policy_check_covers_names_shapes_values_and_token():

@@ -93,6 +93,7 @@ class SimulatorNode(Node):
         self.resend_s = declare(self, "resend_s", 0.2, "send the current state again after this long without its "
                                 "command [s]", low=0.01, high=60.0, read_only=True)
         self.resends = 0
+        self._stalled = False  # the current state was sent again: no command came for it
         self._watched = (-1, -1)
         self.create_timer(self.resend_s / 2, self._check_stall, clock=RosClock(clock_type=ClockType.STEADY_TIME))
         self.get_logger().info(f"point mass m={mass} d={damping} dt={dt}; waiting for {self.resolve_topic_name(ROLLOUT_START)}")
@@ -104,6 +105,7 @@ class SimulatorNode(Node):
             return
         self._watched = (-1, -1)  # the next resend comes two ticks later
         self.resends += 1
+        self._stalled = True
         if self.resends == 1 or self.resends % 100 == 0:
             self.get_logger().info(f"rollout {self.rollout_id} step {self.step}: no command after "
                                    f"{self.resend_s} s; sending the state again (resend #{self.resends})")
@@ -128,7 +130,7 @@ class SimulatorNode(Node):
             self.diag.reject("start_layout", str(exc))
             return
         held = ((self.rollout_id,) if self.active else ()) + ((self._queued[0],) if self._queued else ())
-        refused = self._gate.judge(d, held)
+        refused = self._gate.judge(d, held, stalled=self._stalled)
         if refused is not None:
             self.diag.reject(*refused)
             return
@@ -151,6 +153,7 @@ class SimulatorNode(Node):
     def _begin(self, rid: int, n: int, floor: int) -> None:
         self.t_ns = max(self.t_ns, floor)  # a restarted simulator resumes sim time where the run left it
         self.rollout_id, self.n_steps, self.step = rid, n, 0
+        self._stalled = False
         self.xv = (*self.x0.tolist(), *self.v0.tolist())  # the plant state x0, x1, v0, v1
         self._rows = []
         self.t_ns += self.dt_ns
@@ -195,6 +198,7 @@ class SimulatorNode(Node):
             self._finish(DONE_INVALID_COMMAND if exc.category.startswith("command") else DONE_INVALID_STATE)
             return
         self._rows.extend((t / NS, x0, x1, v0, v1, a0, a1))
+        self._stalled = False
         self.step = step = self.step + 1
         self.t_ns = t = t + self.dt_ns
         # The state first: it is what the controller waits for; /clock follows at the same time.
