@@ -72,6 +72,8 @@ def _spun(sink, with_info: bool):
     if with_info:  # two parameters: rclpy then passes the message info
         return lambda data, info: sink(data, info)
     return lambda data: sink(data, None)
+
+
 RESUME_ID_GAP = 1_000_000  # more than the rollouts an epoch can issue before its checkpoint
 COMMAND_TOLERANCE = 1e-9  # relative; our controller gives 0 exactly, another implementation a few ulps
 
