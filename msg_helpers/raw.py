@@ -344,13 +344,19 @@ def point_decoder() -> FixedLayout:
     return FixedLayout(make_point_msg(), 3, True, _point_row)
 
 
+def _start_values(m) -> tuple[None, np.ndarray]:
+    if m.layout.dim or m.layout.data_offset:  # a start has no layout: any other is not one of ours
+        raise MessageError(f"rollout/start must have no layout, got {len(m.layout.dim)} dims and "
+                           f"data_offset {m.layout.data_offset}")
+    return None, np.asarray(m.data, np.uint64)
+
+
 def start_decoder(n: int = 6) -> FixedLayout:
     """``rollout/start``: a ``UInt64MultiArray`` of ``n`` numbers without layout, as uint64 (other lengths
-    take the checked path)."""
+    take the checked path; a layout is refused)."""
     from std_msgs.msg import UInt64MultiArray
 
-    return FixedLayout(UInt64MultiArray(data=[0] * n), n, False, lambda m: (None, np.asarray(m.data, np.uint64)),
-                       dtype="<u8")
+    return FixedLayout(UInt64MultiArray(data=[0] * n), n, False, _start_values, dtype="<u8")
 
 
 def clock_decoder() -> FixedLayout:

@@ -945,9 +945,13 @@ def _mutated_string(rng: random.Random, v: str) -> str:
 
 
 def mutate(msg, rng: random.Random) -> str:
-    """Change exactly one field of ``msg`` in place (one element, if a sequence); return its name."""
+    """Change exactly one field of ``msg`` in place (one element, if a sequence); return its name.
+
+    Half the time the field is an element of the message's numeric array (``data``), else any field."""
     fields = leaves(msg)
-    path, typ = fields[rng.randrange(len(fields))]
+    payload = [f for f in fields if f[0][-1][1] is None]  # the numbers of an array message (data)
+    # the payload half the time: a record's layout has dozens of size/stride/label fields, its data one
+    path, typ = rng.choice(payload) if payload and rng.random() < 0.5 else rng.choice(fields)
     holder = msg
     for name, idx in path[:-1]:
         holder = getattr(holder, name)
@@ -969,12 +973,13 @@ def mutate(msg, rng: random.Random) -> str:
 class Flood:
     """Captures the graph's own messages on every topic and publishes copies with one field mutated.
 
-    Each topic the graph has (``get_topic_names_and_types``, rechecked every second) gets a
+    Each topic the graph has (``get_topic_names_and_types``, rechecked every 0.25 s) gets a
     polled subscription that keeps its last 16 messages in the DDS reader (no Python per
     message: the per-step topics carry thousands a second) and a publisher offering reliable,
     transient-local QoS, which matches every subscription of the graph.  A topic that no graph
-    node subscribes to is captured in windows of ``SAMPLE_FOR_S`` every ``SAMPLE_EVERY_S``:
-    the nodes publish /clock, stiffness and desired only while someone listens.  Only messages whose
+    node subscribes to is captured in windows of ``SAMPLE_FOR_S`` (longer until a message came)
+    every ``SAMPLE_EVERY_S``: the nodes publish /clock, stiffness and desired only while someone
+    listens.  Only messages whose
     publisher is a graph node (``GRAPH_NODES``, by GID) are copied.  Unlike :class:`Fuzzer`,
     the copies carry no guarantee of being refused: a graph that obeyed one would show it in
     its results or its speed.
@@ -998,6 +1003,7 @@ class Flood:
         self.topics: dict[str, tuple] = {}  # topic -> (subscription or None, publisher, class)
         self.subscribed_at: dict[str, float] = {}
         self.listened: dict[str, bool] = {}
+        self.mapped_at: dict[str, float] = {}
         self.captured: dict[str, list[bytes]] = defaultdict(list)
         self.graph_gids: dict[str, set[bytes]] = defaultdict(set)
         self.sent = Counter()
@@ -1012,10 +1018,14 @@ class Flood:
                 continue
             self.topics[topic] = (self._subscribe(topic, cls), self.node.create_publisher(cls, topic, self.give_qos), cls)
         for topic in self.topics:
-            self.graph_gids[topic] = {bytes(i.endpoint_gid) for i in self.node.get_publishers_info_by_topic(topic)
-                                      if i.node_name in GRAPH_NODES}
+            self._map_publishers(topic)
             self.listened[topic] = any(i.node_name in GRAPH_NODES
                                        for i in self.node.get_subscriptions_info_by_topic(topic))
+
+    def _map_publishers(self, topic: str) -> None:
+        self.mapped_at[topic] = time.monotonic()
+        self.graph_gids[topic] = {bytes(i.endpoint_gid) for i in self.node.get_publishers_info_by_topic(topic)
+                                  if i.node_name in GRAPH_NODES}
 
     def sample(self) -> None:
         """Open and close the capture windows of the topics no graph node listens to.
@@ -1027,8 +1037,7 @@ class Flood:
         for topic, (sub, pub, cls) in list(self.topics.items()):
             listened = self.listened.get(topic, True)
             since = now - self.subscribed_at.get(topic, now)
-            if sub is not None and not listened and since > SAMPLE_FOR_S:
-                self.poll(topic)
+            if sub is not None and not listened and since > SAMPLE_FOR_S and self.poll(topic):
                 sub.destroy()
                 self.topics[topic] = (None, pub, cls)
             elif sub is None and (listened or since > SAMPLE_EVERY_S):
@@ -1040,20 +1049,28 @@ class Flood:
         self.subscribed_at[topic] = time.monotonic()
         return sub
 
-    def poll(self, topic: str) -> None:
-        """Take what the reader holds for ``topic``; keep the graph's own messages (the latest 16)."""
+    def poll(self, topic: str) -> int:
+        """Take what the reader holds for ``topic``; keep the graph's own messages (the latest 16).
+        Returns how many are kept."""
         sub, _, cls = self.topics[topic]
         if sub is None:
-            return
-        mine, keep = self.graph_gids[topic], self.captured[topic]
+            return len(self.captured[topic])
+        keep = self.captured[topic]
         with sub.handle:
+            taken = []
             while (got := sub.handle.take_message(cls, True)) is not None:
                 data, info = got
                 gid = info.get("publisher_gid") if info else None
-                if gid is not None and bytes(gid["data"]) in mine:
-                    keep.append(data)
-                    self.seen[topic] += 1
+                if gid is not None:
+                    taken.append((bytes(gid["data"]), data))
+        if any(g not in self.graph_gids[topic] for g, _ in taken) and time.monotonic() - self.mapped_at[topic] > 0.1:
+            self._map_publishers(topic)  # a publisher not mapped yet: the graph's node info may have come since
+        for g, data in taken:
+            if g in self.graph_gids[topic]:
+                keep.append(data)
+                self.seen[topic] += 1
         del keep[:-16]
+        return len(keep)
 
     def send_one(self) -> bool:
         """One mutated copy of a captured message, on a topic drawn at random among those with some."""
@@ -1085,7 +1102,7 @@ class Flood:
         self.discover()
         i = 0
         while (now := time.monotonic()) - t0 < seconds:
-            if now - last > 1.0:
+            if now - last > 0.25:
                 self.discover()
                 last = now
             self.sample()

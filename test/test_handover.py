@@ -114,6 +114,17 @@ def test_a_changed_copy_of_a_start_aborts_nothing(sim):
             assert sim.active and sim.rollout_id == 5 and sim.step == 2 and sim._queued is None, d
     assert sim.out["done"] == [] and sum(sim.diag.counts.values()) == 2 * (3 * 6 + 1)
     assert set(sim.diag.counts) <= {"start_check", "start_stale", "start_layout"}, sim.diag.counts
+    # a stalled rollout gives way to other valid starts, not to a copy of its own or a changed layout
+    sim._check_stall()
+    sim._check_stall()
+    assert sim._stalled
+    own = UInt64MultiArray(data=start_record(0, 5, N, 0, 0))
+    offset = UInt64MultiArray(data=start_record(0, 4, N, 0, 0))
+    offset.layout.data_offset = 1
+    for m in (own, offset):
+        sim.on_start(serialize_message(m))
+        assert sim.active and sim.rollout_id == 5 and sim.out["done"] == []
+    _answer(sim, 1)
     _start(sim, 6, queue=1)  # the learner's own start is taken
     assert sim._queued == (6, N, 0)
 

@@ -757,6 +757,14 @@ def test_start_decoder_reads_uint64_starts():
     assert dec.decode(dec.pack(7, 250, big, 42, 1, 2**64 - 1))[1].tolist() == [7, 250, big, 42, 1, 2**64 - 1]
     four = serialize_message(UInt64MultiArray(data=[7, 250, 0, 42]))
     assert not dec._matches(four) and dec.decode(four)[1].tolist() == [7, 250, 0, 42]
+    from std_msgs.msg import MultiArrayDimension
+
+    for layout in ({"data_offset": 1}, {"dim": [MultiArrayDimension(label="x", size=6, stride=6)]}):
+        m = UInt64MultiArray(data=[7, 250, 0, 42, 0, 1])
+        for k, v in layout.items():
+            setattr(m.layout, k, v)
+        with pytest.raises(MessageError, match="no layout"):  # the numbers alone would pass
+            dec.decode(serialize_message(m))
     with pytest.raises(MessageError):
         dec.decode(b"\x00\x01\x00\x00x")
 

@@ -35,6 +35,7 @@ def test_gate_orders_rollout_ids_and_reads_the_token():
     assert mine.judge(bad_queue, ())[0] == "start_layout"
     # a stalled rollout gives way to any start whose check holds, but not to a changed one
     assert mine.judge(list(start_record(7, 2, 250, 0, 0)), (5,), stalled=True) is None
+    assert mine.judge(list(start_record(7, 5, 250, 0, 0)), (5,), stalled=True)[0] == "start_stale"  # its own copy
     changed = list(start_record(7, 2, 250, 0, 0))
     changed[1] += 1
     assert mine.judge(changed, (5,), stalled=True)[0] == "start_check"

@@ -13,8 +13,8 @@ whoever reads it can compute checks (DDS security, SROS2, is the tool for that).
 holds only with a rollout id above every id it holds: an unchanged copy of an earlier start
 aborts nothing.  An idle simulator takes any start whose check holds (a restarted or resumed
 learner counts ids from its checkpoint), and so does one whose rollout has stalled (its state
-went unanswered and was sent again): a start with a high id whose rollout cannot run (no
-policy for it) must not wedge the worker.
+went unanswered and was sent again), for any id but the ones it holds: a start with a high id
+whose rollout cannot run (no policy for it) must not wedge the worker.
 
 **Stall timeout.**  :class:`StallTimeout` derives the learner's wait for a silent rollout from
 the rollout durations it has measured in this run.
@@ -95,7 +95,7 @@ class StartGate:
             return "start_token", "rollout/start without this run's token (not from this run's learner)"
         if d[5] != start_check(d[3], d[0], d[1], d[2], d[4]):
             return "start_check", f"rollout/start for rollout {d[0]} whose check value does not match its fields"
-        if held and not stalled and d[0] <= max(held):
+        if held and (d[0] in held or (not stalled and d[0] <= max(held))):
             return "start_stale", f"rollout/start for rollout {d[0]} is not newer than rollout {max(held)}"
         return None
 
