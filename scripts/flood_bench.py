@@ -80,12 +80,16 @@ def main(argv=None) -> int:
     ap.add_argument("--seconds", type=float, default=20.0, help="how long the flood lasts")
     ap.add_argument("--rate", type=float, default=160.0, help="mutated copies per second")
     ap.add_argument("--domain-id", type=int, default=150, help="first of the domains used (two per round)")
+    ap.add_argument("--keep", type=Path, default=None, help="keep the run folders (and their logs) here")
     a = ap.parse_args(argv)
     import numpy as np
 
     ref = reference(a.rollouts, a.seed)
     runs: dict[str, list[dict]] = {"undisturbed": [], "flooded": []}
     with tempfile.TemporaryDirectory(prefix="cpi2_flood_") as tmp:
+        if a.keep is not None:
+            a.keep.mkdir(parents=True, exist_ok=True)
+            tmp = str(a.keep)
         for i in range(a.rounds):
             for kind in ("undisturbed", "flooded"):
                 domain = a.domain_id + 2 * i + (kind == "flooded")

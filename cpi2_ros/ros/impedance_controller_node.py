@@ -28,7 +28,7 @@ from msg_helpers.raw import RecordDecoder, command_decoder, state_decoder
 from ..core.policies import build_policy
 from ..core.validation import Bounds, ValidationError, checked_impedance_command, validate_policy
 from .rollout_guard import policy_check_holds
-from .common import (COMMAND, DESIRED, POLICY, POLICY_QOS, STATE, STEP_QOS, STIFFNESS, Diagnostics, declare,
+from .common import (COMMAND, DESIRED, POLICY, POLICY_READER_QOS, STATE, STEP_QOS, STIFFNESS, Diagnostics, declare,
                      declare_step_reliability, run_node, step_qos, watched_publisher)
 
 NS = 1_000_000_000
@@ -68,7 +68,7 @@ class ImpedanceControllerNode(Node):
         self.pub_des, self._des_watch = watched_publisher(self, PointStamped, DESIRED, offer)
         # Raw subscriptions: our own decoding is faster, and undecodable bytes get counted too.
         self._state_unpack, self._policy_decoder = state_decoder().unpack, RecordDecoder()
-        self.create_subscription(Float64MultiArray, POLICY, self.on_policy, POLICY_QOS, raw=True)
+        self.create_subscription(Float64MultiArray, POLICY, self.on_policy, POLICY_READER_QOS, raw=True)
         self.create_subscription(Float64MultiArray, STATE, self.on_state, STEP_QOS, raw=True)
         self.get_logger().info(f"waiting for a policy on {self.resolve_topic_name(POLICY)}")
 

@@ -162,6 +162,7 @@ class Worker:
         self.job: Job | None = None
         self.queued: Job | None = None  # the next rollout, already sent: the simulator starts it when job ends
         self.warned_offers: set[str] = set()  # see _explain_unmatched
+        self.met = False  # this worker's own simulator and controller were seen on its topics
         self.last_activity = 0.0
         self.prev_clock_end = -1  # end stamp of the previous rollout: its last clock may arrive late
 
@@ -208,11 +209,27 @@ class Worker:
         if not all(s.get_publisher_count() > 0 for s in self.subs):  # matched publishers
             self._explain_unmatched()
             return False
+        if not self.met:
+            # Matched endpoints can be anyone's (a monitor, a fuzzer, a recorder): before the first
+            # rollout the graph must show this worker's own simulator and controller on them.
+            self.met = self._own_nodes_seen()
+            if not self.met:
+                return False
         if not self.node.trust:
             return True
         for t in self.trust.values():  # the graph must also know which node each publisher belongs to
             t.refresh()
         return all(t._gids for t in self.trust.values())
+
+    def _own_nodes_seen(self) -> bool:
+        ns, n = self.ns or "/", self.node
+
+        def has(infos, name: str) -> bool:
+            return any(i.node_name == name and (i.node_namespace.rstrip("/") or "/") == ns for i in infos)
+
+        return (has(n.get_subscriptions_info_by_topic(self.topics["policy"]), "impedance_controller")
+                and has(n.get_subscriptions_info_by_topic(self.topics["start"]), "simulator")
+                and has(n.get_publishers_info_by_topic(self.topics["done"]), "simulator"))
 
     def _explain_unmatched(self) -> None:
         """Recording needs every step, so its subscriptions are reliable and never match a per-step
