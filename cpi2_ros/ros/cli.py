@@ -22,7 +22,8 @@ def add_commands(sub, positive_int, non_negative_int, positive_float) -> None:
     r.add_argument("--domain-id", dest="domain_id", type=non_negative_int, default=None,
                    help="ROS_DOMAIN_ID (default: $ROS_DOMAIN_ID, else one picked for this run)")
     r.add_argument("--rollout-timeout", dest="rollout_timeout", type=positive_float, default=None,
-                   help="re-run a rollout that makes no progress for this long [s] (default 10)")
+                   help="upper bound of the stall timeout [s] (default 10): a rollout without its report for "
+                        "20x the median rollout of the run (at least 0.5 s, at most this) is re-run")
     r.add_argument("--verify-senders", dest="verify_senders", action="store_true",
                    help="learner records only messages published by its own workers (a GID check of every message)")
     r.add_argument("--record", nargs="+", choices=RECORDABLE, default=None, metavar="TOPIC",
