@@ -54,8 +54,8 @@ LATCHED_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=R
 # The policy topic: a worker's current rollout and the next one, handed over while it runs.
 POLICY_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=2, reliability=ReliabilityPolicy.RELIABLE,
                         durability=DurabilityPolicy.TRANSIENT_LOCAL)
-# The controller's end of it: the reader's history is shared by every writer on the topic, and
-# two deep it let other publishers' messages (refused, but queued first) push the learner's out.
+# The controller's end of it: a reader's history is shared by every writer on the topic, and two
+# deep, other publishers' messages (refused, but queued first) could push the learner's out.
 POLICY_READER_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=64, reliability=ReliabilityPolicy.RELIABLE,
                                durability=DurabilityPolicy.TRANSIENT_LOCAL)
 CLOCK_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000, reliability=ReliabilityPolicy.RELIABLE,
