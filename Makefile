@@ -5,7 +5,7 @@ PY     := $(VENV)/bin/python
 CPI2   := $(VENV)/bin/cpi2
 OUT    ?= results
 
-.PHONY: setup demo test test-core reproduce studies bench clean
+.PHONY: setup demo test test-core test-loaded reproduce studies bench clean
 
 setup: $(VENV)/.installed
 
@@ -29,6 +29,10 @@ test: setup
 # The tests that start no DDS participant (pytest marker `graph`, see test/conftest.py).
 test-core: setup
 	$(PY) -m pytest -q -m "not graph" test
+
+# The whole suite while one CPU hog per core keeps the machine busy (not what CI runs).
+test-loaded: setup
+	PY=$(PY) scripts/test_loaded.sh
 
 # The paper's Figs. 1-3 in-process: 10 seeds x 2005 rollouts per algorithm.
 reproduce: setup

@@ -30,7 +30,6 @@ import json
 import os
 import subprocess
 import sys
-import threading
 import time
 from collections import defaultdict
 from pathlib import Path
@@ -39,7 +38,7 @@ import numpy as np
 import pytest
 
 from cpi2_ros.graph.protocol import NS
-from graph_util import cpi2, fresh_domain_id, rclpy_context, reap, ros_env
+from graph_util import STALL_S, Output, communicate, cpi2, fresh_domain_id, rclpy_context, reap, ros_env
 
 pytestmark = pytest.mark.graph  # every test here starts ROS 2 nodes
 ROOT = Path(__file__).resolve().parents[1]
@@ -155,12 +154,6 @@ def test_graph_under_fuzzing_gives_the_reference_results(tmp_path, senders):
     out = tmp_path / "run"
     skip = os.environ.get("CPI2_FUZZ_SKIP", "")
     extra = {"any": [], "verified": ["--verify-senders"], "recorded": ["--record", "state", "command"]}[senders]
-    lines: list[str] = []
-
-    def read():
-        for line in proc.stdout:
-            lines.append(line.rstrip("\n"))
-
     fuzzer = proc = None
     try:
         with rclpy_context(domain) as node:
@@ -174,22 +167,23 @@ def test_graph_under_fuzzing_gives_the_reference_results(tmp_path, senders):
                                       env=ros_env(domain), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
             proc = cpi2("run", "--task", "via-points", "--algorithm", "cpi2", "--rollouts", str(ROLLOUTS), "--seed",
                         str(SEED), "--out", str(out), "--domain-id", str(domain), *extra, domain_id=domain)
-            reader = threading.Thread(target=read, daemon=True)
-            reader.start()
-            try:
-                while proc.poll() is None and time.monotonic() - t0 < 80:
+            output = Output(proc)
+            try:  # as long as the run makes progress (prints its epochs)
+                while proc.poll() is None and time.monotonic() - output.last < STALL_S:
                     mon.spin(0.1)
                 mon.spin(0.3)
             finally:
                 mon.close()
         finished = proc.poll() is not None
-        fuzz_err = fuzzer.communicate(timeout=max(85 - (time.monotonic() - t0), 5))[1]
+        fuzz_err = fuzzer.communicate(timeout=STALL_S)[1]
     finally:
         reap(*(p for p in (fuzzer, proc) if p is not None))
-    reader.join(5)
+    if finished:
+        output.wait()  # the last lines
+    lines = [ln.rstrip("\n") for ln in output.lines]
     runtime = time.monotonic() - t0
 
-    assert finished, "cpi2 run did not finish within 80 s under fuzzing\n" + "\n".join(lines[-40:])
+    assert finished, f"cpi2 run printed nothing for {STALL_S:g} s under fuzzing\n" + "\n".join(lines[-40:])
     # the fuzzer did its part while the graph ran
     assert fuzzer.returncode == 0, fuzz_err
     fz = json.loads((tmp_path / "fuzz.json").read_text())
@@ -302,7 +296,6 @@ def test_graph_under_fuzzing_gives_the_reference_results(tmp_path, senders):
     print(json.dumps({"runtime_s": round(runtime, 1), "fuzz_sent": fz["sent"], "diagnostics": counts,
                       "graph": res["graph"], "controller_commands_seen": len(ctl), "states_seen": len(states),
                       "steps_checked": checked}, indent=1))
-    assert runtime < 90
 
 
 def test_fuzzer_never_sends_a_message_a_correct_graph_could_accept():
@@ -320,6 +313,7 @@ def test_fuzzer_never_sends_a_message_a_correct_graph_could_accept():
     from msg_helpers import MessageError, make_state_msg, parse_state, unpack_record
 
     from cpi2_ros.core.validation import Bounds, ValidationError, validate_command, validate_policy, validate_state
+    from cpi2_ros.ros.rollout_guard import start_check
 
     spec = importlib.util.spec_from_file_location("fuzz_graph", FUZZER)
     fg = importlib.util.module_from_spec(spec)
@@ -339,6 +333,7 @@ def test_fuzzer_never_sends_a_message_a_correct_graph_could_accept():
         awaited = int(round(t * NS))
         rng = random.Random(0)
         seen = set()
+        checked_starts = 0
         for _ in range(6000):
             topic, category, _, _ = rng.choice(fg.CASES)
             msg = fg._maker(fz, topic, category)()
@@ -351,6 +346,7 @@ def test_fuzzer_never_sends_a_message_a_correct_graph_could_accept():
                 except MessageError:
                     continue
                 tok = f.pop("token", None)
+                f.pop("check", None)
                 if tok is None or tok.tolist() != [float(token)]:
                     continue
                 try:
@@ -360,8 +356,9 @@ def test_fuzzer_never_sends_a_message_a_correct_graph_could_accept():
                 assert checked["rollout_id"] <= rid - 2, (category, checked["rollout_id"])
             elif topic == "/rollout/start":
                 d = list(msg.data)
-                if len(d) in (4, 5) and d[3] == token and (len(d) == 4 or d[4] <= 1):
+                if len(d) == 6 and d[3] == token and d[4] <= 1 and d[5] == start_check(*d[3:4], *d[:3], d[4]):
                     assert not 1 <= d[1] <= Bounds().max_steps and d[2] == 0, (category, d)
+                    checked_starts += 1
             elif topic == "/command" and category != "command_random":
                 stamp = msg.header.stamp.sec * NS + msg.header.stamp.nanosec
                 if awaited <= stamp <= awaited + 40 * 2_000_000:
@@ -387,5 +384,48 @@ def test_fuzzer_never_sends_a_message_a_correct_graph_could_accept():
                         continue
                     raise AssertionError(f"{category}: an acceptable state {d}")
         assert seen == set(fg.CATEGORIES)
+        assert checked_starts > 0  # starts that pass the token and the check reach the range check
     finally:
         fz.close()
+
+
+FLOOD_ROLLOUTS = 100
+
+
+def test_graph_under_a_flood_of_mutated_copies_gives_the_reference_results(tmp_path):
+    """``fuzz_graph.py --flood``: for 20 s, about 160 a second, copies of the graph's own messages
+    on every topic with one field changed.  A 100-rollout run gives the in-process results; the
+    copies of starts and policies are refused by their check values or rollout ids, and no
+    rollout is aborted by one (its wall time against an undisturbed run: scripts/flood_bench.py)."""
+    from cpi2_ros.core.experiment import Session
+    from cpi2_ros.core.settings import load_settings
+
+    domain, out = fresh_domain_id(), tmp_path / "run"
+    summary = tmp_path / "flood.json"
+    flood = subprocess.Popen([sys.executable, str(FUZZER), "--domain-id", str(domain), "--flood", "20", "--rate", "160",
+                              "--seed", "1", "--out", str(summary)], env=ros_env(domain), stdout=subprocess.DEVNULL,
+                             stderr=subprocess.PIPE, text=True)
+    proc = cpi2("run", "--rollouts", str(FLOOD_ROLLOUTS), "--seed", str(SEED), "--out", str(out), "--domain-id",
+                str(domain), domain_id=domain)
+    try:
+        stdout = communicate(proc)
+        _, flood_err = flood.communicate(timeout=STALL_S)
+    finally:
+        reap(flood, proc)
+    assert proc.returncode == 0, _crash_report(out, stdout.splitlines())
+    assert flood.returncode == 0, flood_err
+    s = load_settings("via-points", overrides={"experiment": {"seeds": 1, "seed_offset": SEED,
+                                                              "rollouts": FLOOD_ROLLOUTS, "algorithms": ["cpi2"]}})
+    ref = Session(s, "cpi2", [SEED]).run_all().result()["noiseless_cost"]
+    res = json.loads((out / "results.json").read_text())
+    np.testing.assert_allclose(res["algorithms"]["cpi2"]["noiseless_cost"], ref, rtol=1e-9, atol=0)
+
+    fl = json.loads(summary.read_text())
+    print(json.dumps({"flood": {k: fl[k] for k in ("sent", "rate_sent", "by_topic")}, "graph": res["graph"]}))
+    assert {"/policy", "/rollout/start", "/rollout/done", "/state", "/command", "/learning/costs"} <= set(fl["by_topic"])
+    assert all(fl["by_topic"][t] > 0 for t in ("/policy", "/rollout/start", "/rollout/done")), fl["by_topic"]
+    logs = {p.stem: p.read_text() for p in (out / "logs").glob("*.log")}
+    assert "rejected (start_" in logs["worker_simulator"], logs["worker_simulator"][-2000:]
+    assert "rejected (policy_check" in logs["worker_controller"], logs["worker_controller"][-2000:]
+    assert "ended: aborted" not in stdout, stdout
+    assert "restarting it" not in stdout, stdout

@@ -46,9 +46,10 @@ def sim(ros):
     node.destroy_node()
 
 
-def _start(node, rid, queue=None, n=N):
-    d = [rid, n, 0, 0] + ([] if queue is None else [queue])
-    node.on_start(serialize_message(UInt64MultiArray(data=d)))
+def _start(node, rid, queue=0, n=N, token=0):
+    from cpi2_ros.ros.rollout_guard import start_record
+
+    node.on_start(serialize_message(UInt64MultiArray(data=start_record(token, rid, n, 0, queue))))
 
 
 def _answer(node, steps):
@@ -90,6 +91,82 @@ def test_a_bad_queue_flag_is_refused(sim):
     assert not sim.active and sim.diag.counts.get("start_layout") == 1
 
 
+def _mutations(record):
+    """Every copy of a start record with one field changed (small and large changes)."""
+    for i in range(len(record)):
+        for delta in (1, -1, 2**40):
+            d = list(record)
+            d[i] = (d[i] + delta) % 2**64
+            yield i, d
+
+
+def test_a_changed_copy_of_a_start_aborts_nothing(sim):
+    """Each field of a captured start changed (token kept or not), or the start sent again
+    unchanged: the running rollout goes on, nothing is queued, each copy is counted."""
+    from cpi2_ros.ros.rollout_guard import start_record
+
+    _start(sim, 5)
+    _answer(sim, 2)
+    for queue in (0, 1):
+        captured = start_record(0, 6, N, 0, queue)
+        copies = [d for _, d in _mutations(captured)] + [list(start_record(0, 5, N, 0, queue))]
+        for d in copies:
+            sim.on_start(serialize_message(UInt64MultiArray(data=d)))
+            assert sim.active and sim.rollout_id == 5 and sim.step == 2 and sim._queued is None, d
+    assert sim.out["done"] == [] and sum(sim.diag.counts.values()) == 2 * (3 * 6 + 1)
+    assert set(sim.diag.counts) <= {"start_check", "start_stale", "start_layout"}, sim.diag.counts
+    # a stalled rollout gives way to other valid starts, not to a copy of its own or a changed layout
+    sim._check_stall()
+    sim._check_stall()
+    assert sim._stalled
+    own = UInt64MultiArray(data=start_record(0, 5, N, 0, 0))
+    offset = UInt64MultiArray(data=start_record(0, 4, N, 0, 0))
+    offset.layout.data_offset = 1
+    for m in (own, offset):
+        sim.on_start(serialize_message(m))
+        assert sim.active and sim.rollout_id == 5 and sim.out["done"] == []
+    _answer(sim, 1)
+    _start(sim, 6, queue=1)  # the learner's own start is taken
+    assert sim._queued == (6, N, 0)
+
+
+def test_starts_must_carry_newer_rollout_ids(sim):
+    _start(sim, 3)
+    _start(sim, 2)  # an older id: no abort
+    _start(sim, 3, queue=1)
+    assert sim.rollout_id == 3 and sim._queued is None and sim.diag.counts == {"start_stale": 2}
+    _start(sim, 4, queue=1)
+    _start(sim, 4)  # a copy of the queued one
+    assert sim.rollout_id == 3 and sim._queued[0] == 4 and sim.diag.counts["start_stale"] == 3
+    _answer(sim, N)
+    assert sim.rollout_id == 4 and sim.active
+    _answer(sim, N)
+    assert not sim.active
+    _start(sim, 1)  # idle: any id whose check holds (a resumed learner counts from its checkpoint)
+    assert sim.active and sim.rollout_id == 1
+
+
+def test_a_changed_copy_of_a_policy_is_refused(ctl):
+    """A captured policy with any one number changed by one ulp (token kept) never reaches the
+    controller's schedules; the original is taken."""
+    from cpi2_ros.core.experiment import Session
+    from cpi2_ros.core.settings import load_settings
+
+    session = Session(load_settings("via-points"), "cpi2", [0])
+    good = _policy_bytes(session, 2, token=77)
+    msg_type = ctl._policy_decoder._type
+    n = len(deserialize_message(good, msg_type).data)
+    for j in range(n):
+        m = deserialize_message(good, msg_type)
+        m.data[j] = np.nextafter(m.data[j], np.inf)
+        ctl.on_policy(serialize_message(m))
+    assert ctl.schedule is None and ctl._upcoming == {}
+    assert sum(ctl.diag.counts.values()) == n and set(ctl.diag.counts) <= {"policy_check", "policy_token"}
+    assert ctl.diag.counts["policy_check"] >= n - 1  # all but the token itself
+    ctl.on_policy(good)
+    assert ctl.rollout_id == 2 and sum(ctl.diag.counts.values()) == n
+
+
 @pytest.fixture
 def ctl(ros):
     from cpi2_ros.ros.impedance_controller_node import ImpedanceControllerNode
@@ -101,11 +178,15 @@ def ctl(ros):
     node.destroy_node()
 
 
-def _policy_bytes(session, rid, scale=1.0):
+def _policy_bytes(session, rid, scale=1.0, token=0):
+    """A policy record as the learner sends it: with the token and the check value."""
     from cpi2_ros.core.policies import policy_fields
+    from cpi2_ros.ros.rollout_guard import policy_check
 
-    return serialize_message(pack_record(session.policy.kind, policy_fields(session.policy,
-                                                                            session.learner.mean[0] * scale, rid)))
+    f = policy_fields(session.policy, session.learner.mean[0] * scale, rid)
+    f["token"] = np.array([float(token)])
+    f["check"] = np.array([policy_check(token, f, session.policy.kind)])
+    return serialize_message(pack_record(session.policy.kind, f))
 
 
 def test_controller_keeps_a_later_policy_until_its_first_state(ctl):
@@ -161,6 +242,33 @@ def test_a_policy_after_the_handed_over_one_does_not_overtake_it(ctl):
     state(2, 0, 2_000_000 * (n + 2))
     assert ctl.rollout_id == 2 and len(ctl.out) == n + 1 and ctl.diag.counts == {}
     assert 3 in ctl._upcoming
+
+
+def test_a_state_copy_with_another_rollout_id_does_not_move_the_controller_on(ctl):
+    """Copies of the running rollout's states with the rollout id changed to the one handed over
+    early (or a later one): the controller stays on its rollout and answers its next state; only
+    the next rollout's own first state (later in sim time) moves it on."""
+    from cpi2_ros.core.experiment import Session
+    from cpi2_ros.core.settings import load_settings
+
+    session = Session(load_settings("via-points"), "cpi2", [0])
+    st = make_state_msg()
+
+    def state(rid, step, t_ns):
+        ctl.on_state(serialize_message(fill_state(st, rid, step, t_ns / NS, (0.0, 0.0), (0.0, 0.0))))
+
+    ctl.on_policy(_policy_bytes(session, 1))
+    ctl.on_policy(_policy_bytes(session, 2, scale=0.9))
+    state(1, 0, 2_000_000)
+    state(1, 1, 4_000_000)
+    for rid, step, t in ((2, 1, 4_000_000), (2, 0, 2_000_000), (2, 0, 4_000_000), (9, 0, 4_000_000)):
+        state(rid, step, t)
+        assert ctl.rollout_id == 1 and ctl._pending_state is None, (rid, step, t)
+    assert ctl.diag.counts == {"state_order": 4} and len(ctl.out) == 2
+    state(1, 2, 6_000_000)
+    assert ctl.rollout_id == 1 and len(ctl.out) == 3  # rollout 1 goes on
+    state(2, 0, 10_000_000)
+    assert ctl.rollout_id == 2 and len(ctl.out) == 4
 
 
 def test_a_state_without_an_answer_is_sent_again(sim):
@@ -264,3 +372,54 @@ def test_the_expected_next_state_is_checked_like_any_other(ctl):
         K, xr, vr = sch.K[0, i], sch.x_ref[0, i], sch.v_ref[0, i]
         want = impedance_command_xy(*K.ravel(), *xr, *vr, session.policy.kappa, 0.001 * i, -0.002 * i, 0.1, -0.1)
         assert stamp == 2_000_000 * (i + 1) and values[:2].tolist() == list(want)
+
+
+def test_a_stalled_rollout_gives_way_to_any_valid_start(sim):
+    """A start with a high rollout id whose rollout cannot run (no controller answers it) must not
+    wedge the simulator: once its state has gone unanswered and been sent again, a start with a
+    lower id (a restarted learner's) takes over."""
+    _start(sim, 10**9)
+    _start(sim, 7)
+    assert sim.rollout_id == 10**9 and sim.diag.counts == {"start_stale": 1}
+    sim._check_stall()
+    sim._check_stall()  # no command for two ticks: the state goes out again
+    assert sim.resends == 1
+    _start(sim, 7)
+    assert sim.rollout_id == 7 and sim.step == 0 and [parse_done(m)[:2] for m in sim.out["done"]] == [(10**9, 3)]
+    _answer(sim, 1)  # progress: ids must increase again
+    _start(sim, 6)
+    assert sim.rollout_id == 7 and sim.diag.counts == {"start_stale": 2}
+
+
+def test_an_aborted_rollout_is_sent_again_at_once(ros, tmp_path):
+    """A report that the running rollout was aborted (another start took the worker): the learner
+    re-queues it and sends it again in the same callback, with a new rollout id, not after a timeout."""
+    from rclpy.parameter import Parameter
+
+    from msg_helpers import make_done_msg
+    from msg_helpers.raw import start_decoder
+
+    from cpi2_ros.graph.protocol import DONE_ABORTED
+    from cpi2_ros.ros.learner_node import LearnerNode
+
+    node = LearnerNode(context=ros, parameter_overrides=[
+        Parameter("out_dir", value=str(tmp_path / "run")), Parameter("rollouts", value=10),
+        Parameter("write_figures", value=False)])
+    try:
+        w = node.workers[0]
+        w.ready = lambda: True
+        sent, dec = [], start_decoder()
+        w.pub_start.publish = lambda b: sent.append(dec.decode(b)[1].tolist())
+        w.pub_policy.publish = lambda b: None
+        node._started = True
+        node._advance()
+        assert [(d[0], d[4]) for d in sent] == [(1, 0), (2, 1)]  # rollout 1 runs, 2 is handed over
+        job = w.job
+        assert (job.epoch, job.index, job.attempts) == (0, 0, 1)
+        rows = [0.002, 0.0, 0.0, 0.0, 0.0, 1.0, 1.0]  # one step done before the abort
+        node.on_done(w, serialize_message(make_done_msg(1, DONE_ABORTED, (0.0, 0.0, 0.0, 0.0), rows)))
+        assert [(d[0], d[4]) for d in sent[2:]] == [(3, 0), (4, 1)]  # sent again at once, both
+        assert w.job is job and job.attempts == 2 and w.queued.index == 1 and node.stats["reruns"] == 2
+        assert np.array_equal(w.job.theta, job.theta)
+    finally:
+        node.destroy_node()

@@ -71,14 +71,17 @@ def _one_rollout(node, pub_policy, pub_start, done: list, session, rid: int, ste
     from msg_helpers import pack_record, parse_done
 
     from ..core.policies import policy_fields
+    from ..ros.rollout_guard import policy_check, start_record
 
     fields = policy_fields(session.policy, session.learner.mean[0], rid)
+    fields["token"] = np.array([0.0])
+    fields["check"] = np.array([policy_check(0, fields, session.policy.kind)])
     pub_policy.publish(pack_record(session.policy.kind, fields))
     t_pol = time.monotonic()
     while time.monotonic() - t_pol < 0.3:  # let the controller take the policy before the clock starts
         rclpy.spin_once(node, timeout_sec=0.01)
     t = time.perf_counter()
-    pub_start.publish(UInt64MultiArray(data=[rid, steps, 0, 0]))
+    pub_start.publish(UInt64MultiArray(data=start_record(0, rid, steps, 0, 0)))
     while len(done) < rid:
         rclpy.spin_once(node, timeout_sec=0.1)
         if time.perf_counter() - t > 60:

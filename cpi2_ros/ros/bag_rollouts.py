@@ -22,9 +22,9 @@ from ..graph.protocol import (COMMAND, DESIRED, LEARNED_POLICY, NOISELESS_COST, 
 
 __all__ = ['Rollout', 'policy_from_record', 'read_rollouts', 'same_theta', 'topic_role', 'trajectory']
 
-# Policy-record fields for the transport, not the policy: the learner's run token (the
-# controller drops it before validating, so do we).
-_TRANSPORT_FIELDS = ('token',)
+# Policy-record fields for the transport, not the policy: the learner's run token and the
+# record's check value (the controller drops them before validating, so do we).
+_TRANSPORT_FIELDS = ('token', 'check')
 
 # Topic roles by the last components of the name (a worker namespace may precede them).
 _WORKER_ROLES = {

@@ -9,7 +9,8 @@ schedules.  Each ``state`` of that rollout is answered with the core's
 two only while they have a subscriber).
 A policy that arrives while the current rollout still runs is kept as the next one, and
 takes over with that rollout's first state (the learner hands a worker its next rollout early).
-A rejected policy is logged with its reason and the last good one is kept.
+A rejected policy is logged with its reason and the last good one is kept.  A policy must carry the
+check value of its fields (:func:`~cpi2_ros.ros.rollout_guard.policy_check`): a corrupted copy of one is refused.
 """
 
 from __future__ import annotations
@@ -29,7 +30,8 @@ from ..core.validation import Bounds, ValidationError, checked_impedance_command
 from ..graph.protocol import COMMAND, DESIRED, NS, POLICY, STATE, STIFFNESS
 from .diagnostics import Diagnostics
 from .params import declare, declare_step_reliability
-from .qos import POLICY_QOS, STEP_QOS, step_qos
+from .qos import POLICY_READER_QOS, STEP_QOS, step_qos
+from .rollout_guard import policy_check_holds
 from .spin import run_node
 from .watch import watched_publisher
 
@@ -69,18 +71,23 @@ class ImpedanceControllerNode(Node):
         self.pub_des, self._des_watch = watched_publisher(self, PointStamped, DESIRED, offer)
         # Raw subscriptions: our own decoding is faster, and undecodable bytes get counted too.
         self._state_unpack, self._policy_decoder = state_decoder().unpack, RecordDecoder()
-        self.create_subscription(Float64MultiArray, POLICY, self.on_policy, POLICY_QOS, raw=True)
+        self.create_subscription(Float64MultiArray, POLICY, self.on_policy, POLICY_READER_QOS, raw=True)
         self.create_subscription(Float64MultiArray, STATE, self.on_state, STEP_QOS, raw=True)
         self.get_logger().info(f"waiting for a policy on {self.resolve_topic_name(POLICY)}")
 
     def on_policy(self, data: bytes) -> None:
         try:
             kind, fields = self._policy_decoder.decode(data)
-            token = fields.pop("token", np.zeros(1))
-            if self.token and token.tolist() != [float(self.token)]:
+            token = fields.get("token", np.zeros(1))
+            if (self.token and token.tolist() != [float(self.token)]) or token.shape != (1,) or \
+                    not 0.0 <= token[0] <= 2.0**48 or token[0] != int(token[0]):
                 self.diag.reject("policy_token", "policy without this run's token (not from this run's learner)")
                 return
-            checked = validate_policy(kind, fields, self.bounds)
+            if not policy_check_holds(int(token[0]), fields, kind):
+                self.diag.reject("policy_check", "policy whose check value does not match its fields")
+                return
+            checked = validate_policy(kind, {k: v for k, v in fields.items() if k not in ("token", "check")},
+                                      self.bounds)
         except MessageError as exc:
             self.diag.reject("policy_layout", str(exc))
             return
@@ -162,13 +169,20 @@ class ImpedanceControllerNode(Node):
             self.diag.reject("state_layout", f"state ids/time must be finite integers / seconds, got {[r, s, t]}")
             return None
         if rid != self.rollout_id:
+            if rid < self.rollout_id:
+                self.diag.reject("state_stale", f"state of old rollout {rid} (current {self.rollout_id})")
+                return None
+            # Only a rollout's first state, later than any answered, moves the controller on: a copy
+            # of an earlier state with its rollout id changed (a corrupted or replayed message)
+            # must not make it drop the rollout that runs.
+            if step != 0 or int(round(t * NS)) <= self._last_stamp:
+                self.diag.reject("state_order", f"state step {step} of rollout {rid} at {t} s cannot begin it "
+                                                f"(current {self.rollout_id}, last stamp {self._last_stamp} ns)")
+                return None
             if rid in self._upcoming:  # the simulator moved on to a rollout handed over early
                 self._activate(self._upcoming[rid])
-            elif rid > self.rollout_id:  # its policy is still on the way
+            else:  # its policy is still on the way
                 self._pending_state = (rid, data)
-                return None
-            else:
-                self.diag.reject("state_stale", f"state of old rollout {rid} (current {self.rollout_id})")
                 return None
         n = self.schedule[2]
         if step != self.next_step or step >= n:

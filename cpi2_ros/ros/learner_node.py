@@ -15,6 +15,7 @@ runs, so several workers stay busy; results do not depend on the number of worke
 from __future__ import annotations
 
 import json
+import os
 import sys
 import time
 from collections import deque
@@ -46,11 +47,12 @@ from ..graph.protocol import (CLOCK, COMMAND, DESIRED, DONE_ABORTED, DONE_OK, DO
 from .diagnostics import Diagnostics
 from .params import StartupError, declare
 from .qos import CLOCK_QOS, EVENT_QOS, LATCHED_QOS, POLICY_QOS, RECORD_QOS, RELIABLE_STEP_QOS
+from .rollout_guard import StallTimeout, policy_check, start_record
+from .run_files import (CHECKPOINT, CRASH_AFTER_ENV, DEFAULT_RECORD, HISTORY, PER_STEP, RECORDABLE, RESULTS,
+                        EpochCommit, OrderedWrites, atomic_write_json, atomic_write_text, bag_path, decode_state,
+                        encode_state, finished_bags, parse_crash_after, read_json_lines, recover_run_folder)
 from .spin import run_node
 from .trust import TrustedPublishers
-from .run_files import (CHECKPOINT, DEFAULT_RECORD, HISTORY, PER_STEP, RECORDABLE, RESULTS, OrderedWrites,
-                        append_text, atomic_write_json, atomic_write_text, bag_path, decode_state, encode_state,
-                        read_json_lines)
 
 
 def _hide(node: Node, sub) -> bool:
@@ -69,6 +71,9 @@ def _spun(sink, with_info: bool):
     if with_info:  # two parameters: rclpy then passes the message info
         return lambda data, info: sink(data, info)
     return lambda data: sink(data, None)
+
+
+RESUME_ID_GAP = 1_000_000  # more than the rollouts an epoch can issue before its checkpoint
 COMMAND_TOLERANCE = 1e-9  # relative; our controller gives 0 exactly, another implementation a few ulps
 
 
@@ -98,6 +103,7 @@ class Job:
     rows: np.ndarray | None = None  # the trajectory rollout/done reports (DONE_ROW_LABEL)
     reach: int = 0  # sim time the attempt cannot pass: its start's bound + (n_steps + 2) dt
     done_deadline: float = 0.0
+    done_at: float = 0.0  # when its rollout/done arrived
     sent: tuple = ()  # the serialized policy and start messages, for the bag
     done_bytes: bytes = b""
     raw: dict = field(default_factory=lambda: {k: [] for k in ("state", "command", "stiffness", "desired", "clock")})
@@ -155,6 +161,7 @@ class Worker:
         self.job: Job | None = None
         self.queued: Job | None = None  # the next rollout, already sent: the simulator starts it when job ends
         self.warned_offers: set[str] = set()  # see _explain_unmatched
+        self.met = False  # this worker's own simulator and controller were seen on its topics
         self.last_activity = 0.0
         self.prev_clock_end = -1  # end stamp of the previous rollout: its last clock may arrive late
 
@@ -201,11 +208,27 @@ class Worker:
         if not all(s.get_publisher_count() > 0 for s in self.subs):  # matched publishers
             self._explain_unmatched()
             return False
+        if not self.met:
+            # Matched endpoints can be anyone's (a monitor, a fuzzer, a recorder): before the first
+            # rollout the graph must show this worker's own simulator and controller on them.
+            self.met = self._own_nodes_seen()
+            if not self.met:
+                return False
         if not self.node.trust:
             return True
         for t in self.trust.values():  # the graph must also know which node each publisher belongs to
             t.refresh()
         return all(t._gids for t in self.trust.values())
+
+    def _own_nodes_seen(self) -> bool:
+        ns, n = self.ns or "/", self.node
+
+        def has(infos, name: str) -> bool:
+            return any(i.node_name == name and (i.node_namespace.rstrip("/") or "/") == ns for i in infos)
+
+        return (has(n.get_subscriptions_info_by_topic(self.topics["policy"]), "impedance_controller")
+                and has(n.get_subscriptions_info_by_topic(self.topics["start"]), "simulator")
+                and has(n.get_publishers_info_by_topic(self.topics["done"]), "simulator"))
 
     def _explain_unmatched(self) -> None:
         """Recording needs every step, so its subscriptions are reliable and never match a per-step
@@ -248,8 +271,12 @@ class LearnerNode(Node):
         settings_file = declare(self, "settings_file", "", "YAML with nested settings (the CLI's --config)", read_only=True)
         workers = declare(self, "workers", [""], "namespaces of the simulator+controller pairs ('' is the root)",
                           read_only=True)
-        self.rollout_timeout = declare(self, "rollout_timeout", 10.0, "re-run a rollout silent for this long [s]",
-                                       low=0.1, high=3600.0)
+        self.rollout_timeout = declare(self, "rollout_timeout", 10.0, "upper bound of the stall timeout [s]: a "
+                                       "rollout without its report for min(rollout_timeout, max(0.5 s, 20 x the median "
+                                       "duration of this run's last 51 rollouts)) is re-run, each re-run of it with "
+                                       "twice that allowance (this bound alone until 3 rollouts are measured)",
+                                       low=0.1, high=3600.0, read_only=True)
+        self.stall = StallTimeout(self.rollout_timeout)
         self.discovery_timeout = declare(self, "discovery_timeout", 60.0, "give up waiting for workers after [s]",
                                          low=0.1, high=3600.0)
         self.done_grace = declare(self, "done_grace", 5.0, "wait this long for messages trailing rollout/done [s]",
@@ -300,9 +327,17 @@ class LearnerNode(Node):
         self.t_floor = 0
         self.queue: deque[Job] = deque()
         self.stats = {"rollouts": 0, "reruns": 0, "steps": 0, "busy_s": 0.0}
-        self.files = OrderedWrites()  # each epoch's bag commit, history line and checkpoint, in order
+        self.files = OrderedWrites()  # each epoch's commit (self.commit), epoch after epoch
+        try:
+            self.commit = EpochCommit(self.out, parse_crash_after(os.environ.get(CRASH_AFTER_ENV)))
+        except ValueError as exc:
+            raise StartupError(str(exc)) from None
+        self.replace_bags: set[int] = set()  # finished bags past the checkpoint: written again
         if resume:
             self._load_checkpoint()
+            self._recover(self.next_epoch - 1)
+        else:
+            self._refuse_old_run()
         if self.next_epoch == 0:  # a fresh start: no history from an earlier run in this folder
             (self.out / HISTORY).unlink(missing_ok=True)
 
@@ -346,9 +381,11 @@ class LearnerNode(Node):
             job = w.job
             if job is not None and job.final is not None:
                 self._complete(job)
-            elif job is not None and now - max(job.started, w.last_activity) > self.rollout_timeout:
-                self.get_logger().warning(f"rollout {job.rollout_id} on {w.ns or '/'} silent for "
-                                          f"{self.rollout_timeout} s; re-running it")
+            elif job is not None and now - max(job.started, w.last_activity) > (limit := self.stall.limit(job.attempts)):
+                median = self.stall.median
+                self.get_logger().warning(f"rollout {job.rollout_id} on {w.ns or '/'} silent for {limit:.3g} s "
+                                          f"(median rollout {'unmeasured' if median is None else f'{median:.3g} s'}, "
+                                          f"attempt {job.attempts}); re-running it")
                 self._abandon(w)
         self._dispatch()
 
@@ -408,8 +445,10 @@ class LearnerNode(Node):
             w.job, w.last_activity = job, job.started
         fields = policy_fields(self.session.policy, job.theta, job.rollout_id)
         fields["token"] = np.array([float(self.token)])
+        fields["check"] = np.array([policy_check(self.token, fields, self.session.policy.kind)])
         job.sent = (self._policy_enc.encode(self.session.policy.kind, fields),
-                    self._start_enc.pack(job.rollout_id, self.n_steps, self.t_floor, self.token, int(queued)))
+                    self._start_enc.pack(*start_record(self.token, job.rollout_id, self.n_steps, self.t_floor,
+                                                       int(queued))))
         w.pub_policy.publish(job.sent[0])  # the bytes the bag keeps, serialized once
         w.pub_start.publish(job.sent[1])
 
@@ -467,7 +506,8 @@ class LearnerNode(Node):
             return
         job.final, job.rows = final, rows
         job.done_bytes = data
-        job.done_deadline = time.monotonic() + self.done_grace
+        job.done_at = time.monotonic()
+        job.done_deadline = job.done_at + self.done_grace
         if rows.size and 0.0 <= rows[-1, 0] < 2.0**31:  # before the next start: sim time has got this far
             self.t_floor = max(self.t_floor, int(round(rows[-1, 0] * NS)) + 2 * self.dt_ns)
         if not w.subs:
@@ -509,6 +549,7 @@ class LearnerNode(Node):
             self._release(w, rerun=True, job=job)
             self._dispatch()
             return True
+        self.stall.observe(job.done_at - job.started)
         # Free the worker first: the next rollout runs while this one is written and scored.
         self._release(w, rerun=False, job=job)
         self._dispatch()
@@ -663,8 +704,10 @@ class LearnerNode(Node):
 
     def _open_bag(self, e: int) -> EpochBagWriter:
         path = bag_path(self.out, e)
+        # A bag past the checkpoint that an interrupted run finished is replaced (os.replace) when
+        # this epoch's bag commits: until then a reader finds the old one, never a torn file.
         bag = EpochBagWriter(path, {"epoch": e, "algorithm": self.algorithm, "task": self.settings["task"]["name"],
-                                    "seed": self.session.seeds[0]}, overwrite=False)
+                                    "seed": self.session.seeds[0]}, overwrite=e in self.replace_bags)
         # Each topic with the QoS its publisher offers, so that a replay offers the same.
         for w in self.workers:
             # a recorded per-step topic is published reliably (see Worker._explain_unmatched)
@@ -747,28 +790,46 @@ class LearnerNode(Node):
                 pub.publish(data)
                 if ep.bag is not None:
                     ep.bag.write(self.resolve_topic_name(topic), data, t_end)
+            publish_bag = None
             if ep.bag is not None:
                 ep.bag.update_metadata({"noiseless_cost": cost, "task_achieved": ok,
                                         "rollouts_used": ep.snapshot["rollouts_used"], "rollout_costs": ep.costs})
-                self.files.submit(ep.bag.finish())  # fsync and rename off the event loop, before the history line
+                publish_bag = ep.bag.finish()  # the summary now; fsync and rename in the commit
             self.next_finalize += 1
-            self._write_checkpoint(ep)
+            # the disk work off the event loop, in EpochCommit's order
+            self.files.submit(self.commit, ep.index, publish_bag, *self._epoch_record(ep))
             # logged once the epoch's files are on disk: a run stopped after this line resumes after it
             self.files.submit(self.get_logger().info, f"epoch {ep.index:4d}: {ep.snapshot['rollouts_used']:5d} "
                               f"rollouts, noiseless cost {cost:.4g}{' (task achieved)' if ok else ''}")
 
-    def _write_checkpoint(self, ep: Epoch) -> None:
-        """The epoch's line in the history first, then the checkpoint that covers it (encoded
-        here, written in this order by ``self.files``)."""
+    def _epoch_record(self, ep: Epoch) -> tuple[str, str]:
+        """The epoch's history line and the checkpoint that covers it, encoded (EpochCommit writes them)."""
         s, ev = self.session, self.session.evaluations
         line = json.dumps({
             "epoch": ep.index, "eval_rollouts": ev.eval_rollouts[-1], "noiseless_cost": ev.noiseless_cost[-1].tolist(),
             "success": ev.success[-1].tolist(), "errors": ev.errors[-1].tolist(), "mean": s.mean_history[-1].tolist()})
-        self.files.submit(append_text, self.out / HISTORY, line + "\n")
-        self.files.submit(atomic_write_text, self.out / CHECKPOINT, json.dumps({
+        return line + "\n", json.dumps({
             "epoch": ep.index, "next_rollout_id": self.next_rollout_id, "t_floor": self.t_floor,
             "learner": encode_state(ep.snapshot), "history_lines": len(s.mean_history), "stats": dict(self.stats),
-            "settings": self.settings}))
+            "settings": self.settings})
+
+    def _refuse_old_run(self) -> None:
+        """A fresh run does not write into another run's folder: its bags and checkpoint stay."""
+        bags, ck = finished_bags(self.out), (self.out / CHECKPOINT).exists()
+        if bags or ck:
+            what = ", ".join(([CHECKPOINT] if ck else []) + ([f"{len(bags)} finished bag(s)"] if bags else []))
+            raise StartupError(f"{self.out} holds a run ({what}); resume:=true continues it, or choose another "
+                               "out_dir")
+
+    def _recover(self, covered: int) -> None:
+        """Before a resume: clear an interrupted commit's leftovers (see run_files.recover_run_folder)."""
+        past, removed = recover_run_folder(self.out, covered)
+        self.replace_bags = set(past)
+        for p in removed:
+            self.get_logger().info(f"removed {p.relative_to(self.out)}, left by the interrupted run")
+        if past:
+            self.get_logger().info(f"the checkpoint covers epochs up to {covered}; epoch(s) {sorted(past)} run again "
+                                   "and their finished bags are replaced")
 
     def _load_checkpoint(self) -> None:
         path = self.out / CHECKPOINT
@@ -807,10 +868,10 @@ class LearnerNode(Node):
         s.evaluations.errors = [np.array(c) for c in ev["errors"]]
         s.mean_history = [np.array(m) for m in means]
         self.next_epoch = self.next_finalize = ck["epoch"] + 1
-        self.next_rollout_id, self.t_floor = ck["next_rollout_id"], ck["t_floor"]
+        # Ids issued after the checkpoint may still be held by a worker that outlived the learner,
+        # which obeys only higher ones (rollout_guard.StartGate): skip past them.
+        self.next_rollout_id, self.t_floor = ck["next_rollout_id"] + RESUME_ID_GAP, ck["t_floor"]
         self.stats = ck.get("stats", self.stats)
-        for p in (self.out / "bags").glob("*.partial"):
-            p.unlink()  # an interrupted epoch is written anew
         self.get_logger().info(f"resumed after epoch {ck['epoch']} ({s.learner.rollouts_used} rollouts)")
 
     def _finish(self) -> None:
@@ -838,12 +899,16 @@ class LearnerNode(Node):
         self.exit_code = 0
 
 
+    def close_files(self) -> None:
+        """Wait for the epoch commits still on their way (an interrupted run keeps every epoch it finished)."""
+        files = getattr(self, "files", None)
+        if files is not None:
+            files.close()
+
     def destroy_node(self):
         for w in getattr(self, "workers", ()):
             w.destroy()  # the polled subscriptions are not in the node's list
-        files = getattr(self, "files", None)
-        if files is not None:
-            files.close()  # an interrupted run keeps every epoch it finished
+        self.close_files()
         return super().destroy_node()
 
 
