@@ -274,6 +274,52 @@ def test_metadata_values_are_strings_and_updates_merge(tmp_path):
     assert rb['custom_data']['noiseless_cost'] == '12.5'
 
 
+def _metadata_records(path):
+    from mcap.reader import make_reader
+
+    with open(path, 'rb') as f:
+        return [(m.name, dict(m.metadata)) for m in make_reader(f).iter_metadata()]
+
+
+def test_one_epoch_record_with_the_final_values(tmp_path):
+    """A finished bag holds one cpi2_epoch record, with the values of the last update."""
+    path = tmp_path / 'epoch_0003.mcap'
+    with EpochBagWriter(path, {'epoch': 3, 'task': 'via-points'}) as w:
+        write_epoch(w, n_steps=5)
+        w.update_metadata({'noiseless_cost': 1.5})
+        w.update_metadata({'noiseless_cost': 2.5, 'rollout_costs': [1.0, 2.0]})
+    records = [data for name, data in _metadata_records(path) if name == 'cpi2_epoch']
+    assert records == [{'epoch': '3', 'task': 'via-points', 'noiseless_cost': '2.5',
+                        'rollout_costs': '[1.0, 2.0]'}]
+    # an aborted bag gets the values known when it was aborted
+    w = EpochBagWriter(tmp_path / 'epoch_0004.mcap', {'epoch': 4})
+    w.update_metadata({'rollouts_used': 10})
+    partial = w.abort('stopped')
+    assert [data for name, data in _metadata_records(partial) if name == 'cpi2_epoch'] == \
+        [{'epoch': '4', 'rollouts_used': '10'}]
+
+
+def test_bags_with_several_epoch_records_still_read(tmp_path):
+    """Older bags carry one cpi2_epoch record at the start and one per update: merged in file order."""
+    from mcap.writer import Writer
+
+    path = tmp_path / 'epoch_0001.mcap'
+    with open(path, 'wb') as f:
+        w = Writer(f)
+        w.start(profile='ros2', library='test')
+        w.add_metadata('cpi2_epoch', {'epoch': '1', 'task': 'via-points'})
+        w.add_metadata('cpi2_epoch', {'epoch': '1', 'task': 'via-points', 'noiseless_cost': '7.25'})
+        w.add_metadata('cpi2_status', {'complete': 'true', 'message_count': '0'})
+        w.finish()
+    assert [n for n, _ in _metadata_records(path)].count('cpi2_epoch') == 2
+    assert bag_summary(path)['metadata']['cpi2_epoch'] == {'epoch': '1', 'task': 'via-points',
+                                                           'noiseless_cost': '7.25'}
+    from cpi2_ros.ros.inspect_bag import inspect_bag
+
+    epoch = inspect_bag(path)['epoch']
+    assert (epoch['epoch'], epoch['task'], epoch['noiseless_cost']) == (1, 'via-points', 7.25)
+
+
 def test_empty_bag_is_valid(tmp_path):
     from rosbags.rosbag2 import Reader
 
@@ -364,7 +410,8 @@ def test_crashed_writer_leaves_recoverable_partial(tmp_path):
     # the 150 messages before the flush() chunk boundary are recovered
     assert s['message_count'] == 150
     assert s['counts'] == {t: 30 for t in TOPICS}
-    assert s['metadata']['cpi2_epoch'] == {'epoch': '6'}
+    # the epoch metadata is written when a bag is finished: a killed writer's has none
+    assert 'cpi2_epoch' not in s['metadata']
     got = list(read_messages(partial))
     assert len(got) == 150
     assert numbers_of('/clock', got[-5][3]) == [29 * DT_NS]

@@ -12,10 +12,12 @@ profile as rosbag2_storage_mcap (Jazzy/Kilted) produces it (the rosbag2 parts ar
   metadata (offered QoS profiles, type hash);
 * a metadata record ``rosbag2`` (``serialized_metadata``: the ``BagMetadata`` YAML, whose
   ``custom_data`` holds the epoch metadata);
-* metadata records ``cpi2_epoch`` (the string key/values passed as ``metadata``; later
-  :meth:`~EpochBagWriter.update_metadata` calls append another, and readers merge them in
-  file order) and ``cpi2_status`` (``complete: "true"`` on close, ``"false"`` plus ``error``
-  on abort).
+* one metadata record ``cpi2_epoch``, written when the bag is finished (or aborted): the
+  string key/values passed as ``metadata`` merged with those of every
+  :meth:`~EpochBagWriter.update_metadata` call (bags written before held one record at the
+  start and one per update; readers merge all of them in file order), and ``cpi2_status``
+  (``complete: "true"`` on close, ``"false"`` plus ``error`` on abort).  A ``.partial`` left
+  by a killed process has neither.
 
 Messages are written as the raw CDR bytes that rclpy raw subscriptions deliver
 (:meth:`~EpochBagWriter.write`), or serialized from message objects
@@ -101,8 +103,8 @@ class EpochBagWriter:
         Final path, ending in ``.mcap``. Data goes to ``path + ".partial"``
         (replacing a stale one from an earlier crash) until :meth:`close`.
     metadata : dict, optional
-        Epoch metadata, written at once as the ``cpi2_epoch`` metadata record
-        (non-str values JSON-encoded) and, on close, as rosbag2
+        Epoch metadata (non-str values JSON-encoded), written when the bag is
+        finished as the ``cpi2_epoch`` metadata record and as rosbag2
         ``custom_data``.
     overwrite : bool, optional
         Replace an existing finished bag at ``path``. Default False.
@@ -155,7 +157,6 @@ class EpochBagWriter:
             self._writer = McapWriter(self._fh, chunk_size=chunk_size,
                                       compression=compressions[compression], enable_crcs=True)
             self._writer.start(profile='ros2', library=LIBRARY)
-            self._writer.add_metadata(BAG_METADATA_NAME, dict(self.metadata))
         except BaseException:
             self._fh.close()
             raise
@@ -361,11 +362,10 @@ class EpochBagWriter:
             self._writer.add_metadata(str(name), _metadata_strings(data))
 
     def update_metadata(self, data: Mapping) -> None:
-        """Merge keys into the epoch metadata and append a ``cpi2_epoch`` record."""
+        """Merge keys into the epoch metadata (the ``cpi2_epoch`` record written at the end)."""
         with self._lock:
             self._check_open()
             self.metadata.update(_metadata_strings(data))
-            self._writer.add_metadata(BAG_METADATA_NAME, dict(self.metadata))
 
     def flush(self, fsync: bool = False) -> None:
         """End the current chunk and push it to the file.
@@ -401,6 +401,7 @@ class EpochBagWriter:
 
     def _finish_file(self, status: dict[str, str], sync: bool = True) -> None:
         try:
+            self._writer.add_metadata(BAG_METADATA_NAME, dict(self.metadata))
             self._writer.add_metadata(STATUS_METADATA_NAME, status)
             self._writer.finish()
         finally:

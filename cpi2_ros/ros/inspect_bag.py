@@ -281,7 +281,9 @@ def _read_epoch(ins: _Inspection, summary: Mapping[str, Any]) -> None:
             epoch[key] = str(epoch[key])
     ins.report['epoch'] = ins.epoch = epoch
     if not meta:
-        ins.problems.append(f'no {BAG_METADATA_NAME!r} metadata record: not an epoch bag of the learner?')
+        ins.problems.append(f'no {BAG_METADATA_NAME!r} metadata record: ' + (
+            'it is written when the bag is finished' if ins.p.name.endswith(PARTIAL_SUFFIX)
+            else 'not an epoch bag of the learner?'))
     elif epoch['noiseless_cost'] is None:
         ins.problems.append('epoch metadata lacks the final keys (noiseless_cost, rollout_costs): the epoch '
                             'was not finished')
