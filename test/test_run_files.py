@@ -143,3 +143,24 @@ def test_recover_run_folder_clears_leftovers_and_names_bags_past_the_checkpoint(
     assert sorted(finished_bags(tmp_path)) == [0, 1, 2] and (bags / "notes.mcap").exists()
     assert (tmp_path / "checkpoint.json").exists()
     assert sorted(recover_run_folder(tmp_path, covered=-1)[0]) == [0, 1, 2]  # no checkpoint: all run again
+
+
+@pytest.mark.parametrize("umask", [0o022, 0o077, 0o002])
+def test_atomic_writes_get_the_mode_of_any_new_file(tmp_path, umask):
+    """results.json, checkpoint.json and run.json are created like the run's other files: 0666 less the umask."""
+    import os
+    import stat
+
+    from cpi2_ros.ros.run_files import atomic_write_json, atomic_write_text
+
+    old = os.umask(umask)
+    try:
+        atomic_write_json(tmp_path / "run.json", {"a": 1})
+        atomic_write_text(tmp_path / "checkpoint.json", "{}")
+        atomic_write_text(tmp_path / "checkpoint.json", "{}")  # replacing keeps the mode
+        (tmp_path / "other").write_text("x")
+    finally:
+        os.umask(old)
+    want = 0o666 & ~umask
+    modes = {p.name: stat.S_IMODE(p.stat().st_mode) for p in tmp_path.iterdir()}
+    assert modes == {"run.json": want, "checkpoint.json": want, "other": want}

@@ -6,8 +6,8 @@ import base64
 import json
 import os
 import re
+import secrets
 import signal
-import tempfile
 from collections import deque
 from collections.abc import Callable
 from concurrent.futures import Future, ThreadPoolExecutor
@@ -52,10 +52,25 @@ def atomic_write_json(path: Path, data: Any, indent: int | None = 1) -> None:
     atomic_write_text(path, json.dumps(data, indent=indent))
 
 
+def _new_temporary(path: Path) -> tuple[int, str]:
+    """A new file ``.NAME.XXXXXXXX`` beside ``path``, opened for writing: ``(fd, its path)``.
+
+    Created with mode 0666 less the umask, as ``open()`` creates files (``tempfile.mkstemp``
+    makes them 0600, which the rename would hand on to ``path``).
+    """
+    for _ in range(100):
+        tmp = os.path.join(path.parent, f".{path.name}.{secrets.token_hex(4)}")
+        try:
+            return os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_CLOEXEC", 0), 0o666), tmp
+        except FileExistsError:
+            continue
+    raise FileExistsError(f"no free temporary name for {path}")
+
+
 def atomic_write_text(path: Path, text: str) -> None:
     """Write ``text`` to a temporary file in the same folder, fsync, then rename over ``path``."""
     path = Path(path)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
+    fd, tmp = _new_temporary(path)
     try:
         with os.fdopen(fd, "w") as fh:
             fh.write(text)
