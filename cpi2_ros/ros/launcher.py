@@ -71,6 +71,24 @@ def _ros_list(values: Sequence) -> str:
     return "[" + ",".join(json.dumps(v) if isinstance(v, str) else repr(float(v)) for v in values) + "]"
 
 
+def _ros_value(value) -> str:
+    """A parameter value as ``-p name:=VALUE`` spells it (the ROS CLI reads it as YAML)."""
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, (list, tuple)):
+        return _ros_list(value)
+    if isinstance(value, int):
+        return str(value)
+    if isinstance(value, float):
+        return repr(value)
+    return str(value)
+
+
+def ros_args(params: dict) -> list[str]:
+    """``-p name:=value`` arguments for a parameter dict."""
+    return [a for name, value in params.items() for a in ("-p", f"{name}:={_ros_value(value)}")]
+
+
 def pair_cpus(workers: int) -> list[frozenset | None]:
     """The CPU each worker's simulator + controller pair is pinned to, round robin (None: unpinned).
 
@@ -93,29 +111,63 @@ def worker_namespaces(n: int) -> list[str]:
     return [""] if n == 1 else [f"/worker_{i}" for i in range(n)]
 
 
+def step_offer(recorded: Sequence[str], step_reliability: str | None = None) -> str:
+    """The workers' per-step QoS offer: ``step_reliability``, else reliable when a per-step topic
+    the learner must see every step of is recorded (the lockstep loop resends what best effort loses)."""
+    if step_reliability is None:
+        step_reliability = "reliable" if set(recorded) & (set(PER_STEP) - {"clock"}) else "best_effort"
+    if step_reliability not in STEP_RELIABILITY_CHOICES:
+        raise ValueError(f"step_reliability must be one of {', '.join(STEP_RELIABILITY_CHOICES)}, "
+                         f"got {step_reliability!r}")
+    return step_reliability
+
+
+def worker_parameters(settings: dict, several: bool, step_reliability: str = "best_effort") -> tuple[dict, dict]:
+    """The parameters of a worker's simulator and controller, with the plant taken from ``settings``.
+
+    ``several``: one of several workers, each publishing its own ``clock`` in its namespace.
+    """
+    p = settings["plant"]
+    sim = {"mass": float(p["mass"]), "damping": float(p["damping"]), "dt": float(p["dt"]),
+           "x0": [float(v) for v in p["x0"]], "v0": [float(v) for v in p["v0"]]}
+    if several:
+        sim["clock_topic"] = "clock"
+    for key, value in p["field"].items():  # the force field, as the simulator's field_* parameters
+        sim[f"field_{key}"] = [float(v) for v in value] if isinstance(value, list) else float(value)
+    sim["step_reliability"] = step_reliability
+    ctl = {"max_stiffness": float(settings["policy"]["max_stiffness"]), "step_reliability": step_reliability}
+    return sim, ctl
+
+
+def learner_parameters(task: str, algorithm: str, seed: int, rollouts: int, out: Path | str, settings_file: str,
+                       namespaces: Sequence[str], token: int, record: Sequence[str], resume: bool = False) -> dict:
+    """The learner's parameters for a run (``namespaces``: its workers', :func:`worker_namespaces`)."""
+    return {"task": task, "algorithm": algorithm, "seed": int(seed), "rollouts": int(rollouts), "out_dir": str(out),
+            "settings_file": str(settings_file), "workers": list(namespaces), "resume": bool(resume),
+            "run_token": int(token), "record": list(record)}
+
+
+def new_run_token() -> int:
+    """A token for one run's policies and starts: its workers obey only that run's learner."""
+    return secrets.randbits(47) + 1
+
+
 def worker_commands(settings: dict, ns: str, several: bool, step_reliability: str = "best_effort",
                     composed: bool = False) -> list[tuple[str, list[str]]]:
     """argv of a worker's simulator and controller, with the plant taken from ``settings``.
 
     ``composed``: one process holding both nodes (:mod:`cpi2_ros.ros.worker`) instead of two.
     """
-    p = settings["plant"]
+    sim, ctl = worker_parameters(settings, several, step_reliability)
     remap = ["-r", f"__ns:={ns}"] if ns else []
-    clock = ["-p", "clock_topic:=clock"] if several else []
-    offer = ["-p", f"step_reliability:={step_reliability}"]
-    sim_params = ["-p", f"mass:={float(p['mass'])!r}", "-p", f"damping:={float(p['damping'])!r}",
-                  "-p", f"dt:={float(p['dt'])!r}", "-p", f"x0:={_ros_list(p['x0'])}",
-                  "-p", f"v0:={_ros_list(p['v0'])}", *clock]
-    for key, value in p["field"].items():  # the force field, as the simulator's field_* parameters
-        sim_params += ["-p", f"field_{key}:={_ros_list(value) if isinstance(value, list) else repr(float(value))}"]
-    ctl_params = ["-p", f"max_stiffness:={float(settings['policy']['max_stiffness'])!r}"]
     tag = ns.strip("/").replace("/", "_") or "worker"
     if composed:  # the parameters apply to the node that declares them
         return [(f"{tag}_composed", [sys.executable, "-m", "cpi2_ros.ros.worker", "--ros-args", *remap,
-                                     *sim_params, *ctl_params, *offer])]
-    sim = [sys.executable, "-m", "cpi2_ros.ros.simulator_node", "--ros-args", *remap, *sim_params, *offer]
-    ctl = [sys.executable, "-m", "cpi2_ros.ros.impedance_controller_node", "--ros-args", *remap, *ctl_params, *offer]
-    return [(f"{tag}_simulator", sim), (f"{tag}_controller", ctl)]
+                                     *ros_args({**sim, **ctl})])]
+    return [(f"{tag}_simulator", [sys.executable, "-m", "cpi2_ros.ros.simulator_node", "--ros-args", *remap,
+                                  *ros_args(sim)]),
+            (f"{tag}_controller", [sys.executable, "-m", "cpi2_ros.ros.impedance_controller_node", "--ros-args",
+                                   *remap, *ros_args(ctl)])]
 
 
 def run_graph(task: str, algorithm: str, rollouts: int, seed: int, out: Path, workers: int = 1,
@@ -132,11 +184,7 @@ def run_graph(task: str, algorithm: str, rollouts: int, seed: int, out: Path, wo
     ``composed`` runs each worker's two nodes in one process (:mod:`cpi2_ros.ros.worker`).
     """
     recorded = list(record or DEFAULT_RECORD)
-    if step_reliability is None:
-        step_reliability = "reliable" if set(recorded) & (set(PER_STEP) - {"clock"}) else "best_effort"
-    if step_reliability not in STEP_RELIABILITY_CHOICES:
-        raise ValueError(f"step_reliability must be one of {', '.join(STEP_RELIABILITY_CHOICES)}, "
-                         f"got {step_reliability!r}")
+    step_reliability = step_offer(recorded, step_reliability)
     out = Path(out).resolve()
     settings = load_settings(task, config, {"experiment": {"seeds": 1, "seed_offset": seed, "rollouts": rollouts,
                                                            "algorithms": [algorithm]}})
@@ -155,7 +203,7 @@ def run_graph(task: str, algorithm: str, rollouts: int, seed: int, out: Path, wo
                                            "composed": bool(composed)})
     env = graph_env(domain_id)
     namespaces = worker_namespaces(workers)
-    token = secrets.randbits(47) + 1  # the workers obey only this run's learner
+    token = new_run_token()
     children = []
     placement = pair_cpus(workers) if pin else [None] * workers
     for ns, cpus in zip(namespaces, placement):
@@ -163,10 +211,8 @@ def run_graph(task: str, algorithm: str, rollouts: int, seed: int, out: Path, wo
             children.append(Child(name, argv + ["-p", f"run_token:={token}"], out / "logs" / f"{name}.log",
                                   restart=True, cpus=cpus))
     learner_argv = [sys.executable, "-m", "cpi2_ros.ros.learner_node", "--ros-args",
-                    "-p", f"task:={task}", "-p", f"algorithm:={algorithm}", "-p", f"seed:={seed}",
-                    "-p", f"rollouts:={rollouts}", "-p", f"out_dir:={out}", "-p", f"settings_file:={settings_file}",
-                    "-p", f"workers:={_ros_list(namespaces)}", "-p", f"resume:={'true' if resume else 'false'}",
-                    "-p", f"run_token:={token}", "-p", f"record:={_ros_list(recorded)}",
+                    *ros_args(learner_parameters(task, algorithm, seed, rollouts, out, settings_file, namespaces,
+                                                 token, recorded, resume)),
                     *[a for p in learner_params for a in ("-p", p)]]
     learner = Child("learner", learner_argv, out / "logs" / "learner.log" if quiet else None, restart=False)
     if not quiet:
