@@ -6,7 +6,7 @@
 * ``pip install -e`` into a throwaway prefix: console scripts in ``bin/``
   (setup.cfg's ``script_dir``/``install_scripts`` must not leak into pip).
 * package.xml lists the runtime dependencies that setup.py implies.
-* The launch file compiles and declares the expected arguments and nodes.
+* The launch file compiles (test_launch.py checks what it starts).
 
 No ROS install is needed: colcon-core + colcon-ros (the ``test`` extra) build
 an ament_python package on their own (no ``ament_package`` needed). A build
@@ -26,7 +26,6 @@ import stat
 import subprocess
 import sys
 import time
-import types
 import xml.etree.ElementTree as ET
 
 import pytest
@@ -372,83 +371,3 @@ def test_package_xml_lists_runtime_dependencies():
 def test_launch_file_compiles():
     path = ROOT / LAUNCH_FILE
     compile(path.read_text(), str(path), 'exec')
-
-
-def _fake_launch_modules():
-    """Minimal stand-ins for launch / launch_ros (not on PyPI)."""
-    class _Recorder:
-        def __init__(self, *args, **kwargs):
-            self.args, self.kwargs = args, kwargs
-
-    class LaunchConfiguration(_Recorder):
-        pass
-
-    class DeclareLaunchArgument(_Recorder):
-        pass
-
-    class Node(_Recorder):
-        pass
-
-    class LaunchDescription(_Recorder):
-        pass
-
-    modules = {name: types.ModuleType(name) for name in (
-        'launch', 'launch.actions', 'launch.substitutions',
-        'launch_ros', 'launch_ros.actions')}
-    modules['launch'].LaunchDescription = LaunchDescription
-    modules['launch.actions'].DeclareLaunchArgument = DeclareLaunchArgument
-    modules['launch.substitutions'].LaunchConfiguration = LaunchConfiguration
-    modules['launch_ros.actions'].Node = Node
-    return modules, (LaunchConfiguration, DeclareLaunchArgument, Node)
-
-
-def test_launch_description(monkeypatch, tmp_path):
-    if importlib.util.find_spec('ament_index_python') is None:
-        pytest.skip('ament_index_python not installed')
-    modules, (LaunchConfiguration, DeclareLaunchArgument, Node) = \
-        _fake_launch_modules()
-    for name, module in modules.items():
-        monkeypatch.setitem(sys.modules, name, module)
-    # a fake install prefix so that get_package_share_directory() resolves
-    marker = tmp_path / 'share' / 'ament_index' / 'resource_index' / 'packages' / PKG
-    marker.parent.mkdir(parents=True)
-    marker.touch()
-    (tmp_path / 'share' / PKG).mkdir()
-    monkeypatch.setenv('AMENT_PREFIX_PATH', str(tmp_path))
-
-    spec = importlib.util.spec_from_file_location('cpi2_launch', ROOT / LAUNCH_FILE)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    description = module.generate_launch_description()
-    entities = description.args[0] if description.args else \
-        description.kwargs['initial_entities']
-
-    arguments = {a.args[0]: a.kwargs.get('default_value')
-                 for a in entities if isinstance(a, DeclareLaunchArgument)}
-    assert arguments == {
-        'namespace': '',
-        'params_file': str(tmp_path / 'share' / PKG / 'config' / 'cpi2.yaml'),
-        'task': 'via-points',
-        'algorithm': 'cpi2',
-    }
-
-    nodes = {n.kwargs['executable']: n.kwargs for n in entities if isinstance(n, Node)}
-    assert set(nodes) == {'simulator_node', 'impedance_controller_node', 'learner_node'}
-    for executable, kwargs in nodes.items():
-        assert kwargs['package'] == PKG
-        assert isinstance(kwargs['namespace'], LaunchConfiguration)
-        assert kwargs['namespace'].args[0] == 'namespace'
-        params = kwargs['parameters']
-        assert isinstance(params[0], LaunchConfiguration)
-        assert params[0].args[0] == 'params_file'
-        overrides = {}
-        for p in params[1:]:
-            overrides.update(p)
-        # only the learner takes the task; the plant and the controller are task-agnostic
-        assert ('task' in overrides) == (executable == 'learner_node')
-        if executable == 'simulator_node':
-            assert not overrides.get('use_sim_time', False)  # it owns /clock
-        else:
-            assert overrides['use_sim_time'] is True
-    assert nodes['learner_node']['parameters'][1]['algorithm'].args[0] == 'algorithm'
-    assert nodes['learner_node']['parameters'][1]['task'].args[0] == 'task'
