@@ -1,4 +1,4 @@
-"""The ``cpi2`` command: reproduce, study, run, replay, inspect, bench.
+"""The ``cpi2`` command: reproduce, study, run, replay, inspect, export, bench.
 
 Errors in flags, config files or paths print one ``cpi2: error: ...`` line and exit 2.
 """
@@ -194,6 +194,42 @@ def _add_ros_commands(sub) -> None:
     i.set_defaults(func=cmd_inspect)
 
 
+def _add_export_command(sub) -> None:
+    e = sub.add_parser("export", help="write a learned policy as parameters and a time series for a controller")
+    e.add_argument("source", metavar="RUN_OR_BAG", help="a run folder (its final epoch, or --epoch) or an epoch bag")
+    e.add_argument("--format", choices=("yaml", "csv", "npz"), default=None,
+                   help="file format (default: from the --out suffix); csv holds the time series, yaml and npz "
+                        "the parameters too")
+    e.add_argument("--rate", type=_positive_float, default=None, metavar="HZ",
+                   help="samples per second of the time series (default the graph's, 1/dt)")
+    e.add_argument("--epoch", type=_non_negative_int, default=None, help="the epoch whose mean to export "
+                   "(default the last; a bag holds one)")
+    e.add_argument("--interpolation", choices=("linear", "hold"), default="linear",
+                   help="between the policy's steps: linear, or hold each step's value (what the simulated "
+                        "controller does)")
+    e.add_argument("--out", required=True, metavar="FILE", help="file to write")
+    e.set_defaults(func=cmd_export)
+
+
+def cmd_export(args) -> int:
+    from .export import FORMATS, ExportError, export_skill, load_skill
+
+    fmt = args.format or Path(args.out).suffix.lstrip(".").lower()
+    if fmt not in FORMATS:
+        raise CliError(f"--out {args.out!r}: give --format ({', '.join(FORMATS)}) or a file ending in one")
+    try:
+        skill = load_skill(args.source, args.epoch)
+        path = export_skill(skill, fmt, args.out, args.rate, args.interpolation)
+    except ExportError as exc:
+        raise CliError(str(exc)) from None
+    except OSError as exc:
+        raise CliError(f"cannot write --out {args.out!r}: {exc.strerror or exc}") from None
+    src = skill.source
+    print(f"cpi2 export: epoch {src['epoch']} of {src.get('algorithm')} on {src.get('task')} "
+          f"({skill.kind}, noiseless cost {src.get('noiseless_cost')}) -> {path}")
+    return 0
+
+
 def _existing_bag(path: str) -> Path:
     p = Path(path).expanduser()
     if not p.is_file():
@@ -280,6 +316,7 @@ def build_parser() -> argparse.ArgumentParser:
     b.set_defaults(func=cmd_bench)
 
     _add_ros_commands(sub)
+    _add_export_command(sub)
     return p
 
 

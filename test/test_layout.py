@@ -24,7 +24,8 @@ ALLOWED = {
     "study": {"core", "plotting", "environment"},
     "ros": {"core", "bags", "graph", "environment", "plotting"},
     "bench": {"core", "bags", "graph", "ros"},
-    "cli": {"core", "bags", "graph", "ros", "bench", "environment", "plotting", "study"},
+    "export": {"core", "bags", "graph", "ros"},
+    "cli": {"core", "bags", "graph", "ros", "bench", "environment", "plotting", "study", "export"},
 }
 PROTOCOL = "cpi2_ros.graph.protocol"
 

@@ -19,8 +19,9 @@ against the core, in-process:
   ``rollout_costs`` metadata, and the evaluation rollout's cost with the noiseless cost.
 
 Bags carry only the task, algorithm and seed, not the settings.  The settings are taken from
-the run folder (``bags/../results.json``, else ``bags/../run.json``, key ``settings``) when it
-is there, else the task's defaults (:func:`cpi2_ros.core.settings.load_settings`).
+the run folder (``bags/../results.json``, else ``bags/../run.json``, key ``settings``, else
+``bags/../settings.yaml``) when it is there, else the task's defaults
+(:func:`cpi2_ros.core.settings.load_settings`).
 
 Nothing here raises for a truncated, corrupt or foreign bag: whatever cannot be checked is
 listed under ``problems``.
@@ -42,7 +43,7 @@ from ..bags import BAG_METADATA_NAME, PARTIAL_SUFFIX, bag_summary
 from ..graph.protocol import NS
 from .bag_rollouts import Rollout, policy_from_record, read_rollouts, same_theta, topic_role, trajectory
 
-__all__ = ['AGREE_RTOL', 'inspect_bag', 'rel_diff']
+__all__ = ['AGREE_RTOL', 'inspect_bag', 'rel_diff', 'run_settings']
 
 #: Relative difference up to which two costs "agree".
 AGREE_RTOL = 1e-9
@@ -91,12 +92,16 @@ def _float_or_none(v) -> float | None:
 # ------------------------------------------------------------------ settings
 
 
-def _run_settings(path: Path, task: str | None) -> tuple[dict | None, str, list[str]]:
-    """Settings for the bag's run: ``(settings or None, source, problems)``."""
+def run_settings(run_dir: Path, task: str | None) -> tuple[dict | None, str, list[str]]:
+    """Settings of the run in ``run_dir`` (a bag's ``bags/..``): ``(settings or None, source, problems)``.
+
+    From ``results.json`` or ``run.json`` (key ``settings``), else ``settings.yaml`` (what
+    ``cpi2 run`` resolved), else the defaults of ``task``.
+    """
     from ..core.settings import SettingsError, load_settings
 
     problems: list[str] = []
-    run_dir = path.resolve().parent.parent
+    run_dir = Path(run_dir)
     for name in ('results.json', 'run.json'):
         f = run_dir / name
         if not f.is_file():
@@ -121,6 +126,12 @@ def _run_settings(path: Path, task: str | None) -> tuple[dict | None, str, list[
             return load_settings(task_name, cfg), str(f), problems
         except (SettingsError, TypeError, ValueError, KeyError) as exc:
             problems.append(f'settings in {f} are not valid ({exc}): not using them')
+    written = run_dir / 'settings.yaml'
+    if task is not None and written.is_file():
+        try:
+            return load_settings(task, written), str(written), problems
+        except SettingsError as exc:
+            problems.append(f'{exc}: not using them')
     if task is None:
         problems.append('no task in the bag metadata and no run settings: cannot re-evaluate')
         return None, 'none', problems
@@ -292,7 +303,7 @@ def _read_epoch(ins: _Inspection, summary: Mapping[str, Any]) -> None:
 def _load_task(ins: _Inspection) -> None:
     """The run's settings, and the task and plant built from them."""
     task = ins.epoch['task'] if isinstance(ins.epoch['task'], str) else None
-    ins.settings, source, sproblems = _run_settings(ins.p, task)
+    ins.settings, source, sproblems = run_settings(ins.p.resolve().parent.parent, task)
     ins.problems.extend(sproblems)
     ins.report['settings_source'] = source
     if ins.settings is None:
