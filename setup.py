@@ -28,7 +28,7 @@ def _data_files():
     # data_files sources must be paths relative to the project root (absolute
     # ones are rejected in wheels), so glob relative to setup.py's directory.
     for subdir, pattern in (('launch', '*.launch.py'), ('config', '*.yaml'), ('config/presets', '*.yaml'),
-                            ('studies', '*.yaml')):
+                            ('config/foxglove', '*.json'), ('studies', '*.yaml')):
         matches = sorted(glob(os.path.join(subdir, pattern), root_dir=_here))
         if matches:
             files.append((os.path.join('share', package_name, subdir), matches))

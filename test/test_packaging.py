@@ -217,8 +217,8 @@ def test_colcon_build_installs_share_files(colcon_install):
     assert (share / PKG / 'package.xml').is_file()
     assert (share / PKG / LAUNCH_FILE).is_file()
     assert (share / 'ament_index' / 'resource_index' / 'packages' / PKG).is_file()
-    for cfg in sorted((ROOT / 'config').glob('*.yaml')):
-        assert (share / PKG / 'config' / cfg.name).is_file(), cfg.name
+    for cfg in [*sorted((ROOT / 'config').glob('*.yaml')), ROOT / 'config' / 'foxglove' / 'cpi2.json']:
+        assert (share / PKG / cfg.relative_to(ROOT)).is_file(), cfg.name
 
 
 def test_colcon_build_installs_python_packages(colcon_install):
