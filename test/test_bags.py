@@ -288,9 +288,11 @@ def test_one_epoch_record_with_the_final_values(tmp_path):
         write_epoch(w, n_steps=5)
         w.update_metadata({'noiseless_cost': 1.5})
         w.update_metadata({'noiseless_cost': 2.5, 'rollout_costs': [1.0, 2.0]})
-    records = [data for name, data in _metadata_records(path) if name == 'cpi2_epoch']
-    assert records == [{'epoch': '3', 'task': 'via-points', 'noiseless_cost': '2.5',
-                        'rollout_costs': '[1.0, 2.0]'}]
+    records = _metadata_records(path)
+    assert [data for name, data in records if name == 'cpi2_epoch'] == [
+        {'epoch': '3', 'task': 'via-points', 'noiseless_cost': '2.5', 'rollout_costs': '[1.0, 2.0]'}]
+    assert [data for name, data in records if name == 'cpi2_epoch_start'] == [{'epoch': '3', 'task': 'via-points'}]
+    assert [name for name, _ in records][0] == 'cpi2_epoch_start'  # before the messages' chunks
     # an aborted bag gets the values known when it was aborted
     w = EpochBagWriter(tmp_path / 'epoch_0004.mcap', {'epoch': 4})
     w.update_metadata({'rollouts_used': 10})
@@ -410,8 +412,8 @@ def test_crashed_writer_leaves_recoverable_partial(tmp_path):
     # the 150 messages before the flush() chunk boundary are recovered
     assert s['message_count'] == 150
     assert s['counts'] == {t: 30 for t in TOPICS}
-    # the epoch metadata is written when a bag is finished: a killed writer's has none
-    assert 'cpi2_epoch' not in s['metadata']
+    # the final epoch metadata is written when a bag is finished: a killed writer's has the opening one
+    assert 'cpi2_epoch' not in s['metadata'] and s['metadata']['cpi2_epoch_start'] == {'epoch': '6'}
     got = list(read_messages(partial))
     assert len(got) == 150
     assert numbers_of('/clock', got[-5][3]) == [29 * DT_NS]

@@ -6,8 +6,8 @@ and ``cpi2 replay`` read them.  The package has three parts:
 :mod:`~cpi2_ros.bags.writer`
     :class:`EpochBagWriter`: writes ``PATH.partial`` and renames it to ``PATH`` only once the
     file is finished and fsynced, so a finished-looking bag is always a complete one; the
-    epoch metadata and a completion status go into MCAP metadata records
-    (:data:`BAG_METADATA_NAME`, :data:`STATUS_METADATA_NAME`).
+    epoch metadata (as opened, and final) and a completion status go into MCAP metadata
+    records (:data:`START_METADATA_NAME`, :data:`BAG_METADATA_NAME`, :data:`STATUS_METADATA_NAME`).
 :mod:`~cpi2_ros.bags.reader`
     :func:`read_raw` (CDR bytes), :func:`read_messages` (decoded) and :func:`bag_summary`
     (topics, counts, metadata and whether the bag is complete); they read finished bags and
@@ -26,13 +26,14 @@ builds its types from the embedded schemas), and ``ros2 bag info`` / ``ros2 bag 
 
 from .reader import bag_summary, message_class, read_messages, read_raw
 from .rosbag2 import QOS_PRESETS, format_qos_profiles
-from .writer import BAG_METADATA_NAME, PARTIAL_SUFFIX, STATUS_METADATA_NAME, EpochBagWriter
+from .writer import BAG_METADATA_NAME, PARTIAL_SUFFIX, START_METADATA_NAME, STATUS_METADATA_NAME, EpochBagWriter
 
 __all__ = [
     'BAG_METADATA_NAME',
     'EpochBagWriter',
     'PARTIAL_SUFFIX',
     'QOS_PRESETS',
+    'START_METADATA_NAME',
     'STATUS_METADATA_NAME',
     'bag_summary',
     'format_qos_profiles',

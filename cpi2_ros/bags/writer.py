@@ -12,12 +12,12 @@ profile as rosbag2_storage_mcap (Jazzy/Kilted) produces it (the rosbag2 parts ar
   metadata (offered QoS profiles, type hash);
 * a metadata record ``rosbag2`` (``serialized_metadata``: the ``BagMetadata`` YAML, whose
   ``custom_data`` holds the epoch metadata);
-* one metadata record ``cpi2_epoch``, written when the bag is finished (or aborted): the
-  string key/values passed as ``metadata`` merged with those of every
-  :meth:`~EpochBagWriter.update_metadata` call (bags written before held one record at the
-  start and one per update; readers merge all of them in file order), and ``cpi2_status``
-  (``complete: "true"`` on close, ``"false"`` plus ``error`` on abort).  A ``.partial`` left
-  by a killed process has neither.
+* metadata records ``cpi2_epoch_start`` (the string key/values passed as ``metadata``,
+  written at once, so that a bag cut short by a crash still says what it is), ``cpi2_epoch``
+  (the same merged with those of every :meth:`~EpochBagWriter.update_metadata` call, written
+  once, when the bag is finished or aborted; a bag with several records of a name is read with
+  them merged in file order) and ``cpi2_status`` (``complete: "true"`` on close, ``"false"``
+  plus ``error`` on abort).  A ``.partial`` left by a killed process has only the first.
 
 Messages are written as the raw CDR bytes that rclpy raw subscriptions deliver
 (:meth:`~EpochBagWriter.write`), or serialized from message objects
@@ -46,10 +46,12 @@ from msg_helpers.schema import type_name_of
 
 from .rosbag2 import bag_info, channel_metadata, schema_record, serialized_metadata
 
-__all__ = ['BAG_METADATA_NAME', 'PARTIAL_SUFFIX', 'STATUS_METADATA_NAME', 'EpochBagWriter']
+__all__ = ['BAG_METADATA_NAME', 'PARTIAL_SUFFIX', 'START_METADATA_NAME', 'STATUS_METADATA_NAME', 'EpochBagWriter']
 
-#: Name of the MCAP metadata record holding the writer's ``metadata`` dict.
+#: Name of the MCAP metadata record holding the writer's ``metadata`` dict, final values.
 BAG_METADATA_NAME = 'cpi2_epoch'
+#: Name of the MCAP metadata record holding the ``metadata`` dict the bag was opened with.
+START_METADATA_NAME = 'cpi2_epoch_start'
 #: Name of the MCAP metadata record marking a bag complete or aborted.
 STATUS_METADATA_NAME = 'cpi2_status'
 #: Suffix of a bag that is being written, or was aborted.
@@ -103,8 +105,9 @@ class EpochBagWriter:
         Final path, ending in ``.mcap``. Data goes to ``path + ".partial"``
         (replacing a stale one from an earlier crash) until :meth:`close`.
     metadata : dict, optional
-        Epoch metadata (non-str values JSON-encoded), written when the bag is
-        finished as the ``cpi2_epoch`` metadata record and as rosbag2
+        Epoch metadata (non-str values JSON-encoded), written at once as the
+        ``cpi2_epoch_start`` metadata record and, with the updates, when the
+        bag is finished as the ``cpi2_epoch`` record and as rosbag2
         ``custom_data``.
     overwrite : bool, optional
         Replace an existing finished bag at ``path``. Default False.
@@ -157,6 +160,7 @@ class EpochBagWriter:
             self._writer = McapWriter(self._fh, chunk_size=chunk_size,
                                       compression=compressions[compression], enable_crcs=True)
             self._writer.start(profile='ros2', library=LIBRARY)
+            self._writer.add_metadata(START_METADATA_NAME, dict(self.metadata))
         except BaseException:
             self._fh.close()
             raise

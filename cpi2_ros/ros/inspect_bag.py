@@ -39,7 +39,7 @@ from typing import Any, Mapping
 import numpy as np
 import yaml
 
-from ..bags import BAG_METADATA_NAME, PARTIAL_SUFFIX, bag_summary
+from ..bags import BAG_METADATA_NAME, PARTIAL_SUFFIX, START_METADATA_NAME, bag_summary
 from ..graph.protocol import NS
 from .bag_rollouts import Rollout, policy_from_record, read_rollouts, same_theta, topic_role, trajectory
 
@@ -282,7 +282,9 @@ def _summarize(ins: _Inspection) -> dict[str, Any]:
 
 def _read_epoch(ins: _Inspection, summary: Mapping[str, Any]) -> None:
     """The epoch metadata record into the report."""
-    meta = summary.get('metadata', {}).get(BAG_METADATA_NAME, {})
+    records = summary.get('metadata', {})
+    final = records.get(BAG_METADATA_NAME, {})
+    meta = {**records.get(START_METADATA_NAME, {}), **final}  # a bag cut short has only the first
     epoch: dict[str, Any] = {}
     for key in ('epoch', 'algorithm', 'task', 'seed', 'rollouts_used', 'noiseless_cost', 'task_achieved',
                 'rollout_costs'):
@@ -292,9 +294,7 @@ def _read_epoch(ins: _Inspection, summary: Mapping[str, Any]) -> None:
             epoch[key] = str(epoch[key])
     ins.report['epoch'] = ins.epoch = epoch
     if not meta:
-        ins.problems.append(f'no {BAG_METADATA_NAME!r} metadata record: ' + (
-            'it is written when the bag is finished' if ins.p.name.endswith(PARTIAL_SUFFIX)
-            else 'not an epoch bag of the learner?'))
+        ins.problems.append(f'no {BAG_METADATA_NAME!r} metadata record: not an epoch bag of the learner?')
     elif epoch['noiseless_cost'] is None:
         ins.problems.append('epoch metadata lacks the final keys (noiseless_cost, rollout_costs): the epoch '
                             'was not finished')
