@@ -1,9 +1,11 @@
 """Batched in-process rollouts.
 
 Two interchangeable paths give the same numbers: a plain numpy loop over steps that calls
-:func:`~cpi2_ros.core.dynamics.impedance_command` and :meth:`PointMass.step`, and a numba kernel
-that calls numba-compiled versions of the very same per-step functions the ROS nodes call
-(:func:`impedance_command_xy`, :func:`point_mass_step_xy`, :func:`field_force_xy`).  The tests check they agree.
+:func:`~cpi2_ros.core.dynamics.impedance_command` and :meth:`PointMass.step`, and numba kernels
+(:mod:`~cpi2_ros.core.kernels`) that call numba-compiled versions of the very same per-step laws
+the ROS nodes call (:mod:`~cpi2_ros.core.laws`).  :func:`rollout` runs given schedules;
+:func:`run_policy` runs whole rollouts, parameters in, schedules computed inside the kernel.  The
+tests check that every path agrees bit for bit.
 """
 
 from __future__ import annotations
@@ -12,28 +14,28 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .dynamics import ForceField, PointMass, field_force_xy, impedance_command, impedance_command_xy, point_mass_step_xy
-from .policies import Schedules
+from .dynamics import ForceField, PointMass, impedance_command
+from .kernels import cdmp_kernel, dmp_kernel, no_field, numba, numba_available, schedules_kernel
+from .policies import Policy, Schedules
+from .spd import free_index
 
-try:  # numba is optional (the `fast` extra)
-    import numba
-except ImportError:  # pragma: no cover - depends on the environment
-    numba = None
+__all__ = ["Trajectory", "command_deviation", "numba_available", "plant_deviation", "plant_from_settings",
+           "rollout", "run_policy"]
 
 
 @dataclass
 class Trajectory:
-    """A batch of executed rollouts.
+    """A batch of executed rollouts in :math:`D` dimensions.
 
     Attributes
     ----------
-    x, v : ndarray, shape (B, N+1, 2)
+    x, v : ndarray, shape (B, N+1, D)
         States :math:`x_{t_i}, \\dot x_{t_i}` for i = 0..N (state i is seen by command i).
-    a : ndarray, shape (B, N, 2)
+    a : ndarray, shape (B, N, D)
         Commands :math:`\\ddot x_{t_i,d}`.
-    K : ndarray, shape (B, N, 2, 2)
+    K : ndarray, shape (B, N, D, D)
         Applied stiffness :math:`K_{t_i}`.
-    x_ref : ndarray, shape (B, N, 2)
+    x_ref : ndarray, shape (B, N, D)
         Reference :math:`x_{t_i,d}`.
     """
 
@@ -45,10 +47,10 @@ class Trajectory:
 
 
 def _rollout_numpy(xr, vr, K, kappa, plant: PointMass, x0, v0):
-    B, N = xr.shape[:2]
-    x = np.empty((B, N + 1, 2))
-    v = np.empty((B, N + 1, 2))
-    a = np.empty((B, N, 2))
+    B, N, D = xr.shape
+    x = np.empty((B, N + 1, D))
+    v = np.empty((B, N + 1, D))
+    a = np.empty((B, N, D))
     x[:, 0], v[:, 0] = x0, v0
     for i in range(N):
         a[:, i] = impedance_command(K[:, i], xr[:, i], vr[:, i], kappa, x[:, i], v[:, i])
@@ -56,46 +58,18 @@ def _rollout_numpy(xr, vr, K, kappa, plant: PointMass, x0, v0):
     return x, v, a
 
 
-def _make_kernel(command, step, force):
-    """The batched rollout loop around the given per-step functions (numba-compiled ones).
-
-    ``field`` is :attr:`ForceField.params`; ``has_field`` False skips it (the paper's plant).
-    """
-
-    def kernel(xr, vr, K, kappa, m, d, dt, x0, v0, x, v, a, field, has_field):  # pragma: no cover - compiled
-        B, N = xr.shape[0], xr.shape[1]
-        for b in range(B):
-            p0, p1, q0, q1 = x0[0], x0[1], v0[0], v0[1]
-            x[b, 0, 0], x[b, 0, 1], v[b, 0, 0], v[b, 0, 1] = p0, p1, q0, q1
-            for i in range(N):
-                a0, a1 = command(K[b, i, 0, 0], K[b, i, 0, 1], K[b, i, 1, 0], K[b, i, 1, 1], xr[b, i, 0],
-                                 xr[b, i, 1], vr[b, i, 0], vr[b, i, 1], kappa, p0, p1, q0, q1)
-                a[b, i, 0], a[b, i, 1] = a0, a1
-                if has_field:
-                    f0, f1 = force(field, p0, p1)
-                    p0, p1, q0, q1 = step(m, d, dt, p0, p1, q0, q1, a0, a1, f0, f1)
-                else:
-                    p0, p1, q0, q1 = step(m, d, dt, p0, p1, q0, q1, a0, a1)
-                x[b, i + 1, 0], x[b, i + 1, 1], v[b, i + 1, 0], v[b, i + 1, 1] = p0, p1, q0, q1
-
-    return kernel
+def _use_numba(engine: str) -> bool:
+    if engine == "numba" and numba is None:
+        raise RuntimeError("engine 'numba' requested but numba is not installed (pip install '.[fast]')")
+    if engine not in ("auto", "numba", "numpy"):
+        raise ValueError(f"unknown engine {engine!r}")
+    return engine == "numba" or (engine == "auto" and numba is not None)
 
 
-_compiled = None
-_NO_FIELD = ForceField(stretch=(0.0, 1.0)).params  # a placeholder of the right type; skipped
-
-
-def numba_available() -> bool:
-    return numba is not None
-
-
-def _kernel():
-    """Compile (once per process) the loop with numba versions of the shared per-step functions."""
-    global _compiled
-    if _compiled is None:
-        jit = numba.njit(cache=False, nogil=True)
-        _compiled = jit(_make_kernel(jit(impedance_command_xy), jit(point_mass_step_xy), jit(field_force_xy)))
-    return _compiled
+def _field_args(plant: PointMass, D: int) -> tuple:
+    if plant.field is not None and plant.field.n_dof != D:
+        raise ValueError(f"the force field is {plant.field.n_dof}-dimensional, the rollouts {D}-dimensional")
+    return (plant.field.params if plant.field is not None else no_field(D)), plant.field is not None
 
 
 def rollout(schedules: Schedules, kappa: float, plant: PointMass, x0, v0, engine: str = "auto") -> Trajectory:
@@ -110,18 +84,40 @@ def rollout(schedules: Schedules, kappa: float, plant: PointMass, x0, v0, engine
     vr = np.ascontiguousarray(schedules.v_ref, float)
     K = np.ascontiguousarray(schedules.K, float)
     x0, v0 = np.asarray(x0, float), np.asarray(v0, float)
-    if engine == "numba" or (engine == "auto" and numba is not None):
-        if numba is None:
-            raise RuntimeError("engine 'numba' requested but numba is not installed (pip install '.[fast]')")
-        B, N = xr.shape[:2]
-        x, v, a = np.empty((B, N + 1, 2)), np.empty((B, N + 1, 2)), np.empty((B, N, 2))
-        field = plant.field.params if plant.field is not None else _NO_FIELD
-        _kernel()(xr, vr, K, float(kappa), plant.mass, plant.damping, plant.dt, x0, v0, x, v, a, field,
-                  plant.field is not None)
-    elif engine in ("numpy", "auto"):
-        x, v, a = _rollout_numpy(xr, vr, K, float(kappa), plant, x0, v0)
+    B, N, D = xr.shape
+    if _use_numba(engine):
+        x, v, a = np.empty((B, N + 1, D)), np.empty((B, N + 1, D)), np.empty((B, N, D))
+        schedules_kernel(D)(xr, vr, K, float(kappa), plant.mass, plant.damping, plant.dt, x0, v0, x, v, a,
+                            *_field_args(plant, D))
     else:
-        raise ValueError(f"unknown engine {engine!r}")
+        _field_args(plant, D)
+        x, v, a = _rollout_numpy(xr, vr, K, float(kappa), plant, x0, v0)
+    return Trajectory(x=x, v=v, a=a, K=K, x_ref=xr)
+
+
+def run_policy(policy: Policy, thetas: np.ndarray, plant: PointMass, x0, v0, engine: str = "auto") -> Trajectory:
+    """Whole rollouts of parameters ``thetas`` (B, dim): the schedules of ``policy``, then :func:`rollout`.
+
+    With numba the schedules are computed inside the kernel, one rollout at a time (the same
+    sums in the same order as :meth:`Policy.schedules`, so the same bits as the numpy path).
+    """
+    thetas = np.ascontiguousarray(np.atleast_2d(thetas), float)
+    if not _use_numba(engine):
+        return rollout(policy.schedules(thetas), policy.kappa, plant, x0, v0, "numpy")
+    D, P, B = policy.n_dof, policy.n_basis, thetas.shape[0]
+    N = policy.basis.n_steps
+    x0, v0 = np.asarray(x0, float), np.asarray(v0, float)
+    x, v, a = np.empty((B, N + 1, D)), np.empty((B, N + 1, D)), np.empty((B, N, D))
+    K, xr = np.zeros((B, N, D, D)), np.empty((B, N, D))
+    head = (float(policy.kappa), plant.mass, plant.damping, plant.dt, x0, v0, x, v, a, K, xr, *_field_args(plant, D))
+    a_part, k_part = thetas[:, :D * P].reshape(B, P, D), thetas[:, D * P:].reshape(B, P, -1)
+    if policy.kind == "cdmp":
+        rows, cols = free_index(D)
+        cdmp_kernel(D)(policy.basis_T, a_part, k_part, rows, cols, *head)
+    elif policy.kind == "dmp":
+        dmp_kernel(D)(*policy.kernel_arrays, a_part, k_part, policy.feedforward, *head)
+    else:  # pragma: no cover - every policy is one of the two
+        raise ValueError(f"no kernel for policy kind {policy.kind!r}")
     return Trajectory(x=x, v=v, a=a, K=K, x_ref=xr)
 
 
@@ -144,9 +140,9 @@ def command_deviation(schedules: Schedules, kappa: float, x: np.ndarray, v: np.n
     ----------
     schedules : Schedules
         References of B rollouts, arrays (B, N, ...).
-    x, v : ndarray, shape (B, N+1, 2) or (B, N, 2)
+    x, v : ndarray, shape (B, N+1, D) or (B, N, D)
         Recorded states; state i is the one command i answered.
-    a : ndarray, shape (B, N, 2)
+    a : ndarray, shape (B, N, D)
         Recorded commands.
 
     Returns
@@ -171,9 +167,9 @@ def plant_deviation(plant: PointMass, x0, v0, x: np.ndarray, v: np.ndarray, a: n
 
     Parameters
     ----------
-    x, v : ndarray, shape (B, N+1, 2)
+    x, v : ndarray, shape (B, N+1, D)
         Recorded states, the final one included.
-    a : ndarray, shape (B, N, 2)
+    a : ndarray, shape (B, N, D)
         Recorded commands.
 
     Returns
@@ -181,7 +177,7 @@ def plant_deviation(plant: PointMass, x0, v0, x: np.ndarray, v: np.ndarray, a: n
     ndarray, shape (B,)
     """
     xn, vn = plant.step(x[:, :-1], v[:, :-1], a)
-    want = np.concatenate([np.broadcast_to(np.concatenate([x0, v0]), (x.shape[0], 1, 4)),
+    want = np.concatenate([np.broadcast_to(np.concatenate([x0, v0]), (x.shape[0], 1, 2 * x.shape[-1])),
                            np.concatenate([xn, vn], -1)], 1)
     got = np.concatenate([x, v], -1)
     return np.max(np.abs(got - want) / (1.0 + np.abs(want)), axis=(1, 2))

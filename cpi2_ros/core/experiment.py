@@ -13,7 +13,7 @@ from typing import Callable, Mapping, Sequence
 
 import numpy as np
 
-from .engine import Trajectory, plant_from_settings, rollout
+from .engine import Trajectory, plant_from_settings, rollout, run_policy
 from .learners import ALGORITHM_POLICY, Learner, make_learner
 from .policies import Policy, Schedules, make_policy
 from .settings import ALGORITHMS
@@ -95,7 +95,7 @@ class Session:
     def run(self, thetas: np.ndarray) -> Trajectory:
         """Execute parameters of shape (..., D) in-process."""
         flat = thetas.reshape(-1, thetas.shape[-1])
-        return rollout(self.policy.schedules(flat), self.policy.kappa, self.plant, self.x0, self.v0, self.engine)
+        return run_policy(self.policy, flat, self.plant, self.x0, self.v0, self.engine)
 
     def feedback(self, traj: Trajectory) -> np.ndarray:
         """Per-step costs or rewards, whichever the learner asks for, shape (B, N)."""

@@ -273,18 +273,7 @@ def validate(s: Mapping) -> None:
     n_steps = plant["duration"] / plant["dt"]
     if abs(n_steps - round(n_steps)) > 1e-9 * n_steps or round(n_steps) < 2:
         raise SettingsError(f"plant.duration / plant.dt must be an integer >= 2, got {n_steps!r}")
-    for name in ("plant.x0", "plant.v0", "demo.start", "demo.goal", "demo.jitter", "plant.field.start",
-                 "plant.field.end", "plant.field.push", "plant.field.stretch"):
-        if len(get(s, name)) != 2:
-            raise SettingsError(f"setting '{name}' must hold 2 numbers, got {get(s, name)!r}")
-    field = plant["field"]
-    if field["start"] == field["end"]:
-        raise SettingsError("settings 'plant.field.start' and 'plant.field.end' must differ (they give the axis)")
-    if field["stretch"][0] > field["stretch"][1]:
-        raise SettingsError(f"setting 'plant.field.stretch' must be [on, off] with on <= off, got {field['stretch']!r}")
-    corridor = task["corridor"]
-    if len(corridor) != 2 or any(len(p) != 2 for p in corridor) or corridor[0] == corridor[1]:
-        raise SettingsError(f"setting 'task.corridor' must be two different points [[x, y], [x, y]], got {corridor!r}")
+    _check_dimensions(s)
     if s["demo"]["duration"] is not None and s["demo"]["duration"] > plant["duration"] + 1e-12:
         raise SettingsError(f"setting 'demo.duration' must not exceed plant.duration, got {s['demo']['duration']!r}")
     if pol["n_basis"] < 2:
@@ -307,22 +296,16 @@ def validate(s: Mapping) -> None:
     if learner["power_decay"] == "literal" and learner["n_rollouts"] - learner["n_reuse"] - 1 < 1:
         raise SettingsError("the literal PoWER decay needs learner.n_rollouts - learner.n_reuse - 1 >= 1")
 
-    pts, times = task["via_points"], task["via_times"]
-    if len(pts) == 0 or any(len(p) != 2 for p in pts):
-        raise SettingsError(f"setting 'task.via_points' must be a list of [x, y] pairs, got {pts!r}")
-    targets = task["via_gains"] if task.get("name") == "via-gains" else pts
-    if len(times) != len(targets):
-        kind = "via-gain" if targets is not pts else "via-point"
+    targets = task["via_gains"] if task.get("name") == "via-gains" else task["via_points"]
+    if len(task["via_times"]) != len(targets):
+        kind = "via-gain" if task.get("name") == "via-gains" else "via-point"
         raise SettingsError(f"setting 'task.via_times' needs one time per {kind}, "
-                            f"got {len(times)} times for {len(targets)}")
-    for t in times:
+                            f"got {len(task['via_times'])} times for {len(targets)}")
+    for t in task["via_times"]:
         k = t / plant["dt"]
         if not 0 < t < plant["duration"] or abs(k - round(k)) > 1e-6:
             raise SettingsError(f"setting 'task.via_times' holds {t!r}: each time must lie in (0, duration) "
                                 "on a multiple of plant.dt")
-    for g in task["via_gains"]:
-        if len(g) != 2 or any(len(row) != 2 for row in g):
-            raise SettingsError(f"setting 'task.via_gains' must hold 2x2 matrices, got {g!r}")
     if not task["boolean_levels"] or any(not isinstance(v, float) or v <= 0 for v in task["boolean_levels"]):
         raise SettingsError(f"setting 'task.boolean_levels' must be positive radii, got {task['boolean_levels']!r}")
     algos = s["experiment"]["algorithms"]
@@ -379,6 +362,88 @@ def load_settings(task: str = "via-points", config: str | Path | Mapping | None 
     s["task"]["name"] = task
     validate(s)
     return s
+
+
+def n_dof(settings: Mapping) -> int:
+    """:math:`D`, the number of Cartesian degrees of freedom: the length of ``demo.start``.
+
+    It is the one source of :math:`D`; every other setting of :math:`D` numbers is checked
+    against it (:func:`validate`).
+    """
+    return len(settings["demo"]["start"])
+
+
+def field_active(field: Mapping) -> bool:
+    """Whether ``plant.field`` exerts a force anywhere (a ridge or a push, on a non-empty stretch)."""
+    return ((field["divergence"] > 0 or any(p != 0 for p in field["push"]))
+            and field["stretch"][1] > field["stretch"][0])
+
+
+def _dim_error(name: str, what: str, D: int, value: Any) -> SettingsError:
+    return SettingsError(f"setting '{name}' must hold {what} (D = {D} is the length of demo.start), got {value!r}")
+
+
+def _check_dimensions(s: Mapping) -> None:
+    """Every setting of D numbers against D = len(demo.start): the plant's and the demonstration's
+    always, the force field's when it acts, a task's when the task uses it."""
+    D = n_dof(s)
+    if D < 1:
+        raise SettingsError(f"setting 'demo.start' must hold at least one number, got {s['demo']['start']!r}")
+    for name in ("plant.x0", "plant.v0", "demo.goal", "demo.jitter"):
+        if len(get(s, name)) != D:
+            raise _dim_error(name, f"{D} numbers", D, get(s, name))
+    field, task = s["plant"]["field"], s["task"]
+    if len(field["push"]) not in (2, 1 + D):
+        raise _dim_error("plant.field.push", f"[along, across] or [along, across as {D} numbers]", D, field["push"])
+    if len(field["stretch"]) != 2:
+        raise SettingsError(f"setting 'plant.field.stretch' must hold 2 numbers, got {field['stretch']!r}")
+    if field["start"] == field["end"]:
+        raise SettingsError("settings 'plant.field.start' and 'plant.field.end' must differ (they give the axis)")
+    if field["stretch"][0] > field["stretch"][1]:
+        raise SettingsError(f"setting 'plant.field.stretch' must be [on, off] with on <= off, got {field['stretch']!r}")
+    if field_active(field):
+        for name in ("plant.field.start", "plant.field.end"):
+            if len(get(s, name)) != D:
+                raise _dim_error(name, f"{D} numbers while the field acts", D, get(s, name))
+        d = [b - a for a, b in zip(field["start"], field["end"])]
+        problem = push_problem(field["push"], [c / math.hypot(*d) for c in d])
+        if problem:
+            raise SettingsError(f"setting 'plant.field.push': {problem}")
+    _check_task_dimensions(task, D)
+
+
+def _check_task_dimensions(task: Mapping, D: int) -> None:
+    """The task's points and set points: well formed always, of D numbers where the task uses them."""
+    name = task.get("name")
+    pts, gains, c = task["via_points"], task["via_gains"], task["corridor"]
+    d = D if name in ("via-points", "via-points-boolean", None) else len(pts[0]) if pts else 0
+    if len(pts) == 0 or any(len(p) != d for p in pts):
+        raise _dim_error("task.via_points", f"a list of points of {d} numbers", D, pts)
+    d = D if name in ("via-gains", None) else len(gains[0]) if gains else 0
+    if any(len(g) != d or any(len(row) != d for row in g) for g in gains):
+        raise _dim_error("task.via_gains", f"{d} x {d} matrices", D, gains)
+    d = D if name in ("coupling", None) else len(c[0]) if c else 0
+    if len(c) != 2 or any(len(p) != d for p in c) or c[0] == c[1]:
+        raise _dim_error("task.corridor", f"two different points of {d} numbers", D, c)
+
+
+def push_problem(push, axis) -> str:
+    """Why ``push`` is no push for a field along the unit ``axis``: '' if it is one.
+
+    ``[along, p_1..p_D]`` with the push across as a D-vector perpendicular to the axis, or
+    ``[along, across]`` with one number across (the plane; elsewhere it must be 0).
+    """
+    D = len(axis)
+    if len(push) == 2 and (D == 2 or push[1] == 0):
+        return ""
+    if len(push) != 1 + D:
+        return (f"the push must be [along, across...] with the push across as a vector of D = {D} numbers "
+                f"(or [along, across] in the plane), got {list(push)}")
+    across = push[1:]
+    dot = sum(p * a for p, a in zip(across, axis))
+    if abs(dot) > 1e-9 * (1.0 + max(abs(p) for p in across)):
+        return f"the push across {list(across)} is not perpendicular to the axis {list(axis)}"
+    return ""
 
 
 def n_steps(settings: Mapping) -> int:

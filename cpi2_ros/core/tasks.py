@@ -1,8 +1,9 @@
 """Tasks: per-step cost (PI² family), per-step reward (PoWER) and the success test.
 
-A task reads a :class:`~cpi2_ros.core.engine.Trajectory` (positions ``x`` (B, N+1, 2), commands
-``a`` (B, N, 2), applied stiffness ``K`` (B, N, 2, 2)), whether it came from the engine or was
-rebuilt from recorded ROS messages.  All coordinates come from the settings.
+A task reads a :class:`~cpi2_ros.core.engine.Trajectory` (positions ``x`` (B, N+1, D), commands
+``a`` (B, N, D), applied stiffness ``K`` (B, N, D, D)), whether it came from the engine or was
+rebuilt from recorded ROS messages.  All coordinates come from the settings, points of
+:math:`D` numbers and :math:`D \\times D` set points.
 """
 
 from __future__ import annotations
@@ -10,6 +11,8 @@ from __future__ import annotations
 from typing import Mapping
 
 import numpy as np
+
+from .dynamics import across_basis
 
 
 class Task:
@@ -83,7 +86,7 @@ class Task:
 
 
 class ViaPoints(Task):
-    """Pass :math:`p_v` at :math:`t_v`: :math:`q = w\\|p_v - x_{t_v}\\|^2`; success within ``tolerance``."""
+    """Pass :math:`p_v \\in R^D` at :math:`t_v`: :math:`q = w\\|p_v - x_{t_v}\\|^2`; success within ``tolerance``."""
 
     name = "via-points"
 
@@ -124,7 +127,7 @@ class ViaPointsBoolean(ViaPoints):
 
 
 class ViaGains(Task):
-    """Reach :math:`K_v` at :math:`t_v`: :math:`q = w\\|K_v - K_{t_v}\\|_F^2`; success within ``gain_tolerance``."""
+    """Reach :math:`K_v \\in R^{D \\times D}` at :math:`t_v`: :math:`q = w\\|K_v - K_{t_v}\\|_F^2`; success within ``gain_tolerance``."""
 
     name = "via-gains"
 
@@ -147,12 +150,14 @@ class ViaGains(Task):
 class Coupling(Task):
     """Move along a slanted corridor, cheaply: a task where the coupling term of :math:`K_t` pays.
 
-    With the corridor's start :math:`c` and unit normal :math:`n`, the across-distance
-    :math:`y_{t_i} = n^T(x_{t_{i+1}} - c)` of the state each command leads to, and the goal
-    :math:`g` (``demo.goal``),
+    With the corridor's start :math:`c`, an orthonormal basis :math:`n_1..n_{D-1}` of the
+    directions across it (in the plane its unit normal :math:`n = (-e_2, e_1)`), the squared
+    across-distance :math:`y_{t_i}^2 = \\sum_k (n_k^T(x_{t_{i+1}} - c))^2` of the state each
+    command leads to, the same :math:`y_{t_i,d}^2` of the reference :math:`x_{t_i,d}`, and the
+    goal :math:`g` (``demo.goal``),
 
     .. math::
-        r_{t_i} = w_c\\,y_{t_i}^2 + w_K\\,\\mathrm{tr}\\,K_{t_i}
+        r_{t_i} = w_c\\,(y_{t_i}^2 + y_{t_i,d}^2) + w_K\\,\\mathrm{tr}\\,K_{t_i}
                   + \\tfrac12\\ddot x_{t_i,d}^T R\\,\\ddot x_{t_i,d},\\qquad
         \\phi_{t_N} = w_g\\|g - x_{t_N}\\|^2
 
@@ -170,24 +175,37 @@ class Coupling(Task):
         t = settings["task"]
         c, end = np.asarray(t["corridor"], float)
         e = (end - c) / np.linalg.norm(end - c)
-        self.corridor_start, self.normal = c, np.array([-e[1], e[0]])
+        self.corridor_start, self.across_basis = c, across_basis(e)
         self.corridor_weight, self.stiffness_weight = float(t["corridor_weight"]), float(t["stiffness_weight"])
         self.tolerance, self.goal_tolerance = float(t["corridor_tolerance"]), float(t["goal_tolerance"])
 
+    def _across_squared(self, x: np.ndarray) -> np.ndarray:
+        """:math:`\\sum_k (n_k^T(x - c))^2` for positions (..., D), summed in :math:`k` order."""
+        r = x - self.corridor_start
+        y2 = np.zeros(x.shape[:-1])
+        for k, n in enumerate(self.across_basis):
+            y = r @ n
+            y2 = y * y if k == 0 else y2 + y * y
+        return y2
+
     def across(self, traj) -> np.ndarray:
-        """:math:`y_{t_i}`, the signed distance across the corridor after each command, (B, N)."""
-        return (traj.x[:, 1:] - self.corridor_start) @ self.normal
+        """:math:`y_{t_i}`, the distance across the corridor after each command, (B, N); signed
+        (along :math:`n`) in the plane."""
+        if len(self.across_basis) == 1:
+            return (traj.x[:, 1:] - self.corridor_start) @ self.across_basis[0]
+        return np.sqrt(self._across_squared(traj.x[:, 1:]))
 
     def errors(self, traj):
         """Per rollout: the largest across-distance [m] and the goal error [m], (B, 2)."""
         return np.stack([np.abs(self.across(traj)).max(axis=-1), self.goal_error(traj)], -1)
 
     def step_costs(self, traj):
-        a = traj.a
-        y = self.across(traj)
-        yd = (traj.x_ref - self.corridor_start) @ self.normal
-        r = (self.corridor_weight * (y * y + yd * yd) + self.stiffness_weight * (traj.K[..., 0, 0] + traj.K[..., 1, 1])
-             + 0.5 * self.control_weight * np.einsum("bnd,bnd->bn", a, a))
+        a, K = traj.a, traj.K
+        trace = K[..., 0, 0]
+        for d in range(1, K.shape[-1]):
+            trace = trace + K[..., d, d]
+        r = (self.corridor_weight * (self._across_squared(traj.x[:, 1:]) + self._across_squared(traj.x_ref))
+             + self.stiffness_weight * trace + 0.5 * self.control_weight * np.einsum("bnd,bnd->bn", a, a))
         r[:, -1] += self.terminal_cost(traj)
         return r
 

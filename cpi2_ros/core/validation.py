@@ -13,13 +13,14 @@ from typing import Mapping
 import numpy as np
 
 from .dynamics import field_force_xy
-from .policies import min_eigenvalue_2x2
+from .spd import eigenvalue_range
 
 STRUCTURE_KEYS = {
     "cdmp": ("n_steps", "dt", "n_basis", "width", "kappa_v", "min_eigenvalue"),
     "dmp": ("n_steps", "dt", "n_basis", "width", "kappa_v", "min_eigenvalue", "alpha_z", "beta_z", "nu_end",
             "start", "goal", "feedforward"),
 }
+# the parameter fields of each kind, with their per-basis shapes in the plane (param_shapes: any D)
 PARAM_SHAPES = {"cdmp": {"mu": (2,), "K": (2, 2)}, "dmp": {"w": (2,), "k": (2,)}}
 
 
@@ -57,32 +58,41 @@ def _finite(category: str, name: str, a: np.ndarray) -> None:
         raise ValidationError(category, f"{name} holds NaN or Inf")
 
 
-def validate_policy(kind: str, fields: Mapping[str, np.ndarray], bounds: Bounds = Bounds()) -> dict:
-    """Check a decoded policy message; return ``{"rollout_id", "structure", "params"}``.
+def param_shapes(kind: str, n_dof: int) -> dict[str, tuple[int, ...]]:
+    """The per-basis shapes of a policy's parameter fields in :math:`D` dimensions
+    (:data:`PARAM_SHAPES` is the plane's)."""
+    if kind == "cdmp":
+        return {"mu": (n_dof,), "K": (n_dof, n_dof)}
+    return {"w": (n_dof,), "k": (n_dof,)}
 
-    Checks the layout (names and shapes), finiteness, a positive damping and sane structure,
-    and that every :math:`K_j` is symmetric positive semi-definite and within ``max_stiffness``.
-    """
-    if kind not in STRUCTURE_KEYS:
-        raise ValidationError("policy_layout", f"unknown policy kind {kind!r}")
-    expected = {"rollout_id", *STRUCTURE_KEYS[kind], *PARAM_SHAPES[kind]}
-    missing, extra = expected - set(fields), set(fields) - expected
-    if missing or extra:
-        raise ValidationError("policy_layout", f"policy fields: missing {sorted(missing)}, unexpected {sorted(extra)}")
-    values = [np.asarray(v, float) for v in fields.values()]
-    if not np.isfinite(np.concatenate([v.ravel() for v in values])).all():  # one pass; then say where
-        for name, value in zip(fields, values):
-            _finite("policy_nonfinite", f"policy field '{name}'", value)
-    rid = np.asarray(fields["rollout_id"], float).ravel()
-    if rid.size != 1 or rid[0] < 0 or rid[0] != np.floor(rid[0]) or rid[0] > 2**53:
-        raise ValidationError("policy_layout", f"rollout_id must be one non-negative integer, got {rid.tolist()}")
+
+MAX_DOF = 64  # a sanity bound on D in a policy message (the graph carries far fewer)
+
+
+def _policy_dof(kind: str, fields: Mapping[str, np.ndarray], n_dof: int | None) -> int:
+    """:math:`D` of a policy message: a C-DMP's from its attractors' shape, a DMP's from its start."""
+    if kind == "cdmp":
+        mu = np.asarray(fields["mu"])
+        D = mu.shape[-1] if mu.ndim == 2 else -1
+    else:
+        D = np.asarray(fields["start"]).size
+    if not 1 <= D <= MAX_DOF:
+        what = "attractors 'mu' of shape (P, D)" if kind == "cdmp" else "a 'start' of D numbers"
+        raise ValidationError("policy_layout", f"policy needs {what} with 1 <= D <= {MAX_DOF}")
+    if n_dof is not None and D != n_dof:
+        raise ValidationError("policy_layout", f"policy is {D}-dimensional, expected D = {n_dof}")
+    return D
+
+
+def _structure(kind: str, fields: Mapping[str, np.ndarray], D: int, bounds: Bounds) -> dict:
+    """The checked structure numbers of a policy message."""
     st: dict = {}
     for key in STRUCTURE_KEYS[kind]:
         v = np.asarray(fields[key], float).ravel()
-        want = 2 if key in ("start", "goal") else 1
+        want = D if key in ("start", "goal") else 1
         if v.size != want:
             raise ValidationError("policy_layout", f"policy field '{key}' must hold {want} number(s), got {v.size}")
-        st[key] = v.tolist() if want == 2 else float(v[0])
+        st[key] = v.tolist() if key in ("start", "goal") else float(v[0])
     for key in ("n_steps", "n_basis"):
         if st[key] != int(st[key]) or st[key] < 2:
             raise ValidationError("policy_structure", f"policy '{key}' must be an integer >= 2, got {st[key]}")
@@ -98,21 +108,18 @@ def validate_policy(kind: str, fields: Mapping[str, np.ndarray], bounds: Bounds 
         raise ValidationError("policy_structure", f"policy 'nu_end' must lie in (0, 1), got {st['nu_end']}")
     if kind == "dmp" and st["feedforward"] not in (0.0, 1.0):
         raise ValidationError("policy_structure", f"policy 'feedforward' must be 0 or 1, got {st['feedforward']}")
-    P = st["n_basis"]
-    params = {}
-    for name, tail in PARAM_SHAPES[kind].items():
-        a = np.asarray(fields[name], float)
-        if a.shape != (P,) + tail:
-            raise ValidationError("policy_layout", f"policy field '{name}' has shape {a.shape}, expected {(P,) + tail}")
-        params[name] = a
+    return st
+
+
+def _check_stiffness(kind: str, params: Mapping[str, np.ndarray], P: int, bounds: Bounds) -> None:
+    """Every :math:`K_j` symmetric positive semi-definite (a DMP's gains >= 0) and within the bound."""
     if kind == "cdmp":
         K = params["K"]
-        asym = np.abs(K[:, 0, 1] - K[:, 1, 0])
+        asym = np.abs(K - np.swapaxes(K, -1, -2)).max(axis=(1, 2)) if K.shape[-1] > 1 else np.zeros(P)
         if np.any(asym > 1e-9 * np.maximum(1.0, np.abs(K).max(axis=(1, 2)))):
             j = int(np.argmax(asym))
             raise ValidationError("policy_stiffness", f"K_{j} is not symmetric ({K[j].tolist()})")
-        lam_min = min_eigenvalue_2x2(K)
-        lam_max = 0.5 * (K[:, 0, 0] + K[:, 1, 1]) + np.hypot(0.5 * (K[:, 0, 0] - K[:, 1, 1]), K[:, 0, 1])
+        lam_min, lam_max = eigenvalue_range(0.5 * (K + np.swapaxes(K, -1, -2)) if K.shape[-1] > 2 else K)
         gains = np.concatenate([lam_min, lam_max])
     else:
         lam_min = lam_max = params["k"].ravel()
@@ -124,7 +131,42 @@ def validate_policy(kind: str, fields: Mapping[str, np.ndarray], bounds: Bounds 
     if np.any(gains > bounds.max_stiffness):
         raise ValidationError("policy_stiffness", f"stiffness {float(np.max(lam_max)):.4g} N/m exceeds the bound "
                                                   f"{bounds.max_stiffness:.4g} N/m")
-    return {"rollout_id": int(rid[0]), "structure": st, "params": params}
+
+
+def validate_policy(kind: str, fields: Mapping[str, np.ndarray], bounds: Bounds = Bounds(),
+                    n_dof: int | None = 2) -> dict:
+    """Check a decoded policy message; return ``{"rollout_id", "structure", "params", "n_dof"}``.
+
+    Checks the layout (names and shapes, for any :math:`D`: the C-DMP's ``mu`` (P, D) and ``K``
+    (P, D, D), the DMP's ``start``, ``goal`` (D), ``w`` and ``k`` (P, D)), finiteness, a positive
+    damping and sane structure, and that every :math:`K_j` is symmetric positive semi-definite and
+    within ``max_stiffness``.  ``n_dof`` is the :math:`D` the message must have (by default the
+    plane's, what the graph's nodes carry); ``None`` accepts any :math:`D` and reports it.
+    """
+    if kind not in STRUCTURE_KEYS:
+        raise ValidationError("policy_layout", f"unknown policy kind {kind!r}")
+    expected = {"rollout_id", *STRUCTURE_KEYS[kind], *PARAM_SHAPES[kind]}
+    missing, extra = expected - set(fields), set(fields) - expected
+    if missing or extra:
+        raise ValidationError("policy_layout", f"policy fields: missing {sorted(missing)}, unexpected {sorted(extra)}")
+    values = [np.asarray(v, float) for v in fields.values()]
+    if not np.isfinite(np.concatenate([v.ravel() for v in values])).all():  # one pass; then say where
+        for name, value in zip(fields, values):
+            _finite("policy_nonfinite", f"policy field '{name}'", value)
+    rid = np.asarray(fields["rollout_id"], float).ravel()
+    if rid.size != 1 or rid[0] < 0 or rid[0] != np.floor(rid[0]) or rid[0] > 2**53:
+        raise ValidationError("policy_layout", f"rollout_id must be one non-negative integer, got {rid.tolist()}")
+    D = _policy_dof(kind, fields, n_dof)
+    st = _structure(kind, fields, D, bounds)
+    P = st["n_basis"]
+    params = {}
+    for name, tail in param_shapes(kind, D).items():
+        a = np.asarray(fields[name], float)
+        if a.shape != (P,) + tail:
+            raise ValidationError("policy_layout", f"policy field '{name}' has shape {a.shape}, expected {(P,) + tail}")
+        params[name] = a
+    _check_stiffness(kind, params, P, bounds)
+    return {"rollout_id": int(rid[0]), "structure": st, "params": params, "n_dof": D}
 
 
 def validate_state(x0: float, x1: float, v0: float, v1: float, bounds: Bounds = Bounds()) -> None:
