@@ -1,8 +1,10 @@
 """The paper's figures from a results dict (and, for Figs. 2 and 3, the policies), and a study's.
 
 Fig. 1: noiseless cost over rollouts, semilog, median and quartiles over seeds.
-Fig. 2: point-mass trajectories with the via-points (the coupling task: with stiffness ellipses).
-Fig. 3: :math:`K_{11}, K_{12}, K_{22}` over time with the via-gain set points, per algorithm.
+Fig. 2: point-mass trajectories with the via-points (the coupling task: with stiffness ellipses);
+in three dimensions 3-D paths with stiffness ellipsoids along them, in one the path over time.
+Fig. 3: the free entries of :math:`K_t` (:math:`K_{11}, K_{12}, K_{22}` in the plane) over time
+with the via-gain set points, per algorithm.
 Studies: the cost curves of every cell, and the stiffness ellipses of coupling cells.
 """
 
@@ -52,28 +54,46 @@ def fig_cost(results: Mapping, path: Path) -> Path:
     return path
 
 
+def _paths(results: Mapping, name: str, sess) -> list[tuple[str, dict, object]]:
+    """Seed 0's noiseless rollouts to draw: initial, when the task was first achieved, at the end."""
+    r = results["algorithms"][name]
+    out = [("initial (demonstration fit)", {"color": "0.6", "linestyle": "--"}, sess.run(sess.theta0[None]))]
+    if sess.mean_history:
+        first = r["rollouts_to_task"][0]
+        if first is not None:
+            e = r["eval_rollouts"].index(first)
+            out.append((f"after {first} rollouts", {"color": COLOURS[name], "alpha": 0.5},
+                        sess.run(sess.mean_history[e][0][None])))
+        out.append((f"after {r['eval_rollouts'][-1]} rollouts", {"color": COLOURS[name]},
+                    sess.run(sess.mean_history[-1][0][None])))
+    return out
+
+
 def fig_trajectories(results: Mapping, sessions: Mapping, path: Path) -> Path:
-    """Fig. 2: seed 0's noiseless trajectory when the task was first achieved, and at the end."""
-    settings = results["settings"]
-    pts = np.asarray(settings["task"]["via_points"])
+    """Fig. 2: seed 0's noiseless trajectory when the task was first achieved, and at the end.
+
+    In three dimensions: 3-D paths with stiffness ellipsoids along the final one; in one: the path
+    over time."""
+    D = len(results["settings"]["demo"]["start"])
+    if D == 3:
+        return fig_trajectories_3d(results, sessions, path)
+    pts = np.asarray(results["settings"]["task"]["via_points"])
+    times = np.asarray(results["settings"]["task"]["via_times"])
     fig, axes = plt.subplots(1, len(sessions), figsize=(4.2 * len(sessions), 4.2), squeeze=False)
     for ax, (name, sess) in zip(axes[0], sessions.items()):
-        r = results["algorithms"][name]
-        init = sess.run(sess.theta0[None]).x[0]
-        ax.plot(init[:, 0], init[:, 1], color="0.6", linestyle="--", label="initial (demonstration fit)")
-        if sess.mean_history:
-            first = r["rollouts_to_task"][0]
-            if first is not None:
-                e = r["eval_rollouts"].index(first)
-                tr = sess.run(sess.mean_history[e][0][None]).x[0]
-                ax.plot(tr[:, 0], tr[:, 1], color=COLOURS[name], alpha=0.5, label=f"after {first} rollouts")
-            tr = sess.run(sess.mean_history[-1][0][None]).x[0]
-            ax.plot(tr[:, 0], tr[:, 1], color=COLOURS[name], label=f"after {r['eval_rollouts'][-1]} rollouts")
-        ax.plot(pts[:, 0], pts[:, 1], "ko", mfc="none", ms=9, label="via-points")
+        for label, style, tr in _paths(results, name, sess):
+            if D == 1:
+                ax.plot(sess.plant.dt * np.arange(tr.x.shape[1]), tr.x[0, :, 0], label=label, **style)
+            else:
+                ax.plot(tr.x[0, :, 0], tr.x[0, :, 1], label=label, **style)
+        if results["task"] != "coupling":
+            ax.plot(*((times, pts[:, 0]) if D == 1 else (pts[:, 0], pts[:, 1])), "ko", mfc="none", ms=9,
+                    label="via-points")
         ax.set_title(f"{LABELS[name]} (seed {sess.seeds[0]})")
-        ax.set_xlabel("x [m]")
-        ax.set_ylabel("y [m]")
-        ax.set_aspect("equal", adjustable="datalim")
+        ax.set_xlabel("t [s]" if D == 1 else "x [m]")
+        ax.set_ylabel("x [m]" if D == 1 else "y [m]")
+        if D != 1:
+            ax.set_aspect("equal", adjustable="datalim")
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7, loc="upper left")
     fig.tight_layout()
@@ -88,15 +108,20 @@ def fig_stiffness(results: Mapping, sessions: Mapping, path: Path) -> Path:
     gains = np.asarray(settings["task"]["via_gains"])
     times = np.asarray(settings["task"]["via_times"])
     names = [n for n in ("cpi2", "power") if n in sessions] or list(sessions)
-    fig, axes = plt.subplots(1, 3, figsize=(12, 3.6))
     first = sessions[names[0]]
+    D = first.policy.n_dof
+    entries = [(i, j, f"K{i + 1}{j + 1}" + (f" = K{j + 1}{i + 1}" if i != j else "")) for i, j in zip(*np.triu_indices(D))]
+    cols = min(len(entries), 3)
+    fig, axes = plt.subplots(-(-len(entries) // cols), cols, figsize=(4 * cols, 3.6 * -(-len(entries) // cols)),
+                             squeeze=False)
+    axes = axes.ravel()
     t = first.policy.basis.t
     K_init = first.policy.schedules(first.theta0[None]).K[0]
-    for ax, (i, j, label) in zip(axes, [(0, 0, "K11"), (0, 1, "K12 = K21"), (1, 1, "K22")]):
+    for ax, (i, j, label) in zip(axes, entries):
         ax.plot(t, K_init[:, i, j], color="0.6", linestyle="--", label="initial")
         for name in names:
             sess = sessions[name]
-            K_final = sess.policy.schedules(sess.learner.mean).K  # (S, N, 2, 2)
+            K_final = sess.policy.schedules(sess.learner.mean).K  # (S, N, D, D)
             for s in range(K_final.shape[0]):
                 ax.plot(t, K_final[s, :, i, j], color=COLOURS[name], alpha=0.3 if s else 0.9, linewidth=1,
                         label=f"{LABELS[name]}, {K_final.shape[0]} seeds" if s == 0 else None)
@@ -106,6 +131,8 @@ def fig_stiffness(results: Mapping, sessions: Mapping, path: Path) -> Path:
         ax.set_ylabel("N/m")
         ax.grid(alpha=0.3)
     axes[0].legend(fontsize=7)
+    for ax in axes[len(entries):]:
+        ax.set_visible(False)
     fig.suptitle(f"via-gains: stiffness after {results['algorithms'][names[0]]['eval_rollouts'][-1]} rollouts")
     fig.tight_layout()
     fig.savefig(path, dpi=120)
@@ -162,9 +189,13 @@ def _field_view(ax, settings: Mapping, x: np.ndarray, K: np.ndarray, colour: str
 
 
 def fig_coupling(results: Mapping, sessions: Mapping, path: Path) -> Path:
-    """Fig. 2 for the coupling task: seed 0's final path with stiffness ellipses, per algorithm."""
+    """Fig. 2 for the coupling task: seed 0's final path with stiffness ellipses, per algorithm
+    (ellipsoids in three dimensions)."""
     settings = results["settings"]
     names = [n for n in sessions if n != "pi2"] or list(sessions)
+    if len(settings["demo"]["start"]) == 3:
+        return _fig_3d([(f"{LABELS[n]} (seed {sessions[n].seeds[0]}), {sessions[n].policy.stiffness_structure} K",
+                         n, sessions[n]) for n in names], settings, path, results)
     fig, axes = plt.subplots(2, len(names), figsize=(4.6 * len(names), 9.0), squeeze=False)
     for col, name in enumerate(names):
         sess = sessions[name]
@@ -188,6 +219,103 @@ def fig_coupling(results: Mapping, sessions: Mapping, path: Path) -> Path:
     fig.savefig(path, dpi=120)
     plt.close(fig)
     return path
+
+
+def _ellipsoids(ax, x: np.ndarray, K: np.ndarray, every: int, colour: str, scale: float = ELLIPSE_SCALE) -> None:
+    """Stiffness ellipsoids at every ``every``-th state of a 3-D path: the forces :math:`K u` of unit
+    displacements :math:`u` in every direction (semi-axes: the eigenvalues along the eigenvectors)."""
+    u, w = np.meshgrid(np.linspace(0, 2 * np.pi, 17), np.linspace(0, np.pi, 9))
+    sphere = np.stack([np.cos(u) * np.sin(w), np.sin(u) * np.sin(w), np.cos(w)])
+    for i in range(0, K.shape[0], every):
+        e = scale * np.einsum("ij,jab->iab", K[i], sphere)
+        ax.plot_wireframe(x[i, 0] + e[0], x[i, 1] + e[1], x[i, 2] + e[2], color=colour, linewidth=0.3, alpha=0.5)
+
+
+def _cube(ax, pts: np.ndarray) -> None:
+    """Equal scales on the three axes around ``pts``."""
+    lo, hi = pts.min(0), pts.max(0)
+    mid, half = (lo + hi) / 2, (hi - lo).max() / 2 + 0.05
+    for set_lim, m in zip((ax.set_xlim, ax.set_ylim, ax.set_zlim), mid):
+        set_lim(m - half, m + half)
+    ax.set_box_aspect((1, 1, 1))
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.set_zlabel("z [m]")
+
+
+def _field_stretch_3d(ax, settings: Mapping, zoom: bool) -> np.ndarray:
+    """The corridor's centre line (from just before the field on, when ``zoom``) and the stretch where
+    the force field acts; returns the stretch's ends."""
+    c, end = np.asarray(settings["task"]["corridor"], float)
+    f = settings["plant"]["field"]
+    if zoom:
+        u = (end - c) / np.linalg.norm(end - c)
+        c = c + max(0.0, (np.asarray(f["start"], float) - c) @ u + f["stretch"][0] - 0.1) * u
+    ax.plot(*np.stack([c, end]).T, color="0.5", linewidth=0.8, label="corridor")
+    a, b = np.asarray(f["start"], float), np.asarray(f["end"], float)
+    e = (b - a) / np.linalg.norm(b - a)
+    on, off = f["stretch"][0], min(f["stretch"][1], np.linalg.norm(b - a) + 0.1)
+    ends = np.stack([a + on * e, a + off * e])
+    ax.plot(*ends.T, color="tab:orange", linewidth=6, alpha=0.3, label="force field")
+    return ends
+
+
+def _panel_3d(ax, settings: Mapping, paths: list, colour: str, zoom: bool) -> None:
+    """One 3-D panel: the paths, ellipsoids along the last one (every 25 steps; every 10 from just
+    before the field on, at half the scale, when ``zoom``), via-points or corridor, the goal."""
+    goal = np.asarray(settings["demo"]["goal"], float)[None]
+    x, K = paths[-1][2].x[0], paths[-1][2].K[0]
+    first = 0
+    if settings["task"]["name"] == "coupling":
+        ends = _field_stretch_3d(ax, settings, zoom)
+        if zoom:
+            e = (ends[1] - ends[0]) / np.linalg.norm(ends[1] - ends[0])
+            first = int(np.argmax((x - ends[0]) @ e >= -0.1))
+    drawn = [goal, x[first:]]
+    for label, style, tr in paths:
+        ax.plot(*tr.x[0, first:].T, label=label, **style)
+        drawn.append(tr.x[0, first:])
+    _ellipsoids(ax, x[first:], K[first:], 10 if zoom else 25, colour, ELLIPSE_SCALE / (2 if zoom else 1))
+    if settings["task"]["name"] != "coupling":
+        pts = np.asarray(settings["task"]["via_points"], float)
+        ax.scatter(*pts.T, s=60, facecolors="none", edgecolors="k", label="via-points")
+        drawn.append(pts)
+    ax.scatter(*goal.T, marker="+", s=80, color="k", label="goal")
+    _cube(ax, np.concatenate(drawn))
+
+
+def _fig_3d(panels: list, settings: Mapping, path: Path, results: Mapping | None = None, zoom: bool = False) -> Path:
+    """3-D panels ``(title, algorithm, session)``, three to a row: seed 0's paths (those of
+    :func:`_paths` with ``results``, else the final one) with stiffness ellipsoids along the final one
+    (:func:`_panel_3d`)."""
+    cols = min(len(panels), 3)
+    rows = -(-len(panels) // cols)
+    fig = plt.figure(figsize=(5.2 * cols, 5.2 * rows))
+    for k, (title, name, sess) in enumerate(panels):
+        ax = fig.add_subplot(rows, cols, k + 1, projection="3d")
+        if results is not None:
+            paths = _paths(results, name, sess)
+        else:
+            paths = [(f"after {sess.learner.rollouts_used} rollouts", {"color": COLOURS[name]},
+                      sess.run(sess.learner.mean[:1]))]
+        _panel_3d(ax, settings, paths, COLOURS[name], zoom)
+        ax.set_title(title, fontsize=9)
+        ax.legend(fontsize=7, loc="upper left")
+    every, scale = (10, ELLIPSE_SCALE / 2) if zoom else (25, ELLIPSE_SCALE)
+    where = " from just before the force field on" if zoom else ""
+    fig.suptitle(f"stiffness ellipsoids every {every} steps{where}{chr(10) if cols == 1 else ' '}(semi-axes: "
+                 f"eigenvalues, {scale * 1e3:g} mm per N/m)", fontsize=9)
+    fig.tight_layout(rect=(0, 0, 1, 0.95))
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def fig_trajectories_3d(results: Mapping, sessions: Mapping, path: Path) -> Path:
+    """Fig. 2 in three dimensions: seed 0's paths (initial, first success, final) with the
+    via-points, and the stiffness ellipsoids along the final path, per algorithm."""
+    return _fig_3d([(f"{LABELS[n]} (seed {s.seeds[0]})", n, s) for n, s in sessions.items()],
+                   results["settings"], path, results)
 
 
 STRUCTURE_STYLES = {"full": "-", "diagonal": "--", "fixed": ":"}
@@ -225,6 +353,9 @@ def fig_study_ellipses(pairs: list, path: Path) -> Path:
     cols = min(len(pairs), 3)
     nrows = -(-len(pairs) // cols)
     fig, axes = plt.subplots(nrows, cols, figsize=(4.4 * cols, 4.4 * nrows), squeeze=False)
+    if len(pairs[0][0]["settings"]["demo"]["start"]) == 3:
+        return _fig_3d([(f"{row['variant']}: {LABELS[row['algorithm']]}, {row['structure']} K (seed {sess.seeds[0]})",
+                         row["algorithm"], sess) for row, sess in pairs], pairs[0][0]["settings"], path, zoom=True)
     for ax, (row, sess) in zip(axes.ravel(), pairs):
         tr = sess.run(sess.learner.mean[:1])
         _field_view(ax, row["settings"], tr.x[0], tr.K[0], COLOURS[row["algorithm"]])
@@ -248,7 +379,7 @@ def write_figures(results: Mapping, sessions: Mapping, out: Path) -> list[Path]:
     paths = [fig_cost(results, out / "fig1_cost.png")]
     if results["task"] == "via-gains":
         paths.append(fig_stiffness(results, sessions, out / "fig3_stiffness.png"))
-    elif results["task"] == "coupling":
+    elif results["task"] == "coupling" and len(results["settings"]["demo"]["start"]) > 1:
         paths.append(fig_coupling(results, sessions, out / "fig2_coupling.png"))
     else:
         paths.append(fig_trajectories(results, sessions, out / "fig2_trajectories.png"))

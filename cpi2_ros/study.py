@@ -12,6 +12,7 @@ A study file names the grid::
     algorithms: [cpi2, power]       # or a mapping algorithm -> stiffness structures
     structures: [full, diagonal]    # of the algorithms given as a list (default: [full])
     thresholds: [0.01, 0.005]       # optional: rollouts to task at each of these error bounds too
+    off_diagonal: true              # optional: a column with the learned K_t's largest coupling term
     variants:                       # the rows (default: one variant, the task's defaults)
       - name: defaults
         preset: defaults            # config/presets/<name>.yaml, or a YAML path relative to the study file
@@ -45,7 +46,7 @@ from .core.settings import ALGORITHMS, TASKS, SettingsError, load_settings, read
 
 PRESETS = Path(__file__).resolve().parents[1] / "config" / "presets"
 STUDY_KEYS = {"name", "description", "task", "seeds", "seed_offset", "rollouts", "settings", "algorithms",
-              "structures", "thresholds", "variants"}
+              "structures", "thresholds", "variants", "off_diagonal"}
 VARIANT_KEYS = {"name", "preset", "task", "settings", "algorithms", "structures", "seed_offset"}
 
 
@@ -139,6 +140,9 @@ def load_study(spec: str | Path | Mapping) -> dict:
     if not isinstance(thresholds, list) or any(isinstance(t, bool) or not isinstance(t, (int, float)) or t <= 0
                                                for t in thresholds):
         raise StudyError(f"study key 'thresholds' must list positive numbers, got {thresholds!r}")
+    off_diagonal = data.get("off_diagonal", False)
+    if not isinstance(off_diagonal, bool):
+        raise StudyError(f"study key 'off_diagonal' must be true or false, got {off_diagonal!r}")
     variants = data.get("variants") or [{"name": "defaults"}]
     if not isinstance(variants, list):
         raise StudyError(f"study key 'variants' must be a list, got {variants!r}")
@@ -179,10 +183,10 @@ def load_study(spec: str | Path | Mapping) -> dict:
             except SettingsError as exc:
                 raise StudyError(f"{where} ({vname}): {exc}") from None
             cells.append({"variant": vname, "task": vtask, "algorithm": algo, "structure": struct,
-                          "settings": settings})
+                          "settings": settings, "off_diagonal": off_diagonal})
     return {"name": str(data.get("name", default_name)), "description": str(data.get("description", "")).strip(),
             "seeds": seeds, "seed_offset": offset, "rollouts": rollouts, "thresholds": [float(t) for t in thresholds],
-            "cells": cells}
+            "off_diagonal": off_diagonal, "cells": cells}
 
 
 def _quartiles(values: list) -> dict:
@@ -238,26 +242,42 @@ def run_cell(cell: Mapping, thresholds: list[float], progress: Callable[[int], N
     })
     if cell["task"] == "coupling":
         out["stiffness_in_field"] = stiffness_in_field(sess)
+    if cell.get("off_diagonal") and sess.policy.n_dof > 1:
+        out["off_diagonal"] = off_diagonal(sess)
     return out, sess
 
 
 def stiffness_in_field(sess: Session) -> dict:
     """The learned K_t while the field acts on the final noiseless rollout: medians over the seeds of
-    the time averages of :math:`n^T K n` (across), :math:`e^T K e` (along) and :math:`K_{12}` [N/m]."""
+    the time averages of :math:`n^T K n` (across; for D > 2 :math:`n` is the direction of the push
+    across, or without one the mean over the directions across), :math:`e^T K e` (along) and
+    :math:`K_{12}` [N/m]."""
     tr = sess.run(sess.learner.mean)
     field = sess.plant.field
     if field is None:
         return {}
-    o0, o1, e0, e1, *_, on, off = field.params
-    e, n = np.array([e0, e1]), np.array([-e1, e0])
-    s = (tr.x[:, :-1] - [o0, o1]) @ e  # the state each command answered
+    e, on, off = field.axis, *field.stretch
+    s = (tr.x[:, :-1] - np.asarray(field.start, float)) @ e  # the state each command answered
     inside = (s >= on) & (s < off)
+    terms = [("along", np.einsum("i,snij,j->sn", e, tr.K, e))]
+    if field.n_dof > 1:
+        p = field.push_across
+        ns = [p / np.linalg.norm(p)] if field.n_dof > 2 and np.any(p) else field.across
+        across = sum(np.einsum("i,snij,j->sn", n, tr.K, n) for n in ns) / len(ns)
+        terms = [("across", across), *terms, ("k12", tr.K[..., 0, 1])]
     out = {}
-    for key, K in (("across", np.einsum("i,snij,j->sn", n, tr.K, n)), ("along", np.einsum("i,snij,j->sn", e, tr.K, e)),
-                   ("k12", tr.K[..., 0, 1])):
+    for key, K in terms:
         per_seed = [float(K[b][inside[b]].mean()) if inside[b].any() else float("nan") for b in range(K.shape[0])]
         out[key] = _quartiles(per_seed)
     return out
+
+
+def off_diagonal(sess: Session) -> dict:
+    """The learned coupling: per seed :math:`\\max_t \\max_{i<j} |K_{t,ij}|` of the final noiseless
+    policy [N/m], medians and quartiles over the seeds."""
+    K = sess.policy.schedules(sess.learner.mean).K
+    rows, cols = np.triu_indices(K.shape[-1], 1)
+    return _quartiles(np.abs(K[..., rows, cols]).max(axis=(1, 2)).tolist())
 
 
 def run_study(study: Mapping, progress: Callable[[int], None] | None = None) -> tuple[list[dict], list[Session]]:
@@ -294,6 +314,7 @@ def markdown_table(study: Mapping, rows: list[dict], command: str) -> str:
     head += [f"to ≤ {b:g}" for b in study["thresholds"]]
     field = any(r.get("stiffness_in_field") for r in rows)
     head += ["initial errors"] + (["in the field: K across / along / K12 [N/m]"] if field else [])
+    head += ["learned max |K_ij|, i ≠ j [N/m]"] if study.get("off_diagonal") else []
     head += ["goal error at T [mm]", "at rest [mm]"] if goal else []
     lines = [f"<!-- produced by: {command} -->", "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in rows:
@@ -306,7 +327,9 @@ def markdown_table(study: Mapping, rows: list[dict], command: str) -> str:
         cells.append(init + (" mm" if unit > 1 else " N/m"))
         if field:
             k = r.get("stiffness_in_field") or {}
-            cells.append(" / ".join(_fmt(k[key]) for key in ("across", "along", "k12")) if k else "–")
+            cells.append(" / ".join(_fmt(k[key]) for key in ("across", "along", "k12")) if "k12" in k else "–")
+        if study.get("off_diagonal"):
+            cells.append(_fmt(r["off_diagonal"]) if "off_diagonal" in r else "–")
         if goal:
             g = {k: r["goal_error_stats"][k] * 1000 for k in ("median", "q25", "q75")}
             h = {k: r["settled_goal_error_stats"][k] * 1000 for k in ("median", "q25", "q75")}

@@ -18,7 +18,7 @@ from functools import cached_property
 import numpy as np
 
 from .laws import laws
-from .settings import push_problem
+from .settings import field_active, push_problem
 
 _PLANE = laws(2)
 impedance_command_xy = _PLANE.command
@@ -107,9 +107,10 @@ class ForceField:
     @classmethod
     def from_settings(cls, field) -> "ForceField | None":
         """The field of ``settings['plant']['field']``, or None when it exerts no force."""
-        ff = cls(tuple(field["start"]), tuple(field["end"]), float(field["divergence"]), float(field["width"]),
-                 tuple(field["push"]), tuple(field["stretch"]))
-        return ff if ff.active else None
+        if not field_active(field):  # its points need not be of the rollouts' D then
+            return None
+        return cls(tuple(field["start"]), tuple(field["end"]), float(field["divergence"]), float(field["width"]),
+                   tuple(field["push"]), tuple(field["stretch"]))
 
     @property
     def n_dof(self) -> int:
@@ -143,6 +144,12 @@ class ForceField:
         return (*(float(v) for v in self.start), *(float(v) for v in self.axis), float(self.divergence),
                 float(self.width), float(self.push[0]), *fn, *(float(v) for v in n.ravel()),
                 float(self.stretch[0]), float(self.stretch[1]))
+
+    @property
+    def push_across(self) -> np.ndarray:
+        """The constant push across the axis as a :math:`D`-vector, :math:`\\sum_k f_{n,k} n_k` [N]."""
+        D = self.n_dof
+        return np.asarray(self.params[2 * D + 3:3 * D + 2]) @ self.across
 
     def force(self, x: np.ndarray) -> np.ndarray:
         """:math:`F(x)` for positions of shape (..., D)."""
