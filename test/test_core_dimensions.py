@@ -214,3 +214,11 @@ def test_one_dimensional_skill_is_learned():
     sess = Session(s, "cpi2", [0, 1]).run_all()
     assert all(r is not None for r in sess.evaluations.rollouts_to_task())
     assert math.isclose(sess.result()["initial_errors"][0], abs(0.4 - sess.run(sess.theta0[None]).x[0, 100, 0]))
+
+
+def test_an_idle_field_is_checked_too():
+    """A field that exerts no force is still checked (its numbers are parameters of the simulator too)."""
+    with pytest.raises(ValueError, match="width > 0"):
+        ForceField.from_settings({"start": [0.0, 0.0], "end": [1.0, 1.0], "divergence": 0.0, "width": 0.0,
+                                  "push": [0.0, 0.0], "stretch": [0.0, 0.0]})
+    assert ForceField.from_settings(load_settings("via-points", PRESET[3])["plant"]["field"]) is None

@@ -18,7 +18,7 @@ from functools import cached_property
 import numpy as np
 
 from .laws import laws
-from .settings import field_active, push_problem
+from .settings import push_problem
 
 _PLANE = laws(2)
 impedance_command_xy = _PLANE.command
@@ -107,10 +107,9 @@ class ForceField:
     @classmethod
     def from_settings(cls, field) -> "ForceField | None":
         """The field of ``settings['plant']['field']``, or None when it exerts no force."""
-        if not field_active(field):  # its points need not be of the rollouts' D then
-            return None
-        return cls(tuple(field["start"]), tuple(field["end"]), float(field["divergence"]), float(field["width"]),
-                   tuple(field["push"]), tuple(field["stretch"]))
+        ff = cls(tuple(field["start"]), tuple(field["end"]), float(field["divergence"]), float(field["width"]),
+                 tuple(field["push"]), tuple(field["stretch"]))
+        return ff if ff.active else None  # an idle field's points need not be of the rollouts' D
 
     @property
     def n_dof(self) -> int:

@@ -15,9 +15,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from .dynamics import ForceField, PointMass, impedance_command
-from .kernels import cdmp_kernel, dmp_kernel, no_field, numba, numba_available, schedules_kernel
+from .kernels import kernels, no_field, numba, numba_available
 from .policies import Policy, Schedules
-from .spd import free_index
 
 __all__ = ["Trajectory", "command_deviation", "numba_available", "plant_deviation", "plant_from_settings",
            "rollout", "run_policy"]
@@ -44,6 +43,10 @@ class Trajectory:
     a: np.ndarray
     K: np.ndarray
     x_ref: np.ndarray
+
+    def __getitem__(self, b) -> "Trajectory":
+        """The rollouts ``b`` (a slice keeps the batch axis)."""
+        return Trajectory(self.x[b], self.v[b], self.a[b], self.K[b], self.x_ref[b])
 
 
 def _rollout_numpy(xr, vr, K, kappa, plant: PointMass, x0, v0):
@@ -87,38 +90,46 @@ def rollout(schedules: Schedules, kappa: float, plant: PointMass, x0, v0, engine
     B, N, D = xr.shape
     if _use_numba(engine):
         x, v, a = np.empty((B, N + 1, D)), np.empty((B, N + 1, D)), np.empty((B, N, D))
-        schedules_kernel(D)(xr, vr, K, float(kappa), plant.mass, plant.damping, plant.dt, x0, v0, x, v, a,
-                            *_field_args(plant, D))
+        kernels(D).schedules(xr, vr, K, float(kappa), plant.mass, plant.damping, plant.dt, x0, v0, x, v, a,
+                             *_field_args(plant, D))
     else:
         _field_args(plant, D)
         x, v, a = _rollout_numpy(xr, vr, K, float(kappa), plant, x0, v0)
     return Trajectory(x=x, v=v, a=a, K=K, x_ref=xr)
 
 
-def run_policy(policy: Policy, thetas: np.ndarray, plant: PointMass, x0, v0, engine: str = "auto") -> Trajectory:
+def run_policy(policy: Policy, thetas: np.ndarray, plant: PointMass, x0, v0, engine: str = "auto",
+               out: Trajectory | None = None) -> Trajectory:
     """Whole rollouts of parameters ``thetas`` (B, dim): the schedules of ``policy``, then :func:`rollout`.
 
-    With numba the schedules are computed inside the kernel, one rollout at a time (the same
-    sums in the same order as :meth:`Policy.schedules`, so the same bits as the numpy path).
+    With numba the schedules are computed inside the kernel, a block of rollouts at a time (the
+    same sums in the same order as :meth:`Policy.schedules`, so the same bits as the numpy path).
+    ``out``, a trajectory of this policy and batch size from an earlier call, is written over
+    instead of allocating new arrays (a learning loop spares the allocations and first touches of
+    its rollouts' memory); the numpy path ignores it.
     """
     thetas = np.ascontiguousarray(np.atleast_2d(thetas), float)
     if not _use_numba(engine):
         return rollout(policy.schedules(thetas), policy.kappa, plant, x0, v0, "numpy")
     D, P, B = policy.n_dof, policy.n_basis, thetas.shape[0]
     N = policy.basis.n_steps
+    if out is None or out.x.shape != (B, N + 1, D):
+        out = Trajectory(x=np.empty((B, N + 1, D)), v=np.empty((B, N + 1, D)), a=np.empty((B, N, D)),
+                         K=np.zeros((B, N, D, D)), x_ref=np.empty((B, N, D)))
     x0, v0 = np.asarray(x0, float), np.asarray(v0, float)
-    x, v, a = np.empty((B, N + 1, D)), np.empty((B, N + 1, D)), np.empty((B, N, D))
-    K, xr = np.zeros((B, N, D, D)), np.empty((B, N, D))
-    head = (float(policy.kappa), plant.mass, plant.damping, plant.dt, x0, v0, x, v, a, K, xr, *_field_args(plant, D))
-    a_part, k_part = thetas[:, :D * P].reshape(B, P, D), thetas[:, D * P:].reshape(B, P, -1)
+    rest = (float(policy.kappa), plant.mass, plant.damping, plant.dt, x0, v0, out.x, out.v, out.a, out.K, out.x_ref,
+            *_field_args(plant, D))
+    # contiguous copies: one compiled specialisation of the kernel for every batch
+    a_part = np.ascontiguousarray(thetas[:, :D * P]).reshape(B, P, D)
+    k_part = np.ascontiguousarray(thetas[:, D * P:]).reshape(B, P, -1)
     if policy.kind == "cdmp":
-        rows, cols = free_index(D)
-        cdmp_kernel(D)(policy.basis_T, a_part, k_part, rows, cols, *head)
-    elif policy.kind == "dmp":
-        dmp_kernel(D)(*policy.kernel_arrays, a_part, k_part, policy.feedforward, *head)
+        kernels(D).cdmp((policy.basis_T, a_part, k_part), *rest)
+    elif policy.kind == "dmp":  # writes the diagonal of K only: its zeros stay from the allocation
+        tmp = np.empty((3 * D, N))
+        kernels(D).dmp((*policy.kernel_arrays, a_part, k_part, policy.feedforward, tmp), *rest)
     else:  # pragma: no cover - every policy is one of the two
         raise ValueError(f"no kernel for policy kind {policy.kind!r}")
-    return Trajectory(x=x, v=v, a=a, K=K, x_ref=xr)
+    return out
 
 
 def plant_from_settings(settings) -> PointMass:

@@ -91,11 +91,20 @@ class Session:
         self.evaluations = Evaluations()
         self.mean_history: list[np.ndarray] = []  # (S, D) after each update, for the figures
         self.budget = int(settings["experiment"]["rollouts"])
+        self._buffers: dict[str, Trajectory] = {}  # see run(reuse=...)
 
-    def run(self, thetas: np.ndarray) -> Trajectory:
-        """Execute parameters of shape (..., D) in-process."""
+    def run(self, thetas: np.ndarray, reuse: str | None = None) -> Trajectory:
+        """Execute parameters of shape (..., dim) in-process.
+
+        ``reuse`` names a buffer the trajectory is written into, overwriting that of the previous
+        call with the same name: for a learning loop that consumes each batch at once.
+        """
         flat = thetas.reshape(-1, thetas.shape[-1])
-        return run_policy(self.policy, flat, self.plant, self.x0, self.v0, self.engine)
+        out = self._buffers.get(reuse) if reuse is not None else None
+        traj = run_policy(self.policy, flat, self.plant, self.x0, self.v0, self.engine, out)
+        if reuse is not None:
+            self._buffers[reuse] = traj
+        return traj
 
     def feedback(self, traj: Trajectory) -> np.ndarray:
         """Per-step costs or rewards, whichever the learner asks for, shape (B, N)."""
@@ -108,18 +117,39 @@ class Session:
         """One update: ask, run, tell, then evaluate the new mean without exploration."""
         thetas = self.learner.ask()
         S, n, D = thetas.shape
-        values = self.feedback(self.run(thetas)).reshape(S, n, -1)
+        values = self.feedback(self.run(thetas, reuse="explore")).reshape(S, n, -1)
         self.learner.tell(values)
-        self.evaluations.add(self.learner.rollouts_used, self.task, self.run(self.learner.mean))
-        self.mean_history.append(self.learner.mean.copy())
+        self._evaluated(self.run(self.learner.mean, reuse="evaluate"))
 
     def run_all(self, progress: Callable[[int], None] | None = None) -> "Session":
-        while not self.done():
+        """Update until the budget is spent, evaluating every new mean: :meth:`step` until :meth:`done`.
+
+        Each engine call runs the evaluation of the last update's mean together with the next
+        update's exploration rollouts, which the learner draws after that update as :meth:`step`
+        does: the same numbers in half the engine calls.
+        """
+        S, evaluate = self.learner.n_seeds, False
+        while True:
+            more = not self.done()
+            thetas = self.learner.ask() if more else None
+            batch = ([self.learner.mean] if evaluate else []) + ([thetas.reshape(-1, thetas.shape[-1])] if more else [])
+            if not batch:
+                return self
+            traj = self.run(np.concatenate(batch), reuse="fused")
+            if evaluate:
+                self._evaluated(traj[:S])
+            if not more:
+                return self
             before = self.learner.rollouts_used
-            self.step()
+            self.learner.tell(self.feedback(traj[S if evaluate else 0:]).reshape(thetas.shape[:2] + (-1,)))
+            evaluate = True
             if progress is not None:
                 progress(self.learner.rollouts_used - before)
-        return self
+
+    def _evaluated(self, traj: Trajectory) -> None:
+        """Record the noiseless rollouts ``traj`` of the current mean."""
+        self.evaluations.add(self.learner.rollouts_used, self.task, traj)
+        self.mean_history.append(self.learner.mean.copy())
 
     def run_held(self, thetas: np.ndarray, seconds: float = SETTLE_S) -> Trajectory:
         """Execute parameters (..., D) and then hold the last step's :math:`x_{t,d}` and :math:`K_t`

@@ -1,19 +1,34 @@
 """The engine's numba kernels: the rollout loop around the per-step laws, and whole rollouts.
 
-The loop (:func:`loop_source`) is generated per dimension :math:`D` like the laws it calls
-(:mod:`~cpi2_ros.core.laws`), and compiled with numba-compiled versions of the very same laws
-the ROS nodes run.  The whole-rollout kernels compute each rollout's schedules first, with the
-basis sums :math:`\\sum_j h_{t,j} a_j` accumulated in the order of :func:`basis_sum` (the numpy
-path's), so that they give the same bits as ``policy.schedules`` followed by the loop.
+For each dimension :math:`D` one kernel module is generated (:func:`module_source`): the laws of
+:mod:`~cpi2_ros.core.laws`, the loops of :mod:`~cpi2_ros.core.loops` around them, and the static
+functions below (the schedules' basis sums, the drivers).  It is compiled by numba, so the kernels
+run numba-compiled versions of the very same laws the ROS nodes run.  The module is written to a
+cache folder (``$CPI2_KERNEL_CACHE``, else ``$XDG_CACHE_HOME/cpi2_ros/kernels``, else
+``~/.cache/cpi2_ros/kernels``) under a name that hashes its text, so that numba can keep the
+compiled code on disk and later processes load it instead of compiling; without a writable folder
+it is compiled in memory.  The whole-rollout kernels compute a block of rollouts' schedules first,
+with the basis sums :math:`\\sum_j h_{t,j} a_j` accumulated in the order of :func:`basis_sum` (the
+numpy path's), so that they give the same bits as ``policy.schedules`` followed by the loop; the
+loop writes them out as it goes.
 """
 
 from __future__ import annotations
 
 import functools
+import hashlib
+import importlib.util
+import inspect
+import os
+import sys
+import tempfile
+from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 
-from .laws import field_layout, laws
+from .laws import field_layout, law_source
+from .loops import block_size, loop_source
 
 try:  # numba is optional (the `fast` extra)
     import numba
@@ -33,40 +48,6 @@ def basis_sum(h: np.ndarray, a: np.ndarray) -> np.ndarray:
     return out
 
 
-def loop_source(D: int) -> str:
-    """The rollout loop for :math:`D`: ``integrate(xr, vr, K, kappa, m, d, dt, x0, v0, x, v, a, field, has_field)``.
-
-    One rollout of ``N = len(xr)`` steps from ``x0, v0``: command :math:`i` answers state :math:`i`
-    (eq. 1, ``command``), and the plant (``step``, with ``force`` when ``has_field``) gives state
-    :math:`i+1`.  ``xr, vr`` (N, D), ``K`` (N, D, D); writes ``x, v`` (N+1, D) and ``a`` (N, D).
-    """
-    r = range(D)
-    p, q = ", ".join(f"p{i}" for i in r), ", ".join(f"q{i}" for i in r)
-    c = ", ".join(f"a{i}" for i in r)
-    tup = "," if D == 1 else ""
-    K = ", ".join(f"K[i, {i}, {j}]" for i in r for j in r)
-    xs, vs = ", ".join(f"xr[i, {i}]" for i in r), ", ".join(f"vr[i, {i}]" for i in r)
-
-    def put(arr: str, row, name: str) -> str:
-        return "; ".join(f"{arr}[{row}, {i}] = {name}{i}" for i in r)
-
-    return "\n".join([
-        "def integrate(xr, vr, K, kappa, m, d, dt, x0, v0, x, v, a, field, has_field):",
-        "    " + "; ".join(f"p{i} = x0[{i}]" for i in r),
-        "    " + "; ".join(f"q{i} = v0[{i}]" for i in r),
-        f"    {put('x', 0, 'p')}; {put('v', 0, 'q')}",
-        "    for i in range(xr.shape[0]):",
-        f"        {c}{tup} = command({K}, {xs}, {vs}, kappa, {p}, {q})",
-        f"        {put('a', 'i', 'a')}",
-        "        if has_field:",
-        f"            {', '.join(f'f{i}' for i in r)}{tup} = force(field, {p})",
-        f"            {p}, {q} = step(m, d, dt, {p}, {q}, {c}, {', '.join(f'f{i}' for i in r)})",
-        "        else:",
-        f"            {p}, {q} = step(m, d, dt, {p}, {q}, {c})",
-        f"        {put('x', 'i + 1', 'p')}; {put('v', 'i + 1', 'q')}",
-        ""])
-
-
 def no_field(D: int) -> tuple:
     """A placeholder for the kernels' ``field`` argument of the right type (skipped: ``has_field`` False)."""
     return (0.0,) * len(field_layout(D))
@@ -76,7 +57,10 @@ def numba_available() -> bool:
     return numba is not None
 
 
-def _basis_sum_into(hT, a, out):  # pragma: no cover - compiled
+# ---- The static part of every kernel module (module_source pastes these in; numba compiles them).
+# They call the generated blocks by name: block_arrays, block_cdmp, block_dmp.
+
+def basis_sum_into(hT, a, out):  # pragma: no cover - compiled
     """``out[c, n] = sum_j hT[j, n] a[j, c]``, the order of :func:`basis_sum`; vectorises over n."""
     P, N = hT.shape
     for c in range(a.shape[1]):
@@ -89,93 +73,134 @@ def _basis_sum_into(hT, a, out):  # pragma: no cover - compiled
                 out[c, n] = out[c, n] + hT[j, n] * w
 
 
-@functools.lru_cache(maxsize=None)
-def _jit():
-    return numba.njit(cache=False, nogil=True)
+def copy_rows(src, dst, b0, n):  # pragma: no cover - compiled
+    """``dst[b0 + r] = src[r]`` for ``r < n``, arrays (.., M, C)."""
+    for r in range(n):
+        for i in range(src.shape[1]):
+            for c in range(src.shape[2]):
+                dst[b0 + r, i, c] = src[r, i, c]
 
 
-@functools.lru_cache(maxsize=None)
-def _integrate(D: int):
-    """The loop for :math:`D`, compiled with the numba versions of the laws (once per process)."""
-    jit, law = _jit(), laws(D)
-    namespace = {"command": jit(law.command), "step": jit(law.step), "force": jit(law.force)}
-    exec(compile(loop_source(D), f"<cpi2_ros.core.kernels loop D={D}>", "exec"), namespace)  # noqa: S102
-    return jit(namespace["integrate"])
+def cdmp_fill(args, b, S):  # pragma: no cover - compiled
+    """Rollout ``b``'s C-DMP references into ``S``: :math:`x_{t,d}`, then the free entries of :math:`K_t`."""
+    hT, mu, k = args
+    D = mu.shape[2]
+    basis_sum_into(hT, mu[b], S[:D])
+    basis_sum_into(hT, k[b], S[D:])
 
 
-@functools.lru_cache(maxsize=None)
-def schedules_kernel(D: int):
-    """Rollouts of given schedules: ``kernel(xr, vr, K, kappa, m, d, dt, x0, v0, x, v, a, field, has_field)``."""
-    integrate = _integrate(D)
-
-    def kernel(xr, vr, K, kappa, m, d, dt, x0, v0, x, v, a, field, has_field):  # pragma: no cover - compiled
-        for b in range(xr.shape[0]):
-            integrate(xr[b], vr[b], K[b], kappa, m, d, dt, x0, v0, x[b], v[b], a[b], field, has_field)
-
-    return _jit()(kernel)
-
-
-@functools.lru_cache(maxsize=None)
-def cdmp_kernel(D: int):
-    """Whole C-DMP rollouts: :math:`x_{t,d} = \\sum_j h_{t,j}\\mu_j`, :math:`K_t = \\sum_j h_{t,j}K_j`
-    (free entries, then symmetric), :math:`\\dot x_{t,d} = 0`, then the loop.
-
-    ``kernel(hT, mu, k, rows, cols, kappa, m, d, dt, x0, v0, x, v, a, K, xr, field, has_field)``
-    with ``hT`` (P, N), ``mu`` (B, P, D), ``k`` (B, P, D(D+1)/2); writes ``K`` and ``xr`` too.
-    """
-    jit = _jit()
-    integrate, bsum = _integrate(D), jit(_basis_sum_into)
-
-    def kernel(hT, mu, k, rows, cols, kappa, m, d, dt, x0, v0, x, v, a, K, xr, field, has_field):  # pragma: no cover
-        N, E = hT.shape[1], k.shape[2]
-        tmp = np.empty((D + E, N))
-        vr = np.zeros((N, D))
-        for b in range(mu.shape[0]):
-            bsum(hT, mu[b], tmp[:D])
-            bsum(hT, k[b], tmp[D:])
-            for n in range(N):
-                for c in range(D):
-                    xr[b, n, c] = tmp[c, n]
-                for e in range(E):
-                    K[b, n, rows[e], cols[e]] = tmp[D + e, n]
-                    K[b, n, cols[e], rows[e]] = tmp[D + e, n]
-            integrate(xr[b], vr, K[b], kappa, m, d, dt, x0, v0, x[b], v[b], a[b], field, has_field)
-
-    return jit(kernel)
-
-
-@functools.lru_cache(maxsize=None)
-def dmp_kernel(D: int):
-    """Whole per-DoF DMP rollouts: :math:`x_{t,d} = y^{free} + Mw` (plus :math:`(\\ddot y^{free} +
-    M_{dd}w)/k_t` with feed-forward), :math:`\\dot x_{t,d} = \\dot y^{free} + M_d w`,
-    :math:`K_t = \\mathrm{diag}(\\sum_j h_{t,j}k_j)`, then the loop.
-
-    ``kernel(MT, MdT, MddT, hT, y, yd, ydd, w, k, feedforward, kappa, m, d, dt, x0, v0, x, v, a, K, xr,
-    field, has_field)``; ``K`` must come in zeroed.
-    """
-    jit = _jit()
-    integrate, bsum = _integrate(D), jit(_basis_sum_into)
-
-    def kernel(MT, MdT, MddT, hT, y, yd, ydd, w, k, feedforward, kappa, m, d, dt, x0, v0, x, v, a, K, xr,
-               field, has_field):  # pragma: no cover - compiled
-        N = hT.shape[1]
-        tmp = np.empty((4 * D, N))
-        vr = np.empty((N, D))
-        for b in range(w.shape[0]):
-            bsum(MT, w[b], tmp[:D])
-            bsum(MdT, w[b], tmp[D:2 * D])
-            bsum(hT, k[b], tmp[3 * D:])
+def dmp_fill(args, b, S):  # pragma: no cover - compiled
+    """Rollout ``b``'s per-DoF DMP references into ``S`` (3D, N): :math:`x_{t,d}`, :math:`\\dot x_{t,d}`, :math:`k_t`."""
+    MT, MdT, MddT, hT, y, yd, ydd, w, k, feedforward, tmp = args
+    D, N = w.shape[2], hT.shape[1]
+    basis_sum_into(MT, w[b], tmp[:D])
+    basis_sum_into(MdT, w[b], tmp[D:2 * D])
+    basis_sum_into(hT, k[b], S[2 * D:])
+    if feedforward:
+        basis_sum_into(MddT, w[b], tmp[2 * D:3 * D])
+    for c in range(D):
+        for n in range(N):
+            ref = y[n, c] + tmp[c, n]
             if feedforward:
-                bsum(MddT, w[b], tmp[2 * D:3 * D])
-            for n in range(N):
-                for c in range(D):
-                    kd = tmp[3 * D + c, n]
-                    ref = y[n, c] + tmp[c, n]
-                    if feedforward:
-                        ref = ref + (ydd[n, c] + tmp[2 * D + c, n]) / kd
-                    xr[b, n, c] = ref
-                    vr[n, c] = yd[n, c] + tmp[D + c, n]
-                    K[b, n, c, c] = kd
-            integrate(xr[b], vr, K[b], kappa, m, d, dt, x0, v0, x[b], v[b], a[b], field, has_field)
+                ref = ref + (ydd[n, c] + tmp[2 * D + c, n]) / S[2 * D + c, n]
+            S[c, n] = ref
+            S[D + c, n] = yd[n, c] + tmp[D + c, n]
 
-    return jit(kernel)
+
+def schedules(xr, vr, K, kappa, m, d, dt, x0, v0, x, v, a, field, has_field):  # pragma: no cover - compiled
+    """Rollouts of given schedules ``xr``, ``vr`` (B, N, D), ``K`` (B, N, D, D), one at a time."""
+    S = np.zeros((1, 1, 1))  # read by no block of given schedules
+    for b in range(xr.shape[0]):
+        block_arrays(S, xr, vr, b, K, kappa, m, d, dt, x0, v0, x, v, a, field, has_field, b)  # noqa: F821
+
+
+def drive_source(kind: str, R: int, C: int) -> str:
+    """The driver of whole rollouts of ``kind``: ``drive_{kind}(args, kappa, m, d, dt, x0, v0, x, v, a, K,
+    xr, field, has_field)`` fills ``R`` rollouts' references (``{kind}_fill``, ``C`` rows over time) and
+    steps them side by side (``block_{kind}``); a last, partial block runs in scratch arrays (its empty
+    places repeat its last rollout) and is copied out."""
+    return f'''
+def drive_{kind}(args, kappa, m, d, dt, x0, v0, x, v, a, K, xr, field, has_field):
+    B, N, D = a.shape
+    zero = B - B  # not a literal 0: one compiled specialisation of the block
+    S = np.empty(({R}, {C}, N))
+    sx, sv, sa = np.empty(({R}, N + 1, D)), np.empty(({R}, N + 1, D)), np.empty(({R}, N, D))
+    sK, sxr = np.zeros(({R}, N, D, D)), np.empty(({R}, N, D))
+    for b0 in range(0, B, {R}):
+        n = min({R}, B - b0)
+        for r in range({R}):
+            {kind}_fill(args, b0 + min(r, n - 1), S[r])
+        if n == {R}:  # one call site: the block is large
+            tx, tv, ta, tK, txr, first = x, v, a, K, xr, b0
+        else:
+            tx, tv, ta, tK, txr, first = sx, sv, sa, sK, sxr, zero
+        block_{kind}(S, txr, S, zero, tK, kappa, m, d, dt, x0, v0, tx, tv, ta, field, has_field, first)
+        if n < {R}:
+            copy_rows(sx, x, b0, n)
+            copy_rows(sv, v, b0, n)
+            copy_rows(sa, a, b0, n)
+            copy_rows(sxr, xr, b0, n)
+            copy_rows(sK.reshape({R}, N, D * D), K.reshape(B, N, D * D), b0, n)
+'''
+
+
+def module_source(D: int) -> str:
+    """The whole kernel module for :math:`D`: laws, loops, basis sums and drivers, each jitted."""
+    R, E = block_size(D), D * (D + 1) // 2
+
+    def jitted(source: str, *names: str) -> list[str]:
+        return [source, *(f"{n} = jit({n})" for n in names)]
+
+    parts = ["import numpy as np", "import numba", "jit = numba.njit(cache=CACHE, nogil=True)"]
+    parts += jitted(law_source(D), "command", "step", "force")
+    parts += jitted(loop_source(D, 1, "arrays", "block_arrays"), "block_arrays")
+    parts += jitted(loop_source(D, R, "cdmp", "block_cdmp"), "block_cdmp")
+    parts += jitted(loop_source(D, R, "dmp", "block_dmp"), "block_dmp")
+    for fn in (basis_sum_into, copy_rows, cdmp_fill, dmp_fill, schedules):
+        parts += jitted(inspect.getsource(fn), fn.__name__)
+    parts += jitted(drive_source("cdmp", R, D + E), "drive_cdmp") + jitted(drive_source("dmp", R, 3 * D), "drive_dmp")
+    return "\n\n".join(parts) + "\n"
+
+
+def cache_folder() -> Path:
+    """Where the generated kernel modules (and numba's compiled code beside them) are kept."""
+    if os.environ.get("CPI2_KERNEL_CACHE"):
+        return Path(os.environ["CPI2_KERNEL_CACHE"])
+    base = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache")
+    return base / "cpi2_ros" / "kernels"
+
+
+def _module_file(D: int, source: str) -> Path | None:
+    """The module's file (written once, atomically), or None where no folder is writable."""
+    digest = hashlib.sha256(f"{numba.__version__}\n{source}".encode()).hexdigest()[:16]
+    try:
+        folder = cache_folder()
+        path = folder / f"kernels_d{D}_{digest}.py"
+        if not path.exists():
+            folder.mkdir(parents=True, exist_ok=True)
+            fd, tmp = tempfile.mkstemp(dir=folder, suffix=".tmp")
+            with os.fdopen(fd, "w") as f:
+                f.write(source)
+            os.replace(tmp, path)
+        return path
+    except OSError:
+        return None
+
+
+@functools.lru_cache(maxsize=None)
+def kernels(D: int) -> SimpleNamespace:
+    """The compiled kernels for :math:`D`: ``schedules``, ``drive_cdmp`` and ``drive_dmp`` (compiled on
+    first use; loaded from numba's cache when an earlier process compiled them)."""
+    source = module_source(D)
+    path = _module_file(D, source)
+    if path is not None:  # a real module: numba's cache finds it again by name (sys.modules)
+        spec = importlib.util.spec_from_file_location(f"cpi2_ros_kernels_{path.stem}", path)
+        module = importlib.util.module_from_spec(spec)
+        module.CACHE = True
+        sys.modules[spec.name] = module
+        spec.loader.exec_module(module)
+        namespace = vars(module)
+    else:
+        namespace = {"CACHE": False, "__name__": f"cpi2_ros_kernels_d{D}"}
+        exec(compile(source, f"<cpi2_ros.core.kernels D={D}>", "exec"), namespace)  # noqa: S102 - our own template
+    return SimpleNamespace(schedules=namespace["schedules"], cdmp=namespace["drive_cdmp"], dmp=namespace["drive_dmp"])
