@@ -2,11 +2,20 @@
 
 :func:`run_bench` returns one dict (the CLI prints it as JSON; progress goes to stderr):
 
-* in-process (:mod:`~cpi2_ros.bench.inprocess`): ``numba_compile_s`` (the warm-up compile,
-  excluded from the rest), ``inprocess_rollouts_per_s`` (one :func:`~cpi2_ros.core.engine.rollout`
-  call on 10 seeds x 60 C-DMP rollouts, repeated), ``reproduce_via_points_wall_s`` (the whole
-  :func:`~cpi2_ros.core.experiment.reproduce` of the via-point task, nothing excluded) and,
-  unless ``quick``, ``reproduce_via_points_wall_s_numpy`` (the same with the numpy engine);
+* in-process (:mod:`~cpi2_ros.bench.inprocess`): ``numba_compile_s`` (compiling the kernels of
+  D = 2 in a fresh process with an empty kernel cache) and ``numba_cache_load_s`` (a second fresh
+  process loading them from that cache), then a warm-up excluded from the rest;
+  ``inprocess_rollouts_per_s`` (*whole* rollouts: 10 seeds x 60 C-DMP parameter vectors in, their
+  schedules, the plant under eq. (1), trajectories and per-step costs out, in the learning loop's
+  reused buffers; median of repeated calls), ``inprocess_kernel_rollouts_per_s`` (the same
+  rollouts from given schedules, :func:`~cpi2_ros.core.engine.rollout`: the kernel alone),
+  ``_d3`` and ``_d6`` variants of both (the via-points task in D = 3 and 6),
+  ``inprocess_rollouts_per_s_fresh_arrays`` (whole, new output arrays every call),
+  ``inprocess_rollouts_per_s_batch_10`` (whole, 10 at a time: one PoWER update of 10 seeds),
+  ``inprocess_rollouts_per_s_numpy`` (whole, numpy engine), ``reproduce_via_points_wall_s`` (the
+  whole :func:`~cpi2_ros.core.experiment.reproduce` of the via-point task, nothing excluded but the
+  compile) and, unless ``quick``, ``reproduce_via_points_wall_s_numpy`` (the same with the numpy
+  engine);
 * ROS 2 (unless ``inprocess_only``), in 10 rounds (1 if ``quick``; ``rounds`` sets it) of: a
   ping-pong, the 1- or 2-worker graph run, a ping-pong, the other graph run, a ping-pong, the
   lockstep loop, a ping-pong, two ping-pongs at once, a ping-pong (the graphs in alternating

@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from .graph import measure_graph
-from .inprocess import measure_inprocess_rollouts, measure_numba_compile, measure_reproduce
+from .inprocess import DIMENSIONS, measure_inprocess_rollouts, measure_numba_compile, measure_reproduce
 from .machine import configured_executor, graph_executors, loadavg, machine_info
 from .pingpong import measure_pingpong
 from .processes import log
@@ -54,16 +54,32 @@ def _graph_once(rollouts: int, workers: int, domain_id: int, name: str, **kwargs
 
 
 def inprocess_figures(out: dict, work: dict, quick: bool) -> None:
-    """The numba compile, the batched engine's rollouts/s and the whole via-point ``reproduce``."""
-    log("numba warm-up compile")
-    out["numba_compile_s"] = measure_numba_compile()
-    log(f"numba compile {out['numba_compile_s']}")
-    ip = measure_inprocess_rollouts(repeats=3 if quick else 10)
-    out["inprocess_rollouts_per_s"] = ip["rollouts_per_s"]
-    ipn = measure_inprocess_rollouts(repeats=1 if quick else 3, engine="numpy")
+    """The numba compile, whole and kernel-only rollouts/s in D = 2, 3, 6, and the whole via-point ``reproduce``."""
+    log("numba: compile from an empty cache, load from it, warm up")
+    nc = measure_numba_compile()
+    out["numba_compile_s"] = None if nc is None else nc["compile_s"]
+    if nc is not None:
+        out["numba_cache_load_s"] = nc["cache_load_s"]
+        work["numba_warm_up_s"] = nc["warm_up_s"]
+    log(f"numba {nc}")
+    work["inprocess"] = {}
+    for D in DIMENSIONS:
+        ip = measure_inprocess_rollouts(D, repeats=3 if quick else 10)
+        suffix = "" if D == 2 else f"_d{D}"
+        out[f"inprocess_rollouts_per_s{suffix}"] = ip["rollouts_per_s"]
+        out[f"inprocess_kernel_rollouts_per_s{suffix}"] = ip["kernel_rollouts_per_s"]
+        if D == 2:
+            out["inprocess_rollouts_per_s_fresh_arrays"] = ip["fresh_rollouts_per_s"]
+        work["inprocess"][f"d{D}"] = {k: ip[k] for k in ("batch", "repeats", "call_s_median", "call_s_min",
+                                                         "kernel_call_s_median", "numpy_schedules_s")}
+        log(f"in-process D = {D}: {ip['rollouts_per_s']:.0f} whole rollouts/s, {ip['kernel_rollouts_per_s']:.0f} "
+            "kernel-only")
+    small = measure_inprocess_rollouts(2, seeds=10, per_seed=1, repeats=50 if not quick else 10)
+    out["inprocess_rollouts_per_s_batch_10"] = small["rollouts_per_s"]  # one PoWER update of 10 seeds
+    ipn = measure_inprocess_rollouts(2, repeats=1 if quick else 3, engine="numpy")
     out["inprocess_rollouts_per_s_numpy"] = ipn["rollouts_per_s"]
-    work["inprocess"] = {k: ip[k] for k in ("batch", "repeats", "call_s_median", "call_s_min", "schedules_s")}
-    log(f"in-process {ip['rollouts_per_s']:.0f} rollouts/s (numba), {ipn['rollouts_per_s']:.0f} (numpy)")
+    log(f"in-process: {small['rollouts_per_s']:.0f} whole rollouts/s in batches of 10; "
+        f"{ipn['rollouts_per_s']:.0f} with the numpy engine")
     r = measure_reproduce("auto", quick)
     out["reproduce_via_points_wall_s"] = r["wall_s"]
     work["reproduce"] = {k: r[k] for k in ("algorithms", "seeds", "rollouts")}

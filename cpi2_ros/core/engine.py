@@ -29,7 +29,9 @@ class Trajectory:
     Attributes
     ----------
     x, v : ndarray, shape (B, N+1, D)
-        States :math:`x_{t_i}, \\dot x_{t_i}` for i = 0..N (state i is seen by command i).
+        States :math:`x_{t_i}, \\dot x_{t_i}` for i = 0..N (state i is seen by command i).  ``v``,
+        ``K`` and ``x_ref`` are None in a learning loop's rollouts whose task does not read them
+        (:func:`run_policy` with ``keep``).
     a : ndarray, shape (B, N, D)
         Commands :math:`\\ddot x_{t_i,d}`.
     K : ndarray, shape (B, N, D, D)
@@ -45,8 +47,8 @@ class Trajectory:
     x_ref: np.ndarray
 
     def __getitem__(self, b) -> "Trajectory":
-        """The rollouts ``b`` (a slice keeps the batch axis)."""
-        return Trajectory(self.x[b], self.v[b], self.a[b], self.K[b], self.x_ref[b])
+        """The rollouts ``b`` (a slice keeps the batch axis); fields not kept stay None."""
+        return Trajectory(*(None if f is None else f[b] for f in (self.x, self.v, self.a, self.K, self.x_ref)))
 
 
 def _rollout_numpy(xr, vr, K, kappa, plant: PointMass, x0, v0):
@@ -75,13 +77,17 @@ def _field_args(plant: PointMass, D: int) -> tuple:
     return (plant.field.params if plant.field is not None else no_field(D)), plant.field is not None
 
 
-def rollout(schedules: Schedules, kappa: float, plant: PointMass, x0, v0, engine: str = "auto") -> Trajectory:
+def rollout(schedules: Schedules, kappa: float, plant: PointMass, x0, v0, engine: str = "auto",
+            out: Trajectory | None = None) -> Trajectory:
     """Run a batch of rollouts from ``x0, v0`` under ``schedules``.
 
     Parameters
     ----------
     engine : {"auto", "numba", "numpy"}
         ``"auto"`` uses the compiled kernel when numba is installed.
+    out : Trajectory, optional
+        A trajectory of the same shapes whose state and command arrays the kernel writes over (see
+        :func:`run_policy`); the numpy path ignores it.
     """
     xr = np.ascontiguousarray(schedules.x_ref, float)
     vr = np.ascontiguousarray(schedules.v_ref, float)
@@ -89,47 +95,70 @@ def rollout(schedules: Schedules, kappa: float, plant: PointMass, x0, v0, engine
     x0, v0 = np.asarray(x0, float), np.asarray(v0, float)
     B, N, D = xr.shape
     if _use_numba(engine):
-        x, v, a = np.empty((B, N + 1, D)), np.empty((B, N + 1, D)), np.empty((B, N, D))
+        if out is not None and out.x.shape == (B, N + 1, D):
+            x, v, a = out.x, out.v, out.a
+        else:
+            x, v, a = np.empty((B, N + 1, D)), np.empty((B, N + 1, D)), np.empty((B, N, D))
         kernels(D).schedules(xr, vr, K, float(kappa), plant.mass, plant.damping, plant.dt, x0, v0, x, v, a,
-                             *_field_args(plant, D))
+                             *_field_args(plant, D), True)
     else:
         _field_args(plant, D)
         x, v, a = _rollout_numpy(xr, vr, K, float(kappa), plant, x0, v0)
     return Trajectory(x=x, v=v, a=a, K=K, x_ref=xr)
 
 
+TRAJECTORY_FIELDS = ("x", "v", "a", "K", "x_ref")
+
+
 def run_policy(policy: Policy, thetas: np.ndarray, plant: PointMass, x0, v0, engine: str = "auto",
-               out: Trajectory | None = None) -> Trajectory:
+               out: Trajectory | None = None, keep: frozenset | set | None = None) -> Trajectory:
     """Whole rollouts of parameters ``thetas`` (B, dim): the schedules of ``policy``, then :func:`rollout`.
 
     With numba the schedules are computed inside the kernel, a block of rollouts at a time (the
     same sums in the same order as :meth:`Policy.schedules`, so the same bits as the numpy path).
-    ``out``, a trajectory of this policy and batch size from an earlier call, is written over
-    instead of allocating new arrays (a learning loop spares the allocations and first touches of
-    its rollouts' memory); the numpy path ignores it.
+
+    Parameters
+    ----------
+    out : Trajectory, optional
+        A trajectory of this policy from an earlier call, whose arrays (where their shapes fit) are
+        written over instead of allocating new ones: a learning loop spares the allocations and the
+        first touches of its rollouts' memory.
+    keep : set of str, optional
+        The fields of :class:`Trajectory` to fill (default: all).  ``x`` and ``a`` always are;
+        without ``v``, ``K`` or ``x_ref`` those are None (a task that reads none of them spares the
+        memory traffic).  The numpy path ignores ``out`` and ``keep``.
     """
     thetas = np.ascontiguousarray(np.atleast_2d(thetas), float)
     if not _use_numba(engine):
         return rollout(policy.schedules(thetas), policy.kappa, plant, x0, v0, "numpy")
     D, P, B = policy.n_dof, policy.n_basis, thetas.shape[0]
     N = policy.basis.n_steps
-    if out is None or out.x.shape != (B, N + 1, D):
-        out = Trajectory(x=np.empty((B, N + 1, D)), v=np.empty((B, N + 1, D)), a=np.empty((B, N, D)),
-                         K=np.zeros((B, N, D, D)), x_ref=np.empty((B, N, D)))
+    keep_v, keep_refs = keep is None or "v" in keep, keep is None or bool({"K", "x_ref"} & set(keep))
+    x, a = _buffer(out, "x", (B, N + 1, D), True), _buffer(out, "a", (B, N, D), True)
+    v, xr = _buffer(out, "v", (B, N + 1, D), keep_v), _buffer(out, "x_ref", (B, N, D), keep_refs)
+    K = _buffer(out, "K", (B, N, D, D), keep_refs, np.zeros)  # a DMP writes the diagonal only
     x0, v0 = np.asarray(x0, float), np.asarray(v0, float)
-    rest = (float(policy.kappa), plant.mass, plant.damping, plant.dt, x0, v0, out.x, out.v, out.a, out.K, out.x_ref,
-            *_field_args(plant, D))
+    rest = (float(policy.kappa), plant.mass, plant.damping, plant.dt, x0, v0, x, v, a, K, xr, *_field_args(plant, D),
+            keep_v, keep_refs)
     # contiguous copies: one compiled specialisation of the kernel for every batch
     a_part = np.ascontiguousarray(thetas[:, :D * P]).reshape(B, P, D)
     k_part = np.ascontiguousarray(thetas[:, D * P:]).reshape(B, P, -1)
     if policy.kind == "cdmp":
         kernels(D).cdmp((policy.basis_T, a_part, k_part), *rest)
-    elif policy.kind == "dmp":  # writes the diagonal of K only: its zeros stay from the allocation
+    elif policy.kind == "dmp":
         tmp = np.empty((3 * D, N))
         kernels(D).dmp((*policy.kernel_arrays, a_part, k_part, policy.feedforward, tmp), *rest)
     else:  # pragma: no cover - every policy is one of the two
         raise ValueError(f"no kernel for policy kind {policy.kind!r}")
-    return out
+    return Trajectory(x, v if keep_v else None, a, K if keep_refs else None, xr if keep_refs else None)
+
+
+def _buffer(out: Trajectory | None, name: str, shape: tuple, kept: bool, make=np.empty) -> np.ndarray:
+    """The array the kernel writes ``name`` into: ``out``'s when it fits, else a new one; a small dummy
+    the kernel never writes when the field is not kept."""
+    shape = shape if kept else (1, 1) + shape[2:]
+    have = None if out is None else getattr(out, name)
+    return have if have is not None and have.shape == shape else make(shape)
 
 
 def plant_from_settings(settings) -> PointMass:

@@ -34,11 +34,12 @@ class Evaluations:
     goal_errors: list[np.ndarray] = field(default_factory=list)  # each (S,): ||g - x_T|| [m]
 
     def add(self, rollouts: int, task: Task, traj: Trajectory) -> None:
+        cost, success, errors, goal_errors = task.evaluate(traj)
         self.eval_rollouts.append(int(rollouts))
-        self.noiseless_cost.append(task.total_cost(traj))
-        self.success.append(task.success(traj))
-        self.errors.append(task.errors(traj))
-        self.goal_errors.append(task.goal_error(traj))
+        self.noiseless_cost.append(cost)
+        self.success.append(success)
+        self.errors.append(errors)
+        self.goal_errors.append(goal_errors)
 
     def rollouts_to_task(self) -> list[int | None]:
         """Per seed: the first ``eval_rollouts`` value from which every later evaluation succeeds."""
@@ -97,11 +98,13 @@ class Session:
         """Execute parameters of shape (..., dim) in-process.
 
         ``reuse`` names a buffer the trajectory is written into, overwriting that of the previous
-        call with the same name: for a learning loop that consumes each batch at once.
+        call with the same name, and fills only what the task reads (:attr:`Task.fields`): for a
+        learning loop that consumes each batch at once.
         """
         flat = thetas.reshape(-1, thetas.shape[-1])
         out = self._buffers.get(reuse) if reuse is not None else None
-        traj = run_policy(self.policy, flat, self.plant, self.x0, self.v0, self.engine, out)
+        keep = self.task.fields if reuse is not None else None
+        traj = run_policy(self.policy, flat, self.plant, self.x0, self.v0, self.engine, out, keep)
         if reuse is not None:
             self._buffers[reuse] = traj
         return traj

@@ -107,20 +107,24 @@ def dmp_fill(args, b, S):  # pragma: no cover - compiled
             S[D + c, n] = yd[n, c] + tmp[D + c, n]
 
 
-def schedules(xr, vr, K, kappa, m, d, dt, x0, v0, x, v, a, field, has_field):  # pragma: no cover - compiled
-    """Rollouts of given schedules ``xr``, ``vr`` (B, N, D), ``K`` (B, N, D, D), one at a time."""
+def schedules(xr, vr, K, kappa, m, d, dt, x0, v0, x, v, a, field, has_field, keep_v):  # pragma: no cover
+    """Rollouts of given schedules ``xr``, ``vr`` (B, N, D), ``K`` (B, N, D, D): blocks of ``R`` side by
+    side, the rest one at a time."""
     S = np.zeros((1, 1, 1))  # read by no block of given schedules
-    for b in range(xr.shape[0]):
-        block_arrays(S, xr, vr, b, K, kappa, m, d, dt, x0, v0, x, v, a, field, has_field, b)  # noqa: F821
+    B = xr.shape[0]
+    for b in range(0, B - B % R, R):  # noqa: F821 - R and the blocks are the generated module's
+        block_arrays(S, xr, vr, b, K, kappa, m, d, dt, x0, v0, x, v, a, field, has_field, b, keep_v, False)  # noqa
+    for b in range(B - B % R, B):  # noqa: F821
+        block_arrays_1(S, xr, vr, b, K, kappa, m, d, dt, x0, v0, x, v, a, field, has_field, b, keep_v, False)  # noqa
 
 
 def drive_source(kind: str, R: int, C: int) -> str:
     """The driver of whole rollouts of ``kind``: ``drive_{kind}(args, kappa, m, d, dt, x0, v0, x, v, a, K,
-    xr, field, has_field)`` fills ``R`` rollouts' references (``{kind}_fill``, ``C`` rows over time) and
-    steps them side by side (``block_{kind}``); a last, partial block runs in scratch arrays (its empty
-    places repeat its last rollout) and is copied out."""
+    xr, field, has_field, keep_v, keep_refs)`` fills ``R`` rollouts' references (``{kind}_fill``, ``C``
+    rows over time) and steps them side by side (``block_{kind}``); a last, partial block runs in
+    scratch arrays (its empty places repeat its last rollout) and is copied out."""
     return f'''
-def drive_{kind}(args, kappa, m, d, dt, x0, v0, x, v, a, K, xr, field, has_field):
+def drive_{kind}(args, kappa, m, d, dt, x0, v0, x, v, a, K, xr, field, has_field, keep_v, keep_refs):
     B, N, D = a.shape
     zero = B - B  # not a literal 0: one compiled specialisation of the block
     S = np.empty(({R}, {C}, N))
@@ -134,13 +138,16 @@ def drive_{kind}(args, kappa, m, d, dt, x0, v0, x, v, a, K, xr, field, has_field
             tx, tv, ta, tK, txr, first = x, v, a, K, xr, b0
         else:
             tx, tv, ta, tK, txr, first = sx, sv, sa, sK, sxr, zero
-        block_{kind}(S, txr, S, zero, tK, kappa, m, d, dt, x0, v0, tx, tv, ta, field, has_field, first)
+        block_{kind}(S, txr, S, zero, tK, kappa, m, d, dt, x0, v0, tx, tv, ta, field, has_field, first, keep_v,
+                     keep_refs)
         if n < {R}:
             copy_rows(sx, x, b0, n)
-            copy_rows(sv, v, b0, n)
             copy_rows(sa, a, b0, n)
-            copy_rows(sxr, xr, b0, n)
-            copy_rows(sK.reshape({R}, N, D * D), K.reshape(B, N, D * D), b0, n)
+            if keep_v:
+                copy_rows(sv, v, b0, n)
+            if keep_refs:
+                copy_rows(sxr, xr, b0, n)
+                copy_rows(sK.reshape({R}, N, D * D), K.reshape(K.shape[0], N, D * D), b0, n)
 '''
 
 
@@ -151,9 +158,10 @@ def module_source(D: int) -> str:
     def jitted(source: str, *names: str) -> list[str]:
         return [source, *(f"{n} = jit({n})" for n in names)]
 
-    parts = ["import numpy as np", "import numba", "jit = numba.njit(cache=CACHE, nogil=True)"]
+    parts = ["import numpy as np", "import numba", "jit = numba.njit(cache=CACHE, nogil=True)", f"R = {R}"]
     parts += jitted(law_source(D), "command", "step", "force")
-    parts += jitted(loop_source(D, 1, "arrays", "block_arrays"), "block_arrays")
+    parts += jitted(loop_source(D, R, "arrays", "block_arrays"), "block_arrays")
+    parts += jitted(loop_source(D, 1, "arrays", "block_arrays_1"), "block_arrays_1")
     parts += jitted(loop_source(D, R, "cdmp", "block_cdmp"), "block_cdmp")
     parts += jitted(loop_source(D, R, "dmp", "block_dmp"), "block_dmp")
     for fn in (basis_sum_into, copy_rows, cdmp_fill, dmp_fill, schedules):

@@ -148,8 +148,8 @@ class PI2(Learner):
         # sum_i W[i,d] sum_k P[k,i] eps[k,d], reordered to avoid the (S, N, D) intermediate
         self.mean = self.mean + np.einsum("skd,skd->sd", eps, p @ self._time_weights)
         order = np.argsort(S[..., 0], axis=1, kind="stable")[:, : self.sigma]
-        self._reuse_theta = np.take_along_axis(thetas, order[..., None], axis=1)
-        self._reuse_cost = np.take_along_axis(costs, order[..., None], axis=1)
+        seeds = np.arange(order.shape[0])[:, None]
+        self._reuse_theta, self._reuse_cost = thetas[seeds, order], costs[seeds, order]
 
     def state_dict(self):
         st = super().state_dict()
@@ -194,8 +194,8 @@ class PoWER(Learner):
         all_theta = np.concatenate([self._best_theta, thetas], axis=1)
         all_q = np.concatenate([self._best_q, q], axis=1)
         order = np.argsort(-all_q, axis=1, kind="stable")[:, : self.sigma]
-        self._best_theta = np.take_along_axis(all_theta, order[..., None], axis=1)
-        self._best_q = np.take_along_axis(all_q, order, axis=1)
+        seeds = np.arange(order.shape[0])[:, None]
+        self._best_theta, self._best_q = all_theta[seeds, order], all_q[seeds, order]
         total = self._best_q.sum(axis=1)
         eps = self._best_theta - self.mean[:, None, :]
         step = np.einsum("sk,skd->sd", self._best_q, eps)

@@ -48,7 +48,8 @@ def _references(D: int, r: int, source: str) -> tuple[list[str], list[str]]:
 def loop_source(D: int, R: int = 1, source: str = "arrays", name: str = "block") -> str:
     """The rollout loop for :math:`D` over a block of ``R`` rollouts stepped side by side.
 
-    ``block(S, xr, vr, vb, K, kappa, m, d, dt, x0, v0, x, v, a, field, has_field, b0)`` (named ``name``) runs
+    ``block(S, xr, vr, vb, K, kappa, m, d, dt, x0, v0, x, v, a, field, has_field, b0, keep_v, keep_refs)``
+    (named ``name``) runs
     rollouts ``b0 .. b0+R-1`` of the batch arrays ``x, v`` (B, N+1, D) and ``a`` (B, N, D), each
     from ``x0, v0``: command :math:`i` answers state :math:`i` (eq. 1, ``command``) and the plant
     (``step``, with ``force`` when ``has_field``) gives state :math:`i+1`.  The references come
@@ -61,7 +62,9 @@ def loop_source(D: int, R: int = 1, source: str = "arrays", name: str = "block")
     * ``"dmp"``: ``S[r]`` holds :math:`x_{t,d}`, :math:`\\dot x_{t,d}` and the diagonal of
       :math:`K_t`; written to ``xr`` and the diagonal of ``K``.
 
-    The R rollouts' arithmetic is independent and each one's is exactly that of a single rollout:
+    ``keep_v`` False leaves ``v`` unwritten, ``keep_refs`` False ``xr`` and ``K`` (a buffered source):
+    the learning loop keeps only what its task reads.  The R rollouts' arithmetic is independent
+    and each one's is exactly that of a single rollout:
     stepping them side by side only lets the processor overlap their chains of dependent
     operations (each step waits on the previous one).
     """
@@ -70,11 +73,13 @@ def loop_source(D: int, R: int = 1, source: str = "arrays", name: str = "block")
     def names(prefix: str, r: int) -> str:
         return ", ".join(f"{prefix}{c}_{r}" for c in dims)
 
-    lines = [f"def {name}(S, xr, vr, vb, K, kappa, m, d, dt, x0, v0, x, v, a, field, has_field, b0):"]
+    lines = [f"def {name}(S, xr, vr, vb, K, kappa, m, d, dt, x0, v0, x, v, a, field, has_field, b0, keep_v, keep_refs):"]
     for r in range(R):
         lines += [f"    b_{r} = b0 + {r}",
                   "    " + "; ".join(f"p{c}_{r} = x0[{c}]; q{c}_{r} = v0[{c}]" for c in dims),
-                  "    " + "; ".join(f"x[b_{r}, 0, {c}] = p{c}_{r}; v[b_{r}, 0, {c}] = q{c}_{r}" for c in dims)]
+                  "    " + "; ".join(f"x[b_{r}, 0, {c}] = p{c}_{r}" for c in dims),
+                  "    if keep_v:",
+                  "        " + "; ".join(f"v[b_{r}, 0, {c}] = q{c}_{r}" for c in dims)]
     lines.append("    for i in range(x.shape[1] - 1):")
     stores = []
     for r in range(R):
@@ -94,9 +99,11 @@ def loop_source(D: int, R: int = 1, source: str = "arrays", name: str = "block")
         pq = f"{names('p', r)}, {names('q', r)}"
         lines.append(f"            {pq} = step(m, d, dt, {pq}, {names('a', r)})")
     for r in range(R):
-        lines.append("        " + "; ".join(f"a[b_{r}, i, {c}] = a{c}_{r}; x[b_{r}, i + 1, {c}] = p{c}_{r}; "
-                                          f"v[b_{r}, i + 1, {c}] = q{c}_{r}" for c in dims))
-    lines += ["        " + line for line in stores]
+        lines.append("        " + "; ".join(f"a[b_{r}, i, {c}] = a{c}_{r}; x[b_{r}, i + 1, {c}] = p{c}_{r}" for c in dims))
+    lines += ["        if keep_v:"] + ["            " + "; ".join(f"v[b_{r}, i + 1, {c}] = q{c}_{r}" for c in dims)
+                                        for r in range(R)]
+    if stores:
+        lines += ["        if keep_refs:"] + ["            " + line for line in stores]
     return "\n".join(lines) + "\n"
 
 

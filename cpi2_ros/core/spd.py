@@ -68,6 +68,15 @@ def min_eigenvalue_2x2(K: np.ndarray) -> np.ndarray:
     return 0.5 * (a + c) - np.hypot(0.5 * (a - c), b)
 
 
+def min_eigenvalue_free(k: np.ndarray) -> np.ndarray:
+    """:func:`min_eigenvalue` of the matrices with free entries ``k`` (..., D(D+1)/2); in the plane
+    straight from :math:`(k_{11}, k_{12}, k_{22})`, the same numbers as from the matrix."""
+    if k.shape[-1] == 3:
+        a, b, c = k[..., 0], k[..., 1], k[..., 2]
+        return 0.5 * (a + c) - np.hypot(0.5 * (a - c), b)
+    return min_eigenvalue(_sym(k))
+
+
 def min_eigenvalue(K: np.ndarray) -> np.ndarray:
     """Smallest eigenvalue of symmetric (..., D, D) matrices: closed form for D <= 2, else LAPACK."""
     D = K.shape[-1]
@@ -100,11 +109,10 @@ def project_spd(k: np.ndarray, floor: float) -> np.ndarray:
 
     Matrices already at or above the floor are returned bit for bit unchanged.
     """
-    K = _sym(k)
-    low = min_eigenvalue(K) < floor
+    low = min_eigenvalue_free(k) < floor
     if not np.any(low):
         return k
-    w, V = np.linalg.eigh(K[low])
+    w, V = np.linalg.eigh(_sym(k[low]))
     Kc = np.einsum("...ij,...j,...kj->...ik", V, np.maximum(w, floor), V)
     # Rounding can leave the rebuilt matrix a hair under the floor: lift it until it is not,
     # so that projection is idempotent and the floor holds exactly.
@@ -117,7 +125,7 @@ def _lift_to_floor(kc: np.ndarray, floor: float) -> np.ndarray:
     """Shift matrices (n, D(D+1)/2) by :math:`sI` until their smallest eigenvalue is at least ``floor``."""
     diag = diagonal_free(dof_of_free(kc.shape[-1]))
     for _ in range(8):
-        short = floor - min_eigenvalue(_sym(kc))
+        short = floor - min_eigenvalue_free(kc)
         if not np.any(short > 0):
             break
         lift = np.where(short > 0, short + 4 * np.finfo(float).eps * np.abs(kc).max(-1), 0.0)
@@ -133,8 +141,7 @@ def project_spd_diagonal(k: np.ndarray, floor: float) -> np.ndarray:
     :math:`K + sI` with :math:`s` the shortfall, which lifts the smallest eigenvalue onto the floor
     and keeps the eigenvectors.  Matrices at or above the floor are returned bit for bit.
     """
-    K = _sym(k)
-    low = min_eigenvalue(K) < floor
+    low = min_eigenvalue_free(k) < floor
     if not np.any(low):
         return k
     diag = diagonal_free(dof_of_free(k.shape[-1]))

@@ -34,6 +34,8 @@ class Task:
         self.power_lambda = float(settings["learner"]["power_lambda"])
         self.goal = np.asarray(settings["demo"]["goal"], float)
         self.goal_weight = float(t["goal_weight"])
+        # the Trajectory fields the task reads: positions and commands; the last reference for a goal
+        self.fields = frozenset({"x", "a"} | ({"x_ref"} if self.goal_weight else set()))
 
     def goal_error(self, traj) -> np.ndarray:
         """:math:`\\|g - x_{t_N}\\|` [m], the distance of the final state from the goal, (B,)."""
@@ -81,8 +83,18 @@ class Task:
         """:math:`\\sum_t r_t`, the cost reported as the noiseless cost, shape (B,)."""
         return self.step_costs(traj).sum(axis=-1)
 
-    def success(self, traj) -> np.ndarray:  # pragma: no cover - overridden
-        raise NotImplementedError
+    def success(self, traj) -> np.ndarray:
+        """Whether each rollout achieves the task, (B,)."""
+        return self.succeeded(self.errors(traj))
+
+    def succeeded(self, errors: np.ndarray) -> np.ndarray:
+        """:meth:`success` from the :meth:`errors` already computed: every error within the tolerance."""
+        return np.all(errors <= self.tolerance, axis=-1)
+
+    def evaluate(self, traj) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """:meth:`total_cost`, :meth:`success`, :meth:`errors` and :meth:`goal_error` at once."""
+        errors = self.errors(traj)
+        return self.total_cost(traj), self.succeeded(errors), errors, self.goal_error(traj)
 
 
 class ViaPoints(Task):
@@ -102,9 +114,6 @@ class ViaPoints(Task):
     def state_costs(self, traj):
         d = traj.x[:, self.via_steps] - self.points
         return self.weight * np.einsum("bvd,bvd->bv", d, d)
-
-    def success(self, traj):
-        return np.all(self.errors(traj) <= self.tolerance, axis=-1)
 
 
 class ViaPointsBoolean(ViaPoints):
@@ -136,15 +145,13 @@ class ViaGains(Task):
         t = settings["task"]
         self.gains = np.asarray(t["via_gains"], float)
         self.weight, self.tolerance = float(t["gain_weight"]), float(t["gain_tolerance"])
+        self.fields = self.fields | {"K"}
 
     def errors(self, traj):
         return np.linalg.norm(traj.K[:, self.via_steps] - self.gains, axis=(-2, -1))
 
     def state_costs(self, traj):
         return self.weight * self.errors(traj) ** 2
-
-    def success(self, traj):
-        return np.all(self.errors(traj) <= self.tolerance, axis=-1)
 
 
 class Coupling(Task):
@@ -177,6 +184,7 @@ class Coupling(Task):
         e = (end - c) / np.linalg.norm(end - c)
         self.corridor_start, self.across_basis = c, across_basis(e)
         self.corridor_weight, self.stiffness_weight = float(t["corridor_weight"]), float(t["stiffness_weight"])
+        self.fields = self.fields | {"K", "x_ref"}
         self.tolerance, self.goal_tolerance = float(t["corridor_tolerance"]), float(t["goal_tolerance"])
 
     def _across_squared(self, x: np.ndarray) -> np.ndarray:
@@ -212,9 +220,8 @@ class Coupling(Task):
     def step_rewards(self, traj):
         return np.exp(-self.step_costs(traj) / self.power_lambda)
 
-    def success(self, traj):
-        e = self.errors(traj)
-        return (e[:, 0] <= self.tolerance) & (e[:, 1] <= self.goal_tolerance)
+    def succeeded(self, errors):
+        return (errors[:, 0] <= self.tolerance) & (errors[:, 1] <= self.goal_tolerance)
 
 
 TASK_CLASSES = {c.name: c for c in (ViaPoints, ViaPointsBoolean, ViaGains, Coupling)}
