@@ -6,7 +6,9 @@ import pytest
 
 from cpi2_ros.bench import measure_pingpong, measure_pingpong_pairs, run_bench
 
-INPROCESS_KEYS = ("numba_compile_s", "inprocess_rollouts_per_s", "inprocess_rollouts_per_s_numpy",
+INPROCESS_KEYS = ("numba_compile_s", "numba_cache_load_s", "inprocess_rollouts_per_s", "inprocess_kernel_rollouts_per_s",
+                  "inprocess_rollouts_per_s_d3", "inprocess_rollouts_per_s_d6", "inprocess_rollouts_per_s_batch_10",
+                  "inprocess_rollouts_per_s_fresh_arrays", "inprocess_rollouts_per_s_numpy",
                   "reproduce_via_points_wall_s")
 
 

@@ -107,9 +107,6 @@ def rollout(schedules: Schedules, kappa: float, plant: PointMass, x0, v0, engine
     return Trajectory(x=x, v=v, a=a, K=K, x_ref=xr)
 
 
-TRAJECTORY_FIELDS = ("x", "v", "a", "K", "x_ref")
-
-
 def run_policy(policy: Policy, thetas: np.ndarray, plant: PointMass, x0, v0, engine: str = "auto",
                out: Trajectory | None = None, keep: frozenset | set | None = None) -> Trajectory:
     """Whole rollouts of parameters ``thetas`` (B, dim): the schedules of ``policy``, then :func:`rollout`.
@@ -124,9 +121,9 @@ def run_policy(policy: Policy, thetas: np.ndarray, plant: PointMass, x0, v0, eng
         written over instead of allocating new ones: a learning loop spares the allocations and the
         first touches of its rollouts' memory.
     keep : set of str, optional
-        The fields of :class:`Trajectory` to fill (default: all).  ``x`` and ``a`` always are;
-        without ``v``, ``K`` or ``x_ref`` those are None (a task that reads none of them spares the
-        memory traffic).  The numpy path ignores ``out`` and ``keep``.
+        The fields of :class:`Trajectory` to fill (default: all).  ``x`` and ``a`` always are,
+        ``K`` and ``x_ref`` go together; the ones left out are None (a task that reads none of them
+        spares the memory traffic).  The numpy path ignores ``out`` and ``keep``.
     """
     thetas = np.ascontiguousarray(np.atleast_2d(thetas), float)
     if not _use_numba(engine):
