@@ -37,7 +37,7 @@ reproduce: setup
 	$(CPI2) reproduce --task via-points-boolean --out $(OUT)/via-points-boolean
 	$(CPI2) reproduce --task coupling --out $(OUT)/coupling
 
-# The evidence of docs/science.md: every shipped study, one after the other (about 5 minutes).
+# The evidence of docs/science.md and docs/dimensions.md: every shipped study, one after the other (about 2 minutes).
 studies: setup
 	for f in studies/*.yaml; do $(CPI2) study $$f --out $(OUT)/studies/$$(basename $$f .yaml) --quiet || exit 1; done
 
