@@ -1,9 +1,11 @@
 """Batched in-process rollouts.
 
 Two interchangeable paths give the same numbers: a plain numpy loop over steps that calls
-:func:`~cpi2_ros.core.dynamics.impedance_command` and :meth:`PointMass.step`, and a numba kernel
-that calls numba-compiled versions of the very same per-step functions the ROS nodes call
-(:func:`impedance_command_xy`, :func:`point_mass_step_xy`, :func:`field_force_xy`).  The tests check they agree.
+:func:`~cpi2_ros.core.dynamics.impedance_command` and :meth:`PointMass.step`, and numba kernels
+(:mod:`~cpi2_ros.core.kernels`) that call numba-compiled versions of the very same per-step laws
+the ROS nodes call (:mod:`~cpi2_ros.core.laws`).  :func:`rollout` runs given schedules;
+:func:`run_policy` runs whole rollouts, parameters in, schedules computed inside the kernel.  The
+tests check that every path agrees bit for bit.
 """
 
 from __future__ import annotations
@@ -12,28 +14,29 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .dynamics import ForceField, PointMass, field_force_xy, impedance_command, impedance_command_xy, point_mass_step_xy
-from .policies import Schedules
+from .dynamics import ForceField, PointMass, impedance_command
+from .kernels import kernels, no_field, numba, numba_available
+from .policies import Policy, Schedules
 
-try:  # numba is optional (the `fast` extra)
-    import numba
-except ImportError:  # pragma: no cover - depends on the environment
-    numba = None
+__all__ = ["Trajectory", "command_deviation", "numba_available", "plant_deviation", "plant_from_settings",
+           "rollout", "run_policy"]
 
 
 @dataclass
 class Trajectory:
-    """A batch of executed rollouts.
+    """A batch of executed rollouts in :math:`D` dimensions.
 
     Attributes
     ----------
-    x, v : ndarray, shape (B, N+1, 2)
-        States :math:`x_{t_i}, \\dot x_{t_i}` for i = 0..N (state i is seen by command i).
-    a : ndarray, shape (B, N, 2)
+    x, v : ndarray, shape (B, N+1, D)
+        States :math:`x_{t_i}, \\dot x_{t_i}` for i = 0..N (state i is seen by command i).  ``v``,
+        ``K`` and ``x_ref`` are None in a learning loop's rollouts whose task does not read them
+        (:func:`run_policy` with ``keep``).
+    a : ndarray, shape (B, N, D)
         Commands :math:`\\ddot x_{t_i,d}`.
-    K : ndarray, shape (B, N, 2, 2)
+    K : ndarray, shape (B, N, D, D)
         Applied stiffness :math:`K_{t_i}`.
-    x_ref : ndarray, shape (B, N, 2)
+    x_ref : ndarray, shape (B, N, D)
         Reference :math:`x_{t_i,d}`.
     """
 
@@ -43,12 +46,16 @@ class Trajectory:
     K: np.ndarray
     x_ref: np.ndarray
 
+    def __getitem__(self, b) -> "Trajectory":
+        """The rollouts ``b`` (a slice keeps the batch axis); fields not kept stay None."""
+        return Trajectory(*(None if f is None else f[b] for f in (self.x, self.v, self.a, self.K, self.x_ref)))
+
 
 def _rollout_numpy(xr, vr, K, kappa, plant: PointMass, x0, v0):
-    B, N = xr.shape[:2]
-    x = np.empty((B, N + 1, 2))
-    v = np.empty((B, N + 1, 2))
-    a = np.empty((B, N, 2))
+    B, N, D = xr.shape
+    x = np.empty((B, N + 1, D))
+    v = np.empty((B, N + 1, D))
+    a = np.empty((B, N, D))
     x[:, 0], v[:, 0] = x0, v0
     for i in range(N):
         a[:, i] = impedance_command(K[:, i], xr[:, i], vr[:, i], kappa, x[:, i], v[:, i])
@@ -56,73 +63,99 @@ def _rollout_numpy(xr, vr, K, kappa, plant: PointMass, x0, v0):
     return x, v, a
 
 
-def _make_kernel(command, step, force):
-    """The batched rollout loop around the given per-step functions (numba-compiled ones).
-
-    ``field`` is :attr:`ForceField.params`; ``has_field`` False skips it (the paper's plant).
-    """
-
-    def kernel(xr, vr, K, kappa, m, d, dt, x0, v0, x, v, a, field, has_field):  # pragma: no cover - compiled
-        B, N = xr.shape[0], xr.shape[1]
-        for b in range(B):
-            p0, p1, q0, q1 = x0[0], x0[1], v0[0], v0[1]
-            x[b, 0, 0], x[b, 0, 1], v[b, 0, 0], v[b, 0, 1] = p0, p1, q0, q1
-            for i in range(N):
-                a0, a1 = command(K[b, i, 0, 0], K[b, i, 0, 1], K[b, i, 1, 0], K[b, i, 1, 1], xr[b, i, 0],
-                                 xr[b, i, 1], vr[b, i, 0], vr[b, i, 1], kappa, p0, p1, q0, q1)
-                a[b, i, 0], a[b, i, 1] = a0, a1
-                if has_field:
-                    f0, f1 = force(field, p0, p1)
-                    p0, p1, q0, q1 = step(m, d, dt, p0, p1, q0, q1, a0, a1, f0, f1)
-                else:
-                    p0, p1, q0, q1 = step(m, d, dt, p0, p1, q0, q1, a0, a1)
-                x[b, i + 1, 0], x[b, i + 1, 1], v[b, i + 1, 0], v[b, i + 1, 1] = p0, p1, q0, q1
-
-    return kernel
+def _use_numba(engine: str) -> bool:
+    if engine == "numba" and numba is None:
+        raise RuntimeError("engine 'numba' requested but numba is not installed (pip install '.[fast]')")
+    if engine not in ("auto", "numba", "numpy"):
+        raise ValueError(f"unknown engine {engine!r}")
+    return engine == "numba" or (engine == "auto" and numba is not None)
 
 
-_compiled = None
-_NO_FIELD = ForceField(stretch=(0.0, 1.0)).params  # a placeholder of the right type; skipped
+def _field_args(plant: PointMass, D: int) -> tuple:
+    if plant.field is not None and plant.field.n_dof != D:
+        raise ValueError(f"the force field is {plant.field.n_dof}-dimensional, the rollouts {D}-dimensional")
+    return (plant.field.params if plant.field is not None else no_field(D)), plant.field is not None
 
 
-def numba_available() -> bool:
-    return numba is not None
-
-
-def _kernel():
-    """Compile (once per process) the loop with numba versions of the shared per-step functions."""
-    global _compiled
-    if _compiled is None:
-        jit = numba.njit(cache=False, nogil=True)
-        _compiled = jit(_make_kernel(jit(impedance_command_xy), jit(point_mass_step_xy), jit(field_force_xy)))
-    return _compiled
-
-
-def rollout(schedules: Schedules, kappa: float, plant: PointMass, x0, v0, engine: str = "auto") -> Trajectory:
+def rollout(schedules: Schedules, kappa: float, plant: PointMass, x0, v0, engine: str = "auto",
+            out: Trajectory | None = None) -> Trajectory:
     """Run a batch of rollouts from ``x0, v0`` under ``schedules``.
 
     Parameters
     ----------
     engine : {"auto", "numba", "numpy"}
         ``"auto"`` uses the compiled kernel when numba is installed.
+    out : Trajectory, optional
+        A trajectory of the same shapes whose state and command arrays the kernel writes over (see
+        :func:`run_policy`); the numpy path ignores it.
     """
     xr = np.ascontiguousarray(schedules.x_ref, float)
     vr = np.ascontiguousarray(schedules.v_ref, float)
     K = np.ascontiguousarray(schedules.K, float)
     x0, v0 = np.asarray(x0, float), np.asarray(v0, float)
-    if engine == "numba" or (engine == "auto" and numba is not None):
-        if numba is None:
-            raise RuntimeError("engine 'numba' requested but numba is not installed (pip install '.[fast]')")
-        B, N = xr.shape[:2]
-        x, v, a = np.empty((B, N + 1, 2)), np.empty((B, N + 1, 2)), np.empty((B, N, 2))
-        field = plant.field.params if plant.field is not None else _NO_FIELD
-        _kernel()(xr, vr, K, float(kappa), plant.mass, plant.damping, plant.dt, x0, v0, x, v, a, field,
-                  plant.field is not None)
-    elif engine in ("numpy", "auto"):
-        x, v, a = _rollout_numpy(xr, vr, K, float(kappa), plant, x0, v0)
+    B, N, D = xr.shape
+    if _use_numba(engine):
+        if out is not None and out.x.shape == (B, N + 1, D):
+            x, v, a = out.x, out.v, out.a
+        else:
+            x, v, a = np.empty((B, N + 1, D)), np.empty((B, N + 1, D)), np.empty((B, N, D))
+        kernels(D).schedules(xr, vr, K, float(kappa), plant.mass, plant.damping, plant.dt, x0, v0, x, v, a,
+                             *_field_args(plant, D), True)
     else:
-        raise ValueError(f"unknown engine {engine!r}")
+        _field_args(plant, D)
+        x, v, a = _rollout_numpy(xr, vr, K, float(kappa), plant, x0, v0)
     return Trajectory(x=x, v=v, a=a, K=K, x_ref=xr)
+
+
+def run_policy(policy: Policy, thetas: np.ndarray, plant: PointMass, x0, v0, engine: str = "auto",
+               out: Trajectory | None = None, keep: frozenset | set | None = None) -> Trajectory:
+    """Whole rollouts of parameters ``thetas`` (B, dim): the schedules of ``policy``, then :func:`rollout`.
+
+    With numba the schedules are computed inside the kernel, a block of rollouts at a time (the
+    same sums in the same order as :meth:`Policy.schedules`, so the same bits as the numpy path).
+
+    Parameters
+    ----------
+    out : Trajectory, optional
+        A trajectory of this policy from an earlier call, whose arrays (where their shapes fit) are
+        written over instead of allocating new ones: a learning loop spares the allocations and the
+        first touches of its rollouts' memory.
+    keep : set of str, optional
+        The fields of :class:`Trajectory` to fill (default: all).  ``x`` and ``a`` always are,
+        ``K`` and ``x_ref`` go together; the ones left out are None (a task that reads none of them
+        spares the memory traffic).  The numpy path ignores ``out`` and ``keep``.
+    """
+    thetas = np.ascontiguousarray(np.atleast_2d(thetas), float)
+    if not _use_numba(engine):
+        return rollout(policy.schedules(thetas), policy.kappa, plant, x0, v0, "numpy")
+    D, P, B = policy.n_dof, policy.n_basis, thetas.shape[0]
+    N = policy.basis.n_steps
+    keep_v, keep_refs = keep is None or "v" in keep, keep is None or bool({"K", "x_ref"} & set(keep))
+    x, a = _buffer(out, "x", (B, N + 1, D), True), _buffer(out, "a", (B, N, D), True)
+    v, xr = _buffer(out, "v", (B, N + 1, D), keep_v), _buffer(out, "x_ref", (B, N, D), keep_refs)
+    K = _buffer(out, "K", (B, N, D, D), keep_refs, np.zeros)  # a DMP writes the diagonal only
+    x0, v0 = np.asarray(x0, float), np.asarray(v0, float)
+    rest = (float(policy.kappa), plant.mass, plant.damping, plant.dt, x0, v0, x, v, a, K, xr, *_field_args(plant, D),
+            keep_v, keep_refs)
+    # contiguous copies: one compiled specialisation of the kernel for every batch
+    a_part = np.ascontiguousarray(thetas[:, :D * P]).reshape(B, P, D)
+    k_part = np.ascontiguousarray(thetas[:, D * P:]).reshape(B, P, -1)
+    if policy.kind == "cdmp":
+        kernels(D).cdmp((policy.basis_T, a_part, k_part), *rest)
+    elif policy.kind == "dmp":
+        tmp = np.empty((3 * D, N))
+        kernels(D).dmp((*policy.kernel_arrays, a_part, k_part, policy.feedforward, tmp), *rest)
+    else:  # pragma: no cover - every policy is one of the two
+        raise ValueError(f"no kernel for policy kind {policy.kind!r}")
+    return Trajectory(x, v if keep_v else None, a, K if keep_refs else None, xr if keep_refs else None)
+
+
+def _buffer(out: Trajectory | None, name: str, shape: tuple, kept: bool, make=np.empty) -> np.ndarray:
+    """The array the kernel writes ``name`` into: ``out``'s when it fits, else a new one; a small dummy
+    the kernel never writes when the field is not kept."""
+    shape = shape if kept else (1, 1) + shape[2:]
+    have = None if out is None else getattr(out, name)
+    return have if have is not None and have.shape == shape else make(shape)
 
 
 def plant_from_settings(settings) -> PointMass:
@@ -144,9 +177,9 @@ def command_deviation(schedules: Schedules, kappa: float, x: np.ndarray, v: np.n
     ----------
     schedules : Schedules
         References of B rollouts, arrays (B, N, ...).
-    x, v : ndarray, shape (B, N+1, 2) or (B, N, 2)
+    x, v : ndarray, shape (B, N+1, D) or (B, N, D)
         Recorded states; state i is the one command i answered.
-    a : ndarray, shape (B, N, 2)
+    a : ndarray, shape (B, N, D)
         Recorded commands.
 
     Returns
@@ -171,9 +204,9 @@ def plant_deviation(plant: PointMass, x0, v0, x: np.ndarray, v: np.ndarray, a: n
 
     Parameters
     ----------
-    x, v : ndarray, shape (B, N+1, 2)
+    x, v : ndarray, shape (B, N+1, D)
         Recorded states, the final one included.
-    a : ndarray, shape (B, N, 2)
+    a : ndarray, shape (B, N, D)
         Recorded commands.
 
     Returns
@@ -181,7 +214,7 @@ def plant_deviation(plant: PointMass, x0, v0, x: np.ndarray, v: np.ndarray, a: n
     ndarray, shape (B,)
     """
     xn, vn = plant.step(x[:, :-1], v[:, :-1], a)
-    want = np.concatenate([np.broadcast_to(np.concatenate([x0, v0]), (x.shape[0], 1, 4)),
+    want = np.concatenate([np.broadcast_to(np.concatenate([x0, v0]), (x.shape[0], 1, 2 * x.shape[-1])),
                            np.concatenate([xn, vn], -1)], 1)
     got = np.concatenate([x, v], -1)
     return np.max(np.abs(got - want) / (1.0 + np.abs(want)), axis=(1, 2))
