@@ -21,14 +21,18 @@ _here = os.path.dirname(os.path.abspath(__file__))
 
 def _data_files():
     files = [
-        ('share/ament_index/resource_index/packages',
-            ['resource/' + package_name]),
+        ('share/ament_index/resource_index/packages', ['resource/' + package_name]),
         ('share/' + package_name, ['package.xml']),
     ]
     # data_files sources must be paths relative to the project root (absolute
     # ones are rejected in wheels), so glob relative to setup.py's directory.
-    for subdir, pattern in (('launch', '*.launch.py'), ('config', '*.yaml'), ('config/presets', '*.yaml'),
-                            ('config/foxglove', '*.json'), ('studies', '*.yaml')):
+    for subdir, pattern in (
+        ('launch', '*.launch.py'),
+        ('config', '*.yaml'),
+        ('config/presets', '*.yaml'),
+        ('config/foxglove', '*.json'),
+        ('studies', '*.yaml'),
+    ):
         matches = sorted(glob(os.path.join(subdir, pattern), root_dir=_here))
         if matches:
             files.append((os.path.join('share', package_name, subdir), matches))
@@ -40,7 +44,8 @@ setup(
     version='0.1.0',
     packages=find_packages(
         include=['cpi2_ros', 'cpi2_ros.*', 'msg_helpers', 'msg_helpers.*'],
-        exclude=['test', 'test.*']),
+        exclude=['test', 'test.*'],
+    ),
     data_files=_data_files(),
     python_requires='>=3.10',
     install_requires=[
@@ -55,6 +60,7 @@ setup(
         'test': [
             'pytest',
             'hypothesis',
+            'ruff',
             'rosbags',
             'psutil',
             'colcon-core',

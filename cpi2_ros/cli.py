@@ -27,7 +27,9 @@ def _algorithms(text: str) -> list[str]:
     names = [a.strip() for a in text.split(",") if a.strip()]
     bad = [a for a in names if a not in ALGORITHMS]
     if bad or not names:
-        raise argparse.ArgumentTypeError(f"unknown algorithm(s) {', '.join(bad) or text!r}; choose from {', '.join(ALGORITHMS)}")
+        raise argparse.ArgumentTypeError(
+            f"unknown algorithm(s) {', '.join(bad) or text!r}; choose from {', '.join(ALGORITHMS)}"
+        )
     return names
 
 
@@ -100,8 +102,13 @@ def cmd_reproduce(args) -> int:
     e = settings["experiment"]
     total = len(e["algorithms"]) * e["rollouts"]
     t0 = time.perf_counter()
-    with tqdm(total=total, unit="rollout", desc=f"{args.task} x {e['seeds']} seeds", file=sys.stderr,
-              disable=args.quiet) as bar:
+    with tqdm(
+        total=total,
+        unit="rollout",
+        desc=f"{args.task} x {e['seeds']} seeds",
+        file=sys.stderr,
+        disable=args.quiet,
+    ) as bar:
         results, sessions = reproduce(settings, bar.update)
     wall = time.perf_counter() - t0
     results["summary"] = summarise(results)
@@ -109,11 +116,15 @@ def cmd_reproduce(args) -> int:
     (out / "results.json").write_text(json.dumps(results, indent=1))
     figures = write_figures(results, sessions, out)
     print(f"{args.task}: {e['seeds']} seeds x {e['rollouts']} rollouts in {wall:.1f} s")
-    print(f"{'algorithm':10s} {'rollouts to task (median [q25-q75])':38s} reached  final cost (median)")
+    print(
+        f"{'algorithm':10s} {'rollouts to task (median [q25-q75])':38s} reached  final cost (median)"
+    )
     for row in results["summary"]:
-        print(f"{row['algorithm']:10s} {row['rollouts_to_task_median']:7.1f} [{row['rollouts_to_task_q25']:.0f}-"
-              f"{row['rollouts_to_task_q75']:.0f}]{'':22s} {row['reached']:2d}/{row['seeds']:<2d}   "
-              f"{row['final_cost_median']:.4g}")
+        print(
+            f"{row['algorithm']:10s} {row['rollouts_to_task_median']:7.1f} [{row['rollouts_to_task_q25']:.0f}-"
+            f"{row['rollouts_to_task_q75']:.0f}]{'':22s} {row['reached']:2d}/{row['seeds']:<2d}   "
+            f"{row['final_cost_median']:.4g}"
+        )
     print(f"wrote {out / 'results.json'}, " + ", ".join(str(p) for p in figures))
     return 0
 
@@ -128,13 +139,20 @@ def cmd_study(args) -> int:
     total = sum(c["settings"]["experiment"]["rollouts"] for c in study["cells"])
     command = f"cpi2 study {args.study} --out {args.out}"
     t0 = time.perf_counter()
-    with tqdm(total=total, unit="rollout", desc=f"{study['name']}: {len(study['cells'])} cells x "
-              f"{study['seeds']} seeds", file=sys.stderr, disable=args.quiet) as bar:
+    with tqdm(
+        total=total,
+        unit="rollout",
+        desc=f"{study['name']}: {len(study['cells'])} cells x {study['seeds']} seeds",
+        file=sys.stderr,
+        disable=args.quiet,
+    ) as bar:
         rows, sessions = run_study(study, bar.update)
     wall = time.perf_counter() - t0
     paths = write_study(study, rows, sessions, out, command, wall)
     print(markdown_table(study, rows, command))
-    print(f"{study['name']}: {len(rows)} cells x {study['seeds']} seeds x {study['rollouts']} rollouts in {wall:.1f} s")
+    print(
+        f"{study['name']}: {len(rows)} cells x {study['seeds']} seeds x {study['rollouts']} rollouts in {wall:.1f} s"
+    )
     print("wrote " + ", ".join(str(p) for p in paths))
     return 0
 
@@ -142,7 +160,12 @@ def cmd_study(args) -> int:
 def cmd_bench(args) -> int:
     from .bench import run_bench
 
-    print(json.dumps(run_bench(inprocess_only=args.inprocess, quick=args.quick, rounds=args.rounds), indent=1))
+    print(
+        json.dumps(
+            run_bench(inprocess_only=args.inprocess, quick=args.quick, rounds=args.rounds),
+            indent=1,
+        )
+    )
     return 0
 
 
@@ -150,63 +173,139 @@ def _add_ros_commands(sub) -> None:
     """``run``, ``replay`` and ``inspect``: their parsers import nothing of rclpy, their commands do."""
     from .ros.run_files import DEFAULT_RECORD, RECORDABLE, STEP_RELIABILITY_CHOICES
 
-    r = sub.add_parser("run", help="learn through the ROS 2 graph (simulator, controller, learner processes)")
+    r = sub.add_parser(
+        "run", help="learn through the ROS 2 graph (simulator, controller, learner processes)"
+    )
     r.add_argument("--task", choices=TASKS, default="via-points")
     r.add_argument("--algorithm", choices=ALGORITHMS, default="cpi2")
     r.add_argument("--rollouts", type=_positive_int, default=60)
     r.add_argument("--seed", type=_non_negative_int, default=0)
-    r.add_argument("--out", default=None, help="run folder (default runs/<task>-<algorithm>-seed<S>)")
-    r.add_argument("--workers", type=_positive_int, default=1, help="simulator+controller pairs in /worker_i")
+    r.add_argument(
+        "--out", default=None, help="run folder (default runs/<task>-<algorithm>-seed<S>)"
+    )
+    r.add_argument(
+        "--workers", type=_positive_int, default=1, help="simulator+controller pairs in /worker_i"
+    )
     r.add_argument("--config", default=None, help="YAML with the nested settings it changes")
-    r.add_argument("--resume", metavar="DIR", default=None, help="continue the interrupted run in DIR")
-    r.add_argument("--domain-id", dest="domain_id", type=_non_negative_int, default=None,
-                   help="ROS_DOMAIN_ID (default: $ROS_DOMAIN_ID, else one picked for this run)")
-    r.add_argument("--rollout-timeout", dest="rollout_timeout", type=_positive_float, default=None,
-                   help="upper bound of the stall timeout [s] (default 10): a rollout without its report for "
-                        "20x the median rollout of the run (at least 0.5 s, at most this) is re-run")
-    r.add_argument("--verify-senders", dest="verify_senders", action="store_true",
-                   help="learner records only messages published by its own workers (a GID check of every message)")
-    r.add_argument("--record", nargs="+", choices=RECORDABLE, default=None, metavar="TOPIC",
-                   help=f"what the learner records in the bags, of {', '.join(RECORDABLE)}: 'rollout' (each "
-                        "rollout's policy, start and rollout/done trajectory) always; the others are per-step "
-                        f"topics (default: {' '.join(DEFAULT_RECORD)})")
-    r.add_argument("--step-reliability", dest="step_reliability", choices=STEP_RELIABILITY_CHOICES, default=None,
-                   help="QoS offer of the workers' per-step topics (default: reliable when a per-step topic is "
-                        "recorded, else best effort; the lockstep loop resends what is lost)")
-    r.add_argument("--compose", action="store_true",
-                   help="run each worker's simulator and controller in one process (about 3x the steps/s; "
-                        "see the worker executable)")
-    r.add_argument("--no-pin", dest="pin", action="store_false",
-                   help="do not pin each worker's simulator and controller to one CPU")
+    r.add_argument(
+        "--resume", metavar="DIR", default=None, help="continue the interrupted run in DIR"
+    )
+    r.add_argument(
+        "--domain-id",
+        dest="domain_id",
+        type=_non_negative_int,
+        default=None,
+        help="ROS_DOMAIN_ID (default: $ROS_DOMAIN_ID, else one picked for this run)",
+    )
+    r.add_argument(
+        "--rollout-timeout",
+        dest="rollout_timeout",
+        type=_positive_float,
+        default=None,
+        help="upper bound of the stall timeout [s] (default 10): a rollout without its report for "
+        "20x the median rollout of the run (at least 0.5 s, at most this) is re-run",
+    )
+    r.add_argument(
+        "--verify-senders",
+        dest="verify_senders",
+        action="store_true",
+        help="learner records only messages published by its own workers (a GID check of every message)",
+    )
+    r.add_argument(
+        "--record",
+        nargs="+",
+        choices=RECORDABLE,
+        default=None,
+        metavar="TOPIC",
+        help=f"what the learner records in the bags, of {', '.join(RECORDABLE)}: 'rollout' (each "
+        "rollout's policy, start and rollout/done trajectory) always; the others are per-step "
+        f"topics (default: {' '.join(DEFAULT_RECORD)})",
+    )
+    r.add_argument(
+        "--step-reliability",
+        dest="step_reliability",
+        choices=STEP_RELIABILITY_CHOICES,
+        default=None,
+        help="QoS offer of the workers' per-step topics (default: reliable when a per-step topic is "
+        "recorded, else best effort; the lockstep loop resends what is lost)",
+    )
+    r.add_argument(
+        "--compose",
+        action="store_true",
+        help="run each worker's simulator and controller in one process (about 3x the steps/s; "
+        "see the worker executable)",
+    )
+    r.add_argument(
+        "--no-pin",
+        dest="pin",
+        action="store_false",
+        help="do not pin each worker's simulator and controller to one CPU",
+    )
     r.add_argument("--quiet", action="store_true", help="learner output to DIR/logs/learner.log")
     r.set_defaults(func=cmd_run)
 
-    p = sub.add_parser("replay", help="publish a bag's messages at their recorded times, driving /clock")
+    p = sub.add_parser(
+        "replay", help="publish a bag's messages at their recorded times, driving /clock"
+    )
     p.add_argument("bag")
-    p.add_argument("--rate", type=float, default=1.0, help="time scale (2 = twice as fast; 0 = as fast as possible)")
-    p.add_argument("--no-steps", dest="steps", action="store_false",
-                   help="publish only the bag's messages: no states and commands from the rollout/done reports")
+    p.add_argument(
+        "--rate",
+        type=float,
+        default=1.0,
+        help="time scale (2 = twice as fast; 0 = as fast as possible)",
+    )
+    p.add_argument(
+        "--no-steps",
+        dest="steps",
+        action="store_false",
+        help="publish only the bag's messages: no states and commands from the rollout/done reports",
+    )
     p.set_defaults(func=cmd_replay)
 
-    i = sub.add_parser("inspect", help="topics, counts, policy of a bag; re-evaluate its policy in-process")
+    i = sub.add_parser(
+        "inspect", help="topics, counts, policy of a bag; re-evaluate its policy in-process"
+    )
     i.add_argument("bag")
     i.add_argument("--json", action="store_true", help="print the report as JSON")
     i.set_defaults(func=cmd_inspect)
 
 
 def _add_export_command(sub) -> None:
-    e = sub.add_parser("export", help="write a learned policy as parameters and a time series for a controller")
-    e.add_argument("source", metavar="RUN_OR_BAG", help="a run folder (its final epoch, or --epoch) or an epoch bag")
-    e.add_argument("--format", choices=("yaml", "csv", "npz"), default=None,
-                   help="file format (default: from the --out suffix); csv holds the time series, yaml and npz "
-                        "the parameters too")
-    e.add_argument("--rate", type=_positive_float, default=None, metavar="HZ",
-                   help="samples per second of the time series (default the graph's, 1/dt)")
-    e.add_argument("--epoch", type=_non_negative_int, default=None, help="the epoch whose mean to export "
-                   "(default the last; a bag holds one)")
-    e.add_argument("--interpolation", choices=("linear", "hold"), default="linear",
-                   help="between the policy's steps: linear, or hold each step's value (what the simulated "
-                        "controller does)")
+    e = sub.add_parser(
+        "export", help="write a learned policy as parameters and a time series for a controller"
+    )
+    e.add_argument(
+        "source",
+        metavar="RUN_OR_BAG",
+        help="a run folder (its final epoch, or --epoch) or an epoch bag",
+    )
+    e.add_argument(
+        "--format",
+        choices=("yaml", "csv", "npz"),
+        default=None,
+        help="file format (default: from the --out suffix); csv holds the time series, yaml and npz "
+        "the parameters too",
+    )
+    e.add_argument(
+        "--rate",
+        type=_positive_float,
+        default=None,
+        metavar="HZ",
+        help="samples per second of the time series (default the graph's, 1/dt)",
+    )
+    e.add_argument(
+        "--epoch",
+        type=_non_negative_int,
+        default=None,
+        help="the epoch whose mean to export (default the last; a bag holds one)",
+    )
+    e.add_argument(
+        "--interpolation",
+        choices=("linear", "hold"),
+        default="linear",
+        help="between the policy's steps: linear, or hold each step's value (what the simulated "
+        "controller does)",
+    )
     e.add_argument("--out", required=True, metavar="FILE", help="file to write")
     e.set_defaults(func=cmd_export)
 
@@ -216,7 +315,9 @@ def cmd_export(args) -> int:
 
     fmt = args.format or Path(args.out).suffix.lstrip(".").lower()
     if fmt not in FORMATS:
-        raise CliError(f"--out {args.out!r}: give --format ({', '.join(FORMATS)}) or a file ending in one")
+        raise CliError(
+            f"--out {args.out!r}: give --format ({', '.join(FORMATS)}) or a file ending in one"
+        )
     try:
         skill = load_skill(args.source, args.epoch)
         path = export_skill(skill, fmt, args.out, args.rate, args.interpolation)
@@ -225,8 +326,10 @@ def cmd_export(args) -> int:
     except OSError as exc:
         raise CliError(f"cannot write --out {args.out!r}: {exc.strerror or exc}") from None
     src = skill.source
-    print(f"cpi2 export: epoch {src['epoch']} of {src.get('algorithm')} on {src.get('task')} "
-          f"({skill.kind}, noiseless cost {src.get('noiseless_cost')}) -> {path}")
+    print(
+        f"cpi2 export: epoch {src['epoch']} of {src.get('algorithm')} on {src.get('task')} "
+        f"({skill.kind}, noiseless cost {src.get('noiseless_cost')}) -> {path}"
+    )
     return 0
 
 
@@ -241,7 +344,9 @@ def cmd_run(args) -> int:
     from .ros.launcher import run_graph
     from .ros.run_files import RUN_INFO
 
-    learner_params = [] if args.rollout_timeout is None else [f"rollout_timeout:={args.rollout_timeout!r}"]
+    learner_params = (
+        [] if args.rollout_timeout is None else [f"rollout_timeout:={args.rollout_timeout!r}"]
+    )
     if args.verify_senders:
         learner_params.append("trust_peers:=true")
     if args.resume is not None:
@@ -249,27 +354,61 @@ def cmd_run(args) -> int:
         try:
             info = json.loads((out / RUN_INFO).read_text())
         except (OSError, ValueError):
-            raise CliError(f"--resume {args.resume!r}: no readable {RUN_INFO} (not a cpi2 run folder?)") from None
-        return run_graph(info["task"], info["algorithm"], info["rollouts"], info["seed"], out, info["workers"],
-                         info.get("config"), resume=True, domain_id=args.domain_id, quiet=args.quiet,
-                         learner_params=learner_params, record=info.get("record"), pin=args.pin,
-                         step_reliability=args.step_reliability or info.get("step_reliability"),
-                         composed=args.compose or bool(info.get("composed")))
+            raise CliError(
+                f"--resume {args.resume!r}: no readable {RUN_INFO} (not a cpi2 run folder?)"
+            ) from None
+        return run_graph(
+            info["task"],
+            info["algorithm"],
+            info["rollouts"],
+            info["seed"],
+            out,
+            info["workers"],
+            info.get("config"),
+            resume=True,
+            domain_id=args.domain_id,
+            quiet=args.quiet,
+            learner_params=learner_params,
+            record=info.get("record"),
+            pin=args.pin,
+            step_reliability=args.step_reliability or info.get("step_reliability"),
+            composed=args.compose or bool(info.get("composed")),
+        )
     if args.config is not None and not Path(args.config).is_file():
         raise CliError(f"--config {args.config!r}: no such file")
-    out = Path(args.out or f"runs/{args.task}-{args.algorithm}-seed{args.seed}").expanduser().resolve()
+    out = (
+        Path(args.out or f"runs/{args.task}-{args.algorithm}-seed{args.seed}")
+        .expanduser()
+        .resolve()
+    )
     if (out / "bags").is_dir() and any((out / "bags").glob("*.mcap")):
-        raise CliError(f"--out {str(out)!r} already holds bags; use --resume {str(out)!r} or another --out")
-    return run_graph(args.task, args.algorithm, args.rollouts, args.seed, out, args.workers, args.config,
-                     domain_id=args.domain_id, quiet=args.quiet, learner_params=learner_params,
-                     record=None if args.record is None else list(dict.fromkeys(args.record)), pin=args.pin,
-                     step_reliability=args.step_reliability, composed=args.compose)
+        raise CliError(
+            f"--out {str(out)!r} already holds bags; use --resume {str(out)!r} or another --out"
+        )
+    return run_graph(
+        args.task,
+        args.algorithm,
+        args.rollouts,
+        args.seed,
+        out,
+        args.workers,
+        args.config,
+        domain_id=args.domain_id,
+        quiet=args.quiet,
+        learner_params=learner_params,
+        record=None if args.record is None else list(dict.fromkeys(args.record)),
+        pin=args.pin,
+        step_reliability=args.step_reliability,
+        composed=args.compose,
+    )
 
 
 def cmd_replay(args) -> int:
     from .ros.replay import replay_bag
 
-    return replay_bag(_existing_bag(args.bag), rate=args.rate, steps=args.steps, exit_watchdog_s=10.0)
+    return replay_bag(
+        _existing_bag(args.bag), rate=args.rate, steps=args.steps, exit_watchdog_s=10.0
+    )
 
 
 def cmd_inspect(args) -> int:
@@ -279,30 +418,65 @@ def cmd_inspect(args) -> int:
     report = inspect_bag(_existing_bag(args.bag))
     print(json.dumps(report, indent=1, default=str) if args.json else format_report(report))
     # Non-zero when the recorded policy does not reproduce the recorded cost, or the bag is damaged.
-    return 0 if report.get("complete") and (report.get("reevaluation") or {}).get("agrees", False) else 1
+    return (
+        0
+        if report.get("complete") and (report.get("reevaluation") or {}).get("agrees", False)
+        else 1
+    )
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = _Parser(prog="cpi2", description="C-PI², PI² and PoWER for variable-impedance skills, in-process or on a ROS 2 graph.")
+    p = _Parser(
+        prog="cpi2",
+        description="C-PI², PI² and PoWER for variable-impedance skills, in-process or on a ROS 2 graph.",
+    )
     sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
 
     r = sub.add_parser("reproduce", help="reproduce the paper's figures in-process (many seeds)")
     r.add_argument("--task", choices=TASKS, default="via-points")
-    r.add_argument("--algorithms", type=_algorithms, default=None, help="comma list of cpi2,pi2,power (default: the task's)")
-    r.add_argument("--seeds", type=_positive_int, default=None, help="number of seeds (default 10)")
-    r.add_argument("--seed-offset", dest="seed_offset", type=_non_negative_int, default=None, help="first seed (default 0)")
-    r.add_argument("--rollouts", type=_positive_int, default=None, help="rollouts per seed (default 2005)")
-    r.add_argument("--tolerance", type=_positive_float, default=None, help="via-point success radius [m] (default 0.01)")
-    r.add_argument("--gain-tolerance", dest="gain_tolerance", type=_positive_float, default=None,
-                   help="via-gain success bound on ||K_t - K_i||_F [N/m] (default 5)")
+    r.add_argument(
+        "--algorithms",
+        type=_algorithms,
+        default=None,
+        help="comma list of cpi2,pi2,power (default: the task's)",
+    )
+    r.add_argument(
+        "--seeds", type=_positive_int, default=None, help="number of seeds (default 10)"
+    )
+    r.add_argument(
+        "--seed-offset",
+        dest="seed_offset",
+        type=_non_negative_int,
+        default=None,
+        help="first seed (default 0)",
+    )
+    r.add_argument(
+        "--rollouts", type=_positive_int, default=None, help="rollouts per seed (default 2005)"
+    )
+    r.add_argument(
+        "--tolerance",
+        type=_positive_float,
+        default=None,
+        help="via-point success radius [m] (default 0.01)",
+    )
+    r.add_argument(
+        "--gain-tolerance",
+        dest="gain_tolerance",
+        type=_positive_float,
+        default=None,
+        help="via-gain success bound on ||K_t - K_i||_F [N/m] (default 5)",
+    )
     r.add_argument("--engine", choices=("auto", "numba", "numpy"), default=None)
     r.add_argument("--config", default=None, help="YAML file with the nested settings it changes")
     r.add_argument("--out", default="results", help="output folder (default ./results)")
     r.add_argument("--quiet", action="store_true", help="no progress bar")
     r.set_defaults(func=cmd_reproduce)
 
-    st = sub.add_parser("study", help="run a grid of presets/settings x algorithms x stiffness structures x seeds "
-                        "in-process; write study.json, study.md and figures")
+    st = sub.add_parser(
+        "study",
+        help="run a grid of presets/settings x algorithms x stiffness structures x seeds "
+        "in-process; write study.json, study.md and figures",
+    )
     st.add_argument("study", help="study YAML (see studies/)")
     st.add_argument("--out", required=True, help="output folder")
     st.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -311,8 +485,12 @@ def build_parser() -> argparse.ArgumentParser:
     b = sub.add_parser("bench", help="print benchmark figures as JSON")
     b.add_argument("--inprocess", action="store_true", help="only the in-process figures")
     b.add_argument("--quick", action="store_true", help="smaller workloads (for a smoke test)")
-    b.add_argument("--rounds", type=_positive_int, default=None,
-                   help="rounds of the ROS 2 comparisons (default 10, 1 with --quick; about 40 s each)")
+    b.add_argument(
+        "--rounds",
+        type=_positive_int,
+        default=None,
+        help="rounds of the ROS 2 comparisons (default 10, 1 with --quick; about 40 s each)",
+    )
     b.set_defaults(func=cmd_bench)
 
     _add_ros_commands(sub)

@@ -11,7 +11,11 @@ from .core.engine import numba_available
 
 def environment() -> dict:
     """Versions that shaped a run, for ``results.json``: Python, numpy, the machine, numba if used."""
-    env = {"python": platform.python_version(), "numpy": np.__version__, "machine": platform.machine()}
+    env = {
+        "python": platform.python_version(),
+        "numpy": np.__version__,
+        "machine": platform.machine(),
+    }
     if numba_available():
         import numba
 

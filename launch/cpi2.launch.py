@@ -42,14 +42,25 @@ import os
 
 from ament_index_python.packages import get_package_share_directory
 from launch import LaunchDescription
-from launch.actions import DeclareLaunchArgument, EmitEvent, LogInfo, OpaqueFunction, RegisterEventHandler
+from launch.actions import (
+    DeclareLaunchArgument,
+    EmitEvent,
+    LogInfo,
+    OpaqueFunction,
+    RegisterEventHandler,
+)
 from launch.event_handlers import OnProcessExit
 from launch.events import Shutdown
 from launch_ros.actions import Node
 
 from cpi2_ros.core.settings import ALGORITHMS, TASKS, load_settings
-from cpi2_ros.ros.launcher import (learner_parameters, new_run_token, step_offer, worker_namespaces,
-                                   worker_parameters)
+from cpi2_ros.ros.launcher import (
+    learner_parameters,
+    new_run_token,
+    step_offer,
+    worker_namespaces,
+    worker_parameters,
+)
 from cpi2_ros.ros.run_files import DEFAULT_RECORD, RECORDABLE, STEP_RELIABILITY_CHOICES
 
 PACKAGE = 'cpi2_ros'
@@ -62,21 +73,48 @@ def launch_arguments(default_params_file):
         ('algorithm', 'cpi2', f"policy-search algorithm of the learner: {', '.join(ALGORITHMS)}"),
         ('seed', '0', "seed of the learner's random numbers (integer >= 0)"),
         ('rollouts', '60', 'rollout budget: exploration rollouts of the run (integer >= 1)'),
-        ('out_dir', '', 'run folder for results.json, bags/, checkpoint.json, history.jsonl '
-                        "('': runs/<task>-<algorithm>-seed<seed> under the current directory)"),
-        ('workers', '1', 'number of simulator + controller pairs; several run in the namespaces '
-                         'worker_0, worker_1, ... (integer >= 1)'),
-        ('compose', 'false', "true: each worker's simulator and controller in one process (the "
-                             "'worker' executable), false: two processes"),
-        ('record', ' '.join(DEFAULT_RECORD), f"what the epoch bags record, names of {', '.join(RECORDABLE)} "
-                                             "separated by spaces or commas ('rollout' is always recorded)"),
-        ('settings_file', '', "YAML with the nested learning settings it changes ('': the task's defaults)"),
-        ('step_reliability', '', f"QoS offer of the per-step topics: {', '.join(STEP_RELIABILITY_CHOICES)} "
-                                 "('': reliable when a per-step topic is recorded, else best_effort)"),
+        (
+            'out_dir',
+            '',
+            'run folder for results.json, bags/, checkpoint.json, history.jsonl '
+            "('': runs/<task>-<algorithm>-seed<seed> under the current directory)",
+        ),
+        (
+            'workers',
+            '1',
+            'number of simulator + controller pairs; several run in the namespaces '
+            'worker_0, worker_1, ... (integer >= 1)',
+        ),
+        (
+            'compose',
+            'false',
+            "true: each worker's simulator and controller in one process (the "
+            "'worker' executable), false: two processes",
+        ),
+        (
+            'record',
+            ' '.join(DEFAULT_RECORD),
+            f"what the epoch bags record, names of {', '.join(RECORDABLE)} "
+            "separated by spaces or commas ('rollout' is always recorded)",
+        ),
+        (
+            'settings_file',
+            '',
+            "YAML with the nested learning settings it changes ('': the task's defaults)",
+        ),
+        (
+            'step_reliability',
+            '',
+            f"QoS offer of the per-step topics: {', '.join(STEP_RELIABILITY_CHOICES)} "
+            "('': reliable when a per-step topic is recorded, else best_effort)",
+        ),
         ('resume', 'false', 'true: continue the interrupted run in out_dir from its checkpoint'),
         ('namespace', '', 'namespace of the whole graph'),
-        ('params_file', default_params_file, 'ROS 2 parameters file loaded by every node before the '
-                                             'arguments above'),
+        (
+            'params_file',
+            default_params_file,
+            'ROS 2 parameters file loaded by every node before the arguments above',
+        ),
     ]
 
 
@@ -100,18 +138,24 @@ def _record(text):
     names = [n for n in text.replace(',', ' ').split() if n]
     bad = [n for n in names if n not in RECORDABLE]
     if bad:
-        raise ValueError(f"launch argument record:={text!r}: unknown {', '.join(bad)}; "
-                         f"choose from {', '.join(RECORDABLE)}")
+        raise ValueError(
+            f"launch argument record:={text!r}: unknown {', '.join(bad)}; "
+            f"choose from {', '.join(RECORDABLE)}"
+        )
     return list(dict.fromkeys(['rollout', *names]))
 
 
 def learner_exited(event, context):
     """End the launch with the learner: a Shutdown when it succeeded, an error when it failed."""
     if event.returncode == 0:
-        return [LogInfo(msg='cpi2: the learner finished; shutting the graph down'),
-                EmitEvent(event=Shutdown(reason='the learner finished'))]
+        return [
+            LogInfo(msg='cpi2: the learner finished; shutting the graph down'),
+            EmitEvent(event=Shutdown(reason='the learner finished')),
+        ]
     # launch exits non-zero only for an exception raised inside it (its shutdown follows)
-    raise RuntimeError(f'the learner exited with status {event.returncode}; shutting the graph down')
+    raise RuntimeError(
+        f'the learner exited with status {event.returncode}; shutting the graph down'
+    )
 
 
 def graph(context):
@@ -119,15 +163,19 @@ def graph(context):
     arg = context.launch_configurations
     task, algorithm = arg['task'], arg['algorithm']
     if task not in TASKS or algorithm not in ALGORITHMS:
-        raise ValueError(f"launch arguments task:={task!r} algorithm:={algorithm!r}: choose the task from "
-                         f"{', '.join(TASKS)} and the algorithm from {', '.join(ALGORITHMS)}")
+        raise ValueError(
+            f"launch arguments task:={task!r} algorithm:={algorithm!r}: choose the task from "
+            f"{', '.join(TASKS)} and the algorithm from {', '.join(ALGORITHMS)}"
+        )
     seed, rollouts = _integer('seed', arg['seed'], 0), _integer('rollouts', arg['rollouts'], 1)
     n_workers = _integer('workers', arg['workers'], 1)
     composed, resume = _flag('compose', arg['compose']), _flag('resume', arg['resume'])
     record = _record(arg['record'])
     offer = step_offer(record, arg['step_reliability'] or None)
     settings_file = arg['settings_file']
-    settings = load_settings(task, settings_file or None)  # the plant the simulators must integrate
+    settings = load_settings(
+        task, settings_file or None
+    )  # the plant the simulators must integrate
     out = arg['out_dir'] or os.path.join('runs', f'{task}-{algorithm}-seed{seed}')
     base = '/' + arg['namespace'].strip('/') if arg['namespace'].strip('/') else ''
     namespaces = [base + ns for ns in worker_namespaces(n_workers)]
@@ -141,21 +189,53 @@ def graph(context):
         else:
             pairs = [('simulator_node', sim), ('impedance_controller_node', ctl)]
         for executable, params in pairs:
-            actions.append(Node(package=PACKAGE, executable=executable, namespace=ns or '/', respawn=True,
-                                respawn_delay=0.5, parameters=[params_file, {**params, 'run_token': token}]))
-    learner = Node(package=PACKAGE, executable='learner_node', namespace=base or '/', output='screen',
-                   emulate_tty=True,
-                   parameters=[params_file, learner_parameters(
-                       task, algorithm, seed, rollouts, os.path.abspath(out),
-                       os.path.abspath(settings_file) if settings_file else '', namespaces, token, record, resume)])
-    actions += [learner, RegisterEventHandler(OnProcessExit(target_action=learner, on_exit=learner_exited))]
+            actions.append(
+                Node(
+                    package=PACKAGE,
+                    executable=executable,
+                    namespace=ns or '/',
+                    respawn=True,
+                    respawn_delay=0.5,
+                    parameters=[params_file, {**params, 'run_token': token}],
+                )
+            )
+    learner = Node(
+        package=PACKAGE,
+        executable='learner_node',
+        namespace=base or '/',
+        output='screen',
+        emulate_tty=True,
+        parameters=[
+            params_file,
+            learner_parameters(
+                task,
+                algorithm,
+                seed,
+                rollouts,
+                os.path.abspath(out),
+                os.path.abspath(settings_file) if settings_file else '',
+                namespaces,
+                token,
+                record,
+                resume,
+            ),
+        ],
+    )
+    actions += [
+        learner,
+        RegisterEventHandler(OnProcessExit(target_action=learner, on_exit=learner_exited)),
+    ]
     return actions
 
 
 def generate_launch_description():
     default_params_file = os.path.join(get_package_share_directory(PACKAGE), 'config', 'cpi2.yaml')
-    return LaunchDescription([
-        *(DeclareLaunchArgument(name, default_value=default, description=description)
-          for name, default, description in launch_arguments(default_params_file)),
-        OpaqueFunction(function=graph),
-    ])
+    return LaunchDescription(
+        [
+            *(
+                DeclareLaunchArgument(name, default_value=default, description=description)
+                for name, default, description in launch_arguments(default_params_file)
+            ),
+            OpaqueFunction(function=graph),
+        ]
+    )

@@ -124,7 +124,7 @@ DONE_ROW_SIZE = 7
 DONE_HEAD = 7
 
 _UINT32_MAX = 2**32 - 1
-_INT32_MIN, _INT32_MAX = -2**31, 2**31 - 1
+_INT32_MIN, _INT32_MAX = -(2**31), 2**31 - 1
 _NAME_RE = re.compile(r'[A-Za-z_][A-Za-z0-9_]*\Z')
 _SHAPE_RE = re.compile(r'(0|[1-9][0-9]*)(x(0|[1-9][0-9]*))*\Z')
 _ndarray = np.ndarray
@@ -169,13 +169,15 @@ def _get_layout(msg):
         if not _is_uint(size) or not _is_uint(stride):
             raise MessageError(
                 f'layout.dim[{i}] ({label!r}) size and stride must be non-negative ints, '
-                f'got size={size!r} stride={stride!r}')
+                f'got size={size!r} stride={stride!r}'
+            )
         triples.append((label, size, stride))
     try:
         n = len(data)
     except TypeError:
-        raise MessageError(f'data must be a sequence of float64, got {type(data).__name__}') \
-            from None
+        raise MessageError(
+            f'data must be a sequence of float64, got {type(data).__name__}'
+        ) from None
     return triples, data, n
 
 
@@ -240,8 +242,9 @@ def _row_major_triples(shape, labels) -> list[tuple[str, int, int]]:
 # ------------------------------------------------------- generic arrays
 
 
-def array_to_multiarray(a, labels: Sequence[str], msg: Float64MultiArray | None = None
-                        ) -> Float64MultiArray:
+def array_to_multiarray(
+    a, labels: Sequence[str], msg: Float64MultiArray | None = None
+) -> Float64MultiArray:
     """Encode an array as a Float64MultiArray with a row-major labelled layout.
 
     Parameters
@@ -283,8 +286,11 @@ def array_to_multiarray(a, labels: Sequence[str], msg: Float64MultiArray | None 
     return msg
 
 
-def multiarray_to_array(msg, expected_shape: Sequence[int | None] | None = None,
-                        expected_labels: Sequence[str] | None = None) -> np.ndarray:
+def multiarray_to_array(
+    msg,
+    expected_shape: Sequence[int | None] | None = None,
+    expected_labels: Sequence[str] | None = None,
+) -> np.ndarray:
     """Decode a Float64MultiArray with a row-major layout into a new array.
 
     Parameters
@@ -315,8 +321,7 @@ def multiarray_to_array(msg, expected_shape: Sequence[int | None] | None = None,
     except MessageError:
         raise
     except Exception as exc:  # noqa: BLE001 - garbage in must give MessageError
-        raise MessageError(f'malformed Float64MultiArray: {type(exc).__name__}: {exc}') \
-            from None
+        raise MessageError(f'malformed Float64MultiArray: {type(exc).__name__}: {exc}') from None
 
 
 def _multiarray_to_array(msg, expected_shape, expected_labels) -> np.ndarray:
@@ -332,15 +337,18 @@ def _multiarray_to_array(msg, expected_shape, expected_labels) -> np.ndarray:
             if stride != want:
                 raise MessageError(
                     f'layout.dim[{i}] ({label!r}) has stride {stride}, expected {want} for a '
-                    f'contiguous row-major layout of shape {shape}')
+                    f'contiguous row-major layout of shape {shape}'
+                )
             inner = want
         if inner != n:
             raise MessageError(
-                f'layout of shape {shape} describes {inner} elements but data has {n}')
+                f'layout of shape {shape} describes {inner} elements but data has {n}'
+            )
     if expected_shape is not None:
         expected = tuple(expected_shape)
         if len(expected) != len(shape) or any(
-                e is not None and e != s for e, s in zip(expected, shape)):
+            e is not None and e != s for e, s in zip(expected, shape)
+        ):
             raise MessageError(f'expected shape {expected}, got {shape}')
     if expected_labels is not None:
         labels = tuple(label for label, _, _ in triples)
@@ -352,8 +360,9 @@ def _multiarray_to_array(msg, expected_shape, expected_labels) -> np.ndarray:
 # ---------------------------------------------------------------- records
 
 
-def pack_record(kind: str, fields: Mapping[str, object],
-                msg: Float64MultiArray | None = None) -> Float64MultiArray:
+def pack_record(
+    kind: str, fields: Mapping[str, object], msg: Float64MultiArray | None = None
+) -> Float64MultiArray:
     """Pack named arrays into one Float64MultiArray (see the module docstring).
 
     Parameters
@@ -440,12 +449,14 @@ def _unpack_record(msg) -> tuple[str, dict[str, np.ndarray]]:
         raise MessageError('record has no dims (dim[0] must carry the record kind)')
     kind, total, total_stride = triples[0]
     if not kind or ':' in kind:
-        raise MessageError(f'record kind (dim[0].label) must be non-empty without ":", '
-                           f'got {kind!r}')
+        raise MessageError(
+            f'record kind (dim[0].label) must be non-empty without ":", got {kind!r}'
+        )
     if total != n or total_stride != n:
         raise MessageError(
             f'record {kind!r}: dim[0] size/stride ({total}/{total_stride}) must equal '
-            f'len(data) = {n}')
+            f'len(data) = {n}'
+        )
     segments = []
     names = set()
     used = 0
@@ -454,7 +465,8 @@ def _unpack_record(msg) -> tuple[str, dict[str, np.ndarray]]:
         if not sep or not _NAME_RE.match(name) or not _SHAPE_RE.match(shape_text):
             raise MessageError(
                 f'record {kind!r}: dim[{i}] label {label!r} is not "name:AxB..." '
-                f'(name [A-Za-z_][A-Za-z0-9_]*, shape of non-negative ints joined by "x")')
+                f'(name [A-Za-z_][A-Za-z0-9_]*, shape of non-negative ints joined by "x")'
+            )
         if name in names:
             raise MessageError(f'record {kind!r}: duplicate field name {name!r}')
         names.add(name)
@@ -463,17 +475,18 @@ def _unpack_record(msg) -> tuple[str, dict[str, np.ndarray]]:
         if size != count or stride != count:
             raise MessageError(
                 f'record {kind!r}: field {name!r} of shape {shape} has {count} elements '
-                f'but dim[{i}] says size={size} stride={stride}')
+                f'but dim[{i}] says size={size} stride={stride}'
+            )
         segments.append((name, shape, used, count))
         used += count
         if used > n:
             break
     if used != n:
-        raise MessageError(
-            f'record {kind!r}: segments hold {used} elements but data has {n}')
+        raise MessageError(f'record {kind!r}: segments hold {used} elements but data has {n}')
     flat = _data_to_array(data, n)
-    return kind, {name: flat[start:start + count].reshape(shape)
-                  for name, shape, start, count in segments}
+    return kind, {
+        name: flat[start : start + count].reshape(shape) for name, shape, start, count in segments
+    }
 
 
 # ------------------------------------------------------------------ time
@@ -590,8 +603,9 @@ def make_state_msg() -> Float64MultiArray:
     return msg
 
 
-def fill_state(msg: Float64MultiArray, rollout_id: int, step: int, t: float, x, v
-               ) -> Float64MultiArray:
+def fill_state(
+    msg: Float64MultiArray, rollout_id: int, step: int, t: float, x, v
+) -> Float64MultiArray:
     """Fill a ``state`` message in place and return it.
 
     Parameters
@@ -660,7 +674,8 @@ def parse_state(msg) -> tuple[int, int, float, np.ndarray, np.ndarray]:
         if d0.label != STATE_LABEL or d0.size != STATE_SIZE or d0.stride != STATE_SIZE:
             raise MessageError(
                 f'state dim must be ({STATE_LABEL!r}, {STATE_SIZE}, {STATE_SIZE}), got '
-                f'({d0.label!r}, {d0.size!r}, {d0.stride!r})')
+                f'({d0.label!r}, {d0.size!r}, {d0.stride!r})'
+            )
         if layout.data_offset != 0:
             raise MessageError(f'state data_offset must be 0, got {layout.data_offset!r}')
         if len(d) != STATE_SIZE:
@@ -670,8 +685,13 @@ def parse_state(msg) -> tuple[int, int, float, np.ndarray, np.ndarray]:
         step = int(s)
         if rollout_id != r or step != s:
             raise MessageError(f'state rollout_id and step must be integers, got {r!r}, {s!r}')
-        return rollout_id, step, float(t), np.array((x0, x1), dtype=np.float64), \
-            np.array((v0, v1), dtype=np.float64)
+        return (
+            rollout_id,
+            step,
+            float(t),
+            np.array((x0, x1), dtype=np.float64),
+            np.array((v0, v1), dtype=np.float64),
+        )
     except MessageError:
         raise
     except Exception as exc:  # noqa: BLE001 - garbage in must give MessageError
@@ -866,8 +886,10 @@ def make_done_msg(rollout_id: int, status: int, final, rows) -> Float64MultiArra
         raise ValueError(f'rows must hold a multiple of {DONE_ROW_SIZE} numbers, got {len(flat)}')
     steps = len(flat) // DONE_ROW_SIZE
     msg = Float64MultiArray()
-    msg.layout.dim = [MultiArrayDimension(label='step', size=steps, stride=steps * DONE_ROW_SIZE),
-                      MultiArrayDimension(label=DONE_ROW_LABEL, size=DONE_ROW_SIZE, stride=DONE_ROW_SIZE)]
+    msg.layout.dim = [
+        MultiArrayDimension(label='step', size=steps, stride=steps * DONE_ROW_SIZE),
+        MultiArrayDimension(label=DONE_ROW_LABEL, size=DONE_ROW_SIZE, stride=DONE_ROW_SIZE),
+    ]
     msg.layout.data_offset = DONE_HEAD
     head = [float(rollout_id), float(status), float(steps), *(float(f) for f in final)]
     if len(head) != DONE_HEAD:
@@ -894,19 +916,32 @@ def parse_done(msg) -> tuple[int, int, np.ndarray, np.ndarray]:
     try:
         dims, off, d = msg.layout.dim, msg.layout.data_offset, msg.data
         if len(dims) != 2 or off != DONE_HEAD:
-            raise MessageError(f'rollout/done must have 2 dims and data_offset {DONE_HEAD}, got {len(dims)} '
-                               f'and {off!r}')
+            raise MessageError(
+                f'rollout/done must have 2 dims and data_offset {DONE_HEAD}, got {len(dims)} '
+                f'and {off!r}'
+            )
         d0, d1 = dims
         steps = d0.size
-        if d0.label != 'step' or d0.stride != steps * DONE_ROW_SIZE or \
-                (d1.label, d1.size, d1.stride) != (DONE_ROW_LABEL, DONE_ROW_SIZE, DONE_ROW_SIZE):
-            raise MessageError(f'rollout/done dims must be ("step", n, 7n) and ({DONE_ROW_LABEL!r}, 7, 7), got '
-                               f'({d0.label!r}, {d0.size!r}, {d0.stride!r}) and ({d1.label!r}, {d1.size!r}, '
-                               f'{d1.stride!r})')
+        if (
+            d0.label != 'step'
+            or d0.stride != steps * DONE_ROW_SIZE
+            or (d1.label, d1.size, d1.stride) != (DONE_ROW_LABEL, DONE_ROW_SIZE, DONE_ROW_SIZE)
+        ):
+            raise MessageError(
+                f'rollout/done dims must be ("step", n, 7n) and ({DONE_ROW_LABEL!r}, 7, 7), got '
+                f'({d0.label!r}, {d0.size!r}, {d0.stride!r}) and ({d1.label!r}, {d1.size!r}, '
+                f'{d1.stride!r})'
+            )
         if len(d) != DONE_HEAD + steps * DONE_ROW_SIZE:
-            raise MessageError(f'rollout/done with {steps} steps must hold {DONE_HEAD + steps * DONE_ROW_SIZE} '
-                               f'numbers, got {len(d)}')
-        a = np.frombuffer(d, np.float64) if isinstance(d, array.array) else np.asarray(d, np.float64)
+            raise MessageError(
+                f'rollout/done with {steps} steps must hold {DONE_HEAD + steps * DONE_ROW_SIZE} '
+                f'numbers, got {len(d)}'
+            )
+        a = (
+            np.frombuffer(d, np.float64)
+            if isinstance(d, array.array)
+            else np.asarray(d, np.float64)
+        )
     except MessageError:
         raise
     except Exception as exc:  # noqa: BLE001 - garbage in must give MessageError
@@ -918,6 +953,13 @@ def done_from_values(a: np.ndarray, steps: int) -> tuple[int, int, np.ndarray, n
     """:func:`parse_done`'s result from the message's ``data`` (checked against ``steps``)."""
     r, s, n = a[:3].tolist()
     if not (math.isfinite(r) and math.isfinite(s) and r == int(r) and s == int(s) and n == steps):
-        raise MessageError(f'rollout/done head [rollout_id, status, steps] must be integers matching the dims, '
-                           f'got {a[:3].tolist()}')
-    return int(r), int(s), a[3:DONE_HEAD].copy(), a[DONE_HEAD:].reshape(steps, DONE_ROW_SIZE).copy()
+        raise MessageError(
+            f'rollout/done head [rollout_id, status, steps] must be integers matching the dims, '
+            f'got {a[:3].tolist()}'
+        )
+    return (
+        int(r),
+        int(s),
+        a[3:DONE_HEAD].copy(),
+        a[DONE_HEAD:].reshape(steps, DONE_ROW_SIZE).copy(),
+    )

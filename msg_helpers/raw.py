@@ -26,13 +26,42 @@ from rclpy.serialization import deserialize_message, serialize_message
 
 from cpi2_ros.graph.protocol import NS
 
-from .conversions import (DONE_HEAD, DONE_ROW_SIZE, MessageError, done_from_values, make_clock_msg, make_done_msg, make_command_msg, make_point_msg, make_state_msg,
-                          make_stiffness_msg, parse_clock, parse_command, parse_done, parse_point, parse_state,
-                          parse_stiffness)
+from .conversions import (
+    DONE_HEAD,
+    DONE_ROW_SIZE,
+    MessageError,
+    done_from_values,
+    make_clock_msg,
+    make_done_msg,
+    make_command_msg,
+    make_point_msg,
+    make_state_msg,
+    make_stiffness_msg,
+    parse_clock,
+    parse_command,
+    parse_done,
+    parse_point,
+    parse_state,
+    parse_stiffness,
+)
 
 _STAMP = struct.Struct("<iI")
-_PRIMITIVE_SIZE = {"boolean": 1, "byte": 1, "char": 1, "octet": 1, "int8": 1, "uint8": 1, "int16": 2, "uint16": 2,
-                   "int32": 4, "uint32": 4, "float": 4, "int64": 8, "uint64": 8, "double": 8}
+_PRIMITIVE_SIZE = {
+    "boolean": 1,
+    "byte": 1,
+    "char": 1,
+    "octet": 1,
+    "int8": 1,
+    "uint8": 1,
+    "int16": 2,
+    "uint16": 2,
+    "int32": 4,
+    "uint32": 4,
+    "float": 4,
+    "int64": 8,
+    "uint64": 8,
+    "double": 8,
+}
 _SEQUENCE = re.compile(r"^sequence<([^,>]+)(?:, ?\d+)?>$")
 _ARRAY = re.compile(r"^(.+)\[(\d+)\]$")
 
@@ -99,14 +128,18 @@ class FixedLayout:
         ``UInt64MultiArray``).
     """
 
-    def __init__(self, template, n_values: int, stamped: bool, fallback: Callable, dtype: str = "<f8"):
+    def __init__(
+        self, template, n_values: int, stamped: bool, fallback: Callable, dtype: str = "<f8"
+    ):
         self.msg_type = type(template)
         b = serialize_message(template)
         self.size, self.n_values, self.stamped, self.dtype = len(b), n_values, stamped, dtype
         self._head = b[:4]  # CDR encapsulation (endianness)
         size, pads = cdr_padding(template)
         if size != len(b):
-            raise ValueError(f"CDR walk of {self.msg_type.__name__} gives {size} bytes, serialization {len(b)}")
+            raise ValueError(
+                f"CDR walk of {self.msg_type.__name__} gives {size} bytes, serialization {len(b)}"
+            )
         start, end = (12 if stamped else 4), len(b) - 8 * n_values
         # the constant bytes as contiguous segments, padding left out
         keep = np.ones(len(b), bool)
@@ -142,6 +175,7 @@ class FixedLayout:
             def pack(stamp_ns, *values) -> bytes:
                 sec, nsec = divmod(stamp_ns, NS)
                 return write(head, sec, nsec, mid, *values)
+
             pack.__doc__ = FixedLayout.pack.__doc__
             self.pack = pack
         else:
@@ -154,7 +188,8 @@ class FixedLayout:
     def _specialised_unpack(self, count: int | None = None) -> Callable:
         """:meth:`unpack` for this layout as a closure: the constant byte runs (the encapsulation
         header merged with any run that follows it) checked with at most two ``startswith``, the
-        numbers read with one ``struct`` call; anything else goes to the checked method."""
+        numbers read with one ``struct`` call; anything else goes to the checked method.
+        """
         runs: list[tuple[int, bytes]] = [(0, self._head)]
         for lo, const in self._starts:
             if runs[-1][0] + len(runs[-1][1]) == lo:
@@ -169,13 +204,17 @@ class FixedLayout:
 
             def checked(data: bytes) -> tuple:
                 return whole(data)[:k]
+
             code = "Q" if self.dtype == "<u8" else "d"
             end = self.size - 8 * self.n_values
-            read = struct.Struct(f"<iI{end - 12}x{count}{code}" if self.stamped else f"<{count}{code}").unpack_from
+            read = struct.Struct(
+                f"<iI{end - 12}x{count}{code}" if self.stamped else f"<{count}{code}"
+            ).unpack_from
         if len(runs) > 2:
             return checked
         (lo0, c0), (lo1, c1) = runs[0], (runs[1] if len(runs) == 2 else (0, b""))
         if self.stamped and count == 2:  # the simulator's (stamp, ax, ay): named, no slicing
+
             def unpack(data: bytes) -> tuple:
                 if len(data) == size and data.startswith(c0, lo0) and data.startswith(c1, lo1):
                     sec, nsec, a, b = read(data, 4)
@@ -183,6 +222,7 @@ class FixedLayout:
                         return sec * NS + nsec, a, b
                 return checked(data)
         elif self.stamped:
+
             def unpack(data: bytes) -> tuple:
                 if len(data) == size and data.startswith(c0, lo0) and data.startswith(c1, lo1):
                     got = read(data, 4)
@@ -196,6 +236,7 @@ class FixedLayout:
                 if len(data) == size and data.startswith(c0, lo0) and data.startswith(c1, lo1):
                     return read(data, off)
                 return checked(data)
+
         unpack.__doc__ = checked.__doc__
         return unpack
 
@@ -214,15 +255,22 @@ class FixedLayout:
             if self.stamped:
                 sec, nsec = _STAMP.unpack_from(data, 4)
                 if nsec >= NS:
-                    raise MessageError(f"{self.msg_type.__name__} stamp nanosec {nsec} is not below 1e9")
+                    raise MessageError(
+                        f"{self.msg_type.__name__} stamp nanosec {nsec} is not below 1e9"
+                    )
                 stamp = sec * NS + nsec
-            values = np.frombuffer(data, self.dtype, self.n_values, self.size - 8 * self.n_values) \
-                if self.n_values else None
+            values = (
+                np.frombuffer(data, self.dtype, self.n_values, self.size - 8 * self.n_values)
+                if self.n_values
+                else None
+            )
             return stamp, values
         try:
             msg = deserialize_message(data, self.msg_type)
         except Exception as exc:  # noqa: BLE001 - any garbage must become a MessageError
-            raise MessageError(f"undecodable {self.msg_type.__name__}: {type(exc).__name__}: {exc}") from None
+            raise MessageError(
+                f"undecodable {self.msg_type.__name__}: {type(exc).__name__}: {exc}"
+            ) from None
         return self._fallback(msg)
 
     def unpack(self, data: bytes) -> tuple:
@@ -241,7 +289,9 @@ class FixedLayout:
                     return self._read.unpack_from(data, self.size - 8 * self.n_values)
                 got = self._read.unpack_from(data, 4)
                 if got[1] >= NS:
-                    raise MessageError(f"{self.msg_type.__name__} stamp nanosec {got[1]} is not below 1e9")
+                    raise MessageError(
+                        f"{self.msg_type.__name__} stamp nanosec {got[1]} is not below 1e9"
+                    )
                 return (got[0] * NS + got[1], *got[2:])
         stamp, values = self.decode(data)
         vals = () if values is None else tuple(values.tolist())
@@ -277,18 +327,28 @@ class FixedLayout:
         fast = np.fromiter((len(d) == self.size for d in datas), bool, n)
         idx = np.flatnonzero(fast)
         if idx.size:
-            arr = np.frombuffer(b"".join(datas[i] for i in idx), np.uint8).reshape(idx.size, self.size)
-            ok = (arr[:, :4] == np.frombuffer(self._head, np.uint8)).all(1) & \
-                (arr[:, self._const_idx] == self._const_arr).all(1)
+            arr = np.frombuffer(b"".join(datas[i] for i in idx), np.uint8).reshape(
+                idx.size, self.size
+            )
+            ok = (arr[:, :4] == np.frombuffer(self._head, np.uint8)).all(1) & (
+                arr[:, self._const_idx] == self._const_arr
+            ).all(1)
             good = idx[ok]
             if k:
-                values[good] = arr[ok, self.size - 8 * k:].copy().view(self.dtype)
+                values[good] = arr[ok, self.size - 8 * k :].copy().view(self.dtype)
             if self.stamped:
                 sec = arr[ok, 4:8].copy().view("<i4")[:, 0].astype(np.int64)
                 nsec = arr[ok, 8:12].copy().view("<u4")[:, 0].astype(np.int64)
                 stamps[good] = np.where(nsec < NS, sec * NS + nsec, -1)
                 for i in good[nsec >= NS]:
-                    errors.append((int(i), MessageError(f"{self.msg_type.__name__} stamp nanosec is not below 1e9")))
+                    errors.append(
+                        (
+                            int(i),
+                            MessageError(
+                                f"{self.msg_type.__name__} stamp nanosec is not below 1e9"
+                            ),
+                        )
+                    )
             fast[idx[~ok]] = False
         for i in np.flatnonzero(~fast):  # other layouts: the checked, per-message path
             try:
@@ -307,7 +367,9 @@ def deserialize(data: bytes, msg_type):
     try:
         return deserialize_message(data, msg_type)
     except Exception as exc:  # noqa: BLE001
-        raise MessageError(f"undecodable {msg_type.__name__}: {type(exc).__name__}: {exc}") from None
+        raise MessageError(
+            f"undecodable {msg_type.__name__}: {type(exc).__name__}: {exc}"
+        ) from None
 
 
 def _state_row(msg):
@@ -337,7 +399,9 @@ def command_decoder() -> FixedLayout:
 
 def stiffness_decoder() -> FixedLayout:
     """``stiffness``: the 2x2 K_t row-major."""
-    return FixedLayout(make_stiffness_msg(), 4, False, lambda m: (None, parse_stiffness(m).ravel()))
+    return FixedLayout(
+        make_stiffness_msg(), 4, False, lambda m: (None, parse_stiffness(m).ravel())
+    )
 
 
 def point_decoder() -> FixedLayout:
@@ -347,14 +411,17 @@ def point_decoder() -> FixedLayout:
 
 def _start_values(m) -> tuple[None, np.ndarray]:
     if m.layout.dim or m.layout.data_offset:  # a start has no layout: any other is not one of ours
-        raise MessageError(f"rollout/start must have no layout, got {len(m.layout.dim)} dims and "
-                           f"data_offset {m.layout.data_offset}")
+        raise MessageError(
+            f"rollout/start must have no layout, got {len(m.layout.dim)} dims and "
+            f"data_offset {m.layout.data_offset}"
+        )
     return None, np.asarray(m.data, np.uint64)
 
 
 def start_decoder(n: int = 6) -> FixedLayout:
     """``rollout/start``: a ``UInt64MultiArray`` of ``n`` numbers without layout, as uint64 (other lengths
-    take the checked path; a layout is refused)."""
+    take the checked path; a layout is refused).
+    """
     from std_msgs.msg import UInt64MultiArray
 
     return FixedLayout(UInt64MultiArray(data=[0] * n), n, False, _start_values, dtype="<u8")
@@ -387,8 +454,12 @@ class RecordDecoder:
         """Return ``(kind, fields)`` as :func:`unpack_record` does; raise :class:`MessageError` if malformed."""
         fixed = self._fixed
         if fixed is not None and fixed._matches(data):
-            flat = np.frombuffer(data, "<f8", fixed.n_values, fixed.size - 8 * fixed.n_values).copy()
-            return self._kind, {name: flat[lo:lo + n].reshape(shape) for name, shape, lo, n in self._segments}
+            flat = np.frombuffer(
+                data, "<f8", fixed.n_values, fixed.size - 8 * fixed.n_values
+            ).copy()
+            return self._kind, {
+                name: flat[lo : lo + n].reshape(shape) for name, shape, lo, n in self._segments
+            }
         from .conversions import unpack_record
 
         msg = deserialize(data, self._type)
@@ -423,7 +494,10 @@ class RecordEncoder:
             from .conversions import pack_record
 
             msg = pack_record(kind, fields)  # checks the kind, the names and the size
-            self._key, self._prefix = key, FixedLayout(msg, len(msg.data), False, None)._write_const[0]
+            self._key, self._prefix = (
+                key,
+                FixedLayout(msg, len(msg.data), False, None)._write_const[0],
+            )
         values = np.concatenate([a.reshape(-1) for a in arrays]) if arrays else np.empty(0)
         return self._prefix + values.astype("<f8", copy=False).tobytes()
 
@@ -446,19 +520,26 @@ class DoneDecoder:
 
     def encode(self, rollout_id: int, status: int, final, rows: list) -> bytes:
         """``serialize_message(make_done_msg(rollout_id, status, final, rows))`` for a flat list of
-        rows; a report of ``steps`` rows skips the message (the simulator's end-of-rollout path)."""
+        rows; a report of ``steps`` rows skips the message (the simulator's end-of-rollout path).
+        """
         if len(rows) != DONE_ROW_SIZE * self.steps:
             return serialize_message(make_done_msg(rollout_id, status, final, rows))
         x0, x1, v0, v1 = final
         values = array.array("d", rows)
         if sys.byteorder != "little":  # pragma: no cover - CDR here is little-endian
             values.byteswap()
-        return self._head.pack(self._fixed._write_const[0], rollout_id, status, self.steps, x0, x1, v0, v1) + \
-            values.tobytes()
+        return (
+            self._head.pack(
+                self._fixed._write_const[0], rollout_id, status, self.steps, x0, x1, v0, v1
+            )
+            + values.tobytes()
+        )
 
     def decode(self, data: bytes) -> tuple[int, int, np.ndarray, np.ndarray]:
         """Return ``(rollout_id, status, final, rows)``; raise :class:`MessageError` if malformed."""
         f = self._fixed
         if f._matches(data):
-            return done_from_values(np.frombuffer(data, "<f8", f.n_values, f.size - 8 * f.n_values), self.steps)
+            return done_from_values(
+                np.frombuffer(data, "<f8", f.n_values, f.size - 8 * f.n_values), self.steps
+            )
         return parse_done(deserialize(data, self._type))

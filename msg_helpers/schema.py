@@ -45,16 +45,31 @@ __all__ = [
 #: Separator line between concatenated definitions (80 ``=``).
 SEPARATOR = '=' * 80
 
-_PRIMITIVES = frozenset({
-    'bool', 'byte', 'char', 'float32', 'float64', 'int8', 'uint8', 'int16',
-    'uint16', 'int32', 'uint32', 'int64', 'uint64', 'string',
-})
+_PRIMITIVES = frozenset(
+    {
+        'bool',
+        'byte',
+        'char',
+        'float32',
+        'float64',
+        'int8',
+        'uint8',
+        'int16',
+        'uint16',
+        'int32',
+        'uint32',
+        'int64',
+        'uint64',
+        'string',
+    }
+)
 
 # Same rule as rosbag2's MSG_FIELD_TYPE_REGEX: first token of a line, with an
 # optional array suffix, followed by whitespace.
 _FIELD_TYPE_RE = re.compile(r'(?:^|\n)\s*([a-zA-Z0-9_/]+)(?:\[[^\]]*\])?\s+')
 _TYPE_NAME_RE = re.compile(
-    r'^([a-zA-Z][a-zA-Z0-9_]*)/(?:([a-zA-Z][a-zA-Z0-9_]*)/)?([a-zA-Z][a-zA-Z0-9_]*)$')
+    r'^([a-zA-Z][a-zA-Z0-9_]*)/(?:([a-zA-Z][a-zA-Z0-9_]*)/)?([a-zA-Z][a-zA-Z0-9_]*)$'
+)
 _MAX_DEPTH = 50
 
 
@@ -69,7 +84,8 @@ def _split_type_name(type_name: str) -> tuple[str, str, str]:
     match = _TYPE_NAME_RE.match(type_name)
     if match is None:
         raise ValueError(
-            f'invalid ROS type name {type_name!r}: expected "pkg/msg/Name" or "pkg/Name"')
+            f'invalid ROS type name {type_name!r}: expected "pkg/msg/Name" or "pkg/Name"'
+        )
     pkg, namespace, name = match.groups()
     return pkg, namespace or 'msg', name
 
@@ -78,6 +94,7 @@ def _candidate_prefixes(package: str) -> list[Path]:
     prefixes: list[Path] = []
     try:  # the ament index is authoritative when a workspace is sourced
         from ament_index_python.packages import get_package_prefix
+
         prefixes.append(Path(get_package_prefix(package)))
     except Exception:  # noqa: BLE001 - unset AMENT_PREFIX_PATH, unknown package
         pass
@@ -86,6 +103,7 @@ def _candidate_prefixes(package: str) -> list[Path]:
     # PyPI wheels: <prefix>/lib/pythonX.Y/site-packages/<pkg> and <prefix>/share/<pkg>
     try:
         import importlib.util
+
         spec = importlib.util.find_spec(package)
     except (ImportError, ValueError):
         spec = None
@@ -134,7 +152,8 @@ def find_interface_file(type_name: str, extension: str = '.msg') -> Path:
     raise SchemaNotFoundError(
         f'no {extension} definition found for {type_name!r} '
         f'(looked in <prefix>/share/{pkg}/{namespace}/ for the ament prefixes, '
-        f'the installed Python package {pkg!r} and sys.prefix)')
+        f'the installed Python package {pkg!r} and sys.prefix)'
+    )
 
 
 @functools.lru_cache(maxsize=None)
@@ -247,12 +266,18 @@ def type_name_of(msg_class_or_instance) -> str:
     TypeError
         If the argument is not a rosidl-generated message class or instance.
     """
-    cls = msg_class_or_instance if isinstance(msg_class_or_instance, type) \
+    cls = (
+        msg_class_or_instance
+        if isinstance(msg_class_or_instance, type)
         else type(msg_class_or_instance)
+    )
     module = getattr(cls, '__module__', '') or ''
     parts = module.split('.')
     # rosidl puts Name in the private module pkg.msg._name and re-exports it
-    if len(parts) >= 3 and parts[1] in ('msg', 'srv', 'action') \
-            and hasattr(cls, 'get_fields_and_field_types'):
+    if (
+        len(parts) >= 3
+        and parts[1] in ('msg', 'srv', 'action')
+        and hasattr(cls, 'get_fields_and_field_types')
+    ):
         return f'{parts[0]}/{parts[1]}/{cls.__name__}'
     raise TypeError(f'{cls!r} is not a generated ROS 2 message type')

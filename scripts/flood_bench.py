@@ -30,27 +30,74 @@ BIN = Path(sys.executable).parent
 
 
 def _env(domain: int) -> dict:
-    return dict(os.environ, ROS_DOMAIN_ID=str(domain), ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST", PYTHONUNBUFFERED="1")
+    return dict(
+        os.environ,
+        ROS_DOMAIN_ID=str(domain),
+        ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST",
+        PYTHONUNBUFFERED="1",
+    )
 
 
 def reference(rollouts: int, seed: int) -> list[float]:
     from cpi2_ros.core.experiment import Session
     from cpi2_ros.core.settings import load_settings
 
-    s = load_settings("via-points", overrides={"experiment": {"seeds": 1, "seed_offset": seed, "rollouts": rollouts,
-                                                              "algorithms": ["cpi2"]}})
+    s = load_settings(
+        "via-points",
+        overrides={
+            "experiment": {
+                "seeds": 1,
+                "seed_offset": seed,
+                "rollouts": rollouts,
+                "algorithms": ["cpi2"],
+            }
+        },
+    )
     return Session(s, "cpi2", [seed]).run_all().result()["noiseless_cost"][0]
 
 
-def one_run(out: Path, domain: int, rollouts: int, seed: int, flood: tuple[float, float] | None) -> dict:
+def one_run(
+    out: Path, domain: int, rollouts: int, seed: int, flood: tuple[float, float] | None
+) -> dict:
     fl = None
     if flood is not None:
-        fl = subprocess.Popen([sys.executable, str(ROOT / "scripts" / "fuzz_graph.py"), "--domain-id", str(domain),
-                               "--flood", str(flood[0]), "--rate", str(flood[1]), "--out", str(out) + ".flood.json"],
-                              env=_env(domain), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+        fl = subprocess.Popen(
+            [
+                sys.executable,
+                str(ROOT / "scripts" / "fuzz_graph.py"),
+                "--domain-id",
+                str(domain),
+                "--flood",
+                str(flood[0]),
+                "--rate",
+                str(flood[1]),
+                "--out",
+                str(out) + ".flood.json",
+            ],
+            env=_env(domain),
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
     t0 = time.monotonic()
-    p = subprocess.run([str(BIN / "cpi2"), "run", "--rollouts", str(rollouts), "--seed", str(seed), "--out", str(out),
-                        "--domain-id", str(domain), "--quiet"], env=_env(domain), capture_output=True, text=True)
+    p = subprocess.run(
+        [
+            str(BIN / "cpi2"),
+            "run",
+            "--rollouts",
+            str(rollouts),
+            "--seed",
+            str(seed),
+            "--out",
+            str(out),
+            "--domain-id",
+            str(domain),
+            "--quiet",
+        ],
+        env=_env(domain),
+        capture_output=True,
+        text=True,
+    )
     wall = time.monotonic() - t0
     res: dict = {"status": p.returncode, "process_wall_s": round(wall, 2)}
     if fl is not None:
@@ -67,8 +114,12 @@ def one_run(out: Path, domain: int, rollouts: int, seed: int, flood: tuple[float
         res["error"] = p.stdout[-1000:]
         return res
     g = r["graph"]
-    res.update(learner_wall_s=round(g["wall_s"], 2), reruns=g["reruns"], rollouts_run=g["rollouts"],
-               noiseless_cost=r["algorithms"]["cpi2"]["noiseless_cost"][0])
+    res.update(
+        learner_wall_s=round(g["wall_s"], 2),
+        reruns=g["reruns"],
+        rollouts_run=g["rollouts"],
+        noiseless_cost=r["algorithms"]["cpi2"]["noiseless_cost"][0],
+    )
     return res
 
 
@@ -79,8 +130,12 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=3)
     ap.add_argument("--seconds", type=float, default=20.0, help="how long the flood lasts")
     ap.add_argument("--rate", type=float, default=160.0, help="mutated copies per second")
-    ap.add_argument("--domain-id", type=int, default=150, help="first of the domains used (two per round)")
-    ap.add_argument("--keep", type=Path, default=None, help="keep the run folders (and their logs) here")
+    ap.add_argument(
+        "--domain-id", type=int, default=150, help="first of the domains used (two per round)"
+    )
+    ap.add_argument(
+        "--keep", type=Path, default=None, help="keep the run folders (and their logs) here"
+    )
     a = ap.parse_args(argv)
     import numpy as np
 
@@ -93,18 +148,45 @@ def main(argv=None) -> int:
         for i in range(a.rounds):
             for kind in ("undisturbed", "flooded"):
                 domain = a.domain_id + 2 * i + (kind == "flooded")
-                r = one_run(Path(tmp) / f"{kind}_{i}", domain, a.rollouts, a.seed,
-                            (a.seconds, a.rate) if kind == "flooded" else None)
+                r = one_run(
+                    Path(tmp) / f"{kind}_{i}",
+                    domain,
+                    a.rollouts,
+                    a.seed,
+                    (a.seconds, a.rate) if kind == "flooded" else None,
+                )
                 cost = r.pop("noiseless_cost", None)
-                r["same_results"] = cost is not None and bool(np.allclose(cost, ref, rtol=1e-9, atol=0))
+                r["same_results"] = cost is not None and bool(
+                    np.allclose(cost, ref, rtol=1e-9, atol=0)
+                )
                 runs[kind].append(r)
                 print(json.dumps({"round": i, "run": kind, **r}), flush=True)
-    med = {k: {m: statistics.median(r[m] for r in v if m in r) for m in ("learner_wall_s", "process_wall_s")
-               if any(m in r for r in v)} for k, v in runs.items()}
-    ratio = {m: round(med["flooded"][m] / med["undisturbed"][m], 2) for m in med["undisturbed"] if m in med["flooded"]}
-    print(json.dumps({"rollouts": a.rollouts, "flood_seconds": a.seconds, "flood_rate": a.rate, "medians": med,
-                      "flooded_over_undisturbed": ratio,
-                      "all_same_results": all(r["same_results"] for v in runs.values() for r in v)}, indent=1))
+    med = {
+        k: {
+            m: statistics.median(r[m] for r in v if m in r)
+            for m in ("learner_wall_s", "process_wall_s")
+            if any(m in r for r in v)
+        }
+        for k, v in runs.items()
+    }
+    ratio = {
+        m: round(med["flooded"][m] / med["undisturbed"][m], 2)
+        for m in med["undisturbed"]
+        if m in med["flooded"]
+    }
+    print(
+        json.dumps(
+            {
+                "rollouts": a.rollouts,
+                "flood_seconds": a.seconds,
+                "flood_rate": a.rate,
+                "medians": med,
+                "flooded_over_undisturbed": ratio,
+                "all_same_results": all(r["same_results"] for v in runs.values() for r in v),
+            },
+            indent=1,
+        )
+    )
     return 0
 
 

@@ -81,9 +81,31 @@ OBSERVE = {"/state": "simulator", "/policy": "learner"}
 NAN = float("nan")
 NEG_NAN = struct.unpack("<d", struct.pack("<Q", 0xFFF8000000000001))[0]
 SNAN = struct.unpack("<d", struct.pack("<Q", 0x7FF0000000000001))[0]
-SPECIAL = [NAN, NEG_NAN, SNAN, math.inf, -math.inf, 5e-324, -5e-324, 2.2250738585072009e-308,
-           2.2250738585072014e-308, 1.7976931348623157e308, -1.7976931348623157e308, 0.0, -0.0, 1e-300, 1e300,
-           2.0**53, 2.0**53 + 2, 2.0**63, 2.0**64, -1.0, 1e5, 1e5 * (1 + 2**-52), 1e15]
+SPECIAL = [
+    NAN,
+    NEG_NAN,
+    SNAN,
+    math.inf,
+    -math.inf,
+    5e-324,
+    -5e-324,
+    2.2250738585072009e-308,
+    2.2250738585072014e-308,
+    1.7976931348623157e308,
+    -1.7976931348623157e308,
+    0.0,
+    -0.0,
+    1e-300,
+    1e300,
+    2.0**53,
+    2.0**53 + 2,
+    2.0**63,
+    2.0**64,
+    -1.0,
+    1e5,
+    1e5 * (1 + 2**-52),
+    1e15,
+]
 
 
 def rfloat(rng: random.Random) -> float:
@@ -92,7 +114,9 @@ def rfloat(rng: random.Random) -> float:
     if r < 0.25:
         return rng.choice(SPECIAL)
     if r < 0.40:  # subnormal
-        return struct.unpack("<d", struct.pack("<Q", rng.getrandbits(52) | (rng.getrandbits(1) << 63)))[0]
+        return struct.unpack(
+            "<d", struct.pack("<Q", rng.getrandbits(52) | (rng.getrandbits(1) << 63))
+        )[0]
     if r < 0.60:  # any bit pattern, NaNs with payloads included
         return struct.unpack("<d", rng.getrandbits(64).to_bytes(8, "little"))[0]
     if r < 0.80:
@@ -102,48 +126,149 @@ def rfloat(rng: random.Random) -> float:
 
 def rbad(rng: random.Random) -> float:
     """A value no validator may accept as a state/command component: NaN, +-Inf or beyond 1e300."""
-    return rng.choice([NAN, NEG_NAN, SNAN, math.inf, -math.inf, 1.7976931348623157e308, -1e300,
-                       struct.unpack("<d", struct.pack("<Q", 0x7FF8000000000000 | rng.getrandbits(51)))[0]])
+    return rng.choice(
+        [
+            NAN,
+            NEG_NAN,
+            SNAN,
+            math.inf,
+            -math.inf,
+            1.7976931348623157e308,
+            -1e300,
+            struct.unpack("<d", struct.pack("<Q", 0x7FF8000000000000 | rng.getrandbits(51)))[0],
+        ]
+    )
 
 
 def ru32(rng: random.Random) -> int:
-    return rng.choice([0, 1, 2, 3, 7, 8, 10, 20, 40, 250, 2**31 - 1, 2**31, U32, rng.getrandbits(32),
-                       rng.randint(0, 100)])
+    return rng.choice(
+        [
+            0,
+            1,
+            2,
+            3,
+            7,
+            8,
+            10,
+            20,
+            40,
+            250,
+            2**31 - 1,
+            2**31,
+            U32,
+            rng.getrandbits(32),
+            rng.randint(0, 100),
+        ]
+    )
 
 
 def ru64(rng: random.Random) -> int:
-    return rng.choice([0, 1, 2, 250, 251, 10**9, 2**32, 2**47, 2**48, 2**53, 2**63 - 1, 2**63, U64,
-                       rng.getrandbits(64), rng.randint(0, 1000)])
+    return rng.choice(
+        [
+            0,
+            1,
+            2,
+            250,
+            251,
+            10**9,
+            2**32,
+            2**47,
+            2**48,
+            2**53,
+            2**63 - 1,
+            2**63,
+            U64,
+            rng.getrandbits(64),
+            rng.randint(0, 1000),
+        ]
+    )
 
 
 def rstring(rng: random.Random) -> str:
     """Labels and frame ids: the graph's own labels, near misses, unicode, long strings."""
     r = rng.random()
     if r < 0.3:
-        return rng.choice(["", STATE_LABEL, STATE_LABEL + " ", "rows", "cols", "cdmp", "dmp", "policy", "world",
-                           "mu:10x2", "K:10x2x2", "rollout_id:1", "token:1", "kappa_v:1", ":", "a:", ":1", "a:1x",
-                           "a:01", "a:-1", "a:1x0", "K:4294967296", "mu:99999999999999999999x2", "n_steps:1:1",
-                           "1a:1", "a b:1", "é:1", "mu:10x2\n", "x" * 5000])
+        return rng.choice(
+            [
+                "",
+                STATE_LABEL,
+                STATE_LABEL + " ",
+                "rows",
+                "cols",
+                "cdmp",
+                "dmp",
+                "policy",
+                "world",
+                "mu:10x2",
+                "K:10x2x2",
+                "rollout_id:1",
+                "token:1",
+                "kappa_v:1",
+                ":",
+                "a:",
+                ":1",
+                "a:1x",
+                "a:01",
+                "a:-1",
+                "a:1x0",
+                "K:4294967296",
+                "mu:99999999999999999999x2",
+                "n_steps:1:1",
+                "1a:1",
+                "a b:1",
+                "é:1",
+                "mu:10x2\n",
+                "x" * 5000,
+            ]
+        )
     if r < 0.6:
         return "".join(chr(rng.randint(32, 126)) for _ in range(rng.randint(0, 40)))
     if r < 0.9:  # any code point but NUL and surrogates
         out = []
         for _ in range(rng.randint(1, 30)):
-            c = rng.choice([rng.randint(1, 0x7F), rng.randint(0x80, 0x7FF), rng.randint(0x800, 0xD7FF),
-                            rng.randint(0xE000, 0xFFFF), rng.randint(0x10000, 0x10FFFF)])
+            c = rng.choice(
+                [
+                    rng.randint(1, 0x7F),
+                    rng.randint(0x80, 0x7FF),
+                    rng.randint(0x800, 0xD7FF),
+                    rng.randint(0xE000, 0xFFFF),
+                    rng.randint(0x10000, 0x10FFFF),
+                ]
+            )
             out.append(chr(c))
         return "".join(out)
     return rng.choice(["x", "ab:", "\u2603"]) * rng.randint(100, 20000)
 
 
 def rlen(rng: random.Random) -> int:
-    return rng.choice([0, 1, 2, 3, 4, 6, 7, 8, 9, 44, 45, 66, rng.randint(0, 100), rng.randint(0, 1000),
-                       rng.choice([5000, 20000])])
+    return rng.choice(
+        [
+            0,
+            1,
+            2,
+            3,
+            4,
+            6,
+            7,
+            8,
+            9,
+            44,
+            45,
+            66,
+            rng.randint(0, 100),
+            rng.randint(0, 1000),
+            rng.choice([5000, 20000]),
+        ]
+    )
 
 
 def rstamp(rng: random.Random) -> tuple[int, int]:
-    return (rng.choice([0, -1, 1, -2**31, 2**31 - 1, rng.randint(-2**31, 2**31 - 1), rng.randint(0, 100)]),
-            rng.choice([0, 1, NS - 1, NS, U32, rng.getrandbits(32), rng.randint(0, NS - 1)]))
+    return (
+        rng.choice(
+            [0, -1, 1, -(2**31), 2**31 - 1, rng.randint(-(2**31), 2**31 - 1), rng.randint(0, 100)]
+        ),
+        rng.choice([0, 1, NS - 1, NS, U32, rng.getrandbits(32), rng.randint(0, NS - 1)]),
+    )
 
 
 # ---------------------------------------------------------------- the fuzzer
@@ -166,25 +291,50 @@ class Fuzzer:
         self.node = rclpy.create_node("fuzzer", context=self.ctx)
         self.executor = SingleThreadedExecutor(context=self.ctx)
         self.executor.add_node(self.node)
-        step = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=50, reliability=ReliabilityPolicy.RELIABLE,
-                          durability=DurabilityPolicy.VOLATILE)
-        latched = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE,
-                             durability=DurabilityPolicy.TRANSIENT_LOCAL)
+        step = QoSProfile(
+            history=HistoryPolicy.KEEP_LAST,
+            depth=50,
+            reliability=ReliabilityPolicy.RELIABLE,
+            durability=DurabilityPolicy.VOLATILE,
+        )
+        latched = QoSProfile(
+            history=HistoryPolicy.KEEP_LAST,
+            depth=1,
+            reliability=ReliabilityPolicy.RELIABLE,
+            durability=DurabilityPolicy.TRANSIENT_LOCAL,
+        )
         from geometry_msgs.msg import AccelStamped, PointStamped
         from rosgraph_msgs.msg import Clock
         from std_msgs.msg import Float64, Float64MultiArray, String, UInt64MultiArray
 
-        self.types = {"/policy": Float64MultiArray, "/state": Float64MultiArray, "/command": AccelStamped,
-                      "/stiffness": Float64MultiArray, "/desired": PointStamped, "/rollout/start": UInt64MultiArray,
-                      "/rollout/done": Float64MultiArray, "/clock": Clock, "/learning/noiseless_cost": Float64,
-                      "/learning/policy": Float64MultiArray, "/learning/costs": Float64MultiArray,
-                      "/diagnostics": String}
+        self.types = {
+            "/policy": Float64MultiArray,
+            "/state": Float64MultiArray,
+            "/command": AccelStamped,
+            "/stiffness": Float64MultiArray,
+            "/desired": PointStamped,
+            "/rollout/start": UInt64MultiArray,
+            "/rollout/done": Float64MultiArray,
+            "/clock": Clock,
+            "/learning/noiseless_cost": Float64,
+            "/learning/policy": Float64MultiArray,
+            "/learning/costs": Float64MultiArray,
+            "/diagnostics": String,
+        }
         latched_topics = {"/policy", "/learning/noiseless_cost", "/learning/policy"}
-        self.pubs = {t: self.node.create_publisher(ty, t, latched if t in latched_topics else step)
-                     for t, ty in self.types.items()}
+        self.pubs = {
+            t: self.node.create_publisher(ty, t, latched if t in latched_topics else step)
+            for t, ty in self.types.items()
+        }
         # who is expected to listen (to wait for discovery before firing); by default the learner
         # subscribes to no per-step topic (its `record` parameter)
-        self.listeners = {"/policy": 1, "/state": 1, "/command": 1, "/rollout/start": 1, "/rollout/done": 1}
+        self.listeners = {
+            "/policy": 1,
+            "/state": 1,
+            "/command": 1,
+            "/rollout/start": 1,
+            "/rollout/done": 1,
+        }
         self._gid_node: dict[bytes, str] = {}
         self._gid_refresh: dict[str, float] = {}
         # what the fuzzer knows of the running graph
@@ -193,10 +343,14 @@ class Fuzzer:
         self.policy_kind = "cdmp"
         self.tokened: set[str] = set()  # policy categories sent with the run's token at least once
         self.policy_fields: dict | None = None  # the learner's last policy (without token)
-        self.state: tuple | None = None  # (rid, step, t, x, y, vx, vy) of the simulator's last state
+        self.state: tuple | None = (
+            None  # (rid, step, t, x, y, vx, vy) of the simulator's last state
+        )
         self.history: dict[int, list] = defaultdict(list)  # rid -> real states seen
         self.observed = Counter()
-        self.armed: list[tuple[float, str, str, Callable]] = []  # reactive cases, fired on the next state
+        self.armed: list[
+            tuple[float, str, str, Callable]
+        ] = []  # reactive cases, fired on the next state
         self.sent = Counter()
         self.by_topic = Counter()
         self.by_category = Counter()
@@ -204,10 +358,18 @@ class Fuzzer:
         self.errors = Counter()
         # Deep queues: the fuzzer's own messages arrive here too, and must not push the graph's out.
         # Best effort matches the simulator's offer either way (step_reliability).
-        deep = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000, reliability=ReliabilityPolicy.BEST_EFFORT,
-                          durability=DurabilityPolicy.VOLATILE)
-        deep_latched = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=200, reliability=ReliabilityPolicy.RELIABLE,
-                                  durability=DurabilityPolicy.TRANSIENT_LOCAL)
+        deep = QoSProfile(
+            history=HistoryPolicy.KEEP_LAST,
+            depth=1000,
+            reliability=ReliabilityPolicy.BEST_EFFORT,
+            durability=DurabilityPolicy.VOLATILE,
+        )
+        deep_latched = QoSProfile(
+            history=HistoryPolicy.KEEP_LAST,
+            depth=200,
+            reliability=ReliabilityPolicy.RELIABLE,
+            durability=DurabilityPolicy.TRANSIENT_LOCAL,
+        )
         # raw, read by the graph's own decoder: this observer must keep up with the lockstep loop
         from msg_helpers.raw import state_decoder
 
@@ -224,7 +386,9 @@ class Fuzzer:
         if name is None and time.monotonic() - self._gid_refresh.get(topic, -1e9) > 0.2:
             self._gid_refresh[topic] = time.monotonic()
             for i in self.node.get_publishers_info_by_topic(topic):
-                if i.node_name != "_NODE_NAME_UNKNOWN_":  # its node info has not arrived yet: ask again later
+                if (
+                    i.node_name != "_NODE_NAME_UNKNOWN_"
+                ):  # its node info has not arrived yet: ask again later
                     self._gid_node[bytes(i.endpoint_gid)] = i.node_name
             name = self._gid_node.get(gid)
         return name
@@ -281,7 +445,9 @@ class Fuzzer:
         t0 = time.monotonic()
         while time.monotonic() - t0 < timeout:
             self.spin(0.05)
-            matched = all(self.pubs[t].get_subscription_count() >= n for t, n in self.listeners.items())
+            matched = all(
+                self.pubs[t].get_subscription_count() >= n for t, n in self.listeners.items()
+            )
             if matched and self.state is not None and self.policy_fields is not None:
                 break
         return time.monotonic() - t0
@@ -339,8 +505,16 @@ class Fuzzer:
 
     def wrong_token(self) -> int:
         t = self.token or 0
-        return self.rng.choice([0, t + 1, t - 1 if t > 1 else 2, t ^ (1 << self.rng.randint(0, 46)), 2**48 + 1,
-                                self.rng.getrandbits(47) + 1])
+        return self.rng.choice(
+            [
+                0,
+                t + 1,
+                t - 1 if t > 1 else 2,
+                t ^ (1 << self.rng.randint(0, 46)),
+                2**48 + 1,
+                self.rng.getrandbits(47) + 1,
+            ]
+        )
 
     # ------------------------------------------------------------ message makers
 
@@ -355,8 +529,13 @@ class Fuzzer:
 
     def random_f64(self):
         rng = self.rng
-        dims = [(rstring(rng), ru32(rng), ru32(rng)) for _ in range(rng.choice([0, 1, 1, 2, 3, 4, 7, 30]))]
-        return self._f64([rfloat(rng) for _ in range(rlen(rng))], dims, ru32(rng) if rng.random() < 0.3 else 0)
+        dims = [
+            (rstring(rng), ru32(rng), ru32(rng))
+            for _ in range(rng.choice([0, 1, 1, 2, 3, 4, 7, 30]))
+        ]
+        return self._f64(
+            [rfloat(rng) for _ in range(rlen(rng))], dims, ru32(rng) if rng.random() < 0.3 else 0
+        )
 
     def template(self) -> tuple[str, dict]:
         """A copy of the learner's last policy (or a default C-DMP one), without token."""
@@ -364,10 +543,17 @@ class Fuzzer:
 
         if self.policy_fields is None:
             P = 10
-            f = {"rollout_id": np.array([1.0]), "n_steps": np.array([250.0]), "dt": np.array([0.002]),
-                 "n_basis": np.array([float(P)]), "width": np.array([0.0278]), "kappa_v": np.array([10.0]),
-                 "min_eigenvalue": np.array([1.0]), "mu": np.linspace(0, 1, 2 * P).reshape(P, 2),
-                 "K": np.repeat(150.0 * np.eye(2)[None], P, axis=0)}
+            f = {
+                "rollout_id": np.array([1.0]),
+                "n_steps": np.array([250.0]),
+                "dt": np.array([0.002]),
+                "n_basis": np.array([float(P)]),
+                "width": np.array([0.0278]),
+                "kappa_v": np.array([10.0]),
+                "min_eigenvalue": np.array([1.0]),
+                "mu": np.linspace(0, 1, 2 * P).reshape(P, 2),
+                "K": np.repeat(150.0 * np.eye(2)[None], P, axis=0),
+            }
             return "cdmp", f
         return self.policy_kind, {k: np.array(v, float) for k, v in self.policy_fields.items()}
 
@@ -384,7 +570,9 @@ class Fuzzer:
         if right:
             self.tokened.add(category)
         token = float(self.token) if right else float(self.wrong_token())
-        f["rollout_id"] = np.array([float(self.stale_rid() if right else self.policy_rid + rng.randint(1, 10**6))])
+        f["rollout_id"] = np.array(
+            [float(self.stale_rid() if right else self.policy_rid + rng.randint(1, 10**6))]
+        )
         stiff = "K" if kind == "cdmp" else "k"
         j = rng.randrange(P)
 
@@ -407,8 +595,14 @@ class Fuzzer:
         if category == "policy_K_not_psd":
             K = f[stiff].copy()
             if kind == "cdmp":
-                K[j] = rng.choice([[[100.0, 500.0], [500.0, 100.0]], [[-1.0, 0.0], [0.0, 150.0]],
-                                   [[-1e-3, 0.0], [0.0, -1e-3]], [[0.0, 1.0], [1.0, 0.0]]])
+                K[j] = rng.choice(
+                    [
+                        [[100.0, 500.0], [500.0, 100.0]],
+                        [[-1.0, 0.0], [0.0, 150.0]],
+                        [[-1e-3, 0.0], [0.0, -1e-3]],
+                        [[0.0, 1.0], [1.0, 0.0]],
+                    ]
+                )
             else:
                 K[j, rng.randrange(2)] = -rng.choice([1e-3, 1.0, 1e4])
             f[stiff] = K
@@ -420,15 +614,33 @@ class Fuzzer:
             K = f[stiff].copy()
             big = rng.choice([MAX_STIFFNESS * (1 + 1e-9), 5001.0, 1e4, 1e8, 1e300])
             if kind == "cdmp":
-                K[j] = big * np.eye(2) if rng.random() < 0.5 else [[big / 2, big / 2], [big / 2, big / 2 + 1]]
+                K[j] = (
+                    big * np.eye(2)
+                    if rng.random() < 0.5
+                    else [[big / 2, big / 2], [big / 2, big / 2 + 1]]
+                )
             else:
                 K[j, 0] = big
             f[stiff] = K
             return packed(f)
         if category == "policy_bad_structure":
-            key, val = rng.choice([("n_steps", 1.0), ("n_steps", 0.0), ("n_steps", 2.5), ("n_steps", 1e12),
-                                   ("n_basis", 1.0), ("n_basis", 10.5), ("n_basis", 1e5), ("dt", 0.0), ("dt", -0.002),
-                                   ("width", 0.0), ("width", -1.0), ("min_eigenvalue", 0.0), ("n_steps", -250.0)])
+            key, val = rng.choice(
+                [
+                    ("n_steps", 1.0),
+                    ("n_steps", 0.0),
+                    ("n_steps", 2.5),
+                    ("n_steps", 1e12),
+                    ("n_basis", 1.0),
+                    ("n_basis", 10.5),
+                    ("n_basis", 1e5),
+                    ("dt", 0.0),
+                    ("dt", -0.002),
+                    ("width", 0.0),
+                    ("width", -1.0),
+                    ("min_eigenvalue", 0.0),
+                    ("n_steps", -250.0),
+                ]
+            )
             f[key] = np.array([val])
             return packed(f)
         if category == "policy_bad_sizes":
@@ -444,7 +656,11 @@ class Fuzzer:
             m = packed(f)
             if r == 4:  # drop or add data behind the layout's back
                 d = m.data
-                m.data = d[:-rng.randint(1, 5)] if rng.random() < 0.5 else d + array.array("d", [0.0] * 3)
+                m.data = (
+                    d[: -rng.randint(1, 5)]
+                    if rng.random() < 0.5
+                    else d + array.array("d", [0.0] * 3)
+                )
             elif r == 5:  # a segment whose size disagrees with its label
                 d = m.layout.dim[rng.randrange(1, len(m.layout.dim))]
                 d.size = max(d.size + rng.choice([1, -1, 1000]), 0) if d.size != 1 else 2
@@ -459,7 +675,9 @@ class Fuzzer:
             dims = m.layout.dim
             i = rng.randrange(1, len(dims))
             if r == 2:
-                dims[i].label = rng.choice(["mu", "mu:10*2", "mu:", "1mu:10x2", "mu:10x2x", "mu:-10x2", "mu :10x2"])
+                dims[i].label = rng.choice(
+                    ["mu", "mu:10*2", "mu:", "1mu:10x2", "mu:10x2x", "mu:-10x2", "mu :10x2"]
+                )
             elif r == 3:
                 dims[i].label = dims[1 + (i % (len(dims) - 1))].label  # a duplicate name
             elif r == 4:
@@ -473,13 +691,21 @@ class Fuzzer:
             m.layout.dim = dims if r != 5 else []
             return m
         if category == "policy_bad_rid":
-            f["rollout_id"] = np.array([rng.choice([-1.0, -0.5, 1.5, 2.0**53 + 2, 2.0**60, 1e300, -1e300])])
+            f["rollout_id"] = np.array(
+                [rng.choice([-1.0, -0.5, 1.5, 2.0**53 + 2, 2.0**60, 1e300, -1e300])]
+            )
             return packed(f)
-        if category == "policy_stale_rid":  # well-formed, the right token, a rollout id already passed
+        if (
+            category == "policy_stale_rid"
+        ):  # well-formed, the right token, a rollout id already passed
             f["rollout_id"] = np.array([float(self.stale_rid())])
             return packed(f, float(self.token) if self.token_usable else float(self.wrong_token()))
-        if category == "policy_unknown_rid":  # well-formed, a rollout id no one asked for, a wrong token
-            f["rollout_id"] = np.array([float(rng.choice([self.policy_rid + 1, self.policy_rid + 10**6, 2**52]))])
+        if (
+            category == "policy_unknown_rid"
+        ):  # well-formed, a rollout id no one asked for, a wrong token
+            f["rollout_id"] = np.array(
+                [float(rng.choice([self.policy_rid + 1, self.policy_rid + 10**6, 2**52]))]
+            )
             return packed(f, float(self.wrong_token()))
         if category == "policy_no_token":
             f["rollout_id"] = np.array([float(self.policy_rid + rng.randint(1, 3))])
@@ -512,16 +738,24 @@ class Fuzzer:
         def bad_xv():
             v = list(x)
             for i in rng.sample(range(4), rng.randint(1, 4)):
-                v[i] = rbad(rng) if category == "state_nonfinite" else \
-                    rng.choice([1, -1]) * ((MAX_POS if i < 2 else MAX_VEL) * rng.choice([1 + 1e-12, 1.5, 1e3]))
+                v[i] = (
+                    rbad(rng)
+                    if category == "state_nonfinite"
+                    else rng.choice([1, -1])
+                    * ((MAX_POS if i < 2 else MAX_VEL) * rng.choice([1 + 1e-12, 1.5, 1e3]))
+                )
             return v
 
         if category in ("state_nonfinite", "state_out_of_range"):
             # the current rollout at the step the controller waits for (or the next ones): caught by the validator
             return st(rid, s + rng.choice([1, 1, 1, 2, 3]), t + DT_NS / NS, bad_xv())
-        if category == "state_nonfinite_time":  # the step the controller waits for, with t NaN / Inf / 1e300
+        if (
+            category == "state_nonfinite_time"
+        ):  # the step the controller waits for, with t NaN / Inf / 1e300
             v = list(x)
-            if rng.random() < 0.5:  # x, v fine: only t is wrong (the stamp of the answer cannot be computed)
+            if (
+                rng.random() < 0.5
+            ):  # x, v fine: only t is wrong (the stamp of the answer cannot be computed)
                 v = [min(max(c, -MAX_POS / 2), MAX_POS / 2) for c in v]
             else:
                 v[rng.randrange(4)] = rbad(rng)
@@ -531,34 +765,50 @@ class Fuzzer:
             if r == 0:
                 return st(self.stale_rid() if rid > 1 else 0, rng.randint(0, N_STEPS - 1), t, x)
             if r == 1:
-                return st(rng.choice([-1, -2**40]), s + 1, t, x)
+                return st(rng.choice([-1, -(2**40)]), s + 1, t, x)
             if r == 2:  # far in the future, and invalid, in case the controller keeps it for later
-                return st(rid + rng.choice([10**6, 10**9]), rng.randint(1, N_STEPS - 1), t, bad_xv())
+                return st(
+                    rid + rng.choice([10**6, 10**9]), rng.randint(1, N_STEPS - 1), t, bad_xv()
+                )
             return st(rng.choice([rid + 0.5, -0.5, 2.0**64, 1e300]), s + 1, t, x)
         if category == "state_wrong_step":
             k = rng.choice([N_STEPS, N_STEPS + 1, 10**6, 2**53, -1, -N_STEPS])
             if rng.random() < 0.3:
                 k = rng.choice([s + 0.5, -0.5, 1e300])
             return st(rid, k, t, x)
-        if category == "state_nonfinite_ids":  # NaN / Inf as rollout id or step, the layout otherwise right
+        if (
+            category == "state_nonfinite_ids"
+        ):  # NaN / Inf as rollout id or step, the layout otherwise right
             if rng.random() < 0.5:
                 return st(rng.choice([NAN, NEG_NAN, math.inf, -math.inf]), s + 1, t, x)
             return st(rid, rng.choice([NAN, NEG_NAN, math.inf, -math.inf]), t, x)
         if category == "state_out_of_order":  # ahead of the controller: only with invalid content
             return st(rid, s + rng.randint(2, 40), t + rng.randint(2, 40) * DT_NS / NS, bad_xv())
-        if category == "state_duplicate":  # an exact copy of a state the controller has answered already
+        if (
+            category == "state_duplicate"
+        ):  # an exact copy of a state the controller has answered already
             h = self.history.get(rid, [])
             if len(h) >= 2:
                 return rng.choice(h[:-1])
             return st(self.stale_rid() if rid > 1 else 0, 0, 0.0, [0.0] * 4)
-        if category == "state_bad_layout":  # a step already answered, in a layout that is wrong in one respect
+        if (
+            category == "state_bad_layout"
+        ):  # a step already answered, in a layout that is wrong in one respect
             m = st(rid, max(s - 1, 0), t - DT_NS / NS, x)
             r = rng.randrange(7)
             d = m.layout.dim[0]
             if r == 0:
                 label = STATE_LABEL
                 while label == STATE_LABEL:
-                    label = rng.choice(["", "rollout_id,step,t,x,y,vx", STATE_LABEL.upper(), "state", rstring(rng)])
+                    label = rng.choice(
+                        [
+                            "",
+                            "rollout_id,step,t,x,y,vx",
+                            STATE_LABEL.upper(),
+                            "state",
+                            rstring(rng),
+                        ]
+                    )
                 d.label = label
             elif r == 1:
                 d.size = rng.choice([6, 8, 0, U32])
@@ -569,7 +819,11 @@ class Fuzzer:
 
                 m.layout.dim = [d, MultiArrayDimension(label="extra", size=1, stride=1)]
             elif r == 4:
-                m.data = m.data[:rng.randint(0, 6)] if rng.random() < 0.5 else m.data + array.array("d", [0.0])
+                m.data = (
+                    m.data[: rng.randint(0, 6)]
+                    if rng.random() < 0.5
+                    else m.data + array.array("d", [0.0])
+                )
             elif r == 5:
                 m.layout.data_offset = rng.choice([1, 7, U32])
             else:
@@ -586,19 +840,27 @@ class Fuzzer:
 
         def stamp(ns):
             sec, nsec = divmod(int(ns), NS)
-            m.header.stamp.sec, m.header.stamp.nanosec = max(min(sec, 2**31 - 1), -2**31), nsec
+            m.header.stamp.sec, m.header.stamp.nanosec = max(min(sec, 2**31 - 1), -(2**31)), nsec
 
         a = [rng.uniform(-50.0, 50.0), rng.uniform(-50.0, 50.0)]
-        if category == "command_nonfinite":  # the awaited stamp: ends the rollout as invalid, never steps
+        if (
+            category == "command_nonfinite"
+        ):  # the awaited stamp: ends the rollout as invalid, never steps
             stamp(self.cur_stamp)
             for i in rng.sample(range(2), rng.randint(1, 2)):
                 a[i] = rng.choice([NAN, NEG_NAN, SNAN, math.inf, -math.inf])
         elif category == "command_huge":
             stamp(self.cur_stamp)
             for i in rng.sample(range(2), rng.randint(1, 2)):
-                a[i] = rng.choice([1, -1]) * rng.choice([MAX_ACCEL * (1 + 1e-12), 2e5, 1e10, 1e300, 1.7976931348623157e308])
+                a[i] = rng.choice([1, -1]) * rng.choice(
+                    [MAX_ACCEL * (1 + 1e-12), 2e5, 1e10, 1e300, 1.7976931348623157e308]
+                )
         elif category == "command_stale_stamp":  # finite, sane, but for a state already answered
-            stamp(max(self.cur_stamp - rng.randint(1, 3000) * DT_NS, 0) if self.cur_stamp else rng.randint(0, 10**6))
+            stamp(
+                max(self.cur_stamp - rng.randint(1, 3000) * DT_NS, 0)
+                if self.cur_stamp
+                else rng.randint(0, 10**6)
+            )
         elif category == "command_future_stamp":
             if rng.random() < 0.5:  # far ahead: no rollout of a test run gets there
                 stamp(self.cur_stamp + rng.choice([10**6, 10**9]) * NS)
@@ -607,7 +869,9 @@ class Fuzzer:
                 a[rng.randrange(2)] = rbad(rng)
         elif category == "command_bad_stamp":  # nanosec beyond 1e9 or negative times
             r = rng.random()
-            if r < 0.3:  # a non-canonical spelling of the awaited stamp (sec - 1, nanosec + 1e9): invalid values
+            if (
+                r < 0.3
+            ):  # a non-canonical spelling of the awaited stamp (sec - 1, nanosec + 1e9): invalid values
                 m.header.stamp.sec = self.cur_stamp // NS - 1
                 m.header.stamp.nanosec = NS + self.cur_stamp % NS
                 a[rng.randrange(2)] = rbad(rng)
@@ -615,7 +879,10 @@ class Fuzzer:
                 m.header.stamp.sec = self.cur_stamp // NS
                 m.header.stamp.nanosec = rng.choice([NS, NS + (self.cur_stamp % NS), U32])
             else:
-                m.header.stamp.sec, m.header.stamp.nanosec = rng.choice([-1, -2**31]), self.cur_stamp % NS
+                m.header.stamp.sec, m.header.stamp.nanosec = (
+                    rng.choice([-1, -(2**31)]),
+                    self.cur_stamp % NS,
+                )
         else:  # command_random: every field random
             m.header.stamp.sec, m.header.stamp.nanosec = rstamp(rng)
             m.header.frame_id = rstring(rng)
@@ -636,17 +903,25 @@ class Fuzzer:
             d = [ru64(rng) for _ in range(rng.choice([0, 1, 5, 7, 100, 1000]))]
         elif category == "start_no_token":
             d = [rid, N_STEPS] + ([ru64(rng)] if rng.random() < 0.5 else [])
-        elif category == "start_wrong_token":  # with the check value of its fields, so the token decides
+        elif (
+            category == "start_wrong_token"
+        ):  # with the check value of its fields, so the token decides
             d = list(start_record(self.wrong_token() % 2**64, rid, N_STEPS, 0, 0))
         elif category == "start_huge_n_steps":
             # with the run's token when known and its check value (so the range check is reached), never
             # with a time floor
-            tok = self.token if self.token is not None and rng.random() < 0.75 else self.wrong_token() % 2**64
+            tok = (
+                self.token
+                if self.token is not None and rng.random() < 0.75
+                else self.wrong_token() % 2**64
+            )
             d = list(start_record(tok, rid, rng.choice([0, 10**9 + 1, 2**32, 2**63, U64]), 0, 0))
         else:  # start_random
             m = UInt64MultiArray()
-            m.layout.dim = [MultiArrayDimension(label=rstring(rng), size=ru32(rng), stride=ru32(rng))
-                            for _ in range(rng.randint(0, 3))]
+            m.layout.dim = [
+                MultiArrayDimension(label=rstring(rng), size=ru32(rng), stride=ru32(rng))
+                for _ in range(rng.randint(0, 3))
+            ]
             m.layout.data_offset = ru32(rng) if rng.random() < 0.3 else 0
             m.data = array.array("Q", [ru64(rng) for _ in range(rlen(rng))])
             return m
@@ -654,16 +929,20 @@ class Fuzzer:
 
     def raw_cdr(self, topic: str) -> bytes:
         """Serialized bytes no subscriber can decode: random, a CDR header and random bytes, or a
-        well-formed fuzz message cut short (never a mutation, which could make a bad message valid)."""
+        well-formed fuzz message cut short (never a mutation, which could make a bad message valid).
+        """
         from rclpy.serialization import serialize_message
 
         rng = self.rng
         r = rng.random()
         if r < 0.3:
-            return bytes(rng.getrandbits(8) for _ in range(rng.choice([1, 3, 4, 7, 12, 40, 100, 1000])))
+            return bytes(
+                rng.getrandbits(8) for _ in range(rng.choice([1, 3, 4, 7, 12, 40, 100, 1000]))
+            )
         if r < 0.6:
-            return rng.choice([b"\x00\x01\x00\x00", b"\x00\x00\x00\x00", b"\x00\x03\x00\x00"]) + \
-                bytes(rng.getrandbits(8) for _ in range(rng.choice([0, 1, 4, 8, 12, 16, 40, 100])))
+            return rng.choice(
+                [b"\x00\x01\x00\x00", b"\x00\x00\x00\x00", b"\x00\x03\x00\x00"]
+            ) + bytes(rng.getrandbits(8) for _ in range(rng.choice([0, 1, 4, 8, 12, 16, 40, 100])))
         if topic == "/command":
             msg = self.command("command_random")
         elif topic == "/clock":
@@ -675,22 +954,46 @@ class Fuzzer:
         else:
             msg = self.random_f64()
         b = serialize_message(msg)
-        return b[:rng.randint(1, max(len(b) - 1, 1))]  # rclpy refuses to publish 0 bytes
+        return b[: rng.randint(1, max(len(b) - 1, 1))]  # rclpy refuses to publish 0 bytes
 
     def done(self, category: str):
         rng = self.rng
-        if category == "done_forged":  # a well-formed report for the current rollout, of another trajectory
+        if (
+            category == "done_forged"
+        ):  # a well-formed report for the current rollout, of another trajectory
             from msg_helpers import make_done_msg
 
             t0 = self.cur_stamp / NS
-            rows = [[t0 + i * 0.002, rng.uniform(-1, 1), rng.uniform(-1, 1), 0.0, 0.0, rng.uniform(-9, 9),
-                     rng.uniform(-9, 9)] for i in range(N_STEPS)]
-            return make_done_msg(self.cur_rid, 0, (1.0, 1.0, 0.0, 0.0), [v for row in rows for v in row])
+            rows = [
+                [
+                    t0 + i * 0.002,
+                    rng.uniform(-1, 1),
+                    rng.uniform(-1, 1),
+                    0.0,
+                    0.0,
+                    rng.uniform(-9, 9),
+                    rng.uniform(-9, 9),
+                ]
+                for i in range(N_STEPS)
+            ]
+            return make_done_msg(
+                self.cur_rid, 0, (1.0, 1.0, 0.0, 0.0), [v for row in rows for v in row]
+            )
         r = rng.randrange(4)
         if r == 0:
             return self._f64([rfloat(rng) for _ in range(rng.choice([0, 1, 6, 8, 100]))])
         if r == 1:
-            return self._f64([float(self.cur_rid), rng.choice([1.0, 2.0, 3.0, 99.0, NAN]), NAN, NAN, NAN, NAN, NAN])
+            return self._f64(
+                [
+                    float(self.cur_rid),
+                    rng.choice([1.0, 2.0, 3.0, 99.0, NAN]),
+                    NAN,
+                    NAN,
+                    NAN,
+                    NAN,
+                    NAN,
+                ]
+            )
         if r == 2:
             return self._f64([rbad(rng) for _ in range(7)])
         return self.random_f64()
@@ -702,7 +1005,10 @@ class Fuzzer:
         if category == "clock_bad_nanosec":
             m.clock.sec, m.clock.nanosec = self.cur_stamp // NS, self.rng.choice([NS, U32])
         elif category == "clock_backwards":
-            m.clock.sec, m.clock.nanosec = self.rng.choice([0, -1, -2**31]), self.rng.randint(0, NS - 1)
+            m.clock.sec, m.clock.nanosec = (
+                self.rng.choice([0, -1, -(2**31)]),
+                self.rng.randint(0, NS - 1),
+            )
         else:
             m.clock.sec, m.clock.nanosec = rstamp(self.rng)
         return m
@@ -722,51 +1028,96 @@ class Fuzzer:
         if topic == "/learning/noiseless_cost":
             return Float64(data=rfloat(self.rng))
         if topic == "/diagnostics":
-            return String(data=self.rng.choice([rstring(self.rng), json.dumps({"node": "/simulator", "category": "x",
-                                                                                 "counts": {"x": -1}})]))
+            return String(
+                data=self.rng.choice(
+                    [
+                        rstring(self.rng),
+                        json.dumps({"node": "/simulator", "category": "x", "counts": {"x": -1}}),
+                    ]
+                )
+            )
         return self.random_f64()
 
 
 # (topic, category, weight, reactive): reactive cases fire on the simulator's next state, to race the controller
 CASES = [
-    ("/policy", "policy_bad_sizes", 3, False), ("/policy", "policy_bad_labels", 3, False),
-    ("/policy", "policy_nonfinite", 3, False), ("/policy", "policy_K_asymmetric", 2, False),
-    ("/policy", "policy_K_not_psd", 2, False), ("/policy", "policy_negative_damping", 2, False),
-    ("/policy", "policy_stiffness_too_high", 2, False), ("/policy", "policy_bad_structure", 2, False),
-    ("/policy", "policy_bad_rid", 1, False), ("/policy", "policy_stale_rid", 2, False),
-    ("/policy", "policy_unknown_rid", 2, False), ("/policy", "policy_no_token", 2, False),
-    ("/policy", "policy_wrong_token", 3, False), ("/policy", "policy_random", 3, False),
-    ("/state", "state_nonfinite", 3, True), ("/state", "state_out_of_range", 3, True),
-    ("/state", "state_nonfinite_time", 1, True), ("/state", "state_wrong_rid", 3, False),
-    ("/state", "state_wrong_step", 2, False), ("/state", "state_nonfinite_ids", 1, False), ("/state", "state_out_of_order", 2, True),
-    ("/state", "state_duplicate", 3, False), ("/state", "state_bad_layout", 3, False),
+    ("/policy", "policy_bad_sizes", 3, False),
+    ("/policy", "policy_bad_labels", 3, False),
+    ("/policy", "policy_nonfinite", 3, False),
+    ("/policy", "policy_K_asymmetric", 2, False),
+    ("/policy", "policy_K_not_psd", 2, False),
+    ("/policy", "policy_negative_damping", 2, False),
+    ("/policy", "policy_stiffness_too_high", 2, False),
+    ("/policy", "policy_bad_structure", 2, False),
+    ("/policy", "policy_bad_rid", 1, False),
+    ("/policy", "policy_stale_rid", 2, False),
+    ("/policy", "policy_unknown_rid", 2, False),
+    ("/policy", "policy_no_token", 2, False),
+    ("/policy", "policy_wrong_token", 3, False),
+    ("/policy", "policy_random", 3, False),
+    ("/state", "state_nonfinite", 3, True),
+    ("/state", "state_out_of_range", 3, True),
+    ("/state", "state_nonfinite_time", 1, True),
+    ("/state", "state_wrong_rid", 3, False),
+    ("/state", "state_wrong_step", 2, False),
+    ("/state", "state_nonfinite_ids", 1, False),
+    ("/state", "state_out_of_order", 2, True),
+    ("/state", "state_duplicate", 3, False),
+    ("/state", "state_bad_layout", 3, False),
     ("/state", "state_random", 3, False),
-    ("/command", "command_nonfinite", 2, True), ("/command", "command_huge", 2, True),
-    ("/command", "command_stale_stamp", 3, False), ("/command", "command_future_stamp", 2, False),
-    ("/command", "command_bad_stamp", 2, False), ("/command", "command_random", 4, False),
-    ("/rollout/start", "start_bad_size", 2, False), ("/rollout/start", "start_no_token", 2, False),
-    ("/rollout/start", "start_wrong_token", 2, False), ("/rollout/start", "start_huge_n_steps", 2, False),
+    ("/command", "command_nonfinite", 2, True),
+    ("/command", "command_huge", 2, True),
+    ("/command", "command_stale_stamp", 3, False),
+    ("/command", "command_future_stamp", 2, False),
+    ("/command", "command_bad_stamp", 2, False),
+    ("/command", "command_random", 4, False),
+    ("/rollout/start", "start_bad_size", 2, False),
+    ("/rollout/start", "start_no_token", 2, False),
+    ("/rollout/start", "start_wrong_token", 2, False),
+    ("/rollout/start", "start_huge_n_steps", 2, False),
     ("/rollout/start", "start_random", 2, False),
-    ("/rollout/done", "done_forged", 2, False), ("/rollout/done", "done_garbage", 3, False),
-    ("/clock", "clock_bad_nanosec", 1, False), ("/clock", "clock_backwards", 1, False),
+    ("/rollout/done", "done_forged", 2, False),
+    ("/rollout/done", "done_garbage", 3, False),
+    ("/clock", "clock_bad_nanosec", 1, False),
+    ("/clock", "clock_backwards", 1, False),
     ("/clock", "clock_random", 2, False),
-    ("/stiffness", "stiffness_random", 2, False), ("/desired", "desired_random", 2, False),
-    ("/learning/noiseless_cost", "learning_random", 1, False), ("/learning/policy", "learning_random", 1, False),
-    ("/learning/costs", "learning_random", 1, False), ("/diagnostics", "diagnostics_random", 1, False),
-] + [(t, "raw_cdr", 1, False) for t in ("/policy", "/state", "/command", "/rollout/start", "/rollout/done", "/clock",
-                                        "/stiffness", "/desired")]
+    ("/stiffness", "stiffness_random", 2, False),
+    ("/desired", "desired_random", 2, False),
+    ("/learning/noiseless_cost", "learning_random", 1, False),
+    ("/learning/policy", "learning_random", 1, False),
+    ("/learning/costs", "learning_random", 1, False),
+    ("/diagnostics", "diagnostics_random", 1, False),
+] + [
+    (t, "raw_cdr", 1, False)
+    for t in (
+        "/policy",
+        "/state",
+        "/command",
+        "/rollout/start",
+        "/rollout/done",
+        "/clock",
+        "/stiffness",
+        "/desired",
+    )
+]
 CATEGORIES = sorted({c for _, c, _, _ in CASES})
 
 
 def with_check(kind: str, fields: dict) -> dict:
     """``fields`` with the check value of a record carrying them (a finite integer token, else none
-    can be computed): the fuzzer's policies reach the validators behind the check."""
+    can be computed): the fuzzer's policies reach the validators behind the check.
+    """
     import numpy as np
 
     from cpi2_ros.ros.rollout_guard import policy_check
 
     tok = fields.get("token")
-    if tok is None or np.shape(tok) != (1,) or not (0 <= float(tok[0]) <= 2**48) or float(tok[0]) != int(tok[0]):
+    if (
+        tok is None
+        or np.shape(tok) != (1,)
+        or not (0 <= float(tok[0]) <= 2**48)
+        or float(tok[0]) != int(tok[0])
+    ):
         return fields
     return {**fields, "check": np.array([policy_check(int(tok[0]), fields, kind)])}
 
@@ -804,8 +1155,16 @@ def plan(count: int, rng: random.Random, skip=()) -> list[tuple[str, str, bool]]
     return [(t, c, r) for t, c, _, r in out]
 
 
-def fuzz(domain_id: int, count: int = 300, seed: int = 0, duration: float = 4.0, *, wait_graph: float = 15.0,
-         skip=(), verbose: bool = False) -> dict:
+def fuzz(
+    domain_id: int,
+    count: int = 300,
+    seed: int = 0,
+    duration: float = 4.0,
+    *,
+    wait_graph: float = 15.0,
+    skip=(),
+    verbose: bool = False,
+) -> dict:
     """Publish ``count`` bad messages over ``duration`` s into the graph of ``domain_id``; return a summary.
 
     ``skip`` names categories not to send (for isolating a fault; the default sends them all).
@@ -855,12 +1214,24 @@ def fuzz(domain_id: int, count: int = 300, seed: int = 0, duration: float = 4.0,
         for (topic, category), n in sorted(fz.sent.items()):
             per_topic[topic][category] = n
         return {
-            "domain_id": domain_id, "seed": seed, "planned": planned, "deferred": deferred, "sent": sum(fz.sent.values()),
-            "duration_s": round(elapsed, 3), "waited_for_graph_s": round(waited, 3), "matched_subscribers": matched,
-            "graph_seen": {"states": fz.observed["state"], "policies": fz.observed["policy"],
-                           "token_known": fz.token is not None, "last_policy_rollout_id": fz.policy_rid},
-            "by_topic": dict(sorted(fz.by_topic.items())), "by_category": dict(sorted(fz.by_category.items())),
-            "per_topic": dict(per_topic), "reactive_fired_on_a_state": dict(sorted(fz.targeted.items())),
+            "domain_id": domain_id,
+            "seed": seed,
+            "planned": planned,
+            "deferred": deferred,
+            "sent": sum(fz.sent.values()),
+            "duration_s": round(elapsed, 3),
+            "waited_for_graph_s": round(waited, 3),
+            "matched_subscribers": matched,
+            "graph_seen": {
+                "states": fz.observed["state"],
+                "policies": fz.observed["policy"],
+                "token_known": fz.token is not None,
+                "last_policy_rollout_id": fz.policy_rid,
+            },
+            "by_topic": dict(sorted(fz.by_topic.items())),
+            "by_category": dict(sorted(fz.by_category.items())),
+            "per_topic": dict(per_topic),
+            "reactive_fired_on_a_state": dict(sorted(fz.targeted.items())),
             "categories_missing": sorted(set(CATEGORIES) - set(skip) - set(fz.by_category)),
             "skipped": sorted(skip),
             "unsendable": dict(fz.errors),
@@ -873,9 +1244,18 @@ def fuzz(domain_id: int, count: int = 300, seed: int = 0, duration: float = 4.0,
 
 GRAPH_NODES = {"simulator", "impedance_controller", "learner"}
 SAMPLE_EVERY_S, SAMPLE_FOR_S = 5.0, 0.3  # capture windows of a topic no graph node subscribes to
-_INT_RANGES = {"int8": (-2**7, 2**7 - 1), "uint8": (0, 2**8 - 1), "int16": (-2**15, 2**15 - 1),
-               "uint16": (0, 2**16 - 1), "int32": (-2**31, 2**31 - 1), "uint32": (0, 2**32 - 1),
-               "int64": (-2**63, 2**63 - 1), "uint64": (0, 2**64 - 1), "octet": (0, 255), "char": (0, 255)}
+_INT_RANGES = {
+    "int8": (-(2**7), 2**7 - 1),
+    "uint8": (0, 2**8 - 1),
+    "int16": (-(2**15), 2**15 - 1),
+    "uint16": (0, 2**16 - 1),
+    "int32": (-(2**31), 2**31 - 1),
+    "uint32": (0, 2**32 - 1),
+    "int64": (-(2**63), 2**63 - 1),
+    "uint64": (0, 2**64 - 1),
+    "octet": (0, 255),
+    "char": (0, 255),
+}
 
 
 def _message_classes() -> dict:
@@ -883,18 +1263,31 @@ def _message_classes() -> dict:
     from rosgraph_msgs.msg import Clock
     from std_msgs.msg import Float64, Float64MultiArray, String, UInt64MultiArray
 
-    return {f"{c.__module__.split('.')[0]}/msg/{c.__name__}": c
-            for c in (Float64MultiArray, UInt64MultiArray, Float64, String, AccelStamped, PointStamped, Clock)}
+    return {
+        f"{c.__module__.split('.')[0]}/msg/{c.__name__}": c
+        for c in (
+            Float64MultiArray,
+            UInt64MultiArray,
+            Float64,
+            String,
+            AccelStamped,
+            PointStamped,
+            Clock,
+        )
+    }
 
 
 def leaves(msg, path=()) -> list[tuple]:
     """Every field of ``msg`` that holds a value, as ``(path, type)``: nested messages are walked,
-    a sequence is one field whose elements are addressed by index (``(..., name, None)``)."""
+    a sequence is one field whose elements are addressed by index (``(..., name, None)``).
+    """
     out = []
     for name, typ in msg.get_fields_and_field_types().items():
         value = getattr(msg, name)
         if typ.startswith("sequence<") or typ.endswith("]"):
-            inner = typ[len("sequence<"):-1] if typ.startswith("sequence<") else typ.split("[")[0]
+            inner = (
+                typ[len("sequence<") : -1] if typ.startswith("sequence<") else typ.split("[")[0]
+            )
             if "/" in inner:  # a sequence of messages: each element's fields
                 for i, elem in enumerate(value):
                     out += leaves(elem, path + ((name, i),))
@@ -909,19 +1302,41 @@ def leaves(msg, path=()) -> list[tuple]:
 
 def _mutated_number(rng: random.Random, v, typ: str):
     if typ in ("double", "float", "float64", "float32"):
-        ops = [lambda: math.nextafter(v, math.inf), lambda: math.nextafter(v, -math.inf), lambda: v * (1 + 1e-9),
-               lambda: v + 1.0, lambda: v - 1.0, lambda: 0.0, lambda: -v, lambda: NAN, lambda: math.inf,
-               lambda: -math.inf, lambda: 1e300,
-               lambda: struct.unpack("<d", (struct.unpack("<Q", struct.pack("<d", v))[0]
-                                            ^ (1 << rng.randrange(64))).to_bytes(8, "little"))[0],
-               lambda: rfloat(rng)]
+        ops = [
+            lambda: math.nextafter(v, math.inf),
+            lambda: math.nextafter(v, -math.inf),
+            lambda: v * (1 + 1e-9),
+            lambda: v + 1.0,
+            lambda: v - 1.0,
+            lambda: 0.0,
+            lambda: -v,
+            lambda: NAN,
+            lambda: math.inf,
+            lambda: -math.inf,
+            lambda: 1e300,
+            lambda: struct.unpack(
+                "<d",
+                (struct.unpack("<Q", struct.pack("<d", v))[0] ^ (1 << rng.randrange(64))).to_bytes(
+                    8, "little"
+                ),
+            )[0],
+            lambda: rfloat(rng),
+        ]
     elif typ == "boolean":
         return not v
     else:
         lo, hi = _INT_RANGES[typ]
         span = hi - lo + 1
-        ops = [lambda: v + 1, lambda: v - 1, lambda: v ^ (1 << rng.randrange(span.bit_length() - 1)), lambda: 0,
-               lambda: hi, lambda: lo, lambda: rng.randint(lo, hi), lambda: v + rng.randint(2, 1000)]
+        ops = [
+            lambda: v + 1,
+            lambda: v - 1,
+            lambda: v ^ (1 << rng.randrange(span.bit_length() - 1)),
+            lambda: 0,
+            lambda: hi,
+            lambda: lo,
+            lambda: rng.randint(lo, hi),
+            lambda: v + rng.randint(2, 1000),
+        ]
         for _ in range(20):
             new = (ops[rng.randrange(len(ops))]() - lo) % span + lo
             if new != v:
@@ -929,7 +1344,9 @@ def _mutated_number(rng: random.Random, v, typ: str):
         return (v + 1 - lo) % span + lo
     for _ in range(20):
         new = ops[rng.randrange(len(ops))]()
-        if not (new == v or (math.isnan(new) and math.isnan(v))) or struct.pack("<d", new) != struct.pack("<d", v):
+        if not (new == v or (math.isnan(new) and math.isnan(v))) or struct.pack(
+            "<d", new
+        ) != struct.pack("<d", v):
             return new
     return NAN if not math.isnan(v) else 0.0
 
@@ -937,8 +1354,15 @@ def _mutated_number(rng: random.Random, v, typ: str):
 def _mutated_string(rng: random.Random, v: str) -> str:
     for _ in range(20):
         r = rng.randrange(4)
-        new = v[:-1] if r == 0 else v + rng.choice("x:,1 ") if r == 1 else \
-            (v[1:] + v[:1]) if r == 2 else "".join(chr(rng.randint(32, 126)) for _ in range(rng.randint(0, 12)))
+        new = (
+            v[:-1]
+            if r == 0
+            else v + rng.choice("x:,1 ")
+            if r == 1
+            else (v[1:] + v[:1])
+            if r == 2
+            else "".join(chr(rng.randint(32, 126)) for _ in range(rng.randint(0, 12)))
+        )
         if new != v:
             return new
     return v + "x"
@@ -947,7 +1371,8 @@ def _mutated_string(rng: random.Random, v: str) -> str:
 def mutate(msg, rng: random.Random) -> str:
     """Change exactly one field of ``msg`` in place (one element, if a sequence); return its name.
 
-    Half the time the field is an element of the message's numeric array (``data``), else any field."""
+    Half the time the field is an element of the message's numeric array (``data``), else any field.
+    """
     fields = leaves(msg)
     payload = [f for f in fields if f[0][-1][1] is None]  # the numbers of an array message (data)
     # the payload half the time: a record's layout has dozens of size/stride/label fields, its data one
@@ -960,13 +1385,23 @@ def mutate(msg, rng: random.Random) -> str:
     name, idx = path[-1]
     value = getattr(holder, name)
     label = ".".join(n if i is None or i < 0 else f"{n}[{i}]" for n, i in path)
-    if idx is None:  # one element of a sequence; the records' ids and heads lead, so they get half the picks
+    if (
+        idx is None
+    ):  # one element of a sequence; the records' ids and heads lead, so they get half the picks
         j = rng.randrange(min(len(value), 8)) if rng.random() < 0.5 else rng.randrange(len(value))
         seq = list(value)
         seq[j] = _mutated_number(rng, seq[j], typ)
-        setattr(holder, name, type(value)(value.typecode, seq) if isinstance(value, array.array) else seq)
+        setattr(
+            holder,
+            name,
+            type(value)(value.typecode, seq) if isinstance(value, array.array) else seq,
+        )
         return f"{label}[{j}]"
-    setattr(holder, name, _mutated_string(rng, value) if typ == "string" else _mutated_number(rng, value, typ))
+    setattr(
+        holder,
+        name,
+        _mutated_string(rng, value) if typ == "string" else _mutated_number(rng, value, typ),
+    )
     return label
 
 
@@ -995,10 +1430,18 @@ class Flood:
         self.ctx = Context()
         rclpy.init(context=self.ctx, domain_id=domain_id)
         self.node = rclpy.create_node(node_name, context=self.ctx)
-        self.take_qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=16, reliability=ReliabilityPolicy.BEST_EFFORT,
-                                   durability=DurabilityPolicy.VOLATILE)
-        self.give_qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=16, reliability=ReliabilityPolicy.RELIABLE,
-                                   durability=DurabilityPolicy.TRANSIENT_LOCAL)
+        self.take_qos = QoSProfile(
+            history=HistoryPolicy.KEEP_LAST,
+            depth=16,
+            reliability=ReliabilityPolicy.BEST_EFFORT,
+            durability=DurabilityPolicy.VOLATILE,
+        )
+        self.give_qos = QoSProfile(
+            history=HistoryPolicy.KEEP_LAST,
+            depth=16,
+            reliability=ReliabilityPolicy.RELIABLE,
+            durability=DurabilityPolicy.TRANSIENT_LOCAL,
+        )
         self.classes = _message_classes()
         self.topics: dict[str, tuple] = {}  # topic -> (subscription or None, publisher, class)
         self.subscribed_at: dict[str, float] = {}
@@ -1016,16 +1459,25 @@ class Flood:
             cls = self.classes.get(types[0]) if len(types) == 1 else None
             if cls is None or topic in self.topics or topic in ("/rosout", "/parameter_events"):
                 continue
-            self.topics[topic] = (self._subscribe(topic, cls), self.node.create_publisher(cls, topic, self.give_qos), cls)
+            self.topics[topic] = (
+                self._subscribe(topic, cls),
+                self.node.create_publisher(cls, topic, self.give_qos),
+                cls,
+            )
         for topic in self.topics:
             self._map_publishers(topic)
-            self.listened[topic] = any(i.node_name in GRAPH_NODES
-                                       for i in self.node.get_subscriptions_info_by_topic(topic))
+            self.listened[topic] = any(
+                i.node_name in GRAPH_NODES
+                for i in self.node.get_subscriptions_info_by_topic(topic)
+            )
 
     def _map_publishers(self, topic: str) -> None:
         self.mapped_at[topic] = time.monotonic()
-        self.graph_gids[topic] = {bytes(i.endpoint_gid) for i in self.node.get_publishers_info_by_topic(topic)
-                                  if i.node_name in GRAPH_NODES}
+        self.graph_gids[topic] = {
+            bytes(i.endpoint_gid)
+            for i in self.node.get_publishers_info_by_topic(topic)
+            if i.node_name in GRAPH_NODES
+        }
 
     def sample(self) -> None:
         """Open and close the capture windows of the topics no graph node listens to.
@@ -1051,7 +1503,8 @@ class Flood:
 
     def poll(self, topic: str) -> int:
         """Take what the reader holds for ``topic``; keep the graph's own messages (the latest 16).
-        Returns how many are kept."""
+        Returns how many are kept.
+        """
         sub, _, cls = self.topics[topic]
         if sub is None:
             return len(self.captured[topic])
@@ -1063,8 +1516,13 @@ class Flood:
                 gid = info.get("publisher_gid") if info else None
                 if gid is not None:
                     taken.append((bytes(gid["data"]), data))
-        if any(g not in self.graph_gids[topic] for g, _ in taken) and time.monotonic() - self.mapped_at[topic] > 0.1:
-            self._map_publishers(topic)  # a publisher not mapped yet: the graph's node info may have come since
+        if (
+            any(g not in self.graph_gids[topic] for g, _ in taken)
+            and time.monotonic() - self.mapped_at[topic] > 0.1
+        ):
+            self._map_publishers(
+                topic
+            )  # a publisher not mapped yet: the graph's node info may have come since
         for g, data in taken:
             if g in self.graph_gids[topic]:
                 keep.append(data)
@@ -1115,10 +1573,17 @@ class Flood:
         time.sleep(0.5)  # reliable delivery of the last copies before the publishers go
         elapsed = time.monotonic() - t0
         total = sum(self.sent.values())
-        return {"mode": "flood", "seconds": round(elapsed, 3), "rate_asked": rate, "sent": total,
-                "rate_sent": round(total / max(elapsed, 1e-9), 1), "by_topic": dict(sorted(self.sent.items())),
-                "captured": dict(sorted(self.seen.items())), "fields": dict(sorted(self.fields.items())),
-                "unsendable": dict(self.errors)}
+        return {
+            "mode": "flood",
+            "seconds": round(elapsed, 3),
+            "rate_asked": rate,
+            "sent": total,
+            "rate_sent": round(total / max(elapsed, 1e-9), 1),
+            "by_topic": dict(sorted(self.sent.items())),
+            "captured": dict(sorted(self.seen.items())),
+            "fields": dict(sorted(self.fields.items())),
+            "unsendable": dict(self.errors),
+        }
 
     def close(self) -> None:
         import rclpy
@@ -1144,14 +1609,23 @@ def main(argv=None) -> int:
     ap.add_argument("--domain-id", type=int, default=int(os.environ.get("ROS_DOMAIN_ID", "0")))
     ap.add_argument("--count", type=int, default=300)
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--duration", type=float, default=4.0, help="spread the messages over this many seconds")
-    ap.add_argument("--wait-graph", type=float, default=15.0, help="wait this long for the graph to show up")
+    ap.add_argument(
+        "--duration", type=float, default=4.0, help="spread the messages over this many seconds"
+    )
+    ap.add_argument(
+        "--wait-graph", type=float, default=15.0, help="wait this long for the graph to show up"
+    )
     ap.add_argument("--skip", default="", help="comma-separated categories not to send")
     ap.add_argument("--list", action="store_true", help="print the categories and exit")
     ap.add_argument("--out", help="also write the summary JSON here")
     ap.add_argument("--verbose", action="store_true")
-    ap.add_argument("--flood", type=float, default=None, metavar="SECONDS",
-                    help="instead: publish mutated copies of the graph's own messages (one field changed) for this long")
+    ap.add_argument(
+        "--flood",
+        type=float,
+        default=None,
+        metavar="SECONDS",
+        help="instead: publish mutated copies of the graph's own messages (one field changed) for this long",
+    )
     ap.add_argument("--rate", type=float, default=160.0, help="--flood: copies per second")
     a = ap.parse_args(argv)
     if a.list:
@@ -1161,8 +1635,15 @@ def main(argv=None) -> int:
     if a.flood is not None:
         summary = flood(a.domain_id, a.flood, a.rate, a.seed)
     else:
-        summary = fuzz(a.domain_id, a.count, a.seed, a.duration, wait_graph=a.wait_graph, skip=skip,
-                       verbose=a.verbose)
+        summary = fuzz(
+            a.domain_id,
+            a.count,
+            a.seed,
+            a.duration,
+            wait_graph=a.wait_graph,
+            skip=skip,
+            verbose=a.verbose,
+        )
     text = json.dumps(summary, indent=1)
     if a.out:
         with open(a.out, "w") as fh:

@@ -18,13 +18,25 @@ def merge(folders: list[Path]) -> dict:
     for folder in folders:
         res = json.loads((folder / "results.json").read_text())
         if not merged:
-            merged = {"task": res["task"], "settings": res["settings"], "algorithms": {}, "sources": []}
+            merged = {
+                "task": res["task"],
+                "settings": res["settings"],
+                "algorithms": {},
+                "sources": [],
+            }
         elif res["task"] != merged["task"]:
             raise SystemExit(f"plot_runs: {folder} is a {res['task']} run, not {merged['task']}")
         merged["sources"].append(str(folder))
         for name, r in res["algorithms"].items():
-            m = merged["algorithms"].setdefault(name, {"eval_rollouts": r["eval_rollouts"], "noiseless_cost": [],
-                                                       "rollouts_to_task": [], "final_noiseless_cost": []})
+            m = merged["algorithms"].setdefault(
+                name,
+                {
+                    "eval_rollouts": r["eval_rollouts"],
+                    "noiseless_cost": [],
+                    "rollouts_to_task": [],
+                    "final_noiseless_cost": [],
+                },
+            )
             if r["eval_rollouts"] != m["eval_rollouts"]:
                 raise SystemExit(f"plot_runs: {folder} has other evaluation points for {name}")
             for key in ("noiseless_cost", "rollouts_to_task", "final_noiseless_cost"):
@@ -33,7 +45,9 @@ def merge(folders: list[Path]) -> dict:
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     p.add_argument("folders", nargs="+", type=Path)
     p.add_argument("--out", type=Path, required=True)
     args = p.parse_args(argv)
@@ -46,7 +60,9 @@ def main(argv=None) -> int:
     (args.out / "results.json").write_text(json.dumps(merged, indent=1))
     fig = fig_cost(merged, args.out / "fig1_cost.png")
     for row in merged["summary"]:
-        print(f"{row['algorithm']}: rollouts to task median {row['rollouts_to_task_median']} over {row['seeds']} runs")
+        print(
+            f"{row['algorithm']}: rollouts to task median {row['rollouts_to_task_median']} over {row['seeds']} runs"
+        )
     print(f"wrote {args.out / 'results.json'} and {fig}")
     return 0
 

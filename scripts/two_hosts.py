@@ -74,16 +74,46 @@ def two_namespaces(tag: str | None = None, delay_ms: float = 1.0):
             _ip("-n", ns, "addr", "add", f"{SUBNET}.{host}/24", "dev", dev)
             _ip("-n", ns, "link", "set", "lo", "up")
             _ip("-n", ns, "link", "set", dev, "up")
-            _ip("-n", ns, "route", "add", "224.0.0.0/4", "dev", dev)  # SPDP multicast goes out on the veth
+            _ip(
+                "-n", ns, "route", "add", "224.0.0.0/4", "dev", dev
+            )  # SPDP multicast goes out on the veth
         netem: bool | str = True
         for ns, dev in ((a, va), (b, vb)):
-            p = subprocess.run(["ip", "netns", "exec", ns, "tc", "qdisc", "add", "dev", dev, "root", "netem", "delay",
-                                f"{delay_ms}ms"], capture_output=True, text=True, timeout=30)
+            p = subprocess.run(
+                [
+                    "ip",
+                    "netns",
+                    "exec",
+                    ns,
+                    "tc",
+                    "qdisc",
+                    "add",
+                    "dev",
+                    dev,
+                    "root",
+                    "netem",
+                    "delay",
+                    f"{delay_ms}ms",
+                ],
+                capture_output=True,
+                text=True,
+                timeout=30,
+            )
             if p.returncode != 0:
                 netem = f"no netem here: {p.stderr.strip() or 'tc failed'}"
                 break
-        yield a, b, {"learner_ns": a, "worker_ns": b, "learner_addr": f"{SUBNET}.1", "worker_addr": f"{SUBNET}.2",
-                     "veth": (va, vb), "netem": netem}
+        yield (
+            a,
+            b,
+            {
+                "learner_ns": a,
+                "worker_ns": b,
+                "learner_addr": f"{SUBNET}.1",
+                "worker_addr": f"{SUBNET}.2",
+                "veth": (va, vb),
+                "netem": netem,
+            },
+        )
     finally:
         for ns in reversed(made):
             _ip("netns", "del", ns, check=False)  # deletes the veth pair with it
@@ -93,15 +123,24 @@ def veth_bytes(ns: str, dev: str) -> dict:
     """Bytes received and sent by ``dev`` inside namespace ``ns``."""
     out = {}
     for key in ("rx_bytes", "tx_bytes"):
-        p = subprocess.run(["ip", "netns", "exec", ns, "cat", f"/sys/class/net/{dev}/statistics/{key}"],
-                           capture_output=True, text=True, timeout=30)
+        p = subprocess.run(
+            ["ip", "netns", "exec", ns, "cat", f"/sys/class/net/{dev}/statistics/{key}"],
+            capture_output=True,
+            text=True,
+            timeout=30,
+        )
         out[key] = int(p.stdout.strip() or 0)
     return out
 
 
 def host_env(domain: int, peer: str | None = None) -> dict:
-    env = dict(os.environ, ROS_DOMAIN_ID=str(domain), ROS_AUTOMATIC_DISCOVERY_RANGE="SUBNET",
-               FASTDDS_BUILTIN_TRANSPORTS="UDPv4", PYTHONUNBUFFERED="1")
+    env = dict(
+        os.environ,
+        ROS_DOMAIN_ID=str(domain),
+        ROS_AUTOMATIC_DISCOVERY_RANGE="SUBNET",
+        FASTDDS_BUILTIN_TRANSPORTS="UDPv4",
+        PYTHONUNBUFFERED="1",
+    )
     env.pop("ROS_STATIC_PEERS", None)
     if peer:
         env["ROS_STATIC_PEERS"] = peer
@@ -112,13 +151,30 @@ def reference_costs(rollouts: int, seed: int) -> list[float]:
     from cpi2_ros.core.experiment import Session
     from cpi2_ros.core.settings import load_settings
 
-    s = load_settings("via-points", overrides={"experiment": {"seeds": 1, "seed_offset": seed, "rollouts": rollouts,
-                                                              "algorithms": ["cpi2"]}})
+    s = load_settings(
+        "via-points",
+        overrides={
+            "experiment": {
+                "seeds": 1,
+                "seed_offset": seed,
+                "rollouts": rollouts,
+                "algorithms": ["cpi2"],
+            }
+        },
+    )
     return Session(s, "cpi2", [seed]).run_all().result()["noiseless_cost"][0]
 
 
-def run_two_hosts(out: Path, workers: int = 2, rollouts: int = 40, seed: int = 3, domain: int = 42,
-                  composed: bool = False, static_peers: bool = False, stall_s: float = 300.0) -> dict:
+def run_two_hosts(
+    out: Path,
+    workers: int = 2,
+    rollouts: int = 40,
+    seed: int = 3,
+    domain: int = 42,
+    composed: bool = False,
+    static_peers: bool = False,
+    stall_s: float = 300.0,
+) -> dict:
     """One learning run with the learner in one namespace and ``workers`` workers in the other.
 
     Returns the learner's status and output tail, ``results.json``'s figures, the veth traffic
@@ -145,14 +201,41 @@ def run_two_hosts(out: Path, workers: int = 2, rollouts: int = 40, seed: int = 3
                 for name, argv in worker_commands(settings, ns, True, composed=composed):
                     log = open(out / f"{name}.log", "wb")  # noqa: SIM115 - closed below
                     logs.append(log)
-                    procs.append(subprocess.Popen(["ip", "netns", "exec", ns_b, *argv, "-p", f"run_token:={token}"],
-                                                  env=env_b, stdout=log, stderr=subprocess.STDOUT))
+                    procs.append(
+                        subprocess.Popen(
+                            ["ip", "netns", "exec", ns_b, *argv, "-p", f"run_token:={token}"],
+                            env=env_b,
+                            stdout=log,
+                            stderr=subprocess.STDOUT,
+                        )
+                    )
             before = veth_bytes(ns_a, info["veth"][0])
-            learner = subprocess.Popen(["ip", "netns", "exec", ns_a, str(BIN / "learner_node"), "--ros-args",
-                                        "-p", f"rollouts:={rollouts}", "-p", f"seed:={seed}",
-                                        "-p", f"workers:={json.dumps(namespaces)}", "-p", f"out_dir:={out / 'run'}",
-                                        "-p", f"run_token:={token}", "-p", "write_figures:=false"],
-                                       env=env_a, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+            learner = subprocess.Popen(
+                [
+                    "ip",
+                    "netns",
+                    "exec",
+                    ns_a,
+                    str(BIN / "learner_node"),
+                    "--ros-args",
+                    "-p",
+                    f"rollouts:={rollouts}",
+                    "-p",
+                    f"seed:={seed}",
+                    "-p",
+                    f"workers:={json.dumps(namespaces)}",
+                    "-p",
+                    f"out_dir:={out / 'run'}",
+                    "-p",
+                    f"run_token:={token}",
+                    "-p",
+                    "write_figures:=false",
+                ],
+                env=env_a,
+                stdout=subprocess.PIPE,
+                stderr=subprocess.STDOUT,
+                text=True,
+            )
             procs.append(learner)
             lines: list[str] = []
             last = [time.monotonic()]
@@ -173,10 +256,18 @@ def run_two_hosts(out: Path, workers: int = 2, rollouts: int = 40, seed: int = 3
             for log in logs:
                 log.close()
         reader.join(5)
-    res: dict = {"workers": workers, "composed": composed, "static_peers": static_peers, "status": status,
-                 "netem": info["netem"], "learner_ns": ns_a, "worker_ns": ns_b,
-                 "veth_bytes_into_learner_ns": after["rx_bytes"] - before["rx_bytes"],
-                 "veth_bytes_out_of_learner_ns": after["tx_bytes"] - before["tx_bytes"], "tail": lines[-15:]}
+    res: dict = {
+        "workers": workers,
+        "composed": composed,
+        "static_peers": static_peers,
+        "status": status,
+        "netem": info["netem"],
+        "learner_ns": ns_a,
+        "worker_ns": ns_b,
+        "veth_bytes_into_learner_ns": after["rx_bytes"] - before["rx_bytes"],
+        "veth_bytes_out_of_learner_ns": after["tx_bytes"] - before["tx_bytes"],
+        "tail": lines[-15:],
+    }
     try:
         r = json.loads((out / "run" / "results.json").read_text())
     except (OSError, ValueError):
@@ -189,8 +280,14 @@ def run_two_hosts(out: Path, workers: int = 2, rollouts: int = 40, seed: int = 3
         counts = bag_summary(bag)["counts"]
         for w in namespaces:
             done[w] += counts.get(f"{w}/rollout/done", 0)
-    res.update(steps=g["steps"], wall_s=g["wall_s"], steps_per_s=g["steps"] / g["wall_s"], reruns=g["reruns"],
-               noiseless_cost=r["algorithms"]["cpi2"]["noiseless_cost"][0], rollouts_per_worker=done)
+    res.update(
+        steps=g["steps"],
+        wall_s=g["wall_s"],
+        steps_per_s=g["steps"] / g["wall_s"],
+        reruns=g["reruns"],
+        noiseless_cost=r["algorithms"]["cpi2"]["noiseless_cost"][0],
+        rollouts_per_worker=done,
+    )
     return res
 
 
@@ -201,8 +298,14 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=3)
     ap.add_argument("--rounds", type=int, default=1, help="runs per worker count")
     ap.add_argument("--domain-id", type=int, default=42)
-    ap.add_argument("--compose", action="store_true", help="one worker process per worker (simulator + controller)")
-    ap.add_argument("--static-peers", action="store_true", help="also set ROS_STATIC_PEERS to the other side")
+    ap.add_argument(
+        "--compose",
+        action="store_true",
+        help="one worker process per worker (simulator + controller)",
+    )
+    ap.add_argument(
+        "--static-peers", action="store_true", help="also set ROS_STATIC_PEERS to the other side"
+    )
     a = ap.parse_args(argv)
     import numpy as np
 
@@ -211,10 +314,19 @@ def main(argv=None) -> int:
         with tempfile.TemporaryDirectory(prefix="cpi2_two_hosts_") as tmp:
             for i in range(a.rounds):
                 for n in a.workers:
-                    r = run_two_hosts(Path(tmp) / f"w{n}_{i}", n, a.rollouts, a.seed, a.domain_id, a.compose,
-                                      a.static_peers)
+                    r = run_two_hosts(
+                        Path(tmp) / f"w{n}_{i}",
+                        n,
+                        a.rollouts,
+                        a.seed,
+                        a.domain_id,
+                        a.compose,
+                        a.static_peers,
+                    )
                     cost = r.pop("noiseless_cost", None)
-                    r["same_results"] = cost is not None and bool(np.allclose(cost, ref, rtol=1e-9, atol=0))
+                    r["same_results"] = cost is not None and bool(
+                        np.allclose(cost, ref, rtol=1e-9, atol=0)
+                    )
                     if r["status"] == 0:
                         r.pop("tail")
                     print(json.dumps({"round": i, **r}), flush=True)

@@ -25,8 +25,12 @@ def fresh_domain_id() -> int:
 
 
 def ros_env(domain_id: int, **extra) -> dict:
-    env = dict(os.environ, ROS_DOMAIN_ID=str(domain_id), ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST",
-               PYTHONUNBUFFERED="1")
+    env = dict(
+        os.environ,
+        ROS_DOMAIN_ID=str(domain_id),
+        ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST",
+        PYTHONUNBUFFERED="1",
+    )
     env.update({k: str(v) for k, v in extra.items()})
     return env
 
@@ -64,12 +68,15 @@ class Output:
 
     def wait(self, stall_s: float = STALL_S) -> str:
         """Wait until the process exits; AssertionError (and the process killed) if it printed
-        nothing for ``stall_s`` seconds."""
+        nothing for ``stall_s`` seconds.
+        """
         while self.proc.poll() is None:
             if time.monotonic() - self.last > stall_s:
                 self.proc.kill()
                 self.proc.wait()
-                raise AssertionError(f"no output for {stall_s:g} s (killed):\n{''.join(self.lines[-40:])}")
+                raise AssertionError(
+                    f"no output for {stall_s:g} s (killed):\n{''.join(self.lines[-40:])}"
+                )
             time.sleep(0.05)
         self._thread.join(10)
         return "".join(self.lines)
@@ -77,13 +84,20 @@ class Output:
 
 def communicate(proc: subprocess.Popen, stall_s: float = STALL_S) -> str:
     """``proc.communicate()`` for a process with a text stdout pipe, with a deadline that moves
-    with its output (:class:`Output`)."""
+    with its output (:class:`Output`).
+    """
     return Output(proc).wait(stall_s)
 
 
 def cpi2(*args: str, domain_id: int, **kw) -> subprocess.Popen:
-    return subprocess.Popen([str(BIN / "cpi2"), *args], env=ros_env(domain_id), stdout=subprocess.PIPE,
-                            stderr=subprocess.STDOUT, text=True, **kw)
+    return subprocess.Popen(
+        [str(BIN / "cpi2"), *args],
+        env=ros_env(domain_id),
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        **kw,
+    )
 
 
 @contextmanager

@@ -13,8 +13,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 import msg_helpers as mh
-from cpi2_ros.bags import (EpochBagWriter, bag_summary, format_qos_profiles,
-                           read_messages, read_raw)
+from cpi2_ros.bags import EpochBagWriter, bag_summary, format_qos_profiles, read_messages, read_raw
 
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.serialization import serialize_message
@@ -67,9 +66,13 @@ def write_epoch(writer, n_steps=250, topics=TOPICS, seed=0, rollout_id=0, t0_ns=
     """Write a rollout through the fill_* helpers; return what was written."""
     for topic, type_name in topics.items():
         writer.add_topic(topic, type_name, qos='best_effort' if topic == '/clock' else 'reliable')
-    state, cmd, stiff, clock, desired = (mh.make_state_msg(), mh.make_command_msg(),
-                                         mh.make_stiffness_msg(), mh.make_clock_msg(),
-                                         mh.make_point_msg())
+    state, cmd, stiff, clock, desired = (
+        mh.make_state_msg(),
+        mh.make_command_msg(),
+        mh.make_stiffness_msg(),
+        mh.make_clock_msg(),
+        mh.make_point_msg(),
+    )
     written = []
     for t, rid, i, x, v, a, K, p in rollout_steps(n_steps, seed, rollout_id, t0_ns):
         msgs = {
@@ -83,8 +86,9 @@ def write_epoch(writer, n_steps=250, topics=TOPICS, seed=0, rollout_id=0, t0_ns=
             if topic in topics:
                 data = serialize_message(msg)
                 writer.write(topic, data, t)
-                written.append((topic, t, data, {'x': x, 'v': v, 'a': a, 'K': K, 'p': p,
-                                                 'rid': rid, 'i': i}))
+                written.append(
+                    (topic, t, data, {'x': x, 'v': v, 'a': a, 'K': K, 'p': p, 'rid': rid, 'i': i})
+                )
     return written
 
 
@@ -104,8 +108,12 @@ def numbers_of(topic, m):
     if topic in ('/state', '/stiffness'):
         return [float(v) for v in m.data]
     if topic == '/command':
-        return [m.header.stamp.sec * 10**9 + m.header.stamp.nanosec,
-                m.accel.linear.x, m.accel.linear.y, m.accel.linear.z]
+        return [
+            m.header.stamp.sec * 10**9 + m.header.stamp.nanosec,
+            m.accel.linear.x,
+            m.accel.linear.y,
+            m.accel.linear.z,
+        ]
     return [m.header.stamp.sec * 10**9 + m.header.stamp.nanosec, m.point.x, m.point.y]
 
 
@@ -148,8 +156,9 @@ def test_decoded_with_rclpy_matches_written(bag):
 def test_raw_bytes_are_preserved(bag):
     path, written, _ = bag
     raw = list(read_raw(path))
-    assert [(topic, t, data) for topic, _, t, data in raw] == \
-        [(topic, t, data) for topic, t, data, _ in written]
+    assert [(topic, t, data) for topic, _, t, data in raw] == [
+        (topic, t, data) for topic, t, data, _ in written
+    ]
 
 
 def test_mcap_seeking_reader_with_ros2_decoder(bag):
@@ -160,8 +169,10 @@ def test_mcap_seeking_reader_with_ros2_decoder(bag):
     path, written, _ = bag
     with open(path, 'rb') as f:
         reader = make_reader(f, decoder_factories=[DecoderFactory()])
-        got = [(ch.topic, m.log_time, numbers_of(ch.topic, d))
-               for _, ch, m, d in reader.iter_decoded_messages(log_time_order=True)]
+        got = [
+            (ch.topic, m.log_time, numbers_of(ch.topic, d))
+            for _, ch, m, d in reader.iter_decoded_messages(log_time_order=True)
+        ]
     want = [(topic, t, expected_numbers(topic, t, info)) for topic, t, _, info in written]
     assert sorted(got, key=lambda x: (x[1], x[0])) == sorted(want, key=lambda x: (x[1], x[0]))
 
@@ -189,10 +200,11 @@ def test_rosbags_anyreader_decodes_with_embedded_schemas(bag):
 
     path, written, _ = bag
     with AnyReader([path]) as reader:  # types come from the bag's ros2msg schemas
-        got = [(c.topic, t, numbers_of(c.topic, reader.deserialize(d, c.msgtype)))
-               for c, t, d in reader.messages()]
-    assert got == [(topic, t, expected_numbers(topic, t, info))
-                   for topic, t, _, info in written]
+        got = [
+            (c.topic, t, numbers_of(c.topic, reader.deserialize(d, c.msgtype)))
+            for c, t, d in reader.messages()
+        ]
+    assert got == [(topic, t, expected_numbers(topic, t, info)) for topic, t, _, info in written]
 
 
 # ------------------------------------------------------------ file format
@@ -218,8 +230,11 @@ def test_rosbag2_file_format(bag):
         assert channel.message_encoding == 'cdr'
         assert summary.schemas[channel.schema_id].name == TOPICS[channel.topic]
         assert channel.metadata['topic_type_hash'] == mh.type_hash(TOPICS[channel.topic])
-        want = RELIABLE_YAML if channel.topic != '/clock' else \
-            RELIABLE_YAML.replace('reliability: reliable', 'reliability: best_effort')
+        want = (
+            RELIABLE_YAML
+            if channel.topic != '/clock'
+            else RELIABLE_YAML.replace('reliability: reliable', 'reliability: best_effort')
+        )
         assert channel.metadata['offered_qos_profiles'] == want
     # zstd chunk compression, with message indexes for time-ordered playback
     assert summary.chunk_indexes
@@ -239,8 +254,9 @@ def test_rosbag2_file_format(bag):
     topics = {t['topic_metadata']['name']: t for t in rb['topics_with_message_count']}
     assert set(topics) == set(TOPICS)
     assert all(t['message_count'] == 250 for t in topics.values())
-    assert topics['/state']['topic_metadata']['offered_qos_profiles'] == \
-        yaml.safe_load(RELIABLE_YAML)
+    assert topics['/state']['topic_metadata']['offered_qos_profiles'] == yaml.safe_load(
+        RELIABLE_YAML
+    )
     assert rb['files'][0]['message_count'] == 1250
 
 
@@ -267,8 +283,7 @@ def test_metadata_values_are_strings_and_updates_merge(tmp_path):
         w.update_metadata({'noiseless_cost': 12.5})
         w.add_metadata('learner', {'sigma': [1, 2]})
     md = bag_summary(path)['metadata']
-    assert md['cpi2_epoch'] == {'policy': '[0.0, 1.0, 2.0]', 'note': 'x',
-                                'noiseless_cost': '12.5'}
+    assert md['cpi2_epoch'] == {'policy': '[0.0, 1.0, 2.0]', 'note': 'x', 'noiseless_cost': '12.5'}
     assert md['learner'] == {'sigma': '[1, 2]'}
     rb = yaml.safe_load(md['rosbag2']['serialized_metadata'])
     assert rb['custom_data']['noiseless_cost'] == '12.5'
@@ -290,15 +305,24 @@ def test_one_epoch_record_with_the_final_values(tmp_path):
         w.update_metadata({'noiseless_cost': 2.5, 'rollout_costs': [1.0, 2.0]})
     records = _metadata_records(path)
     assert [data for name, data in records if name == 'cpi2_epoch'] == [
-        {'epoch': '3', 'task': 'via-points', 'noiseless_cost': '2.5', 'rollout_costs': '[1.0, 2.0]'}]
-    assert [data for name, data in records if name == 'cpi2_epoch_start'] == [{'epoch': '3', 'task': 'via-points'}]
+        {
+            'epoch': '3',
+            'task': 'via-points',
+            'noiseless_cost': '2.5',
+            'rollout_costs': '[1.0, 2.0]',
+        }
+    ]
+    assert [data for name, data in records if name == 'cpi2_epoch_start'] == [
+        {'epoch': '3', 'task': 'via-points'}
+    ]
     assert [name for name, _ in records][0] == 'cpi2_epoch_start'  # before the messages' chunks
     # an aborted bag gets the values known when it was aborted
     w = EpochBagWriter(tmp_path / 'epoch_0004.mcap', {'epoch': 4})
     w.update_metadata({'rollouts_used': 10})
     partial = w.abort('stopped')
-    assert [data for name, data in _metadata_records(partial) if name == 'cpi2_epoch'] == \
-        [{'epoch': '4', 'rollouts_used': '10'}]
+    assert [data for name, data in _metadata_records(partial) if name == 'cpi2_epoch'] == [
+        {'epoch': '4', 'rollouts_used': '10'}
+    ]
 
 
 def test_bags_with_several_epoch_records_still_read(tmp_path):
@@ -310,12 +334,17 @@ def test_bags_with_several_epoch_records_still_read(tmp_path):
         w = Writer(f)
         w.start(profile='ros2', library='test')
         w.add_metadata('cpi2_epoch', {'epoch': '1', 'task': 'via-points'})
-        w.add_metadata('cpi2_epoch', {'epoch': '1', 'task': 'via-points', 'noiseless_cost': '7.25'})
+        w.add_metadata(
+            'cpi2_epoch', {'epoch': '1', 'task': 'via-points', 'noiseless_cost': '7.25'}
+        )
         w.add_metadata('cpi2_status', {'complete': 'true', 'message_count': '0'})
         w.finish()
     assert [n for n, _ in _metadata_records(path)].count('cpi2_epoch') == 2
-    assert bag_summary(path)['metadata']['cpi2_epoch'] == {'epoch': '1', 'task': 'via-points',
-                                                           'noiseless_cost': '7.25'}
+    assert bag_summary(path)['metadata']['cpi2_epoch'] == {
+        'epoch': '1',
+        'task': 'via-points',
+        'noiseless_cost': '7.25',
+    }
     from cpi2_ros.ros.inspect_bag import inspect_bag
 
     epoch = inspect_bag(path)['epoch']
@@ -396,8 +425,9 @@ def _crash_writer(tmp_path, extra=''):
     path = tmp_path / 'epoch_0006.mcap'
     script = CRASH_SCRIPT.format(repo=str(REPO), path=str(path))
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(REPO / 'test'), str(REPO)]))
-    proc = subprocess.run([sys.executable, '-c', script], env=env, capture_output=True,
-                          timeout=120)
+    proc = subprocess.run(
+        [sys.executable, '-c', script], env=env, capture_output=True, timeout=120
+    )
     assert proc.returncode == 3, proc.stderr.decode()
     return path
 
@@ -413,7 +443,9 @@ def test_crashed_writer_leaves_recoverable_partial(tmp_path):
     assert s['message_count'] == 150
     assert s['counts'] == {t: 30 for t in TOPICS}
     # the final epoch metadata is written when a bag is finished: a killed writer's has the opening one
-    assert 'cpi2_epoch' not in s['metadata'] and s['metadata']['cpi2_epoch_start'] == {'epoch': '6'}
+    assert 'cpi2_epoch' not in s['metadata'] and s['metadata']['cpi2_epoch_start'] == {
+        'epoch': '6'
+    }
     got = list(read_messages(partial))
     assert len(got) == 150
     assert numbers_of('/clock', got[-5][3]) == [29 * DT_NS]
@@ -428,7 +460,7 @@ def test_unflushed_tail_is_lost_but_reading_never_crashes(tmp_path):
     assert s['complete'] is False
     assert 0 < s['message_count'] < len(written)
     got = [d for _, _, _, d in read_raw(w.partial_path)]
-    assert got == [d for _, _, d, _ in written[:len(got)]]
+    assert got == [d for _, _, d, _ in written[: len(got)]]
     w.abort()
 
 
@@ -440,8 +472,11 @@ def complete_bytes(tmp_path_factory):
     return path.read_bytes(), [d for _, _, d, _ in written]
 
 
-@settings(max_examples=200, deadline=None, suppress_health_check=[
-    HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
+@settings(
+    max_examples=200,
+    deadline=None,
+    suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow],
+)
 @given(st.data())
 def test_truncated_files_recover_a_prefix(complete_bytes, tmp_path, data):
     blob, written = complete_bytes
@@ -452,17 +487,20 @@ def test_truncated_files_recover_a_prefix(complete_bytes, tmp_path, data):
     assert s['complete'] is False
     got = [d for _, _, _, d in read_raw(partial)]
     assert len(got) == s['message_count'] <= len(written)
-    assert got == written[:len(got)]
+    assert got == written[: len(got)]
 
 
-@settings(max_examples=150, deadline=None, suppress_health_check=[
-    HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
+@settings(
+    max_examples=150,
+    deadline=None,
+    suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow],
+)
 @given(st.data())
 def test_corrupted_files_never_crash_the_summary(complete_bytes, tmp_path, data):
     blob, written = complete_bytes
     pos = data.draw(st.integers(0, len(blob) - 1))
     junk = data.draw(st.binary(min_size=1, max_size=16))
-    corrupted = blob[:pos] + junk + blob[pos + len(junk):]
+    corrupted = blob[:pos] + junk + blob[pos + len(junk) :]
     path = tmp_path / 'bad.mcap'
     path.write_bytes(corrupted)
     s = bag_summary(path)
@@ -533,8 +571,11 @@ def test_qos_formats():
     assert format_qos_profiles() == RELIABLE_YAML
     tl = yaml.safe_load(format_qos_profiles('transient_local'))
     assert tl[0]['durability'] == 'transient_local' and tl[0]['depth'] == 1
-    prof = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
-                      durability=DurabilityPolicy.TRANSIENT_LOCAL)
+    prof = QoSProfile(
+        depth=1,
+        reliability=ReliabilityPolicy.RELIABLE,
+        durability=DurabilityPolicy.TRANSIENT_LOCAL,
+    )
     assert format_qos_profiles(prof) == format_qos_profiles('transient_local')
     custom = yaml.safe_load(format_qos_profiles({'depth': 3, 'deadline': 1_500_000_000}))
     assert custom[0]['depth'] == 3 and custom[0]['deadline'] == {'sec': 1, 'nsec': 500000000}
@@ -545,13 +586,13 @@ def test_qos_formats():
             format_qos_profiles(bad)
 
 
-
 def test_rosbag2_metadata_equals_the_plain_dump(tmp_path):
     """The cached per-topic blocks give the text a plain ``yaml.dump`` of the whole gives."""
     from cpi2_ros.bags.rosbag2 import _YAML_DUMPER
 
-    depth3 = QoSProfile(depth=3, reliability=ReliabilityPolicy.BEST_EFFORT,
-                        durability=DurabilityPolicy.VOLATILE)
+    depth3 = QoSProfile(
+        depth=3, reliability=ReliabilityPolicy.BEST_EFFORT, durability=DurabilityPolicy.VOLATILE
+    )
     texts = []
     for e, n in enumerate((0, 1, 7)):  # no topics, then the same topics again with other counts
         with EpochBagWriter(tmp_path / f'epoch_{e:04d}.mcap', {'epoch': e}) as w:
@@ -564,18 +605,24 @@ def test_rosbag2_metadata_equals_the_plain_dump(tmp_path):
                 if i % 2:
                     w.write('/b', serialize_message(mh.fill_clock(mh.make_clock_msg(), i)), i)
             text = w._rosbag2_metadata()
-            plain = yaml.dump(w._rosbag2_info(), Dumper=_YAML_DUMPER, default_flow_style=False,
-                              sort_keys=False).strip()
+            plain = yaml.dump(
+                w._rosbag2_info(), Dumper=_YAML_DUMPER, default_flow_style=False, sort_keys=False
+            ).strip()
             assert text == plain
             texts.append(text)
         stored = bag_summary(tmp_path / f'epoch_{e:04d}.mcap')['metadata']['rosbag2']
         rb = yaml.safe_load(stored['serialized_metadata'])
-        counts = {t['topic_metadata']['name']: t['message_count'] for t in rb['topics_with_message_count']}
+        counts = {
+            t['topic_metadata']['name']: t['message_count']
+            for t in rb['topics_with_message_count']
+        }
         assert counts == ({} if not n else {'/a': n, '/b': n // 2, '/c': 0})
         assert rb['message_count'] == n + n // 2
     assert 'message_count: 7' in texts[2] and 'message_count: 1\n' in texts[1]
-    qos = {t['topic_metadata']['name']: t['topic_metadata']['offered_qos_profiles']
-           for t in yaml.safe_load(texts[2])['topics_with_message_count']}
+    qos = {
+        t['topic_metadata']['name']: t['topic_metadata']['offered_qos_profiles']
+        for t in yaml.safe_load(texts[2])['topics_with_message_count']
+    }
     assert qos['/b'][0]['depth'] == 3 and qos['/b'][0]['reliability'] == 'best_effort'
     assert [p['reliability'] for p in qos['/c']] == ['reliable', 'best_effort']
 
@@ -596,7 +643,8 @@ def test_offered_qos_cache_hands_out_copies():
 
 def test_finish_then_commit_publishes_only_at_commit(tmp_path):
     """``finish()`` writes the summary but leaves only the ``.partial``; its ``commit`` (run on
-    another thread by the learner) fsyncs and renames, as ``close`` does."""
+    another thread by the learner) fsyncs and renames, as ``close`` does.
+    """
     import threading
 
     path = tmp_path / 'epoch_0004.mcap'
@@ -613,8 +661,11 @@ def test_finish_then_commit_publishes_only_at_commit(tmp_path):
     t.join()
     assert got == [path] and path.exists() and not w.partial_path.exists()
     s = bag_summary(path)
-    assert s['complete'] and s['message_count'] == 1 and s['metadata']['cpi2_epoch'] == {'epoch': '4'}
+    assert (
+        s['complete'] and s['message_count'] == 1 and s['metadata']['cpi2_epoch'] == {'epoch': '4'}
+    )
     assert w.close() == path  # closed: a no-op
+
 
 # ---------------------------------------------------------- measurement
 
@@ -628,9 +679,11 @@ def test_measure_bytes_per_step(tmp_path):
     payload = sum(len(d) for _, _, d, _ in written)
     size = path.stat().st_size
     per_topic = {t: len(next(d for tt, _, d, _ in written if tt == t)) for t in topics}
-    print(f'\nCDR payload: {payload / 250:.1f} B/step {per_topic}; on disk: {size} B = '
-          f'{size / 250:.1f} B/step = {size / len(written):.1f} B/message '
-          f'(includes schemas, metadata and summary)')
+    print(
+        f'\nCDR payload: {payload / 250:.1f} B/step {per_topic}; on disk: {size} B = '
+        f'{size / 250:.1f} B/step = {size / len(written):.1f} B/message '
+        f'(includes schemas, metadata and summary)'
+    )
     assert bag_summary(path)['message_count'] == 1000
 
 
@@ -643,7 +696,15 @@ def test_write_many_equals_write_one_by_one(tmp_path):
     recs = []
     for i in range(30):
         t = 5 * 10**9 + i * DT_NS
-        recs.append(('/state', serialize_message(mh.fill_state(s, 1, i, t / 1e9, rng.normal(size=2), rng.normal(size=2))), t))
+        recs.append(
+            (
+                '/state',
+                serialize_message(
+                    mh.fill_state(s, 1, i, t / 1e9, rng.normal(size=2), rng.normal(size=2))
+                ),
+                t,
+            )
+        )
         recs.append(('/command', serialize_message(mh.fill_command(c, t, rng.normal(size=2))), t))
     out = []
     for name, many in (('one.mcap', False), ('many.mcap', True)):

@@ -6,10 +6,18 @@ import pytest
 
 from cpi2_ros.bench import measure_pingpong, measure_pingpong_pairs, run_bench
 
-INPROCESS_KEYS = ("numba_compile_s", "numba_cache_load_s", "inprocess_rollouts_per_s", "inprocess_kernel_rollouts_per_s",
-                  "inprocess_rollouts_per_s_d3", "inprocess_rollouts_per_s_d6", "inprocess_rollouts_per_s_batch_10",
-                  "inprocess_rollouts_per_s_fresh_arrays", "inprocess_rollouts_per_s_numpy",
-                  "reproduce_via_points_wall_s")
+INPROCESS_KEYS = (
+    "numba_compile_s",
+    "numba_cache_load_s",
+    "inprocess_rollouts_per_s",
+    "inprocess_kernel_rollouts_per_s",
+    "inprocess_rollouts_per_s_d3",
+    "inprocess_rollouts_per_s_d6",
+    "inprocess_rollouts_per_s_batch_10",
+    "inprocess_rollouts_per_s_fresh_arrays",
+    "inprocess_rollouts_per_s_numpy",
+    "reproduce_via_points_wall_s",
+)
 
 
 def _positive(v) -> bool:
@@ -29,12 +37,22 @@ def test_run_bench_inprocess_quick():
 
 
 @pytest.mark.graph
-@pytest.mark.parametrize("recorder,messages,reliable", [(False, False, False), (True, False, False),
-                                                         (False, True, False), (False, False, True)])
+@pytest.mark.parametrize(
+    "recorder,messages,reliable",
+    [(False, False, False), (True, False, False), (False, True, False), (False, False, True)],
+)
 def test_pingpong_measures_and_reaps_its_peers(recorder, messages, reliable):
     psutil = pytest.importorskip("psutil")
-    r = measure_pingpong(roundtrips=500, warmup=50, domain_id=68, timeout=60.0, recorder=recorder, messages=messages,
-                         reliable=reliable, reliable_subscriptions=reliable)
+    r = measure_pingpong(
+        roundtrips=500,
+        warmup=50,
+        domain_id=68,
+        timeout=60.0,
+        recorder=recorder,
+        messages=messages,
+        reliable=reliable,
+        reliable_subscriptions=reliable,
+    )
     assert r["publish"] == ("messages" if messages else "bytes")
     # publishers reliable as the graph's when recorded; subscriptions best effort unless asked
     assert r["step_reliability"] == ("reliable" if recorder or reliable else "best_effort")

@@ -6,8 +6,18 @@ from pathlib import Path
 import pytest
 
 CORE = Path(__file__).resolve().parents[1] / "cpi2_ros" / "core"
-FORBIDDEN = ("rclpy", "std_msgs", "geometry_msgs", "rosgraph_msgs", "builtin_interfaces", "rcl_interfaces",
-             "msg_helpers", "mcap", "mcap_ros2", "cpi2_ros.ros")
+FORBIDDEN = (
+    "rclpy",
+    "std_msgs",
+    "geometry_msgs",
+    "rosgraph_msgs",
+    "builtin_interfaces",
+    "rcl_interfaces",
+    "msg_helpers",
+    "mcap",
+    "mcap_ros2",
+    "cpi2_ros.ros",
+)
 
 
 @pytest.mark.parametrize("path", sorted(CORE.glob("*.py")), ids=lambda p: p.name)

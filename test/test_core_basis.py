@@ -6,10 +6,18 @@ import pytest
 from cpi2_ros.core.basis import make_basis
 
 
-@pytest.mark.parametrize("n_steps,dt,n_basis,width", [
-    (250, 0.002, 10, 0.5), (50, 0.01, 10, 0.5), (250, 0.002, 10, 2.0), (250, 0.002, 2, 0.5),
-    (1000, 0.0005, 25, 0.1), (7, 0.1, 3, 0.05), (250, 0.002, 40, 0.02),
-])
+@pytest.mark.parametrize(
+    "n_steps,dt,n_basis,width",
+    [
+        (250, 0.002, 10, 0.5),
+        (50, 0.01, 10, 0.5),
+        (250, 0.002, 10, 2.0),
+        (250, 0.002, 2, 0.5),
+        (1000, 0.0005, 25, 0.1),
+        (7, 0.1, 3, 0.05),
+        (250, 0.002, 40, 0.02),
+    ],
+)
 def test_rows_of_h_sum_to_one(n_steps, dt, n_basis, width):
     """Every row of h is a partition of unity, also with very narrow Gaussians (tail underflow)."""
     b = make_basis(n_steps, dt, n_basis, width)
@@ -47,7 +55,7 @@ def test_psi_peaks_at_centres(n_basis, width):
 
 
 def test_width_is_fraction_of_spacing():
-    """psi at one spacing from a centre equals exp(-1/(2 width^2)), independent of dt."""
+    """Psi at one spacing from a centre equals exp(-1/(2 width^2)), independent of dt."""
     for dt, n in [(0.002, 250), (0.01, 50)]:
         b = make_basis(n, dt, 11, 0.5)  # spacing 0.05 s, exactly on both grids
         i = int(round(0.05 / dt))

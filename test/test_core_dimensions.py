@@ -8,8 +8,14 @@ import pytest
 from hypothesis import given, settings as hyp_settings, strategies as st
 
 from cpi2_ros.core import engine
-from cpi2_ros.core.dynamics import (ForceField, PointMass, field_force_xy, impedance_command, impedance_command_xy,
-                                    point_mass_step_xy)
+from cpi2_ros.core.dynamics import (
+    ForceField,
+    PointMass,
+    field_force_xy,
+    impedance_command,
+    impedance_command_xy,
+    point_mass_step_xy,
+)
 from cpi2_ros.core.engine import rollout, run_policy
 from cpi2_ros.core.experiment import Session
 from cpi2_ros.core.laws import laws
@@ -30,12 +36,22 @@ def test_plane_laws_are_the_planar_expressions(c, s):
     """The generated laws for D = 2 are, bit for bit, the expressions the graph's nodes write out."""
     K00, K01, K10, K11, xr0, xr1, vr0, vr1, kappa, x0, x1, v0, v1 = c
     e0, e1 = xr0 - x0, xr1 - x1
-    assert impedance_command_xy(*c) == ((K00 * e0 + K01 * e1) + kappa * (vr0 - v0),
-                                        (K10 * e0 + K11 * e1) + kappa * (vr1 - v1))
+    assert impedance_command_xy(*c) == (
+        (K00 * e0 + K01 * e1) + kappa * (vr0 - v0),
+        (K10 * e0 + K11 * e1) + kappa * (vr1 - v1),
+    )
     m, d = abs(s[0]) + 0.1, abs(s[1])
     dt, (x0, x1, v0, v1, a0, a1, f0) = 0.002, s[2:]
-    w0, w1 = v0 + dt * ((m * a0 + d * v0 - d * v0 + f0) / m), v1 + dt * ((m * a1 + d * v1 - d * v1 + 0.0) / m)
-    assert point_mass_step_xy(m, d, dt, x0, x1, v0, v1, a0, a1, f0) == (x0 + dt * w0, x1 + dt * w1, w0, w1)
+    w0, w1 = (
+        v0 + dt * ((m * a0 + d * v0 - d * v0 + f0) / m),
+        v1 + dt * ((m * a1 + d * v1 - d * v1 + 0.0) / m),
+    )
+    assert point_mass_step_xy(m, d, dt, x0, x1, v0, v1, a0, a1, f0) == (
+        x0 + dt * w0,
+        x1 + dt * w1,
+        w0,
+        w1,
+    )
     assert laws(2).command is impedance_command_xy and laws(2).step is point_mass_step_xy
 
 
@@ -46,7 +62,9 @@ def test_float_and_array_laws_agree_in_any_dimension(D, seed):
     rng = np.random.default_rng(seed)
     K, xr, vr, x, v = rng.normal(size=(D, D)) * 100, *rng.normal(size=(4, D))
     a = impedance_command(K[None], xr[None], vr[None], 10.0, x[None], v[None])[0]
-    want = laws(D).command(*K.ravel().tolist(), *xr.tolist(), *vr.tolist(), 10.0, *x.tolist(), *v.tolist())
+    want = laws(D).command(
+        *K.ravel().tolist(), *xr.tolist(), *vr.tolist(), 10.0, *x.tolist(), *v.tolist()
+    )
     assert a.tolist() == list(want)
     xn, vn = PointMass(1.3, 0.7, 0.002).step(x[None], v[None], a[None])
     assert [*xn[0].tolist(), *vn[0].tolist()] == list(laws(D).step(1.3, 0.7, 0.002, *x, *v, *a))
@@ -71,9 +89,11 @@ def test_force_field_is_the_documented_formula_in_any_dimension(D):
     s = r @ e
     rp = r - s[:, None] * e
     inside = ((s >= -1.0) & (s < 2.0))[:, None]
-    want = inside * (0.7 * e + 300.0 * rp / (1 + (rp ** 2).sum(-1, keepdims=True) / 0.01) + p)
+    want = inside * (0.7 * e + 300.0 * rp / (1 + (rp**2).sum(-1, keepdims=True) / 0.01) + p)
     np.testing.assert_allclose(field.force(x), want, rtol=1e-9, atol=1e-9)
-    assert np.allclose(field.across @ e, 0) and np.allclose(field.across @ field.across.T, np.eye(D - 1))
+    assert np.allclose(field.across @ e, 0) and np.allclose(
+        field.across @ field.across.T, np.eye(D - 1)
+    )
 
 
 def test_planar_push_forms_agree():
@@ -94,27 +114,53 @@ def test_planar_push_forms_agree():
 @pytest.mark.parametrize("kind", ["cdmp", "dmp"])
 def test_engines_agree_in_any_dimension(D, kind):
     """Whole rollouts (numba kernel with the schedules inside), numpy, and schedules + kernel: the same bits,
-    with a force field too; the DMP with feed-forward."""
+    with a force field too; the DMP with feed-forward.
+    """
     rng = np.random.default_rng(D)
     start, goal = np.zeros(D), np.ones(D)
-    st = {"n_steps": 60, "dt": 0.002, "n_basis": 6, "width": 0.5, "kappa_v": 10.0, "min_eigenvalue": 1.0}
+    st = {
+        "n_steps": 60,
+        "dt": 0.002,
+        "n_basis": 6,
+        "width": 0.5,
+        "kappa_v": 10.0,
+        "min_eigenvalue": 1.0,
+    }
     if kind == "dmp":
-        st.update(alpha_z=25.0, beta_z=6.25, nu_end=0.01, start=start.tolist(), goal=goal.tolist(), feedforward=1.0)
+        st.update(
+            alpha_z=25.0,
+            beta_z=6.25,
+            nu_end=0.01,
+            start=start.tolist(),
+            goal=goal.tolist(),
+            feedforward=1.0,
+        )
     policy = build_policy(kind, st, D)
     th = rng.normal(size=(7, policy.dim))
-    k = th[:, D * 6:]
-    k += 150.0 * (np.tile(np.eye(D)[np.triu_indices(D)], 6) if kind == "cdmp" else 1.0)  # SPS stiffness
+    k = th[:, D * 6 :]
+    k += 150.0 * (
+        np.tile(np.eye(D)[np.triu_indices(D)], 6) if kind == "cdmp" else 1.0
+    )  # SPS stiffness
     for field in (None, _axis_field(D, rng)[0]):
         plant = PointMass(1.0, 1.0, 0.002, field)
         got = [run_policy(policy, th, plant, start, goal * 0.1, e) for e in ("numba", "numpy")]
         got.append(rollout(policy.schedules(th), policy.kappa, plant, start, goal * 0.1, "numba"))
         for name in ("x", "v", "a", "K", "x_ref"):
-            assert all(np.array_equal(getattr(got[0], name), getattr(g, name)) for g in got[1:]), name
+            assert all(np.array_equal(getattr(got[0], name), getattr(g, name)) for g in got[1:]), (
+                name
+            )
 
 
-@pytest.mark.parametrize("key, value", [("plant.x0", [0.0, 0.0]), ("plant.v0", [0.0]), ("demo.goal", [1.0, 1.0]),
-                                        ("demo.jitter", [0.1, 0.1, 0.1, 0.1]),
-                                        ("task.via_points", [[0.4, 0.2, 0.5], [0.6, 0.8]])])
+@pytest.mark.parametrize(
+    "key, value",
+    [
+        ("plant.x0", [0.0, 0.0]),
+        ("plant.v0", [0.0]),
+        ("demo.goal", [1.0, 1.0]),
+        ("demo.jitter", [0.1, 0.1, 0.1, 0.1]),
+        ("task.via_points", [[0.4, 0.2, 0.5], [0.6, 0.8]]),
+    ],
+)
 def test_every_dimension_sized_setting_is_checked_against_demo_start(key, value):
     section, name = key.split(".")
     with pytest.raises(SettingsError, match=rf"'{key}'.*D = 3 is the length of demo.start"):
@@ -124,17 +170,29 @@ def test_every_dimension_sized_setting_is_checked_against_demo_start(key, value)
 def test_task_and_field_settings_are_checked_where_used():
     with pytest.raises(SettingsError, match=r"'task\.via_gains' must hold 3 x 3"):
         load_settings("via-gains", PRESET[3])
-    with pytest.raises(SettingsError, match=r"'task\.corridor' must hold two different points of 3"):
+    with pytest.raises(
+        SettingsError, match=r"'task\.corridor' must hold two different points of 3"
+    ):
         load_settings("coupling", COUPLING_3D, {"task": {"corridor": [[0.0, 0.0], [1.0, 1.0]]}})
-    with pytest.raises(SettingsError, match=r"'plant\.field\.start' must hold 3 numbers while the field acts"):
+    with pytest.raises(
+        SettingsError, match=r"'plant\.field\.start' must hold 3 numbers while the field acts"
+    ):
         load_settings("coupling", PRESET[3])
     with pytest.raises(SettingsError, match=r"'plant\.field\.start'"):
-        load_settings("via-points", PRESET[3], {"plant": {"field": {"divergence": 10.0, "stretch": [0.0, 1.0]}}})
+        load_settings(
+            "via-points",
+            PRESET[3],
+            {"plant": {"field": {"divergence": 10.0, "stretch": [0.0, 1.0]}}},
+        )
     with pytest.raises(SettingsError, match=r"'plant\.field\.push'.*perpendicular"):
-        load_settings("coupling", COUPLING_3D, {"plant": {"field": {"push": [0.0, 1.0, 0.0, 0.0]}}})
+        load_settings(
+            "coupling", COUPLING_3D, {"plant": {"field": {"push": [0.0, 1.0, 0.0, 0.0]}}}
+        )
     with pytest.raises(SettingsError, match=r"'plant\.field\.push'.*vector of D = 3"):
         load_settings("coupling", COUPLING_3D, {"plant": {"field": {"push": [0.0, 4.0]}}})
-    s = load_settings("via-gains", PRESET[3], {"task": {"via_gains": [np.diag([200.0, 100, 150]).tolist()] * 2}})
+    s = load_settings(
+        "via-gains", PRESET[3], {"task": {"via_gains": [np.diag([200.0, 100, 150]).tolist()] * 2}}
+    )
     assert n_dof(s) == 3 and n_dof(load_settings("via-points", PRESET[1])) == 1
 
 
@@ -142,7 +200,8 @@ def test_task_and_field_settings_are_checked_where_used():
 @pytest.mark.parametrize("kind", ["cdmp", "dmp"])
 def test_policy_messages_in_any_dimension(D, kind):
     """A D-dimensional policy's fields pass validate_policy (for that D), rebuild the same theta, and are
-    refused as another D or with a non-SPS / asymmetric K_j."""
+    refused as another D or with a non-SPS / asymmetric K_j.
+    """
     policy, theta = make_policy(load_settings("via-points", PRESET[D]), kind)
     fields = policy_fields(policy, theta, 7)
     checked = validate_policy(kind, fields, n_dof=None)
@@ -174,11 +233,16 @@ def test_coupling_cost_in_three_dimensions_is_the_documented_equation():
         r = x - c
         return ((r - (r @ e)[..., None] * e) ** 2).sum(-1)
 
-    want = (1e7 * (perp2(tr.x[:, 1:]) + perp2(tr.x_ref)) + np.trace(tr.K, axis1=-2, axis2=-1)
-            + 0.5e-3 * (tr.a ** 2).sum(-1))
+    want = (
+        1e7 * (perp2(tr.x[:, 1:]) + perp2(tr.x_ref))
+        + np.trace(tr.K, axis1=-2, axis2=-1)
+        + 0.5e-3 * (tr.a**2).sum(-1)
+    )
     want[:, -1] += 1e6 * (((tr.x[:, -1] - g) ** 2).sum(-1) + ((tr.x_ref[:, -1] - g) ** 2).sum(-1))
     np.testing.assert_allclose(task.step_costs(tr), want, rtol=1e-9)
-    np.testing.assert_allclose(task.errors(tr)[:, 0], np.sqrt(perp2(tr.x[:, 1:])).max(-1), rtol=1e-9)
+    np.testing.assert_allclose(
+        task.errors(tr)[:, 0], np.sqrt(perp2(tr.x[:, 1:])).max(-1), rtol=1e-9
+    )
     assert sess.plant.field is not None and sess.plant.field.n_dof == 3
 
 
@@ -189,6 +253,7 @@ def test_cdmp_reproduces_the_demonstration_in_any_dimension(D):
     sess = Session(s, "cpi2", [0])
     x = sess.run(sess.theta0[None]).x[0, :-1]
     from cpi2_ros.core.policies import demonstrations
+
     demo = demonstrations(s, sess.policy.basis.t)[0][0]
     assert x.shape == demo.shape == (250, D)
     assert np.abs(x - demo).max() < 5e-3
@@ -196,7 +261,8 @@ def test_cdmp_reproduces_the_demonstration_in_any_dimension(D):
 
 def test_three_dimensional_learning_uses_the_coupling_terms():
     """C-PI² in D = 3: 300 rollouts bring both via-points closer, and the learned K_t have coupling terms
-    (every K_t SPS, none at the start)."""
+    (every K_t SPS, none at the start).
+    """
     s = load_settings("via-points", PRESET[3], {"experiment": {"rollouts": 300}})
     sess = Session(s, "cpi2", [0, 1]).run_all()
     K = sess.policy.schedules(sess.learner.mean).K
@@ -213,12 +279,24 @@ def test_one_dimensional_skill_is_learned():
     s = load_settings("via-points", PRESET[1], {"experiment": {"rollouts": 400}})
     sess = Session(s, "cpi2", [0, 1]).run_all()
     assert all(r is not None for r in sess.evaluations.rollouts_to_task())
-    assert math.isclose(sess.result()["initial_errors"][0], abs(0.4 - sess.run(sess.theta0[None]).x[0, 100, 0]))
+    assert math.isclose(
+        sess.result()["initial_errors"][0], abs(0.4 - sess.run(sess.theta0[None]).x[0, 100, 0])
+    )
 
 
 def test_an_idle_field_is_checked_too():
     """A field that exerts no force is still checked (its numbers are parameters of the simulator too)."""
     with pytest.raises(ValueError, match="width > 0"):
-        ForceField.from_settings({"start": [0.0, 0.0], "end": [1.0, 1.0], "divergence": 0.0, "width": 0.0,
-                                  "push": [0.0, 0.0], "stretch": [0.0, 0.0]})
-    assert ForceField.from_settings(load_settings("via-points", PRESET[3])["plant"]["field"]) is None
+        ForceField.from_settings(
+            {
+                "start": [0.0, 0.0],
+                "end": [1.0, 1.0],
+                "divergence": 0.0,
+                "width": 0.0,
+                "push": [0.0, 0.0],
+                "stretch": [0.0, 0.0],
+            }
+        )
+    assert (
+        ForceField.from_settings(load_settings("via-points", PRESET[3])["plant"]["field"]) is None
+    )

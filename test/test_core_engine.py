@@ -41,7 +41,13 @@ def test_numba_equals_numpy_on_policy_rollouts():
     s = load_settings("via-points")
     for kind in ("cdmp", "dmp"):
         policy, theta0 = make_policy(s, kind)
-        th = perturb(policy, theta0[None], policy.noise_scale(s["exploration"]), [np.random.default_rng(0)], 8)[0]
+        th = perturb(
+            policy,
+            theta0[None],
+            policy.noise_scale(s["exploration"]),
+            [np.random.default_rng(0)],
+            8,
+        )[0]
         sch = policy.schedules(th)
         plant = engine.plant_from_settings(s)
         a = engine.rollout(sch, policy.kappa, plant, [0, 0], [0, 0], "numpy")
@@ -68,7 +74,9 @@ def test_numpy_path_calls_shared_step_functions(monkeypatch):
     ref = engine.rollout(sch, 5.0, PointMass(), [0, 0], [0, 0], "numpy")
     assert calls == {"cmd": 17, "step": 17}
     # and its output is what those functions make it: a zero command leaves the mass coasting
-    monkeypatch.setattr(engine, "impedance_command", lambda K, xr, vr, kappa, x, v: np.zeros_like(x))
+    monkeypatch.setattr(
+        engine, "impedance_command", lambda K, xr, vr, kappa, x, v: np.zeros_like(x)
+    )
     coast = engine.rollout(sch, 5.0, PointMass(dt=0.01), [0, 0], [1.0, -2.0], "numpy")
     np.testing.assert_allclose(coast.x[0, -1], [0.17, -0.34], rtol=1e-12)
     assert not np.allclose(ref.x, 0)
@@ -80,7 +88,13 @@ def test_single_state_loop_equals_batched_engine():
     plant = engine.plant_from_settings(s)
     for kind in ("cdmp", "dmp"):
         policy, theta0 = make_policy(s, kind)
-        th = perturb(policy, theta0[None], policy.noise_scale(s["exploration"]), [np.random.default_rng(4)], 3)[0]
+        th = perturb(
+            policy,
+            theta0[None],
+            policy.noise_scale(s["exploration"]),
+            [np.random.default_rng(4)],
+            3,
+        )[0]
         sch = policy.schedules(th)
         for eng in ENGINES:
             batch = engine.rollout(sch, policy.kappa, plant, [0.0, 0.0], [0.0, 0.0], eng)
@@ -88,7 +102,9 @@ def test_single_state_loop_equals_batched_engine():
                 x, v = np.zeros(2), np.zeros(2)
                 xs, us = [x], []
                 for i in range(sch.K.shape[1]):
-                    a = impedance_command(sch.K[b, i], sch.x_ref[b, i], sch.v_ref[b, i], policy.kappa, x, v)
+                    a = impedance_command(
+                        sch.K[b, i], sch.x_ref[b, i], sch.v_ref[b, i], policy.kappa, x, v
+                    )
                     assert a.shape == (2,)
                     x, v = plant.step(x, v, a)
                     xs.append(x)
@@ -99,15 +115,23 @@ def test_single_state_loop_equals_batched_engine():
 
 
 def test_impedance_command_formula():
-    """a = K (x_ref - x) + kappa (v_ref - v) with a full (coupled) K."""
+    """A = K (x_ref - x) + kappa (v_ref - v) with a full (coupled) K."""
     K = np.array([[200.0, -30.0], [-30.0, 120.0]])
-    x_ref, v_ref, x, v = np.array([1.0, 2.0]), np.array([0.5, -0.5]), np.array([0.2, 0.1]), np.array([1.0, 1.0])
-    np.testing.assert_allclose(impedance_command(K, x_ref, v_ref, 10.0, x, v),
-                               K @ (x_ref - x) + 10.0 * (v_ref - v), rtol=1e-14)
+    x_ref, v_ref, x, v = (
+        np.array([1.0, 2.0]),
+        np.array([0.5, -0.5]),
+        np.array([0.2, 0.1]),
+        np.array([1.0, 1.0]),
+    )
+    np.testing.assert_allclose(
+        impedance_command(K, x_ref, v_ref, 10.0, x, v),
+        K @ (x_ref - x) + 10.0 * (v_ref - v),
+        rtol=1e-14,
+    )
 
 
 def test_point_mass_step_is_semi_implicit_euler():
-    """u = m a + d v cancels the damping, so v' = v + dt a and x' = x + dt v'."""
+    """U = m a + d v cancels the damping, so v' = v + dt a and x' = x + dt v'."""
     p = PointMass(mass=2.0, damping=3.0, dt=0.01)
     x, v, a = np.array([0.1, 0.2]), np.array([1.0, -1.0]), np.array([5.0, 7.0])
     x1, v1 = p.step(x, v, a)
@@ -144,15 +168,23 @@ def test_command_deviation_is_zero_for_the_law_and_sees_any_other(eng):
 @pytest.mark.parametrize("eng", ENGINES)
 def test_plant_deviation_is_zero_for_the_plant_and_sees_any_other(eng):
     """A rollout's states follow the plant under its commands exactly; another plant, start,
-    command or state shows."""
+    command or state shows.
+    """
     rng = np.random.default_rng(6)
     sch = random_schedules(rng, B=3, N=40)
     plant = PointMass(mass=1.5, damping=0.5, dt=0.002)
     x0, v0 = np.array([0.1, -0.2]), np.array([0.0, 0.3])
     tr = engine.rollout(sch, 10.0, plant, x0, v0, eng)
     assert np.array_equal(engine.plant_deviation(plant, x0, v0, tr.x, tr.v, tr.a), np.zeros(3))
-    assert engine.plant_deviation(PointMass(mass=1.6, damping=0.5, dt=0.002), x0, v0, tr.x, tr.v, tr.a).min() > 0
-    assert engine.plant_deviation(plant, x0 + 1e-6, v0, tr.x, tr.v, tr.a).min() > 1e-9  # another start
+    assert (
+        engine.plant_deviation(
+            PointMass(mass=1.6, damping=0.5, dt=0.002), x0, v0, tr.x, tr.v, tr.a
+        ).min()
+        > 0
+    )
+    assert (
+        engine.plant_deviation(plant, x0 + 1e-6, v0, tr.x, tr.v, tr.a).min() > 1e-9
+    )  # another start
     a = tr.a.copy()
     a[0, 10, 1] += 1e-3  # a command the states did not see
     x = tr.x.copy()

@@ -20,8 +20,11 @@ def test_reproduce_is_deterministic():
         assert np.asarray(r["noiseless_cost"]).shape[0] == 2
         assert r["seeds"] == [0, 1]
         assert r["eval_rollouts"][-1] <= 100
-    r3, _ = reproduce(load_settings("via-points", overrides={"experiment": {"rollouts": 100, "seeds": 2,
-                                                                             "seed_offset": 5}}))
+    r3, _ = reproduce(
+        load_settings(
+            "via-points", overrides={"experiment": {"rollouts": 100, "seeds": 2, "seed_offset": 5}}
+        )
+    )
     assert r3["algorithms"]["cpi2"]["noiseless_cost"] != r1["algorithms"]["cpi2"]["noiseless_cost"]
 
 
@@ -32,8 +35,13 @@ def test_seed_result_independent_of_batching(algorithm):
     alone = Session(s, algorithm, [3]).run_all()
     batch = Session(s, algorithm, [2, 3, 4]).run_all()
     assert alone.evaluations.eval_rollouts == batch.evaluations.eval_rollouts
-    assert np.array_equal(np.array(alone.evaluations.noiseless_cost)[:, 0], np.array(batch.evaluations.noiseless_cost)[:, 1])
-    assert np.array_equal(np.array(alone.evaluations.errors)[:, 0], np.array(batch.evaluations.errors)[:, 1])
+    assert np.array_equal(
+        np.array(alone.evaluations.noiseless_cost)[:, 0],
+        np.array(batch.evaluations.noiseless_cost)[:, 1],
+    )
+    assert np.array_equal(
+        np.array(alone.evaluations.errors)[:, 0], np.array(batch.evaluations.errors)[:, 1]
+    )
     assert np.array_equal(np.array(alone.mean_history)[:, 0], np.array(batch.mean_history)[:, 1])
     # the seeds really differ (otherwise the comparison proves nothing)
     assert not np.array_equal(batch.learner.mean[0], batch.learner.mean[1])
@@ -59,17 +67,30 @@ def test_learning_lowers_cost():
 
 def test_rollouts_to_task_requires_lasting_success():
     """rollouts_to_task is the first evaluation from which every later one succeeds, None if never."""
-    ev = Evaluations(eval_rollouts=[10, 15, 20, 25],
-                     success=[np.array([False, True, False]), np.array([True, False, False]),
-                              np.array([False, True, False]), np.array([True, True, False])])
+    ev = Evaluations(
+        eval_rollouts=[10, 15, 20, 25],
+        success=[
+            np.array([False, True, False]),
+            np.array([True, False, False]),
+            np.array([False, True, False]),
+            np.array([True, True, False]),
+        ],
+    )
     assert ev.rollouts_to_task() == [25, 20, None]
     assert Evaluations().rollouts_to_task() == []
 
 
 def test_summarise_handles_unreached_seeds():
     """The median and quartiles ignore nothing: a never-reached seed counts as infinite, not as nan."""
-    res = {"algorithms": {"cpi2": {"rollouts_to_task": [100, 200, None], "final_noiseless_cost": [1.0, 2.0, 3.0]},
-                          "pi2": {"rollouts_to_task": [100, 150, 200, 300], "final_noiseless_cost": [1.0] * 4}}}
+    res = {
+        "algorithms": {
+            "cpi2": {
+                "rollouts_to_task": [100, 200, None],
+                "final_noiseless_cost": [1.0, 2.0, 3.0],
+            },
+            "pi2": {"rollouts_to_task": [100, 150, 200, 300], "final_noiseless_cost": [1.0] * 4},
+        }
+    }
     rows = {r["algorithm"]: r for r in summarise(res)}
     assert rows["cpi2"]["rollouts_to_task_median"] == 200.0 and rows["cpi2"]["reached"] == 2
     assert rows["cpi2"]["rollouts_to_task_q75"] == np.inf

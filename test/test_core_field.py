@@ -20,9 +20,16 @@ def _field(start, angle, length, divergence, width, push, stretch):
     return ForceField(start, end, divergence, width, push, stretch)
 
 
-FIELD = st.builds(_field, st.tuples(F, F), st.floats(0.0, 2 * math.pi), st.floats(0.01, 3.0), st.floats(0.0, 2000.0),
-                  st.floats(0.001, 1.0), st.tuples(st.floats(-50, 50), st.floats(-50, 50)),
-                  st.tuples(st.floats(-1.0, 0.5), st.floats(0.5, 4.0)))
+FIELD = st.builds(
+    _field,
+    st.tuples(F, F),
+    st.floats(0.0, 2 * math.pi),
+    st.floats(0.01, 3.0),
+    st.floats(0.0, 2000.0),
+    st.floats(0.001, 1.0),
+    st.tuples(st.floats(-50, 50), st.floats(-50, 50)),
+    st.tuples(st.floats(-1.0, 0.5), st.floats(0.5, 4.0)),
+)
 
 
 @given(FIELD, F, F)
@@ -34,22 +41,47 @@ def test_field_force_is_the_documented_formula(field, x0, x1):
     r = np.array([x0, x1]) - a
     s, y = r @ e, r @ n
     inside = field.stretch[0] <= s < field.stretch[1]
-    want = (field.push[0] * e + (field.divergence * y / (1 + (y / field.width) ** 2) + field.push[1]) * n) * inside
+    want = (
+        field.push[0] * e
+        + (field.divergence * y / (1 + (y / field.width) ** 2) + field.push[1]) * n
+    ) * inside
     got = np.array(field_force_xy(field.params, x0, x1))
     np.testing.assert_allclose(got, want, rtol=1e-9, atol=1e-9 * (1 + np.abs(want).max()))
 
 
 @hyp_settings(max_examples=200)
-@given(FIELD, st.floats(0.1, 10.0), st.floats(0.0, 10.0), F, F, F, F, st.floats(-1e3, 1e3), st.floats(-1e3, 1e3))
-def test_simulator_step_with_field_is_the_core_step_bit_for_bit(field, m, d, x0, x1, v0, v1, a0, a1):
+@given(
+    FIELD,
+    st.floats(0.1, 10.0),
+    st.floats(0.0, 10.0),
+    F,
+    F,
+    F,
+    F,
+    st.floats(-1e3, 1e3),
+    st.floats(-1e3, 1e3),
+)
+def test_simulator_step_with_field_is_the_core_step_bit_for_bit(
+    field, m, d, x0, x1, v0, v1, a0, a1
+):
     """The simulator node's step (mdt with the field) = point_mass_step_xy with field_force_xy = PointMass.step."""
     dt = 0.002
     f0, f1 = field_force_xy(field.params, x0, x1)
     want = point_mass_step_xy(m, d, dt, x0, x1, v0, v1, a0, a1, f0, f1)
-    got = checked_point_mass_step((m, d, dt, field.params), x0, x1, v0, v1, a0, a1, Bounds(max_position=1e9,
-                                                                                          max_velocity=1e9))
+    got = checked_point_mass_step(
+        (m, d, dt, field.params),
+        x0,
+        x1,
+        v0,
+        v1,
+        a0,
+        a1,
+        Bounds(max_position=1e9, max_velocity=1e9),
+    )
     assert got == want
-    xn, vn = PointMass(m, d, dt, field).step(np.array([x0, x1]), np.array([v0, v1]), np.array([a0, a1]))
+    xn, vn = PointMass(m, d, dt, field).step(
+        np.array([x0, x1]), np.array([v0, v1]), np.array([a0, a1])
+    )
     assert (xn.tolist(), vn.tolist()) == ([want[0], want[1]], [want[2], want[3]])
 
 
@@ -60,8 +92,12 @@ def test_no_field_is_the_paper_plant_bit_for_bit():
     plant = plant_from_settings(load_settings("via-points"))
     assert plant.field is None
     xn, vn = plant.step(x, v, a)
-    want = point_mass_step_xy(1.0, 1.0, 0.002, x[:, 0], x[:, 1], v[:, 0], v[:, 1], a[:, 0], a[:, 1])
-    assert np.array_equal(xn, np.stack(want[:2], -1)) and np.array_equal(vn, np.stack(want[2:], -1))
+    want = point_mass_step_xy(
+        1.0, 1.0, 0.002, x[:, 0], x[:, 1], v[:, 0], v[:, 1], a[:, 0], a[:, 1]
+    )
+    assert np.array_equal(xn, np.stack(want[:2], -1)) and np.array_equal(
+        vn, np.stack(want[2:], -1)
+    )
 
 
 @pytest.mark.skipif(not engine.numba_available(), reason="numba not installed")
@@ -92,9 +128,16 @@ def test_coupling_field_pushes_across_on_its_stretch_only():
     np.testing.assert_allclose(field.force(after), 4.0 * n, rtol=1e-12)
 
 
-@pytest.mark.parametrize("kw, word", [({"width": 0.0}, "width"), ({"divergence": -1.0}, "divergence"),
-                                      ({"end": (0.0, 0.0)}, "differ"), ({"stretch": (2.0, 1.0)}, "stretch"),
-                                      ({"push": (math.nan, 0.0)}, "finite")])
+@pytest.mark.parametrize(
+    "kw, word",
+    [
+        ({"width": 0.0}, "width"),
+        ({"divergence": -1.0}, "divergence"),
+        ({"end": (0.0, 0.0)}, "differ"),
+        ({"stretch": (2.0, 1.0)}, "stretch"),
+        ({"push": (math.nan, 0.0)}, "finite"),
+    ],
+)
 def test_bad_field_is_refused(kw, word):
     with pytest.raises(ValueError, match=word):
         ForceField(**kw)

@@ -1,5 +1,6 @@
 """The generated kernel modules: kept on disk so that numba's cache serves later processes, and an
-in-memory fallback where no folder is writable; the same numbers either way."""
+in-memory fallback where no folder is writable; the same numbers either way.
+"""
 
 import json
 import os
@@ -23,7 +24,9 @@ print(json.dumps(rollout(sch, 10.0, PointMass(), [0.0, 0.0], [0.0, 0.0], "numba"
 
 def _run(cache):
     env = dict(os.environ, CPI2_KERNEL_CACHE=str(cache))
-    out = subprocess.run([sys.executable, "-c", ROLLOUT], capture_output=True, text=True, env=env, timeout=300)
+    out = subprocess.run(
+        [sys.executable, "-c", ROLLOUT], capture_output=True, text=True, env=env, timeout=300
+    )
     assert out.returncode == 0, out.stderr
     return json.loads(out.stdout)
 

@@ -18,7 +18,9 @@ def small_policy(n_steps=N, n_basis=P):
 
 
 def theta_init(n_basis=P):
-    return np.concatenate([np.linspace(0.0, 1.0, 2 * n_basis), np.tile([150.0, 5.0, 120.0], n_basis)])
+    return np.concatenate(
+        [np.linspace(0.0, 1.0, 2 * n_basis), np.tile([150.0, 5.0, 120.0], n_basis)]
+    )
 
 
 SCALE = np.concatenate([np.full(2 * P, 0.03), np.full(3 * P, 10.0)])
@@ -67,19 +69,35 @@ def test_pi2_update_matches_hand_computation_and_reuses_best():
 
     th2 = lr.ask()
     assert th2.shape == (1, K - sigma, D)
-    np.testing.assert_allclose(th2[0], m1 + replay.standard_normal((K - sigma, D)) * SCALE * gamma, rtol=1e-13, atol=0)
+    np.testing.assert_allclose(
+        th2[0], m1 + replay.standard_normal((K - sigma, D)) * SCALE * gamma, rtol=1e-13, atol=0
+    )
     c2 = cost_rng.uniform(0.0, 5.0, (1, K - sigma, N))
     lr.tell(c2)
     best = np.argsort(c1[0].sum(axis=1))[:sigma]
     worst = np.argsort(c1[0].sum(axis=1))[-sigma:]
-    m2 = pi2_hand_update(m1, np.concatenate([th1[0, best], th2[0]]), np.concatenate([c1[0, best], c2[0]]),
-                         policy.basis.psi, hl)
+    m2 = pi2_hand_update(
+        m1,
+        np.concatenate([th1[0, best], th2[0]]),
+        np.concatenate([c1[0, best], c2[0]]),
+        policy.basis.psi,
+        hl,
+    )
     np.testing.assert_allclose(lr.mean[0], m2, rtol=1e-12, atol=1e-14)
     # the check discriminates: reusing the worst sigma (or none) would give another mean
-    m_worst = pi2_hand_update(m1, np.concatenate([th1[0, worst], th2[0]]), np.concatenate([c1[0, worst], c2[0]]),
-                              policy.basis.psi, hl)
+    m_worst = pi2_hand_update(
+        m1,
+        np.concatenate([th1[0, worst], th2[0]]),
+        np.concatenate([c1[0, worst], c2[0]]),
+        policy.basis.psi,
+        hl,
+    )
     assert np.abs(m_worst - m2).max() > 1e-6
-    assert lr.ask().shape == (1, K - sigma, D) and lr.rollouts_used == K + K - sigma and lr.n_updates == 2
+    assert (
+        lr.ask().shape == (1, K - sigma, D)
+        and lr.rollouts_used == K + K - sigma
+        and lr.n_updates == 2
+    )
 
 
 def test_pi2_tied_step_gives_uniform_weights():
@@ -90,8 +108,12 @@ def test_pi2_tied_step_gives_uniform_weights():
     c = np.random.default_rng(3).uniform(0, 1, (1, 3, N))
     c[..., -2:] = 0.0  # S_i is 0 for every rollout at the last two steps
     lr.tell(c)
-    np.testing.assert_allclose(lr.mean[0], pi2_hand_update(theta_init(), th[0], c[0], policy.basis.psi, 10.0),
-                               rtol=1e-12, atol=1e-14)
+    np.testing.assert_allclose(
+        lr.mean[0],
+        pi2_hand_update(theta_init(), th[0], c[0], policy.basis.psi, 10.0),
+        rtol=1e-12,
+        atol=1e-14,
+    )
 
 
 def test_pi2_reuse_over_several_updates():
@@ -111,8 +133,12 @@ def test_pi2_reuse_over_several_updates():
             all_th, all_c = th[0], c[0]
         else:
             all_th, all_c = np.concatenate([prev_th, th[0]]), np.concatenate([prev_c, c[0]])
-        np.testing.assert_allclose(lr.mean[0], pi2_hand_update(mean, all_th, all_c, policy.basis.psi, 10.0),
-                                   rtol=1e-11, atol=1e-13)
+        np.testing.assert_allclose(
+            lr.mean[0],
+            pi2_hand_update(mean, all_th, all_c, policy.basis.psi, 10.0),
+            rtol=1e-11,
+            atol=1e-13,
+        )
         order = np.argsort(all_c.sum(axis=1), kind="stable")[:sigma]
         prev_th, prev_c = all_th[order], all_c[order]
     assert lr.rollouts_used == K + 4 * (K - sigma)
@@ -141,7 +167,7 @@ def test_pi2_converges_on_quadratic(seed):
 
 
 def power_hand_update(mean, history, n_best):
-    """theta <- theta + sum Q_k eps_k / sum Q_k over the best n_best (theta, Q) seen so far."""
+    """Theta <- theta + sum Q_k eps_k / sum Q_k over the best n_best (theta, Q) seen so far."""
     best = sorted(history, key=lambda tq: -tq[1])[:n_best]
     q = np.array([b[1] for b in best])
     eps = np.array([b[0] - mean for b in best])
@@ -153,14 +179,18 @@ def test_power_update_matches_hand_computation(decay, divisor):
     """Each PoWER update equals the importance-weighted average over the best sigma; exploration decays as set."""
     policy = small_policy()
     gamma, sigma = 0.9, 3
-    lr = PoWER(policy, theta_init(), SCALE, gamma, [np.random.default_rng(4)], sigma, decay, divisor)
+    lr = PoWER(
+        policy, theta_init(), SCALE, gamma, [np.random.default_rng(4)], sigma, decay, divisor
+    )
     replay, rew_rng = np.random.default_rng(4), np.random.default_rng(9)
     mean, history = theta_init(), []
     for u in range(8):
         th = lr.ask()
         assert th.shape == (1, 1, D)
-        std = SCALE * (gamma ** (u / divisor) if decay == "fractional" else gamma ** u / divisor)
-        np.testing.assert_allclose(th[0, 0], mean + replay.standard_normal((1, D))[0] * std, rtol=1e-13, atol=0)
+        std = SCALE * (gamma ** (u / divisor) if decay == "fractional" else gamma**u / divisor)
+        np.testing.assert_allclose(
+            th[0, 0], mean + replay.standard_normal((1, D))[0] * std, rtol=1e-13, atol=0
+        )
         r = rew_rng.uniform(0.0, 1.0, (1, 1, N))
         lr.tell(r)
         history.append((th[0, 0].copy(), r.sum()))
@@ -195,20 +225,31 @@ def test_power_converges_to_reward_peak(seed):
 def test_decayed_scale_modes():
     """power: xi g^v; fractional: xi g^(v/div); literal: xi g^v / div; unknown mode raises."""
     xi = np.array([0.03, 10.0])
-    np.testing.assert_allclose(decayed_scale(xi, 0.99, 40), xi * 0.99 ** 40)
-    np.testing.assert_allclose(decayed_scale(xi, 0.99, 40, "fractional", 4.0), xi * 0.99 ** 10)
-    np.testing.assert_allclose(decayed_scale(xi, 0.99, 40, "literal", 4.0), xi * 0.99 ** 40 / 4)
+    np.testing.assert_allclose(decayed_scale(xi, 0.99, 40), xi * 0.99**40)
+    np.testing.assert_allclose(decayed_scale(xi, 0.99, 40, "fractional", 4.0), xi * 0.99**10)
+    np.testing.assert_allclose(decayed_scale(xi, 0.99, 40, "literal", 4.0), xi * 0.99**40 / 4)
     with pytest.raises(ValueError):
         decayed_scale(xi, 0.99, 1, "bogus")
 
 
 def test_make_learner_uses_settings():
     """make_learner wires K, sigma, h_lambda, gamma and PoWER's divisor K - sigma - 1 from the settings."""
-    s = load_settings("via-points", overrides={"learner": {"n_rollouts": 12, "n_reuse": 4, "h_lambda": 7.0},
-                                               "exploration": {"decay": 0.95}})
+    s = load_settings(
+        "via-points",
+        overrides={
+            "learner": {"n_rollouts": 12, "n_reuse": 4, "h_lambda": 7.0},
+            "exploration": {"decay": 0.95},
+        },
+    )
     policy = small_policy()
     lr = make_learner("cpi2", policy, theta_init(), s, [1, 2])
-    assert isinstance(lr, PI2) and (lr.K, lr.sigma, lr.h_lambda, lr.gamma, lr.n_seeds) == (12, 4, 7.0, 0.95, 2)
+    assert isinstance(lr, PI2) and (lr.K, lr.sigma, lr.h_lambda, lr.gamma, lr.n_seeds) == (
+        12,
+        4,
+        7.0,
+        0.95,
+        2,
+    )
     pw = make_learner("power", policy, theta_init(), s, [1])
     assert isinstance(pw, PoWER) and (pw.sigma, pw.divisor, pw.decay) == (4, 7.0, "fractional")
 

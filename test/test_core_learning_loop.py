@@ -1,5 +1,6 @@
 """The learning loop's fast paths give the numbers of the plain ones: run_all against step(), the
-rollouts that keep only what the task reads, and reused buffers."""
+rollouts that keep only what the task reads, and reused buffers.
+"""
 
 import numpy as np
 import pytest
@@ -19,24 +20,37 @@ def _stepped(s, algorithm, seeds):
     return sess
 
 
-@pytest.mark.parametrize("task, algorithm", [("via-points", "cpi2"), ("via-points", "pi2"), ("via-points", "power"),
-                                             ("coupling", "cpi2"), ("via-gains", "power")])
+@pytest.mark.parametrize(
+    "task, algorithm",
+    [
+        ("via-points", "cpi2"),
+        ("via-points", "pi2"),
+        ("via-points", "power"),
+        ("coupling", "cpi2"),
+        ("via-gains", "power"),
+    ],
+)
 def test_run_all_evaluates_with_the_next_batch_and_changes_nothing(task, algorithm):
     """run_all (each mean's evaluation in one engine call with the next exploration batch) = step() repeated."""
     s = load_settings(task, overrides={"experiment": {"rollouts": 45}})
     a, b = Session(s, algorithm, [0, 4]).run_all(), _stepped(s, algorithm, [0, 4])
     assert a.evaluations.eval_rollouts == b.evaluations.eval_rollouts
     for name in ("noiseless_cost", "success", "errors", "goal_errors"):
-        assert np.array_equal(np.array(getattr(a.evaluations, name)), np.array(getattr(b.evaluations, name))), name
+        assert np.array_equal(
+            np.array(getattr(a.evaluations, name)), np.array(getattr(b.evaluations, name))
+        ), name
     assert np.array_equal(np.array(a.mean_history), np.array(b.mean_history))
     assert a.result() == b.result()
 
 
 @needs_numba
-@pytest.mark.parametrize("task, kind", [("via-points", "cdmp"), ("via-points", "dmp"), ("coupling", "cdmp")])
+@pytest.mark.parametrize(
+    "task, kind", [("via-points", "cdmp"), ("via-points", "dmp"), ("coupling", "cdmp")]
+)
 def test_rollouts_that_keep_what_the_task_reads(task, kind):
     """keep=task.fields: x and a as in a full rollout, the rest None unless the task reads it; reusing the
-    buffers (other batch sizes in between) gives the same numbers again."""
+    buffers (other batch sizes in between) gives the same numbers again.
+    """
     s = load_settings(task)
     sess = Session(s, "cpi2" if kind == "cdmp" else "pi2", [0, 1, 2])
     th = sess.learner.ask().reshape(-1, sess.policy.dim)[:7]

@@ -17,11 +17,16 @@ CASES = {
     "via-gains": ("via-gains", {}),
     "via-points-boolean": ("via-points-boolean", {}),
     "coupling": ("coupling", {}),
-    "coupling-ridge": ("coupling", {"plant": {"field": {"divergence": 300.0, "push": [0.5, 4.0]}}}),
+    "coupling-ridge": (
+        "coupling",
+        {"plant": {"field": {"divergence": 300.0, "push": [0.5, 4.0]}}},
+    ),
     "via-points-diagonal": ("via-points", {"policy": {"stiffness_structure": "diagonal"}}),
     "via-points-fixed": ("via-points", {"policy": {"stiffness_structure": "fixed"}}),
-    "via-points-pi2-options": ("via-points", {"policy": {"dmp_feedforward": True, "dmp_damping": "critical",
-                                                         "dmp_nu_end": 0.05}}),
+    "via-points-pi2-options": (
+        "via-points",
+        {"policy": {"dmp_feedforward": True, "dmp_damping": "critical", "dmp_nu_end": 0.05}},
+    ),
 }
 PINNED = {
     'via-points/cpi2': [1363036906.4468248, 929334442.4903276, 534781805.97330874],
@@ -49,6 +54,8 @@ ENGINES = ["numpy"] + (["numba"] if engine.numba_available() else [])
 def test_plane_numbers_are_exact(case, engine_name):
     name, algorithm = case.split("/")
     task, overrides = CASES[name]
-    s = load_settings(task, overrides={**overrides, "experiment": {"rollouts": 40, "engine": engine_name}})
+    s = load_settings(
+        task, overrides={**overrides, "experiment": {"rollouts": 40, "engine": engine_name}}
+    )
     cost = np.array(Session(s, algorithm, [3]).run_all().evaluations.noiseless_cost)[:, 0]
     assert [float(c) for c in cost[[0, 3, -1]]] == PINNED[case]

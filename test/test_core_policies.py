@@ -4,15 +4,27 @@ import numpy as np
 import pytest
 
 from cpi2_ros.core import engine
-from cpi2_ros.core.policies import (CDMP, GainScheduledDMP, demonstrations, make_policy, minimum_jerk,
-                                    stiffness_from_variability)
+from cpi2_ros.core.policies import (
+    CDMP,
+    GainScheduledDMP,
+    demonstrations,
+    make_policy,
+    minimum_jerk,
+    stiffness_from_variability,
+)
 from cpi2_ros.core.settings import load_settings, n_steps
 
 
 def _rollout(settings, policy, theta, eng="auto"):
     p = settings["plant"]
-    return engine.rollout(policy.schedules(theta), policy.kappa, engine.plant_from_settings(settings),
-                          p["x0"], p["v0"], eng)
+    return engine.rollout(
+        policy.schedules(theta),
+        policy.kappa,
+        engine.plant_from_settings(settings),
+        p["x0"],
+        p["v0"],
+        eng,
+    )
 
 
 def _demo(settings):
@@ -33,8 +45,16 @@ def test_minimum_jerk_boundary_conditions():
     np.testing.assert_allclose(np.gradient(v, t, axis=0)[1:-1], a[1:-1], atol=1e-3)
 
 
-@pytest.mark.parametrize("eng", ["numpy", pytest.param("numba", marks=pytest.mark.skipif(
-    not engine.numba_available(), reason="numba not installed"))])
+@pytest.mark.parametrize(
+    "eng",
+    [
+        "numpy",
+        pytest.param(
+            "numba",
+            marks=pytest.mark.skipif(not engine.numba_available(), reason="numba not installed"),
+        ),
+    ],
+)
 def test_cdmp_reproduces_demo_within_3mm(eng):
     """The C-DMP fitted to the minimum-jerk demo, rolled out in the engine, stays within 3 mm of it."""
     s = load_settings("via-points")
@@ -43,7 +63,9 @@ def test_cdmp_reproduces_demo_within_3mm(eng):
     err = np.linalg.norm(traj.x[0] - _demo(s), axis=-1)
     assert err.max() <= 3e-3
     np.testing.assert_allclose(traj.x[0, -1], s["demo"]["goal"], atol=3e-3)
-    np.testing.assert_allclose(policy.stiffness_matrices(theta0), np.repeat(150.0 * np.eye(2)[None], 10, 0))
+    np.testing.assert_allclose(
+        policy.stiffness_matrices(theta0), np.repeat(150.0 * np.eye(2)[None], 10, 0)
+    )
 
 
 @pytest.mark.parametrize("anisotropic", [False, True])
@@ -54,12 +76,16 @@ def test_cdmp_fit_is_exact_for_realisable_path(anisotropic):
     theta = theta0 + np.concatenate([np.random.default_rng(3).normal(0, 0.05, 20), np.zeros(30)])
     if anisotropic:  # K_j varying along the movement, with couplings
         P = policy.n_basis
-        k = np.stack([np.linspace(100, 250, P), np.linspace(-40, 40, P), np.linspace(220, 120, P)], -1)
-        theta[2 * P:] = k.ravel()
+        k = np.stack(
+            [np.linspace(100, 250, P), np.linspace(-40, 40, P), np.linspace(220, 120, P)], -1
+        )
+        theta[2 * P :] = k.ravel()
     sched = policy.schedules(theta)
     traj = _rollout(s, policy, theta, "numpy")
     a = traj.a[0]
-    fitted = policy.fit(traj.x[0], traj.v[0], np.concatenate([a, a[-1:]]), policy.stiffness_matrices(theta))
+    fitted = policy.fit(
+        traj.x[0], traj.v[0], np.concatenate([a, a[-1:]]), policy.stiffness_matrices(theta)
+    )
     np.testing.assert_allclose(policy.stiffness_matrices(fitted), policy.stiffness_matrices(theta))
     np.testing.assert_allclose(policy.schedules(fitted).x_ref, sched.x_ref, atol=1e-8)
 
@@ -79,7 +105,7 @@ def test_dmp_reference_reproduces_demo_within_1mm():
 
 
 def test_dmp_reference_is_linear_in_weights():
-    """y = y_free + M w: schedules of a sum of weight offsets superpose."""
+    """Y = y_free + M w: schedules of a sum of weight offsets superpose."""
     s = load_settings("via-points")
     policy, theta0 = make_policy(s, "dmp")
     rng = np.random.default_rng(0)
@@ -94,14 +120,19 @@ def test_dmp_reference_is_linear_in_weights():
 
 def test_fitted_stiffness_is_spd_within_range():
     """With policy.fit_stiffness the K_j are SPD with eigenvalues inside policy.stiffness_range, and not isotropic."""
-    s = load_settings("via-points", overrides={"policy": {"fit_stiffness": True, "stiffness_range": [80.0, 260.0]}})
+    s = load_settings(
+        "via-points",
+        overrides={"policy": {"fit_stiffness": True, "stiffness_range": [80.0, 260.0]}},
+    )
     policy, theta0 = make_policy(s, "cdmp")
     K = policy.stiffness_matrices(theta0)
     assert np.array_equal(K, np.swapaxes(K, -1, -2))
     lam = np.linalg.eigvalsh(K)
     assert lam.min() >= 80.0 * (1 - 1e-9) and lam.max() <= 260.0 * (1 + 1e-9)
     # the log-linear map spans the whole range, and the jitter makes K_j anisotropic
-    assert lam.min() == pytest.approx(80.0, rel=1e-9) and lam.max() == pytest.approx(260.0, rel=1e-9)
+    assert lam.min() == pytest.approx(80.0, rel=1e-9) and lam.max() == pytest.approx(
+        260.0, rel=1e-9
+    )
     assert np.abs(K[:, 0, 1]).max() > 1.0
 
 
@@ -128,7 +159,7 @@ def test_cdmp_with_fitted_stiffness_reproduces_demo_within_3mm():
 
 
 def test_split_join_roundtrip():
-    """split and join are inverses for both policy layouts."""
+    """Split and join are inverses for both policy layouts."""
     s = load_settings("via-points")
     for kind in ("cdmp", "dmp"):
         policy, theta0 = make_policy(s, kind)
@@ -145,5 +176,7 @@ def test_cdmp_schedules_follow_basis():
     sch = policy.schedules(theta)
     f = policy.split(theta)
     np.testing.assert_allclose(sch.x_ref[0], policy.basis.h @ f["mu"], atol=1e-12)
-    np.testing.assert_allclose(sch.K[0], np.einsum("np,pij->nij", policy.basis.h, f["K"]), atol=1e-10)
+    np.testing.assert_allclose(
+        sch.K[0], np.einsum("np,pij->nij", policy.basis.h, f["K"]), atol=1e-10
+    )
     assert np.all(sch.v_ref == 0)

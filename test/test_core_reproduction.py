@@ -15,7 +15,9 @@ def _via_positions(session):
 
 def test_config_via_points_change_learned_trajectory(tmp_path):
     """New via-points in a YAML config are learned: after 200 C-PI² rollouts the path passes within 2 cm of them."""
-    new = np.array([[0.25, 0.5], [0.9, 1.0]])  # ~0.3 m from the defaults, reachable (demo at ~0.32 / ~0.94)
+    new = np.array(
+        [[0.25, 0.5], [0.9, 1.0]]
+    )  # ~0.3 m from the defaults, reachable (demo at ~0.32 / ~0.94)
     cfg = tmp_path / "via.yaml"
     cfg.write_text(f"task:\n  via_points: {new.tolist()}\nexperiment:\n  rollouts: 200\n")
     s = load_settings("via-points", config=cfg)
@@ -36,7 +38,12 @@ def test_short_reproduction_cpi2_reaches_task_with_coupling():
     sess = Session(s, "cpi2", [0, 1, 2]).run_all()
     reached = sess.evaluations.rollouts_to_task()
     assert sum(r is not None for r in reached) >= 2, reached
-    assert np.sum(np.all(np.linalg.norm(_via_positions(sess) - DEFAULT_POINTS, axis=-1) <= 0.01, axis=-1)) >= 2
+    assert (
+        np.sum(
+            np.all(np.linalg.norm(_via_positions(sess) - DEFAULT_POINTS, axis=-1) <= 0.01, axis=-1)
+        )
+        >= 2
+    )
     K_t = sess.policy.schedules(sess.learner.mean).K  # (S, N, 2, 2)
     assert np.array_equal(K_t[..., 0, 1], K_t[..., 1, 0])
     assert np.abs(K_t[..., 0, 1]).max() > 10.0

@@ -1,5 +1,6 @@
 """The options of the science studies: defaults pinned, goal and terminal cost, the coupling cost,
-the PI² baseline's options, a demonstration shorter than the rollout, results fields."""
+the PI² baseline's options, a demonstration shorter than the rollout, results fields.
+"""
 
 import math
 
@@ -7,7 +8,7 @@ import numpy as np
 import pytest
 
 from cpi2_ros.core.dynamics import impedance_command
-from cpi2_ros.core.engine import Trajectory, rollout
+from cpi2_ros.core.engine import Trajectory
 from cpi2_ros.core.experiment import Session
 from cpi2_ros.core.policies import demonstrations, make_policy
 from cpi2_ros.core.settings import SettingsError, load_settings
@@ -35,18 +36,32 @@ def test_default_numbers_are_pinned(task, algorithm):
 def _traj(B=2, N=6, seed=0):
     rng = np.random.default_rng(seed)
     K = np.tile(np.diag([100.0, 200.0]), (B, N, 1, 1))
-    return Trajectory(x=rng.normal(size=(B, N + 1, 2)), v=rng.normal(size=(B, N + 1, 2)),
-                      a=rng.normal(size=(B, N, 2)), K=K, x_ref=rng.normal(size=(B, N, 2)))
+    return Trajectory(
+        x=rng.normal(size=(B, N + 1, 2)),
+        v=rng.normal(size=(B, N + 1, 2)),
+        a=rng.normal(size=(B, N, 2)),
+        K=K,
+        x_ref=rng.normal(size=(B, N, 2)),
+    )
 
 
 def test_terminal_cost_on_the_final_state_and_the_last_reference():
-    """phi = w_g (||g - x_N||^2 + ||g - x_{N-1,d}||^2) at the last step; PoWER gets exp(-phi/lambda) there."""
-    s = load_settings("via-points", overrides={"task": {"goal_weight": 1e6, "via_times": [0.004, 0.008]},
-                                               "plant": {"duration": 0.012}})
+    """Phi = w_g (||g - x_N||^2 + ||g - x_{N-1,d}||^2) at the last step; PoWER gets exp(-phi/lambda) there."""
+    s = load_settings(
+        "via-points",
+        overrides={
+            "task": {"goal_weight": 1e6, "via_times": [0.004, 0.008]},
+            "plant": {"duration": 0.012},
+        },
+    )
     task = make_task(s)
     tr = _traj()
-    plain = make_task(load_settings("via-points", overrides={"task": {"via_times": [0.004, 0.008]},
-                                                             "plant": {"duration": 0.012}}))
+    plain = make_task(
+        load_settings(
+            "via-points",
+            overrides={"task": {"via_times": [0.004, 0.008]}, "plant": {"duration": 0.012}},
+        )
+    )
     g = np.array(s["demo"]["goal"])
     phi = 1e6 * (((tr.x[:, -1] - g) ** 2).sum(-1) + ((tr.x_ref[:, -1] - g) ** 2).sum(-1))
     diff = task.step_costs(tr) - plain.step_costs(tr)
@@ -58,21 +73,34 @@ def test_terminal_cost_on_the_final_state_and_the_last_reference():
 
 
 def test_coupling_cost_is_the_documented_equation():
-    """r = w_c (y^2 + y_d^2) + w_K tr K + 1/2 r |a|^2, phi at the end; success on max |y| and the goal."""
-    s = load_settings("coupling", overrides={"plant": {"duration": 0.012}, "demo": {"duration": 0.01},
-                                             "task": {"via_times": [0.004, 0.008]}})
+    """R = w_c (y^2 + y_d^2) + w_K tr K + 1/2 r |a|^2, phi at the end; success on max |y| and the goal."""
+    s = load_settings(
+        "coupling",
+        overrides={
+            "plant": {"duration": 0.012},
+            "demo": {"duration": 0.01},
+            "task": {"via_times": [0.004, 0.008]},
+        },
+    )
     task, tr = make_task(s), _traj()
     n = np.array([-1.0, 1.0]) / math.sqrt(2)
     y, yd = tr.x[:, 1:] @ n, tr.x_ref @ n
     t = s["task"]
-    want = (t["corridor_weight"] * (y ** 2 + yd ** 2) + t["stiffness_weight"] * 300.0
-            + 0.5 * t["control_weight"] * (tr.a ** 2).sum(-1))
+    want = (
+        t["corridor_weight"] * (y**2 + yd**2)
+        + t["stiffness_weight"] * 300.0
+        + 0.5 * t["control_weight"] * (tr.a**2).sum(-1)
+    )
     want[:, -1] += task.terminal_cost(tr)
     np.testing.assert_allclose(task.step_costs(tr), want, rtol=1e-12)
     np.testing.assert_allclose(task.errors(tr)[:, 0], np.abs(y).max(-1))
-    ok = (np.abs(y).max(-1) <= t["corridor_tolerance"]) & (task.goal_error(tr) <= t["goal_tolerance"])
+    ok = (np.abs(y).max(-1) <= t["corridor_tolerance"]) & (
+        task.goal_error(tr) <= t["goal_tolerance"]
+    )
     assert np.array_equal(task.success(tr), ok)
-    np.testing.assert_allclose(task.step_rewards(tr), np.exp(-task.step_costs(tr) / s["learner"]["power_lambda"]))
+    np.testing.assert_allclose(
+        task.step_rewards(tr), np.exp(-task.step_costs(tr) / s["learner"]["power_lambda"])
+    )
 
 
 def test_dmp_feedforward_adds_the_reference_acceleration():
@@ -87,25 +115,38 @@ def test_dmp_feedforward_adds_the_reference_acceleration():
     want = ydd + impedance_command(ref.K, ref.x_ref, ref.v_ref, plain.kappa, x, v)
     np.testing.assert_allclose(got, want, rtol=1e-9, atol=1e-9)
     # the reference acceleration is the derivative of the reference velocity
-    np.testing.assert_allclose(np.diff(ref.v_ref[0], axis=0) / s["plant"]["dt"], ydd[:-1], rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(
+        np.diff(ref.v_ref[0], axis=0) / s["plant"]["dt"], ydd[:-1], rtol=1e-6, atol=1e-6
+    )
     assert policy.structure["feedforward"] == 1.0 and plain.structure["feedforward"] == 0.0
 
 
 def test_dmp_damping_stiffness_and_width_options():
     """critical: kappa = 2 sqrt(K0); dmp_stiffness_init and dmp_width reach only the baseline; null inherits."""
-    s = load_settings("via-points", overrides={"policy": {"dmp_damping": "critical", "dmp_stiffness_init": 400.0,
-                                                          "dmp_width": 1.5}})
+    s = load_settings(
+        "via-points",
+        overrides={
+            "policy": {"dmp_damping": "critical", "dmp_stiffness_init": 400.0, "dmp_width": 1.5}
+        },
+    )
     dmp, theta = make_policy(s, "dmp")
     cdmp, theta_c = make_policy(s, "cdmp")
     assert dmp.kappa == 2 * math.sqrt(400.0) and cdmp.kappa == 10.0
-    assert np.all(theta[2 * dmp.n_basis:] == 400.0) and dmp.structure["width"] == 1.5
-    assert cdmp.structure["width"] == 0.5 and np.all(cdmp.stiffness_matrices(theta_c)[:, 0, 0] == 150.0)
+    assert np.all(theta[2 * dmp.n_basis :] == 400.0) and dmp.structure["width"] == 1.5
+    assert cdmp.structure["width"] == 0.5 and np.all(
+        cdmp.stiffness_matrices(theta_c)[:, 0, 0] == 150.0
+    )
     d = load_settings("via-points")
-    assert d["policy"]["dmp_stiffness_init"] is None and make_policy(d, "dmp")[0].structure["width"] == 0.5
+    assert (
+        d["policy"]["dmp_stiffness_init"] is None
+        and make_policy(d, "dmp")[0].structure["width"] == 0.5
+    )
 
 
 def test_demonstration_shorter_than_the_rollout_rests_at_the_goal():
-    s = load_settings("via-points", overrides={"plant": {"duration": 0.75}, "demo": {"duration": 0.5}})
+    s = load_settings(
+        "via-points", overrides={"plant": {"duration": 0.75}, "demo": {"duration": 0.5}}
+    )
     t = np.arange(375) * 0.002
     x, v, a = demonstrations(s, t)
     assert np.all(x[0, t >= 0.5] == 1.0) and np.all(v[0, t >= 0.5] == 0.0)
@@ -120,7 +161,9 @@ def test_results_report_goal_errors_and_initial_errors():
     sess = Session(s, "cpi2", [0, 1]).run_all()
     r = sess.result()
     final = sess.run(sess.learner.mean)
-    np.testing.assert_allclose(r["final_goal_error"], np.linalg.norm(final.x[:, -1] - [1.0, 1.0], axis=-1))
+    np.testing.assert_allclose(
+        r["final_goal_error"], np.linalg.norm(final.x[:, -1] - [1.0, 1.0], axis=-1)
+    )
     # without a field the held motion comes to rest at the last reference
     rest = np.linalg.norm(final.x_ref[:, -1] - [1.0, 1.0], axis=-1)
     np.testing.assert_allclose(r["settled_goal_error"], rest, atol=2e-3)
@@ -133,13 +176,18 @@ def test_yaml_exponent_without_sign_gets_a_hint():
         load_settings("via-points", overrides={"task": {"goal_weight": "1.0e6"}})
 
 
-@pytest.mark.parametrize("override, key", [({"policy": {"stiffness_structure": "upper"}}, "stiffness_structure"),
-                                           ({"policy": {"dmp_damping": "over"}}, "dmp_damping"),
-                                           ({"policy": {"dmp_width": 0.0}}, "dmp_width"),
-                                           ({"plant": {"field": {"stretch": [2.0, 1.0]}}}, "plant.field.stretch"),
-                                           ({"plant": {"field": {"end": [0.0, 0.0]}}}, "plant.field.start"),
-                                           ({"plant": {"field": {"colour": 1}}}, "plant.field.colour"),
-                                           ({"task": {"corridor": [[0.0, 0.0]]}}, "task.corridor")])
+@pytest.mark.parametrize(
+    "override, key",
+    [
+        ({"policy": {"stiffness_structure": "upper"}}, "stiffness_structure"),
+        ({"policy": {"dmp_damping": "over"}}, "dmp_damping"),
+        ({"policy": {"dmp_width": 0.0}}, "dmp_width"),
+        ({"plant": {"field": {"stretch": [2.0, 1.0]}}}, "plant.field.stretch"),
+        ({"plant": {"field": {"end": [0.0, 0.0]}}}, "plant.field.start"),
+        ({"plant": {"field": {"colour": 1}}}, "plant.field.colour"),
+        ({"task": {"corridor": [[0.0, 0.0]]}}, "task.corridor"),
+    ],
+)
 def test_new_settings_are_checked(override, key):
     with pytest.raises(SettingsError, match=key.replace(".", r"\.")):
         load_settings("via-points", overrides=override)

@@ -15,9 +15,21 @@ def test_defaults_match_notes():
     s = load_settings("via-points")
     assert n_steps(s) == 250 and s["task"]["name"] == "via-points"
     assert [round(t / s["plant"]["dt"]) for t in s["task"]["via_times"]] == [100, 200]
-    assert (s["policy"]["n_basis"], s["policy"]["width"], s["policy"]["kappa_v"]) == (10, 0.5, 10.0)
-    assert (s["learner"]["n_rollouts"], s["learner"]["n_reuse"], s["learner"]["h_lambda"]) == (10, 5, 10.0)
-    assert (s["exploration"]["mu"], s["exploration"]["stiffness"], s["exploration"]["decay"]) == (0.03, 10.0, 0.99)
+    assert (s["policy"]["n_basis"], s["policy"]["width"], s["policy"]["kappa_v"]) == (
+        10,
+        0.5,
+        10.0,
+    )
+    assert (s["learner"]["n_rollouts"], s["learner"]["n_reuse"], s["learner"]["h_lambda"]) == (
+        10,
+        5,
+        10.0,
+    )
+    assert (s["exploration"]["mu"], s["exploration"]["stiffness"], s["exploration"]["decay"]) == (
+        0.03,
+        10.0,
+        0.99,
+    )
     assert s["learner"]["power_lambda"] == 1e9 and s["learner"]["power_decay"] == "fractional"
 
 
@@ -41,10 +53,15 @@ def test_load_does_not_mutate_defaults():
 def test_yaml_file_and_overrides_order(tmp_path):
     """A YAML config changes its keys (ints become floats where floats are expected); overrides win."""
     cfg = tmp_path / "c.yaml"
-    cfg.write_text("task:\n  via_points: [[0.3, 0.5], [0.7, 0.9]]\n  via_times: [0.1, 0.3]\n"
-                   "learner:\n  h_lambda: 5\n")
+    cfg.write_text(
+        "task:\n  via_points: [[0.3, 0.5], [0.7, 0.9]]\n  via_times: [0.1, 0.3]\n"
+        "learner:\n  h_lambda: 5\n"
+    )
     s = load_settings("via-points", config=cfg)
-    assert s["task"]["via_points"] == [[0.3, 0.5], [0.7, 0.9]] and s["task"]["via_times"] == [0.1, 0.3]
+    assert s["task"]["via_points"] == [[0.3, 0.5], [0.7, 0.9]] and s["task"]["via_times"] == [
+        0.1,
+        0.3,
+    ]
     assert s["learner"]["h_lambda"] == 5.0 and isinstance(s["learner"]["h_lambda"], float)
     s2 = load_settings("via-points", config=cfg, overrides={"learner": {"h_lambda": 20.0}})
     assert s2["learner"]["h_lambda"] == 20.0 and s2["task"]["via_times"] == [0.1, 0.3]
@@ -94,9 +111,12 @@ def test_bad_values_raise_naming_key(override, key):
 
 def test_bad_values_in_yaml_file(tmp_path):
     """A YAML file with NaN, an unknown key or an off-grid via time raises SettingsError naming the key."""
-    for text, key in [("plant:\n  dt: .nan\n", "plant.dt"), ("task:\n  via_point: [[0, 0]]\n", "task.via_point"),
-                      ("task:\n  via_times: [0.2001, 0.4]\n", "task.via_times"),
-                      ("learner:\n  n_reuse: 10\n", "learner.n_reuse")]:
+    for text, key in [
+        ("plant:\n  dt: .nan\n", "plant.dt"),
+        ("task:\n  via_point: [[0, 0]]\n", "task.via_point"),
+        ("task:\n  via_times: [0.2001, 0.4]\n", "task.via_times"),
+        ("learner:\n  n_reuse: 10\n", "learner.n_reuse"),
+    ]:
         p = tmp_path / "bad.yaml"
         p.write_text(text)
         with pytest.raises(SettingsError, match=key.replace(".", r"\.")):
@@ -123,12 +143,14 @@ def test_via_gains_needs_one_time_per_gain():
     """In via-gains the via_times count must match via_gains, not via_points."""
     with pytest.raises(SettingsError, match="via_times"):
         load_settings("via-gains", overrides={"task": {"via_times": [0.1, 0.2, 0.3]}})
-    s = load_settings("via-gains", overrides={"task": {"via_points": [[0.5, 0.5]], "via_times": [0.2, 0.4]}})
+    s = load_settings(
+        "via-gains", overrides={"task": {"via_points": [[0.5, 0.5]], "via_times": [0.2, 0.4]}}
+    )
     assert len(s["task"]["via_gains"]) == 2
 
 
 def test_non_integer_step_count_rejected():
-    """duration / dt must be an integer."""
+    """Duration / dt must be an integer."""
     with pytest.raises(SettingsError, match="duration"):
         load_settings("via-points", overrides={"plant": {"dt": 0.003}})
 
@@ -144,7 +166,9 @@ SHAPE_BUGS = [
 ]
 
 
-@pytest.mark.parametrize("override,key", SHAPE_BUGS, ids=[k + str(i) for i, (_, k) in enumerate(SHAPE_BUGS)])
+@pytest.mark.parametrize(
+    "override,key", SHAPE_BUGS, ids=[k + str(i) for i, (_, k) in enumerate(SHAPE_BUGS)]
+)
 def test_list_shape_and_element_type_raise_naming_key(override, key):
     """A list setting with the wrong nesting or non-numeric entries raises SettingsError naming the key."""
     with pytest.raises(SettingsError) as err:

@@ -11,7 +11,9 @@ from cpi2_ros.core.policies import CDMP, GainScheduledDMP, _sym, min_eigenvalue_
 P = 4
 N = 12
 BASIS = make_basis(N, 0.01, P, 0.5)
-HYP = settings(max_examples=150, deadline=None, database=None, suppress_health_check=[HealthCheck.too_slow])
+HYP = settings(
+    max_examples=150, deadline=None, database=None, suppress_health_check=[HealthCheck.too_slow]
+)
 
 entry = st.floats(-300.0, 500.0, allow_nan=False)
 floor_st = st.sampled_from([1e-6, 0.5, 1.0, 10.0, 50.0])
@@ -59,14 +61,16 @@ def test_perturb_gives_spd_above_floor(data, floor, n, seed):
     policy = CDMP(BASIS, 10.0, floor)
     mean = thetas(data.draw, 2)
     std = np.array(data.draw(st.lists(st.floats(0.0, 100.0), min_size=5 * P, max_size=5 * P)))
-    out = perturb(policy, mean, std, [np.random.default_rng(seed), np.random.default_rng(seed + 1)], n)
+    out = perturb(
+        policy, mean, std, [np.random.default_rng(seed), np.random.default_rng(seed + 1)], n
+    )
     assert out.shape == (2, n, 5 * P)
     assert_spd_floor(policy.stiffness_matrices(out), floor)
     # the same draws, unprojected: the attractors and already valid K_j must be bit-identical
     raw_rngs = [np.random.default_rng(seed), np.random.default_rng(seed + 1)]
     raw = mean[:, None, :] + np.stack([r.standard_normal((n, 5 * P)) for r in raw_rngs]) * std
-    assert np.array_equal(out[..., :2 * P], raw[..., :2 * P])
-    k_raw, k_out = raw[..., 2 * P:].reshape(2, n, P, 3), out[..., 2 * P:].reshape(2, n, P, 3)
+    assert np.array_equal(out[..., : 2 * P], raw[..., : 2 * P])
+    k_raw, k_out = raw[..., 2 * P :].reshape(2, n, P, 3), out[..., 2 * P :].reshape(2, n, P, 3)
     valid = min_eigenvalue_2x2(_sym(k_raw)) >= floor
     assert np.array_equal(k_out[valid], k_raw[valid])
 
@@ -93,9 +97,9 @@ def test_project_spd_keeps_valid_bit_identical(data, floor):
     mixed = np.concatenate([k, bad])
     out = project_spd(mixed, floor)
     assert np.array_equal(out[: k.shape[0]], before)
-    assert not np.array_equal(out[k.shape[0]:], bad)
+    assert not np.array_equal(out[k.shape[0] :], bad)
     assert_spd_floor(_sym(out), floor)
-    assert np.array_equal(mixed[k.shape[0]:], bad)  # the input is not modified in place
+    assert np.array_equal(mixed[k.shape[0] :], bad)  # the input is not modified in place
 
 
 @HYP
@@ -103,15 +107,17 @@ def test_project_spd_keeps_valid_bit_identical(data, floor):
 def test_dmp_perturb_keeps_gains_above_floor(data, floor, seed):
     """Perturbed per-DoF DMP gains are clipped at the floor; forcing weights and valid gains are untouched."""
     policy = GainScheduledDMP(BASIS, 10.0, [0, 0], [1, 1], 25.0, 6.25, 0.01, 0.01, floor)
-    mean = np.array([data.draw(st.lists(st.floats(-300.0, 500.0), min_size=4 * P, max_size=4 * P))])
+    mean = np.array(
+        [data.draw(st.lists(st.floats(-300.0, 500.0), min_size=4 * P, max_size=4 * P))]
+    )
     std = np.array(data.draw(st.lists(st.floats(0.0, 100.0), min_size=4 * P, max_size=4 * P)))
     out = perturb(policy, mean, std, [np.random.default_rng(seed)], 8)
     raw = mean[:, None] + np.random.default_rng(seed).standard_normal((8, 4 * P))[None] * std
-    assert np.all(out[..., 2 * P:] >= floor)
-    assert np.array_equal(out[..., :2 * P], raw[..., :2 * P])
-    ok = raw[..., 2 * P:] >= floor
-    assert np.array_equal(out[..., 2 * P:][ok], raw[..., 2 * P:][ok])
-    assert np.all(out[..., 2 * P:][~ok] == floor)
+    assert np.all(out[..., 2 * P :] >= floor)
+    assert np.array_equal(out[..., : 2 * P], raw[..., : 2 * P])
+    ok = raw[..., 2 * P :] >= floor
+    assert np.array_equal(out[..., 2 * P :][ok], raw[..., 2 * P :][ok])
+    assert np.all(out[..., 2 * P :][~ok] == floor)
 
 
 def test_project_spd_clips_eigenvalues_only():
@@ -145,7 +151,16 @@ def test_pi2_mean_stays_spd(data, floor, seed, n_updates):
     scale = np.array(data.draw(st.lists(st.floats(0.0, 100.0), min_size=5 * P, max_size=5 * P)))
     K = data.draw(st.integers(2, 10))
     sigma = data.draw(st.integers(0, K - 1))
-    lr = PI2(policy, theta0, scale, 0.99, [np.random.default_rng(seed)], K, sigma, data.draw(st.floats(0.1, 100.0)))
+    lr = PI2(
+        policy,
+        theta0,
+        scale,
+        0.99,
+        [np.random.default_rng(seed)],
+        K,
+        sigma,
+        data.draw(st.floats(0.1, 100.0)),
+    )
     rng = np.random.default_rng(seed + 7)
     for _ in range(n_updates):
         th = lr.ask()
@@ -155,13 +170,17 @@ def test_pi2_mean_stays_spd(data, floor, seed, n_updates):
 
 
 @HYP
-@given(data=st.data(), floor=floor_st, seed=st.integers(0, 2**32 - 1), n_updates=st.integers(1, 12))
+@given(
+    data=st.data(), floor=floor_st, seed=st.integers(0, 2**32 - 1), n_updates=st.integers(1, 12)
+)
 def test_power_mean_stays_spd(data, floor, seed, n_updates):
     """After PoWER updates with random positive rewards, every K_j of the mean is SPD."""
     policy = CDMP(BASIS, 10.0, floor)
     theta0 = thetas(data.draw, 1)[0]
     scale = np.array(data.draw(st.lists(st.floats(0.0, 100.0), min_size=5 * P, max_size=5 * P)))
-    lr = PoWER(policy, theta0, scale, 0.99, [np.random.default_rng(seed)], data.draw(st.integers(1, 6)))
+    lr = PoWER(
+        policy, theta0, scale, 0.99, [np.random.default_rng(seed)], data.draw(st.integers(1, 6))
+    )
     rng = np.random.default_rng(seed + 7)
     for _ in range(n_updates):
         th = lr.ask()

@@ -7,11 +7,19 @@ from hypothesis import given, strategies as st
 from cpi2_ros.core.exploration import perturb
 from cpi2_ros.core.experiment import Session
 from cpi2_ros.core.learners import PI2, PoWER
-from cpi2_ros.core.policies import CDMP, GainScheduledDMP, _sym, min_eigenvalue_2x2, project_spd_diagonal
+from cpi2_ros.core.policies import (
+    CDMP,
+    GainScheduledDMP,
+    _sym,
+    min_eigenvalue_2x2,
+    project_spd_diagonal,
+)
 from cpi2_ros.core.settings import load_settings
 from test_core_spd_properties import BASIS, HYP, N, P, assert_spd_floor, floor_st, k_free, thetas
 
-EXPLORATION = st.fixed_dictionaries({"mu": st.floats(0.0, 0.1), "stiffness": st.floats(0.0, 100.0)})
+EXPLORATION = st.fixed_dictionaries(
+    {"mu": st.floats(0.0, 0.1), "stiffness": st.floats(0.0, 100.0)}
+)
 
 
 def cdmp(structure, floor=1.0):
@@ -21,7 +29,7 @@ def cdmp(structure, floor=1.0):
 
 
 def k_part(theta, n_basis=P):
-    return theta[..., 2 * n_basis:].reshape(theta.shape[:-1] + (n_basis, 3))
+    return theta[..., 2 * n_basis :].reshape(theta.shape[:-1] + (n_basis, 3))
 
 
 def spd_mean(draw):
@@ -34,22 +42,32 @@ def spd_mean(draw):
 
 
 @HYP
-@given(data=st.data(), ex=EXPLORATION, floor=floor_st, n=st.integers(1, 10), seed=st.integers(0, 2**32 - 1))
+@given(
+    data=st.data(),
+    ex=EXPLORATION,
+    floor=floor_st,
+    n=st.integers(1, 10),
+    seed=st.integers(0, 2**32 - 1),
+)
 def test_structures_draw_the_same_mu_noise_and_freeze_their_entries(data, ex, floor, n, seed):
     """Perturbing with full, diagonal and fixed K_j: identical mu_j, frozen entries exactly the mean's, K SPS."""
     mean = spd_mean(data.draw)[None]
     out = {}
     for structure in ("full", "diagonal", "fixed"):
         policy = cdmp(structure, min(floor, 1.0))
-        out[structure] = perturb(policy, mean, policy.noise_scale(ex), [np.random.default_rng(seed)], n)
+        out[structure] = perturb(
+            policy, mean, policy.noise_scale(ex), [np.random.default_rng(seed)], n
+        )
         assert_spd_floor(policy.stiffness_matrices(out[structure]), min(floor, 1.0))
-    assert np.array_equal(out["full"][..., :2 * P], out["diagonal"][..., :2 * P])
-    assert np.array_equal(out["full"][..., :2 * P], out["fixed"][..., :2 * P])
+    assert np.array_equal(out["full"][..., : 2 * P], out["diagonal"][..., : 2 * P])
+    assert np.array_equal(out["full"][..., : 2 * P], out["fixed"][..., : 2 * P])
     k0 = k_part(mean[0])
     assert np.array_equal(k_part(out["diagonal"])[..., 1], np.broadcast_to(k0[:, 1], (1, n, P)))
     assert np.array_equal(k_part(out["fixed"]), np.broadcast_to(k0, (1, n, P, 3)))
     if ex["stiffness"] >= 0.01:  # the free entries do move
-        assert not np.array_equal(k_part(out["diagonal"])[..., 0], np.broadcast_to(k0[:, 0], (1, n, P)))
+        assert not np.array_equal(
+            k_part(out["diagonal"])[..., 0], np.broadcast_to(k0[:, 0], (1, n, P))
+        )
 
 
 @HYP
@@ -74,15 +92,26 @@ def test_project_spd_diagonal_clips_a_diagonal_matrix():
 
 
 @HYP
-@given(data=st.data(), structure=st.sampled_from(["diagonal", "fixed"]), algorithm=st.sampled_from(["pi2", "power"]),
-       seed=st.integers(0, 2**32 - 1), n_updates=st.integers(1, 6))
+@given(
+    data=st.data(),
+    structure=st.sampled_from(["diagonal", "fixed"]),
+    algorithm=st.sampled_from(["pi2", "power"]),
+    seed=st.integers(0, 2**32 - 1),
+    n_updates=st.integers(1, 6),
+)
 def test_learners_keep_frozen_entries_and_spd(data, structure, algorithm, seed, n_updates):
     """PI² and PoWER updates under random costs move only the free entries; every mean K_j stays SPS."""
     policy = cdmp(structure)
     theta0 = spd_mean(data.draw)
-    scale = policy.noise_scale({"mu": data.draw(st.floats(0.0, 0.1)), "stiffness": data.draw(st.floats(1.0, 100.0))})
+    scale = policy.noise_scale(
+        {"mu": data.draw(st.floats(0.0, 0.1)), "stiffness": data.draw(st.floats(1.0, 100.0))}
+    )
     rngs = [np.random.default_rng(seed)]
-    lr = PI2(policy, theta0, scale, 0.99, rngs, 6, 3) if algorithm == "pi2" else PoWER(policy, theta0, scale, 0.99, rngs, 3)
+    lr = (
+        PI2(policy, theta0, scale, 0.99, rngs, 6, 3)
+        if algorithm == "pi2"
+        else PoWER(policy, theta0, scale, 0.99, rngs, 3)
+    )
     rng = np.random.default_rng(seed + 1)
     for _ in range(n_updates):
         th = lr.ask()
@@ -102,18 +131,25 @@ def test_dmp_fixed_structure_freezes_the_gains(data, seed):
         policy = GainScheduledDMP(BASIS, 10.0, [0, 0], [1, 1], 25.0, 6.25, 0.01, 0.01)
         policy.stiffness_structure = structure
         mean = np.concatenate([np.zeros(2 * P), np.full(2 * P, 150.0)])[None]
-        draws[structure] = perturb(policy, mean, policy.noise_scale({"dmp_weights": 20.0, "dmp_gains": 10.0}),
-                                   [np.random.default_rng(seed)], 5)
-    assert np.array_equal(draws["full"][..., :2 * P], draws["fixed"][..., :2 * P])
-    assert np.all(draws["fixed"][..., 2 * P:] == 150.0)
-    assert not np.all(draws["full"][..., 2 * P:] == 150.0)
+        draws[structure] = perturb(
+            policy,
+            mean,
+            policy.noise_scale({"dmp_weights": 20.0, "dmp_gains": 10.0}),
+            [np.random.default_rng(seed)],
+            5,
+        )
+    assert np.array_equal(draws["full"][..., : 2 * P], draws["fixed"][..., : 2 * P])
+    assert np.all(draws["fixed"][..., 2 * P :] == 150.0)
+    assert not np.all(draws["full"][..., 2 * P :] == 150.0)
 
 
 @pytest.mark.parametrize("structure", ["diagonal", "fixed"])
 def test_session_with_structure_learns_only_the_free_entries(structure):
     """A short via-points session: the settings key reaches the policy; frozen entries end where they began."""
-    s = load_settings("via-points", overrides={"policy": {"stiffness_structure": structure},
-                                               "experiment": {"rollouts": 60}})
+    s = load_settings(
+        "via-points",
+        overrides={"policy": {"stiffness_structure": structure}, "experiment": {"rollouts": 60}},
+    )
     sess = Session(s, "cpi2", [0, 1]).run_all()
     assert sess.policy.stiffness_structure == structure
     P10 = sess.policy.n_basis
@@ -123,4 +159,6 @@ def test_session_with_structure_learns_only_the_free_entries(structure):
         assert np.array_equal(k, np.broadcast_to(k0, k.shape))
     else:
         assert not np.array_equal(k[..., 0], np.broadcast_to(k0[:, 0], k[..., 0].shape))
-    assert not np.array_equal(sess.learner.mean[:, :2 * P10], np.broadcast_to(sess.theta0[:2 * P10], (2, 2 * P10)))
+    assert not np.array_equal(
+        sess.learner.mean[:, : 2 * P10], np.broadcast_to(sess.theta0[: 2 * P10], (2, 2 * P10))
+    )

@@ -24,8 +24,10 @@ def traj(x, a=None, K=None):
 
 
 def test_via_points_cost_reward_success():
-    """q = w ||p - x_tv||^2 at the via steps only, plus 0.5 r |a|^2 at every step; reward exp(-q/lambda)."""
-    s = settings(via_points=[[0.4, 0.2], [0.6, 0.8]], weight=100.0, control_weight=0.5, tolerance=0.01)
+    """Q = w ||p - x_tv||^2 at the via steps only, plus 0.5 r |a|^2 at every step; reward exp(-q/lambda)."""
+    s = settings(
+        via_points=[[0.4, 0.2], [0.6, 0.8]], weight=100.0, control_weight=0.5, tolerance=0.01
+    )
     s["learner"]["power_lambda"] = 50.0
     task = make_task(s)
     assert isinstance(task, ViaPoints) and list(task.via_steps) == [2, 4]
@@ -63,10 +65,12 @@ def test_via_points_uses_state_at_via_time():
 
 
 def test_via_gains_frobenius():
-    """q = w ||K_v - K_tv||_F^2 on the applied stiffness at the via steps; success within gain_tolerance."""
+    """Q = w ||K_v - K_tv||_F^2 on the applied stiffness at the via steps; success within gain_tolerance."""
     K1 = [[250.0, 20.0], [20.0, 150.0]]
     K2 = [[150.0, -20.0], [-20.0, 250.0]]
-    s = settings("via-gains", via_gains=[K1, K2], gain_weight=2.0, control_weight=0.0, gain_tolerance=5.0)
+    s = settings(
+        "via-gains", via_gains=[K1, K2], gain_weight=2.0, control_weight=0.0, gain_tolerance=5.0
+    )
     task = make_task(s)
     assert isinstance(task, ViaGains)
     K = np.zeros((2, N, 2, 2))
@@ -82,8 +86,12 @@ def test_via_gains_frobenius():
 
 def test_boolean_staircase_counts_failed_radii():
     """Boolean cost = w times the number of radii the error exceeds; flat between radii."""
-    s = settings("via-points-boolean", via_points=[[0.0, 0.0], [1.0, 0.0]], weight=10.0,
-                 boolean_levels=[0.01, 0.02, 0.04, 0.08])
+    s = settings(
+        "via-points-boolean",
+        via_points=[[0.0, 0.0], [1.0, 0.0]],
+        weight=10.0,
+        boolean_levels=[0.01, 0.02, 0.04, 0.08],
+    )
     task = make_task(s)
     assert isinstance(task, ViaPointsBoolean) and task.control_weight == 0.0
     x = np.zeros((4, N + 1, 2))
@@ -98,8 +106,16 @@ def test_boolean_staircase_counts_failed_radii():
 
 def test_shared_via_time_counts_both_points():
     """Two via-points at the same time both contribute to the step cost."""
-    task = make_task(settings(via_points=[[0.1, 0.0], [0.0, 0.2]], via_times=[0.004, 0.004], weight=1.0,
-                              control_weight=0.0))
+    task = make_task(
+        settings(
+            via_points=[[0.1, 0.0], [0.0, 0.2]],
+            via_times=[0.004, 0.004],
+            weight=1.0,
+            control_weight=0.0,
+        )
+    )
     tr = traj(np.zeros((1, N + 1, 2)))
     np.testing.assert_allclose(task.total_cost(tr), [0.01 + 0.04])
-    np.testing.assert_allclose(task.step_rewards(tr).sum(), np.exp(-0.01 / 1e9) + np.exp(-0.04 / 1e9))
+    np.testing.assert_allclose(
+        task.step_rewards(tr).sum(), np.exp(-0.01 / 1e9) + np.exp(-0.04 / 1e9)
+    )

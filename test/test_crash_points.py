@@ -34,9 +34,24 @@ def _run(out: Path, crash_after: str | None) -> tuple[int, str]:
     """``cpi2 run`` to its end (or its learner's kill); its status and output."""
     domain = fresh_domain_id()
     env = ros_env(domain, **({"CPI2_CRASH_AFTER": crash_after} if crash_after else {}))
-    proc = subprocess.Popen([str(BIN / "cpi2"), "run", "--rollouts", str(ROLLOUTS), "--seed", str(SEED), "--out",
-                             str(out), "--domain-id", str(domain)], env=env, stdout=subprocess.PIPE,
-                            stderr=subprocess.STDOUT, text=True)
+    proc = subprocess.Popen(
+        [
+            str(BIN / "cpi2"),
+            "run",
+            "--rollouts",
+            str(ROLLOUTS),
+            "--seed",
+            str(SEED),
+            "--out",
+            str(out),
+            "--domain-id",
+            str(domain),
+        ],
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
     try:
         stdout = communicate(proc)
     finally:
@@ -57,7 +72,8 @@ def read_bag(path: Path) -> dict:
 
 def bag_content(path: Path) -> dict:
     """What must not depend on an interruption: each rollout's parameters (ids and token aside),
-    the rollout costs and the noiseless cost; and the rollout ids, to find duplicates."""
+    the rollout costs and the noiseless cost; and the rollout ids, to find duplicates.
+    """
     from msg_helpers import unpack_record
 
     from cpi2_ros.bags import bag_summary
@@ -66,14 +82,28 @@ def bag_content(path: Path) -> dict:
     thetas = []
     for m in msgs["/policy"]:
         kind, f = unpack_record(m)
-        thetas.append((kind, tuple(np.asarray(f[k]).tobytes() for k in sorted(f)
-                                   if k not in ("rollout_id", "token", "check"))))
+        thetas.append(
+            (
+                kind,
+                tuple(
+                    np.asarray(f[k]).tobytes()
+                    for k in sorted(f)
+                    if k not in ("rollout_id", "token", "check")
+                ),
+            )
+        )
     done = [np.asarray(m.data) for m in msgs["/rollout/done"]]
     meta = bag_summary(path)["metadata"]
-    return {"thetas": sorted(thetas), "statuses": [int(d[1]) for d in done], "ids": [int(d[0]) for d in done],
-            "costs": [list(m.data) for m in msgs["/learning/costs"]],
-            "noiseless_cost": [m.data for m in msgs["/learning/noiseless_cost"]],
-            "metadata": {k: meta["cpi2_epoch"][k] for k in ("epoch", "noiseless_cost", "rollout_costs")}}
+    return {
+        "thetas": sorted(thetas),
+        "statuses": [int(d[1]) for d in done],
+        "ids": [int(d[0]) for d in done],
+        "costs": [list(m.data) for m in msgs["/learning/costs"]],
+        "noiseless_cost": [m.data for m in msgs["/learning/noiseless_cost"]],
+        "metadata": {
+            k: meta["cpi2_epoch"][k] for k in ("epoch", "noiseless_cost", "rollout_costs")
+        },
+    }
 
 
 @pytest.fixture(scope="module")
@@ -90,6 +120,7 @@ _crashed: dict[str, Path] = {}
 @pytest.fixture(scope="module")
 def crashed(tmp_path_factory):
     """``crashed("bag@2")``: the folder a run killed right after that commit step leaves (one run per step)."""
+
     def get(point: str) -> Path:
         if point not in _crashed:
             out = tmp_path_factory.mktemp("crash") / point.replace("@", "_")
@@ -98,23 +129,36 @@ def crashed(tmp_path_factory):
             assert not (out / "results.json").exists()
             _crashed[point] = out
         return _crashed[point]
+
     return get
 
 
 def _state(out: Path) -> dict:
     bags = sorted(p.name for p in (out / "bags").glob("epoch_*.mcap"))
     ck = out / "checkpoint.json"
-    lines = (out / "history.jsonl").read_text().splitlines() if (out / "history.jsonl").exists() else []
-    return {"bags": bags, "checkpoint": json.loads(ck.read_text())["epoch"] if ck.exists() else None,
-            "history": len(lines), "partial": sorted(p.name for p in (out / "bags").glob("*.partial"))}
+    lines = (
+        (out / "history.jsonl").read_text().splitlines()
+        if (out / "history.jsonl").exists()
+        else []
+    )
+    return {
+        "bags": bags,
+        "checkpoint": json.loads(ck.read_text())["epoch"] if ck.exists() else None,
+        "history": len(lines),
+        "partial": sorted(p.name for p in (out / "bags").glob("*.partial")),
+    }
 
 
 def expected_state(step: str, e: int) -> dict:
     """What the commit order leaves on disk right after ``step`` of epoch ``e``."""
     done = e + 1 if step != "finished" else e
-    return {"bags": [f"epoch_{k:04d}.mcap" for k in range(done)],
-            "checkpoint": (e if step == "checkpoint" else e - 1) if (step == "checkpoint" or e > 0) else None,
-            "history": e + 1 if step in ("history", "checkpoint") else e}
+    return {
+        "bags": [f"epoch_{k:04d}.mcap" for k in range(done)],
+        "checkpoint": (e if step == "checkpoint" else e - 1)
+        if (step == "checkpoint" or e > 0)
+        else None,
+        "history": e + 1 if step in ("history", "checkpoint") else e,
+    }
 
 
 def _link_partial(out: Path, e: int) -> None:
@@ -148,24 +192,35 @@ POINTS = [
 ]
 
 
-@pytest.mark.parametrize("step,epoch,inside", POINTS,
-                         ids=[f"{s}@{e}" + (f"+{f.__name__.strip('_')}" if f else "") for s, e, f in POINTS])
-def test_resume_after_a_kill_at_each_commit_step(step, epoch, inside, crashed, uninterrupted, tmp_path):
+@pytest.mark.parametrize(
+    "step,epoch,inside",
+    POINTS,
+    ids=[f"{s}@{e}" + (f"+{f.__name__.strip('_')}" if f else "") for s, e, f in POINTS],
+)
+def test_resume_after_a_kill_at_each_commit_step(
+    step, epoch, inside, crashed, uninterrupted, tmp_path
+):
     from cpi2_ros.ros.run_files import COMMIT_STEPS
 
     assert step in COMMIT_STEPS
     src = crashed(f"{step}@{epoch}")
     state = _state(src)
     # the hook stopped the commit exactly there (the next epoch's bag may be open as .partial)
-    assert {k: state[k] for k in ("bags", "checkpoint", "history")} == expected_state(step, epoch), state
+    assert {k: state[k] for k in ("bags", "checkpoint", "history")} == expected_state(
+        step, epoch
+    ), state
     if step == "finished":
         assert f"epoch_{epoch:04d}.mcap.partial" in state["partial"]
     out = tmp_path / "run"
     shutil.copytree(src, out, symlinks=True)
     if inside is not None:
         inside(out, epoch)
-    covered = {p.name: p.stat().st_mtime_ns for p in (out / "bags").glob("epoch_*.mcap")
-               if int(p.stem.split("_")[1]) <= (state["checkpoint"] if state["checkpoint"] is not None else -1)}
+    covered = {
+        p.name: p.stat().st_mtime_ns
+        for p in (out / "bags").glob("epoch_*.mcap")
+        if int(p.stem.split("_")[1])
+        <= (state["checkpoint"] if state["checkpoint"] is not None else -1)
+    }
 
     stdout = run_to_end("--resume", str(out), domain=fresh_domain_id())
     assert "Traceback" not in stdout, stdout
@@ -183,7 +238,9 @@ def test_resume_after_a_kill_at_each_commit_step(step, epoch, inside, crashed, u
         assert got["statuses"] == [0] * PER_BAG[e] and len(got["thetas"]) == PER_BAG[e]
         ids += got["ids"]
         ref = uninterrupted[e]
-        assert got["thetas"] == ref["thetas"], f"epoch {e}: other rollouts than the uninterrupted run's"
+        assert got["thetas"] == ref["thetas"], (
+            f"epoch {e}: other rollouts than the uninterrupted run's"
+        )
         assert got["costs"] == ref["costs"] and got["noiseless_cost"] == ref["noiseless_cost"], e
         assert got["metadata"] == ref["metadata"], e
     assert len(ids) == len(set(ids)) == sum(PER_BAG), "a rollout recorded twice"
@@ -191,19 +248,31 @@ def test_resume_after_a_kill_at_each_commit_step(step, epoch, inside, crashed, u
 
 def test_fresh_run_refuses_a_folder_holding_a_run(crashed, tmp_path):
     """A learner started without resume in another run's folder stops with one clear line and
-    leaves its files as they were."""
+    leaves its files as they were.
+    """
     out = tmp_path / "run"
     shutil.copytree(crashed("bag@2"), out, symlinks=True)
     before = {p: p.stat().st_mtime_ns for p in out.rglob("*") if p.is_file()}
-    p = subprocess.run([str(BIN / "learner_node"), "--ros-args", "-p", f"out_dir:={out}", "-p", "rollouts:=25"],
-                       env=ros_env(fresh_domain_id()), capture_output=True, text=True, timeout=120)
+    p = subprocess.run(
+        [str(BIN / "learner_node"), "--ros-args", "-p", f"out_dir:={out}", "-p", "rollouts:=25"],
+        env=ros_env(fresh_domain_id()),
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert p.returncode == 2, p.stdout + p.stderr
-    assert "holds a run" in p.stderr and "resume:=true" in p.stderr and "Traceback" not in p.stderr, p.stderr
+    assert (
+        "holds a run" in p.stderr and "resume:=true" in p.stderr and "Traceback" not in p.stderr
+    ), p.stderr
     assert {q: q.stat().st_mtime_ns for q in out.rglob("*") if q.is_file()} == before
 
 
 def test_a_bad_crash_hook_is_a_clear_error(tmp_path):
-    p = subprocess.run([str(BIN / "learner_node"), "--ros-args", "-p", f"out_dir:={tmp_path / 'run'}"],
-                       env=ros_env(fresh_domain_id(), CPI2_CRASH_AFTER="rename@x"), capture_output=True, text=True,
-                       timeout=120)
+    p = subprocess.run(
+        [str(BIN / "learner_node"), "--ros-args", "-p", f"out_dir:={tmp_path / 'run'}"],
+        env=ros_env(fresh_domain_id(), CPI2_CRASH_AFTER="rename@x"),
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert p.returncode == 2 and "CPI2_CRASH_AFTER must be STEP@EPOCH" in p.stderr, p.stderr

@@ -16,8 +16,16 @@ from cpi2_ros.core.engine import plant_from_settings, rollout
 from cpi2_ros.core.policies import make_policy, policy_structure
 from cpi2_ros.core.settings import load_settings
 from cpi2_ros.core.tasks import make_task
-from cpi2_ros.export import (ExportError, Skill, basis_of, columns, export_skill, load_exported, load_skill,
-                             time_series)
+from cpi2_ros.export import (
+    ExportError,
+    Skill,
+    basis_of,
+    columns,
+    export_skill,
+    load_exported,
+    load_skill,
+    time_series,
+)
 
 
 def _skill(kind='cdmp', task='via-points', seed=0):
@@ -25,12 +33,20 @@ def _skill(kind='cdmp', task='via-points', seed=0):
     s = load_settings(task)
     policy, theta = make_policy(s, kind)
     theta = policy.project(theta + np.random.default_rng(seed).normal(0, 0.01, theta.shape))
-    return Skill(kind, policy_structure(s, kind), theta, {'kind': 'test', 'epoch': 0}, None, 'full'), s
+    return Skill(
+        kind, policy_structure(s, kind), theta, {'kind': 'test', 'epoch': 0}, None, 'full'
+    ), s
 
 
 def _cost(policy, theta, settings):
-    traj = rollout(policy.schedules(theta[None]), policy.kappa, plant_from_settings(settings),
-                   settings['plant']['x0'], settings['plant']['v0'], engine='numpy')
+    traj = rollout(
+        policy.schedules(theta[None]),
+        policy.kappa,
+        plant_from_settings(settings),
+        settings['plant']['x0'],
+        settings['plant']['v0'],
+        engine='numpy',
+    )
     return float(make_task(settings).total_cost(traj)[0])
 
 
@@ -78,24 +94,49 @@ def test_csv_opens_with_named_columns(tmp_path):
     skill, _ = _skill()
     path = export_skill(skill, 'csv', tmp_path / 'skill.csv', rate_hz=1000.0)
     data = np.genfromtxt(path, delimiter=',', names=True)
-    assert list(data.dtype.names) == columns(2) == ['t', 'xd_x', 'xd_y', 'xd_dot_x', 'xd_dot_y', 'K_xx', 'K_xy',
-                                                    'K_yx', 'K_yy', 'D_xx', 'D_xy', 'D_yx', 'D_yy']
+    assert (
+        list(data.dtype.names)
+        == columns(2)
+        == [
+            't',
+            'xd_x',
+            'xd_y',
+            'xd_dot_x',
+            'xd_dot_y',
+            'K_xx',
+            'K_xy',
+            'K_yx',
+            'K_yy',
+            'D_xx',
+            'D_xy',
+            'D_yx',
+            'D_yy',
+        ]
+    )
     ts = time_series(skill, 1000.0)
     assert data.shape == (500,)
     assert np.array_equal(data['t'], ts['t']) and np.array_equal(data['xd_y'], ts['x_d'][:, 1])
-    assert np.array_equal(data['K_xy'], ts['K'][:, 0, 1]) and np.array_equal(data['D_yy'], ts['D'][:, 1, 1])
+    assert np.array_equal(data['K_xy'], ts['K'][:, 0, 1]) and np.array_equal(
+        data['D_yy'], ts['D'][:, 1, 1]
+    )
     # the metadata: comment lines of JSON after the names
     meta = {}
     for line in path.read_text().splitlines()[1:]:
         if line.startswith('# '):
             key, _, value = line[2:].partition(': ')
             meta[key] = json.loads(value)
-    assert meta['units']['t'] == 's' and meta['units']['x_d'] == 'm' and meta['frame'].startswith('world')
+    assert (
+        meta['units']['t'] == 's'
+        and meta['units']['x_d'] == 'm'
+        and meta['frame'].startswith('world')
+    )
     assert meta['time_series']['rate_hz'] == 1000.0 and meta['policy']['kind'] == 'cdmp'
 
 
 @pytest.mark.parametrize('fmt', ['yaml', 'npz'])
-@pytest.mark.parametrize('kind, task', [('cdmp', 'via-points'), ('dmp', 'via-points'), ('cdmp', 'coupling')])
+@pytest.mark.parametrize(
+    'kind, task', [('cdmp', 'via-points'), ('dmp', 'via-points'), ('cdmp', 'coupling')]
+)
 def test_export_reloads_into_the_core_policy(tmp_path, fmt, kind, task):
     skill, settings = _skill(kind, task)
     path = export_skill(skill, fmt, tmp_path / f'skill.{fmt}')
@@ -108,20 +149,27 @@ def test_export_reloads_into_the_core_policy(tmp_path, fmt, kind, task):
     if fmt == 'yaml':  # the rows are there too, under their column names
         doc = yaml.safe_load(path.read_text())
         rows = np.array(doc['time_series']['rows'])
-        assert rows.shape == (skill.structure['n_steps'], 13) and doc['time_series']['columns'] == columns(2)
+        assert rows.shape == (skill.structure['n_steps'], 13) and doc['time_series'][
+            'columns'
+        ] == columns(2)
         assert list(doc)[-1] == 'time_series'  # after the parameters
     else:
         with np.load(path) as data:
             assert np.array_equal(data['K'], time_series(skill)['K'])
-            assert np.array_equal(data['param_mu' if kind == 'cdmp' else 'param_w'],
-                                  skill.policy.split(skill.theta)['mu' if kind == 'cdmp' else 'w'])
+            assert np.array_equal(
+                data['param_mu' if kind == 'cdmp' else 'param_w'],
+                skill.policy.split(skill.theta)['mu' if kind == 'cdmp' else 'w'],
+            )
 
 
 def test_a_tampered_export_is_refused(tmp_path):
     skill, _ = _skill()
     path = export_skill(skill, 'yaml', tmp_path / 'skill.yaml')
     doc = yaml.safe_load(path.read_text())
-    doc['policy']['params']['K'][0] = [[100.0, 300.0], [300.0, 100.0]]  # not positive semi-definite
+    doc['policy']['params']['K'][0] = [
+        [100.0, 300.0],
+        [300.0, 100.0],
+    ]  # not positive semi-definite
     path.write_text(yaml.safe_dump(doc))
     with pytest.raises(ValueError, match='semi-definite|SPD|eigen'):
         load_exported(path)
@@ -141,6 +189,9 @@ def test_bad_sources_and_options_are_one_line_errors(tmp_path, capsys):
         time_series(skill, float('nan'))
     assert cli(['export', str(tmp_path / 'empty'), '--out', str(tmp_path / 'x.txt')]) == 2
     assert '--format' in capsys.readouterr().err
-    assert cli(['export', str(tmp_path / 'empty'), '--out', str(tmp_path / 'x.csv'), '--rate', '0']) == 2
+    assert (
+        cli(['export', str(tmp_path / 'empty'), '--out', str(tmp_path / 'x.csv'), '--rate', '0'])
+        == 2
+    )
     assert cli(['export', str(tmp_path / 'empty'), '--out', str(tmp_path / 'x.csv')]) == 2
     assert 'history.jsonl' in capsys.readouterr().err

@@ -38,7 +38,16 @@ import numpy as np
 import pytest
 
 from cpi2_ros.graph.protocol import NS
-from graph_util import STALL_S, Output, communicate, cpi2, fresh_domain_id, rclpy_context, reap, ros_env
+from graph_util import (
+    STALL_S,
+    Output,
+    communicate,
+    cpi2,
+    fresh_domain_id,
+    rclpy_context,
+    reap,
+    ros_env,
+)
 
 pytestmark = pytest.mark.graph  # every test here starts ROS 2 nodes
 ROOT = Path(__file__).resolve().parents[1]
@@ -61,23 +70,37 @@ class Monitor:
         self.node = node
         self.executor = SingleThreadedExecutor(context=node.context)
         self.executor.add_node(node)
+
         # deep enough for a whole run: the graph outpaces this Python monitor, whose queue must not drop;
         # the per-step topics best effort, which matches their offer either way (step_reliability),
         # /diagnostics reliable as it is offered (each message counts)
         def qos(reliability):
-            return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=50000, reliability=reliability,
-                              durability=DurabilityPolicy.VOLATILE)
+            return QoSProfile(
+                history=HistoryPolicy.KEEP_LAST,
+                depth=50000,
+                reliability=reliability,
+                durability=DurabilityPolicy.VOLATILE,
+            )
 
-        self.types = {"/command": AccelStamped, "/state": Float64MultiArray, "/diagnostics": String}
-        offers = {"/command": ReliabilityPolicy.BEST_EFFORT, "/state": ReliabilityPolicy.BEST_EFFORT,
-                  "/diagnostics": ReliabilityPolicy.RELIABLE}
+        self.types = {
+            "/command": AccelStamped,
+            "/state": Float64MultiArray,
+            "/diagnostics": String,
+        }
+        offers = {
+            "/command": ReliabilityPolicy.BEST_EFFORT,
+            "/state": ReliabilityPolicy.BEST_EFFORT,
+            "/diagnostics": ReliabilityPolicy.RELIABLE,
+        }
         self.msgs: dict[str, list[tuple[bytes, bytes]]] = {t: [] for t in self.types}
         self.gid_node: dict[bytes, str] = {}
         # Polled, not executor-dispatched: taking a message straight off the handle is several times
         # cheaper, and this monitor must keep up with the lockstep loop's two messages per step.
         self.subs = []
         for topic, typ in self.types.items():
-            sub = node.create_subscription(typ, topic, lambda *_: None, qos(offers[topic]), raw=True)
+            sub = node.create_subscription(
+                typ, topic, lambda *_: None, qos(offers[topic]), raw=True
+            )
             node._subscriptions.remove(sub)  # hidden from the executor: drain() takes its messages
             self.subs.append((sub, self.msgs[topic]))
         self._last_refresh = 0.0
@@ -130,8 +153,17 @@ def reference_costs() -> list:
     from cpi2_ros.core.experiment import Session
     from cpi2_ros.core.settings import load_settings
 
-    s = load_settings("via-points", overrides={"experiment": {"seeds": 1, "seed_offset": SEED, "rollouts": ROLLOUTS,
-                                                              "algorithms": ["cpi2"]}})
+    s = load_settings(
+        "via-points",
+        overrides={
+            "experiment": {
+                "seeds": 1,
+                "seed_offset": SEED,
+                "rollouts": ROLLOUTS,
+                "algorithms": ["cpi2"],
+            }
+        },
+    )
     return Session(s, "cpi2", [SEED]).run_all().result()["noiseless_cost"]
 
 
@@ -140,7 +172,7 @@ def _crash_report(out: Path, lines: list[str]) -> str:
     for log in sorted((out / "logs").glob("*.log")):
         text = log.read_text(errors="replace")
         if "Traceback" in text:
-            tb.append(f"--- {log.name}\n" + text[text.index("Traceback"):][:3000])
+            tb.append(f"--- {log.name}\n" + text[text.index("Traceback") :][:3000])
     return "\n".join(lines[-40:]) + "\n" + "\n".join(tb)
 
 
@@ -149,11 +181,16 @@ def _crash_report(out: Path, lines: list[str]) -> str:
 def test_graph_under_fuzzing_gives_the_reference_results(tmp_path, senders):
     """``any``: the default run; ``verified``: ``--verify-senders`` (the learner's GID check);
     ``recorded``: ``--record state command`` (the learner also takes the per-step topics, where
-    the fuzzer's states and commands reach it, and cross-checks them with the reports)."""
+    the fuzzer's states and commands reach it, and cross-checks them with the reports).
+    """
     domain = fresh_domain_id()
     out = tmp_path / "run"
     skip = os.environ.get("CPI2_FUZZ_SKIP", "")
-    extra = {"any": [], "verified": ["--verify-senders"], "recorded": ["--record", "state", "command"]}[senders]
+    extra = {
+        "any": [],
+        "verified": ["--verify-senders"],
+        "recorded": ["--record", "state", "command"],
+    }[senders]
     fuzzer = proc = None
     try:
         with rclpy_context(domain) as node:
@@ -161,12 +198,45 @@ def test_graph_under_fuzzing_gives_the_reference_results(tmp_path, senders):
             # waits for the graph's first state and policy, needs about as long to start
             mon = Monitor(node)
             t0 = time.monotonic()
-            fuzzer = subprocess.Popen([sys.executable, str(FUZZER), "--domain-id", str(domain), "--count", "300",
-                                       "--seed", "0", "--duration", "4", "--skip", skip,
-                                       "--out", str(tmp_path / "fuzz.json")],
-                                      env=ros_env(domain), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-            proc = cpi2("run", "--task", "via-points", "--algorithm", "cpi2", "--rollouts", str(ROLLOUTS), "--seed",
-                        str(SEED), "--out", str(out), "--domain-id", str(domain), *extra, domain_id=domain)
+            fuzzer = subprocess.Popen(
+                [
+                    sys.executable,
+                    str(FUZZER),
+                    "--domain-id",
+                    str(domain),
+                    "--count",
+                    "300",
+                    "--seed",
+                    "0",
+                    "--duration",
+                    "4",
+                    "--skip",
+                    skip,
+                    "--out",
+                    str(tmp_path / "fuzz.json"),
+                ],
+                env=ros_env(domain),
+                stdout=subprocess.DEVNULL,
+                stderr=subprocess.PIPE,
+                text=True,
+            )
+            proc = cpi2(
+                "run",
+                "--task",
+                "via-points",
+                "--algorithm",
+                "cpi2",
+                "--rollouts",
+                str(ROLLOUTS),
+                "--seed",
+                str(SEED),
+                "--out",
+                str(out),
+                "--domain-id",
+                str(domain),
+                *extra,
+                domain_id=domain,
+            )
             output = Output(proc)
             try:  # as long as the run makes progress (prints its epochs)
                 while proc.poll() is None and time.monotonic() - output.last < STALL_S:
@@ -183,7 +253,9 @@ def test_graph_under_fuzzing_gives_the_reference_results(tmp_path, senders):
     lines = [ln.rstrip("\n") for ln in output.lines]
     runtime = time.monotonic() - t0
 
-    assert finished, f"cpi2 run printed nothing for {STALL_S:g} s under fuzzing\n" + "\n".join(lines[-40:])
+    assert finished, f"cpi2 run printed nothing for {STALL_S:g} s under fuzzing\n" + "\n".join(
+        lines[-40:]
+    )
     # the fuzzer did its part while the graph ran
     assert fuzzer.returncode == 0, fuzz_err
     fz = json.loads((tmp_path / "fuzz.json").read_text())
@@ -196,22 +268,30 @@ def test_graph_under_fuzzing_gives_the_reference_results(tmp_path, senders):
     restarts = [ln for ln in lines if "restarting it" in ln]
     assert not restarts, f"node processes crashed under fuzzing: {restarts}\n{report}"
     res = json.loads((out / "results.json").read_text())
-    np.testing.assert_allclose(res["algorithms"]["cpi2"]["noiseless_cost"], reference_costs(), rtol=1e-9, atol=0)
+    np.testing.assert_allclose(
+        res["algorithms"]["cpi2"]["noiseless_cost"], reference_costs(), rtol=1e-9, atol=0
+    )
 
     # what the controller commanded and what the simulator did
     commands = defaultdict(list)  # stamp -> [(ax, ay)] from the controller
     foreign_commands = 0
     for who, m in mon.decoded("/command"):
         if who == OWNERS["/command"]:
-            commands[m.header.stamp.sec * NS + m.header.stamp.nanosec].append((m.accel.linear.x, m.accel.linear.y))
+            commands[m.header.stamp.sec * NS + m.header.stamp.nanosec].append(
+                (m.accel.linear.x, m.accel.linear.y)
+            )
         else:
             foreign_commands += 1
     ctl = np.array([a for v in commands.values() for a in v])
     assert len(ctl) >= 4 * N, f"the monitor (a sample) saw only {len(ctl)} controller commands"
     assert np.all(np.isfinite(ctl)) and np.abs(ctl).max() <= MAX_ACCEL
-    assert foreign_commands > 0, "the monitor did not see the fuzzer's commands (is the GID mapping working?)"
+    assert foreign_commands > 0, (
+        "the monitor did not see the fuzzer's commands (is the GID mapping working?)"
+    )
 
-    states = np.array([list(m.data) for who, m in mon.decoded("/state") if who == OWNERS["/state"]])
+    states = np.array(
+        [list(m.data) for who, m in mon.decoded("/state") if who == OWNERS["/state"]]
+    )
     assert len(states) >= 4 * N, f"the monitor (a sample) saw only {len(states)} simulator states"
     assert np.all(np.isfinite(states))
     assert np.abs(states[:, 3:5]).max() <= MAX_POS and np.abs(states[:, 5:7]).max() <= MAX_VEL
@@ -241,10 +321,14 @@ def test_graph_under_fuzzing_gives_the_reference_results(tmp_path, senders):
     # least 10 rollouts' steps, and at least half of them must be checked below.
     joined = min(stamps)
     window = sum(1 for st in reported if st >= joined)
-    assert window >= 10 * N, f"the monitor joined too late: {window} reported steps after its first state"
+    assert window >= 10 * N, (
+        f"the monitor joined too late: {window} reported steps after its first state"
+    )
     answered = {st for st in commands if st >= joined}
     off = sorted(answered - grid)
-    assert not off, f"the controller answered states off every simulator rollout's steps: {off[:10]}"
+    assert not off, (
+        f"the controller answered states off every simulator rollout's steps: {off[:10]}"
+    )
     assert len(answered & stamps) >= 0.9 * len(answered), "the monitor missed most states"
 
     from cpi2_ros.core.dynamics import point_mass_step_xy
@@ -263,13 +347,28 @@ def test_graph_under_fuzzing_gives_the_reference_results(tmp_path, senders):
             if not answers:
                 continue  # the monitor missed that command
             checked += 1
-            ok = any(np.allclose(point_mass_step_xy(plant["mass"], plant["damping"], plant["dt"], *prev[3:7], a0, a1),
-                                 row[3:7], rtol=1e-12, atol=1e-15) for a0, a1 in answers)
+            ok = any(
+                np.allclose(
+                    point_mass_step_xy(
+                        plant["mass"], plant["damping"], plant["dt"], *prev[3:7], a0, a1
+                    ),
+                    row[3:7],
+                    rtol=1e-12,
+                    atol=1e-15,
+                )
+                for a0, a1 in answers
+            )
             mismatched += not ok
-    print(f"monitor: {len(states)} states, {len(ctl)} commands, {checked} of {window} steps checked")
-    assert checked >= window // 2, f"only {checked} of {window} steps could be checked (the monitor kept " \
-                                   f"{len(states)} states, {len(ctl)} commands)"
-    assert mismatched == 0, f"{mismatched} of {checked} simulator steps did not follow the controller's command"
+    print(
+        f"monitor: {len(states)} states, {len(ctl)} commands, {checked} of {window} steps checked"
+    )
+    assert checked >= window // 2, (
+        f"only {checked} of {window} steps could be checked (the monitor kept "
+        f"{len(states)} states, {len(ctl)} commands)"
+    )
+    assert mismatched == 0, (
+        f"{mismatched} of {checked} simulator steps did not follow the controller's command"
+    )
 
     # the nodes rejected (and counted) what the fuzzer sent
     counts = defaultdict(dict)  # node -> category -> highest count reported
@@ -280,12 +379,22 @@ def test_graph_under_fuzzing_gives_the_reference_results(tmp_path, senders):
                 counts[d["node"]][cat] = max(counts[d["node"]].get(cat, 0), n)
     categories = {c for per in counts.values() for c in per}
     assert {"/simulator", "/impedance_controller", "/learner"} <= set(counts), dict(counts)
-    assert {"policy_token", "policy_layout", "policy_stiffness", "policy_stale", "start_token", "start_layout",
-            "command_stale", "state_layout"} <= categories, dict(counts)
+    assert {
+        "policy_token",
+        "policy_layout",
+        "policy_stiffness",
+        "policy_stale",
+        "start_token",
+        "start_layout",
+        "command_stale",
+        "state_layout",
+    } <= categories, dict(counts)
     # state_order (a forged state of the current rollout with a wrong step) is not required: with
     # rollouts of about 60 ms, such a forgery often arrives after its rollout ended, and is then
     # refused as state_stale; 2 of about 5 runs here saw no state_order at all.
-    if senders == "recorded":  # the bags hold, per step, exactly the messages that agree with the reports
+    if (
+        senders == "recorded"
+    ):  # the bags hold, per step, exactly the messages that agree with the reports
         from cpi2_ros.bags import bag_summary
 
         counts = bag_summary(sorted((out / "bags").glob("*.mcap"))[-1])["counts"]
@@ -293,9 +402,20 @@ def test_graph_under_fuzzing_gives_the_reference_results(tmp_path, senders):
     if senders == "verified":
         assert counts["/learner"].get("untrusted_publisher", 0) > 0, dict(counts)
     assert len(categories) >= 12, dict(counts)
-    print(json.dumps({"runtime_s": round(runtime, 1), "fuzz_sent": fz["sent"], "diagnostics": counts,
-                      "graph": res["graph"], "controller_commands_seen": len(ctl), "states_seen": len(states),
-                      "steps_checked": checked}, indent=1))
+    print(
+        json.dumps(
+            {
+                "runtime_s": round(runtime, 1),
+                "fuzz_sent": fz["sent"],
+                "diagnostics": counts,
+                "graph": res["graph"],
+                "controller_commands_seen": len(ctl),
+                "states_seen": len(states),
+                "steps_checked": checked,
+            },
+            indent=1,
+        )
+    )
 
 
 def test_fuzzer_never_sends_a_message_a_correct_graph_could_accept():
@@ -312,7 +432,13 @@ def test_fuzzer_never_sends_a_message_a_correct_graph_could_accept():
 
     from msg_helpers import MessageError, make_state_msg, parse_state, unpack_record
 
-    from cpi2_ros.core.validation import Bounds, ValidationError, validate_command, validate_policy, validate_state
+    from cpi2_ros.core.validation import (
+        Bounds,
+        ValidationError,
+        validate_command,
+        validate_policy,
+        validate_state,
+    )
     from cpi2_ros.ros.rollout_guard import start_check
 
     spec = importlib.util.spec_from_file_location("fuzz_graph", FUZZER)
@@ -356,7 +482,12 @@ def test_fuzzer_never_sends_a_message_a_correct_graph_could_accept():
                 assert checked["rollout_id"] <= rid - 2, (category, checked["rollout_id"])
             elif topic == "/rollout/start":
                 d = list(msg.data)
-                if len(d) == 6 and d[3] == token and d[4] <= 1 and d[5] == start_check(*d[3:4], *d[:3], d[4]):
+                if (
+                    len(d) == 6
+                    and d[3] == token
+                    and d[4] <= 1
+                    and d[5] == start_check(*d[3:4], *d[:3], d[4])
+                ):
                     assert not 1 <= d[1] <= Bounds().max_steps and d[2] == 0, (category, d)
                     checked_starts += 1
             elif topic == "/command" and category != "command_random":
@@ -396,17 +527,45 @@ def test_graph_under_a_flood_of_mutated_copies_gives_the_reference_results(tmp_p
     """``fuzz_graph.py --flood``: for 20 s, about 160 a second, copies of the graph's own messages
     on every topic with one field changed.  A 100-rollout run gives the in-process results; the
     copies of starts and policies are refused by their check values or rollout ids, and no
-    rollout is aborted by one (its wall time against an undisturbed run: scripts/flood_bench.py)."""
+    rollout is aborted by one (its wall time against an undisturbed run: scripts/flood_bench.py).
+    """
     from cpi2_ros.core.experiment import Session
     from cpi2_ros.core.settings import load_settings
 
     domain, out = fresh_domain_id(), tmp_path / "run"
     summary = tmp_path / "flood.json"
-    flood = subprocess.Popen([sys.executable, str(FUZZER), "--domain-id", str(domain), "--flood", "20", "--rate", "160",
-                              "--seed", "1", "--out", str(summary)], env=ros_env(domain), stdout=subprocess.DEVNULL,
-                             stderr=subprocess.PIPE, text=True)
-    proc = cpi2("run", "--rollouts", str(FLOOD_ROLLOUTS), "--seed", str(SEED), "--out", str(out), "--domain-id",
-                str(domain), domain_id=domain)
+    flood = subprocess.Popen(
+        [
+            sys.executable,
+            str(FUZZER),
+            "--domain-id",
+            str(domain),
+            "--flood",
+            "20",
+            "--rate",
+            "160",
+            "--seed",
+            "1",
+            "--out",
+            str(summary),
+        ],
+        env=ros_env(domain),
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    proc = cpi2(
+        "run",
+        "--rollouts",
+        str(FLOOD_ROLLOUTS),
+        "--seed",
+        str(SEED),
+        "--out",
+        str(out),
+        "--domain-id",
+        str(domain),
+        domain_id=domain,
+    )
     try:
         stdout = communicate(proc)
         _, flood_err = flood.communicate(timeout=STALL_S)
@@ -414,16 +573,38 @@ def test_graph_under_a_flood_of_mutated_copies_gives_the_reference_results(tmp_p
         reap(flood, proc)
     assert proc.returncode == 0, _crash_report(out, stdout.splitlines())
     assert flood.returncode == 0, flood_err
-    s = load_settings("via-points", overrides={"experiment": {"seeds": 1, "seed_offset": SEED,
-                                                              "rollouts": FLOOD_ROLLOUTS, "algorithms": ["cpi2"]}})
+    s = load_settings(
+        "via-points",
+        overrides={
+            "experiment": {
+                "seeds": 1,
+                "seed_offset": SEED,
+                "rollouts": FLOOD_ROLLOUTS,
+                "algorithms": ["cpi2"],
+            }
+        },
+    )
     ref = Session(s, "cpi2", [SEED]).run_all().result()["noiseless_cost"]
     res = json.loads((out / "results.json").read_text())
     np.testing.assert_allclose(res["algorithms"]["cpi2"]["noiseless_cost"], ref, rtol=1e-9, atol=0)
 
     fl = json.loads(summary.read_text())
-    print(json.dumps({"flood": {k: fl[k] for k in ("sent", "rate_sent", "by_topic")}, "graph": res["graph"]}))
-    assert {"/policy", "/rollout/start", "/rollout/done", "/state", "/command", "/learning/costs"} <= set(fl["by_topic"])
-    assert all(fl["by_topic"][t] > 0 for t in ("/policy", "/rollout/start", "/rollout/done")), fl["by_topic"]
+    print(
+        json.dumps(
+            {"flood": {k: fl[k] for k in ("sent", "rate_sent", "by_topic")}, "graph": res["graph"]}
+        )
+    )
+    assert {
+        "/policy",
+        "/rollout/start",
+        "/rollout/done",
+        "/state",
+        "/command",
+        "/learning/costs",
+    } <= set(fl["by_topic"])
+    assert all(fl["by_topic"][t] > 0 for t in ("/policy", "/rollout/start", "/rollout/done")), fl[
+        "by_topic"
+    ]
     logs = {p.stem: p.read_text() for p in (out / "logs").glob("*.log")}
     assert "rejected (start_" in logs["worker_simulator"], logs["worker_simulator"][-2000:]
     assert "rejected (policy_check" in logs["worker_controller"], logs["worker_controller"][-2000:]

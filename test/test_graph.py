@@ -12,7 +12,17 @@ import numpy as np
 import pytest
 import yaml
 
-from graph_util import BIN, STALL_S, Output, communicate, cpi2, fresh_domain_id, rclpy_context, reap, ros_env
+from graph_util import (
+    BIN,
+    STALL_S,
+    Output,
+    communicate,
+    cpi2,
+    fresh_domain_id,
+    rclpy_context,
+    reap,
+    ros_env,
+)
 
 pytestmark = pytest.mark.graph  # every test here starts ROS 2 nodes
 ROOT = Path(__file__).resolve().parents[1]
@@ -23,8 +33,11 @@ def readme_table(marker: str) -> list[list[str]]:
     """Rows of the README table between ``<!-- marker -->`` and ``<!-- /marker -->`` (backticks stripped)."""
     text = (ROOT / "README.md").read_text()
     block = text.split(f"<!-- {marker} -->")[1].split(f"<!-- /{marker} -->")[0]
-    rows = [[c.strip().strip("`") for c in line.strip().strip("|").split("|")]
-            for line in block.strip().splitlines() if line.startswith("|")]
+    rows = [
+        [c.strip().strip("`") for c in line.strip().strip("|").split("|")]
+        for line in block.strip().splitlines()
+        if line.startswith("|")
+    ]
     return [r for r in rows[2:]]  # skip header and rule
 
 
@@ -33,8 +46,22 @@ def graph_run(tmp_path_factory):
     """One `cpi2 run` (20 rollouts, seed 3), to its end."""
     out = tmp_path_factory.mktemp("graph") / "run"
     domain = fresh_domain_id()
-    proc = cpi2("run", "--task", "via-points", "--algorithm", "cpi2", "--rollouts", str(ROLLOUTS), "--seed",
-                str(SEED), "--out", str(out), "--domain-id", str(domain), domain_id=domain)
+    proc = cpi2(
+        "run",
+        "--task",
+        "via-points",
+        "--algorithm",
+        "cpi2",
+        "--rollouts",
+        str(ROLLOUTS),
+        "--seed",
+        str(SEED),
+        "--out",
+        str(out),
+        "--domain-id",
+        str(domain),
+        domain_id=domain,
+    )
     try:
         stdout = communicate(proc)
     finally:
@@ -46,20 +73,37 @@ def graph_run(tmp_path_factory):
 @pytest.fixture(scope="module")
 def graph_snapshot(tmp_path_factory):
     """What a probe node sees of a running graph; the run (long enough: a few seconds of
-    discovery on a loaded machine) is stopped once discovery has converged, or after STALL_S."""
+    discovery on a loaded machine) is stopped once discovery has converged, or after STALL_S.
+    """
     out = tmp_path_factory.mktemp("graph") / "snapshot"
     domain = fresh_domain_id()
     snapshot = {}
     with rclpy_context(domain) as node:  # the probe first, so that its own discovery has begun
-        proc = cpi2("run", "--rollouts", "2005", "--out", str(out), "--domain-id", str(domain), "--quiet",
-                    domain_id=domain)
+        proc = cpi2(
+            "run",
+            "--rollouts",
+            "2005",
+            "--out",
+            str(out),
+            "--domain-id",
+            str(domain),
+            "--quiet",
+            domain_id=domain,
+        )
         try:
             expected = {row[0]: row[1] for row in readme_table("topics")}
             end = time.monotonic() + STALL_S
             while time.monotonic() < end and proc.poll() is None:
-                names = {n.lstrip("/") if ns == "/" else f"{ns}/{n}" for n, ns in node.get_node_names_and_namespaces()}
+                names = {
+                    n.lstrip("/") if ns == "/" else f"{ns}/{n}"
+                    for n, ns in node.get_node_names_and_namespaces()
+                }
                 topics = {t: tuple(ty) for t, ty in node.get_topic_names_and_types()}
-                if {"simulator", "impedance_controller", "learner"} <= names and "/learning/noiseless_cost" in topics:
+                if {
+                    "simulator",
+                    "impedance_controller",
+                    "learner",
+                } <= names and "/learning/noiseless_cost" in topics:
                     # discovery converges endpoint by endpoint: keep the latest full view, and
                     # stop once it shows the README's topics
                     snapshot = {"nodes": names - {node.get_name()}, "topics": topics}
@@ -78,8 +122,17 @@ def test_graph_equals_inprocess(graph_run):
 
     res = json.loads((graph_run["out"] / "results.json").read_text())
     r = res["algorithms"]["cpi2"]
-    s = load_settings("via-points", overrides={"experiment": {"seeds": 1, "seed_offset": SEED, "rollouts": ROLLOUTS,
-                                                              "algorithms": ["cpi2"]}})
+    s = load_settings(
+        "via-points",
+        overrides={
+            "experiment": {
+                "seeds": 1,
+                "seed_offset": SEED,
+                "rollouts": ROLLOUTS,
+                "algorithms": ["cpi2"],
+            }
+        },
+    )
     ref = Session(s, "cpi2", [SEED]).run_all().result()
     assert r["eval_rollouts"] == ref["eval_rollouts"] == [10, 15, 20]
     np.testing.assert_allclose(r["noiseless_cost"], ref["noiseless_cost"], rtol=1e-9, atol=0)
@@ -124,7 +177,10 @@ def test_bag_numbers_are_what_the_learner_used(graph_run):
     done = msgs["/rollout/done"][-1]  # the evaluation runs last in its epoch
     # read with rosbags alone: the head before data_offset, then the labelled (steps, 7) rows
     assert done.layout.data_offset == 7
-    assert [(d.label, d.size, d.stride) for d in done.layout.dim] == [("step", N, 7 * N), ("t,x,y,vx,vy,ax,ay", 7, 7)]
+    assert [(d.label, d.size, d.stride) for d in done.layout.dim] == [
+        ("step", N, 7 * N),
+        ("t,x,y,vx,vy,ax,ay", 7, 7),
+    ]
     final = np.asarray(done.data[:7])
     rows = np.asarray(done.data[7:]).reshape(N, 7)
     assert final[1] == 0 and final[2] == N  # status ok, N steps
@@ -134,7 +190,9 @@ def test_bag_numbers_are_what_the_learner_used(graph_run):
     # K_t and x_d of the evaluation rollout's own policy message; the commands must follow from them
     kind, fields = unpack_record(msgs["/policy"][-1])
     assert int(fields["rollout_id"][0]) == int(final[0])
-    checked = validate_policy(kind, {k: v for k, v in fields.items() if k not in ("token", "check")})
+    checked = validate_policy(
+        kind, {k: v for k, v in fields.items() if k not in ("token", "check")}
+    )
     policy = build_policy(kind, checked["structure"])
     sch = policy.schedules(policy.join(checked["params"])[None])
     v = np.concatenate([rows[:, 3:5], final[None, 5:7]])[None]
@@ -148,7 +206,7 @@ def test_bag_numbers_are_what_the_learner_used(graph_run):
 
 
 def test_graph_matches_readme_tables(graph_snapshot):
-    """rclpy's graph API shows exactly the nodes, topics and types of the README's tables."""
+    """Rclpy's graph API shows exactly the nodes, topics and types of the README's tables."""
     snap = graph_snapshot
     assert snap, "the graph was never fully discovered"
     topics = {row[0]: row[1] for row in readme_table("topics")}
@@ -157,22 +215,42 @@ def test_graph_matches_readme_tables(graph_snapshot):
     assert {t: ty[0] for t, ty in snap["topics"].items()} == topics
 
 
-@pytest.mark.parametrize("node", ["simulator_node", "impedance_controller_node", "learner_node", "worker"])
+@pytest.mark.parametrize(
+    "node", ["simulator_node", "impedance_controller_node", "learner_node", "worker"]
+)
 def test_node_runs_alone_with_parameters(node, tmp_path):
     """Each console script starts on its own with -p overrides and stops cleanly on SIGINT
-    (``worker``: both nodes in one process, each taking the parameters it declares)."""
-    param = {"simulator_node": "mass:=2.5", "impedance_controller_node": "max_stiffness:=900.0",
-             "learner_node": f"out_dir:={tmp_path / 'alone'}", "worker": "mass:=2.5"}[node]
-    expect = {"simulator_node": ["m=2.5"], "impedance_controller_node": ["waiting for a policy"],
-              "learner_node": [str(tmp_path / "alone")],
-              "worker": ["[worker_7.simulator]: point mass m=2.5",
-                         "[worker_7.impedance_controller]: waiting for a policy on /worker_7/policy"]}[node]
+    (``worker``: both nodes in one process, each taking the parameters it declares).
+    """
+    param = {
+        "simulator_node": "mass:=2.5",
+        "impedance_controller_node": "max_stiffness:=900.0",
+        "learner_node": f"out_dir:={tmp_path / 'alone'}",
+        "worker": "mass:=2.5",
+    }[node]
+    expect = {
+        "simulator_node": ["m=2.5"],
+        "impedance_controller_node": ["waiting for a policy"],
+        "learner_node": [str(tmp_path / "alone")],
+        "worker": [
+            "[worker_7.simulator]: point mass m=2.5",
+            "[worker_7.impedance_controller]: waiting for a policy on /worker_7/policy",
+        ],
+    }[node]
     ns = ["-r", "__ns:=/worker_7"] if node == "worker" else []
-    p = subprocess.Popen([str(BIN / node), "--ros-args", *ns, "-p", param], env=ros_env(fresh_domain_id()),
-                         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    p = subprocess.Popen(
+        [str(BIN / node), "--ros-args", *ns, "-p", param],
+        env=ros_env(fresh_domain_id()),
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
     output = Output(p)
     try:  # until it has said what it runs with (a loaded machine takes longer to start it)
-        while not all(e in "".join(output.lines) for e in expect) and time.monotonic() - output.last < STALL_S:
+        while (
+            not all(e in "".join(output.lines) for e in expect)
+            and time.monotonic() - output.last < STALL_S
+        ):
             time.sleep(0.05)
         time.sleep(0.5)
         assert p.poll() is None
@@ -184,24 +262,32 @@ def test_node_runs_alone_with_parameters(node, tmp_path):
     assert "Traceback" not in out
 
 
-@pytest.mark.parametrize("node,param,reason", [
-    ("simulator_node", "dt:=-1.0", "dt"),
-    ("simulator_node", "x0:=[0.0]", "x0"),
-    ("simulator_node", "field_width:=0.0", "field"),
-    ("simulator_node", "field_push:=[1.0]", "field_push"),
-    ("learner_node", "algorithm:=sgd", "algorithm"),
-    ("learner_node", "seed:=-4", "seed"),
-    ("learner_node", "record:=['odometry']", "record"),
-    ("learner_node", "record:=['state','command','odometry']", "record"),
-    ("simulator_node", "step_reliability:=sometimes", "step_reliability"),
-    ("impedance_controller_node", "step_reliability:=RELIABLE", "step_reliability"),
-    ("worker", "dt:=-1.0", "dt"),
-    ("worker", "step_reliability:=sometimes", "step_reliability"),
-])
+@pytest.mark.parametrize(
+    "node,param,reason",
+    [
+        ("simulator_node", "dt:=-1.0", "dt"),
+        ("simulator_node", "x0:=[0.0]", "x0"),
+        ("simulator_node", "field_width:=0.0", "field"),
+        ("simulator_node", "field_push:=[1.0]", "field_push"),
+        ("learner_node", "algorithm:=sgd", "algorithm"),
+        ("learner_node", "seed:=-4", "seed"),
+        ("learner_node", "record:=['odometry']", "record"),
+        ("learner_node", "record:=['state','command','odometry']", "record"),
+        ("simulator_node", "step_reliability:=sometimes", "step_reliability"),
+        ("impedance_controller_node", "step_reliability:=RELIABLE", "step_reliability"),
+        ("worker", "dt:=-1.0", "dt"),
+        ("worker", "step_reliability:=sometimes", "step_reliability"),
+    ],
+)
 def test_bad_node_parameter_is_one_clear_line(node, param, reason):
     """A bad parameter stops the node with a one-line reason and status 2, no traceback."""
-    p = subprocess.run([str(BIN / node), "--ros-args", "-p", param], env=ros_env(fresh_domain_id()),
-                       capture_output=True, text=True, timeout=60)
+    p = subprocess.run(
+        [str(BIN / node), "--ros-args", "-p", param],
+        env=ros_env(fresh_domain_id()),
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert p.returncode == 2, p.stdout + p.stderr
     assert "Traceback" not in p.stderr
     fatal = [line for line in p.stderr.splitlines() if "FATAL" in line]
@@ -212,9 +298,14 @@ EVERYTHING = ["state", "command", "clock", "stiffness", "desired"]
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("task,algorithm,rollouts,record", [("via-points", "pi2", 15, None),
-                                                            ("via-points", "power", 8, None),
-                                                            ("via-gains", "cpi2", 15, EVERYTHING)])
+@pytest.mark.parametrize(
+    "task,algorithm,rollouts,record",
+    [
+        ("via-points", "pi2", 15, None),
+        ("via-points", "power", 8, None),
+        ("via-gains", "cpi2", 15, EVERYTHING),
+    ],
+)
 def test_every_algorithm_and_task_through_the_graph(task, algorithm, rollouts, record, tmp_path):
     """PI² (per-DoF DMP), PoWER (an epoch per rollout) and via-gains give the in-process numbers too.
 
@@ -226,9 +317,23 @@ def test_every_algorithm_and_task_through_the_graph(task, algorithm, rollouts, r
     from cpi2_ros.core.settings import load_settings
 
     out, domain = tmp_path / "run", fresh_domain_id()
-    proc = cpi2("run", "--task", task, "--algorithm", algorithm, "--rollouts", str(rollouts), "--seed", "2",
-                "--out", str(out), "--domain-id", str(domain), *(["--record", *record] if record else []),
-                domain_id=domain)
+    proc = cpi2(
+        "run",
+        "--task",
+        task,
+        "--algorithm",
+        algorithm,
+        "--rollouts",
+        str(rollouts),
+        "--seed",
+        "2",
+        "--out",
+        str(out),
+        "--domain-id",
+        str(domain),
+        *(["--record", *record] if record else []),
+        domain_id=domain,
+    )
     try:
         stdout = communicate(proc)
     finally:
@@ -238,8 +343,17 @@ def test_every_algorithm_and_task_through_the_graph(task, algorithm, rollouts, r
     offer = json.loads((out / "run.json").read_text())["step_reliability"]
     assert offer == ("reliable" if record else "best_effort")
     r = json.loads((out / "results.json").read_text())["algorithms"][algorithm]
-    s = load_settings(task, overrides={"experiment": {"seeds": 1, "seed_offset": 2, "rollouts": rollouts,
-                                                      "algorithms": [algorithm]}})
+    s = load_settings(
+        task,
+        overrides={
+            "experiment": {
+                "seeds": 1,
+                "seed_offset": 2,
+                "rollouts": rollouts,
+                "algorithms": [algorithm],
+            }
+        },
+    )
     ref = Session(s, algorithm, [2]).run_all().result()
     assert r["eval_rollouts"] == ref["eval_rollouts"]
     np.testing.assert_allclose(r["noiseless_cost"], ref["noiseless_cost"], rtol=1e-9, atol=0)
@@ -249,15 +363,24 @@ def test_every_algorithm_and_task_through_the_graph(task, algorithm, rollouts, r
         counts = {c.topic: c.msgcount for c in reader.connections}
     steps = counts["/rollout/done"] * N
     if record:
-        assert counts["/state"] == counts["/command"] == counts["/stiffness"] == counts["/desired"] == steps
-        assert counts["/clock"] == steps + counts["/rollout/done"]  # one per state, one at each rollout's end
+        assert (
+            counts["/state"]
+            == counts["/command"]
+            == counts["/stiffness"]
+            == counts["/desired"]
+            == steps
+        )
+        assert (
+            counts["/clock"] == steps + counts["/rollout/done"]
+        )  # one per state, one at each rollout's end
     else:
         assert not {"/state", "/command", "/stiffness", "/desired", "/clock"} & set(counts)
 
 
 def test_simulator_node_field_is_the_core_plant(tmp_path):
     """The simulator started with the launcher's parameters for the coupling task steps exactly like the
-    core plant of those settings (the force field included)."""
+    core plant of those settings (the force field included).
+    """
     import rclpy
     from rclpy.context import Context
     from rclpy.parameter import Parameter
@@ -292,23 +415,60 @@ def test_simulator_node_field_is_the_core_plant(tmp_path):
 
 def test_coupling_task_through_the_graph_equals_reproduce(tmp_path):
     """`cpi2 run --task coupling --rollouts 60 --seed 3` gives `cpi2 reproduce`'s noiseless costs (the
-    force field acts in the simulator node as in the engine; the learner checks every report against it)."""
+    force field acts in the simulator node as in the engine; the learner checks every report against it).
+    """
     out, domain = tmp_path / "run", fresh_domain_id()
-    proc = cpi2("run", "--task", "coupling", "--algorithm", "cpi2", "--rollouts", "60", "--seed", "3",
-                "--out", str(out), "--domain-id", str(domain), domain_id=domain)
+    proc = cpi2(
+        "run",
+        "--task",
+        "coupling",
+        "--algorithm",
+        "cpi2",
+        "--rollouts",
+        "60",
+        "--seed",
+        "3",
+        "--out",
+        str(out),
+        "--domain-id",
+        str(domain),
+        domain_id=domain,
+    )
     try:
         stdout, _ = proc.communicate(timeout=240)
     finally:
         reap(proc)
     assert proc.returncode == 0, stdout
-    ref = subprocess.run([str(BIN / "cpi2"), "reproduce", "--task", "coupling", "--algorithms", "cpi2", "--seeds", "1",
-                          "--seed-offset", "3", "--rollouts", "60", "--out", str(tmp_path / "ref"), "--quiet"],
-                         capture_output=True, text=True, timeout=240)
+    ref = subprocess.run(
+        [
+            str(BIN / "cpi2"),
+            "reproduce",
+            "--task",
+            "coupling",
+            "--algorithms",
+            "cpi2",
+            "--seeds",
+            "1",
+            "--seed-offset",
+            "3",
+            "--rollouts",
+            "60",
+            "--out",
+            str(tmp_path / "ref"),
+            "--quiet",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=240,
+    )
     assert ref.returncode == 0, ref.stderr
     got = json.loads((out / "results.json").read_text())
     want = json.loads((tmp_path / "ref" / "results.json").read_text())
     g, w = got["algorithms"]["cpi2"], want["algorithms"]["cpi2"]
     assert g["eval_rollouts"] == w["eval_rollouts"] and len(g["eval_rollouts"]) == 11
     np.testing.assert_allclose(g["noiseless_cost"], w["noiseless_cost"], rtol=1e-9, atol=0)
-    assert got["settings"] == want["settings"] and got["settings"]["plant"]["field"]["push"] == [0.0, 4.0]
+    assert got["settings"] == want["settings"] and got["settings"]["plant"]["field"]["push"] == [
+        0.0,
+        4.0,
+    ]
     assert (tmp_path / "ref" / "fig2_coupling.png").is_file()

@@ -1,5 +1,6 @@
 """Rollouts back to back, node by node in-process: the simulator's queued start and the
-controller's policies handed over early (no DDS traffic is needed: publishers are captured)."""
+controller's policies handed over early (no DDS traffic is needed: publishers are captured).
+"""
 
 import math
 import os
@@ -10,7 +11,14 @@ from rclpy.serialization import deserialize_message, serialize_message
 from std_msgs.msg import UInt64MultiArray
 
 from cpi2_ros.graph.protocol import NS
-from msg_helpers import fill_command, fill_state, make_command_msg, make_state_msg, pack_record, parse_done
+from msg_helpers import (
+    fill_command,
+    fill_state,
+    make_command_msg,
+    make_state_msg,
+    pack_record,
+    parse_done,
+)
 
 pytestmark = pytest.mark.graph  # every test here starts ROS 2 nodes
 N = 5
@@ -30,8 +38,11 @@ def ros():
 
 def _capture(pub, sink):
     """Keep what ``pub`` publishes, as messages: the per-step topics go out as serialized bytes,
-    which must deserialize to the publisher's type."""
-    pub.publish = lambda msg: sink.append(deserialize_message(msg, pub.msg_type) if isinstance(msg, bytes) else msg)
+    which must deserialize to the publisher's type.
+    """
+    pub.publish = lambda msg: sink.append(
+        deserialize_message(msg, pub.msg_type) if isinstance(msg, bytes) else msg
+    )
 
 
 @pytest.fixture
@@ -70,7 +81,9 @@ def test_queued_start_waits_for_the_running_rollout(sim):
     assert [(r, s, len(rows)) for r, s, _, rows in done] == [(1, 0, N)]
     assert sim.active and sim.rollout_id == 2 and sim.step == 0  # started by the end of rollout 1
     last = sim.out["state"][-1].data
-    assert list(last[:2]) == [2.0, 0.0] and last[2] * NS > done[0][3][-1, 0] * NS  # state 0, later in sim time
+    assert (
+        list(last[:2]) == [2.0, 0.0] and last[2] * NS > done[0][3][-1, 0] * NS
+    )  # state 0, later in sim time
     _answer(sim, N)
     assert [parse_done(m)[:2] for m in sim.out["done"]] == [(1, 0), (2, 0)] and not sim.active
 
@@ -102,7 +115,8 @@ def _mutations(record):
 
 def test_a_changed_copy_of_a_start_aborts_nothing(sim):
     """Each field of a captured start changed (token kept or not), or the start sent again
-    unchanged: the running rollout goes on, nothing is queued, each copy is counted."""
+    unchanged: the running rollout goes on, nothing is queued, each copy is counted.
+    """
     from cpi2_ros.ros.rollout_guard import start_record
 
     _start(sim, 5)
@@ -148,7 +162,8 @@ def test_starts_must_carry_newer_rollout_ids(sim):
 
 def test_a_changed_copy_of_a_policy_is_refused(ctl):
     """A captured policy with any one number changed by one ulp (token kept) never reaches the
-    controller's schedules; the original is taken."""
+    controller's schedules; the original is taken.
+    """
     from cpi2_ros.core.experiment import Session
     from cpi2_ros.core.settings import load_settings
 
@@ -161,7 +176,10 @@ def test_a_changed_copy_of_a_policy_is_refused(ctl):
         m.data[j] = np.nextafter(m.data[j], np.inf)
         ctl.on_policy(serialize_message(m))
     assert ctl.schedule is None and ctl._upcoming == {}
-    assert sum(ctl.diag.counts.values()) == n and set(ctl.diag.counts) <= {"policy_check", "policy_token"}
+    assert sum(ctl.diag.counts.values()) == n and set(ctl.diag.counts) <= {
+        "policy_check",
+        "policy_token",
+    }
     assert ctl.diag.counts["policy_check"] >= n - 1  # all but the token itself
     ctl.on_policy(good)
     assert ctl.rollout_id == 2 and sum(ctl.diag.counts.values()) == n
@@ -198,7 +216,9 @@ def test_controller_keeps_a_later_policy_until_its_first_state(ctl):
     st = make_state_msg()
 
     def state(rid, step, t_ns):
-        ctl.on_state(serialize_message(fill_state(st, rid, step, t_ns / NS, (0.01 * step, 0.0), (0.1, 0.0))))
+        ctl.on_state(
+            serialize_message(fill_state(st, rid, step, t_ns / NS, (0.01 * step, 0.0), (0.1, 0.0)))
+        )
 
     ctl.on_policy(_policy_bytes(session, 1))
     state(1, 0, 2_000_000)
@@ -214,7 +234,9 @@ def test_controller_keeps_a_later_policy_until_its_first_state(ctl):
     # the command follows policy 3's own schedule
     sch = session.policy.schedules((session.learner.mean[0] * 0.8)[None])
     K, xr = sch.K[0, 0], sch.x_ref[0, 0]
-    want = K @ (xr - np.array([0.0, 0.0])) + session.policy.kappa * (sch.v_ref[0, 0] - np.array([0.1, 0.0]))
+    want = K @ (xr - np.array([0.0, 0.0])) + session.policy.kappa * (
+        sch.v_ref[0, 0] - np.array([0.1, 0.0])
+    )
     got = deserialize_message(serialize_message(ctl.out[-1]), type(ctl.out[-1])).accel.linear
     np.testing.assert_allclose([got.x, got.y], want, rtol=1e-12)
     state(2, 0, t0 + 2_000_000)
@@ -223,7 +245,8 @@ def test_controller_keeps_a_later_policy_until_its_first_state(ctl):
 
 def test_a_policy_after_the_handed_over_one_does_not_overtake_it(ctl):
     """Rollout 1 has ended, rollout 2 was handed over early but has not begun; the policy of
-    rollout 3 (handed over next) must not replace it: 2's states are answered, not refused."""
+    rollout 3 (handed over next) must not replace it: 2's states are answered, not refused.
+    """
     from cpi2_ros.core.experiment import Session
     from cpi2_ros.core.settings import load_settings
 
@@ -232,7 +255,9 @@ def test_a_policy_after_the_handed_over_one_does_not_overtake_it(ctl):
     st = make_state_msg()
 
     def state(rid, step, t_ns):
-        ctl.on_state(serialize_message(fill_state(st, rid, step, t_ns / NS, (0.0, 0.0), (0.0, 0.0))))
+        ctl.on_state(
+            serialize_message(fill_state(st, rid, step, t_ns / NS, (0.0, 0.0), (0.0, 0.0)))
+        )
 
     ctl.on_policy(_policy_bytes(session, 1))
     ctl.on_policy(_policy_bytes(session, 2, scale=0.9))
@@ -247,7 +272,8 @@ def test_a_policy_after_the_handed_over_one_does_not_overtake_it(ctl):
 def test_a_state_copy_with_another_rollout_id_does_not_move_the_controller_on(ctl):
     """Copies of the running rollout's states with the rollout id changed to the one handed over
     early (or a later one): the controller stays on its rollout and answers its next state; only
-    the next rollout's own first state (later in sim time) moves it on."""
+    the next rollout's own first state (later in sim time) moves it on.
+    """
     from cpi2_ros.core.experiment import Session
     from cpi2_ros.core.settings import load_settings
 
@@ -255,13 +281,20 @@ def test_a_state_copy_with_another_rollout_id_does_not_move_the_controller_on(ct
     st = make_state_msg()
 
     def state(rid, step, t_ns):
-        ctl.on_state(serialize_message(fill_state(st, rid, step, t_ns / NS, (0.0, 0.0), (0.0, 0.0))))
+        ctl.on_state(
+            serialize_message(fill_state(st, rid, step, t_ns / NS, (0.0, 0.0), (0.0, 0.0)))
+        )
 
     ctl.on_policy(_policy_bytes(session, 1))
     ctl.on_policy(_policy_bytes(session, 2, scale=0.9))
     state(1, 0, 2_000_000)
     state(1, 1, 4_000_000)
-    for rid, step, t in ((2, 1, 4_000_000), (2, 0, 2_000_000), (2, 0, 4_000_000), (9, 0, 4_000_000)):
+    for rid, step, t in (
+        (2, 1, 4_000_000),
+        (2, 0, 2_000_000),
+        (2, 0, 4_000_000),
+        (9, 0, 4_000_000),
+    ):
         state(rid, step, t)
         assert ctl.rollout_id == 1 and ctl._pending_state is None, (rid, step, t)
     assert ctl.diag.counts == {"state_order": 4} and len(ctl.out) == 2
@@ -273,7 +306,8 @@ def test_a_state_copy_with_another_rollout_id_does_not_move_the_controller_on(ct
 
 def test_a_state_without_an_answer_is_sent_again(sim):
     """A fresh graph may lose the first state (the simulator and the controller have not matched
-    yet): after about resend_s without a command the simulator sends the same state again."""
+    yet): after about resend_s without a command the simulator sends the same state again.
+    """
     sim._check_stall()
     assert sim.out["state"] == [] and sim.resends == 0  # idle: nothing to resend
     _start(sim, 1)
@@ -299,13 +333,19 @@ def test_controller_answers_a_resent_state_again(ros):
 
     node = ImpedanceControllerNode(context=ros)
     sent = []
-    node.pub_cmd.publish = lambda msg: sent.append(msg if isinstance(msg, bytes) else serialize_message(msg))
+    node.pub_cmd.publish = lambda msg: sent.append(
+        msg if isinstance(msg, bytes) else serialize_message(msg)
+    )
     try:
         session = Session(load_settings("via-points"), "cpi2", [0])
         st = make_state_msg()
 
         def state(step, x):
-            node.on_state(serialize_message(fill_state(st, 1, step, 2_000_000 * (step + 1) / NS, (x, 0.0), (0.1, 0.0))))
+            node.on_state(
+                serialize_message(
+                    fill_state(st, 1, step, 2_000_000 * (step + 1) / NS, (x, 0.0), (0.1, 0.0))
+                )
+            )
 
         node.on_policy(_policy_bytes(session, 1))
         state(0, 0.0)
@@ -313,7 +353,9 @@ def test_controller_answers_a_resent_state_again(ros):
         state(1, 0.01)  # sent again: the same command again, and no rejection
         from msg_helpers.raw import command_decoder
 
-        cmds = [command_decoder().decode(b) for b in sent]  # (stamp, values); the padding bytes may differ
+        cmds = [
+            command_decoder().decode(b) for b in sent
+        ]  # (stamp, values); the padding bytes may differ
         assert len(sent) == 3 and cmds[2][0] == cmds[1][0] != cmds[0][0]
         assert np.array_equal(cmds[2][1], cmds[1][1])
         assert node.diag.counts == {}
@@ -326,7 +368,7 @@ def test_controller_answers_a_resent_state_again(ros):
 
 
 def test_simulator_parameters_change_between_rollouts_only(sim):
-    """rclpy publishes a parameter event with the node's own clock: the node must not shadow it."""
+    """Rclpy publishes a parameter event with the node's own clock: the node must not shadow it."""
     from rclpy.parameter import Parameter
 
     assert sim.set_parameters([Parameter("mass", value=2.0)])[0].successful
@@ -339,7 +381,8 @@ def test_simulator_parameters_change_between_rollouts_only(sim):
 def test_the_expected_next_state_is_checked_like_any_other(ctl):
     """The controller takes the state its last command leads to by a short path; a bad value,
     a wrong time or a step past the end must still be refused there, and each command must be
-    the impedance law of the state it answers."""
+    the impedance law of the state it answers.
+    """
     from cpi2_ros.core.dynamics import impedance_command_xy
     from cpi2_ros.core.experiment import Session
     from cpi2_ros.core.settings import load_settings
@@ -365,19 +408,26 @@ def test_the_expected_next_state_is_checked_like_any_other(ctl):
     assert len(sent) == 1 and ctl.diag.counts["state_time"] == 1
     for i in range(1, n):
         state(i, 2_000_000 * (i + 1), (0.001 * i, -0.002 * i))
-    assert len(sent) == n and set(ctl.diag.counts) == {"state_nonfinite", "state_range", "state_time"}
+    assert len(sent) == n and set(ctl.diag.counts) == {
+        "state_nonfinite",
+        "state_range",
+        "state_time",
+    }
     state(n, 2_000_000 * (n + 1))  # no step n: the rollout is over
     assert len(sent) == n and ctl.diag.counts["state_order"] == 1
     for i, (stamp, values) in enumerate(sent):
         K, xr, vr = sch.K[0, i], sch.x_ref[0, i], sch.v_ref[0, i]
-        want = impedance_command_xy(*K.ravel(), *xr, *vr, session.policy.kappa, 0.001 * i, -0.002 * i, 0.1, -0.1)
+        want = impedance_command_xy(
+            *K.ravel(), *xr, *vr, session.policy.kappa, 0.001 * i, -0.002 * i, 0.1, -0.1
+        )
         assert stamp == 2_000_000 * (i + 1) and values[:2].tolist() == list(want)
 
 
 def test_a_stalled_rollout_gives_way_to_any_valid_start(sim):
     """A start with a high rollout id whose rollout cannot run (no controller answers it) must not
     wedge the simulator: once its state has gone unanswered and been sent again, a start with a
-    lower id (a restarted learner's) takes over."""
+    lower id (a restarted learner's) takes over.
+    """
     _start(sim, 10**9)
     _start(sim, 7)
     assert sim.rollout_id == 10**9 and sim.diag.counts == {"start_stale": 1}
@@ -385,7 +435,11 @@ def test_a_stalled_rollout_gives_way_to_any_valid_start(sim):
     sim._check_stall()  # no command for two ticks: the state goes out again
     assert sim.resends == 1
     _start(sim, 7)
-    assert sim.rollout_id == 7 and sim.step == 0 and [parse_done(m)[:2] for m in sim.out["done"]] == [(10**9, 3)]
+    assert (
+        sim.rollout_id == 7
+        and sim.step == 0
+        and [parse_done(m)[:2] for m in sim.out["done"]] == [(10**9, 3)]
+    )
     _answer(sim, 1)  # progress: ids must increase again
     _start(sim, 6)
     assert sim.rollout_id == 7 and sim.diag.counts == {"start_stale": 2}
@@ -393,7 +447,8 @@ def test_a_stalled_rollout_gives_way_to_any_valid_start(sim):
 
 def test_an_aborted_rollout_is_sent_again_at_once(ros, tmp_path):
     """A report that the running rollout was aborted (another start took the worker): the learner
-    re-queues it and sends it again in the same callback, with a new rollout id, not after a timeout."""
+    re-queues it and sends it again in the same callback, with a new rollout id, not after a timeout.
+    """
     from rclpy.parameter import Parameter
 
     from msg_helpers import make_done_msg
@@ -402,9 +457,14 @@ def test_an_aborted_rollout_is_sent_again_at_once(ros, tmp_path):
     from cpi2_ros.graph.protocol import DONE_ABORTED
     from cpi2_ros.ros.learner_node import LearnerNode
 
-    node = LearnerNode(context=ros, parameter_overrides=[
-        Parameter("out_dir", value=str(tmp_path / "run")), Parameter("rollouts", value=10),
-        Parameter("write_figures", value=False)])
+    node = LearnerNode(
+        context=ros,
+        parameter_overrides=[
+            Parameter("out_dir", value=str(tmp_path / "run")),
+            Parameter("rollouts", value=10),
+            Parameter("write_figures", value=False),
+        ],
+    )
     try:
         w = node.workers[0]
         w.ready = lambda: True
@@ -417,9 +477,16 @@ def test_an_aborted_rollout_is_sent_again_at_once(ros, tmp_path):
         job = w.job
         assert (job.epoch, job.index, job.attempts) == (0, 0, 1)
         rows = [0.002, 0.0, 0.0, 0.0, 0.0, 1.0, 1.0]  # one step done before the abort
-        node.on_done(w, serialize_message(make_done_msg(1, DONE_ABORTED, (0.0, 0.0, 0.0, 0.0), rows)))
+        node.on_done(
+            w, serialize_message(make_done_msg(1, DONE_ABORTED, (0.0, 0.0, 0.0, 0.0), rows))
+        )
         assert [(d[0], d[4]) for d in sent[2:]] == [(3, 0), (4, 1)]  # sent again at once, both
-        assert w.job is job and job.attempts == 2 and w.queued.index == 1 and node.stats["reruns"] == 2
+        assert (
+            w.job is job
+            and job.attempts == 2
+            and w.queued.index == 1
+            and node.stats["reruns"] == 2
+        )
         assert np.array_equal(w.job.theta, job.theta)
     finally:
         node.destroy_node()

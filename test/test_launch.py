@@ -20,8 +20,21 @@ from cpi2_ros.ros.launcher import worker_commands, worker_parameters
 
 ROOT = Path(__file__).resolve().parents[1]
 PKG = 'cpi2_ros'
-ARGUMENTS = {'task', 'algorithm', 'seed', 'rollouts', 'out_dir', 'workers', 'compose', 'record',
-             'settings_file', 'step_reliability', 'resume', 'namespace', 'params_file'}
+ARGUMENTS = {
+    'task',
+    'algorithm',
+    'seed',
+    'rollouts',
+    'out_dir',
+    'workers',
+    'compose',
+    'record',
+    'settings_file',
+    'step_reliability',
+    'resume',
+    'namespace',
+    'params_file',
+}
 
 
 class _Action:
@@ -32,13 +45,37 @@ class _Action:
 
 
 def _stand_ins():
-    names = ('LaunchDescription', 'DeclareLaunchArgument', 'EmitEvent', 'LogInfo', 'OpaqueFunction',
-             'RegisterEventHandler', 'OnProcessExit', 'Shutdown', 'Node')
+    names = (
+        'LaunchDescription',
+        'DeclareLaunchArgument',
+        'EmitEvent',
+        'LogInfo',
+        'OpaqueFunction',
+        'RegisterEventHandler',
+        'OnProcessExit',
+        'Shutdown',
+        'Node',
+    )
     cls = {n: type(n, (_Action,), {}) for n in names}
-    modules = {name: types.ModuleType(name) for name in (
-        'launch', 'launch.actions', 'launch.event_handlers', 'launch.events', 'launch_ros', 'launch_ros.actions')}
+    modules = {
+        name: types.ModuleType(name)
+        for name in (
+            'launch',
+            'launch.actions',
+            'launch.event_handlers',
+            'launch.events',
+            'launch_ros',
+            'launch_ros.actions',
+        )
+    }
     modules['launch'].LaunchDescription = cls['LaunchDescription']
-    for n in ('DeclareLaunchArgument', 'EmitEvent', 'LogInfo', 'OpaqueFunction', 'RegisterEventHandler'):
+    for n in (
+        'DeclareLaunchArgument',
+        'EmitEvent',
+        'LogInfo',
+        'OpaqueFunction',
+        'RegisterEventHandler',
+    ):
         setattr(modules['launch.actions'], n, cls[n])
     modules['launch.event_handlers'].OnProcessExit = cls['OnProcessExit']
     modules['launch.events'].Shutdown = cls['Shutdown']
@@ -58,7 +95,9 @@ def launch(monkeypatch, tmp_path):
     (tmp_path / 'share' / PKG).mkdir()
     monkeypatch.setenv('AMENT_PREFIX_PATH', str(tmp_path))
     monkeypatch.chdir(tmp_path)
-    spec = importlib.util.spec_from_file_location('cpi2_launch', ROOT / 'launch' / 'cpi2.launch.py')
+    spec = importlib.util.spec_from_file_location(
+        'cpi2_launch', ROOT / 'launch' / 'cpi2.launch.py'
+    )
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     description = module.generate_launch_description()
@@ -87,9 +126,21 @@ def test_every_argument_has_a_default_and_a_description(launch):
         assert isinstance(kw['default_value'], str), name
         assert len(kw['description']) > 20, name  # what `ros2 launch -s` prints under the name
     defaults = {name: kw['default_value'] for name, kw in declared.items()}
-    assert defaults == {'task': 'via-points', 'algorithm': 'cpi2', 'seed': '0', 'rollouts': '60', 'out_dir': '',
-                        'workers': '1', 'compose': 'false', 'record': 'rollout', 'settings_file': '',
-                        'step_reliability': '', 'resume': 'false', 'namespace': '', 'params_file': params_file}
+    assert defaults == {
+        'task': 'via-points',
+        'algorithm': 'cpi2',
+        'seed': '0',
+        'rollouts': '60',
+        'out_dir': '',
+        'workers': '1',
+        'compose': 'false',
+        'record': 'rollout',
+        'settings_file': '',
+        'step_reliability': '',
+        'resume': 'false',
+        'namespace': '',
+        'params_file': params_file,
+    }
     # the declarations come first, so that `ros2 launch -s` lists all of them
     kinds = [type(e).__name__ for e in entities]
     assert kinds == ['DeclareLaunchArgument'] * len(ARGUMENTS) + ['OpaqueFunction']
@@ -110,25 +161,43 @@ def test_default_graph_is_what_cpi2_run_starts(launch, tmp_path):
         assert n['parameters'] == [params_file, {**want, 'run_token': token}]
     learner = nodes['learner_node']
     assert learner['namespace'] == '/' and not learner.get('respawn')
-    assert learner['parameters'] == [params_file, {
-        'task': 'via-points', 'algorithm': 'cpi2', 'seed': 0, 'rollouts': 60,
-        'out_dir': str(tmp_path / 'runs' / 'via-points-cpi2-seed0'), 'settings_file': '', 'workers': [''],
-        'resume': False, 'run_token': token, 'record': ['rollout']}]
+    assert learner['parameters'] == [
+        params_file,
+        {
+            'task': 'via-points',
+            'algorithm': 'cpi2',
+            'seed': 0,
+            'rollouts': 60,
+            'out_dir': str(tmp_path / 'runs' / 'via-points-cpi2-seed0'),
+            'settings_file': '',
+            'workers': [''],
+            'resume': False,
+            'run_token': token,
+            'record': ['rollout'],
+        },
+    ]
     # the same parameters as `cpi2 run` passes on its command lines
     for name, argv in worker_commands(settings, '', False):
         params = dict(a.split(':=', 1) for a in argv if ':=' in a and not a.startswith('__'))
-        executable = 'simulator_node' if name.endswith('simulator') else 'impedance_controller_node'
-        launched = {k: v for k, v in nodes[executable]['parameters'][1].items() if k != 'run_token'}
+        executable = (
+            'simulator_node' if name.endswith('simulator') else 'impedance_controller_node'
+        )
+        launched = {
+            k: v for k, v in nodes[executable]['parameters'][1].items() if k != 'run_token'
+        }
         assert {k: yaml.safe_load(v) for k, v in params.items()} == launched
     assert expand()[-2].kwargs['parameters'][1]['run_token'] != token  # a new token per launch
 
 
 def test_the_launch_ends_with_the_learner(launch):
     """One OnProcessExit handler, on the learner's process: a Shutdown when it succeeded, an
-    exception (launch's only non-zero exit) with its status when it failed."""
+    exception (launch's only non-zero exit) with its status when it failed.
+    """
     _, cls, expand, _ = launch
     actions = expand()
-    learner = [a for a in actions if isinstance(a, cls.Node) and a.kwargs['executable'] == 'learner_node']
+    learner = [
+        a for a in actions if isinstance(a, cls.Node) and a.kwargs['executable'] == 'learner_node'
+    ]
     handlers = [a.args[0] for a in actions if isinstance(a, cls.RegisterEventHandler)]
     assert len(learner) == 1 and len(handlers) == 1
     handler = handlers[0]
@@ -148,9 +217,18 @@ def test_several_workers_in_their_namespaces(launch, composed, tmp_path):
     _, cls, expand, params_file = launch
     config = tmp_path / 'plant.yaml'
     config.write_text('plant:\n  mass: 2.5\n')
-    actions = expand(task='coupling', algorithm='power', seed='4', rollouts='30', workers='3',
-                     compose='true' if composed else 'false', record='state, command', namespace='run1',
-                     out_dir='out', settings_file=str(config))
+    actions = expand(
+        task='coupling',
+        algorithm='power',
+        seed='4',
+        rollouts='30',
+        workers='3',
+        compose='true' if composed else 'false',
+        record='state, command',
+        namespace='run1',
+        out_dir='out',
+        settings_file=str(config),
+    )
     nodes = _nodes(actions, cls)
     learner = [n for n in nodes if n['executable'] == 'learner_node'][0]
     workers = [n for n in nodes if n['executable'] != 'learner_node']
@@ -160,32 +238,55 @@ def test_several_workers_in_their_namespaces(launch, composed, tmp_path):
     assert sim['mass'] == 2.5 and sim['clock_topic'] == 'clock'
     token = learner['parameters'][1]['run_token']
     if composed:
-        assert [(n['executable'], n['namespace']) for n in workers] == [('worker', ns) for ns in spaces]
+        assert [(n['executable'], n['namespace']) for n in workers] == [
+            ('worker', ns) for ns in spaces
+        ]
         assert all(n['parameters'][1] == {**sim, **ctl, 'run_token': token} for n in workers)
-        for n, (_, argv) in zip(workers, (worker_commands(settings, f'/worker_{i}', True, 'reliable', True)[0]
-                                          for i in range(3))):
+        for n, (_, argv) in zip(
+            workers,
+            (
+                worker_commands(settings, f'/worker_{i}', True, 'reliable', True)[0]
+                for i in range(3)
+            ),
+        ):
             params = dict(a.split(':=', 1) for a in argv if ':=' in a and not a.startswith('__'))
-            assert {k: yaml.safe_load(v) for k, v in params.items()} == \
-                {k: v for k, v in n['parameters'][1].items() if k != 'run_token'}
+            assert {k: yaml.safe_load(v) for k, v in params.items()} == {
+                k: v for k, v in n['parameters'][1].items() if k != 'run_token'
+            }
     else:
-        assert [(n['executable'], n['namespace']) for n in workers] == \
-            [(e, ns) for ns in spaces for e in ('simulator_node', 'impedance_controller_node')]
-        assert [n['parameters'][1] for n in workers] == [{**sim, 'run_token': token}, {**ctl, 'run_token': token}] * 3
+        assert [(n['executable'], n['namespace']) for n in workers] == [
+            (e, ns) for ns in spaces for e in ('simulator_node', 'impedance_controller_node')
+        ]
+        assert [n['parameters'][1] for n in workers] == [
+            {**sim, 'run_token': token},
+            {**ctl, 'run_token': token},
+        ] * 3
     assert learner['namespace'] == '/run1'
     lp = learner['parameters'][1]
-    assert (lp['task'], lp['algorithm'], lp['seed'], lp['rollouts']) == ('coupling', 'power', 4, 30)
+    assert (lp['task'], lp['algorithm'], lp['seed'], lp['rollouts']) == (
+        'coupling',
+        'power',
+        4,
+        30,
+    )
     assert lp['workers'] == spaces and lp['record'] == ['rollout', 'state', 'command']
     assert lp['out_dir'] == str(tmp_path / 'out') and lp['settings_file'] == str(config)
     assert all(n['parameters'][0] == params_file for n in nodes)
 
 
-@pytest.mark.parametrize('values, message', [
-    ({'workers': '0'}, 'workers'), ({'workers': 'two'}, 'workers'), ({'compose': 'maybe'}, 'compose'),
-    ({'record': 'state,speed'}, 'speed'), ({'task': 'juggling'}, 'task'), ({'seed': '-1'}, 'seed'),
-    ({'step_reliability': 'sometimes'}, 'step_reliability'),
-])
+@pytest.mark.parametrize(
+    'values, message',
+    [
+        ({'workers': '0'}, 'workers'),
+        ({'workers': 'two'}, 'workers'),
+        ({'compose': 'maybe'}, 'compose'),
+        ({'record': 'state,speed'}, 'speed'),
+        ({'task': 'juggling'}, 'task'),
+        ({'seed': '-1'}, 'seed'),
+        ({'step_reliability': 'sometimes'}, 'step_reliability'),
+    ],
+)
 def test_bad_arguments_are_refused_with_their_name(launch, values, message):
     _, _, expand, _ = launch
     with pytest.raises(ValueError, match=message):
         expand(**values)
-

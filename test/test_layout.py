@@ -54,7 +54,7 @@ def _imports(path: Path) -> list[str]:
         elif isinstance(node, ast.ImportFrom):
             if node.level:
                 base = package.split(".")
-                base = base[:len(base) - node.level + 1]
+                base = base[: len(base) - node.level + 1]
                 target = ".".join(base + ([node.module] if node.module else []))
             else:
                 target = node.module or ""
@@ -71,25 +71,36 @@ MODULES = sorted(p for p in PKG.rglob("*.py") if p.parent != PKG or p.name != "_
 @pytest.mark.parametrize("path", MODULES, ids=lambda p: str(p.relative_to(PKG)))
 def test_module_imports_only_lower_layers(path):
     part = _part(_module_name(path))
-    assert part in ALLOWED, f"{path.relative_to(ROOT)}: a part of the package the layer test does not know"
-    bad = [m for m in _imports(path)
-           if not m.startswith(PROTOCOL) and _part(m) != part and _part(m) not in ALLOWED[part]]
+    assert part in ALLOWED, (
+        f"{path.relative_to(ROOT)}: a part of the package the layer test does not know"
+    )
+    bad = [
+        m
+        for m in _imports(path)
+        if not m.startswith(PROTOCOL) and _part(m) != part and _part(m) not in ALLOWED[part]
+    ]
     assert not bad, f"{path.relative_to(ROOT)} ({part}) imports {bad}"
 
 
 def test_the_layer_test_sees_relative_imports():
     """The parser resolves ``from ..bags import x`` and ``from .spin import y`` (else the test above passes vacuously)."""
     got = _imports(PKG / "ros" / "replay.py")
-    assert "cpi2_ros.bags" in got and "cpi2_ros.graph.protocol" in got and "cpi2_ros.ros.spin" in got
+    assert (
+        "cpi2_ros.bags" in got and "cpi2_ros.graph.protocol" in got and "cpi2_ros.ros.spin" in got
+    )
 
 
 def test_cli_parser_and_bags_import_no_rclpy():
     """``cpi2 reproduce`` (the parser, the in-process commands) and the bag tools run without rclpy."""
-    code = ("import sys\n"
-            "sys.modules['rclpy'] = None  # any import of rclpy now fails\n"
-            "import cpi2_ros.bags, cpi2_ros.cli, cpi2_ros.environment, cpi2_ros.graph.protocol\n"
-            "cpi2_ros.cli.build_parser().parse_args(['reproduce', '--seeds', '1'])\n"
-            "print(sorted(cpi2_ros.environment.environment()))\n")
-    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, cwd=ROOT)
+    code = (
+        "import sys\n"
+        "sys.modules['rclpy'] = None  # any import of rclpy now fails\n"
+        "import cpi2_ros.bags, cpi2_ros.cli, cpi2_ros.environment, cpi2_ros.graph.protocol\n"
+        "cpi2_ros.cli.build_parser().parse_args(['reproduce', '--seeds', '1'])\n"
+        "print(sorted(cpi2_ros.environment.environment()))\n"
+    )
+    r = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, timeout=120, cwd=ROOT
+    )
     assert r.returncode == 0, r.stderr
     assert "'numpy'" in r.stdout and "'python'" in r.stdout

@@ -20,8 +20,7 @@ from rclpy.serialization import deserialize_message, serialize_message
 from rosgraph_msgs.msg import Clock
 from std_msgs.msg import Float64MultiArray, Header, MultiArrayDimension
 
-SETTINGS = settings(max_examples=150, deadline=None,
-                    suppress_health_check=[HealthCheck.too_slow])
+SETTINGS = settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 
 
 def roundtrip(msg):
@@ -40,10 +39,14 @@ def raw_multiarray(dims, data, offset=0):
 # ----------------------------------------------------------- multiarrays
 
 finite_or_not = st.floats(allow_nan=True, allow_infinity=True, width=64)
-arrays = hnp.arrays(np.float64, hnp.array_shapes(min_dims=1, max_dims=4, min_side=0,
-                                                 max_side=5), elements=finite_or_not)
-labels_st = st.text(st.characters(exclude_characters='\x00', exclude_categories=['Cs']),
-                    max_size=12)
+arrays = hnp.arrays(
+    np.float64,
+    hnp.array_shapes(min_dims=1, max_dims=4, min_side=0, max_side=5),
+    elements=finite_or_not,
+)
+labels_st = st.text(
+    st.characters(exclude_characters='\x00', exclude_categories=['Cs']), max_size=12
+)
 
 
 @SETTINGS
@@ -109,15 +112,18 @@ def test_no_dims_reads_as_flat_vector():
     assert mh.multiarray_to_array(msg).tolist() == [1.0, 2.0, 3.0]
 
 
-@pytest.mark.parametrize('dims, n, offset, expected, reason', [
-    ([('r', 2, 4), ('c', 2, 3)], 4, 0, None, 'stride 3, expected 2'),
-    ([('r', 2, 5), ('c', 2, 2)], 4, 0, None, 'stride 5, expected 4'),
-    ([('r', 2, 4), ('c', 2, 2)], 5, 0, None, 'describes 4 elements but data has 5'),
-    ([('r', 2, 4), ('c', 2, 2)], 4, 1, None, 'data_offset must be 0'),
-    ([('r', 2, 4), ('c', 2, 2)], 4, 0, (2, 3), 'expected shape (2, 3), got (2, 2)'),
-    ([('r', 2, 4), ('c', 2, 2)], 4, 0, (2,), 'expected shape'),
-    ([('n', 3, 3)], 2, 0, None, 'describes 3 elements but data has 2'),
-])
+@pytest.mark.parametrize(
+    'dims, n, offset, expected, reason',
+    [
+        ([('r', 2, 4), ('c', 2, 3)], 4, 0, None, 'stride 3, expected 2'),
+        ([('r', 2, 5), ('c', 2, 2)], 4, 0, None, 'stride 5, expected 4'),
+        ([('r', 2, 4), ('c', 2, 2)], 5, 0, None, 'describes 4 elements but data has 5'),
+        ([('r', 2, 4), ('c', 2, 2)], 4, 1, None, 'data_offset must be 0'),
+        ([('r', 2, 4), ('c', 2, 2)], 4, 0, (2, 3), 'expected shape (2, 3), got (2, 2)'),
+        ([('r', 2, 4), ('c', 2, 2)], 4, 0, (2,), 'expected shape'),
+        ([('n', 3, 3)], 2, 0, None, 'describes 3 elements but data has 2'),
+    ],
+)
 def test_multiarray_malformed_layouts(dims, n, offset, expected, reason):
     msg = raw_multiarray(dims, [0.0] * n, offset)
     with pytest.raises(MessageError, match=reason.replace('(', r'\(').replace(')', r'\)')):
@@ -138,14 +144,25 @@ class Junk:
         self.__dict__.update(kw)
 
 
-garbage = st.one_of(st.none(), st.integers(-5, 2**40), st.floats(), st.text(max_size=4),
-                    st.lists(st.integers(-3, 3), max_size=3), st.booleans())
+garbage = st.one_of(
+    st.none(),
+    st.integers(-5, 2**40),
+    st.floats(),
+    st.text(max_size=4),
+    st.lists(st.integers(-3, 3), max_size=3),
+    st.booleans(),
+)
 
 
 @SETTINGS
-@given(st.lists(st.tuples(st.text(max_size=6), st.integers(0, 2**32 - 1),
-                          st.integers(0, 2**32 - 1)), max_size=5),
-       st.lists(st.floats(width=64), max_size=40), st.integers(0, 2**32 - 1))
+@given(
+    st.lists(
+        st.tuples(st.text(max_size=6), st.integers(0, 2**32 - 1), st.integers(0, 2**32 - 1)),
+        max_size=5,
+    ),
+    st.lists(st.floats(width=64), max_size=40),
+    st.integers(0, 2**32 - 1),
+)
 def test_fuzz_multiarray_layouts_raise_only_message_error(dims, data, offset):
     # small sizes/strides are drawn often enough by shrinking towards 0
     msg = roundtrip(raw_multiarray(dims, data, offset))
@@ -168,8 +185,14 @@ def test_fuzz_garbage_objects_raise_only_message_error(label, size, stride, offs
         with pytest.raises(MessageError):
             fn(msg)
     for bad in (None, 3, 'x', Junk(layout=None, data=[]), Junk(layout=Junk(dim=5))):
-        for fn in (mh.multiarray_to_array, mh.unpack_record, mh.parse_state, mh.parse_command,
-                   mh.parse_point, mh.parse_clock):
+        for fn in (
+            mh.multiarray_to_array,
+            mh.unpack_record,
+            mh.parse_state,
+            mh.parse_command,
+            mh.parse_point,
+            mh.parse_clock,
+        ):
             with pytest.raises(MessageError):
                 fn(bad)
 
@@ -178,12 +201,17 @@ def test_fuzz_garbage_objects_raise_only_message_error(label, size, stride, offs
 
 names = st.from_regex(r'[A-Za-z_][A-Za-z0-9_]{0,8}', fullmatch=True)
 field_values = st.one_of(
-    hnp.arrays(np.float64, hnp.array_shapes(min_dims=1, max_dims=3, min_side=0, max_side=4),
-               elements=finite_or_not),
+    hnp.arrays(
+        np.float64,
+        hnp.array_shapes(min_dims=1, max_dims=3, min_side=0, max_side=4),
+        elements=finite_or_not,
+    ),
     st.floats(allow_nan=False, width=64),
-    st.integers(-2**40, 2**40))
-kinds = st.text(st.characters(exclude_characters=':\x00', exclude_categories=['Cs']),
-                min_size=1, max_size=10)
+    st.integers(-(2**40), 2**40),
+)
+kinds = st.text(
+    st.characters(exclude_characters=':\x00', exclude_categories=['Cs']), min_size=1, max_size=10
+)
 
 
 @SETTINGS
@@ -201,11 +229,16 @@ def test_record_roundtrip_through_cdr(kind, fields):
 
 
 def test_record_layout_convention():
-    msg = mh.pack_record('policy', {'mu': np.zeros((10, 2)), 'K': np.zeros((10, 2, 2)),
-                                    'rollout_id': 7})
+    msg = mh.pack_record(
+        'policy', {'mu': np.zeros((10, 2)), 'K': np.zeros((10, 2, 2)), 'rollout_id': 7}
+    )
     dims = [(d.label, d.size, d.stride) for d in msg.layout.dim]
-    assert dims == [('policy', 61, 61), ('mu:10x2', 20, 20), ('K:10x2x2', 40, 40),
-                    ('rollout_id:1', 1, 1)]
+    assert dims == [
+        ('policy', 61, 61),
+        ('mu:10x2', 20, 20),
+        ('K:10x2x2', 40, 40),
+        ('rollout_id:1', 1, 1),
+    ]
     assert msg.layout.data_offset == 0
     assert msg.data[-1] == 7.0
 
@@ -225,31 +258,35 @@ def test_empty_record():
     assert kind == 'ping' and fields == {}
 
 
-@pytest.mark.parametrize('kind, fields', [('', {}), ('a:b', {}), ('a\x00', {}),
-                                          ('ok', {'1x': 1}),
-                                          ('ok', {'a:b': 1}), ('ok', {'': 1})])
+@pytest.mark.parametrize(
+    'kind, fields',
+    [('', {}), ('a:b', {}), ('a\x00', {}), ('ok', {'1x': 1}), ('ok', {'a:b': 1}), ('ok', {'': 1})],
+)
 def test_pack_record_rejects_bad_names(kind, fields):
     with pytest.raises(ValueError):
         mh.pack_record(kind, fields)
 
 
-@pytest.mark.parametrize('dims, n, reason', [
-    ([], 0, 'no dims'),
-    ([('r', 3, 3), ('a:2', 2, 2)], 2, 'must equal len'),
-    ([('r', 2, 3), ('a:2', 2, 2)], 2, 'must equal len'),
-    ([('r', 2, 2), ('a', 2, 2)], 2, 'is not "name:AxB'),
-    ([('r', 2, 2), ('a:2y1', 2, 2)], 2, 'is not "name:AxB'),
-    ([('r', 2, 2), ('9a:2', 2, 2)], 2, 'is not "name:AxB'),
-    ([('r', 2, 2), ('a:', 2, 2)], 2, 'is not "name:AxB'),
-    ([('r', 2, 2), ('a:02', 2, 2)], 2, 'is not "name:AxB'),
-    ([('r', 4, 4), ('a:2', 2, 2), ('a:2', 2, 2)], 4, 'duplicate field name'),
-    ([('r', 4, 4), ('a:2x2', 3, 3)], 4, 'has 4 elements but dim'),
-    ([('r', 4, 4), ('a:2x2', 4, 1)], 4, 'has 4 elements but dim'),
-    ([('r', 5, 5), ('a:2x2', 4, 4)], 5, 'segments hold 4 elements but data has 5'),
-    ([('r', 3, 3), ('a:2', 2, 2), ('b:2', 2, 2)], 3, 'segments hold'),
-    ([('', 0, 0)], 0, 'kind'),
-    ([('x:y', 0, 0)], 0, 'kind'),
-])
+@pytest.mark.parametrize(
+    'dims, n, reason',
+    [
+        ([], 0, 'no dims'),
+        ([('r', 3, 3), ('a:2', 2, 2)], 2, 'must equal len'),
+        ([('r', 2, 3), ('a:2', 2, 2)], 2, 'must equal len'),
+        ([('r', 2, 2), ('a', 2, 2)], 2, 'is not "name:AxB'),
+        ([('r', 2, 2), ('a:2y1', 2, 2)], 2, 'is not "name:AxB'),
+        ([('r', 2, 2), ('9a:2', 2, 2)], 2, 'is not "name:AxB'),
+        ([('r', 2, 2), ('a:', 2, 2)], 2, 'is not "name:AxB'),
+        ([('r', 2, 2), ('a:02', 2, 2)], 2, 'is not "name:AxB'),
+        ([('r', 4, 4), ('a:2', 2, 2), ('a:2', 2, 2)], 4, 'duplicate field name'),
+        ([('r', 4, 4), ('a:2x2', 3, 3)], 4, 'has 4 elements but dim'),
+        ([('r', 4, 4), ('a:2x2', 4, 1)], 4, 'has 4 elements but dim'),
+        ([('r', 5, 5), ('a:2x2', 4, 4)], 5, 'segments hold 4 elements but data has 5'),
+        ([('r', 3, 3), ('a:2', 2, 2), ('b:2', 2, 2)], 3, 'segments hold'),
+        ([('', 0, 0)], 0, 'kind'),
+        ([('x:y', 0, 0)], 0, 'kind'),
+    ],
+)
 def test_unpack_record_malformed(dims, n, reason):
     with pytest.raises(MessageError, match=reason):
         mh.unpack_record(roundtrip(raw_multiarray(dims, [0.0] * n)))
@@ -263,15 +300,23 @@ def test_unpack_record_rejects_data_offset():
 
 
 segment_labels = st.one_of(
-    st.builds(lambda n, s: f'{n}:{"x".join(map(str, s))}', names,
-              st.lists(st.integers(0, 4), min_size=1, max_size=3)),
-    st.text(max_size=8))
+    st.builds(
+        lambda n, s: f'{n}:{"x".join(map(str, s))}',
+        names,
+        st.lists(st.integers(0, 4), min_size=1, max_size=3),
+    ),
+    st.text(max_size=8),
+)
 
 
 @SETTINGS
-@given(st.text(max_size=5), st.integers(0, 40), st.integers(0, 40),
-       st.lists(st.tuples(segment_labels, st.integers(0, 20), st.integers(0, 20)), max_size=5),
-       st.integers(0, 40))
+@given(
+    st.text(max_size=5),
+    st.integers(0, 40),
+    st.integers(0, 40),
+    st.lists(st.tuples(segment_labels, st.integers(0, 20), st.integers(0, 20)), max_size=5),
+    st.integers(0, 40),
+)
 def test_fuzz_record_layouts_raise_only_message_error(kind, size0, stride0, segs, n):
     msg = roundtrip(raw_multiarray([(kind, size0, stride0)] + segs, [1.0] * n))
     try:
@@ -290,8 +335,14 @@ vec2 = st.lists(st.floats(allow_nan=False, width=64), min_size=2, max_size=2)
 
 
 @SETTINGS
-@given(st.integers(0, 2**40), st.integers(0, 2**31), st.floats(0, 1e6), vec2, vec2,
-       st.sampled_from(['numpy', 'list', 'tuple']))
+@given(
+    st.integers(0, 2**40),
+    st.integers(0, 2**31),
+    st.floats(0, 1e6),
+    vec2,
+    vec2,
+    st.sampled_from(['numpy', 'list', 'tuple']),
+)
 def test_state_roundtrip(rollout_id, step, t, x, v, kind):
     conv = {'numpy': np.array, 'list': list, 'tuple': tuple}[kind]
     msg = mh.make_state_msg()
@@ -308,7 +359,8 @@ def test_state_roundtrip(rollout_id, step, t, x, v, kind):
 def test_state_layout():
     msg = mh.make_state_msg()
     assert [(d.label, d.size, d.stride) for d in msg.layout.dim] == [
-        ('rollout_id,step,t,x,y,vx,vy', 7, 7)]
+        ('rollout_id,step,t,x,y,vx,vy', 7, 7)
+    ]
     assert msg.layout.data_offset == 0 and len(msg.data) == 7
     assert mh.multiarray_to_array(msg).shape == (7,)
 
@@ -379,8 +431,10 @@ def test_stiffness_roundtrip(K):
     mh.fill_stiffness(msg, K)
     assert msg.data is buffer
     back = roundtrip(msg)
-    assert [(d.label, d.size, d.stride) for d in back.layout.dim] == [('rows', 2, 4),
-                                                                      ('cols', 2, 2)]
+    assert [(d.label, d.size, d.stride) for d in back.layout.dim] == [
+        ('rows', 2, 4),
+        ('cols', 2, 2),
+    ]
     assert np.array_equal(mh.parse_stiffness(back), K)
 
 
@@ -410,7 +464,7 @@ def test_clock_roundtrip(ns):
 
 # ------------------------------------------------------------------ time
 
-int32_ns = st.integers(-2**31 * 10**9, (2**31 - 1) * 10**9 + 999_999_999)
+int32_ns = st.integers(-(2**31) * 10**9, (2**31 - 1) * 10**9 + 999_999_999)
 
 
 @SETTINGS
@@ -443,8 +497,12 @@ def test_parse_command_rejects_invalid_stamp():
 
 # --------------------------------------------------------------- schemas
 
-TYPES = ['std_msgs/msg/Float64MultiArray', 'geometry_msgs/msg/AccelStamped',
-         'geometry_msgs/msg/PointStamped', 'rosgraph_msgs/msg/Clock']
+TYPES = [
+    'std_msgs/msg/Float64MultiArray',
+    'geometry_msgs/msg/AccelStamped',
+    'geometry_msgs/msg/PointStamped',
+    'rosgraph_msgs/msg/Clock',
+]
 
 
 def read_msg(name):
@@ -455,11 +513,21 @@ def test_schema_text_matches_rosbag2_format_exactly():
     # what rosbag2's LocalMessageDefinitionSource produces: verbatim files, deps
     # named as referenced, sorted per definition, depth first, "\n" + 80 '=' + MSG:
     sep = '\n' + '=' * 80 + '\nMSG: '
-    expected = (read_msg('geometry_msgs/msg/AccelStamped')
-                + sep + 'geometry_msgs/Accel\n' + read_msg('geometry_msgs/msg/Accel')
-                + sep + 'geometry_msgs/Vector3\n' + read_msg('geometry_msgs/msg/Vector3')
-                + sep + 'std_msgs/Header\n' + read_msg('std_msgs/msg/Header')
-                + sep + 'builtin_interfaces/Time\n' + read_msg('builtin_interfaces/msg/Time'))
+    expected = (
+        read_msg('geometry_msgs/msg/AccelStamped')
+        + sep
+        + 'geometry_msgs/Accel\n'
+        + read_msg('geometry_msgs/msg/Accel')
+        + sep
+        + 'geometry_msgs/Vector3\n'
+        + read_msg('geometry_msgs/msg/Vector3')
+        + sep
+        + 'std_msgs/Header\n'
+        + read_msg('std_msgs/msg/Header')
+        + sep
+        + 'builtin_interfaces/Time\n'
+        + read_msg('builtin_interfaces/msg/Time')
+    )
     assert mh.schema_text('geometry_msgs/msg/AccelStamped') == expected
     assert SEPARATOR == '=' * 80
     fma = mh.schema_text('std_msgs/msg/Float64MultiArray')
@@ -514,14 +582,20 @@ def test_type_name_of():
 def test_measure_fill_speed():
     """Print per-call costs of the hot-path helpers (informational)."""
     x, v = np.array([0.1, 0.2]), np.array([0.3, 0.4])
-    state, cmd, k, clock = (mh.make_state_msg(), mh.make_command_msg(),
-                            mh.make_stiffness_msg(), mh.make_clock_msg())
+    state, cmd, k, clock = (
+        mh.make_state_msg(),
+        mh.make_command_msg(),
+        mh.make_stiffness_msg(),
+        mh.make_clock_msg(),
+    )
     K = np.eye(2)
     n = 20000
     for name, fn in [
         ('fill_state', lambda: mh.fill_state(state, 3, 17, 0.25, x, v)),
-        ('msg.data = list (for comparison)', lambda: setattr(
-            state, 'data', [3.0, 17.0, 0.25, *x.tolist(), *v.tolist()])),
+        (
+            'msg.data = list (for comparison)',
+            lambda: setattr(state, 'data', [3.0, 17.0, 0.25, *x.tolist(), *v.tolist()]),
+        ),
         ('fill_command', lambda: mh.fill_command(cmd, 123456789, x)),
         ('fill_stiffness', lambda: mh.fill_stiffness(k, K)),
         ('fill_clock', lambda: mh.fill_clock(clock, 123456789)),
@@ -587,14 +661,17 @@ def test_decode_many_isolates_malformed_messages():
 
 def test_fast_path_ignores_cdr_padding_garbage():
     """The serializer leaves alignment padding uninitialised: bytes from another process differ
-    there, and must still be read by the fast path (not by the much slower deserializer)."""
+    there, and must still be read by the fast path (not by the much slower deserializer).
+    """
     from msg_helpers.raw import cdr_padding, command_decoder, state_decoder, stiffness_decoder
 
     states, commands = _raw_batch(np.random.default_rng(2), 3)
     stiff = serialize_message(mh.fill_stiffness(mh.make_stiffness_msg(), ((1.0, 2.0), (2.0, 3.0))))
-    for dec, data, template in ((state_decoder(), states[1], mh.make_state_msg()),
-                                (command_decoder(), commands[1], mh.make_command_msg()),
-                                (stiffness_decoder(), stiff, mh.make_stiffness_msg())):
+    for dec, data, template in (
+        (state_decoder(), states[1], mh.make_state_msg()),
+        (command_decoder(), commands[1], mh.make_command_msg()),
+        (stiffness_decoder(), stiff, mh.make_stiffness_msg()),
+    ):
         size, pads = cdr_padding(template)
         assert size == len(data) and pads  # each of these layouts has padding
         dirty = bytearray(data)
@@ -616,10 +693,20 @@ def test_cdr_padding_walk_matches_the_serializer():
 
     from msg_helpers.raw import cdr_padding
 
-    for msg in (String(), String(data="abcdefg"), UInt64MultiArray(), UInt64MultiArray(data=[1]),
-                mh.make_state_msg(), mh.make_command_msg(), mh.make_clock_msg(), PoseStamped(),
-                Int8MultiArray(data=[1, 2, 3]), Header(frame_id="a"), WrenchStamped(),
-                mh.pack_record("cdmp", {"mu": np.zeros((3, 2))})):
+    for msg in (
+        String(),
+        String(data="abcdefg"),
+        UInt64MultiArray(),
+        UInt64MultiArray(data=[1]),
+        mh.make_state_msg(),
+        mh.make_command_msg(),
+        mh.make_clock_msg(),
+        PoseStamped(),
+        Int8MultiArray(data=[1, 2, 3]),
+        Header(frame_id="a"),
+        WrenchStamped(),
+        mh.pack_record("cdmp", {"mu": np.zeros((3, 2))}),
+    ):
         assert cdr_padding(msg)[0] == len(serialize_message(msg)), type(msg).__name__
 
 
@@ -630,7 +717,10 @@ def test_done_message_round_trip_and_layout():
     rows = np.random.default_rng(3).normal(size=(5, 7))
     msg = mh.make_done_msg(12, 0, (1.0, 2.0, 3.0, 4.0), rows)
     assert msg.layout.data_offset == mh.DONE_HEAD == 7
-    assert [(d.label, d.size, d.stride) for d in msg.layout.dim] == [("step", 5, 35), (mh.DONE_ROW_LABEL, 7, 7)]
+    assert [(d.label, d.size, d.stride) for d in msg.layout.dim] == [
+        ("step", 5, 35),
+        (mh.DONE_ROW_LABEL, 7, 7),
+    ]
     back = deserialize_message(serialize_message(msg), type(msg))
     rid, status, final, got = mh.parse_done(back)
     assert (rid, status) == (12, 0) and final.tolist() == [1.0, 2.0, 3.0, 4.0]
@@ -639,7 +729,9 @@ def test_done_message_round_trip_and_layout():
     assert empty[3].shape == (0, 7) and empty[1] == 3
 
 
-@pytest.mark.parametrize("damage", ["offset", "label", "count", "steps", "rid", "nan_head", "dims"])
+@pytest.mark.parametrize(
+    "damage", ["offset", "label", "count", "steps", "rid", "nan_head", "dims"]
+)
 def test_done_message_malformed(damage):
     msg = mh.make_done_msg(12, 0, (1.0, 2.0, 3.0, 4.0), np.zeros((3, 7)))
     if damage == "offset":
@@ -670,14 +762,20 @@ def test_done_message_malformed(damage):
 
 
 def _policy_bytes(rid: float, mu, token: float = 0.0) -> bytes:
-    fields = {"rollout_id": np.array([rid]), "n_steps": np.array([250.0]), "mu": np.asarray(mu, float),
-              "K": np.tile(np.eye(2), (len(mu), 1, 1)) * 100.0, "token": np.array([token])}
+    fields = {
+        "rollout_id": np.array([rid]),
+        "n_steps": np.array([250.0]),
+        "mu": np.asarray(mu, float),
+        "K": np.tile(np.eye(2), (len(mu), 1, 1)) * 100.0,
+        "token": np.array([token]),
+    }
     return serialize_message(mh.pack_record("cdmp", fields))
 
 
 def test_record_decoder_equals_unpack_record_on_both_paths():
     """The first record of a layout takes the checked path; the next ones are sliced from the
-    bytes, with the same result as unpack_record, in fresh writable arrays."""
+    bytes, with the same result as unpack_record, in fresh writable arrays.
+    """
     from std_msgs.msg import Float64MultiArray
 
     from msg_helpers.raw import RecordDecoder
@@ -692,7 +790,9 @@ def test_record_decoder_equals_unpack_record_on_both_paths():
         want_kind, want = unpack(deserialize_message(data, Float64MultiArray))
         assert kind == want_kind == "cdmp" and list(fields) == list(want)
         for name in want:
-            assert fields[name].shape == want[name].shape and np.array_equal(fields[name], want[name])
+            assert fields[name].shape == want[name].shape and np.array_equal(
+                fields[name], want[name]
+            )
             assert fields[name].flags.writeable
         checked.append(dec._fixed is not None and dec._fixed._matches(data))
     assert checked == [True] * 4  # the layout was learnt from the first record
@@ -730,7 +830,9 @@ def test_done_decoder_equals_parse_done():
     assert dec._fixed._matches(data)
     got, want = dec.decode(data), mh.parse_done(deserialize_message(data, Float64MultiArray))
     assert got[:2] == want[:2] == (12, 0)
-    assert np.array_equal(got[2], want[2]) and np.array_equal(got[3], rows) and got[3].flags.writeable
+    assert (
+        np.array_equal(got[2], want[2]) and np.array_equal(got[3], rows) and got[3].flags.writeable
+    )
     # an aborted rollout reports fewer steps: the checked path reads it
     short = serialize_message(mh.make_done_msg(13, 3, (0.0, 0.0, 0.0, 0.0), rows[:2]))
     assert not dec._fixed._matches(short)
@@ -754,12 +856,22 @@ def test_start_decoder_reads_uint64_starts():
     big = 2**63 + 5  # beyond float64 and int64: must come back exactly
     six = serialize_message(UInt64MultiArray(data=[7, 250, big, 42, 1, 2**64 - 1]))
     assert dec._matches(six) and dec.decode(six)[1].tolist() == [7, 250, big, 42, 1, 2**64 - 1]
-    assert dec.decode(dec.pack(7, 250, big, 42, 1, 2**64 - 1))[1].tolist() == [7, 250, big, 42, 1, 2**64 - 1]
+    assert dec.decode(dec.pack(7, 250, big, 42, 1, 2**64 - 1))[1].tolist() == [
+        7,
+        250,
+        big,
+        42,
+        1,
+        2**64 - 1,
+    ]
     four = serialize_message(UInt64MultiArray(data=[7, 250, 0, 42]))
     assert not dec._matches(four) and dec.decode(four)[1].tolist() == [7, 250, 0, 42]
     from std_msgs.msg import MultiArrayDimension
 
-    for layout in ({"data_offset": 1}, {"dim": [MultiArrayDimension(label="x", size=6, stride=6)]}):
+    for layout in (
+        {"data_offset": 1},
+        {"dim": [MultiArrayDimension(label="x", size=6, stride=6)]},
+    ):
         m = UInt64MultiArray(data=[7, 250, 0, 42, 0, 1])
         for k, v in layout.items():
             setattr(m.layout, k, v)
@@ -773,29 +885,47 @@ def test_start_decoder_reads_uint64_starts():
 
 
 def _decoders():
-    from msg_helpers.raw import clock_decoder, command_decoder, point_decoder, state_decoder, stiffness_decoder
+    from msg_helpers.raw import (
+        clock_decoder,
+        command_decoder,
+        point_decoder,
+        state_decoder,
+        stiffness_decoder,
+    )
 
-    return {"state": state_decoder(), "command": command_decoder(), "stiffness": stiffness_decoder(),
-            "point": point_decoder(), "clock": clock_decoder()}
+    return {
+        "state": state_decoder(),
+        "command": command_decoder(),
+        "stiffness": stiffness_decoder(),
+        "point": point_decoder(),
+        "clock": clock_decoder(),
+    }
 
 
 @settings(max_examples=60, deadline=None)
-@given(stamp=st.integers(0, 2**31 * 10**9 - 1),
-       values=st.lists(st.floats(allow_nan=False, allow_infinity=True, width=64), min_size=7, max_size=7))
+@given(
+    stamp=st.integers(0, 2**31 * 10**9 - 1),
+    values=st.lists(
+        st.floats(allow_nan=False, allow_infinity=True, width=64), min_size=7, max_size=7
+    ),
+)
 def test_pack_is_the_serialized_message_and_unpack_reads_it(stamp, values):
     """``pack`` gives bytes that deserialize to the filled template, ``unpack`` reads them back
-    exactly, and both agree with ``decode`` on the serializer's own bytes."""
+    exactly, and both agree with ``decode`` on the serializer's own bytes.
+    """
     for name, dec in _decoders().items():
-        nums = ((stamp,) if dec.stamped else ()) + tuple(values[:dec.n_values])
+        nums = ((stamp,) if dec.stamped else ()) + tuple(values[: dec.n_values])
         data = dec.pack(*nums)
         assert len(data) == dec.size and dec._matches(data), name
         assert dec.unpack(data) == nums, name
         msg = deserialize_message(data, dec.msg_type)
         again = serialize_message(msg)
-        assert dec.unpack(again) == nums, name  # the serializer's bytes (its own padding) read the same
+        assert dec.unpack(again) == nums, (
+            name
+        )  # the serializer's bytes (its own padding) read the same
         st_ns, vals = dec.decode(again)
         assert (st_ns if dec.stamped else None) == (stamp if dec.stamped else None)
-        assert vals is None or vals.tolist() == list(values[:dec.n_values])
+        assert vals is None or vals.tolist() == list(values[: dec.n_values])
 
 
 def test_pack_zeroes_the_padding_and_equals_the_fill_functions():
@@ -803,20 +933,32 @@ def test_pack_zeroes_the_padding_and_equals_the_fill_functions():
 
     sd, cd = state_decoder(), command_decoder()
     data = sd.pack(3, 17, 1.25, 0.1, -0.2, 0.3, -0.4)
-    ref = serialize_message(mh.fill_state(mh.make_state_msg(), 3, 17, 1.25, (0.1, -0.2), (0.3, -0.4)))
+    ref = serialize_message(
+        mh.fill_state(mh.make_state_msg(), 3, 17, 1.25, (0.1, -0.2), (0.3, -0.4))
+    )
     _, pads = cdr_padding(mh.make_state_msg())
     assert all(data[i] == 0 for i in pads)
-    assert [b for i, b in enumerate(data) if i not in pads] == [b for i, b in enumerate(ref) if i not in pads]
+    assert [b for i, b in enumerate(data) if i not in pads] == [
+        b for i, b in enumerate(ref) if i not in pads
+    ]
     cmd = cd.pack(1_234_000_005, 0.5, -0.6, 0.0, 0.0, 0.0, 0.0)
     m = deserialize_message(cmd, AccelStamped)
-    assert (m.header.stamp.sec, m.header.stamp.nanosec, m.header.frame_id) == (1, 234_000_005, mh.FRAME_ID)
+    assert (m.header.stamp.sec, m.header.stamp.nanosec, m.header.frame_id) == (
+        1,
+        234_000_005,
+        mh.FRAME_ID,
+    )
     assert (m.accel.linear.x, m.accel.linear.y) == (0.5, -0.6)
-    assert sd.pack(1, 2, 3, 4, 5, 6, 7) == sd.pack(1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0)  # ints are stored as floats
+    assert sd.pack(1, 2, 3, 4, 5, 6, 7) == sd.pack(
+        1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0
+    )  # ints are stored as floats
     for bad in ((1.0,) * 6, ("x",) * 7):
         with pytest.raises(Exception):
             sd.pack(*bad)
     with pytest.raises(Exception):
-        cd.pack(2**31 * 10**9, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)  # beyond builtin_interfaces/Time's int32 seconds
+        cd.pack(
+            2**31 * 10**9, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
+        )  # beyond builtin_interfaces/Time's int32 seconds
 
 
 def test_unpack_takes_the_checked_path_for_anything_else():
@@ -846,15 +988,27 @@ def test_record_encoder_equals_pack_record():
     rng = np.random.default_rng(7)
     enc, dec = RecordEncoder(), RecordDecoder()
     layouts = [{"mu": (5, 2), "K": (5, 2, 2), "rollout_id": ()}, {"mu": (3, 2), "rollout_id": ()}]
-    for shapes in (layouts[0], layouts[0], layouts[1], layouts[0]):  # repeats take the template path
+    for shapes in (
+        layouts[0],
+        layouts[0],
+        layouts[1],
+        layouts[0],
+    ):  # repeats take the template path
         fields = {k: rng.normal(size=s) for k, s in shapes.items()}
         data = enc.encode("cdmp", fields)
         want = mh.pack_record("cdmp", fields)
         assert deserialize_message(data, Float64MultiArray) == want
         kind, got = dec.decode(data)
-        assert kind == "cdmp" and all(np.array_equal(got[k], np.reshape(v, got[k].shape)) for k, v in fields.items())
+        assert kind == "cdmp" and all(
+            np.array_equal(got[k], np.reshape(v, got[k].shape)) for k, v in fields.items()
+        )
     assert enc.encode("pdmp", {"mu": np.zeros(2)}) == enc.encode("pdmp", {"mu": np.zeros(2)})
-    assert deserialize_message(enc.encode("other", {"mu": np.ones(2)}), Float64MultiArray).layout.dim[0].label == "other"
+    assert (
+        deserialize_message(enc.encode("other", {"mu": np.ones(2)}), Float64MultiArray)
+        .layout.dim[0]
+        .label
+        == "other"
+    )
     with pytest.raises(ValueError):
         enc.encode("bad:kind", {"mu": np.zeros(2)})
 
@@ -865,8 +1019,12 @@ def test_done_encoder_equals_make_done_msg():
     rng = np.random.default_rng(8)
     dec = DoneDecoder(6)
     rows = rng.normal(size=6 * 7).tolist()
-    for n_rows, status in ((6, 0), (2, 3), (0, 1)):  # a complete report, an aborted one, an empty one
-        part = rows[:7 * n_rows]
+    for n_rows, status in (
+        (6, 0),
+        (2, 3),
+        (0, 1),
+    ):  # a complete report, an aborted one, an empty one
+        part = rows[: 7 * n_rows]
         data = dec.encode(21, status, (1.0, 2.0, 3.0, 4.0), part)
         want = mh.make_done_msg(21, status, (1.0, 2.0, 3.0, 4.0), part)
         assert deserialize_message(data, Float64MultiArray) == want
@@ -877,17 +1035,20 @@ def test_done_encoder_equals_make_done_msg():
 
 def test_specialised_unpack_equals_the_checked_method():
     """The per-layout closures (``unpack``, ``unpacker(k)``) against ``FixedLayout.unpack`` itself,
-    on matching bytes, on other layouts that must take the checked path, and on garbage."""
+    on matching bytes, on other layouts that must take the checked path, and on garbage.
+    """
     from msg_helpers.raw import FixedLayout
 
     rng = np.random.default_rng(9)
     for name, dec in _decoders().items():
-        nums = ((int(rng.integers(0, 2**40)),) if dec.stamped else ()) + tuple(rng.normal(size=dec.n_values))
+        nums = ((int(rng.integers(0, 2**40)),) if dec.stamped else ()) + tuple(
+            rng.normal(size=dec.n_values)
+        )
         good = dec.pack(*nums)
         assert dec.unpack(good) == FixedLayout.unpack(dec, good) == nums, name
         lead = 1 if dec.stamped else 0
         for k in range(dec.n_values + 1):
-            assert dec.unpacker(k)(good) == nums[:lead + k], (name, k)
+            assert dec.unpacker(k)(good) == nums[: lead + k], (name, k)
         with pytest.raises(ValueError):
             dec.unpacker(dec.n_values + 1)
         for bad in (b"", good[:-1], b"\x00\x01\x00\x00" + b"\xff" * (len(good) - 4)):

@@ -87,16 +87,20 @@ def _copy_sources(dst):
 
 
 def _colcon_command():
-    if importlib.util.find_spec('colcon_core') is None or \
-            importlib.util.find_spec('colcon_ros') is None:
-        pytest.skip('colcon-core/colcon-ros not importable '
-                    "(pip install -e '.[test]')")
+    if (
+        importlib.util.find_spec('colcon_core') is None
+        or importlib.util.find_spec('colcon_ros') is None
+    ):
+        pytest.skip('colcon-core/colcon-ros not importable (pip install -e \'.[test]\')')
     colcon = Path(sys.executable).parent / 'colcon'
     if colcon.exists():
         return [str(colcon)]
     # colcon importable but its console script is elsewhere: run it in-process
-    return [sys.executable, '-c',
-            'import sys; from colcon_core.command import main; sys.exit(main())']
+    return [
+        sys.executable,
+        '-c',
+        'import sys; from colcon_core.command import main; sys.exit(main())',
+    ]
 
 
 def _build_env(tmp):
@@ -104,32 +108,48 @@ def _build_env(tmp):
     env['PATH'] = str(Path(sys.executable).parent) + os.pathsep + env.get('PATH', '')
     # Hermetic: no user colcon defaults/mixins, no sourced workspaces.
     env['COLCON_HOME'] = str(tmp / 'colcon_home')
-    for var in ('COLCON_DEFAULTS_FILE', 'COLCON_PREFIX_PATH', 'AMENT_PREFIX_PATH',
-                'CMAKE_PREFIX_PATH'):
+    for var in (
+        'COLCON_DEFAULTS_FILE',
+        'COLCON_PREFIX_PATH',
+        'AMENT_PREFIX_PATH',
+        'CMAKE_PREFIX_PATH',
+    ):
         env.pop(var, None)
     return env
 
 
 def _colcon_build(ws, *extra_args):
     cmd = _colcon_command() + [
-        '--log-base', str(ws / 'log'),
+        '--log-base',
+        str(ws / 'log'),
         'build',
-        '--base-paths', str(ws / 'src'),
-        '--build-base', str(ws / 'build'),
-        '--install-base', str(ws / 'install'),
+        '--base-paths',
+        str(ws / 'src'),
+        '--build-base',
+        str(ws / 'build'),
+        '--install-base',
+        str(ws / 'install'),
         *extra_args,
     ]
     start = time.monotonic()
     proc = subprocess.run(
-        cmd, cwd=ws, env=_build_env(ws), stdin=subprocess.DEVNULL,
-        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-        timeout=BUILD_TIMEOUT)
+        cmd,
+        cwd=ws,
+        env=_build_env(ws),
+        stdin=subprocess.DEVNULL,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        timeout=BUILD_TIMEOUT,
+    )
     elapsed = time.monotonic() - start
     if proc.returncode != 0:
         pkg_log = ws / 'log' / 'latest_build' / PKG / 'stdout_stderr.log'
         details = pkg_log.read_text(errors='replace') if pkg_log.exists() else ''
-        pytest.fail(f'colcon build failed ({proc.returncode}): {cmd}\n'
-                    f'{proc.stdout[-5000:]}\n--- {pkg_log} ---\n{details[-5000:]}')
+        pytest.fail(
+            f'colcon build failed ({proc.returncode}): {cmd}\n'
+            f'{proc.stdout[-5000:]}\n--- {pkg_log} ---\n{details[-5000:]}'
+        )
     return ws / 'install' / PKG, elapsed
 
 
@@ -159,7 +179,7 @@ def _rosdep_key(pypi_name):
     if pypi_name in PYPI_TO_ROSDEP:
         return PYPI_TO_ROSDEP[pypi_name]
     if pypi_name.startswith('ros-'):
-        return pypi_name[len('ros-'):].replace('-', '_')
+        return pypi_name[len('ros-') :].replace('-', '_')
     return None
 
 
@@ -183,9 +203,14 @@ def _setup_kwargs():
     Runs in a subprocess: importing setuptools into the test process can clash
     with a distutils imported earlier by other plugins.
     """
-    proc = subprocess.run([sys.executable, '-c', _SETUP_DRIVER], cwd=ROOT,
-                          stdin=subprocess.DEVNULL, capture_output=True,
-                          text=True, timeout=60)
+    proc = subprocess.run(
+        [sys.executable, '-c', _SETUP_DRIVER],
+        cwd=ROOT,
+        stdin=subprocess.DEVNULL,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert proc.returncode == 0, proc.stderr
     return json.loads(proc.stdout)
 
@@ -217,7 +242,10 @@ def test_colcon_build_installs_share_files(colcon_install):
     assert (share / PKG / 'package.xml').is_file()
     assert (share / PKG / LAUNCH_FILE).is_file()
     assert (share / 'ament_index' / 'resource_index' / 'packages' / PKG).is_file()
-    for cfg in [*sorted((ROOT / 'config').glob('*.yaml')), ROOT / 'config' / 'foxglove' / 'cpi2.json']:
+    for cfg in [
+        *sorted((ROOT / 'config').glob('*.yaml')),
+        ROOT / 'config' / 'foxglove' / 'cpi2.json',
+    ]:
         assert (share / PKG / cfg.relative_to(ROOT)).is_file(), cfg.name
 
 
@@ -251,8 +279,7 @@ def test_colcon_symlink_install(tmp_path_factory):
     if 'falling back to full install' not in colcon_log.read_text(errors='replace'):
         assert launch.is_symlink()
     assert (prefix / 'share' / PKG / 'package.xml').is_file()
-    assert (prefix / 'share' / 'ament_index' / 'resource_index' / 'packages'
-            / PKG).is_file()
+    assert (prefix / 'share' / 'ament_index' / 'resource_index' / 'packages' / PKG).is_file()
 
 
 # --------------------------------------------------------------------------
@@ -266,12 +293,13 @@ def _can_build_editable_offline():
     70.1, else the ``wheel`` package). Checked via metadata, without importing
     setuptools here.
     """
+
     def version(dist):
         try:
-            return tuple(int(x) for x in
-                         re.findall(r'\d+', importlib.metadata.version(dist))[:2])
+            return tuple(int(x) for x in re.findall(r'\d+', importlib.metadata.version(dist))[:2])
         except importlib.metadata.PackageNotFoundError:
             return None
+
     setuptools_version = version('setuptools')
     if setuptools_version is None or setuptools_version < (64, 0):
         return False
@@ -284,28 +312,55 @@ def test_pip_editable_install_puts_console_scripts_in_bin(tmp_path):
         pytest.skip('pip not available')
     src = _copy_sources(tmp_path / 'src' / PKG)
     prefix = tmp_path / 'prefix'
-    cmd = [sys.executable, '-m', 'pip', 'install', '--no-deps', '--no-input',
-           '--disable-pip-version-check', '--no-warn-script-location',
-           # --ignore-installed: never touch an install in the running env
-           '--ignore-installed', '--prefix', str(prefix), '-e', str(src)]
+    cmd = [
+        sys.executable,
+        '-m',
+        'pip',
+        'install',
+        '--no-deps',
+        '--no-input',
+        '--disable-pip-version-check',
+        '--no-warn-script-location',
+        # --ignore-installed: never touch an install in the running env
+        '--ignore-installed',
+        '--prefix',
+        str(prefix),
+        '-e',
+        str(src),
+    ]
     can_build_offline = _can_build_editable_offline()
     if can_build_offline:
         cmd[4:4] = ['--no-build-isolation', '--no-index']
     env = os.environ.copy()
     env.pop('PIP_USER', None)
-    proc = subprocess.run(cmd, cwd=tmp_path, env=env, stdin=subprocess.DEVNULL,
-                          stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                          text=True, timeout=BUILD_TIMEOUT)
-    if proc.returncode != 0 and not can_build_offline and re.search(
+    proc = subprocess.run(
+        cmd,
+        cwd=tmp_path,
+        env=env,
+        stdin=subprocess.DEVNULL,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        timeout=BUILD_TIMEOUT,
+    )
+    if (
+        proc.returncode != 0
+        and not can_build_offline
+        and re.search(
             r'No matching distribution found|Could not find a version|'
             r'NewConnectionError|Network is unreachable|Temporary failure in name',
-            proc.stdout):
-        pytest.skip('no package index reachable for the isolated build env '
-                    '(setuptools/wheel) and no bdist_wheel available locally')
+            proc.stdout,
+        )
+    ):
+        pytest.skip(
+            'no package index reachable for the isolated build env '
+            '(setuptools/wheel) and no bdist_wheel available locally'
+        )
     assert proc.returncode == 0, proc.stdout[-5000:]
     _assert_executables(prefix / 'bin')
-    assert not (prefix / 'lib' / PKG).exists(), \
+    assert not (prefix / 'lib' / PKG).exists(), (
         'pip put the console scripts into lib/cpi2_ros (setup.cfg script_dir leaked)'
+    )
 
 
 # --------------------------------------------------------------------------
@@ -331,7 +386,8 @@ def test_setup_py_metadata():
     assert kwargs['python_requires'] == '>=3.10'
     scripts = dict(
         (part.strip() for part in spec.split('=', 1))
-        for spec in kwargs['entry_points']['console_scripts'])
+        for spec in kwargs['entry_points']['console_scripts']
+    )
     assert scripts == ENTRY_POINTS
     assert set(kwargs['extras_require']) >= {'test', 'ros', 'fast'}
     data_files = {dst: srcs for dst, srcs in kwargs['data_files']}
@@ -342,21 +398,29 @@ def test_setup_py_metadata():
 
 def test_package_xml_lists_runtime_dependencies():
     root = _package_xml()
-    exec_depends = {e.text.strip() for e in root.findall('exec_depend')} | \
-        {e.text.strip() for e in root.findall('depend')}
+    exec_depends = {e.text.strip() for e in root.findall('exec_depend')} | {
+        e.text.strip() for e in root.findall('depend')
+    }
     kwargs = _setup_kwargs()
-    requirements = list(kwargs.get('install_requires', [])) + \
-        list(kwargs.get('extras_require', {}).get('ros', []))
+    requirements = list(kwargs.get('install_requires', [])) + list(
+        kwargs.get('extras_require', {}).get('ros', [])
+    )
     names = {_requirement_name(r) for r in requirements}
     # the ones that must be there whatever setup.py says
-    assert {'ros-rclpy', 'ros-std-msgs', 'ros-geometry-msgs',
-            'ros-rosgraph-msgs', 'numpy'} <= names
+    assert {
+        'ros-rclpy',
+        'ros-std-msgs',
+        'ros-geometry-msgs',
+        'ros-rosgraph-msgs',
+        'numpy',
+    } <= names
     missing = {}
     for name in sorted(names - NO_ROSDEP_KEY):
         key = _rosdep_key(name)
         assert key is not None, (
             f'setup.py requirement {name!r} has no known rosdep key: add it to '
-            'PYPI_TO_ROSDEP (and package.xml) or to NO_ROSDEP_KEY')
+            'PYPI_TO_ROSDEP (and package.xml) or to NO_ROSDEP_KEY'
+        )
         if key not in exec_depends:
             missing[name] = key
     assert not missing, f'package.xml lacks <exec_depend> for {missing}'

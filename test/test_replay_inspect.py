@@ -50,6 +50,7 @@ LEARNING_TOPICS = {
 def _ros_env():
     try:  # the session-wide allocator of the graph tests, so that no two tests share a domain
         from graph_util import fresh_domain_id
+
         domain = fresh_domain_id()
     except ImportError:  # pragma: no cover - run from elsewhere
         domain = 150 + os.getpid() % 50
@@ -101,7 +102,8 @@ EVERYTHING = "record:=['state','command','clock','stiffness','desired']"
 
 def _graph_run(tmp_path_factory, ros_env, rollouts: int, *learner_params: str) -> Path:
     """Simulator, controller and a learner_node started by hand (as a ROS user would): workers
-    whose per-step topics the learner records publish them reliably (README, Per-step QoS)."""
+    whose per-step topics the learner records publish them reliably (README, Per-step QoS).
+    """
     out = tmp_path_factory.mktemp('graph_run')
     logs = out.parent / f'{out.name}_logs'
     logs.mkdir()
@@ -110,24 +112,48 @@ def _graph_run(tmp_path_factory, ros_env, rollouts: int, *learner_params: str) -
     try:
         for name in ('simulator_node', 'impedance_controller_node'):
             with open(logs / f'{name}.log', 'w') as log:
-                procs.append(subprocess.Popen(_node_cmd(name) + offer, env=ros_env, stdout=log,
-                                              stderr=subprocess.STDOUT, cwd=out))
-        cmd = _node_cmd('learner_node') + ['--ros-args', '-p', f'rollouts:={rollouts}', '-p', f'seed:={SEED}',
-                                           '-p', f'out_dir:={out}', '-p', 'write_figures:=false',
-                                           '-p', 'rollout_timeout:=5.0',
-                                           *[a for p in learner_params for a in ('-p', p)]]
-        learner = subprocess.Popen(cmd, env=ros_env, cwd=out, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                                   text=True)
+                procs.append(
+                    subprocess.Popen(
+                        _node_cmd(name) + offer,
+                        env=ros_env,
+                        stdout=log,
+                        stderr=subprocess.STDOUT,
+                        cwd=out,
+                    )
+                )
+        cmd = _node_cmd('learner_node') + [
+            '--ros-args',
+            '-p',
+            f'rollouts:={rollouts}',
+            '-p',
+            f'seed:={SEED}',
+            '-p',
+            f'out_dir:={out}',
+            '-p',
+            'write_figures:=false',
+            '-p',
+            'rollout_timeout:=5.0',
+            *[a for p in learner_params for a in ('-p', p)],
+        ]
+        learner = subprocess.Popen(
+            cmd, env=ros_env, cwd=out, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True
+        )
         try:
             stdout = communicate(learner)  # as long as it makes progress
-            failure = None if learner.returncode == 0 else f'learner exited with {learner.returncode}:\n{stdout}'
+            failure = (
+                None
+                if learner.returncode == 0
+                else f'learner exited with {learner.returncode}:\n{stdout}'
+            )
         except AssertionError as exc:
             failure = f'learner stalled: {exc}'
     finally:
         for p in procs:
             _stop(p)
     if failure:
-        node_logs = ''.join(f'--- {f.name}\n{f.read_text()[-2000:]}' for f in sorted(logs.glob('*.log')))
+        node_logs = ''.join(
+            f'--- {f.name}\n{f.read_text()[-2000:]}' for f in sorted(logs.glob('*.log'))
+        )
         pytest.fail(f'{failure}\n{node_logs}')
     assert (out / 'results.json').exists()
     return out
@@ -166,8 +192,13 @@ def test_inspect_topics_counts_and_metadata(reports):
         assert types == {**WORKER_TOPICS, **LEARNING_TOPICS}
         counts = {t['name']: t['count'] for t in r['topics']}
         ep = r['epoch']
-        assert (ep['epoch'], ep['algorithm'], ep['task'], ep['seed'], ep['rollouts_used']) == \
-            (e, 'cpi2', 'via-points', SEED, used[e])
+        assert (ep['epoch'], ep['algorithm'], ep['task'], ep['seed'], ep['rollouts_used']) == (
+            e,
+            'cpi2',
+            'via-points',
+            SEED,
+            used[e],
+        )
         n_explo = len(ep['rollout_costs'])
         assert n_explo == used[e] - (used[e - 1] if e else 0)
         n = n_explo + 1  # the bag also holds the epoch's noiseless evaluation rollout
@@ -182,7 +213,10 @@ def test_inspect_topics_counts_and_metadata(reports):
         assert r['start_time_ns'] is not None and r['end_time_ns'] > r['start_time_ns']
         qos = {t['name']: t['qos'] for t in r['topics']}
         assert qos['/policy']['durability'] == 'transient_local'
-        assert qos['/state']['durability'] == 'volatile' and qos['/state']['reliability'] == 'reliable'
+        assert (
+            qos['/state']['durability'] == 'volatile'
+            and qos['/state']['reliability'] == 'reliable'
+        )
         assert r['counts_check']['rollouts'] == n
         assert all(v['ok'] for v in r['counts_check']['topics'].values())
         assert r['problems'] == []
@@ -216,7 +250,12 @@ def test_reevaluated_noiseless_cost_agrees(reports, run_dir):
         assert r['policy']['kind'] == 'cdmp' and r['policy']['dim'] == 50
         assert r['policy']['structure']['n_steps'] == N_STEPS
         ev = r['reevaluation']
-        assert ev['recorded'] == r['recorded_noiseless_cost'] == r['epoch']['noiseless_cost'] == costs[e]
+        assert (
+            ev['recorded']
+            == r['recorded_noiseless_cost']
+            == r['epoch']['noiseless_cost']
+            == costs[e]
+        )
         assert ev['rel_diff'] <= AGREE_RTOL and ev['agrees'] is True
         assert ev['success'] == r['epoch']['task_achieved']
         # the evaluation rollout rebuilt from its messages scores the same
@@ -237,8 +276,15 @@ def test_recomputed_rollout_costs_match(reports):
 
 def test_format_report(reports):
     text = format_report(reports[0])
-    for part in ('COMPLETE', '/state', 'cdmp', 'AGREES', 'ALL MATCH', 'problems:  none',
-                 'epoch 0, algorithm cpi2, task via-points, seed 3, rollouts_used 10'):
+    for part in (
+        'COMPLETE',
+        '/state',
+        'cdmp',
+        'AGREES',
+        'ALL MATCH',
+        'problems:  none',
+        'epoch 0, algorithm cpi2, task via-points, seed 3, rollouts_used 10',
+    ):
         assert part in text, part
     assert 'INCOMPLETE' not in text
 
@@ -356,11 +402,19 @@ def _readline(proc, timeout):
 
 def _replay_into_subscriber(bag, spec: dict, env: dict) -> tuple[int, str, str]:
     """Replay ``bag`` at rate 50 into a SUBSCRIBER process expecting ``spec``: the replay's status
-    and the subscriber's output and errors."""
-    sub = subprocess.Popen([sys.executable, '-c', SUBSCRIBER, json.dumps(spec), str(STALL_S)], env=env,
-                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    and the subscriber's output and errors.
+    """
+    sub = subprocess.Popen(
+        [sys.executable, '-c', SUBSCRIBER, json.dumps(spec), str(STALL_S)],
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     try:
-        assert _readline(sub, STALL_S).strip() == 'ready', sub.stderr.read() if sub.poll() is not None else ''
+        assert _readline(sub, STALL_S).strip() == 'ready', (
+            sub.stderr.read() if sub.poll() is not None else ''
+        )
         code = replay_bag(bag, rate=50, delay=10)
         out, err = sub.communicate(timeout=2 * STALL_S)
     finally:
@@ -371,7 +425,8 @@ def _replay_into_subscriber(bag, spec: dict, env: dict) -> tuple[int, str, str]:
 @pytest.fixture
 def quiet_domain(ros_env, monkeypatch):
     """A domain of its own (for this process's replay, too): the graph run's endpoints in the
-    module's domain could still be known when a publisher counts its subscribers."""
+    module's domain could still be known when a publisher counts its subscribers.
+    """
     env = _ros_env()
     monkeypatch.setenv('ROS_DOMAIN_ID', env['ROS_DOMAIN_ID'])
     return env
@@ -381,13 +436,17 @@ def test_replay_into_a_subscriber(bags, quiet_domain, capsys):
     ros_env = quiet_domain
     bag = bags[1]
     summary = bag_summary(bag)
-    spec = {t: [typ, summary['counts'][t], 'transient_local' not in summary['qos'][t]]
-            for t, typ in summary['types'].items()}
+    spec = {
+        t: [typ, summary['counts'][t], 'transient_local' not in summary['qos'][t]]
+        for t, typ in summary['types'].items()
+    }
     code, out, err = _replay_into_subscriber(bag, spec, ros_env)
     assert code == 0
     assert out.strip(), err
     line = capsys.readouterr().out.strip().splitlines()[-1]
-    assert line.startswith(f"replayed {summary['message_count']} of {summary['message_count']} messages on 11 topics")
+    assert line.startswith(
+        f"replayed {summary['message_count']} of {summary['message_count']} messages on 11 topics"
+    )
     got = json.loads(out.strip().splitlines()[-1])
     # every volatile topic arrives complete (keep-all publishers: a slow subscriber slows the replay)
     for t, (_, n, volatile) in spec.items():
@@ -399,8 +458,11 @@ def test_replay_into_a_subscriber(bags, quiet_domain, capsys):
     first = next(m for topic, _, _, m in read_messages(bag, decoder='rclpy') if topic == '/state')
     assert got['first_state'] == list(first.data)
     # the replayed /clock drove the subscriber's sim time
-    clocks = [m.clock.sec * 10**9 + m.clock.nanosec for topic, _, _, m in read_messages(bag, decoder='rclpy')
-              if topic == '/clock']
+    clocks = [
+        m.clock.sec * 10**9 + m.clock.nanosec
+        for topic, _, _, m in read_messages(bag, decoder='rclpy')
+        if topic == '/clock'
+    ]
     # rclpy's time source takes /clock best effort, depth 1: under the replay's burst at rate 50
     # it may lose any share of the clocks (seen: all after the first rollout, on a loaded machine),
     # so it must have moved to a replayed time past the first, not to a particular one
@@ -415,7 +477,9 @@ def test_foreign_and_corrupt_bags_do_not_raise(bags, tmp_path):
     from cpi2_ros.bags import EpochBagWriter
 
     path = tmp_path / 'foreign.mcap'
-    with EpochBagWriter(path) as w:  # no epoch metadata, a /state of another type, a garbled policy
+    with EpochBagWriter(
+        path
+    ) as w:  # no epoch metadata, a /state of another type, a garbled policy
         w.add_topic('/state', 'std_msgs/msg/String')
         w.add_topic('/robot/policy', 'std_msgs/msg/Float64MultiArray')
         w.add_topic('/learning/policy', 'std_msgs/msg/Float64MultiArray')
@@ -440,7 +504,8 @@ def test_foreign_and_corrupt_bags_do_not_raise(bags, tmp_path):
 
 def test_default_bag_is_inspected_from_its_reports_and_policies(default_bag):
     """With no per-step topic recorded, inspect takes each rollout's states and commands from its
-    rollout/done report, K_t and x_d from its policy message, and reproduces every recorded cost."""
+    rollout/done report, K_t and x_d from its policy message, and reproduces every recorded cost.
+    """
     r = inspect_bag(default_bag)
     assert r['complete'] and r['problems'] == [], r['problems']
     counts = {t['name']: t['count'] for t in r['topics']}
@@ -454,9 +519,12 @@ def test_default_bag_is_inspected_from_its_reports_and_policies(default_bag):
 
 
 @pytest.mark.slow
-def test_replay_of_a_default_bag_publishes_the_reported_steps_and_clock(default_bag, ros_env, capsys):
+def test_replay_of_a_default_bag_publishes_the_reported_steps_and_clock(
+    default_bag, ros_env, capsys
+):
     """No per-step topic recorded: the replay publishes each report's states and commands on
-    state and command at their sim times, and a /clock at each new time, as the graph did."""
+    state and command at their sim times, and a /clock at each new time, as the graph did.
+    """
     from rclpy.serialization import deserialize_message
     from std_msgs.msg import Float64MultiArray
 
@@ -471,9 +539,11 @@ def test_replay_of_a_default_bag_publishes_the_reported_steps_and_clock(default_
     stamps = sorted(log_times | step_times)
     n_steps = sum(len(rows) for *_, rows in reports)
     assert n_steps == 11 * N_STEPS
-    spec = {'/clock': ['rosgraph_msgs/msg/Clock', len(stamps), True],
-            '/state': ['std_msgs/msg/Float64MultiArray', n_steps, True],
-            '/command': ['geometry_msgs/msg/AccelStamped', n_steps, True]}
+    spec = {
+        '/clock': ['rosgraph_msgs/msg/Clock', len(stamps), True],
+        '/state': ['std_msgs/msg/Float64MultiArray', n_steps, True],
+        '/command': ['geometry_msgs/msg/AccelStamped', n_steps, True],
+    }
     code, out, err = _replay_into_subscriber(default_bag, spec, ros_env)
     assert code == 0
     line = capsys.readouterr().out.strip().splitlines()[-1]
@@ -509,9 +579,17 @@ HUNG_SHUTDOWN = textwrap.dedent('''
 def test_replay_ends_with_its_status_when_the_ros_shutdown_hangs(bags, quiet_domain):
     """``cpi2 replay`` must not hang at exit when rmw's participant destruction does."""
     t0 = time.monotonic()
-    p = subprocess.run([sys.executable, '-c', HUNG_SHUTDOWN, str(bags[0])], env=quiet_domain, capture_output=True,
-                       text=True, timeout=60)
+    p = subprocess.run(
+        [sys.executable, '-c', HUNG_SHUTDOWN, str(bags[0])],
+        env=quiet_domain,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert p.returncode == 0, p.stderr[-2000:]
     n = bag_summary(bags[0])['message_count']
-    assert 'did not finish within 1 s' in p.stderr and f'{n} of {n} messages were published' in p.stderr, p.stderr
+    assert (
+        'did not finish within 1 s' in p.stderr
+        and f'{n} of {n} messages were published' in p.stderr
+    ), p.stderr
     assert time.monotonic() - t0 < 40  # not the 120 s of the hung destroy_node

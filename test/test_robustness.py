@@ -22,8 +22,17 @@ def reference(rollouts: int, seed: int) -> dict:
     from cpi2_ros.core.experiment import Session
     from cpi2_ros.core.settings import load_settings
 
-    s = load_settings("via-points", overrides={"experiment": {"seeds": 1, "seed_offset": seed, "rollouts": rollouts,
-                                                              "algorithms": ["cpi2"]}})
+    s = load_settings(
+        "via-points",
+        overrides={
+            "experiment": {
+                "seeds": 1,
+                "seed_offset": seed,
+                "rollouts": rollouts,
+                "algorithms": ["cpi2"],
+            }
+        },
+    )
     return Session(s, "cpi2", [seed]).run_all().result()
 
 
@@ -48,9 +57,13 @@ def run_to_end(*args: str, domain: int) -> str:
     return stdout
 
 
-def learner_to_exit(argv: list[str], env: dict, workers: list[subprocess.Popen]) -> tuple[int, str]:
+def learner_to_exit(
+    argv: list[str], env: dict, workers: list[subprocess.Popen]
+) -> tuple[int, str]:
     """Run a learner (``argv``) against already started ``workers`` until it exits; reap all of them."""
-    learner = subprocess.Popen(argv, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    learner = subprocess.Popen(
+        argv, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True
+    )
     try:
         stdout = communicate(learner)
     finally:
@@ -92,19 +105,35 @@ def wait_for_line(proc: subprocess.Popen, needle: str) -> list[str]:
 
 def no_orphans(proc: subprocess.Popen, kids: list[psutil.Process]) -> None:
     for k in kids:
-        assert not k.is_running() or k.status() == psutil.STATUS_ZOMBIE, f"orphan {k.pid} {k.cmdline()}"
+        assert not k.is_running() or k.status() == psutil.STATUS_ZOMBIE, (
+            f"orphan {k.pid} {k.cmdline()}"
+        )
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("victim", ["simulator_node", "impedance_controller_node", "worker"])
 def test_worker_crash_mid_epoch_changes_nothing(victim, tmp_path):
-    """kill -9 of the simulator, the controller or a composed worker (``--compose``) mid-epoch:
-    restarted, rollout re-run, same results."""
+    """Kill -9 of the simulator, the controller or a composed worker (``--compose``) mid-epoch:
+    restarted, rollout re-run, same results.
+    """
     out, domain = tmp_path / "run", fresh_domain_id()
     # at about 0.03 s a rollout (0.01 s composed), the run outlasts the wait below by far
     rollouts = 300 if victim == "worker" else 40
-    proc = cpi2("run", "--rollouts", str(rollouts), "--seed", "3", "--out", str(out), "--domain-id", str(domain),
-                "--rollout-timeout", "2", *(["--compose"] if victim == "worker" else []), domain_id=domain)
+    proc = cpi2(
+        "run",
+        "--rollouts",
+        str(rollouts),
+        "--seed",
+        "3",
+        "--out",
+        str(out),
+        "--domain-id",
+        str(domain),
+        "--rollout-timeout",
+        "2",
+        *(["--compose"] if victim == "worker" else []),
+        domain_id=domain,
+    )
     try:
         wait_for_line(proc, "epoch    0")
         time.sleep(0.3)  # inside epoch 1 or 2
@@ -124,11 +153,23 @@ def test_worker_crash_mid_epoch_changes_nothing(victim, tmp_path):
 def test_interrupt_and_resume_equals_uninterrupted(how, tmp_path):
     """Kill the learner (or Ctrl-C the run) after two epochs, then --resume: the same results and bags.
     ``old-checkpoint``: the checkpoint is rewritten in the format before session 5 (the history
-    inside it, no history.jsonl), which must resume the same."""
+    inside it, no history.jsonl), which must resume the same.
+    """
     from rosbags.rosbag2 import Reader
 
     out, domain = tmp_path / "run", fresh_domain_id()
-    proc = cpi2("run", "--rollouts", "40", "--seed", "5", "--out", str(out), "--domain-id", str(domain), domain_id=domain)
+    proc = cpi2(
+        "run",
+        "--rollouts",
+        "40",
+        "--seed",
+        "5",
+        "--out",
+        str(out),
+        "--domain-id",
+        str(domain),
+        domain_id=domain,
+    )
     try:
         wait_for_line(proc, "epoch    1")
         kids = psutil.Process(proc.pid).children(recursive=True)
@@ -148,11 +189,20 @@ def test_interrupt_and_resume_equals_uninterrupted(how, tmp_path):
     # the checkpoint covers the epochs in history.jsonl; an epoch appended after it is dropped on resume
     ck = json.loads((out / "checkpoint.json").read_text())
     # the bags it covers stay as they are; one finished after it is written again (test_crash_points)
-    stamps = {p: p.stat().st_mtime_ns for p in (out / "bags").glob("*.mcap") if int(p.stem[6:]) <= ck["epoch"]}
+    stamps = {
+        p: p.stat().st_mtime_ns
+        for p in (out / "bags").glob("*.mcap")
+        if int(p.stem[6:]) <= ck["epoch"]
+    }
     assert "mean_history" not in ck and ck["history_lines"] == ck["epoch"] + 1
     if how == "old-checkpoint":
-        lines = [json.loads(ln) for ln in (out / "history.jsonl").read_text().splitlines()][:ck.pop("history_lines")]
-        ck["evaluations"] = {k: [ln[k] for ln in lines] for k in ("eval_rollouts", "noiseless_cost", "success", "errors")}
+        lines = [json.loads(ln) for ln in (out / "history.jsonl").read_text().splitlines()][
+            : ck.pop("history_lines")
+        ]
+        ck["evaluations"] = {
+            k: [ln[k] for ln in lines]
+            for k in ("eval_rollouts", "noiseless_cost", "success", "errors")
+        }
         ck["mean_history"] = [ln["mean"] for ln in lines]
         (out / "checkpoint.json").write_text(json.dumps(ck, indent=1))
         (out / "history.jsonl").unlink()
@@ -163,7 +213,9 @@ def test_interrupt_and_resume_equals_uninterrupted(how, tmp_path):
     assert "resumed after epoch" in stdout
     assert_same(out, reference(40, 5))
     history = [json.loads(ln) for ln in (out / "history.jsonl").read_text().splitlines()]
-    assert [h["epoch"] for h in history] == list(range(7))  # an old checkpoint's history is carried over
+    assert [h["epoch"] for h in history] == list(
+        range(7)
+    )  # an old checkpoint's history is carried over
     res = json.loads((out / "results.json").read_text())["algorithms"]["cpi2"]
     assert [h["noiseless_cost"][0] for h in history] == res["noiseless_cost"][0]
     bags = sorted((out / "bags").glob("*.mcap"))
@@ -180,15 +232,29 @@ def test_interrupt_and_resume_equals_uninterrupted(how, tmp_path):
 @pytest.mark.parametrize("composed", [False, True])
 def test_two_workers_give_identical_results(composed, tmp_path):
     """--workers 2 runs rollouts on /worker_0 and /worker_1 and gives the --workers 1 numbers;
-    so does --compose (each worker's two nodes in one process)."""
+    so does --compose (each worker's two nodes in one process).
+    """
     out = tmp_path / "run"
-    run_to_end("--rollouts", "20", "--seed", "3", "--workers", "2", "--out", str(out),
-               *(["--compose"] if composed else []), domain=fresh_domain_id())
+    run_to_end(
+        "--rollouts",
+        "20",
+        "--seed",
+        "3",
+        "--workers",
+        "2",
+        "--out",
+        str(out),
+        *(["--compose"] if composed else []),
+        domain=fresh_domain_id(),
+    )
     assert_same(out, reference(20, 3))
     assert json.loads((out / "run.json").read_text())["composed"] is composed
     logs = sorted(p.name for p in (out / "logs").glob("worker_*.log"))
-    assert logs == (["worker_0_composed.log", "worker_1_composed.log"] if composed else
-                    [f"worker_{i}_{n}.log" for i in (0, 1) for n in ("controller", "simulator")])
+    assert logs == (
+        ["worker_0_composed.log", "worker_1_composed.log"]
+        if composed
+        else [f"worker_{i}_{n}.log" for i in (0, 1) for n in ("controller", "simulator")]
+    )
     from cpi2_ros.bags import bag_summary
 
     counts = bag_summary(out / "bags" / "epoch_0000.mcap")["counts"]
@@ -196,20 +262,23 @@ def test_two_workers_give_identical_results(composed, tmp_path):
     assert counts["/worker_0/rollout/done"] + counts["/worker_1/rollout/done"] == 11
 
 
-@pytest.mark.parametrize("argv,needle", [
-    (["reproduce", "--seeds", "-1"], "--seeds"),
-    (["reproduce", "--algorithms", "cpi2,sgd"], "sgd"),
-    (["reproduce", "--task", "juggling"], "juggling"),
-    (["reproduce", "--rollouts", "ten"], "--rollouts"),
-    (["reproduce", "--config", "/nonexistent/cfg.yaml"], "cfg.yaml"),
-    (["run", "--workers", "0"], "--workers"),
-    (["run", "--resume", "/nonexistent/run"], "--resume"),
-    (["run", "--config", "/nonexistent/cfg.yaml"], "cfg.yaml"),
-    (["run", "--step-reliability", "sometimes"], "--step-reliability"),
-    (["inspect", "/nonexistent/epoch_0000.mcap"], "epoch_0000.mcap"),
-    (["replay", "/nonexistent/epoch_0000.mcap"], "epoch_0000.mcap"),
-    (["frobnicate"], "frobnicate"),
-])
+@pytest.mark.parametrize(
+    "argv,needle",
+    [
+        (["reproduce", "--seeds", "-1"], "--seeds"),
+        (["reproduce", "--algorithms", "cpi2,sgd"], "sgd"),
+        (["reproduce", "--task", "juggling"], "juggling"),
+        (["reproduce", "--rollouts", "ten"], "--rollouts"),
+        (["reproduce", "--config", "/nonexistent/cfg.yaml"], "cfg.yaml"),
+        (["run", "--workers", "0"], "--workers"),
+        (["run", "--resume", "/nonexistent/run"], "--resume"),
+        (["run", "--config", "/nonexistent/cfg.yaml"], "cfg.yaml"),
+        (["run", "--step-reliability", "sometimes"], "--step-reliability"),
+        (["inspect", "/nonexistent/epoch_0000.mcap"], "epoch_0000.mcap"),
+        (["replay", "/nonexistent/epoch_0000.mcap"], "epoch_0000.mcap"),
+        (["frobnicate"], "frobnicate"),
+    ],
+)
 def test_bad_flags_give_one_clear_line(argv, needle):
     """Bad flags and paths: one line naming the problem on stderr, status 2, no traceback."""
     p = subprocess.run([str(BIN / "cpi2"), *argv], capture_output=True, text=True, timeout=60)
@@ -219,20 +288,38 @@ def test_bad_flags_give_one_clear_line(argv, needle):
     assert "Traceback" not in p.stderr
 
 
-@pytest.mark.parametrize("text,needle", [
-    ("task:\n  via_pointz: [[0.1, 0.2]]\n", "task.via_pointz"),
-    ("policy:\n  n_basis: .nan\n", "policy.n_basis"),
-    ("exploration:\n  mu: .nan\n", "exploration.mu"),
-    ("task:\n  via_times: [0.2, 0.7]\n", "task.via_times"),
-    ("learner: [1, 2]\n", "learner"),
-    ("task: {via_points: [[0.4, 0.2]\n", "YAML"),
-])
+@pytest.mark.parametrize(
+    "text,needle",
+    [
+        ("task:\n  via_pointz: [[0.1, 0.2]]\n", "task.via_pointz"),
+        ("policy:\n  n_basis: .nan\n", "policy.n_basis"),
+        ("exploration:\n  mu: .nan\n", "exploration.mu"),
+        ("task:\n  via_times: [0.2, 0.7]\n", "task.via_times"),
+        ("learner: [1, 2]\n", "learner"),
+        ("task: {via_points: [[0.4, 0.2]\n", "YAML"),
+    ],
+)
 def test_bad_yaml_gives_one_clear_line(text, needle, tmp_path):
     """A bad config names the key (or the YAML error) in one line, status 2, no traceback."""
     cfg = tmp_path / "bad.yaml"
     cfg.write_text(text)
-    p = subprocess.run([str(BIN / "cpi2"), "reproduce", "--config", str(cfg), "--seeds", "1", "--rollouts", "10",
-                        "--out", str(tmp_path / "o")], capture_output=True, text=True, timeout=60)
+    p = subprocess.run(
+        [
+            str(BIN / "cpi2"),
+            "reproduce",
+            "--config",
+            str(cfg),
+            "--seeds",
+            "1",
+            "--rollouts",
+            "10",
+            "--out",
+            str(tmp_path / "o"),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert p.returncode == 2, p.stdout + p.stderr
     lines = p.stderr.strip().splitlines()
     assert len(lines) == 1 and needle in lines[0], p.stderr
@@ -242,8 +329,19 @@ def test_bad_yaml_gives_one_clear_line(text, needle, tmp_path):
 def test_verify_senders_gives_identical_results(tmp_path):
     """--verify-senders (publisher GID check, SingleThreadedExecutor learner) changes no number."""
     out = tmp_path / "run"
-    run_to_end("--rollouts", "15", "--seed", "3", "--verify-senders", "--out", str(out), domain=fresh_domain_id())
-    assert json.loads((out / "results.json").read_text())["settings"]["task"]["name"] == "via-points"
+    run_to_end(
+        "--rollouts",
+        "15",
+        "--seed",
+        "3",
+        "--verify-senders",
+        "--out",
+        str(out),
+        domain=fresh_domain_id(),
+    )
+    assert (
+        json.loads((out / "results.json").read_text())["settings"]["task"]["name"] == "via-points"
+    )
     assert_same(out, reference(15, 3))
 
 
@@ -262,30 +360,58 @@ sys.exit(run_node(Skewed, sys.argv))
 '''
 
 
-@pytest.mark.parametrize("fault,category,reason", [
-    ("controller", "command_mismatch", "the commands deviate from the impedance law"),
-    ("simulator", "plant_mismatch", "the states deviate from the plant of the settings"),
-])
+@pytest.mark.parametrize(
+    "fault,category,reason",
+    [
+        ("controller", "command_mismatch", "the commands deviate from the impedance law"),
+        ("simulator", "plant_mismatch", "the states deviate from the plant of the settings"),
+    ],
+)
 def test_a_worker_off_the_policy_or_the_plant_is_caught(tmp_path, fault, category, reason):
     """The learner checks every reported command against the policy it sent, and every reported
     state against the settings' plant: a controller with other gains (1 % stiffer), or a
     simulator starting elsewhere (1 cm off; the computed-torque plant cancels mass and damping),
-    gets every rollout refused and re-run."""
+    gets every rollout refused and re-run.
+    """
     import sys
     import threading
 
     from graph_util import ros_env
 
     env = ros_env(fresh_domain_id())
-    sim = subprocess.Popen([str(BIN / "simulator_node"), *(["--ros-args", "-p", "x0:=[0.01,0.0]"] if fault == "simulator"
-                                                          else [])],
-                           env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    ctl = subprocess.Popen([sys.executable, "-c", SKEWED_CONTROLLER] if fault == "controller" else
-                           [str(BIN / "impedance_controller_node")], env=env, stdout=subprocess.DEVNULL,
-                           stderr=subprocess.DEVNULL)
-    learner = subprocess.Popen([str(BIN / "learner_node"), "--ros-args", "-p", "rollouts:=10",
-                                "-p", f"out_dir:={tmp_path / 'run'}", "-p", "write_figures:=false"],
-                               env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    sim = subprocess.Popen(
+        [
+            str(BIN / "simulator_node"),
+            *(["--ros-args", "-p", "x0:=[0.01,0.0]"] if fault == "simulator" else []),
+        ],
+        env=env,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    ctl = subprocess.Popen(
+        [sys.executable, "-c", SKEWED_CONTROLLER]
+        if fault == "controller"
+        else [str(BIN / "impedance_controller_node")],
+        env=env,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    learner = subprocess.Popen(
+        [
+            str(BIN / "learner_node"),
+            "--ros-args",
+            "-p",
+            "rollouts:=10",
+            "-p",
+            f"out_dir:={tmp_path / 'run'}",
+            "-p",
+            "write_figures:=false",
+        ],
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
     lines: list[str] = []
     seen = threading.Event()
 
@@ -307,28 +433,55 @@ def test_a_worker_off_the_policy_or_the_plant_is_caught(tmp_path, fault, categor
     assert seen.is_set(), text
     assert reason in text and "re-running it" in text, text
     assert "epoch    0" not in text and not (tmp_path / "run" / "results.json").exists()
-    assert not list((tmp_path / "run" / "bags").glob("*.mcap"))  # nothing refused was kept as finished
+    assert not list(
+        (tmp_path / "run" / "bags").glob("*.mcap")
+    )  # nothing refused was kept as finished
 
 
 def test_hand_started_workers_in_other_namespaces(tmp_path):
     """Workers started by hand, as on another host (README), in /worker_3 (two nodes) and /worker_7
     (the composed ``worker``), each with its own clock topic: a learner listing them runs its
-    rollouts there, with the usual numbers."""
+    rollouts there, with the usual numbers.
+    """
     from graph_util import ros_env
 
     from cpi2_ros.bags import bag_summary
 
     env = ros_env(fresh_domain_id())
     procs = []
-    for ns, executables in (("/worker_3", ("simulator_node", "impedance_controller_node")), ("/worker_7", ("worker",))):
+    for ns, executables in (
+        ("/worker_3", ("simulator_node", "impedance_controller_node")),
+        ("/worker_7", ("worker",)),
+    ):
         for exe in executables:
             extra = [] if exe == "impedance_controller_node" else ["-p", "clock_topic:=clock"]
-            procs.append(subprocess.Popen([str(BIN / exe), "--ros-args", "-r", f"__ns:={ns}", *extra], env=env,
-                                          stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
+            procs.append(
+                subprocess.Popen(
+                    [str(BIN / exe), "--ros-args", "-r", f"__ns:={ns}", *extra],
+                    env=env,
+                    stdout=subprocess.DEVNULL,
+                    stderr=subprocess.DEVNULL,
+                )
+            )
     out = tmp_path / "run"
-    code, stdout = learner_to_exit([str(BIN / "learner_node"), "--ros-args", "-p", "rollouts:=15", "-p", "seed:=3",
-                                    "-p", "workers:=['/worker_3','/worker_7']", "-p", f"out_dir:={out}",
-                                    "-p", "write_figures:=false"], env, procs)
+    code, stdout = learner_to_exit(
+        [
+            str(BIN / "learner_node"),
+            "--ros-args",
+            "-p",
+            "rollouts:=15",
+            "-p",
+            "seed:=3",
+            "-p",
+            "workers:=['/worker_3','/worker_7']",
+            "-p",
+            f"out_dir:={out}",
+            "-p",
+            "write_figures:=false",
+        ],
+        env,
+        procs,
+    )
     assert code == 0, stdout
     assert_same(out, reference(15, 3))
     counts = bag_summary(out / "bags" / "epoch_0001.mcap")["counts"]
@@ -347,8 +500,13 @@ def _offers(domain: int, topics: list[str], timeout: float = STALL_S) -> dict[st
     try:
         end, found = time.monotonic() + timeout, {}
         while time.monotonic() < end:
-            found = {t: {i.qos_profile.reliability.name.lower() for i in node.get_publishers_info_by_topic(t)}
-                     for t in topics}
+            found = {
+                t: {
+                    i.qos_profile.reliability.name.lower()
+                    for i in node.get_publishers_info_by_topic(t)
+                }
+                for t in topics
+            }
             if all(found.values()):
                 break
             time.sleep(0.2)
@@ -360,7 +518,8 @@ def _offers(domain: int, topics: list[str], timeout: float = STALL_S) -> dict[st
 
 def test_per_step_topics_are_offered_best_effort_unless_asked(tmp_path):
     """By default the lockstep topics go best effort (the loop resends); -p step_reliability:=reliable
-    makes every per-step publisher of the node reliable, and the subscriptions take either."""
+    makes every per-step publisher of the node reliable, and the subscriptions take either.
+    """
     from graph_util import ros_env
 
     domain = fresh_domain_id()
@@ -368,10 +527,18 @@ def test_per_step_topics_are_offered_best_effort_unless_asked(tmp_path):
     procs = []
     for ns, extra in (("/a", []), ("/b", ["-p", "step_reliability:=reliable"])):
         for exe in ("simulator_node", "impedance_controller_node"):
-            procs.append(subprocess.Popen([str(BIN / exe), "--ros-args", "-r", f"__ns:={ns}", *extra], env=env,
-                                          stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
+            procs.append(
+                subprocess.Popen(
+                    [str(BIN / exe), "--ros-args", "-r", f"__ns:={ns}", *extra],
+                    env=env,
+                    stdout=subprocess.DEVNULL,
+                    stderr=subprocess.DEVNULL,
+                )
+            )
     try:
-        topics = [f"/{ns}/{t}" for ns in "ab" for t in ("state", "command", "stiffness", "desired")]
+        topics = [
+            f"/{ns}/{t}" for ns in "ab" for t in ("state", "command", "stiffness", "desired")
+        ]
         offers = _offers(domain, topics)
     finally:
         reap(*procs)
@@ -380,18 +547,43 @@ def test_per_step_topics_are_offered_best_effort_unless_asked(tmp_path):
 
 def test_recording_learner_refuses_best_effort_workers(tmp_path):
     """A learner that records /state cannot match a best-effort offer: it says what to set, and waits
-    (here until its discovery timeout) rather than re-running rollouts that can never be recorded."""
+    (here until its discovery timeout) rather than re-running rollouts that can never be recorded.
+    """
     from graph_util import ros_env
 
     env = ros_env(fresh_domain_id())
-    procs = [subprocess.Popen([str(BIN / exe), "--ros-args"], env=env, stdout=subprocess.DEVNULL,
-                              stderr=subprocess.DEVNULL) for exe in ("simulator_node", "impedance_controller_node")]
-    code, stdout = learner_to_exit([str(BIN / "learner_node"), "--ros-args", "-p", "rollouts:=5", "-p",
-                                    "record:=['rollout','state']", "-p", f"out_dir:={tmp_path / 'run'}",
-                                    "-p", "discovery_timeout:=8.0", "-p", "write_figures:=false"], env, procs)
+    procs = [
+        subprocess.Popen(
+            [str(BIN / exe), "--ros-args"],
+            env=env,
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+        )
+        for exe in ("simulator_node", "impedance_controller_node")
+    ]
+    code, stdout = learner_to_exit(
+        [
+            str(BIN / "learner_node"),
+            "--ros-args",
+            "-p",
+            "rollouts:=5",
+            "-p",
+            "record:=['rollout','state']",
+            "-p",
+            f"out_dir:={tmp_path / 'run'}",
+            "-p",
+            "discovery_timeout:=8.0",
+            "-p",
+            "write_figures:=false",
+        ],
+        env,
+        procs,
+    )
     assert code == 3, stdout
     errors = [ln for ln in stdout.splitlines() if "published best effort" in ln]
-    assert len(errors) == 1 and "step_reliability:=reliable" in errors[0] and "/state" in errors[0], stdout
+    assert (
+        len(errors) == 1 and "step_reliability:=reliable" in errors[0] and "/state" in errors[0]
+    ), stdout
     assert "/command" not in errors[0]  # only what it records
     assert not list((tmp_path / "run" / "bags").glob("*.mcap"))
 
@@ -399,16 +591,30 @@ def test_recording_learner_refuses_best_effort_workers(tmp_path):
 @pytest.mark.parametrize("pin", [True, False])
 def test_worker_pairs_are_pinned_to_one_cpu(pin, tmp_path):
     """cpi2 run pins /worker_i's simulator and controller to CPU i (round robin); the learner, and
-    everything under --no-pin, keeps every CPU."""
+    everything under --no-pin, keeps every CPU.
+    """
     import os
 
     cores = sorted(os.sched_getaffinity(0))
     domain = fresh_domain_id()
-    proc = cpi2("run", "--rollouts", "200", "--workers", "2", "--out", str(tmp_path / "run"), "--domain-id",
-                str(domain), *([] if pin else ["--no-pin"]), domain_id=domain)
+    proc = cpi2(
+        "run",
+        "--rollouts",
+        "200",
+        "--workers",
+        "2",
+        "--out",
+        str(tmp_path / "run"),
+        "--domain-id",
+        str(domain),
+        *([] if pin else ["--no-pin"]),
+        domain_id=domain,
+    )
     try:
         wait_for_line(proc, "epoch    0:")
-        kids = {" ".join(c.cmdline()): c for c in psutil.Process(proc.pid).children(recursive=True)}
+        kids = {
+            " ".join(c.cmdline()): c for c in psutil.Process(proc.pid).children(recursive=True)
+        }
         aff = {}
         for cmd, c in kids.items():
             for ns in ("worker_0", "worker_1"):
@@ -422,15 +628,19 @@ def test_worker_pairs_are_pinned_to_one_cpu(pin, tmp_path):
     assert len(aff) == 5, aff
     assert aff.pop("learner") == cores
     if pin and len(cores) > 1:
-        assert aff == {(ns, node): [cores[i % len(cores)]] for i, ns in enumerate(("worker_0", "worker_1"))
-                       for node in ("simulator_node", "impedance_controller_node")}
+        assert aff == {
+            (ns, node): [cores[i % len(cores)]]
+            for i, ns in enumerate(("worker_0", "worker_1"))
+            for node in ("simulator_node", "impedance_controller_node")
+        }
     else:
         assert all(v == cores for v in aff.values()), aff
 
 
 def test_recording_without_hidden_subscriptions_gives_the_same_results(tmp_path):
     """On an rclpy that keeps its subscription list elsewhere, the learner's recording
-    subscriptions stay with the executor (spun, not polled): the same numbers and bags."""
+    subscriptions stay with the executor (spun, not polled): the same numbers and bags.
+    """
     import sys
 
     from graph_util import ros_env
@@ -438,15 +648,40 @@ def test_recording_without_hidden_subscriptions_gives_the_same_results(tmp_path)
     from cpi2_ros.bags import bag_summary
 
     env = ros_env(fresh_domain_id())
-    workers = [subprocess.Popen([str(BIN / exe), "--ros-args", "-p", "step_reliability:=reliable"], env=env,
-                                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-               for exe in ("simulator_node", "impedance_controller_node")]
+    workers = [
+        subprocess.Popen(
+            [str(BIN / exe), "--ros-args", "-p", "step_reliability:=reliable"],
+            env=env,
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+        )
+        for exe in ("simulator_node", "impedance_controller_node")
+    ]
     out = tmp_path / "run"
-    script = ("import sys; import cpi2_ros.ros.learner_node as L; L._hide = lambda node, sub: False; "
-              "sys.exit(L.main(sys.argv))")
-    code, stdout = learner_to_exit([sys.executable, "-c", script, "--ros-args", "-p", "rollouts:=15", "-p", "seed:=3",
-                                    "-p", f"out_dir:={out}", "-p", "write_figures:=false",
-                                    "-p", "record:=['state','command']"], env, workers)
+    script = (
+        "import sys; import cpi2_ros.ros.learner_node as L; L._hide = lambda node, sub: False; "
+        "sys.exit(L.main(sys.argv))"
+    )
+    code, stdout = learner_to_exit(
+        [
+            sys.executable,
+            "-c",
+            script,
+            "--ros-args",
+            "-p",
+            "rollouts:=15",
+            "-p",
+            "seed:=3",
+            "-p",
+            f"out_dir:={out}",
+            "-p",
+            "write_figures:=false",
+            "-p",
+            "record:=['state','command']",
+        ],
+        env,
+        workers,
+    )
     assert code == 0, stdout
     assert_same(out, reference(15, 3))
     counts = bag_summary(out / "bags" / "epoch_0001.mcap")["counts"]
@@ -471,14 +706,22 @@ sys.exit(run_nodes((Done,), [sys.argv[0]], shutdown_timeout_s=float(sys.argv[1])
 
 def test_a_node_whose_ros_shutdown_hangs_still_ends_with_its_status():
     """A node process never hangs at exit (``cpi2 run`` waits for its learner): past the timeout
-    it warns and ends with the status it would have had."""
+    it warns and ends with the status it would have had.
+    """
     import sys
 
     from graph_util import ros_env
 
     t0 = time.monotonic()
-    p = subprocess.run([sys.executable, "-c", STUCK_AT_EXIT, "1.0"], env=ros_env(fresh_domain_id()),
-                       capture_output=True, text=True, timeout=60)
+    p = subprocess.run(
+        [sys.executable, "-c", STUCK_AT_EXIT, "1.0"],
+        env=ros_env(fresh_domain_id()),
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert p.returncode == 3, p.stderr[-2000:]
-    assert "did not finish within 1 s" in p.stderr and "stuck_at_exit had stopped" in p.stderr, p.stderr
+    assert "did not finish within 1 s" in p.stderr and "stuck_at_exit had stopped" in p.stderr, (
+        p.stderr
+    )
     assert time.monotonic() - t0 < 40  # not the 120 s of the hung destroy_node

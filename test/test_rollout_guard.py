@@ -3,8 +3,15 @@
 import numpy as np
 import pytest
 
-from cpi2_ros.ros.rollout_guard import (START_FIELDS, StallTimeout, StartGate, policy_check, policy_check_holds,
-                                        start_check, start_record)
+from cpi2_ros.ros.rollout_guard import (
+    START_FIELDS,
+    StallTimeout,
+    StartGate,
+    policy_check,
+    policy_check_holds,
+    start_check,
+    start_record,
+)
 
 
 def test_every_field_of_a_start_is_in_its_check():
@@ -19,13 +26,19 @@ def test_every_field_of_a_start_is_in_its_check():
             d = list(rec)
             d[i] = new
             verdict = gate.judge(d, ())
-            assert verdict is not None and verdict[0] in ("start_check", "start_token", "start_layout"), (i, new)
+            assert verdict is not None and verdict[0] in (
+                "start_check",
+                "start_token",
+                "start_layout",
+            ), (i, new)
     assert start_check(1, 42, 250, 0, 0) != start_check(2, 42, 250, 0, 0)  # keyed by the token
 
 
 def test_gate_orders_rollout_ids_and_reads_the_token():
     any_learner, mine = StartGate(0), StartGate(7)
-    assert any_learner.judge(list(start_record(99, 5, 250, 0, 0)), ()) is None  # token 0: any learner's
+    assert (
+        any_learner.judge(list(start_record(99, 5, 250, 0, 0)), ()) is None
+    )  # token 0: any learner's
     assert mine.judge(list(start_record(99, 5, 250, 0, 0)), ())[0] == "start_token"
     assert mine.judge(list(start_record(7, 5, 250, 0, 0)), (5,))[0] == "start_stale"
     assert mine.judge(list(start_record(7, 5, 250, 0, 1)), (3, 5))[0] == "start_stale"
@@ -35,14 +48,20 @@ def test_gate_orders_rollout_ids_and_reads_the_token():
     assert mine.judge(bad_queue, ())[0] == "start_layout"
     # a stalled rollout gives way to any start whose check holds, but not to a changed one
     assert mine.judge(list(start_record(7, 2, 250, 0, 0)), (5,), stalled=True) is None
-    assert mine.judge(list(start_record(7, 5, 250, 0, 0)), (5,), stalled=True)[0] == "start_stale"  # its own copy
+    assert (
+        mine.judge(list(start_record(7, 5, 250, 0, 0)), (5,), stalled=True)[0] == "start_stale"
+    )  # its own copy
     changed = list(start_record(7, 2, 250, 0, 0))
     changed[1] += 1
     assert mine.judge(changed, (5,), stalled=True)[0] == "start_check"
 
 
 def test_policy_check_covers_names_shapes_values_and_token():
-    f = {"rollout_id": np.array([3.0]), "mu": np.arange(6.0).reshape(3, 2), "token": np.array([5.0])}
+    f = {
+        "rollout_id": np.array([3.0]),
+        "mu": np.arange(6.0).reshape(3, 2),
+        "token": np.array([5.0]),
+    }
     c = policy_check(5, f, "cdmp")
     assert c == int(c) and 0 <= c < 2**48
     good = {**f, "check": np.array([c])}
@@ -62,7 +81,9 @@ def test_stall_timeout_follows_the_median_within_its_bounds():
     for d in (0.03, 0.031, 0.029):
         st.observe(d)
     assert st.median == pytest.approx(0.03) and st.limit() == 0.6 == pytest.approx(20 * 0.03)
-    assert st.limit(attempts=2) == pytest.approx(1.2) and st.limit(attempts=30) == 10.0  # doubles per re-run
+    assert (
+        st.limit(attempts=2) == pytest.approx(1.2) and st.limit(attempts=30) == 10.0
+    )  # doubles per re-run
     st2 = StallTimeout(cap=10.0)
     for _ in range(5):
         st2.observe(0.001)

@@ -31,8 +31,20 @@ RECORD = ('state', 'command', 'stiffness', 'desired', 'clock')
 @pytest.fixture(scope='module')
 def run(tmp_path_factory):
     out, domain = tmp_path_factory.mktemp('ros_user') / 'run', fresh_domain_id()
-    proc = cpi2('run', '--rollouts', '20', '--seed', '1', '--out', str(out), '--domain-id', str(domain),
-                '--record', *RECORD, domain_id=domain)
+    proc = cpi2(
+        'run',
+        '--rollouts',
+        '20',
+        '--seed',
+        '1',
+        '--out',
+        str(out),
+        '--domain-id',
+        str(domain),
+        '--record',
+        *RECORD,
+        domain_id=domain,
+    )
     try:
         stdout = communicate(proc)
     finally:
@@ -89,12 +101,20 @@ def test_foxglove_layout_names_only_what_the_bags_hold(run):
 
     layout = json.loads(LAYOUT.read_text())
     config = layout['configById']
-    assert sorted(_panel_ids(layout['layout'])) == sorted(config)  # every panel placed, none missing
+    assert sorted(_panel_ids(layout['layout'])) == sorted(
+        config
+    )  # every panel placed, none missing
     for key, panel in config.items():
         assert re.fullmatch(r'(Plot|RawMessages)![a-z]+', key) and panel['foxglovePanelTitle'], key
     paths = _message_paths(config)
-    assert {'/state.data[3]', '/state.data[4]', '/stiffness.data[0]', '/stiffness.data[1]', '/stiffness.data[3]',
-            '/learning/noiseless_cost.data'} <= set(paths)  # x, y against time; K_t; the cost per epoch
+    assert {
+        '/state.data[3]',
+        '/state.data[4]',
+        '/stiffness.data[0]',
+        '/stiffness.data[1]',
+        '/stiffness.data[3]',
+        '/learning/noiseless_cost.data',
+    } <= set(paths)  # x, y against time; K_t; the cost per epoch
     bag = sorted((run / 'bags').glob('epoch_*.mcap'))[-1]
     first = {}
     for topic, _, _, msg in read_messages(bag):
@@ -112,7 +132,11 @@ def test_foxglove_layout_names_only_what_the_bags_hold(run):
     _, _, _, x, _ = mh.parse_state(first['/state'])
     assert [_resolve(first['/state'], f'.data[{i}]') for i in (3, 4)] == x.tolist()
     K = mh.parse_stiffness(first['/stiffness'])
-    assert [_resolve(first['/stiffness'], f'.data[{i}]') for i in (0, 1, 3)] == [K[0, 0], K[0, 1], K[1, 1]]
+    assert [_resolve(first['/stiffness'], f'.data[{i}]') for i in (0, 1, 3)] == [
+        K[0, 0],
+        K[0, 1],
+        K[1, 1],
+    ]
 
 
 # ------------------------------------------------------------------ export
@@ -125,7 +149,11 @@ def _evaluation_rollouts(bag: Path):
 
     data = read_rollouts(bag, bag_summary(bag)['types'], [])
     learned = data['learned_policy']
-    return [r for r in data['rollouts'].values() if r.policy is not None and same_theta(r.policy, learned)]
+    return [
+        r
+        for r in data['rollouts'].values()
+        if r.policy is not None and same_theta(r.policy, learned)
+    ]
 
 
 def test_export_at_the_graph_rate_is_what_the_controller_published(run, tmp_path):
@@ -143,14 +171,17 @@ def test_export_at_the_graph_rate_is_what_the_controller_published(run, tmp_path
         K = np.array(r.stiffness)
         x_d = np.array([p for _, p in r.desired])
         assert len(data) == len(K) == len(x_d) == 250
-        assert np.array_equal(np.column_stack([data[n] for n in ('K_xx', 'K_xy', 'K_yx', 'K_yy')]),
-                              K.reshape(-1, 4)), bag.name
+        assert np.array_equal(
+            np.column_stack([data[n] for n in ('K_xx', 'K_xy', 'K_yx', 'K_yy')]), K.reshape(-1, 4)
+        ), bag.name
         assert np.array_equal(np.column_stack([data['xd_x'], data['xd_y']]), x_d), bag.name
         # the step times: the desired messages' stamps are the rollout's own sim time, from its start
         stamps = np.array([s for s, _ in r.desired]) - r.desired[0][0]
         np.testing.assert_allclose(data['t'] * 1e9, stamps, rtol=0, atol=1.0)
         # the run folder gives the same file for that epoch
-        _export(str(run), '--epoch', str(e), '--format', 'csv', '--out', str(tmp_path / f'run{e}.csv'))
+        _export(
+            str(run), '--epoch', str(e), '--format', 'csv', '--out', str(tmp_path / f'run{e}.csv')
+        )
         from_run = np.genfromtxt(tmp_path / f'run{e}.csv', delimiter=',', names=True)
         assert all(np.array_equal(from_run[n], data[n]) for n in names)
 
@@ -166,13 +197,28 @@ def test_exported_yaml_reproduces_the_run_noiseless_cost(run, tmp_path):
     cfg['task'] = {k: v for k, v in cfg['task'].items() if k != 'name'}
     settings = load_settings(results['task'], cfg)
     history = [json.loads(line) for line in (run / 'history.jsonl').read_text().splitlines()]
-    for e, want in ((None, results['algorithms']['cpi2']['final_noiseless_cost'][0]),
-                    (0, history[0]['noiseless_cost'][0])):
+    for e, want in (
+        (None, results['algorithms']['cpi2']['final_noiseless_cost'][0]),
+        (0, history[0]['noiseless_cost'][0]),
+    ):
         out = tmp_path / f'skill_{e}.yaml'
-        _export(str(run), *(() if e is None else ('--epoch', str(e))), '--out', str(out), '--rate', '1000')
+        _export(
+            str(run),
+            *(() if e is None else ('--epoch', str(e))),
+            '--out',
+            str(out),
+            '--rate',
+            '1000',
+        )
         policy, theta, meta = load_exported(out)
-        traj = rollout(policy.schedules(theta[None]), policy.kappa, plant_from_settings(settings),
-                       settings['plant']['x0'], settings['plant']['v0'], engine='numpy')
+        traj = rollout(
+            policy.schedules(theta[None]),
+            policy.kappa,
+            plant_from_settings(settings),
+            settings['plant']['x0'],
+            settings['plant']['v0'],
+            engine='numpy',
+        )
         cost = float(make_task(settings).total_cost(traj)[0])
         print(f'epoch {meta["source"]["epoch"]}: exported policy cost {cost!r}, recorded {want!r}')
         assert abs(cost - want) <= 1e-12 * abs(want)
@@ -187,5 +233,11 @@ def test_run_files_have_the_mode_of_the_other_files(run):
     umask = os.umask(0)
     os.umask(umask)
     modes = {p.name: stat.S_IMODE(p.stat().st_mode) for p in run.iterdir() if p.is_file()}
-    assert {'results.json', 'checkpoint.json', 'run.json', 'history.jsonl', 'settings.yaml'} <= set(modes)
+    assert {
+        'results.json',
+        'checkpoint.json',
+        'run.json',
+        'history.jsonl',
+        'settings.yaml',
+    } <= set(modes)
     assert set(modes.values()) == {0o666 & ~umask}, modes

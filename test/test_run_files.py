@@ -31,7 +31,9 @@ def test_arrays_round_trip_exactly():
         assert np.array_equal(back[key], state[key], equal_nan=True)
         assert back[key].tobytes() == state[key].tobytes()  # -0.0 and the NaN's bits too
     assert back["big_endian"].dtype.isnative and np.array_equal(back["big_endian"], np.arange(4.0))
-    assert np.array_equal(back["nested"]["list"][0], np.ones(2)) and back["nested"]["list"][1:] == [3, "x"]
+    assert np.array_equal(back["nested"]["list"][0], np.ones(2)) and back["nested"]["list"][
+        1:
+    ] == [3, "x"]
     assert back["nested"]["none"] is None and back["rng"] == state["rng"]
     assert back["mean"].flags.writeable  # the learner updates it in place
 
@@ -45,11 +47,14 @@ def test_numeric_arrays_are_base64_and_lists_still_decode():
     assert np.array_equal(decode_state(old)["a"], [[1.0, 2.0]])
 
 
-@pytest.mark.parametrize("bad", [
-    {"__ndarray_b64__": "not base64!", "dtype": "<f8", "shape": [1]},
-    {"__ndarray_b64__": "AAAA", "dtype": "<f8", "shape": [1]},  # 3 bytes: no whole float
-    {"__ndarray_b64__": "AAAAAAAAAAA=", "dtype": "<f8", "shape": [2]},  # one float, two wanted
-])
+@pytest.mark.parametrize(
+    "bad",
+    [
+        {"__ndarray_b64__": "not base64!", "dtype": "<f8", "shape": [1]},
+        {"__ndarray_b64__": "AAAA", "dtype": "<f8", "shape": [1]},  # 3 bytes: no whole float
+        {"__ndarray_b64__": "AAAAAAAAAAA=", "dtype": "<f8", "shape": [2]},  # one float, two wanted
+    ],
+)
 def test_corrupt_arrays_raise_value_error(bad):
     with pytest.raises(ValueError):
         decode_state({"a": bad})
@@ -59,7 +64,10 @@ def test_history_lines(tmp_path):
     path = tmp_path / "history.jsonl"
     for e in range(3):
         append_json_line(path, {"epoch": e, "mean": [e, 0.5]})
-    assert read_json_lines(path, 2) == [{"epoch": 0, "mean": [0, 0.5]}, {"epoch": 1, "mean": [1, 0.5]}]
+    assert read_json_lines(path, 2) == [
+        {"epoch": 0, "mean": [0, 0.5]},
+        {"epoch": 1, "mean": [1, 0.5]},
+    ]
     with path.open("a") as fh:
         fh.write('{"epoch": 3, "me')  # cut short by a crash: past what the checkpoint covers
     assert [ln["epoch"] for ln in read_json_lines(path, 3)] == [0, 1, 2]
@@ -83,7 +91,9 @@ def test_ordered_writes_keep_order_and_raise_failures(tmp_path):
         append_text(tmp_path / "log", text)
 
     for i in range(5):
-        files.submit(slow if i == 0 else append_text, *(() if i == 0 else (tmp_path / "log",)), f"{i}\n")
+        files.submit(
+            slow if i == 0 else append_text, *(() if i == 0 else (tmp_path / "log",)), f"{i}\n"
+        )
     files.wait()
     assert (tmp_path / "log").read_text() == "0\n1\n2\n3\n4\n"
     assert threads and threads[0] != main  # off the caller's thread
@@ -121,8 +131,12 @@ def test_epoch_commit_writes_bag_history_checkpoint_in_order(tmp_path):
 
     EpochCommit(tmp_path)(0, publish, '{"epoch": 0}\n', '{"epoch": 0}')
     assert seen == [("bag", False, False)]
-    assert (tmp_path / HISTORY).read_text() == '{"epoch": 0}\n' and (tmp_path / CHECKPOINT).read_text() == '{"epoch": 0}'
-    EpochCommit(tmp_path, crash_after=("bag", 5))(1, None, '{"epoch": 1}\n', '{"epoch": 1}')  # another epoch: no kill
+    assert (tmp_path / HISTORY).read_text() == '{"epoch": 0}\n' and (
+        tmp_path / CHECKPOINT
+    ).read_text() == '{"epoch": 0}'
+    EpochCommit(tmp_path, crash_after=("bag", 5))(
+        1, None, '{"epoch": 1}\n', '{"epoch": 1}'
+    )  # another epoch: no kill
     assert read_json_lines(tmp_path / HISTORY, 2) == [{"epoch": 0}, {"epoch": 1}]
 
 
@@ -131,18 +145,31 @@ def test_recover_run_folder_clears_leftovers_and_names_bags_past_the_checkpoint(
 
     bags = tmp_path / "bags"
     bags.mkdir()
-    for name in ("epoch_0000.mcap", "epoch_0001.mcap", "epoch_0002.mcap", "epoch_0002.mcap.partial",
-                 "epoch_0003.mcap.partial", "notes.mcap"):
+    for name in (
+        "epoch_0000.mcap",
+        "epoch_0001.mcap",
+        "epoch_0002.mcap",
+        "epoch_0002.mcap.partial",
+        "epoch_0003.mcap.partial",
+        "notes.mcap",
+    ):
         (bags / name).write_bytes(b"x")
     (tmp_path / ".checkpoint.json.abc").write_text("{")
     (tmp_path / "checkpoint.json").write_text("{}")
     past, removed = recover_run_folder(tmp_path, covered=0)
     assert sorted(past) == [1, 2] and past[2] == bags / "epoch_0002.mcap"
-    assert sorted(p.name for p in removed) == [".checkpoint.json.abc", "epoch_0002.mcap.partial",
-                                                "epoch_0003.mcap.partial"]
+    assert sorted(p.name for p in removed) == [
+        ".checkpoint.json.abc",
+        "epoch_0002.mcap.partial",
+        "epoch_0003.mcap.partial",
+    ]
     assert sorted(finished_bags(tmp_path)) == [0, 1, 2] and (bags / "notes.mcap").exists()
     assert (tmp_path / "checkpoint.json").exists()
-    assert sorted(recover_run_folder(tmp_path, covered=-1)[0]) == [0, 1, 2]  # no checkpoint: all run again
+    assert sorted(recover_run_folder(tmp_path, covered=-1)[0]) == [
+        0,
+        1,
+        2,
+    ]  # no checkpoint: all run again
 
 
 @pytest.mark.parametrize("umask", [0o022, 0o077, 0o002])

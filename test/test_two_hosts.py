@@ -44,10 +44,21 @@ def test_learner_and_two_workers_in_two_network_namespaces(th, tmp_path):
     from cpi2_ros.core.experiment import Session
     from cpi2_ros.core.settings import load_settings
 
-    r = th.run_two_hosts(tmp_path, workers=2, rollouts=ROLLOUTS, seed=SEED, domain=fresh_domain_id())
+    r = th.run_two_hosts(
+        tmp_path, workers=2, rollouts=ROLLOUTS, seed=SEED, domain=fresh_domain_id()
+    )
     assert r["status"] == 0, "\n".join(r["tail"])
-    s = load_settings("via-points", overrides={"experiment": {"seeds": 1, "seed_offset": SEED, "rollouts": ROLLOUTS,
-                                                              "algorithms": ["cpi2"]}})
+    s = load_settings(
+        "via-points",
+        overrides={
+            "experiment": {
+                "seeds": 1,
+                "seed_offset": SEED,
+                "rollouts": ROLLOUTS,
+                "algorithms": ["cpi2"],
+            }
+        },
+    )
     ref = Session(s, "cpi2", [SEED]).run_all().result()["noiseless_cost"][0]
     np.testing.assert_allclose(r["noiseless_cost"], ref, rtol=1e-9, atol=0)
     # both remote workers ran rollouts; their reports came over the veth (one report is N x 7 doubles)
@@ -55,5 +66,12 @@ def test_learner_and_two_workers_in_two_network_namespaces(th, tmp_path):
     reports = sum(r["rollouts_per_worker"].values())
     assert reports >= ROLLOUTS
     assert r["veth_bytes_into_learner_ns"] >= reports * N * 7 * 8, r
-    print({k: r[k] for k in ("steps_per_s", "netem", "veth_bytes_into_learner_ns", "rollouts_per_worker")})
-    assert not subprocess.run(["ip", "netns", "list"], capture_output=True, text=True).stdout.count(r["learner_ns"])
+    print(
+        {
+            k: r[k]
+            for k in ("steps_per_s", "netem", "veth_bytes_into_learner_ns", "rollouts_per_worker")
+        }
+    )
+    assert not subprocess.run(
+        ["ip", "netns", "list"], capture_output=True, text=True
+    ).stdout.count(r["learner_ns"])

@@ -26,7 +26,13 @@ builds its types from the embedded schemas), and ``ros2 bag info`` / ``ros2 bag 
 
 from .reader import bag_summary, message_class, read_messages, read_raw
 from .rosbag2 import QOS_PRESETS, format_qos_profiles
-from .writer import BAG_METADATA_NAME, PARTIAL_SUFFIX, START_METADATA_NAME, STATUS_METADATA_NAME, EpochBagWriter
+from .writer import (
+    BAG_METADATA_NAME,
+    PARTIAL_SUFFIX,
+    START_METADATA_NAME,
+    STATUS_METADATA_NAME,
+    EpochBagWriter,
+)
 
 __all__ = [
     'BAG_METADATA_NAME',

@@ -76,8 +76,9 @@ class _Scan:
             return
         with fh:
             # a record cannot be longer than the file: stops garbage lengths early
-            reader = StreamReader(fh, emit_chunks=True, validate_crcs=True,
-                                  record_size_limit=max(size, 1))
+            reader = StreamReader(
+                fh, emit_chunks=True, validate_crcs=True, record_size_limit=max(size, 1)
+            )
             records = reader.records
             while True:
                 try:
@@ -87,8 +88,7 @@ class _Scan:
                     return
                 except Exception as exc:  # noqa: BLE001 - truncated or corrupt tail
                     detail = f'{type(exc).__name__}: {exc}' if str(exc) else type(exc).__name__
-                    self.errors.append(f'stopped reading at byte {fh.tell()} of {size}: '
-                                       f'{detail}')
+                    self.errors.append(f'stopped reading at byte {fh.tell()} of {size}: {detail}')
                     return
                 if isinstance(record, Chunk):
                     self.compressions[record.compression or 'none'] += 1
@@ -185,6 +185,7 @@ def read_messages(path, decoder: str = 'mcap_ros2') -> Iterator[tuple[str, str, 
     decoders: dict[int, Any] = {}
     if decoder == 'mcap_ros2':
         from mcap_ros2.decoder import DecoderFactory
+
         factory = DecoderFactory()
     else:
         from rclpy.serialization import deserialize_message
@@ -196,11 +197,13 @@ def read_messages(path, decoder: str = 'mcap_ros2') -> Iterator[tuple[str, str, 
             if decoder == 'mcap_ros2':
                 decode = factory.decoder_for(channel.message_encoding, schema)
                 if decode is None:
-                    raise McapError(f'no ROS 2 decoder for topic {channel.topic!r} '
-                                    f'(encoding {channel.message_encoding!r})')
+                    raise McapError(
+                        f'no ROS 2 decoder for topic {channel.topic!r} '
+                        f'(encoding {channel.message_encoding!r})'
+                    )
             else:
                 cls = message_class(scan.type_of(channel))
-                decode = (lambda c: (lambda data: deserialize_message(data, c)))(cls)
+                decode = (lambda c: lambda data: deserialize_message(data, c))(cls)
             decoders[msg.channel_id] = decode
         yield channel.topic, scan.type_of(channel), msg.log_time, decode(msg.data)
 
@@ -248,11 +251,14 @@ def bag_summary(path) -> dict[str, Any]:
     if scan.corrupt_chunks:
         reasons.append(f'{scan.corrupt_chunks} corrupt chunk(s)')
     if scan.statistics is not None and scan.statistics.message_count != scan.message_count:
-        reasons.append(f'statistics count {scan.statistics.message_count} messages, '
-                       f'{scan.message_count} read')
+        reasons.append(
+            f'statistics count {scan.statistics.message_count} messages, {scan.message_count} read'
+        )
     if status.get('complete', 'true') != 'true':
-        reasons.append('marked incomplete by its writer'
-                       + (f" ({status['error']})" if status.get('error') else ''))
+        reasons.append(
+            'marked incomplete by its writer'
+            + (f" ({status['error']})" if status.get('error') else '')
+        )
     if p.name.endswith(PARTIAL_SUFFIX):
         reasons.append('name ends in .partial')
     try:

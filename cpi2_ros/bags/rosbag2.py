@@ -25,8 +25,16 @@ import yaml
 
 from msg_helpers.schema import schema_text, type_hash
 
-__all__ = ['DURATION_INFINITE', 'QOS_PRESETS', 'ROSBAG2_METADATA_VERSION', 'bag_info', 'channel_metadata',
-           'format_qos_profiles', 'schema_record', 'serialized_metadata']
+__all__ = [
+    'DURATION_INFINITE',
+    'QOS_PRESETS',
+    'ROSBAG2_METADATA_VERSION',
+    'bag_info',
+    'channel_metadata',
+    'format_qos_profiles',
+    'schema_record',
+    'serialized_metadata',
+]
 
 ROSBAG2_METADATA_VERSION = 9
 
@@ -56,10 +64,8 @@ QOS_PRESETS: dict[str, dict[str, Any]] = {
 _QOS_ENUMS = {
     'history': {'system_default', 'keep_last', 'keep_all', 'unknown'},
     'reliability': {'system_default', 'reliable', 'best_effort', 'best_available', 'unknown'},
-    'durability': {'system_default', 'transient_local', 'volatile', 'best_available',
-                   'unknown'},
-    'liveliness': {'system_default', 'automatic', 'manual_by_topic', 'best_available',
-                   'unknown'},
+    'durability': {'system_default', 'transient_local', 'volatile', 'best_available', 'unknown'},
+    'liveliness': {'system_default', 'automatic', 'manual_by_topic', 'best_available', 'unknown'},
 }
 _QOS_DURATIONS = ('deadline', 'lifespan', 'liveliness_lease_duration')
 
@@ -102,16 +108,19 @@ def _normalize_qos(qos) -> list[dict[str, Any]]:
         return [p for item in qos for p in _normalize_qos(item)]
     if isinstance(qos, str):
         if qos not in QOS_PRESETS:
-            raise ValueError(f'unknown QoS preset {qos!r}; use one of {sorted(QOS_PRESETS)} '
-                             'or a dict')
+            raise ValueError(
+                f'unknown QoS preset {qos!r}; use one of {sorted(QOS_PRESETS)} or a dict'
+            )
         overrides: Mapping[str, Any] = QOS_PRESETS[qos]
     elif isinstance(qos, Mapping):
         overrides = qos
     elif hasattr(qos, 'reliability') and hasattr(qos, 'history'):
         overrides = _qos_from_rclpy(qos)
     else:
-        raise TypeError(f'QoS must be a preset name, a dict, an rclpy QoSProfile or a list, '
-                        f'got {type(qos).__name__}')
+        raise TypeError(
+            f'QoS must be a preset name, a dict, an rclpy QoSProfile or a list, '
+            f'got {type(qos).__name__}'
+        )
     unknown = set(overrides) - set(_QOS_DEFAULTS)
     if unknown:
         raise ValueError(f'unknown QoS keys {sorted(unknown)}')
@@ -140,9 +149,16 @@ def _qos_key(qos) -> tuple | None:
         return ('preset', qos)
     if hasattr(qos, 'reliability') and hasattr(qos, 'history') and not isinstance(qos, Mapping):
         try:
-            return ('rclpy', qos.history.name, int(qos.depth), qos.reliability.name, qos.durability.name,
-                    qos.liveliness.name, bool(qos.avoid_ros_namespace_conventions),
-                    *(getattr(qos, k).nanoseconds for k in _QOS_DURATIONS))
+            return (
+                'rclpy',
+                qos.history.name,
+                int(qos.depth),
+                qos.reliability.name,
+                qos.durability.name,
+                qos.liveliness.name,
+                bool(qos.avoid_ros_namespace_conventions),
+                *(getattr(qos, k).nanoseconds for k in _QOS_DURATIONS),
+            )
         except AttributeError:
             return None
     return None
@@ -150,7 +166,8 @@ def _qos_key(qos) -> tuple | None:
 
 def _offered_qos(qos) -> tuple[list[dict[str, Any]], str]:
     """The normalized profiles and their rosbag2 text; the same few profiles are registered
-    in every epoch's bag, so those given by name or as rclpy profiles are built once."""
+    in every epoch's bag, so those given by name or as rclpy profiles are built once.
+    """
     key = _qos_key(qos)
     hit = _OFFERED_QOS.get(key) if key is not None else None
     if hit is None:
@@ -162,18 +179,23 @@ def _offered_qos(qos) -> tuple[list[dict[str, Any]], str]:
 
 
 def _qos_dicts(profiles: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
-    return [{
-        'history': p['history'],
-        'depth': p['depth'],
-        'reliability': p['reliability'],
-        'durability': p['durability'],
-        'deadline': {'sec': p['deadline'][0], 'nsec': p['deadline'][1]},
-        'lifespan': {'sec': p['lifespan'][0], 'nsec': p['lifespan'][1]},
-        'liveliness': p['liveliness'],
-        'liveliness_lease_duration': {'sec': p['liveliness_lease_duration'][0],
-                                      'nsec': p['liveliness_lease_duration'][1]},
-        'avoid_ros_namespace_conventions': p['avoid_ros_namespace_conventions'],
-    } for p in profiles]
+    return [
+        {
+            'history': p['history'],
+            'depth': p['depth'],
+            'reliability': p['reliability'],
+            'durability': p['durability'],
+            'deadline': {'sec': p['deadline'][0], 'nsec': p['deadline'][1]},
+            'lifespan': {'sec': p['lifespan'][0], 'nsec': p['lifespan'][1]},
+            'liveliness': p['liveliness'],
+            'liveliness_lease_duration': {
+                'sec': p['liveliness_lease_duration'][0],
+                'nsec': p['liveliness_lease_duration'][1],
+            },
+            'avoid_ros_namespace_conventions': p['avoid_ros_namespace_conventions'],
+        }
+        for p in profiles
+    ]
 
 
 def format_qos_profiles(qos="reliable") -> str:
@@ -229,11 +251,11 @@ def format_qos_profiles(qos="reliable") -> str:
         lines.append(f"  liveliness: {p['liveliness']}")
         d = p['liveliness_lease_duration']
         lines += ['  liveliness_lease_duration:', f'    sec: {d[0]}', f'    nsec: {d[1]}']
-        lines.append('  avoid_ros_namespace_conventions: '
-                     f"{'true' if p['avoid_ros_namespace_conventions'] else 'false'}")
+        lines.append(
+            '  avoid_ros_namespace_conventions: '
+            f"{'true' if p['avoid_ros_namespace_conventions'] else 'false'}"
+        )
     return '\n'.join(lines)
-
-
 
 
 # ------------------------------------------------------------------ schemas and channels
@@ -250,7 +272,9 @@ def schema_record(type_name: str) -> tuple[str, str, bytes]:
     return type_name, 'ros2msg', schema_text(type_name).encode()
 
 
-def channel_metadata(type_name: str, qos="reliable") -> tuple[list[dict[str, Any]], dict[str, str]]:
+def channel_metadata(
+    type_name: str, qos="reliable"
+) -> tuple[list[dict[str, Any]], dict[str, str]]:
     """The normalized QoS offers of a channel and its MCAP channel metadata.
 
     Parameters
@@ -280,8 +304,13 @@ def _yaml_block(data) -> str:
 
 
 def _topic_metadata(t) -> dict[str, Any]:
-    return {'name': t.name, 'type': t.type_name, 'serialization_format': 'cdr',
-            'offered_qos_profiles': _qos_dicts(t.qos), 'type_description_hash': t.type_hash}
+    return {
+        'name': t.name,
+        'type': t.type_name,
+        'serialization_format': 'cdr',
+        'offered_qos_profiles': _qos_dicts(t.qos),
+        'type_description_hash': t.type_hash,
+    }
 
 
 _TOPIC_YAML: dict[tuple, str] = {}
@@ -298,8 +327,14 @@ def _topic_yaml(t) -> str:
     return text
 
 
-def bag_info(file_name: str, topics: Sequence, message_count: int, start_ns: int | None,
-             end_ns: int | None, custom_data: Mapping[str, str]) -> dict[str, Any]:
+def bag_info(
+    file_name: str,
+    topics: Sequence,
+    message_count: int,
+    start_ns: int | None,
+    end_ns: int | None,
+    custom_data: Mapping[str, str],
+) -> dict[str, Any]:
     """The rosbag2 ``metadata.yaml`` content of a one-file bag, as a dict.
 
     Parameters
@@ -322,19 +357,24 @@ def bag_info(file_name: str, topics: Sequence, message_count: int, start_ns: int
         'duration': {'nanoseconds': duration},
         'starting_time': {'nanoseconds_since_epoch': start},
         'message_count': message_count,
-        'topics_with_message_count': [{
-            'topic_metadata': _topic_metadata(t),
-            'message_count': t.count,
-        } for t in topics],
+        'topics_with_message_count': [
+            {
+                'topic_metadata': _topic_metadata(t),
+                'message_count': t.count,
+            }
+            for t in topics
+        ],
         'compression_format': '',
         'compression_mode': '',
         'relative_file_paths': [file_name],
-        'files': [{
-            'path': file_name,
-            'starting_time': {'nanoseconds_since_epoch': start},
-            'duration': {'nanoseconds': duration},
-            'message_count': message_count,
-        }],
+        'files': [
+            {
+                'path': file_name,
+                'starting_time': {'nanoseconds_since_epoch': start},
+                'duration': {'nanoseconds': duration},
+                'message_count': message_count,
+            }
+        ],
         'custom_data': dict(custom_data),
         'ros_distro': os.environ.get('ROS_DISTRO') or 'kilted',
     }
@@ -351,6 +391,8 @@ def serialized_metadata(info: Mapping[str, Any], topics: Sequence) -> str:
     keys = list(info)
     cut = keys.index('topics_with_message_count')
     head = _yaml_block({k: info[k] for k in keys[:cut]})
-    tail = _yaml_block({k: info[k] for k in keys[cut + 1:]})
+    tail = _yaml_block({k: info[k] for k in keys[cut + 1 :]})
     blocks = ''.join(f'{_topic_yaml(t)}  message_count: {t.count}\n' for t in topics)
-    return (head + 'topics_with_message_count:' + ('\n' + blocks if blocks else ' []\n') + tail).strip()
+    return (
+        head + 'topics_with_message_count:' + ('\n' + blocks if blocks else ' []\n') + tail
+    ).strip()

@@ -46,7 +46,13 @@ from msg_helpers.schema import type_name_of
 
 from .rosbag2 import bag_info, channel_metadata, schema_record, serialized_metadata
 
-__all__ = ['BAG_METADATA_NAME', 'PARTIAL_SUFFIX', 'START_METADATA_NAME', 'STATUS_METADATA_NAME', 'EpochBagWriter']
+__all__ = [
+    'BAG_METADATA_NAME',
+    'PARTIAL_SUFFIX',
+    'START_METADATA_NAME',
+    'STATUS_METADATA_NAME',
+    'EpochBagWriter',
+]
 
 #: Name of the MCAP metadata record holding the writer's ``metadata`` dict, final values.
 BAG_METADATA_NAME = 'cpi2_epoch'
@@ -59,6 +65,7 @@ PARTIAL_SUFFIX = '.partial'
 
 try:
     from importlib.metadata import version as _pkg_version
+
     _VERSION = _pkg_version('cpi2_ros')
 except Exception:  # noqa: BLE001 - not installed as a distribution
     _VERSION = '0.1.0'
@@ -75,14 +82,26 @@ def _metadata_strings(data: Mapping | None) -> dict[str, str]:
     """MCAP metadata is str -> str: keep strings, JSON-encode anything else."""
     out = {}
     for key, value in (data or {}).items():
-        out[str(key)] = value if isinstance(value, str) else json.dumps(
-            value, sort_keys=True, default=_json_default)
+        out[str(key)] = (
+            value
+            if isinstance(value, str)
+            else json.dumps(value, sort_keys=True, default=_json_default)
+        )
     return out
 
 
 class _TopicInfo:
-    __slots__ = ('name', 'type_name', 'channel_id', 'qos', 'qos_text', 'type_hash', 'count',
-                 'sequence', 'msg_class')
+    __slots__ = (
+        'name',
+        'type_name',
+        'channel_id',
+        'qos',
+        'qos_text',
+        'type_hash',
+        'count',
+        'sequence',
+        'msg_class',
+    )
 
     def __init__(self, name, type_name, channel_id, qos, qos_text, type_hash_):
         self.name = name
@@ -132,15 +151,25 @@ class EpochBagWriter:
     Methods are thread-safe.
     """
 
-    def __init__(self, path, metadata: Mapping | None = None, *, overwrite: bool = False,
-                 chunk_size: int = 1024 * 1024, compression: str = 'zstd'):
+    def __init__(
+        self,
+        path,
+        metadata: Mapping | None = None,
+        *,
+        overwrite: bool = False,
+        chunk_size: int = 1024 * 1024,
+        compression: str = 'zstd',
+    ):
         self.path = Path(os.fspath(path))
         if self.path.suffix != '.mcap':
             raise ValueError(f'bag path must end in .mcap, got {str(self.path)!r}')
         if self.path.exists() and not overwrite:
             raise FileExistsError(f'refusing to overwrite finished bag {str(self.path)!r}')
-        compressions = {'zstd': CompressionType.ZSTD, 'lz4': CompressionType.LZ4,
-                        'none': CompressionType.NONE}
+        compressions = {
+            'zstd': CompressionType.ZSTD,
+            'lz4': CompressionType.LZ4,
+            'none': CompressionType.NONE,
+        }
         if compression not in compressions:
             raise ValueError(f'compression must be one of {sorted(compressions)}')
         self.partial_path = self.path.with_name(self.path.name + PARTIAL_SUFFIX)
@@ -157,8 +186,12 @@ class EpochBagWriter:
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._fh = open(self.partial_path, 'wb')  # noqa: SIM115 - closed in close()/abort()
         try:
-            self._writer = McapWriter(self._fh, chunk_size=chunk_size,
-                                      compression=compressions[compression], enable_crcs=True)
+            self._writer = McapWriter(
+                self._fh,
+                chunk_size=chunk_size,
+                compression=compressions[compression],
+                enable_crcs=True,
+            )
             self._writer.start(profile='ros2', library=LIBRARY)
             self._writer.add_metadata(START_METADATA_NAME, dict(self.metadata))
         except BaseException:
@@ -236,8 +269,10 @@ class EpochBagWriter:
             existing = self._topics.get(topic)
             if existing is not None:
                 if existing.type_name != type_name:
-                    raise ValueError(f'topic {topic!r} already registered with type '
-                                     f'{existing.type_name!r}, not {type_name!r}')
+                    raise ValueError(
+                        f'topic {topic!r} already registered with type '
+                        f'{existing.type_name!r}, not {type_name!r}'
+                    )
                 return existing.channel_id
             profiles, metadata = channel_metadata(type_name, qos)
             schema_id = self._schemas.get(type_name)
@@ -245,14 +280,21 @@ class EpochBagWriter:
                 schema_id = self._writer.register_schema(*schema_record(type_name))
                 self._schemas[type_name] = schema_id
             channel_id = self._writer.register_channel(
-                topic=topic, message_encoding='cdr', schema_id=schema_id, metadata=metadata)
-            self._topics[topic] = _TopicInfo(topic, type_name, channel_id, profiles,
-                                             metadata['offered_qos_profiles'],
-                                             metadata['topic_type_hash'])
+                topic=topic, message_encoding='cdr', schema_id=schema_id, metadata=metadata
+            )
+            self._topics[topic] = _TopicInfo(
+                topic,
+                type_name,
+                channel_id,
+                profiles,
+                metadata['offered_qos_profiles'],
+                metadata['topic_type_hash'],
+            )
             return channel_id
 
-    def write(self, topic: str, serialized, log_time_ns: int,
-              publish_time_ns: int | None = None) -> None:
+    def write(
+        self, topic: str, serialized, log_time_ns: int, publish_time_ns: int | None = None
+    ) -> None:
         """Write one message given as serialized CDR bytes.
 
         Parameters
@@ -285,9 +327,13 @@ class EpochBagWriter:
         with self._lock:
             self._check_open()
             info.sequence += 1
-            self._writer.add_message(channel_id=info.channel_id, log_time=log_time_ns,
-                                     data=serialized, publish_time=publish_time_ns,
-                                     sequence=info.sequence & 0xFFFFFFFF)
+            self._writer.add_message(
+                channel_id=info.channel_id,
+                log_time=log_time_ns,
+                data=serialized,
+                publish_time=publish_time_ns,
+                sequence=info.sequence & 0xFFFFFFFF,
+            )
             info.count += 1
             self._count += 1
             if self._start_ns is None or log_time_ns < self._start_ns:
@@ -309,7 +355,9 @@ class EpochBagWriter:
             t = int(t)
             if t < 0:
                 raise ValueError('MCAP timestamps must be non-negative')
-            checked.append((info, serialized if isinstance(serialized, bytes) else bytes(serialized), t))
+            checked.append(
+                (info, serialized if isinstance(serialized, bytes) else bytes(serialized), t)
+            )
         if not checked:
             return
         add = self._writer.add_message
@@ -317,8 +365,13 @@ class EpochBagWriter:
             self._check_open()
             for info, data, t in checked:
                 info.sequence += 1
-                add(channel_id=info.channel_id, log_time=t, data=data, publish_time=t,
-                    sequence=info.sequence & 0xFFFFFFFF)
+                add(
+                    channel_id=info.channel_id,
+                    log_time=t,
+                    data=data,
+                    publish_time=t,
+                    sequence=info.sequence & 0xFFFFFFFF,
+                )
                 info.count += 1
             self._count += len(checked)
             times = [t for _, _, t in checked]
@@ -326,8 +379,9 @@ class EpochBagWriter:
             self._start_ns = lo if self._start_ns is None else min(self._start_ns, lo)
             self._end_ns = hi if self._end_ns is None else max(self._end_ns, hi)
 
-    def write_message(self, topic: str, msg, t_ns: int,
-                      publish_time_ns: int | None = None) -> None:
+    def write_message(
+        self, topic: str, msg, t_ns: int, publish_time_ns: int | None = None
+    ) -> None:
         """Serialize a message object with rclpy and write it.
 
         Parameters
@@ -354,8 +408,9 @@ class EpochBagWriter:
         cls = type(msg)
         if cls is not info.msg_class:
             if type_name_of(cls) != info.type_name:
-                raise TypeError(f'topic {topic!r} has type {info.type_name!r}, '
-                                f'got {type_name_of(cls)!r}')
+                raise TypeError(
+                    f'topic {topic!r} has type {info.type_name!r}, got {type_name_of(cls)!r}'
+                )
             info.msg_class = cls
         self.write(topic, serialize_message(msg), t_ns, publish_time_ns)
 
@@ -396,8 +451,14 @@ class EpochBagWriter:
 
     def _rosbag2_info(self) -> dict[str, Any]:
         """The rosbag2 ``metadata.yaml`` content of the bag as written so far, as a dict."""
-        return bag_info(self.path.name, list(self._topics.values()), self._count, self._start_ns,
-                        self._end_ns, self.metadata)
+        return bag_info(
+            self.path.name,
+            list(self._topics.values()),
+            self._count,
+            self._start_ns,
+            self._end_ns,
+            self.metadata,
+        )
 
     def _rosbag2_metadata(self) -> str:
         """:meth:`_rosbag2_info` as the YAML text of the ``rosbag2`` metadata record."""
@@ -457,9 +518,12 @@ class EpochBagWriter:
             self._check_open()
             self._state = 'closing'
             try:
-                self._writer.add_metadata('rosbag2',
-                                          {'serialized_metadata': self._rosbag2_metadata()})
-                self._finish_file({'complete': 'true', 'message_count': str(self._count)}, sync=False)
+                self._writer.add_metadata(
+                    'rosbag2', {'serialized_metadata': self._rosbag2_metadata()}
+                )
+                self._finish_file(
+                    {'complete': 'true', 'message_count': str(self._count)}, sync=False
+                )
             except BaseException:
                 self._state = 'aborted'
                 if not self._fh.closed:
@@ -490,11 +554,13 @@ class EpochBagWriter:
             except FileExistsError:
                 raise FileExistsError(
                     f'refusing to overwrite finished bag {str(self.path)!r}; data kept in '
-                    f'{str(self.partial_path)!r}') from None
+                    f'{str(self.partial_path)!r}'
+                ) from None
             except OSError:  # file system without hard links
                 if self.path.exists():
                     raise FileExistsError(
-                        f'refusing to overwrite finished bag {str(self.path)!r}') from None
+                        f'refusing to overwrite finished bag {str(self.path)!r}'
+                    ) from None
                 os.replace(self.partial_path, self.path)
             else:
                 os.unlink(self.partial_path)
@@ -526,11 +592,15 @@ class EpochBagWriter:
             if self._state != 'open':
                 return self.partial_path
             self._state = 'aborted'
-            reason = '' if error is None else (
-                error if isinstance(error, str) else f'{type(error).__name__}: {error}')
+            reason = (
+                ''
+                if error is None
+                else (error if isinstance(error, str) else f'{type(error).__name__}: {error}')
+            )
             try:
-                self._finish_file({'complete': 'false', 'error': reason,
-                                   'message_count': str(self._count)})
+                self._finish_file(
+                    {'complete': 'false', 'error': reason, 'message_count': str(self._count)}
+                )
             except Exception:  # noqa: BLE001 - keep the original error; file is best effort
                 if not self._fh.closed:
                     self._fh.close()

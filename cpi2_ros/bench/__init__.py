@@ -66,6 +66,17 @@ from .machine import configured_executor, graph_executors, machine_info
 from .pingpong import measure_pingpong, measure_pingpong_pairs
 from .report import run_bench
 
-__all__ = ['bag_stats', 'configured_executor', 'graph_executors', 'machine_info', 'measure_graph',
-           'measure_inprocess_rollouts', 'measure_lockstep', 'measure_numba_compile', 'measure_pingpong',
-           'measure_pingpong_pairs', 'measure_reproduce', 'run_bench']
+__all__ = [
+    'bag_stats',
+    'configured_executor',
+    'graph_executors',
+    'machine_info',
+    'measure_graph',
+    'measure_inprocess_rollouts',
+    'measure_lockstep',
+    'measure_numba_compile',
+    'measure_pingpong',
+    'measure_pingpong_pairs',
+    'measure_reproduce',
+    'run_bench',
+]

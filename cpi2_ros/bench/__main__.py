@@ -1,5 +1,6 @@
 """``python -m cpi2_ros.bench``: the bench's own processes (ping-pong peers, the lockstep driver),
-or the whole bench (what ``cpi2 bench`` runs)."""
+or the whole bench (what ``cpi2 bench`` runs).
+"""
 
 from __future__ import annotations
 
@@ -10,15 +11,34 @@ import sys
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m cpi2_ros.bench")
-    p.add_argument("--pingpong-peer", choices=("echo", "drive", "record", "both"), default=None,
-                   help="run one end of the rclpy ping-pong (the bench starts both), or both ends in one process")
-    p.add_argument("--messages", action="store_true", help="ping-pong peer: publish rclpy messages, not bytes")
-    p.add_argument("--reliable", action="store_true", help="ping-pong peer: publish with reliable QoS")
-    p.add_argument("--reliable-subscriptions", dest="reliable_subscriptions", action="store_true",
-                   help="ping-pong peer: subscribe with reliable QoS")
-    p.add_argument("--start-at", dest="start_at", type=float, default=None,
-                   help="ping-pong driver: begin at this time.monotonic() (peers started together begin together)")
-    p.add_argument("--lockstep-driver", action="store_true", help="run the lockstep measurement's driver")
+    p.add_argument(
+        "--pingpong-peer",
+        choices=("echo", "drive", "record", "both"),
+        default=None,
+        help="run one end of the rclpy ping-pong (the bench starts both), or both ends in one process",
+    )
+    p.add_argument(
+        "--messages", action="store_true", help="ping-pong peer: publish rclpy messages, not bytes"
+    )
+    p.add_argument(
+        "--reliable", action="store_true", help="ping-pong peer: publish with reliable QoS"
+    )
+    p.add_argument(
+        "--reliable-subscriptions",
+        dest="reliable_subscriptions",
+        action="store_true",
+        help="ping-pong peer: subscribe with reliable QoS",
+    )
+    p.add_argument(
+        "--start-at",
+        dest="start_at",
+        type=float,
+        default=None,
+        help="ping-pong driver: begin at this time.monotonic() (peers started together begin together)",
+    )
+    p.add_argument(
+        "--lockstep-driver", action="store_true", help="run the lockstep measurement's driver"
+    )
     p.add_argument("--steps", type=int, default=20000)
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--roundtrips", type=int, default=20000)
@@ -30,9 +50,17 @@ def main(argv=None) -> int:
     if a.pingpong_peer:
         from .peers import PeerConfig, run_peer
 
-        return run_peer(a.pingpong_peer, PeerConfig(a.roundtrips, a.warmup, messages=a.messages, reliable=a.reliable,
-                                                    reliable_subscriptions=a.reliable_subscriptions,
-                                                    start_at=a.start_at))
+        return run_peer(
+            a.pingpong_peer,
+            PeerConfig(
+                a.roundtrips,
+                a.warmup,
+                messages=a.messages,
+                reliable=a.reliable,
+                reliable_subscriptions=a.reliable_subscriptions,
+                start_at=a.start_at,
+            ),
+        )
     if a.lockstep_driver:
         from .lockstep import lockstep_driver
 

@@ -20,25 +20,55 @@ def bag_stats(bags_dir: Path, steps: int) -> dict:
             payload += len(data)
             messages += 1
     s = max(steps, 1)
-    return {"bag_bytes_per_step": disk / s, "bag_payload_bytes_per_step": payload / s,
-            "bag_messages_per_step": messages / s, "bag_files": len(files), "bag_bytes": disk}
+    return {
+        "bag_bytes_per_step": disk / s,
+        "bag_payload_bytes_per_step": payload / s,
+        "bag_messages_per_step": messages / s,
+        "bag_files": len(files),
+        "bag_bytes": disk,
+    }
 
 
-def measure_graph(rollouts: int, workers: int, domain_id: int, out: Path, task: str = "via-points",
-                  algorithm: str = "cpi2", seed: int = 0, pin: bool = True, record=None,
-                  step_reliability: str | None = None, composed: bool = False) -> dict:
+def measure_graph(
+    rollouts: int,
+    workers: int,
+    domain_id: int,
+    out: Path,
+    task: str = "via-points",
+    algorithm: str = "cpi2",
+    seed: int = 0,
+    pin: bool = True,
+    record=None,
+    step_reliability: str | None = None,
+    composed: bool = False,
+) -> dict:
     """One ``run_graph`` (quiet, no figures) in ``out``; figures from its results.json and the outside."""
     from ..ros.launcher import run_graph
     from ..ros.run_files import RESULTS
 
-    roles = {"worker": "cpi2_ros.ros.worker"} if composed else \
-        {"simulator": "simulator_node", "controller": "impedance_controller_node"}
+    roles = (
+        {"worker": "cpi2_ros.ros.worker"}
+        if composed
+        else {"simulator": "simulator_node", "controller": "impedance_controller_node"}
+    )
     roles["learner"] = "learner_node"
     with localhost_discovery(), CpuMonitor(0.1) as mon:
         t0 = time.monotonic()
-        code = run_graph(task, algorithm, rollouts, seed, out, workers=workers, domain_id=domain_id,
-                         learner_params=["write_figures:=false"], quiet=True, pin=pin, record=record,
-                         step_reliability=step_reliability, composed=composed)
+        code = run_graph(
+            task,
+            algorithm,
+            rollouts,
+            seed,
+            out,
+            workers=workers,
+            domain_id=domain_id,
+            learner_params=["write_figures:=false"],
+            quiet=True,
+            pin=pin,
+            record=record,
+            step_reliability=step_reliability,
+            composed=composed,
+        )
         t_ext = time.monotonic() - t0
     if code != 0:
         log = out / "logs" / "learner.log"
@@ -54,14 +84,25 @@ def measure_graph(rollouts: int, workers: int, domain_id: int, out: Path, task: 
         t_end = learner[0][-1][0] if learner and learner[0] else t0 + t_ext
         w0 = t_end - wall
     cpu = mon.cpu_in_window(roles, w0, t_end)
-    res = {"workers": workers, "composed": composed, "pinned": pin, "record": g.get("record"),
-           "rollouts_budget": rollouts, "rollouts": n,
-           "steps": steps, "reruns": g.get("reruns", 0),
-           "wall_s": wall, "external_wall_s": t_ext, "startup_and_shutdown_s": t_ext - wall,
-           "steps_per_s": steps / wall, "s_per_rollout": wall / n, "rollouts_per_s": n / wall,
-           "external_steps_per_s": steps / t_ext,
-           "cpu_us_per_step": {k: 1e6 * v / max(steps, 1) for k, v in cpu.items()},
-           "cpu_cores_busy": sum(cpu.values()) / wall}
+    res = {
+        "workers": workers,
+        "composed": composed,
+        "pinned": pin,
+        "record": g.get("record"),
+        "rollouts_budget": rollouts,
+        "rollouts": n,
+        "steps": steps,
+        "reruns": g.get("reruns", 0),
+        "wall_s": wall,
+        "external_wall_s": t_ext,
+        "startup_and_shutdown_s": t_ext - wall,
+        "steps_per_s": steps / wall,
+        "s_per_rollout": wall / n,
+        "rollouts_per_s": n / wall,
+        "external_steps_per_s": steps / t_ext,
+        "cpu_us_per_step": {k: 1e6 * v / max(steps, 1) for k, v in cpu.items()},
+        "cpu_cores_busy": sum(cpu.values()) / wall,
+    }
     busy = mon.machine_busy(w0, t_end)
     if busy is not None:  # a shared machine: what the other processes took meanwhile
         res["machine_cores_busy"] = busy

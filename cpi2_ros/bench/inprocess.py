@@ -29,15 +29,18 @@ print(json.dumps(time.perf_counter() - t0))
 
 def dimension_settings(D: int, engine: str = "auto"):
     """The via-points task in D dimensions: the defaults for D = 2; else from the origin to the ones,
-    through the plane's via-points extended by a third coordinate pattern (the 3-D preset's for D = 3)."""
+    through the plane's via-points extended by a third coordinate pattern (the 3-D preset's for D = 3).
+    """
     from ..core.settings import load_settings
 
     ov: dict = {"experiment": {"engine": engine}}
     if D != 2:
         zeros = [0.0] * D
-        ov.update(demo={"start": zeros, "goal": [1.0] * D, "jitter": ([0.05, 0.02, 0.03] * D)[:D]},
-                  plant={"x0": zeros, "v0": zeros},
-                  task={"via_points": [([0.4, 0.2, 0.5] * D)[:D], ([0.6, 0.8, 0.7] * D)[:D]]})
+        ov.update(
+            demo={"start": zeros, "goal": [1.0] * D, "jitter": ([0.05, 0.02, 0.03] * D)[:D]},
+            plant={"x0": zeros, "v0": zeros},
+            task={"via_points": [([0.4, 0.2, 0.5] * D)[:D], ([0.6, 0.8, 0.7] * D)[:D]]},
+        )
     return load_settings("via-points", overrides=ov)
 
 
@@ -55,15 +58,27 @@ def warm_up(dimensions=DIMENSIONS) -> None:
 
 def measure_numba_compile() -> dict | None:
     """Seconds to compile the kernels of D = 2 from nothing, and to load them from numba's cache, each in
-    a fresh process with an empty cache folder; then warms this process up.  None without numba."""
+    a fresh process with an empty cache folder; then warms this process up.  None without numba.
+    """
     from ..core.engine import numba_available
 
     if not numba_available():
         return None
     with tempfile.TemporaryDirectory(prefix="cpi2_kernels_") as cache:
         env = dict(os.environ, CPI2_KERNEL_CACHE=cache)
-        runs = [json.loads(subprocess.run([sys.executable, "-c", _COMPILE], env=env, check=True, capture_output=True,
-                                          text=True, timeout=600).stdout) for _ in range(2)]
+        runs = [
+            json.loads(
+                subprocess.run(
+                    [sys.executable, "-c", _COMPILE],
+                    env=env,
+                    check=True,
+                    capture_output=True,
+                    text=True,
+                    timeout=600,
+                ).stdout
+            )
+            for _ in range(2)
+        ]
     t0 = time.perf_counter()
     warm_up()
     return {"compile_s": runs[0], "cache_load_s": runs[1], "warm_up_s": time.perf_counter() - t0}
@@ -78,19 +93,23 @@ def _median_rate(fn, batch: int, repeats: int) -> tuple[float, list[float]]:
     return batch / float(np.median(times)), times
 
 
-def measure_inprocess_rollouts(D: int = 2, seeds: int = 10, per_seed: int = 60, repeats: int = 10,
-                               engine: str = "auto") -> dict:
+def measure_inprocess_rollouts(
+    D: int = 2, seeds: int = 10, per_seed: int = 60, repeats: int = 10, engine: str = "auto"
+) -> dict:
     """Rollouts/s of ``seeds x per_seed`` C-DMP rollouts in D dimensions, medians of ``repeats`` calls:
     ``rollouts_per_s`` whole (parameters to cost), ``kernel_rollouts_per_s`` of given schedules, and
     ``fresh_rollouts_per_s`` whole with new output arrays every call (no reused buffers; the first
-    touch of fresh memory costs about as much as the rollouts)."""
+    touch of fresh memory costs about as much as the rollouts).
+    """
     from ..core.engine import rollout
     from ..core.experiment import Session
 
     s = Session(dimension_settings(D, engine), "cpi2", list(range(seeds)))
     rng = np.random.default_rng(0)
     b = seeds * per_seed
-    thetas = s.theta0[None] + rng.standard_normal((b, s.theta0.size)) * np.abs(s.theta0).mean() * 0.1
+    thetas = (
+        s.theta0[None] + rng.standard_normal((b, s.theta0.size)) * np.abs(s.theta0).mean() * 0.1
+    )
 
     def whole(reuse="bench"):
         return s.task.step_costs(s.run(thetas, reuse=reuse))
@@ -101,11 +120,24 @@ def measure_inprocess_rollouts(D: int = 2, seeds: int = 10, per_seed: int = 60, 
     t0 = time.perf_counter()
     sch = s.policy.schedules(thetas)
     sched_s = time.perf_counter() - t0
-    buf = rollout(sch, s.policy.kappa, s.plant, s.x0, s.v0, engine)  # the same reused outputs as above
-    kernel, ktimes = _median_rate(lambda: rollout(sch, s.policy.kappa, s.plant, s.x0, s.v0, engine, buf), b, repeats)
-    return {"rollouts_per_s": rate, "kernel_rollouts_per_s": kernel, "fresh_rollouts_per_s": fresh, "D": D,
-            "batch": b, "repeats": repeats, "call_s_median": float(np.median(times)), "call_s_min": float(min(times)),
-            "kernel_call_s_median": float(np.median(ktimes)), "numpy_schedules_s": sched_s}
+    buf = rollout(
+        sch, s.policy.kappa, s.plant, s.x0, s.v0, engine
+    )  # the same reused outputs as above
+    kernel, ktimes = _median_rate(
+        lambda: rollout(sch, s.policy.kappa, s.plant, s.x0, s.v0, engine, buf), b, repeats
+    )
+    return {
+        "rollouts_per_s": rate,
+        "kernel_rollouts_per_s": kernel,
+        "fresh_rollouts_per_s": fresh,
+        "D": D,
+        "batch": b,
+        "repeats": repeats,
+        "call_s_median": float(np.median(times)),
+        "call_s_min": float(min(times)),
+        "kernel_call_s_median": float(np.median(ktimes)),
+        "numpy_schedules_s": sched_s,
+    }
 
 
 def measure_reproduce(engine: str = "auto", quick: bool = False) -> dict:
@@ -121,5 +153,10 @@ def measure_reproduce(engine: str = "auto", quick: bool = False) -> dict:
     t0 = time.perf_counter()
     reproduce(settings)
     wall = time.perf_counter() - t0
-    return {"wall_s": wall, "algorithms": list(ex["algorithms"]), "seeds": ex["seeds"], "rollouts": ex["rollouts"],
-            "engine": engine}
+    return {
+        "wall_s": wall,
+        "algorithms": list(ex["algorithms"]),
+        "seeds": ex["seeds"],
+        "rollouts": ex["rollouts"],
+        "engine": engine,
+    }

@@ -12,7 +12,9 @@ import numpy as np
 from .processes import pinned, reap, ros_env
 
 
-def measure_lockstep(steps: int = 20000, repeats: int = 3, domain_id: int = 70, timeout: float = 120.0) -> dict:
+def measure_lockstep(
+    steps: int = 20000, repeats: int = 3, domain_id: int = 70, timeout: float = 120.0
+) -> dict:
     """The lockstep loop alone: ``repeats`` rollouts of ``steps`` steps each through the real
     simulator and controller nodes (pinned like a ``cpi2 run`` worker), driven by a bare
     process that sends one policy and one start and waits for the report.  Without rollout
@@ -25,18 +27,38 @@ def measure_lockstep(steps: int = 20000, repeats: int = 3, domain_id: int = 70, 
 
     env = ros_env(domain_id)
     cpus = pair_cpus(1)[0]
-    peers = [subprocess.Popen(argv, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, **pinned(cpus))
-             for _, argv in worker_commands(load_settings("via-points"), "", False)]
+    peers = [
+        subprocess.Popen(
+            argv, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, **pinned(cpus)
+        )
+        for _, argv in worker_commands(load_settings("via-points"), "", False)
+    ]
     try:
-        drive = subprocess.run([sys.executable, "-m", "cpi2_ros.bench", "--lockstep-driver", "--steps", str(steps),
-                                "--repeats", str(repeats)], env=env, capture_output=True, text=True, timeout=timeout)
+        drive = subprocess.run(
+            [
+                sys.executable,
+                "-m",
+                "cpi2_ros.bench",
+                "--lockstep-driver",
+                "--steps",
+                str(steps),
+                "--repeats",
+                str(repeats),
+            ],
+            env=env,
+            capture_output=True,
+            text=True,
+            timeout=timeout,
+        )
     except subprocess.TimeoutExpired:
         drive = None
     finally:
         reap(peers)
     lines = [ln for ln in (drive.stdout if drive else "").splitlines() if ln.startswith("{")]
     if drive is None or drive.returncode != 0 or not lines:
-        raise RuntimeError(f"lockstep measurement failed: {(drive.stderr if drive else 'timed out').strip()[-800:]}")
+        raise RuntimeError(
+            f"lockstep measurement failed: {(drive.stderr if drive else 'timed out').strip()[-800:]}"
+        )
     res = json.loads(lines[-1])
     res["pinned_cpus"] = sorted(cpus) if cpus else None
     res["pids"] = [p.pid for p in peers]
@@ -78,7 +100,9 @@ def _one_rollout(node, pub_policy, pub_start, done: list, session, rid: int, ste
     fields["check"] = np.array([policy_check(0, fields, session.policy.kind)])
     pub_policy.publish(pack_record(session.policy.kind, fields))
     t_pol = time.monotonic()
-    while time.monotonic() - t_pol < 0.3:  # let the controller take the policy before the clock starts
+    while (
+        time.monotonic() - t_pol < 0.3
+    ):  # let the controller take the policy before the clock starts
         rclpy.spin_once(node, timeout_sec=0.01)
     t = time.perf_counter()
     pub_start.publish(UInt64MultiArray(data=start_record(0, rid, steps, 0, 0)))
@@ -109,19 +133,31 @@ def lockstep_driver(steps: int, repeats: int, discovery_timeout: float = 30.0) -
     pub_policy = node.create_publisher(Float64MultiArray, POLICY, LATCHED_QOS)
     pub_start = node.create_publisher(UInt64MultiArray, ROLLOUT_START, EVENT_QOS)
     done: list = []
-    node.create_subscription(Float64MultiArray, ROLLOUT_DONE, lambda m: done.append((time.perf_counter(), m)),
-                             EVENT_QOS)
+    node.create_subscription(
+        Float64MultiArray, ROLLOUT_DONE, lambda m: done.append((time.perf_counter(), m)), EVENT_QOS
+    )
     if not _discover(node, (pub_policy, pub_start), discovery_timeout):
         print("no simulator and controller discovered", file=sys.stderr)
         return 3
     try:
-        rates = [_one_rollout(node, pub_policy, pub_start, done, session, rid, steps)
-                 for rid in range(1, repeats + 1)]
+        rates = [
+            _one_rollout(node, pub_policy, pub_start, done, session, rid, steps)
+            for rid in range(1, repeats + 1)
+        ]
     except _Failed as exc:
         print(exc, file=sys.stderr)
         return exc.code
-    print(json.dumps({"steps": steps, "repeats": repeats, "steps_per_s": float(np.median(rates)),
-                      "steps_per_s_by_repeat": rates}), flush=True)
+    print(
+        json.dumps(
+            {
+                "steps": steps,
+                "repeats": repeats,
+                "steps_per_s": float(np.median(rates)),
+                "steps_per_s_by_repeat": rates,
+            }
+        ),
+        flush=True,
+    )
     node.destroy_node()
     rclpy.shutdown()
     return 0

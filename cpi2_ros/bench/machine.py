@@ -31,8 +31,13 @@ def _cpu_model() -> str | None:
 
 def _git_state() -> str | None:
     try:
-        r = subprocess.run(["git", "describe", "--always", "--dirty"], cwd=Path(__file__).resolve().parent,
-                           capture_output=True, text=True, timeout=5)
+        r = subprocess.run(
+            ["git", "describe", "--always", "--dirty"],
+            cwd=Path(__file__).resolve().parent,
+            capture_output=True,
+            text=True,
+            timeout=5,
+        )
         return r.stdout.strip() or None
     except (OSError, subprocess.SubprocessError):
         return None
@@ -53,11 +58,19 @@ def machine_info() -> dict:
         physical = psutil.cpu_count(logical=False)
     except ImportError:  # pragma: no cover - psutil is a test dependency
         physical = None
-    return {"cores": os.cpu_count(), "physical_cores": physical, "cpu": _cpu_model(),
-            "platform": platform.platform(), "python": platform.python_version(),
-            "rclpy": _version("ros-rclpy", "rclpy"), "numpy": numpy.__version__, "numba": _version("numba"),
-            "rmw_implementation": os.environ.get("RMW_IMPLEMENTATION", "rmw_fastrtps_cpp (default)"),
-            "loadavg_at_start": loadavg(), "git": _git_state()}
+    return {
+        "cores": os.cpu_count(),
+        "physical_cores": physical,
+        "cpu": _cpu_model(),
+        "platform": platform.platform(),
+        "python": platform.python_version(),
+        "rclpy": _version("ros-rclpy", "rclpy"),
+        "numpy": numpy.__version__,
+        "numba": _version("numba"),
+        "rmw_implementation": os.environ.get("RMW_IMPLEMENTATION", "rmw_fastrtps_cpp (default)"),
+        "loadavg_at_start": loadavg(),
+        "git": _git_state(),
+    }
 
 
 def configured_executor() -> str:
@@ -78,11 +91,17 @@ def graph_executors() -> dict:
 
     env = configured_executor()
     out = {}
-    for role, module, cls in (("simulator", "simulator_node", "SimulatorNode"),
-                              ("controller", "impedance_controller_node", "ImpedanceControllerNode"),
-                              ("learner", "learner_node", "LearnerNode")):
+    for role, module, cls in (
+        ("simulator", "simulator_node", "SimulatorNode"),
+        ("controller", "impedance_controller_node", "ImpedanceControllerNode"),
+        ("learner", "learner_node", "LearnerNode"),
+    ):
         try:
-            kind = getattr(getattr(importlib.import_module(f"cpi2_ros.ros.{module}"), cls), "executor_kind", "events")
+            kind = getattr(
+                getattr(importlib.import_module(f"cpi2_ros.ros.{module}"), cls),
+                "executor_kind",
+                "events",
+            )
         except Exception as exc:  # noqa: BLE001 - report, do not fail the bench
             out[role] = f"unknown ({type(exc).__name__})"
             continue

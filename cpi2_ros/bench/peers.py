@@ -38,8 +38,12 @@ class PeerConfig:
     discovery_timeout: float = 30.0
     messages: bool = False  # publish rclpy messages, not the bytes the codecs build
     reliable: bool = False  # publishers offer reliable
-    reliable_subscriptions: bool = False  # subscriptions ask for reliable (the graph's take best effort)
-    start_at: float | None = None  # the driver's first state, not before this time.monotonic() (shared by processes)
+    reliable_subscriptions: bool = (
+        False  # subscriptions ask for reliable (the graph's take best effort)
+    )
+    start_at: float | None = (
+        None  # the driver's first state, not before this time.monotonic() (shared by processes)
+    )
 
     @property
     def offer(self):
@@ -82,7 +86,9 @@ class Drive(Node):
         self.decoder, self.encoder = command_decoder(), state_decoder()
         self.msg = make_state_msg() if cfg.messages else None
         self.pub = self.create_publisher(Float64MultiArray, PING, cfg.offer)
-        self.sub = self.create_subscription(AccelStamped, PONG, self.on_command, cfg.take, raw=True)
+        self.sub = self.create_subscription(
+            AccelStamped, PONG, self.on_command, cfg.take, raw=True
+        )
         self.seq, self.total = 0, cfg.warmup + cfg.roundtrips
         self.started, self.sent_at, self.resends = False, 0.0, 0
         self.t_begin = time.monotonic()
@@ -93,7 +99,9 @@ class Drive(Node):
     def send(self) -> None:
         self.sent_at = time.perf_counter()
         if self.cfg.messages:
-            self.pub.publish(fill_state(self.msg, 0, self.seq, float(self.seq), (0.0, 0.0), (0.0, 0.0)))
+            self.pub.publish(
+                fill_state(self.msg, 0, self.seq, float(self.seq), (0.0, 0.0), (0.0, 0.0))
+            )
         else:
             self.pub.publish(self.encoder.pack(0.0, self.seq, float(self.seq), 0.0, 0.0, 0.0, 0.0))
 
@@ -134,13 +142,27 @@ class Drive(Node):
 
         n = self.cfg.roundtrips
         q = np.quantile(self.lat, [0.5, 0.9, 0.99]) * 1e6
-        print(json.dumps({"roundtrips": n, "warmup": self.cfg.warmup, "wall_s": wall,
-                          "roundtrips_per_s": n / wall, "rtt_us_mean": 1e6 * wall / n,
-                          "rtt_us_p50": q[0], "rtt_us_p90": q[1], "rtt_us_p99": q[2],
-                          "resends": self.resends, "executor": executor_name(),
-                          "rmw": rclpy.utilities.get_rmw_implementation_identifier(),
-                          "driver_cpu_us_per_roundtrip": 1e6 * (time.process_time() - self.c0) / n,
-                          "t_timed_start": self.m0, "t_timed_end": time.monotonic()}), flush=True)
+        print(
+            json.dumps(
+                {
+                    "roundtrips": n,
+                    "warmup": self.cfg.warmup,
+                    "wall_s": wall,
+                    "roundtrips_per_s": n / wall,
+                    "rtt_us_mean": 1e6 * wall / n,
+                    "rtt_us_p50": q[0],
+                    "rtt_us_p90": q[1],
+                    "rtt_us_p99": q[2],
+                    "resends": self.resends,
+                    "executor": executor_name(),
+                    "rmw": rclpy.utilities.get_rmw_implementation_identifier(),
+                    "driver_cpu_us_per_roundtrip": 1e6 * (time.process_time() - self.c0) / n,
+                    "t_timed_start": self.m0,
+                    "t_timed_end": time.monotonic(),
+                }
+            ),
+            flush=True,
+        )
 
 
 class Record(Node):
@@ -148,8 +170,10 @@ class Record(Node):
 
     def __init__(self, cfg: PeerConfig):
         super().__init__("bench_pingpong_record")
-        self.subs = [self.create_subscription(t, topic, lambda m: None, RECORD_QOS, raw=True)
-                     for t, topic in ((Float64MultiArray, PING), (AccelStamped, PONG))]
+        self.subs = [
+            self.create_subscription(t, topic, lambda m: None, RECORD_QOS, raw=True)
+            for t, topic in ((Float64MultiArray, PING), (AccelStamped, PONG))
+        ]
         for sub in self.subs:
             self._subscriptions.remove(sub)
         self.taken = []

@@ -21,11 +21,19 @@ from .processes import CpuMonitor, pinned, reap, ros_env
 PAIRS_START_S = 3.0
 
 
-def _peer_command(messages: bool, reliable: bool, reliable_subscriptions: bool,
-                  start_at: float | None) -> list[str]:
-    return [sys.executable, "-m", "cpi2_ros.bench", *(["--messages"] if messages else []),
-            *(["--reliable"] if reliable else []), *(["--reliable-subscriptions"] if reliable_subscriptions else []),
-            *([] if start_at is None else ["--start-at", repr(start_at)]), "--pingpong-peer"]
+def _peer_command(
+    messages: bool, reliable: bool, reliable_subscriptions: bool, start_at: float | None
+) -> list[str]:
+    return [
+        sys.executable,
+        "-m",
+        "cpi2_ros.bench",
+        *(["--messages"] if messages else []),
+        *(["--reliable"] if reliable else []),
+        *(["--reliable-subscriptions"] if reliable_subscriptions else []),
+        *([] if start_at is None else ["--start-at", repr(start_at)]),
+        "--pingpong-peer",
+    ]
 
 
 @dataclass
@@ -42,13 +50,35 @@ class _PeerRun:
 def _run_peers(cmd, env, place, roundtrips, warmup, timeout, recorder, composed) -> _PeerRun:
     """Start the peers, wait for the driver, reap them all."""
     with tempfile.TemporaryFile() as echo_err, CpuMonitor(0.05) as mon:
-        echo = None if composed else \
-            subprocess.Popen([*cmd, "echo"], env=env, stdout=subprocess.DEVNULL, stderr=echo_err, **place)
-        rec = subprocess.Popen([*cmd, "record"], env=env, stdout=subprocess.DEVNULL,
-                               stderr=subprocess.DEVNULL) if recorder else None
-        drive = subprocess.Popen([*cmd, "both" if composed else "drive", "--roundtrips", str(roundtrips),
-                                  "--warmup", str(warmup)], env=env,
-                                 stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, **place)
+        echo = (
+            None
+            if composed
+            else subprocess.Popen(
+                [*cmd, "echo"], env=env, stdout=subprocess.DEVNULL, stderr=echo_err, **place
+            )
+        )
+        rec = (
+            subprocess.Popen(
+                [*cmd, "record"], env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
+            )
+            if recorder
+            else None
+        )
+        drive = subprocess.Popen(
+            [
+                *cmd,
+                "both" if composed else "drive",
+                "--roundtrips",
+                str(roundtrips),
+                "--warmup",
+                str(warmup),
+            ],
+            env=env,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+            **place,
+        )
         t0 = time.monotonic()
         try:
             out, err = drive.communicate(timeout=timeout)
@@ -59,13 +89,26 @@ def _run_peers(cmd, env, place, roundtrips, warmup, timeout, recorder, composed)
         t_ext = time.monotonic() - t0
         echo_err.seek(0)
         echo_log = echo_err.read().decode(errors="replace")
-    return _PeerRun(drive, [p for p in (drive, echo, rec) if p is not None], out, err, echo_log, t_ext, mon)
+    return _PeerRun(
+        drive, [p for p in (drive, echo, rec) if p is not None], out, err, echo_log, t_ext, mon
+    )
 
 
-def measure_pingpong(roundtrips: int = 20000, warmup: int = 1000, domain_id: int = 60, executor: str | None = None,
-                     timeout: float = 120.0, recorder: bool = False, pin: bool = True, messages: bool = False,
-                     reliable: bool = False, reliable_subscriptions: bool = False, composed: bool = False,
-                     cpus: frozenset | None = None, start_at: float | None = None) -> dict:
+def measure_pingpong(
+    roundtrips: int = 20000,
+    warmup: int = 1000,
+    domain_id: int = 60,
+    executor: str | None = None,
+    timeout: float = 120.0,
+    recorder: bool = False,
+    pin: bool = True,
+    messages: bool = False,
+    reliable: bool = False,
+    reliable_subscriptions: bool = False,
+    composed: bool = False,
+    cpus: frozenset | None = None,
+    start_at: float | None = None,
+) -> dict:
     """A bare two-process rclpy ping-pong (state Float64MultiArray of 7 doubles one way, AccelStamped
     back; STEP_QOS; the graph's executor, spin loop, raw subscriptions and codecs: each message
     goes out as the bytes ``FixedLayout.pack`` builds, as the graph's do).  With ``messages``, the
@@ -86,7 +129,9 @@ def measure_pingpong(roundtrips: int = 20000, warmup: int = 1000, domain_id: int
     from ..ros.launcher import pair_cpus
 
     env = ros_env(domain_id, **({} if executor is None else {"CPI2_EXECUTOR": executor}))
-    reliable = reliable or recorder  # as the graph: recorded per-step topics are published reliably
+    reliable = (
+        reliable or recorder
+    )  # as the graph: recorded per-step topics are published reliably
     cmd = _peer_command(messages, reliable, reliable_subscriptions, start_at)
     if cpus is None:
         cpus = pair_cpus(1)[0] if pin else None
@@ -94,11 +139,17 @@ def measure_pingpong(roundtrips: int = 20000, warmup: int = 1000, domain_id: int
     lines = [ln for ln in run.out.splitlines() if ln.startswith("{")]
     if run.drive.returncode != 0 or not lines:
         echo = run.echo_log.strip()
-        raise RuntimeError(f"ping-pong failed (driver status {run.drive.returncode}): {run.err.strip()[-800:]}"
-                           f"{' | echo: ' + echo[-400:] if echo else ''}")
+        raise RuntimeError(
+            f"ping-pong failed (driver status {run.drive.returncode}): {run.err.strip()[-800:]}"
+            f"{' | echo: ' + echo[-400:] if echo else ''}"
+        )
     res = json.loads(lines[-1])
     win = (res["t_timed_start"], res["t_timed_end"])
-    roles = {"both": "pingpong-peer both"} if composed else {"drive": "pingpong-peer drive", "echo": "pingpong-peer echo"}
+    roles = (
+        {"both": "pingpong-peer both"}
+        if composed
+        else {"drive": "pingpong-peer drive", "echo": "pingpong-peer echo"}
+    )
     if recorder:
         roles["record"] = "pingpong-peer record"
     cpu = run.monitor.cpu_in_window(roles, *win)
@@ -106,16 +157,26 @@ def measure_pingpong(roundtrips: int = 20000, warmup: int = 1000, domain_id: int
     busy = run.monitor.machine_busy(*win)
     if busy is not None:
         res["other_cores_busy"] = max(busy - sum(cpu.values()) / max(win[1] - win[0], 1e-9), 0.0)
-    res.update(external_wall_s=run.wall_s, pinned_cpus=sorted(cpus) if cpus else None, pids=[p.pid for p in run.procs],
-               composed=composed, publish="messages" if messages else "bytes",
-               step_reliability="reliable" if reliable else "best_effort",
-               subscription_reliability="reliable" if reliable_subscriptions else "best_effort",
-               returncodes=[p.returncode for p in run.procs])
+    res.update(
+        external_wall_s=run.wall_s,
+        pinned_cpus=sorted(cpus) if cpus else None,
+        pids=[p.pid for p in run.procs],
+        composed=composed,
+        publish="messages" if messages else "bytes",
+        step_reliability="reliable" if reliable else "best_effort",
+        subscription_reliability="reliable" if reliable_subscriptions else "best_effort",
+        returncodes=[p.returncode for p in run.procs],
+    )
     return res
 
 
-def measure_pingpong_pairs(pairs: int = 2, roundtrips: int = 20000, warmup: int = 1000, domain_id: int = 71,
-                           timeout: float = 120.0) -> dict:
+def measure_pingpong_pairs(
+    pairs: int = 2,
+    roundtrips: int = 20000,
+    warmup: int = 1000,
+    domain_id: int = 71,
+    timeout: float = 120.0,
+) -> dict:
     """``pairs`` ping-pongs at once, each pinned as ``cpi2 run --workers pairs`` pins its workers.
 
     What the machine itself gives two lockstep pairs side by side, with no learner and no
@@ -133,14 +194,29 @@ def measure_pingpong_pairs(pairs: int = 2, roundtrips: int = 20000, warmup: int 
     cpus = pair_cpus(pairs)
     start_at = time.monotonic() + PAIRS_START_S
     with ThreadPoolExecutor(pairs) as pool:
-        runs = list(pool.map(lambda i: measure_pingpong(roundtrips, warmup, domain_id=domain_id + i, timeout=timeout,
-                                                        pin=cpus[i] is not None, cpus=cpus[i], start_at=start_at),
-                             range(pairs)))
+        runs = list(
+            pool.map(
+                lambda i: measure_pingpong(
+                    roundtrips,
+                    warmup,
+                    domain_id=domain_id + i,
+                    timeout=timeout,
+                    pin=cpus[i] is not None,
+                    cpus=cpus[i],
+                    start_at=start_at,
+                ),
+                range(pairs),
+            )
+        )
     windows = [(r["t_timed_start"], r["t_timed_end"]) for r in runs]
     common = min(w[1] for w in windows) - max(w[0] for w in windows)
     shortest = min(w[1] - w[0] for w in windows)
-    return {"pairs": pairs, "roundtrips_per_s": [r["roundtrips_per_s"] for r in runs],
-            "roundtrips_per_s_sum": float(sum(r["roundtrips_per_s"] for r in runs)),
-            "overlap": max(common, 0.0) / max(shortest, 1e-9),
-            "pinned_cpus": [r["pinned_cpus"] for r in runs], "pids": [pid for r in runs for pid in r["pids"]],
-            "returncodes": [c for r in runs for c in r["returncodes"]]}
+    return {
+        "pairs": pairs,
+        "roundtrips_per_s": [r["roundtrips_per_s"] for r in runs],
+        "roundtrips_per_s_sum": float(sum(r["roundtrips_per_s"] for r in runs)),
+        "overlap": max(common, 0.0) / max(shortest, 1e-9),
+        "pinned_cpus": [r["pinned_cpus"] for r in runs],
+        "pids": [pid for r in runs for pid in r["pids"]],
+        "returncodes": [c for r in runs for c in r["returncodes"]],
+    }

@@ -31,8 +31,12 @@ def localhost_discovery():
 
 def ros_env(domain_id: int, **extra) -> dict:
     """This process's environment for a ROS process of the bench: its domain, localhost discovery."""
-    env = dict(os.environ, ROS_DOMAIN_ID=str(domain_id), ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST",
-               PYTHONUNBUFFERED="1")
+    env = dict(
+        os.environ,
+        ROS_DOMAIN_ID=str(domain_id),
+        ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST",
+        PYTHONUNBUFFERED="1",
+    )
     env.update({k: str(v) for k, v in extra.items()})
     return env
 
@@ -63,7 +67,8 @@ def reap(procs, timeout: float = 5.0) -> None:
 
 class CpuMonitor:
     """Samples the CPU time of this process's descendants, so that a role's steady-state CPU
-    can be read over a time window (process start-up excluded)."""
+    can be read over a time window (process start-up excluded).
+    """
 
     def __init__(self, period: float = 0.1):
         self.period = period
@@ -83,8 +88,17 @@ class CpuMonitor:
             while not self._stop.is_set():
                 now = time.monotonic()
                 st = psutil.cpu_times()
-                self.system.append((now, st.user + st.nice + st.system + getattr(st, "irq", 0.0)
-                                    + getattr(st, "softirq", 0.0) + getattr(st, "steal", 0.0)))
+                self.system.append(
+                    (
+                        now,
+                        st.user
+                        + st.nice
+                        + st.system
+                        + getattr(st, "irq", 0.0)
+                        + getattr(st, "softirq", 0.0)
+                        + getattr(st, "steal", 0.0),
+                    )
+                )
                 for c in me.children(recursive=True):
                     try:
                         ct = c.cpu_times()

@@ -9,17 +9,37 @@ from pathlib import Path
 import numpy as np
 
 from .graph import measure_graph
-from .inprocess import DIMENSIONS, measure_inprocess_rollouts, measure_numba_compile, measure_reproduce
+from .inprocess import (
+    DIMENSIONS,
+    measure_inprocess_rollouts,
+    measure_numba_compile,
+    measure_reproduce,
+)
 from .machine import configured_executor, graph_executors, loadavg, machine_info
 from .pingpong import measure_pingpong
 from .processes import log
 from .rounds import Rounds, Workload
 
-PINGPONG_KEYS = ("roundtrips", "rtt_us_mean", "rtt_us_p50", "rtt_us_p90", "rtt_us_p99", "resends",
-                 "cpu_us_per_roundtrip", "driver_cpu_us_per_roundtrip", "external_wall_s", "other_cores_busy")
+PINGPONG_KEYS = (
+    "roundtrips",
+    "rtt_us_mean",
+    "rtt_us_p50",
+    "rtt_us_p90",
+    "rtt_us_p99",
+    "resends",
+    "cpu_us_per_roundtrip",
+    "driver_cpu_us_per_roundtrip",
+    "external_wall_s",
+    "other_cores_busy",
+)
 
 
-def run_bench(inprocess_only: bool = False, quick: bool = False, domain_base: int = 60, rounds: int | None = None) -> dict:
+def run_bench(
+    inprocess_only: bool = False,
+    quick: bool = False,
+    domain_base: int = 60,
+    rounds: int | None = None,
+) -> dict:
     """Measure everything once, back to back; see :mod:`cpi2_ros.bench` for the keys.
 
     ``rounds``: how many rounds of the ROS 2 comparisons (default 10, 1 if ``quick``); each round
@@ -28,7 +48,11 @@ def run_bench(inprocess_only: bool = False, quick: bool = False, domain_base: in
     if rounds is not None and rounds < 1:
         raise ValueError(f"rounds must be at least 1, got {rounds}")
     t_all = time.perf_counter()
-    out: dict = {"quick": bool(quick), "executor": configured_executor(), "machine": machine_info()}
+    out: dict = {
+        "quick": bool(quick),
+        "executor": configured_executor(),
+        "machine": machine_info(),
+    }
     work: dict = {}
     inprocess_figures(out, work, quick)
     if not inprocess_only:
@@ -70,20 +94,37 @@ def inprocess_figures(out: dict, work: dict, quick: bool) -> None:
         out[f"inprocess_kernel_rollouts_per_s{suffix}"] = ip["kernel_rollouts_per_s"]
         if D == 2:
             out["inprocess_rollouts_per_s_fresh_arrays"] = ip["fresh_rollouts_per_s"]
-        work["inprocess"][f"d{D}"] = {k: ip[k] for k in ("batch", "repeats", "call_s_median", "call_s_min",
-                                                         "kernel_call_s_median", "numpy_schedules_s")}
-        log(f"in-process D = {D}: {ip['rollouts_per_s']:.0f} whole rollouts/s, {ip['kernel_rollouts_per_s']:.0f} "
-            "kernel-only")
+        work["inprocess"][f"d{D}"] = {
+            k: ip[k]
+            for k in (
+                "batch",
+                "repeats",
+                "call_s_median",
+                "call_s_min",
+                "kernel_call_s_median",
+                "numpy_schedules_s",
+            )
+        }
+        log(
+            f"in-process D = {D}: {ip['rollouts_per_s']:.0f} whole rollouts/s, {ip['kernel_rollouts_per_s']:.0f} "
+            "kernel-only"
+        )
     small = measure_inprocess_rollouts(2, seeds=10, per_seed=1, repeats=50 if not quick else 10)
-    out["inprocess_rollouts_per_s_batch_10"] = small["rollouts_per_s"]  # one PoWER update of 10 seeds
+    out["inprocess_rollouts_per_s_batch_10"] = small[
+        "rollouts_per_s"
+    ]  # one PoWER update of 10 seeds
     ipn = measure_inprocess_rollouts(2, repeats=1 if quick else 3, engine="numpy")
     out["inprocess_rollouts_per_s_numpy"] = ipn["rollouts_per_s"]
-    log(f"in-process: {small['rollouts_per_s']:.0f} whole rollouts/s in batches of 10; "
-        f"{ipn['rollouts_per_s']:.0f} with the numpy engine")
+    log(
+        f"in-process: {small['rollouts_per_s']:.0f} whole rollouts/s in batches of 10; "
+        f"{ipn['rollouts_per_s']:.0f} with the numpy engine"
+    )
     r = measure_reproduce("auto", quick)
     out["reproduce_via_points_wall_s"] = r["wall_s"]
     work["reproduce"] = {k: r[k] for k in ("algorithms", "seeds", "rollouts")}
-    log(f"reproduce via-points {r['wall_s']:.2f} s ({r['seeds']} seeds x {r['rollouts']} rollouts)")
+    log(
+        f"reproduce via-points {r['wall_s']:.2f} s ({r['seeds']} seeds x {r['rollouts']} rollouts)"
+    )
     if not quick:
         rn = measure_reproduce("numpy")
         out["reproduce_via_points_wall_s_numpy"] = rn["wall_s"]
@@ -116,7 +157,9 @@ def pingpong_figures(out: dict, rs: Rounds) -> None:
     out["machine"]["rmw"] = pp["rmw"]
     out["pingpong"] = {k: pp[k] for k in PINGPONG_KEYS if k in pp}
     out["pingpong"]["roundtrips_per_s_by_round"] = pp_round  # around each round's 1-worker graph
-    out["pingpong"]["roundtrips_per_s_all"] = [[p["roundtrips_per_s"] for p in r] for r in rs.pingpongs]
+    out["pingpong"]["roundtrips_per_s_all"] = [
+        [p["roundtrips_per_s"] for p in r] for r in rs.pingpongs
+    ]
 
 
 def graph_figures(out: dict, rs: Rounds) -> None:
@@ -127,11 +170,15 @@ def graph_figures(out: dict, rs: Rounds) -> None:
         return
     mid = sorted(g1.values(), key=lambda g: g["steps_per_s"])[len(g1) // 2]
     out["graph_steps_per_s"] = mid["steps_per_s"]
-    out["graph_s_per_rollout"] = mid["s_per_rollout"]  # evaluation rollouts included, as in results.json
+    out["graph_s_per_rollout"] = mid[
+        "s_per_rollout"
+    ]  # evaluation rollouts included, as in results.json
     ratios = [g["steps_per_s"] / rs.near(k, "workers_1") for k, g in g1.items()]
     out["graph_vs_pingpong"] = float(np.median(ratios))
     out["graph_vs_pingpong_by_round"] = ratios
-    if rs.pingpongs_messages:  # against the ping-pong that publishes rclpy messages, the same round
+    if (
+        rs.pingpongs_messages
+    ):  # against the ping-pong that publishes rclpy messages, the same round
         pm = [p["roundtrips_per_s"] for p in rs.pingpongs_messages]
         out["rclpy_pingpong_messages_roundtrips_per_s"] = float(np.median(pm))
         rm = [g["steps_per_s"] / pm[k] for k, g in g1.items() if k < len(pm)]
@@ -152,14 +199,22 @@ def pairs_figures(out: dict, rs: Rounds) -> None:
     """What the machine gives two lockstep pairs side by side: the ceiling of ``workers_speedup_2``."""
     if not rs.pairs:
         return
-    scaling = {p["round"]: p["roundtrips_per_s_sum"] / rs.near(p["round"], "pairs") for p in rs.pairs}
-    out["rclpy_pingpong_2_pairs_roundtrips_per_s"] = float(np.median([p["roundtrips_per_s_sum"] for p in rs.pairs]))
+    scaling = {
+        p["round"]: p["roundtrips_per_s_sum"] / rs.near(p["round"], "pairs") for p in rs.pairs
+    }
+    out["rclpy_pingpong_2_pairs_roundtrips_per_s"] = float(
+        np.median([p["roundtrips_per_s_sum"] for p in rs.pairs])
+    )
     out["pingpong_2_pairs_scaling"] = float(np.median(list(scaling.values())))
     out["pingpong_2_pairs_scaling_by_round"] = list(scaling.values())
     out["pingpong_2_pairs"] = rs.pairs
     g1 = {g["round"]: g for g in rs.graphs[1]}
     g2 = {g["round"]: g for g in rs.graphs[2]}
-    rel = [g2[k]["rollouts_per_s"] / g1[k]["rollouts_per_s"] / scaling[k] for k in g1 if k in g2 and k in scaling]
+    rel = [
+        g2[k]["rollouts_per_s"] / g1[k]["rollouts_per_s"] / scaling[k]
+        for k in g1
+        if k in g2 and k in scaling
+    ]
     if rel:
         out["workers_speedup_2_vs_pingpong_2_pairs"] = float(np.median(rel))
 
@@ -177,20 +232,29 @@ def lockstep_figures(out: dict, rs: Rounds) -> None:
 
 def composed_figures(out: dict, load: Workload) -> None:
     """``cpi2 run --compose`` (each worker's two nodes in one process), against a composed ping-pong."""
-    log("composed: each worker's two nodes in one process (cpi2 run --compose), and a ping-pong in one process")
+    log(
+        "composed: each worker's two nodes in one process (cpi2 run --compose), and a ping-pong in one process"
+    )
     try:
-        pc = measure_pingpong(load.roundtrips, load.warmup, domain_id=load.domain_base + 8, composed=True)
+        pc = measure_pingpong(
+            load.roundtrips, load.warmup, domain_id=load.domain_base + 8, composed=True
+        )
         out["rclpy_pingpong_composed_roundtrips_per_s"] = pc["roundtrips_per_s"]
         # 4 times the rollouts: at 3 times the speed, a window as long as the others'
-        gc = {w: _graph_once(4 * load.rollouts, w, load.domain_base + w, f"c{w}", composed=True) for w in (1, 2)}
+        gc = {
+            w: _graph_once(4 * load.rollouts, w, load.domain_base + w, f"c{w}", composed=True)
+            for w in (1, 2)
+        }
         out["graph"]["workers_1_composed"], out["graph"]["workers_2_composed"] = [gc[1]], [gc[2]]
         out["graph_composed_steps_per_s"] = gc[1]["steps_per_s"]
         out["graph_composed_2_workers_steps_per_s"] = gc[2]["steps_per_s"]
         out["graph_composed_vs_pingpong_composed"] = gc[1]["steps_per_s"] / pc["roundtrips_per_s"]
         if "graph_steps_per_s" in out:
             out["graph_composed_vs_graph"] = gc[1]["steps_per_s"] / out["graph_steps_per_s"]
-        log(f"composed: ping-pong {pc['roundtrips_per_s']:.0f} round trips/s, graph {gc[1]['steps_per_s']:.0f} "
-            f"steps/s (1 worker), {gc[2]['steps_per_s']:.0f} (2 workers)")
+        log(
+            f"composed: ping-pong {pc['roundtrips_per_s']:.0f} round trips/s, graph {gc[1]['steps_per_s']:.0f} "
+            f"steps/s (1 worker), {gc[2]['steps_per_s']:.0f} (2 workers)"
+        )
     except RuntimeError as exc:
         _error(out, exc)
 
@@ -199,12 +263,16 @@ def recorded_figures(out: dict, load: Workload) -> None:
     """The 1-worker graph with the learner also recording the per-step state and command topics."""
     log("graph run with the per-step topics recorded (--record state command), for comparison")
     try:
-        gs = _graph_once(load.rollouts, 1, load.domain_base + 9, "steps", record=["state", "command"])
+        gs = _graph_once(
+            load.rollouts, 1, load.domain_base + 9, "steps", record=["state", "command"]
+        )
         out["graph"]["workers_1_per_step_topics"] = [gs]
         out["graph_steps_per_s_per_step_topics"] = gs["steps_per_s"]
         out["bag_bytes_per_step_per_step_topics"] = gs["bag_bytes_per_step"]
-        log(f"graph with per-step topics recorded: {gs['steps_per_s']:.0f} steps/s, "
-            f"{gs['bag_bytes_per_step']:.0f} bag bytes/step")
+        log(
+            f"graph with per-step topics recorded: {gs['steps_per_s']:.0f} steps/s, "
+            f"{gs['bag_bytes_per_step']:.0f} bag bytes/step"
+        )
     except RuntimeError as exc:
         _error(out, exc)
 
@@ -212,16 +280,27 @@ def recorded_figures(out: dict, load: Workload) -> None:
 def reliable_figures(out: dict, load: Workload) -> None:
     """The ping-pong with reliable QoS both ways, and the one with a third process recording."""
     log("ping-pong with reliable publishers and subscriptions, for comparison")
-    prl = measure_pingpong(load.roundtrips, load.warmup, domain_id=load.domain_base + 3, reliable=True,
-                           reliable_subscriptions=True)
+    prl = measure_pingpong(
+        load.roundtrips,
+        load.warmup,
+        domain_id=load.domain_base + 3,
+        reliable=True,
+        reliable_subscriptions=True,
+    )
     out["rclpy_pingpong_reliable_roundtrips_per_s"] = prl["roundtrips_per_s"]
-    out["pingpong_reliable"] = {k: prl[k] for k in ("cpu_us_per_roundtrip", "rtt_us_p50") if k in prl}
+    out["pingpong_reliable"] = {
+        k: prl[k] for k in ("cpu_us_per_roundtrip", "rtt_us_p50") if k in prl
+    }
     log(f"reliable ping-pong {prl['roundtrips_per_s']:.0f} round trips/s")
     log("rclpy ping-pong with a third process recording both topics, for comparison")
-    pr = measure_pingpong(load.roundtrips, load.warmup, domain_id=load.domain_base + 5, recorder=True)
+    pr = measure_pingpong(
+        load.roundtrips, load.warmup, domain_id=load.domain_base + 5, recorder=True
+    )
     out["rclpy_pingpong_recorded_roundtrips_per_s"] = pr["roundtrips_per_s"]
     if "graph_steps_per_s_per_step_topics" in out:
-        out["graph_vs_recorded_pingpong"] = out["graph_steps_per_s_per_step_topics"] / pr["roundtrips_per_s"]
+        out["graph_vs_recorded_pingpong"] = (
+            out["graph_steps_per_s_per_step_topics"] / pr["roundtrips_per_s"]
+        )
     log(f"ping-pong {pr['roundtrips_per_s']:.0f} round trips/s with a recorder")
 
 
@@ -240,8 +319,9 @@ def single_and_unpinned_figures(out: dict, load: Workload) -> None:
         out["graph"]["workers_1_unpinned"] = [gu]
         out["graph_steps_per_s_unpinned"] = gu["steps_per_s"]
         out["graph_vs_pingpong_unpinned"] = gu["steps_per_s"] / pu["roundtrips_per_s"]
-        log(f"unpinned: ping-pong {pu['roundtrips_per_s']:.0f} round trips/s, graph "
-            f"{gu['steps_per_s']:.0f} steps/s")
+        log(
+            f"unpinned: ping-pong {pu['roundtrips_per_s']:.0f} round trips/s, graph "
+            f"{gu['steps_per_s']:.0f} steps/s"
+        )
     except RuntimeError as exc:
         _error(out, exc)
-

@@ -60,11 +60,15 @@ class Rounds:
     def __init__(self, load: Workload, error: Callable[[str], None]):
         self.load, self.error = load, error
         self.pingpongs: list[list[dict]] = []  # each round's ping-pongs, in order
-        self.pingpongs_messages: list[dict] = []  # each round's last one, publishing rclpy messages
+        self.pingpongs_messages: list[
+            dict
+        ] = []  # each round's last one, publishing rclpy messages
         self.graphs: dict[int, list[dict]] = {1: [], 2: []}
         self.locksteps: list[dict] = []
         self.pairs: list[dict] = []
-        self.around: dict[int, dict[str, tuple[int, int]]] = {}  # round -> what -> its ping-pongs (indices)
+        self.around: dict[
+            int, dict[str, tuple[int, int]]
+        ] = {}  # round -> what -> its ping-pongs (indices)
 
     def run(self) -> None:
         with tempfile.TemporaryDirectory(prefix="cpi2_bench_") as tmp:
@@ -75,27 +79,47 @@ class Rounds:
         load, base = self.load, self.load.domain_base
         self.pingpongs.append([self.pingpong(k, "first")])
         self.around[k] = {}
-        for workers in ((1, 2) if k % 2 == 0 else (2, 1)):
+        for workers in (1, 2) if k % 2 == 0 else (2, 1):
             self.graph(k, workers, tmp / f"r{k}w{workers}")
-        self.between_pingpongs(k, "lockstep", self.locksteps, "after the lockstep loop",
-                               lambda: measure_lockstep(2000 if load.quick else 20000, 1 if load.quick else 3,
-                                                        base + 10),
-                               lambda m: f"lockstep loop alone: {m['steps_per_s']:.0f} steps/s")
-        log(f"round {k + 1}/{load.rounds}: two ping-pongs at once, one per worker CPU (domains {base + 11}, "
-            f"{base + 12})")
-        self.between_pingpongs(k, "pairs", self.pairs, "after the two ping-pongs",
-                               lambda: measure_pingpong_pairs(2, load.roundtrips, load.warmup, base + 11),
-                               lambda m: f"two ping-pongs at once: {m['roundtrips_per_s_sum']:.0f} round trips/s "
-                                         "in all")
+        self.between_pingpongs(
+            k,
+            "lockstep",
+            self.locksteps,
+            "after the lockstep loop",
+            lambda: measure_lockstep(
+                2000 if load.quick else 20000, 1 if load.quick else 3, base + 10
+            ),
+            lambda m: f"lockstep loop alone: {m['steps_per_s']:.0f} steps/s",
+        )
+        log(
+            f"round {k + 1}/{load.rounds}: two ping-pongs at once, one per worker CPU (domains {base + 11}, "
+            f"{base + 12})"
+        )
+        self.between_pingpongs(
+            k,
+            "pairs",
+            self.pairs,
+            "after the two ping-pongs",
+            lambda: measure_pingpong_pairs(2, load.roundtrips, load.warmup, base + 11),
+            lambda m: (
+                f"two ping-pongs at once: {m['roundtrips_per_s_sum']:.0f} round trips/s in all"
+            ),
+        )
         self.pingpongs_messages.append(self.pingpong(k, "last", messages=True))
 
     def pingpong(self, k: int, when: str, messages: bool = False) -> dict:
         what = "publishing rclpy messages " if messages else ""
         load = self.load
-        log(f"round {k + 1}/{load.rounds}: rclpy ping-pong {what}{when}, {load.roundtrips} round trips "
-            f"(domain {load.domain_base})")
-        pp = measure_pingpong(load.roundtrips, load.warmup, domain_id=load.domain_base, messages=messages)
-        log(f"ping-pong {pp['roundtrips_per_s']:.0f} round trips/s ({pp['executor']}, {pp['publish']})")
+        log(
+            f"round {k + 1}/{load.rounds}: rclpy ping-pong {what}{when}, {load.roundtrips} round trips "
+            f"(domain {load.domain_base})"
+        )
+        pp = measure_pingpong(
+            load.roundtrips, load.warmup, domain_id=load.domain_base, messages=messages
+        )
+        log(
+            f"ping-pong {pp['roundtrips_per_s']:.0f} round trips/s ({pp['executor']}, {pp['publish']})"
+        )
         return pp
 
     def _pingpong_after(self, k: int, what: str, after: str) -> None:
@@ -106,8 +130,10 @@ class Rounds:
     def graph(self, k: int, workers: int, out: Path) -> None:
         """The ``workers``-worker graph run of round ``k``, then a ping-pong."""
         load = self.load
-        log(f"round {k + 1}/{load.rounds}: graph run, {workers} worker(s), {load.rollouts} rollouts "
-            f"(domain {load.domain_base + workers})")
+        log(
+            f"round {k + 1}/{load.rounds}: graph run, {workers} worker(s), {load.rollouts} rollouts "
+            f"(domain {load.domain_base + workers})"
+        )
         try:
             g = measure_graph(load.rollouts, workers, load.domain_base + workers, out)
         except RuntimeError as exc:  # report what was measured, and why the rest is missing
@@ -116,8 +142,10 @@ class Rounds:
         else:
             g["round"] = k
             self.graphs[workers].append(g)
-            log(f"graph {workers} worker(s): {g['steps_per_s']:.0f} steps/s, {g['s_per_rollout']:.3f} "
-                f"s/rollout, {g['wall_s']:.1f} s learning + {g['startup_and_shutdown_s']:.1f} s start/stop")
+            log(
+                f"graph {workers} worker(s): {g['steps_per_s']:.0f} steps/s, {g['s_per_rollout']:.3f} "
+                f"s/rollout, {g['wall_s']:.1f} s learning + {g['startup_and_shutdown_s']:.1f} s start/stop"
+            )
         self._pingpong_after(k, f"workers_{workers}", f"after the {workers}-worker graph")
 
     def between_pingpongs(self, k: int, what: str, into: list, after: str, measure, done) -> None:
@@ -134,4 +162,11 @@ class Rounds:
     def near(self, k: int, what: str) -> float:
         """The ping-pong rate at the time of ``what`` in round ``k``: the mean of the two around it."""
         i, j = self.around[k][what]
-        return float(np.mean([self.pingpongs[k][i]["roundtrips_per_s"], self.pingpongs[k][j]["roundtrips_per_s"]]))
+        return float(
+            np.mean(
+                [
+                    self.pingpongs[k][i]["roundtrips_per_s"],
+                    self.pingpongs[k][j]["roundtrips_per_s"],
+                ]
+            )
+        )

@@ -7,7 +7,15 @@ import numpy as np
 from .basis import Basis
 from .kernels import basis_sum
 from .schedules import Policy, Schedules
-from .spd import _sym, diagonal_free, free_entries, free_index, n_free, project_spd, project_spd_diagonal
+from .spd import (
+    _sym,
+    diagonal_free,
+    free_entries,
+    free_index,
+    n_free,
+    project_spd,
+    project_spd_diagonal,
+)
 
 STIFFNESS_STRUCTURES = ("full", "diagonal", "fixed")
 
@@ -50,12 +58,16 @@ class CDMP(Policy):
         P, D = basis.n_basis, int(n_dof)
         self.n_basis, self.n_dof, self.n_free = P, D, n_free(D)
         self.dim = P * (D + self.n_free)
-        self.param_basis = np.concatenate([np.repeat(np.arange(P), D), np.repeat(np.arange(P), self.n_free)])
+        self.param_basis = np.concatenate(
+            [np.repeat(np.arange(P), D), np.repeat(np.arange(P), self.n_free)]
+        )
 
     def _mu_k(self, theta):
         P, D = self.n_basis, self.n_dof
         lead = theta.shape[:-1]
-        return theta[..., : D * P].reshape(lead + (P, D)), theta[..., D * P:].reshape(lead + (P, self.n_free))
+        return theta[..., : D * P].reshape(lead + (P, D)), theta[..., D * P :].reshape(
+            lead + (P, self.n_free)
+        )
 
     def stiffness_matrices(self, theta):
         return _sym(self._mu_k(theta)[1])
@@ -86,12 +98,16 @@ class CDMP(Policy):
             k2 = project_spd(k, self.min_eigenvalue)
         if k2 is k:
             return theta
-        return np.concatenate([mu.reshape(theta.shape[:-1] + (-1,)), k2.reshape(theta.shape[:-1] + (-1,))], -1)
+        return np.concatenate(
+            [mu.reshape(theta.shape[:-1] + (-1,)), k2.reshape(theta.shape[:-1] + (-1,))], -1
+        )
 
     def noise_scale(self, exploration):
         P = self.n_basis
         free = np.tile(free_mask(self.stiffness_structure, self.n_dof), P)
-        return np.concatenate([np.full(self.n_dof * P, exploration["mu"]), free * exploration["stiffness"]])
+        return np.concatenate(
+            [np.full(self.n_dof * P, exploration["mu"]), free * exploration["stiffness"]]
+        )
 
     def fit(self, x, v, a, K_j: np.ndarray) -> np.ndarray:
         """Fit the attractors to a demonstration for given stiffness matrices ``K_j`` (P, D, D).

@@ -36,13 +36,26 @@ class GainScheduledDMP(Policy):
 
     kind = "dmp"
 
-    def __init__(self, basis: Basis, kappa: float, start, goal, alpha_z: float, beta_z: float,
-                 nu_end: float, dt: float, min_gain: float = 1.0, feedforward: bool = False):
+    def __init__(
+        self,
+        basis: Basis,
+        kappa: float,
+        start,
+        goal,
+        alpha_z: float,
+        beta_z: float,
+        nu_end: float,
+        dt: float,
+        min_gain: float = 1.0,
+        feedforward: bool = False,
+    ):
         self.basis, self.kappa, self.min_gain = basis, float(kappa), float(min_gain)
         self.feedforward = bool(feedforward)
         start, goal = np.asarray(start, float).ravel(), np.asarray(goal, float).ravel()
         if start.size < 1 or start.shape != goal.shape:
-            raise ValueError(f"a DMP needs start and goal of the same D >= 1 numbers, got {start} and {goal}")
+            raise ValueError(
+                f"a DMP needs start and goal of the same D >= 1 numbers, got {start} and {goal}"
+            )
         P, N, D = basis.n_basis, basis.n_steps, start.size
         self.n_basis, self.n_dof, self.dim = P, D, 2 * P * D
         self.param_basis = np.concatenate([np.repeat(np.arange(P), D), np.repeat(np.arange(P), D)])
@@ -63,19 +76,31 @@ class GainScheduledDMP(Policy):
             y = y + (dt / tau) * z
         self.y_free, self.yd_free = ys[:, :, 0], zs[:, :, 0] / tau  # (N, D)
         self.M, self.Md = ys[:, 0, 1:], zs[:, 0, 1:] / tau  # (N, P), the same for every DoF
-        self.ydd_free, self.Mdd = zds[:, :, 0] / tau**2, zds[:, 0, 1:] / tau**2  # the reference acceleration
+        self.ydd_free, self.Mdd = (
+            zds[:, :, 0] / tau**2,
+            zds[:, 0, 1:] / tau**2,
+        )  # the reference acceleration
 
     @cached_property
     def kernel_arrays(self) -> tuple:
         """What the engine's DMP kernel reads: :math:`M^T, M_d^T, M_{dd}^T, h^T` (P, N) and the free responses."""
         c = np.ascontiguousarray
-        return (c(self.M.T), c(self.Md.T), c(self.Mdd.T), self.basis_T, c(self.y_free), c(self.yd_free),
-                c(self.ydd_free))
+        return (
+            c(self.M.T),
+            c(self.Md.T),
+            c(self.Mdd.T),
+            self.basis_T,
+            c(self.y_free),
+            c(self.yd_free),
+            c(self.ydd_free),
+        )
 
     def _w_k(self, theta):
         P, D = self.n_basis, self.n_dof
         lead = theta.shape[:-1]
-        return theta[..., : D * P].reshape(lead + (P, D)), theta[..., D * P:].reshape(lead + (P, D))
+        return theta[..., : D * P].reshape(lead + (P, D)), theta[..., D * P :].reshape(
+            lead + (P, D)
+        )
 
     def stiffness_matrices(self, theta):
         k = self._w_k(np.asarray(theta, float))[1]
@@ -110,8 +135,13 @@ class GainScheduledDMP(Policy):
         w, k = self._w_k(theta)
         if self.stiffness_structure == "fixed" or np.all(k >= self.min_gain):
             return theta
-        return np.concatenate([w.reshape(theta.shape[:-1] + (-1,)),
-                               np.maximum(k, self.min_gain).reshape(theta.shape[:-1] + (-1,))], -1)
+        return np.concatenate(
+            [
+                w.reshape(theta.shape[:-1] + (-1,)),
+                np.maximum(k, self.min_gain).reshape(theta.shape[:-1] + (-1,)),
+            ],
+            -1,
+        )
 
     def noise_scale(self, exploration):
         P, D = self.n_basis, self.n_dof

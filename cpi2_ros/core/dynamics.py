@@ -94,12 +94,21 @@ class ForceField:
     def __post_init__(self):
         D = len(self.start)
         vals = [*self.start, *self.end, self.divergence, self.width, *self.push, *self.stretch]
-        if D < 1 or len(self.end) != D or len(self.stretch) != 2 or not all(math.isfinite(v) for v in vals):
-            raise ValueError(f"force field: start and end of D numbers, stretch of 2, every number finite; got {self}")
+        if (
+            D < 1
+            or len(self.end) != D
+            or len(self.stretch) != 2
+            or not all(math.isfinite(v) for v in vals)
+        ):
+            raise ValueError(
+                f"force field: start and end of D numbers, stretch of 2, every number finite; got {self}"
+            )
         if math.hypot(*(b - a for a, b in zip(self.start, self.end))) <= 0:
             raise ValueError("force field: 'start' and 'end' of the axis must differ")
         if not self.width > 0 or self.divergence < 0 or self.stretch[0] > self.stretch[1]:
-            raise ValueError("force field: needs width > 0, divergence >= 0 and stretch [on, off] with on <= off")
+            raise ValueError(
+                "force field: needs width > 0, divergence >= 0 and stretch [on, off] with on <= off"
+            )
         problem = push_problem(self.push, self.axis)
         if problem:
             raise ValueError(f"force field: {problem}")
@@ -107,8 +116,14 @@ class ForceField:
     @classmethod
     def from_settings(cls, field) -> "ForceField | None":
         """The field of ``settings['plant']['field']``, or None when it exerts no force."""
-        ff = cls(tuple(field["start"]), tuple(field["end"]), float(field["divergence"]), float(field["width"]),
-                 tuple(field["push"]), tuple(field["stretch"]))
+        ff = cls(
+            tuple(field["start"]),
+            tuple(field["end"]),
+            float(field["divergence"]),
+            float(field["width"]),
+            tuple(field["push"]),
+            tuple(field["stretch"]),
+        )
         return ff if ff.active else None  # an idle field's points need not be of the rollouts' D
 
     @property
@@ -117,7 +132,9 @@ class ForceField:
 
     @property
     def active(self) -> bool:
-        return (self.divergence > 0 or any(p != 0 for p in self.push)) and self.stretch[1] > self.stretch[0]
+        return (self.divergence > 0 or any(p != 0 for p in self.push)) and self.stretch[
+            1
+        ] > self.stretch[0]
 
     @cached_property
     def axis(self) -> np.ndarray:
@@ -135,20 +152,30 @@ class ForceField:
     def params(self) -> tuple:
         """The numbers the force law takes (:func:`~cpi2_ros.core.laws.field_layout`), computed once."""
         n = self.across
-        if len(self.push) == 2 and self.n_dof != 1:  # the planar form (f_e, f_n), or a zero push across
+        if (
+            len(self.push) == 2 and self.n_dof != 1
+        ):  # the planar form (f_e, f_n), or a zero push across
             fn = [float(self.push[1])] + [0.0] * (self.n_dof - 2)
         else:
             p = np.asarray(self.push[1:], float)
             fn = [float(sum(float(nk[i]) * float(p[i]) for i in range(self.n_dof))) for nk in n]
-        return (*(float(v) for v in self.start), *(float(v) for v in self.axis), float(self.divergence),
-                float(self.width), float(self.push[0]), *fn, *(float(v) for v in n.ravel()),
-                float(self.stretch[0]), float(self.stretch[1]))
+        return (
+            *(float(v) for v in self.start),
+            *(float(v) for v in self.axis),
+            float(self.divergence),
+            float(self.width),
+            float(self.push[0]),
+            *fn,
+            *(float(v) for v in n.ravel()),
+            float(self.stretch[0]),
+            float(self.stretch[1]),
+        )
 
     @property
     def push_across(self) -> np.ndarray:
         """The constant push across the axis as a :math:`D`-vector, :math:`\\sum_k f_{n,k} n_k` [N]."""
         D = self.n_dof
-        return np.asarray(self.params[2 * D + 3:3 * D + 2]) @ self.across
+        return np.asarray(self.params[2 * D + 3 : 3 * D + 2]) @ self.across
 
     def force(self, x: np.ndarray) -> np.ndarray:
         """:math:`F(x)` for positions of shape (..., D)."""
@@ -171,19 +198,29 @@ class PointMass:
     dt: float = 0.002
     field: ForceField | None = None
 
-    def step(self, x: np.ndarray, v: np.ndarray, a_des: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def step(
+        self, x: np.ndarray, v: np.ndarray, a_des: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
         """Advance states ``x, v`` of shape (..., D) one step under the desired acceleration ``a_des``."""
         D = x.shape[-1]
         law = laws(D)
         xs = [x[..., i] for i in range(D)]
         f = () if self.field is None else law.force(self.field.params, *xs)
-        out = law.step(self.mass, self.damping, self.dt, *xs, *(v[..., i] for i in range(D)),
-                       *(a_des[..., i] for i in range(D)), *f)
+        out = law.step(
+            self.mass,
+            self.damping,
+            self.dt,
+            *xs,
+            *(v[..., i] for i in range(D)),
+            *(a_des[..., i] for i in range(D)),
+            *f,
+        )
         return np.stack(out[:D], -1), np.stack(out[D:], -1)
 
 
-def impedance_command(K: np.ndarray, x_ref: np.ndarray, v_ref: np.ndarray, kappa: float,
-                      x: np.ndarray, v: np.ndarray) -> np.ndarray:
+def impedance_command(
+    K: np.ndarray, x_ref: np.ndarray, v_ref: np.ndarray, kappa: float, x: np.ndarray, v: np.ndarray
+) -> np.ndarray:
     """Desired acceleration of the impedance law, eq. (1), for arrays.
 
     For a C-DMP :math:`\\dot x_{t,d} = 0`, which is eq. (1) as printed; the per-DoF DMP baseline
@@ -201,7 +238,12 @@ def impedance_command(K: np.ndarray, x_ref: np.ndarray, v_ref: np.ndarray, kappa
         Current position and velocity.
     """
     D = x.shape[-1]
-    a = laws(D).command(*(K[..., i, j] for i in range(D) for j in range(D)), *(x_ref[..., i] for i in range(D)),
-                        *(v_ref[..., i] for i in range(D)), kappa, *(x[..., i] for i in range(D)),
-                        *(v[..., i] for i in range(D)))
+    a = laws(D).command(
+        *(K[..., i, j] for i in range(D) for j in range(D)),
+        *(x_ref[..., i] for i in range(D)),
+        *(v_ref[..., i] for i in range(D)),
+        kappa,
+        *(x[..., i] for i in range(D)),
+        *(v[..., i] for i in range(D)),
+    )
     return np.stack(a, -1)

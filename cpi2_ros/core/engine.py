@@ -18,8 +18,15 @@ from .dynamics import ForceField, PointMass, impedance_command
 from .kernels import kernels, no_field, numba, numba_available
 from .policies import Policy, Schedules
 
-__all__ = ["Trajectory", "command_deviation", "numba_available", "plant_deviation", "plant_from_settings",
-           "rollout", "run_policy"]
+__all__ = [
+    "Trajectory",
+    "command_deviation",
+    "numba_available",
+    "plant_deviation",
+    "plant_from_settings",
+    "rollout",
+    "run_policy",
+]
 
 
 @dataclass
@@ -48,7 +55,9 @@ class Trajectory:
 
     def __getitem__(self, b) -> "Trajectory":
         """The rollouts ``b`` (a slice keeps the batch axis); fields not kept stay None."""
-        return Trajectory(*(None if f is None else f[b] for f in (self.x, self.v, self.a, self.K, self.x_ref)))
+        return Trajectory(
+            *(None if f is None else f[b] for f in (self.x, self.v, self.a, self.K, self.x_ref))
+        )
 
 
 def _rollout_numpy(xr, vr, K, kappa, plant: PointMass, x0, v0):
@@ -65,7 +74,9 @@ def _rollout_numpy(xr, vr, K, kappa, plant: PointMass, x0, v0):
 
 def _use_numba(engine: str) -> bool:
     if engine == "numba" and numba is None:
-        raise RuntimeError("engine 'numba' requested but numba is not installed (pip install '.[fast]')")
+        raise RuntimeError(
+            "engine 'numba' requested but numba is not installed (pip install '.[fast]')"
+        )
     if engine not in ("auto", "numba", "numpy"):
         raise ValueError(f"unknown engine {engine!r}")
     return engine == "numba" or (engine == "auto" and numba is not None)
@@ -73,12 +84,23 @@ def _use_numba(engine: str) -> bool:
 
 def _field_args(plant: PointMass, D: int) -> tuple:
     if plant.field is not None and plant.field.n_dof != D:
-        raise ValueError(f"the force field is {plant.field.n_dof}-dimensional, the rollouts {D}-dimensional")
-    return (plant.field.params if plant.field is not None else no_field(D)), plant.field is not None
+        raise ValueError(
+            f"the force field is {plant.field.n_dof}-dimensional, the rollouts {D}-dimensional"
+        )
+    return (
+        plant.field.params if plant.field is not None else no_field(D)
+    ), plant.field is not None
 
 
-def rollout(schedules: Schedules, kappa: float, plant: PointMass, x0, v0, engine: str = "auto",
-            out: Trajectory | None = None) -> Trajectory:
+def rollout(
+    schedules: Schedules,
+    kappa: float,
+    plant: PointMass,
+    x0,
+    v0,
+    engine: str = "auto",
+    out: Trajectory | None = None,
+) -> Trajectory:
     """Run a batch of rollouts from ``x0, v0`` under ``schedules``.
 
     Parameters
@@ -99,16 +121,38 @@ def rollout(schedules: Schedules, kappa: float, plant: PointMass, x0, v0, engine
             x, v, a = out.x, out.v, out.a
         else:
             x, v, a = np.empty((B, N + 1, D)), np.empty((B, N + 1, D)), np.empty((B, N, D))
-        kernels(D).schedules(xr, vr, K, float(kappa), plant.mass, plant.damping, plant.dt, x0, v0, x, v, a,
-                             *_field_args(plant, D), True)
+        kernels(D).schedules(
+            xr,
+            vr,
+            K,
+            float(kappa),
+            plant.mass,
+            plant.damping,
+            plant.dt,
+            x0,
+            v0,
+            x,
+            v,
+            a,
+            *_field_args(plant, D),
+            True,
+        )
     else:
         _field_args(plant, D)
         x, v, a = _rollout_numpy(xr, vr, K, float(kappa), plant, x0, v0)
     return Trajectory(x=x, v=v, a=a, K=K, x_ref=xr)
 
 
-def run_policy(policy: Policy, thetas: np.ndarray, plant: PointMass, x0, v0, engine: str = "auto",
-               out: Trajectory | None = None, keep: frozenset | set | None = None) -> Trajectory:
+def run_policy(
+    policy: Policy,
+    thetas: np.ndarray,
+    plant: PointMass,
+    x0,
+    v0,
+    engine: str = "auto",
+    out: Trajectory | None = None,
+    keep: frozenset | set | None = None,
+) -> Trajectory:
     """Whole rollouts of parameters ``thetas`` (B, dim): the schedules of ``policy``, then :func:`rollout`.
 
     With numba the schedules are computed inside the kernel, a block of rollouts at a time (the
@@ -130,16 +174,33 @@ def run_policy(policy: Policy, thetas: np.ndarray, plant: PointMass, x0, v0, eng
         return rollout(policy.schedules(thetas), policy.kappa, plant, x0, v0, "numpy")
     D, P, B = policy.n_dof, policy.n_basis, thetas.shape[0]
     N = policy.basis.n_steps
-    keep_v, keep_refs = keep is None or "v" in keep, keep is None or bool({"K", "x_ref"} & set(keep))
+    keep_v, keep_refs = (
+        keep is None or "v" in keep,
+        keep is None or bool({"K", "x_ref"} & set(keep)),
+    )
     x, a = _buffer(out, "x", (B, N + 1, D), True), _buffer(out, "a", (B, N, D), True)
     v, xr = _buffer(out, "v", (B, N + 1, D), keep_v), _buffer(out, "x_ref", (B, N, D), keep_refs)
     K = _buffer(out, "K", (B, N, D, D), keep_refs, np.zeros)  # a DMP writes the diagonal only
     x0, v0 = np.asarray(x0, float), np.asarray(v0, float)
-    rest = (float(policy.kappa), plant.mass, plant.damping, plant.dt, x0, v0, x, v, a, K, xr, *_field_args(plant, D),
-            keep_v, keep_refs)
+    rest = (
+        float(policy.kappa),
+        plant.mass,
+        plant.damping,
+        plant.dt,
+        x0,
+        v0,
+        x,
+        v,
+        a,
+        K,
+        xr,
+        *_field_args(plant, D),
+        keep_v,
+        keep_refs,
+    )
     # contiguous copies: one compiled specialisation of the kernel for every batch
-    a_part = np.ascontiguousarray(thetas[:, :D * P]).reshape(B, P, D)
-    k_part = np.ascontiguousarray(thetas[:, D * P:]).reshape(B, P, -1)
+    a_part = np.ascontiguousarray(thetas[:, : D * P]).reshape(B, P, D)
+    k_part = np.ascontiguousarray(thetas[:, D * P :]).reshape(B, P, -1)
     if policy.kind == "cdmp":
         kernels(D).cdmp((policy.basis_T, a_part, k_part), *rest)
     elif policy.kind == "dmp":
@@ -147,12 +208,17 @@ def run_policy(policy: Policy, thetas: np.ndarray, plant: PointMass, x0, v0, eng
         kernels(D).dmp((*policy.kernel_arrays, a_part, k_part, policy.feedforward, tmp), *rest)
     else:  # pragma: no cover - every policy is one of the two
         raise ValueError(f"no kernel for policy kind {policy.kind!r}")
-    return Trajectory(x, v if keep_v else None, a, K if keep_refs else None, xr if keep_refs else None)
+    return Trajectory(
+        x, v if keep_v else None, a, K if keep_refs else None, xr if keep_refs else None
+    )
 
 
-def _buffer(out: Trajectory | None, name: str, shape: tuple, kept: bool, make=np.empty) -> np.ndarray:
+def _buffer(
+    out: Trajectory | None, name: str, shape: tuple, kept: bool, make=np.empty
+) -> np.ndarray:
     """The array the kernel writes ``name`` into: ``out``'s when it fits, else a new one; a small dummy
-    the kernel never writes when the field is not kept."""
+    the kernel never writes when the field is not kept.
+    """
     shape = shape if kept else (1, 1) + shape[2:]
     have = None if out is None else getattr(out, name)
     return have if have is not None and have.shape == shape else make(shape)
@@ -164,7 +230,9 @@ def plant_from_settings(settings) -> PointMass:
     return PointMass(p["mass"], p["damping"], p["dt"], ForceField.from_settings(p["field"]))
 
 
-def command_deviation(schedules: Schedules, kappa: float, x: np.ndarray, v: np.ndarray, a: np.ndarray) -> np.ndarray:
+def command_deviation(
+    schedules: Schedules, kappa: float, x: np.ndarray, v: np.ndarray, a: np.ndarray
+) -> np.ndarray:
     """How far recorded commands are from the impedance law applied to the recorded states.
 
     .. math:: \\max_i \\frac{\\lVert a_i - \\ddot x_{t_i,d}(x_i, \\dot x_i)\\rVert_\\infty}{1 + \\lVert \\ddot x_{t_i,d}\\rVert_\\infty}
@@ -187,11 +255,15 @@ def command_deviation(schedules: Schedules, kappa: float, x: np.ndarray, v: np.n
     ndarray, shape (B,)
     """
     N = a.shape[1]
-    want = impedance_command(schedules.K, schedules.x_ref, schedules.v_ref, float(kappa), x[:, :N], v[:, :N])
+    want = impedance_command(
+        schedules.K, schedules.x_ref, schedules.v_ref, float(kappa), x[:, :N], v[:, :N]
+    )
     return np.max(np.abs(a - want) / (1.0 + np.abs(want)), axis=(1, 2))
 
 
-def plant_deviation(plant: PointMass, x0, v0, x: np.ndarray, v: np.ndarray, a: np.ndarray) -> np.ndarray:
+def plant_deviation(
+    plant: PointMass, x0, v0, x: np.ndarray, v: np.ndarray, a: np.ndarray
+) -> np.ndarray:
     """How far recorded states are from the plant driven by the recorded commands from ``x0, v0``.
 
     .. math:: \\max_i \\frac{\\lVert (x_{i+1}, \\dot x_{i+1}) - f(x_i, \\dot x_i, a_i)\\rVert_\\infty}
@@ -214,7 +286,12 @@ def plant_deviation(plant: PointMass, x0, v0, x: np.ndarray, v: np.ndarray, a: n
     ndarray, shape (B,)
     """
     xn, vn = plant.step(x[:, :-1], v[:, :-1], a)
-    want = np.concatenate([np.broadcast_to(np.concatenate([x0, v0]), (x.shape[0], 1, 2 * x.shape[-1])),
-                           np.concatenate([xn, vn], -1)], 1)
+    want = np.concatenate(
+        [
+            np.broadcast_to(np.concatenate([x0, v0]), (x.shape[0], 1, 2 * x.shape[-1])),
+            np.concatenate([xn, vn], -1),
+        ],
+        1,
+    )
     got = np.concatenate([x, v], -1)
     return np.max(np.abs(got - want) / (1.0 + np.abs(want)), axis=(1, 2))

@@ -61,7 +61,9 @@ class Evaluations:
             "rollouts_to_task": self.rollouts_to_task(),
             "final_noiseless_cost": cost[:, -1].tolist() if cost.size else [],
             "final_errors": np.asarray(self.errors[-1]).tolist() if self.errors else [],
-            "final_goal_error": np.asarray(self.goal_errors[-1]).tolist() if self.goal_errors else [],
+            "final_goal_error": np.asarray(self.goal_errors[-1]).tolist()
+            if self.goal_errors
+            else [],
         }
 
 
@@ -85,7 +87,9 @@ class Session:
         self.task: Task = make_task(settings)
         self.policy: Policy
         self.policy, self.theta0 = make_policy(settings, ALGORITHM_POLICY[algorithm])
-        self.learner: Learner = make_learner(algorithm, self.policy, self.theta0, settings, self.seeds)
+        self.learner: Learner = make_learner(
+            algorithm, self.policy, self.theta0, settings, self.seeds
+        )
         self.plant = plant_from_settings(settings)
         self.x0, self.v0 = settings["plant"]["x0"], settings["plant"]["v0"]
         self.engine = settings["experiment"]["engine"]
@@ -111,7 +115,11 @@ class Session:
 
     def feedback(self, traj: Trajectory) -> np.ndarray:
         """Per-step costs or rewards, whichever the learner asks for, shape (B, N)."""
-        return self.task.step_costs(traj) if self.learner.objective == "cost" else self.task.step_rewards(traj)
+        return (
+            self.task.step_costs(traj)
+            if self.learner.objective == "cost"
+            else self.task.step_rewards(traj)
+        )
 
     def done(self) -> bool:
         return self.learner.rollouts_used + self.learner.batch_size() > self.budget
@@ -135,7 +143,9 @@ class Session:
         while True:
             more = not self.done()
             thetas = self.learner.ask() if more else None
-            batch = ([self.learner.mean] if evaluate else []) + ([thetas.reshape(-1, thetas.shape[-1])] if more else [])
+            batch = ([self.learner.mean] if evaluate else []) + (
+                [thetas.reshape(-1, thetas.shape[-1])] if more else []
+            )
             if not batch:
                 return self
             traj = self.run(np.concatenate(batch), reuse="fused")
@@ -144,7 +154,9 @@ class Session:
             if not more:
                 return self
             before = self.learner.rollouts_used
-            self.learner.tell(self.feedback(traj[S if evaluate else 0:]).reshape(thetas.shape[:2] + (-1,)))
+            self.learner.tell(
+                self.feedback(traj[S if evaluate else 0 :]).reshape(thetas.shape[:2] + (-1,))
+            )
             evaluate = True
             if progress is not None:
                 progress(self.learner.rollouts_used - before)
@@ -156,11 +168,16 @@ class Session:
 
     def run_held(self, thetas: np.ndarray, seconds: float = SETTLE_S) -> Trajectory:
         """Execute parameters (..., D) and then hold the last step's :math:`x_{t,d}` and :math:`K_t`
-        (with :math:`\\dot x_{t,d} = 0`) for ``seconds`` more: where the motion comes to rest."""
+        (with :math:`\\dot x_{t,d} = 0`) for ``seconds`` more: where the motion comes to rest.
+        """
         sch = self.policy.schedules(thetas.reshape(-1, thetas.shape[-1]))
         n = int(round(seconds / self.plant.dt))
-        held = Schedules(*(np.concatenate([a, np.repeat(a[:, -1:], n, axis=1)], axis=1) for a in
-                           (sch.x_ref, np.zeros_like(sch.v_ref), sch.K)))
+        held = Schedules(
+            *(
+                np.concatenate([a, np.repeat(a[:, -1:], n, axis=1)], axis=1)
+                for a in (sch.x_ref, np.zeros_like(sch.v_ref), sch.K)
+            )
+        )
         return rollout(held, self.policy.kappa, self.plant, self.x0, self.v0, self.engine)
 
     def result(self) -> dict:
@@ -171,17 +188,24 @@ class Session:
         out["initial_errors"] = self.task.errors(init)[0].tolist()
         out["initial_goal_error"] = float(self.task.goal_error(init)[0])
         out["settled_goal_error"] = self.task.goal_error(self.run_held(self.learner.mean)).tolist()
-        out["final_mean"] = [{k: v.tolist() for k, v in self.policy.split(m).items()} for m in self.learner.mean]
+        out["final_mean"] = [
+            {k: v.tolist() for k, v in self.policy.split(m).items()} for m in self.learner.mean
+        ]
         return out
 
 
-def reproduce(settings: Mapping, progress: Callable[[int], None] | None = None) -> tuple[dict, dict[str, Session]]:
+def reproduce(
+    settings: Mapping, progress: Callable[[int], None] | None = None
+) -> tuple[dict, dict[str, Session]]:
     """Run every algorithm of ``settings['experiment']`` over all seeds; return (results, sessions)."""
     ex = settings["experiment"]
     seeds = list(range(ex["seed_offset"], ex["seed_offset"] + ex["seeds"]))
     sessions = {a: Session(settings, a, seeds).run_all(progress) for a in ex["algorithms"]}
-    results = {"task": settings["task"]["name"], "settings": settings,
-               "algorithms": {a: s.result() for a, s in sessions.items()}}
+    results = {
+        "task": settings["task"]["name"],
+        "settings": settings,
+        "algorithms": {a: s.result() for a, s in sessions.items()},
+    }
     return results, sessions
 
 
@@ -191,11 +215,21 @@ def summarise(results: Mapping) -> list[dict]:
     for name, r in results["algorithms"].items():
         rt = np.array([np.inf if v is None else v for v in r["rollouts_to_task"]], float)
         # "nearest" keeps a never-reached seed (inf) from turning a quartile into nan
-        q = np.percentile(rt, [25, 50, 75], method="linear" if np.all(np.isfinite(rt)) else "nearest")
+        q = np.percentile(
+            rt, [25, 50, 75], method="linear" if np.all(np.isfinite(rt)) else "nearest"
+        )
         fc = np.percentile(r["final_noiseless_cost"], [25, 50, 75])
-        rows.append({"algorithm": name, "rollouts_to_task_median": float(q[1]),
-                     "rollouts_to_task_q25": float(q[0]), "rollouts_to_task_q75": float(q[2]),
-                     "reached": int(sum(v is not None for v in r["rollouts_to_task"])),
-                     "seeds": len(rt), "final_cost_median": float(fc[1]),
-                     "final_cost_q25": float(fc[0]), "final_cost_q75": float(fc[2])})
+        rows.append(
+            {
+                "algorithm": name,
+                "rollouts_to_task_median": float(q[1]),
+                "rollouts_to_task_q25": float(q[0]),
+                "rollouts_to_task_q75": float(q[2]),
+                "reached": int(sum(v is not None for v in r["rollouts_to_task"])),
+                "seeds": len(rt),
+                "final_cost_median": float(fc[1]),
+                "final_cost_q25": float(fc[0]),
+                "final_cost_q75": float(fc[2]),
+            }
+        )
     return rows

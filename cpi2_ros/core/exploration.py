@@ -17,8 +17,9 @@ import numpy as np
 from .policies import Policy
 
 
-def decayed_scale(scale: np.ndarray, gamma: float, n_updates: int, mode: str = "power",
-                  divisor: float = 1.0) -> np.ndarray:
+def decayed_scale(
+    scale: np.ndarray, gamma: float, n_updates: int, mode: str = "power", divisor: float = 1.0
+) -> np.ndarray:
     """Exploration std after ``n_updates`` updates.
 
     ``mode="power"``: :math:`\\xi\\gamma^{\\vartheta}` (PI², C-PI²);
@@ -34,8 +35,9 @@ def decayed_scale(scale: np.ndarray, gamma: float, n_updates: int, mode: str = "
     raise ValueError(f"unknown decay mode {mode!r}")
 
 
-def perturb(policy: Policy, mean: np.ndarray, std: np.ndarray, rngs: Sequence[np.random.Generator],
-            n: int) -> np.ndarray:
+def perturb(
+    policy: Policy, mean: np.ndarray, std: np.ndarray, rngs: Sequence[np.random.Generator], n: int
+) -> np.ndarray:
     """Draw ``n`` perturbed parameter vectors per seed.
 
     Parameters

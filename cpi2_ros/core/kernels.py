@@ -60,6 +60,7 @@ def numba_available() -> bool:
 # ---- The static part of every kernel module (module_source pastes these in; numba compiles them).
 # They call the generated blocks by name: block_arrays, block_cdmp, block_dmp.
 
+
 def basis_sum_into(hT, a, out):  # pragma: no cover - compiled
     """``out[c, n] = sum_j hT[j, n] a[j, c]``, the order of :func:`basis_sum`; vectorises over n."""
     P, N = hT.shape
@@ -94,10 +95,10 @@ def dmp_fill(args, b, S):  # pragma: no cover - compiled
     MT, MdT, MddT, hT, y, yd, ydd, w, k, feedforward, tmp = args
     D, N = w.shape[2], hT.shape[1]
     basis_sum_into(MT, w[b], tmp[:D])
-    basis_sum_into(MdT, w[b], tmp[D:2 * D])
-    basis_sum_into(hT, k[b], S[2 * D:])
+    basis_sum_into(MdT, w[b], tmp[D : 2 * D])
+    basis_sum_into(hT, k[b], S[2 * D :])
     if feedforward:
-        basis_sum_into(MddT, w[b], tmp[2 * D:3 * D])
+        basis_sum_into(MddT, w[b], tmp[2 * D : 3 * D])
     for c in range(D):
         for n in range(N):
             ref = y[n, c] + tmp[c, n]
@@ -107,22 +108,30 @@ def dmp_fill(args, b, S):  # pragma: no cover - compiled
             S[D + c, n] = yd[n, c] + tmp[D + c, n]
 
 
-def schedules(xr, vr, K, kappa, m, d, dt, x0, v0, x, v, a, field, has_field, keep_v):  # pragma: no cover
+def schedules(
+    xr, vr, K, kappa, m, d, dt, x0, v0, x, v, a, field, has_field, keep_v
+):  # pragma: no cover
     """Rollouts of given schedules ``xr``, ``vr`` (B, N, D), ``K`` (B, N, D, D): blocks of ``R`` side by
-    side, the rest one at a time."""
+    side, the rest one at a time.
+    """
     S = np.zeros((1, 1, 1))  # read by no block of given schedules
     B = xr.shape[0]
     for b in range(0, B - B % R, R):  # noqa: F821 - R and the blocks are the generated module's
-        block_arrays(S, xr, vr, b, K, kappa, m, d, dt, x0, v0, x, v, a, field, has_field, b, keep_v, False)  # noqa
+        block_arrays(  # noqa: F821
+            S, xr, vr, b, K, kappa, m, d, dt, x0, v0, x, v, a, field, has_field, b, keep_v, False
+        )
     for b in range(B - B % R, B):  # noqa: F821
-        block_arrays_1(S, xr, vr, b, K, kappa, m, d, dt, x0, v0, x, v, a, field, has_field, b, keep_v, False)  # noqa
+        block_arrays_1(  # noqa: F821
+            S, xr, vr, b, K, kappa, m, d, dt, x0, v0, x, v, a, field, has_field, b, keep_v, False
+        )
 
 
 def drive_source(kind: str, R: int, C: int) -> str:
     """The driver of whole rollouts of ``kind``: ``drive_{kind}(args, kappa, m, d, dt, x0, v0, x, v, a, K,
     xr, field, has_field, keep_v, keep_refs)`` fills ``R`` rollouts' references (``{kind}_fill``, ``C``
     rows over time) and steps them side by side (``block_{kind}``); a last, partial block runs in
-    scratch arrays (its empty places repeat its last rollout) and is copied out."""
+    scratch arrays (its empty places repeat its last rollout) and is copied out.
+    """
     return f'''
 def drive_{kind}(args, kappa, m, d, dt, x0, v0, x, v, a, K, xr, field, has_field, keep_v, keep_refs):
     B, N, D = a.shape
@@ -158,7 +167,12 @@ def module_source(D: int) -> str:
     def jitted(source: str, *names: str) -> list[str]:
         return [source, *(f"{n} = jit({n})" for n in names)]
 
-    parts = ["import numpy as np", "import numba", "jit = numba.njit(cache=CACHE, nogil=True)", f"R = {R}"]
+    parts = [
+        "import numpy as np",
+        "import numba",
+        "jit = numba.njit(cache=CACHE, nogil=True)",
+        f"R = {R}",
+    ]
     parts += jitted(law_source(D), "command", "step", "force")
     parts += jitted(loop_source(D, R, "arrays", "block_arrays"), "block_arrays")
     parts += jitted(loop_source(D, 1, "arrays", "block_arrays_1"), "block_arrays_1")
@@ -166,7 +180,9 @@ def module_source(D: int) -> str:
     parts += jitted(loop_source(D, R, "dmp", "block_dmp"), "block_dmp")
     for fn in (basis_sum_into, copy_rows, cdmp_fill, dmp_fill, schedules):
         parts += jitted(inspect.getsource(fn), fn.__name__)
-    parts += jitted(drive_source("cdmp", R, D + E), "drive_cdmp") + jitted(drive_source("dmp", R, 3 * D), "drive_dmp")
+    parts += jitted(drive_source("cdmp", R, D + E), "drive_cdmp") + jitted(
+        drive_source("dmp", R, 3 * D), "drive_dmp"
+    )
     return "\n\n".join(parts) + "\n"
 
 
@@ -198,7 +214,8 @@ def _module_file(D: int, source: str) -> Path | None:
 @functools.lru_cache(maxsize=None)
 def kernels(D: int) -> SimpleNamespace:
     """The compiled kernels for :math:`D`: ``schedules``, ``drive_cdmp`` and ``drive_dmp`` (compiled on
-    first use; loaded from numba's cache when an earlier process compiled them)."""
+    first use; loaded from numba's cache when an earlier process compiled them).
+    """
     source = module_source(D)
     path = _module_file(D, source)
     if path is not None:  # a real module: numba's cache finds it again by name (sys.modules)
@@ -211,4 +228,6 @@ def kernels(D: int) -> SimpleNamespace:
     else:
         namespace = {"CACHE": False, "__name__": f"cpi2_ros_kernels_d{D}"}
         exec(compile(source, f"<cpi2_ros.core.kernels D={D}>", "exec"), namespace)  # noqa: S102 - our own template
-    return SimpleNamespace(schedules=namespace["schedules"], cdmp=namespace["drive_cdmp"], dmp=namespace["drive_dmp"])
+    return SimpleNamespace(
+        schedules=namespace["schedules"], cdmp=namespace["drive_cdmp"], dmp=namespace["drive_dmp"]
+    )

@@ -42,9 +42,19 @@ def command_source(D: int) -> str:
     :math:`\\kappa^V`, :math:`x_t`, :math:`\\dot x_t`.
     """
     K = [[_k(i, j, D) for j in range(D)] for i in range(D)]
-    args = [k for row in K for k in row] + _names("xr", D) + _names("vr", D) + ["kappa"] + _names("x", D) + _names("v", D)
+    args = (
+        [k for row in K for k in row]
+        + _names("xr", D)
+        + _names("vr", D)
+        + ["kappa"]
+        + _names("x", D)
+        + _names("v", D)
+    )
     body = [f"e{d} = xr{d} - x{d}" for d in range(D)]
-    exprs = [f"({' + '.join(f'{K[i][j]} * e{j}' for j in range(D))}) + kappa * (vr{i} - v{i})" for i in range(D)]
+    exprs = [
+        f"({' + '.join(f'{K[i][j]} * e{j}' for j in range(D))}) + kappa * (vr{i} - v{i})"
+        for i in range(D)
+    ]
     return _def("command", args, body, exprs)
 
 
@@ -57,7 +67,13 @@ def step_source(D: int) -> str:
 
     ``f`` is the external force :math:`F(x)` (default 0: the paper's plant, :math:`\\ddot x = \\ddot x_d`).
     """
-    args = ["m", "d", "dt"] + _names("x", D) + _names("v", D) + _names("a", D) + [f"f{i}=0.0" for i in range(D)]
+    args = (
+        ["m", "d", "dt"]
+        + _names("x", D)
+        + _names("v", D)
+        + _names("a", D)
+        + [f"f{i}=0.0" for i in range(D)]
+    )
     body = [f"u{i} = m * a{i} + d * v{i}" for i in range(D)]
     body += [f"w{i} = v{i} + dt * ((u{i} - d * v{i} + f{i}) / m)" for i in range(D)]
     return _def("step", args, body, [f"x{i} + dt * w{i}" for i in range(D)] + _names("w", D))
@@ -71,7 +87,14 @@ def field_layout(D: int) -> list[str]:
     (:math:`D-1` unit vectors, row-major), ``s_on, s_off`` the stretch.
     """
     n = [f"n{k}{i}" if D <= 10 else f"n{k}_{i}" for k in range(D - 1) for i in range(D)]
-    return _names("o", D) + _names("e", D) + ["beta", "w", "fe"] + _names("fn", D - 1) + n + ["s_on", "s_off"]
+    return (
+        _names("o", D)
+        + _names("e", D)
+        + ["beta", "w", "fe"]
+        + _names("fn", D - 1)
+        + n
+        + ["s_on", "s_off"]
+    )
 
 
 def force_source(D: int) -> str:
@@ -88,7 +111,7 @@ def force_source(D: int) -> str:
     peaking at distance :math:`w`.  In the plane :math:`n_1 = (-e_2, e_1)`.
     """
     names = field_layout(D)
-    n = [names[2 * D + 3 + D - 1 + k * D:2 * D + 3 + D - 1 + (k + 1) * D] for k in range(D - 1)]
+    n = [names[2 * D + 3 + D - 1 + k * D : 2 * D + 3 + D - 1 + (k + 1) * D] for k in range(D - 1)]
     body = [f"{', '.join(names)}{',' if len(names) == 1 else ''} = field"]
     body += [f"r{i} = x{i} - o{i}" for i in range(D)]
     body.append("s = " + " + ".join(f"e{i} * r{i}" for i in range(D)))
@@ -99,7 +122,9 @@ def force_source(D: int) -> str:
         body.append("qq = " + " + ".join(f"q{k} * q{k}" for k in range(D - 1)))
         body += [f"fy{k} = inside * (beta * y{k} / (1.0 + qq) + fn{k})" for k in range(D - 1)]
     body.append("fs = inside * fe")
-    exprs = [" + ".join([f"fs * e{i}"] + [f"fy{k} * {n[k][i]}" for k in range(D - 1)]) for i in range(D)]
+    exprs = [
+        " + ".join([f"fs * e{i}"] + [f"fy{k} * {n[k][i]}" for k in range(D - 1)]) for i in range(D)
+    ]
     return _def("force", ["field"] + _names("x", D), body, exprs)
 
 

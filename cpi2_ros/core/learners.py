@@ -36,8 +36,14 @@ class Learner:
 
     objective = "cost"
 
-    def __init__(self, policy: Policy, theta0: np.ndarray, noise_scale: np.ndarray, gamma: float,
-                 rngs: Sequence[np.random.Generator]):
+    def __init__(
+        self,
+        policy: Policy,
+        theta0: np.ndarray,
+        noise_scale: np.ndarray,
+        gamma: float,
+        rngs: Sequence[np.random.Generator],
+    ):
         self.policy = policy
         self.rngs = list(rngs)
         self.mean = np.tile(np.asarray(theta0, float), (len(self.rngs), 1))
@@ -66,7 +72,9 @@ class Learner:
     def ask(self) -> np.ndarray:
         """Parameters of the next rollouts, shape (S, n, D); asking twice returns the same batch."""
         if self._pending is None:
-            self._pending = perturb(self.policy, self.mean, self.exploration_std(), self.rngs, self.batch_size())
+            self._pending = perturb(
+                self.policy, self.mean, self.exploration_std(), self.rngs, self.batch_size()
+            )
         return self._pending
 
     def tell(self, values: np.ndarray) -> None:
@@ -75,7 +83,9 @@ class Learner:
             raise RuntimeError("tell() without a pending ask()")
         values = np.asarray(values, float)
         if values.shape[:2] != self._pending.shape[:2] or values.ndim != 3:
-            raise ValueError(f"tell() expects values of shape {self._pending.shape[:2] + ('N',)}, got {values.shape}")
+            raise ValueError(
+                f"tell() expects values of shape {self._pending.shape[:2] + ('N',)}, got {values.shape}"
+            )
         if not np.all(np.isfinite(values)):
             raise ValueError("tell() got non-finite costs")
         thetas, self._pending = self._pending, None
@@ -83,14 +93,20 @@ class Learner:
         self._update(thetas, values)
         self.n_updates += 1
 
-    def _update(self, thetas: np.ndarray, values: np.ndarray) -> None:  # pragma: no cover - overridden
+    def _update(
+        self, thetas: np.ndarray, values: np.ndarray
+    ) -> None:  # pragma: no cover - overridden
         raise NotImplementedError
 
     # Checkpointing: everything that determines the future, RNG states included.
     def state_dict(self) -> dict[str, Any]:
-        return {"mean": self.mean.copy(), "n_updates": self.n_updates, "rollouts_used": self.rollouts_used,
-                "pending": None if self._pending is None else self._pending.copy(),
-                "rng": [r.bit_generator.state for r in self.rngs]}
+        return {
+            "mean": self.mean.copy(),
+            "n_updates": self.n_updates,
+            "rollouts_used": self.rollouts_used,
+            "pending": None if self._pending is None else self._pending.copy(),
+            "rng": [r.bit_generator.state for r in self.rngs],
+        }
 
     def load_state_dict(self, state: Mapping[str, Any]) -> None:
         self.mean = np.array(state["mean"], float)
@@ -118,8 +134,17 @@ class PI2(Learner):
     mean.  Exploration is :math:`\\xi\\gamma^\\vartheta`.
     """
 
-    def __init__(self, policy, theta0, noise_scale, gamma, rngs, n_rollouts: int = 10, n_reuse: int = 5,
-                 h_lambda: float = 10.0):
+    def __init__(
+        self,
+        policy,
+        theta0,
+        noise_scale,
+        gamma,
+        rngs,
+        n_rollouts: int = 10,
+        n_reuse: int = 5,
+        h_lambda: float = 10.0,
+    ):
         super().__init__(policy, theta0, noise_scale, gamma, rngs)
         self.K, self.sigma, self.h_lambda = int(n_rollouts), int(n_reuse), float(h_lambda)
         N = policy.basis.n_steps
@@ -176,15 +201,26 @@ class PoWER(Learner):
 
     objective = "reward"
 
-    def __init__(self, policy, theta0, noise_scale, gamma, rngs, n_best: int = 5, decay: str = "fractional",
-                 divisor: float = 4.0):
+    def __init__(
+        self,
+        policy,
+        theta0,
+        noise_scale,
+        gamma,
+        rngs,
+        n_best: int = 5,
+        decay: str = "fractional",
+        divisor: float = 4.0,
+    ):
         super().__init__(policy, theta0, noise_scale, gamma, rngs)
         self.sigma, self.decay, self.divisor = int(n_best), decay, float(divisor)
         self._best_theta = np.zeros((self.n_seeds, 0, policy.dim))
         self._best_q = np.zeros((self.n_seeds, 0))
 
     def exploration_std(self):
-        return decayed_scale(self.noise_scale, self.gamma, self.n_updates, self.decay, self.divisor)
+        return decayed_scale(
+            self.noise_scale, self.gamma, self.n_updates, self.decay, self.divisor
+        )
 
     def batch_size(self):
         return 1
@@ -216,15 +252,33 @@ class PoWER(Learner):
 ALGORITHM_POLICY = {"cpi2": "cdmp", "pi2": "dmp", "power": "cdmp"}
 
 
-def make_learner(algorithm: str, policy: Policy, theta0: np.ndarray, settings: Mapping,
-                 seeds: Sequence[int]) -> Learner:
+def make_learner(
+    algorithm: str, policy: Policy, theta0: np.ndarray, settings: Mapping, seeds: Sequence[int]
+) -> Learner:
     """The learner for ``algorithm`` with one RNG per seed, ``np.random.default_rng(seed)``."""
     rngs = [np.random.default_rng(int(s)) for s in seeds]
     lr, ex = settings["learner"], settings["exploration"]
     scale = policy.noise_scale(ex)
     if algorithm in ("cpi2", "pi2"):
-        return PI2(policy, theta0, scale, ex["decay"], rngs, lr["n_rollouts"], lr["n_reuse"], lr["h_lambda"])
+        return PI2(
+            policy,
+            theta0,
+            scale,
+            ex["decay"],
+            rngs,
+            lr["n_rollouts"],
+            lr["n_reuse"],
+            lr["h_lambda"],
+        )
     if algorithm == "power":
-        return PoWER(policy, theta0, scale, ex["decay"], rngs, lr["n_reuse"], lr["power_decay"],
-                     max(lr["n_rollouts"] - lr["n_reuse"] - 1, 1))
+        return PoWER(
+            policy,
+            theta0,
+            scale,
+            ex["decay"],
+            rngs,
+            lr["n_reuse"],
+            lr["power_decay"],
+            max(lr["n_rollouts"] - lr["n_reuse"] - 1, 1),
+        )
     raise ValueError(f"unknown algorithm {algorithm!r}")

@@ -18,7 +18,8 @@ def free_position(D: int, i: int, j: int) -> int:
 
 def _references(D: int, r: int, source: str) -> tuple[list[str], list[str]]:
     """Lines that load rollout ``r``'s references at step ``i`` into ``xr{c}_{r}``, ``vr{c}_{r}``,
-    ``K{a}_{b}_{r}``, and the lines that store what a buffered source computed into ``xr`` and ``K``."""
+    ``K{a}_{b}_{r}``, and the lines that store what a buffered source computed into ``xr`` and ``K``.
+    """
     dims = range(D)
     if source == "arrays":  # given schedules: xr, K of the batch, vr[vb + r]
         x = {c: f"xr[b_{r}, i, {c}]" for c in dims}
@@ -41,7 +42,12 @@ def _references(D: int, r: int, source: str) -> tuple[list[str], list[str]]:
     store = []
     if source != "arrays":
         store = [f"xr[b_{r}, i, {c}] = xr{c}_{r}" for c in dims]
-        store += [f"K[b_{r}, i, {a}, {b}] = K{a}_{b}_{r}" for a in dims for b in dims if source == "cdmp" or a == b]
+        store += [
+            f"K[b_{r}, i, {a}, {b}] = K{a}_{b}_{r}"
+            for a in dims
+            for b in dims
+            if source == "cdmp" or a == b
+        ]
     return load, store
 
 
@@ -73,13 +79,17 @@ def loop_source(D: int, R: int = 1, source: str = "arrays", name: str = "block")
     def names(prefix: str, r: int) -> str:
         return ", ".join(f"{prefix}{c}_{r}" for c in dims)
 
-    lines = [f"def {name}(S, xr, vr, vb, K, kappa, m, d, dt, x0, v0, x, v, a, field, has_field, b0, keep_v, keep_refs):"]
+    lines = [
+        f"def {name}(S, xr, vr, vb, K, kappa, m, d, dt, x0, v0, x, v, a, field, has_field, b0, keep_v, keep_refs):"
+    ]
     for r in range(R):
-        lines += [f"    b_{r} = b0 + {r}",
-                  "    " + "; ".join(f"p{c}_{r} = x0[{c}]; q{c}_{r} = v0[{c}]" for c in dims),
-                  "    " + "; ".join(f"x[b_{r}, 0, {c}] = p{c}_{r}" for c in dims),
-                  "    if keep_v:",
-                  "        " + "; ".join(f"v[b_{r}, 0, {c}] = q{c}_{r}" for c in dims)]
+        lines += [
+            f"    b_{r} = b0 + {r}",
+            "    " + "; ".join(f"p{c}_{r} = x0[{c}]; q{c}_{r} = v0[{c}]" for c in dims),
+            "    " + "; ".join(f"x[b_{r}, 0, {c}] = p{c}_{r}" for c in dims),
+            "    if keep_v:",
+            "        " + "; ".join(f"v[b_{r}, 0, {c}] = q{c}_{r}" for c in dims),
+        ]
     lines.append("    for i in range(x.shape[1] - 1):")
     stores = []
     for r in range(R):
@@ -87,21 +97,32 @@ def loop_source(D: int, R: int = 1, source: str = "arrays", name: str = "block")
         stores += store
         K = ", ".join(f"K{a}_{b}_{r}" for a in dims for b in dims)
         lines += ["        " + line for line in load]
-        lines.append(f"        {names('a', r)}{tup} = command({K}, {names('xr', r)}, {names('vr', r)}, kappa, "
-                     f"{names('p', r)}, {names('q', r)})")
+        lines.append(
+            f"        {names('a', r)}{tup} = command({K}, {names('xr', r)}, {names('vr', r)}, kappa, "
+            f"{names('p', r)}, {names('q', r)})"
+        )
     lines.append("        if has_field:")
     for r in range(R):
         pq, f = f"{names('p', r)}, {names('q', r)}", names("f", r)
-        lines += [f"            {f}{tup} = force(field, {names('p', r)})",
-                  f"            {pq} = step(m, d, dt, {pq}, {names('a', r)}, {f})"]
+        lines += [
+            f"            {f}{tup} = force(field, {names('p', r)})",
+            f"            {pq} = step(m, d, dt, {pq}, {names('a', r)}, {f})",
+        ]
     lines.append("        else:")
     for r in range(R):
         pq = f"{names('p', r)}, {names('q', r)}"
         lines.append(f"            {pq} = step(m, d, dt, {pq}, {names('a', r)})")
     for r in range(R):
-        lines.append("        " + "; ".join(f"a[b_{r}, i, {c}] = a{c}_{r}; x[b_{r}, i + 1, {c}] = p{c}_{r}" for c in dims))
-    lines += ["        if keep_v:"] + ["            " + "; ".join(f"v[b_{r}, i + 1, {c}] = q{c}_{r}" for c in dims)
-                                        for r in range(R)]
+        lines.append(
+            "        "
+            + "; ".join(
+                f"a[b_{r}, i, {c}] = a{c}_{r}; x[b_{r}, i + 1, {c}] = p{c}_{r}" for c in dims
+            )
+        )
+    lines += ["        if keep_v:"] + [
+        "            " + "; ".join(f"v[b_{r}, i + 1, {c}] = q{c}_{r}" for c in dims)
+        for r in range(R)
+    ]
     if stores:
         lines += ["        if keep_refs:"] + ["            " + line for line in stores]
     return "\n".join(lines) + "\n"

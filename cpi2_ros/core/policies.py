@@ -23,10 +23,27 @@ from .schedules import Policy, Schedules
 from .settings import n_dof, n_steps
 from .spd import _sym, min_eigenvalue, min_eigenvalue_2x2, project_spd, project_spd_diagonal
 
-__all__ = ["CDMP", "GainScheduledDMP", "Policy", "STIFFNESS_STRUCTURES", "Schedules", "build_policy",
-           "demonstrations", "dmp_stiffness_init", "free_mask", "make_policy", "min_eigenvalue",
-           "min_eigenvalue_2x2", "minimum_jerk", "policy_fields", "policy_structure", "project_spd",
-           "project_spd_diagonal", "stiffness_from_variability", "_sym"]
+__all__ = [
+    "CDMP",
+    "GainScheduledDMP",
+    "Policy",
+    "STIFFNESS_STRUCTURES",
+    "Schedules",
+    "build_policy",
+    "demonstrations",
+    "dmp_stiffness_init",
+    "free_mask",
+    "make_policy",
+    "min_eigenvalue",
+    "min_eigenvalue_2x2",
+    "minimum_jerk",
+    "policy_fields",
+    "policy_structure",
+    "project_spd",
+    "project_spd_diagonal",
+    "stiffness_from_variability",
+    "_sym",
+]
 
 
 def minimum_jerk(start, goal, duration: float, t: np.ndarray):
@@ -69,8 +86,9 @@ def demonstrations(settings: Mapping, t: np.ndarray):
     return xs, vs, as_
 
 
-def stiffness_from_variability(xs: np.ndarray, h: np.ndarray, low: float, high: float,
-                               regularisation: float = 1e-4) -> np.ndarray:
+def stiffness_from_variability(
+    xs: np.ndarray, h: np.ndarray, low: float, high: float, regularisation: float = 1e-4
+) -> np.ndarray:
     """Initial :math:`K_j` from the demonstrations' variability (Calinon et al.'s approach).
 
     :math:`\\Sigma_j = \\sum_t h_{t,j}\\,\\mathrm{cov}_m(x_{t}) / \\sum_t h_{t,j} + rI`, then
@@ -80,7 +98,9 @@ def stiffness_from_variability(xs: np.ndarray, h: np.ndarray, low: float, high: 
     N = h.shape[0]
     d = xs[:, :N] - xs[:, :N].mean(axis=0)
     cov_t = np.einsum("mni,mnj->nij", d, d) / (xs.shape[0] - 1)
-    cov_j = np.einsum("np,nij->pij", h, cov_t) / h.sum(axis=0)[:, None, None] + regularisation * np.eye(xs.shape[-1])
+    cov_j = np.einsum("np,nij->pij", h, cov_t) / h.sum(axis=0)[
+        :, None, None
+    ] + regularisation * np.eye(xs.shape[-1])
     lam, V = np.linalg.eigh(np.linalg.inv(cov_j))
     ll = np.log(lam)
     span = ll.max() - ll.min()
@@ -96,16 +116,27 @@ def policy_structure(settings: Mapping, kind: str) -> dict:
     its own and cannot disagree with the learner.
     """
     plant, pol = settings["plant"], settings["policy"]
-    st = {"n_steps": n_steps(settings), "dt": plant["dt"], "n_basis": pol["n_basis"], "width": pol["width"],
-          "kappa_v": pol["kappa_v"], "min_eigenvalue": pol["min_eigenvalue"]}
+    st = {
+        "n_steps": n_steps(settings),
+        "dt": plant["dt"],
+        "n_basis": pol["n_basis"],
+        "width": pol["width"],
+        "kappa_v": pol["kappa_v"],
+        "min_eigenvalue": pol["min_eigenvalue"],
+    }
     if kind == "dmp":
         if pol["dmp_width"] is not None:
             st["width"] = pol["dmp_width"]
         if pol["dmp_damping"] == "critical":
             st["kappa_v"] = 2.0 * math.sqrt(dmp_stiffness_init(settings))
-        st.update(alpha_z=pol["dmp_alpha_z"], beta_z=pol["dmp_beta_z"], nu_end=pol["dmp_nu_end"],
-                  start=list(settings["demo"]["start"]), goal=list(settings["demo"]["goal"]),
-                  feedforward=float(pol["dmp_feedforward"]))
+        st.update(
+            alpha_z=pol["dmp_alpha_z"],
+            beta_z=pol["dmp_beta_z"],
+            nu_end=pol["dmp_nu_end"],
+            start=list(settings["demo"]["start"]),
+            goal=list(settings["demo"]["goal"]),
+            feedforward=float(pol["dmp_feedforward"]),
+        )
     elif kind != "cdmp":
         raise ValueError(f"unknown policy kind {kind!r}")
     return st
@@ -114,7 +145,9 @@ def policy_structure(settings: Mapping, kind: str) -> dict:
 def dmp_stiffness_init(settings: Mapping) -> float:
     """K0 of the PI² baseline's gains: ``policy.dmp_stiffness_init``, else ``policy.stiffness_init``."""
     pol = settings["policy"]
-    return pol["stiffness_init"] if pol["dmp_stiffness_init"] is None else pol["dmp_stiffness_init"]
+    return (
+        pol["stiffness_init"] if pol["dmp_stiffness_init"] is None else pol["dmp_stiffness_init"]
+    )
 
 
 def build_policy(kind: str, structure: Mapping, n_dof: int | None = None) -> Policy:
@@ -126,12 +159,26 @@ def build_policy(kind: str, structure: Mapping, n_dof: int | None = None) -> Pol
     st = structure
     basis = make_basis(int(st["n_steps"]), float(st["dt"]), int(st["n_basis"]), float(st["width"]))
     if kind == "cdmp":
-        policy: Policy = CDMP(basis, st["kappa_v"], st["min_eigenvalue"], 2 if n_dof is None else n_dof)
+        policy: Policy = CDMP(
+            basis, st["kappa_v"], st["min_eigenvalue"], 2 if n_dof is None else n_dof
+        )
     elif kind == "dmp":
         if n_dof is not None and len(st["start"]) != n_dof:
-            raise ValueError(f"a DMP structure with a start of {len(st['start'])} numbers is not {n_dof}-dimensional")
-        policy = GainScheduledDMP(basis, st["kappa_v"], st["start"], st["goal"], st["alpha_z"], st["beta_z"],
-                                  st["nu_end"], float(st["dt"]), st["min_eigenvalue"], bool(st["feedforward"]))
+            raise ValueError(
+                f"a DMP structure with a start of {len(st['start'])} numbers is not {n_dof}-dimensional"
+            )
+        policy = GainScheduledDMP(
+            basis,
+            st["kappa_v"],
+            st["start"],
+            st["goal"],
+            st["alpha_z"],
+            st["beta_z"],
+            st["nu_end"],
+            float(st["dt"]),
+            st["min_eigenvalue"],
+            bool(st["feedforward"]),
+        )
     else:
         raise ValueError(f"unknown policy kind {kind!r}")
     policy.structure = dict(structure)
@@ -140,7 +187,8 @@ def build_policy(kind: str, structure: Mapping, n_dof: int | None = None) -> Pol
 
 def make_policy(settings: Mapping, kind: str) -> tuple[Policy, np.ndarray]:
     """Build the policy of ``kind`` (``"cdmp"`` or ``"dmp"``) and its initial :math:`\\theta_0`,
-    fitted to the demonstration(s)."""
+    fitted to the demonstration(s).
+    """
     D = n_dof(settings)
     policy = build_policy(kind, policy_structure(settings, kind), D)
     pol, P = settings["policy"], settings["policy"]["n_basis"]

@@ -63,7 +63,9 @@ class Policy:
     dim: int
     param_basis: np.ndarray
     structure: dict  # set by build_policy
-    stiffness_structure: str = "full"  # which stiffness entries the learners explore (set by make_policy)
+    stiffness_structure: str = (
+        "full"  # which stiffness entries the learners explore (set by make_policy)
+    )
 
     @cached_property
     def basis_T(self) -> np.ndarray:

@@ -117,7 +117,10 @@ TASK_PRESETS: dict[str, dict[str, Any]] = {
         "experiment": {"algorithms": ["cpi2", "power"]},
     },
     # No control cost: it would break every tie of the piecewise-constant cost (see the README).
-    "via-points-boolean": {"task": {"control_weight": 0.0}, "experiment": {"algorithms": ["cpi2"]}},
+    "via-points-boolean": {
+        "task": {"control_weight": 0.0},
+        "experiment": {"algorithms": ["cpi2"]},
+    },
     # The mass crosses the last 0.21 m of a 45-degree corridor in a sideways push of 4 N and holds the
     # goal in it for 0.25 s (see docs/science.md); the basis keeps the paper's density (10 per 0.5 s).
     "coupling": {
@@ -132,19 +135,45 @@ TASK_PRESETS: dict[str, dict[str, Any]] = {
 }
 
 _POSITIVE = (
-    "plant.mass", "plant.dt", "plant.duration", "policy.width", "policy.kappa_v",
-    "policy.stiffness_init", "policy.min_eigenvalue", "policy.max_stiffness",
-    "policy.dmp_alpha_z", "policy.dmp_beta_z", "learner.h_lambda", "learner.power_lambda",
-    "task.tolerance", "task.gain_tolerance", "task.goal_tolerance", "task.corridor_tolerance", "plant.field.width",
+    "plant.mass",
+    "plant.dt",
+    "plant.duration",
+    "policy.width",
+    "policy.kappa_v",
+    "policy.stiffness_init",
+    "policy.min_eigenvalue",
+    "policy.max_stiffness",
+    "policy.dmp_alpha_z",
+    "policy.dmp_beta_z",
+    "learner.h_lambda",
+    "learner.power_lambda",
+    "task.tolerance",
+    "task.gain_tolerance",
+    "task.goal_tolerance",
+    "task.corridor_tolerance",
+    "plant.field.width",
 )
 _NON_NEGATIVE = (
-    "plant.damping", "exploration.mu", "exploration.stiffness", "exploration.dmp_weights",
-    "exploration.dmp_gains", "task.weight", "task.control_weight", "task.gain_weight",
-    "experiment.seed_offset", "demo.seed", "task.goal_weight", "task.corridor_weight", "task.stiffness_weight",
+    "plant.damping",
+    "exploration.mu",
+    "exploration.stiffness",
+    "exploration.dmp_weights",
+    "exploration.dmp_gains",
+    "task.weight",
+    "task.control_weight",
+    "task.gain_weight",
+    "experiment.seed_offset",
+    "demo.seed",
+    "task.goal_weight",
+    "task.corridor_weight",
+    "task.stiffness_weight",
     "plant.field.divergence",
 )
-_OPTIONAL_NUMBERS = {"demo.duration": "plant.duration", "policy.dmp_stiffness_init": "policy.stiffness_init",
-                     "policy.dmp_width": "policy.width"}
+_OPTIONAL_NUMBERS = {
+    "demo.duration": "plant.duration",
+    "policy.dmp_stiffness_init": "policy.stiffness_init",
+    "policy.dmp_width": "policy.width",
+}
 _CHOICES = {
     "policy.stiffness_structure": ("full", "diagonal", "fixed"),
     "policy.dmp_damping": ("fixed", "critical"),
@@ -185,7 +214,9 @@ def _coerce(name: str, default: Any, value: Any) -> Any:
         return value
     if isinstance(default, float):
         if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise SettingsError(f"setting '{name}' must be a number, got {value!r}{_yaml_hint(value)}")
+            raise SettingsError(
+                f"setting '{name}' must be a number, got {value!r}{_yaml_hint(value)}"
+            )
         return float(value)
     if isinstance(default, str):
         if not isinstance(value, str):
@@ -204,7 +235,11 @@ def _yaml_hint(value: Any) -> str:
         float(value)
     except (TypeError, ValueError):
         return ""
-    return " (YAML reads an exponent without a sign as text: write 1.0e+6, not 1.0e6)" if isinstance(value, str) else ""
+    return (
+        " (YAML reads an exponent without a sign as text: write 1.0e+6, not 1.0e6)"
+        if isinstance(value, str)
+        else ""
+    )
 
 
 def _depth(v: Any) -> int:
@@ -221,14 +256,18 @@ def _coerce_list(name: str, value: Any, depth: int, strings: bool, whole: Any) -
     """Check a list against its default's nesting depth and element type."""
     if depth > 0:
         if not isinstance(value, (list, tuple)):
-            raise SettingsError(f"setting '{name}' must be a list nested like its default, got {whole!r}")
+            raise SettingsError(
+                f"setting '{name}' must be a list nested like its default, got {whole!r}"
+            )
         return [_coerce_list(name, v, depth - 1, strings, whole) for v in value]
     if strings:
         if not isinstance(value, str):
             raise SettingsError(f"setting '{name}' must hold strings, got {whole!r}")
         return value
     if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise SettingsError(f"setting '{name}' must hold numbers nested like its default, got {whole!r}")
+        raise SettingsError(
+            f"setting '{name}' must hold numbers nested like its default, got {whole!r}"
+        )
     return float(value)
 
 
@@ -267,7 +306,9 @@ def validate(s: Mapping) -> None:
             raise SettingsError(f"setting '{name}' must be >= 0, got {get(s, name)!r}")
     for name, choices in _CHOICES.items():
         if get(s, name) not in choices:
-            raise SettingsError(f"setting '{name}' must be one of {', '.join(choices)}, got {get(s, name)!r}")
+            raise SettingsError(
+                f"setting '{name}' must be one of {', '.join(choices)}, got {get(s, name)!r}"
+            )
 
     plant, task, learner, pol = s["plant"], s["task"], s["learner"], s["policy"]
     n_steps = plant["duration"] / plant["dt"]
@@ -275,42 +316,68 @@ def validate(s: Mapping) -> None:
         raise SettingsError(f"plant.duration / plant.dt must be an integer >= 2, got {n_steps!r}")
     _check_dimensions(s)
     if s["demo"]["duration"] is not None and s["demo"]["duration"] > plant["duration"] + 1e-12:
-        raise SettingsError(f"setting 'demo.duration' must not exceed plant.duration, got {s['demo']['duration']!r}")
+        raise SettingsError(
+            f"setting 'demo.duration' must not exceed plant.duration, got {s['demo']['duration']!r}"
+        )
     if pol["n_basis"] < 2:
         raise SettingsError(f"setting 'policy.n_basis' must be >= 2, got {pol['n_basis']!r}")
     lo, hi = (pol["stiffness_range"] + [None, None])[:2]
     if len(pol["stiffness_range"]) != 2 or not 0 < lo <= hi:
-        raise SettingsError(f"setting 'policy.stiffness_range' must be [low, high] with 0 < low <= high, got {pol['stiffness_range']!r}")
-    inits = [pol["stiffness_init"]] + ([] if pol["dmp_stiffness_init"] is None else [pol["dmp_stiffness_init"]])
+        raise SettingsError(
+            f"setting 'policy.stiffness_range' must be [low, high] with 0 < low <= high, got {pol['stiffness_range']!r}"
+        )
+    inits = [pol["stiffness_init"]] + (
+        [] if pol["dmp_stiffness_init"] is None else [pol["dmp_stiffness_init"]]
+    )
     if pol["min_eigenvalue"] > min(*inits, lo) or pol["max_stiffness"] < max(*inits, hi):
-        raise SettingsError("settings 'policy.min_eigenvalue' <= initial stiffness <= 'policy.max_stiffness' must hold")
+        raise SettingsError(
+            "settings 'policy.min_eigenvalue' <= initial stiffness <= 'policy.max_stiffness' must hold"
+        )
     if s["demo"]["n_demos"] < 2:
         raise SettingsError(f"setting 'demo.n_demos' must be >= 2, got {s['demo']['n_demos']!r}")
     if not 0 < s["exploration"]["decay"] <= 1:
-        raise SettingsError(f"setting 'exploration.decay' must be in (0, 1], got {s['exploration']['decay']!r}")
+        raise SettingsError(
+            f"setting 'exploration.decay' must be in (0, 1], got {s['exploration']['decay']!r}"
+        )
     if learner["n_rollouts"] < 2:
-        raise SettingsError(f"setting 'learner.n_rollouts' must be >= 2, got {learner['n_rollouts']!r}")
+        raise SettingsError(
+            f"setting 'learner.n_rollouts' must be >= 2, got {learner['n_rollouts']!r}"
+        )
     if not 0 <= learner["n_reuse"] < learner["n_rollouts"]:
-        raise SettingsError("setting 'learner.n_reuse' must satisfy 0 <= n_reuse < learner.n_rollouts, "
-                            f"got {learner['n_reuse']!r}")
+        raise SettingsError(
+            "setting 'learner.n_reuse' must satisfy 0 <= n_reuse < learner.n_rollouts, "
+            f"got {learner['n_reuse']!r}"
+        )
     if learner["power_decay"] == "literal" and learner["n_rollouts"] - learner["n_reuse"] - 1 < 1:
-        raise SettingsError("the literal PoWER decay needs learner.n_rollouts - learner.n_reuse - 1 >= 1")
+        raise SettingsError(
+            "the literal PoWER decay needs learner.n_rollouts - learner.n_reuse - 1 >= 1"
+        )
 
     targets = task["via_gains"] if task.get("name") == "via-gains" else task["via_points"]
     if len(task["via_times"]) != len(targets):
         kind = "via-gain" if task.get("name") == "via-gains" else "via-point"
-        raise SettingsError(f"setting 'task.via_times' needs one time per {kind}, "
-                            f"got {len(task['via_times'])} times for {len(targets)}")
+        raise SettingsError(
+            f"setting 'task.via_times' needs one time per {kind}, "
+            f"got {len(task['via_times'])} times for {len(targets)}"
+        )
     for t in task["via_times"]:
         k = t / plant["dt"]
         if not 0 < t < plant["duration"] or abs(k - round(k)) > 1e-6:
-            raise SettingsError(f"setting 'task.via_times' holds {t!r}: each time must lie in (0, duration) "
-                                "on a multiple of plant.dt")
-    if not task["boolean_levels"] or any(not isinstance(v, float) or v <= 0 for v in task["boolean_levels"]):
-        raise SettingsError(f"setting 'task.boolean_levels' must be positive radii, got {task['boolean_levels']!r}")
+            raise SettingsError(
+                f"setting 'task.via_times' holds {t!r}: each time must lie in (0, duration) "
+                "on a multiple of plant.dt"
+            )
+    if not task["boolean_levels"] or any(
+        not isinstance(v, float) or v <= 0 for v in task["boolean_levels"]
+    ):
+        raise SettingsError(
+            f"setting 'task.boolean_levels' must be positive radii, got {task['boolean_levels']!r}"
+        )
     algos = s["experiment"]["algorithms"]
     if not algos or any(a not in ALGORITHMS for a in algos) or len(set(algos)) != len(algos):
-        raise SettingsError(f"setting 'experiment.algorithms' must be distinct names from {', '.join(ALGORITHMS)}, got {algos!r}")
+        raise SettingsError(
+            f"setting 'experiment.algorithms' must be distinct names from {', '.join(ALGORITHMS)}, got {algos!r}"
+        )
     for name in ("experiment.seeds", "experiment.rollouts"):
         if get(s, name) < 1:
             raise SettingsError(f"setting '{name}' must be >= 1, got {get(s, name)!r}")
@@ -324,15 +391,20 @@ def read_yaml_mapping(path: str | Path, what: str) -> dict:
     except OSError as exc:
         raise SettingsError(f"cannot read {what} '{path}': {exc.strerror or exc}") from None
     except yaml.YAMLError as exc:
-        raise SettingsError(f"{what} '{path}' is not valid YAML: {' '.join(str(exc).split())}") from None
+        raise SettingsError(
+            f"{what} '{path}' is not valid YAML: {' '.join(str(exc).split())}"
+        ) from None
     data = {} if data is None else data
     if not isinstance(data, Mapping):
         raise SettingsError(f"{what} '{path}' must hold a mapping of settings")
     return dict(data)
 
 
-def load_settings(task: str = "via-points", config: str | Path | Mapping | None = None,
-                  overrides: Mapping | None = None) -> dict[str, Any]:
+def load_settings(
+    task: str = "via-points",
+    config: str | Path | Mapping | None = None,
+    overrides: Mapping | None = None,
+) -> dict[str, Any]:
     """Build validated settings: defaults, then the task preset, the config file, the overrides.
 
     Parameters
@@ -375,32 +447,49 @@ def n_dof(settings: Mapping) -> int:
 
 def field_active(field: Mapping) -> bool:
     """Whether ``plant.field`` exerts a force anywhere (a ridge or a push, on a non-empty stretch)."""
-    return ((field["divergence"] > 0 or any(p != 0 for p in field["push"]))
-            and field["stretch"][1] > field["stretch"][0])
+    return (field["divergence"] > 0 or any(p != 0 for p in field["push"])) and field["stretch"][
+        1
+    ] > field["stretch"][0]
 
 
 def _dim_error(name: str, what: str, D: int, value: Any) -> SettingsError:
-    return SettingsError(f"setting '{name}' must hold {what} (D = {D} is the length of demo.start), got {value!r}")
+    return SettingsError(
+        f"setting '{name}' must hold {what} (D = {D} is the length of demo.start), got {value!r}"
+    )
 
 
 def _check_dimensions(s: Mapping) -> None:
     """Every setting of D numbers against D = len(demo.start): the plant's and the demonstration's
-    always, the force field's when it acts, a task's when the task uses it."""
+    always, the force field's when it acts, a task's when the task uses it.
+    """
     D = n_dof(s)
     if D < 1:
-        raise SettingsError(f"setting 'demo.start' must hold at least one number, got {s['demo']['start']!r}")
+        raise SettingsError(
+            f"setting 'demo.start' must hold at least one number, got {s['demo']['start']!r}"
+        )
     for name in ("plant.x0", "plant.v0", "demo.goal", "demo.jitter"):
         if len(get(s, name)) != D:
             raise _dim_error(name, f"{D} numbers", D, get(s, name))
     field, task = s["plant"]["field"], s["task"]
     if len(field["push"]) not in (2, 1 + D):
-        raise _dim_error("plant.field.push", f"[along, across] or [along, across as {D} numbers]", D, field["push"])
+        raise _dim_error(
+            "plant.field.push",
+            f"[along, across] or [along, across as {D} numbers]",
+            D,
+            field["push"],
+        )
     if len(field["stretch"]) != 2:
-        raise SettingsError(f"setting 'plant.field.stretch' must hold 2 numbers, got {field['stretch']!r}")
+        raise SettingsError(
+            f"setting 'plant.field.stretch' must hold 2 numbers, got {field['stretch']!r}"
+        )
     if field["start"] == field["end"]:
-        raise SettingsError("settings 'plant.field.start' and 'plant.field.end' must differ (they give the axis)")
+        raise SettingsError(
+            "settings 'plant.field.start' and 'plant.field.end' must differ (they give the axis)"
+        )
     if field["stretch"][0] > field["stretch"][1]:
-        raise SettingsError(f"setting 'plant.field.stretch' must be [on, off] with on <= off, got {field['stretch']!r}")
+        raise SettingsError(
+            f"setting 'plant.field.stretch' must be [on, off] with on <= off, got {field['stretch']!r}"
+        )
     if field_active(field):
         for name in ("plant.field.start", "plant.field.end"):
             if len(get(s, name)) != D:
@@ -437,8 +526,10 @@ def push_problem(push, axis) -> str:
     if len(push) == 2 and (D == 2 or push[1] == 0):
         return ""
     if len(push) != 1 + D:
-        return (f"the push must be [along, across...] with the push across as a vector of D = {D} numbers "
-                f"(or [along, across] in the plane), got {list(push)}")
+        return (
+            f"the push must be [along, across...] with the push across as a vector of D = {D} numbers "
+            f"(or [along, across] in the plane), got {list(push)}"
+        )
     across = push[1:]
     dot = sum(p * a for p, a in zip(across, axis))
     if abs(dot) > 1e-9 * (1.0 + max(abs(p) for p in across)):

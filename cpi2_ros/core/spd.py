@@ -70,7 +70,8 @@ def min_eigenvalue_2x2(K: np.ndarray) -> np.ndarray:
 
 def min_eigenvalue_free(k: np.ndarray) -> np.ndarray:
     """:func:`min_eigenvalue` of the matrices with free entries ``k`` (..., D(D+1)/2); in the plane
-    straight from :math:`(k_{11}, k_{12}, k_{22})`, the same numbers as from the matrix."""
+    straight from :math:`(k_{11}, k_{12}, k_{22})`, the same numbers as from the matrix.
+    """
     if k.shape[-1] == 3:
         a, b, c = k[..., 0], k[..., 1], k[..., 2]
         return 0.5 * (a + c) - np.hypot(0.5 * (a - c), b)

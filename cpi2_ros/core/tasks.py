@@ -63,7 +63,9 @@ class Task:
         """:math:`r_t` for every step, shape (B, N)."""
         a = traj.a
         r = 0.5 * self.control_weight * np.einsum("bnd,bnd->bn", a, a)
-        np.add.at(r, (slice(None), self.via_steps), self.state_costs(traj))  # via times may coincide
+        np.add.at(
+            r, (slice(None), self.via_steps), self.state_costs(traj)
+        )  # via times may coincide
         if self.goal_weight:
             r[:, -1] += self.terminal_cost(traj)
         return r
@@ -74,7 +76,9 @@ class Task:
         With a terminal cost, :math:`\\exp(-\\phi_{t_N}/\\lambda)` is added at the last step.
         """
         r = np.zeros(traj.a.shape[:2])
-        np.add.at(r, (slice(None), self.via_steps), np.exp(-self.state_costs(traj) / self.power_lambda))
+        np.add.at(
+            r, (slice(None), self.via_steps), np.exp(-self.state_costs(traj) / self.power_lambda)
+        )
         if self.goal_weight:
             r[:, -1] += np.exp(-self.terminal_cost(traj) / self.power_lambda)
         return r
@@ -183,9 +187,15 @@ class Coupling(Task):
         c, end = np.asarray(t["corridor"], float)
         e = (end - c) / np.linalg.norm(end - c)
         self.corridor_start, self.across_basis = c, across_basis(e)
-        self.corridor_weight, self.stiffness_weight = float(t["corridor_weight"]), float(t["stiffness_weight"])
+        self.corridor_weight, self.stiffness_weight = (
+            float(t["corridor_weight"]),
+            float(t["stiffness_weight"]),
+        )
         self.fields = self.fields | {"K", "x_ref"}
-        self.tolerance, self.goal_tolerance = float(t["corridor_tolerance"]), float(t["goal_tolerance"])
+        self.tolerance, self.goal_tolerance = (
+            float(t["corridor_tolerance"]),
+            float(t["goal_tolerance"]),
+        )
 
     def _across_squared(self, x: np.ndarray) -> np.ndarray:
         """:math:`\\sum_k (n_k^T(x - c))^2` for positions (..., D), summed in :math:`k` order."""
@@ -198,7 +208,8 @@ class Coupling(Task):
 
     def across(self, traj) -> np.ndarray:
         """:math:`y_{t_i}`, the distance across the corridor after each command, (B, N); signed
-        (along :math:`n`) in the plane."""
+        (along :math:`n`) in the plane.
+        """
         if len(self.across_basis) == 1:
             return (traj.x[:, 1:] - self.corridor_start) @ self.across_basis[0]
         return np.sqrt(self._across_squared(traj.x[:, 1:]))
@@ -212,8 +223,12 @@ class Coupling(Task):
         trace = K[..., 0, 0]
         for d in range(1, K.shape[-1]):
             trace = trace + K[..., d, d]
-        r = (self.corridor_weight * (self._across_squared(traj.x[:, 1:]) + self._across_squared(traj.x_ref))
-             + self.stiffness_weight * trace + 0.5 * self.control_weight * np.einsum("bnd,bnd->bn", a, a))
+        r = (
+            self.corridor_weight
+            * (self._across_squared(traj.x[:, 1:]) + self._across_squared(traj.x_ref))
+            + self.stiffness_weight * trace
+            + 0.5 * self.control_weight * np.einsum("bnd,bnd->bn", a, a)
+        )
         r[:, -1] += self.terminal_cost(traj)
         return r
 

@@ -17,8 +17,20 @@ from .spd import eigenvalue_range
 
 STRUCTURE_KEYS = {
     "cdmp": ("n_steps", "dt", "n_basis", "width", "kappa_v", "min_eigenvalue"),
-    "dmp": ("n_steps", "dt", "n_basis", "width", "kappa_v", "min_eigenvalue", "alpha_z", "beta_z", "nu_end",
-            "start", "goal", "feedforward"),
+    "dmp": (
+        "n_steps",
+        "dt",
+        "n_basis",
+        "width",
+        "kappa_v",
+        "min_eigenvalue",
+        "alpha_z",
+        "beta_z",
+        "nu_end",
+        "start",
+        "goal",
+        "feedforward",
+    ),
 }
 # the parameter fields of each kind, with their per-basis shapes in the plane (param_shapes: any D)
 PARAM_SHAPES = {"cdmp": {"mu": (2,), "K": (2, 2)}, "dmp": {"w": (2,), "k": (2,)}}
@@ -60,7 +72,8 @@ def _finite(category: str, name: str, a: np.ndarray) -> None:
 
 def param_shapes(kind: str, n_dof: int) -> dict[str, tuple[int, ...]]:
     """The per-basis shapes of a policy's parameter fields in :math:`D` dimensions
-    (:data:`PARAM_SHAPES` is the plane's)."""
+    (:data:`PARAM_SHAPES` is the plane's).
+    """
     if kind == "cdmp":
         return {"mu": (n_dof,), "K": (n_dof, n_dof)}
     return {"w": (n_dof,), "k": (n_dof,)}
@@ -91,23 +104,38 @@ def _structure(kind: str, fields: Mapping[str, np.ndarray], D: int, bounds: Boun
         v = np.asarray(fields[key], float).ravel()
         want = D if key in ("start", "goal") else 1
         if v.size != want:
-            raise ValidationError("policy_layout", f"policy field '{key}' must hold {want} number(s), got {v.size}")
+            raise ValidationError(
+                "policy_layout", f"policy field '{key}' must hold {want} number(s), got {v.size}"
+            )
         st[key] = v.tolist() if key in ("start", "goal") else float(v[0])
     for key in ("n_steps", "n_basis"):
         if st[key] != int(st[key]) or st[key] < 2:
-            raise ValidationError("policy_structure", f"policy '{key}' must be an integer >= 2, got {st[key]}")
+            raise ValidationError(
+                "policy_structure", f"policy '{key}' must be an integer >= 2, got {st[key]}"
+            )
         st[key] = int(st[key])
     if st["n_steps"] > bounds.max_steps or st["n_basis"] > 10_000:
-        raise ValidationError("policy_structure", f"policy size out of range (n_steps {st['n_steps']}, n_basis {st['n_basis']})")
-    for key in ("dt", "width", "min_eigenvalue") + (("alpha_z", "beta_z") if kind == "dmp" else ()):
+        raise ValidationError(
+            "policy_structure",
+            f"policy size out of range (n_steps {st['n_steps']}, n_basis {st['n_basis']})",
+        )
+    for key in ("dt", "width", "min_eigenvalue") + (
+        ("alpha_z", "beta_z") if kind == "dmp" else ()
+    ):
         if not st[key] > 0:
             raise ValidationError("policy_structure", f"policy '{key}' must be > 0, got {st[key]}")
     if not st["kappa_v"] >= 0:
-        raise ValidationError("policy_damping", f"damping kappa_v must be >= 0, got {st['kappa_v']}")
+        raise ValidationError(
+            "policy_damping", f"damping kappa_v must be >= 0, got {st['kappa_v']}"
+        )
     if kind == "dmp" and not 0 < st["nu_end"] < 1:
-        raise ValidationError("policy_structure", f"policy 'nu_end' must lie in (0, 1), got {st['nu_end']}")
+        raise ValidationError(
+            "policy_structure", f"policy 'nu_end' must lie in (0, 1), got {st['nu_end']}"
+        )
     if kind == "dmp" and st["feedforward"] not in (0.0, 1.0):
-        raise ValidationError("policy_structure", f"policy 'feedforward' must be 0 or 1, got {st['feedforward']}")
+        raise ValidationError(
+            "policy_structure", f"policy 'feedforward' must be 0 or 1, got {st['feedforward']}"
+        )
     return st
 
 
@@ -115,26 +143,37 @@ def _check_stiffness(kind: str, params: Mapping[str, np.ndarray], P: int, bounds
     """Every :math:`K_j` symmetric positive semi-definite (a DMP's gains >= 0) and within the bound."""
     if kind == "cdmp":
         K = params["K"]
-        asym = np.abs(K - np.swapaxes(K, -1, -2)).max(axis=(1, 2)) if K.shape[-1] > 1 else np.zeros(P)
+        asym = (
+            np.abs(K - np.swapaxes(K, -1, -2)).max(axis=(1, 2)) if K.shape[-1] > 1 else np.zeros(P)
+        )
         if np.any(asym > 1e-9 * np.maximum(1.0, np.abs(K).max(axis=(1, 2)))):
             j = int(np.argmax(asym))
             raise ValidationError("policy_stiffness", f"K_{j} is not symmetric ({K[j].tolist()})")
-        lam_min, lam_max = eigenvalue_range(0.5 * (K + np.swapaxes(K, -1, -2)) if K.shape[-1] > 2 else K)
+        lam_min, lam_max = eigenvalue_range(
+            0.5 * (K + np.swapaxes(K, -1, -2)) if K.shape[-1] > 2 else K
+        )
         gains = np.concatenate([lam_min, lam_max])
     else:
         lam_min = lam_max = params["k"].ravel()
         gains = lam_min
     if np.any(lam_min < -1e-9):
         j = int(np.argmin(lam_min)) % P
-        raise ValidationError("policy_stiffness", f"stiffness of basis {j} is not positive semi-definite "
-                                                  f"(smallest eigenvalue {float(np.min(lam_min)):.4g})")
+        raise ValidationError(
+            "policy_stiffness",
+            f"stiffness of basis {j} is not positive semi-definite "
+            f"(smallest eigenvalue {float(np.min(lam_min)):.4g})",
+        )
     if np.any(gains > bounds.max_stiffness):
-        raise ValidationError("policy_stiffness", f"stiffness {float(np.max(lam_max)):.4g} N/m exceeds the bound "
-                                                  f"{bounds.max_stiffness:.4g} N/m")
+        raise ValidationError(
+            "policy_stiffness",
+            f"stiffness {float(np.max(lam_max)):.4g} N/m exceeds the bound "
+            f"{bounds.max_stiffness:.4g} N/m",
+        )
 
 
-def validate_policy(kind: str, fields: Mapping[str, np.ndarray], bounds: Bounds = Bounds(),
-                    n_dof: int | None = 2) -> dict:
+def validate_policy(
+    kind: str, fields: Mapping[str, np.ndarray], bounds: Bounds = Bounds(), n_dof: int | None = 2
+) -> dict:
     """Check a decoded policy message; return ``{"rollout_id", "structure", "params", "n_dof"}``.
 
     Checks the layout (names and shapes, for any :math:`D`: the C-DMP's ``mu`` (P, D) and ``K``
@@ -148,14 +187,21 @@ def validate_policy(kind: str, fields: Mapping[str, np.ndarray], bounds: Bounds 
     expected = {"rollout_id", *STRUCTURE_KEYS[kind], *PARAM_SHAPES[kind]}
     missing, extra = expected - set(fields), set(fields) - expected
     if missing or extra:
-        raise ValidationError("policy_layout", f"policy fields: missing {sorted(missing)}, unexpected {sorted(extra)}")
+        raise ValidationError(
+            "policy_layout",
+            f"policy fields: missing {sorted(missing)}, unexpected {sorted(extra)}",
+        )
     values = [np.asarray(v, float) for v in fields.values()]
-    if not np.isfinite(np.concatenate([v.ravel() for v in values])).all():  # one pass; then say where
+    if not np.isfinite(
+        np.concatenate([v.ravel() for v in values])
+    ).all():  # one pass; then say where
         for name, value in zip(fields, values):
             _finite("policy_nonfinite", f"policy field '{name}'", value)
     rid = np.asarray(fields["rollout_id"], float).ravel()
     if rid.size != 1 or rid[0] < 0 or rid[0] != np.floor(rid[0]) or rid[0] > 2**53:
-        raise ValidationError("policy_layout", f"rollout_id must be one non-negative integer, got {rid.tolist()}")
+        raise ValidationError(
+            "policy_layout", f"rollout_id must be one non-negative integer, got {rid.tolist()}"
+        )
     D = _policy_dof(kind, fields, n_dof)
     st = _structure(kind, fields, D, bounds)
     P = st["n_basis"]
@@ -163,7 +209,10 @@ def validate_policy(kind: str, fields: Mapping[str, np.ndarray], bounds: Bounds 
     for name, tail in param_shapes(kind, D).items():
         a = np.asarray(fields[name], float)
         if a.shape != (P,) + tail:
-            raise ValidationError("policy_layout", f"policy field '{name}' has shape {a.shape}, expected {(P,) + tail}")
+            raise ValidationError(
+                "policy_layout",
+                f"policy field '{name}' has shape {a.shape}, expected {(P,) + tail}",
+            )
         params[name] = a
     _check_stiffness(kind, params, P, bounds)
     return {"rollout_id": int(rid[0]), "structure": st, "params": params, "n_dof": D}
@@ -173,10 +222,19 @@ def validate_state(x0: float, x1: float, v0: float, v1: float, bounds: Bounds = 
     """A plant state (by components): finite and within the position / velocity bounds."""
     p, v = bounds.max_position, bounds.max_velocity
     # One chained comparison on the per-step path: NaN fails it, and so does inf below a finite bound.
-    if -p <= x0 <= p and -p <= x1 <= p and -v <= v0 <= v and -v <= v1 <= v and p < math.inf and v < math.inf:
+    if (
+        -p <= x0 <= p
+        and -p <= x1 <= p
+        and -v <= v0 <= v
+        and -v <= v1 <= v
+        and p < math.inf
+        and v < math.inf
+    ):
         return
     if not (math.isfinite(x0) and math.isfinite(x1) and math.isfinite(v0) and math.isfinite(v1)):
-        raise ValidationError("state_nonfinite", f"state holds NaN or Inf (x {[x0, x1]}, v {[v0, v1]})")
+        raise ValidationError(
+            "state_nonfinite", f"state holds NaN or Inf (x {[x0, x1]}, v {[v0, v1]})"
+        )
     if max(abs(x0), abs(x1)) > bounds.max_position or max(abs(v0), abs(v1)) > bounds.max_velocity:
         raise ValidationError("state_range", f"state out of range (x {[x0, x1]}, v {[v0, v1]})")
 
@@ -189,7 +247,9 @@ def validate_command(a0: float, a1: float, bounds: Bounds = Bounds()) -> None:
     if not (math.isfinite(a0) and math.isfinite(a1)):
         raise ValidationError("command_nonfinite", f"command {[a0, a1]} holds NaN or Inf")
     if max(abs(a0), abs(a1)) > bounds.max_acceleration:
-        raise ValidationError("command_range", f"command {[a0, a1]} exceeds {bounds.max_acceleration:.4g}")
+        raise ValidationError(
+            "command_range", f"command {[a0, a1]} exceeds {bounds.max_acceleration:.4g}"
+        )
 
 
 # ---------------------------------------------------------------- the nodes' per-step paths
@@ -200,13 +260,22 @@ def validate_command(a0: float, a1: float, bounds: Bounds = Bounds()) -> None:
 # loop, with cold caches at every hand-over, the extra frames cost more than in-process.
 
 
-def checked_impedance_command(row, kappa: float, x0: float, x1: float, v0: float, v1: float,
-                              bounds: Bounds = Bounds()) -> tuple[float, float]:
+def checked_impedance_command(
+    row, kappa: float, x0: float, x1: float, v0: float, v1: float, bounds: Bounds = Bounds()
+) -> tuple[float, float]:
     """``validate_state``, :func:`~cpi2_ros.core.dynamics.impedance_command_xy` of ``row``
     (:math:`K_t` row-major, :math:`x_{t,d}`, :math:`\\dot x_{t,d}`) and ``validate_command``:
-    the controller's step.  Returns the commanded acceleration; raises :class:`ValidationError`."""
+    the controller's step.  Returns the commanded acceleration; raises :class:`ValidationError`.
+    """
     p, v, m = bounds.max_position, bounds.max_velocity, bounds.max_acceleration
-    if not (-p <= x0 <= p and -p <= x1 <= p and -v <= v0 <= v and -v <= v1 <= v and p < math.inf and v < math.inf):
+    if not (
+        -p <= x0 <= p
+        and -p <= x1 <= p
+        and -v <= v0 <= v
+        and -v <= v1 <= v
+        and p < math.inf
+        and v < math.inf
+    ):
         validate_state(x0, x1, v0, v1, bounds)
     K00, K01, K10, K11, xr0, xr1, vr0, vr1 = row
     e0 = xr0 - x0  # impedance_command_xy's expressions, written out (see the section comment)
@@ -218,15 +287,24 @@ def checked_impedance_command(row, kappa: float, x0: float, x1: float, v0: float
     return a0, a1
 
 
-def checked_point_mass_step(mdt, x0: float, x1: float, v0: float, v1: float, a0: float, a1: float,
-                            bounds: Bounds = Bounds()) -> tuple[float, float, float, float]:
+def checked_point_mass_step(
+    mdt,
+    x0: float,
+    x1: float,
+    v0: float,
+    v1: float,
+    a0: float,
+    a1: float,
+    bounds: Bounds = Bounds(),
+) -> tuple[float, float, float, float]:
     """``validate_command``, :func:`~cpi2_ros.core.dynamics.point_mass_step_xy` with
     ``mdt = (mass, damping, dt)`` and ``validate_state`` of the result: the simulator's step.
 
     ``mdt = (mass, damping, dt, field)`` adds the force of a force field, ``field`` being
     :attr:`~cpi2_ros.core.dynamics.ForceField.params` (:func:`~cpi2_ros.core.dynamics.field_force_xy`
     at the current position).  Returns the next ``x0, x1, v0, v1``; raises :class:`ValidationError`
-    (category ``command_*`` for the command, ``state_*`` for the state it leads to)."""
+    (category ``command_*`` for the command, ``state_*`` for the state it leads to).
+    """
     p, v, m = bounds.max_position, bounds.max_velocity, bounds.max_acceleration
     if not (-m <= a0 <= m and -m <= a1 <= m and m < math.inf):
         validate_command(a0, a1, bounds)
@@ -236,11 +314,20 @@ def checked_point_mass_step(mdt, x0: float, x1: float, v0: float, v1: float, a0:
     else:
         mass, d, dt, field = mdt
         f0, f1 = field_force_xy(field, x0, x1)
-    u0 = mass * a0 + d * v0  # point_mass_step_xy's expressions, written out (see the section comment)
+    u0 = (
+        mass * a0 + d * v0
+    )  # point_mass_step_xy's expressions, written out (see the section comment)
     u1 = mass * a1 + d * v1
     w0 = v0 + dt * ((u0 - d * v0 + f0) / mass)
     w1 = v1 + dt * ((u1 - d * v1 + f1) / mass)
     y0, y1 = x0 + dt * w0, x1 + dt * w1
-    if not (-p <= y0 <= p and -p <= y1 <= p and -v <= w0 <= v and -v <= w1 <= v and p < math.inf and v < math.inf):
+    if not (
+        -p <= y0 <= p
+        and -p <= y1 <= p
+        and -v <= w0 <= v
+        and -v <= w1 <= v
+        and p < math.inf
+        and v < math.inf
+    ):
         validate_state(y0, y1, w0, w1, bounds)
     return y0, y1, w0, w1

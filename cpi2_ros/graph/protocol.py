@@ -14,9 +14,17 @@ DIAGNOSTICS = "diagnostics"
 # The simulator's clock, shared by every node with use_sim_time.
 CLOCK = "/clock"
 # The learner's topics.
-NOISELESS_COST, LEARNED_POLICY, ROLLOUT_COSTS = "learning/noiseless_cost", "learning/policy", "learning/costs"
+NOISELESS_COST, LEARNED_POLICY, ROLLOUT_COSTS = (
+    "learning/noiseless_cost",
+    "learning/policy",
+    "learning/costs",
+)
 
 # rollout/done status codes
 DONE_OK, DONE_INVALID_COMMAND, DONE_INVALID_STATE, DONE_ABORTED = 0, 1, 2, 3
-DONE_STATUS = {DONE_OK: "ok", DONE_INVALID_COMMAND: "invalid command", DONE_INVALID_STATE: "invalid state",
-               DONE_ABORTED: "aborted"}
+DONE_STATUS = {
+    DONE_OK: "ok",
+    DONE_INVALID_COMMAND: "invalid command",
+    DONE_INVALID_STATE: "invalid state",
+    DONE_ABORTED: "aborted",
+}

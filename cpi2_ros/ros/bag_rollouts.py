@@ -17,10 +17,28 @@ from typing import Any, Mapping
 import numpy as np
 
 from ..bags import message_class, read_raw
-from ..graph.protocol import (COMMAND, DESIRED, LEARNED_POLICY, NOISELESS_COST, NS, POLICY, ROLLOUT_COSTS, ROLLOUT_DONE,
-                              ROLLOUT_START, STATE, STIFFNESS)
+from ..graph.protocol import (
+    COMMAND,
+    DESIRED,
+    LEARNED_POLICY,
+    NOISELESS_COST,
+    NS,
+    POLICY,
+    ROLLOUT_COSTS,
+    ROLLOUT_DONE,
+    ROLLOUT_START,
+    STATE,
+    STIFFNESS,
+)
 
-__all__ = ['Rollout', 'policy_from_record', 'read_rollouts', 'same_theta', 'topic_role', 'trajectory']
+__all__ = [
+    'Rollout',
+    'policy_from_record',
+    'read_rollouts',
+    'same_theta',
+    'topic_role',
+    'trajectory',
+]
 
 # Policy-record fields for the transport, not the policy: the learner's run token and the
 # record's check value (the controller drops them before validating, so do we).
@@ -58,8 +76,19 @@ def topic_role(topic: str) -> tuple[str | None, str, str | None]:
 class Rollout:
     """One recorded rollout's messages, decoded (``ns``: the worker namespace it ran in)."""
 
-    __slots__ = ('rollout_id', 'ns', 'policy', 'start', 'done', 'report', 'states', 'commands', 'stiffness',
-                 'desired', 'problems')
+    __slots__ = (
+        'rollout_id',
+        'ns',
+        'policy',
+        'start',
+        'done',
+        'report',
+        'states',
+        'commands',
+        'stiffness',
+        'desired',
+        'problems',
+    )
 
     def __init__(self, rollout_id: int, ns: str):
         self.rollout_id, self.ns = rollout_id, ns
@@ -93,13 +122,22 @@ def _topic_roles(types: Mapping[str, str], problems: list[str]) -> dict[str, tup
 
 class _Grouping:
     """Sorts decoded messages into rollouts: a worker's per-step messages belong to the rollout
-    of its last state or start; a policy may come before its rollout's first message."""
+    of its last state or start; a policy may come before its rollout's first message.
+    """
 
     def __init__(self):
-        self.out: dict[str, Any] = {'rollouts': {}, 'order': [], 'noiseless_cost': None, 'learned_policy': None,
-                                    'costs': None, 'decode_errors': 0}
+        self.out: dict[str, Any] = {
+            'rollouts': {},
+            'order': [],
+            'noiseless_cost': None,
+            'learned_policy': None,
+            'costs': None,
+            'decode_errors': 0,
+        }
         self.rollouts: dict[int, Rollout] = self.out['rollouts']
-        self.current: dict[str, Rollout] = {}  # per namespace: the rollout whose steps are being read
+        self.current: dict[
+            str, Rollout
+        ] = {}  # per namespace: the rollout whose steps are being read
         self.pending_policy: dict[str, tuple] = {}
 
     def get(self, rid: int, ns: str) -> Rollout:
@@ -111,10 +149,14 @@ class _Grouping:
 
     def _begin(self, rid: int, ns: str, keep_policy: bool) -> Rollout:
         """The rollout ``rid`` of ``ns`` now receives the steps; it takes a policy that came first
-        (a state only if it has none yet, a start in any case)."""
+        (a state only if it has none yet, a start in any case).
+        """
         r = self.get(rid, ns)
         self.current[ns] = r
-        if not (keep_policy and r.policy is not None) and self.pending_policy.get(ns, (None,))[0] == rid:
+        if (
+            not (keep_policy and r.policy is not None)
+            and self.pending_policy.get(ns, (None,))[0] == rid
+        ):
             r.policy = self.pending_policy.pop(ns)[1]
         return r
 
@@ -124,7 +166,9 @@ class _Grouping:
 
         if role == 'state':
             rid, step, t, x, v = mh.parse_state(msg)
-            self._begin(rid, ns, keep_policy=True).states.append([rid, step, t, *x.tolist(), *v.tolist()])
+            self._begin(rid, ns, keep_policy=True).states.append(
+                [rid, step, t, *x.tolist(), *v.tolist()]
+            )
         elif role in ('command', 'stiffness', 'desired'):
             r = self.current.get(ns)
             if r is None:
@@ -222,19 +266,29 @@ def trajectory(r: Rollout, plant, n_steps: int | None):
     sch = None
     if not (r.stiffness and r.desired):
         if r.policy is None:
-            raise ValueError('no stiffness/desired messages and no policy message to take K_t and x_d from')
+            raise ValueError(
+                'no stiffness/desired messages and no policy message to take K_t and x_d from'
+            )
         pol, theta, _ = policy_from_record(r.policy)
         sch = pol.schedules(theta[None])
     if (r.stiffness and len(r.stiffness) != want) or (r.desired and len(r.desired) != want):
-        raise ValueError(f'{len(r.stiffness)} stiffness, {len(r.desired)} desired messages for {want} steps')
+        raise ValueError(
+            f'{len(r.stiffness)} stiffness, {len(r.desired)} desired messages for {want} steps'
+        )
     if r.report is not None:
         if r.report.shape[0] != want:
             raise ValueError(f'rollout/done reports {r.report.shape[0]} of {want} steps')
-        S = np.column_stack([np.full(want, float(r.rollout_id)), np.arange(want, dtype=float), r.report[:, :5]])
+        S = np.column_stack(
+            [np.full(want, float(r.rollout_id)), np.arange(want, dtype=float), r.report[:, :5]]
+        )
         a = r.report[:, 5:7]
-        if r.states and (len(r.states) != want or not np.array_equal(np.array(r.states, float), S)):
+        if r.states and (
+            len(r.states) != want or not np.array_equal(np.array(r.states, float), S)
+        ):
             raise ValueError('the recorded states differ from the rollout/done report')
-        if r.commands and (len(r.commands) != want or not np.array_equal(np.array([c[1] for c in r.commands]), a)):
+        if r.commands and (
+            len(r.commands) != want or not np.array_equal(np.array([c[1] for c in r.commands]), a)
+        ):
             raise ValueError('the recorded commands differ from the rollout/done report')
         x_last, v_last = np.array(r.done[3:5], float), np.array(r.done[5:7], float)
     else:
@@ -271,4 +325,7 @@ def same_theta(rec_a, rec_b) -> bool:
     if ka != kb or ka not in PARAM_SHAPES:
         return False
     keys = (*STRUCTURE_KEYS[ka], *PARAM_SHAPES[ka])
-    return all(k in fa and k in fb and fa[k].shape == fb[k].shape and np.array_equal(fa[k], fb[k]) for k in keys)
+    return all(
+        k in fa and k in fb and fa[k].shape == fb[k].shape and np.array_equal(fa[k], fb[k])
+        for k in keys
+    )

@@ -29,6 +29,12 @@ class Diagnostics:
         self.counts[category] = n
         if n == 1 or n % 100 == 0:
             self.node.get_logger().warning(f"rejected ({category}, #{n}): {reason}")
-        self._msg.data = json.dumps({"node": self.node.get_fully_qualified_name(), "category": category,
-                                     "reason": reason, "counts": self.counts})
+        self._msg.data = json.dumps(
+            {
+                "node": self.node.get_fully_qualified_name(),
+                "category": category,
+                "reason": reason,
+                "counts": self.counts,
+            }
+        )
         self.pub.publish(self._msg)

@@ -22,7 +22,13 @@ from geometry_msgs.msg import AccelStamped, PointStamped
 from rclpy.node import Node
 from std_msgs.msg import Float64MultiArray
 
-from msg_helpers import MessageError, fill_point, fill_stiffness, make_point_msg, make_stiffness_msg
+from msg_helpers import (
+    MessageError,
+    fill_point,
+    fill_stiffness,
+    make_point_msg,
+    make_stiffness_msg,
+)
 from msg_helpers.raw import RecordDecoder, command_decoder, state_decoder
 
 from ..core.policies import build_policy
@@ -45,33 +51,66 @@ class ImpedanceControllerNode(Node):
     def __init__(self, **kwargs):
         super().__init__("impedance_controller", **kwargs)
         self.bounds = Bounds(
-            max_stiffness=declare(self, "max_stiffness", 5000.0, "refuse policies with a stiffness eigenvalue above [N/m]",
-                                  low=0.0, high=1e9),
-            max_position=declare(self, "max_position", 100.0, "refuse states beyond |x| [m]", low=0.0, high=1e9),
-            max_velocity=declare(self, "max_velocity", 1000.0, "refuse states beyond |v| [m/s]", low=0.0, high=1e9),
-            max_acceleration=declare(self, "max_acceleration", 1.0e5, "never command beyond |a| [m/s^2]",
-                                     low=0.0, high=1e12))
+            max_stiffness=declare(
+                self,
+                "max_stiffness",
+                5000.0,
+                "refuse policies with a stiffness eigenvalue above [N/m]",
+                low=0.0,
+                high=1e9,
+            ),
+            max_position=declare(
+                self, "max_position", 100.0, "refuse states beyond |x| [m]", low=0.0, high=1e9
+            ),
+            max_velocity=declare(
+                self, "max_velocity", 1000.0, "refuse states beyond |v| [m/s]", low=0.0, high=1e9
+            ),
+            max_acceleration=declare(
+                self,
+                "max_acceleration",
+                1.0e5,
+                "never command beyond |a| [m/s^2]",
+                low=0.0,
+                high=1e12,
+            ),
+        )
         self.diag = Diagnostics(self)
-        self.token = declare(self, "run_token", 0, "accept only policies carrying this token (0: any); "
-                             "cpi2 run sets a random one per run", low=0, high=2**48, read_only=True)
+        self.token = declare(
+            self,
+            "run_token",
+            0,
+            "accept only policies carrying this token (0: any); "
+            "cpi2 run sets a random one per run",
+            low=0,
+            high=2**48,
+            read_only=True,
+        )
         self._structures: dict = {}  # (kind, structure) -> core policy, built once
         self.rollout_id = -1
         self.schedule = None  # (per-step rows, kappa, n_steps) of the current rollout
         self._upcoming: dict = {}  # rollout_id -> (rollout_id, schedule, dt_ns) of later ones, sent while this runs
         self.next_step = 0
         self._last_stamp, self._dt_ns = -1, 0
-        self._expect = NO_STATE  # (r, s, t) of the state the last command leads to, its step and stamp
-        self._pending_state: tuple | None = None  # (rollout_id, bytes) of a state that came before its policy
+        self._expect = (
+            NO_STATE  # (r, s, t) of the state the last command leads to, its step and stamp
+        )
+        self._pending_state: tuple | None = (
+            None  # (rollout_id, bytes) of a state that came before its policy
+        )
         self._stiff, self._des = make_stiffness_msg(), make_point_msg()
         # commands go out as the bytes the encoder packs: no message conversion per step
         self._cmd_pack, self._cmd = command_decoder().pack, b""
         offer = step_qos(declare_step_reliability(self))
         self.pub_cmd = self.create_publisher(AccelStamped, COMMAND, offer)
-        self.pub_stiff, self._stiff_watch = watched_publisher(self, Float64MultiArray, STIFFNESS, offer)
+        self.pub_stiff, self._stiff_watch = watched_publisher(
+            self, Float64MultiArray, STIFFNESS, offer
+        )
         self.pub_des, self._des_watch = watched_publisher(self, PointStamped, DESIRED, offer)
         # Raw subscriptions: our own decoding is faster, and undecodable bytes get counted too.
         self._state_unpack, self._policy_decoder = state_decoder().unpack, RecordDecoder()
-        self.create_subscription(Float64MultiArray, POLICY, self.on_policy, POLICY_READER_QOS, raw=True)
+        self.create_subscription(
+            Float64MultiArray, POLICY, self.on_policy, POLICY_READER_QOS, raw=True
+        )
         self.create_subscription(Float64MultiArray, STATE, self.on_state, STEP_QOS, raw=True)
         self.get_logger().info(f"waiting for a policy on {self.resolve_topic_name(POLICY)}")
 
@@ -79,15 +118,24 @@ class ImpedanceControllerNode(Node):
         try:
             kind, fields = self._policy_decoder.decode(data)
             token = fields.get("token", np.zeros(1))
-            if (self.token and token.tolist() != [float(self.token)]) or token.shape != (1,) or \
-                    not 0.0 <= token[0] <= 2.0**48 or token[0] != int(token[0]):
-                self.diag.reject("policy_token", "policy without this run's token (not from this run's learner)")
+            if (
+                (self.token and token.tolist() != [float(self.token)])
+                or token.shape != (1,)
+                or not 0.0 <= token[0] <= 2.0**48
+                or token[0] != int(token[0])
+            ):
+                self.diag.reject(
+                    "policy_token", "policy without this run's token (not from this run's learner)"
+                )
                 return
             if not policy_check_holds(int(token[0]), fields, kind):
-                self.diag.reject("policy_check", "policy whose check value does not match its fields")
+                self.diag.reject(
+                    "policy_check", "policy whose check value does not match its fields"
+                )
                 return
-            checked = validate_policy(kind, {k: v for k, v in fields.items() if k not in ("token", "check")},
-                                      self.bounds)
+            checked = validate_policy(
+                kind, {k: v for k, v in fields.items() if k not in ("token", "check")}, self.bounds
+            )
         except MessageError as exc:
             self.diag.reject("policy_layout", str(exc))
             return
@@ -96,9 +144,18 @@ class ImpedanceControllerNode(Node):
             return
         rid = checked["rollout_id"]
         if rid <= self.rollout_id:
-            self.diag.reject("policy_stale", f"policy for rollout {rid} is not newer than rollout {self.rollout_id}")
+            self.diag.reject(
+                "policy_stale",
+                f"policy for rollout {rid} is not newer than rollout {self.rollout_id}",
+            )
             return
-        key = (kind, tuple((k, tuple(v) if isinstance(v, list) else v) for k, v in sorted(checked["structure"].items())))
+        key = (
+            kind,
+            tuple(
+                (k, tuple(v) if isinstance(v, list) else v)
+                for k, v in sorted(checked["structure"].items())
+            ),
+        )
         policy = self._structures.get(key)
         if policy is None:
             policy = self._structures[key] = build_policy(kind, checked["structure"])
@@ -106,7 +163,9 @@ class ImpedanceControllerNode(Node):
         n = policy.basis.n_steps
         # One list of 8 floats per step (K_t row-major, x_d, xdot_d): the hot path then unpacks one
         # row into plain floats, and one tolist() is the cheapest conversion.
-        rows = np.concatenate([sch.K[0].reshape(n, 4), sch.x_ref[0], sch.v_ref[0]], axis=1).tolist()
+        rows = np.concatenate(
+            [sch.K[0].reshape(n, 4), sch.x_ref[0], sch.v_ref[0]], axis=1
+        ).tolist()
         entry = (rid, (rows, policy.kappa, n), int(round(checked["structure"]["dt"] * NS)))
         pending = self._pending_state
         if self.schedule is None or (pending and pending[0] == rid):
@@ -150,7 +209,11 @@ class ImpedanceControllerNode(Node):
         nxt = step + 1
         self.next_step, self._last_stamp = nxt, stamp
         t_next = stamp + self._dt_ns
-        self._expect = (r, s + 1.0, t_next / NS, nxt, t_next) if nxt < n and t_next < MAX_STAMP_NS else NO_STATE
+        self._expect = (
+            (r, s + 1.0, t_next / NS, nxt, t_next)
+            if nxt < n and t_next < MAX_STAMP_NS
+            else NO_STATE
+        )
         self._cmd = self._cmd_pack(stamp, a0, a1, 0.0, 0.0, 0.0, 0.0)
         self.pub_cmd.publish(self._cmd)
         # The gains are for watching (ros2 topic echo, a recorder); unwatched, they would cost the
@@ -164,20 +227,31 @@ class ImpedanceControllerNode(Node):
     def _admit(self, r: float, s: float, t: float, data: bytes) -> tuple[int, int] | None:
         """``(step, stamp_ns)`` of a state to answer, or None: any state but the expected next one."""
         # chained comparisons: NaN and inf fail them (and int() would raise on them)
-        if not (-2.0**53 < r < 2.0**53 and 0.0 <= s < 2.0**31 and 0.0 <= t < 2.0**31) or \
-                (rid := int(r)) != r or (step := int(s)) != s:
-            self.diag.reject("state_layout", f"state ids/time must be finite integers / seconds, got {[r, s, t]}")
+        if (
+            not (-(2.0**53) < r < 2.0**53 and 0.0 <= s < 2.0**31 and 0.0 <= t < 2.0**31)
+            or (rid := int(r)) != r
+            or (step := int(s)) != s
+        ):
+            self.diag.reject(
+                "state_layout",
+                f"state ids/time must be finite integers / seconds, got {[r, s, t]}",
+            )
             return None
         if rid != self.rollout_id:
             if rid < self.rollout_id:
-                self.diag.reject("state_stale", f"state of old rollout {rid} (current {self.rollout_id})")
+                self.diag.reject(
+                    "state_stale", f"state of old rollout {rid} (current {self.rollout_id})"
+                )
                 return None
             # Only a rollout's first state, later than any answered, moves the controller on: a copy
             # of an earlier state with its rollout id changed (a corrupted or replayed message)
             # must not make it drop the rollout that runs.
             if step != 0 or int(round(t * NS)) <= self._last_stamp:
-                self.diag.reject("state_order", f"state step {step} of rollout {rid} at {t} s cannot begin it "
-                                                f"(current {self.rollout_id}, last stamp {self._last_stamp} ns)")
+                self.diag.reject(
+                    "state_order",
+                    f"state step {step} of rollout {rid} at {t} s cannot begin it "
+                    f"(current {self.rollout_id}, last stamp {self._last_stamp} ns)",
+                )
                 return None
             if rid in self._upcoming:  # the simulator moved on to a rollout handed over early
                 self._activate(self._upcoming[rid])
@@ -190,13 +264,21 @@ class ImpedanceControllerNode(Node):
                 # the simulator sent the state again: our command was lost, or is late
                 self.pub_cmd.publish(self._cmd)
                 return None
-            self.diag.reject("state_order", f"rollout {rid}: state step {step}, expected {self.next_step} (< {n})")
+            self.diag.reject(
+                "state_order",
+                f"rollout {rid}: state step {step}, expected {self.next_step} (< {n})",
+            )
             return None
         stamp = int(round(t * NS))
         # Sim time advances by exactly dt per step, and never goes back between rollouts.
-        if (step > 0 and stamp != self._last_stamp + self._dt_ns) or (step == 0 and stamp <= self._last_stamp):
-            self.diag.reject("state_time", f"rollout {rid} step {step}: stamp {stamp} ns does not follow "
-                                           f"{self._last_stamp} ns")
+        if (step > 0 and stamp != self._last_stamp + self._dt_ns) or (
+            step == 0 and stamp <= self._last_stamp
+        ):
+            self.diag.reject(
+                "state_time",
+                f"rollout {rid} step {step}: stamp {stamp} ns does not follow "
+                f"{self._last_stamp} ns",
+            )
             return None
         return step, stamp
 

@@ -41,7 +41,14 @@ import yaml
 
 from ..bags import BAG_METADATA_NAME, PARTIAL_SUFFIX, START_METADATA_NAME, bag_summary
 from ..graph.protocol import NS
-from .bag_rollouts import Rollout, policy_from_record, read_rollouts, same_theta, topic_role, trajectory
+from .bag_rollouts import (
+    Rollout,
+    policy_from_record,
+    read_rollouts,
+    same_theta,
+    topic_role,
+    trajectory,
+)
 
 __all__ = ['AGREE_RTOL', 'inspect_bag', 'rel_diff', 'run_settings']
 
@@ -70,8 +77,13 @@ def _parse_qos(text: str) -> dict[str, Any] | None:
     if not isinstance(profiles, list) or not profiles or not isinstance(profiles[0], dict):
         return None
     p = profiles[0]
-    return {'history': p.get('history'), 'depth': p.get('depth'), 'reliability': p.get('reliability'),
-            'durability': p.get('durability'), 'publishers': len(profiles)}
+    return {
+        'history': p.get('history'),
+        'depth': p.get('depth'),
+        'reliability': p.get('reliability'),
+        'durability': p.get('durability'),
+        'publishers': len(profiles),
+    }
 
 
 def _json_value(text: str):
@@ -114,9 +126,15 @@ def run_settings(run_dir: Path, task: str | None) -> tuple[dict | None, str, lis
         settings = data.get('settings') if isinstance(data, Mapping) else None
         if not isinstance(settings, Mapping):
             continue
-        stask = (settings.get('task') or {}).get('name') if isinstance(settings.get('task'), Mapping) else None
+        stask = (
+            (settings.get('task') or {}).get('name')
+            if isinstance(settings.get('task'), Mapping)
+            else None
+        )
         if task is not None and stask is not None and stask != task:
-            problems.append(f'{f} is for task {stask!r}, the bag for {task!r}: not using its settings')
+            problems.append(
+                f'{f} is for task {stask!r}, the bag for {task!r}: not using its settings'
+            )
             continue
         task_name = task or stask
         cfg = copy.deepcopy(dict(settings))
@@ -153,7 +171,8 @@ def _match_costs(recomputed: list[float], recorded: list[float]) -> dict:
         return res
     pairs: list = []
     in_order = len(recomputed) == len(recorded) and all(
-        rel_diff(a, b) <= AGREE_RTOL for a, b in zip(recomputed, recorded))
+        rel_diff(a, b) <= AGREE_RTOL for a, b in zip(recomputed, recorded)
+    )
     if in_order:
         pairs = [[i, i, rel_diff(a, b)] for i, (a, b) in enumerate(zip(recomputed, recorded))]
     else:
@@ -171,9 +190,12 @@ def _match_costs(recomputed: list[float], recorded: list[float]) -> dict:
             else:
                 pairs.append([i, None, d])
     matched = sum(1 for p in pairs if p[1] is not None)
-    res.update(matched=matched, pairs=pairs,
-               all_match=matched == len(recorded) == len(recomputed),
-               max_rel_diff=max((p[2] for p in pairs if p[1] is not None), default=None))
+    res.update(
+        matched=matched,
+        pairs=pairs,
+        all_match=matched == len(recorded) == len(recomputed),
+        max_rel_diff=max((p[2] for p in pairs if p[1] is not None), default=None),
+    )
     return res
 
 
@@ -214,8 +236,15 @@ def inspect_bag(path, engine: str = 'numpy') -> dict[str, Any]:
         ``problems`` (list of str: everything that could not be checked or did not agree).
     """
     p = Path(os.fspath(path))
-    report: dict[str, Any] = {'path': str(p), 'problems': [], 'complete': False, 'status': 'INCOMPLETE',
-                              'topics': [], 'rollouts': [], 'reevaluation': None}
+    report: dict[str, Any] = {
+        'path': str(p),
+        'problems': [],
+        'complete': False,
+        'status': 'INCOMPLETE',
+        'topics': [],
+        'rollouts': [],
+        'reevaluation': None,
+    }
     try:
         _inspect(p, engine, report)
     except Exception as exc:  # noqa: BLE001 - a bug or a very odd bag: report what we have
@@ -259,22 +288,46 @@ def _summarize(ins: _Inspection) -> dict[str, Any]:
     try:
         summary = bag_summary(p)
     except Exception as exc:  # noqa: BLE001 - bag_summary should not raise; never crash anyway
-        summary = {'size_bytes': None, 'complete': False, 'reason': f'cannot read: {exc}', 'errors': [str(exc)],
-                   'types': {}, 'counts': {}, 'qos': {}, 'metadata': {}, 'message_count': 0,
-                   'start_time_ns': None, 'end_time_ns': None, 'profile': None}
+        summary = {
+            'size_bytes': None,
+            'complete': False,
+            'reason': f'cannot read: {exc}',
+            'errors': [str(exc)],
+            'types': {},
+            'counts': {},
+            'qos': {},
+            'metadata': {},
+            'message_count': 0,
+            'start_time_ns': None,
+            'end_time_ns': None,
+            'profile': None,
+        }
     if not p.exists():
         ins.problems.append('file does not exist')
         summary['complete'], summary['reason'] = False, 'file does not exist'
     report.update(
-        size_bytes=summary.get('size_bytes'), profile=summary.get('profile'), complete=bool(summary['complete']),
-        status='COMPLETE' if summary['complete'] else 'INCOMPLETE', reason=summary.get('reason'),
-        errors=list(summary.get('errors', [])), partial=p.name.endswith(PARTIAL_SUFFIX),
-        message_count=summary.get('message_count', 0), start_time_ns=summary.get('start_time_ns'),
-        end_time_ns=summary.get('end_time_ns'))
+        size_bytes=summary.get('size_bytes'),
+        profile=summary.get('profile'),
+        complete=bool(summary['complete']),
+        status='COMPLETE' if summary['complete'] else 'INCOMPLETE',
+        reason=summary.get('reason'),
+        errors=list(summary.get('errors', [])),
+        partial=p.name.endswith(PARTIAL_SUFFIX),
+        message_count=summary.get('message_count', 0),
+        start_time_ns=summary.get('start_time_ns'),
+        end_time_ns=summary.get('end_time_ns'),
+    )
     s, e = report['start_time_ns'], report['end_time_ns']
     report['duration_s'] = (e - s) / NS if s is not None and e is not None else None
-    report['topics'] = [{'name': t, 'type': summary['types'][t], 'count': summary['counts'].get(t, 0),
-                         'qos': _parse_qos(summary.get('qos', {}).get(t, ''))} for t in summary['types']]
+    report['topics'] = [
+        {
+            'name': t,
+            'type': summary['types'][t],
+            'count': summary['counts'].get(t, 0),
+            'qos': _parse_qos(summary.get('qos', {}).get(t, '')),
+        }
+        for t in summary['types']
+    ]
     if summary.get('profile') not in (None, 'ros2'):
         ins.problems.append(f"MCAP profile is {summary.get('profile')!r}, not 'ros2'")
     return summary
@@ -286,18 +339,30 @@ def _read_epoch(ins: _Inspection, summary: Mapping[str, Any]) -> None:
     final = records.get(BAG_METADATA_NAME, {})
     meta = {**records.get(START_METADATA_NAME, {}), **final}  # a bag cut short has only the first
     epoch: dict[str, Any] = {}
-    for key in ('epoch', 'algorithm', 'task', 'seed', 'rollouts_used', 'noiseless_cost', 'task_achieved',
-                'rollout_costs'):
+    for key in (
+        'epoch',
+        'algorithm',
+        'task',
+        'seed',
+        'rollouts_used',
+        'noiseless_cost',
+        'task_achieved',
+        'rollout_costs',
+    ):
         epoch[key] = _json_value(meta[key]) if key in meta else None
     for key in ('algorithm', 'task'):
         if epoch[key] is not None:
             epoch[key] = str(epoch[key])
     ins.report['epoch'] = ins.epoch = epoch
     if not meta:
-        ins.problems.append(f'no {BAG_METADATA_NAME!r} metadata record: not an epoch bag of the learner?')
+        ins.problems.append(
+            f'no {BAG_METADATA_NAME!r} metadata record: not an epoch bag of the learner?'
+        )
     elif epoch['noiseless_cost'] is None:
-        ins.problems.append('epoch metadata lacks the final keys (noiseless_cost, rollout_costs): the epoch '
-                            'was not finished')
+        ins.problems.append(
+            'epoch metadata lacks the final keys (noiseless_cost, rollout_costs): the epoch '
+            'was not finished'
+        )
 
 
 def _load_task(ins: _Inspection) -> None:
@@ -312,10 +377,16 @@ def _load_task(ins: _Inspection) -> None:
         from ..core.engine import plant_from_settings
         from ..core.settings import n_steps as _n_steps
         from ..core.tasks import make_task
-        ins.core_task, ins.plant, ins.n_steps = (make_task(ins.settings), plant_from_settings(ins.settings),
-                                                 _n_steps(ins.settings))
+
+        ins.core_task, ins.plant, ins.n_steps = (
+            make_task(ins.settings),
+            plant_from_settings(ins.settings),
+            _n_steps(ins.settings),
+        )
     except Exception as exc:  # noqa: BLE001
-        ins.problems.append(f'cannot build the task/plant from the settings: {type(exc).__name__}: {exc}')
+        ins.problems.append(
+            f'cannot build the task/plant from the settings: {type(exc).__name__}: {exc}'
+        )
 
 
 def _recorded_noiseless_cost(ins: _Inspection) -> float | None:
@@ -324,10 +395,14 @@ def _recorded_noiseless_cost(ins: _Inspection) -> float | None:
     if recorded is None:
         recorded = _float_or_none(meta)
         if recorded is not None:
-            ins.problems.append('no learning/noiseless_cost message; using the metadata noiseless_cost')
+            ins.problems.append(
+                'no learning/noiseless_cost message; using the metadata noiseless_cost'
+            )
     elif meta is not None and _float_or_none(meta) != recorded:
-        ins.problems.append(f"learning/noiseless_cost {recorded!r} differs from the metadata "
-                            f"noiseless_cost {meta!r}")
+        ins.problems.append(
+            f"learning/noiseless_cost {recorded!r} differs from the metadata "
+            f"noiseless_cost {meta!r}"
+        )
     return recorded
 
 
@@ -342,8 +417,12 @@ def _reevaluate(ins: _Inspection) -> None:
         return
     try:
         policy, theta, checked = policy_from_record(learned)
-        report['policy'] = {'kind': learned[0], 'structure': checked['structure'], 'dim': int(theta.size),
-                            'params': {k: np.asarray(v).tolist() for k, v in checked['params'].items()}}
+        report['policy'] = {
+            'kind': learned[0],
+            'structure': checked['structure'],
+            'dim': int(theta.size),
+            'params': {k: np.asarray(v).tolist() for k, v in checked['params'].items()},
+        }
     except Exception as exc:  # noqa: BLE001 - ValidationError, MessageError, anything odd
         report['policy_error'] = f'{type(exc).__name__}: {exc}'
         problems.append(f'learned policy rejected: {report["policy_error"]}')
@@ -351,9 +430,13 @@ def _reevaluate(ins: _Inspection) -> None:
     if ins.plant is None or ins.core_task is None:
         return
     if ins.n_steps is not None and policy.structure['n_steps'] != ins.n_steps:
-        problems.append(f"policy has {policy.structure['n_steps']} steps, the settings {ins.n_steps}")
+        problems.append(
+            f"policy has {policy.structure['n_steps']} steps, the settings {ins.n_steps}"
+        )
     if abs(policy.structure['dt'] - ins.plant.dt) > 1e-15:
-        problems.append(f"policy dt {policy.structure['dt']} differs from the plant's {ins.plant.dt}")
+        problems.append(
+            f"policy dt {policy.structure['dt']} differs from the plant's {ins.plant.dt}"
+        )
     try:
         report['reevaluation'] = _rollout_verdict(ins, policy, theta)
     except Exception as exc:  # noqa: BLE001
@@ -368,21 +451,32 @@ def _rollout_verdict(ins: _Inspection, policy, theta: np.ndarray) -> dict[str, A
     traj = rollout(policy.schedules(theta[None]), policy.kappa, ins.plant, x0, v0, ins.engine)
     cost = float(ins.core_task.total_cost(traj)[0])
     recorded = ins.recorded
-    ev: dict[str, Any] = {'cost': cost, 'recorded': recorded, 'rel_diff': None, 'agrees': None,
-                          'success': bool(ins.core_task.success(traj)[0]), 'engine': ins.engine}
+    ev: dict[str, Any] = {
+        'cost': cost,
+        'recorded': recorded,
+        'rel_diff': None,
+        'agrees': None,
+        'success': bool(ins.core_task.success(traj)[0]),
+        'engine': ins.engine,
+    }
     if recorded is not None:
         ev['rel_diff'] = rel_diff(cost, recorded)
         ev['agrees'] = ev['rel_diff'] <= AGREE_RTOL
-        ev['verdict'] = ('AGREES' if ev['agrees'] else 'DISAGREES') + \
-            f" (relative difference {ev['rel_diff']:.3g}, tolerance {AGREE_RTOL:g})"
+        ev['verdict'] = (
+            'AGREES' if ev['agrees'] else 'DISAGREES'
+        ) + f" (relative difference {ev['rel_diff']:.3g}, tolerance {AGREE_RTOL:g})"
         if not ev['agrees']:
-            ins.problems.append(f"re-evaluated noiseless cost {cost!r} disagrees with the recorded "
-                                f"{recorded!r} (relative difference {ev['rel_diff']:.3g})")
+            ins.problems.append(
+                f"re-evaluated noiseless cost {cost!r} disagrees with the recorded "
+                f"{recorded!r} (relative difference {ev['rel_diff']:.3g})"
+            )
     else:
         ev['verdict'] = 'no recorded noiseless cost to compare with'
     achieved = ins.epoch['task_achieved']
     if isinstance(achieved, bool) and achieved != ev['success']:
-        ins.problems.append(f"re-evaluation says task achieved = {ev['success']}, the metadata {achieved}")
+        ins.problems.append(
+            f"re-evaluation says task achieved = {ev['success']}, the metadata {achieved}"
+        )
     return ev
 
 
@@ -394,8 +488,15 @@ def _score_row(ins: _Inspection, r: Rollout) -> dict[str, Any]:
     elif r.policy is not None and ins.learned is None:
         role = 'exploration?'
     steps = r.report.shape[0] if r.report is not None else len(r.states)
-    row: dict[str, Any] = {'rollout_id': r.rollout_id, 'namespace': r.ns or '/', 'role': role, 'steps': steps,
-                           'done': r.done is not None, 'cost': None, 'error': None}
+    row: dict[str, Any] = {
+        'rollout_id': r.rollout_id,
+        'namespace': r.ns or '/',
+        'role': role,
+        'steps': steps,
+        'done': r.done is not None,
+        'cost': None,
+        'error': None,
+    }
     if r.done is not None and len(r.done) > 1 and r.done[1] != 0:
         row['error'] = f'rollout/done status {r.done[1]}'
     elif ins.plant is None or ins.core_task is None:
@@ -404,7 +505,9 @@ def _score_row(ins: _Inspection, r: Rollout) -> dict[str, Any]:
         try:
             row['cost'] = float(ins.core_task.total_cost(trajectory(r, ins.plant, ins.n_steps))[0])
         except Exception as exc:  # noqa: BLE001
-            row['error'] = str(exc) if isinstance(exc, ValueError) else f'{type(exc).__name__}: {exc}'
+            row['error'] = (
+                str(exc) if isinstance(exc, ValueError) else f'{type(exc).__name__}: {exc}'
+            )
         if row['error'] is None and r.done is None:
             row['error'] = 'no rollout/done (but all steps are there)'
     return row
@@ -426,7 +529,9 @@ def _score_rollouts(ins: _Inspection) -> tuple[list[float], dict | None]:
     ins.report['rollouts'] = rows
     incomplete_rollouts = [r['rollout_id'] for r in rows if r['cost'] is None]
     if incomplete_rollouts:
-        ins.problems.append(f'{len(incomplete_rollouts)} rollout(s) could not be rebuilt: {incomplete_rollouts}')
+        ins.problems.append(
+            f'{len(incomplete_rollouts)} rollout(s) could not be rebuilt: {incomplete_rollouts}'
+        )
     return explo_costs, eval_row
 
 
@@ -434,22 +539,36 @@ def _check_rollout_costs(ins: _Inspection, explo_costs: list[float]) -> None:
     """The exploration rollouts' costs against ``learning/costs`` (else the metadata's)."""
     problems = ins.problems
     recorded_costs = ins.data['costs']
-    meta_costs = ins.epoch['rollout_costs'] if isinstance(ins.epoch['rollout_costs'], list) else None
+    meta_costs = (
+        ins.epoch['rollout_costs'] if isinstance(ins.epoch['rollout_costs'], list) else None
+    )
     if recorded_costs is None and meta_costs is not None:
         recorded_costs = [float(c) for c in meta_costs]
         problems.append('no learning/costs message; using the metadata rollout_costs')
-    elif recorded_costs is not None and meta_costs is not None and (
+    elif (
+        recorded_costs is not None
+        and meta_costs is not None
+        and (
             len(meta_costs) != len(recorded_costs)
-            or any(rel_diff(a, b) > 0 for a, b in zip(meta_costs, recorded_costs))):
+            or any(rel_diff(a, b) > 0 for a, b in zip(meta_costs, recorded_costs))
+        )
+    ):
         problems.append('learning/costs differs from the metadata rollout_costs')
     if recorded_costs is None:
         problems.append('no recorded rollout costs (learning/costs or metadata) to compare with')
-        ins.report['rollout_costs'] = {'recorded': None, 'recomputed': explo_costs, 'matched': 0, 'all_match': None}
+        ins.report['rollout_costs'] = {
+            'recorded': None,
+            'recomputed': explo_costs,
+            'matched': 0,
+            'all_match': None,
+        }
         return
     rc = ins.report['rollout_costs'] = _match_costs(explo_costs, recorded_costs)
     if not rc['all_match']:
-        problems.append(f"{rc['matched']} of {len(recorded_costs)} recorded rollout costs reproduced "
-                        f"({len(explo_costs)} exploration rollouts rebuilt)")
+        problems.append(
+            f"{rc['matched']} of {len(recorded_costs)} recorded rollout costs reproduced "
+            f"({len(explo_costs)} exploration rollouts rebuilt)"
+        )
 
 
 def _check_evaluation_rollout(ins: _Inspection, eval_row: dict | None) -> None:
@@ -459,11 +578,18 @@ def _check_evaluation_rollout(ins: _Inspection, eval_row: dict | None) -> None:
         ins.report['evaluation_rollout'] = None
         return
     d = rel_diff(eval_row['cost'], recorded)
-    ins.report['evaluation_rollout'] = {'rollout_id': eval_row['rollout_id'], 'cost': eval_row['cost'],
-                                        'recorded': recorded, 'rel_diff': d, 'agrees': d <= AGREE_RTOL}
+    ins.report['evaluation_rollout'] = {
+        'rollout_id': eval_row['rollout_id'],
+        'cost': eval_row['cost'],
+        'recorded': recorded,
+        'rel_diff': d,
+        'agrees': d <= AGREE_RTOL,
+    }
     if d > AGREE_RTOL:
-        ins.problems.append(f"evaluation rollout {eval_row['rollout_id']} scores {eval_row['cost']!r}, the "
-                            f"recorded noiseless cost is {recorded!r}")
+        ins.problems.append(
+            f"evaluation rollout {eval_row['rollout_id']} scores {eval_row['cost']!r}, the "
+            f"recorded noiseless cost is {recorded!r}"
+        )
 
 
 def _check_counts(ins: _Inspection) -> None:
@@ -478,13 +604,22 @@ def _check_counts(ins: _Inspection) -> None:
         role, ns, _ = topic_role(t['name'])
         n = per_ns.get(ns, 0)
         if role in ('state', 'command', 'stiffness', 'desired'):
-            check[t['name']] = {'count': t['count'], 'expected': n * per, 'ok': t['count'] == n * per}
+            check[t['name']] = {
+                'count': t['count'],
+                'expected': n * per,
+                'ok': t['count'] == n * per,
+            }
         elif role in ('policy', 'start', 'done'):
             check[t['name']] = {'count': t['count'], 'expected': n, 'ok': t['count'] == n}
-    report['counts_check'] = {'rollouts': len(rollouts),
-                              'rollouts_per_namespace': {k or '/': v for k, v in per_ns.items()},
-                              'steps_per_rollout': n_steps, 'topics': check}
+    report['counts_check'] = {
+        'rollouts': len(rollouts),
+        'rollouts_per_namespace': {k or '/': v for k, v in per_ns.items()},
+        'steps_per_rollout': n_steps,
+        'topics': check,
+    }
     if rollouts and n_steps and report['complete']:
         bad = [k for k, v in check.items() if not v['ok']]
         if bad:
-            ins.problems.append(f'message counts do not match the recorded rollouts x {n_steps} steps on {bad}')
+            ins.problems.append(
+                f'message counts do not match the recorded rollouts x {n_steps} steps on {bad}'
+            )

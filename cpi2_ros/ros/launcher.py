@@ -20,7 +20,14 @@ from pathlib import Path
 from typing import Sequence
 
 from ..core.settings import load_settings
-from .run_files import DEFAULT_RECORD, PER_STEP, RESULTS, RUN_INFO, STEP_RELIABILITY_CHOICES, atomic_write_json
+from .run_files import (
+    DEFAULT_RECORD,
+    PER_STEP,
+    RESULTS,
+    RUN_INFO,
+    STEP_RELIABILITY_CHOICES,
+    atomic_write_json,
+)
 
 
 @dataclass
@@ -31,7 +38,9 @@ class Child:
     argv: list[str]
     log: Path | None
     restart: bool
-    cpus: frozenset | None = None  # CPU affinity, set in the child before exec (all its threads inherit it)
+    cpus: frozenset | None = (
+        None  # CPU affinity, set in the child before exec (all its threads inherit it)
+    )
     proc: subprocess.Popen | None = None
     restarts: int = 0
     _fh: object = field(default=None, repr=False)
@@ -42,8 +51,13 @@ class Child:
         out = self._fh if self.log is not None else None
         cpus = self.cpus
         pin = (lambda: os.sched_setaffinity(0, cpus)) if cpus else None
-        self.proc = subprocess.Popen(self.argv, env=env, stdout=out, stderr=subprocess.STDOUT if out else None,
-                                     preexec_fn=pin)
+        self.proc = subprocess.Popen(
+            self.argv,
+            env=env,
+            stdout=out,
+            stderr=subprocess.STDOUT if out else None,
+            preexec_fn=pin,
+        )
 
     def close(self) -> None:
         if self._fh is not None:
@@ -68,7 +82,11 @@ def graph_env(domain_id: int | None = None) -> dict:
 
 
 def _ros_list(values: Sequence) -> str:
-    return "[" + ",".join(json.dumps(v) if isinstance(v, str) else repr(float(v)) for v in values) + "]"
+    return (
+        "["
+        + ",".join(json.dumps(v) if isinstance(v, str) else repr(float(v)) for v in values)
+        + "]"
+    )
 
 
 def _ros_value(value) -> str:
@@ -113,38 +131,74 @@ def worker_namespaces(n: int) -> list[str]:
 
 def step_offer(recorded: Sequence[str], step_reliability: str | None = None) -> str:
     """The workers' per-step QoS offer: ``step_reliability``, else reliable when a per-step topic
-    the learner must see every step of is recorded (the lockstep loop resends what best effort loses)."""
+    the learner must see every step of is recorded (the lockstep loop resends what best effort loses).
+    """
     if step_reliability is None:
-        step_reliability = "reliable" if set(recorded) & (set(PER_STEP) - {"clock"}) else "best_effort"
+        step_reliability = (
+            "reliable" if set(recorded) & (set(PER_STEP) - {"clock"}) else "best_effort"
+        )
     if step_reliability not in STEP_RELIABILITY_CHOICES:
-        raise ValueError(f"step_reliability must be one of {', '.join(STEP_RELIABILITY_CHOICES)}, "
-                         f"got {step_reliability!r}")
+        raise ValueError(
+            f"step_reliability must be one of {', '.join(STEP_RELIABILITY_CHOICES)}, "
+            f"got {step_reliability!r}"
+        )
     return step_reliability
 
 
-def worker_parameters(settings: dict, several: bool, step_reliability: str = "best_effort") -> tuple[dict, dict]:
+def worker_parameters(
+    settings: dict, several: bool, step_reliability: str = "best_effort"
+) -> tuple[dict, dict]:
     """The parameters of a worker's simulator and controller, with the plant taken from ``settings``.
 
     ``several``: one of several workers, each publishing its own ``clock`` in its namespace.
     """
     p = settings["plant"]
-    sim = {"mass": float(p["mass"]), "damping": float(p["damping"]), "dt": float(p["dt"]),
-           "x0": [float(v) for v in p["x0"]], "v0": [float(v) for v in p["v0"]]}
+    sim = {
+        "mass": float(p["mass"]),
+        "damping": float(p["damping"]),
+        "dt": float(p["dt"]),
+        "x0": [float(v) for v in p["x0"]],
+        "v0": [float(v) for v in p["v0"]],
+    }
     if several:
         sim["clock_topic"] = "clock"
     for key, value in p["field"].items():  # the force field, as the simulator's field_* parameters
-        sim[f"field_{key}"] = [float(v) for v in value] if isinstance(value, list) else float(value)
+        sim[f"field_{key}"] = (
+            [float(v) for v in value] if isinstance(value, list) else float(value)
+        )
     sim["step_reliability"] = step_reliability
-    ctl = {"max_stiffness": float(settings["policy"]["max_stiffness"]), "step_reliability": step_reliability}
+    ctl = {
+        "max_stiffness": float(settings["policy"]["max_stiffness"]),
+        "step_reliability": step_reliability,
+    }
     return sim, ctl
 
 
-def learner_parameters(task: str, algorithm: str, seed: int, rollouts: int, out: Path | str, settings_file: str,
-                       namespaces: Sequence[str], token: int, record: Sequence[str], resume: bool = False) -> dict:
+def learner_parameters(
+    task: str,
+    algorithm: str,
+    seed: int,
+    rollouts: int,
+    out: Path | str,
+    settings_file: str,
+    namespaces: Sequence[str],
+    token: int,
+    record: Sequence[str],
+    resume: bool = False,
+) -> dict:
     """The learner's parameters for a run (``namespaces``: its workers', :func:`worker_namespaces`)."""
-    return {"task": task, "algorithm": algorithm, "seed": int(seed), "rollouts": int(rollouts), "out_dir": str(out),
-            "settings_file": str(settings_file), "workers": list(namespaces), "resume": bool(resume),
-            "run_token": int(token), "record": list(record)}
+    return {
+        "task": task,
+        "algorithm": algorithm,
+        "seed": int(seed),
+        "rollouts": int(rollouts),
+        "out_dir": str(out),
+        "settings_file": str(settings_file),
+        "workers": list(namespaces),
+        "resume": bool(resume),
+        "run_token": int(token),
+        "record": list(record),
+    }
 
 
 def new_run_token() -> int:
@@ -152,9 +206,14 @@ def new_run_token() -> int:
     return secrets.randbits(47) + 1
 
 
-def worker_commands(settings: dict, ns: str, several: bool, step_reliability: str = "best_effort",
-                    composed: bool = False) -> list[tuple[str, list[str]]]:
-    """argv of a worker's simulator and controller, with the plant taken from ``settings``.
+def worker_commands(
+    settings: dict,
+    ns: str,
+    several: bool,
+    step_reliability: str = "best_effort",
+    composed: bool = False,
+) -> list[tuple[str, list[str]]]:
+    """Argv of a worker's simulator and controller, with the plant taken from ``settings``.
 
     ``composed``: one process holding both nodes (:mod:`cpi2_ros.ros.worker`) instead of two.
     """
@@ -162,18 +221,62 @@ def worker_commands(settings: dict, ns: str, several: bool, step_reliability: st
     remap = ["-r", f"__ns:={ns}"] if ns else []
     tag = ns.strip("/").replace("/", "_") or "worker"
     if composed:  # the parameters apply to the node that declares them
-        return [(f"{tag}_composed", [sys.executable, "-m", "cpi2_ros.ros.worker", "--ros-args", *remap,
-                                     *ros_args({**sim, **ctl})])]
-    return [(f"{tag}_simulator", [sys.executable, "-m", "cpi2_ros.ros.simulator_node", "--ros-args", *remap,
-                                  *ros_args(sim)]),
-            (f"{tag}_controller", [sys.executable, "-m", "cpi2_ros.ros.impedance_controller_node", "--ros-args",
-                                   *remap, *ros_args(ctl)])]
+        return [
+            (
+                f"{tag}_composed",
+                [
+                    sys.executable,
+                    "-m",
+                    "cpi2_ros.ros.worker",
+                    "--ros-args",
+                    *remap,
+                    *ros_args({**sim, **ctl}),
+                ],
+            )
+        ]
+    return [
+        (
+            f"{tag}_simulator",
+            [
+                sys.executable,
+                "-m",
+                "cpi2_ros.ros.simulator_node",
+                "--ros-args",
+                *remap,
+                *ros_args(sim),
+            ],
+        ),
+        (
+            f"{tag}_controller",
+            [
+                sys.executable,
+                "-m",
+                "cpi2_ros.ros.impedance_controller_node",
+                "--ros-args",
+                *remap,
+                *ros_args(ctl),
+            ],
+        ),
+    ]
 
 
-def run_graph(task: str, algorithm: str, rollouts: int, seed: int, out: Path, workers: int = 1,
-              config: str | None = None, resume: bool = False, domain_id: int | None = None,
-              learner_params: Sequence[str] = (), quiet: bool = False, record: Sequence[str] | None = None,
-              pin: bool = True, step_reliability: str | None = None, composed: bool = False) -> int:
+def run_graph(
+    task: str,
+    algorithm: str,
+    rollouts: int,
+    seed: int,
+    out: Path,
+    workers: int = 1,
+    config: str | None = None,
+    resume: bool = False,
+    domain_id: int | None = None,
+    learner_params: Sequence[str] = (),
+    quiet: bool = False,
+    record: Sequence[str] | None = None,
+    pin: bool = True,
+    step_reliability: str | None = None,
+    composed: bool = False,
+) -> int:
     """Run one learning session through the ROS 2 graph; return the learner's exit status.
 
     ``out`` receives ``results.json``, ``bags/``, ``checkpoint.json``, ``run.json`` and
@@ -186,8 +289,18 @@ def run_graph(task: str, algorithm: str, rollouts: int, seed: int, out: Path, wo
     recorded = list(record or DEFAULT_RECORD)
     step_reliability = step_offer(recorded, step_reliability)
     out = Path(out).resolve()
-    settings = load_settings(task, config, {"experiment": {"seeds": 1, "seed_offset": seed, "rollouts": rollouts,
-                                                           "algorithms": [algorithm]}})
+    settings = load_settings(
+        task,
+        config,
+        {
+            "experiment": {
+                "seeds": 1,
+                "seed_offset": seed,
+                "rollouts": rollouts,
+                "algorithms": [algorithm],
+            }
+        },
+    )
     (out / "logs").mkdir(parents=True, exist_ok=True)
     settings_file = out / "settings.yaml"
     if not resume or not settings_file.exists():
@@ -197,10 +310,20 @@ def run_graph(task: str, algorithm: str, rollouts: int, seed: int, out: Path, wo
         written = {k: v for k, v in settings.items() if k != "experiment"}
         written["task"] = {k: v for k, v in settings["task"].items() if k != "name"}
         settings_file.write_text(yaml.safe_dump(written, sort_keys=False))
-        atomic_write_json(out / RUN_INFO, {"task": task, "algorithm": algorithm, "rollouts": rollouts, "seed": seed,
-                                           "workers": workers, "config": str(Path(config).resolve()) if config else None,
-                                           "record": recorded, "step_reliability": step_reliability,
-                                           "composed": bool(composed)})
+        atomic_write_json(
+            out / RUN_INFO,
+            {
+                "task": task,
+                "algorithm": algorithm,
+                "rollouts": rollouts,
+                "seed": seed,
+                "workers": workers,
+                "config": str(Path(config).resolve()) if config else None,
+                "record": recorded,
+                "step_reliability": step_reliability,
+                "composed": bool(composed),
+            },
+        )
     env = graph_env(domain_id)
     namespaces = worker_namespaces(workers)
     token = new_run_token()
@@ -208,20 +331,51 @@ def run_graph(task: str, algorithm: str, rollouts: int, seed: int, out: Path, wo
     placement = pair_cpus(workers) if pin else [None] * workers
     for ns, cpus in zip(namespaces, placement):
         for name, argv in worker_commands(settings, ns, workers > 1, step_reliability, composed):
-            children.append(Child(name, argv + ["-p", f"run_token:={token}"], out / "logs" / f"{name}.log",
-                                  restart=True, cpus=cpus))
-    learner_argv = [sys.executable, "-m", "cpi2_ros.ros.learner_node", "--ros-args",
-                    *ros_args(learner_parameters(task, algorithm, seed, rollouts, out, settings_file, namespaces,
-                                                 token, recorded, resume)),
-                    *[a for p in learner_params for a in ("-p", p)]]
-    learner = Child("learner", learner_argv, out / "logs" / "learner.log" if quiet else None, restart=False)
+            children.append(
+                Child(
+                    name,
+                    argv + ["-p", f"run_token:={token}"],
+                    out / "logs" / f"{name}.log",
+                    restart=True,
+                    cpus=cpus,
+                )
+            )
+    learner_argv = [
+        sys.executable,
+        "-m",
+        "cpi2_ros.ros.learner_node",
+        "--ros-args",
+        *ros_args(
+            learner_parameters(
+                task,
+                algorithm,
+                seed,
+                rollouts,
+                out,
+                settings_file,
+                namespaces,
+                token,
+                recorded,
+                resume,
+            )
+        ),
+        *[a for p in learner_params for a in ("-p", p)],
+    ]
+    learner = Child(
+        "learner", learner_argv, out / "logs" / "learner.log" if quiet else None, restart=False
+    )
     if not quiet:
-        pinned = ", ".join(f"{ns or '/'} on CPU {min(c)}" for ns, c in zip(namespaces, placement) if c) or "none"
+        pinned = (
+            ", ".join(f"{ns or '/'} on CPU {min(c)}" for ns, c in zip(namespaces, placement) if c)
+            or "none"
+        )
         print(f"cpi2 run: pinned worker pairs: {pinned}", flush=True)
-        print(f"cpi2 run: {algorithm} on {task}, seed {seed}, {rollouts} rollouts, {workers} "
-              f"{'composed ' if composed else ''}worker(s); "
-              f"ROS_DOMAIN_ID={env['ROS_DOMAIN_ID']} discovery {env['ROS_AUTOMATIC_DISCOVERY_RANGE']}; out {out}",
-              flush=True)
+        print(
+            f"cpi2 run: {algorithm} on {task}, seed {seed}, {rollouts} rollouts, {workers} "
+            f"{'composed ' if composed else ''}worker(s); "
+            f"ROS_DOMAIN_ID={env['ROS_DOMAIN_ID']} discovery {env['ROS_AUTOMATIC_DISCOVERY_RANGE']}; out {out}",
+            flush=True,
+        )
     stopping = False
 
     def on_signal(signum, frame):
@@ -243,14 +397,22 @@ def run_graph(task: str, algorithm: str, rollouts: int, seed: int, out: Path, wo
             for c in children:
                 if c.proc.poll() is not None:
                     c.restarts += 1
-                    print(f"cpi2 run: {c.name} exited with status {c.proc.returncode}; restarting it "
-                          f"(restart {c.restarts})", file=sys.stderr, flush=True)
+                    print(
+                        f"cpi2 run: {c.name} exited with status {c.proc.returncode}; restarting it "
+                        f"(restart {c.restarts})",
+                        file=sys.stderr,
+                        flush=True,
+                    )
                     c.close()
                     c.start(env)
             time.sleep(0.1)
         if stopping:
             code = 130
-            print("cpi2 run: interrupted; stopping the graph (resume with --resume)", file=sys.stderr, flush=True)
+            print(
+                "cpi2 run: interrupted; stopping the graph (resume with --resume)",
+                file=sys.stderr,
+                flush=True,
+            )
     finally:
         for s, h in old.items():
             signal.signal(s, h)
@@ -289,8 +451,12 @@ def _summary(out: Path, wall: float, restarts: int) -> None:
     for name, r in res["algorithms"].items():
         g = res.get("graph", {})
         steps = g.get("steps", 0)
-        print(f"cpi2 run: {name} finished {r['eval_rollouts'][-1]} rollouts ({g.get('rollouts', 0)} through the graph "
-              f"incl. evaluations, {g.get('reruns', 0)} re-run, {restarts} process restarts) in {wall:.1f} s "
-              f"({steps / max(g.get('wall_s', wall), 1e-9):.0f} steps/s); final noiseless cost "
-              f"{r['final_noiseless_cost'][0]:.4g}; rollouts to task {r['rollouts_to_task'][0]}")
-    print(f"cpi2 run: wrote {out / RESULTS} and {len(list((out / 'bags').glob('*.mcap')))} bags in {out / 'bags'}")
+        print(
+            f"cpi2 run: {name} finished {r['eval_rollouts'][-1]} rollouts ({g.get('rollouts', 0)} through the graph "
+            f"incl. evaluations, {g.get('reruns', 0)} re-run, {restarts} process restarts) in {wall:.1f} s "
+            f"({steps / max(g.get('wall_s', wall), 1e-9):.0f} steps/s); final noiseless cost "
+            f"{r['final_noiseless_cost'][0]:.4g}; rollouts to task {r['rollouts_to_task'][0]}"
+        )
+    print(
+        f"cpi2 run: wrote {out / RESULTS} and {len(list((out / 'bags').glob('*.mcap')))} bags in {out / 'bags'}"
+    )

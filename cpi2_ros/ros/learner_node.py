@@ -33,8 +33,16 @@ from rosgraph_msgs.msg import Clock
 from std_msgs.msg import Float64, Float64MultiArray, UInt64MultiArray
 
 from msg_helpers import MessageError, pack_record
-from msg_helpers.raw import (DoneDecoder, RecordEncoder, clock_decoder, command_decoder, point_decoder, start_decoder,
-                             state_decoder, stiffness_decoder)
+from msg_helpers.raw import (
+    DoneDecoder,
+    RecordEncoder,
+    clock_decoder,
+    command_decoder,
+    point_decoder,
+    start_decoder,
+    state_decoder,
+    stiffness_decoder,
+)
 
 from ..core.engine import Trajectory, command_deviation, plant_deviation
 from ..core.experiment import Session
@@ -42,22 +50,55 @@ from ..core.policies import policy_fields
 from ..core.validation import Bounds
 from ..core.settings import ALGORITHMS, TASKS, SettingsError, load_settings, n_steps
 from ..bags import EpochBagWriter
-from ..graph.protocol import (CLOCK, COMMAND, DESIRED, DONE_ABORTED, DONE_OK, DONE_STATUS, LEARNED_POLICY, NOISELESS_COST,
-                              NS, POLICY, ROLLOUT_COSTS, ROLLOUT_DONE, ROLLOUT_START, STATE, STIFFNESS)
+from ..graph.protocol import (
+    CLOCK,
+    COMMAND,
+    DESIRED,
+    DONE_ABORTED,
+    DONE_OK,
+    DONE_STATUS,
+    LEARNED_POLICY,
+    NOISELESS_COST,
+    NS,
+    POLICY,
+    ROLLOUT_COSTS,
+    ROLLOUT_DONE,
+    ROLLOUT_START,
+    STATE,
+    STIFFNESS,
+)
 from .diagnostics import Diagnostics
 from .params import StartupError, declare
 from .qos import CLOCK_QOS, EVENT_QOS, LATCHED_QOS, POLICY_QOS, RECORD_QOS, RELIABLE_STEP_QOS
 from .rollout_guard import StallTimeout, policy_check, start_record
-from .run_files import (CHECKPOINT, CRASH_AFTER_ENV, DEFAULT_RECORD, HISTORY, PER_STEP, RECORDABLE, RESULTS,
-                        EpochCommit, OrderedWrites, atomic_write_json, atomic_write_text, bag_path, decode_state,
-                        encode_state, finished_bags, parse_crash_after, read_json_lines, recover_run_folder)
+from .run_files import (
+    CHECKPOINT,
+    CRASH_AFTER_ENV,
+    DEFAULT_RECORD,
+    HISTORY,
+    PER_STEP,
+    RECORDABLE,
+    RESULTS,
+    EpochCommit,
+    OrderedWrites,
+    atomic_write_json,
+    atomic_write_text,
+    bag_path,
+    decode_state,
+    encode_state,
+    finished_bags,
+    parse_crash_after,
+    read_json_lines,
+    recover_run_folder,
+)
 from .spin import run_node
 from .trust import TrustedPublishers
 
 
 def _hide(node: Node, sub) -> bool:
     """Take ``sub`` out of the list the executors scan (``_subscriptions`` in rclpy 9; a private
-    ``__subscriptions`` before).  False if this rclpy keeps it elsewhere: it is then spun."""
+    ``__subscriptions`` before).  False if this rclpy keeps it elsewhere: it is then spun.
+    """
     for name in ("_subscriptions", "_Node__subscriptions"):
         subs = getattr(node, name, None)
         if isinstance(subs, list) and sub in subs:
@@ -74,7 +115,9 @@ def _spun(sink, with_info: bool):
 
 
 RESUME_ID_GAP = 1_000_000  # more than the rollouts an epoch can issue before its checkpoint
-COMMAND_TOLERANCE = 1e-9  # relative; our controller gives 0 exactly, another implementation a few ulps
+COMMAND_TOLERANCE = (
+    1e-9  # relative; our controller gives 0 exactly, another implementation a few ulps
+)
 
 
 class CommandMismatch(MessageError):
@@ -106,7 +149,11 @@ class Job:
     done_at: float = 0.0  # when its rollout/done arrived
     sent: tuple = ()  # the serialized policy and start messages, for the bag
     done_bytes: bytes = b""
-    raw: dict = field(default_factory=lambda: {k: [] for k in ("state", "command", "stiffness", "desired", "clock")})
+    raw: dict = field(
+        default_factory=lambda: {
+            k: [] for k in ("state", "command", "stiffness", "desired", "clock")
+        }
+    )
 
 
 @dataclass
@@ -129,41 +176,84 @@ class Worker:
     def __init__(self, node: "LearnerNode", ns: str, clock_topic: str):
         self.node, self.ns = node, ns.rstrip("/")
         p = (self.ns + "/") if self.ns else ""
-        self.topics = {k: node.resolve_topic_name(p + t) for k, t in
-                       (("state", STATE), ("command", COMMAND), ("stiffness", STIFFNESS), ("desired", DESIRED),
-                        ("policy", POLICY), ("start", ROLLOUT_START), ("done", ROLLOUT_DONE))}
+        self.topics = {
+            k: node.resolve_topic_name(p + t)
+            for k, t in (
+                ("state", STATE),
+                ("command", COMMAND),
+                ("stiffness", STIFFNESS),
+                ("desired", DESIRED),
+                ("policy", POLICY),
+                ("start", ROLLOUT_START),
+                ("done", ROLLOUT_DONE),
+            )
+        }
         self.recorded = [k for k in PER_STEP if k in node.record and k != "clock"]
-        owner = {"state": "simulator", "done": "simulator", "command": "impedance_controller",
-                 "stiffness": "impedance_controller", "desired": "impedance_controller"}
+        owner = {
+            "state": "simulator",
+            "done": "simulator",
+            "command": "impedance_controller",
+            "stiffness": "impedance_controller",
+            "desired": "impedance_controller",
+        }
         owner = {k: n for k, n in owner.items() if k in (*self.recorded, "done")}
-        self.trust = {k: TrustedPublishers(node, self.topics[k], n, self.ns or "/") for k, n in owner.items()}
-        self.pub_policy = node.create_publisher(Float64MultiArray, self.topics["policy"], POLICY_QOS)
+        self.trust = {
+            k: TrustedPublishers(node, self.topics[k], n, self.ns or "/") for k, n in owner.items()
+        }
+        self.pub_policy = node.create_publisher(
+            Float64MultiArray, self.topics["policy"], POLICY_QOS
+        )
         self.pub_start = node.create_publisher(UInt64MultiArray, self.topics["start"], EVENT_QOS)
-        types = {"state": Float64MultiArray, "command": AccelStamped, "stiffness": Float64MultiArray,
-                 "desired": PointStamped}
+        types = {
+            "state": Float64MultiArray,
+            "command": AccelStamped,
+            "stiffness": Float64MultiArray,
+            "desired": PointStamped,
+        }
         # The per-step subscriptions are polled (see drain), not spun: no executor wake-up and no
         # Python callback per message.  A deep reader queue holds what arrives between polls.
         self.sinks = [self._recorder(k) for k in self.recorded]
-        self.subs = [node.create_subscription(types[k], self.topics[k], _spun(sink, node.trust), RECORD_QOS, raw=True)
-                     for k, sink in zip(self.recorded, self.sinks)]
+        self.subs = [
+            node.create_subscription(
+                types[k], self.topics[k], _spun(sink, node.trust), RECORD_QOS, raw=True
+            )
+            for k, sink in zip(self.recorded, self.sinks)
+        ]
         # Raw: a complete report is read straight from its bytes, and those bytes go to the bag.
-        self.sub_done = node.create_subscription(Float64MultiArray, self.topics["done"],
-                                                 self.on_done_trusted if node.trust else self.on_done, EVENT_QOS,
-                                                 raw=True)
+        self.sub_done = node.create_subscription(
+            Float64MultiArray,
+            self.topics["done"],
+            self.on_done_trusted if node.trust else self.on_done,
+            EVENT_QOS,
+            raw=True,
+        )
         self.clock_topic = node.resolve_topic_name(clock_topic)
-        self.clock_raw: list[bytes] = []  # kept across rollouts: a step's clock may arrive after its done
+        self.clock_raw: list[
+            bytes
+        ] = []  # kept across rollouts: a step's clock may arrive after its done
         if "clock" in node.record:
             self.sinks.append(self._record_clock)
-            self.subs.append(node.create_subscription(Clock, self.clock_topic, _spun(self._record_clock, node.trust),
-                                                      RECORD_QOS, raw=True))
+            self.subs.append(
+                node.create_subscription(
+                    Clock,
+                    self.clock_topic,
+                    _spun(self._record_clock, node.trust),
+                    RECORD_QOS,
+                    raw=True,
+                )
+            )
         # hidden from the executor: drain() takes their messages (else the executor does)
         self.hidden = [sub for sub in self.subs if _hide(node, sub)]
         self.job: Job | None = None
-        self.queued: Job | None = None  # the next rollout, already sent: the simulator starts it when job ends
+        self.queued: Job | None = (
+            None  # the next rollout, already sent: the simulator starts it when job ends
+        )
         self.warned_offers: set[str] = set()  # see _explain_unmatched
         self.met = False  # this worker's own simulator and controller were seen on its topics
         self.last_activity = 0.0
-        self.prev_clock_end = -1  # end stamp of the previous rollout: its last clock may arrive late
+        self.prev_clock_end = (
+            -1
+        )  # end stamp of the previous rollout: its last clock may arrive late
 
     def _recorder(self, key):
         trust = self.trust[key]
@@ -177,7 +267,10 @@ class Worker:
             if trust.accepts(info):
                 record(data, info)
             elif self.job is not None:
-                self.node.diag.reject("untrusted_publisher", f"{self.topics[key]} from a node this learner did not start")
+                self.node.diag.reject(
+                    "untrusted_publisher",
+                    f"{self.topics[key]} from a node this learner did not start",
+                )
 
         return record_trusted if self.node.trust else record
 
@@ -202,8 +295,11 @@ class Worker:
             sub.destroy()
 
     def ready(self) -> bool:
-        if not (self.pub_policy.get_subscription_count() > 0 and self.pub_start.get_subscription_count() > 0
-                and self.sub_done.get_publisher_count() > 0):
+        if not (
+            self.pub_policy.get_subscription_count() > 0
+            and self.pub_start.get_subscription_count() > 0
+            and self.sub_done.get_publisher_count() > 0
+        ):
             return False
         if not all(s.get_publisher_count() > 0 for s in self.subs):  # matched publishers
             self._explain_unmatched()
@@ -216,7 +312,9 @@ class Worker:
                 return False
         if not self.node.trust:
             return True
-        for t in self.trust.values():  # the graph must also know which node each publisher belongs to
+        for (
+            t
+        ) in self.trust.values():  # the graph must also know which node each publisher belongs to
             t.refresh()
         return all(t._gids for t in self.trust.values())
 
@@ -224,25 +322,36 @@ class Worker:
         ns, n = self.ns or "/", self.node
 
         def has(infos, name: str) -> bool:
-            return any(i.node_name == name and (i.node_namespace.rstrip("/") or "/") == ns for i in infos)
+            return any(
+                i.node_name == name and (i.node_namespace.rstrip("/") or "/") == ns for i in infos
+            )
 
-        return (has(n.get_subscriptions_info_by_topic(self.topics["policy"]), "impedance_controller")
-                and has(n.get_subscriptions_info_by_topic(self.topics["start"]), "simulator")
-                and has(n.get_publishers_info_by_topic(self.topics["done"]), "simulator"))
+        return (
+            has(n.get_subscriptions_info_by_topic(self.topics["policy"]), "impedance_controller")
+            and has(n.get_subscriptions_info_by_topic(self.topics["start"]), "simulator")
+            and has(n.get_publishers_info_by_topic(self.topics["done"]), "simulator")
+        )
 
     def _explain_unmatched(self) -> None:
         """Recording needs every step, so its subscriptions are reliable and never match a per-step
-        publisher that offers best effort (the workers' default): say once what to set."""
+        publisher that offers best effort (the workers' default): say once what to set.
+        """
         for key in self.recorded:
             topic = self.topics[key]
-            lossy = sorted({i.node_name for i in self.node.get_publishers_info_by_topic(topic)
-                            if i.qos_profile.reliability != ReliabilityPolicy.RELIABLE})
+            lossy = sorted(
+                {
+                    i.node_name
+                    for i in self.node.get_publishers_info_by_topic(topic)
+                    if i.qos_profile.reliability != ReliabilityPolicy.RELIABLE
+                }
+            )
             if lossy and topic not in self.warned_offers:
                 self.warned_offers.add(topic)
                 self.node.get_logger().error(
                     f"{topic} is published best effort (by {', '.join(lossy)}); recording it needs every step: "
                     "start that worker's simulator and controller with -p step_reliability:=reliable "
-                    "(cpi2 run --record does)")
+                    "(cpi2 run --record does)"
+                )
 
     def on_done(self, data: bytes) -> None:
         self.node.on_done(self, data)
@@ -251,7 +360,10 @@ class Worker:
         if self.trust["done"].accepts(info):
             self.node.on_done(self, data)
         else:
-            self.node.diag.reject("untrusted_publisher", f"{self.topics['done']} from a node this learner did not start")
+            self.node.diag.reject(
+                "untrusted_publisher",
+                f"{self.topics['done']} from a node this learner did not start",
+            )
 
 
 class LearnerNode(Node):
@@ -264,51 +376,146 @@ class LearnerNode(Node):
     def __init__(self, **kwargs):
         super().__init__("learner", **kwargs)
         task = declare(self, "task", "via-points", f"one of {', '.join(TASKS)}", read_only=True)
-        algorithm = declare(self, "algorithm", "cpi2", f"one of {', '.join(ALGORITHMS)}", read_only=True)
-        seed = declare(self, "seed", 0, "seed of the learner's RNG", low=0, high=2**31 - 1, read_only=True)
-        rollouts = declare(self, "rollouts", 60, "rollout budget (exploration rollouts)", low=1, high=10**7, read_only=True)
-        out_dir = declare(self, "out_dir", "cpi2_run", "output folder: results.json, bags/, checkpoint", read_only=True)
-        settings_file = declare(self, "settings_file", "", "YAML with nested settings (the CLI's --config)", read_only=True)
-        workers = declare(self, "workers", [""], "namespaces of the simulator+controller pairs ('' is the root)",
-                          read_only=True)
-        self.rollout_timeout = declare(self, "rollout_timeout", 10.0, "upper bound of the stall timeout [s]: a "
-                                       "rollout without its report for min(rollout_timeout, max(0.5 s, 20 x the median "
-                                       "duration of this run's last 51 rollouts)) is re-run, each re-run of it with "
-                                       "twice that allowance (this bound alone until 3 rollouts are measured)",
-                                       low=0.1, high=3600.0, read_only=True)
+        algorithm = declare(
+            self, "algorithm", "cpi2", f"one of {', '.join(ALGORITHMS)}", read_only=True
+        )
+        seed = declare(
+            self, "seed", 0, "seed of the learner's RNG", low=0, high=2**31 - 1, read_only=True
+        )
+        rollouts = declare(
+            self,
+            "rollouts",
+            60,
+            "rollout budget (exploration rollouts)",
+            low=1,
+            high=10**7,
+            read_only=True,
+        )
+        out_dir = declare(
+            self,
+            "out_dir",
+            "cpi2_run",
+            "output folder: results.json, bags/, checkpoint",
+            read_only=True,
+        )
+        settings_file = declare(
+            self,
+            "settings_file",
+            "",
+            "YAML with nested settings (the CLI's --config)",
+            read_only=True,
+        )
+        workers = declare(
+            self,
+            "workers",
+            [""],
+            "namespaces of the simulator+controller pairs ('' is the root)",
+            read_only=True,
+        )
+        self.rollout_timeout = declare(
+            self,
+            "rollout_timeout",
+            10.0,
+            "upper bound of the stall timeout [s]: a "
+            "rollout without its report for min(rollout_timeout, max(0.5 s, 20 x the median "
+            "duration of this run's last 51 rollouts)) is re-run, each re-run of it with "
+            "twice that allowance (this bound alone until 3 rollouts are measured)",
+            low=0.1,
+            high=3600.0,
+            read_only=True,
+        )
         self.stall = StallTimeout(self.rollout_timeout)
-        self.discovery_timeout = declare(self, "discovery_timeout", 60.0, "give up waiting for workers after [s]",
-                                         low=0.1, high=3600.0)
-        self.done_grace = declare(self, "done_grace", 5.0, "wait this long for messages trailing rollout/done [s]",
-                                  low=0.0, high=60.0)
-        self.record_bags = declare(self, "record_bags", True, "write one MCAP bag per epoch", read_only=True)
-        self.record = declare(self, "record", list(DEFAULT_RECORD), "what to record, from "
-                              f"{list(RECORDABLE)}: 'rollout' (policy, start and the rollout/done trajectory) is "
-                              "always recorded; the others are per-step topics, subscribed to, checked against "
-                              "the trajectory and written to the bags. Without stiffness and desired, K_t and x_d "
-                              "are the policy's", read_only=True)
-        self.write_figures = declare(self, "write_figures", True, "write the figures at the end", read_only=True)
-        self.trust = declare(self, "trust_peers", False, "record only messages whose publisher is the simulator or "
-                             "controller of a worker namespace (the learner then spins a SingleThreadedExecutor, "
-                             "for the message info of rollout/done)", read_only=True)
-        self.token = declare(self, "run_token", 0, "token sent with every policy and start event; the workers "
-                             "of this run accept only those", low=0, high=2**48, read_only=True)
-        resume = declare(self, "resume", False, "continue from out_dir/checkpoint.json", read_only=True)
-        clock_topic = declare(self, "clock_topic", "", "sim-time topic to record ('': /clock, or ns/clock per "
-                              "worker when there are several)", read_only=True)
+        self.discovery_timeout = declare(
+            self,
+            "discovery_timeout",
+            60.0,
+            "give up waiting for workers after [s]",
+            low=0.1,
+            high=3600.0,
+        )
+        self.done_grace = declare(
+            self,
+            "done_grace",
+            5.0,
+            "wait this long for messages trailing rollout/done [s]",
+            low=0.0,
+            high=60.0,
+        )
+        self.record_bags = declare(
+            self, "record_bags", True, "write one MCAP bag per epoch", read_only=True
+        )
+        self.record = declare(
+            self,
+            "record",
+            list(DEFAULT_RECORD),
+            "what to record, from "
+            f"{list(RECORDABLE)}: 'rollout' (policy, start and the rollout/done trajectory) is "
+            "always recorded; the others are per-step topics, subscribed to, checked against "
+            "the trajectory and written to the bags. Without stiffness and desired, K_t and x_d "
+            "are the policy's",
+            read_only=True,
+        )
+        self.write_figures = declare(
+            self, "write_figures", True, "write the figures at the end", read_only=True
+        )
+        self.trust = declare(
+            self,
+            "trust_peers",
+            False,
+            "record only messages whose publisher is the simulator or "
+            "controller of a worker namespace (the learner then spins a SingleThreadedExecutor, "
+            "for the message info of rollout/done)",
+            read_only=True,
+        )
+        self.token = declare(
+            self,
+            "run_token",
+            0,
+            "token sent with every policy and start event; the workers "
+            "of this run accept only those",
+            low=0,
+            high=2**48,
+            read_only=True,
+        )
+        resume = declare(
+            self, "resume", False, "continue from out_dir/checkpoint.json", read_only=True
+        )
+        clock_topic = declare(
+            self,
+            "clock_topic",
+            "",
+            "sim-time topic to record ('': /clock, or ns/clock per worker when there are several)",
+            read_only=True,
+        )
         if algorithm not in ALGORITHMS:
-            raise StartupError(f"parameter 'algorithm' must be one of {', '.join(ALGORITHMS)}, got {algorithm!r}")
+            raise StartupError(
+                f"parameter 'algorithm' must be one of {', '.join(ALGORITHMS)}, got {algorithm!r}"
+            )
         if task not in TASKS:
             raise StartupError(f"parameter 'task' must be one of {', '.join(TASKS)}, got {task!r}")
         if not set(self.record) <= set(RECORDABLE) or len(set(self.record)) != len(self.record):
-            raise StartupError(f"parameter 'record' must list distinct names of {list(RECORDABLE)}, "
-                               f"got {list(self.record)}")
+            raise StartupError(
+                f"parameter 'record' must list distinct names of {list(RECORDABLE)}, "
+                f"got {list(self.record)}"
+            )
         self.record = ["rollout", *(k for k in self.record if k != "rollout")]
         if not workers or len(set(workers)) != len(workers):
-            raise StartupError(f"parameter 'workers' must list distinct namespaces, got {list(workers)}")
+            raise StartupError(
+                f"parameter 'workers' must list distinct namespaces, got {list(workers)}"
+            )
         try:
-            self.settings = load_settings(task, settings_file or None, {"experiment": {
-                "seeds": 1, "seed_offset": seed, "rollouts": rollouts, "algorithms": [algorithm]}})
+            self.settings = load_settings(
+                task,
+                settings_file or None,
+                {
+                    "experiment": {
+                        "seeds": 1,
+                        "seed_offset": seed,
+                        "rollouts": rollouts,
+                        "algorithms": [algorithm],
+                    }
+                },
+            )
         except SettingsError as exc:
             raise StartupError(str(exc)) from None
         self.out = Path(out_dir).expanduser().resolve()
@@ -341,24 +548,37 @@ class LearnerNode(Node):
         if self.next_epoch == 0:  # a fresh start: no history from an earlier run in this folder
             (self.out / HISTORY).unlink(missing_ok=True)
 
-        self._decoders = {"state": state_decoder(), "stiffness": stiffness_decoder(), "command": command_decoder(),
-                          "desired": point_decoder(), "clock": clock_decoder()}
+        self._decoders = {
+            "state": state_decoder(),
+            "stiffness": stiffness_decoder(),
+            "command": command_decoder(),
+            "desired": point_decoder(),
+            "clock": clock_decoder(),
+        }
         self._done_decoder = DoneDecoder(self.n_steps)
-        self._policy_enc, self._start_enc = RecordEncoder(), start_decoder()  # what _send publishes, as bytes
+        self._policy_enc, self._start_enc = (
+            RecordEncoder(),
+            start_decoder(),
+        )  # what _send publishes, as bytes
         self.pub_cost = self.create_publisher(Float64, NOISELESS_COST, LATCHED_QOS)
         self.pub_mean = self.create_publisher(Float64MultiArray, LEARNED_POLICY, LATCHED_QOS)
         self.pub_costs = self.create_publisher(Float64MultiArray, ROLLOUT_COSTS, EVENT_QOS)
         # One worker publishes the global /clock; several each publish their own (ns)/clock.
-        clock_for = (lambda ns: clock_topic or CLOCK) if len(workers) == 1 else \
-            (lambda ns: clock_topic or (ns.rstrip("/") + "/clock" if ns else CLOCK))
+        clock_for = (
+            (lambda ns: clock_topic or CLOCK)
+            if len(workers) == 1
+            else (lambda ns: clock_topic or (ns.rstrip("/") + "/clock" if ns else CLOCK))
+        )
         self.workers = [Worker(self, ns, clock_for(ns)) for ns in workers]
         self._steady = RosClock(clock_type=ClockType.STEADY_TIME)
         self._t_begin = time.monotonic()
         self._started = False
         self.exit_code: int | None = None  # set when the node should stop (run_node checks it)
         self.create_timer(0.05, self._tick, clock=self._steady)
-        self.get_logger().info(f"{algorithm} on {task}, seed {seed}, {rollouts} rollouts, workers "
-                               f"{[w.ns or '/' for w in self.workers]}; output {self.out}")
+        self.get_logger().info(
+            f"{algorithm} on {task}, seed {seed}, {rollouts} rollouts, workers "
+            f"{[w.ns or '/' for w in self.workers]}; output {self.out}"
+        )
 
     # ------------------------------------------------------------------ scheduling
 
@@ -371,8 +591,10 @@ class LearnerNode(Node):
                 self._t_begin = now
                 self._advance()
             elif now - self._t_begin > self.discovery_timeout:
-                self.get_logger().error(f"no complete worker after {self.discovery_timeout} s; check the namespaces "
-                                        f"{[w.ns or '/' for w in self.workers]} and ROS_DOMAIN_ID")
+                self.get_logger().error(
+                    f"no complete worker after {self.discovery_timeout} s; check the namespaces "
+                    f"{[w.ns or '/' for w in self.workers]} and ROS_DOMAIN_ID"
+                )
                 self.exit_code = 3
             return
         for w in self.workers:
@@ -381,11 +603,15 @@ class LearnerNode(Node):
             job = w.job
             if job is not None and job.final is not None:
                 self._complete(job)
-            elif job is not None and now - max(job.started, w.last_activity) > (limit := self.stall.limit(job.attempts)):
+            elif job is not None and now - max(job.started, w.last_activity) > (
+                limit := self.stall.limit(job.attempts)
+            ):
                 median = self.stall.median
-                self.get_logger().warning(f"rollout {job.rollout_id} on {w.ns or '/'} silent for {limit:.3g} s "
-                                          f"(median rollout {'unmeasured' if median is None else f'{median:.3g} s'}, "
-                                          f"attempt {job.attempts}); re-running it")
+                self.get_logger().warning(
+                    f"rollout {job.rollout_id} on {w.ns or '/'} silent for {limit:.3g} s "
+                    f"(median rollout {'unmeasured' if median is None else f'{median:.3g} s'}, "
+                    f"attempt {job.attempts}); re-running it"
+                )
                 self._abandon(w)
         self._dispatch()
 
@@ -400,20 +626,28 @@ class LearnerNode(Node):
         if not learner.has_pending and not self.session.done():
             e = self.next_epoch
             thetas = learner.ask()[0]
-            ep = self.epochs[e] = Epoch(e, len(thetas), [None] * len(thetas), [None] * len(thetas), thetas)
+            ep = self.epochs[e] = Epoch(
+                e, len(thetas), [None] * len(thetas), [None] * len(thetas), thetas
+            )
             self.queue.extend(Job(e, k, thetas[k]) for k in range(len(thetas)))
             self.next_epoch += 1
             if evaluation is not None:
                 self.queue.append(evaluation)
                 evaluation = None
             self._dispatch()
-            if self.record_bags:  # after the dispatch: none of this epoch's rollouts can finish before it
+            if (
+                self.record_bags
+            ):  # after the dispatch: none of this epoch's rollouts can finish before it
                 ep.bag = self._open_bag(e)
         if evaluation is not None:  # the last epoch's
             self.queue.append(evaluation)
         self._dispatch()
-        if self.session.done() and self.next_finalize == self.next_epoch and not self.queue \
-                and all(w.job is None for w in self.workers):
+        if (
+            self.session.done()
+            and self.next_finalize == self.next_epoch
+            and not self.queue
+            and all(w.job is None for w in self.workers)
+        ):
             self._finish()
 
     def _dispatch(self) -> None:
@@ -428,12 +662,23 @@ class LearnerNode(Node):
             # told apart by rollout): the simulator starts it without waiting for a round trip.
             # Only while there is a job for every worker: the last ones of an epoch go to whichever
             # worker is free first rather than wait behind a running rollout.
-            if len(self.queue) >= len(self.workers) and w.job is not None and w.queued is None and not w.subs:
+            if (
+                len(self.queue) >= len(self.workers)
+                and w.job is not None
+                and w.queued is None
+                and not w.subs
+            ):
                 self._send(w, self.queue.popleft(), queued=True)
 
     def _send(self, w: Worker, job: Job, queued: bool = False) -> None:
         job.rollout_id, self.next_rollout_id = self.next_rollout_id, self.next_rollout_id + 1
-        job.worker, job.started, job.attempts, job.final, job.rows = w, time.monotonic(), job.attempts + 1, None, None
+        job.worker, job.started, job.attempts, job.final, job.rows = (
+            w,
+            time.monotonic(),
+            job.attempts + 1,
+            None,
+            None,
+        )
         # The simulator starts a job at the latest of its own time and the floor sent; it is at
         # most at the floor when idle, and a queued job starts where the running one ends.
         job.reach = (w.job.reach if queued else self.t_floor) + (self.n_steps + 2) * self.dt_ns
@@ -446,9 +691,12 @@ class LearnerNode(Node):
         fields = policy_fields(self.session.policy, job.theta, job.rollout_id)
         fields["token"] = np.array([float(self.token)])
         fields["check"] = np.array([policy_check(self.token, fields, self.session.policy.kind)])
-        job.sent = (self._policy_enc.encode(self.session.policy.kind, fields),
-                    self._start_enc.pack(*start_record(self.token, job.rollout_id, self.n_steps, self.t_floor,
-                                                       int(queued))))
+        job.sent = (
+            self._policy_enc.encode(self.session.policy.kind, fields),
+            self._start_enc.pack(
+                *start_record(self.token, job.rollout_id, self.n_steps, self.t_floor, int(queued))
+            ),
+        )
         w.pub_policy.publish(job.sent[0])  # the bytes the bag keeps, serialized once
         w.pub_start.publish(job.sent[1])
 
@@ -490,15 +738,21 @@ class LearnerNode(Node):
             self.diag.reject("done_layout", str(exc))
             return
         if job is None or rid != job.rollout_id:
-            self.diag.reject("done_unexpected", f"rollout/done for rollout {rid} on {w.ns or '/'} matches no "
-                                                "running rollout")
+            self.diag.reject(
+                "done_unexpected",
+                f"rollout/done for rollout {rid} on {w.ns or '/'} matches no running rollout",
+            )
             return
         if job.final is not None:
             self.diag.reject("done_duplicate", f"second rollout/done for rollout {job.rollout_id}")
             return
         if status != DONE_OK:
-            self.get_logger().warning(f"rollout {job.rollout_id} ended: {DONE_STATUS.get(status, status)}; re-running it")
-            if status == DONE_ABORTED:  # another start interrupted it, and the simulator dropped any queued one
+            self.get_logger().warning(
+                f"rollout {job.rollout_id} ended: {DONE_STATUS.get(status, status)}; re-running it"
+            )
+            if (
+                status == DONE_ABORTED
+            ):  # another start interrupted it, and the simulator dropped any queued one
                 self._abandon(w)
             else:  # the simulator has started the queued rollout, if any
                 self._release(w, rerun=True)
@@ -508,7 +762,9 @@ class LearnerNode(Node):
         job.done_bytes = data
         job.done_at = time.monotonic()
         job.done_deadline = job.done_at + self.done_grace
-        if rows.size and 0.0 <= rows[-1, 0] < 2.0**31:  # before the next start: sim time has got this far
+        if (
+            rows.size and 0.0 <= rows[-1, 0] < 2.0**31
+        ):  # before the next start: sim time has got this far
             self.t_floor = max(self.t_floor, int(round(rows[-1, 0] * NS)) + 2 * self.dt_ns)
         if not w.subs:
             # The report is all there is: free the worker before checking it, so that the next
@@ -538,14 +794,18 @@ class LearnerNode(Node):
             mismatch = isinstance(exc, CommandMismatch)
             if not (last_try or mismatch):
                 return False  # retried on the worker's next tick
-            self.diag.reject(exc.category if mismatch else "rollout_incomplete",
-                             f"rollout {job.rollout_id}: {exc}; re-running it")
+            self.diag.reject(
+                exc.category if mismatch else "rollout_incomplete",
+                f"rollout {job.rollout_id}: {exc}; re-running it",
+            )
             self._release(w, rerun=True, job=job)
             self._dispatch()
             return True
         values = self.session.feedback(traj)[0]
         if not np.all(np.isfinite(values)):
-            self.diag.reject("rollout_cost", f"rollout {job.rollout_id} has a non-finite cost; re-running it")
+            self.diag.reject(
+                "rollout_cost", f"rollout {job.rollout_id} has a non-finite cost; re-running it"
+            )
             self._release(w, rerun=True, job=job)
             self._dispatch()
             return True
@@ -584,21 +844,38 @@ class LearnerNode(Node):
         N, rows, final = self.n_steps, job.rows, job.final
         reject = self.diag.reject if report else (lambda category, reason: None)
         if rows.shape[0] != N:
-            raise CommandMismatch(f"rollout/done reports {rows.shape[0]} of {N} steps", "done_report")
+            raise CommandMismatch(
+                f"rollout/done reports {rows.shape[0]} of {N} steps", "done_report"
+            )
         if not (np.all(np.isfinite(rows)) and np.all(np.isfinite(final))):
             raise CommandMismatch("non-finite values in rollout/done", "done_report")
         if not (0.0 <= rows[0, 0] and rows[-1, 0] < 2.0**31):
-            raise CommandMismatch(f"rollout/done sim times {rows[0, 0]} .. {rows[-1, 0]} s out of range", "done_report")
+            raise CommandMismatch(
+                f"rollout/done sim times {rows[0, 0]} .. {rows[-1, 0]} s out of range",
+                "done_report",
+            )
         stamps = np.rint(rows[:, 0] * NS).astype(np.int64)
         if np.any(np.diff(stamps) != self.dt_ns):
-            raise CommandMismatch(f"rollout/done sim times are not {self.dt_ns} ns apart", "done_report")
+            raise CommandMismatch(
+                f"rollout/done sim times are not {self.dt_ns} ns apart", "done_report"
+            )
         if np.any(np.abs(rows[:, 5:7]) > self.bounds.max_acceleration):
-            raise CommandMismatch("rollout/done reports commands beyond max_acceleration", "done_report")
+            raise CommandMismatch(
+                "rollout/done reports commands beyond max_acceleration", "done_report"
+            )
         records = {"t": stamps.tolist()}
-        step_of = {t: i for i, t in enumerate(records["t"])} if {"command", "desired"} & set(self.record) else {}
+        step_of = (
+            {t: i for i, t in enumerate(records["t"])}
+            if {"command", "desired"} & set(self.record)
+            else {}
+        )
         if "state" in self.record:
-            expect = np.column_stack([np.full(N, float(job.rollout_id)), np.arange(N, dtype=float), rows[:, :5]])
-            records["state"] = self._matching(job, "state", expect, reject, lambda v: v[:, 1], rows=True)
+            expect = np.column_stack(
+                [np.full(N, float(job.rollout_id)), np.arange(N, dtype=float), rows[:, :5]]
+            )
+            records["state"] = self._matching(
+                job, "state", expect, reject, lambda v: v[:, 1], rows=True
+            )
         if "command" in self.record:
             expect = np.column_stack([rows[:, 5:7], np.zeros((N, 4))])
             records["command"] = self._matching(job, "command", expect, reject, step_of)
@@ -616,18 +893,25 @@ class LearnerNode(Node):
             sch = replace(sch, x_ref=x_ref)
         dev = command_deviation(sch, self.session.policy.kappa, x, v, a)[0]
         if not dev <= COMMAND_TOLERANCE:
-            raise CommandMismatch(f"rollout {job.rollout_id}: the commands deviate from the impedance law by "
-                                  f"{dev:.3g} (relative; allowed {COMMAND_TOLERANCE:g})")
+            raise CommandMismatch(
+                f"rollout {job.rollout_id}: the commands deviate from the impedance law by "
+                f"{dev:.3g} (relative; allowed {COMMAND_TOLERANCE:g})"
+            )
         s = self.session
         dev = plant_deviation(s.plant, s.x0, s.v0, x, v, a)[0]
         if not dev <= COMMAND_TOLERANCE:
-            raise CommandMismatch(f"rollout {job.rollout_id}: the states deviate from the plant of the settings "
-                                  f"(mass, damping, dt, x0, v0) under the commands by {dev:.3g} (relative; "
-                                  f"allowed {COMMAND_TOLERANCE:g})", "plant_mismatch")
+            raise CommandMismatch(
+                f"rollout {job.rollout_id}: the states deviate from the plant of the settings "
+                f"(mass, damping, dt, x0, v0) under the commands by {dev:.3g} (relative; "
+                f"allowed {COMMAND_TOLERANCE:g})",
+                "plant_mismatch",
+            )
         self.t_floor = max(self.t_floor, records["t"][-1] + 2 * self.dt_ns)
         return Trajectory(x=x, v=v, a=a, K=sch.K, x_ref=sch.x_ref), records
 
-    def _matching(self, job: Job, key: str, expect: np.ndarray, reject, step_of, rows: bool = False) -> list[bytes]:
+    def _matching(
+        self, job: Job, key: str, expect: np.ndarray, reject, step_of, rows: bool = False
+    ) -> list[bytes]:
         """For each step, the first recorded ``key`` message whose values equal ``expect[step]``.
 
         ``step_of`` maps a message to its step: a stamp dict, or (``rows``) a function of the
@@ -649,8 +933,11 @@ class LearnerNode(Node):
             steps = np.array([i for _, i in pairs], int)
         agree = np.all(vals[mine] == expect[steps], axis=1) if mine.size else np.zeros(0, bool)
         for j, i in zip(mine[~agree].tolist(), steps[~agree].tolist()):
-            reject(f"{key}_conflict", f"{job.worker.topics[key]} message for step {i} of rollout {job.rollout_id} "
-                                      "differs from its rollout/done")
+            reject(
+                f"{key}_conflict",
+                f"{job.worker.topics[key]} message for step {i} of rollout {job.rollout_id} "
+                "differs from its rollout/done",
+            )
         chosen: list[bytes | None] = [None] * N
         for j, i in zip(mine[agree].tolist(), steps[agree].tolist()):
             if chosen[i] is None:
@@ -673,7 +960,9 @@ class LearnerNode(Node):
             if i is None:
                 continue
             if not good:
-                reject("desired_range", f"desired at step {i} out of range: {vals[j, :2].tolist()}")
+                reject(
+                    "desired_range", f"desired at step {i} out of range: {vals[j, :2].tolist()}"
+                )
             elif out[i] is None:
                 out[i] = (vals[j], raw[j])
             elif not np.array_equal(out[i][0], vals[j]):
@@ -691,10 +980,15 @@ class LearnerNode(Node):
         for _i, exc in errors:
             reject("stiffness_layout", str(exc))
         bad = {i for i, _ in errors}
-        good = np.all(np.isfinite(k) & (np.abs(k) <= self.bounds.max_stiffness), axis=1) & (k[:, 1] == k[:, 2])
+        good = np.all(np.isfinite(k) & (np.abs(k) <= self.bounds.max_stiffness), axis=1) & (
+            k[:, 1] == k[:, 2]
+        )
         for i in np.flatnonzero(~good):
             if int(i) not in bad:
-                reject("stiffness_range", f"stiffness {k[i].tolist()} is not a bounded symmetric matrix")
+                reject(
+                    "stiffness_range",
+                    f"stiffness {k[i].tolist()} is not a bounded symmetric matrix",
+                )
         ok = np.flatnonzero(good)
         if ok.size != N:
             raise MessageError(f"{ok.size} of {N} stiffness messages recorded")
@@ -706,25 +1000,37 @@ class LearnerNode(Node):
         path = bag_path(self.out, e)
         # A bag past the checkpoint that an interrupted run finished is replaced (os.replace) when
         # this epoch's bag commits: until then a reader finds the old one, never a torn file.
-        bag = EpochBagWriter(path, {"epoch": e, "algorithm": self.algorithm, "task": self.settings["task"]["name"],
-                                    "seed": self.session.seeds[0]}, overwrite=e in self.replace_bags)
+        bag = EpochBagWriter(
+            path,
+            {
+                "epoch": e,
+                "algorithm": self.algorithm,
+                "task": self.settings["task"]["name"],
+                "seed": self.session.seeds[0],
+            },
+            overwrite=e in self.replace_bags,
+        )
         # Each topic with the QoS its publisher offers, so that a replay offers the same.
         for w in self.workers:
             # a recorded per-step topic is published reliably (see Worker._explain_unmatched)
-            for key, typ, qos in (("state", "std_msgs/msg/Float64MultiArray", RELIABLE_STEP_QOS),
-                                  ("command", "geometry_msgs/msg/AccelStamped", RELIABLE_STEP_QOS),
-                                  ("stiffness", "std_msgs/msg/Float64MultiArray", RELIABLE_STEP_QOS),
-                                  ("desired", "geometry_msgs/msg/PointStamped", RELIABLE_STEP_QOS),
-                                  ("policy", "std_msgs/msg/Float64MultiArray", POLICY_QOS),
-                                  ("start", "std_msgs/msg/UInt64MultiArray", EVENT_QOS),
-                                  ("done", "std_msgs/msg/Float64MultiArray", EVENT_QOS)):
+            for key, typ, qos in (
+                ("state", "std_msgs/msg/Float64MultiArray", RELIABLE_STEP_QOS),
+                ("command", "geometry_msgs/msg/AccelStamped", RELIABLE_STEP_QOS),
+                ("stiffness", "std_msgs/msg/Float64MultiArray", RELIABLE_STEP_QOS),
+                ("desired", "geometry_msgs/msg/PointStamped", RELIABLE_STEP_QOS),
+                ("policy", "std_msgs/msg/Float64MultiArray", POLICY_QOS),
+                ("start", "std_msgs/msg/UInt64MultiArray", EVENT_QOS),
+                ("done", "std_msgs/msg/Float64MultiArray", EVENT_QOS),
+            ):
                 if key in w.recorded or key in ("policy", "start", "done"):
                     bag.add_topic(w.topics[key], typ, qos)
             if "clock" in self.record and w.clock_topic not in bag.topics:
                 bag.add_topic(w.clock_topic, "rosgraph_msgs/msg/Clock", CLOCK_QOS)
-        for t, typ, qos in ((NOISELESS_COST, "std_msgs/msg/Float64", LATCHED_QOS),
-                            (LEARNED_POLICY, "std_msgs/msg/Float64MultiArray", LATCHED_QOS),
-                            (ROLLOUT_COSTS, "std_msgs/msg/Float64MultiArray", EVENT_QOS)):
+        for t, typ, qos in (
+            (NOISELESS_COST, "std_msgs/msg/Float64", LATCHED_QOS),
+            (LEARNED_POLICY, "std_msgs/msg/Float64MultiArray", LATCHED_QOS),
+            (ROLLOUT_COSTS, "std_msgs/msg/Float64MultiArray", EVENT_QOS),
+        ):
             bag.add_topic(self.resolve_topic_name(t), typ, qos)
         return bag
 
@@ -732,8 +1038,11 @@ class LearnerNode(Node):
         t = rec["t"]
         t0 = t[0]
         out = [(w.topics["policy"], job.sent[0], t0), (w.topics["start"], job.sent[1], t0)]
-        clocks = sorted(self._take_clocks(w, {*t, t[-1] + self.dt_ns}, t[-1] + self.dt_ns)) \
-            if "clock" in self.record else []
+        clocks = (
+            sorted(self._take_clocks(w, {*t, t[-1] + self.dt_ns}, t[-1] + self.dt_ns))
+            if "clock" in self.record
+            else []
+        )
         steps = [(w.topics[k], rec[k]) for k in w.recorded]
         ci = 0
         if steps or clocks:  # else the rollout is its policy, start and report
@@ -765,14 +1074,22 @@ class LearnerNode(Node):
                 keep.append(b)
             elif ts in stamps or ts == w.prev_clock_end:
                 out.append((ts, b))
-            elif ts >= lo:  # inside this rollout but off its steps; older ones are an aborted attempt's
-                self.diag.reject("clock_foreign", f"{w.clock_topic} at {ts} ns is no step of rollout on {w.ns or '/'}")
+            elif (
+                ts >= lo
+            ):  # inside this rollout but off its steps; older ones are an aborted attempt's
+                self.diag.reject(
+                    "clock_foreign",
+                    f"{w.clock_topic} at {ts} ns is no step of rollout on {w.ns or '/'}",
+                )
         w.clock_raw[:] = keep
         w.prev_clock_end = hi
         return out
 
     def _finalize_ready(self) -> None:
-        while self.next_finalize in self.epochs and self.epochs[self.next_finalize].eval_traj is not None:
+        while (
+            self.next_finalize in self.epochs
+            and self.epochs[self.next_finalize].eval_traj is not None
+        ):
             ep = self.epochs.pop(self.next_finalize)
             s = self.session
             s.evaluations.add(ep.snapshot["rollouts_used"], s.task, ep.eval_traj)
@@ -782,54 +1099,94 @@ class LearnerNode(Node):
             ok = bool(s.evaluations.success[-1][0])
             t_end = int(max(self.t_floor, 1))
             # serialized once: the same bytes are published and recorded
-            for pub, topic, msg in ((self.pub_cost, NOISELESS_COST, Float64(data=cost)),
-                                    (self.pub_mean, LEARNED_POLICY,
-                                     pack_record(s.policy.kind, policy_fields(s.policy, mean[0], 0))),
-                                    (self.pub_costs, ROLLOUT_COSTS, Float64MultiArray(data=[float(c) for c in ep.costs]))):
+            for pub, topic, msg in (
+                (self.pub_cost, NOISELESS_COST, Float64(data=cost)),
+                (
+                    self.pub_mean,
+                    LEARNED_POLICY,
+                    pack_record(s.policy.kind, policy_fields(s.policy, mean[0], 0)),
+                ),
+                (
+                    self.pub_costs,
+                    ROLLOUT_COSTS,
+                    Float64MultiArray(data=[float(c) for c in ep.costs]),
+                ),
+            ):
                 data = serialize_message(msg)
                 pub.publish(data)
                 if ep.bag is not None:
                     ep.bag.write(self.resolve_topic_name(topic), data, t_end)
             publish_bag = None
             if ep.bag is not None:
-                ep.bag.update_metadata({"noiseless_cost": cost, "task_achieved": ok,
-                                        "rollouts_used": ep.snapshot["rollouts_used"], "rollout_costs": ep.costs})
+                ep.bag.update_metadata(
+                    {
+                        "noiseless_cost": cost,
+                        "task_achieved": ok,
+                        "rollouts_used": ep.snapshot["rollouts_used"],
+                        "rollout_costs": ep.costs,
+                    }
+                )
                 publish_bag = ep.bag.finish()  # the summary now; fsync and rename in the commit
             self.next_finalize += 1
             # the disk work off the event loop, in EpochCommit's order
             self.files.submit(self.commit, ep.index, publish_bag, *self._epoch_record(ep))
             # logged once the epoch's files are on disk: a run stopped after this line resumes after it
-            self.files.submit(self.get_logger().info, f"epoch {ep.index:4d}: {ep.snapshot['rollouts_used']:5d} "
-                              f"rollouts, noiseless cost {cost:.4g}{' (task achieved)' if ok else ''}")
+            self.files.submit(
+                self.get_logger().info,
+                f"epoch {ep.index:4d}: {ep.snapshot['rollouts_used']:5d} "
+                f"rollouts, noiseless cost {cost:.4g}{' (task achieved)' if ok else ''}",
+            )
 
     def _epoch_record(self, ep: Epoch) -> tuple[str, str]:
         """The epoch's history line and the checkpoint that covers it, encoded (EpochCommit writes them)."""
         s, ev = self.session, self.session.evaluations
-        line = json.dumps({
-            "epoch": ep.index, "eval_rollouts": ev.eval_rollouts[-1], "noiseless_cost": ev.noiseless_cost[-1].tolist(),
-            "success": ev.success[-1].tolist(), "errors": ev.errors[-1].tolist(), "mean": s.mean_history[-1].tolist()})
-        return line + "\n", json.dumps({
-            "epoch": ep.index, "next_rollout_id": self.next_rollout_id, "t_floor": self.t_floor,
-            "learner": encode_state(ep.snapshot), "history_lines": len(s.mean_history), "stats": dict(self.stats),
-            "settings": self.settings})
+        line = json.dumps(
+            {
+                "epoch": ep.index,
+                "eval_rollouts": ev.eval_rollouts[-1],
+                "noiseless_cost": ev.noiseless_cost[-1].tolist(),
+                "success": ev.success[-1].tolist(),
+                "errors": ev.errors[-1].tolist(),
+                "mean": s.mean_history[-1].tolist(),
+            }
+        )
+        return line + "\n", json.dumps(
+            {
+                "epoch": ep.index,
+                "next_rollout_id": self.next_rollout_id,
+                "t_floor": self.t_floor,
+                "learner": encode_state(ep.snapshot),
+                "history_lines": len(s.mean_history),
+                "stats": dict(self.stats),
+                "settings": self.settings,
+            }
+        )
 
     def _refuse_old_run(self) -> None:
         """A fresh run does not write into another run's folder: its bags and checkpoint stay."""
         bags, ck = finished_bags(self.out), (self.out / CHECKPOINT).exists()
         if bags or ck:
-            what = ", ".join(([CHECKPOINT] if ck else []) + ([f"{len(bags)} finished bag(s)"] if bags else []))
-            raise StartupError(f"{self.out} holds a run ({what}); resume:=true continues it, or choose another "
-                               "out_dir")
+            what = ", ".join(
+                ([CHECKPOINT] if ck else []) + ([f"{len(bags)} finished bag(s)"] if bags else [])
+            )
+            raise StartupError(
+                f"{self.out} holds a run ({what}); resume:=true continues it, or choose another "
+                "out_dir"
+            )
 
     def _recover(self, covered: int) -> None:
         """Before a resume: clear an interrupted commit's leftovers (see run_files.recover_run_folder)."""
         past, removed = recover_run_folder(self.out, covered)
         self.replace_bags = set(past)
         for p in removed:
-            self.get_logger().info(f"removed {p.relative_to(self.out)}, left by the interrupted run")
+            self.get_logger().info(
+                f"removed {p.relative_to(self.out)}, left by the interrupted run"
+            )
         if past:
-            self.get_logger().info(f"the checkpoint covers epochs up to {covered}; epoch(s) {sorted(past)} run again "
-                                   "and their finished bags are replaced")
+            self.get_logger().info(
+                f"the checkpoint covers epochs up to {covered}; epoch(s) {sorted(past)} run again "
+                "and their finished bags are replaced"
+            )
 
     def _load_checkpoint(self) -> None:
         path = self.out / CHECKPOINT
@@ -841,23 +1198,34 @@ class LearnerNode(Node):
         except (OSError, ValueError) as exc:
             raise StartupError(f"cannot read checkpoint {path}: {exc}") from None
         if ck.get("settings") != json.loads(json.dumps(self.settings)):
-            raise StartupError(f"checkpoint {path} was written with other settings; refusing to resume")
+            raise StartupError(
+                f"checkpoint {path} was written with other settings; refusing to resume"
+            )
         s = self.session
         try:
             s.learner.load_state_dict(decode_state(ck["learner"]))
         except (KeyError, TypeError, ValueError) as exc:  # binascii.Error is a ValueError
-            raise StartupError(f"checkpoint {path} holds no usable learner state: {exc!r}") from None
+            raise StartupError(
+                f"checkpoint {path} holds no usable learner state: {exc!r}"
+            ) from None
         keys = ("eval_rollouts", "noiseless_cost", "success", "errors")
         if "mean_history" in ck:  # written before session 5: the history inside the checkpoint
             ev, means = ck["evaluations"], ck["mean_history"]
-            lines = [{"epoch": e, **{k: ev[k][e] for k in keys}, "mean": means[e]} for e in range(len(means))]
+            lines = [
+                {"epoch": e, **{k: ev[k][e] for k in keys}, "mean": means[e]}
+                for e in range(len(means))
+            ]
         else:
             try:
                 lines = read_json_lines(self.out / HISTORY, int(ck["history_lines"]))
             except (OSError, ValueError, KeyError) as exc:
-                raise StartupError(f"cannot read the run's history for checkpoint {path}: {exc}") from None
+                raise StartupError(
+                    f"cannot read the run's history for checkpoint {path}: {exc}"
+                ) from None
             if [ln["epoch"] for ln in lines] != list(range(len(lines))):
-                raise StartupError(f"{self.out / HISTORY} does not hold epochs 0 .. {len(lines) - 1} in order")
+                raise StartupError(
+                    f"{self.out / HISTORY} does not hold epochs 0 .. {len(lines) - 1} in order"
+                )
             ev, means = {k: [ln[k] for ln in lines] for k in keys}, [ln["mean"] for ln in lines]
         # exactly the checkpoint's epochs: a line past it (that epoch runs again) goes, an old
         # checkpoint's history comes out of it
@@ -872,7 +1240,9 @@ class LearnerNode(Node):
         # which obeys only higher ones (rollout_guard.StartGate): skip past them.
         self.next_rollout_id, self.t_floor = ck["next_rollout_id"] + RESUME_ID_GAP, ck["t_floor"]
         self.stats = ck.get("stats", self.stats)
-        self.get_logger().info(f"resumed after epoch {ck['epoch']} ({s.learner.rollouts_used} rollouts)")
+        self.get_logger().info(
+            f"resumed after epoch {ck['epoch']} ({s.learner.rollouts_used} rollouts)"
+        )
 
     def _finish(self) -> None:
         from ..environment import environment
@@ -880,24 +1250,33 @@ class LearnerNode(Node):
         s = self.session
         wall = time.monotonic() - self._t_begin  # before the in-process work below
         self.files.wait()  # the last epoch's bag, history line and checkpoint are on disk before the results
-        results = {"task": self.settings["task"]["name"], "settings": self.settings,
-                   "algorithms": {self.algorithm: s.result()},
-                   "graph": {"workers": [w.ns or "/" for w in self.workers], "record": self.record, "wall_s": wall,
-                             "executor": self.executor_kind(), **self.stats,
-                             # system-wide CLOCK_MONOTONIC: another process can find the window in its samples
-                             "monotonic_window_s": [self._t_begin, self._t_begin + wall]},
-                   "environment": environment()}
+        results = {
+            "task": self.settings["task"]["name"],
+            "settings": self.settings,
+            "algorithms": {self.algorithm: s.result()},
+            "graph": {
+                "workers": [w.ns or "/" for w in self.workers],
+                "record": self.record,
+                "wall_s": wall,
+                "executor": self.executor_kind(),
+                **self.stats,
+                # system-wide CLOCK_MONOTONIC: another process can find the window in its samples
+                "monotonic_window_s": [self._t_begin, self._t_begin + wall],
+            },
+            "environment": environment(),
+        }
         atomic_write_json(self.out / RESULTS, results)
         if self.write_figures:
             from ..plotting import write_figures
 
             write_figures(results, {self.algorithm: s}, self.out)
         r = results["algorithms"][self.algorithm]
-        self.get_logger().info(f"done: {s.learner.rollouts_used} rollouts, final noiseless cost "
-                               f"{r['final_noiseless_cost'][0]:.4g}, rollouts to task {r['rollouts_to_task'][0]}; "
-                               f"wrote {self.out / RESULTS}")
+        self.get_logger().info(
+            f"done: {s.learner.rollouts_used} rollouts, final noiseless cost "
+            f"{r['final_noiseless_cost'][0]:.4g}, rollouts to task {r['rollouts_to_task'][0]}; "
+            f"wrote {self.out / RESULTS}"
+        )
         self.exit_code = 0
-
 
     def close_files(self) -> None:
         """Wait for the epoch commits still on their way (an interrupted run keeps every epoch it finished)."""

@@ -4,7 +4,12 @@ from __future__ import annotations
 
 from typing import Any, Callable, Sequence
 
-from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, SetParametersResult
+from rcl_interfaces.msg import (
+    FloatingPointRange,
+    IntegerRange,
+    ParameterDescriptor,
+    SetParametersResult,
+)
 from rclpy.node import Node
 
 from .qos import STEP_RELIABILITIES
@@ -14,8 +19,16 @@ class StartupError(RuntimeError):
     """A node cannot start; the message says why."""
 
 
-def declare(node: Node, name: str, default: Any, description: str, *, low: float | None = None,
-            high: float | None = None, read_only: bool = False) -> Any:
+def declare(
+    node: Node,
+    name: str,
+    default: Any,
+    description: str,
+    *,
+    low: float | None = None,
+    high: float | None = None,
+    read_only: bool = False,
+) -> Any:
     """Declare a parameter with a descriptor (and a range, enforced by rclpy on every set)."""
     d = ParameterDescriptor(description=description, read_only=read_only)
     if low is not None or high is not None:
@@ -24,18 +37,27 @@ def declare(node: Node, name: str, default: Any, description: str, *, low: float
         if isinstance(default, int):
             d.integer_range = [IntegerRange(from_value=int(low), to_value=int(high), step=0)]
         else:
-            d.floating_point_range = [FloatingPointRange(from_value=float(low), to_value=float(high), step=0.0)]
+            d.floating_point_range = [
+                FloatingPointRange(from_value=float(low), to_value=float(high), step=0.0)
+            ]
     return node.declare_parameter(name, default, d).value
 
 
 def declare_step_reliability(node: Node) -> str:
     """The ``step_reliability`` parameter of a node that publishes per-step topics (checked)."""
-    value = declare(node, "step_reliability", "best_effort", "QoS reliability of the per-step topics this node "
-                    f"publishes: {' or '.join(STEP_RELIABILITIES)} (a learner recording them needs reliable)",
-                    read_only=True)
+    value = declare(
+        node,
+        "step_reliability",
+        "best_effort",
+        "QoS reliability of the per-step topics this node "
+        f"publishes: {' or '.join(STEP_RELIABILITIES)} (a learner recording them needs reliable)",
+        read_only=True,
+    )
     if value not in STEP_RELIABILITIES:
-        raise StartupError(f"parameter 'step_reliability' must be one of {', '.join(STEP_RELIABILITIES)}, "
-                           f"got {value!r}")
+        raise StartupError(
+            f"parameter 'step_reliability' must be one of {', '.join(STEP_RELIABILITIES)}, "
+            f"got {value!r}"
+        )
     return value
 
 
@@ -45,7 +67,9 @@ def reject_changes_while(node: Node, busy: Callable[[], bool], names: Sequence[s
     def check(params):
         for p in params:
             if p.name in names and busy():
-                return SetParametersResult(successful=False, reason=f"'{p.name}' cannot change during a rollout")
+                return SetParametersResult(
+                    successful=False, reason=f"'{p.name}' cannot change during a rollout"
+                )
         return SetParametersResult(successful=True)
 
     node.add_on_set_parameters_callback(check)

@@ -14,32 +14,62 @@ from .run_files import STEP_RELIABILITY_CHOICES
 # per-step topics needs every step: `cpi2 run --record ...` then starts the workers with
 # step_reliability:=reliable.  Subscriptions always take best effort, which matches either
 # offer.  A keep-last history longer than a rollout lets a lagging reader lose no step.
-STEP_RELIABILITIES = dict(zip(STEP_RELIABILITY_CHOICES, (ReliabilityPolicy.BEST_EFFORT, ReliabilityPolicy.RELIABLE)))
+STEP_RELIABILITIES = dict(
+    zip(STEP_RELIABILITY_CHOICES, (ReliabilityPolicy.BEST_EFFORT, ReliabilityPolicy.RELIABLE))
+)
 
 
 def step_qos(reliability: str = "best_effort") -> QoSProfile:
     """The per-step topics' QoS with ``reliability`` (a key of :data:`STEP_RELIABILITIES`)."""
-    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000, reliability=STEP_RELIABILITIES[reliability],
-                      durability=DurabilityPolicy.VOLATILE)
+    return QoSProfile(
+        history=HistoryPolicy.KEEP_LAST,
+        depth=1000,
+        reliability=STEP_RELIABILITIES[reliability],
+        durability=DurabilityPolicy.VOLATILE,
+    )
 
 
 STEP_QOS = step_qos("best_effort")  # what per-step subscriptions ask for
 RELIABLE_STEP_QOS = step_qos("reliable")
 # Per-rollout events (start, done, diagnostics): rare, and each one matters.
-EVENT_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=50, reliability=ReliabilityPolicy.RELIABLE,
-                       durability=DurabilityPolicy.VOLATILE)
+EVENT_QOS = QoSProfile(
+    history=HistoryPolicy.KEEP_LAST,
+    depth=50,
+    reliability=ReliabilityPolicy.RELIABLE,
+    durability=DurabilityPolicy.VOLATILE,
+)
 # A late-joining controller still gets the current rollout's policy.
-LATCHED_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE,
-                         durability=DurabilityPolicy.TRANSIENT_LOCAL)
+LATCHED_QOS = QoSProfile(
+    history=HistoryPolicy.KEEP_LAST,
+    depth=1,
+    reliability=ReliabilityPolicy.RELIABLE,
+    durability=DurabilityPolicy.TRANSIENT_LOCAL,
+)
 # The policy topic: a worker's current rollout and the next one, handed over while it runs.
-POLICY_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=2, reliability=ReliabilityPolicy.RELIABLE,
-                        durability=DurabilityPolicy.TRANSIENT_LOCAL)
+POLICY_QOS = QoSProfile(
+    history=HistoryPolicy.KEEP_LAST,
+    depth=2,
+    reliability=ReliabilityPolicy.RELIABLE,
+    durability=DurabilityPolicy.TRANSIENT_LOCAL,
+)
 # The controller's end of it: a reader's history is shared by every writer on the topic, and two
 # deep, other publishers' messages (refused, but queued first) could push the learner's out.
-POLICY_READER_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=64, reliability=ReliabilityPolicy.RELIABLE,
-                               durability=DurabilityPolicy.TRANSIENT_LOCAL)
-CLOCK_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000, reliability=ReliabilityPolicy.RELIABLE,
-                       durability=DurabilityPolicy.VOLATILE)
+POLICY_READER_QOS = QoSProfile(
+    history=HistoryPolicy.KEEP_LAST,
+    depth=64,
+    reliability=ReliabilityPolicy.RELIABLE,
+    durability=DurabilityPolicy.TRANSIENT_LOCAL,
+)
+CLOCK_QOS = QoSProfile(
+    history=HistoryPolicy.KEEP_LAST,
+    depth=1000,
+    reliability=ReliabilityPolicy.RELIABLE,
+    durability=DurabilityPolicy.VOLATILE,
+)
 # The learner's polled per-step subscriptions' reader queue: several rollouts' worth between two polls.
-RECORD_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=20000, reliability=ReliabilityPolicy.RELIABLE,
-                        durability=DurabilityPolicy.VOLATILE)
+RECORD_QOS = QoSProfile(
+    history=HistoryPolicy.KEEP_LAST,
+    depth=20000,
+    reliability=ReliabilityPolicy.RELIABLE,
+    durability=DurabilityPolicy.VOLATILE,
+)

@@ -79,18 +79,38 @@ def qos_from_offered(text: str):
     (rclpy.qos.QoSProfile, str or None)
         The profile and a warning (None when the metadata was usable).
     """
-    from rclpy.qos import DurabilityPolicy, HistoryPolicy, LivelinessPolicy, QoSProfile, ReliabilityPolicy
+    from rclpy.qos import (
+        DurabilityPolicy,
+        HistoryPolicy,
+        LivelinessPolicy,
+        QoSProfile,
+        ReliabilityPolicy,
+    )
 
-    default = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10, reliability=ReliabilityPolicy.RELIABLE,
-                         durability=DurabilityPolicy.VOLATILE)
+    default = QoSProfile(
+        history=HistoryPolicy.KEEP_LAST,
+        depth=10,
+        reliability=ReliabilityPolicy.RELIABLE,
+        durability=DurabilityPolicy.VOLATILE,
+    )
     if not text:
         return default, 'no offered_qos_profiles recorded; using keep_last 10, reliable, volatile'
     try:
         profiles = yaml.safe_load(text)
     except yaml.YAMLError as exc:
-        return default, f'unparseable offered_qos_profiles ({exc}); using keep_last 10, reliable, volatile'
-    if not isinstance(profiles, list) or not profiles or not all(isinstance(p, dict) for p in profiles):
-        return default, 'offered_qos_profiles is not a list of profiles; using keep_last 10, reliable, volatile'
+        return (
+            default,
+            f'unparseable offered_qos_profiles ({exc}); using keep_last 10, reliable, volatile',
+        )
+    if (
+        not isinstance(profiles, list)
+        or not profiles
+        or not all(isinstance(p, dict) for p in profiles)
+    ):
+        return (
+            default,
+            'offered_qos_profiles is not a list of profiles; using keep_last 10, reliable, volatile',
+        )
     first = profiles[0]
     rel = [str(p.get('reliability', 'reliable')).lower() for p in profiles]
     dur = [str(p.get('durability', 'volatile')).lower() for p in profiles]
@@ -104,8 +124,11 @@ def qos_from_offered(text: str):
     kwargs: dict[str, Any] = {
         'history': HistoryPolicy.KEEP_ALL if history == 'keep_all' else HistoryPolicy.KEEP_LAST,
         'depth': max(depth, 1),
-        'reliability': ReliabilityPolicy.BEST_EFFORT if 'best_effort' in rel else ReliabilityPolicy.RELIABLE,
-        'durability': DurabilityPolicy.TRANSIENT_LOCAL if all(d == 'transient_local' for d in dur)
+        'reliability': ReliabilityPolicy.BEST_EFFORT
+        if 'best_effort' in rel
+        else ReliabilityPolicy.RELIABLE,
+        'durability': DurabilityPolicy.TRANSIENT_LOCAL
+        if all(d == 'transient_local' for d in dur)
         else DurabilityPolicy.VOLATILE,
     }
     if str(first.get('liveliness', 'automatic')).lower() == 'manual_by_topic':
@@ -173,7 +196,7 @@ def _with_steps(messages: list, types: dict[str, str]) -> tuple[list, dict[str, 
         topic = m[1]
         if not topic.endswith(ROLLOUT_DONE) or types.get(topic) != DONE_TYPE:
             continue
-        prefix = topic[:-len(ROLLOUT_DONE)]
+        prefix = topic[: -len(ROLLOUT_DONE)]
         targets = {k: prefix + k for k in STEP_TYPES if prefix + k not in types}
         if not targets:
             continue
@@ -185,20 +208,39 @@ def _with_steps(messages: list, types: dict[str, str]) -> tuple[list, dict[str, 
         for i, row in enumerate(rows.tolist()):
             t_ns = int(round(row[0] * NS))
             if STATE in targets:
-                out.append((t_ns, targets[STATE], serialize_message(fill_state(st, rid, i, row[0], row[1:3],
-                                                                                 row[3:5]))))
+                out.append(
+                    (
+                        t_ns,
+                        targets[STATE],
+                        serialize_message(fill_state(st, rid, i, row[0], row[1:3], row[3:5])),
+                    )
+                )
             if COMMAND in targets:
-                out.append((t_ns, targets[COMMAND], serialize_message(fill_command(cmd, t_ns, row[5:7]))))
+                out.append(
+                    (t_ns, targets[COMMAND], serialize_message(fill_command(cmd, t_ns, row[5:7])))
+                )
             added += len(targets)
         new_types.update({t: STEP_TYPES[k] for k, t in targets.items()})
-    out.sort(key=lambda m: m[0])  # stable: a step's state before its command, the report after them
+    out.sort(
+        key=lambda m: m[0]
+    )  # stable: a step's state before its command, the report after them
     return out, new_types, added
 
 
-def replay_bag(path, rate: float = 1.0, clock: bool = True, topics: Sequence[str] | None = None,
-               node_name: str = 'cpi2_replay', *, delay: float = 1.0, ack_timeout: float = 5.0,
-               lossless: bool = True, quiet: bool = False, steps: bool = True,
-               exit_watchdog_s: float | None = None) -> int:
+def replay_bag(
+    path,
+    rate: float = 1.0,
+    clock: bool = True,
+    topics: Sequence[str] | None = None,
+    node_name: str = 'cpi2_replay',
+    *,
+    delay: float = 1.0,
+    ack_timeout: float = 5.0,
+    lossless: bool = True,
+    quiet: bool = False,
+    steps: bool = True,
+    exit_watchdog_s: float | None = None,
+) -> int:
     """Publish every message of a bag on its recorded topic, at its recorded time over ``rate``.
 
     Parameters
@@ -262,8 +304,10 @@ def replay_bag(path, rate: float = 1.0, clock: bool = True, topics: Sequence[str
         _warn(f'{p} does not exist')
         return NOTHING
     if not summary['complete']:
-        _warn(f'bag is INCOMPLETE ({summary["reason"]}); replaying the {summary["message_count"]} '
-              'message(s) that could be recovered')
+        _warn(
+            f'bag is INCOMPLETE ({summary["reason"]}); replaying the {summary["message_count"]} '
+            'message(s) that could be recovered'
+        )
     plan = _plan(p, summary['types'], topics, clock, steps)
     if plan is None:
         return NOTHING
@@ -286,7 +330,9 @@ class _Plan:
     synthesized: int = 0  # /clock messages made from the log times
 
 
-def _plan(p: Path, types: dict[str, str], topics: Sequence[str] | None, clock: bool, steps: bool) -> _Plan | None:
+def _plan(
+    p: Path, types: dict[str, str], topics: Sequence[str] | None, clock: bool, steps: bool
+) -> _Plan | None:
     """The messages to replay, with the added steps and clock; None (and a warning) if there are none."""
     classes: dict[str, Any] = {}
     for t in _select(types, topics, clock):
@@ -342,8 +388,14 @@ class _Run:
         self.code = OK
         self.wall = 0.0
 
-    def play(self, node_name: str, delay: float, ack_timeout: float, lossless: bool,
-             exit_watchdog_s: float | None) -> None:
+    def play(
+        self,
+        node_name: str,
+        delay: float,
+        ack_timeout: float,
+        lossless: bool,
+        exit_watchdog_s: float | None,
+    ) -> None:
         import rclpy
         from rclpy.context import Context
         from rclpy.node import Node
@@ -366,7 +418,9 @@ class _Run:
             _warn(f'interrupted after {self.published} of {n} messages')
         finally:
             self.wall = time.monotonic() - wall0
-            with exit_if_stuck(exit_watchdog_s, self.code, f'{self.published} of {n} messages were published'):
+            with exit_if_stuck(
+                exit_watchdog_s, self.code, f'{self.published} of {n} messages were published'
+            ):
                 if node is not None:
                     node.destroy_node()
                 try:
@@ -380,7 +434,9 @@ class _Run:
 
         pubs = {}
         for t, cls in self.plan.classes.items():
-            qos, why = qos_from_offered(self.qos.get(t, SYNTH_CLOCK_QOS if t not in self.plan.types else ''))
+            qos, why = qos_from_offered(
+                self.qos.get(t, SYNTH_CLOCK_QOS if t not in self.plan.types else '')
+            )
             if why:
                 _warn(f'{t}: {why}')
             if lossless and qos.durability == DurabilityPolicy.VOLATILE:
@@ -418,13 +474,23 @@ class _Run:
         plan, messages = self.plan, self.plan.messages
         span = (messages[-1][0] - messages[0][0]) / NS
         speed = f'rate {self.rate:g}' if self.timed else 'as fast as possible'
-        print(f'replayed {self.published} of {len(messages)} messages on {len(self.sent_topics)} topics in '
-              f'{self.wall:.3f} s wall ({span:.3f} s recorded, {speed})'
-              + (f', {self.failed} failed' if self.failed else '')
-              + (f' (with {plan.expanded} state/command messages from the rollout/done reports)'
-                 if plan.expanded else '')
-              + (f' (with {plan.synthesized} /clock messages made from the log times)' if plan.synthesized else '')
-              + ('' if complete else ' [INCOMPLETE bag]'), flush=True)
+        print(
+            f'replayed {self.published} of {len(messages)} messages on {len(self.sent_topics)} topics in '
+            f'{self.wall:.3f} s wall ({span:.3f} s recorded, {speed})'
+            + (f', {self.failed} failed' if self.failed else '')
+            + (
+                f' (with {plan.expanded} state/command messages from the rollout/done reports)'
+                if plan.expanded
+                else ''
+            )
+            + (
+                f' (with {plan.synthesized} /clock messages made from the log times)'
+                if plan.synthesized
+                else ''
+            )
+            + ('' if complete else ' [INCOMPLETE bag]'),
+            flush=True,
+        )
 
 
 def _await_subscribers(pubs: dict, delay: float) -> None:

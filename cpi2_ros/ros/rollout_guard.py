@@ -45,9 +45,18 @@ def start_check(token: int, rollout_id: int, n_steps: int, t_floor_ns: int, queu
     return int.from_bytes(hashlib.blake2b(data, digest_size=8, key=_key(token)).digest(), "little")
 
 
-def start_record(token: int, rollout_id: int, n_steps: int, t_floor_ns: int, queue: int) -> tuple[int, ...]:
+def start_record(
+    token: int, rollout_id: int, n_steps: int, t_floor_ns: int, queue: int
+) -> tuple[int, ...]:
     """The six numbers of a ``rollout/start`` the learner sends."""
-    return (rollout_id, n_steps, t_floor_ns, token, queue, start_check(token, rollout_id, n_steps, t_floor_ns, queue))
+    return (
+        rollout_id,
+        n_steps,
+        t_floor_ns,
+        token,
+        queue,
+        start_check(token, rollout_id, n_steps, t_floor_ns, queue),
+    )
 
 
 def policy_check(token: int, fields: Mapping[str, np.ndarray], kind: str = "") -> float:
@@ -66,7 +75,11 @@ def policy_check(token: int, fields: Mapping[str, np.ndarray], kind: str = "") -
 def policy_check_holds(token: int, fields: Mapping[str, np.ndarray], kind: str = "") -> bool:
     """Whether ``fields["check"]`` is the check value of the other fields."""
     got = fields.get("check")
-    return got is not None and np.shape(got) == (1,) and float(got[0]) == policy_check(token, fields, kind)
+    return (
+        got is not None
+        and np.shape(got) == (1,)
+        and float(got[0]) == policy_check(token, fields, kind)
+    )
 
 
 class StartGate:
@@ -82,21 +95,34 @@ class StartGate:
     def __init__(self, token: int):
         self.token = int(token)
 
-    def judge(self, d: list[int], held: tuple[int, ...], stalled: bool = False) -> tuple[str, str] | None:
+    def judge(
+        self, d: list[int], held: tuple[int, ...], stalled: bool = False
+    ) -> tuple[str, str] | None:
         """None if start ``d`` (its numbers) may act, else ``(category, reason)``.
 
         ``held``: the rollout ids the simulator holds (running, queued); empty when idle.
         ``stalled``: the running rollout has made no progress for a resend period.
         """
         if len(d) != START_FIELDS or d[4] > 1:
-            return "start_layout", (f"rollout/start needs [rollout_id, n_steps, t_floor_ns, token, queue 0/1, check], "
-                                    f"got {list(d)[:8]}")
+            return "start_layout", (
+                f"rollout/start needs [rollout_id, n_steps, t_floor_ns, token, queue 0/1, check], "
+                f"got {list(d)[:8]}"
+            )
         if self.token and d[3] != self.token:
-            return "start_token", "rollout/start without this run's token (not from this run's learner)"
+            return (
+                "start_token",
+                "rollout/start without this run's token (not from this run's learner)",
+            )
         if d[5] != start_check(d[3], d[0], d[1], d[2], d[4]):
-            return "start_check", f"rollout/start for rollout {d[0]} whose check value does not match its fields"
+            return (
+                "start_check",
+                f"rollout/start for rollout {d[0]} whose check value does not match its fields",
+            )
         if held and (d[0] in held or (not stalled and d[0] <= max(held))):
-            return "start_stale", f"rollout/start for rollout {d[0]} is not newer than rollout {max(held)}"
+            return (
+                "start_stale",
+                f"rollout/start for rollout {d[0]} is not newer than rollout {max(held)}",
+            )
         return None
 
 
@@ -117,8 +143,20 @@ class StallTimeout:
         The median's multiple and the lower bound [s].
     """
 
-    def __init__(self, cap: float, factor: float = 20.0, floor: float = 0.5, window: int = 51, warmup: int = 3):
-        self.cap, self.factor, self.floor, self.warmup = float(cap), float(factor), float(floor), int(warmup)
+    def __init__(
+        self,
+        cap: float,
+        factor: float = 20.0,
+        floor: float = 0.5,
+        window: int = 51,
+        warmup: int = 3,
+    ):
+        self.cap, self.factor, self.floor, self.warmup = (
+            float(cap),
+            float(factor),
+            float(floor),
+            int(warmup),
+        )
         self._recent: deque[float] = deque(maxlen=int(window))
         self._sorted: list[float] = []
 

@@ -61,7 +61,9 @@ def _new_temporary(path: Path) -> tuple[int, str]:
     for _ in range(100):
         tmp = os.path.join(path.parent, f".{path.name}.{secrets.token_hex(4)}")
         try:
-            return os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_CLOEXEC", 0), 0o666), tmp
+            return os.open(
+                tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_CLOEXEC", 0), 0o666
+            ), tmp
         except FileExistsError:
             continue
     raise FileExistsError(f"no free temporary name for {path}")
@@ -89,12 +91,16 @@ def encode_state(state: dict) -> dict:
     Numeric arrays go as base64 of their little-endian bytes: printing the reused rollouts'
     costs as decimal floats took most of a checkpoint's write (0.7 ms a time).
     """
+
     def enc(v):
         if isinstance(v, np.ndarray):
             if v.dtype.kind in "biuf":
                 le = np.ascontiguousarray(v, dtype=v.dtype.newbyteorder("<"))
-                return {"__ndarray_b64__": base64.b64encode(le.tobytes()).decode("ascii"), "dtype": le.dtype.str,
-                        "shape": list(v.shape)}
+                return {
+                    "__ndarray_b64__": base64.b64encode(le.tobytes()).decode("ascii"),
+                    "dtype": le.dtype.str,
+                    "shape": list(v.shape),
+                }
             return {"__ndarray__": v.tolist(), "dtype": str(v.dtype), "shape": list(v.shape)}
         if isinstance(v, dict):
             return {k: enc(x) for k, x in v.items()}
@@ -103,22 +109,30 @@ def encode_state(state: dict) -> dict:
         if isinstance(v, np.generic):
             return v.item()
         return v
+
     return enc(state)
 
 
 def decode_state(data: dict) -> dict:
     """Inverse of :func:`encode_state`."""
+
     def dec(v):
         if isinstance(v, dict):
             if "__ndarray_b64__" in v:
-                flat = np.frombuffer(base64.b64decode(v["__ndarray_b64__"], validate=True), dtype=np.dtype(v["dtype"]))
+                flat = np.frombuffer(
+                    base64.b64decode(v["__ndarray_b64__"], validate=True),
+                    dtype=np.dtype(v["dtype"]),
+                )
                 return flat.astype(flat.dtype.newbyteorder("="), copy=True).reshape(v["shape"])
-            if "__ndarray__" in v:  # lists: object arrays, and checkpoints written before session 6
+            if (
+                "__ndarray__" in v
+            ):  # lists: object arrays, and checkpoints written before session 6
                 return np.array(v["__ndarray__"], dtype=v["dtype"]).reshape(v["shape"])
             return {k: dec(x) for k, x in v.items()}
         if isinstance(v, list):
             return [dec(x) for x in v]
         return v
+
     return dec(data)
 
 
@@ -200,8 +214,10 @@ def parse_crash_after(text: str | None) -> tuple[str, int] | None:
         return None
     step, _, epoch = text.partition("@")
     if step not in COMMIT_STEPS or not epoch.isdigit():
-        raise ValueError(f"{CRASH_AFTER_ENV} must be STEP@EPOCH with STEP one of {', '.join(COMMIT_STEPS)}, "
-                         f"got {text!r}")
+        raise ValueError(
+            f"{CRASH_AFTER_ENV} must be STEP@EPOCH with STEP one of {', '.join(COMMIT_STEPS)}, "
+            f"got {text!r}"
+        )
     return step, int(epoch)
 
 
@@ -225,8 +241,13 @@ class EpochCommit:
         self.out = Path(out)
         self.crash_after = crash_after
 
-    def __call__(self, epoch: int, publish_bag: Callable[[], Any] | None, history_line: str,
-                 checkpoint_text: str) -> None:
+    def __call__(
+        self,
+        epoch: int,
+        publish_bag: Callable[[], Any] | None,
+        history_line: str,
+        checkpoint_text: str,
+    ) -> None:
         self._done("finished", epoch)
         if publish_bag is not None:
             publish_bag()

@@ -29,11 +29,17 @@ def make_executor(kind: str = "events"):
 
 
 def executor_name() -> str:
-    return type(make_executor()).__name__ if rclpy.ok() else os.environ.get("CPI2_EXECUTOR", "events")
+    return (
+        type(make_executor()).__name__ if rclpy.ok() else os.environ.get("CPI2_EXECUTOR", "events")
+    )
 
 
-SPIN_SLICE_S = 0.05  # how long one executor call spins: the longest a node's exit_code waits to be seen
-SHUTDOWN_TIMEOUT_S = 5.0  # a node process's ROS 2 shutdown takes 0.1 to 2 s here; see exit_if_stuck
+SPIN_SLICE_S = (
+    0.05  # how long one executor call spins: the longest a node's exit_code waits to be seen
+)
+SHUTDOWN_TIMEOUT_S = (
+    5.0  # a node process's ROS 2 shutdown takes 0.1 to 2 s here; see exit_if_stuck
+)
 
 
 @contextmanager
@@ -51,8 +57,12 @@ def exit_if_stuck(seconds: float | None, code: int, done: str) -> Iterator[None]
         return
 
     def give_up() -> None:
-        print(f"[WARN] the ROS 2 shutdown did not finish within {seconds:g} s (a Fast DDS participant can "
-              f"deadlock while a peer leaves); {done}; exiting with status {code}", file=sys.stderr, flush=True)
+        print(
+            f"[WARN] the ROS 2 shutdown did not finish within {seconds:g} s (a Fast DDS participant can "
+            f"deadlock while a peer leaves); {done}; exiting with status {code}",
+            file=sys.stderr,
+            flush=True,
+        )
         sys.stdout.flush()
         os._exit(code)
 
@@ -74,8 +84,11 @@ def run_node(factory: Callable[[], Node], args: Sequence[str] | None = None) -> 
     return run_nodes((factory,), args)
 
 
-def run_nodes(factories: Sequence[Callable[[], Node]], args: Sequence[str] | None = None,
-              shutdown_timeout_s: float | None = SHUTDOWN_TIMEOUT_S) -> int:
+def run_nodes(
+    factories: Sequence[Callable[[], Node]],
+    args: Sequence[str] | None = None,
+    shutdown_timeout_s: float | None = SHUTDOWN_TIMEOUT_S,
+) -> int:
     """:func:`run_node` for several nodes in one process: one context, one executor.
 
     This is manual composition (ros2/demos' ``manual_composition``): the nodes share a DDS
@@ -91,7 +104,10 @@ def run_nodes(factories: Sequence[Callable[[], Node]], args: Sequence[str] | Non
     try:
         for factory in factories:
             nodes.append(factory())
-        kinds = {k() if callable(k) else k for k in (getattr(n, "executor_kind", "events") for n in nodes)}
+        kinds = {
+            k() if callable(k) else k
+            for k in (getattr(n, "executor_kind", "events") for n in nodes)
+        }
         executor = make_executor("single" if "single" in kinds else "events")
         for node in nodes:
             executor.add_node(node)
@@ -117,9 +133,16 @@ def run_nodes(factories: Sequence[Callable[[], Node]], args: Sequence[str] | Non
             try:
                 getattr(node, "close_files", lambda: None)()
             except Exception as exc:  # noqa: BLE001 - reported with the status, the shutdown goes on
-                print(f"[ERROR] {node.get_name()}: writing its files failed: {exc!r}", file=sys.stderr)
+                print(
+                    f"[ERROR] {node.get_name()}: writing its files failed: {exc!r}",
+                    file=sys.stderr,
+                )
                 code = code or 1
-        with exit_if_stuck(shutdown_timeout_s, code, f"{', '.join(n.get_name() for n in nodes) or 'no node'} had stopped"):
+        with exit_if_stuck(
+            shutdown_timeout_s,
+            code,
+            f"{', '.join(n.get_name() for n in nodes) or 'no node'} had stopped",
+        ):
             for node in reversed(nodes):
                 node.destroy_node()
             rclpy.try_shutdown()

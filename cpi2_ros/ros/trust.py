@@ -15,7 +15,9 @@ class TrustedPublishers:
     an unknown publisher shows up (a restarted peer, or an impostor).
     """
 
-    def __init__(self, node: Node, topic: str, node_name: str, namespace: str, refresh_s: float = 0.5):
+    def __init__(
+        self, node: Node, topic: str, node_name: str, namespace: str, refresh_s: float = 0.5
+    ):
         self._node, self._topic = node, node.resolve_topic_name(topic)
         self._name, self._ns = node_name, namespace.rstrip("/") or "/"
         self._gids: set[bytes] = set()
@@ -24,8 +26,11 @@ class TrustedPublishers:
 
     def refresh(self) -> None:
         self._last = self._clock()
-        self._gids = {bytes(i.endpoint_gid) for i in self._node.get_publishers_info_by_topic(self._topic)
-                      if i.node_name == self._name and (i.node_namespace.rstrip("/") or "/") == self._ns}
+        self._gids = {
+            bytes(i.endpoint_gid)
+            for i in self._node.get_publishers_info_by_topic(self._topic)
+            if i.node_name == self._name and (i.node_namespace.rstrip("/") or "/") == self._ns
+        }
 
     def accepts(self, info) -> bool:
         gid = info["publisher_gid"]["data"] if info and info.get("publisher_gid") else None

@@ -40,8 +40,9 @@ def watched_publisher(node: Node, msg_type, topic: str, qos: QoSProfile, poll_s:
 
     watch = Watch()
     try:
-        watch.pub = node.create_publisher(msg_type, topic, qos,
-                                          event_callbacks=PublisherEventCallbacks(matched=watch.on_matched))
+        watch.pub = node.create_publisher(
+            msg_type, topic, qos, event_callbacks=PublisherEventCallbacks(matched=watch.on_matched)
+        )
     except Exception:  # noqa: BLE001 - pragma: no cover - an rclpy or rmw without matched events
         watch.pub, watch.polled = node.create_publisher(msg_type, topic, qos), True
         node.create_timer(poll_s, watch.poll)

@@ -27,7 +27,9 @@ from .simulator_node import SimulatorNode
 
 
 def main(args=None) -> int:
-    return run_nodes((SimulatorNode, ImpedanceControllerNode), args if args is not None else sys.argv)
+    return run_nodes(
+        (SimulatorNode, ImpedanceControllerNode), args if args is not None else sys.argv
+    )
 
 
 if __name__ == "__main__":  # pragma: no cover
