@@ -171,7 +171,7 @@ def cmd_bench(args) -> int:
 
 def _add_ros_commands(sub) -> None:
     """``run``, ``replay`` and ``inspect``: their parsers import nothing of rclpy, their commands do."""
-    from .ros.run_files import DEFAULT_RECORD, RECORDABLE, STEP_RELIABILITY_CHOICES
+    from .graph.run_files import DEFAULT_RECORD, RECORDABLE, STEP_RELIABILITY_CHOICES
 
     r = sub.add_parser(
         "run", help="learn through the ROS 2 graph (simulator, controller, learner processes)"
@@ -342,7 +342,7 @@ def _existing_bag(path: str) -> Path:
 
 def cmd_run(args) -> int:
     from .ros.launcher import run_graph
-    from .ros.run_files import RUN_INFO
+    from .graph.run_files import RUN_INFO
 
     learner_params = (
         [] if args.rollout_timeout is None else [f"rollout_timeout:={args.rollout_timeout!r}"]

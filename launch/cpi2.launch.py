@@ -61,7 +61,7 @@ from cpi2_ros.ros.launcher import (
     worker_namespaces,
     worker_parameters,
 )
-from cpi2_ros.ros.run_files import DEFAULT_RECORD, RECORDABLE, STEP_RELIABILITY_CHOICES
+from cpi2_ros.graph.run_files import DEFAULT_RECORD, RECORDABLE, STEP_RELIABILITY_CHOICES
 
 PACKAGE = 'cpi2_ros'
 

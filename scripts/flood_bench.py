@@ -4,7 +4,7 @@
     python scripts/flood_bench.py [--rounds 3] [--rollouts 100] [--seconds 20] [--rate 160]
 
 Each round runs the same learning run twice, in two fresh ROS domains: once alone, once while
-``scripts/fuzz_graph.py --flood`` republishes the graph's own messages with one field mutated
+``test/fuzz_graph.py --flood`` republishes the graph's own messages with one field mutated
 (started first, so that it covers the whole run).  It prints, per run, the learner's wall time
 (from workers discovered to the end, ``results.json``'s ``graph.wall_s``), the re-runs, and the
 ``cpi2 run`` process's wall time, then the flooded/undisturbed ratios of the medians, as JSON.
@@ -64,7 +64,7 @@ def one_run(
         fl = subprocess.Popen(
             [
                 sys.executable,
-                str(ROOT / "scripts" / "fuzz_graph.py"),
+                str(ROOT / "test" / "fuzz_graph.py"),
                 "--domain-id",
                 str(domain),
                 "--flood",

@@ -200,7 +200,7 @@ POINTS = [
 def test_resume_after_a_kill_at_each_commit_step(
     step, epoch, inside, crashed, uninterrupted, tmp_path
 ):
-    from cpi2_ros.ros.run_files import COMMIT_STEPS
+    from cpi2_ros.graph.run_files import COMMIT_STEPS
 
     assert step in COMMIT_STEPS
     src = crashed(f"{step}@{epoch}")

@@ -1,7 +1,7 @@
 """Fuzzing the running graph: bad messages on every topic must change nothing.
 
 A ``cpi2 run`` (20 rollouts, seed 3) runs in its own domain.  Once the learner has printed its
-first epoch (or 2 s after the start), ``scripts/fuzz_graph.py`` publishes 300 generated bad
+first epoch (or 2 s after the start), ``test/fuzz_graph.py`` publishes 300 generated bad
 messages over 4 s from a process of its own, and a monitor node in this process records every
 message on ``/command``, ``/state`` and ``/diagnostics`` with its publisher's GID, mapped to a
 node name through the graph API (a SingleThreadedExecutor: the EventsExecutor cannot deliver
@@ -20,7 +20,7 @@ message info).  Then:
 It runs three times: as ``cpi2 run`` does by default, with ``--verify-senders``, and with
 ``--record state command``.
 
-``CPI2_FUZZ_SKIP=cat1,cat2`` leaves fuzzer categories out (``python scripts/fuzz_graph.py --list``),
+``CPI2_FUZZ_SKIP=cat1,cat2`` leaves fuzzer categories out (``python test/fuzz_graph.py --list``),
 to check the rest while a known fault is open.
 """
 
@@ -51,7 +51,7 @@ from graph_util import (
 
 pytestmark = pytest.mark.graph  # every test here starts ROS 2 nodes
 ROOT = Path(__file__).resolve().parents[1]
-FUZZER = ROOT / "scripts" / "fuzz_graph.py"
+FUZZER = ROOT / "test" / "fuzz_graph.py"
 ROLLOUTS, SEED, N = 160, 3, 250  # long enough (several seconds) to overlap the fuzzer
 MAX_ACCEL, MAX_POS, MAX_VEL = 1.0e5, 100.0, 1000.0
 OWNERS = {"/command": "impedance_controller", "/state": "simulator"}
@@ -439,7 +439,7 @@ def test_fuzzer_never_sends_a_message_a_correct_graph_could_accept():
         validate_policy,
         validate_state,
     )
-    from cpi2_ros.ros.rollout_guard import start_check
+    from cpi2_ros.graph.rollout_guard import start_check
 
     spec = importlib.util.spec_from_file_location("fuzz_graph", FUZZER)
     fg = importlib.util.module_from_spec(spec)

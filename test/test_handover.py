@@ -58,7 +58,7 @@ def sim(ros):
 
 
 def _start(node, rid, queue=0, n=N, token=0):
-    from cpi2_ros.ros.rollout_guard import start_record
+    from cpi2_ros.graph.rollout_guard import start_record
 
     node.on_start(serialize_message(UInt64MultiArray(data=start_record(token, rid, n, 0, queue))))
 
@@ -117,7 +117,7 @@ def test_a_changed_copy_of_a_start_aborts_nothing(sim):
     """Each field of a captured start changed (token kept or not), or the start sent again
     unchanged: the running rollout goes on, nothing is queued, each copy is counted.
     """
-    from cpi2_ros.ros.rollout_guard import start_record
+    from cpi2_ros.graph.rollout_guard import start_record
 
     _start(sim, 5)
     _answer(sim, 2)
@@ -199,7 +199,7 @@ def ctl(ros):
 def _policy_bytes(session, rid, scale=1.0, token=0):
     """A policy record as the learner sends it: with the token and the check value."""
     from cpi2_ros.core.policies import policy_fields
-    from cpi2_ros.ros.rollout_guard import policy_check
+    from cpi2_ros.graph.rollout_guard import policy_check
 
     f = policy_fields(session.policy, session.learner.mean[0] * scale, rid)
     f["token"] = np.array([float(token)])

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from cpi2_ros.ros.rollout_guard import (
+from cpi2_ros.graph.rollout_guard import (
     START_FIELDS,
     StallTimeout,
     StartGate,

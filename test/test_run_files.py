@@ -5,7 +5,7 @@ import json
 import numpy as np
 import pytest
 
-from cpi2_ros.ros.run_files import append_json_line, decode_state, encode_state, read_json_lines
+from cpi2_ros.graph.run_files import append_json_line, decode_state, encode_state, read_json_lines
 
 
 def _roundtrip(state):
@@ -79,7 +79,7 @@ def test_ordered_writes_keep_order_and_raise_failures(tmp_path):
     import threading
     import time
 
-    from cpi2_ros.ros.run_files import OrderedWrites, append_text
+    from cpi2_ros.graph.run_files import OrderedWrites, append_text
 
     files = OrderedWrites()
     main = threading.get_ident()
@@ -112,7 +112,7 @@ def test_ordered_writes_keep_order_and_raise_failures(tmp_path):
 
 
 def test_crash_hook_parses_only_commit_steps():
-    from cpi2_ros.ros.run_files import COMMIT_STEPS, parse_crash_after
+    from cpi2_ros.graph.run_files import COMMIT_STEPS, parse_crash_after
 
     assert parse_crash_after(None) is None and parse_crash_after("") is None
     assert [parse_crash_after(f"{s}@3") for s in COMMIT_STEPS] == [(s, 3) for s in COMMIT_STEPS]
@@ -122,7 +122,7 @@ def test_crash_hook_parses_only_commit_steps():
 
 
 def test_epoch_commit_writes_bag_history_checkpoint_in_order(tmp_path):
-    from cpi2_ros.ros.run_files import CHECKPOINT, HISTORY, EpochCommit
+    from cpi2_ros.graph.run_files import CHECKPOINT, HISTORY, EpochCommit
 
     seen = []
 
@@ -141,7 +141,7 @@ def test_epoch_commit_writes_bag_history_checkpoint_in_order(tmp_path):
 
 
 def test_recover_run_folder_clears_leftovers_and_names_bags_past_the_checkpoint(tmp_path):
-    from cpi2_ros.ros.run_files import finished_bags, recover_run_folder
+    from cpi2_ros.graph.run_files import finished_bags, recover_run_folder
 
     bags = tmp_path / "bags"
     bags.mkdir()
@@ -178,7 +178,7 @@ def test_atomic_writes_get_the_mode_of_any_new_file(tmp_path, umask):
     import os
     import stat
 
-    from cpi2_ros.ros.run_files import atomic_write_json, atomic_write_text
+    from cpi2_ros.graph.run_files import atomic_write_json, atomic_write_text
 
     old = os.umask(umask)
     try:

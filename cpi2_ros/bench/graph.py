@@ -44,7 +44,7 @@ def measure_graph(
 ) -> dict:
     """One ``run_graph`` (quiet, no figures) in ``out``; figures from its results.json and the outside."""
     from ..ros.launcher import run_graph
-    from ..ros.run_files import RESULTS
+    from ..graph.run_files import RESULTS
 
     roles = (
         {"worker": "cpi2_ros.ros.worker"}

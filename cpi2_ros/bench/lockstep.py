@@ -93,7 +93,7 @@ def _one_rollout(node, pub_policy, pub_start, done: list, session, rid: int, ste
     from msg_helpers import pack_record, parse_done
 
     from ..core.policies import policy_fields
-    from ..ros.rollout_guard import policy_check, start_record
+    from ..graph.rollout_guard import policy_check, start_record
 
     fields = policy_fields(session.policy, session.learner.mean[0], rid)
     fields["token"] = np.array([0.0])

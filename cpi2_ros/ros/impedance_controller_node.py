@@ -37,7 +37,7 @@ from ..graph.protocol import COMMAND, DESIRED, NS, POLICY, STATE, STIFFNESS
 from .diagnostics import Diagnostics
 from .params import declare, declare_step_reliability
 from .qos import POLICY_READER_QOS, STEP_QOS, step_qos
-from .rollout_guard import policy_check_holds
+from ..graph.rollout_guard import policy_check_holds
 from .spin import run_node
 from .watch import watched_publisher
 

@@ -20,7 +20,7 @@ from pathlib import Path
 from typing import Sequence
 
 from ..core.settings import load_settings
-from .run_files import (
+from ..graph.run_files import (
     DEFAULT_RECORD,
     PER_STEP,
     RESULTS,

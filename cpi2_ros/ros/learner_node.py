@@ -70,8 +70,8 @@ from ..graph.protocol import (
 from .diagnostics import Diagnostics
 from .params import StartupError, declare
 from .qos import CLOCK_QOS, EVENT_QOS, LATCHED_QOS, POLICY_QOS, RECORD_QOS, RELIABLE_STEP_QOS
-from .rollout_guard import StallTimeout, policy_check, start_record
-from .run_files import (
+from ..graph.rollout_guard import StallTimeout, policy_check, start_record
+from ..graph.run_files import (
     CHECKPOINT,
     CRASH_AFTER_ENV,
     DEFAULT_RECORD,

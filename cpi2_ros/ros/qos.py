@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
-from .run_files import STEP_RELIABILITY_CHOICES
+from ..graph.run_files import STEP_RELIABILITY_CHOICES
 
 # Per-step topics (state, command, stiffness, desired).  Lockstep keeps one message in flight and
 # is its own acknowledgement: the simulator sends a state again when its command does not come

@@ -52,7 +52,7 @@ from ..graph.protocol import (
 from .diagnostics import Diagnostics
 from .params import StartupError, declare, declare_step_reliability, reject_changes_while
 from .qos import CLOCK_QOS, EVENT_QOS, STEP_QOS, step_qos
-from .rollout_guard import StartGate
+from ..graph.rollout_guard import StartGate
 from .spin import run_node
 from .watch import watched_publisher
 

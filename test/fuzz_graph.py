@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """Publish generated bad messages into a running cpi2 graph, from a node of its own.
 
-    python scripts/fuzz_graph.py --domain-id N --count 300 --seed 0 [--duration S]
+    python test/fuzz_graph.py --domain-id N --count 300 --seed 0 [--duration S]
 
 or, from Python, ``fuzz(domain_id, count, seed, duration) -> dict``.
 
@@ -45,7 +45,7 @@ changed (one element of an array: a rollout id, a token, a check value, a stamp,
 label), ``--rate`` a second.  Those copies are well formed and often plausible; nothing but the
 nodes' own checks stands between them and the run.
 
-    python scripts/fuzz_graph.py --domain-id N --flood 20 --rate 160
+    python test/fuzz_graph.py --domain-id N --flood 20 --rate 160
 """
 
 from __future__ import annotations
@@ -63,7 +63,7 @@ from collections import Counter, defaultdict
 from typing import Callable
 
 from cpi2_ros.graph.protocol import NS
-from cpi2_ros.ros.rollout_guard import start_record  # the check values the graph verifies
+from cpi2_ros.graph.rollout_guard import start_record  # the check values the graph verifies
 
 N_STEPS = 250
 DT_NS = 2_000_000
@@ -1109,7 +1109,7 @@ def with_check(kind: str, fields: dict) -> dict:
     """
     import numpy as np
 
-    from cpi2_ros.ros.rollout_guard import policy_check
+    from cpi2_ros.graph.rollout_guard import policy_check
 
     tok = fields.get("token")
     if (
