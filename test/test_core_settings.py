@@ -10,8 +10,8 @@ from cpi2_ros.core import settings as S
 from cpi2_ros.core.settings import DEFAULTS, SettingsError, load_settings, n_steps
 
 
-def test_defaults_match_notes():
-    """The defaults are the ones of NOTES.md (N = 250, via steps 100 and 200, K = 10, sigma = 5, ...)."""
+def test_defaults_are_the_papers():
+    """Check the paper's defaults: N = 250, via steps 100 and 200, K = 10, sigma = 5, ..."""
     s = load_settings("via-points")
     assert n_steps(s) == 250 and s["task"]["name"] == "via-points"
     assert [round(t / s["plant"]["dt"]) for t in s["task"]["via_times"]] == [100, 200]

@@ -152,8 +152,8 @@ def test_worker_crash_mid_epoch_changes_nothing(victim, tmp_path):
 @pytest.mark.parametrize("how", ["kill-learner", "sigint", "old-checkpoint"])
 def test_interrupt_and_resume_equals_uninterrupted(how, tmp_path):
     """Kill the learner (or Ctrl-C the run) after two epochs, then --resume: the same results and bags.
-    ``old-checkpoint``: the checkpoint is rewritten in the format before session 5 (the history
-    inside it, no history.jsonl), which must resume the same.
+    ``old-checkpoint``: the checkpoint is rewritten in the format that holds the history inside
+    it (no history.jsonl), which must resume the same.
     """
     from rosbags.rosbag2 import Reader
 

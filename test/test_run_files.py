@@ -42,7 +42,7 @@ def test_numeric_arrays_are_base64_and_lists_still_decode():
     enc = encode_state({"a": np.arange(3.0), "o": np.array(["x", "y"], dtype=object)})
     assert set(enc["a"]) == {"__ndarray_b64__", "dtype", "shape"} and enc["a"]["dtype"] == "<f8"
     assert enc["o"]["__ndarray__"] == ["x", "y"]
-    # the form checkpoints had before session 6
+    # a checkpoint that stores its numeric arrays as lists
     old = {"a": {"__ndarray__": [[1.0, 2.0]], "dtype": "float64", "shape": [1, 2]}}
     assert np.array_equal(decode_state(old)["a"], [[1.0, 2.0]])
 

@@ -1,7 +1,7 @@
 """One nested settings schema shared by the YAML config, the CLI and ``results.json``.
 
-The defaults below are the ones in ``shared/paper/NOTES.md`` that reproduce the paper's
-ordering.  A config file names only the keys it changes; an unknown key, a wrong type or
+The defaults below are the paper's values, and our choices where it leaves them open
+(``docs/science.md``); they reproduce the paper's ordering.  A config file names only the keys it changes; an unknown key, a wrong type or
 a value out of range raises :class:`SettingsError` naming the key and the value.
 """
 

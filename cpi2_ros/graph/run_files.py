@@ -124,9 +124,7 @@ def decode_state(data: dict) -> dict:
                     dtype=np.dtype(v["dtype"]),
                 )
                 return flat.astype(flat.dtype.newbyteorder("="), copy=True).reshape(v["shape"])
-            if (
-                "__ndarray__" in v
-            ):  # lists: object arrays, and checkpoints written before session 6
+            if "__ndarray__" in v:  # lists: object arrays, and numeric ones stored as lists
                 return np.array(v["__ndarray__"], dtype=v["dtype"]).reshape(v["shape"])
             return {k: dec(x) for k, x in v.items()}
         if isinstance(v, list):
@@ -153,8 +151,8 @@ class OrderedWrites:
     """File writes run one after the other, in the order given, on one background thread.
 
     What they wait for is the disk (fsync, rename), which releases the GIL: the learner's
-    event loop goes on handing out rollouts meanwhile.  An epoch's files took it 9 ms
-    (median) before, during which a report that arrived waited.  The order of one epoch's
+    event loop goes on handing out rollouts meanwhile (written on the loop, an epoch's files
+    take it about 9 ms, during which an arriving report waits).  The order of one epoch's
     files is :class:`EpochCommit`'s; epochs commit in the order they are submitted.  A write
     that failed raises from the next :meth:`submit` or from :meth:`wait`.
     """

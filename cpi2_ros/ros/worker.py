@@ -6,8 +6,8 @@ with their own names, topics, parameters and diagnostics, so the learner, ``ros2
 recorder see the same graph as with ``simulator_node`` and ``impedance_controller_node``.  What
 changes is the transport between them: they share one DDS participant, and Fast DDS hands each
 state and command from one node to the other inside the process, with no context switch per
-step.  A graph run then takes about 3 times as many steps per
-second here (session 7 benches: 2.9 to 3.7 times the two-process graph).
+step.  A graph run then takes about 3 times as many steps per second as the two-process
+graph (``docs/benchmarks.md``).
 
 A crash takes both nodes down together; ``cpi2 run`` restarts the process, and the learner
 re-runs the rollout, as for either node alone.
