@@ -170,7 +170,10 @@ def cmd_bench(args) -> int:
 
 
 def _add_ros_commands(sub) -> None:
-    """``run``, ``replay`` and ``inspect``: their parsers import nothing of rclpy, their commands do."""
+    """``run``, ``replay`` and ``inspect``.
+
+    Their parsers import nothing of rclpy, their commands do.
+    """
     from .graph.run_files import DEFAULT_RECORD, RECORDABLE, STEP_RELIABILITY_CHOICES
 
     r = sub.add_parser(
@@ -417,7 +420,8 @@ def cmd_inspect(args) -> int:
 
     report = inspect_bag(_existing_bag(args.bag))
     print(json.dumps(report, indent=1, default=str) if args.json else format_report(report))
-    # Non-zero when the recorded policy does not reproduce the recorded cost, or the bag is damaged.
+    # Non-zero when the recorded policy does not reproduce the recorded cost, or the bag is
+    # damaged.
     return (
         0
         if report.get("complete") and (report.get("reevaluation") or {}).get("agrees", False)

@@ -1,23 +1,23 @@
-"""``cpi2 export``: a learned skill as parameters and as a time series for another controller.
+r"""``cpi2 export``: a learned skill as parameters and as a time series for another controller.
 
-The skill is a policy :math:`\\theta` of the core (:mod:`cpi2_ros.core.policies`) and the law the
+The skill is a policy :math:`\theta` of the core (:mod:`cpi2_ros.core.policies`) and the law the
 impedance controller runs with it, eq. (1):
 
 .. math::
-    \\ddot x_{t,d} = K_t (x_{t,d} - x_t) + D_t (\\dot x_{t,d} - \\dot x_t),\\qquad D_t = \\kappa^V I
+    \ddot x_{t,d} = K_t (x_{t,d} - x_t) + D_t (\dot x_{t,d} - \dot x_t),\qquad D_t = \kappa^V I
 
-(:func:`cpi2_ros.core.dynamics.impedance_command`), with :math:`\\dot x_{t,d} = 0` for a C-DMP.
+(:func:`cpi2_ros.core.dynamics.impedance_command`), with :math:`\dot x_{t,d} = 0` for a C-DMP.
 An export holds
 
 * the **parameters**: the policy kind, its structure (``n_steps``, ``dt``, ``n_basis``,
-  ``width``, ``kappa_v``, ...), :math:`\\theta`'s named parts (``mu`` and ``K``: :math:`\\mu_j`,
+  ``width``, ``kappa_v``, ...), :math:`\theta`'s named parts (``mu`` and ``K``: :math:`\mu_j`,
   :math:`K_j` of a C-DMP; ``w`` and ``k`` of the per-DoF DMP) and the basis, Gaussians in time
   with centres :math:`c_j` equally spaced on :math:`[0, T]` and standard deviation
-  :math:`\\sigma`, normalised, :math:`h_j(t) = \\psi_j(t) / \\sum_l \\psi_l(t)`;
+  :math:`\sigma`, normalised, :math:`h_j(t) = \psi_j(t) / \sum_l \psi_l(t)`;
 * the **time series** at a controller's rate: :math:`t`, :math:`x_{t,d}`,
-  :math:`\\dot x_{t,d}`, :math:`K_t` and :math:`D_t`, taken from the policy's own schedules
+  :math:`\dot x_{t,d}`, :math:`K_t` and :math:`D_t`, taken from the policy's own schedules
   (the per-step values the controller node uses) and resampled, linearly or held, at
-  ``rate_hz``: at the graph's rate :math:`1/\\Delta t` they are the controller's values exactly.
+  ``rate_hz``: at the graph's rate :math:`1/\Delta t` they are the controller's values exactly.
 
 Units and frame go with the file.  Sources: a run folder (its ``history.jsonl``, one mean per
 epoch, with the run's settings) or an epoch bag (its ``learning/policy`` message).  Nothing here
@@ -63,7 +63,7 @@ class ExportError(ValueError):
 
 @dataclass
 class Skill:
-    """A policy and :math:`\\theta` to export, and where they came from."""
+    r"""A policy and :math:`\theta` to export, and where they came from."""
 
     kind: str
     structure: dict
@@ -105,7 +105,10 @@ def load_skill(source: str | Path, epoch: int | None = None) -> Skill:
 
 
 def _run_identity(out: Path) -> dict:
-    """``task, algorithm, seed`` of a run: results.json, else run.json, else a finished bag's metadata."""
+    """``task, algorithm, seed`` of a run.
+
+    Results.json, else run.json, else a finished bag's metadata.
+    """
     results = out / 'results.json'
     if results.is_file():
         data = json.loads(results.read_text())
@@ -299,7 +302,10 @@ def _axes(dim: int) -> list[str]:
 
 
 def columns(dim: int) -> list[str]:
-    """The time series' column names: ``t, xd_x, xd_y, xd_dot_x, ..., K_xx, K_xy, ..., D_xx, ...``."""
+    """Return the time series' column names.
+
+    ``t, xd_x, xd_y, xd_dot_x, ..., K_xx, K_xy, ..., D_xx, ...``.
+    """
     ax = _axes(dim)
     return (
         ['t']
@@ -411,7 +417,7 @@ def export_skill(
 
 
 def load_exported(path: str | Path) -> tuple[Any, np.ndarray, dict]:
-    """A yaml or npz export, back as the core policy: ``(policy, theta, metadata)``.
+    """Return a yaml or npz export, back as the core policy: ``(policy, theta, metadata)``.
 
     The parameters go through the controller's own check
     (:func:`cpi2_ros.core.validation.validate_policy`: layout, finiteness, SPD stiffness).

@@ -24,7 +24,10 @@ COLOURS = {"cpi2": "tab:red", "pi2": "tab:blue", "power": "tab:green"}
 
 
 def fig_cost(results: Mapping, path: Path) -> Path:
-    """Fig. 1: median noiseless cost with the inter-quartile band, and a zoom on the last 20 rollouts."""
+    """Fig. 1.
+
+    Median noiseless cost with the inter-quartile band, and a zoom on the last 20 rollouts.
+    """
     fig, (ax, zoom) = plt.subplots(1, 2, figsize=(10, 4), gridspec_kw={"width_ratios": [3, 1]})
     for name, r in results["algorithms"].items():
         x = np.asarray(r["eval_rollouts"])
@@ -129,7 +132,10 @@ def fig_trajectories(results: Mapping, sessions: Mapping, path: Path) -> Path:
 
 
 def fig_stiffness(results: Mapping, sessions: Mapping, path: Path) -> Path:
-    """Fig. 3: the learned :math:`K_t` entries over time for every seed and algorithm, with the set points."""
+    """Fig. 3.
+
+    The learned :math:`K_t` entries over time for every seed and algorithm, with the set points.
+    """
     settings = results["settings"]
     gains = np.asarray(settings["task"]["via_gains"])
     times = np.asarray(settings["task"]["via_times"])
@@ -204,7 +210,7 @@ def _ellipses(
 
 
 def _corridor(ax, settings: Mapping) -> None:
-    """The corridor's centre line and the stretch where the force field acts."""
+    """Return the corridor's centre line and the stretch where the force field acts."""
     c, end = np.asarray(settings["task"]["corridor"], float)
     e = (end - c) / np.linalg.norm(end - c)
     tol = settings["task"]["corridor_tolerance"]
@@ -244,8 +250,9 @@ def _field_view(ax, settings: Mapping, x: np.ndarray, K: np.ndarray, colour: str
 
 
 def fig_coupling(results: Mapping, sessions: Mapping, path: Path) -> Path:
-    """Fig. 2 for the coupling task: seed 0's final path with stiffness ellipses, per algorithm
-    (ellipsoids in three dimensions).
+    """Fig. 2 for the coupling task.
+
+    Seed 0's final path with stiffness ellipses, per algorithm (ellipsoids in three dimensions).
     """
     settings = results["settings"]
     names = [n for n in sessions if n != "pi2"] or list(sessions)
@@ -301,8 +308,10 @@ def fig_coupling(results: Mapping, sessions: Mapping, path: Path) -> Path:
 def _ellipsoids(
     ax, x: np.ndarray, K: np.ndarray, every: int, colour: str, scale: float = ELLIPSE_SCALE
 ) -> None:
-    """Stiffness ellipsoids at every ``every``-th state of a 3-D path: the forces :math:`K u` of unit
-    displacements :math:`u` in every direction (semi-axes: the eigenvalues along the eigenvectors).
+    """Stiffness ellipsoids at every ``every``-th state of a 3-D path.
+
+    The forces :math:`K u` of unit displacements :math:`u` in every direction (semi-axes: the
+    eigenvalues along the eigenvectors).
     """
     u, w = np.meshgrid(np.linspace(0, 2 * np.pi, 17), np.linspace(0, np.pi, 9))
     sphere = np.stack([np.cos(u) * np.sin(w), np.sin(u) * np.sin(w), np.cos(w)])
@@ -344,8 +353,10 @@ def _field_stretch_3d(ax, settings: Mapping, zoom: bool) -> np.ndarray:
 
 
 def _panel_3d(ax, settings: Mapping, paths: list, colour: str, zoom: bool) -> None:
-    """One 3-D panel: the paths, ellipsoids along the last one (every 25 steps; every 10 from just
-    before the field on, at half the scale, when ``zoom``), via-points or corridor, the goal.
+    """One 3-D panel.
+
+    The paths, ellipsoids along the last one (every 25 steps; every 10 from just before the field
+    on, at half the scale, when ``zoom``), via-points or corridor, the goal.
     """
     goal = np.asarray(settings["demo"]["goal"], float)[None]
     x, K = paths[-1][2].x[0], paths[-1][2].K[0]
@@ -373,9 +384,10 @@ def _panel_3d(ax, settings: Mapping, paths: list, colour: str, zoom: bool) -> No
 def _fig_3d(
     panels: list, settings: Mapping, path: Path, results: Mapping | None = None, zoom: bool = False
 ) -> Path:
-    """3-D panels ``(title, algorithm, session)``, three to a row: seed 0's paths (those of
-    :func:`_paths` with ``results``, else the final one) with stiffness ellipsoids along the final one
-    (:func:`_panel_3d`).
+    """3-D panels ``(title, algorithm, session)``, three to a row.
+
+    Seed 0's paths (those of :func:`_paths` with ``results``, else the final one) with stiffness
+    ellipsoids along the final one (:func:`_panel_3d`).
     """
     cols = min(len(panels), 3)
     rows = -(-len(panels) // cols)
@@ -409,8 +421,10 @@ def _fig_3d(
 
 
 def fig_trajectories_3d(results: Mapping, sessions: Mapping, path: Path) -> Path:
-    """Fig. 2 in three dimensions: seed 0's paths (initial, first success, final) with the
-    via-points, and the stiffness ellipsoids along the final path, per algorithm.
+    """Fig. 2 in three dimensions.
+
+    Seed 0's paths (initial, first success, final) with the via-points, and the stiffness
+    ellipsoids along the final path, per algorithm.
     """
     return _fig_3d(
         [(f"{LABELS[n]} (seed {s.seeds[0]})", n, s) for n, s in sessions.items()],
@@ -424,7 +438,10 @@ STRUCTURE_STYLES = {"full": "-", "diagonal": "--", "fixed": ":"}
 
 
 def fig_study_costs(study: Mapping, rows: list, path: Path) -> Path:
-    """A study's noiseless cost curves: median and quartiles per cell, one panel per variant (semilog)."""
+    """Return a study's noiseless cost curves.
+
+    Median and quartiles per cell, one panel per variant (semilog).
+    """
     variants = list(dict.fromkeys(r["variant"] for r in rows))
     cols = min(len(variants), 3)
     nrows = -(-len(variants) // cols)
@@ -460,7 +477,10 @@ def fig_study_costs(study: Mapping, rows: list, path: Path) -> Path:
 
 
 def fig_study_ellipses(pairs: list, path: Path) -> Path:
-    """Coupling cells of a study: seed 0's final path with its stiffness ellipses, one panel per cell."""
+    """Coupling cells of a study.
+
+    Seed 0's final path with its stiffness ellipses, one panel per cell.
+    """
     cols = min(len(pairs), 3)
     nrows = -(-len(pairs) // cols)
     fig, axes = plt.subplots(nrows, cols, figsize=(4.4 * cols, 4.4 * nrows), squeeze=False)

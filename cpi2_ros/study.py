@@ -12,11 +12,11 @@ A study file names the grid::
     algorithms: [cpi2, power]       # or a mapping algorithm -> stiffness structures
     structures: [full, diagonal]    # of the algorithms given as a list (default: [full])
     thresholds: [0.01, 0.005]       # optional: rollouts to task at each of these error bounds too
-    off_diagonal: true              # optional: a column with the learned K_t's largest coupling term
-    variants:                       # the rows (default: one variant, the task's defaults)
+    off_diagonal: true              # optional: a column with the learned K_t's largest coupling
+    term variants:                       # the rows (default: one variant, the task's defaults)
       - name: defaults
-        preset: defaults            # config/presets/<name>.yaml, or a YAML path relative to the study file
-        task: via-points            # optional: another task for this variant
+        preset: defaults            # config/presets/<name>.yaml, or a YAML path relative to the
+        study file task: via-points            # optional: another task for this variant
         settings: {...}             # nested settings on top of the preset
         algorithms: ...             # optional: this variant's own algorithms (list or mapping)
         seed_offset: 10             # optional: this variant's first seed
@@ -268,7 +268,8 @@ def rollouts_to_bound(
 ) -> list[int | None]:
     """Per seed: the first evaluation from which every later one has all errors within ``bound``.
 
-    ``errors`` is (E, S, V), as recorded after every update (the same rule as ``rollouts_to_task``).
+    ``errors`` is (E, S, V), as recorded after every update (the same rule as
+    ``rollouts_to_task``).
     """
     ok = np.all(errors <= bound, axis=-1)  # (E, S)
     out: list[int | None] = []
@@ -337,10 +338,11 @@ def run_cell(
 
 
 def stiffness_in_field(sess: Session) -> dict:
-    """The learned K_t while the field acts on the final noiseless rollout: medians over the seeds of
-    the time averages of :math:`n^T K n` (across; for D > 2 :math:`n` is the direction of the push
-    across, or without one the mean over the directions across), :math:`e^T K e` (along) and
-    :math:`K_{12}` [N/m].
+    """Return the learned K_t while the field acts on the final noiseless rollout.
+
+    Medians over the seeds of the time averages of :math:`n^T K n` (across; for D > 2 :math:`n` is
+    the direction of the push across, or without one the mean over the directions across),
+    :math:`e^T K e` (along) and :math:`K_{12}` [N/m].
     """
     tr = sess.run(sess.learner.mean)
     field = sess.plant.field
@@ -366,8 +368,10 @@ def stiffness_in_field(sess: Session) -> dict:
 
 
 def off_diagonal(sess: Session) -> dict:
-    """The learned coupling: per seed :math:`\\max_t \\max_{i<j} |K_{t,ij}|` of the final noiseless
-    policy [N/m], medians and quartiles over the seeds.
+    r"""Return the learned coupling.
+
+    Per seed :math:`\max_t \max_{i<j} |K_{t,ij}|` of the final noiseless policy [N/m], medians and
+    quartiles over the seeds.
     """
     K = sess.policy.schedules(sess.learner.mean).K
     rows, cols = np.triu_indices(K.shape[-1], 1)
@@ -405,7 +409,7 @@ def _structure_label(row: Mapping) -> str:
 
 
 def markdown_table(study: Mapping, rows: list[dict], command: str) -> str:
-    """The study's table: one row per cell, medians [quartiles] over the seeds."""
+    """Return the study's table: one row per cell, medians [quartiles] over the seeds."""
     goal = any(r["task"] in ("via-points", "via-points-boolean", "coupling") for r in rows)
     head = ["variant", "algorithm", "stiffness", "rollouts to task", "reached", "final cost"]
     head += [f"to ≤ {b:g}" for b in study["thresholds"]]

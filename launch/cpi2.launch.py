@@ -12,12 +12,12 @@
 # See the License for the specific language governing permissions and
 # limitations under the License.
 
-"""Bring up the C-PI² graph: the workers (simulator + impedance controller) and the learner.
+r"""Bring up the C-PI² graph: the workers (simulator + impedance controller) and the learner.
 
 Usage::
 
     ros2 launch cpi2_ros cpi2.launch.py -s          # the arguments, defaults, descriptions
-    ros2 launch cpi2_ros cpi2.launch.py task:=via-points algorithm:=cpi2 seed:=0 \\
+    ros2 launch cpi2_ros cpi2.launch.py task:=via-points algorithm:=cpi2 seed:=0 \
         rollouts:=200 out_dir:=runs/demo workers:=2 compose:=true record:='state command'
 
 It starts what ``cpi2 run`` starts, with the same parameters (``cpi2_ros.ros.launcher`` builds

@@ -1,5 +1,7 @@
 #!/usr/bin/env python3
-"""Soak test of the ROS 2 graph: one long ``cpi2 run``, node memory over time, and the bags checked.
+"""Soak test of the ROS 2 graph.
+
+One long ``cpi2 run``, node memory over time, and the bags checked.
 
     python scripts/soak.py [--rollouts 2005] [--seed 3] [--out DIR] [--domain-id N] [--interval 1]
 
@@ -115,7 +117,7 @@ class Sampler(threading.Thread):
 
 
 def check_bags(out: Path, n_steps: int) -> dict:
-    """Counts and duplicates of every epoch bag (see the module docstring)."""
+    """Count and duplicates of every epoch bag (see the module docstring)."""
     import numpy as np
     from rclpy.serialization import deserialize_message
     from std_msgs.msg import Float64MultiArray
@@ -198,8 +200,10 @@ def check_bags(out: Path, n_steps: int) -> dict:
 def node_report(
     rows: list[dict], t_first_epoch: float | None, t_last_epoch: float | None = None
 ) -> dict:
-    """Per node: RSS after the first epoch, its maximum, growth; also at the last epoch (before the
-    learner's final figures, which import matplotlib and add some 100 MB at the very end).
+    """Per node: RSS after the first epoch, its maximum, growth.
+
+    Also at the last epoch (before the learner's final figures, which import matplotlib and add
+    some 100 MB at the very end).
     """
     out = {}
     for name in NODES:

@@ -109,7 +109,10 @@ SPECIAL = [
 
 
 def rfloat(rng: random.Random) -> float:
-    """Any float64: specials, subnormals, raw bit patterns (NaN payloads), huge and ordinary values."""
+    """Any float64.
+
+    Specials, subnormals, raw bit patterns (NaN payloads), huge and ordinary values.
+    """
     r = rng.random()
     if r < 0.25:
         return rng.choice(SPECIAL)
@@ -125,7 +128,10 @@ def rfloat(rng: random.Random) -> float:
 
 
 def rbad(rng: random.Random) -> float:
-    """A value no validator may accept as a state/command component: NaN, +-Inf or beyond 1e300."""
+    """Return a value no validator may accept as a state/command component.
+
+    NaN, +-Inf or beyond 1e300.
+    """
     return rng.choice(
         [
             NAN,
@@ -356,8 +362,8 @@ class Fuzzer:
         self.by_category = Counter()
         self.targeted = Counter()
         self.errors = Counter()
-        # Deep queues: the fuzzer's own messages arrive here too, and must not push the graph's out.
-        # Best effort matches the simulator's offer either way (step_reliability).
+        # Deep queues: the fuzzer's own messages arrive here too, and must not push the graph's
+        # out. Best effort matches the simulator's offer either way (step_reliability).
         deep = QoSProfile(
             history=HistoryPolicy.KEEP_LAST,
             depth=1000,
@@ -441,7 +447,10 @@ class Fuzzer:
             self.executor.spin_once(timeout_sec=min(left, 0.01))
 
     def wait_for_graph(self, timeout: float) -> float:
-        """Until the fuzzer sees a state and a policy and every topic has its listeners; return the time taken."""
+        """Until the fuzzer sees a state and a policy and every topic has its listeners.
+
+        Return the time taken.
+        """
         t0 = time.monotonic()
         while time.monotonic() - t0 < timeout:
             self.spin(0.05)
@@ -491,7 +500,9 @@ class Fuzzer:
         return int(round(self.state[2] * NS)) if self.state else 0
 
     def stale_rid(self) -> int:
-        """A rollout id the controller has certainly left behind: two before the learner's last policy.
+        """Return a rollout id the controller has certainly left behind.
+
+        Two before the learner's last policy.
 
         (One before could still be ahead of the controller: a policy it never took, because a
         rollout was ended early and the next policy replaced it in the depth-1 queue.)
@@ -538,7 +549,7 @@ class Fuzzer:
         )
 
     def template(self) -> tuple[str, dict]:
-        """A copy of the learner's last policy (or a default C-DMP one), without token."""
+        """Return a copy of the learner's last policy (or a default C-DMP one), without token."""
         import numpy as np
 
         if self.policy_fields is None:
@@ -722,7 +733,7 @@ class Fuzzer:
         return self.random_f64()  # policy_random
 
     def state_msg(self, category: str):
-        """A state message of ``category``; never one that could advance the controller."""
+        """Return a state message of ``category``; never one that could advance the controller."""
         from msg_helpers import make_state_msg
 
         rng = self.rng
@@ -747,7 +758,8 @@ class Fuzzer:
             return v
 
         if category in ("state_nonfinite", "state_out_of_range"):
-            # the current rollout at the step the controller waits for (or the next ones): caught by the validator
+            # the current rollout at the step the controller waits for (or the next ones): caught
+            # by the validator
             return st(rid, s + rng.choice([1, 1, 1, 2, 3]), t + DT_NS / NS, bad_xv())
         if (
             category == "state_nonfinite_time"
@@ -871,7 +883,9 @@ class Fuzzer:
             r = rng.random()
             if (
                 r < 0.3
-            ):  # a non-canonical spelling of the awaited stamp (sec - 1, nanosec + 1e9): invalid values
+                # a non-canonical spelling of the awaited stamp (sec - 1, nanosec + 1e9): invalid
+                # values
+            ):
                 m.header.stamp.sec = self.cur_stamp // NS - 1
                 m.header.stamp.nanosec = NS + self.cur_stamp % NS
                 a[rng.randrange(2)] = rbad(rng)
@@ -908,8 +922,8 @@ class Fuzzer:
         ):  # with the check value of its fields, so the token decides
             d = list(start_record(self.wrong_token() % 2**64, rid, N_STEPS, 0, 0))
         elif category == "start_huge_n_steps":
-            # with the run's token when known and its check value (so the range check is reached), never
-            # with a time floor
+            # with the run's token when known and its check value (so the range check is reached),
+            # never with a time floor
             tok = (
                 self.token
                 if self.token is not None and rng.random() < 0.75
@@ -928,8 +942,10 @@ class Fuzzer:
         return UInt64MultiArray(data=array.array("Q", d))
 
     def raw_cdr(self, topic: str) -> bytes:
-        """Serialized bytes no subscriber can decode: random, a CDR header and random bytes, or a
-        well-formed fuzz message cut short (never a mutation, which could make a bad message valid).
+        """Serialized bytes no subscriber can decode.
+
+        Random, a CDR header and random bytes, or a well-formed fuzz message cut short (never a
+        mutation, which could make a bad message valid).
         """
         from rclpy.serialization import serialize_message
 
@@ -1039,7 +1055,8 @@ class Fuzzer:
         return self.random_f64()
 
 
-# (topic, category, weight, reactive): reactive cases fire on the simulator's next state, to race the controller
+# (topic, category, weight, reactive): reactive cases fire on the simulator's next state, to race
+# the controller
 CASES = [
     ("/policy", "policy_bad_sizes", 3, False),
     ("/policy", "policy_bad_labels", 3, False),
@@ -1145,7 +1162,10 @@ def _maker(fz: Fuzzer, topic: str, category: str) -> Callable:
 
 
 def plan(count: int, rng: random.Random, skip=()) -> list[tuple[str, str, bool]]:
-    """``count`` cases: every case once (in random order), then weighted draws; none of the ``skip`` categories."""
+    """``count`` cases: every case once (in random order), then weighted draws.
+
+    None of the ``skip`` categories.
+    """
     cases = [c for c in CASES if c[1] not in set(skip)]
     first = list(cases)
     rng.shuffle(first)
@@ -1165,7 +1185,9 @@ def fuzz(
     skip=(),
     verbose: bool = False,
 ) -> dict:
-    """Publish ``count`` bad messages over ``duration`` s into the graph of ``domain_id``; return a summary.
+    """Publish ``count`` bad messages over ``duration`` s into the graph of ``domain_id``.
+
+    Return a summary.
 
     ``skip`` names categories not to send (for isolating a fault; the default sends them all).
     """
@@ -1240,7 +1262,8 @@ def fuzz(
         fz.close()
 
 
-# ---------------------------------------------------------------- flood: mutated copies of the graph's own messages
+# ---------------------------------------------------------------- flood: mutated copies of the
+# graph's own messages
 
 GRAPH_NODES = {"simulator", "impedance_controller", "learner"}
 SAMPLE_EVERY_S, SAMPLE_FOR_S = 5.0, 0.3  # capture windows of a topic no graph node subscribes to
@@ -1278,8 +1301,10 @@ def _message_classes() -> dict:
 
 
 def leaves(msg, path=()) -> list[tuple]:
-    """Every field of ``msg`` that holds a value, as ``(path, type)``: nested messages are walked,
-    a sequence is one field whose elements are addressed by index (``(..., name, None)``).
+    """Every field of ``msg`` that holds a value, as ``(path, type)``.
+
+    Nested messages are walked, a sequence is one field whose elements are addressed by index
+    (``(..., name, None)``).
     """
     out = []
     for name, typ in msg.get_fields_and_field_types().items():
@@ -1371,11 +1396,13 @@ def _mutated_string(rng: random.Random, v: str) -> str:
 def mutate(msg, rng: random.Random) -> str:
     """Change exactly one field of ``msg`` in place (one element, if a sequence); return its name.
 
-    Half the time the field is an element of the message's numeric array (``data``), else any field.
+    Half the time the field is an element of the message's numeric array (``data``), else any
+    field.
     """
     fields = leaves(msg)
     payload = [f for f in fields if f[0][-1][1] is None]  # the numbers of an array message (data)
-    # the payload half the time: a record's layout has dozens of size/stride/label fields, its data one
+    # the payload half the time: a record's layout has dozens of size/stride/label fields, its data
+    # one
     path, typ = rng.choice(payload) if payload and rng.random() < 0.5 else rng.choice(fields)
     holder = msg
     for name, idx in path[:-1]:
@@ -1503,6 +1530,7 @@ class Flood:
 
     def poll(self, topic: str) -> int:
         """Take what the reader holds for ``topic``; keep the graph's own messages (the latest 16).
+
         Returns how many are kept.
         """
         sub, _, cls = self.topics[topic]

@@ -20,7 +20,7 @@ STALL_S = float(os.environ.get("CPI2_TEST_STALL_S", "180"))
 
 
 def fresh_domain_id() -> int:
-    """A ROS_DOMAIN_ID no other test of this session uses (120..219, offset by the pid)."""
+    """Return a ROS_DOMAIN_ID no other test of this session uses (120..219, offset by the pid)."""
     return 120 + (os.getpid() * 7 + next(_ids)) % 100
 
 
@@ -67,8 +67,9 @@ class Output:
             self.last = time.monotonic()
 
     def wait(self, stall_s: float = STALL_S) -> str:
-        """Wait until the process exits; AssertionError (and the process killed) if it printed
-        nothing for ``stall_s`` seconds.
+        """Wait until the process exits.
+
+        AssertionError (and the process killed) if it printed nothing for ``stall_s`` seconds.
         """
         while self.proc.poll() is None:
             if time.monotonic() - self.last > stall_s:
@@ -102,7 +103,7 @@ def cpi2(*args: str, domain_id: int, **kw) -> subprocess.Popen:
 
 @contextmanager
 def rclpy_context(domain_id: int):
-    """An rclpy context (and a node) in ``domain_id``, shut down afterwards."""
+    """Return an rclpy context (and a node) in ``domain_id``, shut down afterwards."""
     import rclpy
     from rclpy.context import Context
 

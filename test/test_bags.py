@@ -326,7 +326,10 @@ def test_one_epoch_record_with_the_final_values(tmp_path):
 
 
 def test_bags_with_several_epoch_records_still_read(tmp_path):
-    """Older bags carry one cpi2_epoch record at the start and one per update: merged in file order."""
+    """Older bags carry one cpi2_epoch record at the start and one per update.
+
+    Merged in file order.
+    """
     from mcap.writer import Writer
 
     path = tmp_path / 'epoch_0001.mcap'
@@ -442,7 +445,8 @@ def test_crashed_writer_leaves_recoverable_partial(tmp_path):
     # the 150 messages before the flush() chunk boundary are recovered
     assert s['message_count'] == 150
     assert s['counts'] == {t: 30 for t in TOPICS}
-    # the final epoch metadata is written when a bag is finished: a killed writer's has the opening one
+    # the final epoch metadata is written when a bag is finished: a killed writer's has the opening
+    # one
     assert 'cpi2_epoch' not in s['metadata'] and s['metadata']['cpi2_epoch_start'] == {
         'epoch': '6'
     }
@@ -642,8 +646,9 @@ def test_offered_qos_cache_hands_out_copies():
 
 
 def test_finish_then_commit_publishes_only_at_commit(tmp_path):
-    """``finish()`` writes the summary but leaves only the ``.partial``; its ``commit`` (run on
-    another thread by the learner) fsyncs and renames, as ``close`` does.
+    """``finish()`` writes the summary but leaves only the ``.partial``.
+
+    Its ``commit`` (run on another thread by the learner) fsyncs and renames, as ``close`` does.
     """
     import threading
 
@@ -688,7 +693,10 @@ def test_measure_bytes_per_step(tmp_path):
 
 
 def test_write_many_equals_write_one_by_one(tmp_path):
-    """The learner's batch write gives the same records, counts and times; a bad record writes nothing."""
+    """The learner's batch write gives the same records, counts and times.
+
+    A bad record writes nothing.
+    """
     from cpi2_ros.bags import read_raw
 
     rng = np.random.default_rng(3)

@@ -1,4 +1,7 @@
-"""The core in D dimensions: the laws, the engines, the settings' D, policies, tasks and the force field."""
+"""The core in D dimensions.
+
+The laws, the engines, the settings' D, policies, tasks and the force field.
+"""
 
 import math
 from pathlib import Path
@@ -97,7 +100,10 @@ def test_force_field_is_the_documented_formula_in_any_dimension(D):
 
 
 def test_planar_push_forms_agree():
-    """In the plane [f_e, f_n] and [f_e, the across push as a 2-vector] are one field; wrong pushes are refused."""
+    """In the plane [f_e, f_n] and [f_e, the across push as a 2-vector] are one field.
+
+    Wrong pushes are refused.
+    """
     a = ForceField((0.0, 0.0), (3.0, 4.0), 50.0, 0.1, (1.0, 2.0), (0.0, 9.0))
     b = ForceField((0.0, 0.0), (3.0, 4.0), 50.0, 0.1, (1.0, -1.6, 1.2), (0.0, 9.0))
     x = np.random.default_rng(0).normal(size=(50, 2))
@@ -113,8 +119,9 @@ def test_planar_push_forms_agree():
 @pytest.mark.parametrize("D", [1, 3, 5])
 @pytest.mark.parametrize("kind", ["cdmp", "dmp"])
 def test_engines_agree_in_any_dimension(D, kind):
-    """Whole rollouts (numba kernel with the schedules inside), numpy, and schedules + kernel: the same bits,
-    with a force field too; the DMP with feed-forward.
+    """Whole rollouts (numba kernel with the schedules inside), numpy, and schedules + kernel.
+
+    The same bits, with a force field too; the DMP with feed-forward.
     """
     rng = np.random.default_rng(D)
     start, goal = np.zeros(D), np.ones(D)
@@ -260,8 +267,10 @@ def test_cdmp_reproduces_the_demonstration_in_any_dimension(D):
 
 
 def test_three_dimensional_learning_uses_the_coupling_terms():
-    """C-PI² in D = 3: 300 rollouts bring both via-points closer, and the learned K_t have coupling terms
-    (every K_t SPS, none at the start).
+    """C-PI² in D = 3.
+
+    300 rollouts bring both via-points closer, and the learned K_t have coupling terms (every K_t
+    SPS, none at the start).
     """
     s = load_settings("via-points", PRESET[3], {"experiment": {"rollouts": 300}})
     sess = Session(s, "cpi2", [0, 1]).run_all()

@@ -148,7 +148,10 @@ def test_unknown_engine_raises():
 
 @pytest.mark.parametrize("eng", ENGINES)
 def test_command_deviation_is_zero_for_the_law_and_sees_any_other(eng):
-    """Commands of a rollout under its own schedules deviate by exactly 0; a changed gain or command shows."""
+    """Commands of a rollout under its own schedules deviate by exactly 0.
+
+    A changed gain or command shows.
+    """
     rng = np.random.default_rng(5)
     sch = random_schedules(rng, B=3, N=50)
     plant = PointMass()
@@ -167,8 +170,9 @@ def test_command_deviation_is_zero_for_the_law_and_sees_any_other(eng):
 
 @pytest.mark.parametrize("eng", ENGINES)
 def test_plant_deviation_is_zero_for_the_plant_and_sees_any_other(eng):
-    """A rollout's states follow the plant under its commands exactly; another plant, start,
-    command or state shows.
+    """A rollout's states follow the plant under its commands exactly.
+
+    Another plant, start, command or state shows.
     """
     rng = np.random.default_rng(6)
     sch = random_schedules(rng, B=3, N=40)

@@ -81,7 +81,10 @@ def test_rollouts_to_task_requires_lasting_success():
 
 
 def test_summarise_handles_unreached_seeds():
-    """The median and quartiles ignore nothing: a never-reached seed counts as infinite, not as nan."""
+    """The median and quartiles ignore nothing.
+
+    A never-reached seed counts as infinite, not as nan.
+    """
     res = {
         "algorithms": {
             "cpi2": {

@@ -1,4 +1,7 @@
-"""The force field of the plant: its formula, and the same bits in the engine, the numpy path and the node's step."""
+"""The force field of the plant.
+
+Its formula, and the same bits in the engine, the numpy path and the node's step.
+"""
 
 import math
 

@@ -1,5 +1,7 @@
-"""The generated kernel modules: kept on disk so that numba's cache serves later processes, and an
-in-memory fallback where no folder is writable; the same numbers either way.
+"""The generated kernel modules.
+
+Kept on disk so that numba's cache serves later processes, and an in-memory fallback where no
+folder is writable; the same numbers either way.
 """
 
 import json

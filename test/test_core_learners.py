@@ -51,7 +51,10 @@ def pi2_hand_update(mean, thetas, costs, psi, h_lambda):
 
 
 def test_pi2_update_matches_hand_computation_and_reuses_best():
-    """Two PI² updates equal the hand formulas; the 2nd ask has K-sigma rollouts, reusing the best sigma."""
+    """Two PI² updates equal the hand formulas.
+
+    The 2nd ask has K-sigma rollouts, reusing the best sigma.
+    """
     policy = small_policy()
     K, sigma, gamma, hl = 4, 2, 0.9, 10.0
     lr = PI2(policy, theta_init(), SCALE, gamma, [np.random.default_rng(5)], K, sigma, hl)
@@ -176,7 +179,10 @@ def power_hand_update(mean, history, n_best):
 
 @pytest.mark.parametrize("decay,divisor", [("fractional", 4.0), ("literal", 4.0)])
 def test_power_update_matches_hand_computation(decay, divisor):
-    """Each PoWER update equals the importance-weighted average over the best sigma; exploration decays as set."""
+    """Each PoWER update equals the importance-weighted average over the best sigma.
+
+    Exploration decays as set.
+    """
     policy = small_policy()
     gamma, sigma = 0.9, 3
     lr = PoWER(

@@ -1,5 +1,6 @@
-"""The learning loop's fast paths give the numbers of the plain ones: run_all against step(), the
-rollouts that keep only what the task reads, and reused buffers.
+"""The learning loop's fast paths give the numbers of the plain ones.
+
+Run_all against step(), the rollouts that keep only what the task reads, and reused buffers.
 """
 
 import numpy as np
@@ -48,8 +49,9 @@ def test_run_all_evaluates_with_the_next_batch_and_changes_nothing(task, algorit
     "task, kind", [("via-points", "cdmp"), ("via-points", "dmp"), ("coupling", "cdmp")]
 )
 def test_rollouts_that_keep_what_the_task_reads(task, kind):
-    """keep=task.fields: x and a as in a full rollout, the rest None unless the task reads it; reusing the
-    buffers (other batch sizes in between) gives the same numbers again.
+    """keep=task.fields: x and a as in a full rollout, the rest None unless the task reads it.
+
+    Reusing the buffers (other batch sizes in between) gives the same numbers again.
     """
     s = load_settings(task)
     sess = Session(s, "cpi2" if kind == "cdmp" else "pi2", [0, 1, 2])

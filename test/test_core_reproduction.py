@@ -14,7 +14,10 @@ def _via_positions(session):
 
 
 def test_config_via_points_change_learned_trajectory(tmp_path):
-    """New via-points in a YAML config are learned: after 200 C-PI² rollouts the path passes within 2 cm of them."""
+    """New via-points in a YAML config are learned.
+
+    After 200 C-PI² rollouts the path passes within 2 cm of them.
+    """
     new = np.array(
         [[0.25, 0.5], [0.9, 1.0]]
     )  # ~0.3 m from the defaults, reachable (demo at ~0.32 / ~0.94)
@@ -33,7 +36,10 @@ def test_config_via_points_change_learned_trajectory(tmp_path):
 
 
 def test_short_reproduction_cpi2_reaches_task_with_coupling():
-    """3 seeds x 400 rollouts: C-PI² reaches the 1 cm task for most seeds and learns |K12| > 10 N/m."""
+    """3 seeds x 400 rollouts.
+
+    C-PI² reaches the 1 cm task for most seeds and learns |K12| > 10 N/m.
+    """
     s = load_settings("via-points", overrides={"experiment": {"rollouts": 400}})
     sess = Session(s, "cpi2", [0, 1, 2]).run_all()
     reached = sess.evaluations.rollouts_to_task()

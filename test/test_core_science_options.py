@@ -1,5 +1,7 @@
-"""The options of the science studies: defaults pinned, goal and terminal cost, the coupling cost,
-the PI² baseline's options, a demonstration shorter than the rollout, results fields.
+"""The options of the science studies.
+
+Defaults pinned, goal and terminal cost, the coupling cost, the PI² baseline's options, a
+demonstration shorter than the rollout, results fields.
 """
 
 import math
@@ -46,7 +48,10 @@ def _traj(B=2, N=6, seed=0):
 
 
 def test_terminal_cost_on_the_final_state_and_the_last_reference():
-    """Phi = w_g (||g - x_N||^2 + ||g - x_{N-1,d}||^2) at the last step; PoWER gets exp(-phi/lambda) there."""
+    """Phi = w_g (||g - x_N||^2 + ||g - x_{N-1,d}||^2) at the last step.
+
+    PoWER gets exp(-phi/lambda) there.
+    """
     s = load_settings(
         "via-points",
         overrides={
@@ -73,7 +78,10 @@ def test_terminal_cost_on_the_final_state_and_the_last_reference():
 
 
 def test_coupling_cost_is_the_documented_equation():
-    """R = w_c (y^2 + y_d^2) + w_K tr K + 1/2 r |a|^2, phi at the end; success on max |y| and the goal."""
+    """R = w_c (y^2 + y_d^2) + w_K tr K + 1/2 r |a|^2, phi at the end.
+
+    Success on max |y| and the goal.
+    """
     s = load_settings(
         "coupling",
         overrides={
@@ -122,7 +130,10 @@ def test_dmp_feedforward_adds_the_reference_acceleration():
 
 
 def test_dmp_damping_stiffness_and_width_options():
-    """critical: kappa = 2 sqrt(K0); dmp_stiffness_init and dmp_width reach only the baseline; null inherits."""
+    """critical: kappa = 2 sqrt(K0); dmp_stiffness_init and dmp_width reach only the baseline.
+
+    Null inherits.
+    """
     s = load_settings(
         "via-points",
         overrides={

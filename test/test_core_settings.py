@@ -51,7 +51,10 @@ def test_load_does_not_mutate_defaults():
 
 
 def test_yaml_file_and_overrides_order(tmp_path):
-    """A YAML config changes its keys (ints become floats where floats are expected); overrides win."""
+    """A YAML config changes its keys (ints become floats where floats are expected).
+
+    Overrides win.
+    """
     cfg = tmp_path / "c.yaml"
     cfg.write_text(
         "task:\n  via_points: [[0.3, 0.5], [0.7, 0.9]]\n  via_times: [0.1, 0.3]\n"

@@ -1,4 +1,7 @@
-"""Property tests in D = 1..6: perturbed, projected and learned K_j stay SPS, frozen entries stay put."""
+"""Property tests in D = 1..6.
+
+Perturbed, projected and learned K_j stay SPS, frozen entries stay put.
+"""
 
 import numpy as np
 from hypothesis import given, strategies as st
@@ -50,7 +53,10 @@ def k_part(policy, theta):
 
 
 def test_free_entries_layout():
-    """Row-major upper triangle: (k11, k12, k22) in the plane; _sym and free_entries invert each other."""
+    """Row-major upper triangle: (k11, k12, k22) in the plane.
+
+    _sym and free_entries invert each other.
+    """
     assert [list(a) for a in free_index(2)] == [[0, 0, 1], [0, 1, 1]]
     assert diagonal_free(3).tolist() == [True, False, False, True, False, True]
     for D in range(1, 8):
@@ -70,7 +76,10 @@ def test_free_entries_layout():
     scale=st.floats(0.0, 100.0),
 )
 def test_perturb_gives_spd_in_any_dimension(D, floor, kind, n, seed, scale):
-    """Every perturbed K_j is SPS with min eigenvalue >= the floor; the attractors and valid K_j are the raw draws."""
+    """Every perturbed K_j is SPS with min eigenvalue >= the floor.
+
+    The attractors and valid K_j are the raw draws.
+    """
     rng = np.random.default_rng(seed)
     policy = cdmp(D, floor)
     mean = random_theta(rng, D, kind, 2)
@@ -96,8 +105,10 @@ def test_perturb_gives_spd_in_any_dimension(D, floor, kind, n, seed, scale):
 @HYP
 @given(D=DOF, floor=floor_st, seed=st.integers(0, 2**32 - 1))
 def test_projections_in_any_dimension(D, floor, seed):
-    """project_spd and project_spd_diagonal: SPS above the floor, valid rows bit for bit, inputs untouched,
-    off-diagonal entries exactly kept by the diagonal one, both idempotent.
+    """project_spd and project_spd_diagonal.
+
+    SPS above the floor, valid rows bit for bit, inputs untouched, off-diagonal entries exactly
+    kept by the diagonal one, both idempotent.
     """
     rng = np.random.default_rng(seed)
     k = np.concatenate(
@@ -118,8 +129,9 @@ def test_projections_in_any_dimension(D, floor, seed):
 @HYP
 @given(D=DOF, ex=EXPLORATION, n=st.integers(1, 8), seed=st.integers(0, 2**32 - 1))
 def test_structures_freeze_their_entries_in_any_dimension(D, ex, n, seed):
-    """full, diagonal and fixed draw the same attractor noise; diagonal keeps every off-diagonal entry,
-    fixed the whole K_j, exactly the mean's.
+    """full, diagonal and fixed draw the same attractor noise.
+
+    Diagonal keeps every off-diagonal entry, fixed the whole K_j, exactly the mean's.
     """
     mean = random_theta(np.random.default_rng(seed), D, "spd")
     out = {}
@@ -187,7 +199,10 @@ def test_learner_means_stay_spd_in_any_dimension(D, floor, structure, algorithm,
 @HYP
 @given(D=DOF, floor=floor_st, seed=st.integers(0, 2**32 - 1))
 def test_dmp_gains_stay_above_the_floor_in_any_dimension(D, floor, seed):
-    """The per-DoF DMP of D gain schedules: perturbed gains are clipped at the floor, weights untouched."""
+    """The per-DoF DMP of D gain schedules.
+
+    Perturbed gains are clipped at the floor, weights untouched.
+    """
     rng = np.random.default_rng(seed)
     policy = GainScheduledDMP(BASIS, 10.0, np.zeros(D), np.ones(D), 25.0, 6.25, 0.01, 0.01, floor)
     assert policy.dim == 2 * P * D and policy.stiffness_matrices(np.ones(policy.dim)).shape == (

@@ -57,7 +57,10 @@ def assert_spd_floor(K, floor):
 @HYP
 @given(data=st.data(), floor=floor_st, n=st.integers(1, 12), seed=st.integers(0, 2**32 - 1))
 def test_perturb_gives_spd_above_floor(data, floor, n, seed):
-    """Every perturbed K_j is symmetric with min eigenvalue >= min_eigenvalue; mu noise is untouched."""
+    """Every perturbed K_j is symmetric with min eigenvalue >= min_eigenvalue.
+
+    Mu noise is untouched.
+    """
     policy = CDMP(BASIS, 10.0, floor)
     mean = thetas(data.draw, 2)
     std = np.array(data.draw(st.lists(st.floats(0.0, 100.0), min_size=5 * P, max_size=5 * P)))
@@ -105,7 +108,10 @@ def test_project_spd_keeps_valid_bit_identical(data, floor):
 @HYP
 @given(data=st.data(), floor=floor_st, seed=st.integers(0, 2**32 - 1))
 def test_dmp_perturb_keeps_gains_above_floor(data, floor, seed):
-    """Perturbed per-DoF DMP gains are clipped at the floor; forcing weights and valid gains are untouched."""
+    """Perturbed per-DoF DMP gains are clipped at the floor.
+
+    Forcing weights and valid gains are untouched.
+    """
     policy = GainScheduledDMP(BASIS, 10.0, [0, 0], [1, 1], 25.0, 6.25, 0.01, 0.01, floor)
     mean = np.array(
         [data.draw(st.lists(st.floats(-300.0, 500.0), min_size=4 * P, max_size=4 * P))]
@@ -121,7 +127,10 @@ def test_dmp_perturb_keeps_gains_above_floor(data, floor, seed):
 
 
 def test_project_spd_clips_eigenvalues_only():
-    """An indefinite matrix keeps its eigenvectors and its valid eigenvalue; the low one becomes the floor."""
+    """An indefinite matrix keeps its eigenvectors and its valid eigenvalue.
+
+    The low one becomes the floor.
+    """
     c, s = np.cos(0.3), np.sin(0.3)
     V = np.array([[c, -s], [s, c]])
     K = V @ np.diag([-40.0, 120.0]) @ V.T

@@ -1,4 +1,7 @@
-"""Stiffness structures (full / diagonal / fixed): the same random draws, frozen entries untouched, K SPS."""
+"""Stiffness structures (full / diagonal / fixed).
+
+The same random draws, frozen entries untouched, K SPS.
+"""
 
 import numpy as np
 import pytest
@@ -33,7 +36,7 @@ def k_part(theta, n_basis=P):
 
 
 def spd_mean(draw):
-    """A parameter vector whose K_j are SPD (as every learner mean is), with any k12."""
+    """Return a parameter vector whose K_j are SPD (as every learner mean is), with any k12."""
     theta = thetas(draw, 1)[0]
     k = k_part(theta)
     k[:, 0] = np.abs(k[:, 0]) + np.abs(k[:, 1]) + 2.0
@@ -50,7 +53,10 @@ def spd_mean(draw):
     seed=st.integers(0, 2**32 - 1),
 )
 def test_structures_draw_the_same_mu_noise_and_freeze_their_entries(data, ex, floor, n, seed):
-    """Perturbing with full, diagonal and fixed K_j: identical mu_j, frozen entries exactly the mean's, K SPS."""
+    """Perturbing with full, diagonal and fixed K_j.
+
+    Identical mu_j, frozen entries exactly the mean's, K SPS.
+    """
     mean = spd_mean(data.draw)[None]
     out = {}
     for structure in ("full", "diagonal", "fixed"):
@@ -73,7 +79,10 @@ def test_structures_draw_the_same_mu_noise_and_freeze_their_entries(data, ex, fl
 @HYP
 @given(data=st.data(), floor=floor_st)
 def test_project_spd_diagonal_never_touches_k12(data, floor):
-    """Any (often indefinite) K_j comes out SPS above the floor with k12 exactly kept; valid rows bit for bit."""
+    """Any (often indefinite) K_j comes out SPS above the floor with k12 exactly kept.
+
+    Valid rows bit for bit.
+    """
     k = np.array([data.draw(k_free()) for _ in range(data.draw(st.integers(1, 12)))])
     before = k.copy()
     out = project_spd_diagonal(k, floor)
@@ -100,7 +109,10 @@ def test_project_spd_diagonal_clips_a_diagonal_matrix():
     n_updates=st.integers(1, 6),
 )
 def test_learners_keep_frozen_entries_and_spd(data, structure, algorithm, seed, n_updates):
-    """PI² and PoWER updates under random costs move only the free entries; every mean K_j stays SPS."""
+    """PI² and PoWER updates under random costs move only the free entries.
+
+    Every mean K_j stays SPS.
+    """
     policy = cdmp(structure)
     theta0 = spd_mean(data.draw)
     scale = policy.noise_scale(
@@ -145,7 +157,10 @@ def test_dmp_fixed_structure_freezes_the_gains(data, seed):
 
 @pytest.mark.parametrize("structure", ["diagonal", "fixed"])
 def test_session_with_structure_learns_only_the_free_entries(structure):
-    """A short via-points session: the settings key reaches the policy; frozen entries end where they began."""
+    """A short via-points session: the settings key reaches the policy.
+
+    Frozen entries end where they began.
+    """
     s = load_settings(
         "via-points",
         overrides={"policy": {"stiffness_structure": structure}, "experiment": {"rollouts": 60}},

@@ -24,7 +24,10 @@ def traj(x, a=None, K=None):
 
 
 def test_via_points_cost_reward_success():
-    """Q = w ||p - x_tv||^2 at the via steps only, plus 0.5 r |a|^2 at every step; reward exp(-q/lambda)."""
+    """Q = w ||p - x_tv||^2 at the via steps only, plus 0.5 r |a|^2 at every step.
+
+    Reward exp(-q/lambda).
+    """
     s = settings(
         via_points=[[0.4, 0.2], [0.6, 0.8]], weight=100.0, control_weight=0.5, tolerance=0.01
     )
@@ -65,7 +68,10 @@ def test_via_points_uses_state_at_via_time():
 
 
 def test_via_gains_frobenius():
-    """Q = w ||K_v - K_tv||_F^2 on the applied stiffness at the via steps; success within gain_tolerance."""
+    """Q = w ||K_v - K_tv||_F^2 on the applied stiffness at the via steps.
+
+    Success within gain_tolerance.
+    """
     K1 = [[250.0, 20.0], [20.0, 150.0]]
     K2 = [[150.0, -20.0], [-20.0, 250.0]]
     s = settings(

@@ -1,5 +1,6 @@
-"""The per-step validators: every value the fast path accepts is finite and in range, and every
-refusal names its category.
+"""The per-step validators.
+
+Every value the fast path accepts is finite and in range, and every refusal names its category.
 """
 
 import math

@@ -71,8 +71,10 @@ def read_bag(path: Path) -> dict:
 
 
 def bag_content(path: Path) -> dict:
-    """What must not depend on an interruption: each rollout's parameters (ids and token aside),
-    the rollout costs and the noiseless cost; and the rollout ids, to find duplicates.
+    """Return what must not depend on an interruption.
+
+    Each rollout's parameters (ids and token aside), the rollout costs and the noiseless cost; and
+    the rollout ids, to find duplicates.
     """
     from msg_helpers import unpack_record
 
@@ -119,7 +121,10 @@ _crashed: dict[str, Path] = {}
 
 @pytest.fixture(scope="module")
 def crashed(tmp_path_factory):
-    """``crashed("bag@2")``: the folder a run killed right after that commit step leaves (one run per step)."""
+    """``crashed("bag@2")``.
+
+    The folder a run killed right after that commit step leaves (one run per step).
+    """
 
     def get(point: str) -> Path:
         if point not in _crashed:
@@ -150,7 +155,7 @@ def _state(out: Path) -> dict:
 
 
 def expected_state(step: str, e: int) -> dict:
-    """What the commit order leaves on disk right after ``step`` of epoch ``e``."""
+    """Return what the commit order leaves on disk right after ``step`` of epoch ``e``."""
     done = e + 1 if step != "finished" else e
     return {
         "bags": [f"epoch_{k:04d}.mcap" for k in range(done)],

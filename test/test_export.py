@@ -1,4 +1,6 @@
-"""cpi2 export, in-process: the time series against the core's schedules, the files, the round trip.
+"""cpi2 export, in-process.
+
+The time series against the core's schedules, the files, the round trip.
 
 The comparison with what the controller node published through the graph is in
 test_ros_user.py.  pandas is not among the test tools, so the CSV is read with

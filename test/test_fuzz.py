@@ -71,8 +71,9 @@ class Monitor:
         self.executor = SingleThreadedExecutor(context=node.context)
         self.executor.add_node(node)
 
-        # deep enough for a whole run: the graph outpaces this Python monitor, whose queue must not drop;
-        # the per-step topics best effort, which matches their offer either way (step_reliability),
+        # deep enough for a whole run: the graph outpaces this Python monitor, whose queue must not
+        # drop; the per-step topics best effort, which matches their offer either way
+        # (step_reliability),
         # /diagnostics reliable as it is offered (each message counts)
         def qos(reliability):
             return QoSProfile(
@@ -94,8 +95,9 @@ class Monitor:
         }
         self.msgs: dict[str, list[tuple[bytes, bytes]]] = {t: [] for t in self.types}
         self.gid_node: dict[bytes, str] = {}
-        # Polled, not executor-dispatched: taking a message straight off the handle is several times
-        # cheaper, and this monitor must keep up with the lockstep loop's two messages per step.
+        # Polled, not executor-dispatched: taking a message straight off the handle is several
+        # times cheaper, and this monitor must keep up with the lockstep loop's two messages per
+        # step.
         self.subs = []
         for topic, typ in self.types.items():
             sub = node.create_subscription(
@@ -179,9 +181,10 @@ def _crash_report(out: Path, lines: list[str]) -> str:
 @pytest.mark.slow
 @pytest.mark.parametrize("senders", ["any", "verified", "recorded"])
 def test_graph_under_fuzzing_gives_the_reference_results(tmp_path, senders):
-    """``any``: the default run; ``verified``: ``--verify-senders`` (the learner's GID check);
-    ``recorded``: ``--record state command`` (the learner also takes the per-step topics, where
-    the fuzzer's states and commands reach it, and cross-checks them with the reports).
+    """``any``: the default run; ``verified``: ``--verify-senders`` (the learner's GID check).
+
+    ``recorded``: ``--record state command`` (the learner also takes the per-step topics, where the
+    fuzzer's states and commands reach it, and cross-checks them with the reports).
     """
     domain = fresh_domain_id()
     out = tmp_path / "run"
@@ -300,7 +303,8 @@ def test_graph_under_fuzzing_gives_the_reference_results(tmp_path, senders):
     # can miss a burst of states (the publishers keep 1000): judge the commands it could have
     # judged, against the step grid of every simulator rollout it saw.
     # A rollout whose states the monitor missed altogether is on the grid by its rollout/done
-    # report in the bags (an attempt aborted by the fuzzing has no report, but states the monitor saw).
+    # report in the bags (an attempt aborted by the fuzzing has no report, but states the monitor
+    # saw).
     dt_ns = int(round(res["settings"]["plant"]["dt"] * NS))
     grid = set()
     for row in states:
@@ -524,10 +528,12 @@ FLOOD_ROLLOUTS = 100
 
 
 def test_graph_under_a_flood_of_mutated_copies_gives_the_reference_results(tmp_path):
-    """``fuzz_graph.py --flood``: for 20 s, about 160 a second, copies of the graph's own messages
-    on every topic with one field changed.  A 100-rollout run gives the in-process results; the
-    copies of starts and policies are refused by their check values or rollout ids, and no
-    rollout is aborted by one (its wall time against an undisturbed run: scripts/flood_bench.py).
+    """``fuzz_graph.py --flood``.
+
+    For 20 s, about 160 a second, copies of the graph's own messages on every topic with one field
+    changed.  A 100-rollout run gives the in-process results; the copies of starts and policies are
+    refused by their check values or rollout ids, and no rollout is aborted by one (its wall time
+    against an undisturbed run: scripts/flood_bench.py).
     """
     from cpi2_ros.core.experiment import Session
     from cpi2_ros.core.settings import load_settings

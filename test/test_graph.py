@@ -72,8 +72,10 @@ def graph_run(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def graph_snapshot(tmp_path_factory):
-    """What a probe node sees of a running graph; the run (long enough: a few seconds of
-    discovery on a loaded machine) is stopped once discovery has converged, or after STALL_S.
+    """Return what a probe node sees of a running graph.
+
+    The run (long enough: a few seconds of discovery on a loaded machine) is stopped once discovery
+    has converged, or after STALL_S.
     """
     out = tmp_path_factory.mktemp("graph") / "snapshot"
     domain = fresh_domain_id()
@@ -187,7 +189,8 @@ def test_bag_numbers_are_what_the_learner_used(graph_run):
     assert np.all(np.diff(np.rint(rows[:, 0] * 1e9)) == 2_000_000)  # one dt apart
     x = np.concatenate([rows[:, 1:3], final[None, 3:5]])[None]
     a = rows[None, :, 5:7]
-    # K_t and x_d of the evaluation rollout's own policy message; the commands must follow from them
+    # K_t and x_d of the evaluation rollout's own policy message; the commands must follow from
+    # them
     kind, fields = unpack_record(msgs["/policy"][-1])
     assert int(fields["rollout_id"][0]) == int(final[0])
     checked = validate_policy(

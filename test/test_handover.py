@@ -1,5 +1,7 @@
-"""Rollouts back to back, node by node in-process: the simulator's queued start and the
-controller's policies handed over early (no DDS traffic is needed: publishers are captured).
+"""Rollouts back to back, node by node in-process.
+
+The simulator's queued start and the controller's policies handed over early (no DDS traffic is
+needed: publishers are captured).
 """
 
 import math
@@ -37,8 +39,9 @@ def ros():
 
 
 def _capture(pub, sink):
-    """Keep what ``pub`` publishes, as messages: the per-step topics go out as serialized bytes,
-    which must deserialize to the publisher's type.
+    """Keep what ``pub`` publishes, as messages.
+
+    The per-step topics go out as serialized bytes, which must deserialize to the publisher's type.
     """
     pub.publish = lambda msg: sink.append(
         deserialize_message(msg, pub.msg_type) if isinstance(msg, bytes) else msg
@@ -129,7 +132,8 @@ def test_a_changed_copy_of_a_start_aborts_nothing(sim):
             assert sim.active and sim.rollout_id == 5 and sim.step == 2 and sim._queued is None, d
     assert sim.out["done"] == [] and sum(sim.diag.counts.values()) == 2 * (3 * 6 + 1)
     assert set(sim.diag.counts) <= {"start_check", "start_stale", "start_layout"}, sim.diag.counts
-    # a stalled rollout gives way to other valid starts, not to a copy of its own or a changed layout
+    # a stalled rollout gives way to other valid starts, not to a copy of its own or a changed
+    # layout
     sim._check_stall()
     sim._check_stall()
     assert sim._stalled
@@ -197,7 +201,7 @@ def ctl(ros):
 
 
 def _policy_bytes(session, rid, scale=1.0, token=0):
-    """A policy record as the learner sends it: with the token and the check value."""
+    """Return a policy record as the learner sends it: with the token and the check value."""
     from cpi2_ros.core.policies import policy_fields
     from cpi2_ros.graph.rollout_guard import policy_check
 
@@ -244,8 +248,10 @@ def test_controller_keeps_a_later_policy_until_its_first_state(ctl):
 
 
 def test_a_policy_after_the_handed_over_one_does_not_overtake_it(ctl):
-    """Rollout 1 has ended, rollout 2 was handed over early but has not begun; the policy of
-    rollout 3 (handed over next) must not replace it: 2's states are answered, not refused.
+    """Rollout 1 has ended, rollout 2 was handed over early but has not begun.
+
+    The policy of rollout 3 (handed over next) must not replace it: 2's states are answered, not
+    refused.
     """
     from cpi2_ros.core.experiment import Session
     from cpi2_ros.core.settings import load_settings
@@ -379,9 +385,10 @@ def test_simulator_parameters_change_between_rollouts_only(sim):
 
 
 def test_the_expected_next_state_is_checked_like_any_other(ctl):
-    """The controller takes the state its last command leads to by a short path; a bad value,
-    a wrong time or a step past the end must still be refused there, and each command must be
-    the impedance law of the state it answers.
+    """The controller takes the state its last command leads to by a short path.
+
+    A bad value, a wrong time or a step past the end must still be refused there, and each command
+    must be the impedance law of the state it answers.
     """
     from cpi2_ros.core.dynamics import impedance_command_xy
     from cpi2_ros.core.experiment import Session
@@ -446,8 +453,10 @@ def test_a_stalled_rollout_gives_way_to_any_valid_start(sim):
 
 
 def test_an_aborted_rollout_is_sent_again_at_once(ros, tmp_path):
-    """A report that the running rollout was aborted (another start took the worker): the learner
-    re-queues it and sends it again in the same callback, with a new rollout id, not after a timeout.
+    """A report that the running rollout was aborted (another start took the worker).
+
+    The learner re-queues it and sends it again in the same callback, with a new rollout id, not
+    after a timeout.
     """
     from rclpy.parameter import Parameter
 

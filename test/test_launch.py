@@ -1,4 +1,6 @@
-"""launch/cpi2.launch.py: its arguments, the graph it starts, and the shutdown on the learner's exit.
+"""launch/cpi2.launch.py.
+
+Its arguments, the graph it starts, and the shutdown on the learner's exit.
 
 launch and launch_ros are not on PyPI, so the description is built against stand-ins that
 record how each action was constructed; the graph itself is the launch file's OpaqueFunction,
@@ -190,8 +192,10 @@ def test_default_graph_is_what_cpi2_run_starts(launch, tmp_path):
 
 
 def test_the_launch_ends_with_the_learner(launch):
-    """One OnProcessExit handler, on the learner's process: a Shutdown when it succeeded, an
-    exception (launch's only non-zero exit) with its status when it failed.
+    """One OnProcessExit handler, on the learner's process.
+
+    A Shutdown when it succeeded, an exception (launch's only non-zero exit) with its status when
+    it failed.
     """
     _, cls, expand, _ = launch
     actions = expand()

@@ -660,8 +660,10 @@ def test_decode_many_isolates_malformed_messages():
 
 
 def test_fast_path_ignores_cdr_padding_garbage():
-    """The serializer leaves alignment padding uninitialised: bytes from another process differ
-    there, and must still be read by the fast path (not by the much slower deserializer).
+    """The serializer leaves alignment padding uninitialised.
+
+    Bytes from another process differ there, and must still be read by the fast path (not by the
+    much slower deserializer).
     """
     from msg_helpers.raw import cdr_padding, command_decoder, state_decoder, stiffness_decoder
 
@@ -773,8 +775,10 @@ def _policy_bytes(rid: float, mu, token: float = 0.0) -> bytes:
 
 
 def test_record_decoder_equals_unpack_record_on_both_paths():
-    """The first record of a layout takes the checked path; the next ones are sliced from the
-    bytes, with the same result as unpack_record, in fresh writable arrays.
+    """The first record of a layout takes the checked path.
+
+    The next ones are sliced from the bytes, with the same result as unpack_record, in fresh
+    writable arrays.
     """
     from std_msgs.msg import Float64MultiArray
 
@@ -881,7 +885,8 @@ def test_start_decoder_reads_uint64_starts():
         dec.decode(b"\x00\x01\x00\x00x")
 
 
-# ------------------------------------------------------------ bytes out, tuples in (the per-step path)
+# ------------------------------------------------------------ bytes out, tuples in (the per-step
+# path)
 
 
 def _decoders():

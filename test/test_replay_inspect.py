@@ -101,8 +101,9 @@ EVERYTHING = "record:=['state','command','clock','stiffness','desired']"
 
 
 def _graph_run(tmp_path_factory, ros_env, rollouts: int, *learner_params: str) -> Path:
-    """Simulator, controller and a learner_node started by hand (as a ROS user would): workers
-    whose per-step topics the learner records publish them reliably (README, Per-step QoS).
+    """Simulator, controller and a learner_node started by hand (as a ROS user would).
+
+    Workers whose per-step topics the learner records publish them reliably (README, Per-step QoS).
     """
     out = tmp_path_factory.mktemp('graph_run')
     logs = out.parent / f'{out.name}_logs'
@@ -161,7 +162,7 @@ def _graph_run(tmp_path_factory, ros_env, rollouts: int, *learner_params: str) -
 
 @pytest.fixture(scope='module')
 def run_dir(tmp_path_factory, ros_env):
-    """A run that records every per-step topic."""
+    """Return a run that records every per-step topic."""
     return _graph_run(tmp_path_factory, ros_env, ROLLOUTS, EVERYTHING)
 
 
@@ -206,7 +207,8 @@ def test_inspect_topics_counts_and_metadata(reports):
             assert counts[topic] == n * N_STEPS, topic
         for topic in ('/policy', '/rollout/start', '/rollout/done'):
             assert counts[topic] == n, topic
-        # one clock per step at least; a re-run rollout leaves its first attempt's clocks in the bag
+        # one clock per step at least; a re-run rollout leaves its first attempt's clocks in the
+        # bag
         assert counts['/clock'] >= n * N_STEPS
         assert all(counts[t] == 1 for t in LEARNING_TOPICS)
         assert r['message_count'] == sum(counts.values())
@@ -401,8 +403,9 @@ def _readline(proc, timeout):
 
 
 def _replay_into_subscriber(bag, spec: dict, env: dict) -> tuple[int, str, str]:
-    """Replay ``bag`` at rate 50 into a SUBSCRIBER process expecting ``spec``: the replay's status
-    and the subscriber's output and errors.
+    """Replay ``bag`` at rate 50 into a SUBSCRIBER process expecting ``spec``.
+
+    The replay's status and the subscriber's output and errors.
     """
     sub = subprocess.Popen(
         [sys.executable, '-c', SUBSCRIBER, json.dumps(spec), str(STALL_S)],
@@ -424,8 +427,10 @@ def _replay_into_subscriber(bag, spec: dict, env: dict) -> tuple[int, str, str]:
 
 @pytest.fixture
 def quiet_domain(ros_env, monkeypatch):
-    """A domain of its own (for this process's replay, too): the graph run's endpoints in the
-    module's domain could still be known when a publisher counts its subscribers.
+    """Return a domain of its own (for this process's replay, too).
+
+    The graph run's endpoints in the module's domain could still be known when a publisher counts
+    its subscribers.
     """
     env = _ros_env()
     monkeypatch.setenv('ROS_DOMAIN_ID', env['ROS_DOMAIN_ID'])
@@ -448,7 +453,8 @@ def test_replay_into_a_subscriber(bags, quiet_domain, capsys):
         f"replayed {summary['message_count']} of {summary['message_count']} messages on 11 topics"
     )
     got = json.loads(out.strip().splitlines()[-1])
-    # every volatile topic arrives complete (keep-all publishers: a slow subscriber slows the replay)
+    # every volatile topic arrives complete (keep-all publishers: a slow subscriber slows the
+    # replay)
     for t, (_, n, volatile) in spec.items():
         if volatile:
             assert got['counts'][t] == n, (t, got['counts'][t], n, err)
@@ -522,8 +528,10 @@ def test_default_bag_is_inspected_from_its_reports_and_policies(default_bag):
 def test_replay_of_a_default_bag_publishes_the_reported_steps_and_clock(
     default_bag, ros_env, capsys
 ):
-    """No per-step topic recorded: the replay publishes each report's states and commands on
-    state and command at their sim times, and a /clock at each new time, as the graph did.
+    """No per-step topic recorded.
+
+    The replay publishes each report's states and commands on state and command at their sim times,
+    and a /clock at each new time, as the graph did.
     """
     from rclpy.serialization import deserialize_message
     from std_msgs.msg import Float64MultiArray

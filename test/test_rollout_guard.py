@@ -1,4 +1,7 @@
-"""The rollout protocol's guards, without DDS: check values, the simulator's start gate, the stall timeout."""
+"""The rollout protocol's guards, without DDS.
+
+Check values, the simulator's start gate, the stall timeout.
+"""
 
 import numpy as np
 import pytest

@@ -77,7 +77,10 @@ def _message_paths(config: dict) -> list[str]:
 
 
 def _resolve(msg, fields: str):
-    """Follow ``.name`` and ``[i]`` steps of a message path; KeyError/IndexError if one does not exist."""
+    """Follow ``.name`` and ``[i]`` steps of a message path.
+
+    KeyError/IndexError if one does not exist.
+    """
     value = msg
     for name, index in re.findall(r'\.([A-Za-z_][A-Za-z0-9_]*)|\[(-?\d+)\]', fields):
         if name:
@@ -175,7 +178,8 @@ def test_export_at_the_graph_rate_is_what_the_controller_published(run, tmp_path
             np.column_stack([data[n] for n in ('K_xx', 'K_xy', 'K_yx', 'K_yy')]), K.reshape(-1, 4)
         ), bag.name
         assert np.array_equal(np.column_stack([data['xd_x'], data['xd_y']]), x_d), bag.name
-        # the step times: the desired messages' stamps are the rollout's own sim time, from its start
+        # the step times: the desired messages' stamps are the rollout's own sim time, from its
+        # start
         stamps = np.array([s for s, _ in r.desired]) - r.desired[0][0]
         np.testing.assert_allclose(data['t'] * 1e9, stamps, rtol=0, atol=1.0)
         # the run folder gives the same file for that epoch

@@ -174,7 +174,10 @@ def test_recover_run_folder_clears_leftovers_and_names_bags_past_the_checkpoint(
 
 @pytest.mark.parametrize("umask", [0o022, 0o077, 0o002])
 def test_atomic_writes_get_the_mode_of_any_new_file(tmp_path, umask):
-    """results.json, checkpoint.json and run.json are created like the run's other files: 0666 less the umask."""
+    """results.json, checkpoint.json and run.json are created like the run's other files.
+
+    0666 less the umask.
+    """
     import os
     import stat
 

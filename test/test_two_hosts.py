@@ -61,7 +61,8 @@ def test_learner_and_two_workers_in_two_network_namespaces(th, tmp_path):
     )
     ref = Session(s, "cpi2", [SEED]).run_all().result()["noiseless_cost"][0]
     np.testing.assert_allclose(r["noiseless_cost"], ref, rtol=1e-9, atol=0)
-    # both remote workers ran rollouts; their reports came over the veth (one report is N x 7 doubles)
+    # both remote workers ran rollouts; their reports came over the veth (one report is N x 7
+    # doubles)
     assert all(n > 0 for n in r["rollouts_per_worker"].values()), r["rollouts_per_worker"]
     reports = sum(r["rollouts_per_worker"].values())
     assert reports >= ROLLOUTS

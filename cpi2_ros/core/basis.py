@@ -1,8 +1,8 @@
-"""Time grid and normalised Gaussian basis functions.
+r"""Time grid and normalised Gaussian basis functions.
 
-The paper's symbols: :math:`t_i = i\\,\\Delta t` for :math:`i = 0..N-1`,
-:math:`\\psi_{t_i,j} = \\mathcal N(t_i; \\mu^T_j, \\Sigma^T_j)` with centres equally spaced on
-:math:`[0, T]`, and :math:`h_{t_i,j} = \\psi_{t_i,j} / \\sum_l \\psi_{t_i,l}`.
+The paper's symbols: :math:`t_i = i\,\Delta t` for :math:`i = 0..N-1`,
+:math:`\psi_{t_i,j} = \mathcal N(t_i; \mu^T_j, \Sigma^T_j)` with centres equally spaced on
+:math:`[0, T]`, and :math:`h_{t_i,j} = \psi_{t_i,j} / \sum_l \psi_{t_i,l}`.
 """
 
 from __future__ import annotations
@@ -14,14 +14,14 @@ import numpy as np
 
 @dataclass(frozen=True)
 class Basis:
-    """Gaussians in time on the rollout's step grid.
+    r"""Gaussians in time on the rollout's step grid.
 
     Attributes
     ----------
     t : ndarray, shape (N,)
         Step times :math:`t_i`.
     psi : ndarray, shape (N, P)
-        Unnormalised Gaussians :math:`\\psi_{t_i,j}` (peak 1); PI²'s temporal averaging uses them.
+        Unnormalised Gaussians :math:`\psi_{t_i,j}` (peak 1); PI²'s temporal averaging uses them.
     h : ndarray, shape (N, P)
         Normalised activations :math:`h_{t_i,j}`; each row sums to 1.
     """

@@ -35,18 +35,20 @@ def free_mask(structure: str, n_dof: int) -> np.ndarray:
 
 
 class CDMP(Policy):
-    """Correlated DMP: P attractors :math:`\\mu_j \\in R^D` and full SPS stiffness matrices :math:`K_j`.
+    r"""Correlated DMP.
+
+    P attractors :math:`\mu_j \in R^D` and full SPS stiffness matrices :math:`K_j`.
 
     .. math::
-        x_{t,d} = \\sum_j h_{t,j}\\,\\mu_j,\\qquad K_t = \\sum_j h_{t,j} K_j,\\qquad
-        \\ddot x_{t,d} = K_t (x_{t,d} - x_t) - \\kappa^V \\dot x_t
+        x_{t,d} = \sum_j h_{t,j}\,\mu_j,\qquad K_t = \sum_j h_{t,j} K_j,\qquad
+        \ddot x_{t,d} = K_t (x_{t,d} - x_t) - \kappa^V \dot x_t
 
-    :math:`\\theta = [\\mu_1 .. \\mu_P,\\ k_1 .. k_P]` with :math:`k_j` the :math:`D(D+1)/2` free
+    :math:`\theta = [\mu_1 .. \mu_P,\ k_1 .. k_P]` with :math:`k_j` the :math:`D(D+1)/2` free
     entries of :math:`K_j` (row-major upper triangle; :math:`(k_{11}, k_{12}, k_{22})` in the
     plane), so ``dim = P (D + D(D+1)/2)``.  :attr:`stiffness_structure` ``"diagonal"`` or
     ``"fixed"`` leaves the off-diagonal entries or the whole :math:`K_j` at its initial value: the
     exploration noise of the frozen entries is zero (the same random numbers are drawn, so the
-    :math:`\\mu_j` noise does not change) and the projection never touches them.
+    :math:`\mu_j` noise does not change) and the projection never touches them.
     """
 
     kind = "cdmp"
@@ -110,11 +112,11 @@ class CDMP(Policy):
         )
 
     def fit(self, x, v, a, K_j: np.ndarray) -> np.ndarray:
-        """Fit the attractors to a demonstration for given stiffness matrices ``K_j`` (P, D, D).
+        r"""Fit the attractors to a demonstration for given stiffness matrices ``K_j`` (P, D, D).
 
         Inverting eq. (1) for the desired position gives, at every step,
-        :math:`\\sum_j h_{t,j}\\mu_j = K_t^{-1}(\\ddot x_t + \\kappa^V \\dot x_t) + x_t`, solved for
-        the :math:`\\mu_j` by least squares.  Returns :math:`\\theta`.
+        :math:`\sum_j h_{t,j}\mu_j = K_t^{-1}(\ddot x_t + \kappa^V \dot x_t) + x_t`, solved for
+        the :math:`\mu_j` by least squares.  Returns :math:`\theta`.
         """
         h = self.basis.h
         N = h.shape[0]

@@ -1,4 +1,7 @@
-"""The PI² baseline's policy: a per-DoF DMP in :math:`D` dimensions tracked by a diagonal gain schedule."""
+"""The PI² baseline's policy.
+
+A per-DoF DMP in :math:`D` dimensions tracked by a diagonal gain schedule.
+"""
 
 from __future__ import annotations
 
@@ -12,26 +15,25 @@ from .schedules import Policy, Schedules
 
 
 class GainScheduledDMP(Policy):
-    """Per-DoF Ijspeert DMP tracked by a diagonal gain schedule (the PI² baseline).
+    r"""Per-DoF Ijspeert DMP tracked by a diagonal gain schedule (the PI² baseline).
 
-    Each DoF :math:`d = 1..D` integrates, with :math:`\\tau = T` and phase
-    :math:`s_t = \\nu_{end}^{t/T}`,
+    Each DoF :math:`d = 1..D` integrates, with :math:`\tau = T` and phase
+    :math:`s_t = \nu_{end}^{t/T}`,
 
     .. math::
-        \\tau\\dot z = \\alpha_z(\\beta_z(g - y) - z) + s_t \\sum_j h_{t,j} w_{j,d},\\qquad
-        \\tau\\dot y = z
+        \tau\dot z = \alpha_z(\beta_z(g - y) - z) + s_t \sum_j h_{t,j} w_{j,d},\qquad
+        \tau\dot y = z
 
-    and the plant tracks :math:`y` without acceleration feed-forward,
-    :math:`\\ddot x_{t,d} = K^d_t (y_t - x_t) + \\kappa^V(\\dot y_t - \\dot x_t)` with
-    :math:`K^d_t = \\mathrm{diag}(\\sum_j h_{t,j} k_{j,d})`, one gain schedule per DoF.  With
-    ``feedforward`` the law adds the reference acceleration, :math:`\\ddot y_t + K^d_t(y_t - x_t) + \\ldots`,
-    written as the shifted reference :math:`x_{t,d} = y_t + (K^d_t)^{-1}\\ddot y_t` so that the
-    controller's law (eq. 1 with a reference velocity) stays the one of every policy.
-    The reference is linear in :math:`w`: :math:`y = y^{free} + M w` (semi-implicit Euler at
-    ``dt``), which makes fitting exact and schedules a single product.
-    :math:`\\theta = [w_1 .. w_P, k_1 .. k_P]` with :math:`w_j, k_j \\in R^D`, ``dim = 2 P D``.
-    :attr:`stiffness_structure` ``"fixed"`` freezes the gains (``"full"`` and ``"diagonal"`` both
-    learn them: the per-DoF DMP has no coupling term).
+    and the plant tracks :math:`y` without acceleration feed-forward, :math:`\ddot x_{t,d} = K^d_t
+    (y_t - x_t) + \kappa^V(\dot y_t - \dot x_t)` with :math:`K^d_t = \mathrm{diag}(\sum_j h_{t,j}
+    k_{j,d})`, one gain schedule per DoF.  With ``feedforward`` the law adds the reference
+    acceleration, :math:`\ddot y_t + K^d_t(y_t - x_t) + \ldots`, written as the shifted reference
+    :math:`x_{t,d} = y_t + (K^d_t)^{-1}\ddot y_t` so that the controller's law (eq. 1 with a
+    reference velocity) stays the one of every policy. The reference is linear in :math:`w`:
+    :math:`y = y^{free} + M w` (semi-implicit Euler at ``dt``), which makes fitting exact and
+    schedules a single product. :math:`\theta = [w_1 .. w_P, k_1 .. k_P]` with :math:`w_j, k_j \in
+    R^D`, ``dim = 2 P D``. :attr:`stiffness_structure` ``"fixed"`` freezes the gains (``"full"``
+    and ``"diagonal"`` both learn them: the per-DoF DMP has no coupling term).
     """
 
     kind = "dmp"
@@ -83,7 +85,10 @@ class GainScheduledDMP(Policy):
 
     @cached_property
     def kernel_arrays(self) -> tuple:
-        """What the engine's DMP kernel reads: :math:`M^T, M_d^T, M_{dd}^T, h^T` (P, N) and the free responses."""
+        """What the engine's DMP kernel reads.
+
+        :math:`M^T, M_d^T, M_{dd}^T, h^T` (P, N) and the free responses.
+        """
         c = np.ascontiguousarray
         return (
             c(self.M.T),

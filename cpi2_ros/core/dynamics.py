@@ -72,16 +72,16 @@ def across_basis(e: np.ndarray) -> np.ndarray:
 
 @dataclass(frozen=True)
 class ForceField:
-    """An unmodelled force field on a stretch of a straight axis: a divergent ridge and a push.
+    r"""An unmodelled force field on a stretch of a straight axis: a divergent ridge and a push.
 
-    The axis runs from ``start`` towards ``end`` (points of :math:`D` numbers); the field acts where
-    the along-distance :math:`s` from ``start`` lies in ``stretch``.  Across the axis it pushes
-    *away* from it with gradient ``divergence`` :math:`\\beta` [N/m] at the axis, saturating beyond
-    ``width`` :math:`w` (peak :math:`\\beta w/2` at distance :math:`w`), plus a constant ``push``
-    [N] (see :func:`~cpi2_ros.core.laws.force_source`): ``(f_e, p_1, .., p_D)``, the push along the
-    axis and the push across it as a :math:`D`-vector perpendicular to the axis; or, in the plane,
-    ``(f_e, f_n)`` with one number across, along :math:`n = (-e_2, e_1)`.  A mass on the ridge is
-    unstable unless its stiffness across the axis exceeds :math:`\\beta`.
+    The axis runs from ``start`` towards ``end`` (points of :math:`D` numbers); the field acts
+    where the along-distance :math:`s` from ``start`` lies in ``stretch``.  Across the axis it
+    pushes *away* from it with gradient ``divergence`` :math:`\beta` [N/m] at the axis, saturating
+    beyond ``width`` :math:`w` (peak :math:`\beta w/2` at distance :math:`w`), plus a constant
+    ``push`` [N] (see :func:`~cpi2_ros.core.laws.force_source`): ``(f_e, p_1, .., p_D)``, the push
+    along the axis and the push across it as a :math:`D`-vector perpendicular to the axis; or, in
+    the plane, ``(f_e, f_n)`` with one number across, along :math:`n = (-e_2, e_1)`.  A mass on the
+    ridge is unstable unless its stiffness across the axis exceeds :math:`\beta`.
     """
 
     start: tuple = (0.0, 0.0)
@@ -115,7 +115,7 @@ class ForceField:
 
     @classmethod
     def from_settings(cls, field) -> "ForceField | None":
-        """The field of ``settings['plant']['field']``, or None when it exerts no force."""
+        """Return the field of ``settings['plant']['field']``, or None when it exerts no force."""
         ff = cls(
             tuple(field["start"]),
             tuple(field["end"]),
@@ -221,9 +221,9 @@ class PointMass:
 def impedance_command(
     K: np.ndarray, x_ref: np.ndarray, v_ref: np.ndarray, kappa: float, x: np.ndarray, v: np.ndarray
 ) -> np.ndarray:
-    """Desired acceleration of the impedance law, eq. (1), for arrays.
+    r"""Desired acceleration of the impedance law, eq. (1), for arrays.
 
-    For a C-DMP :math:`\\dot x_{t,d} = 0`, which is eq. (1) as printed; the per-DoF DMP baseline
+    For a C-DMP :math:`\dot x_{t,d} = 0`, which is eq. (1) as printed; the per-DoF DMP baseline
     tracks its reference velocity.
 
     Parameters
@@ -233,7 +233,7 @@ def impedance_command(
     x_ref, v_ref : ndarray, shape (..., D)
         Reference position and velocity at this step.
     kappa : float
-        Damping :math:`\\kappa^V`.
+        Damping :math:`\kappa^V`.
     x, v : ndarray, shape (..., D)
         Current position and velocity.
     """

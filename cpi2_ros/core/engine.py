@@ -31,16 +31,16 @@ __all__ = [
 
 @dataclass
 class Trajectory:
-    """A batch of executed rollouts in :math:`D` dimensions.
+    r"""A batch of executed rollouts in :math:`D` dimensions.
 
     Attributes
     ----------
     x, v : ndarray, shape (B, N+1, D)
-        States :math:`x_{t_i}, \\dot x_{t_i}` for i = 0..N (state i is seen by command i).  ``v``,
+        States :math:`x_{t_i}, \dot x_{t_i}` for i = 0..N (state i is seen by command i).  ``v``,
         ``K`` and ``x_ref`` are None in a learning loop's rollouts whose task does not read them
         (:func:`run_policy` with ``keep``).
     a : ndarray, shape (B, N, D)
-        Commands :math:`\\ddot x_{t_i,d}`.
+        Commands :math:`\ddot x_{t_i,d}`.
     K : ndarray, shape (B, N, D, D)
         Applied stiffness :math:`K_{t_i}`.
     x_ref : ndarray, shape (B, N, D)
@@ -54,7 +54,7 @@ class Trajectory:
     x_ref: np.ndarray
 
     def __getitem__(self, b) -> "Trajectory":
-        """The rollouts ``b`` (a slice keeps the batch axis); fields not kept stay None."""
+        """Return the rollouts ``b`` (a slice keeps the batch axis); fields not kept stay None."""
         return Trajectory(
             *(None if f is None else f[b] for f in (self.x, self.v, self.a, self.K, self.x_ref))
         )
@@ -153,7 +153,9 @@ def run_policy(
     out: Trajectory | None = None,
     keep: frozenset | set | None = None,
 ) -> Trajectory:
-    """Whole rollouts of parameters ``thetas`` (B, dim): the schedules of ``policy``, then :func:`rollout`.
+    """Whole rollouts of parameters ``thetas`` (B, dim).
+
+    The schedules of ``policy``, then :func:`rollout`.
 
     With numba the schedules are computed inside the kernel, a block of rollouts at a time (the
     same sums in the same order as :meth:`Policy.schedules`, so the same bits as the numpy path).
@@ -216,8 +218,9 @@ def run_policy(
 def _buffer(
     out: Trajectory | None, name: str, shape: tuple, kept: bool, make=np.empty
 ) -> np.ndarray:
-    """The array the kernel writes ``name`` into: ``out``'s when it fits, else a new one; a small dummy
-    the kernel never writes when the field is not kept.
+    """Return the array the kernel writes ``name`` into: ``out``'s when it fits, else a new one.
+
+    A small dummy the kernel never writes when the field is not kept.
     """
     shape = shape if kept else (1, 1) + shape[2:]
     have = None if out is None else getattr(out, name)
@@ -225,7 +228,7 @@ def _buffer(
 
 
 def plant_from_settings(settings) -> PointMass:
-    """The plant of ``settings['plant']``, its force field included."""
+    """Return the plant of ``settings['plant']``, its force field included."""
     p = settings["plant"]
     return PointMass(p["mass"], p["damping"], p["dt"], ForceField.from_settings(p["field"]))
 
@@ -233,11 +236,12 @@ def plant_from_settings(settings) -> PointMass:
 def command_deviation(
     schedules: Schedules, kappa: float, x: np.ndarray, v: np.ndarray, a: np.ndarray
 ) -> np.ndarray:
-    """How far recorded commands are from the impedance law applied to the recorded states.
+    r"""How far recorded commands are from the impedance law applied to the recorded states.
 
-    .. math:: \\max_i \\frac{\\lVert a_i - \\ddot x_{t_i,d}(x_i, \\dot x_i)\\rVert_\\infty}{1 + \\lVert \\ddot x_{t_i,d}\\rVert_\\infty}
+    .. math:: \max_i \frac{\lVert a_i - \ddot x_{t_i,d}(x_i, \dot x_i)\rVert_\infty}{1 + \lVert
+    \ddot x_{t_i,d}\rVert_\infty}
 
-    with :math:`\\ddot x_{t_i,d}` from eq. (1) (:func:`impedance_command`).  A controller that
+    with :math:`\ddot x_{t_i,d}` from eq. (1) (:func:`impedance_command`).  A controller that
     applied ``schedules`` gives 0 exactly (the same per-step arithmetic); so the graph learner can
     take :math:`K_t` and :math:`x_{t,d}` from the policy it sent instead of recording them.
 
@@ -264,10 +268,10 @@ def command_deviation(
 def plant_deviation(
     plant: PointMass, x0, v0, x: np.ndarray, v: np.ndarray, a: np.ndarray
 ) -> np.ndarray:
-    """How far recorded states are from the plant driven by the recorded commands from ``x0, v0``.
+    r"""How far recorded states are from the plant driven by the recorded commands from ``x0, v0``.
 
-    .. math:: \\max_i \\frac{\\lVert (x_{i+1}, \\dot x_{i+1}) - f(x_i, \\dot x_i, a_i)\\rVert_\\infty}
-              {1 + \\lVert f(x_i, \\dot x_i, a_i)\\rVert_\\infty}
+    .. math:: \max_i \frac{\lVert (x_{i+1}, \dot x_{i+1}) - f(x_i, \dot x_i, a_i)\rVert_\infty}
+              {1 + \lVert f(x_i, \dot x_i, a_i)\rVert_\infty}
 
     with :math:`f` one :meth:`PointMass.step`, and state 0 compared with ``x0, v0`` alike.  Our
     simulator gives 0 exactly (the same per-step arithmetic).  With :func:`command_deviation`

@@ -20,7 +20,8 @@ from .settings import ALGORITHMS
 from .tasks import Task, make_task
 
 
-SETTLE_S = 1.0  # how long the final reference and stiffness are held to see where the motion comes to rest [s]
+# how long the final reference and stiffness are held to see where the motion comes to rest [s]
+SETTLE_S = 1.0
 
 
 @dataclass
@@ -133,7 +134,9 @@ class Session:
         self._evaluated(self.run(self.learner.mean, reuse="evaluate"))
 
     def run_all(self, progress: Callable[[int], None] | None = None) -> "Session":
-        """Update until the budget is spent, evaluating every new mean: :meth:`step` until :meth:`done`.
+        """Update until the budget is spent, evaluating every new mean.
+
+        :meth:`step` until :meth:`done`.
 
         Each engine call runs the evaluation of the last update's mean together with the next
         update's exploration rollouts, which the learner draws after that update as :meth:`step`
@@ -197,7 +200,10 @@ class Session:
 def reproduce(
     settings: Mapping, progress: Callable[[int], None] | None = None
 ) -> tuple[dict, dict[str, Session]]:
-    """Run every algorithm of ``settings['experiment']`` over all seeds; return (results, sessions)."""
+    """Run every algorithm of ``settings['experiment']`` over all seeds.
+
+    Return (results, sessions).
+    """
     ex = settings["experiment"]
     seeds = list(range(ex["seed_offset"], ex["seed_offset"] + ex["seeds"]))
     sessions = {a: Session(settings, a, seeds).run_all(progress) for a in ex["algorithms"]}

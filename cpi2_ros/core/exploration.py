@@ -1,8 +1,8 @@
-"""Exploration noise that keeps every perturbed stiffness matrix symmetric positive definite.
+r"""Exploration noise that keeps every perturbed stiffness matrix symmetric positive definite.
 
 Noise is drawn once per rollout (constant over the rollout, as in the paper): Gaussian on each
-attractor :math:`\\epsilon^X_j \\sim N(0, \\xi^{X2} I)` and on the three free entries of each
-symmetric :math:`K_j` with std :math:`\\xi^P`.  The perturbed :math:`K_j + \\Xi_j` is projected
+attractor :math:`\epsilon^X_j \sim N(0, \xi^{X2} I)` and on the three free entries of each
+symmetric :math:`K_j` with std :math:`\xi^P`.  The perturbed :math:`K_j + \Xi_j` is projected
 onto the SPD cone by clipping its eigenvalues at a floor; learners then use the *effective*
 noise (projected parameters minus the mean), so that every update is a convex combination of
 SPD matrices and stays SPD.
@@ -20,11 +20,11 @@ from .policies import Policy
 def decayed_scale(
     scale: np.ndarray, gamma: float, n_updates: int, mode: str = "power", divisor: float = 1.0
 ) -> np.ndarray:
-    """Exploration std after ``n_updates`` updates.
+    r"""Exploration std after ``n_updates`` updates.
 
-    ``mode="power"``: :math:`\\xi\\gamma^{\\vartheta}` (PI², C-PI²);
-    ``"fractional"``: :math:`\\xi\\gamma^{\\vartheta/divisor}`;
-    ``"literal"``: :math:`\\xi\\gamma^{\\vartheta}/divisor` (the paper's PoWER formula as printed).
+    ``mode="power"``: :math:`\xi\gamma^{\vartheta}` (PI², C-PI²);
+    ``"fractional"``: :math:`\xi\gamma^{\vartheta/divisor}`;
+    ``"literal"``: :math:`\xi\gamma^{\vartheta}/divisor` (the paper's PoWER formula as printed).
     """
     if mode == "power":
         return scale * gamma**n_updates
@@ -38,7 +38,7 @@ def decayed_scale(
 def perturb(
     policy: Policy, mean: np.ndarray, std: np.ndarray, rngs: Sequence[np.random.Generator], n: int
 ) -> np.ndarray:
-    """Draw ``n`` perturbed parameter vectors per seed.
+    r"""Draw ``n`` perturbed parameter vectors per seed.
 
     Parameters
     ----------
@@ -52,7 +52,7 @@ def perturb(
     Returns
     -------
     ndarray, shape (S, n, D)
-        Projected (valid) parameters :math:`\\theta + \\epsilon`.
+        Projected (valid) parameters :math:`\theta + \epsilon`.
     """
     eps = np.stack([rng.standard_normal((n, mean.shape[-1])) for rng in rngs]) * std
     return policy.project(mean[:, None, :] + eps)

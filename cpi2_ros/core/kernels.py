@@ -1,4 +1,4 @@
-"""The engine's numba kernels: the rollout loop around the per-step laws, and whole rollouts.
+r"""The engine's numba kernels: the rollout loop around the per-step laws, and whole rollouts.
 
 For each dimension :math:`D` one kernel module is generated (:func:`module_source`): the laws of
 :mod:`~cpi2_ros.core.laws`, the loops of :mod:`~cpi2_ros.core.loops` around them, and the static
@@ -8,7 +8,7 @@ cache folder (``$CPI2_KERNEL_CACHE``, else ``$XDG_CACHE_HOME/cpi2_ros/kernels``,
 ``~/.cache/cpi2_ros/kernels``) under a name that hashes its text, so that numba can keep the
 compiled code on disk and later processes load it instead of compiling; without a writable folder
 it is compiled in memory.  The whole-rollout kernels compute a block of rollouts' schedules first,
-with the basis sums :math:`\\sum_j h_{t,j} a_j` accumulated in the order of :func:`basis_sum` (the
+with the basis sums :math:`\sum_j h_{t,j} a_j` accumulated in the order of :func:`basis_sum` (the
 numpy path's), so that they give the same bits as ``policy.schedules`` followed by the loop; the
 loop writes them out as it goes.
 """
@@ -37,7 +37,7 @@ except ImportError:  # pragma: no cover - depends on the environment
 
 
 def basis_sum(h: np.ndarray, a: np.ndarray) -> np.ndarray:
-    """:math:`\\sum_j h_{n,j}\\,a_{b,j,c}` for ``h`` (N, P) and ``a`` (B, P, C), shape (B, N, C).
+    r""":math:`\sum_j h_{n,j}\,a_{b,j,c}` for ``h`` (N, P) and ``a`` (B, P, C), shape (B, N, C).
 
     Accumulated in :math:`j` order from the first product, the order of every engine (and of
     ``np.einsum("np,bpc->bnc", ...)`` for C >= 2, which this replaces bit for bit).
@@ -83,7 +83,10 @@ def copy_rows(src, dst, b0, n):  # pragma: no cover - compiled
 
 
 def cdmp_fill(args, b, S):  # pragma: no cover - compiled
-    """Rollout ``b``'s C-DMP references into ``S``: :math:`x_{t,d}`, then the free entries of :math:`K_t`."""
+    """Rollout ``b``'s C-DMP references into ``S``.
+
+    :math:`x_{t,d}`, then the free entries of :math:`K_t`.
+    """
     hT, mu, k = args
     D = mu.shape[2]
     basis_sum_into(hT, mu[b], S[:D])
@@ -91,7 +94,10 @@ def cdmp_fill(args, b, S):  # pragma: no cover - compiled
 
 
 def dmp_fill(args, b, S):  # pragma: no cover - compiled
-    """Rollout ``b``'s per-DoF DMP references into ``S`` (3D, N): :math:`x_{t,d}`, :math:`\\dot x_{t,d}`, :math:`k_t`."""
+    r"""Rollout ``b``'s per-DoF DMP references into ``S`` (3D, N).
+
+    :math:`x_{t,d}`, :math:`\dot x_{t,d}`, :math:`k_t`.
+    """
     MT, MdT, MddT, hT, y, yd, ydd, w, k, feedforward, tmp = args
     D, N = w.shape[2], hT.shape[1]
     basis_sum_into(MT, w[b], tmp[:D])
@@ -111,8 +117,9 @@ def dmp_fill(args, b, S):  # pragma: no cover - compiled
 def schedules(
     xr, vr, K, kappa, m, d, dt, x0, v0, x, v, a, field, has_field, keep_v
 ):  # pragma: no cover
-    """Rollouts of given schedules ``xr``, ``vr`` (B, N, D), ``K`` (B, N, D, D): blocks of ``R`` side by
-    side, the rest one at a time.
+    """Rollouts of given schedules ``xr``, ``vr`` (B, N, D), ``K`` (B, N, D, D).
+
+    Blocks of ``R`` side by side, the rest one at a time.
     """
     S = np.zeros((1, 1, 1))  # read by no block of given schedules
     B = xr.shape[0]
@@ -127,10 +134,12 @@ def schedules(
 
 
 def drive_source(kind: str, R: int, C: int) -> str:
-    """The driver of whole rollouts of ``kind``: ``drive_{kind}(args, kappa, m, d, dt, x0, v0, x, v, a, K,
-    xr, field, has_field, keep_v, keep_refs)`` fills ``R`` rollouts' references (``{kind}_fill``, ``C``
-    rows over time) and steps them side by side (``block_{kind}``); a last, partial block runs in
-    scratch arrays (its empty places repeat its last rollout) and is copied out.
+    """Return the driver of whole rollouts of ``kind``.
+
+    ``drive_{kind}(args, kappa, m, d, dt, x0, v0, x, v, a, K, xr, field, has_field, keep_v,
+    keep_refs)`` fills ``R`` rollouts' references (``{kind}_fill``, ``C`` rows over time) and steps
+    them side by side (``block_{kind}``); a last, partial block runs in scratch arrays (its empty
+    places repeat its last rollout) and is copied out.
     """
     return f'''
 def drive_{kind}(args, kappa, m, d, dt, x0, v0, x, v, a, K, xr, field, has_field, keep_v, keep_refs):
@@ -161,7 +170,10 @@ def drive_{kind}(args, kappa, m, d, dt, x0, v0, x, v, a, K, xr, field, has_field
 
 
 def module_source(D: int) -> str:
-    """The whole kernel module for :math:`D`: laws, loops, basis sums and drivers, each jitted."""
+    """Return the whole kernel module for :math:`D`.
+
+    Laws, loops, basis sums and drivers, each jitted.
+    """
     R, E = block_size(D), D * (D + 1) // 2
 
     def jitted(source: str, *names: str) -> list[str]:
@@ -195,7 +207,7 @@ def cache_folder() -> Path:
 
 
 def _module_file(D: int, source: str) -> Path | None:
-    """The module's file (written once, atomically), or None where no folder is writable."""
+    """Return the module's file (written once, atomically), or None where no folder is writable."""
     digest = hashlib.sha256(f"{numba.__version__}\n{source}".encode()).hexdigest()[:16]
     try:
         folder = cache_folder()
@@ -213,8 +225,10 @@ def _module_file(D: int, source: str) -> Path | None:
 
 @functools.lru_cache(maxsize=None)
 def kernels(D: int) -> SimpleNamespace:
-    """The compiled kernels for :math:`D`: ``schedules``, ``drive_cdmp`` and ``drive_dmp`` (compiled on
-    first use; loaded from numba's cache when an earlier process compiled them).
+    """Return the compiled kernels for :math:`D`.
+
+    ``schedules``, ``drive_cdmp`` and ``drive_dmp`` (compiled on first use; loaded from numba's
+    cache when an earlier process compiled them).
     """
     source = module_source(D)
     path = _module_file(D, source)

@@ -34,12 +34,12 @@ def _def(name: str, args: list[str], body: list[str], exprs: list[str]) -> str:
 
 
 def command_source(D: int) -> str:
-    """Eq. (1): :math:`\\ddot x_{t,d} = K_t(x_{t,d} - x_t) + \\kappa^V(\\dot x_{t,d} - \\dot x_t)`.
+    r"""Eq. (1): :math:`\ddot x_{t,d} = K_t(x_{t,d} - x_t) + \kappa^V(\dot x_{t,d} - \dot x_t)`.
 
     With :math:`e = x_{t,d} - x_t`, component :math:`i` is
-    :math:`(\\sum_j K_{ij} e_j) + \\kappa^V(\\dot x_{t,d,i} - \\dot x_{t,i})`.  Arguments: the
-    :math:`D^2` entries of :math:`K_t` row-major, :math:`x_{t,d}`, :math:`\\dot x_{t,d}`,
-    :math:`\\kappa^V`, :math:`x_t`, :math:`\\dot x_t`.
+    :math:`(\sum_j K_{ij} e_j) + \kappa^V(\dot x_{t,d,i} - \dot x_{t,i})`.  Arguments: the
+    :math:`D^2` entries of :math:`K_t` row-major, :math:`x_{t,d}`, :math:`\dot x_{t,d}`,
+    :math:`\kappa^V`, :math:`x_t`, :math:`\dot x_t`.
     """
     K = [[_k(i, j, D) for j in range(D)] for i in range(D)]
     args = (
@@ -59,13 +59,14 @@ def command_source(D: int) -> str:
 
 
 def step_source(D: int) -> str:
-    """One semi-implicit Euler step of the point mass; returns :math:`x', \\dot x'`.
+    r"""One semi-implicit Euler step of the point mass; returns :math:`x', \dot x'`.
 
     .. math::
-        u = m\\ddot x_d + d\\dot x,\\quad \\ddot x = (u - d\\dot x + f)/m,\\quad
-        \\dot x' = \\dot x + \\Delta t\\,\\ddot x,\\quad x' = x + \\Delta t\\,\\dot x'
+        u = m\ddot x_d + d\dot x,\quad \ddot x = (u - d\dot x + f)/m,\quad
+        \dot x' = \dot x + \Delta t\,\ddot x,\quad x' = x + \Delta t\,\dot x'
 
-    ``f`` is the external force :math:`F(x)` (default 0: the paper's plant, :math:`\\ddot x = \\ddot x_d`).
+    ``f`` is the external force :math:`F(x)` (default 0: the paper's plant, :math:`\ddot x = \ddot
+    x_d`).
     """
     args = (
         ["m", "d", "dt"]
@@ -98,16 +99,18 @@ def field_layout(D: int) -> list[str]:
 
 
 def force_source(D: int) -> str:
-    """The force field :math:`F(x)`: a divergent ridge across a straight axis and a constant push.
+    r"""Return the force field :math:`F(x)`.
 
-    With :math:`r = x - o`, along-coordinate :math:`s = e^T r`, across-coordinates
-    :math:`y_k = n_k^T r` in an orthonormal basis :math:`n_1..n_{D-1}` of the complement of
-    :math:`e`, and :math:`q^2 = \\sum_k (y_k/w)^2`, inside the stretch :math:`s_{on} \\le s < s_{off}`
+    A divergent ridge across a straight axis and a constant push.
+
+    With :math:`r = x - o`, along-coordinate :math:`s = e^T r`, across-coordinates :math:`y_k =
+    n_k^T r` in an orthonormal basis :math:`n_1..n_{D-1}` of the complement of :math:`e`, and
+    :math:`q^2 = \sum_k (y_k/w)^2`, inside the stretch :math:`s_{on} \le s < s_{off}`
 
     .. math::
-        F(x) = f_e\\,e + \\sum_k \\Big(\\frac{\\beta\\,y_k}{1 + q^2} + f_{n,k}\\Big)\\,n_k
+        F(x) = f_e\,e + \sum_k \Big(\frac{\beta\,y_k}{1 + q^2} + f_{n,k}\Big)\,n_k
 
-    and zero outside: the ridge pushes away from the axis with gradient :math:`\\beta` at the axis,
+    and zero outside: the ridge pushes away from the axis with gradient :math:`\beta` at the axis,
     peaking at distance :math:`w`.  In the plane :math:`n_1 = (-e_2, e_1)`.
     """
     names = field_layout(D)
@@ -149,7 +152,7 @@ class Laws:
 
 
 def law_source(D: int) -> str:
-    """The Python source of the three laws for :math:`D` (what :func:`laws` executes)."""
+    """Return the Python source of the three laws for :math:`D` (what :func:`laws` executes)."""
     if not isinstance(D, int) or D < 1:
         raise ValueError(f"the dimension D must be an integer >= 1, got {D!r}")
     return "\n".join([command_source(D), step_source(D), force_source(D)])
@@ -157,7 +160,7 @@ def law_source(D: int) -> str:
 
 @functools.lru_cache(maxsize=None)
 def laws(D: int) -> Laws:
-    """The laws for :math:`D`, built once per process from :func:`law_source`."""
+    """Return the laws for :math:`D`, built once per process from :func:`law_source`."""
     namespace: dict = {}
     exec(compile(law_source(D), f"<cpi2_ros.core.laws D={D}>", "exec"), namespace)  # noqa: S102 - our own template
     return Laws(D, namespace["command"], namespace["step"], namespace["force"])

@@ -1,4 +1,4 @@
-"""Ask/tell policy-search learners, batched over independent seeds.
+r"""Ask/tell policy-search learners, batched over independent seeds.
 
 ``ask()`` returns the parameters of the next rollouts, shape (S, n, D); the caller runs them
 and hands the per-step costs (or rewards, see :attr:`Learner.objective`) back with
@@ -6,7 +6,7 @@ and hands the per-step costs (or rewards, see :attr:`Learner.objective`) back wi
 once) and the ROS learner node (S = 1, rollouts arriving from topics).
 
 Symbols follow the paper: K rollouts per update, sigma reused (PI²) or best (PoWER) rollouts,
-:math:`h_\\lambda`, decay :math:`\\gamma`.
+:math:`h_\lambda`, decay :math:`\gamma`.
 """
 
 from __future__ import annotations
@@ -20,14 +20,14 @@ from .policies import Policy
 
 
 class Learner:
-    """Common state of the learners.
+    r"""Common state of the learners.
 
     Attributes
     ----------
     mean : ndarray, shape (S, D)
         The current (noiseless) policy parameters of each seed.
     n_updates : int
-        :math:`\\vartheta`, the number of updates made.
+        :math:`\vartheta`, the number of updates made.
     rollouts_used : int
         Rollouts spent per seed (evaluation rollouts are not counted).
     objective : str
@@ -117,21 +117,21 @@ class Learner:
 
 
 class PI2(Learner):
-    """PI² with rollout reuse; C-PI² when the policy is a :class:`~cpi2_ros.core.policies.CDMP`.
+    r"""PI² with rollout reuse; C-PI² when the policy is a :class:`~cpi2_ros.core.policies.CDMP`.
 
-    Per time step :math:`i` and rollout :math:`k`, with :math:`S(\\tau^k_i) = \\sum_{j\\ge i} r^k_{t_j}`,
+    Per time step :math:`i` and rollout :math:`k`, with :math:`S(\tau^k_i) = \sum_{j\ge i}
+    r^k_{t_j}`,
 
     .. math::
-        P(\\tau^k_i) = \\frac{\\exp(-h_\\lambda \\frac{S^k_i - \\min_k S_i}{\\max_k S_i - \\min_k S_i})}
-                           {\\sum_l \\exp(\\cdot)},\\qquad
-        \\delta\\theta_{t_i} = \\sum_k P(\\tau^k_i)\\,\\epsilon^k,
+        P(\tau^k_i) = \frac{\exp(-h_\lambda \frac{S^k_i - \min_k S_i}{\max_k S_i - \min_k S_i})}
+                           {\sum_l \exp(\cdot)},\qquad
+        \delta\theta_{t_i} = \sum_k P(\tau^k_i)\,\epsilon^k,
 
-    then per basis function :math:`j`
-    :math:`\\delta\\theta_j = \\sum_i (N-i)\\psi_{t_i,j}\\delta\\theta_{t_i,j} / \\sum_i (N-i)\\psi_{t_i,j}`
-    and :math:`\\theta_j \\leftarrow \\theta_j + \\delta\\theta_j` (eq. 5).
-    The first update uses K rollouts; each later one K - sigma new rollouts plus the best sigma
-    of the previous update's batch, whose noise is re-expressed as parameters minus the current
-    mean.  Exploration is :math:`\\xi\\gamma^\\vartheta`.
+    then per basis function :math:`j` :math:`\delta\theta_j = \sum_i
+    (N-i)\psi_{t_i,j}\delta\theta_{t_i,j} / \sum_i (N-i)\psi_{t_i,j}` and :math:`\theta_j
+    \leftarrow \theta_j + \delta\theta_j` (eq. 5). The first update uses K rollouts; each later one
+    K - sigma new rollouts plus the best sigma of the previous update's batch, whose noise is
+    re-expressed as parameters minus the current mean.  Exploration is :math:`\xi\gamma^\vartheta`.
     """
 
     def __init__(
@@ -188,14 +188,15 @@ class PI2(Learner):
 
 
 class PoWER(Learner):
-    """PoWER with importance sampling over the best sigma rollouts so far, updating per rollout.
+    r"""PoWER with importance sampling over the best sigma rollouts so far, updating per rollout.
 
-    With returns :math:`Q_k = \\sum_t \\tilde r^k_t` and :math:`\\epsilon_k = \\theta_k - \\theta`,
+    With returns :math:`Q_k = \sum_t \tilde r^k_t` and :math:`\epsilon_k = \theta_k - \theta`,
 
-    .. math:: \\theta \\leftarrow \\theta + \\frac{\\sum_{k \\in best} Q_k\\,\\epsilon_k}{\\sum_{k \\in best} Q_k}
+    .. math:: \theta \leftarrow \theta + \frac{\sum_{k \in best} Q_k\,\epsilon_k}{\sum_{k \in best}
+    Q_k}
 
-    Decay ``"fractional"`` (default) uses :math:`\\xi\\gamma^{\\vartheta/(K-\\sigma-1)}`;
-    ``"literal"`` uses the paper's printed :math:`\\xi\\gamma^\\vartheta/(K-\\sigma-1)`, which
+    Decay ``"fractional"`` (default) uses :math:`\xi\gamma^{\vartheta/(K-\sigma-1)}`;
+    ``"literal"`` uses the paper's printed :math:`\xi\gamma^\vartheta/(K-\sigma-1)`, which
     collapses exploration after a few hundred rollouts (see the README).
     """
 
@@ -255,7 +256,7 @@ ALGORITHM_POLICY = {"cpi2": "cdmp", "pi2": "dmp", "power": "cdmp"}
 def make_learner(
     algorithm: str, policy: Policy, theta0: np.ndarray, settings: Mapping, seeds: Sequence[int]
 ) -> Learner:
-    """The learner for ``algorithm`` with one RNG per seed, ``np.random.default_rng(seed)``."""
+    """Return the learner for ``algorithm`` with one RNG per seed, ``np.random.default_rng(seed)``."""
     rngs = [np.random.default_rng(int(s)) for s in seeds]
     lr, ex = settings["learner"], settings["exploration"]
     scale = policy.noise_scale(ex)

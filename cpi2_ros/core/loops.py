@@ -52,27 +52,26 @@ def _references(D: int, r: int, source: str) -> tuple[list[str], list[str]]:
 
 
 def loop_source(D: int, R: int = 1, source: str = "arrays", name: str = "block") -> str:
-    """The rollout loop for :math:`D` over a block of ``R`` rollouts stepped side by side.
+    r"""Return the rollout loop for :math:`D` over a block of ``R`` rollouts stepped side by side.
 
-    ``block(S, xr, vr, vb, K, kappa, m, d, dt, x0, v0, x, v, a, field, has_field, b0, keep_v, keep_refs)``
-    (named ``name``) runs
-    rollouts ``b0 .. b0+R-1`` of the batch arrays ``x, v`` (B, N+1, D) and ``a`` (B, N, D), each
-    from ``x0, v0``: command :math:`i` answers state :math:`i` (eq. 1, ``command``) and the plant
-    (``step``, with ``force`` when ``has_field``) gives state :math:`i+1`.  The references come
-    from ``source``:
+    ``block(S, xr, vr, vb, K, kappa, m, d, dt, x0, v0, x, v, a, field, has_field, b0, keep_v,
+    keep_refs)`` (named ``name``) runs rollouts ``b0 .. b0+R-1`` of the batch arrays ``x, v`` (B,
+    N+1, D) and ``a`` (B, N, D), each from ``x0, v0``: command :math:`i` answers state :math:`i`
+    (eq. 1, ``command``) and the plant (``step``, with ``force`` when ``has_field``) gives state
+    :math:`i+1`.  The references come from ``source``:
 
     * ``"arrays"``: given schedules ``xr`` (B, N, D), ``K`` (B, N, D, D), and rollout ``b0 + r``'s
       reference velocity ``vr[vb + r]``;
     * ``"cdmp"``: ``S[r]`` holds :math:`x_{t,d}` and the free entries of :math:`K_t` over time
-      (:math:`\\dot x_{t,d} = 0`); they are written to ``xr`` and ``K`` as the loop goes;
-    * ``"dmp"``: ``S[r]`` holds :math:`x_{t,d}`, :math:`\\dot x_{t,d}` and the diagonal of
+      (:math:`\dot x_{t,d} = 0`); they are written to ``xr`` and ``K`` as the loop goes;
+    * ``"dmp"``: ``S[r]`` holds :math:`x_{t,d}`, :math:`\dot x_{t,d}` and the diagonal of
       :math:`K_t`; written to ``xr`` and the diagonal of ``K``.
 
-    ``keep_v`` False leaves ``v`` unwritten, ``keep_refs`` False ``xr`` and ``K`` (a buffered source):
-    the learning loop keeps only what its task reads.  The R rollouts' arithmetic is independent
-    and each one's is exactly that of a single rollout:
-    stepping them side by side only lets the processor overlap their chains of dependent
-    operations (each step waits on the previous one).
+    ``keep_v`` False leaves ``v`` unwritten, ``keep_refs`` False ``xr`` and ``K`` (a buffered
+    source): the learning loop keeps only what its task reads.  The R rollouts' arithmetic is
+    independent and each one's is exactly that of a single rollout: stepping them side by side only
+    lets the processor overlap their chains of dependent operations (each step waits on the
+    previous one).
     """
     dims, tup = range(D), "," if D == 1 else ""
 

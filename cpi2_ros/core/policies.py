@@ -1,6 +1,8 @@
-"""Policies: the Correlated DMP (C-DMP) and the per-DoF DMP with a diagonal gain schedule, in D dimensions.
+r"""Policies.
 
-A policy maps a flat parameter vector :math:`\\theta` to per-step *schedules*
+The Correlated DMP (C-DMP) and the per-DoF DMP with a diagonal gain schedule, in D dimensions.
+
+A policy maps a flat parameter vector :math:`\theta` to per-step *schedules*
 (reference position, reference velocity, stiffness :math:`K_t`).  One control law,
 :func:`cpi2_ros.core.dynamics.impedance_command`, turns schedules and state into the desired
 acceleration, in the engine and in the controller node alike.  The classes live in
@@ -47,9 +49,9 @@ __all__ = [
 
 
 def minimum_jerk(start, goal, duration: float, t: np.ndarray):
-    """Minimum-jerk path from ``start`` to ``goal``: position, velocity, acceleration at ``t``.
+    r"""Minimum-jerk path from ``start`` to ``goal``: position, velocity, acceleration at ``t``.
 
-    .. math:: x(t) = x_0 + (g - x_0)(10 s^3 - 15 s^4 + 6 s^5),\\quad s = t/T
+    .. math:: x(t) = x_0 + (g - x_0)(10 s^3 - 15 s^4 + 6 s^5),\quad s = t/T
     """
     start, goal = np.asarray(start, float), np.asarray(goal, float)
     s = np.clip(t / duration, 0.0, 1.0)[:, None]
@@ -61,9 +63,9 @@ def minimum_jerk(start, goal, duration: float, t: np.ndarray):
 
 
 def demonstrations(settings: Mapping, t: np.ndarray):
-    """The demonstrations: one minimum-jerk path, or ``demo.n_demos`` jittered ones.
+    r"""Return the demonstrations: one minimum-jerk path, or ``demo.n_demos`` jittered ones.
 
-    Jitter adds :math:`\\sin(\\pi t/T)\\,\\delta_m` with :math:`\\delta_m \\sim N(0, diag(jitter^2))`,
+    Jitter adds :math:`\sin(\pi t/T)\,\delta_m` with :math:`\delta_m \sim N(0, diag(jitter^2))`,
     giving the variability from which the initial stiffness can be fitted.  The movement takes
     ``demo.duration`` (default: the whole rollout, ``plant.duration``) and rests at the goal after.
     Returns ``x, v, a`` of shape (M, len(t), D).
@@ -89,10 +91,10 @@ def demonstrations(settings: Mapping, t: np.ndarray):
 def stiffness_from_variability(
     xs: np.ndarray, h: np.ndarray, low: float, high: float, regularisation: float = 1e-4
 ) -> np.ndarray:
-    """Initial :math:`K_j` from the demonstrations' variability (Calinon et al.'s approach).
+    r"""Initial :math:`K_j` from the demonstrations' variability (Calinon et al.'s approach).
 
-    :math:`\\Sigma_j = \\sum_t h_{t,j}\\,\\mathrm{cov}_m(x_{t}) / \\sum_t h_{t,j} + rI`, then
-    :math:`K_j = \\Sigma_j^{-1}` with its eigenvalues mapped log-linearly from their overall range
+    :math:`\Sigma_j = \sum_t h_{t,j}\,\mathrm{cov}_m(x_{t}) / \sum_t h_{t,j} + rI`, then
+    :math:`K_j = \Sigma_j^{-1}` with its eigenvalues mapped log-linearly from their overall range
     onto ``[low, high]`` (eigenvectors kept).  Returns (P, D, D).
     """
     N = h.shape[0]
@@ -110,7 +112,7 @@ def stiffness_from_variability(
 
 
 def policy_structure(settings: Mapping, kind: str) -> dict:
-    """Everything besides :math:`\\theta` that defines a policy of ``kind``, as plain numbers.
+    r"""Everything besides :math:`\theta` that defines a policy of ``kind``, as plain numbers.
 
     The learner node sends it with every policy message, so the controller needs no config of
     its own and cannot disagree with the learner.
@@ -143,7 +145,10 @@ def policy_structure(settings: Mapping, kind: str) -> dict:
 
 
 def dmp_stiffness_init(settings: Mapping) -> float:
-    """K0 of the PI² baseline's gains: ``policy.dmp_stiffness_init``, else ``policy.stiffness_init``."""
+    """K0 of the PI² baseline's gains.
+
+    ``policy.dmp_stiffness_init``, else ``policy.stiffness_init``.
+    """
     pol = settings["policy"]
     return (
         pol["stiffness_init"] if pol["dmp_stiffness_init"] is None else pol["dmp_stiffness_init"]
@@ -206,7 +211,10 @@ def make_policy(settings: Mapping, kind: str) -> tuple[Policy, np.ndarray]:
 
 
 def policy_fields(policy: Policy, theta: np.ndarray, rollout_id: int) -> dict[str, np.ndarray]:
-    """The named arrays of a policy message: rollout id, structure and :math:`\\theta`'s parts."""
+    r"""Return the named arrays of a policy message.
+
+    Rollout id, structure and :math:`\theta`'s parts.
+    """
     fields: dict[str, np.ndarray] = {"rollout_id": np.array([float(rollout_id)])}
     for key, value in policy.structure.items():
         fields[key] = np.atleast_1d(np.asarray(value, float))

@@ -1,6 +1,6 @@
-"""What every policy gives the control law: per-step schedules, and the policy interface.
+r"""What every policy gives the control law: per-step schedules, and the policy interface.
 
-A policy maps a flat parameter vector :math:`\\theta` to per-step *schedules* (reference
+A policy maps a flat parameter vector :math:`\theta` to per-step *schedules* (reference
 position, reference velocity, stiffness :math:`K_t`) in :math:`D` dimensions.  One control law,
 :func:`cpi2_ros.core.dynamics.impedance_command`, turns schedules and state into the desired
 acceleration, in the engine and in the controller node alike.
@@ -19,12 +19,12 @@ from .basis import Basis
 
 @dataclass(frozen=True)
 class Schedules:
-    """Per-step references of a batch of policies.
+    r"""Per-step references of a batch of policies.
 
     Attributes
     ----------
     x_ref, v_ref : ndarray, shape (B, N, D)
-        :math:`x_{t,d}` and :math:`\\dot x_{t,d}` (zero for a C-DMP).
+        :math:`x_{t,d}` and :math:`\dot x_{t,d}` (zero for a C-DMP).
     K : ndarray, shape (B, N, D, D)
         :math:`K_t`.
     """
@@ -38,7 +38,7 @@ class Schedules:
 
 
 class Policy:
-    """Common interface of the two policy classes.
+    r"""Common interface of the two policy classes.
 
     Attributes
     ----------
@@ -46,11 +46,11 @@ class Policy:
         ``"cdmp"`` or ``"dmp"``; names the parameter layout in policy messages.
     basis : Basis
     kappa : float
-        :math:`\\kappa^V`.
+        :math:`\kappa^V`.
     n_dof : int
         :math:`D`, the number of Cartesian degrees of freedom.
     dim : int
-        Length of :math:`\\theta`.
+        Length of :math:`\theta`.
     param_basis : ndarray of int, shape (dim,)
         The basis function :math:`j` each parameter belongs to (for PI²'s temporal averaging).
     """
@@ -90,5 +90,5 @@ class Policy:
         raise NotImplementedError
 
     def stiffness_matrices(self, theta: np.ndarray) -> np.ndarray:  # pragma: no cover - interface
-        """The per-basis stiffness matrices (..., P, D, D) of ``theta``."""
+        """Return the per-basis stiffness matrices (..., P, D, D) of ``theta``."""
         raise NotImplementedError

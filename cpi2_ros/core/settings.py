@@ -1,8 +1,9 @@
 """One nested settings schema shared by the YAML config, the CLI and ``results.json``.
 
 The defaults below are the paper's values, and our choices where it leaves them open
-(``docs/science.md``); they reproduce the paper's ordering.  A config file names only the keys it changes; an unknown key, a wrong type or
-a value out of range raises :class:`SettingsError` naming the key and the value.
+(``docs/science.md``); they reproduce the paper's ordering.  A config file names only the keys it
+changes; an unknown key, a wrong type or a value out of range raises :class:`SettingsError` naming
+the key and the value.
 """
 
 from __future__ import annotations
@@ -26,7 +27,8 @@ DEFAULTS: dict[str, Any] = {
         "x0": [0.0, 0.0],
         "v0": [0.0, 0.0],
         # An unmodelled force field F(x) on a stretch of a straight axis (dynamics.ForceField): a
-        # divergent ridge across the axis and a constant push.  No force by default (the paper's plant).
+        # divergent ridge across the axis and a constant push.  No force by default (the paper's
+        # plant).
         "field": {
             "start": [0.0, 0.0],  # the axis runs from start towards end [m]
             "end": [1.0, 1.0],
@@ -42,7 +44,8 @@ DEFAULTS: dict[str, Any] = {
         "n_demos": 5,  # jittered demonstrations, used when policy.fit_stiffness is true
         "jitter": [0.05, 0.02],  # std of the mid-course offset per axis [m]
         "seed": 0,
-        "duration": None,  # the demonstration's movement time; null: plant.duration (it rests at the goal after)
+        # the demonstration's movement time; null: plant.duration (it rests at the goal after)
+        "duration": None,
     },
     "policy": {
         "n_basis": 10,  # P
@@ -53,15 +56,17 @@ DEFAULTS: dict[str, Any] = {
         "stiffness_range": [100.0, 200.0],  # eigenvalue range of the fitted K_j
         "min_eigenvalue": 1.0,  # SPD floor used when projecting perturbed K_j [N/m]
         "max_stiffness": 5000.0,  # largest accepted eigenvalue / gain [N/m]
-        # which stiffness entries of each C-DMP K_j are explored and learned: "full" (k11, k12, k22),
-        # "diagonal" (k11, k22; k12 keeps its initial value) or "fixed" (none; only mu_j learns)
+        # which stiffness entries of each C-DMP K_j are explored and learned: "full" (k11, k12,
+        # k22), "diagonal" (k11, k22; k12 keeps its initial value) or "fixed" (none; only mu_j
+        # learns)
         "stiffness_structure": "full",
         # The PI2 baseline (per-DoF DMP with diagonal gains): what the paper leaves open
         "dmp_alpha_z": 25.0,
         "dmp_beta_z": 6.25,
         "dmp_nu_end": 0.01,  # phase value at t = T
         "dmp_feedforward": False,  # add the reference acceleration to the tracking law
-        "dmp_damping": "fixed",  # "fixed": kappa_v; "critical": 2 sqrt(K0) (critically damped at the initial gain)
+        # "fixed": kappa_v; "critical": 2 sqrt(K0) (critically damped at the initial gain)
+        "dmp_damping": "fixed",
         "dmp_stiffness_init": None,  # K0 of the gains; null: policy.stiffness_init
         "dmp_width": None,  # basis width of the DMP; null: policy.width
     },
@@ -88,7 +93,8 @@ DEFAULTS: dict[str, Any] = {
         "via_gains": [[[250.0, 20.0], [20.0, 150.0]], [[150.0, -20.0], [-20.0, 250.0]]],
         "gain_weight": 1.0e5,
         "gain_tolerance": 5.0,  # ||K_t - K_i||_F success bound [N/m]
-        # terminal cost phi = goal_weight * ||x_N - demo.goal||^2 on the final state (0: none, as in the paper)
+        # terminal cost phi = goal_weight * ||x_N - demo.goal||^2 on the final state (0: none, as
+        # in the paper)
         "goal_weight": 0.0,
         "goal_tolerance": 0.02,  # goal success radius of the coupling task [m]
         # coupling: a straight corridor through corridor[0] and corridor[1]; cost on the distances
@@ -96,7 +102,8 @@ DEFAULTS: dict[str, Any] = {
         "corridor": [[0.0, 0.0], [1.0, 1.0]],
         "corridor_weight": 1.0e7,  # w_c on y^2 + y_d^2 at every step
         "corridor_tolerance": 0.01,  # success: |y| within this at every step [m]
-        "stiffness_weight": 1.0,  # w_K on tr(K_t) at every step (the effort of holding a stiffness)
+        # w_K on tr(K_t) at every step (the effort of holding a stiffness)
+        "stiffness_weight": 1.0,
         # radii of the boolean success tests of via-points-boolean: 1 cm to 50 cm in 1 cm steps
         "boolean_levels": [round(0.01 * i, 2) for i in range(1, 51)],
     },
@@ -121,8 +128,10 @@ TASK_PRESETS: dict[str, dict[str, Any]] = {
         "task": {"control_weight": 0.0},
         "experiment": {"algorithms": ["cpi2"]},
     },
-    # The mass crosses the last 0.21 m of a 45-degree corridor in a sideways push of 4 N and holds the
-    # goal in it for 0.25 s (see docs/science.md); the basis keeps the paper's density (10 per 0.5 s).
+    # The mass crosses the last 0.21 m of a 45-degree corridor in a sideways push of 4 N and holds
+    # the
+    # goal in it for 0.25 s (see docs/science.md); the basis keeps the paper's density (10 per 0.5
+    # s).
     "coupling": {
         "plant": {"duration": 0.75, "field": {"push": [0.0, 4.0], "stretch": [1.2, 3.0]}},
         "demo": {"duration": 0.5},
@@ -384,7 +393,10 @@ def validate(s: Mapping) -> None:
 
 
 def read_yaml_mapping(path: str | Path, what: str) -> dict:
-    """The mapping in the YAML file ``path`` (empty file: ``{}``); :class:`SettingsError` names ``what``."""
+    """Return the mapping in the YAML file ``path`` (empty file: ``{}``).
+
+    :class:`SettingsError` names ``what``.
+    """
     path = Path(path)
     try:
         data = yaml.safe_load(path.read_text())
@@ -459,8 +471,10 @@ def _dim_error(name: str, what: str, D: int, value: Any) -> SettingsError:
 
 
 def _check_dimensions(s: Mapping) -> None:
-    """Every setting of D numbers against D = len(demo.start): the plant's and the demonstration's
-    always, the force field's when it acts, a task's when the task uses it.
+    """Every setting of D numbers against D = len(demo.start).
+
+    The plant's and the demonstration's always, the force field's when it acts, a task's when the
+    task uses it.
     """
     D = n_dof(s)
     if D < 1:
@@ -502,7 +516,10 @@ def _check_dimensions(s: Mapping) -> None:
 
 
 def _check_task_dimensions(task: Mapping, D: int) -> None:
-    """The task's points and set points: well formed always, of D numbers where the task uses them."""
+    """Return the task's points and set points.
+
+    Well formed always, of D numbers where the task uses them.
+    """
     name = task.get("name")
     pts, gains, c = task["via_points"], task["via_gains"], task["corridor"]
     d = D if name in ("via-points", "via-points-boolean", None) else len(pts[0]) if pts else 0

@@ -1,6 +1,6 @@
-"""Symmetric stiffness matrices by their free entries, and the projection that keeps them SPS.
+r"""Symmetric stiffness matrices by their free entries, and the projection that keeps them SPS.
 
-A symmetric :math:`D \\times D` matrix :math:`K_j` has :math:`D(D+1)/2` free entries, stored in
+A symmetric :math:`D \times D` matrix :math:`K_j` has :math:`D(D+1)/2` free entries, stored in
 row-major upper-triangle order :math:`(k_{11}, k_{12}, .., k_{1D}, k_{22}, .., k_{DD})`; for
 :math:`D = 2` that is :math:`(k_{11}, k_{12}, k_{22})`.  The projection clips eigenvalues at a
 floor (see :func:`project_spd`); in the plane the smallest eigenvalue has a closed form, which
@@ -16,12 +16,12 @@ import numpy as np
 
 
 def n_free(n_dof: int) -> int:
-    """:math:`D(D+1)/2`, the number of free entries of a symmetric :math:`D \\times D` matrix."""
+    r""":math:`D(D+1)/2`, the number of free entries of a symmetric :math:`D \times D` matrix."""
     return n_dof * (n_dof + 1) // 2
 
 
 def dof_of_free(count: int) -> int:
-    """The :math:`D` with :math:`D(D+1)/2 =` ``count``; ValueError if there is none."""
+    """Return the :math:`D` with :math:`D(D+1)/2 =` ``count``; ValueError if there is none."""
     D = int(round((math.sqrt(8 * count + 1) - 1) / 2))
     if D < 1 or n_free(D) != count:
         raise ValueError(f"{count} free entries are not those of a symmetric matrix")
@@ -69,8 +69,10 @@ def min_eigenvalue_2x2(K: np.ndarray) -> np.ndarray:
 
 
 def min_eigenvalue_free(k: np.ndarray) -> np.ndarray:
-    """:func:`min_eigenvalue` of the matrices with free entries ``k`` (..., D(D+1)/2); in the plane
-    straight from :math:`(k_{11}, k_{12}, k_{22})`, the same numbers as from the matrix.
+    """:func:`min_eigenvalue` of the matrices with free entries ``k`` (..., D(D+1)/2).
+
+    In the plane straight from :math:`(k_{11}, k_{12}, k_{22})`, the same numbers as from the
+    matrix.
     """
     if k.shape[-1] == 3:
         a, b, c = k[..., 0], k[..., 1], k[..., 2]
@@ -135,10 +137,12 @@ def _lift_to_floor(kc: np.ndarray, floor: float) -> np.ndarray:
 
 
 def project_spd_diagonal(k: np.ndarray, floor: float) -> np.ndarray:
-    """Like :func:`project_spd` for the ``diagonal`` structure: the off-diagonal entries never change.
+    """Like :func:`project_spd` for the ``diagonal`` structure.
 
-    A matrix with no off-diagonal term gets its diagonal clipped at ``floor`` (its eigenvalue clip);
-    one with frozen off-diagonal terms and an eigenvalue below the floor is shifted,
+    The off-diagonal entries never change.
+
+    A matrix with no off-diagonal term gets its diagonal clipped at ``floor`` (its eigenvalue
+    clip); one with frozen off-diagonal terms and an eigenvalue below the floor is shifted,
     :math:`K + sI` with :math:`s` the shortfall, which lifts the smallest eigenvalue onto the floor
     and keeps the eigenvectors.  Matrices at or above the floor are returned bit for bit.
     """

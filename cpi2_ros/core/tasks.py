@@ -1,9 +1,9 @@
-"""Tasks: per-step cost (PI² family), per-step reward (PoWER) and the success test.
+r"""Tasks: per-step cost (PI² family), per-step reward (PoWER) and the success test.
 
 A task reads a :class:`~cpi2_ros.core.engine.Trajectory` (positions ``x`` (B, N+1, D), commands
 ``a`` (B, N, D), applied stiffness ``K`` (B, N, D, D)), whether it came from the engine or was
 rebuilt from recorded ROS messages.  All coordinates come from the settings, points of
-:math:`D` numbers and :math:`D \\times D` set points.
+:math:`D` numbers and :math:`D \times D` set points.
 """
 
 from __future__ import annotations
@@ -16,12 +16,13 @@ from .dynamics import across_basis
 
 
 class Task:
-    """Base class: via times on the step grid, the quadratic control cost and the terminal cost.
+    r"""Base class: via times on the step grid, the quadratic control cost and the terminal cost.
 
-    :math:`r_t = q_t + \\frac12 \\ddot x_{t,d}^T R\\,\\ddot x_{t,d}` with :math:`R = rI`; the Dirac
-    deltas of the paper become the steps :math:`i = t_v/\\Delta t`.  The terminal cost of eq. (4),
-    :math:`\\phi_{t_N} = w_g\\|g - x_{t_N}\\|^2` on the final state (``task.goal_weight``, goal
-    ``demo.goal``), is added to the last step's cost; the paper's tasks have none (:math:`w_g = 0`).
+    :math:`r_t = q_t + \frac12 \ddot x_{t,d}^T R\,\ddot x_{t,d}` with :math:`R = rI`; the Dirac
+    deltas of the paper become the steps :math:`i = t_v/\Delta t`.  The terminal cost of eq. (4),
+    :math:`\phi_{t_N} = w_g\|g - x_{t_N}\|^2` on the final state (``task.goal_weight``, goal
+    ``demo.goal``), is added to the last step's cost; the paper's tasks have none (:math:`w_g =
+    0`).
     """
 
     name = "task"
@@ -34,15 +35,16 @@ class Task:
         self.power_lambda = float(settings["learner"]["power_lambda"])
         self.goal = np.asarray(settings["demo"]["goal"], float)
         self.goal_weight = float(t["goal_weight"])
-        # the Trajectory fields the task reads: positions and commands; the last reference for a goal
+        # the Trajectory fields the task reads: positions and commands; the last reference for a
+        # goal
         self.fields = frozenset({"x", "a"} | ({"x_ref"} if self.goal_weight else set()))
 
     def goal_error(self, traj) -> np.ndarray:
-        """:math:`\\|g - x_{t_N}\\|` [m], the distance of the final state from the goal, (B,)."""
+        r""":math:`\|g - x_{t_N}\|` [m], the distance of the final state from the goal, (B,)."""
         return np.linalg.norm(traj.x[:, -1] - self.goal, axis=-1)
 
     def terminal_cost(self, traj) -> np.ndarray:
-        """:math:`\\phi_{t_N} = w_g(\\|g - x_{t_N}\\|^2 + \\|g - x_{t_{N-1},d}\\|^2)`, shape (B,).
+        r""":math:`\phi_{t_N} = w_g(\|g - x_{t_N}\|^2 + \|g - x_{t_{N-1},d}\|^2)`, shape (B,).
 
         The second term is on the last reference: held with the last stiffness, it is where the
         mass comes to rest, so the motion ends *at* the goal rather than passing through it.
@@ -71,9 +73,9 @@ class Task:
         return r
 
     def step_rewards(self, traj) -> np.ndarray:
-        """PoWER's reward :math:`\\tilde r_t = \\sum_v \\delta(t - t_v) \\exp(-q_v/\\lambda)`, (B, N).
+        r"""PoWER's reward :math:`\tilde r_t = \sum_v \delta(t - t_v) \exp(-q_v/\lambda)`, (B, N).
 
-        With a terminal cost, :math:`\\exp(-\\phi_{t_N}/\\lambda)` is added at the last step.
+        With a terminal cost, :math:`\exp(-\phi_{t_N}/\lambda)` is added at the last step.
         """
         r = np.zeros(traj.a.shape[:2])
         np.add.at(
@@ -84,7 +86,7 @@ class Task:
         return r
 
     def total_cost(self, traj) -> np.ndarray:
-        """:math:`\\sum_t r_t`, the cost reported as the noiseless cost, shape (B,)."""
+        r""":math:`\sum_t r_t`, the cost reported as the noiseless cost, shape (B,)."""
         return self.step_costs(traj).sum(axis=-1)
 
     def success(self, traj) -> np.ndarray:
@@ -92,7 +94,10 @@ class Task:
         return self.succeeded(self.errors(traj))
 
     def succeeded(self, errors: np.ndarray) -> np.ndarray:
-        """:meth:`success` from the :meth:`errors` already computed: every error within the tolerance."""
+        """:meth:`success` from the :meth:`errors` already computed.
+
+        Every error within the tolerance.
+        """
         return np.all(errors <= self.tolerance, axis=-1)
 
     def evaluate(self, traj) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -102,7 +107,10 @@ class Task:
 
 
 class ViaPoints(Task):
-    """Pass :math:`p_v \\in R^D` at :math:`t_v`: :math:`q = w\\|p_v - x_{t_v}\\|^2`; success within ``tolerance``."""
+    r"""Pass :math:`p_v \in R^D` at :math:`t_v`: :math:`q = w\|p_v - x_{t_v}\|^2`.
+
+    Success within ``tolerance``.
+    """
 
     name = "via-points"
 
@@ -121,9 +129,9 @@ class ViaPoints(Task):
 
 
 class ViaPointsBoolean(ViaPoints):
-    """Via-points with a cost built only from boolean success tests.
+    r"""Via-points with a cost built only from boolean success tests.
 
-    :math:`q_v = w \\sum_\\ell [\\|p_v - x_{t_v}\\| > \\rho_\\ell]` over the radii
+    :math:`q_v = w \sum_\ell [\|p_v - x_{t_v}\| > \rho_\ell]` over the radii
     ``task.boolean_levels``: piecewise constant, with no gradient anywhere.  A single boolean
     (one radius) gives no learning signal from a demonstration that misses every via-point, so
     the cost counts failed tests over halving radii.  Success is the ordinary ``tolerance`` test.
@@ -140,7 +148,10 @@ class ViaPointsBoolean(ViaPoints):
 
 
 class ViaGains(Task):
-    """Reach :math:`K_v \\in R^{D \\times D}` at :math:`t_v`: :math:`q = w\\|K_v - K_{t_v}\\|_F^2`; success within ``gain_tolerance``."""
+    r"""Reach :math:`K_v \in R^{D \times D}` at :math:`t_v`: :math:`q = w\|K_v - K_{t_v}\|_F^2`.
+
+    Success within ``gain_tolerance``.
+    """
 
     name = "via-gains"
 
@@ -159,24 +170,24 @@ class ViaGains(Task):
 
 
 class Coupling(Task):
-    """Move along a slanted corridor, cheaply: a task where the coupling term of :math:`K_t` pays.
+    r"""Move along a slanted corridor, cheaply: a task where the coupling term of :math:`K_t` pays.
 
     With the corridor's start :math:`c`, an orthonormal basis :math:`n_1..n_{D-1}` of the
     directions across it (in the plane its unit normal :math:`n = (-e_2, e_1)`), the squared
-    across-distance :math:`y_{t_i}^2 = \\sum_k (n_k^T(x_{t_{i+1}} - c))^2` of the state each
+    across-distance :math:`y_{t_i}^2 = \sum_k (n_k^T(x_{t_{i+1}} - c))^2` of the state each
     command leads to, the same :math:`y_{t_i,d}^2` of the reference :math:`x_{t_i,d}`, and the
     goal :math:`g` (``demo.goal``),
 
     .. math::
-        r_{t_i} = w_c\\,(y_{t_i}^2 + y_{t_i,d}^2) + w_K\\,\\mathrm{tr}\\,K_{t_i}
-                  + \\tfrac12\\ddot x_{t_i,d}^T R\\,\\ddot x_{t_i,d},\\qquad
-        \\phi_{t_N} = w_g\\|g - x_{t_N}\\|^2
+        r_{t_i} = w_c\,(y_{t_i}^2 + y_{t_i,d}^2) + w_K\,\mathrm{tr}\,K_{t_i}
+                  + \tfrac12\ddot x_{t_i,d}^T R\,\ddot x_{t_i,d},\qquad
+        \phi_{t_N} = w_g\|g - x_{t_N}\|^2
 
     (``task.corridor_weight``, ``task.stiffness_weight``, ``task.control_weight``,
     ``task.goal_weight``).  Deviation *along* the corridor costs nothing, stiffness costs in every
-    direction.  Success: :math:`\\max_i |y_{t_i}| \\le` ``task.corridor_tolerance`` and
-    :math:`\\|g - x_{t_N}\\| \\le` ``task.goal_tolerance``.  PoWER's reward is
-    :math:`\\tilde r_t = \\exp(-r_t/\\lambda)` at every step (the terminal cost in the last one).
+    direction.  Success: :math:`\max_i |y_{t_i}| \le` ``task.corridor_tolerance`` and
+    :math:`\|g - x_{t_N}\| \le` ``task.goal_tolerance``.  PoWER's reward is
+    :math:`\tilde r_t = \exp(-r_t/\lambda)` at every step (the terminal cost in the last one).
     """
 
     name = "coupling"
@@ -198,7 +209,7 @@ class Coupling(Task):
         )
 
     def _across_squared(self, x: np.ndarray) -> np.ndarray:
-        """:math:`\\sum_k (n_k^T(x - c))^2` for positions (..., D), summed in :math:`k` order."""
+        r""":math:`\sum_k (n_k^T(x - c))^2` for positions (..., D), summed in :math:`k` order."""
         r = x - self.corridor_start
         y2 = np.zeros(x.shape[:-1])
         for k, n in enumerate(self.across_basis):
@@ -207,8 +218,9 @@ class Coupling(Task):
         return y2
 
     def across(self, traj) -> np.ndarray:
-        """:math:`y_{t_i}`, the distance across the corridor after each command, (B, N); signed
-        (along :math:`n`) in the plane.
+        """:math:`y_{t_i}`, the distance across the corridor after each command, (B, N).
+
+        Signed (along :math:`n`) in the plane.
         """
         if len(self.across_basis) == 1:
             return (traj.x[:, 1:] - self.corridor_start) @ self.across_basis[0]
@@ -243,5 +255,5 @@ TASK_CLASSES = {c.name: c for c in (ViaPoints, ViaPointsBoolean, ViaGains, Coupl
 
 
 def make_task(settings: Mapping) -> Task:
-    """The task named ``settings['task']['name']``."""
+    """Return the task named ``settings['task']['name']``."""
     return TASK_CLASSES[settings["task"]["name"]](settings)

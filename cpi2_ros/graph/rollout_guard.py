@@ -1,5 +1,7 @@
-"""Plain-Python guards of the rollout protocol: which ``rollout/start`` and policy a worker obeys,
-and how long the learner waits for a rollout.  No ROS imports: the nodes call these.
+"""Plain-Python guards of the rollout protocol.
+
+Which ``rollout/start`` and policy a worker obeys, and how long the learner waits for a rollout.
+No ROS imports: the nodes call these.
 
 **Check values.**  A start is the record ``[rollout_id, n_steps, t_floor_ns, token, queue,
 check]``; ``check`` is a 64-bit BLAKE2b MAC of the other five, keyed by the token.  A policy
@@ -48,7 +50,7 @@ def start_check(token: int, rollout_id: int, n_steps: int, t_floor_ns: int, queu
 def start_record(
     token: int, rollout_id: int, n_steps: int, t_floor_ns: int, queue: int
 ) -> tuple[int, ...]:
-    """The six numbers of a ``rollout/start`` the learner sends."""
+    """Return the six numbers of a ``rollout/start`` the learner sends."""
     return (
         rollout_id,
         n_steps,
@@ -161,7 +163,7 @@ class StallTimeout:
         self._sorted: list[float] = []
 
     def observe(self, duration: float) -> None:
-        """A completed rollout took ``duration`` seconds."""
+        """Return a completed rollout took ``duration`` seconds."""
         if len(self._recent) == self._recent.maxlen:
             self._sorted.remove(self._recent[0])
         self._recent.append(float(duration))
@@ -176,7 +178,7 @@ class StallTimeout:
         return s[m] if len(s) % 2 else 0.5 * (s[m - 1] + s[m])
 
     def limit(self, attempts: int = 1) -> float:
-        """The allowance [s] of a rollout on its ``attempts``-th attempt."""
+        """Return the allowance [s] of a rollout on its ``attempts``-th attempt."""
         if len(self._sorted) < self.warmup:
             return self.cap
         base = max(self.floor, self.factor * self.median)

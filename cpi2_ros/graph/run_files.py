@@ -53,7 +53,9 @@ def atomic_write_json(path: Path, data: Any, indent: int | None = 1) -> None:
 
 
 def _new_temporary(path: Path) -> tuple[int, str]:
-    """A new file ``.NAME.XXXXXXXX`` beside ``path``, opened for writing: ``(fd, its path)``.
+    """Return a new file ``.NAME.XXXXXXXX`` beside ``path``, opened for writing.
+
+    ``(fd, its path)``.
 
     Created with mode 0666 less the umask, as ``open()`` creates files (``tempfile.mkstemp``
     makes them 0600, which the rename would hand on to ``path``).
@@ -86,7 +88,7 @@ def atomic_write_text(path: Path, text: str) -> None:
 
 
 def encode_state(state: dict) -> dict:
-    """A learner ``state_dict`` as JSON-able data (arrays tagged, exact round trip).
+    """Return a learner ``state_dict`` as JSON-able data (arrays tagged, exact round trip).
 
     Numeric arrays go as base64 of their little-endian bytes: printing the reused rollouts'
     costs as decimal floats took most of a checkpoint's write (0.7 ms a time).
@@ -182,7 +184,9 @@ class OrderedWrites:
 
 
 def read_json_lines(path: Path, count: int) -> list:
-    """The first ``count`` JSON lines of ``path``; ValueError if it holds fewer (or they do not parse).
+    """Return the first ``count`` JSON lines of ``path``.
+
+    ValueError if it holds fewer (or they do not parse).
 
     Lines after them (an epoch appended after the last checkpoint, perhaps cut short) are ignored.
     """
@@ -261,7 +265,7 @@ class EpochCommit:
 
 
 def bag_epoch(path: Path) -> int | None:
-    """The epoch of a finished bag's file name ``epoch_NNNN.mcap``, else None."""
+    """Return the epoch of a finished bag's file name ``epoch_NNNN.mcap``, else None."""
     m = _BAG_NAME.fullmatch(Path(path).name)
     return int(m.group(1)) if m else None
 

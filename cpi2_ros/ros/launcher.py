@@ -66,14 +66,17 @@ class Child:
 
 
 def pick_domain_id() -> int:
-    """A domain id for this run: ``ROS_DOMAIN_ID`` if set, else one derived from the pid (10..99)."""
+    """Return a domain id for this run.
+
+    ``ROS_DOMAIN_ID`` if set, else one derived from the pid (10..99).
+    """
     if os.environ.get("ROS_DOMAIN_ID"):
         return int(os.environ["ROS_DOMAIN_ID"])
     return 10 + os.getpid() % 90
 
 
 def graph_env(domain_id: int | None = None) -> dict:
-    """The environment of the graph's processes: own domain, localhost discovery by default."""
+    """Return the environment of the graph's processes: own domain, localhost discovery by default."""
     env = dict(os.environ)
     env["ROS_DOMAIN_ID"] = str(pick_domain_id() if domain_id is None else domain_id)
     env.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
@@ -90,7 +93,7 @@ def _ros_list(values: Sequence) -> str:
 
 
 def _ros_value(value) -> str:
-    """A parameter value as ``-p name:=VALUE`` spells it (the ROS CLI reads it as YAML)."""
+    """Return a parameter value as ``-p name:=VALUE`` spells it (the ROS CLI reads it as YAML)."""
     if isinstance(value, bool):
         return "true" if value else "false"
     if isinstance(value, (list, tuple)):
@@ -130,8 +133,10 @@ def worker_namespaces(n: int) -> list[str]:
 
 
 def step_offer(recorded: Sequence[str], step_reliability: str | None = None) -> str:
-    """The workers' per-step QoS offer: ``step_reliability``, else reliable when a per-step topic
-    the learner must see every step of is recorded (the lockstep loop resends what best effort loses).
+    """Return the workers' per-step QoS offer.
+
+    ``step_reliability``, else reliable when a per-step topic the learner must see every step of is
+    recorded (the lockstep loop resends what best effort loses).
     """
     if step_reliability is None:
         step_reliability = (
@@ -202,7 +207,7 @@ def learner_parameters(
 
 
 def new_run_token() -> int:
-    """A token for one run's policies and starts: its workers obey only that run's learner."""
+    """Return a token for one run's policies and starts: its workers obey only that run's learner."""
     return secrets.randbits(47) + 1
 
 
@@ -306,7 +311,8 @@ def run_graph(
     if not resume or not settings_file.exists():
         import yaml
 
-        # The learner reads the very settings this process resolved (the experiment keys are its parameters).
+        # The learner reads the very settings this process resolved (the experiment keys are its
+        # parameters).
         written = {k: v for k, v in settings.items() if k != "experiment"}
         written["task"] = {k: v for k, v in settings["task"].items() if k != "name"}
         settings_file.write_text(yaml.safe_dump(written, sort_keys=False))

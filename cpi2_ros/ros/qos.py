@@ -20,7 +20,7 @@ STEP_RELIABILITIES = dict(
 
 
 def step_qos(reliability: str = "best_effort") -> QoSProfile:
-    """The per-step topics' QoS with ``reliability`` (a key of :data:`STEP_RELIABILITIES`)."""
+    """Return the per-step topics' QoS with ``reliability`` (a key of :data:`STEP_RELIABILITIES`)."""
     return QoSProfile(
         history=HistoryPolicy.KEEP_LAST,
         depth=1000,
@@ -66,7 +66,8 @@ CLOCK_QOS = QoSProfile(
     reliability=ReliabilityPolicy.RELIABLE,
     durability=DurabilityPolicy.VOLATILE,
 )
-# The learner's polled per-step subscriptions' reader queue: several rollouts' worth between two polls.
+# The learner's polled per-step subscriptions' reader queue: several rollouts' worth between two
+# polls.
 RECORD_QOS = QoSProfile(
     history=HistoryPolicy.KEEP_LAST,
     depth=20000,

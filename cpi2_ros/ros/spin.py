@@ -1,4 +1,7 @@
-"""Running nodes in a process: the executor, the spin loop, a clean shutdown (and a watchdog on it)."""
+"""Running nodes in a process.
+
+The executor, the spin loop, a clean shutdown (and a watchdog on it).
+"""
 
 from __future__ import annotations
 
