@@ -95,7 +95,7 @@ def _plain(value):
 
 
 def load_skill(source: str | Path, epoch: int | None = None) -> Skill:
-    """The skill of a run folder (the final epoch's mean, or ``epoch``'s) or of an epoch bag."""
+    """Return the skill of a run folder (the final epoch's mean, or ``epoch``'s) or of a bag."""
     path = Path(source).expanduser()
     if path.is_dir():
         return _from_run(path, epoch)
@@ -233,8 +233,10 @@ def _from_bag(path: Path, epoch: int | None) -> Skill:
 
 
 def basis_of(structure: dict) -> dict:
-    """Centres and standard deviation of the basis Gaussians, :math:`c_j = jT/(P-1)`,
-    :math:`\\sigma = w\\,T/(P-1)` with :math:`T = N\\Delta t` (:func:`cpi2_ros.core.basis.make_basis`).
+    r"""Return the centres and standard deviation of the basis Gaussians.
+
+    :math:`c_j = jT/(P-1)`, :math:`\sigma = w\,T/(P-1)` with :math:`T = N\Delta t`
+    (:func:`cpi2_ros.core.basis.make_basis`).
     """
     n, dt, p, width = (
         int(structure['n_steps']),
@@ -251,12 +253,13 @@ def basis_of(structure: dict) -> dict:
 
 
 def time_series(skill: Skill, rate_hz: float | None = None, interpolation: str = 'linear') -> dict:
-    """:math:`t, x_{t,d}, \\dot x_{t,d}, K_t, D_t` at ``rate_hz`` (default the graph's, :math:`1/\\Delta t`).
+    r"""Sample :math:`t, x_{t,d}, \dot x_{t,d}, K_t, D_t` at ``rate_hz``.
 
-    Sample :math:`k` is at :math:`t_k = k/f`, :math:`k = 0..M-1`, :math:`M = \\lfloor T f\\rceil`,
-    and takes the schedule at the fractional step :math:`s = t_k/\\Delta t`, interpolated linearly
-    between steps or held (the value of step :math:`\\lfloor s\\rfloor`, what the simulated
-    controller applies through a step); past the last step the last value is held.
+    The rate defaults to the graph's, :math:`1/\Delta t`.  Sample :math:`k` is at
+    :math:`t_k = k/f`, :math:`k = 0..M-1`, :math:`M = \lfloor T f\rceil`, and takes the schedule at
+    the fractional step :math:`s = t_k/\Delta t`, interpolated linearly between steps or held (the
+    value of step :math:`\lfloor s\rfloor`, what the simulated controller applies through a step);
+    past the last step the last value is held.
     """
     if interpolation not in INTERPOLATIONS:
         raise ExportError(

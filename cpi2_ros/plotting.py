@@ -234,7 +234,7 @@ def _corridor(ax, settings: Mapping) -> None:
 
 
 def _field_view(ax, settings: Mapping, x: np.ndarray, K: np.ndarray, colour: str) -> None:
-    """The path from shortly before the force field on, its ellipses every 10 steps, zoomed in."""
+    """Draw the path from shortly before the force field on, its ellipses every 10 steps."""
     f = settings["plant"]["field"]
     a, b = np.asarray(f["start"], float), np.asarray(f["end"], float)
     s = (x - a) @ ((b - a) / np.linalg.norm(b - a))
@@ -335,8 +335,9 @@ def _cube(ax, pts: np.ndarray) -> None:
 
 
 def _field_stretch_3d(ax, settings: Mapping, zoom: bool) -> np.ndarray:
-    """The corridor's centre line (from just before the field on, when ``zoom``) and the stretch where
-    the force field acts; returns the stretch's ends.
+    """Draw the corridor's centre line and the stretch where the force field acts.
+
+    The line starts just before the field when ``zoom``.  Returns the stretch's ends.
     """
     c, end = np.asarray(settings["task"]["corridor"], float)
     f = settings["plant"]["field"]

@@ -159,7 +159,7 @@ def learner_exited(event, context):
 
 
 def graph(context):
-    """The nodes for the arguments' values, and the handler that ends the launch with the learner."""
+    """Return the nodes for the arguments' values, and the handler that ends with the learner."""
     arg = context.launch_configurations
     task, algorithm = arg['task'], arg['algorithm']
     if task not in TASKS or algorithm not in ALGORITHMS:

@@ -1,6 +1,8 @@
 #!/usr/bin/env python3
-"""Merge the results.json of several run folders (e.g. `cpi2 run` with different seeds) into one
-results.json and Fig. 1, so that graph runs can be compared like `cpi2 reproduce` output.
+"""Merge the results.json of several run folders into one results.json and Fig. 1.
+
+The runs (e.g. `cpi2 run` with different seeds) can then be compared like `cpi2 reproduce`
+output.
 
     scripts/plot_runs.py runs/seed0 runs/seed1 runs/seed2 --out runs/merged
 """

@@ -569,7 +569,7 @@ class Fuzzer:
         return self.policy_kind, {k: np.array(v, float) for k, v in self.policy_fields.items()}
 
     def policy(self, category: str):
-        """A policy message of ``category`` (see the module docstring for what makes it safe)."""
+        """Return a policy message of ``category`` (the module docstring says what makes it safe)."""
         import numpy as np
         from msg_helpers import pack_record
 
@@ -942,7 +942,7 @@ class Fuzzer:
         return UInt64MultiArray(data=array.array("Q", d))
 
     def raw_cdr(self, topic: str) -> bytes:
-        """Serialized bytes no subscriber can decode.
+        """Return serialized bytes no subscriber can decode.
 
         Random, a CDR header and random bytes, or a well-formed fuzz message cut short (never a
         mutation, which could make a bad message valid).
@@ -1121,8 +1121,10 @@ CATEGORIES = sorted({c for _, c, _, _ in CASES})
 
 
 def with_check(kind: str, fields: dict) -> dict:
-    """``fields`` with the check value of a record carrying them (a finite integer token, else none
-    can be computed): the fuzzer's policies reach the validators behind the check.
+    """Return ``fields`` with the check value of a record carrying them.
+
+    The token must be a finite integer, else no check value can be computed: the fuzzer's policies
+    reach the validators behind the check.
     """
     import numpy as np
 

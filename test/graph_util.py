@@ -84,8 +84,9 @@ class Output:
 
 
 def communicate(proc: subprocess.Popen, stall_s: float = STALL_S) -> str:
-    """``proc.communicate()`` for a process with a text stdout pipe, with a deadline that moves
-    with its output (:class:`Output`).
+    """Run ``proc.communicate()`` with a deadline that moves with its output (:class:`Output`).
+
+    For a process with a text stdout pipe.
     """
     return Output(proc).wait(stall_s)
 

@@ -206,8 +206,10 @@ def test_task_and_field_settings_are_checked_where_used():
 @pytest.mark.parametrize("D", [1, 3])
 @pytest.mark.parametrize("kind", ["cdmp", "dmp"])
 def test_policy_messages_in_any_dimension(D, kind):
-    """A D-dimensional policy's fields pass validate_policy (for that D), rebuild the same theta, and are
-    refused as another D or with a non-SPS / asymmetric K_j.
+    """Check a D-dimensional policy's fields against validate_policy for that D.
+
+    They pass, rebuild the same theta, and are refused as another D or with a non-SPS or asymmetric
+    K_j.
     """
     policy, theta = make_policy(load_settings("via-points", PRESET[D]), kind)
     fields = policy_fields(policy, theta, 7)

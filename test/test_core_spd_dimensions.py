@@ -162,8 +162,9 @@ def test_structures_freeze_their_entries_in_any_dimension(D, ex, n, seed):
     n_updates=st.integers(1, 6),
 )
 def test_learner_means_stay_spd_in_any_dimension(D, floor, structure, algorithm, seed, n_updates):
-    """After PI² / PoWER updates with random costs or rewards every mean K_j is SPS above the floor
-    (from an indefinite start too), and frozen entries never move.
+    """Check that PI² / PoWER updates keep every mean K_j SPS above the floor.
+
+    With random costs or rewards, from an indefinite start too; frozen entries never move.
     """
     rng = np.random.default_rng(seed)
     policy = cdmp(D, floor, structure)

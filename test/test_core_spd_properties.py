@@ -44,7 +44,7 @@ def thetas(draw, n_theta):
 
 
 def tol(K):
-    """Rounding allowance of an eigenvalue clip: a few hundred ulps of the matrix scale."""
+    """Return the rounding allowance of an eigenvalue clip: a few hundred ulps of the scale."""
     return 1e-12 * (1.0 + np.abs(K).max(axis=(-2, -1)))
 
 

@@ -252,8 +252,9 @@ def test_resume_after_a_kill_at_each_commit_step(
 
 
 def test_fresh_run_refuses_a_folder_holding_a_run(crashed, tmp_path):
-    """A learner started without resume in another run's folder stops with one clear line and
-    leaves its files as they were.
+    """Check a learner started without resume in another run's folder.
+
+    It stops with one clear line and leaves the files as they were.
     """
     out = tmp_path / "run"
     shutil.copytree(crashed("bag@2"), out, symlinks=True)

@@ -31,7 +31,7 @@ from cpi2_ros.export import (
 
 
 def _skill(kind='cdmp', task='via-points', seed=0):
-    """The initial policy of ``task``, moved a little so that nothing is symmetric by accident."""
+    """Return the initial policy of ``task``, moved a little so that nothing is symmetric."""
     s = load_settings(task)
     policy, theta = make_policy(s, kind)
     theta = policy.project(theta + np.random.default_rng(seed).normal(0, 0.01, theta.shape))

@@ -222,8 +222,9 @@ def test_graph_matches_readme_tables(graph_snapshot):
     "node", ["simulator_node", "impedance_controller_node", "learner_node", "worker"]
 )
 def test_node_runs_alone_with_parameters(node, tmp_path):
-    """Each console script starts on its own with -p overrides and stops cleanly on SIGINT
-    (``worker``: both nodes in one process, each taking the parameters it declares).
+    """Check that each console script starts alone with -p overrides and stops on SIGINT.
+
+    ``worker``: both nodes in one process, each taking the parameters it declares.
     """
     param = {
         "simulator_node": "mass:=2.5",
@@ -381,8 +382,9 @@ def test_every_algorithm_and_task_through_the_graph(task, algorithm, rollouts, r
 
 
 def test_simulator_node_field_is_the_core_plant(tmp_path):
-    """The simulator started with the launcher's parameters for the coupling task steps exactly like the
-    core plant of those settings (the force field included).
+    """Check that the simulator steps exactly like the core plant, force field included.
+
+    It is started with the launcher's parameters for the coupling task.
     """
     import rclpy
     from rclpy.context import Context
@@ -417,8 +419,10 @@ def test_simulator_node_field_is_the_core_plant(tmp_path):
 
 
 def test_coupling_task_through_the_graph_equals_reproduce(tmp_path):
-    """`cpi2 run --task coupling --rollouts 60 --seed 3` gives `cpi2 reproduce`'s noiseless costs (the
-    force field acts in the simulator node as in the engine; the learner checks every report against it).
+    """Check `cpi2 run --task coupling --rollouts 60 --seed 3` against `cpi2 reproduce`.
+
+    The noiseless costs agree: the force field acts in the simulator node as in the engine, and the
+    learner checks every report against it.
     """
     out, domain = tmp_path / "run", fresh_domain_id()
     proc = cpi2(

@@ -117,8 +117,10 @@ def _mutations(record):
 
 
 def test_a_changed_copy_of_a_start_aborts_nothing(sim):
-    """Each field of a captured start changed (token kept or not), or the start sent again
-    unchanged: the running rollout goes on, nothing is queued, each copy is counted.
+    """Check that copies of a captured start change nothing.
+
+    Each field changed (token kept or not), or the start sent again unchanged: the running rollout
+    goes on, nothing is queued, each copy is counted.
     """
     from cpi2_ros.graph.rollout_guard import start_record
 
@@ -165,8 +167,9 @@ def test_starts_must_carry_newer_rollout_ids(sim):
 
 
 def test_a_changed_copy_of_a_policy_is_refused(ctl):
-    """A captured policy with any one number changed by one ulp (token kept) never reaches the
-    controller's schedules; the original is taken.
+    """Check that a policy with any number changed by one ulp never reaches the schedules.
+
+    The copy keeps the token; the original is taken.
     """
     from cpi2_ros.core.experiment import Session
     from cpi2_ros.core.settings import load_settings
@@ -276,9 +279,11 @@ def test_a_policy_after_the_handed_over_one_does_not_overtake_it(ctl):
 
 
 def test_a_state_copy_with_another_rollout_id_does_not_move_the_controller_on(ctl):
-    """Copies of the running rollout's states with the rollout id changed to the one handed over
-    early (or a later one): the controller stays on its rollout and answers its next state; only
-    the next rollout's own first state (later in sim time) moves it on.
+    """Check copies of the running rollout's states with the rollout id changed.
+
+    The id is the one handed over early (or a later one): the controller stays on its rollout and
+    answers its next state; only the next rollout's own first state (later in sim time) moves it
+    on.
     """
     from cpi2_ros.core.experiment import Session
     from cpi2_ros.core.settings import load_settings
@@ -311,8 +316,10 @@ def test_a_state_copy_with_another_rollout_id_does_not_move_the_controller_on(ct
 
 
 def test_a_state_without_an_answer_is_sent_again(sim):
-    """A fresh graph may lose the first state (the simulator and the controller have not matched
-    yet): after about resend_s without a command the simulator sends the same state again.
+    """Check that the simulator sends a state again after about resend_s without a command.
+
+    A fresh graph may lose the first state (the simulator and the controller have not matched
+    yet).
     """
     sim._check_stall()
     assert sim.out["state"] == [] and sim.resends == 0  # idle: nothing to resend
@@ -431,9 +438,10 @@ def test_the_expected_next_state_is_checked_like_any_other(ctl):
 
 
 def test_a_stalled_rollout_gives_way_to_any_valid_start(sim):
-    """A start with a high rollout id whose rollout cannot run (no controller answers it) must not
-    wedge the simulator: once its state has gone unanswered and been sent again, a start with a
-    lower id (a restarted learner's) takes over.
+    """Check that a start whose rollout cannot run does not wedge the simulator.
+
+    The start has a high rollout id and no controller answers it: once its state has gone
+    unanswered and been sent again, a start with a lower id (a restarted learner's) takes over.
     """
     _start(sim, 10**9)
     _start(sim, 7)

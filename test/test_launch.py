@@ -87,7 +87,10 @@ def _stand_ins():
 
 @pytest.fixture()
 def launch(monkeypatch, tmp_path):
-    """``(description, stand-in classes, expand(**arguments) -> actions, default params file)``."""
+    """Return the description, stand-in classes, an expand function and the params file.
+
+    ``(description, stand-in classes, expand(**arguments) -> actions, default params file)``.
+    """
     modules, cls = _stand_ins()
     for name, module in modules.items():
         monkeypatch.setitem(sys.modules, name, module)

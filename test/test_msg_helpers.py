@@ -610,7 +610,7 @@ def test_measure_fill_speed():
 
 
 def _raw_batch(rng, n=40):
-    """Serialized state and command messages, as the learner's raw subscriptions receive them."""
+    """Return serialized state and command messages, as the raw subscriptions receive them."""
     s, c = mh.make_state_msg(), mh.make_command_msg()
     states, commands = [], []
     for i in range(n):
@@ -915,7 +915,9 @@ def _decoders():
     ),
 )
 def test_pack_is_the_serialized_message_and_unpack_reads_it(stamp, values):
-    """``pack`` gives bytes that deserialize to the filled template, ``unpack`` reads them back
+    """Check ``pack`` and ``unpack`` against the template and ``decode``.
+
+    ``pack`` gives bytes that deserialize to the filled template, ``unpack`` reads them back
     exactly, and both agree with ``decode`` on the serializer's own bytes.
     """
     for name, dec in _decoders().items():
@@ -1039,8 +1041,10 @@ def test_done_encoder_equals_make_done_msg():
 
 
 def test_specialised_unpack_equals_the_checked_method():
-    """The per-layout closures (``unpack``, ``unpacker(k)``) against ``FixedLayout.unpack`` itself,
-    on matching bytes, on other layouts that must take the checked path, and on garbage.
+    """Check the per-layout closures against ``FixedLayout.unpack`` itself.
+
+    ``unpack`` and ``unpacker(k)``, on matching bytes, on other layouts that must take the checked
+    path, and on garbage.
     """
     from msg_helpers.raw import FixedLayout
 

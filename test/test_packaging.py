@@ -287,11 +287,10 @@ def test_colcon_symlink_install(tmp_path_factory):
 
 
 def _can_build_editable_offline():
-    """True if this env's setuptools can build a PEP 660 editable wheel.
+    """Tell whether this env's setuptools can build a PEP 660 editable wheel.
 
-    That needs setuptools >= 64 plus bdist_wheel (built into setuptools >=
-    70.1, else the ``wheel`` package). Checked via metadata, without importing
-    setuptools here.
+    That needs setuptools >= 64 plus bdist_wheel (built into setuptools >= 70.1, else the ``wheel``
+    package). Checked via metadata, without importing setuptools here.
     """
 
     def version(dist):

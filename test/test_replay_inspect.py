@@ -101,9 +101,9 @@ EVERYTHING = "record:=['state','command','clock','stiffness','desired']"
 
 
 def _graph_run(tmp_path_factory, ros_env, rollouts: int, *learner_params: str) -> Path:
-    """Simulator, controller and a learner_node started by hand (as a ROS user would).
+    """Start a simulator, a controller and a learner_node by hand (as a ROS user would).
 
-    Workers whose per-step topics the learner records publish them reliably (README, Per-step QoS).
+    Workers whose per-step topics the learner records publish them reliably (step_reliability).
     """
     out = tmp_path_factory.mktemp('graph_run')
     logs = out.parent / f'{out.name}_logs'
@@ -168,7 +168,7 @@ def run_dir(tmp_path_factory, ros_env):
 
 @pytest.fixture(scope='module')
 def default_bag(tmp_path_factory, ros_env):
-    """The one epoch bag of a 10-rollout run with the default recording (no per-step topics)."""
+    """Return the epoch bag of a 10-rollout run with the default recording (no per-step topics)."""
     out = _graph_run(tmp_path_factory, ros_env, 10)
     return out / 'bags' / 'epoch_0000.mcap'
 
@@ -509,8 +509,10 @@ def test_foreign_and_corrupt_bags_do_not_raise(bags, tmp_path):
 
 
 def test_default_bag_is_inspected_from_its_reports_and_policies(default_bag):
-    """With no per-step topic recorded, inspect takes each rollout's states and commands from its
-    rollout/done report, K_t and x_d from its policy message, and reproduces every recorded cost.
+    """Check that inspect rebuilds rollouts from reports and reproduces every recorded cost.
+
+    With no per-step topic recorded, inspect takes each rollout's states and commands from its
+    rollout/done report, and K_t and x_d from its policy message.
     """
     r = inspect_bag(default_bag)
     assert r['complete'] and r['problems'] == [], r['problems']

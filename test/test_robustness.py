@@ -376,10 +376,12 @@ sys.exit(run_node(Skewed, sys.argv))
     ],
 )
 def test_a_worker_off_the_policy_or_the_plant_is_caught(tmp_path, fault, category, reason):
-    """The learner checks every reported command against the policy it sent, and every reported
-    state against the settings' plant: a controller with other gains (1 % stiffer), or a
-    simulator starting elsewhere (1 cm off; the computed-torque plant cancels mass and damping),
-    gets every rollout refused and re-run.
+    """Check that the learner refuses reports that do not follow from its policy and plant.
+
+    It checks every reported command against the policy it sent, and every reported state against
+    the settings' plant: a controller with other gains (1 % stiffer), or a simulator starting
+    elsewhere (1 cm off; the computed-torque plant cancels mass and damping), gets every rollout
+    refused and re-run.
     """
     import sys
     import threading
@@ -447,9 +449,10 @@ def test_a_worker_off_the_policy_or_the_plant_is_caught(tmp_path, fault, categor
 
 
 def test_hand_started_workers_in_other_namespaces(tmp_path):
-    """Workers started by hand, as on another host (README), in /worker_3 (two nodes) and /worker_7
-    (the composed ``worker``), each with its own clock topic: a learner listing them runs its
-    rollouts there, with the usual numbers.
+    """Check workers started by hand, as on another host, in /worker_3 and /worker_7.
+
+    /worker_3 has two nodes, /worker_7 the composed ``worker``, each with its own clock topic: a
+    learner listing them runs its rollouts there, with the usual numbers.
     """
     from graph_util import ros_env
 
@@ -651,8 +654,10 @@ def test_worker_pairs_are_pinned_to_one_cpu(pin, tmp_path):
 
 
 def test_recording_without_hidden_subscriptions_gives_the_same_results(tmp_path):
-    """On an rclpy that keeps its subscription list elsewhere, the learner's recording
-    subscriptions stay with the executor (spun, not polled): the same numbers and bags.
+    """Check a learner on an rclpy that keeps its subscription list elsewhere.
+
+    Its recording subscriptions stay with the executor (spun, not polled): the same numbers and
+    bags.
     """
     import sys
 

@@ -146,7 +146,10 @@ def test_foxglove_layout_names_only_what_the_bags_hold(run):
 
 
 def _evaluation_rollouts(bag: Path):
-    """The recorded rollouts of the bag's learned policy (its evaluation), with their stiffness and desired."""
+    """Return the recorded rollouts of the bag's learned policy, with stiffness and desired.
+
+    The rollouts of its evaluation.
+    """
     from cpi2_ros.bags import bag_summary
     from cpi2_ros.ros.bag_rollouts import read_rollouts, same_theta
 

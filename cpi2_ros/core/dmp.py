@@ -154,7 +154,10 @@ class GainScheduledDMP(Policy):
         return np.concatenate([np.full(D * P, exploration["dmp_weights"]), np.full(D * P, gains)])
 
     def fit(self, x, gains: np.ndarray) -> np.ndarray:
-        """Forcing weights by least squares on :math:`y^{free} + M w = x_{demo}`; ``gains`` (P, D)."""
+        """Fit the forcing weights by least squares on :math:`y^{free} + M w = x_{demo}`.
+
+        ``gains`` is (P, D).
+        """
         N = self.basis.n_steps
         w = np.linalg.lstsq(self.M, x[:N] - self.y_free, rcond=None)[0]
         return np.concatenate([w.ravel(), np.asarray(gains, float).ravel()])

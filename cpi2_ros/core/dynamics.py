@@ -55,11 +55,11 @@ and zero outside (:func:`cpi2_ros.core.laws.force_source`)."""
 
 
 def across_basis(e: np.ndarray) -> np.ndarray:
-    """An orthonormal basis :math:`n_1..n_{D-1}` (rows) of the directions across the unit axis ``e``.
+    r"""Return an orthonormal basis :math:`n_1..n_{D-1}` (rows) across the unit axis ``e``.
 
-    In the plane :math:`n_1 = (-e_2, e_1)`, the across direction of a planar push; in :math:`D \\ge 3`
-    the right singular vectors of :math:`e^T` beyond the first (the ridge is radial and a push
-    across is given as a vector, so nothing depends on which basis it is).
+    In the plane :math:`n_1 = (-e_2, e_1)`, the across direction of a planar push; in
+    :math:`D \ge 3` the right singular vectors of :math:`e^T` beyond the first (the ridge is radial
+    and a push across is given as a vector, so nothing depends on which basis it is).
     """
     e = np.asarray(e, float)
     D = e.shape[0]
@@ -173,7 +173,7 @@ class ForceField:
 
     @property
     def push_across(self) -> np.ndarray:
-        """The constant push across the axis as a :math:`D`-vector, :math:`\\sum_k f_{n,k} n_k` [N]."""
+        r"""Return the push across the axis as a :math:`D`-vector, :math:`\sum_k f_{n,k} n_k` [N]."""
         D = self.n_dof
         return np.asarray(self.params[2 * D + 3 : 3 * D + 2]) @ self.across
 
@@ -185,12 +185,12 @@ class ForceField:
 
 @dataclass(frozen=True)
 class PointMass:
-    """Point mass in :math:`D` dimensions, :math:`\\ddot x = (u - d\\dot x + F(x))/m` with
-    :math:`u = m\\ddot x_d + d\\dot x`.
+    r"""Point mass in :math:`D` dimensions, :math:`\ddot x = (u - d\dot x + F(x))/m`.
 
-    Integrated with semi-implicit (symplectic) Euler at step ``dt`` (:func:`point_mass_step_xy`
-    in the plane).  ``field`` is an optional :class:`ForceField` :math:`F(x)` the controller does
-    not know of; without one (the paper's plant) :math:`F = 0`.
+    The command is :math:`u = m\ddot x_d + d\dot x`, integrated with semi-implicit (symplectic)
+    Euler at step ``dt`` (:func:`point_mass_step_xy` in the plane).  ``field`` is an optional
+    :class:`ForceField` :math:`F(x)` the controller does not know of; without one (the paper's
+    plant) :math:`F = 0`.
     """
 
     mass: float = 1.0

@@ -170,8 +170,10 @@ class Session:
         self.mean_history.append(self.learner.mean.copy())
 
     def run_held(self, thetas: np.ndarray, seconds: float = SETTLE_S) -> Trajectory:
-        """Execute parameters (..., D) and then hold the last step's :math:`x_{t,d}` and :math:`K_t`
-        (with :math:`\\dot x_{t,d} = 0`) for ``seconds`` more: where the motion comes to rest.
+        r"""Execute parameters (..., D), then hold the last step's :math:`x_{t,d}` and :math:`K_t`.
+
+        They are held (with :math:`\dot x_{t,d} = 0`) for ``seconds`` more: where the motion comes to
+        rest.
         """
         sch = self.policy.schedules(thetas.reshape(-1, thetas.shape[-1]))
         n = int(round(seconds / self.plant.dt))

@@ -49,7 +49,10 @@ def basis_sum(h: np.ndarray, a: np.ndarray) -> np.ndarray:
 
 
 def no_field(D: int) -> tuple:
-    """A placeholder for the kernels' ``field`` argument of the right type (skipped: ``has_field`` False)."""
+    """Return a placeholder of the right type for the kernels' ``field`` argument.
+
+    It is skipped (``has_field`` False).
+    """
     return (0.0,) * len(field_layout(D))
 
 

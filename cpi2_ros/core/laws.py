@@ -81,10 +81,10 @@ def step_source(D: int) -> str:
 
 
 def field_layout(D: int) -> list[str]:
-    """The names of :attr:`ForceField.params <cpi2_ros.core.dynamics.ForceField.params>`, in order.
+    r"""Return the names of :attr:`ForceField.params <cpi2_ros.core.dynamics.ForceField.params>`.
 
-    ``o`` the axis' start, ``e`` its unit direction, ``beta`` :math:`\\beta`, ``w`` the width,
-    ``fe`` the push along, ``fn`` the push across in the across basis, ``n`` that basis
+    In order: ``o`` the axis' start, ``e`` its unit direction, ``beta`` :math:`\beta`, ``w`` the
+    width, ``fe`` the push along, ``fn`` the push across in the across basis, ``n`` that basis
     (:math:`D-1` unit vectors, row-major), ``s_on, s_off`` the stretch.
     """
     n = [f"n{k}{i}" if D <= 10 else f"n{k}_{i}" for k in range(D - 1) for i in range(D)]

@@ -17,8 +17,10 @@ def free_position(D: int, i: int, j: int) -> int:
 
 
 def _references(D: int, r: int, source: str) -> tuple[list[str], list[str]]:
-    """Lines that load rollout ``r``'s references at step ``i`` into ``xr{c}_{r}``, ``vr{c}_{r}``,
-    ``K{a}_{b}_{r}``, and the lines that store what a buffered source computed into ``xr`` and ``K``.
+    """Return the lines that load and store rollout ``r``'s references at step ``i``.
+
+    They load into ``xr{c}_{r}``, ``vr{c}_{r}``, ``K{a}_{b}_{r}``, and store what a buffered source
+    computed into ``xr`` and ``K``.
     """
     dims = range(D)
     if source == "arrays":  # given schedules: xr, K of the batch, vr[vb + r]

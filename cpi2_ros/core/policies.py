@@ -91,7 +91,7 @@ def demonstrations(settings: Mapping, t: np.ndarray):
 def stiffness_from_variability(
     xs: np.ndarray, h: np.ndarray, low: float, high: float, regularisation: float = 1e-4
 ) -> np.ndarray:
-    r"""Initial :math:`K_j` from the demonstrations' variability (Calinon et al.'s approach).
+    r"""Compute the initial :math:`K_j` from the demonstrations' variability (Calinon et al.).
 
     :math:`\Sigma_j = \sum_t h_{t,j}\,\mathrm{cov}_m(x_{t}) / \sum_t h_{t,j} + rI`, then
     :math:`K_j = \Sigma_j^{-1}` with its eigenvalues mapped log-linearly from their overall range
@@ -156,7 +156,7 @@ def dmp_stiffness_init(settings: Mapping) -> float:
 
 
 def build_policy(kind: str, structure: Mapping, n_dof: int | None = None) -> Policy:
-    """The policy of ``kind`` from :func:`policy_structure` output, in ``n_dof`` = :math:`D` dimensions.
+    """Return the policy of ``kind`` from :func:`policy_structure` output, in :math:`D` dimensions.
 
     A DMP's :math:`D` is the length of its ``start`` (``n_dof``, if given, must agree); a C-DMP's
     structure does not hold it (its messages' shapes do): ``n_dof``, by default 2.
@@ -191,8 +191,9 @@ def build_policy(kind: str, structure: Mapping, n_dof: int | None = None) -> Pol
 
 
 def make_policy(settings: Mapping, kind: str) -> tuple[Policy, np.ndarray]:
-    """Build the policy of ``kind`` (``"cdmp"`` or ``"dmp"``) and its initial :math:`\\theta_0`,
-    fitted to the demonstration(s).
+    r"""Build the policy of ``kind`` and its initial :math:`\theta_0`, fitted to the demonstrations.
+
+    ``kind`` is ``"cdmp"`` or ``"dmp"``.
     """
     D = n_dof(settings)
     policy = build_policy(kind, policy_structure(settings, kind), D)

@@ -106,9 +106,11 @@ def eigenvalue_range(K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def project_spd(k: np.ndarray, floor: float) -> np.ndarray:
-    """Clip the eigenvalues of symmetric matrices given by free entries ``k`` (..., D(D+1)/2) at ``floor``.
+    r"""Clip the eigenvalues of symmetric matrices, given by free entries ``k``, at ``floor``.
 
-    .. math:: K \\mapsto V\\,\\max(\\Lambda, \\lambda_{min} I)\\,V^T,\\qquad K = V\\Lambda V^T
+    ``k`` is (..., D(D+1)/2).
+
+    .. math:: K \mapsto V\,\max(\Lambda, \lambda_{min} I)\,V^T,\qquad K = V\Lambda V^T
 
     Matrices already at or above the floor are returned bit for bit unchanged.
     """

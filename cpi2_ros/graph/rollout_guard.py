@@ -42,7 +42,7 @@ def _key(token: int) -> bytes:
 
 
 def start_check(token: int, rollout_id: int, n_steps: int, t_floor_ns: int, queue: int) -> int:
-    """The check value of a start's five fields (``token`` is the key and one of the fields)."""
+    """Return the check value of a start's five fields (``token`` is the key and a field)."""
     data = _START.pack(rollout_id, n_steps, t_floor_ns, token, queue)
     return int.from_bytes(hashlib.blake2b(data, digest_size=8, key=_key(token)).digest(), "little")
 
@@ -62,7 +62,7 @@ def start_record(
 
 
 def policy_check(token: int, fields: Mapping[str, np.ndarray], kind: str = "") -> float:
-    """The check value of a policy record's fields (all but ``check``), as a float64 integer."""
+    """Return the check value of a policy record's fields (all but ``check``) as a float64."""
     h = hashlib.blake2b(digest_size=8, key=_key(token))
     h.update(kind.encode())
     for name in sorted(fields):

@@ -111,13 +111,11 @@ def ros_args(params: dict) -> list[str]:
 
 
 def pair_cpus(workers: int) -> list[frozenset | None]:
-    """The CPU each worker's simulator + controller pair is pinned to, round robin (None: unpinned).
+    """Return the CPU each worker's simulator + controller pair is pinned to (None: unpinned).
 
-    A lockstep pair is never busy on both ends at once, and on one core each hand-over skips a
-    cross-core wake-up: a bare ping-pong measured 6,300 round trips/s on one core against
-    4,200 to 4,600 unpinned here.  The learner stays unpinned: pinned to the other CPU it made
-    the graph slower (1,650 to 3,770 against 4,000 to 4,130 steps/s) and once cost a re-run.
-    With one usable CPU nothing is pinned.
+    Round robin over the usable CPUs.  A lockstep pair is never busy on both ends at once, and on
+    one core each hand-over skips a cross-core wake-up (docs/benchmarks.md).  The learner stays
+    unpinned: pinned to the other CPU it slows the graph.  With one usable CPU nothing is pinned.
     """
     try:
         cores = sorted(os.sched_getaffinity(0))
@@ -153,7 +151,7 @@ def step_offer(recorded: Sequence[str], step_reliability: str | None = None) -> 
 def worker_parameters(
     settings: dict, several: bool, step_reliability: str = "best_effort"
 ) -> tuple[dict, dict]:
-    """The parameters of a worker's simulator and controller, with the plant taken from ``settings``.
+    """Return the parameters of a worker's simulator and controller, the plant from ``settings``.
 
     ``several``: one of several workers, each publishing its own ``clock`` in its namespace.
     """
@@ -191,7 +189,10 @@ def learner_parameters(
     record: Sequence[str],
     resume: bool = False,
 ) -> dict:
-    """The learner's parameters for a run (``namespaces``: its workers', :func:`worker_namespaces`)."""
+    """Return the learner's parameters for a run.
+
+    ``namespaces`` are its workers' (:func:`worker_namespaces`).
+    """
     return {
         "task": task,
         "algorithm": algorithm,

@@ -44,7 +44,7 @@ def declare(
 
 
 def declare_step_reliability(node: Node) -> str:
-    """The ``step_reliability`` parameter of a node that publishes per-step topics (checked)."""
+    """Declare and check the ``step_reliability`` parameter of a node with per-step topics."""
     value = declare(
         node,
         "step_reliability",

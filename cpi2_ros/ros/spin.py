@@ -20,7 +20,10 @@ from .params import StartupError
 
 
 def make_executor(kind: str = "events"):
-    """The EventsExecutor (about 2x the round trips here) unless ``kind`` or ``CPI2_EXECUTOR`` is "single"."""
+    """Return the EventsExecutor unless ``kind`` or ``CPI2_EXECUTOR`` is "single".
+
+    The EventsExecutor gives about twice the round trips of the SingleThreadedExecutor here.
+    """
     if kind != "single" and os.environ.get("CPI2_EXECUTOR", "events") != "single":
         try:
             from rclpy.experimental import EventsExecutor

@@ -35,7 +35,7 @@ class Watch:
 
 
 def watched_publisher(node: Node, msg_type, topic: str, qos: QoSProfile, poll_s: float = 0.2):
-    """``(publisher, Watch)``: a publisher whose subscriber count is tracked by matched events."""
+    """Return ``(publisher, Watch)``: a publisher whose subscriber count matched events track."""
     from rclpy.event_handler import PublisherEventCallbacks
 
     watch = Watch()
