@@ -1,4 +1,4 @@
-"""What ``results.json`` records about the software a run used (the CLI's and the learner node's)."""
+"""What ``results.json`` records about the software a run used (the CLI's and the learner's)."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ from .core.engine import numba_available
 
 
 def environment() -> dict:
-    """Versions that shaped a run, for ``results.json``: Python, numpy, the machine, numba if used."""
+    """Return the versions that shaped a run: Python, numpy, the machine, numba if used."""
     env = {
         "python": platform.python_version(),
         "numpy": np.__version__,

@@ -60,7 +60,7 @@ def fig_cost(results: Mapping, path: Path) -> Path:
 
 
 def _paths(results: Mapping, name: str, sess) -> list[tuple[str, dict, object]]:
-    """Seed 0's noiseless rollouts to draw: initial, when the task was first achieved, at the end."""
+    """Return seed 0's noiseless rollouts to draw: initial, first achieving the task, final."""
     r = results["algorithms"][name]
     out = [
         (
@@ -201,7 +201,10 @@ def _ellipses(
     start: int = 0,
     scale: float = ELLIPSE_SCALE,
 ) -> None:
-    """Stiffness ellipses (semi-axes = eigenvalues along the eigenvectors) at every ``every``-th state."""
+    """Draw stiffness ellipses at every ``every``-th state.
+
+    Their semi-axes are the eigenvalues along the eigenvectors.
+    """
     u = np.linspace(0, 2 * np.pi, 60)
     circle = np.stack([np.cos(u), np.sin(u)])
     for i in range(start, K.shape[0], every):

@@ -476,7 +476,10 @@ def markdown_table(study: Mapping, rows: list[dict], command: str) -> str:
 def write_study(
     study: Mapping, rows: list[dict], sessions: list[Session], out: Path, command: str, wall: float
 ) -> list[Path]:
-    """``study.json``, ``study.md``, ``study.png`` (and ``ellipses.png`` for coupling cells) in ``out``."""
+    """Write ``study.json``, ``study.md``, ``study.png`` (and ``ellipses.png``) in ``out``.
+
+    ``ellipses.png`` is drawn for coupling cells.
+    """
     from .plotting import fig_study_costs, fig_study_ellipses
 
     out.mkdir(parents=True, exist_ok=True)

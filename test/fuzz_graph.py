@@ -511,7 +511,7 @@ class Fuzzer:
 
     @property
     def token_usable(self) -> bool:
-        """Whether the run's token is known and the run far enough for :meth:`stale_rid` to be stale."""
+        """Tell whether the token is known and the run far enough for :meth:`stale_rid`."""
         return self.token is not None and self.policy_rid >= 3
 
     def wrong_token(self) -> int:
@@ -569,7 +569,7 @@ class Fuzzer:
         return self.policy_kind, {k: np.array(v, float) for k, v in self.policy_fields.items()}
 
     def policy(self, category: str):
-        """Return a policy message of ``category`` (the module docstring says what makes it safe)."""
+        """Return a policy message of ``category`` (the module docstring says why it is safe)."""
         import numpy as np
         from msg_helpers import pack_record
 
@@ -1435,7 +1435,7 @@ def mutate(msg, rng: random.Random) -> str:
 
 
 class Flood:
-    """Captures the graph's own messages on every topic and publishes copies with one field mutated.
+    """Capture the graph's own messages on every topic and publish copies with one field mutated.
 
     Each topic the graph has (``get_topic_names_and_types``, rechecked every 0.25 s) gets a
     polled subscription that keeps its last 16 messages in the DDS reader (no Python per
@@ -1443,10 +1443,9 @@ class Flood:
     transient-local QoS, which matches every subscription of the graph.  A topic that no graph
     node subscribes to is captured in windows of ``SAMPLE_FOR_S`` (longer until a message came)
     every ``SAMPLE_EVERY_S``: the nodes publish /clock, stiffness and desired only while someone
-    listens.  Only messages whose
-    publisher is a graph node (``GRAPH_NODES``, by GID) are copied.  Unlike :class:`Fuzzer`,
-    the copies carry no guarantee of being refused: a graph that obeyed one would show it in
-    its results or its speed.
+    listens.  Only messages whose publisher is a graph node (``GRAPH_NODES``, by GID) are
+    copied.  Unlike :class:`Fuzzer`, the copies carry no guarantee of being refused: a graph
+    that obeyed one would show it in its results or its speed.
     """
 
     def __init__(self, domain_id: int, seed: int, node_name: str = "flood"):
@@ -1561,7 +1560,7 @@ class Flood:
         return len(keep)
 
     def send_one(self) -> bool:
-        """One mutated copy of a captured message, on a topic drawn at random among those with some."""
+        """Return a mutated copy of a captured message, on a random topic among those with some."""
         from rclpy.serialization import deserialize_message
 
         ready = [t for t in self.topics if self.captured[t]]
@@ -1626,7 +1625,7 @@ class Flood:
 
 
 def flood(domain_id: int, seconds: float = 20.0, rate: float = 160.0, seed: int = 0) -> dict:
-    """Publish mutated copies of the graph's own messages for ``seconds`` at ``rate`` per second."""
+    """Publish mutated copies of the graph's own messages for ``seconds`` at ``rate`` per s."""
     fl = Flood(domain_id, seed)
     try:
         return fl.run(seconds, rate)

@@ -22,7 +22,7 @@ FORBIDDEN = (
 
 @pytest.mark.parametrize("path", sorted(CORE.glob("*.py")), ids=lambda p: p.name)
 def test_core_module_imports_no_ros(path):
-    """Every import in the core module names a non-ROS package (relative imports stay in the core)."""
+    """Every import in the core module names a non-ROS package (relative ones stay inside)."""
     tree = ast.parse(path.read_text())
     names = []
     for node in ast.walk(tree):

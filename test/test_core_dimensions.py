@@ -36,7 +36,7 @@ needs_numba = pytest.mark.skipif(not engine.numba_available(), reason="numba not
 
 @given(st.lists(F, min_size=13, max_size=13), st.lists(F, min_size=9, max_size=9))
 def test_plane_laws_are_the_planar_expressions(c, s):
-    """The generated laws for D = 2 are, bit for bit, the expressions the graph's nodes write out."""
+    """The generated laws for D = 2 are, bit for bit, the expressions the graph's nodes run."""
     K00, K01, K10, K11, xr0, xr1, vr0, vr1, kappa, x0, x1, v0, v1 = c
     e0, e1 = xr0 - x0, xr1 - x1
     assert impedance_command_xy(*c) == (
@@ -83,7 +83,7 @@ def _axis_field(D, rng, divergence=300.0):
 
 @pytest.mark.parametrize("D", [1, 3, 4])
 def test_force_field_is_the_documented_formula_in_any_dimension(D):
-    """F(x) = f_e e + (beta r_perp / (1 + |r_perp|^2 / w^2) + p_across) inside the stretch, zero outside."""
+    """F(x) = f_e e + (beta r_perp / (1 + |r_perp|^2 / w^2) + p_across) in the stretch, else 0."""
     rng = np.random.default_rng(D)
     field, e, p = _axis_field(D, rng)
     a = np.asarray(field.start)
@@ -231,7 +231,11 @@ def test_policy_messages_in_any_dimension(D, kind):
 
 
 def test_coupling_cost_in_three_dimensions_is_the_documented_equation():
-    """r_t = w_c (|r_perp(x_{t+1})|^2 + |r_perp(x_{t,d})|^2) + w_K tr K_t + 1/2 r |a|^2, the terminal cost at the end."""
+    """Check the coupling cost in D dimensions.
+
+    r_t = w_c (|r_perp(x_{t+1})|^2 + |r_perp(x_{t,d})|^2) + w_K tr K_t + 1/2 r |a|^2, and the
+    terminal cost at the end.
+    """
     s = load_settings("coupling", COUPLING_3D)
     task, sess = make_task(s), Session(s, "cpi2", [0])
     tr = sess.run(sess.learner.ask()[0])
@@ -257,7 +261,7 @@ def test_coupling_cost_in_three_dimensions_is_the_documented_equation():
 
 @pytest.mark.parametrize("D", [1, 3])
 def test_cdmp_reproduces_the_demonstration_in_any_dimension(D):
-    """The fitted C-DMP's closed loop follows the D-dimensional minimum-jerk demonstration to a few mm."""
+    """The fitted C-DMP's closed loop follows the D-dimensional min-jerk demo to a few mm."""
     s = load_settings("via-points", PRESET[D])
     sess = Session(s, "cpi2", [0])
     x = sess.run(sess.theta0[None]).x[0, :-1]
@@ -296,7 +300,7 @@ def test_one_dimensional_skill_is_learned():
 
 
 def test_an_idle_field_is_checked_too():
-    """A field that exerts no force is still checked (its numbers are parameters of the simulator too)."""
+    """A field that exerts no force is still checked (its numbers are simulator parameters)."""
     with pytest.raises(ValueError, match="width > 0"):
         ForceField.from_settings(
             {

@@ -83,7 +83,7 @@ def test_numpy_path_calls_shared_step_functions(monkeypatch):
 
 
 def test_single_state_loop_equals_batched_engine():
-    """Looping impedance_command + PointMass.step on (2,) arrays, as the ROS nodes do, matches the engine."""
+    """Looping impedance_command + PointMass.step on (2,) arrays, as the nodes do, = the engine."""
     s = load_settings("via-points")
     plant = engine.plant_from_settings(s)
     for kind in ("cdmp", "dmp"):

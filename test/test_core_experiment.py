@@ -10,7 +10,7 @@ SMALL = {"experiment": {"rollouts": 100, "seeds": 2}}
 
 
 def test_reproduce_is_deterministic():
-    """The same seeds and settings give identical results twice; another seed offset changes them."""
+    """The same seeds and settings give identical results twice; another seed offset does not."""
     s = load_settings("via-points", overrides=SMALL)
     r1, _ = reproduce(s)
     r2, _ = reproduce(s)
@@ -58,7 +58,7 @@ def test_session_budget_and_eval_counts():
 
 
 def test_learning_lowers_cost():
-    """After 100 rollouts every algorithm's noiseless cost is below its initial cost for both seeds."""
+    """After 100 rollouts every algorithm's noiseless cost is below its initial one, both seeds."""
     s = load_settings("via-points", overrides=SMALL)
     results, _ = reproduce(s)
     for name, r in results["algorithms"].items():
@@ -66,7 +66,7 @@ def test_learning_lowers_cost():
 
 
 def test_rollouts_to_task_requires_lasting_success():
-    """rollouts_to_task is the first evaluation from which every later one succeeds, None if never."""
+    """rollouts_to_task: the first evaluation from which every later one succeeds, else None."""
     ev = Evaluations(
         eval_rollouts=[10, 15, 20, 25],
         success=[

@@ -67,7 +67,10 @@ def test_field_force_is_the_documented_formula(field, x0, x1):
 def test_simulator_step_with_field_is_the_core_step_bit_for_bit(
     field, m, d, x0, x1, v0, v1, a0, a1
 ):
-    """The simulator node's step (mdt with the field) = point_mass_step_xy with field_force_xy = PointMass.step."""
+    """Check the simulator node's step with the field against the core.
+
+    mdt with the field = point_mass_step_xy with field_force_xy = PointMass.step.
+    """
     dt = 0.002
     f0, f1 = field_force_xy(field.params, x0, x1)
     want = point_mass_step_xy(m, d, dt, x0, x1, v0, v1, a0, a1, f0, f1)
@@ -105,7 +108,7 @@ def test_no_field_is_the_paper_plant_bit_for_bit():
 
 @pytest.mark.skipif(not engine.numba_available(), reason="numba not installed")
 def test_engines_agree_exactly_with_the_coupling_field():
-    """The numba kernel and the numpy path give the same bits on coupling-task rollouts (field on)."""
+    """The numba kernel and the numpy path give the same bits on coupling-task rollouts."""
     from cpi2_ros.core.experiment import Session
 
     s = load_settings("coupling", overrides={"experiment": {"rollouts": 20}})
@@ -123,7 +126,7 @@ def test_engines_agree_exactly_with_the_coupling_field():
 
 
 def test_coupling_field_pushes_across_on_its_stretch_only():
-    """The coupling preset: 4 N across the 45-degree axis from 1.2 m along it on, nothing before."""
+    """The coupling preset: 4 N across the 45-degree axis from 1.2 m along it on, none before."""
     field = plant_from_settings(load_settings("coupling")).field
     n = np.array([-1.0, 1.0]) / np.sqrt(2)
     before, after = np.array([0.5, 0.5]), np.array([0.95, 0.95])

@@ -104,7 +104,7 @@ def test_pi2_update_matches_hand_computation_and_reuses_best():
 
 
 def test_pi2_tied_step_gives_uniform_weights():
-    """When all rollouts have the same cost-to-go at a step (max = min), they weigh equally there."""
+    """Rollouts with the same cost-to-go at a step (max = min) weigh equally there."""
     policy = small_policy()
     lr = PI2(policy, theta_init(), SCALE, 1.0, [np.random.default_rng(2)], 3, 1, 10.0)
     th = lr.ask()
@@ -120,7 +120,10 @@ def test_pi2_tied_step_gives_uniform_weights():
 
 
 def test_pi2_reuse_over_several_updates():
-    """Every later ask has K - sigma rollouts and the update uses the best sigma of the previous batch by total cost."""
+    """Every later ask has K - sigma rollouts; the update uses the best sigma of the last batch.
+
+    The best by total cost.
+    """
     policy = small_policy()
     K, sigma = 6, 3
     lr = PI2(policy, theta_init(), SCALE, 0.99, [np.random.default_rng(0)], K, sigma, 10.0)
@@ -157,7 +160,10 @@ def quadratic_problem(n_basis=3):
 
 @pytest.mark.parametrize("seed", [0, 1])
 def test_pi2_converges_on_quadratic(seed):
-    """With a final-step quadratic cost in parameter space, the mean distance to the optimum shrinks > 10x."""
+    """With a final-step quadratic cost in parameter space, the distance to the optimum shrinks.
+
+    By more than 10x.
+    """
     policy, theta0, scale, target, cost = quadratic_problem()
     lr = PI2(policy, theta0, scale, 0.99, [np.random.default_rng(seed)], 10, 5, 10.0)
     d0 = np.linalg.norm((theta0 - target) / scale)
@@ -239,7 +245,7 @@ def test_decayed_scale_modes():
 
 
 def test_make_learner_uses_settings():
-    """make_learner wires K, sigma, h_lambda, gamma and PoWER's divisor K - sigma - 1 from the settings."""
+    """make_learner wires K, sigma, h_lambda, gamma and PoWER's K - sigma - 1 from the settings."""
     s = load_settings(
         "via-points",
         overrides={

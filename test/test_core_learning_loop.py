@@ -32,7 +32,10 @@ def _stepped(s, algorithm, seeds):
     ],
 )
 def test_run_all_evaluates_with_the_next_batch_and_changes_nothing(task, algorithm):
-    """run_all (each mean's evaluation in one engine call with the next exploration batch) = step() repeated."""
+    """run_all = step() repeated.
+
+    run_all evaluates each mean in one engine call with the next exploration batch.
+    """
     s = load_settings(task, overrides={"experiment": {"rollouts": 45}})
     a, b = Session(s, algorithm, [0, 4]).run_all(), _stepped(s, algorithm, [0, 4])
     assert a.evaluations.eval_rollouts == b.evaluations.eval_rollouts

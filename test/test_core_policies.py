@@ -34,7 +34,7 @@ def _demo(settings):
 
 
 def test_minimum_jerk_boundary_conditions():
-    """The minimum-jerk demo starts and ends at rest at start and goal, with consistent derivatives."""
+    """The min-jerk demo starts and ends at rest at start and goal, with consistent derivatives."""
     t = np.linspace(0.0, 0.5, 2001)
     x, v, a = minimum_jerk([0.0, 0.0], [1.0, 2.0], 0.5, t)
     np.testing.assert_allclose(x[0], [0, 0], atol=1e-15)
@@ -56,7 +56,7 @@ def test_minimum_jerk_boundary_conditions():
     ],
 )
 def test_cdmp_reproduces_demo_within_3mm(eng):
-    """The C-DMP fitted to the minimum-jerk demo, rolled out in the engine, stays within 3 mm of it."""
+    """The C-DMP fitted to the min-jerk demo, rolled out in the engine, stays within 3 mm of it."""
     s = load_settings("via-points")
     policy, theta0 = make_policy(s, "cdmp")
     traj = _rollout(s, policy, theta0, eng)
@@ -70,7 +70,7 @@ def test_cdmp_reproduces_demo_within_3mm(eng):
 
 @pytest.mark.parametrize("anisotropic", [False, True])
 def test_cdmp_fit_is_exact_for_realisable_path(anisotropic):
-    """A path executed by a C-DMP is fitted back (given its K_j) to attractors with the same x_ref."""
+    """A path executed by a C-DMP is fitted back (given its K_j) to attractors with its x_ref."""
     s = load_settings("via-points")
     policy, theta0 = make_policy(s, "cdmp")
     theta = theta0 + np.concatenate([np.random.default_rng(3).normal(0, 0.05, 20), np.zeros(30)])
@@ -91,7 +91,7 @@ def test_cdmp_fit_is_exact_for_realisable_path(anisotropic):
 
 
 def test_dmp_reference_reproduces_demo_within_1mm():
-    """The per-DoF DMP's reference x_ref reproduces the demo within 1 mm and its K_t is diagonal."""
+    """The per-DoF DMP's x_ref reproduces the demo within 1 mm and its K_t is diagonal."""
     s = load_settings("via-points")
     policy, theta0 = make_policy(s, "dmp")
     assert isinstance(policy, GainScheduledDMP)
@@ -119,7 +119,7 @@ def test_dmp_reference_is_linear_in_weights():
 
 
 def test_fitted_stiffness_is_spd_within_range():
-    """With policy.fit_stiffness the K_j are SPD with eigenvalues inside policy.stiffness_range, and not isotropic."""
+    """With policy.fit_stiffness the K_j are SPD, not isotropic, within policy.stiffness_range."""
     s = load_settings(
         "via-points",
         overrides={"policy": {"fit_stiffness": True, "stiffness_range": [80.0, 260.0]}},
@@ -150,7 +150,7 @@ def test_stiffness_from_variability_is_stiff_where_demos_agree():
 
 
 def test_cdmp_with_fitted_stiffness_reproduces_demo_within_3mm():
-    """With stiffness fitted from variability, the C-DMP still reproduces its (mean) demo within 3 mm."""
+    """With stiffness fitted from variability, the C-DMP reproduces its mean demo within 3 mm."""
     for kappa in (10.0, 25.0):
         s = load_settings("via-gains", overrides={"policy": {"kappa_v": kappa}})
         policy, theta0 = make_policy(s, "cdmp")

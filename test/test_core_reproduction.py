@@ -1,4 +1,4 @@
-"""Short learning runs: via-points from the config steer C-PI², and C-PI² solves the default task."""
+"""Short learning runs: via-points from the config steer C-PI²; C-PI² solves the default task."""
 
 import numpy as np
 

@@ -167,7 +167,10 @@ def test_demonstration_shorter_than_the_rollout_rests_at_the_goal():
 
 
 def test_results_report_goal_errors_and_initial_errors():
-    """Every algorithm's goal error at T, at rest (final reference and stiffness held), and the initial errors."""
+    """Results hold every algorithm's goal error at T and at rest, and the initial errors.
+
+    At rest: with the final reference and stiffness held.
+    """
     s = load_settings("via-points", overrides={"experiment": {"rollouts": 30}})
     sess = Session(s, "cpi2", [0, 1]).run_all()
     r = sess.result()
@@ -205,7 +208,7 @@ def test_new_settings_are_checked(override, key):
 
 
 def test_config_defaults_file_lists_every_default():
-    """config/defaults.yaml is the schema's defaults, key for key (and loads as a config unchanged)."""
+    """config/defaults.yaml is the schema's defaults, key for key, and loads as a config."""
     import yaml
     from pathlib import Path
 

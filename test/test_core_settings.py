@@ -106,14 +106,17 @@ BAD = [
 
 @pytest.mark.parametrize("override,key", BAD, ids=[k for _, k in BAD])
 def test_bad_values_raise_naming_key(override, key):
-    """Unknown keys, wrong types, non-finite, out-of-range or inconsistent values raise SettingsError naming the key."""
+    """Bad values raise SettingsError naming the key.
+
+    Unknown keys, wrong types, non-finite, out-of-range or inconsistent values.
+    """
     with pytest.raises(SettingsError) as err:
         load_settings("via-points", overrides=override)
     assert key in str(err.value)
 
 
 def test_bad_values_in_yaml_file(tmp_path):
-    """A YAML file with NaN, an unknown key or an off-grid via time raises SettingsError naming the key."""
+    """A YAML file with NaN, an unknown key or an off-grid via time raises SettingsError."""
     for text, key in [
         ("plant:\n  dt: .nan\n", "plant.dt"),
         ("task:\n  via_point: [[0, 0]]\n", "task.via_point"),
@@ -127,7 +130,10 @@ def test_bad_values_in_yaml_file(tmp_path):
 
 
 def test_bad_files_and_task_names(tmp_path):
-    """Missing files, invalid YAML, non-mapping YAML, task.name in a config and unknown tasks raise SettingsError."""
+    """Bad config files raise SettingsError.
+
+    Missing files, invalid YAML, non-mapping YAML, task.name in a config and unknown tasks.
+    """
     with pytest.raises(SettingsError):
         load_settings("via-points", config=tmp_path / "missing.yaml")
     (tmp_path / "bad.yaml").write_text("task: [unclosed\n")
@@ -173,7 +179,7 @@ SHAPE_BUGS = [
     "override,key", SHAPE_BUGS, ids=[k + str(i) for i, (_, k) in enumerate(SHAPE_BUGS)]
 )
 def test_list_shape_and_element_type_raise_naming_key(override, key):
-    """A list setting with the wrong nesting or non-numeric entries raises SettingsError naming the key."""
+    """A list setting with wrong nesting or non-numeric entries raises SettingsError naming it."""
     with pytest.raises(SettingsError) as err:
         load_settings("via-points", overrides=override)
     assert key in str(err.value)

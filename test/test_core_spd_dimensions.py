@@ -26,7 +26,7 @@ EXPLORATION = st.fixed_dictionaries(
 
 
 def random_free(rng, n, D, kind):
-    """(n, D(D+1)/2) free entries: indefinite, near-singular PSD, or SPD with large coupling terms."""
+    """Return (n, D(D+1)/2) free entries: indefinite, near-singular PSD, or SPD, much coupled."""
     V = np.linalg.qr(rng.standard_normal((n, D, D)))[0]
     if kind == "indefinite":
         lam = rng.uniform(-300.0, 500.0, (n, D))

@@ -140,7 +140,7 @@ def test_project_spd_clips_eigenvalues_only():
 
 
 def test_project_spd_exact_floor():
-    """Projected matrices have min eigenvalue >= floor exactly and are fixed points of project_spd."""
+    """Projected matrices have min eigenvalue >= floor exactly and are fixed by project_spd."""
     k = np.random.default_rng(0).standard_normal((2000, 3)) * 100.0
     out = project_spd(k, 1.0)
     assert np.all(min_eigenvalue_2x2(_sym(out)) >= 1.0)
@@ -154,7 +154,7 @@ def _check_learner_mean(learner, policy, floor):
 @HYP
 @given(data=st.data(), floor=floor_st, seed=st.integers(0, 2**32 - 1), n_updates=st.integers(1, 5))
 def test_pi2_mean_stays_spd(data, floor, seed, n_updates):
-    """After PI2 updates with random costs, every K_j of the mean is SPD (even from an indefinite start)."""
+    """After PI2 updates with random costs every mean K_j is SPD (from an indefinite start too)."""
     policy = CDMP(BASIS, 10.0, floor)
     theta0 = thetas(data.draw, 1)[0]
     scale = np.array(data.draw(st.lists(st.floats(0.0, 100.0), min_size=5 * P, max_size=5 * P)))

@@ -137,7 +137,7 @@ def test_learners_keep_frozen_entries_and_spd(data, structure, algorithm, seed, 
 @HYP
 @given(data=st.data(), seed=st.integers(0, 2**32 - 1))
 def test_dmp_fixed_structure_freezes_the_gains(data, seed):
-    """The per-DoF DMP with 'fixed' explores no gain; its forcing-weight noise is that of 'full'."""
+    """The per-DoF DMP with 'fixed' explores no gain; its weight noise is that of 'full'."""
     draws = {}
     for structure in ("full", "fixed"):
         policy = GainScheduledDMP(BASIS, 10.0, [0, 0], [1, 1], 25.0, 6.25, 0.01, 0.01)

@@ -58,7 +58,7 @@ def test_via_points_cost_reward_success():
 
 
 def test_via_points_uses_state_at_via_time():
-    """The via-point error reads x[t_v / dt] (the state the command at t_v sees), not a neighbour."""
+    """The via-point error reads x[t_v / dt] (the state the command at t_v sees), no neighbour."""
     task = make_task(settings(via_points=[[1.0, 1.0], [2.0, 2.0]]))
     x = np.zeros((1, N + 1, 2))
     x[0, 2], x[0, 4] = [1.0, 1.0], [2.0, 2.0]

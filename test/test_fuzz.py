@@ -59,7 +59,7 @@ GRAPH_NODES = {"simulator", "impedance_controller", "learner"}
 
 
 class Monitor:
-    """Raw subscriptions that keep (publisher gid, bytes) of every message, and a gid -> node map."""
+    """Return raw subscriptions keeping (publisher gid, bytes) of each message, and gid -> node."""
 
     def __init__(self, node):
         from geometry_msgs.msg import AccelStamped
@@ -423,12 +423,13 @@ def test_graph_under_fuzzing_gives_the_reference_results(tmp_path, senders):
 
 
 def test_fuzzer_never_sends_a_message_a_correct_graph_could_accept():
-    """The fuzzer's own guarantee, checked offline against the real validators on 6000 generated messages.
+    """Check the fuzzer's own guarantee offline against the real validators, on 6000 messages.
 
     With the run's token known and a rollout in progress: token-carrying policies are invalid or
     for a rollout already passed; token-carrying starts have an n_steps out of range and no time
     floor; commands stamped at (or just after) the awaited stamp are non-finite or too large;
-    states of the current rollout at or after the awaited step are invalid (or carry no usable t).
+    states of the current rollout at or after the awaited step are invalid (or carry no usable
+    t).
     """
     import math
     import random

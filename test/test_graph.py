@@ -1,4 +1,4 @@
-"""End-to-end tests of the ROS 2 graph: equality with the in-process engine, bags, introspection."""
+"""End-to-end tests of the ROS 2 graph: equality with the in-process engine, bags, the graph."""
 
 from __future__ import annotations
 
@@ -30,7 +30,10 @@ ROLLOUTS, SEED, N = 20, 3, 250
 
 
 def readme_table(marker: str) -> list[list[str]]:
-    """Rows of the README table between ``<!-- marker -->`` and ``<!-- /marker -->`` (backticks stripped)."""
+    """Return the rows of the README table between ``<!-- marker -->`` and its end, unquoted.
+
+    The end is ``<!-- /marker -->``; backticks are stripped.
+    """
     text = (ROOT / "README.md").read_text()
     block = text.split(f"<!-- {marker} -->")[1].split(f"<!-- /{marker} -->")[0]
     rows = [
@@ -118,7 +121,7 @@ def graph_snapshot(tmp_path_factory):
 
 
 def test_graph_equals_inprocess(graph_run):
-    """Noiseless costs through the graph equal the in-process engine's to 1e-9 at every evaluation."""
+    """Noiseless costs through the graph equal the in-process engine's to 1e-9 at every epoch."""
     from cpi2_ros.core.experiment import Session
     from cpi2_ros.core.settings import load_settings
 
@@ -143,7 +146,7 @@ def test_graph_equals_inprocess(graph_run):
 
 
 def test_one_bag_per_epoch_readable_by_rosbags(graph_run):
-    """Every epoch bag opens with rosbags: one policy, start and rollout/done report per rollout."""
+    """Every epoch bag opens with rosbags: one policy, start and report per rollout."""
     from rosbags.rosbag2 import Reader
 
     bags = sorted((graph_run["out"] / "bags").glob("*.mcap"))
@@ -161,7 +164,7 @@ def test_one_bag_per_epoch_readable_by_rosbags(graph_run):
 
 
 def test_bag_numbers_are_what_the_learner_used(graph_run):
-    """Decoding the last bag's evaluation rollout with rosbags gives back the recorded noiseless cost."""
+    """Decoding the last bag's evaluation rollout with rosbags gives its recorded noiseless cost."""
     from rosbags.highlevel import AnyReader
 
     from cpi2_ros.core.engine import Trajectory, command_deviation
@@ -311,7 +314,7 @@ EVERYTHING = ["state", "command", "clock", "stiffness", "desired"]
     ],
 )
 def test_every_algorithm_and_task_through_the_graph(task, algorithm, rollouts, record, tmp_path):
-    """PI² (per-DoF DMP), PoWER (an epoch per rollout) and via-gains give the in-process numbers too.
+    """PI² (per-DoF DMP), PoWER (an epoch per rollout) and via-gains give the in-process numbers.
 
     The via-gains run records every per-step topic, and its cost then uses the recorded K_t.
     """

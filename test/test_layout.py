@@ -83,7 +83,10 @@ def test_module_imports_only_lower_layers(path):
 
 
 def test_the_layer_test_sees_relative_imports():
-    """The parser resolves ``from ..bags import x`` and ``from .spin import y`` (else the test above passes vacuously)."""
+    """The parser resolves ``from ..bags import x`` and ``from .spin import y``.
+
+    Else the test above would pass vacuously.
+    """
     got = _imports(PKG / "ros" / "replay.py")
     assert (
         "cpi2_ros.bags" in got and "cpi2_ros.graph.protocol" in got and "cpi2_ros.ros.spin" in got
@@ -91,7 +94,7 @@ def test_the_layer_test_sees_relative_imports():
 
 
 def test_cli_parser_and_bags_import_no_rclpy():
-    """``cpi2 reproduce`` (the parser, the in-process commands) and the bag tools run without rclpy."""
+    """``cpi2 reproduce`` (the parser, the in-process commands) and the bag tools need no rclpy."""
     code = (
         "import sys\n"
         "sys.modules['rclpy'] = None  # any import of rclpy now fails\n"

@@ -635,7 +635,7 @@ def test_decode_many_equals_decode_one_by_one():
 
 
 def test_decode_many_isolates_malformed_messages():
-    """Garbage, a wrong layout and a bad stamp each give an error at their index; the rest decode."""
+    """Garbage, a wrong layout and a bad stamp each give an error at their index; others decode."""
     from msg_helpers.raw import command_decoder, state_decoder
 
     states, commands = _raw_batch(np.random.default_rng(1), 10)

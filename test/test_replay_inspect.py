@@ -567,7 +567,7 @@ def test_replay_of_a_default_bag_publishes_the_reported_steps_and_clock(
 
 
 def test_replay_without_steps_publishes_only_the_bag(default_bag, ros_env, capsys):
-    """``steps=False`` (``cpi2 replay --no-steps``): the bag's messages and a /clock per log time."""
+    """``steps=False`` (``cpi2 replay --no-steps``): the bag's messages and a /clock per time."""
     n = bag_summary(default_bag)['message_count']
     times = {t for _, _, t, _ in read_raw(default_bag)}
     assert replay_bag(default_bag, rate=0, delay=0, ack_timeout=0, steps=False) == 0

@@ -1,4 +1,4 @@
-"""The Correlated DMP (C-DMP): attractors and full SPS stiffness matrices in :math:`D` dimensions."""
+"""The Correlated DMP (C-DMP): attractors and full SPS stiffness matrices in D dimensions."""
 
 from __future__ import annotations
 
@@ -21,7 +21,7 @@ STIFFNESS_STRUCTURES = ("full", "diagonal", "fixed")
 
 
 def free_mask(structure: str, n_dof: int) -> np.ndarray:
-    """Which free stiffness entries of a :math:`K_j` a structure explores and learns (1.0) or freezes (0.0).
+    """Return which free entries of a :math:`K_j` a structure learns (1.0) or freezes (0.0).
 
     ``full``: all :math:`D(D+1)/2`; ``diagonal``: the :math:`D` diagonal ones; ``fixed``: none.
     """

@@ -150,7 +150,7 @@ class ForceField:
 
     @cached_property
     def params(self) -> tuple:
-        """The numbers the force law takes (:func:`~cpi2_ros.core.laws.field_layout`), computed once."""
+        """The numbers the force law takes (:func:`~cpi2_ros.core.laws.field_layout`), cached."""
         n = self.across
         if (
             len(self.push) == 2 and self.n_dof != 1
@@ -173,7 +173,7 @@ class ForceField:
 
     @property
     def push_across(self) -> np.ndarray:
-        r"""Return the push across the axis as a :math:`D`-vector, :math:`\sum_k f_{n,k} n_k` [N]."""
+        r"""The push across the axis as a :math:`D`-vector, :math:`\sum_k f_{n,k} n_k` [N]."""
         D = self.n_dof
         return np.asarray(self.params[2 * D + 3 : 3 * D + 2]) @ self.across
 
@@ -201,7 +201,7 @@ class PointMass:
     def step(
         self, x: np.ndarray, v: np.ndarray, a_des: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray]:
-        """Advance states ``x, v`` of shape (..., D) one step under the desired acceleration ``a_des``."""
+        """Advance states ``x, v`` (..., D) one step under the desired acceleration ``a_des``."""
         D = x.shape[-1]
         law = laws(D)
         xs = [x[..., i] for i in range(D)]

@@ -43,7 +43,7 @@ class Evaluations:
         self.goal_errors.append(goal_errors)
 
     def rollouts_to_task(self) -> list[int | None]:
-        """Per seed: the first ``eval_rollouts`` value from which every later evaluation succeeds."""
+        """Per seed: the first ``eval_rollouts`` value from which every later evaluation passes."""
         if not self.success:
             return []
         ok = np.array(self.success)  # (E, S)
@@ -172,8 +172,8 @@ class Session:
     def run_held(self, thetas: np.ndarray, seconds: float = SETTLE_S) -> Trajectory:
         r"""Execute parameters (..., D), then hold the last step's :math:`x_{t,d}` and :math:`K_t`.
 
-        They are held (with :math:`\dot x_{t,d} = 0`) for ``seconds`` more: where the motion comes to
-        rest.
+        They are held (with :math:`\dot x_{t,d} = 0`) for ``seconds`` more: where the motion comes
+        to rest.
         """
         sch = self.policy.schedules(thetas.reshape(-1, thetas.shape[-1]))
         n = int(round(seconds / self.plant.dt))

@@ -65,7 +65,7 @@ def numba_available() -> bool:
 
 
 def basis_sum_into(hT, a, out):  # pragma: no cover - compiled
-    """``out[c, n] = sum_j hT[j, n] a[j, c]``, the order of :func:`basis_sum`; vectorises over n."""
+    """Compute ``out[c, n] = sum_j hT[j, n] a[j, c]`` in :func:`basis_sum`'s order, over n."""
     P, N = hT.shape
     for c in range(a.shape[1]):
         w = a[0, c]

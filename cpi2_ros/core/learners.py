@@ -70,7 +70,7 @@ class Learner:
         raise NotImplementedError
 
     def ask(self) -> np.ndarray:
-        """Parameters of the next rollouts, shape (S, n, D); asking twice returns the same batch."""
+        """Return the next rollouts' parameters (S, n, D); asking twice returns the same batch."""
         if self._pending is None:
             self._pending = perturb(
                 self.policy, self.mean, self.exploration_std(), self.rngs, self.batch_size()
@@ -256,7 +256,7 @@ ALGORITHM_POLICY = {"cpi2": "cdmp", "pi2": "dmp", "power": "cdmp"}
 def make_learner(
     algorithm: str, policy: Policy, theta0: np.ndarray, settings: Mapping, seeds: Sequence[int]
 ) -> Learner:
-    """Return the learner for ``algorithm`` with one RNG per seed, ``np.random.default_rng(seed)``."""
+    """Return the learner for ``algorithm`` with one RNG per seed, ``default_rng(seed)``."""
     rngs = [np.random.default_rng(int(s)) for s in seeds]
     lr, ex = settings["learner"], settings["exploration"]
     scale = policy.noise_scale(ex)

@@ -191,7 +191,7 @@ def build_policy(kind: str, structure: Mapping, n_dof: int | None = None) -> Pol
 
 
 def make_policy(settings: Mapping, kind: str) -> tuple[Policy, np.ndarray]:
-    r"""Build the policy of ``kind`` and its initial :math:`\theta_0`, fitted to the demonstrations.
+    r"""Build the policy of ``kind`` and its initial :math:`\theta_0`, fitted to the demos.
 
     ``kind`` is ``"cdmp"`` or ``"dmp"``.
     """

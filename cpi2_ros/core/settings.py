@@ -300,7 +300,7 @@ def _finite(name: str, value: Any) -> None:
 
 
 def validate(s: Mapping) -> None:
-    """Check ranges and cross-key consistency; raise :class:`SettingsError` on the first problem."""
+    """Check ranges and cross-key consistency; raise :class:`SettingsError` on a problem."""
     for section, values in s.items():
         for key, value in values.items():
             _finite(f"{section}.{key}", value)
@@ -458,7 +458,7 @@ def n_dof(settings: Mapping) -> int:
 
 
 def field_active(field: Mapping) -> bool:
-    """Whether ``plant.field`` exerts a force anywhere (a ridge or a push, on a non-empty stretch)."""
+    """Tell whether ``plant.field`` exerts a force (a ridge or a push, on a non-empty stretch)."""
     return (field["divergence"] > 0 or any(p != 0 for p in field["push"])) and field["stretch"][
         1
     ] > field["stretch"][0]

@@ -39,7 +39,7 @@ def free_index(n_dof: int) -> tuple[np.ndarray, np.ndarray]:
 
 @functools.lru_cache(maxsize=None)
 def diagonal_free(n_dof: int) -> np.ndarray:
-    """Which free entries lie on the diagonal (a read-only bool mask of length :math:`D(D+1)/2`)."""
+    """Return which free entries lie on the diagonal (a read-only bool mask, D(D+1)/2 long)."""
     rows, cols = free_index(n_dof)
     mask = rows == cols
     mask.setflags(write=False)
@@ -81,7 +81,7 @@ def min_eigenvalue_free(k: np.ndarray) -> np.ndarray:
 
 
 def min_eigenvalue(K: np.ndarray) -> np.ndarray:
-    """Smallest eigenvalue of symmetric (..., D, D) matrices: closed form for D <= 2, else LAPACK."""
+    """Return the smallest eigenvalue of symmetric (..., D, D) matrices (closed form, D <= 2)."""
     D = K.shape[-1]
     if D == 1:
         return K[..., 0, 0].copy()
@@ -127,7 +127,10 @@ def project_spd(k: np.ndarray, floor: float) -> np.ndarray:
 
 
 def _lift_to_floor(kc: np.ndarray, floor: float) -> np.ndarray:
-    """Shift matrices (n, D(D+1)/2) by :math:`sI` until their smallest eigenvalue is at least ``floor``."""
+    """Shift matrices (n, D(D+1)/2) by :math:`sI` until their smallest eigenvalue is ``floor``.
+
+    At least ``floor``.
+    """
     diag = diagonal_free(dof_of_free(kc.shape[-1]))
     for _ in range(8):
         short = floor - min_eigenvalue_free(kc)

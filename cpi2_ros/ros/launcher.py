@@ -76,7 +76,7 @@ def pick_domain_id() -> int:
 
 
 def graph_env(domain_id: int | None = None) -> dict:
-    """Return the environment of the graph's processes: own domain, localhost discovery by default."""
+    """Return the graph processes' environment: own domain, localhost discovery by default."""
     env = dict(os.environ)
     env["ROS_DOMAIN_ID"] = str(pick_domain_id() if domain_id is None else domain_id)
     env.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
@@ -208,7 +208,7 @@ def learner_parameters(
 
 
 def new_run_token() -> int:
-    """Return a token for one run's policies and starts: its workers obey only that run's learner."""
+    """Return a token for one run's policies and starts: its workers obey only its learner."""
     return secrets.randbits(47) + 1
 
 

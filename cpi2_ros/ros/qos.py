@@ -1,4 +1,4 @@
-"""The graph's QoS profiles: per-step topics, per-rollout events, the policy, the clock, recording."""
+"""The graph's QoS profiles: per-step topics, per-rollout events, policy, clock, recording."""
 
 from __future__ import annotations
 
@@ -20,7 +20,7 @@ STEP_RELIABILITIES = dict(
 
 
 def step_qos(reliability: str = "best_effort") -> QoSProfile:
-    """Return the per-step topics' QoS with ``reliability`` (a key of :data:`STEP_RELIABILITIES`)."""
+    """Return the per-step topics' QoS with ``reliability`` (a :data:`STEP_RELIABILITIES` key)."""
     return QoSProfile(
         history=HistoryPolicy.KEEP_LAST,
         depth=1000,
