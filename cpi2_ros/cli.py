@@ -117,11 +117,13 @@ def cmd_reproduce(args) -> int:
     figures = write_figures(results, sessions, out)
     print(f"{args.task}: {e['seeds']} seeds x {e['rollouts']} rollouts in {wall:.1f} s")
     print(
-        f"{'algorithm':10s} {'rollouts to task (median [q25-q75])':38s} reached  final cost (median)"
+        f"{'algorithm':10s} {'rollouts to task (median [q25-q75])':38s} reached  final cost "
+        "(median)"
     )
     for row in results["summary"]:
         print(
-            f"{row['algorithm']:10s} {row['rollouts_to_task_median']:7.1f} [{row['rollouts_to_task_q25']:.0f}-"
+            f"{row['algorithm']:10s} {row['rollouts_to_task_median']:7.1f} "
+            f"[{row['rollouts_to_task_q25']:.0f}-"
             f"{row['rollouts_to_task_q75']:.0f}]{'':22s} {row['reached']:2d}/{row['seeds']:<2d}   "
             f"{row['final_cost_median']:.4g}"
         )
@@ -151,7 +153,8 @@ def cmd_study(args) -> int:
     paths = write_study(study, rows, sessions, out, command, wall)
     print(markdown_table(study, rows, command))
     print(
-        f"{study['name']}: {len(rows)} cells x {study['seeds']} seeds x {study['rollouts']} rollouts in {wall:.1f} s"
+        f"{study['name']}: {len(rows)} cells x {study['seeds']} seeds x {study['rollouts']} "
+        f"rollouts in {wall:.1f} s"
     )
     print("wrote " + ", ".join(str(p) for p in paths))
     return 0
@@ -212,7 +215,8 @@ def _add_ros_commands(sub) -> None:
         "--verify-senders",
         dest="verify_senders",
         action="store_true",
-        help="learner records only messages published by its own workers (a GID check of every message)",
+        help="learner records only messages published by its own workers (a GID check of every "
+        "message)",
     )
     r.add_argument(
         "--record",
@@ -229,8 +233,8 @@ def _add_ros_commands(sub) -> None:
         dest="step_reliability",
         choices=STEP_RELIABILITY_CHOICES,
         default=None,
-        help="QoS offer of the workers' per-step topics (default: reliable when a per-step topic is "
-        "recorded, else best effort; the lockstep loop resends what is lost)",
+        help="QoS offer of the workers' per-step topics (default: reliable when a per-step topic "
+        "is recorded, else best effort; the lockstep loop resends what is lost)",
     )
     r.add_argument(
         "--compose",
@@ -261,7 +265,8 @@ def _add_ros_commands(sub) -> None:
         "--no-steps",
         dest="steps",
         action="store_false",
-        help="publish only the bag's messages: no states and commands from the rollout/done reports",
+        help="publish only the bag's messages: no states and commands from the rollout/done "
+        "reports",
     )
     p.set_defaults(func=cmd_replay)
 
@@ -286,8 +291,8 @@ def _add_export_command(sub) -> None:
         "--format",
         choices=("yaml", "csv", "npz"),
         default=None,
-        help="file format (default: from the --out suffix); csv holds the time series, yaml and npz "
-        "the parameters too",
+        help="file format (default: from the --out suffix); csv holds the time series, yaml and "
+        "npz the parameters too",
     )
     e.add_argument(
         "--rate",
@@ -432,7 +437,8 @@ def cmd_inspect(args) -> int:
 def build_parser() -> argparse.ArgumentParser:
     p = _Parser(
         prog="cpi2",
-        description="C-PI², PI² and PoWER for variable-impedance skills, in-process or on a ROS 2 graph.",
+        description="C-PI², PI² and PoWER for variable-impedance skills, in-process or on a ROS 2 "
+        "graph.",
     )
     sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
 

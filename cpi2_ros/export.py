@@ -338,7 +338,8 @@ def metadata(skill: Skill, ts: dict) -> dict:
             't': 's',
             'x_d': 'm',
             'xd_dot': 'm/s',
-            'K': '1/s^2: commanded acceleration per metre of position error (N/m per kg of moved mass)',
+            'K': '1/s^2: commanded acceleration per metre of position error (N/m per kg of moved '
+            'mass)',
             'D': '1/s: commanded acceleration per m/s of velocity error (N s/m per kg)',
             'mu': 'm',
             'w': 'm (DMP forcing weights)',
@@ -348,12 +349,14 @@ def metadata(skill: Skill, ts: dict) -> dict:
         },
         'control_law': (
             'a_d = K_t (x_d - x) + D_t (xd_dot - v), D_t = kappa_v I; the simulated plant is '
-            'driven so that its acceleration is a_d (u = m a_d + d v on a point mass of mass m and '
+            'driven so that its acceleration is a_d (u = m a_d + d v on a point mass of mass m '
+            'and '
             'viscous damping d). On a Cartesian impedance controller with end-effector inertia '
             'Lambda the same motion takes stiffness Lambda K_t and damping Lambda D_t '
             '(m K_t and m D_t for a mass m)'
         ),
-        'xd_dot': 'the reference velocity of the damping term: zero for a cdmp, whose law damps the velocity itself',
+        'xd_dot': 'the reference velocity of the damping term: zero for a cdmp, whose law damps '
+        'the velocity itself',
         'plant': _plain(skill.plant),
         'time_series': {
             'rate_hz': ts['rate_hz'],
@@ -361,7 +364,8 @@ def metadata(skill: Skill, ts: dict) -> dict:
             'samples': int(len(ts['t'])),
             'dim': int(dim),
             'columns': columns(dim),
-            'resampling': 'sample k at t_k = k / rate_hz; the per-step schedule of the policy at the '
+            'resampling': 'sample k at t_k = k / rate_hz; the per-step schedule of the policy at '
+            'the '
             'fractional step t_k / dt, linear between steps or held; the last step '
             'held to the end',
         },

@@ -48,7 +48,8 @@ def fig_cost(results: Mapping, path: Path) -> Path:
     zoom.set_xlabel("rollouts (last 20)")
     seeds = len(next(iter(results["algorithms"].values()))["noiseless_cost"])
     ax.set_title(
-        f"{results['task']}: median and quartiles over {seeds} seeds (dotted: median rollouts to task)"
+        f"{results['task']}: median and quartiles over {seeds} seeds (dotted: median rollouts to "
+        "task)"
     )
     ax.legend()
     for a in (ax, zoom):
@@ -181,7 +182,8 @@ def fig_stiffness(results: Mapping, sessions: Mapping, path: Path) -> Path:
     for ax in axes[len(entries) :]:
         ax.set_visible(False)
     fig.suptitle(
-        f"via-gains: stiffness after {results['algorithms'][names[0]]['eval_rollouts'][-1]} rollouts"
+        f"via-gains: stiffness after {results['algorithms'][names[0]]['eval_rollouts'][-1]} "
+        "rollouts"
     )
     fig.tight_layout()
     fig.savefig(path, dpi=120)
@@ -263,7 +265,8 @@ def fig_coupling(results: Mapping, sessions: Mapping, path: Path) -> Path:
         return _fig_3d(
             [
                 (
-                    f"{LABELS[n]} (seed {sessions[n].seeds[0]}), {sessions[n].policy.stiffness_structure} K",
+                    f"{LABELS[n]} (seed {sessions[n].seeds[0]}), "
+                    f"{sessions[n].policy.stiffness_structure} K",
                     n,
                     sessions[n],
                 )
@@ -414,7 +417,8 @@ def _fig_3d(
     every, scale = (10, ELLIPSE_SCALE / 2) if zoom else (25, ELLIPSE_SCALE)
     where = " from just before the force field on" if zoom else ""
     fig.suptitle(
-        f"stiffness ellipsoids every {every} steps{where}{chr(10) if cols == 1 else ' '}(semi-axes: "
+        f"stiffness ellipsoids every {every} "
+        f"steps{where}{chr(10) if cols == 1 else ' '}(semi-axes: "
         f"eigenvalues, {scale * 1e3:g} mm per N/m)",
         fontsize=9,
     )
@@ -453,7 +457,9 @@ def fig_study_costs(study: Mapping, rows: list, path: Path) -> Path:
     for ax, v in zip(axes.ravel(), variants):
         for r in (r for r in rows if r["variant"] == v):
             x = np.asarray(r["eval_rollouts"])
-            label = f"{LABELS[r['algorithm']]} {r['structure'] if r['algorithm'] != 'pi2' else ''}".strip()
+            label = (
+                f"{LABELS[r['algorithm']]} {r['structure'] if r['algorithm'] != 'pi2' else ''}"
+            ).strip()
             style = STRUCTURE_STYLES[r["structure"]] if r["algorithm"] != "pi2" else "-"
             ax.semilogy(
                 x, r["cost_median"], color=COLOURS[r["algorithm"]], linestyle=style, label=label
@@ -492,7 +498,8 @@ def fig_study_ellipses(pairs: list, path: Path) -> Path:
         return _fig_3d(
             [
                 (
-                    f"{row['variant']}: {LABELS[row['algorithm']]}, {row['structure']} K (seed {sess.seeds[0]})",
+                    f"{row['variant']}: {LABELS[row['algorithm']]}, {row['structure']} K (seed "
+                    f"{sess.seeds[0]})",
                     row["algorithm"],
                     sess,
                 )
@@ -506,7 +513,8 @@ def fig_study_ellipses(pairs: list, path: Path) -> Path:
         tr = sess.run(sess.learner.mean[:1])
         _field_view(ax, row["settings"], tr.x[0], tr.K[0], COLOURS[row["algorithm"]])
         ax.set_title(
-            f"{row['variant']}: {LABELS[row['algorithm']]}, {row['structure']} K (seed {sess.seeds[0]})",
+            f"{row['variant']}: {LABELS[row['algorithm']]}, {row['structure']} K (seed "
+            f"{sess.seeds[0]})",
             fontsize=8,
         )
         ax.grid(alpha=0.3)
@@ -514,7 +522,8 @@ def fig_study_ellipses(pairs: list, path: Path) -> Path:
         ax.set_visible(False)
     fig.suptitle(
         f"stiffness ellipses in the force field, every 10 steps (semi-axes: eigenvalues, "
-        f"{ELLIPSE_SCALE * 500:g} mm per N/m; grey: the corridor's tolerance band; orange: the field)",
+        f"{ELLIPSE_SCALE * 500:g} mm per N/m; grey: the corridor's tolerance band; orange: the "
+        "field)",
         fontsize=9,
     )
     fig.tight_layout()

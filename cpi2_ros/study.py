@@ -114,7 +114,8 @@ def _algorithms(name: str, algorithms: Any, structures: Any) -> list[tuple[str, 
     for algo, struct in pairs:
         if algo not in ALGORITHMS:
             raise StudyError(
-                f"study key '{name}': unknown algorithm {algo!r}; choose from {', '.join(ALGORITHMS)}"
+                f"study key '{name}': unknown algorithm {algo!r}; choose from "
+                f"{', '.join(ALGORITHMS)}"
             )
         if struct not in STIFFNESS_STRUCTURES:
             raise StudyError(
@@ -180,7 +181,8 @@ def load_study(spec: str | Path | Mapping) -> dict:
         unknown = sorted(set(v) - VARIANT_KEYS)
         if unknown:
             raise StudyError(
-                f"unknown study key '{where}.{unknown[0]}' (known: {', '.join(sorted(VARIANT_KEYS))})"
+                f"unknown study key '{where}.{unknown[0]}' (known: "
+                f"{', '.join(sorted(VARIANT_KEYS))})"
             )
         vname = str(v.get("name", v.get("preset", f"variant {i}")))
         if vname in names:
@@ -189,7 +191,8 @@ def load_study(spec: str | Path | Mapping) -> dict:
         vtask = v.get("task", task)
         if vtask not in TASKS:
             raise StudyError(
-                f"study key '{where}.task': unknown task {vtask!r}; choose one of {', '.join(TASKS)}"
+                f"study key '{where}.task': unknown task {vtask!r}; choose one of "
+                f"{', '.join(TASKS)}"
             )
         overrides = copy.deepcopy(common)
         if "preset" in v:

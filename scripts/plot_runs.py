@@ -63,7 +63,8 @@ def main(argv=None) -> int:
     fig = fig_cost(merged, args.out / "fig1_cost.png")
     for row in merged["summary"]:
         print(
-            f"{row['algorithm']}: rollouts to task median {row['rollouts_to_task_median']} over {row['seeds']} runs"
+            f"{row['algorithm']}: rollouts to task median {row['rollouts_to_task_median']} over "
+            f"{row['seeds']} runs"
         )
     print(f"wrote {args.out / 'results.json'} and {fig}")
     return 0

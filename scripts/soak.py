@@ -376,7 +376,8 @@ def main(argv=None) -> int:
         type=Path,
         default=None,
         metavar="DIR",
-        help="recompute the node figures of a finished soak in DIR (soak_rss.csv, soak_summary.json)",
+        help="recompute the node figures of a finished soak in DIR (soak_rss.csv, "
+        "soak_summary.json)",
     )
     a = ap.parse_args(argv)
     if a.report is not None:

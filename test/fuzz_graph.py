@@ -1653,7 +1653,8 @@ def main(argv=None) -> int:
         type=float,
         default=None,
         metavar="SECONDS",
-        help="instead: publish mutated copies of the graph's own messages (one field changed) for this long",
+        help="instead: publish mutated copies of the graph's own messages (one field changed) for "
+        "this long",
     )
     ap.add_argument("--rate", type=float, default=160.0, help="--flood: copies per second")
     a = ap.parse_args(argv)

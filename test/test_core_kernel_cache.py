@@ -19,7 +19,9 @@ from cpi2_ros.core.dynamics import PointMass
 from cpi2_ros.core.engine import rollout
 from cpi2_ros.core.policies import Schedules
 rng = np.random.default_rng(0)
-sch = Schedules(rng.normal(size=(3, 40, 2)), rng.normal(size=(3, 40, 2)), 100 + rng.normal(size=(3, 40, 2, 2)))
+sch = Schedules(
+    rng.normal(size=(3, 40, 2)), rng.normal(size=(3, 40, 2)), 100 + rng.normal(size=(3, 40, 2, 2))
+)
 print(json.dumps(rollout(sch, 10.0, PointMass(), [0.0, 0.0], [0.0, 0.0], "numba").x.tolist()))
 """
 

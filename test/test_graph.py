@@ -164,7 +164,7 @@ def test_one_bag_per_epoch_readable_by_rosbags(graph_run):
 
 
 def test_bag_numbers_are_what_the_learner_used(graph_run):
-    """Decoding the last bag's evaluation rollout with rosbags gives its recorded noiseless cost."""
+    """Decoding the last bag's evaluation rollout with rosbags gives back its noiseless cost."""
     from rosbags.highlevel import AnyReader
 
     from cpi2_ros.core.engine import Trajectory, command_deviation

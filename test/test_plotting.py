@@ -46,7 +46,10 @@ def test_reproduce_writes_the_figures_of_any_dimension(tmp_path, task, config, f
 
 def test_via_gains_figure_draws_every_free_entry(tmp_path):
     """In 3-D, Fig. 3 has a panel for each of the 6 free entries of K_t (two rows of three)."""
-    gains = "[[[200.0, 20.0, 0.0], [20.0, 150.0, 10.0], [0.0, 10.0, 180.0]], [[150.0, 0.0, 0.0], [0.0, 250.0, 0.0], [0.0, 0.0, 150.0]]]"
+    gains = (
+        "[[[200.0, 20.0, 0.0], [20.0, 150.0, 10.0], [0.0, 10.0, 180.0]], "
+        "[[150.0, 0.0, 0.0], [0.0, 250.0, 0.0], [0.0, 0.0, 150.0]]]"
+    )
     cfg = tmp_path / "vg3.yaml"
     cfg.write_text((PRESETS / "via-points-3d.yaml").read_text() + f"  via_gains: {gains}\n")
     out = tmp_path / "out"

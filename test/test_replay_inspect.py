@@ -328,8 +328,10 @@ def test_foreign_or_missing_file_does_not_raise(tmp_path, content):
 
 SUBSCRIBER = textwrap.dedent('''
     import faulthandler, importlib, json, sys, time
-    stall = float(sys.argv[2])  # give up after this long without a message (deadlines move with progress)
-    faulthandler.dump_traceback_later(stall + 20, exit=True)  # a hang shows where, in the test's message
+    # give up after this long without a message (deadlines move with progress)
+    stall = float(sys.argv[2])
+    # a hang shows where, in the test's message
+    faulthandler.dump_traceback_later(stall + 20, exit=True)
     import rclpy
     from rclpy.node import Node
     from rclpy.parameter import Parameter
@@ -338,10 +340,15 @@ SUBSCRIBER = textwrap.dedent('''
 
     spec = json.loads(sys.argv[1])  # {topic: [type, expected count, volatile?]}
     rclpy.init()
-    node = Node('replay_listener', parameter_overrides=[Parameter('use_sim_time', Parameter.Type.BOOL, True)])
+    node = Node(
+        'replay_listener',
+        parameter_overrides=[Parameter('use_sim_time', Parameter.Type.BOOL, True)],
+    )
     counts = {t: 0 for t in spec}
     first = {}
-    qos = QoSProfile(history=HistoryPolicy.KEEP_ALL, depth=10, reliability=ReliabilityPolicy.RELIABLE)
+    qos = QoSProfile(
+        history=HistoryPolicy.KEEP_ALL, depth=10, reliability=ReliabilityPolicy.RELIABLE
+    )
 
     def cls(name):
         pkg, ns, n = name.split('/')
@@ -383,9 +390,16 @@ SUBSCRIBER = textwrap.dedent('''
     end = time.monotonic() + 8
     while time.monotonic() < end and 'cpi2_replay' in node.get_node_names():
         rclpy.spin_once(node, timeout_sec=0.05)
-    state = list(deserialize_message(first['/state'], cls(spec['/state'][0])).data) if '/state' in first else None
-    print(json.dumps({'counts': counts, 'first_state': state, 'sim_now_ns': node.get_clock().now().nanoseconds,
-                      'durability': durability}), flush=True)
+    state = None
+    if '/state' in first:
+        state = list(deserialize_message(first['/state'], cls(spec['/state'][0])).data)
+    report = {
+        'counts': counts,
+        'first_state': state,
+        'sim_now_ns': node.get_clock().now().nanoseconds,
+        'durability': durability,
+    }
+    print(json.dumps(report), flush=True)
     node.destroy_node()
     rclpy.shutdown()
 ''')

@@ -362,7 +362,8 @@ class Skewed(ImpedanceControllerNode):
     """Applies 1 % more stiffness than the policy it was sent: well-formed, in range, wrong."""
     def _activate(self, entry):
         rid, (rows, kappa, n), dt_ns = entry  # a row of 8 numbers per step, K_t first
-        super()._activate((rid, ([[v * 1.01 if i < 4 else v for i, v in enumerate(r)] for r in rows], kappa, n), dt_ns))
+        stiffer = [[v * 1.01 if i < 4 else v for i, v in enumerate(r)] for r in rows]
+        super()._activate((rid, (stiffer, kappa, n), dt_ns))
 
 sys.exit(run_node(Skewed, sys.argv))
 '''

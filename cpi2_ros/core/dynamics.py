@@ -30,9 +30,10 @@ impedance_command_xy.__doc__ = """Eq. (1) of the paper by components, for D = 2:
 the two components of the desired acceleration (:func:`cpi2_ros.core.laws.command_source`)."""
 point_mass_step_xy = _PLANE.step
 point_mass_step_xy.__name__ = point_mass_step_xy.__qualname__ = "point_mass_step_xy"
-point_mass_step_xy.__doc__ = """One semi-implicit Euler step of the point mass by components, for D = 2.
+point_mass_step_xy.__doc__ = """A semi-implicit Euler step of the point mass by components (D = 2).
 
-``point_mass_step_xy(m, d, dt, x0, x1, v0, v1, a0, a1, f0=0.0, f1=0.0)`` returns ``x0, x1, v0, v1``:
+``point_mass_step_xy(m, d, dt, x0, x1, v0, v1, a0, a1, f0=0.0, f1=0.0)`` returns
+``x0, x1, v0, v1``:
 
 .. math::
     u = m\\ddot x_d + d\\dot x,\\quad \\ddot x = (u - d\\dot x + f)/m,\\quad
@@ -42,7 +43,7 @@ point_mass_step_xy.__doc__ = """One semi-implicit Euler step of the point mass b
 position; without one the step is the paper's plant, :math:`\\ddot x = \\ddot x_d`."""
 field_force_xy = _PLANE.force
 field_force_xy.__name__ = field_force_xy.__qualname__ = "field_force_xy"
-field_force_xy.__doc__ = """The force :math:`F(x)` of a :class:`ForceField` at ``x0, x1``, by components, for D = 2.
+field_force_xy.__doc__ = """The force :math:`F(x)` of a :class:`ForceField` at ``x0, x1`` (D = 2).
 
 ``field`` is :attr:`ForceField.params` (:func:`cpi2_ros.core.laws.field_layout`).  With
 :math:`r = x - o`, :math:`s = e^T r`, :math:`y = n^T r` and :math:`n = (-e_1, e_0)`, inside the
@@ -101,13 +102,15 @@ class ForceField:
             or not all(math.isfinite(v) for v in vals)
         ):
             raise ValueError(
-                f"force field: start and end of D numbers, stretch of 2, every number finite; got {self}"
+                "force field: start and end of D numbers, stretch of 2, every number finite; got "
+                f"{self}"
             )
         if math.hypot(*(b - a for a, b in zip(self.start, self.end))) <= 0:
             raise ValueError("force field: 'start' and 'end' of the axis must differ")
         if not self.width > 0 or self.divergence < 0 or self.stretch[0] > self.stretch[1]:
             raise ValueError(
-                "force field: needs width > 0, divergence >= 0 and stretch [on, off] with on <= off"
+                "force field: needs width > 0, divergence >= 0 and stretch [on, off] with on <= "
+                "off"
             )
         problem = push_problem(self.push, self.axis)
         if problem:

@@ -145,7 +145,8 @@ def drive_source(kind: str, R: int, C: int) -> str:
     places repeat its last rollout) and is copied out.
     """
     return f'''
-def drive_{kind}(args, kappa, m, d, dt, x0, v0, x, v, a, K, xr, field, has_field, keep_v, keep_refs):
+def drive_{kind}(args, kappa, m, d, dt, x0, v0, x, v, a, K, xr, field, has_field, keep_v,
+                 keep_refs):
     B, N, D = a.shape
     zero = B - B  # not a literal 0: one compiled specialisation of the block
     S = np.empty(({R}, {C}, N))
@@ -159,8 +160,8 @@ def drive_{kind}(args, kappa, m, d, dt, x0, v0, x, v, a, K, xr, field, has_field
             tx, tv, ta, tK, txr, first = x, v, a, K, xr, b0
         else:
             tx, tv, ta, tK, txr, first = sx, sv, sa, sK, sxr, zero
-        block_{kind}(S, txr, S, zero, tK, kappa, m, d, dt, x0, v0, tx, tv, ta, field, has_field, first, keep_v,
-                     keep_refs)
+        block_{kind}(S, txr, S, zero, tK, kappa, m, d, dt, x0, v0, tx, tv, ta, field, has_field,
+                     first, keep_v, keep_refs)
         if n < {R}:
             copy_rows(sx, x, b0, n)
             copy_rows(sa, a, b0, n)

@@ -84,7 +84,8 @@ class Learner:
         values = np.asarray(values, float)
         if values.shape[:2] != self._pending.shape[:2] or values.ndim != 3:
             raise ValueError(
-                f"tell() expects values of shape {self._pending.shape[:2] + ('N',)}, got {values.shape}"
+                f"tell() expects values of shape {self._pending.shape[:2] + ('N',)}, got "
+                f"{values.shape}"
             )
         if not np.all(np.isfinite(values)):
             raise ValueError("tell() got non-finite costs")

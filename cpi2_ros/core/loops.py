@@ -81,7 +81,8 @@ def loop_source(D: int, R: int = 1, source: str = "arrays", name: str = "block")
         return ", ".join(f"{prefix}{c}_{r}" for c in dims)
 
     lines = [
-        f"def {name}(S, xr, vr, vb, K, kappa, m, d, dt, x0, v0, x, v, a, field, has_field, b0, keep_v, keep_refs):"
+        f"def {name}(S, xr, vr, vb, K, kappa, m, d, dt, x0, v0, x, v, a, field, has_field, b0, "
+        "keep_v, keep_refs):"
     ]
     for r in range(R):
         lines += [
@@ -99,8 +100,8 @@ def loop_source(D: int, R: int = 1, source: str = "arrays", name: str = "block")
         K = ", ".join(f"K{a}_{b}_{r}" for a in dims for b in dims)
         lines += ["        " + line for line in load]
         lines.append(
-            f"        {names('a', r)}{tup} = command({K}, {names('xr', r)}, {names('vr', r)}, kappa, "
-            f"{names('p', r)}, {names('q', r)})"
+            f"        {names('a', r)}{tup} = command({K}, {names('xr', r)}, {names('vr', r)}, "
+            f"kappa, {names('p', r)}, {names('q', r)})"
         )
     lines.append("        if has_field:")
     for r in range(R):

@@ -170,7 +170,8 @@ def build_policy(kind: str, structure: Mapping, n_dof: int | None = None) -> Pol
     elif kind == "dmp":
         if n_dof is not None and len(st["start"]) != n_dof:
             raise ValueError(
-                f"a DMP structure with a start of {len(st['start'])} numbers is not {n_dof}-dimensional"
+                f"a DMP structure with a start of {len(st['start'])} numbers is not "
+                f"{n_dof}-dimensional"
             )
         policy = GainScheduledDMP(
             basis,

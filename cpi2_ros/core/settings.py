@@ -326,21 +326,24 @@ def validate(s: Mapping) -> None:
     _check_dimensions(s)
     if s["demo"]["duration"] is not None and s["demo"]["duration"] > plant["duration"] + 1e-12:
         raise SettingsError(
-            f"setting 'demo.duration' must not exceed plant.duration, got {s['demo']['duration']!r}"
+            "setting 'demo.duration' must not exceed plant.duration, got "
+            f"{s['demo']['duration']!r}"
         )
     if pol["n_basis"] < 2:
         raise SettingsError(f"setting 'policy.n_basis' must be >= 2, got {pol['n_basis']!r}")
     lo, hi = (pol["stiffness_range"] + [None, None])[:2]
     if len(pol["stiffness_range"]) != 2 or not 0 < lo <= hi:
         raise SettingsError(
-            f"setting 'policy.stiffness_range' must be [low, high] with 0 < low <= high, got {pol['stiffness_range']!r}"
+            "setting 'policy.stiffness_range' must be [low, high] with 0 < low <= high, got "
+            f"{pol['stiffness_range']!r}"
         )
     inits = [pol["stiffness_init"]] + (
         [] if pol["dmp_stiffness_init"] is None else [pol["dmp_stiffness_init"]]
     )
     if pol["min_eigenvalue"] > min(*inits, lo) or pol["max_stiffness"] < max(*inits, hi):
         raise SettingsError(
-            "settings 'policy.min_eigenvalue' <= initial stiffness <= 'policy.max_stiffness' must hold"
+            "settings 'policy.min_eigenvalue' <= initial stiffness <= 'policy.max_stiffness' must "
+            "hold"
         )
     if s["demo"]["n_demos"] < 2:
         raise SettingsError(f"setting 'demo.n_demos' must be >= 2, got {s['demo']['n_demos']!r}")
@@ -385,7 +388,8 @@ def validate(s: Mapping) -> None:
     algos = s["experiment"]["algorithms"]
     if not algos or any(a not in ALGORITHMS for a in algos) or len(set(algos)) != len(algos):
         raise SettingsError(
-            f"setting 'experiment.algorithms' must be distinct names from {', '.join(ALGORITHMS)}, got {algos!r}"
+            "setting 'experiment.algorithms' must be distinct names from "
+            f"{', '.join(ALGORITHMS)}, got {algos!r}"
         )
     for name in ("experiment.seeds", "experiment.rollouts"):
         if get(s, name) < 1:
@@ -502,7 +506,8 @@ def _check_dimensions(s: Mapping) -> None:
         )
     if field["stretch"][0] > field["stretch"][1]:
         raise SettingsError(
-            f"setting 'plant.field.stretch' must be [on, off] with on <= off, got {field['stretch']!r}"
+            "setting 'plant.field.stretch' must be [on, off] with on <= off, got "
+            f"{field['stretch']!r}"
         )
     if field_active(field):
         for name in ("plant.field.start", "plant.field.end"):
@@ -544,7 +549,8 @@ def push_problem(push, axis) -> str:
         return ""
     if len(push) != 1 + D:
         return (
-            f"the push must be [along, across...] with the push across as a vector of D = {D} numbers "
+            f"the push must be [along, across...] with the push across as a vector of D = {D} "
+            "numbers "
             f"(or [along, across] in the plane), got {list(push)}"
         )
     across = push[1:]

@@ -380,7 +380,8 @@ def run_graph(
         print(
             f"cpi2 run: {algorithm} on {task}, seed {seed}, {rollouts} rollouts, {workers} "
             f"{'composed ' if composed else ''}worker(s); "
-            f"ROS_DOMAIN_ID={env['ROS_DOMAIN_ID']} discovery {env['ROS_AUTOMATIC_DISCOVERY_RANGE']}; out {out}",
+            f"ROS_DOMAIN_ID={env['ROS_DOMAIN_ID']} discovery "
+            f"{env['ROS_AUTOMATIC_DISCOVERY_RANGE']}; out {out}",
             flush=True,
         )
     stopping = False
@@ -405,8 +406,8 @@ def run_graph(
                 if c.proc.poll() is not None:
                     c.restarts += 1
                     print(
-                        f"cpi2 run: {c.name} exited with status {c.proc.returncode}; restarting it "
-                        f"(restart {c.restarts})",
+                        f"cpi2 run: {c.name} exited with status {c.proc.returncode}; restarting "
+                        f"it (restart {c.restarts})",
                         file=sys.stderr,
                         flush=True,
                     )
@@ -459,11 +460,13 @@ def _summary(out: Path, wall: float, restarts: int) -> None:
         g = res.get("graph", {})
         steps = g.get("steps", 0)
         print(
-            f"cpi2 run: {name} finished {r['eval_rollouts'][-1]} rollouts ({g.get('rollouts', 0)} through the graph "
-            f"incl. evaluations, {g.get('reruns', 0)} re-run, {restarts} process restarts) in {wall:.1f} s "
+            f"cpi2 run: {name} finished {r['eval_rollouts'][-1]} rollouts ({g.get('rollouts', 0)} "
+            f"through the graph incl. evaluations, {g.get('reruns', 0)} re-run, {restarts} "
+            f"process restarts) in {wall:.1f} s "
             f"({steps / max(g.get('wall_s', wall), 1e-9):.0f} steps/s); final noiseless cost "
             f"{r['final_noiseless_cost'][0]:.4g}; rollouts to task {r['rollouts_to_task'][0]}"
         )
     print(
-        f"cpi2 run: wrote {out / RESULTS} and {len(list((out / 'bags').glob('*.mcap')))} bags in {out / 'bags'}"
+        f"cpi2 run: wrote {out / RESULTS} and {len(list((out / 'bags').glob('*.mcap')))} bags in "
+        f"{out / 'bags'}"
     )

@@ -64,7 +64,8 @@ def exit_if_stuck(seconds: float | None, code: int, done: str) -> Iterator[None]
 
     def give_up() -> None:
         print(
-            f"[WARN] the ROS 2 shutdown did not finish within {seconds:g} s (a Fast DDS participant can "
+            f"[WARN] the ROS 2 shutdown did not finish within {seconds:g} s (a Fast DDS "
+            "participant can "
             f"deadlock while a peer leaves); {done}; exiting with status {code}",
             file=sys.stderr,
             flush=True,
