@@ -10,7 +10,7 @@ each veth) and ``FASTDDS_BUILTIN_TRANSPORTS=UDPv4``, so that nothing goes throug
 which a namespace does not separate (``/dev/shm`` is the machine's).  With ``--static-peers``
 each side also lists the other's address in ``ROS_STATIC_PEERS`` (unicast discovery, for
 networks without multicast).  The workers are hand-started as on a second host (README, Several
-workers, several hosts), a simulator and a controller per ``/worker_i`` (``--compose``: one
+workers and hosts), a simulator and a controller per ``/worker_i`` (``--compose``: one
 ``worker`` process each), and the learner lists them.  ``tc netem`` adds 1 ms of delay each
 way where the kernel has it; where it does not, the run goes without and the report says so.
 

@@ -198,7 +198,7 @@ class PoWER(Learner):
 
     Decay ``"fractional"`` (default) uses :math:`\xi\gamma^{\vartheta/(K-\sigma-1)}`;
     ``"literal"`` uses the paper's printed :math:`\xi\gamma^\vartheta/(K-\sigma-1)`, which
-    collapses exploration after a few hundred rollouts (see the README).
+    collapses exploration after a few hundred rollouts (docs/science.md).
     """
 
     objective = "reward"

@@ -123,7 +123,7 @@ TASK_PRESETS: dict[str, dict[str, Any]] = {
         "policy": {"kappa_v": 25.0, "fit_stiffness": True},
         "experiment": {"algorithms": ["cpi2", "power"]},
     },
-    # No control cost: it would break every tie of the piecewise-constant cost (see the README).
+    # No control cost: it would break every tie of the piecewise-constant cost (docs/science.md).
     "via-points-boolean": {
         "task": {"control_weight": 0.0},
         "experiment": {"algorithms": ["cpi2"]},
