@@ -101,6 +101,7 @@ setup(
             'impedance_controller_node = cpi2_ros.ros.impedance_controller_node:main',
             'learner_node = cpi2_ros.ros.learner_node:main',
             'worker = cpi2_ros.ros.worker:main',
+            'engine_worker = cpi2_ros.ros.engine_worker_node:main',
         ],
     },
 )

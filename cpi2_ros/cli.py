@@ -172,6 +172,7 @@ def cmd_bench(args) -> int:
 def _add_ros_commands(sub) -> None:
     """``run``, ``replay`` and ``inspect``: their parsers import nothing of rclpy, their commands do."""
     from .graph.run_files import DEFAULT_RECORD, RECORDABLE, STEP_RELIABILITY_CHOICES
+    from .ros.launcher import WORKER_KINDS  # imports nothing of rclpy
 
     r = sub.add_parser(
         "run", help="learn through the ROS 2 graph (simulator, controller, learner processes)"
@@ -230,10 +231,19 @@ def _add_ros_commands(sub) -> None:
         "recorded, else best effort; the lockstep loop resends what is lost)",
     )
     r.add_argument(
+        "--worker-kind",
+        dest="worker_kind",
+        choices=WORKER_KINDS,
+        default=None,
+        help="how each worker runs: its simulator and controller as two processes (separate, the "
+        "default), in one process (composed: about 3x the steps/s; the worker executable), or "
+        "each rollout computed whole by the core's engine behind the same protocol (engine: the "
+        "engine_worker executable; no per-step topics)",
+    )
+    r.add_argument(
         "--compose",
         action="store_true",
-        help="run each worker's simulator and controller in one process (about 3x the steps/s; "
-        "see the worker executable)",
+        help="--worker-kind composed",
     )
     r.add_argument(
         "--no-pin",
@@ -340,9 +350,19 @@ def _existing_bag(path: str) -> Path:
     return p
 
 
+def _worker_kind(args, info: dict | None = None) -> str | None:
+    """``--worker-kind``, ``--compose`` (its alias) or, on a resume, what run.json says."""
+    if args.compose and args.worker_kind not in (None, "composed"):
+        raise CliError(f"--compose contradicts --worker-kind {args.worker_kind}")
+    kind = args.worker_kind or ("composed" if args.compose else None)
+    if kind is None and info is not None:
+        kind = info.get("worker_kind") or ("composed" if info.get("composed") else None)
+    return kind
+
+
 def cmd_run(args) -> int:
-    from .ros.launcher import run_graph
-    from .graph.run_files import RUN_INFO
+    from .ros.launcher import check_worker_record, run_graph, worker_kind
+    from .graph.run_files import DEFAULT_RECORD, RUN_INFO
 
     learner_params = (
         [] if args.rollout_timeout is None else [f"rollout_timeout:={args.rollout_timeout!r}"]
@@ -372,8 +392,13 @@ def cmd_run(args) -> int:
             record=info.get("record"),
             pin=args.pin,
             step_reliability=args.step_reliability or info.get("step_reliability"),
-            composed=args.compose or bool(info.get("composed")),
+            kind=_worker_kind(args, info),
         )
+    kind = _worker_kind(args)
+    try:
+        check_worker_record(worker_kind(kind), args.record or DEFAULT_RECORD)
+    except ValueError as exc:
+        raise CliError(f"--record: {exc}") from None
     if args.config is not None and not Path(args.config).is_file():
         raise CliError(f"--config {args.config!r}: no such file")
     out = (
@@ -399,7 +424,7 @@ def cmd_run(args) -> int:
         record=None if args.record is None else list(dict.fromkeys(args.record)),
         pin=args.pin,
         step_reliability=args.step_reliability,
-        composed=args.compose,
+        kind=kind,
     )
 
 

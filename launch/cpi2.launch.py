@@ -55,10 +55,13 @@ from launch_ros.actions import Node
 
 from cpi2_ros.core.settings import ALGORITHMS, TASKS, load_settings
 from cpi2_ros.ros.launcher import (
+    WORKER_KINDS,
+    check_worker_record,
     learner_parameters,
     new_run_token,
     step_offer,
     worker_namespaces,
+    worker_kind,
     worker_parameters,
 )
 from cpi2_ros.graph.run_files import DEFAULT_RECORD, RECORDABLE, STEP_RELIABILITY_CHOICES
@@ -90,6 +93,13 @@ def launch_arguments(default_params_file):
             'false',
             "true: each worker's simulator and controller in one process (the "
             "'worker' executable), false: two processes",
+        ),
+        (
+            'worker_kind',
+            '',
+            f"how each worker runs: {', '.join(WORKER_KINDS)} (engine: each rollout computed "
+            "whole by the core's engine, the 'engine_worker' executable; '': composed when "
+            'compose:=true, else separate)',
         ),
         (
             'record',
@@ -171,6 +181,13 @@ def graph(context):
     n_workers = _integer('workers', arg['workers'], 1)
     composed, resume = _flag('compose', arg['compose']), _flag('resume', arg['resume'])
     record = _record(arg['record'])
+    try:
+        kind = worker_kind(arg['worker_kind'] or None, composed)
+        check_worker_record(kind, record)
+    except ValueError as exc:
+        raise ValueError(f"launch argument worker_kind:={arg['worker_kind']!r}: {exc}") from None
+    if kind != 'composed' and arg['worker_kind'] and composed:
+        raise ValueError(f"launch argument compose:=true contradicts worker_kind:={kind}")
     offer = step_offer(record, arg['step_reliability'] or None)
     settings_file = arg['settings_file']
     settings = load_settings(
@@ -184,8 +201,8 @@ def graph(context):
     actions = []
     for ns in namespaces:
         sim, ctl = worker_parameters(settings, n_workers > 1, offer)
-        if composed:
-            pairs = [('worker', {**sim, **ctl})]
+        if kind != 'separate':
+            pairs = [('worker' if kind == 'composed' else 'engine_worker', {**sim, **ctl})]
         else:
             pairs = [('simulator_node', sim), ('impedance_controller_node', ctl)]
         for executable, params in pairs:

@@ -28,6 +28,7 @@ ARGUMENTS = {
     'out_dir',
     'workers',
     'compose',
+    'worker_kind',
     'record',
     'settings_file',
     'step_reliability',
@@ -134,6 +135,7 @@ def test_every_argument_has_a_default_and_a_description(launch):
         'out_dir': '',
         'workers': '1',
         'compose': 'false',
+        'worker_kind': '',
         'record': 'rollout',
         'settings_file': '',
         'step_reliability': '',
@@ -280,6 +282,9 @@ def test_several_workers_in_their_namespaces(launch, composed, tmp_path):
         ({'workers': '0'}, 'workers'),
         ({'workers': 'two'}, 'workers'),
         ({'compose': 'maybe'}, 'compose'),
+        ({'worker_kind': 'threads'}, 'worker_kind'),
+        ({'worker_kind': 'engine', 'record': 'state'}, 'worker_kind'),
+        ({'worker_kind': 'engine', 'compose': 'true'}, 'compose'),
         ({'record': 'state,speed'}, 'speed'),
         ({'task': 'juggling'}, 'task'),
         ({'seed': '-1'}, 'seed'),
@@ -290,3 +295,23 @@ def test_bad_arguments_are_refused_with_their_name(launch, values, message):
     _, _, expand, _ = launch
     with pytest.raises(ValueError, match=message):
         expand(**values)
+
+
+def test_engine_workers_are_what_cpi2_run_starts(launch):
+    _, cls, expand, _ = launch
+    nodes = _nodes(expand(workers='2', worker_kind='engine'), cls)
+    workers = [n for n in nodes if n['executable'] != 'learner_node']
+    assert [(n['executable'], n['namespace']) for n in workers] == [
+        ('engine_worker', f'/worker_{i}') for i in range(2)
+    ]
+    settings = load_settings('via-points')
+    for i, n in enumerate(workers):
+        ((name, argv),) = worker_commands(settings, f'/worker_{i}', True, kind='engine')
+        assert name == f'worker_{i}_engine' and 'cpi2_ros.ros.engine_worker_node' in argv
+        params = dict(a.split(':=', 1) for a in argv if ':=' in a and not a.startswith('__'))
+        assert {k: yaml.safe_load(v) for k, v in params.items()} == {
+            k: v for k, v in n['parameters'][1].items() if k != 'run_token'
+        }
+    # worker_kind composed is compose:=true
+    composed = _nodes(expand(worker_kind='composed'), cls)
+    assert [n['executable'] for n in composed] == ['worker', 'learner_node']

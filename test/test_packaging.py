@@ -39,6 +39,7 @@ ENTRY_POINTS = {
     'impedance_controller_node': 'cpi2_ros.ros.impedance_controller_node:main',
     'learner_node': 'cpi2_ros.ros.learner_node:main',
     'worker': 'cpi2_ros.ros.worker:main',
+    'engine_worker': 'cpi2_ros.ros.engine_worker_node:main',
 }
 EXECUTABLES = tuple(ENTRY_POINTS)
 # What gets copied into ws/src/cpi2_ros (items marked False are optional).

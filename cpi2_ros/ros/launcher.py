@@ -1,8 +1,10 @@
 """``cpi2 run``: start the graph as OS processes, supervise it, and shut it down cleanly.
 
 Each worker is a simulator and an impedance controller (in ``/worker_i`` when there are
-several); the learner drives them.  A crashed simulator or controller is restarted; the
-learner re-runs the rollout it was on, so the results do not change.  Discovery stays on
+several): two processes, both in one (``composed``), or an engine worker that computes each
+rollout whole (``engine``, :mod:`cpi2_ros.ros.engine_worker_node`); the learner drives them.
+A crashed worker process is restarted; the learner re-runs the rollout it was on, so the
+results do not change.  Discovery stays on
 localhost and every run gets its own ``ROS_DOMAIN_ID`` unless the environment sets them.
 """
 
@@ -125,6 +127,35 @@ def pair_cpus(workers: int) -> list[frozenset | None]:
     return [frozenset({cores[i % len(cores)]}) for i in range(workers)]
 
 
+#: How a worker runs: a simulator and a controller process, both nodes in one process, or the
+#: engine worker (the same protocol, each rollout computed whole by the core's engine).
+WORKER_KINDS = ("separate", "composed", "engine")
+#: The module each kind's processes run (what the bench reads their CPU time by).
+WORKER_MODULES = {
+    "separate": ("cpi2_ros.ros.simulator_node", "cpi2_ros.ros.impedance_controller_node"),
+    "composed": ("cpi2_ros.ros.worker",),
+    "engine": ("cpi2_ros.ros.engine_worker_node",),
+}
+
+
+def worker_kind(kind: str | None = None, composed: bool = False) -> str:
+    """Return the worker kind ``kind`` (default: ``composed`` or ``separate``), checked."""
+    kind = kind or ("composed" if composed else "separate")
+    if kind not in WORKER_KINDS:
+        raise ValueError(f"worker kind must be one of {', '.join(WORKER_KINDS)}, got {kind!r}")
+    return kind
+
+
+def check_worker_record(kind: str, recorded: Sequence[str]) -> None:
+    """Refuse recording per-step topics from engine workers (they publish none)."""
+    steps = [k for k in recorded if k in PER_STEP]
+    if kind == "engine" and steps:
+        raise ValueError(
+            f"engine workers publish no per-step topics; recording {', '.join(steps)} needs "
+            "separate or composed workers"
+        )
+
+
 def worker_namespaces(n: int) -> list[str]:
     return [""] if n == 1 else [f"/worker_{i}" for i in range(n)]
 
@@ -212,22 +243,25 @@ def worker_commands(
     several: bool,
     step_reliability: str = "best_effort",
     composed: bool = False,
+    kind: str | None = None,
 ) -> list[tuple[str, list[str]]]:
     """Argv of a worker's simulator and controller, with the plant taken from ``settings``.
 
-    ``composed``: one process holding both nodes (:mod:`cpi2_ros.ros.worker`) instead of two.
+    ``kind`` (:data:`WORKER_KINDS`; ``composed`` is ``kind="composed"``): ``composed`` is one
+    process holding both nodes (:mod:`cpi2_ros.ros.worker`), ``engine`` the engine worker.
     """
+    kind = worker_kind(kind, composed)
     sim, ctl = worker_parameters(settings, several, step_reliability)
     remap = ["-r", f"__ns:={ns}"] if ns else []
     tag = ns.strip("/").replace("/", "_") or "worker"
-    if composed:  # the parameters apply to the node that declares them
+    if kind != "separate":  # one process; the parameters apply to the node that declares them
         return [
             (
-                f"{tag}_composed",
+                f"{tag}_{kind}",
                 [
                     sys.executable,
                     "-m",
-                    "cpi2_ros.ros.worker",
+                    WORKER_MODULES[kind][0],
                     "--ros-args",
                     *remap,
                     *ros_args({**sim, **ctl}),
@@ -276,6 +310,7 @@ def run_graph(
     pin: bool = True,
     step_reliability: str | None = None,
     composed: bool = False,
+    kind: str | None = None,
 ) -> int:
     """Run one learning session through the ROS 2 graph; return the learner's exit status.
 
@@ -284,9 +319,12 @@ def run_graph(
     ``record`` parameter; default only the rollouts).  ``pin`` pins each worker's simulator and
     controller to one CPU (:func:`pair_cpus`).  ``step_reliability`` is the workers' per-step
     QoS offer; by default reliable when a per-step topic is recorded, else best effort.
-    ``composed`` runs each worker's two nodes in one process (:mod:`cpi2_ros.ros.worker`).
+    ``kind`` is how each worker runs (:data:`WORKER_KINDS`, default separate); ``composed`` is
+    ``kind="composed"``.
     """
     recorded = list(record or DEFAULT_RECORD)
+    kind = worker_kind(kind, composed)
+    check_worker_record(kind, recorded)
     step_reliability = step_offer(recorded, step_reliability)
     out = Path(out).resolve()
     settings = load_settings(
@@ -321,7 +359,8 @@ def run_graph(
                 "config": str(Path(config).resolve()) if config else None,
                 "record": recorded,
                 "step_reliability": step_reliability,
-                "composed": bool(composed),
+                "composed": kind == "composed",
+                "worker_kind": kind,
             },
         )
     env = graph_env(domain_id)
@@ -330,7 +369,9 @@ def run_graph(
     children = []
     placement = pair_cpus(workers) if pin else [None] * workers
     for ns, cpus in zip(namespaces, placement):
-        for name, argv in worker_commands(settings, ns, workers > 1, step_reliability, composed):
+        for name, argv in worker_commands(
+            settings, ns, workers > 1, step_reliability, kind=kind
+        ):
             children.append(
                 Child(
                     name,
@@ -372,7 +413,7 @@ def run_graph(
         print(f"cpi2 run: pinned worker pairs: {pinned}", flush=True)
         print(
             f"cpi2 run: {algorithm} on {task}, seed {seed}, {rollouts} rollouts, {workers} "
-            f"{'composed ' if composed else ''}worker(s); "
+            f"{kind} worker(s); "
             f"ROS_DOMAIN_ID={env['ROS_DOMAIN_ID']} discovery {env['ROS_AUTOMATIC_DISCOVERY_RANGE']}; out {out}",
             flush=True,
         )
