@@ -162,7 +162,12 @@ def cmd_bench(args) -> int:
 
     print(
         json.dumps(
-            run_bench(inprocess_only=args.inprocess, quick=args.quick, rounds=args.rounds),
+            run_bench(
+                inprocess_only=args.inprocess,
+                quick=args.quick,
+                rounds=args.rounds,
+                only=args.only,
+            ),
             indent=1,
         )
     )
@@ -510,6 +515,13 @@ def build_parser() -> argparse.ArgumentParser:
     b = sub.add_parser("bench", help="print benchmark figures as JSON")
     b.add_argument("--inprocess", action="store_true", help="only the in-process figures")
     b.add_argument("--quick", action="store_true", help="smaller workloads (for a smoke test)")
+    b.add_argument(
+        "--only",
+        choices=("inprocess", "learner"),
+        default=None,
+        help="one section: the in-process figures (= --inprocess), or the learner alone (its CPU "
+        "time per report against engine workers, which cannot be the bottleneck)",
+    )
     b.add_argument(
         "--rounds",
         type=_positive_int,

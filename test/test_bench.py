@@ -102,6 +102,26 @@ def test_two_pingpongs_at_once_run_side_by_side_on_the_worker_cpus():
         assert not psutil.pid_exists(pid), pid
 
 
+@pytest.mark.graph
+def test_the_learner_measured_alone_against_engine_workers():
+    r = run_bench(only="learner", quick=True, domain_base=140)
+    for key in (
+        "learner_cpu_per_report_us",
+        "learner_max_reports_per_s",
+        "graph_engine_rollouts_per_s",
+        "learner_cores_busy",
+        "engine_worker_cpu_per_report_us",
+    ):
+        assert _positive(r[key]), (key, r.get(key))
+    assert r["learner_max_reports_per_s"] == pytest.approx(1e6 / r["learner_cpu_per_report_us"])
+    (g,) = r["graph"]["engine_2_workers"]
+    assert g["worker_kind"] == "engine" and g["workers"] == 2
+    assert g["rollouts"] == 100 + 19  # every report, evaluations included
+    # only that section ran
+    assert "inprocess_rollouts_per_s" not in r and "graph_steps_per_s" not in r
+    assert r["workload"]["only"] == "learner"
+
+
 def test_rounds_must_be_positive(capsys):
     from cpi2_ros.cli import main
 
@@ -109,3 +129,5 @@ def test_rounds_must_be_positive(capsys):
         run_bench(inprocess_only=True, quick=True, rounds=0)
     assert main(["bench", "--rounds", "0"]) == 2
     assert "--rounds: expected a positive integer" in capsys.readouterr().err
+    with pytest.raises(ValueError, match="only"):
+        run_bench(only="graph")

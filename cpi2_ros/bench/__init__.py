@@ -48,10 +48,18 @@
   ``graph_composed_vs_graph`` and ``graph_composed_vs_pingpong_composed`` measure
   ``cpi2 run --compose`` (each worker's two nodes in one process) once, against a ping-pong
   whose two nodes share one process (``rclpy_pingpong_composed_roundtrips_per_s``);
+* the learner measured alone (also alone with ``only="learner"``, ``cpi2 bench --only learner``;
+  :func:`~cpi2_ros.bench.report.learner_figures`): a 2005-rollout run (100 if ``quick``) with two
+  engine workers (:mod:`~cpi2_ros.ros.engine_worker_node`: rollouts computed whole, so the
+  learner always has a report to handle), ``learner_cpu_per_report_us`` (the learner process's
+  CPU time over its learning window per ``rollout/done`` report, evaluations included),
+  ``learner_max_reports_per_s`` (1e6 / that: the reports per second one learner core allows),
+  ``graph_engine_rollouts_per_s`` (what that run reached), ``learner_cores_busy`` and
+  ``engine_worker_cpu_per_report_us``;
 * ``executor``, ``machine`` and ``workload`` (what was run, so that quick and full runs are
   never confused; :mod:`~cpi2_ros.bench.machine`).
 
-Every ROS process gets its own ``ROS_DOMAIN_ID`` (``domain_base`` + 0..12, default 60..72) with
+Every ROS process gets its own ``ROS_DOMAIN_ID`` (``domain_base`` + 0..13, default 60..73) with
 localhost discovery, and is reaped before the function returns
 (:mod:`~cpi2_ros.bench.processes`).
 

@@ -41,17 +41,25 @@ def measure_graph(
     record=None,
     step_reliability: str | None = None,
     composed: bool = False,
+    kind: str | None = None,
 ) -> dict:
-    """One ``run_graph`` (quiet, no figures) in ``out``; figures from its results.json and the outside."""
-    from ..ros.launcher import run_graph
+    """Run ``run_graph`` once (quiet, no figures) in ``out``; read its results.json, time it.
+
+    ``kind`` is the workers' kind (:data:`~cpi2_ros.ros.launcher.WORKER_KINDS`; ``composed`` is
+    ``kind="composed"``); the CPU time is read per role: ``simulator`` and ``controller``, or
+    ``worker`` (one process per worker), and ``learner``.
+    """
+    from ..ros.launcher import WORKER_MODULES, run_graph, worker_kind
     from ..graph.run_files import RESULTS
 
+    kind = worker_kind(kind, composed)
+    modules = WORKER_MODULES[kind]
     roles = (
-        {"worker": "cpi2_ros.ros.worker"}
-        if composed
-        else {"simulator": "simulator_node", "controller": "impedance_controller_node"}
+        {"simulator": modules[0], "controller": modules[1]}
+        if kind == "separate"
+        else {"worker": modules[0]}
     )
-    roles["learner"] = "learner_node"
+    roles["learner"] = "cpi2_ros.ros.learner_node"
     with localhost_discovery(), CpuMonitor(0.1) as mon:
         t0 = time.monotonic()
         code = run_graph(
@@ -67,7 +75,7 @@ def measure_graph(
             pin=pin,
             record=record,
             step_reliability=step_reliability,
-            composed=composed,
+            kind=kind,
         )
         t_ext = time.monotonic() - t0
     if code != 0:
@@ -86,7 +94,8 @@ def measure_graph(
     cpu = mon.cpu_in_window(roles, w0, t_end)
     res = {
         "workers": workers,
-        "composed": composed,
+        "composed": kind == "composed",
+        "worker_kind": kind,
         "pinned": pin,
         "record": g.get("record"),
         "rollouts_budget": rollouts,
@@ -101,6 +110,7 @@ def measure_graph(
         "rollouts_per_s": n / wall,
         "external_steps_per_s": steps / t_ext,
         "cpu_us_per_step": {k: 1e6 * v / max(steps, 1) for k, v in cpu.items()},
+        "cpu_us_per_rollout": {k: 1e6 * v / max(n, 1) for k, v in cpu.items()},
         "cpu_cores_busy": sum(cpu.values()) / wall,
     }
     busy = mon.machine_busy(w0, t_end)

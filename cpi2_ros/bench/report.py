@@ -34,31 +34,44 @@ PINGPONG_KEYS = (
 )
 
 
+#: The sections ``only`` can select (``cpi2 bench --only``).
+SECTIONS = ("inprocess", "learner")
+
+
 def run_bench(
     inprocess_only: bool = False,
     quick: bool = False,
     domain_base: int = 60,
     rounds: int | None = None,
+    only: str | None = None,
 ) -> dict:
     """Measure everything once, back to back; see :mod:`cpi2_ros.bench` for the keys.
 
     ``rounds``: how many rounds of the ROS 2 comparisons (default 10, 1 if ``quick``); each round
     takes about 40 s here, and more rounds narrow the medians on a machine that drifts.
+    ``only``: one section of :data:`SECTIONS` (``inprocess`` is ``inprocess_only``; ``learner``
+    the learner measured alone, :func:`learner_figures`).
     """
     if rounds is not None and rounds < 1:
         raise ValueError(f"rounds must be at least 1, got {rounds}")
+    if only is not None and only not in SECTIONS:
+        raise ValueError(f"only must be one of {', '.join(SECTIONS)}, got {only!r}")
+    only = "inprocess" if inprocess_only else only
     t_all = time.perf_counter()
     out: dict = {
         "quick": bool(quick),
         "executor": configured_executor(),
         "machine": machine_info(),
     }
-    work: dict = {}
-    inprocess_figures(out, work, quick)
-    if not inprocess_only:
-        load = Workload(quick, rounds or (1 if quick else 10), domain_base)
+    work: dict = {"only": only}
+    load = Workload(quick, rounds or (1 if quick else 10), domain_base)
+    if only in (None, "inprocess"):
+        inprocess_figures(out, work, quick)
+    if only is None:
         work["ros_rounds"] = load.rounds
         ros_figures(out, load)
+    if only in (None, "learner"):
+        learner_figures(out, work, load)
     out["workload"] = work
     out["machine"]["loadavg_at_end"] = loadavg()
     out["bench_wall_s"] = time.perf_counter() - t_all
@@ -75,6 +88,41 @@ def _graph_once(rollouts: int, workers: int, domain_id: int, name: str, **kwargs
     """:func:`~cpi2_ros.bench.graph.measure_graph` in a run folder that is removed afterwards."""
     with tempfile.TemporaryDirectory(prefix="cpi2_bench_") as tmp:
         return measure_graph(rollouts, workers, domain_id, Path(tmp) / name, **kwargs)
+
+
+def learner_figures(out: dict, work: dict, load: Workload) -> None:
+    """Measure the learner alone: its CPU time per report, against engine workers.
+
+    Engine workers (:mod:`cpi2_ros.ros.engine_worker_node`) answer a rollout in well under a
+    millisecond, so the learner always has a report to handle: the run goes as fast as the
+    learner does.  ``learner_cpu_per_report_us`` is the learner process's CPU time (every
+    thread: rclpy, DDS, the epoch commits) over its learning window, per ``rollout/done``
+    report it took (evaluations included); ``learner_max_reports_per_s`` = 1e6 / that, the rate
+    one learner core would allow.  ``graph_engine_rollouts_per_s`` is what the run reached on
+    this machine, and ``learner_cores_busy`` the learner's share of a core meanwhile.
+    """
+    rollouts = 100 if load.quick else 2005
+    log(
+        f"the learner alone: {rollouts} rollouts with 2 engine workers "
+        f"(domain {load.domain_base + 13})"
+    )
+    try:
+        g = _graph_once(rollouts, 2, load.domain_base + 13, "learner", kind="engine")
+    except RuntimeError as exc:
+        _error(out, exc)
+        return
+    cpu_us = g["cpu_us_per_rollout"]["learner"]
+    out["learner_cpu_per_report_us"] = cpu_us
+    out["learner_max_reports_per_s"] = 1e6 / cpu_us
+    out["graph_engine_rollouts_per_s"] = g["rollouts_per_s"]
+    out["learner_cores_busy"] = cpu_us * g["rollouts_per_s"] / 1e6
+    out["engine_worker_cpu_per_report_us"] = g["cpu_us_per_rollout"]["worker"]
+    out.setdefault("graph", {})["engine_2_workers"] = [g]
+    work["learner"] = {"rollouts_budget": rollouts, "workers": 2, "worker_kind": "engine"}
+    log(
+        f"learner: {cpu_us:.0f} us CPU per report, at most {1e6 / cpu_us:.0f} reports/s; the run "
+        f"reached {g['rollouts_per_s']:.0f} rollouts/s ({out['learner_cores_busy']:.2f} cores)"
+    )
 
 
 def inprocess_figures(out: dict, work: dict, quick: bool) -> None:

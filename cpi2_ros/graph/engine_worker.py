@@ -88,7 +88,7 @@ class EngineWorker:
     ):
         self.plant, self.bounds, self.token, self.reject = plant, bounds, int(token), reject
         self.x0, self.v0 = np.asarray(x0, float), np.asarray(v0, float)
-        self.policy_bounds = Bounds()
+        self.policy_bounds = Bounds()  # the controller's (the node sets them)
         self.stall_s, self.engine = float(stall_s), engine
         self.dt_ns = int(round(plant.dt * NS))
         self.t_ns = 0  # sim time: the stamp of the last state
@@ -113,6 +113,15 @@ class EngineWorker:
         for kind in ("cdmp", "dmp"):
             policy, theta = make_policy(settings, kind)
             run_policy(policy, theta[None], self.plant, self.x0, self.v0, self.engine)
+
+    @property
+    def policy_bounds(self) -> Bounds:
+        """Return the controller's bounds (for policies; with ``bounds`` for every step)."""
+        return self._policy_bounds
+
+    @policy_bounds.setter
+    def policy_bounds(self, value: Bounds) -> None:
+        self._policy_bounds, self._limits = value, tighter(self.bounds, value)
 
     # ------------------------------------------------------------------ policies
 
@@ -233,7 +242,7 @@ class EngineWorker:
             policy, theta[None], self.plant, self.x0, self.v0, self.engine, out=traj
         )
         x, v, a = traj.x[0], traj.v[0], traj.a[0]
-        b = tighter(self.bounds, self.policy_bounds)
+        b = self._limits
         # NaN fails every comparison: a non-finite command or state is refused too
         ok_cmd = np.all(np.abs(a[:n]) <= b.max_acceleration, axis=1)
         ok_state = np.all(np.abs(x[1 : n + 1]) <= b.max_position, axis=1) & np.all(
