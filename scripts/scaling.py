@@ -1,14 +1,15 @@
 #!/usr/bin/env python3
 """Rollouts per second of the graph for 1, 2, 4, 8 workers of each kind, on this machine.
 
-Each point is one C-PI² run (`run_graph`, as `cpi2 run --worker-kind KIND --workers W`; default
-300 rollouts, seed 0, no figures), its rate the rollouts through the graph (evaluations included)
+Each point is the median of `--repeats` C-PI² runs, in rounds (every point once, then again;
+`run_graph`, as `cpi2 run --worker-kind KIND --workers W`; default 300 rollouts, seed 0, no
+figures), its rate the rollouts through the graph (evaluations included)
 over the learner's learning wall time (discovery to the last result, what results.json reports
 as `graph.wall_s`).  The learner's ceiling is 1e6 / its CPU time per report, read from the
 engine-worker runs (the learner process's CPU time over that window, per report: what
 `cpi2 bench --only learner` measures).  Writes JSON, a markdown table and a figure.
 
-    scripts/scaling.py --out runs/scaling --figure docs/img/scaling.png
+    scripts/scaling.py --out runs/scaling --figure docs/img/scaling.png --repeats 3
     scripts/scaling.py --long   # also 2005-rollout runs: 1, 2 engine, 2 composed, 2 separate
 """
 
@@ -60,6 +61,21 @@ def one_run(kind: str, workers: int, rollouts: int, seed: int, domain: int, tmp:
     return row
 
 
+def medians(runs: list[dict]) -> list[dict]:
+    """One row per (kind, workers, budget): the median run by rate, with every run's rate."""
+    groups: dict = {}
+    for r in runs:
+        groups.setdefault((r["worker_kind"], r["workers"], r["rollouts_budget"]), []).append(r)
+    out = []
+    for group in groups.values():
+        ranked = sorted(group, key=lambda r: r["rollouts_per_s"])
+        row = dict(ranked[(len(ranked) - 1) // 2])
+        row["rollouts_per_s_all"] = [r["rollouts_per_s"] for r in group]
+        row["wall_s_all"] = [r["wall_s"] for r in group]
+        out.append(row)
+    return out
+
+
 def ceiling(rows: list[dict]) -> float | None:
     """Return the learner's ceiling [reports/s]: 1e6 / its median CPU per report (engine runs)."""
     import numpy as np
@@ -76,10 +92,7 @@ def markdown(rows: list[dict], workers: list[int], kinds: list[str], cap: float 
         "|---:|" + "---:|" * len(kinds),
     ]
     for w in workers:
-        cells = [
-            f"{by[k, w]['rollouts_per_s']:.0f} ({by[k, w]['wall_s']:.1f})" if (k, w) in by else "–"
-            for k in kinds
-        ]
+        cells = [_cell(by[k, w]) if (k, w) in by else "–" for k in kinds]
         lines.append(f"| {w} | " + " | ".join(cells) + " |")
     if cap is not None:
         lines.append("")
@@ -87,6 +100,12 @@ def markdown(rows: list[dict], workers: list[int], kinds: list[str], cap: float 
             f"Learner ceiling (1e6 / its CPU time per report, engine runs): {cap:.0f} reports/s."
         )
     return "\n".join(lines) + "\n"
+
+
+def _cell(r: dict) -> str:
+    rates = r.get("rollouts_per_s_all", [r["rollouts_per_s"]])
+    spread = f" [{min(rates):.0f}–{max(rates):.0f}]" if len(rates) > 1 else ""
+    return f"{r['rollouts_per_s']:.0f}{spread} ({r['wall_s']:.1f})"
 
 
 def figure(rows: list[dict], kinds: list[str], cap: float | None, path: Path) -> Path:
@@ -127,6 +146,7 @@ def main(argv=None) -> int:
     p.add_argument("--kinds", nargs="+", choices=KINDS, default=list(KINDS))
     p.add_argument("--rollouts", type=int, default=300)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--repeats", type=int, default=1, help="runs per point (the median is kept)")
     p.add_argument("--long", action="store_true", help="also the 2005-rollout runs")
     p.add_argument("--domain-base", dest="domain_base", type=int, default=80)
     p.add_argument("--out", type=Path, default=Path("runs/scaling"), help="scaling.json, .md")
@@ -137,24 +157,42 @@ def main(argv=None) -> int:
     args.out.mkdir(parents=True, exist_ok=True)
     rows, long_rows = [], []
     with tempfile.TemporaryDirectory(prefix="cpi2_scaling_") as tmp:
-        for w in args.workers:  # the kinds side by side at each count: a drift favours none
-            for i, k in enumerate(args.kinds):
-                rows.append(
-                    one_run(k, w, args.rollouts, args.seed, args.domain_base + i, Path(tmp))
-                )
-        if args.long:
-            for i, (k, w) in enumerate(LONG_RUNS):
-                long_rows.append(one_run(k, w, 2005, args.seed, args.domain_base + i, Path(tmp)))
-    cap = ceiling(rows + long_rows)
+        for _ in range(args.repeats):  # rounds, the kinds side by side: a drift favours none
+            for w in args.workers:
+                for i, k in enumerate(args.kinds):
+                    rows.append(
+                        one_run(k, w, args.rollouts, args.seed, args.domain_base + i, Path(tmp))
+                    )
+            if args.long:
+                for i, (k, w) in enumerate(LONG_RUNS):
+                    long_rows.append(
+                        one_run(k, w, 2005, args.seed, args.domain_base + i, Path(tmp))
+                    )
+    runs = rows + long_rows
+    rows, long_rows = medians(rows), medians(long_rows)
+    cap = ceiling(runs)
     table = markdown(rows, args.workers, args.kinds, cap)
-    result = {"machine": machine_info(), "rows": rows, "long": long_rows, "ceiling": cap}
+    others = [r["other_cores_busy"] for r in runs if r.get("other_cores_busy") is not None]
+    if others:  # a shared machine: what everybody else took meanwhile
+        table += (
+            f"\nOther processes kept {min(others):.2f} to {max(others):.2f} cores busy during "
+            f"the runs (median {sorted(others)[len(others) // 2]:.2f}).\n"
+        )
+    result = {
+        "machine": machine_info(),
+        "rows": rows,
+        "long": long_rows,
+        "ceiling": cap,
+        "runs": runs,
+    }
     (args.out / "scaling.json").write_text(json.dumps(result, indent=1))
     (args.out / "scaling.md").write_text(table)
     fig = figure(rows, args.kinds, cap, args.figure or args.out / "scaling.png")
     print(table)
     for r in long_rows:
         print(
-            f"2005 rollouts, {r['workers']} {r['worker_kind']}: {r['wall_s']:.1f} s learning, "
+            f"2005 rollouts, {r['workers']} {r['worker_kind']}: {r['wall_s']:.1f} s learning "
+            f"(runs {', '.join(f'{w:.1f}' for w in r['wall_s_all'])}), "
             f"{r['external_wall_s']:.1f} s in all, {r['rollouts_per_s']:.0f} rollouts/s"
         )
     print(f"wrote {args.out / 'scaling.json'}, {args.out / 'scaling.md'}, {fig}")
