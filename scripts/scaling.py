@@ -148,6 +148,13 @@ def main(argv=None) -> int:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--repeats", type=int, default=1, help="runs per point (the median is kept)")
     p.add_argument("--long", action="store_true", help="also the 2005-rollout runs")
+    p.add_argument(
+        "--previous",
+        type=Path,
+        nargs="*",
+        default=[],
+        help="scaling.json of earlier passes whose runs count too (more repeats)",
+    )
     p.add_argument("--domain-base", dest="domain_base", type=int, default=80)
     p.add_argument("--out", type=Path, default=Path("runs/scaling"), help="scaling.json, .md")
     p.add_argument("--figure", type=Path, default=None, help="default OUT/scaling.png")
@@ -168,6 +175,11 @@ def main(argv=None) -> int:
                     long_rows.append(
                         one_run(k, w, 2005, args.seed, args.domain_base + i, Path(tmp))
                     )
+    for prev in args.previous:
+        data = json.loads(prev.read_text())
+        old = data.get("runs") or data["rows"] + data["long"]
+        rows += [r for r in old if r["rollouts_budget"] != 2005]
+        long_rows += [r for r in old if r["rollouts_budget"] == 2005]
     runs = rows + long_rows
     rows, long_rows = medians(rows), medians(long_rows)
     cap = ceiling(runs)
