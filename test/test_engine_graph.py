@@ -3,11 +3,12 @@
 from __future__ import annotations
 
 import json
+import time
 
 import numpy as np
 import pytest
 
-from graph_util import communicate, cpi2, fresh_domain_id, reap
+from graph_util import Output, communicate, cpi2, fresh_domain_id, reap
 
 pytestmark = pytest.mark.graph  # every test here starts ROS 2 nodes
 ROLLOUTS, SEED = 100, 0
@@ -70,3 +71,40 @@ def test_engine_workers_refuse_per_step_recording(tmp_path):
     code, stdout = run_cpi2("--worker-kind engine --record state", tmp_path / "run")
     assert code == 2 and "engine workers publish no per-step topics" in stdout
     assert not (tmp_path / "run").exists()
+
+
+@pytest.mark.slow
+def test_a_killed_engine_worker_is_restarted_and_changes_nothing(tmp_path):
+    """Kill -9 of an engine worker mid-run: restarted, its rollouts re-run, the same results."""
+    psutil = pytest.importorskip("psutil")
+    from cpi2_ros.core.experiment import Session
+    from cpi2_ros.core.settings import load_settings
+
+    rollouts, domain, out = 2005, fresh_domain_id(), tmp_path / "run"
+    argv = f"run --worker-kind engine --rollouts {rollouts} --seed 3 --out {out}"
+    proc = cpi2(*argv.split(), "--domain-id", str(domain), domain_id=domain)
+    try:
+        output = Output(proc)
+        end = time.monotonic() + 120
+        while not any("epoch   20:" in line for line in output.lines):
+            assert proc.poll() is None and time.monotonic() < end, "".join(output.lines)
+            time.sleep(0.02)
+        (worker,) = [
+            p
+            for p in psutil.Process(proc.pid).children(recursive=True)
+            if "cpi2_ros.ros.engine_worker_node" in " ".join(p.cmdline())
+        ]
+        worker.kill()
+        stdout = output.wait()
+    finally:
+        reap(proc)
+    assert proc.returncode == 0, stdout
+    assert "worker_engine exited with status -9; restarting it" in stdout
+    res = json.loads((out / "results.json").read_text())
+    assert res["graph"]["reruns"] >= 1
+    experiment = dict(seeds=1, seed_offset=3, rollouts=rollouts, algorithms=["cpi2"])
+    s = load_settings("via-points", overrides={"experiment": experiment})
+    ref = Session(s, "cpi2", [3]).run_all().result()
+    got = res["algorithms"]["cpi2"]
+    assert got["eval_rollouts"] == ref["eval_rollouts"]
+    np.testing.assert_allclose(got["noiseless_cost"], ref["noiseless_cost"], rtol=1e-9, atol=0)
