@@ -11,6 +11,7 @@ engine-worker runs (the learner process's CPU time over that window, per report:
 
     scripts/scaling.py --out runs/scaling --figure docs/img/scaling.png --repeats 3
     scripts/scaling.py --long   # also 2005-rollout runs: 1, 2 engine, 2 composed, 2 separate
+    scripts/scaling.py --repeats 0 --previous a/scaling.json b/scaling.json   # tables anew
 """
 
 from __future__ import annotations
@@ -117,17 +118,21 @@ def figure(rows: list[dict], kinds: list[str], cap: float | None, path: Path) ->
 
     fig, ax = plt.subplots(figsize=(6.4, 4.2))
     for k in kinds:
-        pts = sorted((r["workers"], r["rollouts_per_s"]) for r in rows if r["worker_kind"] == k)
-        if pts:
-            ax.plot(*zip(*pts), marker="o", color=STYLE[k], label=k)
+        mine = sorted((r for r in rows if r["worker_kind"] == k), key=lambda r: r["workers"])
+        if mine:
+            w = [r["workers"] for r in mine]
+            ax.plot(w, [r["rollouts_per_s"] for r in mine], marker="o", color=STYLE[k], label=k)
+            for r in mine:  # every run's rate: the spread a shared machine gives
+                rates = r.get("rollouts_per_s_all", [])
+                ax.plot([r["workers"]] * len(rates), rates, "_", color=STYLE[k], markersize=9)
     if cap is not None:
         ax.axhline(cap, color="0.4", linestyle="--", linewidth=1, label="learner ceiling")
     ax.set_xscale("log", base=2)
     ax.set_xticks(sorted({r["workers"] for r in rows}))
     ax.get_xaxis().set_major_formatter(matplotlib.ticker.ScalarFormatter())
     ax.set_xlabel("workers")
-    ax.set_ylabel("rollouts/s (learning wall time)")
-    ax.set_ylim(bottom=0)
+    ax.set_ylabel("rollouts/s (learning wall time; median, each run)")
+    ax.set_yscale("log")
     ax.set_title(f"C-PI² through the graph, {os.cpu_count()} cores")
     ax.grid(True, alpha=0.3)
     ax.legend()
