@@ -28,13 +28,11 @@ LONG_RUNS = (("engine", 1), ("engine", 2), ("composed", 2), ("separate", 2))
 STYLE = {"separate": "tab:blue", "composed": "tab:green", "engine": "tab:red"}
 
 
-def one_run(kind: str, workers: int, rollouts: int, seed: int, domain: int, tmp: Path) -> dict:
-    """One graph run; its rate, wall times and the learner's CPU time per report."""
+def one_run(kind: str, workers: int, rollouts: int, seed: int, domain: int, out: Path) -> dict:
+    """One graph run in the new folder ``out``; its rate, wall times and CPU times per report."""
     from cpi2_ros.bench.graph import measure_graph
 
-    g = measure_graph(
-        rollouts, workers, domain, tmp / f"{kind}_{workers}_{rollouts}", seed=seed, kind=kind
-    )
+    g = measure_graph(rollouts, workers, domain, out, seed=seed, kind=kind)
     row = {
         k: g[k]
         for k in (
@@ -167,19 +165,23 @@ def main(argv=None) -> int:
     from cpi2_ros.bench.machine import machine_info
 
     args.out.mkdir(parents=True, exist_ok=True)
-    rows, long_rows = [], []
+    plan = []
+    for _ in range(args.repeats):  # rounds, the kinds side by side: a drift favours none
+        plan += [(k, w, args.rollouts) for w in args.workers for k in args.kinds]
+        plan += [(k, w, 2005) for k, w in LONG_RUNS] if args.long else []
+    rows, long_rows, errors = [], [], []
     with tempfile.TemporaryDirectory(prefix="cpi2_scaling_") as tmp:
-        for _ in range(args.repeats):  # rounds, the kinds side by side: a drift favours none
-            for w in args.workers:
-                for i, k in enumerate(args.kinds):
-                    rows.append(
-                        one_run(k, w, args.rollouts, args.seed, args.domain_base + i, Path(tmp))
-                    )
-            if args.long:
-                for i, (k, w) in enumerate(LONG_RUNS):
-                    long_rows.append(
-                        one_run(k, w, 2005, args.seed, args.domain_base + i, Path(tmp))
-                    )
+        for n, (k, w, budget) in enumerate(plan):
+            domain = args.domain_base + KINDS.index(k)
+            try:
+                r = one_run(k, w, budget, args.seed, domain, Path(tmp) / f"run{n}")
+            except RuntimeError as exc:  # kept, and the rest goes on
+                errors.append(f"{w} {k}, {budget} rollouts: {exc}")
+                print(f"scaling: {errors[-1]}", file=sys.stderr, flush=True)
+                continue
+            (long_rows if budget == 2005 else rows).append(r)
+            partial = {"runs": rows + long_rows, "errors": errors}  # a stopped pass keeps these
+            (args.out / "scaling.partial.json").write_text(json.dumps(partial, indent=1))
     for prev in args.previous:
         data = json.loads(prev.read_text())
         old = data.get("runs") or data["rows"] + data["long"]
@@ -201,6 +203,7 @@ def main(argv=None) -> int:
         "long": long_rows,
         "ceiling": cap,
         "runs": runs,
+        "errors": errors,
     }
     (args.out / "scaling.json").write_text(json.dumps(result, indent=1))
     (args.out / "scaling.md").write_text(table)
