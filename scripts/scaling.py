@@ -61,16 +61,20 @@ def one_run(kind: str, workers: int, rollouts: int, seed: int, domain: int, out:
 
 
 def medians(runs: list[dict]) -> list[dict]:
-    """One row per (kind, workers, budget): the median run by rate, with every run's rate."""
+    """One row per (kind, workers, budget): the median rate and wall time, and every run's."""
+    import numpy as np
+
     groups: dict = {}
     for r in runs:
         groups.setdefault((r["worker_kind"], r["workers"], r["rollouts_budget"]), []).append(r)
     out = []
     for group in groups.values():
         ranked = sorted(group, key=lambda r: r["rollouts_per_s"])
-        row = dict(ranked[(len(ranked) - 1) // 2])
+        row = dict(ranked[len(ranked) // 2])  # its CPU times stand for the group's
         row["rollouts_per_s_all"] = [r["rollouts_per_s"] for r in group]
         row["wall_s_all"] = [r["wall_s"] for r in group]
+        row["rollouts_per_s"] = float(np.median(row["rollouts_per_s_all"]))
+        row["wall_s"] = float(np.median(row["wall_s_all"]))
         out.append(row)
     return out
 
