@@ -4,8 +4,8 @@ Each worker is a simulator and an impedance controller (in ``/worker_i`` when th
 several): two processes, both in one (``composed``), or an engine worker that computes each
 rollout whole (``engine``, :mod:`cpi2_ros.ros.engine_worker_node`); the learner drives them.
 A crashed worker process is restarted; the learner re-runs the rollout it was on, so the
-results do not change.  Discovery stays on
-localhost and every run gets its own ``ROS_DOMAIN_ID`` unless the environment sets them.
+results do not change.  Discovery stays on localhost and every run gets its own
+``ROS_DOMAIN_ID`` unless the environment sets them.
 """
 
 from __future__ import annotations
