@@ -122,6 +122,39 @@ def test_the_learner_measured_alone_against_engine_workers():
     assert r["workload"]["only"] == "learner"
 
 
+def test_quiet_rounds_are_the_rounds_the_rest_of_the_machine_left_alone():
+    from types import SimpleNamespace
+
+    from cpi2_ros.bench.report import QUIET_CORES, load_figures
+
+    def graph(k, rate, others):
+        return {
+            "round": k,
+            "steps_per_s": 250 * rate,
+            "rollouts_per_s": rate,
+            "other_cores_busy": others,
+        }
+
+    busy = QUIET_CORES + 0.5
+    rs = SimpleNamespace(
+        graphs={
+            1: [graph(0, 50, 0.1), graph(1, 40, busy), graph(2, 60, 0.0)],
+            2: [graph(0, 90, 0.2), graph(1, 50, 0.1), graph(2, 96, 0.05)],
+        },
+        near=lambda k, what: 12500.0,
+    )
+    out = {}
+    load_figures(out, rs)
+    assert out["quiet_rounds"] == [0, 2]  # round 1's 1-worker run had company
+    assert out["other_cores_busy_by_round"]["round_1"] == [busy, 0.1]
+    assert out["workers_speedup_2_quiet"] == pytest.approx((90 / 50 + 96 / 60) / 2)
+    assert out["graph_vs_pingpong_quiet"] == pytest.approx((50 * 250 + 60 * 250) / 2 / 12500)
+    rs.graphs[1][0]["other_cores_busy"] = rs.graphs[1][2]["other_cores_busy"] = busy
+    out = {}
+    load_figures(out, rs)
+    assert out["quiet_rounds"] == [] and "workers_speedup_2_quiet" not in out
+
+
 def test_rounds_must_be_positive(capsys):
     from cpi2_ros.cli import main
 

@@ -48,6 +48,10 @@
   ``graph_composed_vs_graph`` and ``graph_composed_vs_pingpong_composed`` measure
   ``cpi2 run --compose`` (each worker's two nodes in one process) once, against a ping-pong
   whose two nodes share one process (``rclpy_pingpong_composed_roundtrips_per_s``);
+  ``other_cores_busy_by_round``, ``quiet_rounds``, ``graph_vs_pingpong_quiet`` and
+  ``workers_speedup_2_quiet`` say how much the rest of the machine took during each round's
+  graph runs, and give the two ratios over the rounds it left alone
+  (:func:`~cpi2_ros.bench.report.load_figures`);
 * the learner measured alone (also alone with ``only="learner"``, ``cpi2 bench --only learner``;
   :func:`~cpi2_ros.bench.report.learner_figures`): a 2005-rollout run (100 if ``quick``) with two
   engine workers (:mod:`~cpi2_ros.ros.engine_worker_node`: rollouts computed whole, so the

@@ -185,6 +185,7 @@ def ros_figures(out: dict, load: Workload) -> None:
     rs.run()
     pingpong_figures(out, rs)
     graph_figures(out, rs)
+    load_figures(out, rs)
     pairs_figures(out, rs)
     out["graph"] = {f"workers_{w}": gs for w, gs in rs.graphs.items()}
     lockstep_figures(out, rs)
@@ -241,6 +242,43 @@ def graph_figures(out: dict, rs: Rounds) -> None:
     if g2:  # the 2-worker graph against its own ping-pongs: how far the second CPU carries it
         r2 = [g["steps_per_s"] / rs.near(k, "workers_2") for k, g in g2.items()]
         out["graph_2_workers_vs_pingpong"] = float(np.median(r2))
+
+
+#: Cores other processes may keep busy during both graph runs of a round for it to count as quiet.
+QUIET_CORES = 0.25
+
+
+def load_figures(out: dict, rs: Rounds) -> None:
+    """Report what the rest of the machine took during each round's graph runs; the quiet rounds.
+
+    On a shared machine other processes take CPU time from a round's runs, and not from its
+    ping-pongs alike: the 2-worker graph needs the second CPU, which the ping-pong leaves idle,
+    and the 1-worker graph shares it with its learner.  ``other_cores_busy_by_round`` gives, per round, the cores
+    that processes other than the bench's kept busy during the 1- and the 2-worker run (the CPU
+    monitor's machine total less the graph's own processes); the rounds in which both stayed at
+    or below ``QUIET_CORES`` are ``quiet_rounds``, and ``graph_vs_pingpong_quiet`` and
+    ``workers_speedup_2_quiet`` are the same per-round ratios' medians over those rounds alone.
+    """
+    g1 = {g["round"]: g for g in rs.graphs[1]}
+    g2 = {g["round"]: g for g in rs.graphs[2]}
+    rounds = sorted(set(g1) & set(g2))
+    others = {
+        k: [g[k].get("other_cores_busy") for g in (g1, g2)]
+        for k in rounds
+        if all(g[k].get("other_cores_busy") is not None for g in (g1, g2))
+    }
+    if not others:
+        return
+    out["other_cores_busy_by_round"] = {f"round_{k}": v for k, v in others.items()}
+    quiet = [k for k, v in others.items() if max(v) <= QUIET_CORES]
+    out["quiet_rounds"] = quiet
+    if quiet:
+        out["graph_vs_pingpong_quiet"] = float(
+            np.median([g1[k]["steps_per_s"] / rs.near(k, "workers_1") for k in quiet])
+        )
+        out["workers_speedup_2_quiet"] = float(
+            np.median([g2[k]["rollouts_per_s"] / g1[k]["rollouts_per_s"] for k in quiet])
+        )
 
 
 def pairs_figures(out: dict, rs: Rounds) -> None:
