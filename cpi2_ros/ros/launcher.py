@@ -369,9 +369,7 @@ def run_graph(
     children = []
     placement = pair_cpus(workers) if pin else [None] * workers
     for ns, cpus in zip(namespaces, placement):
-        for name, argv in worker_commands(
-            settings, ns, workers > 1, step_reliability, kind=kind
-        ):
+        for name, argv in worker_commands(settings, ns, workers > 1, step_reliability, kind=kind):
             children.append(
                 Child(
                     name,
