@@ -1,0 +1,234 @@
+r"""The learner's checks of ``rollout/done`` reports, on whole-rollout arrays, several at once.
+
+A report is a trajectory of N rows :math:`(t_i, x_i, \dot x_i, \ddot x_{t_i,d})` and the
+final state :math:`(x_N, \dot x_N)`.  :class:`ReportVerifier` accepts it only if it can be the
+rollout of the policy sent: N rows with finite values, sim times exactly ``dt`` apart (the
+step order), commands within the bounds, every command the impedance law of eq. (1) applied
+to its state (:func:`~cpi2_ros.core.engine.command_deviation`) and every state the plant's
+step from the previous one under the previous command
+(:func:`~cpi2_ros.core.engine.plant_deviation`), both to relative ``tolerance``.  Our
+controller and simulator give 0 exactly; so an accepted report is the core's rollout bit for
+bit, and the learner scores it as it is.
+
+Every check is one numpy operation over a batch of B reports, (B, N, 1 + 3D) rows: no Python
+call per step.  :func:`match_steps` pairs recorded per-step messages with the steps of a
+report alike.  No ROS imports.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Sequence
+
+import numpy as np
+
+from ..core.engine import Trajectory, command_deviation, plant_deviation
+from ..core.schedules import Schedules
+from .protocol import NS
+
+COMMAND_TOLERANCE = (
+    1e-9  # relative; our controller gives 0 exactly, another implementation a few ulps
+)
+TIME_LIMIT_S = 2.0**31  # sim times at or past this [s] do not fit the stamps' seconds field
+
+
+class ReportRejected(ValueError):
+    """A report that cannot be the rollout of the policy sent: no waiting helps.
+
+    ``category`` is the diagnostics category it is counted under.
+    """
+
+    def __init__(self, text: str, category: str = "command_mismatch"):
+        super().__init__(text)
+        self.category = category
+
+
+@dataclass(frozen=True)
+class Verdict:
+    """The outcome for one report: its trajectory (batch of 1) and stamps [ns], or why not."""
+
+    trajectory: Trajectory | None = None
+    stamps: np.ndarray | None = None
+    error: ReportRejected | None = None
+
+    @property
+    def ok(self) -> bool:
+        """Whether the report was accepted."""
+        return self.error is None
+
+
+class ReportVerifier:
+    r"""Check reports against the core's rollout of the policy (see the module docstring).
+
+    Parameters
+    ----------
+    policy : Policy
+        The core policy (:meth:`schedules` and :math:`\kappa`).
+    plant : PointMass
+        The plant of the settings.
+    x0, v0 : array_like, shape (D,)
+        Start state.
+    n_steps : int
+        Steps per rollout, N.
+    dt_ns : int
+        Control period [ns].
+    max_acceleration : float
+        Largest accepted command component.
+    tolerance : float, optional
+        Largest accepted relative deviation.
+    """
+
+    def __init__(
+        self,
+        policy,
+        plant,
+        x0,
+        v0,
+        n_steps: int,
+        dt_ns: int,
+        max_acceleration: float,
+        tolerance: float = COMMAND_TOLERANCE,
+    ):
+        self.policy, self.plant = policy, plant
+        self.x0, self.v0 = np.asarray(x0, float), np.asarray(v0, float)
+        self.D = self.x0.shape[0]
+        self.n_steps, self.dt_ns = int(n_steps), int(dt_ns)
+        self.max_acceleration, self.tolerance = float(max_acceleration), float(tolerance)
+
+    def schedules(self, thetas: np.ndarray) -> Schedules:
+        r"""Return :math:`K_t, x_{t,d}, \dot x_{t,d}` of parameters (B, dim), a whole epoch.
+
+        Row b equals the schedules of ``thetas[b:b+1]`` bit for bit (the basis sums run in the
+        same order for any batch).
+        """
+        return self.policy.schedules(np.asarray(thetas, float).reshape(-1, thetas.shape[-1]))
+
+    def check(
+        self, rows: Sequence[np.ndarray], finals: Sequence[np.ndarray], schedules: Schedules
+    ) -> list[Verdict]:
+        r"""Judge B reports against the schedules of the policies sent (batch B).
+
+        Parameters
+        ----------
+        rows : sequence of ndarray, each (N, 1 + 3D)
+            The reported trajectories, rows :math:`(t_i, x_i, \dot x_i, \ddot x_{t_i,d})`.
+        finals : sequence of ndarray, each (2D,)
+            The final states :math:`(x_N, \dot x_N)`.
+        schedules : Schedules
+            Batch B: report b must follow ``schedules[b]``.
+        """
+        verdicts = [self.check_layout(r, f) for r, f in zip(rows, finals)]
+        good = [b for b, v in enumerate(verdicts) if v.ok]
+        if not good:
+            return verdicts
+        R = np.stack([rows[b] for b in good])
+        F = np.stack([finals[b] for b in good])
+        x, v, a = self.states(R, F)
+        errors = self.dynamics_errors(schedules[np.array(good)], x, v, a)
+        for j, b in enumerate(good):
+            if errors[j] is None:
+                traj = Trajectory(
+                    x=x[j : j + 1],
+                    v=v[j : j + 1],
+                    a=a[j : j + 1],
+                    K=schedules.K[b : b + 1],
+                    x_ref=schedules.x_ref[b : b + 1],
+                )
+                verdicts[b] = Verdict(traj, verdicts[b].stamps)
+            else:
+                verdicts[b] = Verdict(stamps=verdicts[b].stamps, error=errors[j])
+        return verdicts
+
+    def check_layout(self, rows: np.ndarray, final: np.ndarray) -> Verdict:
+        """Check what one report must hold whatever the policy: size, finite values, times, bounds.
+
+        Returns a verdict with the stamps [ns] (and no trajectory), or the error.
+        """
+        N, D = self.n_steps, self.D
+        rows, final = np.asarray(rows, float), np.asarray(final, float)
+        if rows.ndim != 2 or rows.shape[0] != N or rows.shape[1] != 1 + 3 * D:
+            return _refused(f"rollout/done reports {rows.shape[0]} of {N} steps")
+        if final.shape != (2 * D,):
+            return _refused(f"rollout/done reports a final state of {final.size} values")
+        if not (np.all(np.isfinite(rows)) and np.all(np.isfinite(final))):
+            return _refused("non-finite values in rollout/done")
+        if not (0.0 <= rows[0, 0] and rows[-1, 0] < TIME_LIMIT_S):
+            return _refused(f"rollout/done sim times {rows[0, 0]} .. {rows[-1, 0]} s out of range")
+        stamps = np.rint(rows[:, 0] * NS).astype(np.int64)
+        if np.any(np.diff(stamps) != self.dt_ns):
+            return _refused(f"rollout/done sim times are not {self.dt_ns} ns apart")
+        if np.any(np.abs(rows[:, 1 + 2 * D :]) > self.max_acceleration):
+            return _refused("rollout/done reports commands beyond max_acceleration")
+        return Verdict(stamps=stamps)
+
+    def states(self, rows: np.ndarray, finals: np.ndarray):
+        """Return ``x, v`` (B, N+1, D), final state included, and ``a`` (B, N, D) of B reports."""
+        D = self.D
+        x = np.concatenate([rows[:, :, 1 : 1 + D], finals[:, None, :D]], axis=1)
+        v = np.concatenate([rows[:, :, 1 + D : 1 + 2 * D], finals[:, None, D:]], axis=1)
+        return x, v, rows[:, :, 1 + 2 * D :].copy()
+
+    def dynamics_errors(
+        self, schedules: Schedules, x: np.ndarray, v: np.ndarray, a: np.ndarray
+    ) -> list[ReportRejected | None]:
+        """Return per rollout None if its commands follow eq. (1) and its states the plant.
+
+        Both deviations are computed for the whole batch at once.
+        """
+        tol = self.tolerance
+        cmd = command_deviation(schedules, self.policy.kappa, x, v, a)
+        plant = plant_deviation(self.plant, self.x0, self.v0, x, v, a)
+        out: list[ReportRejected | None] = []
+        for c, p in zip(cmd.tolist(), plant.tolist()):
+            if not c <= tol:
+                out.append(
+                    ReportRejected(
+                        f"the commands deviate from the impedance law by {c:.3g} (relative; "
+                        f"allowed {tol:g})"
+                    )
+                )
+            elif not p <= tol:
+                out.append(
+                    ReportRejected(
+                        "the states deviate from the plant of the settings (mass, damping, dt, "
+                        f"x0, v0) under the commands by {p:.3g} (relative; allowed {tol:g})",
+                        "plant_mismatch",
+                    )
+                )
+            else:
+                out.append(None)
+        return out
+
+
+def _refused(text: str) -> Verdict:
+    return Verdict(error=ReportRejected(text, "done_report"))
+
+
+def match_steps(
+    values: np.ndarray, steps: np.ndarray, expect: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Pair recorded per-step messages with the steps of a report.
+
+    Parameters
+    ----------
+    values : ndarray, shape (M, C)
+        The decoded messages that belong to the rollout.
+    steps : ndarray of int, shape (M,)
+        The step each of them claims.
+    expect : ndarray, shape (N, C)
+        What each step's message must hold (from the report).
+
+    Returns
+    -------
+    chosen : ndarray of int, shape (N,)
+        Per step, the index of the first message that agrees with it; -1 where none does.
+    conflicts : ndarray of int
+        Indices of the messages that contradict their step.
+    """
+    N = expect.shape[0]
+    agree = np.all(values == expect[steps], axis=1) if len(steps) else np.zeros(0, dtype=bool)
+    chosen = np.full(N, -1, dtype=np.int64)
+    ok = np.flatnonzero(agree)
+    first_step, first = np.unique(steps[ok], return_index=True)  # the first message per step
+    chosen[first_step] = ok[first]
+    return chosen, np.flatnonzero(~agree)
