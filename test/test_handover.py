@@ -474,7 +474,7 @@ def test_an_aborted_rollout_is_sent_again_at_once(ros, tmp_path):
         node._started = True
         node._advance()
         assert [(d[0], d[4]) for d in sent] == [(1, 0), (2, 1)]  # rollout 1 runs, 2 is handed over
-        job = w.job
+        job = node.sched.current(0)
         assert (job.epoch, job.index, job.attempts) == (0, 0, 1)
         rows = [0.002, 0.0, 0.0, 0.0, 0.0, 1.0, 1.0]  # one step done before the abort
         node.on_done(
@@ -482,11 +482,11 @@ def test_an_aborted_rollout_is_sent_again_at_once(ros, tmp_path):
         )
         assert [(d[0], d[4]) for d in sent[2:]] == [(3, 0), (4, 1)]  # sent again at once, both
         assert (
-            w.job is job
+            node.sched.current(0) is job
             and job.attempts == 2
-            and w.queued.index == 1
-            and node.stats["reruns"] == 2
+            and node.sched.queued(0).index == 1
+            and node.sched.reruns == 2
         )
-        assert np.array_equal(w.job.theta, job.theta)
+        assert np.array_equal(node.sched.current(0).theta, job.theta)
     finally:
         node.destroy_node()

@@ -637,12 +637,10 @@ def test_worker_pairs_are_pinned_to_one_cpu(pin, tmp_path):
         assert all(v == cores for v in aff.values()), aff
 
 
-def test_recording_without_hidden_subscriptions_gives_the_same_results(tmp_path):
-    """On an rclpy that keeps its subscription list elsewhere, the learner's recording
-    subscriptions stay with the executor (spun, not polled): the same numbers and bags.
+def test_recording_under_the_single_threaded_executor_gives_the_same_results(tmp_path):
+    """The learner's recording subscriptions are spun by whichever executor runs it: under the
+    SingleThreadedExecutor too, the same numbers and bags.
     """
-    import sys
-
     from graph_util import ros_env
 
     from cpi2_ros.bags import bag_summary
@@ -658,15 +656,9 @@ def test_recording_without_hidden_subscriptions_gives_the_same_results(tmp_path)
         for exe in ("simulator_node", "impedance_controller_node")
     ]
     out = tmp_path / "run"
-    script = (
-        "import sys; import cpi2_ros.ros.learner_node as L; L._hide = lambda node, sub: False; "
-        "sys.exit(L.main(sys.argv))"
-    )
     code, stdout = learner_to_exit(
         [
-            sys.executable,
-            "-c",
-            script,
+            str(BIN / "learner_node"),
             "--ros-args",
             "-p",
             "rollouts:=15",
@@ -679,7 +671,7 @@ def test_recording_without_hidden_subscriptions_gives_the_same_results(tmp_path)
             "-p",
             "record:=['state','command']",
         ],
-        env,
+        {**env, "CPI2_EXECUTOR": "single"},
         workers,
     )
     assert code == 0, stdout

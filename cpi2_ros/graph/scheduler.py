@@ -17,7 +17,7 @@ from __future__ import annotations
 
 from collections import deque
 from dataclasses import dataclass, field
-from typing import Callable, Iterable
+from typing import Any, Callable, Iterable
 
 import numpy as np
 
@@ -41,6 +41,7 @@ class Job:
     started: float = 0.0
     attempts: int = 0
     reach: int = 0  # sim time [ns] the attempt cannot pass
+    schedules: Any = None  # the policy's references, for the caller's checks
     data: dict = field(default_factory=dict)
 
 
@@ -205,16 +206,17 @@ class RolloutScheduler:
                 self._requeue(job)
         slot.job = slot.queued = None
 
-    def stalls(self, now: float) -> list[Stall]:
+    def stalls(self, now: float, skip: Callable[[Job], bool] = lambda job: False) -> list[Stall]:
         """Abandon every worker whose current rollout has been silent too long; return them.
 
         Silent: no start and no message for ``StallTimeout.limit(attempts)`` seconds, a limit
-        that doubles with each re-run of the same job.
+        that doubles with each re-run of the same job.  Jobs for which ``skip(job)`` holds
+        (reported, being checked) are left alone.
         """
         out = []
         for w, slot in enumerate(self._slots):
             job = slot.job
-            if job is None:
+            if job is None or skip(job):
                 continue
             limit = self.stall.limit(job.attempts)
             if now - max(job.started, slot.last_activity) > limit:

@@ -1,0 +1,107 @@
+"""The learner's epochs: ask the core learner, collect the rollouts' feedback, tell, evaluate.
+
+:class:`EpochBook` keeps, per epoch, the per-step feedback and costs of its rollouts as they
+come (in any order), tells the core learner once they are all in, and finalizes epochs in
+order once their noiseless evaluation is in.  Plain Python on a core
+:class:`~cpi2_ros.core.experiment.Session`; no ROS imports.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Iterator
+
+import numpy as np
+
+from ..core.engine import Trajectory
+from .recorder import epoch_files
+from .scheduler import Job
+
+
+@dataclass
+class Epoch:
+    """Bookkeeping of one update: its rollouts' feedback and costs, the snapshot, the evaluation."""
+
+    index: int
+    n: int
+    values: list = field(default_factory=list)
+    costs: list = field(default_factory=list)
+    snapshot: dict | None = None  # learner state right after this epoch's tell()
+    eval_traj: Trajectory | None = None
+
+
+class EpochBook:
+    """Epochs of a Session between ask and finalization (see the module docstring)."""
+
+    def __init__(self, session):
+        self.session = session
+        self.epochs: dict[int, Epoch] = {}
+        self.next_epoch = 0
+        self.next_finalize = 0
+
+    def next_jobs(self, verifier) -> list[Job]:
+        """Ask for the next epoch's rollouts if the learner was told the last one; else [].
+
+        Their schedules (``job.data["schedules"]``) come from one batched call of
+        ``verifier.schedules``.
+        """
+        s = self.session
+        if s.learner.has_pending or s.done():
+            return []
+        e, thetas = self.next_epoch, s.learner.ask()[0]
+        n = len(thetas)
+        self.epochs[e] = Epoch(e, n, [None] * n, [None] * n)
+        self.next_epoch += 1
+        sch = verifier.schedules(thetas)
+        jobs = [Job(e, k, thetas[k]) for k in range(n)]
+        for k, job in enumerate(jobs):
+            job.schedules = sch[k : k + 1]
+        return jobs
+
+    def take(self, job: Job, values: np.ndarray, traj: Trajectory, verifier) -> Job | None:
+        """Record an accepted rollout; return the evaluation job if it completed its epoch."""
+        ep = self.epochs[job.epoch]
+        if job.index < 0:
+            ep.eval_traj = traj
+            return None
+        ep.values[job.index] = values
+        ep.costs[job.index] = float(self.session.task.total_cost(traj)[0])
+        if any(v is None for v in ep.values):
+            return None
+        learner = self.session.learner
+        learner.tell(np.array(ep.values)[None])
+        ep.snapshot = learner.state_dict()
+        mean = learner.mean[0].copy()
+        evaluation = Job(ep.index, -1, mean)
+        evaluation.schedules = verifier.schedules(mean[None])
+        return evaluation
+
+    def finalizable(self) -> Iterator[Epoch]:
+        """Yield, in order, the epochs whose evaluation is in, each once, with it added."""
+        while (
+            self.next_finalize in self.epochs
+            and self.epochs[self.next_finalize].eval_traj is not None
+        ):
+            ep = self.epochs.pop(self.next_finalize)
+            s = self.session
+            s.evaluations.add(ep.snapshot["rollouts_used"], s.task, ep.eval_traj)
+            s.mean_history.append(np.array(ep.snapshot["mean"]))
+            self.next_finalize += 1
+            yield ep
+
+    def all_finalized(self) -> bool:
+        """Whether every epoch asked for has been finalized."""
+        return self.next_finalize == self.next_epoch
+
+    def files(self, ep: Epoch, extra: dict) -> tuple[str, str]:
+        """The history line and checkpoint of a finalized epoch (see recorder.epoch_files)."""
+        return epoch_files(self.session, ep.index, ep.snapshot, extra)
+
+    def result(self, ep: Epoch) -> tuple[float, bool, np.ndarray]:
+        """Noiseless cost, success and mean of the epoch just finalized."""
+        ev = self.session.evaluations
+        return (
+            float(ev.noiseless_cost[-1][0]),
+            bool(ev.success[-1][0]),
+            self.session.mean_history[-1],
+        )

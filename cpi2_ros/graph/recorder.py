@@ -1,0 +1,254 @@
+"""A graph run's files: the epoch bags, the history and the checkpoint, in commit order.
+
+:class:`EpochRecorder` opens each epoch's MCAP bag (:class:`~cpi2_ros.bags.EpochBagWriter`),
+fills it a rollout at a time (one batch of records each; the writer cuts chunks by size),
+and finishes it when the epoch's evaluation is in: the summary at once, then, off the event
+loop and epoch after epoch, :class:`~cpi2_ros.graph.run_files.EpochCommit` (bag, history line,
+checkpoint).  It also reads a run folder back for a resume.  No ROS imports: topics come with
+the QoS the caller offers, messages as serialized bytes.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Callable, Iterable, Sequence
+
+import numpy as np
+
+from ..bags import EpochBagWriter
+from .run_files import (
+    CHECKPOINT,
+    HISTORY,
+    EpochCommit,
+    OrderedWrites,
+    atomic_write_text,
+    bag_path,
+    decode_state,
+    encode_state,
+    finished_bags,
+    read_json_lines,
+    recover_run_folder,
+)
+
+HISTORY_KEYS = ("eval_rollouts", "noiseless_cost", "success", "errors")
+
+
+class RunFolderError(RuntimeError):
+    """A run folder this run cannot start in or resume from."""
+
+
+class EpochRecorder:
+    """The epoch bags, history lines and checkpoints of a run in ``out``.
+
+    Parameters
+    ----------
+    out : Path
+        The run folder (``bags/`` inside it).
+    metadata : dict
+        Written into every bag, with the epoch.
+    crash_after : tuple or None
+        Test hook of :class:`~cpi2_ros.graph.run_files.EpochCommit`.
+    """
+
+    def __init__(self, out: Path, metadata: dict, crash_after=None):
+        self.out, self.metadata = Path(out), dict(metadata)
+        (self.out / "bags").mkdir(parents=True, exist_ok=True)
+        self.files = OrderedWrites()  # each epoch's commit, epoch after epoch
+        self.commit = EpochCommit(self.out, crash_after)
+        self.replace_bags: set[int] = set()  # finished bags past the checkpoint: written again
+        self.bags: dict[int, EpochBagWriter] = {}
+
+    # ------------------------------------------------------------------ bags
+
+    def open(self, epoch: int, topics: Iterable[tuple[str, str, object]]) -> None:
+        """Open epoch ``epoch``'s bag with ``topics``: (name, type, QoS its publisher offers).
+
+        A bag past the checkpoint that an interrupted run finished is replaced (os.replace)
+        when this one commits: until then a reader finds the old one, never a torn file.
+        """
+        bag = EpochBagWriter(
+            bag_path(self.out, epoch),
+            {"epoch": epoch, **self.metadata},
+            overwrite=epoch in self.replace_bags,
+        )
+        for name, typ, qos in topics:
+            if name not in bag.topics:
+                bag.add_topic(name, typ, qos)
+        self.bags[epoch] = bag
+
+    def write(self, epoch: int, records: Sequence[tuple[str, bytes, int]]) -> None:
+        """Add ``(topic, serialized, stamp_ns)`` records to the epoch's bag, if it has one."""
+        bag = self.bags.get(epoch)
+        if bag is not None:
+            bag.write_many(records)
+
+    def finish(
+        self,
+        epoch: int,
+        records: Sequence[tuple[str, bytes, int]],
+        metadata: dict,
+        history_line: str,
+        checkpoint: str,
+        then: Callable[[], None] | None = None,
+    ) -> None:
+        """Close epoch ``epoch``: last records and metadata, then commit its files in order.
+
+        The bag's summary is written now; its fsync and rename, the history line and the
+        checkpoint follow on the writer thread (EpochCommit's order), then ``then``.
+        """
+        bag = self.bags.pop(epoch, None)
+        publish_bag = None
+        if bag is not None:
+            bag.write_many(records)
+            bag.update_metadata(metadata)
+            publish_bag = bag.finish()
+        self.files.submit(self.commit, epoch, publish_bag, history_line, checkpoint)
+        if then is not None:
+            self.files.submit(then)
+
+    def wait(self) -> None:
+        """Return when every submitted commit is on disk (raise if one failed)."""
+        self.files.wait()
+
+    def close(self) -> None:
+        """Finish the commits still on their way."""
+        self.files.close()
+
+    # ------------------------------------------------------------------ run folder
+
+    def refuse_old_run(self) -> None:
+        """Raise RunFolderError if ``out`` holds another run's bags or checkpoint."""
+        bags, ck = finished_bags(self.out), (self.out / CHECKPOINT).exists()
+        if bags or ck:
+            what = ", ".join(
+                ([CHECKPOINT] if ck else []) + ([f"{len(bags)} finished bag(s)"] if bags else [])
+            )
+            raise RunFolderError(
+                f"{self.out} holds a run ({what}); resume:=true continues it, or choose another "
+                "out_dir"
+            )
+
+    def recover(self, covered: int) -> tuple[dict[int, Path], list[Path]]:
+        """Clear an interrupted commit's leftovers (run_files.recover_run_folder) before a resume."""
+        past, removed = recover_run_folder(self.out, covered)
+        self.replace_bags = set(past)
+        return past, removed
+
+    def load_checkpoint(self, settings: dict) -> tuple[dict, list[dict]] | None:
+        """Read the checkpoint and the history lines it covers; None if there is none.
+
+        The history file is rewritten to exactly those lines (a line past the checkpoint goes:
+        that epoch runs again).  Raises RunFolderError if they are unusable or were written
+        with other settings.
+        """
+        path = self.out / CHECKPOINT
+        if not path.exists():
+            return None
+        try:
+            ck = json.loads(path.read_text())
+        except (OSError, ValueError) as exc:
+            raise RunFolderError(f"cannot read checkpoint {path}: {exc}") from None
+        if ck.get("settings") != json.loads(json.dumps(settings)):
+            raise RunFolderError(
+                f"checkpoint {path} was written with other settings; refusing to resume"
+            )
+        try:
+            ck["learner"] = decode_state(ck["learner"])
+        except (KeyError, TypeError, ValueError) as exc:  # binascii.Error is a ValueError
+            raise RunFolderError(
+                f"checkpoint {path} holds no usable learner state: {exc!r}"
+            ) from None
+        lines = self._history_lines(ck, path)
+        atomic_write_text(self.out / HISTORY, "".join(json.dumps(ln) + "\n" for ln in lines))
+        return ck, lines
+
+    def _history_lines(self, ck: dict, path: Path) -> list[dict]:
+        if "mean_history" in ck:  # an older layout: the history inside the checkpoint
+            ev, means = ck["evaluations"], ck["mean_history"]
+            return [
+                {"epoch": e, **{k: ev[k][e] for k in HISTORY_KEYS}, "mean": means[e]}
+                for e in range(len(means))
+            ]
+        try:
+            lines = read_json_lines(self.out / HISTORY, int(ck["history_lines"]))
+        except (OSError, ValueError, KeyError) as exc:
+            raise RunFolderError(
+                f"cannot read the run's history for checkpoint {path}: {exc}"
+            ) from None
+        if [ln["epoch"] for ln in lines] != list(range(len(lines))):
+            raise RunFolderError(
+                f"{self.out / HISTORY} does not hold epochs 0 .. {len(lines) - 1} in order"
+            )
+        return lines
+
+    def forget_history(self) -> None:
+        """A fresh start: no history from an earlier run in this folder."""
+        (self.out / HISTORY).unlink(missing_ok=True)
+
+
+def restore_history(session, lines: list[dict]) -> None:
+    """Put the evaluations and means of history ``lines`` back into a core Session."""
+    ev = session.evaluations
+    ev.eval_rollouts = [ln["eval_rollouts"] for ln in lines]
+    ev.noiseless_cost = [np.array(ln["noiseless_cost"]) for ln in lines]
+    ev.success = [np.array(ln["success"], bool) for ln in lines]
+    ev.errors = [np.array(ln["errors"]) for ln in lines]
+    session.mean_history = [np.array(ln["mean"]) for ln in lines]
+
+
+def epoch_files(session, epoch: int, snapshot: dict, extra: dict) -> tuple[str, str]:
+    """The epoch's history line and the checkpoint that covers it, encoded.
+
+    ``extra`` goes into the checkpoint as it is (ids, sim-time floor, stats, settings).
+    """
+    ev = session.evaluations
+    line = json.dumps(
+        {
+            "epoch": epoch,
+            "eval_rollouts": ev.eval_rollouts[-1],
+            "noiseless_cost": ev.noiseless_cost[-1].tolist(),
+            "success": ev.success[-1].tolist(),
+            "errors": ev.errors[-1].tolist(),
+            "mean": session.mean_history[-1].tolist(),
+        }
+    )
+    checkpoint = json.dumps(
+        {
+            "epoch": epoch,
+            **{k: extra[k] for k in ("next_rollout_id", "t_floor")},
+            "learner": encode_state(snapshot),
+            "history_lines": len(session.mean_history),
+            **{k: v for k, v in extra.items() if k not in ("next_rollout_id", "t_floor")},
+        }
+    )
+    return line + "\n", checkpoint
+
+
+def rollout_records(
+    head: Sequence[tuple[str, bytes]],
+    stamps: Sequence[int],
+    steps: Sequence[tuple[str, Sequence[bytes]]],
+    clocks: Sequence[tuple[int, bytes]],
+    clock_topic: str,
+    tail: tuple[str, bytes],
+    dt_ns: int,
+) -> list[tuple[str, bytes, int]]:
+    """One rollout's bag records in time order, as one batch.
+
+    ``head`` (policy, start) at the first stamp; per step i each ``steps`` topic's message i
+    at ``stamps[i]``, with the clock messages (sorted (stamp, bytes)) up to it before; ``tail``
+    (the report) one period after the last step.
+    """
+    t0, t_end = stamps[0], stamps[-1] + dt_ns
+    out = [(topic, data, t0) for topic, data in head]
+    ci = 0
+    if steps or clocks:
+        for i, ti in enumerate(stamps):
+            while ci < len(clocks) and clocks[ci][0] <= ti:
+                out.append((clock_topic, clocks[ci][1], clocks[ci][0]))
+                ci += 1
+            out.extend((topic, msgs[i], ti) for topic, msgs in steps)
+        out.extend((clock_topic, b, ts) for ts, b in clocks[ci:])
+    out.append((tail[0], tail[1], t_end))
+    return out
