@@ -104,3 +104,29 @@ def test_cli_parser_and_bags_import_no_rclpy():
     )
     assert r.returncode == 0, r.stderr
     assert "'numpy'" in r.stdout and "'python'" in r.stdout
+
+
+FORBIDDEN_IN_GRAPH = ("rclpy", "rosidl_runtime_py", "msg_helpers", "cpi2_ros.ros")
+
+
+def _all_imports(path: Path) -> list[str]:
+    """Every module name ``path`` imports (absolute or relative), anywhere in it."""
+    out = list(_imports(path))
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.Import):
+            out += [a.name for a in node.names]
+        elif isinstance(node, ast.ImportFrom) and not node.level and node.module:
+            out.append(node.module)
+    return out
+
+
+@pytest.mark.parametrize("path", sorted((PKG / "graph").glob("*.py")), ids=lambda p: p.name)
+def test_graph_imports_no_ros(path):
+    """The graph's logic is plain Python: no rclpy, no message types, nothing of the ROS layer."""
+    bad = [
+        m
+        for m in _all_imports(path)
+        if m.split(".")[0].endswith("_msgs")
+        or any(m == f or m.startswith(f + ".") for f in FORBIDDEN_IN_GRAPH)
+    ]
+    assert not bad, f"{path.relative_to(ROOT)} imports {bad}"

@@ -638,8 +638,9 @@ def test_worker_pairs_are_pinned_to_one_cpu(pin, tmp_path):
 
 
 def test_recording_under_the_single_threaded_executor_gives_the_same_results(tmp_path):
-    """The learner's recording subscriptions are spun by whichever executor runs it: under the
-    SingleThreadedExecutor too, the same numbers and bags.
+    """Record under the SingleThreadedExecutor: the same numbers and bags.
+
+    The learner's recording subscriptions are spun by whichever executor runs it.
     """
     from graph_util import ros_env
 

@@ -20,7 +20,7 @@ from .scheduler import Job
 
 @dataclass
 class Epoch:
-    """Bookkeeping of one update: its rollouts' feedback and costs, the snapshot, the evaluation."""
+    """Bookkeeping of one update: feedback and costs of its rollouts, snapshot, evaluation."""
 
     index: int
     n: int
@@ -94,11 +94,11 @@ class EpochBook:
         return self.next_finalize == self.next_epoch
 
     def files(self, ep: Epoch, extra: dict) -> tuple[str, str]:
-        """The history line and checkpoint of a finalized epoch (see recorder.epoch_files)."""
+        """Return the history line and checkpoint of a finalized epoch (recorder.epoch_files)."""
         return epoch_files(self.session, ep.index, ep.snapshot, extra)
 
     def result(self, ep: Epoch) -> tuple[float, bool, np.ndarray]:
-        """Noiseless cost, success and mean of the epoch just finalized."""
+        """Return noiseless cost, success and mean of the epoch just finalized."""
         ev = self.session.evaluations
         return (
             float(ev.noiseless_cost[-1][0]),

@@ -130,7 +130,7 @@ class EpochRecorder:
             )
 
     def recover(self, covered: int) -> tuple[dict[int, Path], list[Path]]:
-        """Clear an interrupted commit's leftovers (run_files.recover_run_folder) before a resume."""
+        """Clear what an interrupted commit left (run_files.recover_run_folder) before a resume."""
         past, removed = recover_run_folder(self.out, covered)
         self.replace_bags = set(past)
         return past, removed
@@ -183,7 +183,7 @@ class EpochRecorder:
         return lines
 
     def forget_history(self) -> None:
-        """A fresh start: no history from an earlier run in this folder."""
+        """Remove the history of an earlier run in this folder (a fresh start)."""
         (self.out / HISTORY).unlink(missing_ok=True)
 
 
@@ -198,7 +198,7 @@ def restore_history(session, lines: list[dict]) -> None:
 
 
 def epoch_files(session, epoch: int, snapshot: dict, extra: dict) -> tuple[str, str]:
-    """The epoch's history line and the checkpoint that covers it, encoded.
+    """Encode the epoch's history line and the checkpoint that covers it.
 
     ``extra`` goes into the checkpoint as it is (ids, sim-time floor, stats, settings).
     """

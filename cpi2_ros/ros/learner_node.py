@@ -1,4 +1,4 @@
-"""``learner_node``: runs a core learning :class:`~cpi2_ros.core.experiment.Session` through the graph.
+"""``learner_node``: run a core learning :class:`~cpi2_ros.core.experiment.Session` in the graph.
 
 For each rollout it publishes the policy (to the controller) and a start event (to the
 simulator) of an idle worker.  The simulator's ``rollout/done`` reports the whole trajectory;
@@ -58,7 +58,7 @@ class LearnerNode(Node):
     """The learner; see the module docstring and the README's parameter table."""
 
     def executor_kind(self) -> str:
-        """Checking senders needs message info, which the EventsExecutor cannot deliver here."""
+        """Name the executor: checking senders needs message info (no EventsExecutor then)."""
         return "single" if self.p.trust_peers else "events"
 
     def __init__(self, **kwargs):
@@ -266,7 +266,7 @@ class LearnerNode(Node):
             self._complete(job)
 
     def on_step(self, w: Worker) -> None:
-        """A recorded per-step message of ``w``'s rollout came: it is alive, and may be complete."""
+        """Note a recorded per-step message of ``w``'s rollout: it is alive, maybe complete."""
         self.sched.touch(w.index, time.monotonic())
         job = self.sched.current(w.index)
         if job is not None and "report" in job.data and w.complete(self.n_steps):
@@ -307,7 +307,7 @@ class LearnerNode(Node):
         return True
 
     def _assemble(self, w: Worker, job: Job, report: bool):
-        """The report's trajectory, checked, and its per-step records; raise if it does not hold."""
+        """Return the report's checked trajectory and per-step records; raise if it fails."""
         final, rows = job.data["report"]
         verdict = self.verifier.check_layout(rows, final)
         if not verdict.ok:
@@ -364,7 +364,7 @@ class LearnerNode(Node):
         return super().destroy_node()
 
     def close_files(self) -> None:
-        """Wait for the epoch commits on their way (an interrupted run keeps every epoch it finished)."""
+        """Wait for the epoch commits on their way (an interrupted run keeps its finished epochs)."""
         rec = getattr(self, "rec", None)
         if rec is not None:
             rec.close()

@@ -42,7 +42,7 @@ def bag_topics(node) -> list:
 
 
 def rollout_bag_records(node, w, job, records: dict) -> list:
-    """A checked rollout's bag records: policy, start, the recorded steps (and clocks), report."""
+    """Return a checked rollout's bag records: policy, start, recorded steps, clocks, report."""
     t, dt = records["t"], node.dt_ns
     clocks = node.steps.clocks(w, {*t, t[-1] + dt}, t[-1] + dt) if "clock" in node.record else []
     return rollout_records(

@@ -38,7 +38,7 @@ class RecordedSteps:
         }
 
     def collect(self, w, job, rows: np.ndarray, stamps: np.ndarray, sch, report: bool):
-        """Return the per-step records ({key: [bytes] * N, "t": stamps}) and the schedules to check.
+        """Return the per-step records ({key: [bytes] * N, "t": stamps}) and schedules to check.
 
         ``report``: count what disagrees (once, on the last try).
         """
@@ -67,7 +67,7 @@ class RecordedSteps:
         return records, sch
 
     def _matching(self, w, job, key: str, expect, reject, step_of) -> list[bytes]:
-        """Per step, the first recorded ``key`` message equal to ``expect[step]``.
+        """Return per step the first recorded ``key`` message equal to ``expect[step]``.
 
         ``step_of`` maps a stamp to its step; None: the message carries (rollout id, step).
         """
@@ -97,7 +97,7 @@ class RecordedSteps:
         return [raw[j] for j in mine[chosen].tolist()]
 
     def _desired(self, w, step_of: dict, reject):
-        """x_d (1, N, D) and the messages, from the recorded desired topic (matched by stamp)."""
+        """Return x_d (1, N, D) and the messages of the recorded desired topic (by stamp)."""
         N, raw = self.n_steps, w.raw["desired"]
         stamps, vals, errors = self.dec["desired"].decode_many(raw)
         for _i, exc in errors:
@@ -122,7 +122,7 @@ class RecordedSteps:
         return np.array([c[0][:2] for c in out])[None], [c[1] for c in out]
 
     def _stiffness(self, w, reject):
-        """K_t (1, N, 2, 2) and the messages, from the recorded stiffness topic (arrival order)."""
+        """Return K_t (1, N, 2, 2) and the messages of the recorded stiffness topic (in order)."""
         N, raw = self.n_steps, w.raw["stiffness"]
         _, k, errors = self.dec["stiffness"].decode_many(raw)
         for _i, exc in errors:
@@ -143,7 +143,7 @@ class RecordedSteps:
         return k[ok].reshape(1, N, 2, 2), [raw[i] for i in ok]
 
     def clocks(self, w, stamps: set[int], hi: int) -> list[tuple[int, bytes]]:
-        """The worker's clock messages of this rollout (or the last one of its previous rollout).
+        """Return the worker's clock messages of this rollout (and the last of its previous one).
 
         The simulator publishes /clock exactly at the rollout's state stamps and at its end;
         any other time (a foreign publisher) is refused.  Later ones wait for the next rollout.

@@ -128,7 +128,7 @@ class Worker:
         return on_done_trusted if node.p.trust_peers else (lambda data: node.on_done(self, data))
 
     def complete(self, n_steps: int) -> bool:
-        """Whether every recorded topic holds at least ``n_steps`` messages of this rollout."""
+        """Tell whether every recorded topic holds ``n_steps`` or more messages of this rollout."""
         return all(len(v) >= n_steps for v in self.raw.values())
 
     def clear(self) -> None:
@@ -137,7 +137,7 @@ class Worker:
             v.clear()
 
     def ready(self) -> bool:
-        """Whether the worker's own simulator and controller are matched on every topic."""
+        """Tell whether the worker's own simulator and controller are matched on every topic."""
         if not (
             self.pub_policy.get_subscription_count() > 0
             and self.pub_start.get_subscription_count() > 0
