@@ -1,21 +1,18 @@
 """``learner_node``: run a core learning :class:`~cpi2_ros.core.experiment.Session` in the graph.
 
 For each rollout it publishes the policy (to the controller) and a start event (to the
-simulator) of an idle worker.  The simulator's ``rollout/done`` reports the whole trajectory;
-the learner checks it (:class:`~cpi2_ros.graph.verifier.ReportVerifier`: it must be the core's
-rollout of the policy sent, and agree with whatever per-step topics are recorded), scores it
-with the core task and tells the core learner.  After every update the noiseless evaluation
-rollout runs through the graph too; the epoch's bag, history line and checkpoint follow
-(:class:`~cpi2_ros.graph.recorder.EpochRecorder`).  Epoch e+1's rollouts start while epoch e's
-evaluation runs, so several workers stay busy; results do not depend on the number of workers.
-Scheduling is :class:`~cpi2_ros.graph.scheduler.RolloutScheduler`'s; this node converts
-messages and delegates.  The module is over 250 lines because ROS parameters, checkpoint
-restore, results and the epoch's publications all meet here; each part is a few lines.
+simulator) of a worker (:class:`~cpi2_ros.graph.scheduler.RolloutScheduler` picks which and
+when).  The simulator's ``rollout/done`` reports the whole trajectory; the learner checks it
+(:class:`~cpi2_ros.graph.verifier.ReportVerifier`: the core's rollout of the policy sent, in
+agreement with any recorded per-step topics), scores it with the core task and tells the core
+learner (:class:`~cpi2_ros.graph.learner_epochs.EpochBook`).  After every update the
+noiseless evaluation runs through the graph too; the epoch's bag, history line and checkpoint
+follow (:class:`~cpi2_ros.graph.recorder.EpochRecorder`).  Epoch e+1's rollouts start while
+epoch e's evaluation runs; results do not depend on the number of workers.
 """
 
 from __future__ import annotations
 
-import os
 import sys
 import time
 from pathlib import Path
@@ -24,34 +21,32 @@ import numpy as np
 from rclpy.clock import Clock as RosClock
 from rclpy.clock import ClockType
 from rclpy.node import Node
-from rclpy.serialization import serialize_message
-from std_msgs.msg import Float64, Float64MultiArray
 
-from msg_helpers import MessageError, pack_record
+from msg_helpers import MessageError
 from msg_helpers.raw import DoneDecoder, RecordEncoder, start_decoder
 
-from ..core.engine import Trajectory
 from ..core.experiment import Session
-from ..core.policies import policy_fields
-from ..core.settings import SettingsError, load_settings, n_steps
+from ..core.settings import n_steps
 from ..core.validation import Bounds
 from ..graph import protocol as P
 from ..graph.learner_epochs import EpochBook
-from ..graph.recorder import EpochRecorder, RunFolderError, restore_history
-from ..graph.rollout_guard import policy_check, start_record
-from ..graph.run_files import CRASH_AFTER_ENV, parse_crash_after
+from ..graph.recorder import EpochRecorder
 from ..graph.scheduler import Job, RolloutScheduler
 from ..graph.verifier import ReportRejected, ReportVerifier
 from .diagnostics import Diagnostics
-from .learner_output import bag_topics, finish_run, rollout_bag_records
-from .learner_params import declare_learner
+from .learner_files import (
+    LEARNER_PUBLISHERS,
+    bag_topics,
+    finalize_epoch,
+    finish_run,
+    rollout_bag_records,
+    rollout_messages,
+    start_run,
+)
+from .learner_params import declare_learner, learner_settings
 from .learner_steps import RecordedSteps
 from .learner_worker import Worker
-from .params import StartupError
-from .qos import EVENT_QOS, LATCHED_QOS
 from .spin import run_node
-
-RESUME_ID_GAP = 1_000_000  # more than the rollouts an epoch can issue before its checkpoint
 
 
 class LearnerNode(Node):
@@ -64,16 +59,7 @@ class LearnerNode(Node):
     def __init__(self, **kwargs):
         super().__init__("learner", **kwargs)
         p = self.p = declare_learner(self)
-        experiment = {"seeds": 1, "seed_offset": p.seed, "rollouts": p.rollouts}
-        try:
-            self.settings = load_settings(
-                p.task,
-                p.settings_file or None,
-                {"experiment": {**experiment, "algorithms": [p.algorithm]}},
-            )
-            crash_after = parse_crash_after(os.environ.get(CRASH_AFTER_ENV))
-        except (SettingsError, ValueError) as exc:
-            raise StartupError(str(exc)) from None
+        self.settings, crash_after = learner_settings(p)
         self.out = Path(p.out_dir).expanduser().resolve()
         s = self.session = Session(self.settings, p.algorithm, [p.seed])
         self.algorithm, self.record, self.n_steps = p.algorithm, p.record, n_steps(self.settings)
@@ -91,30 +77,14 @@ class LearnerNode(Node):
         self.sched = RolloutScheduler(
             len(p.workers), self.n_steps, self.dt_ns, p.rollout_timeout, pipeline=not per_step
         )
-        self._start_run(p.resume)
+        start_run(self, p.resume)
         self._done_decoder, self._policy_enc = DoneDecoder(self.n_steps), RecordEncoder()
         self._start_enc, self.steps = (
             start_decoder(),
             RecordedSteps(self.n_steps, self.dt_ns, self.bounds, self.diag),
         )
-        self.pubs = {
-            P.NOISELESS_COST: self.create_publisher(Float64, P.NOISELESS_COST, LATCHED_QOS),
-            P.LEARNED_POLICY: self.create_publisher(
-                Float64MultiArray, P.LEARNED_POLICY, LATCHED_QOS
-            ),
-            P.ROLLOUT_COSTS: self.create_publisher(Float64MultiArray, P.ROLLOUT_COSTS, EVENT_QOS),
-        }
-        # One worker publishes the global /clock; several each publish their own (ns)/clock.
-        many = len(p.workers) > 1
-        self.workers = [
-            Worker(
-                self,
-                i,
-                ns,
-                p.clock_topic or (ns.rstrip("/") + "/clock" if ns and many else P.CLOCK),
-            )
-            for i, ns in enumerate(p.workers)
-        ]
+        self.pubs = {t: self.create_publisher(*spec) for t, *spec in LEARNER_PUBLISHERS}
+        self.workers = [Worker(self, i, ns) for i, ns in enumerate(p.workers)]
         self._t_begin, self._started = time.monotonic(), False
         self.exit_code: int | None = None  # set when the node should stop (run_node checks it)
         self.create_timer(0.05, self._tick, clock=RosClock(clock_type=ClockType.STEADY_TIME))
@@ -122,43 +92,6 @@ class LearnerNode(Node):
             f"{p.algorithm} on {p.task}, seed {p.seed}, {p.rollouts} rollouts, workers "
             f"{[w.ns or '/' for w in self.workers]}; output {self.out}"
         )
-
-    def _start_run(self, resume: bool) -> None:
-        """Resume from the checkpoint, or refuse another run's folder (StartupError)."""
-        try:
-            loaded = self.rec.load_checkpoint(self.settings) if resume else None
-            if resume:
-                past, removed = self.rec.recover(loaded[0]["epoch"] if loaded else -1)
-            else:
-                self.rec.refuse_old_run()
-        except RunFolderError as exc:
-            raise StartupError(str(exc)) from None
-        if resume:
-            log = self.get_logger().info
-            for path in removed:
-                log(f"removed {path.relative_to(self.out)}, left by the interrupted run")
-            if past:
-                log(f"epoch(s) {sorted(past)} run again and their finished bags are replaced")
-        if loaded is None:
-            if resume:
-                self.get_logger().info(f"no checkpoint in {self.out}; starting afresh")
-            self.rec.forget_history()
-            return
-        ck, lines = loaded
-        self.session.learner.load_state_dict(ck["learner"])
-        restore_history(self.session, lines)
-        self.book.next_epoch = self.book.next_finalize = ck["epoch"] + 1
-        # Ids issued after the checkpoint may still be held by a worker that outlived the
-        # learner, which obeys only higher ones (rollout_guard.StartGate): skip past them.
-        self.sched.next_rollout_id = ck["next_rollout_id"] + RESUME_ID_GAP
-        self.sched.t_floor = ck["t_floor"]
-        self.stats = ck.get("stats", self.stats)
-        self.sched.reruns = self.stats.get("reruns", 0)
-        self.get_logger().info(
-            f"resumed after epoch {ck['epoch']} ({self.session.learner.rollouts_used} rollouts)"
-        )
-
-    # ------------------------------------------------------------------ scheduling
 
     def _tick(self) -> None:
         now = time.monotonic()
@@ -210,21 +143,9 @@ class LearnerNode(Node):
             w, job = self.workers[send.worker], send.job
             job.data.clear()
             w.clear()
-            policy = self.session.policy
-            fields = policy_fields(policy, job.theta, send.rollout_id)
-            fields["token"] = np.array([float(self.p.run_token)])
-            fields["check"] = np.array([policy_check(self.p.run_token, fields, policy.kind)])
-            start = start_record(
-                self.p.run_token, send.rollout_id, self.n_steps, send.t_floor, int(send.queued)
-            )
-            job.data["sent"] = (
-                self._policy_enc.encode(policy.kind, fields),
-                self._start_enc.pack(*start),
-            )
-            w.pub_policy.publish(job.data["sent"][0])  # the bytes the bag keeps
-            w.pub_start.publish(job.data["sent"][1])
-
-    # ------------------------------------------------------------------ rollouts
+            job.data["sent"] = policy, start = rollout_messages(self, send)
+            w.pub_policy.publish(policy)  # the bytes the bag keeps
+            w.pub_start.publish(start)
 
     def on_done(self, w: Worker, data: bytes) -> None:
         """Take a ``rollout/done`` report of worker ``w``."""
@@ -277,7 +198,8 @@ class LearnerNode(Node):
         w, now = self.workers[job.worker], time.monotonic()
         last_try = self.sched.current(w.index) is not job or now >= job.data["deadline"]
         try:
-            traj, records = self._assemble(w, job, report=last_try)
+            traj, records = self.steps.assemble(self.verifier, w, job, report=last_try)
+            self.sched.raise_floor(records["t"][-1] + 2 * self.dt_ns)
             values = self.session.feedback(traj)[0]
             if not np.all(np.isfinite(values)):
                 raise ReportRejected("a non-finite cost", "rollout_cost")
@@ -302,69 +224,16 @@ class LearnerNode(Node):
             self.rec.write(job.epoch, rollout_bag_records(self, w, job, records))
         if job.index < 0:
             for ep in self.book.finalizable():
-                self._finalize(ep)
+                finalize_epoch(self, ep)
         self._advance()
         return True
-
-    def _assemble(self, w: Worker, job: Job, report: bool):
-        """Return the report's checked trajectory and per-step records; raise if it fails."""
-        final, rows = job.data["report"]
-        verdict = self.verifier.check_layout(rows, final)
-        if not verdict.ok:
-            raise verdict.error
-        sch, records = job.schedules, {"t": verdict.stamps.tolist()}
-        if w.recorded:
-            records, sch = self.steps.collect(w, job, rows, verdict.stamps, sch, report)
-        x, v, a = self.verifier.states(rows[None], final[None])
-        error = self.verifier.dynamics_errors(sch, x, v, a)[0]
-        if error is not None:
-            raise error
-        self.sched.raise_floor(records["t"][-1] + 2 * self.dt_ns)
-        return Trajectory(x=x, v=v, a=a, K=sch.K, x_ref=sch.x_ref), records
-
-    def _finalize(self, ep) -> None:
-        """Publish the epoch's results and hand its files to the recorder."""
-        cost, ok, mean = self.book.result(ep)
-        t_end = int(max(self.sched.t_floor, 1))
-        kind = self.session.policy.kind
-        out = []
-        for topic, msg in (
-            (P.NOISELESS_COST, Float64(data=cost)),
-            (P.LEARNED_POLICY, pack_record(kind, policy_fields(self.session.policy, mean[0], 0))),
-            (P.ROLLOUT_COSTS, Float64MultiArray(data=[float(c) for c in ep.costs])),
-        ):
-            data = serialize_message(msg)  # once: the same bytes are published and recorded
-            self.pubs[topic].publish(data)
-            out.append((self.resolve_topic_name(topic), data, t_end))
-        extra = {
-            "next_rollout_id": self.sched.next_rollout_id,
-            "t_floor": self.sched.t_floor,
-            "stats": {**self.stats, "reruns": self.sched.reruns},
-            "settings": self.settings,
-        }
-        line, checkpoint = self.book.files(ep, extra)
-        used = ep.snapshot["rollouts_used"]
-        meta = {"noiseless_cost": cost, "task_achieved": ok, "rollouts_used": used}
-        text = (
-            f"epoch {ep.index:4d}: {used:5d} rollouts, noiseless cost {cost:.4g}"
-            f"{' (task achieved)' if ok else ''}"
-        )
-        # logged once the epoch's files are on disk: a run stopped after it resumes after it
-        self.rec.finish(
-            ep.index,
-            out,
-            {**meta, "rollout_costs": ep.costs},
-            line,
-            checkpoint,
-            lambda: self.get_logger().info(text),
-        )
 
     def destroy_node(self):
         self.close_files()
         return super().destroy_node()
 
     def close_files(self) -> None:
-        """Wait for the epoch commits on their way (an interrupted run keeps its finished epochs)."""
+        """Wait for the epoch commits on their way (a stopped run keeps its finished epochs)."""
         rec = getattr(self, "rec", None)
         if rec is not None:
             rec.close()

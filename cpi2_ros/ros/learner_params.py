@@ -2,12 +2,13 @@
 
 from __future__ import annotations
 
+import os
 from types import SimpleNamespace
 
 from rclpy.node import Node
 
-from ..core.settings import ALGORITHMS, TASKS
-from ..graph.run_files import DEFAULT_RECORD, RECORDABLE
+from ..core.settings import ALGORITHMS, TASKS, SettingsError, load_settings
+from ..graph.run_files import CRASH_AFTER_ENV, DEFAULT_RECORD, RECORDABLE, parse_crash_after
 from .params import StartupError, declare
 
 _STALL = (
@@ -92,3 +93,17 @@ def declare_learner(node: Node) -> SimpleNamespace:
             f"parameter 'workers' must list distinct namespaces, got {list(p.workers)}"
         )
     return p
+
+
+def learner_settings(p: SimpleNamespace) -> tuple[dict, tuple | None]:
+    """Return the run's validated settings and the commit test hook; StartupError if bad."""
+    experiment = {"seeds": 1, "seed_offset": p.seed, "rollouts": p.rollouts}
+    try:
+        settings = load_settings(
+            p.task,
+            p.settings_file or None,
+            {"experiment": {**experiment, "algorithms": [p.algorithm]}},
+        )
+        return settings, parse_crash_after(os.environ.get(CRASH_AFTER_ENV))
+    except (SettingsError, ValueError) as exc:
+        raise StartupError(str(exc)) from None

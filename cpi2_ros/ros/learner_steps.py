@@ -21,6 +21,7 @@ from msg_helpers.raw import (
     stiffness_decoder,
 )
 
+from ..core.engine import Trajectory
 from ..graph.verifier import match_steps
 
 
@@ -36,6 +37,25 @@ class RecordedSteps:
             "desired": point_decoder(),
             "clock": clock_decoder(),
         }
+
+    def assemble(self, verifier, w, job, report: bool):
+        """Return the checked trajectory of ``job``'s report and its per-step records.
+
+        Raises ReportRejected if the report cannot be the rollout sent, MessageError while
+        recorded messages are missing.
+        """
+        final, rows = job.data["report"]
+        verdict = verifier.check_layout(rows, final)
+        if not verdict.ok:
+            raise verdict.error
+        sch, records = job.schedules, {"t": verdict.stamps.tolist()}
+        if w.recorded:
+            records, sch = self.collect(w, job, rows, verdict.stamps, sch, report)
+        x, v, a = verifier.states(rows[None], final[None])
+        error = verifier.dynamics_errors(sch, x, v, a)[0]
+        if error is not None:
+            raise error
+        return Trajectory(x=x, v=v, a=a, K=sch.K, x_ref=sch.x_ref), records
 
     def collect(self, w, job, rows: np.ndarray, stamps: np.ndarray, sch, report: bool):
         """Return the per-step records ({key: [bytes] * N, "t": stamps}) and schedules to check.

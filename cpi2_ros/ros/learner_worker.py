@@ -18,6 +18,7 @@ from std_msgs.msg import Float64MultiArray, UInt64MultiArray
 
 
 from ..graph.protocol import (
+    CLOCK,
     COMMAND,
     DESIRED,
     POLICY,
@@ -57,9 +58,12 @@ OWNER = {
 class Worker:
     """Topics and raw recordings of the worker in namespace ``ns`` (index ``index``)."""
 
-    def __init__(self, learner, index: int, ns: str, clock_topic: str):
+    def __init__(self, learner, index: int, ns: str):
         node = self.node = learner
         self.index, self.ns = index, ns.rstrip("/")
+        # One worker publishes the global /clock; several each publish their own (ns)/clock.
+        many = len(node.p.workers) > 1
+        clock_topic = node.p.clock_topic or (self.ns + "/clock" if self.ns and many else CLOCK)
         p = (self.ns + "/") if self.ns else ""
         self.topics = {k: node.resolve_topic_name(p + t) for k, t in TOPICS}
         self.recorded = [k for k in PER_STEP if k in node.p.record and k != "clock"]

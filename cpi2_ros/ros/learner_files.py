@@ -1,0 +1,201 @@
+"""The learner node's run folder and publications: resume, bag topics and records, results."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+from rclpy.serialization import serialize_message
+from std_msgs.msg import Float64, Float64MultiArray
+
+from msg_helpers import pack_record
+
+from ..core.policies import policy_fields
+from ..graph import protocol as P
+from ..graph.recorder import RunFolderError, restore_history, rollout_records
+from ..graph.rollout_guard import policy_check, start_record
+from ..graph.run_files import RESULTS, atomic_write_json
+from .params import StartupError
+from .qos import CLOCK_QOS, EVENT_QOS, LATCHED_QOS, POLICY_QOS, RELIABLE_STEP_QOS
+
+RESUME_ID_GAP = 1_000_000  # more than the rollouts an epoch can issue before its checkpoint
+
+# per worker: key, type, the QoS its publisher offers (a replay offers the same); a recorded
+# per-step topic is published reliably (see Worker.explain_unmatched)
+WORKER_TOPICS = (
+    ("state", "std_msgs/msg/Float64MultiArray", RELIABLE_STEP_QOS),
+    ("command", "geometry_msgs/msg/AccelStamped", RELIABLE_STEP_QOS),
+    ("stiffness", "std_msgs/msg/Float64MultiArray", RELIABLE_STEP_QOS),
+    ("desired", "geometry_msgs/msg/PointStamped", RELIABLE_STEP_QOS),
+    ("policy", "std_msgs/msg/Float64MultiArray", POLICY_QOS),
+    ("start", "std_msgs/msg/UInt64MultiArray", EVENT_QOS),
+    ("done", "std_msgs/msg/Float64MultiArray", EVENT_QOS),
+)
+LEARNER_PUBLISHERS = (  # topic, type, QoS
+    (P.NOISELESS_COST, Float64, P.NOISELESS_COST, LATCHED_QOS),
+    (P.LEARNED_POLICY, Float64MultiArray, P.LEARNED_POLICY, LATCHED_QOS),
+    (P.ROLLOUT_COSTS, Float64MultiArray, P.ROLLOUT_COSTS, EVENT_QOS),
+)
+LEARNER_TOPICS = (
+    (P.NOISELESS_COST, "std_msgs/msg/Float64", LATCHED_QOS),
+    (P.LEARNED_POLICY, "std_msgs/msg/Float64MultiArray", LATCHED_QOS),
+    (P.ROLLOUT_COSTS, "std_msgs/msg/Float64MultiArray", EVENT_QOS),
+)
+
+
+def start_run(node, resume: bool) -> None:
+    """Resume from the checkpoint, or refuse another run's folder (StartupError)."""
+    try:
+        loaded = node.rec.load_checkpoint(node.settings) if resume else None
+        if resume:
+            past, removed = node.rec.recover(loaded[0]["epoch"] if loaded else -1)
+        else:
+            node.rec.refuse_old_run()
+    except RunFolderError as exc:
+        raise StartupError(str(exc)) from None
+    if resume:
+        log = node.get_logger().info
+        for path in removed:
+            log(f"removed {path.relative_to(node.out)}, left by the interrupted run")
+        if past:
+            log(
+                f"the checkpoint covers epochs up to {loaded[0]['epoch'] if loaded else -1}; "
+                f"epoch(s) {sorted(past)} run again and their finished bags are replaced"
+            )
+    if loaded is None:
+        if resume:
+            node.get_logger().info(f"no checkpoint in {node.out}; starting afresh")
+        node.rec.forget_history()
+        return
+    ck, lines = loaded
+    try:
+        node.session.learner.load_state_dict(ck["learner"])
+    except (KeyError, TypeError, ValueError) as exc:
+        raise StartupError(
+            f"checkpoint in {node.out} holds no usable learner state: {exc!r}"
+        ) from None
+    restore_history(node.session, lines)
+    node.book.next_epoch = node.book.next_finalize = ck["epoch"] + 1
+    # Ids issued after the checkpoint may still be held by a worker that outlived the
+    # learner, which obeys only higher ones (rollout_guard.StartGate): skip past them.
+    node.sched.next_rollout_id = ck["next_rollout_id"] + RESUME_ID_GAP
+    node.sched.t_floor = ck["t_floor"]
+    node.stats = ck.get("stats", node.stats)
+    node.sched.reruns = node.stats.get("reruns", 0)
+    node.get_logger().info(
+        f"resumed after epoch {ck['epoch']} ({node.session.learner.rollouts_used} rollouts)"
+    )
+
+
+def rollout_messages(node, send) -> tuple[bytes, bytes]:
+    """Serialize the policy record and start event of a scheduler ``Send``, with their checks."""
+    policy, token = node.session.policy, node.p.run_token
+    fields = policy_fields(policy, send.job.theta, send.rollout_id)
+    fields["token"] = np.array([float(token)])
+    fields["check"] = np.array([policy_check(token, fields, policy.kind)])
+    start = start_record(token, send.rollout_id, node.n_steps, send.t_floor, int(send.queued))
+    return node._policy_enc.encode(policy.kind, fields), node._start_enc.pack(*start)
+
+
+def bag_topics(node) -> list:
+    """Every topic of an epoch's bag: (name, type, QoS), in the order they are added."""
+    out = []
+    for w in node.workers:
+        out += [
+            (w.topics[k], typ, qos)
+            for k, typ, qos in WORKER_TOPICS
+            if k in w.recorded or k in ("policy", "start", "done")
+        ]
+        if "clock" in node.record:
+            out.append((w.clock_topic, "rosgraph_msgs/msg/Clock", CLOCK_QOS))
+    return out + [(node.resolve_topic_name(t), typ, qos) for t, typ, qos in LEARNER_TOPICS]
+
+
+def rollout_bag_records(node, w, job, records: dict) -> list:
+    """Return a checked rollout's bag records: policy, start, recorded steps, clocks, report."""
+    t, dt = records["t"], node.dt_ns
+    clocks = node.steps.clocks(w, {*t, t[-1] + dt}, t[-1] + dt) if "clock" in node.record else []
+    return rollout_records(
+        [(w.topics["policy"], job.data["sent"][0]), (w.topics["start"], job.data["sent"][1])],
+        t,
+        [(w.topics[k], records[k]) for k in w.recorded],
+        clocks,
+        w.clock_topic,
+        (w.topics["done"], job.data["done"]),
+        dt,
+    )
+
+
+def finalize_epoch(node, ep) -> None:
+    """Publish the epoch's results and hand its files to the recorder."""
+    cost, ok, mean = node.book.result(ep)
+    t_end = int(max(node.sched.t_floor, 1))
+    kind = node.session.policy.kind
+    out = []
+    for topic, msg in (
+        (P.NOISELESS_COST, Float64(data=cost)),
+        (P.LEARNED_POLICY, pack_record(kind, policy_fields(node.session.policy, mean[0], 0))),
+        (P.ROLLOUT_COSTS, Float64MultiArray(data=[float(c) for c in ep.costs])),
+    ):
+        data = serialize_message(msg)  # once: the same bytes are published and recorded
+        node.pubs[topic].publish(data)
+        out.append((node.resolve_topic_name(topic), data, t_end))
+    extra = {
+        "next_rollout_id": node.sched.next_rollout_id,
+        "t_floor": node.sched.t_floor,
+        "stats": {**node.stats, "reruns": node.sched.reruns},
+        "settings": node.settings,
+    }
+    line, checkpoint = node.book.files(ep, extra)
+    used = ep.snapshot["rollouts_used"]
+    meta = {"noiseless_cost": cost, "task_achieved": ok, "rollouts_used": used}
+    text = (
+        f"epoch {ep.index:4d}: {used:5d} rollouts, noiseless cost {cost:.4g}"
+        f"{' (task achieved)' if ok else ''}"
+    )
+    # logged once the epoch's files are on disk: a run stopped after it resumes after it
+    node.rec.finish(
+        ep.index,
+        out,
+        {**meta, "rollout_costs": ep.costs},
+        line,
+        checkpoint,
+        lambda: node.get_logger().info(text),
+    )
+
+
+def finish_run(node) -> None:
+    """Write results.json (and the figures) once the last epoch's files are on disk."""
+    from ..environment import environment
+
+    s, alg = node.session, node.algorithm
+    wall = time.monotonic() - node._t_begin  # before the in-process work below
+    node.rec.wait()
+    results = {
+        "task": node.settings["task"]["name"],
+        "settings": node.settings,
+        "algorithms": {alg: s.result()},
+        "graph": {
+            "workers": [w.ns or "/" for w in node.workers],
+            "record": node.record,
+            "wall_s": wall,
+            "executor": node.executor_kind(),
+            **node.stats,
+            "reruns": node.sched.reruns,
+            # system-wide CLOCK_MONOTONIC: another process can find the window in its samples
+            "monotonic_window_s": [node._t_begin, node._t_begin + wall],
+        },
+        "environment": environment(),
+    }
+    atomic_write_json(node.out / RESULTS, results)
+    if node.p.write_figures:
+        from ..plotting import write_figures
+
+        write_figures(results, {alg: s}, node.out)
+    r = results["algorithms"][alg]
+    node.get_logger().info(
+        f"done: {s.learner.rollouts_used} rollouts, final noiseless cost "
+        f"{r['final_noiseless_cost'][0]:.4g}, rollouts to task {r['rollouts_to_task'][0]}; "
+        f"wrote {node.out / RESULTS}"
+    )
+    node.exit_code = 0
