@@ -1,7 +1,7 @@
 """A graph run's files: the epoch bags, the history and the checkpoint, in commit order.
 
 :class:`EpochRecorder` opens each epoch's MCAP bag (:class:`~cpi2_ros.bags.EpochBagWriter`),
-fills it a rollout at a time (one batch of records each; the writer cuts chunks by size),
+fills it with whole rollouts (held back and written as one chunk of several rollouts),
 and finishes it when the epoch's evaluation is in: the summary at once, then, off the event
 loop and epoch after epoch, :class:`~cpi2_ros.graph.run_files.EpochCommit` (bag, history line,
 checkpoint).  It also reads a run folder back for a resume.  No ROS imports: topics come with
@@ -32,6 +32,9 @@ from .run_files import (
 )
 
 HISTORY_KEYS = ("eval_rollouts", "noiseless_cost", "success", "errors")
+# Rollouts are held back until this many bytes, then written and flushed as one chunk: a chunk
+# holds whole rollouts (a truncated .partial recovers whole rollouts), and several of them.
+FLUSH_BYTES = 256 * 1024
 
 
 class RunFolderError(RuntimeError):
@@ -58,6 +61,7 @@ class EpochRecorder:
         self.commit = EpochCommit(self.out, crash_after)
         self.replace_bags: set[int] = set()  # finished bags past the checkpoint: written again
         self.bags: dict[int, EpochBagWriter] = {}
+        self._held: dict[int, list] = {}  # per epoch: records not yet written
 
     # ------------------------------------------------------------------ bags
 
@@ -78,10 +82,19 @@ class EpochRecorder:
         self.bags[epoch] = bag
 
     def write(self, epoch: int, records: Sequence[tuple[str, bytes, int]]) -> None:
-        """Add ``(topic, serialized, stamp_ns)`` records to the epoch's bag, if it has one."""
+        """Add one rollout's ``(topic, serialized, stamp_ns)`` records to the epoch's bag, if any.
+
+        They reach the file with others, in one chunk, once FLUSH_BYTES are held.
+        """
         bag = self.bags.get(epoch)
-        if bag is not None:
-            bag.write_many(records)
+        if bag is None:
+            return
+        held = self._held.setdefault(epoch, [])
+        held.extend(records)
+        if sum(len(r[1]) for r in held) >= FLUSH_BYTES:
+            bag.write_many(held)
+            bag.flush()
+            held.clear()
 
     def finish(
         self,
@@ -100,7 +113,7 @@ class EpochRecorder:
         bag = self.bags.pop(epoch, None)
         publish_bag = None
         if bag is not None:
-            bag.write_many(records)
+            bag.write_many([*self._held.pop(epoch, ()), *records])
             bag.update_metadata(metadata)
             publish_bag = bag.finish()
         self.files.submit(self.commit, epoch, publish_bag, history_line, checkpoint)

@@ -104,9 +104,12 @@ class ReportVerifier:
         return self.policy.schedules(np.asarray(thetas, float).reshape(-1, thetas.shape[-1]))
 
     def check(
-        self, rows: Sequence[np.ndarray], finals: Sequence[np.ndarray], schedules: Schedules
+        self,
+        rows: Sequence[np.ndarray],
+        finals: Sequence[np.ndarray],
+        schedules: Schedules | Sequence[Schedules],
     ) -> list[Verdict]:
-        r"""Judge B reports against the schedules of the policies sent (batch B).
+        r"""Judge B reports against the schedules of the policies sent, all at once.
 
         Parameters
         ----------
@@ -114,19 +117,35 @@ class ReportVerifier:
             The reported trajectories, rows :math:`(t_i, x_i, \dot x_i, \ddot x_{t_i,d})`.
         finals : sequence of ndarray, each (2D,)
             The final states :math:`(x_N, \dot x_N)`.
-        schedules : Schedules
-            Batch B: report b must follow ``schedules[b]``.
+        schedules : Schedules, or a sequence of B Schedules of batch 1
+            Report b must follow ``schedules[b]``.
         """
-        verdicts = [self.check_layout(r, f) for r, f in zip(rows, finals)]
-        good = [b for b, v in enumerate(verdicts) if v.ok]
-        if not good:
-            return verdicts
-        R = np.stack([rows[b] for b in good])
-        F = np.stack([finals[b] for b in good])
-        x, v, a = self.states(R, F)
-        errors = self.dynamics_errors(schedules[np.array(good)], x, v, a)
-        for j, b in enumerate(good):
-            if errors[j] is None:
+        if not isinstance(schedules, Schedules):
+            schedules = Schedules(
+                *(
+                    np.concatenate([getattr(s, k) for s in schedules])
+                    for k in ("x_ref", "v_ref", "K")
+                )
+            )
+        N, D = self.n_steps, self.D
+        sized = [
+            b
+            for b, (r, f) in enumerate(zip(rows, finals))
+            if np.shape(r) == (N, 1 + 3 * D) and np.shape(f) == (2 * D,)
+        ]
+        verdicts = [None] * len(rows)
+        if sized:
+            R = np.stack([rows[b] for b in sized]).astype(float, copy=False)
+            F = np.stack([finals[b] for b in sized]).astype(float, copy=False)
+            ok, stamps = self._layout_many(R, F)
+            good = np.flatnonzero(ok)
+            x, v, a = self.states(R[good], F[good])
+            errors = self.dynamics_errors(schedules[np.array(sized)[good]], x, v, a)
+            for j, g in enumerate(good.tolist()):
+                b = sized[g]
+                if errors[j] is not None:
+                    verdicts[b] = Verdict(stamps=stamps[g], error=errors[j])
+                    continue
                 traj = Trajectory(
                     x=x[j : j + 1],
                     v=v[j : j + 1],
@@ -134,10 +153,20 @@ class ReportVerifier:
                     K=schedules.K[b : b + 1],
                     x_ref=schedules.x_ref[b : b + 1],
                 )
-                verdicts[b] = Verdict(traj, verdicts[b].stamps)
-            else:
-                verdicts[b] = Verdict(stamps=verdicts[b].stamps, error=errors[j])
-        return verdicts
+                verdicts[b] = Verdict(traj, stamps[g])
+        # the refused ones again, one by one, for the reason
+        return [v or self.check_layout(r, f) for v, r, f in zip(verdicts, rows, finals)]
+
+    def _layout_many(self, R: np.ndarray, F: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Return which of B well-sized reports pass :meth:`check_layout`, and their stamps."""
+        D = self.D
+        finite = np.isfinite(R).all(axis=(1, 2)) & np.isfinite(F).all(axis=1)
+        t = np.where(finite[:, None], R[:, :, 0], 0.0)
+        in_range = (t[:, 0] >= 0.0) & (t[:, -1] < TIME_LIMIT_S)
+        stamps = np.rint(np.where(in_range[:, None], t, 0.0) * NS).astype(np.int64)
+        spaced = np.all(np.diff(stamps, axis=1) == self.dt_ns, axis=1)
+        bounded = np.all(np.abs(R[:, :, 1 + 2 * D :]) <= self.max_acceleration, axis=(1, 2))
+        return finite & in_range & spaced & bounded, stamps
 
     def check_layout(self, rows: np.ndarray, final: np.ndarray) -> Verdict:
         """Check what one report must hold whatever the policy: size, finite values, times, bounds.

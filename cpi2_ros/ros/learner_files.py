@@ -8,7 +8,7 @@ import numpy as np
 from rclpy.serialization import serialize_message
 from std_msgs.msg import Float64, Float64MultiArray
 
-from msg_helpers import pack_record
+from msg_helpers import MessageError, pack_record
 
 from ..core.policies import policy_fields
 from ..graph import protocol as P
@@ -199,3 +199,47 @@ def finish_run(node) -> None:
         f"wrote {node.out / RESULTS}"
     )
     node.exit_code = 0
+
+
+def workers_discovered(node, now: float) -> bool:
+    """Tell whether every worker is ready (then the run starts); give up after the timeout."""
+    if all(w.ready() for w in node.workers):
+        node._started = True
+        node.get_logger().info(f"workers discovered after {now - node._t_begin:.1f} s")
+        node._t_begin = now
+        return True
+    if now - node._t_begin > node.p.discovery_timeout:
+        node.get_logger().error(
+            f"no complete worker after {node.p.discovery_timeout} s; check the namespaces "
+            f"{[w.ns or '/' for w in node.workers]} and ROS_DOMAIN_ID"
+        )
+        node.exit_code = 3
+    return False
+
+
+def log_stall(node, st) -> None:
+    """Warn that a silent rollout (a scheduler ``Stall``) runs again."""
+    median = "unmeasured" if st.median is None else f"{st.median:.3g} s"
+    node.get_logger().warning(
+        f"rollout {st.job.rollout_id} on {node.workers[st.worker].ns or '/'} silent for "
+        f"{st.limit:.3g} s (median rollout {median}, attempt {st.job.attempts}); re-running it"
+    )
+
+
+def decode_report(node, w, job, data: bytes):
+    """Return ``(rollout_id, status, final, rows)`` of ``job``'s report, else None (counted)."""
+    try:
+        rid, status, final, rows = node._done_decoder.decode(data)
+    except MessageError as exc:
+        node.diag.reject("done_layout", str(exc))
+        return None
+    if job is None or rid != job.rollout_id:
+        node.diag.reject(
+            "done_unexpected",
+            f"rollout/done for rollout {rid} on {w.ns or '/'} matches no running rollout",
+        )
+        return None
+    if "report" in job.data:
+        node.diag.reject("done_duplicate", f"second rollout/done for rollout {job.rollout_id}")
+        return None
+    return rid, status, final, rows

@@ -1,14 +1,14 @@
 """``learner_node``: run a core learning :class:`~cpi2_ros.core.experiment.Session` in the graph.
 
-For each rollout it publishes the policy (to the controller) and a start event (to the
-simulator) of a worker (:class:`~cpi2_ros.graph.scheduler.RolloutScheduler` picks which and
-when).  The simulator's ``rollout/done`` reports the whole trajectory; the learner checks it
+For each rollout it publishes the policy and a start event to a worker (which and when:
+:class:`~cpi2_ros.graph.scheduler.RolloutScheduler`).  The simulator's ``rollout/done``
+reports the whole trajectory; the learner checks it
 (:class:`~cpi2_ros.graph.verifier.ReportVerifier`: the core's rollout of the policy sent, in
-agreement with any recorded per-step topics), scores it with the core task and tells the core
-learner (:class:`~cpi2_ros.graph.learner_epochs.EpochBook`).  After every update the
-noiseless evaluation runs through the graph too; the epoch's bag, history line and checkpoint
-follow (:class:`~cpi2_ros.graph.recorder.EpochRecorder`).  Epoch e+1's rollouts start while
-epoch e's evaluation runs; results do not depend on the number of workers.
+agreement with any recorded per-step topics), scores it and tells the core learner
+(:class:`~cpi2_ros.graph.learner_epochs.EpochBook`).  After every update the noiseless
+evaluation runs through the graph too; the epoch's bag, history line and checkpoint follow
+(:class:`~cpi2_ros.graph.recorder.EpochRecorder`).  Epoch e+1's rollouts start while epoch
+e's evaluation runs; results do not depend on the number of workers.
 """
 
 from __future__ import annotations
@@ -37,11 +37,14 @@ from .diagnostics import Diagnostics
 from .learner_files import (
     LEARNER_PUBLISHERS,
     bag_topics,
+    decode_report,
     finalize_epoch,
     finish_run,
+    log_stall,
     rollout_bag_records,
     rollout_messages,
     start_run,
+    workers_discovered,
 )
 from .learner_params import declare_learner, learner_settings
 from .learner_steps import RecordedSteps
@@ -79,12 +82,14 @@ class LearnerNode(Node):
         )
         start_run(self, p.resume)
         self._done_decoder, self._policy_enc = DoneDecoder(self.n_steps), RecordEncoder()
-        self._start_enc, self.steps = (
-            start_decoder(),
-            RecordedSteps(self.n_steps, self.dt_ns, self.bounds, self.diag),
-        )
+        self._start_enc = start_decoder()
+        self.steps = RecordedSteps(self.n_steps, self.dt_ns, self.bounds, self.diag)
         self.pubs = {t: self.create_publisher(*spec) for t, *spec in LEARNER_PUBLISHERS}
         self.workers = [Worker(self, i, ns) for i, ns in enumerate(p.workers)]
+        # Reports that need no per-step messages are checked together, once the executor has
+        # delivered those waiting (a guard condition runs after them): one batch of arrays.
+        self._pending: list[Job] = []
+        self._pending_gc = self.create_guard_condition(self._check_pending)
         self._t_begin, self._started = time.monotonic(), False
         self.exit_code: int | None = None  # set when the node should stop (run_node checks it)
         self.create_timer(0.05, self._tick, clock=RosClock(clock_type=ClockType.STEADY_TIME))
@@ -96,29 +101,17 @@ class LearnerNode(Node):
     def _tick(self) -> None:
         now = time.monotonic()
         if not self._started:
-            if all(w.ready() for w in self.workers):
-                self._started = True
-                self.get_logger().info(f"workers discovered after {now - self._t_begin:.1f} s")
-                self._t_begin = now
+            if workers_discovered(self, now):
                 self._advance()
-            elif now - self._t_begin > self.p.discovery_timeout:
-                self.get_logger().error(
-                    f"no complete worker after {self.p.discovery_timeout} s; check the namespaces "
-                    f"{[w.ns or '/' for w in self.workers]} and ROS_DOMAIN_ID"
-                )
-                self.exit_code = 3
             return
+        if self._pending:  # should the guard condition not have run
+            self._check_pending()
         for w in self.workers:
             job = self.sched.current(w.index)
             if job is not None and "report" in job.data:
                 self._complete(job)
         for st in self.sched.stalls(now, skip=lambda job: "report" in job.data):
-            median = "unmeasured" if st.median is None else f"{st.median:.3g} s"
-            self.get_logger().warning(
-                f"rollout {st.job.rollout_id} on {self.workers[st.worker].ns or '/'} silent for "
-                f"{st.limit:.3g} s (median rollout {median}, attempt {st.job.attempts}); "
-                "re-running it"
-            )
+            log_stall(self, st)
         self._dispatch()
 
     def _advance(self, evaluation: Job | None = None) -> None:
@@ -128,10 +121,7 @@ class LearnerNode(Node):
         worker runs it while the learner waits for the last of those, and no worker waits.
         """
         jobs = self.book.next_jobs(self.verifier)
-        if jobs:
-            self.sched.add(jobs)
-        if evaluation is not None:
-            self.sched.add([evaluation])
+        self.sched.add([*jobs, *([evaluation] if evaluation is not None else [])])
         self._dispatch()
         if jobs and self.p.record_bags:  # after the dispatch: no rollout of it finishes before
             self.rec.open(jobs[0].epoch, bag_topics(self))
@@ -150,20 +140,10 @@ class LearnerNode(Node):
     def on_done(self, w: Worker, data: bytes) -> None:
         """Take a ``rollout/done`` report of worker ``w``."""
         job, now = self.sched.current(w.index), time.monotonic()
-        try:
-            rid, status, final, rows = self._done_decoder.decode(data)
-        except MessageError as exc:
-            self.diag.reject("done_layout", str(exc))
+        report = decode_report(self, w, job, data)
+        if report is None:
             return
-        if job is None or rid != job.rollout_id:
-            self.diag.reject(
-                "done_unexpected",
-                f"rollout/done for rollout {rid} on {w.ns or '/'} matches no running rollout",
-            )
-            return
-        if "report" in job.data:
-            self.diag.reject("done_duplicate", f"second rollout/done for rollout {job.rollout_id}")
-            return
+        rid, status, final, rows = report
         if status != P.DONE_OK:
             self.get_logger().warning(
                 f"rollout {rid} ended: {P.DONE_STATUS.get(status, status)}; re-running it"
@@ -183,7 +163,10 @@ class LearnerNode(Node):
             # rollout runs meanwhile (a refused report re-queues the job).
             self.sched.release(job, now)
             self._dispatch()
-        if not w.recorded or w.complete(self.n_steps):
+            self._pending.append(job)
+            if len(self._pending) == 1:
+                self._pending_gc.trigger()
+        elif w.complete(self.n_steps):
             self._complete(job)
 
     def on_step(self, w: Worker) -> None:
@@ -193,27 +176,48 @@ class LearnerNode(Node):
         if job is not None and "report" in job.data and w.complete(self.n_steps):
             self._complete(job)
 
+    def _check_pending(self) -> None:
+        """Check the reports that arrived since the last call, in one batch, and score them."""
+        jobs, self._pending = self._pending, []
+        reports = [job.data["report"] for job in jobs]
+        verdicts = self.verifier.check(
+            [r for _, r in reports], [f for f, _ in reports], [job.schedules for job in jobs]
+        )
+        for job, v in zip(jobs, verdicts):
+            if v.ok:
+                self._score(job, v.trajectory, {"t": v.stamps.tolist()})
+            else:
+                self._refuse(job, v.error.category, v.error)
+
     def _complete(self, job: Job) -> bool:
-        """Check and score a reported rollout; False while recorded messages may still come."""
+        """Check and score a report with per-step messages; False while they may still come."""
         w, now = self.workers[job.worker], time.monotonic()
         last_try = self.sched.current(w.index) is not job or now >= job.data["deadline"]
         try:
             traj, records = self.steps.assemble(self.verifier, w, job, report=last_try)
-            self.sched.raise_floor(records["t"][-1] + 2 * self.dt_ns)
-            values = self.session.feedback(traj)[0]
-            if not np.all(np.isfinite(values)):
-                raise ReportRejected("a non-finite cost", "rollout_cost")
-        except (MessageError, ReportRejected) as exc:
-            refused = isinstance(exc, ReportRejected)
-            if not (last_try or refused):
+        except MessageError as exc:
+            if not last_try:
                 return False  # retried on the next message or tick
-            category = exc.category if refused else "rollout_incomplete"
-            self.diag.reject(category, f"rollout {job.rollout_id}: {exc}; re-running it")
-            self.sched.release(job, now, rerun=True)
-            self._dispatch()
-            return True
+            self._refuse(job, "rollout_incomplete", exc)
+        except ReportRejected as exc:
+            self._refuse(job, exc.category, exc)
+        else:
+            self._score(job, traj, records)
+        return True
+
+    def _refuse(self, job: Job, category: str, why: Exception) -> None:
+        self.diag.reject(category, f"rollout {job.rollout_id}: {why}; re-running it")
+        self.sched.release(job, time.monotonic(), rerun=True)
+        self._dispatch()
+
+    def _score(self, job: Job, traj, records: dict) -> None:
+        """Score an accepted rollout, tell the learner when its epoch is in, record it."""
+        values = self.session.feedback(traj)[0]
+        if not np.all(np.isfinite(values)):
+            return self._refuse(job, "rollout_cost", "non-finite cost")
+        self.sched.raise_floor(records["t"][-1] + 2 * self.dt_ns)
         # Free the worker first: the next rollout runs while this one is written and scored.
-        self.sched.finished(job, job.data["done_at"] - job.started, now)
+        self.sched.finished(job, job.data["done_at"] - job.started, time.monotonic())
         self._dispatch()
         self.stats["rollouts"] += 1
         self.stats["steps"] += self.n_steps
@@ -221,12 +225,12 @@ class LearnerNode(Node):
         if told is not None:  # hand out the next rollouts before the bag work
             self._advance(evaluation=told)
         if self.p.record_bags:
+            w = self.workers[job.worker]
             self.rec.write(job.epoch, rollout_bag_records(self, w, job, records))
         if job.index < 0:
             for ep in self.book.finalizable():
                 finalize_epoch(self, ep)
         self._advance()
-        return True
 
     def destroy_node(self):
         self.close_files()
@@ -234,9 +238,8 @@ class LearnerNode(Node):
 
     def close_files(self) -> None:
         """Wait for the epoch commits on their way (a stopped run keeps its finished epochs)."""
-        rec = getattr(self, "rec", None)
-        if rec is not None:
-            rec.close()
+        if getattr(self, "rec", None) is not None:
+            self.rec.close()
 
 
 def main(args=None) -> int:
