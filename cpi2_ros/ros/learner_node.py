@@ -52,6 +52,9 @@ from .learner_worker import Worker
 from .spin import run_node
 
 
+CHECK_DELAY_S = 0.0005  # how long a report waits for others to be checked with
+
+
 class LearnerNode(Node):
     """The learner; see the module docstring and the README's parameter table."""
 
@@ -86,13 +89,16 @@ class LearnerNode(Node):
         self.steps = RecordedSteps(self.n_steps, self.dt_ns, self.bounds, self.diag)
         self.pubs = {t: self.create_publisher(*spec) for t, *spec in LEARNER_PUBLISHERS}
         self.workers = [Worker(self, i, ns) for i, ns in enumerate(p.workers)]
-        # Reports that need no per-step messages are checked together, once the executor has
-        # delivered those waiting (a guard condition runs after them): one batch of arrays.
+        # Reports that need no per-step messages are checked together, those that arrive within
+        # CHECK_DELAY_S of the first (one timer, reset then; the EventsExecutor runs no guard
+        # conditions): one batch of arrays.
+        steady = RosClock(clock_type=ClockType.STEADY_TIME)
         self._pending: list[Job] = []
-        self._pending_gc = self.create_guard_condition(self._check_pending)
+        self._check = self.create_timer(CHECK_DELAY_S, self._check_pending, clock=steady)
+        self._check.cancel()
         self._t_begin, self._started = time.monotonic(), False
         self.exit_code: int | None = None  # set when the node should stop (run_node checks it)
-        self.create_timer(0.05, self._tick, clock=RosClock(clock_type=ClockType.STEADY_TIME))
+        self.create_timer(0.05, self._tick, clock=steady)
         self.get_logger().info(
             f"{p.algorithm} on {p.task}, seed {p.seed}, {p.rollouts} rollouts, workers "
             f"{[w.ns or '/' for w in self.workers]}; output {self.out}"
@@ -109,7 +115,7 @@ class LearnerNode(Node):
         for w in self.workers:
             job = self.sched.current(w.index)
             if job is not None and "report" in job.data:
-                self._complete(job)
+                self.complete(job)
         for st in self.sched.stalls(now, skip=lambda job: "report" in job.data):
             log_stall(self, st)
         self._dispatch()
@@ -165,19 +171,13 @@ class LearnerNode(Node):
             self._dispatch()
             self._pending.append(job)
             if len(self._pending) == 1:
-                self._pending_gc.trigger()
+                self._check.reset()
         elif w.complete(self.n_steps):
-            self._complete(job)
-
-    def on_step(self, w: Worker) -> None:
-        """Note a recorded per-step message of ``w``'s rollout: it is alive, maybe complete."""
-        self.sched.touch(w.index, time.monotonic())
-        job = self.sched.current(w.index)
-        if job is not None and "report" in job.data and w.complete(self.n_steps):
-            self._complete(job)
+            self.complete(job)
 
     def _check_pending(self) -> None:
         """Check the reports that arrived since the last call, in one batch, and score them."""
+        self._check.cancel()
         jobs, self._pending = self._pending, []
         reports = [job.data["report"] for job in jobs]
         verdicts = self.verifier.check(
@@ -189,7 +189,7 @@ class LearnerNode(Node):
             else:
                 self._refuse(job, v.error.category, v.error)
 
-    def _complete(self, job: Job) -> bool:
+    def complete(self, job: Job) -> bool:
         """Check and score a report with per-step messages; False while they may still come."""
         w, now = self.workers[job.worker], time.monotonic()
         last_try = self.sched.current(w.index) is not job or now >= job.data["deadline"]

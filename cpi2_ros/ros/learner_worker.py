@@ -10,6 +10,8 @@ each step's message checked against the report (the pairing is
 
 from __future__ import annotations
 
+import time
+
 
 from geometry_msgs.msg import AccelStamped, PointStamped
 from rclpy.qos import ReliabilityPolicy
@@ -102,9 +104,12 @@ class Worker:
         raw, trust, node = self.raw[key], self.trust[key], self.node
 
         def record(data: bytes) -> None:
-            if node.sched.current(self.index) is not None:
+            job = node.sched.current(self.index)
+            if job is not None:
                 raw.append(data)
-                node.on_step(self)
+                node.sched.touch(self.index, time.monotonic())  # the rollout is alive
+                if "report" in job.data and self.complete(node.n_steps):
+                    node.complete(job)
 
         def record_trusted(data: bytes, info) -> None:
             if trust.accepts(info):
