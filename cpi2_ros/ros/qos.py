@@ -66,7 +66,7 @@ CLOCK_QOS = QoSProfile(
     reliability=ReliabilityPolicy.RELIABLE,
     durability=DurabilityPolicy.VOLATILE,
 )
-# The learner's polled per-step subscriptions' reader queue: several rollouts' worth between two polls.
+# The learner's recording subscriptions' reader queue: several rollouts' worth of steps.
 RECORD_QOS = QoSProfile(
     history=HistoryPolicy.KEEP_LAST,
     depth=20000,
