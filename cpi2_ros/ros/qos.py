@@ -1,4 +1,4 @@
-"""The graph's QoS profiles: per-step topics, per-rollout events, policy, clock, recording."""
+"""The graph's QoS profiles: per-step topics, per-rollout events, the policy, the clock, recording."""
 
 from __future__ import annotations
 
@@ -20,7 +20,7 @@ STEP_RELIABILITIES = dict(
 
 
 def step_qos(reliability: str = "best_effort") -> QoSProfile:
-    """Return the per-step topics' QoS with ``reliability`` (a :data:`STEP_RELIABILITIES` key)."""
+    """The per-step topics' QoS with ``reliability`` (a key of :data:`STEP_RELIABILITIES`)."""
     return QoSProfile(
         history=HistoryPolicy.KEEP_LAST,
         depth=1000,
@@ -66,8 +66,7 @@ CLOCK_QOS = QoSProfile(
     reliability=ReliabilityPolicy.RELIABLE,
     durability=DurabilityPolicy.VOLATILE,
 )
-# The learner's polled per-step subscriptions' reader queue: several rollouts' worth between two
-# polls.
+# The learner's recording subscriptions' reader queue: several rollouts' worth of steps.
 RECORD_QOS = QoSProfile(
     history=HistoryPolicy.KEEP_LAST,
     depth=20000,
