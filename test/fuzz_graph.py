@@ -354,6 +354,9 @@ class Fuzzer:
         )
         self.history: dict[int, list] = defaultdict(list)  # rid -> real states seen
         self.observed = Counter()
+        self.t_created = time.monotonic()
+        # what -> [first s, last s (since this node's start), first rollout id, last rollout id]
+        self.seen_span: dict[str, list] = {}
         self.armed: list[
             tuple[float, str, str, Callable]
         ] = []  # reactive cases, fired on the next state
@@ -416,6 +419,7 @@ class Fuzzer:
         if len(self.history) > 4:
             del self.history[min(self.history)]
         self.observed["state"] += 1
+        self._seen_at("state", int(d[0]))
         if self.armed:
             armed, self.armed = self.armed, []
             for _, topic, cat, make in armed:
@@ -437,6 +441,12 @@ class Fuzzer:
         self.policy_kind, self.policy_fields = kind, fields
         self.policy_rid = max(self.policy_rid, int(fields["rollout_id"][0]))
         self.observed["policy"] += 1
+        self._seen_at("policy", int(fields["rollout_id"][0]))
+
+    def _seen_at(self, what: str, rid: int) -> None:
+        t = round(time.monotonic() - self.t_created, 3)
+        span = self.seen_span.setdefault(what, [t, t, rid, rid])
+        span[1], span[3] = t, rid
 
     def spin(self, seconds: float) -> None:
         end = time.monotonic() + seconds
@@ -461,7 +471,46 @@ class Fuzzer:
                 break
         return time.monotonic() - t0
 
+    def controller_listens(self) -> bool:
+        return any(
+            i.node_name == "impedance_controller"
+            for i in self.node.get_subscriptions_info_by_topic("/policy")
+        )
+
+    def wait_for_token(self, timeout: float) -> float:
+        """Until :attr:`token_usable`, at most ``timeout`` s and while the controller listens.
+
+        Return the time taken.
+        """
+        t0 = time.monotonic()
+        while not self.token_usable and time.monotonic() - t0 < timeout:
+            self.pace_until(time.monotonic() + 0.1)
+            if not self.controller_listens():
+                break
+        return time.monotonic() - t0
+
     # ------------------------------------------------------------ publishing
+
+    def pace_until(self, due: float) -> None:
+        """Spin until ``due``, firing the reactive cases that waited 0.2 s for a state in vain."""
+        while True:
+            now = time.monotonic()
+            late = [a for a in self.armed if now - a[0] > 0.2]
+            if late:
+                self.armed = [a for a in self.armed if now - a[0] <= 0.2]
+                for _, tp, cat, make in late:
+                    self._publish(tp, cat, make)
+            if now >= due:
+                return
+            self.executor.spin_once(timeout_sec=min(due - now, 0.005))
+
+    def send(self, topic: str, category: str, reactive: bool) -> None:
+        """Publish a case now, or arm it for the simulator's next state if it is reactive."""
+        make = _maker(self, topic, category)
+        if reactive and self.state is not None:
+            self.armed.append((time.monotonic(), topic, category, make))
+        else:
+            self._publish(topic, category, make)
 
     def _publish(self, topic: str, category: str, make: Callable, targeted: bool = False) -> None:
         try:
@@ -577,7 +626,11 @@ class Fuzzer:
         kind, f = self.template()
         P = int(f["n_basis"][0]) if "n_basis" in f else 10
         # reach the validator behind the token check: always the first time, then 3 times in 4
-        right = self.token_usable and (category not in self.tokened or rng.random() < 0.75)
+        right = (
+            category in TOKENED_POLICIES
+            and self.token_usable
+            and (category not in self.tokened or rng.random() < 0.75)
+        )
         if right:
             self.tokened.add(category)
         token = float(self.token) if right else float(self.wrong_token())
@@ -710,7 +763,7 @@ class Fuzzer:
             category == "policy_stale_rid"
         ):  # well-formed, the right token, a rollout id already passed
             f["rollout_id"] = np.array([float(self.stale_rid())])
-            return packed(f, float(self.token) if self.token_usable else float(self.wrong_token()))
+            return packed(f)
         if (
             category == "policy_unknown_rid"
         ):  # well-formed, a rollout id no one asked for, a wrong token
@@ -1118,6 +1171,22 @@ CASES = [
     )
 ]
 CATEGORIES = sorted({c for _, c, _, _ in CASES})
+# the policy categories that carry the run's token once it is usable (the others never do): only
+# these reach the controller's validators and its rollout-id check
+TOKENED_POLICIES = frozenset(
+    {
+        "policy_bad_sizes",
+        "policy_bad_labels",
+        "policy_nonfinite",
+        "policy_K_asymmetric",
+        "policy_K_not_psd",
+        "policy_negative_damping",
+        "policy_stiffness_too_high",
+        "policy_bad_structure",
+        "policy_bad_rid",
+        "policy_stale_rid",
+    }
+)
 
 
 def with_check(kind: str, fields: dict) -> dict:
@@ -1184,12 +1253,20 @@ def fuzz(
     duration: float = 4.0,
     *,
     wait_graph: float = 15.0,
+    token_wait: float = 30.0,
     skip=(),
     verbose: bool = False,
 ) -> dict:
     """Publish ``count`` bad messages over ``duration`` s into the graph of ``domain_id``.
 
     Return a summary.
+
+    Policies come due before the run's token is usable (:attr:`Fuzzer.token_usable`: the
+    learner's third policy) when the graph is slow to begin, or stalls on its first rollouts
+    (the learner waits a whole ``rollout_timeout`` for a rollout's report until it has measured
+    three): they are held, and sent once the token is usable, for at most ``token_wait`` s
+    longer and while the controller still listens (``tokened_missing`` in the summary lists the
+    token-carrying categories that never went out with the token).
 
     ``skip`` names categories not to send (for isolating a fault; the default sends them all).
     """
@@ -1202,30 +1279,21 @@ def fuzz(
         matched = {t: fz.pubs[t].get_subscription_count() for t in fz.listeners}
         cases = plan(count, fz.rng, skip)
         t0 = time.monotonic()
-        deferred, planned = 0, len(cases)
+        planned = len(cases)
+        held = []  # policies due before the token was usable
         for i, (topic, category, reactive) in enumerate(cases):
-            due = t0 + duration * (i + fz.rng.random()) / max(len(cases), 1)
-            while True:
-                now = time.monotonic()
-                # reactive cases wait for the next state at most 0.2 s, then go out anyway
-                late = [a for a in fz.armed if now - a[0] > 0.2]
-                if late:
-                    fz.armed = [a for a in fz.armed if now - a[0] <= 0.2]
-                    for _, tp, cat, make in late:
-                        fz._publish(tp, cat, make)
-                if now >= due:
-                    break
-                fz.executor.spin_once(timeout_sec=min(due - now, 0.005))
-            if topic == "/policy" and not fz.token_usable and deferred < planned:
-                # a policy needs the run's token to reach the validator: try it again later
-                cases.append((topic, category, reactive))
-                deferred += 1
+            fz.pace_until(t0 + duration * (i + fz.rng.random()) / max(planned, 1))
+            if topic == "/policy" and not fz.token_usable:
+                # a policy needs the run's token to reach the validator: it waits for the token
+                held.append((topic, category, reactive))
                 continue
-            make = _maker(fz, topic, category)
-            if reactive and fz.state is not None:
-                fz.armed.append((time.monotonic(), topic, category, make))
-            else:
-                fz._publish(topic, category, make)
+            fz.send(topic, category, reactive)
+        usable_after = fz.wait_for_token(token_wait) if held else 0.0
+        # paced like the rest: the controller's policy reader keeps only the latest few
+        t1 = time.monotonic()
+        for i, (topic, category, reactive) in enumerate(held):
+            fz.pace_until(t1 + duration * (i + fz.rng.random()) / planned)
+            fz.send(topic, category, reactive)
         end = time.monotonic() + 0.3
         while fz.armed and time.monotonic() < end:
             fz.executor.spin_once(timeout_sec=0.01)
@@ -1241,7 +1309,10 @@ def fuzz(
             "domain_id": domain_id,
             "seed": seed,
             "planned": planned,
-            "deferred": deferred,
+            "deferred": len(held),
+            "token_usable_after_s": round(usable_after, 3) if fz.token_usable else None,
+            "tokened": sorted(fz.tokened),
+            "tokened_missing": sorted(TOKENED_POLICIES - set(skip) - fz.tokened),
             "sent": sum(fz.sent.values()),
             "duration_s": round(elapsed, 3),
             "waited_for_graph_s": round(waited, 3),
@@ -1251,6 +1322,8 @@ def fuzz(
                 "policies": fz.observed["policy"],
                 "token_known": fz.token is not None,
                 "last_policy_rollout_id": fz.policy_rid,
+                "span": fz.seen_span,
+                "fuzzing_from_s": round(t0 - fz.t_created, 3),
             },
             "by_topic": dict(sorted(fz.by_topic.items())),
             "by_category": dict(sorted(fz.by_category.items())),
@@ -1644,6 +1717,12 @@ def main(argv=None) -> int:
     ap.add_argument(
         "--wait-graph", type=float, default=15.0, help="wait this long for the graph to show up"
     )
+    ap.add_argument(
+        "--token-wait",
+        type=float,
+        default=30.0,
+        help="hold the policies due before the run's token is usable this long at most",
+    )
     ap.add_argument("--skip", default="", help="comma-separated categories not to send")
     ap.add_argument("--list", action="store_true", help="print the categories and exit")
     ap.add_argument("--out", help="also write the summary JSON here")
@@ -1671,6 +1750,7 @@ def main(argv=None) -> int:
             a.seed,
             a.duration,
             wait_graph=a.wait_graph,
+            token_wait=a.token_wait,
             skip=skip,
             verbose=a.verbose,
         )

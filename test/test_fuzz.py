@@ -1,8 +1,9 @@
 """Fuzzing the running graph: bad messages on every topic must change nothing.
 
-A ``cpi2 run`` (20 rollouts, seed 3) runs in its own domain.  Once the learner has printed its
+A ``cpi2 run`` (160 rollouts, seed 3) runs in its own domain.  Once the learner has printed its
 first epoch (or 2 s after the start), ``test/fuzz_graph.py`` publishes 300 generated bad
-messages over 4 s from a process of its own, and a monitor node in this process records every
+messages over 4 s from a process of its own (its token-carrying policies once it has seen the
+learner's third policy, later if need be), and a monitor node in this process records every
 message on ``/command``, ``/state`` and ``/diagnostics`` with its publisher's GID, mapped to a
 node name through the graph API (a SingleThreadedExecutor: the EventsExecutor cannot deliver
 message info).  Then:
@@ -264,6 +265,11 @@ def test_graph_under_fuzzing_gives_the_reference_results(tmp_path, senders):
     fz = json.loads((tmp_path / "fuzz.json").read_text())
     assert fz["sent"] >= 200 and not fz["categories_missing"], fz
     assert fz["graph_seen"]["states"] > 0 and fz["graph_seen"]["token_known"], fz
+    # the policies that reach the controller's validators and rollout-id check carry the token
+    assert not fz["tokened_missing"], (
+        f"policies never sent with the run's token: {fz['tokened_missing']} "
+        f"(usable after {fz['token_usable_after_s']} s; graph seen {fz['graph_seen']})"
+    )
 
     # the run finished cleanly, with no crashed node, and with the reference numbers
     report = _crash_report(out, lines)
