@@ -1,11 +1,10 @@
 """numpy <-> std_msgs / geometry_msgs conversions and ros2msg schema texts.
 
-Conversions (:mod:`msg_helpers.conversions`)
-    :func:`array_to_multiarray` / :func:`multiarray_to_array` for labelled
-    row-major ``Float64MultiArray`` matrices, :func:`pack_record` /
-    :func:`unpack_record` for several named arrays in one message, and
-    preallocate/fill/parse helpers for the ``state``, ``command``,
-    ``stiffness``, ``desired`` and ``/clock`` topics. Malformed messages raise
+Codec (:mod:`msg_helpers.codec`, everything re-exported here)
+    The graph's message layouts for D = 1, 2, 3; message objects (``make_*`` / ``fill_*`` /
+    ``parse_*``, :func:`pack_record` / :func:`unpack_record`, labelled row-major
+    ``Float64MultiArray`` matrices) and their bytes (``serialize_message`` as the reference,
+    ``*_decoder`` fixed-template codecs as the fast path). Malformed messages raise
     :class:`MessageError`.
 
 Schemas (:mod:`msg_helpers.schema`)
@@ -13,16 +12,31 @@ Schemas (:mod:`msg_helpers.schema`)
     stores in MCAP schemas; :func:`type_name_of` gives ``pkg/msg/Name``.
 """
 
-from .conversions import (
+from .codec import (
     DONE_HEAD,
     DONE_ROW_LABEL,
     DONE_ROW_SIZE,
+    DoneDecoder,
     FRAME_ID,
+    FixedLayout,
     MessageError,
+    RecordDecoder,
+    RecordEncoder,
     STATE_LABEL,
     STATE_SIZE,
     STIFFNESS_LABELS,
+    SUPPORTED_DOF,
     array_to_multiarray,
+    cdr_padding,
+    check_n_dof,
+    clock_decoder,
+    command_decoder,
+    decode,
+    done_from_values,
+    done_head,
+    done_row_label,
+    done_row_size,
+    encode,
     fill_clock,
     fill_command,
     fill_point,
@@ -43,7 +57,13 @@ from .conversions import (
     parse_point,
     parse_state,
     parse_stiffness,
+    point_decoder,
     set_stamp,
+    start_decoder,
+    state_decoder,
+    state_label,
+    state_size,
+    stiffness_decoder,
     time_to_ns,
     unpack_record,
 )
@@ -59,13 +79,28 @@ __all__ = [
     'DONE_HEAD',
     'DONE_ROW_LABEL',
     'DONE_ROW_SIZE',
+    'DoneDecoder',
     'FRAME_ID',
+    'FixedLayout',
     'MessageError',
+    'RecordDecoder',
+    'RecordEncoder',
     'STATE_LABEL',
     'STATE_SIZE',
     'STIFFNESS_LABELS',
+    'SUPPORTED_DOF',
     'SchemaNotFoundError',
     'array_to_multiarray',
+    'cdr_padding',
+    'check_n_dof',
+    'clock_decoder',
+    'command_decoder',
+    'decode',
+    'done_from_values',
+    'done_head',
+    'done_row_label',
+    'done_row_size',
+    'encode',
     'fill_clock',
     'fill_command',
     'fill_point',
@@ -87,8 +122,14 @@ __all__ = [
     'parse_point',
     'parse_state',
     'parse_stiffness',
+    'point_decoder',
     'schema_text',
     'set_stamp',
+    'start_decoder',
+    'state_decoder',
+    'state_label',
+    'state_size',
+    'stiffness_decoder',
     'time_to_ns',
     'type_hash',
     'type_name_of',

@@ -28,33 +28,13 @@ Names match ``[A-Za-z_][A-Za-z0-9_]*`` and are unique; the kind is a
 non-empty string without ``:``. :func:`unpack_record` validates all of it
 and returns shape-``(1,)`` arrays for scalars.
 
-Fixed-layout topics
--------------------
-``state`` (Float64MultiArray, ``data = [rollout_id, step, t, x, y, vx, vy]``,
-one dim labelled :data:`STATE_LABEL`, size 7, stride 7), ``command``
-(geometry_msgs/AccelStamped), ``stiffness`` (2x2 Float64MultiArray labelled
-``("rows", "cols")``), ``desired`` (geometry_msgs/PointStamped) and
-``/clock`` (rosgraph_msgs/Clock) each have ``make_*`` (a preallocated
-message) and ``fill_*`` (in-place, allocation-light, for the per-step path)
-functions, and parsers that raise :class:`MessageError`.
+Time
+----
+:func:`ns_to_time`, :func:`time_to_ns`, :func:`set_stamp` and the ``/clock`` message
+(:func:`make_clock_msg`, :func:`fill_clock`, :func:`parse_clock`) in integer nanoseconds.
 
-``fill_*`` write into the message's existing ``array.array`` element by
-element instead of assigning ``msg.data``: with rclpy's default
-``ROS_PYTHON_CHECK_FIELDS`` unset, the ``data`` setter copies even an
-``array.array``, and in-place stores (after one ``ndarray.tolist()``)
-measured fastest: 0.43 us for the seven stores against 0.63-0.74 us for
-assigning a list, 0.86 us for a new ``array.array`` and 0.49 us through a
-``numpy.frombuffer`` view; a whole :func:`fill_state` call takes about
-0.5 us (CPython 3.11, rclpy 9.1, Kilted wheels; interleaved minima).
-
-``rollout/done`` (Float64MultiArray) carries a rollout's whole trajectory once it ends:
-:func:`make_done_msg` and :func:`parse_done`.
-
-Float and time fields of geometry/builtin messages are coerced with
-``float()``/``int()``: rclpy's C converter reads them with
-``PyFloat_AS_DOUBLE``/``PyLong_As*``, which misread Python ints and numpy
-integers.
-
+The fixed-layout topics of the graph (state, command, desired, stiffness, rollout/done) are in
+:mod:`msg_helpers.topics`; the byte-level interface over all of them is :mod:`msg_helpers.codec`.
 Finiteness is not checked here (a separate validator does that).
 """
 
@@ -68,60 +48,25 @@ from collections.abc import Mapping, Sequence
 import numpy as np
 
 from builtin_interfaces.msg import Time
-from geometry_msgs.msg import AccelStamped, PointStamped
 from rosgraph_msgs.msg import Clock
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 
 from cpi2_ros.graph.protocol import NS as _NS
 
 __all__ = [
-    'DONE_HEAD',
-    'DONE_ROW_LABEL',
-    'DONE_ROW_SIZE',
-    'FRAME_ID',
     'MessageError',
-    'STATE_LABEL',
-    'STATE_SIZE',
-    'STIFFNESS_LABELS',
     'array_to_multiarray',
+    'checked_ns',
     'fill_clock',
-    'fill_command',
-    'fill_point',
-    'fill_state',
-    'fill_stiffness',
     'make_clock_msg',
-    'make_command_msg',
-    'make_done_msg',
-    'make_point_msg',
-    'make_state_msg',
-    'make_stiffness_msg',
     'multiarray_to_array',
     'ns_to_time',
     'pack_record',
     'parse_clock',
-    'parse_command',
-    'parse_done',
-    'parse_point',
-    'parse_state',
-    'parse_stiffness',
     'set_stamp',
     'time_to_ns',
     'unpack_record',
 ]
-
-#: Label of the single dim of a ``state`` message.
-STATE_LABEL = 'rollout_id,step,t,x,y,vx,vy'
-#: Number of elements of a ``state`` message.
-STATE_SIZE = 7
-#: Labels of the two dims of a ``stiffness`` message.
-STIFFNESS_LABELS = ('rows', 'cols')
-#: ``header.frame_id`` of ``command`` and ``desired`` messages.
-FRAME_ID = 'world'
-#: Columns of a ``rollout/done`` trajectory row: the state at a step and the command applied.
-DONE_ROW_LABEL = 't,x,y,vx,vy,ax,ay'
-DONE_ROW_SIZE = 7
-#: Numbers before the rows (``data_offset``): rollout_id, status, steps, final x, y, vx, vy.
-DONE_HEAD = 7
 
 _UINT32_MAX = 2**32 - 1
 _INT32_MIN, _INT32_MAX = -(2**31), 2**31 - 1
@@ -576,390 +521,10 @@ def parse_clock(msg) -> int:
         sec, nanosec = c.sec, c.nanosec
     except AttributeError:
         raise MessageError(f'expected a rosgraph_msgs/Clock, got {type(msg).__name__}') from None
-    return _checked_ns(sec, nanosec, 'clock')
+    return checked_ns(sec, nanosec, 'clock')
 
 
-def _checked_ns(sec, nanosec, what: str) -> int:
+def checked_ns(sec, nanosec, what: str) -> int:
     if not isinstance(sec, int) or not isinstance(nanosec, int) or not 0 <= nanosec < _NS:
         raise MessageError(f'{what} is not a valid time (sec={sec!r}, nanosec={nanosec!r})')
     return sec * _NS + nanosec
-
-
-# ----------------------------------------------------------------- state
-
-
-def make_state_msg() -> Float64MultiArray:
-    """Return a preallocated ``state`` message (layout set, data zeros).
-
-    Returns
-    -------
-    std_msgs.msg.Float64MultiArray
-        One dim ``(STATE_LABEL, 7, 7)`` and ``data = [0.0] * 7``.
-    """
-    msg = Float64MultiArray()
-    msg.layout.dim = [MultiArrayDimension(label=STATE_LABEL, size=STATE_SIZE, stride=STATE_SIZE)]
-    msg.layout.data_offset = 0
-    msg.data = array.array('d', bytes(8 * STATE_SIZE))
-    return msg
-
-
-def fill_state(
-    msg: Float64MultiArray, rollout_id: int, step: int, t: float, x, v
-) -> Float64MultiArray:
-    """Fill a ``state`` message in place and return it.
-
-    Parameters
-    ----------
-    msg : std_msgs.msg.Float64MultiArray
-        A message from :func:`make_state_msg`.
-    rollout_id, step : int
-        Stored as float64 (exact up to 2**53).
-    t : float
-        Simulated time in seconds.
-    x, v : array_like of length 2
-        Position and velocity (numpy arrays, lists or tuples).
-
-    Returns
-    -------
-    std_msgs.msg.Float64MultiArray
-        ``msg``.
-    """
-    d = msg.data
-    if len(d) != STATE_SIZE or not isinstance(d, array.array):
-        msg.data = array.array('d', bytes(8 * STATE_SIZE))
-        d = msg.data  # the setter stores a copy: write into that one
-    # tolist() turns numpy elements into floats in one C call: the fastest path
-    if type(x) is _ndarray:
-        x = x.tolist()
-    if type(v) is _ndarray:
-        v = v.tolist()
-    d[0] = rollout_id
-    d[1] = step
-    d[2] = t
-    d[3], d[4] = x
-    d[5], d[6] = v
-    return msg
-
-
-def parse_state(msg) -> tuple[int, int, float, np.ndarray, np.ndarray]:
-    """Parse a ``state`` message.
-
-    Parameters
-    ----------
-    msg : std_msgs.msg.Float64MultiArray
-        The message.
-
-    Returns
-    -------
-    rollout_id : int
-    step : int
-    t : float
-    x : numpy.ndarray, shape (2,)
-    v : numpy.ndarray, shape (2,)
-
-    Raises
-    ------
-    MessageError
-        If the layout is not one dim ``(STATE_LABEL, 7, 7)`` with
-        ``data_offset`` 0, data does not hold 7 numbers, or rollout_id or
-        step is not an integer.
-    """
-    try:
-        layout = msg.layout
-        dims = layout.dim
-        d = msg.data
-        if len(dims) != 1:
-            raise MessageError(f'state must have exactly one dim, got {len(dims)}')
-        d0 = dims[0]
-        if d0.label != STATE_LABEL or d0.size != STATE_SIZE or d0.stride != STATE_SIZE:
-            raise MessageError(
-                f'state dim must be ({STATE_LABEL!r}, {STATE_SIZE}, {STATE_SIZE}), got '
-                f'({d0.label!r}, {d0.size!r}, {d0.stride!r})'
-            )
-        if layout.data_offset != 0:
-            raise MessageError(f'state data_offset must be 0, got {layout.data_offset!r}')
-        if len(d) != STATE_SIZE:
-            raise MessageError(f'state data must have {STATE_SIZE} elements, got {len(d)}')
-        r, s, t, x0, x1, v0, v1 = d
-        rollout_id = int(r)
-        step = int(s)
-        if rollout_id != r or step != s:
-            raise MessageError(f'state rollout_id and step must be integers, got {r!r}, {s!r}')
-        return (
-            rollout_id,
-            step,
-            float(t),
-            np.array((x0, x1), dtype=np.float64),
-            np.array((v0, v1), dtype=np.float64),
-        )
-    except MessageError:
-        raise
-    except Exception as exc:  # noqa: BLE001 - garbage in must give MessageError
-        raise MessageError(f'malformed state message: {type(exc).__name__}: {exc}') from None
-
-
-# --------------------------------------------------------------- command
-
-
-def make_command_msg() -> AccelStamped:
-    """Return a new ``command`` message (geometry_msgs/AccelStamped, frame "world")."""
-    msg = AccelStamped()
-    msg.header.frame_id = FRAME_ID
-    return msg
-
-
-def fill_command(msg: AccelStamped, stamp_ns: int, a) -> AccelStamped:
-    """Fill a ``command`` message in place and return it.
-
-    Parameters
-    ----------
-    msg : geometry_msgs.msg.AccelStamped
-        A message from :func:`make_command_msg`.
-    stamp_ns : int
-        Sim time of the state this command answers.
-    a : array_like of length 2
-        Desired acceleration; goes to ``accel.linear.x/y`` (z and angular
-        are left at zero).
-
-    Returns
-    -------
-    geometry_msgs.msg.AccelStamped
-        ``msg``.
-    """
-    t = msg.header.stamp
-    t.sec, t.nanosec = divmod(int(stamp_ns), _NS)
-    a0, a1 = a
-    lin = msg.accel.linear
-    # float(): the C converter reads these with PyFloat_AS_DOUBLE, wrong for ints
-    lin.x = float(a0)
-    lin.y = float(a1)
-    return msg
-
-
-def parse_command(msg) -> tuple[int, np.ndarray]:
-    """Parse a ``command`` message.
-
-    Returns
-    -------
-    stamp_ns : int
-        ``header.stamp`` in nanoseconds.
-    a : numpy.ndarray, shape (2,)
-        ``accel.linear.x/y``. Other components are ignored; finiteness is
-        not checked.
-
-    Raises
-    ------
-    MessageError
-        If the message is not an AccelStamped-like object with a valid stamp.
-    """
-    try:
-        stamp = msg.header.stamp
-        lin = msg.accel.linear
-        a = np.array((lin.x, lin.y), dtype=np.float64)
-    except (AttributeError, TypeError, ValueError) as exc:
-        raise MessageError(f'malformed command message: {exc}') from None
-    return _checked_ns(stamp.sec, stamp.nanosec, 'command header.stamp'), a
-
-
-# ------------------------------------------------------------- stiffness
-
-
-def make_stiffness_msg() -> Float64MultiArray:
-    """Return a preallocated 2x2 ``stiffness`` message (zeros, labels rows/cols)."""
-    return array_to_multiarray(np.zeros((2, 2)), STIFFNESS_LABELS)
-
-
-def fill_stiffness(msg: Float64MultiArray, K) -> Float64MultiArray:
-    """Fill a ``stiffness`` message with a 2x2 matrix in place and return it.
-
-    Parameters
-    ----------
-    msg : std_msgs.msg.Float64MultiArray
-        A message from :func:`make_stiffness_msg`.
-    K : array_like, shape (2, 2)
-        Stiffness matrix, stored row-major.
-
-    Returns
-    -------
-    std_msgs.msg.Float64MultiArray
-        ``msg``.
-    """
-    d = msg.data
-    if len(d) != 4 or not isinstance(d, array.array):
-        return array_to_multiarray(K, STIFFNESS_LABELS, msg)
-    if type(K) is _ndarray:
-        (d[0], d[1]), (d[2], d[3]) = K.tolist()
-    else:
-        (d[0], d[1]), (d[2], d[3]) = K
-    return msg
-
-
-def parse_stiffness(msg) -> np.ndarray:
-    """Parse a ``stiffness`` message into a (2, 2) array.
-
-    Raises
-    ------
-    MessageError
-        If the layout is not 2x2 row-major labelled ``("rows", "cols")``.
-    """
-    return multiarray_to_array(msg, (2, 2), STIFFNESS_LABELS)
-
-
-# --------------------------------------------------------------- desired
-
-
-def make_point_msg() -> PointStamped:
-    """Return a new ``desired`` message (geometry_msgs/PointStamped, frame "world")."""
-    msg = PointStamped()
-    msg.header.frame_id = FRAME_ID
-    return msg
-
-
-def fill_point(msg: PointStamped, stamp_ns: int, p) -> PointStamped:
-    """Fill a ``desired`` message in place and return it.
-
-    Parameters
-    ----------
-    msg : geometry_msgs.msg.PointStamped
-        A message from :func:`make_point_msg`.
-    stamp_ns : int
-        Sim time in nanoseconds.
-    p : array_like of length 2
-        Desired position; goes to ``point.x/y`` (z stays 0).
-
-    Returns
-    -------
-    geometry_msgs.msg.PointStamped
-        ``msg``.
-    """
-    t = msg.header.stamp
-    t.sec, t.nanosec = divmod(int(stamp_ns), _NS)
-    p0, p1 = p
-    pt = msg.point
-    pt.x = float(p0)
-    pt.y = float(p1)
-    return msg
-
-
-def parse_point(msg) -> tuple[int, np.ndarray]:
-    """Parse a ``desired`` message into (stamp_ns, array of shape (2,)).
-
-    Raises
-    ------
-    MessageError
-        If the message is not a PointStamped-like object with a valid stamp.
-    """
-    try:
-        stamp = msg.header.stamp
-        pt = msg.point
-        p = np.array((pt.x, pt.y), dtype=np.float64)
-    except (AttributeError, TypeError, ValueError) as exc:
-        raise MessageError(f'malformed point message: {exc}') from None
-    return _checked_ns(stamp.sec, stamp.nanosec, 'point header.stamp'), p
-
-
-# ------------------------------------------------------------ rollout/done
-
-
-def make_done_msg(rollout_id: int, status: int, final, rows) -> Float64MultiArray:
-    """Return a ``rollout/done`` message: the rollout's outcome and its whole trajectory.
-
-    Parameters
-    ----------
-    rollout_id, status : int
-        The rollout and how it ended (0: ok).
-    final : array_like of length 4
-        The state after the last step, ``(x, y, vx, vy)``.
-    rows : array_like, shape (steps, 7) or flat of length 7 * steps
-        One row per step taken, :data:`DONE_ROW_LABEL`: the state at step i (sim time in
-        seconds, position, velocity) and the command applied at it.
-
-    Returns
-    -------
-    std_msgs.msg.Float64MultiArray
-        ``data_offset = 7``: a head ``[rollout_id, status, steps, x, y, vx, vy]`` before the
-        ``(steps, 7)`` row-major array, whose dims are ``("step", steps, 7 * steps)`` and
-        ``(DONE_ROW_LABEL, 7, 7)``.
-    """
-    flat = rows.ravel().tolist() if type(rows) is _ndarray else list(rows)
-    if len(flat) % DONE_ROW_SIZE:
-        raise ValueError(f'rows must hold a multiple of {DONE_ROW_SIZE} numbers, got {len(flat)}')
-    steps = len(flat) // DONE_ROW_SIZE
-    msg = Float64MultiArray()
-    msg.layout.dim = [
-        MultiArrayDimension(label='step', size=steps, stride=steps * DONE_ROW_SIZE),
-        MultiArrayDimension(label=DONE_ROW_LABEL, size=DONE_ROW_SIZE, stride=DONE_ROW_SIZE),
-    ]
-    msg.layout.data_offset = DONE_HEAD
-    head = [float(rollout_id), float(status), float(steps), *(float(f) for f in final)]
-    if len(head) != DONE_HEAD:
-        raise ValueError(f'final must hold 4 numbers (x, y, vx, vy), got {len(head) - 3}')
-    msg.data = array.array('d', head + flat)
-    return msg
-
-
-def parse_done(msg) -> tuple[int, int, np.ndarray, np.ndarray]:
-    """Parse a ``rollout/done`` message from :func:`make_done_msg`.
-
-    Returns
-    -------
-    rollout_id, status : int
-    final : numpy.ndarray, shape (4,)
-    rows : numpy.ndarray, shape (steps, 7)
-
-    Raises
-    ------
-    MessageError
-        If the layout is not the one :func:`make_done_msg` writes, the counts disagree, or
-        the ids are not integers.  Finiteness is left to the caller.
-    """
-    try:
-        dims, off, d = msg.layout.dim, msg.layout.data_offset, msg.data
-        if len(dims) != 2 or off != DONE_HEAD:
-            raise MessageError(
-                f'rollout/done must have 2 dims and data_offset {DONE_HEAD}, got {len(dims)} '
-                f'and {off!r}'
-            )
-        d0, d1 = dims
-        steps = d0.size
-        if (
-            d0.label != 'step'
-            or d0.stride != steps * DONE_ROW_SIZE
-            or (d1.label, d1.size, d1.stride) != (DONE_ROW_LABEL, DONE_ROW_SIZE, DONE_ROW_SIZE)
-        ):
-            raise MessageError(
-                f'rollout/done dims must be ("step", n, 7n) and ({DONE_ROW_LABEL!r}, 7, 7), got '
-                f'({d0.label!r}, {d0.size!r}, {d0.stride!r}) and ({d1.label!r}, {d1.size!r}, '
-                f'{d1.stride!r})'
-            )
-        if len(d) != DONE_HEAD + steps * DONE_ROW_SIZE:
-            raise MessageError(
-                f'rollout/done with {steps} steps must hold {DONE_HEAD + steps * DONE_ROW_SIZE} '
-                f'numbers, got {len(d)}'
-            )
-        a = (
-            np.frombuffer(d, np.float64)
-            if isinstance(d, array.array)
-            else np.asarray(d, np.float64)
-        )
-    except MessageError:
-        raise
-    except Exception as exc:  # noqa: BLE001 - garbage in must give MessageError
-        raise MessageError(f'malformed rollout/done: {type(exc).__name__}: {exc}') from None
-    return done_from_values(a, steps)
-
-
-def done_from_values(a: np.ndarray, steps: int) -> tuple[int, int, np.ndarray, np.ndarray]:
-    """:func:`parse_done`'s result from the message's ``data`` (checked against ``steps``)."""
-    r, s, n = a[:3].tolist()
-    if not (math.isfinite(r) and math.isfinite(s) and r == int(r) and s == int(s) and n == steps):
-        raise MessageError(
-            f'rollout/done head [rollout_id, status, steps] must be integers matching the dims, '
-            f'got {a[:3].tolist()}'
-        )
-    return (
-        int(r),
-        int(s),
-        a[3:DONE_HEAD].copy(),
-        a[DONE_HEAD:].reshape(steps, DONE_ROW_SIZE).copy(),
-    )

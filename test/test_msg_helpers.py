@@ -914,7 +914,10 @@ def test_pack_is_the_serialized_message_and_unpack_reads_it(stamp, values):
     exactly, and both agree with ``decode`` on the serializer's own bytes.
     """
     for name, dec in _decoders().items():
-        nums = ((stamp,) if dec.stamped else ()) + tuple(values[: dec.n_values])
+        vals = list(values[: dec.n_values])
+        if name in ("command", "point"):
+            vals[2] = 0.0  # z: unused for D = 2, must be 0
+        nums = ((stamp,) if dec.stamped else ()) + tuple(vals)
         data = dec.pack(*nums)
         assert len(data) == dec.size and dec._matches(data), name
         assert dec.unpack(data) == nums, name
@@ -925,7 +928,7 @@ def test_pack_is_the_serialized_message_and_unpack_reads_it(stamp, values):
         )  # the serializer's bytes (its own padding) read the same
         st_ns, vals = dec.decode(again)
         assert (st_ns if dec.stamped else None) == (stamp if dec.stamped else None)
-        assert vals is None or vals.tolist() == list(values[: dec.n_values])
+        assert vals is None or vals.tolist() == list(nums[len(nums) - dec.n_values :])
 
 
 def test_pack_zeroes_the_padding_and_equals_the_fill_functions():
@@ -1033,19 +1036,21 @@ def test_done_encoder_equals_make_done_msg():
         assert got.ravel().tolist() == part
 
 
-def test_specialised_unpack_equals_the_checked_method():
-    """The per-layout closures (``unpack``, ``unpacker(k)``) against ``FixedLayout.unpack`` itself,
-    on matching bytes, on other layouts that must take the checked path, and on garbage.
+def test_unpack_equals_the_checked_decode():
+    """``unpack`` and ``unpacker(k)`` against ``decode`` (the template check and the checked
+    parser), on matching bytes, on other layouts that must take the checked path, and on garbage.
     """
-    from msg_helpers.raw import FixedLayout
-
     rng = np.random.default_rng(9)
     for name, dec in _decoders().items():
-        nums = ((int(rng.integers(0, 2**40)),) if dec.stamped else ()) + tuple(
-            rng.normal(size=dec.n_values)
-        )
+        vals = rng.normal(size=dec.n_values)
+        if name in ("command", "point"):
+            vals[2] = 0.0  # z: unused for D = 2
+        nums = ((int(rng.integers(0, 2**40)),) if dec.stamped else ()) + tuple(vals)
         good = dec.pack(*nums)
-        assert dec.unpack(good) == FixedLayout.unpack(dec, good) == nums, name
+        stamp, decoded = dec.decode(good)
+        assert dec.unpack(good) == nums, name
+        got = () if decoded is None else tuple(decoded.tolist())
+        assert ((stamp,) if dec.stamped else ()) + got == nums, name
         lead = 1 if dec.stamped else 0
         for k in range(dec.n_values + 1):
             assert dec.unpacker(k)(good) == nums[: lead + k], (name, k)
