@@ -48,6 +48,10 @@ _SEQUENCE = re.compile(r"^sequence<([^,>]+)(?:, ?\d+)?>$")
 _ARRAY = re.compile(r"^(.+)\[(\d+)\]$")
 
 
+def _integral(a: np.ndarray) -> np.ndarray:
+    return np.isfinite(a) & (a == np.floor(a))
+
+
 def cdr_padding(msg) -> tuple[int, list[int]]:
     """Return the serialized length and alignment-padding offsets of ``msg`` in CDR (XCDR1).
 
@@ -111,6 +115,9 @@ class FixedLayout:
     zeros : sequence of int
         Indices of values that must be 0 (the vector components a D leaves unused): their
         bytes are part of the constant template, so anything else takes the fallback.
+    integral : sequence of int
+        Indices of values that must be integers (ids, steps): a value that is not takes the
+        fallback, whose parser refuses it.
 
     Attributes
     ----------
@@ -132,6 +139,7 @@ class FixedLayout:
         fallback: Callable | None,
         dtype: str = "<f8",
         zeros: Sequence[int] = (),
+        integral: Sequence[int] = (),
     ):
         self.msg_type = type(template)
         b = serialize_message(template)
@@ -155,6 +163,7 @@ class FixedLayout:
         edges = np.flatnonzero(np.diff(np.concatenate([[0], keep.view(np.int8), [0]])))
         self._segments = [(int(lo), int(hi), b[lo:hi]) for lo, hi in zip(edges[::2], edges[1::2])]
         self._fallback = fallback
+        self._integral = tuple(integral)
         # One precompiled struct each way, numbers as Python numbers; padding goes out as zeros.
         self._code = "Q" if dtype == "<u8" else "d"
         zeroed = bytearray(b)
@@ -193,6 +202,7 @@ class FixedLayout:
             else:
                 runs.append((lo, const))
         size, stamped, decode = self.size, self.stamped, self.decode
+        ints = tuple(i + stamped for i in self._integral if i < count)
         if stamped:
             read = struct.Struct(f"<iI{self._end - 12}x{count}{self._code}").unpack_from
         else:
@@ -212,7 +222,7 @@ class FixedLayout:
                             break
                     else:
                         got = read(data, 4)
-                        if got[1] < NS:
+                        if got[1] < NS and all(got[i].is_integer() for i in ints):
                             return (got[0] * NS + got[1], *got[2:])
                 return checked(data)
         else:
@@ -223,7 +233,11 @@ class FixedLayout:
                         if not data.startswith(const, lo):
                             break
                     else:
-                        return read(data, off)
+                        got = read(data, off)
+                        for i in ints:
+                            if not got[i].is_integer():
+                                return checked(data)
+                        return got
                 return checked(data)
 
         return unpack
@@ -252,7 +266,8 @@ class FixedLayout:
                 if self.n_values
                 else None
             )
-            return stamp, values
+            if not self._integral or _integral(values[list(self._integral)]).all():
+                return stamp, values
         try:
             msg = deserialize_message(data, self.msg_type)
         except Exception as exc:  # noqa: BLE001 - any garbage must become a MessageError
@@ -284,6 +299,9 @@ class FixedLayout:
             ok = (arr[:, :4] == np.frombuffer(self._head, np.uint8)).all(1) & (
                 arr[:, self._const_idx] == self._const_arr
             ).all(1)
+            if self._integral:
+                ints = arr[:, self.size - 8 * k :].copy().view(self.dtype)[:, list(self._integral)]
+                ok &= _integral(ints).all(1)
             good = idx[ok]
             if k:
                 values[good] = arr[ok, self.size - 8 * k :].copy().view(self.dtype)

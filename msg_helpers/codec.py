@@ -208,7 +208,7 @@ def state_decoder(n_dof: int = 2) -> FixedLayout:
         rid, step, t, x, v = parse_state(msg, D)
         return None, np.array([rid, step, t, *x, *v], dtype=np.float64)
 
-    return FixedLayout(make_state_msg(D), state_size(D), False, row)
+    return FixedLayout(make_state_msg(D), state_size(D), False, row, integral=(0, 1))
 
 
 def command_decoder(n_dof: int = 2) -> FixedLayout:

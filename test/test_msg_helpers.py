@@ -917,6 +917,8 @@ def test_pack_is_the_serialized_message_and_unpack_reads_it(stamp, values):
         vals = list(values[: dec.n_values])
         if name in ("command", "point"):
             vals[2] = 0.0  # z: unused for D = 2, must be 0
+        if name == "state":
+            vals[:2] = [float(round(v)) if math.isfinite(v) else 0.0 for v in vals[:2]]
         nums = ((stamp,) if dec.stamped else ()) + tuple(vals)
         data = dec.pack(*nums)
         assert len(data) == dec.size and dec._matches(data), name
@@ -1045,6 +1047,8 @@ def test_unpack_equals_the_checked_decode():
         vals = rng.normal(size=dec.n_values)
         if name in ("command", "point"):
             vals[2] = 0.0  # z: unused for D = 2
+        if name == "state":
+            vals[:2] = [3.0, 17.0]  # rollout_id, step: integers
         nums = ((int(rng.integers(0, 2**40)),) if dec.stamped else ()) + tuple(vals)
         good = dec.pack(*nums)
         stamp, decoded = dec.decode(good)
