@@ -21,7 +21,6 @@ from collections.abc import Sequence
 from typing import Callable
 
 import numpy as np
-from rclpy.serialization import deserialize_message, serialize_message
 
 from cpi2_ros.graph.protocol import NS
 
@@ -46,6 +45,13 @@ _PRIMITIVE_SIZE = {
 }
 _SEQUENCE = re.compile(r"^sequence<([^,>]+)(?:, ?\d+)?>$")
 _ARRAY = re.compile(r"^(.+)\[(\d+)\]$")
+
+
+def serialization():
+    """Return ``rclpy.serialization``, imported on first use (msg_helpers imports without it)."""
+    from rclpy import serialization as s
+
+    return s
 
 
 def _integral(a: np.ndarray) -> np.ndarray:
@@ -142,7 +148,7 @@ class FixedLayout:
         integral: Sequence[int] = (),
     ):
         self.msg_type = type(template)
-        b = serialize_message(template)
+        b = serialization().serialize_message(template)
         self.size, self.n_values, self.stamped, self.dtype = len(b), n_values, stamped, dtype
         self._head = b[:4]  # CDR encapsulation (endianness)
         size, pads = cdr_padding(template)
@@ -269,7 +275,7 @@ class FixedLayout:
             if not self._integral or _integral(values[list(self._integral)]).all():
                 return stamp, values
         try:
-            msg = deserialize_message(data, self.msg_type)
+            msg = serialization().deserialize_message(data, self.msg_type)
         except Exception as exc:  # noqa: BLE001 - any garbage must become a MessageError
             raise MessageError(
                 f"undecodable {self.msg_type.__name__}: {type(exc).__name__}: {exc}"

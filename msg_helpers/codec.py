@@ -75,9 +75,8 @@ done decode (250 steps)        BENCH        BENCH
 from __future__ import annotations
 
 import numpy as np
-from rclpy.serialization import deserialize_message, serialize_message
 
-from ._cdr import FixedLayout, cdr_padding
+from ._cdr import FixedLayout, cdr_padding, serialization
 from .conversions import (
     MessageError,
     array_to_multiarray,
@@ -184,13 +183,13 @@ __all__ = [
 
 def encode(msg) -> bytes:
     """Serialize a message object: the reference bytes (``serialize_message``)."""
-    return serialize_message(msg)
+    return serialization().serialize_message(msg)
 
 
 def decode(data: bytes, msg_type):
     """``deserialize_message(data, msg_type)``, raising :class:`MessageError` on garbage."""
     try:
-        return deserialize_message(data, msg_type)
+        return serialization().deserialize_message(data, msg_type)
     except Exception as exc:  # noqa: BLE001 - any garbage must become a MessageError
         raise MessageError(
             f'undecodable {msg_type.__name__}: {type(exc).__name__}: {exc}'
@@ -355,7 +354,7 @@ class DoneDecoder:
 
     def encode(self, rollout_id: int, status: int, final, rows) -> bytes:
         """Return ``serialize_message(make_done_msg(rollout_id, status, final, rows))``."""
-        return serialize_message(make_done_msg(rollout_id, status, final, rows))
+        return encode(make_done_msg(rollout_id, status, final, rows))
 
     def decode(self, data: bytes) -> tuple[int, int, np.ndarray, np.ndarray]:
         """Return ``(rollout_id, status, final, rows)``; raise MessageError if malformed."""
