@@ -107,6 +107,7 @@ from .layouts import (
     state_size,
 )
 from .topics import (
+    done_dof,
     done_from_values,
     fill_command,
     fill_point,
@@ -122,6 +123,7 @@ from .topics import (
     parse_point,
     parse_state,
     parse_stiffness,
+    state_dof,
 )
 
 __all__ = [
@@ -144,6 +146,7 @@ __all__ = [
     'clock_decoder',
     'command_decoder',
     'decode',
+    'done_dof',
     'done_from_values',
     'done_head',
     'done_row_label',
@@ -173,6 +176,7 @@ __all__ = [
     'set_stamp',
     'start_decoder',
     'state_decoder',
+    'state_dof',
     'state_label',
     'state_size',
     'stiffness_decoder',

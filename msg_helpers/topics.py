@@ -44,6 +44,7 @@ from .layouts import (
 )
 
 __all__ = [
+    'done_dof',
     'done_from_values',
     'fill_command',
     'fill_point',
@@ -59,6 +60,7 @@ __all__ = [
     'parse_point',
     'parse_state',
     'parse_stiffness',
+    'state_dof',
 ]
 
 _ndarray = np.ndarray
@@ -190,6 +192,29 @@ def parse_state(msg, n_dof: int = 2) -> tuple[int, int, float, np.ndarray, np.nd
         raise
     except Exception as exc:  # noqa: BLE001 - garbage in must give MessageError
         raise MessageError(f'malformed state message: {type(exc).__name__}: {exc}') from None
+
+
+def _dof_from(get, per: int, what: str) -> int:
+    try:
+        n = get()
+        if not isinstance(n, int):
+            raise TypeError(f'{n!r} is not an int')
+        return dof_of_length(n, per, 3, what)
+    except ValueError as exc:
+        raise MessageError(str(exc)) from None
+    except Exception as exc:  # noqa: BLE001 - garbage in must give MessageError
+        raise MessageError(f'malformed {what}: {type(exc).__name__}: {exc}') from None
+
+
+def state_dof(msg) -> int:
+    """Return the D a ``state`` message is laid out for (its size, 3 + 2D); parse it with it.
+
+    Raises
+    ------
+    MessageError
+        If the message has no single dim of a supported size.
+    """
+    return _dof_from(lambda: msg.layout.dim[0].size, 2, 'state dim size')
 
 
 # ------------------------------------------------- command and desired (3-vectors)
@@ -480,6 +505,17 @@ def parse_done(msg, n_dof: int = 2) -> tuple[int, int, np.ndarray, np.ndarray]:
     except Exception as exc:  # noqa: BLE001 - garbage in must give MessageError
         raise MessageError(f'malformed rollout/done: {type(exc).__name__}: {exc}') from None
     return done_from_values(a, steps, D)
+
+
+def done_dof(msg) -> int:
+    """Return the D a ``rollout/done`` message is laid out for (its data_offset, 3 + 2D).
+
+    Raises
+    ------
+    MessageError
+        If the data_offset is not that of a supported D.
+    """
+    return _dof_from(lambda: msg.layout.data_offset, 2, 'rollout/done data_offset')
 
 
 def done_from_values(

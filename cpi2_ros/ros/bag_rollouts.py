@@ -94,8 +94,8 @@ class Rollout:
         self.rollout_id, self.ns = rollout_id, ns
         self.policy = None  # (kind, fields) of its policy message
         self.start = None  # [rollout_id, n_steps, t_floor]
-        self.done = None  # the rollout/done head [rollout_id, status, steps, x, y, vx, vy]
-        self.report = None  # its trajectory rows (steps, 7): t, x, y, vx, vy, ax, ay
+        self.done = None  # the rollout/done head [rollout_id, status, steps, x (D), v (D)]
+        self.report = None  # its trajectory rows (steps, 1 + 3D): t, x, v, a
         self.states: list[list[float]] = []
         self.commands: list[tuple[int, np.ndarray]] = []
         self.stiffness: list[np.ndarray] = []
@@ -133,6 +133,7 @@ class _Grouping:
             'learned_policy': None,
             'costs': None,
             'decode_errors': 0,
+            'n_dof': None,
         }
         self.rollouts: dict[int, Rollout] = self.out['rollouts']
         self.current: dict[
@@ -160,12 +161,27 @@ class _Grouping:
             r.policy = self.pending_policy.pop(ns)[1]
         return r
 
+    def _dof(self, D: int, what: str) -> int:
+        """Return the bag's D: the first state or report fixes it, every later one must agree."""
+        from msg_helpers import MessageError
+
+        known = self.out['n_dof']
+        if known is None:
+            self.out['n_dof'] = known = D
+        elif D != known:
+            raise MessageError(f'{what} for D = {D} in a bag of D = {known}')
+        return D
+
     def add(self, role: str, ns: str, msg) -> None:
-        """Take one decoded message of ``role`` on namespace ``ns`` (raises for a malformed one)."""
+        """Take one decoded message of ``role`` on namespace ``ns`` (raises for a malformed one).
+
+        D comes from the messages that carry it in their layout (state, rollout/done); the
+        others of a rollout are read with it.
+        """
         import msg_helpers as mh
 
         if role == 'state':
-            rid, step, t, x, v = mh.parse_state(msg)
+            rid, step, t, x, v = mh.parse_state(msg, self._dof(mh.state_dof(msg), 'state'))
             self._begin(rid, ns, keep_policy=True).states.append(
                 [rid, step, t, *x.tolist(), *v.tolist()]
             )
@@ -173,12 +189,13 @@ class _Grouping:
             r = self.current.get(ns)
             if r is None:
                 raise mh.MessageError(f'{role} message before any state on {ns or "/"}')
+            D = self.out['n_dof']
             if role == 'command':
-                r.commands.append(mh.parse_command(msg))
+                r.commands.append(mh.parse_command(msg, D))
             elif role == 'desired':
-                r.desired.append(mh.parse_point(msg))
+                r.desired.append(mh.parse_point(msg, D))
             else:
-                r.stiffness.append(mh.parse_stiffness(msg))
+                r.stiffness.append(mh.parse_stiffness(msg, D))
         elif role == 'policy':
             self._policy(ns, mh.unpack_record(msg))
         elif role == 'start':
@@ -187,7 +204,7 @@ class _Grouping:
                 raise mh.MessageError('empty rollout/start')
             self._begin(d[0], ns, keep_policy=False).start = d
         elif role == 'done':
-            rid, status, final, report = mh.parse_done(msg)
+            rid, status, final, report = mh.parse_done(msg, self._dof(mh.done_dof(msg), 'report'))
             r = self.get(rid, ns)
             r.done, r.report = [rid, status, report.shape[0], *final.tolist()], report
         elif role == 'noiseless_cost':
@@ -278,10 +295,15 @@ def trajectory(r: Rollout, plant, n_steps: int | None):
     if r.report is not None:
         if r.report.shape[0] != want:
             raise ValueError(f'rollout/done reports {r.report.shape[0]} of {want} steps')
+        D = (r.report.shape[1] - 1) // 3  # rows t, x, v, a
         S = np.column_stack(
-            [np.full(want, float(r.rollout_id)), np.arange(want, dtype=float), r.report[:, :5]]
+            [
+                np.full(want, float(r.rollout_id)),
+                np.arange(want, dtype=float),
+                r.report[:, : 1 + 2 * D],
+            ]
         )
-        a = r.report[:, 5:7]
+        a = r.report[:, 1 + 2 * D :]
         if r.states and (
             len(r.states) != want or not np.array_equal(np.array(r.states, float), S)
         ):
@@ -290,9 +312,10 @@ def trajectory(r: Rollout, plant, n_steps: int | None):
             len(r.commands) != want or not np.array_equal(np.array([c[1] for c in r.commands]), a)
         ):
             raise ValueError('the recorded commands differ from the rollout/done report')
-        x_last, v_last = np.array(r.done[3:5], float), np.array(r.done[5:7], float)
+        x_last, v_last = np.array(r.done[3 : 3 + D], float), np.array(r.done[3 + D :], float)
     else:
-        S = np.array(r.states, float).reshape(-1, 7)
+        S = np.array(r.states, float).reshape(len(r.states), -1)
+        D = (S.shape[1] - 3) // 2  # rows rollout_id, step, t, x, v
         if S[:, 1].tolist() != list(range(len(S))):
             raise ValueError(f'state steps are not 0..{len(S) - 1} in order')
         if len(S) != want:
@@ -302,16 +325,16 @@ def trajectory(r: Rollout, plant, n_steps: int | None):
         a = np.array([c[1] for c in r.commands], float)
         # Without a report there is no final state: it is one plant step from the last one,
         # the same step the simulator takes (only a via time at T would need it).
-        x_last, v_last = plant.step(S[-1, 3:5], S[-1, 5:7], a[-1])
+        x_last, v_last = plant.step(S[-1, 3 : 3 + D], S[-1, 3 + D :], a[-1])
     stamps = [int(round(t * NS)) for t in S[:, 2].tolist()]
     for what, seq in (('command', r.commands), ('desired', r.desired)):
         bad = sum(1 for (st, _), t in zip(seq, stamps) if st != t)
         if bad:
             raise ValueError(f'{bad} {what} stamps differ from their states\' times')
-    K = np.array(r.stiffness, float).reshape(want, 2, 2) if r.stiffness else sch.K[0]
+    K = np.array(r.stiffness, float).reshape(want, D, D) if r.stiffness else sch.K[0]
     x_ref = np.array([d[1] for d in r.desired], float) if r.desired else sch.x_ref[0]
-    x = np.concatenate([S[:, 3:5], x_last[None]])[None]
-    v = np.concatenate([S[:, 5:7], v_last[None]])[None]
+    x = np.concatenate([S[:, 3 : 3 + D], x_last[None]])[None]
+    v = np.concatenate([S[:, 3 + D :], v_last[None]])[None]
     if not (np.all(np.isfinite(x)) and np.all(np.isfinite(a)) and np.all(np.isfinite(K))):
         raise ValueError('non-finite values in the recorded rollout')
     return Trajectory(x=x, v=v, a=a[None], K=K[None], x_ref=x_ref[None])

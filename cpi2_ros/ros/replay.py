@@ -165,15 +165,13 @@ SYNTH_CLOCK_QOS = '- history: keep_last\n  depth: 1000\n  reliability: reliable\
 
 def _with_clock(messages: list) -> tuple[list, int]:
     """Insert a ``/clock`` at each new log time, ahead of that time's messages."""
-    from rclpy.serialization import serialize_message
+    from msg_helpers import clock_decoder
 
-    from msg_helpers import fill_clock, make_clock_msg
-
-    msg, out, last = make_clock_msg(), [], -1
+    pack, out, last = clock_decoder().pack, [], -1
     for m in messages:
         if m[0] > last:
             last = m[0]
-            out.append((last, SYNTH_CLOCK, serialize_message(fill_clock(msg, last))))
+            out.append((last, SYNTH_CLOCK, pack(last)))
         out.append(m)
     return out, len(out) - len(messages)
 
@@ -183,11 +181,23 @@ STEP_TYPES = {STATE: 'std_msgs/msg/Float64MultiArray', COMMAND: 'geometry_msgs/m
 
 
 def _with_steps(messages: list, types: dict[str, str]) -> tuple[list, dict[str, str], int]:
-    """Add the states and commands of each ``rollout/done`` report whose topics the bag lacks."""
-    from rclpy.serialization import deserialize_message, serialize_message
+    """Add the states and commands of each ``rollout/done`` report whose topics the bag lacks.
+
+    Each report is read for the D its layout carries (:func:`msg_helpers.done_dof`), and its
+    steps are published in that D's layouts.
+    """
     from std_msgs.msg import Float64MultiArray
 
-    from msg_helpers import fill_command, fill_state, make_command_msg, make_state_msg, parse_done
+    from msg_helpers import (
+        decode,
+        done_dof,
+        encode,
+        fill_command,
+        fill_state,
+        make_command_msg,
+        make_state_msg,
+        parse_done,
+    )
 
     out, added, new_types = [], 0, {}
     st, cmd = make_state_msg(), make_command_msg()
@@ -201,7 +211,9 @@ def _with_steps(messages: list, types: dict[str, str]) -> tuple[list, dict[str, 
         if not targets:
             continue
         try:
-            rid, _status, _final, rows = parse_done(deserialize_message(m[2], Float64MultiArray))
+            msg = decode(m[2], Float64MultiArray)
+            D = done_dof(msg)
+            rid, _status, _final, rows = parse_done(msg, D)
         except Exception as exc:  # noqa: BLE001 - a damaged report is skipped, not fatal
             _warn(f'{topic}: cannot expand a report into steps ({type(exc).__name__}: {exc})')
             continue
@@ -212,12 +224,14 @@ def _with_steps(messages: list, types: dict[str, str]) -> tuple[list, dict[str, 
                     (
                         t_ns,
                         targets[STATE],
-                        serialize_message(fill_state(st, rid, i, row[0], row[1:3], row[3:5])),
+                        encode(
+                            fill_state(st, rid, i, row[0], row[1 : 1 + D], row[1 + D : 1 + 2 * D])
+                        ),
                     )
                 )
             if COMMAND in targets:
                 out.append(
-                    (t_ns, targets[COMMAND], serialize_message(fill_command(cmd, t_ns, row[5:7])))
+                    (t_ns, targets[COMMAND], encode(fill_command(cmd, t_ns, row[1 + 2 * D :])))
                 )
             added += len(targets)
         new_types.update({t: STEP_TYPES[k] for k, t in targets.items()})
