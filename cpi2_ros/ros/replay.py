@@ -249,7 +249,7 @@ def replay_bag(
     node_name: str = 'cpi2_replay',
     *,
     delay: float = 1.0,
-    ack_timeout: float = 5.0,
+    ack_timeout: float = 30.0,
     lossless: bool = True,
     quiet: bool = False,
     steps: bool = True,
@@ -277,7 +277,12 @@ def replay_bag(
         publisher has a subscriber, which gives each subscriber's end of the match time to
         follow.
     ack_timeout : float, optional
-        At the end, wait up to this long [s] for reliable subscribers to acknowledge.
+        At the end, wait up to this long [s] in all for the reliable subscribers to
+        acknowledge every message (default 30; 0: do not wait).  What a subscriber has not
+        acknowledged when the replay's node goes is lost to it, and acknowledgements follow
+        the writers' periodic heartbeats (seconds apart once the writing stops), so a
+        subscriber a few seconds behind (a loaded machine) needs this wait to get the tail
+        of the replay; an up-to-date one ends it at the next heartbeat.
     lossless : bool, optional
         Publish *volatile* topics with keep-all history (default True). The recorded
         keep-last depth (10 for the step topics) only bounds how many unacknowledged samples
@@ -398,6 +403,7 @@ class _Run:
         self.plan, self.qos, self.rate = plan, qos, rate
         self.timed = 0 < rate < math.inf
         self.published = self.failed = 0
+        self.unacked: list[str] = []  # topics not acknowledged by every subscriber at the end
         self.sent_topics: set[str] = set()
         self.code = OK
         self.wall = 0.0
@@ -426,7 +432,7 @@ class _Run:
             _await_subscribers(pubs, delay)
             wall0 = time.monotonic()
             self._publish_all(ctx, pubs, wall0)
-            _await_acks(pubs, ack_timeout)
+            self.unacked = _await_acks(pubs, ack_timeout)
         except (KeyboardInterrupt, _Stop):
             self.code = INTERRUPTED
             _warn(f'interrupted after {self.published} of {n} messages')
@@ -492,6 +498,7 @@ class _Run:
             f'replayed {self.published} of {len(messages)} messages on {len(self.sent_topics)} topics in '
             f'{self.wall:.3f} s wall ({span:.3f} s recorded, {speed})'
             + (f', {self.failed} failed' if self.failed else '')
+            + (f', {len(self.unacked)} topic(s) not acknowledged' if self.unacked else '')
             + (
                 f' (with {plan.expanded} state/command messages from the rollout/done reports)'
                 if plan.expanded
@@ -519,12 +526,18 @@ def _await_subscribers(pubs: dict, delay: float) -> None:
         time.sleep(0.02)
 
 
-def _await_acks(pubs: dict, ack_timeout: float) -> None:
-    """Wait up to ``ack_timeout`` in all for the reliable subscribers' acknowledgements."""
+def _await_acks(pubs: dict, ack_timeout: float) -> list[str]:
+    """Wait up to ``ack_timeout`` in all for the reliable subscribers' acknowledgements.
+
+    Returns the topics that some subscriber had not acknowledged in time.
+    """
     from rclpy.duration import Duration
 
     end = time.monotonic() + max(0.0, float(ack_timeout))
+    late = []
     for pub in pubs.values():
         left = max(0.0, end - time.monotonic())
         if not pub.wait_for_all_acked(Duration(nanoseconds=int(left * NS))):
+            late.append(pub.topic_name)
             _warn(f'{pub.topic_name}: not every message was acknowledged within {ack_timeout} s')
+    return late
