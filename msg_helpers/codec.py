@@ -57,19 +57,26 @@ compares those bytes with a template's (skipping the CDR alignment padding, whic
 serializer leaves uninitialised) and reads or writes the numbers with one ``struct`` call;
 any other bytes take the reference path (``deserialize_message`` and the checked parser), so
 the fast path accepts and returns exactly what the reference does (test/test_codec.py checks
-it on random messages of every D).  ``scripts/codec_bench.py`` measures it, per message:
+it on random messages of every D).  ``scripts/codec_bench.py`` measures it, in microseconds
+per message (D = 2, CPython 3.11, Kilted wheels, a shared 2-core machine under load; minima of
+5 loops; D = 1 and 3 within the same spread):
 
-============================  ===========  ===========
-D = 2, CPython 3.11            reference    fast path
-============================  ===========  ===========
-state encode                   BENCH        BENCH
-state decode                   BENCH        BENCH
-command encode                 BENCH        BENCH
-command decode (stamp, ax, ay) BENCH        BENCH
-stiffness decode               BENCH        BENCH
-state decode_many (per msg)    BENCH        BENCH
-done decode (250 steps)        BENCH        BENCH
-============================  ===========  ===========
+=======================================  ===========  ===========
+message                                   reference    fast path
+=======================================  ===========  ===========
+state encode                              10.4         0.49
+state decode                              21.6         0.36
+command encode                            10.6         0.44
+command decode (stamp, a_1..a_D)          29.5         0.71
+stiffness encode                          9.9          0.28
+stiffness decode                          24.1         0.49
+rollout/done decode (250 steps)           19.2         3.7
+=======================================  ===========  ===========
+
+A batch of 1000 states costs 0.24 us a message through :meth:`FixedLayout.decode_many` (one
+numpy comparison of the template bytes) against 0.42 us through ``unpack`` one by one.  A
+report is encoded the reference way (:meth:`DoneDecoder.encode`): a byte template would save
+about 50 of about 100 us, once per rollout.
 """
 
 from __future__ import annotations
