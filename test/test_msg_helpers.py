@@ -610,7 +610,7 @@ def test_measure_fill_speed():
 
 
 def _raw_batch(rng, n=40):
-    """Serialized state and command messages, as the learner's raw subscriptions receive them."""
+    """Return serialized state and command messages, as raw subscriptions receive them."""
     s, c = mh.make_state_msg(), mh.make_command_msg()
     states, commands = [], []
     for i in range(n):
@@ -635,7 +635,7 @@ def test_decode_many_equals_decode_one_by_one():
 
 
 def test_decode_many_isolates_malformed_messages():
-    """Garbage, a wrong layout and a bad stamp each give an error at their index; the rest decode."""
+    """Garbage, a wrong layout and a bad stamp each give an error at their index; rest decode."""
     from msg_helpers.raw import command_decoder, state_decoder
 
     states, commands = _raw_batch(np.random.default_rng(1), 10)
@@ -660,8 +660,10 @@ def test_decode_many_isolates_malformed_messages():
 
 
 def test_fast_path_ignores_cdr_padding_garbage():
-    """The serializer leaves alignment padding uninitialised: bytes from another process differ
-    there, and must still be read by the fast path (not by the much slower deserializer).
+    """Read bytes whose alignment padding differs (the serializer leaves it uninitialised).
+
+    Bytes from another process differ there, and must still be read by the fast path (not by
+    the much slower deserializer).
     """
     from msg_helpers.raw import cdr_padding, command_decoder, state_decoder, stiffness_decoder
 
@@ -773,8 +775,10 @@ def _policy_bytes(rid: float, mu, token: float = 0.0) -> bytes:
 
 
 def test_record_decoder_equals_unpack_record_on_both_paths():
-    """The first record of a layout takes the checked path; the next ones are sliced from the
-    bytes, with the same result as unpack_record, in fresh writable arrays.
+    """Decode a repeated record layout the checked way first, then from the bytes.
+
+    The next ones are sliced from the bytes, with the same result as unpack_record, in fresh
+    writable arrays.
     """
     from std_msgs.msg import Float64MultiArray
 
@@ -881,7 +885,7 @@ def test_start_decoder_reads_uint64_starts():
         dec.decode(b"\x00\x01\x00\x00x")
 
 
-# ------------------------------------------------------------ bytes out, tuples in (the per-step path)
+# ------------------------------------------------- bytes out, tuples in (the per-step path)
 
 
 def _decoders():
@@ -910,8 +914,9 @@ def _decoders():
     ),
 )
 def test_pack_is_the_serialized_message_and_unpack_reads_it(stamp, values):
-    """``pack`` gives bytes that deserialize to the filled template, ``unpack`` reads them back
-    exactly, and both agree with ``decode`` on the serializer's own bytes.
+    """Pack bytes that deserialize to the filled template and unpack them back exactly.
+
+    Both agree with ``decode`` on the serializer's own bytes.
     """
     for name, dec in _decoders().items():
         vals = list(values[: dec.n_values])
@@ -1039,8 +1044,10 @@ def test_done_encoder_equals_make_done_msg():
 
 
 def test_unpack_equals_the_checked_decode():
-    """``unpack`` and ``unpacker(k)`` against ``decode`` (the template check and the checked
-    parser), on matching bytes, on other layouts that must take the checked path, and on garbage.
+    """Check ``unpack`` and ``unpacker(k)`` against ``decode``.
+
+    ``decode`` is the template check and the checked parser; on matching bytes, on other
+    layouts that must take the checked path, and on garbage.
     """
     rng = np.random.default_rng(9)
     for name, dec in _decoders().items():
