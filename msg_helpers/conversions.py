@@ -35,7 +35,8 @@ Time
 
 The fixed-layout topics of the graph (state, command, desired, stiffness, rollout/done) are in
 :mod:`msg_helpers.topics`; the byte-level interface over all of them is :mod:`msg_helpers.codec`.
-Finiteness is not checked here (a separate validator does that).
+Finiteness is not checked here (a separate validator does that).  The module is over 500
+lines because arrays, records and time share its layout checks and error conversion.
 """
 
 from __future__ import annotations

@@ -15,6 +15,9 @@ rclpy's C converter reads them with ``PyFloat_AS_DOUBLE``/``PyLong_As*``, which 
 ints and numpy integers.  Finiteness of the payload numbers is left to the validator
 (:mod:`cpi2_ros.core.validation`); ids, counts and the components a D leaves unused are
 checked here.
+
+The module is over 500 lines because it keeps each topic's make/fill/parse triple, with its
+numpydoc docstrings, next to the others that share the helpers above them.
 """
 
 from __future__ import annotations
