@@ -1,23 +1,23 @@
-"""``cpi2 export``: a learned skill as parameters and as a time series for another controller.
+r"""``cpi2 export``: a learned skill as parameters and as a time series for another controller.
 
-The skill is a policy :math:`\\theta` of the core (:mod:`cpi2_ros.core.policies`) and the law the
+The skill is a policy :math:`\theta` of the core (:mod:`cpi2_ros.core.policies`) and the law the
 impedance controller runs with it, eq. (1):
 
 .. math::
-    \\ddot x_{t,d} = K_t (x_{t,d} - x_t) + D_t (\\dot x_{t,d} - \\dot x_t),\\qquad D_t = \\kappa^V I
+    \ddot x_{t,d} = K_t (x_{t,d} - x_t) + D_t (\dot x_{t,d} - \dot x_t),\qquad D_t = \kappa^V I
 
-(:func:`cpi2_ros.core.dynamics.impedance_command`), with :math:`\\dot x_{t,d} = 0` for a C-DMP.
+(:func:`cpi2_ros.core.dynamics.impedance_command`), with :math:`\dot x_{t,d} = 0` for a C-DMP.
 An export holds
 
 * the **parameters**: the policy kind, its structure (``n_steps``, ``dt``, ``n_basis``,
-  ``width``, ``kappa_v``, ...), :math:`\\theta`'s named parts (``mu`` and ``K``: :math:`\\mu_j`,
+  ``width``, ``kappa_v``, ...), :math:`\theta`'s named parts (``mu`` and ``K``: :math:`\mu_j`,
   :math:`K_j` of a C-DMP; ``w`` and ``k`` of the per-DoF DMP) and the basis, Gaussians in time
   with centres :math:`c_j` equally spaced on :math:`[0, T]` and standard deviation
-  :math:`\\sigma`, normalised, :math:`h_j(t) = \\psi_j(t) / \\sum_l \\psi_l(t)`;
+  :math:`\sigma`, normalised, :math:`h_j(t) = \psi_j(t) / \sum_l \psi_l(t)`;
 * the **time series** at a controller's rate: :math:`t`, :math:`x_{t,d}`,
-  :math:`\\dot x_{t,d}`, :math:`K_t` and :math:`D_t`, taken from the policy's own schedules
+  :math:`\dot x_{t,d}`, :math:`K_t` and :math:`D_t`, taken from the policy's own schedules
   (the per-step values the controller node uses) and resampled, linearly or held, at
-  ``rate_hz``: at the graph's rate :math:`1/\\Delta t` they are the controller's values exactly.
+  ``rate_hz``: at the graph's rate :math:`1/\Delta t` they are the controller's values exactly.
 
 Units and frame go with the file.  Sources: a run folder (its ``history.jsonl``, one mean per
 epoch, with the run's settings) or an epoch bag (its ``learning/policy`` message).  Nothing here
@@ -63,7 +63,7 @@ class ExportError(ValueError):
 
 @dataclass
 class Skill:
-    """A policy and :math:`\\theta` to export, and where they came from."""
+    r"""A policy and :math:`\theta` to export, and where they came from."""
 
     kind: str
     structure: dict
@@ -95,7 +95,7 @@ def _plain(value):
 
 
 def load_skill(source: str | Path, epoch: int | None = None) -> Skill:
-    """The skill of a run folder (the final epoch's mean, or ``epoch``'s) or of an epoch bag."""
+    """Return the skill of a run folder (the final epoch's mean, or ``epoch``'s) or of a bag."""
     path = Path(source).expanduser()
     if path.is_dir():
         return _from_run(path, epoch)
@@ -105,7 +105,10 @@ def load_skill(source: str | Path, epoch: int | None = None) -> Skill:
 
 
 def _run_identity(out: Path) -> dict:
-    """``task, algorithm, seed`` of a run: results.json, else run.json, else a finished bag's metadata."""
+    """``task, algorithm, seed`` of a run.
+
+    Results.json, else run.json, else a finished bag's metadata.
+    """
     results = out / 'results.json'
     if results.is_file():
         data = json.loads(results.read_text())
@@ -230,8 +233,10 @@ def _from_bag(path: Path, epoch: int | None) -> Skill:
 
 
 def basis_of(structure: dict) -> dict:
-    """Centres and standard deviation of the basis Gaussians, :math:`c_j = jT/(P-1)`,
-    :math:`\\sigma = w\\,T/(P-1)` with :math:`T = N\\Delta t` (:func:`cpi2_ros.core.basis.make_basis`).
+    r"""Return the centres and standard deviation of the basis Gaussians.
+
+    :math:`c_j = jT/(P-1)`, :math:`\sigma = w\,T/(P-1)` with :math:`T = N\Delta t`
+    (:func:`cpi2_ros.core.basis.make_basis`).
     """
     n, dt, p, width = (
         int(structure['n_steps']),
@@ -248,12 +253,13 @@ def basis_of(structure: dict) -> dict:
 
 
 def time_series(skill: Skill, rate_hz: float | None = None, interpolation: str = 'linear') -> dict:
-    """:math:`t, x_{t,d}, \\dot x_{t,d}, K_t, D_t` at ``rate_hz`` (default the graph's, :math:`1/\\Delta t`).
+    r"""Sample :math:`t, x_{t,d}, \dot x_{t,d}, K_t, D_t` at ``rate_hz``.
 
-    Sample :math:`k` is at :math:`t_k = k/f`, :math:`k = 0..M-1`, :math:`M = \\lfloor T f\\rceil`,
-    and takes the schedule at the fractional step :math:`s = t_k/\\Delta t`, interpolated linearly
-    between steps or held (the value of step :math:`\\lfloor s\\rfloor`, what the simulated
-    controller applies through a step); past the last step the last value is held.
+    The rate defaults to the graph's, :math:`1/\Delta t`.  Sample :math:`k` is at
+    :math:`t_k = k/f`, :math:`k = 0..M-1`, :math:`M = \lfloor T f\rceil`, and takes the schedule at
+    the fractional step :math:`s = t_k/\Delta t`, interpolated linearly between steps or held (the
+    value of step :math:`\lfloor s\rfloor`, what the simulated controller applies through a step);
+    past the last step the last value is held.
     """
     if interpolation not in INTERPOLATIONS:
         raise ExportError(
@@ -299,7 +305,10 @@ def _axes(dim: int) -> list[str]:
 
 
 def columns(dim: int) -> list[str]:
-    """The time series' column names: ``t, xd_x, xd_y, xd_dot_x, ..., K_xx, K_xy, ..., D_xx, ...``."""
+    """Return the time series' column names.
+
+    ``t, xd_x, xd_y, xd_dot_x, ..., K_xx, K_xy, ..., D_xx, ...``.
+    """
     ax = _axes(dim)
     return (
         ['t']
@@ -329,7 +338,8 @@ def metadata(skill: Skill, ts: dict) -> dict:
             't': 's',
             'x_d': 'm',
             'xd_dot': 'm/s',
-            'K': '1/s^2: commanded acceleration per metre of position error (N/m per kg of moved mass)',
+            'K': '1/s^2: commanded acceleration per metre of position error (N/m per kg of moved '
+            'mass)',
             'D': '1/s: commanded acceleration per m/s of velocity error (N s/m per kg)',
             'mu': 'm',
             'w': 'm (DMP forcing weights)',
@@ -339,12 +349,14 @@ def metadata(skill: Skill, ts: dict) -> dict:
         },
         'control_law': (
             'a_d = K_t (x_d - x) + D_t (xd_dot - v), D_t = kappa_v I; the simulated plant is '
-            'driven so that its acceleration is a_d (u = m a_d + d v on a point mass of mass m and '
+            'driven so that its acceleration is a_d (u = m a_d + d v on a point mass of mass m '
+            'and '
             'viscous damping d). On a Cartesian impedance controller with end-effector inertia '
             'Lambda the same motion takes stiffness Lambda K_t and damping Lambda D_t '
             '(m K_t and m D_t for a mass m)'
         ),
-        'xd_dot': 'the reference velocity of the damping term: zero for a cdmp, whose law damps the velocity itself',
+        'xd_dot': 'the reference velocity of the damping term: zero for a cdmp, whose law damps '
+        'the velocity itself',
         'plant': _plain(skill.plant),
         'time_series': {
             'rate_hz': ts['rate_hz'],
@@ -352,7 +364,8 @@ def metadata(skill: Skill, ts: dict) -> dict:
             'samples': int(len(ts['t'])),
             'dim': int(dim),
             'columns': columns(dim),
-            'resampling': 'sample k at t_k = k / rate_hz; the per-step schedule of the policy at the '
+            'resampling': 'sample k at t_k = k / rate_hz; the per-step schedule of the policy at '
+            'the '
             'fractional step t_k / dt, linear between steps or held; the last step '
             'held to the end',
         },
@@ -411,7 +424,7 @@ def export_skill(
 
 
 def load_exported(path: str | Path) -> tuple[Any, np.ndarray, dict]:
-    """A yaml or npz export, back as the core policy: ``(policy, theta, metadata)``.
+    """Return a yaml or npz export, back as the core policy: ``(policy, theta, metadata)``.
 
     The parameters go through the controller's own check
     (:func:`cpi2_ros.core.validation.validate_policy`: layout, finiteness, SPD stiffness).

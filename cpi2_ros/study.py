@@ -12,11 +12,11 @@ A study file names the grid::
     algorithms: [cpi2, power]       # or a mapping algorithm -> stiffness structures
     structures: [full, diagonal]    # of the algorithms given as a list (default: [full])
     thresholds: [0.01, 0.005]       # optional: rollouts to task at each of these error bounds too
-    off_diagonal: true              # optional: a column with the learned K_t's largest coupling term
-    variants:                       # the rows (default: one variant, the task's defaults)
+    off_diagonal: true              # optional: a column with the learned K_t's largest coupling
+    term variants:                       # the rows (default: one variant, the task's defaults)
       - name: defaults
-        preset: defaults            # config/presets/<name>.yaml, or a YAML path relative to the study file
-        task: via-points            # optional: another task for this variant
+        preset: defaults            # config/presets/<name>.yaml, or a YAML path relative to the
+        study file task: via-points            # optional: another task for this variant
         settings: {...}             # nested settings on top of the preset
         algorithms: ...             # optional: this variant's own algorithms (list or mapping)
         seed_offset: 10             # optional: this variant's first seed
@@ -114,7 +114,8 @@ def _algorithms(name: str, algorithms: Any, structures: Any) -> list[tuple[str, 
     for algo, struct in pairs:
         if algo not in ALGORITHMS:
             raise StudyError(
-                f"study key '{name}': unknown algorithm {algo!r}; choose from {', '.join(ALGORITHMS)}"
+                f"study key '{name}': unknown algorithm {algo!r}; choose from "
+                f"{', '.join(ALGORITHMS)}"
             )
         if struct not in STIFFNESS_STRUCTURES:
             raise StudyError(
@@ -180,7 +181,8 @@ def load_study(spec: str | Path | Mapping) -> dict:
         unknown = sorted(set(v) - VARIANT_KEYS)
         if unknown:
             raise StudyError(
-                f"unknown study key '{where}.{unknown[0]}' (known: {', '.join(sorted(VARIANT_KEYS))})"
+                f"unknown study key '{where}.{unknown[0]}' (known: "
+                f"{', '.join(sorted(VARIANT_KEYS))})"
             )
         vname = str(v.get("name", v.get("preset", f"variant {i}")))
         if vname in names:
@@ -189,7 +191,8 @@ def load_study(spec: str | Path | Mapping) -> dict:
         vtask = v.get("task", task)
         if vtask not in TASKS:
             raise StudyError(
-                f"study key '{where}.task': unknown task {vtask!r}; choose one of {', '.join(TASKS)}"
+                f"study key '{where}.task': unknown task {vtask!r}; choose one of "
+                f"{', '.join(TASKS)}"
             )
         overrides = copy.deepcopy(common)
         if "preset" in v:
@@ -268,7 +271,8 @@ def rollouts_to_bound(
 ) -> list[int | None]:
     """Per seed: the first evaluation from which every later one has all errors within ``bound``.
 
-    ``errors`` is (E, S, V), as recorded after every update (the same rule as ``rollouts_to_task``).
+    ``errors`` is (E, S, V), as recorded after every update (the same rule as
+    ``rollouts_to_task``).
     """
     ok = np.all(errors <= bound, axis=-1)  # (E, S)
     out: list[int | None] = []
@@ -337,10 +341,11 @@ def run_cell(
 
 
 def stiffness_in_field(sess: Session) -> dict:
-    """The learned K_t while the field acts on the final noiseless rollout: medians over the seeds of
-    the time averages of :math:`n^T K n` (across; for D > 2 :math:`n` is the direction of the push
-    across, or without one the mean over the directions across), :math:`e^T K e` (along) and
-    :math:`K_{12}` [N/m].
+    """Return the learned K_t while the field acts on the final noiseless rollout.
+
+    Medians over the seeds of the time averages of :math:`n^T K n` (across; for D > 2 :math:`n` is
+    the direction of the push across, or without one the mean over the directions across),
+    :math:`e^T K e` (along) and :math:`K_{12}` [N/m].
     """
     tr = sess.run(sess.learner.mean)
     field = sess.plant.field
@@ -366,8 +371,10 @@ def stiffness_in_field(sess: Session) -> dict:
 
 
 def off_diagonal(sess: Session) -> dict:
-    """The learned coupling: per seed :math:`\\max_t \\max_{i<j} |K_{t,ij}|` of the final noiseless
-    policy [N/m], medians and quartiles over the seeds.
+    r"""Return the learned coupling.
+
+    Per seed :math:`\max_t \max_{i<j} |K_{t,ij}|` of the final noiseless policy [N/m], medians and
+    quartiles over the seeds.
     """
     K = sess.policy.schedules(sess.learner.mean).K
     rows, cols = np.triu_indices(K.shape[-1], 1)
@@ -405,7 +412,7 @@ def _structure_label(row: Mapping) -> str:
 
 
 def markdown_table(study: Mapping, rows: list[dict], command: str) -> str:
-    """The study's table: one row per cell, medians [quartiles] over the seeds."""
+    """Return the study's table: one row per cell, medians [quartiles] over the seeds."""
     goal = any(r["task"] in ("via-points", "via-points-boolean", "coupling") for r in rows)
     head = ["variant", "algorithm", "stiffness", "rollouts to task", "reached", "final cost"]
     head += [f"to ≤ {b:g}" for b in study["thresholds"]]
@@ -472,7 +479,10 @@ def markdown_table(study: Mapping, rows: list[dict], command: str) -> str:
 def write_study(
     study: Mapping, rows: list[dict], sessions: list[Session], out: Path, command: str, wall: float
 ) -> list[Path]:
-    """``study.json``, ``study.md``, ``study.png`` (and ``ellipses.png`` for coupling cells) in ``out``."""
+    """Write ``study.json``, ``study.md``, ``study.png`` (and ``ellipses.png``) in ``out``.
+
+    ``ellipses.png`` is drawn for coupling cells.
+    """
     from .plotting import fig_study_costs, fig_study_ellipses
 
     out.mkdir(parents=True, exist_ok=True)

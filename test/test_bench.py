@@ -102,6 +102,59 @@ def test_two_pingpongs_at_once_run_side_by_side_on_the_worker_cpus():
         assert not psutil.pid_exists(pid), pid
 
 
+@pytest.mark.graph
+def test_the_learner_measured_alone_against_engine_workers():
+    r = run_bench(only="learner", quick=True, domain_base=140)
+    for key in (
+        "learner_cpu_per_report_us",
+        "learner_max_reports_per_s",
+        "graph_engine_rollouts_per_s",
+        "learner_cores_busy",
+        "engine_worker_cpu_per_report_us",
+    ):
+        assert _positive(r[key]), (key, r.get(key))
+    assert r["learner_max_reports_per_s"] == pytest.approx(1e6 / r["learner_cpu_per_report_us"])
+    (g,) = r["graph"]["engine_2_workers"]
+    assert g["worker_kind"] == "engine" and g["workers"] == 2
+    assert g["rollouts"] == 100 + 19  # every report, evaluations included
+    # only that section ran
+    assert "inprocess_rollouts_per_s" not in r and "graph_steps_per_s" not in r
+    assert r["workload"]["only"] == "learner"
+
+
+def test_quiet_rounds_are_the_rounds_the_rest_of_the_machine_left_alone():
+    from types import SimpleNamespace
+
+    from cpi2_ros.bench.report import QUIET_CORES, load_figures
+
+    def graph(k, rate, others):
+        return {
+            "round": k,
+            "steps_per_s": 250 * rate,
+            "rollouts_per_s": rate,
+            "other_cores_busy": others,
+        }
+
+    busy = QUIET_CORES + 0.5
+    rs = SimpleNamespace(
+        graphs={
+            1: [graph(0, 50, 0.1), graph(1, 40, busy), graph(2, 60, 0.0)],
+            2: [graph(0, 90, 0.2), graph(1, 50, 0.1), graph(2, 96, 0.05)],
+        },
+        near=lambda k, what: 12500.0,
+    )
+    out = {}
+    load_figures(out, rs)
+    assert out["quiet_rounds"] == [0, 2]  # round 1's 1-worker run had company
+    assert out["other_cores_busy_by_round"]["round_1"] == [busy, 0.1]
+    assert out["workers_speedup_2_quiet"] == pytest.approx((90 / 50 + 96 / 60) / 2)
+    assert out["graph_vs_pingpong_quiet"] == pytest.approx((50 * 250 + 60 * 250) / 2 / 12500)
+    rs.graphs[1][0]["other_cores_busy"] = rs.graphs[1][2]["other_cores_busy"] = busy
+    out = {}
+    load_figures(out, rs)
+    assert out["quiet_rounds"] == [] and "workers_speedup_2_quiet" not in out
+
+
 def test_rounds_must_be_positive(capsys):
     from cpi2_ros.cli import main
 
@@ -109,3 +162,5 @@ def test_rounds_must_be_positive(capsys):
         run_bench(inprocess_only=True, quick=True, rounds=0)
     assert main(["bench", "--rounds", "0"]) == 2
     assert "--rounds: expected a positive integer" in capsys.readouterr().err
+    with pytest.raises(ValueError, match="only"):
+        run_bench(only="graph")

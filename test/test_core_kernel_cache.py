@@ -1,5 +1,7 @@
-"""The generated kernel modules: kept on disk so that numba's cache serves later processes, and an
-in-memory fallback where no folder is writable; the same numbers either way.
+"""The generated kernel modules.
+
+Kept on disk so that numba's cache serves later processes, and an in-memory fallback where no
+folder is writable; the same numbers either way.
 """
 
 import json
@@ -17,7 +19,9 @@ from cpi2_ros.core.dynamics import PointMass
 from cpi2_ros.core.engine import rollout
 from cpi2_ros.core.policies import Schedules
 rng = np.random.default_rng(0)
-sch = Schedules(rng.normal(size=(3, 40, 2)), rng.normal(size=(3, 40, 2)), 100 + rng.normal(size=(3, 40, 2, 2)))
+sch = Schedules(
+    rng.normal(size=(3, 40, 2)), rng.normal(size=(3, 40, 2)), 100 + rng.normal(size=(3, 40, 2, 2))
+)
 print(json.dumps(rollout(sch, 10.0, PointMass(), [0.0, 0.0], [0.0, 0.0], "numba").x.tolist()))
 """
 

@@ -1,4 +1,6 @@
-"""launch/cpi2.launch.py: its arguments, the graph it starts, and the shutdown on the learner's exit.
+"""launch/cpi2.launch.py.
+
+Its arguments, the graph it starts, and the shutdown on the learner's exit.
 
 launch and launch_ros are not on PyPI, so the description is built against stand-ins that
 record how each action was constructed; the graph itself is the launch file's OpaqueFunction,
@@ -28,6 +30,7 @@ ARGUMENTS = {
     'out_dir',
     'workers',
     'compose',
+    'worker_kind',
     'record',
     'settings_file',
     'step_reliability',
@@ -85,7 +88,10 @@ def _stand_ins():
 
 @pytest.fixture()
 def launch(monkeypatch, tmp_path):
-    """``(description, stand-in classes, expand(**arguments) -> actions, default params file)``."""
+    """Return the description, stand-in classes, an expand function and the params file.
+
+    ``(description, stand-in classes, expand(**arguments) -> actions, default params file)``.
+    """
     modules, cls = _stand_ins()
     for name, module in modules.items():
         monkeypatch.setitem(sys.modules, name, module)
@@ -134,6 +140,7 @@ def test_every_argument_has_a_default_and_a_description(launch):
         'out_dir': '',
         'workers': '1',
         'compose': 'false',
+        'worker_kind': '',
         'record': 'rollout',
         'settings_file': '',
         'step_reliability': '',
@@ -190,8 +197,10 @@ def test_default_graph_is_what_cpi2_run_starts(launch, tmp_path):
 
 
 def test_the_launch_ends_with_the_learner(launch):
-    """One OnProcessExit handler, on the learner's process: a Shutdown when it succeeded, an
-    exception (launch's only non-zero exit) with its status when it failed.
+    """One OnProcessExit handler, on the learner's process.
+
+    A Shutdown when it succeeded, an exception (launch's only non-zero exit) with its status when
+    it failed.
     """
     _, cls, expand, _ = launch
     actions = expand()
@@ -280,6 +289,9 @@ def test_several_workers_in_their_namespaces(launch, composed, tmp_path):
         ({'workers': '0'}, 'workers'),
         ({'workers': 'two'}, 'workers'),
         ({'compose': 'maybe'}, 'compose'),
+        ({'worker_kind': 'threads'}, 'worker_kind'),
+        ({'worker_kind': 'engine', 'record': 'state'}, 'worker_kind'),
+        ({'worker_kind': 'engine', 'compose': 'true'}, 'compose'),
         ({'record': 'state,speed'}, 'speed'),
         ({'task': 'juggling'}, 'task'),
         ({'seed': '-1'}, 'seed'),
@@ -290,3 +302,23 @@ def test_bad_arguments_are_refused_with_their_name(launch, values, message):
     _, _, expand, _ = launch
     with pytest.raises(ValueError, match=message):
         expand(**values)
+
+
+def test_engine_workers_are_what_cpi2_run_starts(launch):
+    _, cls, expand, _ = launch
+    nodes = _nodes(expand(workers='2', worker_kind='engine'), cls)
+    workers = [n for n in nodes if n['executable'] != 'learner_node']
+    assert [(n['executable'], n['namespace']) for n in workers] == [
+        ('engine_worker', f'/worker_{i}') for i in range(2)
+    ]
+    settings = load_settings('via-points')
+    for i, n in enumerate(workers):
+        ((name, argv),) = worker_commands(settings, f'/worker_{i}', True, kind='engine')
+        assert name == f'worker_{i}_engine' and 'cpi2_ros.ros.engine_worker_node' in argv
+        params = dict(a.split(':=', 1) for a in argv if ':=' in a and not a.startswith('__'))
+        assert {k: yaml.safe_load(v) for k, v in params.items()} == {
+            k: v for k, v in n['parameters'][1].items() if k != 'run_token'
+        }
+    # worker_kind composed is compose:=true
+    composed = _nodes(expand(worker_kind='composed'), cls)
+    assert [n['executable'] for n in composed] == ['worker', 'learner_node']

@@ -39,6 +39,7 @@ ENTRY_POINTS = {
     'impedance_controller_node': 'cpi2_ros.ros.impedance_controller_node:main',
     'learner_node': 'cpi2_ros.ros.learner_node:main',
     'worker': 'cpi2_ros.ros.worker:main',
+    'engine_worker': 'cpi2_ros.ros.engine_worker_node:main',
 }
 EXECUTABLES = tuple(ENTRY_POINTS)
 # What gets copied into ws/src/cpi2_ros (items marked False are optional).
@@ -287,11 +288,10 @@ def test_colcon_symlink_install(tmp_path_factory):
 
 
 def _can_build_editable_offline():
-    """True if this env's setuptools can build a PEP 660 editable wheel.
+    """Tell whether this env's setuptools can build a PEP 660 editable wheel.
 
-    That needs setuptools >= 64 plus bdist_wheel (built into setuptools >=
-    70.1, else the ``wheel`` package). Checked via metadata, without importing
-    setuptools here.
+    That needs setuptools >= 64 plus bdist_wheel (built into setuptools >= 70.1, else the ``wheel``
+    package). Checked via metadata, without importing setuptools here.
     """
 
     def version(dist):

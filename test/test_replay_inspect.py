@@ -101,8 +101,9 @@ EVERYTHING = "record:=['state','command','clock','stiffness','desired']"
 
 
 def _graph_run(tmp_path_factory, ros_env, rollouts: int, *learner_params: str) -> Path:
-    """Simulator, controller and a learner_node started by hand (as a ROS user would): workers
-    whose per-step topics the learner records publish them reliably (README, Per-step QoS).
+    """Start a simulator, a controller and a learner_node by hand (as a ROS user would).
+
+    Workers whose per-step topics the learner records publish them reliably (step_reliability).
     """
     out = tmp_path_factory.mktemp('graph_run')
     logs = out.parent / f'{out.name}_logs'
@@ -161,13 +162,13 @@ def _graph_run(tmp_path_factory, ros_env, rollouts: int, *learner_params: str) -
 
 @pytest.fixture(scope='module')
 def run_dir(tmp_path_factory, ros_env):
-    """A run that records every per-step topic."""
+    """Return a run that records every per-step topic."""
     return _graph_run(tmp_path_factory, ros_env, ROLLOUTS, EVERYTHING)
 
 
 @pytest.fixture(scope='module')
 def default_bag(tmp_path_factory, ros_env):
-    """The one epoch bag of a 10-rollout run with the default recording (no per-step topics)."""
+    """Return the epoch bag of a 10-rollout run with the default recording (no per-step topics)."""
     out = _graph_run(tmp_path_factory, ros_env, 10)
     return out / 'bags' / 'epoch_0000.mcap'
 
@@ -206,7 +207,8 @@ def test_inspect_topics_counts_and_metadata(reports):
             assert counts[topic] == n * N_STEPS, topic
         for topic in ('/policy', '/rollout/start', '/rollout/done'):
             assert counts[topic] == n, topic
-        # one clock per step at least; a re-run rollout leaves its first attempt's clocks in the bag
+        # one clock per step at least; a re-run rollout leaves its first attempt's clocks in the
+        # bag
         assert counts['/clock'] >= n * N_STEPS
         assert all(counts[t] == 1 for t in LEARNING_TOPICS)
         assert r['message_count'] == sum(counts.values())
@@ -326,8 +328,10 @@ def test_foreign_or_missing_file_does_not_raise(tmp_path, content):
 
 SUBSCRIBER = textwrap.dedent('''
     import faulthandler, importlib, json, sys, time
-    stall = float(sys.argv[2])  # give up after this long without a message (deadlines move with progress)
-    faulthandler.dump_traceback_later(stall + 20, exit=True)  # a hang shows where, in the test's message
+    # give up after this long without a message (deadlines move with progress)
+    stall = float(sys.argv[2])
+    # a hang shows where, in the test's message
+    faulthandler.dump_traceback_later(stall + 20, exit=True)
     import rclpy
     from rclpy.node import Node
     from rclpy.parameter import Parameter
@@ -336,10 +340,15 @@ SUBSCRIBER = textwrap.dedent('''
 
     spec = json.loads(sys.argv[1])  # {topic: [type, expected count, volatile?]}
     rclpy.init()
-    node = Node('replay_listener', parameter_overrides=[Parameter('use_sim_time', Parameter.Type.BOOL, True)])
+    node = Node(
+        'replay_listener',
+        parameter_overrides=[Parameter('use_sim_time', Parameter.Type.BOOL, True)],
+    )
     counts = {t: 0 for t in spec}
     first = {}
-    qos = QoSProfile(history=HistoryPolicy.KEEP_ALL, depth=10, reliability=ReliabilityPolicy.RELIABLE)
+    qos = QoSProfile(
+        history=HistoryPolicy.KEEP_ALL, depth=10, reliability=ReliabilityPolicy.RELIABLE
+    )
 
     def cls(name):
         pkg, ns, n = name.split('/')
@@ -381,9 +390,16 @@ SUBSCRIBER = textwrap.dedent('''
     end = time.monotonic() + 8
     while time.monotonic() < end and 'cpi2_replay' in node.get_node_names():
         rclpy.spin_once(node, timeout_sec=0.05)
-    state = list(deserialize_message(first['/state'], cls(spec['/state'][0])).data) if '/state' in first else None
-    print(json.dumps({'counts': counts, 'first_state': state, 'sim_now_ns': node.get_clock().now().nanoseconds,
-                      'durability': durability}), flush=True)
+    state = None
+    if '/state' in first:
+        state = list(deserialize_message(first['/state'], cls(spec['/state'][0])).data)
+    report = {
+        'counts': counts,
+        'first_state': state,
+        'sim_now_ns': node.get_clock().now().nanoseconds,
+        'durability': durability,
+    }
+    print(json.dumps(report), flush=True)
     node.destroy_node()
     rclpy.shutdown()
 ''')
@@ -401,8 +417,9 @@ def _readline(proc, timeout):
 
 
 def _replay_into_subscriber(bag, spec: dict, env: dict) -> tuple[int, str, str]:
-    """Replay ``bag`` at rate 50 into a SUBSCRIBER process expecting ``spec``: the replay's status
-    and the subscriber's output and errors.
+    """Replay ``bag`` at rate 50 into a SUBSCRIBER process expecting ``spec``.
+
+    The replay's status and the subscriber's output and errors.
     """
     sub = subprocess.Popen(
         [sys.executable, '-c', SUBSCRIBER, json.dumps(spec), str(STALL_S)],
@@ -424,8 +441,10 @@ def _replay_into_subscriber(bag, spec: dict, env: dict) -> tuple[int, str, str]:
 
 @pytest.fixture
 def quiet_domain(ros_env, monkeypatch):
-    """A domain of its own (for this process's replay, too): the graph run's endpoints in the
-    module's domain could still be known when a publisher counts its subscribers.
+    """Return a domain of its own (for this process's replay, too).
+
+    The graph run's endpoints in the module's domain could still be known when a publisher counts
+    its subscribers.
     """
     env = _ros_env()
     monkeypatch.setenv('ROS_DOMAIN_ID', env['ROS_DOMAIN_ID'])
@@ -448,7 +467,8 @@ def test_replay_into_a_subscriber(bags, quiet_domain, capsys):
         f"replayed {summary['message_count']} of {summary['message_count']} messages on 11 topics"
     )
     got = json.loads(out.strip().splitlines()[-1])
-    # every volatile topic arrives complete (keep-all publishers: a slow subscriber slows the replay)
+    # every volatile topic arrives complete (keep-all publishers: a slow subscriber slows the
+    # replay)
     for t, (_, n, volatile) in spec.items():
         if volatile:
             assert got['counts'][t] == n, (t, got['counts'][t], n, err)
@@ -503,8 +523,10 @@ def test_foreign_and_corrupt_bags_do_not_raise(bags, tmp_path):
 
 
 def test_default_bag_is_inspected_from_its_reports_and_policies(default_bag):
-    """With no per-step topic recorded, inspect takes each rollout's states and commands from its
-    rollout/done report, K_t and x_d from its policy message, and reproduces every recorded cost.
+    """Check that inspect rebuilds rollouts from reports and reproduces every recorded cost.
+
+    With no per-step topic recorded, inspect takes each rollout's states and commands from its
+    rollout/done report, and K_t and x_d from its policy message.
     """
     r = inspect_bag(default_bag)
     assert r['complete'] and r['problems'] == [], r['problems']
@@ -522,8 +544,10 @@ def test_default_bag_is_inspected_from_its_reports_and_policies(default_bag):
 def test_replay_of_a_default_bag_publishes_the_reported_steps_and_clock(
     default_bag, ros_env, capsys
 ):
-    """No per-step topic recorded: the replay publishes each report's states and commands on
-    state and command at their sim times, and a /clock at each new time, as the graph did.
+    """No per-step topic recorded.
+
+    The replay publishes each report's states and commands on state and command at their sim times,
+    and a /clock at each new time, as the graph did.
     """
     from rclpy.serialization import deserialize_message
     from std_msgs.msg import Float64MultiArray
@@ -557,7 +581,7 @@ def test_replay_of_a_default_bag_publishes_the_reported_steps_and_clock(
 
 
 def test_replay_without_steps_publishes_only_the_bag(default_bag, ros_env, capsys):
-    """``steps=False`` (``cpi2 replay --no-steps``): the bag's messages and a /clock per log time."""
+    """``steps=False`` (``cpi2 replay --no-steps``): the bag's messages and a /clock per time."""
     n = bag_summary(default_bag)['message_count']
     times = {t for _, _, t, _ in read_raw(default_bag)}
     assert replay_bag(default_bag, rate=0, delay=0, ack_timeout=0, steps=False) == 0

@@ -77,7 +77,10 @@ def _message_paths(config: dict) -> list[str]:
 
 
 def _resolve(msg, fields: str):
-    """Follow ``.name`` and ``[i]`` steps of a message path; KeyError/IndexError if one does not exist."""
+    """Follow ``.name`` and ``[i]`` steps of a message path.
+
+    KeyError/IndexError if one does not exist.
+    """
     value = msg
     for name, index in re.findall(r'\.([A-Za-z_][A-Za-z0-9_]*)|\[(-?\d+)\]', fields):
         if name:
@@ -143,7 +146,10 @@ def test_foxglove_layout_names_only_what_the_bags_hold(run):
 
 
 def _evaluation_rollouts(bag: Path):
-    """The recorded rollouts of the bag's learned policy (its evaluation), with their stiffness and desired."""
+    """Return the recorded rollouts of the bag's learned policy, with stiffness and desired.
+
+    The rollouts of its evaluation.
+    """
     from cpi2_ros.bags import bag_summary
     from cpi2_ros.ros.bag_rollouts import read_rollouts, same_theta
 
@@ -175,7 +181,8 @@ def test_export_at_the_graph_rate_is_what_the_controller_published(run, tmp_path
             np.column_stack([data[n] for n in ('K_xx', 'K_xy', 'K_yx', 'K_yy')]), K.reshape(-1, 4)
         ), bag.name
         assert np.array_equal(np.column_stack([data['xd_x'], data['xd_y']]), x_d), bag.name
-        # the step times: the desired messages' stamps are the rollout's own sim time, from its start
+        # the step times: the desired messages' stamps are the rollout's own sim time, from its
+        # start
         stamps = np.array([s for s, _ in r.desired]) - r.desired[0][0]
         np.testing.assert_allclose(data['t'] * 1e9, stamps, rtol=0, atol=1.0)
         # the run folder gives the same file for that epoch

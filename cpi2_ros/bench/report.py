@@ -34,31 +34,44 @@ PINGPONG_KEYS = (
 )
 
 
+#: The sections ``only`` can select (``cpi2 bench --only``).
+SECTIONS = ("inprocess", "learner")
+
+
 def run_bench(
     inprocess_only: bool = False,
     quick: bool = False,
     domain_base: int = 60,
     rounds: int | None = None,
+    only: str | None = None,
 ) -> dict:
     """Measure everything once, back to back; see :mod:`cpi2_ros.bench` for the keys.
 
     ``rounds``: how many rounds of the ROS 2 comparisons (default 10, 1 if ``quick``); each round
     takes about 40 s here, and more rounds narrow the medians on a machine that drifts.
+    ``only``: one section of :data:`SECTIONS` (``inprocess`` is ``inprocess_only``; ``learner``
+    the learner measured alone, :func:`learner_figures`).
     """
     if rounds is not None and rounds < 1:
         raise ValueError(f"rounds must be at least 1, got {rounds}")
+    if only is not None and only not in SECTIONS:
+        raise ValueError(f"only must be one of {', '.join(SECTIONS)}, got {only!r}")
+    only = "inprocess" if inprocess_only else only
     t_all = time.perf_counter()
     out: dict = {
         "quick": bool(quick),
         "executor": configured_executor(),
         "machine": machine_info(),
     }
-    work: dict = {}
-    inprocess_figures(out, work, quick)
-    if not inprocess_only:
-        load = Workload(quick, rounds or (1 if quick else 10), domain_base)
+    work: dict = {"only": only}
+    load = Workload(quick, rounds or (1 if quick else 10), domain_base)
+    if only in (None, "inprocess"):
+        inprocess_figures(out, work, quick)
+    if only is None:
         work["ros_rounds"] = load.rounds
         ros_figures(out, load)
+    if only in (None, "learner"):
+        learner_figures(out, work, load)
     out["workload"] = work
     out["machine"]["loadavg_at_end"] = loadavg()
     out["bench_wall_s"] = time.perf_counter() - t_all
@@ -75,6 +88,41 @@ def _graph_once(rollouts: int, workers: int, domain_id: int, name: str, **kwargs
     """:func:`~cpi2_ros.bench.graph.measure_graph` in a run folder that is removed afterwards."""
     with tempfile.TemporaryDirectory(prefix="cpi2_bench_") as tmp:
         return measure_graph(rollouts, workers, domain_id, Path(tmp) / name, **kwargs)
+
+
+def learner_figures(out: dict, work: dict, load: Workload) -> None:
+    """Measure the learner alone: its CPU time per report, against engine workers.
+
+    Engine workers (:mod:`cpi2_ros.ros.engine_worker_node`) answer a rollout in well under a
+    millisecond, so the learner always has a report to handle: the run goes as fast as the
+    learner does.  ``learner_cpu_per_report_us`` is the learner process's CPU time (every
+    thread: rclpy, DDS, the epoch commits) over its learning window, per ``rollout/done``
+    report it took (evaluations included); ``learner_max_reports_per_s`` = 1e6 / that, the rate
+    one learner core would allow.  ``graph_engine_rollouts_per_s`` is what the run reached on
+    this machine, and ``learner_cores_busy`` the learner's share of a core meanwhile.
+    """
+    rollouts = 100 if load.quick else 2005
+    log(
+        f"the learner alone: {rollouts} rollouts with 2 engine workers "
+        f"(domain {load.domain_base + 13})"
+    )
+    try:
+        g = _graph_once(rollouts, 2, load.domain_base + 13, "learner", kind="engine")
+    except RuntimeError as exc:
+        _error(out, exc)
+        return
+    cpu_us = g["cpu_us_per_rollout"]["learner"]
+    out["learner_cpu_per_report_us"] = cpu_us
+    out["learner_max_reports_per_s"] = 1e6 / cpu_us
+    out["graph_engine_rollouts_per_s"] = g["rollouts_per_s"]
+    out["learner_cores_busy"] = cpu_us * g["rollouts_per_s"] / 1e6
+    out["engine_worker_cpu_per_report_us"] = g["cpu_us_per_rollout"]["worker"]
+    out.setdefault("graph", {})["engine_2_workers"] = [g]
+    work["learner"] = {"rollouts_budget": rollouts, "workers": 2, "worker_kind": "engine"}
+    log(
+        f"learner: {cpu_us:.0f} us CPU per report, at most {1e6 / cpu_us:.0f} reports/s; the run "
+        f"reached {g['rollouts_per_s']:.0f} rollouts/s ({out['learner_cores_busy']:.2f} cores)"
+    )
 
 
 def inprocess_figures(out: dict, work: dict, quick: bool) -> None:
@@ -137,6 +185,7 @@ def ros_figures(out: dict, load: Workload) -> None:
     rs.run()
     pingpong_figures(out, rs)
     graph_figures(out, rs)
+    load_figures(out, rs)
     pairs_figures(out, rs)
     out["graph"] = {f"workers_{w}": gs for w, gs in rs.graphs.items()}
     lockstep_figures(out, rs)
@@ -193,6 +242,43 @@ def graph_figures(out: dict, rs: Rounds) -> None:
     if g2:  # the 2-worker graph against its own ping-pongs: how far the second CPU carries it
         r2 = [g["steps_per_s"] / rs.near(k, "workers_2") for k, g in g2.items()]
         out["graph_2_workers_vs_pingpong"] = float(np.median(r2))
+
+
+#: Cores other processes may keep busy during both graph runs of a round for it to count as quiet.
+QUIET_CORES = 0.25
+
+
+def load_figures(out: dict, rs: Rounds) -> None:
+    """Report what the rest of the machine took during each round's graph runs; the quiet rounds.
+
+    On a shared machine other processes take CPU time from a round's runs, and not from its
+    ping-pongs alike: the 2-worker graph needs the second CPU, which the ping-pong leaves idle,
+    and the 1-worker graph shares it with its learner.  ``other_cores_busy_by_round`` gives, per round, the cores
+    that processes other than the bench's kept busy during the 1- and the 2-worker run (the CPU
+    monitor's machine total less the graph's own processes); the rounds in which both stayed at
+    or below ``QUIET_CORES`` are ``quiet_rounds``, and ``graph_vs_pingpong_quiet`` and
+    ``workers_speedup_2_quiet`` are the same per-round ratios' medians over those rounds alone.
+    """
+    g1 = {g["round"]: g for g in rs.graphs[1]}
+    g2 = {g["round"]: g for g in rs.graphs[2]}
+    rounds = sorted(set(g1) & set(g2))
+    others = {
+        k: [g[k].get("other_cores_busy") for g in (g1, g2)]
+        for k in rounds
+        if all(g[k].get("other_cores_busy") is not None for g in (g1, g2))
+    }
+    if not others:
+        return
+    out["other_cores_busy_by_round"] = {f"round_{k}": v for k, v in others.items()}
+    quiet = [k for k, v in others.items() if max(v) <= QUIET_CORES]
+    out["quiet_rounds"] = quiet
+    if quiet:
+        out["graph_vs_pingpong_quiet"] = float(
+            np.median([g1[k]["steps_per_s"] / rs.near(k, "workers_1") for k in quiet])
+        )
+        out["workers_speedup_2_quiet"] = float(
+            np.median([g2[k]["rollouts_per_s"] / g1[k]["rollouts_per_s"] for k in quiet])
+        )
 
 
 def pairs_figures(out: dict, rs: Rounds) -> None:

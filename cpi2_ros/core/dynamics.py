@@ -30,9 +30,10 @@ impedance_command_xy.__doc__ = """Eq. (1) of the paper by components, for D = 2:
 the two components of the desired acceleration (:func:`cpi2_ros.core.laws.command_source`)."""
 point_mass_step_xy = _PLANE.step
 point_mass_step_xy.__name__ = point_mass_step_xy.__qualname__ = "point_mass_step_xy"
-point_mass_step_xy.__doc__ = """One semi-implicit Euler step of the point mass by components, for D = 2.
+point_mass_step_xy.__doc__ = """A semi-implicit Euler step of the point mass by components (D = 2).
 
-``point_mass_step_xy(m, d, dt, x0, x1, v0, v1, a0, a1, f0=0.0, f1=0.0)`` returns ``x0, x1, v0, v1``:
+``point_mass_step_xy(m, d, dt, x0, x1, v0, v1, a0, a1, f0=0.0, f1=0.0)`` returns
+``x0, x1, v0, v1``:
 
 .. math::
     u = m\\ddot x_d + d\\dot x,\\quad \\ddot x = (u - d\\dot x + f)/m,\\quad
@@ -42,7 +43,7 @@ point_mass_step_xy.__doc__ = """One semi-implicit Euler step of the point mass b
 position; without one the step is the paper's plant, :math:`\\ddot x = \\ddot x_d`."""
 field_force_xy = _PLANE.force
 field_force_xy.__name__ = field_force_xy.__qualname__ = "field_force_xy"
-field_force_xy.__doc__ = """The force :math:`F(x)` of a :class:`ForceField` at ``x0, x1``, by components, for D = 2.
+field_force_xy.__doc__ = """The force :math:`F(x)` of a :class:`ForceField` at ``x0, x1`` (D = 2).
 
 ``field`` is :attr:`ForceField.params` (:func:`cpi2_ros.core.laws.field_layout`).  With
 :math:`r = x - o`, :math:`s = e^T r`, :math:`y = n^T r` and :math:`n = (-e_1, e_0)`, inside the
@@ -55,11 +56,11 @@ and zero outside (:func:`cpi2_ros.core.laws.force_source`)."""
 
 
 def across_basis(e: np.ndarray) -> np.ndarray:
-    """An orthonormal basis :math:`n_1..n_{D-1}` (rows) of the directions across the unit axis ``e``.
+    r"""Return an orthonormal basis :math:`n_1..n_{D-1}` (rows) across the unit axis ``e``.
 
-    In the plane :math:`n_1 = (-e_2, e_1)`, the across direction of a planar push; in :math:`D \\ge 3`
-    the right singular vectors of :math:`e^T` beyond the first (the ridge is radial and a push
-    across is given as a vector, so nothing depends on which basis it is).
+    In the plane :math:`n_1 = (-e_2, e_1)`, the across direction of a planar push; in
+    :math:`D \ge 3` the right singular vectors of :math:`e^T` beyond the first (the ridge is radial
+    and a push across is given as a vector, so nothing depends on which basis it is).
     """
     e = np.asarray(e, float)
     D = e.shape[0]
@@ -72,16 +73,16 @@ def across_basis(e: np.ndarray) -> np.ndarray:
 
 @dataclass(frozen=True)
 class ForceField:
-    """An unmodelled force field on a stretch of a straight axis: a divergent ridge and a push.
+    r"""An unmodelled force field on a stretch of a straight axis: a divergent ridge and a push.
 
-    The axis runs from ``start`` towards ``end`` (points of :math:`D` numbers); the field acts where
-    the along-distance :math:`s` from ``start`` lies in ``stretch``.  Across the axis it pushes
-    *away* from it with gradient ``divergence`` :math:`\\beta` [N/m] at the axis, saturating beyond
-    ``width`` :math:`w` (peak :math:`\\beta w/2` at distance :math:`w`), plus a constant ``push``
-    [N] (see :func:`~cpi2_ros.core.laws.force_source`): ``(f_e, p_1, .., p_D)``, the push along the
-    axis and the push across it as a :math:`D`-vector perpendicular to the axis; or, in the plane,
-    ``(f_e, f_n)`` with one number across, along :math:`n = (-e_2, e_1)`.  A mass on the ridge is
-    unstable unless its stiffness across the axis exceeds :math:`\\beta`.
+    The axis runs from ``start`` towards ``end`` (points of :math:`D` numbers); the field acts
+    where the along-distance :math:`s` from ``start`` lies in ``stretch``.  Across the axis it
+    pushes *away* from it with gradient ``divergence`` :math:`\beta` [N/m] at the axis, saturating
+    beyond ``width`` :math:`w` (peak :math:`\beta w/2` at distance :math:`w`), plus a constant
+    ``push`` [N] (see :func:`~cpi2_ros.core.laws.force_source`): ``(f_e, p_1, .., p_D)``, the push
+    along the axis and the push across it as a :math:`D`-vector perpendicular to the axis; or, in
+    the plane, ``(f_e, f_n)`` with one number across, along :math:`n = (-e_2, e_1)`.  A mass on the
+    ridge is unstable unless its stiffness across the axis exceeds :math:`\beta`.
     """
 
     start: tuple = (0.0, 0.0)
@@ -101,13 +102,15 @@ class ForceField:
             or not all(math.isfinite(v) for v in vals)
         ):
             raise ValueError(
-                f"force field: start and end of D numbers, stretch of 2, every number finite; got {self}"
+                "force field: start and end of D numbers, stretch of 2, every number finite; got "
+                f"{self}"
             )
         if math.hypot(*(b - a for a, b in zip(self.start, self.end))) <= 0:
             raise ValueError("force field: 'start' and 'end' of the axis must differ")
         if not self.width > 0 or self.divergence < 0 or self.stretch[0] > self.stretch[1]:
             raise ValueError(
-                "force field: needs width > 0, divergence >= 0 and stretch [on, off] with on <= off"
+                "force field: needs width > 0, divergence >= 0 and stretch [on, off] with on <= "
+                "off"
             )
         problem = push_problem(self.push, self.axis)
         if problem:
@@ -115,7 +118,7 @@ class ForceField:
 
     @classmethod
     def from_settings(cls, field) -> "ForceField | None":
-        """The field of ``settings['plant']['field']``, or None when it exerts no force."""
+        """Return the field of ``settings['plant']['field']``, or None when it exerts no force."""
         ff = cls(
             tuple(field["start"]),
             tuple(field["end"]),
@@ -150,7 +153,7 @@ class ForceField:
 
     @cached_property
     def params(self) -> tuple:
-        """The numbers the force law takes (:func:`~cpi2_ros.core.laws.field_layout`), computed once."""
+        """The numbers the force law takes (:func:`~cpi2_ros.core.laws.field_layout`), cached."""
         n = self.across
         if (
             len(self.push) == 2 and self.n_dof != 1
@@ -173,7 +176,7 @@ class ForceField:
 
     @property
     def push_across(self) -> np.ndarray:
-        """The constant push across the axis as a :math:`D`-vector, :math:`\\sum_k f_{n,k} n_k` [N]."""
+        r"""The push across the axis as a :math:`D`-vector, :math:`\sum_k f_{n,k} n_k` [N]."""
         D = self.n_dof
         return np.asarray(self.params[2 * D + 3 : 3 * D + 2]) @ self.across
 
@@ -185,12 +188,12 @@ class ForceField:
 
 @dataclass(frozen=True)
 class PointMass:
-    """Point mass in :math:`D` dimensions, :math:`\\ddot x = (u - d\\dot x + F(x))/m` with
-    :math:`u = m\\ddot x_d + d\\dot x`.
+    r"""Point mass in :math:`D` dimensions, :math:`\ddot x = (u - d\dot x + F(x))/m`.
 
-    Integrated with semi-implicit (symplectic) Euler at step ``dt`` (:func:`point_mass_step_xy`
-    in the plane).  ``field`` is an optional :class:`ForceField` :math:`F(x)` the controller does
-    not know of; without one (the paper's plant) :math:`F = 0`.
+    The command is :math:`u = m\ddot x_d + d\dot x`, integrated with semi-implicit (symplectic)
+    Euler at step ``dt`` (:func:`point_mass_step_xy` in the plane).  ``field`` is an optional
+    :class:`ForceField` :math:`F(x)` the controller does not know of; without one (the paper's
+    plant) :math:`F = 0`.
     """
 
     mass: float = 1.0
@@ -201,7 +204,7 @@ class PointMass:
     def step(
         self, x: np.ndarray, v: np.ndarray, a_des: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray]:
-        """Advance states ``x, v`` of shape (..., D) one step under the desired acceleration ``a_des``."""
+        """Advance states ``x, v`` (..., D) one step under the desired acceleration ``a_des``."""
         D = x.shape[-1]
         law = laws(D)
         xs = [x[..., i] for i in range(D)]
@@ -221,9 +224,9 @@ class PointMass:
 def impedance_command(
     K: np.ndarray, x_ref: np.ndarray, v_ref: np.ndarray, kappa: float, x: np.ndarray, v: np.ndarray
 ) -> np.ndarray:
-    """Desired acceleration of the impedance law, eq. (1), for arrays.
+    r"""Desired acceleration of the impedance law, eq. (1), for arrays.
 
-    For a C-DMP :math:`\\dot x_{t,d} = 0`, which is eq. (1) as printed; the per-DoF DMP baseline
+    For a C-DMP :math:`\dot x_{t,d} = 0`, which is eq. (1) as printed; the per-DoF DMP baseline
     tracks its reference velocity.
 
     Parameters
@@ -233,7 +236,7 @@ def impedance_command(
     x_ref, v_ref : ndarray, shape (..., D)
         Reference position and velocity at this step.
     kappa : float
-        Damping :math:`\\kappa^V`.
+        Damping :math:`\kappa^V`.
     x, v : ndarray, shape (..., D)
         Current position and velocity.
     """

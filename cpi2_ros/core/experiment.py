@@ -20,7 +20,8 @@ from .settings import ALGORITHMS
 from .tasks import Task, make_task
 
 
-SETTLE_S = 1.0  # how long the final reference and stiffness are held to see where the motion comes to rest [s]
+# how long the final reference and stiffness are held to see where the motion comes to rest [s]
+SETTLE_S = 1.0
 
 
 @dataclass
@@ -42,7 +43,7 @@ class Evaluations:
         self.goal_errors.append(goal_errors)
 
     def rollouts_to_task(self) -> list[int | None]:
-        """Per seed: the first ``eval_rollouts`` value from which every later evaluation succeeds."""
+        """Per seed: the first ``eval_rollouts`` value from which every later evaluation passes."""
         if not self.success:
             return []
         ok = np.array(self.success)  # (E, S)
@@ -133,7 +134,9 @@ class Session:
         self._evaluated(self.run(self.learner.mean, reuse="evaluate"))
 
     def run_all(self, progress: Callable[[int], None] | None = None) -> "Session":
-        """Update until the budget is spent, evaluating every new mean: :meth:`step` until :meth:`done`.
+        """Update until the budget is spent, evaluating every new mean.
+
+        :meth:`step` until :meth:`done`.
 
         Each engine call runs the evaluation of the last update's mean together with the next
         update's exploration rollouts, which the learner draws after that update as :meth:`step`
@@ -167,8 +170,10 @@ class Session:
         self.mean_history.append(self.learner.mean.copy())
 
     def run_held(self, thetas: np.ndarray, seconds: float = SETTLE_S) -> Trajectory:
-        """Execute parameters (..., D) and then hold the last step's :math:`x_{t,d}` and :math:`K_t`
-        (with :math:`\\dot x_{t,d} = 0`) for ``seconds`` more: where the motion comes to rest.
+        r"""Execute parameters (..., D), then hold the last step's :math:`x_{t,d}` and :math:`K_t`.
+
+        They are held (with :math:`\dot x_{t,d} = 0`) for ``seconds`` more: where the motion comes
+        to rest.
         """
         sch = self.policy.schedules(thetas.reshape(-1, thetas.shape[-1]))
         n = int(round(seconds / self.plant.dt))
@@ -197,7 +202,10 @@ class Session:
 def reproduce(
     settings: Mapping, progress: Callable[[int], None] | None = None
 ) -> tuple[dict, dict[str, Session]]:
-    """Run every algorithm of ``settings['experiment']`` over all seeds; return (results, sessions)."""
+    """Run every algorithm of ``settings['experiment']`` over all seeds.
+
+    Return (results, sessions).
+    """
     ex = settings["experiment"]
     seeds = list(range(ex["seed_offset"], ex["seed_offset"] + ex["seeds"]))
     sessions = {a: Session(settings, a, seeds).run_all(progress) for a in ex["algorithms"]}

@@ -1,4 +1,7 @@
-"""Running nodes in a process: the executor, the spin loop, a clean shutdown (and a watchdog on it)."""
+"""Running nodes in a process.
+
+The executor, the spin loop, a clean shutdown (and a watchdog on it).
+"""
 
 from __future__ import annotations
 
@@ -17,7 +20,10 @@ from .params import StartupError
 
 
 def make_executor(kind: str = "events"):
-    """The EventsExecutor (about 2x the round trips here) unless ``kind`` or ``CPI2_EXECUTOR`` is "single"."""
+    """Return the EventsExecutor unless ``kind`` or ``CPI2_EXECUTOR`` is "single".
+
+    The EventsExecutor gives about twice the round trips of the SingleThreadedExecutor here.
+    """
     if kind != "single" and os.environ.get("CPI2_EXECUTOR", "events") != "single":
         try:
             from rclpy.experimental import EventsExecutor
@@ -58,7 +64,8 @@ def exit_if_stuck(seconds: float | None, code: int, done: str) -> Iterator[None]
 
     def give_up() -> None:
         print(
-            f"[WARN] the ROS 2 shutdown did not finish within {seconds:g} s (a Fast DDS participant can "
+            f"[WARN] the ROS 2 shutdown did not finish within {seconds:g} s (a Fast DDS "
+            "participant can "
             f"deadlock while a peer leaves); {done}; exiting with status {code}",
             file=sys.stderr,
             flush=True,
