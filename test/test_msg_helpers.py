@@ -610,7 +610,7 @@ def test_measure_fill_speed():
 
 
 def _raw_batch(rng, n=40):
-    """Return serialized state and command messages, as the raw subscriptions receive them."""
+    """Return serialized state and command messages, as raw subscriptions receive them."""
     s, c = mh.make_state_msg(), mh.make_command_msg()
     states, commands = [], []
     for i in range(n):
@@ -635,7 +635,7 @@ def test_decode_many_equals_decode_one_by_one():
 
 
 def test_decode_many_isolates_malformed_messages():
-    """Garbage, a wrong layout and a bad stamp each give an error at their index; others decode."""
+    """Garbage, a wrong layout and a bad stamp each give an error at their index; rest decode."""
     from msg_helpers.raw import command_decoder, state_decoder
 
     states, commands = _raw_batch(np.random.default_rng(1), 10)
@@ -660,10 +660,10 @@ def test_decode_many_isolates_malformed_messages():
 
 
 def test_fast_path_ignores_cdr_padding_garbage():
-    """The serializer leaves alignment padding uninitialised.
+    """Read bytes whose alignment padding differs (the serializer leaves it uninitialised).
 
-    Bytes from another process differ there, and must still be read by the fast path (not by the
-    much slower deserializer).
+    Bytes from another process differ there, and must still be read by the fast path (not by
+    the much slower deserializer).
     """
     from msg_helpers.raw import cdr_padding, command_decoder, state_decoder, stiffness_decoder
 
@@ -775,7 +775,7 @@ def _policy_bytes(rid: float, mu, token: float = 0.0) -> bytes:
 
 
 def test_record_decoder_equals_unpack_record_on_both_paths():
-    """The first record of a layout takes the checked path.
+    """Decode a repeated record layout the checked way first, then from the bytes.
 
     The next ones are sliced from the bytes, with the same result as unpack_record, in fresh
     writable arrays.
@@ -885,8 +885,7 @@ def test_start_decoder_reads_uint64_starts():
         dec.decode(b"\x00\x01\x00\x00x")
 
 
-# ------------------------------------------------------------ bytes out, tuples in (the per-step
-# path)
+# ------------------------------------------------- bytes out, tuples in (the per-step path)
 
 
 def _decoders():
@@ -915,13 +914,17 @@ def _decoders():
     ),
 )
 def test_pack_is_the_serialized_message_and_unpack_reads_it(stamp, values):
-    """Check ``pack`` and ``unpack`` against the template and ``decode``.
+    """Pack bytes that deserialize to the filled template and unpack them back exactly.
 
-    ``pack`` gives bytes that deserialize to the filled template, ``unpack`` reads them back
-    exactly, and both agree with ``decode`` on the serializer's own bytes.
+    Both agree with ``decode`` on the serializer's own bytes.
     """
     for name, dec in _decoders().items():
-        nums = ((stamp,) if dec.stamped else ()) + tuple(values[: dec.n_values])
+        vals = list(values[: dec.n_values])
+        if name in ("command", "point"):
+            vals[2] = 0.0  # z: unused for D = 2, must be 0
+        if name == "state":
+            vals[:2] = [float(round(v)) if math.isfinite(v) else 0.0 for v in vals[:2]]
+        nums = ((stamp,) if dec.stamped else ()) + tuple(vals)
         data = dec.pack(*nums)
         assert len(data) == dec.size and dec._matches(data), name
         assert dec.unpack(data) == nums, name
@@ -932,7 +935,7 @@ def test_pack_is_the_serialized_message_and_unpack_reads_it(stamp, values):
         )  # the serializer's bytes (its own padding) read the same
         st_ns, vals = dec.decode(again)
         assert (st_ns if dec.stamped else None) == (stamp if dec.stamped else None)
-        assert vals is None or vals.tolist() == list(values[: dec.n_values])
+        assert vals is None or vals.tolist() == list(nums[len(nums) - dec.n_values :])
 
 
 def test_pack_zeroes_the_padding_and_equals_the_fill_functions():
@@ -1040,21 +1043,25 @@ def test_done_encoder_equals_make_done_msg():
         assert got.ravel().tolist() == part
 
 
-def test_specialised_unpack_equals_the_checked_method():
-    """Check the per-layout closures against ``FixedLayout.unpack`` itself.
+def test_unpack_equals_the_checked_decode():
+    """Check ``unpack`` and ``unpacker(k)`` against ``decode``.
 
-    ``unpack`` and ``unpacker(k)``, on matching bytes, on other layouts that must take the checked
-    path, and on garbage.
+    ``decode`` is the template check and the checked parser; on matching bytes, on other
+    layouts that must take the checked path, and on garbage.
     """
-    from msg_helpers.raw import FixedLayout
-
     rng = np.random.default_rng(9)
     for name, dec in _decoders().items():
-        nums = ((int(rng.integers(0, 2**40)),) if dec.stamped else ()) + tuple(
-            rng.normal(size=dec.n_values)
-        )
+        vals = rng.normal(size=dec.n_values)
+        if name in ("command", "point"):
+            vals[2] = 0.0  # z: unused for D = 2
+        if name == "state":
+            vals[:2] = [3.0, 17.0]  # rollout_id, step: integers
+        nums = ((int(rng.integers(0, 2**40)),) if dec.stamped else ()) + tuple(vals)
         good = dec.pack(*nums)
-        assert dec.unpack(good) == FixedLayout.unpack(dec, good) == nums, name
+        stamp, decoded = dec.decode(good)
+        assert dec.unpack(good) == nums, name
+        got = () if decoded is None else tuple(decoded.tolist())
+        assert ((stamp,) if dec.stamped else ()) + got == nums, name
         lead = 1 if dec.stamped else 0
         for k in range(dec.n_values + 1):
             assert dec.unpacker(k)(good) == nums[: lead + k], (name, k)

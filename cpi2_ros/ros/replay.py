@@ -165,15 +165,13 @@ SYNTH_CLOCK_QOS = '- history: keep_last\n  depth: 1000\n  reliability: reliable\
 
 def _with_clock(messages: list) -> tuple[list, int]:
     """Insert a ``/clock`` at each new log time, ahead of that time's messages."""
-    from rclpy.serialization import serialize_message
+    from msg_helpers import clock_decoder
 
-    from msg_helpers import fill_clock, make_clock_msg
-
-    msg, out, last = make_clock_msg(), [], -1
+    pack, out, last = clock_decoder().pack, [], -1
     for m in messages:
         if m[0] > last:
             last = m[0]
-            out.append((last, SYNTH_CLOCK, serialize_message(fill_clock(msg, last))))
+            out.append((last, SYNTH_CLOCK, pack(last)))
         out.append(m)
     return out, len(out) - len(messages)
 
@@ -183,11 +181,23 @@ STEP_TYPES = {STATE: 'std_msgs/msg/Float64MultiArray', COMMAND: 'geometry_msgs/m
 
 
 def _with_steps(messages: list, types: dict[str, str]) -> tuple[list, dict[str, str], int]:
-    """Add the states and commands of each ``rollout/done`` report whose topics the bag lacks."""
-    from rclpy.serialization import deserialize_message, serialize_message
+    """Add the states and commands of each ``rollout/done`` report whose topics the bag lacks.
+
+    Each report is read for the D its layout carries (:func:`msg_helpers.done_dof`), and its
+    steps are published in that D's layouts.
+    """
     from std_msgs.msg import Float64MultiArray
 
-    from msg_helpers import fill_command, fill_state, make_command_msg, make_state_msg, parse_done
+    from msg_helpers import (
+        decode,
+        done_dof,
+        encode,
+        fill_command,
+        fill_state,
+        make_command_msg,
+        make_state_msg,
+        parse_done,
+    )
 
     out, added, new_types = [], 0, {}
     st, cmd = make_state_msg(), make_command_msg()
@@ -201,7 +211,9 @@ def _with_steps(messages: list, types: dict[str, str]) -> tuple[list, dict[str, 
         if not targets:
             continue
         try:
-            rid, _status, _final, rows = parse_done(deserialize_message(m[2], Float64MultiArray))
+            msg = decode(m[2], Float64MultiArray)
+            D = done_dof(msg)
+            rid, _status, _final, rows = parse_done(msg, D)
         except Exception as exc:  # noqa: BLE001 - a damaged report is skipped, not fatal
             _warn(f'{topic}: cannot expand a report into steps ({type(exc).__name__}: {exc})')
             continue
@@ -212,12 +224,14 @@ def _with_steps(messages: list, types: dict[str, str]) -> tuple[list, dict[str, 
                     (
                         t_ns,
                         targets[STATE],
-                        serialize_message(fill_state(st, rid, i, row[0], row[1:3], row[3:5])),
+                        encode(
+                            fill_state(st, rid, i, row[0], row[1 : 1 + D], row[1 + D : 1 + 2 * D])
+                        ),
                     )
                 )
             if COMMAND in targets:
                 out.append(
-                    (t_ns, targets[COMMAND], serialize_message(fill_command(cmd, t_ns, row[5:7])))
+                    (t_ns, targets[COMMAND], encode(fill_command(cmd, t_ns, row[1 + 2 * D :])))
                 )
             added += len(targets)
         new_types.update({t: STEP_TYPES[k] for k, t in targets.items()})
@@ -235,7 +249,7 @@ def replay_bag(
     node_name: str = 'cpi2_replay',
     *,
     delay: float = 1.0,
-    ack_timeout: float = 5.0,
+    ack_timeout: float = 30.0,
     lossless: bool = True,
     quiet: bool = False,
     steps: bool = True,
@@ -263,7 +277,12 @@ def replay_bag(
         publisher has a subscriber, which gives each subscriber's end of the match time to
         follow.
     ack_timeout : float, optional
-        At the end, wait up to this long [s] for reliable subscribers to acknowledge.
+        At the end, wait up to this long [s] in all for the reliable subscribers to
+        acknowledge every message (default 30; 0: do not wait).  What a subscriber has not
+        acknowledged when the replay's node goes is lost to it, and acknowledgements follow
+        the writers' periodic heartbeats (seconds apart once the writing stops), so a
+        subscriber a few seconds behind (a loaded machine) needs this wait to get the tail
+        of the replay; an up-to-date one ends it at the next heartbeat.
     lossless : bool, optional
         Publish *volatile* topics with keep-all history (default True). The recorded
         keep-last depth (10 for the step topics) only bounds how many unacknowledged samples
@@ -384,6 +403,7 @@ class _Run:
         self.plan, self.qos, self.rate = plan, qos, rate
         self.timed = 0 < rate < math.inf
         self.published = self.failed = 0
+        self.unacked: list[str] = []  # topics not acknowledged by every subscriber at the end
         self.sent_topics: set[str] = set()
         self.code = OK
         self.wall = 0.0
@@ -412,7 +432,7 @@ class _Run:
             _await_subscribers(pubs, delay)
             wall0 = time.monotonic()
             self._publish_all(ctx, pubs, wall0)
-            _await_acks(pubs, ack_timeout)
+            self.unacked = _await_acks(pubs, ack_timeout)
         except (KeyboardInterrupt, _Stop):
             self.code = INTERRUPTED
             _warn(f'interrupted after {self.published} of {n} messages')
@@ -478,6 +498,7 @@ class _Run:
             f'replayed {self.published} of {len(messages)} messages on {len(self.sent_topics)} topics in '
             f'{self.wall:.3f} s wall ({span:.3f} s recorded, {speed})'
             + (f', {self.failed} failed' if self.failed else '')
+            + (f', {len(self.unacked)} topic(s) not acknowledged' if self.unacked else '')
             + (
                 f' (with {plan.expanded} state/command messages from the rollout/done reports)'
                 if plan.expanded
@@ -505,12 +526,18 @@ def _await_subscribers(pubs: dict, delay: float) -> None:
         time.sleep(0.02)
 
 
-def _await_acks(pubs: dict, ack_timeout: float) -> None:
-    """Wait up to ``ack_timeout`` in all for the reliable subscribers' acknowledgements."""
+def _await_acks(pubs: dict, ack_timeout: float) -> list[str]:
+    """Wait up to ``ack_timeout`` in all for the reliable subscribers' acknowledgements.
+
+    Returns the topics that some subscriber had not acknowledged in time.
+    """
     from rclpy.duration import Duration
 
     end = time.monotonic() + max(0.0, float(ack_timeout))
+    late = []
     for pub in pubs.values():
         left = max(0.0, end - time.monotonic())
         if not pub.wait_for_all_acked(Duration(nanoseconds=int(left * NS))):
+            late.append(pub.topic_name)
             _warn(f'{pub.topic_name}: not every message was acknowledged within {ack_timeout} s')
+    return late
