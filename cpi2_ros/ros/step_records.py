@@ -1,0 +1,173 @@
+"""Per-step messages of a checked rollout, rebuilt from its report for the epoch bags.
+
+A worker's ``rollout/done`` report carries every step's state and command; the learner checks
+it against the policy's schedules (``K_t``, ``x_d``) and the plant.  From that checked rollout
+this module rebuilds, byte for byte, the ``state``, ``command``, ``stiffness`` and ``desired``
+messages the worker published, so that an epoch bag replays step by step (``ros2 bag play``,
+Foxglove, PlotJuggler) without the learner subscribing to the per-step topics.
+
+Each message type has a constant serialized layout for a given D, so a rollout's N messages
+are one ``(N, L)`` byte array: the template's bytes in every row and each step's numbers
+written into their columns at once.  :class:`SlotTemplate` finds those columns by serializing
+a template whose slots hold distinct sentinels; :func:`step_messages` is checked against
+``rclpy.serialization.serialize_message`` message by message in the tests (the alignment
+padding, which CDR readers skip, is zero here).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from rclpy.serialization import serialize_message
+
+from msg_helpers.raw import cdr_padding
+from msg_helpers import (
+    fill_command,
+    fill_point,
+    fill_state,
+    fill_stiffness,
+    make_command_msg,
+    make_point_msg,
+    make_state_msg,
+    make_stiffness_msg,
+)
+
+NS = 1_000_000_000
+STEP_KEYS = ("state", "command", "stiffness", "desired")
+
+
+class SlotTemplate:
+    """One message type's serialized bytes with the columns of its variable fields.
+
+    Parameters
+    ----------
+    fill : callable
+        ``fill(stamp_ns, values) -> message``: the message of one step.
+    n_values : int
+        Number of float64 values per message.
+    stamped : bool
+        Whether the message carries a ``builtin_interfaces/Time`` stamp.
+    """
+
+    def __init__(self, fill, n_values: int, stamped: bool):
+        # Sentinels no real field holds: distinct doubles and an odd sec/nanosec pair.
+        marks = 1.0 + np.arange(n_values) * 2.0**-40 + np.pi * 1e-3
+        sec, nsec = 0x5A3C_E1F7, 0x3B9A_C9F1 - 1_000_000_000 // 7
+        msg = fill(sec * NS + nsec if stamped else 0, marks.tolist())
+        data = bytes(serialize_message(msg))
+        # CDR alignment padding is whatever the serializer's buffer held: zeros here.
+        self.template = np.frombuffer(data, np.uint8).copy()
+        self.template[cdr_padding(msg)[1]] = 0
+        self.columns = [self._find(data, np.float64(m).tobytes()) for m in marks]
+        self.stamp = (
+            (
+                self._find(data, np.int32(sec).tobytes()),
+                self._find(data, np.uint32(nsec).tobytes()),
+            )
+            if stamped
+            else None
+        )
+
+    @staticmethod
+    def _find(data: bytes, pattern: bytes) -> int:
+        at = data.find(pattern)
+        if at < 0 or data.find(pattern, at + 1) >= 0:
+            raise ValueError("a template slot is not unique in its serialized message")
+        return at
+
+    def many(self, values: np.ndarray, stamps_ns: np.ndarray | None = None) -> list[bytes]:
+        """Serialize the messages of ``values`` (N, n_values) and ``stamps_ns`` (N,)."""
+        n = values.shape[0]
+        rows = np.tile(self.template, (n, 1))
+        v = np.ascontiguousarray(values, dtype="<f8").view(np.uint8).reshape(n, -1, 8)
+        for i, at in enumerate(self.columns):
+            rows[:, at : at + 8] = v[:, i]
+        if self.stamp is not None:
+            sec, nsec = np.divmod(np.asarray(stamps_ns, np.int64), NS)
+            rows[:, self.stamp[0] : self.stamp[0] + 4] = (
+                sec.astype("<i4").view(np.uint8).reshape(n, 4)
+            )
+            rows[:, self.stamp[1] : self.stamp[1] + 4] = (
+                nsec.astype("<u4").view(np.uint8).reshape(n, 4)
+            )
+        return [r.tobytes() for r in rows]
+
+
+def _templates(n_dof: int) -> dict[str, SlotTemplate]:
+    D = n_dof
+    state, command, stiffness, point = (
+        make_state_msg(),
+        make_command_msg(),
+        make_stiffness_msg(),
+        make_point_msg(),
+    )
+    return {
+        "state": SlotTemplate(
+            lambda _t, v: fill_state(state, v[0], v[1], v[2], v[3 : 3 + D], v[3 + D :]),
+            3 + 2 * D,
+            False,
+        ),
+        "command": SlotTemplate(lambda t, v: fill_command(command, t, v), D, True),
+        "stiffness": SlotTemplate(
+            lambda _t, v: fill_stiffness(stiffness, np.reshape(v, (D, D))), D * D, False
+        ),
+        "desired": SlotTemplate(lambda t, v: fill_point(point, t, v), D, True),
+    }
+
+
+_CACHE: dict[int, dict[str, SlotTemplate]] = {}
+
+
+def step_messages(
+    rollout_id: int,
+    t: np.ndarray,
+    t_ns: np.ndarray,
+    x: np.ndarray,
+    v: np.ndarray,
+    a: np.ndarray,
+    K: np.ndarray,
+    x_ref: np.ndarray,
+    keys=STEP_KEYS,
+) -> dict[str, list[bytes]]:
+    """Rebuild each step's messages of one checked rollout, as its worker serialized them.
+
+    Parameters
+    ----------
+    rollout_id : int
+        The rollout's id (the state's first value).
+    t : ndarray, shape (N,)
+        Sim time of each step's state in seconds, as the state and the report carry it.
+    t_ns : ndarray, shape (N,)
+        The same times in nanoseconds: the commands' and desired positions' stamps.
+    x, v : ndarray, shape (N, D) or (N + 1, D)
+        Positions and velocities of the states the commands answer (a final row is ignored).
+    a : ndarray, shape (N, D)
+        The commands: ``a_t = K_t (x_d,t - x_t) - kappa^V xdot_t``.
+    K : ndarray, shape (N, D, D)
+        The stiffness ``K_t`` each command used.
+    x_ref : ndarray, shape (N, D)
+        The desired position ``x_d,t`` each command used.
+    keys : iterable of str
+        Which of ``state``, ``command``, ``stiffness``, ``desired`` to build.
+
+    Returns
+    -------
+    dict of str to list of bytes
+        For each key, N serialized messages in step order.
+    """
+    t_ns = np.asarray(t_ns, np.int64)
+    N, D = a.shape
+    tpl = _CACHE.get(D) or _CACHE.setdefault(D, _templates(D))
+    out = {}
+    for key in keys:
+        if key == "state":
+            vals = np.column_stack([np.full(N, float(rollout_id)), np.arange(N), t, x[:N], v[:N]])
+            out[key] = tpl[key].many(vals)
+        elif key == "command":
+            out[key] = tpl[key].many(a, t_ns)
+        elif key == "stiffness":
+            out[key] = tpl[key].many(K.reshape(N, D * D))
+        elif key == "desired":
+            out[key] = tpl[key].many(x_ref, t_ns)
+        else:
+            raise ValueError(f"unknown per-step key {key!r}; expected one of {STEP_KEYS}")
+    return out
