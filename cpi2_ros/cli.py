@@ -231,8 +231,9 @@ def _add_ros_commands(sub) -> None:
         default=None,
         metavar="TOPIC",
         help=f"what the learner records in the bags, of {', '.join(RECORDABLE)}: 'rollout' (each "
-        "rollout's policy, start and rollout/done trajectory) always; the others are per-step "
-        f"topics (default: {' '.join(DEFAULT_RECORD)})",
+        "rollout's policy, start and rollout/done trajectory) always; 'steps' each step's state, "
+        "command, stiffness and desired rebuilt from the checked trajectory; the others are "
+        f"per-step topics, subscribed to (default: {' '.join(DEFAULT_RECORD)})",
     )
     r.add_argument(
         "--step-reliability",

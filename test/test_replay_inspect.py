@@ -168,7 +168,14 @@ def run_dir(tmp_path_factory, ros_env):
 
 @pytest.fixture(scope='module')
 def default_bag(tmp_path_factory, ros_env):
-    """Return the epoch bag of a 10-rollout run with the default recording (no per-step topics)."""
+    """Return the epoch bag of a 10-rollout run recording the reports only (no per-step topics)."""
+    out = _graph_run(tmp_path_factory, ros_env, 10, "record:=['rollout']")
+    return out / 'bags' / 'epoch_0000.mcap'
+
+
+@pytest.fixture(scope='module')
+def steps_bag(tmp_path_factory, ros_env):
+    """Return the epoch bag of a 10-rollout run with the default recording (steps rebuilt)."""
     out = _graph_run(tmp_path_factory, ros_env, 10)
     return out / 'bags' / 'epoch_0000.mcap'
 
@@ -617,3 +624,45 @@ def test_replay_ends_with_its_status_when_the_ros_shutdown_hangs(bags, quiet_dom
         and f'{n} of {n} messages were published' in p.stderr
     ), p.stderr
     assert time.monotonic() - t0 < 40  # not the 120 s of the hung destroy_node
+
+
+def test_default_bag_holds_every_step_rebuilt_from_the_reports(steps_bag):
+    """Check the default bag's per-step topics: one message per step, equal to the reports.
+
+    States and commands carry the report's numbers; stiffness and desired positions are the
+    policy's K_t and x_d, which inspect checks every command against.
+    """
+    import numpy as np
+    from rosbags.highlevel import AnyReader
+
+    r = inspect_bag(steps_bag)
+    assert r['complete'] and r['problems'] == [], r['problems']
+    counts = {t['name']: t['count'] for t in r['topics']}
+    assert counts['/rollout/done'] == 11
+    for topic in ('/state', '/command', '/stiffness', '/desired'):
+        assert counts[topic] == 11 * N_STEPS, (topic, counts)
+    assert all(v['ok'] for v in r['counts_check']['topics'].values())
+    assert r['rollout_costs']['all_match'] and r['reevaluation']['agrees']
+    from msg_helpers import DoneDecoder
+
+    reports, states, commands = {}, {}, {}
+    with AnyReader([steps_bag]) as reader:
+        for con, _t, raw in reader.messages():
+            if con.topic == '/rollout/done':
+                rid, _status, _final, rows = DoneDecoder(N_STEPS).decode(raw)
+                reports[rid] = rows
+            elif con.topic == '/state':
+                d = reader.deserialize(raw, con.msgtype).data
+                states.setdefault(int(d[0]), []).append(d)
+            elif con.topic == '/command':
+                m = reader.deserialize(raw, con.msgtype)
+                commands.setdefault(
+                    m.header.stamp.sec * 10**9 + m.header.stamp.nanosec, []
+                ).append([m.accel.linear.x, m.accel.linear.y])
+    assert set(states) == set(reports)
+    for rid, rows in reports.items():
+        got = np.array(states[rid])
+        np.testing.assert_array_equal(got[:, 1], np.arange(N_STEPS))
+        np.testing.assert_array_equal(got[:, 2:], rows[:, :5])
+        stamps = np.rint(rows[:, 0] * 1e9).astype(np.int64)
+        np.testing.assert_array_equal([commands[int(t)][0] for t in stamps], rows[:, 5:7])

@@ -21,10 +21,12 @@ RESULTS, CHECKPOINT, RUN_INFO = "results.json", "checkpoint.json", "run.json"
 # the same size however long the run, and says how many of these lines it covers.
 HISTORY = "history.jsonl"
 # What the learner can record (its `record` parameter): "rollout" is each rollout's policy,
-# start and rollout/done report (always recorded); the rest are per-step topics.
-RECORDABLE = ("rollout", "state", "command", "clock", "stiffness", "desired")
-PER_STEP = RECORDABLE[1:]
-DEFAULT_RECORD = ("rollout",)
+# start and rollout/done report (always recorded); "steps" is each step's state, command,
+# stiffness and desired message rebuilt from the checked report (no subscription); the rest
+# are per-step topics the learner subscribes to and checks against the report.
+RECORDABLE = ("rollout", "steps", "state", "command", "clock", "stiffness", "desired")
+PER_STEP = ("state", "command", "clock", "stiffness", "desired")
+DEFAULT_RECORD = ("rollout", "steps")
 # the per-step topics' QoS offers (ros/qos.py: why best effort is the default)
 STEP_RELIABILITY_CHOICES = ("best_effort", "reliable")
 

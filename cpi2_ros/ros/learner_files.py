@@ -17,6 +17,7 @@ from ..graph.rollout_guard import policy_check, start_record
 from ..graph.run_files import RESULTS, atomic_write_json
 from .params import StartupError
 from .qos import CLOCK_QOS, EVENT_QOS, LATCHED_QOS, POLICY_QOS, RELIABLE_STEP_QOS
+from .step_records import STEP_KEYS, step_messages
 
 RESUME_ID_GAP = 1_000_000  # more than the rollouts an epoch can issue before its checkpoint
 
@@ -97,28 +98,55 @@ def rollout_messages(node, send) -> tuple[bytes, bytes]:
     return node._policy_enc.encode(policy.kind, fields), node._start_enc.pack(*start)
 
 
+def rebuilt_steps(node, w) -> tuple[str, ...]:
+    """Return the per-step topics of ``w`` rebuilt from its reports (``record`` has 'steps')."""
+    if "steps" not in node.record:
+        return ()
+    return tuple(k for k in STEP_KEYS if k not in w.recorded)
+
+
 def bag_topics(node) -> list:
     """Every topic of an epoch's bag: (name, type, QoS), in the order they are added."""
     out = []
     for w in node.workers:
+        steps = (*w.recorded, *rebuilt_steps(node, w))
         out += [
             (w.topics[k], typ, qos)
             for k, typ, qos in WORKER_TOPICS
-            if k in w.recorded or k in ("policy", "start", "done")
+            if k in steps or k in ("policy", "start", "done")
         ]
         if "clock" in node.record:
             out.append((w.clock_topic, "rosgraph_msgs/msg/Clock", CLOCK_QOS))
     return out + [(node.resolve_topic_name(t), typ, qos) for t, typ, qos in LEARNER_TOPICS]
 
 
-def rollout_bag_records(node, w, job, records: dict) -> list:
-    """Return a checked rollout's bag records: policy, start, recorded steps, clocks, report."""
+def rollout_bag_records(node, w, job, traj, records: dict) -> list:
+    """Return a checked rollout's bag records: policy, start, steps, clocks, report.
+
+    The steps are the recorded per-step messages and, with 'steps' in ``record``, the others
+    rebuilt from the checked trajectory ``traj``.
+    """
     t, dt = records["t"], node.dt_ns
     clocks = node.steps.clocks(w, {*t, t[-1] + dt}, t[-1] + dt) if "clock" in node.record else []
+    rebuilt = rebuilt_steps(node, w)
+    if rebuilt:
+        final, rows = job.data["report"]
+        made = step_messages(
+            job.rollout_id,
+            rows[:, 0],
+            np.asarray(t, np.int64),
+            traj.x[0],
+            traj.v[0],
+            traj.a[0],
+            traj.K[0],
+            traj.x_ref[0],
+            keys=rebuilt,
+        )
+        records = {**records, **made}
     return rollout_records(
         [(w.topics["policy"], job.data["sent"][0]), (w.topics["start"], job.data["sent"][1])],
         t,
-        [(w.topics[k], records[k]) for k in w.recorded],
+        [(w.topics[k], records[k]) for k, _, _ in WORKER_TOPICS if k in records],
         clocks,
         w.clock_topic,
         (w.topics["done"], job.data["done"]),

@@ -226,7 +226,7 @@ class LearnerNode(Node):
             self._advance(evaluation=told)
         if self.p.record_bags:
             w = self.workers[job.worker]
-            self.rec.write(job.epoch, rollout_bag_records(self, w, job, records))
+            self.rec.write(job.epoch, rollout_bag_records(self, w, job, traj, records))
         if job.index < 0:
             for ep in self.book.finalizable():
                 finalize_epoch(self, ep)

@@ -19,9 +19,10 @@ _STALL = (
 )
 _RECORD = (
     f"what to record, from {list(RECORDABLE)}: 'rollout' (policy, start and the rollout/done "
-    "trajectory) is always recorded; the others are per-step topics, subscribed to, checked "
-    "against the trajectory and written to the bags. Without stiffness and desired, K_t and x_d "
-    "are the policy's"
+    "trajectory) is always recorded; 'steps' writes each step's state, command, stiffness and "
+    "desired message rebuilt from the checked trajectory; the others are per-step topics, "
+    "subscribed to, checked against the trajectory and written to the bags. Without stiffness "
+    "and desired, K_t and x_d are the policy's"
 )
 _TRUST = (
     "record only messages whose publisher is the simulator or controller of a worker namespace "

@@ -95,9 +95,9 @@ class SlotTemplate:
 def _templates(n_dof: int) -> dict[str, SlotTemplate]:
     D = n_dof
     state, command, stiffness, point = (
-        make_state_msg(),
+        make_state_msg(n_dof),
         make_command_msg(),
-        make_stiffness_msg(),
+        make_stiffness_msg(n_dof),
         make_point_msg(),
     )
     return {
