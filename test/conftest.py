@@ -11,7 +11,7 @@ tools) only the test files that need none of them are collected.
 import importlib.util
 from pathlib import Path
 
-NEEDS_NO_ROS = ("test_core_*.py", "test_run_files.py")
+NEEDS_NO_ROS = ("test_core_*.py", "test_run_files.py", "test_worker_machines.py")
 
 if importlib.util.find_spec("rclpy") is None:
     _here = Path(__file__).parent

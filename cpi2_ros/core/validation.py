@@ -12,7 +12,6 @@ from typing import Mapping
 
 import numpy as np
 
-from .dynamics import field_force_xy
 from .spd import eigenvalue_range
 
 STRUCTURE_KEYS = {
@@ -71,8 +70,9 @@ def _finite(category: str, name: str, a: np.ndarray) -> None:
 
 
 def param_shapes(kind: str, n_dof: int) -> dict[str, tuple[int, ...]]:
-    """The per-basis shapes of a policy's parameter fields in :math:`D` dimensions
-    (:data:`PARAM_SHAPES` is the plane's).
+    """Return the per-basis shapes of a policy's fields in :math:`D` dimensions.
+
+    :data:`PARAM_SHAPES` is the plane's.
     """
     if kind == "cdmp":
         return {"mu": (n_dof,), "K": (n_dof, n_dof)}
@@ -83,7 +83,7 @@ MAX_DOF = 64  # a sanity bound on D in a policy message (the graph carries far f
 
 
 def _policy_dof(kind: str, fields: Mapping[str, np.ndarray], n_dof: int | None) -> int:
-    """:math:`D` of a policy message: a C-DMP's from its attractors' shape, a DMP's from its start."""
+    """Return :math:`D` of a policy: a C-DMP's from its attractors, a DMP's from its start."""
     if kind == "cdmp":
         mu = np.asarray(fields["mu"])
         D = mu.shape[-1] if mu.ndim == 2 else -1
@@ -98,7 +98,7 @@ def _policy_dof(kind: str, fields: Mapping[str, np.ndarray], n_dof: int | None) 
 
 
 def _structure(kind: str, fields: Mapping[str, np.ndarray], D: int, bounds: Bounds) -> dict:
-    """The checked structure numbers of a policy message."""
+    """Return the checked structure numbers of a policy message."""
     st: dict = {}
     for key in STRUCTURE_KEYS[kind]:
         v = np.asarray(fields[key], float).ravel()
@@ -139,8 +139,13 @@ def _structure(kind: str, fields: Mapping[str, np.ndarray], D: int, bounds: Boun
     return st
 
 
-def _check_stiffness(kind: str, params: Mapping[str, np.ndarray], P: int, bounds: Bounds) -> None:
-    """Every :math:`K_j` symmetric positive semi-definite (a DMP's gains >= 0) and within the bound."""
+def _check_stiffness(kind: str, params: Mapping[str, np.ndarray], P: int, bounds: Bounds) -> float:
+    """Check every :math:`K_j`: symmetric positive semi-definite, within the bound.
+
+    A DMP's gains must be >= 0.
+
+    Returns the largest eigenvalue (gain).
+    """
     if kind == "cdmp":
         K = params["K"]
         asym = (
@@ -169,12 +174,16 @@ def _check_stiffness(kind: str, params: Mapping[str, np.ndarray], P: int, bounds
             f"stiffness {float(np.max(lam_max)):.4g} N/m exceeds the bound "
             f"{bounds.max_stiffness:.4g} N/m",
         )
+    return float(np.max(lam_max))
 
 
 def validate_policy(
     kind: str, fields: Mapping[str, np.ndarray], bounds: Bounds = Bounds(), n_dof: int | None = 2
 ) -> dict:
-    """Check a decoded policy message; return ``{"rollout_id", "structure", "params", "n_dof"}``.
+    """Check a decoded policy message; return its rollout id, structure, params, D and stiffness.
+
+    The result is ``{"rollout_id", "structure", "params", "n_dof", "stiffness"}``, ``stiffness``
+    being the largest stiffness eigenvalue or gain [N/m].
 
     Checks the layout (names and shapes, for any :math:`D`: the C-DMP's ``mu`` (P, D) and ``K``
     (P, D, D), the DMP's ``start``, ``goal`` (D), ``w`` and ``k`` (P, D)), finiteness, a positive
@@ -214,120 +223,54 @@ def validate_policy(
                 f"policy field '{name}' has shape {a.shape}, expected {(P,) + tail}",
             )
         params[name] = a
-    _check_stiffness(kind, params, P, bounds)
-    return {"rollout_id": int(rid[0]), "structure": st, "params": params, "n_dof": D}
+    stiffness = _check_stiffness(kind, params, P, bounds)
+    return {
+        "rollout_id": int(rid[0]),
+        "structure": st,
+        "params": params,
+        "n_dof": D,
+        "stiffness": stiffness,
+    }
 
 
-def validate_state(x0: float, x1: float, v0: float, v1: float, bounds: Bounds = Bounds()) -> None:
-    """A plant state (by components): finite and within the position / velocity bounds."""
-    p, v = bounds.max_position, bounds.max_velocity
-    # One chained comparison on the per-step path: NaN fails it, and so does inf below a finite bound.
-    if (
-        -p <= x0 <= p
-        and -p <= x1 <= p
-        and -v <= v0 <= v
-        and -v <= v1 <= v
-        and p < math.inf
-        and v < math.inf
-    ):
-        return
-    if not (math.isfinite(x0) and math.isfinite(x1) and math.isfinite(v0) and math.isfinite(v1)):
-        raise ValidationError(
-            "state_nonfinite", f"state holds NaN or Inf (x {[x0, x1]}, v {[v0, v1]})"
-        )
-    if max(abs(x0), abs(x1)) > bounds.max_position or max(abs(v0), abs(v1)) > bounds.max_velocity:
-        raise ValidationError("state_range", f"state out of range (x {[x0, x1]}, v {[v0, v1]})")
+def validate_state(x, v, bounds: Bounds = Bounds()) -> None:
+    r"""Check a plant state :math:`x, \dot x`: finite and within the position / velocity bounds.
+
+    ``x`` and ``v`` are sequences of :math:`D` numbers.
+    """
+    p, w = bounds.max_position, bounds.max_velocity
+    # The per-step path: chained comparisons, which NaN fails, and inf below a finite bound.
+    if p < math.inf and w < math.inf:
+        for c in x:
+            if not -p <= c <= p:
+                break
+        else:
+            for c in v:
+                if not -w <= c <= w:
+                    break
+            else:
+                return
+    xs, vs = [float(c) for c in x], [float(c) for c in v]
+    if not all(math.isfinite(c) for c in xs + vs):
+        raise ValidationError("state_nonfinite", f"state holds NaN or Inf (x {xs}, v {vs})")
+    if max(map(abs, xs)) > p or max(map(abs, vs)) > w:
+        raise ValidationError("state_range", f"state out of range (x {xs}, v {vs})")
 
 
-def validate_command(a0: float, a1: float, bounds: Bounds = Bounds()) -> None:
-    """A commanded acceleration (by components): finite and within ``max_acceleration``."""
+def validate_command(a, bounds: Bounds = Bounds()) -> None:
+    r"""Check a commanded acceleration :math:`\ddot x_{t,d}`: finite, within ``max_acceleration``.
+
+    ``a`` is a sequence of :math:`D` numbers.
+    """
     m = bounds.max_acceleration
-    if -m <= a0 <= m and -m <= a1 <= m and m < math.inf:
-        return
-    if not (math.isfinite(a0) and math.isfinite(a1)):
-        raise ValidationError("command_nonfinite", f"command {[a0, a1]} holds NaN or Inf")
-    if max(abs(a0), abs(a1)) > bounds.max_acceleration:
-        raise ValidationError(
-            "command_range", f"command {[a0, a1]} exceeds {bounds.max_acceleration:.4g}"
-        )
-
-
-# ---------------------------------------------------------------- the nodes' per-step paths
-# Each is the sequence of calls it names, written out: a node pays one Python call per step
-# instead of three.  An input outside the bounds still goes through the validators above, and
-# the arithmetic is that of impedance_command_xy / point_mass_step_xy term for term; a test
-# checks both (the same outcome, message and floats, bit for bit).  In the running lockstep
-# loop, with cold caches at every hand-over, the extra frames cost more than in-process.
-
-
-def checked_impedance_command(
-    row, kappa: float, x0: float, x1: float, v0: float, v1: float, bounds: Bounds = Bounds()
-) -> tuple[float, float]:
-    """``validate_state``, :func:`~cpi2_ros.core.dynamics.impedance_command_xy` of ``row``
-    (:math:`K_t` row-major, :math:`x_{t,d}`, :math:`\\dot x_{t,d}`) and ``validate_command``:
-    the controller's step.  Returns the commanded acceleration; raises :class:`ValidationError`.
-    """
-    p, v, m = bounds.max_position, bounds.max_velocity, bounds.max_acceleration
-    if not (
-        -p <= x0 <= p
-        and -p <= x1 <= p
-        and -v <= v0 <= v
-        and -v <= v1 <= v
-        and p < math.inf
-        and v < math.inf
-    ):
-        validate_state(x0, x1, v0, v1, bounds)
-    K00, K01, K10, K11, xr0, xr1, vr0, vr1 = row
-    e0 = xr0 - x0  # impedance_command_xy's expressions, written out (see the section comment)
-    e1 = xr1 - x1
-    a0 = (K00 * e0 + K01 * e1) + kappa * (vr0 - v0)
-    a1 = (K10 * e0 + K11 * e1) + kappa * (vr1 - v1)
-    if not (-m <= a0 <= m and -m <= a1 <= m and m < math.inf):
-        validate_command(a0, a1, bounds)
-    return a0, a1
-
-
-def checked_point_mass_step(
-    mdt,
-    x0: float,
-    x1: float,
-    v0: float,
-    v1: float,
-    a0: float,
-    a1: float,
-    bounds: Bounds = Bounds(),
-) -> tuple[float, float, float, float]:
-    """``validate_command``, :func:`~cpi2_ros.core.dynamics.point_mass_step_xy` with
-    ``mdt = (mass, damping, dt)`` and ``validate_state`` of the result: the simulator's step.
-
-    ``mdt = (mass, damping, dt, field)`` adds the force of a force field, ``field`` being
-    :attr:`~cpi2_ros.core.dynamics.ForceField.params` (:func:`~cpi2_ros.core.dynamics.field_force_xy`
-    at the current position).  Returns the next ``x0, x1, v0, v1``; raises :class:`ValidationError`
-    (category ``command_*`` for the command, ``state_*`` for the state it leads to).
-    """
-    p, v, m = bounds.max_position, bounds.max_velocity, bounds.max_acceleration
-    if not (-m <= a0 <= m and -m <= a1 <= m and m < math.inf):
-        validate_command(a0, a1, bounds)
-    if len(mdt) == 3:
-        mass, d, dt = mdt
-        f0 = f1 = 0.0
-    else:
-        mass, d, dt, field = mdt
-        f0, f1 = field_force_xy(field, x0, x1)
-    u0 = (
-        mass * a0 + d * v0
-    )  # point_mass_step_xy's expressions, written out (see the section comment)
-    u1 = mass * a1 + d * v1
-    w0 = v0 + dt * ((u0 - d * v0 + f0) / mass)
-    w1 = v1 + dt * ((u1 - d * v1 + f1) / mass)
-    y0, y1 = x0 + dt * w0, x1 + dt * w1
-    if not (
-        -p <= y0 <= p
-        and -p <= y1 <= p
-        and -v <= w0 <= v
-        and -v <= w1 <= v
-        and p < math.inf
-        and v < math.inf
-    ):
-        validate_state(y0, y1, w0, w1, bounds)
-    return y0, y1, w0, w1
+    if m < math.inf:
+        for c in a:
+            if not -m <= c <= m:
+                break
+        else:
+            return
+    got = [float(c) for c in a]
+    if not all(math.isfinite(c) for c in got):
+        raise ValidationError("command_nonfinite", f"command {got} holds NaN or Inf")
+    if max(map(abs, got)) > m:
+        raise ValidationError("command_range", f"command {got} exceeds {m:.4g}")

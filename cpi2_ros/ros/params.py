@@ -44,7 +44,7 @@ def declare(
 
 
 def declare_step_reliability(node: Node) -> str:
-    """The ``step_reliability`` parameter of a node that publishes per-step topics (checked)."""
+    """Declare the ``step_reliability`` of a node that publishes per-step topics (checked)."""
     value = declare(
         node,
         "step_reliability",
@@ -59,6 +59,27 @@ def declare_step_reliability(node: Node) -> str:
             f"got {value!r}"
         )
     return value
+
+
+def declare_n_dof(node: Node) -> int:
+    """Declare the read-only ``n_dof``, :math:`D` (the launcher's: the length of the settings' x0).
+
+    At most 3: a command is a geometry_msgs/AccelStamped.
+    """
+    return declare(
+        node,
+        "n_dof",
+        2,
+        "D, the dimension of positions, commands and policies",
+        low=1,
+        high=3,
+        read_only=True,
+    )
+
+
+def dof_keywords(D: int) -> dict:
+    """Return the ``n_dof`` keyword for message helpers that cannot infer :math:`D` (D = 2: {})."""
+    return {} if D == 2 else {"n_dof": D}
 
 
 def reject_changes_while(node: Node, busy: Callable[[], bool], names: Sequence[str]) -> None:
