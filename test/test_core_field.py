@@ -10,7 +10,9 @@ from cpi2_ros.core import engine
 from cpi2_ros.core.dynamics import ForceField, PointMass, field_force_xy, point_mass_step_xy
 from cpi2_ros.core.engine import plant_from_settings
 from cpi2_ros.core.settings import load_settings
-from cpi2_ros.core.validation import Bounds, checked_point_mass_step
+from cpi2_ros.core.validation import Bounds
+from cpi2_ros.graph.rollout_guard import start_record
+from cpi2_ros.graph.simulator import SimulatorMachine
 
 F = st.floats(-3.0, 3.0)
 
@@ -64,20 +66,19 @@ def test_field_force_is_the_documented_formula(field, x0, x1):
 def test_simulator_step_with_field_is_the_core_step_bit_for_bit(
     field, m, d, x0, x1, v0, v1, a0, a1
 ):
-    """The simulator node's step (mdt with the field) = point_mass_step_xy with field_force_xy = PointMass.step."""
+    """The simulator's step = point_mass_step_xy with field_force_xy = PointMass.step."""
     dt = 0.002
     f0, f1 = field_force_xy(field.params, x0, x1)
     want = point_mass_step_xy(m, d, dt, x0, x1, v0, v1, a0, a1, f0, f1)
-    got = checked_point_mass_step(
-        (m, d, dt, field.params),
-        x0,
-        x1,
-        v0,
-        v1,
-        a0,
-        a1,
+    sim = SimulatorMachine(
+        PointMass(m, d, dt, field),
+        [0.0, 0.0],
+        [0.0, 0.0],
         Bounds(max_position=1e9, max_velocity=1e9),
     )
+    sim.start(start_record(0, 1, 2, 0, 0))
+    sim.xv = (x0, x1, v0, v1)
+    got = sim.command(sim.t_ns, [a0, a1])
     assert got == want
     xn, vn = PointMass(m, d, dt, field).step(
         np.array([x0, x1]), np.array([v0, v1]), np.array([a0, a1])

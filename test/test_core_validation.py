@@ -1,22 +1,17 @@
-"""The per-step validators: every value the fast path accepts is finite and in range, and every
-refusal names its category.
+"""The per-step validators, in any dimension D.
+
+Every value the fast path accepts is finite and in range, and every refusal names its category.
 """
 
 import math
 
+import numpy as np
+
 import pytest
-from hypothesis import example, given
+from hypothesis import given
 from hypothesis import strategies as st
 
-from cpi2_ros.core.dynamics import impedance_command_xy, point_mass_step_xy
-from cpi2_ros.core.validation import (
-    Bounds,
-    ValidationError,
-    checked_impedance_command,
-    checked_point_mass_step,
-    validate_command,
-    validate_state,
-)
+from cpi2_ros.core.validation import Bounds, ValidationError, validate_command, validate_state
 
 SPECIAL = st.sampled_from([math.nan, math.inf, -math.inf, 0.0, -0.0, 1e308, -1e308, 5e-324])
 VALUES = st.one_of(st.floats(allow_nan=True, allow_infinity=True), SPECIAL)
@@ -45,14 +40,14 @@ def _outcome(fn, *args):
 
 @given(VALUES, VALUES, BOUNDS)
 def test_validate_command_decides_like_the_definition(a0, a1, m):
-    assert _outcome(validate_command, a0, a1, Bounds(max_acceleration=m)) == _reference_command(
+    assert _outcome(validate_command, (a0, a1), Bounds(max_acceleration=m)) == _reference_command(
         a0, a1, m
     )
 
 
 @given(VALUES, VALUES, VALUES, VALUES, BOUNDS, BOUNDS)
 def test_validate_state_decides_like_the_definition(x0, x1, v0, v1, p, v):
-    got = _outcome(validate_state, x0, x1, v0, v1, Bounds(max_position=p, max_velocity=v))
+    got = _outcome(validate_state, (x0, x1), (v0, v1), Bounds(max_position=p, max_velocity=v))
     assert got == _reference_state(x0, x1, v0, v1, p, v)
 
 
@@ -66,122 +61,66 @@ def test_validate_state_decides_like_the_definition(x0, x1, v0, v1, p, v):
     ],
 )
 def test_validate_command_cases(a, category):
-    assert _outcome(validate_command, *a, Bounds(max_acceleration=1e5)) == category
+    assert _outcome(validate_command, a, Bounds(max_acceleration=1e5)) == category
 
 
-# The nodes' one-call steps must decide, compute and word their refusals exactly as the three
-# calls they stand for.
-STATE_VALUES = st.one_of(st.floats(-200.0, 200.0), SPECIAL)
-ROWS = st.lists(st.one_of(st.floats(-1e3, 1e3), SPECIAL), min_size=8, max_size=8)
+# In D dimensions the validators decide component by component, as in the plane.
+@given(st.integers(1, 4), st.data(), BOUNDS, BOUNDS)
+def test_the_validators_decide_like_the_definition_in_any_dimension(D, data, p, v):
+    x, w = (data.draw(st.lists(VALUES, min_size=D, max_size=D)) for _ in range(2))
+    a = data.draw(st.lists(VALUES, min_size=D, max_size=D))
+    b = Bounds(max_position=p, max_velocity=v, max_acceleration=p)
+    comps = x + w
+    want = (
+        "state_nonfinite"
+        if not all(math.isfinite(c) for c in comps)
+        else "state_range"
+        if max(map(abs, x)) > p or max(map(abs, w)) > v
+        else None
+    )
+    assert _outcome(validate_state, x, w, b) == want
+    want = (
+        "command_nonfinite"
+        if not all(math.isfinite(c) for c in a)
+        else "command_range"
+        if max(map(abs, a)) > p
+        else None
+    )
+    assert _outcome(validate_command, a, b) == want
 
 
-def _result(fn, *args):
+def _reason(fn, *args):
     try:
-        return "ok", fn(*args)
+        fn(*args)
     except ValidationError as exc:
-        return exc.category, str(exc)
-
-
-def _three_calls_controller(row, kappa, x0, x1, v0, v1, b):
-    validate_state(x0, x1, v0, v1, b)
-    a0, a1 = impedance_command_xy(*row, kappa, x0, x1, v0, v1)
-    validate_command(a0, a1, b)
-    return a0, a1
-
-
-def _three_calls_simulator(mdt, x0, x1, v0, v1, a0, a1, b):
-    validate_command(a0, a1, b)
-    y = point_mass_step_xy(*mdt, x0, x1, v0, v1, a0, a1)
-    validate_state(*y, b)
-    return y
-
-
-def _same(got, want):
-    if got[0] != "ok" or want[0] != "ok":
-        return got == want
-    return all(g == w or (math.isnan(g) and math.isnan(w)) for g, w in zip(got[1], want[1]))
-
-
-@given(
-    ROWS,
-    st.floats(0.0, 100.0),
-    STATE_VALUES,
-    STATE_VALUES,
-    STATE_VALUES,
-    STATE_VALUES,
-    BOUNDS,
-    BOUNDS,
-    BOUNDS,
-)
-@example(
-    [1.0] * 8, 1.0, math.inf, 0.0, 0.0, 0.0, math.inf, math.inf, math.inf
-)  # unbounded: inf still refused
-@example([math.inf] + [1.0] * 7, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 1.0, math.inf)
-def test_checked_impedance_command_is_the_three_calls(row, kappa, x0, x1, v0, v1, p, v, m):
-    b = Bounds(max_position=p, max_velocity=v, max_acceleration=m)
-    got = _result(checked_impedance_command, row, kappa, x0, x1, v0, v1, b)
-    assert _same(got, _result(_three_calls_controller, row, kappa, x0, x1, v0, v1, b))
-
-
-@given(
-    STATE_VALUES, STATE_VALUES, STATE_VALUES, STATE_VALUES, VALUES, VALUES, BOUNDS, BOUNDS, BOUNDS
-)
-@example(
-    math.inf, 0.0, 0.0, 0.0, 0.0, 0.0, math.inf, math.inf, math.inf
-)  # unbounded: inf still refused
-@example(0.0, 0.0, 0.0, 0.0, math.inf, 0.0, 1.0, 1.0, math.inf)
-def test_checked_point_mass_step_is_the_three_calls(x0, x1, v0, v1, a0, a1, p, v, m):
-    b = Bounds(max_position=p, max_velocity=v, max_acceleration=m)
-    mdt = (1.0, 1.0, 0.002)
-    got = _result(checked_point_mass_step, mdt, x0, x1, v0, v1, a0, a1, b)
-    assert _same(got, _result(_three_calls_simulator, mdt, x0, x1, v0, v1, a0, a1, b))
+        return str(exc)
+    return None
 
 
 @pytest.mark.parametrize(
-    "a, category",
+    "args, reason",
     [
-        ((math.nan, 0.0), "command_nonfinite"),
-        ((0.0, 2e5), "command_range"),
-        ((1e4, 0.0), "state_range"),
+        (((math.nan, 0.0), (0.0, 1.0)), "state holds NaN or Inf (x [nan, 0.0], v [0.0, 1.0])"),
+        (((200.0, 0.0), (0.0, 1.0)), "state out of range (x [200.0, 0.0], v [0.0, 1.0])"),
+        (((0.5,), (2e3,)), "state out of range (x [0.5], v [2000.0])"),
+        (((0.0, 0.0, -1e3), (0.0, 0.0, 0.0)), "state out of range (x [0.0, 0.0, -1000.0], v"),
     ],
 )
-def test_checked_point_mass_step_names_what_failed(a, category):
-    # 1e4 m/s^2 for one 2 ms step: 20 m/s, beyond a 10 m/s bound; the others never reach the plant
-    b = Bounds(max_velocity=10.0)
-    assert (
-        _result(checked_point_mass_step, (1.0, 0.0, 0.002), 0.0, 0.0, 0.0, 0.0, *a, b)[0]
-        == category
-    )
+def test_state_refusals_say_what_the_state_was(args, reason):
+    """The plane's wording, the same for any D; numpy scalars print as plain numbers."""
+    assert _reason(validate_state, *args, Bounds()).startswith(reason)
+    as_numpy = tuple(np.asarray(c, float) for c in args)
+    assert _reason(validate_state, *as_numpy, Bounds()).startswith(reason)
 
 
-FINITE = st.floats(-10.0, 10.0)
-
-
-@given(
-    st.lists(st.floats(-1e3, 1e3), min_size=8, max_size=8),
-    st.floats(0.0, 100.0),
-    FINITE,
-    FINITE,
-    FINITE,
-    FINITE,
+@pytest.mark.parametrize(
+    "a, reason",
+    [
+        ((math.inf, 0.0), "command [inf, 0.0] holds NaN or Inf"),
+        ((0.0, -2e5), "command [0.0, -200000.0] exceeds 1e+05"),
+        ((3e5,), "command [300000.0] exceeds 1e+05"),
+    ],
 )
-def test_checked_impedance_command_computes_eq_1_bit_for_bit(row, kappa, x0, x1, v0, v1):
-    """In range, the written-out law must give impedance_command_xy's floats exactly."""
-    got = checked_impedance_command(row, kappa, x0, x1, v0, v1, Bounds(max_acceleration=1e12))
-    assert got == impedance_command_xy(*row, kappa, x0, x1, v0, v1)
-
-
-@given(
-    st.floats(0.01, 100.0),
-    st.floats(0.0, 100.0),
-    st.floats(1e-4, 0.01),
-    FINITE,
-    FINITE,
-    FINITE,
-    FINITE,
-    st.floats(-1e3, 1e3),
-    st.floats(-1e3, 1e3),
-)
-def test_checked_point_mass_step_integrates_bit_for_bit(m, d, dt, x0, x1, v0, v1, a0, a1):
-    got = checked_point_mass_step((m, d, dt), x0, x1, v0, v1, a0, a1)
-    assert got == point_mass_step_xy(m, d, dt, x0, x1, v0, v1, a0, a1)
+def test_command_refusals_say_what_the_command_was(a, reason):
+    assert _reason(validate_command, a, Bounds()) == reason
+    assert _reason(validate_command, np.asarray(a), Bounds()) == reason

@@ -495,7 +495,7 @@ def test_fuzzer_never_sends_a_message_a_correct_graph_could_accept():
                 if awaited <= stamp <= awaited + 40 * 2_000_000:
                     a = (msg.accel.linear.x, msg.accel.linear.y)
                     try:
-                        validate_command(*a, Bounds())
+                        validate_command(a, Bounds())
                     except ValidationError:
                         continue
                     raise AssertionError(f"{category}: a valid command {a} for the awaited stamp")
@@ -510,7 +510,7 @@ def test_fuzzer_never_sends_a_message_a_correct_graph_could_accept():
                     if not math.isfinite(d[2]) or abs(d[2]) > 1e12:
                         continue
                     try:
-                        validate_state(*d[3:7], Bounds())
+                        validate_state(d[3:5], d[5:7], Bounds())
                     except ValidationError:
                         continue
                     raise AssertionError(f"{category}: an acceptable state {d}")

@@ -387,7 +387,7 @@ def test_simulator_node_field_is_the_core_plant(tmp_path):
 
     from cpi2_ros.core.engine import plant_from_settings
     from cpi2_ros.core.settings import load_settings
-    from cpi2_ros.core.validation import checked_point_mass_step
+    from cpi2_ros.graph.rollout_guard import start_record
     from cpi2_ros.ros.launcher import worker_commands
     from cpi2_ros.ros.simulator_node import SimulatorNode
 
@@ -403,8 +403,11 @@ def test_simulator_node_field_is_the_core_plant(tmp_path):
         assert node.field is not None and node.field.params == core.field.params
         rng = np.random.default_rng(0)
         x, v = np.array([0.9, 0.93]), np.zeros(2)
+        token = node.get_parameter("run_token").value
+        assert node.machine.start(start_record(token, 1, 1000, 0, 0))[-1][0] == "state"
         for a in rng.normal(0, 20, (200, 2)):
-            got = checked_point_mass_step(node._mdt, *x, *v, *a, node.bounds)
+            node.machine.xv = (*x, *v)
+            got = node.machine.command(node.machine.t_ns, list(a))
             xn, vn = core.step(x, v, a)
             assert list(got) == [*xn, *vn]
             x, v = xn, vn

@@ -67,25 +67,30 @@ def _answer(node, steps):
     """Answer the simulator's last ``steps`` states with zero commands."""
     cmd = make_command_msg()
     for _ in range(steps):
-        node.on_command(serialize_message(fill_command(cmd, node.t_ns, (0.5, -0.5))))
+        node.on_command(serialize_message(fill_command(cmd, node.machine.t_ns, (0.5, -0.5))))
 
 
 def test_queued_start_waits_for_the_running_rollout(sim):
     _start(sim, 1, queue=1)  # idle: queued or not, it starts at once
-    assert sim.active and sim.rollout_id == 1 and len(sim.out["state"]) == 1
+    assert sim.machine.active and sim.machine.rollout_id == 1 and len(sim.out["state"]) == 1
     _answer(sim, 2)
     _start(sim, 2, queue=1)
-    assert sim.rollout_id == 1 and sim.step == 2  # still rollout 1
+    assert sim.machine.rollout_id == 1 and sim.machine.step == 2  # still rollout 1
     _answer(sim, N - 2)
     done = [parse_done(m) for m in sim.out["done"]]
     assert [(r, s, len(rows)) for r, s, _, rows in done] == [(1, 0, N)]
-    assert sim.active and sim.rollout_id == 2 and sim.step == 0  # started by the end of rollout 1
+    assert (
+        sim.machine.active and sim.machine.rollout_id == 2 and sim.machine.step == 0
+    )  # started by the end of rollout 1
     last = sim.out["state"][-1].data
     assert (
         list(last[:2]) == [2.0, 0.0] and last[2] * NS > done[0][3][-1, 0] * NS
     )  # state 0, later in sim time
     _answer(sim, N)
-    assert [parse_done(m)[:2] for m in sim.out["done"]] == [(1, 0), (2, 0)] and not sim.active
+    assert [parse_done(m)[:2] for m in sim.out["done"]] == [
+        (1, 0),
+        (2, 0),
+    ] and not sim.machine.active
 
 
 def test_a_start_now_aborts_and_drops_the_queued_one(sim):
@@ -93,15 +98,15 @@ def test_a_start_now_aborts_and_drops_the_queued_one(sim):
     _start(sim, 2, queue=1)
     _start(sim, 3, queue=0)
     assert [parse_done(m)[:2] for m in sim.out["done"]] == [(1, 3)]  # rollout 1 aborted
-    assert sim.rollout_id == 3
+    assert sim.machine.rollout_id == 3
     _answer(sim, N)
     assert [parse_done(m)[0] for m in sim.out["done"]] == [1, 3]  # rollout 2 never ran
-    assert not sim.active
+    assert not sim.machine.active
 
 
 def test_a_bad_queue_flag_is_refused(sim):
     _start(sim, 1, queue=2)
-    assert not sim.active and sim.diag.counts.get("start_layout") == 1
+    assert not sim.machine.active and sim.diag.counts.get("start_layout") == 1
 
 
 def _mutations(record):
@@ -126,38 +131,51 @@ def test_a_changed_copy_of_a_start_aborts_nothing(sim):
         copies = [d for _, d in _mutations(captured)] + [list(start_record(0, 5, N, 0, queue))]
         for d in copies:
             sim.on_start(serialize_message(UInt64MultiArray(data=d)))
-            assert sim.active and sim.rollout_id == 5 and sim.step == 2 and sim._queued is None, d
+            assert (
+                sim.machine.active
+                and sim.machine.rollout_id == 5
+                and sim.machine.step == 2
+                and sim.machine.queued is None
+            ), d
     assert sim.out["done"] == [] and sum(sim.diag.counts.values()) == 2 * (3 * 6 + 1)
     assert set(sim.diag.counts) <= {"start_check", "start_stale", "start_layout"}, sim.diag.counts
     # a stalled rollout gives way to other valid starts, not to a copy of its own or a changed layout
     sim._check_stall()
     sim._check_stall()
-    assert sim._stalled
+    assert sim.machine.stalled
     own = UInt64MultiArray(data=start_record(0, 5, N, 0, 0))
     offset = UInt64MultiArray(data=start_record(0, 4, N, 0, 0))
     offset.layout.data_offset = 1
     for m in (own, offset):
         sim.on_start(serialize_message(m))
-        assert sim.active and sim.rollout_id == 5 and sim.out["done"] == []
+        assert sim.machine.active and sim.machine.rollout_id == 5 and sim.out["done"] == []
     _answer(sim, 1)
     _start(sim, 6, queue=1)  # the learner's own start is taken
-    assert sim._queued == (6, N, 0)
+    assert sim.machine.queued == (6, N, 0)
 
 
 def test_starts_must_carry_newer_rollout_ids(sim):
     _start(sim, 3)
     _start(sim, 2)  # an older id: no abort
     _start(sim, 3, queue=1)
-    assert sim.rollout_id == 3 and sim._queued is None and sim.diag.counts == {"start_stale": 2}
+    assert (
+        sim.machine.rollout_id == 3
+        and sim.machine.queued is None
+        and sim.diag.counts == {"start_stale": 2}
+    )
     _start(sim, 4, queue=1)
     _start(sim, 4)  # a copy of the queued one
-    assert sim.rollout_id == 3 and sim._queued[0] == 4 and sim.diag.counts["start_stale"] == 3
+    assert (
+        sim.machine.rollout_id == 3
+        and sim.machine.queued[0] == 4
+        and sim.diag.counts["start_stale"] == 3
+    )
     _answer(sim, N)
-    assert sim.rollout_id == 4 and sim.active
+    assert sim.machine.rollout_id == 4 and sim.machine.active
     _answer(sim, N)
-    assert not sim.active
+    assert not sim.machine.active
     _start(sim, 1)  # idle: any id whose check holds (a resumed learner counts from its checkpoint)
-    assert sim.active and sim.rollout_id == 1
+    assert sim.machine.active and sim.machine.rollout_id == 1
 
 
 def test_a_changed_copy_of_a_policy_is_refused(ctl):
@@ -175,7 +193,7 @@ def test_a_changed_copy_of_a_policy_is_refused(ctl):
         m = deserialize_message(good, msg_type)
         m.data[j] = np.nextafter(m.data[j], np.inf)
         ctl.on_policy(serialize_message(m))
-    assert ctl.schedule is None and ctl._upcoming == {}
+    assert ctl.machine.schedule is None and ctl.machine.upcoming == {}
     assert sum(ctl.diag.counts.values()) == n and set(ctl.diag.counts) <= {
         "policy_check",
         "policy_token",
@@ -230,7 +248,7 @@ def test_controller_keeps_a_later_policy_until_its_first_state(ctl):
     assert ctl.rollout_id == 1 and len(ctl.out) == n and ctl.diag.counts == {}
     t0 = 2_000_000 * (n + 2)
     state(3, 0, t0)  # the simulator skipped rollout 2 (it was re-run elsewhere): 3 takes over
-    assert ctl.rollout_id == 3 and len(ctl.out) == n + 1 and 2 not in ctl._upcoming
+    assert ctl.rollout_id == 3 and len(ctl.out) == n + 1 and 2 not in ctl.machine.upcoming
     # the command follows policy 3's own schedule
     sch = session.policy.schedules((session.learner.mean[0] * 0.8)[None])
     K, xr = sch.K[0, 0], sch.x_ref[0, 0]
@@ -266,7 +284,7 @@ def test_a_policy_after_the_handed_over_one_does_not_overtake_it(ctl):
     ctl.on_policy(_policy_bytes(session, 3, scale=0.8))  # rollout 1 is over, 2 has not begun
     state(2, 0, 2_000_000 * (n + 2))
     assert ctl.rollout_id == 2 and len(ctl.out) == n + 1 and ctl.diag.counts == {}
-    assert 3 in ctl._upcoming
+    assert 3 in ctl.machine.upcoming
 
 
 def test_a_state_copy_with_another_rollout_id_does_not_move_the_controller_on(ctl):
@@ -296,7 +314,7 @@ def test_a_state_copy_with_another_rollout_id_does_not_move_the_controller_on(ct
         (9, 0, 4_000_000),
     ):
         state(rid, step, t)
-        assert ctl.rollout_id == 1 and ctl._pending_state is None, (rid, step, t)
+        assert ctl.rollout_id == 1 and ctl.machine.pending is None, (rid, step, t)
     assert ctl.diag.counts == {"state_order": 4} and len(ctl.out) == 2
     state(1, 2, 6_000_000)
     assert ctl.rollout_id == 1 and len(ctl.out) == 3  # rollout 1 goes on
@@ -309,21 +327,21 @@ def test_a_state_without_an_answer_is_sent_again(sim):
     yet): after about resend_s without a command the simulator sends the same state again.
     """
     sim._check_stall()
-    assert sim.out["state"] == [] and sim.resends == 0  # idle: nothing to resend
+    assert sim.out["state"] == [] and sim.machine.resends == 0  # idle: nothing to resend
     _start(sim, 1)
     first = list(sim.out["state"][-1].data)
     sim._check_stall()  # the first tick only notes where the rollout is
     assert len(sim.out["state"]) == 1
     sim._check_stall()  # no progress since the last tick: resend
-    assert len(sim.out["state"]) == 2 and sim.resends == 1
+    assert len(sim.out["state"]) == 2 and sim.machine.resends == 1
     assert list(sim.out["state"][-1].data) == first
     _answer(sim, 1)  # progress: the next tick does not resend
     sim._check_stall()
-    assert len(sim.out["state"]) == 3 and sim.resends == 1
+    assert len(sim.out["state"]) == 3 and sim.machine.resends == 1
     _answer(sim, N - 1)
     sim._check_stall()
     sim._check_stall()
-    assert not sim.active and sim.resends == 1 and len(sim.out["done"]) == 1
+    assert not sim.machine.active and sim.machine.resends == 1 and len(sim.out["done"]) == 1
 
 
 def test_controller_answers_a_resent_state_again(ros):
@@ -430,19 +448,19 @@ def test_a_stalled_rollout_gives_way_to_any_valid_start(sim):
     """
     _start(sim, 10**9)
     _start(sim, 7)
-    assert sim.rollout_id == 10**9 and sim.diag.counts == {"start_stale": 1}
+    assert sim.machine.rollout_id == 10**9 and sim.diag.counts == {"start_stale": 1}
     sim._check_stall()
     sim._check_stall()  # no command for two ticks: the state goes out again
-    assert sim.resends == 1
+    assert sim.machine.resends == 1
     _start(sim, 7)
     assert (
-        sim.rollout_id == 7
-        and sim.step == 0
+        sim.machine.rollout_id == 7
+        and sim.machine.step == 0
         and [parse_done(m)[:2] for m in sim.out["done"]] == [(10**9, 3)]
     )
     _answer(sim, 1)  # progress: ids must increase again
     _start(sim, 6)
-    assert sim.rollout_id == 7 and sim.diag.counts == {"start_stale": 2}
+    assert sim.machine.rollout_id == 7 and sim.diag.counts == {"start_stale": 2}
 
 
 def test_an_aborted_rollout_is_sent_again_at_once(ros, tmp_path):

@@ -346,15 +346,21 @@ def test_verify_senders_gives_identical_results(tmp_path):
 
 
 SKEWED_CONTROLLER = '''
+import dataclasses
 import sys
+from cpi2_ros.graph.controller import ControllerMachine
 from cpi2_ros.ros.spin import run_node
 from cpi2_ros.ros.impedance_controller_node import ImpedanceControllerNode
 
-class Skewed(ImpedanceControllerNode):
+class SkewedMachine(ControllerMachine):
     """Applies 1 % more stiffness than the policy it was sent: well-formed, in range, wrong."""
-    def _activate(self, entry):
-        rid, (rows, kappa, n), dt_ns = entry  # a row of 8 numbers per step, K_t first
-        super()._activate((rid, ([[v * 1.01 if i < 4 else v for i, v in enumerate(r)] for r in rows], kappa, n), dt_ns))
+    def _schedule(self, kind, checked):
+        s = super()._schedule(kind, checked)  # a row per step, K_t (D * D numbers) first
+        k = self.D * self.D
+        return dataclasses.replace(s, rows=[[v * 1.01 if i < k else v for i, v in enumerate(r)] for r in s.rows])
+
+class Skewed(ImpedanceControllerNode):
+    machine_class = SkewedMachine
 
 sys.exit(run_node(Skewed, sys.argv))
 '''

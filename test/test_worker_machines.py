@@ -12,13 +12,18 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from hypothesis import given
+from hypothesis import settings as hyp_settings
+from hypothesis import strategies as st
 
+from cpi2_ros.core.dynamics import ForceField, PointMass, impedance_command
 from cpi2_ros.core.engine import plant_from_settings, run_policy
+from cpi2_ros.core.laws import laws
 from cpi2_ros.core.experiment import Session
 from cpi2_ros.core.policies import policy_fields
 from cpi2_ros.core.settings import load_settings, n_dof
-from cpi2_ros.core.validation import Bounds
-from cpi2_ros.graph.controller import ControllerMachine
+from cpi2_ros.core.validation import Bounds, ValidationError, validate_command, validate_state
+from cpi2_ros.graph.controller import ControllerMachine, Schedule
 from cpi2_ros.graph.protocol import DONE_ABORTED, DONE_INVALID_STATE, DONE_OK, NS
 from cpi2_ros.graph.rollout_guard import policy_check, start_record
 from cpi2_ros.graph.simulator import SimulatorMachine
@@ -199,3 +204,82 @@ def test_controller_bounds_apply_to_the_next_policy_and_state(plane):
     ctl.set_bounds(max_acceleration=1e-9)
     assert ctl.state(1.0, 1.0, 0.004, [0.4, 0.0, 0.0, 0.0]) is None
     assert ctl.drain()[0][1] == "command_range"
+
+
+# Each machine's step is the core's law between the validators, and nothing else: the same
+# outcome, refusal and floats as the three calls, bit for bit.
+SPECIAL = st.sampled_from([math.nan, math.inf, -math.inf, 0.0, -0.0, 1e308, 5e-324])
+VALUE = st.one_of(st.floats(-200.0, 200.0), SPECIAL)
+LIMIT = st.one_of(st.floats(0.0, 1e3), st.just(math.inf))
+
+
+def _outcome(fn):
+    try:
+        return "ok", fn()
+    except ValidationError as exc:
+        return exc.category, str(exc)
+
+
+def _same(got, want):
+    if got[0] != "ok" or want[0] != "ok":
+        return got == want
+    return all(g == w or (math.isnan(g) and math.isnan(w)) for g, w in zip(got[1], want[1]))
+
+
+@hyp_settings(max_examples=300, deadline=None)
+@given(st.integers(1, 3), st.booleans(), st.data(), LIMIT, LIMIT, LIMIT)
+def test_the_simulator_step_is_the_law_between_the_validators(D, field, data, p, v, m):
+    xv = data.draw(st.lists(st.floats(-50.0, 50.0), min_size=2 * D, max_size=2 * D))
+    a = data.draw(st.lists(VALUE, min_size=D, max_size=D))
+    ff = ForceField((0.0,) * D, (1.0,) * D, 30.0, 0.1, (2.0,) + (0.0,) * D, (0.0, 5.0))
+    plant = PointMass(1.5, 0.7, 0.002, ff if field else None)
+    b = Bounds(max_position=p, max_velocity=v, max_acceleration=m)
+    sim = SimulatorMachine(plant, [0.0] * D, [0.0] * D, b)
+    sim.start(start_record(0, 1, 10, 0, 0))
+    sim.xv = tuple(xv)
+    law = laws(D)
+
+    def three_calls():
+        validate_command(a, b)
+        f = law.force(ff.params, *xv[:D]) if field else ()
+        y = law.step(1.5, 0.7, 0.002, *xv, *a, *f)
+        validate_state(y[:D], y[D:], b)
+        return y
+
+    want = _outcome(three_calls)
+    y = sim.command(sim.t_ns, a)
+    events = sim.drain()
+    got = ("ok", y) if y is not None else (events[0][1], events[0][2].split(": ", 1)[1])
+    assert _same(got, want), (got, want)
+    if want[0] == "ok" and field:  # the plant's own step (the numpy engine's) agrees
+        xn, vn = plant.step(np.array(xv[:D]), np.array(xv[D:]), np.array(a))
+        assert list(y) == [*xn, *vn]
+
+
+@hyp_settings(max_examples=300, deadline=None)
+@given(st.integers(1, 3), st.data(), st.floats(0.0, 100.0), LIMIT, LIMIT, LIMIT)
+def test_the_controller_command_is_eq_1_between_the_validators(D, data, kappa, p, v, m):
+    row = data.draw(st.lists(st.floats(-1e3, 1e3), min_size=D * D + 2 * D, max_size=D * D + 2 * D))
+    xv = data.draw(st.lists(VALUE, min_size=2 * D, max_size=2 * D))
+    b = Bounds(max_position=p, max_velocity=v, max_acceleration=m)
+    ctl = ControllerMachine(D, b)
+    ctl.schedule = Schedule(1, [row], kappa, 1, 2_000_000, 0.0)
+    ctl.rollout_id = 1
+
+    def three_calls():
+        validate_state(xv[:D], xv[D:], b)
+        a = laws(D).command(*row, kappa, *xv)
+        validate_command(a, b)
+        return a
+
+    want = _outcome(three_calls)
+    a = ctl.state(1.0, 0.0, 0.002, xv)
+    got = (
+        ("ok", a) if a is not None else (lambda e: (e[1], e[2].split(": ", 1)[1]))(ctl.drain()[0])
+    )
+    assert _same(got, want), (got, want)
+    if want[0] == "ok":  # and the array form of eq. (1), the numpy engine's
+        K = np.array(row[: D * D]).reshape(D, D)
+        xr, vr = np.array(row[D * D : D * D + D]), np.array(row[D * D + D :])
+        ref = impedance_command(K, xr, vr, kappa, np.array(xv[:D]), np.array(xv[D:]))
+        assert list(a) == ref.tolist()

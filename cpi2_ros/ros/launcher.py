@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Sequence
 
-from ..core.settings import load_settings
+from ..core.settings import load_settings, n_dof
 from ..graph.run_files import (
     DEFAULT_RECORD,
     PER_STEP,
@@ -152,8 +152,9 @@ def worker_parameters(
 
     ``several``: one of several workers, each publishing its own ``clock`` in its namespace.
     """
-    p = settings["plant"]
+    p, D = settings["plant"], n_dof(settings)  # the one source of D: the demonstration's start
     sim = {
+        "n_dof": D,
         "mass": float(p["mass"]),
         "damping": float(p["damping"]),
         "dt": float(p["dt"]),
@@ -168,6 +169,7 @@ def worker_parameters(
         )
     sim["step_reliability"] = step_reliability
     ctl = {
+        "n_dof": D,
         "max_stiffness": float(settings["policy"]["max_stiffness"]),
         "step_reliability": step_reliability,
     }
