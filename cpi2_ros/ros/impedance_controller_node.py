@@ -93,7 +93,9 @@ class ImpedanceControllerNode(Node):
             Float64MultiArray, POLICY, self.on_policy, POLICY_READER_QOS, raw=True
         )
         self.create_subscription(Float64MultiArray, STATE, self.on_state, STEP_QOS, raw=True)
-        self.get_logger().info(f"D={D}; waiting for a policy on {self.resolve_topic_name(POLICY)}")
+        self.get_logger().info(
+            f"waiting for a policy on {self.resolve_topic_name(POLICY)} (D={D})"
+        )
 
     @property
     def rollout_id(self) -> int:

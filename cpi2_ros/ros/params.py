@@ -1,14 +1,13 @@
-"""Node parameters: declared with descriptors and ranges, checked, and locked while busy."""
+"""Node parameters: declared with descriptors and ranges, and checked; D and its keyword."""
 
 from __future__ import annotations
 
-from typing import Any, Callable, Sequence
+from typing import Any
 
 from rcl_interfaces.msg import (
     FloatingPointRange,
     IntegerRange,
     ParameterDescriptor,
-    SetParametersResult,
 )
 from rclpy.node import Node
 
@@ -80,17 +79,3 @@ def declare_n_dof(node: Node) -> int:
 def dof_keywords(D: int) -> dict:
     """Return the ``n_dof`` keyword for message helpers that cannot infer :math:`D` (D = 2: {})."""
     return {} if D == 2 else {"n_dof": D}
-
-
-def reject_changes_while(node: Node, busy: Callable[[], bool], names: Sequence[str]) -> None:
-    """Refuse, with a reason, to change ``names`` while ``busy()`` (e.g. mid-rollout)."""
-
-    def check(params):
-        for p in params:
-            if p.name in names and busy():
-                return SetParametersResult(
-                    successful=False, reason=f"'{p.name}' cannot change during a rollout"
-                )
-        return SetParametersResult(successful=True)
-
-    node.add_on_set_parameters_callback(check)
