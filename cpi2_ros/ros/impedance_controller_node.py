@@ -76,7 +76,7 @@ class ImpedanceControllerNode(Node):
         self.diag = Diagnostics(self)
         self.add_on_set_parameters_callback(self._check_params)
         self.add_post_set_parameters_callback(self._apply_params)
-        kw = dof_keywords(D)
+        kw = dof_keywords(D, state_decoder, command_decoder, make_stiffness_msg)
         self._stiff, self._des = make_stiffness_msg(**kw), make_point_msg()
         # commands go out as the bytes the encoder packs: no message conversion per step
         enc = command_decoder(**kw)

@@ -2,7 +2,8 @@
 
 from __future__ import annotations
 
-from typing import Any
+import inspect
+from typing import Any, Callable
 
 from rcl_interfaces.msg import (
     FloatingPointRange,
@@ -76,6 +77,14 @@ def declare_n_dof(node: Node) -> int:
     )
 
 
-def dof_keywords(D: int) -> dict:
-    """Return the ``n_dof`` keyword for message helpers that cannot infer :math:`D` (D = 2: {})."""
-    return {} if D == 2 else {"n_dof": D}
+def dof_keywords(D: int, *helpers: Callable) -> dict:
+    """Return the ``n_dof`` keyword for message helpers that cannot infer :math:`D` (D = 2: {}).
+
+    Raises :class:`StartupError` if one of ``helpers`` takes no ``n_dof`` (carries the plane only).
+    """
+    if D == 2:
+        return {}
+    for h in helpers:
+        if "n_dof" not in inspect.signature(h).parameters:
+            raise StartupError(f"n_dof = {D}: msg_helpers' {h.__name__} carries D = 2 only")
+    return {"n_dof": D}

@@ -94,7 +94,7 @@ class SimulatorNode(Node):
         self.diag = Diagnostics(self)
         self.add_on_set_parameters_callback(self._check_params)
         self.add_post_set_parameters_callback(self._apply_params)
-        kw = dof_keywords(D)
+        self._kw = kw = dof_keywords(D, state_decoder, command_decoder, DoneDecoder)
         # state and /clock go out as the bytes the encoders pack: no message conversion per step
         self._state_pack, self._clock_pack = state_decoder(**kw).pack, clock_decoder().pack
         self._done_enc: DoneDecoder | None = None  # the report's layout for n_steps rows
@@ -210,7 +210,7 @@ class SimulatorNode(Node):
             elif kind == "done":
                 rid, status, xv, rows, n = ev[1:]
                 if self._done_enc is None or self._done_enc.steps != n:
-                    self._done_enc = DoneDecoder(n, **dof_keywords(self.D))
+                    self._done_enc = DoneDecoder(n, **self._kw)
                 self.pub_done.publish(self._done_enc.encode(rid, status, xv, rows))
             else:
                 self.diag.reject(ev[1], ev[2])
