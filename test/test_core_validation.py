@@ -124,3 +124,26 @@ def test_state_refusals_say_what_the_state_was(args, reason):
 def test_command_refusals_say_what_the_command_was(a, reason):
     assert _reason(validate_command, a, Bounds()) == reason
     assert _reason(validate_command, np.asarray(a), Bounds()) == reason
+
+
+@pytest.mark.parametrize("D", [1, 2, 3])
+def test_the_fused_steps_are_generated_from_the_laws(D):
+    """Every statement and result of the core's laws stands in the fused per-step functions."""
+    import ast
+
+    from cpi2_ros.core.laws import command_source, step_source
+    from cpi2_ros.core.validation import checked_laws, checked_step_source
+
+    fused = checked_step_source(D)
+    for law in (command_source(D), step_source(D)):
+        fn = ast.parse(law).body[0]
+        for stmt in fn.body[:-1]:
+            assert f"    {ast.unparse(stmt)}\n" in fused
+        for expr in fn.body[-1].value.elts:
+            assert f" = {ast.unparse(expr)}\n" in fused
+    command, step = checked_laws(D)
+    with pytest.raises(ValidationError, match="state holds NaN"):
+        command(*[1.0] * (D * D + 2 * D), 1.0, math.nan, *[0.0] * (2 * D - 1), Bounds())
+    with pytest.raises(ValidationError) as exc:
+        step(1.0, 1.0, 0.002, *[0.0] * (2 * D), *[2e5] * D, Bounds(), None)
+    assert exc.value.category == "command_range"

@@ -6,12 +6,15 @@ kind of fault for the diagnostics counters.  Nothing here imports ROS.
 
 from __future__ import annotations
 
+import ast
+import functools
 import math
 from dataclasses import dataclass
-from typing import Mapping
+from typing import Callable, Mapping
 
 import numpy as np
 
+from . import laws as laws_module
 from .spd import eigenvalue_range
 
 STRUCTURE_KEYS = {
@@ -274,3 +277,97 @@ def validate_command(a, bounds: Bounds = Bounds()) -> None:
         raise ValidationError("command_nonfinite", f"command {got} holds NaN or Inf")
     if max(map(abs, got)) > m:
         raise ValidationError("command_range", f"command {got} exceeds {m:.4g}")
+
+
+# ------------------------------------------------------------------ the nodes' per-step paths
+# A worker's step is a law of core.laws between two validators.  For the lockstep loop (one
+# Python call per step and node) they are fused into one function per D, generated from the
+# law's own source (its statements and result expressions, not a copy): the validators' fast
+# path becomes one chained comparison inline, and any value outside it still goes through
+# validate_state / validate_command, which raise.
+
+
+def _chain(names: list[str], bound: str) -> str:
+    return " and ".join([f"-{bound} <= {n} <= {bound}" for n in names] + [f"{bound} < _inf"])
+
+
+def _law_parts(source: str) -> tuple[ast.FunctionDef, list[ast.stmt], list[ast.expr]]:
+    fn = ast.parse(source).body[0]
+    assert isinstance(fn, ast.FunctionDef) and isinstance(fn.body[-1], ast.Return)
+    return fn, fn.body[:-1], fn.body[-1].value.elts
+
+
+def _fused(name: str, law: str, args: list[str], head: list[str], out: list[str], tail: list[str]):
+    """Write ``name``: ``head``, the law's statements, ``out = <its results>``, ``tail``."""
+    _, body, results = _law_parts(law)
+    lines = [f"def {name}({', '.join(args)}):", *(f"    {s}" for s in head)]
+    lines += [f"    {ast.unparse(s)}" for s in body]
+    lines += [f"    {o} = {ast.unparse(e)}" for o, e in zip(out, results)]
+    lines += [f"    {s}" for s in tail]
+    return "\n".join(lines) + "\n"
+
+
+def checked_step_source(D: int) -> str:
+    r"""Return the source of the fused per-step functions for :math:`D` (see :func:`checked_laws`).
+
+    ``checked_command(K.., xr.., vr.., kappa, x.., v.., bounds)``: ``validate_state``, eq. (1)
+    (:func:`~cpi2_ros.core.laws.command_source`), ``validate_command``; returns the command.
+    ``checked_step(m, d, dt, x.., v.., a.., bounds, field)``: ``validate_command``, the force field
+    (``field`` its params, or None) and the Euler step (:func:`~cpi2_ros.core.laws.step_source`),
+    ``validate_state`` of the result; returns :math:`x', \dot x'`.
+    """
+    X, V, A = (laws_module._names(p, D) for p in ("x", "v", "a"))
+    fn = _law_parts(laws_module.command_source(D))[0]
+    command = _fused(
+        "checked_command",
+        laws_module.command_source(D),
+        [a.arg for a in fn.args.args] + ["bounds"],
+        [
+            "_p, _w, _m = bounds.max_position, bounds.max_velocity, bounds.max_acceleration",
+            f"if not ({_chain(X, '_p')} and {_chain(V, '_w')}):",
+            f"    _state(({', '.join(X)},), ({', '.join(V)},), bounds)",
+        ],
+        A,
+        [f"if not ({_chain(A, '_m')}):", f"    _command(({', '.join(A)},), bounds)"]
+        + [f"return {', '.join(A)},"],
+    )
+    Y, W = [f"_x{i}" for i in range(D)], [f"_v{i}" for i in range(D)]
+    F = [f"f{i}" for i in range(D)]
+    step = _fused(
+        "checked_step",
+        laws_module.step_source(D),
+        ["m", "d", "dt", *X, *V, *A, "bounds", "field"],
+        [
+            "_p, _w, _m = bounds.max_position, bounds.max_velocity, bounds.max_acceleration",
+            f"if not ({_chain(A, '_m')}):",
+            f"    _command(({', '.join(A)},), bounds)",
+            "if field is None:",
+            f"    {' = '.join(F)} = 0.0",
+            "else:",
+            f"    {', '.join(F)}, = _force(field, {', '.join(X)})",
+        ],
+        Y + W,
+        [
+            f"if not ({_chain(Y, '_p')} and {_chain(W, '_w')}):",
+            f"    _state(({', '.join(Y)},), ({', '.join(W)},), bounds)",
+            f"return {', '.join(Y + W)},",
+        ],
+    )
+    return command + "\n" + step
+
+
+@functools.lru_cache(maxsize=None)
+def checked_laws(D: int) -> tuple[Callable, Callable]:
+    """Return ``(checked_command, checked_step)`` for :math:`D`, built once per process.
+
+    See :func:`checked_step_source`; they raise :class:`ValidationError` as the validators do.
+    """
+    namespace = {
+        "_inf": math.inf,
+        "_state": validate_state,
+        "_command": validate_command,
+        "_force": laws_module.laws(D).force,
+    }
+    code = compile(checked_step_source(D), f"<cpi2_ros.core.validation D={D}>", "exec")
+    exec(code, namespace)  # noqa: S102 - our own template
+    return namespace["checked_command"], namespace["checked_step"]

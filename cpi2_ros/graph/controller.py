@@ -10,7 +10,8 @@ eq. (1),
 
 the core's law (:func:`~cpi2_ros.core.laws.laws`) between
 :func:`~cpi2_ros.core.validation.validate_state` and
-:func:`~cpi2_ros.core.validation.validate_command`.  A policy that arrives while a rollout runs
+:func:`~cpi2_ros.core.validation.validate_command` (fused into one call generated from the law,
+:func:`~cpi2_ros.core.validation.checked_laws`).  A policy that arrives while a rollout runs
 is kept and takes over with its rollout's first state (the learner hands a worker its next
 rollout early); a refused one leaves the last good one in place.
 
@@ -30,15 +31,8 @@ from typing import Mapping
 
 import numpy as np
 
-from ..core.laws import laws
 from ..core.policies import build_policy
-from ..core.validation import (
-    Bounds,
-    ValidationError,
-    validate_command,
-    validate_policy,
-    validate_state,
-)
+from ..core.validation import Bounds, ValidationError, checked_laws, validate_policy
 from .protocol import NS
 from .rollout_guard import policy_check_holds
 
@@ -77,7 +71,8 @@ class ControllerMachine:
     """
 
     def __init__(self, n_dof: int = 2, bounds: Bounds = Bounds(), token: int = 0):
-        self.D, self._law, self.bounds, self.token = n_dof, laws(n_dof), bounds, int(token)
+        self.D, self.bounds, self.token = n_dof, bounds, int(token)
+        self._command = checked_laws(n_dof)[0]  # eq. (1) between the validators, fused
         self._structures: dict = {}  # (kind, structure) -> core policy, built once
         self.rollout_id = -1
         self.schedule: Schedule | None = None
@@ -201,12 +196,10 @@ class ControllerMachine:
             if got is None:
                 return None
             step, stamp = got
-        sch, D = self.schedule, self.D
+        sch = self.schedule
         row = sch.rows[step]
         try:
-            validate_state(xv[:D], xv[D:], self.bounds)
-            a = self._law.command(*row, sch.kappa, *xv)
-            validate_command(a, self.bounds)
+            a = self._command(*row, sch.kappa, *xv, self.bounds)
         except ValidationError as exc:
             self.events.append(
                 ("reject", exc.category, f"rollout {self.rollout_id} step {step}: {exc}")

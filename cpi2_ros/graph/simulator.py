@@ -7,7 +7,8 @@ nanoseconds).  A ``rollout/start`` record resets the plant to its start state an
 state's time advances one step with the core's laws (:func:`~cpi2_ros.core.laws.laws`: the force
 field :math:`F(x)`, then the semi-implicit Euler step), between
 :func:`~cpi2_ros.core.validation.validate_command` and
-:func:`~cpi2_ros.core.validation.validate_state`: a bad command never reaches the plant, a bad
+:func:`~cpi2_ros.core.validation.validate_state` (fused into one call generated from the law,
+:func:`~cpi2_ros.core.validation.checked_laws`): a bad command never reaches the plant, a bad
 state never leaves it.  After step ``n_steps - 1`` the rollout is done.  Sim time runs on across
 rollouts: one ``dt`` per step, one more at each start.
 
@@ -29,8 +30,7 @@ import dataclasses
 from typing import Sequence
 
 from ..core.dynamics import PointMass
-from ..core.laws import laws
-from ..core.validation import Bounds, ValidationError, validate_command, validate_state
+from ..core.validation import Bounds, ValidationError, checked_laws
 from .protocol import DONE_ABORTED, DONE_INVALID_COMMAND, DONE_INVALID_STATE, DONE_OK, NS
 from .rollout_guard import StartGate
 
@@ -53,7 +53,7 @@ class SimulatorMachine:
 
     def __init__(self, plant: PointMass, x0, v0, bounds: Bounds = Bounds(), token: int = 0):
         self.D = len(x0)
-        self._law = laws(self.D)
+        self._step = checked_laws(self.D)[1]  # the law between the validators, fused
         self.bounds = bounds
         self._gate = StartGate(token)
         self.set_plant(plant)
@@ -150,12 +150,9 @@ class SimulatorMachine:
                 )
             )
             return None
-        xv, D, law = self.xv, self.D, self._law
+        xv = self.xv
         try:
-            validate_command(a, self.bounds)
-            f = () if self._field is None else law.force(self._field, *xv[:D])
-            y = law.step(*self._mdt, *xv, *a, *f)
-            validate_state(y[:D], y[D:], self.bounds)
+            y = self._step(*self._mdt, *xv, *a, self.bounds, self._field)
         except ValidationError as exc:
             self.events.append(
                 ("reject", exc.category, f"rollout {self.rollout_id} step {self.step}: {exc}")
