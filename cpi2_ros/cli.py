@@ -117,11 +117,13 @@ def cmd_reproduce(args) -> int:
     figures = write_figures(results, sessions, out)
     print(f"{args.task}: {e['seeds']} seeds x {e['rollouts']} rollouts in {wall:.1f} s")
     print(
-        f"{'algorithm':10s} {'rollouts to task (median [q25-q75])':38s} reached  final cost (median)"
+        f"{'algorithm':10s} {'rollouts to task (median [q25-q75])':38s} reached  final cost "
+        "(median)"
     )
     for row in results["summary"]:
         print(
-            f"{row['algorithm']:10s} {row['rollouts_to_task_median']:7.1f} [{row['rollouts_to_task_q25']:.0f}-"
+            f"{row['algorithm']:10s} {row['rollouts_to_task_median']:7.1f} "
+            f"[{row['rollouts_to_task_q25']:.0f}-"
             f"{row['rollouts_to_task_q75']:.0f}]{'':22s} {row['reached']:2d}/{row['seeds']:<2d}   "
             f"{row['final_cost_median']:.4g}"
         )
@@ -151,7 +153,8 @@ def cmd_study(args) -> int:
     paths = write_study(study, rows, sessions, out, command, wall)
     print(markdown_table(study, rows, command))
     print(
-        f"{study['name']}: {len(rows)} cells x {study['seeds']} seeds x {study['rollouts']} rollouts in {wall:.1f} s"
+        f"{study['name']}: {len(rows)} cells x {study['seeds']} seeds x {study['rollouts']} "
+        f"rollouts in {wall:.1f} s"
     )
     print("wrote " + ", ".join(str(p) for p in paths))
     return 0
@@ -162,7 +165,12 @@ def cmd_bench(args) -> int:
 
     print(
         json.dumps(
-            run_bench(inprocess_only=args.inprocess, quick=args.quick, rounds=args.rounds),
+            run_bench(
+                inprocess_only=args.inprocess,
+                quick=args.quick,
+                rounds=args.rounds,
+                only=args.only,
+            ),
             indent=1,
         )
     )
@@ -170,8 +178,12 @@ def cmd_bench(args) -> int:
 
 
 def _add_ros_commands(sub) -> None:
-    """``run``, ``replay`` and ``inspect``: their parsers import nothing of rclpy, their commands do."""
+    """``run``, ``replay`` and ``inspect``.
+
+    Their parsers import nothing of rclpy, their commands do.
+    """
     from .graph.run_files import DEFAULT_RECORD, RECORDABLE, STEP_RELIABILITY_CHOICES
+    from .ros.launcher import WORKER_KINDS  # imports nothing of rclpy
 
     r = sub.add_parser(
         "run", help="learn through the ROS 2 graph (simulator, controller, learner processes)"
@@ -209,7 +221,8 @@ def _add_ros_commands(sub) -> None:
         "--verify-senders",
         dest="verify_senders",
         action="store_true",
-        help="learner records only messages published by its own workers (a GID check of every message)",
+        help="learner records only messages published by its own workers (a GID check of every "
+        "message)",
     )
     r.add_argument(
         "--record",
@@ -226,14 +239,23 @@ def _add_ros_commands(sub) -> None:
         dest="step_reliability",
         choices=STEP_RELIABILITY_CHOICES,
         default=None,
-        help="QoS offer of the workers' per-step topics (default: reliable when a per-step topic is "
-        "recorded, else best effort; the lockstep loop resends what is lost)",
+        help="QoS offer of the workers' per-step topics (default: reliable when a per-step topic "
+        "is recorded, else best effort; the lockstep loop resends what is lost)",
+    )
+    r.add_argument(
+        "--worker-kind",
+        dest="worker_kind",
+        choices=WORKER_KINDS,
+        default=None,
+        help="how each worker runs: its simulator and controller as two processes (separate, the "
+        "default), in one process (composed: about 3x the steps/s; the worker executable), or "
+        "each rollout computed whole by the core's engine behind the same protocol (engine: the "
+        "engine_worker executable; no per-step topics)",
     )
     r.add_argument(
         "--compose",
         action="store_true",
-        help="run each worker's simulator and controller in one process (about 3x the steps/s; "
-        "see the worker executable)",
+        help="--worker-kind composed",
     )
     r.add_argument(
         "--no-pin",
@@ -258,7 +280,8 @@ def _add_ros_commands(sub) -> None:
         "--no-steps",
         dest="steps",
         action="store_false",
-        help="publish only the bag's messages: no states and commands from the rollout/done reports",
+        help="publish only the bag's messages: no states and commands from the rollout/done "
+        "reports",
     )
     p.set_defaults(func=cmd_replay)
 
@@ -283,8 +306,8 @@ def _add_export_command(sub) -> None:
         "--format",
         choices=("yaml", "csv", "npz"),
         default=None,
-        help="file format (default: from the --out suffix); csv holds the time series, yaml and npz "
-        "the parameters too",
+        help="file format (default: from the --out suffix); csv holds the time series, yaml and "
+        "npz the parameters too",
     )
     e.add_argument(
         "--rate",
@@ -340,9 +363,19 @@ def _existing_bag(path: str) -> Path:
     return p
 
 
+def _worker_kind(args, info: dict | None = None) -> str | None:
+    """``--worker-kind``, ``--compose`` (its alias) or, on a resume, what run.json says."""
+    if args.compose and args.worker_kind not in (None, "composed"):
+        raise CliError(f"--compose contradicts --worker-kind {args.worker_kind}")
+    kind = args.worker_kind or ("composed" if args.compose else None)
+    if kind is None and info is not None:
+        kind = info.get("worker_kind") or ("composed" if info.get("composed") else None)
+    return kind
+
+
 def cmd_run(args) -> int:
-    from .ros.launcher import run_graph
-    from .graph.run_files import RUN_INFO
+    from .ros.launcher import check_worker_record, run_graph, worker_kind
+    from .graph.run_files import DEFAULT_RECORD, RUN_INFO
 
     learner_params = (
         [] if args.rollout_timeout is None else [f"rollout_timeout:={args.rollout_timeout!r}"]
@@ -372,8 +405,13 @@ def cmd_run(args) -> int:
             record=info.get("record"),
             pin=args.pin,
             step_reliability=args.step_reliability or info.get("step_reliability"),
-            composed=args.compose or bool(info.get("composed")),
+            kind=_worker_kind(args, info),
         )
+    kind = _worker_kind(args)
+    try:
+        check_worker_record(worker_kind(kind), args.record or DEFAULT_RECORD)
+    except ValueError as exc:
+        raise CliError(f"--record: {exc}") from None
     if args.config is not None and not Path(args.config).is_file():
         raise CliError(f"--config {args.config!r}: no such file")
     out = (
@@ -399,7 +437,7 @@ def cmd_run(args) -> int:
         record=None if args.record is None else list(dict.fromkeys(args.record)),
         pin=args.pin,
         step_reliability=args.step_reliability,
-        composed=args.compose,
+        kind=kind,
     )
 
 
@@ -417,7 +455,8 @@ def cmd_inspect(args) -> int:
 
     report = inspect_bag(_existing_bag(args.bag))
     print(json.dumps(report, indent=1, default=str) if args.json else format_report(report))
-    # Non-zero when the recorded policy does not reproduce the recorded cost, or the bag is damaged.
+    # Non-zero when the recorded policy does not reproduce the recorded cost, or the bag is
+    # damaged.
     return (
         0
         if report.get("complete") and (report.get("reevaluation") or {}).get("agrees", False)
@@ -428,7 +467,8 @@ def cmd_inspect(args) -> int:
 def build_parser() -> argparse.ArgumentParser:
     p = _Parser(
         prog="cpi2",
-        description="C-PI², PI² and PoWER for variable-impedance skills, in-process or on a ROS 2 graph.",
+        description="C-PI², PI² and PoWER for variable-impedance skills, in-process or on a ROS 2 "
+        "graph.",
     )
     sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
 
@@ -485,6 +525,13 @@ def build_parser() -> argparse.ArgumentParser:
     b = sub.add_parser("bench", help="print benchmark figures as JSON")
     b.add_argument("--inprocess", action="store_true", help="only the in-process figures")
     b.add_argument("--quick", action="store_true", help="smaller workloads (for a smoke test)")
+    b.add_argument(
+        "--only",
+        choices=("inprocess", "learner"),
+        default=None,
+        help="one section: the in-process figures (= --inprocess), or the learner alone (its CPU "
+        "time per report against engine workers, which cannot be the bottleneck)",
+    )
     b.add_argument(
         "--rounds",
         type=_positive_int,

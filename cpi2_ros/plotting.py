@@ -24,7 +24,10 @@ COLOURS = {"cpi2": "tab:red", "pi2": "tab:blue", "power": "tab:green"}
 
 
 def fig_cost(results: Mapping, path: Path) -> Path:
-    """Fig. 1: median noiseless cost with the inter-quartile band, and a zoom on the last 20 rollouts."""
+    """Fig. 1.
+
+    Median noiseless cost with the inter-quartile band, and a zoom on the last 20 rollouts.
+    """
     fig, (ax, zoom) = plt.subplots(1, 2, figsize=(10, 4), gridspec_kw={"width_ratios": [3, 1]})
     for name, r in results["algorithms"].items():
         x = np.asarray(r["eval_rollouts"])
@@ -45,7 +48,8 @@ def fig_cost(results: Mapping, path: Path) -> Path:
     zoom.set_xlabel("rollouts (last 20)")
     seeds = len(next(iter(results["algorithms"].values()))["noiseless_cost"])
     ax.set_title(
-        f"{results['task']}: median and quartiles over {seeds} seeds (dotted: median rollouts to task)"
+        f"{results['task']}: median and quartiles over {seeds} seeds (dotted: median rollouts to "
+        "task)"
     )
     ax.legend()
     for a in (ax, zoom):
@@ -57,7 +61,7 @@ def fig_cost(results: Mapping, path: Path) -> Path:
 
 
 def _paths(results: Mapping, name: str, sess) -> list[tuple[str, dict, object]]:
-    """Seed 0's noiseless rollouts to draw: initial, when the task was first achieved, at the end."""
+    """Return seed 0's noiseless rollouts to draw: initial, first achieving the task, final."""
     r = results["algorithms"][name]
     out = [
         (
@@ -129,7 +133,10 @@ def fig_trajectories(results: Mapping, sessions: Mapping, path: Path) -> Path:
 
 
 def fig_stiffness(results: Mapping, sessions: Mapping, path: Path) -> Path:
-    """Fig. 3: the learned :math:`K_t` entries over time for every seed and algorithm, with the set points."""
+    """Fig. 3.
+
+    The learned :math:`K_t` entries over time for every seed and algorithm, with the set points.
+    """
     settings = results["settings"]
     gains = np.asarray(settings["task"]["via_gains"])
     times = np.asarray(settings["task"]["via_times"])
@@ -175,7 +182,8 @@ def fig_stiffness(results: Mapping, sessions: Mapping, path: Path) -> Path:
     for ax in axes[len(entries) :]:
         ax.set_visible(False)
     fig.suptitle(
-        f"via-gains: stiffness after {results['algorithms'][names[0]]['eval_rollouts'][-1]} rollouts"
+        f"via-gains: stiffness after {results['algorithms'][names[0]]['eval_rollouts'][-1]} "
+        "rollouts"
     )
     fig.tight_layout()
     fig.savefig(path, dpi=120)
@@ -195,7 +203,10 @@ def _ellipses(
     start: int = 0,
     scale: float = ELLIPSE_SCALE,
 ) -> None:
-    """Stiffness ellipses (semi-axes = eigenvalues along the eigenvectors) at every ``every``-th state."""
+    """Draw stiffness ellipses at every ``every``-th state.
+
+    Their semi-axes are the eigenvalues along the eigenvectors.
+    """
     u = np.linspace(0, 2 * np.pi, 60)
     circle = np.stack([np.cos(u), np.sin(u)])
     for i in range(start, K.shape[0], every):
@@ -204,7 +215,7 @@ def _ellipses(
 
 
 def _corridor(ax, settings: Mapping) -> None:
-    """The corridor's centre line and the stretch where the force field acts."""
+    """Return the corridor's centre line and the stretch where the force field acts."""
     c, end = np.asarray(settings["task"]["corridor"], float)
     e = (end - c) / np.linalg.norm(end - c)
     tol = settings["task"]["corridor_tolerance"]
@@ -228,7 +239,7 @@ def _corridor(ax, settings: Mapping) -> None:
 
 
 def _field_view(ax, settings: Mapping, x: np.ndarray, K: np.ndarray, colour: str) -> None:
-    """The path from shortly before the force field on, its ellipses every 10 steps, zoomed in."""
+    """Draw the path from shortly before the force field on, its ellipses every 10 steps."""
     f = settings["plant"]["field"]
     a, b = np.asarray(f["start"], float), np.asarray(f["end"], float)
     s = (x - a) @ ((b - a) / np.linalg.norm(b - a))
@@ -244,8 +255,9 @@ def _field_view(ax, settings: Mapping, x: np.ndarray, K: np.ndarray, colour: str
 
 
 def fig_coupling(results: Mapping, sessions: Mapping, path: Path) -> Path:
-    """Fig. 2 for the coupling task: seed 0's final path with stiffness ellipses, per algorithm
-    (ellipsoids in three dimensions).
+    """Fig. 2 for the coupling task.
+
+    Seed 0's final path with stiffness ellipses, per algorithm (ellipsoids in three dimensions).
     """
     settings = results["settings"]
     names = [n for n in sessions if n != "pi2"] or list(sessions)
@@ -253,7 +265,8 @@ def fig_coupling(results: Mapping, sessions: Mapping, path: Path) -> Path:
         return _fig_3d(
             [
                 (
-                    f"{LABELS[n]} (seed {sessions[n].seeds[0]}), {sessions[n].policy.stiffness_structure} K",
+                    f"{LABELS[n]} (seed {sessions[n].seeds[0]}), "
+                    f"{sessions[n].policy.stiffness_structure} K",
                     n,
                     sessions[n],
                 )
@@ -301,8 +314,10 @@ def fig_coupling(results: Mapping, sessions: Mapping, path: Path) -> Path:
 def _ellipsoids(
     ax, x: np.ndarray, K: np.ndarray, every: int, colour: str, scale: float = ELLIPSE_SCALE
 ) -> None:
-    """Stiffness ellipsoids at every ``every``-th state of a 3-D path: the forces :math:`K u` of unit
-    displacements :math:`u` in every direction (semi-axes: the eigenvalues along the eigenvectors).
+    """Stiffness ellipsoids at every ``every``-th state of a 3-D path.
+
+    The forces :math:`K u` of unit displacements :math:`u` in every direction (semi-axes: the
+    eigenvalues along the eigenvectors).
     """
     u, w = np.meshgrid(np.linspace(0, 2 * np.pi, 17), np.linspace(0, np.pi, 9))
     sphere = np.stack([np.cos(u) * np.sin(w), np.sin(u) * np.sin(w), np.cos(w)])
@@ -326,8 +341,9 @@ def _cube(ax, pts: np.ndarray) -> None:
 
 
 def _field_stretch_3d(ax, settings: Mapping, zoom: bool) -> np.ndarray:
-    """The corridor's centre line (from just before the field on, when ``zoom``) and the stretch where
-    the force field acts; returns the stretch's ends.
+    """Draw the corridor's centre line and the stretch where the force field acts.
+
+    The line starts just before the field when ``zoom``.  Returns the stretch's ends.
     """
     c, end = np.asarray(settings["task"]["corridor"], float)
     f = settings["plant"]["field"]
@@ -344,8 +360,10 @@ def _field_stretch_3d(ax, settings: Mapping, zoom: bool) -> np.ndarray:
 
 
 def _panel_3d(ax, settings: Mapping, paths: list, colour: str, zoom: bool) -> None:
-    """One 3-D panel: the paths, ellipsoids along the last one (every 25 steps; every 10 from just
-    before the field on, at half the scale, when ``zoom``), via-points or corridor, the goal.
+    """One 3-D panel.
+
+    The paths, ellipsoids along the last one (every 25 steps; every 10 from just before the field
+    on, at half the scale, when ``zoom``), via-points or corridor, the goal.
     """
     goal = np.asarray(settings["demo"]["goal"], float)[None]
     x, K = paths[-1][2].x[0], paths[-1][2].K[0]
@@ -373,9 +391,10 @@ def _panel_3d(ax, settings: Mapping, paths: list, colour: str, zoom: bool) -> No
 def _fig_3d(
     panels: list, settings: Mapping, path: Path, results: Mapping | None = None, zoom: bool = False
 ) -> Path:
-    """3-D panels ``(title, algorithm, session)``, three to a row: seed 0's paths (those of
-    :func:`_paths` with ``results``, else the final one) with stiffness ellipsoids along the final one
-    (:func:`_panel_3d`).
+    """3-D panels ``(title, algorithm, session)``, three to a row.
+
+    Seed 0's paths (those of :func:`_paths` with ``results``, else the final one) with stiffness
+    ellipsoids along the final one (:func:`_panel_3d`).
     """
     cols = min(len(panels), 3)
     rows = -(-len(panels) // cols)
@@ -398,7 +417,8 @@ def _fig_3d(
     every, scale = (10, ELLIPSE_SCALE / 2) if zoom else (25, ELLIPSE_SCALE)
     where = " from just before the force field on" if zoom else ""
     fig.suptitle(
-        f"stiffness ellipsoids every {every} steps{where}{chr(10) if cols == 1 else ' '}(semi-axes: "
+        f"stiffness ellipsoids every {every} "
+        f"steps{where}{chr(10) if cols == 1 else ' '}(semi-axes: "
         f"eigenvalues, {scale * 1e3:g} mm per N/m)",
         fontsize=9,
     )
@@ -409,8 +429,10 @@ def _fig_3d(
 
 
 def fig_trajectories_3d(results: Mapping, sessions: Mapping, path: Path) -> Path:
-    """Fig. 2 in three dimensions: seed 0's paths (initial, first success, final) with the
-    via-points, and the stiffness ellipsoids along the final path, per algorithm.
+    """Fig. 2 in three dimensions.
+
+    Seed 0's paths (initial, first success, final) with the via-points, and the stiffness
+    ellipsoids along the final path, per algorithm.
     """
     return _fig_3d(
         [(f"{LABELS[n]} (seed {s.seeds[0]})", n, s) for n, s in sessions.items()],
@@ -424,7 +446,10 @@ STRUCTURE_STYLES = {"full": "-", "diagonal": "--", "fixed": ":"}
 
 
 def fig_study_costs(study: Mapping, rows: list, path: Path) -> Path:
-    """A study's noiseless cost curves: median and quartiles per cell, one panel per variant (semilog)."""
+    """Return a study's noiseless cost curves.
+
+    Median and quartiles per cell, one panel per variant (semilog).
+    """
     variants = list(dict.fromkeys(r["variant"] for r in rows))
     cols = min(len(variants), 3)
     nrows = -(-len(variants) // cols)
@@ -432,7 +457,9 @@ def fig_study_costs(study: Mapping, rows: list, path: Path) -> Path:
     for ax, v in zip(axes.ravel(), variants):
         for r in (r for r in rows if r["variant"] == v):
             x = np.asarray(r["eval_rollouts"])
-            label = f"{LABELS[r['algorithm']]} {r['structure'] if r['algorithm'] != 'pi2' else ''}".strip()
+            label = (
+                f"{LABELS[r['algorithm']]} {r['structure'] if r['algorithm'] != 'pi2' else ''}"
+            ).strip()
             style = STRUCTURE_STYLES[r["structure"]] if r["algorithm"] != "pi2" else "-"
             ax.semilogy(
                 x, r["cost_median"], color=COLOURS[r["algorithm"]], linestyle=style, label=label
@@ -460,7 +487,10 @@ def fig_study_costs(study: Mapping, rows: list, path: Path) -> Path:
 
 
 def fig_study_ellipses(pairs: list, path: Path) -> Path:
-    """Coupling cells of a study: seed 0's final path with its stiffness ellipses, one panel per cell."""
+    """Coupling cells of a study.
+
+    Seed 0's final path with its stiffness ellipses, one panel per cell.
+    """
     cols = min(len(pairs), 3)
     nrows = -(-len(pairs) // cols)
     fig, axes = plt.subplots(nrows, cols, figsize=(4.4 * cols, 4.4 * nrows), squeeze=False)
@@ -468,7 +498,8 @@ def fig_study_ellipses(pairs: list, path: Path) -> Path:
         return _fig_3d(
             [
                 (
-                    f"{row['variant']}: {LABELS[row['algorithm']]}, {row['structure']} K (seed {sess.seeds[0]})",
+                    f"{row['variant']}: {LABELS[row['algorithm']]}, {row['structure']} K (seed "
+                    f"{sess.seeds[0]})",
                     row["algorithm"],
                     sess,
                 )
@@ -482,7 +513,8 @@ def fig_study_ellipses(pairs: list, path: Path) -> Path:
         tr = sess.run(sess.learner.mean[:1])
         _field_view(ax, row["settings"], tr.x[0], tr.K[0], COLOURS[row["algorithm"]])
         ax.set_title(
-            f"{row['variant']}: {LABELS[row['algorithm']]}, {row['structure']} K (seed {sess.seeds[0]})",
+            f"{row['variant']}: {LABELS[row['algorithm']]}, {row['structure']} K (seed "
+            f"{sess.seeds[0]})",
             fontsize=8,
         )
         ax.grid(alpha=0.3)
@@ -490,7 +522,8 @@ def fig_study_ellipses(pairs: list, path: Path) -> Path:
         ax.set_visible(False)
     fig.suptitle(
         f"stiffness ellipses in the force field, every 10 steps (semi-axes: eigenvalues, "
-        f"{ELLIPSE_SCALE * 500:g} mm per N/m; grey: the corridor's tolerance band; orange: the field)",
+        f"{ELLIPSE_SCALE * 500:g} mm per N/m; grey: the corridor's tolerance band; orange: the "
+        "field)",
         fontsize=9,
     )
     fig.tight_layout()

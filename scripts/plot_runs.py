@@ -1,6 +1,8 @@
 #!/usr/bin/env python3
-"""Merge the results.json of several run folders (e.g. `cpi2 run` with different seeds) into one
-results.json and Fig. 1, so that graph runs can be compared like `cpi2 reproduce` output.
+"""Merge the results.json of several run folders into one results.json and Fig. 1.
+
+The runs (e.g. `cpi2 run` with different seeds) can then be compared like `cpi2 reproduce`
+output.
 
     scripts/plot_runs.py runs/seed0 runs/seed1 runs/seed2 --out runs/merged
 """
@@ -61,7 +63,8 @@ def main(argv=None) -> int:
     fig = fig_cost(merged, args.out / "fig1_cost.png")
     for row in merged["summary"]:
         print(
-            f"{row['algorithm']}: rollouts to task median {row['rollouts_to_task_median']} over {row['seeds']} runs"
+            f"{row['algorithm']}: rollouts to task median {row['rollouts_to_task_median']} over "
+            f"{row['seeds']} runs"
         )
     print(f"wrote {args.out / 'results.json'} and {fig}")
     return 0

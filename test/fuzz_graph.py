@@ -109,7 +109,10 @@ SPECIAL = [
 
 
 def rfloat(rng: random.Random) -> float:
-    """Any float64: specials, subnormals, raw bit patterns (NaN payloads), huge and ordinary values."""
+    """Any float64.
+
+    Specials, subnormals, raw bit patterns (NaN payloads), huge and ordinary values.
+    """
     r = rng.random()
     if r < 0.25:
         return rng.choice(SPECIAL)
@@ -125,7 +128,10 @@ def rfloat(rng: random.Random) -> float:
 
 
 def rbad(rng: random.Random) -> float:
-    """A value no validator may accept as a state/command component: NaN, +-Inf or beyond 1e300."""
+    """Return a value no validator may accept as a state/command component.
+
+    NaN, +-Inf or beyond 1e300.
+    """
     return rng.choice(
         [
             NAN,
@@ -348,6 +354,9 @@ class Fuzzer:
         )
         self.history: dict[int, list] = defaultdict(list)  # rid -> real states seen
         self.observed = Counter()
+        self.t_created = time.monotonic()
+        # what -> [first s, last s (since this node's start), first rollout id, last rollout id]
+        self.seen_span: dict[str, list] = {}
         self.armed: list[
             tuple[float, str, str, Callable]
         ] = []  # reactive cases, fired on the next state
@@ -356,8 +365,8 @@ class Fuzzer:
         self.by_category = Counter()
         self.targeted = Counter()
         self.errors = Counter()
-        # Deep queues: the fuzzer's own messages arrive here too, and must not push the graph's out.
-        # Best effort matches the simulator's offer either way (step_reliability).
+        # Deep queues: the fuzzer's own messages arrive here too, and must not push the graph's
+        # out. Best effort matches the simulator's offer either way (step_reliability).
         deep = QoSProfile(
             history=HistoryPolicy.KEEP_LAST,
             depth=1000,
@@ -410,6 +419,7 @@ class Fuzzer:
         if len(self.history) > 4:
             del self.history[min(self.history)]
         self.observed["state"] += 1
+        self._seen_at("state", int(d[0]))
         if self.armed:
             armed, self.armed = self.armed, []
             for _, topic, cat, make in armed:
@@ -431,6 +441,12 @@ class Fuzzer:
         self.policy_kind, self.policy_fields = kind, fields
         self.policy_rid = max(self.policy_rid, int(fields["rollout_id"][0]))
         self.observed["policy"] += 1
+        self._seen_at("policy", int(fields["rollout_id"][0]))
+
+    def _seen_at(self, what: str, rid: int) -> None:
+        t = round(time.monotonic() - self.t_created, 3)
+        span = self.seen_span.setdefault(what, [t, t, rid, rid])
+        span[1], span[3] = t, rid
 
     def spin(self, seconds: float) -> None:
         end = time.monotonic() + seconds
@@ -441,7 +457,10 @@ class Fuzzer:
             self.executor.spin_once(timeout_sec=min(left, 0.01))
 
     def wait_for_graph(self, timeout: float) -> float:
-        """Until the fuzzer sees a state and a policy and every topic has its listeners; return the time taken."""
+        """Until the fuzzer sees a state and a policy and every topic has its listeners.
+
+        Return the time taken.
+        """
         t0 = time.monotonic()
         while time.monotonic() - t0 < timeout:
             self.spin(0.05)
@@ -452,7 +471,46 @@ class Fuzzer:
                 break
         return time.monotonic() - t0
 
+    def controller_listens(self) -> bool:
+        return any(
+            i.node_name == "impedance_controller"
+            for i in self.node.get_subscriptions_info_by_topic("/policy")
+        )
+
+    def wait_for_token(self, timeout: float) -> float:
+        """Until :attr:`token_usable`, at most ``timeout`` s and while the controller listens.
+
+        Return the time taken.
+        """
+        t0 = time.monotonic()
+        while not self.token_usable and time.monotonic() - t0 < timeout:
+            self.pace_until(time.monotonic() + 0.1)
+            if not self.controller_listens():
+                break
+        return time.monotonic() - t0
+
     # ------------------------------------------------------------ publishing
+
+    def pace_until(self, due: float) -> None:
+        """Spin until ``due``, firing the reactive cases that waited 0.2 s for a state in vain."""
+        while True:
+            now = time.monotonic()
+            late = [a for a in self.armed if now - a[0] > 0.2]
+            if late:
+                self.armed = [a for a in self.armed if now - a[0] <= 0.2]
+                for _, tp, cat, make in late:
+                    self._publish(tp, cat, make)
+            if now >= due:
+                return
+            self.executor.spin_once(timeout_sec=min(due - now, 0.005))
+
+    def send(self, topic: str, category: str, reactive: bool) -> None:
+        """Publish a case now, or arm it for the simulator's next state if it is reactive."""
+        make = _maker(self, topic, category)
+        if reactive and self.state is not None:
+            self.armed.append((time.monotonic(), topic, category, make))
+        else:
+            self._publish(topic, category, make)
 
     def _publish(self, topic: str, category: str, make: Callable, targeted: bool = False) -> None:
         try:
@@ -491,7 +549,9 @@ class Fuzzer:
         return int(round(self.state[2] * NS)) if self.state else 0
 
     def stale_rid(self) -> int:
-        """A rollout id the controller has certainly left behind: two before the learner's last policy.
+        """Return a rollout id the controller has certainly left behind.
+
+        Two before the learner's last policy.
 
         (One before could still be ahead of the controller: a policy it never took, because a
         rollout was ended early and the next policy replaced it in the depth-1 queue.)
@@ -500,7 +560,7 @@ class Fuzzer:
 
     @property
     def token_usable(self) -> bool:
-        """Whether the run's token is known and the run far enough for :meth:`stale_rid` to be stale."""
+        """Tell whether the token is known and the run far enough for :meth:`stale_rid`."""
         return self.token is not None and self.policy_rid >= 3
 
     def wrong_token(self) -> int:
@@ -538,7 +598,7 @@ class Fuzzer:
         )
 
     def template(self) -> tuple[str, dict]:
-        """A copy of the learner's last policy (or a default C-DMP one), without token."""
+        """Return a copy of the learner's last policy (or a default C-DMP one), without token."""
         import numpy as np
 
         if self.policy_fields is None:
@@ -558,7 +618,7 @@ class Fuzzer:
         return self.policy_kind, {k: np.array(v, float) for k, v in self.policy_fields.items()}
 
     def policy(self, category: str):
-        """A policy message of ``category`` (see the module docstring for what makes it safe)."""
+        """Return a policy message of ``category`` (the module docstring says why it is safe)."""
         import numpy as np
         from msg_helpers import pack_record
 
@@ -566,7 +626,11 @@ class Fuzzer:
         kind, f = self.template()
         P = int(f["n_basis"][0]) if "n_basis" in f else 10
         # reach the validator behind the token check: always the first time, then 3 times in 4
-        right = self.token_usable and (category not in self.tokened or rng.random() < 0.75)
+        right = (
+            category in TOKENED_POLICIES
+            and self.token_usable
+            and (category not in self.tokened or rng.random() < 0.75)
+        )
         if right:
             self.tokened.add(category)
         token = float(self.token) if right else float(self.wrong_token())
@@ -699,7 +763,7 @@ class Fuzzer:
             category == "policy_stale_rid"
         ):  # well-formed, the right token, a rollout id already passed
             f["rollout_id"] = np.array([float(self.stale_rid())])
-            return packed(f, float(self.token) if self.token_usable else float(self.wrong_token()))
+            return packed(f)
         if (
             category == "policy_unknown_rid"
         ):  # well-formed, a rollout id no one asked for, a wrong token
@@ -722,7 +786,7 @@ class Fuzzer:
         return self.random_f64()  # policy_random
 
     def state_msg(self, category: str):
-        """A state message of ``category``; never one that could advance the controller."""
+        """Return a state message of ``category``; never one that could advance the controller."""
         from msg_helpers import make_state_msg
 
         rng = self.rng
@@ -747,7 +811,8 @@ class Fuzzer:
             return v
 
         if category in ("state_nonfinite", "state_out_of_range"):
-            # the current rollout at the step the controller waits for (or the next ones): caught by the validator
+            # the current rollout at the step the controller waits for (or the next ones): caught
+            # by the validator
             return st(rid, s + rng.choice([1, 1, 1, 2, 3]), t + DT_NS / NS, bad_xv())
         if (
             category == "state_nonfinite_time"
@@ -871,7 +936,9 @@ class Fuzzer:
             r = rng.random()
             if (
                 r < 0.3
-            ):  # a non-canonical spelling of the awaited stamp (sec - 1, nanosec + 1e9): invalid values
+                # a non-canonical spelling of the awaited stamp (sec - 1, nanosec + 1e9): invalid
+                # values
+            ):
                 m.header.stamp.sec = self.cur_stamp // NS - 1
                 m.header.stamp.nanosec = NS + self.cur_stamp % NS
                 a[rng.randrange(2)] = rbad(rng)
@@ -908,8 +975,8 @@ class Fuzzer:
         ):  # with the check value of its fields, so the token decides
             d = list(start_record(self.wrong_token() % 2**64, rid, N_STEPS, 0, 0))
         elif category == "start_huge_n_steps":
-            # with the run's token when known and its check value (so the range check is reached), never
-            # with a time floor
+            # with the run's token when known and its check value (so the range check is reached),
+            # never with a time floor
             tok = (
                 self.token
                 if self.token is not None and rng.random() < 0.75
@@ -928,8 +995,10 @@ class Fuzzer:
         return UInt64MultiArray(data=array.array("Q", d))
 
     def raw_cdr(self, topic: str) -> bytes:
-        """Serialized bytes no subscriber can decode: random, a CDR header and random bytes, or a
-        well-formed fuzz message cut short (never a mutation, which could make a bad message valid).
+        """Return serialized bytes no subscriber can decode.
+
+        Random, a CDR header and random bytes, or a well-formed fuzz message cut short (never a
+        mutation, which could make a bad message valid).
         """
         from rclpy.serialization import serialize_message
 
@@ -1039,7 +1108,8 @@ class Fuzzer:
         return self.random_f64()
 
 
-# (topic, category, weight, reactive): reactive cases fire on the simulator's next state, to race the controller
+# (topic, category, weight, reactive): reactive cases fire on the simulator's next state, to race
+# the controller
 CASES = [
     ("/policy", "policy_bad_sizes", 3, False),
     ("/policy", "policy_bad_labels", 3, False),
@@ -1101,11 +1171,29 @@ CASES = [
     )
 ]
 CATEGORIES = sorted({c for _, c, _, _ in CASES})
+# the policy categories that carry the run's token once it is usable (the others never do): only
+# these reach the controller's validators and its rollout-id check
+TOKENED_POLICIES = frozenset(
+    {
+        "policy_bad_sizes",
+        "policy_bad_labels",
+        "policy_nonfinite",
+        "policy_K_asymmetric",
+        "policy_K_not_psd",
+        "policy_negative_damping",
+        "policy_stiffness_too_high",
+        "policy_bad_structure",
+        "policy_bad_rid",
+        "policy_stale_rid",
+    }
+)
 
 
 def with_check(kind: str, fields: dict) -> dict:
-    """``fields`` with the check value of a record carrying them (a finite integer token, else none
-    can be computed): the fuzzer's policies reach the validators behind the check.
+    """Return ``fields`` with the check value of a record carrying them.
+
+    The token must be a finite integer, else no check value can be computed: the fuzzer's policies
+    reach the validators behind the check.
     """
     import numpy as np
 
@@ -1145,7 +1233,10 @@ def _maker(fz: Fuzzer, topic: str, category: str) -> Callable:
 
 
 def plan(count: int, rng: random.Random, skip=()) -> list[tuple[str, str, bool]]:
-    """``count`` cases: every case once (in random order), then weighted draws; none of the ``skip`` categories."""
+    """``count`` cases: every case once (in random order), then weighted draws.
+
+    None of the ``skip`` categories.
+    """
     cases = [c for c in CASES if c[1] not in set(skip)]
     first = list(cases)
     rng.shuffle(first)
@@ -1162,10 +1253,20 @@ def fuzz(
     duration: float = 4.0,
     *,
     wait_graph: float = 15.0,
+    token_wait: float = 30.0,
     skip=(),
     verbose: bool = False,
 ) -> dict:
-    """Publish ``count`` bad messages over ``duration`` s into the graph of ``domain_id``; return a summary.
+    """Publish ``count`` bad messages over ``duration`` s into the graph of ``domain_id``.
+
+    Return a summary.
+
+    Policies come due before the run's token is usable (:attr:`Fuzzer.token_usable`: the
+    learner's third policy) when the graph is slow to begin, or stalls on its first rollouts
+    (the learner waits a whole ``rollout_timeout`` for a rollout's report until it has measured
+    three): they are held, and sent once the token is usable, for at most ``token_wait`` s
+    longer and while the controller still listens (``tokened_missing`` in the summary lists the
+    token-carrying categories that never went out with the token).
 
     ``skip`` names categories not to send (for isolating a fault; the default sends them all).
     """
@@ -1178,30 +1279,21 @@ def fuzz(
         matched = {t: fz.pubs[t].get_subscription_count() for t in fz.listeners}
         cases = plan(count, fz.rng, skip)
         t0 = time.monotonic()
-        deferred, planned = 0, len(cases)
+        planned = len(cases)
+        held = []  # policies due before the token was usable
         for i, (topic, category, reactive) in enumerate(cases):
-            due = t0 + duration * (i + fz.rng.random()) / max(len(cases), 1)
-            while True:
-                now = time.monotonic()
-                # reactive cases wait for the next state at most 0.2 s, then go out anyway
-                late = [a for a in fz.armed if now - a[0] > 0.2]
-                if late:
-                    fz.armed = [a for a in fz.armed if now - a[0] <= 0.2]
-                    for _, tp, cat, make in late:
-                        fz._publish(tp, cat, make)
-                if now >= due:
-                    break
-                fz.executor.spin_once(timeout_sec=min(due - now, 0.005))
-            if topic == "/policy" and not fz.token_usable and deferred < planned:
-                # a policy needs the run's token to reach the validator: try it again later
-                cases.append((topic, category, reactive))
-                deferred += 1
+            fz.pace_until(t0 + duration * (i + fz.rng.random()) / max(planned, 1))
+            if topic == "/policy" and not fz.token_usable:
+                # a policy needs the run's token to reach the validator: it waits for the token
+                held.append((topic, category, reactive))
                 continue
-            make = _maker(fz, topic, category)
-            if reactive and fz.state is not None:
-                fz.armed.append((time.monotonic(), topic, category, make))
-            else:
-                fz._publish(topic, category, make)
+            fz.send(topic, category, reactive)
+        usable_after = fz.wait_for_token(token_wait) if held else 0.0
+        # paced like the rest: the controller's policy reader keeps only the latest few
+        t1 = time.monotonic()
+        for i, (topic, category, reactive) in enumerate(held):
+            fz.pace_until(t1 + duration * (i + fz.rng.random()) / planned)
+            fz.send(topic, category, reactive)
         end = time.monotonic() + 0.3
         while fz.armed and time.monotonic() < end:
             fz.executor.spin_once(timeout_sec=0.01)
@@ -1217,7 +1309,10 @@ def fuzz(
             "domain_id": domain_id,
             "seed": seed,
             "planned": planned,
-            "deferred": deferred,
+            "deferred": len(held),
+            "token_usable_after_s": round(usable_after, 3) if fz.token_usable else None,
+            "tokened": sorted(fz.tokened),
+            "tokened_missing": sorted(TOKENED_POLICIES - set(skip) - fz.tokened),
             "sent": sum(fz.sent.values()),
             "duration_s": round(elapsed, 3),
             "waited_for_graph_s": round(waited, 3),
@@ -1227,6 +1322,8 @@ def fuzz(
                 "policies": fz.observed["policy"],
                 "token_known": fz.token is not None,
                 "last_policy_rollout_id": fz.policy_rid,
+                "span": fz.seen_span,
+                "fuzzing_from_s": round(t0 - fz.t_created, 3),
             },
             "by_topic": dict(sorted(fz.by_topic.items())),
             "by_category": dict(sorted(fz.by_category.items())),
@@ -1240,7 +1337,8 @@ def fuzz(
         fz.close()
 
 
-# ---------------------------------------------------------------- flood: mutated copies of the graph's own messages
+# ---------------------------------------------------------------- flood: mutated copies of the
+# graph's own messages
 
 GRAPH_NODES = {"simulator", "impedance_controller", "learner"}
 SAMPLE_EVERY_S, SAMPLE_FOR_S = 5.0, 0.3  # capture windows of a topic no graph node subscribes to
@@ -1278,8 +1376,10 @@ def _message_classes() -> dict:
 
 
 def leaves(msg, path=()) -> list[tuple]:
-    """Every field of ``msg`` that holds a value, as ``(path, type)``: nested messages are walked,
-    a sequence is one field whose elements are addressed by index (``(..., name, None)``).
+    """Every field of ``msg`` that holds a value, as ``(path, type)``.
+
+    Nested messages are walked, a sequence is one field whose elements are addressed by index
+    (``(..., name, None)``).
     """
     out = []
     for name, typ in msg.get_fields_and_field_types().items():
@@ -1371,11 +1471,13 @@ def _mutated_string(rng: random.Random, v: str) -> str:
 def mutate(msg, rng: random.Random) -> str:
     """Change exactly one field of ``msg`` in place (one element, if a sequence); return its name.
 
-    Half the time the field is an element of the message's numeric array (``data``), else any field.
+    Half the time the field is an element of the message's numeric array (``data``), else any
+    field.
     """
     fields = leaves(msg)
     payload = [f for f in fields if f[0][-1][1] is None]  # the numbers of an array message (data)
-    # the payload half the time: a record's layout has dozens of size/stride/label fields, its data one
+    # the payload half the time: a record's layout has dozens of size/stride/label fields, its data
+    # one
     path, typ = rng.choice(payload) if payload and rng.random() < 0.5 else rng.choice(fields)
     holder = msg
     for name, idx in path[:-1]:
@@ -1406,7 +1508,7 @@ def mutate(msg, rng: random.Random) -> str:
 
 
 class Flood:
-    """Captures the graph's own messages on every topic and publishes copies with one field mutated.
+    """Capture the graph's own messages on every topic and publish copies with one field mutated.
 
     Each topic the graph has (``get_topic_names_and_types``, rechecked every 0.25 s) gets a
     polled subscription that keeps its last 16 messages in the DDS reader (no Python per
@@ -1414,10 +1516,9 @@ class Flood:
     transient-local QoS, which matches every subscription of the graph.  A topic that no graph
     node subscribes to is captured in windows of ``SAMPLE_FOR_S`` (longer until a message came)
     every ``SAMPLE_EVERY_S``: the nodes publish /clock, stiffness and desired only while someone
-    listens.  Only messages whose
-    publisher is a graph node (``GRAPH_NODES``, by GID) are copied.  Unlike :class:`Fuzzer`,
-    the copies carry no guarantee of being refused: a graph that obeyed one would show it in
-    its results or its speed.
+    listens.  Only messages whose publisher is a graph node (``GRAPH_NODES``, by GID) are
+    copied.  Unlike :class:`Fuzzer`, the copies carry no guarantee of being refused: a graph
+    that obeyed one would show it in its results or its speed.
     """
 
     def __init__(self, domain_id: int, seed: int, node_name: str = "flood"):
@@ -1503,6 +1604,7 @@ class Flood:
 
     def poll(self, topic: str) -> int:
         """Take what the reader holds for ``topic``; keep the graph's own messages (the latest 16).
+
         Returns how many are kept.
         """
         sub, _, cls = self.topics[topic]
@@ -1531,7 +1633,7 @@ class Flood:
         return len(keep)
 
     def send_one(self) -> bool:
-        """One mutated copy of a captured message, on a topic drawn at random among those with some."""
+        """Return a mutated copy of a captured message, on a random topic among those with some."""
         from rclpy.serialization import deserialize_message
 
         ready = [t for t in self.topics if self.captured[t]]
@@ -1596,7 +1698,7 @@ class Flood:
 
 
 def flood(domain_id: int, seconds: float = 20.0, rate: float = 160.0, seed: int = 0) -> dict:
-    """Publish mutated copies of the graph's own messages for ``seconds`` at ``rate`` per second."""
+    """Publish mutated copies of the graph's own messages for ``seconds`` at ``rate`` per s."""
     fl = Flood(domain_id, seed)
     try:
         return fl.run(seconds, rate)
@@ -1615,6 +1717,12 @@ def main(argv=None) -> int:
     ap.add_argument(
         "--wait-graph", type=float, default=15.0, help="wait this long for the graph to show up"
     )
+    ap.add_argument(
+        "--token-wait",
+        type=float,
+        default=30.0,
+        help="hold the policies due before the run's token is usable this long at most",
+    )
     ap.add_argument("--skip", default="", help="comma-separated categories not to send")
     ap.add_argument("--list", action="store_true", help="print the categories and exit")
     ap.add_argument("--out", help="also write the summary JSON here")
@@ -1624,7 +1732,8 @@ def main(argv=None) -> int:
         type=float,
         default=None,
         metavar="SECONDS",
-        help="instead: publish mutated copies of the graph's own messages (one field changed) for this long",
+        help="instead: publish mutated copies of the graph's own messages (one field changed) for "
+        "this long",
     )
     ap.add_argument("--rate", type=float, default=160.0, help="--flood: copies per second")
     a = ap.parse_args(argv)
@@ -1641,6 +1750,7 @@ def main(argv=None) -> int:
             a.seed,
             a.duration,
             wait_graph=a.wait_graph,
+            token_wait=a.token_wait,
             skip=skip,
             verbose=a.verbose,
         )

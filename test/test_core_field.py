@@ -1,4 +1,7 @@
-"""The force field of the plant: its formula, and the same bits in the engine, the numpy path and the node's step."""
+"""The force field of the plant: its formula, and the same bits everywhere.
+
+The engine, the numpy path and the simulator's step agree.
+"""
 
 import math
 
@@ -103,7 +106,7 @@ def test_no_field_is_the_paper_plant_bit_for_bit():
 
 @pytest.mark.skipif(not engine.numba_available(), reason="numba not installed")
 def test_engines_agree_exactly_with_the_coupling_field():
-    """The numba kernel and the numpy path give the same bits on coupling-task rollouts (field on)."""
+    """Check the numba kernel against the numpy path on coupling-task rollouts (field on)."""
     from cpi2_ros.core.experiment import Session
 
     s = load_settings("coupling", overrides={"experiment": {"rollouts": 20}})
@@ -121,7 +124,7 @@ def test_engines_agree_exactly_with_the_coupling_field():
 
 
 def test_coupling_field_pushes_across_on_its_stretch_only():
-    """The coupling preset: 4 N across the 45-degree axis from 1.2 m along it on, nothing before."""
+    """Check the coupling preset: 4 N across the 45-degree axis from 1.2 m along it on."""
     field = plant_from_settings(load_settings("coupling")).field
     n = np.array([-1.0, 1.0]) / np.sqrt(2)
     before, after = np.array([0.5, 0.5]), np.array([0.95, 0.95])

@@ -1,5 +1,6 @@
-"""The learning loop's fast paths give the numbers of the plain ones: run_all against step(), the
-rollouts that keep only what the task reads, and reused buffers.
+"""The learning loop's fast paths give the numbers of the plain ones.
+
+Run_all against step(), the rollouts that keep only what the task reads, and reused buffers.
 """
 
 import numpy as np
@@ -31,7 +32,10 @@ def _stepped(s, algorithm, seeds):
     ],
 )
 def test_run_all_evaluates_with_the_next_batch_and_changes_nothing(task, algorithm):
-    """run_all (each mean's evaluation in one engine call with the next exploration batch) = step() repeated."""
+    """run_all = step() repeated.
+
+    run_all evaluates each mean in one engine call with the next exploration batch.
+    """
     s = load_settings(task, overrides={"experiment": {"rollouts": 45}})
     a, b = Session(s, algorithm, [0, 4]).run_all(), _stepped(s, algorithm, [0, 4])
     assert a.evaluations.eval_rollouts == b.evaluations.eval_rollouts
@@ -48,8 +52,9 @@ def test_run_all_evaluates_with_the_next_batch_and_changes_nothing(task, algorit
     "task, kind", [("via-points", "cdmp"), ("via-points", "dmp"), ("coupling", "cdmp")]
 )
 def test_rollouts_that_keep_what_the_task_reads(task, kind):
-    """keep=task.fields: x and a as in a full rollout, the rest None unless the task reads it; reusing the
-    buffers (other batch sizes in between) gives the same numbers again.
+    """keep=task.fields: x and a as in a full rollout, the rest None unless the task reads it.
+
+    Reusing the buffers (other batch sizes in between) gives the same numbers again.
     """
     s = load_settings(task)
     sess = Session(s, "cpi2" if kind == "cdmp" else "pi2", [0, 1, 2])

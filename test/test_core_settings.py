@@ -10,8 +10,8 @@ from cpi2_ros.core import settings as S
 from cpi2_ros.core.settings import DEFAULTS, SettingsError, load_settings, n_steps
 
 
-def test_defaults_match_notes():
-    """The defaults are the ones of NOTES.md (N = 250, via steps 100 and 200, K = 10, sigma = 5, ...)."""
+def test_defaults_are_the_papers():
+    """Check the paper's defaults: N = 250, via steps 100 and 200, K = 10, sigma = 5, ..."""
     s = load_settings("via-points")
     assert n_steps(s) == 250 and s["task"]["name"] == "via-points"
     assert [round(t / s["plant"]["dt"]) for t in s["task"]["via_times"]] == [100, 200]
@@ -51,7 +51,10 @@ def test_load_does_not_mutate_defaults():
 
 
 def test_yaml_file_and_overrides_order(tmp_path):
-    """A YAML config changes its keys (ints become floats where floats are expected); overrides win."""
+    """A YAML config changes its keys (ints become floats where floats are expected).
+
+    Overrides win.
+    """
     cfg = tmp_path / "c.yaml"
     cfg.write_text(
         "task:\n  via_points: [[0.3, 0.5], [0.7, 0.9]]\n  via_times: [0.1, 0.3]\n"
@@ -103,14 +106,17 @@ BAD = [
 
 @pytest.mark.parametrize("override,key", BAD, ids=[k for _, k in BAD])
 def test_bad_values_raise_naming_key(override, key):
-    """Unknown keys, wrong types, non-finite, out-of-range or inconsistent values raise SettingsError naming the key."""
+    """Bad values raise SettingsError naming the key.
+
+    Unknown keys, wrong types, non-finite, out-of-range or inconsistent values.
+    """
     with pytest.raises(SettingsError) as err:
         load_settings("via-points", overrides=override)
     assert key in str(err.value)
 
 
 def test_bad_values_in_yaml_file(tmp_path):
-    """A YAML file with NaN, an unknown key or an off-grid via time raises SettingsError naming the key."""
+    """A YAML file with NaN, an unknown key or an off-grid via time raises SettingsError."""
     for text, key in [
         ("plant:\n  dt: .nan\n", "plant.dt"),
         ("task:\n  via_point: [[0, 0]]\n", "task.via_point"),
@@ -124,7 +130,10 @@ def test_bad_values_in_yaml_file(tmp_path):
 
 
 def test_bad_files_and_task_names(tmp_path):
-    """Missing files, invalid YAML, non-mapping YAML, task.name in a config and unknown tasks raise SettingsError."""
+    """Bad config files raise SettingsError.
+
+    Missing files, invalid YAML, non-mapping YAML, task.name in a config and unknown tasks.
+    """
     with pytest.raises(SettingsError):
         load_settings("via-points", config=tmp_path / "missing.yaml")
     (tmp_path / "bad.yaml").write_text("task: [unclosed\n")
@@ -170,7 +179,7 @@ SHAPE_BUGS = [
     "override,key", SHAPE_BUGS, ids=[k + str(i) for i, (_, k) in enumerate(SHAPE_BUGS)]
 )
 def test_list_shape_and_element_type_raise_naming_key(override, key):
-    """A list setting with the wrong nesting or non-numeric entries raises SettingsError naming the key."""
+    """A list setting with wrong nesting or non-numeric entries raises SettingsError naming it."""
     with pytest.raises(SettingsError) as err:
         load_settings("via-points", overrides=override)
     assert key in str(err.value)

@@ -1,8 +1,9 @@
 """Fuzzing the running graph: bad messages on every topic must change nothing.
 
-A ``cpi2 run`` (20 rollouts, seed 3) runs in its own domain.  Once the learner has printed its
+A ``cpi2 run`` (160 rollouts, seed 3) runs in its own domain.  Once the learner has printed its
 first epoch (or 2 s after the start), ``test/fuzz_graph.py`` publishes 300 generated bad
-messages over 4 s from a process of its own, and a monitor node in this process records every
+messages over 4 s from a process of its own (its token-carrying policies once it has seen the
+learner's third policy, later if need be), and a monitor node in this process records every
 message on ``/command``, ``/state`` and ``/diagnostics`` with its publisher's GID, mapped to a
 node name through the graph API (a SingleThreadedExecutor: the EventsExecutor cannot deliver
 message info).  Then:
@@ -59,7 +60,7 @@ GRAPH_NODES = {"simulator", "impedance_controller", "learner"}
 
 
 class Monitor:
-    """Raw subscriptions that keep (publisher gid, bytes) of every message, and a gid -> node map."""
+    """Return raw subscriptions keeping (publisher gid, bytes) of each message, and gid -> node."""
 
     def __init__(self, node):
         from geometry_msgs.msg import AccelStamped
@@ -71,8 +72,9 @@ class Monitor:
         self.executor = SingleThreadedExecutor(context=node.context)
         self.executor.add_node(node)
 
-        # deep enough for a whole run: the graph outpaces this Python monitor, whose queue must not drop;
-        # the per-step topics best effort, which matches their offer either way (step_reliability),
+        # deep enough for a whole run: the graph outpaces this Python monitor, whose queue must not
+        # drop; the per-step topics best effort, which matches their offer either way
+        # (step_reliability),
         # /diagnostics reliable as it is offered (each message counts)
         def qos(reliability):
             return QoSProfile(
@@ -94,8 +96,9 @@ class Monitor:
         }
         self.msgs: dict[str, list[tuple[bytes, bytes]]] = {t: [] for t in self.types}
         self.gid_node: dict[bytes, str] = {}
-        # Polled, not executor-dispatched: taking a message straight off the handle is several times
-        # cheaper, and this monitor must keep up with the lockstep loop's two messages per step.
+        # Polled, not executor-dispatched: taking a message straight off the handle is several
+        # times cheaper, and this monitor must keep up with the lockstep loop's two messages per
+        # step.
         self.subs = []
         for topic, typ in self.types.items():
             sub = node.create_subscription(
@@ -179,9 +182,10 @@ def _crash_report(out: Path, lines: list[str]) -> str:
 @pytest.mark.slow
 @pytest.mark.parametrize("senders", ["any", "verified", "recorded"])
 def test_graph_under_fuzzing_gives_the_reference_results(tmp_path, senders):
-    """``any``: the default run; ``verified``: ``--verify-senders`` (the learner's GID check);
-    ``recorded``: ``--record state command`` (the learner also takes the per-step topics, where
-    the fuzzer's states and commands reach it, and cross-checks them with the reports).
+    """``any``: the default run; ``verified``: ``--verify-senders`` (the learner's GID check).
+
+    ``recorded``: ``--record state command`` (the learner also takes the per-step topics, where the
+    fuzzer's states and commands reach it, and cross-checks them with the reports).
     """
     domain = fresh_domain_id()
     out = tmp_path / "run"
@@ -261,6 +265,11 @@ def test_graph_under_fuzzing_gives_the_reference_results(tmp_path, senders):
     fz = json.loads((tmp_path / "fuzz.json").read_text())
     assert fz["sent"] >= 200 and not fz["categories_missing"], fz
     assert fz["graph_seen"]["states"] > 0 and fz["graph_seen"]["token_known"], fz
+    # the policies that reach the controller's validators and rollout-id check carry the token
+    assert not fz["tokened_missing"], (
+        f"policies never sent with the run's token: {fz['tokened_missing']} "
+        f"(usable after {fz['token_usable_after_s']} s; graph seen {fz['graph_seen']})"
+    )
 
     # the run finished cleanly, with no crashed node, and with the reference numbers
     report = _crash_report(out, lines)
@@ -300,7 +309,8 @@ def test_graph_under_fuzzing_gives_the_reference_results(tmp_path, senders):
     # can miss a burst of states (the publishers keep 1000): judge the commands it could have
     # judged, against the step grid of every simulator rollout it saw.
     # A rollout whose states the monitor missed altogether is on the grid by its rollout/done
-    # report in the bags (an attempt aborted by the fuzzing has no report, but states the monitor saw).
+    # report in the bags (an attempt aborted by the fuzzing has no report, but states the monitor
+    # saw).
     dt_ns = int(round(res["settings"]["plant"]["dt"] * NS))
     grid = set()
     for row in states:
@@ -419,12 +429,13 @@ def test_graph_under_fuzzing_gives_the_reference_results(tmp_path, senders):
 
 
 def test_fuzzer_never_sends_a_message_a_correct_graph_could_accept():
-    """The fuzzer's own guarantee, checked offline against the real validators on 6000 generated messages.
+    """Check the fuzzer's own guarantee offline against the real validators, on 6000 messages.
 
     With the run's token known and a rollout in progress: token-carrying policies are invalid or
     for a rollout already passed; token-carrying starts have an n_steps out of range and no time
     floor; commands stamped at (or just after) the awaited stamp are non-finite or too large;
-    states of the current rollout at or after the awaited step are invalid (or carry no usable t).
+    states of the current rollout at or after the awaited step are invalid (or carry no usable
+    t).
     """
     import math
     import random
@@ -524,10 +535,12 @@ FLOOD_ROLLOUTS = 100
 
 
 def test_graph_under_a_flood_of_mutated_copies_gives_the_reference_results(tmp_path):
-    """``fuzz_graph.py --flood``: for 20 s, about 160 a second, copies of the graph's own messages
-    on every topic with one field changed.  A 100-rollout run gives the in-process results; the
-    copies of starts and policies are refused by their check values or rollout ids, and no
-    rollout is aborted by one (its wall time against an undisturbed run: scripts/flood_bench.py).
+    """``fuzz_graph.py --flood``.
+
+    For 20 s, about 160 a second, copies of the graph's own messages on every topic with one field
+    changed.  A 100-rollout run gives the in-process results; the copies of starts and policies are
+    refused by their check values or rollout ids, and no rollout is aborted by one (its wall time
+    against an undisturbed run: scripts/flood_bench.py).
     """
     from cpi2_ros.core.experiment import Session
     from cpi2_ros.core.settings import load_settings

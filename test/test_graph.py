@@ -1,4 +1,4 @@
-"""End-to-end tests of the ROS 2 graph: equality with the in-process engine, bags, introspection."""
+"""End-to-end tests of the ROS 2 graph: equality with the in-process engine, bags, the graph."""
 
 from __future__ import annotations
 
@@ -30,7 +30,10 @@ ROLLOUTS, SEED, N = 20, 3, 250
 
 
 def readme_table(marker: str) -> list[list[str]]:
-    """Rows of the README table between ``<!-- marker -->`` and ``<!-- /marker -->`` (backticks stripped)."""
+    """Return the rows of the README table between ``<!-- marker -->`` and its end, unquoted.
+
+    The end is ``<!-- /marker -->``; backticks are stripped.
+    """
     text = (ROOT / "README.md").read_text()
     block = text.split(f"<!-- {marker} -->")[1].split(f"<!-- /{marker} -->")[0]
     rows = [
@@ -72,8 +75,10 @@ def graph_run(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def graph_snapshot(tmp_path_factory):
-    """What a probe node sees of a running graph; the run (long enough: a few seconds of
-    discovery on a loaded machine) is stopped once discovery has converged, or after STALL_S.
+    """Return what a probe node sees of a running graph.
+
+    The run (long enough: a few seconds of discovery on a loaded machine) is stopped once discovery
+    has converged, or after STALL_S.
     """
     out = tmp_path_factory.mktemp("graph") / "snapshot"
     domain = fresh_domain_id()
@@ -116,7 +121,7 @@ def graph_snapshot(tmp_path_factory):
 
 
 def test_graph_equals_inprocess(graph_run):
-    """Noiseless costs through the graph equal the in-process engine's to 1e-9 at every evaluation."""
+    """Noiseless costs through the graph equal the in-process engine's to 1e-9 at every epoch."""
     from cpi2_ros.core.experiment import Session
     from cpi2_ros.core.settings import load_settings
 
@@ -141,7 +146,7 @@ def test_graph_equals_inprocess(graph_run):
 
 
 def test_one_bag_per_epoch_readable_by_rosbags(graph_run):
-    """Every epoch bag opens with rosbags: one policy, start and rollout/done report per rollout."""
+    """Every epoch bag opens with rosbags: one policy, start and report per rollout."""
     from rosbags.rosbag2 import Reader
 
     bags = sorted((graph_run["out"] / "bags").glob("*.mcap"))
@@ -159,7 +164,7 @@ def test_one_bag_per_epoch_readable_by_rosbags(graph_run):
 
 
 def test_bag_numbers_are_what_the_learner_used(graph_run):
-    """Decoding the last bag's evaluation rollout with rosbags gives back the recorded noiseless cost."""
+    """Decoding the last bag's evaluation rollout with rosbags gives back its noiseless cost."""
     from rosbags.highlevel import AnyReader
 
     from cpi2_ros.core.engine import Trajectory, command_deviation
@@ -187,7 +192,8 @@ def test_bag_numbers_are_what_the_learner_used(graph_run):
     assert np.all(np.diff(np.rint(rows[:, 0] * 1e9)) == 2_000_000)  # one dt apart
     x = np.concatenate([rows[:, 1:3], final[None, 3:5]])[None]
     a = rows[None, :, 5:7]
-    # K_t and x_d of the evaluation rollout's own policy message; the commands must follow from them
+    # K_t and x_d of the evaluation rollout's own policy message; the commands must follow from
+    # them
     kind, fields = unpack_record(msgs["/policy"][-1])
     assert int(fields["rollout_id"][0]) == int(final[0])
     checked = validate_policy(
@@ -219,8 +225,9 @@ def test_graph_matches_readme_tables(graph_snapshot):
     "node", ["simulator_node", "impedance_controller_node", "learner_node", "worker"]
 )
 def test_node_runs_alone_with_parameters(node, tmp_path):
-    """Each console script starts on its own with -p overrides and stops cleanly on SIGINT
-    (``worker``: both nodes in one process, each taking the parameters it declares).
+    """Check that each console script starts alone with -p overrides and stops on SIGINT.
+
+    ``worker``: both nodes in one process, each taking the parameters it declares.
     """
     param = {
         "simulator_node": "mass:=2.5",
@@ -307,7 +314,7 @@ EVERYTHING = ["state", "command", "clock", "stiffness", "desired"]
     ],
 )
 def test_every_algorithm_and_task_through_the_graph(task, algorithm, rollouts, record, tmp_path):
-    """PI² (per-DoF DMP), PoWER (an epoch per rollout) and via-gains give the in-process numbers too.
+    """PI² (per-DoF DMP), PoWER (an epoch per rollout) and via-gains give the in-process numbers.
 
     The via-gains run records every per-step topic, and its cost then uses the recorded K_t.
     """
@@ -378,8 +385,9 @@ def test_every_algorithm_and_task_through_the_graph(task, algorithm, rollouts, r
 
 
 def test_simulator_node_field_is_the_core_plant(tmp_path):
-    """The simulator started with the launcher's parameters for the coupling task steps exactly like the
-    core plant of those settings (the force field included).
+    """Check that the simulator steps exactly like the core plant, force field included.
+
+    It is started with the launcher's parameters for the coupling task.
     """
     import rclpy
     from rclpy.context import Context
@@ -417,8 +425,10 @@ def test_simulator_node_field_is_the_core_plant(tmp_path):
 
 
 def test_coupling_task_through_the_graph_equals_reproduce(tmp_path):
-    """`cpi2 run --task coupling --rollouts 60 --seed 3` gives `cpi2 reproduce`'s noiseless costs (the
-    force field acts in the simulator node as in the engine; the learner checks every report against it).
+    """Check `cpi2 run --task coupling --rollouts 60 --seed 3` against `cpi2 reproduce`.
+
+    The noiseless costs agree: the force field acts in the simulator node as in the engine, and the
+    learner checks every report against it.
     """
     out, domain = tmp_path / "run", fresh_domain_id()
     proc = cpi2(

@@ -1,5 +1,7 @@
-"""Rollouts back to back, node by node in-process: the simulator's queued start and the
-controller's policies handed over early (no DDS traffic is needed: publishers are captured).
+"""Rollouts back to back, node by node in-process.
+
+The simulator's queued start and the controller's policies handed over early (no DDS traffic is
+needed: publishers are captured).
 """
 
 import math
@@ -37,8 +39,9 @@ def ros():
 
 
 def _capture(pub, sink):
-    """Keep what ``pub`` publishes, as messages: the per-step topics go out as serialized bytes,
-    which must deserialize to the publisher's type.
+    """Keep what ``pub`` publishes, as messages.
+
+    The per-step topics go out as serialized bytes, which must deserialize to the publisher's type.
     """
     pub.publish = lambda msg: sink.append(
         deserialize_message(msg, pub.msg_type) if isinstance(msg, bytes) else msg
@@ -119,8 +122,10 @@ def _mutations(record):
 
 
 def test_a_changed_copy_of_a_start_aborts_nothing(sim):
-    """Each field of a captured start changed (token kept or not), or the start sent again
-    unchanged: the running rollout goes on, nothing is queued, each copy is counted.
+    """Check that copies of a captured start change nothing.
+
+    Each field changed (token kept or not), or the start sent again unchanged: the running rollout
+    goes on, nothing is queued, each copy is counted.
     """
     from cpi2_ros.graph.rollout_guard import start_record
 
@@ -139,7 +144,8 @@ def test_a_changed_copy_of_a_start_aborts_nothing(sim):
             ), d
     assert sim.out["done"] == [] and sum(sim.diag.counts.values()) == 2 * (3 * 6 + 1)
     assert set(sim.diag.counts) <= {"start_check", "start_stale", "start_layout"}, sim.diag.counts
-    # a stalled rollout gives way to other valid starts, not to a copy of its own or a changed layout
+    # a stalled rollout gives way to other valid starts, not to a copy of its own or a changed
+    # layout
     sim._check_stall()
     sim._check_stall()
     assert sim.machine.stalled
@@ -179,8 +185,9 @@ def test_starts_must_carry_newer_rollout_ids(sim):
 
 
 def test_a_changed_copy_of_a_policy_is_refused(ctl):
-    """A captured policy with any one number changed by one ulp (token kept) never reaches the
-    controller's schedules; the original is taken.
+    """Check that a policy with any number changed by one ulp never reaches the schedules.
+
+    The copy keeps the token; the original is taken.
     """
     from cpi2_ros.core.experiment import Session
     from cpi2_ros.core.settings import load_settings
@@ -215,7 +222,7 @@ def ctl(ros):
 
 
 def _policy_bytes(session, rid, scale=1.0, token=0):
-    """A policy record as the learner sends it: with the token and the check value."""
+    """Return a policy record as the learner sends it: with the token and the check value."""
     from cpi2_ros.core.policies import policy_fields
     from cpi2_ros.graph.rollout_guard import policy_check
 
@@ -262,8 +269,10 @@ def test_controller_keeps_a_later_policy_until_its_first_state(ctl):
 
 
 def test_a_policy_after_the_handed_over_one_does_not_overtake_it(ctl):
-    """Rollout 1 has ended, rollout 2 was handed over early but has not begun; the policy of
-    rollout 3 (handed over next) must not replace it: 2's states are answered, not refused.
+    """Rollout 1 has ended, rollout 2 was handed over early but has not begun.
+
+    The policy of rollout 3 (handed over next) must not replace it: 2's states are answered, not
+    refused.
     """
     from cpi2_ros.core.experiment import Session
     from cpi2_ros.core.settings import load_settings
@@ -288,9 +297,11 @@ def test_a_policy_after_the_handed_over_one_does_not_overtake_it(ctl):
 
 
 def test_a_state_copy_with_another_rollout_id_does_not_move_the_controller_on(ctl):
-    """Copies of the running rollout's states with the rollout id changed to the one handed over
-    early (or a later one): the controller stays on its rollout and answers its next state; only
-    the next rollout's own first state (later in sim time) moves it on.
+    """Check copies of the running rollout's states with the rollout id changed.
+
+    The id is the one handed over early (or a later one): the controller stays on its rollout and
+    answers its next state; only the next rollout's own first state (later in sim time) moves it
+    on.
     """
     from cpi2_ros.core.experiment import Session
     from cpi2_ros.core.settings import load_settings
@@ -323,8 +334,10 @@ def test_a_state_copy_with_another_rollout_id_does_not_move_the_controller_on(ct
 
 
 def test_a_state_without_an_answer_is_sent_again(sim):
-    """A fresh graph may lose the first state (the simulator and the controller have not matched
-    yet): after about resend_s without a command the simulator sends the same state again.
+    """Check that the simulator sends a state again after about resend_s without a command.
+
+    A fresh graph may lose the first state (the simulator and the controller have not matched
+    yet).
     """
     sim._check_stall()
     assert sim.out["state"] == [] and sim.machine.resends == 0  # idle: nothing to resend
@@ -397,9 +410,10 @@ def test_simulator_parameters_change_between_rollouts_only(sim):
 
 
 def test_the_expected_next_state_is_checked_like_any_other(ctl):
-    """The controller takes the state its last command leads to by a short path; a bad value,
-    a wrong time or a step past the end must still be refused there, and each command must be
-    the impedance law of the state it answers.
+    """The controller takes the state its last command leads to by a short path.
+
+    A bad value, a wrong time or a step past the end must still be refused there, and each command
+    must be the impedance law of the state it answers.
     """
     from cpi2_ros.core.dynamics import impedance_command_xy
     from cpi2_ros.core.experiment import Session
@@ -442,9 +456,10 @@ def test_the_expected_next_state_is_checked_like_any_other(ctl):
 
 
 def test_a_stalled_rollout_gives_way_to_any_valid_start(sim):
-    """A start with a high rollout id whose rollout cannot run (no controller answers it) must not
-    wedge the simulator: once its state has gone unanswered and been sent again, a start with a
-    lower id (a restarted learner's) takes over.
+    """Check that a start whose rollout cannot run does not wedge the simulator.
+
+    The start has a high rollout id and no controller answers it: once its state has gone
+    unanswered and been sent again, a start with a lower id (a restarted learner's) takes over.
     """
     _start(sim, 10**9)
     _start(sim, 7)
@@ -464,8 +479,10 @@ def test_a_stalled_rollout_gives_way_to_any_valid_start(sim):
 
 
 def test_an_aborted_rollout_is_sent_again_at_once(ros, tmp_path):
-    """A report that the running rollout was aborted (another start took the worker): the learner
-    re-queues it and sends it again in the same callback, with a new rollout id, not after a timeout.
+    """A report that the running rollout was aborted (another start took the worker).
+
+    The learner re-queues it and sends it again in the same callback, with a new rollout id, not
+    after a timeout.
     """
     from rclpy.parameter import Parameter
 
@@ -492,7 +509,7 @@ def test_an_aborted_rollout_is_sent_again_at_once(ros, tmp_path):
         node._started = True
         node._advance()
         assert [(d[0], d[4]) for d in sent] == [(1, 0), (2, 1)]  # rollout 1 runs, 2 is handed over
-        job = w.job
+        job = node.sched.current(0)
         assert (job.epoch, job.index, job.attempts) == (0, 0, 1)
         rows = [0.002, 0.0, 0.0, 0.0, 0.0, 1.0, 1.0]  # one step done before the abort
         node.on_done(
@@ -500,11 +517,11 @@ def test_an_aborted_rollout_is_sent_again_at_once(ros, tmp_path):
         )
         assert [(d[0], d[4]) for d in sent[2:]] == [(3, 0), (4, 1)]  # sent again at once, both
         assert (
-            w.job is job
+            node.sched.current(0) is job
             and job.attempts == 2
-            and w.queued.index == 1
-            and node.stats["reruns"] == 2
+            and node.sched.queued(0).index == 1
+            and node.sched.reruns == 2
         )
-        assert np.array_equal(w.job.theta, job.theta)
+        assert np.array_equal(node.sched.current(0).theta, job.theta)
     finally:
         node.destroy_node()

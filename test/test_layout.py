@@ -83,7 +83,10 @@ def test_module_imports_only_lower_layers(path):
 
 
 def test_the_layer_test_sees_relative_imports():
-    """The parser resolves ``from ..bags import x`` and ``from .spin import y`` (else the test above passes vacuously)."""
+    """The parser resolves ``from ..bags import x`` and ``from .spin import y``.
+
+    Else the test above would pass vacuously.
+    """
     got = _imports(PKG / "ros" / "replay.py")
     assert (
         "cpi2_ros.bags" in got and "cpi2_ros.graph.protocol" in got and "cpi2_ros.ros.spin" in got
@@ -91,7 +94,7 @@ def test_the_layer_test_sees_relative_imports():
 
 
 def test_cli_parser_and_bags_import_no_rclpy():
-    """``cpi2 reproduce`` (the parser, the in-process commands) and the bag tools run without rclpy."""
+    """``cpi2 reproduce`` (the parser, the in-process commands) and the bag tools need no rclpy."""
     code = (
         "import sys\n"
         "sys.modules['rclpy'] = None  # any import of rclpy now fails\n"
@@ -104,3 +107,29 @@ def test_cli_parser_and_bags_import_no_rclpy():
     )
     assert r.returncode == 0, r.stderr
     assert "'numpy'" in r.stdout and "'python'" in r.stdout
+
+
+FORBIDDEN_IN_GRAPH = ("rclpy", "rosidl_runtime_py", "msg_helpers", "cpi2_ros.ros")
+
+
+def _all_imports(path: Path) -> list[str]:
+    """Every module name ``path`` imports (absolute or relative), anywhere in it."""
+    out = list(_imports(path))
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.Import):
+            out += [a.name for a in node.names]
+        elif isinstance(node, ast.ImportFrom) and not node.level and node.module:
+            out.append(node.module)
+    return out
+
+
+@pytest.mark.parametrize("path", sorted((PKG / "graph").glob("*.py")), ids=lambda p: p.name)
+def test_graph_imports_no_ros(path):
+    """The graph's logic is plain Python: no rclpy, no message types, nothing of the ROS layer."""
+    bad = [
+        m
+        for m in _all_imports(path)
+        if m.split(".")[0].endswith("_msgs")
+        or any(m == f or m.startswith(f + ".") for f in FORBIDDEN_IN_GRAPH)
+    ]
+    assert not bad, f"{path.relative_to(ROOT)} imports {bad}"

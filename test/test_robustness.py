@@ -357,7 +357,8 @@ class SkewedMachine(ControllerMachine):
     def _schedule(self, kind, checked):
         s = super()._schedule(kind, checked)  # a row per step, K_t (D * D numbers) first
         k = self.D * self.D
-        return dataclasses.replace(s, rows=[[v * 1.01 if i < k else v for i, v in enumerate(r)] for r in s.rows])
+        rows = [[v * 1.01 if i < k else v for i, v in enumerate(r)] for r in s.rows]
+        return dataclasses.replace(s, rows=rows)
 
 class Skewed(ImpedanceControllerNode):
     machine_class = SkewedMachine
@@ -643,12 +644,11 @@ def test_worker_pairs_are_pinned_to_one_cpu(pin, tmp_path):
         assert all(v == cores for v in aff.values()), aff
 
 
-def test_recording_without_hidden_subscriptions_gives_the_same_results(tmp_path):
-    """On an rclpy that keeps its subscription list elsewhere, the learner's recording
-    subscriptions stay with the executor (spun, not polled): the same numbers and bags.
-    """
-    import sys
+def test_recording_under_the_single_threaded_executor_gives_the_same_results(tmp_path):
+    """Record under the SingleThreadedExecutor: the same numbers and bags.
 
+    The learner's recording subscriptions are spun by whichever executor runs it.
+    """
     from graph_util import ros_env
 
     from cpi2_ros.bags import bag_summary
@@ -664,15 +664,9 @@ def test_recording_without_hidden_subscriptions_gives_the_same_results(tmp_path)
         for exe in ("simulator_node", "impedance_controller_node")
     ]
     out = tmp_path / "run"
-    script = (
-        "import sys; import cpi2_ros.ros.learner_node as L; L._hide = lambda node, sub: False; "
-        "sys.exit(L.main(sys.argv))"
-    )
     code, stdout = learner_to_exit(
         [
-            sys.executable,
-            "-c",
-            script,
+            str(BIN / "learner_node"),
             "--ros-args",
             "-p",
             "rollouts:=15",
@@ -685,7 +679,7 @@ def test_recording_without_hidden_subscriptions_gives_the_same_results(tmp_path)
             "-p",
             "record:=['state','command']",
         ],
-        env,
+        {**env, "CPI2_EXECUTOR": "single"},
         workers,
     )
     assert code == 0, stdout

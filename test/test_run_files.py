@@ -42,7 +42,7 @@ def test_numeric_arrays_are_base64_and_lists_still_decode():
     enc = encode_state({"a": np.arange(3.0), "o": np.array(["x", "y"], dtype=object)})
     assert set(enc["a"]) == {"__ndarray_b64__", "dtype", "shape"} and enc["a"]["dtype"] == "<f8"
     assert enc["o"]["__ndarray__"] == ["x", "y"]
-    # the form checkpoints had before session 6
+    # a checkpoint that stores its numeric arrays as lists
     old = {"a": {"__ndarray__": [[1.0, 2.0]], "dtype": "float64", "shape": [1, 2]}}
     assert np.array_equal(decode_state(old)["a"], [[1.0, 2.0]])
 
@@ -174,7 +174,10 @@ def test_recover_run_folder_clears_leftovers_and_names_bags_past_the_checkpoint(
 
 @pytest.mark.parametrize("umask", [0o022, 0o077, 0o002])
 def test_atomic_writes_get_the_mode_of_any_new_file(tmp_path, umask):
-    """results.json, checkpoint.json and run.json are created like the run's other files: 0666 less the umask."""
+    """results.json, checkpoint.json and run.json are created like the run's other files.
+
+    0666 less the umask.
+    """
     import os
     import stat
 

@@ -1,9 +1,11 @@
 """``cpi2 run``: start the graph as OS processes, supervise it, and shut it down cleanly.
 
 Each worker is a simulator and an impedance controller (in ``/worker_i`` when there are
-several); the learner drives them.  A crashed simulator or controller is restarted; the
-learner re-runs the rollout it was on, so the results do not change.  Discovery stays on
-localhost and every run gets its own ``ROS_DOMAIN_ID`` unless the environment sets them.
+several): two processes, both in one (``composed``), or an engine worker that computes each
+rollout whole (``engine``, :mod:`cpi2_ros.ros.engine_worker_node`); the learner drives them.
+A crashed worker process is restarted; the learner re-runs the rollout it was on, so the
+results do not change.  Discovery stays on localhost and every run gets its own
+``ROS_DOMAIN_ID`` unless the environment sets them.
 """
 
 from __future__ import annotations
@@ -66,14 +68,17 @@ class Child:
 
 
 def pick_domain_id() -> int:
-    """A domain id for this run: ``ROS_DOMAIN_ID`` if set, else one derived from the pid (10..99)."""
+    """Return a domain id for this run.
+
+    ``ROS_DOMAIN_ID`` if set, else one derived from the pid (10..99).
+    """
     if os.environ.get("ROS_DOMAIN_ID"):
         return int(os.environ["ROS_DOMAIN_ID"])
     return 10 + os.getpid() % 90
 
 
 def graph_env(domain_id: int | None = None) -> dict:
-    """The environment of the graph's processes: own domain, localhost discovery by default."""
+    """Return the graph processes' environment: own domain, localhost discovery by default."""
     env = dict(os.environ)
     env["ROS_DOMAIN_ID"] = str(pick_domain_id() if domain_id is None else domain_id)
     env.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
@@ -90,7 +95,7 @@ def _ros_list(values: Sequence) -> str:
 
 
 def _ros_value(value) -> str:
-    """A parameter value as ``-p name:=VALUE`` spells it (the ROS CLI reads it as YAML)."""
+    """Return a parameter value as ``-p name:=VALUE`` spells it (the ROS CLI reads it as YAML)."""
     if isinstance(value, bool):
         return "true" if value else "false"
     if isinstance(value, (list, tuple)):
@@ -108,13 +113,11 @@ def ros_args(params: dict) -> list[str]:
 
 
 def pair_cpus(workers: int) -> list[frozenset | None]:
-    """The CPU each worker's simulator + controller pair is pinned to, round robin (None: unpinned).
+    """Return the CPU each worker's simulator + controller pair is pinned to (None: unpinned).
 
-    A lockstep pair is never busy on both ends at once, and on one core each hand-over skips a
-    cross-core wake-up: a bare ping-pong measured 6,300 round trips/s on one core against
-    4,200 to 4,600 unpinned here.  The learner stays unpinned: pinned to the other CPU it made
-    the graph slower (1,650 to 3,770 against 4,000 to 4,130 steps/s) and once cost a re-run.
-    With one usable CPU nothing is pinned.
+    Round robin over the usable CPUs.  A lockstep pair is never busy on both ends at once, and on
+    one core each hand-over skips a cross-core wake-up (docs/benchmarks.md).  The learner stays
+    unpinned: pinned to the other CPU it slows the graph.  With one usable CPU nothing is pinned.
     """
     try:
         cores = sorted(os.sched_getaffinity(0))
@@ -125,13 +128,44 @@ def pair_cpus(workers: int) -> list[frozenset | None]:
     return [frozenset({cores[i % len(cores)]}) for i in range(workers)]
 
 
+#: How a worker runs: a simulator and a controller process, both nodes in one process, or the
+#: engine worker (the same protocol, each rollout computed whole by the core's engine).
+WORKER_KINDS = ("separate", "composed", "engine")
+#: The module each kind's processes run (what the bench reads their CPU time by).
+WORKER_MODULES = {
+    "separate": ("cpi2_ros.ros.simulator_node", "cpi2_ros.ros.impedance_controller_node"),
+    "composed": ("cpi2_ros.ros.worker",),
+    "engine": ("cpi2_ros.ros.engine_worker_node",),
+}
+
+
+def worker_kind(kind: str | None = None, composed: bool = False) -> str:
+    """Return the worker kind ``kind`` (default: ``composed`` or ``separate``), checked."""
+    kind = kind or ("composed" if composed else "separate")
+    if kind not in WORKER_KINDS:
+        raise ValueError(f"worker kind must be one of {', '.join(WORKER_KINDS)}, got {kind!r}")
+    return kind
+
+
+def check_worker_record(kind: str, recorded: Sequence[str]) -> None:
+    """Refuse recording per-step topics from engine workers (they publish none)."""
+    steps = [k for k in recorded if k in PER_STEP]
+    if kind == "engine" and steps:
+        raise ValueError(
+            f"engine workers publish no per-step topics; recording {', '.join(steps)} needs "
+            "separate or composed workers"
+        )
+
+
 def worker_namespaces(n: int) -> list[str]:
     return [""] if n == 1 else [f"/worker_{i}" for i in range(n)]
 
 
 def step_offer(recorded: Sequence[str], step_reliability: str | None = None) -> str:
-    """The workers' per-step QoS offer: ``step_reliability``, else reliable when a per-step topic
-    the learner must see every step of is recorded (the lockstep loop resends what best effort loses).
+    """Return the workers' per-step QoS offer.
+
+    ``step_reliability``, else reliable when a per-step topic the learner must see every step of is
+    recorded (the lockstep loop resends what best effort loses).
     """
     if step_reliability is None:
         step_reliability = (
@@ -148,7 +182,7 @@ def step_offer(recorded: Sequence[str], step_reliability: str | None = None) -> 
 def worker_parameters(
     settings: dict, several: bool, step_reliability: str = "best_effort"
 ) -> tuple[dict, dict]:
-    """The parameters of a worker's simulator and controller, with the plant taken from ``settings``.
+    """Return the parameters of a worker's simulator and controller, the plant from ``settings``.
 
     ``several``: one of several workers, each publishing its own ``clock`` in its namespace.
     """
@@ -188,7 +222,10 @@ def learner_parameters(
     record: Sequence[str],
     resume: bool = False,
 ) -> dict:
-    """The learner's parameters for a run (``namespaces``: its workers', :func:`worker_namespaces`)."""
+    """Return the learner's parameters for a run.
+
+    ``namespaces`` are its workers' (:func:`worker_namespaces`).
+    """
     return {
         "task": task,
         "algorithm": algorithm,
@@ -204,7 +241,7 @@ def learner_parameters(
 
 
 def new_run_token() -> int:
-    """A token for one run's policies and starts: its workers obey only that run's learner."""
+    """Return a token for one run's policies and starts: its workers obey only its learner."""
     return secrets.randbits(47) + 1
 
 
@@ -214,22 +251,25 @@ def worker_commands(
     several: bool,
     step_reliability: str = "best_effort",
     composed: bool = False,
+    kind: str | None = None,
 ) -> list[tuple[str, list[str]]]:
     """Argv of a worker's simulator and controller, with the plant taken from ``settings``.
 
-    ``composed``: one process holding both nodes (:mod:`cpi2_ros.ros.worker`) instead of two.
+    ``kind`` (:data:`WORKER_KINDS`; ``composed`` is ``kind="composed"``): ``composed`` is one
+    process holding both nodes (:mod:`cpi2_ros.ros.worker`), ``engine`` the engine worker.
     """
+    kind = worker_kind(kind, composed)
     sim, ctl = worker_parameters(settings, several, step_reliability)
     remap = ["-r", f"__ns:={ns}"] if ns else []
     tag = ns.strip("/").replace("/", "_") or "worker"
-    if composed:  # the parameters apply to the node that declares them
+    if kind != "separate":  # one process; the parameters apply to the node that declares them
         return [
             (
-                f"{tag}_composed",
+                f"{tag}_{kind}",
                 [
                     sys.executable,
                     "-m",
-                    "cpi2_ros.ros.worker",
+                    WORKER_MODULES[kind][0],
                     "--ros-args",
                     *remap,
                     *ros_args({**sim, **ctl}),
@@ -278,6 +318,7 @@ def run_graph(
     pin: bool = True,
     step_reliability: str | None = None,
     composed: bool = False,
+    kind: str | None = None,
 ) -> int:
     """Run one learning session through the ROS 2 graph; return the learner's exit status.
 
@@ -286,9 +327,12 @@ def run_graph(
     ``record`` parameter; default only the rollouts).  ``pin`` pins each worker's simulator and
     controller to one CPU (:func:`pair_cpus`).  ``step_reliability`` is the workers' per-step
     QoS offer; by default reliable when a per-step topic is recorded, else best effort.
-    ``composed`` runs each worker's two nodes in one process (:mod:`cpi2_ros.ros.worker`).
+    ``kind`` is how each worker runs (:data:`WORKER_KINDS`, default separate); ``composed`` is
+    ``kind="composed"``.
     """
     recorded = list(record or DEFAULT_RECORD)
+    kind = worker_kind(kind, composed)
+    check_worker_record(kind, recorded)
     step_reliability = step_offer(recorded, step_reliability)
     out = Path(out).resolve()
     settings = load_settings(
@@ -308,7 +352,8 @@ def run_graph(
     if not resume or not settings_file.exists():
         import yaml
 
-        # The learner reads the very settings this process resolved (the experiment keys are its parameters).
+        # The learner reads the very settings this process resolved (the experiment keys are its
+        # parameters).
         written = {k: v for k, v in settings.items() if k != "experiment"}
         written["task"] = {k: v for k, v in settings["task"].items() if k != "name"}
         settings_file.write_text(yaml.safe_dump(written, sort_keys=False))
@@ -323,7 +368,8 @@ def run_graph(
                 "config": str(Path(config).resolve()) if config else None,
                 "record": recorded,
                 "step_reliability": step_reliability,
-                "composed": bool(composed),
+                "composed": kind == "composed",
+                "worker_kind": kind,
             },
         )
     env = graph_env(domain_id)
@@ -332,7 +378,7 @@ def run_graph(
     children = []
     placement = pair_cpus(workers) if pin else [None] * workers
     for ns, cpus in zip(namespaces, placement):
-        for name, argv in worker_commands(settings, ns, workers > 1, step_reliability, composed):
+        for name, argv in worker_commands(settings, ns, workers > 1, step_reliability, kind=kind):
             children.append(
                 Child(
                     name,
@@ -374,8 +420,9 @@ def run_graph(
         print(f"cpi2 run: pinned worker pairs: {pinned}", flush=True)
         print(
             f"cpi2 run: {algorithm} on {task}, seed {seed}, {rollouts} rollouts, {workers} "
-            f"{'composed ' if composed else ''}worker(s); "
-            f"ROS_DOMAIN_ID={env['ROS_DOMAIN_ID']} discovery {env['ROS_AUTOMATIC_DISCOVERY_RANGE']}; out {out}",
+            f"{kind} worker(s); "
+            f"ROS_DOMAIN_ID={env['ROS_DOMAIN_ID']} discovery "
+            f"{env['ROS_AUTOMATIC_DISCOVERY_RANGE']}; out {out}",
             flush=True,
         )
     stopping = False
@@ -400,8 +447,8 @@ def run_graph(
                 if c.proc.poll() is not None:
                     c.restarts += 1
                     print(
-                        f"cpi2 run: {c.name} exited with status {c.proc.returncode}; restarting it "
-                        f"(restart {c.restarts})",
+                        f"cpi2 run: {c.name} exited with status {c.proc.returncode}; restarting "
+                        f"it (restart {c.restarts})",
                         file=sys.stderr,
                         flush=True,
                     )
@@ -454,11 +501,13 @@ def _summary(out: Path, wall: float, restarts: int) -> None:
         g = res.get("graph", {})
         steps = g.get("steps", 0)
         print(
-            f"cpi2 run: {name} finished {r['eval_rollouts'][-1]} rollouts ({g.get('rollouts', 0)} through the graph "
-            f"incl. evaluations, {g.get('reruns', 0)} re-run, {restarts} process restarts) in {wall:.1f} s "
+            f"cpi2 run: {name} finished {r['eval_rollouts'][-1]} rollouts ({g.get('rollouts', 0)} "
+            f"through the graph incl. evaluations, {g.get('reruns', 0)} re-run, {restarts} "
+            f"process restarts) in {wall:.1f} s "
             f"({steps / max(g.get('wall_s', wall), 1e-9):.0f} steps/s); final noiseless cost "
             f"{r['final_noiseless_cost'][0]:.4g}; rollouts to task {r['rollouts_to_task'][0]}"
         )
     print(
-        f"cpi2 run: wrote {out / RESULTS} and {len(list((out / 'bags').glob('*.mcap')))} bags in {out / 'bags'}"
+        f"cpi2 run: wrote {out / RESULTS} and {len(list((out / 'bags').glob('*.mcap')))} bags in "
+        f"{out / 'bags'}"
     )
