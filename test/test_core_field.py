@@ -1,6 +1,6 @@
-"""The force field of the plant.
+"""The force field of the plant: its formula, and the same bits everywhere.
 
-Its formula, and the same bits in the engine, the numpy path and the node's step.
+The engine, the numpy path and the simulator's step agree.
 """
 
 import math
@@ -13,7 +13,9 @@ from cpi2_ros.core import engine
 from cpi2_ros.core.dynamics import ForceField, PointMass, field_force_xy, point_mass_step_xy
 from cpi2_ros.core.engine import plant_from_settings
 from cpi2_ros.core.settings import load_settings
-from cpi2_ros.core.validation import Bounds, checked_point_mass_step
+from cpi2_ros.core.validation import Bounds
+from cpi2_ros.graph.rollout_guard import start_record
+from cpi2_ros.graph.simulator import SimulatorMachine
 
 F = st.floats(-3.0, 3.0)
 
@@ -67,23 +69,19 @@ def test_field_force_is_the_documented_formula(field, x0, x1):
 def test_simulator_step_with_field_is_the_core_step_bit_for_bit(
     field, m, d, x0, x1, v0, v1, a0, a1
 ):
-    """Check the simulator node's step with the field against the core.
-
-    mdt with the field = point_mass_step_xy with field_force_xy = PointMass.step.
-    """
+    """The simulator's step = point_mass_step_xy with field_force_xy = PointMass.step."""
     dt = 0.002
     f0, f1 = field_force_xy(field.params, x0, x1)
     want = point_mass_step_xy(m, d, dt, x0, x1, v0, v1, a0, a1, f0, f1)
-    got = checked_point_mass_step(
-        (m, d, dt, field.params),
-        x0,
-        x1,
-        v0,
-        v1,
-        a0,
-        a1,
+    sim = SimulatorMachine(
+        PointMass(m, d, dt, field),
+        [0.0, 0.0],
+        [0.0, 0.0],
         Bounds(max_position=1e9, max_velocity=1e9),
     )
+    sim.start(start_record(0, 1, 2, 0, 0))
+    sim.xv = (x0, x1, v0, v1)
+    got = sim.command(sim.t_ns, [a0, a1])
     assert got == want
     xn, vn = PointMass(m, d, dt, field).step(
         np.array([x0, x1]), np.array([v0, v1]), np.array([a0, a1])
@@ -108,7 +106,7 @@ def test_no_field_is_the_paper_plant_bit_for_bit():
 
 @pytest.mark.skipif(not engine.numba_available(), reason="numba not installed")
 def test_engines_agree_exactly_with_the_coupling_field():
-    """The numba kernel and the numpy path give the same bits on coupling-task rollouts."""
+    """Check the numba kernel against the numpy path on coupling-task rollouts (field on)."""
     from cpi2_ros.core.experiment import Session
 
     s = load_settings("coupling", overrides={"experiment": {"rollouts": 20}})
@@ -126,7 +124,7 @@ def test_engines_agree_exactly_with_the_coupling_field():
 
 
 def test_coupling_field_pushes_across_on_its_stretch_only():
-    """The coupling preset: 4 N across the 45-degree axis from 1.2 m along it on, none before."""
+    """Check the coupling preset: 4 N across the 45-degree axis from 1.2 m along it on."""
     field = plant_from_settings(load_settings("coupling")).field
     n = np.array([-1.0, 1.0]) / np.sqrt(2)
     before, after = np.array([0.5, 0.5]), np.array([0.95, 0.95])

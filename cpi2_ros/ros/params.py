@@ -1,14 +1,14 @@
-"""Node parameters: declared with descriptors and ranges, checked, and locked while busy."""
+"""Node parameters: declared with descriptors and ranges, and checked; D and its keyword."""
 
 from __future__ import annotations
 
-from typing import Any, Callable, Sequence
+import inspect
+from typing import Any, Callable
 
 from rcl_interfaces.msg import (
     FloatingPointRange,
     IntegerRange,
     ParameterDescriptor,
-    SetParametersResult,
 )
 from rclpy.node import Node
 
@@ -44,7 +44,7 @@ def declare(
 
 
 def declare_step_reliability(node: Node) -> str:
-    """Declare and check the ``step_reliability`` parameter of a node with per-step topics."""
+    """Declare the ``step_reliability`` of a node that publishes per-step topics (checked)."""
     value = declare(
         node,
         "step_reliability",
@@ -61,15 +61,30 @@ def declare_step_reliability(node: Node) -> str:
     return value
 
 
-def reject_changes_while(node: Node, busy: Callable[[], bool], names: Sequence[str]) -> None:
-    """Refuse, with a reason, to change ``names`` while ``busy()`` (e.g. mid-rollout)."""
+def declare_n_dof(node: Node) -> int:
+    """Declare the read-only ``n_dof``, :math:`D` (the launcher's: the length of the settings' x0).
 
-    def check(params):
-        for p in params:
-            if p.name in names and busy():
-                return SetParametersResult(
-                    successful=False, reason=f"'{p.name}' cannot change during a rollout"
-                )
-        return SetParametersResult(successful=True)
+    At most 3: a command is a geometry_msgs/AccelStamped.
+    """
+    return declare(
+        node,
+        "n_dof",
+        2,
+        "D, the dimension of positions, commands and policies",
+        low=1,
+        high=3,
+        read_only=True,
+    )
 
-    node.add_on_set_parameters_callback(check)
+
+def dof_keywords(D: int, *helpers: Callable) -> dict:
+    """Return the ``n_dof`` keyword for message helpers that cannot infer :math:`D` (D = 2: {}).
+
+    Raises :class:`StartupError` if one of ``helpers`` takes no ``n_dof`` (carries the plane only).
+    """
+    if D == 2:
+        return {}
+    for h in helpers:
+        if "n_dof" not in inspect.signature(h).parameters:
+            raise StartupError(f"n_dof = {D}: msg_helpers' {h.__name__} carries D = 2 only")
+    return {"n_dof": D}
