@@ -374,6 +374,23 @@ def _worker_kind(args, info: dict | None = None) -> str | None:
     return kind
 
 
+def _check_graph_dimension(task: str, config: str | None) -> None:
+    """Refuse settings whose D the graph's messages cannot carry (the core takes any D)."""
+    from msg_helpers.layouts import SUPPORTED_DOF
+
+    from .core.settings import load_settings, n_dof
+
+    try:
+        D = n_dof(load_settings(task, config))
+    except (ValueError, KeyError, TypeError) as exc:
+        raise CliError(f"--config {config!r}: {exc}") from None
+    if D not in SUPPORTED_DOF:
+        raise CliError(
+            f"cpi2 run: the graph's messages carry D = {', '.join(map(str, SUPPORTED_DOF))} "
+            f"degrees of freedom, the settings give D = {D} (cpi2 reproduce runs any D in-process)"
+        )
+
+
 def cmd_run(args) -> int:
     from .ros.launcher import check_worker_record, run_graph, worker_kind
     from .graph.run_files import DEFAULT_RECORD, RUN_INFO
@@ -415,6 +432,7 @@ def cmd_run(args) -> int:
         raise CliError(f"--record: {exc}") from None
     if args.config is not None and not Path(args.config).is_file():
         raise CliError(f"--config {args.config!r}: no such file")
+    _check_graph_dimension(args.task, args.config)
     out = (
         Path(args.out or f"runs/{args.task}-{args.algorithm}-seed{args.seed}")
         .expanduser()

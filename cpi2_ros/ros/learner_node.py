@@ -26,11 +26,12 @@ from msg_helpers import MessageError
 from msg_helpers.raw import DoneDecoder, RecordEncoder, start_decoder
 
 from ..core.experiment import Session
-from ..core.settings import n_steps
+from ..core.settings import n_dof, n_steps
 from ..core.validation import Bounds
 from ..graph import protocol as P
 from ..graph.learner_epochs import EpochBook
 from ..graph.recorder import EpochRecorder
+from ..graph.run_files import PER_STEP
 from ..graph.scheduler import Job, RolloutScheduler
 from ..graph.verifier import ReportRejected, ReportVerifier
 from .diagnostics import Diagnostics
@@ -79,14 +80,15 @@ class LearnerNode(Node):
         self.rec = EpochRecorder(self.out, meta, crash_after)
         self.stats = {"rollouts": 0, "reruns": 0, "steps": 0, "busy_s": 0.0}
         self.book = EpochBook(s)
-        per_step = any(k != "rollout" for k in p.record)
+        per_step = any(k in PER_STEP for k in p.record)  # subscribed: no queued starts
         self.sched = RolloutScheduler(
             len(p.workers), self.n_steps, self.dt_ns, p.rollout_timeout, pipeline=not per_step
         )
         start_run(self, p.resume)
-        self._done_decoder, self._policy_enc = DoneDecoder(self.n_steps), RecordEncoder()
+        D = n_dof(self.settings)
+        self._done_decoder, self._policy_enc = DoneDecoder(self.n_steps, D), RecordEncoder()
         self._start_enc = start_decoder()
-        self.steps = RecordedSteps(self.n_steps, self.dt_ns, self.bounds, self.diag)
+        self.steps = RecordedSteps(self.n_steps, self.dt_ns, self.bounds, self.diag, D)
         self.pubs = {t: self.create_publisher(*spec) for t, *spec in LEARNER_PUBLISHERS}
         self.workers = [Worker(self, i, ns) for i, ns in enumerate(p.workers)]
         # Reports that need no per-step messages are checked together, those that arrive within

@@ -28,13 +28,14 @@ from ..graph.verifier import match_steps
 class RecordedSteps:
     """Decode and check the per-step recordings of a worker (see the module docstring)."""
 
-    def __init__(self, n_steps: int, dt_ns: int, bounds, diag):
+    def __init__(self, n_steps: int, dt_ns: int, bounds, diag, n_dof: int = 2):
         self.n_steps, self.dt_ns, self.bounds, self.diag = n_steps, dt_ns, bounds, diag
+        self.D = n_dof
         self.dec = {
-            "state": state_decoder(),
-            "stiffness": stiffness_decoder(),
-            "command": command_decoder(),
-            "desired": point_decoder(),
+            "state": state_decoder(n_dof),
+            "stiffness": stiffness_decoder(n_dof),
+            "command": command_decoder(n_dof),
+            "desired": point_decoder(n_dof),
             "clock": clock_decoder(),
         }
 
@@ -130,7 +131,8 @@ class RecordedSteps:
                 continue
             if not good:
                 reject(
-                    "desired_range", f"desired at step {i} out of range: {vals[j, :2].tolist()}"
+                    "desired_range",
+                    f"desired at step {i} out of range: {vals[j, : self.D].tolist()}",
                 )
             elif out[i] is None:
                 out[i] = (vals[j], raw[j])
@@ -139,17 +141,18 @@ class RecordedSteps:
                 raise MessageError(f"two different desired messages for step {i}")
         if any(c is None for c in out):
             raise MessageError(f"{sum(c is None for c in out)} desired messages missing")
-        return np.array([c[0][:2] for c in out])[None], [c[1] for c in out]
+        return np.array([c[0][: self.D] for c in out])[None], [c[1] for c in out]
 
     def _stiffness(self, w, reject):
-        """Return K_t (1, N, 2, 2) and the messages of the recorded stiffness topic (in order)."""
-        N, raw = self.n_steps, w.raw["stiffness"]
+        """Return K_t (1, N, D, D) and the messages of the recorded stiffness topic (in order)."""
+        N, D, raw = self.n_steps, self.D, w.raw["stiffness"]
         _, k, errors = self.dec["stiffness"].decode_many(raw)
         for _i, exc in errors:
             reject("stiffness_layout", str(exc))
         bad = {i for i, _ in errors}
-        good = np.all(np.isfinite(k) & (np.abs(k) <= self.bounds.max_stiffness), axis=1) & (
-            k[:, 1] == k[:, 2]
+        square = k.reshape(-1, D, D)
+        good = np.all(np.isfinite(k) & (np.abs(k) <= self.bounds.max_stiffness), axis=1) & np.all(
+            square == square.transpose(0, 2, 1), axis=(1, 2)
         )
         for i in np.flatnonzero(~good):
             if int(i) not in bad:
@@ -160,7 +163,7 @@ class RecordedSteps:
         ok = np.flatnonzero(good)
         if ok.size != N:
             raise MessageError(f"{ok.size} of {N} stiffness messages recorded")
-        return k[ok].reshape(1, N, 2, 2), [raw[i] for i in ok]
+        return k[ok].reshape(1, N, D, D), [raw[i] for i in ok]
 
     def clocks(self, w, stamps: set[int], hi: int) -> list[tuple[int, bytes]]:
         """Return the worker's clock messages of this rollout (and the last of its previous one).
