@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import shutil
 import subprocess
 from pathlib import Path
@@ -24,6 +25,8 @@ import pytest
 
 from graph_util import BIN, communicate, fresh_domain_id, reap, ros_env
 from test_robustness import assert_same, reference, run_to_end
+
+N_STEPS = 250  # the via-points task: 0.5 s at dt 0.002
 
 ROLLOUTS, SEED = 25, 4  # epochs 0 .. 3: 10 + 5 + 5 + 5 rollouts, each with its evaluation
 EPOCHS = 4
@@ -230,6 +233,14 @@ def test_resume_after_a_kill_at_each_commit_step(
     stdout = run_to_end("--resume", str(out), domain=fresh_domain_id())
     assert "Traceback" not in stdout, stdout
     assert_same(out, reference(ROLLOUTS, SEED))
+    # steps/s of the resumed process: its own steps over its own wall time
+    g = json.loads((out / "results.json").read_text())["graph"]
+    mine = g["steps_this_process"]
+    assert mine % N_STEPS == 0 and 0 < mine <= g["steps"], g
+    if state["checkpoint"] is not None:
+        assert mine < g["steps"], g
+    rate = re.search(r"\((\d+) steps/s\)", stdout)
+    assert rate and abs(int(rate.group(1)) - mine / g["wall_s"]) <= 1, (rate, g)
     history = [json.loads(ln) for ln in (out / "history.jsonl").read_text().splitlines()]
     assert [h["epoch"] for h in history] == list(range(EPOCHS))
     assert not list((out / "bags").glob("*.partial")) and not list(out.glob(".*.json*"))

@@ -6,12 +6,7 @@ import pytest
 from cpi2_ros.core.engine import plant_from_settings
 from cpi2_ros.core.policies import build_policy, make_policy, policy_fields
 from cpi2_ros.core.settings import load_settings
-from cpi2_ros.core.validation import (
-    Bounds,
-    checked_impedance_command,
-    checked_point_mass_step,
-    validate_policy,
-)
+from cpi2_ros.core.validation import Bounds, checked_laws, validate_policy
 from cpi2_ros.graph.engine_worker import EngineWorker
 from cpi2_ros.graph.protocol import (
     DONE_ABORTED,
@@ -66,14 +61,13 @@ class Rig:
         sch = policy.schedules(policy.join(checked["params"])[None])
         S = np.concatenate([sch.K[0].reshape(self.n, 4), sch.x_ref[0], sch.v_ref[0]], 1).tolist()
         f = self.plant.field
-        mdt = (self.plant.mass, self.plant.damping, self.plant.dt) + (
-            () if f is None else (f.params,)
-        )
-        xv, rows, t = (*self.x0, *self.v0), [], t_first
+        mdt, field = (self.plant.mass, self.plant.damping, self.plant.dt), f and f.params
+        command, step = checked_laws(2)  # what the controller and simulator machines call
+        xv, rows, t, bounds = (*self.x0, *self.v0), [], t_first, Bounds()
         for i in range(self.n):
-            a = checked_impedance_command(S[i], policy.kappa, *xv)
+            a = command(*S[i], policy.kappa, *xv, bounds)
             rows.extend((t / NS, *xv, *a))
-            xv = checked_point_mass_step(mdt, *xv, *a)
+            xv = step(*mdt, *xv, *a, bounds, field)
             t += int(round(self.plant.dt * NS))
         return xv, rows
 

@@ -499,7 +499,7 @@ def _summary(out: Path, wall: float, restarts: int) -> None:
         return
     for name, r in res["algorithms"].items():
         g = res.get("graph", {})
-        steps = g.get("steps", 0)
+        steps = g.get("steps_this_process", g.get("steps", 0))  # over wall_s, this process
         print(
             f"cpi2 run: {name} finished {r['eval_rollouts'][-1]} rollouts ({g.get('rollouts', 0)} "
             f"through the graph incl. evaluations, {g.get('reruns', 0)} re-run, {restarts} "

@@ -82,6 +82,7 @@ def start_run(node, resume: bool) -> None:
     node.sched.next_rollout_id = ck["next_rollout_id"] + RESUME_ID_GAP
     node.sched.t_floor = ck["t_floor"]
     node.stats = ck.get("stats", node.stats)
+    node.steps_at_start = node.stats.get("steps", 0)
     node.sched.reruns = node.stats.get("reruns", 0)
     node.get_logger().info(
         f"resumed after epoch {ck['epoch']} ({node.session.learner.rollouts_used} rollouts)"
@@ -209,6 +210,8 @@ def finish_run(node) -> None:
             "wall_s": wall,
             "executor": node.executor_kind(),
             **node.stats,
+            # the steps of this process, in wall_s (stats count the whole run, resumes included)
+            "steps_this_process": node.stats["steps"] - node.steps_at_start,
             "reruns": node.sched.reruns,
             # system-wide CLOCK_MONOTONIC: another process can find the window in its samples
             "monotonic_window_s": [node._t_begin, node._t_begin + wall],

@@ -79,6 +79,7 @@ class LearnerNode(Node):
         meta = {"algorithm": p.algorithm, "task": self.settings["task"]["name"], "seed": p.seed}
         self.rec = EpochRecorder(self.out, meta, crash_after)
         self.stats = {"rollouts": 0, "reruns": 0, "steps": 0, "busy_s": 0.0}
+        self.steps_at_start = 0  # the steps of the run before a resume
         self.book = EpochBook(s)
         per_step = any(k in PER_STEP for k in p.record)  # subscribed: no queued starts
         self.sched = RolloutScheduler(
