@@ -1,6 +1,8 @@
 """The ``cpi2`` command: reproduce, study, run, replay, inspect, export, bench.
 
 Errors in flags, config files or paths print one ``cpi2: error: ...`` line and exit 2.
+Over 500 lines: the argument parser of seven subcommands, each with its help texts; the work
+itself is imported lazily from the modules that do it.
 """
 
 from __future__ import annotations

@@ -6,6 +6,7 @@ in three dimensions 3-D paths with stiffness ellipsoids along them, in one the p
 Fig. 3: the free entries of :math:`K_t` (:math:`K_{11}, K_{12}, K_{22}` in the plane) over time
 with the via-gain set points, per algorithm.
 Studies: the cost curves of every cell, and the stiffness ellipses of coupling cells.
+Over 500 lines: one function per figure and dimension, sharing the module's styling.
 """
 
 from __future__ import annotations

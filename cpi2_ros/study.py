@@ -12,11 +12,11 @@ A study file names the grid::
     algorithms: [cpi2, power]       # or a mapping algorithm -> stiffness structures
     structures: [full, diagonal]    # of the algorithms given as a list (default: [full])
     thresholds: [0.01, 0.005]       # optional: rollouts to task at each of these error bounds too
-    off_diagonal: true              # optional: a column with the learned K_t's largest coupling
-    term variants:                       # the rows (default: one variant, the task's defaults)
+    off_diagonal: true              # optional: a column with the learned K_t's largest term
+    variants:                       # the rows (default: one variant, the task's defaults)
       - name: defaults
-        preset: defaults            # config/presets/<name>.yaml, or a YAML path relative to the
-        study file task: via-points            # optional: another task for this variant
+        preset: defaults            # config/presets/<name>.yaml, or a YAML path (study-relative)
+        task: via-points            # optional: another task for this variant
         settings: {...}             # nested settings on top of the preset
         algorithms: ...             # optional: this variant's own algorithms (list or mapping)
         seed_offset: 10             # optional: this variant's first seed
@@ -25,7 +25,8 @@ Every cell (variant x algorithm x structure) runs ``seeds`` seeds of one algorit
 are the task's defaults, then the study's ``settings``, the variant's preset, the variant's
 ``settings`` and ``policy.stiffness_structure``, all checked by the settings schema.  An unknown
 key anywhere is an error that names it.  Writes ``study.json``, ``study.md`` and ``study.png``
-(and ``ellipses.png`` for the coupling task).
+(and ``ellipses.png`` for the coupling task).  Over 500 lines: the study file's schema, the
+grid runner and the table and figure writers of one report.
 """
 
 from __future__ import annotations

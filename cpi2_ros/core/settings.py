@@ -3,7 +3,8 @@
 The defaults below are the paper's values, and our choices where it leaves them open
 (``docs/science.md``); they reproduce the paper's ordering.  A config file names only the keys it
 changes; an unknown key, a wrong type or a value out of range raises :class:`SettingsError` naming
-the key and the value.
+the key and the value.  Over 500 lines: the whole schema (every key, its type, range and
+meaning) in one place, next to the checks that read it.
 """
 
 from __future__ import annotations

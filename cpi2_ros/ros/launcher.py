@@ -5,7 +5,8 @@ several): two processes, both in one (``composed``), or an engine worker that co
 rollout whole (``engine``, :mod:`cpi2_ros.ros.engine_worker_node`); the learner drives them.
 A crashed worker process is restarted; the learner re-runs the rollout it was on, so the
 results do not change.  Discovery stays on localhost and every run gets its own
-``ROS_DOMAIN_ID`` unless the environment sets them.
+``ROS_DOMAIN_ID`` unless the environment sets them.  Over 500 lines: the node parameters of
+each worker kind, CPU pinning, supervision with restarts and the shutdown sequence of one run.
 """
 
 from __future__ import annotations

@@ -46,6 +46,7 @@ LEARNER_TOPICS = (
 
 def start_run(node, resume: bool) -> None:
     """Resume from the checkpoint, or refuse another run's folder (StartupError)."""
+    node.steps_at_start = 0  # the run's steps before this process (a resume's checkpoint)
     try:
         loaded = node.rec.load_checkpoint(node.settings) if resume else None
         if resume:

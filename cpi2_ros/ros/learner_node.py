@@ -18,8 +18,7 @@ import time
 from pathlib import Path
 
 import numpy as np
-from rclpy.clock import Clock as RosClock
-from rclpy.clock import ClockType
+from rclpy.clock import Clock as RosClock, ClockType
 from rclpy.node import Node
 
 from msg_helpers import MessageError
@@ -79,11 +78,10 @@ class LearnerNode(Node):
         meta = {"algorithm": p.algorithm, "task": self.settings["task"]["name"], "seed": p.seed}
         self.rec = EpochRecorder(self.out, meta, crash_after)
         self.stats = {"rollouts": 0, "reruns": 0, "steps": 0, "busy_s": 0.0}
-        self.steps_at_start = 0  # the steps of the run before a resume
         self.book = EpochBook(s)
-        per_step = any(k in PER_STEP for k in p.record)  # subscribed: no queued starts
+        queue = not any(k in PER_STEP for k in p.record)  # queued starts unless subscribed
         self.sched = RolloutScheduler(
-            len(p.workers), self.n_steps, self.dt_ns, p.rollout_timeout, pipeline=not per_step
+            len(p.workers), self.n_steps, self.dt_ns, p.rollout_timeout, pipeline=queue
         )
         start_run(self, p.resume)
         D = n_dof(self.settings)
@@ -92,9 +90,8 @@ class LearnerNode(Node):
         self.steps = RecordedSteps(self.n_steps, self.dt_ns, self.bounds, self.diag, D)
         self.pubs = {t: self.create_publisher(*spec) for t, *spec in LEARNER_PUBLISHERS}
         self.workers = [Worker(self, i, ns) for i, ns in enumerate(p.workers)]
-        # Reports that need no per-step messages are checked together, those that arrive within
-        # CHECK_DELAY_S of the first (one timer, reset then; the EventsExecutor runs no guard
-        # conditions): one batch of arrays.
+        # Reports needing no per-step messages are checked in one batch: those within
+        # CHECK_DELAY_S of the first (a timer: the EventsExecutor runs no guard conditions).
         steady = RosClock(clock_type=ClockType.STEADY_TIME)
         self._pending: list[Job] = []
         self._check = self.create_timer(CHECK_DELAY_S, self._check_pending, clock=steady)
@@ -113,7 +110,7 @@ class LearnerNode(Node):
             if workers_discovered(self, now):
                 self._advance()
             return
-        if self._pending:  # should the guard condition not have run
+        if self._pending:  # should the check timer not have run
             self._check_pending()
         for w in self.workers:
             job = self.sched.current(w.index)
