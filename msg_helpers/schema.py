@@ -1,4 +1,4 @@
-"""ros2msg schema texts, built the way rosbag2 builds them.
+r"""ros2msg schema texts, built the way rosbag2 builds them.
 
 rosbag2 (``rosbag2_cpp::LocalMessageDefinitionSource``, used by
 ``rosbag2_storage_mcap``) stores, for every topic type, a schema of encoding
@@ -6,7 +6,7 @@ rosbag2 (``rosbag2_cpp::LocalMessageDefinitionSource``, used by
 
 * the verbatim contents of the root type's ``.msg`` file (comments kept);
 * then, for every dependency not yet emitted, depth first, in sorted order of
-  the dependency names of each definition: ``"\\n"``, a line of exactly 80
+  the dependency names of each definition: ``"\n"``, a line of exactly 80
   ``=``, a line ``MSG: <name>``, and that dependency's verbatim ``.msg`` text.
 
 ``<name>`` is spelled as the field type is written in the referencing
@@ -173,7 +173,7 @@ def _dependencies(text: str, package: str) -> list[str]:
 
 @functools.lru_cache(maxsize=None)
 def schema_text(type_name: str) -> str:
-    """Return the complete ros2msg definition of a type, as rosbag2 writes it.
+    r"""Return the complete ros2msg definition of a type, as rosbag2 writes it.
 
     Parameters
     ----------
@@ -196,7 +196,7 @@ def schema_text(type_name: str) -> str:
     Examples
     --------
     >>> text = schema_text('std_msgs/msg/Float64MultiArray')
-    >>> '\\nMSG: std_msgs/MultiArrayLayout\\n' in text
+    >>> '\nMSG: std_msgs/MultiArrayLayout\n' in text
     True
     """
     _split_type_name(type_name)

@@ -60,7 +60,10 @@ def run_to_end(*args: str, domain: int) -> str:
 def learner_to_exit(
     argv: list[str], env: dict, workers: list[subprocess.Popen]
 ) -> tuple[int, str]:
-    """Run a learner (``argv``) against already started ``workers`` until it exits; reap all of them."""
+    """Run a learner (``argv``) against already started ``workers`` until it exits.
+
+    Reap all of them.
+    """
     learner = subprocess.Popen(
         argv, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True
     )
@@ -72,7 +75,7 @@ def learner_to_exit(
 
 
 def child(proc: subprocess.Popen, module: str) -> psutil.Process:
-    """The live child process of ``cpi2 run`` that runs ``module``."""
+    """Return the live child process of ``cpi2 run`` that runs ``module``."""
     end = time.monotonic() + 30
     while time.monotonic() < end:
         for c in psutil.Process(proc.pid).children(recursive=True):
@@ -113,8 +116,9 @@ def no_orphans(proc: subprocess.Popen, kids: list[psutil.Process]) -> None:
 @pytest.mark.slow
 @pytest.mark.parametrize("victim", ["simulator_node", "impedance_controller_node", "worker"])
 def test_worker_crash_mid_epoch_changes_nothing(victim, tmp_path):
-    """Kill -9 of the simulator, the controller or a composed worker (``--compose``) mid-epoch:
-    restarted, rollout re-run, same results.
+    """Kill -9 of the simulator, the controller or a composed worker (``--compose``) mid-epoch.
+
+    Restarted, rollout re-run, same results.
     """
     out, domain = tmp_path / "run", fresh_domain_id()
     # at about 0.03 s a rollout (0.01 s composed), the run outlasts the wait below by far
@@ -151,9 +155,10 @@ def test_worker_crash_mid_epoch_changes_nothing(victim, tmp_path):
 @pytest.mark.slow
 @pytest.mark.parametrize("how", ["kill-learner", "sigint", "old-checkpoint"])
 def test_interrupt_and_resume_equals_uninterrupted(how, tmp_path):
-    """Kill the learner (or Ctrl-C the run) after two epochs, then --resume: the same results and bags.
-    ``old-checkpoint``: the checkpoint is rewritten in the format before session 5 (the history
-    inside it, no history.jsonl), which must resume the same.
+    """Kill the learner (or Ctrl-C the run) after two epochs, then --resume.
+
+    The same results and bags. ``old-checkpoint``: the checkpoint is rewritten in the format before
+    session 5 (the history inside it, no history.jsonl), which must resume the same.
     """
     from rosbags.rosbag2 import Reader
 
@@ -186,9 +191,11 @@ def test_interrupt_and_resume_equals_uninterrupted(how, tmp_path):
     assert not (out / "results.json").exists()
     done_before = sorted(p.name for p in (out / "bags").glob("*.mcap"))
     assert {"epoch_0000.mcap", "epoch_0001.mcap"} <= set(done_before)
-    # the checkpoint covers the epochs in history.jsonl; an epoch appended after it is dropped on resume
+    # the checkpoint covers the epochs in history.jsonl; an epoch appended after it is dropped on
+    # resume
     ck = json.loads((out / "checkpoint.json").read_text())
-    # the bags it covers stay as they are; one finished after it is written again (test_crash_points)
+    # the bags it covers stay as they are; one finished after it is written again
+    # (test_crash_points)
     stamps = {
         p: p.stat().st_mtime_ns
         for p in (out / "bags").glob("*.mcap")
@@ -231,8 +238,9 @@ def test_interrupt_and_resume_equals_uninterrupted(how, tmp_path):
 
 @pytest.mark.parametrize("composed", [False, True])
 def test_two_workers_give_identical_results(composed, tmp_path):
-    """--workers 2 runs rollouts on /worker_0 and /worker_1 and gives the --workers 1 numbers;
-    so does --compose (each worker's two nodes in one process).
+    """--workers 2 runs rollouts on /worker_0 and /worker_1 and gives the --workers 1 numbers.
+
+    So does --compose (each worker's two nodes in one process).
     """
     out = tmp_path / "run"
     run_to_end(
@@ -375,7 +383,9 @@ sys.exit(run_node(Skewed, sys.argv))
     ],
 )
 def test_a_worker_off_the_policy_or_the_plant_is_caught(tmp_path, fault, category, reason):
-    """The learner checks every reported command against the policy it sent, and every reported
+    """Check that the learner catches a worker off the policy or the plant.
+
+    The learner checks every reported command against the policy it sent, and every reported
     state against the settings' plant: a controller with other gains (1 % stiffer), or a
     simulator starting elsewhere (1 cm off; the computed-torque plant cancels mass and damping),
     gets every rollout refused and re-run.
@@ -446,7 +456,9 @@ def test_a_worker_off_the_policy_or_the_plant_is_caught(tmp_path, fault, categor
 
 
 def test_hand_started_workers_in_other_namespaces(tmp_path):
-    """Workers started by hand, as on another host (README), in /worker_3 (two nodes) and /worker_7
+    """Run the rollouts on workers started by hand in other namespaces.
+
+    Workers started by hand, as on another host (README), in /worker_3 (two nodes) and /worker_7
     (the composed ``worker``), each with its own clock topic: a learner listing them runs its
     rollouts there, with the usual numbers.
     """
@@ -497,7 +509,7 @@ def test_hand_started_workers_in_other_namespaces(tmp_path):
 
 
 def _offers(domain: int, topics: list[str], timeout: float = STALL_S) -> dict[str, set[str]]:
-    """The reliability each topic's publishers offer, from the ROS graph."""
+    """Return the reliability each topic's publishers offer, from the ROS graph."""
     import rclpy
     from rclpy.context import Context
 
@@ -524,8 +536,10 @@ def _offers(domain: int, topics: list[str], timeout: float = STALL_S) -> dict[st
 
 
 def test_per_step_topics_are_offered_best_effort_unless_asked(tmp_path):
-    """By default the lockstep topics go best effort (the loop resends); -p step_reliability:=reliable
-    makes every per-step publisher of the node reliable, and the subscriptions take either.
+    """By default the lockstep topics go best effort (the loop resends).
+
+    -p step_reliability:=reliable makes every per-step publisher of the node reliable, and the
+    subscriptions take either.
     """
     from graph_util import ros_env
 
@@ -553,8 +567,10 @@ def test_per_step_topics_are_offered_best_effort_unless_asked(tmp_path):
 
 
 def test_recording_learner_refuses_best_effort_workers(tmp_path):
-    """A learner that records /state cannot match a best-effort offer: it says what to set, and waits
-    (here until its discovery timeout) rather than re-running rollouts that can never be recorded.
+    """A learner that records /state cannot match a best-effort offer.
+
+    It says what to set, and waits (here until its discovery timeout) rather than re-running
+    rollouts that can never be recorded.
     """
     from graph_util import ros_env
 
@@ -597,8 +613,9 @@ def test_recording_learner_refuses_best_effort_workers(tmp_path):
 
 @pytest.mark.parametrize("pin", [True, False])
 def test_worker_pairs_are_pinned_to_one_cpu(pin, tmp_path):
-    """cpi2 run pins /worker_i's simulator and controller to CPU i (round robin); the learner, and
-    everything under --no-pin, keeps every CPU.
+    """cpi2 run pins /worker_i's simulator and controller to CPU i (round robin).
+
+    The learner, and everything under --no-pin, keeps every CPU.
     """
     import os
 
@@ -705,8 +722,9 @@ sys.exit(run_nodes((Done,), [sys.argv[0]], shutdown_timeout_s=float(sys.argv[1])
 
 
 def test_a_node_whose_ros_shutdown_hangs_still_ends_with_its_status():
-    """A node process never hangs at exit (``cpi2 run`` waits for its learner): past the timeout
-    it warns and ends with the status it would have had.
+    """A node process never hangs at exit (``cpi2 run`` waits for its learner).
+
+    Past the timeout it warns and ends with the status it would have had.
     """
     import sys
 

@@ -1,4 +1,6 @@
-"""Read MCAP bags, finished or ``.partial``: :func:`read_raw`, :func:`read_messages`, :func:`bag_summary`.
+"""Read MCAP bags, finished or ``.partial``.
+
+:func:`read_raw`, :func:`read_messages`, :func:`bag_summary`.
 
 They scan the file sequentially (the MCAP stream reader), so they work the same on finished
 bags and on truncated ``.partial`` files: they return every message of every chunk that is
@@ -143,7 +145,7 @@ def read_raw(path) -> Iterator[tuple[str, str, int, bytes]]:
 
 
 def message_class(type_name: str):
-    """The installed generated message class of ``pkg/msg/Name``.
+    """Return the installed generated message class of ``pkg/msg/Name``.
 
     Raises
     ------

@@ -144,7 +144,7 @@ _OFFERED_QOS: dict[tuple, tuple[list[dict[str, Any]], str]] = {}
 
 
 def _qos_key(qos) -> tuple | None:
-    """A hashable key for a preset name or an rclpy profile (None: not cached)."""
+    """Return a hashable key for a preset name or an rclpy profile (None: not cached)."""
     if isinstance(qos, str):
         return ('preset', qos)
     if hasattr(qos, 'reliability') and hasattr(qos, 'history') and not isinstance(qos, Mapping):
@@ -165,8 +165,10 @@ def _qos_key(qos) -> tuple | None:
 
 
 def _offered_qos(qos) -> tuple[list[dict[str, Any]], str]:
-    """The normalized profiles and their rosbag2 text; the same few profiles are registered
-    in every epoch's bag, so those given by name or as rclpy profiles are built once.
+    """Return the normalized profiles and their rosbag2 text.
+
+    The same few profiles are registered in every epoch's bag, so those given by name or as rclpy
+    profiles are built once.
     """
     key = _qos_key(qos)
     hit = _OFFERED_QOS.get(key) if key is not None else None
@@ -275,7 +277,7 @@ def schema_record(type_name: str) -> tuple[str, str, bytes]:
 def channel_metadata(
     type_name: str, qos="reliable"
 ) -> tuple[list[dict[str, Any]], dict[str, str]]:
-    """The normalized QoS offers of a channel and its MCAP channel metadata.
+    """Return the normalized QoS offers of a channel and its MCAP channel metadata.
 
     Parameters
     ----------
@@ -317,7 +319,7 @@ _TOPIC_YAML: dict[tuple, str] = {}
 
 
 def _topic_yaml(t) -> str:
-    """The ``- topic_metadata: ...`` block of one topic in rosbag2's metadata (cached)."""
+    """Return the ``- topic_metadata: ...`` block of one topic in rosbag2's metadata (cached)."""
     key = (t.name, t.type_name, t.qos_text, t.type_hash)
     text = _TOPIC_YAML.get(key)
     if text is None:
@@ -335,7 +337,7 @@ def bag_info(
     end_ns: int | None,
     custom_data: Mapping[str, str],
 ) -> dict[str, Any]:
-    """The rosbag2 ``metadata.yaml`` content of a one-file bag, as a dict.
+    """Return the rosbag2 ``metadata.yaml`` content of a one-file bag, as a dict.
 
     Parameters
     ----------

@@ -450,7 +450,7 @@ class EpochBagWriter:
     # -- finishing
 
     def _rosbag2_info(self) -> dict[str, Any]:
-        """The rosbag2 ``metadata.yaml`` content of the bag as written so far, as a dict."""
+        """Return the rosbag2 ``metadata.yaml`` content of the bag as written so far, as a dict."""
         return bag_info(
             self.path.name,
             list(self._topics.values()),
@@ -502,8 +502,10 @@ class EpochBagWriter:
             return self.finish()()
 
     def finish(self) -> Callable[[], Path]:
-        """Write the bag's summary and rosbag2 metadata; return ``commit``, which fsyncs the
-        file and renames it to the final path (what :meth:`close` does, in two halves).
+        """Write the bag's summary and rosbag2 metadata.
+
+        Return ``commit``, which fsyncs the file and renames it to the final path (what
+        :meth:`close` does, in two halves).
 
         ``commit`` only waits on the disk, so a caller can run it on another thread while it
         goes on (the learner does); the writer takes no more messages meanwhile.  Until

@@ -1,5 +1,7 @@
-"""``python -m cpi2_ros.bench``: the bench's own processes (ping-pong peers, the lockstep driver),
-or the whole bench (what ``cpi2 bench`` runs).
+"""``python -m cpi2_ros.bench``.
+
+The bench's own processes (ping-pong peers, the lockstep driver), or the whole bench (what ``cpi2
+bench`` runs).
 """
 
 from __future__ import annotations
@@ -15,7 +17,8 @@ def main(argv=None) -> int:
         "--pingpong-peer",
         choices=("echo", "drive", "record", "both"),
         default=None,
-        help="run one end of the rclpy ping-pong (the bench starts both), or both ends in one process",
+        help="run one end of the rclpy ping-pong (the bench starts both), or both ends in one "
+        "process",
     )
     p.add_argument(
         "--messages", action="store_true", help="ping-pong peer: publish rclpy messages, not bytes"
@@ -34,7 +37,8 @@ def main(argv=None) -> int:
         dest="start_at",
         type=float,
         default=None,
-        help="ping-pong driver: begin at this time.monotonic() (peers started together begin together)",
+        help="ping-pong driver: begin at this time.monotonic() (peers started together begin "
+        "together)",
     )
     p.add_argument(
         "--lockstep-driver", action="store_true", help="run the lockstep measurement's driver"

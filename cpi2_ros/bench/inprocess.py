@@ -1,4 +1,6 @@
-"""The in-process figures: the numba compile, whole and kernel-only rollouts in D = 2, 3, 6, a whole ``reproduce``.
+"""The in-process figures.
+
+The numba compile, whole and kernel-only rollouts in D = 2, 3, 6, a whole ``reproduce``.
 
 A *whole* rollout is what a learner pays for one: parameters in, the schedules (:math:`x_{t,d}`,
 :math:`K_t` over the N steps), the plant under eq. (1), the trajectory and the task's per-step
@@ -28,8 +30,10 @@ print(json.dumps(time.perf_counter() - t0))
 
 
 def dimension_settings(D: int, engine: str = "auto"):
-    """The via-points task in D dimensions: the defaults for D = 2; else from the origin to the ones,
-    through the plane's via-points extended by a third coordinate pattern (the 3-D preset's for D = 3).
+    """Return the via-points task in D dimensions: the defaults for D = 2.
+
+    For other D, from the origin to the ones, through the plane's via-points extended by a third
+    coordinate pattern (the 3-D preset's for D = 3).
     """
     from ..core.settings import load_settings
 
@@ -57,8 +61,10 @@ def warm_up(dimensions=DIMENSIONS) -> None:
 
 
 def measure_numba_compile() -> dict | None:
-    """Seconds to compile the kernels of D = 2 from nothing, and to load them from numba's cache, each in
-    a fresh process with an empty cache folder; then warms this process up.  None without numba.
+    """Return the seconds to compile the kernels of D = 2 and to load them from numba's cache.
+
+    Each is measured in a fresh process with an empty cache folder; then this process is warmed
+    up.  None without numba.
     """
     from ..core.engine import numba_available
 
@@ -96,10 +102,12 @@ def _median_rate(fn, batch: int, repeats: int) -> tuple[float, list[float]]:
 def measure_inprocess_rollouts(
     D: int = 2, seeds: int = 10, per_seed: int = 60, repeats: int = 10, engine: str = "auto"
 ) -> dict:
-    """Rollouts/s of ``seeds x per_seed`` C-DMP rollouts in D dimensions, medians of ``repeats`` calls:
-    ``rollouts_per_s`` whole (parameters to cost), ``kernel_rollouts_per_s`` of given schedules, and
-    ``fresh_rollouts_per_s`` whole with new output arrays every call (no reused buffers; the first
-    touch of fresh memory costs about as much as the rollouts).
+    """Return the rollouts/s of ``seeds x per_seed`` C-DMP rollouts in D dimensions.
+
+    Medians of ``repeats`` calls: ``rollouts_per_s`` whole (parameters to cost),
+    ``kernel_rollouts_per_s`` of given schedules, and ``fresh_rollouts_per_s`` whole with new
+    output arrays every call (no reused buffers; the first touch of fresh memory costs about as
+    much as the rollouts).
     """
     from ..core.engine import rollout
     from ..core.experiment import Session

@@ -15,10 +15,12 @@ from .processes import pinned, reap, ros_env
 def measure_lockstep(
     steps: int = 20000, repeats: int = 3, domain_id: int = 70, timeout: float = 120.0
 ) -> dict:
-    """The lockstep loop alone: ``repeats`` rollouts of ``steps`` steps each through the real
-    simulator and controller nodes (pinned like a ``cpi2 run`` worker), driven by a bare
-    process that sends one policy and one start and waits for the report.  Without rollout
-    boundaries and learning, this is the graph's per-step cost, to set against the ping-pong.
+    """Measure the lockstep loop alone.
+
+    ``repeats`` rollouts of ``steps`` steps each through the real simulator and controller nodes
+    (pinned like a ``cpi2 run`` worker), driven by a bare process that sends one policy and one
+    start and waits for the report.  Without rollout boundaries and learning, this is the graph's
+    per-step cost, to set against the ping-pong.
 
     Returns ``steps_per_s`` (the median over the repeats) and the repeats' values.
     """
@@ -57,7 +59,8 @@ def measure_lockstep(
     lines = [ln for ln in (drive.stdout if drive else "").splitlines() if ln.startswith("{")]
     if drive is None or drive.returncode != 0 or not lines:
         raise RuntimeError(
-            f"lockstep measurement failed: {(drive.stderr if drive else 'timed out').strip()[-800:]}"
+            "lockstep measurement failed: "
+            f"{(drive.stderr if drive else 'timed out').strip()[-800:]}"
         )
     res = json.loads(lines[-1])
     res["pinned_cpus"] = sorted(cpus) if cpus else None
@@ -86,7 +89,10 @@ class _Failed(Exception):
 
 
 def _one_rollout(node, pub_policy, pub_start, done: list, session, rid: int, steps: int) -> float:
-    """Send rollout ``rid``'s policy and start, wait for its report; its steps/s (raises :class:`_Failed`)."""
+    """Send rollout ``rid``'s policy and start, wait for its report.
+
+    Return its steps/s (raises :class:`_Failed`).
+    """
     import rclpy
     from std_msgs.msg import UInt64MultiArray
 
@@ -117,7 +123,10 @@ def _one_rollout(node, pub_policy, pub_start, done: list, session, rid: int, ste
 
 
 def lockstep_driver(steps: int, repeats: int, discovery_timeout: float = 30.0) -> int:
-    """The driving process of :func:`measure_lockstep`: prints one JSON line; returns its exit status."""
+    """Run the driving process of :func:`measure_lockstep`: print one JSON line.
+
+    Return its exit status.
+    """
     import rclpy
     from std_msgs.msg import Float64MultiArray, UInt64MultiArray
 

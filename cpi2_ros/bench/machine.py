@@ -44,7 +44,7 @@ def _git_state() -> str | None:
 
 
 def loadavg() -> list[float] | None:
-    """The 1, 5 and 15 minute load averages (None where the OS has none)."""
+    """Return the 1, 5 and 15 minute load averages (None where the OS has none)."""
     return list(os.getloadavg()) if hasattr(os, "getloadavg") else None
 
 
@@ -74,7 +74,10 @@ def machine_info() -> dict:
 
 
 def configured_executor() -> str:
-    """The executor the graph's nodes will build (see :func:`cpi2_ros.ros.spin.make_executor`)."""
+    """Return the executor the graph's nodes will build.
+
+    See :func:`cpi2_ros.ros.spin.make_executor`.
+    """
     if os.environ.get("CPI2_EXECUTOR", "events") != "single":
         try:
             from rclpy.experimental import EventsExecutor  # noqa: F401
@@ -86,7 +89,10 @@ def configured_executor() -> str:
 
 
 def graph_executors() -> dict:
-    """The executor each graph node builds: ``CPI2_EXECUTOR`` and the node class's ``executor_kind``."""
+    """Return the executor each graph node builds.
+
+    It follows ``CPI2_EXECUTOR`` and the node class's ``executor_kind``.
+    """
     import importlib
 
     env = configured_executor()

@@ -74,7 +74,9 @@ class Echo(Node):
 
 
 class Drive(Node):
-    """Sends state k, waits for the command stamped k seconds, sends k + 1; times the last ``roundtrips``.
+    """Sends state k, waits for the command stamped k seconds, sends k + 1.
+
+    Times the last ``roundtrips``.
 
     Prints one JSON line (rates, latency quantiles, its CPU time, the timed window) and sets
     ``exit_code``.
@@ -189,7 +191,10 @@ class Record(Node):
 
 
 def run_peer(role: str, cfg: PeerConfig) -> int:
-    """Run one end (``echo``, ``drive``, ``record``) or ``both`` ends in one process; the exit status."""
+    """Run one end (``echo``, ``drive``, ``record``) or ``both`` ends in one process.
+
+    Return the exit status.
+    """
     if role == "both":
         return run_nodes((lambda: Echo(cfg), lambda: Drive(cfg)), [sys.argv[0]])
     cls = {"echo": Echo, "drive": Drive, "record": Record}[role]

@@ -109,8 +109,10 @@ def measure_pingpong(
     cpus: frozenset | None = None,
     start_at: float | None = None,
 ) -> dict:
-    """A bare two-process rclpy ping-pong (state Float64MultiArray of 7 doubles one way, AccelStamped
-    back; STEP_QOS; the graph's executor, spin loop, raw subscriptions and codecs: each message
+    """Run a bare two-process rclpy ping-pong.
+
+    The state goes as a Float64MultiArray of 7 doubles one way, an AccelStamped
+    back (STEP_QOS; the graph's executor, spin loop, raw subscriptions and codecs: each message
     goes out as the bytes ``FixedLayout.pack`` builds, as the graph's do).  With ``messages``, the
     peers publish preallocated rclpy messages instead (rclpy converts and serializes them: the
     usual way).  Both ends are reaped before returning.  With ``recorder``, a third

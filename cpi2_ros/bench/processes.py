@@ -11,7 +11,7 @@ from contextlib import contextmanager
 
 
 def log(msg: str) -> None:
-    """A progress line on stderr (stdout carries the JSON)."""
+    """Write a progress line on stderr (stdout carries the JSON)."""
     print(f"cpi2 bench: {msg}", file=sys.stderr, flush=True)
 
 
@@ -30,7 +30,10 @@ def localhost_discovery():
 
 
 def ros_env(domain_id: int, **extra) -> dict:
-    """This process's environment for a ROS process of the bench: its domain, localhost discovery."""
+    """Return this process's environment for a ROS process of the bench.
+
+    It sets the bench's domain and localhost discovery.
+    """
     env = dict(
         os.environ,
         ROS_DOMAIN_ID=str(domain_id),
@@ -66,8 +69,9 @@ def reap(procs, timeout: float = 5.0) -> None:
 
 
 class CpuMonitor:
-    """Samples the CPU time of this process's descendants, so that a role's steady-state CPU
-    can be read over a time window (process start-up excluded).
+    """Sample the CPU time of this process's descendants.
+
+    A role's steady-state CPU can then be read over a time window (process start-up excluded).
     """
 
     def __init__(self, period: float = 0.1):
@@ -102,7 +106,8 @@ class CpuMonitor:
                 for c in me.children(recursive=True):
                     try:
                         ct = c.cpu_times()
-                        # re-read: right after fork, before exec, a child still shows our command line
+                        # re-read: right after fork, before exec, a child still shows our command
+                        # line
                         cmd = " ".join(c.cmdline())
                         series = self.samples[c.pid][1] if c.pid in self.samples else []
                         self.samples[c.pid] = (cmd, series)

@@ -126,7 +126,10 @@ def learner_figures(out: dict, work: dict, load: Workload) -> None:
 
 
 def inprocess_figures(out: dict, work: dict, quick: bool) -> None:
-    """The numba compile, whole and kernel-only rollouts/s in D = 2, 3, 6, and the whole via-point ``reproduce``."""
+    """Measure the numba compile and the whole and kernel-only rollouts/s in D = 2, 3, 6.
+
+    Then the whole via-point ``reproduce``.
+    """
     log("numba: compile from an empty cache, load from it, warm up")
     nc = measure_numba_compile()
     out["numba_compile_s"] = None if nc is None else nc["compile_s"]
@@ -154,7 +157,8 @@ def inprocess_figures(out: dict, work: dict, quick: bool) -> None:
             )
         }
         log(
-            f"in-process D = {D}: {ip['rollouts_per_s']:.0f} whole rollouts/s, {ip['kernel_rollouts_per_s']:.0f} "
+            f"in-process D = {D}: {ip['rollouts_per_s']:.0f} whole rollouts/s, "
+            f"{ip['kernel_rollouts_per_s']:.0f} "
             "kernel-only"
         )
     small = measure_inprocess_rollouts(2, seeds=10, per_seed=1, repeats=50 if not quick else 10)
@@ -180,7 +184,7 @@ def inprocess_figures(out: dict, work: dict, quick: bool) -> None:
 
 
 def ros_figures(out: dict, load: Workload) -> None:
-    """The rounds and what is derived from them, then the single comparisons."""
+    """Measure the rounds and what is derived from them, then the single comparisons."""
     rs = Rounds(load, lambda msg: _error(out, msg))
     rs.run()
     pingpong_figures(out, rs)
@@ -197,7 +201,10 @@ def ros_figures(out: dict, load: Workload) -> None:
 
 
 def pingpong_figures(out: dict, rs: Rounds) -> None:
-    """The ping-pong around each round's 1-worker graph, and the first ping-pong's details."""
+    """Report the ping-pong around each round's 1-worker graph.
+
+    Also the first ping-pong's details.
+    """
     pp = rs.pingpongs[0][0]
     pp_round = [rs.near(k, "workers_1") for k in range(rs.load.rounds)]
     out["rclpy_pingpong_roundtrips_per_s"] = float(np.median(pp_round))
@@ -212,7 +219,10 @@ def pingpong_figures(out: dict, rs: Rounds) -> None:
 
 
 def graph_figures(out: dict, rs: Rounds) -> None:
-    """The 1- and 2-worker graphs: steps/s, against their ping-pongs, and the 2-worker speed-up."""
+    """Report the 1- and 2-worker graphs.
+
+    Their steps/s, against their ping-pongs, and the 2-worker speed-up.
+    """
     g1 = {g["round"]: g for g in rs.graphs[1]}
     g2 = {g["round"]: g for g in rs.graphs[2]}
     if not g1:
@@ -252,11 +262,11 @@ def load_figures(out: dict, rs: Rounds) -> None:
     """Report what the rest of the machine took during each round's graph runs; the quiet rounds.
 
     On a shared machine other processes take CPU time from a round's runs, and not from its
-    ping-pongs alike: the 2-worker graph needs the second CPU, which the ping-pong leaves idle,
-    and the 1-worker graph shares it with its learner.  ``other_cores_busy_by_round`` gives, per round, the cores
-    that processes other than the bench's kept busy during the 1- and the 2-worker run (the CPU
-    monitor's machine total less the graph's own processes); the rounds in which both stayed at
-    or below ``QUIET_CORES`` are ``quiet_rounds``, and ``graph_vs_pingpong_quiet`` and
+    ping-pongs alike: the 2-worker graph needs the second CPU, which the ping-pong leaves idle, and
+    the 1-worker graph shares it with its learner.  ``other_cores_busy_by_round`` gives, per round,
+    the cores that processes other than the bench's kept busy during the 1- and the 2-worker run
+    (the CPU monitor's machine total less the graph's own processes); the rounds in which both
+    stayed at or below ``QUIET_CORES`` are ``quiet_rounds``, and ``graph_vs_pingpong_quiet`` and
     ``workers_speedup_2_quiet`` are the same per-round ratios' medians over those rounds alone.
     """
     g1 = {g["round"]: g for g in rs.graphs[1]}
@@ -282,7 +292,10 @@ def load_figures(out: dict, rs: Rounds) -> None:
 
 
 def pairs_figures(out: dict, rs: Rounds) -> None:
-    """What the machine gives two lockstep pairs side by side: the ceiling of ``workers_speedup_2``."""
+    """Report what the machine gives two lockstep pairs side by side.
+
+    This is the ceiling of ``workers_speedup_2``.
+    """
     if not rs.pairs:
         return
     scaling = {
@@ -306,7 +319,7 @@ def pairs_figures(out: dict, rs: Rounds) -> None:
 
 
 def lockstep_figures(out: dict, rs: Rounds) -> None:
-    """The lockstep loop alone, against the ping-pongs around it."""
+    """Report the lockstep loop alone, against the ping-pongs around it."""
     if not rs.locksteps:
         return
     out["lockstep_steps_per_s"] = float(np.median([lk["steps_per_s"] for lk in rs.locksteps]))
@@ -317,9 +330,13 @@ def lockstep_figures(out: dict, rs: Rounds) -> None:
 
 
 def composed_figures(out: dict, load: Workload) -> None:
-    """``cpi2 run --compose`` (each worker's two nodes in one process), against a composed ping-pong."""
+    """Measure ``cpi2 run --compose`` against a composed ping-pong.
+
+    The composed run has each worker's two nodes in one process.
+    """
     log(
-        "composed: each worker's two nodes in one process (cpi2 run --compose), and a ping-pong in one process"
+        "composed: each worker's two nodes in one process (cpi2 run --compose), and a ping-pong "
+        "in one process"
     )
     try:
         pc = measure_pingpong(
@@ -338,7 +355,8 @@ def composed_figures(out: dict, load: Workload) -> None:
         if "graph_steps_per_s" in out:
             out["graph_composed_vs_graph"] = gc[1]["steps_per_s"] / out["graph_steps_per_s"]
         log(
-            f"composed: ping-pong {pc['roundtrips_per_s']:.0f} round trips/s, graph {gc[1]['steps_per_s']:.0f} "
+            f"composed: ping-pong {pc['roundtrips_per_s']:.0f} round trips/s, graph "
+            f"{gc[1]['steps_per_s']:.0f} "
             f"steps/s (1 worker), {gc[2]['steps_per_s']:.0f} (2 workers)"
         )
     except RuntimeError as exc:
@@ -346,7 +364,10 @@ def composed_figures(out: dict, load: Workload) -> None:
 
 
 def recorded_figures(out: dict, load: Workload) -> None:
-    """The 1-worker graph with the learner also recording the per-step state and command topics."""
+    """Measure the 1-worker graph with the learner recording the per-step topics.
+
+    The recorded per-step topics are the state and the command.
+    """
     log("graph run with the per-step topics recorded (--record state command), for comparison")
     try:
         gs = _graph_once(
@@ -364,7 +385,10 @@ def recorded_figures(out: dict, load: Workload) -> None:
 
 
 def reliable_figures(out: dict, load: Workload) -> None:
-    """The ping-pong with reliable QoS both ways, and the one with a third process recording."""
+    """Measure the ping-pong with reliable QoS both ways.
+
+    Then the one with a third process recording.
+    """
     log("ping-pong with reliable publishers and subscriptions, for comparison")
     prl = measure_pingpong(
         load.roundtrips,
@@ -391,7 +415,10 @@ def reliable_figures(out: dict, load: Workload) -> None:
 
 
 def single_and_unpinned_figures(out: dict, load: Workload) -> None:
-    """The ping-pong on the SingleThreadedExecutor; the ping-pong and the graph with no CPU affinity."""
+    """Measure the ping-pong on the SingleThreadedExecutor.
+
+    Then the ping-pong and the graph with no CPU affinity.
+    """
     base = load.domain_base
     log("rclpy ping-pong with CPI2_EXECUTOR=single, for comparison")
     ps = measure_pingpong(load.roundtrips // 2, load.warmup, domain_id=base + 4, executor="single")

@@ -92,7 +92,8 @@ class Rounds:
             lambda m: f"lockstep loop alone: {m['steps_per_s']:.0f} steps/s",
         )
         log(
-            f"round {k + 1}/{load.rounds}: two ping-pongs at once, one per worker CPU (domains {base + 11}, "
+            f"round {k + 1}/{load.rounds}: two ping-pongs at once, one per worker CPU (domains "
+            f"{base + 11}, "
             f"{base + 12})"
         )
         self.between_pingpongs(
@@ -111,27 +112,30 @@ class Rounds:
         what = "publishing rclpy messages " if messages else ""
         load = self.load
         log(
-            f"round {k + 1}/{load.rounds}: rclpy ping-pong {what}{when}, {load.roundtrips} round trips "
+            f"round {k + 1}/{load.rounds}: rclpy ping-pong {what}{when}, {load.roundtrips} round "
+            "trips "
             f"(domain {load.domain_base})"
         )
         pp = measure_pingpong(
             load.roundtrips, load.warmup, domain_id=load.domain_base, messages=messages
         )
         log(
-            f"ping-pong {pp['roundtrips_per_s']:.0f} round trips/s ({pp['executor']}, {pp['publish']})"
+            f"ping-pong {pp['roundtrips_per_s']:.0f} round trips/s ({pp['executor']}, "
+            f"{pp['publish']})"
         )
         return pp
 
     def _pingpong_after(self, k: int, what: str, after: str) -> None:
-        """A ping-pong after ``what``, which then lies between the round's last two."""
+        """Run a ping-pong after ``what``, which then lies between the round's last two."""
         self.around[k][what] = (len(self.pingpongs[k]) - 1, len(self.pingpongs[k]))
         self.pingpongs[k].append(self.pingpong(k, after))
 
     def graph(self, k: int, workers: int, out: Path) -> None:
-        """The ``workers``-worker graph run of round ``k``, then a ping-pong."""
+        """Run the ``workers``-worker graph of round ``k``, then a ping-pong."""
         load = self.load
         log(
-            f"round {k + 1}/{load.rounds}: graph run, {workers} worker(s), {load.rollouts} rollouts "
+            f"round {k + 1}/{load.rounds}: graph run, {workers} worker(s), {load.rollouts} "
+            "rollouts "
             f"(domain {load.domain_base + workers})"
         )
         try:
@@ -143,13 +147,18 @@ class Rounds:
             g["round"] = k
             self.graphs[workers].append(g)
             log(
-                f"graph {workers} worker(s): {g['steps_per_s']:.0f} steps/s, {g['s_per_rollout']:.3f} "
-                f"s/rollout, {g['wall_s']:.1f} s learning + {g['startup_and_shutdown_s']:.1f} s start/stop"
+                f"graph {workers} worker(s): {g['steps_per_s']:.0f} steps/s, "
+                f"{g['s_per_rollout']:.3f} "
+                f"s/rollout, {g['wall_s']:.1f} s learning + {g['startup_and_shutdown_s']:.1f} s "
+                "start/stop"
             )
         self._pingpong_after(k, f"workers_{workers}", f"after the {workers}-worker graph")
 
     def between_pingpongs(self, k: int, what: str, into: list, after: str, measure, done) -> None:
-        """``measure()`` in round ``k``, kept in ``into`` (or its error reported), then a ping-pong."""
+        """Run ``measure()`` in round ``k``, then a ping-pong.
+
+        The measurement is kept in ``into`` (or its error reported).
+        """
         try:
             m = measure()
             m["round"] = k
@@ -160,7 +169,10 @@ class Rounds:
         self._pingpong_after(k, what, after)
 
     def near(self, k: int, what: str) -> float:
-        """The ping-pong rate at the time of ``what`` in round ``k``: the mean of the two around it."""
+        """Return the ping-pong rate at the time of ``what`` in round ``k``.
+
+        The mean of the two around it.
+        """
         i, j = self.around[k][what]
         return float(
             np.mean(

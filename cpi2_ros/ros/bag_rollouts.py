@@ -1,4 +1,6 @@
-"""An epoch bag's rollouts, rebuilt: its messages grouped by rollout, and each rollout's Trajectory.
+"""An epoch bag's rollouts, rebuilt.
+
+Its messages grouped by rollout, and each rollout's Trajectory.
 
 :func:`read_rollouts` decodes the topics of a bag written by the learner node (a worker's
 ``state`` / ``command`` / ``stiffness`` / ``desired`` / ``policy`` / ``rollout/start`` /
@@ -121,8 +123,10 @@ def _topic_roles(types: Mapping[str, str], problems: list[str]) -> dict[str, tup
 
 
 class _Grouping:
-    """Sorts decoded messages into rollouts: a worker's per-step messages belong to the rollout
-    of its last state or start; a policy may come before its rollout's first message.
+    """Sorts decoded messages into rollouts.
+
+    A worker's per-step messages belong to the rollout of its last state or start; a policy may
+    come before its rollout's first message.
     """
 
     def __init__(self):
@@ -149,8 +153,9 @@ class _Grouping:
         return r
 
     def _begin(self, rid: int, ns: str, keep_policy: bool) -> Rollout:
-        """The rollout ``rid`` of ``ns`` now receives the steps; it takes a policy that came first
-        (a state only if it has none yet, a start in any case).
+        """Make rollout ``rid`` of ``ns`` the one that receives the steps; return it.
+
+        It takes a policy that came first (a state only if it has none yet, a start in any case).
         """
         r = self.get(rid, ns)
         self.current[ns] = r

@@ -1,16 +1,16 @@
 """``cpi2 inspect BAG``: what an epoch bag holds, and whether its numbers can be reproduced.
 
-:func:`inspect_bag` reads a bag written by the learner node (a finished ``.mcap`` or an
-interrupted ``.mcap.partial``) and returns a plain dict;
-:func:`~cpi2_ros.ros.inspect_format.format_report` renders it as text.  Besides the topics, counts, time range and epoch metadata, the report checks the bag
-against the core, in-process:
+:func:`inspect_bag` reads a bag written by the learner node (a finished ``.mcap`` or an interrupted
+``.mcap.partial``) and returns a plain dict; :func:`~cpi2_ros.ros.inspect_format.format_report`
+renders it as text.  Besides the topics, counts, time range and epoch metadata, the report checks
+the bag against the core, in-process:
 
 * **noiseless cost** - the learned policy recorded on ``learning/policy`` is decoded
-  (:func:`msg_helpers.unpack_record`), validated (:func:`~cpi2_ros.core.validation.validate_policy`),
-  rebuilt from its own structure (:func:`~cpi2_ros.core.policies.build_policy`) and rolled out
-  with :func:`cpi2_ros.core.engine.rollout` on the plant of the run's settings; its
-  ``task.total_cost`` must equal the cost recorded on ``learning/noiseless_cost`` to a relative
-  1e-9;
+  (:func:`msg_helpers.unpack_record`), validated
+  (:func:`~cpi2_ros.core.validation.validate_policy`), rebuilt from its own structure
+  (:func:`~cpi2_ros.core.policies.build_policy`) and rolled out with
+  :func:`cpi2_ros.core.engine.rollout` on the plant of the run's settings; its ``task.total_cost``
+  must equal the cost recorded on ``learning/noiseless_cost`` to a relative 1e-9;
 * **rollout costs** - every recorded rollout is rebuilt from its ``state`` / ``command``
   messages, and its ``stiffness`` / ``desired`` ones if recorded (else :math:`K_t` and
   :math:`x_{t,d}` of its own ``policy`` message), into a
@@ -60,7 +60,7 @@ AGREE_RTOL = 1e-9
 
 
 def rel_diff(a: float, b: float) -> float:
-    """``|a - b| / max(|a|, |b|)`` (0 for two zeros, inf if either is not finite)."""
+    """Return ``|a - b| / max(|a|, |b|)`` (0 for two zeros, inf if either is not finite)."""
     a, b = float(a), float(b)
     if not (math.isfinite(a) and math.isfinite(b)):
         return 0.0 if a == b else math.inf
@@ -69,7 +69,7 @@ def rel_diff(a: float, b: float) -> float:
 
 
 def _parse_qos(text: str) -> dict[str, Any] | None:
-    """The first offered profile of an ``offered_qos_profiles`` string, summarised."""
+    """Return the first offered profile of an ``offered_qos_profiles`` string, summarised."""
     try:
         profiles = yaml.safe_load(text) if text else None
     except yaml.YAMLError:
@@ -105,7 +105,9 @@ def _float_or_none(v) -> float | None:
 
 
 def run_settings(run_dir: Path, task: str | None) -> tuple[dict | None, str, list[str]]:
-    """Settings of the run in ``run_dir`` (a bag's ``bags/..``): ``(settings or None, source, problems)``.
+    """Return the settings of the run in ``run_dir`` (a bag's ``bags/..``).
+
+    ``(settings or None, source, problems)``.
 
     From ``results.json`` or ``run.json`` (key ``settings``), else ``settings.yaml`` (what
     ``cpi2 run`` resolved), else the defaults of ``task``.
@@ -283,7 +285,7 @@ def _inspect(p: Path, engine: str, report: dict[str, Any]) -> None:
 
 
 def _summarize(ins: _Inspection) -> dict[str, Any]:
-    """The bag's summary into the report: status, times, topics; returns the summary."""
+    """Put the bag's summary into the report: status, times, topics; return the summary."""
     p, report = ins.p, ins.report
     try:
         summary = bag_summary(p)
@@ -334,7 +336,7 @@ def _summarize(ins: _Inspection) -> dict[str, Any]:
 
 
 def _read_epoch(ins: _Inspection, summary: Mapping[str, Any]) -> None:
-    """The epoch metadata record into the report."""
+    """Put the epoch metadata record into the report."""
     records = summary.get('metadata', {})
     final = records.get(BAG_METADATA_NAME, {})
     meta = {**records.get(START_METADATA_NAME, {}), **final}  # a bag cut short has only the first
@@ -366,7 +368,7 @@ def _read_epoch(ins: _Inspection, summary: Mapping[str, Any]) -> None:
 
 
 def _load_task(ins: _Inspection) -> None:
-    """The run's settings, and the task and plant built from them."""
+    """Load the run's settings, and the task and plant built from them."""
     task = ins.epoch['task'] if isinstance(ins.epoch['task'], str) else None
     ins.settings, source, sproblems = run_settings(ins.p.resolve().parent.parent, task)
     ins.problems.extend(sproblems)
@@ -390,7 +392,10 @@ def _load_task(ins: _Inspection) -> None:
 
 
 def _recorded_noiseless_cost(ins: _Inspection) -> float | None:
-    """The noiseless cost on ``learning/noiseless_cost``, else the metadata's (each compared with the other)."""
+    """Return the noiseless cost on ``learning/noiseless_cost``, else the metadata's.
+
+    Each is compared with the other.
+    """
     recorded, meta = ins.data['noiseless_cost'], ins.epoch['noiseless_cost']
     if recorded is None:
         recorded = _float_or_none(meta)
@@ -407,7 +412,10 @@ def _recorded_noiseless_cost(ins: _Inspection) -> float | None:
 
 
 def _reevaluate(ins: _Inspection) -> None:
-    """Validate the learned policy and roll it out in-process; compare its cost with the recorded one."""
+    """Validate the learned policy and roll it out in-process.
+
+    Compare its cost with the recorded one.
+    """
     report, problems = ins.report, ins.problems
     report['policy'] = report['policy_error'] = report['reevaluation'] = None
     ins.recorded = report['recorded_noiseless_cost'] = _recorded_noiseless_cost(ins)
@@ -514,7 +522,10 @@ def _score_row(ins: _Inspection, r: Rollout) -> dict[str, Any]:
 
 
 def _score_rollouts(ins: _Inspection) -> tuple[list[float], dict | None]:
-    """Every recorded rollout scored again; returns the exploration costs and the evaluation row."""
+    """Score every recorded rollout again.
+
+    Return the exploration costs and the evaluation row.
+    """
     rows = []
     explo_costs: list[float] = []
     eval_row = None
@@ -536,7 +547,7 @@ def _score_rollouts(ins: _Inspection) -> tuple[list[float], dict | None]:
 
 
 def _check_rollout_costs(ins: _Inspection, explo_costs: list[float]) -> None:
-    """The exploration rollouts' costs against ``learning/costs`` (else the metadata's)."""
+    """Check the exploration rollouts' costs against ``learning/costs`` (else the metadata's)."""
     problems = ins.problems
     recorded_costs = ins.data['costs']
     meta_costs = (
@@ -572,7 +583,10 @@ def _check_rollout_costs(ins: _Inspection, explo_costs: list[float]) -> None:
 
 
 def _check_evaluation_rollout(ins: _Inspection, eval_row: dict | None) -> None:
-    """The recorded evaluation rollout's cost, rebuilt from its messages, against the noiseless cost."""
+    """Check the recorded evaluation rollout's cost against the noiseless cost.
+
+    The cost is rebuilt from the rollout's messages.
+    """
     recorded = ins.recorded
     if eval_row is None or recorded is None:
         ins.report['evaluation_rollout'] = None

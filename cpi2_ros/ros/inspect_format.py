@@ -1,4 +1,7 @@
-"""``cpi2 inspect``'s text: :func:`format_report` renders an :func:`~cpi2_ros.ros.inspect_bag.inspect_bag` report."""
+"""``cpi2 inspect``'s text.
+
+:func:`format_report` renders an :func:`~cpi2_ros.ros.inspect_bag.inspect_bag` report.
+"""
 
 from __future__ import annotations
 
@@ -65,7 +68,8 @@ def format_report(report: Mapping[str, Any]) -> str:
     if pol is not None:
         st = pol['structure']
         out.append(
-            f"policy:    {pol['kind']}, {st.get('n_basis')} basis functions, {st.get('n_steps')} steps of "
+            f"policy:    {pol['kind']}, {st.get('n_basis')} basis functions, {st.get('n_steps')} "
+            "steps of "
             f"{st.get('dt')} s, kappa_v {st.get('kappa_v')}, {pol['dim']} parameters"
         )
         for name, val in pol['params'].items():
@@ -92,8 +96,10 @@ def format_report(report: Mapping[str, Any]) -> str:
     er = r.get('evaluation_rollout')
     if er is not None:
         out.append(
-            f"evaluation rollout {er['rollout_id']} (rebuilt from messages): {_fmt_cost(er['cost'])} "
-            f"({'agrees' if er['agrees'] else 'DISAGREES'}, relative difference {er['rel_diff']:.3g})"
+            f"evaluation rollout {er['rollout_id']} (rebuilt from messages): "
+            f"{_fmt_cost(er['cost'])} "
+            f"({'agrees' if er['agrees'] else 'DISAGREES'}, relative difference "
+            f"{er['rel_diff']:.3g})"
         )
     rows = r.get('rollouts') or []
     rc = r.get('rollout_costs') or {}
@@ -102,7 +108,10 @@ def format_report(report: Mapping[str, Any]) -> str:
     recorded = rc.get('recorded') or []
     k = 0
     for row in rows:
-        line = f"  #{row['rollout_id']:<5} {row['role']:<12} {row['steps']:>4} steps  cost {_fmt_cost(row['cost'])}"
+        line = (
+            f"  #{row['rollout_id']:<5} {row['role']:<12} {row['steps']:>4} steps  "
+            f"cost {_fmt_cost(row['cost'])}"
+        )
         if row['cost'] is not None and row['role'].startswith('exploration'):
             pr = pairs.get(k)
             k += 1

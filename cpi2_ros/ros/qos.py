@@ -1,4 +1,7 @@
-"""The graph's QoS profiles: per-step topics, per-rollout events, the policy, the clock, recording."""
+"""The graph's QoS profiles.
+
+They serve the per-step topics, the per-rollout events, the policy, the clock and recording.
+"""
 
 from __future__ import annotations
 
@@ -20,7 +23,10 @@ STEP_RELIABILITIES = dict(
 
 
 def step_qos(reliability: str = "best_effort") -> QoSProfile:
-    """The per-step topics' QoS with ``reliability`` (a key of :data:`STEP_RELIABILITIES`)."""
+    """Return the per-step topics' QoS with ``reliability``.
+
+    ``reliability`` is a key of :data:`STEP_RELIABILITIES`.
+    """
     return QoSProfile(
         history=HistoryPolicy.KEEP_LAST,
         depth=1000,

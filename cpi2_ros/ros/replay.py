@@ -41,7 +41,8 @@ from ..graph.protocol import CLOCK, COMMAND, NS, ROLLOUT_DONE, STATE
 
 __all__ = ['qos_from_offered', 'replay_bag']
 
-SETTLE_S = 0.5  # after every publisher has a subscriber, before the first message (see replay_bag's delay)
+# after every publisher has a subscriber, before the first message (see replay_bag's delay)
+SETTLE_S = 0.5
 CLOCK_TYPE = 'rosgraph_msgs/msg/Clock'
 
 #: Return codes of :func:`replay_bag`.
@@ -67,7 +68,7 @@ def _duration(value):
 
 
 def qos_from_offered(text: str):
-    """An rclpy QoSProfile for replaying a topic, from its ``offered_qos_profiles`` YAML.
+    """Return an rclpy QoSProfile for replaying a topic, from its ``offered_qos_profiles`` YAML.
 
     Follows rosbag2's player: with several recorded publishers the offer is reliable only if
     all of them were, and transient-local only if all of them were; history and depth come
@@ -109,7 +110,8 @@ def qos_from_offered(text: str):
     ):
         return (
             default,
-            'offered_qos_profiles is not a list of profiles; using keep_last 10, reliable, volatile',
+            'offered_qos_profiles is not a list of profiles; using keep_last 10, reliable, '
+            'volatile',
         )
     first = profiles[0]
     rel = [str(p.get('reliability', 'reliable')).lower() for p in profiles]
@@ -160,7 +162,10 @@ class _Stop(Exception):
 
 
 SYNTH_CLOCK = CLOCK
-SYNTH_CLOCK_QOS = '- history: keep_last\n  depth: 1000\n  reliability: reliable\n  durability: volatile\n'  # the simulator's
+# the simulator's
+SYNTH_CLOCK_QOS = (
+    '- history: keep_last\n  depth: 1000\n  reliability: reliable\n  durability: volatile\n'
+)
 
 
 def _with_clock(messages: list) -> tuple[list, int]:
@@ -340,7 +345,10 @@ def replay_bag(
 
 @dataclass
 class _Plan:
-    """What to publish: ``(t_ns, topic, data)`` in order, each topic's message class and recorded type."""
+    """What to publish.
+
+    ``(t_ns, topic, data)`` in order, each topic's message class and recorded type.
+    """
 
     messages: list
     classes: dict[str, Any]
@@ -352,7 +360,10 @@ class _Plan:
 def _plan(
     p: Path, types: dict[str, str], topics: Sequence[str] | None, clock: bool, steps: bool
 ) -> _Plan | None:
-    """The messages to replay, with the added steps and clock; None (and a warning) if there are none."""
+    """Return the messages to replay, with the added steps and clock.
+
+    None (and a warning) if there are none.
+    """
     classes: dict[str, Any] = {}
     for t in _select(types, topics, clock):
         try:
@@ -380,7 +391,10 @@ def _plan(
 
 @contextmanager
 def _sigterm_as_interrupt():
-    """SIGTERM stops like Ctrl-C (in the main thread); our own context installs no rclpy signal handlers."""
+    """SIGTERM stops like Ctrl-C (in the main thread).
+
+    Our own context installs no rclpy signal handlers.
+    """
     if threading.current_thread() is not threading.main_thread():
         yield
         return
@@ -449,7 +463,10 @@ class _Run:
                     pass
 
     def _publishers(self, node, lossless: bool) -> dict:
-        """A publisher per topic that has messages to replay, with the QoS its recorder saw offered."""
+        """Return a publisher per topic that has messages to replay.
+
+        Each has the QoS its recorder saw offered.
+        """
         from rclpy.qos import DurabilityPolicy, HistoryPolicy
 
         pubs = {}
@@ -495,7 +512,8 @@ class _Run:
         span = (messages[-1][0] - messages[0][0]) / NS
         speed = f'rate {self.rate:g}' if self.timed else 'as fast as possible'
         print(
-            f'replayed {self.published} of {len(messages)} messages on {len(self.sent_topics)} topics in '
+            f'replayed {self.published} of {len(messages)} messages on {len(self.sent_topics)} '
+            'topics in '
             f'{self.wall:.3f} s wall ({span:.3f} s recorded, {speed})'
             + (f', {self.failed} failed' if self.failed else '')
             + (f', {len(self.unacked)} topic(s) not acknowledged' if self.unacked else '')
