@@ -157,8 +157,8 @@ def test_worker_crash_mid_epoch_changes_nothing(victim, tmp_path):
 def test_interrupt_and_resume_equals_uninterrupted(how, tmp_path):
     """Kill the learner (or Ctrl-C the run) after two epochs, then --resume.
 
-    The same results and bags. ``old-checkpoint``: the checkpoint is rewritten in the format before
-    session 5 (the history inside it, no history.jsonl), which must resume the same.
+    The same results and bags. ``old-checkpoint``: the checkpoint is rewritten in the older
+    format that holds the history itself (no history.jsonl), which must resume the same.
     """
     from rosbags.rosbag2 import Reader
 

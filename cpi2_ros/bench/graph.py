@@ -85,13 +85,7 @@ def measure_graph(
     g = json.loads((out / RESULTS).read_text())["graph"]
     steps, wall, n = int(g["steps"]), float(g["wall_s"]), int(g["rollouts"])
     # the learner's clock runs from discovery to its last result; it reports that window
-    if "monotonic_window_s" in g:
-        w0, t_end = (float(x) for x in g["monotonic_window_s"])
-    else:
-        # an older learner: the window that ends with its last CPU sample (its end-of-run work too)
-        learner = [s for cmd, s in mon.samples.values() if "learner_node" in cmd]
-        t_end = learner[0][-1][0] if learner and learner[0] else t0 + t_ext
-        w0 = t_end - wall
+    w0, t_end = (float(x) for x in g["monotonic_window_s"])
     cpu = mon.cpu_in_window(roles, w0, t_end)
     res = {
         "workers": workers,
