@@ -111,12 +111,15 @@ def test_the_learner_measured_alone_against_engine_workers():
         "graph_engine_rollouts_per_s",
         "learner_cores_busy",
         "engine_worker_cpu_per_report_us",
+        "learner_cpu_per_report_us_steps",
+        "learner_max_reports_per_s_steps",
     ):
         assert _positive(r[key]), (key, r.get(key))
     assert r["learner_max_reports_per_s"] == pytest.approx(1e6 / r["learner_cpu_per_report_us"])
-    (g,) = r["graph"]["engine_2_workers"]
-    assert g["worker_kind"] == "engine" and g["workers"] == 2
-    assert g["rollouts"] == 100 + 19  # every report, evaluations included
+    for suffix, record in (("", ["rollout"]), ("_steps", ["rollout", "steps"])):
+        (g,) = r["graph"][f"engine_2_workers{suffix}"]
+        assert g["worker_kind"] == "engine" and g["workers"] == 2 and g["record"] == record
+        assert g["rollouts"] == 100 + 19  # every report, evaluations included
     # only that section ran
     assert "inprocess_rollouts_per_s" not in r and "graph_steps_per_s" not in r
     assert r["workload"]["only"] == "learner"

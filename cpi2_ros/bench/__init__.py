@@ -58,12 +58,13 @@
   learner always has a report to handle), ``learner_cpu_per_report_us`` (the learner process's
   CPU time over its learning window per ``rollout/done`` report, evaluations included),
   ``learner_max_reports_per_s`` (1e6 / that: the reports per second one learner core allows),
+  both with report-only bags and, as ``*_steps``, with the default bags that hold every step,
   ``graph_engine_rollouts_per_s`` (what that run reached), ``learner_cores_busy`` and
   ``engine_worker_cpu_per_report_us``;
 * ``executor``, ``machine`` and ``workload`` (what was run, so that quick and full runs are
   never confused; :mod:`~cpi2_ros.bench.machine`).
 
-Every ROS process gets its own ``ROS_DOMAIN_ID`` (``domain_base`` + 0..13, default 60..73) with
+Every ROS process gets its own ``ROS_DOMAIN_ID`` (``domain_base`` + 0..14, default 60..74) with
 localhost discovery, and is reaped before the function returns
 (:mod:`~cpi2_ros.bench.processes`).
 

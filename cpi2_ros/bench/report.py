@@ -97,32 +97,38 @@ def learner_figures(out: dict, work: dict, load: Workload) -> None:
     millisecond, so the learner always has a report to handle: the run goes as fast as the
     learner does.  ``learner_cpu_per_report_us`` is the learner process's CPU time (every
     thread: rclpy, DDS, the epoch commits) over its learning window, per ``rollout/done``
-    report it took (evaluations included); ``learner_max_reports_per_s`` = 1e6 / that, the rate
-    one learner core would allow.  ``graph_engine_rollouts_per_s`` is what the run reached on
-    this machine, and ``learner_cores_busy`` the learner's share of a core meanwhile.
+    report it took (evaluations included), with bags of the reports only (``--record
+    rollout``); ``learner_max_reports_per_s`` = 1e6 / that, the rate one learner core would
+    allow.  The ``*_steps`` figures repeat the run with the default bags, which also hold every
+    step rebuilt from the reports.  ``graph_engine_rollouts_per_s`` is what the report-only run
+    reached on this machine, and ``learner_cores_busy`` the learner's share of a core meanwhile.
     """
     rollouts = 100 if load.quick else 2005
-    log(
-        f"the learner alone: {rollouts} rollouts with 2 engine workers "
-        f"(domain {load.domain_base + 13})"
-    )
-    try:
-        g = _graph_once(rollouts, 2, load.domain_base + 13, "learner", kind="engine")
-    except RuntimeError as exc:
-        _error(out, exc)
-        return
-    cpu_us = g["cpu_us_per_rollout"]["learner"]
-    out["learner_cpu_per_report_us"] = cpu_us
-    out["learner_max_reports_per_s"] = 1e6 / cpu_us
-    out["graph_engine_rollouts_per_s"] = g["rollouts_per_s"]
-    out["learner_cores_busy"] = cpu_us * g["rollouts_per_s"] / 1e6
-    out["engine_worker_cpu_per_report_us"] = g["cpu_us_per_rollout"]["worker"]
-    out.setdefault("graph", {})["engine_2_workers"] = [g]
+    for suffix, record, domain in (("", ["rollout"], 13), ("_steps", None, 14)):
+        log(
+            f"the learner alone: {rollouts} rollouts with 2 engine workers, record "
+            f"{record or 'default'} (domain {load.domain_base + domain})"
+        )
+        try:
+            g = _graph_once(
+                rollouts, 2, load.domain_base + domain, "learner", kind="engine", record=record
+            )
+        except RuntimeError as exc:
+            _error(out, exc)
+            return
+        cpu_us = g["cpu_us_per_rollout"]["learner"]
+        out[f"learner_cpu_per_report_us{suffix}"] = cpu_us
+        out[f"learner_max_reports_per_s{suffix}"] = 1e6 / cpu_us
+        out.setdefault("graph", {})[f"engine_2_workers{suffix}"] = [g]
+        log(
+            f"learner: {cpu_us:.0f} us CPU per report, at most {1e6 / cpu_us:.0f} reports/s; "
+            f"the run reached {g['rollouts_per_s']:.0f} rollouts/s"
+        )
+        if not suffix:
+            out["graph_engine_rollouts_per_s"] = g["rollouts_per_s"]
+            out["learner_cores_busy"] = cpu_us * g["rollouts_per_s"] / 1e6
+            out["engine_worker_cpu_per_report_us"] = g["cpu_us_per_rollout"]["worker"]
     work["learner"] = {"rollouts_budget": rollouts, "workers": 2, "worker_kind": "engine"}
-    log(
-        f"learner: {cpu_us:.0f} us CPU per report, at most {1e6 / cpu_us:.0f} reports/s; the run "
-        f"reached {g['rollouts_per_s']:.0f} rollouts/s ({out['learner_cores_busy']:.2f} cores)"
-    )
 
 
 def inprocess_figures(out: dict, work: dict, quick: bool) -> None:
