@@ -168,24 +168,18 @@ class Drive(Node):
 
 
 class Record(Node):
-    """Takes both topics like the learner records them: hidden, polled raw subscriptions."""
+    """Takes both topics like the learner records them: raw subscriptions its executor spins."""
 
     def __init__(self, cfg: PeerConfig):
         super().__init__("bench_pingpong_record")
+        self.taken = []
         self.subs = [
-            self.create_subscription(t, topic, lambda m: None, RECORD_QOS, raw=True)
+            self.create_subscription(t, topic, self.take, RECORD_QOS, raw=True)
             for t, topic in ((Float64MultiArray, PING), (AccelStamped, PONG))
         ]
-        for sub in self.subs:
-            self._subscriptions.remove(sub)
-        self.taken = []
-        self.create_timer(0.05, self.drain)
 
-    def drain(self) -> None:
-        for sub in self.subs:
-            with sub.handle:
-                while (got := sub.handle.take_message(sub.msg_type, True)) is not None:
-                    self.taken.append(got[0])
+    def take(self, data: bytes) -> None:
+        self.taken.append(data)
         if len(self.taken) > 100000:
             self.taken.clear()
 

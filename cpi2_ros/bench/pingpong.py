@@ -116,7 +116,7 @@ def measure_pingpong(
     goes out as the bytes ``FixedLayout.pack`` builds, as the graph's do).  With ``messages``, the
     peers publish preallocated rclpy messages instead (rclpy converts and serializes them: the
     usual way).  Both ends are reaped before returning.  With ``recorder``, a third
-    process takes both topics the way the learner records (polled raw subscriptions), which
+    process takes both topics the way the learner records (raw subscriptions, spun), which
     prices the graph's second reader of every state and command.  With ``pin`` (default) the
     two peers share one CPU, as ``cpi2 run`` places a worker's simulator and controller
     (:func:`~cpi2_ros.ros.launcher.pair_cpus`); the recorder, like the learner, is not pinned.
