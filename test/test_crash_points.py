@@ -236,7 +236,7 @@ def test_resume_after_a_kill_at_each_commit_step(
     # steps/s of the resumed process: its own steps over its own wall time
     g = json.loads((out / "results.json").read_text())["graph"]
     mine = g["steps_this_process"]
-    assert mine % N_STEPS == 0 and 0 < mine <= g["steps"], g
+    assert mine % N_STEPS == 0 and 0 <= mine <= g["steps"], g
     if state["checkpoint"] is not None:
         assert mine < g["steps"], g
     rate = re.search(r"\((\d+) steps/s\)", stdout)

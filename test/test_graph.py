@@ -158,9 +158,10 @@ def test_one_bag_per_epoch_readable_by_rosbags(graph_run):
             counts = {c.topic: c.msgcount for c in reader.connections}
         assert counts["/rollout/done"] == counts["/policy"] == counts["/rollout/start"] == rollouts
         assert counts["/learning/noiseless_cost"] == 1
-        # the default recording: the trajectories are in the reports; K_t, x_d and the sim time
-        # follow from the policy and the stamps
-        assert not {"/state", "/command", "/stiffness", "/desired", "/clock"} & set(counts)
+        # the default recording: each step's messages rebuilt from the reports; no /clock
+        for topic in ("/state", "/command", "/stiffness", "/desired"):
+            assert counts[topic] == rollouts * 250, (topic, counts)
+        assert "/clock" not in counts
 
 
 def test_bag_numbers_are_what_the_learner_used(graph_run):
@@ -380,8 +381,9 @@ def test_every_algorithm_and_task_through_the_graph(task, algorithm, rollouts, r
         assert (
             counts["/clock"] == steps + counts["/rollout/done"]
         )  # one per state, one at each rollout's end
-    else:
-        assert not {"/state", "/command", "/stiffness", "/desired", "/clock"} & set(counts)
+    else:  # rebuilt from the reports: one of each per step, no /clock
+        assert counts["/state"] == counts["/command"] == counts["/desired"] == steps
+        assert counts["/stiffness"] == steps and "/clock" not in counts
 
 
 def test_simulator_node_field_is_the_core_plant(tmp_path):

@@ -141,7 +141,7 @@ def test_every_argument_has_a_default_and_a_description(launch):
         'workers': '1',
         'compose': 'false',
         'worker_kind': '',
-        'record': 'rollout',
+        'record': 'rollout steps',
         'settings_file': '',
         'step_reliability': '',
         'resume': 'false',
@@ -180,7 +180,7 @@ def test_default_graph_is_what_cpi2_run_starts(launch, tmp_path):
             'workers': [''],
             'resume': False,
             'run_token': token,
-            'record': ['rollout'],
+            'record': ['rollout', 'steps'],
         },
     ]
     # the same parameters as `cpi2 run` passes on its command lines
