@@ -64,8 +64,13 @@ def _messages(out: Path):
 
 @pytest.mark.parametrize(
     "D, record",
-    [(1, ()), (3, ()), (3, ("--record", "rollout", "state", "command", "stiffness", "desired"))],
-    ids=["1d", "3d", "3d-subscribed"],
+    [
+        (1, ()),
+        (3, ()),
+        (3, ("--record", "rollout", "state", "command", "stiffness", "desired")),
+        (3, ("--worker-kind", "engine")),
+    ],
+    ids=["1d", "3d", "3d-subscribed", "3d-engine"],
 )
 def test_graph_in_d_dimensions_equals_inprocess(tmp_path, D, record):
     out, stdout, code = _run(tmp_path, D, *record)

@@ -15,30 +15,17 @@ from cpi2_ros.core.settings import load_settings, n_dof
 from cpi2_ros.core.validation import Bounds
 from cpi2_ros.graph.learner_epochs import EpochBook
 from cpi2_ros.graph.protocol import DONE_OK, NS
-from cpi2_ros.graph.rollout_guard import start_record
 from cpi2_ros.graph.scheduler import RolloutScheduler
 from cpi2_ros.graph.verifier import ReportVerifier
-from test_worker_machines import PRESETS, TOKEN, machines, policy_record
+from test_worker_machines import PRESETS, lockstep, machines, policy_record
 
 
 def run_rollout(sim, ctl, send, n):
     """Run the rollout of ``send`` on one worker's machines; return (final, rows) of its report."""
-    events = sim.start(start_record(TOKEN, send.rollout_id, n, send.t_floor, int(send.queued)))
-    while True:
-        done = [e for e in events if e[0] == "done"]
-        if done:
-            _, rid, status, final, rows, steps = done[0]
-            assert (rid, status, steps) == (send.rollout_id, DONE_OK, n)
-            return np.array(final), np.array(rows).reshape(n, -1)
-        _, r, s, t_ns, xv = [e for e in events if e[0] == "state"][-1]
-        while True:
-            a = ctl.state(float(r), float(s), t_ns / NS, list(xv))
-            assert a is not None, ctl.drain()
-            y = sim.command(ctl.last_stamp, list(a))
-            if y is None:
-                events = sim.drain()
-                break
-            s, t_ns, xv = sim.step, sim.t_ns, y
+    events = lockstep(sim, ctl, send.rollout_id, n, int(send.queued), send.t_floor)
+    (_, rid, status, final, rows, steps), *_ = [e for e in events if e[0] == "done"]
+    assert (rid, status, steps) == (send.rollout_id, DONE_OK, n)
+    return np.array(final), np.array(rows).reshape(n, -1)
 
 
 def learn_without_dds(settings, algorithm, seed, workers):

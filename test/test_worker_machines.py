@@ -60,9 +60,9 @@ def machines(settings, token=TOKEN, **bounds):
     return sim, ctl
 
 
-def lockstep(sim, ctl, rid, n, queue=0):
+def lockstep(sim, ctl, rid, n, queue=0, floor=0):
     """Run rollout ``rid`` from its start to its report; return the simulator's events."""
-    events = sim.start(start_record(TOKEN, rid, n, 0, queue))
+    events = sim.start(start_record(TOKEN, rid, n, floor, queue))
     seen = []
     while True:
         state = [e for e in events if e[0] == "state"]

@@ -26,6 +26,7 @@ from .settings import n_dof, n_steps
 from .spd import _sym, min_eigenvalue, min_eigenvalue_2x2, project_spd, project_spd_diagonal
 
 __all__ = [
+    "PolicyCache",
     "CDMP",
     "GainScheduledDMP",
     "Policy",
@@ -189,6 +190,30 @@ def build_policy(kind: str, structure: Mapping, n_dof: int | None = None) -> Pol
         raise ValueError(f"unknown policy kind {kind!r}")
     policy.structure = dict(structure)
     return policy
+
+
+class PolicyCache:
+    """Core policies by kind and structure (:func:`policy_structure` output), each built once.
+
+    A worker receives the same structure with every policy of a run: it builds its policy (basis
+    and all) once and only joins each message's parameters to it.
+    """
+
+    def __init__(self, n_dof: int | None = None):
+        self.n_dof, self._built = n_dof, {}
+
+    def get(self, kind: str, structure: Mapping) -> Policy:
+        """Return the policy of ``kind`` and ``structure`` in ``n_dof`` dimensions."""
+        key = (
+            kind,
+            tuple(
+                (k, tuple(v) if isinstance(v, list) else v) for k, v in sorted(structure.items())
+            ),
+        )
+        policy = self._built.get(key)
+        if policy is None:
+            policy = self._built[key] = build_policy(kind, structure, self.n_dof)
+        return policy
 
 
 def make_policy(settings: Mapping, kind: str) -> tuple[Policy, np.ndarray]:

@@ -31,7 +31,7 @@ from typing import Mapping
 
 import numpy as np
 
-from ..core.policies import build_policy
+from ..core.policies import PolicyCache
 from ..core.validation import Bounds, ValidationError, checked_laws, validate_policy
 from .protocol import NS
 from .rollout_guard import policy_check_holds
@@ -73,7 +73,7 @@ class ControllerMachine:
     def __init__(self, n_dof: int = 2, bounds: Bounds = Bounds(), token: int = 0):
         self.D, self.bounds, self.token = n_dof, bounds, int(token)
         self._command = checked_laws(n_dof)[0]  # eq. (1) between the validators, fused
-        self._structures: dict = {}  # (kind, structure) -> core policy, built once
+        self._policies = PolicyCache(n_dof)
         self.rollout_id = -1
         self.schedule: Schedule | None = None
         self.upcoming: dict[int, Schedule] = {}  # later rollouts, handed over early
@@ -148,13 +148,7 @@ class ControllerMachine:
     def _schedule(self, kind: str, checked: dict) -> Schedule:
         """Compute the core policy's schedules of an admitted policy, one row per step."""
         st = checked["structure"]
-        key = (
-            kind,
-            tuple((k, tuple(v) if isinstance(v, list) else v) for k, v in sorted(st.items())),
-        )
-        policy = self._structures.get(key)
-        if policy is None:
-            policy = self._structures[key] = build_policy(kind, st, self.D)
+        policy = self._policies.get(kind, st)
         sch = policy.schedules(policy.join(checked["params"]))
         n, D = policy.basis.n_steps, self.D
         # One list of floats per step: the per-step path unpacks a row into the law's arguments.

@@ -29,7 +29,7 @@ import numpy as np
 
 from ..core.dynamics import PointMass
 from ..core.engine import Trajectory, run_policy
-from ..core.policies import build_policy
+from ..core.policies import PolicyCache
 from ..core.validation import Bounds, ValidationError, validate_policy
 from .protocol import DONE_ABORTED, DONE_INVALID_COMMAND, DONE_INVALID_STATE, DONE_OK, NS
 from .rollout_guard import StartGate, policy_check_holds
@@ -97,7 +97,7 @@ class EngineWorker:
         self.waiting: tuple | None = None  # (rollout_id, n_steps, since) begun, policy to come
         self.queued: tuple | None = None  # (rollout_id, n_steps, t_floor) behind the waiting one
         self.policies: dict[int, tuple] = {}  # rollout_id -> (policy, theta)
-        self._structures: dict = {}  # (kind, structure) -> core policy, built once
+        self._policies = PolicyCache(len(self.x0))
         self._out: dict[int, Trajectory] = {}  # the kernel's output arrays, per policy
 
     def warm_up(self) -> None:
@@ -146,6 +146,7 @@ class EngineWorker:
                 kind,
                 {k: v for k, v in fields.items() if k not in ("token", "check")},
                 self.policy_bounds,
+                n_dof=len(self.x0),
             )
         except ValidationError as exc:
             self.reject(exc.category, str(exc))
@@ -158,14 +159,7 @@ class EngineWorker:
                 f"policy for rollout {rid} is not newer than rollout {self.rollout_id}",
             )
             return []
-        st = checked["structure"]
-        key = (
-            kind,
-            tuple((k, tuple(v) if isinstance(v, list) else v) for k, v in sorted(st.items())),
-        )
-        policy = self._structures.get(key)
-        if policy is None:
-            policy = self._structures[key] = build_policy(kind, st)
+        policy = self._policies.get(kind, checked["structure"])
         self.policies[rid] = (policy, policy.join(checked["params"]))
         while len(self.policies) > MAX_POLICIES:  # a learner restarted under us: keep the newest
             del self.policies[min(self.policies)]

@@ -29,7 +29,7 @@ from ..core.validation import Bounds
 from ..graph.engine_worker import EngineWorker, Report
 from ..graph.protocol import CLOCK, POLICY, ROLLOUT_DONE, ROLLOUT_START
 from .diagnostics import Diagnostics
-from .params import StartupError, declare
+from .params import StartupError, declare, declare_n_dof
 from .qos import CLOCK_QOS, EVENT_QOS, POLICY_READER_QOS
 from .simulator_node import FIELD_PARAMETERS
 from .spin import run_nodes
@@ -63,6 +63,7 @@ class EngineSimulatorNode(Node):
 
     def __init__(self, **kwargs):
         super().__init__("simulator", **kwargs)
+        self.D = D = declare_n_dof(self)
         mass = declare(self, "mass", 1.0, "point mass m [kg]", low=1e-6, high=1e6)
         damping = declare(self, "damping", 1.0, "viscous damping d [N s/m]", low=0.0, high=1e6)
         dt = declare(self, "dt", 0.002, "integration step [s]", low=1e-6, high=1.0, read_only=True)
@@ -83,8 +84,8 @@ class EngineSimulatorNode(Node):
         }
         token = declare(self, "run_token", 0, TOKEN_DOC, low=0, high=2**48, read_only=True)
         for name, value in (("x0", x0), ("v0", v0)):
-            if len(value) != 2 or not np.all(np.isfinite(value)):
-                raise StartupError(f"parameter '{name}' must hold 2 finite numbers, got {value}")
+            if len(value) != D or not np.all(np.isfinite(value)):
+                raise StartupError(f"parameter '{name}' must hold D = {D} finite numbers: {value}")
         try:
             plant = PointMass(mass, damping, dt, ForceField.from_settings(field))
         except ValueError as exc:
@@ -117,9 +118,9 @@ class EngineSimulatorNode(Node):
 
     def publish(self, reports: list[Report]) -> None:
         for r in reports:
-            n = len(r.rows) // 7
+            n = len(r.rows) // (1 + 3 * self.D)  # rows of (t, x, v, a)
             if self._done is None or self._done.steps != n:
-                self._done = DoneDecoder(n)
+                self._done = DoneDecoder(n, self.D)
             if self._clock_watch.on:
                 self.pub_clock.publish(self._clock_pack(r.t_end_ns))
             self.pub_done.publish(self._done.encode(r.rollout_id, r.status, r.final, r.rows))
