@@ -25,6 +25,8 @@ the run folder (``bags/../results.json``, else ``bags/../run.json``, key ``setti
 
 Nothing here raises for a truncated, corrupt or foreign bag: whatever cannot be checked is
 listed under ``problems``.
+
+Over 500 lines: the reading, the checks of every record and the re-evaluation of one report.
 """
 
 from __future__ import annotations
