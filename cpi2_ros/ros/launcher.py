@@ -444,6 +444,16 @@ def run_graph(
             if rc is not None:
                 code = rc
                 break
+            refused = next((c for c in children if c.proc.poll() == 2), None)
+            if refused is not None:  # a startup error (a bad parameter): a restart cannot help
+                print(
+                    f"cpi2 run: {refused.name} refused to start (status 2; see {refused.log}); "
+                    "stopping",
+                    file=sys.stderr,
+                    flush=True,
+                )
+                code = 2
+                break
             for c in children:
                 if c.proc.poll() is not None:
                     c.restarts += 1
