@@ -162,7 +162,7 @@ def test_raw_bytes_are_preserved(bag):
 
 
 def test_mcap_seeking_reader_with_ros2_decoder(bag):
-    """The stock mcap reader (summary + indexes) decodes every message."""
+    """The stock mcap reader decodes every message (a linear read: the bag has no chunk index)."""
     from mcap.reader import make_reader
     from mcap_ros2.decoder import DecoderFactory
 
@@ -236,14 +236,17 @@ def test_rosbag2_file_format(bag):
             else RELIABLE_YAML.replace('reliability: reliable', 'reliability: best_effort')
         )
         assert channel.metadata['offered_qos_profiles'] == want
-    # zstd chunk compression, with message indexes for time-ordered playback
-    assert summary.chunk_indexes
-    assert {c.compression for c in summary.chunk_indexes} == {'zstd'}
-    assert all(c.message_index_length > 0 for c in summary.chunk_indexes)
+    # zstd chunks, without chunk or message indexes; the statistics count per channel
+    assert summary.chunk_indexes == []
+    assert bag_summary(path)['chunk_compression'] == ['zstd']
+    assert bag_summary(path)['indexes'] == {'message': 0, 'chunk': 0}
     assert summary.statistics.message_count == 1250
+    assert sorted(summary.statistics.channel_message_counts.values()) == [250] * 5
+    assert {m.name for m in summary.metadata_indexes} >= {'rosbag2', 'cpi2_epoch', 'cpi2_status'}
     # metadata records
     assert metadata['cpi2_epoch'] == {k: str(v) for k, v in meta.items()}
     assert metadata['cpi2_status']['complete'] == 'true'
+    assert metadata['cpi2_status']['indexed'] == 'false'
     rb = yaml.safe_load(metadata['rosbag2']['serialized_metadata'])
     assert rb['version'] == 9
     assert rb['storage_identifier'] == 'mcap'
@@ -416,7 +419,7 @@ CRASH_SCRIPT = textwrap.dedent('''
     import os, sys
     sys.path.insert(0, {repo!r})
     from test_bags import EpochBagWriter, write_epoch
-    w = EpochBagWriter({path!r}, {{'epoch': 6}})
+    w = EpochBagWriter({path!r}, {{'epoch': 6}}, indexed={indexed!r})
     write_epoch(w, n_steps=30, seed=1)
     w.flush()                 # a rollout boundary: chunk on disk
     write_epoch(w, n_steps=30, seed=2, rollout_id=1, t0_ns=10**9, topics={{}})
@@ -424,9 +427,9 @@ CRASH_SCRIPT = textwrap.dedent('''
 ''')
 
 
-def _crash_writer(tmp_path, extra=''):
+def _crash_writer(tmp_path, indexed=True):
     path = tmp_path / 'epoch_0006.mcap'
-    script = CRASH_SCRIPT.format(repo=str(REPO), path=str(path))
+    script = CRASH_SCRIPT.format(repo=str(REPO), path=str(path), indexed=indexed)
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(REPO / 'test'), str(REPO)]))
     proc = subprocess.run(
         [sys.executable, '-c', script], env=env, capture_output=True, timeout=120
@@ -455,9 +458,21 @@ def test_crashed_writer_leaves_recoverable_partial(tmp_path):
     assert numbers_of('/clock', got[-5][3]) == [29 * DT_NS]
 
 
+def test_crashed_unindexed_writer_leaves_a_partial_that_says_what_it_was(tmp_path):
+    """Without indexes the messages wait for the finish: a killed writer's ``.partial`` has none.
+
+    It still reads, as an incomplete bag of the epoch its opening metadata names.
+    """
+    partial = Path(str(_crash_writer(tmp_path, indexed=False)) + '.partial')
+    s = bag_summary(partial)
+    assert s['complete'] is False and 'not finished' in s['reason']
+    assert s['message_count'] == 0 and list(read_raw(partial)) == []
+    assert s['metadata']['cpi2_epoch_start'] == {'epoch': '6'}
+
+
 def test_unflushed_tail_is_lost_but_reading_never_crashes(tmp_path):
     path = tmp_path / 'epoch_0007.mcap'
-    w = EpochBagWriter(path, chunk_size=4096)  # size-based chunk boundaries
+    w = EpochBagWriter(path, chunk_size=4096, indexed=True)  # size-based chunk boundaries
     written = write_epoch(w, n_steps=100)
     w._fh.flush()  # what the OS has of a killed process; no finish()
     s = bag_summary(w.partial_path)

@@ -3,10 +3,11 @@
 :func:`read_raw`, :func:`read_messages`, :func:`bag_summary`.
 
 They scan the file sequentially (the MCAP stream reader), so they work the same on finished
-bags and on truncated ``.partial`` files: they return every message of every chunk that is
-intact (CRC-checked) and stop quietly at a truncated tail.  Messages come in file order,
-which for the learner's bags is write order.  Only :func:`read_messages` with
-``decoder="rclpy"`` imports rclpy.
+bags and on truncated ``.partial`` files, with or without message and chunk indexes: they
+return every message of every chunk that is intact (CRC-checked) and stop quietly at a
+truncated tail.  Messages come in file order, which for the learner's bags is log-time order
+(an unindexed bag is written sorted, see :mod:`cpi2_ros.bags.writer`).  Only
+:func:`read_messages` with ``decoder="rclpy"`` imports rclpy.
 """
 
 from __future__ import annotations
@@ -19,8 +20,8 @@ from pathlib import Path
 from typing import Any
 
 from mcap.exceptions import McapError
-from mcap.records import Channel, Chunk, DataEnd, Footer, Header, Message, Metadata, Schema
-from mcap.records import Statistics
+from mcap.records import Channel, Chunk, ChunkIndex, DataEnd, Footer, Header, Message
+from mcap.records import MessageIndex, Metadata, Schema, Statistics
 from mcap.stream_reader import StreamReader, breakup_chunk
 
 from .writer import PARTIAL_SUFFIX, STATUS_METADATA_NAME
@@ -45,6 +46,7 @@ class _Scan:
         self.errors: list[str] = []
         self.corrupt_chunks = 0
         self.message_count = 0
+        self.indexes = Counter()  # 'message', 'chunk': index records seen
 
     def _handle(self, record) -> Message | None:
         if isinstance(record, Message):
@@ -63,6 +65,10 @@ class _Scan:
             self.header = record
         elif isinstance(record, Statistics):
             self.statistics = record
+        elif isinstance(record, MessageIndex):
+            self.indexes['message'] += 1
+        elif isinstance(record, ChunkIndex):
+            self.indexes['chunk'] += 1
         elif isinstance(record, DataEnd):
             self.data_end = True
         elif isinstance(record, Footer):
@@ -210,6 +216,10 @@ def read_messages(path, decoder: str = 'mcap_ros2') -> Iterator[tuple[str, str, 
         yield channel.topic, scan.type_of(channel), msg.log_time, decode(msg.data)
 
 
+def _nonzero(counts) -> dict[int, int]:
+    return {k: v for k, v in counts.items() if v}
+
+
 def bag_summary(path) -> dict[str, Any]:
     """Summarize a bag without decoding it; never raises for a bad file.
 
@@ -227,13 +237,15 @@ def bag_summary(path) -> dict[str, Any]:
         ``message_count``, ``start_time_ns`` and ``end_time_ns`` (None when
         empty), ``metadata`` ({record name: merged str dict}),
         ``chunk_count``, ``chunk_compression`` (sorted list, e.g.
-        ``["zstd"]``), ``corrupt_chunks``, ``complete`` (bool), ``reason``
-        (why not complete, or None) and ``errors`` (list of str).
+        ``["zstd"]``), ``indexes`` ({"message": n, "chunk": n}: the index
+        records found; zero for the default unindexed layout),
+        ``corrupt_chunks``, ``complete`` (bool), ``reason`` (why not
+        complete, or None) and ``errors`` (list of str).
 
         ``complete`` is True only for a file read to its footer and closing
-        magic without a corrupt chunk, whose statistics agree with the
-        messages read, whose name does not end in ``.partial`` and which is
-        not marked ``cpi2_status.complete = "false"``.
+        magic without a corrupt chunk, whose statistics (total and per
+        channel) agree with the messages read, whose name does not end in
+        ``.partial`` and which is not marked ``cpi2_status.complete = "false"``.
     """
     p = Path(os.fspath(path))
     scan = _Scan(p)
@@ -252,10 +264,12 @@ def bag_summary(path) -> dict[str, Any]:
         reasons.append('file is not finished (no footer): truncated or still being written')
     if scan.corrupt_chunks:
         reasons.append(f'{scan.corrupt_chunks} corrupt chunk(s)')
-    if scan.statistics is not None and scan.statistics.message_count != scan.message_count:
-        reasons.append(
-            f'statistics count {scan.statistics.message_count} messages, {scan.message_count} read'
-        )
+    stats = scan.statistics
+    if stats is not None and stats.message_count != scan.message_count:
+        n = stats.message_count
+        reasons.append(f'statistics count {n} messages, {scan.message_count} read')
+    elif stats is not None and _nonzero(stats.channel_message_counts) != _nonzero(counts):
+        reasons.append('statistics count other messages per channel than those read')
     if status.get('complete', 'true') != 'true':
         reasons.append(
             'marked incomplete by its writer'
@@ -282,6 +296,7 @@ def bag_summary(path) -> dict[str, Any]:
         'metadata': metadata,
         'chunk_count': sum(scan.compressions.values()),
         'chunk_compression': sorted(scan.compressions),
+        'indexes': {'message': scan.indexes['message'], 'chunk': scan.indexes['chunk']},
         'corrupt_chunks': scan.corrupt_chunks,
         'complete': not reasons,
         'reason': '; '.join(reasons) or None,

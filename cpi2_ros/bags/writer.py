@@ -6,8 +6,17 @@ that a finished-looking bag is always a complete one.  The file follows the MCAP
 profile as rosbag2_storage_mcap (Jazzy/Kilted) produces it (the rosbag2 parts are in
 :mod:`cpi2_ros.bags.rosbag2`):
 
-* header profile ``ros2``; zstd-compressed chunks with CRCs, message indexes, chunk indexes,
-  statistics and summary offsets;
+* header profile ``ros2``; zstd-compressed chunks with CRCs; a summary with the schemas,
+  channels, statistics (message counts per channel, first and last log time), metadata
+  indexes and summary offsets;
+* by default (``indexed=False``) no message index and no chunk index records: the messages
+  are held until the bag is finished and written sorted by log time (a stable sort: messages
+  of one time keep their write order), so readers scan the chunks linearly and get them in
+  log-time order.  The indexes cost 16 bytes per message, uncompressed, more than a
+  per-step message compresses to; what they buy is seeking (a start offset or a time window
+  read without decompressing the chunks before it) and time-ordered reads of files written
+  out of order.  ``indexed=True`` writes them, and writes each chunk when it fills or at
+  :meth:`~EpochBagWriter.flush`;
 * one ``ros2msg`` schema per type and one ``cdr`` channel per topic, with the rosbag2 channel
   metadata (offered QoS profiles, type hash);
 * a metadata record ``rosbag2`` (``serialized_metadata``: the ``BagMetadata`` YAML, whose
@@ -17,13 +26,16 @@ profile as rosbag2_storage_mcap (Jazzy/Kilted) produces it (the rosbag2 parts ar
   (the same merged with those of every :meth:`~EpochBagWriter.update_metadata` call, written
   once, when the bag is finished or aborted; a bag with several records of a name is read with
   them merged in file order) and ``cpi2_status`` (``complete: "true"`` on close, ``"false"``
-  plus ``error`` on abort).  A ``.partial`` left by a killed process has only the first.
+  plus ``error`` on abort; ``indexed``: ``"true"`` or ``"false"``, the layout above).  A
+  ``.partial`` left by a killed process has only the first, and, if it was written
+  ``indexed``, the chunks flushed so far.
 
 Messages are written as the raw CDR bytes that rclpy raw subscriptions deliver
 (:meth:`~EpochBagWriter.write`), or serialized from message objects
 (:meth:`~EpochBagWriter.write_message`, the only use of rclpy here, imported when called).
-Only whole chunks reach the disk: call :meth:`~EpochBagWriter.flush` at rollout boundaries
-so that a crash loses at most the rollout in progress.
+Only whole chunks reach the disk: with ``indexed=True``, call :meth:`~EpochBagWriter.flush`
+at rollout boundaries so that a crash loses at most the rollout in progress; without indexes
+a crash loses the messages of the bag (the learner runs that epoch again on a resume anyway).
 
 The module is a little over 500 lines: it is one class, most of it the numpydoc of its public
 methods, and stays whole rather than be split.
@@ -34,12 +46,13 @@ from __future__ import annotations
 import json
 import os
 import threading
+from operator import itemgetter
 from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
 from mcap.writer import LIBRARY_IDENTIFIER as MCAP_LIBRARY
-from mcap.writer import CompressionType
+from mcap.writer import CompressionType, IndexType
 from mcap.writer import Writer as McapWriter
 
 from msg_helpers.schema import type_name_of
@@ -70,6 +83,8 @@ try:
 except Exception:  # noqa: BLE001 - not installed as a distribution
     _VERSION = '0.1.0'
 LIBRARY = f'cpi2_ros/{_VERSION} {MCAP_LIBRARY}'
+# The summary keeps the metadata indexes: readers find the rosbag2 and cpi2 records by them.
+_UNINDEXED = IndexType.ATTACHMENT | IndexType.METADATA
 
 
 def _json_default(value):
@@ -134,6 +149,10 @@ class EpochBagWriter:
         Uncompressed bytes after which a chunk is compressed and written.
     compression : {"zstd", "lz4", "none"}, optional
         Chunk compression, zstd by default.
+    indexed : bool, optional
+        Write message indexes and chunk indexes, and each chunk as it fills. Default False:
+        hold the messages and write them sorted by log time when the bag is finished (or
+        aborted), without those indexes (see the module's docstring).
 
     Raises
     ------
@@ -159,6 +178,7 @@ class EpochBagWriter:
         overwrite: bool = False,
         chunk_size: int = 1024 * 1024,
         compression: str = 'zstd',
+        indexed: bool = False,
     ):
         self.path = Path(os.fspath(path))
         if self.path.suffix != '.mcap':
@@ -176,6 +196,9 @@ class EpochBagWriter:
         self.overwrite = overwrite
         self.compression = compression
         self.metadata = _metadata_strings(metadata)
+        self.indexed = bool(indexed)
+        # without indexes: (log_time, channel_id, data, publish_time) until finished
+        self._held: list[tuple[int, int, bytes, int]] | None = None if indexed else []
         self._lock = threading.RLock()
         self._topics: dict[str, _TopicInfo] = {}
         self._schemas: dict[str, int] = {}
@@ -190,6 +213,7 @@ class EpochBagWriter:
                 self._fh,
                 chunk_size=chunk_size,
                 compression=compressions[compression],
+                index_types=IndexType.ALL if indexed else _UNINDEXED,
                 enable_crcs=True,
             )
             self._writer.start(profile='ros2', library=LIBRARY)
@@ -327,7 +351,7 @@ class EpochBagWriter:
         with self._lock:
             self._check_open()
             info.sequence += 1
-            self._writer.add_message(
+            (self._writer.add_message if self._held is None else self._hold)(
                 channel_id=info.channel_id,
                 log_time=log_time_ns,
                 data=serialized,
@@ -360,7 +384,7 @@ class EpochBagWriter:
             )
         if not checked:
             return
-        add = self._writer.add_message
+        add = self._writer.add_message if self._held is None else self._hold
         with self._lock:
             self._check_open()
             for info, data, t in checked:
@@ -378,6 +402,23 @@ class EpochBagWriter:
             lo, hi = min(times), max(times)
             self._start_ns = lo if self._start_ns is None else min(self._start_ns, lo)
             self._end_ns = hi if self._end_ns is None else max(self._end_ns, hi)
+
+    def _hold(self, *, channel_id, log_time, data, publish_time, sequence) -> None:
+        self._held.append((log_time, channel_id, data, publish_time))
+
+    def _write_held(self) -> None:
+        """Write the held messages sorted by log time (stable: one time keeps write order).
+
+        Their sequence is 0, as rosbag2_storage_mcap writes it: a per-topic counter costs about
+        a byte per step compressed, and no reader of these bags uses it.
+        """
+        held, self._held = self._held, []
+        if not held:
+            return
+        held.sort(key=itemgetter(0))
+        add = self._writer.add_message
+        for t, channel_id, data, publish_time in held:
+            add(channel_id=channel_id, log_time=t, data=data, publish_time=publish_time)
 
     def write_message(
         self, topic: str, msg, t_ns: int, publish_time_ns: int | None = None
@@ -432,6 +473,8 @@ class EpochBagWriter:
         Messages are on disk (recoverable from a ``.partial`` after a crash)
         only once their chunk is written; call this at rollout boundaries.
         Each call ends a chunk, so calling it per message hurts compression.
+        Without indexes the messages stay held until the bag is finished, and
+        this only flushes the file.
 
         Parameters
         ----------
@@ -466,6 +509,7 @@ class EpochBagWriter:
 
     def _finish_file(self, status: dict[str, str], sync: bool = True) -> None:
         try:
+            status['indexed'] = 'true' if self.indexed else 'false'
             self._writer.add_metadata(BAG_METADATA_NAME, dict(self.metadata))
             self._writer.add_metadata(STATUS_METADATA_NAME, status)
             self._writer.finish()
@@ -520,6 +564,8 @@ class EpochBagWriter:
             self._check_open()
             self._state = 'closing'
             try:
+                if self._held is not None:
+                    self._write_held()
                 self._writer.add_metadata(
                     'rosbag2', {'serialized_metadata': self._rosbag2_metadata()}
                 )
@@ -600,6 +646,8 @@ class EpochBagWriter:
                 else (error if isinstance(error, str) else f'{type(error).__name__}: {error}')
             )
             try:
+                if self._held is not None:
+                    self._write_held()
                 self._finish_file(
                     {'complete': 'false', 'error': reason, 'message_count': str(self._count)}
                 )
