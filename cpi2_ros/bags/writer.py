@@ -15,7 +15,9 @@ profile as rosbag2_storage_mcap (Jazzy/Kilted) produces it (the rosbag2 parts ar
   log-time order.  The indexes cost 16 bytes per message, uncompressed, more than a
   per-step message compresses to; what they buy is seeking (a start offset or a time window
   read without decompressing the chunks before it) and time-ordered reads of files written
-  out of order.  ``indexed=True`` writes them, and writes each chunk when it fills or at
+  out of order.  A chunk still ends at a :meth:`~EpochBagWriter.flush` where the sort keeps
+  what was written before it in front (one worker's rollouts), so a truncated bag recovers
+  whole rollouts.  ``indexed=True`` writes the indexes, and each chunk when it fills or at
   :meth:`~EpochBagWriter.flush`;
 * one ``ros2msg`` schema per type and one ``cdr`` channel per topic, with the rosbag2 channel
   metadata (offered QoS profiles, type hash);
@@ -46,7 +48,6 @@ from __future__ import annotations
 import json
 import os
 import threading
-from operator import itemgetter
 from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
@@ -199,6 +200,7 @@ class EpochBagWriter:
         self.indexed = bool(indexed)
         # without indexes: (log_time, channel_id, data, publish_time) until finished
         self._held: list[tuple[int, int, bytes, int]] | None = None if indexed else []
+        self._cuts: set[int] = set()  # len(self._held) at each flush(): where a chunk may end
         self._lock = threading.RLock()
         self._topics: dict[str, _TopicInfo] = {}
         self._schemas: dict[str, int] = {}
@@ -409,16 +411,24 @@ class EpochBagWriter:
     def _write_held(self) -> None:
         """Write the held messages sorted by log time (stable: one time keeps write order).
 
-        Their sequence is 0, as rosbag2_storage_mcap writes it: a per-topic counter costs about
-        a byte per step compressed, and no reader of these bags uses it.
+        A chunk ends where :meth:`flush` was called if the messages held before that call sort
+        before all those after it (always so for one worker's rollouts), so that a truncated
+        bag recovers whole rollouts, as an indexed one does.  Their sequence is 0, as
+        rosbag2_storage_mcap writes it: a per-topic counter costs about a byte per step
+        compressed, and no reader of these bags uses it.
         """
         held, self._held = self._held, []
-        if not held:
-            return
-        held.sort(key=itemgetter(0))
+        cuts, self._cuts = self._cuts, set()
+        order = sorted(range(len(held)), key=lambda i: held[i][0])
         add = self._writer.add_message
-        for t, channel_id, data, publish_time in held:
+        end_chunk = getattr(self._writer, 'flush', None)  # mcap >= 1.3
+        last = -1
+        for k, i in enumerate(order):
+            t, channel_id, data, publish_time = held[i]
             add(channel_id=channel_id, log_time=t, data=data, publish_time=publish_time)
+            last = max(last, i)
+            if last == k and k + 1 in cuts and end_chunk is not None:
+                end_chunk()  # what precedes is exactly the messages held before that flush
 
     def write_message(
         self, topic: str, msg, t_ns: int, publish_time_ns: int | None = None
@@ -474,7 +484,7 @@ class EpochBagWriter:
         only once their chunk is written; call this at rollout boundaries.
         Each call ends a chunk, so calling it per message hurts compression.
         Without indexes the messages stay held until the bag is finished, and
-        this only flushes the file.
+        this marks where a chunk may end then.
 
         Parameters
         ----------
@@ -483,6 +493,8 @@ class EpochBagWriter:
         """
         with self._lock:
             self._check_open()
+            if self._held is not None:
+                self._cuts.add(len(self._held))
             flush = getattr(self._writer, 'flush', None)
             if flush is not None:  # mcap >= 1.3
                 flush()
