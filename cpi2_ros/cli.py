@@ -184,9 +184,18 @@ def _add_ros_commands(sub) -> None:
 
     Their parsers import nothing of rclpy, their commands do.
     """
-    from .graph.run_files import DEFAULT_RECORD, RECORDABLE, STEP_RELIABILITY_CHOICES
-    from .ros.launcher import WORKER_KINDS  # imports nothing of rclpy
+    _add_run_command(sub)
+    _add_replay_command(sub)
+    i = sub.add_parser(
+        "inspect", help="topics, counts, policy of a bag; re-evaluate its policy in-process"
+    )
+    i.add_argument("bag")
+    i.add_argument("--json", action="store_true", help="print the report as JSON")
+    i.set_defaults(func=cmd_inspect)
 
+
+def _add_run_command(sub) -> None:
+    """``run``: the session's flags, then how the graph runs (:func:`_add_graph_flags`)."""
     r = sub.add_parser(
         "run", help="learn through the ROS 2 graph (simulator, controller, learner processes)"
     )
@@ -226,6 +235,16 @@ def _add_ros_commands(sub) -> None:
         help="learner records only messages published by its own workers (a GID check of every "
         "message)",
     )
+    _add_graph_flags(r)
+    r.add_argument("--quiet", action="store_true", help="learner output to DIR/logs/learner.log")
+    r.set_defaults(func=cmd_run)
+
+
+def _add_graph_flags(r) -> None:
+    """Add what ``run`` records, and how its workers run and offer their per-step topics."""
+    from .graph.run_files import DEFAULT_RECORD, RECORDABLE, STEP_RELIABILITY_CHOICES
+    from .ros.launcher import WORKER_KINDS  # imports nothing of rclpy
+
     r.add_argument(
         "--record",
         nargs="+",
@@ -266,9 +285,9 @@ def _add_ros_commands(sub) -> None:
         action="store_false",
         help="do not pin each worker's simulator and controller to one CPU",
     )
-    r.add_argument("--quiet", action="store_true", help="learner output to DIR/logs/learner.log")
-    r.set_defaults(func=cmd_run)
 
+
+def _add_replay_command(sub) -> None:
     p = sub.add_parser(
         "replay", help="publish a bag's messages at their recorded times, driving /clock"
     )
@@ -287,13 +306,6 @@ def _add_ros_commands(sub) -> None:
         "reports",
     )
     p.set_defaults(func=cmd_replay)
-
-    i = sub.add_parser(
-        "inspect", help="topics, counts, policy of a bag; re-evaluate its policy in-process"
-    )
-    i.add_argument("bag")
-    i.add_argument("--json", action="store_true", help="print the report as JSON")
-    i.set_defaults(func=cmd_inspect)
 
 
 def _add_export_command(sub) -> None:

@@ -149,6 +149,25 @@ def load_study(spec: str | Path | Mapping) -> dict:
         default_name = path.stem
     else:
         data, default_name = dict(spec), "study"
+    study = _study_keys(data)
+    variants = data.get("variants") or [{"name": "defaults"}]
+    if not isinstance(variants, list):
+        raise StudyError(f"study key 'variants' must be a list, got {variants!r}")
+    cells, names = [], set()
+    for i, v in enumerate(variants):
+        cells += _variant_cells(i, v, data, study, base, names)
+    return {
+        "name": str(data.get("name", default_name)),
+        "description": str(data.get("description", "")).strip(),
+        **{
+            k: study[k] for k in ("seeds", "seed_offset", "rollouts", "thresholds", "off_diagonal")
+        },
+        "cells": cells,
+    }
+
+
+def _study_keys(data: Mapping) -> dict:
+    """Check the study-wide keys; return them with their defaults (``settings`` as ``common``)."""
     unknown = sorted(set(data) - STUDY_KEYS)
     if unknown:
         raise StudyError(
@@ -171,92 +190,92 @@ def load_study(spec: str | Path | Mapping) -> dict:
     off_diagonal = data.get("off_diagonal", False)
     if not isinstance(off_diagonal, bool):
         raise StudyError(f"study key 'off_diagonal' must be true or false, got {off_diagonal!r}")
-    variants = data.get("variants") or [{"name": "defaults"}]
-    if not isinstance(variants, list):
-        raise StudyError(f"study key 'variants' must be a list, got {variants!r}")
-    cells, names = [], set()
-    for i, v in enumerate(variants):
-        where = f"variants[{i}]"
-        if not isinstance(v, Mapping):
-            raise StudyError(f"study key '{where}' must be a mapping, got {v!r}")
-        unknown = sorted(set(v) - VARIANT_KEYS)
-        if unknown:
-            raise StudyError(
-                f"unknown study key '{where}.{unknown[0]}' (known: "
-                f"{', '.join(sorted(VARIANT_KEYS))})"
-            )
-        vname = str(v.get("name", v.get("preset", f"variant {i}")))
-        if vname in names:
-            raise StudyError(f"study key '{where}.name': variant {vname!r} appears twice")
-        names.add(vname)
-        vtask = v.get("task", task)
-        if vtask not in TASKS:
-            raise StudyError(
-                f"study key '{where}.task': unknown task {vtask!r}; choose one of "
-                f"{', '.join(TASKS)}"
-            )
-        overrides = copy.deepcopy(common)
-        if "preset" in v:
-            _merge(
-                overrides,
-                read_yaml_mapping(preset_path(str(v["preset"]), base), f"preset of {where}"),
-            )
-        _merge(overrides, _mapping(f"{where}.settings", v.get("settings")))
-        if "experiment" in overrides:
-            raise StudyError(
-                f"study key '{where}': seeds, rollouts and algorithms are set by the study, "
-                "not by 'experiment' settings"
-            )
-        if "algorithms" in v or "structures" in v:
-            pairs = _algorithms(
-                f"{where}.algorithms",
-                v.get("algorithms", data.get("algorithms", ["cpi2"])),
-                v.get("structures", data.get("structures")),
-            )
-        else:
-            pairs = _algorithms(
-                "algorithms", data.get("algorithms", ["cpi2"]), data.get("structures")
-            )
-        voffset = _positive_int(
-            f"{where}.seed_offset", v.get("seed_offset", offset), allow_zero=True
-        )
-        for algo, struct in pairs:
-            ov = _merge(
-                copy.deepcopy(overrides),
-                {
-                    "policy": {"stiffness_structure": struct},
-                    "experiment": {
-                        "seeds": seeds,
-                        "seed_offset": voffset,
-                        "rollouts": rollouts,
-                        "algorithms": [algo],
-                    },
-                },
-            )
-            try:
-                settings = load_settings(vtask, None, ov)
-            except SettingsError as exc:
-                raise StudyError(f"{where} ({vname}): {exc}") from None
-            cells.append(
-                {
-                    "variant": vname,
-                    "task": vtask,
-                    "algorithm": algo,
-                    "structure": struct,
-                    "settings": settings,
-                    "off_diagonal": off_diagonal,
-                }
-            )
     return {
-        "name": str(data.get("name", default_name)),
-        "description": str(data.get("description", "")).strip(),
+        "task": task,
         "seeds": seeds,
         "seed_offset": offset,
         "rollouts": rollouts,
+        "common": common,
         "thresholds": [float(t) for t in thresholds],
         "off_diagonal": off_diagonal,
-        "cells": cells,
     }
+
+
+def _variant_cells(
+    i: int, v: Any, data: Mapping, study: dict, base: Path | None, names: set
+) -> list[dict]:
+    """Check variant ``i`` (a name not yet in ``names``); return its cells, settings resolved."""
+    where = f"variants[{i}]"
+    if not isinstance(v, Mapping):
+        raise StudyError(f"study key '{where}' must be a mapping, got {v!r}")
+    unknown = sorted(set(v) - VARIANT_KEYS)
+    if unknown:
+        raise StudyError(
+            f"unknown study key '{where}.{unknown[0]}' (known: {', '.join(sorted(VARIANT_KEYS))})"
+        )
+    vname = str(v.get("name", v.get("preset", f"variant {i}")))
+    if vname in names:
+        raise StudyError(f"study key '{where}.name': variant {vname!r} appears twice")
+    names.add(vname)
+    vtask = v.get("task", study["task"])
+    if vtask not in TASKS:
+        raise StudyError(
+            f"study key '{where}.task': unknown task {vtask!r}; choose one of {', '.join(TASKS)}"
+        )
+    overrides = _variant_overrides(where, v, study["common"], base)
+    if "algorithms" in v or "structures" in v:
+        pairs = _algorithms(
+            f"{where}.algorithms",
+            v.get("algorithms", data.get("algorithms", ["cpi2"])),
+            v.get("structures", data.get("structures")),
+        )
+    else:
+        pairs = _algorithms("algorithms", data.get("algorithms", ["cpi2"]), data.get("structures"))
+    voffset = _positive_int(
+        f"{where}.seed_offset", v.get("seed_offset", study["seed_offset"]), allow_zero=True
+    )
+    experiment = {"seeds": study["seeds"], "seed_offset": voffset, "rollouts": study["rollouts"]}
+    cells = []
+    for algo, struct in pairs:
+        ov = _merge(
+            copy.deepcopy(overrides),
+            {
+                "policy": {"stiffness_structure": struct},
+                "experiment": {**experiment, "algorithms": [algo]},
+            },
+        )
+        try:
+            settings = load_settings(vtask, None, ov)
+        except SettingsError as exc:
+            raise StudyError(f"{where} ({vname}): {exc}") from None
+        cells.append(
+            {
+                "variant": vname,
+                "task": vtask,
+                "algorithm": algo,
+                "structure": struct,
+                "settings": settings,
+                "off_diagonal": study["off_diagonal"],
+            }
+        )
+    return cells
+
+
+def _variant_overrides(where: str, v: Mapping, common: dict, base: Path | None) -> dict:
+    """Return a variant's settings: the study's, then its preset's, then its own."""
+    overrides = copy.deepcopy(common)
+    if "preset" in v:
+        _merge(
+            overrides,
+            read_yaml_mapping(preset_path(str(v["preset"]), base), f"preset of {where}"),
+        )
+    _merge(overrides, _mapping(f"{where}.settings", v.get("settings")))
+    if "experiment" in overrides:
+        raise StudyError(
+            f"study key '{where}': seeds, rollouts and algorithms are set by the study, "
+            "not by 'experiment' settings"
+        )
+    return overrides
 
 
 def _quartiles(values: list) -> dict:

@@ -275,45 +275,79 @@ def soak(
         str(domain_id),
     ]
     out.mkdir(parents=True, exist_ok=True)
-    log_path = out / "soak_launcher.log"
     t0 = time.monotonic()
     proc = subprocess.Popen(
         argv, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True
     )
     sampler = Sampler(psutil.Process(proc.pid), interval, t0)
     sampler.start()
-    epochs: list[tuple[float, int, int]] = []  # (t_s, epoch, rollouts_used)
-    restarts = []
     try:
-        with open(log_path, "w") as log:
-            for line in proc.stdout:
-                log.write(line)
-                m = EPOCH_RE.search(line)
-                if m:
-                    epochs.append((time.monotonic() - t0, int(m.group(1)), int(m.group(2))))
-                    if len(epochs) == 1:
-                        sampler.sample()  # the reference point: right after the first epoch
-                if "restarting it" in line:
-                    restarts.append(line.strip())
+        epochs, restarts = _follow_launcher(proc, sampler, out / "soak_launcher.log", t0)
         rc = proc.wait()
     finally:
-        if proc.poll() is None:
-            proc.send_signal(signal.SIGINT)
-            try:
-                proc.wait(30)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
+        _stop_launcher(proc)
         sampler.stop.set()
         sampler.join(5)
     wall = time.monotonic() - t0
-    with open(out / "soak_rss.csv", "w", newline="") as fh:
+    _write_rss_csv(out / "soak_rss.csv", sampler.rows)
+    summary = _summary(out, argv, rc, wall, epochs, restarts, sampler.rows, algorithm)
+    (out / "soak_summary.json").write_text(json.dumps(summary, indent=1) + "\n")
+    return summary
+
+
+def _follow_launcher(proc: subprocess.Popen, sampler: Sampler, log_path: Path, t0: float):
+    """Copy the launcher's output to ``log_path`` until it ends; return its epochs and restarts.
+
+    Epochs are ``(t_s, epoch, rollouts_used)``; the sampler takes its reference sample right
+    after the first one.
+    """
+    epochs: list[tuple[float, int, int]] = []
+    restarts = []
+    with open(log_path, "w") as log:
+        for line in proc.stdout:
+            log.write(line)
+            m = EPOCH_RE.search(line)
+            if m:
+                epochs.append((time.monotonic() - t0, int(m.group(1)), int(m.group(2))))
+                if len(epochs) == 1:
+                    sampler.sample()  # the reference point: right after the first epoch
+            if "restarting it" in line:
+                restarts.append(line.strip())
+    return epochs, restarts
+
+
+def _stop_launcher(proc: subprocess.Popen) -> None:
+    """SIGINT a launcher still running (it stops its graph), killing it after 30 s."""
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGINT)
+        try:
+            proc.wait(30)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+
+
+def _write_rss_csv(path: Path, rows: list[dict]) -> None:
+    with open(path, "w", newline="") as fh:
         w = csv.DictWriter(
             fh, fieldnames=["t_s", "node", "pid", "rss_mb", "hwm_mb", "threads", "fds", "cpu_s"]
         )
         w.writeheader()
-        for r in sampler.rows:
+        for r in rows:
             w.writerow({k: (round(v, 3) if isinstance(v, float) else v) for k, v in r.items()})
+
+
+def _summary(
+    out: Path,
+    argv: list[str],
+    rc: int,
+    wall: float,
+    epochs: list,
+    restarts: list,
+    rows: list[dict],
+    algorithm: str,
+) -> dict:
+    """Return the soak's verdict: the run's figures, each node's memory, the bags checked."""
     try:
         res = json.loads((out / "results.json").read_text())
     except (OSError, ValueError):
@@ -346,7 +380,7 @@ def soak(
         )[0],
         "t_last_epoch_s": round(epochs[-1][0], 2) if epochs else None,
         "nodes": node_report(
-            sampler.rows, epochs[0][0] if epochs else None, epochs[-1][0] if epochs else None
+            rows, epochs[0][0] if epochs else None, epochs[-1][0] if epochs else None
         ),
         "bags": bags,
         "rollouts_match_results": bags.get("rollouts_in_bags") == g.get("rollouts"),
@@ -354,7 +388,6 @@ def soak(
     summary["ok"] = bool(
         rc == 0 and bags.get("all_epochs_ok") and summary["rollouts_match_results"]
     )
-    (out / "soak_summary.json").write_text(json.dumps(summary, indent=1) + "\n")
     return summary
 
 

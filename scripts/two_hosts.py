@@ -180,76 +180,29 @@ def run_two_hosts(
     Returns the learner's status and output tail, ``results.json``'s figures, the veth traffic
     and the set-up.  Gives up (status None) after ``stall_s`` without a line from the learner.
     """
-    import threading
-
     from cpi2_ros.bench.processes import reap
-    from cpi2_ros.core.settings import load_settings
-    from cpi2_ros.ros.launcher import worker_commands
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    settings = load_settings("via-points")
     token = secrets.randbits(47) + 1
     namespaces = [f"/worker_{i}" for i in range(workers)]
     with two_namespaces() as (ns_a, ns_b, info):
         env_a = host_env(domain, info["worker_addr"] if static_peers else None)
         env_b = host_env(domain, info["learner_addr"] if static_peers else None)
         procs: list[subprocess.Popen] = []
-        logs = []
+        logs: list = []
         try:
-            for ns in namespaces:
-                for name, argv in worker_commands(settings, ns, True, composed=composed):
-                    log = open(out / f"{name}.log", "wb")  # noqa: SIM115 - closed below
-                    logs.append(log)
-                    procs.append(
-                        subprocess.Popen(
-                            ["ip", "netns", "exec", ns_b, *argv, "-p", f"run_token:={token}"],
-                            env=env_b,
-                            stdout=log,
-                            stderr=subprocess.STDOUT,
-                        )
-                    )
+            _start_workers(ns_b, env_b, namespaces, composed, token, out, procs, logs)
             before = veth_bytes(ns_a, info["veth"][0])
             learner = subprocess.Popen(
-                [
-                    "ip",
-                    "netns",
-                    "exec",
-                    ns_a,
-                    str(BIN / "learner_node"),
-                    "--ros-args",
-                    "-p",
-                    f"rollouts:={rollouts}",
-                    "-p",
-                    f"seed:={seed}",
-                    "-p",
-                    f"workers:={json.dumps(namespaces)}",
-                    "-p",
-                    f"out_dir:={out / 'run'}",
-                    "-p",
-                    f"run_token:={token}",
-                    "-p",
-                    "write_figures:=false",
-                ],
+                _learner_argv(ns_a, rollouts, seed, namespaces, out / "run", token),
                 env=env_a,
                 stdout=subprocess.PIPE,
                 stderr=subprocess.STDOUT,
                 text=True,
             )
             procs.append(learner)
-            lines: list[str] = []
-            last = [time.monotonic()]
-
-            def read():
-                for line in learner.stdout:
-                    lines.append(line.rstrip("\n"))
-                    last[0] = time.monotonic()
-
-            reader = threading.Thread(target=read, daemon=True)
-            reader.start()
-            while learner.poll() is None and time.monotonic() - last[0] < stall_s:
-                time.sleep(0.1)
-            status = learner.poll()
+            status, lines, reader = _follow(learner, stall_s)
             after = veth_bytes(ns_a, info["veth"][0])
         finally:
             reap(procs[::-1], timeout=10.0)
@@ -268,19 +221,106 @@ def run_two_hosts(
         "veth_bytes_out_of_learner_ns": after["tx_bytes"] - before["tx_bytes"],
         "tail": lines[-15:],
     }
+    res.update(_run_figures(out / "run", namespaces))
+    return res
+
+
+def _start_workers(
+    ns: str,
+    env: dict,
+    namespaces: list[str],
+    composed: bool,
+    token: int,
+    out: Path,
+    procs: list,
+    logs: list,
+) -> None:
+    """Start each worker's processes in network namespace ``ns``, as on a second host.
+
+    They go into ``procs`` (and their log files into ``logs``) as they start, so that the
+    caller reaps what started even if a later one fails.
+    """
+    from cpi2_ros.core.settings import load_settings
+    from cpi2_ros.ros.launcher import worker_commands
+
+    settings = load_settings("via-points")
+    for w in namespaces:
+        for name, argv in worker_commands(settings, w, True, composed=composed):
+            log = open(out / f"{name}.log", "wb")  # noqa: SIM115 - closed by the caller
+            logs.append(log)
+            procs.append(
+                subprocess.Popen(
+                    ["ip", "netns", "exec", ns, *argv, "-p", f"run_token:={token}"],
+                    env=env,
+                    stdout=log,
+                    stderr=subprocess.STDOUT,
+                )
+            )
+
+
+def _learner_argv(
+    ns: str, rollouts: int, seed: int, namespaces: list[str], run: Path, token: int
+) -> list[str]:
+    """Return the learner's command line in namespace ``ns``, listing the hand-started workers."""
+    return [
+        "ip",
+        "netns",
+        "exec",
+        ns,
+        str(BIN / "learner_node"),
+        "--ros-args",
+        "-p",
+        f"rollouts:={rollouts}",
+        "-p",
+        f"seed:={seed}",
+        "-p",
+        f"workers:={json.dumps(namespaces)}",
+        "-p",
+        f"out_dir:={run}",
+        "-p",
+        f"run_token:={token}",
+        "-p",
+        "write_figures:=false",
+    ]
+
+
+def _follow(learner: subprocess.Popen, stall_s: float):
+    """Wait for the learner to exit, or for ``stall_s`` without a line from it.
+
+    Returns its status (None: stalled), the lines so far and the thread that reads them.
+    """
+    import threading
+
+    lines: list[str] = []
+    last = [time.monotonic()]
+
+    def read():
+        for line in learner.stdout:
+            lines.append(line.rstrip("\n"))
+            last[0] = time.monotonic()
+
+    reader = threading.Thread(target=read, daemon=True)
+    reader.start()
+    while learner.poll() is None and time.monotonic() - last[0] < stall_s:
+        time.sleep(0.1)
+    return learner.poll(), lines, reader
+
+
+def _run_figures(run: Path, namespaces: list[str]) -> dict:
+    """Speed, re-runs, noiseless cost and rollouts per worker of the run in ``run`` ({}: none)."""
     try:
-        r = json.loads((out / "run" / "results.json").read_text())
+        r = json.loads((run / "results.json").read_text())
     except (OSError, ValueError):
-        return res
+        return {}
     from cpi2_ros.bags import bag_summary
 
     g = r["graph"]
     done = {w: 0 for w in namespaces}
-    for bag in sorted((out / "run" / "bags").glob("*.mcap")):
+    for bag in sorted((run / "bags").glob("*.mcap")):
         counts = bag_summary(bag)["counts"]
         for w in namespaces:
             done[w] += counts.get(f"{w}/rollout/done", 0)
-    res.update(
+    return dict(
         steps=g["steps"],
         wall_s=g["wall_s"],
         steps_per_s=g["steps"] / g["wall_s"],
@@ -288,7 +328,6 @@ def run_two_hosts(
         noiseless_cost=r["algorithms"]["cpi2"]["noiseless_cost"][0],
         rollouts_per_worker=done,
     )
-    return res
 
 
 def main(argv=None) -> int:

@@ -46,6 +46,10 @@ label), ``--rate`` a second.  Those copies are well formed and often plausible; 
 nodes' own checks stands between them and the run.
 
     python test/fuzz_graph.py --domain-id N --flood 20 --rate 160
+
+Over 500 lines: one script that a test starts as a process of its own, and the rules above hold
+only together (each message maker next to the others it must not overlap), so the fuzzer's
+generators, its node and the flood mode that shares its values stay in one file.
 """
 
 from __future__ import annotations
@@ -287,7 +291,8 @@ class Fuzzer:
         import rclpy
         from rclpy.context import Context
         from rclpy.executors import SingleThreadedExecutor
-        from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+        from cpi2_ros.ros.qos import EVENT_QOS, LATCHED_QOS, STEP_QOS, profile
 
         os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
         self.rng = random.Random(seed)
@@ -297,18 +302,6 @@ class Fuzzer:
         self.node = rclpy.create_node("fuzzer", context=self.ctx)
         self.executor = SingleThreadedExecutor(context=self.ctx)
         self.executor.add_node(self.node)
-        step = QoSProfile(
-            history=HistoryPolicy.KEEP_LAST,
-            depth=50,
-            reliability=ReliabilityPolicy.RELIABLE,
-            durability=DurabilityPolicy.VOLATILE,
-        )
-        latched = QoSProfile(
-            history=HistoryPolicy.KEEP_LAST,
-            depth=1,
-            reliability=ReliabilityPolicy.RELIABLE,
-            durability=DurabilityPolicy.TRANSIENT_LOCAL,
-        )
         from geometry_msgs.msg import AccelStamped, PointStamped
         from rosgraph_msgs.msg import Clock
         from std_msgs.msg import Float64, Float64MultiArray, String, UInt64MultiArray
@@ -329,7 +322,7 @@ class Fuzzer:
         }
         latched_topics = {"/policy", "/learning/noiseless_cost", "/learning/policy"}
         self.pubs = {
-            t: self.node.create_publisher(ty, t, latched if t in latched_topics else step)
+            t: self.node.create_publisher(ty, t, LATCHED_QOS if t in latched_topics else EVENT_QOS)
             for t, ty in self.types.items()
         }
         # who is expected to listen (to wait for discovery before firing); by default the learner
@@ -367,18 +360,7 @@ class Fuzzer:
         self.errors = Counter()
         # Deep queues: the fuzzer's own messages arrive here too, and must not push the graph's
         # out. Best effort matches the simulator's offer either way (step_reliability).
-        deep = QoSProfile(
-            history=HistoryPolicy.KEEP_LAST,
-            depth=1000,
-            reliability=ReliabilityPolicy.BEST_EFFORT,
-            durability=DurabilityPolicy.VOLATILE,
-        )
-        deep_latched = QoSProfile(
-            history=HistoryPolicy.KEEP_LAST,
-            depth=200,
-            reliability=ReliabilityPolicy.RELIABLE,
-            durability=DurabilityPolicy.TRANSIENT_LOCAL,
-        )
+        deep, deep_latched = STEP_QOS, profile(200, "reliable", "transient_local")
         # raw, read by the graph's own decoder: this observer must keep up with the lockstep loop
         from msg_helpers.raw import state_decoder
 
@@ -1524,25 +1506,16 @@ class Flood:
     def __init__(self, domain_id: int, seed: int, node_name: str = "flood"):
         import rclpy
         from rclpy.context import Context
-        from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+        from cpi2_ros.ros.qos import profile
 
         os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
         self.rng = random.Random(seed)
         self.ctx = Context()
         rclpy.init(context=self.ctx, domain_id=domain_id)
         self.node = rclpy.create_node(node_name, context=self.ctx)
-        self.take_qos = QoSProfile(
-            history=HistoryPolicy.KEEP_LAST,
-            depth=16,
-            reliability=ReliabilityPolicy.BEST_EFFORT,
-            durability=DurabilityPolicy.VOLATILE,
-        )
-        self.give_qos = QoSProfile(
-            history=HistoryPolicy.KEEP_LAST,
-            depth=16,
-            reliability=ReliabilityPolicy.RELIABLE,
-            durability=DurabilityPolicy.TRANSIENT_LOCAL,
-        )
+        self.take_qos = profile(16, "best_effort")
+        self.give_qos = profile(16, "reliable", "transient_local")
         self.classes = _message_classes()
         self.topics: dict[str, tuple] = {}  # topic -> (subscription or None, publisher, class)
         self.subscribed_at: dict[str, float] = {}

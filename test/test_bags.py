@@ -1,4 +1,8 @@
-"""Tests for cpi2_ros.bags: rosbag2-compatible per-epoch MCAP bags."""
+"""Tests for cpi2_ros.bags: rosbag2-compatible per-epoch MCAP bags.
+
+Over 500 lines: the writer, the reader, crash recovery and the rosbag2 interoperability of
+one file format, which share their bag fixtures.
+"""
 
 import os
 import subprocess

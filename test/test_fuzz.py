@@ -23,6 +23,9 @@ It runs three times: as ``cpi2 run`` does by default, with ``--verify-senders``,
 
 ``CPI2_FUZZ_SKIP=cat1,cat2`` leaves fuzzer categories out (``python test/fuzz_graph.py --list``),
 to check the rest while a known fault is open.
+
+Over 500 lines: the monitor node and the checks of a fuzzed run's every message, used by both
+modes, and the offline check of the fuzzer's rules.
 """
 
 from __future__ import annotations

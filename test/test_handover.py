@@ -1,7 +1,8 @@
 """Rollouts back to back, node by node in-process.
 
 The simulator's queued start and the controller's policies handed over early (no DDS traffic is
-needed: publishers are captured).
+needed: publishers are captured).  Over 500 lines: every hand-over case of both nodes, sharing
+the captured nodes and their message builders.
 """
 
 import math

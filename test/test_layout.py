@@ -3,9 +3,14 @@
 Every import counts, also those inside functions (a lazy import still ties two modules
 together): a module of a layer may import its own layer and the layers below it, never one
 above.  ``cpi2_ros.graph.protocol`` (constants only) may be imported from anywhere.
+
+The size limits are checked here too: no function over 80 lines (package, message helpers,
+scripts), no node file over 250 lines, and no module over 500 lines whose docstring does not
+say why.
 """
 
 import ast
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -133,3 +138,68 @@ def test_graph_imports_no_ros(path):
         or any(m == f or m.startswith(f + ".") for f in FORBIDDEN_IN_GRAPH)
     ]
     assert not bad, f"{path.relative_to(ROOT)} imports {bad}"
+
+
+# Size limits of the project's guide: a function reads in one screen, a node stays thin, and a
+# long module says why it is long.  A module's reason is a sentence of its docstring that says
+# "over 500 lines" and goes on to name the reason ("Over 500 lines: the argument parser of ...").
+MAX_FUNCTION_LINES = 80
+MAX_NODE_LINES = 250
+MAX_MODULE_LINES = 500
+LONG_MODULE_REASON = re.compile(r"\bover 500 lines\b\W+\w+", re.IGNORECASE)
+SIZED = ("cpi2_ros", "msg_helpers", "scripts")
+
+
+def _sources(*parts: str) -> list[Path]:
+    return sorted(p for part in parts for p in (ROOT / part).rglob("*.py"))
+
+
+def _long_functions(path: Path, limit: int = MAX_FUNCTION_LINES) -> list[str]:
+    """``name (N lines)`` of every function or method of ``path`` longer than ``limit`` lines."""
+    return [
+        f"{node.name} at line {node.lineno} ({node.end_lineno - node.lineno + 1} lines)"
+        for node in ast.walk(ast.parse(path.read_text()))
+        if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef))
+        and node.end_lineno - node.lineno + 1 > limit
+    ]
+
+
+@pytest.mark.parametrize("path", _sources(*SIZED), ids=lambda p: str(p.relative_to(ROOT)))
+def test_no_function_over_80_lines(path):
+    long = _long_functions(path)
+    assert not long, f"{path.relative_to(ROOT)}: over {MAX_FUNCTION_LINES} lines: {long}"
+
+
+@pytest.mark.parametrize("path", sorted((PKG / "ros").glob("*_node.py")), ids=lambda p: p.name)
+def test_node_files_stay_thin(path):
+    n = len(path.read_text().splitlines())
+    assert n <= MAX_NODE_LINES, f"{path.relative_to(ROOT)}: {n} lines (> {MAX_NODE_LINES})"
+
+
+@pytest.mark.parametrize("path", _sources(*SIZED, "test"), ids=lambda p: str(p.relative_to(ROOT)))
+def test_long_modules_state_why(path):
+    text = path.read_text()
+    n = len(text.splitlines())
+    if n <= MAX_MODULE_LINES:
+        return
+    doc = ast.get_docstring(ast.parse(text)) or ""
+    assert LONG_MODULE_REASON.search(doc), (
+        f"{path.relative_to(ROOT)}: {n} lines, and its docstring does not say why "
+        "('Over 500 lines: <the reason>.')"
+    )
+
+
+def test_the_size_tests_see_what_they_limit(tmp_path):
+    """A long function, and a long module's docstring with and without its reason, are told apart.
+
+    Else the tests above could pass vacuously.
+    """
+    body = "\n".join(f"    x{i} = {i}" for i in range(MAX_FUNCTION_LINES))
+    src = tmp_path / "long.py"
+    src.write_text(f"def f():\n{body}\n\n\ndef g():\n    return 1\n")
+    assert [s.split()[0] for s in _long_functions(src)] == ["f"]
+    assert LONG_MODULE_REASON.search("Its parts.  Over 500 lines: the schema in one place.")
+    assert LONG_MODULE_REASON.search("The module is over 500 lines because it keeps the triples.")
+    assert not LONG_MODULE_REASON.search("A long module about many things.")
+    assert not LONG_MODULE_REASON.search("Keep it under (not over 500 lines).")
+    assert any(p.name == "simulator_node.py" for p in (PKG / "ros").glob("*_node.py"))

@@ -1,4 +1,8 @@
-"""Tests for msg_helpers: conversions, records, fixed topics, time and schemas."""
+"""Tests for msg_helpers: conversions, records, fixed topics, time and schemas.
+
+Over 500 lines: every message layout of the package, each with its round trips, its malformed
+inputs and its property tests, next to the shared strategies.
+"""
 
 import array
 import math

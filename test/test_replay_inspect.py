@@ -3,6 +3,7 @@
 One learning run through the three nodes (simulator, impedance controller, learner, as
 separate processes on a private ROS domain) writes two epoch bags; the tests inspect them,
 re-check their costs with the core, truncate one, and replay one into a subscriber process.
+Over 500 lines: both commands' tests share the one expensive graph run that writes the bags.
 """
 
 import json

@@ -1,4 +1,8 @@
-"""Crashes, interruption and resume, parallel workers, and bad command-line input."""
+"""Crashes, interruption and resume, parallel workers, and bad command-line input.
+
+Over 500 lines: each fault a running graph must survive has its own test, all sharing the
+in-process references and the process helpers above them.
+"""
 
 from __future__ import annotations
 

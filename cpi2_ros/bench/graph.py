@@ -49,17 +49,9 @@ def measure_graph(
     ``kind="composed"``); the CPU time is read per role: ``simulator`` and ``controller``, or
     ``worker`` (one process per worker), and ``learner``.
     """
-    from ..ros.launcher import WORKER_MODULES, run_graph, worker_kind
-    from ..graph.run_files import RESULTS
+    from ..ros.launcher import run_graph, worker_kind
 
     kind = worker_kind(kind, composed)
-    modules = WORKER_MODULES[kind]
-    roles = (
-        {"simulator": modules[0], "controller": modules[1]}
-        if kind == "separate"
-        else {"worker": modules[0]}
-    )
-    roles["learner"] = "cpi2_ros.ros.learner_node"
     with localhost_discovery(), CpuMonitor(0.1) as mon:
         t0 = time.monotonic()
         code = run_graph(
@@ -82,16 +74,38 @@ def measure_graph(
         log = out / "logs" / "learner.log"
         tail = log.read_text(errors="replace")[-1500:] if log.exists() else ""
         raise RuntimeError(f"graph run ({workers} worker(s)) failed with status {code}: {tail}")
+    res = {"workers": workers, "composed": kind == "composed", "worker_kind": kind, "pinned": pin}
+    res.update(_run_figures(out, mon, _roles(kind), rollouts, t_ext))
+    return res
+
+
+def _roles(kind: str) -> dict[str, str]:
+    """Return the module each role's processes run, which their CPU time is read by."""
+    from ..ros.launcher import WORKER_MODULES
+
+    modules = WORKER_MODULES[kind]
+    roles = (
+        {"simulator": modules[0], "controller": modules[1]}
+        if kind == "separate"
+        else {"worker": modules[0]}
+    )
+    roles["learner"] = "cpi2_ros.ros.learner_node"
+    return roles
+
+
+def _run_figures(out: Path, mon: CpuMonitor, roles: dict, rollouts: int, t_ext: float) -> dict:
+    """Speed, CPU time per role and bag size of a finished run, from its results.json.
+
+    ``t_ext`` is the run's wall time seen from outside (start-up and shut-down included).
+    """
+    from ..graph.run_files import RESULTS
+
     g = json.loads((out / RESULTS).read_text())["graph"]
     steps, wall, n = int(g["steps"]), float(g["wall_s"]), int(g["rollouts"])
     # the learner's clock runs from discovery to its last result; it reports that window
     w0, t_end = (float(x) for x in g["monotonic_window_s"])
     cpu = mon.cpu_in_window(roles, w0, t_end)
     res = {
-        "workers": workers,
-        "composed": kind == "composed",
-        "worker_kind": kind,
-        "pinned": pin,
         "record": g.get("record"),
         "rollouts_budget": rollouts,
         "rollouts": n,

@@ -302,6 +302,15 @@ def _finite(name: str, value: Any) -> None:
 
 def validate(s: Mapping) -> None:
     """Check ranges and cross-key consistency; raise :class:`SettingsError` on a problem."""
+    _check_ranges(s)
+    _check_plant_and_policy(s)
+    _check_learner(s)
+    _check_task(s["task"], s["plant"])
+    _check_experiment(s)
+
+
+def _check_ranges(s: Mapping) -> None:
+    """Every number finite, and each key of the range tables within its range or choices."""
     for section, values in s.items():
         for key, value in values.items():
             _finite(f"{section}.{key}", value)
@@ -320,7 +329,10 @@ def validate(s: Mapping) -> None:
                 f"setting '{name}' must be one of {', '.join(choices)}, got {get(s, name)!r}"
             )
 
-    plant, task, learner, pol = s["plant"], s["task"], s["learner"], s["policy"]
+
+def _check_plant_and_policy(s: Mapping) -> None:
+    """Check the whole number of steps, D, the demonstration and the stiffness limits' order."""
+    plant, pol = s["plant"], s["policy"]
     n_steps = plant["duration"] / plant["dt"]
     if abs(n_steps - round(n_steps)) > 1e-9 * n_steps or round(n_steps) < 2:
         raise SettingsError(f"plant.duration / plant.dt must be an integer >= 2, got {n_steps!r}")
@@ -348,6 +360,11 @@ def validate(s: Mapping) -> None:
         )
     if s["demo"]["n_demos"] < 2:
         raise SettingsError(f"setting 'demo.n_demos' must be >= 2, got {s['demo']['n_demos']!r}")
+
+
+def _check_learner(s: Mapping) -> None:
+    """Check the exploration decay, and the rollouts per update the reuse and PoWER need."""
+    learner = s["learner"]
     if not 0 < s["exploration"]["decay"] <= 1:
         raise SettingsError(
             f"setting 'exploration.decay' must be in (0, 1], got {s['exploration']['decay']!r}"
@@ -366,6 +383,9 @@ def validate(s: Mapping) -> None:
             "the literal PoWER decay needs learner.n_rollouts - learner.n_reuse - 1 >= 1"
         )
 
+
+def _check_task(task: Mapping, plant: Mapping) -> None:
+    """One via time per target, each inside the rollout and on the step grid; boolean radii."""
     targets = task["via_gains"] if task.get("name") == "via-gains" else task["via_points"]
     if len(task["via_times"]) != len(targets):
         kind = "via-gain" if task.get("name") == "via-gains" else "via-point"
@@ -386,6 +406,10 @@ def validate(s: Mapping) -> None:
         raise SettingsError(
             f"setting 'task.boolean_levels' must be positive radii, got {task['boolean_levels']!r}"
         )
+
+
+def _check_experiment(s: Mapping) -> None:
+    """Distinct known algorithms, at least one seed and one rollout."""
     algos = s["experiment"]["algorithms"]
     if not algos or any(a not in ALGORITHMS for a in algos) or len(set(algos)) != len(algos):
         raise SettingsError(

@@ -32,9 +32,9 @@ from typing import Mapping
 import numpy as np
 
 from ..core.policies import PolicyCache
-from ..core.validation import Bounds, ValidationError, checked_laws, validate_policy
+from ..core.validation import Bounds, ValidationError, checked_laws
 from .protocol import NS
-from .rollout_guard import policy_check_holds
+from .rollout_guard import admit_policy
 
 MAX_STAMP_NS = 2**31 * NS  # the largest sim time a state may carry
 NO_STATE = (None, None, None, 0, 0)  # no state is expected next: the full check decides
@@ -128,22 +128,7 @@ class ControllerMachine:
         return self.drain()
 
     def _checked(self, kind: str, fields: Mapping[str, np.ndarray]) -> dict:
-        token = fields.get("token", np.zeros(1))
-        if (
-            (self.token and token.tolist() != [float(self.token)])
-            or token.shape != (1,)
-            or not 0.0 <= token[0] <= 2.0**48
-            or token[0] != int(token[0])
-        ):
-            raise ValidationError(
-                "policy_token", "policy without this run's token (not from this run's learner)"
-            )
-        if not policy_check_holds(int(token[0]), fields, kind):
-            raise ValidationError(
-                "policy_check", "policy whose check value does not match its fields"
-            )
-        rest = {k: v for k, v in fields.items() if k not in ("token", "check")}
-        return validate_policy(kind, rest, self.bounds, n_dof=self.D)
+        return admit_policy(self.token, kind, fields, self.bounds, self.D)
 
     def _schedule(self, kind: str, checked: dict) -> Schedule:
         """Compute the core policy's schedules of an admitted policy, one row per step."""

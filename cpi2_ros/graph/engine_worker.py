@@ -30,9 +30,9 @@ import numpy as np
 from ..core.dynamics import PointMass
 from ..core.engine import Trajectory, run_policy
 from ..core.policies import PolicyCache
-from ..core.validation import Bounds, ValidationError, validate_policy
+from ..core.validation import Bounds, ValidationError
 from .protocol import DONE_ABORTED, DONE_INVALID_COMMAND, DONE_INVALID_STATE, DONE_OK, NS
-from .rollout_guard import StartGate, policy_check_holds
+from .rollout_guard import StartGate, admit_policy
 
 #: Policies kept for rollouts not started yet (a learner hands a worker its next one early).
 MAX_POLICIES = 8
@@ -127,27 +127,8 @@ class EngineWorker:
 
     def on_policy(self, kind: str, fields: Mapping[str, np.ndarray], now: float) -> list[Report]:
         """Take a decoded policy record; return the reports of the rollouts it lets run."""
-        token = np.asarray(fields.get("token", np.zeros(1)), float)
-        if (
-            (self.token and token.tolist() != [float(self.token)])
-            or token.shape != (1,)
-            or not 0.0 <= token[0] <= 2.0**48
-            or token[0] != int(token[0])
-        ):
-            self.reject(
-                "policy_token", "policy without this run's token (not from this run's learner)"
-            )
-            return []
-        if not policy_check_holds(int(token[0]), fields, kind):
-            self.reject("policy_check", "policy whose check value does not match its fields")
-            return []
         try:
-            checked = validate_policy(
-                kind,
-                {k: v for k, v in fields.items() if k not in ("token", "check")},
-                self.policy_bounds,
-                n_dof=len(self.x0),
-            )
+            checked = admit_policy(self.token, kind, fields, self.policy_bounds, len(self.x0))
         except ValidationError as exc:
             self.reject(exc.category, str(exc))
             return []

@@ -32,6 +32,8 @@ from typing import Mapping
 
 import numpy as np
 
+from ..core.validation import Bounds, ValidationError, validate_policy
+
 START_FIELDS = 6  # rollout_id, n_steps, t_floor_ns, token, queue, check
 _START = struct.Struct("<5Q")
 POLICY_CHECK_BITS = 48  # an integer below 2**53 is exact in a float64
@@ -82,6 +84,36 @@ def policy_check_holds(token: int, fields: Mapping[str, np.ndarray], kind: str =
         and np.shape(got) == (1,)
         and float(got[0]) == policy_check(token, fields, kind)
     )
+
+
+def admit_policy(
+    token: int, kind: str, fields: Mapping[str, np.ndarray], bounds: Bounds, n_dof: int
+) -> dict:
+    """Check a decoded policy record as a worker does; return its validated fields.
+
+    It must carry the run's ``token`` (any token when ``token`` is 0) and a check value that
+    holds for its fields, which :func:`~cpi2_ros.core.validation.validate_policy` then checks
+    against ``bounds`` (without ``token`` and ``check``).
+
+    Raises
+    ------
+    ValidationError
+        ``policy_token``, ``policy_check`` or the validator's category.
+    """
+    got = np.asarray(fields.get("token", np.zeros(1)), float)
+    if (
+        (token and got.tolist() != [float(token)])
+        or got.shape != (1,)
+        or not 0.0 <= got[0] <= 2.0**48
+        or got[0] != int(got[0])
+    ):
+        raise ValidationError(
+            "policy_token", "policy without this run's token (not from this run's learner)"
+        )
+    if not policy_check_holds(int(got[0]), fields, kind):
+        raise ValidationError("policy_check", "policy whose check value does not match its fields")
+    rest = {k: v for k, v in fields.items() if k not in ("token", "check")}
+    return validate_policy(kind, rest, bounds, n_dof=n_dof)
 
 
 class StartGate:

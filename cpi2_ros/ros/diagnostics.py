@@ -3,9 +3,12 @@
 from __future__ import annotations
 
 import json
+from typing import Any, Callable
 
 from rclpy.node import Node
 from std_msgs.msg import String
+
+from msg_helpers import MessageError
 
 from ..graph.protocol import DIAGNOSTICS
 from .qos import EVENT_QOS
@@ -38,3 +41,14 @@ class Diagnostics:
             }
         )
         self.pub.publish(self._msg)
+
+    def decoded(self, category: str, decode: Callable[[bytes], Any], data: bytes) -> Any:
+        """Return ``decode(data)``, or None with its :class:`MessageError` counted as ``category``.
+
+        For the per-rollout messages (starts, policies); the per-step paths decode inline.
+        """
+        try:
+            return decode(data)
+        except MessageError as exc:
+            self.reject(category, str(exc))
+            return None

@@ -142,12 +142,9 @@ class ImpedanceControllerNode(Node):
             )
 
     def on_policy(self, data: bytes) -> None:
-        try:
-            kind, fields = self._policy_decoder.decode(data)
-        except MessageError as exc:
-            self.diag.reject("policy_layout", str(exc))
-            return
-        self._publish(self.machine.policy(kind, fields))
+        record = self.diag.decoded("policy_layout", self._policy_decoder.decode, data)
+        if record is not None:
+            self._publish(self.machine.policy(*record))
 
     def on_state(self, data: bytes) -> None:
         try:

@@ -336,30 +336,13 @@ def run_graph(
     check_worker_record(kind, recorded)
     step_reliability = step_offer(recorded, step_reliability)
     out = Path(out).resolve()
-    settings = load_settings(
-        task,
-        config,
-        {
-            "experiment": {
-                "seeds": 1,
-                "seed_offset": seed,
-                "rollouts": rollouts,
-                "algorithms": [algorithm],
-            }
-        },
-    )
+    settings = _run_settings(task, algorithm, rollouts, seed, config)
     (out / "logs").mkdir(parents=True, exist_ok=True)
     settings_file = out / "settings.yaml"
     if not resume or not settings_file.exists():
-        import yaml
-
-        # The learner reads the very settings this process resolved (the experiment keys are its
-        # parameters).
-        written = {k: v for k, v in settings.items() if k != "experiment"}
-        written["task"] = {k: v for k, v in settings["task"].items() if k != "name"}
-        settings_file.write_text(yaml.safe_dump(written, sort_keys=False))
-        atomic_write_json(
-            out / RUN_INFO,
+        _write_run_files(
+            out,
+            settings,
             {
                 "task": task,
                 "algorithm": algorithm,
@@ -376,10 +359,99 @@ def run_graph(
     env = graph_env(domain_id)
     namespaces = worker_namespaces(workers)
     token = new_run_token()
-    children = []
     placement = pair_cpus(workers) if pin else [None] * workers
+    children = _worker_children(
+        settings, namespaces, placement, step_reliability, kind, token, out
+    )
+    learner = _learner_child(
+        learner_parameters(
+            task,
+            algorithm,
+            seed,
+            rollouts,
+            out,
+            settings_file,
+            namespaces,
+            token,
+            recorded,
+            resume,
+        ),
+        learner_params,
+        out / "logs" / "learner.log" if quiet else None,
+    )
+    if not quiet:
+        pinned = (
+            ", ".join(f"{ns or '/'} on CPU {min(c)}" for ns, c in zip(namespaces, placement) if c)
+            or "none"
+        )
+        _announce(
+            pinned,
+            f"{algorithm} on {task}, seed {seed}, {rollouts} rollouts",
+            workers,
+            kind,
+            env,
+            out,
+        )
+    t0 = time.monotonic()
+    code = _supervise(learner, children, env)
+    if code == 0 and not quiet:
+        _summary(out, time.monotonic() - t0, sum(c.restarts for c in children))
+    return code
+
+
+def _announce(pinned: str, what: str, workers: int, kind: str, env: dict, out: Path) -> None:
+    """Print where the run's processes go: the pinned pairs, the domain and discovery, ``out``."""
+    print(f"cpi2 run: pinned worker pairs: {pinned}", flush=True)
+    print(
+        f"cpi2 run: {what}, {workers} {kind} worker(s); "
+        f"ROS_DOMAIN_ID={env['ROS_DOMAIN_ID']} discovery "
+        f"{env['ROS_AUTOMATIC_DISCOVERY_RANGE']}; out {out}",
+        flush=True,
+    )
+
+
+def _run_settings(task: str, algorithm: str, rollouts: int, seed: int, config: str | None):
+    """Return the run's settings: the task's, the config's, and one seed of one algorithm."""
+    return load_settings(
+        task,
+        config,
+        {
+            "experiment": {
+                "seeds": 1,
+                "seed_offset": seed,
+                "rollouts": rollouts,
+                "algorithms": [algorithm],
+            }
+        },
+    )
+
+
+def _write_run_files(out: Path, settings: dict, run_info: dict) -> None:
+    """Write ``settings.yaml`` and ``run.json`` (a resume keeps the first run's)."""
+    import yaml
+
+    # The learner reads the very settings this process resolved (the experiment keys are its
+    # parameters).
+    written = {k: v for k, v in settings.items() if k != "experiment"}
+    written["task"] = {k: v for k, v in settings["task"].items() if k != "name"}
+    (out / "settings.yaml").write_text(yaml.safe_dump(written, sort_keys=False))
+    atomic_write_json(out / RUN_INFO, run_info)
+
+
+def _worker_children(
+    settings: dict,
+    namespaces: Sequence[str],
+    placement: Sequence[frozenset | None],
+    step_reliability: str,
+    kind: str,
+    token: int,
+    out: Path,
+) -> list[Child]:
+    """Return the run's worker processes, restartable, each pinned where ``placement`` says."""
+    children = []
     for ns, cpus in zip(namespaces, placement):
-        for name, argv in worker_commands(settings, ns, workers > 1, step_reliability, kind=kind):
+        several = len(namespaces) > 1
+        for name, argv in worker_commands(settings, ns, several, step_reliability, kind=kind):
             children.append(
                 Child(
                     name,
@@ -389,43 +461,29 @@ def run_graph(
                     cpus=cpus,
                 )
             )
-    learner_argv = [
+    return children
+
+
+def _learner_child(params: dict, extra: Sequence[str], log: Path | None) -> Child:
+    """Return the learner's process: ``params``, then the caller's ``name:=value`` overrides."""
+    argv = [
         sys.executable,
         "-m",
         "cpi2_ros.ros.learner_node",
         "--ros-args",
-        *ros_args(
-            learner_parameters(
-                task,
-                algorithm,
-                seed,
-                rollouts,
-                out,
-                settings_file,
-                namespaces,
-                token,
-                recorded,
-                resume,
-            )
-        ),
-        *[a for p in learner_params for a in ("-p", p)],
+        *ros_args(params),
+        *[a for p in extra for a in ("-p", p)],
     ]
-    learner = Child(
-        "learner", learner_argv, out / "logs" / "learner.log" if quiet else None, restart=False
-    )
-    if not quiet:
-        pinned = (
-            ", ".join(f"{ns or '/'} on CPU {min(c)}" for ns, c in zip(namespaces, placement) if c)
-            or "none"
-        )
-        print(f"cpi2 run: pinned worker pairs: {pinned}", flush=True)
-        print(
-            f"cpi2 run: {algorithm} on {task}, seed {seed}, {rollouts} rollouts, {workers} "
-            f"{kind} worker(s); "
-            f"ROS_DOMAIN_ID={env['ROS_DOMAIN_ID']} discovery "
-            f"{env['ROS_AUTOMATIC_DISCOVERY_RANGE']}; out {out}",
-            flush=True,
-        )
+    return Child("learner", argv, log, restart=False)
+
+
+def _supervise(learner: Child, children: Sequence[Child], env: dict) -> int:
+    """Start the processes, restart crashed workers until the learner ends; return its status.
+
+    SIGINT and SIGTERM stop the run (status 130, resumable); a worker that exits with status 2
+    refused its parameters, which a restart cannot mend (status 2).  Every process is stopped
+    on the way out, whatever happens.
+    """
     stopping = False
 
     def on_signal(signum, frame):
@@ -433,7 +491,6 @@ def run_graph(
         stopping = True
 
     old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
-    t0 = time.monotonic()
     code = 1
     try:
         for c in children:
@@ -444,27 +501,10 @@ def run_graph(
             if rc is not None:
                 code = rc
                 break
-            refused = next((c for c in children if c.proc.poll() == 2), None)
-            if refused is not None:  # a startup error (a bad parameter): a restart cannot help
-                print(
-                    f"cpi2 run: {refused.name} refused to start (status 2; see {refused.log}); "
-                    "stopping",
-                    file=sys.stderr,
-                    flush=True,
-                )
+            if _refused(children):
                 code = 2
                 break
-            for c in children:
-                if c.proc.poll() is not None:
-                    c.restarts += 1
-                    print(
-                        f"cpi2 run: {c.name} exited with status {c.proc.returncode}; restarting "
-                        f"it (restart {c.restarts})",
-                        file=sys.stderr,
-                        flush=True,
-                    )
-                    c.close()
-                    c.start(env)
+            _restart_crashed(children, env)
             time.sleep(0.1)
         if stopping:
             code = 130
@@ -477,9 +517,35 @@ def run_graph(
         for s, h in old.items():
             signal.signal(s, h)
         stop_all([learner, *children])
-    if code == 0 and not quiet:
-        _summary(out, time.monotonic() - t0, sum(c.restarts for c in children))
     return code
+
+
+def _refused(children: Sequence[Child]) -> bool:
+    """Whether a worker refused to start (status 2: a bad parameter), said on stderr."""
+    refused = next((c for c in children if c.proc.poll() == 2), None)
+    if refused is None:
+        return False
+    print(
+        f"cpi2 run: {refused.name} refused to start (status 2; see {refused.log}); stopping",
+        file=sys.stderr,
+        flush=True,
+    )
+    return True
+
+
+def _restart_crashed(children: Sequence[Child], env: dict) -> None:
+    """Start again every worker that has exited; the learner re-runs the rollout it was on."""
+    for c in children:
+        if c.proc.poll() is not None:
+            c.restarts += 1
+            print(
+                f"cpi2 run: {c.name} exited with status {c.proc.returncode}; restarting "
+                f"it (restart {c.restarts})",
+                file=sys.stderr,
+                flush=True,
+            )
+            c.close()
+            c.start(env)
 
 
 def stop_all(children: Sequence[Child], timeout: float = 5.0) -> None:

@@ -43,6 +43,27 @@ def declare(
     return node.declare_parameter(name, default, d).value
 
 
+def declare_table(node: Node, table, read_only: bool = False) -> dict:
+    """Declare every ``(name, default, description, low, high)`` row; return name -> value."""
+    return {
+        name: declare(node, name, default, doc, low=low, high=high, read_only=read_only)
+        for name, default, doc, low, high in table
+    }
+
+
+def declare_run_token(node: Node, what: str) -> int:
+    """Declare the read-only ``run_token``: the node obeys only ``what`` carrying it (0: any)."""
+    return declare(
+        node,
+        "run_token",
+        0,
+        f"accept only {what} carrying this token (0: any); cpi2 run sets one per run",
+        low=0,
+        high=2**48,
+        read_only=True,
+    )
+
+
 def declare_step_reliability(node: Node) -> str:
     """Declare the ``step_reliability`` of a node that publishes per-step topics (checked)."""
     value = declare(

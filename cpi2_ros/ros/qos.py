@@ -22,60 +22,45 @@ STEP_RELIABILITIES = dict(
 )
 
 
+_DURABILITIES = {
+    "volatile": DurabilityPolicy.VOLATILE,
+    "transient_local": DurabilityPolicy.TRANSIENT_LOCAL,
+}
+
+
+def profile(depth: int, reliability: str, durability: str = "volatile") -> QoSProfile:
+    """Return a keep-last QoS profile.
+
+    ``reliability`` is ``best_effort`` or ``reliable``, ``durability`` ``volatile`` or
+    ``transient_local``: every profile of the graph keeps the last ``depth`` messages.
+    """
+    return QoSProfile(
+        history=HistoryPolicy.KEEP_LAST,
+        depth=depth,
+        reliability=STEP_RELIABILITIES[reliability],
+        durability=_DURABILITIES[durability],
+    )
+
+
 def step_qos(reliability: str = "best_effort") -> QoSProfile:
     """Return the per-step topics' QoS with ``reliability``.
 
     ``reliability`` is a key of :data:`STEP_RELIABILITIES`.
     """
-    return QoSProfile(
-        history=HistoryPolicy.KEEP_LAST,
-        depth=1000,
-        reliability=STEP_RELIABILITIES[reliability],
-        durability=DurabilityPolicy.VOLATILE,
-    )
+    return profile(1000, reliability)
 
 
 STEP_QOS = step_qos("best_effort")  # what per-step subscriptions ask for
 RELIABLE_STEP_QOS = step_qos("reliable")
 # Per-rollout events (start, done, diagnostics): rare, and each one matters.
-EVENT_QOS = QoSProfile(
-    history=HistoryPolicy.KEEP_LAST,
-    depth=50,
-    reliability=ReliabilityPolicy.RELIABLE,
-    durability=DurabilityPolicy.VOLATILE,
-)
+EVENT_QOS = profile(50, "reliable")
 # A late-joining controller still gets the current rollout's policy.
-LATCHED_QOS = QoSProfile(
-    history=HistoryPolicy.KEEP_LAST,
-    depth=1,
-    reliability=ReliabilityPolicy.RELIABLE,
-    durability=DurabilityPolicy.TRANSIENT_LOCAL,
-)
+LATCHED_QOS = profile(1, "reliable", "transient_local")
 # The policy topic: a worker's current rollout and the next one, handed over while it runs.
-POLICY_QOS = QoSProfile(
-    history=HistoryPolicy.KEEP_LAST,
-    depth=2,
-    reliability=ReliabilityPolicy.RELIABLE,
-    durability=DurabilityPolicy.TRANSIENT_LOCAL,
-)
+POLICY_QOS = profile(2, "reliable", "transient_local")
 # The controller's end of it: a reader's history is shared by every writer on the topic, and two
 # deep, other publishers' messages (refused, but queued first) could push the learner's out.
-POLICY_READER_QOS = QoSProfile(
-    history=HistoryPolicy.KEEP_LAST,
-    depth=64,
-    reliability=ReliabilityPolicy.RELIABLE,
-    durability=DurabilityPolicy.TRANSIENT_LOCAL,
-)
-CLOCK_QOS = QoSProfile(
-    history=HistoryPolicy.KEEP_LAST,
-    depth=1000,
-    reliability=ReliabilityPolicy.RELIABLE,
-    durability=DurabilityPolicy.VOLATILE,
-)
+POLICY_READER_QOS = profile(64, "reliable", "transient_local")
+CLOCK_QOS = profile(1000, "reliable")
 # The learner's recording subscriptions' reader queue: several rollouts' worth of steps.
-RECORD_QOS = QoSProfile(
-    history=HistoryPolicy.KEEP_LAST,
-    depth=20000,
-    reliability=ReliabilityPolicy.RELIABLE,
-    durability=DurabilityPolicy.VOLATILE,
-)
+RECORD_QOS = profile(20000, "reliable")

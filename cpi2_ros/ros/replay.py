@@ -267,8 +267,7 @@ def replay_bag(
     Parameters
     ----------
     path : str or os.PathLike
-        A ``.mcap`` bag, or a ``.mcap.partial`` (what can be recovered is replayed, with a
-        warning).
+        A ``.mcap`` bag, or a ``.mcap.partial`` (what can be recovered is replayed; warned).
     rate : float, optional
         Speed factor: 2 replays twice as fast; 0 or ``inf`` as fast as possible.
     clock : bool, optional
@@ -280,25 +279,21 @@ def replay_bag(
         Name of the replay node.
     delay : float, optional
         Wait up to this long [s] after creating the publishers for subscribers to be
-        discovered, like ``ros2 bag play --delay``; it ends ``SETTLE_S`` (0.5 s) after every
-        publisher has a subscriber, which gives each subscriber's end of the match time to
-        follow.
+        discovered (``ros2 bag play --delay``), ending ``SETTLE_S`` (0.5 s) after every
+        publisher has one: each subscriber's end of the match follows its publisher's.
     ack_timeout : float, optional
         At the end, wait up to this long [s] in all for the reliable subscribers to
-        acknowledge every message (default 30; 0: do not wait).  What a subscriber has not
-        acknowledged when the replay's node goes is lost to it, and acknowledgements follow
-        the writers' periodic heartbeats (seconds apart once the writing stops), so a
-        subscriber a few seconds behind (a loaded machine) needs this wait to get the tail
-        of the replay; an up-to-date one ends it at the next heartbeat.
+        acknowledge every message (default 30; 0: do not wait).  What is unacknowledged when
+        the node goes is lost to its subscriber, and acknowledgements follow the writers'
+        heartbeats (seconds apart once the writing stops): a subscriber behind needs the wait.
     lossless : bool, optional
-        Publish *volatile* topics with keep-all history (default True). The recorded
-        keep-last depth (10 for the step topics) only bounds how many unacknowledged samples
-        the publisher holds: replayed faster than a reliable subscriber can take them, samples
-        would be overwritten and lost (measured: tens to hundreds of the 2750 states of an
-        epoch at ``rate=50`` into a Python subscriber, even with a depth of 1000). With keep-all
-        a slow reliable subscriber slows the replay down instead. Reliability, durability and
-        transient-local (latched) topics' history stay as recorded; False keeps every topic's
-        recorded history and depth.
+        Publish *volatile* topics with keep-all history (default True).  The recorded keep-last
+        depth only bounds the unacknowledged samples a publisher holds: replayed faster than a
+        reliable subscriber takes them, samples would be overwritten (measured: tens to
+        hundreds of an epoch's 2750 states at ``rate=50`` into a Python subscriber, even with a
+        depth of 1000); with keep-all a slow reliable subscriber slows the replay down instead.
+        Reliability, durability and transient-local topics' history stay as recorded; False
+        keeps every topic's recorded history and depth.
     quiet : bool, optional
         Do not print the summary line.
     steps : bool, optional
@@ -321,20 +316,10 @@ def replay_bag(
     ValueError
         For a negative or NaN ``rate``.
     """
-    rate = float(rate)
-    if math.isnan(rate) or rate < 0:
-        raise ValueError(f'rate must be >= 0 (0 or inf: as fast as possible), got {rate!r}')
+    rate = _checked_rate(rate)
     p = Path(os.fspath(path))
-    summary = bag_summary(p)
-    if not p.exists():
-        _warn(f'{p} does not exist')
-        return NOTHING
-    if not summary['complete']:
-        _warn(
-            f'bag is INCOMPLETE ({summary["reason"]}); replaying the {summary["message_count"]} '
-            'message(s) that could be recovered'
-        )
-    plan = _plan(p, summary['types'], topics, clock, steps)
+    summary = _readable_summary(p)
+    plan = None if summary is None else _plan(p, summary['types'], topics, clock, steps)
     if plan is None:
         return NOTHING
     run = _Run(plan, summary['qos'], rate)
@@ -343,6 +328,28 @@ def replay_bag(
     if not quiet:
         run.print_summary(summary['complete'])
     return run.code
+
+
+def _checked_rate(rate) -> float:
+    """Return ``rate`` as a float; ValueError for a negative or NaN one."""
+    rate = float(rate)
+    if math.isnan(rate) or rate < 0:
+        raise ValueError(f'rate must be >= 0 (0 or inf: as fast as possible), got {rate!r}')
+    return rate
+
+
+def _readable_summary(p: Path) -> dict | None:
+    """Return the bag's summary (None, said, for no bag), warning that an incomplete one is cut."""
+    summary = bag_summary(p)
+    if not p.exists():
+        _warn(f'{p} does not exist')
+        return None
+    if not summary['complete']:
+        _warn(
+            f'bag is INCOMPLETE ({summary["reason"]}); replaying the {summary["message_count"]} '
+            'message(s) that could be recovered'
+        )
+    return summary
 
 
 @dataclass

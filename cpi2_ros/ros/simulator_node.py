@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import sys
 
-import numpy as np
 from geometry_msgs.msg import AccelStamped
 from rcl_interfaces.msg import SetParametersResult
 from rclpy.clock import Clock as RosClock
@@ -29,38 +28,22 @@ from msg_helpers import MessageError
 from msg_helpers.raw import DoneDecoder, clock_decoder, command_decoder, start_decoder
 from msg_helpers.raw import state_decoder
 
-from ..core.dynamics import ForceField, PointMass
-from ..core.validation import Bounds
-from ..graph.protocol import CLOCK, COMMAND, NS, ROLLOUT_DONE, ROLLOUT_START, STATE
+from ..core.dynamics import PointMass
+from ..graph.protocol import COMMAND, NS, ROLLOUT_DONE, ROLLOUT_START, STATE
 from ..graph.simulator import SimulatorMachine
 from .diagnostics import Diagnostics
-from .params import StartupError, declare, declare_n_dof, declare_step_reliability, dof_keywords
+from .params import (
+    declare,
+    declare_n_dof,
+    declare_run_token,
+    declare_step_reliability,
+    dof_keywords,
+)
+from .plant_params import BOUND_PARAMETERS, declare_plant, start_problem
 from .qos import CLOCK_QOS, EVENT_QOS, STEP_QOS, step_qos
 from .spin import run_node
 from .watch import watched_publisher
 
-# The force field's parameters: name (field_<name>), default (no force), description
-FIELD_PARAMETERS = (
-    ("start", [0.0, 0.0], "the axis runs from here [m]"),
-    ("end", [1.0, 1.0], "towards here [m]"),
-    ("divergence", 0.0, "outward force per metre off the axis [N/m]"),
-    ("width", 0.05, "ridge width [m]"),
-    ("push", [0.0, 0.0], "force along the axis, then across it (1 or D numbers) [N]"),
-    ("stretch", [0.0, 0.0], "along-distance from start where the field acts, [on, off) [m]"),
-)
-# name, default, description, range
-PLANT_PARAMETERS = (
-    ("mass", 1.0, "point mass m [kg]", 1e-6, 1e6),
-    ("damping", 1.0, "viscous damping d [N s/m]", 0.0, 1e6),
-    ("dt", 0.002, "integration step [s]; the sim-time increment", 1e-6, 1.0),
-)
-BOUND_PARAMETERS = (
-    ("max_position", 100.0, "abort beyond |x| [m]", 0.0, 1e9),
-    ("max_velocity", 1000.0, "abort beyond |v| [m/s]", 0.0, 1e9),
-    ("max_acceleration", 1.0e5, "refuse commands beyond |a| [m/s^2]", 0.0, 1e12),
-    ("max_steps", 1_000_000, "longest accepted rollout", 1, 10**9),
-)
-TOKEN_DOC = "accept only rollout/start events with this token (0: any); cpi2 run sets one per run"
 RESEND = ("resend_s", 0.2, "send the current state again after this long without its command [s]")
 PLANT = ("mass", "damping", "dt", "x0", "v0")  # applied from the next rollout
 BOUNDS = tuple(p[0] for p in BOUND_PARAMETERS)
@@ -72,25 +55,10 @@ class SimulatorNode(Node):
     def __init__(self, **kwargs):
         super().__init__("simulator", **kwargs)
         self.D = D = declare_n_dof(self)
-        for name, default, doc, low, high in PLANT_PARAMETERS:
-            declare(self, name, default, doc, low=low, high=high)
-        x0 = declare(self, "x0", [0.0] * D, "start position [m] (D numbers), every rollout")
-        v0 = declare(self, "v0", [0.0] * D, "start velocity [m/s] (D numbers)")
-        for name, value in (("x0", x0), ("v0", v0)):
-            if self._bad_start(name, value):
-                raise StartupError(self._bad_start(name, value))
-        bounds = Bounds(
-            **{
-                name: declare(self, name, default, doc, low=low, high=high)
-                for name, default, doc, low, high in BOUND_PARAMETERS
-            }
-        )
-        clock_topic = declare(
-            self, "clock_topic", CLOCK, "where sim time goes ('/clock')", read_only=True
-        )
-        self.field = self._declare_field()
-        token = declare(self, "run_token", 0, TOKEN_DOC, low=0, high=2**48, read_only=True)
-        self.machine = SimulatorMachine(self._plant(), x0, v0, bounds, token)
+        p = declare_plant(self, D)
+        self.field = p.field
+        token = declare_run_token(self, "rollout/start events")
+        self.machine = SimulatorMachine(p.plant(), p.x0, p.v0, p.bounds, token)
         self.diag = Diagnostics(self)
         self.add_on_set_parameters_callback(self._check_params)
         self.add_post_set_parameters_callback(self._apply_params)
@@ -100,7 +68,9 @@ class SimulatorNode(Node):
         self._done_enc: DoneDecoder | None = None  # the report's layout for n_steps rows
         offer = step_qos(declare_step_reliability(self))
         self.pub_state = self.create_publisher(Float64MultiArray, STATE, offer)
-        self.pub_clock, self._clock_watch = watched_publisher(self, Clock, clock_topic, CLOCK_QOS)
+        self.pub_clock, self._clock_watch = watched_publisher(
+            self, Clock, p.clock_topic, CLOCK_QOS
+        )
         self.pub_done = self.create_publisher(Float64MultiArray, ROLLOUT_DONE, EVENT_QOS)
         # Raw subscriptions: our own decoding is faster, and undecodable bytes get counted too.
         self._cmd_unpack = command_decoder(**kw).unpacker(D)  # stamp, a_0 .. a_(D-1)
@@ -113,47 +83,11 @@ class SimulatorNode(Node):
         self.resend_s = s = declare(self, *RESEND, low=0.01, high=60.0, read_only=True)
         steady = RosClock(clock_type=ClockType.STEADY_TIME)
         self.create_timer(s / 2, self._check_stall, clock=steady)
-        p = self.machine.plant
         self.get_logger().info(
             f"point mass m={p.mass} d={p.damping} dt={p.dt} D={D}"
             f"{'' if self.field is None else f', {self.field}'}; "
             f"waiting for {self.resolve_topic_name(ROLLOUT_START)}"
         )
-
-    def _declare_field(self) -> ForceField | None:
-        field = {
-            key: declare(
-                self,
-                f"field_{key}",
-                default,
-                f"force field (settings plant.field.{key}): {doc}",
-                read_only=True,
-            )
-            for key, default, doc in FIELD_PARAMETERS
-        }
-        for key, value in field.items():
-            if not np.all(np.isfinite(value)) or (key == "stretch" and len(value) != 2):
-                raise StartupError(f"parameter 'field_{key}' must hold finite numbers: {value}")
-        if len(field["push"]) not in (2, self.D + 1):
-            raise StartupError(
-                f"parameter 'field_push' must hold 2 or D + 1 = {self.D + 1} numbers"
-            )
-        try:
-            ff = ForceField.from_settings(field)
-        except ValueError as exc:
-            raise StartupError(f"parameters 'field_*': {exc}") from None
-        if ff is not None and ff.n_dof != self.D:
-            raise StartupError(f"parameters 'field_start', 'field_end' must hold D = {self.D}")
-        return ff
-
-    def _bad_start(self, name: str, value) -> str:
-        """Why ``value`` is no start position / velocity ('' if it is one)."""
-        try:
-            if len(value) == self.D and np.all(np.isfinite(np.asarray(value, float))):
-                return ""
-        except (TypeError, ValueError):
-            pass
-        return f"parameter '{name}' must hold D = {self.D} finite numbers, got {value!r}"
 
     def _plant(self) -> PointMass:
         g = self.get_parameter
@@ -167,7 +101,7 @@ class SimulatorNode(Node):
         """Refuse, with a reason, a change that would invalidate what the node holds."""
         m = self.machine
         for p in params:
-            reason = self._bad_start(p.name, p.value) if p.name in ("x0", "v0") else ""
+            reason = start_problem(p.name, p.value, self.D) if p.name in ("x0", "v0") else ""
             if p.name in PLANT and m.active:
                 reason = f"'{p.name}' cannot change during a rollout"
             elif p.name == "max_steps" and p.value < m.held_steps():
@@ -216,12 +150,9 @@ class SimulatorNode(Node):
                 self.diag.reject(ev[1], ev[2])
 
     def on_start(self, data: bytes) -> None:
-        try:
-            d = self._start_decoder.decode(data)[1].tolist()
-        except MessageError as exc:
-            self.diag.reject("start_layout", str(exc))
-            return
-        self._publish(self.machine.start(d))
+        start = self.diag.decoded("start_layout", self._start_decoder.decode, data)
+        if start is not None:
+            self._publish(self.machine.start(start[1].tolist()))
 
     def on_command(self, data: bytes) -> None:
         try:
