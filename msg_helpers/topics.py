@@ -243,6 +243,30 @@ def _parse_vector(vec, D: int, what: str) -> np.ndarray:
     return np.array(comps[:D], dtype=np.float64)
 
 
+def _fill_stamped(msg, stamp_ns: int, vec, values):
+    """Stamp a message and write ``values`` into its vector ``vec``; return it."""
+    t = msg.header.stamp
+    t.sec, t.nanosec = divmod(int(stamp_ns), _NS)
+    _fill_vector(vec, values)
+    return msg
+
+
+def _parse_stamped(msg, n_dof: int, vector: str, kind: str) -> tuple[int, np.ndarray]:
+    """Return ``(stamp_ns, the first D of the vector at attribute path vector)`` of a message."""
+    D = check_n_dof(n_dof)
+    try:
+        stamp = msg.header.stamp
+        obj = msg
+        for attr in vector.split('.'):
+            obj = getattr(obj, attr)
+        v = _parse_vector(obj, D, vector)
+    except MessageError:
+        raise
+    except (AttributeError, TypeError, ValueError) as exc:
+        raise MessageError(f'malformed {kind} message: {exc}') from None
+    return checked_ns(stamp.sec, stamp.nanosec, f'{kind} header.stamp'), v
+
+
 def make_command_msg() -> AccelStamped:
     """Return a new ``command`` message (geometry_msgs/AccelStamped, frame "world")."""
     msg = AccelStamped()
@@ -268,10 +292,7 @@ def fill_command(msg: AccelStamped, stamp_ns: int, a) -> AccelStamped:
     geometry_msgs.msg.AccelStamped
         ``msg``.
     """
-    t = msg.header.stamp
-    t.sec, t.nanosec = divmod(int(stamp_ns), _NS)
-    _fill_vector(msg.accel.linear, a)
-    return msg
+    return _fill_stamped(msg, stamp_ns, msg.accel.linear, a)
 
 
 def parse_command(msg, n_dof: int = 2) -> tuple[int, np.ndarray]:
@@ -291,15 +312,7 @@ def parse_command(msg, n_dof: int = 2) -> tuple[int, np.ndarray]:
         If the message is not an AccelStamped-like object with a valid stamp, or a component
         of ``accel.linear`` beyond the first D is not 0.
     """
-    D = check_n_dof(n_dof)
-    try:
-        stamp = msg.header.stamp
-        a = _parse_vector(msg.accel.linear, D, 'accel.linear')
-    except MessageError:
-        raise
-    except (AttributeError, TypeError, ValueError) as exc:
-        raise MessageError(f'malformed command message: {exc}') from None
-    return checked_ns(stamp.sec, stamp.nanosec, 'command header.stamp'), a
+    return _parse_stamped(msg, n_dof, 'accel.linear', 'command')
 
 
 def make_point_msg() -> PointStamped:
@@ -310,26 +323,12 @@ def make_point_msg() -> PointStamped:
 
 
 def fill_point(msg: PointStamped, stamp_ns: int, p) -> PointStamped:
-    """Fill a ``desired`` message in place and return it.
+    """Fill a ``desired`` message (:func:`make_point_msg`) at sim time ``stamp_ns``; return it.
 
-    Parameters
-    ----------
-    msg : geometry_msgs.msg.PointStamped
-        A message from :func:`make_point_msg`.
-    stamp_ns : int
-        Sim time in nanoseconds.
-    p : array_like of length D
-        Desired position; goes to ``point`` x, y, z in order, the unused components 0.
-
-    Returns
-    -------
-    geometry_msgs.msg.PointStamped
-        ``msg``.
+    The desired position ``p`` (D numbers) goes to ``point`` x, y, z in order, the unused
+    components 0, as :func:`fill_command` writes ``accel.linear``.
     """
-    t = msg.header.stamp
-    t.sec, t.nanosec = divmod(int(stamp_ns), _NS)
-    _fill_vector(msg.point, p)
-    return msg
+    return _fill_stamped(msg, stamp_ns, msg.point, p)
 
 
 def parse_point(msg, n_dof: int = 2) -> tuple[int, np.ndarray]:
@@ -341,15 +340,7 @@ def parse_point(msg, n_dof: int = 2) -> tuple[int, np.ndarray]:
         If the message is not a PointStamped-like object with a valid stamp, or a component
         of ``point`` beyond the first D is not 0.
     """
-    D = check_n_dof(n_dof)
-    try:
-        stamp = msg.header.stamp
-        p = _parse_vector(msg.point, D, 'point')
-    except MessageError:
-        raise
-    except (AttributeError, TypeError, ValueError) as exc:
-        raise MessageError(f'malformed point message: {exc}') from None
-    return checked_ns(stamp.sec, stamp.nanosec, 'point header.stamp'), p
+    return _parse_stamped(msg, n_dof, 'point', 'point')
 
 
 # ------------------------------------------------------------- stiffness

@@ -102,6 +102,35 @@ def cpi2(*args: str, domain_id: int, **kw) -> subprocess.Popen:
     )
 
 
+def cpi2_run(*args: str, domain_id: int | None = None) -> tuple[int, str]:
+    """Run ``cpi2 run ARGS`` to its end in ``domain_id`` (default a fresh one); status, output.
+
+    The process is reaped whatever happens, so that a failing test leaves no graph behind.
+    """
+    domain = fresh_domain_id() if domain_id is None else domain_id
+    proc = cpi2("run", *args, "--domain-id", str(domain), domain_id=domain)
+    try:
+        stdout = communicate(proc)
+    finally:
+        reap(proc)
+    return proc.returncode, stdout
+
+
+def inprocess_result(
+    rollouts: int, seed: int, algorithm: str = "cpi2", task: str = "via-points", config=None
+) -> dict:
+    """Return the in-process result of one seed (what ``cpi2 reproduce`` computes for it).
+
+    The numbers a graph run with the same settings must reproduce.
+    """
+    from cpi2_ros.core.experiment import Session
+    from cpi2_ros.core.settings import load_settings
+
+    experiment = dict(seeds=1, seed_offset=seed, rollouts=rollouts, algorithms=[algorithm])
+    s = load_settings(task, config, {"experiment": experiment})
+    return Session(s, algorithm, [seed]).run_all().result()
+
+
 @contextmanager
 def rclpy_context(domain_id: int):
     """Return an rclpy context (and a node) in ``domain_id``, shut down afterwards."""

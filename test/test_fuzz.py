@@ -48,6 +48,7 @@ from graph_util import (
     communicate,
     cpi2,
     fresh_domain_id,
+    inprocess_result,
     rclpy_context,
     reap,
     ros_env,
@@ -153,24 +154,6 @@ class Monitor:
                 if self.gid_node.get(g) is not None and self.gid_node[g] != "fuzzer":
                     raise
         return out
-
-
-def reference_costs() -> list:
-    from cpi2_ros.core.experiment import Session
-    from cpi2_ros.core.settings import load_settings
-
-    s = load_settings(
-        "via-points",
-        overrides={
-            "experiment": {
-                "seeds": 1,
-                "seed_offset": SEED,
-                "rollouts": ROLLOUTS,
-                "algorithms": ["cpi2"],
-            }
-        },
-    )
-    return Session(s, "cpi2", [SEED]).run_all().result()["noiseless_cost"]
 
 
 def _crash_report(out: Path, lines: list[str]) -> str:
@@ -281,7 +264,10 @@ def test_graph_under_fuzzing_gives_the_reference_results(tmp_path, senders):
     assert not restarts, f"node processes crashed under fuzzing: {restarts}\n{report}"
     res = json.loads((out / "results.json").read_text())
     np.testing.assert_allclose(
-        res["algorithms"]["cpi2"]["noiseless_cost"], reference_costs(), rtol=1e-9, atol=0
+        res["algorithms"]["cpi2"]["noiseless_cost"],
+        inprocess_result(ROLLOUTS, SEED)["noiseless_cost"],
+        rtol=1e-9,
+        atol=0,
     )
 
     # what the controller commanded and what the simulator did
@@ -545,9 +531,6 @@ def test_graph_under_a_flood_of_mutated_copies_gives_the_reference_results(tmp_p
     refused by their check values or rollout ids, and no rollout is aborted by one (its wall time
     against an undisturbed run: scripts/flood_bench.py).
     """
-    from cpi2_ros.core.experiment import Session
-    from cpi2_ros.core.settings import load_settings
-
     domain, out = fresh_domain_id(), tmp_path / "run"
     summary = tmp_path / "flood.json"
     flood = subprocess.Popen(
@@ -589,18 +572,7 @@ def test_graph_under_a_flood_of_mutated_copies_gives_the_reference_results(tmp_p
         reap(flood, proc)
     assert proc.returncode == 0, _crash_report(out, stdout.splitlines())
     assert flood.returncode == 0, flood_err
-    s = load_settings(
-        "via-points",
-        overrides={
-            "experiment": {
-                "seeds": 1,
-                "seed_offset": SEED,
-                "rollouts": FLOOD_ROLLOUTS,
-                "algorithms": ["cpi2"],
-            }
-        },
-    )
-    ref = Session(s, "cpi2", [SEED]).run_all().result()["noiseless_cost"]
+    ref = inprocess_result(FLOOD_ROLLOUTS, SEED)["noiseless_cost"]
     res = json.loads((out / "results.json").read_text())
     np.testing.assert_allclose(res["algorithms"]["cpi2"]["noiseless_cost"], ref, rtol=1e-9, atol=0)
 

@@ -16,9 +16,10 @@ from graph_util import (
     BIN,
     STALL_S,
     Output,
-    communicate,
     cpi2,
+    cpi2_run,
     fresh_domain_id,
+    inprocess_result,
     rclpy_context,
     reap,
     ros_env,
@@ -48,9 +49,7 @@ def readme_table(marker: str) -> list[list[str]]:
 def graph_run(tmp_path_factory):
     """One `cpi2 run` (20 rollouts, seed 3), to its end."""
     out = tmp_path_factory.mktemp("graph") / "run"
-    domain = fresh_domain_id()
-    proc = cpi2(
-        "run",
+    code, stdout = cpi2_run(
         "--task",
         "via-points",
         "--algorithm",
@@ -61,15 +60,8 @@ def graph_run(tmp_path_factory):
         str(SEED),
         "--out",
         str(out),
-        "--domain-id",
-        str(domain),
-        domain_id=domain,
     )
-    try:
-        stdout = communicate(proc)
-    finally:
-        reap(proc)
-    assert proc.returncode == 0, stdout
+    assert code == 0, stdout
     return {"out": out, "stdout": stdout}
 
 
@@ -321,12 +313,8 @@ def test_every_algorithm_and_task_through_the_graph(task, algorithm, rollouts, r
     """
     from rosbags.rosbag2 import Reader
 
-    from cpi2_ros.core.experiment import Session
-    from cpi2_ros.core.settings import load_settings
-
-    out, domain = tmp_path / "run", fresh_domain_id()
-    proc = cpi2(
-        "run",
+    out = tmp_path / "run"
+    code, stdout = cpi2_run(
         "--task",
         task,
         "--algorithm",
@@ -337,32 +325,14 @@ def test_every_algorithm_and_task_through_the_graph(task, algorithm, rollouts, r
         "2",
         "--out",
         str(out),
-        "--domain-id",
-        str(domain),
         *(["--record", *record] if record else []),
-        domain_id=domain,
     )
-    try:
-        stdout = communicate(proc)
-    finally:
-        reap(proc)
-    assert proc.returncode == 0, stdout
+    assert code == 0, stdout
     # the workers offered the per-step topics reliably only when the learner recorded them
     offer = json.loads((out / "run.json").read_text())["step_reliability"]
     assert offer == ("reliable" if record else "best_effort")
     r = json.loads((out / "results.json").read_text())["algorithms"][algorithm]
-    s = load_settings(
-        task,
-        overrides={
-            "experiment": {
-                "seeds": 1,
-                "seed_offset": 2,
-                "rollouts": rollouts,
-                "algorithms": [algorithm],
-            }
-        },
-    )
-    ref = Session(s, algorithm, [2]).run_all().result()
+    ref = inprocess_result(rollouts, 2, algorithm, task)
     assert r["eval_rollouts"] == ref["eval_rollouts"]
     np.testing.assert_allclose(r["noiseless_cost"], ref["noiseless_cost"], rtol=1e-9, atol=0)
     bags = sorted((out / "bags").glob("*.mcap"))

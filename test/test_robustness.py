@@ -16,28 +16,19 @@ import numpy as np
 import psutil
 import pytest
 
-from graph_util import BIN, STALL_S, communicate, cpi2, fresh_domain_id, reap
+from graph_util import (
+    BIN,
+    STALL_S,
+    communicate,
+    cpi2,
+    cpi2_run,
+    fresh_domain_id,
+    inprocess_result,
+    reap,
+)
 
 pytestmark = pytest.mark.graph  # every test here starts ROS 2 nodes
 N = 250
-
-
-def reference(rollouts: int, seed: int) -> dict:
-    from cpi2_ros.core.experiment import Session
-    from cpi2_ros.core.settings import load_settings
-
-    s = load_settings(
-        "via-points",
-        overrides={
-            "experiment": {
-                "seeds": 1,
-                "seed_offset": seed,
-                "rollouts": rollouts,
-                "algorithms": ["cpi2"],
-            }
-        },
-    )
-    return Session(s, "cpi2", [seed]).run_all().result()
 
 
 def results(out: Path) -> dict:
@@ -52,12 +43,8 @@ def assert_same(out: Path, ref: dict) -> None:
 
 def run_to_end(*args: str, domain: int) -> str:
     """Run ``cpi2 run ARGS`` in ``domain`` to completion; return its output, asserting success."""
-    proc = cpi2("run", *args, "--domain-id", str(domain), domain_id=domain)
-    try:
-        stdout = communicate(proc)
-    finally:
-        reap(proc)
-    assert proc.returncode == 0, stdout
+    code, stdout = cpi2_run(*args, domain_id=domain)
+    assert code == 0, stdout
     return stdout
 
 
@@ -153,7 +140,7 @@ def test_worker_crash_mid_epoch_changes_nothing(victim, tmp_path):
     assert "restarting it" in stdout
     g = json.loads((out / "results.json").read_text())["graph"]
     assert g["reruns"] >= 1
-    assert_same(out, reference(rollouts, 3))
+    assert_same(out, inprocess_result(rollouts, 3))
 
 
 @pytest.mark.slow
@@ -222,7 +209,7 @@ def test_interrupt_and_resume_equals_uninterrupted(how, tmp_path):
             fh.write('{"epoch": 99, "cut short')
     stdout = run_to_end("--resume", str(out), domain=domain)
     assert "resumed after epoch" in stdout
-    assert_same(out, reference(40, 5))
+    assert_same(out, inprocess_result(40, 5))
     history = [json.loads(ln) for ln in (out / "history.jsonl").read_text().splitlines()]
     assert [h["epoch"] for h in history] == list(
         range(7)
@@ -259,7 +246,7 @@ def test_two_workers_give_identical_results(composed, tmp_path):
         *(["--compose"] if composed else []),
         domain=fresh_domain_id(),
     )
-    assert_same(out, reference(20, 3))
+    assert_same(out, inprocess_result(20, 3))
     assert json.loads((out / "run.json").read_text())["composed"] is composed
     logs = sorted(p.name for p in (out / "logs").glob("worker_*.log"))
     assert logs == (
@@ -354,7 +341,7 @@ def test_verify_senders_gives_identical_results(tmp_path):
     assert (
         json.loads((out / "results.json").read_text())["settings"]["task"]["name"] == "via-points"
     )
-    assert_same(out, reference(15, 3))
+    assert_same(out, inprocess_result(15, 3))
 
 
 SKEWED_CONTROLLER = '''
@@ -506,7 +493,7 @@ def test_hand_started_workers_in_other_namespaces(tmp_path):
         procs,
     )
     assert code == 0, stdout
-    assert_same(out, reference(15, 3))
+    assert_same(out, inprocess_result(15, 3))
     counts = bag_summary(out / "bags" / "epoch_0001.mcap")["counts"]
     assert counts["/worker_3/rollout/done"] > 0 and counts["/worker_7/rollout/done"] > 0
     assert counts["/worker_3/rollout/done"] + counts["/worker_7/rollout/done"] == 6
@@ -704,7 +691,7 @@ def test_recording_under_the_single_threaded_executor_gives_the_same_results(tmp
         workers,
     )
     assert code == 0, stdout
-    assert_same(out, reference(15, 3))
+    assert_same(out, inprocess_result(15, 3))
     counts = bag_summary(out / "bags" / "epoch_0001.mcap")["counts"]
     assert counts["/state"] == counts["/command"] == 6 * N
 
