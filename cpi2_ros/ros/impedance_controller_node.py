@@ -34,7 +34,13 @@ from ..core.validation import Bounds
 from ..graph.controller import ControllerMachine
 from ..graph.protocol import COMMAND, DESIRED, POLICY, STATE, STIFFNESS
 from .diagnostics import Diagnostics
-from .params import declare, declare_n_dof, declare_step_reliability, dof_keywords
+from .params import (
+    declare_n_dof,
+    declare_run_token,
+    declare_step_reliability,
+    declare_table,
+    dof_keywords,
+)
 from .qos import POLICY_READER_QOS, STEP_QOS, step_qos
 from .spin import run_node
 from .watch import watched_publisher
@@ -57,21 +63,8 @@ class ImpedanceControllerNode(Node):
     def __init__(self, **kwargs):
         super().__init__("impedance_controller", **kwargs)
         self.D = D = declare_n_dof(self)
-        bounds = Bounds(
-            **{
-                name: declare(self, name, default, doc, low=low, high=high)
-                for name, default, doc, low, high in BOUND_PARAMETERS
-            }
-        )
-        token = declare(
-            self,
-            "run_token",
-            0,
-            "accept only policies carrying this token (0: any); cpi2 run sets one per run",
-            low=0,
-            high=2**48,
-            read_only=True,
-        )
+        bounds = Bounds(**declare_table(self, BOUND_PARAMETERS))
+        token = declare_run_token(self, "policies")
         self.machine = self.machine_class(D, bounds, token)
         self.diag = Diagnostics(self)
         self.add_on_set_parameters_callback(self._check_params)

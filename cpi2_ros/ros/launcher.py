@@ -338,24 +338,21 @@ def run_graph(
     out = Path(out).resolve()
     settings = _run_settings(task, algorithm, rollouts, seed, config)
     (out / "logs").mkdir(parents=True, exist_ok=True)
+    run_info = {
+        "task": task,
+        "algorithm": algorithm,
+        "rollouts": rollouts,
+        "seed": seed,
+        "workers": workers,
+        "config": str(Path(config).resolve()) if config else None,
+        "record": recorded,
+        "step_reliability": step_reliability,
+        "composed": kind == "composed",
+        "worker_kind": kind,
+    }
     settings_file = out / "settings.yaml"
     if not resume or not settings_file.exists():
-        _write_run_files(
-            out,
-            settings,
-            {
-                "task": task,
-                "algorithm": algorithm,
-                "rollouts": rollouts,
-                "seed": seed,
-                "workers": workers,
-                "config": str(Path(config).resolve()) if config else None,
-                "record": recorded,
-                "step_reliability": step_reliability,
-                "composed": kind == "composed",
-                "worker_kind": kind,
-            },
-        )
+        _write_run_files(out, settings, run_info)
     env = graph_env(domain_id)
     namespaces = worker_namespaces(workers)
     token = new_run_token()
@@ -363,35 +360,13 @@ def run_graph(
     children = _worker_children(
         settings, namespaces, placement, step_reliability, kind, token, out
     )
-    learner = _learner_child(
-        learner_parameters(
-            task,
-            algorithm,
-            seed,
-            rollouts,
-            out,
-            settings_file,
-            namespaces,
-            token,
-            recorded,
-            resume,
-        ),
-        learner_params,
-        out / "logs" / "learner.log" if quiet else None,
+    params = learner_parameters(
+        task, algorithm, seed, rollouts, out, settings_file, namespaces, token, recorded, resume
     )
+    log = out / "logs" / "learner.log" if quiet else None
+    learner = _learner_child(params, learner_params, log)
     if not quiet:
-        pinned = (
-            ", ".join(f"{ns or '/'} on CPU {min(c)}" for ns, c in zip(namespaces, placement) if c)
-            or "none"
-        )
-        _announce(
-            pinned,
-            f"{algorithm} on {task}, seed {seed}, {rollouts} rollouts",
-            workers,
-            kind,
-            env,
-            out,
-        )
+        _announce(run_info, namespaces, placement, env, out)
     t0 = time.monotonic()
     code = _supervise(learner, children, env)
     if code == 0 and not quiet:
@@ -399,11 +374,19 @@ def run_graph(
     return code
 
 
-def _announce(pinned: str, what: str, workers: int, kind: str, env: dict, out: Path) -> None:
+def _announce(
+    run_info: dict, namespaces: Sequence[str], placement: Sequence, env: dict, out: Path
+) -> None:
     """Print where the run's processes go: the pinned pairs, the domain and discovery, ``out``."""
+    pinned = (
+        ", ".join(f"{ns or '/'} on CPU {min(c)}" for ns, c in zip(namespaces, placement) if c)
+        or "none"
+    )
     print(f"cpi2 run: pinned worker pairs: {pinned}", flush=True)
+    r = run_info
     print(
-        f"cpi2 run: {what}, {workers} {kind} worker(s); "
+        f"cpi2 run: {r['algorithm']} on {r['task']}, seed {r['seed']}, {r['rollouts']} rollouts, "
+        f"{r['workers']} {r['worker_kind']} worker(s); "
         f"ROS_DOMAIN_ID={env['ROS_DOMAIN_ID']} discovery "
         f"{env['ROS_AUTOMATIC_DISCOVERY_RANGE']}; out {out}",
         flush=True,
