@@ -39,21 +39,9 @@ def _env(domain: int) -> dict:
 
 
 def reference(rollouts: int, seed: int) -> list[float]:
-    from cpi2_ros.core.experiment import Session
-    from cpi2_ros.core.settings import load_settings
+    from cpi2_ros.core.experiment import one_seed
 
-    s = load_settings(
-        "via-points",
-        overrides={
-            "experiment": {
-                "seeds": 1,
-                "seed_offset": seed,
-                "rollouts": rollouts,
-                "algorithms": ["cpi2"],
-            }
-        },
-    )
-    return Session(s, "cpi2", [seed]).run_all().result()["noiseless_cost"][0]
+    return one_seed("via-points", "cpi2", rollouts, seed)["noiseless_cost"][0]
 
 
 def one_run(

@@ -119,16 +119,10 @@ def cpi2_run(*args: str, domain_id: int | None = None) -> tuple[int, str]:
 def inprocess_result(
     rollouts: int, seed: int, algorithm: str = "cpi2", task: str = "via-points", config=None
 ) -> dict:
-    """Return the in-process result of one seed (what ``cpi2 reproduce`` computes for it).
+    """Return the in-process result of one seed: the numbers a graph run must reproduce."""
+    from cpi2_ros.core.experiment import one_seed
 
-    The numbers a graph run with the same settings must reproduce.
-    """
-    from cpi2_ros.core.experiment import Session
-    from cpi2_ros.core.settings import load_settings
-
-    experiment = dict(seeds=1, seed_offset=seed, rollouts=rollouts, algorithms=[algorithm])
-    s = load_settings(task, config, {"experiment": experiment})
-    return Session(s, algorithm, [seed]).run_all().result()
+    return one_seed(task, algorithm, rollouts, seed, config)
 
 
 @contextmanager

@@ -146,7 +146,7 @@ def test_graph_imports_no_ros(path):
 MAX_FUNCTION_LINES = 80
 MAX_NODE_LINES = 250
 MAX_MODULE_LINES = 500
-LONG_MODULE_REASON = re.compile(r"\bover 500 lines\b\W+\w+", re.IGNORECASE)
+LONG_MODULE_REASON = re.compile(r"\bover\s+500\s+lines\b\W+\w+", re.IGNORECASE)
 SIZED = ("cpi2_ros", "msg_helpers", "scripts")
 
 
@@ -200,6 +200,7 @@ def test_the_size_tests_see_what_they_limit(tmp_path):
     assert [s.split()[0] for s in _long_functions(src)] == ["f"]
     assert LONG_MODULE_REASON.search("Its parts.  Over 500 lines: the schema in one place.")
     assert LONG_MODULE_REASON.search("The module is over 500 lines because it keeps the triples.")
+    assert LONG_MODULE_REASON.search("The module is over 500\nlines because it keeps them.")
     assert not LONG_MODULE_REASON.search("A long module about many things.")
     assert not LONG_MODULE_REASON.search("Keep it under (not over 500 lines).")
     assert any(p.name == "simulator_node.py" for p in (PKG / "ros").glob("*_node.py"))

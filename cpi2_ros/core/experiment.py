@@ -16,7 +16,7 @@ import numpy as np
 from .engine import Trajectory, plant_from_settings, rollout, run_policy
 from .learners import ALGORITHM_POLICY, Learner, make_learner
 from .policies import Policy, Schedules, make_policy
-from .settings import ALGORITHMS
+from .settings import ALGORITHMS, load_settings
 from .tasks import Task, make_task
 
 
@@ -215,6 +215,16 @@ def reproduce(
         "algorithms": {a: s.result() for a, s in sessions.items()},
     }
     return results, sessions
+
+
+def one_seed(task: str, algorithm: str, rollouts: int, seed: int, config=None) -> dict:
+    """Return the in-process result of one seed of one algorithm (:meth:`Session.result`).
+
+    What ``cpi2 run`` with the same task, config, algorithm, rollouts and seed must reproduce.
+    """
+    experiment = {"seeds": 1, "seed_offset": seed, "rollouts": rollouts, "algorithms": [algorithm]}
+    s = load_settings(task, config, {"experiment": experiment})
+    return Session(s, algorithm, [seed]).run_all().result()
 
 
 def summarise(results: Mapping) -> list[dict]:
