@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import statistics
 import subprocess
 import sys
@@ -25,17 +24,10 @@ import tempfile
 import time
 from pathlib import Path
 
+from cpi2_ros.bench.processes import ros_env
+
 ROOT = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
-
-
-def _env(domain: int) -> dict:
-    return dict(
-        os.environ,
-        ROS_DOMAIN_ID=str(domain),
-        ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST",
-        PYTHONUNBUFFERED="1",
-    )
 
 
 def reference(rollouts: int, seed: int) -> list[float]:
@@ -62,7 +54,7 @@ def one_run(
                 "--out",
                 str(out) + ".flood.json",
             ],
-            env=_env(domain),
+            env=ros_env(domain),
             stdout=subprocess.DEVNULL,
             stderr=subprocess.PIPE,
             text=True,
@@ -82,7 +74,7 @@ def one_run(
             str(domain),
             "--quiet",
         ],
-        env=_env(domain),
+        env=ros_env(domain),
         capture_output=True,
         text=True,
     )

@@ -150,48 +150,17 @@ def rbad(rng: random.Random) -> float:
     )
 
 
+# The integers u32 and u64 fields are fuzzed with: the graph's sizes and the types' edges.
+U32_EDGES = (0, 1, 2, 3, 7, 8, 10, 20, 40, 250, 2**31 - 1, 2**31, U32)
+U64_EDGES = (0, 1, 2, 250, 251, 10**9, 2**32, 2**47, 2**48, 2**53, 2**63 - 1, 2**63, U64)
+
+
 def ru32(rng: random.Random) -> int:
-    return rng.choice(
-        [
-            0,
-            1,
-            2,
-            3,
-            7,
-            8,
-            10,
-            20,
-            40,
-            250,
-            2**31 - 1,
-            2**31,
-            U32,
-            rng.getrandbits(32),
-            rng.randint(0, 100),
-        ]
-    )
+    return rng.choice([*U32_EDGES, rng.getrandbits(32), rng.randint(0, 100)])
 
 
 def ru64(rng: random.Random) -> int:
-    return rng.choice(
-        [
-            0,
-            1,
-            2,
-            250,
-            251,
-            10**9,
-            2**32,
-            2**47,
-            2**48,
-            2**53,
-            2**63 - 1,
-            2**63,
-            U64,
-            rng.getrandbits(64),
-            rng.randint(0, 1000),
-        ]
-    )
+    return rng.choice([*U64_EDGES, rng.getrandbits(64), rng.randint(0, 1000)])
 
 
 def rstring(rng: random.Random) -> str:

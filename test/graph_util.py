@@ -11,6 +11,8 @@ import time
 from contextlib import contextmanager
 from pathlib import Path
 
+from cpi2_ros.bench.processes import ros_env  # noqa: F401 - own domain, localhost discovery
+
 _ids = itertools.count()
 BIN = Path(sys.executable).parent
 # How long a process the tests wait for may go without printing a line before they give up.
@@ -22,17 +24,6 @@ STALL_S = float(os.environ.get("CPI2_TEST_STALL_S", "180"))
 def fresh_domain_id() -> int:
     """Return a ROS_DOMAIN_ID no other test of this session uses (120..219, offset by the pid)."""
     return 120 + (os.getpid() * 7 + next(_ids)) % 100
-
-
-def ros_env(domain_id: int, **extra) -> dict:
-    env = dict(
-        os.environ,
-        ROS_DOMAIN_ID=str(domain_id),
-        ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST",
-        PYTHONUNBUFFERED="1",
-    )
-    env.update({k: str(v) for k, v in extra.items()})
-    return env
 
 
 def reap(*procs: subprocess.Popen, timeout: float = 30.0) -> None:

@@ -100,6 +100,9 @@ class Learner:
         raise NotImplementedError
 
     # Checkpointing: everything that determines the future, RNG states included.
+    #: The arrays ``_NAME`` an update carries over to the next (saved as ``NAME``).
+    carried: tuple[str, ...] = ()
+
     def state_dict(self) -> dict[str, Any]:
         return {
             "mean": self.mean.copy(),
@@ -107,6 +110,7 @@ class Learner:
             "rollouts_used": self.rollouts_used,
             "pending": None if self._pending is None else self._pending.copy(),
             "rng": [r.bit_generator.state for r in self.rngs],
+            **{name: getattr(self, f"_{name}").copy() for name in self.carried},
         }
 
     def load_state_dict(self, state: Mapping[str, Any]) -> None:
@@ -115,6 +119,8 @@ class Learner:
         self._pending = None if state["pending"] is None else np.array(state["pending"], float)
         for r, st in zip(self.rngs, state["rng"]):
             r.bit_generator.state = st
+        for name in self.carried:
+            setattr(self, f"_{name}", np.array(state[name], float))
 
 
 class PI2(Learner):
@@ -134,6 +140,8 @@ class PI2(Learner):
     K - sigma new rollouts plus the best sigma of the previous update's batch, whose noise is
     re-expressed as parameters minus the current mean.  Exploration is :math:`\xi\gamma^\vartheta`.
     """
+
+    carried = ("reuse_theta", "reuse_cost")  # the best sigma rollouts, reused
 
     def __init__(
         self,
@@ -177,16 +185,6 @@ class PI2(Learner):
         seeds = np.arange(order.shape[0])[:, None]
         self._reuse_theta, self._reuse_cost = thetas[seeds, order], costs[seeds, order]
 
-    def state_dict(self):
-        st = super().state_dict()
-        st.update(reuse_theta=self._reuse_theta.copy(), reuse_cost=self._reuse_cost.copy())
-        return st
-
-    def load_state_dict(self, state):
-        super().load_state_dict(state)
-        self._reuse_theta = np.array(state["reuse_theta"], float)
-        self._reuse_cost = np.array(state["reuse_cost"], float)
-
 
 class PoWER(Learner):
     r"""PoWER with importance sampling over the best sigma rollouts so far, updating per rollout.
@@ -202,6 +200,8 @@ class PoWER(Learner):
     """
 
     objective = "reward"
+
+    carried = ("best_theta", "best_q")  # the best sigma rollouts so far
 
     def __init__(
         self,
@@ -239,16 +239,6 @@ class PoWER(Learner):
         step = np.einsum("sk,skd->sd", self._best_q, eps)
         ok = total > 0
         self.mean[ok] = self.mean[ok] + step[ok] / total[ok, None]
-
-    def state_dict(self):
-        st = super().state_dict()
-        st.update(best_theta=self._best_theta.copy(), best_q=self._best_q.copy())
-        return st
-
-    def load_state_dict(self, state):
-        super().load_state_dict(state)
-        self._best_theta = np.array(state["best_theta"], float)
-        self._best_q = np.array(state["best_q"], float)
 
 
 ALGORITHM_POLICY = {"cpi2": "cdmp", "pi2": "dmp", "power": "cdmp"}
