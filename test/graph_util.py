@@ -93,6 +93,19 @@ def cpi2(*args: str, domain_id: int, **kw) -> subprocess.Popen:
     )
 
 
+def run_args(rollouts: int, seed: int, out, domain_id: int, *extra: str) -> list[str]:
+    """Return ``run --rollouts R --seed S --out OUT --domain-id N EXTRA``: a ``cpi2 run``.
+
+    Its task and algorithm are ``cpi2 run``'s defaults (via-points, cpi2) unless EXTRA names them.
+    """
+    return [
+        "run",
+        *("--rollouts", str(rollouts), "--seed", str(seed)),
+        *("--out", str(out), "--domain-id", str(domain_id)),
+        *extra,
+    ]
+
+
 def cpi2_run(*args: str, domain_id: int | None = None) -> tuple[int, str]:
     """Run ``cpi2 run ARGS`` to its end in ``domain_id`` (default a fresh one); status, output.
 

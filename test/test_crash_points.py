@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from graph_util import BIN, communicate, fresh_domain_id, reap, ros_env
+from graph_util import BIN, communicate, fresh_domain_id, reap, ros_env, run_args
 from test_robustness import assert_same, reference, run_to_end
 
 N_STEPS = 250  # the via-points task: 0.5 s at dt 0.002
@@ -38,18 +38,7 @@ def _run(out: Path, crash_after: str | None) -> tuple[int, str]:
     domain = fresh_domain_id()
     env = ros_env(domain, **({"CPI2_CRASH_AFTER": crash_after} if crash_after else {}))
     proc = subprocess.Popen(
-        [
-            str(BIN / "cpi2"),
-            "run",
-            "--rollouts",
-            str(ROLLOUTS),
-            "--seed",
-            str(SEED),
-            "--out",
-            str(out),
-            "--domain-id",
-            str(domain),
-        ],
+        [str(BIN / "cpi2"), *run_args(ROLLOUTS, SEED, out, domain)],
         env=env,
         stdout=subprocess.PIPE,
         stderr=subprocess.STDOUT,

@@ -52,6 +52,7 @@ from graph_util import (
     rclpy_context,
     reap,
     ros_env,
+    run_args,
 )
 
 pytestmark = pytest.mark.graph  # every test here starts ROS 2 nodes
@@ -210,23 +211,7 @@ def test_graph_under_fuzzing_gives_the_reference_results(tmp_path, senders):
                 stderr=subprocess.PIPE,
                 text=True,
             )
-            proc = cpi2(
-                "run",
-                "--task",
-                "via-points",
-                "--algorithm",
-                "cpi2",
-                "--rollouts",
-                str(ROLLOUTS),
-                "--seed",
-                str(SEED),
-                "--out",
-                str(out),
-                "--domain-id",
-                str(domain),
-                *extra,
-                domain_id=domain,
-            )
+            proc = cpi2(*run_args(ROLLOUTS, SEED, out, domain, *extra), domain_id=domain)
             output = Output(proc)
             try:  # as long as the run makes progress (prints its epochs)
                 while proc.poll() is None and time.monotonic() - output.last < STALL_S:
@@ -553,18 +538,7 @@ def test_graph_under_a_flood_of_mutated_copies_gives_the_reference_results(tmp_p
         stderr=subprocess.PIPE,
         text=True,
     )
-    proc = cpi2(
-        "run",
-        "--rollouts",
-        str(FLOOD_ROLLOUTS),
-        "--seed",
-        str(SEED),
-        "--out",
-        str(out),
-        "--domain-id",
-        str(domain),
-        domain_id=domain,
-    )
+    proc = cpi2(*run_args(FLOOD_ROLLOUTS, SEED, out, domain), domain_id=domain)
     try:
         stdout = communicate(proc)
         _, flood_err = flood.communicate(timeout=STALL_S)

@@ -23,6 +23,7 @@ from graph_util import (
     rclpy_context,
     reap,
     ros_env,
+    run_args,
 )
 
 pytestmark = pytest.mark.graph  # every test here starts ROS 2 nodes
@@ -49,18 +50,7 @@ def readme_table(marker: str) -> list[list[str]]:
 def graph_run(tmp_path_factory):
     """One `cpi2 run` (20 rollouts, seed 3), to its end."""
     out = tmp_path_factory.mktemp("graph") / "run"
-    code, stdout = cpi2_run(
-        "--task",
-        "via-points",
-        "--algorithm",
-        "cpi2",
-        "--rollouts",
-        str(ROLLOUTS),
-        "--seed",
-        str(SEED),
-        "--out",
-        str(out),
-    )
+    code, stdout = cpi2_run("--rollouts", str(ROLLOUTS), "--seed", str(SEED), "--out", str(out))
     assert code == 0, stdout
     return {"out": out, "stdout": stdout}
 
@@ -314,19 +304,9 @@ def test_every_algorithm_and_task_through_the_graph(task, algorithm, rollouts, r
     from rosbags.rosbag2 import Reader
 
     out = tmp_path / "run"
-    code, stdout = cpi2_run(
-        "--task",
-        task,
-        "--algorithm",
-        algorithm,
-        "--rollouts",
-        str(rollouts),
-        "--seed",
-        "2",
-        "--out",
-        str(out),
-        *(["--record", *record] if record else []),
-    )
+    options = ["--task", task, "--algorithm", algorithm, "--rollouts", str(rollouts)]
+    record_options = ["--record", *record] if record else []
+    code, stdout = cpi2_run(*options, "--seed", "2", "--out", str(out), *record_options)
     assert code == 0, stdout
     # the workers offered the per-step topics reliably only when the learner recorded them
     offer = json.loads((out / "run.json").read_text())["step_reliability"]
@@ -403,22 +383,7 @@ def test_coupling_task_through_the_graph_equals_reproduce(tmp_path):
     learner checks every report against it.
     """
     out, domain = tmp_path / "run", fresh_domain_id()
-    proc = cpi2(
-        "run",
-        "--task",
-        "coupling",
-        "--algorithm",
-        "cpi2",
-        "--rollouts",
-        "60",
-        "--seed",
-        "3",
-        "--out",
-        str(out),
-        "--domain-id",
-        str(domain),
-        domain_id=domain,
-    )
+    proc = cpi2(*run_args(60, 3, out, domain, "--task", "coupling"), domain_id=domain)
     try:
         stdout, _ = proc.communicate(timeout=240)
     finally:

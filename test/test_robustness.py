@@ -25,6 +25,7 @@ from graph_util import (
     fresh_domain_id,
     inprocess_result,
     reap,
+    run_args,
 )
 
 pytestmark = pytest.mark.graph  # every test here starts ROS 2 nodes
@@ -154,18 +155,7 @@ def test_interrupt_and_resume_equals_uninterrupted(how, tmp_path):
     from rosbags.rosbag2 import Reader
 
     out, domain = tmp_path / "run", fresh_domain_id()
-    proc = cpi2(
-        "run",
-        "--rollouts",
-        "40",
-        "--seed",
-        "5",
-        "--out",
-        str(out),
-        "--domain-id",
-        str(domain),
-        domain_id=domain,
-    )
+    proc = cpi2(*run_args(40, 5, out, domain), domain_id=domain)
     try:
         wait_for_line(proc, "epoch    1")
         kids = psutil.Process(proc.pid).children(recursive=True)
