@@ -1161,25 +1161,26 @@ def with_check(kind: str, fields: dict) -> dict:
     return {**fields, "check": np.array([policy_check(int(tok[0]), fields, kind)])}
 
 
+# The Fuzzer's method that makes a topic's messages of a category.
+MAKERS = {
+    "/policy": "policy",
+    "/state": "state_msg",
+    "/command": "command",
+    "/rollout/start": "start",
+    "/rollout/done": "done",
+    "/clock": "clock",
+    "/desired": "point",
+}
+
+
 def _maker(fz: Fuzzer, topic: str, category: str) -> Callable:
     if category == "raw_cdr":
         return lambda: fz.raw_cdr(topic)
-    if topic == "/policy":
-        return lambda: fz.policy(category)
-    if topic == "/state":
-        return lambda: fz.state_msg(category)
-    if topic == "/command":
-        return lambda: fz.command(category)
-    if topic == "/rollout/start":
-        return lambda: fz.start(category)
-    if topic == "/rollout/done":
-        return lambda: fz.done(category)
-    if topic == "/clock":
-        return lambda: fz.clock(category)
     if topic == "/stiffness":
         return fz.random_f64
-    if topic == "/desired":
-        return lambda: fz.point(category)
+    if topic in MAKERS:
+        make = getattr(fz, MAKERS[topic])
+        return lambda: make(category)
     return lambda: fz.other(topic)
 
 

@@ -49,6 +49,15 @@ def run_to_end(*args: str, domain: int) -> str:
     return stdout
 
 
+def learner_argv(out: Path, *params: str) -> list[str]:
+    """Return a ``learner_node`` command line: 15 rollouts of seed 3 into ``out``, no figures.
+
+    ``params`` (``name:=value``) add to those.
+    """
+    given = ["rollouts:=15", "seed:=3", f"out_dir:={out}", "write_figures:=false", *params]
+    return [str(BIN / "learner_node"), "--ros-args", *[a for p in given for a in ("-p", p)]]
+
+
 def learner_to_exit(
     argv: list[str], env: dict, workers: list[subprocess.Popen]
 ) -> tuple[int, str]:
@@ -465,20 +474,7 @@ def test_hand_started_workers_in_other_namespaces(tmp_path):
             )
     out = tmp_path / "run"
     code, stdout = learner_to_exit(
-        [
-            str(BIN / "learner_node"),
-            "--ros-args",
-            "-p",
-            "rollouts:=15",
-            "-p",
-            "seed:=3",
-            "-p",
-            "workers:=['/worker_3','/worker_7']",
-            "-p",
-            f"out_dir:={out}",
-            "-p",
-            "write_figures:=false",
-        ],
+        learner_argv(out, "workers:=['/worker_3','/worker_7']"),
         env,
         procs,
     )
@@ -663,20 +659,7 @@ def test_recording_under_the_single_threaded_executor_gives_the_same_results(tmp
     ]
     out = tmp_path / "run"
     code, stdout = learner_to_exit(
-        [
-            str(BIN / "learner_node"),
-            "--ros-args",
-            "-p",
-            "rollouts:=15",
-            "-p",
-            "seed:=3",
-            "-p",
-            f"out_dir:={out}",
-            "-p",
-            "write_figures:=false",
-            "-p",
-            "record:=['state','command']",
-        ],
+        learner_argv(out, "record:=['state','command']"),
         {**env, "CPI2_EXECUTOR": "single"},
         workers,
     )

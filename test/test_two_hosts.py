@@ -41,25 +41,13 @@ def th():
 
 
 def test_learner_and_two_workers_in_two_network_namespaces(th, tmp_path):
-    from cpi2_ros.core.experiment import Session
-    from cpi2_ros.core.settings import load_settings
+    from cpi2_ros.core.experiment import one_seed
 
     r = th.run_two_hosts(
         tmp_path, workers=2, rollouts=ROLLOUTS, seed=SEED, domain=fresh_domain_id()
     )
     assert r["status"] == 0, "\n".join(r["tail"])
-    s = load_settings(
-        "via-points",
-        overrides={
-            "experiment": {
-                "seeds": 1,
-                "seed_offset": SEED,
-                "rollouts": ROLLOUTS,
-                "algorithms": ["cpi2"],
-            }
-        },
-    )
-    ref = Session(s, "cpi2", [SEED]).run_all().result()["noiseless_cost"][0]
+    ref = one_seed("via-points", "cpi2", ROLLOUTS, SEED)["noiseless_cost"][0]
     np.testing.assert_allclose(r["noiseless_cost"], ref, rtol=1e-9, atol=0)
     # both remote workers ran rollouts; their reports came over the veth (one report is N x 7
     # doubles)
