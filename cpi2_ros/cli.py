@@ -56,6 +56,19 @@ _non_negative_int = _number(int, lambda v: v >= 0, "an integer >= 0")
 _positive_float = _number(float, lambda v: v > 0 and v != float("inf"), "a positive number")
 
 
+def _with_progress(total: int, desc: str, quiet: bool, work: Callable) -> tuple[Any, float]:
+    """Return ``work(update)`` and its wall time [s], with a progress bar of rollouts on stderr.
+
+    ``work`` calls ``update(n)`` after every ``n`` rollouts.
+    """
+    from tqdm import tqdm
+
+    t0 = time.perf_counter()
+    with tqdm(total=total, unit="rollout", desc=desc, file=sys.stderr, disable=quiet) as bar:
+        out = work(bar.update)
+    return out, time.perf_counter() - t0
+
+
 def _task_overrides(args) -> dict:
     ov: dict = {"task": {}, "experiment": {}}
     if getattr(args, "tolerance", None) is not None:
@@ -77,8 +90,6 @@ def _out_dir(path: str) -> Path:
 
 
 def cmd_reproduce(args) -> int:
-    from tqdm import tqdm
-
     from .core.experiment import reproduce, summarise
     from .environment import environment
     from .plotting import write_figures
@@ -94,16 +105,9 @@ def cmd_reproduce(args) -> int:
     out = _out_dir(args.out)
     e = settings["experiment"]
     total = len(e["algorithms"]) * e["rollouts"]
-    t0 = time.perf_counter()
-    with tqdm(
-        total=total,
-        unit="rollout",
-        desc=f"{args.task} x {e['seeds']} seeds",
-        file=sys.stderr,
-        disable=args.quiet,
-    ) as bar:
-        results, sessions = reproduce(settings, bar.update)
-    wall = time.perf_counter() - t0
+    (results, sessions), wall = _with_progress(
+        total, f"{args.task} x {e['seeds']} seeds", args.quiet, lambda up: reproduce(settings, up)
+    )
     results["summary"] = summarise(results)
     results["environment"] = environment() | {"wall_s": wall}
     (out / "results.json").write_text(json.dumps(results, indent=1))
@@ -125,24 +129,16 @@ def cmd_reproduce(args) -> int:
 
 
 def cmd_study(args) -> int:
-    from tqdm import tqdm
-
     from .study import load_study, markdown_table, run_study, write_study
 
     study = load_study(args.study)
     out = _out_dir(args.out)
     total = sum(c["settings"]["experiment"]["rollouts"] for c in study["cells"])
     command = f"cpi2 study {args.study} --out {args.out}"
-    t0 = time.perf_counter()
-    with tqdm(
-        total=total,
-        unit="rollout",
-        desc=f"{study['name']}: {len(study['cells'])} cells x {study['seeds']} seeds",
-        file=sys.stderr,
-        disable=args.quiet,
-    ) as bar:
-        rows, sessions = run_study(study, bar.update)
-    wall = time.perf_counter() - t0
+    desc = f"{study['name']}: {len(study['cells'])} cells x {study['seeds']} seeds"
+    (rows, sessions), wall = _with_progress(
+        total, desc, args.quiet, lambda up: run_study(study, up)
+    )
     paths = write_study(study, rows, sessions, out, command, wall)
     print(markdown_table(study, rows, command))
     print(

@@ -269,6 +269,18 @@ def test_controller_keeps_a_later_policy_until_its_first_state(ctl):
     assert ctl.diag.counts.get("state_stale") == 1  # older than the current rollout
 
 
+def _state_sender(ctl):
+    """Return ``state(rid, step, t_ns)``: the controller takes a state at rest at the origin."""
+    st = make_state_msg()
+
+    def state(rid, step, t_ns):
+        ctl.on_state(
+            serialize_message(fill_state(st, rid, step, t_ns / NS, (0.0, 0.0), (0.0, 0.0)))
+        )
+
+    return state
+
+
 def test_a_policy_after_the_handed_over_one_does_not_overtake_it(ctl):
     """Rollout 1 has ended, rollout 2 was handed over early but has not begun.
 
@@ -280,13 +292,7 @@ def test_a_policy_after_the_handed_over_one_does_not_overtake_it(ctl):
 
     session = Session(load_settings("via-points"), "cpi2", [0])
     n = session.policy.basis.n_steps
-    st = make_state_msg()
-
-    def state(rid, step, t_ns):
-        ctl.on_state(
-            serialize_message(fill_state(st, rid, step, t_ns / NS, (0.0, 0.0), (0.0, 0.0)))
-        )
-
+    state = _state_sender(ctl)
     ctl.on_policy(_policy_bytes(session, 1))
     ctl.on_policy(_policy_bytes(session, 2, scale=0.9))
     for i in range(n):
@@ -308,13 +314,7 @@ def test_a_state_copy_with_another_rollout_id_does_not_move_the_controller_on(ct
     from cpi2_ros.core.settings import load_settings
 
     session = Session(load_settings("via-points"), "cpi2", [0])
-    st = make_state_msg()
-
-    def state(rid, step, t_ns):
-        ctl.on_state(
-            serialize_message(fill_state(st, rid, step, t_ns / NS, (0.0, 0.0), (0.0, 0.0)))
-        )
-
+    state = _state_sender(ctl)
     ctl.on_policy(_policy_bytes(session, 1))
     ctl.on_policy(_policy_bytes(session, 2, scale=0.9))
     state(1, 0, 2_000_000)
