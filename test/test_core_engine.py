@@ -35,19 +35,19 @@ def test_numba_equals_numpy_exactly(seed):
     assert np.array_equal(a.x[:, 0], np.broadcast_to(x0, (6, 2)))
 
 
+def _perturbed(s, policy, theta0, seed: int, n: int):
+    """Return ``n`` explored parameter vectors around ``theta0`` (one seed's rng ``seed``)."""
+    sd = policy.noise_scale(s["exploration"])
+    return perturb(policy, theta0[None], sd, [np.random.default_rng(seed)], n)[0]
+
+
 @needs_numba
 def test_numba_equals_numpy_on_policy_rollouts():
     """Both engines agree exactly on perturbed C-DMP and DMP rollouts of the real task."""
     s = load_settings("via-points")
     for kind in ("cdmp", "dmp"):
         policy, theta0 = make_policy(s, kind)
-        th = perturb(
-            policy,
-            theta0[None],
-            policy.noise_scale(s["exploration"]),
-            [np.random.default_rng(0)],
-            8,
-        )[0]
+        th = _perturbed(s, policy, theta0, 0, 8)
         sch = policy.schedules(th)
         plant = engine.plant_from_settings(s)
         a = engine.rollout(sch, policy.kappa, plant, [0, 0], [0, 0], "numpy")
@@ -88,13 +88,7 @@ def test_single_state_loop_equals_batched_engine():
     plant = engine.plant_from_settings(s)
     for kind in ("cdmp", "dmp"):
         policy, theta0 = make_policy(s, kind)
-        th = perturb(
-            policy,
-            theta0[None],
-            policy.noise_scale(s["exploration"]),
-            [np.random.default_rng(4)],
-            3,
-        )[0]
+        th = _perturbed(s, policy, theta0, 4, 3)
         sch = policy.schedules(th)
         for eng in ENGINES:
             batch = engine.rollout(sch, policy.kappa, plant, [0.0, 0.0], [0.0, 0.0], eng)
