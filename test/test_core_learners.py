@@ -79,22 +79,18 @@ def test_pi2_update_matches_hand_computation_and_reuses_best():
     lr.tell(c2)
     best = np.argsort(c1[0].sum(axis=1))[:sigma]
     worst = np.argsort(c1[0].sum(axis=1))[-sigma:]
-    m2 = pi2_hand_update(
-        m1,
-        np.concatenate([th1[0, best], th2[0]]),
-        np.concatenate([c1[0, best], c2[0]]),
-        policy.basis.psi,
-        hl,
-    )
+
+    def reusing(kept):  # the hand update with the rollouts ``kept`` of the first batch reused
+        thetas, costs = (
+            np.concatenate([th1[0, kept], th2[0]]),
+            np.concatenate([c1[0, kept], c2[0]]),
+        )
+        return pi2_hand_update(m1, thetas, costs, policy.basis.psi, hl)
+
+    m2 = reusing(best)
     np.testing.assert_allclose(lr.mean[0], m2, rtol=1e-12, atol=1e-14)
     # the check discriminates: reusing the worst sigma (or none) would give another mean
-    m_worst = pi2_hand_update(
-        m1,
-        np.concatenate([th1[0, worst], th2[0]]),
-        np.concatenate([c1[0, worst], c2[0]]),
-        policy.basis.psi,
-        hl,
-    )
+    m_worst = reusing(worst)
     assert np.abs(m_worst - m2).max() > 1e-6
     assert (
         lr.ask().shape == (1, K - sigma, D)

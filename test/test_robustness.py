@@ -49,6 +49,12 @@ def run_to_end(*args: str, domain: int) -> str:
     return stdout
 
 
+def _worker_process(exe: str, ns: str, params: list[str], env: dict) -> subprocess.Popen:
+    """Start a hand-started worker node ``exe`` in namespace ``ns``, its output discarded."""
+    argv = [str(BIN / exe), "--ros-args", "-r", f"__ns:={ns}", *params]
+    return subprocess.Popen(argv, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+
+
 def learner_argv(out: Path, *params: str) -> list[str]:
     """Return a ``learner_node`` command line: 15 rollouts of seed 3 into ``out``, no figures.
 
@@ -464,14 +470,7 @@ def test_hand_started_workers_in_other_namespaces(tmp_path):
     ):
         for exe in executables:
             extra = [] if exe == "impedance_controller_node" else ["-p", "clock_topic:=clock"]
-            procs.append(
-                subprocess.Popen(
-                    [str(BIN / exe), "--ros-args", "-r", f"__ns:={ns}", *extra],
-                    env=env,
-                    stdout=subprocess.DEVNULL,
-                    stderr=subprocess.DEVNULL,
-                )
-            )
+            procs.append(_worker_process(exe, ns, extra, env))
     out = tmp_path / "run"
     code, stdout = learner_to_exit(
         learner_argv(out, "workers:=['/worker_3','/worker_7']"),
@@ -525,14 +524,7 @@ def test_per_step_topics_are_offered_best_effort_unless_asked(tmp_path):
     procs = []
     for ns, extra in (("/a", []), ("/b", ["-p", "step_reliability:=reliable"])):
         for exe in ("simulator_node", "impedance_controller_node"):
-            procs.append(
-                subprocess.Popen(
-                    [str(BIN / exe), "--ros-args", "-r", f"__ns:={ns}", *extra],
-                    env=env,
-                    stdout=subprocess.DEVNULL,
-                    stderr=subprocess.DEVNULL,
-                )
-            )
+            procs.append(_worker_process(exe, ns, extra, env))
     try:
         topics = [
             f"/{ns}/{t}" for ns in "ab" for t in ("state", "command", "stiffness", "desired")
