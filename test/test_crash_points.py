@@ -23,8 +23,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from graph_util import BIN, communicate, fresh_domain_id, reap, ros_env, run_args
-from test_robustness import assert_same, reference, run_to_end
+from graph_util import BIN, communicate, fresh_domain_id, inprocess_result, reap, ros_env, run_args
+from test_robustness import assert_same, run_to_end
 
 N_STEPS = 250  # the via-points task: 0.5 s at dt 0.002
 
@@ -221,7 +221,7 @@ def test_resume_after_a_kill_at_each_commit_step(
 
     stdout = run_to_end("--resume", str(out), domain=fresh_domain_id())
     assert "Traceback" not in stdout, stdout
-    assert_same(out, reference(ROLLOUTS, SEED))
+    assert_same(out, inprocess_result(ROLLOUTS, SEED))
     # steps/s of the resumed process: its own steps over its own wall time
     g = json.loads((out / "results.json").read_text())["graph"]
     mine = g["steps_this_process"]
