@@ -40,7 +40,8 @@ def _skill(kind='cdmp', task='via-points', seed=0):
     ), s
 
 
-def _cost(policy, theta, settings):
+def noiseless_cost(policy, theta, settings) -> float:
+    """Return the task's total cost of one noiseless rollout of ``theta`` (numpy engine)."""
     traj = rollout(
         policy.schedules(theta[None]),
         policy.kappa,
@@ -145,8 +146,8 @@ def test_export_reloads_into_the_core_policy(tmp_path, fmt, kind, task):
     policy, theta, meta = load_exported(path)
     assert np.array_equal(theta, skill.theta)
     assert policy.structure == skill.policy.structure and policy.kind == kind
-    want = _cost(skill.policy, skill.theta, settings)
-    assert abs(_cost(policy, theta, settings) - want) <= 1e-12 * abs(want)
+    want = noiseless_cost(skill.policy, skill.theta, settings)
+    assert abs(noiseless_cost(policy, theta, settings) - want) <= 1e-12 * abs(want)
     assert meta['units']['K'].startswith('1/s^2') and meta['policy']['basis']['sigma'] > 0
     if fmt == 'yaml':  # the rows are there too, under their column names
         doc = yaml.safe_load(path.read_text())

@@ -20,6 +20,7 @@ import numpy as np
 import pytest
 
 from graph_util import communicate, cpi2, fresh_domain_id, reap
+from test_export import noiseless_cost
 
 pytestmark = pytest.mark.graph  # the run starts ROS 2 nodes
 
@@ -194,9 +195,7 @@ def test_export_at_the_graph_rate_is_what_the_controller_published(run, tmp_path
 
 
 def test_exported_yaml_reproduces_the_run_noiseless_cost(run, tmp_path):
-    from cpi2_ros.core.engine import plant_from_settings, rollout
     from cpi2_ros.core.settings import load_settings
-    from cpi2_ros.core.tasks import make_task
     from cpi2_ros.export import load_exported
 
     results = json.loads((run / 'results.json').read_text())
@@ -218,15 +217,7 @@ def test_exported_yaml_reproduces_the_run_noiseless_cost(run, tmp_path):
             '1000',
         )
         policy, theta, meta = load_exported(out)
-        traj = rollout(
-            policy.schedules(theta[None]),
-            policy.kappa,
-            plant_from_settings(settings),
-            settings['plant']['x0'],
-            settings['plant']['v0'],
-            engine='numpy',
-        )
-        cost = float(make_task(settings).total_cost(traj)[0])
+        cost = noiseless_cost(policy, theta, settings)
         print(f'epoch {meta["source"]["epoch"]}: exported policy cost {cost!r}, recorded {want!r}')
         assert abs(cost - want) <= 1e-12 * abs(want)
         assert meta['time_series']['rate_hz'] == 1000.0 and meta['time_series']['samples'] == 500
