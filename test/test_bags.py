@@ -734,3 +734,43 @@ def test_write_many_equals_write_one_by_one(tmp_path):
         out.append(list(read_raw(tmp_path / name)))
     one, many = ([(t, bytes(d), ts) for t, _, ts, d in o] for o in out)
     assert one == many == recs
+
+
+@pytest.mark.parametrize('chunk_size', [1024 * 1024, 3000])
+def test_batched_messages_give_the_file_add_message_gives(tmp_path, chunk_size):
+    """write_many's batch path writes the very bytes of mcap's one-message calls.
+
+    Records, message indexes, chunk ends (a small chunk size ends chunks inside a batch),
+    statistics and summary: the files are byte for byte the same.
+    """
+    from cpi2_ros.bags import writer as bag_writer
+
+    rng = np.random.default_rng(5)
+    recs = [
+        (f'/t{i % 3}', rng.bytes(int(rng.integers(1, 400))), 7 * 10**9 + (i // 2) * DT_NS)
+        for i in range(200)
+    ]
+    recs.insert(17, ('/t1', b'', 3 * 10**9))  # an earlier stamp than the chunk's start
+    files = []
+    for name, bulk in (('one', False), ('many', True)):  # the name goes into the metadata
+        path = tmp_path / name / 'epoch_0003.mcap'
+        w = EpochBagWriter(path, {'epoch': 3}, chunk_size=chunk_size)
+        assert w._bulk is not None  # this mcap keeps what the batch path needs
+        if not bulk:
+            w._bulk = None  # what the writer does with an mcap that keeps them elsewhere
+        for i in range(3):
+            w.add_topic(f'/t{i}', Float64MultiArray)
+        w.write_many(recs[:50])
+        w.flush()
+        w.write_many(recs[50:])
+        w.close()
+        files.append(path.read_bytes())
+    assert files[0] == files[1]
+    summary = bag_summary(path)
+    assert summary['message_count'] == len(recs) and summary['complete']
+    assert (summary['chunk_count'] > 2) == (chunk_size < 10**4)
+    got = [(t, bytes(d), ts) for t, _, ts, d in read_raw(path)]
+    assert sorted(got, key=lambda r: (r[2], r[0], r[1])) == sorted(
+        recs, key=lambda r: (r[2], r[0], r[1])
+    )
+    assert bag_writer._chunk_state(object()) is None

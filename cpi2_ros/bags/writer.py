@@ -33,11 +33,14 @@ from __future__ import annotations
 
 import json
 import os
+import struct
 import threading
 from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
+from mcap.opcode import Opcode
+from mcap.records import MessageIndex
 from mcap.writer import LIBRARY_IDENTIFIER as MCAP_LIBRARY
 from mcap.writer import CompressionType
 from mcap.writer import Writer as McapWriter
@@ -88,6 +91,78 @@ def _metadata_strings(data: Mapping | None) -> dict[str, str]:
             else json.dumps(value, sort_keys=True, default=_json_default)
         )
     return out
+
+
+#: A Message record up to its data: opcode, record length, channel id, sequence, log and
+#: publish time.
+_MESSAGE_HEAD = struct.Struct('<BQHIQQ')
+_MESSAGE_FIELDS = _MESSAGE_HEAD.size - 9  # what the record length counts besides the data
+
+
+def _chunk_state(writer: McapWriter) -> tuple | None:
+    """Return the chunk builder, statistics, chunk size and chunk end of an mcap ``Writer``.
+
+    mcap's Writer takes one message a call, about 8 us of Python each: a rollout's thousand
+    per-step messages took most of the learner's time.  :func:`_add_messages` appends a batch to
+    the same chunk builder and statistics, which mcap 1.x keeps in private attributes (read here
+    and nowhere else).  None, with an mcap that keeps them elsewhere: then ``add_message`` it is.
+    """
+    try:
+        builder = writer._Writer__chunk_builder
+        state = (
+            builder,
+            writer._Writer__statistics,
+            int(writer._Writer__chunk_size),
+            writer._Writer__finalize_chunk,
+        )
+        builder.record_writer.write, builder.message_indices, builder.num_messages  # noqa: B018
+        builder.message_start_time, builder.message_end_time  # noqa: B018
+        state[1].channel_message_counts, state[1].message_count  # noqa: B018
+    except AttributeError:
+        return None
+    return state
+
+
+def _add_messages(state: tuple, records) -> None:
+    """Append checked ``(topic info, data, log_time)`` records as ``add_message`` calls would.
+
+    The same records, sequence numbers, message index entries, statistics and chunk ends (a
+    chunk ends once it holds more than the chunk size), so the file is byte for byte the same;
+    publish time is the log time.  ``state`` is :func:`_chunk_state`'s.
+    """
+    builder, stats, chunk_size, finalize = state
+    pack, fields, opcode = _MESSAGE_HEAD.pack, _MESSAGE_FIELDS, Opcode.MESSAGE
+    counts, indices = stats.channel_message_counts, builder.message_indices
+    parts: list[bytes] = []
+    offset = builder.record_writer.count
+    for info, data, t in records:
+        cid = info.channel_id
+        info.sequence += 1
+        info.count += 1
+        if stats.message_count == 0 or t < stats.message_start_time:
+            stats.message_start_time = t
+        if t > stats.message_end_time:
+            stats.message_end_time = t
+        counts[cid] += 1
+        stats.message_count += 1
+        if builder.num_messages == 0 or t < builder.message_start_time:
+            builder.message_start_time = t
+        if t > builder.message_end_time:
+            builder.message_end_time = t
+        index = indices.get(cid)
+        if index is None:
+            index = indices[cid] = MessageIndex(channel_id=cid, records=[])
+        index.records.append((t, offset))
+        builder.num_messages += 1
+        parts.append(pack(opcode, fields + len(data), cid, info.sequence & 0xFFFFFFFF, t, t))
+        parts.append(data)
+        offset += fields + 9 + len(data)
+        if offset > chunk_size:
+            builder.record_writer.write(b''.join(parts))
+            parts.clear()
+            finalize()
+            offset = builder.record_writer.count
+    builder.record_writer.write(b''.join(parts))
 
 
 class _TopicInfo:
@@ -194,6 +269,7 @@ class EpochBagWriter:
             )
             self._writer.start(profile='ros2', library=LIBRARY)
             self._writer.add_metadata(START_METADATA_NAME, dict(self.metadata))
+            self._bulk = _chunk_state(self._writer)
         except BaseException:
             self._fh.close()
             raise
@@ -360,19 +436,21 @@ class EpochBagWriter:
             )
         if not checked:
             return
-        add = self._writer.add_message
         with self._lock:
             self._check_open()
-            for info, data, t in checked:
-                info.sequence += 1
-                add(
-                    channel_id=info.channel_id,
-                    log_time=t,
-                    data=data,
-                    publish_time=t,
-                    sequence=info.sequence & 0xFFFFFFFF,
-                )
-                info.count += 1
+            if self._bulk is not None:
+                _add_messages(self._bulk, checked)
+            else:
+                for info, data, t in checked:
+                    info.sequence += 1
+                    info.count += 1
+                    self._writer.add_message(
+                        channel_id=info.channel_id,
+                        log_time=t,
+                        data=data,
+                        publish_time=t,
+                        sequence=info.sequence & 0xFFFFFFFF,
+                    )
             self._count += len(checked)
             times = [t for _, _, t in checked]
             lo, hi = min(times), max(times)

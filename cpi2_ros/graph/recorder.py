@@ -62,6 +62,7 @@ class EpochRecorder:
         self.replace_bags: set[int] = set()  # finished bags past the checkpoint: written again
         self.bags: dict[int, EpochBagWriter] = {}
         self._held: dict[int, list] = {}  # per epoch: records not yet written
+        self._held_bytes: dict[int, int] = {}  # and their bytes
 
     # ------------------------------------------------------------------ bags
 
@@ -91,10 +92,13 @@ class EpochRecorder:
             return
         held = self._held.setdefault(epoch, [])
         held.extend(records)
-        if sum(len(r[1]) for r in held) >= FLUSH_BYTES:
+        size = self._held_bytes.get(epoch, 0) + sum(len(r[1]) for r in records)
+        if size >= FLUSH_BYTES:
             bag.write_many(held)
             bag.flush()
             held.clear()
+            size = 0
+        self._held_bytes[epoch] = size
 
     def finish(
         self,
@@ -113,6 +117,7 @@ class EpochRecorder:
         bag = self.bags.pop(epoch, None)
         publish_bag = None
         if bag is not None:
+            self._held_bytes.pop(epoch, None)
             bag.write_many([*self._held.pop(epoch, ()), *records])
             bag.update_metadata(metadata)
             publish_bag = bag.finish()
