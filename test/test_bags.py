@@ -774,3 +774,17 @@ def test_batched_messages_give_the_file_add_message_gives(tmp_path, chunk_size):
         recs, key=lambda r: (r[2], r[0], r[1])
     )
     assert bag_writer._chunk_state(object()) is None
+
+
+def test_formatted_head_equals_the_dump():
+    """The rosbag2 document's first keys, formatted by hand, are what yaml.dump writes."""
+    from cpi2_ros.bags.rosbag2 import _YAML_DUMPER, _head_yaml, bag_info
+
+    for count, start, end in ((0, None, None), (1, 5, 5), (12345, 0, 2**62), (3, 10**18, 2**63)):
+        info = bag_info('epoch_0001.mcap', (), count, start, end, {'epoch': '1'})
+        head = {k: info[k] for k in list(info)[:5]}
+        assert _head_yaml(info) == yaml.dump(
+            head, Dumper=_YAML_DUMPER, default_flow_style=False, sort_keys=False
+        )
+    info['message_count'] = np.int64(3)  # not a Python int: left to yaml
+    assert _head_yaml(info) is None

@@ -382,6 +382,35 @@ def bag_info(
     }
 
 
+_HEAD_KEYS = ('version', 'storage_identifier', 'duration', 'starting_time', 'message_count')
+
+
+def _head_yaml(info: Mapping[str, Any]) -> str | None:
+    """Return the YAML of the document's first keys, as ``yaml.dump`` writes them, or None.
+
+    They are integers and ``mcap`` in every bag, so they are formatted here (a dump took as
+    long as the rest of the bag's close); None for anything else, which is dumped.
+    """
+    numbers = (
+        info['version'],
+        info['duration'].get('nanoseconds'),
+        info['starting_time'].get('nanoseconds_since_epoch'),
+        info['message_count'],
+    )
+    if (
+        info['storage_identifier'] != 'mcap'
+        or list(info['duration']) != ['nanoseconds']
+        or list(info['starting_time']) != ['nanoseconds_since_epoch']
+        or any(type(n) is not int for n in numbers)
+    ):
+        return None
+    version, duration, start, count = numbers
+    return (
+        f'version: {version}\nstorage_identifier: mcap\nduration:\n  nanoseconds: {duration}\n'
+        f'starting_time:\n  nanoseconds_since_epoch: {start}\nmessage_count: {count}\n'
+    )
+
+
 def serialized_metadata(info: Mapping[str, Any], topics: Sequence) -> str:
     """``yaml.dump`` of :func:`bag_info` ``info``, with each topic's block dumped once per process.
 
@@ -392,7 +421,9 @@ def serialized_metadata(info: Mapping[str, Any], topics: Sequence) -> str:
     """
     keys = list(info)
     cut = keys.index('topics_with_message_count')
-    head = _yaml_block({k: info[k] for k in keys[:cut]})
+    head = _head_yaml(info) if keys[:cut] == list(_HEAD_KEYS) else None
+    if head is None:
+        head = _yaml_block({k: info[k] for k in keys[:cut]})
     tail = _yaml_block({k: info[k] for k in keys[cut + 1 :]})
     blocks = ''.join(f'{_topic_yaml(t)}  message_count: {t.count}\n' for t in topics)
     return (

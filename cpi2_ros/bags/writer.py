@@ -540,7 +540,12 @@ class EpochBagWriter:
 
     def _rosbag2_metadata(self) -> str:
         """:meth:`_rosbag2_info` as the YAML text of the ``rosbag2`` metadata record."""
-        return serialized_metadata(self._rosbag2_info(), list(self._topics.values()))
+        topics = list(self._topics.values())
+        # serialized_metadata takes the topics' part from ``topics``, its cached blocks
+        info = bag_info(
+            self.path.name, (), self._count, self._start_ns, self._end_ns, self.metadata
+        )
+        return serialized_metadata(info, topics)
 
     def _finish_file(self, status: dict[str, str], sync: bool = True) -> None:
         try:
