@@ -128,40 +128,62 @@ def _add_messages(state: tuple, records) -> None:
 
     The same records, sequence numbers, message index entries, statistics and chunk ends (a
     chunk ends once it holds more than the chunk size), so the file is byte for byte the same;
-    publish time is the log time.  ``state`` is :func:`_chunk_state`'s.
+    publish time is the log time.  ``state`` is :func:`_chunk_state`'s.  The counters live in
+    locals and are stored back before a chunk ends and at the end.
     """
     builder, stats, chunk_size, finalize = state
     pack, fields, opcode = _MESSAGE_HEAD.pack, _MESSAGE_FIELDS, Opcode.MESSAGE
     counts, indices = stats.channel_message_counts, builder.message_indices
+    s_n, s_lo, s_hi = stats.message_count, stats.message_start_time, stats.message_end_time
+    b_n, b_lo, b_hi = builder.num_messages, builder.message_start_time, builder.message_end_time
+    appends: dict[int, Callable] = {}  # per channel: its message index's records.append
     parts: list[bytes] = []
     offset = builder.record_writer.count
     for info, data, t in records:
         cid = info.channel_id
-        info.sequence += 1
+        seq = info.sequence = info.sequence + 1
         info.count += 1
-        if stats.message_count == 0 or t < stats.message_start_time:
-            stats.message_start_time = t
-        if t > stats.message_end_time:
-            stats.message_end_time = t
+        if s_n == 0 or t < s_lo:
+            s_lo = t
+        if t > s_hi:
+            s_hi = t
+        s_n += 1
         counts[cid] += 1
-        stats.message_count += 1
-        if builder.num_messages == 0 or t < builder.message_start_time:
-            builder.message_start_time = t
-        if t > builder.message_end_time:
-            builder.message_end_time = t
-        index = indices.get(cid)
-        if index is None:
-            index = indices[cid] = MessageIndex(channel_id=cid, records=[])
-        index.records.append((t, offset))
-        builder.num_messages += 1
-        parts.append(pack(opcode, fields + len(data), cid, info.sequence & 0xFFFFFFFF, t, t))
+        if b_n == 0 or t < b_lo:
+            b_lo = t
+        if t > b_hi:
+            b_hi = t
+        b_n += 1
+        add = appends.get(cid)
+        if add is None:
+            index = indices.get(cid)
+            if index is None:
+                index = indices[cid] = MessageIndex(channel_id=cid, records=[])
+            add = appends[cid] = index.records.append
+        add((t, offset))
+        size = len(data)
+        parts.append(pack(opcode, fields + size, cid, seq & 0xFFFFFFFF, t, t))
         parts.append(data)
-        offset += fields + 9 + len(data)
+        offset += fields + 9 + size
         if offset > chunk_size:
+            stats.message_count, stats.message_start_time, stats.message_end_time = s_n, s_lo, s_hi
+            builder.num_messages, builder.message_start_time, builder.message_end_time = (
+                b_n,
+                b_lo,
+                b_hi,
+            )
             builder.record_writer.write(b''.join(parts))
             parts.clear()
-            finalize()
+            finalize()  # resets the builder: its indexes, counts and times
+            appends.clear()
+            b_n, b_lo, b_hi = (
+                builder.num_messages,
+                builder.message_start_time,
+                builder.message_end_time,
+            )
             offset = builder.record_writer.count
+    stats.message_count, stats.message_start_time, stats.message_end_time = s_n, s_lo, s_hi
+    builder.num_messages, builder.message_start_time, builder.message_end_time = b_n, b_lo, b_hi
     builder.record_writer.write(b''.join(parts))
 
 
@@ -423,17 +445,17 @@ class EpochBagWriter:
         The checks are those of :meth:`write`, on every record; the lock is taken once. A
         record that fails them raises before anything of the batch is written.
         """
-        checked = []
+        checked, topics = [], self._topics
+        append = checked.append
         for topic, serialized, t in records:
-            info = self._topics.get(topic)
+            info = topics.get(topic)
             if info is None:
                 raise KeyError(f'topic {topic!r} is not registered; call add_topic first')
-            t = int(t)
+            if type(t) is not int:
+                t = int(t)
             if t < 0:
                 raise ValueError('MCAP timestamps must be non-negative')
-            checked.append(
-                (info, serialized if isinstance(serialized, bytes) else bytes(serialized), t)
-            )
+            append((info, serialized if type(serialized) is bytes else bytes(serialized), t))
         if not checked:
             return
         with self._lock:
