@@ -25,8 +25,9 @@ Messages are written as the raw CDR bytes that rclpy raw subscriptions deliver
 Only whole chunks reach the disk: call :meth:`~EpochBagWriter.flush` at rollout boundaries
 so that a crash loses at most the rollout in progress.
 
-The module is a little over 500 lines: it is one class, most of it the numpydoc of its public
-methods, and stays whole rather than be split.
+The module is over 500 lines: it is one class, most of it the numpydoc of its public methods,
+and the batch path of :meth:`~EpochBagWriter.write_many` (two functions that work on mcap's
+writer, kept beside their one caller); it stays whole rather than be split.
 """
 
 from __future__ import annotations
@@ -424,20 +425,23 @@ class EpochBagWriter:
             serialized = bytes(serialized)
         with self._lock:
             self._check_open()
-            info.sequence += 1
-            self._writer.add_message(
-                channel_id=info.channel_id,
-                log_time=log_time_ns,
-                data=serialized,
-                publish_time=publish_time_ns,
-                sequence=info.sequence & 0xFFFFFFFF,
-            )
-            info.count += 1
+            self._add_message(info, serialized, log_time_ns, publish_time_ns)
             self._count += 1
             if self._start_ns is None or log_time_ns < self._start_ns:
                 self._start_ns = log_time_ns
             if self._end_ns is None or log_time_ns > self._end_ns:
                 self._end_ns = log_time_ns
+
+    def _add_message(self, info: _TopicInfo, data: bytes, log_time: int, publish_time: int):
+        info.sequence += 1
+        self._writer.add_message(
+            channel_id=info.channel_id,
+            log_time=log_time,
+            data=data,
+            publish_time=publish_time,
+            sequence=info.sequence & 0xFFFFFFFF,
+        )
+        info.count += 1
 
     def write_many(self, records) -> None:
         """Write ``(topic, serialized, log_time_ns)`` records in order: :meth:`write` for a batch.
@@ -464,15 +468,7 @@ class EpochBagWriter:
                 _add_messages(self._bulk, checked)
             else:
                 for info, data, t in checked:
-                    info.sequence += 1
-                    info.count += 1
-                    self._writer.add_message(
-                        channel_id=info.channel_id,
-                        log_time=t,
-                        data=data,
-                        publish_time=t,
-                        sequence=info.sequence & 0xFFFFFFFF,
-                    )
+                    self._add_message(info, data, t, t)
             self._count += len(checked)
             times = [t for _, _, t in checked]
             lo, hi = min(times), max(times)
