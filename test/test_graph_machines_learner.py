@@ -283,3 +283,22 @@ def test_rollout_records_interleave_steps_and_clocks_in_time_order():
         (14, b"c4"),
         (14, b"d"),
     ]
+
+
+def test_the_recorder_writes_a_chunk_each_time_it_holds_flush_bytes(tmp_path):
+    """Rollouts are held until FLUSH_BYTES of them are in, then go to the bag as one chunk."""
+    from cpi2_ros.bags import bag_summary
+    from cpi2_ros.graph.recorder import FLUSH_BYTES
+
+    rec = EpochRecorder(tmp_path, {"algorithm": "cpi2"})
+    rec.open(0, [("/rollout/done", "std_msgs/msg/Float64MultiArray", "reliable")])
+    payload = b"\x00\x01\x00\x00" + bytes(FLUSH_BYTES // 3)  # three rollouts fill a chunk
+    for i in range(7):
+        rec.write(0, [("/rollout/done", payload, 10 + i)])
+    partial = bag_summary(tmp_path / "bags" / "epoch_0000.mcap.partial")
+    assert partial["chunk_count"] == 2 and partial["message_count"] == 6  # the 7th is held
+    rec.finish(0, [], {}, '{"epoch": 0}\n', "{}")
+    rec.wait()
+    done = bag_summary(tmp_path / "bags" / "epoch_0000.mcap")
+    assert done["complete"] and done["chunk_count"] == 3 and done["message_count"] == 7
+    rec.close()
