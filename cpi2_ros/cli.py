@@ -12,6 +12,7 @@ import json
 import sys
 import time
 from pathlib import Path
+from typing import Any, Callable
 
 from .core.settings import ALGORITHMS, TASKS, SettingsError, load_settings
 
@@ -35,34 +36,37 @@ def _algorithms(text: str) -> list[str]:
     return names
 
 
-def _positive_int(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
-    return v
+def _number(cast: Callable, ok: Callable, expected: str) -> Callable[[str], Any]:
+    """Return an argparse type: ``cast(text)`` if ``ok`` holds for it, else one clear error."""
+
+    def parse(text: str):
+        try:
+            v = cast(text)
+        except ValueError:
+            v = None
+        if v is None or not ok(v):
+            raise argparse.ArgumentTypeError(f"expected {expected}, got {text!r}")
+        return v
+
+    return parse
 
 
-def _non_negative_int(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {text!r}") from None
-    if v < 0:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {text!r}")
-    return v
+_positive_int = _number(int, lambda v: v >= 1, "a positive integer")
+_non_negative_int = _number(int, lambda v: v >= 0, "an integer >= 0")
+_positive_float = _number(float, lambda v: v > 0 and v != float("inf"), "a positive number")
 
 
-def _positive_float(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}") from None
-    if not v > 0 or v == float("inf"):
-        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}")
-    return v
+def _with_progress(total: int, desc: str, quiet: bool, work: Callable) -> tuple[Any, float]:
+    """Return ``work(update)`` and its wall time [s], with a progress bar of rollouts on stderr.
+
+    ``work`` calls ``update(n)`` after every ``n`` rollouts.
+    """
+    from tqdm import tqdm
+
+    t0 = time.perf_counter()
+    with tqdm(total=total, unit="rollout", desc=desc, file=sys.stderr, disable=quiet) as bar:
+        out = work(bar.update)
+    return out, time.perf_counter() - t0
 
 
 def _task_overrides(args) -> dict:
@@ -86,8 +90,6 @@ def _out_dir(path: str) -> Path:
 
 
 def cmd_reproduce(args) -> int:
-    from tqdm import tqdm
-
     from .core.experiment import reproduce, summarise
     from .environment import environment
     from .plotting import write_figures
@@ -103,16 +105,9 @@ def cmd_reproduce(args) -> int:
     out = _out_dir(args.out)
     e = settings["experiment"]
     total = len(e["algorithms"]) * e["rollouts"]
-    t0 = time.perf_counter()
-    with tqdm(
-        total=total,
-        unit="rollout",
-        desc=f"{args.task} x {e['seeds']} seeds",
-        file=sys.stderr,
-        disable=args.quiet,
-    ) as bar:
-        results, sessions = reproduce(settings, bar.update)
-    wall = time.perf_counter() - t0
+    (results, sessions), wall = _with_progress(
+        total, f"{args.task} x {e['seeds']} seeds", args.quiet, lambda up: reproduce(settings, up)
+    )
     results["summary"] = summarise(results)
     results["environment"] = environment() | {"wall_s": wall}
     (out / "results.json").write_text(json.dumps(results, indent=1))
@@ -134,24 +129,16 @@ def cmd_reproduce(args) -> int:
 
 
 def cmd_study(args) -> int:
-    from tqdm import tqdm
-
     from .study import load_study, markdown_table, run_study, write_study
 
     study = load_study(args.study)
     out = _out_dir(args.out)
     total = sum(c["settings"]["experiment"]["rollouts"] for c in study["cells"])
     command = f"cpi2 study {args.study} --out {args.out}"
-    t0 = time.perf_counter()
-    with tqdm(
-        total=total,
-        unit="rollout",
-        desc=f"{study['name']}: {len(study['cells'])} cells x {study['seeds']} seeds",
-        file=sys.stderr,
-        disable=args.quiet,
-    ) as bar:
-        rows, sessions = run_study(study, bar.update)
-    wall = time.perf_counter() - t0
+    desc = f"{study['name']}: {len(study['cells'])} cells x {study['seeds']} seeds"
+    (rows, sessions), wall = _with_progress(
+        total, desc, args.quiet, lambda up: run_study(study, up)
+    )
     paths = write_study(study, rows, sessions, out, command, wall)
     print(markdown_table(study, rows, command))
     print(
@@ -184,9 +171,18 @@ def _add_ros_commands(sub) -> None:
 
     Their parsers import nothing of rclpy, their commands do.
     """
-    from .graph.run_files import DEFAULT_RECORD, RECORDABLE, STEP_RELIABILITY_CHOICES
-    from .ros.launcher import WORKER_KINDS  # imports nothing of rclpy
+    _add_run_command(sub)
+    _add_replay_command(sub)
+    i = sub.add_parser(
+        "inspect", help="topics, counts, policy of a bag; re-evaluate its policy in-process"
+    )
+    i.add_argument("bag")
+    i.add_argument("--json", action="store_true", help="print the report as JSON")
+    i.set_defaults(func=cmd_inspect)
 
+
+def _add_run_command(sub) -> None:
+    """``run``: the session's flags, then how the graph runs (:func:`_add_graph_flags`)."""
     r = sub.add_parser(
         "run", help="learn through the ROS 2 graph (simulator, controller, learner processes)"
     )
@@ -226,6 +222,16 @@ def _add_ros_commands(sub) -> None:
         help="learner records only messages published by its own workers (a GID check of every "
         "message)",
     )
+    _add_graph_flags(r)
+    r.add_argument("--quiet", action="store_true", help="learner output to DIR/logs/learner.log")
+    r.set_defaults(func=cmd_run)
+
+
+def _add_graph_flags(r) -> None:
+    """Add what ``run`` records, and how its workers run and offer their per-step topics."""
+    from .graph.run_files import DEFAULT_RECORD, RECORDABLE, STEP_RELIABILITY_CHOICES
+    from .ros.launcher import WORKER_KINDS  # imports nothing of rclpy
+
     r.add_argument(
         "--record",
         nargs="+",
@@ -266,9 +272,9 @@ def _add_ros_commands(sub) -> None:
         action="store_false",
         help="do not pin each worker's simulator and controller to one CPU",
     )
-    r.add_argument("--quiet", action="store_true", help="learner output to DIR/logs/learner.log")
-    r.set_defaults(func=cmd_run)
 
+
+def _add_replay_command(sub) -> None:
     p = sub.add_parser(
         "replay", help="publish a bag's messages at their recorded times, driving /clock"
     )
@@ -287,13 +293,6 @@ def _add_ros_commands(sub) -> None:
         "reports",
     )
     p.set_defaults(func=cmd_replay)
-
-    i = sub.add_parser(
-        "inspect", help="topics, counts, policy of a bag; re-evaluate its policy in-process"
-    )
-    i.add_argument("bag")
-    i.add_argument("--json", action="store_true", help="print the report as JSON")
-    i.set_defaults(func=cmd_inspect)
 
 
 def _add_export_command(sub) -> None:

@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import statistics
 import subprocess
 import sys
@@ -25,35 +24,16 @@ import tempfile
 import time
 from pathlib import Path
 
+from cpi2_ros.bench.processes import ros_env
+
 ROOT = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
 
 
-def _env(domain: int) -> dict:
-    return dict(
-        os.environ,
-        ROS_DOMAIN_ID=str(domain),
-        ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST",
-        PYTHONUNBUFFERED="1",
-    )
-
-
 def reference(rollouts: int, seed: int) -> list[float]:
-    from cpi2_ros.core.experiment import Session
-    from cpi2_ros.core.settings import load_settings
+    from cpi2_ros.core.experiment import one_seed
 
-    s = load_settings(
-        "via-points",
-        overrides={
-            "experiment": {
-                "seeds": 1,
-                "seed_offset": seed,
-                "rollouts": rollouts,
-                "algorithms": ["cpi2"],
-            }
-        },
-    )
-    return Session(s, "cpi2", [seed]).run_all().result()["noiseless_cost"][0]
+    return one_seed("via-points", "cpi2", rollouts, seed)["noiseless_cost"][0]
 
 
 def one_run(
@@ -74,7 +54,7 @@ def one_run(
                 "--out",
                 str(out) + ".flood.json",
             ],
-            env=_env(domain),
+            env=ros_env(domain),
             stdout=subprocess.DEVNULL,
             stderr=subprocess.PIPE,
             text=True,
@@ -84,17 +64,10 @@ def one_run(
         [
             str(BIN / "cpi2"),
             "run",
-            "--rollouts",
-            str(rollouts),
-            "--seed",
-            str(seed),
-            "--out",
-            str(out),
-            "--domain-id",
-            str(domain),
-            "--quiet",
+            *("--rollouts", str(rollouts), "--seed", str(seed)),
+            *("--out", str(out), "--domain-id", str(domain), "--quiet"),
         ],
-        env=_env(domain),
+        env=ros_env(domain),
         capture_output=True,
         text=True,
     )

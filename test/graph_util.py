@@ -11,6 +11,8 @@ import time
 from contextlib import contextmanager
 from pathlib import Path
 
+from cpi2_ros.bench.processes import ros_env  # noqa: F401 - own domain, localhost discovery
+
 _ids = itertools.count()
 BIN = Path(sys.executable).parent
 # How long a process the tests wait for may go without printing a line before they give up.
@@ -22,17 +24,6 @@ STALL_S = float(os.environ.get("CPI2_TEST_STALL_S", "180"))
 def fresh_domain_id() -> int:
     """Return a ROS_DOMAIN_ID no other test of this session uses (120..219, offset by the pid)."""
     return 120 + (os.getpid() * 7 + next(_ids)) % 100
-
-
-def ros_env(domain_id: int, **extra) -> dict:
-    env = dict(
-        os.environ,
-        ROS_DOMAIN_ID=str(domain_id),
-        ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST",
-        PYTHONUNBUFFERED="1",
-    )
-    env.update({k: str(v) for k, v in extra.items()})
-    return env
 
 
 def reap(*procs: subprocess.Popen, timeout: float = 30.0) -> None:
@@ -100,6 +91,42 @@ def cpi2(*args: str, domain_id: int, **kw) -> subprocess.Popen:
         text=True,
         **kw,
     )
+
+
+def run_args(rollouts: int, seed: int, out, domain_id: int, *extra: str) -> list[str]:
+    """Return ``run --rollouts R --seed S --out OUT --domain-id N EXTRA``: a ``cpi2 run``.
+
+    Its task and algorithm are ``cpi2 run``'s defaults (via-points, cpi2) unless EXTRA names them.
+    """
+    return [
+        "run",
+        *("--rollouts", str(rollouts), "--seed", str(seed)),
+        *("--out", str(out), "--domain-id", str(domain_id)),
+        *extra,
+    ]
+
+
+def cpi2_run(*args: str, domain_id: int | None = None) -> tuple[int, str]:
+    """Run ``cpi2 run ARGS`` to its end in ``domain_id`` (default a fresh one); status, output.
+
+    The process is reaped whatever happens, so that a failing test leaves no graph behind.
+    """
+    domain = fresh_domain_id() if domain_id is None else domain_id
+    proc = cpi2("run", *args, "--domain-id", str(domain), domain_id=domain)
+    try:
+        stdout = communicate(proc)
+    finally:
+        reap(proc)
+    return proc.returncode, stdout
+
+
+def inprocess_result(
+    rollouts: int, seed: int, algorithm: str = "cpi2", task: str = "via-points", config=None
+) -> dict:
+    """Return the in-process result of one seed: the numbers a graph run must reproduce."""
+    from cpi2_ros.core.experiment import one_seed
+
+    return one_seed(task, algorithm, rollouts, seed, config)
 
 
 @contextmanager

@@ -23,6 +23,9 @@ It runs three times: as ``cpi2 run`` does by default, with ``--verify-senders``,
 
 ``CPI2_FUZZ_SKIP=cat1,cat2`` leaves fuzzer categories out (``python test/fuzz_graph.py --list``),
 to check the rest while a known fault is open.
+
+Over 500 lines: the monitor node and the checks of a fuzzed run's every message, used by both
+modes, and the offline check of the fuzzer's rules.
 """
 
 from __future__ import annotations
@@ -45,9 +48,11 @@ from graph_util import (
     communicate,
     cpi2,
     fresh_domain_id,
+    inprocess_result,
     rclpy_context,
     reap,
     ros_env,
+    run_args,
 )
 
 pytestmark = pytest.mark.graph  # every test here starts ROS 2 nodes
@@ -152,24 +157,6 @@ class Monitor:
         return out
 
 
-def reference_costs() -> list:
-    from cpi2_ros.core.experiment import Session
-    from cpi2_ros.core.settings import load_settings
-
-    s = load_settings(
-        "via-points",
-        overrides={
-            "experiment": {
-                "seeds": 1,
-                "seed_offset": SEED,
-                "rollouts": ROLLOUTS,
-                "algorithms": ["cpi2"],
-            }
-        },
-    )
-    return Session(s, "cpi2", [SEED]).run_all().result()["noiseless_cost"]
-
-
 def _crash_report(out: Path, lines: list[str]) -> str:
     tb = []
     for log in sorted((out / "logs").glob("*.log")):
@@ -224,23 +211,7 @@ def test_graph_under_fuzzing_gives_the_reference_results(tmp_path, senders):
                 stderr=subprocess.PIPE,
                 text=True,
             )
-            proc = cpi2(
-                "run",
-                "--task",
-                "via-points",
-                "--algorithm",
-                "cpi2",
-                "--rollouts",
-                str(ROLLOUTS),
-                "--seed",
-                str(SEED),
-                "--out",
-                str(out),
-                "--domain-id",
-                str(domain),
-                *extra,
-                domain_id=domain,
-            )
+            proc = cpi2(*run_args(ROLLOUTS, SEED, out, domain, *extra), domain_id=domain)
             output = Output(proc)
             try:  # as long as the run makes progress (prints its epochs)
                 while proc.poll() is None and time.monotonic() - output.last < STALL_S:
@@ -278,7 +249,10 @@ def test_graph_under_fuzzing_gives_the_reference_results(tmp_path, senders):
     assert not restarts, f"node processes crashed under fuzzing: {restarts}\n{report}"
     res = json.loads((out / "results.json").read_text())
     np.testing.assert_allclose(
-        res["algorithms"]["cpi2"]["noiseless_cost"], reference_costs(), rtol=1e-9, atol=0
+        res["algorithms"]["cpi2"]["noiseless_cost"],
+        inprocess_result(ROLLOUTS, SEED)["noiseless_cost"],
+        rtol=1e-9,
+        atol=0,
     )
 
     # what the controller commanded and what the simulator did
@@ -542,9 +516,6 @@ def test_graph_under_a_flood_of_mutated_copies_gives_the_reference_results(tmp_p
     refused by their check values or rollout ids, and no rollout is aborted by one (its wall time
     against an undisturbed run: scripts/flood_bench.py).
     """
-    from cpi2_ros.core.experiment import Session
-    from cpi2_ros.core.settings import load_settings
-
     domain, out = fresh_domain_id(), tmp_path / "run"
     summary = tmp_path / "flood.json"
     flood = subprocess.Popen(
@@ -567,18 +538,7 @@ def test_graph_under_a_flood_of_mutated_copies_gives_the_reference_results(tmp_p
         stderr=subprocess.PIPE,
         text=True,
     )
-    proc = cpi2(
-        "run",
-        "--rollouts",
-        str(FLOOD_ROLLOUTS),
-        "--seed",
-        str(SEED),
-        "--out",
-        str(out),
-        "--domain-id",
-        str(domain),
-        domain_id=domain,
-    )
+    proc = cpi2(*run_args(FLOOD_ROLLOUTS, SEED, out, domain), domain_id=domain)
     try:
         stdout = communicate(proc)
         _, flood_err = flood.communicate(timeout=STALL_S)
@@ -586,18 +546,7 @@ def test_graph_under_a_flood_of_mutated_copies_gives_the_reference_results(tmp_p
         reap(flood, proc)
     assert proc.returncode == 0, _crash_report(out, stdout.splitlines())
     assert flood.returncode == 0, flood_err
-    s = load_settings(
-        "via-points",
-        overrides={
-            "experiment": {
-                "seeds": 1,
-                "seed_offset": SEED,
-                "rollouts": FLOOD_ROLLOUTS,
-                "algorithms": ["cpi2"],
-            }
-        },
-    )
-    ref = Session(s, "cpi2", [SEED]).run_all().result()["noiseless_cost"]
+    ref = inprocess_result(FLOOD_ROLLOUTS, SEED)["noiseless_cost"]
     res = json.loads((out / "results.json").read_text())
     np.testing.assert_allclose(res["algorithms"]["cpi2"]["noiseless_cost"], ref, rtol=1e-9, atol=0)
 

@@ -16,12 +16,14 @@ from graph_util import (
     BIN,
     STALL_S,
     Output,
-    communicate,
     cpi2,
+    cpi2_run,
     fresh_domain_id,
+    inprocess_result,
     rclpy_context,
     reap,
     ros_env,
+    run_args,
 )
 
 pytestmark = pytest.mark.graph  # every test here starts ROS 2 nodes
@@ -48,28 +50,8 @@ def readme_table(marker: str) -> list[list[str]]:
 def graph_run(tmp_path_factory):
     """One `cpi2 run` (20 rollouts, seed 3), to its end."""
     out = tmp_path_factory.mktemp("graph") / "run"
-    domain = fresh_domain_id()
-    proc = cpi2(
-        "run",
-        "--task",
-        "via-points",
-        "--algorithm",
-        "cpi2",
-        "--rollouts",
-        str(ROLLOUTS),
-        "--seed",
-        str(SEED),
-        "--out",
-        str(out),
-        "--domain-id",
-        str(domain),
-        domain_id=domain,
-    )
-    try:
-        stdout = communicate(proc)
-    finally:
-        reap(proc)
-    assert proc.returncode == 0, stdout
+    code, stdout = cpi2_run("--rollouts", str(ROLLOUTS), "--seed", str(SEED), "--out", str(out))
+    assert code == 0, stdout
     return {"out": out, "stdout": stdout}
 
 
@@ -321,48 +303,16 @@ def test_every_algorithm_and_task_through_the_graph(task, algorithm, rollouts, r
     """
     from rosbags.rosbag2 import Reader
 
-    from cpi2_ros.core.experiment import Session
-    from cpi2_ros.core.settings import load_settings
-
-    out, domain = tmp_path / "run", fresh_domain_id()
-    proc = cpi2(
-        "run",
-        "--task",
-        task,
-        "--algorithm",
-        algorithm,
-        "--rollouts",
-        str(rollouts),
-        "--seed",
-        "2",
-        "--out",
-        str(out),
-        "--domain-id",
-        str(domain),
-        *(["--record", *record] if record else []),
-        domain_id=domain,
-    )
-    try:
-        stdout = communicate(proc)
-    finally:
-        reap(proc)
-    assert proc.returncode == 0, stdout
+    out = tmp_path / "run"
+    options = ["--task", task, "--algorithm", algorithm, "--rollouts", str(rollouts)]
+    record_options = ["--record", *record] if record else []
+    code, stdout = cpi2_run(*options, "--seed", "2", "--out", str(out), *record_options)
+    assert code == 0, stdout
     # the workers offered the per-step topics reliably only when the learner recorded them
     offer = json.loads((out / "run.json").read_text())["step_reliability"]
     assert offer == ("reliable" if record else "best_effort")
     r = json.loads((out / "results.json").read_text())["algorithms"][algorithm]
-    s = load_settings(
-        task,
-        overrides={
-            "experiment": {
-                "seeds": 1,
-                "seed_offset": 2,
-                "rollouts": rollouts,
-                "algorithms": [algorithm],
-            }
-        },
-    )
-    ref = Session(s, algorithm, [2]).run_all().result()
+    ref = inprocess_result(rollouts, 2, algorithm, task)
     assert r["eval_rollouts"] == ref["eval_rollouts"]
     np.testing.assert_allclose(r["noiseless_cost"], ref["noiseless_cost"], rtol=1e-9, atol=0)
     bags = sorted((out / "bags").glob("*.mcap"))
@@ -433,22 +383,7 @@ def test_coupling_task_through_the_graph_equals_reproduce(tmp_path):
     learner checks every report against it.
     """
     out, domain = tmp_path / "run", fresh_domain_id()
-    proc = cpi2(
-        "run",
-        "--task",
-        "coupling",
-        "--algorithm",
-        "cpi2",
-        "--rollouts",
-        "60",
-        "--seed",
-        "3",
-        "--out",
-        str(out),
-        "--domain-id",
-        str(domain),
-        domain_id=domain,
-    )
+    proc = cpi2(*run_args(60, 3, out, domain, "--task", "coupling"), domain_id=domain)
     try:
         stdout, _ = proc.communicate(timeout=240)
     finally:

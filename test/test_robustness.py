@@ -1,4 +1,8 @@
-"""Crashes, interruption and resume, parallel workers, and bad command-line input."""
+"""Crashes, interruption and resume, parallel workers, and bad command-line input.
+
+Over 500 lines: each fault a running graph must survive has its own test, all sharing the
+in-process references and the process helpers above them.
+"""
 
 from __future__ import annotations
 
@@ -12,28 +16,20 @@ import numpy as np
 import psutil
 import pytest
 
-from graph_util import BIN, STALL_S, communicate, cpi2, fresh_domain_id, reap
+from graph_util import (
+    BIN,
+    STALL_S,
+    communicate,
+    cpi2,
+    cpi2_run,
+    fresh_domain_id,
+    inprocess_result,
+    reap,
+    run_args,
+)
 
 pytestmark = pytest.mark.graph  # every test here starts ROS 2 nodes
 N = 250
-
-
-def reference(rollouts: int, seed: int) -> dict:
-    from cpi2_ros.core.experiment import Session
-    from cpi2_ros.core.settings import load_settings
-
-    s = load_settings(
-        "via-points",
-        overrides={
-            "experiment": {
-                "seeds": 1,
-                "seed_offset": seed,
-                "rollouts": rollouts,
-                "algorithms": ["cpi2"],
-            }
-        },
-    )
-    return Session(s, "cpi2", [seed]).run_all().result()
 
 
 def results(out: Path) -> dict:
@@ -48,13 +44,24 @@ def assert_same(out: Path, ref: dict) -> None:
 
 def run_to_end(*args: str, domain: int) -> str:
     """Run ``cpi2 run ARGS`` in ``domain`` to completion; return its output, asserting success."""
-    proc = cpi2("run", *args, "--domain-id", str(domain), domain_id=domain)
-    try:
-        stdout = communicate(proc)
-    finally:
-        reap(proc)
-    assert proc.returncode == 0, stdout
+    code, stdout = cpi2_run(*args, domain_id=domain)
+    assert code == 0, stdout
     return stdout
+
+
+def _worker_process(exe: str, ns: str, params: list[str], env: dict) -> subprocess.Popen:
+    """Start a hand-started worker node ``exe`` in namespace ``ns``, its output discarded."""
+    argv = [str(BIN / exe), "--ros-args", "-r", f"__ns:={ns}", *params]
+    return subprocess.Popen(argv, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+
+
+def learner_argv(out: Path, *params: str) -> list[str]:
+    """Return a ``learner_node`` command line: 15 rollouts of seed 3 into ``out``, no figures.
+
+    ``params`` (``name:=value``) add to those.
+    """
+    given = ["rollouts:=15", "seed:=3", f"out_dir:={out}", "write_figures:=false", *params]
+    return [str(BIN / "learner_node"), "--ros-args", *[a for p in given for a in ("-p", p)]]
 
 
 def learner_to_exit(
@@ -149,7 +156,7 @@ def test_worker_crash_mid_epoch_changes_nothing(victim, tmp_path):
     assert "restarting it" in stdout
     g = json.loads((out / "results.json").read_text())["graph"]
     assert g["reruns"] >= 1
-    assert_same(out, reference(rollouts, 3))
+    assert_same(out, inprocess_result(rollouts, 3))
 
 
 @pytest.mark.slow
@@ -163,18 +170,7 @@ def test_interrupt_and_resume_equals_uninterrupted(how, tmp_path):
     from rosbags.rosbag2 import Reader
 
     out, domain = tmp_path / "run", fresh_domain_id()
-    proc = cpi2(
-        "run",
-        "--rollouts",
-        "40",
-        "--seed",
-        "5",
-        "--out",
-        str(out),
-        "--domain-id",
-        str(domain),
-        domain_id=domain,
-    )
+    proc = cpi2(*run_args(40, 5, out, domain), domain_id=domain)
     try:
         wait_for_line(proc, "epoch    1")
         kids = psutil.Process(proc.pid).children(recursive=True)
@@ -218,7 +214,7 @@ def test_interrupt_and_resume_equals_uninterrupted(how, tmp_path):
             fh.write('{"epoch": 99, "cut short')
     stdout = run_to_end("--resume", str(out), domain=domain)
     assert "resumed after epoch" in stdout
-    assert_same(out, reference(40, 5))
+    assert_same(out, inprocess_result(40, 5))
     history = [json.loads(ln) for ln in (out / "history.jsonl").read_text().splitlines()]
     assert [h["epoch"] for h in history] == list(
         range(7)
@@ -255,7 +251,7 @@ def test_two_workers_give_identical_results(composed, tmp_path):
         *(["--compose"] if composed else []),
         domain=fresh_domain_id(),
     )
-    assert_same(out, reference(20, 3))
+    assert_same(out, inprocess_result(20, 3))
     assert json.loads((out / "run.json").read_text())["composed"] is composed
     logs = sorted(p.name for p in (out / "logs").glob("worker_*.log"))
     assert logs == (
@@ -350,7 +346,7 @@ def test_verify_senders_gives_identical_results(tmp_path):
     assert (
         json.loads((out / "results.json").read_text())["settings"]["task"]["name"] == "via-points"
     )
-    assert_same(out, reference(15, 3))
+    assert_same(out, inprocess_result(15, 3))
 
 
 SKEWED_CONTROLLER = '''
@@ -474,35 +470,15 @@ def test_hand_started_workers_in_other_namespaces(tmp_path):
     ):
         for exe in executables:
             extra = [] if exe == "impedance_controller_node" else ["-p", "clock_topic:=clock"]
-            procs.append(
-                subprocess.Popen(
-                    [str(BIN / exe), "--ros-args", "-r", f"__ns:={ns}", *extra],
-                    env=env,
-                    stdout=subprocess.DEVNULL,
-                    stderr=subprocess.DEVNULL,
-                )
-            )
+            procs.append(_worker_process(exe, ns, extra, env))
     out = tmp_path / "run"
     code, stdout = learner_to_exit(
-        [
-            str(BIN / "learner_node"),
-            "--ros-args",
-            "-p",
-            "rollouts:=15",
-            "-p",
-            "seed:=3",
-            "-p",
-            "workers:=['/worker_3','/worker_7']",
-            "-p",
-            f"out_dir:={out}",
-            "-p",
-            "write_figures:=false",
-        ],
+        learner_argv(out, "workers:=['/worker_3','/worker_7']"),
         env,
         procs,
     )
     assert code == 0, stdout
-    assert_same(out, reference(15, 3))
+    assert_same(out, inprocess_result(15, 3))
     counts = bag_summary(out / "bags" / "epoch_0001.mcap")["counts"]
     assert counts["/worker_3/rollout/done"] > 0 and counts["/worker_7/rollout/done"] > 0
     assert counts["/worker_3/rollout/done"] + counts["/worker_7/rollout/done"] == 6
@@ -548,14 +524,7 @@ def test_per_step_topics_are_offered_best_effort_unless_asked(tmp_path):
     procs = []
     for ns, extra in (("/a", []), ("/b", ["-p", "step_reliability:=reliable"])):
         for exe in ("simulator_node", "impedance_controller_node"):
-            procs.append(
-                subprocess.Popen(
-                    [str(BIN / exe), "--ros-args", "-r", f"__ns:={ns}", *extra],
-                    env=env,
-                    stdout=subprocess.DEVNULL,
-                    stderr=subprocess.DEVNULL,
-                )
-            )
+            procs.append(_worker_process(exe, ns, extra, env))
     try:
         topics = [
             f"/{ns}/{t}" for ns in "ab" for t in ("state", "command", "stiffness", "desired")
@@ -682,25 +651,12 @@ def test_recording_under_the_single_threaded_executor_gives_the_same_results(tmp
     ]
     out = tmp_path / "run"
     code, stdout = learner_to_exit(
-        [
-            str(BIN / "learner_node"),
-            "--ros-args",
-            "-p",
-            "rollouts:=15",
-            "-p",
-            "seed:=3",
-            "-p",
-            f"out_dir:={out}",
-            "-p",
-            "write_figures:=false",
-            "-p",
-            "record:=['state','command']",
-        ],
+        learner_argv(out, "record:=['state','command']"),
         {**env, "CPI2_EXECUTOR": "single"},
         workers,
     )
     assert code == 0, stdout
-    assert_same(out, reference(15, 3))
+    assert_same(out, inprocess_result(15, 3))
     counts = bag_summary(out / "bags" / "epoch_0001.mcap")["counts"]
     assert counts["/state"] == counts["/command"] == 6 * N
 

@@ -39,19 +39,23 @@ Only whole chunks reach the disk: with ``indexed=True``, call :meth:`~EpochBagWr
 at rollout boundaries so that a crash loses at most the rollout in progress; without indexes
 a crash loses the messages of the bag (the learner runs that epoch again on a resume anyway).
 
-The module is a little over 500 lines: it is one class, most of it the numpydoc of its public
-methods, and stays whole rather than be split.
+The module is over 500 lines: it is one class, most of it the numpydoc of its public methods,
+and the batch path of :meth:`~EpochBagWriter.write_many` (two functions that work on mcap's
+writer, kept beside their one caller); it stays whole rather than be split.
 """
 
 from __future__ import annotations
 
 import json
 import os
+import struct
 import threading
 from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
+from mcap.opcode import Opcode
+from mcap.records import MessageIndex
 from mcap.writer import LIBRARY_IDENTIFIER as MCAP_LIBRARY
 from mcap.writer import CompressionType, IndexType
 from mcap.writer import Writer as McapWriter
@@ -104,6 +108,100 @@ def _metadata_strings(data: Mapping | None) -> dict[str, str]:
             else json.dumps(value, sort_keys=True, default=_json_default)
         )
     return out
+
+
+#: A Message record up to its data: opcode, record length, channel id, sequence, log and
+#: publish time.
+_MESSAGE_HEAD = struct.Struct('<BQHIQQ')
+_MESSAGE_FIELDS = _MESSAGE_HEAD.size - 9  # what the record length counts besides the data
+
+
+def _chunk_state(writer: McapWriter) -> tuple | None:
+    """Return the chunk builder, statistics, chunk size and chunk end of an mcap ``Writer``.
+
+    mcap's Writer takes one message a call, about 8 us of Python each: a rollout's thousand
+    per-step messages took most of the learner's time.  :func:`_add_messages` appends a batch to
+    the same chunk builder and statistics, which mcap 1.x keeps in private attributes (read here
+    and nowhere else).  None, with an mcap that keeps them elsewhere: then ``add_message`` it is.
+    """
+    try:
+        builder = writer._Writer__chunk_builder
+        state = (
+            builder,
+            writer._Writer__statistics,
+            int(writer._Writer__chunk_size),
+            writer._Writer__finalize_chunk,
+        )
+        builder.record_writer.write, builder.message_indices, builder.num_messages  # noqa: B018
+        builder.message_start_time, builder.message_end_time  # noqa: B018
+        state[1].channel_message_counts, state[1].message_count  # noqa: B018
+    except AttributeError:
+        return None
+    return state
+
+
+def _add_messages(state: tuple, records) -> None:
+    """Append checked ``(topic info, data, log_time)`` records as ``add_message`` calls would.
+
+    The same records, sequence numbers, message index entries, statistics and chunk ends (a
+    chunk ends once it holds more than the chunk size), so the file is byte for byte the same;
+    publish time is the log time.  ``state`` is :func:`_chunk_state`'s.  The counters live in
+    locals and are stored back before a chunk ends and at the end.
+    """
+    builder, stats, chunk_size, finalize = state
+    pack, fields, opcode = _MESSAGE_HEAD.pack, _MESSAGE_FIELDS, Opcode.MESSAGE
+    counts, indices = stats.channel_message_counts, builder.message_indices
+    s_n, s_lo, s_hi = stats.message_count, stats.message_start_time, stats.message_end_time
+    b_n, b_lo, b_hi = builder.num_messages, builder.message_start_time, builder.message_end_time
+    appends: dict[int, Callable] = {}  # per channel: its message index's records.append
+    parts: list[bytes] = []
+    offset = builder.record_writer.count
+    for info, data, t in records:
+        cid = info.channel_id
+        seq = info.sequence = info.sequence + 1
+        info.count += 1
+        if s_n == 0 or t < s_lo:
+            s_lo = t
+        if t > s_hi:
+            s_hi = t
+        s_n += 1
+        counts[cid] += 1
+        if b_n == 0 or t < b_lo:
+            b_lo = t
+        if t > b_hi:
+            b_hi = t
+        b_n += 1
+        add = appends.get(cid)
+        if add is None:
+            index = indices.get(cid)
+            if index is None:
+                index = indices[cid] = MessageIndex(channel_id=cid, records=[])
+            add = appends[cid] = index.records.append
+        add((t, offset))
+        size = len(data)
+        parts.append(pack(opcode, fields + size, cid, seq & 0xFFFFFFFF, t, t))
+        parts.append(data)
+        offset += fields + 9 + size
+        if offset > chunk_size:
+            stats.message_count, stats.message_start_time, stats.message_end_time = s_n, s_lo, s_hi
+            builder.num_messages, builder.message_start_time, builder.message_end_time = (
+                b_n,
+                b_lo,
+                b_hi,
+            )
+            builder.record_writer.write(b''.join(parts))
+            parts.clear()
+            finalize()  # resets the builder: its indexes, counts and times
+            appends.clear()
+            b_n, b_lo, b_hi = (
+                builder.num_messages,
+                builder.message_start_time,
+                builder.message_end_time,
+            )
+            offset = builder.record_writer.count
+    stats.message_count, stats.message_start_time, stats.message_end_time = s_n, s_lo, s_hi
+    builder.num_messages, builder.message_start_time, builder.message_end_time = b_n, b_lo, b_hi
+    builder.record_writer.write(b''.join(parts))
 
 
 class _TopicInfo:
@@ -220,6 +318,7 @@ class EpochBagWriter:
             )
             self._writer.start(profile='ros2', library=LIBRARY)
             self._writer.add_metadata(START_METADATA_NAME, dict(self.metadata))
+            self._bulk = _chunk_state(self._writer)
         except BaseException:
             self._fh.close()
             raise
@@ -352,20 +451,27 @@ class EpochBagWriter:
             serialized = bytes(serialized)
         with self._lock:
             self._check_open()
-            info.sequence += 1
-            (self._writer.add_message if self._held is None else self._hold)(
-                channel_id=info.channel_id,
-                log_time=log_time_ns,
-                data=serialized,
-                publish_time=publish_time_ns,
-                sequence=info.sequence & 0xFFFFFFFF,
-            )
-            info.count += 1
+            if self._held is None:
+                self._add_message(info, serialized, log_time_ns, publish_time_ns)
+            else:
+                info.count += 1
+                self._held.append((log_time_ns, info.channel_id, serialized, publish_time_ns))
             self._count += 1
             if self._start_ns is None or log_time_ns < self._start_ns:
                 self._start_ns = log_time_ns
             if self._end_ns is None or log_time_ns > self._end_ns:
                 self._end_ns = log_time_ns
+
+    def _add_message(self, info: _TopicInfo, data: bytes, log_time: int, publish_time: int):
+        info.sequence += 1
+        self._writer.add_message(
+            channel_id=info.channel_id,
+            log_time=log_time,
+            data=data,
+            publish_time=publish_time,
+            sequence=info.sequence & 0xFFFFFFFF,
+        )
+        info.count += 1
 
     def write_many(self, records) -> None:
         """Write ``(topic, serialized, log_time_ns)`` records in order: :meth:`write` for a batch.
@@ -373,40 +479,40 @@ class EpochBagWriter:
         The checks are those of :meth:`write`, on every record; the lock is taken once. A
         record that fails them raises before anything of the batch is written.
         """
-        checked = []
+        checked, topics = [], self._topics
+        append = checked.append
         for topic, serialized, t in records:
-            info = self._topics.get(topic)
+            info = topics.get(topic)
             if info is None:
                 raise KeyError(f'topic {topic!r} is not registered; call add_topic first')
-            t = int(t)
+            if type(t) is not int:
+                t = int(t)
             if t < 0:
                 raise ValueError('MCAP timestamps must be non-negative')
-            checked.append(
-                (info, serialized if isinstance(serialized, bytes) else bytes(serialized), t)
-            )
+            append((info, serialized if type(serialized) is bytes else bytes(serialized), t))
         if not checked:
             return
-        add = self._writer.add_message if self._held is None else self._hold
         with self._lock:
             self._check_open()
-            for info, data, t in checked:
-                info.sequence += 1
-                add(
-                    channel_id=info.channel_id,
-                    log_time=t,
-                    data=data,
-                    publish_time=t,
-                    sequence=info.sequence & 0xFFFFFFFF,
-                )
-                info.count += 1
+            if self._held is not None:
+                self._hold(checked)
+            elif self._bulk is not None:
+                _add_messages(self._bulk, checked)
+            else:
+                for info, data, t in checked:
+                    self._add_message(info, data, t, t)
             self._count += len(checked)
             times = [t for _, _, t in checked]
             lo, hi = min(times), max(times)
             self._start_ns = lo if self._start_ns is None else min(self._start_ns, lo)
             self._end_ns = hi if self._end_ns is None else max(self._end_ns, hi)
 
-    def _hold(self, *, channel_id, log_time, data, publish_time, sequence) -> None:
-        self._held.append((log_time, channel_id, data, publish_time))
+    def _hold(self, checked) -> None:
+        """Hold checked ``(topic info, data, log_time)`` records until the bag is finished."""
+        hold = self._held.append
+        for info, data, t in checked:
+            info.count += 1
+            hold((t, info.channel_id, data, t))
 
     def _write_held(self) -> None:
         """Write the held messages sorted by log time (stable: one time keeps write order).
@@ -517,7 +623,12 @@ class EpochBagWriter:
 
     def _rosbag2_metadata(self) -> str:
         """:meth:`_rosbag2_info` as the YAML text of the ``rosbag2`` metadata record."""
-        return serialized_metadata(self._rosbag2_info(), list(self._topics.values()))
+        topics = list(self._topics.values())
+        # serialized_metadata takes the topics' part from ``topics``, its cached blocks
+        info = bag_info(
+            self.path.name, (), self._count, self._start_ns, self._end_ns, self.metadata
+        )
+        return serialized_metadata(info, topics)
 
     def _finish_file(self, status: dict[str, str], sync: bool = True) -> None:
         try:
