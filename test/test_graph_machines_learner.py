@@ -286,7 +286,11 @@ def test_rollout_records_interleave_steps_and_clocks_in_time_order():
 
 
 def test_the_recorder_writes_a_chunk_each_time_it_holds_flush_bytes(tmp_path):
-    """Rollouts are held until FLUSH_BYTES of them are in, then go to the bag as one chunk."""
+    """Rollouts are flushed each FLUSH_BYTES; the finished bag has one chunk per flush.
+
+    The default (unindexed) layout holds every message until the bag is finished, so that it
+    can write them in log-time order; the flushes still mark where its chunks end.
+    """
     from cpi2_ros.bags import bag_summary
     from cpi2_ros.graph.recorder import FLUSH_BYTES
 
@@ -296,7 +300,7 @@ def test_the_recorder_writes_a_chunk_each_time_it_holds_flush_bytes(tmp_path):
     for i in range(7):
         rec.write(0, [("/rollout/done", payload, 10 + i)])
     partial = bag_summary(tmp_path / "bags" / "epoch_0000.mcap.partial")
-    assert partial["chunk_count"] == 2 and partial["message_count"] == 6  # the 7th is held
+    assert partial["message_count"] == 0  # held for the log-time sort
     rec.finish(0, [], {}, '{"epoch": 0}\n', "{}")
     rec.wait()
     done = bag_summary(tmp_path / "bags" / "epoch_0000.mcap")

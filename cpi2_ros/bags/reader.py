@@ -220,6 +220,29 @@ def _nonzero(counts) -> dict[int, int]:
     return {k: v for k, v in counts.items() if v}
 
 
+def _incomplete_reasons(p: Path, scan, counts, status) -> list[str]:
+    """Return why a scanned bag is not complete (empty when it is)."""
+    reasons = []
+    if not scan.finished:
+        reasons.append('file is not finished (no footer): truncated or still being written')
+    if scan.corrupt_chunks:
+        reasons.append(f'{scan.corrupt_chunks} corrupt chunk(s)')
+    stats = scan.statistics
+    if stats is not None and stats.message_count != scan.message_count:
+        n = stats.message_count
+        reasons.append(f'statistics count {n} messages, {scan.message_count} read')
+    elif stats is not None and _nonzero(stats.channel_message_counts) != _nonzero(counts):
+        reasons.append('statistics count other messages per channel than those read')
+    if status.get('complete', 'true') != 'true':
+        reasons.append(
+            'marked incomplete by its writer'
+            + (f" ({status['error']})" if status.get('error') else '')
+        )
+    if p.name.endswith(PARTIAL_SUFFIX):
+        reasons.append('name ends in .partial')
+    return reasons
+
+
 def bag_summary(path) -> dict[str, Any]:
     """Summarize a bag without decoding it; never raises for a bad file.
 
@@ -258,25 +281,7 @@ def bag_summary(path) -> dict[str, Any]:
         end = t if end is None or t > end else end
     metadata = scan.merged_metadata()
     topics = {c.topic: c for c in scan.channels.values()}
-    status = metadata.get(STATUS_METADATA_NAME, {})
-    reasons = []
-    if not scan.finished:
-        reasons.append('file is not finished (no footer): truncated or still being written')
-    if scan.corrupt_chunks:
-        reasons.append(f'{scan.corrupt_chunks} corrupt chunk(s)')
-    stats = scan.statistics
-    if stats is not None and stats.message_count != scan.message_count:
-        n = stats.message_count
-        reasons.append(f'statistics count {n} messages, {scan.message_count} read')
-    elif stats is not None and _nonzero(stats.channel_message_counts) != _nonzero(counts):
-        reasons.append('statistics count other messages per channel than those read')
-    if status.get('complete', 'true') != 'true':
-        reasons.append(
-            'marked incomplete by its writer'
-            + (f" ({status['error']})" if status.get('error') else '')
-        )
-    if p.name.endswith(PARTIAL_SUFFIX):
-        reasons.append('name ends in .partial')
+    reasons = _incomplete_reasons(p, scan, counts, metadata.get(STATUS_METADATA_NAME, {}))
     try:
         size = p.stat().st_size
     except OSError:
