@@ -755,12 +755,14 @@ def test_write_many_equals_write_one_by_one(tmp_path):
     assert one == many == recs
 
 
+@pytest.mark.parametrize('indexed', [False, True])
 @pytest.mark.parametrize('chunk_size', [1024 * 1024, 3000])
-def test_batched_messages_give_the_file_add_message_gives(tmp_path, chunk_size):
-    """write_many's batch path writes the very bytes of mcap's one-message calls.
+def test_batched_messages_give_the_file_add_message_gives(tmp_path, chunk_size, indexed):
+    """The batch path writes the very bytes of mcap's one-message calls, in both layouts.
 
-    Records, message indexes, chunk ends (a small chunk size ends chunks inside a batch),
-    statistics and summary: the files are byte for byte the same.
+    Records, message indexes, chunk ends (a small chunk size ends chunks inside a batch; the
+    unindexed layout also ends one at the flush), statistics and summary: the files are byte
+    for byte the same.
     """
     from cpi2_ros.bags import writer as bag_writer
 
@@ -773,7 +775,7 @@ def test_batched_messages_give_the_file_add_message_gives(tmp_path, chunk_size):
     files = []
     for name, bulk in (('one', False), ('many', True)):  # the name goes into the metadata
         path = tmp_path / name / 'epoch_0003.mcap'
-        w = EpochBagWriter(path, {'epoch': 3}, chunk_size=chunk_size)
+        w = EpochBagWriter(path, {'epoch': 3}, chunk_size=chunk_size, indexed=indexed)
         assert w._bulk is not None  # this mcap keeps what the batch path needs
         if not bulk:
             w._bulk = None  # what the writer does with an mcap that keeps them elsewhere

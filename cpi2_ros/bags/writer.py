@@ -141,12 +141,12 @@ def _chunk_state(writer: McapWriter) -> tuple | None:
 
 
 def _add_messages(state: tuple, records) -> None:
-    """Append checked ``(topic info, data, log_time)`` records as ``add_message`` calls would.
+    """Append ``(log_time, channel_id, data, publish_time, sequence)`` records as ``add_message``.
 
-    The same records, sequence numbers, message index entries, statistics and chunk ends (a
-    chunk ends once it holds more than the chunk size), so the file is byte for byte the same;
-    publish time is the log time.  ``state`` is :func:`_chunk_state`'s.  The counters live in
-    locals and are stored back before a chunk ends and at the end.
+    The same records, message index entries, statistics and chunk ends (a chunk ends once it
+    holds more than the chunk size), so the file is byte for byte the same.  ``state`` is
+    :func:`_chunk_state`'s.  The counters live in locals and are stored back before a chunk
+    ends and at the end.
     """
     builder, stats, chunk_size, finalize = state
     pack, fields, opcode = _MESSAGE_HEAD.pack, _MESSAGE_FIELDS, Opcode.MESSAGE
@@ -156,10 +156,7 @@ def _add_messages(state: tuple, records) -> None:
     appends: dict[int, Callable] = {}  # per channel: its message index's records.append
     parts: list[bytes] = []
     offset = builder.record_writer.count
-    for info, data, t in records:
-        cid = info.channel_id
-        seq = info.sequence = info.sequence + 1
-        info.count += 1
+    for t, cid, data, publish, seq in records:
         if s_n == 0 or t < s_lo:
             s_lo = t
         if t > s_hi:
@@ -179,7 +176,7 @@ def _add_messages(state: tuple, records) -> None:
             add = appends[cid] = index.records.append
         add((t, offset))
         size = len(data)
-        parts.append(pack(opcode, fields + size, cid, seq & 0xFFFFFFFF, t, t))
+        parts.append(pack(opcode, fields + size, cid, seq, t, publish))
         parts.append(data)
         offset += fields + 9 + size
         if offset > chunk_size:
@@ -202,6 +199,17 @@ def _add_messages(state: tuple, records) -> None:
     stats.message_count, stats.message_start_time, stats.message_end_time = s_n, s_lo, s_hi
     builder.num_messages, builder.message_start_time, builder.message_end_time = b_n, b_lo, b_hi
     builder.record_writer.write(b''.join(parts))
+
+
+def _numbered(checked) -> list[tuple[int, int, bytes, int, int]]:
+    """Return checked ``(topic info, data, log_time)`` records numbered per topic for mcap."""
+    out = []
+    append = out.append
+    for info, data, t in checked:
+        info.sequence += 1
+        info.count += 1
+        append((t, info.channel_id, data, t, info.sequence & 0xFFFFFFFF))
+    return out
 
 
 class _TopicInfo:
@@ -296,8 +304,8 @@ class EpochBagWriter:
         self.compression = compression
         self.metadata = _metadata_strings(metadata)
         self.indexed = bool(indexed)
-        # without indexes: (log_time, channel_id, data, publish_time) until finished
-        self._held: list[tuple[int, int, bytes, int]] | None = None if indexed else []
+        # without indexes: (log_time, channel_id, data, publish_time, sequence) until finished
+        self._held: list[tuple[int, int, bytes, int, int]] | None = None if indexed else []
         self._cuts: set[int] = set()  # len(self._held) at each flush(): where a chunk may end
         self._lock = threading.RLock()
         self._topics: dict[str, _TopicInfo] = {}
@@ -455,7 +463,7 @@ class EpochBagWriter:
                 self._add_message(info, serialized, log_time_ns, publish_time_ns)
             else:
                 info.count += 1
-                self._held.append((log_time_ns, info.channel_id, serialized, publish_time_ns))
+                self._held.append((log_time_ns, info.channel_id, serialized, publish_time_ns, 0))
             self._count += 1
             if self._start_ns is None or log_time_ns < self._start_ns:
                 self._start_ns = log_time_ns
@@ -497,7 +505,7 @@ class EpochBagWriter:
             if self._held is not None:
                 self._hold(checked)
             elif self._bulk is not None:
-                _add_messages(self._bulk, checked)
+                _add_messages(self._bulk, _numbered(checked))
             else:
                 for info, data, t in checked:
                     self._add_message(info, data, t, t)
@@ -512,7 +520,7 @@ class EpochBagWriter:
         hold = self._held.append
         for info, data, t in checked:
             info.count += 1
-            hold((t, info.channel_id, data, t))
+            hold((t, info.channel_id, data, t, 0))
 
     def _write_held(self) -> None:
         """Write the held messages sorted by log time (stable: one time keeps write order).
@@ -526,15 +534,29 @@ class EpochBagWriter:
         held, self._held = self._held, []
         cuts, self._cuts = self._cuts, set()
         order = sorted(range(len(held)), key=lambda i: held[i][0])
-        add = self._writer.add_message
         end_chunk = getattr(self._writer, 'flush', None)  # mcap >= 1.3
-        last = -1
+        segment, last = [], -1
         for k, i in enumerate(order):
-            t, channel_id, data, publish_time = held[i]
-            add(channel_id=channel_id, log_time=t, data=data, publish_time=publish_time)
+            segment.append(held[i])
             last = max(last, i)
             if last == k and k + 1 in cuts and end_chunk is not None:
+                self._add_sorted(segment)
+                segment = []
                 end_chunk()  # what precedes is exactly the messages held before that flush
+        self._add_sorted(segment)
+
+    def _add_sorted(self, records) -> None:
+        if self._bulk is not None:
+            _add_messages(self._bulk, records)
+            return
+        for t, channel_id, data, publish_time, sequence in records:
+            self._writer.add_message(
+                channel_id=channel_id,
+                log_time=t,
+                data=data,
+                publish_time=publish_time,
+                sequence=sequence,
+            )
 
     def write_message(
         self, topic: str, msg, t_ns: int, publish_time_ns: int | None = None
