@@ -504,11 +504,8 @@ class EpochBagWriter:
             self._check_open()
             if self._held is not None:
                 self._hold(checked)
-            elif self._bulk is not None:
-                _add_messages(self._bulk, _numbered(checked))
             else:
-                for info, data, t in checked:
-                    self._add_message(info, data, t, t)
+                self._add_sorted(_numbered(checked))
             self._count += len(checked)
             times = [t for _, _, t in checked]
             lo, hi = min(times), max(times)
@@ -546,6 +543,7 @@ class EpochBagWriter:
         self._add_sorted(segment)
 
     def _add_sorted(self, records) -> None:
+        """Append ``_add_messages`` records: the batch path, or mcap's one-message call."""
         if self._bulk is not None:
             _add_messages(self._bulk, records)
             return
