@@ -75,8 +75,8 @@ rollout/done decode (250 steps)           19.2         3.7
 
 A batch of 1000 states costs 0.24 us a message through :meth:`FixedLayout.decode_many` (one
 numpy comparison of the template bytes) against 0.42 us through ``unpack`` one by one.  A
-report is encoded the reference way (:meth:`DoneDecoder.encode`): a byte template would save
-about 50 of about 100 us, once per rollout.
+report of the expected length is written from its template too (:meth:`DoneDecoder.encode`,
+a few us against about 100 the reference way).
 """
 
 from __future__ import annotations
@@ -364,8 +364,18 @@ class DoneDecoder:
         self._fixed = FixedLayout(template, done_head(D) + done_row_size(D) * steps, False, None)
 
     def encode(self, rollout_id: int, status: int, final, rows) -> bytes:
-        """Return ``serialize_message(make_done_msg(rollout_id, status, final, rows))``."""
-        return encode(make_done_msg(rollout_id, status, final, rows))
+        """Return ``serialize_message(make_done_msg(rollout_id, status, final, rows))``.
+
+        A report of ``steps`` rows is the template's constant bytes (padding zero) followed by
+        the numbers; any other takes the reference path, which checks it.
+        """
+        D = self.n_dof
+        flat = rows.reshape(-1) if type(rows) is np.ndarray and rows.dtype == np.float64 else None
+        if flat is None or flat.size != self.steps * done_row_size(D) or len(final) != 2 * D:
+            return encode(make_done_msg(rollout_id, status, final, rows))
+        head = [float(rollout_id), float(status), float(self.steps), *(float(c) for c in final)]
+        values = np.array(head, '<f8').tobytes() + flat.astype('<f8', copy=False).tobytes()
+        return self._fixed._write_const[0] + values
 
     def decode(self, data: bytes) -> tuple[int, int, np.ndarray, np.ndarray]:
         """Return ``(rollout_id, status, final, rows)``; raise MessageError if malformed."""

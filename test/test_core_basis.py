@@ -60,3 +60,21 @@ def test_width_is_fraction_of_spacing():
         b = make_basis(n, dt, 11, 0.5)  # spacing 0.05 s, exactly on both grids
         i = int(round(0.05 / dt))
         assert b.psi[i, 0] == pytest.approx(np.exp(-0.5 / 0.25), rel=1e-9)
+
+
+@pytest.mark.parametrize("B,P,C", [(1, 10, 2), (5, 10, 3), (3, 2, 1), (2, 25, 6), (4, 3, 9)])
+def test_basis_sum_adds_in_basis_order_bit_for_bit(B, P, C):
+    """basis_sum equals sum_j h[:, j] a[:, j] added in j order from the first, bit for bit."""
+    from cpi2_ros.core.kernels import basis_sum
+
+    rng = np.random.default_rng(B * 100 + P * 10 + C)
+    h = make_basis(250, 0.002, P, 0.5).h
+    a = rng.normal(size=(B, C, P)).swapaxes(1, 2) * 10.0 ** rng.integers(-3, 4, size=(B, P, C))
+    want = h[None, :, 0, None] * a[:, None, 0, :]
+    for j in range(1, P):
+        want = want + h[None, :, j, None] * a[:, None, j, :]
+    got = basis_sum(h, a)
+    assert got.shape == (B, 250, C) and got.flags.c_contiguous
+    assert got.tobytes() == want.tobytes()
+    if C >= 2:
+        assert got.tobytes() == np.einsum("np,bpc->bnc", h, a).tobytes()

@@ -84,7 +84,7 @@ def test_reports_are_the_lockstep_pairs_bit_for_bit(task):
         t_first = max(t, floor) + dt
         final, rows = rig.lockstep(rid, th, t_first)
         assert (r.rollout_id, r.status) == (rid, DONE_OK)
-        assert r.rows == rows and r.final == final  # exact equality of every float
+        assert r.rows.tolist() == rows and r.final == final  # exact equality of every float
         t = r.t_end_ns
         assert t == t_first + rig.n * dt
     assert rig.rejected == []
@@ -115,7 +115,7 @@ def test_refused_records_and_a_replaced_start():
     assert rig.w.on_policy(k, rig.fields(2, rig.theta(2)), 0.0) == []  # older than the start
     assert rig.rejected[-1] == "policy_stale"
     (aborted,) = rig.w.on_start(rig.start(4), 0.0)  # a newer start replaces the waiting one
-    assert (aborted.rollout_id, aborted.status, aborted.rows) == (3, DONE_ABORTED, [])
+    assert (aborted.rollout_id, aborted.status, aborted.rows.tolist()) == (3, DONE_ABORTED, [])
     (r,) = rig.w.on_policy(k, rig.fields(4, rig.theta(4)), 0.0)
     assert (r.rollout_id, r.status) == (4, DONE_OK)
     assert rig.w.on_policy(k, rig.fields(4, rig.theta(4)), 0.0) == []  # already run
@@ -137,7 +137,7 @@ def test_a_rollout_beyond_the_bounds_reports_the_steps_before(bounds, status, ca
     _, rows = Rig().lockstep(1, th, int(round(rig.plant.dt * NS)))
     steps = len(r.rows) // 7
     assert r.status == status and rig.rejected == [category]
-    assert 0 < steps < rig.n and r.rows == rows[: 7 * steps]
+    assert 0 < steps < rig.n and r.rows.tolist() == rows[: 7 * steps]
     a = np.array(rows).reshape(-1, 7)
     if status == DONE_INVALID_COMMAND:
         assert np.all(np.abs(a[:steps, 5:]) <= 5.0) and np.any(np.abs(a[steps, 5:]) > 5.0)
@@ -148,4 +148,8 @@ def test_a_start_longer_than_its_policy_is_refused():
     rig = Rig()
     rig.w.on_policy(rig.policy.kind, rig.fields(1, rig.theta(1)), 0.0)
     (r,) = rig.w.on_start(rig.start(1, n=rig.n + 1), 0.0)
-    assert r.status == DONE_INVALID_COMMAND and r.rows == [] and rig.rejected == ["state_order"]
+    assert (
+        r.status == DONE_INVALID_COMMAND
+        and r.rows.tolist() == []
+        and rig.rejected == ["state_order"]
+    )

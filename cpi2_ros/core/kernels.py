@@ -40,12 +40,19 @@ def basis_sum(h: np.ndarray, a: np.ndarray) -> np.ndarray:
     r""":math:`\sum_j h_{n,j}\,a_{b,j,c}` for ``h`` (N, P) and ``a`` (B, P, C), shape (B, N, C).
 
     Accumulated in :math:`j` order from the first product, the order of every engine (and of
-    ``np.einsum("np,bpc->bnc", ...)`` for C >= 2, which this replaces bit for bit).
+    ``np.einsum("np,bpc->bnc", ...)`` for C >= 2, which this replaces bit for bit).  The sums
+    run over rows of N contiguous numbers, one per (b, c), and are transposed at the end: the
+    same products and additions as in (B, N, C) order, in far fewer numpy passes.
     """
-    out = h[None, :, 0, None] * a[:, None, 0, :]
-    for j in range(1, h.shape[1]):
-        out += h[None, :, j, None] * a[:, None, j, :]
-    return out
+    B, P, C = a.shape
+    hT = np.ascontiguousarray(h.T)  # (P, N)
+    aT = np.ascontiguousarray(np.swapaxes(a, 1, 2)).reshape(B * C, P)
+    out = np.multiply.outer(aT[:, 0], hT[0])
+    tmp = np.empty_like(out)
+    for j in range(1, P):
+        np.multiply.outer(aT[:, j], hT[j], out=tmp)
+        out += tmp
+    return np.ascontiguousarray(out.reshape(B, C, -1).transpose(0, 2, 1))
 
 
 def no_field(D: int) -> tuple:

@@ -40,12 +40,15 @@ MAX_POLICIES = 8
 
 @dataclass
 class Report:
-    """One ``rollout/done``: id, status, final state (x0, x1, v0, v1), flat rows, sim time."""
+    """One ``rollout/done``: id, status, final state (x0, x1, v0, v1), flat rows, sim time.
+
+    ``rows`` is a flat float64 array, the steps' ``(t, x, v, a)`` one after the other.
+    """
 
     rollout_id: int
     status: int
     final: tuple
-    rows: list = field(default_factory=list)
+    rows: np.ndarray = field(default_factory=lambda: np.empty(0))
     t_end_ns: int = 0
 
 
@@ -174,7 +177,7 @@ class EngineWorker:
         self.queued = None
         out = []
         if w:  # replaced before its policy came: the simulator aborts a rollout it holds
-            out.append(Report(w[0], DONE_ABORTED, self._start_state(), [], self.t_ns))
+            out.append(Report(w[0], DONE_ABORTED, self._start_state(), t_end_ns=self.t_ns))
         self._begin(rid, n, int(d[2]), now)
         return out + self._run_ready(now)
 
@@ -211,7 +214,7 @@ class EngineWorker:
                 f"rollout {rid}: the policy covers {N} steps of {policy_dt} s, the start "
                 f"asks for {n} of {self.plant.dt} s",
             )
-            return Report(rid, DONE_INVALID_COMMAND, self._start_state(), [], t0)
+            return Report(rid, DONE_INVALID_COMMAND, self._start_state(), t_end_ns=t0)
         traj = self._out.get(id(policy))
         traj = self._out[id(policy)] = run_policy(
             policy, theta[None], self.plant, self.x0, self.v0, self.engine, out=traj
@@ -238,4 +241,4 @@ class EngineWorker:
         rows = np.column_stack((stamps / NS, x[:steps], v[:steps], a[:steps]))
         self.t_ns = t0 + steps * dt
         final = (*x[steps].tolist(), *v[steps].tolist())
-        return Report(rid, status, final, rows.ravel().tolist(), self.t_ns)
+        return Report(rid, status, final, rows.ravel(), self.t_ns)

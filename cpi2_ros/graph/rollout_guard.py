@@ -28,6 +28,7 @@ import hashlib
 import struct
 from bisect import insort
 from collections import deque
+from functools import lru_cache
 from typing import Mapping
 
 import numpy as np
@@ -63,16 +64,30 @@ def start_record(
     )
 
 
+@lru_cache(maxsize=256)
+def _field_header(name: str, shape: tuple) -> bytes:
+    return f"\0{name}:{shape}\0".encode()
+
+
+@lru_cache(maxsize=64)
+def _keyed(token: int):
+    return hashlib.blake2b(digest_size=8, key=_key(token))
+
+
 def policy_check(token: int, fields: Mapping[str, np.ndarray], kind: str = "") -> float:
-    """Return the check value of a policy record's fields (all but ``check``) as a float64."""
-    h = hashlib.blake2b(digest_size=8, key=_key(token))
-    h.update(kind.encode())
+    r"""Return the check value of a policy record's fields (all but ``check``) as a float64.
+
+    The MAC of ``kind``, then per field in name order ``\0name:shape\0`` and its float64
+    bytes: one update of their concatenation (the same digest as one update each).
+    """
+    parts = [kind.encode()]
     for name in sorted(fields):
         if name == "check":
             continue
         a = np.ascontiguousarray(fields[name], dtype="<f8")
-        h.update(f"\0{name}:{a.shape}\0".encode())
-        h.update(a.tobytes())
+        parts += (_field_header(name, a.shape), a.tobytes())
+    h = _keyed(int(token)).copy()
+    h.update(b"".join(parts))
     return float(int.from_bytes(h.digest(), "little") >> (64 - POLICY_CHECK_BITS))
 
 
