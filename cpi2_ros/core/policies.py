@@ -41,6 +41,7 @@ __all__ = [
     "min_eigenvalue_2x2",
     "minimum_jerk",
     "policy_fields",
+    "structure_fields",
     "policy_structure",
     "project_spd",
     "project_spd_diagonal",
@@ -237,13 +238,20 @@ def make_policy(settings: Mapping, kind: str) -> tuple[Policy, np.ndarray]:
     return policy, policy.fit(x, np.diagonal(K_j, axis1=1, axis2=2))
 
 
-def policy_fields(policy: Policy, theta: np.ndarray, rollout_id: int) -> dict[str, np.ndarray]:
+def structure_fields(policy: Policy) -> dict[str, np.ndarray]:
+    """Return the structure's named arrays of a policy message (the same for every rollout)."""
+    return {k: np.atleast_1d(np.asarray(v, float)) for k, v in policy.structure.items()}
+
+
+def policy_fields(
+    policy: Policy, theta: np.ndarray, rollout_id: int, structure: dict | None = None
+) -> dict[str, np.ndarray]:
     r"""Return the named arrays of a policy message.
 
-    Rollout id, structure and :math:`\theta`'s parts.
+    Rollout id, structure and :math:`\theta`'s parts.  ``structure``: the
+    :func:`structure_fields` of ``policy`` computed once (shared, not copied), else made here.
     """
     fields: dict[str, np.ndarray] = {"rollout_id": np.array([float(rollout_id)])}
-    for key, value in policy.structure.items():
-        fields[key] = np.atleast_1d(np.asarray(value, float))
+    fields.update(structure_fields(policy) if structure is None else structure)
     fields.update(policy.split(theta))
     return fields

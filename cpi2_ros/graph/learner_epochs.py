@@ -14,6 +14,7 @@ from typing import Iterator
 import numpy as np
 
 from ..core.engine import Trajectory
+from ..core.tasks import Task
 from .recorder import epoch_files
 from .scheduler import Job
 
@@ -65,7 +66,7 @@ class EpochBook:
             ep.eval_traj = traj
             return None
         ep.values[job.index] = values
-        ep.costs[job.index] = float(self.session.task.total_cost(traj)[0])
+        ep.costs[job.index] = self.rollout_cost(values, traj)
         if any(v is None for v in ep.values):
             return None
         learner = self.session.learner
@@ -75,6 +76,17 @@ class EpochBook:
         evaluation = Job(ep.index, -1, mean)
         evaluation.schedules = verifier.schedules(mean[None])
         return evaluation
+
+    def rollout_cost(self, values: np.ndarray, traj: Trajectory) -> float:
+        r"""Return the rollout's cost :math:`\sum_t r_t` (``Task.total_cost``).
+
+        A learner told per-step costs was given them as ``values`` (``Session.feedback``): their
+        sum is the same number, without computing them again.
+        """
+        s = self.session
+        if s.learner.objective == "cost" and type(s.task).total_cost is Task.total_cost:
+            return float(np.asarray(values, float)[None].sum(axis=-1)[0])
+        return float(s.task.total_cost(traj)[0])
 
     def finalizable(self) -> Iterator[Epoch]:
         """Yield, in order, the epochs whose evaluation is in, each once, with it added."""

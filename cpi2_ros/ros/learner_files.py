@@ -10,7 +10,7 @@ from std_msgs.msg import Float64, Float64MultiArray
 
 from msg_helpers import MessageError, pack_record
 
-from ..core.policies import policy_fields
+from ..core.policies import policy_fields, structure_fields
 from ..graph import protocol as P
 from ..graph.recorder import RunFolderError, restore_history, rollout_records
 from ..graph.rollout_guard import policy_check, start_record
@@ -93,8 +93,11 @@ def start_run(node, resume: bool) -> None:
 def rollout_messages(node, send) -> tuple[bytes, bytes]:
     """Serialize the policy record and start event of a scheduler ``Send``, with their checks."""
     policy, token = node.session.policy, node.p.run_token
-    fields = policy_fields(policy, send.job.theta, send.rollout_id)
-    fields["token"] = np.array([float(token)])
+    if getattr(node, "_structure_fields", None) is None:  # the same in every rollout's record
+        node._structure_fields = structure_fields(policy)
+        node._token_field = np.array([float(token)])
+    fields = policy_fields(policy, send.job.theta, send.rollout_id, node._structure_fields)
+    fields["token"] = node._token_field
     fields["check"] = np.array([policy_check(token, fields, policy.kind)])
     start = start_record(token, send.rollout_id, node.n_steps, send.t_floor, int(send.queued))
     return node._policy_enc.encode(policy.kind, fields), node._start_enc.pack(*start)
