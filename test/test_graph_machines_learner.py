@@ -72,11 +72,22 @@ def _reports(session, thetas, t0_ns=0):
     return tr, rows, finals
 
 
-def test_the_verifier_accepts_engine_rollouts_bit_for_bit(session):
+# the policies sent, given as schedules, as schedules and parameters (a report equal to their
+# core rollout skips the deviation checks), or as parameters only (schedules made if needed)
+HOW = ("schedules", "both", "thetas")
+
+
+def _check(ver, rows, finals, thetas, how):
+    schedules = None if how == "thetas" else ver.schedules(thetas)
+    return ver.check(rows, finals, schedules, None if how == "schedules" else thetas)
+
+
+@pytest.mark.parametrize("how", HOW)
+def test_the_verifier_accepts_engine_rollouts_bit_for_bit(session, how):
     ver = _verifier(session)
     thetas = session.learner.mean[0] + 0.1 * np.random.default_rng(1).standard_normal((4, 50))
     tr, rows, finals = _reports(session, thetas, 5 * NS)
-    verdicts = ver.check(rows, finals, ver.schedules(thetas))
+    verdicts = _check(ver, rows, finals, thetas, how)
     assert all(v.ok for v in verdicts)
     for b, v in enumerate(verdicts):
         for name in ("x", "v", "a", "K", "x_ref"):
@@ -112,24 +123,40 @@ def test_batched_schedules_equal_single_ones(session):
     ],
     ids=["command", "state", "final_state", "step_order", "nan"],
 )
-def test_the_verifier_refuses_a_perturbed_rollout(session, perturb, category):
+@pytest.mark.parametrize("how", HOW)
+def test_the_verifier_refuses_a_perturbed_rollout(session, perturb, category, how):
     ver = _verifier(session)
     thetas = session.learner.mean[0][None].repeat(3, 0)
     _, rows, finals = _reports(session, thetas)
     perturb(rows[1], finals[1])
-    verdicts = ver.check(rows, finals, ver.schedules(thetas))
+    verdicts = _check(ver, rows, finals, thetas, how)
     assert [v.ok for v in verdicts] == [True, False, True]
     assert verdicts[1].error.category == category
 
 
-def test_the_verifier_refuses_the_rollout_of_another_policy(session):
+@pytest.mark.parametrize("how", HOW)
+def test_the_verifier_refuses_the_rollout_of_another_policy(session, how):
     ver = _verifier(session)
     thetas = session.learner.mean[0][None].repeat(2, 0)
     _, rows, finals = _reports(session, thetas)
     other = thetas.copy()
     other[1, 3] += 1e-3
-    verdicts = ver.check(rows, finals, ver.schedules(other))
+    verdicts = _check(ver, rows, finals, other, how)
     assert verdicts[0].ok and verdicts[1].error.category == "command_mismatch"
+
+
+@pytest.mark.parametrize("how", HOW)
+def test_the_verifier_accepts_a_report_a_few_ulps_off(session, how):
+    """Another implementation's last bits: not the core's rollout, within the tolerance."""
+    ver = _verifier(session)
+    thetas = session.learner.mean[0][None].repeat(2, 0)
+    tr, rows, finals = _reports(session, thetas)
+    rows[1][40, 5] = np.nextafter(rows[1][40, 5], np.inf)
+    verdicts = _check(ver, rows, finals, thetas, how)
+    assert verdicts[0].ok and verdicts[1].ok
+    assert verdicts[1].trajectory.a[0, 40, 0] == rows[1][40, 5] != tr.a[1, 40, 0]
+    for name in ("K", "x_ref"):
+        assert np.array_equal(getattr(verdicts[1].trajectory, name)[0], getattr(tr, name)[1])
 
 
 def test_the_verifier_refuses_short_reports(session):
@@ -306,3 +333,14 @@ def test_the_recorder_writes_a_chunk_each_time_it_holds_flush_bytes(tmp_path):
     done = bag_summary(tmp_path / "bags" / "epoch_0000.mcap")
     assert done["complete"] and done["chunk_count"] == 3 and done["message_count"] == 7
     rec.close()
+
+
+def test_a_report_equal_to_the_core_rollout_skips_the_deviation_checks(session, monkeypatch):
+    ver = _verifier(session)
+    if not ver.rerun:
+        pytest.skip("needs numba (the core's rollout is then the kernel's)")
+    thetas = session.learner.mean[0] + 0.1 * np.random.default_rng(4).standard_normal((3, 50))
+    _, rows, finals = _reports(session, thetas)
+    monkeypatch.setattr(ver, "schedules", lambda th: pytest.fail("schedules computed"))
+    monkeypatch.setattr(ver, "dynamics_errors", lambda *a: pytest.fail("deviations computed"))
+    assert all(v.ok for v in ver.check(rows, finals, None, thetas))

@@ -34,8 +34,9 @@ class Epoch:
 class EpochBook:
     """Epochs of a Session between ask and finalization (see the module docstring)."""
 
-    def __init__(self, session):
+    def __init__(self, session, schedules: bool = True):
         self.session = session
+        self.schedules = schedules  # give each job its schedules (else checks use its theta)
         self.epochs: dict[int, Epoch] = {}
         self.next_epoch = 0
         self.next_finalize = 0
@@ -43,8 +44,8 @@ class EpochBook:
     def next_jobs(self, verifier) -> list[Job]:
         """Ask for the next epoch's rollouts if the learner was told the last one; else [].
 
-        Their schedules (``job.data["schedules"]``) come from one batched call of
-        ``verifier.schedules``.
+        Their schedules (``job.schedules``, when the book gives them) come from one batched
+        call of ``verifier.schedules``.
         """
         s = self.session
         if s.learner.has_pending or s.done():
@@ -53,10 +54,11 @@ class EpochBook:
         n = len(thetas)
         self.epochs[e] = Epoch(e, n, [None] * n, [None] * n)
         self.next_epoch += 1
-        sch = verifier.schedules(thetas)
         jobs = [Job(e, k, thetas[k]) for k in range(n)]
-        for k, job in enumerate(jobs):
-            job.schedules = sch[k : k + 1]
+        if self.schedules:
+            sch = verifier.schedules(thetas)
+            for k, job in enumerate(jobs):
+                job.schedules = sch[k : k + 1]
         return jobs
 
     def take(self, job: Job, values: np.ndarray, traj: Trajectory, verifier) -> Job | None:
@@ -74,7 +76,8 @@ class EpochBook:
         ep.snapshot = learner.state_dict()
         mean = learner.mean[0].copy()
         evaluation = Job(ep.index, -1, mean)
-        evaluation.schedules = verifier.schedules(mean[None])
+        if self.schedules:
+            evaluation.schedules = verifier.schedules(mean[None])
         return evaluation
 
     def rollout_cost(self, values: np.ndarray, traj: Trajectory) -> float:

@@ -10,6 +10,11 @@ step from the previous one under the previous command
 controller and simulator give 0 exactly; so an accepted report is the core's rollout bit for
 bit, and the learner scores it as it is.
 
+Given the parameters sent, a report that is the core's rollout of them bit for bit
+(:func:`~cpi2_ros.core.engine.run_policy` with the compiled kernel, which gives the numpy path's
+bits) is accepted as it is: both deviations are then 0 exactly, and the kernel's
+:math:`K_t, x_{t,d}` are the schedules' bits.  Any other report takes the checks above.
+
 Every check is one numpy operation over a batch of B reports, (B, N, 1 + 3D) rows: no Python
 call per step.  :func:`match_steps` pairs recorded per-step messages with the steps of a
 report alike.  No ROS imports.
@@ -22,7 +27,8 @@ from typing import Sequence
 
 import numpy as np
 
-from ..core.engine import Trajectory, command_deviation, plant_deviation
+from ..core.engine import Trajectory, command_deviation, plant_deviation, run_policy
+from ..core.kernels import numba_available
 from ..core.schedules import Schedules
 from .protocol import NS
 
@@ -94,6 +100,16 @@ class ReportVerifier:
         self.D = self.x0.shape[0]
         self.n_steps, self.dt_ns = int(n_steps), int(dt_ns)
         self.max_acceleration, self.tolerance = float(max_acceleration), float(tolerance)
+        self.rerun = numba_available()  # the core's rollout is cheap to compare against
+
+    def warm_up(self) -> None:
+        """Load the kernels of the core's rollout now, not while the first report waits."""
+        if self.rerun:
+            self.rollouts(np.zeros((1, self.policy.dim)))
+
+    def rollouts(self, thetas: np.ndarray) -> Trajectory:
+        """Return the core's rollouts of parameters ``thetas`` (B, dim), fresh arrays."""
+        return run_policy(self.policy, thetas, self.plant, self.x0, self.v0, "numba")
 
     def schedules(self, thetas: np.ndarray) -> Schedules:
         r"""Return :math:`K_t, x_{t,d}, \dot x_{t,d}` of parameters (B, dim), a whole epoch.
@@ -107,9 +123,10 @@ class ReportVerifier:
         self,
         rows: Sequence[np.ndarray],
         finals: Sequence[np.ndarray],
-        schedules: Schedules | Sequence[Schedules],
+        schedules: Schedules | Sequence[Schedules] | None,
+        thetas: np.ndarray | None = None,
     ) -> list[Verdict]:
-        r"""Judge B reports against the schedules of the policies sent, all at once.
+        r"""Judge B reports against the policies sent, all at once.
 
         Parameters
         ----------
@@ -117,14 +134,22 @@ class ReportVerifier:
             The reported trajectories, rows :math:`(t_i, x_i, \dot x_i, \ddot x_{t_i,d})`.
         finals : sequence of ndarray, each (2D,)
             The final states :math:`(x_N, \dot x_N)`.
-        schedules : Schedules, or a sequence of B Schedules of batch 1
-            Report b must follow ``schedules[b]``.
+        schedules : Schedules, a sequence of B Schedules of batch 1, or None
+            Report b must follow ``schedules[b]``; None (or a sequence holding None): the
+            :meth:`schedules` of ``thetas``, computed for the reports that need them only.
+        thetas : array_like, shape (B, dim), optional
+            The parameters sent: a report that is their core rollout bit for bit is accepted
+            without the deviation checks (see the module docstring).
         """
-        if not isinstance(schedules, Schedules):
-            schedules = Schedules(
-                *(
-                    np.concatenate([getattr(s, k) for s in schedules])
-                    for k in ("x_ref", "v_ref", "K")
+        if schedules is not None and not isinstance(schedules, Schedules):
+            schedules = (
+                None
+                if any(s is None for s in schedules)
+                else Schedules(
+                    *(
+                        np.concatenate([getattr(s, k) for s in schedules])
+                        for k in ("x_ref", "v_ref", "K")
+                    )
                 )
             )
         N, D = self.n_steps, self.D
@@ -140,22 +165,45 @@ class ReportVerifier:
             ok, stamps = self._layout_many(R, F)
             good = np.flatnonzero(ok)
             x, v, a = self.states(R[good], F[good])
-            errors = self.dynamics_errors(schedules[np.array(sized)[good]], x, v, a)
+            refs = self._references(
+                np.array(sized, dtype=np.int64)[good], schedules, thetas, x, v, a
+            )
             for j, g in enumerate(good.tolist()):
-                b = sized[g]
-                if errors[j] is not None:
-                    verdicts[b] = Verdict(stamps=stamps[g], error=errors[j])
+                K, x_ref, error = refs[j]
+                if error is not None:
+                    verdicts[sized[g]] = Verdict(stamps=stamps[g], error=error)
                     continue
-                traj = Trajectory(
-                    x=x[j : j + 1],
-                    v=v[j : j + 1],
-                    a=a[j : j + 1],
-                    K=schedules.K[b : b + 1],
-                    x_ref=schedules.x_ref[b : b + 1],
-                )
-                verdicts[b] = Verdict(traj, stamps[g])
+                traj = Trajectory(x=x[j : j + 1], v=v[j : j + 1], a=a[j : j + 1], K=K, x_ref=x_ref)
+                verdicts[sized[g]] = Verdict(traj, stamps[g])
         # the refused ones again, one by one, for the reason
         return [v or self.check_layout(r, f) for v, r, f in zip(verdicts, rows, finals)]
+
+    def _references(self, idx, schedules, thetas, x, v, a) -> list[tuple]:
+        """Per well-laid-out report ``idx[j]``: its ``K``, ``x_ref`` (batch of 1), or the error.
+
+        Reports equal to the core's rollout of their ``thetas`` take the kernel's references;
+        the others are checked against their schedules (:meth:`dynamics_errors`).
+        """
+        out: list = [None] * len(idx)
+        rest = list(range(len(idx)))
+        if thetas is not None and self.rerun and len(idx):
+            core = self.rollouts(np.asarray(thetas, float)[idx])
+            same = (
+                np.all(core.x == x, axis=(1, 2))
+                & np.all(core.v == v, axis=(1, 2))
+                & np.all(core.a == a, axis=(1, 2))
+            )
+            for j in np.flatnonzero(same).tolist():
+                out[j] = (core.K[j : j + 1], core.x_ref[j : j + 1], None)
+            rest = np.flatnonzero(~same).tolist()
+        if rest:
+            pick = idx[rest]
+            sch = self.schedules(np.asarray(thetas, float)[pick]) if schedules is None else None
+            sch = sch if sch is not None else schedules[pick]
+            errors = self.dynamics_errors(sch, x[rest], v[rest], a[rest])
+            for i, j in enumerate(rest):
+                out[j] = (sch.K[i : i + 1], sch.x_ref[i : i + 1], errors[i])
+        return out
 
     def _layout_many(self, R: np.ndarray, F: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Return which of B well-sized reports pass :meth:`check_layout`, and their stamps."""

@@ -15,6 +15,7 @@ from ..graph import protocol as P
 from ..graph.recorder import RunFolderError, restore_history, rollout_records
 from ..graph.rollout_guard import policy_check, start_record
 from ..graph.run_files import RESULTS, atomic_write_json
+from ..graph.verifier import ReportVerifier
 from .params import StartupError
 from .qos import CLOCK_QOS, EVENT_QOS, LATCHED_QOS, POLICY_QOS, RELIABLE_STEP_QOS
 from .step_records import STEP_KEYS, step_messages
@@ -88,6 +89,16 @@ def start_run(node, resume: bool) -> None:
     node.get_logger().info(
         f"resumed after epoch {ck['epoch']} ({node.session.learner.rollouts_used} rollouts)"
     )
+
+
+def make_verifier(node) -> ReportVerifier:
+    """Return the node's report checker, its kernels loaded (a first report does not wait)."""
+    s = node.session
+    verifier = ReportVerifier(
+        s.policy, s.plant, s.x0, s.v0, node.n_steps, node.dt_ns, node.bounds.max_acceleration
+    )
+    verifier.warm_up()
+    return verifier
 
 
 def rollout_messages(node, send) -> tuple[bytes, bytes]:

@@ -32,7 +32,7 @@ from ..graph.learner_epochs import EpochBook
 from ..graph.recorder import EpochRecorder
 from ..graph.run_files import PER_STEP
 from ..graph.scheduler import Job, RolloutScheduler
-from ..graph.verifier import ReportRejected, ReportVerifier
+from ..graph.verifier import ReportRejected
 from .diagnostics import Diagnostics
 from .learner_files import (
     LEARNER_PUBLISHERS,
@@ -41,6 +41,7 @@ from .learner_files import (
     finalize_epoch,
     finish_run,
     log_stall,
+    make_verifier,
     rollout_bag_records,
     rollout_messages,
     start_run,
@@ -72,14 +73,12 @@ class LearnerNode(Node):
         self.dt_ns = int(round(self.settings["plant"]["dt"] * P.NS))
         self.diag = Diagnostics(self)
         self.bounds = Bounds(max_stiffness=self.settings["policy"]["max_stiffness"])
-        self.verifier = ReportVerifier(
-            s.policy, s.plant, s.x0, s.v0, self.n_steps, self.dt_ns, self.bounds.max_acceleration
-        )
+        self.verifier = make_verifier(self)  # its kernels loaded before any report
         meta = {"algorithm": p.algorithm, "task": self.settings["task"]["name"], "seed": p.seed}
         self.rec = EpochRecorder(self.out, meta, crash_after)
         self.stats = {"rollouts": 0, "reruns": 0, "steps": 0, "busy_s": 0.0}
-        self.book = EpochBook(s)
         queue = not any(k in PER_STEP for k in p.record)  # queued starts unless subscribed
+        self.book = EpochBook(s, schedules=not queue)  # else the checks rerun the policies
         self.sched = RolloutScheduler(
             len(p.workers), self.n_steps, self.dt_ns, p.rollout_timeout, pipeline=queue
         )
@@ -180,8 +179,9 @@ class LearnerNode(Node):
         self._check.cancel()
         jobs, self._pending = self._pending, []
         reports = [job.data["report"] for job in jobs]
+        thetas = np.array([job.theta for job in jobs])
         verdicts = self.verifier.check(
-            [r for _, r in reports], [f for f, _ in reports], [job.schedules for job in jobs]
+            [r for _, r in reports], [f for f, _ in reports], [j.schedules for j in jobs], thetas
         )
         for job, v in zip(jobs, verdicts):
             if v.ok:
