@@ -53,9 +53,6 @@ from .learner_worker import Worker
 from .spin import run_node
 
 
-CHECK_DELAY_S = 0.0005  # how long a report waits for others to be checked with
-
-
 class LearnerNode(Node):
     """The learner; see the module docstring and the README's parameter table."""
 
@@ -89,12 +86,8 @@ class LearnerNode(Node):
         self.steps = RecordedSteps(self.n_steps, self.dt_ns, self.bounds, self.diag, D)
         self.pubs = {t: self.create_publisher(*spec) for t, *spec in LEARNER_PUBLISHERS}
         self.workers = [Worker(self, i, ns) for i, ns in enumerate(p.workers)]
-        # Reports needing no per-step messages are checked in one batch: those within
-        # CHECK_DELAY_S of the first (a timer: the EventsExecutor runs no guard conditions).
         steady = RosClock(clock_type=ClockType.STEADY_TIME)
-        self._pending: list[Job] = []
-        self._check = self.create_timer(CHECK_DELAY_S, self._check_pending, clock=steady)
-        self._check.cancel()
+        self._pending: list[Job] = []  # reports needing no per-step messages, to check
         self._t_begin, self._started = time.monotonic(), False
         self.exit_code: int | None = None  # set when the node should stop (run_node checks it)
         self.create_timer(0.05, self._tick, clock=steady)
@@ -109,8 +102,6 @@ class LearnerNode(Node):
             if workers_discovered(self, now):
                 self._advance()
             return
-        if self._pending:  # should the check timer not have run
-            self._check_pending()
         for w in self.workers:
             job = self.sched.current(w.index)
             if job is not None and "report" in job.data:
@@ -165,18 +156,18 @@ class LearnerNode(Node):
             self.sched.raise_floor(int(round(rows[-1, 0] * P.NS)) + 2 * self.dt_ns)
         if not w.recorded:
             # The report is all there is: free the worker before checking it, so that the next
-            # rollout runs meanwhile (a refused report re-queues the job).
+            # rollout runs meanwhile (a refused report re-queues the job).  It is checked at
+            # once: an epoch's last report holds up the next epoch (a one-shot timer re-armed
+            # per report was seen to fire late or not at all under the EventsExecutor).
             self.sched.release(job, now)
             self._dispatch()
             self._pending.append(job)
-            if len(self._pending) == 1:
-                self._check.reset()
+            self._check_pending()
         elif w.complete(self.n_steps):
             self.complete(job)
 
     def _check_pending(self) -> None:
         """Check the reports that arrived since the last call, in one batch, and score them."""
-        self._check.cancel()
         jobs, self._pending = self._pending, []
         reports = [job.data["report"] for job in jobs]
         thetas = np.array([job.theta for job in jobs])
