@@ -189,9 +189,9 @@ class ReportVerifier:
         if thetas is not None and self.rerun and len(idx):
             core = self.rollouts(np.asarray(thetas, float)[idx])
             same = (
-                np.all(core.x == x, axis=(1, 2))
-                & np.all(core.v == v, axis=(1, 2))
-                & np.all(core.a == a, axis=(1, 2))
+                (core.x == x).all(axis=(1, 2))
+                & (core.v == v).all(axis=(1, 2))
+                & (core.a == a).all(axis=(1, 2))
             )
             for j in np.flatnonzero(same).tolist():
                 out[j] = (core.K[j : j + 1], core.x_ref[j : j + 1], None)
@@ -212,8 +212,8 @@ class ReportVerifier:
         t = np.where(finite[:, None], R[:, :, 0], 0.0)
         in_range = (t[:, 0] >= 0.0) & (t[:, -1] < TIME_LIMIT_S)
         stamps = np.rint(np.where(in_range[:, None], t, 0.0) * NS).astype(np.int64)
-        spaced = np.all(np.diff(stamps, axis=1) == self.dt_ns, axis=1)
-        bounded = np.all(np.abs(R[:, :, 1 + 2 * D :]) <= self.max_acceleration, axis=(1, 2))
+        spaced = (stamps[:, 1:] - stamps[:, :-1] == self.dt_ns).all(axis=1)
+        bounded = (np.abs(R[:, :, 1 + 2 * D :]) <= self.max_acceleration).all(axis=(1, 2))
         return finite & in_range & spaced & bounded, stamps
 
     def check_layout(self, rows: np.ndarray, final: np.ndarray) -> Verdict:
