@@ -5,6 +5,7 @@ The executor, the spin loop, a clean shutdown (and a watchdog on it).
 
 from __future__ import annotations
 
+import gc
 import os
 import sys
 import threading
@@ -111,6 +112,11 @@ def run_nodes(
     try:
         for factory in factories:
             nodes.append(factory())
+        # What start-up made (modules, rclpy, the loaded kernels: some 10^5 objects) lives as
+        # long as the process: kept out of the collector's reach, a full collection no longer
+        # scans it (each one cost tens of ms in the learner, a few times per hundred reports).
+        gc.collect()
+        gc.freeze()
         kinds = {
             k() if callable(k) else k
             for k in (getattr(n, "executor_kind", "events") for n in nodes)
