@@ -1,13 +1,16 @@
 """Per-epoch MCAP bags, written the way rosbag2's MCAP storage writes them; no DDS, no rclpy.
 
 The learner records one bag per epoch (``runs/<run>/bags/epoch_NNNN.mcap``); ``cpi2 inspect``
-and ``cpi2 replay`` read them.  The package has three parts:
+and ``cpi2 replay`` read them.  The package has four parts:
 
 :mod:`~cpi2_ros.bags.writer`
     :class:`EpochBagWriter`: writes ``PATH.partial`` and renames it to ``PATH`` only once the
     file is finished and fsynced, so a finished-looking bag is always a complete one; the
     epoch metadata (as opened, and final) and a completion status go into MCAP metadata
     records (:data:`START_METADATA_NAME`, :data:`BAG_METADATA_NAME`, :data:`STATUS_METADATA_NAME`).
+:mod:`~cpi2_ros.bags.layout`
+    :class:`BagLayout`: the header, schema and channel records that every bag of a run shares,
+    built once and written as bytes.
 :mod:`~cpi2_ros.bags.reader`
     :func:`read_raw` (CDR bytes), :func:`read_messages` (decoded) and :func:`bag_summary`
     (topics, counts, metadata and whether the bag is complete); they read finished bags and
@@ -24,6 +27,7 @@ builds its types from the embedded schemas), and ``ros2 bag info`` / ``ros2 bag 
 (Jazzy and later) given the ``.mcap`` path.
 """
 
+from .layout import BagLayout
 from .reader import bag_summary, message_class, read_messages, read_raw
 from .rosbag2 import QOS_PRESETS, format_qos_profiles
 from .writer import (
@@ -36,6 +40,7 @@ from .writer import (
 
 __all__ = [
     'BAG_METADATA_NAME',
+    'BagLayout',
     'EpochBagWriter',
     'PARTIAL_SUFFIX',
     'QOS_PRESETS',

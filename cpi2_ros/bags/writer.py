@@ -62,6 +62,8 @@ from mcap.writer import Writer as McapWriter
 
 from msg_helpers.schema import type_name_of
 
+from . import layout as _layout
+from .layout import BagLayout
 from .rosbag2 import bag_info, channel_metadata, schema_record, serialized_metadata
 
 __all__ = [
@@ -260,6 +262,9 @@ class EpochBagWriter:
         Write message indexes and chunk indexes, and each chunk as it fills. Default False:
         hold the messages and write them sorted by log time when the bag is finished (or
         aborted), without those indexes (see the module's docstring).
+    layout : BagLayout, optional
+        Topics to register at once, as :meth:`add_topic` would, in their order; the records
+        a run's bags share are then written as the layout's bytes (the same file).
 
     Raises
     ------
@@ -286,6 +291,7 @@ class EpochBagWriter:
         chunk_size: int = 1024 * 1024,
         compression: str = 'zstd',
         indexed: bool = False,
+        layout: BagLayout | None = None,
     ):
         self.path = Path(os.fspath(path))
         if self.path.suffix != '.mcap':
@@ -324,12 +330,32 @@ class EpochBagWriter:
                 index_types=IndexType.ALL if indexed else _UNINDEXED,
                 enable_crcs=True,
             )
-            self._writer.start(profile='ros2', library=LIBRARY)
-            self._writer.add_metadata(START_METADATA_NAME, dict(self.metadata))
+            self._start(layout)
             self._bulk = _chunk_state(self._writer)
         except BaseException:
             self._fh.close()
             raise
+
+    def _start(self, layout: BagLayout | None) -> None:
+        """Write the header and the start metadata, and register the layout's topics."""
+        fast = None if layout is None else _layout.writer_state(self._writer)
+        if fast is not None and layout.start(fast, 'ros2', LIBRARY):
+            self._fast, self._layout = fast, layout
+            _layout.add_metadata(fast, START_METADATA_NAME, self.metadata)
+            self._topics = {entry[0]: _TopicInfo(*entry) for entry in layout.entries}
+            self._schemas = dict(layout.schema_ids)
+            return
+        self._fast = self._layout = None
+        self._writer.start(profile='ros2', library=LIBRARY)
+        self._writer.add_metadata(START_METADATA_NAME, dict(self.metadata))
+        for name, typ, qos in () if layout is None else layout.registered:
+            self.add_topic(name, typ, qos)
+
+    def _add_metadata(self, name: str, data: dict[str, str]) -> None:
+        if self._fast is not None:
+            _layout.add_metadata(self._fast, name, data)
+        else:
+            self._writer.add_metadata(name, data)
 
     # -- context manager
 
@@ -595,7 +621,7 @@ class EpochBagWriter:
         """Write an extra MCAP metadata record (values JSON-encoded unless str)."""
         with self._lock:
             self._check_open()
-            self._writer.add_metadata(str(name), _metadata_strings(data))
+            self._add_metadata(str(name), _metadata_strings(data))
 
     def update_metadata(self, data: Mapping) -> None:
         """Merge keys into the epoch metadata (the ``cpi2_epoch`` record written at the end)."""
@@ -653,9 +679,10 @@ class EpochBagWriter:
     def _finish_file(self, status: dict[str, str], sync: bool = True) -> None:
         try:
             status['indexed'] = 'true' if self.indexed else 'false'
-            self._writer.add_metadata(BAG_METADATA_NAME, dict(self.metadata))
-            self._writer.add_metadata(STATUS_METADATA_NAME, status)
-            self._writer.finish()
+            self._add_metadata(BAG_METADATA_NAME, dict(self.metadata))
+            self._add_metadata(STATUS_METADATA_NAME, status)
+            if self._fast is None or not _layout.finish(self._fast, self._layout):
+                self._writer.finish()
         finally:
             self._fh.flush()
             if sync:
@@ -709,9 +736,7 @@ class EpochBagWriter:
             try:
                 if self._held is not None:
                     self._write_held()
-                self._writer.add_metadata(
-                    'rosbag2', {'serialized_metadata': self._rosbag2_metadata()}
-                )
+                self._add_metadata('rosbag2', {'serialized_metadata': self._rosbag2_metadata()})
                 self._finish_file(
                     {'complete': 'true', 'message_count': str(self._count)}, sync=False
                 )

@@ -16,19 +16,20 @@ from typing import Callable, Iterable, Sequence
 
 import numpy as np
 
-from ..bags import EpochBagWriter
+from ..bags import BagLayout, EpochBagWriter
 from .run_files import (
     CHECKPOINT,
     HISTORY,
     EpochCommit,
     OrderedWrites,
     atomic_write_text,
-    bag_path,
+    bag_name,
     decode_state,
     encode_state,
     finished_bags,
     read_json_lines,
     recover_run_folder,
+    resolve_under,
 )
 
 HISTORY_KEYS = ("eval_rollouts", "noiseless_cost", "success", "errors")
@@ -57,6 +58,8 @@ class EpochRecorder:
     def __init__(self, out: Path, metadata: dict, crash_after=None):
         self.out, self.metadata = Path(out), dict(metadata)
         (self.out / "bags").mkdir(parents=True, exist_ok=True)
+        self._bags_dir = resolve_under(self.out, "bags")  # once: bag_path resolves every time
+        self._layout: BagLayout | None = None  # the records the epochs' bags share
         self.files = OrderedWrites()  # each epoch's commit, epoch after epoch
         self.commit = EpochCommit(self.out, crash_after)
         self.replace_bags: set[int] = set()  # finished bags past the checkpoint: written again
@@ -71,15 +74,18 @@ class EpochRecorder:
 
         A bag past the checkpoint that an interrupted run finished is replaced (os.replace)
         when this one commits: until then a reader finds the old one, never a torn file.
+        A topic given again is registered once, as first given.  With the topics of the last
+        epoch, the schema and channel records are its bytes (:class:`~cpi2_ros.bags.BagLayout`).
         """
+        topics = list(topics)
+        if self._layout is None or not self._layout.matches(topics):
+            self._layout = BagLayout(topics)
         bag = EpochBagWriter(
-            bag_path(self.out, epoch),
+            self._bags_dir / bag_name(epoch),
             {"epoch": epoch, **self.metadata},
             overwrite=epoch in self.replace_bags,
+            layout=self._layout,
         )
-        for name, typ, qos in topics:
-            if name not in bag.topics:
-                bag.add_topic(name, typ, qos)
         self.bags[epoch] = bag
 
     def write(self, epoch: int, records: Sequence[tuple[str, bytes, int]]) -> None:

@@ -40,9 +40,14 @@ def resolve_under(root: Path, relative: str | os.PathLike) -> Path:
     return path
 
 
+def bag_name(epoch: int) -> str:
+    """``epoch_NNNN.mcap``, the file name of epoch ``epoch``'s bag."""
+    return f"epoch_{epoch:04d}.mcap"
+
+
 def bag_path(out: Path, epoch: int) -> Path:
     """``OUT/bags/epoch_NNNN.mcap``."""
-    return resolve_under(out, f"bags/epoch_{epoch:04d}.mcap")
+    return resolve_under(out, f"bags/{bag_name(epoch)}")
 
 
 def atomic_write_json(path: Path, data: Any, indent: int | None = 1) -> None:

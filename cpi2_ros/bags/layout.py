@@ -1,0 +1,353 @@
+"""What every epoch bag of a run shares, as bytes: :class:`BagLayout`.
+
+Every bag of a run starts with the same header and registers the same topics: the schema and
+channel records (in the first chunk and again in the summary), the offered QoS texts, the type
+hashes and the topics' blocks of the rosbag2 ``metadata.yaml`` are the same in each.  Built
+field by field with mcap's ``Writer`` they were most of an epoch's bag open and finish.  A
+:class:`BagLayout` builds them once; :class:`~cpi2_ros.bags.EpochBagWriter` given one
+(``layout=``) writes them as bytes (:meth:`BagLayout.start`), and its summary, metadata records
+and footer with :func:`finish` and :func:`add_metadata`, filling in only what differs per
+epoch: the metadata, statistics, indexes, offsets and CRC.
+
+The file is byte for byte the one mcap's own calls write (``add_topic`` for each topic,
+``add_metadata``, ``finish``; tests compare them).  The messages still go through mcap's
+``Writer``, whose state these functions read and update: mcap 1.x keeps it in private
+attributes, read here (:func:`writer_state`) and nowhere else.  With an mcap that keeps them
+elsewhere :func:`writer_state` is None and the writer takes mcap's calls.
+"""
+
+from __future__ import annotations
+
+import copy
+import struct
+import zlib
+from collections import OrderedDict
+from collections.abc import Iterable, Mapping
+from typing import Any
+
+from mcap.data_stream import RecordBuilder
+from mcap.opcode import Opcode
+from mcap.records import Channel, MetadataIndex, Schema
+from mcap.writer import IndexType
+
+from msg_helpers.schema import type_name_of
+
+from .rosbag2 import channel_metadata, schema_record
+
+__all__ = ['BagLayout', 'add_metadata', 'finish', 'writer_state']
+
+MCAP_MAGIC = bytes((137, 77, 67, 65, 80, 48, 13, 10))
+_U32 = struct.Struct('<I')
+_RECORD_HEAD = struct.Struct('<BQ')
+_STATISTICS = struct.Struct('<BQQHIIIIQQI')
+_COUNT = struct.Struct('<HQ')
+_SUMMARY_OFFSET = struct.Struct('<BQBQQ')
+_DATA_END = struct.Struct('<BQI')
+_FOOTER = struct.Struct('<BQQQI')
+_FOOTER_FIELDS = struct.Struct('<BQQQ')  # what the summary CRC covers of the footer
+
+
+def _text(value: str) -> bytes:
+    data = value.encode()
+    return _U32.pack(len(data)) + data
+
+
+def _string_map(data: Mapping[str, str]) -> bytes:
+    body = b''.join(_text(k) + _text(v) for k, v in data.items())
+    return _U32.pack(len(body)) + body
+
+
+def _record(opcode: int, body: bytes) -> bytes:
+    return _RECORD_HEAD.pack(opcode, len(body)) + body
+
+
+def schema_bytes(schema: Schema) -> bytes:
+    """Return an MCAP Schema record, as ``Schema.write`` writes it."""
+    body = (
+        struct.pack('<H', schema.id)
+        + _text(schema.name)
+        + _text(schema.encoding)
+        + _U32.pack(len(schema.data))
+        + schema.data
+    )
+    return _record(Opcode.SCHEMA, body)
+
+
+def channel_bytes(channel: Channel) -> bytes:
+    """Return an MCAP Channel record, as ``Channel.write`` writes it."""
+    body = (
+        struct.pack('<HH', channel.id, channel.schema_id)
+        + _text(channel.topic)
+        + _text(channel.message_encoding)
+        + _string_map(channel.metadata)
+    )
+    return _record(Opcode.CHANNEL, body)
+
+
+def metadata_bytes(name: str, data: Mapping[str, str]) -> bytes:
+    """Return an MCAP Metadata record, as ``Metadata.write`` writes it."""
+    return _record(Opcode.METADATA, _text(name) + _string_map(data))
+
+
+def header_bytes(profile: str, library: str) -> bytes:
+    """Return the magic and the Header record that ``Writer.start`` writes."""
+    return MCAP_MAGIC + _record(Opcode.HEADER, _text(profile) + _text(library))
+
+
+def _frozen(qos):
+    """Return what a later call's QoS is compared with (a copy of a mutable container)."""
+    return copy.deepcopy(qos) if isinstance(qos, (Mapping, list)) else qos
+
+
+class BagLayout:
+    """The records every bag of a run registers, built once for its topics.
+
+    Parameters
+    ----------
+    topics : iterable of (str, str or message class, QoS)
+        ``(topic, type, offered QoS)`` in the order :meth:`EpochBagWriter.add_topic
+        <cpi2_ros.bags.EpochBagWriter.add_topic>` would register them; a topic given again
+        is left out (the first one is registered).
+
+    Raises
+    ------
+    ValueError
+        For an empty topic name or an invalid QoS.
+    msg_helpers.schema.SchemaNotFoundError
+        If a type's ``.msg`` definitions are not installed.
+
+    Notes
+    -----
+    :meth:`matches` compares later topics with these: by value, and an rclpy QoS profile
+    also by identity, so a profile changed in place after the layout was built is not seen.
+    """
+
+    def __init__(self, topics: Iterable[tuple[str, Any, Any]]):
+        self.given = [(name, typ, _frozen(qos)) for name, typ, qos in topics]
+        #: ``(topic, type, QoS)`` as registered: the first of each topic
+        self.registered: list[tuple[str, Any, Any]] = []
+        self.entries: list[tuple[str, str, int, list, str, str]] = []
+        self.schemas: OrderedDict[int, Schema] = OrderedDict()
+        self.channels: OrderedDict[int, Channel] = OrderedDict()
+        chunk, schema_ids = [], {}
+        for name, typ, qos in self.given:
+            if not isinstance(name, str) or not name:
+                raise ValueError(f'topic must be a non-empty str, got {name!r}')
+            if any(name == r[0] for r in self.registered):
+                continue
+            self.registered.append((name, typ, qos))
+            type_name = typ if isinstance(typ, str) else type_name_of(typ)
+            profiles, metadata = channel_metadata(type_name, qos)
+            schema_id = schema_ids.get(type_name)
+            if schema_id is None:
+                schema_name, encoding, data = schema_record(type_name)
+                schema_id = schema_ids[type_name] = len(self.schemas) + 1
+                schema = Schema(id=schema_id, data=data, encoding=encoding, name=schema_name)
+                self.schemas[schema_id] = schema
+                chunk.append(schema_bytes(schema))
+            channel_id = len(self.channels) + 1
+            channel = Channel(
+                id=channel_id,
+                topic=name,
+                message_encoding='cdr',
+                schema_id=schema_id,
+                metadata=metadata,
+            )
+            self.channels[channel_id] = channel
+            chunk.append(channel_bytes(channel))
+            self.entries.append(
+                (
+                    name,
+                    type_name,
+                    channel_id,
+                    profiles,
+                    metadata['offered_qos_profiles'],
+                    metadata['topic_type_hash'],
+                )
+            )
+        #: the records as the first chunk holds them, in registration order
+        self.chunk_records = b''.join(chunk)
+        self.summary_schemas = b''.join(schema_bytes(s) for s in self.schemas.values())
+        self.summary_channels = b''.join(channel_bytes(c) for c in self.channels.values())
+        self.schema_ids = schema_ids
+        self._headers: dict[tuple[str, str], bytes] = {}
+
+    def matches(self, topics) -> bool:
+        """Return True if ``topics`` are those the layout was built from, in the same order."""
+        given = self.given
+        if len(topics) != len(given):
+            return False
+        for (name, typ, qos), (g_name, g_typ, g_qos) in zip(topics, given):
+            if name != g_name or typ != g_typ or not (qos is g_qos or qos == g_qos):
+                return False
+        return True
+
+    def start(self, state: _WriterState, profile: str, library: str) -> bool:
+        """Start a new writer (:func:`writer_state`'s ``state``) with the layout's topics.
+
+        What ``Writer.start(profile, library)`` and registering each topic do: the header goes
+        to the stream, the schema and channel records into the first chunk.  Returns False,
+        having done nothing, if the writer has registered anything already.
+        """
+        if state.schemas or state.channels or state.builder.count:
+            return False
+        header = self._headers.get((profile, library))
+        if header is None:
+            header = self._headers[(profile, library)] = header_bytes(profile, library)
+        state.stream.write(header)
+        state.schemas.update(self.schemas)
+        state.channels.update(self.channels)
+        state.stats.schema_count += len(self.schemas)
+        state.stats.channel_count += len(self.channels)
+        state.builder.record_writer.write(self.chunk_records)
+        return True
+
+
+class _WriterState:
+    """The parts of an mcap 1.x ``Writer`` that :class:`BagLayout` and :func:`finish` use."""
+
+    __slots__ = (
+        'writer',
+        'stream',
+        'flush',
+        'finalize_chunk',
+        'builder',
+        'schemas',
+        'channels',
+        'stats',
+        'chunk_indexes',
+        'attachment_indexes',
+        'metadata_indexes',
+        'index_types',
+        'data_crc',
+    )
+
+
+def writer_state(writer) -> _WriterState | None:
+    """Return the private state of an mcap ``Writer`` made as EpochBagWriter makes it, or None.
+
+    None if an attribute is missing, or the writer was made with other options than the ones
+    :func:`finish` writes the summary of (repeated schemas and channels, statistics, summary
+    offsets, chunks, summary CRC, no data CRC).
+    """
+    s = _WriterState()
+    try:
+        s.writer = writer
+        s.stream = writer._Writer__stream
+        s.flush = writer._Writer__flush
+        s.finalize_chunk = writer._Writer__finalize_chunk
+        s.builder = writer._Writer__chunk_builder
+        s.schemas = writer._Writer__schemas
+        s.channels = writer._Writer__channels
+        s.stats = writer._Writer__statistics
+        s.chunk_indexes = writer._Writer__chunk_indices
+        s.attachment_indexes = writer._Writer__attachment_indexes
+        s.metadata_indexes = writer._Writer__metadata_indexes
+        s.index_types = writer._Writer__index_types
+        s.data_crc = writer._Writer__data_section_crc
+        usual = (
+            writer._Writer__repeat_schemas
+            and writer._Writer__repeat_channels
+            and writer._Writer__use_statistics
+            and writer._Writer__use_summary_offsets
+            and writer._Writer__enable_crcs
+            and not writer._Writer__enable_data_crcs
+            and not writer._Writer__should_close
+            and s.builder is not None
+        )
+        s.builder.count, s.builder.record_writer.write  # noqa: B018
+    except AttributeError:
+        return None
+    return s if usual else None
+
+
+def add_metadata(state: _WriterState, name: str, data: Mapping[str, str]) -> None:
+    """Write a Metadata record as ``Writer.add_metadata(name, data)`` does.
+
+    ``state`` is :func:`writer_state`'s.
+    """
+    state.flush()
+    offset = state.stream.tell()
+    state.stats.metadata_count += 1
+    record = metadata_bytes(name, data)
+    state.stream.write(record)
+    if state.index_types & IndexType.METADATA:
+        state.metadata_indexes.append(MetadataIndex(offset=offset, length=len(record), name=name))
+
+
+def _index_bytes(records) -> bytes:
+    builder = RecordBuilder()
+    for record in records:
+        record.write(builder)
+    return builder.end()
+
+
+def _metadata_index_bytes(index: MetadataIndex) -> bytes:
+    return _record(
+        Opcode.METADATA_INDEX, struct.pack('<QQ', index.offset, index.length) + _text(index.name)
+    )
+
+
+def finish(state: _WriterState, layout: BagLayout) -> bool:
+    """Write the last chunk, the summary and the footer as ``Writer.finish()`` does.
+
+    ``state`` is :func:`writer_state`'s.  The schema and channel groups are ``layout``'s
+    bytes.  Returns False, having done nothing, if the writer registered other schemas or
+    channels than ``layout``'s: then call ``Writer.finish()``.
+    """
+    if len(state.schemas) != len(layout.schemas) or len(state.channels) != len(layout.channels):
+        return False
+    state.finalize_chunk()
+    state.flush()
+    stream = state.stream
+    stream.write(_DATA_END.pack(Opcode.DATA_END, 4, state.data_crc))
+    summary_start = stream.tell()
+    stats = state.stats
+    counts = stats.channel_message_counts
+    groups = [
+        (Opcode.SCHEMA, layout.summary_schemas),
+        (Opcode.CHANNEL, layout.summary_channels),
+        (
+            Opcode.STATISTICS,
+            _STATISTICS.pack(
+                Opcode.STATISTICS,
+                46 + 10 * len(counts),
+                stats.message_count,
+                stats.schema_count,
+                stats.channel_count,
+                stats.attachment_count,
+                stats.metadata_count,
+                stats.chunk_count,
+                stats.message_start_time,
+                stats.message_end_time,
+                10 * len(counts),
+            )
+            + b''.join(_COUNT.pack(cid, n) for cid, n in counts.items()),
+        ),
+    ]
+    if state.index_types & IndexType.CHUNK:
+        groups.append((Opcode.CHUNK_INDEX, _index_bytes(state.chunk_indexes)))
+    if state.index_types & IndexType.ATTACHMENT:
+        groups.append((Opcode.ATTACHMENT_INDEX, _index_bytes(state.attachment_indexes)))
+    if state.index_types & IndexType.METADATA:
+        groups.append(
+            (
+                Opcode.METADATA_INDEX,
+                b''.join(_metadata_index_bytes(i) for i in state.metadata_indexes),
+            )
+        )
+    parts, offsets, at = [], [], summary_start
+    for opcode, data in groups:
+        parts.append(data)
+        offsets.append(_SUMMARY_OFFSET.pack(Opcode.SUMMARY_OFFSET, 17, opcode, at, len(data)))
+        at += len(data)
+    summary_offset_start = at
+    summary = b''.join(parts + offsets)
+    crc = zlib.crc32(
+        _FOOTER_FIELDS.pack(Opcode.FOOTER, 20, summary_start, summary_offset_start),
+        zlib.crc32(summary),
+    )
+    stream.write(summary)
+    stream.write(_FOOTER.pack(Opcode.FOOTER, 20, summary_start, summary_offset_start, crc))
+    stream.write(MCAP_MAGIC)
+    return True

@@ -1,0 +1,195 @@
+"""A run's bags written from a BagLayout's prepared bytes are the files mcap's calls write.
+
+The reference is EpochBagWriter without a layout: ``add_topic`` per topic and mcap's
+``Writer`` for the header, records, summary and footer.  The same content goes through both
+and the files are compared byte for byte; rosbags and mcap read the fast path's files.
+"""
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+from mcap.reader import make_reader
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+
+from cpi2_ros.bags import BagLayout, EpochBagWriter, bag_summary, read_raw
+from cpi2_ros.bags.layout import writer_state
+from cpi2_ros.graph.recorder import EpochRecorder
+from cpi2_ros.ros.learner_files import LEARNER_TOPICS, WORKER_TOPICS
+
+RELIABLE = QoSProfile(depth=50, reliability=ReliabilityPolicy.RELIABLE)
+LATCHED = QoSProfile(
+    depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL
+)
+
+
+def _topics(steps: bool) -> list:
+    """Return the learner's topics for two workers (with or without the per-step ones)."""
+    out = []
+    for w in (0, 1):
+        out += [
+            (f"/worker_{w}/{key}", typ, qos)
+            for key, typ, qos in WORKER_TOPICS
+            if steps or key in ("policy", "start", "done")
+        ]
+    return out + [(f"/{name}", typ, qos) for name, typ, qos in LEARNER_TOPICS]
+
+
+def _epoch_records(topics, epoch: int, rollouts: int = 6) -> list[list[tuple[str, bytes, int]]]:
+    """Per rollout: a message on every topic, at times that overlap between the workers."""
+    rng = np.random.default_rng(epoch)
+    out = []
+    for r in range(rollouts):
+        t0 = 1_000_000 * (epoch * 100 + r // 2 * 7 + r % 2 * 3)
+        out.append(
+            [
+                (name, rng.bytes(int(rng.integers(4, 3000))), t0 + 10_000 * i)
+                for i, (name, _, _) in enumerate(topics)
+                if name.startswith(f"/worker_{r % 2}/") or r == rollouts - 1
+            ]
+        )
+    return out
+
+
+def _write(path, topics, epoch, layout, indexed, abort=False) -> Path:
+    bag = EpochBagWriter(
+        path, {"epoch": epoch, "task": "t"}, overwrite=True, indexed=indexed, layout=layout
+    )
+    assert bag._layout is layout  # the prepared bytes, or mcap's calls without a layout
+    if layout is None:
+        for name, typ, qos in topics:
+            if name not in bag.topics:
+                bag.add_topic(name, typ, qos)
+    for records in _epoch_records(topics, epoch):
+        bag.write_many(records)
+        bag.flush()
+    bag.add_metadata("extra", {"k": "v", "n": 3})
+    bag.update_metadata({"noiseless_cost": 1.25, "rollout_costs": [0.5] * 6})
+    if abort:
+        return bag.abort(RuntimeError("stopped"))
+    return bag.finish()()
+
+
+@pytest.mark.parametrize("indexed", [False, True])
+@pytest.mark.parametrize("steps", [False, True])
+def test_layout_bags_equal_the_reference_bags(tmp_path, indexed, steps):
+    topics = _topics(steps)
+    layout = BagLayout(topics)
+    for epoch in range(3):
+        fast = _write(
+            tmp_path / "fast" / f"epoch_{epoch:04d}.mcap", topics, epoch, layout, indexed
+        )
+        ref = _write(tmp_path / "ref" / f"epoch_{epoch:04d}.mcap", topics, epoch, None, indexed)
+        assert fast.read_bytes() == ref.read_bytes()
+        assert bag_summary(fast)["complete"]
+
+
+def test_aborted_and_empty_layout_bags_equal_the_reference(tmp_path):
+    topics = _topics(False)
+    layout = BagLayout(topics)
+    fast = _write(tmp_path / "a" / "epoch_0000.mcap", topics, 0, layout, False, abort=True)
+    ref = _write(tmp_path / "b" / "epoch_0000.mcap", topics, 0, None, False, abort=True)
+    assert fast.read_bytes() == ref.read_bytes()
+    paths = []
+    for folder, lay in (("c", layout), ("d", None)):
+        bag = EpochBagWriter(tmp_path / folder / "epoch_0001.mcap", {"epoch": 1}, layout=lay)
+        if lay is None:
+            for name, typ, qos in topics:
+                bag.add_topic(name, typ, qos)
+        paths.append(bag.close())
+    assert paths[0].read_bytes() == paths[1].read_bytes()
+    assert sorted(bag_summary(paths[0])["topics"]) == sorted(name for name, _, _ in topics)
+
+
+def test_topic_added_after_the_layout_falls_back_to_mcap(tmp_path):
+    topics = _topics(False)
+    extra = ("/extra", "std_msgs/msg/Float64", "reliable")
+    paths = []
+    for folder, lay in (("a", BagLayout(topics)), ("b", None)):
+        bag = EpochBagWriter(tmp_path / folder / "epoch_0000.mcap", {"epoch": 0}, layout=lay)
+        for name, typ, qos in ([] if lay else topics) + [extra]:
+            bag.add_topic(name, typ, qos)
+        bag.write("/extra", b"\x00\x01\x00\x00" + bytes(8), 5)
+        bag.write(topics[0][0], b"abc", 3)
+        paths.append(bag.close())
+    assert paths[0].read_bytes() == paths[1].read_bytes()
+
+
+def test_a_repeated_topic_is_registered_once_as_first_given():
+    layout = BagLayout(
+        [("/a", "std_msgs/msg/Float64", "reliable"), ("/a", "std_msgs/msg/String", "best_effort")]
+    )
+    assert [(e[0], e[1]) for e in layout.entries] == [("/a", "std_msgs/msg/Float64")]
+    assert len(layout.schemas) == len(layout.channels) == 1
+
+
+def test_layout_matches_the_same_topics_only():
+    topics = [
+        ("/a", "std_msgs/msg/Float64", {"depth": 3}),
+        ("/b", "std_msgs/msg/Float64", RELIABLE),
+    ]
+    layout = BagLayout(topics)
+    assert layout.matches(list(topics))
+    assert layout.matches([("/a", "std_msgs/msg/Float64", {"depth": 3}), topics[1]])
+    topics[0][2]["depth"] = 4  # a QoS dict changed in place is another QoS
+    assert not layout.matches(topics)
+    assert not layout.matches(topics[1:])
+    assert not layout.matches([topics[0], ("/b", "std_msgs/msg/Float64", LATCHED)])
+
+
+def test_writer_state_refuses_other_writer_options(tmp_path):
+    from mcap.writer import Writer
+
+    with open(tmp_path / "x.mcap", "wb") as fh:
+        assert writer_state(Writer(fh)) is not None
+        assert writer_state(Writer(fh, use_statistics=False)) is None
+        assert writer_state(Writer(fh, enable_data_crcs=True)) is None
+        assert writer_state(object()) is None
+
+
+def _run_bags(out: Path, epochs, replace=()) -> dict[int, bytes]:
+    topics = _topics(False)
+    rec = EpochRecorder(out, {"algorithm": "cpi2", "seed": 0})
+    rec.replace_bags = set(replace)
+    for epoch in epochs:
+        rec.open(epoch, topics)
+        *rollouts, last = _epoch_records(topics, epoch)
+        for records in rollouts:
+            rec.write(epoch, records)
+        rec.finish(epoch, last, {"noiseless_cost": 0.5 + epoch}, f"{epoch}\n", f"{epoch}")
+    rec.close()
+    return {e: (out / "bags" / f"epoch_{e:04d}.mcap").read_bytes() for e in epochs}
+
+
+def test_recorder_bags_equal_the_reference_and_resume_replaces_them(tmp_path, monkeypatch):
+    fast = _run_bags(tmp_path / "fast", range(3))
+    resumed = _run_bags(tmp_path / "fast", [1, 2], replace=[1, 2])  # overwrite, as a resume
+    monkeypatch.setattr(BagLayout, "start", lambda *args: False)  # mcap's calls
+    ref = _run_bags(tmp_path / "ref", range(3))
+    assert fast == ref
+    assert resumed == {e: ref[e] for e in (1, 2)}
+
+
+def test_layout_bags_read_with_rosbags_and_mcap(tmp_path):
+    from rosbags.highlevel import AnyReader
+
+    topics = _topics(True)
+    path = _write(tmp_path / "epoch_0000.mcap", topics, 0, BagLayout(topics), False)
+    written = sorted(
+        (t, name, data) for records in _epoch_records(topics, 0) for name, data, t in records
+    )
+    with open(path, "rb") as fh:
+        reader = make_reader(fh)
+        got = [(m.log_time, c.topic, m.data) for _, c, m in reader.iter_messages()]
+        assert reader.get_summary().statistics.message_count == len(written)
+    assert sorted(got) == written
+    assert sorted((t, name, bytes(d)) for name, _, t, d in read_raw(path)) == written
+    with AnyReader([path]) as reader:
+        seen = sorted(
+            (t, c.topic, bytes(raw))
+            for c, t, raw in reader.messages(connections=reader.connections)
+        )
+        assert {c.topic: c.msgtype for c in reader.connections} == {
+            name: typ for name, typ, _ in topics
+        }
+    assert seen == written
