@@ -5,10 +5,14 @@ The reference is EpochBagWriter without a layout: ``add_topic`` per topic and mc
 and the files are compared byte for byte; rosbags and mcap read the fast path's files.
 """
 
+import json
 from pathlib import Path
 
 import numpy as np
 import pytest
+import yaml
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 from mcap.reader import make_reader
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 
@@ -193,3 +197,44 @@ def test_layout_bags_read_with_rosbags_and_mcap(tmp_path):
             name: typ for name, typ, _ in topics
         }
     assert seen == written
+
+
+_SCALARS = st.one_of(
+    st.sampled_from(["", "y", "true", "False", "NULL", "~", "on", "007", "-0", "1e-05", "é"]),
+    st.from_regex(r"-?[0-9]{1,4}(\.[0-9]{1,4})?", fullmatch=True),
+    st.from_regex(r"[A-Za-z_][A-Za-z0-9_]{0,70}", fullmatch=True),
+    st.lists(st.floats(allow_nan=False), max_size=9).map(json.dumps),
+    st.text(max_size=90),
+)
+
+
+@settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(
+    custom=st.dictionaries(st.one_of(_SCALARS, st.sampled_from(["epoch", "seed"])), _SCALARS),
+    name=st.one_of(st.just("epoch_0001.mcap"), st.text(max_size=20).map(lambda s: s + ".mcap")),
+    distro=st.sampled_from(["kilted", "jazzy", "yes", "2"]),
+)
+def test_formatted_rosbag2_metadata_equals_the_dump(custom, name, distro):
+    """The document's keys after the topics, formatted by hand, are what yaml.dump writes."""
+    from cpi2_ros.bags.rosbag2 import _YAML_DUMPER, bag_info, serialized_metadata
+
+    info = bag_info(name, (), 3, 10, 25, custom)
+    info["ros_distro"] = distro
+    plain = yaml.dump(info, Dumper=_YAML_DUMPER, default_flow_style=False, sort_keys=False)
+    assert serialized_metadata(info, ()) == plain.strip()
+
+
+def test_learner_metadata_is_formatted_with_one_dump(monkeypatch):
+    from cpi2_ros.bags import rosbag2
+
+    custom = {"epoch": "12", "algorithm": "cpi2", "task": "via_point", "seed": "0"}
+    custom |= {"noiseless_cost": "0.25", "task_achieved": "false", "rollouts_used": "72"}
+    custom["rollout_costs"] = json.dumps([0.123456789] * 6)
+    info = rosbag2.bag_info("epoch_0012.mcap", (), 21, 5, 90, custom)
+    rosbag2._tail_yaml(info)  # the ros_distro line is dumped once per process
+    dumps = []
+    monkeypatch.setattr(
+        rosbag2, "_yaml_block", lambda d, f=rosbag2._yaml_block: dumps.append(d) or f(d)
+    )
+    assert rosbag2._tail_yaml(info) is not None
+    assert dumps == [{"custom_data": {"rollout_costs": custom["rollout_costs"]}}]

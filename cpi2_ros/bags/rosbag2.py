@@ -18,6 +18,7 @@ Nothing here touches a file or imports rclpy; rclpy QoS profiles are read by att
 from __future__ import annotations
 
 import os
+import re
 from collections.abc import Mapping, Sequence
 from typing import Any
 
@@ -411,6 +412,100 @@ def _head_yaml(info: Mapping[str, Any]) -> str | None:
     )
 
 
+_TAIL_KEYS = (
+    'compression_format',
+    'compression_mode',
+    'relative_file_paths',
+    'files',
+    'custom_data',
+    'ros_distro',
+)
+_FILE_KEYS = ['path', 'starting_time', 'duration', 'message_count']
+# Scalars yaml.dump writes as they are: a letter or underscore first (no number, timestamp or
+# indicator starts so), and no word that YAML 1.1 resolves to a bool or null; those words and
+# plain decimal numbers it writes single-quoted (they would read back as bools or numbers).
+_PLAIN = re.compile(r'[A-Za-z_][A-Za-z0-9_]{0,63}')
+_QUOTED = re.compile(r'-?(?:0|[1-9][0-9]{0,30})(?:\.[0-9]{1,30})?')
+_FILE_NAME = re.compile(r'[A-Za-z_][A-Za-z0-9_]{0,63}\.mcap')
+_BOOL_NULL = frozenset(
+    'yes Yes YES no No NO true True TRUE false False FALSE on On ON off Off OFF '
+    'null Null NULL'.split()
+)
+_DISTRO_YAML: dict[str, str] = {}
+
+
+def _scalar_yaml(value) -> str | None:
+    """Return ``value`` as yaml.dump writes a str in a block mapping, or None if not so simple."""
+    if type(value) is not str:
+        return None
+    if value in _BOOL_NULL or (not value) or _QUOTED.fullmatch(value):
+        return f"'{value}'"
+    return value if _PLAIN.fullmatch(value) else None
+
+
+def _custom_yaml(custom: Mapping[str, str]) -> str:
+    """Return the ``custom_data`` block as yaml.dump writes it.
+
+    Simple keys and values are formatted here; one pair that is not (the learner's list of
+    rollout costs, which yaml folds at 80 columns) is dumped alone, more are dumped together.
+    """
+    if not custom:
+        return 'custom_data: {}\n'
+    lines, dumped = ['custom_data:\n'], False
+    for key, value in custom.items():
+        v = _scalar_yaml(value)
+        if v is None or _scalar_yaml(key) != key:
+            if dumped:
+                return _yaml_block({'custom_data': dict(custom)})
+            dumped = True
+            lines.append(_yaml_block({'custom_data': {key: value}})[len('custom_data:\n') :])
+        else:
+            lines.append(f'  {key}: {v}\n')
+    return ''.join(lines)
+
+
+def _tail_yaml(info: Mapping[str, Any]) -> str | None:
+    """Return the YAML of the keys after the topics, as ``yaml.dump`` writes them, or None.
+
+    The same shape in every bag: the file name, times, counts and ``custom_data`` are filled
+    in (:func:`_custom_yaml`); None for anything else, which is dumped.
+    """
+    names, files = info['relative_file_paths'], info['files']
+    if (
+        info['compression_format'] != ''
+        or info['compression_mode'] != ''
+        or type(names) is not list
+        or len(names) != 1
+        or type(files) is not list
+        or len(files) != 1
+        or list(files[0]) != _FILE_KEYS
+        or files[0]['path'] != names[0]
+        or type(names[0]) is not str
+        or not _FILE_NAME.fullmatch(names[0])
+        or list(files[0]['starting_time']) != ['nanoseconds_since_epoch']
+        or list(files[0]['duration']) != ['nanoseconds']
+        or type(info['ros_distro']) is not str
+        or not isinstance(info['custom_data'], Mapping)
+    ):
+        return None
+    f = files[0]
+    start, duration = f['starting_time']['nanoseconds_since_epoch'], f['duration']['nanoseconds']
+    if any(type(n) is not int for n in (start, duration, f['message_count'])):
+        return None
+    distro = _DISTRO_YAML.get(info['ros_distro'])
+    if distro is None:
+        distro = _DISTRO_YAML.setdefault(
+            info['ros_distro'], _yaml_block({'ros_distro': info['ros_distro']})
+        )
+    return (
+        f"compression_format: ''\ncompression_mode: ''\nrelative_file_paths:\n- {names[0]}\n"
+        f'files:\n- path: {names[0]}\n  starting_time:\n    nanoseconds_since_epoch: {start}\n'
+        f"  duration:\n    nanoseconds: {duration}\n  message_count: {f['message_count']}\n"
+        + _custom_yaml(info['custom_data'])
+        + distro
+    )
+
+
 def serialized_metadata(info: Mapping[str, Any], topics: Sequence) -> str:
     """``yaml.dump`` of :func:`bag_info` ``info``, with each topic's block dumped once per process.
 
@@ -424,7 +519,9 @@ def serialized_metadata(info: Mapping[str, Any], topics: Sequence) -> str:
     head = _head_yaml(info) if keys[:cut] == list(_HEAD_KEYS) else None
     if head is None:
         head = _yaml_block({k: info[k] for k in keys[:cut]})
-    tail = _yaml_block({k: info[k] for k in keys[cut + 1 :]})
+    tail = _tail_yaml(info) if keys[cut + 1 :] == list(_TAIL_KEYS) else None
+    if tail is None:
+        tail = _yaml_block({k: info[k] for k in keys[cut + 1 :]})
     blocks = ''.join(f'{_topic_yaml(t)}  message_count: {t.count}\n' for t in topics)
     return (
         head + 'topics_with_message_count:' + ('\n' + blocks if blocks else ' []\n') + tail
