@@ -238,3 +238,31 @@ def test_learner_metadata_is_formatted_with_one_dump(monkeypatch):
     )
     assert rosbag2._tail_yaml(info) is not None
     assert dumps == [{"custom_data": {"rollout_costs": custom["rollout_costs"]}}]
+
+
+@pytest.mark.parametrize("indexed", [False, True])
+def test_layout_bags_equal_mcap_writing_to_the_file_itself(tmp_path, monkeypatch, indexed):
+    """The reference without FileStream too: mcap's Writer on the BufferedWriter."""
+    from cpi2_ros.bags import layout
+
+    topics = _topics(True)
+    fast = _write(tmp_path / "a" / "epoch_0001.mcap", topics, 1, BagLayout(topics), indexed)
+    monkeypatch.setattr(layout, "FileStream", lambda fh, limit=0: fh)
+    ref = _write(tmp_path / "b" / "epoch_0001.mcap", topics, 1, None, indexed)
+    assert fast.read_bytes() == ref.read_bytes()
+
+
+def test_file_stream_counts_holds_and_writes(tmp_path):
+    from cpi2_ros.bags.layout import FileStream
+
+    with open(tmp_path / "f", "wb") as fh:
+        s = FileStream(fh, limit=10)
+        s.write(b"abc")
+        s.write(bytearray(b"de"))
+        assert s.tell() == 5 and fh.tell() == 0  # held
+        s.write(b"0123456789")  # past the limit: handed to the file
+        assert fh.tell() == 15
+        s.write(b"xy")
+        s.flush()
+        assert s.tell() == 17
+        assert (tmp_path / "f").read_bytes() == b"abcde0123456789xy"

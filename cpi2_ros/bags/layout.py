@@ -34,7 +34,7 @@ from msg_helpers.schema import type_name_of
 
 from .rosbag2 import channel_metadata, schema_record
 
-__all__ = ['BagLayout', 'add_metadata', 'finish', 'writer_state']
+__all__ = ['BagLayout', 'FileStream', 'add_metadata', 'finish', 'writer_state']
 
 MCAP_MAGIC = bytes((137, 77, 67, 65, 80, 48, 13, 10))
 _U32 = struct.Struct('<I')
@@ -201,6 +201,55 @@ class BagLayout:
         state.stats.channel_count += len(self.channels)
         state.builder.record_writer.write(self.chunk_records)
         return True
+
+
+class FileStream:
+    """The file as mcap's ``Writer`` writes it: bytes held and written to ``fh`` in one call.
+
+    The position is counted (``BufferedWriter.tell`` asks the file, an lseek, and mcap asks
+    for it around every record), and what is written waits until :meth:`flush` or until
+    ``limit`` bytes are held, as a ``BufferedWriter`` with that buffer would.
+
+    Parameters
+    ----------
+    fh : binary file
+        Opened for writing, at its start.
+    limit : int, optional
+        Bytes held before they go to ``fh`` without a :meth:`flush`.
+    """
+
+    __slots__ = ('fh', 'limit', 'pos', '_held', '_size')
+
+    def __init__(self, fh, limit: int = 8192):
+        self.fh, self.limit, self.pos = fh, limit, 0
+        self._held: list[bytes] = []
+        self._size = 0
+
+    def write(self, data) -> int:
+        """Take ``data`` (bytes-like; copied unless bytes)."""
+        data = data if type(data) is bytes else bytes(data)
+        self._held.append(data)
+        n = len(data)
+        self.pos += n
+        self._size += n
+        if self._size >= self.limit:
+            self.drain()
+        return n
+
+    def tell(self) -> int:
+        """Return the bytes written so far."""
+        return self.pos
+
+    def drain(self) -> None:
+        """Hand what is held to ``fh`` (its buffer, or the file)."""
+        if self._held:
+            held, self._held, self._size = self._held, [], 0
+            self.fh.write(held[0] if len(held) == 1 else b''.join(held))
+
+    def flush(self) -> None:
+        """Write what is held to the file."""
+        self.drain()
+        self.fh.flush()
 
 
 class _WriterState:

@@ -46,6 +46,7 @@ writer, kept beside their one caller); it stays whole rather than be split.
 
 from __future__ import annotations
 
+import io
 import json
 import os
 import struct
@@ -322,9 +323,12 @@ class EpochBagWriter:
         self._state = 'open'
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._fh = open(self.partial_path, 'wb')  # noqa: SIM115 - closed in close()/abort()
+        # indexed, a chunk reaches the file as it is written, as through a BufferedWriter;
+        # unindexed, nothing is written between flush() calls but the finish, in one write
+        self._stream = _layout.FileStream(self._fh, io.DEFAULT_BUFFER_SIZE if indexed else 1 << 22)
         try:
             self._writer = McapWriter(
-                self._fh,
+                self._stream,
                 chunk_size=chunk_size,
                 compression=compressions[compression],
                 index_types=IndexType.ALL if indexed else _UNINDEXED,
@@ -650,7 +654,7 @@ class EpochBagWriter:
             flush = getattr(self._writer, 'flush', None)
             if flush is not None:  # mcap >= 1.3
                 flush()
-            self._fh.flush()
+            self._stream.flush()
             if fsync:
                 os.fsync(self._fh.fileno())
 
@@ -684,9 +688,17 @@ class EpochBagWriter:
             if self._fast is None or not _layout.finish(self._fast, self._layout):
                 self._writer.finish()
         finally:
-            self._fh.flush()
+            self._stream.flush()
             if sync:
                 self._sync_and_close()
+
+    def _close_file(self) -> None:
+        """Close the file after an error, with what was written to it so far."""
+        if not self._fh.closed:
+            try:
+                self._stream.drain()
+            finally:
+                self._fh.close()
 
     def _sync_and_close(self) -> None:
         try:
@@ -742,8 +754,7 @@ class EpochBagWriter:
                 )
             except BaseException:
                 self._state = 'aborted'
-                if not self._fh.closed:
-                    self._fh.close()
+                self._close_file()
                 raise
 
         def commit() -> Path:
@@ -753,8 +764,7 @@ class EpochBagWriter:
                     self._publish()
                 except BaseException:
                     self._state = 'aborted'
-                    if not self._fh.closed:
-                        self._fh.close()
+                    self._close_file()
                     raise
                 self._state = 'closed'
                 return self.path
@@ -820,15 +830,13 @@ class EpochBagWriter:
                     {'complete': 'false', 'error': reason, 'message_count': str(self._count)}
                 )
             except Exception:  # noqa: BLE001 - keep the original error; file is best effort
-                if not self._fh.closed:
-                    self._fh.close()
+                self._close_file()
             return self.partial_path
 
     def __del__(self):
         # An abandoned writer leaves an unfinished .partial, never a final bag.
-        fh = getattr(self, '_fh', None)
-        if fh is not None and not fh.closed:
+        if getattr(self, '_stream', None) is not None:
             try:
-                fh.close()
+                self._close_file()
             except Exception:  # noqa: BLE001
                 pass
