@@ -203,7 +203,11 @@ _SCALARS = st.one_of(
     st.sampled_from(["", "y", "true", "False", "NULL", "~", "on", "007", "-0", "1e-05", "é"]),
     st.from_regex(r"-?[0-9]{1,4}(\.[0-9]{1,4})?", fullmatch=True),
     st.from_regex(r"[A-Za-z_][A-Za-z0-9_]{0,70}", fullmatch=True),
-    st.lists(st.floats(allow_nan=False), max_size=9).map(json.dumps),
+    st.lists(st.floats(allow_nan=False), max_size=40).map(json.dumps),
+    st.lists(st.integers(-(10**12), 10**12), max_size=60).map(json.dumps),
+    st.lists(st.floats(-1e300, 1e-300), max_size=4).map(
+        lambda v: json.dumps(v).replace(" ", "  ")
+    ),
     st.text(max_size=90),
 )
 
@@ -224,7 +228,7 @@ def test_formatted_rosbag2_metadata_equals_the_dump(custom, name, distro):
     assert serialized_metadata(info, ()) == plain.strip()
 
 
-def test_learner_metadata_is_formatted_with_one_dump(monkeypatch):
+def test_learner_metadata_is_formatted_without_a_dump(monkeypatch):
     from cpi2_ros.bags import rosbag2
 
     custom = {"epoch": "12", "algorithm": "cpi2", "task": "via_point", "seed": "0"}
@@ -237,7 +241,10 @@ def test_learner_metadata_is_formatted_with_one_dump(monkeypatch):
         rosbag2, "_yaml_block", lambda d, f=rosbag2._yaml_block: dumps.append(d) or f(d)
     )
     assert rosbag2._tail_yaml(info) is not None
-    assert dumps == [{"custom_data": {"rollout_costs": custom["rollout_costs"]}}]
+    assert dumps == []
+    custom["rollout_costs"] = "[NaN]"  # not formatted here: dumped
+    assert rosbag2._tail_yaml(rosbag2.bag_info("epoch_0012.mcap", (), 1, 5, 5, custom))
+    assert dumps == [{"custom_data": {"rollout_costs": "[NaN]"}}]
 
 
 @pytest.mark.parametrize("indexed", [False, True])

@@ -431,6 +431,9 @@ _BOOL_NULL = frozenset(
     'yes Yes YES no No NO true True TRUE false False FALSE on On ON off Off OFF '
     'null Null NULL'.split()
 )
+# A JSON list of numbers: single-quoted ('[' starts a flow sequence), folded at spaces
+_NUMBERS = re.compile(r'\[(?:-?[0-9][0-9.eE+-]{0,30}(?:, -?[0-9][0-9.eE+-]{0,30}){0,4096})?\]')
+_WIDTH = 80  # yaml.dump's best_width
 _DISTRO_YAML: dict[str, str] = {}
 
 
@@ -443,18 +446,43 @@ def _scalar_yaml(value) -> str | None:
     return value if _PLAIN.fullmatch(value) else None
 
 
+def _folded_yaml(key: str, value: str) -> str:
+    """Return the ``custom_data`` pair of a :data:`_NUMBERS` value as yaml.dump writes it.
+
+    Single-quoted, and a space past column :data:`_WIDTH` starts a line indented under the
+    key instead, as libyaml's emitter folds a quoted scalar.
+    """
+    words = value.split(' ')
+    parts = [f"  {key}: '", words[0]]
+    column = len(key) + 5 + len(words[0])
+    for word in words[1:]:
+        if column > _WIDTH:
+            parts.append('\n    ')
+            column = 4
+        else:
+            parts.append(' ')
+            column += 1
+        parts.append(word)
+        column += len(word)
+    parts.append("'\n")
+    return ''.join(parts)
+
+
 def _custom_yaml(custom: Mapping[str, str]) -> str:
     """Return the ``custom_data`` block as yaml.dump writes it.
 
-    Simple keys and values are formatted here; one pair that is not (the learner's list of
-    rollout costs, which yaml folds at 80 columns) is dumped alone, more are dumped together.
+    Simple keys and values, and lists of numbers (the learner's rollout costs), are formatted
+    here; one other pair is dumped alone, more are dumped together.
     """
     if not custom:
         return 'custom_data: {}\n'
     lines, dumped = ['custom_data:\n'], False
     for key, value in custom.items():
         v = _scalar_yaml(value)
-        if v is None or _scalar_yaml(key) != key:
+        plain_key = _scalar_yaml(key) == key
+        if v is None and plain_key and type(value) is str and _NUMBERS.fullmatch(value):
+            lines.append(_folded_yaml(key, value))
+        elif v is None or not plain_key:
             if dumped:
                 return _yaml_block({'custom_data': dict(custom)})
             dumped = True
