@@ -220,7 +220,8 @@ _SCALARS = st.one_of(
 )
 def test_formatted_rosbag2_metadata_equals_the_dump(custom, name, distro):
     """The document's keys after the topics, formatted by hand, are what yaml.dump writes."""
-    from cpi2_ros.bags.rosbag2 import _YAML_DUMPER, bag_info, serialized_metadata
+    from cpi2_ros.bags.rosbag2 import bag_info, serialized_metadata
+    from cpi2_ros.bags.yaml_text import YAML_DUMPER as _YAML_DUMPER
 
     info = bag_info(name, (), 3, 10, 25, custom)
     info["ros_distro"] = distro
@@ -229,21 +230,21 @@ def test_formatted_rosbag2_metadata_equals_the_dump(custom, name, distro):
 
 
 def test_learner_metadata_is_formatted_without_a_dump(monkeypatch):
-    from cpi2_ros.bags import rosbag2
+    from cpi2_ros.bags import rosbag2, yaml_text
 
     custom = {"epoch": "12", "algorithm": "cpi2", "task": "via_point", "seed": "0"}
     custom |= {"noiseless_cost": "0.25", "task_achieved": "false", "rollouts_used": "72"}
     custom["rollout_costs"] = json.dumps([0.123456789] * 6)
     info = rosbag2.bag_info("epoch_0012.mcap", (), 21, 5, 90, custom)
-    rosbag2._tail_yaml(info)  # the ros_distro line is dumped once per process
+    yaml_text.tail_yaml(info)  # the ros_distro line is dumped once per process
     dumps = []
     monkeypatch.setattr(
-        rosbag2, "_yaml_block", lambda d, f=rosbag2._yaml_block: dumps.append(d) or f(d)
+        yaml_text, "yaml_block", lambda d, f=yaml_text.yaml_block: dumps.append(d) or f(d)
     )
-    assert rosbag2._tail_yaml(info) is not None
+    assert yaml_text.tail_yaml(info) is not None
     assert dumps == []
     custom["rollout_costs"] = "[NaN]"  # not formatted here: dumped
-    assert rosbag2._tail_yaml(rosbag2.bag_info("epoch_0012.mcap", (), 1, 5, 5, custom))
+    assert yaml_text.tail_yaml(rosbag2.bag_info("epoch_0012.mcap", (), 1, 5, 5, custom))
     assert dumps == [{"custom_data": {"rollout_costs": "[NaN]"}}]
 
 

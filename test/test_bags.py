@@ -611,7 +611,7 @@ def test_qos_formats():
 
 def test_rosbag2_metadata_equals_the_plain_dump(tmp_path):
     """The cached per-topic blocks give the text a plain ``yaml.dump`` of the whole gives."""
-    from cpi2_ros.bags.rosbag2 import _YAML_DUMPER
+    from cpi2_ros.bags.yaml_text import YAML_DUMPER as _YAML_DUMPER
 
     depth3 = QoSProfile(
         depth=3, reliability=ReliabilityPolicy.BEST_EFFORT, durability=DurabilityPolicy.VOLATILE
@@ -799,7 +799,9 @@ def test_batched_messages_give_the_file_add_message_gives(tmp_path, chunk_size, 
 
 def test_formatted_head_equals_the_dump():
     """The rosbag2 document's first keys, formatted by hand, are what yaml.dump writes."""
-    from cpi2_ros.bags.rosbag2 import _YAML_DUMPER, _head_yaml, bag_info
+    from cpi2_ros.bags.rosbag2 import bag_info
+    from cpi2_ros.bags.yaml_text import YAML_DUMPER as _YAML_DUMPER
+    from cpi2_ros.bags.yaml_text import head_yaml as _head_yaml
 
     for count, start, end in ((0, None, None), (1, 5, 5), (12345, 0, 2**62), (3, 10**18, 2**63)):
         info = bag_info('epoch_0001.mcap', (), count, start, end, {'epoch': '1'})

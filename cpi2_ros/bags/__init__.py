@@ -18,7 +18,8 @@ and ``cpi2 replay`` read them.  The package has four parts:
 :mod:`~cpi2_ros.bags.rosbag2`
     What makes the file a rosbag2 bag: the ``ros2msg`` schemas, the channels' offered QoS
     profiles (:func:`format_qos_profiles`, :data:`QOS_PRESETS`) and type hashes, and the
-    ``metadata.yaml`` document stored in the ``rosbag2`` metadata record.
+    ``metadata.yaml`` document stored in the ``rosbag2`` metadata record (its text, as
+    ``yaml.dump`` writes it, from :mod:`~cpi2_ros.bags.yaml_text`).
 
 Other readers open the bags as they are: ``rosbags`` (0.11.9) with
 ``rosbags.rosbag2.Reader(path)`` and ``rosbags.highlevel.AnyReader([Path(path)])`` (both pick

@@ -18,13 +18,12 @@ Nothing here touches a file or imports rclpy; rclpy QoS profiles are read by att
 from __future__ import annotations
 
 import os
-import re
 from collections.abc import Mapping, Sequence
 from typing import Any
 
-import yaml
-
 from msg_helpers.schema import schema_text, type_hash
+
+from .yaml_text import HEAD_KEYS, TAIL_KEYS, head_yaml, tail_yaml, yaml_block
 
 __all__ = [
     'DURATION_INFINITE',
@@ -299,13 +298,6 @@ def channel_metadata(
 # ------------------------------------------------------------------ metadata.yaml
 
 
-_YAML_DUMPER = getattr(yaml, 'CSafeDumper', yaml.SafeDumper)  # libyaml: about 10x faster
-
-
-def _yaml_block(data) -> str:
-    return yaml.dump(data, Dumper=_YAML_DUMPER, default_flow_style=False, sort_keys=False)
-
-
 def _topic_metadata(t) -> dict[str, Any]:
     return {
         'name': t.name,
@@ -326,7 +318,7 @@ def _topic_yaml(t) -> str:
     if text is None:
         if len(_TOPIC_YAML) > 4096:  # a long-lived process recording ever new topics
             _TOPIC_YAML.clear()
-        text = _TOPIC_YAML[key] = _yaml_block([{'topic_metadata': _topic_metadata(t)}])
+        text = _TOPIC_YAML[key] = yaml_block([{'topic_metadata': _topic_metadata(t)}])
     return text
 
 
@@ -383,157 +375,6 @@ def bag_info(
     }
 
 
-_HEAD_KEYS = ('version', 'storage_identifier', 'duration', 'starting_time', 'message_count')
-
-
-def _head_yaml(info: Mapping[str, Any]) -> str | None:
-    """Return the YAML of the document's first keys, as ``yaml.dump`` writes them, or None.
-
-    They are integers and ``mcap`` in every bag, so they are formatted here (a dump took as
-    long as the rest of the bag's close); None for anything else, which is dumped.
-    """
-    numbers = (
-        info['version'],
-        info['duration'].get('nanoseconds'),
-        info['starting_time'].get('nanoseconds_since_epoch'),
-        info['message_count'],
-    )
-    if (
-        info['storage_identifier'] != 'mcap'
-        or list(info['duration']) != ['nanoseconds']
-        or list(info['starting_time']) != ['nanoseconds_since_epoch']
-        or any(type(n) is not int for n in numbers)
-    ):
-        return None
-    version, duration, start, count = numbers
-    return (
-        f'version: {version}\nstorage_identifier: mcap\nduration:\n  nanoseconds: {duration}\n'
-        f'starting_time:\n  nanoseconds_since_epoch: {start}\nmessage_count: {count}\n'
-    )
-
-
-_TAIL_KEYS = (
-    'compression_format',
-    'compression_mode',
-    'relative_file_paths',
-    'files',
-    'custom_data',
-    'ros_distro',
-)
-_FILE_KEYS = ['path', 'starting_time', 'duration', 'message_count']
-# Scalars yaml.dump writes as they are: a letter or underscore first (no number, timestamp or
-# indicator starts so), and no word that YAML 1.1 resolves to a bool or null; those words and
-# plain decimal numbers it writes single-quoted (they would read back as bools or numbers).
-_PLAIN = re.compile(r'[A-Za-z_][A-Za-z0-9_]{0,63}')
-_QUOTED = re.compile(r'-?(?:0|[1-9][0-9]{0,30})(?:\.[0-9]{1,30})?')
-_FILE_NAME = re.compile(r'[A-Za-z_][A-Za-z0-9_]{0,63}\.mcap')
-_BOOL_NULL = frozenset(
-    'yes Yes YES no No NO true True TRUE false False FALSE on On ON off Off OFF '
-    'null Null NULL'.split()
-)
-# A JSON list of numbers: single-quoted ('[' starts a flow sequence), folded at spaces
-_NUMBERS = re.compile(r'\[(?:-?[0-9][0-9.eE+-]{0,30}(?:, -?[0-9][0-9.eE+-]{0,30}){0,4096})?\]')
-_WIDTH = 80  # yaml.dump's best_width
-_DISTRO_YAML: dict[str, str] = {}
-
-
-def _scalar_yaml(value) -> str | None:
-    """Return ``value`` as yaml.dump writes a str in a block mapping, or None if not so simple."""
-    if type(value) is not str:
-        return None
-    if value in _BOOL_NULL or (not value) or _QUOTED.fullmatch(value):
-        return f"'{value}'"
-    return value if _PLAIN.fullmatch(value) else None
-
-
-def _folded_yaml(key: str, value: str) -> str:
-    """Return the ``custom_data`` pair of a :data:`_NUMBERS` value as yaml.dump writes it.
-
-    Single-quoted, and a space past column :data:`_WIDTH` starts a line indented under the
-    key instead, as libyaml's emitter folds a quoted scalar.
-    """
-    words = value.split(' ')
-    parts = [f"  {key}: '", words[0]]
-    column = len(key) + 5 + len(words[0])
-    for word in words[1:]:
-        if column > _WIDTH:
-            parts.append('\n    ')
-            column = 4
-        else:
-            parts.append(' ')
-            column += 1
-        parts.append(word)
-        column += len(word)
-    parts.append("'\n")
-    return ''.join(parts)
-
-
-def _custom_yaml(custom: Mapping[str, str]) -> str:
-    """Return the ``custom_data`` block as yaml.dump writes it.
-
-    Simple keys and values, and lists of numbers (the learner's rollout costs), are formatted
-    here; one other pair is dumped alone, more are dumped together.
-    """
-    if not custom:
-        return 'custom_data: {}\n'
-    lines, dumped = ['custom_data:\n'], False
-    for key, value in custom.items():
-        v = _scalar_yaml(value)
-        plain_key = _scalar_yaml(key) == key
-        if v is None and plain_key and type(value) is str and _NUMBERS.fullmatch(value):
-            lines.append(_folded_yaml(key, value))
-        elif v is None or not plain_key:
-            if dumped:
-                return _yaml_block({'custom_data': dict(custom)})
-            dumped = True
-            lines.append(_yaml_block({'custom_data': {key: value}})[len('custom_data:\n') :])
-        else:
-            lines.append(f'  {key}: {v}\n')
-    return ''.join(lines)
-
-
-def _tail_yaml(info: Mapping[str, Any]) -> str | None:
-    """Return the YAML of the keys after the topics, as ``yaml.dump`` writes them, or None.
-
-    The same shape in every bag: the file name, times, counts and ``custom_data`` are filled
-    in (:func:`_custom_yaml`); None for anything else, which is dumped.
-    """
-    names, files = info['relative_file_paths'], info['files']
-    if (
-        info['compression_format'] != ''
-        or info['compression_mode'] != ''
-        or type(names) is not list
-        or len(names) != 1
-        or type(files) is not list
-        or len(files) != 1
-        or list(files[0]) != _FILE_KEYS
-        or files[0]['path'] != names[0]
-        or type(names[0]) is not str
-        or not _FILE_NAME.fullmatch(names[0])
-        or list(files[0]['starting_time']) != ['nanoseconds_since_epoch']
-        or list(files[0]['duration']) != ['nanoseconds']
-        or type(info['ros_distro']) is not str
-        or not isinstance(info['custom_data'], Mapping)
-    ):
-        return None
-    f = files[0]
-    start, duration = f['starting_time']['nanoseconds_since_epoch'], f['duration']['nanoseconds']
-    if any(type(n) is not int for n in (start, duration, f['message_count'])):
-        return None
-    distro = _DISTRO_YAML.get(info['ros_distro'])
-    if distro is None:
-        distro = _DISTRO_YAML.setdefault(
-            info['ros_distro'], _yaml_block({'ros_distro': info['ros_distro']})
-        )
-    return (
-        f"compression_format: ''\ncompression_mode: ''\nrelative_file_paths:\n- {names[0]}\n"
-        f'files:\n- path: {names[0]}\n  starting_time:\n    nanoseconds_since_epoch: {start}\n'
-        f"  duration:\n    nanoseconds: {duration}\n  message_count: {f['message_count']}\n"
-        + _custom_yaml(info['custom_data'])
-        + distro
-    )
-
-
 def serialized_metadata(info: Mapping[str, Any], topics: Sequence) -> str:
     """``yaml.dump`` of :func:`bag_info` ``info``, with each topic's block dumped once per process.
 
@@ -544,12 +385,12 @@ def serialized_metadata(info: Mapping[str, Any], topics: Sequence) -> str:
     """
     keys = list(info)
     cut = keys.index('topics_with_message_count')
-    head = _head_yaml(info) if keys[:cut] == list(_HEAD_KEYS) else None
+    head = head_yaml(info) if keys[:cut] == list(HEAD_KEYS) else None
     if head is None:
-        head = _yaml_block({k: info[k] for k in keys[:cut]})
-    tail = _tail_yaml(info) if keys[cut + 1 :] == list(_TAIL_KEYS) else None
+        head = yaml_block({k: info[k] for k in keys[:cut]})
+    tail = tail_yaml(info) if keys[cut + 1 :] == list(TAIL_KEYS) else None
     if tail is None:
-        tail = _yaml_block({k: info[k] for k in keys[cut + 1 :]})
+        tail = yaml_block({k: info[k] for k in keys[cut + 1 :]})
     blocks = ''.join(f'{_topic_yaml(t)}  message_count: {t.count}\n' for t in topics)
     return (
         head + 'topics_with_message_count:' + ('\n' + blocks if blocks else ' []\n') + tail
