@@ -32,6 +32,10 @@ profile as rosbag2_storage_mcap (Jazzy/Kilted) produces it (the rosbag2 parts ar
   ``.partial`` left by a killed process has only the first, and, if it was written
   ``indexed``, the chunks flushed so far.
 
+A run's bags share their header and their schema and channel records: given a
+:class:`~cpi2_ros.bags.BagLayout`, the writer writes those, its summary and its metadata records
+as prepared bytes (:mod:`cpi2_ros.bags.layout`; the same file as mcap's own calls write).
+
 Messages are written as the raw CDR bytes that rclpy raw subscriptions deliver
 (:meth:`~EpochBagWriter.write`), or serialized from message objects
 (:meth:`~EpochBagWriter.write_message`, the only use of rclpy here, imported when called).
