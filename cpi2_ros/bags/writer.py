@@ -325,8 +325,11 @@ class EpochBagWriter:
         self._end_ns: int | None = None
         self._count = 0
         self._state = 'open'
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._fh = open(self.partial_path, 'wb')  # noqa: SIM115 - closed in close()/abort()
+        try:  # the folder is made when missing (a mkdir each bag cost as much as the open)
+            self._fh = open(self.partial_path, 'wb')  # noqa: SIM115 - closed in close()/abort()
+        except FileNotFoundError:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            self._fh = open(self.partial_path, 'wb')  # noqa: SIM115
         # indexed, a chunk reaches the file as it is written, as through a BufferedWriter;
         # unindexed, nothing is written between flush() calls but the finish, in one write
         self._stream = _layout.FileStream(self._fh, io.DEFAULT_BUFFER_SIZE if indexed else 1 << 22)
