@@ -139,6 +139,15 @@ def test_layout_matches_the_same_topics_only():
     assert not layout.matches(topics)
     assert not layout.matches(topics[1:])
     assert not layout.matches([topics[0], ("/b", "std_msgs/msg/Float64", LATCHED)])
+    from rclpy.duration import Duration
+
+    deadline = {"sec": 1, "nsec": 5}
+    both = [("/c", "std_msgs/msg/Float64", [RELIABLE, {"deadline": deadline}])]
+    both.append(("/d", "std_msgs/msg/Float64", {"lifespan": Duration(seconds=2)}))
+    layout = BagLayout(both)
+    assert layout.matches(both)
+    deadline["nsec"] = 6
+    assert not layout.matches(both)
 
 
 def test_writer_state_refuses_other_writer_options(tmp_path):

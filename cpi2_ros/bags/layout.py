@@ -18,7 +18,6 @@ elsewhere :func:`writer_state` is None and the writer takes mcap's calls.
 
 from __future__ import annotations
 
-import copy
 import struct
 import zlib
 from collections import OrderedDict
@@ -95,8 +94,12 @@ def header_bytes(profile: str, library: str) -> bytes:
 
 
 def _frozen(qos):
-    """Return what a later call's QoS is compared with (a copy of a mutable container)."""
-    return copy.deepcopy(qos) if isinstance(qos, (Mapping, list)) else qos
+    """Return what a later call's QoS is compared with: dicts and lists copied, all levels."""
+    if isinstance(qos, Mapping):
+        return {key: _frozen(value) for key, value in qos.items()}
+    if isinstance(qos, list):
+        return [_frozen(item) for item in qos]
+    return qos
 
 
 class BagLayout:
