@@ -21,9 +21,9 @@ import os
 from collections.abc import Mapping, Sequence
 from typing import Any
 
-import yaml
-
 from msg_helpers.schema import schema_text, type_hash
+
+from .yaml_text import HEAD_KEYS, TAIL_KEYS, head_yaml, tail_yaml, yaml_block
 
 __all__ = [
     'DURATION_INFINITE',
@@ -298,13 +298,6 @@ def channel_metadata(
 # ------------------------------------------------------------------ metadata.yaml
 
 
-_YAML_DUMPER = getattr(yaml, 'CSafeDumper', yaml.SafeDumper)  # libyaml: about 10x faster
-
-
-def _yaml_block(data) -> str:
-    return yaml.dump(data, Dumper=_YAML_DUMPER, default_flow_style=False, sort_keys=False)
-
-
 def _topic_metadata(t) -> dict[str, Any]:
     return {
         'name': t.name,
@@ -325,7 +318,7 @@ def _topic_yaml(t) -> str:
     if text is None:
         if len(_TOPIC_YAML) > 4096:  # a long-lived process recording ever new topics
             _TOPIC_YAML.clear()
-        text = _TOPIC_YAML[key] = _yaml_block([{'topic_metadata': _topic_metadata(t)}])
+        text = _TOPIC_YAML[key] = yaml_block([{'topic_metadata': _topic_metadata(t)}])
     return text
 
 
@@ -382,35 +375,6 @@ def bag_info(
     }
 
 
-_HEAD_KEYS = ('version', 'storage_identifier', 'duration', 'starting_time', 'message_count')
-
-
-def _head_yaml(info: Mapping[str, Any]) -> str | None:
-    """Return the YAML of the document's first keys, as ``yaml.dump`` writes them, or None.
-
-    They are integers and ``mcap`` in every bag, so they are formatted here (a dump took as
-    long as the rest of the bag's close); None for anything else, which is dumped.
-    """
-    numbers = (
-        info['version'],
-        info['duration'].get('nanoseconds'),
-        info['starting_time'].get('nanoseconds_since_epoch'),
-        info['message_count'],
-    )
-    if (
-        info['storage_identifier'] != 'mcap'
-        or list(info['duration']) != ['nanoseconds']
-        or list(info['starting_time']) != ['nanoseconds_since_epoch']
-        or any(type(n) is not int for n in numbers)
-    ):
-        return None
-    version, duration, start, count = numbers
-    return (
-        f'version: {version}\nstorage_identifier: mcap\nduration:\n  nanoseconds: {duration}\n'
-        f'starting_time:\n  nanoseconds_since_epoch: {start}\nmessage_count: {count}\n'
-    )
-
-
 def serialized_metadata(info: Mapping[str, Any], topics: Sequence) -> str:
     """``yaml.dump`` of :func:`bag_info` ``info``, with each topic's block dumped once per process.
 
@@ -421,10 +385,12 @@ def serialized_metadata(info: Mapping[str, Any], topics: Sequence) -> str:
     """
     keys = list(info)
     cut = keys.index('topics_with_message_count')
-    head = _head_yaml(info) if keys[:cut] == list(_HEAD_KEYS) else None
+    head = head_yaml(info) if keys[:cut] == list(HEAD_KEYS) else None
     if head is None:
-        head = _yaml_block({k: info[k] for k in keys[:cut]})
-    tail = _yaml_block({k: info[k] for k in keys[cut + 1 :]})
+        head = yaml_block({k: info[k] for k in keys[:cut]})
+    tail = tail_yaml(info) if keys[cut + 1 :] == list(TAIL_KEYS) else None
+    if tail is None:
+        tail = yaml_block({k: info[k] for k in keys[cut + 1 :]})
     blocks = ''.join(f'{_topic_yaml(t)}  message_count: {t.count}\n' for t in topics)
     return (
         head + 'topics_with_message_count:' + ('\n' + blocks if blocks else ' []\n') + tail

@@ -32,6 +32,10 @@ profile as rosbag2_storage_mcap (Jazzy/Kilted) produces it (the rosbag2 parts ar
   ``.partial`` left by a killed process has only the first, and, if it was written
   ``indexed``, the chunks flushed so far.
 
+A run's bags share their header and their schema and channel records: given a
+:class:`~cpi2_ros.bags.BagLayout`, the writer writes those, its summary and its metadata records
+as prepared bytes (:mod:`cpi2_ros.bags.layout`; the same file as mcap's own calls write).
+
 Messages are written as the raw CDR bytes that rclpy raw subscriptions deliver
 (:meth:`~EpochBagWriter.write`), or serialized from message objects
 (:meth:`~EpochBagWriter.write_message`, the only use of rclpy here, imported when called).
@@ -46,6 +50,7 @@ writer, kept beside their one caller); it stays whole rather than be split.
 
 from __future__ import annotations
 
+import io
 import json
 import os
 import struct
@@ -62,6 +67,8 @@ from mcap.writer import Writer as McapWriter
 
 from msg_helpers.schema import type_name_of
 
+from . import layout as _layout
+from .layout import BagLayout
 from .rosbag2 import bag_info, channel_metadata, schema_record, serialized_metadata
 
 __all__ = [
@@ -260,6 +267,9 @@ class EpochBagWriter:
         Write message indexes and chunk indexes, and each chunk as it fills. Default False:
         hold the messages and write them sorted by log time when the bag is finished (or
         aborted), without those indexes (see the module's docstring).
+    layout : BagLayout, optional
+        Topics to register at once, as :meth:`add_topic` would, in their order; the records
+        a run's bags share are then written as the layout's bytes (the same file).
 
     Raises
     ------
@@ -286,6 +296,7 @@ class EpochBagWriter:
         chunk_size: int = 1024 * 1024,
         compression: str = 'zstd',
         indexed: bool = False,
+        layout: BagLayout | None = None,
     ):
         self.path = Path(os.fspath(path))
         if self.path.suffix != '.mcap':
@@ -314,22 +325,48 @@ class EpochBagWriter:
         self._end_ns: int | None = None
         self._count = 0
         self._state = 'open'
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._fh = open(self.partial_path, 'wb')  # noqa: SIM115 - closed in close()/abort()
+        try:  # the folder is made when missing (a mkdir each bag cost as much as the open)
+            self._fh = open(self.partial_path, 'wb')  # noqa: SIM115 - closed in close()/abort()
+        except FileNotFoundError:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            self._fh = open(self.partial_path, 'wb')  # noqa: SIM115
+        # indexed, a chunk reaches the file as it is written, as through a BufferedWriter;
+        # unindexed, nothing is written between flush() calls but the finish, in one write
+        self._stream = _layout.FileStream(self._fh, io.DEFAULT_BUFFER_SIZE if indexed else 1 << 22)
         try:
             self._writer = McapWriter(
-                self._fh,
+                self._stream,
                 chunk_size=chunk_size,
                 compression=compressions[compression],
                 index_types=IndexType.ALL if indexed else _UNINDEXED,
                 enable_crcs=True,
             )
-            self._writer.start(profile='ros2', library=LIBRARY)
-            self._writer.add_metadata(START_METADATA_NAME, dict(self.metadata))
+            self._start(layout)
             self._bulk = _chunk_state(self._writer)
         except BaseException:
             self._fh.close()
             raise
+
+    def _start(self, layout: BagLayout | None) -> None:
+        """Write the header and the start metadata, and register the layout's topics."""
+        fast = None if layout is None else _layout.writer_state(self._writer)
+        if fast is not None and layout.start(fast, 'ros2', LIBRARY):
+            self._fast, self._layout = fast, layout
+            _layout.add_metadata(fast, START_METADATA_NAME, self.metadata)
+            self._topics = {entry[0]: _TopicInfo(*entry) for entry in layout.entries}
+            self._schemas = dict(layout.schema_ids)
+            return
+        self._fast = self._layout = None
+        self._writer.start(profile='ros2', library=LIBRARY)
+        self._writer.add_metadata(START_METADATA_NAME, dict(self.metadata))
+        for name, typ, qos in () if layout is None else layout.registered:
+            self.add_topic(name, typ, qos)
+
+    def _add_metadata(self, name: str, data: dict[str, str]) -> None:
+        if self._fast is not None:
+            _layout.add_metadata(self._fast, name, data)
+        else:
+            self._writer.add_metadata(name, data)
 
     # -- context manager
 
@@ -595,7 +632,7 @@ class EpochBagWriter:
         """Write an extra MCAP metadata record (values JSON-encoded unless str)."""
         with self._lock:
             self._check_open()
-            self._writer.add_metadata(str(name), _metadata_strings(data))
+            self._add_metadata(str(name), _metadata_strings(data))
 
     def update_metadata(self, data: Mapping) -> None:
         """Merge keys into the epoch metadata (the ``cpi2_epoch`` record written at the end)."""
@@ -624,7 +661,7 @@ class EpochBagWriter:
             flush = getattr(self._writer, 'flush', None)
             if flush is not None:  # mcap >= 1.3
                 flush()
-            self._fh.flush()
+            self._stream.flush()
             if fsync:
                 os.fsync(self._fh.fileno())
 
@@ -653,13 +690,22 @@ class EpochBagWriter:
     def _finish_file(self, status: dict[str, str], sync: bool = True) -> None:
         try:
             status['indexed'] = 'true' if self.indexed else 'false'
-            self._writer.add_metadata(BAG_METADATA_NAME, dict(self.metadata))
-            self._writer.add_metadata(STATUS_METADATA_NAME, status)
-            self._writer.finish()
+            self._add_metadata(BAG_METADATA_NAME, dict(self.metadata))
+            self._add_metadata(STATUS_METADATA_NAME, status)
+            if self._fast is None or not _layout.finish(self._fast, self._layout):
+                self._writer.finish()
         finally:
-            self._fh.flush()
+            self._stream.flush()
             if sync:
                 self._sync_and_close()
+
+    def _close_file(self) -> None:
+        """Close the file after an error, with what was written to it so far."""
+        if not self._fh.closed:
+            try:
+                self._stream.drain()
+            finally:
+                self._fh.close()
 
     def _sync_and_close(self) -> None:
         try:
@@ -709,16 +755,13 @@ class EpochBagWriter:
             try:
                 if self._held is not None:
                     self._write_held()
-                self._writer.add_metadata(
-                    'rosbag2', {'serialized_metadata': self._rosbag2_metadata()}
-                )
+                self._add_metadata('rosbag2', {'serialized_metadata': self._rosbag2_metadata()})
                 self._finish_file(
                     {'complete': 'true', 'message_count': str(self._count)}, sync=False
                 )
             except BaseException:
                 self._state = 'aborted'
-                if not self._fh.closed:
-                    self._fh.close()
+                self._close_file()
                 raise
 
         def commit() -> Path:
@@ -728,8 +771,7 @@ class EpochBagWriter:
                     self._publish()
                 except BaseException:
                     self._state = 'aborted'
-                    if not self._fh.closed:
-                        self._fh.close()
+                    self._close_file()
                     raise
                 self._state = 'closed'
                 return self.path
@@ -795,15 +837,13 @@ class EpochBagWriter:
                     {'complete': 'false', 'error': reason, 'message_count': str(self._count)}
                 )
             except Exception:  # noqa: BLE001 - keep the original error; file is best effort
-                if not self._fh.closed:
-                    self._fh.close()
+                self._close_file()
             return self.partial_path
 
     def __del__(self):
         # An abandoned writer leaves an unfinished .partial, never a final bag.
-        fh = getattr(self, '_fh', None)
-        if fh is not None and not fh.closed:
+        if getattr(self, '_stream', None) is not None:
             try:
-                fh.close()
+                self._close_file()
             except Exception:  # noqa: BLE001
                 pass
