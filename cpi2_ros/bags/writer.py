@@ -54,6 +54,7 @@ from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 from mcap.opcode import Opcode
 from mcap.records import MessageIndex
 from mcap.writer import LIBRARY_IDENTIFIER as MCAP_LIBRARY
@@ -62,6 +63,7 @@ from mcap.writer import Writer as McapWriter
 
 from msg_helpers.schema import type_name_of
 
+from .blocks import HeldBlock, RecordBlock, add_held
 from .rosbag2 import bag_info, channel_metadata, schema_record, serialized_metadata
 
 __all__ = [
@@ -199,6 +201,12 @@ def _add_messages(state: tuple, records) -> None:
     stats.message_count, stats.message_start_time, stats.message_end_time = s_n, s_lo, s_hi
     builder.num_messages, builder.message_start_time, builder.message_end_time = b_n, b_lo, b_hi
     builder.record_writer.write(b''.join(parts))
+
+
+def _block_messages(held: HeldBlock) -> list[tuple[int, int, bytes, int, int]]:
+    """Return a held block's records as held messages ``(log_time, channel, data, t, 0)``."""
+    ids = held.channels.tolist()
+    return [(t, ids[i], data, t, 0) for i, (_, data, t) in enumerate(held.block.records())]
 
 
 def _numbered(checked) -> list[tuple[int, int, bytes, int, int]]:
@@ -519,6 +527,36 @@ class EpochBagWriter:
             info.count += 1
             hold((t, info.channel_id, data, t, 0))
 
+    def write_block(self, block: RecordBlock) -> None:
+        """Write a :class:`~cpi2_ros.bags.blocks.RecordBlock`: :meth:`write_many` of its records.
+
+        The same checks and the same file; an unindexed writer holds the block as it is.
+        """
+        infos = []
+        for topic in block.topics:
+            info = self._topics.get(topic)
+            if info is None:
+                raise KeyError(f'topic {topic!r} is not registered; call add_topic first')
+            infos.append(info)
+        if len(block) == 0:
+            return
+        lo, hi = int(block.times.min()), int(block.times.max())
+        if lo < 0:
+            raise ValueError('MCAP timestamps must be non-negative')
+        with self._lock:
+            self._check_open()
+            if self._held is None:
+                self.write_many(block.records())
+                return
+            per_topic = np.bincount(block.topic_index, minlength=len(infos)).tolist()
+            for info, n in zip(infos, per_topic):
+                info.count += n
+            ids = np.array([info.channel_id for info in infos], np.uint16)
+            self._held.append(HeldBlock(block, ids[block.topic_index]))
+            self._count += len(block)
+            self._start_ns = lo if self._start_ns is None else min(self._start_ns, lo)
+            self._end_ns = hi if self._end_ns is None else max(self._end_ns, hi)
+
     def _write_held(self) -> None:
         """Write the held messages sorted by log time (stable: one time keeps write order).
 
@@ -526,12 +564,20 @@ class EpochBagWriter:
         before all those after it (always so for one worker's rollouts), so that a truncated
         bag recovers whole rollouts, as an indexed one does.  Their sequence is 0, as
         rosbag2_storage_mcap writes it: a per-topic counter costs about a byte per step
-        compressed, and no reader of these bags uses it.
+        compressed, and no reader of these bags uses it.  Held blocks go through
+        :func:`~cpi2_ros.bags.blocks.add_held`, which writes the same bytes with numpy
+        (the writer writes no message index: none is kept); messages alone, one at a time.
         """
         held, self._held = self._held, []
         cuts, self._cuts = self._cuts, set()
-        order = sorted(range(len(held)), key=lambda i: held[i][0])
         end_chunk = getattr(self._writer, 'flush', None)  # mcap >= 1.3
+        if self._bulk is not None and any(type(h) is HeldBlock for h in held):
+            add_held(self._bulk, held, cuts, end_chunk)
+            return
+        if any(type(h) is HeldBlock for h in held):  # an mcap without the batch path
+            cuts = {sum(len(h) if type(h) is HeldBlock else 1 for h in held[:c]) for c in cuts}
+            held = [r for h in held for r in (_block_messages(h) if type(h) is HeldBlock else [h])]
+        order = sorted(range(len(held)), key=lambda i: held[i][0])
         segment, last = [], -1
         for k, i in enumerate(order):
             segment.append(held[i])

@@ -17,6 +17,7 @@ from typing import Callable, Iterable, Sequence
 import numpy as np
 
 from ..bags import EpochBagWriter
+from ..bags.blocks import RecordBlock, assemble, row_records, single_records
 from .run_files import (
     CHECKPOINT,
     HISTORY,
@@ -35,6 +36,19 @@ HISTORY_KEYS = ("eval_rollouts", "noiseless_cost", "success", "errors")
 # Rollouts are held back until this many bytes, then written and flushed as one chunk: a chunk
 # holds whole rollouts (a truncated .partial recovers whole rollouts), and several of them.
 FLUSH_BYTES = 256 * 1024
+
+
+def _write_items(bag: EpochBagWriter, items: list) -> None:
+    """Write records and blocks in order: runs of records with write_many, blocks whole."""
+    run: list = []
+    for item in items:
+        if isinstance(item, RecordBlock):
+            bag.write_many(run)
+            run = []
+            bag.write_block(item)
+        else:
+            run.append(item)
+    bag.write_many(run)
 
 
 class RunFolderError(RuntimeError):
@@ -82,19 +96,25 @@ class EpochRecorder:
                 bag.add_topic(name, typ, qos)
         self.bags[epoch] = bag
 
-    def write(self, epoch: int, records: Sequence[tuple[str, bytes, int]]) -> None:
+    def write(self, epoch: int, records: Sequence[tuple[str, bytes, int]] | RecordBlock) -> None:
         """Add one rollout's ``(topic, serialized, stamp_ns)`` records to the epoch's bag, if any.
 
+        ``records`` may be a :class:`~cpi2_ros.bags.blocks.RecordBlock` (:func:`rollout_block`).
         They reach the file with others, in one chunk, once FLUSH_BYTES are held.
         """
         bag = self.bags.get(epoch)
         if bag is None:
             return
         held = self._held.setdefault(epoch, [])
-        held.extend(records)
-        size = self._held_bytes.get(epoch, 0) + sum(len(r[1]) for r in records)
+        size = self._held_bytes.get(epoch, 0)
+        if isinstance(records, RecordBlock):
+            held.append(records)
+            size += records.data_bytes
+        else:
+            held.extend(records)
+            size += sum(len(r[1]) for r in records)
         if size >= FLUSH_BYTES:
-            bag.write_many(held)
+            _write_items(bag, held)
             bag.flush()
             held.clear()
             size = 0
@@ -118,7 +138,7 @@ class EpochRecorder:
         publish_bag = None
         if bag is not None:
             self._held_bytes.pop(epoch, None)
-            bag.write_many([*self._held.pop(epoch, ()), *records])
+            _write_items(bag, [*self._held.pop(epoch, ()), *records])
             bag.update_metadata(metadata)
             publish_bag = bag.finish()
         self.files.submit(self.commit, epoch, publish_bag, history_line, checkpoint)
@@ -270,3 +290,48 @@ def rollout_records(
         out.extend((clock_topic, b, ts) for ts, b in clocks[ci:])
     out.append((tail[0], tail[1], t_end))
     return out
+
+
+def rollout_block(
+    head: Sequence[tuple[str, bytes]],
+    stamps: Sequence[int],
+    steps: Sequence[tuple[str, np.ndarray]],
+    clocks: Sequence[tuple[int, bytes]],
+    clock_topic: str,
+    tail: tuple[str, bytes],
+    dt_ns: int,
+) -> RecordBlock:
+    """Return :func:`rollout_records` as one block, each ``steps`` topic's N messages as rows.
+
+    ``steps`` holds (topic, (N, L) uint8 array): message i is row i.  The records and their
+    order are those of :func:`rollout_records`.
+    """
+    t = np.asarray(stamps, np.int64)
+    N, K, C, h = len(t), len(steps), len(clocks), len(head)
+    names = [topic for topic, _ in head] + [topic for topic, _ in steps]
+    names += [clock_topic] * bool(C) + [tail[0]]
+    topics = list(dict.fromkeys(names))
+    at = {topic: k for k, topic in enumerate(topics)}
+    t0, t_end = int(t[0]), int(t[-1]) + dt_ns
+    singles = [(d, t0) for _, d in head] + [(d, ts) for ts, d in clocks] + [(tail[1], t_end)]
+    single_buf, single_sizes = single_records(singles)
+    rows, row_sizes = row_records([r for _, r in steps], t) if K else (b"", np.zeros(0, np.int64))
+    n_head = int(single_sizes[:h].sum())
+    buf = b"".join((memoryview(single_buf)[:n_head], rows, memoryview(single_buf)[n_head:]))
+    step_index = np.tile([at[topic] for topic, _ in steps], N)
+    index = [at[topic] for topic, _ in head] + step_index.tolist()
+    index += ([at[clock_topic]] * C if C else []) + [at[tail[0]]]
+    times = np.concatenate(
+        (np.full(h, t0), np.repeat(t, K), np.array([ts for ts, _ in clocks] + [t_end], np.int64))
+    )
+    sizes = np.concatenate((single_sizes[:h], np.tile(row_sizes, N), single_sizes[h:]))
+    if not C:
+        return assemble(topics, index, times, sizes, buf)
+    # rollout_records' order: clock j before the first step at or after its time
+    p = np.searchsorted(np.maximum.accumulate(t), [ts for ts, _ in clocks], side="left")
+    before = np.searchsorted(p, np.arange(N), side="right")  # clocks up to step i
+    step_at = (h + np.arange(N) * K + before)[:, None] + np.arange(K)
+    position = np.concatenate(
+        (np.arange(h), step_at.ravel(), h + p * K + np.arange(C), [h + N * K + C])
+    )
+    return assemble(topics, index, times, sizes, buf, position)

@@ -12,12 +12,12 @@ from msg_helpers import MessageError, pack_record
 
 from ..core.policies import policy_fields
 from ..graph import protocol as P
-from ..graph.recorder import RunFolderError, restore_history, rollout_records
+from ..graph.recorder import RunFolderError, restore_history, rollout_block, rollout_records
 from ..graph.rollout_guard import policy_check, start_record
 from ..graph.run_files import RESULTS, atomic_write_json
 from .params import StartupError
 from .qos import CLOCK_QOS, EVENT_QOS, LATCHED_QOS, POLICY_QOS, RELIABLE_STEP_QOS
-from .step_records import STEP_KEYS, step_messages
+from .step_records import STEP_KEYS, message_rows, step_rows
 
 RESUME_ID_GAP = 1_000_000  # more than the rollouts an epoch can issue before its checkpoint
 
@@ -122,20 +122,20 @@ def bag_topics(node) -> list:
     return out + [(node.resolve_topic_name(t), typ, qos) for t, typ, qos in LEARNER_TOPICS]
 
 
-def rollout_bag_records(node, w, job, traj, records: dict) -> list:
+def rollout_bag_records(node, w, job, traj, records: dict):
     """Return a checked rollout's bag records: policy, start, steps, clocks, report.
 
     The steps are the recorded per-step messages and, with 'steps' in ``record``, the others
-    rebuilt from the checked trajectory ``traj``.
+    rebuilt from the checked trajectory ``traj``.  With per-step messages of one size a topic,
+    the records come as one block (:func:`~cpi2_ros.graph.recorder.rollout_block`).
     """
     t, dt = records["t"], node.dt_ns
     clocks = node.steps.clocks(w, {*t, t[-1] + dt}, t[-1] + dt) if "clock" in node.record else []
     rebuilt = rebuilt_steps(node, w)
     if rebuilt:
-        final, rows = job.data["report"]
-        made = step_messages(
+        made = step_rows(
             job.rollout_id,
-            rows[:, 0],
+            job.data["report"][1][:, 0],
             np.asarray(t, np.int64),
             traj.x[0],
             traj.v[0],
@@ -145,15 +145,17 @@ def rollout_bag_records(node, w, job, traj, records: dict) -> list:
             keys=rebuilt,
         )
         records = {**records, **made}
-    return rollout_records(
-        [(w.topics["policy"], job.data["sent"][0]), (w.topics["start"], job.data["sent"][1])],
-        t,
-        [(w.topics[k], records[k]) for k, _, _ in WORKER_TOPICS if k in records],
-        clocks,
-        w.clock_topic,
-        (w.topics["done"], job.data["done"]),
-        dt,
-    )
+    head = [(w.topics["policy"], job.data["sent"][0]), (w.topics["start"], job.data["sent"][1])]
+    steps = [(w.topics[k], records[k]) for k, _, _ in WORKER_TOPICS if k in records]
+    tail = (w.topics["done"], job.data["done"])
+    rows = [message_rows(m, len(t)) for _, m in steps]
+    if steps and all(r is not None for r in rows):
+        steps = [(topic, r) for (topic, _), r in zip(steps, rows)]
+        return rollout_block(head, t, steps, clocks, w.clock_topic, tail, dt)
+    steps = [
+        (topic, [r.tobytes() for r in m] if isinstance(m, np.ndarray) else m) for topic, m in steps
+    ]
+    return rollout_records(head, t, steps, clocks, w.clock_topic, tail, dt)
 
 
 def finalize_epoch(node, ep) -> None:

@@ -8,7 +8,8 @@ Foxglove, PlotJuggler) without the learner subscribing to the per-step topics.
 
 Each message type has a constant serialized layout for a given D, so a rollout's N messages
 are one ``(N, L)`` byte array: the template's bytes in every row and each step's numbers
-written into their columns at once.  :class:`SlotTemplate` finds those columns by serializing
+written into their columns at once (:func:`step_rows`; :func:`step_messages` gives the rows
+as bytes).  :class:`SlotTemplate` finds those columns by serializing
 a template whose slots hold distinct sentinels; :func:`step_messages` is checked against
 ``rclpy.serialization.serialize_message`` message by message in the tests (the alignment
 padding, which CDR readers skip, is zero here).
@@ -76,6 +77,10 @@ class SlotTemplate:
 
     def many(self, values: np.ndarray, stamps_ns: np.ndarray | None = None) -> list[bytes]:
         """Serialize the messages of ``values`` (N, n_values) and ``stamps_ns`` (N,)."""
+        return [r.tobytes() for r in self.rows(values, stamps_ns)]
+
+    def rows(self, values: np.ndarray, stamps_ns: np.ndarray | None = None) -> np.ndarray:
+        """Return the messages of :meth:`many` as the rows of one (N, L) uint8 array."""
         n = values.shape[0]
         rows = np.tile(self.template, (n, 1))
         v = np.ascontiguousarray(values, dtype="<f8").view(np.uint8).reshape(n, -1, 8)
@@ -89,7 +94,7 @@ class SlotTemplate:
             rows[:, self.stamp[1] : self.stamp[1] + 4] = (
                 nsec.astype("<u4").view(np.uint8).reshape(n, 4)
             )
-        return [r.tobytes() for r in rows]
+        return rows
 
 
 def _templates(n_dof: int) -> dict[str, SlotTemplate]:
@@ -154,6 +159,12 @@ def step_messages(
     dict of str to list of bytes
         For each key, N serialized messages in step order.
     """
+    rows = step_rows(rollout_id, t, t_ns, x, v, a, K, x_ref, keys)
+    return {key: [r.tobytes() for r in r_k] for key, r_k in rows.items()}
+
+
+def step_rows(rollout_id, t, t_ns, x, v, a, K, x_ref, keys=STEP_KEYS) -> dict[str, np.ndarray]:
+    """Return :func:`step_messages` as one (N, L) uint8 array per key: message i is row i."""
     t_ns = np.asarray(t_ns, np.int64)
     N, D = a.shape
     tpl = _CACHE.get(D) or _CACHE.setdefault(D, _templates(D))
@@ -161,13 +172,25 @@ def step_messages(
     for key in keys:
         if key == "state":
             vals = np.column_stack([np.full(N, float(rollout_id)), np.arange(N), t, x[:N], v[:N]])
-            out[key] = tpl[key].many(vals)
+            out[key] = tpl[key].rows(vals)
         elif key == "command":
-            out[key] = tpl[key].many(a, t_ns)
+            out[key] = tpl[key].rows(a, t_ns)
         elif key == "stiffness":
-            out[key] = tpl[key].many(K.reshape(N, D * D))
+            out[key] = tpl[key].rows(K.reshape(N, D * D))
         elif key == "desired":
-            out[key] = tpl[key].many(x_ref, t_ns)
+            out[key] = tpl[key].rows(x_ref, t_ns)
         else:
             raise ValueError(f"unknown per-step key {key!r}; expected one of {STEP_KEYS}")
     return out
+
+
+def message_rows(msgs, n: int) -> np.ndarray | None:
+    """Return ``n`` serialized messages as an (n, L) uint8 array; None if their sizes differ.
+
+    An array is returned as it is.
+    """
+    if isinstance(msgs, np.ndarray):
+        return msgs
+    if len(msgs) != n or len({len(m) for m in msgs}) != 1:
+        return None
+    return np.frombuffer(b"".join(msgs), np.uint8).reshape(n, -1)

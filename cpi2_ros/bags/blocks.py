@@ -1,0 +1,264 @@
+"""Batches of MCAP Message records as numpy arrays: :class:`RecordBlock` and its sorted write.
+
+A rollout's per-step messages are a thousand small records of a few fixed sizes.  Handled one
+Python tuple at a time (checked, held, sorted, packed into the chunk) they cost a few
+microseconds each; as a block they are one byte buffer holding the Message records (the
+31-byte head, then the data) in write order, with one log time, topic and offset per record,
+so that holding, sorting by log time and copying into a chunk are a few numpy calls a batch.
+
+:func:`add_held` writes an unindexed :class:`~cpi2_ros.bags.EpochBagWriter`'s held records,
+blocks and single messages alike, the way its per-message path does (stable sort by log time,
+chunks ending at the flush points the order allows and once they exceed the chunk size,
+the same statistics): the files are byte for byte the same.
+"""
+
+from __future__ import annotations
+
+import struct
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from mcap.opcode import Opcode
+
+#: A Message record up to its data (packed, little-endian): opcode, record length, channel id,
+#: sequence, log time, publish time.
+HEAD = np.dtype(
+    [
+        ('opcode', 'u1'),
+        ('length', '<u8'),
+        ('channel', '<u2'),
+        ('sequence', '<u4'),
+        ('log_time', '<u8'),
+        ('publish_time', '<u8'),
+    ]
+)
+HEAD_STRUCT = struct.Struct('<BQHIQQ')
+FIELDS = HEAD.itemsize - 9  # what the record length counts besides the data
+_CHANNEL = HEAD.fields['channel'][1]  # the channel id's offset in a record
+
+
+@dataclass(frozen=True)
+class RecordBlock:
+    """Message records in write order, as one buffer.
+
+    Attributes
+    ----------
+    topics : tuple of str
+        The block's topics.
+    topic_index : ndarray of intp, shape (n,)
+        Each record's topic, an index into ``topics``.
+    times : ndarray of int64, shape (n,)
+        Each record's log time (and publish time), ns.
+    starts : ndarray of int64, shape (n + 1,)
+        Where each record starts in ``buf``; the last entry is its size.
+    buf : ndarray of uint8
+        The Message records: head (channel id 0 and sequence 0: the writer sets the channel)
+        and data.
+    """
+
+    topics: tuple[str, ...]
+    topic_index: np.ndarray
+    times: np.ndarray
+    starts: np.ndarray
+    buf: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.times)
+
+    @property
+    def data_bytes(self) -> int:
+        """Return the messages' bytes (the records' without their heads)."""
+        return int(self.starts[-1]) - HEAD.itemsize * len(self.times)
+
+    def records(self) -> list[tuple[str, bytes, int]]:
+        """Return the ``(topic, serialized, log_time_ns)`` records, in write order."""
+        raw, head = self.buf.tobytes(), HEAD.itemsize
+        s = self.starts.tolist()
+        return [
+            (self.topics[k], raw[s[i] + head : s[i + 1]], t)
+            for i, (k, t) in enumerate(zip(self.topic_index.tolist(), self.times.tolist()))
+        ]
+
+
+def single_records(records: Sequence[tuple[bytes, int]]) -> tuple[bytes, np.ndarray]:
+    """Return the Message records of ``(data, log_time)`` pairs and their sizes."""
+    pack, parts = HEAD_STRUCT.pack, []
+    for data, t in records:
+        parts += (pack(Opcode.MESSAGE, FIELDS + len(data), 0, 0, t, t), data)
+    return b''.join(parts), np.array([len(d) for d, _ in records], np.int64) + HEAD.itemsize
+
+
+def row_records(rows: Sequence[np.ndarray], times: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Return step i's records of every ``rows`` topic, step after step, and their sizes.
+
+    ``rows[k]`` (N, L_k) holds topic k's N messages of L_k bytes, each logged at ``times[i]``;
+    step i's records are contiguous: topic 0's message i, topic 1's, ...
+    """
+    fields = []
+    for k, r in enumerate(rows):
+        fields += [(f'h{k}', HEAD), (f'd{k}', 'u1', (r.shape[1],))]
+    group = np.zeros(len(times), fields)
+    for k, r in enumerate(rows):
+        head = group[f'h{k}']
+        head['opcode'] = Opcode.MESSAGE
+        head['length'] = FIELDS + r.shape[1]
+        head['log_time'] = times
+        head['publish_time'] = times
+        group[f'd{k}'] = r
+    sizes = np.array([HEAD.itemsize + r.shape[1] for r in rows], np.int64)
+    return group.view(np.uint8), sizes
+
+
+def gather(buf, starts: np.ndarray, sizes: np.ndarray, order: np.ndarray, lo=0, hi=None):
+    """Return the bytes of records ``order[lo:hi]`` of ``buf``, one after the other.
+
+    Records adjacent in ``buf`` and in ``order`` are copied as one slice.
+    """
+    src = starts[order[lo:hi]]
+    end = src + sizes[order[lo:hi]]
+    if len(src) == 0:
+        return b''
+    runs = np.flatnonzero(src[1:] != end[:-1]) + 1
+    first = np.concatenate(([0], runs)).tolist()
+    last = np.concatenate((runs - 1, [len(src) - 1]))
+    mv = memoryview(buf).cast('B')
+    return b''.join([mv[a:b] for a, b in zip(src[first].tolist(), end[last].tolist())])
+
+
+def assemble(topics, index, times, sizes, buf, position=None) -> RecordBlock:
+    """Return the block of records stored in ``buf`` one after the other.
+
+    ``position``, if given, is each record's place in the block's write order (a permutation).
+    """
+    index, times, sizes = (
+        np.asarray(a, dt) for a, dt in ((index, np.intp), (times, np.int64), (sizes, np.int64))
+    )
+    starts = np.zeros(len(sizes) + 1, np.int64)
+    np.cumsum(sizes, out=starts[1:])
+    if position is not None:
+        order = np.empty_like(position)
+        order[position] = np.arange(len(position))
+        buf = gather(buf, starts[:-1], sizes, order)
+        index, times, sizes = index[order], times[order], sizes[order]
+        np.cumsum(sizes, out=starts[1:])
+    return RecordBlock(tuple(topics), index, times, starts, np.frombuffer(buf, np.uint8))
+
+
+class HeldBlock:
+    """A block held by an unindexed writer, with the channel id of each record."""
+
+    __slots__ = ('block', 'channels')
+
+    def __init__(self, block: RecordBlock, channels: np.ndarray):
+        self.block, self.channels = block, channels
+
+    def __len__(self) -> int:
+        return len(self.block)
+
+
+def _held_arrays(held: list) -> tuple:
+    """Concatenate held blocks and ``(log_time, channel, data, publish, sequence)`` messages.
+
+    Return times, channels, record starts and sizes, the buffer (channel ids written) and the
+    number of records before each held item and after the last.
+    """
+    times, chans, sizes, bufs, counts = [], [], [], [], []
+    i = 0
+    while i < len(held):
+        item = held[i]
+        if isinstance(item, HeldBlock):
+            b = item.block
+            times.append(b.times), chans.append(item.channels), bufs.append(b.buf)
+            sizes.append(np.diff(b.starts)), counts.append(len(b))
+            i += 1
+            continue
+        j = i
+        while j < len(held) and not isinstance(held[j], HeldBlock):
+            j += 1
+        run, pack = held[i:j], HEAD_STRUCT.pack
+        parts = []
+        for t, cid, data, publish, seq in run:
+            parts += (pack(Opcode.MESSAGE, FIELDS + len(data), cid, seq, t, publish), data)
+        times.append(np.array([r[0] for r in run], np.int64))
+        chans.append(np.array([r[1] for r in run], np.uint16))
+        sizes.append(np.array([len(r[2]) for r in run], np.int64) + HEAD.itemsize)
+        bufs.append(np.frombuffer(b''.join(parts), np.uint8))
+        counts += [1] * len(run)
+        i = j
+    size = np.concatenate(sizes)
+    starts = np.zeros(len(size), np.int64)
+    np.cumsum(size[:-1], out=starts[1:])
+    buf = np.concatenate(bufs)
+    ch = np.concatenate(chans).astype('<u2')
+    buf[starts + _CHANNEL] = ch & 0xFF
+    buf[starts + _CHANNEL + 1] = ch >> 8
+    before = np.zeros(len(counts) + 1, np.int64)
+    np.cumsum(counts, out=before[1:])
+    return np.concatenate(times), ch, starts, size, buf, before
+
+
+def _count(stats, times: np.ndarray, channels: np.ndarray) -> None:
+    """Add sorted records to mcap's statistics as add_message does, channel counts included.
+
+    New channels enter the counts in the order their first message comes: the Statistics
+    record lists them in that order.
+    """
+    lo, hi = int(times.min()), int(times.max())
+    stats.message_start_time = (
+        lo if stats.message_count == 0 else min(stats.message_start_time, lo)
+    )
+    stats.message_end_time = max(stats.message_end_time, hi)
+    stats.message_count += len(times)
+    ids, first, n = np.unique(channels, return_index=True, return_counts=True)
+    counts = stats.channel_message_counts
+    for k in np.argsort(first, kind='stable').tolist():
+        counts[int(ids[k])] += int(n[k])
+
+
+def add_held(state: tuple, held: list, cuts: set[int], end_chunk: Callable | None) -> None:
+    """Write held records sorted by log time into mcap's chunks, as the per-message path does.
+
+    ``state`` is the writer's ``_chunk_state`` (an mcap writer that writes no message index:
+    none is kept); ``cuts`` the held item counts at each flush.  A chunk ends at a cut where
+    every record held before it sorts before every record after it (``end_chunk``), and once
+    it holds more than the chunk size.
+    """
+    times, chans, starts, sizes, buf, before = _held_arrays(held)
+    n = len(times)
+    if n == 0:
+        return
+    order = np.argsort(times, kind='stable')
+    top = np.maximum.accumulate(order)
+    cut = sorted({int(before[c]) for c in cuts if 0 < c < len(before)}) if end_chunk else []
+    cut = [c for c in cut if top[c - 1] == c - 1]  # all held before it sort before the rest
+    t_sorted, total = times[order], np.zeros(n + 1, np.int64)
+    np.cumsum(sizes[order], out=total[1:])
+    _count(state[1], t_sorted, chans[order])
+    a = 0
+    for b in [*cut, n] if not cut or cut[-1] < n else cut:
+        while a < b:
+            a = _add_chunk_part(state, buf, starts, sizes, order, t_sorted, total, a, b)
+        if cut and b <= cut[-1]:
+            end_chunk()
+
+
+def _add_chunk_part(state, buf, starts, sizes, order, t_sorted, total, a: int, b: int) -> int:
+    """Append sorted records ``a`` up to at most ``b`` to the chunk; return where it stopped.
+
+    The chunk ends (``finalize``) after the record that takes it past the chunk size.
+    """
+    builder, _, chunk_size, finalize = state
+    room = int(total[a]) + chunk_size - builder.record_writer.count
+    stop = min(max(int(np.searchsorted(total, room, side='right')), a + 1), b)
+    full = builder.record_writer.count + int(total[stop] - total[a]) > chunk_size
+    lo, hi = int(t_sorted[a:stop].min()), int(t_sorted[a:stop].max())
+    builder.message_start_time = (
+        lo if builder.num_messages == 0 else min(builder.message_start_time, lo)
+    )
+    builder.message_end_time = max(builder.message_end_time, hi)
+    builder.num_messages += stop - a
+    builder.record_writer.write(gather(buf, starts, sizes, order, a, stop))
+    if full:
+        finalize()
+    return stop
