@@ -110,10 +110,11 @@ def row_records(rows: Sequence[np.ndarray], times: np.ndarray) -> tuple[np.ndarr
     return group.view(np.uint8), sizes
 
 
-def gather(buf, starts: np.ndarray, sizes: np.ndarray, order: np.ndarray, lo=0, hi=None):
-    """Return the bytes of records ``order[lo:hi]`` of ``buf``, one after the other.
+def gather(raw: bytes, starts: np.ndarray, sizes: np.ndarray, order: np.ndarray, lo=0, hi=None):
+    """Return the bytes of records ``order[lo:hi]`` of ``raw``, one after the other.
 
-    Records adjacent in ``buf`` and in ``order`` are copied as one slice.
+    Records adjacent in ``raw`` and in ``order`` are copied as one slice (slices of bytes:
+    cheaper than of a memoryview).
     """
     src = starts[order[lo:hi]]
     end = src + sizes[order[lo:hi]]
@@ -122,8 +123,7 @@ def gather(buf, starts: np.ndarray, sizes: np.ndarray, order: np.ndarray, lo=0, 
     runs = np.flatnonzero(src[1:] != end[:-1]) + 1
     first = np.concatenate(([0], runs)).tolist()
     last = np.concatenate((runs - 1, [len(src) - 1]))
-    mv = memoryview(buf).cast('B')
-    return b''.join([mv[a:b] for a, b in zip(src[first].tolist(), end[last].tolist())])
+    return b''.join([raw[a:b] for a, b in zip(src[first].tolist(), end[last].tolist())])
 
 
 def assemble(topics, index, times, sizes, buf, position=None) -> RecordBlock:
@@ -225,7 +225,7 @@ def add_held(state: tuple, held: list, cuts: set[int], end_chunk: Callable | Non
     it holds more than the chunk size.
     """
     times, chans, starts, sizes, buf, before = _held_arrays(held)
-    n = len(times)
+    buf, n = buf.tobytes(), len(times)
     if n == 0:
         return
     order = np.argsort(times, kind='stable')

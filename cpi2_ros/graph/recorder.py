@@ -318,17 +318,18 @@ def rollout_block(
     rows, row_sizes = row_records([r for _, r in steps], t) if K else (b"", np.zeros(0, np.int64))
     n_head = int(single_sizes[:h].sum())
     buf = b"".join((memoryview(single_buf)[:n_head], rows, memoryview(single_buf)[n_head:]))
-    step_index = np.tile([at[topic] for topic, _ in steps], N)
-    index = [at[topic] for topic, _ in head] + step_index.tolist()
-    index += ([at[clock_topic]] * C if C else []) + [at[tail[0]]]
-    times = np.concatenate(
-        (np.full(h, t0), np.repeat(t, K), np.array([ts for ts, _ in clocks] + [t_end], np.int64))
+    one = [at[topic] for topic, _ in head] + [at.get(clock_topic)] * C + [at[tail[0]]]
+    one = np.array(one, np.intp)
+    index = np.concatenate(
+        (one[:h], np.tile(np.array([at[s] for s, _ in steps], np.intp), N), one[h:])
     )
+    ticks = np.array([ts for ts, _ in clocks] + [t_end], np.int64)
+    times = np.concatenate((np.full(h, t0, np.int64), np.repeat(t, K), ticks))
     sizes = np.concatenate((single_sizes[:h], np.tile(row_sizes, N), single_sizes[h:]))
     if not C:
         return assemble(topics, index, times, sizes, buf)
     # rollout_records' order: clock j before the first step at or after its time
-    p = np.searchsorted(np.maximum.accumulate(t), [ts for ts, _ in clocks], side="left")
+    p = np.searchsorted(np.maximum.accumulate(t), ticks[:C], side="left")
     before = np.searchsorted(p, np.arange(N), side="right")  # clocks up to step i
     step_at = (h + np.arange(N) * K + before)[:, None] + np.arange(K)
     position = np.concatenate(
