@@ -95,19 +95,15 @@ def row_records(rows: Sequence[np.ndarray], times: np.ndarray) -> tuple[np.ndarr
     ``rows[k]`` (N, L_k) holds topic k's N messages of L_k bytes, each logged at ``times[i]``;
     step i's records are contiguous: topic 0's message i, topic 1's, ...
     """
-    fields = []
-    for k, r in enumerate(rows):
-        fields += [(f'h{k}', HEAD), (f'd{k}', 'u1', (r.shape[1],))]
-    group = np.zeros(len(times), fields)
-    for k, r in enumerate(rows):
-        head = group[f'h{k}']
-        head['opcode'] = Opcode.MESSAGE
-        head['length'] = FIELDS + r.shape[1]
-        head['log_time'] = times
-        head['publish_time'] = times
-        group[f'd{k}'] = r
-    sizes = np.array([HEAD.itemsize + r.shape[1] for r in rows], np.int64)
-    return group.view(np.uint8), sizes
+    N, K = len(times), len(rows)
+    data = np.array([r.shape[1] for r in rows], np.int64)
+    heads = np.zeros((N, K), HEAD)
+    heads['opcode'] = Opcode.MESSAGE
+    heads['length'] = FIELDS + data
+    heads['log_time'] = heads['publish_time'] = np.asarray(times, np.int64)[:, None]
+    h = heads.view(np.uint8).reshape(N, K, HEAD.itemsize)
+    group = np.concatenate([part for k in range(K) for part in (h[:, k], rows[k])], axis=1)
+    return group.reshape(-1), HEAD.itemsize + data
 
 
 def gather(raw: bytes, starts: np.ndarray, sizes: np.ndarray, order: np.ndarray, lo=0, hi=None):

@@ -131,12 +131,12 @@ def rollout_bag_records(node, w, job, traj, records: dict):
     """
     t, dt = records["t"], node.dt_ns
     clocks = node.steps.clocks(w, {*t, t[-1] + dt}, t[-1] + dt) if "clock" in node.record else []
-    rebuilt = rebuilt_steps(node, w)
+    rebuilt, t_ns = rebuilt_steps(node, w), np.asarray(t, np.int64)
     if rebuilt:
         made = step_rows(
             job.rollout_id,
             job.data["report"][1][:, 0],
-            np.asarray(t, np.int64),
+            t_ns,
             traj.x[0],
             traj.v[0],
             traj.a[0],
@@ -151,7 +151,7 @@ def rollout_bag_records(node, w, job, traj, records: dict):
     rows = [message_rows(m, len(t)) for _, m in steps]
     if steps and all(r is not None for r in rows):
         steps = [(topic, r) for (topic, _), r in zip(steps, rows)]
-        return rollout_block(head, t, steps, clocks, w.clock_topic, tail, dt)
+        return rollout_block(head, t_ns, steps, clocks, w.clock_topic, tail, dt)
     steps = [
         (topic, [r.tobytes() for r in m] if isinstance(m, np.ndarray) else m) for topic, m in steps
     ]

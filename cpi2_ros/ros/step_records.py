@@ -59,6 +59,13 @@ class SlotTemplate:
         self.template = np.frombuffer(data, np.uint8).copy()
         self.template[cdr_padding(msg)[1]] = 0
         self.columns = [self._find(data, np.float64(m).tobytes()) for m in marks]
+        # runs of consecutive values (a sequence's, a vector's): (first value, bytes, column)
+        self.runs = []
+        for i, at in enumerate(self.columns):
+            if self.runs and self.runs[-1][2] + self.runs[-1][1] == at:
+                self.runs[-1][1] += 8
+            else:
+                self.runs.append([i, 8, at])
         self.stamp = (
             (
                 self._find(data, np.int32(sec).tobytes()),
@@ -83,9 +90,9 @@ class SlotTemplate:
         """Return the messages of :meth:`many` as the rows of one (N, L) uint8 array."""
         n = values.shape[0]
         rows = np.tile(self.template, (n, 1))
-        v = np.ascontiguousarray(values, dtype="<f8").view(np.uint8).reshape(n, -1, 8)
-        for i, at in enumerate(self.columns):
-            rows[:, at : at + 8] = v[:, i]
+        v = np.ascontiguousarray(values, dtype="<f8").view(np.uint8).reshape(n, -1)
+        for i, size, at in self.runs:
+            rows[:, at : at + size] = v[:, 8 * i : 8 * i + size]
         if self.stamp is not None:
             sec, nsec = np.divmod(np.asarray(stamps_ns, np.int64), NS)
             rows[:, self.stamp[0] : self.stamp[0] + 4] = (
