@@ -37,16 +37,9 @@ def _clock(ts: int) -> bytes:
 def _rollout(w, rollout_id, t0, N, D, rng, clocks):
     """Return the arguments of rollout_records / rollout_block for one rollout of worker w."""
     stamps = t0 + DT_NS * np.arange(N, dtype=np.int64)
-    rows = step_rows(
-        rollout_id,
-        stamps * 1e-9,
-        stamps,
-        rng.normal(size=(N + 1, D)),
-        rng.normal(size=(N + 1, D)),
-        rng.normal(size=(N, D)),
-        rng.normal(size=(N, D, D)) * 100,
-        rng.normal(size=(N, D)),
-    )
+    shapes = {"x": (N + 1, D), "v": (N + 1, D), "a": (N, D), "K": (N, D, D), "x_ref": (N, D)}
+    values = {key: rng.normal(size=shape) for key, shape in shapes.items()}
+    rows = step_rows(rollout_id, stamps * 1e-9, stamps, **values)
     topics = _topics(w)
     head = [
         (topics["policy"], serialize_message(Float64MultiArray(data=[float(rollout_id)] * 5))),
