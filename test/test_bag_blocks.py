@@ -131,8 +131,13 @@ def test_the_recorder_writes_blocks_as_it_writes_records(tmp_path, workers, cloc
 
 @pytest.mark.parametrize("workers", [1, 2])
 @pytest.mark.parametrize("clocks", [False, True], ids=["no_clock", "clock"])
-def test_the_writer_writes_blocks_as_records_flushed_and_chunked(tmp_path, workers, clocks):
-    """A flush after every rollout and a small chunk size: the chunk ends agree too."""
+@pytest.mark.parametrize("batch", [True, False], ids=["numpy", "add_message"])
+def test_the_writer_writes_blocks_as_records_flushed_and_chunked(tmp_path, workers, clocks, batch):
+    """A flush after every rollout and a small chunk size: the chunk ends agree too.
+
+    Without mcap's chunk builder at hand (``add_message`` a message) blocks are written as
+    their records.
+    """
     rollouts = _epoch(workers, 40, 2, clocks, seed=11)
     files = {}
     for name, make in (("records", _as_records), ("blocks", _as_block)):
@@ -140,6 +145,8 @@ def test_the_writer_writes_blocks_as_records_flushed_and_chunked(tmp_path, worke
         with EpochBagWriter(path, {"epoch": 1}, chunk_size=9000) as bag:
             for topic, typ, qos in _bag_topics(workers, clocks):
                 bag.add_topic(topic, typ, qos)
+            if not batch and name == "blocks":
+                bag._bulk = None
             bag.flush()  # before any message: no chunk may end there
             for args in rollouts:
                 made = make(args)

@@ -33,8 +33,9 @@ profile as rosbag2_storage_mcap (Jazzy/Kilted) produces it (the rosbag2 parts ar
   ``indexed``, the chunks flushed so far.
 
 Messages are written as the raw CDR bytes that rclpy raw subscriptions deliver
-(:meth:`~EpochBagWriter.write`), or serialized from message objects
-(:meth:`~EpochBagWriter.write_message`, the only use of rclpy here, imported when called).
+(:meth:`~EpochBagWriter.write`), serialized from message objects
+(:meth:`~EpochBagWriter.write_message`, the only use of rclpy here, imported when called), or
+as numpy blocks of records (:meth:`~EpochBagWriter.write_block`, :mod:`cpi2_ros.bags.blocks`).
 Only whole chunks reach the disk: with ``indexed=True``, call :meth:`~EpochBagWriter.flush`
 at rollout boundaries so that a crash loses at most the rollout in progress; without indexes
 a crash loses the messages of the bag (the learner runs that epoch again on a resume anyway).
