@@ -39,7 +39,7 @@ def _rollout(w, rollout_id, t0, N, D, rng, clocks):
     stamps = t0 + DT_NS * np.arange(N, dtype=np.int64)
     shapes = {"x": (N + 1, D), "v": (N + 1, D), "a": (N, D), "K": (N, D, D), "x_ref": (N, D)}
     values = {key: rng.normal(size=shape) for key, shape in shapes.items()}
-    rows = step_rows(rollout_id, stamps * 1e-9, stamps, **values)
+    rows = step_rows(rollout_id, stamps * 1e-9, stamps, **values, lazy=True)
     topics = _topics(w)
     head = [
         (topics["policy"], serialize_message(Float64MultiArray(data=[float(rollout_id)] * 5))),
@@ -66,7 +66,7 @@ def _rollout(w, rollout_id, t0, N, D, rng, clocks):
 
 def _as_records(args):
     head, stamps, steps, clocks, clock_topic, tail = args
-    lists = [(topic, [r.tobytes() for r in rows]) for topic, rows in steps]
+    lists = [(topic, [r.tobytes() for r in np.asarray(rows)]) for topic, rows in steps]
     return rollout_records(head, stamps.tolist(), lists, clocks, clock_topic, tail, DT_NS)
 
 
@@ -163,13 +163,16 @@ def test_the_writer_writes_blocks_as_records_flushed_and_chunked(tmp_path, worke
 
 
 def test_a_block_holds_the_records_in_their_order():
-    """rollout_block's records, order and sizes are rollout_records'."""
+    """rollout_block's records, order and sizes are rollout_records', from rows or arrays."""
     for clocks in (False, True):
         args = _epoch(2, 9, 3, clocks)[3]
         block = _as_block(args)
         assert isinstance(block, RecordBlock)
         want = _as_records(args)
         assert block.records() == want
+        head, stamps, steps, *rest = args
+        arrays = [(topic, np.asarray(rows)) for topic, rows in steps]  # recorded messages
+        assert _as_block((head, stamps, arrays, *rest)).records() == want
         assert block.data_bytes == sum(len(d) for _, d, _ in want)
 
 

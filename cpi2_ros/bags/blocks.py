@@ -52,7 +52,7 @@ class RecordBlock:
         Each record's log time (and publish time), ns.
     starts : ndarray of int64, shape (n + 1,)
         Where each record starts in ``buf``; the last entry is its size.
-    buf : ndarray of uint8
+    buf : bytes or bytearray
         The Message records: head (channel id 0 and sequence 0: the writer sets the channel)
         and data.
     """
@@ -61,7 +61,7 @@ class RecordBlock:
     topic_index: np.ndarray
     times: np.ndarray
     starts: np.ndarray
-    buf: np.ndarray
+    buf: bytes | bytearray
 
     def __len__(self) -> int:
         return len(self.times)
@@ -73,7 +73,7 @@ class RecordBlock:
 
     def records(self) -> list[tuple[str, bytes, int]]:
         """Return the ``(topic, serialized, log_time_ns)`` records, in write order."""
-        raw, head = self.buf.tobytes(), HEAD.itemsize
+        raw, head = bytes(self.buf), HEAD.itemsize
         s = self.starts.tolist()
         return [
             (self.topics[k], raw[s[i] + head : s[i + 1]], t)
@@ -89,40 +89,55 @@ def single_records(records: Sequence[tuple[bytes, int]]) -> tuple[bytes, np.ndar
     return b''.join(parts), np.array([len(d) for d, _ in records], np.int64) + HEAD.itemsize
 
 
-def row_records(rows: Sequence[np.ndarray], times: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Return step i's records of every ``rows`` topic, step after step, and their sizes.
+def row_sizes(rows: Sequence) -> np.ndarray:
+    """Return the sizes of the records of :func:`write_rows`, one per topic."""
+    return HEAD.itemsize + np.array([r.shape[1] for r in rows], np.int64)
 
-    ``rows[k]`` (N, L_k) holds topic k's N messages of L_k bytes, each logged at ``times[i]``;
-    step i's records are contiguous: topic 0's message i, topic 1's, ...
+
+def write_rows(group: np.ndarray, rows: Sequence, times: np.ndarray) -> None:
+    """Write step i's records of every ``rows`` topic into row i of ``group`` (N, W).
+
+    ``rows[k]`` (N, L_k), an array or an object whose ``write_into(out)`` writes it, holds
+    topic k's N messages of L_k bytes, each logged at ``times[i]``; step i's records are
+    contiguous: topic 0's message i, topic 1's, ...
     """
     N, K = len(times), len(rows)
-    data = np.array([r.shape[1] for r in rows], np.int64)
+    sizes = row_sizes(rows)
     heads = np.zeros((N, K), HEAD)
     heads['opcode'] = Opcode.MESSAGE
-    heads['length'] = FIELDS + data
+    heads['length'] = sizes - 9
     heads['log_time'] = heads['publish_time'] = np.asarray(times, np.int64)[:, None]
     h = heads.view(np.uint8).reshape(N, K, HEAD.itemsize)
-    group = np.concatenate([part for k in range(K) for part in (h[:, k], rows[k])], axis=1)
-    return group.reshape(-1), HEAD.itemsize + data
+    at = 0
+    for k, r in enumerate(rows):
+        group[:, at : at + HEAD.itemsize] = h[:, k]
+        data = group[:, at + HEAD.itemsize : at + int(sizes[k])]
+        if hasattr(r, 'write_into'):
+            r.write_into(data)
+        else:
+            data[:] = r
+        at += int(sizes[k])
 
 
-def gather(raw: bytes, starts: np.ndarray, sizes: np.ndarray, order: np.ndarray, lo=0, hi=None):
-    """Return the bytes of records ``order[lo:hi]`` of ``raw``, one after the other.
+def gather(raws: Sequence[bytes], item, starts, sizes, order, lo=0, hi=None) -> bytearray:
+    """Return the records ``order[lo:hi]``, one after the other.
 
-    Records adjacent in ``raw`` and in ``order`` are copied as one slice (slices of bytes:
-    cheaper than of a memoryview).
+    Record i is ``raws[item[i]][starts[i] : starts[i] + sizes[i]]``; records adjacent in their
+    buffer and in ``order`` are copied as one slice (of bytes: cheaper than of a memoryview).
     """
-    src = starts[order[lo:hi]]
-    end = src + sizes[order[lo:hi]]
-    if len(src) == 0:
-        return b''
-    runs = np.flatnonzero(src[1:] != end[:-1]) + 1
-    first = np.concatenate(([0], runs)).tolist()
-    last = np.concatenate((runs - 1, [len(src) - 1]))
-    return b''.join([raw[a:b] for a, b in zip(src[first].tolist(), end[last].tolist())])
+    sel = order[lo:hi]
+    if len(sel) == 0:
+        return bytearray()
+    src, of = starts[sel], item[sel]
+    end = src + sizes[sel]
+    runs = np.flatnonzero((src[1:] != end[:-1]) | (of[1:] != of[:-1])) + 1
+    first = np.concatenate(([0], runs))
+    last = np.concatenate((runs - 1, [len(sel) - 1]))
+    spans = zip(of[first].tolist(), src[first].tolist(), end[last].tolist())
+    return bytearray().join([raws[i][a:b] for i, a, b in spans])
 
 
-def assemble(topics, index, times, sizes, buf, position=None) -> RecordBlock:
+def assemble(topics, index, times, sizes, buf: bytes, position=None) -> RecordBlock:
     """Return the block of records stored in ``buf`` one after the other.
 
     ``position``, if given, is each record's place in the block's write order (a permutation).
@@ -135,10 +150,10 @@ def assemble(topics, index, times, sizes, buf, position=None) -> RecordBlock:
     if position is not None:
         order = np.empty_like(position)
         order[position] = np.arange(len(position))
-        buf = gather(buf, starts[:-1], sizes, order)
+        buf = bytes(gather([buf], np.zeros(len(sizes), np.intp), starts, sizes, order))
         index, times, sizes = index[order], times[order], sizes[order]
         np.cumsum(sizes, out=starts[1:])
-    return RecordBlock(tuple(topics), index, times, starts, np.frombuffer(buf, np.uint8))
+    return RecordBlock(tuple(topics), index, times, starts, buf)
 
 
 class HeldBlock:
@@ -154,44 +169,38 @@ class HeldBlock:
 
 
 def _held_arrays(held: list) -> tuple:
-    """Concatenate held blocks and ``(log_time, channel, data, publish, sequence)`` messages.
+    """Return held blocks and ``(log_time, channel, data, publish, sequence)`` messages as arrays.
 
-    Return times, channels, record starts and sizes, the buffer (channel ids written) and the
-    number of records before each held item and after the last.
+    Per record: time, channel, its buffer (an index into the buffers), start and size there;
+    the buffers (a block's, the Message records of consecutive messages), and the number of
+    records before each held item and after the last.
     """
-    times, chans, sizes, bufs, counts = [], [], [], [], []
+    times, chans, starts, sizes, raws, counts = [], [], [], [], [], []
     i = 0
     while i < len(held):
-        item = held[i]
-        if isinstance(item, HeldBlock):
-            b = item.block
-            times.append(b.times), chans.append(item.channels), bufs.append(b.buf)
-            sizes.append(np.diff(b.starts)), counts.append(len(b))
+        if type(held[i]) is HeldBlock:
+            b = held[i].block
+            times.append(b.times), chans.append(held[i].channels), raws.append(b.buf)
+            starts.append(b.starts[:-1]), sizes.append(np.diff(b.starts)), counts.append(len(b))
             i += 1
             continue
         j = i
-        while j < len(held) and not isinstance(held[j], HeldBlock):
+        while j < len(held) and type(held[j]) is not HeldBlock:
             j += 1
-        run, pack = held[i:j], HEAD_STRUCT.pack
-        parts = []
+        run, pack, parts = held[i:j], HEAD_STRUCT.pack, []
         for t, cid, data, publish, seq in run:
             parts += (pack(Opcode.MESSAGE, FIELDS + len(data), cid, seq, t, publish), data)
         times.append(np.array([r[0] for r in run], np.int64))
         chans.append(np.array([r[1] for r in run], np.uint16))
-        sizes.append(np.array([len(r[2]) for r in run], np.int64) + HEAD.itemsize)
-        bufs.append(np.frombuffer(b''.join(parts), np.uint8))
+        size = np.array([len(r[2]) for r in run], np.int64) + HEAD.itemsize
+        starts.append(np.cumsum(size) - size), sizes.append(size), raws.append(b''.join(parts))
         counts += [1] * len(run)
         i = j
-    size = np.concatenate(sizes)
-    starts = np.zeros(len(size), np.int64)
-    np.cumsum(size[:-1], out=starts[1:])
-    buf = np.concatenate(bufs)
-    ch = np.concatenate(chans).astype('<u2')
-    buf[starts + _CHANNEL] = ch & 0xFF
-    buf[starts + _CHANNEL + 1] = ch >> 8
+    item = np.repeat(np.arange(len(raws)), [len(t) for t in times])
     before = np.zeros(len(counts) + 1, np.int64)
     np.cumsum(counts, out=before[1:])
-    return np.concatenate(times), ch, starts, size, buf, before
+    cat = np.concatenate
+    return cat(times), cat(chans).astype('<u2'), item, cat(starts), cat(sizes), raws, before
 
 
 def _count(stats, times: np.ndarray, channels: np.ndarray) -> None:
@@ -220,41 +229,48 @@ def add_held(state: tuple, held: list, cuts: set[int], end_chunk: Callable | Non
     every record held before it sorts before every record after it (``end_chunk``), and once
     it holds more than the chunk size.
     """
-    times, chans, starts, sizes, buf, before = _held_arrays(held)
-    buf, n = buf.tobytes(), len(times)
+    times, chans, item, starts, sizes, raws, before = _held_arrays(held)
+    n = len(times)
     if n == 0:
         return
     order = np.argsort(times, kind='stable')
     top = np.maximum.accumulate(order)
     cut = sorted({int(before[c]) for c in cuts if 0 < c < len(before)}) if end_chunk else []
     cut = [c for c in cut if top[c - 1] == c - 1]  # all held before it sort before the rest
-    t_sorted, total = times[order], np.zeros(n + 1, np.int64)
+    t_sorted, c_sorted, total = times[order], chans[order], np.zeros(n + 1, np.int64)
     np.cumsum(sizes[order], out=total[1:])
-    _count(state[1], t_sorted, chans[order])
+    _count(state[1], t_sorted, c_sorted)
+    records = (raws, item, starts, sizes, order)
     a = 0
     for b in [*cut, n] if not cut or cut[-1] < n else cut:
         while a < b:
-            a = _add_chunk_part(state, buf, starts, sizes, order, t_sorted, total, a, b)
+            a = _add_chunk_part(state, records, t_sorted, c_sorted, total, a, b)
         if cut and b <= cut[-1]:
             end_chunk()
 
 
-def _add_chunk_part(state, buf, starts, sizes, order, t_sorted, total, a: int, b: int) -> int:
+def _add_chunk_part(state, records, t_sorted, c_sorted, total, a: int, b: int) -> int:
     """Append sorted records ``a`` up to at most ``b`` to the chunk; return where it stopped.
 
-    The chunk ends (``finalize``) after the record that takes it past the chunk size.
+    The chunk ends (``finalize``) after the record that takes it past the chunk size.  The
+    records' channel ids are written into their copy here.
     """
     builder, _, chunk_size, finalize = state
     room = int(total[a]) + chunk_size - builder.record_writer.count
     stop = min(max(int(np.searchsorted(total, room, side='right')), a + 1), b)
     full = builder.record_writer.count + int(total[stop] - total[a]) > chunk_size
     lo, hi = int(t_sorted[a:stop].min()), int(t_sorted[a:stop].max())
-    builder.message_start_time = (
-        lo if builder.num_messages == 0 else min(builder.message_start_time, lo)
-    )
+    if builder.num_messages == 0:
+        builder.message_start_time = lo
+    builder.message_start_time = min(builder.message_start_time, lo)
     builder.message_end_time = max(builder.message_end_time, hi)
     builder.num_messages += stop - a
-    builder.record_writer.write(gather(buf, starts, sizes, order, a, stop))
+    out = gather(*records, a, stop)
+    at, ids = total[a:stop] - total[a] + _CHANNEL, c_sorted[a:stop]
+    view = np.frombuffer(out, np.uint8)
+    view[at], view[at + 1] = ids & 0xFF, ids >> 8
+    del view  # a bytearray with a view on it cannot be resized
+    builder.record_writer.write(out)
     if full:
         finalize()
     return stop

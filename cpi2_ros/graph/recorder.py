@@ -17,7 +17,7 @@ from typing import Callable, Iterable, Sequence
 import numpy as np
 
 from ..bags import EpochBagWriter
-from ..bags.blocks import RecordBlock, assemble, row_records, single_records
+from ..bags.blocks import RecordBlock, assemble, row_sizes, single_records, write_rows
 from .run_files import (
     CHECKPOINT,
     HISTORY,
@@ -315,9 +315,16 @@ def rollout_block(
     t0, t_end = int(t[0]), int(t[-1]) + dt_ns
     singles = [(d, t0) for _, d in head] + [(d, ts) for ts, d in clocks] + [(tail[1], t_end)]
     single_buf, single_sizes = single_records(singles)
-    rows, row_sizes = row_records([r for _, r in steps], t) if K else (b"", np.zeros(0, np.int64))
-    n_head = int(single_sizes[:h].sum())
-    buf = b"".join((memoryview(single_buf)[:n_head], rows, memoryview(single_buf)[n_head:]))
+    rows = [r for _, r in steps]
+    step_sizes = row_sizes(rows)
+    n_head, n_rows = int(single_sizes[:h].sum()), N * int(step_sizes.sum())
+    buf = bytearray(len(single_buf) + n_rows)  # one buffer: the steps written in place
+    view = np.frombuffer(buf, np.uint8)
+    view[:n_head] = np.frombuffer(single_buf, np.uint8, n_head)
+    view[n_head + n_rows :] = np.frombuffer(single_buf, np.uint8, offset=n_head)
+    if K:
+        write_rows(view[n_head : n_head + n_rows].reshape(N, -1), rows, t)
+    del view
     one = [at[topic] for topic, _ in head] + [at.get(clock_topic)] * C + [at[tail[0]]]
     one = np.array(one, np.intp)
     index = np.concatenate(
@@ -325,7 +332,7 @@ def rollout_block(
     )
     ticks = np.array([ts for ts, _ in clocks] + [t_end], np.int64)
     times = np.concatenate((np.full(h, t0, np.int64), np.repeat(t, K), ticks))
-    sizes = np.concatenate((single_sizes[:h], np.tile(row_sizes, N), single_sizes[h:]))
+    sizes = np.concatenate((single_sizes[:h], np.tile(step_sizes, N), single_sizes[h:]))
     if not C:
         return assemble(topics, index, times, sizes, buf)
     # rollout_records' order: clock j before the first step at or after its time

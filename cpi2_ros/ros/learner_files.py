@@ -143,6 +143,7 @@ def rollout_bag_records(node, w, job, traj, records: dict):
             traj.K[0],
             traj.x_ref[0],
             keys=rebuilt,
+            lazy=True,
         )
         records = {**records, **made}
     head = [(w.topics["policy"], job.data["sent"][0]), (w.topics["start"], job.data["sent"][1])]
@@ -153,7 +154,8 @@ def rollout_bag_records(node, w, job, traj, records: dict):
         steps = [(topic, r) for (topic, _), r in zip(steps, rows)]
         return rollout_block(head, t_ns, steps, clocks, w.clock_topic, tail, dt)
     steps = [
-        (topic, [r.tobytes() for r in m] if isinstance(m, np.ndarray) else m) for topic, m in steps
+        (topic, [r.tobytes() for r in np.asarray(m)] if hasattr(m, "shape") else m)
+        for topic, m in steps
     ]
     return rollout_records(head, t, steps, clocks, w.clock_topic, tail, dt)
 

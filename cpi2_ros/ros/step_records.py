@@ -88,20 +88,46 @@ class SlotTemplate:
 
     def rows(self, values: np.ndarray, stamps_ns: np.ndarray | None = None) -> np.ndarray:
         """Return the messages of :meth:`many` as the rows of one (N, L) uint8 array."""
+        out = np.empty((values.shape[0], len(self.template)), np.uint8)
+        self.write_into(out, values, stamps_ns)
+        return out
+
+    def write_into(self, out: np.ndarray, values: np.ndarray, stamps_ns=None) -> None:
+        """Write the messages of :meth:`rows` into ``out`` (N, L), a view of a larger buffer."""
         n = values.shape[0]
-        rows = np.tile(self.template, (n, 1))
+        out[:] = self.template
         v = np.ascontiguousarray(values, dtype="<f8").view(np.uint8).reshape(n, -1)
         for i, size, at in self.runs:
-            rows[:, at : at + size] = v[:, 8 * i : 8 * i + size]
+            out[:, at : at + size] = v[:, 8 * i : 8 * i + size]
         if self.stamp is not None:
             sec, nsec = np.divmod(np.asarray(stamps_ns, np.int64), NS)
-            rows[:, self.stamp[0] : self.stamp[0] + 4] = (
+            out[:, self.stamp[0] : self.stamp[0] + 4] = (
                 sec.astype("<i4").view(np.uint8).reshape(n, 4)
             )
-            rows[:, self.stamp[1] : self.stamp[1] + 4] = (
+            out[:, self.stamp[1] : self.stamp[1] + 4] = (
                 nsec.astype("<u4").view(np.uint8).reshape(n, 4)
             )
-        return rows
+
+
+class TemplateRows:
+    """One key's messages of :func:`step_rows`, written where they are needed.
+
+    ``shape`` is that of the (N, L) array; :meth:`write_into` writes them into a view, and
+    ``np.asarray`` gives them as an array.
+    """
+
+    __slots__ = ("template", "values", "stamps_ns", "shape")
+
+    def __init__(self, template: SlotTemplate, values: np.ndarray, stamps_ns=None):
+        self.template, self.values, self.stamps_ns = template, values, stamps_ns
+        self.shape = (values.shape[0], len(template.template))
+
+    def write_into(self, out: np.ndarray) -> None:
+        """Write the messages into ``out`` (N, L)."""
+        self.template.write_into(out, self.values, self.stamps_ns)
+
+    def __array__(self, dtype=None, copy=None) -> np.ndarray:
+        return self.template.rows(self.values, self.stamps_ns)
 
 
 def _templates(n_dof: int) -> dict[str, SlotTemplate]:
@@ -170,8 +196,13 @@ def step_messages(
     return {key: [r.tobytes() for r in r_k] for key, r_k in rows.items()}
 
 
-def step_rows(rollout_id, t, t_ns, x, v, a, K, x_ref, keys=STEP_KEYS) -> dict[str, np.ndarray]:
-    """Return :func:`step_messages` as one (N, L) uint8 array per key: message i is row i."""
+def step_rows(
+    rollout_id, t, t_ns, x, v, a, K, x_ref, keys=STEP_KEYS, lazy: bool = False
+) -> dict[str, np.ndarray]:
+    """Return :func:`step_messages` as one (N, L) uint8 array per key: message i is row i.
+
+    With ``lazy``, as :class:`TemplateRows` that write them where they are wanted.
+    """
     t_ns = np.asarray(t_ns, np.int64)
     N, D = a.shape
     tpl = _CACHE.get(D) or _CACHE.setdefault(D, _templates(D))
@@ -179,24 +210,25 @@ def step_rows(rollout_id, t, t_ns, x, v, a, K, x_ref, keys=STEP_KEYS) -> dict[st
     for key in keys:
         if key == "state":
             vals = np.column_stack([np.full(N, float(rollout_id)), np.arange(N), t, x[:N], v[:N]])
-            out[key] = tpl[key].rows(vals)
+            rows = TemplateRows(tpl[key], vals)
         elif key == "command":
-            out[key] = tpl[key].rows(a, t_ns)
+            rows = TemplateRows(tpl[key], a, t_ns)
         elif key == "stiffness":
-            out[key] = tpl[key].rows(K.reshape(N, D * D))
+            rows = TemplateRows(tpl[key], K.reshape(N, D * D))
         elif key == "desired":
-            out[key] = tpl[key].rows(x_ref, t_ns)
+            rows = TemplateRows(tpl[key], x_ref, t_ns)
         else:
             raise ValueError(f"unknown per-step key {key!r}; expected one of {STEP_KEYS}")
+        out[key] = rows if lazy else np.asarray(rows)
     return out
 
 
 def message_rows(msgs, n: int) -> np.ndarray | None:
     """Return ``n`` serialized messages as an (n, L) uint8 array; None if their sizes differ.
 
-    An array is returned as it is.
+    An array (or :class:`TemplateRows`) is returned as it is.
     """
-    if isinstance(msgs, np.ndarray):
+    if isinstance(msgs, (np.ndarray, TemplateRows)):
         return msgs
     if len(msgs) != n or len({len(m) for m in msgs}) != 1:
         return None
