@@ -156,6 +156,7 @@ def test_the_writer_writes_blocks_as_records_flushed_and_chunked(tmp_path, worke
                     bag.write_many(made)
                 bag.flush()
             bag.write("/learning/noiseless_cost", b"\x00\x01\x00\x00", 5, publish_time_ns=7)
+            bag.flush()  # after the last message too
         files[name] = path.read_bytes()
     assert files["blocks"] == files["records"]
     s = bag_summary(tmp_path / "blocks" / "epoch_0001.mcap")

@@ -167,6 +167,11 @@ class HeldBlock:
     def __len__(self) -> int:
         return len(self.block)
 
+    def messages(self) -> list[tuple[int, int, bytes, int, int]]:
+        """Return the records as the writer holds messages: ``(log_time, channel, data, t, 0)``."""
+        ids = self.channels.tolist()
+        return [(t, ids[i], data, t, 0) for i, (_, data, t) in enumerate(self.block.records())]
+
 
 def _held_arrays(held: list) -> tuple:
     """Return held blocks and ``(log_time, channel, data, publish, sequence)`` messages as arrays.

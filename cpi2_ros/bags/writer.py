@@ -204,12 +204,6 @@ def _add_messages(state: tuple, records) -> None:
     builder.record_writer.write(b''.join(parts))
 
 
-def _block_messages(held: HeldBlock) -> list[tuple[int, int, bytes, int, int]]:
-    """Return a held block's records as held messages ``(log_time, channel, data, t, 0)``."""
-    ids = held.channels.tolist()
-    return [(t, ids[i], data, t, 0) for i, (_, data, t) in enumerate(held.block.records())]
-
-
 def _numbered(checked) -> list[tuple[int, int, bytes, int, int]]:
     """Return checked ``(topic info, data, log_time)`` records numbered per topic for mcap."""
     out = []
@@ -577,7 +571,7 @@ class EpochBagWriter:
             return
         if any(type(h) is HeldBlock for h in held):  # an mcap without the batch path
             cuts = {sum(len(h) if type(h) is HeldBlock else 1 for h in held[:c]) for c in cuts}
-            held = [r for h in held for r in (_block_messages(h) if type(h) is HeldBlock else [h])]
+            held = [r for h in held for r in (h.messages() if type(h) is HeldBlock else [h])]
         order = sorted(range(len(held)), key=lambda i: held[i][0])
         segment, last = [], -1
         for k, i in enumerate(order):
