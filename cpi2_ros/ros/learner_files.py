@@ -131,12 +131,13 @@ def rollout_bag_records(node, w, job, traj, records: dict):
     """
     t, dt = records["t"], node.dt_ns
     clocks = node.steps.clocks(w, {*t, t[-1] + dt}, t[-1] + dt) if "clock" in node.record else []
-    rebuilt, t_ns = rebuilt_steps(node, w), np.asarray(t, np.int64)
+    rebuilt, stamps = rebuilt_steps(node, w), t
     if rebuilt:
+        stamps = np.asarray(t, np.int64)
         made = step_rows(
             job.rollout_id,
             job.data["report"][1][:, 0],
-            t_ns,
+            stamps,
             traj.x[0],
             traj.v[0],
             traj.a[0],
@@ -152,7 +153,7 @@ def rollout_bag_records(node, w, job, traj, records: dict):
     rows = [message_rows(m, len(t)) for _, m in steps]
     if steps and all(r is not None for r in rows):
         steps = [(topic, r) for (topic, _), r in zip(steps, rows)]
-        return rollout_block(head, t_ns, steps, clocks, w.clock_topic, tail, dt)
+        return rollout_block(head, stamps, steps, clocks, w.clock_topic, tail, dt)
     steps = [
         (topic, [r.tobytes() for r in np.asarray(m)] if hasattr(m, "shape") else m)
         for topic, m in steps
