@@ -17,6 +17,7 @@ from typing import Callable, Iterable, Sequence
 import numpy as np
 
 from ..bags import BagLayout, EpochBagWriter
+from ..bags.blocks import RecordBlock, assemble, row_sizes, single_records, write_rows
 from .run_files import (
     CHECKPOINT,
     HISTORY,
@@ -36,6 +37,19 @@ HISTORY_KEYS = ("eval_rollouts", "noiseless_cost", "success", "errors")
 # Rollouts are held back until this many bytes, then written and flushed as one chunk: a chunk
 # holds whole rollouts (a truncated .partial recovers whole rollouts), and several of them.
 FLUSH_BYTES = 256 * 1024
+
+
+def _write_items(bag: EpochBagWriter, items: list) -> None:
+    """Write records and blocks in order: runs of records with write_many, blocks whole."""
+    run: list = []
+    for item in items:
+        if isinstance(item, RecordBlock):
+            bag.write_many(run)
+            run = []
+            bag.write_block(item)
+        else:
+            run.append(item)
+    bag.write_many(run)
 
 
 class RunFolderError(RuntimeError):
@@ -88,19 +102,25 @@ class EpochRecorder:
         )
         self.bags[epoch] = bag
 
-    def write(self, epoch: int, records: Sequence[tuple[str, bytes, int]]) -> None:
+    def write(self, epoch: int, records: Sequence[tuple[str, bytes, int]] | RecordBlock) -> None:
         """Add one rollout's ``(topic, serialized, stamp_ns)`` records to the epoch's bag, if any.
 
+        ``records`` may be a :class:`~cpi2_ros.bags.blocks.RecordBlock` (:func:`rollout_block`).
         They reach the file with others, in one chunk, once FLUSH_BYTES are held.
         """
         bag = self.bags.get(epoch)
         if bag is None:
             return
         held = self._held.setdefault(epoch, [])
-        held.extend(records)
-        size = self._held_bytes.get(epoch, 0) + sum(len(r[1]) for r in records)
+        size = self._held_bytes.get(epoch, 0)
+        if isinstance(records, RecordBlock):
+            held.append(records)
+            size += records.data_bytes
+        else:
+            held.extend(records)
+            size += sum(len(r[1]) for r in records)
         if size >= FLUSH_BYTES:
-            bag.write_many(held)
+            _write_items(bag, held)
             bag.flush()
             held.clear()
             size = 0
@@ -124,7 +144,7 @@ class EpochRecorder:
         publish_bag = None
         if bag is not None:
             self._held_bytes.pop(epoch, None)
-            bag.write_many([*self._held.pop(epoch, ()), *records])
+            _write_items(bag, [*self._held.pop(epoch, ()), *records])
             bag.update_metadata(metadata)
             publish_bag = bag.finish()
         self.files.submit(self.commit, epoch, publish_bag, history_line, checkpoint)
@@ -276,3 +296,56 @@ def rollout_records(
         out.extend((clock_topic, b, ts) for ts, b in clocks[ci:])
     out.append((tail[0], tail[1], t_end))
     return out
+
+
+def rollout_block(
+    head: Sequence[tuple[str, bytes]],
+    stamps: Sequence[int],
+    steps: Sequence[tuple[str, np.ndarray]],
+    clocks: Sequence[tuple[int, bytes]],
+    clock_topic: str,
+    tail: tuple[str, bytes],
+    dt_ns: int,
+) -> RecordBlock:
+    """Return :func:`rollout_records` as one block, each ``steps`` topic's N messages as rows.
+
+    ``steps`` holds (topic, (N, L) uint8 array): message i is row i.  The records and their
+    order are those of :func:`rollout_records`.
+    """
+    t = np.asarray(stamps, np.int64)
+    N, K, C, h = len(t), len(steps), len(clocks), len(head)
+    names = [topic for topic, _ in head] + [topic for topic, _ in steps]
+    names += [clock_topic] * bool(C) + [tail[0]]
+    topics = list(dict.fromkeys(names))
+    at = {topic: k for k, topic in enumerate(topics)}
+    t0, t_end = int(t[0]), int(t[-1]) + dt_ns
+    singles = [(d, t0) for _, d in head] + [(d, ts) for ts, d in clocks] + [(tail[1], t_end)]
+    single_buf, single_sizes = single_records(singles)
+    rows = [r for _, r in steps]
+    step_sizes = row_sizes(rows)
+    n_head, n_rows = int(single_sizes[:h].sum()), N * int(step_sizes.sum())
+    buf = bytearray(len(single_buf) + n_rows)  # one buffer: the steps written in place
+    view = np.frombuffer(buf, np.uint8)
+    view[:n_head] = np.frombuffer(single_buf, np.uint8, n_head)
+    view[n_head + n_rows :] = np.frombuffer(single_buf, np.uint8, offset=n_head)
+    if K:
+        write_rows(view[n_head : n_head + n_rows].reshape(N, -1), rows, t)
+    del view
+    one = [at[topic] for topic, _ in head] + [at.get(clock_topic)] * C + [at[tail[0]]]
+    one = np.array(one, np.intp)
+    index = np.concatenate(
+        (one[:h], np.tile(np.array([at[s] for s, _ in steps], np.intp), N), one[h:])
+    )
+    ticks = np.array([ts for ts, _ in clocks] + [t_end], np.int64)
+    times = np.concatenate((np.full(h, t0, np.int64), np.repeat(t, K), ticks))
+    sizes = np.concatenate((single_sizes[:h], np.tile(step_sizes, N), single_sizes[h:]))
+    if not C:
+        return assemble(topics, index, times, sizes, buf)
+    # rollout_records' order: clock j before the first step at or after its time
+    p = np.searchsorted(np.maximum.accumulate(t), ticks[:C], side="left")
+    before = np.searchsorted(p, np.arange(N), side="right")  # clocks up to step i
+    step_at = (h + np.arange(N) * K + before)[:, None] + np.arange(K)
+    position = np.concatenate(
+        (np.arange(h), step_at.ravel(), h + p * K + np.arange(C), [h + N * K + C])
+    )
+    return assemble(topics, index, times, sizes, buf, position)
