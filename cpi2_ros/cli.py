@@ -159,6 +159,7 @@ def cmd_bench(args) -> int:
                 quick=args.quick,
                 rounds=args.rounds,
                 only=args.only,
+                record=args.record,
             ),
             indent=1,
         )
@@ -227,22 +228,29 @@ def _add_run_command(sub) -> None:
     r.set_defaults(func=cmd_run)
 
 
-def _add_graph_flags(r) -> None:
-    """Add what ``run`` records, and how its workers run and offer their per-step topics."""
-    from .graph.run_files import DEFAULT_RECORD, RECORDABLE, STEP_RELIABILITY_CHOICES
-    from .ros.launcher import WORKER_KINDS  # imports nothing of rclpy
+def _add_record_flag(p, what: str) -> None:
+    """Add ``--record TOPIC [TOPIC ...]``: ``what`` records, of the topics a run can record."""
+    from .graph.run_files import DEFAULT_RECORD, RECORDABLE
 
-    r.add_argument(
+    p.add_argument(
         "--record",
         nargs="+",
         choices=RECORDABLE,
         default=None,
         metavar="TOPIC",
-        help=f"what the learner records in the bags, of {', '.join(RECORDABLE)}: 'rollout' (each "
+        help=f"{what}, of {', '.join(RECORDABLE)}: 'rollout' (each "
         "rollout's policy, start and rollout/done trajectory) always; 'steps' each step's state, "
         "command, stiffness and desired rebuilt from the checked trajectory; the others are "
         f"per-step topics, subscribed to (default: {' '.join(DEFAULT_RECORD)})",
     )
+
+
+def _add_graph_flags(r) -> None:
+    """Add what ``run`` records, and how its workers run and offer their per-step topics."""
+    from .graph.run_files import STEP_RELIABILITY_CHOICES
+    from .ros.launcher import WORKER_KINDS  # imports nothing of rclpy
+
+    _add_record_flag(r, "what the learner records in the bags")
     r.add_argument(
         "--step-reliability",
         dest="step_reliability",
@@ -557,6 +565,9 @@ def build_parser() -> argparse.ArgumentParser:
         type=_positive_int,
         default=None,
         help="rounds of the ROS 2 comparisons (default 10, 1 with --quick; about 40 s each)",
+    )
+    _add_record_flag(
+        b, "what the graph runs of the rounds (and the composed and unpinned ones) record"
     )
     b.set_defaults(func=cmd_bench)
 

@@ -167,3 +167,42 @@ def test_rounds_must_be_positive(capsys):
     assert "--rounds: expected a positive integer" in capsys.readouterr().err
     with pytest.raises(ValueError, match="only"):
         run_bench(only="graph")
+
+
+def test_record_names_what_the_rounds_graph_runs_record(monkeypatch, tmp_path):
+    from cpi2_ros.bench import rounds as rounds_mod
+    from cpi2_ros.bench.report import graph_record
+
+    assert graph_record(None) is None  # cpi2 run's default
+    assert graph_record(["rollout", "state", "rollout"]) == ("rollout", "state")
+    for bad in (["rollout", "bogus"], []):
+        with pytest.raises(ValueError, match="record"):
+            graph_record(bad)
+    seen = []
+
+    def graph(rollouts, workers, domain_id, out, record=None):
+        seen.append(record)
+        times = {"wall_s": 1.0, "startup_and_shutdown_s": 1.0, "s_per_rollout": 1.0}
+        return {"record": list(record), "steps_per_s": 1.0, **times}
+
+    monkeypatch.setattr(rounds_mod, "measure_graph", graph)
+    pingpong = {"roundtrips_per_s": 2.0, "executor": "x", "publish": "bytes"}
+    monkeypatch.setattr(rounds_mod, "measure_pingpong", lambda *a, **k: pingpong)
+    rs = rounds_mod.Rounds(rounds_mod.Workload(True, 1, record=("rollout",)), pytest.fail)
+    rs.pingpongs, rs.around = [[pingpong]], {0: {}}
+    rs.graph(0, 1, tmp_path / "g")
+    assert seen == [("rollout",)] and rs.graphs[1][0]["record"] == ["rollout"]
+
+
+def test_cli_bench_record_reaches_run_bench(monkeypatch, capsys):
+    import cpi2_ros.bench as bench
+    from cpi2_ros.cli import main
+
+    got = {}
+    monkeypatch.setattr(bench, "run_bench", lambda **kw: got.update(kw) or {"ok": True})
+    assert main(["bench", "--rounds", "2", "--record", "rollout", "command"]) == 0
+    assert got["record"] == ["rollout", "command"] and got["rounds"] == 2
+    assert main(["bench"]) == 0 and got["record"] is None
+    capsys.readouterr()
+    assert main(["bench", "--record", "bogus"]) == 2
+    assert "--record" in capsys.readouterr().err

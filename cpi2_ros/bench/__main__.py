@@ -51,6 +51,7 @@ def main(argv=None) -> int:
     p.add_argument("--quick", action="store_true")
     p.add_argument("--rounds", type=int, default=None)
     p.add_argument("--only", choices=("inprocess", "learner"), default=None)
+    p.add_argument("--record", nargs="+", default=None, metavar="TOPIC")
     a = p.parse_args(argv)
     if a.pingpong_peer:
         from .peers import PeerConfig, run_peer
@@ -72,7 +73,12 @@ def main(argv=None) -> int:
         return lockstep_driver(a.steps, a.repeats)
     from .report import run_bench
 
-    print(json.dumps(run_bench(a.inprocess, a.quick, rounds=a.rounds, only=a.only), indent=1))
+    print(
+        json.dumps(
+            run_bench(a.inprocess, a.quick, rounds=a.rounds, only=a.only, record=a.record),
+            indent=1,
+        )
+    )
     return 0
 
 

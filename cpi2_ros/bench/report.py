@@ -5,9 +5,11 @@ from __future__ import annotations
 import tempfile
 import time
 from pathlib import Path
+from typing import Sequence
 
 import numpy as np
 
+from ..graph.run_files import DEFAULT_RECORD, RECORDABLE
 from .graph import measure_graph
 from .inprocess import (
     DIMENSIONS,
@@ -44,18 +46,23 @@ def run_bench(
     domain_base: int = 60,
     rounds: int | None = None,
     only: str | None = None,
+    record: Sequence[str] | None = None,
 ) -> dict:
     """Measure everything once, back to back; see :mod:`cpi2_ros.bench` for the keys.
 
     ``rounds``: how many rounds of the ROS 2 comparisons (default 10, 1 if ``quick``); each round
     takes about 40 s here, and more rounds narrow the medians on a machine that drifts.
     ``only``: one section of :data:`SECTIONS` (``inprocess`` is ``inprocess_only``; ``learner``
-    the learner measured alone, :func:`learner_figures`).
+    the learner measured alone, :func:`learner_figures`).  ``record``: what the rounds', the
+    composed and the unpinned graph runs record (``cpi2 run --record``; default its default, the
+    reports and every step); the learner section and the ``--record state command`` run keep
+    their own.
     """
     if rounds is not None and rounds < 1:
         raise ValueError(f"rounds must be at least 1, got {rounds}")
     if only is not None and only not in SECTIONS:
         raise ValueError(f"only must be one of {', '.join(SECTIONS)}, got {only!r}")
+    record = graph_record(record)
     only = "inprocess" if inprocess_only else only
     t_all = time.perf_counter()
     out: dict = {
@@ -64,11 +71,13 @@ def run_bench(
         "machine": machine_info(),
     }
     work: dict = {"only": only}
-    load = Workload(quick, rounds or (1 if quick else 10), domain_base)
+    load = Workload(quick, rounds or (1 if quick else 10), domain_base, record)
     if only in (None, "inprocess"):
         inprocess_figures(out, work, quick)
     if only is None:
         work["ros_rounds"] = load.rounds
+        work["graph_record"] = list(record or DEFAULT_RECORD)
+        log(f"the graph runs record {' '.join(work['graph_record'])}")
         ros_figures(out, load)
     if only in (None, "learner"):
         learner_figures(out, work, load)
@@ -77,6 +86,21 @@ def run_bench(
     out["bench_wall_s"] = time.perf_counter() - t_all
     log(f"done in {out['bench_wall_s']:.1f} s")
     return out
+
+
+def graph_record(record: Sequence[str] | None) -> tuple[str, ...] | None:
+    """Return what the graph runs record (``cpi2 run --record``), once each; None: the default.
+
+    Raises ``ValueError`` for a topic ``cpi2 run`` cannot record.
+    """
+    if record is None:
+        return None
+    bad = [t for t in record if t not in RECORDABLE]
+    if bad or not record:
+        raise ValueError(
+            f"record must list topics of {', '.join(RECORDABLE)}, got {list(record)!r}"
+        )
+    return tuple(dict.fromkeys(record))
 
 
 def _error(out: dict, exc: Exception | str) -> None:
@@ -351,7 +375,14 @@ def composed_figures(out: dict, load: Workload) -> None:
         out["rclpy_pingpong_composed_roundtrips_per_s"] = pc["roundtrips_per_s"]
         # 4 times the rollouts: at 3 times the speed, a window as long as the others'
         gc = {
-            w: _graph_once(4 * load.rollouts, w, load.domain_base + w, f"c{w}", composed=True)
+            w: _graph_once(
+                4 * load.rollouts,
+                w,
+                load.domain_base + w,
+                f"c{w}",
+                composed=True,
+                record=load.record,
+            )
             for w in (1, 2)
         }
         out["graph"]["workers_1_composed"], out["graph"]["workers_2_composed"] = [gc[1]], [gc[2]]
@@ -434,7 +465,7 @@ def single_and_unpinned_figures(out: dict, load: Workload) -> None:
     pu = measure_pingpong(load.roundtrips, load.warmup, domain_id=base + 6, pin=False)
     out["rclpy_pingpong_roundtrips_per_s_unpinned"] = pu["roundtrips_per_s"]
     try:
-        gu = _graph_once(load.rollouts, 1, base + 7, "unpinned", pin=False)
+        gu = _graph_once(load.rollouts, 1, base + 7, "unpinned", pin=False, record=load.record)
         out["graph"]["workers_1_unpinned"] = [gu]
         out["graph_steps_per_s_unpinned"] = gu["steps_per_s"]
         out["graph_vs_pingpong_unpinned"] = gu["steps_per_s"] / pu["roundtrips_per_s"]

@@ -13,7 +13,7 @@ from __future__ import annotations
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable
+from typing import Callable, Sequence
 
 import numpy as np
 
@@ -30,6 +30,8 @@ class Workload:
     quick: bool
     rounds: int
     domain_base: int = 60
+    #: what the rounds' graph runs record (``cpi2 run --record``; None: its default)
+    record: Sequence[str] | None = None
 
     @property
     def roundtrips(self) -> int:
@@ -139,7 +141,9 @@ class Rounds:
             f"(domain {load.domain_base + workers})"
         )
         try:
-            g = measure_graph(load.rollouts, workers, load.domain_base + workers, out)
+            g = measure_graph(
+                load.rollouts, workers, load.domain_base + workers, out, record=load.record
+            )
         except RuntimeError as exc:  # report what was measured, and why the rest is missing
             self.error(str(exc))
             log(f"graph {workers} worker(s) failed: {exc}")
@@ -147,7 +151,8 @@ class Rounds:
             g["round"] = k
             self.graphs[workers].append(g)
             log(
-                f"graph {workers} worker(s): {g['steps_per_s']:.0f} steps/s, "
+                f"graph {workers} worker(s), record {' '.join(g['record'] or ())}: "
+                f"{g['steps_per_s']:.0f} steps/s, "
                 f"{g['s_per_rollout']:.3f} "
                 f"s/rollout, {g['wall_s']:.1f} s learning + {g['startup_and_shutdown_s']:.1f} s "
                 "start/stop"
