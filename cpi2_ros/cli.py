@@ -566,9 +566,7 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="rounds of the ROS 2 comparisons (default 10, 1 with --quick; about 40 s each)",
     )
-    _add_record_flag(
-        b, "what the graph runs of the rounds (and the composed and unpinned ones) record"
-    )
+    _add_record_flag(b, "what the rounds', composed and unpinned graph runs record")
     b.set_defaults(func=cmd_bench)
 
     _add_ros_commands(sub)

@@ -571,7 +571,6 @@ class Fuzzer:
     def policy(self, category: str):
         """Return a policy message of ``category`` (the module docstring says why it is safe)."""
         import numpy as np
-        from msg_helpers import pack_record
 
         rng = self.rng
         kind, f = self.template()
@@ -589,152 +588,10 @@ class Fuzzer:
             [float(self.stale_rid() if right else self.policy_rid + rng.randint(1, 10**6))]
         )
         stiff = "K" if kind == "cdmp" else "k"
-        j = rng.randrange(P)
-
-        def packed(fields, tok=token):
-            if tok is not None:
-                fields = {**fields, "token": np.array([tok])}
-            return pack_record(kind, with_check(kind, fields))
-
-        if category == "policy_nonfinite":
-            key = rng.choice(list(f))
-            a = f[key].copy().ravel()
-            a[rng.randrange(a.size)] = rng.choice([NAN, NEG_NAN, SNAN, math.inf, -math.inf])
-            f[key] = a.reshape(f[key].shape)
-            return packed(f)
-        if category == "policy_K_asymmetric" and kind == "cdmp":
-            K = f["K"].copy()
-            K[j, 0, 1] += rng.choice([1e-6, 1.0, 50.0, 1e4]) * max(1.0, np.abs(K[j]).max())
-            f["K"] = K
-            return packed(f)
-        if category == "policy_K_not_psd":
-            K = f[stiff].copy()
-            if kind == "cdmp":
-                K[j] = rng.choice(
-                    [
-                        [[100.0, 500.0], [500.0, 100.0]],
-                        [[-1.0, 0.0], [0.0, 150.0]],
-                        [[-1e-3, 0.0], [0.0, -1e-3]],
-                        [[0.0, 1.0], [1.0, 0.0]],
-                    ]
-                )
-            else:
-                K[j, rng.randrange(2)] = -rng.choice([1e-3, 1.0, 1e4])
-            f[stiff] = K
-            return packed(f)
-        if category == "policy_negative_damping":
-            f["kappa_v"] = np.array([-rng.choice([1e-300, 1e-9, 0.5, 10.0, 1e6])])
-            return packed(f)
-        if category == "policy_stiffness_too_high":
-            K = f[stiff].copy()
-            big = rng.choice([MAX_STIFFNESS * (1 + 1e-9), 5001.0, 1e4, 1e8, 1e300])
-            if kind == "cdmp":
-                K[j] = (
-                    big * np.eye(2)
-                    if rng.random() < 0.5
-                    else [[big / 2, big / 2], [big / 2, big / 2 + 1]]
-                )
-            else:
-                K[j, 0] = big
-            f[stiff] = K
-            return packed(f)
-        if category == "policy_bad_structure":
-            key, val = rng.choice(
-                [
-                    ("n_steps", 1.0),
-                    ("n_steps", 0.0),
-                    ("n_steps", 2.5),
-                    ("n_steps", 1e12),
-                    ("n_basis", 1.0),
-                    ("n_basis", 10.5),
-                    ("n_basis", 1e5),
-                    ("dt", 0.0),
-                    ("dt", -0.002),
-                    ("width", 0.0),
-                    ("width", -1.0),
-                    ("min_eigenvalue", 0.0),
-                    ("n_steps", -250.0),
-                ]
-            )
-            f[key] = np.array([val])
-            return packed(f)
-        if category == "policy_bad_sizes":
-            r = rng.randrange(6)
-            if r == 0:
-                f["mu"] = f["mu"][:-1] if f["mu"].shape[0] > 1 else np.zeros((2, 2))
-            elif r == 1:
-                f[stiff] = np.zeros(f[stiff].shape[:-1] + (3,))
-            elif r == 2:
-                f["n_basis"] = np.array([float(P + rng.choice([-1, 1, 5]))])
-            elif r == 3:
-                f["rollout_id"] = np.array([1.0, 2.0])
-            m = packed(f)
-            if r == 4:  # drop or add data behind the layout's back
-                d = m.data
-                m.data = (
-                    d[: -rng.randint(1, 5)]
-                    if rng.random() < 0.5
-                    else d + array.array("d", [0.0] * 3)
-                )
-            elif r == 5:  # a segment whose size disagrees with its label
-                d = m.layout.dim[rng.randrange(1, len(m.layout.dim))]
-                d.size = max(d.size + rng.choice([1, -1, 1000]), 0) if d.size != 1 else 2
-            return m
-        if category == "policy_bad_labels":
-            r = rng.randrange(8)
-            if r == 0:  # a missing field
-                f.pop(rng.choice([k for k in f if k != "rollout_id"]))
-            elif r == 1:  # an extra field
-                f[rng.choice(["extra", "tokens", "K2", "mu_"])] = np.zeros(3)
-            m = packed(f)
-            dims = m.layout.dim
-            i = rng.randrange(1, len(dims))
-            if r == 2:
-                dims[i].label = rng.choice(
-                    ["mu", "mu:10*2", "mu:", "1mu:10x2", "mu:10x2x", "mu:-10x2", "mu :10x2"]
-                )
-            elif r == 3:
-                dims[i].label = dims[1 + (i % (len(dims) - 1))].label  # a duplicate name
-            elif r == 4:
-                dims[0].label = rng.choice(["", "cdmp:1", "policy", "DMP", "cdmp "])
-            elif r == 5:
-                m.layout.dim = []
-            elif r == 6:
-                m.layout.data_offset = rng.choice([1, 7, U32])
-            elif r == 7:
-                dims[i].label = rstring(rng)
-            m.layout.dim = dims if r != 5 else []
-            return m
-        if category == "policy_bad_rid":
-            f["rollout_id"] = np.array(
-                [rng.choice([-1.0, -0.5, 1.5, 2.0**53 + 2, 2.0**60, 1e300, -1e300])]
-            )
-            return packed(f)
-        if (
-            category == "policy_stale_rid"
-        ):  # well-formed, the right token, a rollout id already passed
-            f["rollout_id"] = np.array([float(self.stale_rid())])
-            return packed(f)
-        if (
-            category == "policy_unknown_rid"
-        ):  # well-formed, a rollout id no one asked for, a wrong token
-            f["rollout_id"] = np.array(
-                [float(rng.choice([self.policy_rid + 1, self.policy_rid + 10**6, 2**52]))]
-            )
-            return packed(f, float(self.wrong_token()))
-        if category == "policy_no_token":
-            f["rollout_id"] = np.array([float(self.policy_rid + rng.randint(1, 3))])
-            return packed(f, None)
-        if category == "policy_wrong_token":  # valid in every other respect, for the next rollout
-            f["rollout_id"] = np.array([float(self.policy_rid + 1)])
-            r = rng.randrange(4)
-            if r == 0:
-                f["token"] = np.array([float(self.wrong_token()), float(self.token or 0)])
-                return packed(f, None)
-            if r == 1:
-                return packed(f, rng.choice([NAN, -1.0, 0.5, float(self.token or 0) + 0.5]))
-            return packed(f, float(self.wrong_token()))
-        return self.random_f64()  # policy_random
+        d = PolicyDraft(kind, f, stiff, rng.randrange(P), P, token)
+        fault = POLICY_FAULTS.get(category)
+        m = None if fault is None else fault(self, d)
+        return self.random_f64() if m is None else m  # policy_random
 
     def state_msg(self, category: str):
         """Return a state message of ``category``; never one that could advance the controller."""
@@ -810,41 +667,7 @@ class Fuzzer:
         if (
             category == "state_bad_layout"
         ):  # a step already answered, in a layout that is wrong in one respect
-            m = st(rid, max(s - 1, 0), t - DT_NS / NS, x)
-            r = rng.randrange(7)
-            d = m.layout.dim[0]
-            if r == 0:
-                label = STATE_LABEL
-                while label == STATE_LABEL:
-                    label = rng.choice(
-                        [
-                            "",
-                            "rollout_id,step,t,x,y,vx",
-                            STATE_LABEL.upper(),
-                            "state",
-                            rstring(rng),
-                        ]
-                    )
-                d.label = label
-            elif r == 1:
-                d.size = rng.choice([6, 8, 0, U32])
-            elif r == 2:
-                d.stride = rng.choice([6, 8, 0, 1, U32])
-            elif r == 3:
-                from std_msgs.msg import MultiArrayDimension
-
-                m.layout.dim = [d, MultiArrayDimension(label="extra", size=1, stride=1)]
-            elif r == 4:
-                m.data = (
-                    m.data[: rng.randint(0, 6)]
-                    if rng.random() < 0.5
-                    else m.data + array.array("d", [0.0])
-                )
-            elif r == 5:
-                m.layout.data_offset = rng.choice([1, 7, U32])
-            else:
-                m.layout.dim = []
-            return m
+            return _break_state_layout(rng, st(rid, max(s - 1, 0), t - DT_NS / NS, x))
         return self.random_f64()  # state_random
 
     def command(self, category: str):
@@ -1161,6 +984,275 @@ def with_check(kind: str, fields: dict) -> dict:
     return {**fields, "check": np.array([policy_check(int(tok[0]), fields, kind)])}
 
 
+def _break_state_layout(rng: random.Random, m):
+    """Return state message ``m`` with its layout wrong in one respect."""
+    r = rng.randrange(7)
+    d = m.layout.dim[0]
+    if r == 0:
+        label = STATE_LABEL
+        while label == STATE_LABEL:
+            label = rng.choice(
+                [
+                    "",
+                    "rollout_id,step,t,x,y,vx",
+                    STATE_LABEL.upper(),
+                    "state",
+                    rstring(rng),
+                ]
+            )
+        d.label = label
+    elif r == 1:
+        d.size = rng.choice([6, 8, 0, U32])
+    elif r == 2:
+        d.stride = rng.choice([6, 8, 0, 1, U32])
+    elif r == 3:
+        from std_msgs.msg import MultiArrayDimension
+
+        m.layout.dim = [d, MultiArrayDimension(label="extra", size=1, stride=1)]
+    elif r == 4:
+        m.data = (
+            m.data[: rng.randint(0, 6)] if rng.random() < 0.5 else m.data + array.array("d", [0.0])
+        )
+    elif r == 5:
+        m.layout.data_offset = rng.choice([1, 7, U32])
+    else:
+        m.layout.dim = []
+    return m
+
+
+# ---------------------------------------------------------------- policy faults
+
+
+class PolicyDraft:
+    """A policy being made: the template's ``kind`` and fields ``f`` (changed in place).
+
+    ``stiff`` names its stiffness field, ``j`` is one of its ``P`` basis functions, ``token``
+    the token it carries unless told otherwise.  (A plain class: the tests load this script
+    by its path, as no module of ``sys.modules``, which a dataclass would need.)
+    """
+
+    def __init__(self, kind: str, f: dict, stiff: str, j: int, P: int, token: float | None):
+        self.kind, self.f, self.stiff, self.j, self.P, self.token = kind, f, stiff, j, P, token
+
+    def packed(self, tok=...):
+        """Return the fields' record with token ``tok`` (default :attr:`token`; None: none)."""
+        import numpy as np
+        from msg_helpers import pack_record
+
+        tok = self.token if tok is ... else tok
+        fields = self.f if tok is None else {**self.f, "token": np.array([tok])}
+        return pack_record(self.kind, with_check(self.kind, fields))
+
+
+def _policy_nonfinite(fz: Fuzzer, d: PolicyDraft):
+    rng, f = fz.rng, d.f
+    key = rng.choice(list(f))
+    a = f[key].copy().ravel()
+    a[rng.randrange(a.size)] = rng.choice([NAN, NEG_NAN, SNAN, math.inf, -math.inf])
+    f[key] = a.reshape(f[key].shape)
+    return d.packed()
+
+
+def _policy_k_asymmetric(fz: Fuzzer, d: PolicyDraft):
+    import numpy as np
+
+    if d.kind != "cdmp":
+        return None
+    K = d.f["K"].copy()
+    K[d.j, 0, 1] += fz.rng.choice([1e-6, 1.0, 50.0, 1e4]) * max(1.0, np.abs(K[d.j]).max())
+    d.f["K"] = K
+    return d.packed()
+
+
+def _policy_k_not_psd(fz: Fuzzer, d: PolicyDraft):
+    rng = fz.rng
+    K = d.f[d.stiff].copy()
+    if d.kind == "cdmp":
+        K[d.j] = rng.choice(
+            [
+                [[100.0, 500.0], [500.0, 100.0]],
+                [[-1.0, 0.0], [0.0, 150.0]],
+                [[-1e-3, 0.0], [0.0, -1e-3]],
+                [[0.0, 1.0], [1.0, 0.0]],
+            ]
+        )
+    else:
+        K[d.j, rng.randrange(2)] = -rng.choice([1e-3, 1.0, 1e4])
+    d.f[d.stiff] = K
+    return d.packed()
+
+
+def _policy_negative_damping(fz: Fuzzer, d: PolicyDraft):
+    import numpy as np
+
+    d.f["kappa_v"] = np.array([-fz.rng.choice([1e-300, 1e-9, 0.5, 10.0, 1e6])])
+    return d.packed()
+
+
+def _policy_stiffness_too_high(fz: Fuzzer, d: PolicyDraft):
+    import numpy as np
+
+    rng = fz.rng
+    K = d.f[d.stiff].copy()
+    big = rng.choice([MAX_STIFFNESS * (1 + 1e-9), 5001.0, 1e4, 1e8, 1e300])
+    if d.kind == "cdmp":
+        K[d.j] = (
+            big * np.eye(2) if rng.random() < 0.5 else [[big / 2, big / 2], [big / 2, big / 2 + 1]]
+        )
+    else:
+        K[d.j, 0] = big
+    d.f[d.stiff] = K
+    return d.packed()
+
+
+def _policy_bad_structure(fz: Fuzzer, d: PolicyDraft):
+    import numpy as np
+
+    key, val = fz.rng.choice(
+        [
+            ("n_steps", 1.0),
+            ("n_steps", 0.0),
+            ("n_steps", 2.5),
+            ("n_steps", 1e12),
+            ("n_basis", 1.0),
+            ("n_basis", 10.5),
+            ("n_basis", 1e5),
+            ("dt", 0.0),
+            ("dt", -0.002),
+            ("width", 0.0),
+            ("width", -1.0),
+            ("min_eigenvalue", 0.0),
+            ("n_steps", -250.0),
+        ]
+    )
+    d.f[key] = np.array([val])
+    return d.packed()
+
+
+def _policy_bad_sizes(fz: Fuzzer, d: PolicyDraft):
+    import numpy as np
+
+    rng, f = fz.rng, d.f
+    r = rng.randrange(6)
+    if r == 0:
+        f["mu"] = f["mu"][:-1] if f["mu"].shape[0] > 1 else np.zeros((2, 2))
+    elif r == 1:
+        f[d.stiff] = np.zeros(f[d.stiff].shape[:-1] + (3,))
+    elif r == 2:
+        f["n_basis"] = np.array([float(d.P + rng.choice([-1, 1, 5]))])
+    elif r == 3:
+        f["rollout_id"] = np.array([1.0, 2.0])
+    m = d.packed()
+    if r == 4:  # drop or add data behind the layout's back
+        data = m.data
+        m.data = (
+            data[: -rng.randint(1, 5)]
+            if rng.random() < 0.5
+            else data + array.array("d", [0.0] * 3)
+        )
+    elif r == 5:  # a segment whose size disagrees with its label
+        dim = m.layout.dim[rng.randrange(1, len(m.layout.dim))]
+        dim.size = max(dim.size + rng.choice([1, -1, 1000]), 0) if dim.size != 1 else 2
+    return m
+
+
+def _policy_bad_labels(fz: Fuzzer, d: PolicyDraft):
+    import numpy as np
+
+    rng, f = fz.rng, d.f
+    r = rng.randrange(8)
+    if r == 0:  # a missing field
+        f.pop(rng.choice([k for k in f if k != "rollout_id"]))
+    elif r == 1:  # an extra field
+        f[rng.choice(["extra", "tokens", "K2", "mu_"])] = np.zeros(3)
+    m = d.packed()
+    dims = m.layout.dim
+    i = rng.randrange(1, len(dims))
+    if r == 2:
+        dims[i].label = rng.choice(
+            ["mu", "mu:10*2", "mu:", "1mu:10x2", "mu:10x2x", "mu:-10x2", "mu :10x2"]
+        )
+    elif r == 3:
+        dims[i].label = dims[1 + (i % (len(dims) - 1))].label  # a duplicate name
+    elif r == 4:
+        dims[0].label = rng.choice(["", "cdmp:1", "policy", "DMP", "cdmp "])
+    elif r == 5:
+        m.layout.dim = []
+    elif r == 6:
+        m.layout.data_offset = rng.choice([1, 7, U32])
+    elif r == 7:
+        dims[i].label = rstring(rng)
+    m.layout.dim = dims if r != 5 else []
+    return m
+
+
+def _policy_bad_rid(fz: Fuzzer, d: PolicyDraft):
+    import numpy as np
+
+    d.f["rollout_id"] = np.array(
+        [fz.rng.choice([-1.0, -0.5, 1.5, 2.0**53 + 2, 2.0**60, 1e300, -1e300])]
+    )
+    return d.packed()
+
+
+def _policy_stale_rid(fz: Fuzzer, d: PolicyDraft):
+    """Make a well-formed policy with the right token, for a rollout already passed."""
+    import numpy as np
+
+    d.f["rollout_id"] = np.array([float(fz.stale_rid())])
+    return d.packed()
+
+
+def _policy_unknown_rid(fz: Fuzzer, d: PolicyDraft):
+    """Make a well-formed policy for a rollout no one asked for, with a wrong token."""
+    import numpy as np
+
+    d.f["rollout_id"] = np.array(
+        [float(fz.rng.choice([fz.policy_rid + 1, fz.policy_rid + 10**6, 2**52]))]
+    )
+    return d.packed(float(fz.wrong_token()))
+
+
+def _policy_no_token(fz: Fuzzer, d: PolicyDraft):
+    import numpy as np
+
+    d.f["rollout_id"] = np.array([float(fz.policy_rid + fz.rng.randint(1, 3))])
+    return d.packed(None)
+
+
+def _policy_wrong_token(fz: Fuzzer, d: PolicyDraft):
+    """Make a policy valid in every other respect, for the next rollout."""
+    import numpy as np
+
+    rng = fz.rng
+    d.f["rollout_id"] = np.array([float(fz.policy_rid + 1)])
+    r = rng.randrange(4)
+    if r == 0:
+        d.f["token"] = np.array([float(fz.wrong_token()), float(fz.token or 0)])
+        return d.packed(None)
+    if r == 1:
+        return d.packed(rng.choice([NAN, -1.0, 0.5, float(fz.token or 0) + 0.5]))
+    return d.packed(float(fz.wrong_token()))
+
+
+# The maker of each policy category but policy_random (a None from one: a random message).
+POLICY_FAULTS = {
+    "policy_nonfinite": _policy_nonfinite,
+    "policy_K_asymmetric": _policy_k_asymmetric,
+    "policy_K_not_psd": _policy_k_not_psd,
+    "policy_negative_damping": _policy_negative_damping,
+    "policy_stiffness_too_high": _policy_stiffness_too_high,
+    "policy_bad_structure": _policy_bad_structure,
+    "policy_bad_sizes": _policy_bad_sizes,
+    "policy_bad_labels": _policy_bad_labels,
+    "policy_bad_rid": _policy_bad_rid,
+    "policy_stale_rid": _policy_stale_rid,
+    "policy_unknown_rid": _policy_unknown_rid,
+    "policy_no_token": _policy_no_token,
+    "policy_wrong_token": _policy_wrong_token,
+}
+
+
 # The Fuzzer's method that makes a topic's messages of a category.
 MAKERS = {
     "/policy": "policy",
@@ -1198,6 +1290,40 @@ def plan(count: int, rng: random.Random, skip=()) -> list[tuple[str, str, bool]]
     return [(t, c, r) for t, c, _, r in out]
 
 
+def _send_all(
+    fz: Fuzzer, cases: list, duration: float, token_wait: float
+) -> tuple[float, list, float]:
+    """Send ``cases`` paced over ``duration`` s; the policies due before the token, once it is.
+
+    Return when the sending began, the policies held for the token, and how long it took to be
+    usable (0 if none was held).
+    """
+    t0 = time.monotonic()
+    planned = len(cases)
+    held = []  # policies due before the token was usable
+    for i, (topic, category, reactive) in enumerate(cases):
+        fz.pace_until(t0 + duration * (i + fz.rng.random()) / max(planned, 1))
+        if topic == "/policy" and not fz.token_usable:
+            # a policy needs the run's token to reach the validator: it waits for the token
+            held.append((topic, category, reactive))
+            continue
+        fz.send(topic, category, reactive)
+    usable_after = fz.wait_for_token(token_wait) if held else 0.0
+    # paced like the rest: the controller's policy reader keeps only the latest few
+    t1 = time.monotonic()
+    for i, (topic, category, reactive) in enumerate(held):
+        fz.pace_until(t1 + duration * (i + fz.rng.random()) / planned)
+        fz.send(topic, category, reactive)
+    end = time.monotonic() + 0.3
+    while fz.armed and time.monotonic() < end:
+        fz.executor.spin_once(timeout_sec=0.01)
+    for _, tp, cat, make in fz.armed:
+        fz._publish(tp, cat, make)
+    fz.armed = []
+    fz.spin(0.5)  # let reliable delivery finish before the publishers go away
+    return t0, held, usable_after
+
+
 def fuzz(
     domain_id: int,
     count: int = 300,
@@ -1230,29 +1356,8 @@ def fuzz(
         waited = fz.wait_for_graph(wait_graph)
         matched = {t: fz.pubs[t].get_subscription_count() for t in fz.listeners}
         cases = plan(count, fz.rng, skip)
-        t0 = time.monotonic()
         planned = len(cases)
-        held = []  # policies due before the token was usable
-        for i, (topic, category, reactive) in enumerate(cases):
-            fz.pace_until(t0 + duration * (i + fz.rng.random()) / max(planned, 1))
-            if topic == "/policy" and not fz.token_usable:
-                # a policy needs the run's token to reach the validator: it waits for the token
-                held.append((topic, category, reactive))
-                continue
-            fz.send(topic, category, reactive)
-        usable_after = fz.wait_for_token(token_wait) if held else 0.0
-        # paced like the rest: the controller's policy reader keeps only the latest few
-        t1 = time.monotonic()
-        for i, (topic, category, reactive) in enumerate(held):
-            fz.pace_until(t1 + duration * (i + fz.rng.random()) / planned)
-            fz.send(topic, category, reactive)
-        end = time.monotonic() + 0.3
-        while fz.armed and time.monotonic() < end:
-            fz.executor.spin_once(timeout_sec=0.01)
-        for _, tp, cat, make in fz.armed:
-            fz._publish(tp, cat, make)
-        fz.armed = []
-        fz.spin(0.5)  # let reliable delivery finish before the publishers go away
+        t0, held, usable_after = _send_all(fz, cases, duration, token_wait)
         elapsed = time.monotonic() - t0
         per_topic: dict[str, dict[str, int]] = defaultdict(dict)
         for (topic, category), n in sorted(fz.sent.items()):

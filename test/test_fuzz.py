@@ -36,6 +36,7 @@ import subprocess
 import sys
 import time
 from collections import defaultdict
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -166,22 +167,45 @@ def _crash_report(out: Path, lines: list[str]) -> str:
     return "\n".join(lines[-40:]) + "\n" + "\n".join(tb)
 
 
-@pytest.mark.slow
-@pytest.mark.parametrize("senders", ["any", "verified", "recorded"])
-def test_graph_under_fuzzing_gives_the_reference_results(tmp_path, senders):
-    """``any``: the default run; ``verified``: ``--verify-senders`` (the learner's GID check).
+@dataclass
+class FuzzedRun:
+    """What a ``cpi2 run`` under fuzzing left: its process and output, the fuzzer, the monitor."""
 
-    ``recorded``: ``--record state command`` (the learner also takes the per-step topics, where the
-    fuzzer's states and commands reach it, and cross-checks them with the reports).
-    """
+    out: Path
+    proc: subprocess.Popen
+    lines: list[str]
+    finished: bool
+    fuzzer: subprocess.Popen
+    fuzz_err: str
+    mon: Monitor
+    runtime: float
+
+
+def _fuzzer_argv(domain: int, skip: str, summary: Path) -> list[str]:
+    """Return the fuzzer's command line: 300 bad messages over 4 s, its summary in ``summary``."""
+    return [
+        sys.executable,
+        str(FUZZER),
+        "--domain-id",
+        str(domain),
+        "--count",
+        "300",
+        "--seed",
+        "0",
+        "--duration",
+        "4",
+        "--skip",
+        skip,
+        "--out",
+        str(summary),
+    ]
+
+
+def _run_under_fuzzing(tmp_path: Path, extra: list[str]) -> FuzzedRun:
+    """Run ``cpi2 run ... extra`` with the fuzzer and the monitor; reap every process."""
     domain = fresh_domain_id()
     out = tmp_path / "run"
     skip = os.environ.get("CPI2_FUZZ_SKIP", "")
-    extra = {
-        "any": [],
-        "verified": ["--verify-senders"],
-        "recorded": ["--record", "state", "command"],
-    }[senders]
     fuzzer = proc = None
     try:
         with rclpy_context(domain) as node:
@@ -190,22 +214,7 @@ def test_graph_under_fuzzing_gives_the_reference_results(tmp_path, senders):
             mon = Monitor(node)
             t0 = time.monotonic()
             fuzzer = subprocess.Popen(
-                [
-                    sys.executable,
-                    str(FUZZER),
-                    "--domain-id",
-                    str(domain),
-                    "--count",
-                    "300",
-                    "--seed",
-                    "0",
-                    "--duration",
-                    "4",
-                    "--skip",
-                    skip,
-                    "--out",
-                    str(tmp_path / "fuzz.json"),
-                ],
+                _fuzzer_argv(domain, skip, tmp_path / "fuzz.json"),
                 env=ros_env(domain),
                 stdout=subprocess.DEVNULL,
                 stderr=subprocess.PIPE,
@@ -227,13 +236,16 @@ def test_graph_under_fuzzing_gives_the_reference_results(tmp_path, senders):
         output.wait()  # the last lines
     lines = [ln.rstrip("\n") for ln in output.lines]
     runtime = time.monotonic() - t0
+    return FuzzedRun(out, proc, lines, finished, fuzzer, fuzz_err, mon, runtime)
 
-    assert finished, f"cpi2 run printed nothing for {STALL_S:g} s under fuzzing\n" + "\n".join(
-        lines[-40:]
+
+def _check_the_fuzzer_did_its_part(run: FuzzedRun, summary: Path) -> dict:
+    """Assert the fuzzer sent every category while the graph ran; return its summary."""
+    assert run.finished, f"cpi2 run printed nothing for {STALL_S:g} s under fuzzing\n" + "\n".join(
+        run.lines[-40:]
     )
-    # the fuzzer did its part while the graph ran
-    assert fuzzer.returncode == 0, fuzz_err
-    fz = json.loads((tmp_path / "fuzz.json").read_text())
+    assert run.fuzzer.returncode == 0, run.fuzz_err
+    fz = json.loads(summary.read_text())
     assert fz["sent"] >= 200 and not fz["categories_missing"], fz
     assert fz["graph_seen"]["states"] > 0 and fz["graph_seen"]["token_known"], fz
     # the policies that reach the controller's validators and rollout-id check carry the token
@@ -241,21 +253,29 @@ def test_graph_under_fuzzing_gives_the_reference_results(tmp_path, senders):
         f"policies never sent with the run's token: {fz['tokened_missing']} "
         f"(usable after {fz['token_usable_after_s']} s; graph seen {fz['graph_seen']})"
     )
+    return fz
 
-    # the run finished cleanly, with no crashed node, and with the reference numbers
-    report = _crash_report(out, lines)
-    assert proc.returncode == 0, f"cpi2 run exited with {proc.returncode} under fuzzing\n{report}"
-    restarts = [ln for ln in lines if "restarting it" in ln]
+
+def _check_the_run_is_clean(run: FuzzedRun) -> dict:
+    """Assert the run exited 0, no node crashed, and the reference costs; return results.json."""
+    report = _crash_report(run.out, run.lines)
+    assert run.proc.returncode == 0, (
+        f"cpi2 run exited with {run.proc.returncode} under fuzzing\n{report}"
+    )
+    restarts = [ln for ln in run.lines if "restarting it" in ln]
     assert not restarts, f"node processes crashed under fuzzing: {restarts}\n{report}"
-    res = json.loads((out / "results.json").read_text())
+    res = json.loads((run.out / "results.json").read_text())
     np.testing.assert_allclose(
         res["algorithms"]["cpi2"]["noiseless_cost"],
         inprocess_result(ROLLOUTS, SEED)["noiseless_cost"],
         rtol=1e-9,
         atol=0,
     )
+    return res
 
-    # what the controller commanded and what the simulator did
+
+def _controller_commands(mon: Monitor) -> tuple[dict, np.ndarray]:
+    """Return the controller's commands by stamp, and all of them; assert they are sane."""
     commands = defaultdict(list)  # stamp -> [(ax, ay)] from the controller
     foreign_commands = 0
     for who, m in mon.decoded("/command"):
@@ -271,25 +291,22 @@ def test_graph_under_fuzzing_gives_the_reference_results(tmp_path, senders):
     assert foreign_commands > 0, (
         "the monitor did not see the fuzzer's commands (is the GID mapping working?)"
     )
+    return commands, ctl
 
+
+def _simulator_states(mon: Monitor) -> np.ndarray:
+    """Return the simulator's states (rows of the state message); assert they are sane."""
     states = np.array(
         [list(m.data) for who, m in mon.decoded("/state") if who == OWNERS["/state"]]
     )
     assert len(states) >= 4 * N, f"the monitor (a sample) saw only {len(states)} simulator states"
     assert np.all(np.isfinite(states))
     assert np.abs(states[:, 3:5]).max() <= MAX_POS and np.abs(states[:, 5:7]).max() <= MAX_VEL
-    stamps = {int(round(t * NS)) for t in states[:, 2]}
-    # The monitor joins after the first rollouts, and on a saturated machine even its deep queue
-    # can miss a burst of states (the publishers keep 1000): judge the commands it could have
-    # judged, against the step grid of every simulator rollout it saw.
-    # A rollout whose states the monitor missed altogether is on the grid by its rollout/done
-    # report in the bags (an attempt aborted by the fuzzing has no report, but states the monitor
-    # saw).
-    dt_ns = int(round(res["settings"]["plant"]["dt"] * NS))
-    grid = set()
-    for row in states:
-        t0 = int(round(row[2] * NS)) - int(row[1]) * dt_ns
-        grid.update(range(t0, t0 + N * dt_ns, dt_ns))
+    return states
+
+
+def _reported_stamps(out: Path) -> set[int]:
+    """Return the stamps of every step the bags' ``rollout/done`` reports hold."""
     from cpi2_ros.bags import read_raw
     from msg_helpers.raw import DoneDecoder
 
@@ -298,6 +315,26 @@ def test_graph_under_fuzzing_gives_the_reference_results(tmp_path, senders):
         for topic, _type, _t, data in read_raw(bag):
             if topic == "/rollout/done":
                 reported.update(int(round(t * NS)) for t in reports.decode(data)[3][:, 0])
+    return reported
+
+
+def _check_commands_answer_states(
+    commands: dict, states: np.ndarray, out: Path, dt_ns: int
+) -> int:
+    """Assert the controller answered only the simulator's steps; return the steps judged.
+
+    The monitor joins after the first rollouts, and on a saturated machine even its deep queue
+    can miss a burst of states (the publishers keep 1000): judge the commands it could have
+    judged, against the step grid of every simulator rollout it saw.  A rollout whose states the
+    monitor missed altogether is on the grid by its rollout/done report in the bags (an attempt
+    aborted by the fuzzing has no report, but states the monitor saw).
+    """
+    stamps = {int(round(t * NS)) for t in states[:, 2]}
+    grid = set()
+    for row in states:
+        t0 = int(round(row[2] * NS)) - int(row[1]) * dt_ns
+        grid.update(range(t0, t0 + N * dt_ns, dt_ns))
+    reported = _reported_stamps(out)
     grid |= reported
     # The monitor is a sample: it judges the part of the run after it joined. Discovering the
     # graph's endpoints can take seconds on a loaded machine, most of a run this fast (in CI its
@@ -314,10 +351,17 @@ def test_graph_under_fuzzing_gives_the_reference_results(tmp_path, senders):
         f"the controller answered states off every simulator rollout's steps: {off[:10]}"
     )
     assert len(answered & stamps) >= 0.9 * len(answered), "the monitor missed most states"
+    return window
 
+
+def _steps_checked(commands: dict, states: np.ndarray, plant: dict) -> tuple[int, int]:
+    """Return how many steps the monitor could check, and how many did not follow a command.
+
+    A step follows when it is the plant's step from the previous state under one of the
+    controller's commands for that state.
+    """
     from cpi2_ros.core.dynamics import point_mass_step_xy
 
-    plant = res["settings"]["plant"]
     checked = mismatched = 0
     by_rollout = defaultdict(dict)
     for row in states:
@@ -343,24 +387,22 @@ def test_graph_under_fuzzing_gives_the_reference_results(tmp_path, senders):
                 for a0, a1 in answers
             )
             mismatched += not ok
-    print(
-        f"monitor: {len(states)} states, {len(ctl)} commands, {checked} of {window} steps checked"
-    )
-    assert checked >= window // 2, (
-        f"only {checked} of {window} steps could be checked (the monitor kept "
-        f"{len(states)} states, {len(ctl)} commands)"
-    )
-    assert mismatched == 0, (
-        f"{mismatched} of {checked} simulator steps did not follow the controller's command"
-    )
+    return checked, mismatched
 
-    # the nodes rejected (and counted) what the fuzzer sent
-    counts = defaultdict(dict)  # node -> category -> highest count reported
+
+def _diagnostic_counts(mon: Monitor) -> dict:
+    """Return node -> category -> the highest rejection count its diagnostics reported."""
+    counts = defaultdict(dict)
     for who, m in mon.decoded("/diagnostics"):
         if who in GRAPH_NODES:
             d = json.loads(m.data)
             for cat, n in d["counts"].items():
                 counts[d["node"]][cat] = max(counts[d["node"]].get(cat, 0), n)
+    return counts
+
+
+def _check_rejections(counts: dict, senders: str, out: Path) -> None:
+    """Assert the nodes rejected (and counted) what the fuzzer sent, in many categories."""
     categories = {c for per in counts.values() for c in per}
     assert {"/simulator", "/impedance_controller", "/learner"} <= set(counts), dict(counts)
     assert {
@@ -378,28 +420,161 @@ def test_graph_under_fuzzing_gives_the_reference_results(tmp_path, senders):
     # refused as state_stale; 2 of about 5 runs here saw no state_order at all.
     if (
         senders == "recorded"
-    ):  # the bags hold, per step, exactly the messages that agree with the reports
+    ):  # the bags hold, per step, exactly the messages the reports agree with
         from cpi2_ros.bags import bag_summary
 
-        counts = bag_summary(sorted((out / "bags").glob("*.mcap"))[-1])["counts"]
-        assert counts["/state"] == counts["/command"] == counts["/rollout/done"] * N, counts
+        in_bag = bag_summary(sorted((out / "bags").glob("*.mcap"))[-1])["counts"]
+        assert in_bag["/state"] == in_bag["/command"] == in_bag["/rollout/done"] * N, in_bag
     if senders == "verified":
         assert counts["/learner"].get("untrusted_publisher", 0) > 0, dict(counts)
     assert len(categories) >= 12, dict(counts)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("senders", ["any", "verified", "recorded"])
+def test_graph_under_fuzzing_gives_the_reference_results(tmp_path, senders):
+    """``any``: the default run; ``verified``: ``--verify-senders`` (the learner's GID check).
+
+    ``recorded``: ``--record state command`` (the learner also takes the per-step topics, where the
+    fuzzer's states and commands reach it, and cross-checks them with the reports).
+    """
+    extra = {
+        "any": [],
+        "verified": ["--verify-senders"],
+        "recorded": ["--record", "state", "command"],
+    }[senders]
+    run = _run_under_fuzzing(tmp_path, extra)
+    fz = _check_the_fuzzer_did_its_part(run, tmp_path / "fuzz.json")
+    res = _check_the_run_is_clean(run)
+    # what the controller commanded and what the simulator did
+    commands, ctl = _controller_commands(run.mon)
+    states = _simulator_states(run.mon)
+    dt_ns = int(round(res["settings"]["plant"]["dt"] * NS))
+    window = _check_commands_answer_states(commands, states, run.out, dt_ns)
+    checked, mismatched = _steps_checked(commands, states, res["settings"]["plant"])
     print(
-        json.dumps(
-            {
-                "runtime_s": round(runtime, 1),
-                "fuzz_sent": fz["sent"],
-                "diagnostics": counts,
-                "graph": res["graph"],
-                "controller_commands_seen": len(ctl),
-                "states_seen": len(states),
-                "steps_checked": checked,
-            },
-            indent=1,
-        )
+        f"monitor: {len(states)} states, {len(ctl)} commands, {checked} of {window} steps checked"
     )
+    assert checked >= window // 2, (
+        f"only {checked} of {window} steps could be checked (the monitor kept "
+        f"{len(states)} states, {len(ctl)} commands)"
+    )
+    assert mismatched == 0, (
+        f"{mismatched} of {checked} simulator steps did not follow the controller's command"
+    )
+    counts = _diagnostic_counts(run.mon)
+    _check_rejections(counts, senders, run.out)
+    summary = {
+        "runtime_s": round(run.runtime, 1),
+        "fuzz_sent": fz["sent"],
+        "diagnostics": counts,
+        "graph": res["graph"],
+        "controller_commands_seen": len(ctl),
+        "states_seen": len(states),
+        "steps_checked": checked,
+    }
+    print(json.dumps(summary, indent=1))
+
+
+def _load_fuzzer():
+    """Import ``test/fuzz_graph.py`` as a module."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("fuzz_graph", FUZZER)
+    fg = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(fg)
+    return fg
+
+
+def _mid_rollout(fz, token: int, rid: int, step: int, t: float) -> None:
+    """Put the fuzzer where a run would be: the token known, rollout ``rid`` at ``step``."""
+    from msg_helpers import make_state_msg
+
+    fz.token, fz.policy_rid = token, rid
+    kind, fields = fz.template()
+    fz.policy_kind, fz.policy_fields = kind, fields
+    fz.state = (rid, step, t, 0.3, 0.4, 1.0, -1.0)
+    real = make_state_msg()
+    for k in range(step + 1):
+        m = make_state_msg()
+        m.data = type(real.data)("d", [rid, k, t - (step - k) * 0.002, 0.3, 0.4, 1.0, -1.0])
+        fz.history[rid].append(m)
+
+
+def _policy_could_pass(msg, category: str, token: int, rid: int) -> None:
+    """Assert a policy with the run's token is invalid, or for a rollout already passed."""
+    from msg_helpers import MessageError, unpack_record
+
+    from cpi2_ros.core.validation import Bounds, ValidationError, validate_policy
+
+    try:
+        kind_m, f = unpack_record(msg)
+    except MessageError:
+        return
+    tok = f.pop("token", None)
+    f.pop("check", None)
+    if tok is None or tok.tolist() != [float(token)]:
+        return
+    try:
+        checked = validate_policy(kind_m, f, Bounds())
+    except ValidationError:
+        return
+    assert checked["rollout_id"] <= rid - 2, (category, checked["rollout_id"])
+
+
+def _start_checked(msg, category: str, token: int) -> bool:
+    """Assert a start passing the token and the check has n_steps out of range and no floor.
+
+    True when it was such a start (it reached the range check).
+    """
+    from cpi2_ros.core.validation import Bounds
+    from cpi2_ros.graph.rollout_guard import start_check
+
+    d = list(msg.data)
+    if not (
+        len(d) == 6 and d[3] == token and d[4] <= 1 and d[5] == start_check(*d[3:4], *d[:3], d[4])
+    ):
+        return False
+    assert not 1 <= d[1] <= Bounds().max_steps and d[2] == 0, (category, d)
+    return True
+
+
+def _command_could_pass(msg, category: str, awaited: int) -> None:
+    """Assert a command stamped at (or just after) the awaited stamp is not finite and bounded."""
+    from cpi2_ros.core.validation import Bounds, ValidationError, validate_command
+
+    stamp = msg.header.stamp.sec * NS + msg.header.stamp.nanosec
+    if awaited <= stamp <= awaited + 40 * 2_000_000:
+        a = (msg.accel.linear.x, msg.accel.linear.y)
+        try:
+            validate_command(a, Bounds())
+        except ValidationError:
+            return
+        raise AssertionError(f"{category}: a valid command {a} for the awaited stamp")
+
+
+def _state_could_pass(msg, category: str, rid: int, step: int) -> None:
+    """Assert a state of the current rollout at or after the awaited step is invalid."""
+    import math
+
+    from msg_helpers import MessageError, parse_state
+
+    from cpi2_ros.core.validation import Bounds, ValidationError, validate_state
+
+    try:
+        parse_state(msg)
+    except MessageError:
+        return
+    d = list(msg.data)
+    r, k = int(d[0]), int(d[1])
+    if (r == rid and step < k < N) or (rid < r < rid + 10**6 and 0 <= k < N):
+        if not math.isfinite(d[2]) or abs(d[2]) > 1e12:
+            return
+        try:
+            validate_state(d[3:5], d[5:7], Bounds())
+        except ValidationError:
+            return
+        raise AssertionError(f"{category}: an acceptable state {d}")
 
 
 def test_fuzzer_never_sends_a_message_a_correct_graph_could_accept():
@@ -411,36 +586,13 @@ def test_fuzzer_never_sends_a_message_a_correct_graph_could_accept():
     states of the current rollout at or after the awaited step are invalid (or carry no usable
     t).
     """
-    import math
     import random
-    import importlib.util
 
-    from msg_helpers import MessageError, make_state_msg, parse_state, unpack_record
-
-    from cpi2_ros.core.validation import (
-        Bounds,
-        ValidationError,
-        validate_command,
-        validate_policy,
-        validate_state,
-    )
-    from cpi2_ros.graph.rollout_guard import start_check
-
-    spec = importlib.util.spec_from_file_location("fuzz_graph", FUZZER)
-    fg = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(fg)
+    fg = _load_fuzzer()
     fz = fg.Fuzzer(fresh_domain_id(), seed=1)
     try:
         token, rid, step, t = 123456789, 40, 117, 13.5
-        fz.token, fz.policy_rid = token, rid
-        kind, fields = fz.template()
-        fz.policy_kind, fz.policy_fields = kind, fields
-        fz.state = (rid, step, t, 0.3, 0.4, 1.0, -1.0)
-        real = make_state_msg()
-        for k in range(step + 1):
-            m = make_state_msg()
-            m.data = type(real.data)("d", [rid, k, t - (step - k) * 0.002, 0.3, 0.4, 1.0, -1.0])
-            fz.history[rid].append(m)
+        _mid_rollout(fz, token, rid, step, t)
         awaited = int(round(t * NS))
         rng = random.Random(0)
         seen = set()
@@ -452,53 +604,13 @@ def test_fuzzer_never_sends_a_message_a_correct_graph_could_accept():
             if isinstance(msg, bytes):
                 continue
             if topic == "/policy":
-                try:
-                    kind_m, f = unpack_record(msg)
-                except MessageError:
-                    continue
-                tok = f.pop("token", None)
-                f.pop("check", None)
-                if tok is None or tok.tolist() != [float(token)]:
-                    continue
-                try:
-                    checked = validate_policy(kind_m, f, Bounds())
-                except ValidationError:
-                    continue
-                assert checked["rollout_id"] <= rid - 2, (category, checked["rollout_id"])
+                _policy_could_pass(msg, category, token, rid)
             elif topic == "/rollout/start":
-                d = list(msg.data)
-                if (
-                    len(d) == 6
-                    and d[3] == token
-                    and d[4] <= 1
-                    and d[5] == start_check(*d[3:4], *d[:3], d[4])
-                ):
-                    assert not 1 <= d[1] <= Bounds().max_steps and d[2] == 0, (category, d)
-                    checked_starts += 1
+                checked_starts += _start_checked(msg, category, token)
             elif topic == "/command" and category != "command_random":
-                stamp = msg.header.stamp.sec * NS + msg.header.stamp.nanosec
-                if awaited <= stamp <= awaited + 40 * 2_000_000:
-                    a = (msg.accel.linear.x, msg.accel.linear.y)
-                    try:
-                        validate_command(a, Bounds())
-                    except ValidationError:
-                        continue
-                    raise AssertionError(f"{category}: a valid command {a} for the awaited stamp")
+                _command_could_pass(msg, category, awaited)
             elif topic == "/state" and category != "state_random":
-                try:
-                    parse_state(msg)
-                except MessageError:
-                    continue
-                d = list(msg.data)
-                r, k = int(d[0]), int(d[1])
-                if (r == rid and step < k < N) or (rid < r < rid + 10**6 and 0 <= k < N):
-                    if not math.isfinite(d[2]) or abs(d[2]) > 1e12:
-                        continue
-                    try:
-                        validate_state(d[3:5], d[5:7], Bounds())
-                    except ValidationError:
-                        continue
-                    raise AssertionError(f"{category}: an acceptable state {d}")
+                _state_could_pass(msg, category, rid, step)
         assert seen == set(fg.CATEGORIES)
         assert checked_starts > 0  # starts that pass the token and the check reach the range check
     finally:

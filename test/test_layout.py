@@ -5,8 +5,8 @@ together): a module of a layer may import its own layer and the layers below it,
 above.  ``cpi2_ros.graph.protocol`` (constants only) may be imported from anywhere.
 
 The size limits are checked here too: no function over 80 lines (package, message helpers,
-scripts), no node file over 250 lines, and no module over 500 lines whose docstring does not
-say why.
+scripts, tests), no node file over 250 lines, and no module over 500 lines whose docstring does
+not say why.
 """
 
 import ast
@@ -164,7 +164,7 @@ def _long_functions(path: Path, limit: int = MAX_FUNCTION_LINES) -> list[str]:
     ]
 
 
-@pytest.mark.parametrize("path", _sources(*SIZED), ids=lambda p: str(p.relative_to(ROOT)))
+@pytest.mark.parametrize("path", _sources(*SIZED, "test"), ids=lambda p: str(p.relative_to(ROOT)))
 def test_no_function_over_80_lines(path):
     long = _long_functions(path)
     assert not long, f"{path.relative_to(ROOT)}: over {MAX_FUNCTION_LINES} lines: {long}"
@@ -204,3 +204,4 @@ def test_the_size_tests_see_what_they_limit(tmp_path):
     assert not LONG_MODULE_REASON.search("A long module about many things.")
     assert not LONG_MODULE_REASON.search("Keep it under (not over 500 lines).")
     assert any(p.name == "simulator_node.py" for p in (PKG / "ros").glob("*_node.py"))
+    assert Path(__file__) in _sources(*SIZED, "test")  # the tests' own functions are limited too
