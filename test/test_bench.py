@@ -60,6 +60,11 @@ def test_pingpong_measures_and_reaps_its_peers(recorder, messages, reliable):
     assert len(r["pids"]) == (3 if recorder else 2)
     if recorder:
         assert set(r["cpu_us_per_roundtrip"]) == {"drive", "echo", "record"}
+        # where the learner would be: off the peers' CPU when there is one to spare
+        from cpi2_ros.ros.launcher import learner_cpus
+
+        spare = learner_cpus([frozenset(r["pinned_cpus"])])
+        assert r["recorder_cpus"] == (sorted(spare) if spare else None)
     assert _positive(r["roundtrips_per_s"])
     assert r["roundtrips"] == 500
     assert _positive(r["rtt_us_p50"]) and r["rtt_us_p50"] <= r["rtt_us_p99"]
@@ -206,3 +211,18 @@ def test_cli_bench_record_reaches_run_bench(monkeypatch, capsys):
     capsys.readouterr()
     assert main(["bench", "--record", "bogus"]) == 2
     assert "--record" in capsys.readouterr().err
+
+
+def test_the_learner_keeps_off_the_worker_pairs_cpus(monkeypatch):
+    from cpi2_ros.ros import launcher
+
+    monkeypatch.setattr(launcher.os, "sched_getaffinity", lambda pid: {0, 1, 2})
+    assert launcher.pair_cpus(1) == [frozenset({0})]
+    assert launcher.learner_cpus(launcher.pair_cpus(1)) == frozenset({1, 2})
+    assert launcher.learner_cpus(launcher.pair_cpus(2)) == frozenset({2})
+    assert launcher.learner_cpus(launcher.pair_cpus(3)) is None  # no CPU to spare: anywhere
+    assert launcher.learner_cpus(launcher.pair_cpus(4)) is None
+    assert launcher.learner_cpus([None, None]) is None  # --no-pin
+    learner = launcher._learner_child({"seed": 0}, (), None, frozenset({1, 2}))
+    assert learner.cpus == frozenset({1, 2}) and "cpi2_ros.ros.learner_node" in learner.argv
+    assert launcher._learner_child({"seed": 0}, (), None).cpus is None

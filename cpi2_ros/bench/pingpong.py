@@ -47,8 +47,13 @@ class _PeerRun:
     monitor: CpuMonitor
 
 
-def _run_peers(cmd, env, place, roundtrips, warmup, timeout, recorder, composed) -> _PeerRun:
-    """Start the peers, wait for the driver, reap them all."""
+def _run_peers(
+    cmd, env, place, roundtrips, warmup, timeout, recorder, composed, rec_place=None
+) -> _PeerRun:
+    """Start the peers, wait for the driver, reap them all.
+
+    ``place`` and ``rec_place``: the ``Popen`` keywords that pin the peers and the recorder.
+    """
     with tempfile.TemporaryFile() as echo_err, CpuMonitor(0.05) as mon:
         echo = (
             None
@@ -59,7 +64,11 @@ def _run_peers(cmd, env, place, roundtrips, warmup, timeout, recorder, composed)
         )
         rec = (
             subprocess.Popen(
-                [*cmd, "record"], env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
+                [*cmd, "record"],
+                env=env,
+                stdout=subprocess.DEVNULL,
+                stderr=subprocess.DEVNULL,
+                **(rec_place or {}),
             )
             if recorder
             else None
@@ -119,7 +128,8 @@ def measure_pingpong(
     process takes both topics the way the learner records (raw subscriptions, spun), which
     prices the graph's second reader of every state and command.  With ``pin`` (default) the
     two peers share one CPU, as ``cpi2 run`` places a worker's simulator and controller
-    (:func:`~cpi2_ros.ros.launcher.pair_cpus`); the recorder, like the learner, is not pinned.
+    (:func:`~cpi2_ros.ros.launcher.pair_cpus`); the recorder goes where the learner would
+    (:func:`~cpi2_ros.ros.launcher.learner_cpus`: the CPUs the peers leave, if any).
 
     With ``composed``, both peers are nodes of one process on one executor, as in the composed
     worker (:mod:`cpi2_ros.ros.worker`).  ``cpus`` pins the peers there instead of the first
@@ -128,7 +138,7 @@ def measure_pingpong(
 
     Returns ``roundtrips_per_s`` and the latency quantiles, the executor, and the peers' ``pids``.
     """
-    from ..ros.launcher import pair_cpus
+    from ..ros.launcher import learner_cpus, pair_cpus
 
     env = ros_env(domain_id, **({} if executor is None else {"CPI2_EXECUTOR": executor}))
     reliable = (
@@ -137,7 +147,11 @@ def measure_pingpong(
     cmd = _peer_command(messages, reliable, reliable_subscriptions, start_at)
     if cpus is None:
         cpus = pair_cpus(1)[0] if pin else None
-    run = _run_peers(cmd, env, pinned(cpus), roundtrips, warmup, timeout, recorder, composed)
+    rec_cpus = learner_cpus([cpus])
+    rec_place = pinned(rec_cpus)
+    run = _run_peers(
+        cmd, env, pinned(cpus), roundtrips, warmup, timeout, recorder, composed, rec_place
+    )
     lines = [ln for ln in run.out.splitlines() if ln.startswith("{")]
     if run.drive.returncode != 0 or not lines:
         echo = run.echo_log.strip()
@@ -162,6 +176,7 @@ def measure_pingpong(
     res.update(
         external_wall_s=run.wall_s,
         pinned_cpus=sorted(cpus) if cpus else None,
+        recorder_cpus=sorted(rec_cpus) if recorder and rec_cpus else None,
         pids=[p.pid for p in run.procs],
         composed=composed,
         publish="messages" if messages else "bytes",

@@ -117,8 +117,8 @@ def pair_cpus(workers: int) -> list[frozenset | None]:
     """Return the CPU each worker's simulator + controller pair is pinned to (None: unpinned).
 
     Round robin over the usable CPUs.  A lockstep pair is never busy on both ends at once, and on
-    one core each hand-over skips a cross-core wake-up (docs/benchmarks.md).  The learner stays
-    unpinned: pinned to the other CPU it slows the graph.  With one usable CPU nothing is pinned.
+    one core each hand-over skips a cross-core wake-up (docs/benchmarks.md).  The learner goes
+    where :func:`learner_cpus` says.  With one usable CPU nothing is pinned.
     """
     try:
         cores = sorted(os.sched_getaffinity(0))
@@ -127,6 +127,25 @@ def pair_cpus(workers: int) -> list[frozenset | None]:
     if len(cores) < 2:
         return [None] * workers
     return [frozenset({cores[i % len(cores)]}) for i in range(workers)]
+
+
+def learner_cpus(placement: Sequence[frozenset | None]) -> frozenset | None:
+    """Return the CPUs the learner is pinned to: the usable ones no worker pair is on, or None.
+
+    With a CPU to spare (fewer workers than CPUs) the learner keeps off the pairs' CPUs: left
+    free, on a busy machine it is moved onto a pair's CPU (two thirds of its CPU time there in
+    docs/benchmarks.md), where each burst of its work (a report checked, an epoch's bag)
+    holds up that worker's lockstep loop.  With every usable CPU taken by a pair, or no pair
+    pinned, it stays unpinned (None).
+    """
+    taken = set().union(*(c for c in placement if c))
+    if not taken:
+        return None
+    try:
+        spare = set(os.sched_getaffinity(0)) - taken
+    except (AttributeError, OSError):  # pragma: no cover - not Linux
+        return None
+    return frozenset(spare) if spare else None
 
 
 #: How a worker runs: a simulator and a controller process, both nodes in one process, or the
@@ -364,7 +383,7 @@ def run_graph(
         task, algorithm, seed, rollouts, out, settings_file, namespaces, token, recorded, resume
     )
     log = out / "logs" / "learner.log" if quiet else None
-    learner = _learner_child(params, learner_params, log)
+    learner = _learner_child(params, learner_params, log, learner_cpus(placement))
     if not quiet:
         _announce(run_info, namespaces, placement, env, out)
     t0 = time.monotonic()
@@ -382,7 +401,9 @@ def _announce(
         ", ".join(f"{ns or '/'} on CPU {min(c)}" for ns, c in zip(namespaces, placement) if c)
         or "none"
     )
-    print(f"cpi2 run: pinned worker pairs: {pinned}", flush=True)
+    spare = learner_cpus(placement)
+    where = ", ".join(map(str, sorted(spare))) if spare else "any"
+    print(f"cpi2 run: pinned worker pairs: {pinned}; learner on CPU {where}", flush=True)
     r = run_info
     print(
         f"cpi2 run: {r['algorithm']} on {r['task']}, seed {r['seed']}, {r['rollouts']} rollouts, "
@@ -447,8 +468,13 @@ def _worker_children(
     return children
 
 
-def _learner_child(params: dict, extra: Sequence[str], log: Path | None) -> Child:
-    """Return the learner's process: ``params``, then the caller's ``name:=value`` overrides."""
+def _learner_child(
+    params: dict, extra: Sequence[str], log: Path | None, cpus: frozenset | None = None
+) -> Child:
+    """Return the learner's process: ``params``, then the caller's ``name:=value`` overrides.
+
+    ``cpus``: where it is pinned (None: anywhere).
+    """
     argv = [
         sys.executable,
         "-m",
@@ -457,7 +483,7 @@ def _learner_child(params: dict, extra: Sequence[str], log: Path | None) -> Chil
         *ros_args(params),
         *[a for p in extra for a in ("-p", p)],
     ]
-    return Child("learner", argv, log, restart=False)
+    return Child("learner", argv, log, restart=False, cpus=cpus)
 
 
 def _supervise(learner: Child, children: Sequence[Child], env: dict) -> int:
