@@ -103,6 +103,24 @@ def _run_peers(
     )
 
 
+def _cpu_figures(mon: CpuMonitor, res: dict, composed: bool, recorder: bool, n: int) -> dict:
+    """Return the peers' CPU time per round trip in the timed window, and the machine's rest."""
+    win = (res["t_timed_start"], res["t_timed_end"])
+    roles = (
+        {"both": "pingpong-peer both"}
+        if composed
+        else {"drive": "pingpong-peer drive", "echo": "pingpong-peer echo"}
+    )
+    if recorder:
+        roles["record"] = "pingpong-peer record"
+    cpu = mon.cpu_in_window(roles, *win)
+    out = {"cpu_us_per_roundtrip": {k: 1e6 * v / n for k, v in cpu.items()}}
+    busy = mon.machine_busy(*win)
+    if busy is not None:
+        out["other_cores_busy"] = max(busy - sum(cpu.values()) / max(win[1] - win[0], 1e-9), 0.0)
+    return out
+
+
 def measure_pingpong(
     roundtrips: int = 20000,
     warmup: int = 1000,
@@ -160,19 +178,7 @@ def measure_pingpong(
             f"{' | echo: ' + echo[-400:] if echo else ''}"
         )
     res = json.loads(lines[-1])
-    win = (res["t_timed_start"], res["t_timed_end"])
-    roles = (
-        {"both": "pingpong-peer both"}
-        if composed
-        else {"drive": "pingpong-peer drive", "echo": "pingpong-peer echo"}
-    )
-    if recorder:
-        roles["record"] = "pingpong-peer record"
-    cpu = run.monitor.cpu_in_window(roles, *win)
-    res["cpu_us_per_roundtrip"] = {k: 1e6 * v / roundtrips for k, v in cpu.items()}
-    busy = run.monitor.machine_busy(*win)
-    if busy is not None:
-        res["other_cores_busy"] = max(busy - sum(cpu.values()) / max(win[1] - win[0], 1e-9), 0.0)
+    res.update(_cpu_figures(run.monitor, res, composed, recorder, roundtrips))
     res.update(
         external_wall_s=run.wall_s,
         pinned_cpus=sorted(cpus) if cpus else None,
