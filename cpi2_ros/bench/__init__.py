@@ -62,7 +62,9 @@
   ``graph_engine_rollouts_per_s`` (what that run reached), ``learner_cores_busy`` and
   ``engine_worker_cpu_per_report_us``;
 * ``executor``, ``machine`` and ``workload`` (what was run, so that quick and full runs are
-  never confused; :mod:`~cpi2_ros.bench.machine`).
+  never confused; :mod:`~cpi2_ros.bench.machine`); ``workload.graph_record`` is what the
+  rounds', composed and unpinned graph runs recorded (``run_bench(record=...)``, ``cpi2 bench
+  --record``; default ``cpi2 run``'s), and each graph result says its own in ``record``.
 
 Every ROS process gets its own ``ROS_DOMAIN_ID`` (``domain_base`` + 0..14, default 60..74) with
 localhost discovery, and is reaped before the function returns
