@@ -60,6 +60,11 @@ def test_pingpong_measures_and_reaps_its_peers(recorder, messages, reliable):
     assert len(r["pids"]) == (3 if recorder else 2)
     if recorder:
         assert set(r["cpu_us_per_roundtrip"]) == {"drive", "echo", "record"}
+        # where the learner would be: off the peers' CPU when there is one to spare
+        from cpi2_ros.ros.launcher import learner_cpus
+
+        spare = learner_cpus([frozenset(r["pinned_cpus"])])
+        assert r["recorder_cpus"] == (sorted(spare) if spare else None)
     assert _positive(r["roundtrips_per_s"])
     assert r["roundtrips"] == 500
     assert _positive(r["rtt_us_p50"]) and r["rtt_us_p50"] <= r["rtt_us_p99"]
@@ -167,3 +172,57 @@ def test_rounds_must_be_positive(capsys):
     assert "--rounds: expected a positive integer" in capsys.readouterr().err
     with pytest.raises(ValueError, match="only"):
         run_bench(only="graph")
+
+
+def test_record_names_what_the_rounds_graph_runs_record(monkeypatch, tmp_path):
+    from cpi2_ros.bench import rounds as rounds_mod
+    from cpi2_ros.bench.report import graph_record
+
+    assert graph_record(None) is None  # cpi2 run's default
+    assert graph_record(["rollout", "state", "rollout"]) == ("rollout", "state")
+    for bad in (["rollout", "bogus"], []):
+        with pytest.raises(ValueError, match="record"):
+            graph_record(bad)
+    seen = []
+
+    def graph(rollouts, workers, domain_id, out, record=None):
+        seen.append(record)
+        times = {"wall_s": 1.0, "startup_and_shutdown_s": 1.0, "s_per_rollout": 1.0}
+        return {"record": list(record), "steps_per_s": 1.0, **times}
+
+    monkeypatch.setattr(rounds_mod, "measure_graph", graph)
+    pingpong = {"roundtrips_per_s": 2.0, "executor": "x", "publish": "bytes"}
+    monkeypatch.setattr(rounds_mod, "measure_pingpong", lambda *a, **k: pingpong)
+    rs = rounds_mod.Rounds(rounds_mod.Workload(True, 1, record=("rollout",)), pytest.fail)
+    rs.pingpongs, rs.around = [[pingpong]], {0: {}}
+    rs.graph(0, 1, tmp_path / "g")
+    assert seen == [("rollout",)] and rs.graphs[1][0]["record"] == ["rollout"]
+
+
+def test_cli_bench_record_reaches_run_bench(monkeypatch, capsys):
+    import cpi2_ros.bench as bench
+    from cpi2_ros.cli import main
+
+    got = {}
+    monkeypatch.setattr(bench, "run_bench", lambda **kw: got.update(kw) or {"ok": True})
+    assert main(["bench", "--rounds", "2", "--record", "rollout", "command"]) == 0
+    assert got["record"] == ["rollout", "command"] and got["rounds"] == 2
+    assert main(["bench"]) == 0 and got["record"] is None
+    capsys.readouterr()
+    assert main(["bench", "--record", "bogus"]) == 2
+    assert "--record" in capsys.readouterr().err
+
+
+def test_the_learner_keeps_off_the_worker_pairs_cpus(monkeypatch):
+    from cpi2_ros.ros import launcher
+
+    monkeypatch.setattr(launcher.os, "sched_getaffinity", lambda pid: {0, 1, 2})
+    assert launcher.pair_cpus(1) == [frozenset({0})]
+    assert launcher.learner_cpus(launcher.pair_cpus(1)) == frozenset({1, 2})
+    assert launcher.learner_cpus(launcher.pair_cpus(2)) == frozenset({2})
+    assert launcher.learner_cpus(launcher.pair_cpus(3)) is None  # no CPU to spare: anywhere
+    assert launcher.learner_cpus(launcher.pair_cpus(4)) is None
+    assert launcher.learner_cpus([None, None]) is None  # --no-pin
+    learner = launcher._learner_child({"seed": 0}, (), None, frozenset({1, 2}))
+    assert learner.cpus == frozenset({1, 2}) and "cpi2_ros.ros.learner_node" in learner.argv
+    assert launcher._learner_child({"seed": 0}, (), None).cpus is None

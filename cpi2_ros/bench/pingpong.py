@@ -47,8 +47,13 @@ class _PeerRun:
     monitor: CpuMonitor
 
 
-def _run_peers(cmd, env, place, roundtrips, warmup, timeout, recorder, composed) -> _PeerRun:
-    """Start the peers, wait for the driver, reap them all."""
+def _run_peers(
+    cmd, env, place, roundtrips, warmup, timeout, recorder, composed, rec_place=None
+) -> _PeerRun:
+    """Start the peers, wait for the driver, reap them all.
+
+    ``place`` and ``rec_place``: the ``Popen`` keywords that pin the peers and the recorder.
+    """
     with tempfile.TemporaryFile() as echo_err, CpuMonitor(0.05) as mon:
         echo = (
             None
@@ -59,7 +64,11 @@ def _run_peers(cmd, env, place, roundtrips, warmup, timeout, recorder, composed)
         )
         rec = (
             subprocess.Popen(
-                [*cmd, "record"], env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
+                [*cmd, "record"],
+                env=env,
+                stdout=subprocess.DEVNULL,
+                stderr=subprocess.DEVNULL,
+                **(rec_place or {}),
             )
             if recorder
             else None
@@ -94,6 +103,24 @@ def _run_peers(cmd, env, place, roundtrips, warmup, timeout, recorder, composed)
     )
 
 
+def _cpu_figures(mon: CpuMonitor, res: dict, composed: bool, recorder: bool, n: int) -> dict:
+    """Return the peers' CPU time per round trip in the timed window, and the machine's rest."""
+    win = (res["t_timed_start"], res["t_timed_end"])
+    roles = (
+        {"both": "pingpong-peer both"}
+        if composed
+        else {"drive": "pingpong-peer drive", "echo": "pingpong-peer echo"}
+    )
+    if recorder:
+        roles["record"] = "pingpong-peer record"
+    cpu = mon.cpu_in_window(roles, *win)
+    out = {"cpu_us_per_roundtrip": {k: 1e6 * v / n for k, v in cpu.items()}}
+    busy = mon.machine_busy(*win)
+    if busy is not None:
+        out["other_cores_busy"] = max(busy - sum(cpu.values()) / max(win[1] - win[0], 1e-9), 0.0)
+    return out
+
+
 def measure_pingpong(
     roundtrips: int = 20000,
     warmup: int = 1000,
@@ -119,7 +146,8 @@ def measure_pingpong(
     process takes both topics the way the learner records (raw subscriptions, spun), which
     prices the graph's second reader of every state and command.  With ``pin`` (default) the
     two peers share one CPU, as ``cpi2 run`` places a worker's simulator and controller
-    (:func:`~cpi2_ros.ros.launcher.pair_cpus`); the recorder, like the learner, is not pinned.
+    (:func:`~cpi2_ros.ros.launcher.pair_cpus`); the recorder goes where the learner would
+    (:func:`~cpi2_ros.ros.launcher.learner_cpus`: the CPUs the peers leave, if any).
 
     With ``composed``, both peers are nodes of one process on one executor, as in the composed
     worker (:mod:`cpi2_ros.ros.worker`).  ``cpus`` pins the peers there instead of the first
@@ -128,7 +156,7 @@ def measure_pingpong(
 
     Returns ``roundtrips_per_s`` and the latency quantiles, the executor, and the peers' ``pids``.
     """
-    from ..ros.launcher import pair_cpus
+    from ..ros.launcher import learner_cpus, pair_cpus
 
     env = ros_env(domain_id, **({} if executor is None else {"CPI2_EXECUTOR": executor}))
     reliable = (
@@ -137,7 +165,11 @@ def measure_pingpong(
     cmd = _peer_command(messages, reliable, reliable_subscriptions, start_at)
     if cpus is None:
         cpus = pair_cpus(1)[0] if pin else None
-    run = _run_peers(cmd, env, pinned(cpus), roundtrips, warmup, timeout, recorder, composed)
+    rec_cpus = learner_cpus([cpus])
+    rec_place = pinned(rec_cpus)
+    run = _run_peers(
+        cmd, env, pinned(cpus), roundtrips, warmup, timeout, recorder, composed, rec_place
+    )
     lines = [ln for ln in run.out.splitlines() if ln.startswith("{")]
     if run.drive.returncode != 0 or not lines:
         echo = run.echo_log.strip()
@@ -146,22 +178,11 @@ def measure_pingpong(
             f"{' | echo: ' + echo[-400:] if echo else ''}"
         )
     res = json.loads(lines[-1])
-    win = (res["t_timed_start"], res["t_timed_end"])
-    roles = (
-        {"both": "pingpong-peer both"}
-        if composed
-        else {"drive": "pingpong-peer drive", "echo": "pingpong-peer echo"}
-    )
-    if recorder:
-        roles["record"] = "pingpong-peer record"
-    cpu = run.monitor.cpu_in_window(roles, *win)
-    res["cpu_us_per_roundtrip"] = {k: 1e6 * v / roundtrips for k, v in cpu.items()}
-    busy = run.monitor.machine_busy(*win)
-    if busy is not None:
-        res["other_cores_busy"] = max(busy - sum(cpu.values()) / max(win[1] - win[0], 1e-9), 0.0)
+    res.update(_cpu_figures(run.monitor, res, composed, recorder, roundtrips))
     res.update(
         external_wall_s=run.wall_s,
         pinned_cpus=sorted(cpus) if cpus else None,
+        recorder_cpus=sorted(rec_cpus) if recorder and rec_cpus else None,
         pids=[p.pid for p in run.procs],
         composed=composed,
         publish="messages" if messages else "bytes",
