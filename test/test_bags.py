@@ -764,7 +764,7 @@ def test_batched_messages_give_the_file_add_message_gives(tmp_path, chunk_size, 
     unindexed layout also ends one at the flush), statistics and summary: the files are byte
     for byte the same.
     """
-    from cpi2_ros.bags import writer as bag_writer
+    from cpi2_ros.bags import layout as bag_layout
 
     rng = np.random.default_rng(5)
     recs = [
@@ -794,7 +794,7 @@ def test_batched_messages_give_the_file_add_message_gives(tmp_path, chunk_size, 
     assert sorted(got, key=lambda r: (r[2], r[0], r[1])) == sorted(
         recs, key=lambda r: (r[2], r[0], r[1])
     )
-    assert bag_writer._chunk_state(object()) is None
+    assert bag_layout.chunk_state(object()) is None
 
 
 def test_formatted_head_equals_the_dump():

@@ -229,10 +229,10 @@ def _count(stats, times: np.ndarray, channels: np.ndarray) -> None:
 def add_held(state: tuple, held: list, cuts: set[int], end_chunk: Callable | None) -> None:
     """Write held records sorted by log time into mcap's chunks, as the per-message path does.
 
-    ``state`` is the writer's ``_chunk_state`` (an mcap writer that writes no message index:
-    none is kept); ``cuts`` the held item counts at each flush.  A chunk ends at a cut where
-    every record held before it sorts before every record after it (``end_chunk``), and once
-    it holds more than the chunk size.
+    ``state`` is :func:`~cpi2_ros.bags.layout.chunk_state`'s (of an mcap writer that writes no
+    message index: none is kept); ``cuts`` the held item counts at each flush.  A chunk ends at
+    a cut where every record held before it sorts before every record after it
+    (``end_chunk``), and once it holds more than the chunk size.
     """
     times, chans, item, starts, sizes, raws, before = _held_arrays(held)
     n = len(times)

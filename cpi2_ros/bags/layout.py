@@ -12,8 +12,9 @@ epoch: the metadata, statistics, indexes, offsets and CRC.
 The file is byte for byte the one mcap's own calls write (``add_topic`` for each topic,
 ``add_metadata``, ``finish``; tests compare them).  The messages still go through mcap's
 ``Writer``, whose state these functions read and update: mcap 1.x keeps it in private
-attributes, read here (:func:`writer_state`) and nowhere else.  With an mcap that keeps them
-elsewhere :func:`writer_state` is None and the writer takes mcap's calls.
+attributes, read here (:func:`writer_state`, and :func:`chunk_state` for the messages' batch
+path) and nowhere else.  With an mcap that keeps them elsewhere both are None and the writer
+takes mcap's calls.
 """
 
 from __future__ import annotations
@@ -33,7 +34,7 @@ from msg_helpers.schema import type_name_of
 
 from .rosbag2 import channel_metadata, schema_record
 
-__all__ = ['BagLayout', 'FileStream', 'add_metadata', 'finish', 'writer_state']
+__all__ = ['BagLayout', 'FileStream', 'add_metadata', 'chunk_state', 'finish', 'writer_state']
 
 MCAP_MAGIC = bytes((137, 77, 67, 65, 80, 48, 13, 10))
 _U32 = struct.Struct('<I')
@@ -273,6 +274,30 @@ class _WriterState:
         'index_types',
         'data_crc',
     )
+
+
+def chunk_state(writer) -> tuple | None:
+    """Return the chunk builder, statistics, chunk size and chunk end of an mcap ``Writer``.
+
+    mcap's Writer takes one message a call, about 8 us of Python each, and a rollout has a
+    thousand per-step messages.  The writer's ``_add_messages`` appends a batch to the same
+    chunk builder and statistics, which mcap 1.x keeps in private attributes (read in this
+    module only).  None, with an mcap that keeps them elsewhere: then ``add_message`` it is.
+    """
+    try:
+        builder = writer._Writer__chunk_builder
+        state = (
+            builder,
+            writer._Writer__statistics,
+            int(writer._Writer__chunk_size),
+            writer._Writer__finalize_chunk,
+        )
+        builder.record_writer.write, builder.message_indices, builder.num_messages  # noqa: B018
+        builder.message_start_time, builder.message_end_time  # noqa: B018
+        state[1].channel_message_counts, state[1].message_count  # noqa: B018
+    except AttributeError:
+        return None
+    return state
 
 
 def writer_state(writer) -> _WriterState | None:

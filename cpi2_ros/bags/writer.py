@@ -126,37 +126,13 @@ _MESSAGE_HEAD = struct.Struct('<BQHIQQ')
 _MESSAGE_FIELDS = _MESSAGE_HEAD.size - 9  # what the record length counts besides the data
 
 
-def _chunk_state(writer: McapWriter) -> tuple | None:
-    """Return the chunk builder, statistics, chunk size and chunk end of an mcap ``Writer``.
-
-    mcap's Writer takes one message a call, about 8 us of Python each: a rollout's thousand
-    per-step messages took most of the learner's time.  :func:`_add_messages` appends a batch to
-    the same chunk builder and statistics, which mcap 1.x keeps in private attributes (read here
-    and nowhere else).  None, with an mcap that keeps them elsewhere: then ``add_message`` it is.
-    """
-    try:
-        builder = writer._Writer__chunk_builder
-        state = (
-            builder,
-            writer._Writer__statistics,
-            int(writer._Writer__chunk_size),
-            writer._Writer__finalize_chunk,
-        )
-        builder.record_writer.write, builder.message_indices, builder.num_messages  # noqa: B018
-        builder.message_start_time, builder.message_end_time  # noqa: B018
-        state[1].channel_message_counts, state[1].message_count  # noqa: B018
-    except AttributeError:
-        return None
-    return state
-
-
 def _add_messages(state: tuple, records) -> None:
     """Append ``(log_time, channel_id, data, publish_time, sequence)`` records as ``add_message``.
 
     The same records, message index entries, statistics and chunk ends (a chunk ends once it
     holds more than the chunk size), so the file is byte for byte the same.  ``state`` is
-    :func:`_chunk_state`'s.  The counters live in locals and are stored back before a chunk
-    ends and at the end.
+    :func:`~cpi2_ros.bags.layout.chunk_state`'s.  The counters live in locals and are stored
+    back before a chunk ends and at the end.
     """
     builder, stats, chunk_size, finalize = state
     pack, fields, opcode = _MESSAGE_HEAD.pack, _MESSAGE_FIELDS, Opcode.MESSAGE
@@ -345,7 +321,7 @@ class EpochBagWriter:
                 enable_crcs=True,
             )
             self._start(layout)
-            self._bulk = _chunk_state(self._writer)
+            self._bulk = _layout.chunk_state(self._writer)
         except BaseException:
             self._fh.close()
             raise
