@@ -3,7 +3,7 @@
 Every bag of a run starts with the same header and registers the same topics: the schema and
 channel records (in the first chunk and again in the summary), the offered QoS texts, the type
 hashes and the topics' blocks of the rosbag2 ``metadata.yaml`` are the same in each.  Built
-field by field with mcap's ``Writer`` they were most of an epoch's bag open and finish.  A
+field by field with mcap's ``Writer`` they would be most of an epoch's bag open and finish.  A
 :class:`BagLayout` builds them once; :class:`~cpi2_ros.bags.EpochBagWriter` given one
 (``layout=``) writes them as bytes (:meth:`BagLayout.start`), and its summary, metadata records
 and footer with :func:`finish` and :func:`add_metadata`, filling in only what differs per

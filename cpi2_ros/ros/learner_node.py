@@ -158,7 +158,7 @@ class LearnerNode(Node):
             # The report is all there is: free the worker before checking it, so that the next
             # rollout runs meanwhile (a refused report re-queues the job).  It is checked at
             # once: an epoch's last report holds up the next epoch (a one-shot timer re-armed
-            # per report was seen to fire late or not at all under the EventsExecutor).
+            # per report fires late or not at all under the EventsExecutor).
             self.sched.release(job, now)
             self._dispatch()
             self._pending.append(job)
