@@ -256,24 +256,38 @@ class FileStream:
         self.fh.flush()
 
 
+#: The slots of :class:`_WriterState` after ``writer`` and the mcap ``Writer`` attributes
+#: (``_Writer__<name>``) they hold.
+_PRIVATE = {
+    'stream': 'stream',
+    'flush': 'flush',
+    'finalize_chunk': 'finalize_chunk',
+    'builder': 'chunk_builder',
+    'schemas': 'schemas',
+    'channels': 'channels',
+    'stats': 'statistics',
+    'chunk_indexes': 'chunk_indices',
+    'attachment_indexes': 'attachment_indexes',
+    'metadata_indexes': 'metadata_indexes',
+    'index_types': 'index_types',
+    'data_crc': 'data_section_crc',
+}
+#: The Writer options :func:`finish` writes the summary of: (attribute, value it must have).
+_OPTIONS = (
+    ('repeat_schemas', True),
+    ('repeat_channels', True),
+    ('use_statistics', True),
+    ('use_summary_offsets', True),
+    ('enable_crcs', True),
+    ('enable_data_crcs', False),
+    ('should_close', False),
+)
+
+
 class _WriterState:
     """The parts of an mcap 1.x ``Writer`` that :class:`BagLayout` and :func:`finish` use."""
 
-    __slots__ = (
-        'writer',
-        'stream',
-        'flush',
-        'finalize_chunk',
-        'builder',
-        'schemas',
-        'channels',
-        'stats',
-        'chunk_indexes',
-        'attachment_indexes',
-        'metadata_indexes',
-        'index_types',
-        'data_crc',
-    )
+    __slots__ = ('writer', *_PRIVATE)
 
 
 def chunk_state(writer) -> tuple | None:
@@ -308,29 +322,12 @@ def writer_state(writer) -> _WriterState | None:
     offsets, chunks, summary CRC, no data CRC).
     """
     s = _WriterState()
+    s.writer = writer
     try:
-        s.writer = writer
-        s.stream = writer._Writer__stream
-        s.flush = writer._Writer__flush
-        s.finalize_chunk = writer._Writer__finalize_chunk
-        s.builder = writer._Writer__chunk_builder
-        s.schemas = writer._Writer__schemas
-        s.channels = writer._Writer__channels
-        s.stats = writer._Writer__statistics
-        s.chunk_indexes = writer._Writer__chunk_indices
-        s.attachment_indexes = writer._Writer__attachment_indexes
-        s.metadata_indexes = writer._Writer__metadata_indexes
-        s.index_types = writer._Writer__index_types
-        s.data_crc = writer._Writer__data_section_crc
-        usual = (
-            writer._Writer__repeat_schemas
-            and writer._Writer__repeat_channels
-            and writer._Writer__use_statistics
-            and writer._Writer__use_summary_offsets
-            and writer._Writer__enable_crcs
-            and not writer._Writer__enable_data_crcs
-            and not writer._Writer__should_close
-            and s.builder is not None
+        for slot, name in _PRIVATE.items():
+            setattr(s, slot, getattr(writer, f'_Writer__{name}'))
+        usual = s.builder is not None and all(
+            bool(getattr(writer, f'_Writer__{name}')) == value for name, value in _OPTIONS
         )
         s.builder.count, s.builder.record_writer.write  # noqa: B018
     except AttributeError:
