@@ -1,8 +1,13 @@
-"""The plane's numbers, exact: every task and algorithm, both engines, bit for bit.
+"""The plane's numbers: every task and algorithm, both engines, to the last bits a CPU allows.
 
 Seed 3's noiseless costs after updates 1, 4 and the last of a 40-rollout run.  The arithmetic of
 D = 2 (the per-step laws, the schedules' sums, the projection, the draws, the learners' updates,
-the tasks' costs) is fixed by these floats: compared with ``==``, not to a tolerance.
+the tasks' costs) is fixed by these floats to a relative 1e-11.  Not to ``==``: numpy and the
+BLAS and LAPACK under it pick their kernels by the CPU's features, and the last bits differ
+between CPU models (an AMD EPYC with AVX2 gives these floats to within 4e-14).  On one
+machine every run is bit for bit the same, in-process and through the graph (the graph tests
+compare with ``np.array_equal``), and a change to what is computed moves these figures far
+more than 1e-11.
 """
 
 import numpy as np
@@ -46,16 +51,17 @@ PINNED = {
     'via-points-fixed/pi2': [2175112252.184973, 1804554704.2914116, 1493540744.1416025],
     'via-points-pi2-options/pi2': [1513475389.3050666, 1235318730.209106, 1066722815.1270934],
 }
+RTOL = 1e-11  # across CPU models; see the module docstring
 ENGINES = ["numpy"] + (["numba"] if engine.numba_available() else [])
 
 
 @pytest.mark.parametrize("engine_name", ENGINES)
 @pytest.mark.parametrize("case", sorted(PINNED))
-def test_plane_numbers_are_exact(case, engine_name):
+def test_plane_numbers(case, engine_name):
     name, algorithm = case.split("/")
     task, overrides = CASES[name]
     s = load_settings(
         task, overrides={**overrides, "experiment": {"rollouts": 40, "engine": engine_name}}
     )
     cost = np.array(Session(s, algorithm, [3]).run_all().evaluations.noiseless_cost)[:, 0]
-    assert [float(c) for c in cost[[0, 3, -1]]] == PINNED[case]
+    np.testing.assert_allclose(cost[[0, 3, -1]], PINNED[case], rtol=RTOL, atol=0.0)
