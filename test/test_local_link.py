@@ -174,6 +174,24 @@ def test_the_pair_has_no_reader_of_each_other(pair):
 
 
 @pytest.mark.graph
+def test_a_pair_remapped_apart_keeps_that_topic_on_dds(ros):  # noqa: F811 - the fixture
+    from cpi2_ros.ros.impedance_controller_node import ImpedanceControllerNode
+    from cpi2_ros.ros.local_link import link
+    from cpi2_ros.ros.simulator_node import SimulatorNode
+
+    sim = SimulatorNode(context=ros)
+    ctl = ImpedanceControllerNode(context=ros, cli_args=["--ros-args", "-r", "state:=elsewhere"])
+    try:
+        link(sim, ctl)
+        assert not isinstance(sim.pub_state, Handover) and isinstance(ctl.pub_cmd, Handover)
+        assert "/elsewhere" in {s.topic_name for s in ctl.subscriptions}
+        assert "/command" not in {s.topic_name for s in sim.subscriptions}
+    finally:
+        ctl.destroy_node()
+        sim.destroy_node()
+
+
+@pytest.mark.graph
 def test_a_rollout_runs_in_the_start_that_sets_it_going(pair):
     """With the policy held, the start runs all 250 steps; DDS gets copies only while watched."""
     sim, ctl, trampoline, out, session = pair

@@ -159,8 +159,19 @@ def link(sim, ctl) -> Trampoline:
     their nodes join an executor.  Their other callbacks become the trampoline's entries.
     """
     trampoline = Trampoline()
-    _hand_over(trampoline, sim, "pub_state", ctl, ctl.on_state)
-    _hand_over(trampoline, ctl, "pub_cmd", sim, sim.on_command)
+    linked = [
+        name
+        for name, src, attr, dst, handler in (
+            ("state", sim, "pub_state", ctl, ctl.on_state),
+            ("command", ctl, "pub_cmd", sim, sim.on_command),
+        )
+        if _hand_over(trampoline, src, attr, dst, handler)
+    ]
+    unlinked = [n for n in ("state", "command") if n not in linked]
+    sim.get_logger().info(
+        f"{' and '.join(linked) or 'nothing'} handed over inside the process"
+        + (f"; {' and '.join(unlinked)} through DDS (remapped apart)" if unlinked else "")
+    )
     for node in (sim, ctl):
         for sub in node.subscriptions:
             n = n_args(sub.callback)
