@@ -344,3 +344,28 @@ def test_a_report_equal_to_the_core_rollout_skips_the_deviation_checks(session, 
     monkeypatch.setattr(ver, "schedules", lambda th: pytest.fail("schedules computed"))
     monkeypatch.setattr(ver, "dynamics_errors", lambda *a: pytest.fail("deviations computed"))
     assert all(v.ok for v in ver.check(rows, finals, None, thetas))
+
+
+def test_reports_checked_against_their_core_rollouts_get_the_same_verdicts(session):
+    ver = _verifier(session)
+    if not ver.rerun:
+        pytest.skip("needs numba (the core's rollout is then the kernel's)")
+    thetas = session.learner.mean[0] + 0.1 * np.random.default_rng(5).standard_normal((4, 50))
+    _, rows, finals = _reports(session, thetas, 3 * NS)
+    rows[1] = rows[1].copy()
+    rows[1][7, -1] += 1e-3  # a command off the impedance law
+    rows[2] = rows[2].copy()
+    rows[2][9, 0] += 1e-6  # a step out of time
+    cores = ver.expect(thetas)
+    with_cores = ver.check(rows, finals, None, thetas, cores)
+    without = ver.check(rows, finals, None, thetas)
+    assert [v.ok for v in with_cores] == [True, False, False, True]
+    for a, b in zip(with_cores, without):
+        assert a.ok == b.ok and np.array_equal(a.stamps, b.stamps)
+        if a.ok:
+            for name in ("x", "v", "a", "K", "x_ref"):
+                got, want = getattr(a.trajectory, name), getattr(b.trajectory, name)
+                assert got.shape == want.shape and got.tobytes() == want.tobytes(), name
+        else:
+            assert a.error.category == b.error.category and str(a.error) == str(b.error)
+    assert ver.match_core(rows[0], finals[0], cores[3]) is None  # another rollout's

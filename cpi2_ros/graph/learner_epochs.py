@@ -61,6 +61,19 @@ class EpochBook:
                 job.schedules = sch[k : k + 1]
         return jobs
 
+    def expect(self, jobs: list[Job], verifier) -> None:
+        """Give the jobs without one their core rollout (``job.core``), in one kernel call.
+
+        Only when the book gives no schedules: a report is then checked against its job's
+        parameters, and one equal to ``job.core`` needs no other work.
+        """
+        jobs = [job for job in jobs if job.core is None]
+        if self.schedules or not jobs:
+            return
+        cores = verifier.expect(np.array([job.theta for job in jobs]))
+        for job, core in zip(jobs, cores or ()):
+            job.core = core
+
     def take(self, job: Job, values: np.ndarray, traj: Trajectory, verifier) -> Job | None:
         """Record an accepted rollout; return the evaluation job if it completed its epoch."""
         ep = self.epochs[job.epoch]

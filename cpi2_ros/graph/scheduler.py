@@ -42,6 +42,7 @@ class Job:
     attempts: int = 0
     reach: int = 0  # sim time [ns] the attempt cannot pass
     schedules: Any = None  # the policy's references, for the caller's checks
+    core: Any = None  # the core's rollout of theta (ReportVerifier.expect), for the checks
     data: dict = field(default_factory=dict)
 
 

@@ -13,7 +13,10 @@ bit, and the learner scores it as it is.
 Given the parameters sent, a report that is the core's rollout of them bit for bit
 (:func:`~cpi2_ros.core.engine.run_policy` with the compiled kernel, which gives the numpy path's
 bits) is accepted as it is: both deviations are then 0 exactly, and the kernel's
-:math:`K_t, x_{t,d}` are the schedules' bits.  Any other report takes the checks above.
+:math:`K_t, x_{t,d}` are the schedules' bits.  Any other report takes the checks above.  The
+core's rollouts of a whole epoch can be computed in one kernel call when its jobs are handed
+out (:meth:`ReportVerifier.expect`, a :class:`CoreRollout` each): a report is then compared
+with its rollout, rows and final state, in a few numpy operations.
 
 Every check is one numpy operation over a batch of B reports, (B, N, 1 + 3D) rows: no Python
 call per step.  :func:`match_steps` pairs recorded per-step messages with the steps of a
@@ -61,6 +64,22 @@ class Verdict:
     def ok(self) -> bool:
         """Whether the report was accepted."""
         return self.error is None
+
+
+@dataclass(frozen=True)
+class CoreRollout:
+    """The core's rollout of one parameter vector, as a report of it holds it.
+
+    ``body`` is the report's rows without the time column, (N, 3D); ``final`` the final state
+    (2D,); ``trajectory`` the rollout (batch of 1, with its ``K`` and ``x_ref``); ``admissible``
+    whether a report equal to it passes :meth:`ReportVerifier.check_layout`'s value checks
+    (finite values, commands within the bounds).
+    """
+
+    body: np.ndarray
+    final: np.ndarray
+    trajectory: Trajectory
+    admissible: bool
 
 
 class ReportVerifier:
@@ -111,6 +130,47 @@ class ReportVerifier:
         """Return the core's rollouts of parameters ``thetas`` (B, dim), fresh arrays."""
         return run_policy(self.policy, thetas, self.plant, self.x0, self.v0, "numba")
 
+    def expect(self, thetas: np.ndarray) -> list[CoreRollout] | None:
+        """Return the core's rollouts of parameters ``thetas`` (B, dim) in one kernel call.
+
+        None without the compiled kernel (the checks then take the deviations).
+        """
+        if not self.rerun:
+            return None
+        core, N = self.rollouts(np.asarray(thetas, float)), self.n_steps
+        body = np.concatenate([core.x[:, :N], core.v[:, :N], core.a], axis=2)
+        final = np.concatenate([core.x[:, N], core.v[:, N]], axis=1)
+        admissible = (
+            np.isfinite(body).all(axis=(1, 2))
+            & np.isfinite(final).all(axis=1)
+            & (np.abs(core.a) <= self.max_acceleration).all(axis=(1, 2))
+        )
+        return [
+            CoreRollout(body[b], final[b], core[b : b + 1], ok)
+            for b, ok in enumerate(admissible.tolist())
+        ]
+
+    def match_core(self, rows, final, core: CoreRollout) -> Verdict | None:
+        """Accept a report equal to ``core`` bit for bit with well-spaced times; else None.
+
+        The verdict is the one :meth:`check` gives that report (its values are ``core``'s, and
+        the layout checks hold for them); None leaves the report to :meth:`check`.
+        """
+        rows, final = np.asarray(rows), np.asarray(final)
+        if not core.admissible or rows.shape != (self.n_steps, 1 + core.body.shape[1]):
+            return None
+        if final.shape != core.final.shape or not (final == core.final).all():
+            return None
+        if not (rows[:, 1:] == core.body).all():
+            return None
+        t = rows[:, 0]
+        if not (np.isfinite(t).all() and 0.0 <= t[0] and t[-1] < TIME_LIMIT_S):
+            return None
+        stamps = np.rint(t * NS).astype(np.int64)
+        if not (stamps[1:] - stamps[:-1] == self.dt_ns).all():
+            return None
+        return Verdict(core.trajectory, stamps)
+
     def schedules(self, thetas: np.ndarray) -> Schedules:
         r"""Return :math:`K_t, x_{t,d}, \dot x_{t,d}` of parameters (B, dim), a whole epoch.
 
@@ -125,6 +185,7 @@ class ReportVerifier:
         finals: Sequence[np.ndarray],
         schedules: Schedules | Sequence[Schedules] | None,
         thetas: np.ndarray | None = None,
+        cores: Sequence[CoreRollout | None] | None = None,
     ) -> list[Verdict]:
         r"""Judge B reports against the policies sent, all at once.
 
@@ -140,7 +201,21 @@ class ReportVerifier:
         thetas : array_like, shape (B, dim), optional
             The parameters sent: a report that is their core rollout bit for bit is accepted
             without the deviation checks (see the module docstring).
+        cores : sequence of CoreRollout or None, optional
+            Per report, the core's rollout of the parameters sent (:meth:`expect`): a report
+            equal to it is accepted with no more work (:meth:`match_core`).
         """
+        if cores is not None:
+            fast = [
+                None if c is None else self.match_core(r, f, c)
+                for r, f, c in zip(rows, finals, cores)
+            ]
+            rest = [b for b, v in enumerate(fast) if v is None]
+            if rest:
+                again = self.check(*self._subset(rest, rows, finals, schedules, thetas))
+                for b, v in zip(rest, again):
+                    fast[b] = v
+            return fast
         if schedules is not None and not isinstance(schedules, Schedules):
             schedules = (
                 None
@@ -177,6 +252,16 @@ class ReportVerifier:
                 verdicts[sized[g]] = Verdict(traj, stamps[g])
         # the refused ones again, one by one, for the reason
         return [v or self.check_layout(r, f) for v, r, f in zip(verdicts, rows, finals)]
+
+    @staticmethod
+    def _subset(pick: list[int], rows, finals, schedules, thetas) -> tuple:
+        """Return :meth:`check`'s arguments for the reports ``pick`` only."""
+        if schedules is not None and not isinstance(schedules, Schedules):
+            schedules = [schedules[b] for b in pick]
+        elif schedules is not None:
+            schedules = schedules[np.asarray(pick)]
+        thetas = None if thetas is None else np.asarray(thetas, float)[pick]
+        return [rows[b] for b in pick], [finals[b] for b in pick], schedules, thetas
 
     def _references(self, idx, schedules, thetas, x, v, a) -> list[tuple]:
         """Per well-laid-out report ``idx[j]``: its ``K``, ``x_ref`` (batch of 1), or the error.

@@ -117,7 +117,9 @@ class LearnerNode(Node):
         worker runs it while the learner waits for the last of those, and no worker waits.
         """
         jobs = self.book.next_jobs(self.verifier)
-        self.sched.add([*jobs, *([evaluation] if evaluation is not None else [])])
+        new = [*jobs, *([evaluation] if evaluation is not None else [])]
+        self.book.expect(new, self.verifier)  # the reruns of the checks, in one call
+        self.sched.add(new)
         self._dispatch()
         if jobs and self.p.record_bags:  # after the dispatch: no rollout of it finishes before
             self.rec.open(jobs[0].epoch, bag_topics(self))
@@ -172,7 +174,11 @@ class LearnerNode(Node):
         reports = [job.data["report"] for job in jobs]
         thetas = np.array([job.theta for job in jobs])
         verdicts = self.verifier.check(
-            [r for _, r in reports], [f for f, _ in reports], [j.schedules for j in jobs], thetas
+            [r for _, r in reports],
+            [f for f, _ in reports],
+            [j.schedules for j in jobs],
+            thetas,
+            [j.core for j in jobs],
         )
         for job, v in zip(jobs, verdicts):
             if v.ok:
