@@ -283,3 +283,44 @@ def test_file_stream_counts_holds_and_writes(tmp_path):
         s.flush()
         assert s.tell() == 17
         assert (tmp_path / "f").read_bytes() == b"abcde0123456789xy"
+
+
+def _write_level(path, topics, layout, indexed: bool, level) -> Path:
+    """Write an epoch of compressible messages at zstd ``level`` (None: mcap's own calls)."""
+    bag = EpochBagWriter(
+        path, {"epoch": 0}, overwrite=True, indexed=indexed, layout=layout, level=level
+    )
+    if layout is None:
+        for name, typ, qos in topics:
+            bag.add_topic(name, typ, qos)
+    for r in range(6):
+        bag.write_many(
+            [
+                (name, bytes(range(i % 7, i % 7 + 60)) * (20 + r), 1_000 * (10 * r + i))
+                for i, (name, _, _) in enumerate(topics)
+            ]
+        )
+        bag.flush()
+    return bag.finish()()
+
+
+@pytest.mark.parametrize("indexed", [False, True])
+def test_chunks_at_another_zstd_level_hold_the_same_messages(tmp_path, indexed, monkeypatch):
+    import cpi2_ros.bags.layout as layout_module
+
+    topics = _topics(False)
+    layout = BagLayout(topics)
+    ref = _write_level(tmp_path / "ref" / "epoch_0000.mcap", topics, None, indexed, None)
+    monkeypatch.setattr(layout_module, "MCAP_ZSTD_LEVEL", None)  # level 3 by zstd_chunks too
+    for folder, lay in (("a", layout), ("b", None)):
+        same = _write_level(tmp_path / folder / "epoch_0000.mcap", topics, lay, indexed, 3)
+        assert same.read_bytes() == ref.read_bytes()
+    fast = _write_level(tmp_path / "c" / "epoch_0000.mcap", topics, layout, indexed, 1)
+    slow = _write_level(tmp_path / "d" / "epoch_0000.mcap", topics, None, indexed, 1)
+    assert fast.read_bytes() == slow.read_bytes() != ref.read_bytes()
+    assert list(read_raw(fast)) == list(read_raw(ref))
+    s = bag_summary(fast)
+    assert s["complete"] and s["chunk_compression"] == ["zstd"] and s["chunk_count"] == 6
+    with open(fast, "rb") as fh:
+        got = [(c.topic, m.log_time, m.data) for _, c, m in make_reader(fh).iter_messages()]
+    assert got == [(n, t, d) for n, _, t, d in read_raw(ref)]

@@ -25,16 +25,18 @@ from collections import OrderedDict
 from collections.abc import Iterable, Mapping
 from typing import Any
 
+import zstandard
 from mcap.data_stream import RecordBuilder
 from mcap.opcode import Opcode
-from mcap.records import Channel, MetadataIndex, Schema
-from mcap.writer import IndexType
+from mcap.records import Channel, Chunk, ChunkIndex, MetadataIndex, Schema
+from mcap.writer import CompressionType, IndexType
 
 from msg_helpers.schema import type_name_of
 
 from .rosbag2 import channel_metadata, schema_record
 
 __all__ = ['BagLayout', 'FileStream', 'add_metadata', 'chunk_state', 'finish', 'writer_state']
+__all__ += ['zstd_chunks']
 
 MCAP_MAGIC = bytes((137, 77, 67, 65, 80, 48, 13, 10))
 _U32 = struct.Struct('<I')
@@ -312,6 +314,72 @@ def chunk_state(writer) -> tuple | None:
     except AttributeError:
         return None
     return state
+
+
+#: mcap's own zstd level (``zstandard.compress``'s default)
+MCAP_ZSTD_LEVEL = 3
+
+
+def zstd_chunks(writer, level: int) -> bool:
+    """Make an mcap ``Writer`` made with zstd compression compress its chunks at ``level``.
+
+    Its chunk end (``__finalize_chunk``, which every one of its calls takes) is replaced by
+    one that writes the same records, the chunk compressed by a ``ZstdCompressor`` of that
+    level, reused: at :data:`MCAP_ZSTD_LEVEL` the file is byte for byte mcap's.  Returns
+    False, having done nothing, for another compression or an mcap without those attributes.
+    """
+    try:
+        if writer._Writer__compression != CompressionType.ZSTD:
+            return False
+        builder, stats = writer._Writer__chunk_builder, writer._Writer__statistics
+        records, flush = writer._Writer__record_builder, writer._Writer__flush
+        stream, indexes = writer._Writer__stream, writer._Writer__chunk_indices
+        crcs, index_types = writer._Writer__enable_crcs, writer._Writer__index_types
+        builder.end, builder.reset, builder.message_indices  # noqa: B018
+    except AttributeError:  # also an unchunked writer's builder (None)
+        return False
+    compress = zstandard.ZstdCompressor(level=level).compress
+
+    def finalize_chunk() -> None:
+        if builder.num_messages == 0:
+            return
+        stats.chunk_count += 1
+        data = builder.end()
+        chunk = Chunk(
+            compression='zstd',
+            data=compress(data),
+            message_start_time=builder.message_start_time,
+            message_end_time=builder.message_end_time,
+            uncompressed_crc=zlib.crc32(data) if crcs else 0,
+            uncompressed_size=len(data),
+        )
+        flush()
+        start = stream.tell()
+        chunk.write(records)
+        index = ChunkIndex(
+            message_start_time=chunk.message_start_time,
+            message_end_time=chunk.message_end_time,
+            chunk_start_offset=start,
+            chunk_length=records.count,
+            message_index_offsets={},
+            message_index_length=0,
+            compression=chunk.compression,
+            compressed_size=len(chunk.data),
+            uncompressed_size=chunk.uncompressed_size,
+        )
+        flush()
+        if index_types & IndexType.MESSAGE:
+            at = stream.tell()
+            for cid, message_index in builder.message_indices.items():
+                index.message_index_offsets[cid] = at + records.count
+                message_index.write(records)
+        index.message_index_length = records.count
+        flush()
+        indexes.append(index)
+        builder.reset()
+
+    writer._Writer__finalize_chunk = finalize_chunk  # what the Writer's own calls find first
+    return True
 
 
 def writer_state(writer) -> _WriterState | None:

@@ -249,6 +249,9 @@ class EpochBagWriter:
     layout : BagLayout, optional
         Topics to register at once, as :meth:`add_topic` would, in their order; the records
         a run's bags share are then written as the layout's bytes (the same file).
+    level : int, optional
+        The zstd level of the chunks (default: mcap's, 3).  Lower levels cost less CPU for
+        a slightly larger file (:func:`~cpi2_ros.bags.layout.zstd_chunks`).
 
     Raises
     ------
@@ -276,6 +279,7 @@ class EpochBagWriter:
         compression: str = 'zstd',
         indexed: bool = False,
         layout: BagLayout | None = None,
+        level: int | None = None,
     ):
         self.path = Path(os.fspath(path))
         if self.path.suffix != '.mcap':
@@ -320,6 +324,8 @@ class EpochBagWriter:
                 index_types=IndexType.ALL if indexed else _UNINDEXED,
                 enable_crcs=True,
             )
+            if level is not None and level != _layout.MCAP_ZSTD_LEVEL:
+                _layout.zstd_chunks(self._writer, level)
             self._start(layout)
             self._bulk = _layout.chunk_state(self._writer)
         except BaseException:

@@ -37,6 +37,9 @@ HISTORY_KEYS = ("eval_rollouts", "noiseless_cost", "success", "errors")
 # Rollouts are held back until this many bytes, then written and flushed as one chunk: a chunk
 # holds whole rollouts (a truncated .partial recovers whole rollouts), and several of them.
 FLUSH_BYTES = 256 * 1024
+# The chunks' zstd level: level 1 takes about two thirds of the CPU of mcap's level 3 for
+# chunks some 1 % (reports only) to 7 % (every step) larger.
+ZSTD_LEVEL = 1
 
 
 def _write_items(bag: EpochBagWriter, items: list) -> None:
@@ -99,6 +102,7 @@ class EpochRecorder:
             {"epoch": epoch, **self.metadata},
             overwrite=epoch in self.replace_bags,
             layout=self._layout,
+            level=ZSTD_LEVEL,
         )
         self.bags[epoch] = bag
 
