@@ -140,6 +140,42 @@ def test_epoch_commit_writes_bag_history_checkpoint_in_order(tmp_path):
     assert read_json_lines(tmp_path / HISTORY, 2) == [{"epoch": 0}, {"epoch": 1}]
 
 
+def test_epochs_committed_together_leave_the_files_of_one_by_one_commits(tmp_path):
+    from cpi2_ros.graph.run_files import CHECKPOINT, HISTORY, EpochCommit
+
+    seen = []
+
+    def publisher(folder, epoch):
+        def publish(sync_dir=True):
+            history = (folder / HISTORY).read_text() if (folder / HISTORY).exists() else ""
+            seen.append((epoch, sync_dir, history.count("\n")))
+
+        return publish
+
+    def epochs(folder, n):
+        return [
+            (e, publisher(folder, e), f'{{"epoch": {e}}}\n', f'{{"epoch": {e}}}') for e in range(n)
+        ]
+
+    items = epochs(tmp_path, 3)
+    (tmp_path / "bags").mkdir()
+    EpochCommit(tmp_path).many(items)
+    assert seen == [(0, False, 0), (1, False, 0), (2, False, 0)]  # every bag, then the lines
+    together = (tmp_path / HISTORY).read_text(), (tmp_path / CHECKPOINT).read_text()
+    assert together == ('{"epoch": 0}\n{"epoch": 1}\n{"epoch": 2}\n', '{"epoch": 2}')
+    one = tmp_path / "one"
+    (one / "bags").mkdir(parents=True)
+    for item in epochs(one, 3):
+        EpochCommit(one)(*item)
+    assert ((one / HISTORY).read_text(), (one / CHECKPOINT).read_text()) == together
+    seen.clear()
+    hooked = tmp_path / "hooked"
+    hooked.mkdir()
+    EpochCommit(hooked, crash_after=("bag", 7)).many(epochs(hooked, 2))  # a hook: one by one
+    assert seen == [(0, True, 0), (1, True, 1)]
+    assert (hooked / CHECKPOINT).read_text() == '{"epoch": 1}'
+
+
 def test_recover_run_folder_clears_leftovers_and_names_bags_past_the_checkpoint(tmp_path):
     from cpi2_ros.graph.run_files import finished_bags, recover_run_folder
 

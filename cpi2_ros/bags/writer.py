@@ -765,7 +765,9 @@ class EpochBagWriter:
 
         ``commit`` only waits on the disk, so a caller can run it on another thread while it
         goes on (the learner does); the writer takes no more messages meanwhile.  Until
-        ``commit`` returns, only the ``.partial`` exists.
+        ``commit`` returns, only the ``.partial`` exists.  ``commit(sync_dir=False)`` leaves
+        out the folder's fsync after the rename, for a caller that renames several bags and
+        fsyncs their folder once.
 
         Returns
         -------
@@ -787,11 +789,11 @@ class EpochBagWriter:
                 self._close_file()
                 raise
 
-        def commit() -> Path:
+        def commit(sync_dir: bool = True) -> Path:
             with self._lock:
                 try:
                     self._sync_and_close()
-                    self._publish()
+                    self._publish(sync_dir)
                 except BaseException:
                     self._state = 'aborted'
                     self._close_file()
@@ -801,7 +803,7 @@ class EpochBagWriter:
 
         return commit
 
-    def _publish(self) -> None:
+    def _publish(self, sync_dir: bool = True) -> None:
         if self.overwrite:
             os.replace(self.partial_path, self.path)
         else:
@@ -820,6 +822,8 @@ class EpochBagWriter:
                 os.replace(self.partial_path, self.path)
             else:
                 os.unlink(self.partial_path)
+        if not sync_dir:
+            return
         try:
             dir_fd = os.open(self.path.parent, os.O_RDONLY)
         except OSError:

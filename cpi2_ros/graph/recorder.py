@@ -11,6 +11,7 @@ the QoS the caller offers, messages as serialized bytes.
 from __future__ import annotations
 
 import json
+import threading
 from pathlib import Path
 from typing import Callable, Iterable, Sequence
 
@@ -79,6 +80,8 @@ class EpochRecorder:
         self._layout: BagLayout | None = None  # the records the epochs' bags share
         self.files = OrderedWrites()  # each epoch's commit, epoch after epoch
         self.commit = EpochCommit(self.out, crash_after)
+        self._commits: list[tuple] = []  # finished epochs whose files are still to commit
+        self._commits_lock = threading.Lock()
         self.replace_bags: set[int] = set()  # finished bags past the checkpoint: written again
         self.bags: dict[int, EpochBagWriter] = {}
         self._held: dict[int, list] = {}  # per epoch: records not yet written
@@ -142,7 +145,10 @@ class EpochRecorder:
         """Close epoch ``epoch``: last records and metadata, then commit its files in order.
 
         The bag's summary is written now; its fsync and rename, the history line and the
-        checkpoint follow on the writer thread (EpochCommit's order), then ``then``.
+        checkpoint follow on the writer thread (EpochCommit's order), then ``then``.  The
+        epochs finished while the thread waits on the disk commit together
+        (:meth:`~cpi2_ros.graph.run_files.EpochCommit.many`: one history fsync and one
+        checkpoint for them all).
         """
         bag = self.bags.pop(epoch, None)
         publish_bag = None
@@ -151,9 +157,19 @@ class EpochRecorder:
             _write_items(bag, [*self._held.pop(epoch, ()), *records])
             bag.update_metadata(metadata)
             publish_bag = bag.finish()
-        self.files.submit(self.commit, epoch, publish_bag, history_line, checkpoint)
-        if then is not None:
-            self.files.submit(then)
+        with self._commits_lock:
+            self._commits.append(((epoch, publish_bag, history_line, checkpoint), then))
+        self.files.submit(self._commit_waiting)
+
+    def _commit_waiting(self) -> None:
+        """Commit every epoch finished so far (on the writer thread), then their ``then``."""
+        with self._commits_lock:
+            waiting, self._commits = self._commits, []
+        if waiting:
+            self.commit.many([item for item, _ in waiting])
+        for _, then in waiting:
+            if then is not None:
+                then()
 
     def wait(self) -> None:
         """Return when every submitted commit is on disk (raise if one failed)."""

@@ -156,6 +156,20 @@ def append_text(path: Path, text: str) -> None:
         os.fsync(fh.fileno())
 
 
+def sync_folder(path: Path) -> None:
+    """Fsync the folder ``path`` (the names made in it are then on disk), where one can."""
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
 class OrderedWrites:
     """File writes run one after the other, in the order given, on one background thread.
 
@@ -265,6 +279,29 @@ class EpochCommit:
         self._done("history", epoch)
         atomic_write_text(self.out / CHECKPOINT, checkpoint_text)
         self._done("checkpoint", epoch)
+
+    def many(self, items: list[tuple[int, Callable[..., Any] | None, str, str]]) -> None:
+        """Commit several epochs, each item ``(epoch, publish_bag, history_line, checkpoint)``.
+
+        In the order of :data:`COMMIT_STEPS` for all at once: every bag fsynced and renamed
+        (``publish_bag(sync_dir=False)``), then the folder fsynced once, the history lines
+        appended with one fsync, and the last epoch's checkpoint alone (it covers the
+        others).  A kill leaves what a kill between two steps of the one-epoch commit leaves
+        for the first epoch not yet covered: its bag and maybe later ones renamed, maybe their
+        history lines, a checkpoint of the epoch before it.  With a crash hook the epochs
+        commit one by one, so that it fires where it is set.
+        """
+        if self.crash_after is not None or len(items) < 2:
+            for item in items:
+                self(*item)
+            return
+        bags = [publish_bag for _, publish_bag, _, _ in items if publish_bag is not None]
+        for publish_bag in bags:
+            publish_bag(sync_dir=False)
+        if bags:
+            sync_folder(self.out / "bags")
+        append_text(self.out / HISTORY, "".join(line for _, _, line, _ in items))
+        atomic_write_text(self.out / CHECKPOINT, items[-1][3])
 
     def _done(self, step: str, epoch: int) -> None:
         if self.crash_after == (step, epoch):
