@@ -8,7 +8,8 @@ import numpy as np
 from rclpy.serialization import serialize_message
 from std_msgs.msg import Float64, Float64MultiArray
 
-from msg_helpers import MessageError, pack_record
+from msg_helpers import MessageError
+from msg_helpers.codec import RecordEncoder
 
 from ..core.policies import policy_fields, structure_fields
 from ..graph import protocol as P
@@ -180,13 +181,17 @@ def finalize_epoch(node, ep) -> None:
     cost, ok, mean = node.book.result(ep)
     t_end = int(max(node.sched.t_floor, 1))
     kind = node.session.policy.kind
+    if getattr(node, "_learned_enc", None) is None:  # its own: the layout differs a rollout's
+        node._learned_enc = RecordEncoder()
+    learned = node._learned_enc.encode(kind, policy_fields(node.session.policy, mean[0], 0))
     out = []
     for topic, msg in (
         (P.NOISELESS_COST, Float64(data=cost)),
-        (P.LEARNED_POLICY, pack_record(kind, policy_fields(node.session.policy, mean[0], 0))),
+        (P.LEARNED_POLICY, learned),
         (P.ROLLOUT_COSTS, Float64MultiArray(data=[float(c) for c in ep.costs])),
     ):
-        data = serialize_message(msg)  # once: the same bytes are published and recorded
+        # once: the same bytes are published and recorded
+        data = msg if type(msg) is bytes else serialize_message(msg)
         node.pubs[topic].publish(data)
         out.append((node.resolve_topic_name(topic), data, t_end))
     extra = {
