@@ -230,3 +230,28 @@ def test_atomic_writes_get_the_mode_of_any_new_file(tmp_path, umask):
     want = 0o666 & ~umask
     modes = {p.name: stat.S_IMODE(p.stat().st_mode) for p in tmp_path.iterdir()}
     assert modes == {"run.json": want, "checkpoint.json": want, "other": want}
+
+
+def test_the_recorder_commits_epochs_finished_together_in_order(tmp_path, monkeypatch):
+    import cpi2_ros.graph.recorder as recorder
+    from cpi2_ros.graph.run_files import CHECKPOINT, HISTORY, EpochCommit
+
+    batches = []
+    many = EpochCommit.many
+    monkeypatch.setattr(
+        EpochCommit, "many", lambda self, items: (batches.append(len(items)), many(self, items))
+    )
+    monkeypatch.setattr(recorder, "COMMIT_GATHER_S", 5.0)  # gathers until COMMIT_GATHER are in
+    rec = recorder.EpochRecorder(tmp_path, {"algorithm": "cpi2", "seed": 0})
+    told = []
+    for e in range(recorder.COMMIT_GATHER + 2):
+        rec.finish(
+            e, [], {}, f'{{"epoch": {e}}}\n', f'{{"epoch": {e}}}', lambda e=e: told.append(e)
+        )
+    rec.wait()  # commits what is left at once, without gathering more
+    assert sum(batches) == recorder.COMMIT_GATHER + 2 and len(batches) <= 2
+    assert told == list(range(recorder.COMMIT_GATHER + 2))
+    lines = read_json_lines(tmp_path / HISTORY, recorder.COMMIT_GATHER + 2)
+    assert [ln["epoch"] for ln in lines] == told
+    assert json.loads((tmp_path / CHECKPOINT).read_text()) == {"epoch": told[-1]}
+    rec.close()

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import json
 import threading
+import time
 from pathlib import Path
 from typing import Callable, Iterable, Sequence
 
@@ -41,6 +42,9 @@ FLUSH_BYTES = 256 * 1024
 # The chunks' zstd level: level 1 takes about two thirds of the CPU of mcap's level 3 for
 # chunks some 1 % (reports only) to 7 % (every step) larger.
 ZSTD_LEVEL = 1
+# The writer thread waits up to this long [s] after an epoch is finished, or until this many are,
+# to commit them together (one history fsync and one checkpoint for them all).
+COMMIT_GATHER_S, COMMIT_GATHER = 0.05, 8
 
 
 def _write_items(bag: EpochBagWriter, items: list) -> None:
@@ -81,7 +85,8 @@ class EpochRecorder:
         self.files = OrderedWrites()  # each epoch's commit, epoch after epoch
         self.commit = EpochCommit(self.out, crash_after)
         self._commits: list[tuple] = []  # finished epochs whose files are still to commit
-        self._commits_lock = threading.Lock()
+        self._commits_ready = threading.Condition()  # guards _commits and _hurry
+        self._hurry = False  # a caller waits for the commits: gather no more
         self.replace_bags: set[int] = set()  # finished bags past the checkpoint: written again
         self.bags: dict[int, EpochBagWriter] = {}
         self._held: dict[int, list] = {}  # per epoch: records not yet written
@@ -146,7 +151,7 @@ class EpochRecorder:
 
         The bag's summary is written now; its fsync and rename, the history line and the
         checkpoint follow on the writer thread (EpochCommit's order), then ``then``.  The
-        epochs finished while the thread waits on the disk commit together
+        epochs finished within COMMIT_GATHER_S of each other commit together
         (:meth:`~cpi2_ros.graph.run_files.EpochCommit.many`: one history fsync and one
         checkpoint for them all).
         """
@@ -157,13 +162,25 @@ class EpochRecorder:
             _write_items(bag, [*self._held.pop(epoch, ()), *records])
             bag.update_metadata(metadata)
             publish_bag = bag.finish()
-        with self._commits_lock:
+        with self._commits_ready:
             self._commits.append(((epoch, publish_bag, history_line, checkpoint), then))
+            self._commits_ready.notify()
         self.files.submit(self._commit_waiting)
 
     def _commit_waiting(self) -> None:
-        """Commit every epoch finished so far (on the writer thread), then their ``then``."""
-        with self._commits_lock:
+        """Commit the epochs finished so far (on the writer thread), then their ``then``.
+
+        With one waiting it gathers more first (COMMIT_GATHER_S, COMMIT_GATHER); with the
+        crash hook set the epochs commit one by one anyway.
+        """
+        with self._commits_ready:
+            if self._commits and self.commit.crash_after is None:
+                end = time.monotonic() + COMMIT_GATHER_S
+                while len(self._commits) < COMMIT_GATHER and not self._hurry:
+                    left = end - time.monotonic()
+                    if left <= 0:
+                        break
+                    self._commits_ready.wait(left)
             waiting, self._commits = self._commits, []
         if waiting:
             self.commit.many([item for item, _ in waiting])
@@ -173,11 +190,22 @@ class EpochRecorder:
 
     def wait(self) -> None:
         """Return when every submitted commit is on disk (raise if one failed)."""
-        self.files.wait()
+        self._hurried(self.files.wait)
 
     def close(self) -> None:
         """Finish the commits still on their way."""
-        self.files.close()
+        self._hurried(self.files.close)
+
+    def _hurried(self, call: Callable[[], None]) -> None:
+        """Run ``call`` with the writer thread committing at once, gathering nothing."""
+        with self._commits_ready:
+            self._hurry = True
+            self._commits_ready.notify_all()
+        try:
+            call()
+        finally:
+            with self._commits_ready:
+                self._hurry = False
 
     # ------------------------------------------------------------------ run folder
 
