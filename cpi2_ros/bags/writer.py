@@ -249,6 +249,9 @@ class EpochBagWriter:
     layout : BagLayout, optional
         Topics to register at once, as :meth:`add_topic` would, in their order; the records
         a run's bags share are then written as the layout's bytes (the same file).
+    level : int, optional
+        The zstd level of the chunks (default: mcap's, 3).  Lower levels cost less CPU for
+        a slightly larger file (:func:`~cpi2_ros.bags.layout.zstd_chunks`).
 
     Raises
     ------
@@ -276,6 +279,7 @@ class EpochBagWriter:
         compression: str = 'zstd',
         indexed: bool = False,
         layout: BagLayout | None = None,
+        level: int | None = None,
     ):
         self.path = Path(os.fspath(path))
         if self.path.suffix != '.mcap':
@@ -320,6 +324,8 @@ class EpochBagWriter:
                 index_types=IndexType.ALL if indexed else _UNINDEXED,
                 enable_crcs=True,
             )
+            if level is not None and level != _layout.MCAP_ZSTD_LEVEL:
+                _layout.zstd_chunks(self._writer, level)
             self._start(layout)
             self._bulk = _layout.chunk_state(self._writer)
         except BaseException:
@@ -759,7 +765,9 @@ class EpochBagWriter:
 
         ``commit`` only waits on the disk, so a caller can run it on another thread while it
         goes on (the learner does); the writer takes no more messages meanwhile.  Until
-        ``commit`` returns, only the ``.partial`` exists.
+        ``commit`` returns, only the ``.partial`` exists.  ``commit(sync_dir=False)`` leaves
+        out the folder's fsync after the rename, for a caller that renames several bags and
+        fsyncs their folder once.
 
         Returns
         -------
@@ -781,11 +789,11 @@ class EpochBagWriter:
                 self._close_file()
                 raise
 
-        def commit() -> Path:
+        def commit(sync_dir: bool = True) -> Path:
             with self._lock:
                 try:
                     self._sync_and_close()
-                    self._publish()
+                    self._publish(sync_dir)
                 except BaseException:
                     self._state = 'aborted'
                     self._close_file()
@@ -795,7 +803,7 @@ class EpochBagWriter:
 
         return commit
 
-    def _publish(self) -> None:
+    def _publish(self, sync_dir: bool = True) -> None:
         if self.overwrite:
             os.replace(self.partial_path, self.path)
         else:
@@ -814,6 +822,8 @@ class EpochBagWriter:
                 os.replace(self.partial_path, self.path)
             else:
                 os.unlink(self.partial_path)
+        if not sync_dir:
+            return
         try:
             dir_fd = os.open(self.path.parent, os.O_RDONLY)
         except OSError:
