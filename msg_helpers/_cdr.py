@@ -100,6 +100,38 @@ def cdr_padding(msg) -> tuple[int, list[int]]:
     return message(msg, 0) + 4, pads
 
 
+def _unpack_source(offsets: list[int], stamped: bool, ints: tuple, count: int, end: int) -> str:
+    """Return the source of a :meth:`FixedLayout.unpacker`: every check in one condition.
+
+    The constant runs ``c0, c1, ...`` start at ``offsets``; ``ints`` are the values that must be
+    integers; ``end`` is where the values begin.  Anything that fails a check goes to
+    ``checked``.
+    """
+    match = " and ".join(
+        ["len(data) == size"]
+        + [f"data.startswith(c{k}{f', {lo}' if lo else ''})" for k, lo in enumerate(offsets)]
+    )
+    lead = 2 if stamped else 0  # a stamped read begins with sec, nsec
+    good = [f"got[{i + lead}].is_integer()" for i in ints]
+    lines = ["def unpack(data):", f"    if {match}:"]
+    if stamped:
+        values = ", ".join(["got[0] * NS + got[1]"] + [f"got[{i + 2}]" for i in range(count)])
+        lines += [
+            "        got = read(data, 4)",
+            f"        if {' and '.join(['got[1] < NS', *good])}:",
+            f"            return ({values},)",
+        ]
+    else:
+        lines += [f"        got = read(data, {end})"]
+        lines += (
+            [f"        if {' and '.join(good)}:", "            return got"]
+            if good
+            else ["        return got"]
+        )
+    lines.append("    return checked(data)")
+    return "\n".join(lines) + "\n"
+
+
 class FixedLayout:
     """Codec of one message type whose serialized layout is constant: the fast path.
 
@@ -195,9 +227,9 @@ class FixedLayout:
         """``unpack(data) -> (stamp_ns, *values[:count])`` (without the stamp if unstamped).
 
         A matching message costs a length check, one ``startswith`` per constant byte run and
-        one ``struct`` read; anything else goes to :meth:`decode` (the template check, then
-        deserialization and the checked parser), so it raises :class:`MessageError` exactly
-        when :meth:`decode` does.
+        one ``struct`` read, unrolled into one generated function (:func:`_unpack_source`);
+        anything else goes to :meth:`decode` (the template check, then deserialization and the
+        checked parser), so it raises :class:`MessageError` exactly when :meth:`decode` does.
         """
         if not 0 <= count <= self.n_values:
             raise ValueError(f"count {count} outside [0, {self.n_values}]")
@@ -207,46 +239,45 @@ class FixedLayout:
                 runs[-1] = (runs[-1][0], runs[-1][1] + const)
             else:
                 runs.append((lo, const))
-        size, stamped, decode = self.size, self.stamped, self.decode
-        ints = tuple(i + stamped for i in self._integral if i < count)
+        stamped, decode = self.stamped, self.decode
         if stamped:
             read = struct.Struct(f"<iI{self._end - 12}x{count}{self._code}").unpack_from
         else:
-            read, off = struct.Struct(f"<{count}{self._code}").unpack_from, self._end
+            read = struct.Struct(f"<{count}{self._code}").unpack_from
 
         def checked(data: bytes) -> tuple:
             stamp, values = decode(data)
             vals = () if values is None else tuple(values[:count].tolist())
             return (stamp, *vals) if stamped else vals
 
-        if stamped:
+        ints = tuple(i for i in self._integral if i < count)
+        namespace = {"size": self.size, "read": read, "checked": checked, "NS": NS}
+        namespace.update({f"c{k}": const for k, (_, const) in enumerate(runs)})
+        source = _unpack_source([lo for lo, _ in runs], stamped, ints, count, self._end)
+        code = compile(source, f"<FixedLayout.unpacker {self.msg_type.__name__}>", "exec")
+        exec(code, namespace)  # noqa: S102 - our own template
+        return namespace["unpack"]
 
-            def unpack(data: bytes) -> tuple:
-                if len(data) == size:
-                    for lo, const in runs:
-                        if not data.startswith(const, lo):
-                            break
-                    else:
-                        got = read(data, 4)
-                        if got[1] < NS and all(got[i].is_integer() for i in ints):
-                            return (got[0] * NS + got[1], *got[2:])
-                return checked(data)
-        else:
+    def packer(self, count: int) -> Callable:
+        """``pack(*numbers[:lead + count]) -> bytes``: :attr:`pack` with the other values 0.
 
-            def unpack(data: bytes) -> tuple:
-                if len(data) == size:
-                    for lo, const in runs:
-                        if not data.startswith(const, lo):
-                            break
-                    else:
-                        got = read(data, off)
-                        for i in ints:
-                            if not got[i].is_integer():
-                                return checked(data)
-                        return got
-                return checked(data)
+        ``lead`` is the stamp if stamped.  The values beyond the first ``count`` go out as zero
+        bytes, which is 0.0 (or 0 for ``"<u8"``): the bytes equal ``pack`` with those zeros.
+        """
+        if not 0 <= count <= self.n_values:
+            raise ValueError(f"count {count} outside [0, {self.n_values}]")
+        rest = f"{8 * (self.n_values - count)}x"
+        if not self.stamped:
+            write = struct.Struct(f"<{self._end}s{count}{self._code}{rest}").pack
+            return functools.partial(write, self._write_const[0])
+        write = struct.Struct(f"<4siI{self._end - 12}s{count}{self._code}{rest}").pack
+        head, mid = self._write_const
 
-        return unpack
+        def pack(stamp_ns, *values) -> bytes:
+            sec, nsec = divmod(stamp_ns, NS)
+            return write(head, sec, nsec, mid, *values)
+
+        return pack
 
     def _matches(self, data: bytes) -> bool:
         if len(data) != self.size or data[:4] != self._head:

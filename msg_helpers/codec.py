@@ -81,6 +81,9 @@ a few us against about 100 the reference way).
 
 from __future__ import annotations
 
+import array
+import sys
+
 import numpy as np
 
 from ._cdr import FixedLayout, cdr_padding, serialization
@@ -366,16 +369,22 @@ class DoneDecoder:
     def encode(self, rollout_id: int, status: int, final, rows) -> bytes:
         """Return ``serialize_message(make_done_msg(rollout_id, status, final, rows))``.
 
-        A report of ``steps`` rows is the template's constant bytes (padding zero) followed by
-        the numbers; any other takes the reference path, which checks it.
+        A report of ``steps`` rows (a float64 array, or a flat list of numbers as the simulator
+        collects them) is the template's constant bytes (padding zero) followed by the numbers;
+        any other takes the reference path, which checks it.
         """
         D = self.n_dof
-        flat = rows.reshape(-1) if type(rows) is np.ndarray and rows.dtype == np.float64 else None
-        if flat is None or flat.size != self.steps * done_row_size(D) or len(final) != 2 * D:
+        n = self.steps * done_row_size(D)
+        if type(rows) is list and len(rows) == n:
+            body = array.array('d', rows).tobytes()  # the reference's conversion of each number
+        elif type(rows) is np.ndarray and rows.dtype == np.float64 and rows.size == n:
+            body = rows.astype('<f8', copy=False).tobytes()
+        else:
+            body = None
+        if body is None or len(final) != 2 * D or sys.byteorder != 'little':
             return encode(make_done_msg(rollout_id, status, final, rows))
         head = [float(rollout_id), float(status), float(self.steps), *(float(c) for c in final)]
-        values = np.array(head, '<f8').tobytes() + flat.astype('<f8', copy=False).tobytes()
-        return self._fixed._write_const[0] + values
+        return self._fixed._write_const[0] + np.array(head, '<f8').tobytes() + body
 
     def decode(self, data: bytes) -> tuple[int, int, np.ndarray, np.ndarray]:
         """Return ``(rollout_id, status, final, rows)``; raise MessageError if malformed."""

@@ -180,9 +180,10 @@ def test_round_trips_of_every_message(D, data):
     assert mh.DoneDecoder(n, D).decode(serialize_message(done))[3].tolist() == rows.tolist()
     made = mh.make_done_msg(rid % 2**40, 3, [*x, *v], rows)
     for codec in (mh.DoneDecoder(n, D), mh.DoneDecoder(n + 1, D)):  # template, reference path
-        fast = codec.encode(rid % 2**40, 3, [*x, *v], rows)
-        assert same_but_padding(fast, serialize_message(made), made)
-        assert deserialize_message(fast, type(made)) == made
+        for flat in (rows, rows.ravel().tolist()):  # an array, or the simulator's flat list
+            fast = codec.encode(rid % 2**40, 3, [*x, *v], flat)
+            assert same_but_padding(fast, serialize_message(made), made)
+            assert deserialize_message(fast, type(made)) == made
 
     fields = {'mu': np.reshape(x * 3, (3, D)), 'K': np.tile(K, (2, 1, 1)), 'rollout_id': rid}
     enc, dec = mh.RecordEncoder(), mh.RecordDecoder()

@@ -6,6 +6,7 @@ inputs and its property tests, next to the shared strategies.
 
 import array
 import math
+import struct
 import timeit
 
 import numpy as np
@@ -1045,6 +1046,21 @@ def test_done_encoder_equals_make_done_msg():
         rid, st_, final, got = dec.decode(data)
         assert (rid, st_) == (21, status) and final.tolist() == [1.0, 2.0, 3.0, 4.0]
         assert got.ravel().tolist() == part
+
+
+def test_packer_is_pack_with_the_other_values_zero():
+    """``packer(k)`` packs the first ``k`` values and zeros the rest, byte for byte as ``pack``."""
+    rng = np.random.default_rng(10)
+    for name, dec in _decoders().items():
+        lead = (int(rng.integers(0, 2**40)),) if dec.stamped else ()
+        for k in range(dec.n_values + 1):
+            vals = tuple(rng.normal(size=k)) if dec.dtype == "<f8" else tuple(range(1, k + 1))
+            zero = (0.0 if dec.dtype == "<f8" else 0,) * (dec.n_values - k)
+            assert dec.packer(k)(*lead, *vals) == dec.pack(*lead, *vals, *zero), (name, k)
+        with pytest.raises(ValueError):
+            dec.packer(dec.n_values + 1)
+        with pytest.raises(struct.error):  # a wrong count, as pack
+            dec.packer(dec.n_values)(*lead, *([0] * (dec.n_values + 1)))
 
 
 def test_unpack_equals_the_checked_decode():
