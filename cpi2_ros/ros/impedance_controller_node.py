@@ -21,14 +21,14 @@ from rcl_interfaces.msg import SetParametersResult
 from rclpy.node import Node
 from std_msgs.msg import Float64MultiArray
 
-from msg_helpers import (
-    MessageError,
-    fill_point,
-    fill_stiffness,
-    make_point_msg,
-    make_stiffness_msg,
+from msg_helpers import MessageError
+from msg_helpers.raw import (
+    RecordDecoder,
+    command_decoder,
+    point_decoder,
+    state_decoder,
+    stiffness_decoder,
 )
-from msg_helpers.raw import RecordDecoder, command_decoder, state_decoder
 
 from ..core.validation import Bounds
 from ..graph.controller import ControllerMachine
@@ -43,7 +43,7 @@ from .params import (
 )
 from .qos import POLICY_READER_QOS, STEP_QOS, step_qos
 from .spin import run_node
-from .watch import watched_publisher
+from .watch import bytes_publisher, watched_publisher
 
 # name, default, description, range
 BOUND_PARAMETERS = (
@@ -69,13 +69,13 @@ class ImpedanceControllerNode(Node):
         self.diag = Diagnostics(self)
         self.add_on_set_parameters_callback(self._check_params)
         self.add_post_set_parameters_callback(self._apply_params)
-        kw = dof_keywords(D, state_decoder, command_decoder, make_stiffness_msg)
-        self._stiff, self._des = make_stiffness_msg(**kw), make_point_msg()
-        # commands go out as the bytes the encoder packs: no message conversion per step
-        enc = command_decoder(**kw)
-        self._cmd_pack, self._pad, self._cmd = enc.pack, (0.0,) * (enc.n_values - D), b""
+        kw = dof_keywords(D, state_decoder, command_decoder, stiffness_decoder, point_decoder)
+        # what goes out per step goes as the bytes the encoders pack: no message conversion
+        self._cmd_pack, self._cmd = command_decoder(**kw).packer(D), b""  # the rest goes as 0
+        self._stiff_pack = stiffness_decoder(**kw).pack
+        self._des_pack = point_decoder(**kw).packer(D)
         offer = step_qos(declare_step_reliability(self))
-        self.pub_cmd = self.create_publisher(AccelStamped, COMMAND, offer)
+        self.pub_cmd = bytes_publisher(self, AccelStamped, COMMAND, offer)
         self.pub_stiff, self._stiff_watch = watched_publisher(
             self, Float64MultiArray, STIFFNESS, offer
         )
@@ -121,18 +121,19 @@ class ImpedanceControllerNode(Node):
                 self.diag.reject(ev[1], ev[2])
 
     def _send(self, stamp: int, a: tuple, row: list) -> None:
-        self._cmd = self._cmd_pack(stamp, *a, *self._pad)
+        self._cmd = self._cmd_pack(stamp, *a)
         self.pub_cmd.publish(self._cmd)
+        if self._stiff_watch.on or self._des_watch.on:
+            self._show(stamp, row)
+
+    def _show(self, stamp: int, row: list) -> None:
         # The gains are for watching (ros2 topic echo, a recorder); unwatched, they would cost the
         # loop two publishes per step.  Matched events keep the watch, not a graph query per step.
-        if self._stiff_watch.on:
-            D = self.D
-            K = [row[i * D : (i + 1) * D] for i in range(D)]
-            self.pub_stiff.publish(fill_stiffness(self._stiff, K))
+        DD = self.D * self.D
+        if self._stiff_watch.on:  # K_t row-major, as the schedule row begins
+            self.pub_stiff.publish(self._stiff_pack(*row[:DD]))
         if self._des_watch.on:
-            self.pub_des.publish(
-                fill_point(self._des, stamp, row[self.D * self.D : self.D * (self.D + 1)])
-            )
+            self.pub_des.publish(self._des_pack(stamp, *row[DD : DD + self.D]))
 
     def on_policy(self, data: bytes) -> None:
         record = self.diag.decoded("policy_layout", self._policy_decoder.decode, data)
@@ -149,8 +150,12 @@ class ImpedanceControllerNode(Node):
         a = m.state(r, s, t, xv)
         if a is None:
             self._publish(m.drain())
-        else:
-            self._send(m.last_stamp, a, m.row)
+            return
+        # _send, inline: the per-step path
+        self._cmd = cmd = self._cmd_pack(m.last_stamp, *a)
+        self.pub_cmd.publish(cmd)
+        if self._stiff_watch.on or self._des_watch.on:
+            self._show(m.last_stamp, m.row)
 
 
 def main(args=None) -> int:

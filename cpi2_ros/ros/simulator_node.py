@@ -42,7 +42,7 @@ from .params import (
 from .plant_params import BOUND_PARAMETERS, declare_plant, start_problem
 from .qos import CLOCK_QOS, EVENT_QOS, STEP_QOS, step_qos
 from .spin import run_node
-from .watch import watched_publisher
+from .watch import bytes_publisher, watched_publisher
 
 RESEND = ("resend_s", 0.2, "send the current state again after this long without its command [s]")
 PLANT = ("mass", "damping", "dt", "x0", "v0")  # applied from the next rollout
@@ -67,7 +67,7 @@ class SimulatorNode(Node):
         self._state_pack, self._clock_pack = state_decoder(**kw).pack, clock_decoder().pack
         self._done_enc: DoneDecoder | None = None  # the report's layout for n_steps rows
         offer = step_qos(declare_step_reliability(self))
-        self.pub_state = self.create_publisher(Float64MultiArray, STATE, offer)
+        self.pub_state = bytes_publisher(self, Float64MultiArray, STATE, offer)
         self.pub_clock, self._clock_watch = watched_publisher(
             self, Clock, p.clock_topic, CLOCK_QOS
         )
