@@ -59,24 +59,24 @@ any other bytes take the reference path (``deserialize_message`` and the checked
 the fast path accepts and returns exactly what the reference does (test/test_codec.py checks
 it on random messages of every D).  ``scripts/codec_bench.py`` measures it, in microseconds
 per message (D = 2, CPython 3.11, Kilted wheels, a shared 2-core machine under load; minima of
-5 loops; D = 1 and 3 within the same spread):
+7 loops; D = 1 and 3 within the same spread):
 
 =======================================  ===========  ===========
 message                                   reference    fast path
 =======================================  ===========  ===========
-state encode                              10.4         0.49
-state decode                              21.6         0.36
-command encode                            10.6         0.44
-command decode (stamp, a_1..a_D)          29.5         0.71
-stiffness encode                          9.9          0.28
-stiffness decode                          24.1         0.49
-rollout/done decode (250 steps)           19.2         3.7
+state encode                              7.6          0.36
+state decode                              22.7         0.46
+command encode                            9.7          0.60
+command decode (stamp, a_1..a_D)          30.3         0.65
+stiffness encode                          8.6          0.37
+stiffness decode                          25.5         0.59
+rollout/done decode (250 steps)           31.5         4.5
 =======================================  ===========  ===========
 
-A batch of 1000 states costs 0.24 us a message through :meth:`FixedLayout.decode_many` (one
-numpy comparison of the template bytes) against 0.42 us through ``unpack`` one by one.  A
+A batch of 1000 states costs 0.33 us a message through :meth:`FixedLayout.decode_many` (one
+numpy comparison of the template bytes) against 0.46 us through ``unpack`` one by one.  A
 report of the expected length is written from its template too (:meth:`DoneDecoder.encode`,
-a few us against about 100 the reference way).
+a few us against about 75 the reference way).
 """
 
 from __future__ import annotations

@@ -3,8 +3,8 @@
 :class:`Echo` answers each state with a command; :class:`Drive` sends state k, waits for the
 command stamped k seconds and sends k + 1, timing the last ``roundtrips``; :class:`Record`
 takes both topics as the learner records them.  They use the graph's QoS, executor, spin loop,
-raw subscriptions and fixed-layout codecs, so that the ping-pong prices what the graph's
-lockstep loop costs beyond its own work.
+raw subscriptions, per-step publishers and fixed-layout codecs, so that the ping-pong prices
+what the graph's lockstep loop costs beyond its own work.
 """
 
 from __future__ import annotations
@@ -25,6 +25,7 @@ from msg_helpers.raw import command_decoder, state_decoder
 from ..graph.protocol import NS
 from ..ros.qos import RECORD_QOS, RELIABLE_STEP_QOS, STEP_QOS
 from ..ros.spin import executor_name, run_node, run_nodes
+from ..ros.watch import bytes_publisher
 
 PING, PONG = "bench/state", "bench/command"
 
@@ -62,7 +63,7 @@ class Echo(Node):
         self.cfg = cfg
         self.decoder, self.encoder = state_decoder(), command_decoder()
         self.msg = make_command_msg() if cfg.messages else None
-        self.pub = self.create_publisher(AccelStamped, PONG, cfg.offer)
+        self.pub = bytes_publisher(self, AccelStamped, PONG, cfg.offer)
         self.create_subscription(Float64MultiArray, PING, self.on_state, cfg.take, raw=True)
 
     def on_state(self, data: bytes) -> None:
@@ -87,7 +88,7 @@ class Drive(Node):
         self.cfg = cfg
         self.decoder, self.encoder = command_decoder(), state_decoder()
         self.msg = make_state_msg() if cfg.messages else None
-        self.pub = self.create_publisher(Float64MultiArray, PING, cfg.offer)
+        self.pub = bytes_publisher(self, Float64MultiArray, PING, cfg.offer)
         self.sub = self.create_subscription(
             AccelStamped, PONG, self.on_command, cfg.take, raw=True
         )
