@@ -34,8 +34,11 @@ class Evaluations:
     errors: list[np.ndarray] = field(default_factory=list)  # each (S, V)
     goal_errors: list[np.ndarray] = field(default_factory=list)  # each (S,): ||g - x_T|| [m]
 
-    def add(self, rollouts: int, task: Task, traj: Trajectory) -> None:
-        cost, success, errors, goal_errors = task.evaluate(traj)
+    def add(
+        self, rollouts: int, task: Task, traj: Trajectory, costs: np.ndarray | None = None
+    ) -> None:
+        """Record the noiseless rollouts ``traj``; ``costs``: their step costs, if at hand."""
+        cost, success, errors, goal_errors = task.evaluate(traj, costs)
         self.eval_rollouts.append(int(rollouts))
         self.noiseless_cost.append(cost)
         self.success.append(success)
@@ -152,21 +155,36 @@ class Session:
             if not batch:
                 return self
             traj = self.run(np.concatenate(batch), reuse="fused")
-            if evaluate:
-                self._evaluated(traj[:S])
+            values = self._fused_feedback(traj, S if evaluate else 0, more)
             if not more:
                 return self
             before = self.learner.rollouts_used
-            self.learner.tell(
-                self.feedback(traj[S if evaluate else 0 :]).reshape(thetas.shape[:2] + (-1,))
-            )
+            self.learner.tell(values.reshape(thetas.shape[:2] + (-1,)))
             evaluate = True
             if progress is not None:
                 progress(self.learner.rollouts_used - before)
 
-    def _evaluated(self, traj: Trajectory) -> None:
-        """Record the noiseless rollouts ``traj`` of the current mean."""
-        self.evaluations.add(self.learner.rollouts_used, self.task, traj)
+    def _fused_feedback(self, traj: Trajectory, n_eval: int, more: bool) -> np.ndarray | None:
+        """Record the first ``n_eval`` rollouts of ``traj`` as the evaluations of the mean.
+
+        Return the feedback of the others (None without ``more``).  A learner told costs gets
+        those of every rollout computed at once, the evaluations' included.
+        """
+        if self.learner.objective == "cost" and more:
+            values = self.task.step_costs(traj)
+            if n_eval:
+                self._evaluated(traj[:n_eval], values[:n_eval])
+            return values[n_eval:]
+        if n_eval:
+            self._evaluated(traj[:n_eval])
+        return self.feedback(traj[n_eval:]) if more else None
+
+    def _evaluated(self, traj: Trajectory, costs: np.ndarray | None = None) -> None:
+        """Record the noiseless rollouts ``traj`` of the current mean.
+
+        ``costs``: their step costs, if at hand.
+        """
+        self.evaluations.add(self.learner.rollouts_used, self.task, traj, costs)
         self.mean_history.append(self.learner.mean.copy())
 
     def run_held(self, thetas: np.ndarray, seconds: float = SETTLE_S) -> Trajectory:

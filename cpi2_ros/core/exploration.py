@@ -54,5 +54,8 @@ def perturb(
     ndarray, shape (S, n, D)
         Projected (valid) parameters :math:`\theta + \epsilon`.
     """
-    eps = np.stack([rng.standard_normal((n, mean.shape[-1])) for rng in rngs]) * std
-    return policy.project(mean[:, None, :] + eps)
+    eps = np.empty((len(rngs), n, mean.shape[-1]))
+    for row, rng in zip(eps, rngs):  # drawn in place: the numbers of standard_normal((n, D))
+        rng.standard_normal(out=row)
+    eps *= std
+    return policy.project(np.add(mean[:, None, :], eps, out=eps))

@@ -55,6 +55,7 @@ def basis_sum(h: np.ndarray, a: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(out.reshape(B, C, -1).transpose(0, 2, 1))
 
 
+@functools.lru_cache(maxsize=None)
 def no_field(D: int) -> tuple:
     """Return a placeholder of the right type for the kernels' ``field`` argument.
 

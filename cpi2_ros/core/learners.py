@@ -162,6 +162,7 @@ class PI2(Learner):
         self._time_weights = w[:, policy.param_basis]  # (N, D)
         self._reuse_theta = np.zeros((self.n_seeds, 0, policy.dim))
         self._reuse_cost = np.zeros((self.n_seeds, 0, N))
+        self._reuse_to_go = (None, None)  # (the _reuse_cost they sum, their cost-to-go)
 
     def exploration_std(self):
         return decayed_scale(self.noise_scale, self.gamma, self.n_updates)
@@ -171,19 +172,41 @@ class PI2(Learner):
 
     def _update(self, thetas, costs):
         thetas = np.concatenate([self._reuse_theta, thetas], axis=1)
-        costs = np.concatenate([self._reuse_cost, costs], axis=1)
         eps = thetas - self.mean[:, None, :]
-        S = np.cumsum(costs[..., ::-1], axis=-1)[..., ::-1]  # cost-to-go S(tau_i), (S, K, N)
+        S = self._cost_to_go(costs)  # S(tau_i), (S, K, N)
         lo, hi = S.min(axis=1, keepdims=True), S.max(axis=1, keepdims=True)
         span = hi - lo
-        x = np.divide(S - lo, span, out=np.zeros_like(S), where=span > 0)
-        e = np.exp(-self.h_lambda * x)
-        p = e / e.sum(axis=1, keepdims=True)  # P(tau_i^k)
+        # the (S, K, N) arrays are worked on in place: fresh ones cost page faults
+        x = S - lo
+        if np.all(span > 0):
+            np.divide(x, span, out=x)
+        else:
+            x = np.divide(x, span, out=np.zeros_like(S), where=span > 0)
+        e = np.exp(np.multiply(x, -self.h_lambda, out=x), out=x)
+        p = np.divide(e, e.sum(axis=1, keepdims=True), out=e)  # P(tau_i^k)
         # sum_i W[i,d] sum_k P[k,i] eps[k,d], reordered to avoid the (S, N, D) intermediate
         self.mean = self.mean + np.einsum("skd,skd->sd", eps, p @ self._time_weights)
         order = np.argsort(S[..., 0], axis=1, kind="stable")[:, : self.sigma]
         seeds = np.arange(order.shape[0])[:, None]
+        costs = np.concatenate([self._reuse_cost, costs], axis=1)
         self._reuse_theta, self._reuse_cost = thetas[seeds, order], costs[seeds, order]
+        self._reuse_to_go = (self._reuse_cost, S[seeds, order])
+
+    def _cost_to_go(self, costs: np.ndarray) -> np.ndarray:
+        r""":math:`S(\tau_i)` of the reused rollouts followed by the new ones, (S, K, N).
+
+        The reused rollouts' come from the update that chose them (the same sums) unless the
+        carried state was replaced since (:meth:`load_state_dict`).
+        """
+        reused, to_go = self._reuse_to_go
+        if reused is not self._reuse_cost:
+            reused, to_go = self._reuse_cost, np.empty_like(self._reuse_cost)
+            np.cumsum(reused[..., ::-1], axis=-1, out=to_go[..., ::-1])
+        n = to_go.shape[1]
+        S = np.empty(costs.shape[:1] + (n + costs.shape[1],) + costs.shape[2:])
+        S[:, :n] = to_go
+        np.cumsum(costs[..., ::-1], axis=-1, out=S[:, n:, ::-1])
+        return S
 
 
 class PoWER(Learner):

@@ -15,6 +15,11 @@ import numpy as np
 from .dynamics import across_basis
 
 
+def _norms(d: np.ndarray) -> np.ndarray:
+    """``np.linalg.norm(d, axis=-1)``: its operations (so its bits), without its checks."""
+    return np.sqrt(np.add.reduce(d * d, axis=-1))
+
+
 class Task:
     r"""Base class: via times on the step grid, the quadratic control cost and the terminal cost.
 
@@ -31,6 +36,8 @@ class Task:
         t, dt = settings["task"], settings["plant"]["dt"]
         self.via_times = np.asarray(t["via_times"], float)
         self.via_steps = np.rint(self.via_times / dt).astype(int)
+        # distinct via steps take their costs by a plain indexed add, coinciding ones by add.at
+        self._distinct_via = np.unique(self.via_steps).size == self.via_steps.size
         self.control_weight = float(t["control_weight"])
         self.power_lambda = float(settings["learner"]["power_lambda"])
         self.goal = np.asarray(settings["demo"]["goal"], float)
@@ -41,7 +48,7 @@ class Task:
 
     def goal_error(self, traj) -> np.ndarray:
         r""":math:`\|g - x_{t_N}\|` [m], the distance of the final state from the goal, (B,)."""
-        return np.linalg.norm(traj.x[:, -1] - self.goal, axis=-1)
+        return _norms(traj.x[:, -1] - self.goal)
 
     def terminal_cost(self, traj) -> np.ndarray:
         r""":math:`\phi_{t_N} = w_g(\|g - x_{t_N}\|^2 + \|g - x_{t_{N-1},d}\|^2)`, shape (B,).
@@ -65,9 +72,7 @@ class Task:
         """:math:`r_t` for every step, shape (B, N)."""
         a = traj.a
         r = 0.5 * self.control_weight * np.einsum("bnd,bnd->bn", a, a)
-        np.add.at(
-            r, (slice(None), self.via_steps), self.state_costs(traj)
-        )  # via times may coincide
+        self._add_at_via(r, self.state_costs(traj))
         if self.goal_weight:
             r[:, -1] += self.terminal_cost(traj)
         return r
@@ -78,12 +83,17 @@ class Task:
         With a terminal cost, :math:`\exp(-\phi_{t_N}/\lambda)` is added at the last step.
         """
         r = np.zeros(traj.a.shape[:2])
-        np.add.at(
-            r, (slice(None), self.via_steps), np.exp(-self.state_costs(traj) / self.power_lambda)
-        )
+        self._add_at_via(r, np.exp(-self.state_costs(traj) / self.power_lambda))
         if self.goal_weight:
             r[:, -1] += np.exp(-self.terminal_cost(traj) / self.power_lambda)
         return r
+
+    def _add_at_via(self, r: np.ndarray, values: np.ndarray) -> None:
+        """Add per-via ``values`` (B, V) to the per-step ``r`` (B, N) at the via steps."""
+        if self._distinct_via:
+            r[:, self.via_steps] += values
+        else:
+            np.add.at(r, (slice(None), self.via_steps), values)
 
     def total_cost(self, traj) -> np.ndarray:
         r""":math:`\sum_t r_t`, the cost reported as the noiseless cost, shape (B,)."""
@@ -100,10 +110,16 @@ class Task:
         """
         return np.all(errors <= self.tolerance, axis=-1)
 
-    def evaluate(self, traj) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """:meth:`total_cost`, :meth:`success`, :meth:`errors` and :meth:`goal_error` at once."""
+    def evaluate(
+        self, traj, costs: np.ndarray | None = None
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """:meth:`total_cost`, :meth:`success`, :meth:`errors` and :meth:`goal_error` at once.
+
+        ``costs``: the :meth:`step_costs` of ``traj`` when they are already at hand.
+        """
         errors = self.errors(traj)
-        return self.total_cost(traj), self.succeeded(errors), errors, self.goal_error(traj)
+        total = self.total_cost(traj) if costs is None else costs.sum(axis=-1)
+        return total, self.succeeded(errors), errors, self.goal_error(traj)
 
 
 class ViaPoints(Task):
@@ -121,7 +137,7 @@ class ViaPoints(Task):
         self.weight, self.tolerance = float(t["weight"]), float(t["tolerance"])
 
     def errors(self, traj):
-        return np.linalg.norm(traj.x[:, self.via_steps] - self.points, axis=-1)
+        return _norms(traj.x[:, self.via_steps] - self.points)
 
     def state_costs(self, traj):
         d = traj.x[:, self.via_steps] - self.points
