@@ -87,7 +87,7 @@ class Learner:
                 f"tell() expects values of shape {self._pending.shape[:2] + ('N',)}, got "
                 f"{values.shape}"
             )
-        if not np.all(np.isfinite(values)):
+        if not np.isfinite(values).all():
             raise ValueError("tell() got non-finite costs")
         thetas, self._pending = self._pending, None
         self.rollouts_used += thetas.shape[1]
@@ -241,6 +241,7 @@ class PoWER(Learner):
         self.sigma, self.decay, self.divisor = int(n_best), decay, float(divisor)
         self._best_theta = np.zeros((self.n_seeds, 0, policy.dim))
         self._best_q = np.zeros((self.n_seeds, 0))
+        self._seed_rows = np.arange(self.n_seeds)[:, None]  # indexes (S, sigma) picks per seed
 
     def exploration_std(self):
         return decayed_scale(
@@ -255,13 +256,16 @@ class PoWER(Learner):
         all_theta = np.concatenate([self._best_theta, thetas], axis=1)
         all_q = np.concatenate([self._best_q, q], axis=1)
         order = np.argsort(-all_q, axis=1, kind="stable")[:, : self.sigma]
-        seeds = np.arange(order.shape[0])[:, None]
+        seeds = self._seed_rows
         self._best_theta, self._best_q = all_theta[seeds, order], all_q[seeds, order]
         total = self._best_q.sum(axis=1)
         eps = self._best_theta - self.mean[:, None, :]
         step = np.einsum("sk,skd->sd", self._best_q, eps)
         ok = total > 0
-        self.mean[ok] = self.mean[ok] + step[ok] / total[ok, None]
+        if ok.all():
+            self.mean += step / total[:, None]
+        else:
+            self.mean[ok] = self.mean[ok] + step[ok] / total[ok, None]
 
 
 ALGORITHM_POLICY = {"cpi2": "cdmp", "pi2": "dmp", "power": "cdmp"}

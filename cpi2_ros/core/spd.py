@@ -115,7 +115,7 @@ def project_spd(k: np.ndarray, floor: float) -> np.ndarray:
     Matrices already at or above the floor are returned bit for bit unchanged.
     """
     low = min_eigenvalue_free(k) < floor
-    if not np.any(low):
+    if not low.any():
         return k
     w, V = np.linalg.eigh(_sym(k[low]))
     Kc = np.einsum("...ij,...j,...kj->...ik", V, np.maximum(w, floor), V)

@@ -108,7 +108,7 @@ class Task:
 
         Every error within the tolerance.
         """
-        return np.all(errors <= self.tolerance, axis=-1)
+        return (errors <= self.tolerance).all(axis=-1)
 
     def evaluate(
         self, traj, costs: np.ndarray | None = None
