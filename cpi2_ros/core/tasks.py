@@ -20,6 +20,19 @@ def _norms(d: np.ndarray) -> np.ndarray:
     return np.sqrt(np.add.reduce(d * d, axis=-1))
 
 
+def _squares(a: np.ndarray) -> np.ndarray:
+    r""":math:`\sum_d a_d^2` over the last axis: ``np.einsum("...d,...d->...", a, a)``.
+
+    In the plane as :math:`a_0^2 + a_1^2` directly, the two rounded squares and their rounded sum
+    that the einsum adds (its lanes hold one square each), without its per-element loop calls
+    (squared in one contiguous pass: strided passes over large batches cost more than they save).
+    """
+    if a.shape[-1] == 2:
+        sq = a * a
+        return sq[..., 0] + sq[..., 1]
+    return np.einsum("...d,...d->...", a, a)
+
+
 class Task:
     r"""Base class: via times on the step grid, the quadratic control cost and the terminal cost.
 
@@ -71,7 +84,7 @@ class Task:
     def step_costs(self, traj) -> np.ndarray:
         """:math:`r_t` for every step, shape (B, N)."""
         a = traj.a
-        r = 0.5 * self.control_weight * np.einsum("bnd,bnd->bn", a, a)
+        r = 0.5 * self.control_weight * _squares(a)
         self._add_at_via(r, self.state_costs(traj))
         if self.goal_weight:
             r[:, -1] += self.terminal_cost(traj)
@@ -255,7 +268,7 @@ class Coupling(Task):
             self.corridor_weight
             * (self._across_squared(traj.x[:, 1:]) + self._across_squared(traj.x_ref))
             + self.stiffness_weight * trace
-            + 0.5 * self.control_weight * np.einsum("bnd,bnd->bn", a, a)
+            + 0.5 * self.control_weight * _squares(a)
         )
         r[:, -1] += self.terminal_cost(traj)
         return r
