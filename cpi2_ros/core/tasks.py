@@ -71,7 +71,7 @@ class Task:
         """
         d = traj.x[:, -1] - self.goal
         dr = traj.x_ref[:, -1] - self.goal
-        return self.goal_weight * (np.einsum("bd,bd->b", d, d) + np.einsum("bd,bd->b", dr, dr))
+        return self.goal_weight * (_squares(d) + _squares(dr))
 
     def errors(self, traj) -> np.ndarray:  # pragma: no cover - overridden
         """Per-via error (B, V): distance [m] or Frobenius norm [N/m]."""
@@ -154,7 +154,7 @@ class ViaPoints(Task):
 
     def state_costs(self, traj):
         d = traj.x[:, self.via_steps] - self.points
-        return self.weight * np.einsum("bvd,bvd->bv", d, d)
+        return self.weight * _squares(d)
 
 
 class ViaPointsBoolean(ViaPoints):
