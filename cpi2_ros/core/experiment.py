@@ -35,10 +35,20 @@ class Evaluations:
     goal_errors: list[np.ndarray] = field(default_factory=list)  # each (S,): ||g - x_T|| [m]
 
     def add(
-        self, rollouts: int, task: Task, traj: Trajectory, costs: np.ndarray | None = None
+        self,
+        rollouts: int,
+        task: Task,
+        traj: Trajectory,
+        costs: np.ndarray | None = None,
+        rows: int | None = None,
     ) -> None:
-        """Record the noiseless rollouts ``traj``; ``costs``: their step costs, if at hand."""
-        cost, success, errors, goal_errors = task.evaluate(traj, costs)
+        """Record the noiseless rollouts ``traj``.
+
+        ``costs``: their step costs, if at hand.  ``rows``: only the first ``rows`` rollouts are
+        the evaluations; the batch is evaluated whole (every figure is per rollout) and cut after.
+        """
+        found = task.evaluate(traj, costs)
+        cost, success, errors, goal_errors = found if rows is None else (f[:rows] for f in found)
         self.eval_rollouts.append(int(rollouts))
         self.noiseless_cost.append(cost)
         self.success.append(success)
@@ -167,24 +177,20 @@ class Session:
     def _fused_feedback(self, traj: Trajectory, n_eval: int, more: bool) -> np.ndarray | None:
         """Record the first ``n_eval`` rollouts of ``traj`` as the evaluations of the mean.
 
-        Return the feedback of the others (None without ``more``).  A learner told costs gets
-        those of every rollout computed at once, the evaluations' included.
+        Return the feedback of the others (None without ``more``).  Feedback and evaluation are
+        computed for the whole batch at once: a learner told costs gives the evaluations theirs.
         """
-        if self.learner.objective == "cost" and more:
-            values = self.task.step_costs(traj)
-            if n_eval:
-                self._evaluated(traj[:n_eval], values[:n_eval])
-            return values[n_eval:]
+        values = self.feedback(traj) if more else None  # every rollout's: they are per rollout
         if n_eval:
-            self._evaluated(traj[:n_eval])
-        return self.feedback(traj[n_eval:]) if more else None
+            costs = values if self.learner.objective == "cost" else None
+            self._evaluated(traj, costs, n_eval)
+        return None if values is None else values[n_eval:]
 
-    def _evaluated(self, traj: Trajectory, costs: np.ndarray | None = None) -> None:
-        """Record the noiseless rollouts ``traj`` of the current mean.
-
-        ``costs``: their step costs, if at hand.
-        """
-        self.evaluations.add(self.learner.rollouts_used, self.task, traj, costs)
+    def _evaluated(
+        self, traj: Trajectory, costs: np.ndarray | None = None, rows: int | None = None
+    ) -> None:
+        """Record the noiseless rollouts ``traj`` of the current mean (:meth:`Evaluations.add`)."""
+        self.evaluations.add(self.learner.rollouts_used, self.task, traj, costs, rows)
         self.mean_history.append(self.learner.mean.copy())
 
     def run_held(self, thetas: np.ndarray, seconds: float = SETTLE_S) -> Trajectory:
