@@ -15,6 +15,24 @@ import numpy as np
 from .dynamics import across_basis
 
 
+def _norms(d: np.ndarray) -> np.ndarray:
+    """``np.linalg.norm(d, axis=-1)``: its operations (so its bits), without its checks."""
+    return np.sqrt(np.add.reduce(d * d, axis=-1))
+
+
+def _squares(a: np.ndarray) -> np.ndarray:
+    r""":math:`\sum_d a_d^2` over the last axis: ``np.einsum("...d,...d->...", a, a)``.
+
+    In the plane as :math:`a_0^2 + a_1^2` directly, the two rounded squares and their rounded sum
+    that the einsum adds (its lanes hold one square each), without its per-element loop calls
+    (squared in one contiguous pass: strided passes over large batches cost more than they save).
+    """
+    if a.shape[-1] == 2:
+        sq = a * a
+        return sq[..., 0] + sq[..., 1]
+    return np.einsum("...d,...d->...", a, a)
+
+
 class Task:
     r"""Base class: via times on the step grid, the quadratic control cost and the terminal cost.
 
@@ -31,6 +49,8 @@ class Task:
         t, dt = settings["task"], settings["plant"]["dt"]
         self.via_times = np.asarray(t["via_times"], float)
         self.via_steps = np.rint(self.via_times / dt).astype(int)
+        # distinct via steps take their costs by a plain indexed add, coinciding ones by add.at
+        self._distinct_via = np.unique(self.via_steps).size == self.via_steps.size
         self.control_weight = float(t["control_weight"])
         self.power_lambda = float(settings["learner"]["power_lambda"])
         self.goal = np.asarray(settings["demo"]["goal"], float)
@@ -41,7 +61,7 @@ class Task:
 
     def goal_error(self, traj) -> np.ndarray:
         r""":math:`\|g - x_{t_N}\|` [m], the distance of the final state from the goal, (B,)."""
-        return np.linalg.norm(traj.x[:, -1] - self.goal, axis=-1)
+        return _norms(traj.x[:, -1] - self.goal)
 
     def terminal_cost(self, traj) -> np.ndarray:
         r""":math:`\phi_{t_N} = w_g(\|g - x_{t_N}\|^2 + \|g - x_{t_{N-1},d}\|^2)`, shape (B,).
@@ -51,7 +71,7 @@ class Task:
         """
         d = traj.x[:, -1] - self.goal
         dr = traj.x_ref[:, -1] - self.goal
-        return self.goal_weight * (np.einsum("bd,bd->b", d, d) + np.einsum("bd,bd->b", dr, dr))
+        return self.goal_weight * (_squares(d) + _squares(dr))
 
     def errors(self, traj) -> np.ndarray:  # pragma: no cover - overridden
         """Per-via error (B, V): distance [m] or Frobenius norm [N/m]."""
@@ -64,10 +84,8 @@ class Task:
     def step_costs(self, traj) -> np.ndarray:
         """:math:`r_t` for every step, shape (B, N)."""
         a = traj.a
-        r = 0.5 * self.control_weight * np.einsum("bnd,bnd->bn", a, a)
-        np.add.at(
-            r, (slice(None), self.via_steps), self.state_costs(traj)
-        )  # via times may coincide
+        r = 0.5 * self.control_weight * _squares(a)
+        self._add_at_via(r, self.state_costs(traj))
         if self.goal_weight:
             r[:, -1] += self.terminal_cost(traj)
         return r
@@ -78,12 +96,17 @@ class Task:
         With a terminal cost, :math:`\exp(-\phi_{t_N}/\lambda)` is added at the last step.
         """
         r = np.zeros(traj.a.shape[:2])
-        np.add.at(
-            r, (slice(None), self.via_steps), np.exp(-self.state_costs(traj) / self.power_lambda)
-        )
+        self._add_at_via(r, np.exp(-self.state_costs(traj) / self.power_lambda))
         if self.goal_weight:
             r[:, -1] += np.exp(-self.terminal_cost(traj) / self.power_lambda)
         return r
+
+    def _add_at_via(self, r: np.ndarray, values: np.ndarray) -> None:
+        """Add per-via ``values`` (B, V) to the per-step ``r`` (B, N) at the via steps."""
+        if self._distinct_via:
+            r[:, self.via_steps] += values
+        else:
+            np.add.at(r, (slice(None), self.via_steps), values)
 
     def total_cost(self, traj) -> np.ndarray:
         r""":math:`\sum_t r_t`, the cost reported as the noiseless cost, shape (B,)."""
@@ -98,12 +121,18 @@ class Task:
 
         Every error within the tolerance.
         """
-        return np.all(errors <= self.tolerance, axis=-1)
+        return (errors <= self.tolerance).all(axis=-1)
 
-    def evaluate(self, traj) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """:meth:`total_cost`, :meth:`success`, :meth:`errors` and :meth:`goal_error` at once."""
+    def evaluate(
+        self, traj, costs: np.ndarray | None = None
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """:meth:`total_cost`, :meth:`success`, :meth:`errors` and :meth:`goal_error` at once.
+
+        ``costs``: the :meth:`step_costs` of ``traj`` when they are already at hand.
+        """
         errors = self.errors(traj)
-        return self.total_cost(traj), self.succeeded(errors), errors, self.goal_error(traj)
+        total = self.total_cost(traj) if costs is None else costs.sum(axis=-1)
+        return total, self.succeeded(errors), errors, self.goal_error(traj)
 
 
 class ViaPoints(Task):
@@ -121,11 +150,11 @@ class ViaPoints(Task):
         self.weight, self.tolerance = float(t["weight"]), float(t["tolerance"])
 
     def errors(self, traj):
-        return np.linalg.norm(traj.x[:, self.via_steps] - self.points, axis=-1)
+        return _norms(traj.x[:, self.via_steps] - self.points)
 
     def state_costs(self, traj):
         d = traj.x[:, self.via_steps] - self.points
-        return self.weight * np.einsum("bvd,bvd->bv", d, d)
+        return self.weight * _squares(d)
 
 
 class ViaPointsBoolean(ViaPoints):
@@ -239,7 +268,7 @@ class Coupling(Task):
             self.corridor_weight
             * (self._across_squared(traj.x[:, 1:]) + self._across_squared(traj.x_ref))
             + self.stiffness_weight * trace
-            + 0.5 * self.control_weight * np.einsum("bnd,bnd->bn", a, a)
+            + 0.5 * self.control_weight * _squares(a)
         )
         r[:, -1] += self.terminal_cost(traj)
         return r
