@@ -265,7 +265,7 @@ def _add_graph_flags(r) -> None:
         choices=WORKER_KINDS,
         default=None,
         help="how each worker runs: its simulator and controller as two processes (separate, the "
-        "default), in one process (composed: states and commands handed over inside it, several "
+        "default), in one process (composed: states and commands handed over inside it, over ten "
         "times the steps/s; the worker executable), or "
         "each rollout computed whole by the core's engine behind the same protocol (engine: the "
         "engine_worker executable; no per-step topics)",
