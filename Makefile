@@ -5,7 +5,7 @@ PY     := $(VENV)/bin/python
 CPI2   := $(VENV)/bin/cpi2
 OUT    ?= results
 
-.PHONY: setup demo test test-core test-loaded reproduce studies bench clean
+.PHONY: setup demo test test-core test-fast test-loaded reproduce studies bench clean
 
 setup: $(VENV)/.installed
 
@@ -29,6 +29,10 @@ test: setup
 # The tests that start no DDS participant (pytest marker `graph`, see test/conftest.py).
 test-core: setup
 	$(PY) -m pytest -q -m "not graph" test
+
+# The unit tests: no DDS participant, no other process, nothing over about half a second.
+test-fast: setup
+	$(PY) -m pytest -q -m "not graph and not slow" test
 
 # The whole suite while one CPU hog per core keeps the machine busy (not what CI runs).
 test-loaded: setup

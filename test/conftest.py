@@ -1,8 +1,10 @@
 """The test tiers.
 
 Markers (registered in setup.cfg): ``graph`` for tests that start DDS participants (ROS 2
-nodes, in this process or as processes of their own), ``slow`` for tests that take more than
-about 10 s.  ``make test`` runs every test; ``make test-core`` runs ``-m "not graph"``.
+nodes, in this process or as processes of their own), ``slow`` for tests that start other
+processes (a learner to kill, pip, colcon, network namespaces) or take over about half a second
+(whole sessions, figures, the bench).  ``make test`` runs every test; ``make test-core`` runs
+``-m "not graph"``; ``make test-fast`` runs ``-m "not graph and not slow"``.
 
 Without the ROS 2 Python packages (a core-only install, ``pip install -e .`` and the test
 tools) only the test files that need none of them are collected.

@@ -227,6 +227,7 @@ _SCALARS = st.one_of(
     name=st.one_of(st.just("epoch_0001.mcap"), st.text(max_size=20).map(lambda s: s + ".mcap")),
     distro=st.sampled_from(["kilted", "jazzy", "yes", "2"]),
 )
+@pytest.mark.slow
 def test_formatted_rosbag2_metadata_equals_the_dump(custom, name, distro):
     """The document's keys after the topics, formatted by hand, are what yaml.dump writes."""
     from cpi2_ros.bags.rosbag2 import bag_info, serialized_metadata

@@ -442,6 +442,7 @@ def _crash_writer(tmp_path, indexed=True):
     return path
 
 
+@pytest.mark.slow
 def test_crashed_writer_leaves_recoverable_partial(tmp_path):
     path = _crash_writer(tmp_path)
     partial = Path(str(path) + '.partial')
@@ -462,6 +463,7 @@ def test_crashed_writer_leaves_recoverable_partial(tmp_path):
     assert numbers_of('/clock', got[-5][3]) == [29 * DT_NS]
 
 
+@pytest.mark.slow
 def test_crashed_unindexed_writer_leaves_a_partial_that_says_what_it_was(tmp_path):
     """Without indexes the messages wait for the finish: a killed writer's ``.partial`` has none.
 
@@ -518,6 +520,7 @@ def test_truncated_files_recover_a_prefix(complete_bytes, tmp_path, data):
     deadline=None,
     suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow],
 )
+@pytest.mark.slow
 @given(st.data())
 def test_corrupted_files_never_crash_the_summary(complete_bytes, tmp_path, data):
     blob, written = complete_bytes

@@ -6,6 +6,8 @@ import pytest
 
 from cpi2_ros.bench import measure_pingpong, measure_pingpong_pairs, run_bench
 
+pytestmark = pytest.mark.slow  # the bench runs whole workloads
+
 INPROCESS_KEYS = (
     "numba_compile_s",
     "numba_cache_load_s",

@@ -150,6 +150,7 @@ def test_d2_encodings_are_unchanged():
 # --------------------------------------------------- reference round trips
 
 
+@pytest.mark.slow
 @settings(max_examples=60, deadline=None)
 @given(D=dofs, data=st.data())
 def test_round_trips_of_every_message(D, data):
@@ -307,6 +308,7 @@ def _mutations(name: str, D: int, msg, rng):
     seed=st.integers(0, 2**32 - 1),
     data=st.data(),
 )
+@pytest.mark.slow
 def test_fast_path_refuses_what_the_reference_refuses(D, name, seed, data):
     rng = np.random.default_rng(seed)
     dec = DECODERS[name](D)

@@ -13,6 +13,8 @@ import pytest
 
 from cpi2_ros.core import engine
 
+pytestmark = pytest.mark.slow  # numba compiles into a fresh cache
+
 ROLLOUT = """
 import json, numpy as np
 from cpi2_ros.core.dynamics import PointMass

@@ -17,6 +17,8 @@ from cpi2_ros.core import engine
 from cpi2_ros.core.experiment import Session
 from cpi2_ros.core.settings import load_settings
 
+pytestmark = pytest.mark.slow  # 40-rollout sessions of every task, algorithm and engine
+
 CASES = {
     "via-points": ("via-points", {}),
     "via-gains": ("via-gains", {}),

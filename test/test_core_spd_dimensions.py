@@ -4,6 +4,7 @@ Perturbed, projected and learned K_j stay SPS, frozen entries stay put.
 """
 
 import numpy as np
+import pytest
 from hypothesis import given, strategies as st
 
 from cpi2_ros.core.exploration import perturb
@@ -126,6 +127,7 @@ def test_projections_in_any_dimension(D, floor, seed):
     assert np.array_equal(project_spd_diagonal(k, floor)[:, off], k[:, off])
 
 
+@pytest.mark.slow
 @HYP
 @given(D=DOF, ex=EXPLORATION, n=st.integers(1, 8), seed=st.integers(0, 2**32 - 1))
 def test_structures_freeze_their_entries_in_any_dimension(D, ex, n, seed):
@@ -161,6 +163,7 @@ def test_structures_freeze_their_entries_in_any_dimension(D, ex, n, seed):
     seed=st.integers(0, 2**32 - 1),
     n_updates=st.integers(1, 6),
 )
+@pytest.mark.slow
 def test_learner_means_stay_spd_in_any_dimension(D, floor, structure, algorithm, seed, n_updates):
     """Check that PI² / PoWER updates keep every mean K_j SPS above the floor.
 

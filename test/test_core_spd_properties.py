@@ -1,6 +1,7 @@
 """Property tests: perturbed, projected and learned stiffness matrices stay SPD."""
 
 import numpy as np
+import pytest
 from hypothesis import HealthCheck, given, settings, strategies as st
 
 from cpi2_ros.core.basis import make_basis
@@ -54,6 +55,7 @@ def assert_spd_floor(K, floor):
     assert np.all(lam >= floor - tol(K)), (lam.min(), floor)
 
 
+@pytest.mark.slow
 @HYP
 @given(data=st.data(), floor=floor_st, n=st.integers(1, 12), seed=st.integers(0, 2**32 - 1))
 def test_perturb_gives_spd_above_floor(data, floor, n, seed):
@@ -78,6 +80,7 @@ def test_perturb_gives_spd_above_floor(data, floor, n, seed):
     assert np.array_equal(k_out[valid], k_raw[valid])
 
 
+@pytest.mark.slow
 @HYP
 @given(data=st.data(), floor=floor_st)
 def test_project_spd_keeps_valid_bit_identical(data, floor):
@@ -151,6 +154,7 @@ def _check_learner_mean(learner, policy, floor):
     assert_spd_floor(policy.stiffness_matrices(learner.mean), floor)
 
 
+@pytest.mark.slow
 @HYP
 @given(data=st.data(), floor=floor_st, seed=st.integers(0, 2**32 - 1), n_updates=st.integers(1, 5))
 def test_pi2_mean_stays_spd(data, floor, seed, n_updates):
@@ -178,6 +182,7 @@ def test_pi2_mean_stays_spd(data, floor, seed, n_updates):
         _check_learner_mean(lr, policy, floor)
 
 
+@pytest.mark.slow
 @HYP
 @given(
     data=st.data(), floor=floor_st, seed=st.integers(0, 2**32 - 1), n_updates=st.integers(1, 12)

@@ -52,6 +52,7 @@ def spd_mean(draw):
     n=st.integers(1, 10),
     seed=st.integers(0, 2**32 - 1),
 )
+@pytest.mark.slow
 def test_structures_draw_the_same_mu_noise_and_freeze_their_entries(data, ex, floor, n, seed):
     """Perturbing with full, diagonal and fixed K_j.
 
@@ -76,6 +77,7 @@ def test_structures_draw_the_same_mu_noise_and_freeze_their_entries(data, ex, fl
         )
 
 
+@pytest.mark.slow
 @HYP
 @given(data=st.data(), floor=floor_st)
 def test_project_spd_diagonal_never_touches_k12(data, floor):
@@ -108,6 +110,7 @@ def test_project_spd_diagonal_clips_a_diagonal_matrix():
     seed=st.integers(0, 2**32 - 1),
     n_updates=st.integers(1, 6),
 )
+@pytest.mark.slow
 def test_learners_keep_frozen_entries_and_spd(data, structure, algorithm, seed, n_updates):
     """PI² and PoWER updates under random costs move only the free entries.
 

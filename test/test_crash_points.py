@@ -26,6 +26,8 @@ import pytest
 from graph_util import BIN, communicate, fresh_domain_id, inprocess_result, reap, ros_env, run_args
 from test_robustness import assert_same, run_to_end
 
+pytestmark = pytest.mark.slow  # every test here starts a learner process or kills one
+
 N_STEPS = 250  # the via-points task: 0.5 s at dt 0.002
 
 ROLLOUTS, SEED = 25, 4  # epochs 0 .. 3: 10 + 5 + 5 + 5 rollouts, each with its evaluation

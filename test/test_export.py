@@ -140,6 +140,7 @@ def test_csv_opens_with_named_columns(tmp_path):
 @pytest.mark.parametrize(
     'kind, task', [('cdmp', 'via-points'), ('dmp', 'via-points'), ('cdmp', 'coupling')]
 )
+@pytest.mark.slow
 def test_export_reloads_into_the_core_policy(tmp_path, fmt, kind, task):
     skill, settings = _skill(kind, task)
     path = export_skill(skill, fmt, tmp_path / f'skill.{fmt}')
@@ -165,6 +166,7 @@ def test_export_reloads_into_the_core_policy(tmp_path, fmt, kind, task):
             )
 
 
+@pytest.mark.slow
 def test_a_tampered_export_is_refused(tmp_path):
     skill, _ = _skill()
     path = export_skill(skill, 'yaml', tmp_path / 'skill.yaml')

@@ -28,6 +28,7 @@ PURE = [
 ]
 
 
+@pytest.mark.slow
 def test_the_machines_import_no_rclpy():
     """In a fresh interpreter, importing the machines loads neither rclpy nor the ROS layer.
 

@@ -98,6 +98,7 @@ def test_the_layer_test_sees_relative_imports():
     )
 
 
+@pytest.mark.slow
 def test_cli_parser_and_bags_import_no_rclpy():
     """``cpi2 reproduce`` (the parser, the in-process commands) and the bag tools need no rclpy."""
     code = (

@@ -54,6 +54,7 @@ labels_st = st.text(
 )
 
 
+@pytest.mark.slow
 @SETTINGS
 @given(arrays, st.data())
 def test_array_roundtrip_through_cdr(a, data):
@@ -168,6 +169,7 @@ garbage = st.one_of(
     st.lists(st.floats(width=64), max_size=40),
     st.integers(0, 2**32 - 1),
 )
+@pytest.mark.slow
 def test_fuzz_multiarray_layouts_raise_only_message_error(dims, data, offset):
     # small sizes/strides are drawn often enough by shrinking towards 0
     msg = roundtrip(raw_multiarray(dims, data, offset))
@@ -219,6 +221,7 @@ kinds = st.text(
 )
 
 
+@pytest.mark.slow
 @SETTINGS
 @given(kinds, st.dictionaries(names, field_values, max_size=6))
 def test_record_roundtrip_through_cdr(kind, fields):
@@ -322,6 +325,7 @@ segment_labels = st.one_of(
     st.lists(st.tuples(segment_labels, st.integers(0, 20), st.integers(0, 20)), max_size=5),
     st.integers(0, 40),
 )
+@pytest.mark.slow
 def test_fuzz_record_layouts_raise_only_message_error(kind, size0, stride0, segs, n):
     msg = roundtrip(raw_multiarray([(kind, size0, stride0)] + segs, [1.0] * n))
     try:
@@ -584,6 +588,7 @@ def test_type_name_of():
 # ------------------------------------------------------------ performance
 
 
+@pytest.mark.slow
 def test_measure_fill_speed():
     """Print per-call costs of the hot-path helpers (informational)."""
     x, v = np.array([0.1, 0.2]), np.array([0.3, 0.4])

@@ -30,6 +30,8 @@ import xml.etree.ElementTree as ET
 
 import pytest
 
+pytestmark = pytest.mark.slow  # pip and colcon builds
+
 ROOT = Path(__file__).resolve().parents[1]
 PKG = 'cpi2_ros'
 LAUNCH_FILE = Path('launch') / 'cpi2.launch.py'

@@ -8,6 +8,8 @@ import pytest
 
 from cpi2_ros.cli import main
 
+pytestmark = pytest.mark.slow  # figures
+
 PRESETS = Path(__file__).resolve().parents[1] / "config" / "presets"
 CASES = [
     ("via-points", PRESETS / "via-points-1d.yaml", "fig2_trajectories.png", 1),

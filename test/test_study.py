@@ -13,6 +13,8 @@ from cpi2_ros.core.experiment import Session
 from cpi2_ros.core.settings import load_settings
 from cpi2_ros.study import load_study, rollouts_to_bound
 
+pytestmark = pytest.mark.slow  # studies and figures
+
 ROOT = Path(__file__).resolve().parents[1]
 CPI2 = Path(sys.executable).parent / "cpi2"
 

@@ -18,6 +18,8 @@ import pytest
 
 from graph_util import fresh_domain_id
 
+pytestmark = pytest.mark.slow  # network namespaces and processes
+
 ROOT = Path(__file__).resolve().parents[1]
 ROLLOUTS, SEED, N = 20, 3, 250
 

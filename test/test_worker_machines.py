@@ -110,6 +110,7 @@ def test_a_whole_rollout_equals_the_core_engine_bit_for_bit(case):
     assert [int(round(t * NS)) for t in rows[:3, 0]] == [dt_ns, 2 * dt_ns, 3 * dt_ns]
 
 
+@pytest.mark.slow
 def test_machines_import_no_ros():
     """The machines, the core and a whole rollout in a fresh interpreter load no rclpy."""
     code = (
@@ -226,6 +227,7 @@ def _same(got, want):
     return all(g == w or (math.isnan(g) and math.isnan(w)) for g, w in zip(got[1], want[1]))
 
 
+@pytest.mark.slow
 @hyp_settings(max_examples=300, deadline=None)
 @given(st.integers(1, 3), st.booleans(), st.data(), LIMIT, LIMIT, LIMIT)
 def test_the_simulator_step_is_the_law_between_the_validators(D, field, data, p, v, m):
@@ -256,6 +258,7 @@ def test_the_simulator_step_is_the_law_between_the_validators(D, field, data, p,
         assert list(y) == [*xn, *vn]
 
 
+@pytest.mark.slow
 @hyp_settings(max_examples=300, deadline=None)
 @given(st.integers(1, 3), st.data(), st.floats(0.0, 100.0), LIMIT, LIMIT, LIMIT)
 def test_the_controller_command_is_eq_1_between_the_validators(D, data, kappa, p, v, m):
