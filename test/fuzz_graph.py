@@ -16,6 +16,10 @@ faults and with random content (random layouts, labels, data lengths, floats inc
 subnormals, NaN payloads, Inf and huge values, random stamps), plus ``raw_cdr``: serialized
 bytes that cannot be decoded (random, or a message cut short).
 
+Before the timed messages it sends one probe per graph reader it aims at (:data:`PROBES`) until
+that reader's node reports rejecting it on ``diagnostics``: a publisher sees a reader as matched
+before the reader has matched it back, and what it sends meanwhile is lost.
+
 It never sends a message that a correct graph could accept, so a run under fuzzing must give the
 same numbers as an undisturbed run: every message is rejected by a token, a validator, a
 publisher check, a stamp or a rollout-id/step check.  The rules that guarantee this (checked
@@ -336,6 +340,9 @@ class Fuzzer:
         self._state_decoder = state_decoder()
         self.node.create_subscription(Float64MultiArray, "/state", self._on_state, deep, raw=True)
         self.node.create_subscription(Float64MultiArray, "/policy", self._on_policy, deep_latched)
+        # the graph's rejections: proof that its readers take this node's messages (PROBES)
+        self.heard: dict[str, set[str]] = defaultdict(set)  # node -> categories it rejected
+        self.node.create_subscription(String, "/diagnostics", self._on_diagnostics, EVENT_QOS)
 
     # ------------------------------------------------------------ observation
 
@@ -394,6 +401,15 @@ class Fuzzer:
         self.observed["policy"] += 1
         self._seen_at("policy", int(fields["rollout_id"][0]))
 
+    def _on_diagnostics(self, msg, info) -> None:
+        if self._source("/diagnostics", info) not in GRAPH_NODES:
+            return
+        try:
+            d = json.loads(msg.data)
+            self.heard[str(d["node"]).rsplit("/", 1)[-1]].add(str(d["category"]))
+        except (ValueError, KeyError, TypeError):
+            return
+
     def _seen_at(self, what: str, rid: int) -> None:
         t = round(time.monotonic() - self.t_created, 3)
         span = self.seen_span.setdefault(what, [t, t, rid, rid])
@@ -421,6 +437,30 @@ class Fuzzer:
             if matched and self.state is not None and self.policy_fields is not None:
                 break
         return time.monotonic() - t0
+
+    def confirm_readers(self, timeout: float, skip=()) -> dict[str, float | None]:
+        """Send each of :data:`PROBES` until the node behind it reports rejecting one.
+
+        A publisher counts a reader as matched before that reader has matched it back: until
+        then, what this node sends is dropped (or, on ``/policy``, kept only as deep as its
+        history).  A rejection on ``/diagnostics`` shows the reader takes this node's messages.
+        Return the seconds each topic took (None: not confirmed within ``timeout``).
+        """
+        t0 = time.monotonic()
+        took: dict[str, float | None] = {}
+        waiting = [p for p in PROBES if p[3] not in set(skip)]
+        last_sent = dict.fromkeys([p[0] for p in waiting], -1e9)
+        while waiting and time.monotonic() - t0 < timeout:
+            for topic, node, prefix, category in list(waiting):
+                if any(c.startswith(prefix) for c in self.heard[node]):
+                    took[topic] = round(time.monotonic() - t0, 3)
+                    waiting.remove((topic, node, prefix, category))
+                elif time.monotonic() - last_sent[topic] > 0.2:
+                    last_sent[topic] = time.monotonic()
+                    self._publish(topic, category, _maker(self, topic, category))
+            self.spin(0.02)
+        took.update({p[0]: None for p in waiting})
+        return took
 
     def controller_listens(self) -> bool:
         return any(
@@ -945,6 +985,16 @@ CASES = [
     )
 ]
 CATEGORIES = sorted({c for _, c, _, _ in CASES})
+# (topic, the node reading it, the prefix of its rejection categories, the case sent): one probe
+# per reader whose rejections the test counts (Fuzzer.confirm_readers); any rejection of the
+# learner's (with --verify-senders it refuses this node's reports as untrusted first)
+PROBES = [
+    ("/policy", "impedance_controller", "policy_", "policy_no_token"),
+    ("/state", "impedance_controller", "state_", "state_bad_layout"),
+    ("/command", "simulator", "command_", "command_stale_stamp"),
+    ("/rollout/start", "simulator", "start_", "start_no_token"),
+    ("/rollout/done", "learner", "", "done_garbage"),
+]
 # the policy categories that carry the run's token once it is usable (the others never do): only
 # these reach the controller's validators and its rollout-id check
 TOKENED_POLICIES = frozenset(
@@ -1354,6 +1404,7 @@ def fuzz(
     fz = Fuzzer(domain_id, seed, verbose)
     try:
         waited = fz.wait_for_graph(wait_graph)
+        confirmed = fz.confirm_readers(wait_graph, skip)
         matched = {t: fz.pubs[t].get_subscription_count() for t in fz.listeners}
         cases = plan(count, fz.rng, skip)
         planned = len(cases)
@@ -1374,6 +1425,7 @@ def fuzz(
             "duration_s": round(elapsed, 3),
             "waited_for_graph_s": round(waited, 3),
             "matched_subscribers": matched,
+            "readers_confirmed_s": confirmed,
             "graph_seen": {
                 "states": fz.observed["state"],
                 "policies": fz.observed["policy"],

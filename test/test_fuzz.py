@@ -248,6 +248,9 @@ def _check_the_fuzzer_did_its_part(run: FuzzedRun, summary: Path) -> dict:
     fz = json.loads(summary.read_text())
     assert fz["sent"] >= 200 and not fz["categories_missing"], fz
     assert fz["graph_seen"]["states"] > 0 and fz["graph_seen"]["token_known"], fz
+    # each reader the rejections are counted at took the fuzzer's messages before the timed ones
+    unconfirmed = [t for t, s in fz["readers_confirmed_s"].items() if s is None]
+    assert not unconfirmed, f"no graph node rejected a probe on {unconfirmed}: {fz}"
     # the policies that reach the controller's validators and rollout-id check carry the token
     assert not fz["tokened_missing"], (
         f"policies never sent with the run's token: {fz['tokened_missing']} "
