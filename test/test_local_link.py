@@ -269,8 +269,8 @@ def test_a_recording_learner_sees_every_step_of_a_composed_worker(tmp_path):
 def test_an_outside_subscriber_to_state_sees_every_step(tmp_path):
     """A probe drives a hand-started composed worker rollout by rollout, and watches ``state``.
 
-    Once its reader is matched (the first rollout may run before the worker sees it), it gets
-    every state of every rollout, the very numbers of the worker's reports.
+    Once its reader is matched (the first rollout may run, or begin, before the worker sees it),
+    it gets every state of every rollout, the very numbers of the worker's reports.
     """
     import subprocess
 
@@ -323,6 +323,15 @@ def test_an_outside_subscriber_to_state_sees_every_step(tmp_path):
                 pub_policy.publish(_policy_msg(session, rid))
                 time.sleep(0.05)  # the policy first: no resent state 0
                 pub_start.publish(_start_msg(rid))
+                # A publisher sees a reader matched before the reader has matched it back: the
+                # first start may be lost, and goes again until the worker answers (a second copy
+                # is refused as stale).
+                again, end = time.monotonic() + 2.0, time.monotonic() + 60
+                while rid == 1 and not (dones or states) and time.monotonic() < end:
+                    if time.monotonic() > again:
+                        pub_start.publish(_start_msg(rid))
+                        again += 2.0
+                    ex.spin_once(timeout_sec=0.05)
                 spin_until(lambda: len(dones) == rid, f"no report of rollout {rid}")
             # the reports can overtake the states in the probe's executor: take what is left
             end = time.monotonic() + 5
@@ -341,8 +350,10 @@ def test_an_outside_subscriber_to_state_sees_every_step(tmp_path):
     assert first <= 2 and list(seen) == list(range(first, 7))
     for rid, status, _, rows in reports[first - 1 :]:
         got = np.array(seen[rid])
-        assert got[:, 0].tolist() == list(range(250))
-        assert np.array_equal(got[:, 1:], rows[:, :5])  # t, x, v: what the report says
+        # the worker may take the match in mid-rollout: the first rollout seen may lack its start
+        steps = list(range(250 - len(got), 250)) if rid == first else list(range(250))
+        assert got[:, 0].tolist() == steps, rid
+        assert np.array_equal(got[:, 1:], rows[steps, :5])  # t, x, v: what the report says
 
 
 def _policy_msg(session, rid):
