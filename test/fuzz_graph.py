@@ -265,7 +265,7 @@ class Fuzzer:
         from rclpy.context import Context
         from rclpy.executors import SingleThreadedExecutor
 
-        from cpi2_ros.ros.qos import EVENT_QOS, LATCHED_QOS, STEP_QOS, profile
+        from cpi2_ros.ros.qos import EVENT_QOS, LATCHED_QOS
 
         os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
         self.rng = random.Random(seed)
@@ -331,17 +331,23 @@ class Fuzzer:
         self.by_category = Counter()
         self.targeted = Counter()
         self.errors = Counter()
+        self.heard: dict[str, set[str]] = defaultdict(set)  # node -> categories it rejected
+        self._subscribe()
+
+    def _subscribe(self) -> None:
+        from std_msgs.msg import Float64MultiArray, String
+
+        from cpi2_ros.ros.qos import EVENT_QOS, STEP_QOS, profile
+        from msg_helpers.raw import state_decoder
+
         # Deep queues: the fuzzer's own messages arrive here too, and must not push the graph's
         # out. Best effort matches the simulator's offer either way (step_reliability).
         deep, deep_latched = STEP_QOS, profile(200, "reliable", "transient_local")
         # raw, read by the graph's own decoder: this observer must keep up with the lockstep loop
-        from msg_helpers.raw import state_decoder
-
         self._state_decoder = state_decoder()
         self.node.create_subscription(Float64MultiArray, "/state", self._on_state, deep, raw=True)
         self.node.create_subscription(Float64MultiArray, "/policy", self._on_policy, deep_latched)
         # the graph's rejections: proof that its readers take this node's messages (PROBES)
-        self.heard: dict[str, set[str]] = defaultdict(set)  # node -> categories it rejected
         self.node.create_subscription(String, "/diagnostics", self._on_diagnostics, EVENT_QOS)
 
     # ------------------------------------------------------------ observation

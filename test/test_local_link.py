@@ -269,8 +269,7 @@ def test_a_recording_learner_sees_every_step_of_a_composed_worker(tmp_path):
 def test_an_outside_subscriber_to_state_sees_every_step(tmp_path):
     """A probe drives a hand-started composed worker rollout by rollout, and watches ``state``.
 
-    Once its reader is matched (the first rollout may run, or begin, before the worker sees it),
-    it gets every state of every rollout, the very numbers of the worker's reports.
+    Once matched (the first rollout may begin unseen), it sees every state: the reports' numbers.
     """
     import subprocess
 
@@ -323,15 +322,8 @@ def test_an_outside_subscriber_to_state_sees_every_step(tmp_path):
                 pub_policy.publish(_policy_msg(session, rid))
                 time.sleep(0.05)  # the policy first: no resent state 0
                 pub_start.publish(_start_msg(rid))
-                # A publisher sees a reader matched before the reader has matched it back: the
-                # first start may be lost, and goes again until the worker answers (a second copy
-                # is refused as stale).
-                again, end = time.monotonic() + 2.0, time.monotonic() + 60
-                while rid == 1 and not (dones or states) and time.monotonic() < end:
-                    if time.monotonic() > again:
-                        pub_start.publish(_start_msg(rid))
-                        again += 2.0
-                    ex.spin_once(timeout_sec=0.05)
+                if rid == 1:
+                    _until_answered(ex, lambda: pub_start.publish(_start_msg(1)), states, dones)
                 spin_until(lambda: len(dones) == rid, f"no report of rollout {rid}")
             # the reports can overtake the states in the probe's executor: take what is left
             end = time.monotonic() + 5
@@ -354,6 +346,20 @@ def test_an_outside_subscriber_to_state_sees_every_step(tmp_path):
         steps = list(range(250 - len(got), 250)) if rid == first else list(range(250))
         assert got[:, 0].tolist() == steps, rid
         assert np.array_equal(got[:, 1:], rows[steps, :5])  # t, x, v: what the report says
+
+
+def _until_answered(ex, send, states: list, dones: list) -> None:
+    """Send again every 2 s (for 60 s at most) until a state or a report comes.
+
+    A publisher sees a reader matched before the reader has matched it back: the first start
+    may be lost (a second copy of one that came is refused as stale).
+    """
+    again, end = time.monotonic() + 2.0, time.monotonic() + 60
+    while not (dones or states) and time.monotonic() < end:
+        if time.monotonic() > again:
+            send()
+            again += 2.0
+        ex.spin_once(timeout_sec=0.05)
 
 
 def _policy_msg(session, rid):
