@@ -28,39 +28,52 @@ def run_rollout(sim, ctl, send, n):
     return np.array(final), np.array(rows).reshape(n, -1)
 
 
-def learn_without_dds(settings, algorithm, seed, workers):
-    """Drive the learner's and the workers' machines as the nodes do; return the session."""
+def learn_without_dds(settings, algorithm, seed, workers, schedules=True):
+    """Drive the learner's and the workers' machines as the nodes do; return the session.
+
+    ``schedules=False``: the jobs carry the core's rollouts (``EpochBook.expect``) and the
+    reports are checked against them, as the learner node does with a rollout queue.
+    """
     session = Session(settings, algorithm, [seed])
     N = session.policy.basis.n_steps
     dt_ns = int(round(settings["plant"]["dt"] * NS))
     verifier = ReportVerifier(
         session.policy, session.plant, session.x0, session.v0, N, dt_ns, Bounds().max_acceleration
     )
-    book = EpochBook(session)
+    book = EpochBook(session, schedules)
     sched = RolloutScheduler(workers, N, dt_ns, 10.0, pipeline=False)
     pairs = [machines(settings) for _ in range(workers)]
-    sched.add(book.next_jobs(verifier))
-    now, checked = 0.0, 0
+
+    def hand_out(jobs):
+        book.expect(jobs, verifier)
+        sched.add(jobs)
+
+    hand_out(book.next_jobs(verifier))
+    now, checked, costs = 0.0, 0, []
     while not (session.done() and book.all_finalized() and sched.idle()):
         sends = sched.dispatch(now, lambda i: True)
         assert sends, "nothing to run before the session is done"
         for send in sends:
             sim, ctl = pairs[send.worker]
-            assert ctl.policy(*policy_record(session, send.job.theta, send.rollout_id)) == []
+            job = send.job
+            assert (job.core is not None) == (not schedules and verifier.rerun)
+            assert ctl.policy(*policy_record(session, job.theta, send.rollout_id)) == []
             final, rows = run_rollout(sim, ctl, send, N)
-            (verdict,) = verifier.check([rows], [final], [send.job.schedules])
+            (verdict,) = verifier.check(
+                [rows], [final], [job.schedules], job.theta[None], [job.core]
+            )
             assert verdict.ok, verdict.error
             checked += 1
             values = session.feedback(verdict.trajectory)[0]
             now += 0.01
             sched.raise_floor(int(verdict.stamps[-1]) + 2 * dt_ns)
-            sched.finished(send.job, 0.01, now)
-            evaluation = book.take(send.job, values, verdict.trajectory, verifier)
+            sched.finished(job, 0.01, now)
+            evaluation = book.take(job, values, verdict.trajectory, verifier)
             if evaluation is not None:
-                sched.add([*book.next_jobs(verifier), evaluation])
-            for _ep in book.finalizable():
-                pass
-    return session, checked
+                hand_out([*book.next_jobs(verifier), evaluation])
+            for ep in book.finalizable():
+                costs.append(ep.costs)
+    return session, checked, costs
 
 
 @pytest.mark.parametrize(
@@ -78,7 +91,7 @@ def test_learning_through_the_machines_equals_the_core(workers, algorithm, confi
     rollouts, seed = 20, 3
     overrides = {"experiment": {"seeds": 1, "seed_offset": seed, "rollouts": rollouts}}
     settings = load_settings("via-points", config, overrides)
-    session, checked = learn_without_dds(settings, algorithm, seed, workers)
+    session, checked, _ = learn_without_dds(settings, algorithm, seed, workers)
     ref = Session(settings, algorithm, [seed]).run_all().result()
     got = session.result()
     assert checked == rollouts + len(ref["eval_rollouts"])  # every rollout and evaluation
@@ -86,3 +99,27 @@ def test_learning_through_the_machines_equals_the_core(workers, algorithm, confi
     assert np.array_equal(got["noiseless_cost"], ref["noiseless_cost"])
     assert np.array_equal(got["final_errors"], ref["final_errors"])
     assert n_dof(settings) == (3 if config else 2)
+
+
+@pytest.mark.parametrize("algorithm", ["cpi2", "power"])
+def test_learning_against_the_core_rollouts_equals_the_core(algorithm):
+    """With the core's rollouts handed out per epoch, the results and costs are the core's."""
+    rollouts, seed = 20, 5
+    overrides = {"experiment": {"seeds": 1, "seed_offset": seed, "rollouts": rollouts}}
+    settings = load_settings("via-points", None, overrides)
+    session, checked, costs = learn_without_dds(settings, algorithm, seed, 2, schedules=False)
+    ref_session = Session(settings, algorithm, [seed])
+    ref = ref_session.run_all().result()
+    got = session.result()
+    assert checked == rollouts + len(ref["eval_rollouts"])
+    assert np.array_equal(got["noiseless_cost"], ref["noiseless_cost"])
+    assert np.array_equal(got["final_errors"], ref["final_errors"])
+    assert got["final_mean"] == ref["final_mean"]
+    # each epoch's rollout costs: the task's total cost of each rollout, run on its own
+    replay = Session(settings, algorithm, [seed])
+    for epoch_costs in costs:
+        thetas = replay.learner.ask()[0]
+        trajs = [replay.run(th[None]) for th in thetas]
+        assert epoch_costs == [float(replay.task.total_cost(t)[0]) for t in trajs]
+        replay.learner.tell(np.array([replay.feedback(t)[0] for t in trajs])[None])
+    assert len(costs) == len(ref["eval_rollouts"])

@@ -22,6 +22,8 @@ from .tasks import Task, make_task
 
 # how long the final reference and stiffness are held to see where the motion comes to rest [s]
 SETTLE_S = 1.0
+# rollouts whose feedback Session.feedback_ahead keeps at most: a few epochs' worth
+FEEDBACK_KEPT = 256
 
 
 @dataclass
@@ -111,6 +113,7 @@ class Session:
         self.mean_history: list[np.ndarray] = []  # (S, D) after each update, for the figures
         self.budget = int(settings["experiment"]["rollouts"])
         self._buffers: dict[str, Trajectory] = {}  # see run(reuse=...)
+        self._known_feedback: dict[int, tuple[Trajectory, np.ndarray]] = {}  # feedback_ahead
 
     def run(self, thetas: np.ndarray, reuse: str | None = None) -> Trajectory:
         """Execute parameters of shape (..., dim) in-process.
@@ -128,12 +131,33 @@ class Session:
         return traj
 
     def feedback(self, traj: Trajectory) -> np.ndarray:
-        """Per-step costs or rewards, whichever the learner asks for, shape (B, N)."""
+        """Per-step costs or rewards, whichever the learner asks for, shape (B, N).
+
+        A rollout of a batch given to :meth:`feedback_ahead` gets its row of that batch's.
+        """
+        known = self._known_feedback.pop(id(traj), None)
+        if known is not None and known[0] is traj:
+            return known[1]
         return (
             self.task.step_costs(traj)
             if self.learner.objective == "cost"
             else self.task.step_rewards(traj)
         )
+
+    def feedback_ahead(self, batch: Trajectory, rollouts: Sequence[Trajectory]) -> np.ndarray:
+        """Return :meth:`feedback` of ``batch`` (B, N); ``feedback(rollouts[b])`` gives row b.
+
+        ``rollouts[b]`` is ``batch[b : b + 1]``: the figures are per rollout, so its row is the
+        same numbers as its own, computed once for a whole epoch.  The latest
+        ``FEEDBACK_KEPT`` rollouts are remembered (each until its feedback is asked for).
+        """
+        values = self.feedback(batch)
+        known = self._known_feedback
+        for b, traj in enumerate(rollouts):
+            known[id(traj)] = (traj, values[b : b + 1])  # traj kept: its id stays its own
+        while len(known) > FEEDBACK_KEPT:
+            del known[next(iter(known))]
+        return values
 
     def done(self) -> bool:
         return self.learner.rollouts_used + self.learner.batch_size() > self.budget

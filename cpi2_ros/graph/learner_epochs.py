@@ -14,6 +14,7 @@ from typing import Iterator
 import numpy as np
 
 from ..core.engine import Trajectory
+from ..core.experiment import FEEDBACK_KEPT
 from ..core.tasks import Task
 from .recorder import epoch_files
 from .scheduler import Job
@@ -29,6 +30,12 @@ class Epoch:
     costs: list = field(default_factory=list)
     snapshot: dict | None = None  # learner state right after this epoch's tell()
     eval_traj: Trajectory | None = None
+    eval_values: np.ndarray | None = None  # its feedback (Session.feedback)
+    missing: int = -1  # rollouts not in yet (n until the first comes)
+
+    def __post_init__(self):
+        if self.missing < 0:
+            self.missing = self.n
 
 
 class EpochBook:
@@ -40,6 +47,7 @@ class EpochBook:
         self.epochs: dict[int, Epoch] = {}
         self.next_epoch = 0
         self.next_finalize = 0
+        self._core_costs: dict[int, tuple[Trajectory, float]] = {}  # see expect
 
     def next_jobs(self, verifier) -> list[Job]:
         """Ask for the next epoch's rollouts if the learner was told the last one; else [].
@@ -65,24 +73,39 @@ class EpochBook:
         """Give the jobs without one their core rollout (``job.core``), in one kernel call.
 
         Only when the book gives no schedules: a report is then checked against its job's
-        parameters, and one equal to ``job.core`` needs no other work.
+        parameters, and one equal to ``job.core`` needs no other work.  The rollouts' feedback
+        (:meth:`Session.feedback_ahead`) and costs are computed for the batch at once too.
         """
         jobs = [job for job in jobs if job.core is None]
         if self.schedules or not jobs:
             return
-        cores = verifier.expect(np.array([job.theta for job in jobs]))
-        for job, core in zip(jobs, cores or ()):
+        found = verifier.expect_batch(np.array([job.theta for job in jobs]))
+        if found is None:
+            return
+        batch, cores = found
+        s = self.session
+        values = s.feedback_ahead(batch, [core.trajectory for core in cores])
+        costs = values.sum(axis=-1) if self._costs_are_sums() else s.task.total_cost(batch)
+        for job, core, cost in zip(jobs, cores, costs.tolist()):
             job.core = core
+            self._core_costs[id(core.trajectory)] = (core.trajectory, cost)
+        while len(self._core_costs) > FEEDBACK_KEPT:
+            del self._core_costs[next(iter(self._core_costs))]
 
     def take(self, job: Job, values: np.ndarray, traj: Trajectory, verifier) -> Job | None:
-        """Record an accepted rollout; return the evaluation job if it completed its epoch."""
+        """Record an accepted rollout; return the evaluation job if it completed its epoch.
+
+        ``values`` are ``Session.feedback(traj)[0]``.
+        """
         ep = self.epochs[job.epoch]
         if job.index < 0:
-            ep.eval_traj = traj
+            ep.eval_traj, ep.eval_values = traj, values
             return None
+        if ep.values[job.index] is None:
+            ep.missing -= 1
         ep.values[job.index] = values
         ep.costs[job.index] = self.rollout_cost(values, traj)
-        if any(v is None for v in ep.values):
+        if ep.missing:
             return None
         learner = self.session.learner
         learner.tell(np.array(ep.values)[None])
@@ -93,16 +116,24 @@ class EpochBook:
             evaluation.schedules = verifier.schedules(mean[None])
         return evaluation
 
+    def _costs_are_sums(self) -> bool:
+        """Whether a rollout's cost is the sum of its feedback (a learner told per-step costs)."""
+        s = self.session
+        return s.learner.objective == "cost" and type(s.task).total_cost is Task.total_cost
+
     def rollout_cost(self, values: np.ndarray, traj: Trajectory) -> float:
         r"""Return the rollout's cost :math:`\sum_t r_t` (``Task.total_cost``).
 
         A learner told per-step costs was given them as ``values`` (``Session.feedback``): their
-        sum is the same number, without computing them again.
+        sum is the same number, without computing them again.  A core rollout of :meth:`expect`
+        has its cost already.
         """
-        s = self.session
-        if s.learner.objective == "cost" and type(s.task).total_cost is Task.total_cost:
+        known = self._core_costs.pop(id(traj), None)
+        if known is not None and known[0] is traj:
+            return known[1]
+        if self._costs_are_sums():
             return float(np.asarray(values, float)[None].sum(axis=-1)[0])
-        return float(s.task.total_cost(traj)[0])
+        return float(self.session.task.total_cost(traj)[0])
 
     def finalizable(self) -> Iterator[Epoch]:
         """Yield, in order, the epochs whose evaluation is in, each once, with it added."""
@@ -112,7 +143,9 @@ class EpochBook:
         ):
             ep = self.epochs.pop(self.next_finalize)
             s = self.session
-            s.evaluations.add(ep.snapshot["rollouts_used"], s.task, ep.eval_traj)
+            sums = ep.eval_values is not None and self._costs_are_sums()
+            costs = np.asarray(ep.eval_values, float)[None] if sums else None
+            s.evaluations.add(ep.snapshot["rollouts_used"], s.task, ep.eval_traj, costs)
             s.mean_history.append(np.array(ep.snapshot["mean"]))
             self.next_finalize += 1
             yield ep

@@ -120,6 +120,7 @@ class ReportVerifier:
         self.n_steps, self.dt_ns = int(n_steps), int(dt_ns)
         self.max_acceleration, self.tolerance = float(max_acceleration), float(tolerance)
         self.rerun = numba_available()  # the core's rollout is cheap to compare against
+        self._row_shape = (self.n_steps, 1 + 3 * self.D)  # a report's rows
 
     def warm_up(self) -> None:
         """Load the kernels of the core's rollout now, not while the first report waits."""
@@ -135,6 +136,11 @@ class ReportVerifier:
 
         None without the compiled kernel (the checks then take the deviations).
         """
+        found = self.expect_batch(thetas)
+        return None if found is None else found[1]
+
+    def expect_batch(self, thetas: np.ndarray) -> tuple[Trajectory, list[CoreRollout]] | None:
+        """:meth:`expect`, with the rollouts as one batch too (for per-epoch figures of them)."""
         if not self.rerun:
             return None
         core, N = self.rollouts(np.asarray(thetas, float)), self.n_steps
@@ -145,7 +151,7 @@ class ReportVerifier:
             & np.isfinite(final).all(axis=1)
             & (np.abs(core.a) <= self.max_acceleration).all(axis=(1, 2))
         )
-        return [
+        return core, [
             CoreRollout(body[b], final[b], core[b : b + 1], ok)
             for b, ok in enumerate(admissible.tolist())
         ]
@@ -157,19 +163,32 @@ class ReportVerifier:
         the layout checks hold for them); None leaves the report to :meth:`check`.
         """
         rows, final = np.asarray(rows), np.asarray(final)
-        if not core.admissible or rows.shape != (self.n_steps, 1 + core.body.shape[1]):
+        if not core.admissible or rows.shape != self._row_shape:
             return None
         if final.shape != core.final.shape or not (final == core.final).all():
             return None
         if not (rows[:, 1:] == core.body).all():
             return None
         t = rows[:, 0]
-        if not (np.isfinite(t).all() and 0.0 <= t[0] and t[-1] < TIME_LIMIT_S):
+        if not np.isfinite(t).all():
             return None
+        ok, _, stamps = self._times(t)
+        return Verdict(core.trajectory, stamps) if ok else None
+
+    def _times(self, t: np.ndarray) -> tuple:
+        """Check the finite sim times ``t`` (..., N) [s] of reports.
+
+        Returns per report (over the leading axes; scalars for one report) whether its stamps
+        are well spaced (first and last time in range, every stamp ``dt_ns`` after the one
+        before), whether its times are in range, and its stamps [ns] (..., N) (0 for times out
+        of range: they may not fit an int64).
+        """
+        in_range = (t[..., 0][()] >= 0.0) & (t[..., -1][()] < TIME_LIMIT_S)
+        if not (in_range.all() if in_range.ndim else in_range):  # a scalar's all() is slow
+            t = np.where(in_range[..., None], t, 0.0)
         stamps = np.rint(t * NS).astype(np.int64)
-        if not (stamps[1:] - stamps[:-1] == self.dt_ns).all():
-            return None
-        return Verdict(core.trajectory, stamps)
+        ok = in_range & (stamps[..., 1:] - stamps[..., :-1] == self.dt_ns).all(axis=-1)
+        return ok, in_range, stamps
 
     def schedules(self, thetas: np.ndarray) -> Schedules:
         r"""Return :math:`K_t, x_{t,d}, \dot x_{t,d}` of parameters (B, dim), a whole epoch.
@@ -294,12 +313,9 @@ class ReportVerifier:
         """Return which of B well-sized reports pass :meth:`check_layout`, and their stamps."""
         D = self.D
         finite = np.isfinite(R).all(axis=(1, 2)) & np.isfinite(F).all(axis=1)
-        t = np.where(finite[:, None], R[:, :, 0], 0.0)
-        in_range = (t[:, 0] >= 0.0) & (t[:, -1] < TIME_LIMIT_S)
-        stamps = np.rint(np.where(in_range[:, None], t, 0.0) * NS).astype(np.int64)
-        spaced = (stamps[:, 1:] - stamps[:, :-1] == self.dt_ns).all(axis=1)
+        timed, _, stamps = self._times(np.where(finite[:, None], R[:, :, 0], 0.0))
         bounded = (np.abs(R[:, :, 1 + 2 * D :]) <= self.max_acceleration).all(axis=(1, 2))
-        return finite & in_range & spaced & bounded, stamps
+        return finite & timed & bounded, stamps
 
     def check_layout(self, rows: np.ndarray, final: np.ndarray) -> Verdict:
         """Check what one report must hold whatever the policy: size, finite values, times, bounds.
@@ -314,10 +330,10 @@ class ReportVerifier:
             return _refused(f"rollout/done reports a final state of {final.size} values")
         if not (np.all(np.isfinite(rows)) and np.all(np.isfinite(final))):
             return _refused("non-finite values in rollout/done")
-        if not (0.0 <= rows[0, 0] and rows[-1, 0] < TIME_LIMIT_S):
+        timed, in_range, stamps = self._times(rows[:, 0])
+        if not in_range:
             return _refused(f"rollout/done sim times {rows[0, 0]} .. {rows[-1, 0]} s out of range")
-        stamps = np.rint(rows[:, 0] * NS).astype(np.int64)
-        if np.any(np.diff(stamps) != self.dt_ns):
+        if not timed:
             return _refused(f"rollout/done sim times are not {self.dt_ns} ns apart")
         if np.any(np.abs(rows[:, 1 + 2 * D :]) > self.max_acceleration):
             return _refused("rollout/done reports commands beyond max_acceleration")
