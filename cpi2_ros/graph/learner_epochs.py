@@ -88,7 +88,8 @@ class EpochBook:
         costs = values.sum(axis=-1) if self._costs_are_sums() else s.task.total_cost(batch)
         for job, core, cost in zip(jobs, cores, costs.tolist()):
             job.core = core
-            self._core_costs[id(core.trajectory)] = (core.trajectory, cost)
+            if job.index >= 0:  # an evaluation's cost is the Evaluations'
+                self._core_costs[id(core.trajectory)] = (core.trajectory, cost)
         while len(self._core_costs) > FEEDBACK_KEPT:
             del self._core_costs[next(iter(self._core_costs))]
 
