@@ -74,7 +74,8 @@ class EpochBook:
 
         Only when the book gives no schedules: a report is then checked against its job's
         parameters, and one equal to ``job.core`` needs no other work.  The rollouts' feedback
-        (:meth:`Session.feedback_ahead`) and costs are computed for the batch at once too.
+        (:meth:`Session.feedback_ahead`), and the costs that are its sums, are computed for the
+        batch at once too.
         """
         jobs = [job for job in jobs if job.core is None]
         if self.schedules or not jobs:
@@ -85,10 +86,10 @@ class EpochBook:
         batch, cores = found
         s = self.session
         values = s.feedback_ahead(batch, [core.trajectory for core in cores])
-        costs = values.sum(axis=-1) if self._costs_are_sums() else s.task.total_cost(batch)
-        for job, core, cost in zip(jobs, cores, costs.tolist()):
+        sums = self._costs_are_sums()  # else the cost is the task's, of exploration rollouts only
+        for job, core, cost in zip(jobs, cores, values.sum(axis=-1).tolist()):
             job.core = core
-            if job.index >= 0:  # an evaluation's cost is the Evaluations'
+            if sums and job.index >= 0:  # an evaluation's cost is the Evaluations'
                 self._core_costs[id(core.trajectory)] = (core.trajectory, cost)
         while len(self._core_costs) > FEEDBACK_KEPT:
             del self._core_costs[next(iter(self._core_costs))]
