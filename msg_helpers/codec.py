@@ -339,6 +339,17 @@ class RecordEncoder:
     def encode(self, kind: str, fields: dict) -> bytes:
         """Return ``serialize_message(pack_record(kind, fields))``, cheaply for a known layout."""
         arrays = [np.asarray(v, dtype=np.float64) for v in fields.values()]
+        prefix = self.prefix(kind, fields, arrays)
+        values = np.concatenate([a.reshape(-1) for a in arrays]) if arrays else np.empty(0)
+        return prefix + values.astype('<f8', copy=False).tobytes()
+
+    def prefix(self, kind: str, fields: dict, arrays: list | None = None) -> bytes:
+        """Return the constant bytes of the layout of ``fields``: a record is them + its numbers.
+
+        The numbers are the fields' float64 values (little-endian), in order.
+        """
+        if arrays is None:
+            arrays = [np.asarray(v, dtype=np.float64) for v in fields.values()]
         key = (kind, tuple(fields), tuple(a.shape for a in arrays))
         if key != self._key:
             msg = pack_record(kind, fields)  # checks the kind, the names and the size
@@ -346,8 +357,7 @@ class RecordEncoder:
                 key,
                 FixedLayout(msg, len(msg.data), False, None)._write_const[0],
             )
-        values = np.concatenate([a.reshape(-1) for a in arrays]) if arrays else np.empty(0)
-        return self._prefix + values.astype('<f8', copy=False).tobytes()
+        return self._prefix
 
 
 class DoneDecoder:

@@ -1,8 +1,8 @@
 """The learner's per-rollout shortcuts give what the longer way gives, bit for bit.
 
 No node and no DDS: the policy record and start of a rollout (``rollout_messages``, the
-structure's arrays made once per run), and a rollout's cost taken from the per-step costs the
-learner was told (``EpochBook.rollout_cost``).
+records of a batch of jobs made at once and completed with each attempt's rollout id), and a
+rollout's cost taken from the per-step costs the learner was told (``EpochBook.rollout_cost``).
 """
 
 from types import SimpleNamespace
@@ -17,7 +17,7 @@ from cpi2_ros.core.settings import load_settings
 from cpi2_ros.graph.learner_epochs import EpochBook
 from cpi2_ros.graph.rollout_guard import policy_check, start_record
 from cpi2_ros.graph.scheduler import Job
-from cpi2_ros.ros.learner_files import rollout_messages
+from cpi2_ros.ros.learner_files import prepare_records, rollout_messages
 from msg_helpers import RecordDecoder, RecordEncoder, start_decoder
 from msg_helpers.codec import encode, pack_record
 
@@ -35,13 +35,23 @@ def test_rollout_messages_are_the_policy_fields_record(algorithm):
         _start_enc=start_decoder(),
     )
     dec = RecordDecoder()
-    for k, theta in enumerate(s.learner.ask()[0]):
+    thetas = s.learner.ask()[0]
+    jobs = [Job(0, k, theta) for k, theta in enumerate(thetas)]
+    prepare_records(node, jobs[1:])  # one batch; the first job's record is made when sent
+    for k, theta in enumerate(thetas):
         rid = 40 + k
-        send = SimpleNamespace(job=Job(0, k, theta), rollout_id=rid, t_floor=7 * k, queued=k % 2)
+        send = SimpleNamespace(job=jobs[k], rollout_id=rid, t_floor=7 * k, queued=k % 2)
         policy, start = rollout_messages(node, send)
         want = policy_fields(s.policy, theta, rid)
         want["token"] = np.array([float(TOKEN)])
         want["check"] = np.array([policy_check(TOKEN, want, s.policy.kind)])
+        assert policy == RecordEncoder().encode(s.policy.kind, want)
+        again = SimpleNamespace(job=jobs[k], rollout_id=rid + 1000, t_floor=0, queued=0)
+        rerun = policy_fields(s.policy, theta, rid + 1000)  # a re-run: the same job, a new id
+        rerun["token"] = want["token"]
+        rerun["check"] = np.array([policy_check(TOKEN, rerun, s.policy.kind)])
+        assert rerun["check"] != want["check"]
+        assert rollout_messages(node, again)[0] == RecordEncoder().encode(s.policy.kind, rerun)
         kind, got = dec.decode(policy)
         assert kind == s.policy.kind and list(got) == list(want)
         assert all(got[n].tobytes() == want[n].tobytes() for n in want)

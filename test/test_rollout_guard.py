@@ -6,8 +6,12 @@ Check values, the simulator's start gate, the stall timeout.
 import numpy as np
 import pytest
 
+from cpi2_ros.core.experiment import Session
+from cpi2_ros.core.policies import policy_fields, structure_fields
+from cpi2_ros.core.settings import load_settings
 from cpi2_ros.graph.rollout_guard import (
     START_FIELDS,
+    PolicyRecords,
     StallTimeout,
     StartGate,
     policy_check,
@@ -76,6 +80,33 @@ def test_policy_check_covers_names_shapes_values_and_token():
     assert not policy_check_holds(5, changed, "cdmp")
     assert not policy_check_holds(5, {**good, "mu": good["mu"].reshape(2, 3)}, "cdmp")
     assert not policy_check_holds(5, {**good, "mu2": good.pop("mu")}, "cdmp")
+
+
+@pytest.mark.parametrize(
+    "preset,algorithm", [("via-points", "cpi2"), ("via-points", "pi2"), ("coupling", "cpi2")]
+)
+def test_policy_records_of_a_batch_are_those_of_each_row(preset, algorithm):
+    s = Session(load_settings(preset), algorithm, [4])
+    records = PolicyRecords(s.policy, 77, structure_fields(s.policy))
+    thetas = s.learner.ask()[0].copy()
+    thetas[1, -1] = -0.0  # the bytes of each number, not its value
+    thetas[2] = np.nextafter(thetas[2], np.inf)
+    prepared = records.prepare(thetas) + records.prepare(thetas[:1])
+    assert records.prepare(thetas[:0]) == []
+    checks, rids = set(), [2**40 if k == 3 else 5 + k for k in range(len(prepared))]
+    assert len(prepared) == len(thetas) + 1
+    for theta, one, rid in zip([*thetas, thetas[0]], prepared, rids):
+        want = policy_fields(s.policy, theta, rid)
+        want["token"] = np.array([77.0])
+        want["check"] = np.array([policy_check(77, want, s.policy.kind)])
+        assert (
+            records.finish(one, rid)
+            == np.concatenate([a.ravel() for a in want.values()]).astype("<f8").tobytes()
+        )
+        assert list(records.fields) == list(want)
+        assert all(records.fields[k].shape == want[k].shape for k in want)
+        checks.add(float(want["check"][0]))
+    assert len(checks) == len(prepared)
 
 
 def test_stall_timeout_follows_the_median_within_its_bounds():

@@ -37,6 +37,7 @@ from ..core.validation import Bounds, ValidationError, validate_policy
 
 START_FIELDS = 6  # rollout_id, n_steps, t_floor_ns, token, queue, check
 _START = struct.Struct("<5Q")
+_F8 = struct.Struct("<d")
 POLICY_CHECK_BITS = 48  # an integer below 2**53 is exact in a float64
 
 
@@ -44,10 +45,21 @@ def _key(token: int) -> bytes:
     return int(token).to_bytes(8, "little")
 
 
+@lru_cache(maxsize=256)
+def _field_header(name: str, shape: tuple) -> bytes:
+    return f"\0{name}:{shape}\0".encode()
+
+
+@lru_cache(maxsize=64)
+def _keyed(token: int):
+    return hashlib.blake2b(digest_size=8, key=_key(token))
+
+
 def start_check(token: int, rollout_id: int, n_steps: int, t_floor_ns: int, queue: int) -> int:
     """Return the check value of a start's five fields (``token`` is the key and a field)."""
-    data = _START.pack(rollout_id, n_steps, t_floor_ns, token, queue)
-    return int.from_bytes(hashlib.blake2b(data, digest_size=8, key=_key(token)).digest(), "little")
+    h = _keyed(int(token)).copy()
+    h.update(_START.pack(rollout_id, n_steps, t_floor_ns, token, queue))
+    return int.from_bytes(h.digest(), "little")
 
 
 def start_record(
@@ -62,16 +74,6 @@ def start_record(
         queue,
         start_check(token, rollout_id, n_steps, t_floor_ns, queue),
     )
-
-
-@lru_cache(maxsize=256)
-def _field_header(name: str, shape: tuple) -> bytes:
-    return f"\0{name}:{shape}\0".encode()
-
-
-@lru_cache(maxsize=64)
-def _keyed(token: int):
-    return hashlib.blake2b(digest_size=8, key=_key(token))
 
 
 def policy_check(token: int, fields: Mapping[str, np.ndarray], kind: str = "") -> float:
@@ -99,6 +101,94 @@ def policy_check_holds(token: int, fields: Mapping[str, np.ndarray], kind: str =
         and np.shape(got) == (1,)
         and float(got[0]) == policy_check(token, fields, kind)
     )
+
+
+class PolicyRecords:
+    r"""The numbers of a run's policy records, made for a batch of parameter rows at once.
+
+    A record's fields are ``rollout_id``, the policy's structure (``structure_fields``), the
+    parts of :math:`\theta` (``Policy.split``), ``token`` and ``check``.  Only the rollout id
+    and so the check are unknown until a job is handed out: :meth:`prepare` splits the rows in
+    one call and lays out, per row, the record's other numbers and the check's input either
+    side of the id; :meth:`finish` puts the id in.  The numbers and the check are those of
+    ``policy_fields`` and :func:`policy_check`, bit for bit.
+
+    Parameters
+    ----------
+    policy : Policy
+        The run's policy (its ``kind``, ``split`` and ``structure``).
+    token : int
+        The run's token (a field, and the check's key).
+    structure : dict of str to ndarray
+        The structure's fields, in record order.
+    """
+
+    def __init__(self, policy, token: int, structure: Mapping[str, np.ndarray]):
+        self.policy, self.token, self.structure = policy, int(token), dict(structure)
+        self.kind = policy.kind
+        self.fields: dict[str, np.ndarray] | None = None  # a record's, for its layout
+
+    def _layout(self, parts: Mapping[str, np.ndarray]) -> None:
+        """Lay out the record of ``parts`` (one row's) and the input of its check."""
+        fields = {"rollout_id": np.zeros(1), **self.structure}
+        fields.update((k, np.asarray(v, "<f8")) for k, v in parts.items())
+        fields.update(token=np.array([float(self.token)]), check=np.zeros(1))
+        self.fields, offsets, lo = fields, {}, 0
+        for name, a in fields.items():
+            offsets[name], lo = (lo, a.size), lo + a.size
+        self.n_values, self._offsets = lo, offsets
+        self._row = np.concatenate([np.asarray(a, "<f8").ravel() for a in fields.values()])
+        mac, self._mac_columns, pos = [self.kind.encode()], [], len(self.kind.encode())
+        for name in sorted(fields):
+            if name == "check":
+                continue
+            a, (off, n) = fields[name], offsets[name]
+            head = _field_header(name, a.shape)
+            pos += len(head)
+            mac += (head, a.astype("<f8").tobytes())
+            if name in parts:  # the others are the same in every record
+                self._mac_columns.append((pos, 8 * off, 8 * n))
+            if name == "rollout_id":
+                self._rid_at = pos
+            pos += 8 * n
+        self._mac = np.frombuffer(b"".join(mac), np.uint8)
+
+    def prepare(self, thetas: np.ndarray) -> list[tuple[bytes, bytes, bytes]]:
+        """Return, per row of ``thetas``, what :meth:`finish` completes with a rollout id."""
+        thetas = np.asarray(thetas, float)
+        if not len(thetas):
+            return []
+        parts = self.policy.split(thetas)  # indexing and copies: each row as split alone gives
+        known = self.fields or {}
+        if any(k not in known or known[k].shape != v.shape[1:] for k, v in parts.items()):
+            self._layout({k: v[0] for k, v in parts.items()})
+        n = len(thetas)
+        values = np.empty((n, len(self._row)), "<f8")
+        values[:] = self._row
+        for name, v in parts.items():
+            lo, size = self._offsets[name]
+            values[:, lo : lo + size] = v.reshape(n, size)
+        raw = values.view(np.uint8)
+        mac = np.empty((n, len(self._mac)), np.uint8)
+        mac[:] = self._mac
+        for pos, lo, size in self._mac_columns:
+            mac[:, pos : pos + size] = raw[:, lo : lo + size]
+        at = self._rid_at
+        return [
+            (m[:at].tobytes(), m[at + 8 :].tobytes(), v[1:-1].tobytes())
+            for m, v in zip(mac, values)
+        ]
+
+    def finish(self, prepared: tuple[bytes, bytes, bytes], rollout_id: int) -> bytes:
+        """Return the record's numbers (float64 bytes, in field order) for ``rollout_id``."""
+        head, tail, middle = prepared
+        rid = _F8.pack(float(rollout_id))
+        h = _keyed(self.token).copy()
+        h.update(head)
+        h.update(rid)
+        h.update(tail)
+        check = float(int.from_bytes(h.digest(), "little") >> (64 - POLICY_CHECK_BITS))
+        return rid + middle + _F8.pack(check)
 
 
 def admit_policy(

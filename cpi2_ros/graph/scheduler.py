@@ -43,6 +43,7 @@ class Job:
     reach: int = 0  # sim time [ns] the attempt cannot pass
     schedules: Any = None  # the policy's references, for the caller's checks
     core: Any = None  # the core's rollout of theta (ReportVerifier.expect), for the checks
+    record: Any = None  # the caller's, kept across attempts (the policy record but its id)
     data: dict = field(default_factory=dict)
 
 

@@ -14,7 +14,7 @@ from msg_helpers.codec import RecordEncoder
 from ..core.policies import policy_fields, structure_fields
 from ..graph import protocol as P
 from ..graph.recorder import RunFolderError, restore_history, rollout_block, rollout_records
-from ..graph.rollout_guard import policy_check, start_record
+from ..graph.rollout_guard import PolicyRecords, start_record
 from ..graph.run_files import RESULTS, atomic_write_json
 from ..graph.verifier import ReportVerifier
 from .params import StartupError
@@ -102,17 +102,39 @@ def make_verifier(node) -> ReportVerifier:
     return verifier
 
 
+def prepare_records(node, jobs) -> None:
+    """Give the jobs without one their policy record but its rollout id (``job.record``).
+
+    One batch: an epoch's rollouts (and its evaluation) are known before the first is handed
+    out, and a re-run keeps its job's record.
+    """
+    jobs = [job for job in jobs if job.record is None]
+    if not jobs:
+        return
+    if getattr(node, "_records", None) is None:
+        policy = node.session.policy
+        node._records = PolicyRecords(policy, node.p.run_token, structure_fields(policy))
+    for job, record in zip(jobs, node._records.prepare(np.array([j.theta for j in jobs]))):
+        job.record = record
+
+
 def rollout_messages(node, send) -> tuple[bytes, bytes]:
     """Serialize the policy record and start event of a scheduler ``Send``, with their checks."""
-    policy, token = node.session.policy, node.p.run_token
-    if getattr(node, "_structure_fields", None) is None:  # the same in every rollout's record
-        node._structure_fields = structure_fields(policy)
-        node._token_field = np.array([float(token)])
-    fields = policy_fields(policy, send.job.theta, send.rollout_id, node._structure_fields)
-    fields["token"] = node._token_field
-    fields["check"] = np.array([policy_check(token, fields, policy.kind)])
-    start = start_record(token, send.rollout_id, node.n_steps, send.t_floor, int(send.queued))
-    return node._policy_enc.encode(policy.kind, fields), node._start_enc.pack(*start)
+    job, records = send.job, getattr(node, "_records", None)
+    if job.record is None:
+        prepare_records(node, [job])
+        records = node._records
+    numbers = records.finish(job.record, send.rollout_id)
+    if getattr(node, "_prefix_of", None) is not records.fields:  # a layout's, once
+        node._prefix_of, node._prefix = (
+            records.fields,
+            node._policy_enc.prefix(records.kind, records.fields),
+        )
+    prefix = node._prefix
+    start = start_record(
+        records.token, send.rollout_id, node.n_steps, send.t_floor, int(send.queued)
+    )
+    return prefix + numbers, node._start_enc.pack(*start)
 
 
 def rebuilt_steps(node, w) -> tuple[str, ...]:
@@ -180,10 +202,12 @@ def finalize_epoch(node, ep) -> None:
     """Publish the epoch's results and hand its files to the recorder."""
     cost, ok, mean = node.book.result(ep)
     t_end = int(max(node.sched.t_floor, 1))
-    kind = node.session.policy.kind
+    policy = node.session.policy
     if getattr(node, "_learned_enc", None) is None:  # its own: the layout differs a rollout's
-        node._learned_enc = RecordEncoder()
-    learned = node._learned_enc.encode(kind, policy_fields(node.session.policy, mean[0], 0))
+        node._learned_enc, node._learned_structure = RecordEncoder(), structure_fields(policy)
+        node._learner_topics = {t: node.resolve_topic_name(t) for t, *_ in LEARNER_PUBLISHERS}
+    fields = policy_fields(policy, mean[0], 0, node._learned_structure)
+    learned = node._learned_enc.encode(policy.kind, fields)
     out = []
     for topic, msg in (
         (P.NOISELESS_COST, Float64(data=cost)),
@@ -193,7 +217,7 @@ def finalize_epoch(node, ep) -> None:
         # once: the same bytes are published and recorded
         data = msg if type(msg) is bytes else serialize_message(msg)
         node.pubs[topic].publish(data)
-        out.append((node.resolve_topic_name(topic), data, t_end))
+        out.append((node._learner_topics[topic], data, t_end))
     extra = {
         "next_rollout_id": node.sched.next_rollout_id,
         "t_floor": node.sched.t_floor,

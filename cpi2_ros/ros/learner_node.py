@@ -42,6 +42,7 @@ from .learner_files import (
     finish_run,
     log_stall,
     make_verifier,
+    prepare_records,
     rollout_bag_records,
     rollout_messages,
     start_run,
@@ -119,6 +120,7 @@ class LearnerNode(Node):
         jobs = self.book.next_jobs(self.verifier)
         new = [*jobs, *([evaluation] if evaluation is not None else [])]
         self.book.expect(new, self.verifier)  # the reruns of the checks, in one call
+        prepare_records(self, new)  # their policy records, in one call
         self.sched.add(new)
         self._dispatch()
         if jobs and self.p.record_bags:  # after the dispatch: no rollout of it finishes before
