@@ -136,7 +136,7 @@ class PolicyRecords:
         self.fields, offsets, lo = fields, {}, 0
         for name, a in fields.items():
             offsets[name], lo = (lo, a.size), lo + a.size
-        self.n_values, self._offsets = lo, offsets
+        self._offsets = offsets
         self._row = np.concatenate([np.asarray(a, "<f8").ravel() for a in fields.values()])
         mac, self._mac_columns, pos = [self.kind.encode()], [], len(self.kind.encode())
         for name in sorted(fields):
