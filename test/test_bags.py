@@ -694,6 +694,80 @@ def test_finish_then_commit_publishes_only_at_commit(tmp_path):
     assert w.close() == path  # closed: a no-op
 
 
+def test_metadata_values_are_written_as_json_writes_them():
+    """Strings as they are, anything else as ``json.dumps(sort_keys=True)``, arrays as lists."""
+    import json
+
+    from cpi2_ros.bags.writer import _metadata_strings
+
+    values = {
+        'epoch': 5,
+        'big': 10**30,
+        'neg': -7,
+        'flag': True,
+        'off': False,
+        'cost': 631720055.9005451,
+        'tiny': 1e-300,
+        'nan': float('nan'),
+        'inf': float('-inf'),
+        'costs': [765901017.5518527, 2, None],
+        'nested': {'z': 1, 'a': [1.5]},
+        'none': None,
+        'task': 'via-points',
+        7: 'seven',
+        'np_float': np.float64(0.1),
+        'np_int': np.int64(3),
+        'array': np.arange(3),
+    }
+    want = {
+        str(k): v
+        if isinstance(v, str)
+        else json.dumps(v, sort_keys=True, default=lambda x: x.tolist())
+        for k, v in values.items()
+    }
+    assert _metadata_strings(values) == want
+
+
+def test_seal_leaves_the_writing_to_its_commit(tmp_path):
+    """``seal()`` takes no more messages and writes nothing; ``write()`` finishes the file.
+
+    Sealed on one thread, written and published on another: the same bag as ``close``.
+    """
+    import threading
+
+    path = tmp_path / 'epoch_0002.mcap'
+    w = EpochBagWriter(path, {'epoch': 2})
+    w.add_topic('/a', Float64MultiArray)
+    w.write('/a', serialize_message(Float64MultiArray(data=[1.0])), 7)
+    commit = w.seal()
+    assert w.closed and w.partial_path.stat().st_size == 0 and not path.exists()
+    with pytest.raises(RuntimeError):
+        w.write('/a', serialize_message(Float64MultiArray(data=[2.0])), 8)
+    t = threading.Thread(target=commit.write)
+    t.start()
+    t.join()
+    s = bag_summary(w.partial_path)  # whole, but neither fsynced nor renamed
+    assert s['metadata']['cpi2_status']['complete'] == 'true' and s['message_count'] == 1
+    assert not s['errors'] and not path.exists()
+    commit.write()  # once only
+    assert commit() == path and not w.partial_path.exists()
+    assert [r[2] for r in read_raw(path)] == [7] and bag_summary(path)['complete']
+
+
+def test_a_sealed_bag_whose_write_failed_is_aborted(tmp_path, monkeypatch):
+    path = tmp_path / 'epoch_0003.mcap'
+    w = EpochBagWriter(path, {'epoch': 3})
+    w.add_topic('/a', Float64MultiArray)
+    w.write('/a', serialize_message(Float64MultiArray(data=[1.0])), 7)
+    commit = w.seal()
+    monkeypatch.setattr(w, '_write_held', lambda: (_ for _ in ()).throw(OSError('disk full')))
+    with pytest.raises(OSError, match='disk full'):
+        commit.write()
+    with pytest.raises(RuntimeError, match='aborted'):
+        commit()
+    assert not path.exists()
+
+
 # ---------------------------------------------------------- measurement
 
 

@@ -255,3 +255,28 @@ def test_the_recorder_commits_epochs_finished_together_in_order(tmp_path, monkey
     assert [ln["epoch"] for ln in lines] == told
     assert json.loads((tmp_path / CHECKPOINT).read_text()) == {"epoch": told[-1]}
     rec.close()
+
+
+def test_the_epoch_commit_writes_a_sealed_bag_before_it_is_finished(tmp_path, monkeypatch):
+    """The ``finished`` step comes after the sealed bag's ``write``, the rename after it."""
+    from cpi2_ros.bags import EpochBagWriter, bag_summary
+    from cpi2_ros.graph import run_files
+
+    (tmp_path / "bags").mkdir()
+    bag = EpochBagWriter(tmp_path / "bags" / "epoch_0000.mcap", {"epoch": 0})
+    bag.add_topic("/a", "std_msgs/msg/Float64")
+    bag.write("/a", b"\x00\x01\x00\x00" + bytes(8), 5)
+    seen = []
+
+    def done(self, step, epoch):
+        seen.append((step, sorted(p.name for p in (tmp_path / "bags").iterdir())))
+        if step == "finished":
+            seen.append(bag_summary(bag.partial_path)["metadata"]["cpi2_status"]["complete"])
+
+    monkeypatch.setattr(run_files.EpochCommit, "_done", done)
+    run_files.EpochCommit(tmp_path)(0, bag.seal(), '{"epoch": 0}\n', '{"epoch": 0}')
+    assert seen[:3] == [
+        ("finished", ["epoch_0000.mcap.partial"]),
+        "true",
+        ("bag", ["epoch_0000.mcap"]),
+    ]

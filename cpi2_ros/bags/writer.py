@@ -79,6 +79,7 @@ __all__ = [
     'PARTIAL_SUFFIX',
     'START_METADATA_NAME',
     'STATUS_METADATA_NAME',
+    'BagCommit',
     'EpochBagWriter',
 ]
 
@@ -108,15 +109,27 @@ def _json_default(value):
     return str(value)
 
 
+# one encoder for every call: json.dumps with options makes a new one each time
+_JSON = json.JSONEncoder(sort_keys=True, default=_json_default)
+_BOOL_TEXT = {True: 'true', False: 'false'}
+
+
 def _metadata_strings(data: Mapping | None) -> dict[str, str]:
     """MCAP metadata is str -> str: keep strings, JSON-encode anything else."""
     out = {}
     for key, value in (data or {}).items():
-        out[str(key)] = (
-            value
-            if isinstance(value, str)
-            else json.dumps(value, sort_keys=True, default=_json_default)
-        )
+        kind = type(value)
+        if kind is str:
+            text = value
+        elif kind is int:
+            text = int.__repr__(value)  # what json writes for an int
+        elif kind is bool:
+            text = _BOOL_TEXT[value]
+        elif isinstance(value, str):
+            text = value
+        else:
+            text = _JSON.encode(value)
+        out[key if type(key) is str else str(key)] = text
     return out
 
 
@@ -757,26 +770,46 @@ class EpochBagWriter:
                 return self.path
             return self.finish()()
 
-    def finish(self) -> Callable[[], Path]:
+    def finish(self) -> BagCommit:
         """Write the bag's summary and rosbag2 metadata.
 
         Return ``commit``, which fsyncs the file and renames it to the final path (what
-        :meth:`close` does, in two halves).
+        :meth:`close` does, in two halves): :meth:`seal`, with its file written at once.
 
         ``commit`` only waits on the disk, so a caller can run it on another thread while it
-        goes on (the learner does); the writer takes no more messages meanwhile.  Until
-        ``commit`` returns, only the ``.partial`` exists.  ``commit(sync_dir=False)`` leaves
-        out the folder's fsync after the rename, for a caller that renames several bags and
-        fsyncs their folder once.
+        goes on; the writer takes no more messages meanwhile.  Until ``commit`` returns, only
+        the ``.partial`` exists.  ``commit(sync_dir=False)`` leaves out the folder's fsync
+        after the rename, for a caller that renames several bags and fsyncs their folder once.
 
         Returns
         -------
-        callable
+        BagCommit
             ``commit() -> pathlib.Path``, the final path; it raises as :meth:`close` does.
+        """
+        commit = self.seal()
+        commit.write()
+        return commit
+
+    def seal(self) -> BagCommit:
+        """Take no more messages; return the commit that writes the file and publishes it.
+
+        What :meth:`finish` does but for the writing: the held messages' sort, the chunks'
+        compression, the summary and the rosbag2 metadata are :meth:`BagCommit.write`'s,
+        which ``commit()`` runs first if it has not run, on whichever thread calls it (the
+        learner's writer thread: zstd releases the GIL, so the chunks compress on the other
+        core while the event loop goes on).  Until ``write`` has run the ``.partial`` holds
+        what :meth:`flush` pushed to it, as before :meth:`finish`.
         """
         with self._lock:
             self._check_open()
             self._state = 'closing'
+        return BagCommit(self)
+
+    def _write_file(self) -> None:
+        """Write the held messages, the metadata records and the summary (state 'closing')."""
+        with self._lock:
+            if self._state != 'closing':
+                raise RuntimeError(f'bag writer for {str(self.path)!r} is {self._state}')
             try:
                 if self._held is not None:
                     self._write_held()
@@ -789,19 +822,17 @@ class EpochBagWriter:
                 self._close_file()
                 raise
 
-        def commit(sync_dir: bool = True) -> Path:
-            with self._lock:
-                try:
-                    self._sync_and_close()
-                    self._publish(sync_dir)
-                except BaseException:
-                    self._state = 'aborted'
-                    self._close_file()
-                    raise
-                self._state = 'closed'
-                return self.path
-
-        return commit
+    def _commit(self, sync_dir: bool) -> Path:
+        with self._lock:
+            try:
+                self._sync_and_close()
+                self._publish(sync_dir)
+            except BaseException:
+                self._state = 'aborted'
+                self._close_file()
+                raise
+            self._state = 'closed'
+            return self.path
 
     def _publish(self, sync_dir: bool = True) -> None:
         if self.overwrite:
@@ -874,3 +905,27 @@ class EpochBagWriter:
                 self._close_file()
             except Exception:  # noqa: BLE001
                 pass
+
+
+class BagCommit:
+    """The second half of :meth:`EpochBagWriter.close`: ``commit(sync_dir=True) -> Path``.
+
+    :meth:`write` finishes the ``.partial`` file (not fsynced); calling the commit writes it
+    if that has not run, fsyncs it and renames it to the final path.  Both raise as
+    :meth:`EpochBagWriter.close` does, and leave the writer aborted then.
+    """
+
+    __slots__ = ('_bag', '_written')
+
+    def __init__(self, bag: EpochBagWriter):
+        self._bag, self._written = bag, False
+
+    def write(self) -> None:
+        """Write the held messages, the summary and the metadata into the ``.partial``."""
+        if not self._written:
+            self._bag._write_file()
+            self._written = True
+
+    def __call__(self, sync_dir: bool = True) -> Path:
+        self.write()
+        return self._bag._commit(sync_dir)

@@ -2,10 +2,10 @@
 
 :class:`EpochRecorder` opens each epoch's MCAP bag (:class:`~cpi2_ros.bags.EpochBagWriter`),
 fills it with whole rollouts (held back and written as one chunk of several rollouts),
-and finishes it when the epoch's evaluation is in: the summary at once, then, off the event
-loop and epoch after epoch, :class:`~cpi2_ros.graph.run_files.EpochCommit` (bag, history line,
-checkpoint).  It also reads a run folder back for a resume.  No ROS imports: topics come with
-the QoS the caller offers, messages as serialized bytes.
+and seals it when the epoch's evaluation is in; then, off the event loop and epoch after epoch,
+:class:`~cpi2_ros.graph.run_files.EpochCommit` writes the bag's chunks and summary and commits
+the bag, the history line and the checkpoint.  It also reads a run folder back for a resume.
+No ROS imports: topics come with the QoS the caller offers, messages as serialized bytes.
 """
 
 from __future__ import annotations
@@ -39,9 +39,10 @@ HISTORY_KEYS = ("eval_rollouts", "noiseless_cost", "success", "errors")
 # Rollouts are held back until this many bytes, then written and flushed as one chunk: a chunk
 # holds whole rollouts (a truncated .partial recovers whole rollouts), and several of them.
 FLUSH_BYTES = 256 * 1024
-# The chunks' zstd level: level 1 takes about two thirds of the CPU of mcap's level 3 for
-# chunks some 1 % (reports only) to 7 % (every step) larger.
-ZSTD_LEVEL = 1
+# The chunks' zstd level: a negative ("fast") level, which every zstd decoder reads.  Against
+# level 1, -2 takes about half the CPU for report-only chunks and two thirds for chunks with
+# every step, for files some 5 % and 3 % larger (docs/ros_user.md, "Compression").
+ZSTD_LEVEL = -2
 # The writer thread waits up to this long [s] after an epoch is finished, or until this many are,
 # to commit them together (one history fsync and one checkpoint for them all).
 COMMIT_GATHER_S, COMMIT_GATHER = 0.05, 8
@@ -149,8 +150,9 @@ class EpochRecorder:
     ) -> None:
         """Close epoch ``epoch``: last records and metadata, then commit its files in order.
 
-        The bag's summary is written now; its fsync and rename, the history line and the
-        checkpoint follow on the writer thread (EpochCommit's order), then ``then``.  The
+        The bag takes its last records now; its sort, chunks' compression and summary, its
+        fsync and rename, the history line and the checkpoint follow on the writer thread
+        (EpochCommit's order), then ``then``.  The
         epochs finished within COMMIT_GATHER_S of each other commit together
         (:meth:`~cpi2_ros.graph.run_files.EpochCommit.many`: one history fsync and one
         checkpoint for them all).
@@ -161,7 +163,7 @@ class EpochRecorder:
             self._held_bytes.pop(epoch, None)
             _write_items(bag, [*self._held.pop(epoch, ()), *records])
             bag.update_metadata(metadata)
-            publish_bag = bag.finish()
+            publish_bag = bag.seal()  # written, compressed and published on the writer thread
         with self._commits_ready:
             self._commits.append(((epoch, publish_bag, history_line, checkpoint), then))
             self._commits_ready.notify()

@@ -220,7 +220,8 @@ def read_json_lines(path: Path, count: int) -> list:
 # ---------------------------------------------------------------- the epoch commit
 
 #: The steps of an epoch's commit, in order; each name says what is on disk once it has run.
-#: ``finished``: the bag's summary is written to its ``.partial`` (not yet fsynced or renamed);
+#: ``finished``: the bag's chunks and summary are written to its ``.partial`` (not yet fsynced or
+#: renamed);
 #: ``bag``: the bag is fsynced and renamed to ``epoch_NNNN.mcap``; ``history``: the epoch's
 #: line is appended to ``history.jsonl`` (fsync); ``checkpoint``: ``checkpoint.json``, which
 #: covers the epoch, replaced atomically.  docs/robustness.md gives what a resume does after each.
@@ -248,9 +249,10 @@ class EpochCommit:
     """The one place where an epoch's files go to disk, in the order of :data:`COMMIT_STEPS`.
 
     Called on the :class:`OrderedWrites` thread with what the event loop prepared: the bag's
-    ``commit`` (:meth:`~cpi2_ros.bags.EpochBagWriter.finish`, or None without bags), the
-    history line and the checkpoint text.  Whatever a kill leaves between two steps resumes
-    to the same results (:func:`recover_run_folder`).
+    ``commit`` (:meth:`~cpi2_ros.bags.EpochBagWriter.seal`, or None without bags), the
+    history line and the checkpoint text.  A commit with a ``write`` step (a sealed bag's:
+    sort, compress and write the ``.partial``) runs it first, before ``finished``.  Whatever
+    a kill leaves between two steps resumes to the same results (:func:`recover_run_folder`).
 
     Parameters
     ----------
@@ -271,6 +273,8 @@ class EpochCommit:
         history_line: str,
         checkpoint_text: str,
     ) -> None:
+        if publish_bag is not None:
+            getattr(publish_bag, "write", _nothing)()
         self._done("finished", epoch)
         if publish_bag is not None:
             publish_bag()
@@ -306,6 +310,10 @@ class EpochCommit:
     def _done(self, step: str, epoch: int) -> None:
         if self.crash_after == (step, epoch):
             os.kill(os.getpid(), signal.SIGKILL)
+
+
+def _nothing() -> None:
+    """Do nothing: the ``write`` step of a bag commit whose file is written already."""
 
 
 def bag_epoch(path: Path) -> int | None:
