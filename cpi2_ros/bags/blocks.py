@@ -36,6 +36,7 @@ HEAD = np.dtype(
 HEAD_STRUCT = struct.Struct('<BQHIQQ')
 FIELDS = HEAD.itemsize - 9  # what the record length counts besides the data
 _CHANNEL = HEAD.fields['channel'][1]  # the channel id's offset in a record
+_LONG_SPAN = 2048  # bytes: a gather's mean slice from which memoryviews copy it cheaper
 
 
 @dataclass(frozen=True)
@@ -123,7 +124,9 @@ def gather(raws: Sequence[bytes], item, starts, sizes, order, lo=0, hi=None) -> 
     """Return the records ``order[lo:hi]``, one after the other.
 
     Record i is ``raws[item[i]][starts[i] : starts[i] + sizes[i]]``; records adjacent in their
-    buffer and in ``order`` are copied as one slice (of bytes: cheaper than of a memoryview).
+    buffer and in ``order`` are copied as one slice: of bytes (cheaper than of a memoryview)
+    for short slices, of a memoryview (copied once, not twice) for long ones, as one worker's
+    sorted rollouts give.
     """
     sel = order[lo:hi]
     if len(sel) == 0:
@@ -133,7 +136,11 @@ def gather(raws: Sequence[bytes], item, starts, sizes, order, lo=0, hi=None) -> 
     runs = np.flatnonzero((src[1:] != end[:-1]) | (of[1:] != of[:-1])) + 1
     first = np.concatenate(([0], runs))
     last = np.concatenate((runs - 1, [len(sel) - 1]))
-    spans = zip(of[first].tolist(), src[first].tolist(), end[last].tolist())
+    lo_at, hi_at = src[first].tolist(), end[last].tolist()
+    spans = zip(of[first].tolist(), lo_at, hi_at)
+    if len(lo_at) * _LONG_SPAN < sum(hi_at) - sum(lo_at):
+        views = [memoryview(r) for r in raws]
+        return bytearray().join([views[i][a:b] for i, a, b in spans])
     return bytearray().join([raws[i][a:b] for i, a, b in spans])
 
 

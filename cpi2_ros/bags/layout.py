@@ -55,8 +55,12 @@ def _text(value: str) -> bytes:
 
 
 def _string_map(data: Mapping[str, str]) -> bytes:
-    body = b''.join(_text(k) + _text(v) for k, v in data.items())
-    return _U32.pack(len(body)) + body
+    pack, parts = _U32.pack, [b'']
+    for key, value in data.items():
+        k, v = key.encode(), value.encode()
+        parts += (pack(len(k)), k, pack(len(v)), v)
+    parts[0] = pack(sum(map(len, parts)))
+    return b''.join(parts)
 
 
 def _record(opcode: int, body: bytes) -> bytes:

@@ -118,6 +118,23 @@ def _folded_yaml(key: str, value: str) -> str:
     return ''.join(parts)
 
 
+_PAIR_YAML: dict[tuple, str] = {}
+
+
+def _dumped_pair(key, value) -> str:
+    """Return one ``custom_data`` pair as yaml.dump writes it, dumped once per process.
+
+    The pair that needs the dump is mostly one that every bag of a run has (the task name).
+    """
+    text = _PAIR_YAML.get((key, value))
+    if text is None:
+        if len(_PAIR_YAML) >= 256:  # values that differ every epoch: keep the cache small
+            _PAIR_YAML.clear()
+        text = yaml_block({'custom_data': {key: value}})[len('custom_data:\n') :]
+        _PAIR_YAML[(key, value)] = text
+    return text
+
+
 def custom_yaml(custom: Mapping[str, str]) -> str:
     """Return the ``custom_data`` block as yaml.dump writes it.
 
@@ -136,7 +153,7 @@ def custom_yaml(custom: Mapping[str, str]) -> str:
             if dumped:
                 return yaml_block({'custom_data': dict(custom)})
             dumped = True
-            lines.append(yaml_block({'custom_data': {key: value}})[len('custom_data:\n') :])
+            lines.append(_dumped_pair(key, value))
         else:
             lines.append(f'  {key}: {v}\n')
     return ''.join(lines)
