@@ -44,6 +44,11 @@ Only whole chunks reach the disk: with ``indexed=True``, call :meth:`~EpochBagWr
 at rollout boundaries so that a crash loses at most the rollout in progress; without indexes
 a crash loses the messages of the bag (the learner runs that epoch again on a resume anyway).
 
+:meth:`~EpochBagWriter.close` is :meth:`~EpochBagWriter.finish` (the file written) and its
+commit (fsync and rename); :meth:`~EpochBagWriter.seal` leaves the writing too (the held
+messages' sort, the chunks' compression, the summary) to the commit it returns
+(:class:`BagCommit`), for a caller that runs it on another thread.
+
 The module is over 500 lines: it is one class, most of it the numpydoc of its public methods,
 and the batch path of :meth:`~EpochBagWriter.write_many` (two functions that work on mcap's
 writer, kept beside their one caller); it stays whole rather than be split.
