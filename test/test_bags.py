@@ -763,9 +763,11 @@ def test_a_sealed_bag_whose_write_failed_is_aborted(tmp_path, monkeypatch):
     monkeypatch.setattr(w, '_write_held', lambda: (_ for _ in ()).throw(OSError('disk full')))
     with pytest.raises(OSError, match='disk full'):
         commit.write()
-    with pytest.raises(RuntimeError, match='aborted'):
+    with pytest.raises(OSError, match='disk full'):  # the same error from the commit
         commit()
-    assert not path.exists()
+    assert w.closed and not path.exists()
+    with pytest.raises(RuntimeError, match='aborted'):
+        w.seal()
 
 
 # ---------------------------------------------------------- measurement

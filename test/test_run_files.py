@@ -280,3 +280,26 @@ def test_the_epoch_commit_writes_a_sealed_bag_before_it_is_finished(tmp_path, mo
         "true",
         ("bag", ["epoch_0000.mcap"]),
     ]
+
+
+def test_a_bag_written_early_that_fails_stops_its_commit_in_order(tmp_path, monkeypatch):
+    """The writer thread writes a sealed bag as it comes in; its error comes from the commit.
+
+    Nothing of that epoch's commit after the bag is done: no history line, no checkpoint.
+    """
+    import cpi2_ros.graph.recorder as recorder
+    from cpi2_ros.bags import EpochBagWriter
+    from cpi2_ros.graph.run_files import CHECKPOINT, HISTORY
+
+    rec = recorder.EpochRecorder(tmp_path, {"algorithm": "cpi2"})
+    rec.open(0, [("/a", "std_msgs/msg/Float64", "reliable")])
+    rec.write(0, [("/a", b"\x00\x01\x00\x00" + bytes(8), 5)])
+    monkeypatch.setattr(
+        EpochBagWriter, "_write_held", lambda self: (_ for _ in ()).throw(OSError("disk full"))
+    )
+    rec.finish(0, [], {}, '{"epoch": 0}\n', '{"epoch": 0}')
+    with pytest.raises(OSError, match="disk full"):
+        rec.wait()
+    assert not (tmp_path / HISTORY).exists() and not (tmp_path / CHECKPOINT).exists()
+    assert not (tmp_path / "bags" / "epoch_0000.mcap").exists()
+    rec.close()

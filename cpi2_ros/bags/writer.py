@@ -920,15 +920,24 @@ class BagCommit:
     :meth:`EpochBagWriter.close` does, and leave the writer aborted then.
     """
 
-    __slots__ = ('_bag', '_written')
+    __slots__ = ('_bag', '_written', '_error')
 
     def __init__(self, bag: EpochBagWriter):
-        self._bag, self._written = bag, False
+        self._bag, self._written, self._error = bag, False, None
 
     def write(self) -> None:
-        """Write the held messages, the summary and the metadata into the ``.partial``."""
+        """Write the held messages, the summary and the metadata into the ``.partial``.
+
+        Once only; a call after one that raised raises the same error.
+        """
+        if self._error is not None:
+            raise self._error
         if not self._written:
-            self._bag._write_file()
+            try:
+                self._bag._write_file()
+            except BaseException as exc:
+                self._error = exc
+                raise
             self._written = True
 
     def __call__(self, sync_dir: bool = True) -> Path:

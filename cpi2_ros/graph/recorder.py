@@ -61,6 +61,16 @@ def _write_items(bag: EpochBagWriter, items: list) -> None:
     bag.write_many(run)
 
 
+def _write_early(publish_bag) -> None:
+    """Write a sealed bag's file ahead of its commit; its commit raises an error, in order."""
+    write = getattr(publish_bag, "write", None)
+    if write is not None:
+        try:
+            write()
+        except Exception:  # noqa: BLE001, S110 - BagCommit raises it again from its commit
+            pass
+
+
 class RunFolderError(RuntimeError):
     """A run folder this run cannot start in or resume from."""
 
@@ -173,16 +183,27 @@ class EpochRecorder:
         """Commit the epochs finished so far (on the writer thread), then their ``then``.
 
         With one waiting it gathers more first (COMMIT_GATHER_S, COMMIT_GATHER); with the
-        crash hook set the epochs commit one by one anyway.
+        crash hook set the epochs commit one by one anyway.  Meanwhile it writes each sealed
+        bag as it comes in (sort, zstd, summary: its commit's first step), rather than all of
+        them at the end of the gathering.
         """
-        with self._commits_ready:
-            if self._commits and self.commit.crash_after is None:
-                end = time.monotonic() + COMMIT_GATHER_S
-                while len(self._commits) < COMMIT_GATHER and not self._hurry:
+        gather = self.commit.crash_after is None
+        end, written = time.monotonic() + COMMIT_GATHER_S, 0
+        while True:
+            with self._commits_ready:
+                todo = self._commits[written:]
+                if not todo:
+                    if not gather or not self._commits or self._hurry:
+                        break
                     left = end - time.monotonic()
-                    if left <= 0:
+                    if left <= 0 or len(self._commits) >= COMMIT_GATHER:
                         break
                     self._commits_ready.wait(left)
+                    continue
+            for (_, publish_bag, _, _), _ in todo:
+                _write_early(publish_bag)
+            written += len(todo)
+        with self._commits_ready:
             waiting, self._commits = self._commits, []
         if waiting:
             self.commit.many([item for item, _ in waiting])
