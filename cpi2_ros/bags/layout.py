@@ -290,10 +290,6 @@ _OPTIONS = (
 )
 
 
-_PRIVATE_NAMES = tuple((slot, f'_Writer__{name}') for slot, name in _PRIVATE.items())
-_OPTION_NAMES = tuple((f'_Writer__{name}', value) for name, value in _OPTIONS)
-
-
 class _WriterState:
     """The parts of an mcap 1.x ``Writer`` that :class:`BagLayout` and :func:`finish` use."""
 
@@ -400,10 +396,10 @@ def writer_state(writer) -> _WriterState | None:
     s = _WriterState()
     s.writer = writer
     try:
-        for slot, name in _PRIVATE_NAMES:
-            setattr(s, slot, getattr(writer, name))
+        for slot, name in _PRIVATE.items():
+            setattr(s, slot, getattr(writer, f'_Writer__{name}'))
         usual = s.builder is not None and all(
-            bool(getattr(writer, name)) == value for name, value in _OPTION_NAMES
+            bool(getattr(writer, f'_Writer__{name}')) == value for name, value in _OPTIONS
         )
         s.builder.count, s.builder.record_writer.write  # noqa: B018
     except AttributeError:
