@@ -2,10 +2,10 @@
 
 :class:`EpochRecorder` opens each epoch's MCAP bag (:class:`~cpi2_ros.bags.EpochBagWriter`),
 fills it with whole rollouts (held back and written as one chunk of several rollouts),
-and finishes it when the epoch's evaluation is in: the summary at once, then, off the event
-loop and epoch after epoch, :class:`~cpi2_ros.graph.run_files.EpochCommit` (bag, history line,
-checkpoint).  It also reads a run folder back for a resume.  No ROS imports: topics come with
-the QoS the caller offers, messages as serialized bytes.
+and seals it when the epoch's evaluation is in; then, off the event loop and epoch after epoch,
+:class:`~cpi2_ros.graph.run_files.EpochCommit` writes the bag's chunks and summary and commits
+the bag, the history line and the checkpoint.  It also reads a run folder back for a resume.
+No ROS imports: topics come with the QoS the caller offers, messages as serialized bytes.
 """
 
 from __future__ import annotations
@@ -39,9 +39,10 @@ HISTORY_KEYS = ("eval_rollouts", "noiseless_cost", "success", "errors")
 # Rollouts are held back until this many bytes, then written and flushed as one chunk: a chunk
 # holds whole rollouts (a truncated .partial recovers whole rollouts), and several of them.
 FLUSH_BYTES = 256 * 1024
-# The chunks' zstd level: level 1 takes about two thirds of the CPU of mcap's level 3 for
-# chunks some 1 % (reports only) to 7 % (every step) larger.
-ZSTD_LEVEL = 1
+# The chunks' zstd level: a negative ("fast") level, which every zstd decoder reads.  Against
+# level 1, -2 takes about half the CPU for report-only chunks and two thirds for chunks with
+# every step, for files some 5 % and 3 % larger (docs/ros_user.md, "Compression").
+ZSTD_LEVEL = -2
 # The writer thread waits up to this long [s] after an epoch is finished, or until this many are,
 # to commit them together (one history fsync and one checkpoint for them all).
 COMMIT_GATHER_S, COMMIT_GATHER = 0.05, 8
@@ -58,6 +59,16 @@ def _write_items(bag: EpochBagWriter, items: list) -> None:
         else:
             run.append(item)
     bag.write_many(run)
+
+
+def _write_early(publish_bag) -> None:
+    """Write a sealed bag's file ahead of its commit; its commit raises an error, in order."""
+    write = getattr(publish_bag, "write", None)
+    if write is not None:
+        try:
+            write()
+        except Exception:  # noqa: BLE001, S110 - BagCommit raises it again from its commit
+            pass
 
 
 class RunFolderError(RuntimeError):
@@ -149,8 +160,9 @@ class EpochRecorder:
     ) -> None:
         """Close epoch ``epoch``: last records and metadata, then commit its files in order.
 
-        The bag's summary is written now; its fsync and rename, the history line and the
-        checkpoint follow on the writer thread (EpochCommit's order), then ``then``.  The
+        The bag takes its last records now; its sort, chunks' compression and summary, its
+        fsync and rename, the history line and the checkpoint follow on the writer thread
+        (EpochCommit's order), then ``then``.  The
         epochs finished within COMMIT_GATHER_S of each other commit together
         (:meth:`~cpi2_ros.graph.run_files.EpochCommit.many`: one history fsync and one
         checkpoint for them all).
@@ -161,7 +173,7 @@ class EpochRecorder:
             self._held_bytes.pop(epoch, None)
             _write_items(bag, [*self._held.pop(epoch, ()), *records])
             bag.update_metadata(metadata)
-            publish_bag = bag.finish()
+            publish_bag = bag.seal()  # written, compressed and published on the writer thread
         with self._commits_ready:
             self._commits.append(((epoch, publish_bag, history_line, checkpoint), then))
             self._commits_ready.notify()
@@ -171,16 +183,27 @@ class EpochRecorder:
         """Commit the epochs finished so far (on the writer thread), then their ``then``.
 
         With one waiting it gathers more first (COMMIT_GATHER_S, COMMIT_GATHER); with the
-        crash hook set the epochs commit one by one anyway.
+        crash hook set the epochs commit one by one anyway.  Meanwhile it writes each sealed
+        bag as it comes in (sort, zstd, summary: its commit's first step), rather than all of
+        them at the end of the gathering.
         """
-        with self._commits_ready:
-            if self._commits and self.commit.crash_after is None:
-                end = time.monotonic() + COMMIT_GATHER_S
-                while len(self._commits) < COMMIT_GATHER and not self._hurry:
+        gather = self.commit.crash_after is None
+        end, written = time.monotonic() + COMMIT_GATHER_S, 0
+        while True:
+            with self._commits_ready:
+                todo = self._commits[written:]
+                if not todo:
+                    if not gather or not self._commits or self._hurry:
+                        break
                     left = end - time.monotonic()
-                    if left <= 0:
+                    if left <= 0 or len(self._commits) >= COMMIT_GATHER:
                         break
                     self._commits_ready.wait(left)
+                    continue
+            for (_, publish_bag, _, _), _ in todo:
+                _write_early(publish_bag)
+            written += len(todo)
+        with self._commits_ready:
             waiting, self._commits = self._commits, []
         if waiting:
             self.commit.many([item for item, _ in waiting])
