@@ -247,8 +247,8 @@ def finish_run(node) -> None:
     from ..environment import environment
 
     s, alg = node.session, node.algorithm
-    wall = time.monotonic() - node._t_begin  # before the in-process work below
     node.rec.wait()
+    wall = time.monotonic() - node._t_begin  # with the last files on disk, before what follows
     results = {
         "task": node.settings["task"]["name"],
         "settings": node.settings,
