@@ -14,7 +14,6 @@ from typing import Iterator
 import numpy as np
 
 from ..core.engine import Trajectory
-from ..core.experiment import FEEDBACK_KEPT
 from ..core.tasks import Task
 from .recorder import epoch_files
 from .scheduler import Job
@@ -47,7 +46,6 @@ class EpochBook:
         self.epochs: dict[int, Epoch] = {}
         self.next_epoch = 0
         self.next_finalize = 0
-        self._core_costs: dict[int, tuple[Trajectory, float]] = {}  # see expect
 
     def next_jobs(self, verifier) -> list[Job]:
         """Ask for the next epoch's rollouts if the learner was told the last one; else [].
@@ -74,8 +72,7 @@ class EpochBook:
 
         Only when the book gives no schedules: a report is then checked against its job's
         parameters, and one equal to ``job.core`` needs no other work.  The rollouts' feedback
-        (:meth:`Session.feedback_ahead`), and the costs that are its sums, are computed for the
-        batch at once too.
+        (:meth:`Session.feedback_ahead`) is computed for the batch at once too.
         """
         jobs = [job for job in jobs if job.core is None]
         if self.schedules or not jobs:
@@ -84,15 +81,9 @@ class EpochBook:
         if found is None:
             return
         batch, cores = found
-        s = self.session
-        values = s.feedback_ahead(batch, [core.trajectory for core in cores])
-        sums = self._costs_are_sums()  # else the cost is the task's, of exploration rollouts only
-        for job, core, cost in zip(jobs, cores, values.sum(axis=-1).tolist()):
+        self.session.feedback_ahead(batch, [core.trajectory for core in cores])
+        for job, core in zip(jobs, cores):
             job.core = core
-            if sums and job.index >= 0:  # an evaluation's cost is the Evaluations'
-                self._core_costs[id(core.trajectory)] = (core.trajectory, cost)
-        while len(self._core_costs) > FEEDBACK_KEPT:
-            del self._core_costs[next(iter(self._core_costs))]
 
     def take(self, job: Job, values: np.ndarray, traj: Trajectory, verifier) -> Job | None:
         """Record an accepted rollout; return the evaluation job if it completed its epoch.
@@ -127,12 +118,8 @@ class EpochBook:
         r"""Return the rollout's cost :math:`\sum_t r_t` (``Task.total_cost``).
 
         A learner told per-step costs was given them as ``values`` (``Session.feedback``): their
-        sum is the same number, without computing them again.  A core rollout of :meth:`expect`
-        has its cost already.
+        sum is the same number, without computing them again.
         """
-        known = self._core_costs.pop(id(traj), None)
-        if known is not None and known[0] is traj:
-            return known[1]
         if self._costs_are_sums():
             return float(np.asarray(values, float)[None].sum(axis=-1)[0])
         return float(self.session.task.total_cost(traj)[0])

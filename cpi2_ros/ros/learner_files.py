@@ -114,27 +114,23 @@ def prepare_records(node, jobs) -> None:
     if getattr(node, "_records", None) is None:
         policy = node.session.policy
         node._records = PolicyRecords(policy, node.p.run_token, structure_fields(policy))
-    for job, record in zip(jobs, node._records.prepare(np.array([j.theta for j in jobs]))):
+    records = node._records
+    for job, record in zip(jobs, records.prepare(np.array([j.theta for j in jobs]))):
         job.record = record
+    # the bytes before a record's numbers (the encoder keeps them while the layout stays)
+    node._policy_prefix = node._policy_enc.prefix(records.kind, records.fields)
 
 
 def rollout_messages(node, send) -> tuple[bytes, bytes]:
     """Serialize the policy record and start event of a scheduler ``Send``, with their checks."""
-    job, records = send.job, getattr(node, "_records", None)
+    job = send.job
     if job.record is None:
         prepare_records(node, [job])
-        records = node._records
-    numbers = records.finish(job.record, send.rollout_id)
-    if getattr(node, "_prefix_of", None) is not records.fields:  # a layout's, once
-        node._prefix_of, node._prefix = (
-            records.fields,
-            node._policy_enc.prefix(records.kind, records.fields),
-        )
-    prefix = node._prefix
+    numbers = node._records.finish(job.record, send.rollout_id)
     start = start_record(
-        records.token, send.rollout_id, node.n_steps, send.t_floor, int(send.queued)
+        node.p.run_token, send.rollout_id, node.n_steps, send.t_floor, int(send.queued)
     )
-    return prefix + numbers, node._start_enc.pack(*start)
+    return node._policy_prefix + numbers, node._start_enc.pack(*start)
 
 
 def rebuilt_steps(node, w) -> tuple[str, ...]:
