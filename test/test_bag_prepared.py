@@ -260,12 +260,14 @@ def test_learner_metadata_is_formatted_without_a_dump(monkeypatch):
 
 @pytest.mark.parametrize("indexed", [False, True])
 def test_layout_bags_equal_mcap_writing_to_the_file_itself(tmp_path, monkeypatch, indexed):
-    """The reference without FileStream too: mcap's Writer on the BufferedWriter."""
+    """The reference without FileStream too: mcap's Writer on a BufferedWriter of the file."""
+    import io
+
     from cpi2_ros.bags import layout
 
     topics = _topics(True)
     fast = _write(tmp_path / "a" / "epoch_0001.mcap", topics, 1, BagLayout(topics), indexed)
-    monkeypatch.setattr(layout, "FileStream", lambda fh, limit=0: fh)
+    monkeypatch.setattr(layout, "FileStream", lambda fh, limit=0: io.BufferedWriter(fh))
     ref = _write(tmp_path / "b" / "epoch_0001.mcap", topics, 1, None, indexed)
     assert fast.read_bytes() == ref.read_bytes()
 
@@ -284,6 +286,28 @@ def test_file_stream_counts_holds_and_writes(tmp_path):
         s.flush()
         assert s.tell() == 17
         assert (tmp_path / "f").read_bytes() == b"abcde0123456789xy"
+
+
+def test_file_stream_writes_everything_to_a_file_that_takes_a_part_a_call():
+    from cpi2_ros.bags.layout import FileStream
+
+    class Raw:  # an unbuffered file may write fewer bytes than given
+        def __init__(self):
+            self.data = bytearray()
+
+        def write(self, data):
+            self.data += bytes(data[:3])
+            return min(3, len(data))
+
+        def flush(self):
+            pass
+
+    raw = Raw()
+    s = FileStream(raw, limit=4)
+    s.write(b"abcde")
+    s.write(b"fghijklm")
+    s.flush()
+    assert bytes(raw.data) == b"abcdefghijklm" and s.tell() == 13
 
 
 def _write_level(path, topics, layout, indexed: bool, level) -> Path:

@@ -303,3 +303,108 @@ def test_a_bag_written_early_that_fails_stops_its_commit_in_order(tmp_path, monk
     assert not (tmp_path / HISTORY).exists() and not (tmp_path / CHECKPOINT).exists()
     assert not (tmp_path / "bags" / "epoch_0000.mcap").exists()
     rec.close()
+
+
+def test_state_json_is_the_text_of_json_dumps_of_encode_state():
+    from cpi2_ros.graph.run_files import state_json
+
+    rng = np.random.default_rng(5)
+    state = {
+        "mean": rng.normal(size=(1, 50)),
+        "reuse_cost": rng.normal(size=(1, 5, 250)),
+        "transposed": np.arange(12.0).reshape(3, 4).T,  # not C-contiguous
+        "big_endian": np.arange(4, dtype=">i4"),
+        "mask": np.array([True, False]),
+        "objects": np.array(["x", None], dtype=object),
+        "scalars": [1, 2.5, None, "a\"b", True, 2**70, float("nan"), np.float32(0.5)],
+        "tuple": (np.uint16(3), np.zeros((0, 2))),
+        1: "an int key",
+        "rng": np.random.default_rng(0).bit_generator.state,
+    }
+    for value in (state, state["scalars"], {"nested": state}, [], {}, 3, "s"):
+        assert state_json(value) == json.dumps(encode_state(value))
+    assert decode_state(json.loads(state_json(state)))["reuse_cost"].tobytes() == (
+        state["reuse_cost"].tobytes()
+    )
+
+
+def _session(epochs: int):
+    from types import SimpleNamespace
+
+    ev = SimpleNamespace(
+        eval_rollouts=[5 * e for e in range(epochs)],
+        noiseless_cost=[np.array([1.5 / (e + 1)]) for e in range(epochs)],
+        success=[np.array([e % 2 == 0]) for e in range(epochs)],
+        errors=[np.array([0.25 * e]) for e in range(epochs)],
+    )
+    return SimpleNamespace(
+        evaluations=ev, mean_history=[np.full((1, 3), float(e)) for e in range(epochs)]
+    )
+
+
+def test_epoch_files_are_json_dumps_of_the_line_and_checkpoint():
+    from cpi2_ros.graph.recorder import EpochTexts, epoch_files
+
+    session = _session(3)
+    snapshot = {"mean": np.arange(3.0)[None], "n_updates": 2, "rng": {"state": 2**80}}
+    settings = {"task": {"name": "via-points"}, "plant": {"dt": 0.01}}
+    extra = {"next_rollout_id": 17, "t_floor": 99, "stats": {"steps": 4}, "settings": settings}
+    texts = EpochTexts()
+    line, checkpoint = epoch_files(session, 2, snapshot, extra, texts)
+    ev = session.evaluations
+    assert (
+        line
+        == json.dumps(
+            {
+                "epoch": 2,
+                "eval_rollouts": 10,
+                "noiseless_cost": [0.5],
+                "success": [True],
+                "errors": [0.5],
+                "mean": [[2.0, 2.0, 2.0]],
+            }
+        )
+        + "\n"
+        and ev.eval_rollouts[-1] == 10
+    )
+    want = {
+        "epoch": 2,
+        "next_rollout_id": 17,
+        "t_floor": 99,
+        "learner": encode_state(snapshot),
+        "history_lines": 3,
+        "stats": {"steps": 4},
+        "settings": settings,
+    }
+    assert checkpoint == json.dumps(want)
+    assert epoch_files(session, 2, snapshot, extra)[1] == checkpoint  # without texts the same
+    # settings changed in place: the kept text is not used
+    settings["plant"]["dt"] = 0.02
+    assert json.loads(epoch_files(session, 2, snapshot, extra, texts)[1])["settings"] == {
+        "task": {"name": "via-points"},
+        "plant": {"dt": 0.02},
+    }
+    with pytest.raises(ValueError, match="'epoch'"):
+        epoch_files(session, 2, snapshot, {**extra, "epoch": 3}, texts)
+
+
+def test_the_recorder_commits_every_epoch_finished_while_a_commit_is_queued(tmp_path):
+    """Epochs finished while a commit is on its way go with it: one task, every epoch."""
+    import cpi2_ros.graph.recorder as recorder
+    from cpi2_ros.graph.run_files import CHECKPOINT, HISTORY
+
+    rec = recorder.EpochRecorder(tmp_path, {"algorithm": "cpi2"})
+    submitted, told = [], []
+    submit = rec.files.submit
+    rec.files.submit = lambda fn, *a: (submitted.append(fn), submit(fn, *a))
+    for e in range(5):
+        rec.finish(
+            e, [], {}, f'{{"epoch": {e}}}\n', f'{{"epoch": {e}}}', lambda e=e: told.append(e)
+        )
+    rec.wait()
+    rec.finish(5, [], {}, '{"epoch": 5}\n', '{"epoch": 5}', lambda: told.append(5))
+    rec.wait()
+    assert told == list(range(6)) and 2 <= len(submitted) <= 6
+    assert [ln["epoch"] for ln in read_json_lines(tmp_path / HISTORY, 6)] == told
+    assert json.loads((tmp_path / CHECKPOINT).read_text()) == {"epoch": 5}
+    rec.close()

@@ -15,14 +15,19 @@ The file is byte for byte the one mcap's own calls write (``add_topic`` for each
 attributes, read here (:func:`writer_state`, and :func:`chunk_state` for the messages' batch
 path) and nowhere else.  With an mcap that keeps them elsewhere both are None and the writer
 takes mcap's calls.
+
+The module is over 500 lines: it is the one module that reads mcap's private state (the
+chunks' zstd hook and the file stream beside it), kept whole so that nothing else does.
 """
 
 from __future__ import annotations
 
 import struct
+import threading
 import zlib
 from collections import OrderedDict
-from collections.abc import Iterable, Mapping
+from collections.abc import Callable, Iterable, Mapping
+from operator import attrgetter
 from typing import Any
 
 import zstandard
@@ -251,10 +256,15 @@ class FileStream:
         return self.pos
 
     def drain(self) -> None:
-        """Hand what is held to ``fh`` (its buffer, or the file)."""
+        """Hand what is held to ``fh`` (its buffer, or the file: all of it, however many calls)."""
         if self._held:
             held, self._held, self._size = self._held, [], 0
-            self.fh.write(held[0] if len(held) == 1 else b''.join(held))
+            data = held[0] if len(held) == 1 else b''.join(held)
+            done = self.fh.write(data)
+            if done is not None and done < len(data):  # an unbuffered file may take a part
+                view = memoryview(data)
+                while done < len(data):
+                    done += self.fh.write(view[done:])
 
     def flush(self) -> None:
         """Write what is held to the file."""
@@ -288,6 +298,12 @@ _OPTIONS = (
     ('enable_data_crcs', False),
     ('should_close', False),
 )
+
+
+# one C call each for a bag's open
+_PRIVATE_GET = attrgetter(*(f'_Writer__{name}' for name in _PRIVATE.values()))
+_OPTIONS_GET = attrgetter(*(f'_Writer__{name}' for name, _ in _OPTIONS))
+_OPTION_VALUES = tuple(value for _, value in _OPTIONS)
 
 
 class _WriterState:
@@ -324,6 +340,24 @@ def chunk_state(writer) -> tuple | None:
 MCAP_ZSTD_LEVEL = 3
 
 
+_COMPRESSORS = threading.local()
+
+
+def _compressor(level: int) -> Callable[[bytes], bytes]:
+    """Return ``compress`` of a ZstdCompressor at ``level``, one per thread and level.
+
+    Made once, not once a bag; a compressor is not for two threads at once, and a thread
+    compresses one chunk at a time.
+    """
+    made = getattr(_COMPRESSORS, 'made', None)
+    if made is None:
+        made = _COMPRESSORS.made = {}
+    compress = made.get(level)
+    if compress is None:
+        compress = made[level] = zstandard.ZstdCompressor(level=level).compress
+    return compress
+
+
 def zstd_chunks(writer, level: int) -> bool:
     """Make an mcap ``Writer`` made with zstd compression compress its chunks at ``level``.
 
@@ -342,7 +376,6 @@ def zstd_chunks(writer, level: int) -> bool:
         builder.end, builder.reset, builder.message_indices  # noqa: B018
     except AttributeError:  # also an unchunked writer's builder (None)
         return False
-    compress = zstandard.ZstdCompressor(level=level).compress
 
     def finalize_chunk() -> None:
         if builder.num_messages == 0:
@@ -351,7 +384,7 @@ def zstd_chunks(writer, level: int) -> bool:
         data = builder.end()
         chunk = Chunk(
             compression='zstd',
-            data=compress(data),
+            data=_compressor(level)(data),  # the compressor of the thread that writes
             message_start_time=builder.message_start_time,
             message_end_time=builder.message_end_time,
             uncompressed_crc=zlib.crc32(data) if crcs else 0,
@@ -396,10 +429,10 @@ def writer_state(writer) -> _WriterState | None:
     s = _WriterState()
     s.writer = writer
     try:
-        for slot, name in _PRIVATE.items():
-            setattr(s, slot, getattr(writer, f'_Writer__{name}'))
+        for slot, value in zip(_PRIVATE, _PRIVATE_GET(writer)):
+            setattr(s, slot, value)
         usual = s.builder is not None and all(
-            bool(getattr(writer, f'_Writer__{name}')) == value for name, value in _OPTIONS
+            bool(got) == value for got, value in zip(_OPTIONS_GET(writer), _OPTION_VALUES)
         )
         s.builder.count, s.builder.record_writer.write  # noqa: B018
     except AttributeError:

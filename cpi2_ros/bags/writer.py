@@ -117,6 +117,11 @@ def _json_default(value):
 # one encoder for every call: json.dumps with options makes a new one each time
 _JSON = json.JSONEncoder(sort_keys=True, default=_json_default)
 _BOOL_TEXT = {True: 'true', False: 'false'}
+_COMPRESSIONS = {
+    'zstd': CompressionType.ZSTD,
+    'lz4': CompressionType.LZ4,
+    'none': CompressionType.NONE,
+}
 
 
 def _metadata_strings(data: Mapping | None) -> dict[str, str]:
@@ -299,19 +304,17 @@ class EpochBagWriter:
         layout: BagLayout | None = None,
         level: int | None = None,
     ):
-        self.path = Path(os.fspath(path))
+        name = os.fspath(path)
+        self.path = Path(name)
         if self.path.suffix != '.mcap':
             raise ValueError(f'bag path must end in .mcap, got {str(self.path)!r}')
-        if self.path.exists() and not overwrite:
-            raise FileExistsError(f'refusing to overwrite finished bag {str(self.path)!r}')
-        compressions = {
-            'zstd': CompressionType.ZSTD,
-            'lz4': CompressionType.LZ4,
-            'none': CompressionType.NONE,
-        }
-        if compression not in compressions:
-            raise ValueError(f'compression must be one of {sorted(compressions)}')
-        self.partial_path = self.path.with_name(self.path.name + PARTIAL_SUFFIX)
+        name = str(self.path)  # os calls on the str: a Path's cost more than the syscall
+        if not overwrite and os.path.exists(name):
+            raise FileExistsError(f'refusing to overwrite finished bag {name!r}')
+        if compression not in _COMPRESSIONS:
+            raise ValueError(f'compression must be one of {sorted(_COMPRESSIONS)}')
+        self._name, self._partial = name, name + PARTIAL_SUFFIX
+        partial = self._partial
         self.overwrite = overwrite
         self.compression = compression
         self.metadata = _metadata_strings(metadata)
@@ -326,11 +329,12 @@ class EpochBagWriter:
         self._end_ns: int | None = None
         self._count = 0
         self._state = 'open'
+        # unbuffered: the FileStream below holds what is written and hands it over in one call
         try:  # the folder is made when missing (a mkdir each bag cost as much as the open)
-            self._fh = open(self.partial_path, 'wb')  # noqa: SIM115 - closed in close()/abort()
+            self._fh = open(partial, 'wb', buffering=0)  # noqa: SIM115 - closed in close()/abort()
         except FileNotFoundError:
             self.path.parent.mkdir(parents=True, exist_ok=True)
-            self._fh = open(self.partial_path, 'wb')  # noqa: SIM115
+            self._fh = open(partial, 'wb', buffering=0)  # noqa: SIM115
         # indexed, a chunk reaches the file as it is written, as through a BufferedWriter;
         # unindexed, nothing is written between flush() calls but the finish, in one write
         self._stream = _layout.FileStream(self._fh, io.DEFAULT_BUFFER_SIZE if indexed else 1 << 22)
@@ -338,7 +342,7 @@ class EpochBagWriter:
             self._writer = McapWriter(
                 self._stream,
                 chunk_size=chunk_size,
-                compression=compressions[compression],
+                compression=_COMPRESSIONS[compression],
                 index_types=IndexType.ALL if indexed else _UNINDEXED,
                 enable_crcs=True,
             )
@@ -384,6 +388,11 @@ class EpochBagWriter:
         return False
 
     # -- properties
+
+    @property
+    def partial_path(self) -> Path:
+        """The file being written: the final path with ``.partial`` appended."""
+        return Path(self._partial)
 
     @property
     def closed(self) -> bool:
@@ -840,28 +849,27 @@ class EpochBagWriter:
             return self.path
 
     def _publish(self, sync_dir: bool = True) -> None:
+        partial, name = self._partial, self._name
         if self.overwrite:
-            os.replace(self.partial_path, self.path)
+            os.replace(partial, name)
         else:
             try:  # link() fails atomically if the target exists: no clobbering
-                os.link(self.partial_path, self.path)
+                os.link(partial, name)
             except FileExistsError:
                 raise FileExistsError(
                     f'refusing to overwrite finished bag {str(self.path)!r}; data kept in '
                     f'{str(self.partial_path)!r}'
                 ) from None
             except OSError:  # file system without hard links
-                if self.path.exists():
-                    raise FileExistsError(
-                        f'refusing to overwrite finished bag {str(self.path)!r}'
-                    ) from None
-                os.replace(self.partial_path, self.path)
+                if os.path.exists(name):
+                    raise FileExistsError(f'refusing to overwrite finished bag {name!r}') from None
+                os.replace(partial, name)
             else:
-                os.unlink(self.partial_path)
+                os.unlink(partial)
         if not sync_dir:
             return
         try:
-            dir_fd = os.open(self.path.parent, os.O_RDONLY)
+            dir_fd = os.open(os.path.dirname(name) or '.', os.O_RDONLY)
         except OSError:
             return
         try:

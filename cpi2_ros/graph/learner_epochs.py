@@ -15,7 +15,7 @@ import numpy as np
 
 from ..core.engine import Trajectory
 from ..core.tasks import Task
-from .recorder import epoch_files
+from .recorder import EpochTexts, epoch_files
 from .scheduler import Job
 
 
@@ -144,8 +144,14 @@ class EpochBook:
         return self.next_finalize == self.next_epoch
 
     def files(self, ep: Epoch, extra: dict) -> tuple[str, str]:
-        """Return the history line and checkpoint of a finalized epoch (recorder.epoch_files)."""
-        return epoch_files(self.session, ep.index, ep.snapshot, extra)
+        """Return the history line and checkpoint of a finalized epoch (recorder.epoch_files).
+
+        The settings' text is kept from one epoch to the next (recorder.EpochTexts).
+        """
+        texts = getattr(self, "_texts", None)
+        if texts is None:
+            texts = self._texts = EpochTexts()
+        return epoch_files(self.session, ep.index, ep.snapshot, extra, texts)
 
     def result(self, ep: Epoch) -> tuple[float, bool, np.ndarray]:
         """Return noiseless cost, success and mean of the epoch just finalized."""

@@ -10,7 +10,9 @@ No ROS imports: topics come with the QoS the caller offers, messages as serializ
 
 from __future__ import annotations
 
+import copy
 import json
+import os
 import threading
 import time
 from pathlib import Path
@@ -28,13 +30,14 @@ from .run_files import (
     atomic_write_text,
     bag_name,
     decode_state,
-    encode_state,
     finished_bags,
     read_json_lines,
     recover_run_folder,
     resolve_under,
+    state_json,
 )
 
+_DUMPS = json.JSONEncoder().encode  # json.dumps' own encoder, made once
 HISTORY_KEYS = ("eval_rollouts", "noiseless_cost", "success", "errors")
 # Rollouts are held back until this many bytes, then written and flushed as one chunk: a chunk
 # holds whole rollouts (a truncated .partial recovers whole rollouts), and several of them.
@@ -93,11 +96,13 @@ class EpochRecorder:
         (self.out / "bags").mkdir(parents=True, exist_ok=True)
         self._bags_dir = resolve_under(self.out, "bags")  # once: bag_path resolves every time
         self._layout: BagLayout | None = None  # the records the epochs' bags share
+        self._topics: tuple | None = None  # the tuple of topics the layout was built from
         self.files = OrderedWrites()  # each epoch's commit, epoch after epoch
         self.commit = EpochCommit(self.out, crash_after)
         self._commits: list[tuple] = []  # finished epochs whose files are still to commit
         self._commits_ready = threading.Condition()  # guards _commits and _hurry
         self._hurry = False  # a caller waits for the commits: gather no more
+        self._queued = False  # a _commit_waiting is submitted that has not taken _commits yet
         self.replace_bags: set[int] = set()  # finished bags past the checkpoint: written again
         self.bags: dict[int, EpochBagWriter] = {}
         self._held: dict[int, list] = {}  # per epoch: records not yet written
@@ -111,13 +116,16 @@ class EpochRecorder:
         A bag past the checkpoint that an interrupted run finished is replaced (os.replace)
         when this one commits: until then a reader finds the old one, never a torn file.
         A topic given again is registered once, as first given.  With the topics of the last
-        epoch, the schema and channel records are its bytes (:class:`~cpi2_ros.bags.BagLayout`).
+        epoch, the schema and channel records are its bytes (:class:`~cpi2_ros.bags.BagLayout`);
+        the same tuple of topics as the last epoch's is taken as those topics, uncompared.
         """
-        topics = list(topics)
-        if self._layout is None or not self._layout.matches(topics):
-            self._layout = BagLayout(topics)
+        if topics is not self._topics:  # a tuple given again is the same topics
+            listed = list(topics)
+            if self._layout is None or not self._layout.matches(listed):
+                self._layout = BagLayout(listed)
+            self._topics = topics if type(topics) is tuple else None
         bag = EpochBagWriter(
-            self._bags_dir / bag_name(epoch),
+            f"{self._bags_dir}{os.sep}{bag_name(epoch)}",
             {"epoch": epoch, **self.metadata},
             overwrite=epoch in self.replace_bags,
             layout=self._layout,
@@ -177,7 +185,11 @@ class EpochRecorder:
         with self._commits_ready:
             self._commits.append(((epoch, publish_bag, history_line, checkpoint), then))
             self._commits_ready.notify()
-        self.files.submit(self._commit_waiting)
+            queued, self._queued = self._queued, True
+        if queued:  # a commit on its way takes this epoch too
+            self.files.raise_failed()
+        else:
+            self.files.submit(self._commit_waiting)
 
     def _commit_waiting(self) -> None:
         """Commit the epochs finished so far (on the writer thread), then their ``then``.
@@ -205,6 +217,7 @@ class EpochRecorder:
             written += len(todo)
         with self._commits_ready:
             waiting, self._commits = self._commits, []
+            self._queued = False  # an epoch finished from now on needs another commit
         if waiting:
             self.commit.many([item for item, _ in waiting])
         for _, then in waiting:
@@ -312,13 +325,41 @@ def restore_history(session, lines: list[dict]) -> None:
     session.mean_history = [np.array(ln["mean"]) for ln in lines]
 
 
-def epoch_files(session, epoch: int, snapshot: dict, extra: dict) -> tuple[str, str]:
+class EpochTexts:
+    """What :func:`epoch_files` keeps from one epoch to the next: the settings' JSON text.
+
+    Every checkpoint holds the run's settings, the same dict each epoch: its text is made
+    again only when another dict comes, or this one differs from the copy taken with the
+    text (a change in place is seen).
+    """
+
+    def __init__(self):
+        self._value = self._copy = self._text = None
+
+    def text(self, value) -> str:
+        """Return ``json.dumps(value)``, kept while the same, unchanged ``value`` comes."""
+        if value is not self._value or value != self._copy:
+            self._text = _DUMPS(value)
+            self._value, self._copy = value, copy.deepcopy(value)
+        return self._text
+
+
+#: The checkpoint's first keys, in order; then the rest of ``extra``.
+_CHECKPOINT_HEAD = ("epoch", "next_rollout_id", "t_floor", "learner", "history_lines")
+
+
+def epoch_files(
+    session, epoch: int, snapshot: dict, extra: dict, texts: EpochTexts | None = None
+) -> tuple[str, str]:
     """Encode the epoch's history line and the checkpoint that covers it.
 
-    ``extra`` goes into the checkpoint as it is (ids, sim-time floor, stats, settings).
+    ``extra`` goes into the checkpoint as it is (ids, sim-time floor, stats, settings; str
+    keys).  The checkpoint is the text of ``json.dumps`` of them (tests compare them), put
+    together from its parts: the learner state by
+    :func:`~cpi2_ros.graph.run_files.state_json`, the settings by ``texts`` if given.
     """
     ev = session.evaluations
-    line = json.dumps(
+    line = _DUMPS(
         {
             "epoch": epoch,
             "eval_rollouts": ev.eval_rollouts[-1],
@@ -328,16 +369,18 @@ def epoch_files(session, epoch: int, snapshot: dict, extra: dict) -> tuple[str, 
             "mean": session.mean_history[-1].tolist(),
         }
     )
-    checkpoint = json.dumps(
-        {
-            "epoch": epoch,
-            **{k: extra[k] for k in ("next_rollout_id", "t_floor")},
-            "learner": encode_state(snapshot),
-            "history_lines": len(session.mean_history),
-            **{k: v for k, v in extra.items() if k not in ("next_rollout_id", "t_floor")},
-        }
-    )
-    return line + "\n", checkpoint
+    head = (epoch, extra["next_rollout_id"], extra["t_floor"])
+    parts = [f'"{k}": {_DUMPS(v)}' for k, v in zip(_CHECKPOINT_HEAD, head)]
+    parts.append(f'"learner": {state_json(snapshot)}')
+    parts.append(f'"history_lines": {len(session.mean_history)}')
+    for k, v in extra.items():
+        if k in _CHECKPOINT_HEAD:
+            if k in ("next_rollout_id", "t_floor"):
+                continue
+            raise ValueError(f"extra must not hold the checkpoint's own key {k!r}")
+        text = texts.text(v) if texts is not None and k == "settings" else _DUMPS(v)
+        parts.append(f"{_DUMPS(k)}: {text}")
+    return line + "\n", "{" + ", ".join(parts) + "}"
 
 
 def rollout_records(

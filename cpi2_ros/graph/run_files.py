@@ -122,6 +122,35 @@ def encode_state(state: dict) -> dict:
     return enc(state)
 
 
+_DUMPS = json.JSONEncoder().encode  # json.dumps' own encoder, made once
+_PLAIN = frozenset((str, int, float, bool, type(None)))  # what encode_state leaves as it is
+
+
+def state_json(state) -> str:
+    """Return ``json.dumps(encode_state(state))``, the same text, written with less work.
+
+    The numeric arrays' base64 goes in as it is: its characters need no escaping, and the
+    encoder's scan of the reused rollouts' costs (some 10 kB) took most of the checkpoint.
+    """
+    kind = type(state)
+    if kind in _PLAIN:
+        return _DUMPS(state)
+    if kind is np.ndarray and state.dtype.kind in "biuf":
+        order = state.dtype.str  # "<f8", ">i4", "|b1": the byte order always spelled out
+        if order[0] == ">" or not state.flags.c_contiguous:
+            state = np.ascontiguousarray(state, dtype=state.dtype.newbyteorder("<"))
+            order = state.dtype.str
+        return (
+            f'{{"__ndarray_b64__": "{base64.b64encode(state.tobytes()).decode("ascii")}", '
+            f'"dtype": "{order}", "shape": {_DUMPS(list(state.shape))}}}'
+        )
+    if kind is dict and all(type(k) is str for k in state):
+        return "{" + ", ".join(f"{_DUMPS(k)}: {state_json(v)}" for k, v in state.items()) + "}"
+    if kind is list or kind is tuple:
+        return "[" + ", ".join(state_json(v) for v in state) + "]"
+    return _DUMPS(encode_state(state))
+
+
 def decode_state(data: dict) -> dict:
     """Inverse of :func:`encode_state`."""
 
@@ -185,10 +214,11 @@ class OrderedWrites:
         self._pending: deque[Future] = deque()
 
     def submit(self, fn: Callable[..., Any], *args: Any) -> None:
-        self._raise_failed()
+        self.raise_failed()
         self._pending.append(self._pool.submit(fn, *args))
 
-    def _raise_failed(self) -> None:
+    def raise_failed(self) -> None:
+        """Raise the first failure of the writes done so far, if one failed."""
         while self._pending and self._pending[0].done():
             self._pending.popleft().result()
 

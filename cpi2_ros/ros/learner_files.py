@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import os
 import time
 
 import numpy as np
+from rclpy.logging import LoggingSeverity
 from rclpy.serialization import serialize_message
 from std_msgs.msg import Float64, Float64MultiArray
 
@@ -140,8 +142,19 @@ def rebuilt_steps(node, w) -> tuple[str, ...]:
     return tuple(k for k in STEP_KEYS if k not in w.recorded)
 
 
-def bag_topics(node) -> list:
-    """Every topic of an epoch's bag: (name, type, QoS), in the order they are added."""
+def bag_topics(node) -> tuple:
+    """Every topic of an epoch's bag: (name, type, QoS), in the order they are added.
+
+    Built once: the workers' topics and ``record`` stay those of the node's start, and the
+    recorder takes the same tuple again without comparing it (EpochRecorder.open).
+    """
+    topics = getattr(node, "_bag_topics", None)
+    if topics is None:
+        topics = node._bag_topics = tuple(_bag_topics(node))
+    return topics
+
+
+def _bag_topics(node) -> list:
     out = []
     for w in node.workers:
         steps = (*w.recorded, *rebuilt_steps(node, w))
@@ -227,6 +240,8 @@ def finalize_epoch(node, ep) -> None:
         f"epoch {ep.index:4d}: {used:5d} rollouts, noiseless cost {cost:.4g}"
         f"{' (task achieved)' if ok else ''}"
     )
+    if getattr(node, "_epoch_log", None) is None:
+        node._epoch_log = epoch_logger(node.get_logger())
     # logged once the epoch's files are on disk: a run stopped after it resumes after it
     node.rec.finish(
         ep.index,
@@ -234,8 +249,33 @@ def finalize_epoch(node, ep) -> None:
         {**meta, "rollout_costs": ep.costs},
         line,
         checkpoint,
-        lambda: node.get_logger().info(text),
+        lambda: node._epoch_log(text),
     )
+
+
+def epoch_logger(logger):
+    """Return ``log(text)``: ``logger.info(text)`` with its caller given, not looked up.
+
+    rclpy's ``info`` finds its caller's file and line with ``inspect.getframeinfo`` on every
+    call, which reads the source file (about 0.4 ms a line, once an epoch); the epoch line
+    comes from :func:`finalize_epoch` alone, so its caller is given once.  The line goes
+    through the same rcutils call, to the console, ``/rosout`` and the log file, and only
+    while the logger is enabled for INFO (its level may change during the run).
+    """
+    try:
+        from rclpy.impl.implementation_singleton import rclpy_implementation as rcl
+
+        enabled, emit = rcl.rclpy_logging_logger_is_enabled_for, rcl.rclpy_logging_rcutils_log
+    except (ImportError, AttributeError):  # an rclpy without these bindings: its own call
+        return logger.info
+    name, info = logger.name, LoggingSeverity.INFO
+    where = ("finalize_epoch", os.path.abspath(__file__), finalize_epoch.__code__.co_firstlineno)
+
+    def log(text: str) -> None:
+        if enabled(name, info):
+            emit(info, name, text, *where)
+
+    return log
 
 
 def finish_run(node) -> None:
