@@ -21,3 +21,22 @@ def test_the_epoch_line_is_logged_as_logger_info_logs_it(capfd):
         assert "not shown" not in capfd.readouterr().err
     finally:
         logger.set_level(rclpy.logging.LoggingSeverity.INFO)
+
+
+def test_the_epoch_results_pack_as_the_serializer_writes_them():
+    from rclpy.serialization import deserialize_message, serialize_message
+    from std_msgs.msg import Float64, Float64MultiArray
+
+    from cpi2_ros.ros.learner_files import float64_array_cdr, float64_cdr
+
+    for value in (0.0, -0.0, 1.5e-300, 231.80204640854174, float("inf")):
+        assert float64_cdr(value) == serialize_message(Float64(data=value))
+    for n in range(1, 9):
+        costs = [1.0 / (k + 3) for k in range(n)]
+        packed, ref = float64_array_cdr(costs), serialize_message(Float64MultiArray(data=costs))
+        # bytes 16-19 align the doubles: the serializer leaves them as its buffer held them
+        assert len(packed) == len(ref) and packed[:16] + packed[20:] == ref[:16] + ref[20:]
+        assert packed[16:20] == bytes(4)
+        assert list(deserialize_message(packed, Float64MultiArray).data) == costs
+    empty = deserialize_message(float64_array_cdr([]), Float64MultiArray)
+    assert list(empty.data) == [] and list(empty.layout.dim) == []

@@ -149,11 +149,12 @@ _MESSAGE_HEAD = struct.Struct('<BQHIQQ')
 _MESSAGE_FIELDS = _MESSAGE_HEAD.size - 9  # what the record length counts besides the data
 
 
-def _add_messages(state: tuple, records) -> None:
+def _add_messages(state: tuple, records, index: bool = True) -> None:
     """Append ``(log_time, channel_id, data, publish_time, sequence)`` records as ``add_message``.
 
     The same records, message index entries, statistics and chunk ends (a chunk ends once it
-    holds more than the chunk size), so the file is byte for byte the same.  ``state`` is
+    holds more than the chunk size), so the file is byte for byte the same.  ``index=False``
+    keeps no message index entries, for a writer that writes none (unindexed).  ``state`` is
     :func:`~cpi2_ros.bags.layout.chunk_state`'s.  The counters live in locals and are stored
     back before a chunk ends and at the end.
     """
@@ -177,13 +178,14 @@ def _add_messages(state: tuple, records) -> None:
         if t > b_hi:
             b_hi = t
         b_n += 1
-        add = appends.get(cid)
-        if add is None:
-            index = indices.get(cid)
-            if index is None:
-                index = indices[cid] = MessageIndex(channel_id=cid, records=[])
-            add = appends[cid] = index.records.append
-        add((t, offset))
+        if index:
+            add = appends.get(cid)
+            if add is None:
+                entries = indices.get(cid)
+                if entries is None:
+                    entries = indices[cid] = MessageIndex(channel_id=cid, records=[])
+                add = appends[cid] = entries.records.append
+            add((t, offset))
         size = len(data)
         parts.append(pack(opcode, fields + size, cid, seq, t, publish))
         parts.append(data)
@@ -632,7 +634,7 @@ class EpochBagWriter:
     def _add_sorted(self, records) -> None:
         """Append ``_add_messages`` records: the batch path, or mcap's one-message call."""
         if self._bulk is not None:
-            _add_messages(self._bulk, records)
+            _add_messages(self._bulk, records, self.indexed)
             return
         for t, channel_id, data, publish_time, sequence in records:
             self._writer.add_message(
