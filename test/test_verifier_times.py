@@ -35,7 +35,10 @@ def time_columns(N: int, dt_ns: int) -> list[np.ndarray]:
     """Good and bad sim times of N steps: shifted, at the limits, nudged, non-finite."""
     steps = np.arange(N)
     out = []
+    exact = 2**50 - (N - 1) * dt_ns  # around the first stamps whose times give their stamps back
     for t0_ns in (0, 3 * NS, 12_345_678_901, int(LIMIT * NS) - N * dt_ns, int(LIMIT * NS)):
+        out.append((t0_ns + steps * dt_ns) / NS)
+    for t0_ns in (exact - dt_ns, exact - 1, exact, exact + 1, 2**50, 2**53 + 2**20):
         out.append((t0_ns + steps * dt_ns) / NS)
     base = (5 * NS + steps * dt_ns) / NS
     for i, value in [
@@ -109,13 +112,18 @@ def test_every_time_check_gives_the_rules_verdict(setup):
                 assert matched.trajectory is cores[0].trajectory
 
 
-def test_a_well_timed_report_off_the_core_is_left_to_the_checks(setup):
+def _on_the_core(setup, first_s: int) -> tuple:
+    """Return the verifier, the core's rollout and its report from ``first_s`` seconds on."""
     ver, theta, body, final = setup
     if not ver.rerun:
         pytest.skip("needs numba (the core's rollout is then the kernel's)")
     (core,) = ver.expect(theta[None])
-    t = (2 * NS + np.arange(body.shape[0]) * ver.dt_ns) / NS
-    rows = np.column_stack([t, body])
+    t = (first_s * NS + np.arange(body.shape[0]) * ver.dt_ns) / NS
+    return ver, core, np.column_stack([t, body]), final
+
+
+def test_a_well_timed_report_off_the_core_is_left_to_the_checks(setup):
+    ver, core, rows, final = _on_the_core(setup, 2)
     assert ver.match_core(rows, final, core) is not None
     off = rows.copy()
     off[3, 2] = np.nextafter(off[3, 2], np.inf)
@@ -124,3 +132,56 @@ def test_a_well_timed_report_off_the_core_is_left_to_the_checks(setup):
     moved[0] = np.nextafter(moved[0], np.inf)
     assert ver.match_core(rows, moved, core) is None
     assert ver.match_core(rows[:-1], final, core) is None
+
+
+def _by_arrays(ver, rows, final, core) -> np.ndarray | None:
+    """Return the stamps of a report equal to ``core`` by value, well timed; else None."""
+    rows, final = np.asarray(rows), np.asarray(final)
+    if rows.shape != (ver.n_steps, 1 + 3 * ver.D) or final.shape != (2 * ver.D,):
+        return None
+    if not ((final == core.final).all() and (rows[:, 1:] == core.body).all()):
+        return None
+    verdict, stamps = reference(rows[:, 0], ver.dt_ns)
+    return stamps if verdict == "ok" else None
+
+
+@pytest.mark.filterwarnings("ignore:invalid value encountered in cast:RuntimeWarning")
+@pytest.mark.filterwarnings("ignore:overflow encountered in multiply:RuntimeWarning")
+def test_a_match_is_the_comparison_of_values_whatever_the_arrays(setup):
+    ver, core, rows, final = _on_the_core(setup, 7)
+    assert (rows[0, 1:] == 0.0).any()  # the start state: its zeros may come as -0.0
+    signed = rows.copy()
+    signed[0, 1:][signed[0, 1:] == 0.0] = -0.0
+    nudged = rows.copy()
+    nudged[-1, -1] = np.nextafter(nudged[-1, -1], np.inf)
+    late = rows.copy()
+    late[5, 0] = np.nextafter(late[5, 0], np.inf)  # still its stamp
+    read_only = rows.copy()
+    read_only.flags.writeable = False
+    cases = [
+        (rows, final),
+        (signed, final),
+        (rows, np.where(final == 0.0, -0.0, final)),
+        (nudged, final),
+        (late, final),
+        (rows, np.nextafter(final, np.inf)),
+        (np.asfortranarray(rows), final),
+        (rows.astype(np.float32).astype(np.float64), final),
+        (rows.astype(np.longdouble), final),
+        (read_only, final),
+        (rows[::-1], final),
+        (rows[:-1], final),
+        (rows, final[:-1]),
+        (rows, final[None]),
+        (rows.tolist(), final.tolist()),
+    ]
+    matched = 0
+    for r, f in cases:
+        want = _by_arrays(ver, r, f, core)
+        got = ver.match_core(r, f, core)
+        assert (got is None) == (want is None)
+        if got is not None:
+            matched += 1
+            assert got.trajectory is core.trajectory and got.stamps.dtype == np.int64
+            assert np.array_equal(got.stamps, want)
+    assert matched == 8  # all but the changed numbers, times and shapes

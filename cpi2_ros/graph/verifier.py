@@ -16,7 +16,8 @@ bits) is accepted as it is: both deviations are then 0 exactly, and the kernel's
 :math:`K_t, x_{t,d}` are the schedules' bits.  Any other report takes the checks above.  The
 core's rollouts of a whole epoch can be computed in one kernel call when its jobs are handed
 out (:meth:`ReportVerifier.expect`, a :class:`CoreRollout` each): a report is then compared
-with its rollout, rows and final state, in a few numpy operations.
+with its rollout, rows, times and final state, in one compiled pass over its numbers (numba,
+which the kernel needs too); a report it leaves undecided takes a few numpy operations.
 
 Every check is one numpy operation over a batch of B reports, (B, N, 1 + 3D) rows: no Python
 call per step.  :func:`match_steps` pairs recorded per-step messages with the steps of a
@@ -25,13 +26,15 @@ report alike.  No ROS imports.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
+from types import SimpleNamespace
 from typing import Sequence
 
 import numpy as np
 
 from ..core.engine import Trajectory, command_deviation, plant_deviation, run_policy
-from ..core.kernels import numba_available
+from ..core.kernels import numba, numba_available
 from ..core.schedules import Schedules
 from .protocol import NS
 
@@ -39,6 +42,8 @@ COMMAND_TOLERANCE = (
     1e-9  # relative; our controller gives 0 exactly, another implementation a few ulps
 )
 TIME_LIMIT_S = 2.0**31  # sim times at or past this [s] do not fit the stamps' seconds field
+# Below this many ns, a stamp s survives s / NS * NS to within 0.25 ns: rint gives s back.
+EXACT_NS = 2**50
 
 
 class ReportRejected(ValueError):
@@ -70,16 +75,26 @@ class Verdict:
 class CoreRollout:
     """The core's rollout of one parameter vector, as a report of it holds it.
 
-    ``body`` is the report's rows without the time column, (N, 3D); ``final`` the final state
-    (2D,); ``trajectory`` the rollout (batch of 1, with its ``K`` and ``x_ref``); ``admissible``
+    ``trajectory`` is the rollout (batch of 1, with its ``K`` and ``x_ref``); ``admissible``
     whether a report equal to it passes :meth:`ReportVerifier.check_layout`'s value checks
     (finite values, commands within the bounds).
     """
 
-    body: np.ndarray
-    final: np.ndarray
     trajectory: Trajectory
     admissible: bool
+
+    @property
+    def body(self) -> np.ndarray:
+        """The report's rows without the time column, (N, 3D)."""
+        t = self.trajectory
+        N = t.a.shape[1]
+        return np.concatenate([t.x[0, :N], t.v[0, :N], t.a[0]], axis=1)
+
+    @property
+    def final(self) -> np.ndarray:
+        """The final state (2D,)."""
+        t = self.trajectory
+        return np.concatenate([t.x[0, -1], t.v[0, -1]])
 
 
 class ReportVerifier:
@@ -120,12 +135,13 @@ class ReportVerifier:
         self.n_steps, self.dt_ns = int(n_steps), int(dt_ns)
         self.max_acceleration, self.tolerance = float(max_acceleration), float(tolerance)
         self.rerun = numba_available()  # the core's rollout is cheap to compare against
+        self._compiled = _compiled() if self.rerun else None  # compiled before any report
         self._row_shape = (self.n_steps, 1 + 3 * self.D)  # a report's rows
 
     def warm_up(self) -> None:
         """Load the kernels of the core's rollout now, not while the first report waits."""
         if self.rerun:
-            self.rollouts(np.zeros((1, self.policy.dim)))
+            self.expect(np.zeros((1, self.policy.dim)))
 
     def rollouts(self, thetas: np.ndarray) -> Trajectory:
         """Return the core's rollouts of parameters ``thetas`` (B, dim), fresh arrays."""
@@ -143,18 +159,9 @@ class ReportVerifier:
         """:meth:`expect`, with the rollouts as one batch too (for per-epoch figures of them)."""
         if not self.rerun:
             return None
-        core, N = self.rollouts(np.asarray(thetas, float)), self.n_steps
-        body = np.concatenate([core.x[:, :N], core.v[:, :N], core.a], axis=2)
-        final = np.concatenate([core.x[:, N], core.v[:, N]], axis=1)
-        admissible = (
-            np.isfinite(body).all(axis=(1, 2))
-            & np.isfinite(final).all(axis=1)
-            & (np.abs(core.a) <= self.max_acceleration).all(axis=(1, 2))
-        )
-        return core, [
-            CoreRollout(body[b], final[b], core[b : b + 1], ok)
-            for b, ok in enumerate(admissible.tolist())
-        ]
+        core = self.rollouts(np.asarray(thetas, float))
+        admissible = self._compiled.admissible(core.x, core.v, core.a, self.max_acceleration)
+        return core, [CoreRollout(core[b : b + 1], ok) for b, ok in enumerate(admissible.tolist())]
 
     def match_core(self, rows, final, core: CoreRollout) -> Verdict | None:
         """Accept a report equal to ``core`` bit for bit with well-spaced times; else None.
@@ -162,10 +169,15 @@ class ReportVerifier:
         The verdict is the one :meth:`check` gives that report (its values are ``core``'s, and
         the layout checks hold for them); None leaves the report to :meth:`check`.
         """
-        rows, final = np.asarray(rows), np.asarray(final)
-        if not core.admissible or rows.shape != self._row_shape:
+        if not core.admissible:
             return None
-        if final.shape != core.final.shape or not (final == core.final).all():
+        found = self._match_compiled(rows, final, core.trajectory)
+        if found is not None:
+            return Verdict(core.trajectory, found)
+        rows, final = np.asarray(rows), np.asarray(final)
+        if rows.shape != self._row_shape:
+            return None
+        if final.shape != (2 * self.D,) or not (final == core.final).all():
             return None
         if not (rows[:, 1:] == core.body).all():
             return None
@@ -174,6 +186,20 @@ class ReportVerifier:
             return None
         ok, _, stamps = self._times(t)
         return Verdict(core.trajectory, stamps) if ok else None
+
+    def _match_compiled(self, rows, final, core: Trajectory) -> np.ndarray | None:
+        """Return the stamps of a report equal to the rollout ``core`` at times ``dt_ns`` apart.
+
+        None leaves the report to :meth:`match_core`'s comparison of arrays (another report,
+        times this shortcut does not cover, or arrays other than C-contiguous float64 ones).
+        """
+        if self._compiled is None:
+            return None
+        try:
+            stamps = self._compiled.core_stamps(rows, final, core.x, core.v, core.a, self.dt_ns)
+        except TypeError:  # no compiled version for these arguments
+            return None
+        return stamps if len(stamps) else None
 
     def _times(self, t: np.ndarray) -> tuple:
         """Check the finite sim times ``t`` (..., N) [s] of reports.
@@ -376,6 +402,68 @@ class ReportVerifier:
             else:
                 out.append(None)
         return out
+
+
+def _core_stamps(rows, final, x, v, a, dt_ns):  # pragma: no cover - compiled
+    """Return report ``rows``, ``final``'s stamps [ns] if it is the rollout ``x, v, a``.
+
+    ``x, v, a`` are a batch of one.  The report's times must be those of its first stamp ``s``
+    (its first time's ``rint(t * NS)``), ``s + i dt_ns``, the last below :data:`EXACT_NS`; its
+    numbers must equal the rollout's.  Such times pass :meth:`ReportVerifier._times` with these
+    stamps (below :data:`EXACT_NS`, a stamp's time gives the stamp back), so the verdict is
+    :meth:`ReportVerifier.match_core`'s.  An empty array for any other report.
+    """
+    N, D = a.shape[1], a.shape[2]
+    none = np.empty(0, np.int64)
+    if N == 0 or rows.shape[0] != N or rows.shape[1] != 1 + 3 * D or final.shape[0] != 2 * D:
+        return none
+    first = rows[0, 0] * NS
+    if not (first >= 0.0 and first + (N - 1) * dt_ns < EXACT_NS - 1):  # NaN fails too
+        return none
+    s = np.int64(np.rint(first))
+    for c in range(D):
+        if final[c] != x[0, N, c] or final[D + c] != v[0, N, c]:
+            return none
+    stamps = np.empty(N, np.int64)
+    for i in range(N):
+        if rows[i, 0] != (s + i * dt_ns) / NS:
+            return none
+        for c in range(D):
+            if rows[i, 1 + c] != x[0, i, c] or rows[i, 1 + D + c] != v[0, i, c]:
+                return none
+            if rows[i, 1 + 2 * D + c] != a[0, i, c]:
+                return none
+        stamps[i] = s + i * dt_ns
+    return stamps
+
+
+def _admissible(x, v, a, max_acceleration):  # pragma: no cover - compiled
+    """Return per rollout of a batch whether its states are finite, its commands in bounds."""
+    out = np.ones(a.shape[0], np.bool_)
+    for b in range(a.shape[0]):
+        for i in range(x.shape[1]):
+            for c in range(x.shape[2]):
+                if not (np.isfinite(x[b, i, c]) and np.isfinite(v[b, i, c])):
+                    out[b] = False
+        for i in range(a.shape[1]):
+            for c in range(a.shape[2]):
+                if not (np.isfinite(a[b, i, c]) and abs(a[b, i, c]) <= max_acceleration):
+                    out[b] = False
+    return out
+
+
+@functools.lru_cache(maxsize=None)
+def _compiled() -> SimpleNamespace:
+    """Return the two functions above, compiled for C-contiguous float64 arrays only.
+
+    Other arguments raise TypeError instead of compiling while a report waits.
+    """
+    jit = functools.partial(numba.njit, cache=True, nogil=True)
+    f8, f8_2, f8_3 = "float64[::1]", "float64[:, ::1]", "float64[:, :, ::1]"
+    return SimpleNamespace(
+        core_stamps=jit(f"int64[::1]({f8_2}, {f8}, {f8_3}, {f8_3}, {f8_3}, int64)")(_core_stamps),
+        admissible=jit(f"boolean[::1]({f8_3}, {f8_3}, {f8_3}, float64)")(_admissible),
+    )
 
 
 def _refused(text: str) -> Verdict:
