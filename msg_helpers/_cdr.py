@@ -200,6 +200,13 @@ class FixedLayout:
         self._const_arr = np.frombuffer(b, np.uint8)[self._const_idx]
         edges = np.flatnonzero(np.diff(np.concatenate([[0], keep.view(np.int8), [0]])))
         self._segments = [(int(lo), int(hi), b[lo:hi]) for lo, hi in zip(edges[::2], edges[1::2])]
+        # the encapsulation and the constant segments as (offset, bytes) runs, adjacent ones joined
+        self._runs: list[tuple[int, bytes]] = [(0, self._head)]
+        for lo, _hi, const in self._segments:
+            if self._runs[-1][0] + len(self._runs[-1][1]) == lo:
+                self._runs[-1] = (self._runs[-1][0], self._runs[-1][1] + const)
+            else:
+                self._runs.append((lo, const))
         self._fallback = fallback
         self._integral = tuple(integral)
         # One precompiled struct each way, numbers as Python numbers; padding goes out as zeros.
@@ -233,12 +240,7 @@ class FixedLayout:
         """
         if not 0 <= count <= self.n_values:
             raise ValueError(f"count {count} outside [0, {self.n_values}]")
-        runs: list[tuple[int, bytes]] = [(0, self._head)]
-        for lo, _hi, const in self._segments:
-            if runs[-1][0] + len(runs[-1][1]) == lo:
-                runs[-1] = (runs[-1][0], runs[-1][1] + const)
-            else:
-                runs.append((lo, const))
+        runs = self._runs
         stamped, decode = self.stamped, self.decode
         if stamped:
             read = struct.Struct(f"<iI{self._end - 12}x{count}{self._code}").unpack_from
@@ -280,10 +282,11 @@ class FixedLayout:
         return pack
 
     def _matches(self, data: bytes) -> bool:
-        if len(data) != self.size or data[:4] != self._head:
+        """Whether ``data`` has the template's length and constant bytes (no copies)."""
+        if len(data) != self.size:
             return False
-        for lo, hi, const in self._segments:
-            if data[lo:hi] != const:
+        for lo, const in self._runs:
+            if not data.startswith(const, lo):
                 return False
         return True
 

@@ -82,6 +82,7 @@ a few us against about 75 the reference way).
 from __future__ import annotations
 
 import array
+import struct
 import sys
 
 import numpy as np
@@ -135,6 +136,8 @@ from .topics import (
     parse_stiffness,
     state_dof,
 )
+
+_F8 = np.dtype('<f8')  # a dtype object: no string to parse per message
 
 __all__ = [
     'DONE_HEAD',
@@ -373,8 +376,12 @@ class DoneDecoder:
 
         D = check_n_dof(n_dof)
         self._type, self.steps, self.n_dof = Float64MultiArray, steps, D
-        template = make_done_msg(0, 0, (0.0,) * (2 * D), np.zeros((steps, done_row_size(D))))
-        self._fixed = FixedLayout(template, done_head(D) + done_row_size(D) * steps, False, None)
+        row = done_row_size(D)
+        template = make_done_msg(0, 0, (0.0,) * (2 * D), np.zeros((steps, row)))
+        self._fixed = f = FixedLayout(template, done_head(D) + row * steps, False, None)
+        self._values_at = f.size - 8 * f.n_values  # where the head's numbers begin
+        self._head = struct.Struct('<3d').unpack_from  # rollout_id, status, steps
+        self._shape = (steps, row)
 
     def encode(self, rollout_id: int, status: int, final, rows) -> bytes:
         """Return ``serialize_message(make_done_msg(rollout_id, status, final, rows))``.
@@ -398,11 +405,15 @@ class DoneDecoder:
 
     def decode(self, data: bytes) -> tuple[int, int, np.ndarray, np.ndarray]:
         """Return ``(rollout_id, status, final, rows)``; raise MessageError if malformed."""
-        f = self._fixed
-        if f._matches(data):
+        f, at = self._fixed, self._values_at
+        if not f._matches(data):
+            return parse_done(decode(data, self._type), self.n_dof)
+        rid, status, n = self._head(data, at)
+        if not (rid.is_integer() and status.is_integer() and n == self.steps):
             return done_from_values(
-                np.frombuffer(data, '<f8', f.n_values, f.size - 8 * f.n_values),
-                self.steps,
-                self.n_dof,
+                np.frombuffer(data, _F8, f.n_values, at), self.steps, self.n_dof
             )
-        return parse_done(decode(data, self._type), self.n_dof)
+        # final state and rows: views of one copy of the numbers after the head
+        values = np.frombuffer(data, _F8, f.n_values - 3, at + 24).copy()
+        D2 = 2 * self.n_dof
+        return int(rid), int(status), values[:D2], values[D2:].reshape(self._shape)

@@ -373,3 +373,30 @@ def test_malformed_messages_give_clear_errors():
     assert mh.DoneDecoder(2, 3).decode(serialize_message(done3))[3].shape == (2, 10)
     with pytest.raises(MessageError, match='undecodable'):
         mh.decode(b'\x00\x01\x00\x00garbage', type(s3))
+
+
+@pytest.mark.parametrize('D', DOFS)
+def test_a_report_decodes_as_the_reference_parses_it(D):
+    """Head, final state and rows as ``parse_done`` gives them; a bad head gets its error."""
+    n, rng = 7, np.random.default_rng(D)
+    rows, final = rng.standard_normal((n, 1 + 3 * D)), rng.standard_normal(2 * D)
+    codec = mh.DoneDecoder(n, D)
+    good = serialize_message(mh.make_done_msg(2**40 + 3, 1, final, rows))
+    got = codec.decode(good)
+    want = mh.parse_done(deserialize_message(good, type(mh.make_done_msg(0, 0, final, rows))), D)
+    assert got[:2] == want[:2] == (2**40 + 3, 1)
+    for a, b in zip(got[2:], want[2:]):
+        assert a.dtype == np.float64 and a.shape == b.shape and a.tobytes() == b.tobytes()
+        assert a.flags.c_contiguous and a.flags.writeable
+    got[3][0, 0] = 99.0  # the arrays are the decoder's own, not the message's
+    assert codec.decode(good)[3][0, 0] == rows[0, 0]
+    at = len(good) - 8 * (3 + 2 * D + n * (1 + 3 * D))
+    for i, value in [(0, 1.5), (0, math.nan), (0, math.inf), (1, -0.5), (2, n + 1.0)]:
+        bad = bytearray(good)
+        bad[at + 8 * i : at + 8 * i + 8] = np.float64(value).tobytes()
+        msg = deserialize_message(bytes(bad), type(mh.make_done_msg(0, 0, final, rows)))
+        with pytest.raises(MessageError) as ref:
+            mh.parse_done(msg, D)
+        with pytest.raises(MessageError) as fast:
+            codec.decode(bytes(bad))
+        assert str(fast.value) == str(ref.value)
