@@ -95,14 +95,18 @@ def test_policy_records_of_a_batch_are_those_of_each_row(preset, algorithm):
     assert records.prepare(thetas[:0]) == []
     checks, rids = set(), [2**40 if k == 3 else 5 + k for k in range(len(prepared))]
     assert len(prepared) == len(thetas) + 1
-    for theta, one, rid in zip([*thetas, thetas[0]], prepared, rids):
+
+    def reference(theta, rid):
         want = policy_fields(s.policy, theta, rid)
         want["token"] = np.array([77.0])
         want["check"] = np.array([policy_check(77, want, s.policy.kind)])
-        assert (
-            records.finish(one, rid)
-            == np.concatenate([a.ravel() for a in want.values()]).astype("<f8").tobytes()
-        )
+        return want, np.concatenate([a.ravel() for a in want.values()]).astype("<f8").tobytes()
+
+    for theta, one, rid in zip([*thetas, thetas[0]], prepared, rids):
+        want, numbers = reference(theta, rid)
+        assert records.finish(one, rid) == numbers
+        assert records.finish(one, rid + 2**20) == reference(theta, rid + 2**20)[1]  # a re-run
+        assert records.finish(one, rid) == numbers  # a prepared record serves every attempt
         assert list(records.fields) == list(want)
         assert all(records.fields[k].shape == want[k].shape for k in want)
         checks.add(float(want["check"][0]))

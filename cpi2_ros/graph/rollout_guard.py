@@ -153,8 +153,12 @@ class PolicyRecords:
             pos += 8 * n
         self._mac = np.frombuffer(b"".join(mac), np.uint8)
 
-    def prepare(self, thetas: np.ndarray) -> list[tuple[bytes, bytes, bytes]]:
-        """Return, per row of ``thetas``, what :meth:`finish` completes with a rollout id."""
+    def prepare(self, thetas: np.ndarray) -> list[tuple]:
+        """Return, per row of ``thetas``, what :meth:`finish` completes with a rollout id.
+
+        That is the check's hash fed with its input up to the id, the input after it, and the
+        record's numbers between the id and the check.
+        """
         thetas = np.asarray(thetas, float)
         if not len(thetas):
             return []
@@ -173,22 +177,22 @@ class PolicyRecords:
         mac[:] = self._mac
         for pos, lo, size in self._mac_columns:
             mac[:, pos : pos + size] = raw[:, lo : lo + size]
-        at = self._rid_at
-        return [
-            (m[:at].tobytes(), m[at + 8 :].tobytes(), v[1:-1].tobytes())
-            for m, v in zip(mac, values)
-        ]
+        at, keyed, out = self._rid_at, _keyed(self.token), []
+        for m, v in zip(mac, values):
+            h = keyed.copy()
+            h.update(m[:at])
+            out.append((h, m[at + 8 :].tobytes(), v[1:-1].tobytes()))
+        return out
 
-    def finish(self, prepared: tuple[bytes, bytes, bytes], rollout_id: int) -> bytes:
+    def finish(self, prepared: tuple, rollout_id: int) -> bytes:
         """Return the record's numbers (float64 bytes, in field order) for ``rollout_id``."""
         head, tail, middle = prepared
         rid = _F8.pack(float(rollout_id))
-        h = _keyed(self.token).copy()
-        h.update(head)
+        h = head.copy()
         h.update(rid)
         h.update(tail)
         check = float(int.from_bytes(h.digest(), "little") >> (64 - POLICY_CHECK_BITS))
-        return rid + middle + _F8.pack(check)
+        return b"".join((rid, middle, _F8.pack(check)))
 
 
 def admit_policy(
