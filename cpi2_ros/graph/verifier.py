@@ -171,9 +171,14 @@ class ReportVerifier:
         """
         if not core.admissible:
             return None
-        found = self._match_compiled(rows, final, core.trajectory)
-        if found is not None:
-            return Verdict(core.trajectory, found)
+        t = core.trajectory
+        if self._compiled is not None:  # the values and the times in one pass
+            try:
+                stamps = self._compiled.core_stamps(rows, final, t.x, t.v, t.a, self.dt_ns)
+            except TypeError:  # not C-contiguous float64 arrays: no compiled version for them
+                stamps = ()
+            if len(stamps):
+                return Verdict(t, stamps)
         rows, final = np.asarray(rows), np.asarray(final)
         if rows.shape != self._row_shape:
             return None
@@ -186,20 +191,6 @@ class ReportVerifier:
             return None
         ok, _, stamps = self._times(t)
         return Verdict(core.trajectory, stamps) if ok else None
-
-    def _match_compiled(self, rows, final, core: Trajectory) -> np.ndarray | None:
-        """Return the stamps of a report equal to the rollout ``core`` at times ``dt_ns`` apart.
-
-        None leaves the report to :meth:`match_core`'s comparison of arrays (another report,
-        times this shortcut does not cover, or arrays other than C-contiguous float64 ones).
-        """
-        if self._compiled is None:
-            return None
-        try:
-            stamps = self._compiled.core_stamps(rows, final, core.x, core.v, core.a, self.dt_ns)
-        except TypeError:  # no compiled version for these arguments
-            return None
-        return stamps if len(stamps) else None
 
     def _times(self, t: np.ndarray) -> tuple:
         """Check the finite sim times ``t`` (..., N) [s] of reports.
@@ -251,11 +242,11 @@ class ReportVerifier:
             equal to it is accepted with no more work (:meth:`match_core`).
         """
         if cores is not None:
-            fast = [
-                None if c is None else self.match_core(r, f, c)
-                for r, f, c in zip(rows, finals, cores)
-            ]
-            rest = [b for b, v in enumerate(fast) if v is None]
+            fast, rest = [], []
+            for b, (r, f, c) in enumerate(zip(rows, finals, cores)):
+                fast.append(None if c is None else self.match_core(r, f, c))
+                if fast[-1] is None:
+                    rest.append(b)
             if rest:
                 again = self.check(*self._subset(rest, rows, finals, schedules, thetas))
                 for b, v in zip(rest, again):
