@@ -52,6 +52,7 @@ class Learner:
         self.n_updates = 0
         self.rollouts_used = 0
         self._pending: np.ndarray | None = None
+        self._seed_rows = np.arange(self.n_seeds)[:, None]  # indexes (S, sigma) picks per seed
 
     @property
     def has_pending(self) -> bool:
@@ -158,11 +159,13 @@ class PI2(Learner):
         self.K, self.sigma, self.h_lambda = int(n_rollouts), int(n_reuse), float(h_lambda)
         N = policy.basis.n_steps
         w = (N - np.arange(N))[:, None] * policy.basis.psi  # (N, P)
-        w = w / w.sum(axis=0)
-        self._time_weights = w[:, policy.param_basis]  # (N, D)
+        # (N, P): parameter d's column is that of its basis function, param_basis[d]
+        self._basis_weights = np.ascontiguousarray(w / w.sum(axis=0))
+        self._param_basis = np.asarray(policy.param_basis)
         self._reuse_theta = np.zeros((self.n_seeds, 0, policy.dim))
         self._reuse_cost = np.zeros((self.n_seeds, 0, N))
         self._reuse_to_go = (None, None)  # (the _reuse_cost they sum, their cost-to-go)
+        self._scratch: dict[str, np.ndarray] = {}  # see _buffer
 
     def exploration_std(self):
         return decayed_scale(self.noise_scale, self.gamma, self.n_updates)
@@ -176,34 +179,46 @@ class PI2(Learner):
         S = self._cost_to_go(costs)  # S(tau_i), (S, K, N)
         lo, hi = S.min(axis=1, keepdims=True), S.max(axis=1, keepdims=True)
         span = hi - lo
-        # the (S, K, N) arrays are worked on in place: fresh ones cost page faults
-        x = S - lo
+        # the (S, K, N) arrays are worked on in buffers kept across updates: fresh ones cost
+        # cache misses, and the batch's shape is the same every update
+        x = np.subtract(S, lo, out=self._buffer("x", S.shape))
         if np.all(span > 0):
             np.divide(x, span, out=x)
         else:
             x = np.divide(x, span, out=np.zeros_like(S), where=span > 0)
         e = np.exp(np.multiply(x, -self.h_lambda, out=x), out=x)
         p = np.divide(e, e.sum(axis=1, keepdims=True), out=e)  # P(tau_i^k)
-        # sum_i W[i,d] sum_k P[k,i] eps[k,d], reordered to avoid the (S, N, D) intermediate
-        self.mean = self.mean + np.einsum("skd,skd->sd", eps, p @ self._time_weights)
+        # sum_i W[i,d] sum_k P[k,i] eps[k,d], reordered to avoid the (S, N, D) intermediate;
+        # the parameters of one basis function share its column of W, so P is weighted per
+        # basis function (one (K, N) x (N, P) product per seed) and spread to the parameters
+        pw = np.matmul(p, self._basis_weights)[..., self._param_basis]
+        self.mean = self.mean + np.einsum("skd,skd->sd", eps, pw)
         order = np.argsort(S[..., 0], axis=1, kind="stable")[:, : self.sigma]
-        seeds = np.arange(order.shape[0])[:, None]
+        seeds = self._seed_rows
         costs = np.concatenate([self._reuse_cost, costs], axis=1)
         self._reuse_theta, self._reuse_cost = thetas[seeds, order], costs[seeds, order]
         self._reuse_to_go = (self._reuse_cost, S[seeds, order])
+
+    def _buffer(self, name: str, shape: tuple) -> np.ndarray:
+        """Return the scratch array ``name`` of ``shape``: the last update's if its shape fits."""
+        buf = self._scratch.get(name)
+        if buf is None or buf.shape != shape:
+            buf = self._scratch[name] = np.empty(shape)
+        return buf
 
     def _cost_to_go(self, costs: np.ndarray) -> np.ndarray:
         r""":math:`S(\tau_i)` of the reused rollouts followed by the new ones, (S, K, N).
 
         The reused rollouts' come from the update that chose them (the same sums) unless the
-        carried state was replaced since (:meth:`load_state_dict`).
+        carried state was replaced since (:meth:`load_state_dict`).  The array is a buffer that
+        the next update overwrites.
         """
         reused, to_go = self._reuse_to_go
         if reused is not self._reuse_cost:
             reused, to_go = self._reuse_cost, np.empty_like(self._reuse_cost)
             np.cumsum(reused[..., ::-1], axis=-1, out=to_go[..., ::-1])
         n = to_go.shape[1]
-        S = np.empty(costs.shape[:1] + (n + costs.shape[1],) + costs.shape[2:])
+        S = self._buffer("S", costs.shape[:1] + (n + costs.shape[1],) + costs.shape[2:])
         S[:, :n] = to_go
         np.cumsum(costs[..., ::-1], axis=-1, out=S[:, n:, ::-1])
         return S
@@ -241,7 +256,6 @@ class PoWER(Learner):
         self.sigma, self.decay, self.divisor = int(n_best), decay, float(divisor)
         self._best_theta = np.zeros((self.n_seeds, 0, policy.dim))
         self._best_q = np.zeros((self.n_seeds, 0))
-        self._seed_rows = np.arange(self.n_seeds)[:, None]  # indexes (S, sigma) picks per seed
 
     def exploration_std(self):
         return decayed_scale(
