@@ -47,10 +47,11 @@ class Evaluations:
         """Record the noiseless rollouts ``traj``.
 
         ``costs``: their step costs, if at hand.  ``rows``: only the first ``rows`` rollouts are
-        the evaluations; the batch is evaluated whole (every figure is per rollout) and cut after.
+        the evaluations (every figure is per rollout: those of the others are not computed).
         """
-        found = task.evaluate(traj, costs)
-        cost, success, errors, goal_errors = found if rows is None else (f[:rows] for f in found)
+        if rows is not None:
+            traj, costs = traj[:rows], None if costs is None else costs[:rows]
+        cost, success, errors, goal_errors = task.evaluate(traj, costs)
         self.eval_rollouts.append(int(rollouts))
         self.noiseless_cost.append(cost)
         self.success.append(success)

@@ -182,7 +182,7 @@ class PI2(Learner):
         # the (S, K, N) arrays are worked on in buffers kept across updates: fresh ones cost
         # cache misses, and the batch's shape is the same every update
         x = np.subtract(S, lo, out=self._buffer("x", S.shape))
-        if np.all(span > 0):
+        if (span > 0).all():
             np.divide(x, span, out=x)
         else:
             x = np.divide(x, span, out=np.zeros_like(S), where=span > 0)
