@@ -54,7 +54,7 @@ class EpochBook:
         call of ``verifier.schedules``.
         """
         s = self.session
-        if s.learner.has_pending or s.done():
+        if s.learner.has_pending or s.done():  # most calls: the epoch asked for is not in yet
             return []
         e, thetas = self.next_epoch, s.learner.ask()[0]
         n = len(thetas)
@@ -74,8 +74,10 @@ class EpochBook:
         parameters, and one equal to ``job.core`` needs no other work.  The rollouts' feedback
         (:meth:`Session.feedback_ahead`) is computed for the batch at once too.
         """
-        jobs = [job for job in jobs if job.core is None]
         if self.schedules or not jobs:
+            return
+        jobs = [job for job in jobs if job.core is None]
+        if not jobs:
             return
         found = verifier.expect_batch(np.array([job.theta for job in jobs]))
         if found is None:
@@ -90,14 +92,14 @@ class EpochBook:
 
         ``values`` are ``Session.feedback(traj)[0]``.
         """
-        ep = self.epochs[job.epoch]
-        if job.index < 0:
+        ep, k = self.epochs[job.epoch], job.index
+        if k < 0:
             ep.eval_traj, ep.eval_values = traj, values
             return None
-        if ep.values[job.index] is None:
+        if ep.values[k] is None:
             ep.missing -= 1
-        ep.values[job.index] = values
-        ep.costs[job.index] = self.rollout_cost(values, traj)
+        ep.values[k] = values
+        ep.costs[k] = self.rollout_cost(values, traj)
         if ep.missing:
             return None
         learner = self.session.learner

@@ -152,20 +152,21 @@ class RolloutScheduler:
         that its simulator starts it without a round trip; the last jobs of an epoch go to
         whichever worker is free first rather than wait behind a running one.
         """
+        queue, slots = self.queue, self._slots
+        if not queue:  # the common call: a report came in, nothing is waiting
+            return []
         out = []
-        for w, slot in enumerate(self._slots):
-            if not self.queue:
-                return out
+        for w, slot in enumerate(slots):
             if slot.job is None and ready(w):
                 out.append(self._send(w, now, queued=False))
+                if not queue:
+                    return out
         if not self.pipeline:
             return out
-        for w, slot in enumerate(self._slots):
-            if (
-                len(self.queue) >= len(self._slots)
-                and slot.job is not None
-                and slot.queued is None
-            ):
+        for w, slot in enumerate(slots):
+            if len(queue) < len(slots):
+                break
+            if slot.job is not None and slot.queued is None:
                 out.append(self._send(w, now, queued=True))
         return out
 
