@@ -48,6 +48,10 @@ TYPES = {
     "stiffness": Float64MultiArray,
     "desired": PointStamped,
 }
+#: How long a worker found ready is taken to stay so before the graph is asked again [s].  Its
+#: peers leaving shows within that (a crashed one takes DDS longer to notice); the stall timeout
+#: re-runs what went out meanwhile, as it does for a rollout sent just before a peer left.
+READY_RECHECK_S = 0.25
 OWNER = {
     "state": "simulator",
     "done": "simulator",
@@ -99,6 +103,7 @@ class Worker:
         self.warned_offers: set[str] = set()  # see explain_unmatched
         self.met = False  # this worker's own simulator and controller were seen on its topics
         self.prev_clock_end = -1  # end stamp of the previous rollout: its last clock may be late
+        self._ready_until = -1.0  # time.monotonic() until which ready() holds without asking
 
     def _recorder(self, key: str):
         raw, trust, node = self.raw[key], self.trust[key], self.node
@@ -146,7 +151,20 @@ class Worker:
             v.clear()
 
     def ready(self) -> bool:
-        """Tell whether the worker's own simulator and controller are matched on every topic."""
+        """Tell whether the worker's own simulator and controller are matched on every topic.
+
+        Once they are, the graph is asked again only after ``READY_RECHECK_S``: each question
+        costs a few calls into the middleware, and the scheduler asks before every send.
+        """
+        now = time.monotonic()
+        if now < self._ready_until:
+            return True
+        ok = self._matched()
+        self._ready_until = now + READY_RECHECK_S if ok else -1.0
+        return ok
+
+    def _matched(self) -> bool:
+        """Ask the graph what :meth:`ready` tells."""
         if not (
             self.pub_policy.get_subscription_count() > 0
             and self.pub_start.get_subscription_count() > 0
