@@ -75,8 +75,8 @@ class CDMP(Policy):
         return _sym(self._mu_k(theta)[1])
 
     def split(self, theta):
-        mu, _ = self._mu_k(np.asarray(theta, float))
-        return {"mu": mu.copy(), "K": self.stiffness_matrices(np.asarray(theta, float))}
+        mu, k = self._mu_k(np.asarray(theta, float))
+        return {"mu": mu.copy(), "K": _sym(k)}
 
     def join(self, fields):
         mu = np.asarray(fields["mu"], float).reshape(self.n_basis, self.n_dof)

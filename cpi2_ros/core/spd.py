@@ -20,6 +20,7 @@ def n_free(n_dof: int) -> int:
     return n_dof * (n_dof + 1) // 2
 
 
+@functools.lru_cache(maxsize=None)
 def dof_of_free(count: int) -> int:
     """Return the :math:`D` with :math:`D(D+1)/2 =` ``count``; ValueError if there is none."""
     D = int(round((math.sqrt(8 * count + 1) - 1) / 2))
@@ -46,14 +47,22 @@ def diagonal_free(n_dof: int) -> np.ndarray:
     return mask
 
 
-def _sym(k: np.ndarray) -> np.ndarray:
-    """(..., D(D+1)/2) free entries -> (..., D, D) symmetric matrices."""
-    D = dof_of_free(k.shape[-1])
+@functools.lru_cache(maxsize=None)
+def _sym_index(count: int) -> np.ndarray:
+    r"""For each entry of the flattened :math:`D \times D` matrix, its free entry (read-only)."""
+    D = dof_of_free(count)
     rows, cols = free_index(D)
-    out = np.empty(k.shape[:-1] + (D, D))
-    out[..., rows, cols] = k
-    out[..., cols, rows] = k
-    return out
+    index = np.empty((D, D), int)
+    index[rows, cols] = index[cols, rows] = np.arange(count)
+    index = index.ravel()
+    index.setflags(write=False)
+    return index
+
+
+def _sym(k: np.ndarray) -> np.ndarray:
+    """(..., D(D+1)/2) free entries -> (..., D, D) symmetric matrices (a fresh array)."""
+    D = dof_of_free(k.shape[-1])
+    return np.take(k, _sym_index(k.shape[-1]), axis=-1).reshape(k.shape[:-1] + (D, D))
 
 
 def free_entries(K: np.ndarray) -> np.ndarray:
