@@ -177,8 +177,10 @@ class PI2(Learner):
         thetas = np.concatenate([self._reuse_theta, thetas], axis=1)
         eps = thetas - self.mean[:, None, :]
         S = self._cost_to_go(costs)  # S(tau_i), (S, K, N)
-        lo, hi = S.min(axis=1, keepdims=True), S.max(axis=1, keepdims=True)
-        span = hi - lo
+        # the ufuncs' reductions themselves (what min, max, sum and cumsum call): a small
+        # batch's update is mostly per-call overhead
+        lo = np.minimum.reduce(S, axis=1, keepdims=True)
+        span = np.maximum.reduce(S, axis=1, keepdims=True) - lo
         # the (S, K, N) arrays are worked on in buffers kept across updates: fresh ones cost
         # cache misses, and the batch's shape is the same every update
         x = np.subtract(S, lo, out=self._buffer("x", S.shape))
@@ -187,13 +189,13 @@ class PI2(Learner):
         else:
             x = np.divide(x, span, out=np.zeros_like(S), where=span > 0)
         e = np.exp(np.multiply(x, -self.h_lambda, out=x), out=x)
-        p = np.divide(e, e.sum(axis=1, keepdims=True), out=e)  # P(tau_i^k)
+        p = np.divide(e, np.add.reduce(e, axis=1, keepdims=True), out=e)  # P(tau_i^k)
         # sum_i W[i,d] sum_k P[k,i] eps[k,d], reordered to avoid the (S, N, D) intermediate;
         # the parameters of one basis function share its column of W, so P is weighted per
         # basis function (one (K, N) x (N, P) product per seed) and spread to the parameters
         pw = np.matmul(p, self._basis_weights)[..., self._param_basis]
         self.mean = self.mean + np.einsum("skd,skd->sd", eps, pw)
-        order = np.argsort(S[..., 0], axis=1, kind="stable")[:, : self.sigma]
+        order = S[..., 0].argsort(axis=1, kind="stable")[:, : self.sigma]
         seeds = self._seed_rows
         costs = np.concatenate([self._reuse_cost, costs], axis=1)
         self._reuse_theta, self._reuse_cost = thetas[seeds, order], costs[seeds, order]
@@ -216,11 +218,11 @@ class PI2(Learner):
         reused, to_go = self._reuse_to_go
         if reused is not self._reuse_cost:
             reused, to_go = self._reuse_cost, np.empty_like(self._reuse_cost)
-            np.cumsum(reused[..., ::-1], axis=-1, out=to_go[..., ::-1])
+            np.add.accumulate(reused[..., ::-1], axis=-1, out=to_go[..., ::-1])
         n = to_go.shape[1]
         S = self._buffer("S", costs.shape[:1] + (n + costs.shape[1],) + costs.shape[2:])
         S[:, :n] = to_go
-        np.cumsum(costs[..., ::-1], axis=-1, out=S[:, n:, ::-1])
+        np.add.accumulate(costs[..., ::-1], axis=-1, out=S[:, n:, ::-1])
         return S
 
 
