@@ -268,13 +268,13 @@ class PoWER(Learner):
         return 1
 
     def _update(self, thetas, rewards):
-        q = rewards.sum(axis=-1)  # (S, n)
+        q = np.add.reduce(rewards, axis=-1)  # (S, n); as PI2's, the reductions called directly
         all_theta = np.concatenate([self._best_theta, thetas], axis=1)
         all_q = np.concatenate([self._best_q, q], axis=1)
-        order = np.argsort(-all_q, axis=1, kind="stable")[:, : self.sigma]
+        order = np.negative(all_q).argsort(axis=1, kind="stable")[:, : self.sigma]
         seeds = self._seed_rows
         self._best_theta, self._best_q = all_theta[seeds, order], all_q[seeds, order]
-        total = self._best_q.sum(axis=1)
+        total = np.add.reduce(self._best_q, axis=1)
         eps = self._best_theta - self.mean[:, None, :]
         step = np.einsum("sk,skd->sd", self._best_q, eps)
         ok = total > 0
