@@ -210,6 +210,20 @@ def test_the_scheduler_sends_only_to_ready_workers_and_without_pipeline_never_qu
     assert len(s.queue) == 4 and s.current(1) is None
 
 
+def test_the_scheduler_asks_no_worker_when_nothing_is_left_to_send():
+    s = RolloutScheduler(3, 10, 2, 5.0, pipeline=False)
+    asked = []
+
+    def ready(w):
+        asked.append(w)
+        return True
+
+    assert s.dispatch(0.0, ready) == [] and asked == []
+    s.add(_jobs(1))
+    (a,) = s.dispatch(0.0, ready)
+    assert a.worker == 0 and asked == [0]  # the last job sent: workers 1 and 2 are not asked
+
+
 def test_a_rerun_goes_first_with_a_new_id_and_moves_the_floor():
     s = RolloutScheduler(1, 10, 2, 5.0)
     s.add(_jobs(3))
