@@ -11,6 +11,10 @@ it is compiled in memory.  The whole-rollout kernels compute a block of rollouts
 with the basis sums :math:`\sum_j h_{t,j} a_j` accumulated in the order of :func:`basis_sum` (the
 numpy path's), so that they give the same bits as ``policy.schedules`` followed by the loop; the
 loop writes them out as it goes.
+
+:func:`report_checks` compiles two checks of a report against the core's rollout of the policy
+sent (its stamps if it is that rollout bit for bit, and whether a rollout's values pass the
+report checks), which the graph's verifier calls once per report.
 """
 
 from __future__ import annotations
@@ -66,6 +70,74 @@ def no_field(D: int) -> tuple:
 
 def numba_available() -> bool:
     return numba is not None
+
+
+# ---- Checks of a report against the core's rollout of the policy sent (numba-compiled).
+
+
+def report_stamps(rows, final, x, v, a, dt_ns, ns, exact_ns):  # pragma: no cover - compiled
+    """Return report ``rows``, ``final``'s stamps [ns] if it is the rollout ``x, v, a``.
+
+    ``x, v, a`` are a batch of one; ``ns`` is the stamps' unit per second.  The report's times
+    must be those of its first stamp ``s`` (its first time's ``rint(t * ns)``), ``s + i dt_ns``,
+    the last below ``exact_ns``; its numbers must equal the rollout's.  Below ``exact_ns`` a
+    stamp's time gives the stamp back, so such times are well spaced with exactly these stamps
+    (the report check of :mod:`cpi2_ros.graph.verifier`).  An empty array for any other report.
+    """
+    N, D = a.shape[1], a.shape[2]
+    none = np.empty(0, np.int64)
+    if N == 0 or rows.shape[0] != N or rows.shape[1] != 1 + 3 * D or final.shape[0] != 2 * D:
+        return none
+    first = rows[0, 0] * ns
+    if not (first >= 0.0 and first + (N - 1) * dt_ns < exact_ns - 1):  # NaN fails too
+        return none
+    s = np.int64(np.rint(first))
+    for c in range(D):
+        if final[c] != x[0, N, c] or final[D + c] != v[0, N, c]:
+            return none
+    stamps = np.empty(N, np.int64)
+    for i in range(N):
+        if rows[i, 0] != (s + i * dt_ns) / ns:
+            return none
+        for c in range(D):
+            if rows[i, 1 + c] != x[0, i, c] or rows[i, 1 + D + c] != v[0, i, c]:
+                return none
+            if rows[i, 1 + 2 * D + c] != a[0, i, c]:
+                return none
+        stamps[i] = s + i * dt_ns
+    return stamps
+
+
+def admissible(x, v, a, max_acceleration):  # pragma: no cover - compiled
+    """Return per rollout of a batch whether its states are finite, its commands in bounds."""
+    out = np.ones(a.shape[0], np.bool_)
+    for b in range(a.shape[0]):
+        for i in range(x.shape[1]):
+            for c in range(x.shape[2]):
+                if not (np.isfinite(x[b, i, c]) and np.isfinite(v[b, i, c])):
+                    out[b] = False
+        for i in range(a.shape[1]):
+            for c in range(a.shape[2]):
+                if not (np.isfinite(a[b, i, c]) and abs(a[b, i, c]) <= max_acceleration):
+                    out[b] = False
+    return out
+
+
+@functools.lru_cache(maxsize=None)
+def report_checks() -> SimpleNamespace:
+    """Return :func:`report_stamps` (as ``core_stamps``) and :func:`admissible`, compiled.
+
+    Compiled for C-contiguous float64 arrays only, when first asked (a verifier asks when it is
+    built): other arguments raise TypeError instead of compiling while a report waits.
+    """
+    jit = functools.partial(numba.njit, cache=True, nogil=True)
+    f8, f8_2, f8_3 = "float64[::1]", "float64[:, ::1]", "float64[:, :, ::1]"
+    return SimpleNamespace(
+        core_stamps=jit(f"int64[::1]({f8_2}, {f8}, {f8_3}, {f8_3}, {f8_3}, int64, int64, int64)")(
+            report_stamps
+        ),
+        admissible=jit(f"boolean[::1]({f8_3}, {f8_3}, {f8_3}, float64)")(admissible),
+    )
 
 
 # ---- The static part of every kernel module (module_source pastes these in; numba compiles them).

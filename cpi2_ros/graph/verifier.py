@@ -26,15 +26,13 @@ report alike.  No ROS imports.
 
 from __future__ import annotations
 
-import functools
 from dataclasses import dataclass
-from types import SimpleNamespace
 from typing import Sequence
 
 import numpy as np
 
 from ..core.engine import Trajectory, command_deviation, plant_deviation, run_policy
-from ..core.kernels import numba, numba_available
+from ..core.kernels import numba_available, report_checks
 from ..core.schedules import Schedules
 from .protocol import NS
 
@@ -135,7 +133,7 @@ class ReportVerifier:
         self.n_steps, self.dt_ns = int(n_steps), int(dt_ns)
         self.max_acceleration, self.tolerance = float(max_acceleration), float(tolerance)
         self.rerun = numba_available()  # the core's rollout is cheap to compare against
-        self._compiled = _compiled() if self.rerun else None  # compiled before any report
+        self._compiled = report_checks() if self.rerun else None  # compiled before any report
         self._row_shape = (self.n_steps, 1 + 3 * self.D)  # a report's rows
 
     def warm_up(self) -> None:
@@ -174,7 +172,9 @@ class ReportVerifier:
         t = core.trajectory
         if self._compiled is not None:  # the values and the times in one pass
             try:
-                stamps = self._compiled.core_stamps(rows, final, t.x, t.v, t.a, self.dt_ns)
+                stamps = self._compiled.core_stamps(
+                    rows, final, t.x, t.v, t.a, self.dt_ns, NS, EXACT_NS
+                )
             except TypeError:  # not C-contiguous float64 arrays: no compiled version for them
                 stamps = ()
             if len(stamps):
@@ -393,68 +393,6 @@ class ReportVerifier:
             else:
                 out.append(None)
         return out
-
-
-def _core_stamps(rows, final, x, v, a, dt_ns):  # pragma: no cover - compiled
-    """Return report ``rows``, ``final``'s stamps [ns] if it is the rollout ``x, v, a``.
-
-    ``x, v, a`` are a batch of one.  The report's times must be those of its first stamp ``s``
-    (its first time's ``rint(t * NS)``), ``s + i dt_ns``, the last below :data:`EXACT_NS`; its
-    numbers must equal the rollout's.  Such times pass :meth:`ReportVerifier._times` with these
-    stamps (below :data:`EXACT_NS`, a stamp's time gives the stamp back), so the verdict is
-    :meth:`ReportVerifier.match_core`'s.  An empty array for any other report.
-    """
-    N, D = a.shape[1], a.shape[2]
-    none = np.empty(0, np.int64)
-    if N == 0 or rows.shape[0] != N or rows.shape[1] != 1 + 3 * D or final.shape[0] != 2 * D:
-        return none
-    first = rows[0, 0] * NS
-    if not (first >= 0.0 and first + (N - 1) * dt_ns < EXACT_NS - 1):  # NaN fails too
-        return none
-    s = np.int64(np.rint(first))
-    for c in range(D):
-        if final[c] != x[0, N, c] or final[D + c] != v[0, N, c]:
-            return none
-    stamps = np.empty(N, np.int64)
-    for i in range(N):
-        if rows[i, 0] != (s + i * dt_ns) / NS:
-            return none
-        for c in range(D):
-            if rows[i, 1 + c] != x[0, i, c] or rows[i, 1 + D + c] != v[0, i, c]:
-                return none
-            if rows[i, 1 + 2 * D + c] != a[0, i, c]:
-                return none
-        stamps[i] = s + i * dt_ns
-    return stamps
-
-
-def _admissible(x, v, a, max_acceleration):  # pragma: no cover - compiled
-    """Return per rollout of a batch whether its states are finite, its commands in bounds."""
-    out = np.ones(a.shape[0], np.bool_)
-    for b in range(a.shape[0]):
-        for i in range(x.shape[1]):
-            for c in range(x.shape[2]):
-                if not (np.isfinite(x[b, i, c]) and np.isfinite(v[b, i, c])):
-                    out[b] = False
-        for i in range(a.shape[1]):
-            for c in range(a.shape[2]):
-                if not (np.isfinite(a[b, i, c]) and abs(a[b, i, c]) <= max_acceleration):
-                    out[b] = False
-    return out
-
-
-@functools.lru_cache(maxsize=None)
-def _compiled() -> SimpleNamespace:
-    """Return the two functions above, compiled for C-contiguous float64 arrays only.
-
-    Other arguments raise TypeError instead of compiling while a report waits.
-    """
-    jit = functools.partial(numba.njit, cache=True, nogil=True)
-    f8, f8_2, f8_3 = "float64[::1]", "float64[:, ::1]", "float64[:, :, ::1]"
-    return SimpleNamespace(
-        core_stamps=jit(f"int64[::1]({f8_2}, {f8}, {f8_3}, {f8_3}, {f8_3}, int64)")(_core_stamps),
-        admissible=jit(f"boolean[::1]({f8_3}, {f8_3}, {f8_3}, float64)")(_admissible),
-    )
 
 
 def _refused(text: str) -> Verdict:
