@@ -165,6 +165,8 @@ __all__ = [
     'done_row_label',
     'done_row_size',
     'encode',
+    'float64_array_cdr',
+    'float64_cdr',
     'fill_clock',
     'fill_command',
     'fill_point',
@@ -201,6 +203,29 @@ __all__ = [
 def encode(msg) -> bytes:
     """Serialize a message object: the reference bytes (``serialize_message``)."""
     return serialization().serialize_message(msg)
+
+
+_CDR_HEAD = b'\x00\x01\x00\x00'  # CDR, little endian
+_ARRAY_HEAD = struct.Struct('<4sIII4x')  # header; no dims, data_offset 0; length; padding
+
+
+def float64_cdr(value: float) -> bytes:
+    """Return ``serialize_message(Float64(data=value))``, packed without the message object."""
+    return _CDR_HEAD + struct.pack('<d', value)
+
+
+def float64_array_cdr(values) -> bytes:
+    """Return ``serialize_message(Float64MultiArray(data=values))`` (no layout dims), packed.
+
+    The doubles start 8-aligned after the length: 4 bytes of padding before them, zeros here
+    (the serializer leaves what its buffer held).  An empty array is the serializer's own.
+    """
+    if len(values) == 0:
+        from std_msgs.msg import Float64MultiArray
+
+        return encode(Float64MultiArray(data=[]))
+    data = np.asarray(values, '<f8').tobytes()
+    return _ARRAY_HEAD.pack(_CDR_HEAD, 0, 0, len(values)) + data
 
 
 def decode(data: bytes, msg_type):

@@ -27,7 +27,7 @@ def test_the_epoch_results_pack_as_the_serializer_writes_them():
     from rclpy.serialization import deserialize_message, serialize_message
     from std_msgs.msg import Float64, Float64MultiArray
 
-    from cpi2_ros.ros.learner_files import float64_array_cdr, float64_cdr
+    from msg_helpers.codec import float64_array_cdr, float64_cdr
 
     for value in (0.0, -0.0, 1.5e-300, 231.80204640854174, float("inf")):
         assert float64_cdr(value) == serialize_message(Float64(data=value))

@@ -306,8 +306,7 @@ class EpochBagWriter:
         layout: BagLayout | None = None,
         level: int | None = None,
     ):
-        name = os.fspath(path)
-        self.path = Path(name)
+        self.path = Path(os.fspath(path))
         if self.path.suffix != '.mcap':
             raise ValueError(f'bag path must end in .mcap, got {str(self.path)!r}')
         name = str(self.path)  # os calls on the str: a Path's cost more than the syscall

@@ -34,10 +34,10 @@ from .run_files import (
     read_json_lines,
     recover_run_folder,
     resolve_under,
+    JSON_TEXT,
     state_json,
 )
 
-_DUMPS = json.JSONEncoder().encode  # json.dumps' own encoder, made once
 HISTORY_KEYS = ("eval_rollouts", "noiseless_cost", "success", "errors")
 # Rollouts are held back until this many bytes, then written and flushed as one chunk: a chunk
 # holds whole rollouts (a truncated .partial recovers whole rollouts), and several of them.
@@ -339,7 +339,7 @@ class EpochTexts:
     def text(self, value) -> str:
         """Return ``json.dumps(value)``, kept while the same, unchanged ``value`` comes."""
         if value is not self._value or value != self._copy:
-            self._text = _DUMPS(value)
+            self._text = JSON_TEXT(value)
             self._value, self._copy = value, copy.deepcopy(value)
         return self._text
 
@@ -359,7 +359,7 @@ def epoch_files(
     :func:`~cpi2_ros.graph.run_files.state_json`, the settings by ``texts`` if given.
     """
     ev = session.evaluations
-    line = _DUMPS(
+    line = JSON_TEXT(
         {
             "epoch": epoch,
             "eval_rollouts": ev.eval_rollouts[-1],
@@ -370,7 +370,7 @@ def epoch_files(
         }
     )
     head = (epoch, extra["next_rollout_id"], extra["t_floor"])
-    parts = [f'"{k}": {_DUMPS(v)}' for k, v in zip(_CHECKPOINT_HEAD, head)]
+    parts = [f'"{k}": {JSON_TEXT(v)}' for k, v in zip(_CHECKPOINT_HEAD, head)]
     parts.append(f'"learner": {state_json(snapshot)}')
     parts.append(f'"history_lines": {len(session.mean_history)}')
     for k, v in extra.items():
@@ -378,8 +378,8 @@ def epoch_files(
             if k in ("next_rollout_id", "t_floor"):
                 continue
             raise ValueError(f"extra must not hold the checkpoint's own key {k!r}")
-        text = texts.text(v) if texts is not None and k == "settings" else _DUMPS(v)
-        parts.append(f"{_DUMPS(k)}: {text}")
+        text = texts.text(v) if texts is not None and k == "settings" else JSON_TEXT(v)
+        parts.append(f"{JSON_TEXT(k)}: {text}")
     return line + "\n", "{" + ", ".join(parts) + "}"
 
 

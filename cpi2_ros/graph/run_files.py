@@ -122,7 +122,7 @@ def encode_state(state: dict) -> dict:
     return enc(state)
 
 
-_DUMPS = json.JSONEncoder().encode  # json.dumps' own encoder, made once
+JSON_TEXT = json.JSONEncoder().encode  # json.dumps' own encoder, made once
 _PLAIN = frozenset((str, int, float, bool, type(None)))  # what encode_state leaves as it is
 
 
@@ -134,7 +134,7 @@ def state_json(state) -> str:
     """
     kind = type(state)
     if kind in _PLAIN:
-        return _DUMPS(state)
+        return JSON_TEXT(state)
     if kind is np.ndarray and state.dtype.kind in "biuf":
         order = state.dtype.str  # "<f8", ">i4", "|b1": the byte order always spelled out
         if order[0] == ">" or not state.flags.c_contiguous:
@@ -142,13 +142,13 @@ def state_json(state) -> str:
             order = state.dtype.str
         return (
             f'{{"__ndarray_b64__": "{base64.b64encode(state.tobytes()).decode("ascii")}", '
-            f'"dtype": "{order}", "shape": {_DUMPS(list(state.shape))}}}'
+            f'"dtype": "{order}", "shape": {JSON_TEXT(list(state.shape))}}}'
         )
     if kind is dict and all(type(k) is str for k in state):
-        return "{" + ", ".join(f"{_DUMPS(k)}: {state_json(v)}" for k, v in state.items()) + "}"
+        return "{" + ", ".join(f"{JSON_TEXT(k)}: {state_json(v)}" for k, v in state.items()) + "}"
     if kind is list or kind is tuple:
         return "[" + ", ".join(state_json(v) for v in state) + "]"
-    return _DUMPS(encode_state(state))
+    return JSON_TEXT(encode_state(state))
 
 
 def decode_state(data: dict) -> dict:

@@ -3,16 +3,14 @@
 from __future__ import annotations
 
 import os
-import struct
 import time
 
 import numpy as np
 from rclpy.logging import LoggingSeverity
-from rclpy.serialization import serialize_message
 from std_msgs.msg import Float64, Float64MultiArray
 
 from msg_helpers import MessageError
-from msg_helpers.codec import RecordEncoder
+from msg_helpers.codec import RecordEncoder, float64_array_cdr, float64_cdr
 
 from ..core.policies import policy_fields, structure_fields
 from ..graph import protocol as P
@@ -208,27 +206,6 @@ def rollout_bag_records(node, w, job, traj, records: dict):
     return rollout_records(head, t, steps, clocks, w.clock_topic, tail, dt)
 
 
-_CDR_HEAD = b"\x00\x01\x00\x00"  # CDR, little endian
-_ARRAY_HEAD = struct.Struct("<4sIII4x")  # header; no dims, data_offset 0; length; padding
-
-
-def float64_cdr(value: float) -> bytes:
-    """Return ``serialize_message(Float64(data=value))``, packed without the message object."""
-    return _CDR_HEAD + struct.pack("<d", value)
-
-
-def float64_array_cdr(values) -> bytes:
-    """Return ``serialize_message(Float64MultiArray(data=values))`` (no layout dims), packed.
-
-    The doubles start 8-aligned after the length: 4 bytes of padding before them, zeros here
-    (the serializer leaves what its buffer held).  An empty array is the serializer's own.
-    """
-    if len(values) == 0:
-        return serialize_message(Float64MultiArray(data=[]))
-    data = np.asarray(values, "<f8").tobytes()
-    return _ARRAY_HEAD.pack(_CDR_HEAD, 0, 0, len(values)) + data
-
-
 def finalize_epoch(node, ep) -> None:
     """Publish the epoch's results and hand its files to the recorder."""
     cost, ok, mean = node.book.result(ep)
@@ -240,13 +217,11 @@ def finalize_epoch(node, ep) -> None:
     fields = policy_fields(policy, mean[0], 0, node._learned_structure)
     learned = node._learned_enc.encode(policy.kind, fields)
     out = []
-    for topic, msg in (
+    for topic, data in (  # serialized once: the same bytes are published and recorded
         (P.NOISELESS_COST, float64_cdr(cost)),
         (P.LEARNED_POLICY, learned),
         (P.ROLLOUT_COSTS, float64_array_cdr(ep.costs)),
     ):
-        # once: the same bytes are published and recorded
-        data = msg if type(msg) is bytes else serialize_message(msg)
         node.pubs[topic].publish(data)
         out.append((node._learner_topics[topic], data, t_end))
     extra = {
