@@ -176,6 +176,23 @@ def test_epochs_committed_together_leave_the_files_of_one_by_one_commits(tmp_pat
     assert (hooked / CHECKPOINT).read_text() == '{"epoch": 1}'
 
 
+def test_a_checkpoint_given_as_a_call_is_made_only_when_written(tmp_path):
+    from cpi2_ros.graph.run_files import CHECKPOINT, HISTORY, EpochCommit
+
+    made = []
+
+    def checkpoint(e):
+        return lambda: made.append(e) or f'{{"epoch": {e}}}'
+
+    (tmp_path / "bags").mkdir()
+    EpochCommit(tmp_path).many([(e, None, f"{e}\n", checkpoint(e)) for e in range(3)])
+    assert made == [2]  # the epochs before it are covered by the last checkpoint alone
+    assert (tmp_path / CHECKPOINT).read_text() == '{"epoch": 2}'
+    assert (tmp_path / HISTORY).read_text() == "0\n1\n2\n"
+    EpochCommit(tmp_path)(3, None, "3\n", checkpoint(3))
+    assert made == [2, 3] and (tmp_path / CHECKPOINT).read_text() == '{"epoch": 3}'
+
+
 def test_recover_run_folder_clears_leftovers_and_names_bags_past_the_checkpoint(tmp_path):
     from cpi2_ros.graph.run_files import finished_bags, recover_run_folder
 
@@ -343,7 +360,7 @@ def _session(epochs: int):
 
 
 def test_epoch_files_are_json_dumps_of_the_line_and_checkpoint():
-    from cpi2_ros.graph.recorder import EpochTexts, epoch_files
+    from cpi2_ros.graph.recorder import EpochTexts, epoch_checkpoint, epoch_files
 
     session = _session(3)
     snapshot = {"mean": np.arange(3.0)[None], "n_updates": 2, "rng": {"state": 2**80}}
@@ -378,6 +395,8 @@ def test_epoch_files_are_json_dumps_of_the_line_and_checkpoint():
     }
     assert checkpoint == json.dumps(want)
     assert epoch_files(session, 2, snapshot, extra)[1] == checkpoint  # without texts the same
+    lazy = epoch_checkpoint(session, 2, snapshot, extra, EpochTexts())
+    assert lazy() == checkpoint and lazy() is lazy()  # made once, when first asked for
     # settings changed in place: the kept text is not used
     settings["plant"]["dt"] = 0.02
     assert json.loads(epoch_files(session, 2, snapshot, extra, texts)[1])["settings"] == {

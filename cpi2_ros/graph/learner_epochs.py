@@ -15,7 +15,7 @@ import numpy as np
 
 from ..core.engine import Trajectory
 from ..core.tasks import Task
-from .recorder import EpochTexts, epoch_files
+from .recorder import CheckpointText, EpochTexts, epoch_checkpoint, epoch_line
 from .scheduler import Job
 
 
@@ -145,15 +145,18 @@ class EpochBook:
         """Whether every epoch asked for has been finalized."""
         return self.next_finalize == self.next_epoch
 
-    def files(self, ep: Epoch, extra: dict) -> tuple[str, str]:
+    def files(self, ep: Epoch, extra: dict) -> tuple[str, CheckpointText]:
         """Return the history line and checkpoint of a finalized epoch (recorder.epoch_files).
 
-        The settings' text is kept from one epoch to the next (recorder.EpochTexts).
+        The checkpoint's text is made when it is first asked for (recorder.CheckpointText: on
+        the writer thread, and only for a checkpoint that is written); the settings' text is
+        kept from one epoch to the next (recorder.EpochTexts).
         """
         texts = getattr(self, "_texts", None)
         if texts is None:
             texts = self._texts = EpochTexts()
-        return epoch_files(self.session, ep.index, ep.snapshot, extra, texts)
+        s = self.session
+        return epoch_line(s, ep.index), epoch_checkpoint(s, ep.index, ep.snapshot, extra, texts)
 
     def result(self, ep: Epoch) -> tuple[float, bool, np.ndarray]:
         """Return noiseless cost, success and mean of the epoch just finalized."""

@@ -280,7 +280,9 @@ class EpochCommit:
 
     Called on the :class:`OrderedWrites` thread with what the event loop prepared: the bag's
     ``commit`` (:meth:`~cpi2_ros.bags.EpochBagWriter.seal`, or None without bags), the
-    history line and the checkpoint text.  A commit with a ``write`` step (a sealed bag's:
+    history line and the checkpoint text (or a call that makes it:
+    :class:`~cpi2_ros.graph.recorder.CheckpointText`, whose text the epochs committed with a
+    later one's checkpoint never need).  A commit with a ``write`` step (a sealed bag's:
     sort, compress and write the ``.partial``) runs it first, before ``finished``.  Whatever
     a kill leaves between two steps resumes to the same results (:func:`recover_run_folder`).
 
@@ -301,7 +303,7 @@ class EpochCommit:
         epoch: int,
         publish_bag: Callable[[], Any] | None,
         history_line: str,
-        checkpoint_text: str,
+        checkpoint_text: str | Callable[[], str],
     ) -> None:
         if publish_bag is not None:
             getattr(publish_bag, "write", _nothing)()
@@ -311,7 +313,7 @@ class EpochCommit:
         self._done("bag", epoch)
         append_text(self.out / HISTORY, history_line)
         self._done("history", epoch)
-        atomic_write_text(self.out / CHECKPOINT, checkpoint_text)
+        atomic_write_text(self.out / CHECKPOINT, _text(checkpoint_text))
         self._done("checkpoint", epoch)
 
     def many(self, items: list[tuple[int, Callable[..., Any] | None, str, str]]) -> None:
@@ -335,11 +337,16 @@ class EpochCommit:
         if bags:
             sync_folder(self.out / "bags")
         append_text(self.out / HISTORY, "".join(line for _, _, line, _ in items))
-        atomic_write_text(self.out / CHECKPOINT, items[-1][3])
+        atomic_write_text(self.out / CHECKPOINT, _text(items[-1][3]))
 
     def _done(self, step: str, epoch: int) -> None:
         if self.crash_after == (step, epoch):
             os.kill(os.getpid(), signal.SIGKILL)
+
+
+def _text(text: str | Callable[[], str]) -> str:
+    """Return a checkpoint's text: ``text``, or what the call ``text`` returns."""
+    return text if type(text) is str else text()
 
 
 def _nothing() -> None:
