@@ -118,11 +118,12 @@ class LearnerNode(Node):
         worker runs it while the learner waits for the last of those, and no worker waits.
         """
         jobs = self.book.next_jobs(self.verifier)
-        new = [*jobs, *([evaluation] if evaluation is not None else [])]
-        self.book.expect(new, self.verifier)  # the reruns of the checks, in one call
-        prepare_records(self, new)  # their policy records, in one call
-        self.sched.add(new)
-        self._dispatch()
+        if jobs or evaluation is not None:  # most calls: nothing new (the caller dispatched)
+            new = [*jobs, *([evaluation] if evaluation is not None else [])]
+            self.book.expect(new, self.verifier)  # the reruns of the checks, in one call
+            prepare_records(self, new)  # their policy records, in one call
+            self.sched.add(new)
+            self._dispatch()
         if jobs and self.p.record_bags:  # after the dispatch: no rollout of it finishes before
             self.rec.open(jobs[0].epoch, bag_topics(self))
         if self.session.done() and self.book.all_finalized() and self.sched.idle():
@@ -174,12 +175,11 @@ class LearnerNode(Node):
         """Check the reports that arrived since the last call, in one batch, and score them."""
         jobs, self._pending = self._pending, []
         reports = [job.data["report"] for job in jobs]
-        thetas = np.array([job.theta for job in jobs])
         verdicts = self.verifier.check(
             [r for _, r in reports],
             [f for f, _ in reports],
             [j.schedules for j in jobs],
-            thetas,
+            [j.theta for j in jobs],  # stacked only for the reports the cores do not match
             [j.core for j in jobs],
         )
         for job, v in zip(jobs, verdicts):
