@@ -360,7 +360,8 @@ def _session(epochs: int):
 
 
 def test_epoch_files_are_json_dumps_of_the_line_and_checkpoint():
-    from cpi2_ros.graph.recorder import EpochTexts, epoch_checkpoint, epoch_files
+    from cpi2_ros.graph.recorder import EpochTexts
+    from cpi2_ros.graph.run_files import epoch_checkpoint, epoch_files
 
     session = _session(3)
     snapshot = {"mean": np.arange(3.0)[None], "n_updates": 2, "rng": {"state": 2**80}}

@@ -15,7 +15,8 @@ import numpy as np
 
 from ..core.engine import Trajectory
 from ..core.tasks import Task
-from .recorder import CheckpointText, EpochTexts, epoch_checkpoint, epoch_line
+from .recorder import EpochTexts
+from .run_files import CheckpointText, epoch_checkpoint, epoch_line
 from .scheduler import Job
 
 
@@ -146,9 +147,9 @@ class EpochBook:
         return self.next_finalize == self.next_epoch
 
     def files(self, ep: Epoch, extra: dict) -> tuple[str, CheckpointText]:
-        """Return the history line and checkpoint of a finalized epoch (recorder.epoch_files).
+        """Return the history line and checkpoint of a finalized epoch (run_files.epoch_files).
 
-        The checkpoint's text is made when it is first asked for (recorder.CheckpointText: on
+        The checkpoint's text is made when it is first asked for (run_files.CheckpointText: on
         the writer thread, and only for a checkpoint that is written); the settings' text is
         kept from one epoch to the next (recorder.EpochTexts).
         """

@@ -23,6 +23,7 @@ import numpy as np
 from ..bags import BagLayout, EpochBagWriter
 from ..bags.blocks import RecordBlock, assemble, row_sizes, single_records, write_rows
 from .run_files import (
+    JSON_TEXT,
     CHECKPOINT,
     HISTORY,
     EpochCommit,
@@ -34,8 +35,6 @@ from .run_files import (
     read_json_lines,
     recover_run_folder,
     resolve_under,
-    JSON_TEXT,
-    state_json,
 )
 
 HISTORY_KEYS = ("eval_rollouts", "noiseless_cost", "success", "errors")
@@ -171,7 +170,7 @@ class EpochRecorder:
         The bag takes its last records now; its sort, chunks' compression and summary, its
         fsync and rename, the history line and the checkpoint follow on the writer thread
         (EpochCommit's order), then ``then``; ``checkpoint`` may be a call that returns its text
-        (:class:`CheckpointText`), made there only if it is written.  The
+        (:class:`~cpi2_ros.graph.run_files.CheckpointText`), made there only if it is written.  The
         epochs finished within COMMIT_GATHER_S of each other commit together
         (:meth:`~cpi2_ros.graph.run_files.EpochCommit.many`: one history fsync and one
         checkpoint for them all).
@@ -327,7 +326,7 @@ def restore_history(session, lines: list[dict]) -> None:
 
 
 class EpochTexts:
-    """What :func:`epoch_files` keeps from one epoch to the next: the settings' JSON text.
+    """What :func:`~cpi2_ros.graph.run_files.epoch_files` keeps: the settings' JSON text.
 
     Every checkpoint holds the run's settings, the same dict each epoch: its text is made
     again only when another dict comes, or this one differs from the copy taken with the
@@ -343,90 +342,6 @@ class EpochTexts:
             self._text = JSON_TEXT(value)
             self._value, self._copy = value, copy.deepcopy(value)
         return self._text
-
-
-#: The checkpoint's first keys, in order; then the rest of ``extra``.
-_CHECKPOINT_HEAD = ("epoch", "next_rollout_id", "t_floor", "learner", "history_lines")
-
-
-def epoch_line(session, epoch: int) -> str:
-    """Return the history line of the epoch just finalized: its evaluation and mean."""
-    ev = session.evaluations
-    return (
-        JSON_TEXT(
-            {
-                "epoch": epoch,
-                "eval_rollouts": ev.eval_rollouts[-1],
-                "noiseless_cost": ev.noiseless_cost[-1].tolist(),
-                "success": ev.success[-1].tolist(),
-                "errors": ev.errors[-1].tolist(),
-                "mean": session.mean_history[-1].tolist(),
-            }
-        )
-        + "\n"
-    )
-
-
-class CheckpointText:
-    """``ck()``: the text of the checkpoint that covers an epoch, made on the first call.
-
-    It holds what the text is made of (the epoch's learner ``snapshot``, ``extra``, the
-    count of history lines), taken when the epoch is finalized; ``extra``'s values must stay
-    as they are until then (the learner's are made for the epoch, or never change).  The
-    epochs that commit together write the last one's checkpoint alone
-    (:meth:`~cpi2_ros.graph.run_files.EpochCommit.many`), so the others' text is never made.
-    """
-
-    __slots__ = ("_parts", "_texts", "_text")
-
-    def __init__(self, epoch: int, snapshot: dict, history_lines: int, extra: dict, texts=None):
-        for k in extra:
-            if k in _CHECKPOINT_HEAD and k not in ("next_rollout_id", "t_floor"):
-                raise ValueError(f"extra must not hold the checkpoint's own key {k!r}")
-        self._parts, self._texts = (epoch, snapshot, history_lines, extra), texts
-        self._text: str | None = None
-
-    def __call__(self) -> str:
-        if self._text is None:
-            self._text = self._make()
-        return self._text
-
-    def _make(self) -> str:
-        epoch, snapshot, history_lines, extra = self._parts
-        texts = self._texts
-        head = (epoch, extra["next_rollout_id"], extra["t_floor"])
-        parts = [f'"{k}": {JSON_TEXT(v)}' for k, v in zip(_CHECKPOINT_HEAD, head)]
-        parts.append(f'"learner": {state_json(snapshot)}')
-        parts.append(f'"history_lines": {history_lines}')
-        for k, v in extra.items():
-            if k in _CHECKPOINT_HEAD:
-                continue
-            text = texts.text(v) if texts is not None and k == "settings" else JSON_TEXT(v)
-            parts.append(f"{JSON_TEXT(k)}: {text}")
-        return "{" + ", ".join(parts) + "}"
-
-
-def epoch_checkpoint(
-    session, epoch: int, snapshot: dict, extra: dict, texts: EpochTexts | None = None
-) -> CheckpointText:
-    """Return the checkpoint that covers the epoch just finalized, to be made when needed.
-
-    ``extra`` goes into the checkpoint as it is (ids, sim-time floor, stats, settings; str
-    keys).  Its text is that of ``json.dumps`` of them (tests compare them), put together from
-    its parts: the learner state by :func:`~cpi2_ros.graph.run_files.state_json`, the
-    settings by ``texts`` if given.  ValueError if ``extra`` holds one of its own keys.
-    """
-    return CheckpointText(epoch, snapshot, len(session.mean_history), extra, texts)
-
-
-def epoch_files(
-    session, epoch: int, snapshot: dict, extra: dict, texts: EpochTexts | None = None
-) -> tuple[str, str]:
-    """Return the epoch's history line and the text of the checkpoint that covers it.
-
-    :func:`epoch_line` and :func:`epoch_checkpoint`, the checkpoint's text made at once.
-    """
-    return epoch_line(session, epoch), epoch_checkpoint(session, epoch, snapshot, extra, texts)()
 
 
 def rollout_records(

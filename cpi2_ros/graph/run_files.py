@@ -1,4 +1,5 @@
-"""The files of a run folder: names, atomic writes, and paths that may not leave the folder."""
+"""The files of a run folder: names, atomic writes, the epoch files' texts, and paths that may
+not leave the folder."""
 
 from __future__ import annotations
 
@@ -12,9 +13,12 @@ from collections import deque
 from collections.abc import Callable
 from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from .recorder import EpochTexts
 
 RESULTS, CHECKPOINT, RUN_INFO = "results.json", "checkpoint.json", "run.json"
 # One JSON line per finished epoch (its evaluation and mean), appended: the checkpoint stays
@@ -151,6 +155,90 @@ def state_json(state) -> str:
     return JSON_TEXT(encode_state(state))
 
 
+#: The checkpoint's first keys, in order; then the rest of ``extra``.
+_CHECKPOINT_HEAD = ("epoch", "next_rollout_id", "t_floor", "learner", "history_lines")
+
+
+def epoch_line(session, epoch: int) -> str:
+    """Return the history line of the epoch just finalized: its evaluation and mean."""
+    ev = session.evaluations
+    return (
+        JSON_TEXT(
+            {
+                "epoch": epoch,
+                "eval_rollouts": ev.eval_rollouts[-1],
+                "noiseless_cost": ev.noiseless_cost[-1].tolist(),
+                "success": ev.success[-1].tolist(),
+                "errors": ev.errors[-1].tolist(),
+                "mean": session.mean_history[-1].tolist(),
+            }
+        )
+        + "\n"
+    )
+
+
+class CheckpointText:
+    """``ck()``: the text of the checkpoint that covers an epoch, made on the first call.
+
+    It holds what the text is made of (the epoch's learner ``snapshot``, ``extra``, the
+    count of history lines), taken when the epoch is finalized; ``extra``'s values must stay
+    as they are until then (the learner's are made for the epoch, or never change).  The
+    epochs that commit together write the last one's checkpoint alone
+    (:meth:`~cpi2_ros.graph.run_files.EpochCommit.many`), so the others' text is never made.
+    """
+
+    __slots__ = ("_parts", "_texts", "_text")
+
+    def __init__(self, epoch: int, snapshot: dict, history_lines: int, extra: dict, texts=None):
+        for k in extra:
+            if k in _CHECKPOINT_HEAD and k not in ("next_rollout_id", "t_floor"):
+                raise ValueError(f"extra must not hold the checkpoint's own key {k!r}")
+        self._parts, self._texts = (epoch, snapshot, history_lines, extra), texts
+        self._text: str | None = None
+
+    def __call__(self) -> str:
+        if self._text is None:
+            self._text = self._make()
+        return self._text
+
+    def _make(self) -> str:
+        epoch, snapshot, history_lines, extra = self._parts
+        texts = self._texts
+        head = (epoch, extra["next_rollout_id"], extra["t_floor"])
+        parts = [f'"{k}": {JSON_TEXT(v)}' for k, v in zip(_CHECKPOINT_HEAD, head)]
+        parts.append(f'"learner": {state_json(snapshot)}')
+        parts.append(f'"history_lines": {history_lines}')
+        for k, v in extra.items():
+            if k in _CHECKPOINT_HEAD:
+                continue
+            text = texts.text(v) if texts is not None and k == "settings" else JSON_TEXT(v)
+            parts.append(f"{JSON_TEXT(k)}: {text}")
+        return "{" + ", ".join(parts) + "}"
+
+
+def epoch_checkpoint(
+    session, epoch: int, snapshot: dict, extra: dict, texts: EpochTexts | None = None
+) -> CheckpointText:
+    """Return the checkpoint that covers the epoch just finalized, to be made when needed.
+
+    ``extra`` goes into the checkpoint as it is (ids, sim-time floor, stats, settings; str
+    keys).  Its text is that of ``json.dumps`` of them (tests compare them), put together from
+    its parts: the learner state by :func:`~cpi2_ros.graph.run_files.state_json`, the
+    settings by ``texts`` if given.  ValueError if ``extra`` holds one of its own keys.
+    """
+    return CheckpointText(epoch, snapshot, len(session.mean_history), extra, texts)
+
+
+def epoch_files(
+    session, epoch: int, snapshot: dict, extra: dict, texts: EpochTexts | None = None
+) -> tuple[str, str]:
+    """Return the epoch's history line and the text of the checkpoint that covers it.
+
+    :func:`epoch_line` and :func:`epoch_checkpoint`, the checkpoint's text made at once.
+    """
+    return epoch_line(session, epoch), epoch_checkpoint(session, epoch, snapshot, extra, texts)()
+
+
 def decode_state(data: dict) -> dict:
     """Inverse of :func:`encode_state`."""
 
@@ -281,7 +369,7 @@ class EpochCommit:
     Called on the :class:`OrderedWrites` thread with what the event loop prepared: the bag's
     ``commit`` (:meth:`~cpi2_ros.bags.EpochBagWriter.seal`, or None without bags), the
     history line and the checkpoint text (or a call that makes it:
-    :class:`~cpi2_ros.graph.recorder.CheckpointText`, whose text the epochs committed with a
+    :class:`CheckpointText`, whose text the epochs committed with a
     later one's checkpoint never need).  A commit with a ``write`` step (a sealed bag's:
     sort, compress and write the ``.partial``) runs it first, before ``finished``.  Whatever
     a kill leaves between two steps resumes to the same results (:func:`recover_run_folder`).
