@@ -212,7 +212,7 @@ class LearnerNode(Node):
     def _score(self, job: Job, traj, records: dict) -> None:
         """Score an accepted rollout, tell the learner when its epoch is in, record it."""
         values = self.session.feedback(traj)[0]
-        if not np.all(np.isfinite(values)):
+        if not np.isfinite(values).all():
             return self._refuse(job, "rollout_cost", "non-finite cost")
         self.sched.raise_floor(records["t"][-1] + 2 * self.dt_ns)
         # Free the worker first: the next rollout runs while this one is written and scored.
