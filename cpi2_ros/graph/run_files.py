@@ -1,5 +1,4 @@
-"""The files of a run folder: names, atomic writes, the epoch files' texts, and paths that may
-not leave the folder."""
+"""A run folder's files: names, epoch texts, atomic writes, paths that may not leave it."""
 
 from __future__ import annotations
 
