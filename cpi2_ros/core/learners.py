@@ -15,6 +15,7 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
+from . import fused
 from .exploration import decayed_scale, perturb
 from .policies import Policy
 
@@ -177,18 +178,11 @@ class PI2(Learner):
         thetas = np.concatenate([self._reuse_theta, thetas], axis=1)
         eps = thetas - self.mean[:, None, :]
         S = self._cost_to_go(costs)  # S(tau_i), (S, K, N)
-        # the ufuncs' reductions themselves (what min, max, sum and cumsum call): a small
-        # batch's update is mostly per-call overhead
-        lo = np.minimum.reduce(S, axis=1, keepdims=True)
-        span = np.maximum.reduce(S, axis=1, keepdims=True) - lo
-        # the (S, K, N) arrays are worked on in buffers kept across updates: fresh ones cost
-        # cache misses, and the batch's shape is the same every update
-        x = np.subtract(S, lo, out=self._buffer("x", S.shape))
-        if (span > 0).all():
-            np.divide(x, span, out=x)
-        else:
-            x = np.divide(x, span, out=np.zeros_like(S), where=span > 0)
-        e = np.exp(np.multiply(x, -self.h_lambda, out=x), out=x)
+        # the (S, K, N) arrays are worked on in buffers kept across updates (fresh ones cost
+        # cache misses, and the batch's shape is the same every update), by fused loops
+        # (core.fused): a small batch's update is mostly per-call overhead
+        x = fused.exponents(S, self.h_lambda, self._buffer("x", S.shape))
+        e = np.exp(x, out=x)
         p = np.divide(e, np.add.reduce(e, axis=1, keepdims=True), out=e)  # P(tau_i^k)
         # sum_i W[i,d] sum_k P[k,i] eps[k,d], reordered to avoid the (S, N, D) intermediate;
         # the parameters of one basis function share its column of W, so P is weighted per
@@ -221,8 +215,7 @@ class PI2(Learner):
             np.add.accumulate(reused[..., ::-1], axis=-1, out=to_go[..., ::-1])
         n = to_go.shape[1]
         S = self._buffer("S", costs.shape[:1] + (n + costs.shape[1],) + costs.shape[2:])
-        S[:, :n] = to_go
-        np.add.accumulate(costs[..., ::-1], axis=-1, out=S[:, n:, ::-1])
+        fused.cost_to_go(to_go, costs, S)
         return S
 
 

@@ -12,6 +12,7 @@ from typing import Mapping
 
 import numpy as np
 
+from . import fused
 from .dynamics import across_basis
 
 
@@ -150,11 +151,40 @@ class ViaPoints(Task):
         self.weight, self.tolerance = float(t["weight"]), float(t["tolerance"])
 
     def errors(self, traj):
+        found = fused.via_costs(self, traj.x, None)
+        if found is not None:  # in the plane sqrt(d0^2 + d1^2), _norms' operations
+            return np.sqrt(found[1])
         return _norms(traj.x[:, self.via_steps] - self.points)
 
     def state_costs(self, traj):
+        found = fused.via_costs(self, traj.x, None)
+        if found is not None:
+            return self.weight * found[1]
         d = traj.x[:, self.via_steps] - self.points
         return self.weight * _squares(d)
+
+    def step_costs(self, traj):
+        found = fused.via_costs(self, traj.x, traj.a) if type(self) is ViaPoints else None
+        if found is None:
+            return super().step_costs(traj)
+        r = found[0]
+        if self.goal_weight:
+            r[:, -1] += self.terminal_cost(traj)
+        return r
+
+    def evaluate(self, traj, costs=None):
+        """:meth:`Task.evaluate`; in the plane the costs and errors of one compiled pass."""
+        a = traj.a if costs is None else None
+        found = fused.via_costs(self, traj.x, a) if type(self) is ViaPoints else None
+        if found is None:
+            return super().evaluate(traj, costs)
+        r, sq = found
+        if costs is None:
+            if self.goal_weight:
+                r[:, -1] += self.terminal_cost(traj)
+            costs = r
+        errors = np.sqrt(sq)
+        return costs.sum(axis=-1), self.succeeded(errors), errors, self.goal_error(traj)
 
 
 class ViaPointsBoolean(ViaPoints):

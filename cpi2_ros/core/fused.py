@@ -1,0 +1,153 @@
+r"""Small fused loops of the learners' updates and the tasks' costs, compiled when numba is there.
+
+A learning loop's batches are small (a PI² update of 10 seeds works on (10, 10, 250) arrays, a
+PoWER one on a handful of rollouts): each numpy call costs about as much in overhead as in
+arithmetic, so a chain of them is run as one compiled loop.  Every loop here does exactly the
+operations, in exactly the order, of the numpy code it replaces (the ``*_numpy`` functions, which
+run when numba is missing): elementwise arithmetic, sums in the order numpy adds them (an
+accumulation runs strictly in sequence; a reduction over a non-contiguous axis adds the slices
+one after the other), and minima and maxima, which are exact.  Transcendental functions
+(``exp``, ``hypot``) and contractions (``matmul``, ``einsum``) stay numpy's: their results depend
+on the build.
+"""
+
+from __future__ import annotations
+
+import functools
+from types import SimpleNamespace
+
+import numpy as np
+
+from .kernels import numba
+
+
+def cost_to_go_numpy(reused: np.ndarray, costs: np.ndarray, out: np.ndarray) -> None:
+    r"""``out`` (S, r + n, N): the reused rollouts' :math:`S(\tau_i)`, then those of ``costs``.
+
+    :math:`S(\tau_i) = \sum_{j \ge i} r_{t_j}` accumulated from the last step.
+    """
+    r = reused.shape[1]
+    out[:, :r] = reused
+    np.add.accumulate(costs[..., ::-1], axis=-1, out=out[:, r:, ::-1])
+
+
+def exponents_numpy(S: np.ndarray, h_lambda: float, out: np.ndarray) -> np.ndarray:
+    r""":math:`-h_\lambda (S_i^k - \min_k S_i) / (\max_k S_i - \min_k S_i)` into ``out``.
+
+    0 (times :math:`-h_\lambda`) where every rollout has the same :math:`S_i`.  Returns the
+    array written (``out``, or a fresh one where some span is zero).
+    """
+    lo = np.minimum.reduce(S, axis=1, keepdims=True)
+    span = np.maximum.reduce(S, axis=1, keepdims=True) - lo
+    x = np.subtract(S, lo, out=out)
+    if (span > 0).all():
+        np.divide(x, span, out=x)
+    else:
+        x = np.divide(x, span, out=np.zeros_like(S), where=span > 0)
+    return np.multiply(x, -h_lambda, out=x)
+
+
+def cost_to_go_loop(reused, costs, out):  # pragma: no cover - compiled
+    S, r, N = reused.shape
+    for s in range(S):
+        for k in range(r):
+            for i in range(N):
+                out[s, k, i] = reused[s, k, i]
+        for k in range(costs.shape[1]):
+            acc = costs[s, k, N - 1]
+            out[s, r + k, N - 1] = acc
+            for i in range(N - 2, -1, -1):
+                acc = acc + costs[s, k, i]
+                out[s, r + k, i] = acc
+
+
+def exponents_loop(S, h_lambda, out):  # pragma: no cover - compiled
+    """:func:`exponents_numpy` into ``out``; 0 times ``-h_lambda`` where a span is not > 0."""
+    n_s, K, N = S.shape
+    lo, span = np.empty(N), np.empty(N)
+    for s in range(n_s):
+        lo[:] = S[s, 0]
+        span[:] = S[s, 0]
+        for k in range(1, K):
+            row = S[s, k]
+            for i in range(N):
+                lo[i] = min(lo[i], row[i])
+                span[i] = max(span[i], row[i])
+        for i in range(N):
+            span[i] = span[i] - lo[i]
+        for k in range(K):
+            row, o = S[s, k], out[s, k]
+            for i in range(N):
+                x = (row[i] - lo[i]) / span[i] if span[i] > 0 else 0.0
+                o[i] = x * -h_lambda
+    return out
+
+
+@functools.lru_cache(maxsize=None)
+def _compiled() -> SimpleNamespace | None:
+    if numba is None:
+        return None
+    jit = numba.njit(cache=True, nogil=True)
+    return SimpleNamespace(
+        cost_to_go=jit(cost_to_go_loop),
+        exponents=jit(exponents_loop),
+        via_costs=jit(via_costs_loop),
+    )
+
+
+def _contiguous(*arrays: np.ndarray) -> bool:
+    return all(a.flags.c_contiguous and a.dtype == np.float64 for a in arrays)
+
+
+def cost_to_go(reused: np.ndarray, costs: np.ndarray, out: np.ndarray) -> None:
+    """:func:`cost_to_go_numpy`, compiled for C-contiguous float64 arrays."""
+    c = _compiled()
+    if c is not None and _contiguous(reused, costs, out):
+        c.cost_to_go(reused, costs, out)
+    else:
+        cost_to_go_numpy(reused, costs, out)
+
+
+def exponents(S: np.ndarray, h_lambda: float, out: np.ndarray) -> np.ndarray:
+    """:func:`exponents_numpy`, compiled for C-contiguous float64 arrays."""
+    c = _compiled()
+    if c is not None and _contiguous(S, out):
+        return c.exponents(S, float(h_lambda), out)
+    return exponents_numpy(S, h_lambda, out)
+
+
+def via_costs_loop(x, a, steps, points, weight, half_control, r, sq):  # pragma: no cover
+    r"""Plane via-points: ``sq`` (B, V) the squared distances, ``r`` (B, N) the step costs.
+
+    :math:`r_t = (\frac12 r)(a_0^2 + a_1^2)` plus :math:`w\,sq_v` at the via steps (distinct).
+    """
+    B, N = a.shape[0], a.shape[1]
+    for b in range(B):
+        for v in range(steps.shape[0]):
+            d0 = x[b, steps[v], 0] - points[v, 0]
+            d1 = x[b, steps[v], 1] - points[v, 1]
+            sq[b, v] = d0 * d0 + d1 * d1
+        if N:
+            for i in range(N):
+                a0, a1 = a[b, i, 0], a[b, i, 1]
+                r[b, i] = half_control * (a0 * a0 + a1 * a1)
+            for v in range(steps.shape[0]):
+                r[b, steps[v]] = r[b, steps[v]] + weight * sq[b, v]
+
+
+def via_costs(task, x: np.ndarray, a: np.ndarray | None):
+    """(r, sq) of :func:`via_costs_loop` for a plane via-points ``task``, or None.
+
+    None where it does not apply (no numba, not the plane, coinciding via steps, arrays that are
+    not C-contiguous float64); ``a`` None gives ``sq`` alone (``r`` empty).
+    """
+    c = _compiled()
+    if c is None or x.shape[-1] != 2 or not task._distinct_via:
+        return None
+    if not _contiguous(x) or (a is not None and not _contiguous(a)):
+        return None
+    B = x.shape[0]
+    a = np.empty((B, 0, 2)) if a is None else a
+    r, sq = np.empty(a.shape[:2]), np.empty((B, task.via_steps.size))
+    c.via_costs(x, a, task.via_steps, task.points, task.weight, 0.5 * task.control_weight, r, sq)
+    return r, sq
