@@ -5,6 +5,7 @@ import pytest
 
 from cpi2_ros.core import fused
 from cpi2_ros.core.engine import Trajectory, numba_available
+from cpi2_ros.core.experiment import Session
 from cpi2_ros.core.settings import load_settings
 from cpi2_ros.core.tasks import ViaPoints, _norms, _squares
 
@@ -44,3 +45,46 @@ def test_via_costs_match_numpy():
     cost, _, errors, _ = task.evaluate(traj)
     assert cost.tobytes() == want.sum(axis=-1).tobytes()
     assert fused.via_costs(task, x[:, :, :1].copy(), None) is None  # not the plane
+
+
+@needs_numba
+@pytest.mark.parametrize("algorithm", ["cpi2", "pi2", "power"])
+def test_sessions_match_the_numpy_fallback(monkeypatch, algorithm):
+    """A short learning run gives the same bits with the compiled loops and without them."""
+    s = load_settings("via-points", overrides={"experiment": {"rollouts": 60}})
+
+    def run():
+        sess = Session(s, algorithm, [0, 1, 2]).run_all()
+        ev = sess.evaluations
+        return [np.array(ev.noiseless_cost), np.array(ev.errors), np.array(sess.mean_history)]
+
+    compiled = run()
+    monkeypatch.setattr(fused, "_compiled", lambda: None)
+    plain = run()
+    assert all(a.tobytes() == b.tobytes() for a, b in zip(compiled, plain))
+    assert compiled[0].shape[0] > 3
+
+
+@needs_numba
+def test_power_update_matches_numpy_with_ties_and_failing_seeds():
+    rng = np.random.default_rng(5)
+    S, m, n, D = 4, 5, 3, 12
+    best_theta, thetas = rng.standard_normal((S, m, D)), rng.standard_normal((S, n, D))
+    best_q, q = rng.random((S, m)), rng.random((S, n))
+    q[0, 1] = best_q[0, 2]  # a tie: the carried rollout stays first
+    best_q[1], q[1] = 0.0, 0.0  # nothing to weigh: that seed's mean stays
+    mean = rng.standard_normal((S, D))
+    got_mean = mean.copy()
+    got_theta, got_q = fused.power_update(best_theta, best_q, thetas, q, got_mean, 5)
+    all_theta = np.concatenate([best_theta, thetas], 1)
+    all_q = np.concatenate([best_q, q], 1)
+    order = np.negative(all_q).argsort(axis=1, kind="stable")[:, :5]
+    rows = np.arange(S)[:, None]
+    want_theta, want_q = all_theta[rows, order], all_q[rows, order]
+    total = np.add.reduce(want_q, axis=1)
+    step = np.einsum("sk,skd->sd", want_q, want_theta - mean[:, None, :])
+    ok = total > 0
+    mean[ok] = mean[ok] + step[ok] / total[ok, None]
+    assert got_theta.tobytes() == want_theta.tobytes() and got_q.tobytes() == want_q.tobytes()
+    assert got_mean.tobytes() == mean.tobytes()
+    assert not ok[1] and ok.sum() == S - 1

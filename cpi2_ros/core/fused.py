@@ -92,6 +92,7 @@ def _compiled() -> SimpleNamespace | None:
         cost_to_go=jit(cost_to_go_loop),
         exponents=jit(exponents_loop),
         via_costs=jit(via_costs_loop),
+        power_update=jit(power_update_loop),
     )
 
 
@@ -151,3 +152,61 @@ def via_costs(task, x: np.ndarray, a: np.ndarray | None):
     r, sq = np.empty(a.shape[:2]), np.empty((B, task.via_steps.size))
     c.via_costs(x, a, task.via_steps, task.points, task.weight, 0.5 * task.control_weight, r, sq)
     return r, sq
+
+
+# the rollouts PoWER weighs at most for the compiled update: numpy adds fewer than 8 numbers in
+# sequence, more pairwise; its einsum over the rollouts adds in sequence (checked up to 7 of them)
+# for 2 parameters or more, and not for one (it then sums the contiguous rollouts in lanes)
+POWER_BEST_MAX = 7
+
+
+def power_update_loop(best_theta, best_q, thetas, q, mean, sigma):  # pragma: no cover
+    r"""PoWER's update for each seed; ``mean`` in place, the new best rollouts returned.
+
+    The best ``sigma`` of the carried and the new rollouts by return (a stable sort, as numpy's
+    ``argsort(-q, kind="stable")``), then :math:`\theta \leftarrow \theta + \sum_k Q_k
+    \epsilon_k / \sum_k Q_k` where the sum is positive, both sums in rollout order.
+    """
+    S, m, D = best_theta.shape
+    n = thetas.shape[1]
+    keep = min(sigma, m + n)
+    out_theta, out_q = np.empty((S, keep, D)), np.empty((S, keep))
+    order = np.empty(m + n, np.int64)
+    key = np.empty(m + n)
+    step = np.empty(D)
+    for s in range(S):
+        for j in range(m + n):
+            key[j] = -(best_q[s, j] if j < m else q[s, j - m])
+            i = j
+            while i > 0 and key[order[i - 1]] > key[j]:
+                order[i] = order[i - 1]
+                i -= 1
+            order[i] = j
+        for k in range(keep):
+            j = order[k]
+            out_q[s, k] = best_q[s, j] if j < m else q[s, j - m]
+            for c in range(D):
+                out_theta[s, k, c] = best_theta[s, j, c] if j < m else thetas[s, j - m, c]
+        total = out_q[s, 0]
+        for k in range(1, keep):
+            total = total + out_q[s, k]
+        for c in range(D):
+            step[c] = out_q[s, 0] * (out_theta[s, 0, c] - mean[s, c])
+            for k in range(1, keep):
+                step[c] = step[c] + out_q[s, k] * (out_theta[s, k, c] - mean[s, c])
+        if total > 0:
+            for c in range(D):
+                mean[s, c] = mean[s, c] + step[c] / total
+    return out_theta, out_q
+
+
+def power_update(best_theta, best_q, thetas, q, mean, sigma):
+    """:func:`power_update_loop` compiled, or None (no numba, too many rollouts, other arrays)."""
+    c = _compiled()
+    if c is None or not 0 < sigma <= POWER_BEST_MAX or best_theta.shape[1] + thetas.shape[1] < 1:
+        return None
+    if thetas.shape[-1] < 2:
+        return None
+    if not _contiguous(best_theta, best_q, thetas, q, mean):
+        return None
+    return c.power_update(best_theta, best_q, thetas, q, mean, sigma)

@@ -262,6 +262,12 @@ class PoWER(Learner):
 
     def _update(self, thetas, rewards):
         q = np.add.reduce(rewards, axis=-1)  # (S, n); as PI2's, the reductions called directly
+        found = fused.power_update(
+            self._best_theta, self._best_q, thetas, q, self.mean, self.sigma
+        )
+        if found is not None:  # the same operations in one compiled pass; the mean in place
+            self._best_theta, self._best_q = found
+            return
         all_theta = np.concatenate([self._best_theta, thetas], axis=1)
         all_q = np.concatenate([self._best_q, q], axis=1)
         order = np.negative(all_q).argsort(axis=1, kind="stable")[:, : self.sigma]
