@@ -88,3 +88,19 @@ def test_power_update_matches_numpy_with_ties_and_failing_seeds():
     assert got_theta.tobytes() == want_theta.tobytes() and got_q.tobytes() == want_q.tobytes()
     assert got_mean.tobytes() == mean.tobytes()
     assert not ok[1] and ok.sum() == S - 1
+
+
+@needs_numba
+def test_any_below_plane_decides_as_min_eigenvalue_free():
+    from cpi2_ros.core.spd import min_eigenvalue_free
+
+    rng = np.random.default_rng(7)
+    P = 4
+    for _ in range(200):
+        theta = rng.standard_normal((3, P * 5))
+        theta[:, 2 * P :] = np.abs(theta[:, 2 * P :]) * rng.choice([1.0, 30.0])
+        k = theta[:, 2 * P :].reshape(3, P, 3)
+        floor = float(np.sort(min_eigenvalue_free(k).ravel())[rng.integers(0, 3 * P)])
+        for f in (floor, np.nextafter(floor, np.inf), np.nextafter(floor, -np.inf)):
+            want = bool((min_eigenvalue_free(k) < f).any())
+            assert fused.any_below_plane(theta, 2 * P, f) is want

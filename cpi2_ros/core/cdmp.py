@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from . import fused
 from .basis import Basis
 from .kernels import basis_sum
 from .schedules import Policy, Schedules
@@ -93,6 +94,10 @@ class CDMP(Policy):
     def project(self, theta):
         if self.stiffness_structure == "fixed":
             return theta
+        if self.n_dof == 2:  # the common case, every matrix above the floor, in one pass
+            low = fused.any_below_plane(theta, self.n_basis * 2, self.min_eigenvalue)
+            if low is False:
+                return theta
         mu, k = self._mu_k(theta)
         if self.stiffness_structure == "diagonal":
             k2 = project_spd_diagonal(k, self.min_eigenvalue)

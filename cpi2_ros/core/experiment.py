@@ -108,7 +108,7 @@ class Session:
             algorithm, self.policy, self.theta0, settings, self.seeds
         )
         self.plant = plant_from_settings(settings)
-        self.x0, self.v0 = settings["plant"]["x0"], settings["plant"]["v0"]
+        self.x0, self.v0 = (np.asarray(settings["plant"][k], float) for k in ("x0", "v0"))
         self.engine = settings["experiment"]["engine"]
         self.evaluations = Evaluations()
         self.mean_history: list[np.ndarray] = []  # (S, D) after each update, for the figures

@@ -14,6 +14,7 @@ on the build.
 from __future__ import annotations
 
 import functools
+import math
 from types import SimpleNamespace
 
 import numpy as np
@@ -93,11 +94,15 @@ def _compiled() -> SimpleNamespace | None:
         exponents=jit(exponents_loop),
         via_costs=jit(via_costs_loop),
         power_update=jit(power_update_loop),
+        any_below_plane=jit(any_below_plane_loop),
     )
 
 
 def _contiguous(*arrays: np.ndarray) -> bool:
-    return all(a.flags.c_contiguous and a.dtype == np.float64 for a in arrays)
+    for a in arrays:  # a loop, not all(...): this runs a few times per update
+        if not a.flags.c_contiguous or a.dtype != np.float64:
+            return False
+    return True
 
 
 def cost_to_go(reused: np.ndarray, costs: np.ndarray, out: np.ndarray) -> None:
@@ -210,3 +215,28 @@ def power_update(best_theta, best_q, thetas, q, mean, sigma):
     if not _contiguous(best_theta, best_q, thetas, q, mean):
         return None
     return c.power_update(best_theta, best_q, thetas, q, mean, sigma)
+
+
+def any_below_plane_loop(theta, start, floor):  # pragma: no cover - compiled
+    """Whether a plane stiffness of ``theta`` (M, dim) has its smallest eigenvalue below ``floor``.
+
+    The stiffnesses :math:`(k_{11}, k_{12}, k_{22})` fill the columns from ``start`` on; the
+    eigenvalue is :func:`~cpi2_ros.core.spd.min_eigenvalue_free`'s, the same operations.
+    """
+    for m in range(theta.shape[0]):
+        for j in range(start, theta.shape[1], 3):
+            a, b, c = theta[m, j], theta[m, j + 1], theta[m, j + 2]
+            if 0.5 * (a + c) - math.hypot(0.5 * (a - c), b) < floor:
+                return True
+    return False
+
+
+def any_below_plane(theta: np.ndarray, start: int, floor: float) -> bool | None:
+    """:func:`any_below_plane_loop` of parameters (..., dim), or None without numba.
+
+    ``hypot`` is the C library's in numba as in numpy.
+    """
+    c = _compiled()
+    if c is None or not _contiguous(theta) or theta.size == 0:
+        return None
+    return c.any_below_plane(theta.reshape(-1, theta.shape[-1]), start, float(floor))
