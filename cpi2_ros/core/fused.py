@@ -86,16 +86,31 @@ def exponents_loop(S, h_lambda, out):  # pragma: no cover - compiled
 
 @functools.lru_cache(maxsize=None)
 def _compiled() -> SimpleNamespace | None:
+    """Return the loops compiled for C-contiguous float64 arrays (or from numba's cache), or None.
+
+    Compiled all at once, when first asked (a learner asks when it is built): other arguments are
+    refused by the callers instead of compiling while a learner waits.
+    """
     if numba is None:
         return None
-    jit = numba.njit(cache=True, nogil=True)
+    jit = functools.partial(numba.njit, cache=True, nogil=True)
+    f8, f8_2, f8_3 = "float64", "float64[:, ::1]", "float64[:, :, ::1]"
     return SimpleNamespace(
-        cost_to_go=jit(cost_to_go_loop),
-        exponents=jit(exponents_loop),
-        via_costs=jit(via_costs_loop),
-        power_update=jit(power_update_loop),
-        any_below_plane=jit(any_below_plane_loop),
+        cost_to_go=jit(f"void({f8_3}, {f8_3}, {f8_3})")(cost_to_go_loop),
+        exponents=jit(f"{f8_3}({f8_3}, {f8}, {f8_3})")(exponents_loop),
+        via_costs=jit(f"void({f8_3}, {f8_3}, int64[::1], {f8_2}, {f8}, {f8}, {f8_2}, {f8_2})")(
+            via_costs_loop
+        ),
+        power_update=jit(
+            f"Tuple(({f8_3}, {f8_2}))({f8_3}, {f8_2}, {f8_3}, {f8_2}, {f8_2}, int64)"
+        )(power_update_loop),
+        any_below_plane=jit(f"boolean({f8_2}, int64, {f8})")(any_below_plane_loop),
     )
+
+
+def prepare() -> None:
+    """Compile the loops now (or load them from numba's cache), not at a learner's first update."""
+    _compiled()
 
 
 def _contiguous(*arrays: np.ndarray) -> bool:

@@ -54,6 +54,7 @@ class Learner:
         self.rollouts_used = 0
         self._pending: np.ndarray | None = None
         self._seed_rows = np.arange(self.n_seeds)[:, None]  # indexes (S, sigma) picks per seed
+        fused.prepare()  # the compiled loops of the updates and the costs, before the first one
 
     @property
     def has_pending(self) -> bool:
