@@ -47,6 +47,19 @@ def test_run_all_evaluates_with_the_next_batch_and_changes_nothing(task, algorit
     assert a.result() == b.result()
 
 
+def test_run_all_reuses_the_evaluation_of_an_unchanged_mean():
+    """A PoWER mean left bit for bit as it was keeps its figures: those step() computes again."""
+    s = load_settings("via-points", overrides={"experiment": {"rollouts": 150}})
+    a, b = Session(s, "power", [0, 1, 2]).run_all(), _stepped(s, "power", [0, 1, 2])
+    means = np.array(a.mean_history)
+    unchanged = (means[1:] == means[:-1]).all(axis=-1)
+    assert unchanged.any() and not unchanged.all(axis=-1).all()  # some seeds, not every one
+    for name in ("noiseless_cost", "success", "errors", "goal_errors"):
+        got, want = np.array(getattr(a.evaluations, name)), np.array(getattr(b.evaluations, name))
+        assert got.tobytes() == want.tobytes(), name
+    assert means.tobytes() == np.array(b.mean_history).tobytes()
+
+
 @needs_numba
 @pytest.mark.parametrize(
     "task, kind", [("via-points", "cdmp"), ("via-points", "dmp"), ("coupling", "cdmp")]
@@ -78,3 +91,17 @@ def test_trajectory_rows_keep_missing_fields_missing():
     sess = Session(s, "cpi2", [0])
     tr = sess.run(np.repeat(sess.theta0[None], 4, 0), reuse="r")[1:3]
     assert tr.x.shape[0] == 2 and tr.v is None and tr.K is None
+
+
+@needs_numba
+def test_a_smaller_batch_writes_the_first_rows_of_a_reused_buffer():
+    s = load_settings("via-points")
+    sess = Session(s, "cpi2", [0])
+    rng = np.random.default_rng(2)
+    thetas = sess.theta0 + rng.standard_normal((9, sess.theta0.size)) * 0.01
+    big = sess.run(thetas, reuse="b")
+    small = sess.run(thetas[:3], reuse="b")
+    assert small.x.base is big.x and small.x.shape[0] == 3
+    fresh = run_policy(sess.policy, thetas[:3], sess.plant, sess.x0, sess.v0)
+    assert small.x.tobytes() == fresh.x.tobytes() and small.a.tobytes() == fresh.a.tobytes()
+    assert sess.run(thetas, reuse="b").x is big.x  # the larger arrays stay the buffer

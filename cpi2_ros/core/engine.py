@@ -163,9 +163,9 @@ def run_policy(
     Parameters
     ----------
     out : Trajectory, optional
-        A trajectory of this policy from an earlier call, whose arrays (where their shapes fit) are
-        written over instead of allocating new ones: a learning loop spares the allocations and the
-        first touches of its rollouts' memory.
+        A trajectory of this policy from an earlier call, whose arrays (where their shapes fit, or
+        hold more rollouts: then their first ones) are written over instead of allocating new ones:
+        a learning loop spares the allocations and the first touches of its rollouts' memory.
     keep : set of str, optional
         The fields of :class:`Trajectory` to fill (default: all).  ``x`` and ``a`` always are,
         ``K`` and ``x_ref`` go together; the ones left out are None (a task that reads none of them
@@ -202,7 +202,7 @@ def run_policy(
     )
     # contiguous copies: one compiled specialisation of the kernel for every batch
     a_part = np.ascontiguousarray(thetas[:, : D * P]).reshape(B, P, D)
-    k_part = np.ascontiguousarray(thetas[:, D * P :]).reshape(B, P, -1)
+    k_part = np.ascontiguousarray(thetas[:, D * P :]).reshape(B, P, (thetas.shape[1] - D * P) // P)
     if policy.kind == "cdmp":
         kernels(D).cdmp((policy.basis_T, a_part, k_part), *rest)
     elif policy.kind == "dmp":
@@ -220,11 +220,14 @@ def _buffer(
 ) -> np.ndarray:
     """Return the array the kernel writes ``name`` into: ``out``'s when it fits, else a new one.
 
-    A small dummy the kernel never writes when the field is not kept.
+    ``out``'s fits when it has the shape, or the shape of more rollouts (its first ones are
+    written).  A small dummy the kernel never writes when the field is not kept.
     """
     shape = shape if kept else (1, 1) + shape[2:]
     have = None if out is None else getattr(out, name)
-    return have if have is not None and have.shape == shape else make(shape)
+    if have is None or have.shape[1:] != shape[1:] or have.shape[0] < shape[0]:
+        return make(shape)
+    return have if have.shape[0] == shape[0] else have[: shape[0]]
 
 
 def plant_from_settings(settings) -> PointMass:

@@ -58,6 +58,29 @@ class Evaluations:
         self.errors.append(errors)
         self.goal_errors.append(goal_errors)
 
+    def add_rows(
+        self, rollouts: int, task: Task, traj: Trajectory, costs: np.ndarray | None, seeds
+    ) -> None:
+        """Record the evaluations of ``seeds`` (the first rollouts of ``traj``; ``costs`` theirs).
+
+        The other seeds' are their last ones again (their means are the same).
+        """
+        n = len(seeds)
+        figures = [
+            f.copy()
+            for f in (self.noiseless_cost[-1], self.success[-1], self.errors[-1])
+            + (self.goal_errors[-1],)
+        ]
+        if n:
+            found = task.evaluate(traj[:n], None if costs is None else costs[:n])
+            for f, new in zip(figures, found):
+                f[seeds] = new
+        self.eval_rollouts.append(int(rollouts))
+        for seq, f in zip(
+            (self.noiseless_cost, self.success, self.errors, self.goal_errors), figures
+        ):
+            seq.append(f)
+
     def rollouts_to_task(self) -> list[int | None]:
         """Per seed: the first ``eval_rollouts`` value from which every later evaluation passes."""
         if not self.success:
@@ -127,8 +150,8 @@ class Session:
         out = self._buffers.get(reuse) if reuse is not None else None
         keep = self.task.fields if reuse is not None else None
         traj = run_policy(self.policy, flat, self.plant, self.x0, self.v0, self.engine, out, keep)
-        if reuse is not None:
-            self._buffers[reuse] = traj
+        if reuse is not None and (out is None or traj.x is not out.x and traj.x.base is not out.x):
+            self._buffers[reuse] = traj  # new arrays; a smaller batch wrote the first rows of out
         return traj
 
     def feedback(self, traj: Trajectory) -> np.ndarray:
@@ -178,19 +201,22 @@ class Session:
 
         Each engine call runs the evaluation of the last update's mean together with the next
         update's exploration rollouts, which the learner draws after that update as :meth:`step`
-        does: the same numbers in half the engine calls.
+        does: the same numbers in half the engine calls.  A seed whose mean an update left bit for
+        bit as it was (PoWER's, when the new rollout is not among the best) is not run again: its
+        evaluation is the same rollout, so its figures are those of the last one.
         """
-        S, evaluate = self.learner.n_seeds, False
+        evaluate = False
         while True:
             more = not self.done()
             thetas = self.learner.ask() if more else None
-            batch = ([self.learner.mean] if evaluate else []) + (
+            fresh = self._changed_seeds() if evaluate else None
+            batch = ([self.learner.mean[fresh]] if evaluate else []) + (
                 [thetas.reshape(-1, thetas.shape[-1])] if more else []
             )
             if not batch:
                 return self
             traj = self.run(np.concatenate(batch), reuse="fused")
-            values = self._fused_feedback(traj, S if evaluate else 0, more)
+            values = self._fused_feedback(traj, fresh, more)
             if not more:
                 return self
             before = self.learner.rollouts_used
@@ -199,16 +225,36 @@ class Session:
             if progress is not None:
                 progress(self.learner.rollouts_used - before)
 
-    def _fused_feedback(self, traj: Trajectory, n_eval: int, more: bool) -> np.ndarray | None:
-        """Record the first ``n_eval`` rollouts of ``traj`` as the evaluations of the mean.
+    def _changed_seeds(self) -> np.ndarray:
+        """Return the seeds whose mean differs in any bit from the last one evaluated."""
+        mean = self.learner.mean
+        last = self.mean_history[-1] if self.mean_history else None
+        if last is None or last.shape != mean.shape:
+            return np.arange(mean.shape[0])
+        same = (mean.view(np.uint64) == last.view(np.uint64)).all(axis=-1)
+        return np.flatnonzero(~same)
 
-        Return the feedback of the others (None without ``more``).  Feedback and evaluation are
-        computed for the whole batch at once: a learner told costs gives the evaluations theirs.
+    def _fused_feedback(
+        self, traj: Trajectory, fresh: np.ndarray | None, more: bool
+    ) -> np.ndarray | None:
+        """Record the first ``len(fresh)`` rollouts of ``traj`` as the evaluations of those seeds.
+
+        The other seeds keep the figures of their last evaluation (``fresh`` None: no evaluation).
+        Return the feedback of the other rollouts (None without ``more``).  Feedback and
+        evaluation are computed for the whole batch at once: a learner told costs gives the
+        evaluations theirs.
         """
+        n_eval = 0 if fresh is None else fresh.size
         values = self.feedback(traj) if more else None  # every rollout's: they are per rollout
-        if n_eval:
+        if fresh is not None:
             costs = values if self.learner.objective == "cost" else None
-            self._evaluated(traj, costs, n_eval)
+            if n_eval == self.learner.n_seeds:
+                self._evaluated(traj, costs, n_eval)
+            else:
+                self.evaluations.add_rows(
+                    self.learner.rollouts_used, self.task, traj, costs, fresh
+                )
+                self.mean_history.append(self.learner.mean.copy())
         return None if values is None else values[n_eval:]
 
     def _evaluated(
