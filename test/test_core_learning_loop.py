@@ -47,9 +47,11 @@ def test_run_all_evaluates_with_the_next_batch_and_changes_nothing(task, algorit
     assert a.result() == b.result()
 
 
-def test_run_all_reuses_the_evaluation_of_an_unchanged_mean():
+@pytest.mark.parametrize("engine_name", ["auto", "numpy"])
+def test_run_all_reuses_the_evaluation_of_an_unchanged_mean(engine_name):
     """A PoWER mean left bit for bit as it was keeps its figures: those step() computes again."""
-    s = load_settings("via-points", overrides={"experiment": {"rollouts": 150}})
+    ex = {"rollouts": 150, "engine": engine_name}
+    s = load_settings("via-points", overrides={"experiment": ex})
     a, b = Session(s, "power", [0, 1, 2]).run_all(), _stepped(s, "power", [0, 1, 2])
     means = np.array(a.mean_history)
     unchanged = (means[1:] == means[:-1]).all(axis=-1)

@@ -215,7 +215,8 @@ class Session:
             )
             if not batch:
                 return self
-            traj = self.run(np.concatenate(batch), reuse="fused")
+            flat = np.concatenate(batch)  # no rows: the last evaluation, of unchanged means
+            traj = self.run(flat, reuse="fused") if flat.shape[0] else None
             values = self._fused_feedback(traj, fresh, more)
             if not more:
                 return self
@@ -235,7 +236,7 @@ class Session:
         return np.flatnonzero(~same)
 
     def _fused_feedback(
-        self, traj: Trajectory, fresh: np.ndarray | None, more: bool
+        self, traj: Trajectory | None, fresh: np.ndarray | None, more: bool
     ) -> np.ndarray | None:
         """Record the first ``len(fresh)`` rollouts of ``traj`` as the evaluations of those seeds.
 

@@ -56,7 +56,7 @@ def basis_sum(h: np.ndarray, a: np.ndarray) -> np.ndarray:
     for j in range(1, P):
         np.multiply.outer(aT[:, j], hT[j], out=tmp)
         out += tmp
-    return np.ascontiguousarray(out.reshape(B, C, -1).transpose(0, 2, 1))
+    return np.ascontiguousarray(out.reshape(B, C, hT.shape[1]).transpose(0, 2, 1))
 
 
 @functools.lru_cache(maxsize=None)
