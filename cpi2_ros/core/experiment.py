@@ -232,8 +232,9 @@ class Session:
         last = self.mean_history[-1] if self.mean_history else None
         if last is None or last.shape != mean.shape:
             return np.arange(mean.shape[0])
-        same = (mean.view(np.uint64) == last.view(np.uint64)).all(axis=-1)
-        return np.flatnonzero(~same)
+        # the ufuncs called directly (any(), flatnonzero wrap them): this runs every update
+        differs = np.logical_or.reduce(np.not_equal(mean.view(np.uint64), last.view(np.uint64)), 1)
+        return differs.nonzero()[0]
 
     def _fused_feedback(
         self, traj: Trajectory | None, fresh: np.ndarray | None, more: bool
