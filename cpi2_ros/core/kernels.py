@@ -221,8 +221,9 @@ def drive_source(kind: str, R: int, C: int) -> str:
 
     ``drive_{kind}(args, kappa, m, d, dt, x0, v0, x, v, a, K, xr, field, has_field, keep_v,
     keep_refs)`` fills ``R`` rollouts' references (``{kind}_fill``, ``C`` rows over time) and steps
-    them side by side (``block_{kind}``); a last, partial block runs in scratch arrays (its empty
-    places repeat its last rollout) and is copied out.
+    them side by side (``block_{kind}``); of a last, partial block one or two rollouts run one at a
+    time (``block_{kind}_1``, which costs about half a block), more run as a block in scratch
+    arrays (its empty places repeat its last rollout) and are copied out.
     """
     return f'''
 def drive_{kind}(args, kappa, m, d, dt, x0, v0, x, v, a, K, xr, field, has_field, keep_v,
@@ -234,6 +235,12 @@ def drive_{kind}(args, kappa, m, d, dt, x0, v0, x, v, a, K, xr, field, has_field
     sK, sxr = np.zeros(({R}, N, D, D)), np.empty(({R}, N, D))
     for b0 in range(0, B, {R}):
         n = min({R}, B - b0)
+        if n < {R} and n <= 2:  # one or two left: one at a time, straight into the outputs
+            for r in range(n):
+                {kind}_fill(args, b0 + r, S[0])
+                block_{kind}_1(S, xr, S, zero, K, kappa, m, d, dt, x0, v0, x, v, a, field,
+                               has_field, b0 + r, keep_v, keep_refs)
+            continue
         for r in range({R}):
             {kind}_fill(args, b0 + min(r, n - 1), S[r])
         if n == {R}:  # one call site: the block is large
@@ -274,6 +281,8 @@ def module_source(D: int) -> str:
     parts += jitted(loop_source(D, 1, "arrays", "block_arrays_1"), "block_arrays_1")
     parts += jitted(loop_source(D, R, "cdmp", "block_cdmp"), "block_cdmp")
     parts += jitted(loop_source(D, R, "dmp", "block_dmp"), "block_dmp")
+    parts += jitted(loop_source(D, 1, "cdmp", "block_cdmp_1"), "block_cdmp_1")
+    parts += jitted(loop_source(D, 1, "dmp", "block_dmp_1"), "block_dmp_1")
     for fn in (basis_sum_into, copy_rows, cdmp_fill, dmp_fill, schedules):
         parts += jitted(inspect.getsource(fn), fn.__name__)
     parts += jitted(drive_source("cdmp", R, D + E), "drive_cdmp") + jitted(
