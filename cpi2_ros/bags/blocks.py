@@ -1,15 +1,22 @@
 """Batches of MCAP Message records as numpy arrays: :class:`RecordBlock` and its sorted write.
 
 A rollout's per-step messages are a thousand small records of a few fixed sizes.  Handled one
-Python tuple at a time (checked, held, sorted, packed into the chunk) they cost a few
-microseconds each; as a block they are one byte buffer holding the Message records (the
-31-byte head, then the data) in write order, with one log time, topic and offset per record,
-so that holding, sorting by log time and copying into a chunk are a few numpy calls a batch.
+Python call a message (checked, held, sorted, packed into the chunk) they cost a few
+microseconds each.  A :class:`RecordBlock` holds one rollout's records as they come: its few
+single messages (policy, start, clocks, report) as bytes, and each per-step topic's N messages
+as rows of one size (an (N, L) array, or an object that writes them, such as
+:class:`~cpi2_ros.ros.step_records.TemplateRows`), so that it costs a few Python calls to make
+and to hold.
 
 :func:`add_held` writes an unindexed :class:`~cpi2_ros.bags.EpochBagWriter`'s held records,
 blocks and single messages alike, the way its per-message path does (stable sort by log time,
 chunks ending at the flush points the order allows and once they exceed the chunk size,
-the same statistics): the files are byte for byte the same.
+the same statistics): the files are byte for byte the same.  It works on a whole epoch at
+once: a step's records (one per topic, at one log time, one after the other) stay together
+through the stable sort, so the epoch's steps of one layout are the rows of one (M, W) array
+in log-time order, written with numpy (the Message record heads as a structured array, each
+topic's messages from their template or rows); the epoch's records are these runs of rows
+and the single messages between them, joined once and cut into chunks.
 """
 
 from __future__ import annotations
@@ -35,140 +42,114 @@ HEAD = np.dtype(
 )
 HEAD_STRUCT = struct.Struct('<BQHIQQ')
 FIELDS = HEAD.itemsize - 9  # what the record length counts besides the data
-_CHANNEL = HEAD.fields['channel'][1]  # the channel id's offset in a record
-_LONG_SPAN = 2048  # bytes: a gather's mean slice from which memoryviews copy it cheaper
 
 
 @dataclass(frozen=True)
 class RecordBlock:
-    """Message records in write order, as one buffer.
+    """One rollout's Message records: its single messages and its per-step rows.
 
     Attributes
     ----------
     topics : tuple of str
         The block's topics.
-    topic_index : ndarray of intp, shape (n,)
-        Each record's topic, an index into ``topics``.
-    times : ndarray of int64, shape (n,)
-        Each record's log time (and publish time), ns.
-    starts : ndarray of int64, shape (n + 1,)
-        Where each record starts in ``buf``; the last entry is its size.
-    buf : bytes or bytearray
-        The Message records: head (channel id 0 and sequence 0: the writer sets the channel)
-        and data.
+    times : ndarray of int64, shape (N,)
+        Each step's log time (and publish time), ns.
+    steps : tuple of (int, rows)
+        Per per-step topic, its index in ``topics`` and its N messages of one size: an (N, L)
+        uint8 array, or an object with ``shape`` (N, L), ``write_into(out)`` and
+        ``__array__`` (and, to be taken rows of several at once, ``stack(sources, index)``).
+    singles : tuple of (int, bytes, int)
+        The other messages, ``(topic index, data, log time)``, in write order.
+    single_at : tuple of int
+        Each single message's place in the block's write order, among the singles and the
+        N steps (a step: each ``steps`` topic's message, one after the other), ascending.
     """
 
     topics: tuple[str, ...]
-    topic_index: np.ndarray
     times: np.ndarray
-    starts: np.ndarray
-    buf: bytes | bytearray
+    steps: tuple
+    singles: tuple
+    single_at: tuple
+
+    @property
+    def n_steps(self) -> int:
+        """Return the steps that hold messages (none without per-step topics)."""
+        return len(self.times) if self.steps else 0
 
     def __len__(self) -> int:
-        return len(self.times)
+        return len(self.singles) + self.n_steps * len(self.steps)
 
     @property
     def data_bytes(self) -> int:
         """Return the messages' bytes (the records' without their heads)."""
-        return int(self.starts[-1]) - HEAD.itemsize * len(self.times)
+        rows = sum(r.shape[1] for _, r in self.steps)
+        return sum(len(d) for _, d, _ in self.singles) + self.n_steps * rows
+
+    def time_span(self) -> tuple[int, int]:
+        """Return the first and last log time of the records."""
+        ts = [t for _, _, t in self.singles]
+        if self.n_steps:
+            ts += (int(self.times.min()), int(self.times.max()))
+        return min(ts), max(ts)
+
+    def indexed_records(self) -> list[tuple[int, bytes, int]]:
+        """Return the ``(topic index, serialized, log_time_ns)`` records, in write order."""
+        rows = [(k, np.asarray(r)) for k, r in self.steps]
+        times, singles = self.times.tolist(), dict(zip(self.single_at, self.singles))
+        out, i = [], 0
+        for place in range(len(self.singles) + self.n_steps):
+            one = singles.get(place)
+            if one is not None:
+                out.append(one)
+                continue
+            out.extend((k, r[i].tobytes(), times[i]) for k, r in rows)
+            i += 1
+        return out
 
     def records(self) -> list[tuple[str, bytes, int]]:
         """Return the ``(topic, serialized, log_time_ns)`` records, in write order."""
-        raw, head = bytes(self.buf), HEAD.itemsize
-        s = self.starts.tolist()
-        return [
-            (self.topics[k], raw[s[i] + head : s[i + 1]], t)
-            for i, (k, t) in enumerate(zip(self.topic_index.tolist(), self.times.tolist()))
-        ]
+        return [(self.topics[k], d, t) for k, d, t in self.indexed_records()]
 
 
-def single_records(records: Sequence[tuple[bytes, int]]) -> tuple[bytes, np.ndarray]:
-    """Return the Message records of ``(data, log_time)`` pairs and their sizes."""
-    pack, parts = HEAD_STRUCT.pack, []
-    for data, t in records:
-        parts += (pack(Opcode.MESSAGE, FIELDS + len(data), 0, 0, t, t), data)
-    return b''.join(parts), np.array([len(d) for d, _ in records], np.int64) + HEAD.itemsize
+def step_block(
+    head: Sequence[tuple[str, bytes]],
+    stamps,
+    steps: Sequence[tuple[str, object]],
+    clocks: Sequence[tuple[int, bytes]],
+    clock_topic: str,
+    tail: tuple[str, bytes],
+    dt_ns: int,
+) -> RecordBlock:
+    """Return one rollout's block: ``head`` at the first stamp, steps, clocks, ``tail`` last.
 
-
-def row_sizes(rows: Sequence) -> np.ndarray:
-    """Return the sizes of the records of :func:`write_rows`, one per topic."""
-    return HEAD.itemsize + np.array([r.shape[1] for r in rows], np.int64)
-
-
-def write_rows(group: np.ndarray, rows: Sequence, times: np.ndarray) -> None:
-    """Write step i's records of every ``rows`` topic into row i of ``group`` (N, W).
-
-    ``rows[k]`` (N, L_k), an array or an object whose ``write_into(out)`` writes it, holds
-    topic k's N messages of L_k bytes, each logged at ``times[i]``; step i's records are
-    contiguous: topic 0's message i, topic 1's, ...
+    Per step i each ``steps`` topic's message i at ``stamps[i]``, with the clock messages
+    (sorted (stamp, bytes)) up to it before; ``tail`` one period after the last step.
     """
-    N, K = len(times), len(rows)
-    sizes = row_sizes(rows)
-    heads = np.zeros((N, K), HEAD)
-    heads['opcode'] = Opcode.MESSAGE
-    heads['length'] = sizes - 9
-    heads['log_time'] = heads['publish_time'] = np.asarray(times, np.int64)[:, None]
-    h = heads.view(np.uint8).reshape(N, K, HEAD.itemsize)
-    at = 0
-    for k, r in enumerate(rows):
-        group[:, at : at + HEAD.itemsize] = h[:, k]
-        data = group[:, at + HEAD.itemsize : at + int(sizes[k])]
-        if hasattr(r, 'write_into'):
-            r.write_into(data)
-        else:
-            data[:] = r
-        at += int(sizes[k])
-
-
-def gather(raws: Sequence[bytes], item, starts, sizes, order, lo=0, hi=None) -> bytearray:
-    """Return the records ``order[lo:hi]``, one after the other.
-
-    Record i is ``raws[item[i]][starts[i] : starts[i] + sizes[i]]``; records adjacent in their
-    buffer and in ``order`` are copied as one slice: of bytes (cheaper than of a memoryview)
-    for short slices, of a memoryview (copied once, not twice) for long ones, as one worker's
-    sorted rollouts give.
-    """
-    sel = order[lo:hi]
-    if len(sel) == 0:
-        return bytearray()
-    src, of = starts[sel], item[sel]
-    end = src + sizes[sel]
-    runs = np.flatnonzero((src[1:] != end[:-1]) | (of[1:] != of[:-1])) + 1
-    first = np.concatenate(([0], runs))
-    last = np.concatenate((runs - 1, [len(sel) - 1]))
-    lo_at, hi_at = src[first].tolist(), end[last].tolist()
-    spans = zip(of[first].tolist(), lo_at, hi_at)
-    if len(lo_at) * _LONG_SPAN < sum(hi_at) - sum(lo_at):
-        views = [memoryview(r) for r in raws]
-        return bytearray().join([views[i][a:b] for i, a, b in spans])
-    return bytearray().join([raws[i][a:b] for i, a, b in spans])
-
-
-def assemble(topics, index, times, sizes, buf: bytes, position=None) -> RecordBlock:
-    """Return the block of records stored in ``buf`` one after the other.
-
-    ``position``, if given, is each record's place in the block's write order (a permutation).
-    """
-    index, times, sizes = (
-        np.asarray(a, dt) for a, dt in ((index, np.intp), (times, np.int64), (sizes, np.int64))
-    )
-    starts = np.zeros(len(sizes) + 1, np.int64)
-    np.cumsum(sizes, out=starts[1:])
-    if position is not None:
-        order = np.empty_like(position)
-        order[position] = np.arange(len(position))
-        buf = bytes(gather([buf], np.zeros(len(sizes), np.intp), starts, sizes, order))
-        index, times, sizes = index[order], times[order], sizes[order]
-        np.cumsum(sizes, out=starts[1:])
-    return RecordBlock(tuple(topics), index, times, starts, buf)
+    t = np.asarray(stamps, np.int64)
+    N, C, h = len(t), len(clocks), len(head)
+    names = [topic for topic, _ in head] + [topic for topic, _ in steps]
+    names += [clock_topic] * bool(C) + [tail[0]]
+    at = {topic: k for k, topic in enumerate(dict.fromkeys(names))}
+    t0, t_end = int(t[0]), int(t[-1]) + dt_ns
+    singles = [(at[topic], data, t0) for topic, data in head]
+    singles += [(at[clock_topic], data, ts) for ts, data in clocks]
+    singles.append((at[tail[0]], tail[1], t_end))
+    n, place = (N if steps else 0), list(range(h))
+    if C:  # clock j before the first step at or after its time
+        ticks = np.array([ts for ts, _ in clocks], np.int64)
+        p = np.searchsorted(np.maximum.accumulate(t), ticks, side='left') if n else 0
+        place += (h + p + np.arange(C)).tolist()
+    place.append(h + n + C)
+    steps = tuple((at[topic], rows) for topic, rows in steps)
+    return RecordBlock(tuple(at), t, steps, tuple(singles), tuple(place))
 
 
 class HeldBlock:
-    """A block held by an unindexed writer, with the channel id of each record."""
+    """A block held by an unindexed writer, with the channel id of each of its topics."""
 
     __slots__ = ('block', 'channels')
 
-    def __init__(self, block: RecordBlock, channels: np.ndarray):
+    def __init__(self, block: RecordBlock, channels: list[int]):
         self.block, self.channels = block, channels
 
     def __len__(self) -> int:
@@ -176,43 +157,157 @@ class HeldBlock:
 
     def messages(self) -> list[tuple[int, int, bytes, int, int]]:
         """Return the records as the writer holds messages: ``(log_time, channel, data, t, 0)``."""
-        ids = self.channels.tolist()
-        return [(t, ids[i], data, t, 0) for i, (_, data, t) in enumerate(self.block.records())]
+        ids = self.channels
+        return [(t, ids[k], data, t, 0) for k, data, t in self.block.indexed_records()]
 
 
-def _held_arrays(held: list) -> tuple:
-    """Return held blocks and ``(log_time, channel, data, publish, sequence)`` messages as arrays.
+class _Stream:
+    """The held blocks whose steps have one layout: their topics' rows and sizes agree."""
 
-    Per record: time, channel, its buffer (an index into the buffers), start and size there;
-    the buffers (a block's, the Message records of consecutive messages), and the number of
-    records before each held item and after the last.
+    __slots__ = ('blocks', 'first_row', 'rows', 'number')
+
+    def __init__(self, number: int):
+        self.blocks: list[HeldBlock] = []
+        self.first_row: list[int] = []  # each block's first step among the stream's
+        self.rows, self.number = 0, number
+
+
+def _layout_key(block: RecordBlock) -> tuple:
+    return tuple((type(r), getattr(r, 'template', None), r.shape[1]) for _, r in block.steps)
+
+
+class _Epoch:
+    """The held records as units, in write order: single messages, and steps of blocks.
+
+    A unit is one single message (its record packed here) or one step of a block (its
+    topics' records, which share a log time and are written one after the other).  Singles
+    come first in the unit arrays, then every block's steps; ``seq`` is each unit's place
+    in write order.  ``table_size`` and ``table_channel`` hold each single's record and
+    each block's step records (one per topic): ``first`` is a unit's first entry there.
     """
-    times, chans, starts, sizes, raws, counts = [], [], [], [], [], []
-    i = 0
-    while i < len(held):
-        if type(held[i]) is HeldBlock:
-            b = held[i].block
-            times.append(b.times), chans.append(held[i].channels), raws.append(b.buf)
-            starts.append(b.starts[:-1]), sizes.append(np.diff(b.starts)), counts.append(len(b))
-            i += 1
-            continue
-        j = i
-        while j < len(held) and type(held[j]) is not HeldBlock:
-            j += 1
-        run, pack, parts = held[i:j], HEAD_STRUCT.pack, []
-        for t, cid, data, publish, seq in run:
-            parts += (pack(Opcode.MESSAGE, FIELDS + len(data), cid, seq, t, publish), data)
-        times.append(np.array([r[0] for r in run], np.int64))
-        chans.append(np.array([r[1] for r in run], np.uint16))
-        size = np.array([len(r[2]) for r in run], np.int64) + HEAD.itemsize
-        starts.append(np.cumsum(size) - size), sizes.append(size), raws.append(b''.join(parts))
-        counts += [1] * len(run)
-        i = j
-    item = np.repeat(np.arange(len(raws)), [len(t) for t in times])
-    before = np.zeros(len(counts) + 1, np.int64)
-    np.cumsum(counts, out=before[1:])
-    cat = np.concatenate
-    return cat(times), cat(chans).astype('<u2'), item, cat(starts), cat(sizes), raws, before
+
+    def __init__(self, held: list):
+        pack, opcode = HEAD_STRUCT.pack, Opcode.MESSAGE
+        self.singles: list[bytes] = []
+        s_time, s_seq, sizes, chans = [], [], [], []
+        blocks, group_seq = [], []
+        self.streams: dict[tuple, _Stream] = {}
+        in_stream = []  # each block's stream and its place there
+        self.units_before = [0]  # units held before each held item, and in all
+        base = 0
+        for item in held:
+            if type(item) is not HeldBlock:
+                t, cid, data, publish, seq = item
+                self.singles.append(pack(opcode, FIELDS + len(data), cid, seq, t, publish) + data)
+                s_time.append(t), s_seq.append(base), sizes.append(HEAD.itemsize + len(data))
+                chans.append(cid)
+                base += 1
+                self.units_before.append(base)
+                continue
+            b, ids = item.block, item.channels
+            for (k, data, t), place in zip(b.singles, b.single_at):
+                self.singles.append(pack(opcode, FIELDS + len(data), ids[k], 0, t, t) + data)
+                s_time.append(t), s_seq.append(base + place)
+                sizes.append(HEAD.itemsize + len(data)), chans.append(ids[k])
+            n = b.n_steps
+            if n:
+                blocks.append(item)
+                gaps = np.subtract(b.single_at, np.arange(len(b.single_at)))  # steps before
+                at = np.arange(n)
+                group_seq.append(base + at + np.searchsorted(gaps, at, side='right'))
+                key = _layout_key(b)
+                stream = self.streams.get(key)
+                if stream is None:
+                    stream = self.streams[key] = _Stream(len(self.streams))
+                in_stream.append((stream.number, len(stream.blocks)))
+                stream.blocks.append(item), stream.first_row.append(stream.rows)
+                stream.rows += n
+            base += len(b.singles) + n
+            self.units_before.append(base)
+        S = len(self.singles)
+        self.block_stream, self.block_local = np.array(in_stream, np.intp).reshape(-1, 2).T
+        self._build(S, s_time, s_seq, sizes, chans, blocks, group_seq)
+
+    def _build(self, S, s_time, s_seq, sizes, chans, blocks, group_seq) -> None:
+        n = np.array([b.block.n_steps for b in blocks], np.int64)
+        K = np.array([len(b.block.steps) for b in blocks], np.int64)
+        step_sizes = [HEAD.itemsize + r.shape[1] for b in blocks for _, r in b.block.steps]
+        step_chans = [b.channels[k] for b in blocks for k, _ in b.block.steps]
+        self.table_size = np.array(sizes + step_sizes, np.int64)
+        self.table_channel = np.array(chans + step_chans, np.uint16)
+        block_first = S + np.cumsum(K) - K
+        cat = np.concatenate
+        #: each group unit's block, and its step there
+        self.group_block = np.repeat(np.arange(len(blocks)), n)
+        self.group_step = np.arange(int(n.sum())) - np.repeat(np.cumsum(n) - n, n)
+        self.blocks = blocks
+        times = [np.array(s_time, np.int64)] + [b.block.times for b in blocks]
+        self.time = cat(times) if len(times) > 1 else times[0]
+        self.seq = cat([np.array(s_seq, np.int64), *group_seq])
+        self.first = cat([np.arange(S), block_first[self.group_block]])
+        self.count = cat([np.ones(S, np.int64), K[self.group_block]])
+        self.S = S
+
+
+def _stacked(sources: list, index: np.ndarray):
+    """Return rows ``index`` of the sources' rows one after the other."""
+    stack = getattr(type(sources[0]), 'stack', None)
+    if stack is not None:  # one type and template: the block layout's key
+        return stack(sources, index)
+    return np.concatenate([np.asarray(s, np.uint8) for s in sources])[index]
+
+
+def _stream_rows(ep: _Epoch, stream: _Stream, units: np.ndarray) -> np.ndarray:
+    """Return the stream's steps ``units`` (group units, in log-time order) as (M, W) rows."""
+    g = units - ep.S
+    blocks = stream.blocks
+    where = ep.block_local[ep.group_block[g]]
+    rows = np.asarray(stream.first_row, np.int64)[where] + ep.group_step[g]
+    steps = blocks[0].block.steps
+    sizes = np.array([HEAD.itemsize + r.shape[1] for _, r in steps], np.int64)
+    M, K = len(g), len(steps)
+    heads = np.zeros((M, K), HEAD)
+    heads['opcode'] = Opcode.MESSAGE
+    heads['length'] = sizes - 9
+    ids = np.array([[b.channels[k] for k, _ in b.block.steps] for b in blocks], np.uint16)
+    heads['channel'] = ids[where]
+    heads['log_time'] = heads['publish_time'] = ep.time[units][:, None]
+    h = heads.view(np.uint8).reshape(M, K, HEAD.itemsize)
+    out = np.empty((M, int(sizes.sum())), np.uint8)
+    at = 0
+    for k in range(K):
+        out[:, at : at + HEAD.itemsize] = h[:, k]
+        data = out[:, at + HEAD.itemsize : at + int(sizes[k])]
+        made = _stacked([b.block.steps[k][1] for b in blocks], rows)
+        if hasattr(made, 'write_into'):
+            made.write_into(data)
+        else:
+            data[:] = made
+        at += int(sizes[k])
+    return out
+
+
+def _sorted_bytes(ep: _Epoch, order: np.ndarray) -> bytes:
+    """Return the records of the units ``order`` (all of them, in log-time order), joined."""
+    S = ep.S
+    kind = np.full(len(order), -1, np.int64)  # a single's own run, or its stream's number
+    group = order >= S
+    rank = np.zeros(len(order), np.int64)
+    rows = []
+    kind[group] = ep.block_stream[ep.group_block[order[group] - S]]
+    for s, stream in enumerate(ep.streams.values()):
+        at = np.flatnonzero(kind == s)
+        rank[at] = np.arange(len(at))
+        rows.append(_stream_rows(ep, stream, order[at]))
+    start = np.flatnonzero(np.concatenate(([True], (kind[1:] != kind[:-1]) | (kind[1:] < 0))))
+    stop = np.append(start[1:], len(order)).tolist()
+    parts, singles = [], ep.singles
+    for a, b, k in zip(start.tolist(), stop, kind[start].tolist()):
+        if k < 0:
+            parts.append(singles[int(order[a])])
+        else:
+            parts.append(rows[k][int(rank[a]) : int(rank[a]) + b - a].data)
+    return b''.join(parts)
 
 
 def _count(stats, times: np.ndarray, channels: np.ndarray) -> None:
@@ -241,31 +336,37 @@ def add_held(state: tuple, held: list, cuts: set[int], end_chunk: Callable | Non
     a cut where every record held before it sorts before every record after it
     (``end_chunk``), and once it holds more than the chunk size.
     """
-    times, chans, item, starts, sizes, raws, before = _held_arrays(held)
-    n = len(times)
-    if n == 0:
+    ep = _Epoch(held)
+    if len(ep.time) == 0:
         return
-    order = np.argsort(times, kind='stable')
-    top = np.maximum.accumulate(order)
-    cut = sorted({int(before[c]) for c in cuts if 0 < c < len(before)}) if end_chunk else []
-    cut = [c for c in cut if top[c - 1] == c - 1]  # all held before it sort before the rest
-    t_sorted, c_sorted, total = times[order], chans[order], np.zeros(n + 1, np.int64)
-    np.cumsum(sizes[order], out=total[1:])
-    _count(state[1], t_sorted, c_sorted)
-    records = (raws, item, starts, sizes, order)
+    order = np.lexsort((ep.seq, ep.time))  # stable: a step's records stay together
+    top = np.maximum.accumulate(ep.seq[order])
+    count = ep.count[order]
+    n_before = np.zeros(len(order) + 1, np.int64)  # records before each sorted unit
+    np.cumsum(count, out=n_before[1:])
+    before = ep.units_before
+    cut = sorted({before[c] for c in cuts if 0 < c < len(before)}) if end_chunk else []
+    cut = [int(n_before[c]) for c in cut if top[c - 1] == c - 1]  # all before sort before
+    n = int(n_before[-1])
+    # each sorted record's entry in the table: its unit's first entry, then one a record
+    entry = np.arange(n) + np.repeat(ep.first[order] - n_before[:-1], count)
+    sizes, total = ep.table_size[entry], np.zeros(n + 1, np.int64)
+    np.cumsum(sizes, out=total[1:])
+    t_sorted = np.repeat(ep.time[order], count)
+    _count(state[1], t_sorted, ep.table_channel[entry])
+    records = memoryview(_sorted_bytes(ep, order))
     a = 0
     for b in [*cut, n] if not cut or cut[-1] < n else cut:
         while a < b:
-            a = _add_chunk_part(state, records, t_sorted, c_sorted, total, a, b)
+            a = _add_chunk_part(state, records, t_sorted, total, a, b)
         if cut and b <= cut[-1]:
             end_chunk()
 
 
-def _add_chunk_part(state, records, t_sorted, c_sorted, total, a: int, b: int) -> int:
+def _add_chunk_part(state, records, t_sorted, total, a: int, b: int) -> int:
     """Append sorted records ``a`` up to at most ``b`` to the chunk; return where it stopped.
 
-    The chunk ends (``finalize``) after the record that takes it past the chunk size.  The
-    records' channel ids are written into their copy here.
+    The chunk ends (``finalize``) after the record that takes it past the chunk size.
     """
     builder, _, chunk_size, finalize = state
     room = int(total[a]) + chunk_size - builder.record_writer.count
@@ -277,12 +378,7 @@ def _add_chunk_part(state, records, t_sorted, c_sorted, total, a: int, b: int) -
     builder.message_start_time = min(builder.message_start_time, lo)
     builder.message_end_time = max(builder.message_end_time, hi)
     builder.num_messages += stop - a
-    out = gather(*records, a, stop)
-    at, ids = total[a:stop] - total[a] + _CHANNEL, c_sorted[a:stop]
-    view = np.frombuffer(out, np.uint8)
-    view[at], view[at + 1] = ids & 0xFF, ids >> 8
-    del view  # a bytearray with a view on it cannot be resized
-    builder.record_writer.write(out)
+    builder.record_writer.write(records[int(total[a]) : int(total[stop])])
     if full:
         finalize()
     return stop

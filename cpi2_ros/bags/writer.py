@@ -65,7 +65,6 @@ from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 from mcap.opcode import Opcode
 from mcap.records import MessageIndex
 from mcap.writer import LIBRARY_IDENTIFIER as MCAP_LIBRARY
@@ -582,7 +581,7 @@ class EpochBagWriter:
             infos.append(info)
         if len(block) == 0:
             return
-        lo, hi = int(block.times.min()), int(block.times.max())
+        lo, hi = block.time_span()
         if lo < 0:
             raise ValueError('MCAP timestamps must be non-negative')
         with self._lock:
@@ -590,11 +589,11 @@ class EpochBagWriter:
             if self._held is None:
                 self.write_many(block.records())
                 return
-            per_topic = np.bincount(block.topic_index, minlength=len(infos)).tolist()
-            for info, n in zip(infos, per_topic):
-                info.count += n
-            ids = np.array([info.channel_id for info in infos], np.uint16)
-            self._held.append(HeldBlock(block, ids[block.topic_index]))
+            for k, _, _ in block.singles:
+                infos[k].count += 1
+            for k, _ in block.steps:
+                infos[k].count += block.n_steps
+            self._held.append(HeldBlock(block, [info.channel_id for info in infos]))
             self._count += len(block)
             self._start_ns = lo if self._start_ns is None else min(self._start_ns, lo)
             self._end_ns = hi if self._end_ns is None else max(self._end_ns, hi)

@@ -21,7 +21,7 @@ from typing import Callable, Iterable, Sequence
 import numpy as np
 
 from ..bags import BagLayout, EpochBagWriter
-from ..bags.blocks import RecordBlock, assemble, row_sizes, single_records, write_rows
+from ..bags.blocks import RecordBlock, step_block
 from .run_files import (
     CHECKPOINT,
     HISTORY,
@@ -423,43 +423,9 @@ def rollout_block(
 ) -> RecordBlock:
     """Return :func:`rollout_records` as one block, each ``steps`` topic's N messages as rows.
 
-    ``steps`` holds (topic, (N, L) uint8 array): message i is row i.  The records and their
-    order are those of :func:`rollout_records`.
+    ``steps`` holds (topic, (N, L) uint8 array, or rows that write themselves such as
+    :class:`~cpi2_ros.ros.step_records.TemplateRows`): message i is row i.  The records and
+    their order are those of :func:`rollout_records`; the rows are written into the bag's
+    chunks with the epoch's others (:func:`~cpi2_ros.bags.blocks.add_held`).
     """
-    t = np.asarray(stamps, np.int64)
-    N, K, C, h = len(t), len(steps), len(clocks), len(head)
-    names = [topic for topic, _ in head] + [topic for topic, _ in steps]
-    names += [clock_topic] * bool(C) + [tail[0]]
-    topics = list(dict.fromkeys(names))
-    at = {topic: k for k, topic in enumerate(topics)}
-    t0, t_end = int(t[0]), int(t[-1]) + dt_ns
-    singles = [(d, t0) for _, d in head] + [(d, ts) for ts, d in clocks] + [(tail[1], t_end)]
-    single_buf, single_sizes = single_records(singles)
-    rows = [r for _, r in steps]
-    step_sizes = row_sizes(rows)
-    n_head, n_rows = int(single_sizes[:h].sum()), N * int(step_sizes.sum())
-    buf = bytearray(len(single_buf) + n_rows)  # one buffer: the steps written in place
-    view = np.frombuffer(buf, np.uint8)
-    view[:n_head] = np.frombuffer(single_buf, np.uint8, n_head)
-    view[n_head + n_rows :] = np.frombuffer(single_buf, np.uint8, offset=n_head)
-    if K:
-        write_rows(view[n_head : n_head + n_rows].reshape(N, -1), rows, t)
-    del view
-    one = [at[topic] for topic, _ in head] + [at.get(clock_topic)] * C + [at[tail[0]]]
-    one = np.array(one, np.intp)
-    index = np.concatenate(
-        (one[:h], np.tile(np.array([at[s] for s, _ in steps], np.intp), N), one[h:])
-    )
-    ticks = np.array([ts for ts, _ in clocks] + [t_end], np.int64)
-    times = np.concatenate((np.full(h, t0, np.int64), np.repeat(t, K), ticks))
-    sizes = np.concatenate((single_sizes[:h], np.tile(step_sizes, N), single_sizes[h:]))
-    if not C:
-        return assemble(topics, index, times, sizes, buf)
-    # rollout_records' order: clock j before the first step at or after its time
-    p = np.searchsorted(np.maximum.accumulate(t), ticks[:C], side="left")
-    before = np.searchsorted(p, np.arange(N), side="right")  # clocks up to step i
-    step_at = (h + np.arange(N) * K + before)[:, None] + np.arange(K)
-    position = np.concatenate(
-        (np.arange(h), step_at.ravel(), h + p * K + np.arange(C), [h + N * K + C])
-    )
-    return assemble(topics, index, times, sizes, buf, position)
+    return step_block(head, stamps, steps, clocks, clock_topic, tail, dt_ns)

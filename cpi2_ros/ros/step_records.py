@@ -109,18 +109,35 @@ class SlotTemplate:
             )
 
 
+def _column(part, n: int):
+    """Return a column part for ``n`` rows: a number repeated, an array as it is."""
+    return np.broadcast_to(part, (n,)) if np.ndim(part) == 0 else part
+
+
 class TemplateRows:
     """One key's messages of :func:`step_rows`, written where they are needed.
 
-    ``shape`` is that of the (N, L) array; :meth:`write_into` writes them into a view, and
-    ``np.asarray`` gives them as an array.
+    ``values`` is the (N, n_values) array, or a tuple of its columns' parts (a number for
+    every row, (N,) or (N, k) arrays), put together only when the messages are written.
+    ``shape`` is that of the (N, L) array; :meth:`write_into` writes them into a view,
+    ``np.asarray`` gives them as an array, and :meth:`stack` takes rows of several at once.
     """
 
-    __slots__ = ("template", "values", "stamps_ns", "shape")
+    __slots__ = ("template", "parts", "stamps_ns", "shape")
 
-    def __init__(self, template: SlotTemplate, values: np.ndarray, stamps_ns=None):
-        self.template, self.values, self.stamps_ns = template, values, stamps_ns
-        self.shape = (values.shape[0], len(template.template))
+    def __init__(self, template: SlotTemplate, values, stamps_ns=None, n: int | None = None):
+        self.template, self.stamps_ns = template, stamps_ns
+        self.parts = values if isinstance(values, tuple) else (values,)
+        n = len(values) if n is None else n
+        self.shape = (n, len(template.template))
+
+    @property
+    def values(self) -> np.ndarray:
+        """The (N, n_values) values."""
+        n, parts = self.shape[0], self.parts
+        if len(parts) == 1 and np.ndim(parts[0]) == 2:
+            return parts[0]
+        return np.column_stack([_column(p, n) for p in parts])
 
     def write_into(self, out: np.ndarray) -> None:
         """Write the messages into ``out`` (N, L)."""
@@ -128,6 +145,22 @@ class TemplateRows:
 
     def __array__(self, dtype=None, copy=None) -> np.ndarray:
         return self.template.rows(self.values, self.stamps_ns)
+
+    @staticmethod
+    def stack(sources: list[TemplateRows], index: np.ndarray) -> TemplateRows:
+        """Return rows ``index`` of the sources' rows one after the other (one template)."""
+        ns = [s.shape[0] for s in sources]
+        cols = []
+        for parts in zip(*(s.parts for s in sources)):
+            if all(np.ndim(p) == 0 for p in parts):
+                cols.append(np.repeat(np.array(parts, np.float64), ns)[index])
+            else:
+                cols.append(np.concatenate([_column(p, n) for p, n in zip(parts, ns)])[index])
+        stamps = None
+        if sources[0].stamps_ns is not None:
+            stamps = np.concatenate([s.stamps_ns for s in sources])[index]
+        values = cols[0] if len(cols) == 1 and cols[0].ndim == 2 else np.column_stack(cols)
+        return TemplateRows(sources[0].template, values, stamps)
 
 
 def _templates(n_dof: int) -> dict[str, SlotTemplate]:
@@ -209,8 +242,8 @@ def step_rows(
     out = {}
     for key in keys:
         if key == "state":
-            vals = np.column_stack([np.full(N, float(rollout_id)), np.arange(N), t, x[:N], v[:N]])
-            rows = TemplateRows(tpl[key], vals)
+            vals = (float(rollout_id), np.arange(N, dtype=np.float64), t, x[:N], v[:N])
+            rows = TemplateRows(tpl[key], vals, n=N)
         elif key == "command":
             rows = TemplateRows(tpl[key], a, t_ns)
         elif key == "stiffness":
