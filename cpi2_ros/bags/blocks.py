@@ -189,32 +189,28 @@ class _Epoch:
     def __init__(self, held: list):
         pack, opcode = HEAD_STRUCT.pack, Opcode.MESSAGE
         self.singles: list[bytes] = []
-        s_time, s_seq, sizes, chans = [], [], [], []
-        blocks, group_seq = [], []
+        s_time, steps_before, sizes, chans = [], [], [], []  # per single
+        self.blocks: list[HeldBlock] = []  # the blocks with steps
         self.streams: dict[tuple, _Stream] = {}
         in_stream = []  # each block's stream and its place there
         self.units_before = [0]  # units held before each held item, and in all
-        base = 0
+        steps = 0  # of the blocks so far
         for item in held:
             if type(item) is not HeldBlock:
                 t, cid, data, publish, seq = item
                 self.singles.append(pack(opcode, FIELDS + len(data), cid, seq, t, publish) + data)
-                s_time.append(t), s_seq.append(base), sizes.append(HEAD.itemsize + len(data))
-                chans.append(cid)
-                base += 1
-                self.units_before.append(base)
+                s_time.append(t), steps_before.append(steps), chans.append(cid)
+                sizes.append(HEAD.itemsize + len(data))
+                self.units_before.append(self.units_before[-1] + 1)
                 continue
             b, ids = item.block, item.channels
-            for (k, data, t), place in zip(b.singles, b.single_at):
+            for j, ((k, data, t), place) in enumerate(zip(b.singles, b.single_at)):
                 self.singles.append(pack(opcode, FIELDS + len(data), ids[k], 0, t, t) + data)
-                s_time.append(t), s_seq.append(base + place)
-                sizes.append(HEAD.itemsize + len(data)), chans.append(ids[k])
+                s_time.append(t), steps_before.append(steps + place - j), chans.append(ids[k])
+                sizes.append(HEAD.itemsize + len(data))
             n = b.n_steps
             if n:
-                blocks.append(item)
-                gaps = np.subtract(b.single_at, np.arange(len(b.single_at)))  # steps before
-                at = np.arange(n)
-                group_seq.append(base + at + np.searchsorted(gaps, at, side='right'))
+                self.blocks.append(item)
                 key = _layout_key(b)
                 stream = self.streams.get(key)
                 if stream is None:
@@ -222,31 +218,34 @@ class _Epoch:
                 in_stream.append((stream.number, len(stream.blocks)))
                 stream.blocks.append(item), stream.first_row.append(stream.rows)
                 stream.rows += n
-            base += len(b.singles) + n
-            self.units_before.append(base)
-        S = len(self.singles)
+                steps += n
+            self.units_before.append(self.units_before[-1] + len(b.singles) + n)
+        self.S = S = len(self.singles)
         self.block_stream, self.block_local = np.array(in_stream, np.intp).reshape(-1, 2).T
-        self._build(S, s_time, s_seq, sizes, chans, blocks, group_seq)
+        # a unit's place in write order: the units written before it, singles and steps
+        before = np.array(steps_before, np.int64)
+        at = np.arange(steps)
+        self.seq = np.concatenate(
+            (np.arange(S) + before, at + np.searchsorted(before, at, 'right'))
+        )
+        self._tables(s_time, sizes, chans)
 
-    def _build(self, S, s_time, s_seq, sizes, chans, blocks, group_seq) -> None:
+    def _tables(self, s_time, sizes, chans) -> None:
+        blocks = self.blocks
         n = np.array([b.block.n_steps for b in blocks], np.int64)
         K = np.array([len(b.block.steps) for b in blocks], np.int64)
         step_sizes = [HEAD.itemsize + r.shape[1] for b in blocks for _, r in b.block.steps]
         step_chans = [b.channels[k] for b in blocks for k, _ in b.block.steps]
         self.table_size = np.array(sizes + step_sizes, np.int64)
         self.table_channel = np.array(chans + step_chans, np.uint16)
-        block_first = S + np.cumsum(K) - K
-        cat = np.concatenate
         #: each group unit's block, and its step there
         self.group_block = np.repeat(np.arange(len(blocks)), n)
-        self.group_step = np.arange(int(n.sum())) - np.repeat(np.cumsum(n) - n, n)
-        self.blocks = blocks
+        self.group_step = np.arange(len(self.group_block)) - np.repeat(np.cumsum(n) - n, n)
         times = [np.array(s_time, np.int64)] + [b.block.times for b in blocks]
-        self.time = cat(times) if len(times) > 1 else times[0]
-        self.seq = cat([np.array(s_seq, np.int64), *group_seq])
-        self.first = cat([np.arange(S), block_first[self.group_block]])
-        self.count = cat([np.ones(S, np.int64), K[self.group_block]])
-        self.S = S
+        self.time = np.concatenate(times) if len(times) > 1 else times[0]
+        block_first = self.S + np.cumsum(K) - K
+        self.first = np.concatenate((np.arange(self.S), block_first[self.group_block]))
+        self.count = np.concatenate((np.ones(self.S, np.int64), K[self.group_block]))
 
 
 def _stacked(sources: list, index: np.ndarray):
@@ -254,36 +253,68 @@ def _stacked(sources: list, index: np.ndarray):
     stack = getattr(type(sources[0]), 'stack', None)
     if stack is not None:  # one type and template: the block layout's key
         return stack(sources, index)
-    return np.concatenate([np.asarray(s, np.uint8) for s in sources])[index]
+    return np.concatenate([np.asarray(s, np.uint8) for s in sources]).take(index, axis=0)
+
+
+_ROW_LAYOUTS: dict[tuple, tuple] = {}
+
+
+def _row_layout(key: tuple, steps) -> tuple:
+    """Return a step's bytes but for the variable fields, and its record heads' fields.
+
+    The fields (a structured dtype over the step's W bytes): each record's channel id
+    ``c{k}``, log time ``l{k}`` and publish time ``p{k}``.
+    """
+    made = _ROW_LAYOUTS.get(key)
+    if made is None:
+        parts, names, formats, offsets, at = [], [], [], [], 0
+        for k, (_, r) in enumerate(steps):
+            L = r.shape[1]
+            parts.append(HEAD_STRUCT.pack(Opcode.MESSAGE, FIELDS + L, 0, 0, 0, 0))
+            tpl = getattr(r, 'row_template', None)
+            parts.append(bytes(L) if tpl is None else np.asarray(tpl, np.uint8).tobytes())
+            for name, field in (('c', 'channel'), ('l', 'log_time'), ('p', 'publish_time')):
+                names.append(f'{name}{k}')
+                formats.append(HEAD.fields[field][0])
+                offsets.append(at + HEAD.fields[field][1])
+            at += HEAD.itemsize + L
+        fields = {'names': names, 'formats': formats, 'offsets': offsets, 'itemsize': at}
+        made = _ROW_LAYOUTS.setdefault(
+            key, (np.frombuffer(b''.join(parts), np.uint8), np.dtype(fields))
+        )
+    return made
 
 
 def _stream_rows(ep: _Epoch, stream: _Stream, units: np.ndarray) -> np.ndarray:
-    """Return the stream's steps ``units`` (group units, in log-time order) as (M, W) rows."""
+    """Return the stream's steps ``units`` (group units, in log-time order) as (M, W) rows.
+
+    The rows are written in that order: the values, stamps, times and channel ids are taken
+    in it first (each topic's of every block at once).
+    """
     g = units - ep.S
     blocks = stream.blocks
-    where = ep.block_local[ep.group_block[g]]
+    where = ep.block_local[ep.group_block[g]]  # each row's block
     rows = np.asarray(stream.first_row, np.int64)[where] + ep.group_step[g]
     steps = blocks[0].block.steps
-    sizes = np.array([HEAD.itemsize + r.shape[1] for _, r in steps], np.int64)
-    M, K = len(g), len(steps)
-    heads = np.zeros((M, K), HEAD)
-    heads['opcode'] = Opcode.MESSAGE
-    heads['length'] = sizes - 9
+    row, heads = _row_layout(_layout_key(blocks[0].block), steps)
+    out = np.empty((len(g), len(row)), np.uint8)
+    out[:] = row
+    rec = out.view(heads)[:, 0]
     ids = np.array([[b.channels[k] for k, _ in b.block.steps] for b in blocks], np.uint16)
-    heads['channel'] = ids[where]
-    heads['log_time'] = heads['publish_time'] = ep.time[units][:, None]
-    h = heads.view(np.uint8).reshape(M, K, HEAD.itemsize)
-    out = np.empty((M, int(sizes.sum())), np.uint8)
+    chans, times = ids.take(where, axis=0), ep.time[units]
     at = 0
-    for k in range(K):
-        out[:, at : at + HEAD.itemsize] = h[:, k]
-        data = out[:, at + HEAD.itemsize : at + int(sizes[k])]
+    for k, (_, r) in enumerate(steps):
+        rec[f'c{k}'] = chans[:, k]
+        rec[f'l{k}'] = rec[f'p{k}'] = times
+        data = out[:, at + HEAD.itemsize : at + HEAD.itemsize + r.shape[1]]
         made = _stacked([b.block.steps[k][1] for b in blocks], rows)
-        if hasattr(made, 'write_into'):
+        if hasattr(made, 'write_values'):
+            made.write_values(data)
+        elif hasattr(made, 'write_into'):
             made.write_into(data)
         else:
             data[:] = made
-        at += int(sizes[k])
+        at += HEAD.itemsize + r.shape[1]
     return out
 
 

@@ -59,13 +59,6 @@ class SlotTemplate:
         self.template = np.frombuffer(data, np.uint8).copy()
         self.template[cdr_padding(msg)[1]] = 0
         self.columns = [self._find(data, np.float64(m).tobytes()) for m in marks]
-        # runs of consecutive values (a sequence's, a vector's): (first value, bytes, column)
-        self.runs = []
-        for i, at in enumerate(self.columns):
-            if self.runs and self.runs[-1][2] + self.runs[-1][1] == at:
-                self.runs[-1][1] += 8
-            else:
-                self.runs.append([i, 8, at])
         self.stamp = (
             (
                 self._find(data, np.int32(sec).tobytes()),
@@ -73,6 +66,16 @@ class SlotTemplate:
             )
             if stamped
             else None
+        )
+        # the variable fields as a structured view of one message's bytes: each value its own
+        # (a column of N rows is written at once, however the values lie in the message)
+        names = [f"v{i}" for i in range(n_values)]
+        formats, offsets = ["<f8"] * n_values, list(self.columns)
+        if self.stamp is not None:
+            names, formats = names + ["sec", "nsec"], formats + ["<i4", "<u4"]
+            offsets += self.stamp
+        self.fields = np.dtype(
+            {"names": names, "formats": formats, "offsets": offsets, "itemsize": len(data)}
         )
 
     @staticmethod
@@ -94,19 +97,27 @@ class SlotTemplate:
 
     def write_into(self, out: np.ndarray, values: np.ndarray, stamps_ns=None) -> None:
         """Write the messages of :meth:`rows` into ``out`` (N, L), a view of a larger buffer."""
-        n = values.shape[0]
         out[:] = self.template
-        v = np.ascontiguousarray(values, dtype="<f8").view(np.uint8).reshape(n, -1)
-        for i, size, at in self.runs:
-            out[:, at : at + size] = v[:, 8 * i : 8 * i + size]
+        self.write_values(out, (values,), stamps_ns)
+
+    def write_values(self, out: np.ndarray, parts: tuple, stamps_ns=None) -> None:
+        """Write the values and stamps of :meth:`rows` into ``out``, which holds the template.
+
+        ``parts`` are the values' columns, one after the other: numbers (the same in every
+        row), (N,) or (N, k) arrays.  ``out`` (N, L) may be a view of a larger buffer whose
+        rows are L bytes apart or more.
+        """
+        rec, at = out.view(self.fields)[:, 0], 0
+        for part in parts:
+            if np.ndim(part) < 2:
+                rec[f"v{at}"] = part
+                at += 1
+                continue
+            for j in range(part.shape[1]):
+                rec[f"v{at + j}"] = part[:, j]
+            at += part.shape[1]
         if self.stamp is not None:
-            sec, nsec = np.divmod(np.asarray(stamps_ns, np.int64), NS)
-            out[:, self.stamp[0] : self.stamp[0] + 4] = (
-                sec.astype("<i4").view(np.uint8).reshape(n, 4)
-            )
-            out[:, self.stamp[1] : self.stamp[1] + 4] = (
-                nsec.astype("<u4").view(np.uint8).reshape(n, 4)
-            )
+            rec["sec"], rec["nsec"] = np.divmod(np.asarray(stamps_ns, np.int64), NS)
 
 
 def _column(part, n: int):
@@ -143,24 +154,33 @@ class TemplateRows:
         """Write the messages into ``out`` (N, L)."""
         self.template.write_into(out, self.values, self.stamps_ns)
 
+    @property
+    def row_template(self) -> np.ndarray:
+        """Every message's bytes but for the values and stamps: (L,) uint8."""
+        return self.template.template
+
+    def write_values(self, out: np.ndarray) -> None:
+        """Write the messages into ``out`` (N, L), which holds :attr:`row_template` already."""
+        self.template.write_values(out, self.parts, self.stamps_ns)
+
     def __array__(self, dtype=None, copy=None) -> np.ndarray:
         return self.template.rows(self.values, self.stamps_ns)
 
     @staticmethod
     def stack(sources: list[TemplateRows], index: np.ndarray) -> TemplateRows:
         """Return rows ``index`` of the sources' rows one after the other (one template)."""
-        ns = [s.shape[0] for s in sources]
-        cols = []
+        ns, cols = [s.shape[0] for s in sources], []
+        # np.take: a fancy index of rows costs several times more
         for parts in zip(*(s.parts for s in sources)):
             if all(np.ndim(p) == 0 for p in parts):
-                cols.append(np.repeat(np.array(parts, np.float64), ns)[index])
+                cols.append(np.repeat(np.array(parts, np.float64), ns).take(index))
             else:
-                cols.append(np.concatenate([_column(p, n) for p, n in zip(parts, ns)])[index])
+                col = np.concatenate([_column(p, n) for p, n in zip(parts, ns)])
+                cols.append(col.take(index, axis=0))
         stamps = None
         if sources[0].stamps_ns is not None:
-            stamps = np.concatenate([s.stamps_ns for s in sources])[index]
-        values = cols[0] if len(cols) == 1 and cols[0].ndim == 2 else np.column_stack(cols)
-        return TemplateRows(sources[0].template, values, stamps)
+            stamps = np.concatenate([s.stamps_ns for s in sources]).take(index)
+        return TemplateRows(sources[0].template, tuple(cols), stamps, len(index))
 
 
 def _templates(n_dof: int) -> dict[str, SlotTemplate]:
