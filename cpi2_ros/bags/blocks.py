@@ -22,6 +22,7 @@ and the single messages between them, joined once and cut into chunks.
 from __future__ import annotations
 
 import struct
+import threading
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
@@ -42,6 +43,24 @@ HEAD = np.dtype(
 )
 HEAD_STRUCT = struct.Struct('<BQHIQQ')
 FIELDS = HEAD.itemsize - 9  # what the record length counts besides the data
+
+_SCRATCH = threading.local()
+
+
+def _scratch(slot, nbytes: int) -> np.ndarray:
+    """Return a uint8 buffer of ``nbytes``, this thread's for ``slot``, kept from call to call.
+
+    Memory fresh from the system costs a page fault a page when first written (here more than
+    the writing itself): the epoch's rows and chunks are written into buffers kept instead.
+    What such a buffer holds is valid until the thread asks for the slot again.
+    """
+    kept = getattr(_SCRATCH, 'buffers', None)
+    if kept is None:
+        kept = _SCRATCH.buffers = {}
+    buf = kept.get(slot)
+    if buf is None or len(buf) < nbytes:
+        buf = kept[slot] = np.empty(max(nbytes, 2 * len(buf) if buf is not None else 0), np.uint8)
+    return buf[:nbytes]
 
 
 @dataclass(frozen=True)
@@ -297,7 +316,7 @@ def _stream_rows(ep: _Epoch, stream: _Stream, units: np.ndarray) -> np.ndarray:
     rows = np.asarray(stream.first_row, np.int64)[where] + ep.group_step[g]
     steps = blocks[0].block.steps
     row, heads = _row_layout(_layout_key(blocks[0].block), steps)
-    out = np.empty((len(g), len(row)), np.uint8)
+    out = _scratch(('rows', stream.number), len(g) * len(row)).reshape(len(g), len(row))
     out[:] = row
     rec = out.view(heads)[:, 0]
     ids = np.array([[b.channels[k] for k, _ in b.block.steps] for b in blocks], np.uint16)
@@ -318,8 +337,12 @@ def _stream_rows(ep: _Epoch, stream: _Stream, units: np.ndarray) -> np.ndarray:
     return out
 
 
-def _sorted_bytes(ep: _Epoch, order: np.ndarray) -> bytes:
-    """Return the records of the units ``order`` (all of them, in log-time order), joined."""
+def _sorted_pieces(ep: _Epoch, order: np.ndarray) -> list:
+    """Return the records of the units ``order`` (all, in log-time order) as byte pieces.
+
+    A piece is a single's record or a run of one stream's step rows (a flat uint8 view of
+    a buffer kept for the next epoch: valid until then).
+    """
     S = ep.S
     kind = np.full(len(order), -1, np.int64)  # a single's own run, or its stream's number
     group = order >= S
@@ -337,26 +360,62 @@ def _sorted_bytes(ep: _Epoch, order: np.ndarray) -> bytes:
         if k < 0:
             parts.append(singles[int(order[a])])
         else:
-            parts.append(rows[k][int(rank[a]) : int(rank[a]) + b - a].data)
-    return b''.join(parts)
+            parts.append(rows[k][int(rank[a]) : int(rank[a]) + b - a].reshape(-1))
+    return parts
 
 
-def _count(stats, times: np.ndarray, channels: np.ndarray) -> None:
-    """Add sorted records to mcap's statistics as add_message does, channel counts included.
+class _Pieces:
+    """Byte pieces read in order, a range at a time, without joining them all first."""
+
+    __slots__ = ('pieces', 'ends', 'i', 'start')
+
+    def __init__(self, pieces: list):
+        self.pieces, self.ends = pieces, np.cumsum([len(p) for p in pieces]).tolist()
+        self.i = self.start = 0  # the piece the next range starts in, and its first byte
+
+    def take(self, lo: int, hi: int) -> np.ndarray:
+        """Return bytes ``lo:hi`` joined (valid until the next call); ``lo``: the last ``hi``."""
+        out, at = _scratch('chunk', hi - lo), 0
+        while lo < hi:
+            piece, end = self.pieces[self.i], self.ends[self.i]
+            a, b = lo - self.start, min(hi, end) - self.start
+            if type(piece) is bytes:
+                piece = np.frombuffer(piece, np.uint8)
+            out[at : at + b - a] = piece[a:b]
+            at += b - a
+            lo = min(hi, end)
+            if lo == end:
+                self.i, self.start = self.i + 1, end
+        return out
+
+
+def _count(stats, ep: _Epoch, order: np.ndarray, n_before: np.ndarray) -> None:
+    """Add the sorted records to mcap's statistics as add_message does, channel counts included.
 
     New channels enter the counts in the order their first message comes: the Statistics
-    record lists them in that order.
+    record lists them in that order.  Counted per table entry (a single's record, or one
+    topic's records of a block): its records and where the first of them is.
     """
-    lo, hi = int(times.min()), int(times.max())
+    lo, hi = int(ep.time.min()), int(ep.time.max())
     stats.message_start_time = (
         lo if stats.message_count == 0 else min(stats.message_start_time, lo)
     )
     stats.message_end_time = max(stats.message_end_time, hi)
-    stats.message_count += len(times)
-    ids, first, n = np.unique(channels, return_index=True, return_counts=True)
-    counts = stats.channel_message_counts
-    for k in np.argsort(first, kind='stable').tolist():
-        counts[int(ids[k])] += int(n[k])
+    stats.message_count += int(n_before[-1])
+    place = np.empty_like(order)  # each unit's place in log-time order
+    place[order] = np.arange(len(order))
+    S = ep.S
+    uses, first, within = [1] * S, [place[:S]], [np.zeros(S, np.int64)]
+    if ep.blocks:
+        n = [b.block.n_steps for b in ep.blocks]
+        K = [len(b.block.steps) for b in ep.blocks]
+        uses += [m for m, k in zip(n, K) for _ in range(k)]
+        first.append(np.repeat(np.minimum.reduceat(place[S:], np.cumsum([0, *n[:-1]])), K))
+        within.append(np.arange(sum(K)) - np.repeat(np.cumsum(K) - K, K))
+    at = n_before[np.concatenate(first)] + np.concatenate(within)  # each entry's first record
+    counts, chans = stats.channel_message_counts, ep.table_channel.tolist()
+    for e in np.argsort(at).tolist():
+        counts[chans[e]] += uses[e]
 
 
 def add_held(state: tuple, held: list, cuts: set[int], end_chunk: Callable | None) -> None:
@@ -381,35 +440,39 @@ def add_held(state: tuple, held: list, cuts: set[int], end_chunk: Callable | Non
     n = int(n_before[-1])
     # each sorted record's entry in the table: its unit's first entry, then one a record
     entry = np.arange(n) + np.repeat(ep.first[order] - n_before[:-1], count)
-    sizes, total = ep.table_size[entry], np.zeros(n + 1, np.int64)
-    np.cumsum(sizes, out=total[1:])
-    t_sorted = np.repeat(ep.time[order], count)
-    _count(state[1], t_sorted, ep.table_channel[entry])
-    records = memoryview(_sorted_bytes(ep, order))
+    total = np.zeros(n + 1, np.int64)
+    np.cumsum(ep.table_size[entry], out=total[1:])
+    _count(state[1], ep, order, n_before)
+    sorted_units = (ep.time[order], n_before, total)
+    pieces = _Pieces(_sorted_pieces(ep, order))
     a = 0
     for b in [*cut, n] if not cut or cut[-1] < n else cut:
         while a < b:
-            a = _add_chunk_part(state, records, t_sorted, total, a, b)
+            a = _add_chunk_part(state, pieces, sorted_units, a, b)
         if cut and b <= cut[-1]:
             end_chunk()
 
 
-def _add_chunk_part(state, records, t_sorted, total, a: int, b: int) -> int:
+def _add_chunk_part(state, pieces: _Pieces, sorted_units, a: int, b: int) -> int:
     """Append sorted records ``a`` up to at most ``b`` to the chunk; return where it stopped.
 
     The chunk ends (``finalize``) after the record that takes it past the chunk size.
+    ``sorted_units``: the units' log times in log-time order, the records before each, and
+    the bytes before each record.
     """
     builder, _, chunk_size, finalize = state
+    times, n_before, total = sorted_units
     room = int(total[a]) + chunk_size - builder.record_writer.count
     stop = min(max(int(np.searchsorted(total, room, side='right')), a + 1), b)
     full = builder.record_writer.count + int(total[stop] - total[a]) > chunk_size
-    lo, hi = int(t_sorted[a:stop].min()), int(t_sorted[a:stop].max())
+    first, last = np.searchsorted(n_before, (a, stop - 1), side='right') - 1
+    lo, hi = int(times[first : last + 1].min()), int(times[first : last + 1].max())
     if builder.num_messages == 0:
         builder.message_start_time = lo
     builder.message_start_time = min(builder.message_start_time, lo)
     builder.message_end_time = max(builder.message_end_time, hi)
     builder.num_messages += stop - a
-    builder.record_writer.write(records[int(total[a]) : int(total[stop])])
+    builder.record_writer.write(pieces.take(int(total[a]), int(total[stop])))
     if full:
         finalize()
     return stop
