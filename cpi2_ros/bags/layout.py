@@ -358,6 +358,27 @@ def _compressor(level: int) -> Callable[[bytes], bytes]:
     return compress
 
 
+#: A zstd Chunk record up to its data: opcode, record length, message start and end time,
+#: uncompressed size and CRC, the compression's name, the data's length.
+_ZSTD_CHUNK = struct.Struct('<BQQQQII4sQ')
+
+
+def _chunk_head(chunk: Chunk) -> bytes:
+    """Return a zstd Chunk record's bytes before its data, as ``Chunk.write`` writes them."""
+    n = len(chunk.data)
+    return _ZSTD_CHUNK.pack(
+        Opcode.CHUNK,
+        _ZSTD_CHUNK.size - 9 + n,
+        chunk.message_start_time,
+        chunk.message_end_time,
+        chunk.uncompressed_size,
+        chunk.uncompressed_crc,
+        4,
+        b'zstd',
+        n,
+    )
+
+
 def zstd_chunks(writer, level: int) -> bool:
     """Make an mcap ``Writer`` made with zstd compression compress its chunks at ``level``.
 
@@ -373,6 +394,7 @@ def zstd_chunks(writer, level: int) -> bool:
         records, flush = writer._Writer__record_builder, writer._Writer__flush
         stream, indexes = writer._Writer__stream, writer._Writer__chunk_indices
         crcs, index_types = writer._Writer__enable_crcs, writer._Writer__index_types
+        direct = not writer._Writer__enable_data_crcs  # else its flush sees every record
         builder.end, builder.reset, builder.message_indices  # noqa: B018
     except AttributeError:  # also an unchunked writer's builder (None)
         return False
@@ -392,12 +414,18 @@ def zstd_chunks(writer, level: int) -> bool:
         )
         flush()
         start = stream.tell()
-        chunk.write(records)
+        if direct:  # the record as Chunk.write writes it, its data not copied on the way
+            stream.write(_chunk_head(chunk))
+            stream.write(chunk.data)
+            length = stream.tell() - start
+        else:
+            chunk.write(records)
+            length = records.count
         index = ChunkIndex(
             message_start_time=chunk.message_start_time,
             message_end_time=chunk.message_end_time,
             chunk_start_offset=start,
-            chunk_length=records.count,
+            chunk_length=length,
             message_index_offsets={},
             message_index_length=0,
             compression=chunk.compression,
