@@ -214,3 +214,45 @@ def test_message_rows_of_recorded_messages():
     assert message_rows(msgs, 3).tolist() == [[i] * 4 for i in range(3)]
     assert message_rows(msgs + [b"x"], 4) is None
     assert message_rows(msgs, 4) is None
+
+
+def _mixed_epoch(clocks):
+    """Two workers' rollouts of other D and row kinds: template rows, recorded arrays."""
+    rng, out = np.random.default_rng(5), []
+    for rid, (w, k) in enumerate([(0, 0), (1, 0), (0, 1), (1, 1), (0, 2), (1, 2)]):
+        t0 = (k * 41 + 1) * DT_NS + (DT_NS // 2 if w else 0)
+        args = _rollout(w, rid, t0, 40, 2 + w, rng, clocks)
+        if rid % 3 == 2:  # some rollouts' steps as recorded messages: (N, L) arrays
+            head, stamps, steps, *rest = args
+            args = (head, stamps, [(topic, np.asarray(rows)) for topic, rows in steps], *rest)
+        out.append(args)
+    return out
+
+
+@pytest.mark.parametrize("clocks", [False, True], ids=["no_clock", "clock"])
+def test_blocks_of_several_layouts_in_one_epoch_make_the_records_file(tmp_path, clocks):
+    """Steps of other sizes and kinds (several arrays of rows in one epoch): the same file."""
+    rollouts = _mixed_epoch(clocks)
+    files = {}
+    for name, make in (("records", _as_records), ("blocks", _as_block)):
+        path = tmp_path / name / "epoch_0002.mcap"
+        with EpochBagWriter(path, {"epoch": 2}, chunk_size=20_000) as bag:
+            for topic, typ, qos in _bag_topics(2, clocks):
+                bag.add_topic(topic, typ, qos)
+            for i, args in enumerate(rollouts):
+                made = make(args)
+                bag.write_block(made) if name == "blocks" else bag.write_many(made)
+                if i % 2:
+                    bag.flush()
+            bag.write("/learning/noiseless_cost", COST, 7 * DT_NS)  # among the steps
+        files[name] = path.read_bytes()
+    assert files["blocks"] == files["records"]
+    got = [
+        (topic, data, t) for topic, _, t, data in read_raw(tmp_path / "blocks" / "epoch_0002.mcap")
+    ]
+    want = sorted(
+        [r for a in rollouts for r in _as_records(a)]
+        + [("/learning/noiseless_cost", COST, 7 * DT_NS)],
+        key=lambda r: r[2],
+    )
+    assert got == want

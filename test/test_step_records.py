@@ -4,7 +4,13 @@ import numpy as np
 import pytest
 from rclpy.serialization import deserialize_message, serialize_message
 
-from cpi2_ros.ros.step_records import STEP_KEYS, SlotTemplate, step_messages
+from cpi2_ros.ros.step_records import (
+    STEP_KEYS,
+    SlotTemplate,
+    TemplateRows,
+    step_messages,
+    step_rows,
+)
 from geometry_msgs.msg import AccelStamped, PointStamped
 from msg_helpers import (
     fill_command,
@@ -86,3 +92,21 @@ def test_a_slot_that_is_not_unique_is_refused():
 
     with pytest.raises(ValueError, match="not unique"):
         SlotTemplate(fill, 1, stamped=False)
+
+
+def test_stacked_rows_taken_in_any_order_equal_the_rows():
+    """TemplateRows.stack of several rollouts, rows in a given order, written into a view."""
+    rng = np.random.default_rng(4)
+    rollouts = [_rollout(rng, N=n) for n in (5, 1, 8)]
+    lazy = [step_rows(**r, lazy=True) for r in rollouts]
+    index = rng.permutation(14)
+    for key in STEP_KEYS:
+        rows = np.concatenate([np.asarray(m[key]) for m in lazy])[index]
+        stacked = TemplateRows.stack([m[key] for m in lazy], index)
+        assert np.array_equal(np.asarray(stacked), rows)
+        wide = np.full((14, rows.shape[1] + 9), 7, np.uint8)  # rows 9 bytes apart more
+        view = wide[:, 4 : 4 + rows.shape[1]]
+        view[:] = stacked.row_template
+        stacked.write_values(view)
+        assert np.array_equal(view, rows)
+        assert (wide[:, :4] == 7).all() and (wide[:, 4 + rows.shape[1] :] == 7).all()
