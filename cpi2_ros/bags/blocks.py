@@ -106,10 +106,13 @@ class RecordBlock:
 
     def time_span(self) -> tuple[int, int]:
         """Return the first and last log time of the records."""
-        ts = [t for _, _, t in self.singles]
         if self.n_steps:
-            ts += (int(self.times.min()), int(self.times.max()))
-        return min(ts), max(ts)
+            lo, hi = int(self.times.min()), int(self.times.max())
+        else:
+            lo = hi = self.singles[0][2]
+        for _, _, t in self.singles:
+            lo, hi = min(lo, t), max(hi, t)
+        return lo, hi
 
     def indexed_records(self) -> list[tuple[int, bytes, int]]:
         """Return the ``(topic index, serialized, log_time_ns)`` records, in write order."""
