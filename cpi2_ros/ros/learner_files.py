@@ -172,7 +172,9 @@ def rollout_bag_records(node, w, job, traj, records: dict):
 
     The steps are the recorded per-step messages and, with 'steps' in ``record``, the others
     rebuilt from the checked trajectory ``traj``.  With per-step messages of one size a topic,
-    the records come as one block (:func:`~cpi2_ros.graph.recorder.rollout_block`).
+    the records come as one block (:func:`~cpi2_ros.graph.recorder.rollout_block`), which
+    holds ``traj``'s arrays, not copies, until the epoch's bag is written: nothing changes
+    them after the check.
     """
     t, dt = records["t"], node.dt_ns
     clocks = node.steps.clocks(w, {*t, t[-1] + dt}, t[-1] + dt) if "clock" in node.record else []

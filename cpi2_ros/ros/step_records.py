@@ -254,7 +254,8 @@ def step_rows(
 ) -> dict[str, np.ndarray]:
     """Return :func:`step_messages` as one (N, L) uint8 array per key: message i is row i.
 
-    With ``lazy``, as :class:`TemplateRows` that write them where they are wanted.
+    With ``lazy``, as :class:`TemplateRows` that write them where they are wanted; they hold
+    the arrays given (views, not copies) until then.
     """
     t_ns = np.asarray(t_ns, np.int64)
     N, D = a.shape
