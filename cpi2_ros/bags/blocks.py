@@ -285,7 +285,7 @@ def _row_layout(key: tuple, steps) -> tuple:
     """Return a step's bytes but for the variable fields, and its record heads' fields.
 
     The fields (a structured dtype over the step's W bytes): each record's channel id
-    ``c{k}``, log time ``l{k}`` and publish time ``p{k}``.
+    ``c{k}``, and its log and publish time ``t{k}``.
     """
     made = _ROW_LAYOUTS.get(key)
     if made is None:
@@ -295,10 +295,9 @@ def _row_layout(key: tuple, steps) -> tuple:
             parts.append(HEAD_STRUCT.pack(Opcode.MESSAGE, FIELDS + L, 0, 0, 0, 0))
             tpl = getattr(r, 'row_template', None)
             parts.append(bytes(L) if tpl is None else np.asarray(tpl, np.uint8).tobytes())
-            for name, field in (('c', 'channel'), ('l', 'log_time'), ('p', 'publish_time')):
-                names.append(f'{name}{k}')
-                formats.append(HEAD.fields[field][0])
-                offsets.append(at + HEAD.fields[field][1])
+            names += [f'c{k}', f't{k}']  # the log and publish times: one field of two
+            formats += [HEAD.fields['channel'][0], ('<u8', (2,))]
+            offsets += [at + HEAD.fields['channel'][1], at + HEAD.fields['log_time'][1]]
             at += HEAD.itemsize + L
         fields = {'names': names, 'formats': formats, 'offsets': offsets, 'itemsize': at}
         made = _ROW_LAYOUTS.setdefault(
@@ -323,11 +322,10 @@ def _stream_rows(ep: _Epoch, stream: _Stream, units: np.ndarray) -> np.ndarray:
     out[:] = row
     rec = out.view(heads)[:, 0]
     ids = np.array([[b.channels[k] for k, _ in b.block.steps] for b in blocks], np.uint16)
-    chans, times = ids.take(where, axis=0), ep.time[units]
+    chans, times = ids.take(where, axis=0), ep.time[units][:, None]
     at = 0
     for k, (_, r) in enumerate(steps):
-        rec[f'c{k}'] = chans[:, k]
-        rec[f'l{k}'] = rec[f'p{k}'] = times
+        rec[f'c{k}'], rec[f't{k}'] = chans[:, k], times
         data = out[:, at + HEAD.itemsize : at + HEAD.itemsize + r.shape[1]]
         made = _stacked([b.block.steps[k][1] for b in blocks], rows)
         if hasattr(made, 'write_values'):
