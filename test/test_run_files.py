@@ -1,6 +1,7 @@
 """The run folder's files: the checkpoint's learner-state encoding and the history lines."""
 
 import json
+import time
 
 import numpy as np
 import pytest
@@ -272,6 +273,28 @@ def test_the_recorder_commits_epochs_finished_together_in_order(tmp_path, monkey
     assert [ln["epoch"] for ln in lines] == told
     assert json.loads((tmp_path / CHECKPOINT).read_text()) == {"epoch": told[-1]}
     rec.close()
+
+
+def test_the_recorder_commits_on_time_while_epochs_keep_coming(tmp_path, monkeypatch):
+    """Epochs finished faster than their bags are written still commit within the gathering."""
+    import cpi2_ros.graph.recorder as recorder
+
+    written = recorder._write_early
+    monkeypatch.setattr(recorder, "_write_early", lambda bag: (time.sleep(0.01), written(bag)))
+    rec = recorder.EpochRecorder(tmp_path, {"algorithm": "cpi2", "seed": 0})
+    told, t_end, e = [], time.monotonic() + 5.0, 0
+    while not told and time.monotonic() < t_end:  # one every 2 ms: each write takes 10
+        rec.finish(
+            e, [], {}, f'{{"epoch": {e}}}\n', f'{{"epoch": {e}}}', lambda e=e: told.append(e)
+        )
+        e += 1
+        time.sleep(0.002)
+    committed_while_coming = bool(told)
+    rec.wait()
+    rec.close()
+    assert committed_while_coming, f"no commit while {e} epochs were finished, one every 2 ms"
+    assert told == list(range(e))
+    assert [ln["epoch"] for ln in read_json_lines(tmp_path / recorder.HISTORY, e)] == told
 
 
 def test_the_epoch_commit_writes_a_sealed_bag_before_it_is_finished(tmp_path, monkeypatch):

@@ -197,20 +197,27 @@ class EpochRecorder:
         With one waiting it gathers more first (COMMIT_GATHER_S, COMMIT_GATHER); with the
         crash hook set the epochs commit one by one anyway.  Meanwhile it writes each sealed
         bag as it comes in (sort, zstd, summary: its commit's first step), rather than all of
-        them at the end of the gathering.
+        them at the end of the gathering.  The gathering ends on time even while bags keep
+        coming: a learner that finishes epochs faster than their bags are written still
+        commits every COMMIT_GATHER_S, not once at the end of the run.
         """
         gather = self.commit.crash_after is None
         end, written = time.monotonic() + COMMIT_GATHER_S, 0
         while True:
             with self._commits_ready:
                 todo = self._commits[written:]
+                enough = (
+                    not gather
+                    or self._hurry
+                    or len(self._commits) >= COMMIT_GATHER
+                    or time.monotonic() >= end
+                )
+                if (enough and written) or not self._commits:
+                    break  # the bags not written early are written by their commit
                 if not todo:
-                    if not gather or not self._commits or self._hurry:
+                    if enough:
                         break
-                    left = end - time.monotonic()
-                    if left <= 0 or len(self._commits) >= COMMIT_GATHER:
-                        break
-                    self._commits_ready.wait(left)
+                    self._commits_ready.wait(end - time.monotonic())
                     continue
             for (_, publish_bag, _, _), _ in todo:
                 _write_early(publish_bag)
