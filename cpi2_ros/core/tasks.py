@@ -163,26 +163,32 @@ class ViaPoints(Task):
         d = traj.x[:, self.via_steps] - self.points
         return self.weight * _squares(d)
 
-    def step_costs(self, traj):
-        found = fused.via_costs(self, traj.x, traj.a) if type(self) is ViaPoints else None
+    def _fused_step_costs(self, traj, with_costs: bool):
+        """Return (step costs with the terminal cost, or None; squared distances), or None.
+
+        One compiled pass in the plane (:func:`~cpi2_ros.core.fused.via_costs`); None where it
+        does not apply (a subclass, another D), for the numpy code.
+        """
+        a = traj.a if with_costs else None
+        found = fused.via_costs(self, traj.x, a) if type(self) is ViaPoints else None
         if found is None:
-            return super().step_costs(traj)
-        r = found[0]
-        if self.goal_weight:
+            return None
+        r, sq = found
+        if with_costs and self.goal_weight:
             r[:, -1] += self.terminal_cost(traj)
-        return r
+        return (r if with_costs else None), sq
+
+    def step_costs(self, traj):
+        found = self._fused_step_costs(traj, True)
+        return super().step_costs(traj) if found is None else found[0]
 
     def evaluate(self, traj, costs=None):
         """:meth:`Task.evaluate`; in the plane the costs and errors of one compiled pass."""
-        a = traj.a if costs is None else None
-        found = fused.via_costs(self, traj.x, a) if type(self) is ViaPoints else None
+        found = self._fused_step_costs(traj, costs is None)
         if found is None:
             return super().evaluate(traj, costs)
         r, sq = found
-        if costs is None:
-            if self.goal_weight:
-                r[:, -1] += self.terminal_cost(traj)
-            costs = r
+        costs = r if costs is None else costs
         errors = np.sqrt(sq)
         return costs.sum(axis=-1), self.succeeded(errors), errors, self.goal_error(traj)
 
