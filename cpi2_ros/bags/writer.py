@@ -338,36 +338,56 @@ class EpochBagWriter:
         # indexed, a chunk reaches the file as it is written, as through a BufferedWriter;
         # unindexed, nothing is written between flush() calls but the finish, in one write
         self._stream = _layout.FileStream(self._fh, io.DEFAULT_BUFFER_SIZE if indexed else 1 << 22)
-        try:
-            self._writer = McapWriter(
+        self._writer: McapWriter | None = None
+        self._fast = self._bulk = None
+        self._layout, self._options = layout, (chunk_size, compression, level)
+        self._start_metadata = dict(self.metadata)  # update_metadata changes self.metadata
+        if layout is not None and not indexed:
+            # Nothing reaches the file before a flush() or the finish: mcap's Writer is made
+            # then (:meth:`_mcap`), off the caller's thread when the finish is a commit's.
+            self._topics = {entry[0]: _TopicInfo(*entry) for entry in layout.entries}
+            self._schemas = dict(layout.schema_ids)
+        else:
+            try:
+                self._mcap()
+            except BaseException:
+                self._fh.close()
+                raise
+
+    def _mcap(self) -> McapWriter:
+        """Return mcap's Writer, made on the first call: header, start metadata, topics."""
+        writer = self._writer
+        if writer is None:
+            chunk_size, compression, level = self._options
+            writer = self._writer = McapWriter(
                 self._stream,
                 chunk_size=chunk_size,
                 compression=_COMPRESSIONS[compression],
-                index_types=IndexType.ALL if indexed else _UNINDEXED,
+                index_types=IndexType.ALL if self.indexed else _UNINDEXED,
                 enable_crcs=True,
             )
             if level is not None and level != _layout.MCAP_ZSTD_LEVEL:
-                _layout.zstd_chunks(self._writer, level)
-            self._start(layout)
-            self._bulk = _layout.chunk_state(self._writer)
-        except BaseException:
-            self._fh.close()
-            raise
+                _layout.zstd_chunks(writer, level)
+            self._start(self._layout)
+            self._bulk = _layout.chunk_state(writer)
+        return writer
 
     def _start(self, layout: BagLayout | None) -> None:
         """Write the header and the start metadata, and register the layout's topics."""
         fast = None if layout is None else _layout.writer_state(self._writer)
         if fast is not None and layout.start(fast, 'ros2', LIBRARY):
-            self._fast, self._layout = fast, layout
-            _layout.add_metadata(fast, START_METADATA_NAME, self.metadata)
-            self._topics = {entry[0]: _TopicInfo(*entry) for entry in layout.entries}
-            self._schemas = dict(layout.schema_ids)
+            self._fast = fast
+            _layout.add_metadata(fast, START_METADATA_NAME, self._start_metadata)
+            if not self._topics:
+                self._topics = {entry[0]: _TopicInfo(*entry) for entry in layout.entries}
+                self._schemas = dict(layout.schema_ids)
             return
         self._fast = self._layout = None
+        self._schemas = {}  # registered with the Writer below, the layout's topics in order
         self._writer.start(profile='ros2', library=LIBRARY)
-        self._writer.add_metadata(START_METADATA_NAME, dict(self.metadata))
+        self._writer.add_metadata(START_METADATA_NAME, dict(self._start_metadata))
         for name, typ, qos in () if layout is None else layout.registered:
-            self.add_topic(name, typ, qos)
+            self._register(name, typ if isinstance(typ, str) else type_name_of(typ), qos)
 
     def _add_metadata(self, name: str, data: dict[str, str]) -> None:
         if self._fast is not None:
@@ -456,14 +476,24 @@ class EpochBagWriter:
                         f'{existing.type_name!r}, not {type_name!r}'
                     )
                 return existing.channel_id
-            profiles, metadata = channel_metadata(type_name, qos)
-            schema_id = self._schemas.get(type_name)
-            if schema_id is None:
-                schema_id = self._writer.register_schema(*schema_record(type_name))
-                self._schemas[type_name] = schema_id
-            channel_id = self._writer.register_channel(
-                topic=topic, message_encoding='cdr', schema_id=schema_id, metadata=metadata
-            )
+            self._mcap()
+            return self._register(topic, type_name, qos)
+
+    def _register(self, topic: str, type_name: str, qos) -> int:
+        """Register a schema (if new) and a channel with mcap's Writer; keep a topic's info.
+
+        A topic held already (a layout's, counted before the Writer was made) keeps its info:
+        mcap numbers the layout's topics in the layout's order, as the layout does.
+        """
+        profiles, metadata = channel_metadata(type_name, qos)
+        schema_id = self._schemas.get(type_name)
+        if schema_id is None:
+            schema_id = self._writer.register_schema(*schema_record(type_name))
+            self._schemas[type_name] = schema_id
+        channel_id = self._writer.register_channel(
+            topic=topic, message_encoding='cdr', schema_id=schema_id, metadata=metadata
+        )
+        if topic not in self._topics:
             self._topics[topic] = _TopicInfo(
                 topic,
                 type_name,
@@ -472,7 +502,7 @@ class EpochBagWriter:
                 metadata['offered_qos_profiles'],
                 metadata['topic_type_hash'],
             )
-            return channel_id
+        return channel_id
 
     def write(
         self, topic: str, serialized, log_time_ns: int, publish_time_ns: int | None = None
@@ -682,6 +712,7 @@ class EpochBagWriter:
         """Write an extra MCAP metadata record (values JSON-encoded unless str)."""
         with self._lock:
             self._check_open()
+            self._mcap()
             self._add_metadata(str(name), _metadata_strings(data))
 
     def update_metadata(self, data: Mapping) -> None:
@@ -708,7 +739,7 @@ class EpochBagWriter:
             self._check_open()
             if self._held is not None:
                 self._cuts.add(len(self._held))
-            flush = getattr(self._writer, 'flush', None)
+            flush = getattr(self._mcap(), 'flush', None)
             if flush is not None:  # mcap >= 1.3
                 flush()
             self._stream.flush()
@@ -753,6 +784,8 @@ class EpochBagWriter:
         """Close the file after an error, with what was written to it so far."""
         if not self._fh.closed:
             try:
+                if self._writer is None:  # what a flush() would have written: the start
+                    self._mcap()
                 self._stream.drain()
             finally:
                 self._fh.close()
@@ -825,6 +858,7 @@ class EpochBagWriter:
             if self._state != 'closing':
                 raise RuntimeError(f'bag writer for {str(self.path)!r} is {self._state}')
             try:
+                self._mcap()
                 if self._held is not None:
                     self._write_held()
                 self._add_metadata('rosbag2', {'serialized_metadata': self._rosbag2_metadata()})
@@ -902,6 +936,7 @@ class EpochBagWriter:
                 else (error if isinstance(error, str) else f'{type(error).__name__}: {error}')
             )
             try:
+                self._mcap()
                 if self._held is not None:
                     self._write_held()
                 self._finish_file(
