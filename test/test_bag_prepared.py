@@ -239,6 +239,27 @@ def test_formatted_rosbag2_metadata_equals_the_dump(custom, name, distro):
     assert serialized_metadata(info, ()) == plain.strip()
 
 
+@settings(max_examples=200, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(
+    custom=st.dictionaries(st.one_of(_SCALARS, st.sampled_from(["epoch", "seed"])), _SCALARS),
+    name=st.one_of(st.just("epoch_0001.mcap"), st.text(max_size=20).map(lambda s: s + ".mcap")),
+    counts=st.lists(st.integers(0, 10**6), min_size=9, max_size=9),
+    times=st.one_of(st.none(), st.tuples(st.integers(0, 10**12), st.integers(0, 10**12))),
+)
+def test_bag_yaml_equals_the_metadata_of_bag_info(custom, name, counts, times):
+    """The rosbag2 document formatted from the numbers is the one made from bag_info's dict."""
+    from cpi2_ros.bags.rosbag2 import bag_info, bag_yaml, serialized_metadata
+    from cpi2_ros.bags.writer import _TopicInfo
+
+    topics = [_TopicInfo(*entry) for entry in BagLayout(_topics(False)).entries]
+    for info, n in zip(topics, counts):
+        info.count = n
+    total = sum(counts) if times else 0
+    lo, hi = (min(times), max(times)) if times else (None, None)
+    want = serialized_metadata(bag_info(name, (), total, lo, hi, custom), topics)
+    assert bag_yaml(name, topics, total, lo, hi, custom) == want
+
+
 def test_learner_metadata_is_formatted_without_a_dump(monkeypatch):
     from cpi2_ros.bags import rosbag2, yaml_text
 

@@ -890,3 +890,23 @@ def test_formatted_head_equals_the_dump():
         )
     info['message_count'] = np.int64(3)  # not a Python int: left to yaml
     assert _head_yaml(info) is None
+
+
+@settings(max_examples=300, deadline=None)
+@given(name=st.text(alphabet='ab./_', max_size=12).map(lambda s: s + '.mcap'))
+def test_a_plain_bag_name_is_the_one_path_spells(name):
+    """A name taken without Path is its str(Path); the others are spelled by Path."""
+    from cpi2_ros.bags.writer import _plain_bag_name
+
+    if _plain_bag_name(name):
+        assert str(Path(name)) == name and Path(name).suffix == '.mcap'
+
+
+def test_bag_paths_are_spelled_as_path_spells_them(tmp_path):
+    w = EpochBagWriter(f'{tmp_path}//epoch_0001.mcap', {'epoch': 1})
+    assert w.path == tmp_path / 'epoch_0001.mcap' and w.close().exists()
+    w = EpochBagWriter(f'{tmp_path}/epoch_0002.mcap', {'epoch': 2})
+    assert str(w.path) == f'{tmp_path}/epoch_0002.mcap' and w.partial_path.exists()
+    w.close()
+    with pytest.raises(ValueError):
+        EpochBagWriter(f'{tmp_path}/.mcap')

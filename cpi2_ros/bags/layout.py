@@ -309,7 +309,7 @@ _OPTION_VALUES = tuple(value for _, value in _OPTIONS)
 class _WriterState:
     """The parts of an mcap 1.x ``Writer`` that :class:`BagLayout` and :func:`finish` use."""
 
-    __slots__ = ('writer', *_PRIVATE)
+    __slots__ = ('writer', *_PRIVATE, 'index_chunks', 'index_attachments', 'index_metadata')
 
 
 def chunk_state(writer) -> tuple | None:
@@ -395,6 +395,7 @@ def zstd_chunks(writer, level: int) -> bool:
         stream, indexes = writer._Writer__stream, writer._Writer__chunk_indices
         crcs, index_types = writer._Writer__enable_crcs, writer._Writer__index_types
         direct = not writer._Writer__enable_data_crcs  # else its flush sees every record
+        message_indexes = bool(index_types & IndexType.MESSAGE)
         builder.end, builder.reset, builder.message_indices  # noqa: B018
     except AttributeError:  # also an unchunked writer's builder (None)
         return False
@@ -433,7 +434,7 @@ def zstd_chunks(writer, level: int) -> bool:
             uncompressed_size=chunk.uncompressed_size,
         )
         flush()
-        if index_types & IndexType.MESSAGE:
+        if message_indexes:
             at = stream.tell()
             for cid, message_index in builder.message_indices.items():
                 index.message_index_offsets[cid] = at + records.count
@@ -465,6 +466,10 @@ def writer_state(writer) -> _WriterState | None:
         s.builder.count, s.builder.record_writer.write  # noqa: B018
     except AttributeError:
         return None
+    kinds = s.index_types  # an enum.Flag: its & is Python code, asked once a bag here
+    s.index_chunks = bool(kinds & IndexType.CHUNK)
+    s.index_attachments = bool(kinds & IndexType.ATTACHMENT)
+    s.index_metadata = bool(kinds & IndexType.METADATA)
     return s if usual else None
 
 
@@ -478,7 +483,7 @@ def add_metadata(state: _WriterState, name: str, data: Mapping[str, str]) -> Non
     state.stats.metadata_count += 1
     record = metadata_bytes(name, data)
     state.stream.write(record)
-    if state.index_types & IndexType.METADATA:
+    if state.index_metadata:
         state.metadata_indexes.append(MetadataIndex(offset=offset, length=len(record), name=name))
 
 
@@ -532,11 +537,11 @@ def finish(state: _WriterState, layout: BagLayout) -> bool:
             + b''.join(_COUNT.pack(cid, n) for cid, n in counts.items()),
         ),
     ]
-    if state.index_types & IndexType.CHUNK:
+    if state.index_chunks:
         groups.append((Opcode.CHUNK_INDEX, _index_bytes(state.chunk_indexes)))
-    if state.index_types & IndexType.ATTACHMENT:
+    if state.index_attachments:
         groups.append((Opcode.ATTACHMENT_INDEX, _index_bytes(state.attachment_indexes)))
-    if state.index_types & IndexType.METADATA:
+    if state.index_metadata:
         groups.append(
             (
                 Opcode.METADATA_INDEX,

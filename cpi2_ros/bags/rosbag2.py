@@ -23,13 +23,15 @@ from typing import Any
 
 from msg_helpers.schema import schema_text, type_hash
 
-from .yaml_text import HEAD_KEYS, TAIL_KEYS, head_yaml, tail_yaml, yaml_block
+from .yaml_text import FILE_NAME, HEAD_KEYS, TAIL_KEYS, head_text, head_yaml, tail_text
+from .yaml_text import tail_yaml, yaml_block
 
 __all__ = [
     'DURATION_INFINITE',
     'QOS_PRESETS',
     'ROSBAG2_METADATA_VERSION',
     'bag_info',
+    'bag_yaml',
     'channel_metadata',
     'format_qos_profiles',
     'schema_record',
@@ -391,7 +393,41 @@ def serialized_metadata(info: Mapping[str, Any], topics: Sequence) -> str:
     tail = tail_yaml(info) if keys[cut + 1 :] == list(TAIL_KEYS) else None
     if tail is None:
         tail = yaml_block({k: info[k] for k in keys[cut + 1 :]})
+    return _document(head, topics, tail)
+
+
+def _document(head: str, topics: Sequence, tail: str) -> str:
     blocks = ''.join(f'{_topic_yaml(t)}  message_count: {t.count}\n' for t in topics)
     return (
         head + 'topics_with_message_count:' + ('\n' + blocks if blocks else ' []\n') + tail
     ).strip()
+
+
+def bag_yaml(
+    file_name: str,
+    topics: Sequence,
+    message_count: int,
+    start_ns: int | None,
+    end_ns: int | None,
+    custom_data: Mapping[str, str],
+) -> str:
+    """Return ``serialized_metadata(bag_info(file_name, (), ...), topics)``, the same text.
+
+    Formatted from the numbers at once for the shape every epoch's bag has (integer times
+    and counts, a plain file name), not from :func:`bag_info`'s dict; anything else is that.
+    """
+    start = start_ns or 0
+    duration = (end_ns - start_ns) if message_count else 0
+    if not (
+        type(start) is int
+        and type(duration) is int
+        and type(message_count) is int
+        and isinstance(custom_data, Mapping)
+        and FILE_NAME.fullmatch(file_name)
+    ):
+        info = bag_info(file_name, (), message_count, start_ns, end_ns, custom_data)
+        return serialized_metadata(info, topics)
+    head = head_text(ROSBAG2_METADATA_VERSION, duration, start, message_count)
+    distro = os.environ.get('ROS_DISTRO') or 'kilted'
+    tail = tail_text(file_name, start, duration, message_count, custom_data, distro)
+    return _document(head, topics, tail)

@@ -76,7 +76,7 @@ from msg_helpers.schema import type_name_of
 from . import layout as _layout
 from .blocks import HeldBlock, RecordBlock, add_held
 from .layout import BagLayout
-from .rosbag2 import bag_info, channel_metadata, schema_record, serialized_metadata
+from .rosbag2 import bag_info, bag_yaml, channel_metadata, schema_record
 
 __all__ = [
     'BAG_METADATA_NAME',
@@ -121,6 +121,22 @@ _COMPRESSIONS = {
     'lz4': CompressionType.LZ4,
     'none': CompressionType.NONE,
 }
+
+
+def _plain_bag_name(name) -> bool:
+    """Return True for a str path to a ``.mcap`` file that ``str(Path(name))`` leaves as it is.
+
+    No empty or ``.`` parts, no trailing separator, a file name that is not a dot file:
+    the learner's bag paths.  Any other is taken through Path.
+    """
+    return (
+        type(name) is str
+        and name.endswith('.mcap')
+        and not name.startswith('.')
+        and '//' not in name
+        and '/.' not in name
+        and os.sep == '/'
+    )
 
 
 def _metadata_strings(data: Mapping | None) -> dict[str, str]:
@@ -305,10 +321,13 @@ class EpochBagWriter:
         layout: BagLayout | None = None,
         level: int | None = None,
     ):
-        self.path = Path(os.fspath(path))
-        if self.path.suffix != '.mcap':
-            raise ValueError(f'bag path must end in .mcap, got {str(self.path)!r}')
-        name = str(self.path)  # os calls on the str: a Path's cost more than the syscall
+        name = os.fspath(path)
+        self._path: Path | None = None  # made when asked for: a Path costs more than the open
+        if not _plain_bag_name(name):  # one that Path would spell otherwise, or not a .mcap
+            self._path = Path(name)
+            if self._path.suffix != '.mcap':
+                raise ValueError(f'bag path must end in .mcap, got {str(self._path)!r}')
+            name = str(self._path)  # os calls on the str: a Path's cost more than the syscall
         if not overwrite and os.path.exists(name):
             raise FileExistsError(f'refusing to overwrite finished bag {name!r}')
         if compression not in _COMPRESSIONS:
@@ -333,7 +352,7 @@ class EpochBagWriter:
         try:  # the folder is made when missing (a mkdir each bag cost as much as the open)
             self._fh = open(partial, 'wb', buffering=0)  # noqa: SIM115 - closed in close()/abort()
         except FileNotFoundError:
-            self.path.parent.mkdir(parents=True, exist_ok=True)
+            os.makedirs(os.path.dirname(name) or '.', exist_ok=True)
             self._fh = open(partial, 'wb', buffering=0)  # noqa: SIM115
         # indexed, a chunk reaches the file as it is written, as through a BufferedWriter;
         # unindexed, nothing is written between flush() calls but the finish, in one write
@@ -408,6 +427,13 @@ class EpochBagWriter:
         return False
 
     # -- properties
+
+    @property
+    def path(self) -> Path:
+        """The final path, ending in ``.mcap``."""
+        if self._path is None:
+            self._path = Path(self._name)
+        return self._path
 
     @property
     def partial_path(self) -> Path:
@@ -761,12 +787,14 @@ class EpochBagWriter:
 
     def _rosbag2_metadata(self) -> str:
         """:meth:`_rosbag2_info` as the YAML text of the ``rosbag2`` metadata record."""
-        topics = list(self._topics.values())
-        # serialized_metadata takes the topics' part from ``topics``, its cached blocks
-        info = bag_info(
-            self.path.name, (), self._count, self._start_ns, self._end_ns, self.metadata
+        return bag_yaml(
+            os.path.basename(self._name),
+            list(self._topics.values()),
+            self._count,
+            self._start_ns,
+            self._end_ns,
+            self.metadata,
         )
-        return serialized_metadata(info, topics)
 
     def _finish_file(self, status: dict[str, str], sync: bool = True) -> None:
         try:

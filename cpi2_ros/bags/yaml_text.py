@@ -17,11 +17,14 @@ from typing import Any
 import yaml
 
 __all__ = [
+    'FILE_NAME',
     'HEAD_KEYS',
     'TAIL_KEYS',
     'YAML_DUMPER',
     'custom_yaml',
+    'head_text',
     'head_yaml',
+    'tail_text',
     'tail_yaml',
     'yaml_block',
 ]
@@ -55,7 +58,11 @@ def head_yaml(info: Mapping[str, Any]) -> str | None:
         or any(type(n) is not int for n in numbers)
     ):
         return None
-    version, duration, start, count = numbers
+    return head_text(*numbers)
+
+
+def head_text(version: int, duration: int, start: int, count: int) -> str:
+    """Return :func:`head_yaml`'s text of these integers (storage ``mcap``)."""
     return (
         f'version: {version}\nstorage_identifier: mcap\nduration:\n  nanoseconds: {duration}\n'
         f'starting_time:\n  nanoseconds_since_epoch: {start}\nmessage_count: {count}\n'
@@ -76,7 +83,7 @@ _FILE_KEYS = ['path', 'starting_time', 'duration', 'message_count']
 # plain decimal numbers it writes single-quoted (they would read back as bools or numbers).
 _PLAIN = re.compile(r'[A-Za-z_][A-Za-z0-9_]{0,63}')
 _QUOTED = re.compile(r'-?(?:0|[1-9][0-9]{0,30})(?:\.[0-9]{1,30})?')
-_FILE_NAME = re.compile(r'[A-Za-z_][A-Za-z0-9_]{0,63}\.mcap')
+FILE_NAME = re.compile(r'[A-Za-z_][A-Za-z0-9_]{0,63}\.mcap')  # one yaml.dump writes plain
 _BOOL_NULL = frozenset(
     'yes Yes YES no No NO true True TRUE false False FALSE on On ON off Off OFF '
     'null Null NULL'.split()
@@ -176,7 +183,7 @@ def tail_yaml(info: Mapping[str, Any]) -> str | None:
         or list(files[0]) != _FILE_KEYS
         or files[0]['path'] != names[0]
         or type(names[0]) is not str
-        or not _FILE_NAME.fullmatch(names[0])
+        or not FILE_NAME.fullmatch(names[0])
         or list(files[0]['starting_time']) != ['nanoseconds_since_epoch']
         or list(files[0]['duration']) != ['nanoseconds']
         or type(info['ros_distro']) is not str
@@ -187,15 +194,20 @@ def tail_yaml(info: Mapping[str, Any]) -> str | None:
     start, duration = f['starting_time']['nanoseconds_since_epoch'], f['duration']['nanoseconds']
     if any(type(n) is not int for n in (start, duration, f['message_count'])):
         return None
-    distro = _DISTRO_YAML.get(info['ros_distro'])
-    if distro is None:
-        distro = _DISTRO_YAML.setdefault(
-            info['ros_distro'], yaml_block({'ros_distro': info['ros_distro']})
-        )
+    return tail_text(
+        names[0], start, duration, f['message_count'], info['custom_data'], info['ros_distro']
+    )
+
+
+def tail_text(name: str, start: int, duration: int, count: int, custom, distro: str) -> str:
+    """Return :func:`tail_yaml`'s text of one file ``name`` (a :data:`FILE_NAME`) and these."""
+    distro_text = _DISTRO_YAML.get(distro)
+    if distro_text is None:
+        distro_text = _DISTRO_YAML.setdefault(distro, yaml_block({'ros_distro': distro}))
     return (
-        f"compression_format: ''\ncompression_mode: ''\nrelative_file_paths:\n- {names[0]}\n"
-        f'files:\n- path: {names[0]}\n  starting_time:\n    nanoseconds_since_epoch: {start}\n'
-        f"  duration:\n    nanoseconds: {duration}\n  message_count: {f['message_count']}\n"
-        + custom_yaml(info['custom_data'])
-        + distro
+        f"compression_format: ''\ncompression_mode: ''\nrelative_file_paths:\n- {name}\n"
+        f'files:\n- path: {name}\n  starting_time:\n    nanoseconds_since_epoch: {start}\n'
+        f"  duration:\n    nanoseconds: {duration}\n  message_count: {count}\n"
+        + custom_yaml(custom)
+        + distro_text
     )
