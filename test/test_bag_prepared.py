@@ -370,3 +370,22 @@ def test_chunks_at_another_zstd_level_hold_the_same_messages(tmp_path, indexed, 
     with open(fast, "rb") as fh:
         got = [(c.topic, m.log_time, m.data) for _, c, m in make_reader(fh).iter_messages()]
     assert got == [(n, t, d) for n, _, t, d in read_raw(ref)]
+
+
+def test_an_unindexed_layout_bag_makes_its_mcap_writer_when_first_written(tmp_path):
+    """Opened, it holds no Writer; a flush or the finish makes it; a dropped one says what it was."""
+    topics = _topics(False)
+    layout = BagLayout(topics)
+    bag = EpochBagWriter(tmp_path / "epoch_0000.mcap", {"epoch": 0}, layout=layout)
+    assert bag._writer is None and bag.partial_path.exists() and bag.topics
+    bag.write_many(_epoch_records(topics, 0)[0])
+    bag.update_metadata({"noiseless_cost": 2.0})
+    assert bag._writer is None
+    bag.flush()
+    assert bag._writer is not None and bag.partial_path.stat().st_size > 0
+    dropped = EpochBagWriter(tmp_path / "epoch_0001.mcap", {"epoch": 1}, layout=layout)
+    partial = dropped.partial_path
+    del dropped  # abandoned: its .partial is closed with the opening metadata
+    s = bag_summary(partial)
+    assert s["complete"] is False and s["metadata"]["cpi2_epoch_start"] == {"epoch": "1"}
+    assert bag_summary(bag.close())["metadata"]["cpi2_epoch_start"] == {"epoch": "0"}
