@@ -373,7 +373,7 @@ def test_chunks_at_another_zstd_level_hold_the_same_messages(tmp_path, indexed, 
 
 
 def test_an_unindexed_layout_bag_makes_its_mcap_writer_when_first_written(tmp_path):
-    """Opened, it holds no Writer; a flush or the finish makes it; a dropped one says what it was."""
+    """Opened, it has no Writer; a flush or the finish makes one; a dropped one names its epoch."""
     topics = _topics(False)
     layout = BagLayout(topics)
     bag = EpochBagWriter(tmp_path / "epoch_0000.mcap", {"epoch": 0}, layout=layout)

@@ -403,14 +403,7 @@ def _document(head: str, topics: Sequence, tail: str) -> str:
     ).strip()
 
 
-def bag_yaml(
-    file_name: str,
-    topics: Sequence,
-    message_count: int,
-    start_ns: int | None,
-    end_ns: int | None,
-    custom_data: Mapping[str, str],
-) -> str:
+def bag_yaml(file_name: str, topics: Sequence, message_count: int, start_ns, end_ns, custom_data):
     """Return ``serialized_metadata(bag_info(file_name, (), ...), topics)``, the same text.
 
     Formatted from the numbers at once for the shape every epoch's bag has (integer times
