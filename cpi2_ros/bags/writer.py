@@ -846,7 +846,8 @@ class EpochBagWriter:
         with self._lock:
             if self._state == 'closed':
                 return self.path
-            return self.finish()()
+            self.finish().publish()
+            return self.path
 
     def finish(self) -> BagCommit:
         """Write the bag's summary and rosbag2 metadata.
@@ -901,7 +902,7 @@ class EpochBagWriter:
                 self._close_file()
                 raise
 
-    def _commit(self, sync_dir: bool) -> Path:
+    def _commit(self, sync_dir: bool) -> None:
         with self._lock:
             try:
                 self._sync_and_close()
@@ -911,7 +912,6 @@ class EpochBagWriter:
                 self._close_file()
                 raise
             self._state = 'closed'
-            return self.path
 
     def _publish(self, sync_dir: bool = True) -> None:
         partial, name = self._partial, self._name
@@ -1015,5 +1015,10 @@ class BagCommit:
             self._written = True
 
     def __call__(self, sync_dir: bool = True) -> Path:
+        self.publish(sync_dir)
+        return self._bag.path
+
+    def publish(self, sync_dir: bool = True) -> None:
+        """Commit as the call does, returning nothing (a Path costs more than the rename)."""
         self.write()
-        return self._bag._commit(sync_dir)
+        self._bag._commit(sync_dir)

@@ -396,7 +396,7 @@ class EpochCommit:
             getattr(publish_bag, "write", _nothing)()
         self._done("finished", epoch)
         if publish_bag is not None:
-            publish_bag()
+            getattr(publish_bag, "publish", publish_bag)()
         self._done("bag", epoch)
         append_text(self.out / HISTORY, history_line)
         self._done("history", epoch)
@@ -407,11 +407,12 @@ class EpochCommit:
         """Commit several epochs, each item ``(epoch, publish_bag, history_line, checkpoint)``.
 
         In the order of :data:`COMMIT_STEPS` for all at once: every bag fsynced and renamed
-        (``publish_bag(sync_dir=False)``), then the folder fsynced once, the history lines
-        appended with one fsync, and the last epoch's checkpoint alone (it covers the
-        others).  A kill leaves what a kill between two steps of the one-epoch commit leaves
-        for the first epoch not yet covered: its bag and maybe later ones renamed, maybe their
-        history lines, a checkpoint of the epoch before it.  With a crash hook the epochs
+        (``publish_bag(sync_dir=False)``; a BagCommit's ``publish``, which makes no Path), then
+        the folder fsynced once, the history lines appended with one fsync, and the last
+        epoch's checkpoint alone (it covers the others).  A kill leaves what a kill between
+        two steps of the one-epoch commit leaves for the first epoch not yet covered: its bag
+        and maybe later ones renamed, maybe their history lines, a checkpoint of the epoch
+        before it.  With a crash hook the epochs
         commit one by one, so that it fires where it is set.
         """
         if self.crash_after is not None or len(items) < 2:
@@ -420,7 +421,7 @@ class EpochCommit:
             return
         bags = [publish_bag for _, publish_bag, _, _ in items if publish_bag is not None]
         for publish_bag in bags:
-            publish_bag(sync_dir=False)
+            getattr(publish_bag, "publish", publish_bag)(sync_dir=False)
         if bags:
             sync_folder(self.out / "bags")
         append_text(self.out / HISTORY, "".join(line for _, _, line, _ in items))
