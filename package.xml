@@ -24,7 +24,8 @@
   <exec_depend>python3-matplotlib</exec_depend>
   <exec_depend>python3-tqdm</exec_depend>
   <!-- mcap / mcap-ros2-support (bag I/O) have no rosdep key; they come from
-       setup.py's install_requires (pip). numba is an optional speed-up (extra "fast"). -->
+       setup.py's install_requires (pip). numba and isal (the chunks' CRC-32) are optional
+       speed-ups (extra "fast"). -->
 
   <test_depend>python3-pytest</test_depend>
 

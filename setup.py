@@ -77,6 +77,7 @@ setup(
         ],
         'fast': [
             'numba',
+            'isal',
         ],
     },
     zip_safe=True,

@@ -389,3 +389,15 @@ def test_an_unindexed_layout_bag_makes_its_mcap_writer_when_first_written(tmp_pa
     s = bag_summary(partial)
     assert s["complete"] is False and s["metadata"]["cpi2_epoch_start"] == {"epoch": "1"}
     assert bag_summary(bag.close())["metadata"]["cpi2_epoch_start"] == {"epoch": "0"}
+
+
+@settings(max_examples=100, deadline=None)
+@given(data=st.binary(max_size=70000), start=st.integers(0, 2**32 - 1))
+def test_the_chunks_crc_is_zlibs(data, start):
+    """The CRC-32 the chunks and the summary take (ISA-L's when installed) is zlib's."""
+    import zlib
+
+    from cpi2_ros.bags import layout
+
+    assert layout.crc32(data) == zlib.crc32(data)
+    assert layout.crc32(data, start) == zlib.crc32(data, start)

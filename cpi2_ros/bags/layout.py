@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import struct
 import threading
-import zlib
 from collections import OrderedDict
 from collections.abc import Callable, Iterable, Mapping
 from operator import attrgetter
@@ -42,6 +41,11 @@ from .rosbag2 import channel_metadata, schema_record
 
 __all__ = ['BagLayout', 'FileStream', 'add_metadata', 'chunk_state', 'finish', 'writer_state']
 __all__ += ['zstd_chunks']
+
+try:  # ISA-L's CRC-32: zlib's function, several times faster (the "fast" extra)
+    from isal.isal_zlib import crc32
+except ImportError:  # pragma: no cover - without the extra
+    from zlib import crc32
 
 MCAP_MAGIC = bytes((137, 77, 67, 65, 80, 48, 13, 10))
 _U32 = struct.Struct('<I')
@@ -307,7 +311,10 @@ _OPTION_VALUES = tuple(value for _, value in _OPTIONS)
 
 
 class _WriterState:
-    """The parts of an mcap 1.x ``Writer`` that :class:`BagLayout` and :func:`finish` use."""
+    """The parts of an mcap 1.x ``Writer`` that :class:`BagLayout` and :func:`finish` use.
+
+    :func:`writer_state` fills the first ones in the order of :data:`_PRIVATE`.
+    """
 
     __slots__ = ('writer', *_PRIVATE, 'index_chunks', 'index_attachments', 'index_metadata')
 
@@ -395,7 +402,7 @@ def zstd_chunks(writer, level: int) -> bool:
         stream, indexes = writer._Writer__stream, writer._Writer__chunk_indices
         crcs, index_types = writer._Writer__enable_crcs, writer._Writer__index_types
         direct = not writer._Writer__enable_data_crcs  # else its flush sees every record
-        message_indexes = bool(index_types & IndexType.MESSAGE)
+        message_indexes = bool(_flag_bits(index_types) & _MESSAGE_BIT)
         builder.end, builder.reset, builder.message_indices  # noqa: B018
     except AttributeError:  # also an unchunked writer's builder (None)
         return False
@@ -410,7 +417,7 @@ def zstd_chunks(writer, level: int) -> bool:
             data=_compressor(level)(data),  # the compressor of the thread that writes
             message_start_time=builder.message_start_time,
             message_end_time=builder.message_end_time,
-            uncompressed_crc=zlib.crc32(data) if crcs else 0,
+            uncompressed_crc=crc32(data) if crcs else 0,
             uncompressed_size=len(data),
         )
         flush()
@@ -458,19 +465,39 @@ def writer_state(writer) -> _WriterState | None:
     s = _WriterState()
     s.writer = writer
     try:
-        for slot, value in zip(_PRIVATE, _PRIVATE_GET(writer)):
-            setattr(s, slot, value)
-        usual = s.builder is not None and all(
-            bool(got) == value for got, value in zip(_OPTIONS_GET(writer), _OPTION_VALUES)
-        )
+        (  # the order of _PRIVATE
+            s.stream,
+            s.flush,
+            s.finalize_chunk,
+            s.builder,
+            s.schemas,
+            s.channels,
+            s.stats,
+            s.chunk_indexes,
+            s.attachment_indexes,
+            s.metadata_indexes,
+            s.index_types,
+            s.data_crc,
+        ) = _PRIVATE_GET(writer)
+        usual = s.builder is not None and tuple(map(bool, _OPTIONS_GET(writer))) == _OPTION_VALUES
         s.builder.count, s.builder.record_writer.write  # noqa: B018
+        kinds = _flag_bits(s.index_types)
     except AttributeError:
         return None
-    kinds = s.index_types  # an enum.Flag: its & is Python code, asked once a bag here
-    s.index_chunks = bool(kinds & IndexType.CHUNK)
-    s.index_attachments = bool(kinds & IndexType.ATTACHMENT)
-    s.index_metadata = bool(kinds & IndexType.METADATA)
+    s.index_chunks = bool(kinds & _CHUNK_BIT)
+    s.index_attachments = bool(kinds & _ATTACHMENT_BIT)
+    s.index_metadata = bool(kinds & _METADATA_BIT)
     return s if usual else None
+
+
+# an enum.Flag's & is Python code: its bits are tested as an int
+_MESSAGE_BIT, _CHUNK_BIT = IndexType.MESSAGE.value, IndexType.CHUNK.value
+_ATTACHMENT_BIT, _METADATA_BIT = IndexType.ATTACHMENT.value, IndexType.METADATA.value
+
+
+def _flag_bits(kinds) -> int:
+    """Return the int of an ``IndexType`` (what mcap keeps; an int as it is)."""
+    return kinds if type(kinds) is int else kinds.value
 
 
 def add_metadata(state: _WriterState, name: str, data: Mapping[str, str]) -> None:
@@ -555,9 +582,9 @@ def finish(state: _WriterState, layout: BagLayout) -> bool:
         at += len(data)
     summary_offset_start = at
     summary = b''.join(parts + offsets)
-    crc = zlib.crc32(
+    crc = crc32(
         _FOOTER_FIELDS.pack(Opcode.FOOTER, 20, summary_start, summary_offset_start),
-        zlib.crc32(summary),
+        crc32(summary),
     )
     stream.write(summary)
     stream.write(_FOOTER.pack(Opcode.FOOTER, 20, summary_start, summary_offset_start, crc))
