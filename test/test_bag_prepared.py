@@ -401,3 +401,33 @@ def test_the_chunks_crc_is_zlibs(data, start):
 
     assert layout.crc32(data) == zlib.crc32(data)
     assert layout.crc32(data, start) == zlib.crc32(data, start)
+
+
+@pytest.mark.parametrize(
+    ("flushes", "layout"),
+    [((), "mC"), ((0,), "mC"), ((6,), "Cm"), ((3,), "CmC"), ((3, 6), "CCm"), ((0, 2, 4), "CCmC")],
+)
+def test_a_flush_ends_a_chunk_of_the_held_messages_there(tmp_path, flushes, layout):
+    """A chunk ends at each flush() between or after the held messages; the last at the finish.
+
+    ``layout``: the file's chunks (C) and its finishing metadata records (m) in order.
+    """
+    from mcap.records import Chunk, Metadata
+    from mcap.stream_reader import StreamReader
+
+    topics = _topics(False)
+    records = [(topics[0][0], bytes([k]) * 40, 1000 * k) for k in range(6)]  # in time order
+    bag = EpochBagWriter(tmp_path / "epoch_0001.mcap", {"epoch": 1}, layout=BagLayout(topics))
+    for k, record in enumerate(records):
+        if k in flushes:
+            bag.flush()
+        bag.write_many([record])
+    if len(records) in flushes:
+        bag.flush()
+    with open(bag.close(), "rb") as fh:
+        got = "".join(
+            "C" if type(r) is Chunk else "m"
+            for r in StreamReader(fh, emit_chunks=True).records
+            if type(r) is Chunk or (type(r) is Metadata and r.name == "rosbag2")
+        )
+    assert got == layout

@@ -65,6 +65,7 @@ import os
 import struct
 import threading
 from collections.abc import Callable, Mapping
+from operator import itemgetter
 from pathlib import Path
 from typing import Any
 
@@ -160,6 +161,8 @@ def _metadata_strings(data: Mapping | None) -> dict[str, str]:
         out[key if type(key) is str else str(key)] = text
     return out
 
+
+_LOG_TIME = itemgetter(0)  # of a held message
 
 #: A Message record up to its data: opcode, record length, channel id, sequence, log and
 #: publish time.
@@ -671,12 +674,16 @@ class EpochBagWriter:
         held, self._held = self._held, []
         cuts, self._cuts = self._cuts, set()
         end_chunk = getattr(self._writer, 'flush', None)  # mcap >= 1.3
-        if self._bulk is not None and any(type(h) is HeldBlock for h in held):
+        blocks = any(type(h) is HeldBlock for h in held)
+        if self._bulk is not None and blocks:
             add_held(self._bulk, held, cuts, end_chunk)
             return
-        if any(type(h) is HeldBlock for h in held):  # an mcap without the batch path
+        if blocks:  # an mcap without the batch path
             cuts = {sum(len(h) if type(h) is HeldBlock else 1 for h in held[:c]) for c in cuts}
             held = [r for h in held for r in (h.messages() if type(h) is HeldBlock else [h])]
+        if end_chunk is None or not any(0 < c <= len(held) for c in cuts):
+            self._add_sorted(sorted(held, key=_LOG_TIME))  # no flush() ends a chunk
+            return
         order = sorted(range(len(held)), key=lambda i: held[i][0])
         segment, last = [], -1
         for k, i in enumerate(order):
