@@ -309,6 +309,26 @@ def test_file_stream_counts_holds_and_writes(tmp_path):
         assert (tmp_path / "f").read_bytes() == b"abcde0123456789xy"
 
 
+@pytest.mark.parametrize("takes", [None, 0, 4, 11])
+def test_file_stream_hands_its_parts_to_an_unbuffered_file_at_once(tmp_path, monkeypatch, takes):
+    """Parts go to a raw file in one writev; what a short writev leaves is written after."""
+    import os
+
+    from cpi2_ros.bags import layout
+
+    if takes is not None:  # a writev that takes only the first bytes
+        monkeypatch.setattr(
+            layout, "_WRITEV", lambda fd, parts: os.write(fd, b"".join(parts)[:takes])
+        )
+    with open(tmp_path / "f", "wb", buffering=0) as fh:
+        s = layout.FileStream(fh, limit=100)
+        for part in (b"abc", b"", b"defgh", b"0123456789"):
+            s.write(part)
+        s.flush()
+        assert s.tell() == 18
+    assert (tmp_path / "f").read_bytes() == b"abcdefgh0123456789"
+
+
 def test_file_stream_writes_everything_to_a_file_that_takes_a_part_a_call():
     from cpi2_ros.bags.layout import FileStream
 

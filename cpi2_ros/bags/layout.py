@@ -22,6 +22,8 @@ chunks' zstd hook and the file stream beside it), kept whole so that nothing els
 
 from __future__ import annotations
 
+import io
+import os
 import struct
 import threading
 from collections import OrderedDict
@@ -222,6 +224,10 @@ class BagLayout:
         return True
 
 
+# a file's parts in one call, not joined first (at most 512 parts: IOV_MAX is 1024 on Linux)
+_WRITEV = getattr(os, 'writev', None)
+
+
 class FileStream:
     """The file as mcap's ``Writer`` writes it: bytes held and written to ``fh`` in one call.
 
@@ -263,6 +269,11 @@ class FileStream:
         """Hand what is held to ``fh`` (its buffer, or the file: all of it, however many calls)."""
         if self._held:
             held, self._held, self._size = self._held, [], 0
+            if _WRITEV is not None and type(self.fh) is io.FileIO and 1 < len(held) <= 512:
+                done = _WRITEV(self.fh.fileno(), held)  # the parts as they are: no join
+                if done == sum(map(len, held)):
+                    return
+                held = [b''.join(held)[done:]]  # the rest, as an unbuffered file takes it
             data = held[0] if len(held) == 1 else b''.join(held)
             done = self.fh.write(data)
             if done is not None and done < len(data):  # an unbuffered file may take a part
