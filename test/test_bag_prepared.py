@@ -451,3 +451,21 @@ def test_a_flush_ends_a_chunk_of_the_held_messages_there(tmp_path, flushes, layo
             if type(r) is Chunk or (type(r) is Metadata and r.name == "rosbag2")
         )
     assert got == layout
+
+
+def test_a_layout_bag_whose_writer_cannot_be_made_raises_that_error(tmp_path, monkeypatch):
+    """The error of making mcap's Writer at the finish is the one the commit raises."""
+    from cpi2_ros.bags import writer
+
+    path = tmp_path / "epoch_0000.mcap"
+    bag = EpochBagWriter(path, {"epoch": 0}, layout=BagLayout(_topics(False)))
+    errors = iter([OSError("first"), RuntimeError("again")])
+
+    def refuse(*args, **kwargs):
+        raise next(errors)
+
+    monkeypatch.setattr(writer, "McapWriter", refuse)
+    commit = bag.seal()
+    with pytest.raises(OSError, match="first"):
+        commit()
+    assert bag.closed and not path.exists() and bag.abort() == bag.partial_path

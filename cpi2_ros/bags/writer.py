@@ -823,7 +823,10 @@ class EpochBagWriter:
         if not self._fh.closed:
             try:
                 if self._writer is None:  # what a flush() would have written: the start
-                    self._mcap()
+                    try:
+                        self._mcap()
+                    except Exception:  # noqa: BLE001, S110 - the error being handled stands
+                        pass
                 self._stream.drain()
             finally:
                 self._fh.close()
