@@ -1,4 +1,7 @@
-"""The learner node's run-folder helpers that need no DDS participant: its per-epoch log line."""
+"""The learner node's run-folder helpers that need no DDS participant.
+
+Its per-epoch log line, the epoch results' bytes and a report-only rollout's bag records.
+"""
 
 import rclpy.logging
 
@@ -40,3 +43,23 @@ def test_the_epoch_results_pack_as_the_serializer_writes_them():
         assert list(deserialize_message(packed, Float64MultiArray).data) == costs
     empty = deserialize_message(float64_array_cdr([]), Float64MultiArray)
     assert list(empty.data) == [] and list(empty.layout.dim) == []
+
+
+def test_a_report_only_rollout_gives_the_records_rollout_records_makes():
+    from types import SimpleNamespace
+
+    from cpi2_ros.graph.recorder import rollout_records
+    from cpi2_ros.ros.learner_files import rollout_bag_records
+
+    dt = 2_000_000
+    topics = {k: f"/worker_1/{k}" for k in ("policy", "start", "done")}
+    w = SimpleNamespace(topics=topics, recorded=[], clock_topic="/worker_1/clock")
+    job = SimpleNamespace(data={"sent": (b"policy", b"start"), "done": b"done"})
+    t = [7 * dt + k * dt for k in range(5)]
+    head = [(topics["policy"], b"policy"), (topics["start"], b"start")]
+    want = rollout_records(head, t, [], [], w.clock_topic, (topics["done"], b"done"), dt)
+    for record in (["rollout"], ["rollout", "state"]):  # no step rebuilt, none recorded here
+        node = SimpleNamespace(dt_ns=dt, record=record)
+        got = rollout_bag_records(node, w, job, None, {"t": t})
+        assert got == want
+        assert [r[2] for r in got] == [t[0], t[0], t[-1] + dt]

@@ -177,6 +177,15 @@ def rollout_bag_records(node, w, job, traj, records: dict):
     them after the check.
     """
     t, dt = records["t"], node.dt_ns
+    topics, (policy, start) = w.topics, job.data["sent"]
+    if len(records) == 1 and "clock" not in node.record and not rebuilt_steps(node, w):
+        # the report alone: rollout_records' three records, made directly
+        t0 = t[0]
+        return [
+            (topics["policy"], policy, t0),
+            (topics["start"], start, t0),
+            (topics["done"], job.data["done"], t[-1] + dt),
+        ]
     clocks = node.steps.clocks(w, {*t, t[-1] + dt}, t[-1] + dt) if "clock" in node.record else []
     rebuilt, stamps = rebuilt_steps(node, w), t
     if rebuilt:
@@ -194,7 +203,7 @@ def rollout_bag_records(node, w, job, traj, records: dict):
             lazy=True,
         )
         records = {**records, **made}
-    head = [(w.topics["policy"], job.data["sent"][0]), (w.topics["start"], job.data["sent"][1])]
+    head = [(topics["policy"], policy), (topics["start"], start)]
     steps = [(w.topics[k], records[k]) for k, _, _ in WORKER_TOPICS if k in records]
     tail = (w.topics["done"], job.data["done"])
     rows = [message_rows(m, len(t)) for _, m in steps]
@@ -330,6 +339,13 @@ def workers_discovered(node, now: float) -> bool:
         )
         node.exit_code = 3
     return False
+
+
+def log_ended(node, rollout_id: int, status: int) -> None:
+    """Warn that a rollout reported another status than ``DONE_OK`` (it runs again)."""
+    node.get_logger().warning(
+        f"rollout {rollout_id} ended: {P.DONE_STATUS.get(status, status)}; re-running it"
+    )
 
 
 def log_stall(node, st) -> None:

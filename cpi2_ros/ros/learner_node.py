@@ -40,6 +40,7 @@ from .learner_files import (
     decode_report,
     finalize_epoch,
     finish_run,
+    log_ended,
     log_stall,
     make_verifier,
     prepare_records,
@@ -52,6 +53,7 @@ from .learner_params import declare_learner, learner_settings
 from .learner_steps import RecordedSteps
 from .learner_worker import Worker
 from .spin import run_node
+from .watch import bytes_publisher
 
 
 class LearnerNode(Node):
@@ -85,13 +87,12 @@ class LearnerNode(Node):
         self._done_decoder, self._policy_enc = DoneDecoder(self.n_steps, D), RecordEncoder()
         self._start_enc = start_decoder()
         self.steps = RecordedSteps(self.n_steps, self.dt_ns, self.bounds, self.diag, D)
-        self.pubs = {t: self.create_publisher(*spec) for t, *spec in LEARNER_PUBLISHERS}
+        self.pubs = {t: bytes_publisher(self, *spec) for t, *spec in LEARNER_PUBLISHERS}
         self.workers = [Worker(self, i, ns) for i, ns in enumerate(p.workers)]
-        steady = RosClock(clock_type=ClockType.STEADY_TIME)
         self._pending: list[Job] = []  # reports needing no per-step messages, to check
         self._t_begin, self._started = time.monotonic(), False
         self.exit_code: int | None = None  # set when the node should stop (run_node checks it)
-        self.create_timer(0.05, self._tick, clock=steady)
+        self.create_timer(0.05, self._tick, clock=RosClock(clock_type=ClockType.STEADY_TIME))
         self.get_logger().info(
             f"{p.algorithm} on {p.task}, seed {p.seed}, {p.rollouts} rollouts, workers "
             f"{[w.ns or '/' for w in self.workers]}; output {self.out}"
@@ -146,9 +147,7 @@ class LearnerNode(Node):
             return
         rid, status, final, rows = report
         if status != P.DONE_OK:
-            self.get_logger().warning(
-                f"rollout {rid} ended: {P.DONE_STATUS.get(status, status)}; re-running it"
-            )
+            log_ended(self, rid, status)
             if status == P.DONE_ABORTED:  # another start interrupted it; the queued one dropped
                 self.sched.abandon(w.index)
             else:  # the simulator has started the queued rollout, if any
@@ -229,7 +228,8 @@ class LearnerNode(Node):
         if job.index < 0:
             for ep in self.book.finalizable():
                 finalize_epoch(self, ep)
-        self._advance()
+        if job.index < 0 or self.session.done():  # else no epoch to ask for, no end to see
+            self._advance()
 
     def destroy_node(self):
         self.close_files()

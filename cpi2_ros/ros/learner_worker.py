@@ -10,6 +10,7 @@ each step's message checked against the report (the pairing is
 
 from __future__ import annotations
 
+import functools
 import time
 
 
@@ -32,6 +33,7 @@ from ..graph.protocol import (
 from ..graph.run_files import PER_STEP
 from .qos import EVENT_QOS, POLICY_QOS, RECORD_QOS
 from .trust import TrustedPublishers
+from .watch import bytes_publisher
 
 TOPICS = (
     ("state", STATE),
@@ -78,10 +80,10 @@ class Worker:
             for k, n in OWNER.items()
             if k in (*self.recorded, "done")
         }
-        self.pub_policy = node.create_publisher(
-            Float64MultiArray, self.topics["policy"], POLICY_QOS
-        )
-        self.pub_start = node.create_publisher(UInt64MultiArray, self.topics["start"], EVENT_QOS)
+        # the learner publishes serialized bytes only: straight to the handle (watch.py)
+        pub = functools.partial(bytes_publisher, node)
+        self.pub_policy = pub(Float64MultiArray, self.topics["policy"], POLICY_QOS)
+        self.pub_start = pub(UInt64MultiArray, self.topics["start"], EVENT_QOS)
         self.raw: dict[str, list[bytes]] = {k: [] for k in self.recorded}
         self.subs = [
             node.create_subscription(
@@ -139,7 +141,7 @@ class Worker:
                     f"{self.topics['done']} from a node this learner did not start",
                 )
 
-        return on_done_trusted if node.p.trust_peers else (lambda data: node.on_done(self, data))
+        return on_done_trusted if node.p.trust_peers else functools.partial(node.on_done, self)
 
     def complete(self, n_steps: int) -> bool:
         """Tell whether every recorded topic holds ``n_steps`` or more messages of this rollout."""
