@@ -118,8 +118,11 @@ def prepare_records(node, jobs) -> None:
     records = node._records
     for job, record in zip(jobs, records.prepare(np.array([j.theta for j in jobs]))):
         job.record = record
-    # the bytes before a record's numbers (the encoder keeps them while the layout stays)
-    node._policy_prefix = node._policy_enc.prefix(records.kind, records.fields)
+    # the bytes before a record's numbers: made again only for a new layout, which comes with
+    # a new ``records.fields``
+    if getattr(node, "_prefix_fields", None) is not records.fields:
+        node._policy_prefix = node._policy_enc.prefix(records.kind, records.fields)
+        node._prefix_fields = records.fields
 
 
 def rollout_messages(node, send) -> tuple[bytes, bytes]:
