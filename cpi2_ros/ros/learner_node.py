@@ -156,8 +156,9 @@ class LearnerNode(Node):
             return
         job.data.update(report=(final, rows), done=data, done_at=now)
         job.data["deadline"] = now + self.p.done_grace
-        if rows.size and 0.0 <= rows[-1, 0] < 2.0**31:  # sim time has got this far
-            self.sched.raise_floor(int(round(rows[-1, 0] * P.NS)) + 2 * self.dt_ns)
+        t_end = float(rows[-1, 0]) if rows.size else -1.0  # a Python float rounds faster
+        if 0.0 <= t_end < 2.0**31:  # sim time has got this far
+            self.sched.raise_floor(round(t_end * P.NS) + 2 * self.dt_ns)
         if not w.recorded:
             # The report is all there is: free the worker before checking it, so that the next
             # rollout runs meanwhile (a refused report re-queues the job).  It is checked at
