@@ -118,8 +118,11 @@ def prepare_records(node, jobs) -> None:
     records = node._records
     for job, record in zip(jobs, records.prepare(np.array([j.theta for j in jobs]))):
         job.record = record
-    # the bytes before a record's numbers (the encoder keeps them while the layout stays)
-    node._policy_prefix = node._policy_enc.prefix(records.kind, records.fields)
+    # the bytes before a record's numbers: made again only for a new layout, which comes with
+    # a new ``records.fields``
+    if getattr(node, "_prefix_fields", None) is not records.fields:
+        node._policy_prefix = node._policy_enc.prefix(records.kind, records.fields)
+        node._prefix_fields = records.fields
 
 
 def rollout_messages(node, send) -> tuple[bytes, bytes]:
@@ -177,6 +180,15 @@ def rollout_bag_records(node, w, job, traj, records: dict):
     them after the check.
     """
     t, dt = records["t"], node.dt_ns
+    topics, (policy, start) = w.topics, job.data["sent"]
+    if len(records) == 1 and "clock" not in node.record and not rebuilt_steps(node, w):
+        # the report alone: rollout_records' three records, made directly
+        t0 = t[0]
+        return [
+            (topics["policy"], policy, t0),
+            (topics["start"], start, t0),
+            (topics["done"], job.data["done"], t[-1] + dt),
+        ]
     clocks = node.steps.clocks(w, {*t, t[-1] + dt}, t[-1] + dt) if "clock" in node.record else []
     rebuilt, stamps = rebuilt_steps(node, w), t
     if rebuilt:
@@ -194,7 +206,7 @@ def rollout_bag_records(node, w, job, traj, records: dict):
             lazy=True,
         )
         records = {**records, **made}
-    head = [(w.topics["policy"], job.data["sent"][0]), (w.topics["start"], job.data["sent"][1])]
+    head = [(topics["policy"], policy), (topics["start"], start)]
     steps = [(w.topics[k], records[k]) for k, _, _ in WORKER_TOPICS if k in records]
     tail = (w.topics["done"], job.data["done"])
     rows = [message_rows(m, len(t)) for _, m in steps]
@@ -330,6 +342,13 @@ def workers_discovered(node, now: float) -> bool:
         )
         node.exit_code = 3
     return False
+
+
+def log_ended(node, rollout_id: int, status: int) -> None:
+    """Warn that a rollout reported another status than ``DONE_OK`` (it runs again)."""
+    node.get_logger().warning(
+        f"rollout {rollout_id} ended: {P.DONE_STATUS.get(status, status)}; re-running it"
+    )
 
 
 def log_stall(node, st) -> None:
