@@ -104,3 +104,60 @@ def test_any_below_plane_decides_as_min_eigenvalue_free():
         for f in (floor, np.nextafter(floor, np.inf), np.nextafter(floor, -np.inf)):
             want = bool((min_eigenvalue_free(k) < f).any())
             assert fused.any_below_plane(theta, 2 * P, f) is want
+
+
+@needs_numba
+@pytest.mark.parametrize("seeds", [1, 4])
+def test_pi2_update_matches_numpy_with_ties_and_nan_costs_to_go(monkeypatch, seeds):
+    """The compiled PI² update gives numpy's mean and reused rollouts, ties and NaN included."""
+    from cpi2_ros.core.learners import PI2
+    from cpi2_ros.core.policies import make_policy
+
+    s = load_settings("via-points")
+    policy, theta0 = make_policy(s, "cdmp")
+    scale = policy.noise_scale(s["exploration"])
+    rng = np.random.default_rng(11)
+    N = policy.basis.n_steps
+    batches = [np.abs(rng.standard_normal((seeds, n, N))) for n in (10, 5, 5)]
+    batches[1][:, 1] = batches[1][:, 3]  # equal costs-to-go: the earlier rollout first
+    batches[2][0, 2, [0, -1]] = -np.inf, np.inf  # a NaN cost-to-go, sorted last
+
+    def run():
+        learner = PI2(
+            policy, theta0, scale, 0.99, [np.random.default_rng(k) for k in range(seeds)]
+        )
+        out = []
+        for costs in batches:
+            learner._update(learner.ask(), costs)
+            learner._pending, learner.n_updates = None, learner.n_updates + 1
+            out += [learner.mean.copy(), learner._reuse_theta.copy(), learner._reuse_cost.copy()]
+            out.append(learner._reuse_to_go[1].copy())
+        return out
+
+    with np.errstate(invalid="ignore"):  # the NaN cost-to-go
+        compiled = run()
+        monkeypatch.setattr(fused, "_compiled", lambda: None)
+        plain = run()
+    assert all(a.tobytes() == b.tobytes() for a, b in zip(compiled, plain))
+    assert len(compiled) == 12 and not np.isnan(compiled[-1][..., 0]).any()
+
+
+@needs_numba
+def test_the_compiled_pi2_choice_of_reused_rollouts_is_numpys_stable_sort():
+    """Ties keep their order and NaN costs-to-go come last, as in numpy's stable argsort."""
+    rng = np.random.default_rng(12)
+    S_, r, n, N, dim = 3, 4, 6, 5, 7
+    S = rng.integers(0, 4, (S_, r + n, N)).astype(float)
+    S[rng.random((S_, r + n)) < 0.4, 0] = np.nan
+    reuse_theta, thetas = rng.standard_normal((S_, r, dim)), rng.standard_normal((S_, n, dim))
+    reuse_cost, costs = rng.standard_normal((S_, r, N)), rng.standard_normal((S_, n, N))
+    pw, mean, index = np.zeros((S_, r + n, 1)), np.zeros((S_, dim)), np.zeros(dim, np.int64)
+    for sigma in (0, 3, 8, 12):
+        _, theta, cost, to_go = fused._compiled().pi2_finish(
+            reuse_theta, thetas, mean, pw, S, reuse_cost, costs, index, sigma
+        )
+        order = S[..., 0].argsort(axis=1, kind="stable")[:, :sigma]
+        rows = np.arange(S_)[:, None]
+        assert theta.tobytes() == np.concatenate([reuse_theta, thetas], 1)[rows, order].tobytes()
+        assert cost.tobytes() == np.concatenate([reuse_cost, costs], 1)[rows, order].tobytes()
+        assert to_go.tobytes() == S[rows, order].tobytes()

@@ -105,6 +105,11 @@ def _compiled() -> SimpleNamespace | None:
             f"Tuple(({f8_3}, {f8_2}))({f8_3}, {f8_2}, {f8_3}, {f8_2}, {f8_2}, int64)"
         )(power_update_loop),
         any_below_plane=jit(f"boolean({f8_2}, int64, {f8})")(any_below_plane_loop),
+        normalize=jit(f"void({f8_3})")(normalize_loop),
+        pi2_finish=jit(
+            f"Tuple(({f8_2}, {f8_3}, {f8_3}, {f8_3}))({f8_3}, {f8_3}, {f8_2}, {f8_3}, "
+            f"{f8_3}, {f8_3}, {f8_3}, int64[::1], int64)"
+        )(pi2_finish_loop),
     )
 
 
@@ -135,6 +140,91 @@ def exponents(S: np.ndarray, h_lambda: float, out: np.ndarray) -> np.ndarray:
     if c is not None and _contiguous(S, out):
         return c.exponents(S, float(h_lambda), out)
     return exponents_numpy(S, h_lambda, out)
+
+
+def normalize_loop(e):  # pragma: no cover - compiled
+    r""":math:`P(\tau_i^k) = e_i^k / \sum_l e_i^l` in place, the sum over the rollouts in order.
+
+    ``np.divide(e, np.add.reduce(e, axis=1, keepdims=True), out=e)``: numpy adds the rollouts'
+    slices one after the other, from 0.
+    """
+    n_s, K, N = e.shape
+    total = np.empty(N)
+    for s in range(n_s):
+        total[:] = 0.0
+        for k in range(K):
+            for i in range(N):
+                total[i] = total[i] + e[s, k, i]
+        for k in range(K):
+            for i in range(N):
+                e[s, k, i] = e[s, k, i] / total[i]
+
+
+def pi2_finish_loop(
+    reuse_theta, thetas, mean, pw, S, reuse_cost, costs, param_basis, sigma
+):  # pragma: no cover - compiled
+    r"""Finish a PI² update from ``pw`` (S, K, P), :math:`P(\tau_i^k)` weighted per basis function.
+
+    Returns the new mean :math:`\theta + \sum_k \epsilon^k_d\,pw^k_{b(d)}` (the sum over the
+    rollouts in order, from 0, as numpy's einsum adds them), and the ``sigma`` rollouts of lowest
+    :math:`S(\tau_0)` (a stable sort, NaN last, as numpy's): their parameters, costs and
+    cost-to-go.  The rollouts are the reused ones (``reuse_theta``, ``reuse_cost``) followed by
+    the new ones (``thetas``, ``costs``).
+    """
+    n_s, r, dim = reuse_theta.shape
+    n, N = thetas.shape[1], costs.shape[2]
+    K = r + n
+    keep = min(sigma, K)
+    new_mean = np.empty((n_s, dim))
+    out_theta, out_cost, out_to_go = (
+        np.empty((n_s, keep, dim)),
+        np.empty((n_s, keep, N)),
+        np.empty((n_s, keep, N)),
+    )
+    order = np.empty(K, np.int64)
+    for s in range(n_s):
+        for c in range(dim):
+            m, b = mean[s, c], param_basis[c]
+            step = 0.0
+            for k in range(K):
+                th = reuse_theta[s, k, c] if k < r else thetas[s, k - r, c]
+                step = step + (th - m) * pw[s, k, b]
+            new_mean[s, c] = m + step
+        for j in range(K):
+            key = S[s, j, 0]
+            i = j
+            while i > 0:
+                prev = S[s, order[i - 1], 0]
+                if not (key < prev or (prev != prev and key == key)):
+                    break
+                order[i] = order[i - 1]
+                i -= 1
+            order[i] = j
+        for k in range(keep):
+            j = order[k]
+            for c in range(dim):
+                out_theta[s, k, c] = reuse_theta[s, j, c] if j < r else thetas[s, j - r, c]
+            for i in range(N):
+                out_cost[s, k, i] = reuse_cost[s, j, i] if j < r else costs[s, j - r, i]
+                out_to_go[s, k, i] = S[s, j, i]
+    return new_mean, out_theta, out_cost, out_to_go
+
+
+def pi2_update(reuse_theta, thetas, mean, S, x, weights, reuse_cost, costs, index, sigma, h):
+    r"""PI²'s update once :math:`S(\tau_i)` is in (``S``), in compiled passes, or None.
+
+    The exponents into ``x``, their ``exp`` and the product with the basis ``weights`` (N, P)
+    stay numpy's; between them :func:`normalize_loop`, and :func:`pi2_finish_loop` after them
+    (``index``: each parameter's basis function).  Returns that loop's new mean and reused
+    rollouts; None without numba or with arrays that are not C-contiguous float64.
+    """
+    c = _compiled()
+    if c is None or not _contiguous(reuse_theta, thetas, mean, S, x, reuse_cost, costs):
+        return None
+    e = np.exp(c.exponents(S, float(h), x), out=x)
+    c.normalize(e)
+    pw = np.matmul(e, weights)
+    return c.pi2_finish(reuse_theta, thetas, mean, pw, S, reuse_cost, costs, index, sigma)
 
 
 def via_costs_loop(x, a, steps, points, weight, half_control, r, sq):  # pragma: no cover

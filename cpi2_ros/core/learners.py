@@ -164,6 +164,7 @@ class PI2(Learner):
         # (N, P): parameter d's column is that of its basis function, param_basis[d]
         self._basis_weights = np.ascontiguousarray(w / w.sum(axis=0))
         self._param_basis = np.asarray(policy.param_basis)
+        self._param_index = np.ascontiguousarray(self._param_basis, np.int64)  # the fused update's
         self._reuse_theta = np.zeros((self.n_seeds, 0, policy.dim))
         self._reuse_cost = np.zeros((self.n_seeds, 0, N))
         self._reuse_to_go = (None, None)  # (the _reuse_cost they sum, their cost-to-go)
@@ -176,9 +177,26 @@ class PI2(Learner):
         return self.K if self.n_updates == 0 else self.K - self.sigma
 
     def _update(self, thetas, costs):
+        S = self._cost_to_go(costs)  # S(tau_i), (S, K, N)
+        found = fused.pi2_update(
+            self._reuse_theta,
+            thetas,
+            self.mean,
+            S,
+            self._buffer("x", S.shape),
+            self._basis_weights,
+            self._reuse_cost,
+            costs,
+            self._param_index,
+            self.sigma,
+            self.h_lambda,
+        )
+        if found is not None:  # the same operations in fewer passes
+            self.mean, self._reuse_theta, self._reuse_cost, to_go = found
+            self._reuse_to_go = (self._reuse_cost, to_go)
+            return
         thetas = np.concatenate([self._reuse_theta, thetas], axis=1)
         eps = thetas - self.mean[:, None, :]
-        S = self._cost_to_go(costs)  # S(tau_i), (S, K, N)
         # the (S, K, N) arrays are worked on in buffers kept across updates (fresh ones cost
         # cache misses, and the batch's shape is the same every update), by fused loops
         # (core.fused): a small batch's update is mostly per-call overhead
