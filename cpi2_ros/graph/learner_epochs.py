@@ -47,6 +47,7 @@ class EpochBook:
         self.epochs: dict[int, Epoch] = {}
         self.next_epoch = 0
         self.next_finalize = 0
+        self._sums: bool | None = None  # see _costs_are_sums
 
     def next_jobs(self, verifier) -> list[Job]:
         """Ask for the next epoch's rollouts if the learner was told the last one; else [].
@@ -100,11 +101,16 @@ class EpochBook:
         if ep.values[k] is None:
             ep.missing -= 1
         ep.values[k] = values
-        ep.costs[k] = self.rollout_cost(values, traj)
+        sums = self._costs_are_sums()
+        if not sums:
+            ep.costs[k] = self.rollout_cost(values, traj)
         if ep.missing:
             return None
+        told = np.array(ep.values)
+        if sums:  # every row's sum at once: the same additions as one row's (rollout_cost)
+            ep.costs = np.add.reduce(told, axis=-1).tolist()
         learner = self.session.learner
-        learner.tell(np.array(ep.values)[None])
+        learner.tell(told[None])
         ep.snapshot = learner.state_dict()
         mean = learner.mean[0].copy()
         evaluation = Job(ep.index, -1, mean)
@@ -114,8 +120,13 @@ class EpochBook:
 
     def _costs_are_sums(self) -> bool:
         """Whether a rollout's cost is the sum of its feedback (a learner told per-step costs)."""
-        s = self.session
-        return s.learner.objective == "cost" and type(s.task).total_cost is Task.total_cost
+        sums = self._sums
+        if sums is None:  # the session's learner and task stay: decided once
+            s = self.session
+            sums = self._sums = (
+                s.learner.objective == "cost" and type(s.task).total_cost is Task.total_cost
+            )
+        return sums
 
     def rollout_cost(self, values: np.ndarray, traj: Trajectory) -> float:
         r"""Return the rollout's cost :math:`\sum_t r_t` (``Task.total_cost``).
