@@ -11,7 +11,9 @@ written out here: finite times, the first at or after 0 and the last before 2**3
 import numpy as np
 import pytest
 
+from cpi2_ros.core.engine import numba_available
 from cpi2_ros.core.experiment import Session
+from cpi2_ros.core.kernels import report_checks
 from cpi2_ros.core.settings import load_settings, n_steps
 from cpi2_ros.graph.protocol import NS
 from cpi2_ros.graph.verifier import ReportVerifier
@@ -185,3 +187,25 @@ def test_a_match_is_the_comparison_of_values_whatever_the_arrays(setup):
             assert got.trajectory is core.trajectory and got.stamps.dtype == np.int64
             assert np.array_equal(got.stamps, want)
     assert matched == 8  # all but the changed numbers, times and shapes
+
+
+@pytest.mark.skipif(not numba_available(), reason="numba not installed")
+def test_a_rollouts_admissibility_is_the_value_checks_of_a_report():
+    """The compiled admissibility of a batch: finite states, finite commands within the bound."""
+    rng = np.random.default_rng(13)
+    B, N, D = 9, 40, 2
+    x, v = rng.standard_normal((B, N + 1, D)), rng.standard_normal((B, N + 1, D))
+    a = rng.uniform(-3.0, 3.0, (B, N, D))
+    specials = [np.nan, np.inf, -np.inf, 1e308, 5.0, -5.0, np.nextafter(5.0, 9.0), -0.0]
+    for b in range(1, B):
+        arr = (x, v, a)[b % 3]
+        arr[(b, rng.integers(0, arr.shape[1]), rng.integers(0, D))] = specials[b - 1]
+    for bound in (5.0, np.inf, 4.0):
+        want = (
+            np.isfinite(x).all(axis=(1, 2))
+            & np.isfinite(v).all(axis=(1, 2))
+            & np.isfinite(a).all(axis=(1, 2))
+            & (np.abs(a) <= bound).all(axis=(1, 2))
+        )
+        assert report_checks().admissible(x, v, a, bound).tolist() == want.tolist()
+        assert 0 < want.sum() < B

@@ -55,8 +55,13 @@ class Trajectory:
 
     def __getitem__(self, b) -> "Trajectory":
         """Return the rollouts ``b`` (a slice keeps the batch axis); fields not kept stay None."""
+        v, K, x_ref = self.v, self.K, self.x_ref  # no generator: an epoch slices every rollout
         return Trajectory(
-            *(None if f is None else f[b] for f in (self.x, self.v, self.a, self.K, self.x_ref))
+            None if self.x is None else self.x[b],
+            None if v is None else v[b],
+            None if self.a is None else self.a[b],
+            None if K is None else K[b],
+            None if x_ref is None else x_ref[b],
         )
 
 

@@ -109,17 +109,24 @@ def report_stamps(rows, final, x, v, a, dt_ns, ns, exact_ns):  # pragma: no cove
 
 
 def admissible(x, v, a, max_acceleration):  # pragma: no cover - compiled
-    """Return per rollout of a batch whether its states are finite, its commands in bounds."""
-    out = np.ones(a.shape[0], np.bool_)
-    for b in range(a.shape[0]):
-        for i in range(x.shape[1]):
-            for c in range(x.shape[2]):
-                if not (np.isfinite(x[b, i, c]) and np.isfinite(v[b, i, c])):
-                    out[b] = False
-        for i in range(a.shape[1]):
-            for c in range(a.shape[2]):
-                if not (np.isfinite(a[b, i, c]) and abs(a[b, i, c]) <= max_acceleration):
-                    out[b] = False
+    """Return per rollout of a batch whether its states are finite, its commands in bounds.
+
+    ``p - p`` is 0 exactly for a finite ``p`` and NaN otherwise: no branch per number, so the
+    passes over the flat rows are vectorised.
+    """
+    B = a.shape[0]
+    n, m = x.shape[1] * x.shape[2], a.shape[1] * a.shape[2]
+    xf, vf, af = x.reshape((B, n)), v.reshape((B, n)), a.reshape((B, m))
+    out = np.empty(B, np.bool_)
+    for b in range(B):
+        bad = False
+        for i in range(n):
+            p, q = xf[b, i], vf[b, i]
+            bad |= (p - p != 0.0) | (q - q != 0.0)
+        for i in range(m):
+            c = af[b, i]
+            bad |= (c - c != 0.0) | (abs(c) > max_acceleration)
+        out[b] = not bad
     return out
 
 

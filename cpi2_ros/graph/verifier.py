@@ -55,7 +55,7 @@ class ReportRejected(ValueError):
         self.category = category
 
 
-@dataclass(frozen=True)
+@dataclass(slots=True)  # made once per report: not frozen, whose __init__ costs more
 class Verdict:
     """The outcome for one report: its trajectory (batch of 1) and stamps [ns], or why not."""
 
@@ -69,7 +69,7 @@ class Verdict:
         return self.error is None
 
 
-@dataclass(frozen=True)
+@dataclass(slots=True)  # made once per rollout, as Verdict
 class CoreRollout:
     """The core's rollout of one parameter vector, as a report of it holds it.
 
