@@ -169,12 +169,10 @@ class ReportVerifier:
         """
         if not core.admissible:
             return None
-        t = core.trajectory
-        if self._compiled is not None:  # the values and the times in one pass
+        t, compiled = core.trajectory, self._compiled
+        if compiled is not None:  # the values and the times in one pass
             try:
-                stamps = self._compiled.core_stamps(
-                    rows, final, t.x, t.v, t.a, self.dt_ns, NS, EXACT_NS
-                )
+                stamps = compiled.core_stamps(rows, final, t.x, t.v, t.a, self.dt_ns, NS, EXACT_NS)
             except TypeError:  # not C-contiguous float64 arrays: no compiled version for them
                 stamps = ()
             if len(stamps):
@@ -242,6 +240,10 @@ class ReportVerifier:
             equal to it is accepted with no more work (:meth:`match_core`).
         """
         if cores is not None:
+            if len(cores) == 1 and cores[0] is not None:  # the learner checks a report at once
+                found = self.match_core(rows[0], finals[0], cores[0])
+                if found is not None:
+                    return [found]
             fast, rest = [], []
             for b, (r, f, c) in enumerate(zip(rows, finals, cores)):
                 fast.append(None if c is None else self.match_core(r, f, c))
