@@ -43,16 +43,24 @@ def _perturbed(s, policy, theta0, seed: int, n: int):
 
 @needs_numba
 def test_numba_equals_numpy_on_policy_rollouts():
-    """Both engines agree exactly on perturbed C-DMP and DMP rollouts of the real task."""
+    """Both engines agree exactly on perturbed C-DMP and DMP rollouts of the real task.
+
+    Whole rollouts (run_policy) too, for batches of every size modulo a block.
+    """
     s = load_settings("via-points")
     for kind in ("cdmp", "dmp"):
         policy, theta0 = make_policy(s, kind)
-        th = _perturbed(s, policy, theta0, 0, 8)
+        th = _perturbed(s, policy, theta0, 0, 9)
         sch = policy.schedules(th)
         plant = engine.plant_from_settings(s)
         a = engine.rollout(sch, policy.kappa, plant, [0, 0], [0, 0], "numpy")
         b = engine.rollout(sch, policy.kappa, plant, [0, 0], [0, 0], "numba")
         assert np.array_equal(a.x, b.x) and np.array_equal(a.a, b.a)
+        for B in range(1, 10):
+            a = engine.run_policy(policy, th[:B], plant, [0, 0], [0, 0], "numpy")
+            b = engine.run_policy(policy, th[:B], plant, [0, 0], [0, 0], "numba")
+            for f in ("x", "v", "a", "K", "x_ref"):
+                assert getattr(a, f).tobytes() == getattr(b, f).tobytes(), (kind, B, f)
 
 
 def test_numpy_path_calls_shared_step_functions(monkeypatch):

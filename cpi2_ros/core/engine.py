@@ -187,7 +187,8 @@ def run_policy(
     )
     x, a = _buffer(out, "x", (B, N + 1, D), True), _buffer(out, "a", (B, N, D), True)
     v, xr = _buffer(out, "v", (B, N + 1, D), keep_v), _buffer(out, "x_ref", (B, N, D), keep_refs)
-    K = _buffer(out, "K", (B, N, D, D), keep_refs, np.zeros)  # a DMP writes the diagonal only
+    # a C-DMP's kernel writes every entry of K_t, a DMP's the diagonal only
+    K = _buffer(out, "K", (B, N, D, D), keep_refs, np.empty if policy.kind == "cdmp" else np.zeros)
     x0, v0 = np.asarray(x0, float), np.asarray(v0, float)
     rest = (
         float(policy.kappa),

@@ -228,21 +228,32 @@ def drive_source(kind: str, R: int, C: int) -> str:
 
     ``drive_{kind}(args, kappa, m, d, dt, x0, v0, x, v, a, K, xr, field, has_field, keep_v,
     keep_refs)`` fills ``R`` rollouts' references (``{kind}_fill``, ``C`` rows over time) and steps
-    them side by side (``block_{kind}``); of a last, partial block one or two rollouts run one at a
-    time (``block_{kind}_1``, which costs about half a block), more run as a block in scratch
-    arrays (its empty places repeat its last rollout) and are copied out.
+    them side by side (``block_{kind}``); of a last, partial block one rollout runs alone
+    (``block_{kind}_1``, which costs about half a block), two side by side straight into the
+    outputs (``block_{kind}_2``, as long as one), more run as a block in scratch arrays (its
+    empty places repeat its last rollout) and are copied out.
     """
+    pair = ""
+    if R > 2:
+        pair = f'''
+        if n == 2:
+            {kind}_fill(args, b0, S[0])
+            {kind}_fill(args, b0 + 1, S[1])
+            block_{kind}_2(S, xr, S, zero, K, kappa, m, d, dt, x0, v0, x, v, a, field, has_field,
+                           b0, keep_v, keep_refs)
+            continue'''
     return f'''
 def drive_{kind}(args, kappa, m, d, dt, x0, v0, x, v, a, K, xr, field, has_field, keep_v,
                  keep_refs):
     B, N, D = a.shape
     zero = B - B  # not a literal 0: one compiled specialisation of the block
     S = np.empty(({R}, {C}, N))
-    sx, sv, sa = np.empty(({R}, N + 1, D)), np.empty(({R}, N + 1, D)), np.empty(({R}, N, D))
-    sK, sxr = np.zeros(({R}, N, D, D)), np.empty(({R}, N, D))
+    Rs = {R} if B % {R} > 2 else 0  # scratch rollouts: for a last block of 3 or more only
+    sx, sv, sa = np.empty((Rs, N + 1, D)), np.empty((Rs, N + 1, D)), np.empty((Rs, N, D))
+    sK, sxr = np.zeros((Rs, N, D, D)), np.empty((Rs, N, D))
     for b0 in range(0, B, {R}):
-        n = min({R}, B - b0)
-        if n < {R} and n <= 2:  # one or two left: one at a time, straight into the outputs
+        n = min({R}, B - b0){pair}
+        if n < {R} and n <= 2:  # one left: alone, straight into the outputs
             for r in range(n):
                 {kind}_fill(args, b0 + r, S[0])
                 block_{kind}_1(S, xr, S, zero, K, kappa, m, d, dt, x0, v0, x, v, a, field,
@@ -290,6 +301,9 @@ def module_source(D: int) -> str:
     parts += jitted(loop_source(D, R, "dmp", "block_dmp"), "block_dmp")
     parts += jitted(loop_source(D, 1, "cdmp", "block_cdmp_1"), "block_cdmp_1")
     parts += jitted(loop_source(D, 1, "dmp", "block_dmp_1"), "block_dmp_1")
+    if R > 2:  # a last block of two (drive_source)
+        parts += jitted(loop_source(D, 2, "cdmp", "block_cdmp_2"), "block_cdmp_2")
+        parts += jitted(loop_source(D, 2, "dmp", "block_dmp_2"), "block_dmp_2")
     for fn in (basis_sum_into, copy_rows, cdmp_fill, dmp_fill, schedules):
         parts += jitted(inspect.getsource(fn), fn.__name__)
     parts += jitted(drive_source("cdmp", R, D + E), "drive_cdmp") + jitted(
