@@ -14,6 +14,7 @@ from typing import Sequence
 
 import numpy as np
 
+from . import fused
 from .policies import Policy
 
 
@@ -57,5 +58,4 @@ def perturb(
     eps = np.empty((len(rngs), n, mean.shape[-1]))
     for row, rng in zip(eps, rngs):  # drawn in place: the numbers of standard_normal((n, D))
         rng.standard_normal(out=row)
-    eps *= std
-    return policy.project(np.add(mean[:, None, :], eps, out=eps))
+    return policy.project(fused.explore(mean, eps, std))  # mean + eps * std

@@ -106,6 +106,7 @@ def _compiled() -> SimpleNamespace | None:
         )(power_update_loop),
         any_below_plane=jit(f"boolean({f8_2}, int64, {f8})")(any_below_plane_loop),
         normalize=jit(f"void({f8_3})")(normalize_loop),
+        explore=jit(f"void({f8_2}, {f8_3}, float64[::1])")(explore_loop),
         pi2_finish=jit(
             f"Tuple(({f8_2}, {f8_3}, {f8_3}, {f8_3}))({f8_3}, {f8_3}, {f8_2}, {f8_3}, "
             f"{f8_3}, {f8_3}, {f8_3}, int64[::1], int64)"
@@ -140,6 +141,25 @@ def exponents(S: np.ndarray, h_lambda: float, out: np.ndarray) -> np.ndarray:
     if c is not None and _contiguous(S, out):
         return c.exponents(S, float(h_lambda), out)
     return exponents_numpy(S, h_lambda, out)
+
+
+def explore_loop(mean, eps, std):  # pragma: no cover - compiled
+    """``eps`` (S, n, D) in place: ``mean[s] + eps * std``, the products rounded first."""
+    n_s, n, D = eps.shape
+    for s in range(n_s):
+        for k in range(n):
+            for d in range(D):
+                eps[s, k, d] = mean[s, d] + eps[s, k, d] * std[d]
+
+
+def explore(mean: np.ndarray, eps: np.ndarray, std: np.ndarray) -> np.ndarray:
+    """Return ``eps`` (S, n, D) made ``mean[:, None] + eps * std`` in place (one compiled pass)."""
+    c = _compiled()
+    if c is not None and _contiguous(mean, eps, std) and std.ndim == 1:
+        c.explore(mean, eps, std)
+        return eps
+    eps *= std
+    return np.add(mean[:, None, :], eps, out=eps)
 
 
 def normalize_loop(e):  # pragma: no cover - compiled
