@@ -155,7 +155,8 @@ def explore_loop(mean, eps, std):  # pragma: no cover - compiled
 def explore(mean: np.ndarray, eps: np.ndarray, std: np.ndarray) -> np.ndarray:
     """Return ``eps`` (S, n, D) made ``mean[:, None] + eps * std`` in place (one compiled pass)."""
     c = _compiled()
-    if c is not None and _contiguous(mean, eps, std) and std.ndim == 1:
+    fits = std.shape == eps.shape[2:] and mean.shape == eps.shape[:1] + eps.shape[2:]
+    if c is not None and fits and _contiguous(mean, eps, std):
         c.explore(mean, eps, std)
         return eps
     eps *= std
