@@ -161,3 +161,16 @@ def test_the_compiled_pi2_choice_of_reused_rollouts_is_numpys_stable_sort():
         assert theta.tobytes() == np.concatenate([reuse_theta, thetas], 1)[rows, order].tobytes()
         assert cost.tobytes() == np.concatenate([reuse_cost, costs], 1)[rows, order].tobytes()
         assert to_go.tobytes() == S[rows, order].tobytes()
+
+
+def test_the_exploration_shift_is_numpys_and_falls_back_on_other_shapes():
+    """The shift in one pass gives numpy's bits; a broadcast scale takes numpy's code."""
+    rng = np.random.default_rng(14)
+    mean, eps, std = rng.standard_normal((3, 7)), rng.standard_normal((3, 4, 7)), rng.random(7)
+    want = mean[:, None, :] + eps * std
+    assert fused.explore(mean, eps.copy(), std).tobytes() == want.tobytes()
+    scalar = np.array([0.5])  # broadcast over the parameters: not the compiled loop's shape
+    assert (
+        fused.explore(mean, eps.copy(), scalar).tobytes()
+        == (mean[:, None, :] + eps * 0.5).tobytes()
+    )

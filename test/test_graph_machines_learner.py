@@ -275,12 +275,14 @@ def test_epochs_tell_once_all_rollouts_are_in_any_order(session, tmp_path):
     book = EpochBook(s)
     jobs = book.next_jobs(ver)
     assert len(jobs) == 10 and book.next_jobs(ver) == []  # pending until told
-    ev = None
+    ev, costs = None, {}
     for job in reversed(jobs):
         traj = s.run(job.theta[None])
         traj = type(traj)(traj.x, traj.v, traj.a, job.schedules.K, job.schedules.x_ref)
+        costs[job.index] = float(s.task.total_cost(traj)[0])
         ev = book.take(job, s.feedback(traj)[0], traj, ver)
     assert ev is not None and ev.index == -1 and s.learner.rollouts_used == 10
+    assert book.epochs[0].costs == [costs[k] for k in range(10)]  # each rollout's own cost
     assert list(book.finalizable()) == []  # the evaluation is not in
     book.take(ev, None, s.run(ev.theta[None]), ver)
     (ep,) = list(book.finalizable())
