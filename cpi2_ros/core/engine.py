@@ -55,8 +55,13 @@ class Trajectory:
 
     def __getitem__(self, b) -> "Trajectory":
         """Return the rollouts ``b`` (a slice keeps the batch axis); fields not kept stay None."""
+        v, K, x_ref = self.v, self.K, self.x_ref  # no generator: an epoch slices every rollout
         return Trajectory(
-            *(None if f is None else f[b] for f in (self.x, self.v, self.a, self.K, self.x_ref))
+            None if self.x is None else self.x[b],
+            None if v is None else v[b],
+            None if self.a is None else self.a[b],
+            None if K is None else K[b],
+            None if x_ref is None else x_ref[b],
         )
 
 
@@ -182,7 +187,8 @@ def run_policy(
     )
     x, a = _buffer(out, "x", (B, N + 1, D), True), _buffer(out, "a", (B, N, D), True)
     v, xr = _buffer(out, "v", (B, N + 1, D), keep_v), _buffer(out, "x_ref", (B, N, D), keep_refs)
-    K = _buffer(out, "K", (B, N, D, D), keep_refs, np.zeros)  # a DMP writes the diagonal only
+    # a C-DMP's kernel writes every entry of K_t, a DMP's the diagonal only
+    K = _buffer(out, "K", (B, N, D, D), keep_refs, np.empty if policy.kind == "cdmp" else np.zeros)
     x0, v0 = np.asarray(x0, float), np.asarray(v0, float)
     rest = (
         float(policy.kappa),
