@@ -392,8 +392,11 @@ def test_chunks_at_another_zstd_level_hold_the_same_messages(tmp_path, indexed, 
     assert got == [(n, t, d) for n, _, t, d in read_raw(ref)]
 
 
-def test_an_unindexed_layout_bag_makes_its_mcap_writer_when_first_written(tmp_path):
-    """Opened, it has no Writer; a flush or the finish makes one; a dropped one names its epoch."""
+def test_an_unindexed_layout_bag_writes_its_file_without_mcaps_writer(tmp_path):
+    """Opened, it has no Writer; a flush writes its start, the finish the rest: no Writer.
+
+    A dropped one names its epoch.
+    """
     topics = _topics(False)
     layout = BagLayout(topics)
     bag = EpochBagWriter(tmp_path / "epoch_0000.mcap", {"epoch": 0}, layout=layout)
@@ -402,13 +405,14 @@ def test_an_unindexed_layout_bag_makes_its_mcap_writer_when_first_written(tmp_pa
     bag.update_metadata({"noiseless_cost": 2.0})
     assert bag._writer is None
     bag.flush()
-    assert bag._writer is not None and bag.partial_path.stat().st_size > 0
+    assert bag._writer is None and bag.partial_path.stat().st_size > 0
     dropped = EpochBagWriter(tmp_path / "epoch_0001.mcap", {"epoch": 1}, layout=layout)
     partial = dropped.partial_path
     del dropped  # abandoned: its .partial is closed with the opening metadata
     s = bag_summary(partial)
     assert s["complete"] is False and s["metadata"]["cpi2_epoch_start"] == {"epoch": "1"}
     assert bag_summary(bag.close())["metadata"]["cpi2_epoch_start"] == {"epoch": "0"}
+    assert bag._writer is None
 
 
 @settings(max_examples=100, deadline=None)
@@ -454,11 +458,15 @@ def test_a_flush_ends_a_chunk_of_the_held_messages_there(tmp_path, flushes, layo
 
 
 def test_a_layout_bag_whose_writer_cannot_be_made_raises_that_error(tmp_path, monkeypatch):
-    """The error of making mcap's Writer at the finish is the one the commit raises."""
+    """The error of making mcap's Writer at the finish is the one the commit raises.
+
+    Uncompressed chunks: a zstd bag of a layout is written without the Writer.
+    """
     from cpi2_ros.bags import writer
 
     path = tmp_path / "epoch_0000.mcap"
-    bag = EpochBagWriter(path, {"epoch": 0}, layout=BagLayout(_topics(False)))
+    layout = BagLayout(_topics(False))
+    bag = EpochBagWriter(path, {"epoch": 0}, layout=layout, compression="none")
     errors = iter([OSError("first"), RuntimeError("again")])
 
     def refuse(*args, **kwargs):

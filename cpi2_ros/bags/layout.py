@@ -42,7 +42,7 @@ from msg_helpers.schema import type_name_of
 from .rosbag2 import channel_metadata, schema_record
 
 __all__ = ['BagLayout', 'FileStream', 'add_metadata', 'chunk_state', 'finish', 'writer_state']
-__all__ += ['zstd_chunks']
+__all__ += ['metadata_indexes', 'statistics', 'summary', 'zstd_chunks']
 
 try:  # ISA-L's CRC-32: zlib's function, several times faster (the "fast" extra)
     from isal.isal_zlib import crc32
@@ -190,6 +190,8 @@ class BagLayout:
         self.chunk_records = b''.join(chunk)
         self.summary_schemas = b''.join(schema_bytes(s) for s in self.schemas.values())
         self.summary_channels = b''.join(channel_bytes(c) for c in self.channels.values())
+        #: the CRC-32 of the summary's first two groups: the schemas and the channels
+        self.summary_crc = crc32(self.summary_channels, crc32(self.summary_schemas))
         self.schema_ids = schema_ids
         self._headers: dict[tuple[str, str], bytes] = {}
 
@@ -203,19 +205,25 @@ class BagLayout:
                 return False
         return True
 
-    def start(self, state: _WriterState, profile: str, library: str) -> bool:
-        """Start a new writer (:func:`writer_state`'s ``state``) with the layout's topics.
-
-        What ``Writer.start(profile, library)`` and registering each topic do: the header goes
-        to the stream, the schema and channel records into the first chunk.  Returns False,
-        having done nothing, if the writer has registered anything already.
-        """
-        if state.schemas or state.channels or state.builder.count:
-            return False
+    def header(self, profile: str, library: str) -> bytes:
+        """Return the magic and the Header record, as ``Writer.start(profile, library)``."""
         header = self._headers.get((profile, library))
         if header is None:
             header = self._headers[(profile, library)] = header_bytes(profile, library)
-        state.stream.write(header)
+        return header
+
+    def start(self, state: _WriterState, profile: str, library: str, header=True) -> bool:
+        """Start a new writer (:func:`writer_state`'s ``state``) with the layout's topics.
+
+        What ``Writer.start(profile, library)`` and registering each topic do: the header goes
+        to the stream (unless ``header`` is False: it is there already), the schema and channel
+        records into the first chunk.  Returns False, having done nothing, if the writer has
+        registered anything already.
+        """
+        if state.schemas or state.channels or state.builder.count:
+            return False
+        if header:
+            state.stream.write(self.header(profile, library))
         state.schemas.update(self.schemas)
         state.channels.update(self.channels)
         state.stats.schema_count += len(self.schemas)
@@ -538,6 +546,57 @@ def _metadata_index_bytes(index: MetadataIndex) -> bytes:
     )
 
 
+def statistics(stats) -> bytes:
+    """Return the Statistics record of mcap's ``Statistics`` (or an object with its fields)."""
+    counts = stats.channel_message_counts
+    return _STATISTICS.pack(
+        Opcode.STATISTICS,
+        46 + 10 * len(counts),
+        stats.message_count,
+        stats.schema_count,
+        stats.channel_count,
+        stats.attachment_count,
+        stats.metadata_count,
+        stats.chunk_count,
+        stats.message_start_time,
+        stats.message_end_time,
+        10 * len(counts),
+    ) + b''.join(_COUNT.pack(cid, n) for cid, n in counts.items())
+
+
+def metadata_indexes(indexes) -> bytes:
+    """Return the MetadataIndex records of ``MetadataIndex`` objects, one after the other."""
+    return b''.join(_metadata_index_bytes(i) for i in indexes)
+
+
+def summary(layout: BagLayout, start: int, stats: bytes, indexes) -> tuple[bytes, bytes, bytes]:
+    """Return the summary section from ``start``, its footer and the closing magic, as parts.
+
+    The schema and channel groups are ``layout``'s bytes, then the Statistics record
+    ``stats``, then each ``(opcode, records)`` group of ``indexes`` (an empty one included, as
+    mcap writes it), the summary offsets and the footer, whose CRC covers the summary (the
+    layout's groups' part of it computed once).
+    """
+    schemas, channels = layout.summary_schemas, layout.summary_channels
+    pack, opcode = _SUMMARY_OFFSET.pack, Opcode.SUMMARY_OFFSET
+    at = start + len(schemas) + len(channels)
+    parts = [stats]
+    offsets = [
+        pack(opcode, 17, Opcode.SCHEMA, start, len(schemas)),
+        pack(opcode, 17, Opcode.CHANNEL, start + len(schemas), len(channels)),
+        pack(opcode, 17, Opcode.STATISTICS, at, len(stats)),
+    ]
+    at += len(stats)
+    for group, data in indexes:
+        parts.append(data)
+        offsets.append(pack(opcode, 17, group, at, len(data)))
+        at += len(data)
+    tail = b''.join(parts + offsets)
+    footer = _FOOTER_FIELDS.pack(Opcode.FOOTER, 20, start, at)
+    crc = crc32(footer, crc32(tail, layout.summary_crc))
+    return schemas, channels, tail + _FOOTER.pack(Opcode.FOOTER, 20, start, at, crc) + MCAP_MAGIC
+
+
 def finish(state: _WriterState, layout: BagLayout) -> bool:
     """Write the last chunk, the summary and the footer as ``Writer.finish()`` does.
 
@@ -553,51 +612,13 @@ def finish(state: _WriterState, layout: BagLayout) -> bool:
     stream.write(_DATA_END.pack(Opcode.DATA_END, 4, state.data_crc))
     summary_start = stream.tell()
     stats = state.stats
-    counts = stats.channel_message_counts
-    groups = [
-        (Opcode.SCHEMA, layout.summary_schemas),
-        (Opcode.CHANNEL, layout.summary_channels),
-        (
-            Opcode.STATISTICS,
-            _STATISTICS.pack(
-                Opcode.STATISTICS,
-                46 + 10 * len(counts),
-                stats.message_count,
-                stats.schema_count,
-                stats.channel_count,
-                stats.attachment_count,
-                stats.metadata_count,
-                stats.chunk_count,
-                stats.message_start_time,
-                stats.message_end_time,
-                10 * len(counts),
-            )
-            + b''.join(_COUNT.pack(cid, n) for cid, n in counts.items()),
-        ),
-    ]
+    groups = []  # the index groups after the statistics
     if state.index_chunks:
         groups.append((Opcode.CHUNK_INDEX, _index_bytes(state.chunk_indexes)))
     if state.index_attachments:
         groups.append((Opcode.ATTACHMENT_INDEX, _index_bytes(state.attachment_indexes)))
     if state.index_metadata:
-        groups.append(
-            (
-                Opcode.METADATA_INDEX,
-                b''.join(_metadata_index_bytes(i) for i in state.metadata_indexes),
-            )
-        )
-    parts, offsets, at = [], [], summary_start
-    for opcode, data in groups:
-        parts.append(data)
-        offsets.append(_SUMMARY_OFFSET.pack(Opcode.SUMMARY_OFFSET, 17, opcode, at, len(data)))
-        at += len(data)
-    summary_offset_start = at
-    summary = b''.join(parts + offsets)
-    crc = crc32(
-        _FOOTER_FIELDS.pack(Opcode.FOOTER, 20, summary_start, summary_offset_start),
-        crc32(summary),
-    )
-    stream.write(summary)
-    stream.write(_FOOTER.pack(Opcode.FOOTER, 20, summary_start, summary_offset_start, crc))
-    stream.write(MCAP_MAGIC)
+        groups.append((Opcode.METADATA_INDEX, metadata_indexes(state.metadata_indexes)))
+    for part in summary(layout, summary_start, statistics(stats), groups):
+        stream.write(part)
     return True

@@ -78,6 +78,7 @@ from mcap.writer import Writer as McapWriter
 from msg_helpers.schema import type_name_of
 
 from . import layout as _layout
+from .direct import DirectFile, available
 from .blocks import HeldBlock, RecordBlock, add_held
 from .layout import BagLayout
 from .rosbag2 import bag_info, bag_yaml, channel_metadata, schema_record
@@ -364,14 +365,24 @@ class EpochBagWriter:
         # unindexed, nothing is written between flush() calls but the finish, in one write
         self._stream = _layout.FileStream(self._fh, io.DEFAULT_BUFFER_SIZE if indexed else 1 << 22)
         self._writer: McapWriter | None = None
-        self._fast = self._bulk = None
+        self._fast = self._bulk = self._direct = None
         self._layout, self._options = layout, (chunk_size, compression, level)
         self._start_metadata = dict(self.metadata)  # update_metadata changes self.metadata
         if layout is not None and not indexed:
-            # Nothing reaches the file before a flush() or the finish: mcap's Writer is made
-            # then (:meth:`_mcap`), off the caller's thread when the finish is a commit's.
+            # Nothing reaches the file before a flush() or the finish, and with zstd the file
+            # is written without mcap's Writer (DirectFile); else the Writer is made then
+            # (:meth:`_mcap`), off the caller's thread when the finish is a commit's.
             self._topics = {entry[0]: _TopicInfo(*entry) for entry in layout.entries}
             self._schemas = dict(layout.schema_ids)
+            if compression == 'zstd' and available(self._new_writer):
+                self._direct = DirectFile(
+                    self._stream,
+                    layout,
+                    layout.header('ros2', LIBRARY),
+                    chunk_size,
+                    _layout.MCAP_ZSTD_LEVEL if level is None else level,
+                )
+                self._bulk = self._direct.state
         else:
             try:
                 self._mcap()
@@ -379,34 +390,62 @@ class EpochBagWriter:
                 self._fh.close()
                 raise
 
+    def _new_writer(self, stream) -> McapWriter:
+        """Return an mcap Writer of ``stream`` with the bag's options, not started."""
+        chunk_size, compression, _ = self._options
+        return McapWriter(
+            stream,
+            chunk_size=chunk_size,
+            compression=_COMPRESSIONS[compression],
+            index_types=IndexType.ALL if self.indexed else _UNINDEXED,
+            enable_crcs=True,
+        )
+
     def _mcap(self) -> McapWriter:
-        """Return mcap's Writer, made on the first call: header, start metadata, topics."""
+        """Return mcap's Writer, made on the first call: header, start metadata, topics.
+
+        A bag whose DirectFile wrote its start already (a flush) goes on with the Writer
+        after it: a topic not in the layout takes the Writer's registration.
+        """
         writer = self._writer
         if writer is None:
-            chunk_size, compression, level = self._options
-            writer = self._writer = McapWriter(
-                self._stream,
-                chunk_size=chunk_size,
-                compression=_COMPRESSIONS[compression],
-                index_types=IndexType.ALL if self.indexed else _UNINDEXED,
-                enable_crcs=True,
-            )
+            level = self._options[2]
+            writer = self._writer = self._new_writer(self._stream)
             if level is not None and level != _layout.MCAP_ZSTD_LEVEL:
                 _layout.zstd_chunks(writer, level)
-            self._start(self._layout)
+            direct, self._direct = self._direct, None
+            self._start(self._layout, direct if direct is not None and direct.started else None)
             self._bulk = _layout.chunk_state(writer)
         return writer
 
-    def _start(self, layout: BagLayout | None) -> None:
-        """Write the header and the start metadata, and register the layout's topics."""
+    def _begin(self) -> None:
+        """Write the header and the start metadata, once: the DirectFile's, or the Writer's."""
+        if self._direct is not None:
+            self._direct.start(START_METADATA_NAME, self._start_metadata)
+        else:
+            self._mcap()
+
+    def _start(self, layout: BagLayout | None, direct: DirectFile | None = None) -> None:
+        """Write the header and the start metadata, and register the layout's topics.
+
+        With ``direct``, a DirectFile that wrote the header and the start metadata, the
+        Writer takes them as written.
+        """
         fast = None if layout is None else _layout.writer_state(self._writer)
-        if fast is not None and layout.start(fast, 'ros2', LIBRARY):
+        if fast is not None and layout.start(fast, 'ros2', LIBRARY, header=direct is None):
             self._fast = fast
-            _layout.add_metadata(fast, START_METADATA_NAME, self._start_metadata)
+            if direct is None:
+                _layout.add_metadata(fast, START_METADATA_NAME, self._start_metadata)
+            else:
+                fast.stats.metadata_count += 1
+                if fast.index_metadata:
+                    fast.metadata_indexes.append(direct.indexes[0])
             if not self._topics:
                 self._topics = {entry[0]: _TopicInfo(*entry) for entry in layout.entries}
                 self._schemas = dict(layout.schema_ids)
             return
+        if direct is not None:  # not available() then
+            raise RuntimeError('mcap Writer cannot take over a bag started without it')
         self._fast = self._layout = None
         self._schemas = {}  # registered with the Writer below, the layout's topics in order
         self._writer.start(profile='ros2', library=LIBRARY)
@@ -415,7 +454,9 @@ class EpochBagWriter:
             self._register(name, typ if isinstance(typ, str) else type_name_of(typ), qos)
 
     def _add_metadata(self, name: str, data: dict[str, str]) -> None:
-        if self._fast is not None:
+        if self._direct is not None:
+            self._direct.add_metadata(name, data)
+        elif self._fast is not None:
             _layout.add_metadata(self._fast, name, data)
         else:
             self._writer.add_metadata(name, data)
@@ -673,7 +714,10 @@ class EpochBagWriter:
         """
         held, self._held = self._held, []
         cuts, self._cuts = self._cuts, set()
-        end_chunk = getattr(self._writer, 'flush', None)  # mcap >= 1.3
+        if self._direct is not None:
+            end_chunk = self._direct.end_chunk
+        else:
+            end_chunk = getattr(self._writer, 'flush', None)  # mcap >= 1.3
         blocks = any(type(h) is HeldBlock for h in held)
         if self._bulk is not None and blocks:
             add_held(self._bulk, held, cuts, end_chunk)
@@ -748,7 +792,7 @@ class EpochBagWriter:
         """Write an extra MCAP metadata record (values JSON-encoded unless str)."""
         with self._lock:
             self._check_open()
-            self._mcap()
+            self._begin()
             self._add_metadata(str(name), _metadata_strings(data))
 
     def update_metadata(self, data: Mapping) -> None:
@@ -775,9 +819,12 @@ class EpochBagWriter:
             self._check_open()
             if self._held is not None:
                 self._cuts.add(len(self._held))
-            flush = getattr(self._mcap(), 'flush', None)
-            if flush is not None:  # mcap >= 1.3
-                flush()
+            if self._direct is not None:  # held until the finish: the file's start alone
+                self._direct.start(START_METADATA_NAME, self._start_metadata)
+            else:
+                flush = getattr(self._mcap(), 'flush', None)
+                if flush is not None:  # mcap >= 1.3
+                    flush()
             self._stream.flush()
             if fsync:
                 os.fsync(self._fh.fileno())
@@ -811,7 +858,9 @@ class EpochBagWriter:
             status['indexed'] = 'true' if self.indexed else 'false'
             self._add_metadata(BAG_METADATA_NAME, dict(self.metadata))
             self._add_metadata(STATUS_METADATA_NAME, status)
-            if self._fast is None or not _layout.finish(self._fast, self._layout):
+            if self._direct is not None:
+                self._direct.finish()
+            elif self._fast is None or not _layout.finish(self._fast, self._layout):
                 self._writer.finish()
         finally:
             self._stream.flush()
@@ -824,7 +873,7 @@ class EpochBagWriter:
             try:
                 if self._writer is None:  # what a flush() would have written: the start
                     try:
-                        self._mcap()
+                        self._begin()
                     except Exception:  # noqa: BLE001, S110 - the error being handled stands
                         pass
                 self._stream.drain()
@@ -900,7 +949,7 @@ class EpochBagWriter:
             if self._state != 'closing':
                 raise RuntimeError(f'bag writer for {str(self.path)!r} is {self._state}')
             try:
-                self._mcap()
+                self._begin()
                 if self._held is not None:
                     self._write_held()
                 self._add_metadata('rosbag2', {'serialized_metadata': self._rosbag2_metadata()})
@@ -977,7 +1026,7 @@ class EpochBagWriter:
                 else (error if isinstance(error, str) else f'{type(error).__name__}: {error}')
             )
             try:
-                self._mcap()
+                self._begin()
                 if self._held is not None:
                     self._write_held()
                 self._finish_file(

@@ -1,0 +1,187 @@
+"""An unindexed epoch bag's whole file without mcap's ``Writer``: :class:`DirectFile`.
+
+An :class:`~cpi2_ros.bags.EpochBagWriter` given a :class:`~cpi2_ros.bags.BagLayout` and no
+indexes (the learner's bags) writes a file whose every record but the chunks and a few numbers
+is the same from epoch to epoch: the header, the start metadata, the schema and channel
+records in the first chunk and in the summary.  Made through mcap's ``Writer`` it costs the
+Writer's construction and its record builders; :class:`DirectFile` writes the same bytes
+itself: the layout's cached records, the held messages as zstd chunks (the batch paths of
+:func:`~cpi2_ros.bags.blocks.add_held` and the writer's ``_add_messages``, on the chunk
+builder and statistics here, which have the fields of mcap's), the Metadata records, and the
+summary from :func:`~cpi2_ros.bags.layout.summary`, all handed to the file stream as parts
+that reach the file in one ``writev``.
+
+The file is byte for byte the one mcap's ``Writer`` writes with the writer's options
+(``test/test_bag_direct.py`` compares them); :func:`available` says whether the installed mcap
+is one whose ``Writer`` the writer's fast path reads (the same state, so the same records).
+"""
+
+from __future__ import annotations
+
+import io
+from collections import defaultdict
+from collections.abc import Mapping
+
+from mcap.opcode import Opcode
+from mcap.records import MetadataIndex
+
+from . import layout as _layout
+
+__all__ = ['DirectFile', 'available']
+
+_DATA_END = _layout._DATA_END.pack(Opcode.DATA_END, 4, 0)  # no data CRC: 0
+_AVAILABLE: list[bool] = []
+
+
+def available(make_writer) -> bool:
+    """Return True if ``make_writer(stream)``'s mcap Writer has the state the layout reads.
+
+    Checked once: the files of :class:`DirectFile` are those of such a Writer.
+    """
+    if not _AVAILABLE:
+        probe = make_writer(io.BytesIO())
+        _AVAILABLE.append(
+            _layout.writer_state(probe) is not None and _layout.chunk_state(probe) is not None
+        )
+    return _AVAILABLE[0]
+
+
+class _Records:
+    """The chunk's records so far: mcap's ``RecordBuilder``'s ``write`` and ``count``."""
+
+    __slots__ = ('data',)
+
+    def __init__(self, data: bytes):
+        self.data = bytearray(data)
+
+    def write(self, data) -> None:
+        self.data.extend(memoryview(data))  # a copy: the caller's buffer may be reused
+
+    @property
+    def count(self) -> int:
+        return len(self.data)
+
+
+class _ChunkBuilder:
+    """The fields of mcap's ``ChunkBuilder`` that the batch paths read and update."""
+
+    __slots__ = (
+        'record_writer',
+        'num_messages',
+        'message_start_time',
+        'message_end_time',
+        'message_indices',
+    )
+
+    def __init__(self, records: bytes):
+        self.record_writer = _Records(records)
+        self.num_messages = self.message_start_time = self.message_end_time = 0
+        self.message_indices: dict = {}  # none is written: the bag is unindexed
+
+
+class _Statistics:
+    """The fields of mcap's ``Statistics`` (its Statistics record's)."""
+
+    __slots__ = (
+        'message_count',
+        'schema_count',
+        'channel_count',
+        'attachment_count',
+        'metadata_count',
+        'chunk_count',
+        'message_start_time',
+        'message_end_time',
+        'channel_message_counts',
+    )
+
+    def __init__(self, schemas: int, channels: int):
+        self.message_count = self.attachment_count = self.metadata_count = 0
+        self.chunk_count = self.message_start_time = self.message_end_time = 0
+        self.schema_count, self.channel_count = schemas, channels
+        self.channel_message_counts: defaultdict[int, int] = defaultdict(int)
+
+
+class DirectFile:
+    """The file of an unindexed layout bag, written to ``stream`` as mcap's Writer would.
+
+    Parameters
+    ----------
+    stream : FileStream
+        The bag's stream, at the file's start.
+    layout : BagLayout
+        The bag's topics.
+    header : bytes
+        The magic and Header record (:meth:`BagLayout.header`).
+    chunk_size : int
+        Uncompressed bytes after which a chunk ends (mcap's rule: after the record that
+        takes it past them).
+    level : int
+        The chunks' zstd level.
+
+    Notes
+    -----
+    :attr:`state` is what :func:`~cpi2_ros.bags.layout.chunk_state` returns of a Writer:
+    the batch paths append the messages through it, and :meth:`end_chunk` ends a chunk.
+    """
+
+    def __init__(self, stream, layout, header: bytes, chunk_size: int, level: int):
+        self.stream, self.layout, self.header = stream, layout, header
+        self.builder = _ChunkBuilder(layout.chunk_records)
+        self.stats = _Statistics(len(layout.schemas), len(layout.channels))
+        self.compress = _layout._compressor(level)
+        self.indexes: list[MetadataIndex] = []
+        self.started = False
+        self.state = (self.builder, self.stats, int(chunk_size), self.end_chunk)
+
+    def start(self, name: str, data: Mapping[str, str]) -> None:
+        """Write the header and the start Metadata record ``name``, once."""
+        if not self.started:
+            self.started = True
+            self.stream.write(self.header)
+            self.add_metadata(name, data)
+
+    def add_metadata(self, name: str, data: Mapping[str, str]) -> None:
+        """Write a Metadata record, as ``Writer.add_metadata`` does (indexed in the summary)."""
+        stream = self.stream
+        record = _layout.metadata_bytes(name, data)
+        self.indexes.append(MetadataIndex(offset=stream.tell(), length=len(record), name=name))
+        self.stats.metadata_count += 1
+        stream.write(record)
+
+    def end_chunk(self) -> None:
+        """Write the chunk in progress, if it holds a message, and start the next one."""
+        builder = self.builder
+        if builder.num_messages == 0:
+            return
+        self.stats.chunk_count += 1
+        data = builder.record_writer.data
+        compressed = self.compress(data)
+        self.stream.write(
+            _layout._ZSTD_CHUNK.pack(
+                Opcode.CHUNK,
+                _layout._ZSTD_CHUNK.size - 9 + len(compressed),
+                builder.message_start_time,
+                builder.message_end_time,
+                len(data),
+                _layout.crc32(data),
+                4,
+                b'zstd',
+                len(compressed),
+            )
+        )
+        self.stream.write(compressed)
+        builder.record_writer = _Records(b'')
+        builder.num_messages = builder.message_start_time = builder.message_end_time = 0
+
+    def finish(self) -> None:
+        """Write the last chunk, the data end, the summary and the footer."""
+        self.end_chunk()
+        stream = self.stream
+        stream.write(_DATA_END)
+        groups = (
+            (Opcode.ATTACHMENT_INDEX, b''),
+            (Opcode.METADATA_INDEX, _layout.metadata_indexes(self.indexes)),
+        )
+        stats = _layout.statistics(self.stats)
+        for part in _layout.summary(self.layout, stream.tell(), stats, groups):
+            stream.write(part)
