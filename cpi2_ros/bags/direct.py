@@ -120,23 +120,26 @@ class DirectFile:
 
     Notes
     -----
-    :attr:`state` is what :func:`~cpi2_ros.bags.layout.chunk_state` returns of a Writer:
-    the batch paths append the messages through it, and :meth:`end_chunk` ends a chunk.
+    :attr:`state`, made by :meth:`start` (on the thread that writes the file, not the one
+    that opens the bag), is what :func:`~cpi2_ros.bags.layout.chunk_state` returns of a
+    Writer: the batch paths append the messages through it, and :meth:`end_chunk` ends a
+    chunk.
     """
 
     def __init__(self, stream, layout, header: bytes, chunk_size: int, level: int):
         self.stream, self.layout, self.header = stream, layout, header
-        self.builder = _ChunkBuilder(layout.chunk_records)
-        self.stats = _Statistics(len(layout.schemas), len(layout.channels))
-        self.compress = _layout._compressor(level)
-        self.indexes: list[MetadataIndex] = []
+        self.chunk_size, self.level = int(chunk_size), level
         self.started = False
-        self.state = (self.builder, self.stats, int(chunk_size), self.end_chunk)
+        self.indexes: list[MetadataIndex] = []
 
     def start(self, name: str, data: Mapping[str, str]) -> None:
         """Write the header and the start Metadata record ``name``, once."""
         if not self.started:
             self.started = True
+            layout = self.layout
+            self.builder = _ChunkBuilder(layout.chunk_records)
+            self.stats = _Statistics(len(layout.schemas), len(layout.channels))
+            self.state = (self.builder, self.stats, self.chunk_size, self.end_chunk)
             self.stream.write(self.header)
             self.add_metadata(name, data)
 
@@ -155,7 +158,7 @@ class DirectFile:
             return
         self.stats.chunk_count += 1
         data = builder.record_writer.data
-        compressed = self.compress(data)
+        compressed = _layout._compressor(self.level)(data)  # the writing thread's
         self.stream.write(
             _layout._ZSTD_CHUNK.pack(
                 Opcode.CHUNK,

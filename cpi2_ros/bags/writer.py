@@ -382,7 +382,6 @@ class EpochBagWriter:
                     chunk_size,
                     _layout.MCAP_ZSTD_LEVEL if level is None else level,
                 )
-                self._bulk = self._direct.state
         else:
             try:
                 self._mcap()
@@ -420,10 +419,12 @@ class EpochBagWriter:
 
     def _begin(self) -> None:
         """Write the header and the start metadata, once: the DirectFile's, or the Writer's."""
-        if self._direct is not None:
-            self._direct.start(START_METADATA_NAME, self._start_metadata)
-        else:
+        direct = self._direct
+        if direct is None:
             self._mcap()
+        elif not direct.started:
+            direct.start(START_METADATA_NAME, self._start_metadata)
+            self._bulk = direct.state
 
     def _start(self, layout: BagLayout | None, direct: DirectFile | None = None) -> None:
         """Write the header and the start metadata, and register the layout's topics.
@@ -820,7 +821,7 @@ class EpochBagWriter:
             if self._held is not None:
                 self._cuts.add(len(self._held))
             if self._direct is not None:  # held until the finish: the file's start alone
-                self._direct.start(START_METADATA_NAME, self._start_metadata)
+                self._begin()
             else:
                 flush = getattr(self._mcap(), 'flush', None)
                 if flush is not None:  # mcap >= 1.3
