@@ -19,6 +19,7 @@ is one whose ``Writer`` the writer's fast path reads (the same state, so the sam
 from __future__ import annotations
 
 import io
+import threading
 from collections import defaultdict
 from collections.abc import Mapping
 
@@ -46,20 +47,54 @@ def available(make_writer) -> bool:
     return _AVAILABLE[0]
 
 
+_BUFFERS = threading.local()
+
+
 class _Records:
-    """The chunk's records so far: mcap's ``RecordBuilder``'s ``write`` and ``count``."""
+    """The chunk's records so far: mcap's ``RecordBuilder``'s ``write`` and ``count``.
 
-    __slots__ = ('data',)
+    Copied into a buffer of the writing thread, kept from chunk to chunk and bag to bag: memory
+    fresh from the system costs a page fault a page when first written, more than the copy
+    (a chunk of every step is a megabyte).  A chunk's records are written and compressed in
+    one call of the bag's writer on one thread (its finish or abort), one bag at a time; the
+    buffer holds the records of the chunk that wrote into it last, and a chunk that finds
+    another's there raises rather than compress them.  Until its first record the chunk's
+    first bytes (the layout's) wait as they are: a flush() starts the file on another thread.
+    """
 
-    def __init__(self, data: bytes):
-        self.data = bytearray(data)
+    __slots__ = ('head', 'count')
+
+    def __init__(self, head: bytes):
+        self.head, self.count = head, len(head)
 
     def write(self, data) -> None:
-        self.data.extend(memoryview(data))  # a copy: the caller's buffer may be reused
+        held = _BUFFERS.__dict__
+        if self.head is not None:  # the chunk's first record: the buffer is this chunk's
+            held['owner'] = self
+            buf = held.get('buf')
+            if buf is None:
+                buf = held['buf'] = bytearray()
+            buf[: len(self.head)] = self.head
+            self.head = None
+        elif held.get('owner') is not self:
+            raise RuntimeError('a bag chunk was written on two threads, or two at once')
+        else:
+            buf = held['buf']
+        n, view = self.count, memoryview(data)
+        end = n + view.nbytes
+        buf[n:end] = view  # the caller's buffer may be reused: copied
+        self.count = end
 
-    @property
-    def count(self) -> int:
-        return len(self.data)
+    def end(self) -> memoryview:
+        """Return the records (valid until the thread's next chunk) and start again, empty."""
+        n, head = self.count, self.head
+        self.head, self.count = b'', 0
+        if head is not None:
+            return memoryview(head)
+        held = _BUFFERS.__dict__
+        if held.get('owner') is not self:
+            raise RuntimeError('a bag chunk was written on two threads, or two at once')
+        return memoryview(held['buf'])[:n]
 
 
 class _ChunkBuilder:
@@ -157,23 +192,23 @@ class DirectFile:
         if builder.num_messages == 0:
             return
         self.stats.chunk_count += 1
-        data = builder.record_writer.data
-        compressed = _layout._compressor(self.level)(data)  # the writing thread's
+        with builder.record_writer.end() as data:  # released: the buffer may grow
+            compressed = _layout._compressor(self.level)(data)  # the writing thread's
+            size, crc = len(data), _layout.crc32(data)
         self.stream.write(
             _layout._ZSTD_CHUNK.pack(
                 Opcode.CHUNK,
                 _layout._ZSTD_CHUNK.size - 9 + len(compressed),
                 builder.message_start_time,
                 builder.message_end_time,
-                len(data),
-                _layout.crc32(data),
+                size,
+                crc,
                 4,
                 b'zstd',
                 len(compressed),
             )
         )
         self.stream.write(compressed)
-        builder.record_writer = _Records(b'')
         builder.num_messages = builder.message_start_time = builder.message_end_time = 0
 
     def finish(self) -> None:
