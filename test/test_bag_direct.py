@@ -189,3 +189,25 @@ def test_direct_bags_read_back_the_messages(tmp_path):
     want = sorted(records, key=lambda r: r[2])  # a stable sort by log time
     assert [(t, d, s) for t, _, s, d in got] == [(t, d, s) for t, d, s in want]
     assert np.all(np.diff([s for _, _, s, _ in got]) >= 0)
+
+
+def test_a_chunk_whose_buffer_another_took_raises(tmp_path):
+    """Two chunks written at once on one thread: the first to end finds the other's records."""
+    import io
+
+    from cpi2_ros.bags.layout import FileStream
+
+    layout = BagLayout(_topics(False))
+    files = [
+        direct_module.DirectFile(FileStream(io.BytesIO()), layout, b"", 1 << 20, 3)
+        for _ in range(2)
+    ]
+    for f in files:
+        f.start("cpi2_epoch_start", {})
+    first, second = (f.builder.record_writer for f in files)
+    first.write(b"a" * 10)
+    second.write(b"b" * 10)
+    with pytest.raises(RuntimeError, match="two at once"):
+        first.end()
+    with second.end() as data:
+        assert bytes(data) == layout.chunk_records + b"b" * 10

@@ -10,7 +10,8 @@ and ``cpi2 replay`` read them.  The package has four parts:
     records (:data:`START_METADATA_NAME`, :data:`BAG_METADATA_NAME`, :data:`STATUS_METADATA_NAME`).
 :mod:`~cpi2_ros.bags.layout`
     :class:`BagLayout`: the header, schema and channel records that every bag of a run shares,
-    built once and written as bytes.
+    built once and written as bytes; :mod:`~cpi2_ros.bags.direct` writes an unindexed bag's
+    whole file from them, without mcap's ``Writer``.
 :mod:`~cpi2_ros.bags.reader`
     :func:`read_raw` (CDR bytes), :func:`read_messages` (decoded) and :func:`bag_summary`
     (topics, counts, metadata and whether the bag is complete); they read finished bags and

@@ -10,8 +10,10 @@ and footer with :func:`finish` and :func:`add_metadata`, filling in only what di
 epoch: the metadata, statistics, indexes, offsets and CRC.
 
 The file is byte for byte the one mcap's own calls write (``add_topic`` for each topic,
-``add_metadata``, ``finish``; tests compare them).  The messages still go through mcap's
-``Writer``, whose state these functions read and update: mcap 1.x keeps it in private
+``add_metadata``, ``finish``; tests compare them).  An unindexed bag with zstd chunks is
+written without mcap's ``Writer`` (:mod:`cpi2_ros.bags.direct`, from these bytes and
+:func:`summary`); in the others the messages still go through mcap's ``Writer``, whose state
+these functions read and update: mcap 1.x keeps it in private
 attributes, read here (:func:`writer_state`, and :func:`chunk_state` for the messages' batch
 path) and nowhere else.  With an mcap that keeps them elsewhere both are None and the writer
 takes mcap's calls.

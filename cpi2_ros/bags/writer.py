@@ -36,8 +36,10 @@ A run's bags share their header and their schema and channel records: given a
 :class:`~cpi2_ros.bags.BagLayout`, the writer writes those, its summary and its metadata records
 as prepared bytes (:mod:`cpi2_ros.bags.layout`; the same file as mcap's own calls write).
 Unindexed, such a bag writes nothing before its first :meth:`~EpochBagWriter.flush` or its
-finish, and makes mcap's ``Writer`` only then: its open is the checks, the ``.partial`` and
-the topics' counters.
+finish (its open is the checks, the ``.partial`` and the topics' counters), and with zstd
+chunks it writes the whole file without mcap's ``Writer``
+(:class:`~cpi2_ros.bags.direct.DirectFile`, the same bytes); a topic added to it makes the
+Writer, which goes on from what was written.
 
 Messages are written as the raw CDR bytes that rclpy raw subscriptions deliver
 (:meth:`~EpochBagWriter.write`), serialized from message objects
