@@ -142,7 +142,8 @@ def test_aborted_direct_bags_and_extra_metadata_equal_the_writers(tmp_path, monk
     assert s["complete"] is False and s["metadata"]["extra"] == {"k": "v", "n": "3"}
 
 
-def test_a_topic_added_after_a_flush_goes_on_with_mcaps_writer(tmp_path, monkeypatch):
+@pytest.mark.parametrize("metadata", [False, True])
+def test_a_topic_added_after_a_flush_goes_on_with_mcaps_writer(tmp_path, monkeypatch, metadata):
     """The direct file's start is kept: the Writer takes the header and metadata as written."""
     topics = _topics(False)
     layout = BagLayout(topics)
@@ -151,6 +152,8 @@ def test_a_topic_added_after_a_flush_goes_on_with_mcaps_writer(tmp_path, monkeyp
     def fill(bag):
         bag.write(topics[0][0], b"abc", 3)
         bag.flush()
+        if metadata:
+            bag.add_metadata("extra", {"k": "v"})
         bag.add_topic(*extra)
         assert bag._direct is None and bag._writer is not None
         bag.write("/extra", b"\x00\x01\x00\x00" + bytes(8), 5)
@@ -160,6 +163,7 @@ def test_a_topic_added_after_a_flush_goes_on_with_mcaps_writer(tmp_path, monkeyp
     direct, writer = _both(tmp_path, monkeypatch, fill, layout, {"epoch": 7})
     assert direct == writer
     path = tmp_path / "direct" / "epoch_0007.mcap"
+    assert ("extra" in bag_summary(path)["metadata"]) is metadata
     assert [(t, d) for t, _, _, d in read_raw(path)] == [
         (topics[0][0], b"abc"),
         ("/extra", b"\x00\x01\x00\x00" + bytes(8)),

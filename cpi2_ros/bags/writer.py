@@ -431,18 +431,18 @@ class EpochBagWriter:
     def _start(self, layout: BagLayout | None, direct: DirectFile | None = None) -> None:
         """Write the header and the start metadata, and register the layout's topics.
 
-        With ``direct``, a DirectFile that wrote the header and the start metadata, the
-        Writer takes them as written.
+        With ``direct``, a DirectFile that wrote the header and the start metadata (and
+        maybe other metadata records), the Writer takes them as written.
         """
         fast = None if layout is None else _layout.writer_state(self._writer)
         if fast is not None and layout.start(fast, 'ros2', LIBRARY, header=direct is None):
             self._fast = fast
             if direct is None:
                 _layout.add_metadata(fast, START_METADATA_NAME, self._start_metadata)
-            else:
-                fast.stats.metadata_count += 1
+            else:  # the start and any metadata record written after it
+                fast.stats.metadata_count += len(direct.indexes)
                 if fast.index_metadata:
-                    fast.metadata_indexes.append(direct.indexes[0])
+                    fast.metadata_indexes.extend(direct.indexes)
             if not self._topics:
                 self._topics = {entry[0]: _TopicInfo(*entry) for entry in layout.entries}
                 self._schemas = dict(layout.schema_ids)
