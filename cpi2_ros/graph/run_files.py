@@ -396,7 +396,7 @@ class EpochCommit:
             getattr(publish_bag, "write", _nothing)()
         self._done("finished", epoch)
         if publish_bag is not None:
-            getattr(publish_bag, "publish", publish_bag)()
+            _publish(publish_bag)
         self._done("bag", epoch)
         append_text(self.out / HISTORY, history_line)
         self._done("history", epoch)
@@ -421,7 +421,7 @@ class EpochCommit:
             return
         bags = [publish_bag for _, publish_bag, _, _ in items if publish_bag is not None]
         for publish_bag in bags:
-            getattr(publish_bag, "publish", publish_bag)(sync_dir=False)
+            _publish(publish_bag, sync_dir=False)
         if bags:
             sync_folder(self.out / "bags")
         append_text(self.out / HISTORY, "".join(line for _, _, line, _ in items))
@@ -435,6 +435,11 @@ class EpochCommit:
 def _text(text: str | Callable[[], str]) -> str:
     """Return a checkpoint's text: ``text``, or what the call ``text`` returns."""
     return text if type(text) is str else text()
+
+
+def _publish(publish_bag, **kwargs) -> None:
+    """Publish a bag: a BagCommit's ``publish`` (it makes no Path), else the callable itself."""
+    getattr(publish_bag, "publish", publish_bag)(**kwargs)
 
 
 def _nothing() -> None:
